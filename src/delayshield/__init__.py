@@ -1,0 +1,53 @@
+"""delayshield: shield-based safe control of nonlinear discrete-time systems under computation delay.
+
+The public API is re-exported here; see the README for a tour.
+"""
+
+from .barrier import HighOrderCBF, relative_degree
+from .classk import ClassKFunction, Custom, Linear, Tanh, check_class_k
+from .controller import ControlStep, SafeController
+from .delay import AugmentedSystem, Predictor, augment, in_induced_safe_set
+from .errors import (
+    DelayShieldError,
+    InvalidInputError,
+    NotClassKError,
+    RelativeDegreeError,
+    ShieldInfeasible,
+    TracingError,
+    UnsafeInitialStateError,
+)
+from .shield import Shield, ShieldResult
+from .simulate import Trajectory, simulate
+from .system import DiscreteSystem
+from . import systems  # noqa: E402  (after the core, it builds on it)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AugmentedSystem",
+    "ClassKFunction",
+    "ControlStep",
+    "Custom",
+    "DelayShieldError",
+    "DiscreteSystem",
+    "HighOrderCBF",
+    "InvalidInputError",
+    "Linear",
+    "NotClassKError",
+    "Predictor",
+    "RelativeDegreeError",
+    "SafeController",
+    "Shield",
+    "ShieldInfeasible",
+    "ShieldResult",
+    "Tanh",
+    "TracingError",
+    "Trajectory",
+    "UnsafeInitialStateError",
+    "__version__",
+    "augment",
+    "check_class_k",
+    "in_induced_safe_set",
+    "relative_degree",
+    "simulate",
+]

@@ -1,0 +1,173 @@
+"""Tracing user functions into CasADi expressions, and argument validation helpers.
+
+Users write models ``f(x, u)`` and barriers ``h(x)`` as ordinary Python functions with
+arithmetic and either ``numpy`` or ``casadi`` math (``np.cos`` or ``ca.cos``). We call
+them once on CasADi ``SX`` symbols.
+
+CasADi 3.8 routes ``numpy`` functions applied to its symbols according to a *global*
+switch, ``casadi.GlobalOptions.setNumpyMode`` (issue casadi#2959): mode 1 is the
+casadi-aware numpy support (``np.cos(sym)`` returns a numpy-semantics wrapper,
+``np.stack``/``@``/``np.concatenate`` work), mode 0 is the legacy behaviour with a
+``FutureWarning``, mode -1 the legacy behaviour silently. Since that switch is global
+process state, we never change it at import time: :func:`numpy_mode` sets it only for the
+duration of one trace and restores the caller's value afterwards.
+
+A trace is first attempted in mode 1 with the arguments wrapped as 1-D numpy-semantics
+arrays (``x[0]``, ``x @ A``, ``np.stack([...])`` all behave as with NumPy). Code that
+builds ``np.array([...])`` out of symbols cannot work in mode 1 (NumPy cannot hold
+symbols in a float array); for such code we retry in the silent legacy mode, where
+``np.array`` of symbols makes an object array that we concatenate.
+"""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import InvalidInputError, TracingError
+
+FloatArray = NDArray[np.float64]
+
+
+@contextmanager
+def numpy_mode(mode: int) -> Iterator[None]:
+    """Temporarily set CasADi's numpy interoperability mode, restoring it afterwards."""
+    options = ca.GlobalOptions
+    if not hasattr(options, "setNumpyMode"):  # CasADi older than 3.8: nothing to switch
+        yield
+        return
+    previous = options.getNumpyMode()
+    options.setNumpyMode(mode)
+    try:
+        yield
+    finally:
+        options.setNumpyMode(previous)
+
+
+def _to_sx(value: Any) -> ca.SX:
+    """Convert whatever a traced user function returned into a column ``SX``."""
+    array_interface = getattr(ca, "ArrayInterface", None)
+    if array_interface is not None and isinstance(value, array_interface):
+        value = value.to_casadi()
+    if isinstance(value, ca.SX):
+        return ca.vec(value)
+    if isinstance(value, ca.DM):
+        return ca.SX(ca.vec(value))
+    if isinstance(value, ca.MX):
+        raise TracingError("user functions must not return CasADi MX expressions; use SX or numpy")
+    if isinstance(value, numbers.Real):
+        return ca.SX(float(value))
+    if isinstance(value, np.ndarray):
+        if value.dtype != object:
+            return ca.SX(ca.DM(np.asarray(value, dtype=float).reshape(-1, 1)))
+        return _to_sx(list(value.ravel()))
+    if isinstance(value, (list, tuple)):
+        if not value:
+            return ca.SX(0, 1)
+        return ca.vertcat(*[_to_sx(v) for v in value])
+    raise TracingError(f"cannot convert a value of type {type(value).__name__} to a CasADi expression")
+
+
+def _wrap_argument(sym: ca.SX) -> Any:
+    """A 1-D numpy-semantics view of a column symbol (CasADi numpy mode 1)."""
+    array_interface = getattr(ca, "ArrayInterface", None)
+    if array_interface is None:
+        return sym
+    return array_interface.SX(sym, shape=(sym.numel(),))
+
+
+def trace(
+    fn: Callable[..., Any],
+    symbols: Sequence[ca.SX],
+    n_out: int,
+    what: str,
+) -> ca.SX:
+    """Call ``fn`` on CasADi symbols and return its output as a column ``SX`` of length ``n_out``.
+
+    Parameters
+    ----------
+    fn : callable
+        The user's function.
+    symbols : sequence of SX
+        Column symbols passed positionally.
+    n_out : int
+        Expected number of output elements.
+    what : str
+        Name used in error messages, e.g. ``"f(x, u)"``.
+
+    Raises
+    ------
+    TracingError
+        If ``fn`` cannot be evaluated on symbols, or returns something of the wrong size.
+    """
+    if not callable(fn):
+        raise TracingError(f"{what} must be callable, got {type(fn).__name__}")
+    errors: list[str] = []
+    out: ca.SX | None = None
+    for mode, wrap in ((1, True), (-1, False)):
+        args = [_wrap_argument(s) if wrap else s for s in symbols]
+        try:
+            with numpy_mode(mode):
+                out = _to_sx(fn(*args))
+            break
+        except TracingError:
+            raise
+        except Exception as exc:  # user code: any failure means "retry, then report"
+            errors.append(f"{type(exc).__name__}: {exc}")
+    if out is None:
+        raise TracingError(
+            f"could not trace {what} with CasADi symbols ({'; '.join(errors)}). Write it with "
+            "arithmetic and numpy or casadi functions (np.cos or ca.cos, not math.cos), "
+            "without Python 'if' on the state, and return a list or array."
+        )
+    if out.numel() != n_out:
+        raise TracingError(f"{what} must return {n_out} value(s), got {out.numel()}")
+    free = [s for s in ca.symvar(out) if not any(ca.depends_on(s, sym) for sym in symbols)]
+    if free:
+        raise TracingError(f"{what} depends on unknown symbols {free}")
+    return out
+
+
+def as_vector(value: Any, n: int, name: str) -> FloatArray:
+    """Validate ``value`` as a finite real vector of length ``n`` and return it as a float array.
+
+    Scalars are accepted for ``n == 1``. Raises :class:`InvalidInputError` naming ``name``.
+    """
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be a real vector of length {n}: {exc}") from None
+    if arr.ndim == 0:
+        arr = arr.reshape(1)
+    elif arr.ndim == 2 and 1 in arr.shape:
+        arr = arr.reshape(-1)
+    if arr.shape != (n,):
+        raise InvalidInputError(f"{name} must have shape ({n},), got shape {np.shape(value)}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True) -> int:
+    """Validate a non-negative (or, with ``allow_zero=False``, positive) integer.
+
+    Floats such as ``2.0`` are refused on purpose: a delay counts whole sampling periods.
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise InvalidInputError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+    value = int(value)
+    if value < 0 or (value == 0 and not allow_zero):
+        bound = "non-negative" if allow_zero else "positive"
+        raise InvalidInputError(f"{name} must be a {bound} integer, got {value}")
+    return value
+
+
+def dm_to_array(value: Any) -> FloatArray:
+    """A CasADi DM (or float) as a flat float64 NumPy array."""
+    return np.asarray(value, dtype=float).reshape(-1)

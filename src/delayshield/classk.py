@@ -1,0 +1,229 @@
+"""Extended class-K functions for the discrete-time HOCBF (paper, eq. 3).
+
+An extended class-K function ``alpha: R -> R`` is continuous, strictly increasing and
+satisfies ``alpha(0) = 0``. The discrete-time construction additionally needs
+``alpha(l) <= l`` for ``l >= 0`` so that the set ``C_j`` can only shrink towards its
+boundary by at most the current margin per step.
+
+Every function here can be applied to floats, NumPy arrays and CasADi symbols.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ._tracing import trace
+from .errors import NotClassKError
+
+__all__ = ["ClassKFunction", "Custom", "Linear", "Tanh", "check_class_k"]
+
+_SYMBOLIC = (ca.SX, ca.MX, ca.DM)
+
+
+def _is_symbolic(value: Any) -> bool:
+    return isinstance(value, _SYMBOLIC) or type(value).__name__.startswith("ArrayInterface")
+
+
+class ClassKFunction:
+    """Base class: an extended class-K function with ``alpha(l) <= l`` for ``l >= 0``."""
+
+    def __call__(self, level: Any) -> Any:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def validate(self) -> None:
+        """Check the defining properties on sample points; raise :class:`NotClassKError`."""
+        check_class_k(self)
+
+
+@dataclass(frozen=True, kw_only=False)
+class Linear(ClassKFunction):
+    """``alpha(l) = a * l`` with ``0 < a <= 1`` (the paper's Section 5 choice).
+
+    Parameters
+    ----------
+    a : float
+        Gain in ``(0, 1]``. ``a = 1`` makes ``psi_j`` only require ``psi_{j-1}`` to stay
+        non-negative one step ahead; smaller values let the margin decay more slowly.
+
+    Raises
+    ------
+    NotClassKError
+        If ``a`` is not in ``(0, 1]``.
+
+    Examples
+    --------
+    >>> from delayshield import Linear
+    >>> Linear(0.5)(2.0)
+    1.0
+    """
+
+    a: float
+
+    def __post_init__(self) -> None:
+        a = self.a
+        if isinstance(a, bool) or not isinstance(a, (int, float, np.floating, np.integer)):
+            raise NotClassKError(f"Linear(a): a must be a real number in (0, 1], got {a!r}")
+        if not math.isfinite(float(a)) or not 0.0 < float(a) <= 1.0:
+            raise NotClassKError(
+                f"Linear(a): a must be in (0, 1] (a <= 0 is not class-K, a > 1 breaks "
+                f"alpha(l) <= l), got a={a!r}"
+            )
+        object.__setattr__(self, "a", float(a))
+
+    def __call__(self, level: Any) -> Any:
+        return self.a * level
+
+
+@dataclass(frozen=True)
+class Tanh(ClassKFunction):
+    """``alpha(l) = a * s * tanh(l / s)``: linear with slope ``a`` near 0, saturating at ``a*s``.
+
+    A saturating choice keeps far-away states from granting huge margins, which makes
+    the shield act more gradually than a linear alpha with the same slope at 0.
+
+    Parameters
+    ----------
+    a : float
+        Slope at zero, in ``(0, 1]``.
+    scale : float
+        Saturation scale ``s > 0``; ``|alpha(l)| < a * s``.
+
+    Examples
+    --------
+    >>> from delayshield import Tanh
+    >>> round(Tanh(1.0, 2.0)(2.0), 6)
+    1.523188
+    """
+
+    a: float
+    scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        a, s = float(self.a), float(self.scale)
+        if not math.isfinite(a) or not 0.0 < a <= 1.0:
+            raise NotClassKError(f"Tanh(a, scale): a must be in (0, 1], got a={self.a!r}")
+        if not math.isfinite(s) or s <= 0.0:
+            raise NotClassKError(f"Tanh(a, scale): scale must be positive, got {self.scale!r}")
+        object.__setattr__(self, "a", a)
+        object.__setattr__(self, "scale", s)
+
+    def __call__(self, level: Any) -> Any:
+        tanh = ca.tanh if _is_symbolic(level) else np.tanh
+        return self.a * self.scale * tanh(level / self.scale)
+
+
+@dataclass(frozen=True)
+class Custom(ClassKFunction):
+    """A user-supplied extended class-K function, traced once and checked on sample points.
+
+    Parameters
+    ----------
+    fn : callable
+        ``fn(l) -> alpha(l)`` written with arithmetic and numpy/casadi math.
+    name : str
+        Label for messages.
+    sample_range : float
+        The checks run on ``l`` in ``[-sample_range, sample_range]``.
+
+    Raises
+    ------
+    NotClassKError
+        If ``alpha(0) != 0``, ``alpha`` is not strictly increasing on the samples, or
+        ``alpha(l) > l`` for some sampled ``l >= 0``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from delayshield import Custom
+    >>> alpha = Custom(lambda l: 0.5 * l + 0.1 * np.arctan(l))
+    >>> round(float(alpha(1.0)), 6)
+    0.578540
+    """
+
+    fn: Callable[[Any], Any]
+    name: str = "custom"
+    sample_range: float = 100.0
+    _function: ca.Function = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        level = ca.SX.sym("l")
+        expr = trace(self.fn, [level], 1, f"class-K function {self.name!r}")
+        object.__setattr__(self, "_function", ca.Function(self.name, [level], [expr]))
+        check_class_k(self, sample_range=self.sample_range)
+
+    def __call__(self, level: Any) -> Any:
+        if _is_symbolic(level):
+            return self._function(level)
+        arr = np.asarray(level, dtype=float)
+        out = np.asarray(self._function(arr.reshape(1, -1)), dtype=float).reshape(arr.shape)
+        return float(out) if out.ndim == 0 else out
+
+
+def check_class_k(
+    alpha: Callable[[Any], Any], *, sample_range: float = 100.0, n_samples: int = 4001
+) -> None:
+    """Check the extended class-K properties needed by eq. 3 on a grid of sample points.
+
+    Checks ``alpha(0) = 0``, strict monotonicity on ``[-sample_range, sample_range]`` and
+    ``alpha(l) <= l`` for sampled ``l >= 0``.
+
+    Raises
+    ------
+    NotClassKError
+        Naming the violated property and a witness point.
+    """
+    if not callable(alpha):
+        raise NotClassKError(f"an alpha must be callable, got {type(alpha).__name__}")
+    grid = np.concatenate(
+        [-np.logspace(-6, np.log10(sample_range), n_samples // 2)[::-1], [0.0],
+         np.logspace(-6, np.log10(sample_range), n_samples // 2)]
+    )
+    try:
+        values = np.asarray(alpha(grid), dtype=float).reshape(-1)
+        if values.shape != grid.shape:
+            raise ValueError("not elementwise")
+    except Exception:
+        try:
+            values = np.asarray([float(alpha(float(v))) for v in grid])
+        except Exception as exc:
+            raise NotClassKError(f"alpha could not be evaluated on numbers: {exc}") from None
+    name = repr(alpha)
+    zero = values[len(grid) // 2]
+    if not np.isfinite(values).all():
+        raise NotClassKError(f"{name} returns non-finite values on [-{sample_range}, {sample_range}]")
+    if abs(zero) > 1e-12:
+        raise NotClassKError(f"{name} is not class-K: alpha(0) = {zero} != 0")
+    diffs = np.diff(values)
+    if np.any(diffs <= 0):
+        i = int(np.argmax(diffs <= 0))
+        raise NotClassKError(
+            f"{name} is not strictly increasing: alpha({grid[i]:.6g}) = {values[i]:.6g} >= "
+            f"alpha({grid[i + 1]:.6g}) = {values[i + 1]:.6g}"
+        )
+    pos = grid >= 0
+    excess = values[pos] - grid[pos]
+    if np.any(excess > 1e-12 * np.maximum(1.0, grid[pos])):
+        i = int(np.argmax(excess))
+        raise NotClassKError(
+            f"{name} violates alpha(l) <= l for l >= 0: alpha({grid[pos][i]:.6g}) = "
+            f"{values[pos][i]:.6g}"
+        )
+
+
+def as_class_k(alpha: Any, position: int) -> ClassKFunction:
+    """Accept a :class:`ClassKFunction`, a float ``a`` (meaning ``Linear(a)``) or a callable."""
+    if isinstance(alpha, ClassKFunction):
+        return alpha
+    if isinstance(alpha, (int, float, np.integer, np.floating)) and not isinstance(alpha, bool):
+        return Linear(float(alpha))
+    if callable(alpha):
+        return Custom(alpha, name=f"alpha_{position}")
+    raise NotClassKError(
+        f"alpha_{position} must be a ClassKFunction, a gain in (0, 1] or a callable, got {alpha!r}"
+    )

@@ -1,0 +1,224 @@
+"""Computation delay: the augmented system (eq. 9), Mita's predictor (eq. 18) and C_hat_tau (eq. 15)."""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ._tracing import FloatArray, as_nonnegative_int, as_vector, dm_to_array
+from .barrier import HighOrderCBF
+from .errors import InvalidInputError
+from .system import DiscreteSystem
+
+__all__ = ["AugmentedSystem", "Predictor", "augment", "in_induced_safe_set"]
+
+
+class AugmentedSystem(DiscreteSystem):
+    """The system ``F_tau`` of eq. 9 with state ``x_tau = [x, v_1, ..., v_tau]``.
+
+    ``F_tau(x_tau, u) = [f(x, v_1), v_2, ..., v_tau, u]``: ``v_1`` is the input the plant
+    applies now, ``u`` the input just computed, applied ``tau`` steps later.
+
+    Use :func:`augment` to build one. ``base`` is the original system and ``tau`` the delay.
+    """
+
+    def __init__(self, base: DiscreteSystem, tau: int) -> None:
+        self.base = base
+        self.tau = tau
+        n_x, n_u = base.n_x, base.n_u
+
+        x = ca.SX.sym("x", n_x + tau * n_u)
+        u = ca.SX.sym("u", n_u)
+        if tau == 0:
+            x_next = base.symbolic(x, u)
+        else:
+            v = [x[n_x + k * n_u : n_x + (k + 1) * n_u] for k in range(tau)]
+            x_next = ca.vertcat(base.symbolic(x[:n_x], v[0]), *v[1:], u)
+        fa = ca.Function("F_tau", [x, u], [x_next])
+        super().__init__(
+            fa,
+            n_x + tau * n_u,
+            n_u,
+            input_bounds=(base.lower_bounds, base.upper_bounds),
+            name=f"{base.name}[tau={tau}]",
+        )
+
+    def lift(self, h: Callable[[Any], Any]) -> Callable[[Any], Any]:
+        """``h_tau(x_tau) = h(x)`` (Prop. 1): ``h`` of the plant state part of ``x_tau``."""
+        n_x = self.base.n_x
+
+        def h_tau(x_tau: Any) -> Any:
+            return h(x_tau[:n_x])
+
+        return h_tau
+
+    def split(self, x_tau: Any) -> tuple[FloatArray, FloatArray]:
+        """``(x, V)`` with ``V`` of shape ``(tau, n_u)``, rows ``v_1..v_tau``."""
+        arr = as_vector(x_tau, self.n_x, "x_tau")
+        n_x = self.base.n_x
+        return arr[:n_x], arr[n_x:].reshape(self.tau, self.base.n_u)
+
+    def join(self, x: Any, inputs: Any) -> FloatArray:
+        """Stack a plant state and ``tau`` buffered inputs into ``x_tau``."""
+        xv = as_vector(x, self.base.n_x, "x")
+        vs = np.asarray(inputs, dtype=float).reshape(-1)
+        if vs.size != self.tau * self.base.n_u:
+            raise InvalidInputError(
+                f"need {self.tau} inputs of size {self.base.n_u}, got {vs.size} numbers"
+            )
+        return np.concatenate([xv, vs])
+
+
+def augment(system: DiscreteSystem, tau: int) -> AugmentedSystem:
+    """The augmented system ``F_tau`` of eq. 9 for a computation delay of ``tau`` steps.
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The plant ``x(t+1) = f(x(t), u(t))``.
+    tau : int
+        Delay in sampling periods (non-negative integer).
+
+    Returns
+    -------
+    AugmentedSystem
+        A :class:`DiscreteSystem` of dimension ``n_x + tau * n_u``. With ``h_tau =
+        aug.lift(h)``, ``h_tau`` has relative degree ``r + tau`` (Prop. 1), so the
+        "existing method" baseline is
+        ``HighOrderCBF(aug, aug.lift(h), alphas_of_length_r_plus_tau)``.
+
+    Raises
+    ------
+    InvalidInputError
+        If ``tau`` is not a non-negative integer.
+
+    Examples
+    --------
+    >>> from delayshield import augment
+    >>> from delayshield.systems import unicycle
+    >>> aug = augment(unicycle.make_system(), 2)
+    >>> aug.n_x, aug.n_u
+    (5, 1)
+    """
+    if not isinstance(system, DiscreteSystem):
+        raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
+    tau = as_nonnegative_int(tau, "tau")
+    return AugmentedSystem(system, tau)
+
+
+class Predictor:
+    """Mita's predictor (eq. 18): ``xhat(t+tau) = f(...f(f(x(t), u(t-tau)), u(t-tau+1))..., u(t-1))``.
+
+    Holds the ``tau`` inputs already sent to the plant but not yet applied, oldest first.
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The model used for prediction.
+    tau : int
+        The computation delay in steps.
+
+    Examples
+    --------
+    >>> from delayshield import Predictor
+    >>> from delayshield.systems import unicycle
+    >>> p = Predictor(unicycle.make_system(), tau=1)
+    >>> p.reset([[0.0]])
+    >>> p.predict([0.0, 0.0, 0.0]).round(3).tolist()
+    [0.05, 0.0, 0.0]
+    """
+
+    def __init__(self, system: DiscreteSystem, tau: int) -> None:
+        if not isinstance(system, DiscreteSystem):
+            raise InvalidInputError(
+                f"system must be a DiscreteSystem, got {type(system).__name__}"
+            )
+        self.system = system
+        self.tau = as_nonnegative_int(tau, "tau")
+        n_x, n_u = system.n_x, system.n_u
+        x = ca.SX.sym("x", n_x)
+        inputs = ca.SX.sym("inputs", n_u, max(self.tau, 1))
+        z = x
+        for k in range(self.tau):
+            z = system.symbolic(z, inputs[:, k])
+        self.function = ca.Function("predict", [x, inputs], [z], ["x", "inputs"], ["x_hat"])
+        self._buffer: deque[FloatArray] = deque(maxlen=self.tau if self.tau else None)
+        self._matrix = np.zeros((n_u, max(self.tau, 1)))
+
+    @property
+    def buffer(self) -> FloatArray:
+        """The buffered inputs ``u(t-tau)..u(t-1)`` as a ``(tau, n_u)`` array, oldest first."""
+        return self._matrix[:, : self.tau].T.copy()
+
+    def reset(self, inputs: Iterable[Any]) -> None:
+        """Load the buffer with ``tau`` inputs ``u(-tau), ..., u(-1)`` (Step 2)."""
+        rows = [as_vector(v, self.system.n_u, "initial input") for v in inputs]
+        if len(rows) != self.tau:
+            raise InvalidInputError(f"the predictor needs {self.tau} initial inputs, got {len(rows)}")
+        self._buffer.clear()
+        self._buffer.extend(rows)
+        self._sync()
+
+    def push(self, u: Any) -> None:
+        """Record the input just computed; the oldest one leaves the buffer."""
+        if self.tau == 0:
+            return
+        self._buffer.append(as_vector(u, self.system.n_u, "u"))
+        self._sync()
+
+    def _sync(self) -> None:
+        for k, v in enumerate(self._buffer):
+            self._matrix[:, k] = v
+
+    def predict(self, x: Any, inputs: Any = None) -> FloatArray:
+        """``xhat(t+tau)`` from the current state and the buffered (or given) inputs, eq. 18.
+
+        Parameters
+        ----------
+        x : (n_x,) array_like
+            The measured state ``x(t)``.
+        inputs : (tau, n_u) array_like, optional
+            Inputs to roll forward with instead of the buffer.
+        """
+        xv = as_vector(x, self.system.n_x, "x")
+        if self.tau == 0:
+            return xv
+        if inputs is None:
+            if len(self._buffer) != self.tau:
+                raise InvalidInputError("the predictor buffer is empty: call reset() first")
+            mat = self._matrix
+        else:
+            arr = np.asarray(inputs, dtype=float).reshape(self.tau, self.system.n_u)
+            if not np.all(np.isfinite(arr)):
+                raise InvalidInputError("inputs must be finite")
+            mat = arr.T
+        return dm_to_array(self.function(xv, mat))
+
+
+def in_induced_safe_set(barrier: HighOrderCBF, x_tau: Any, tol: float = 0.0) -> bool:
+    """``x_tau in C_hat_tau`` (eq. 15) for a barrier of the *plant* (not the augmented system).
+
+    ``x_tau = [x, v_1, ..., v_tau]`` is in ``C_hat_tau`` when ``x in C_hat``,
+    ``v_1 in K(x)`` and each ``v_j`` is permissive at the state reached by
+    ``v_1..v_{j-1}``. ``tau`` is inferred from the length of ``x_tau``.
+    """
+    system = barrier.system
+    arr = np.asarray(x_tau, dtype=float).reshape(-1)
+    extra = arr.size - system.n_x
+    if extra < 0 or extra % system.n_u:
+        raise InvalidInputError(
+            f"x_tau must have length n_x + tau * n_u = {system.n_x} + tau * {system.n_u}, "
+            f"got {arr.size}"
+        )
+    x = as_vector(arr[: system.n_x], system.n_x, "x")
+    if not barrier.in_safe_set(x, tol):
+        return False
+    for v in arr[system.n_x :].reshape(-1, system.n_u):
+        if not barrier.is_permissive(x, v, tol):
+            return False
+        x = system.step(x, v)
+    return True

@@ -1,0 +1,78 @@
+"""Exception hierarchy of delayshield.
+
+Every error the package raises on purpose derives from :class:`DelayShieldError`, so
+callers can catch the package's failures with one ``except`` clause. Each subclass
+also derives from the matching built-in exception (``ValueError``, ``RuntimeError``),
+so code written against the built-ins keeps working.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "DelayShieldError",
+    "InvalidInputError",
+    "NotClassKError",
+    "RelativeDegreeError",
+    "ShieldInfeasible",
+    "TracingError",
+    "UnsafeInitialStateError",
+]
+
+
+class DelayShieldError(Exception):
+    """Base class of every error raised by delayshield."""
+
+
+class InvalidInputError(DelayShieldError, ValueError):
+    """An argument has the wrong shape, type or value (NaN, inf, negative delay, ...)."""
+
+
+class NotClassKError(DelayShieldError, ValueError):
+    """A function offered as an extended class-K function is not one.
+
+    The HOCBF construction (paper, eq. 3) needs ``alpha(0) = 0``, ``alpha`` strictly
+    increasing, and ``alpha(l) <= l`` for ``l >= 0``.
+    """
+
+
+class RelativeDegreeError(DelayShieldError, ValueError):
+    """``h`` has no finite relative degree, or the alphas do not match it."""
+
+
+class TracingError(DelayShieldError, TypeError):
+    """A user function could not be traced symbolically with CasADi."""
+
+
+class UnsafeInitialStateError(DelayShieldError, ValueError):
+    """The initial state is outside the set ``C_hat`` (eq. 5) the guarantee starts from."""
+
+
+class ShieldInfeasible(DelayShieldError, RuntimeError):
+    """No permissive input exists (``K_psi_r(x)`` of eq. 7 is empty) where the shield looked.
+
+    Attributes
+    ----------
+    state : (n_x,) ndarray
+        The state at which the shield was evaluated (the predicted state under delay).
+    best_input : (n_u,) ndarray or None
+        The input with the largest ``psi_r`` the solver found.
+    psi : float or None
+        ``psi_r(state, best_input)`` (negative).
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        state: Any = None,
+        best_input: Any = None,
+        psi: float | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.state = None if state is None else np.array(state, dtype=float)
+        self.best_input = None if best_input is None else np.array(best_input, dtype=float)
+        self.psi = psi

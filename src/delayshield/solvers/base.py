@@ -1,0 +1,45 @@
+"""The interface every projection back-end implements (eq. 21)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["Projection", "ProjectionSolver"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Projection:
+    """What a back-end found for ``min ||u - u_H||`` s.t. ``psi_r(x, u) >= margin``, bounds.
+
+    Attributes
+    ----------
+    u : (n_u,) ndarray
+        The nearest permissive input found, or (when ``found`` is False) the input with
+        the largest ``psi_r`` found.
+    psi : float
+        ``psi_r(x, u)`` as evaluated by the back-end.
+    found : bool
+        Whether ``u`` satisfies the constraint according to the back-end. The shield
+        re-checks this independently before trusting it.
+    evaluations : int
+        Number of ``psi_r`` evaluations spent (grid points count individually).
+    """
+
+    u: NDArray[np.float64]
+    psi: float
+    found: bool
+    evaluations: int = 0
+
+
+class ProjectionSolver(Protocol):
+    """A back-end that solves eq. 21 at one state."""
+
+    name: str
+
+    def solve(self, x: NDArray[np.float64], u_nominal: NDArray[np.float64]) -> Projection:
+        """Nearest input to ``u_nominal`` with ``psi_r(x, u) >= margin`` inside the bounds."""
+        ...
