@@ -1,8 +1,9 @@
-"""delayshield: shield-based safe control of nonlinear discrete-time systems under computation delay.
+"""delayshield: shield-based safe control of nonlinear discrete-time systems under delay.
 
 The public API is re-exported here; see the README for a tour.
 """
 
+from . import systems
 from .barrier import HighOrderCBF, relative_degree
 from .classk import ClassKFunction, Custom, Linear, Tanh, check_class_k
 from .controller import ControlStep, SafeController
@@ -19,7 +20,6 @@ from .errors import (
 from .shield import Shield, ShieldResult
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
-from . import systems  # noqa: E402  (after the core, it builds on it)
 
 __version__ = "0.1.0"
 
@@ -50,4 +50,5 @@ __all__ = [
     "in_induced_safe_set",
     "relative_degree",
     "simulate",
+    "systems",
 ]

@@ -21,6 +21,7 @@ symbols in a float array); for such code we retry in the silent legacy mode, whe
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -71,7 +72,9 @@ def _to_sx(value: Any) -> ca.SX:
         if not value:
             return ca.SX(0, 1)
         return ca.vertcat(*[_to_sx(v) for v in value])
-    raise TracingError(f"cannot convert a value of type {type(value).__name__} to a CasADi expression")
+    raise TracingError(
+        f"cannot convert a value of type {type(value).__name__} to a CasADi expression"
+    )
 
 
 def _wrap_argument(sym: ca.SX) -> Any:
@@ -128,10 +131,27 @@ def trace(
         )
     if out.numel() != n_out:
         raise TracingError(f"{what} must return {n_out} value(s), got {out.numel()}")
+    _reject_nan_constants(out, symbols, what)
     free = [s for s in ca.symvar(out) if not any(ca.depends_on(s, sym) for sym in symbols)]
     if free:
         raise TracingError(f"{what} depends on unknown symbols {free}")
     return out
+
+
+def _reject_nan_constants(expr: ca.SX, symbols: Sequence[ca.SX], what: str) -> None:
+    """Refuse expressions holding NaN constants.
+
+    ``math.cos(symbol)`` and similar calls that convert a symbol to ``float`` do not fail:
+    CasADi returns NaN for them, which would silently poison the model.
+    """
+    fn = ca.Function("check", list(symbols), [expr])
+    for k in range(fn.n_instructions()):
+        if fn.instruction_id(k) == ca.OP_CONST and math.isnan(fn.instruction_constant(k)):
+            raise TracingError(
+                f"{what} produced a NaN constant while tracing: a symbol was converted to a "
+                "Python float, typically by math.cos/math.sqrt/float(...) or numpy code that "
+                "leaves CasADi. Use np.cos or ca.cos (and np.where/ca.if_else instead of 'if')."
+            )
 
 
 def as_vector(value: Any, n: int, name: str) -> FloatArray:
@@ -160,7 +180,9 @@ def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True) -> int
     Floats such as ``2.0`` are refused on purpose: a delay counts whole sampling periods.
     """
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise InvalidInputError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+        raise InvalidInputError(
+            f"{name} must be an integer, got {value!r} ({type(value).__name__})"
+        )
     value = int(value)
     if value < 0 or (value == 0 and not allow_zero):
         bound = "non-negative" if allow_zero else "positive"

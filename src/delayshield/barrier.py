@@ -78,7 +78,7 @@ def relative_degree(
     x, u = system.x_sym, system.u_sym
     limit = system.n_x + 2 if max_degree is None else as_nonnegative_int(max_degree, "max_degree")
     h_fun = ca.Function("h", [x], [h_expr])
-    zero_u = ca.DM.zeros(system.n_u)
+    zero_u = ca.SX.zeros(system.n_u)
     xs, us = _sample_points(system, n_samples, seed, sample_states)
     z = system.symbolic(x, u)
     for j in range(limit):
@@ -86,10 +86,11 @@ def relative_degree(
         if ca.depends_on(expr, u):
             jac = ca.Function("dh_du", [x, u], [ca.jacobian(expr, u), expr])
             jm = jac.map(xs.shape[0])
-            jvals, hvals = jm(xs.T, us.T)
-            jvals = np.asarray(jvals, dtype=float)
-            hvals = np.asarray(hvals, dtype=float).reshape(-1)
-            finite = np.isfinite(jvals).all(axis=0) & np.isfinite(hvals)
+            jac_out, h_out = jm(xs.T, us.T)
+            # the map stacks the (1, n_u) Jacobians side by side: one row per sample
+            jvals = np.asarray(jac_out, dtype=float).reshape(xs.shape[0], system.n_u)
+            hvals = np.asarray(h_out, dtype=float).reshape(-1)
+            finite = np.isfinite(jvals).all(axis=1) & np.isfinite(hvals)
             if not finite.any():
                 raise RelativeDegreeError(
                     "could not confirm the relative degree numerically: d/du h(fbar^"
@@ -97,7 +98,7 @@ def relative_degree(
                     "inside the domain of f and h"
                 )
             scale = tol * (1.0 + np.abs(hvals[finite]))
-            if np.any(np.abs(jvals[:, finite]) > scale):
+            if np.any(np.abs(jvals[finite]) > scale[:, None]):
                 return j + 1
         z = system.symbolic(z, zero_u)
     raise RelativeDegreeError(
@@ -184,13 +185,13 @@ class HighOrderCBF:
             system, h_expr, max_degree=max_relative_degree, sample_states=sample_states
         )
         if isinstance(alphas, (ClassKFunction, int, float)) or callable(alphas):
-            alphas = [alphas]  # type: ignore[list-item]
+            alphas = [alphas]
         alphas = list(alphas)
         r = self.relative_degree
         if len(alphas) != r:
             raise RelativeDegreeError(
                 f"h has relative degree {r} with respect to {system.name}, so exactly {r} "
-                f"class-K functions are needed; got {len(alphas)}"
+                f"class-K function{'s' if r != 1 else ''} (alphas) are needed; got {len(alphas)}"
             )
         self.alphas: tuple[ClassKFunction, ...] = tuple(
             as_class_k(a, j + 1) for j, a in enumerate(alphas)

@@ -105,7 +105,12 @@ class Tanh(ClassKFunction):
     scale: float = 1.0
 
     def __post_init__(self) -> None:
-        a, s = float(self.a), float(self.scale)
+        try:
+            a, s = float(self.a), float(self.scale)
+        except (TypeError, ValueError):
+            raise NotClassKError(
+                f"Tanh(a, scale): a and scale must be real numbers, got {self.a!r}, {self.scale!r}"
+            ) from None
         if not math.isfinite(a) or not 0.0 < a <= 1.0:
             raise NotClassKError(f"Tanh(a, scale): a must be in (0, 1], got a={self.a!r}")
         if not math.isfinite(s) or s <= 0.0:
@@ -170,8 +175,9 @@ def check_class_k(
 ) -> None:
     """Check the extended class-K properties needed by eq. 3 on a grid of sample points.
 
-    Checks ``alpha(0) = 0``, strict monotonicity on ``[-sample_range, sample_range]`` and
-    ``alpha(l) <= l`` for sampled ``l >= 0``.
+    Checks ``alpha(0) = 0``, monotonicity on ``[-sample_range, sample_range]`` (no decrease
+    anywhere, strict increase on ``|l| <= 1``, where floating point resolves it even for
+    saturating functions) and ``alpha(l) <= l`` for sampled ``l >= 0``.
 
     Raises
     ------
@@ -196,12 +202,18 @@ def check_class_k(
     name = repr(alpha)
     zero = values[len(grid) // 2]
     if not np.isfinite(values).all():
-        raise NotClassKError(f"{name} returns non-finite values on [-{sample_range}, {sample_range}]")
+        raise NotClassKError(
+            f"{name} returns non-finite values on [-{sample_range}, {sample_range}]"
+        )
     if abs(zero) > 1e-12:
         raise NotClassKError(f"{name} is not class-K: alpha(0) = {zero} != 0")
+    # Strict increase is checked where floating point can resolve it: no decrease anywhere,
+    # and no flat step on |l| <= 1 (a saturating alpha is numerically flat far out).
     diffs = np.diff(values)
-    if np.any(diffs <= 0):
-        i = int(np.argmax(diffs <= 0))
+    core = (np.abs(grid[:-1]) <= 1.0) & (np.abs(grid[1:]) <= 1.0)
+    bad = (diffs < 0) | ((diffs <= 0) & core)
+    if np.any(bad):
+        i = int(np.argmax(bad))
         raise NotClassKError(
             f"{name} is not strictly increasing: alpha({grid[i]:.6g}) = {values[i]:.6g} >= "
             f"alpha({grid[i + 1]:.6g}) = {values[i + 1]:.6g}"

@@ -1,4 +1,4 @@
-"""Computation delay: the augmented system (eq. 9), Mita's predictor (eq. 18) and C_hat_tau (eq. 15)."""
+"""Computation delay: augmented system (eq. 9), Mita's predictor (eq. 18), C_hat_tau (eq. 15)."""
 
 from __future__ import annotations
 
@@ -111,7 +111,9 @@ def augment(system: DiscreteSystem, tau: int) -> AugmentedSystem:
 
 
 class Predictor:
-    """Mita's predictor (eq. 18): ``xhat(t+tau) = f(...f(f(x(t), u(t-tau)), u(t-tau+1))..., u(t-1))``.
+    """Mita's predictor (eq. 18).
+
+    ``xhat(t+tau) = f(...f(f(x(t), u(t-tau)), u(t-tau+1))..., u(t-1))``.
 
     Holds the ``tau`` inputs already sent to the plant but not yet applied, oldest first.
 
@@ -158,7 +160,9 @@ class Predictor:
         """Load the buffer with ``tau`` inputs ``u(-tau), ..., u(-1)`` (Step 2)."""
         rows = [as_vector(v, self.system.n_u, "initial input") for v in inputs]
         if len(rows) != self.tau:
-            raise InvalidInputError(f"the predictor needs {self.tau} initial inputs, got {len(rows)}")
+            raise InvalidInputError(
+                f"the predictor needs {self.tau} initial inputs, got {len(rows)}"
+            )
         self._buffer.clear()
         self._buffer.extend(rows)
         self._sync()

@@ -1,4 +1,4 @@
-"""The shield (paper, Step 5, eqs. 20-21): keep ``u_H`` if permissive, else the nearest permissive input."""
+"""The shield (Step 5, eqs. 20-21): keep ``u_H`` if permissive, else the nearest permissive one."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Closed-loop simulation with a ``tau``-step input delay, ``x(t+1) = f(x(t), u(t - tau))`` (eq. 8)."""
+"""Closed loop with a ``tau``-step input delay, ``x(t+1) = f(x(t), u(t - tau))`` (eq. 8)."""
 
 from __future__ import annotations
 
@@ -97,11 +97,15 @@ class Trajectory:
         return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
     def summary(self) -> dict[str, Any]:
-        """The JSON-ready run summary used by the CLI (``steps``, ``stop_reason``, ``min_h``, ...)."""
+        """JSON-ready summary: ``steps``, ``stop_reason``, ``min_h``, ``final_state``,
+        ``shield_active_steps``, ``first_unsafe_step``.
+
+        ``steps`` is the number of completed steps, so for a run that stopped early it is
+        the step ``t`` at which no permissive input was left.
+        """
         return {
             "steps": self.steps,
             "stop_reason": self.stop_reason,
-            "stop_step": self.stop_step,
             "min_h": self.min_h,
             "final_state": self.states[-1].tolist(),
             "shield_active_steps": int(np.sum(self.shield_active)),

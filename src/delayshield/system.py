@@ -151,7 +151,8 @@ class DiscreteSystem:
     @property
     def has_input_bounds(self) -> bool:
         """True if any input component has a finite bound."""
-        return bool(np.any(np.isfinite(self.lower_bounds)) or np.any(np.isfinite(self.upper_bounds)))
+        bounds = np.concatenate([self.lower_bounds, self.upper_bounds])
+        return bool(np.any(np.isfinite(bounds)))
 
     @property
     def input_bounds(self) -> tuple[FloatArray, FloatArray]:

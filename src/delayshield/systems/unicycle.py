@@ -29,8 +29,8 @@ from ..system import DiscreteSystem
 __all__ = [
     "ALPHAS",
     "DELAY",
-    "T",
     "X0",
+    "T",
     "h",
     "make_barrier",
     "make_system",
@@ -53,7 +53,7 @@ DELAY = 1
 """The paper's computation delay ``tau``."""
 
 
-def make_system(T: float = T, V: float = 1.0) -> DiscreteSystem:  # noqa: N803 - paper notation
+def make_system(T: float = T, V: float = 1.0) -> DiscreteSystem:
     """The unicycle of eq. 22 with sampling period ``T`` and speed ``V`` (unbounded input)."""
 
     def f(s: Any, u: Any) -> Any:
@@ -80,7 +80,7 @@ def make_barrier(
 
 
 # --------------------------------------------------------------------------- closed forms
-def paper_psi1(s: Any, a1: float = 0.5, T: float = T) -> float:  # noqa: N803
+def paper_psi1(s: Any, a1: float = 0.5, T: float = T) -> float:
     """Eq. (23), ``V = 1``: ``psi_1 = a1 w + 2T (x cos(theta) + y sin(theta)) + T^2``."""
     x, y, th = s
     w = x**2 + y**2 - 1.0
@@ -88,7 +88,7 @@ def paper_psi1(s: Any, a1: float = 0.5, T: float = T) -> float:  # noqa: N803
 
 
 def paper_psi2_terms(
-    s: Any, a1: float = 0.5, a2: float = 0.5, T: float = T  # noqa: N803
+    s: Any, a1: float = 0.5, a2: float = 0.5, T: float = T
 ) -> tuple[float, float, float]:
     """``(c, A, phi)`` with ``psi_2 = c + A sin(T u + theta + phi)`` (eq. 24, ``V = 1``).
 
@@ -107,7 +107,7 @@ def paper_psi2_terms(
     return float(c), float(amplitude), float(phi)
 
 
-def paper_psi2(s: Any, u: float, a1: float = 0.5, a2: float = 0.5, T: float = T) -> float:  # noqa: N803
+def paper_psi2(s: Any, u: float, a1: float = 0.5, a2: float = 0.5, T: float = T) -> float:
     """Eq. (24) as printed (``V = 1``); valid only where ``y + T sin(theta) >= 0``."""
     c, amplitude, phi = paper_psi2_terms(s, a1, a2, T)
     return float(c + amplitude * np.sin(T * u + s[2] + phi))

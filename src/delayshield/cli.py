@@ -1,0 +1,130 @@
+"""The ``delayshield`` command.
+
+Exit codes
+----------
+0  success (for ``reproduce``: the compensated run stayed safe for all steps)
+1  the run completed but the safety claim failed (compensated run unsafe or out of
+   permissive inputs)
+2  usage error (bad arguments)
+3  the library refused the configuration (a :class:`DelayShieldError`)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from . import __version__
+from .errors import DelayShieldError
+
+__all__ = ["main"]
+
+EXIT_OK, EXIT_UNSAFE, EXIT_USAGE, EXIT_ERROR = 0, 1, 2, 3
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
+    return value
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="delayshield",
+        description=(
+            "Safe control under computation delay: a high-order discrete-time CBF shield with "
+            "Mita's delay compensation (predictor + nominal controller + shield)."
+        ),
+        epilog=(
+            "exit codes: 0 success, 1 safety claim failed (e.g. the compensated run left the "
+            "safe set), 2 usage error, 3 configuration refused by the library"
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"delayshield {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    rep = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's Section 5 unicycle example (Figs. 2-4)",
+        description=(
+            "Simulate the paper's unicycle example (x0 = (-5.5, 0.5, 0), T = 0.05, "
+            "H = -25 y - 10 theta, alpha_j(l) = 0.5 l) with the proposed delay-compensated "
+            "safe controller and without compensation. Writes fig2_trajectory.png, "
+            "fig3_theta_sh.png, fig4_uncompensated.png and summary.json to --out."
+        ),
+        epilog="exit code 0 when the compensated run is safe for all steps, 1 otherwise",
+    )
+    rep.add_argument("--out", required=True, metavar="DIR", help="directory for figures and JSON")
+    rep.add_argument("--steps", type=_non_negative_int, default=600, metavar="N",
+                     help="closed-loop steps (default: 600)")
+    rep.add_argument("--tau", type=_non_negative_int, default=1, metavar="K",
+                     help="computation delay in sampling periods (default: 1, as in the paper)")
+    rep.add_argument("--T", dest="T", type=_positive_float, default=0.05, metavar="SECONDS",
+                     help="sampling period T (default: 0.05)")
+    rep.add_argument("--json", action="store_true",
+                     help="print the summary as JSON on stdout instead of a text report")
+    return parser
+
+
+def _report(name: str, run: dict[str, object]) -> str:
+    unsafe = run["first_unsafe_step"]
+    return (
+        f"  {name:<14} steps={run['steps']:<4} stop={run['stop_reason']:<20} "
+        f"min_h={run['min_h']:+.3e} shield_active_steps={run['shield_active_steps']:<4} "
+        f"first_unsafe_step={unsafe if unsafe is not None else '-'} "
+        f"final=({', '.join(f'{v:.3g}' for v in run['final_state'])})"  # type: ignore[attr-defined]
+    )
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from .experiments.reproduction import reproduce, write_reproduction
+
+    result = reproduce(steps=args.steps, tau=args.tau, T=args.T)
+    paths = write_reproduction(result, args.out)
+    summary = result.summary()
+    comp = result.compensated
+    safe = comp.is_safe
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"delayshield reproduce: tau={args.tau}, steps={args.steps}, T={args.T:g}")
+        print(_report("compensated", summary["compensated"]))
+        print(_report("uncompensated", summary["uncompensated"]))
+        print("wrote " + ", ".join(str(p) for p in paths.values()))
+        print("compensated run safe: " + ("yes" if safe else "NO"))
+    return EXIT_OK if safe else EXIT_UNSAFE
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``delayshield`` console script; returns the exit code."""
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "reproduce":
+            return _cmd_reproduce(args)
+    except DelayShieldError as exc:
+        print(f"delayshield: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    parser.error(f"unknown command {args.command!r}")
+    return EXIT_USAGE  # pragma: no cover - parser.error exits
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""Closed-loop behaviour of the paper's Section 5 example (controller.py, simulate.py)."""
+
+import numpy as np
+import pytest
+
+import delayshield as ds
+from delayshield.systems import unicycle
+
+
+@pytest.fixture(scope="module")
+def system():
+    return unicycle.make_system()
+
+
+@pytest.fixture(scope="module")
+def barrier(system):
+    return unicycle.make_barrier(system)
+
+
+def run(system, barrier, tau, mode="compensated", steps=600):
+    controller = ds.SafeController(system, barrier, unicycle.nominal, delay=tau, mode=mode)
+    return ds.simulate(system, controller, unicycle.X0, steps, tau)
+
+
+@pytest.fixture(scope="module")
+def compensated(system, barrier):
+    return {tau: run(system, barrier, tau) for tau in (0, 1, 2, 3)}
+
+
+@pytest.mark.parametrize("tau", [1, 2, 3])
+def test_compensated_run_is_safe_and_converges(compensated, tau):
+    """Paper, Figs. 2-3: the proposed controller keeps h >= 0 and reaches the x-axis."""
+    traj = compensated[tau]
+    assert traj.stop_reason == "completed" and traj.stop_step is None
+    assert traj.states.shape == (601, 3)
+    assert traj.inputs.shape == traj.applied_inputs.shape == traj.nominal_inputs.shape == (600, 1)
+    assert np.all(traj.h >= -1e-9)
+    assert traj.first_unsafe_step is None and traj.is_safe
+    assert traj.min_h < 1e-6  # it does touch the boundary while going round the disc
+    assert abs(traj.states[-1, 1]) < 1e-3 and abs(traj.states[-1, 2]) < 1e-3
+    assert traj.states[-1, 0] > 20.0  # it passed the obstacle
+    assert bool(np.all(traj.certified))
+
+
+@pytest.mark.parametrize("tau", [1, 2, 3])
+def test_shield_active_in_one_window_around_the_obstacle(compensated, tau):
+    traj = compensated[tau]
+    windows = traj.shield_windows()
+    assert len(windows) == 1
+    start, end = windows[0]
+    # the plant applies u(t) at t + tau: in plant time the window sits where the robot is
+    # next to the disc
+    near = np.linalg.norm(traj.states[start + tau : end + tau, :2], axis=1)
+    assert np.all(near < 1.5)
+    assert 30 < end - start < 80
+    # before and after the window the nominal input is applied unchanged
+    np.testing.assert_array_equal(traj.inputs[:start], traj.nominal_inputs[:start])
+    np.testing.assert_array_equal(traj.inputs[end:], traj.nominal_inputs[end:])
+
+
+def test_compensation_with_exact_model_reproduces_the_delay_free_loop(compensated):
+    """Mita's method with a perfect model: the plant sees H(x(s)) shielded at x(s) for every
+    s, whatever tau is, so the state trajectories for tau = 1, 2, 3 equal tau = 0."""
+    ref = compensated[0].states
+    for tau in (1, 2, 3):
+        np.testing.assert_allclose(compensated[tau].states, ref, rtol=0, atol=1e-9)
+        # the computed inputs are the delay-free inputs, tau steps early
+        full = np.vstack([compensated[tau].initial_inputs, compensated[tau].inputs])
+        np.testing.assert_allclose(full[: 600], compensated[0].inputs, atol=1e-9)
+
+
+@pytest.mark.parametrize("tau", [1, 2, 3])
+def test_augmented_state_stays_in_c_hat_tau(compensated, barrier, tau):
+    """Prop. 2 along the closed loop: [x(t), u(t-tau), ..., u(t-1)] in C_hat_tau (eq. 15)."""
+    traj = compensated[tau]
+    applied = np.vstack([traj.initial_inputs, traj.inputs])
+    for t in range(0, 600, 7):
+        x_tau = np.concatenate([traj.states[t], applied[t : t + tau].ravel()])
+        assert ds.in_induced_safe_set(barrier, x_tau, tol=1e-9), t
+
+
+def test_uncompensated_tau1_leaves_the_safe_set_then_runs_out_of_inputs(system, barrier):
+    """Paper, Fig. 4: without compensation the shield acts one step late.
+
+    The paper reports that its run quits at t = 210 at (-0.69, 0.43, 0.51) with no permissive
+    input. Our implementation (exact global shield, same model and parameters) enters the
+    unsafe disc at t = 101 and finds no permissive input at t = 145, at about
+    (-0.81, 0.00, 1.03); README.md reports this difference.
+    """
+    traj = run(system, barrier, 1, mode="uncompensated")
+    assert traj.stop_reason == "no_permissive_input"
+    assert 140 <= traj.stop_step <= 150
+    assert traj.steps == traj.stop_step and traj.states.shape == (traj.stop_step + 1, 3)
+    assert traj.first_unsafe_step is not None and 95 <= traj.first_unsafe_step <= 106
+    assert traj.min_h < -0.3
+    x, y, _ = traj.states[-1]
+    assert x**2 + y**2 < 1.0  # it is inside the unsafe disc when it gives up
+    assert not traj.is_safe
+
+
+def test_uncompensated_tau0_equals_compensated_tau0(system, barrier, compensated):
+    traj = run(system, barrier, 0, mode="uncompensated")
+    np.testing.assert_array_equal(traj.states, compensated[0].states)
+
+
+def test_nominal_alone_collides(system):
+    """Without any shield the paper's H drives the robot into the disc (tau = 0)."""
+    x = unicycle.X0.copy()
+    hs = []
+    for _ in range(300):
+        x = system.step(x, unicycle.nominal(x))
+        hs.append(unicycle.h(x))
+    assert min(hs) < -0.5
+
+
+def test_reset_step2_chain_is_permissive(system, barrier):
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=3)
+    inputs = ctrl.reset(unicycle.X0)
+    assert inputs.shape == (3, 1)
+    x = unicycle.X0
+    for u in inputs:
+        assert barrier.psi(2, x, u) >= 0.0
+        x = system.step(x, u)
+    # far from the obstacle the chained nominal inputs pass unchanged: u(-3) = H(x(0))
+    np.testing.assert_allclose(inputs[0], unicycle.nominal(unicycle.X0))
+    np.testing.assert_allclose(ctrl.predictor.buffer, inputs)
+
+
+def test_control_step_reports_prediction(system, barrier):
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=2)
+    initial = ctrl.reset(unicycle.X0)
+    step = ctrl.step(unicycle.X0)
+    expected = system.step(system.step(unicycle.X0, initial[0]), initial[1])
+    np.testing.assert_allclose(step.x_predicted, expected, atol=1e-15)
+    np.testing.assert_allclose(step.u_nominal, unicycle.nominal(expected))
+    assert step.modified is False and step.certified is True
+    assert step.psi == pytest.approx(barrier.psi(2, expected, step.u), abs=1e-12)
+
+
+def test_controller_errors(system, barrier):
+    with pytest.raises(ds.InvalidInputError, match="mode"):
+        ds.SafeController(system, barrier, unicycle.nominal, delay=1, mode="predictive")
+    for bad in (-1, 1.5, "1", None):
+        with pytest.raises(ds.InvalidInputError, match="delay"):
+            ds.SafeController(system, barrier, unicycle.nominal, delay=bad)
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1)
+    with pytest.raises(ds.InvalidInputError, match="reset"):
+        ctrl.step(unicycle.X0)
+    with pytest.raises(ds.UnsafeInitialStateError, match="C_hat"):
+        ctrl.reset([0.0, 0.5, 0.0])
+    with pytest.raises(ds.InvalidInputError, match="x0"):
+        ctrl.reset([np.nan, 0.5, 0.0])
+    with pytest.raises(ds.InvalidInputError, match="x0"):
+        ctrl.reset([1.0, 2.0])
+    bad_nominal = ds.SafeController(system, barrier, lambda x: [np.inf], delay=1)
+    with pytest.raises(ds.InvalidInputError, match="nominal"):
+        bad_nominal.reset(unicycle.X0)
+    with pytest.raises(ds.InvalidInputError, match="steps"):
+        ds.simulate(system, ctrl, unicycle.X0, -5, 1)
+    with pytest.raises(ds.InvalidInputError, match="delay"):
+        ds.simulate(system, ctrl, unicycle.X0, 5, 0.5)
+
+
+def test_delay_mismatch_pads_the_plant_buffer(system, barrier):
+    """Plant delay 2 with a controller compensating 1 step: the run is well defined."""
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1)
+    traj = ds.simulate(system, ctrl, unicycle.X0, 50, delay=2)
+    assert traj.initial_inputs.shape == (2, 1)
+    np.testing.assert_array_equal(traj.initial_inputs[0], traj.initial_inputs[1])
+    np.testing.assert_array_equal(traj.applied_inputs[2:], traj.inputs[:-2])

@@ -1,0 +1,35 @@
+"""The README's first screen and its Python example stay true."""
+
+import re
+from pathlib import Path
+
+README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+CI = (Path(__file__).resolve().parent.parent / ".ci" / "run").read_text()
+
+
+def _bash_blocks() -> list[str]:
+    return [b.strip() for b in re.findall(r"```bash\n(.*?)```", README, flags=re.S)]
+
+
+def test_first_screen_has_install_demo_and_test_commands():
+    first_two = _bash_blocks()[:2]
+    assert "pip install -e" in first_two[0]
+    assert "delayshield reproduce --out results/" in first_two[0]
+    assert "python -m pytest" in first_two[1]
+    # within the first screen (about 25 lines)
+    assert README.index(first_two[1]) < len("\n".join(README.splitlines()[:25]))
+
+
+def test_ci_runs_exactly_the_readme_test_command():
+    test_command = _bash_blocks()[1]
+    assert test_command in CI.splitlines()
+
+
+def test_python_example_runs_and_prints_what_it_claims(capsys):
+    code = re.findall(r"```python\n(.*?)```", README, flags=re.S)[0]
+    namespace: dict = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    traj = namespace["traj"]
+    assert traj.is_safe
+    assert abs(traj.states[:, 0].max() - 2.0) < 1e-9
+    assert capsys.readouterr().out.startswith("True 2.0")
