@@ -176,6 +176,12 @@ class HighOrderCBF:
         self.name = name or "h"
         x, u = system.x_sym, system.u_sym
         if isinstance(h, ca.Function):
+            if h.n_in() != 1 or h.numel_in(0) != system.n_x or h.numel_out(0) != 1:
+                raise InvalidInputError(
+                    f"h as a casadi.Function must map ({system.n_x},) to a scalar, got "
+                    f"{h.n_in()} input(s) of size {h.numel_in(0)} and output size "
+                    f"{h.numel_out(0)}"
+                )
             h_expr = h(x)
         else:
             h_expr = trace(h, [x], 1, "h(x)")
@@ -244,8 +250,9 @@ class HighOrderCBF:
 
     def in_set(self, j: int, x: Any, tol: float = 0.0) -> bool:
         """``x in C_j`` (eq. 4), i.e. ``psi_j(x, 0) >= -tol``, for ``j < r``."""
-        if not 0 <= j < self.relative_degree:
-            raise InvalidInputError(f"C_j is defined for j in 0..{self.relative_degree - 1}")
+        r = self.relative_degree
+        if isinstance(j, bool) or not isinstance(j, (int, np.integer)) or not 0 <= j < r:
+            raise InvalidInputError(f"C_j is defined for integer j in 0..{r - 1}, got {j!r}")
         return bool(self.levels(x)[j] >= -tol)
 
     def in_safe_set(self, x: Any, tol: float = 0.0) -> bool:

@@ -97,7 +97,7 @@ class Tanh(ClassKFunction):
     Examples
     --------
     >>> from delayshield import Tanh
-    >>> round(Tanh(1.0, 2.0)(2.0), 6)
+    >>> round(float(Tanh(1.0, 2.0)(2.0)), 6)
     1.523188
     """
 
@@ -139,8 +139,9 @@ class Custom(ClassKFunction):
     Raises
     ------
     NotClassKError
-        If ``alpha(0) != 0``, ``alpha`` is not strictly increasing on the samples, or
-        ``alpha(l) > l`` for some sampled ``l >= 0``.
+        If ``alpha(0) != 0``, ``alpha`` decreases somewhere on the samples or is flat on
+        ``|l| <= 1``, or ``alpha(l) > l`` for some sampled ``l >= 0`` (see
+        :func:`check_class_k`).
 
     Examples
     --------
@@ -148,7 +149,7 @@ class Custom(ClassKFunction):
     >>> from delayshield import Custom
     >>> alpha = Custom(lambda l: 0.5 * l + 0.1 * np.arctan(l))
     >>> round(float(alpha(1.0)), 6)
-    0.578540
+    0.57854
     """
 
     fn: Callable[[Any], Any]

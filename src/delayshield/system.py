@@ -91,6 +91,10 @@ class DiscreteSystem:
         self.x_sym = ca.SX.sym("x", self.n_x)
         self.u_sym = ca.SX.sym("u", self.n_u)
         if isinstance(f, ca.Function):
+            if f.n_in() != 2 or f.numel_in(0) != self.n_x or f.numel_in(1) != self.n_u:
+                raise InvalidInputError(
+                    f"f as a casadi.Function must take (x, u) of sizes ({self.n_x}, {self.n_u})"
+                )
             expr = f(self.x_sym, self.u_sym)
             if expr.numel() != self.n_x:
                 raise InvalidInputError(f"f must return {self.n_x} values, got {expr.numel()}")

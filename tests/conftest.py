@@ -1,0 +1,19 @@
+"""Shared fixtures: the paper's Section 5 unicycle and its HOCBF (a_1 = a_2 = 0.5)."""
+
+from __future__ import annotations
+
+import pytest
+
+from delayshield.systems import unicycle
+
+
+@pytest.fixture(scope="session")
+def unicycle_system():
+    """The unicycle of eq. 22 with T = 0.05, V = 1 and an unbounded input."""
+    return unicycle.make_system()
+
+
+@pytest.fixture(scope="session")
+def unicycle_barrier(unicycle_system):
+    """``h = x^2 + y^2 - 1`` with the paper's alphas ``alpha_j(l) = 0.5 l``."""
+    return unicycle.make_barrier(unicycle_system, unicycle.ALPHAS)
