@@ -80,6 +80,34 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="sampling period T (default: 0.05)")
     rep.add_argument("--json", action="store_true",
                      help="print the summary as JSON on stdout instead of a text report")
+    run = sub.add_parser(
+        "run",
+        help="run a ready-made scenario (unicycle, bicycle, double_integrator)",
+        description=(
+            "Simulate a scenario with the delay-compensated safe controller and without "
+            "compensation; writes trajectory.png, shield_activity.png and summary.json "
+            "({\"compensated\": RUN, \"uncompensated\": RUN}) to --out. Scenarios: unicycle "
+            "(the paper's), bicycle (kinematic bicycle, inputs acceleration and steering angle "
+            "with bounds, 3 circular obstacles), double_integrator (planar, bounded "
+            "accelerations, 1 obstacle)."
+        ),
+        epilog="exit code 0 when the compensated run is safe for all steps, 1 otherwise",
+    )
+    run.add_argument("scenario", choices=["unicycle", "bicycle", "double_integrator"],
+                     help="which scenario")
+    run.add_argument("--out", required=True, metavar="DIR", help="directory for figures and JSON")
+    run.add_argument("--tau", type=_non_negative_int, default=2, metavar="K",
+                     help="computation delay in sampling periods (default: 2)")
+    run.add_argument("--steps", type=_non_negative_int, default=None, metavar="N",
+                     help="closed-loop steps (default: the scenario's)")
+    run.add_argument("--solver", default="auto",
+                     choices=["auto", "scalar", "sqpmethod", "ipopt", "multistart",
+                              "multistart-ipopt"],
+                     help="back-end of the shield's projection (default: auto)")
+    run.add_argument("--margin", type=float, default=0.0, metavar="DELTA",
+                     help="robust margin: require psi_r >= DELTA (default: 0)")
+    run.add_argument("--json", action="store_true",
+                     help="print the summary as JSON on stdout instead of a text report")
     return parser
 
 
@@ -112,6 +140,25 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return EXIT_OK if safe else EXIT_UNSAFE
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .experiments.scenario_run import run_scenario, write_scenario_run
+
+    result = run_scenario(args.scenario, args.tau, steps=args.steps, solver=args.solver,
+                          margin=args.margin)
+    paths = write_scenario_run(result, args.out)
+    summary = result.summary()
+    safe = result.compensated.is_safe
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"delayshield run {args.scenario}: tau={args.tau}, solver={args.solver}")
+        print(_report("compensated", summary["compensated"]))
+        print(_report("uncompensated", summary["uncompensated"]))
+        print("wrote " + ", ".join(str(p) for p in paths.values()))
+        print("compensated run safe: " + ("yes" if safe else "NO"))
+    return EXIT_OK if safe else EXIT_UNSAFE
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``delayshield`` console script; returns the exit code."""
     parser = _build_parser()
@@ -119,6 +166,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "reproduce":
             return _cmd_reproduce(args)
+        if args.command == "run":
+            return _cmd_run(args)
     except DelayShieldError as exc:
         print(f"delayshield: error: {exc}", file=sys.stderr)
         return EXIT_ERROR

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -57,8 +57,9 @@ class SafeController:
     ----------
     system : DiscreteSystem
         Model of the plant ``x(t+1) = f(x(t), u(t))`` used for prediction.
-    barrier : HighOrderCBF
-        The barrier of the plant (relative degree ``r``, ``r`` alphas; Step 1).
+    barrier : HighOrderCBF or sequence of HighOrderCBF
+        The barrier(s) of the plant (relative degree ``r``, ``r`` alphas; Step 1). With
+        several, the shield enforces all of them at the predicted state.
     nominal : callable
         The predesigned controller ``H(x) -> u`` (any callable on NumPy arrays).
     delay : int
@@ -68,7 +69,8 @@ class SafeController:
         predicted state ``xhat(t + tau)``. ``"uncompensated"`` skips the predictor and
         acts on the measured state ``x(t)`` (the paper's Fig. 4).
     shield : Shield, optional
-        A configured shield on ``barrier``; default ``Shield(barrier)``.
+        A configured shield on the same barrier(s) (solver, margin, infeasibility
+        policy); default ``Shield(barrier)``.
 
     Examples
     --------
@@ -86,7 +88,7 @@ class SafeController:
     def __init__(
         self,
         system: DiscreteSystem,
-        barrier: HighOrderCBF,
+        barrier: HighOrderCBF | Sequence[HighOrderCBF],
         nominal: Callable[[NDArray[np.float64]], Any],
         delay: int,
         mode: Mode = "compensated",
@@ -95,27 +97,37 @@ class SafeController:
     ) -> None:
         if not isinstance(system, DiscreteSystem):
             raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
-        if not isinstance(barrier, HighOrderCBF):
-            raise InvalidInputError(f"barrier must be a HighOrderCBF, got {type(barrier).__name__}")
-        if barrier.system.n_x != system.n_x or barrier.system.n_u != system.n_u:
+        barriers = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
+        if not barriers or not all(isinstance(b, HighOrderCBF) for b in barriers):
             raise InvalidInputError(
-                "barrier was built for a system of different dimensions "
-                f"({barrier.system.n_x}, {barrier.system.n_u}) than ({system.n_x}, {system.n_u})"
+                "barrier must be a HighOrderCBF or a non-empty sequence of them, got "
+                f"{type(barrier).__name__}"
             )
+        for b in barriers:
+            if b.system.n_x != system.n_x or b.system.n_u != system.n_u:
+                raise InvalidInputError(
+                    "barrier was built for a system of different dimensions "
+                    f"({b.system.n_x}, {b.system.n_u}) than ({system.n_x}, {system.n_u})"
+                )
         if not callable(nominal):
             raise InvalidInputError("nominal must be a callable H(x) -> u")
         if mode not in _MODES:
             raise InvalidInputError(f"mode must be one of {_MODES}, got {mode!r}")
-        if shield is not None and shield.barrier is not barrier:
-            raise InvalidInputError("shield must be built on the same barrier")
+        if shield is not None and set(map(id, shield.barriers)) != set(map(id, barriers)):
+            raise InvalidInputError("shield must be built on the same barrier(s)")
         self.system = system
-        self.barrier = barrier
+        self.barriers: tuple[HighOrderCBF, ...] = tuple(barriers)
+        self.barrier = barriers[0]
         self.nominal = nominal
         self.delay = as_nonnegative_int(delay, "delay")
         self.mode: Mode = mode
-        self.shield = shield if shield is not None else Shield(barrier)
+        self.shield = shield if shield is not None else Shield(self.barriers)
         self.predictor = Predictor(system, self.delay)
         self._ready = False
+
+    def safety_value(self, x: Any) -> float:
+        """``min_i h_i(x)`` over the barriers (``h(x)`` for one barrier)."""
+        return min(b.h(x) for b in self.barriers)
 
     def _nominal(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return as_vector(self.nominal(x), self.system.n_u, "nominal(x)")
@@ -145,11 +157,12 @@ class SafeController:
             If the chain has no permissive input at some step.
         """
         x = as_vector(x0, self.system.n_x, "x0")
-        if not self.barrier.in_safe_set(x):
-            levels = self.barrier.levels(x)
-            raise UnsafeInitialStateError(
-                f"x0 = {x.tolist()} is not in C_hat: psi_j(x0, 0) for j < r = {levels.tolist()}"
-            )
+        for b in self.barriers:
+            if not b.in_safe_set(x):
+                raise UnsafeInitialStateError(
+                    f"x0 = {x.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
+                    f"for j < r = {b.levels(x).tolist()}"
+                )
         inputs = np.zeros((self.delay, self.system.n_u))
         for k in range(self.delay):
             result = self.shield.filter(x, self._nominal(x))

@@ -61,7 +61,9 @@ class ShieldInfeasible(DelayShieldError, RuntimeError):
     best_input : (n_u,) ndarray or None
         The input with the largest ``psi_r`` the solver found.
     psi : float or None
-        ``psi_r(state, best_input)`` (negative).
+        ``min_i psi_r^i(state, best_input)`` (negative).
+    psi_values : (m,) ndarray or None
+        ``psi_r^i(state, best_input)`` for each barrier of the shield.
     """
 
     def __init__(
@@ -71,8 +73,12 @@ class ShieldInfeasible(DelayShieldError, RuntimeError):
         state: Any = None,
         best_input: Any = None,
         psi: float | None = None,
+        psi_values: Any = None,
     ) -> None:
         super().__init__(message)
         self.state = None if state is None else np.array(state, dtype=float)
         self.best_input = None if best_input is None else np.array(best_input, dtype=float)
         self.psi = psi
+        if psi_values is None and psi is not None:
+            psi_values = [psi]
+        self.psi_values = None if psi_values is None else np.array(psi_values, dtype=float)

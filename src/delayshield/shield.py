@@ -3,23 +3,28 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
+import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ._fast import FastFunction
 from ._tracing import as_vector
 from .barrier import HighOrderCBF
 from .errors import InvalidInputError, ShieldInfeasible
-from .solvers.base import ProjectionSolver
+from .solvers.base import Projection, ProjectionSolver
+from .solvers.nlp import MultiStartSolver, NLPSolver
 from .solvers.scalar import ScalarExactSolver
 
-__all__ = ["Shield", "ShieldResult"]
+__all__ = ["SOLVER_NAMES", "Shield", "ShieldResult"]
 
 InfeasiblePolicy = Literal["raise", "best_effort"]
 _POLICIES = ("raise", "best_effort")
-_SOLVERS = ("auto", "scalar")
+SOLVER_NAMES = ("auto", "scalar", "sqpmethod", "ipopt", "multistart", "multistart-ipopt")
+"""Back-end names accepted by :class:`Shield` (``solver=``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -35,12 +40,15 @@ class ShieldResult:
     modified : bool
         True when ``u`` differs from ``u_H`` (the paper's ``SH = -1``).
     certified : bool
-        True when ``psi_r(x, u) >= margin - tol`` was re-checked on the returned ``u`` and
-        ``u`` lies inside the input bounds. Only a ``best_effort`` answer can be False.
+        True when ``psi_r^i(x, u) >= margin - tol`` was re-checked for every barrier on the
+        returned ``u`` and ``u`` lies inside the input bounds. Only a ``best_effort``
+        answer can be False.
     feasible : bool
         False when no permissive input was found (then ``certified`` is False as well).
     psi : float
-        ``psi_r(x, u)`` of the returned input.
+        ``min_i psi_r^i(x, u)`` of the returned input (``psi_r(x, u)`` for one barrier).
+    psi_values : (m,) ndarray
+        ``psi_r^i(x, u)`` for each of the ``m`` barriers.
     """
 
     u: NDArray[np.float64]
@@ -49,37 +57,50 @@ class ShieldResult:
     certified: bool
     feasible: bool
     psi: float
+    psi_values: NDArray[np.float64]
 
 
 class Shield:
-    """Runtime safety filter for one :class:`HighOrderCBF` (eqs. 20-21).
+    """Runtime safety filter for one or several :class:`HighOrderCBF` (eqs. 20-21).
 
-    ``filter(x, u_H)`` returns ``u_H`` when ``psi_r(x, u_H) >= margin`` and ``u_H`` is
-    inside the input bounds; otherwise the permissive input nearest to ``u_H``
-    (``min ||u - u_H||`` s.t. ``psi_r(x, u) >= margin``, ``lb <= u <= ub``, eq. 21).
-    Every answer is re-evaluated with ``psi_r`` before it is returned.
+    ``filter(x, u_H)`` returns ``u_H`` when ``psi_r^i(x, u_H) >= margin`` for every barrier
+    ``i`` and ``u_H`` is inside the input bounds; otherwise the permissive input nearest to
+    ``u_H``: ``min ||u - u_H||`` s.t. ``psi_r^i(x, u) >= margin`` for all ``i`` and
+    ``lb <= u <= ub`` (eq. 21). Every answer is re-evaluated before it is returned.
 
     Parameters
     ----------
-    barrier : HighOrderCBF
-        Barrier of the plant (the shield is evaluated at the predicted state under delay).
-    solver : {"auto", "scalar"} or ProjectionSolver
-        Back-end for eq. 21. ``"scalar"`` is the exact global search for one input;
-        ``"auto"`` picks it when ``n_u == 1``. Any object with a ``solve(x, u_H)`` method
-        returning a :class:`~delayshield.solvers.base.Projection` is accepted.
+    barriers : HighOrderCBF or sequence of HighOrderCBF
+        Barriers of the plant, all on the same system; each has its own ``h``, relative
+        degree and alphas (e.g. several obstacles plus a workspace boundary).
+    solver : str or ProjectionSolver
+        Back-end for eq. 21, one of :data:`SOLVER_NAMES`:
+
+        * ``"scalar"``: exact global search for one input (bracket every sign change of
+          ``min_i psi_r^i`` on a grid, refine roots to machine precision);
+        * ``"sqpmethod"`` / ``"ipopt"``: one local CasADi NLP solve, warm-started;
+        * ``"multistart"`` / ``"multistart-ipopt"``: the local solve from several starts
+          (``u_H``, the last answer, box corners, the box centre, samples), nearest kept;
+        * ``"auto"`` (default): ``"scalar"`` for ``n_u == 1``, else ``"multistart"``.
+
+        Any object with ``solve(x, u_H) -> Projection`` is accepted too.
     on_infeasible : {"raise", "best_effort"}
-        ``"raise"`` raises :class:`ShieldInfeasible` (carrying the state, the best input
-        found and its ``psi_r``); ``"best_effort"`` returns the input with the largest
-        ``psi_r`` found, flagged ``certified=False, feasible=False``.
+        ``"raise"`` raises :class:`ShieldInfeasible` carrying the state, the best input
+        found and its ``psi`` values; ``"best_effort"`` returns the input maximising
+        ``min_i psi_r^i`` that the solver found, flagged ``certified=False, feasible=False``.
     margin : float
-        Robust margin ``delta >= 0``: inputs must satisfy ``psi_r >= delta``.
+        Robust margin ``delta >= 0``: inputs must satisfy ``psi_r^i >= delta``. A positive
+        margin absorbs model error: with ``|psi_r(x_true, u) - psi_r(x_model, u)| <= delta``
+        the true ``psi_r`` stays non-negative.
     tol : float
-        Certification tolerance: a returned input is certified if ``psi_r >= margin - tol``.
+        Certification tolerance: certified means ``psi_r^i >= margin - tol``.
     search_radius : float
-        For unbounded inputs, the search covers ``u_H ± search_radius``; no permissive
-        input within it counts as infeasible.
+        Unbounded inputs are searched over ``u_H ± search_radius``; no permissive input in
+        that range counts as infeasible.
     grid_points : int
         Grid size of the scalar solver.
+    solver_options : dict, optional
+        Options for the NLP plugin (merged over quiet defaults).
 
     Examples
     --------
@@ -87,14 +108,14 @@ class Shield:
     >>> from delayshield.systems import unicycle
     >>> system = unicycle.make_system()
     >>> shield = Shield(unicycle.make_barrier(system))
-    >>> result = shield.filter([-1.3, 0.1, 0.0], [0.0])
+    >>> result = shield.filter([-1.2, 0.0, 0.0], [0.0])
     >>> result.modified, result.certified
     (True, True)
     """
 
     def __init__(
         self,
-        barrier: HighOrderCBF,
+        barriers: HighOrderCBF | Sequence[HighOrderCBF],
         *,
         solver: str | ProjectionSolver = "auto",
         on_infeasible: InfeasiblePolicy = "raise",
@@ -102,55 +123,101 @@ class Shield:
         tol: float = 1e-9,
         search_radius: float = 100.0,
         grid_points: int = 2001,
+        solver_options: dict[str, Any] | None = None,
     ) -> None:
-        if not isinstance(barrier, HighOrderCBF):
-            raise InvalidInputError(f"barrier must be a HighOrderCBF, got {type(barrier).__name__}")
+        items = [barriers] if isinstance(barriers, HighOrderCBF) else list(barriers)
+        if not items or not all(isinstance(b, HighOrderCBF) for b in items):
+            raise InvalidInputError(
+                "barriers must be a HighOrderCBF or a non-empty sequence of them, got "
+                f"{barriers!r}"
+            )
+        system = items[0].system
+        if any(b.system is not system for b in items[1:]):
+            raise InvalidInputError("all barriers of a shield must be built on the same system")
         if on_infeasible not in _POLICIES:
             raise InvalidInputError(
                 f"on_infeasible must be one of {_POLICIES}, got {on_infeasible!r}"
             )
-        if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
+        if isinstance(margin, bool) or not (
+            isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0
+        ):
             raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
-        if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol >= 0):
+        if isinstance(tol, bool) or not (
+            isinstance(tol, (int, float)) and math.isfinite(tol) and tol >= 0
+        ):
             raise InvalidInputError(f"tol must be a finite number >= 0, got {tol!r}")
-        self.barrier = barrier
-        self.system = barrier.system
+        self.barriers: tuple[HighOrderCBF, ...] = tuple(items)
+        self.barrier = items[0]
+        self.system = system
         self.on_infeasible: InfeasiblePolicy = on_infeasible
         self.margin = float(margin)
         self.tol = float(tol)
-        self._psi_r = barrier.psi_r_function
-        self.solver = self._make_solver(solver, search_radius, grid_points)
+        x, u = system.x_sym, system.u_sym
+        values = ca.vertcat(*[b.psi_r_function(x, u) for b in items])
+        self.constraints = ca.Function("psi_r_all", [x, u], [values], ["x", "u"], ["psi"])
+        self.min_constraint = ca.Function("psi_r_min", [x, u], [ca.mmin(values)], ["x", "u"],
+                                          ["psi"])
+        self._fast_constraints = FastFunction(self.constraints)
+        self.solver = self._make_solver(solver, search_radius, grid_points, solver_options)
 
     def _make_solver(
-        self, solver: str | ProjectionSolver, search_radius: float, grid_points: int
+        self,
+        solver: str | ProjectionSolver,
+        search_radius: float,
+        grid_points: int,
+        options: dict[str, Any] | None,
     ) -> ProjectionSolver:
         if not isinstance(solver, str):
             if not callable(getattr(solver, "solve", None)):
                 raise InvalidInputError("solver must be a name or an object with a solve() method")
             return solver
-        if solver not in _SOLVERS:
-            raise InvalidInputError(f"solver must be one of {_SOLVERS}, got {solver!r}")
-        if self.system.n_u != 1:
-            raise InvalidInputError(
-                f"solver {solver!r}: the exact scalar solver needs n_u == 1, the system has "
-                f"n_u = {self.system.n_u}"
-            )
-        return ScalarExactSolver(
-            self._psi_r,
-            float(self.system.lower_bounds[0]),
-            float(self.system.upper_bounds[0]),
-            margin=self.margin,
-            search_radius=search_radius,
-            grid_points=grid_points,
-        )
+        if solver not in SOLVER_NAMES:
+            raise InvalidInputError(f"solver must be one of {SOLVER_NAMES}, got {solver!r}")
+        n_u = self.system.n_u
+        lb, ub = self.system.lower_bounds, self.system.upper_bounds
+        if solver == "auto":
+            solver = "scalar" if n_u == 1 else "multistart"
+        if solver == "scalar":
+            if n_u != 1:
+                raise InvalidInputError(
+                    f"solver 'scalar' needs n_u == 1, the system has n_u = {n_u}; use "
+                    "'multistart', 'sqpmethod' or 'ipopt'"
+                )
+            return ScalarExactSolver(self.min_constraint, float(lb[0]), float(ub[0]),
+                                     margin=self.margin, search_radius=search_radius,
+                                     grid_points=grid_points)
+        plugin = "ipopt" if solver.endswith("ipopt") else "sqpmethod"
+        local = NLPSolver(self.constraints, lb, ub, margin=self.margin, plugin=plugin,
+                          options=options)
+        if solver.startswith("multistart"):
+            return MultiStartSolver(local, search_radius=search_radius)
+        return local
 
     # ------------------------------------------------------------------ evaluation
+    def psi_values(self, x: Any, u: Any) -> NDArray[np.float64]:
+        """``[psi_r^1(x, u), ..., psi_r^m(x, u)]`` (validated inputs)."""
+        xv = as_vector(x, self.system.n_x, "x")
+        uv = as_vector(u, self.system.n_u, "u")
+        return self._fast_constraints(xv, uv)[0].copy()
+
     def psi(self, x: Any, u: Any) -> float:
-        """``psi_r(x, u)``."""
-        return float(self._psi_r(x, u))
+        """``min_i psi_r^i(x, u)`` (``psi_r(x, u)`` for a single barrier)."""
+        return float(np.min(self.psi_values(x, u)))
 
     def _within_bounds(self, u: NDArray[np.float64]) -> bool:
         return bool(np.all(u >= self.system.lower_bounds) and np.all(u <= self.system.upper_bounds))
+
+    def _best_effort(self, xv: NDArray[np.float64], uh: NDArray[np.float64],
+                     projection: Projection) -> NDArray[np.float64]:
+        maximize = getattr(self.solver, "maximize_margin", None)
+        if maximize is None:
+            return np.asarray(projection.u, dtype=float).reshape(self.system.n_u)
+        best = maximize(xv, uh)
+        candidates = [np.asarray(projection.u, dtype=float).reshape(-1),
+                      np.asarray(best.u, dtype=float).reshape(-1)]
+        scores = [float(np.min(self._fast_constraints(xv, c)[0])) if np.all(np.isfinite(c))
+                  else -math.inf for c in candidates]
+        return candidates[int(np.argmax(scores))]
 
     def filter(self, x: Any, u_nominal: Any) -> ShieldResult:
         """Filter a candidate input ``u_H`` at state ``x`` (eq. 20).
@@ -176,25 +243,37 @@ class Shield:
         """
         xv = as_vector(x, self.system.n_x, "x")
         uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
-        psi_h = self.psi(xv, uh)
-        if psi_h >= self.margin and self._within_bounds(uh):
+        values = self._fast_constraints(xv, uh)[0]
+        if values.min() >= self.margin and self._within_bounds(uh):
             return ShieldResult(u=uh, u_nominal=uh, modified=False, certified=True,
-                                feasible=True, psi=psi_h)
+                                feasible=True, psi=float(values.min()), psi_values=values.copy())
+        return self._project(xv, uh)
+
+    def _project(self, xv: NDArray[np.float64], uh: NDArray[np.float64]) -> ShieldResult:
         projection = self.solver.solve(xv, uh)
         u = np.asarray(projection.u, dtype=float).reshape(self.system.n_u)
-        psi = self.psi(xv, u) if np.all(np.isfinite(u)) else -math.inf
-        certified = bool(
-            projection.found and np.isfinite(psi) and psi >= self.margin - self.tol
-            and self._within_bounds(u)
-        )
+        finite = bool(np.all(np.isfinite(u)))
+        values = self._fast_constraints(xv, u)[0].copy() if finite else np.full(
+            len(self.barriers), -math.inf)
+        psi = float(values.min())
+        certified = bool(projection.found and finite and psi >= self.margin - self.tol
+                         and self._within_bounds(u))
         if certified:
             return ShieldResult(u=u, u_nominal=uh, modified=True, certified=True,
-                                feasible=True, psi=psi)
+                                feasible=True, psi=psi, psi_values=values)
+        u = self._best_effort(xv, uh, projection)
+        values = self._fast_constraints(xv, u)[0].copy() if np.all(np.isfinite(u)) else values
+        psi = float(values.min())
+        if psi >= self.margin - self.tol and self._within_bounds(u):
+            # the best-effort search found a permissive input the projection missed
+            return ShieldResult(u=u, u_nominal=uh, modified=True, certified=True,
+                                feasible=True, psi=psi, psi_values=values)
         if self.on_infeasible == "raise":
             raise ShieldInfeasible(
-                f"no permissive input (psi_r >= {self.margin}) found at state {xv.tolist()} for "
-                f"u_H = {uh.tolist()}; best input {u.tolist()} has psi_r = {psi:.6g}",
-                state=xv, best_input=u, psi=psi,
+                f"no permissive input (psi_r >= {self.margin} for all {len(self.barriers)} "
+                f"barrier(s)) found at state {xv.tolist()} for u_H = {uh.tolist()}; best "
+                f"input {u.tolist()} has psi_r = {values.tolist()}",
+                state=xv, best_input=u, psi=psi, psi_values=values,
             )
         return ShieldResult(u=u, u_nominal=uh, modified=True, certified=False, feasible=False,
-                            psi=psi)
+                            psi=psi, psi_values=values)

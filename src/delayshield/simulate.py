@@ -45,7 +45,8 @@ class Trajectory:
     certified : (k,) bool ndarray
         Each ``u(t)`` was certified permissive.
     h : (k+1,) ndarray
-        ``h(x(t))`` (NaN if the controller has no barrier).
+        ``h(x(t))``; with several barriers ``min_i h_i(x(t))`` (NaN if the controller
+        offers no ``safety_value``).
     initial_inputs : (delay, n_u) ndarray
         ``u(-delay), ..., u(-1)`` loaded into the plant's buffer.
     delay : int
@@ -166,11 +167,12 @@ def simulate(
     delay = as_nonnegative_int(delay, "delay")
     x = as_vector(x0, system.n_x, "x0")
     n_x, n_u = system.n_x, system.n_u
-    barrier = getattr(controller, "barrier", None)
-    h_fun = None if barrier is None else barrier.h_function
+    safety_value = getattr(controller, "safety_value", None)
 
     def h_of(state: NDArray[np.float64]) -> float:
-        return float(h_fun(state)) if h_fun is not None else float("nan")
+        if safety_value is None or not np.all(np.isfinite(state)):
+            return float("nan")
+        return float(safety_value(state))
 
     initial = np.asarray(controller.reset(x), dtype=float).reshape(-1, n_u)
     if delay > 0 and initial.shape[0] == 0:

@@ -1,6 +1,10 @@
-"""Back-ends that solve the shield's projection problem (eq. 21)."""
+"""Back-ends that solve the shield's projection problem (eq. 21).
+
+Every back-end implements :class:`ProjectionSolver`: ``solve(x, u_H) -> Projection``.
+"""
 
 from .base import Projection, ProjectionSolver
+from .nlp import MultiStartSolver, NLPSolver
 from .scalar import ScalarExactSolver
 
-__all__ = ["Projection", "ProjectionSolver", "ScalarExactSolver"]
+__all__ = ["MultiStartSolver", "NLPSolver", "Projection", "ProjectionSolver", "ScalarExactSolver"]

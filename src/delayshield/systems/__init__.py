@@ -1,5 +1,17 @@
-"""Ready-made models. ``unicycle`` is the paper's Section 5 example."""
+"""Ready-made models and scenarios. ``unicycle`` is the paper's Section 5 example."""
 
-from . import unicycle
+from __future__ import annotations
 
-__all__ = ["unicycle"]
+from collections.abc import Callable
+
+from . import bicycle, double_integrator, unicycle
+from ._scenario import Scenario, disc_barrier
+
+__all__ = ["SCENARIOS", "Scenario", "bicycle", "disc_barrier", "double_integrator", "unicycle"]
+
+SCENARIOS: dict[str, Callable[[], Scenario]] = {
+    "unicycle": unicycle.make_scenario,
+    "bicycle": bicycle.make_scenario,
+    "double_integrator": double_integrator.make_scenario,
+}
+"""Scenario factories by name, as used by ``delayshield run NAME``."""

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from ..barrier import HighOrderCBF
 from ..classk import ClassKFunction
 from ..system import DiscreteSystem
+from ._scenario import Scenario
 
 __all__ = [
     "ALPHAS",
@@ -33,6 +34,7 @@ __all__ = [
     "T",
     "h",
     "make_barrier",
+    "make_scenario",
     "make_system",
     "nominal",
     "paper_psi1",
@@ -111,3 +113,10 @@ def paper_psi2(s: Any, u: float, a1: float = 0.5, a2: float = 0.5, T: float = T)
     """Eq. (24) as printed (``V = 1``); valid only where ``y + T sin(theta) >= 0``."""
     c, amplitude, phi = paper_psi2_terms(s, a1, a2, T)
     return float(c + amplitude * np.sin(T * u + s[2] + phi))
+
+
+def make_scenario(T: float = T) -> Scenario:  # noqa: N803
+    """The paper's example as a ``delayshield run`` scenario (600 steps)."""
+    system = make_system(T=T)
+    return Scenario(name="unicycle", system=system, barriers=(make_barrier(system),),
+                    nominal=nominal, x0=X0.copy(), obstacles=((0.0, 0.0, 1.0),), steps=600)

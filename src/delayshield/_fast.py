@@ -1,0 +1,53 @@
+"""Low-overhead calls of CasADi functions through preallocated buffers.
+
+``casadi.Function.__call__`` converts every argument to ``DM`` and back, which costs about
+20 us per call; :meth:`casadi.Function.buffer` evaluates on memory we own, in well under a
+microsecond. :class:`FastFunction` wraps that for dense inputs and outputs.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["FastFunction"]
+
+
+class FastFunction:
+    """Call ``fn`` on NumPy arrays through CasADi's ``FunctionBuffer``.
+
+    Inputs are copied into preallocated arrays (column-major, as CasADi stores them) and
+    the outputs are returned as *views of internal buffers*: copy them if you keep them
+    across calls.
+    """
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.function = fn
+        self._inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self._outputs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        for i in range(fn.n_in()):
+            if fn.nnz_in(i) != fn.numel_in(i):
+                raise ValueError(f"input {i} of {fn.name()} is sparse; FastFunction needs dense")
+        buffer: Any
+        buffer, self._trigger = fn.buffer()
+        self._buffer = buffer
+        for i, arr in enumerate(self._inputs):
+            buffer.set_arg(i, arr.data)
+        for i, arr in enumerate(self._outputs):
+            buffer.set_res(i, arr.data)
+
+    def __call__(self, *args: Any) -> list[NDArray[np.float64]]:
+        for dst, src in zip(self._inputs, args, strict=True):
+            if isinstance(src, np.ndarray) and src.ndim == 2:
+                dst[:] = src.ravel(order="F")
+            else:
+                dst[:] = src
+        self._trigger()
+        return self._outputs
+
+    def scalar(self, *args: Any) -> float:
+        """First output as a float (for scalar-valued functions)."""
+        return float(self(*args)[0][0])

@@ -1,0 +1,257 @@
+"""CasADi NLP back-ends for eq. 21 with several inputs, box bounds and several barriers.
+
+``min_u ||u - u_H||^2  s.t.  psi_r^i(x, u) >= margin (all i),  lb <= u <= ub``
+
+* :class:`NLPSolver`: one local solve with CasADi's ``nlpsol`` (plugins ``"ipopt"`` or
+  ``"sqpmethod"`` with the built-in ``qrqp`` QP solver), warm-started from the previous
+  solution, parameterised by ``(x, u_H)`` so it is built once.
+* :class:`MultiStartSolver`: the constraint set is nonconvex in general (several disjoint
+  permissive regions); it runs the local solver from several starts (``u_H``, the last
+  answer, box corners, random samples) and keeps the nearest feasible answer.
+
+Both also offer :meth:`maximize_margin`, the best-effort problem
+``max_u min_i psi_r^i(x, u)`` (epigraph form) used when no permissive input exists.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import InvalidInputError
+from .base import Projection
+
+__all__ = ["MultiStartSolver", "NLPSolver"]
+
+FloatArray = NDArray[np.float64]
+
+_PLUGINS = ("ipopt", "sqpmethod")
+
+
+def _default_options(plugin: str) -> dict[str, Any]:
+    if plugin == "ipopt":
+        return {
+            "print_time": False,
+            "error_on_fail": False,
+            "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10, "constr_viol_tol": 1e-10,
+                      "max_iter": 200, "warm_start_init_point": "yes",
+                      "bound_relax_factor": 0.0},
+        }
+    return {
+        "print_time": False,
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+        "error_on_fail": False,
+        "max_iter": 60,
+        "tol_pr": 1e-10,
+        "tol_du": 1e-10,
+        "qpsol": "qrqp",
+        "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
+                          "error_on_fail": False},
+    }
+
+
+class NLPSolver:
+    """Local solve of eq. 21 with CasADi ``nlpsol`` (``"ipopt"`` or ``"sqpmethod"``).
+
+    Parameters
+    ----------
+    constraints : casadi.Function
+        ``g(x, u) -> (m,)``, the ``psi_r^i`` of every barrier.
+    lower, upper : (n_u,) array_like
+        Input bounds (``±inf`` allowed).
+    margin : float
+        Required ``g_i >= margin``.
+    plugin : {"ipopt", "sqpmethod"}
+        The CasADi NLP plugin.
+    options : dict, optional
+        Options merged over the defaults (quiet, tight tolerances).
+    warm_start : bool
+        Start from the previous solution (and multipliers) when there is one.
+    """
+
+    def __init__(
+        self,
+        constraints: ca.Function,
+        lower: Any,
+        upper: Any,
+        *,
+        margin: float = 0.0,
+        plugin: str = "sqpmethod",
+        options: dict[str, Any] | None = None,
+        warm_start: bool = True,
+    ) -> None:
+        if plugin not in _PLUGINS:
+            raise InvalidInputError(f"plugin must be one of {_PLUGINS}, got {plugin!r}")
+        self.name = plugin
+        self.plugin = plugin
+        self.constraints = constraints
+        self.n_x = constraints.size1_in(0)
+        self.n_u = constraints.size1_in(1)
+        self.lower = np.broadcast_to(np.asarray(lower, dtype=float), (self.n_u,)).copy()
+        self.upper = np.broadcast_to(np.asarray(upper, dtype=float), (self.n_u,)).copy()
+        self.margin = float(margin)
+        self.warm_start = warm_start
+        opts = _default_options(plugin)
+        for key, value in (options or {}).items():
+            if isinstance(value, dict) and isinstance(opts.get(key), dict):
+                opts[key] = {**opts[key], **value}
+            else:
+                opts[key] = value
+        u = ca.SX.sym("u", self.n_u)
+        p = ca.SX.sym("p", self.n_x + self.n_u)
+        x, u_h = p[: self.n_x], p[self.n_x :]
+        g = constraints(x, u)
+        self._solver = ca.nlpsol("shield_projection", plugin,
+                                 {"x": u, "p": p, "f": ca.sumsqr(u - u_h), "g": g}, opts)
+        # Best effort: max s  s.t.  g_i(x, u) - s >= 0, bounds on u  (variables [u, s]).
+        s = ca.SX.sym("s")
+        x_only = ca.SX.sym("x", self.n_x)
+        self._margin_solver = ca.nlpsol(
+            "shield_margin", plugin,
+            {"x": ca.vertcat(u, s), "p": x_only, "f": -s, "g": constraints(x_only, u) - s}, opts)
+        self.m = int(g.numel())
+        self._last: dict[str, Any] | None = None
+
+    def _g(self, x: FloatArray, u: FloatArray) -> FloatArray:
+        return np.asarray(self.constraints(x, u), dtype=float).reshape(-1)
+
+    def local(self, x: FloatArray, u_nominal: FloatArray, start: FloatArray) -> Projection:
+        """One local solve from ``start``."""
+        args: dict[str, Any] = {
+            "x0": np.clip(start, self.lower, self.upper), "p": np.concatenate([x, u_nominal]),
+            "lbx": self.lower, "ubx": self.upper, "lbg": self.margin, "ubg": np.inf,
+        }
+        if self.warm_start and self._last is not None:
+            args["lam_x0"], args["lam_g0"] = self._last["lam_x"], self._last["lam_g"]
+        sol = self._solver(**args)
+        u = np.asarray(sol["x"], dtype=float).reshape(-1)
+        if not np.all(np.isfinite(u)):
+            return Projection(u=np.clip(start, self.lower, self.upper), psi=-math.inf,
+                              found=False, evaluations=1)
+        u = np.clip(u, self.lower, self.upper)
+        g = self._g(x, u)
+        found = bool(np.all(g >= self.margin)) if g.size else True
+        if found and self.warm_start:
+            self._last = {"u": u, "lam_x": sol["lam_x"], "lam_g": sol["lam_g"]}
+        return Projection(u=u, psi=float(np.min(g)) if g.size else math.inf, found=found,
+                          evaluations=1)
+
+    def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
+        """Local solve from the previous solution (warm start) or from ``u_H``."""
+        start = self._last["u"] if (self.warm_start and self._last is not None) else u_nominal
+        return self.local(x, u_nominal, np.asarray(start, dtype=float))
+
+    def maximize_margin(self, x: FloatArray, start: FloatArray) -> Projection:
+        """Best effort: the input maximising ``min_i psi_r^i(x, u)`` (local, from ``start``)."""
+        u0 = np.clip(start, self.lower, self.upper)
+        g0 = self._g(x, u0)
+        s0 = float(np.min(g0)) if np.all(np.isfinite(g0)) else 0.0
+        big = 1e6
+        sol = self._margin_solver(
+            x0=np.concatenate([u0, [s0]]), p=x,
+            lbx=np.concatenate([self.lower, [-big]]), ubx=np.concatenate([self.upper, [big]]),
+            lbg=0.0, ubg=np.inf,
+        )
+        u = np.clip(np.asarray(sol["x"], dtype=float).reshape(-1)[: self.n_u], self.lower,
+                    self.upper)
+        if not np.all(np.isfinite(u)):
+            u = u0
+        g = self._g(x, u)
+        psi = float(np.min(g))
+        if not (psi >= s0):  # never worse than the start
+            u, psi = u0, s0
+        return Projection(u=u, psi=psi, found=psi >= self.margin, evaluations=1)
+
+
+class MultiStartSolver:
+    """Nonconvex eq. 21: run a local solver from several starts, keep the nearest feasible.
+
+    Starts: ``u_H`` (clipped to the box), the previous answer, the box corners (at most
+    ``max_corners``; only for finite bounds), the box centre and ``n_random`` uniform
+    samples of the box (or of ``u_H ± search_radius`` where unbounded).
+
+    Parameters
+    ----------
+    local : NLPSolver
+    n_random : int
+    max_corners : int
+    search_radius : float
+    seed : int
+        Seed of the random starts (fixed, so runs are reproducible).
+    """
+
+    def __init__(
+        self,
+        local: NLPSolver,
+        *,
+        n_random: int = 3,
+        max_corners: int = 4,
+        search_radius: float = 10.0,
+        seed: int = 0,
+    ) -> None:
+        self.local_solver = local
+        self.name = f"multistart({local.name})"
+        self.n_random = int(n_random)
+        self.max_corners = int(max_corners)
+        self.search_radius = float(search_radius)
+        self._rng = np.random.default_rng(seed)
+        self._previous: FloatArray | None = None
+
+    @property
+    def margin(self) -> float:
+        return self.local_solver.margin
+
+    def starts(self, u_nominal: FloatArray) -> list[FloatArray]:
+        """The start points for one solve (deduplicated)."""
+        lo, hi = self.local_solver.lower, self.local_solver.upper
+        box_lo = np.where(np.isfinite(lo), lo, u_nominal - self.search_radius)
+        box_hi = np.where(np.isfinite(hi), hi, u_nominal + self.search_radius)
+        points: list[FloatArray] = [np.clip(u_nominal, lo, hi)]
+        if self._previous is not None:
+            points.append(self._previous)
+        finite = bool(np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
+        if finite:
+            corners = list(itertools.islice(itertools.product(*zip(lo, hi, strict=True)),
+                                            self.max_corners))
+            points.extend(np.asarray(c, dtype=float) for c in corners)
+        points.append(0.5 * (box_lo + box_hi))
+        points.extend(self._rng.uniform(box_lo, box_hi) for _ in range(self.n_random))
+        unique: list[FloatArray] = []
+        for p in points:
+            if not any(np.array_equal(p, q) for q in unique):
+                unique.append(p)
+        return unique
+
+    def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
+        """Nearest feasible answer over all starts (or the best-margin one if none)."""
+        best: Projection | None = None
+        evaluations = 0
+        for start in self.starts(u_nominal):
+            res = self.local_solver.local(x, u_nominal, start)
+            evaluations += res.evaluations
+            closer = best is None or (
+                np.linalg.norm(res.u - u_nominal) < np.linalg.norm(best.u - u_nominal)
+            )
+            if res.found and closer:
+                best = res
+        if best is not None:
+            self._previous = best.u
+            return Projection(u=best.u, psi=best.psi, found=True, evaluations=evaluations)
+        return self.maximize_margin(x, u_nominal)
+
+    def maximize_margin(self, x: FloatArray, start: FloatArray) -> Projection:
+        """Best effort over the same starts: the largest ``min_i psi_r^i`` found."""
+        best: Projection | None = None
+        for s in self.starts(start):
+            res = self.local_solver.maximize_margin(x, s)
+            if best is None or res.psi > best.psi:
+                best = res
+        assert best is not None
+        return best

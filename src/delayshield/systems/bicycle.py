@@ -1,0 +1,107 @@
+"""Kinematic bicycle with acceleration and steering-angle inputs, box bounds, circular obstacles.
+
+State ``(x, y, psi, v)`` (position, heading, speed), inputs ``(a, delta)`` (acceleration,
+steering angle), Euler discretisation with period ``T`` and wheelbase ``L``::
+
+    x(t+1)   = x + T v cos(psi)
+    y(t+1)   = y + T v sin(psi)
+    psi(t+1) = psi + T v tan(delta) / L
+    v(t+1)   = v + T a
+
+Every disc barrier ``(x - cx)^2 + (y - cy)^2 - r^2`` has relative degree 2 (both inputs
+act through ``v`` and ``psi`` one step later). The nominal controller steers towards a goal
+point at a reference speed, ignoring the obstacles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ..barrier import HighOrderCBF
+from ..system import DiscreteSystem
+from ._scenario import Scenario, disc_barrier
+
+__all__ = [
+    "ACCEL_LIMIT",
+    "GOAL",
+    "OBSTACLES",
+    "STEER_LIMIT",
+    "X0",
+    "make_barriers",
+    "make_nominal",
+    "make_scenario",
+    "make_system",
+    "nominal",
+]
+
+T = 0.05
+WHEELBASE = 1.0
+ACCEL_LIMIT = 3.0
+STEER_LIMIT = 0.6
+X0 = np.array([-6.0, 0.3, 0.0, 1.5])
+GOAL = np.array([8.0, 0.0])
+OBSTACLES: tuple[tuple[float, float, float], ...] = (
+    (-2.5, 0.0, 1.0),
+    (1.0, 1.3, 0.8),
+    (3.5, -0.9, 0.9),
+)
+ALPHAS = (0.1, 0.1)
+
+
+def make_system(T: float = T, L: float = WHEELBASE) -> DiscreteSystem:
+    """The bicycle with bounds ``|a| <= 3``, ``|delta| <= 0.6``."""
+
+    def f(s: Any, u: Any) -> Any:
+        return [
+            s[0] + T * s[3] * np.cos(s[2]),
+            s[1] + T * s[3] * np.sin(s[2]),
+            s[2] + T * s[3] * np.tan(u[1]) / L,
+            s[3] + T * u[0],
+        ]
+
+    return DiscreteSystem(
+        f, n_x=4, n_u=2,
+        input_bounds=([-ACCEL_LIMIT, -STEER_LIMIT], [ACCEL_LIMIT, STEER_LIMIT]),
+        name="bicycle",
+    )
+
+
+def make_barriers(
+    system: DiscreteSystem,
+    obstacles: tuple[tuple[float, float, float], ...] = OBSTACLES,
+    alphas: tuple[float, ...] = ALPHAS,
+) -> tuple[HighOrderCBF, ...]:
+    """One disc barrier per obstacle."""
+    return tuple(disc_barrier(system, cx, cy, r, alphas) for cx, cy, r in obstacles)
+
+
+def make_nominal(
+    goal: Any = GOAL, v_ref: float = 1.5, k_v: float = 2.0, k_h: float = 2.0
+) -> Callable[[Any], Any]:
+    """``H(x)``: track the speed ``min(v_ref, 0.8 * distance to goal)``, steer towards ``goal``."""
+    gx, gy = float(goal[0]), float(goal[1])
+
+    def h_nominal(s: Any) -> Any:
+        heading = np.arctan2(gy - s[1], gx - s[0])
+        err = np.arctan2(np.sin(heading - s[2]), np.cos(heading - s[2]))
+        dist = np.sqrt((gx - s[0]) ** 2 + (gy - s[1]) ** 2)
+        v_des = np.minimum(v_ref, 0.8 * dist)
+        accel = np.minimum(np.maximum(k_v * (v_des - s[3]), -ACCEL_LIMIT), ACCEL_LIMIT)
+        steer = np.minimum(np.maximum(k_h * err, -STEER_LIMIT), STEER_LIMIT)
+        return np.stack([accel, steer])
+
+    return h_nominal
+
+
+nominal = make_nominal()
+"""The default nominal controller (goal ``(8, 0)``, ``v_ref = 1.5``)."""
+
+
+def make_scenario(T: float = T) -> Scenario:
+    """The ``bicycle`` scenario of ``delayshield run``: three obstacles between start and goal."""
+    system = make_system(T=T)
+    return Scenario(name="bicycle", system=system, barriers=make_barriers(system),
+                    nominal=nominal, x0=X0.copy(), obstacles=OBSTACLES, steps=300)

@@ -1,0 +1,63 @@
+"""Planar double integrator with bounded acceleration inputs and circular obstacles.
+
+State ``(p_x, p_y, v_x, v_y)``, inputs ``(a_x, a_y)`` with ``|a_i| <= A_MAX``, Euler
+discretisation with period ``T``::
+
+    p(t+1) = p + T v,    v(t+1) = v + T a
+
+Disc barriers on the position have relative degree 2. The nominal controller is a PD law
+towards a goal.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..barrier import HighOrderCBF
+from ..system import DiscreteSystem
+from ._scenario import Scenario, disc_barrier
+
+__all__ = ["A_MAX", "GOAL", "OBSTACLES", "X0", "make_barriers", "make_scenario", "make_system",
+           "nominal"]
+
+T = 0.1
+A_MAX = 2.0
+X0 = np.array([-4.0, 0.2, 0.0, 0.0])
+GOAL = np.array([4.0, 0.0])
+OBSTACLES: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 1.0),)
+ALPHAS = (0.1, 0.1)
+
+
+def make_system(T: float = T, a_max: float = A_MAX) -> DiscreteSystem:
+    """The double integrator with ``|a_x|, |a_y| <= a_max``."""
+
+    def f(s: Any, u: Any) -> Any:
+        return [s[0] + T * s[2], s[1] + T * s[3], s[2] + T * u[0], s[3] + T * u[1]]
+
+    return DiscreteSystem(f, n_x=4, n_u=2, input_bounds=(-a_max, a_max),
+                          name="double integrator")
+
+
+def make_barriers(
+    system: DiscreteSystem,
+    obstacles: tuple[tuple[float, float, float], ...] = OBSTACLES,
+    alphas: tuple[float, ...] = ALPHAS,
+) -> tuple[HighOrderCBF, ...]:
+    """One disc barrier per obstacle."""
+    return tuple(disc_barrier(system, cx, cy, r, alphas) for cx, cy, r in obstacles)
+
+
+def nominal(s: Any) -> Any:
+    """PD law towards ``GOAL``, saturated at the bounds."""
+    ax = np.minimum(np.maximum(-1.0 * (s[0] - GOAL[0]) - 1.8 * s[2], -A_MAX), A_MAX)
+    ay = np.minimum(np.maximum(-1.0 * (s[1] - GOAL[1]) - 1.8 * s[3], -A_MAX), A_MAX)
+    return np.stack([ax, ay])
+
+
+def make_scenario(T: float = T) -> Scenario:
+    """The ``double_integrator`` scenario of ``delayshield run``."""
+    system = make_system(T=T)
+    return Scenario(name="double_integrator", system=system, barriers=make_barriers(system),
+                    nominal=nominal, x0=X0.copy(), obstacles=OBSTACLES, steps=200)
