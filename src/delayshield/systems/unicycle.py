@@ -115,7 +115,7 @@ def paper_psi2(s: Any, u: float, a1: float = 0.5, a2: float = 0.5, T: float = T)
     return float(c + amplitude * np.sin(T * u + s[2] + phi))
 
 
-def make_scenario(T: float = T) -> Scenario:  # noqa: N803
+def make_scenario(T: float = T) -> Scenario:
     """The paper's example as a ``delayshield run`` scenario (600 steps)."""
     system = make_system(T=T)
     return Scenario(name="unicycle", system=system, barriers=(make_barrier(system),),
