@@ -158,7 +158,11 @@ def as_vector(value: Any, n: int, name: str) -> FloatArray:
     """Validate ``value`` as a finite real vector of length ``n`` and return it as a float array.
 
     Scalars are accepted for ``n == 1``. Raises :class:`InvalidInputError` naming ``name``.
+    Always returns a new array (never a view of the caller's data).
     """
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (n,):
+        if np.isfinite(value).all():  # the hot path: already a finite float vector
+            return value.copy()
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:

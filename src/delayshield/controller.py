@@ -175,6 +175,7 @@ class SafeController:
             inputs[k] = result.u
             x = self.system.step(x, result.u)
         self.predictor.reset(inputs)
+        self.shield.warm_up()
         self._ready = True
         return inputs
 
@@ -190,9 +191,9 @@ class SafeController:
         if not self._ready:
             raise InvalidInputError("call reset(x0) before step(x)")
         xv = as_vector(x, self.system.n_x, "x")
-        x_pred = self.predictor.predict(xv) if self.mode == "compensated" else xv
+        x_pred = self.predictor.predict_validated(xv) if self.mode == "compensated" else xv
         u_h = self._nominal(x_pred)
-        result = self.shield.filter(x_pred, u_h)
-        self.predictor.push(result.u)
+        result = self.shield.filter_validated(x_pred, u_h)
+        self.predictor.push_validated(result.u)
         return ControlStep(u=result.u, u_nominal=u_h, modified=result.modified,
                            certified=result.certified, psi=result.psi, x_predicted=x_pred)

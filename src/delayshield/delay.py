@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from ._tracing import FloatArray, as_nonnegative_int, as_vector, dm_to_array
+from ._fast import FastFunction
+from ._tracing import FloatArray, as_nonnegative_int, as_vector
 from .barrier import HighOrderCBF
 from .errors import InvalidInputError
 from .system import DiscreteSystem
@@ -148,13 +148,16 @@ class Predictor:
         for k in range(self.tau):
             z = system.symbolic(z, inputs[:, k])
         self.function = ca.Function("predict", [x, inputs], [z], ["x", "inputs"], ["x_hat"])
-        self._buffer: deque[FloatArray] = deque(maxlen=self.tau if self.tau else None)
-        self._matrix = np.zeros((n_u, max(self.tau, 1)))
+        self._fast = FastFunction(self.function)
+        # Column k holds u(t - tau + k): oldest first. Shared with the compiled backend,
+        # which shifts it in place.
+        self.matrix = np.zeros((n_u, max(self.tau, 1)), order="F")
+        self._loaded = self.tau == 0
 
     @property
     def buffer(self) -> FloatArray:
         """The buffered inputs ``u(t-tau)..u(t-1)`` as a ``(tau, n_u)`` array, oldest first."""
-        return self._matrix[:, : self.tau].T.copy()
+        return self.matrix[:, : self.tau].T.copy()
 
     def reset(self, inputs: Iterable[Any]) -> None:
         """Load the buffer with ``tau`` inputs ``u(-tau), ..., u(-1)`` (Step 2)."""
@@ -163,20 +166,15 @@ class Predictor:
             raise InvalidInputError(
                 f"the predictor needs {self.tau} initial inputs, got {len(rows)}"
             )
-        self._buffer.clear()
-        self._buffer.extend(rows)
-        self._sync()
+        for k, v in enumerate(rows):
+            self.matrix[:, k] = v
+        self._loaded = True
 
     def push(self, u: Any) -> None:
         """Record the input just computed; the oldest one leaves the buffer."""
         if self.tau == 0:
             return
-        self._buffer.append(as_vector(u, self.system.n_u, "u"))
-        self._sync()
-
-    def _sync(self) -> None:
-        for k, v in enumerate(self._buffer):
-            self._matrix[:, k] = v
+        self.push_validated(as_vector(u, self.system.n_u, "u"))
 
     def predict(self, x: Any, inputs: Any = None) -> FloatArray:
         """``xhat(t+tau)`` from the current state and the buffered (or given) inputs, eq. 18.
@@ -189,18 +187,34 @@ class Predictor:
             Inputs to roll forward with instead of the buffer.
         """
         xv = as_vector(x, self.system.n_x, "x")
+        if inputs is None:
+            return self.predict_validated(xv)
         if self.tau == 0:
             return xv
-        if inputs is None:
-            if len(self._buffer) != self.tau:
-                raise InvalidInputError("the predictor buffer is empty: call reset() first")
-            mat = self._matrix
-        else:
+        try:
             arr = np.asarray(inputs, dtype=float).reshape(self.tau, self.system.n_u)
-            if not np.all(np.isfinite(arr)):
-                raise InvalidInputError("inputs must be finite")
-            mat = arr.T
-        return dm_to_array(self.function(xv, mat))
+        except (TypeError, ValueError):
+            raise InvalidInputError(
+                f"inputs must have shape ({self.tau}, {self.system.n_u}), got "
+                f"{np.shape(inputs)}"
+            ) from None
+        if not np.all(np.isfinite(arr)):
+            raise InvalidInputError("inputs must be finite")
+        return self._fast(xv, arr.T)[0].copy()
+
+    def predict_validated(self, xv: FloatArray) -> FloatArray:
+        """:meth:`predict` from the buffer for an already validated state."""
+        if self.tau == 0:
+            return xv
+        if not self._loaded:
+            raise InvalidInputError("the predictor buffer is empty: call reset() first")
+        return self._fast(xv, self.matrix)[0].copy()
+
+    def push_validated(self, uv: FloatArray) -> None:
+        """:meth:`push` for an already validated input."""
+        if self.tau:
+            self.matrix[:, :-1] = self.matrix[:, 1:]
+            self.matrix[:, -1] = uv
 
 
 def in_induced_safe_set(barrier: HighOrderCBF, x_tau: Any, tol: float = 0.0) -> bool:

@@ -122,7 +122,7 @@ class Shield:
         margin: float = 0.0,
         tol: float = 1e-9,
         search_radius: float = 100.0,
-        grid_points: int = 2001,
+        grid_points: int = 1001,
         solver_options: dict[str, Any] | None = None,
     ) -> None:
         items = [barriers] if isinstance(barriers, HighOrderCBF) else list(barriers)
@@ -158,6 +158,8 @@ class Shield:
         self.min_constraint = ca.Function("psi_r_min", [x, u], [ca.mmin(values)], ["x", "u"],
                                           ["psi"])
         self._fast_constraints = FastFunction(self.constraints)
+        self._lower, self._upper = system.lower_bounds, system.upper_bounds
+        self._bounded = system.has_input_bounds
         self.solver = self._make_solver(solver, search_radius, grid_points, solver_options)
 
     def _make_solver(
@@ -193,6 +195,12 @@ class Shield:
             return MultiStartSolver(local, search_radius=search_radius)
         return local
 
+    def warm_up(self) -> None:
+        """Build everything the first shield-active step would otherwise build (no-op if done)."""
+        warm = getattr(self.solver, "warm_up", None)
+        if callable(warm):
+            warm()
+
     # ------------------------------------------------------------------ evaluation
     def psi_values(self, x: Any, u: Any) -> NDArray[np.float64]:
         """``[psi_r^1(x, u), ..., psi_r^m(x, u)]`` (validated inputs)."""
@@ -205,7 +213,9 @@ class Shield:
         return float(np.min(self.psi_values(x, u)))
 
     def _within_bounds(self, u: NDArray[np.float64]) -> bool:
-        return bool(np.all(u >= self.system.lower_bounds) and np.all(u <= self.system.upper_bounds))
+        if not self._bounded:
+            return True
+        return bool((u >= self._lower).all() and (u <= self._upper).all())
 
     def _best_effort(self, xv: NDArray[np.float64], uh: NDArray[np.float64],
                      projection: Projection) -> NDArray[np.float64]:
@@ -243,6 +253,12 @@ class Shield:
         """
         xv = as_vector(x, self.system.n_x, "x")
         uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
+        return self.filter_validated(xv, uh)
+
+    def filter_validated(
+        self, xv: NDArray[np.float64], uh: NDArray[np.float64]
+    ) -> ShieldResult:
+        """:meth:`filter` for arguments already validated as finite float vectors (no copies)."""
         values = self._fast_constraints(xv, uh)[0]
         if values.min() >= self.margin and self._within_bounds(uh):
             return ShieldResult(u=uh, u_nominal=uh, modified=False, certified=True,

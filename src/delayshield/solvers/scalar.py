@@ -4,9 +4,10 @@
 const)``, periodic with period ``2 pi / T``). A local solver started at ``u_H`` can converge
 to the wrong branch or stall, so this back-end works globally on an interval:
 
-1. evaluate ``g(u) = psi_r(x, u) - margin`` on a uniform grid in one vectorised call;
+1. evaluate ``g(u) = min_i psi_r^i(x, u) - margin`` on a uniform grid (plus the clipped
+   ``u_H``) in one vectorised call;
 2. every grid cell where ``g`` changes sign holds a boundary point of the permissive set;
-   a sampled local maximum with ``g < 0`` is refined by bounded maximisation in case a
+   a sampled local maximum with ``g < 0`` is refined by golden-section search in case a
    narrow permissive window lies between grid points;
 3. cells are visited in order of their distance from ``u_H``; each root is refined with
    Brent's method to machine precision and then moved, by at most a few ulps, to the
@@ -16,30 +17,133 @@ to the wrong branch or stall, so this back-end works globally on an interval:
 The permissive points it can miss are windows narrower than the grid spacing whose
 maximum is not near a sampled local maximum; the shield never returns such a miss as
 permissive, because it re-certifies every answer.
+
+The same algorithm, step for step, is implemented in C for the compiled back-end
+(``_runtime.c``); :func:`brent_root` and :func:`golden_max` are the shared definitions.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import brentq, minimize_scalar
 
+from .._fast import FastFunction
 from ..errors import InvalidInputError
 from .base import Projection
 
-__all__ = ["ScalarExactSolver"]
+__all__ = ["ScalarExactSolver", "brent_root", "golden_max", "scalar_grid"]
 
 FloatArray = NDArray[np.float64]
 
+ROOT_XTOL = 1e-15
+ROOT_RTOL = 4 * np.finfo(float).eps
+ROOT_MAXITER = 200
+GOLDEN_RTOL = 1e-12
+GOLDEN_MAXITER = 200
+_INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0
 
-@dataclass(frozen=True, kw_only=True)
-class _Interval:
-    lo: float
-    hi: float
+
+def brent_root(g: Callable[[float], float], xa: float, xb: float, fa: float, fb: float) -> float:
+    """Brent's root bracketing method (the algorithm of SciPy's ``brentq``).
+
+    ``g(xa)`` and ``g(xb)`` (given as ``fa``, ``fb``) must have opposite signs.
+    Tolerance ``ROOT_XTOL + ROOT_RTOL * |x|``: machine precision.
+    """
+    xpre, xcur, fpre, fcur = xa, xb, fa, fb
+    xblk = fblk = spre = scur = 0.0
+    if fpre == 0.0:
+        return xpre
+    if fcur == 0.0:
+        return xcur
+    for _ in range(ROOT_MAXITER):
+        if fpre != 0.0 and fcur != 0.0 and (fpre < 0.0) != (fcur < 0.0):
+            xblk, fblk = xpre, fpre
+            spre = scur = xcur - xpre
+        if abs(fblk) < abs(fcur):
+            xpre, xcur, xblk = xcur, xblk, xcur
+            fpre, fcur, fblk = fcur, fblk, fcur
+        delta = (ROOT_XTOL + ROOT_RTOL * abs(xcur)) / 2.0
+        sbis = (xblk - xcur) / 2.0
+        if fcur == 0.0 or abs(sbis) < delta:
+            return xcur
+        if abs(spre) > delta and abs(fcur) < abs(fpre):
+            if xpre == xblk:
+                stry = -fcur * (xcur - xpre) / (fcur - fpre)
+            else:
+                dpre = (fpre - fcur) / (xpre - xcur)
+                dblk = (fblk - fcur) / (xblk - xcur)
+                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
+            if 2.0 * abs(stry) < min(abs(spre), 3.0 * abs(sbis) - delta):
+                spre, scur = scur, stry
+            else:
+                spre, scur = sbis, sbis
+        else:
+            spre, scur = sbis, sbis
+        xpre, fpre = xcur, fcur
+        xcur += scur if abs(scur) > delta else (delta if sbis > 0.0 else -delta)
+        fcur = g(xcur)
+    return xcur
+
+
+def golden_max(g: Callable[[float], float], a: float, b: float) -> tuple[float, float]:
+    """Golden-section search for a maximum of ``g`` on ``[a, b]``; returns ``(u, g(u))``."""
+    c = b - _INV_PHI * (b - a)
+    d = a + _INV_PHI * (b - a)
+    gc, gd = g(c), g(d)
+    for _ in range(GOLDEN_MAXITER):
+        if b - a <= GOLDEN_RTOL * max(1.0, abs(a) + abs(b)):
+            break
+        if gc > gd:
+            b, d, gd = d, c, gc
+            c = b - _INV_PHI * (b - a)
+            gc = g(c)
+        else:
+            a, c, gc = c, d, gd
+            d = a + _INV_PHI * (b - a)
+            gd = g(d)
+    return (c, gc) if gc > gd else (d, gd)
+
+
+def scalar_grid(lo: float, hi: float, n: int, u_clip: float) -> FloatArray:
+    """``n - 1`` uniform points on ``[lo, hi]`` plus ``u_clip``, sorted (``n`` points)."""
+    step = (hi - lo) / (n - 2)
+    base = np.arange(n - 1, dtype=float) * step + lo
+    base[-1] = hi
+    k = int(np.searchsorted(base, u_clip, side="right"))
+    return np.concatenate([base[:k], [u_clip], base[k:]])
+
+
+_GRID_CACHE: dict[tuple[str, int], ca.Function] = {}
+
+
+def _grid_function(psi_min: ca.Function, n: int) -> ca.Function:
+    """``psi_min`` on ``n`` inputs at once, expanded to SX with common subexpressions shared.
+
+    Terms that depend on ``x`` only are computed once per call, not once per grid point.
+    Cached by the function's serialisation, so shields on the same barriers share it.
+    """
+    key = (psi_min.serialize(), n)
+    fn = _GRID_CACHE.get(key)
+    if fn is None:
+        xs, us = ca.SX.sym("x", psi_min.numel_in(0)), ca.SX.sym("u", 1, n)
+        expr = ca.cse(psi_min.map(n)(xs, us))
+        fn = ca.Function("psi_grid", [xs, us], [expr])
+        _GRID_CACHE[key] = fn
+    return fn
+
+
+def _distance(point: float, a: float, b: float) -> float:
+    """Distance from ``point`` to the interval between ``a`` and ``b``."""
+    lo, hi = (a, b) if a <= b else (b, a)
+    if point < lo:
+        return lo - point
+    if point > hi:
+        return point - hi
+    return 0.0
 
 
 class ScalarExactSolver:
@@ -47,58 +151,74 @@ class ScalarExactSolver:
 
     Parameters
     ----------
-    psi_r : casadi.Function
-        ``psi_r(x, u)`` with ``u`` of size 1.
+    psi_min : casadi.Function
+        ``min_i psi_r^i(x, u)`` with ``u`` of size 1.
     lower, upper : float
         Input bounds (may be infinite).
     margin : float
-        Required ``psi_r >= margin``.
+        Required ``psi >= margin``.
     search_radius : float
         On an unbounded side the search covers ``u_H ± search_radius``.
     grid_points : int
-        Number of grid points over the search interval (at least 3).
+        Number of grid points (at least 4), including the clipped ``u_H``.
     """
 
     name = "scalar"
 
     def __init__(
         self,
-        psi_r: ca.Function,
+        psi_min: ca.Function,
         lower: float,
         upper: float,
         *,
         margin: float = 0.0,
         search_radius: float = 100.0,
-        grid_points: int = 2001,
+        grid_points: int = 1001,
     ) -> None:
-        if psi_r.size1_in(1) * psi_r.size2_in(1) != 1:
+        if psi_min.numel_in(1) != 1:
             raise InvalidInputError("ScalarExactSolver needs a system with exactly one input")
         if not (math.isfinite(search_radius) and search_radius > 0):
             raise InvalidInputError(f"search_radius must be positive, got {search_radius!r}")
-        if grid_points < 3:
-            raise InvalidInputError(f"grid_points must be at least 3, got {grid_points}")
-        self.psi_r = psi_r
+        if isinstance(grid_points, bool) or not isinstance(grid_points, int) or grid_points < 4:
+            raise InvalidInputError(f"grid_points must be an integer >= 4, got {grid_points!r}")
+        self.psi_min = psi_min
         self.lower = float(lower)
         self.upper = float(upper)
         self.margin = float(margin)
         self.search_radius = float(search_radius)
         self.grid_points = int(grid_points)
-        self._batch = psi_r.map(self.grid_points)
+        self._point = FastFunction(psi_min)
+        self._batch: FastFunction | None = None  # built on first use (takes ~0.1 s)
         self._evaluations = 0
 
     # ------------------------------------------------------------------ helpers
-    def _interval(self, u_nominal: float) -> _Interval:
+    def interval(self, u_nominal: float) -> tuple[float, float]:
+        """The search interval for a given ``u_H``."""
         lo = self.lower if math.isfinite(self.lower) else u_nominal - self.search_radius
         hi = self.upper if math.isfinite(self.upper) else u_nominal + self.search_radius
         if not math.isfinite(self.lower) and math.isfinite(self.upper):
             lo = min(lo, self.upper - 2 * self.search_radius)
         if math.isfinite(self.lower) and not math.isfinite(self.upper):
             hi = max(hi, self.lower + 2 * self.search_radius)
-        return _Interval(lo=lo, hi=hi)
+        return lo, hi
+
+    def warm_up(self) -> None:
+        """Build the vectorised grid function now instead of at the first active step."""
+        if self._batch is None:
+            self._batch = FastFunction(_grid_function(self.psi_min, self.grid_points))
+
+    def _grid_values(self, x: FloatArray, grid: FloatArray) -> FloatArray:
+        if self._batch is None:
+            self.warm_up()
+        assert self._batch is not None
+        self._evaluations += grid.size
+        values = self._batch(x, grid)[0] - self.margin
+        values[~np.isfinite(values)] = -np.inf
+        return values
 
     def _g(self, x: FloatArray, u: float) -> float:
         self._evaluations += 1
-        value = float(self.psi_r(x, u)) - self.margin
+        value = self._point.scalar(x, u) - self.margin
         return value if math.isfinite(value) else -math.inf
 
     def _to_permissive_side(self, x: FloatArray, root: float, safe_end: float) -> float:
@@ -106,10 +226,10 @@ class ScalarExactSolver:
         if self._g(x, root) >= 0.0:
             return root
         direction = 1.0 if safe_end > root else -1.0
-        step = math.ulp(root) if root != 0.0 else 5e-324
+        step = math.ulp(root)
         for _ in range(64):
             candidate = root + direction * step
-            if (candidate - safe_end) * direction >= 0:
+            if (candidate - safe_end) * direction >= 0.0:
                 break
             if self._g(x, candidate) >= 0.0:
                 return candidate
@@ -123,49 +243,44 @@ class ScalarExactSolver:
             return a if ga == 0.0 else b
         if not (math.isfinite(ga) and math.isfinite(gb)):
             return safe_end
-        root = brentq(lambda v: self._g(x, v), a, b, xtol=1e-15, rtol=4 * np.finfo(float).eps,
-                      maxiter=200)
-        return self._to_permissive_side(x, float(root), safe_end)
+        root = brent_root(lambda v: self._g(x, v), a, b, ga, gb)
+        return self._to_permissive_side(x, root, safe_end)
 
     # ------------------------------------------------------------------ main entry
     def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
-        """Globally nearest ``u`` in the interval with ``psi_r(x, u) >= margin``."""
+        """Globally nearest ``u`` in the interval with ``psi_min(x, u) >= margin``."""
         self._evaluations = 0
         u_h = float(np.asarray(u_nominal).reshape(-1)[0])
-        span = self._interval(u_h)
-        u_clip = min(max(u_h, span.lo), span.hi)
-        # The (clipped) nominal input is a grid point, so cells next to it are seen too.
-        grid = np.sort(np.append(np.linspace(span.lo, span.hi, self.grid_points - 1), u_clip))
-        values = np.asarray(self._batch(x, grid[None, :]), dtype=float).reshape(-1) - self.margin
-        self._evaluations += self.grid_points
-        values[~np.isfinite(values)] = -np.inf
-
-        # Cells [grid[i], grid[i+1]] that contain a boundary point, plus refined local maxima.
+        lo, hi = self.interval(u_h)
+        u_clip = min(max(u_h, lo), hi)
+        grid = scalar_grid(lo, hi, self.grid_points, u_clip)
+        values = self._grid_values(x, grid)
         ok = values >= 0.0
+
         cells: list[tuple[float, float, float, float, float]] = []  # (dist, a, b, ga, gb)
         for i in np.flatnonzero(ok[:-1] != ok[1:]):
             a, b = float(grid[i]), float(grid[i + 1])
             cells.append((_distance(u_h, a, b), a, b, float(values[i]), float(values[i + 1])))
-        best_u, best_g = float(grid[int(np.argmax(values))]), float(np.max(values))
+        i_best = int(np.argmax(values))
+        best_u, best_g = float(grid[i_best]), float(values[i_best])
+        inner = values[1:-1]
         interior = np.flatnonzero(
-            (values[1:-1] < 0.0) & (values[1:-1] >= values[:-2]) & (values[1:-1] >= values[2:])
+            np.isfinite(inner) & (inner < 0.0) & (inner >= values[:-2]) & (inner >= values[2:])
         ) + 1
         for i in interior:
             a, b = float(grid[i - 1]), float(grid[i + 1])
-            res = minimize_scalar(lambda v: -self._g(x, v), bounds=(a, b), method="bounded",
-                                  options={"xatol": 1e-12})
-            peak, g_peak = float(res.x), -float(res.fun)
+            peak, g_peak = golden_max(lambda v: self._g(x, v), a, b)
             if g_peak > best_g:
                 best_u, best_g = peak, g_peak
             if g_peak >= 0.0:
                 cells.append((_distance(u_h, a, peak), a, peak, float(values[i - 1]), g_peak))
                 cells.append((_distance(u_h, peak, b), peak, b, g_peak, float(values[i + 1])))
 
-        # Permissive grid points are candidates (the nearest of them bounds the search).
+        # The nearest permissive grid point bounds the search.
         best_found: float | None = None
         if ok.any():
             idx = np.flatnonzero(ok)
-            best_found = float(grid[idx[np.argmin(np.abs(grid[idx] - u_h))]])
+            best_found = float(grid[idx[int(np.argmin(np.abs(grid[idx] - u_h)))]])
         cells.sort(key=lambda c: c[0])
         for dist, a, b, ga, gb in cells:
             if best_found is not None and dist >= abs(best_found - u_h):
@@ -181,13 +296,3 @@ class ScalarExactSolver:
                               evaluations=self._evaluations)
         return Projection(u=np.array([best_u]), psi=best_g + self.margin, found=False,
                           evaluations=self._evaluations)
-
-
-def _distance(point: float, a: float, b: float) -> float:
-    """Distance from ``point`` to the interval ``[min(a, b), max(a, b)]``."""
-    lo, hi = min(a, b), max(a, b)
-    if point < lo:
-        return lo - point
-    if point > hi:
-        return point - hi
-    return 0.0
