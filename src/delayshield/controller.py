@@ -2,24 +2,41 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
+import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from ._tracing import as_nonnegative_int, as_vector
+from ._tracing import as_nonnegative_int, as_vector, trace
 from .barrier import HighOrderCBF
+from .codegen import (
+    STATUS_BAD_NOMINAL,
+    STATUS_MODIFIED,
+    CompilerNotFoundError,
+    NativeStep,
+)
 from .delay import Predictor
-from .errors import InvalidInputError, ShieldInfeasible, UnsafeInitialStateError
+from .errors import (
+    DelayShieldError,
+    InvalidInputError,
+    ShieldInfeasible,
+    TracingError,
+    UnsafeInitialStateError,
+)
 from .shield import Shield
 from .system import DiscreteSystem
 
 __all__ = ["ControlStep", "SafeController"]
 
 Mode = Literal["compensated", "uncompensated"]
+Backend = Literal["auto", "python", "compiled"]
 _MODES = ("compensated", "uncompensated")
+_BACKENDS = ("auto", "python", "compiled")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -71,6 +88,18 @@ class SafeController:
     shield : Shield, optional
         A configured shield on the same barrier(s) (solver, margin, infeasibility
         policy); default ``Shield(barrier)``.
+    backend : {"auto", "python", "compiled"}
+        ``"compiled"`` generates C code for the step (predictor, the nominal controller
+        when it is symbolic, the permissive test and the exact scalar solver), compiles it
+        once with the system C compiler (cached on disk by a hash of the sources) and calls
+        it natively; without a compiler it warns and falls back to ``"python"``.
+        ``"auto"`` (default) takes the compiled path whenever a compiler is available.
+        The attribute :attr:`backend` tells which one is in use. Several inputs: the
+        pass-through test runs natively, an active step calls the Python NLP back-end.
+    trace_nominal : bool
+        Trace ``nominal`` once with CasADi so that it runs inside the compiled step. Only
+        for pure functions of the state (checked against the Python call at ``reset``).
+        A ``casadi.Function`` nominal is used symbolically without this flag.
 
     Examples
     --------
@@ -94,6 +123,8 @@ class SafeController:
         mode: Mode = "compensated",
         *,
         shield: Shield | None = None,
+        backend: Backend = "auto",
+        trace_nominal: bool = False,
     ) -> None:
         if not isinstance(system, DiscreteSystem):
             raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
@@ -111,6 +142,8 @@ class SafeController:
                 )
         if not callable(nominal):
             raise InvalidInputError("nominal must be a callable H(x) -> u")
+        if backend not in _BACKENDS:
+            raise InvalidInputError(f"backend must be one of {_BACKENDS}, got {backend!r}")
         if mode not in _MODES:
             raise InvalidInputError(f"mode must be one of {_MODES}, got {mode!r}")
         if shield is not None and set(map(id, shield.barriers)) != set(map(id, barriers)):
@@ -123,7 +156,45 @@ class SafeController:
         self.mode: Mode = mode
         self.shield = shield if shield is not None else Shield(self.barriers)
         self.predictor = Predictor(system, self.delay)
+        self.nominal_function = self._symbolic_nominal(nominal, trace_nominal)
+        self._native: NativeStep | None = None
+        self.backend: Literal["python", "compiled"] = "python"
+        if backend != "python":
+            self._native = self._build_native(required=backend == "compiled")
+            if self._native is not None:
+                self.backend = "compiled"
         self._ready = False
+
+    def _symbolic_nominal(self, nominal: Any, trace_nominal: bool) -> ca.Function | None:
+        x = self.system.x_sym
+        if isinstance(nominal, ca.Function):
+            if nominal.n_in() != 1 or nominal.numel_in(0) != self.system.n_x or (
+                nominal.numel_out(0) != self.system.n_u
+            ):
+                raise InvalidInputError(
+                    f"nominal as a casadi.Function must map ({self.system.n_x},) to "
+                    f"({self.system.n_u},)"
+                )
+            fn = nominal
+            self.nominal = lambda s: np.asarray(fn(s), dtype=float).reshape(-1)
+            return fn
+        if not trace_nominal:
+            return None
+        expr = trace(nominal, [x], self.system.n_u, "nominal(x)")
+        return ca.Function("nominal", [x], [expr], ["x"], ["u"])
+
+    def _build_native(self, required: bool) -> NativeStep | None:
+        try:
+            return NativeStep(self)
+        except CompilerNotFoundError as exc:
+            if required:
+                warnings.warn(f"{exc}; falling back to the Python backend", RuntimeWarning,
+                              stacklevel=3)
+            return None
+        except DelayShieldError as exc:
+            warnings.warn(f"{exc}; falling back to the Python backend", RuntimeWarning,
+                          stacklevel=3)
+            return None
 
     def safety_value(self, x: Any) -> float:
         """``min_i h_i(x)`` over the barriers (``h(x)`` for one barrier)."""
@@ -163,6 +234,8 @@ class SafeController:
                     f"x0 = {x.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
                     f"for j < r = {b.levels(x).tolist()}"
                 )
+        if self.nominal_function is not None:
+            self._check_traced_nominal(x)
         inputs = np.zeros((self.delay, self.system.n_u))
         for k in range(self.delay):
             result = self.shield.filter(x, self._nominal(x))
@@ -179,6 +252,21 @@ class SafeController:
         self._ready = True
         return inputs
 
+    def _check_traced_nominal(self, x0: NDArray[np.float64]) -> None:
+        """The traced nominal must agree with the Python one (catches impure callables)."""
+        assert self.nominal_function is not None
+        rng = np.random.default_rng(0)
+        for k in range(4):
+            xs = x0 if k == 0 else x0 + rng.normal(scale=0.1, size=x0.shape)
+            ref = self._nominal(xs)
+            got = np.asarray(self.nominal_function(xs), dtype=float).reshape(-1)
+            if not np.allclose(got, ref, rtol=1e-9, atol=1e-9):
+                raise TracingError(
+                    f"the traced nominal controller disagrees with the Python one at {xs.tolist()}"
+                    f" ({got.tolist()} vs {ref.tolist()}): it is not a pure function of the "
+                    "state; use trace_nominal=False"
+                )
+
     def step(self, x: Any) -> ControlStep:
         """Steps 3-5 at the measured state ``x(t)``: predict, nominal input, shield.
 
@@ -191,9 +279,47 @@ class SafeController:
         if not self._ready:
             raise InvalidInputError("call reset(x0) before step(x)")
         xv = as_vector(x, self.system.n_x, "x")
+        if self._native is not None:
+            return self._native_step(xv)
         x_pred = self.predictor.predict_validated(xv) if self.mode == "compensated" else xv
         u_h = self._nominal(x_pred)
         result = self.shield.filter_validated(x_pred, u_h)
         self.predictor.push_validated(result.u)
         return ControlStep(u=result.u, u_nominal=u_h, modified=result.modified,
                            certified=result.certified, psi=result.psi, x_predicted=x_pred)
+
+    def _native_step(self, xv: NDArray[np.float64]) -> ControlStep:
+        native = self._native
+        assert native is not None
+        n_u, n_x = self.system.n_u, self.system.n_x
+        buf = self.predictor.matrix
+        if native.has_nominal:
+            status = native.step(xv, buf)
+            out = native.step_out
+            if status == STATUS_BAD_NOMINAL:
+                raise InvalidInputError(f"nominal(x) must be finite, got {out[n_u:2 * n_u]}")
+            u, u_h = out[:n_u].copy(), out[n_u : 2 * n_u].copy()
+            x_pred = out[2 * n_u : 2 * n_u + n_x].copy()
+            psi = out[2 * n_u + n_x :]
+        else:
+            x_pred = native.predict(xv, buf).copy()
+            u_h = self._nominal(x_pred)
+            status = native.filter(x_pred, u_h)
+            u, psi = native.filter_out[:n_u].copy(), native.filter_out[n_u:]
+            if status <= STATUS_MODIFIED:
+                self.predictor.push_validated(u)
+        if status <= STATUS_MODIFIED:
+            return ControlStep(u=u, u_nominal=u_h, modified=status == STATUS_MODIFIED,
+                               certified=True, psi=float(psi.min()), x_predicted=x_pred)
+        # No native answer (several inputs, or infeasible): the Python shield decides and
+        # applies the infeasibility policy.
+        result = self.shield.filter_validated(x_pred, u_h)
+        self.predictor.push_validated(result.u)
+        return ControlStep(u=result.u, u_nominal=u_h, modified=result.modified,
+                           certified=result.certified, psi=result.psi, x_predicted=x_pred)
+
+    def export_c(self, path: str | Path) -> list[Path]:
+        """Write the C sources of this controller's step to folder ``path`` (see ``codegen``)."""
+        from .codegen import export_c
+
+        return export_c(self, path)

@@ -1,0 +1,299 @@
+/*
+ * delayshield native runtime: predictor (eq. 18), nominal controller, shield (eqs. 20-21).
+ *
+ * Compiled together with ds_model.c (CasADi-generated: ds_predict, ds_nominal, ds_psi,
+ * ds_psi_min) and ds_config.h (dimensions, bounds, margin, solver settings).
+ *
+ * The scalar solver below is, step for step, the algorithm of
+ * delayshield/solvers/scalar.py (grid with the clipped u_H inserted, sign-change cells
+ * visited nearest first, Brent's method as in SciPy's brentq, golden-section refinement
+ * of negative local maxima, nudge to the permissive side).
+ *
+ * Not thread-safe: work memory is static. One controller per thread.
+ *
+ * Status codes returned by ds_filter / ds_step:
+ *   0  u_H permissive, passed through
+ *   1  u_H replaced by the nearest permissive input (certified)
+ *   2  u_H not permissive and no native solver for this problem (caller must solve)
+ *   3  no permissive input found; out holds the input with the largest psi found
+ */
+#include <math.h>
+#include <string.h>
+
+#include "ds_config.h"
+#include "ds_model.h"
+
+#define DS_MAX(a, b) ((a) > (b) ? (a) : (b))
+
+static casadi_int ds_iw[DS_SZ_IW > 0 ? DS_SZ_IW : 1];
+static casadi_real ds_w[DS_SZ_W > 0 ? DS_SZ_W : 1];
+static const casadi_real *ds_arg[DS_SZ_ARG > 0 ? DS_SZ_ARG : 1];
+static casadi_real *ds_res[DS_SZ_RES > 0 ? DS_SZ_RES : 1];
+
+static void ds_psi_all(const double *x, const double *u, double *out) {
+    ds_arg[0] = x;
+    ds_arg[1] = u;
+    ds_res[0] = out;
+    ds_psi(ds_arg, ds_res, ds_iw, ds_w, 0);
+}
+
+static double ds_g(const double *x, double u) {
+    double out, uu = u;
+    ds_arg[0] = x;
+    ds_arg[1] = &uu;
+    ds_res[0] = &out;
+    ds_psi_min(ds_arg, ds_res, ds_iw, ds_w, 0);
+    out -= DS_MARGIN;
+    return isfinite(out) ? out : -INFINITY;
+}
+
+static int ds_within_bounds(const double *u) {
+    for (int i = 0; i < DS_NU; ++i) {
+        if (!(u[i] >= DS_LB[i]) || !(u[i] <= DS_UB[i])) return 0;
+    }
+    return 1;
+}
+
+static double ds_min(const double *v, int n) {
+    double m = v[0];
+    for (int i = 1; i < n; ++i) m = v[i] < m ? v[i] : m;
+    return m;
+}
+
+#if DS_SCALAR_SOLVER
+#define DS_ROOT_XTOL 1e-15
+#define DS_ROOT_RTOL (4 * 2.220446049250313e-16)
+#define DS_INV_PHI 0.6180339887498949
+
+static double ds_brent_root(const double *x, double xa, double xb, double fa, double fb) {
+    double xpre = xa, xcur = xb, fpre = fa, fcur = fb;
+    double xblk = 0.0, fblk = 0.0, spre = 0.0, scur = 0.0, sbis, delta, stry, dpre, dblk;
+    if (fpre == 0.0) return xpre;
+    if (fcur == 0.0) return xcur;
+    for (int i = 0; i < 200; ++i) {
+        if (fpre != 0.0 && fcur != 0.0 && ((fpre < 0.0) != (fcur < 0.0))) {
+            xblk = xpre;
+            fblk = fpre;
+            spre = scur = xcur - xpre;
+        }
+        if (fabs(fblk) < fabs(fcur)) {
+            xpre = xcur; xcur = xblk; xblk = xpre;
+            fpre = fcur; fcur = fblk; fblk = fpre;
+        }
+        delta = (DS_ROOT_XTOL + DS_ROOT_RTOL * fabs(xcur)) / 2.0;
+        sbis = (xblk - xcur) / 2.0;
+        if (fcur == 0.0 || fabs(sbis) < delta) return xcur;
+        if (fabs(spre) > delta && fabs(fcur) < fabs(fpre)) {
+            if (xpre == xblk) {
+                stry = -fcur * (xcur - xpre) / (fcur - fpre);
+            } else {
+                dpre = (fpre - fcur) / (xpre - xcur);
+                dblk = (fblk - fcur) / (xblk - xcur);
+                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre));
+            }
+            double lim = 3.0 * fabs(sbis) - delta;
+            if (2.0 * fabs(stry) < (fabs(spre) < lim ? fabs(spre) : lim)) {
+                spre = scur;
+                scur = stry;
+            } else {
+                spre = sbis;
+                scur = sbis;
+            }
+        } else {
+            spre = sbis;
+            scur = sbis;
+        }
+        xpre = xcur;
+        fpre = fcur;
+        xcur += fabs(scur) > delta ? scur : (sbis > 0.0 ? delta : -delta);
+        fcur = ds_g(x, xcur);
+    }
+    return xcur;
+}
+
+static double ds_golden_max(const double *x, double a, double b, double *g_out) {
+    double c = b - DS_INV_PHI * (b - a), d = a + DS_INV_PHI * (b - a);
+    double gc = ds_g(x, c), gd = ds_g(x, d);
+    for (int i = 0; i < 200; ++i) {
+        if (b - a <= 1e-12 * DS_MAX(1.0, fabs(a) + fabs(b))) break;
+        if (gc > gd) {
+            b = d; d = c; gd = gc;
+            c = b - DS_INV_PHI * (b - a);
+            gc = ds_g(x, c);
+        } else {
+            a = c; c = d; gc = gd;
+            d = a + DS_INV_PHI * (b - a);
+            gd = ds_g(x, d);
+        }
+    }
+    if (gc > gd) { *g_out = gc; return c; }
+    *g_out = gd;
+    return d;
+}
+
+static double ds_ulp(double v) {
+    double a = fabs(v);
+    return nextafter(a, INFINITY) - a;
+}
+
+static double ds_to_permissive(const double *x, double root, double safe_end) {
+    if (ds_g(x, root) >= 0.0) return root;
+    double direction = safe_end > root ? 1.0 : -1.0;
+    double step = ds_ulp(root);
+    for (int i = 0; i < 64; ++i) {
+        double cand = root + direction * step;
+        if ((cand - safe_end) * direction >= 0.0) break;
+        if (ds_g(x, cand) >= 0.0) return cand;
+        step *= 2.0;
+    }
+    return safe_end;
+}
+
+static double ds_root(const double *x, double a, double b, double ga, double gb) {
+    double safe_end = ga >= 0.0 ? a : b;
+    if (ga == 0.0 || gb == 0.0) return ga == 0.0 ? a : b;
+    if (!(isfinite(ga) && isfinite(gb))) return safe_end;
+    return ds_to_permissive(x, ds_brent_root(x, a, b, ga, gb), safe_end);
+}
+
+static double ds_distance(double p, double a, double b) {
+    double lo = a <= b ? a : b, hi = a <= b ? b : a;
+    if (p < lo) return lo - p;
+    if (p > hi) return p - hi;
+    return 0.0;
+}
+
+typedef struct { double dist, a, b, ga, gb; } ds_cell;
+static double ds_grid[DS_GRID];
+static double ds_vals[DS_GRID];
+static ds_cell ds_cells[3 * DS_GRID];
+
+/* Nearest u to uh with g >= 0; returns 1 if found (u written), else 0 (u = best found). */
+static int ds_scalar_solve(const double *x, double uh, double *u) {
+    const int n = DS_GRID;
+    double lo = isfinite(DS_LB[0]) ? DS_LB[0] : uh - DS_RADIUS;
+    double hi = isfinite(DS_UB[0]) ? DS_UB[0] : uh + DS_RADIUS;
+    if (!isfinite(DS_LB[0]) && isfinite(DS_UB[0])) lo = fmin(lo, DS_UB[0] - 2 * DS_RADIUS);
+    if (isfinite(DS_LB[0]) && !isfinite(DS_UB[0])) hi = fmax(hi, DS_LB[0] + 2 * DS_RADIUS);
+    double uclip = uh < lo ? lo : (uh > hi ? hi : uh);
+    double step = (hi - lo) / (n - 2);
+    int k = 0, j = 0;
+    for (int i = 0; i < n - 1; ++i) {
+        double v = i == n - 2 ? hi : (double)i * step + lo;
+        if (!k && v > uclip) { ds_grid[j++] = uclip; k = 1; }
+        ds_grid[j++] = v;
+    }
+    if (!k) ds_grid[j++] = uclip;
+    for (int i = 0; i < n; ++i) ds_vals[i] = ds_g(x, ds_grid[i]);
+
+    int nc = 0;
+    for (int i = 0; i + 1 < n; ++i) {
+        if ((ds_vals[i] >= 0.0) != (ds_vals[i + 1] >= 0.0)) {
+            ds_cell c = {ds_distance(uh, ds_grid[i], ds_grid[i + 1]), ds_grid[i], ds_grid[i + 1],
+                         ds_vals[i], ds_vals[i + 1]};
+            ds_cells[nc++] = c;
+        }
+    }
+    double best_u = ds_grid[0], best_g = ds_vals[0];
+    for (int i = 1; i < n; ++i) {
+        if (ds_vals[i] > best_g) { best_g = ds_vals[i]; best_u = ds_grid[i]; }
+    }
+    for (int i = 1; i + 1 < n; ++i) {
+        double v = ds_vals[i];
+        if (isfinite(v) && v < 0.0 && v >= ds_vals[i - 1] && v >= ds_vals[i + 1]) {
+            double a = ds_grid[i - 1], b = ds_grid[i + 1], gp;
+            double peak = ds_golden_max(x, a, b, &gp);
+            if (gp > best_g) { best_u = peak; best_g = gp; }
+            if (gp >= 0.0) {
+                ds_cell c1 = {ds_distance(uh, a, peak), a, peak, ds_vals[i - 1], gp};
+                ds_cell c2 = {ds_distance(uh, peak, b), peak, b, gp, ds_vals[i + 1]};
+                ds_cells[nc++] = c1;
+                ds_cells[nc++] = c2;
+            }
+        }
+    }
+    int have = 0;
+    double found = 0.0;
+    for (int i = 0; i < n; ++i) {
+        if (ds_vals[i] >= 0.0 && (!have || fabs(ds_grid[i] - uh) < fabs(found - uh))) {
+            found = ds_grid[i];
+            have = 1;
+        }
+    }
+    for (int i = 1; i < nc; ++i) { /* stable insertion sort by distance */
+        ds_cell c = ds_cells[i];
+        int m = i - 1;
+        while (m >= 0 && ds_cells[m].dist > c.dist) { ds_cells[m + 1] = ds_cells[m]; --m; }
+        ds_cells[m + 1] = c;
+    }
+    for (int i = 0; i < nc; ++i) {
+        if (have && ds_cells[i].dist >= fabs(found - uh)) break;
+        double r = ds_root(x, ds_cells[i].a, ds_cells[i].b, ds_cells[i].ga, ds_cells[i].gb);
+        if (ds_g(x, r) >= 0.0 && (!have || fabs(r - uh) < fabs(found - uh))) {
+            found = r;
+            have = 1;
+        }
+    }
+    *u = have ? found : best_u;
+    return have;
+}
+#endif
+
+/* Shield at state x for candidate uh. out = [u (NU), psi_r^i (M)]. */
+int ds_filter(const double *x, const double *uh, double *out) {
+    double *u = out, *psi = out + DS_NU;
+    ds_psi_all(x, uh, psi);
+    if (ds_min(psi, DS_M) >= DS_MARGIN && ds_within_bounds(uh)) {
+        memcpy(u, uh, sizeof(double) * DS_NU);
+        return 0;
+    }
+#if DS_SCALAR_SOLVER
+    int have = ds_scalar_solve(x, uh[0], u);
+    ds_psi_all(x, u, psi);
+    if (have && ds_min(psi, DS_M) >= DS_MARGIN - DS_TOL && ds_within_bounds(u)) return 1;
+    return 3;
+#else
+    memcpy(u, uh, sizeof(double) * DS_NU);
+    return 2;
+#endif
+}
+
+/* x_hat (eq. 18) from the measured x and the buffer (NU x TAU, column-major, oldest first). */
+void ds_predict_state(const double *x, const double *buf, double *xhat) {
+    ds_arg[0] = x;
+    ds_arg[1] = buf;
+    ds_res[0] = xhat;
+    ds_predict(ds_arg, ds_res, ds_iw, ds_w, 0);
+}
+
+/* Shift u into the buffer (the oldest input leaves). */
+void ds_push(double *buf, const double *u) {
+#if DS_TAU > 0
+    memmove(buf, buf + DS_NU, sizeof(double) * DS_NU * (DS_TAU - 1));
+    memcpy(buf + DS_NU * (DS_TAU - 1), u, sizeof(double) * DS_NU);
+#else
+    (void)buf;
+    (void)u;
+#endif
+}
+
+#if DS_HAS_NOMINAL
+/* One controller step (Steps 3-5): out = [u (NU), u_H (NU), x_hat (NX), psi_r^i (M)].
+ * The buffer is updated in place when the step is certified (status 0 or 1). */
+int ds_step(const double *x, double *buf, double *out) {
+    double *xhat = out + 2 * DS_NU, *uh = out + DS_NU;
+    double filt[DS_NU + DS_M];
+    ds_predict_state(x, buf, xhat);
+    ds_arg[0] = xhat;
+    ds_res[0] = uh;
+    ds_nominal(ds_arg, ds_res, ds_iw, ds_w, 0);
+    for (int i = 0; i < DS_NU; ++i) {
+        if (!isfinite(uh[i])) return 4;
+    }
+    int status = ds_filter(xhat, uh, filt);
+    memcpy(out, filt, sizeof(double) * DS_NU);
+    memcpy(out + 2 * DS_NU + DS_NX, filt + DS_NU, sizeof(double) * DS_M);
+    if (status <= 1) ds_push(buf, out);
+    return status;
+}
+#endif
