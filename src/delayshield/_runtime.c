@@ -4,10 +4,10 @@
  * Compiled together with ds_model.c (CasADi-generated: ds_predict, ds_nominal, ds_psi,
  * ds_psi_min) and ds_config.h (dimensions, bounds, margin, solver settings).
  *
- * The scalar solver below is, step for step, the algorithm of
- * delayshield/solvers/scalar.py (grid with the clipped u_H inserted, sign-change cells
- * visited nearest first, Brent's method as in SciPy's brentq, golden-section refinement
- * of negative local maxima, nudge to the permissive side).
+ * The scalar solver below gives the answer of delayshield/solvers/scalar.py with the same
+ * building blocks (grid with the clipped u_H inserted, Brent's method as in SciPy's brentq,
+ * golden-section refinement of negative local maxima, nudge to the permissive side); it
+ * samples the grid outwards from u_H and stops early instead of sampling all of it.
  *
  * Not thread-safe: work memory is static. One controller per thread.
  *
@@ -163,12 +163,65 @@ static double ds_distance(double p, double a, double b) {
     return 0.0;
 }
 
-typedef struct { double dist, a, b, ga, gb; } ds_cell;
 static double ds_grid[DS_GRID];
 static double ds_vals[DS_GRID];
-static ds_cell ds_cells[3 * DS_GRID];
+static char ds_known[DS_GRID];
+static char ds_is_peak[DS_GRID];
+static double ds_peak_u[DS_GRID];
+static double ds_peak_g[DS_GRID];
 
-/* Nearest u to uh with g >= 0; returns 1 if found (u written), else 0 (u = best found). */
+/* Search state shared by the helpers below. */
+static int ds_have;
+static double ds_found, ds_best_dist, ds_uh;
+
+static void ds_offer(const double *x, double r) {
+    if (ds_g(x, r) >= 0.0 && (!ds_have || fabs(r - ds_uh) < ds_best_dist)) {
+        ds_found = r;
+        ds_best_dist = fabs(r - ds_uh);
+        ds_have = 1;
+    }
+}
+
+static void ds_cell_root(const double *x, double a, double b, double ga, double gb) {
+    if ((ga >= 0.0) == (gb >= 0.0)) return;
+    if (ds_have && ds_distance(ds_uh, a, b) >= ds_best_dist) return;
+    ds_offer(x, ds_root(x, a, b, ga, gb));
+}
+
+/* Refine a sampled negative local maximum at i (neighbours known) and search its cells. */
+static void ds_peak(const double *x, int i) {
+    double v = ds_vals[i];
+    if (!(isfinite(v) && v < 0.0 && v >= ds_vals[i - 1] && v >= ds_vals[i + 1])) return;
+    double a = ds_grid[i - 1], b = ds_grid[i + 1], gp;
+    double peak = ds_golden_max(x, a, b, &gp);
+    ds_is_peak[i] = 1;
+    ds_peak_u[i] = peak;
+    ds_peak_g[i] = gp;
+    if (gp >= 0.0) {
+        ds_cell_root(x, a, peak, ds_vals[i - 1], gp);
+        ds_cell_root(x, peak, b, gp, ds_vals[i + 1]);
+    }
+}
+
+static void ds_point(const double *x, int i) {
+    ds_vals[i] = ds_g(x, ds_grid[i]);
+    ds_known[i] = 1;
+    if (ds_vals[i] >= 0.0) {
+        double d = fabs(ds_grid[i] - ds_uh);
+        if (!ds_have || d < ds_best_dist) {
+            ds_found = ds_grid[i];
+            ds_best_dist = d;
+            ds_have = 1;
+        }
+    }
+}
+
+/* Nearest u to uh with g >= 0; returns 1 if found (u written), else 0 (u = best found).
+ *
+ * Same answer as the Python solver, which samples the whole grid at once: here the grid is
+ * sampled outwards from the clipped u_H and the search stops on each side once no cell
+ * further out can hold a point closer than the best one found, so a typical active step
+ * evaluates a handful of grid points instead of all of them. */
 static int ds_scalar_solve(const double *x, double uh, double *u) {
     const int n = DS_GRID;
     double lo = isfinite(DS_LB[0]) ? DS_LB[0] : uh - DS_RADIUS;
@@ -177,65 +230,54 @@ static int ds_scalar_solve(const double *x, double uh, double *u) {
     if (isfinite(DS_LB[0]) && !isfinite(DS_UB[0])) hi = fmax(hi, DS_LB[0] + 2 * DS_RADIUS);
     double uclip = uh < lo ? lo : (uh > hi ? hi : uh);
     double step = (hi - lo) / (n - 2);
-    int k = 0, j = 0;
+    int k = 0, j = 0, c = 0;
     for (int i = 0; i < n - 1; ++i) {
         double v = i == n - 2 ? hi : (double)i * step + lo;
-        if (!k && v > uclip) { ds_grid[j++] = uclip; k = 1; }
+        if (!k && v > uclip) { c = j; ds_grid[j++] = uclip; k = 1; }
         ds_grid[j++] = v;
     }
-    if (!k) ds_grid[j++] = uclip;
-    for (int i = 0; i < n; ++i) ds_vals[i] = ds_g(x, ds_grid[i]);
+    if (!k) { c = j; ds_grid[j++] = uclip; }
+    memset(ds_known, 0, sizeof(ds_known));
+    memset(ds_is_peak, 0, sizeof(ds_is_peak));
+    ds_have = 0;
+    ds_found = 0.0;
+    ds_best_dist = INFINITY;
+    ds_uh = uh;
 
-    int nc = 0;
-    for (int i = 0; i + 1 < n; ++i) {
-        if ((ds_vals[i] >= 0.0) != (ds_vals[i + 1] >= 0.0)) {
-            ds_cell c = {ds_distance(uh, ds_grid[i], ds_grid[i + 1]), ds_grid[i], ds_grid[i + 1],
-                         ds_vals[i], ds_vals[i + 1]};
-            ds_cells[nc++] = c;
+    int l = c, r = c;
+    ds_point(x, c);
+    for (;;) {
+        /* a side needs more samples while its second-outermost point is closer than the
+           best answer (cells and refined maxima beyond it cannot be closer) */
+        int inner_r = r > c ? r - 1 : r, inner_l = l < c ? l + 1 : l;
+        int grow_r = r < n - 1 && (!ds_have || fabs(ds_grid[inner_r] - uh) < ds_best_dist);
+        int grow_l = l > 0 && (!ds_have || fabs(ds_grid[inner_l] - uh) < ds_best_dist);
+        if (!grow_r && !grow_l) break;
+        int right = grow_r && (!grow_l || fabs(ds_grid[r + 1] - uh) <= fabs(ds_grid[l - 1] - uh));
+        if (right) {
+            ds_point(x, ++r);
+            ds_cell_root(x, ds_grid[r - 1], ds_grid[r], ds_vals[r - 1], ds_vals[r]);
+            if (r - 1 > l) ds_peak(x, r - 1);
+        } else {
+            ds_point(x, --l);
+            ds_cell_root(x, ds_grid[l], ds_grid[l + 1], ds_vals[l], ds_vals[l + 1]);
+            if (l + 1 < r) ds_peak(x, l + 1);
         }
     }
+    if (ds_have) {
+        *u = ds_found;
+        return 1;
+    }
+    /* Not found: the whole grid is known; best effort in the Python solver's order. */
     double best_u = ds_grid[0], best_g = ds_vals[0];
     for (int i = 1; i < n; ++i) {
         if (ds_vals[i] > best_g) { best_g = ds_vals[i]; best_u = ds_grid[i]; }
     }
     for (int i = 1; i + 1 < n; ++i) {
-        double v = ds_vals[i];
-        if (isfinite(v) && v < 0.0 && v >= ds_vals[i - 1] && v >= ds_vals[i + 1]) {
-            double a = ds_grid[i - 1], b = ds_grid[i + 1], gp;
-            double peak = ds_golden_max(x, a, b, &gp);
-            if (gp > best_g) { best_u = peak; best_g = gp; }
-            if (gp >= 0.0) {
-                ds_cell c1 = {ds_distance(uh, a, peak), a, peak, ds_vals[i - 1], gp};
-                ds_cell c2 = {ds_distance(uh, peak, b), peak, b, gp, ds_vals[i + 1]};
-                ds_cells[nc++] = c1;
-                ds_cells[nc++] = c2;
-            }
-        }
+        if (ds_is_peak[i] && ds_peak_g[i] > best_g) { best_g = ds_peak_g[i]; best_u = ds_peak_u[i]; }
     }
-    int have = 0;
-    double found = 0.0;
-    for (int i = 0; i < n; ++i) {
-        if (ds_vals[i] >= 0.0 && (!have || fabs(ds_grid[i] - uh) < fabs(found - uh))) {
-            found = ds_grid[i];
-            have = 1;
-        }
-    }
-    for (int i = 1; i < nc; ++i) { /* stable insertion sort by distance */
-        ds_cell c = ds_cells[i];
-        int m = i - 1;
-        while (m >= 0 && ds_cells[m].dist > c.dist) { ds_cells[m + 1] = ds_cells[m]; --m; }
-        ds_cells[m + 1] = c;
-    }
-    for (int i = 0; i < nc; ++i) {
-        if (have && ds_cells[i].dist >= fabs(found - uh)) break;
-        double r = ds_root(x, ds_cells[i].a, ds_cells[i].b, ds_cells[i].ga, ds_cells[i].gb);
-        if (ds_g(x, r) >= 0.0 && (!have || fabs(r - uh) < fabs(found - uh))) {
-            found = r;
-            have = 1;
-        }
-    }
-    *u = have ? found : best_u;
-    return have;
+    *u = best_u;
+    return 0;
 }
 #endif
 

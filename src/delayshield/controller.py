@@ -12,6 +12,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ._fast import FastFunction
 from ._tracing import as_nonnegative_int, as_vector, trace
 from .barrier import HighOrderCBF
 from .codegen import (
@@ -156,6 +157,10 @@ class SafeController:
         self.mode: Mode = mode
         self.shield = shield if shield is not None else Shield(self.barriers)
         self.predictor = Predictor(system, self.delay)
+        xs = system.x_sym
+        self._h_all = FastFunction(
+            ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])])
+        )
         self.nominal_function = self._symbolic_nominal(nominal, trace_nominal)
         self._native: NativeStep | None = None
         self.backend: Literal["python", "compiled"] = "python"
@@ -198,7 +203,7 @@ class SafeController:
 
     def safety_value(self, x: Any) -> float:
         """``min_i h_i(x)`` over the barriers (``h(x)`` for one barrier)."""
-        return min(b.h(x) for b in self.barriers)
+        return float(self._h_all(as_vector(x, self.system.n_x, "x"))[0].min())
 
     def _nominal(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return as_vector(self.nominal(x), self.system.n_u, "nominal(x)")

@@ -189,9 +189,12 @@ class Shield:
                                      margin=self.margin, search_radius=search_radius,
                                      grid_points=grid_points)
         plugin = "ipopt" if solver.endswith("ipopt") else "sqpmethod"
+        multistart = solver.startswith("multistart")
+        # Multi-start seeds the previous answer as a start of its own; multipliers carried
+        # over from another state would mislead the other starts.
         local = NLPSolver(self.constraints, lb, ub, margin=self.margin, plugin=plugin,
-                          options=options)
-        if solver.startswith("multistart"):
+                          options=options, warm_start=not multistart)
+        if multistart:
             return MultiStartSolver(local, search_radius=search_radius)
         return local
 
@@ -222,9 +225,9 @@ class Shield:
         maximize = getattr(self.solver, "maximize_margin", None)
         if maximize is None:
             return np.asarray(projection.u, dtype=float).reshape(self.system.n_u)
-        best = maximize(xv, uh)
-        candidates = [np.asarray(projection.u, dtype=float).reshape(-1),
-                      np.asarray(best.u, dtype=float).reshape(-1)]
+        start = np.asarray(projection.u, dtype=float).reshape(-1)
+        best = maximize(xv, start if np.all(np.isfinite(start)) else uh)
+        candidates = [start, np.asarray(best.u, dtype=float).reshape(-1)]
         scores = [float(np.min(self._fast_constraints(xv, c)[0])) if np.all(np.isfinite(c))
                   else -math.inf for c in candidates]
         return candidates[int(np.argmax(scores))]

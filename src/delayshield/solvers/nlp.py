@@ -23,6 +23,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .._fast import FastFunction
 from ..errors import InvalidInputError
 from .base import Projection
 
@@ -48,7 +49,9 @@ def _default_options(plugin: str) -> dict[str, Any]:
         "print_iteration": False,
         "print_status": False,
         "error_on_fail": False,
-        "max_iter": 60,
+        "max_iter": 30,
+        # The Lagrangian Hessian is indefinite for nonconvex barriers; convexify each QP.
+        "convexify_strategy": "eigen-clip",
         "tol_pr": 1e-10,
         "tol_du": 1e-10,
         "qpsol": "qrqp",
@@ -74,6 +77,9 @@ class NLPSolver:
         Options merged over the defaults (quiet, tight tolerances).
     warm_start : bool
         Start from the previous solution (and multipliers) when there is one.
+    accept_tol : float
+        A local solution counts as feasible when ``g_i >= margin - accept_tol`` (solvers end
+        on the boundary up to round-off); keep it below the shield's ``tol``.
     """
 
     def __init__(
@@ -86,6 +92,7 @@ class NLPSolver:
         plugin: str = "sqpmethod",
         options: dict[str, Any] | None = None,
         warm_start: bool = True,
+        accept_tol: float = 1e-10,
     ) -> None:
         if plugin not in _PLUGINS:
             raise InvalidInputError(f"plugin must be one of {_PLUGINS}, got {plugin!r}")
@@ -98,6 +105,7 @@ class NLPSolver:
         self.upper = np.broadcast_to(np.asarray(upper, dtype=float), (self.n_u,)).copy()
         self.margin = float(margin)
         self.warm_start = warm_start
+        self.accept_tol = float(accept_tol)
         opts = _default_options(plugin)
         for key, value in (options or {}).items():
             if isinstance(value, dict) and isinstance(opts.get(key), dict):
@@ -118,28 +126,44 @@ class NLPSolver:
             {"x": ca.vertcat(u, s), "p": x_only, "f": -s, "g": constraints(x_only, u) - s}, opts)
         self.m = int(g.numel())
         self._last: dict[str, Any] | None = None
+        # Buffered calls: inputs (x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0), outputs
+        # (x, f, g, lam_x, lam_g, lam_p); about 3x less call overhead than solver(**args).
+        self._fast = FastFunction(self._solver)
+        self._fast_g = FastFunction(constraints)
+        self._fast_margin = FastFunction(self._margin_solver)
+        big = 1e6
+        self._margin_lbx = np.concatenate([self.lower, [-big]])
+        self._margin_ubx = np.concatenate([self.upper, [big]])
+        self._margin_lam_x = np.zeros(self.n_u + 1)
+        self._lbg = np.full(self.m, self.margin)
+        self._ubg = np.full(self.m, np.inf)
+        self._zero_lam_x = np.zeros(self.n_u)
+        self._zero_lam_g = np.zeros(self.m)
+        self._p = np.zeros(self.n_x + self.n_u)
 
     def _g(self, x: FloatArray, u: FloatArray) -> FloatArray:
-        return np.asarray(self.constraints(x, u), dtype=float).reshape(-1)
+        return self._fast_g(x, u)[0].copy()
 
     def local(self, x: FloatArray, u_nominal: FloatArray, start: FloatArray) -> Projection:
         """One local solve from ``start``."""
-        args: dict[str, Any] = {
-            "x0": np.clip(start, self.lower, self.upper), "p": np.concatenate([x, u_nominal]),
-            "lbx": self.lower, "ubx": self.upper, "lbg": self.margin, "ubg": np.inf,
-        }
+        self._p[: self.n_x], self._p[self.n_x :] = x, u_nominal
         if self.warm_start and self._last is not None:
-            args["lam_x0"], args["lam_g0"] = self._last["lam_x"], self._last["lam_g"]
-        sol = self._solver(**args)
-        u = np.asarray(sol["x"], dtype=float).reshape(-1)
+            lam_x, lam_g = self._last["lam_x"], self._last["lam_g"]
+        else:
+            lam_x, lam_g = self._zero_lam_x, self._zero_lam_g
+        out = self._fast(np.clip(start, self.lower, self.upper), self._p, self.lower,
+                         self.upper, self._lbg, self._ubg, lam_x, lam_g)
+        u = out[0].copy()
         if not np.all(np.isfinite(u)):
             return Projection(u=np.clip(start, self.lower, self.upper), psi=-math.inf,
                               found=False, evaluations=1)
         u = np.clip(u, self.lower, self.upper)
         g = self._g(x, u)
-        found = bool(np.all(g >= self.margin)) if g.size else True
+        # NLP solvers stop on the constraint boundary up to round-off (|g| ~ 1e-15); accept
+        # what the shield certifies (psi_r >= margin - accept_tol).
+        found = bool(np.all(g >= self.margin - self.accept_tol)) if g.size else True
         if found and self.warm_start:
-            self._last = {"u": u, "lam_x": sol["lam_x"], "lam_g": sol["lam_g"]}
+            self._last = {"u": u, "lam_x": out[3].copy(), "lam_g": out[4].copy()}
         return Projection(u=u, psi=float(np.min(g)) if g.size else math.inf, found=found,
                           evaluations=1)
 
@@ -153,14 +177,10 @@ class NLPSolver:
         u0 = np.clip(start, self.lower, self.upper)
         g0 = self._g(x, u0)
         s0 = float(np.min(g0)) if np.all(np.isfinite(g0)) else 0.0
-        big = 1e6
-        sol = self._margin_solver(
-            x0=np.concatenate([u0, [s0]]), p=x,
-            lbx=np.concatenate([self.lower, [-big]]), ubx=np.concatenate([self.upper, [big]]),
-            lbg=0.0, ubg=np.inf,
-        )
-        u = np.clip(np.asarray(sol["x"], dtype=float).reshape(-1)[: self.n_u], self.lower,
-                    self.upper)
+        out = self._fast_margin(np.concatenate([u0, [s0]]), x, self._margin_lbx,
+                                self._margin_ubx, self._zero_lam_g, self._ubg,
+                                self._margin_lam_x, self._zero_lam_g)
+        u = np.clip(out[0][: self.n_u], self.lower, self.upper)
         if not np.all(np.isfinite(u)):
             u = u0
         g = self._g(x, u)
@@ -191,7 +211,7 @@ class MultiStartSolver:
         self,
         local: NLPSolver,
         *,
-        n_random: int = 3,
+        n_random: int = 1,
         max_corners: int = 4,
         search_radius: float = 10.0,
         seed: int = 0,
@@ -224,14 +244,18 @@ class MultiStartSolver:
         points.append(0.5 * (box_lo + box_hi))
         points.extend(self._rng.uniform(box_lo, box_hi) for _ in range(self.n_random))
         unique: list[FloatArray] = []
+        seen: set[bytes] = set()
         for p in points:
-            if not any(np.array_equal(p, q) for q in unique):
+            key = p.tobytes()
+            if key not in seen:
+                seen.add(key)
                 unique.append(p)
         return unique
 
     def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
         """Nearest feasible answer over all starts (or the best-margin one if none)."""
         best: Projection | None = None
+        most_margin: Projection | None = None
         evaluations = 0
         for start in self.starts(u_nominal):
             res = self.local_solver.local(x, u_nominal, start)
@@ -241,17 +265,32 @@ class MultiStartSolver:
             )
             if res.found and closer:
                 best = res
+            if most_margin is None or res.psi > most_margin.psi:
+                most_margin = res
         if best is not None:
             self._previous = best.u
             return Projection(u=best.u, psi=best.psi, found=True, evaluations=evaluations)
-        return self.maximize_margin(x, u_nominal)
+        assert most_margin is not None
+        return Projection(u=most_margin.u, psi=most_margin.psi, found=False,
+                          evaluations=evaluations)
 
     def maximize_margin(self, x: FloatArray, start: FloatArray) -> Projection:
-        """Best effort over the same starts: the largest ``min_i psi_r^i`` found."""
+        """Best effort: the largest ``min_i psi_r^i`` found by the epigraph problem.
+
+        Started from ``start`` (clipped), the previous answer and the box centre.
+        """
+        lo, hi = self.local_solver.lower, self.local_solver.upper
+        starts = [np.clip(start, lo, hi)]
+        if self._previous is not None:
+            starts.append(self._previous)
+        if bool(np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            starts.append(0.5 * (lo + hi))
         best: Projection | None = None
-        for s in self.starts(start):
+        for s in starts:
             res = self.local_solver.maximize_margin(x, s)
             if best is None or res.psi > best.psi:
                 best = res
         assert best is not None
+        if best.found:
+            self._previous = best.u
         return best
