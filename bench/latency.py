@@ -133,10 +133,13 @@ class Baselines:
             lambda u: float(np.sum((u - uh) ** 2)), np.clip(uh, self.lb, self.ub),
             jac=lambda u: 2 * (u - uh), method="SLSQP", bounds=bounds,
             constraints=[{"type": "ineq", "fun": lambda u: self.g(xhat, u)[0].copy(),
-                          "jac": lambda u: self.jac(xhat, u)[0].reshape(self.n_u, self.m).T.copy()}],
+                          "jac": lambda u: self._jac_rows(xhat, u)}],
             options={"maxiter": 100, "ftol": 1e-12},
         )
         return np.asarray(res.x, dtype=float)
+
+    def _jac_rows(self, xhat: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self.jac(xhat, u)[0].reshape(self.n_u, self.m).T.copy()
 
     def ipopt_solve(self, xhat: np.ndarray, uh: np.ndarray) -> np.ndarray:
         sol = self.ipopt(x0=np.clip(uh, self.lb, self.ub), p=np.concatenate([xhat, uh]),
@@ -182,7 +185,8 @@ def time_native(ctrl: ds.SafeController, records: list[Record]) -> Samples:
 
 def line(name: str, s: Samples, ref: Samples | None = None) -> str:
     n, med, p99 = s.stats()
-    text = f"  {name:<34} n={n:6d}  median={med:10.2f} us  p99={p99:10.2f} us  failures={s.failures}"
+    text = (f"  {name:<36} n={n:6d}  median={med:10.2f} us  p99={p99:10.2f} us  "
+            f"failures={s.failures}")
     if ref is not None and ref.times:
         text += f"  ratio ours/this={np.median(ref.times) / np.median(s.times):.4f}"
     return text
