@@ -13,8 +13,9 @@ nominal inputs:
     what existing discrete-time CBF codes do.
 
 It also prints ours/baseline ratios and each method's failure count (returned input not
-permissive, psi_r < -1e-9) on the states where a permissive input exists. Figures are
-printed, never asserted.
+permissive: psi_r < -1e-9, our certification tolerance; in brackets the gross failures with
+psi_r < -1e-6) on the states where a permissive input exists. Figures are printed, never
+asserted.
 
 Cases: unicycle pass-through, unicycle shield active, bicycle with 3 obstacles and bounds.
 """
@@ -39,10 +40,12 @@ from delayshield.systems import bicycle, unicycle
 class Samples:
     times: list[float] = field(default_factory=list)
     failures: int = 0
+    gross_failures: int = 0
 
-    def add(self, seconds: float, ok: bool = True) -> None:
+    def add(self, seconds: float, ok: bool = True, gross: bool = False) -> None:
         self.times.append(seconds)
         self.failures += not ok
+        self.gross_failures += gross
 
     def stats(self) -> tuple[int, float, float]:
         us = np.asarray(self.times) * 1e6
@@ -122,9 +125,9 @@ class Baselines:
             "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-8}})
         self.m = len(shield.barriers)
 
-    def permissive(self, xhat: np.ndarray, u: np.ndarray) -> bool:
+    def permissive(self, xhat: np.ndarray, u: np.ndarray, tol: float = 1e-9) -> bool:
         inside = bool(np.all(u >= self.lb - 1e-12) and np.all(u <= self.ub + 1e-12))
-        return inside and bool(np.all(self.g(xhat, u)[0] >= -1e-9))
+        return inside and bool(np.all(self.g(xhat, u)[0] >= -tol))
 
     def slsqp(self, xhat: np.ndarray, uh: np.ndarray) -> np.ndarray:
         bounds = [(None if not np.isfinite(lo) else lo, None if not np.isfinite(hi) else hi)
@@ -156,7 +159,8 @@ def time_baselines(base: Baselines, records: list[Record], shield: ds.Shield, li
             t0 = time.perf_counter()
             u = fn(rec.xhat, rec.uh)
             dt = time.perf_counter() - t0
-            out[name].add(dt, (not exists) or base.permissive(rec.xhat, u))
+            out[name].add(dt, (not exists) or base.permissive(rec.xhat, u),
+                          exists and not base.permissive(rec.xhat, u, tol=1e-6))
     return out
 
 
@@ -186,7 +190,7 @@ def time_native(ctrl: ds.SafeController, records: list[Record]) -> Samples:
 def line(name: str, s: Samples, ref: Samples | None = None) -> str:
     n, med, p99 = s.stats()
     text = (f"  {name:<36} n={n:6d}  median={med:10.2f} us  p99={p99:10.2f} us  "
-            f"failures={s.failures}")
+            f"failures={s.failures} (psi<-1e-6: {s.gross_failures})")
     if ref is not None and ref.times:
         text += f"  ratio ours/this={np.median(ref.times) / np.median(s.times):.4f}"
     return text

@@ -17,3 +17,18 @@ def unicycle_system():
 def unicycle_barrier(unicycle_system):
     """``h = x^2 + y^2 - 1`` with the paper's alphas ``alpha_j(l) = 0.5 l``."""
     return unicycle.make_barrier(unicycle_system, unicycle.ALPHAS)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _private_native_cache(tmp_path_factory):
+    """Compiled libraries of the test run go to a fresh folder, not the user's cache."""
+    import os
+
+    folder = tmp_path_factory.mktemp("native-cache")
+    old = os.environ.get("DELAYSHIELD_CACHE_DIR")
+    os.environ["DELAYSHIELD_CACHE_DIR"] = str(folder)
+    yield folder
+    if old is None:
+        os.environ.pop("DELAYSHIELD_CACHE_DIR", None)
+    else:
+        os.environ["DELAYSHIELD_CACHE_DIR"] = old

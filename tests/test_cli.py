@@ -65,3 +65,34 @@ def test_console_script_help():
     result = subprocess.run([sys.executable, "-m", "delayshield.cli", "reproduce", "--help"],
                             capture_output=True, text=True, check=True)
     assert "--tau" in result.stdout and "fig2_trajectory.png" in result.stdout
+
+
+@pytest.mark.parametrize("scenario", ["bicycle", "double_integrator"])
+def test_run_scenario_writes_figure_and_json(tmp_path, capsys, scenario):
+    code = main(["run", scenario, "--tau", "2", "--out", str(tmp_path), "--json"])
+    assert code == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary) == {"compensated", "uncompensated"}
+    assert set(summary["compensated"]) == RUN_KEYS
+    assert summary["compensated"]["stop_reason"] == "completed"
+    assert summary["compensated"]["first_unsafe_step"] is None
+    assert summary["compensated"]["shield_active_steps"] > 0
+    assert (tmp_path / "trajectory.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "shield_activity.png").exists()
+    assert json.loads(capsys.readouterr().out) == summary
+
+
+def test_run_rejects_unknown_scenario_and_solver(capsys):
+    for args in (["run", "tricycle", "--out", "x"], ["run", "bicycle", "--out", "x",
+                                                      "--solver", "cvxpy"]):
+        with pytest.raises(SystemExit) as info:
+            main(args)
+        assert info.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_run_refused_configuration_exits_3(tmp_path, capsys):
+    # the exact scalar solver cannot serve the two-input bicycle
+    code = main(["run", "bicycle", "--out", str(tmp_path), "--solver", "scalar"])
+    assert code == 3
+    assert "n_u == 1" in capsys.readouterr().err

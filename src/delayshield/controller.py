@@ -162,6 +162,7 @@ class SafeController:
             ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])])
         )
         self.nominal_function = self._symbolic_nominal(nominal, trace_nominal)
+        self._fused = self._build_fused()
         self._native: NativeStep | None = None
         self.backend: Literal["python", "compiled"] = "python"
         if backend != "python":
@@ -286,11 +287,43 @@ class SafeController:
         xv = as_vector(x, self.system.n_x, "x")
         if self._native is not None:
             return self._native_step(xv)
+        if self._fused is not None:
+            return self._fused_step(xv)
         x_pred = self.predictor.predict_validated(xv) if self.mode == "compensated" else xv
         u_h = self._nominal(x_pred)
         result = self.shield.filter_validated(x_pred, u_h)
         self.predictor.push_validated(result.u)
         return ControlStep(u=result.u, u_nominal=u_h, modified=result.modified,
+                           certified=result.certified, psi=result.psi, x_predicted=x_pred)
+
+    def _build_fused(self) -> FastFunction | None:
+        """One CasADi function for the pass-through step: (x, buf) -> (x_hat, u_H, psi_r^i)."""
+        if self.nominal_function is None:
+            return None
+        system = self.system
+        x = ca.SX.sym("x", system.n_x)
+        buf = ca.SX.sym("buf", system.n_u, max(self.delay, 1))
+        x_hat = x
+        if self.mode == "compensated":
+            for k in range(self.delay):
+                x_hat = system.symbolic(x_hat, buf[:, k])
+        u_h = self.nominal_function(x_hat)
+        psi = self.shield.constraints(x_hat, u_h)
+        return FastFunction(ca.Function("fused_step", [x, buf], [x_hat, u_h, psi]))
+
+    def _fused_step(self, xv: NDArray[np.float64]) -> ControlStep:
+        assert self._fused is not None
+        x_hat, u_h, psi = self._fused(xv, self.predictor.matrix)
+        if not np.isfinite(u_h).all():
+            raise InvalidInputError(f"nominal(x) must be finite, got {u_h.tolist()}")
+        x_pred, uh = x_hat.copy(), u_h.copy()
+        if psi.min() >= self.shield.margin and self.shield._within_bounds(uh):
+            self.predictor.push_validated(uh)
+            return ControlStep(u=uh, u_nominal=uh.copy(), modified=False, certified=True,
+                               psi=float(psi.min()), x_predicted=x_pred)
+        result = self.shield.filter_validated(x_pred, uh)
+        self.predictor.push_validated(result.u)
+        return ControlStep(u=result.u, u_nominal=uh, modified=result.modified,
                            certified=result.certified, psi=result.psi, x_predicted=x_pred)
 
     def _native_step(self, xv: NDArray[np.float64]) -> ControlStep:
@@ -306,6 +339,9 @@ class SafeController:
             u, u_h = out[:n_u].copy(), out[n_u : 2 * n_u].copy()
             x_pred = out[2 * n_u : 2 * n_u + n_x].copy()
             psi = out[2 * n_u + n_x :]
+            if self.mode == "uncompensated" and status <= STATUS_MODIFIED:
+                # compiled without prediction (horizon 0): keep the record of sent inputs
+                self.predictor.push_validated(u)
         else:
             x_pred = native.predict(xv, buf).copy()
             u_h = self._nominal(x_pred)

@@ -1,0 +1,153 @@
+"""The compiled backend (codegen.py, _runtime.c) matches the Python path."""
+
+import subprocess
+import warnings
+
+import numpy as np
+import pytest
+
+import delayshield as ds
+from delayshield import codegen
+from delayshield.systems import bicycle, unicycle
+
+needs_cc = pytest.mark.skipif(codegen.find_compiler() is None, reason="no C compiler")
+
+
+@pytest.fixture(scope="module")
+def uni():
+    system = unicycle.make_system()
+    return system, unicycle.make_barrier(system)
+
+
+def _pair(system, barriers, nominal, tau, mode="compensated", **kw):
+    py = ds.SafeController(system, barriers, nominal, delay=tau, mode=mode, backend="python",
+                           **kw)
+    nat = ds.SafeController(system, barriers, nominal, delay=tau, mode=mode, backend="compiled",
+                            **kw)
+    return py, nat
+
+
+@needs_cc
+@pytest.mark.parametrize("tau", [1, 2, 3])
+@pytest.mark.parametrize("mode", ["compensated", "uncompensated"])
+@pytest.mark.parametrize("trace_nominal", [True, False])
+def test_compiled_closed_loop_equals_python(uni, tau, mode, trace_nominal):
+    system, barrier = uni
+    py, nat = _pair(system, barrier, unicycle.nominal, tau, mode, trace_nominal=trace_nominal)
+    assert nat.backend == "compiled" and py.backend == "python"
+    t_py = ds.simulate(system, py, unicycle.X0, 600, tau)
+    t_nat = ds.simulate(system, nat, unicycle.X0, 600, tau)
+    assert t_nat.stop_reason == t_py.stop_reason and t_nat.steps == t_py.steps
+    np.testing.assert_allclose(t_nat.states, t_py.states, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(t_nat.inputs, t_py.inputs, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(t_nat.shield_active, t_py.shield_active)
+    np.testing.assert_allclose(nat.predictor.buffer, py.predictor.buffer, atol=1e-12)
+
+
+@needs_cc
+def test_native_filter_equals_python_shield_on_random_states(uni):
+    """Pass-through, modified and infeasible (best input) answers agree to 1e-12."""
+    system, barrier = uni
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="compiled")
+    native = ctrl._native
+    shield = ds.Shield(barrier, on_infeasible="best_effort")
+    rng = np.random.default_rng(0)
+    seen = {0: 0, 1: 0, 3: 0}
+    for _ in range(1500):
+        r, a = rng.uniform(0.8, 1.6), rng.uniform(-np.pi, np.pi)
+        x = np.array([r * np.cos(a), r * np.sin(a), a + np.pi + rng.uniform(-1.5, 1.5)])
+        u_h = np.array([rng.uniform(-40.0, 40.0)])
+        expected = shield.filter(x, u_h)
+        status = native.filter(x, u_h)
+        seen[status] += 1
+        assert abs(native.filter_out[0] - expected.u[0]) <= 1e-12
+        assert status == (0 if not expected.modified else 1 if expected.certified else 3)
+        np.testing.assert_allclose(native.filter_out[1:], expected.psi_values, atol=1e-12)
+    assert min(seen.values()) >= 20  # every branch was exercised
+
+
+@needs_cc
+def test_compiled_bicycle_equals_python(tmp_path):
+    """Several inputs: native pass-through, Python NLP when the shield acts; same run."""
+    sc = bicycle.make_scenario()
+    py, nat = _pair(sc.system, sc.barriers, sc.nominal, 2, trace_nominal=True)
+    t_py = ds.simulate(sc.system, py, sc.x0, sc.steps, 2)
+    t_nat = ds.simulate(sc.system, nat, sc.x0, sc.steps, 2)
+    assert t_nat.shield_active.sum() > 10
+    np.testing.assert_allclose(t_nat.states, t_py.states, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(t_nat.inputs, t_py.inputs, rtol=0, atol=1e-12)
+
+
+@needs_cc
+def test_exported_c_compiles_and_runs_standalone(uni, tmp_path):
+    """export_c writes sources that build with the system compiler and give the same answer."""
+    system, barrier = uni
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, trace_nominal=True)
+    paths = ctrl.export_c(tmp_path)
+    names = sorted(p.name for p in paths)
+    assert names == ["ds_config.h", "ds_model.c", "ds_model.h", "ds_runtime.c", "ds_shield.h"]
+    main = tmp_path / "main.c"
+    main.write_text(
+        '#include <stdio.h>\n#include "ds_shield.h"\n'
+        "int main(void) {\n"
+        "  double x[3] = {-1.2, 0.0, 0.0}, buf[1] = {0.0}, out[6];\n"
+        "  int status = ds_step(x, buf, out);\n"
+        '  printf("%d %.17g %.17g %.17g\\n", status, out[0], out[1], buf[0]);\n'
+        "  return 0;\n}\n"
+    )
+    cc = codegen.find_compiler()
+    exe = tmp_path / "demo"
+    subprocess.run([cc, "-O2", "-o", str(exe), "main.c", "ds_model.c", "ds_runtime.c", "-lm"],
+                   cwd=tmp_path, check=True, capture_output=True)
+    status, u, u_h, pushed = subprocess.run([str(exe)], capture_output=True, text=True,
+                                            check=True).stdout.split()
+    ref = ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="python")
+    ref.reset(unicycle.X0)
+    ref.predictor.reset([[0.0]])
+    step = ref.step(np.array([-1.2, 0.0, 0.0]))
+    assert int(status) == (1 if step.modified else 0)
+    assert float(u) == pytest.approx(step.u[0], abs=1e-12)
+    assert float(u_h) == pytest.approx(step.u_nominal[0], abs=1e-12)
+    assert float(pushed) == float(u)
+
+
+@needs_cc
+def test_library_is_cached_by_hash(uni):
+    system, barrier = uni
+    a = ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="compiled")
+    b = ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="compiled")
+    c = ds.SafeController(system, barrier, unicycle.nominal, delay=2, backend="compiled")
+    assert a._native.library_path == b._native.library_path
+    assert a._native.library_path != c._native.library_path
+    assert a._native.library_path.parent == codegen.cache_dir()
+
+
+def test_without_compiler_compiled_warns_and_auto_falls_back(uni, monkeypatch):
+    system, barrier = uni
+    monkeypatch.setattr(codegen, "find_compiler", lambda: None)
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="compiled")
+    assert ctrl.backend == "python"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        auto = ds.SafeController(system, barrier, unicycle.nominal, delay=1)
+    assert auto.backend == "python"
+    traj = ds.simulate(system, auto, unicycle.X0, 200, 1)
+    assert traj.is_safe
+    with pytest.raises(codegen.CompilerNotFoundError):
+        codegen.NativeStep(ctrl)
+
+
+def test_backend_and_trace_errors(uni):
+    system, barrier = uni
+    with pytest.raises(ds.InvalidInputError, match="backend"):
+        ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="gpu")
+    calls = {"n": 0}
+
+    def impure(x):
+        calls["n"] += 1
+        return np.array([float(calls["n"])])
+
+    ctrl = ds.SafeController(system, barrier, impure, delay=1, trace_nominal=True)
+    with pytest.raises(ds.TracingError, match="not a pure function"):
+        ctrl.reset(unicycle.X0)
