@@ -111,6 +111,9 @@ def generate_sources(controller: SafeController) -> dict[str, str]:
         funcs.append(ca.Function("ds_nominal", [x], [nominal_fn(x)]))
     solver = shield.solver
     scalar = isinstance(solver, ScalarExactSolver)
+    local = _native_nlp(solver)
+    if local is not None:
+        funcs.extend(local.native_candidates())
     grid = solver.grid_points if isinstance(solver, ScalarExactSolver) else 4
     radius = solver.search_radius if isinstance(solver, ScalarExactSolver) else 1.0
     model_c, model_h = _generate_model(funcs)
@@ -146,6 +149,16 @@ def generate_sources(controller: SafeController) -> dict[str, str]:
     ])
     return {"ds_model.c": model_c, "ds_model.h": model_h, "ds_config.h": config,
             "ds_runtime.c": runtime, "ds_shield.h": api}
+
+
+def _native_nlp(solver: object) -> Any:
+    """The SQP local solver behind a shield's back-end, if CasADi can generate C for it."""
+    from .solvers.nlp import MultiStartSolver, NLPSolver
+
+    local = solver.local_solver if isinstance(solver, MultiStartSolver) else solver
+    if isinstance(local, NLPSolver) and local.plugin == "sqpmethod":
+        return local
+    return None
 
 
 def _generate_model(funcs: list[ca.Function]) -> tuple[str, str]:
@@ -248,6 +261,12 @@ class NativeStep:
         self._px, self._puh = self.x.ctypes.data, self.uh.ctypes.data
         self._pxhat = self.xhat.ctypes.data
         self._pfilter_out, self._pstep_out = self.filter_out.ctypes.data, self.step_out.ctypes.data
+        # Several inputs: the SQP solves of the shield run from the same library.
+        local = _native_nlp(controller.shield.solver)
+        self.native_nlp = local is not None
+        if local is not None:
+            local.attach_native(*(ca.external(fn.name(), str(self.library_path))
+                                  for fn in local.native_candidates()))
         if self.has_nominal:
             lib.ds_step.argtypes = [vp, vp, vp]
             lib.ds_step.restype = ctypes.c_int

@@ -131,6 +131,7 @@ class NLPSolver:
         self._fast = FastFunction(self._solver)
         self._fast_g = FastFunction(constraints)
         self._fast_margin = FastFunction(self._margin_solver)
+        self.native = False
         big = 1e6
         self._margin_lbx = np.concatenate([self.lower, [-big]])
         self._margin_ubx = np.concatenate([self.upper, [big]])
@@ -140,6 +141,16 @@ class NLPSolver:
         self._zero_lam_x = np.zeros(self.n_u)
         self._zero_lam_g = np.zeros(self.m)
         self._p = np.zeros(self.n_x + self.n_u)
+
+    def native_candidates(self) -> list[ca.Function]:
+        """The CasADi functions of this solver that code generation can compile."""
+        return [self._solver, self._margin_solver] if self.plugin == "sqpmethod" else []
+
+    def attach_native(self, projection: ca.Function, margin: ca.Function) -> None:
+        """Use compiled versions of the projection and best-effort solvers (same algorithm)."""
+        self._fast = FastFunction(projection)
+        self._fast_margin = FastFunction(margin)
+        self.native = True
 
     def _g(self, x: FloatArray, u: FloatArray) -> FloatArray:
         return self._fast_g(x, u)[0].copy()
