@@ -15,6 +15,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from . import __version__
 from .errors import DelayShieldError
@@ -126,13 +127,17 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     result = reproduce(steps=args.steps, tau=args.tau, T=args.T)
     paths = write_reproduction(result, args.out)
-    summary = result.summary()
-    comp = result.compensated
-    safe = comp.is_safe
-    if args.json:
+    header = f"delayshield reproduce: tau={args.tau}, steps={args.steps}, T={args.T:g}"
+    return _emit(args.json, header, result.summary(), paths, result.compensated.is_safe)
+
+
+def _emit(as_json: bool, header: str, summary: dict[str, Any], paths: dict[str, Any],
+          safe: bool) -> int:
+    """Print the summary (JSON or text) and return the exit code of a two-run command."""
+    if as_json:
         print(json.dumps(summary, indent=2))
     else:
-        print(f"delayshield reproduce: tau={args.tau}, steps={args.steps}, T={args.T:g}")
+        print(header)
         print(_report("compensated", summary["compensated"]))
         print(_report("uncompensated", summary["uncompensated"]))
         print("wrote " + ", ".join(str(p) for p in paths.values()))
@@ -146,17 +151,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     result = run_scenario(args.scenario, args.tau, steps=args.steps, solver=args.solver,
                           margin=args.margin)
     paths = write_scenario_run(result, args.out)
-    summary = result.summary()
-    safe = result.compensated.is_safe
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        print(f"delayshield run {args.scenario}: tau={args.tau}, solver={args.solver}")
-        print(_report("compensated", summary["compensated"]))
-        print(_report("uncompensated", summary["uncompensated"]))
-        print("wrote " + ", ".join(str(p) for p in paths.values()))
-        print("compensated run safe: " + ("yes" if safe else "NO"))
-    return EXIT_OK if safe else EXIT_UNSAFE
+    header = f"delayshield run {args.scenario}: tau={args.tau}, solver={args.solver}"
+    return _emit(args.json, header, result.summary(), paths, result.compensated.is_safe)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

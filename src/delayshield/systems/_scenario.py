@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 from ..barrier import HighOrderCBF
 from ..system import DiscreteSystem
 
-__all__ = ["Scenario", "disc_barrier"]
+__all__ = ["Scenario", "disc_barrier", "disc_barriers"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -52,3 +52,12 @@ def disc_barrier(
         return (s[0] - cx) ** 2 + (s[1] - cy) ** 2 - radius**2
 
     return HighOrderCBF(system, h, alphas, name=f"disc({cx:g}, {cy:g}, r={radius:g})")
+
+
+def disc_barriers(
+    system: DiscreteSystem,
+    obstacles: tuple[tuple[float, float, float], ...],
+    alphas: tuple[float, ...],
+) -> tuple[HighOrderCBF, ...]:
+    """One :func:`disc_barrier` per ``(cx, cy, radius)``."""
+    return tuple(disc_barrier(system, cx, cy, r, alphas) for cx, cy, r in obstacles)

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..barrier import HighOrderCBF
 from ..system import DiscreteSystem
-from ._scenario import Scenario, disc_barrier
+from ._scenario import Scenario, disc_barriers
 
 __all__ = [
     "ACCEL_LIMIT",
@@ -75,7 +75,7 @@ def make_barriers(
     alphas: tuple[float, ...] = ALPHAS,
 ) -> tuple[HighOrderCBF, ...]:
     """One disc barrier per obstacle."""
-    return tuple(disc_barrier(system, cx, cy, r, alphas) for cx, cy, r in obstacles)
+    return disc_barriers(system, obstacles, alphas)
 
 
 def make_nominal(
