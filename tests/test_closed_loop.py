@@ -168,3 +168,46 @@ def test_delay_mismatch_pads_the_plant_buffer(system, barrier):
     assert traj.initial_inputs.shape == (2, 1)
     np.testing.assert_array_equal(traj.initial_inputs[0], traj.initial_inputs[1])
     np.testing.assert_array_equal(traj.applied_inputs[2:], traj.inputs[:-2])
+
+
+@pytest.mark.parametrize("tau", [1, 2])
+def test_augmented_mode_is_the_existing_method_with_r_plus_tau_alphas(system, barrier, tau):
+    """Baseline 'augmented': HOCBF of relative degree r + tau on F_tau (Prop. 1)."""
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=tau, mode="augmented")
+    aug_barrier = ctrl.augmented_shield.barriers[0]
+    assert aug_barrier.relative_degree == 2 + tau
+    assert len(aug_barrier.alphas) == 2 + tau
+    traj = ds.simulate(system, ctrl, unicycle.X0, 600, tau)
+    assert traj.is_safe
+    assert abs(traj.states[-1, 1]) < 1e-3
+    # each computed input is permissive for the augmented barrier at [x(t), buffer]
+    applied = np.vstack([traj.initial_inputs, traj.inputs])
+    for t in range(0, 600, 37):
+        x_tau = np.concatenate([traj.states[t], applied[t : t + tau].ravel()])
+        assert aug_barrier.psi(2 + tau, x_tau, traj.inputs[t]) >= -1e-9
+
+
+def test_augmented_alphas_are_validated(system, barrier):
+    with pytest.raises(ds.RelativeDegreeError, match="3 class-K"):
+        ds.SafeController(system, barrier, unicycle.nominal, delay=1, mode="augmented",
+                          augmented_alphas=[0.5, 0.5])
+    with pytest.raises(ds.InvalidInputError, match="augmented_alphas"):
+        ds.SafeController(system, barrier, unicycle.nominal, delay=1,
+                          augmented_alphas=[0.5, 0.5, 0.5])
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, mode="augmented",
+                             augmented_alphas=[0.3, 0.4, 0.5])
+    assert [a.a for a in ctrl.augmented_shield.barriers[0].alphas] == [0.3, 0.4, 0.5]
+
+
+def test_no_shield_mode_is_the_nominal_controller_with_prediction(system, barrier):
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=2, mode="no_shield")
+    traj = ds.simulate(system, ctrl, unicycle.X0, 300, 2)
+    assert not traj.shield_active.any()
+    np.testing.assert_array_equal(traj.inputs, traj.nominal_inputs)
+    assert traj.first_unsafe_step is not None and traj.min_h < -0.9  # it drives through
+    assert not traj.certified.all()
+    # with an exact model it equals the delay-free nominal loop
+    x = unicycle.X0.copy()
+    for t in range(300):
+        x = system.step(x, unicycle.nominal(x))
+        np.testing.assert_allclose(traj.states[t + 1], x, atol=1e-9)

@@ -21,7 +21,7 @@ from .codegen import (
     CompilerNotFoundError,
     NativeStep,
 )
-from .delay import Predictor
+from .delay import Predictor, augment
 from .errors import (
     DelayShieldError,
     InvalidInputError,
@@ -34,9 +34,9 @@ from .system import DiscreteSystem
 
 __all__ = ["ControlStep", "SafeController"]
 
-Mode = Literal["compensated", "uncompensated"]
+Mode = Literal["compensated", "uncompensated", "augmented", "no_shield"]
 Backend = Literal["auto", "python", "compiled"]
-_MODES = ("compensated", "uncompensated")
+_MODES = ("compensated", "uncompensated", "augmented", "no_shield")
 _BACKENDS = ("auto", "python", "compiled")
 
 
@@ -82,10 +82,15 @@ class SafeController:
         The predesigned controller ``H(x) -> u`` (any callable on NumPy arrays).
     delay : int
         Computation delay ``tau`` in steps (non-negative integer).
-    mode : {"compensated", "uncompensated"}
+    mode : {"compensated", "uncompensated", "augmented", "no_shield"}
         ``"compensated"`` is the paper's controller: ``H`` and the shield act on the
         predicted state ``xhat(t + tau)``. ``"uncompensated"`` skips the predictor and
-        acts on the measured state ``x(t)`` (the paper's Fig. 4).
+        acts on the measured state ``x(t)`` (the paper's Fig. 4). ``"augmented"`` is the
+        "existing method" the paper improves on: the shield uses a HOCBF of relative
+        degree ``r + tau`` of the lifted ``h`` on the augmented system ``F_tau`` (eq. 9,
+        Prop. 1), evaluated at ``[x(t), u(t-tau), ..., u(t-1)]``, with ``r + tau`` alphas
+        (``augmented_alphas``); ``H`` still acts on ``xhat(t + tau)``. ``"no_shield"``
+        applies ``H(xhat(t + tau))`` unfiltered (a reference for the cost of safety).
     shield : Shield, optional
         A configured shield on the same barrier(s) (solver, margin, infeasibility
         policy); default ``Shield(barrier)``.
@@ -101,6 +106,10 @@ class SafeController:
         Trace ``nominal`` once with CasADi so that it runs inside the compiled step. Only
         for pure functions of the state (checked against the Python call at ``reset``).
         A ``casadi.Function`` nominal is used symbolically without this flag.
+    augmented_alphas : sequence, optional
+        Mode ``"augmented"`` only: the ``r + tau`` class-K functions of the augmented HOCBF
+        (the same for every barrier). Default: the barrier's own ``r`` alphas followed by
+        ``tau`` copies of its last one.
 
     Examples
     --------
@@ -126,6 +135,7 @@ class SafeController:
         shield: Shield | None = None,
         backend: Backend = "auto",
         trace_nominal: bool = False,
+        augmented_alphas: Sequence[Any] | None = None,
     ) -> None:
         if not isinstance(system, DiscreteSystem):
             raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
@@ -162,14 +172,36 @@ class SafeController:
             ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])])
         )
         self.nominal_function = self._symbolic_nominal(nominal, trace_nominal)
-        self._fused = self._build_fused()
+        if augmented_alphas is not None and mode != "augmented":
+            raise InvalidInputError("augmented_alphas is only used with mode='augmented'")
+        self.augmented_shield: Shield | None = None
+        if mode == "augmented":
+            self.augmented_shield = self._augmented_shield(augmented_alphas)
+        self._fused = self._build_fused() if mode in ("compensated", "uncompensated") else None
         self._native: NativeStep | None = None
         self.backend: Literal["python", "compiled"] = "python"
-        if backend != "python":
+        if backend == "compiled" and mode not in ("compensated", "uncompensated"):
+            warnings.warn(f"mode {mode!r} has no compiled backend; using the Python backend",
+                          RuntimeWarning, stacklevel=2)
+        elif backend != "python" and mode in ("compensated", "uncompensated"):
             self._native = self._build_native(required=backend == "compiled")
             if self._native is not None:
                 self.backend = "compiled"
         self._ready = False
+
+    def _augmented_shield(self, alphas: Sequence[Any] | None) -> Shield:
+        """The existing method's shield: HOCBF of degree r + tau on F_tau (eq. 9, Prop. 1)."""
+        aug = augment(self.system, self.delay)
+        x_tau = aug.x_sym
+        barriers = []
+        for b in self.barriers:
+            h_tau = ca.Function("h_tau", [x_tau], [b.h_function(x_tau[: self.system.n_x])])
+            chosen = list(alphas) if alphas is not None else [
+                *b.alphas, *([b.alphas[-1]] * self.delay)]
+            barriers.append(HighOrderCBF(aug, h_tau, chosen, name=f"{b.name} (augmented)"))
+        plant = self.shield
+        return Shield(barriers, on_infeasible=plant.on_infeasible, margin=plant.margin,
+                      tol=plant.tol)
 
     def _symbolic_nominal(self, nominal: Any, trace_nominal: bool) -> ca.Function | None:
         x = self.system.x_sym
@@ -234,6 +266,8 @@ class SafeController:
             If the chain has no permissive input at some step.
         """
         x = as_vector(x0, self.system.n_x, "x0")
+        if self.mode == "no_shield":
+            return self._reset_unshielded(x)
         for b in self.barriers:
             if not b.in_safe_set(x):
                 raise UnsafeInitialStateError(
@@ -253,8 +287,27 @@ class SafeController:
                 )
             inputs[k] = result.u
             x = self.system.step(x, result.u)
+        if self.augmented_shield is not None:
+            x_tau = np.concatenate([as_vector(x0, self.system.n_x, "x0"), inputs.ravel()])
+            for b in self.augmented_shield.barriers:
+                if not b.in_safe_set(x_tau):
+                    raise UnsafeInitialStateError(
+                        f"[x0, u(-tau..-1)] is not in C_hat of the augmented barrier "
+                        f"{b.name!r}: psi_j = {b.levels(x_tau).tolist()}"
+                    )
+            self.augmented_shield.warm_up()
         self.predictor.reset(inputs)
         self.shield.warm_up()
+        self._ready = True
+        return inputs
+
+    def _reset_unshielded(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Initial inputs of the ``no_shield`` reference: the nominal along the model chain."""
+        inputs = np.zeros((self.delay, self.system.n_u))
+        for k in range(self.delay):
+            inputs[k] = self._nominal(x)
+            x = self.system.step(x, inputs[k])
+        self.predictor.reset(inputs)
         self._ready = True
         return inputs
 
@@ -289,9 +342,18 @@ class SafeController:
             return self._native_step(xv)
         if self._fused is not None:
             return self._fused_step(xv)
-        x_pred = self.predictor.predict_validated(xv) if self.mode == "compensated" else xv
+        x_pred = self.predictor.predict_validated(xv) if self.mode != "uncompensated" else xv
         u_h = self._nominal(x_pred)
-        result = self.shield.filter_validated(x_pred, u_h)
+        if self.mode == "no_shield":
+            self.predictor.push_validated(u_h)
+            psi = float(self.shield.psi_values(x_pred, u_h).min())
+            return ControlStep(u=u_h, u_nominal=u_h.copy(), modified=False,
+                               certified=psi >= self.shield.margin, psi=psi, x_predicted=x_pred)
+        if self.augmented_shield is not None:
+            x_tau = np.concatenate([xv, self.predictor.matrix[:, : self.delay].ravel(order="F")])
+            result = self.augmented_shield.filter_validated(x_tau, u_h)
+        else:
+            result = self.shield.filter_validated(x_pred, u_h)
         self.predictor.push_validated(result.u)
         return ControlStep(u=result.u, u_nominal=u_h, modified=result.modified,
                            certified=result.certified, psi=result.psi, x_predicted=x_pred)
