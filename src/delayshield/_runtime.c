@@ -9,7 +9,8 @@
  * golden-section refinement of negative local maxima, nudge to the permissive side); it
  * samples the grid outwards from u_H and stops early instead of sampling all of it.
  *
- * Not thread-safe: work memory is static. One controller per thread.
+ * Not thread-safe: work memory is static. Serialise calls (the Python wrapper holds a lock
+ * per loaded library).
  *
  * Status codes returned by ds_filter / ds_step:
  *   0  u_H permissive, passed through
@@ -44,7 +45,7 @@ static double ds_g(const double *x, double u) {
     ds_res[0] = &out;
     ds_psi_min(ds_arg, ds_res, ds_iw, ds_w, 0);
     out -= DS_MARGIN;
-    return isfinite(out) ? out : -INFINITY;
+    return isnan(out) ? -INFINITY : out;
 }
 
 static int ds_within_bounds(const double *u) {
@@ -54,9 +55,13 @@ static int ds_within_bounds(const double *u) {
     return 1;
 }
 
+/* Minimum that propagates NaN (a NaN psi never certifies an input). */
 static double ds_min(const double *v, int n) {
     double m = v[0];
-    for (int i = 1; i < n; ++i) m = v[i] < m ? v[i] : m;
+    for (int i = 0; i < n; ++i) {
+        if (isnan(v[i])) return NAN;
+        m = v[i] < m ? v[i] : m;
+    }
     return m;
 }
 
@@ -174,8 +179,14 @@ static double ds_peak_g[DS_GRID];
 static int ds_have;
 static double ds_found, ds_best_dist, ds_uh;
 
+/* Is u a better answer: nearer u_H, or as near and smaller (the Python solver's rule). */
+static int ds_better(double u) {
+    double d = fabs(u - ds_uh);
+    return !ds_have || d < ds_best_dist || (d == ds_best_dist && u < ds_found);
+}
+
 static void ds_offer(const double *x, double r) {
-    if (ds_g(x, r) >= 0.0 && (!ds_have || fabs(r - ds_uh) < ds_best_dist)) {
+    if (ds_g(x, r) >= 0.0 && ds_better(r)) {
         ds_found = r;
         ds_best_dist = fabs(r - ds_uh);
         ds_have = 1;
@@ -206,13 +217,10 @@ static void ds_peak(const double *x, int i) {
 static void ds_point(const double *x, int i) {
     ds_vals[i] = ds_g(x, ds_grid[i]);
     ds_known[i] = 1;
-    if (ds_vals[i] >= 0.0) {
-        double d = fabs(ds_grid[i] - ds_uh);
-        if (!ds_have || d < ds_best_dist) {
-            ds_found = ds_grid[i];
-            ds_best_dist = d;
-            ds_have = 1;
-        }
+    if (ds_vals[i] >= 0.0 && ds_better(ds_grid[i])) {
+        ds_found = ds_grid[i];
+        ds_best_dist = fabs(ds_grid[i] - ds_uh);
+        ds_have = 1;
     }
 }
 

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import numbers
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import casadi as ca
@@ -75,6 +76,14 @@ def relative_degree(
     RelativeDegreeError
         If no finite relative degree up to ``max_degree`` exists.
     """
+    if not isinstance(system, DiscreteSystem):
+        raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
+    if not isinstance(h_expr, ca.SX) or h_expr.numel() != 1:
+        raise InvalidInputError("h_expr must be a scalar casadi.SX expression of system.x_sym")
+    if isinstance(n_samples, bool) or not isinstance(n_samples, numbers.Integral) or (
+        n_samples < 1
+    ):
+        raise InvalidInputError(f"n_samples must be a positive integer, got {n_samples!r}")
     x, u = system.x_sym, system.u_sym
     limit = system.n_x + 2 if max_degree is None else as_nonnegative_int(max_degree, "max_degree")
     h_fun = ca.Function("h", [x], [h_expr])
@@ -190,9 +199,14 @@ class HighOrderCBF:
         self.relative_degree = relative_degree(
             system, h_expr, max_degree=max_relative_degree, sample_states=sample_states
         )
-        if isinstance(alphas, (ClassKFunction, int, float)) or callable(alphas):
-            alphas = [alphas]
-        alphas = list(alphas)
+        given: Any = alphas
+        if isinstance(given, (ClassKFunction, numbers.Real)) or callable(given):
+            given = [given]
+        if given is None or isinstance(given, (str, bytes)) or not isinstance(given, Iterable):
+            raise InvalidInputError(
+                f"alphas must be a sequence of class-K functions or gains, got {alphas!r}"
+            )
+        alphas = list(given)
         r = self.relative_degree
         if len(alphas) != r:
             raise RelativeDegreeError(

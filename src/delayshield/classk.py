@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from ._tracing import trace
-from .errors import NotClassKError
+from .errors import InvalidInputError, NotClassKError
 
 __all__ = ["ClassKFunction", "Custom", "Linear", "Tanh", "check_class_k"]
 
@@ -106,6 +106,8 @@ class Tanh(ClassKFunction):
 
     def __post_init__(self) -> None:
         try:
+            if isinstance(self.a, bool) or isinstance(self.scale, bool):
+                raise TypeError("bool")
             a, s = float(self.a), float(self.scale)
         except (TypeError, ValueError):
             raise NotClassKError(
@@ -187,6 +189,11 @@ def check_class_k(
     """
     if not callable(alpha):
         raise NotClassKError(f"an alpha must be callable, got {type(alpha).__name__}")
+    if not (isinstance(sample_range, (int, float)) and math.isfinite(sample_range)
+            and sample_range > 1e-6):
+        raise InvalidInputError(
+            f"sample_range must be a finite number > 1e-6, got {sample_range!r}"
+        )
     grid = np.concatenate(
         [-np.logspace(-6, np.log10(sample_range), n_samples // 2)[::-1], [0.0],
          np.logspace(-6, np.log10(sample_range), n_samples // 2)]
@@ -233,7 +240,9 @@ def as_class_k(alpha: Any, position: int) -> ClassKFunction:
     """Accept a :class:`ClassKFunction`, a float ``a`` (meaning ``Linear(a)``) or a callable."""
     if isinstance(alpha, ClassKFunction):
         return alpha
-    if isinstance(alpha, (int, float, np.integer, np.floating)) and not isinstance(alpha, bool):
+    if isinstance(alpha, bool):
+        raise NotClassKError(f"alpha_{position} must not be a bool, got {alpha!r}")
+    if isinstance(alpha, (int, float, np.integer, np.floating)):
         return Linear(float(alpha))
     if callable(alpha):
         return Custom(alpha, name=f"alpha_{position}")

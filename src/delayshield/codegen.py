@@ -21,6 +21,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import threading
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -30,7 +31,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import DelayShieldError
+from .errors import DelayShieldError, InvalidInputError
 
 if TYPE_CHECKING:
     from .controller import SafeController
@@ -181,6 +182,8 @@ def export_c(controller: SafeController, path: str | Path) -> list[Path]:
     Returns the written paths.
     """
     target = Path(path)
+    if target.exists() and not target.is_dir():
+        raise InvalidInputError(f"export_c needs a folder, but {str(target)!r} is a file")
     target.mkdir(parents=True, exist_ok=True)
     written = []
     for name, text in generate_sources(controller).items():
@@ -213,8 +216,24 @@ def _compile(sources: dict[str, str], compiler: str) -> Path:
     return lib
 
 
+_LIBRARY_LOCKS: dict[str, threading.Lock] = {}
+_LOCKS_GUARD = threading.Lock()
+
+
+def _library_lock(path: Path) -> threading.Lock:
+    """One lock per loaded library: its work memory is static and shared by every
+    controller with the same configuration (the process loads a library once)."""
+    with _LOCKS_GUARD:
+        return _LIBRARY_LOCKS.setdefault(str(path), threading.Lock())
+
+
 class NativeStep:
     """The compiled controller step, called through :mod:`ctypes` with preallocated buffers.
+
+    Controllers with the same configuration share one loaded library and its static work
+    memory; each call holds that library's lock, so controllers may run in different
+    threads (their native calls are serialised). One controller must not be stepped from
+    two threads at once (its buffers are its own state).
 
     Parameters
     ----------
@@ -240,6 +259,7 @@ class NativeStep:
         self.library_path = _compile(self.sources, cc)
         lib = ctypes.CDLL(str(self.library_path))
         self._lib = lib
+        self._lock = _library_lock(self.library_path)
         system = controller.system
         self.n_x, self.n_u, self.m = system.n_x, system.n_u, len(controller.shield.barriers)
         self.has_nominal = controller.nominal_function is not None
@@ -277,25 +297,29 @@ class NativeStep:
 
         ``buf`` (``(n_u, tau)``, Fortran order) is updated in place on status 0 or 1.
         """
-        self.x[:] = x
-        return int(self._step(self._px, buf.ctypes.data, self._pstep_out))
+        with self._lock:
+            self.x[:] = x
+            return int(self._step(self._px, buf.ctypes.data, self._pstep_out))
 
     def predict(self, x: NDArray[np.float64], buf: NDArray[np.float64]) -> NDArray[np.float64]:
         """``ds_predict_state``; returns a view of :attr:`xhat`."""
-        self.x[:] = x
-        self._predict(self._px, buf.ctypes.data, self._pxhat)
-        return self.xhat
+        with self._lock:
+            self.x[:] = x
+            self._predict(self._px, buf.ctypes.data, self._pxhat)
+            return self.xhat
 
     def filter(self, x: NDArray[np.float64], uh: NDArray[np.float64]) -> int:
         """``ds_filter``; results (``u``, then the ``psi`` values) in :attr:`filter_out`."""
-        self.x[:] = x
-        self.uh[:] = uh
-        return int(self._filter(self._px, self._puh, self._pfilter_out))
+        with self._lock:
+            self.x[:] = x
+            self.uh[:] = uh
+            return int(self._filter(self._px, self._puh, self._pfilter_out))
 
     def push(self, buf: NDArray[np.float64], u: NDArray[np.float64]) -> None:
         """``ds_push``: shift ``u`` into the buffer."""
-        self.uh[:] = u
-        self._push(buf.ctypes.data, self._puh)
+        with self._lock:
+            self.uh[:] = u
+            self._push(buf.ctypes.data, self._puh)
 
     def raw_pointers(self) -> dict[str, Any]:
         """Addresses and functions for benchmarks that call the library directly."""

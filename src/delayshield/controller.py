@@ -55,7 +55,8 @@ class ControlStep:
     certified : bool
         ``psi_r(x_predicted, u) >= margin - tol`` was verified.
     psi : float
-        ``psi_r(x_predicted, u)``.
+        ``min_i psi_r^i(x_predicted, u)``; in mode ``"augmented"`` the augmented barrier's
+        ``psi_{r+tau}`` at ``[x(t), u(t-tau), ..., u(t-1)]``.
     x_predicted : (n_x,) ndarray
         ``xhat(t + tau)`` (eq. 18); the measured state in ``uncompensated`` mode.
     """
@@ -199,9 +200,10 @@ class SafeController:
             chosen = list(alphas) if alphas is not None else [
                 *b.alphas, *([b.alphas[-1]] * self.delay)]
             barriers.append(HighOrderCBF(aug, h_tau, chosen, name=f"{b.name} (augmented)"))
-        plant = self.shield
-        return Shield(barriers, on_infeasible=plant.on_infeasible, margin=plant.margin,
-                      tol=plant.tol)
+        settings = dict(self.shield.settings)
+        if settings["solver"] == "scalar" and self.system.n_u != 1:
+            settings["solver"] = "auto"
+        return Shield(barriers, **settings)
 
     def _symbolic_nominal(self, nominal: Any, trace_nominal: bool) -> ca.Function | None:
         x = self.system.x_sym
@@ -283,7 +285,7 @@ class SafeController:
                 raise ShieldInfeasible(
                     f"Step 2: no permissive initial input u({k - self.delay}) at predicted "
                     f"state {x.tolist()}",
-                    state=x, best_input=result.u, psi=result.psi,
+                    state=x, best_input=result.u, psi=result.psi, psi_values=result.psi_values,
                 )
             inputs[k] = result.u
             x = self.system.step(x, result.u)
@@ -347,8 +349,10 @@ class SafeController:
         if self.mode == "no_shield":
             self.predictor.push_validated(u_h)
             psi = float(self.shield.psi_values(x_pred, u_h).min())
+            permissive = bool(psi >= self.shield.margin - self.shield.tol
+                              and self.shield._within_bounds(u_h))
             return ControlStep(u=u_h, u_nominal=u_h.copy(), modified=False,
-                               certified=psi >= self.shield.margin, psi=psi, x_predicted=x_pred)
+                               certified=permissive, psi=psi, x_predicted=x_pred)
         if self.augmented_shield is not None:
             x_tau = np.concatenate([xv, self.predictor.matrix[:, : self.delay].ravel(order="F")])
             result = self.augmented_shield.filter_validated(x_tau, u_h)

@@ -161,7 +161,12 @@ class Predictor:
 
     def reset(self, inputs: Iterable[Any]) -> None:
         """Load the buffer with ``tau`` inputs ``u(-tau), ..., u(-1)`` (Step 2)."""
-        rows = [as_vector(v, self.system.n_u, "initial input") for v in inputs]
+        if inputs is None or isinstance(inputs, (str, bytes)):
+            raise InvalidInputError(f"inputs must be a sequence of {self.tau} inputs")
+        try:
+            rows = [as_vector(v, self.system.n_u, "initial input") for v in inputs]
+        except TypeError:
+            raise InvalidInputError(f"inputs must be a sequence of {self.tau} inputs") from None
         if len(rows) != self.tau:
             raise InvalidInputError(
                 f"the predictor needs {self.tau} initial inputs, got {len(rows)}"
@@ -224,8 +229,13 @@ def in_induced_safe_set(barrier: HighOrderCBF, x_tau: Any, tol: float = 0.0) -> 
     ``v_1 in K(x)`` and each ``v_j`` is permissive at the state reached by
     ``v_1..v_{j-1}``. ``tau`` is inferred from the length of ``x_tau``.
     """
+    if not isinstance(barrier, HighOrderCBF):
+        raise InvalidInputError(f"barrier must be a HighOrderCBF, got {type(barrier).__name__}")
     system = barrier.system
-    arr = np.asarray(x_tau, dtype=float).reshape(-1)
+    try:
+        arr = np.asarray(x_tau, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"x_tau must be a real vector, got {x_tau!r}") from None
     extra = arr.size - system.n_x
     if extra < 0 or extra % system.n_u:
         raise InvalidInputError(

@@ -146,7 +146,26 @@ class Shield:
             isinstance(tol, (int, float)) and math.isfinite(tol) and tol >= 0
         ):
             raise InvalidInputError(f"tol must be a finite number >= 0, got {tol!r}")
+        if isinstance(search_radius, bool) or not (
+            isinstance(search_radius, (int, float)) and math.isfinite(search_radius)
+            and search_radius > 0
+        ):
+            raise InvalidInputError(
+                f"search_radius must be a finite number > 0, got {search_radius!r}"
+            )
+        if isinstance(grid_points, bool) or not isinstance(grid_points, (int, np.integer)) or (
+            grid_points < 4
+        ):
+            raise InvalidInputError(f"grid_points must be an integer >= 4, got {grid_points!r}")
         self.barriers: tuple[HighOrderCBF, ...] = tuple(items)
+        self.settings: dict[str, Any] = {
+            "solver": solver if isinstance(solver, str) else "auto",
+            "on_infeasible": on_infeasible, "margin": float(margin), "tol": float(tol),
+            "search_radius": float(search_radius), "grid_points": int(grid_points),
+            "solver_options": solver_options,
+        }
+        """The constructor settings (a custom solver object is recorded as ``"auto"``), so
+        that a shield with the same configuration can be built on other barriers."""
         self.barrier = items[0]
         self.system = system
         self.on_infeasible: InfeasiblePolicy = on_infeasible
@@ -155,8 +174,15 @@ class Shield:
         x, u = system.x_sym, system.u_sym
         values = ca.vertcat(*[b.psi_r_function(x, u) for b in items])
         self.constraints = ca.Function("psi_r_all", [x, u], [values], ["x", "u"], ["psi"])
-        self.min_constraint = ca.Function("psi_r_min", [x, u], [ca.mmin(values)], ["x", "u"],
-                                          ["psi"])
+        # min_i psi_r^i, with NaN in any barrier meaning "not permissive" (-inf): CasADi's
+        # min, like C's fmin, would silently skip a NaN entry. (``v >= -inf`` is false only
+        # for NaN; CasADi would simplify the usual ``v != v`` away.)
+        all_numbers = values[0] >= -ca.inf
+        for i in range(1, values.numel()):
+            all_numbers = ca.logic_and(all_numbers, values[i] >= -ca.inf)
+        self.min_constraint = ca.Function(
+            "psi_r_min", [x, u], [ca.if_else(all_numbers, ca.mmin(values), -ca.inf)],
+            ["x", "u"], ["psi"])
         self._fast_constraints = FastFunction(self.constraints)
         self._lower, self._upper = system.lower_bounds, system.upper_bounds
         self._bounded = system.has_input_bounds
@@ -187,13 +213,16 @@ class Shield:
                 )
             return ScalarExactSolver(self.min_constraint, float(lb[0]), float(ub[0]),
                                      margin=self.margin, search_radius=search_radius,
-                                     grid_points=grid_points)
+                                     grid_points=int(grid_points))
         plugin = "ipopt" if solver.endswith("ipopt") else "sqpmethod"
         multistart = solver.startswith("multistart")
         # Multi-start seeds the previous answer as a start of its own; multipliers carried
         # over from another state would mislead the other starts.
-        local = NLPSolver(self.constraints, lb, ub, margin=self.margin, plugin=plugin,
-                          options=options, warm_start=not multistart)
+        try:
+            local = NLPSolver(self.constraints, lb, ub, margin=self.margin, plugin=plugin,
+                              options=options, warm_start=not multistart)
+        except RuntimeError as exc:  # CasADi refuses unknown or ill-typed options
+            raise InvalidInputError(f"solver_options refused by CasADi's {plugin}: {exc}") from None
         if multistart:
             return MultiStartSolver(local, search_radius=search_radius)
         return local
@@ -230,6 +259,7 @@ class Shield:
         candidates = [start, np.asarray(best.u, dtype=float).reshape(-1)]
         scores = [float(np.min(self._fast_constraints(xv, c)[0])) if np.all(np.isfinite(c))
                   else -math.inf for c in candidates]
+        scores = [-math.inf if math.isnan(v) else v for v in scores]
         return candidates[int(np.argmax(scores))]
 
     def filter(self, x: Any, u_nominal: Any) -> ShieldResult:
@@ -264,7 +294,7 @@ class Shield:
         """:meth:`filter` for arguments already validated as finite float vectors (no copies)."""
         values = self._fast_constraints(xv, uh)[0]
         if values.min() >= self.margin and self._within_bounds(uh):
-            return ShieldResult(u=uh, u_nominal=uh, modified=False, certified=True,
+            return ShieldResult(u=uh, u_nominal=uh.copy(), modified=False, certified=True,
                                 feasible=True, psi=float(values.min()), psi_values=values.copy())
         return self._project(xv, uh)
 

@@ -163,6 +163,16 @@ def simulate(
     """
     if not isinstance(system, DiscreteSystem):
         raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
+    if not (callable(getattr(controller, "reset", None))
+            and callable(getattr(controller, "step", None))):
+        raise InvalidInputError(
+            f"controller must have reset(x0) and step(x) methods, got {type(controller).__name__}"
+        )
+    ctrl_system = getattr(controller, "system", None)
+    if isinstance(ctrl_system, DiscreteSystem) and ctrl_system.n_u != system.n_u:
+        raise InvalidInputError(
+            f"the controller's model has n_u = {ctrl_system.n_u}, the plant n_u = {system.n_u}"
+        )
     steps = as_nonnegative_int(steps, "steps")
     delay = as_nonnegative_int(delay, "delay")
     x = as_vector(x0, system.n_x, "x0")
@@ -201,8 +211,10 @@ def simulate(
     for t in range(steps):
         try:
             decision = controller.step(x)
-        except ShieldInfeasible:
-            stop_reason, stop_step = "no_permissive_input", t
+        except ShieldInfeasible as exc:
+            # a prediction that blew up is divergence, not a lack of permissive inputs
+            finite = exc.state is None or bool(np.all(np.isfinite(exc.state)))
+            stop_reason, stop_step = ("no_permissive_input" if finite else "diverged"), t
             break
         u = np.asarray(decision.u, dtype=float).reshape(n_u)
         if delay:

@@ -25,10 +25,21 @@ def _parse_bounds(bounds: BoundsLike | None, n_u: int) -> tuple[FloatArray, Floa
         raise InvalidInputError(
             f"input_bounds must be a pair (lower, upper), got {bounds!r}"
         ) from None
-    lb = np.broadcast_to(np.asarray(lower, dtype=float), (n_u,)).copy()
-    ub = np.broadcast_to(np.asarray(upper, dtype=float), (n_u,)).copy()
+    try:
+        lb = np.broadcast_to(np.asarray(lower, dtype=float), (n_u,)).copy()
+        ub = np.broadcast_to(np.asarray(upper, dtype=float), (n_u,)).copy()
+    except (TypeError, ValueError):
+        raise InvalidInputError(
+            f"input_bounds must be (lower, upper) with scalars or arrays of shape ({n_u},), "
+            f"got {bounds!r}"
+        ) from None
     if np.any(np.isnan(lb)) or np.any(np.isnan(ub)):
         raise InvalidInputError("input_bounds must not contain NaN")
+    if np.any(lb == np.inf) or np.any(ub == -np.inf):
+        raise InvalidInputError(
+            f"input_bounds: a lower bound of +inf or an upper bound of -inf leaves no input, "
+            f"got lower={lb}, upper={ub}"
+        )
     if np.any(lb > ub):
         raise InvalidInputError(f"input_bounds need lower <= upper, got lower={lb}, upper={ub}")
     return lb, ub
@@ -133,7 +144,9 @@ class DiscreteSystem:
         input_bounds, name
             As for :class:`DiscreteSystem`.
         """
-        if not np.isfinite(dt) or dt <= 0:
+        if isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating)) or (
+            not np.isfinite(dt) or dt <= 0
+        ):
             raise InvalidInputError(f"dt must be a positive finite number, got {dt!r}")
         x = ca.SX.sym("x", as_nonnegative_int(n_x, "n_x", allow_zero=False))
         u = ca.SX.sym("u", as_nonnegative_int(n_u, "n_u", allow_zero=False))

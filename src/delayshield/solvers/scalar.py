@@ -136,6 +136,12 @@ def _grid_function(psi_min: ca.Function, n: int) -> ca.Function:
     return fn
 
 
+def _closer(u: float, best: float, u_h: float) -> bool:
+    """Is ``u`` a better answer than ``best``: nearer ``u_h``, or as near and smaller."""
+    d, d_best = abs(u - u_h), abs(best - u_h)
+    return d < d_best or (d == d_best and u < best)
+
+
 def _distance(point: float, a: float, b: float) -> float:
     """Distance from ``point`` to the interval between ``a`` and ``b``."""
     lo, hi = (a, b) if a <= b else (b, a)
@@ -179,8 +185,14 @@ class ScalarExactSolver:
             raise InvalidInputError("ScalarExactSolver needs a system with exactly one input")
         if not (math.isfinite(search_radius) and search_radius > 0):
             raise InvalidInputError(f"search_radius must be positive, got {search_radius!r}")
-        if isinstance(grid_points, bool) or not isinstance(grid_points, int) or grid_points < 4:
+        if isinstance(grid_points, bool) or not isinstance(grid_points, (int, np.integer)) or (
+            grid_points < 4
+        ):
             raise InvalidInputError(f"grid_points must be an integer >= 4, got {grid_points!r}")
+        if math.isnan(lower) or math.isnan(upper) or lower > upper or lower == math.inf or (
+            upper == -math.inf
+        ):
+            raise InvalidInputError(f"bounds must satisfy lower <= upper, got ({lower}, {upper})")
         self.psi_min = psi_min
         self.lower = float(lower)
         self.upper = float(upper)
@@ -213,13 +225,13 @@ class ScalarExactSolver:
         assert self._batch is not None
         self._evaluations += grid.size
         values = self._batch(x, grid)[0] - self.margin
-        values[~np.isfinite(values)] = -np.inf
+        values[np.isnan(values)] = -np.inf
         return values
 
     def _g(self, x: FloatArray, u: float) -> float:
         self._evaluations += 1
         value = self._point.scalar(x, u) - self.margin
-        return value if math.isfinite(value) else -math.inf
+        return -math.inf if math.isnan(value) else value
 
     def _to_permissive_side(self, x: FloatArray, root: float, safe_end: float) -> float:
         """Move ``root`` towards ``safe_end`` until ``g >= 0`` exactly (a few ulps at most)."""
@@ -276,7 +288,8 @@ class ScalarExactSolver:
                 cells.append((_distance(u_h, a, peak), a, peak, float(values[i - 1]), g_peak))
                 cells.append((_distance(u_h, peak, b), peak, b, g_peak, float(values[i + 1])))
 
-        # The nearest permissive grid point bounds the search.
+        # The nearest permissive grid point bounds the search (on a tie the smaller u: the
+        # grid is sorted and argmin takes the first).
         best_found: float | None = None
         if ok.any():
             idx = np.flatnonzero(ok)
@@ -286,9 +299,7 @@ class ScalarExactSolver:
             if best_found is not None and dist >= abs(best_found - u_h):
                 break
             root = self._root(x, a, b, ga, gb)
-            if self._g(x, root) >= 0.0 and (
-                best_found is None or abs(root - u_h) < abs(best_found - u_h)
-            ):
+            if self._g(x, root) >= 0.0 and (best_found is None or _closer(root, best_found, u_h)):
                 best_found = root
         if best_found is not None:
             psi = self._g(x, best_found) + self.margin
