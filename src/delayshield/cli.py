@@ -109,7 +109,52 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="robust margin: require psi_r >= DELTA (default: 0)")
     run.add_argument("--json", action="store_true",
                      help="print the summary as JSON on stdout instead of a text report")
+    sw = sub.add_parser(
+        "sweep",
+        help="run a parameter sweep from a TOML file (grid x Monte Carlo, resumable)",
+        description=(
+            "Run every configuration of the [grid] table of CONFIG.toml (modes, tau, alphas, "
+            "T, mismatch, disturbance, delay_mismatch, margin) on every initial state of "
+            "[initial_states]. One CSV row per rollout is appended to DIR/rollouts.csv as it "
+            "finishes; --resume continues an interrupted sweep. Aggregates per configuration go "
+            "to DIR/aggregates.json and DIR/aggregates.md. See delayshield.experiments.sweep "
+            "for the file format."
+        ),
+        epilog="exit code 0 on success, 3 when the configuration is refused",
+    )
+    sw.add_argument("config", metavar="CONFIG.toml", help="the sweep file")
+    _add_execution_options(sw)
+    st = sub.add_parser(
+        "study",
+        help="run a shipped study: delay, alphas or robustness (table + figures)",
+        description=(
+            "delay: unicycle, tau in {0,1,2,3,5,8}, compensated vs uncompensated vs augmented "
+            "vs no_shield (default 200 rollouts). alphas: proposed (2 alphas) vs augmented "
+            "(2 + tau alphas) over a grid of alphas, with the size of the region where each "
+            "has a permissive input (default 100). robustness: speed mismatch, bounded "
+            "disturbance and delay mismatch, with and without a robust margin (default 100). "
+            "Writes study.json, study.md and PNG figures to --out."
+        ),
+        epilog="exit code 0 on success, 3 when the configuration is refused",
+    )
+    st.add_argument("name", choices=["delay", "alphas", "robustness"], help="which study")
+    st.add_argument("--rollouts", type=_non_negative_int, default=None, metavar="N",
+                    help="initial states per configuration (default: the study's)")
+    _add_execution_options(st)
     return parser
+
+
+def _add_execution_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run in DIR (keeps finished rollouts)")
+    p.add_argument("--workers", type=_non_negative_int, default=None, metavar="N",
+                   help="local worker processes (default: CPU count; 0 = in this process)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on Dask: 'local:N' starts a local cluster with N workers, "
+                        "anything else is a scheduler address (needs the 'dist' extra)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--json", action="store_true", help="print the result rows as JSON")
 
 
 def _report(name: str, run: dict[str, object]) -> str:
@@ -155,6 +200,39 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return _emit(args.json, header, result.summary(), paths, result.compensated.is_safe)
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .experiments.sweep import SweepConfig, markdown_table, run_sweep
+
+    config = SweepConfig.from_toml(args.config)
+    result = run_sweep(config, args.out, resume=args.resume, workers=args.workers,
+                       scheduler=args.scheduler, progress=not args.no_progress)
+    if args.json:
+        print(json.dumps(result.aggregates, indent=2))
+    else:
+        print(f"delayshield sweep {config.name}: {len(result.rows)} rollouts "
+              f"({result.skipped} resumed) in {len(result.configurations)} configurations")
+        print(markdown_table(result.aggregates), end="")
+        print(f"wrote {result.out_dir / 'rollouts.csv'}, {result.out_dir / 'aggregates.json'}, "
+              f"{result.out_dir / 'aggregates.md'}")
+    return EXIT_OK
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from .experiments.studies import run_study
+    from .experiments.sweep import markdown_table
+
+    result = run_study(args.name, args.out, rollouts=args.rollouts, workers=args.workers,
+                       scheduler=args.scheduler, resume=args.resume,
+                       progress=not args.no_progress)
+    if args.json:
+        print(json.dumps({"study": result.name, "rows": result.rows}, indent=2))
+    else:
+        print(f"delayshield study {result.name}:")
+        print(markdown_table(result.rows), end="")
+        print("wrote " + ", ".join(str(p) for p in result.files.values()))
+    return EXIT_OK
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``delayshield`` console script; returns the exit code."""
     parser = _build_parser()
@@ -164,6 +242,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_reproduce(args)
         if args.command == "run":
             return _cmd_run(args)
+        if args.command == "sweep":
+            return _cmd_sweep(args)
+        if args.command == "study":
+            return _cmd_study(args)
     except DelayShieldError as exc:
         print(f"delayshield: error: {exc}", file=sys.stderr)
         return EXIT_ERROR

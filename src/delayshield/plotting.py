@@ -7,8 +7,10 @@ returns the figure; :func:`save` writes it where the caller asks.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -16,7 +18,7 @@ from matplotlib.patches import Circle
 
 from .simulate import Trajectory
 
-__all__ = ["plot_shield_activity", "plot_xy", "save"]
+__all__ = ["plot_rate_curves", "plot_safety_heatmap", "plot_shield_activity", "plot_xy", "save"]
 
 Disc = tuple[float, float, float]
 
@@ -110,3 +112,83 @@ def save(fig: Figure, path: str | Path, dpi: int = 150) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(target, dpi=dpi)
     return target
+
+
+def _value(row: Mapping[str, Any], key: str) -> Any:
+    if key in row:
+        return row[key]
+    return row["params"][key]
+
+
+def plot_rate_curves(
+    rows: Sequence[Mapping[str, Any]],
+    x_key: str,
+    y_key: str,
+    *,
+    group: str | None = None,
+    title: str = "",
+) -> Figure:
+    """Curves of a study metric (``y_key``) against a parameter (``x_key``), one per mode.
+
+    Keys are looked up in the row, then in its ``params``; ``group`` adds a second key to
+    the curve labels (e.g. ``"margin"``).
+    """
+    fig = Figure(figsize=(6.5, 4.0), layout="constrained")
+    ax = fig.add_subplot()
+    curves: dict[str, list[tuple[float, float]]] = {}
+    for r in rows:
+        label = str(r["mode"]) if group is None else f"{r['mode']}, {group}={_value(r, group)}"
+        curves.setdefault(label, []).append((float(_value(r, x_key)), float(_value(r, y_key))))
+    for label, pts in curves.items():
+        pts.sort()
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=label)
+    ax.set_xlabel(x_key)
+    ax.set_ylabel(y_key.replace("_", " "))
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
+    return fig
+
+
+def plot_safety_heatmap(
+    rollout_rows: Sequence[Mapping[str, Any]],
+    *,
+    tau: int,
+    axes: tuple[int, int] = (1, 2),
+    labels: tuple[str, str] = ("x0[1]", "x0[2]"),
+    bins: int = 6,
+    title: str = "",
+) -> Figure:
+    """Fraction of safe rollouts over two initial-state components, one panel per mode."""
+    rows = [r for r in rollout_rows if int(r["tau"]) == tau]
+    modes = sorted({str(r["mode"]) for r in rows})
+    fig = Figure(figsize=(3.2 * max(len(modes), 1), 3.4), layout="constrained")
+    if not rows:
+        fig.add_subplot().set_title("no rollouts")
+        return fig
+    x0 = np.array([json.loads(r["x0"]) if isinstance(r["x0"], str) else r["x0"] for r in rows])
+    a, b = x0[:, axes[0]], x0[:, axes[1]]
+    edges_a = np.linspace(a.min(), a.max() + 1e-12, bins + 1)
+    edges_b = np.linspace(b.min(), b.max() + 1e-12, bins + 1)
+    image = None
+    for k, mode in enumerate(modes):
+        ax = fig.add_subplot(1, len(modes), k + 1)
+        sel = np.array([str(r["mode"]) == mode for r in rows])
+        safe = np.array([bool(r["safe"]) for r in rows])[sel]
+        total, _, _ = np.histogram2d(a[sel], b[sel], bins=(edges_a, edges_b))
+        good, _, _ = np.histogram2d(a[sel][safe], b[sel][safe], bins=(edges_a, edges_b))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            frac = np.where(total > 0, good / total, np.nan)
+        image = ax.imshow(frac.T, origin="lower", aspect="auto", vmin=0.0, vmax=1.0,
+                          extent=(edges_a[0], edges_a[-1], edges_b[0], edges_b[-1]),
+                          cmap="RdYlGn")
+        ax.set_title(mode, fontsize=9)
+        ax.set_xlabel(labels[0])
+        if k == 0:
+            ax.set_ylabel(labels[1])
+    if image is not None:
+        fig.colorbar(image, ax=fig.axes, label="safe fraction", shrink=0.8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
@@ -120,6 +121,8 @@ def simulate(
     x0: Any,
     steps: int,
     delay: int,
+    *,
+    disturbance: Callable[[int, NDArray[np.float64]], Any] | None = None,
 ) -> Trajectory:
     """Run the closed loop ``x(t+1) = f(x(t), u(t - delay))`` for ``steps`` steps (eq. 8).
 
@@ -144,6 +147,9 @@ def simulate(
         Number of steps.
     delay : int
         The plant's input delay ``tau``.
+    disturbance : callable, optional
+        ``w = disturbance(t, x(t))`` (``(n_x,)``) is added to the plant's next state:
+        ``x(t+1) = f(x(t), u(t - delay)) + w`` (model error the controller does not know).
 
     Returns
     -------
@@ -222,7 +228,10 @@ def simulate(
             u_applied = buffer.popleft()
         else:
             u_applied = u
-        x = system.step(x, u_applied)
+        x_next = system.step(x, u_applied)
+        if disturbance is not None:
+            x_next = x_next + as_vector(disturbance(t, x), n_x, "disturbance(t, x)")
+        x = x_next
         inputs[t], applied[t] = u, u_applied
         nominal[t] = np.asarray(decision.u_nominal, dtype=float).reshape(n_u)
         predicted[t] = np.asarray(decision.x_predicted, dtype=float).reshape(n_x)

@@ -9,9 +9,10 @@ from ._scenario import Scenario, disc_barrier
 
 __all__ = ["SCENARIOS", "Scenario", "bicycle", "disc_barrier", "double_integrator", "unicycle"]
 
-SCENARIOS: dict[str, Callable[[], Scenario]] = {
+SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "unicycle": unicycle.make_scenario,
     "bicycle": bicycle.make_scenario,
     "double_integrator": double_integrator.make_scenario,
 }
-"""Scenario factories by name, as used by ``delayshield run NAME``."""
+"""Scenario factories by name (``delayshield run NAME``, sweeps); each takes
+``T``, ``alphas`` and ``mismatch`` (a plant-parameter factor) as keywords."""

@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 from ..barrier import HighOrderCBF
 from ..system import DiscreteSystem
 
-__all__ = ["Scenario", "disc_barrier", "disc_barriers"]
+__all__ = ["Scenario", "disc_barrier", "disc_barriers", "settle_time"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -32,6 +32,14 @@ class Scenario:
         Unsafe discs in the position plane (state components 0 and 1), for figures.
     steps : int
         Default number of closed-loop steps.
+    plant : DiscreteSystem or None
+        The simulated plant when it differs from the controller's model (model mismatch);
+        ``None`` means the model itself.
+    tracking_cost : callable
+        ``cost(states) -> float``, the scenario's performance measure of a run.
+    converged_at : callable
+        ``converged_at(states) -> int or None``: first step after which the run stays at
+        its target.
     """
 
     name: str
@@ -41,6 +49,23 @@ class Scenario:
     x0: NDArray[np.float64]
     obstacles: tuple[tuple[float, float, float], ...]
     steps: int
+    plant: DiscreteSystem | None = None
+    tracking_cost: Callable[[NDArray[np.float64]], float] | None = None
+    converged_at: Callable[[NDArray[np.float64]], int | None] | None = None
+
+    @property
+    def plant_system(self) -> DiscreteSystem:
+        """The plant to simulate (``plant`` or, without mismatch, ``system``)."""
+        return self.plant if self.plant is not None else self.system
+
+
+def settle_time(error: NDArray[np.float64], tol: float) -> int | None:
+    """First index from which ``|error| <= tol`` holds to the end (``None`` if never)."""
+    bad = np.flatnonzero(np.abs(error) > tol)
+    if bad.size == 0:
+        return 0
+    first = int(bad[-1]) + 1
+    return first if first < error.shape[0] else None
 
 
 def disc_barrier(

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..barrier import HighOrderCBF
 from ..system import DiscreteSystem
-from ._scenario import Scenario, disc_barriers
+from ._scenario import Scenario, disc_barriers, settle_time
 
 __all__ = [
     "ACCEL_LIMIT",
@@ -100,8 +100,22 @@ nominal = make_nominal()
 """The default nominal controller (goal ``(8, 0)``, ``v_ref = 1.5``)."""
 
 
-def make_scenario(T: float = T) -> Scenario:
-    """The ``bicycle`` scenario of ``delayshield run``: three obstacles between start and goal."""
+def make_scenario(
+    T: float = T,
+    alphas: tuple[float, ...] = ALPHAS,
+    mismatch: float = 1.0,
+) -> Scenario:
+    """The ``bicycle`` scenario: three obstacles between start and goal.
+
+    ``mismatch`` scales the plant's wheelbase. Tracking cost: ``sum_t |p(t) - goal|^2``;
+    converged when within 0.5 of the goal from then on.
+    """
     system = make_system(T=T)
-    return Scenario(name="bicycle", system=system, barriers=make_barriers(system),
-                    nominal=nominal, x0=X0.copy(), obstacles=OBSTACLES, steps=300)
+    plant = None if mismatch == 1.0 else make_system(T=T, L=WHEELBASE * mismatch)
+    return Scenario(
+        name="bicycle", system=system, barriers=make_barriers(system, alphas=alphas),
+        nominal=nominal, x0=X0.copy(), obstacles=OBSTACLES, steps=300, plant=plant,
+        tracking_cost=lambda states: float(np.sum((states[:, :2] - GOAL) ** 2)),
+        converged_at=lambda states: settle_time(
+            np.linalg.norm(states[:, :2] - GOAL, axis=1), 0.5),
+    )

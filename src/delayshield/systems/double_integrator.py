@@ -17,7 +17,7 @@ import numpy as np
 
 from ..barrier import HighOrderCBF
 from ..system import DiscreteSystem
-from ._scenario import Scenario, disc_barriers
+from ._scenario import Scenario, disc_barriers, settle_time
 
 __all__ = ["A_MAX", "GOAL", "OBSTACLES", "X0", "make_barriers", "make_scenario", "make_system",
            "nominal"]
@@ -30,11 +30,12 @@ OBSTACLES: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 1.0),)
 ALPHAS = (0.1, 0.1)
 
 
-def make_system(T: float = T, a_max: float = A_MAX) -> DiscreteSystem:
-    """The double integrator with ``|a_x|, |a_y| <= a_max``."""
+def make_system(T: float = T, a_max: float = A_MAX, gain: float = 1.0) -> DiscreteSystem:
+    """The double integrator with ``|a_x|, |a_y| <= a_max`` (actuator ``gain`` on the input)."""
 
     def f(s: Any, u: Any) -> Any:
-        return [s[0] + T * s[2], s[1] + T * s[3], s[2] + T * u[0], s[3] + T * u[1]]
+        return [s[0] + T * s[2], s[1] + T * s[3], s[2] + T * gain * u[0],
+                s[3] + T * gain * u[1]]
 
     return DiscreteSystem(f, n_x=4, n_u=2, input_bounds=(-a_max, a_max),
                           name="double integrator")
@@ -56,8 +57,21 @@ def nominal(s: Any) -> Any:
     return np.stack([ax, ay])
 
 
-def make_scenario(T: float = T) -> Scenario:
-    """The ``double_integrator`` scenario of ``delayshield run``."""
+def make_scenario(
+    T: float = T,
+    alphas: tuple[float, ...] = ALPHAS,
+    mismatch: float = 1.0,
+) -> Scenario:
+    """The ``double_integrator`` scenario; ``mismatch`` scales the plant's actuator gain.
+
+    Tracking cost: ``sum_t |p(t) - goal|^2``; converged within 0.05 of the goal.
+    """
     system = make_system(T=T)
-    return Scenario(name="double_integrator", system=system, barriers=make_barriers(system),
-                    nominal=nominal, x0=X0.copy(), obstacles=OBSTACLES, steps=200)
+    plant = None if mismatch == 1.0 else make_system(T=T, gain=mismatch)
+    return Scenario(
+        name="double_integrator", system=system, barriers=make_barriers(system, alphas=alphas),
+        nominal=nominal, x0=X0.copy(), obstacles=OBSTACLES, steps=200, plant=plant,
+        tracking_cost=lambda states: float(np.sum((states[:, :2] - GOAL) ** 2)),
+        converged_at=lambda states: settle_time(
+            np.linalg.norm(states[:, :2] - GOAL, axis=1), 0.05),
+    )

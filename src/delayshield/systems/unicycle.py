@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from ..barrier import HighOrderCBF
 from ..classk import ClassKFunction
 from ..system import DiscreteSystem
-from ._scenario import Scenario
+from ._scenario import Scenario, settle_time
 
 __all__ = [
     "ALPHAS",
@@ -115,8 +115,23 @@ def paper_psi2(s: Any, u: float, a1: float = 0.5, a2: float = 0.5, T: float = T)
     return float(c + amplitude * np.sin(T * u + s[2] + phi))
 
 
-def make_scenario(T: float = T) -> Scenario:
-    """The paper's example as a ``delayshield run`` scenario (600 steps)."""
+def make_scenario(
+    T: float = T,
+    alphas: Sequence[float | ClassKFunction] = ALPHAS,
+    mismatch: float = 1.0,
+) -> Scenario:
+    """The paper's example as a scenario (600 steps).
+
+    ``mismatch`` scales the plant's speed: the controller's model has ``V = 1``, the
+    simulated plant ``V = mismatch``. Tracking cost: ``sum_t y(t)^2``; converged when
+    ``|y|, |theta| <= 1e-2`` from then on.
+    """
     system = make_system(T=T)
-    return Scenario(name="unicycle", system=system, barriers=(make_barrier(system),),
-                    nominal=nominal, x0=X0.copy(), obstacles=((0.0, 0.0, 1.0),), steps=600)
+    plant = None if mismatch == 1.0 else make_system(T=T, V=mismatch)
+    return Scenario(
+        name="unicycle", system=system, barriers=(make_barrier(system, alphas),),
+        nominal=nominal, x0=X0.copy(), obstacles=((0.0, 0.0, 1.0),), steps=600, plant=plant,
+        tracking_cost=lambda states: float(np.sum(states[:, 1] ** 2)),
+        converged_at=lambda states: settle_time(
+            np.maximum(np.abs(states[:, 1]), np.abs(states[:, 2])), 1e-2),
+    )

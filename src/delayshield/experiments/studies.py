@@ -1,0 +1,231 @@
+"""The shipped studies: ``delay``, ``alphas`` and ``robustness`` (``delayshield study NAME``).
+
+Each study runs one or more sweeps (:mod:`delayshield.experiments.sweep`) and writes
+``study.json`` (``{"study": NAME, "rows": [ROW, ...]}``, one ROW per configuration with
+``mode``, ``tau``, ``params``, ``rollouts``, ``safety_rate``, ``feasibility_rate``,
+``shield_active_fraction``, ``min_h``, ``tracking_cost``), ``study.md`` (the same as a table)
+and its figures, all in the output folder; the sweeps' raw rows stay in sub-folders so that
+an interrupted study resumes.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InvalidInputError
+from .sweep import SweepConfig, markdown_table, run_sweep
+
+__all__ = ["STUDIES", "StudyResult", "feasible_region_fraction", "run_study"]
+
+ROW_KEYS = ("mode", "tau", "params", "rollouts", "safety_rate", "feasibility_rate",
+            "shield_active_fraction", "min_h", "tracking_cost")
+
+# Initial states left of the obstacle (x, y, theta), as in the paper's example.
+_LOW, _HIGH = [-6.0, -1.0, -0.5], [-3.0, 1.0, 0.5]
+
+
+@dataclass(frozen=True, kw_only=True)
+class StudyResult:
+    """A finished study: its rows and the files written."""
+
+    name: str
+    rows: list[dict[str, Any]]
+    files: dict[str, Path]
+
+
+def _row(aggregate: dict[str, Any], **extra_params: Any) -> dict[str, Any]:
+    row = {k: aggregate[k] for k in ROW_KEYS}
+    row["params"] = {**aggregate["params"], **extra_params}
+    return row
+
+
+def _sweep(cfg: SweepConfig, out: Path, opts: dict[str, Any]) -> Any:
+    folder = out / "sweeps" / cfg.name
+    resume = opts.get("resume", False) or (folder / "rollouts.csv").exists()
+    return run_sweep(cfg, folder, resume=resume, workers=opts.get("workers"),
+                     scheduler=opts.get("scheduler"), progress=opts.get("progress", False))
+
+
+def _finish(name: str, rows: list[dict[str, Any]], out: Path,
+            figures: dict[str, Path]) -> StudyResult:
+    study = {"study": name, "rows": rows}
+    (out / "study.json").write_text(json.dumps(study, indent=2, default=float) + "\n")
+    (out / "study.md").write_text(f"# Study `{name}`\n\n" + markdown_table(rows))
+    return StudyResult(name=name, rows=rows,
+                       files={"json": out / "study.json", "md": out / "study.md", **figures})
+
+
+# ------------------------------------------------------------------------------ delay
+def delay_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
+    """Unicycle, tau in {0,1,2,3,5,8}: compensated vs uncompensated vs augmented vs no_shield."""
+    from ..plotting import plot_rate_curves, plot_safety_heatmap, save
+
+    cfg = SweepConfig(name="delay", scenario="unicycle", steps=600,
+                      rollouts=rollouts or 200, seed=0, low=tuple(_LOW), high=tuple(_HIGH),
+                      mode=("compensated", "uncompensated", "augmented", "no_shield"),
+                      tau=tuple(opts.get("taus", (0, 1, 2, 3, 5, 8))))
+    res = _sweep(cfg, out, opts)
+    rows = [_row(a) for a in res.aggregates]
+    figures = {
+        "safety": save(plot_rate_curves(rows, "tau", "safety_rate",
+                                        title="delay study: safety rate vs tau"),
+                       out / "safety_vs_tau.png"),
+        "feasibility": save(plot_rate_curves(rows, "tau", "feasibility_rate",
+                                             title="delay study: feasibility rate vs tau"),
+                            out / "feasibility_vs_tau.png"),
+        "heatmap": save(plot_safety_heatmap(res.rows, tau=2, axes=(1, 2),
+                                            labels=("y(0)", "theta(0)"),
+                                            title="delay study: safe fraction over x(0), tau=2"),
+                        out / "safety_heatmap_tau2.png"),
+    }
+    return _finish("delay", rows, out, figures)
+
+
+# ------------------------------------------------------------------------------ alphas
+def feasible_region_fraction(
+    mode: str, alpha: float, tau: int, samples: int = 400, seed: int = 0
+) -> float:
+    """Fraction of sampled augmented states where the method has a permissive input.
+
+    States ``x_tau = [x, v_1..v_tau]`` are drawn uniformly (position in ``[-2.5, 2.5]^2``,
+    heading in ``[-pi, pi]``, inputs in ``[-10, 10]``). The proposed method counts those in
+    ``C_hat_tau`` (eq. 15) with a permissive input at the predicted state; the augmented
+    method those in the augmented ``C_hat`` with a permissive input for its HOCBF of degree
+    ``2 + tau``. A smaller fraction means a more conservative method.
+    """
+    from ..controller import SafeController
+    from ..delay import in_induced_safe_set
+    from ..shield import Shield
+    from ..systems import unicycle
+
+    system = unicycle.make_system()
+    barrier = unicycle.make_barrier(system, (alpha, alpha))
+    rng = np.random.default_rng([seed, int(alpha * 1000), tau])
+    xs = np.column_stack([rng.uniform(-2.5, 2.5, (samples, 2)),
+                          rng.uniform(-np.pi, np.pi, samples),
+                          rng.uniform(-10.0, 10.0, (samples, tau))])
+    ok = 0
+    if mode == "compensated":
+        shield = Shield(barrier, on_infeasible="best_effort")
+        for x_tau in xs:
+            if not in_induced_safe_set(barrier, x_tau):
+                continue
+            z = x_tau[:3]
+            for v in x_tau[3:]:
+                z = system.step(z, [v])
+            ok += shield.filter(z, [0.0]).feasible
+    else:
+        ctrl = SafeController(system, barrier, unicycle.nominal, delay=tau, mode="augmented",
+                              backend="python", shield=Shield(barrier, on_infeasible="best_effort"))
+        aug_shield = ctrl.augmented_shield
+        assert aug_shield is not None
+        aug_barrier = aug_shield.barriers[0]
+        for x_tau in xs:
+            if aug_barrier.in_safe_set(x_tau):
+                ok += aug_shield.filter(x_tau, [0.0]).feasible
+    return ok / samples
+
+
+def alphas_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
+    """Proposed (2 alphas) vs augmented (2 + tau alphas) over a grid of alphas, tau = 2."""
+    from ..plotting import plot_rate_curves, save
+
+    gains = tuple(opts.get("gains", (0.1, 0.3, 0.5, 0.7, 1.0)))
+    tau = 2
+    cfg = SweepConfig(name="alphas", scenario="unicycle", steps=600, rollouts=rollouts or 100,
+                      seed=1, low=tuple(_LOW), high=tuple(_HIGH),
+                      mode=("compensated", "augmented"), tau=(tau,),
+                      alphas=tuple((a, a) for a in gains))
+    res = _sweep(cfg, out, opts)
+    samples = opts.get("region_samples", 400)
+    rows = []
+    for agg in res.aggregates:
+        a = agg["params"]["alphas"][0]
+        n_alphas = 2 if agg["mode"] == "compensated" else 2 + tau
+        region = feasible_region_fraction(agg["mode"], a, tau, samples=samples)
+        rows.append(_row(agg, alpha=a, n_alphas=n_alphas, feasible_region_fraction=region))
+    figures = {
+        "safety": save(plot_rate_curves(rows, "alpha", "safety_rate",
+                                        title="alphas study: safety rate vs alpha (tau=2)"),
+                       out / "safety_vs_alpha.png"),
+        "region": save(plot_rate_curves(rows, "alpha", "feasible_region_fraction",
+                                        title="alphas study: states with a permissive input"),
+                       out / "feasible_region_vs_alpha.png"),
+        "cost": save(plot_rate_curves(rows, "alpha", "tracking_cost",
+                                      title="alphas study: tracking cost vs alpha"),
+                     out / "cost_vs_alpha.png"),
+    }
+    return _finish("alphas", rows, out, figures)
+
+
+# ------------------------------------------------------------------------------ robustness
+ROBUST_MARGIN = 0.005
+
+
+def robustness_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
+    """Model mismatch in V, bounded disturbance, delay mismatch; with and without a margin."""
+    from ..plotting import plot_rate_curves, save
+
+    n = rollouts or 100
+    common: dict[str, Any] = dict(scenario="unicycle", steps=600, rollouts=n, seed=2,
+                                  low=tuple(_LOW), high=tuple(_HIGH), mode=("compensated",),
+                                  tau=(1,), margin=(0.0, ROBUST_MARGIN))
+    sweeps = {
+        "mismatch": SweepConfig(name="robust-mismatch", mismatch=(0.8, 0.95, 1.0, 1.05, 1.2),
+                                **common),
+        "disturbance": SweepConfig(name="robust-disturbance",
+                                   disturbance=(0.0, 0.0005, 0.001, 0.002), **common),
+        "delay_mismatch": SweepConfig(name="robust-delay", delay_mismatch=(0, 1), **common),
+    }
+    rows = []
+    figures = {}
+    for factor, cfg in sweeps.items():
+        res = _sweep(cfg, out, opts)
+        part = [_row(a, factor=factor) for a in res.aggregates]
+        rows.extend(part)
+        figures[factor] = save(
+            plot_rate_curves(part, factor, "safety_rate", group="margin",
+                             title=f"robustness: safety rate vs {factor} (tau=1)"),
+            out / f"safety_vs_{factor}.png")
+    return _finish("robustness", rows, out, figures)
+
+
+STUDIES: dict[str, Callable[[Path, int | None, dict[str, Any]], StudyResult]] = {
+    "delay": delay_study,
+    "alphas": alphas_study,
+    "robustness": robustness_study,
+}
+
+
+def run_study(
+    name: str,
+    out_dir: str | Path,
+    *,
+    rollouts: int | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    resume: bool = False,
+    progress: bool = False,
+    **options: Any,
+) -> StudyResult:
+    """Run a shipped study (``delay``, ``alphas``, ``robustness``) into ``out_dir``."""
+    if name not in STUDIES:
+        raise InvalidInputError(f"unknown study {name!r}; choose from {sorted(STUDIES)}")
+    if rollouts is not None and (not isinstance(rollouts, int) or rollouts < 1):
+        raise InvalidInputError(f"rollouts must be a positive integer, got {rollouts!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    opts = {"workers": workers, "scheduler": scheduler, "resume": resume,
+            "progress": progress, **options}
+    return STUDIES[name](out, rollouts, opts)
+
+
+def study_rows_valid(rows: Sequence[dict[str, Any]]) -> bool:
+    """Every row has exactly the documented keys."""
+    return all(set(r) == set(ROW_KEYS) for r in rows)
