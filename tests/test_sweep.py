@@ -251,3 +251,49 @@ def test_cli_sweep_and_study_json(small_config, tmp_path, capsys):
     bad.write_text('[grid]\nmode = ["warp"]\n')
     assert main(["sweep", str(bad), "--out", str(tmp_path / "b"), "--no-progress"]) == 3
     assert "grid.mode" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("mode", ["compensated", "uncompensated"])
+def test_vectorised_rollouts_equal_the_per_rollout_loop(mode):
+    """Batch rollouts (one native call per step for all) give exactly simulate()'s rows,
+    with disturbance and delay mismatch too."""
+    from delayshield import codegen
+
+    if codegen.find_compiler() is None:
+        pytest.skip("no C compiler")
+    cfg = SweepConfig.from_dict({
+        "sweep": {"scenario": "unicycle", "steps": 400, "rollouts": 12, "seed": 5},
+        "initial_states": {"low": [-6.0, -1.0, -0.5], "high": [-3.0, 1.0, 0.5]},
+        "grid": {"mode": [mode], "tau": [1, 3], "disturbance": [0.0, 0.002],
+                 "delay_mismatch": [0, 1]},
+    })
+    x0 = cfg.initial_states()
+    stops = set()
+    for conf in cfg.configurations():
+        batch = run_rollouts(conf, x0, list(range(12)), cfg.seed, vectorise=True)
+        loop = run_rollouts(conf, x0, list(range(12)), cfg.seed, vectorise=False)
+        assert json.dumps(batch, default=str) == json.dumps(loop, default=str)
+        stops |= {r["stop_reason"] for r in batch}
+    assert "completed" in stops
+
+
+def test_vectorised_bicycle_with_python_fallback_equals_loop():
+    """Two inputs: active steps leave the batch for the Python NLP and come back."""
+    from delayshield import codegen
+
+    if codegen.find_compiler() is None:
+        pytest.skip("no C compiler")
+    cfg = SweepConfig.from_dict({
+        "sweep": {"scenario": "bicycle", "steps": 150, "rollouts": 4, "seed": 1},
+        "initial_states": {"low": [-6.5, -0.8, -0.2, 0.8], "high": [-5.5, 0.8, 0.2, 1.4]},
+        "grid": {"tau": [2]},
+    })
+    conf = cfg.configurations()[0]
+    x0 = cfg.initial_states()
+    batch = run_rollouts(conf, x0, list(range(4)), 1, vectorise=True)
+    loop = run_rollouts(conf, x0, list(range(4)), 1, vectorise=False)
+    assert any(r["shield_active_fraction"] > 0 for r in batch)
+    for a, b in zip(batch, loop, strict=True):
+        assert a["stop_reason"] == b["stop_reason"] and a["steps"] == b["steps"]
+        assert a["min_h"] == pytest.approx(b["min_h"], abs=1e-9)
+        assert a["tracking_cost"] == pytest.approx(b["tracking_cost"], rel=1e-9)

@@ -347,3 +347,16 @@ int ds_step(const double *x, double *buf, double *out) {
     return status;
 }
 #endif
+
+#if DS_HAS_NOMINAL
+#define DS_BUF (DS_NU * (DS_TAU > 0 ? DS_TAU : 1))
+#define DS_OUT (2 * DS_NU + DS_NX + DS_M)
+/* ds_step for n rollouts at once (X: n x NX, BUF: n x DS_BUF, OUT: n x DS_OUT, row-major);
+ * rollouts with alive[k] == 0 are skipped. status[k] receives ds_step's status. */
+void ds_step_batch(int n, const double *X, double *BUF, double *OUT, int *status,
+                   const int *alive) {
+    for (int k = 0; k < n; ++k) {
+        if (alive[k]) status[k] = ds_step(X + k * DS_NX, BUF + k * DS_BUF, OUT + k * DS_OUT);
+    }
+}
+#endif

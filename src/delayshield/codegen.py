@@ -291,6 +291,12 @@ class NativeStep:
             lib.ds_step.argtypes = [vp, vp, vp]
             lib.ds_step.restype = ctypes.c_int
             self._step = lib.ds_step
+            lib.ds_step_batch.argtypes = [ctypes.c_int, vp, vp, vp, vp, vp]
+            lib.ds_step_batch.restype = None
+            self._step_batch = lib.ds_step_batch
+        tau = controller.delay if controller.mode == "compensated" else 0
+        self.buffer_size = self.n_u * max(tau, 1)
+        self.out_size = 2 * self.n_u + self.n_x + self.m
 
     def step(self, x: NDArray[np.float64], buf: NDArray[np.float64]) -> int:
         """``ds_step``: one whole controller step; results in :attr:`step_out`.
@@ -300,6 +306,18 @@ class NativeStep:
         with self._lock:
             self.x[:] = x
             return int(self._step(self._px, buf.ctypes.data, self._pstep_out))
+
+    def step_batch(self, X: NDArray[np.float64], BUF: NDArray[np.float64],
+                   OUT: NDArray[np.float64], status: NDArray[np.int32],
+                   alive: NDArray[np.int32]) -> None:
+        """``ds_step_batch``: one step of ``n`` rollouts in one native call.
+
+        ``X`` ``(n, n_x)``, ``BUF`` ``(n, buffer_size)`` (updated in place), ``OUT``
+        ``(n, out_size)``, ``status`` and ``alive`` ``(n,)`` int32; all C-contiguous.
+        """
+        with self._lock:
+            self._step_batch(X.shape[0], X.ctypes.data, BUF.ctypes.data, OUT.ctypes.data,
+                             status.ctypes.data, alive.ctypes.data)
 
     def predict(self, x: NDArray[np.float64], buf: NDArray[np.float64]) -> NDArray[np.float64]:
         """``ds_predict_state``; returns a view of :attr:`xhat`."""

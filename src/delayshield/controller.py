@@ -189,6 +189,7 @@ class SafeController:
             if self._native is not None:
                 self.backend = "compiled"
         self._ready = False
+        self._nominal_checked = False
 
     def _augmented_shield(self, alphas: Sequence[Any] | None) -> Shield:
         """The existing method's shield: HOCBF of degree r + tau on F_tau (eq. 9, Prop. 1)."""
@@ -276,8 +277,9 @@ class SafeController:
                     f"x0 = {x.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
                     f"for j < r = {b.levels(x).tolist()}"
                 )
-        if self.nominal_function is not None:
+        if self.nominal_function is not None and not self._nominal_checked:
             self._check_traced_nominal(x)
+            self._nominal_checked = True
         inputs = np.zeros((self.delay, self.system.n_u))
         for k in range(self.delay):
             result = self.shield.filter(x, self._nominal(x))

@@ -8,7 +8,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ._tracing import FloatArray, as_nonnegative_int, as_vector, dm_to_array, trace
+from ._fast import FastFunction
+from ._tracing import FloatArray, as_nonnegative_int, as_vector, trace
 from .errors import InvalidInputError
 
 __all__ = ["DiscreteSystem"]
@@ -116,6 +117,7 @@ class DiscreteSystem:
             "f", [self.x_sym, self.u_sym], [expr], ["x", "u"], ["x_next"]
         )
         self._user_f = f
+        self._fast = FastFunction(self.function)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -193,7 +195,7 @@ class DiscreteSystem:
         """
         xv = as_vector(x, self.n_x, "x")
         uv = as_vector(u, self.n_u, "u")
-        return dm_to_array(self.function(xv, uv))
+        return self._fast(xv, uv)[0].copy()
 
     def symbolic(self, x: ca.SX, u: ca.SX) -> ca.SX:
         """``f`` applied to CasADi expressions (for building derived functions)."""

@@ -312,53 +312,86 @@ def _disturbance(bound: float, seed: int, config_id: int, rollout: int,
 
 
 def run_rollouts(
-    config: Configuration, x0s: Any, rollout_ids: Sequence[int], seed: int
+    config: Configuration,
+    x0s: Any,
+    rollout_ids: Sequence[int],
+    seed: int,
+    vectorise: bool = True,
 ) -> list[dict[str, Any]]:
     """Simulate the given initial states under one configuration; one row per rollout.
 
-    A top-level function (picklable) so that processes and Dask workers can run it.
+    With ``vectorise`` (default) the rollouts run in lockstep through
+    :func:`~delayshield.experiments.batch.simulate_batch` when the controller allows it
+    (compiled backend, symbolic nominal, mode compensated/uncompensated); otherwise, and
+    as the reference, one :func:`~delayshield.simulate` call per rollout. Both give the same
+    rows. A top-level function (picklable) so that processes and Dask workers can run it.
     """
     from ..controller import SafeController
     from ..shield import Shield
     from ..simulate import simulate
     from ..systems import SCENARIOS
+    from .batch import batch_supported, simulate_batch
 
     sc = SCENARIOS[config.scenario](T=config.T, alphas=config.alphas, mismatch=config.mismatch)
     shield = Shield(sc.barriers, margin=config.margin)
     plant = sc.plant_system
     ctrl = SafeController(sc.system, sc.barriers, sc.nominal, delay=config.tau,
-                          mode=config.mode, shield=shield)  # type: ignore[arg-type]
-    rows = []
-    for x0, rid in zip(x0s, rollout_ids, strict=True):
-        x0 = np.asarray(x0, dtype=float)
-        row: dict[str, Any] = {
+                          mode=config.mode, shield=shield,  # type: ignore[arg-type]
+                          trace_nominal=config.mode in ("compensated", "uncompensated"))
+    x0s = np.asarray(x0s, dtype=float).reshape(len(rollout_ids), -1)
+    plant_delay = config.tau + config.delay_mismatch
+    disturbances = [_disturbance(config.disturbance, seed, config.config_id, int(rid), x0.size)
+                    for x0, rid in zip(x0s, rollout_ids, strict=True)]
+
+    def base_row(x0: NDArray[np.float64], rid: int) -> dict[str, Any]:
+        return {
             "config_id": config.config_id, "rollout": int(rid), "mode": config.mode,
             "tau": config.tau, "alphas": json.dumps(list(config.alphas)), "T": config.T,
             "mismatch": config.mismatch, "disturbance": config.disturbance,
             "delay_mismatch": config.delay_mismatch, "margin": config.margin,
             "x0": json.dumps([float(v) for v in x0]),
         }
+
+    def not_started(x0: NDArray[np.float64], error: str) -> dict[str, Any]:
+        # no chained-permissive initial inputs, or x0 outside C_hat: the run never starts
+        return {"steps": 0, "stop_reason": f"not_started:{error}", "safe": True,
+                "feasible": False, "min_h": float(min(b.h(x0) for b in sc.barriers)),
+                "shield_active_fraction": 0.0, "tracking_cost": float("nan"),
+                "converge_time": None}
+
+    def finished(states: NDArray[np.float64], h: NDArray[np.float64],
+                 active: NDArray[np.bool_], reason: str) -> dict[str, Any]:
+        return {
+            "steps": int(active.size), "stop_reason": reason,
+            "safe": not bool(np.any(h < -1e-9)), "feasible": reason == "completed",
+            "min_h": float(np.min(h)),
+            "shield_active_fraction": float(np.mean(active)) if active.size else 0.0,
+            "tracking_cost": sc.tracking_cost(states) if sc.tracking_cost else float("nan"),
+            "converge_time": sc.converged_at(states) if sc.converged_at else None,
+        }
+
+    rows = []
+    if vectorise and batch_supported(ctrl):
+        out = simulate_batch(plant, ctrl, x0s, config.steps, plant_delay, disturbances)
+        for k, (x0, rid) in enumerate(zip(x0s, rollout_ids, strict=True)):
+            row = base_row(x0, rid)
+            if not out.started[k]:
+                row.update(not_started(x0, out.errors[k] or "DelayShieldError"))
+            else:
+                row.update(finished(out.states[k], out.h[k], out.shield_active[k],
+                                    out.stop_reason[k]))
+            rows.append(row)
+        return rows
+    for k, (x0, rid) in enumerate(zip(x0s, rollout_ids, strict=True)):
+        row = base_row(x0, rid)
         try:
-            traj = simulate(plant, ctrl, x0, config.steps, config.tau + config.delay_mismatch,
-                            disturbance=_disturbance(config.disturbance, seed,
-                                                     config.config_id, int(rid), x0.size))
+            traj = simulate(plant, ctrl, x0, config.steps, plant_delay,
+                            disturbance=disturbances[k])
         except DelayShieldError as exc:
-            # no chained-permissive initial inputs, or x0 outside C_hat: the run never starts
-            row.update(steps=0, stop_reason=f"not_started:{type(exc).__name__}",
-                       safe=True, feasible=False, min_h=float(sc.barriers[0].h(x0)),
-                       shield_active_fraction=0.0, tracking_cost=float("nan"),
-                       converge_time=None)
+            row.update(not_started(x0, type(exc).__name__))
             rows.append(row)
             continue
-        cost = sc.tracking_cost(traj.states) if sc.tracking_cost else float("nan")
-        conv = sc.converged_at(traj.states) if sc.converged_at else None
-        row.update(
-            steps=traj.steps, stop_reason=traj.stop_reason,
-            safe=traj.first_unsafe_step is None, feasible=traj.stop_reason == "completed",
-            min_h=traj.min_h,
-            shield_active_fraction=float(np.mean(traj.shield_active)) if traj.steps else 0.0,
-            tracking_cost=cost, converge_time=conv,
-        )
+        row.update(finished(traj.states, traj.h, traj.shield_active, traj.stop_reason))
         rows.append(row)
     return rows
 

@@ -1,0 +1,174 @@
+"""Vectorised closed-loop rollouts: many initial states of one configuration in lockstep.
+
+Every time step is one native call for all live rollouts (``ds_step_batch``: predictor,
+nominal controller, permissive test and, for one input, the exact scalar solver, compiled
+from the same sources as :class:`~delayshield.SafeController`'s compiled backend) plus one
+vectorised CasADi call for the plant (``f.map(n)``). Rollouts whose step needs Python (an
+active step with several inputs, or no permissive input) are handed to the controller's
+Python shield one by one, exactly as :func:`~delayshield.simulate` would.
+
+The result of each rollout equals that of :func:`~delayshield.simulate` with the compiled
+backend (tested): the per-rollout loop is the reference and the fallback.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from .._fast import FastFunction
+from ..codegen import STATUS_BAD_NOMINAL, STATUS_MODIFIED
+from ..controller import SafeController
+from ..errors import DelayShieldError, ShieldInfeasible
+from ..system import DiscreteSystem
+
+__all__ = ["BatchOutcome", "batch_supported", "simulate_batch"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class BatchOutcome:
+    """Per-rollout results of :func:`simulate_batch` (index ``k`` = rollout ``k``)."""
+
+    states: list[NDArray[np.float64]]  # (k_i + 1, n_x) each
+    h: list[NDArray[np.float64]]
+    shield_active: list[NDArray[np.bool_]]
+    stop_reason: list[str]
+    started: list[bool]
+    errors: list[str | None]
+
+
+def batch_supported(controller: SafeController) -> bool:
+    """Whether ``controller`` can run vectorised (compiled backend with a symbolic nominal)."""
+    native = controller._native
+    return native is not None and native.has_nominal and controller.mode in (
+        "compensated", "uncompensated")
+
+
+def simulate_batch(
+    plant: DiscreteSystem,
+    controller: SafeController,
+    x0s: NDArray[np.float64],
+    steps: int,
+    delay: int,
+    disturbances: Sequence[Callable[[int, NDArray[np.float64]], Any] | None] | None = None,
+) -> BatchOutcome:
+    """Run ``len(x0s)`` closed loops of ``controller`` on ``plant`` in lockstep.
+
+    Same semantics as calling :func:`~delayshield.simulate` once per initial state
+    (initial inputs from ``controller.reset``, plant delay ``delay`` with the same buffer
+    padding rule, optional per-rollout disturbance callables).
+    """
+    if not batch_supported(controller):
+        raise DelayShieldError("simulate_batch needs a compiled controller with a symbolic "
+                               "nominal (trace_nominal=True) in mode compensated/uncompensated")
+    native = controller._native
+    assert native is not None
+    x0s = np.asarray(x0s, dtype=float)
+    n, n_x, n_u = x0s.shape[0], plant.n_x, plant.n_u
+    dist: list[Callable[[int, NDArray[np.float64]], Any] | None] = (
+        list(disturbances) if disturbances is not None else [None] * n)
+
+    # Step 2 per rollout (Python), then the shared native buffers.
+    buf = np.zeros((n, native.buffer_size))
+    pbuf = np.zeros((n, max(delay, 1), n_u))
+    alive = np.ones(n, dtype=np.int32)
+    started: list[bool] = [True] * n
+    errors: list[str | None] = [None] * n
+    for k in range(n):
+        try:
+            initial = np.asarray(controller.reset(x0s[k]), dtype=float).reshape(-1, n_u)
+        except DelayShieldError as exc:
+            alive[k], started[k], errors[k] = 0, False, type(exc).__name__
+            continue
+        if controller.mode == "compensated" and controller.delay > 0:
+            buf[k] = initial.ravel()
+        if delay > initial.shape[0]:
+            if initial.shape[0] == 0:
+                alive[k], started[k], errors[k] = 0, False, "InvalidInputError"
+                continue
+            initial = np.vstack([np.repeat(initial[:1], delay - initial.shape[0], axis=0),
+                                 initial])
+        if delay:
+            pbuf[k] = initial[initial.shape[0] - delay :]
+
+    any_disturbance = any(w is not None for w in dist)
+    plant_map = FastFunction(plant.function.map(n))
+    xs = plant.x_sym
+    h_all = ca.vertcat(*[b.h_function(xs) for b in controller.barriers])
+    h_map = FastFunction(ca.Function("h_min", [xs], [ca.mmin(h_all)]).map(n))
+    states = np.empty((steps + 1, n, n_x))
+    active = np.zeros((steps, n), dtype=bool)
+    states[0] = x0s
+    x = x0s.copy()
+    out = np.zeros((n, native.out_size))
+    status = np.zeros(n, dtype=np.int32)
+    applied = np.zeros((n, n_u))
+    last = np.full(n, steps)  # completed steps per rollout
+    reason = ["completed"] * n
+    for k in range(n):
+        if not started[k]:
+            last[k], reason[k] = 0, "not_started"
+    for t in range(steps):
+        live = np.flatnonzero(alive)
+        if live.size == 0:
+            last = np.minimum(last, t)
+            break
+        native.step_batch(x, buf, out, status, alive)
+        active[t, live] = status[live] == STATUS_MODIFIED
+        for k in map(int, live[status[live] > STATUS_MODIFIED]):
+            st = int(status[k])
+            u_h, x_hat = out[k, n_u : 2 * n_u], out[k, 2 * n_u : 2 * n_u + n_x]
+            if st == STATUS_BAD_NOMINAL:
+                alive[k], last[k], reason[k] = 0, t, "diverged"
+                continue
+            try:
+                result = controller.shield.filter_validated(x_hat.copy(), u_h.copy())
+            except ShieldInfeasible as exc:
+                finite = exc.state is None or bool(np.all(np.isfinite(exc.state)))
+                alive[k], last[k] = 0, t
+                reason[k] = "no_permissive_input" if finite else "diverged"
+                continue
+            out[k, :n_u] = result.u
+            active[t, k] = result.modified
+            if native.buffer_size and controller.mode == "compensated" and controller.delay:
+                buf[k, :-n_u] = buf[k, n_u:].copy()
+                buf[k, -n_u:] = result.u
+        live = np.flatnonzero(alive)
+        u = out[:, :n_u]
+        if delay:
+            applied[:] = pbuf[:, 0]
+            pbuf[:, :-1] = pbuf[:, 1:]
+            pbuf[:, -1] = u
+        else:
+            applied[:] = u
+        # FastFunction takes arrays shaped like the CasADi matrices: (n_x, n) and (n_u, n)
+        x_next = plant_map(x.T, applied.T)[0].reshape(n, n_x).copy()
+        if any_disturbance:
+            for k in map(int, live):
+                w = dist[k]
+                if w is not None:
+                    x_next[k] = x_next[k] + np.asarray(w(t, x[k]), dtype=float).reshape(n_x)
+        dead = alive == 0
+        if dead.any():
+            x_next[dead] = x[dead]
+        x = x_next
+        states[t + 1] = x
+        bad = live[~np.isfinite(x[live]).all(axis=1)]
+        for k in map(int, bad):
+            alive[k], last[k], reason[k] = 0, t + 1, "diverged"
+    h = np.full((steps + 1, n), np.nan)
+    for t in range(steps + 1):
+        h[t] = h_map(np.nan_to_num(states[t], nan=0.0, posinf=0.0, neginf=0.0).T)[0]
+    finite = np.all(np.isfinite(states), axis=2)
+    h[~finite] = np.nan
+    return BatchOutcome(
+        states=[states[: last[k] + 1, k] for k in range(n)],
+        h=[h[: last[k] + 1, k] for k in range(n)],
+        shield_active=[active[: last[k], k] for k in range(n)],
+        stop_reason=reason, started=started, errors=errors,
+    )
