@@ -18,7 +18,7 @@ import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from delayshield.experiments.sweep import SweepConfig, run_rollouts  # noqa: E402
+from delayshield.experiments.sweep import SweepConfig, run_rollouts
 
 
 def main() -> None:
