@@ -204,6 +204,8 @@ static void ds_peak(const double *x, int i) {
     double v = ds_vals[i];
     if (!(isfinite(v) && v < 0.0 && v >= ds_vals[i - 1] && v >= ds_vals[i + 1])) return;
     double a = ds_grid[i - 1], b = ds_grid[i + 1], gp;
+    /* with an answer in hand, a window here could not be closer: skip the refinement */
+    if (ds_have && ds_distance(ds_uh, a, b) >= ds_best_dist) return;
     double peak = ds_golden_max(x, a, b, &gp);
     ds_is_peak[i] = 1;
     ds_peak_u[i] = peak;
@@ -214,8 +216,37 @@ static void ds_peak(const double *x, int i) {
     }
 }
 
-static void ds_point(const double *x, int i) {
+#if DS_BLOCK > 1
+/* Sample ds_grid[i0..i0+DS_BLOCK-1] (clipped to the grid) in one call of the generated
+ * block function: the terms that depend on x only are computed once for the block. The
+ * values are bit for bit those of ds_g (same operations, shared). */
+static void ds_fill(const double *x, int i0) {
+    double us[DS_BLOCK], gs[DS_BLOCK];
+    int n = DS_GRID;
+    if (i0 < 0) i0 = 0;
+    if (i0 > n - DS_BLOCK) i0 = n - DS_BLOCK;
+    for (int j = 0; j < DS_BLOCK; ++j) us[j] = ds_grid[i0 + j];
+    ds_arg[0] = x;
+    ds_arg[1] = us;
+    ds_res[0] = gs;
+    ds_psi_block(ds_arg, ds_res, ds_iw, ds_w, 0);
+    for (int j = 0; j < DS_BLOCK; ++j) {
+        if (!ds_known[i0 + j]) {
+            double v = gs[j] - DS_MARGIN;
+            ds_vals[i0 + j] = isnan(v) ? -INFINITY : v;
+            ds_known[i0 + j] = 2; /* sampled, not yet visited */
+        }
+    }
+}
+#endif
+
+static void ds_point(const double *x, int i, int direction) {
+#if DS_BLOCK > 1
+    if (!ds_known[i]) ds_fill(x, direction > 0 ? i : i - DS_BLOCK + 1);
+#else
+    (void)direction;
     ds_vals[i] = ds_g(x, ds_grid[i]);
+#endif
     ds_known[i] = 1;
     if (ds_vals[i] >= 0.0 && ds_better(ds_grid[i])) {
         ds_found = ds_grid[i];
@@ -253,7 +284,7 @@ static int ds_scalar_solve(const double *x, double uh, double *u) {
     ds_uh = uh;
 
     int l = c, r = c;
-    ds_point(x, c);
+    ds_point(x, c, 1);
     for (;;) {
         /* a side needs more samples while its second-outermost point is closer than the
            best answer (cells and refined maxima beyond it cannot be closer) */
@@ -263,11 +294,11 @@ static int ds_scalar_solve(const double *x, double uh, double *u) {
         if (!grow_r && !grow_l) break;
         int right = grow_r && (!grow_l || fabs(ds_grid[r + 1] - uh) <= fabs(ds_grid[l - 1] - uh));
         if (right) {
-            ds_point(x, ++r);
+            ds_point(x, ++r, 1);
             ds_cell_root(x, ds_grid[r - 1], ds_grid[r], ds_vals[r - 1], ds_vals[r]);
             if (r - 1 > l) ds_peak(x, r - 1);
         } else {
-            ds_point(x, --l);
+            ds_point(x, --l, -1);
             ds_cell_root(x, ds_grid[l], ds_grid[l + 1], ds_vals[l], ds_vals[l + 1]);
             if (l + 1 < r) ds_peak(x, l + 1);
         }

@@ -112,6 +112,13 @@ def generate_sources(controller: SafeController) -> dict[str, str]:
         funcs.append(ca.Function("ds_nominal", [x], [nominal_fn(x)]))
     solver = shield.solver
     scalar = isinstance(solver, ScalarExactSolver)
+    block = 8 if scalar and solver.grid_points >= 8 else 1
+    if block > 1:
+        from .solvers.scalar import _grid_function
+
+        grid_fn = _grid_function(shield.min_constraint, block)
+        xs, us = ca.SX.sym("x", n_x), ca.SX.sym("u", 1, block)
+        funcs.append(ca.Function("ds_psi_block", [xs, us], [grid_fn(xs, us)]))
     local = _native_nlp(solver)
     if local is not None:
         funcs.extend(local.native_candidates())
@@ -132,6 +139,7 @@ def generate_sources(controller: SafeController) -> dict[str, str]:
         f"#define DS_HAS_NOMINAL {int(layout.has_nominal)}",
         f"#define DS_SCALAR_SOLVER {int(scalar)}",
         f"#define DS_GRID {grid}",
+        f"#define DS_BLOCK {block}",
         f"#define DS_RADIUS {_c_double(radius)}",
         *(f"#define DS_SZ_{k.upper()} {v}" for k, v in sz.items()),
         f"static const double DS_LB[{n_u}] = {{{', '.join(_c_double(v) for v in lb)}}};",
