@@ -112,7 +112,7 @@ def generate_sources(controller: SafeController) -> dict[str, str]:
         funcs.append(ca.Function("ds_nominal", [x], [nominal_fn(x)]))
     solver = shield.solver
     scalar = isinstance(solver, ScalarExactSolver)
-    block = 8 if scalar and solver.grid_points >= 8 else 1
+    block = 8 if isinstance(solver, ScalarExactSolver) and solver.grid_points >= 8 else 1
     if block > 1:
         from .solvers.scalar import _grid_function
 
