@@ -297,3 +297,12 @@ def test_vectorised_bicycle_with_python_fallback_equals_loop():
         assert a["stop_reason"] == b["stop_reason"] and a["steps"] == b["steps"]
         assert a["min_h"] == pytest.approx(b["min_h"], abs=1e-9)
         assert a["tracking_cost"] == pytest.approx(b["tracking_cost"], rel=1e-9)
+
+
+def test_example_sweep_file_is_valid():
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "examples" / "sweep.toml"
+    cfg = SweepConfig.from_toml(path)
+    assert len(cfg.configurations()) == 3 * 2 * 2
+    assert cfg.initial_states().shape == (20, 3)
