@@ -230,7 +230,7 @@ def test_delay_and_alphas_studies_small(tmp_path):
         for t in (0, 2)}
     comp = [r for r in res.rows if r["mode"] == "compensated"]
     assert all(r["safety_rate"] == 1.0 for r in comp)
-    assert (tmp_path / "delay" / "safety_heatmap_tau2.png").exists()
+    assert (tmp_path / "delay" / "success_heatmap.png").exists()
     res = run_study("alphas", tmp_path / "alphas", rollouts=1, workers=0, gains=(0.5,),
                     region_samples=30)
     by_mode = {r["mode"]: r for r in res.rows}

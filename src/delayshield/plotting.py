@@ -159,8 +159,13 @@ def plot_safety_heatmap(
     labels: tuple[str, str] = ("x0[1]", "x0[2]"),
     bins: int = 6,
     title: str = "",
+    require_feasible: bool = False,
 ) -> Figure:
-    """Fraction of safe rollouts over two initial-state components, one panel per mode."""
+    """Fraction of safe rollouts over two initial-state components, one panel per mode.
+
+    With ``require_feasible`` a rollout counts only if it was also never out of permissive
+    inputs (safe *and* completed).
+    """
     rows = [r for r in rollout_rows if int(r["tau"]) == tau]
     modes = sorted({str(r["mode"]) for r in rows})
     fig = Figure(figsize=(3.2 * max(len(modes), 1), 3.4), layout="constrained")
@@ -175,7 +180,8 @@ def plot_safety_heatmap(
     for k, mode in enumerate(modes):
         ax = fig.add_subplot(1, len(modes), k + 1)
         sel = np.array([str(r["mode"]) == mode for r in rows])
-        safe = np.array([bool(r["safe"]) for r in rows])[sel]
+        safe = np.array([bool(r["safe"]) and (bool(r["feasible"]) or not require_feasible)
+                         for r in rows])[sel]
         total, _, _ = np.histogram2d(a[sel], b[sel], bins=(edges_a, edges_b))
         good, _, _ = np.histogram2d(a[sel][safe], b[sel][safe], bins=(edges_a, edges_b))
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -188,7 +194,8 @@ def plot_safety_heatmap(
         if k == 0:
             ax.set_ylabel(labels[1])
     if image is not None:
-        fig.colorbar(image, ax=fig.axes, label="safe fraction", shrink=0.8)
+        fig.colorbar(image, ax=fig.axes, shrink=0.8,
+                     label="safe and feasible fraction" if require_feasible else "safe fraction")
     if title:
         fig.suptitle(title, fontsize=10)
     return fig

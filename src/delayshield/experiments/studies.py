@@ -79,10 +79,11 @@ def delay_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyR
         "feasibility": save(plot_rate_curves(rows, "tau", "feasibility_rate",
                                              title="delay study: feasibility rate vs tau"),
                             out / "feasibility_vs_tau.png"),
-        "heatmap": save(plot_safety_heatmap(res.rows, tau=2, axes=(1, 2),
-                                            labels=("y(0)", "theta(0)"),
-                                            title="delay study: safe fraction over x(0), tau=2"),
-                        out / "safety_heatmap_tau2.png"),
+        "heatmap": save(plot_safety_heatmap(res.rows, tau=max(cfg.tau), axes=(1, 2),
+                                            labels=("y(0)", "theta(0)"), require_feasible=True,
+                                            title="delay study: safe and feasible fraction over "
+                                                  f"x(0), tau={max(cfg.tau)}"),
+                        out / "success_heatmap.png"),
     }
     return _finish("delay", rows, out, figures)
 
