@@ -211,3 +211,18 @@ def test_no_shield_mode_is_the_nominal_controller_with_prediction(system, barrie
     for t in range(300):
         x = system.step(x, unicycle.nominal(x))
         np.testing.assert_allclose(traj.states[t + 1], x, atol=1e-9)
+
+
+def test_nominal_that_blows_up_ends_the_run_as_diverged(system, barrier):
+    calls = {"n": 0}
+
+    def nominal(x):
+        calls["n"] += 1
+        return np.array([np.inf]) if calls["n"] > 20 else unicycle.nominal(x)
+
+    for backend in ("python", "compiled"):
+        calls["n"] = 0
+        ctrl = ds.SafeController(system, barrier, nominal, delay=1, backend=backend)
+        traj = ds.simulate(system, ctrl, unicycle.X0, 100, 1)
+        assert traj.stop_reason == "diverged" and traj.stop_step == 20 - 1
+        assert np.isfinite(traj.states).all()

@@ -293,10 +293,11 @@ def test_vectorised_bicycle_with_python_fallback_equals_loop():
     batch = run_rollouts(conf, x0, list(range(4)), 1, vectorise=True)
     loop = run_rollouts(conf, x0, list(range(4)), 1, vectorise=False)
     assert any(r["shield_active_fraction"] > 0 for r in batch)
-    for a, b in zip(batch, loop, strict=True):
-        assert a["stop_reason"] == b["stop_reason"] and a["steps"] == b["steps"]
-        assert a["min_h"] == pytest.approx(b["min_h"], abs=1e-9)
-        assert a["tracking_cost"] == pytest.approx(b["tracking_cost"], rel=1e-9)
+    assert json.dumps(batch) == json.dumps(loop)
+    # a rollout's result does not depend on the other rollouts of its chunk or their order
+    alone = [run_rollouts(conf, x0[[k]], [k], 1, vectorise=True)[0] for k in range(4)]
+    backwards = run_rollouts(conf, x0[::-1], [3, 2, 1, 0], 1, vectorise=True)[::-1]
+    assert json.dumps(alone) == json.dumps(batch) == json.dumps(backwards)
 
 
 def test_example_sweep_file_is_valid():
@@ -306,3 +307,85 @@ def test_example_sweep_file_is_valid():
     cfg = SweepConfig.from_toml(path)
     assert len(cfg.configurations()) == 3 * 2 * 2
     assert cfg.initial_states().shape == (20, 3)
+
+
+
+def test_sweep_defaults_come_from_the_scenario():
+    bike = SweepConfig.from_dict({"sweep": {"scenario": "bicycle"}}).configurations()[0]
+    assert bike.alphas == (0.1, 0.1) and bike.T == 0.05 and bike.steps == 300
+    di = SweepConfig.from_dict({"sweep": {"scenario": "double_integrator"}}).configurations()[0]
+    assert di.T == 0.1 and di.steps == 200
+    uni = SweepConfig.from_dict({"sweep": {"scenario": "unicycle"}}).configurations()[0]
+    assert uni.alphas == (0.5, 0.5) and uni.steps == 600
+
+
+@pytest.mark.parametrize(
+    ("data", "key"),
+    [
+        ({"initial_states": {"axes": [[0, "a", 1.0, 2]]}}, "initial_states.axes"),
+        ({"sweep": 3}, "sweep"),
+        ({"sweep": {"seed": -1}}, "sweep.seed"),
+        ({"grid": {"alphas": [[0.5, 0.5, 0.5]]}}, "grid.alphas"),
+        ({"grid": {"tau": []}}, "grid.tau"),
+        ({"grid": {"mode": []}}, "grid.mode"),
+        ({"initial_states": {"low": [0.0, 1.0], "high": [1.0, 2.0]}}, "initial_states.low"),
+        ({"initial_states": {"axes": [[7, 0.0, 1.0, 2]]}}, "initial_states.axes"),
+        ({"grid": {"tau": [0], "delay_mismatch": [1]}}, "grid.delay_mismatch"),
+        ({"grid": {"margin": [-0.1]}}, "grid.margin"),
+    ],
+)
+def test_more_config_errors_name_the_bad_key(data, key):
+    with pytest.raises(SweepConfigError, match=key.replace(".", r"\.")):
+        SweepConfig.from_dict(data)
+
+
+def test_rollout_from_inside_the_obstacle_is_not_counted_safe():
+    cfg = SweepConfig.from_dict({
+        "sweep": {"scenario": "unicycle", "steps": 20, "rollouts": 1},
+        "initial_states": {"low": [0.2, 0.0, 0.0], "high": [0.2, 0.0, 0.0]},
+        "grid": {"mode": ["compensated", "augmented", "no_shield"]},
+    })
+    for conf in cfg.configurations():
+        row = run_rollouts(conf, cfg.initial_states(), [0], 0)[0]
+        assert row["safe"] is False and row["min_h"] < 0
+    assert cfg.configurations()[0].mode == "compensated"
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_diverging_runs_are_reported_as_diverged_in_both_paths():
+    """A disturbance that overflows the state: 'diverged' (never 'not_started'), the same
+    rows in the batch and the loop."""
+    cfg = SweepConfig.from_dict({
+        "sweep": {"scenario": "unicycle", "steps": 30, "rollouts": 3},
+        "initial_states": {"low": [-5.0, 0.0, 0.0], "high": [-4.0, 0.1, 0.1]},
+        "grid": {"mode": ["compensated", "uncompensated", "no_shield"],
+                 "disturbance": [8e307]},
+    })
+    reasons = set()
+    for conf in cfg.configurations():
+        batch = run_rollouts(conf, cfg.initial_states(), [0, 1, 2], 0, vectorise=True)
+        loop = run_rollouts(conf, cfg.initial_states(), [0, 1, 2], 0, vectorise=False)
+        assert json.dumps(batch) == json.dumps(loop)
+        assert all(r["steps"] >= 1 and not r["stop_reason"].startswith("not_started")
+                   for r in batch)
+        reasons |= {r["stop_reason"] for r in batch}
+    assert "diverged" in reasons
+
+
+def test_aggregates_are_strict_json_and_resume_needs_the_fingerprint(small_config, tmp_path):
+    cfg = SweepConfig.from_dict({
+        "sweep": {"scenario": "unicycle", "steps": 30, "rollouts": 2},
+        "grid": {"disturbance": [8e307]},
+    })
+    with np.errstate(all="ignore"):
+        run_sweep(cfg, tmp_path / "o", workers=0)
+
+    def refuse(name):
+        raise ValueError(name)
+
+    json.loads((tmp_path / "o" / "aggregates.json").read_text(), parse_constant=refuse)
+    (tmp_path / "o" / "sweep.json").unlink()
+    with pytest.raises(InvalidInputError, match="sweep.json"):
+        run_sweep(cfg, tmp_path / "o", workers=0, resume=True)
+    with pytest.raises(InvalidInputError, match="local:N"):
+        run_sweep(SweepConfig.from_toml(small_config), tmp_path / "d", scheduler="local:0")

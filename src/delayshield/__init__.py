@@ -11,6 +11,7 @@ from .delay import AugmentedSystem, Predictor, augment, in_induced_safe_set
 from .errors import (
     DelayShieldError,
     InvalidInputError,
+    NonFiniteError,
     NotClassKError,
     RelativeDegreeError,
     ShieldInfeasible,
@@ -33,6 +34,7 @@ __all__ = [
     "HighOrderCBF",
     "InvalidInputError",
     "Linear",
+    "NonFiniteError",
     "NotClassKError",
     "Predictor",
     "RelativeDegreeError",

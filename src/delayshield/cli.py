@@ -35,6 +35,13 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _positive_int(text: str) -> int:
+    value = _non_negative_int(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("expected a positive integer, got 0")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -138,7 +145,7 @@ def _build_parser() -> argparse.ArgumentParser:
         epilog="exit code 0 on success, 3 when the configuration is refused",
     )
     st.add_argument("name", choices=["delay", "alphas", "robustness"], help="which study")
-    st.add_argument("--rollouts", type=_non_negative_int, default=None, metavar="N",
+    st.add_argument("--rollouts", type=_positive_int, default=None, metavar="N",
                     help="initial states per configuration (default: the study's)")
     _add_execution_options(st)
     return parser
@@ -201,13 +208,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .experiments.sweep import SweepConfig, markdown_table, run_sweep
+    from .experiments.sweep import SweepConfig, markdown_table, run_sweep, strict_json
 
     config = SweepConfig.from_toml(args.config)
     result = run_sweep(config, args.out, resume=args.resume, workers=args.workers,
                        scheduler=args.scheduler, progress=not args.no_progress)
     if args.json:
-        print(json.dumps(result.aggregates, indent=2))
+        print(json.dumps(strict_json(result.aggregates), indent=2))
     else:
         print(f"delayshield sweep {config.name}: {len(result.rows)} rollouts "
               f"({result.skipped} resumed) in {len(result.configurations)} configurations")
@@ -219,13 +226,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 def _cmd_study(args: argparse.Namespace) -> int:
     from .experiments.studies import run_study
-    from .experiments.sweep import markdown_table
+    from .experiments.sweep import markdown_table, strict_json
 
     result = run_study(args.name, args.out, rollouts=args.rollouts, workers=args.workers,
                        scheduler=args.scheduler, resume=args.resume,
                        progress=not args.no_progress)
     if args.json:
-        print(json.dumps({"study": result.name, "rows": result.rows}, indent=2))
+        print(json.dumps(strict_json({"study": result.name, "rows": result.rows}), indent=2))
     else:
         print(f"delayshield study {result.name}:")
         print(markdown_table(result.rows), end="")

@@ -25,6 +25,7 @@ from .delay import Predictor, augment
 from .errors import (
     DelayShieldError,
     InvalidInputError,
+    NonFiniteError,
     ShieldInfeasible,
     TracingError,
     UnsafeInitialStateError,
@@ -242,7 +243,20 @@ class SafeController:
         return float(self._h_all(as_vector(x, self.system.n_x, "x"))[0].min())
 
     def _nominal(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        return as_vector(self.nominal(x), self.system.n_u, "nominal(x)")
+        if not np.isfinite(x).all():
+            raise NonFiniteError(f"the predicted state is not finite: {x.tolist()}")
+        raw = self.nominal(x)
+        try:
+            values = np.asarray(raw, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            values = None
+        if values is not None and values.shape == (self.system.n_u,) and not (
+            np.isfinite(values).all()
+        ):
+            raise NonFiniteError(
+                f"nominal(x) must be finite, got {values.tolist()} at {x.tolist()}"
+            )
+        return as_vector(raw, self.system.n_u, "nominal(x)")
 
     def reset(self, x0: Any) -> NDArray[np.float64]:
         """Step 2: compute chained-permissive initial inputs ``u(-tau), ..., u(-1)``.
@@ -269,6 +283,9 @@ class SafeController:
             If the chain has no permissive input at some step.
         """
         x = as_vector(x0, self.system.n_x, "x0")
+        self.shield.reset()
+        if self.augmented_shield is not None:
+            self.augmented_shield.reset()
         if self.mode == "no_shield":
             return self._reset_unshielded(x)
         for b in self.barriers:
@@ -383,7 +400,7 @@ class SafeController:
         assert self._fused is not None
         x_hat, u_h, psi = self._fused(xv, self.predictor.matrix)
         if not np.isfinite(u_h).all():
-            raise InvalidInputError(f"nominal(x) must be finite, got {u_h.tolist()}")
+            raise NonFiniteError(f"nominal(x) must be finite, got {u_h.tolist()}")
         x_pred, uh = x_hat.copy(), u_h.copy()
         if psi.min() >= self.shield.margin and self.shield._within_bounds(uh):
             self.predictor.push_validated(uh)
@@ -403,7 +420,7 @@ class SafeController:
             status = native.step(xv, buf)
             out = native.step_out
             if status == STATUS_BAD_NOMINAL:
-                raise InvalidInputError(f"nominal(x) must be finite, got {out[n_u:2 * n_u]}")
+                raise NonFiniteError(f"nominal(x) must be finite, got {out[n_u:2 * n_u]}")
             u, u_h = out[:n_u].copy(), out[n_u : 2 * n_u].copy()
             x_pred = out[2 * n_u : 2 * n_u + n_x].copy()
             psi = out[2 * n_u + n_x :]

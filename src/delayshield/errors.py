@@ -15,6 +15,7 @@ import numpy as np
 __all__ = [
     "DelayShieldError",
     "InvalidInputError",
+    "NonFiniteError",
     "NotClassKError",
     "RelativeDegreeError",
     "ShieldInfeasible",
@@ -29,6 +30,13 @@ class DelayShieldError(Exception):
 
 class InvalidInputError(DelayShieldError, ValueError):
     """An argument has the wrong shape, type or value (NaN, inf, negative delay, ...)."""
+
+
+class NonFiniteError(InvalidInputError):
+    """A computed quantity (predicted state, nominal input) became NaN or infinite.
+
+    :func:`~delayshield.simulate` ends such a run with ``stop_reason="diverged"``.
+    """
 
 
 class NotClassKError(DelayShieldError, ValueError):

@@ -227,6 +227,27 @@ class Shield:
             return MultiStartSolver(local, search_radius=search_radius)
         return local
 
+    def reset(self) -> None:
+        """Forget the back-end's memory of earlier solves (warm starts, multi-start seed).
+
+        :meth:`SafeController.reset` calls it, so that a run's answers do not depend on the
+        runs before it.
+        """
+        fn = getattr(self.solver, "reset", None)
+        if callable(fn):
+            fn()
+
+    def solver_state(self) -> Any:
+        """The back-end's memory (for running several closed loops in lockstep)."""
+        fn = getattr(self.solver, "get_state", None)
+        return fn() if callable(fn) else None
+
+    def set_solver_state(self, state: Any) -> None:
+        """Restore a memory returned by :meth:`solver_state`."""
+        fn = getattr(self.solver, "set_state", None)
+        if callable(fn):
+            fn(state)
+
     def warm_up(self) -> None:
         """Build everything the first shield-active step would otherwise build (no-op if done)."""
         warm = getattr(self.solver, "warm_up", None)

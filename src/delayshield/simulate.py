@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._tracing import as_nonnegative_int, as_vector
-from .errors import InvalidInputError, ShieldInfeasible
+from .errors import InvalidInputError, NonFiniteError, ShieldInfeasible
 from .system import DiscreteSystem
 
 __all__ = ["Trajectory", "simulate"]
@@ -155,7 +155,8 @@ def simulate(
     -------
     Trajectory
         Stops early with ``stop_reason="no_permissive_input"`` when the shield raises
-        :class:`ShieldInfeasible`, or ``"diverged"`` if the state becomes non-finite.
+        :class:`ShieldInfeasible`, or ``"diverged"`` if the state, the prediction or the
+        nominal input becomes non-finite (:class:`NonFiniteError`).
 
     Examples
     --------
@@ -221,6 +222,9 @@ def simulate(
             # a prediction that blew up is divergence, not a lack of permissive inputs
             finite = exc.state is None or bool(np.all(np.isfinite(exc.state)))
             stop_reason, stop_step = ("no_permissive_input" if finite else "diverged"), t
+            break
+        except NonFiniteError:
+            stop_reason, stop_step = "diverged", t
             break
         u = np.asarray(decision.u, dtype=float).reshape(n_u)
         if delay:

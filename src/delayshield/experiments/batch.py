@@ -79,12 +79,15 @@ def simulate_batch(
     alive = np.ones(n, dtype=np.int32)
     started: list[bool] = [True] * n
     errors: list[str | None] = [None] * n
+    solver_states: list[Any] = [None] * n
     for k in range(n):
         try:
             initial = np.asarray(controller.reset(x0s[k]), dtype=float).reshape(-1, n_u)
         except DelayShieldError as exc:
             alive[k], started[k], errors[k] = 0, False, type(exc).__name__
             continue
+        # each rollout keeps its own back-end memory, as in a run of its own
+        solver_states[k] = controller.shield.solver_state()
         if controller.mode == "compensated" and controller.delay > 0:
             buf[k] = initial.ravel()
         if delay > initial.shape[0]:
@@ -126,8 +129,10 @@ def simulate_batch(
             if st == STATUS_BAD_NOMINAL:
                 alive[k], last[k], reason[k] = 0, t, "diverged"
                 continue
+            controller.shield.set_solver_state(solver_states[k])
             try:
                 result = controller.shield.filter_validated(x_hat.copy(), u_h.copy())
+                solver_states[k] = controller.shield.solver_state()
             except ShieldInfeasible as exc:
                 finite = exc.state is None or bool(np.all(np.isfinite(exc.state)))
                 alive[k], last[k] = 0, t
@@ -152,7 +157,10 @@ def simulate_batch(
             for k in map(int, live):
                 w = dist[k]
                 if w is not None:
-                    x_next[k] = x_next[k] + np.asarray(w(t, x[k]), dtype=float).reshape(n_x)
+                    w_k = np.asarray(w(t, x[k]), dtype=float).reshape(n_x)
+                if not np.isfinite(w_k).all():
+                    raise DelayShieldError(f"disturbance(t, x) must be finite, got {w_k}")
+                x_next[k] = x_next[k] + w_k
         dead = alive == 0
         if dead.any():
             x_next[dead] = x[dead]

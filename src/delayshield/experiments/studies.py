@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InvalidInputError
-from .sweep import SweepConfig, markdown_table, run_sweep
+from .sweep import SweepConfig, markdown_table, run_sweep, strict_json
 
 __all__ = ["STUDIES", "StudyResult", "feasible_region_fraction", "run_study"]
 
@@ -55,7 +55,7 @@ def _sweep(cfg: SweepConfig, out: Path, opts: dict[str, Any]) -> Any:
 def _finish(name: str, rows: list[dict[str, Any]], out: Path,
             figures: dict[str, Path]) -> StudyResult:
     study = {"study": name, "rows": rows}
-    (out / "study.json").write_text(json.dumps(study, indent=2, default=float) + "\n")
+    (out / "study.json").write_text(json.dumps(strict_json(study), indent=2) + "\n")
     (out / "study.md").write_text(f"# Study `{name}`\n\n" + markdown_table(rows))
     return StudyResult(name=name, rows=rows,
                        files={"json": out / "study.json", "md": out / "study.md", **figures})

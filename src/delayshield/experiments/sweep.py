@@ -31,7 +31,7 @@ Config file (TOML)::
     [grid]                       # every key optional; lists are swept
     mode = ["compensated", "uncompensated", "augmented", "no_shield"]
     tau = [0, 1, 2]
-    alphas = [[0.5, 0.5]]
+    alphas = [[0.5, 0.5]]        # default: the scenario's own (also for T and steps)
     T = [0.05]
     mismatch = [1.0]             # plant parameter factor (unicycle: speed V)
     disturbance = [0.0]          # bound of a uniform additive state disturbance per step
@@ -134,7 +134,7 @@ class SweepConfig:
 
     name: str = "sweep"
     scenario: str = "unicycle"
-    steps: int = 600
+    steps: int | None = None
     rollouts: int = 20
     seed: int = 0
     state_kind: str = "uniform"
@@ -144,8 +144,8 @@ class SweepConfig:
     axes: tuple[tuple[int, float, float, int], ...] = ()
     mode: tuple[str, ...] = ("compensated",)
     tau: tuple[int, ...] = (1,)
-    alphas: tuple[tuple[float, ...], ...] = ((0.5, 0.5),)
-    T: tuple[float, ...] = (0.05,)
+    alphas: tuple[tuple[float, ...], ...] = ()
+    T: tuple[float, ...] = ()
     mismatch: tuple[float, ...] = (1.0,)
     disturbance: tuple[float, ...] = (0.0,)
     delay_mismatch: tuple[int, ...] = (0,)
@@ -155,30 +155,55 @@ class SweepConfig:
     def __post_init__(self) -> None:
         from ..systems import SCENARIOS
 
-        _require(self.scenario in SCENARIOS, "sweep.scenario",
+        _require(isinstance(self.scenario, str) and self.scenario in SCENARIOS,
+                 "sweep.scenario",
                  f"unknown scenario {self.scenario!r}; choose from {sorted(SCENARIOS)}")
-        _require(isinstance(self.steps, int) and self.steps > 0, "sweep.steps",
-                 f"expected a positive integer, got {self.steps!r}")
+        _require(self.steps is None or (isinstance(self.steps, int) and self.steps > 0),
+                 "sweep.steps", f"expected a positive integer, got {self.steps!r}")
         _require(isinstance(self.rollouts, int) and self.rollouts > 0, "sweep.rollouts",
                  f"expected a positive integer, got {self.rollouts!r}")
-        _require(isinstance(self.seed, int), "sweep.seed",
-                 f"expected an integer, got {self.seed!r}")
+        _require(isinstance(self.seed, int) and self.seed >= 0, "sweep.seed",
+                 f"expected a non-negative integer, got {self.seed!r}")
         _require(self.state_kind in ("uniform", "grid"), "initial_states.kind",
                  f"expected 'uniform' or 'grid', got {self.state_kind!r}")
+        for key in ("mode", "tau", "mismatch", "disturbance", "delay_mismatch", "margin"):
+            _require(len(getattr(self, key)) > 0, f"grid.{key}", "must not be empty")
         for m in self.mode:
             _require(m in MODES, "grid.mode", f"unknown mode {m!r}; choose from {MODES}")
-        for t in (*self.tau, *self.delay_mismatch):
-            _require(isinstance(t, int) and not isinstance(t, bool) and t >= 0,
-                     "grid.tau / grid.delay_mismatch", f"expected non-negative integers, got {t!r}")
-        for a in self.alphas:
-            _require(len(a) > 0 and all(0.0 < v <= 1.0 for v in a), "grid.alphas",
-                     f"expected lists of gains in (0, 1], got {list(a)!r}")
+        for key in ("tau", "delay_mismatch"):
+            for t in getattr(self, key):
+                _require(isinstance(t, int) and not isinstance(t, bool) and t >= 0,
+                         f"grid.{key}", f"expected non-negative integers, got {t!r}")
+        if any(d > 0 for d in self.delay_mismatch):
+            _require(all(t > 0 for t in self.tau), "grid.delay_mismatch",
+                     "a plant delay longer than the controller's needs tau >= 1 (the "
+                     "controller has no initial inputs to fill the plant's buffer at tau = 0)")
         for period in self.T:
             _require(period > 0, "grid.T", f"expected positive sampling periods, got {period!r}")
-        for v in (*self.disturbance, *self.margin):
-            _require(v >= 0, "grid.disturbance / grid.margin", f"expected values >= 0, got {v!r}")
+        for key in ("disturbance", "margin"):
+            for v in getattr(self, key):
+                _require(v >= 0, f"grid.{key}", f"expected values >= 0, got {v!r}")
         for v in self.mismatch:
             _require(v > 0, "grid.mismatch", f"expected positive factors, got {v!r}")
+        default = SCENARIOS[self.scenario]()
+        degree = default.barriers[0].relative_degree
+        for a in self.alphas:
+            _require(len(a) == degree and all(0.0 < v <= 1.0 for v in a), "grid.alphas",
+                     f"scenario {self.scenario!r} needs {degree} gains in (0, 1] per entry, "
+                     f"got {list(a)!r}")
+        n_x = default.x0.size
+        for key in ("low", "high", "base"):
+            value = getattr(self, key)
+            _require(value is None or len(value) == n_x, f"initial_states.{key}",
+                     f"expected {n_x} numbers for scenario {self.scenario!r}, got {value!r}")
+        if self.low is not None and self.high is not None:
+            _require(all(lo <= hi for lo, hi in zip(self.low, self.high, strict=True)),
+                     "initial_states.low/high", "need low <= high componentwise")
+        for idx, _lo, _hi, count in self.axes:
+            _require(0 <= idx < n_x and count > 0, "initial_states.axes",
+                     f"index {idx} must be in 0..{n_x - 1} and count positive")
+        if self.state_kind == "grid":
+            _require(len(self.axes) > 0, "initial_states.axes", "a grid needs at least one axis")
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -195,6 +220,19 @@ class SweepConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> SweepConfig:
         """Validate a parsed configuration (the TOML structure) and build the sweep."""
+        try:
+            return cls._from_dict(data)
+        except SweepConfigError:
+            raise
+        except (TypeError, ValueError, AttributeError, KeyError) as exc:
+            raise SweepConfigError(f"sweep config: malformed value ({exc})") from None
+
+    @classmethod
+    def _from_dict(cls, data: Mapping[str, Any]) -> SweepConfig:
+        _require(isinstance(data, Mapping), "(top level)", "expected tables")
+        for section in ("sweep", "initial_states", "grid"):
+            _require(isinstance(data.get(section, {}), Mapping), section,
+                     "expected a table ([section])")
         unknown = set(data) - {"sweep", "initial_states", "grid"}
         _require(not unknown, ", ".join(sorted(unknown)), "unknown section (expected sweep, "
                  "initial_states, grid)")
@@ -224,9 +262,13 @@ class SweepConfig:
                 kw[key] = tuple(_float_list(states[key], f"initial_states.{key}"))
         if "axes" in states:
             axes = []
+            _require(isinstance(states["axes"], list), "initial_states.axes",
+                     "expected a list of [index, low, high, count]")
             for ax in states["axes"]:
                 _require(isinstance(ax, list) and len(ax) == 4 and isinstance(ax[0], int)
-                         and isinstance(ax[3], int) and ax[3] > 0, "initial_states.axes",
+                         and isinstance(ax[3], int) and ax[3] > 0
+                         and all(isinstance(v, (int, float)) for v in ax[1:3]),
+                         "initial_states.axes",
                          f"expected [index, low, high, count] entries, got {ax!r}")
                 axes.append((int(ax[0]), float(ax[1]), float(ax[2]), int(ax[3])))
             kw["axes"] = tuple(axes)
@@ -255,13 +297,19 @@ class SweepConfig:
     # ------------------------------------------------------------------ expansion
     def configurations(self) -> list[Configuration]:
         """The grid, in a fixed order (``config_id`` is the position)."""
+        from ..systems import SCENARIOS
+
+        default = SCENARIOS[self.scenario]()
+        alpha_grid = self.alphas or (tuple(default.alphas or ()),)
+        periods = self.T or (float(default.T or 0.0),)
+        steps = self.steps if self.steps is not None else default.steps
         out = []
-        combos = itertools.product(self.mode, self.tau, self.alphas, self.T, self.mismatch,
+        combos = itertools.product(self.mode, self.tau, alpha_grid, periods, self.mismatch,
                                    self.disturbance, self.delay_mismatch, self.margin)
         for k, (mode, tau, alphas, t, mis, dist, dmis, margin) in enumerate(combos):
             out.append(Configuration(config_id=k, scenario=self.scenario, mode=mode, tau=tau,
                                      alphas=alphas, T=t, mismatch=mis, disturbance=dist,
-                                     delay_mismatch=dmis, margin=margin, steps=self.steps))
+                                     delay_mismatch=dmis, margin=margin, steps=steps))
         return out
 
     def initial_states(self) -> NDArray[np.float64]:
@@ -354,8 +402,9 @@ def run_rollouts(
 
     def not_started(x0: NDArray[np.float64], error: str) -> dict[str, Any]:
         # no chained-permissive initial inputs, or x0 outside C_hat: the run never starts
-        return {"steps": 0, "stop_reason": f"not_started:{error}", "safe": True,
-                "feasible": False, "min_h": float(min(b.h(x0) for b in sc.barriers)),
+        h0 = float(min(b.h(x0) for b in sc.barriers))
+        return {"steps": 0, "stop_reason": f"not_started:{error}", "safe": h0 >= -1e-9,
+                "feasible": False, "min_h": h0,
                 "shield_active_fraction": 0.0, "tracking_cost": float("nan"),
                 "converge_time": None}
 
@@ -477,6 +526,17 @@ def aggregate(rows: Iterable[Mapping[str, Any]],
     return out
 
 
+def strict_json(value: Any) -> Any:
+    """``value`` with NaN and infinities replaced by ``None`` (strict JSON has neither)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    return value
+
+
 def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """The aggregates as a Markdown table (parameters shown only where they vary)."""
     head = ("| mode | tau | params | rollouts | safety | feasibility | shield active | min h | "
@@ -552,6 +612,11 @@ def run_sweep(
         raise InvalidInputError(
             f"{csv_path} exists: pass resume=True (--resume) to continue it, or use a new folder"
         )
+    if resume and csv_path.exists() and not meta_path.exists():
+        raise InvalidInputError(
+            f"cannot resume: {csv_path} exists but {meta_path.name} is missing, so its "
+            "configuration cannot be checked"
+        )
     if resume and meta_path.exists():
         meta = json.loads(meta_path.read_text())
         if meta.get("fingerprint") != fingerprint:
@@ -594,7 +659,7 @@ def run_sweep(
     all_rows = done_rows + new_rows
     all_rows.sort(key=lambda r: (r["config_id"], r["rollout"]))
     aggregates = aggregate(all_rows, configs)
-    (out / "aggregates.json").write_text(json.dumps(aggregates, indent=2) + "\n")
+    (out / "aggregates.json").write_text(json.dumps(strict_json(aggregates), indent=2) + "\n")
     (out / "aggregates.md").write_text(markdown_table(aggregates))
     return SweepResult(out_dir=out, rows=all_rows, aggregates=aggregates,
                        configurations=configs, skipped=len(done_rows))
@@ -647,9 +712,11 @@ def _execute_dask(
     if scheduler.startswith("local:"):
         try:
             n = int(scheduler.split(":", 1)[1])
+            if n < 1:
+                raise ValueError(n)
         except ValueError:
             raise InvalidInputError(
-                f"scheduler 'local:N' needs an integer N, got {scheduler!r}"
+                f"scheduler 'local:N' needs an integer N >= 1, got {scheduler!r}"
             ) from None
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                dashboard_address=None)

@@ -152,6 +152,18 @@ class NLPSolver:
         self._fast_margin = FastFunction(margin)
         self.native = True
 
+    def reset(self) -> None:
+        """Drop the warm start."""
+        self._last = None
+
+    def get_state(self) -> Any:
+        """The warm-start memory."""
+        return self._last
+
+    def set_state(self, state: Any) -> None:
+        """Restore a warm-start memory from :meth:`get_state`."""
+        self._last = state
+
     def _g(self, x: FloatArray, u: FloatArray) -> FloatArray:
         return self._fast_g(x, u)[0].copy()
 
@@ -232,8 +244,26 @@ class MultiStartSolver:
         self.n_random = int(n_random)
         self.max_corners = int(max_corners)
         self.search_radius = float(search_radius)
-        self._rng = np.random.default_rng(seed)
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(self.seed)
         self._previous: FloatArray | None = None
+
+    def reset(self) -> None:
+        """Forget the previous answer and restart the random starts from the seed."""
+        self._rng = np.random.default_rng(self.seed)
+        self._previous = None
+        self.local_solver.reset()
+
+    def get_state(self) -> Any:
+        """The memory carried between solves (previous answer, random generator)."""
+        return (self._previous, self._rng.bit_generator.state, self.local_solver.get_state())
+
+    def set_state(self, state: Any) -> None:
+        """Restore a memory from :meth:`get_state`."""
+        previous, rng_state, local = state
+        self._previous = previous
+        self._rng.bit_generator.state = rng_state
+        self.local_solver.set_state(local)
 
     @property
     def margin(self) -> float:

@@ -40,6 +40,10 @@ class Scenario:
     converged_at : callable
         ``converged_at(states) -> int or None``: first step after which the run stays at
         its target.
+    T : float or None
+        The sampling period the scenario was built with.
+    alphas : tuple of float or None
+        The gains of the barriers' linear alphas.
     """
 
     name: str
@@ -50,6 +54,8 @@ class Scenario:
     obstacles: tuple[tuple[float, float, float], ...]
     steps: int
     plant: DiscreteSystem | None = None
+    T: float | None = None
+    alphas: tuple[float, ...] | None = None
     tracking_cost: Callable[[NDArray[np.float64]], float] | None = None
     converged_at: Callable[[NDArray[np.float64]], int | None] | None = None
 

@@ -115,6 +115,7 @@ def make_scenario(
     return Scenario(
         name="bicycle", system=system, barriers=make_barriers(system, alphas=alphas),
         nominal=nominal, x0=X0.copy(), obstacles=OBSTACLES, steps=300, plant=plant,
+        T=T, alphas=tuple(float(a) for a in alphas),
         tracking_cost=lambda states: float(np.sum((states[:, :2] - GOAL) ** 2)),
         converged_at=lambda states: settle_time(
             np.linalg.norm(states[:, :2] - GOAL, axis=1), 0.5),

@@ -115,6 +115,13 @@ def paper_psi2(s: Any, u: float, a1: float = 0.5, a2: float = 0.5, T: float = T)
     return float(c + amplitude * np.sin(T * u + s[2] + phi))
 
 
+def _gain(alpha: float | ClassKFunction) -> float:
+    """The slope at zero of an alpha given as a gain or a Linear/Tanh function."""
+    if isinstance(alpha, ClassKFunction):
+        return float(getattr(alpha, "a", float("nan")))
+    return float(alpha)
+
+
 def make_scenario(
     T: float = T,
     alphas: Sequence[float | ClassKFunction] = ALPHAS,
@@ -131,6 +138,7 @@ def make_scenario(
     return Scenario(
         name="unicycle", system=system, barriers=(make_barrier(system, alphas),),
         nominal=nominal, x0=X0.copy(), obstacles=((0.0, 0.0, 1.0),), steps=600, plant=plant,
+        T=T, alphas=tuple(_gain(a) for a in alphas),
         tracking_cost=lambda states: float(np.sum(states[:, 1] ** 2)),
         converged_at=lambda states: settle_time(
             np.maximum(np.abs(states[:, 1]), np.abs(states[:, 2])), 1e-2),
