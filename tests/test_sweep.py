@@ -385,7 +385,7 @@ def test_aggregates_are_strict_json_and_resume_needs_the_fingerprint(small_confi
 
     json.loads((tmp_path / "o" / "aggregates.json").read_text(), parse_constant=refuse)
     (tmp_path / "o" / "sweep.json").unlink()
-    with pytest.raises(InvalidInputError, match="sweep.json"):
+    with pytest.raises(InvalidInputError, match=r"sweep\.json"):
         run_sweep(cfg, tmp_path / "o", workers=0, resume=True)
     with pytest.raises(InvalidInputError, match="local:N"):
         run_sweep(SweepConfig.from_toml(small_config), tmp_path / "d", scheduler="local:0")
