@@ -247,16 +247,16 @@ class SafeController:
             raise NonFiniteError(f"the predicted state is not finite: {x.tolist()}")
         raw = self.nominal(x)
         try:
-            values = np.asarray(raw, dtype=float).reshape(-1)
+            values = np.array(raw, dtype=float).reshape(-1)
         except (TypeError, ValueError):
-            values = None
-        if values is not None and values.shape == (self.system.n_u,) and not (
-            np.isfinite(values).all()
-        ):
+            return as_vector(raw, self.system.n_u, "nominal(x)")  # raises with a message
+        if values.shape != (self.system.n_u,):
+            return as_vector(raw, self.system.n_u, "nominal(x)")  # raises with a message
+        if not np.isfinite(values).all():
             raise NonFiniteError(
                 f"nominal(x) must be finite, got {values.tolist()} at {x.tolist()}"
             )
-        return as_vector(raw, self.system.n_u, "nominal(x)")
+        return values
 
     def reset(self, x0: Any) -> NDArray[np.float64]:
         """Step 2: compute chained-permissive initial inputs ``u(-tau), ..., u(-1)``.
