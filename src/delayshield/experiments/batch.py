@@ -116,6 +116,7 @@ def simulate_batch(
     for k in range(n):
         if not started[k]:
             last[k], reason[k] = 0, "not_started"
+    head = 0
     for t in range(steps):
         live = np.flatnonzero(alive)
         if live.size == 0:
@@ -146,9 +147,10 @@ def simulate_batch(
         live = np.flatnonzero(alive)
         u = out[:, :n_u]
         if delay:
-            applied[:] = pbuf[:, 0]
-            pbuf[:, :-1] = pbuf[:, 1:]
-            pbuf[:, -1] = u
+            # the plant's FIFO as a ring: slot `head` holds the oldest input u(t - delay)
+            applied[:] = pbuf[:, head]
+            pbuf[:, head] = u
+            head = (head + 1) % delay
         else:
             applied[:] = u
         # FastFunction takes arrays shaped like the CasADi matrices: (n_x, n) and (n_u, n)
