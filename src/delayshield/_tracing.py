@@ -192,8 +192,3 @@ def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True) -> int
         bound = "non-negative" if allow_zero else "positive"
         raise InvalidInputError(f"{name} must be a {bound} integer, got {value}")
     return value
-
-
-def dm_to_array(value: Any) -> FloatArray:
-    """A CasADi DM (or float) as a flat float64 NumPy array."""
-    return np.asarray(value, dtype=float).reshape(-1)

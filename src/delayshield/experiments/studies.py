@@ -225,8 +225,3 @@ def run_study(
     opts = {"workers": workers, "scheduler": scheduler, "resume": resume,
             "progress": progress, **options}
     return STUDIES[name](out, rollouts, opts)
-
-
-def study_rows_valid(rows: Sequence[dict[str, Any]]) -> bool:
-    """Every row has exactly the documented keys."""
-    return all(set(r) == set(ROW_KEYS) for r in rows)
