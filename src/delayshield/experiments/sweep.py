@@ -10,8 +10,9 @@ loses nothing. Aggregates per configuration go to ``aggregates.json`` and
 
 Rollouts run in local processes by default, in this process with ``workers=0``, or on a
 Dask distributed cluster (``scheduler="local:N"`` or a scheduler address; extra ``dist``).
-Every rollout's randomness (disturbance) is seeded by ``(seed, config_id, rollout)``, so
-results do not depend on where or in which order rollouts run.
+Every rollout's randomness (disturbance) is seeded by ``(seed, rollout)``, so results do not
+depend on where or in which order rollouts run, and configurations that differ only in mode
+or margin see the same noise realisations (paired comparisons).
 
 Config file (TOML)::
 
@@ -347,14 +348,20 @@ class SweepConfig:
 
 
 # ---------------------------------------------------------------------------- rollouts
-def _disturbance(bound: float, seed: int, config_id: int, rollout: int,
+def _disturbance(bound: float, seed: int, rollout: int,
                  n_x: int) -> Callable[[int, NDArray[np.float64]], NDArray[np.float64]] | None:
+    """Uniform disturbance in ``[-bound, bound]^n_x`` per step.
+
+    Seeded by ``(seed, rollout)`` only: every configuration sees the same noise pattern for
+    a given initial state (scaled by its bound), so modes and margins are compared on paired
+    realisations.
+    """
     if bound <= 0:
         return None
-    rng = np.random.default_rng([seed, config_id, rollout])
+    rng = np.random.default_rng([seed, rollout, 104729])
 
     def w(t: int, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        return rng.uniform(-bound, bound, size=n_x)
+        return bound * rng.uniform(-1.0, 1.0, size=n_x)
 
     return w
 
@@ -388,7 +395,7 @@ def run_rollouts(
                           trace_nominal=config.mode in ("compensated", "uncompensated"))
     x0s = np.asarray(x0s, dtype=float).reshape(len(rollout_ids), -1)
     plant_delay = config.tau + config.delay_mismatch
-    disturbances = [_disturbance(config.disturbance, seed, config.config_id, int(rid), x0.size)
+    disturbances = [_disturbance(config.disturbance, seed, int(rid), x0.size)
                     for x0, rid in zip(x0s, rollout_ids, strict=True)]
 
     def base_row(x0: NDArray[np.float64], rid: int) -> dict[str, Any]:
