@@ -40,7 +40,10 @@ class FastFunction:
             buffer.set_res(i, arr.data)
 
     def __call__(self, *args: Any) -> list[NDArray[np.float64]]:
+        """Evaluate; an argument given as ``None`` keeps the value of the previous call."""
         for dst, src in zip(self._inputs, args, strict=True):
+            if src is None:
+                continue
             if isinstance(src, np.ndarray) and src.ndim == 2:
                 dst[:] = src.ravel(order="F")
             else:

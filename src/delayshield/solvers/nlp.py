@@ -129,6 +129,7 @@ class NLPSolver:
         # Buffered calls: inputs (x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0), outputs
         # (x, f, g, lam_x, lam_g, lam_p); about 3x less call overhead than solver(**args).
         self._fast = FastFunction(self._solver)
+        self._primed = False
         self._fast_g = FastFunction(constraints)
         self._fast_margin = FastFunction(self._margin_solver)
         self.native = False
@@ -149,6 +150,7 @@ class NLPSolver:
     def attach_native(self, projection: ca.Function, margin: ca.Function) -> None:
         """Use compiled versions of the projection and best-effort solvers (same algorithm)."""
         self._fast = FastFunction(projection)
+        self._primed = False
         self._fast_margin = FastFunction(margin)
         self.native = True
 
@@ -170,18 +172,21 @@ class NLPSolver:
     def local(self, x: FloatArray, u_nominal: FloatArray, start: FloatArray) -> Projection:
         """One local solve from ``start``."""
         self._p[: self.n_x], self._p[self.n_x :] = x, u_nominal
-        if self.warm_start and self._last is not None:
-            lam_x, lam_g = self._last["lam_x"], self._last["lam_g"]
-        else:
-            lam_x, lam_g = self._zero_lam_x, self._zero_lam_g
-        out = self._fast(np.clip(start, self.lower, self.upper), self._p, self.lower,
-                         self.upper, self._lbg, self._ubg, lam_x, lam_g)
-        u = out[0].copy()
-        if not np.all(np.isfinite(u)):
-            return Projection(u=np.clip(start, self.lower, self.upper), psi=-math.inf,
-                              found=False, evaluations=1)
-        u = np.clip(u, self.lower, self.upper)
-        g = self._g(x, u)
+        warm = self.warm_start and self._last is not None
+        lam_x = self._last["lam_x"] if warm else self._zero_lam_x  # type: ignore[index]
+        lam_g = self._last["lam_g"] if warm else self._zero_lam_g  # type: ignore[index]
+        # bounds and constraint limits never change: copy them only on the first call
+        constants = (self.lower, self.upper, self._lbg, self._ubg) if not self._primed else (
+            None, None, None, None)
+        self._primed = True
+        start = start.clip(self.lower, self.upper)
+        out = self._fast(start, self._p, *constants, lam_x, lam_g)
+        raw = out[0]
+        if not np.isfinite(raw).all():
+            return Projection(u=start, psi=-math.inf, found=False, evaluations=1)
+        u = raw.clip(self.lower, self.upper)
+        # the solver's own g is at its x; re-evaluate only if clipping moved the point
+        g = out[2].copy() if (u == raw).all() else self._g(x, u)
         # NLP solvers stop on the constraint boundary up to round-off (|g| ~ 1e-15); accept
         # what the shield certifies (psi_r >= margin - accept_tol).
         found = bool(np.all(g >= self.margin - self.accept_tol)) if g.size else True
@@ -247,6 +252,8 @@ class MultiStartSolver:
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
         self._previous: FloatArray | None = None
+        self._corners: list[FloatArray] | None = None
+        self._finite_box = False
 
     def reset(self) -> None:
         """Forget the previous answer and restart the random starts from the seed."""
@@ -272,16 +279,21 @@ class MultiStartSolver:
     def starts(self, u_nominal: FloatArray) -> list[FloatArray]:
         """The start points for one solve (deduplicated)."""
         lo, hi = self.local_solver.lower, self.local_solver.upper
-        box_lo = np.where(np.isfinite(lo), lo, u_nominal - self.search_radius)
-        box_hi = np.where(np.isfinite(hi), hi, u_nominal + self.search_radius)
-        points: list[FloatArray] = [np.clip(u_nominal, lo, hi)]
+        if self._corners is None:  # bounds never change: corners once
+            finite = bool(np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
+            corners = list(itertools.islice(itertools.product(*zip(lo, hi, strict=True)),
+                                            self.max_corners)) if finite else []
+            self._corners = [np.asarray(c, dtype=float) for c in corners]
+            self._finite_box = finite
+        if self._finite_box:
+            box_lo, box_hi = lo, hi
+        else:
+            box_lo = np.where(np.isfinite(lo), lo, u_nominal - self.search_radius)
+            box_hi = np.where(np.isfinite(hi), hi, u_nominal + self.search_radius)
+        points: list[FloatArray] = [u_nominal.clip(lo, hi)]
         if self._previous is not None:
             points.append(self._previous)
-        finite = bool(np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
-        if finite:
-            corners = list(itertools.islice(itertools.product(*zip(lo, hi, strict=True)),
-                                            self.max_corners))
-            points.extend(np.asarray(c, dtype=float) for c in corners)
+        points.extend(self._corners)
         points.append(0.5 * (box_lo + box_hi))
         points.extend(self._rng.uniform(box_lo, box_hi) for _ in range(self.n_random))
         unique: list[FloatArray] = []
@@ -296,16 +308,17 @@ class MultiStartSolver:
     def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
         """Nearest feasible answer over all starts (or the best-margin one if none)."""
         best: Projection | None = None
+        best_dist = math.inf
         most_margin: Projection | None = None
         evaluations = 0
         for start in self.starts(u_nominal):
             res = self.local_solver.local(x, u_nominal, start)
             evaluations += res.evaluations
-            closer = best is None or (
-                np.linalg.norm(res.u - u_nominal) < np.linalg.norm(best.u - u_nominal)
-            )
-            if res.found and closer:
-                best = res
+            if res.found:
+                d = res.u - u_nominal
+                dist = float(d @ d)
+                if best is None or dist < best_dist:
+                    best, best_dist = res, dist
             if most_margin is None or res.psi > most_margin.psi:
                 most_margin = res
         if best is not None:
