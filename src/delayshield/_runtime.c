@@ -391,3 +391,21 @@ void ds_step_batch(int n, const double *X, double *BUF, double *OUT, int *status
     }
 }
 #endif
+
+/* The model's step and min_i h_i over n states (row-major), for vectorised rollouts. */
+void ds_f_batch(int n, const double *X, const double *U, double *XN) {
+    for (int k = 0; k < n; ++k) {
+        ds_arg[0] = X + k * DS_NX;
+        ds_arg[1] = U + k * DS_NU;
+        ds_res[0] = XN + k * DS_NX;
+        ds_f(ds_arg, ds_res, ds_iw, ds_w, 0);
+    }
+}
+
+void ds_h_batch(int n, const double *X, double *H) {
+    for (int k = 0; k < n; ++k) {
+        ds_arg[0] = X + k * DS_NX;
+        ds_res[0] = H + k;
+        ds_h(ds_arg, ds_res, ds_iw, ds_w, 0);
+    }
+}

@@ -110,6 +110,10 @@ def generate_sources(controller: SafeController) -> dict[str, str]:
     nominal_fn = controller.nominal_function
     if nominal_fn is not None:
         funcs.append(ca.Function("ds_nominal", [x], [nominal_fn(x)]))
+    # for vectorised rollouts: the model's step and min_i h_i
+    funcs.append(ca.Function("ds_f", [x, u], [system.symbolic(x, u)]))
+    funcs.append(ca.Function("ds_h", [x], [ca.mmin(ca.vertcat(
+        *[b.h_function(x) for b in controller.barriers]))]))
     solver = shield.solver
     scalar = isinstance(solver, ScalarExactSolver)
     block = 8 if isinstance(solver, ScalarExactSolver) and solver.grid_points >= 8 else 1
@@ -295,6 +299,10 @@ class NativeStep:
         if local is not None:
             local.attach_native(*(ca.external(fn.name(), str(self.library_path))
                                   for fn in local.native_candidates()))
+        lib.ds_f_batch.argtypes = [ctypes.c_int, vp, vp, vp]
+        lib.ds_f_batch.restype = None
+        lib.ds_h_batch.argtypes = [ctypes.c_int, vp, vp]
+        lib.ds_h_batch.restype = None
         if self.has_nominal:
             lib.ds_step.argtypes = [vp, vp, vp]
             lib.ds_step.restype = ctypes.c_int
@@ -326,6 +334,17 @@ class NativeStep:
         with self._lock:
             self._step_batch(X.shape[0], X.ctypes.data, BUF.ctypes.data, OUT.ctypes.data,
                              status.ctypes.data, alive.ctypes.data)
+
+    def model_step_batch(self, X: NDArray[np.float64], U: NDArray[np.float64],
+                         out: NDArray[np.float64]) -> None:
+        """``out[k] = f(X[k], U[k])`` with the controller's model, for ``(n, n_x)`` arrays."""
+        with self._lock:
+            self._lib.ds_f_batch(X.shape[0], X.ctypes.data, U.ctypes.data, out.ctypes.data)
+
+    def h_batch(self, X: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+        """``out[k] = min_i h_i(X[k])`` for a C-contiguous ``(n, n_x)`` array."""
+        with self._lock:
+            self._lib.ds_h_batch(X.shape[0], X.ctypes.data, out.ctypes.data)
 
     def predict(self, x: NDArray[np.float64], buf: NDArray[np.float64]) -> NDArray[np.float64]:
         """``ds_predict_state``; returns a view of :attr:`xhat`."""

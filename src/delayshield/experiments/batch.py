@@ -17,7 +17,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
@@ -100,10 +99,9 @@ def simulate_batch(
             pbuf[k] = initial[initial.shape[0] - delay :]
 
     any_disturbance = any(w is not None for w in dist)
-    plant_map = FastFunction(plant.function.map(n))
-    xs = plant.x_sym
-    h_all = ca.vertcat(*[b.h_function(xs) for b in controller.barriers])
-    h_map = FastFunction(ca.Function("h_min", [xs], [ca.mmin(h_all)]).map(n))
+    # the plant is the controller's own model (no mismatch): step it natively
+    native_plant = plant is controller.system
+    plant_map = None if native_plant else FastFunction(plant.function.map(n))
     states = np.empty((steps + 1, n, n_x))
     active = np.zeros((steps, n), dtype=bool)
     states[0] = x0s
@@ -153,8 +151,12 @@ def simulate_batch(
             head = (head + 1) % delay
         else:
             applied[:] = u
-        # FastFunction takes arrays shaped like the CasADi matrices: (n_x, n) and (n_u, n)
-        x_next = plant_map(x.T, applied.T)[0].reshape(n, n_x).copy()
+        if plant_map is None:
+            x_next = np.empty((n, n_x))
+            native.model_step_batch(x, applied, x_next)
+        else:
+            # FastFunction takes arrays shaped like the CasADi matrices: (n_x, n), (n_u, n)
+            x_next = plant_map(x.T, applied.T)[0].reshape(n, n_x).copy()
         if any_disturbance:
             for k in map(int, live):
                 w = dist[k]
@@ -171,9 +173,10 @@ def simulate_batch(
         bad = live[~np.isfinite(x[live]).all(axis=1)]
         for k in map(int, bad):
             alive[k], last[k], reason[k] = 0, t + 1, "diverged"
-    h = np.full((steps + 1, n), np.nan)
-    for t in range(steps + 1):
-        h[t] = h_map(np.nan_to_num(states[t], nan=0.0, posinf=0.0, neginf=0.0).T)[0]
+    h = np.empty((steps + 1) * n)
+    native.h_batch(np.ascontiguousarray(
+        np.nan_to_num(states, nan=0.0, posinf=0.0, neginf=0.0).reshape(-1, n_x)), h)
+    h = h.reshape(steps + 1, n)
     finite = np.all(np.isfinite(states), axis=2)
     h[~finite] = np.nan
     return BatchOutcome(
