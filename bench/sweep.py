@@ -3,7 +3,8 @@
 Run: python bench/sweep.py [--rollouts N] [--loop-rollouts M]
 
 Compares the vectorised batch rollouts (best of --repeats runs; one native call per time step
-for all rollouts, experiments/batch.py) with the per-rollout loop (one simulate() call per rollout), on the
+for all rollouts, experiments/batch.py) with the per-rollout loop (one simulate() call per
+rollout), on the
 configurations of the delay study (unicycle, 600 steps, initial states left of the
 obstacle). Prints steps/s for each and the ratio; checks that both give the same rows on the
 rollouts they share. Figures are printed, never asserted.
