@@ -11,7 +11,7 @@ an interrupted study resumes.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,6 +52,14 @@ def _sweep(cfg: SweepConfig, out: Path, opts: dict[str, Any]) -> Any:
                      scheduler=opts.get("scheduler"), progress=opts.get("progress", False))
 
 
+def _curve(rows: Sequence[dict[str, Any]], x_key: str, y_key: str, *, path: Path,
+           **options: Any) -> Path:
+    """Save one :func:`~delayshield.plotting.plot_rate_curves` figure to ``path``."""
+    from ..plotting import plot_rate_curves, save
+
+    return save(plot_rate_curves(rows, x_key, y_key, **options), path)
+
+
 def _finish(name: str, rows: list[dict[str, Any]], out: Path,
             figures: dict[str, Path]) -> StudyResult:
     study = {"study": name, "rows": rows}
@@ -64,7 +72,7 @@ def _finish(name: str, rows: list[dict[str, Any]], out: Path,
 # ------------------------------------------------------------------------------ delay
 def delay_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
     """Unicycle, tau in {0,1,2,3,5,8}: compensated vs uncompensated vs augmented vs no_shield."""
-    from ..plotting import plot_rate_curves, plot_safety_heatmap, save
+    from ..plotting import plot_safety_heatmap, save
 
     cfg = SweepConfig(name="delay", scenario="unicycle", steps=600,
                       rollouts=rollouts or 200, seed=0, low=tuple(_LOW), high=tuple(_HIGH),
@@ -73,12 +81,12 @@ def delay_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyR
     res = _sweep(cfg, out, opts)
     rows = [_row(a) for a in res.aggregates]
     figures = {
-        "safety": save(plot_rate_curves(rows, "tau", "safety_rate",
-                                        title="delay study: safety rate vs tau"),
-                       out / "safety_vs_tau.png"),
-        "feasibility": save(plot_rate_curves(rows, "tau", "feasibility_rate",
-                                             title="delay study: feasibility rate vs tau"),
-                            out / "feasibility_vs_tau.png"),
+        "safety": _curve(rows, "tau", "safety_rate",
+            title="delay study: safety rate vs tau",
+            path=out / "safety_vs_tau.png"),
+        "feasibility": _curve(rows, "tau", "feasibility_rate",
+            title="delay study: feasibility rate vs tau",
+            path=out / "feasibility_vs_tau.png"),
         "heatmap": save(plot_safety_heatmap(res.rows, tau=max(cfg.tau), axes=(1, 2),
                                             labels=("y(0)", "theta(0)"), require_feasible=True,
                                             title="delay study: safe and feasible fraction over "
@@ -135,8 +143,6 @@ def feasible_region_fraction(
 
 def alphas_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
     """Proposed (2 alphas) vs augmented (2 + tau alphas) over a grid of alphas, tau = 2."""
-    from ..plotting import plot_rate_curves, save
-
     gains = tuple(opts.get("gains", (0.1, 0.3, 0.5, 0.7, 1.0)))
     tau = 2
     cfg = SweepConfig(name="alphas", scenario="unicycle", steps=600, rollouts=rollouts or 100,
@@ -152,15 +158,15 @@ def alphas_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
         region = feasible_region_fraction(agg["mode"], a, tau, samples=samples)
         rows.append(_row(agg, alpha=a, n_alphas=n_alphas, feasible_region_fraction=region))
     figures = {
-        "safety": save(plot_rate_curves(rows, "alpha", "safety_rate",
-                                        title="alphas study: safety rate vs alpha (tau=2)"),
-                       out / "safety_vs_alpha.png"),
-        "region": save(plot_rate_curves(rows, "alpha", "feasible_region_fraction",
-                                        title="alphas study: states with a permissive input"),
-                       out / "feasible_region_vs_alpha.png"),
-        "cost": save(plot_rate_curves(rows, "alpha", "tracking_cost",
-                                      title="alphas study: tracking cost vs alpha"),
-                     out / "cost_vs_alpha.png"),
+        "safety": _curve(rows, "alpha", "safety_rate",
+            title="alphas study: safety rate vs alpha (tau=2)",
+            path=out / "safety_vs_alpha.png"),
+        "region": _curve(rows, "alpha", "feasible_region_fraction",
+            title="alphas study: states with a permissive input",
+            path=out / "feasible_region_vs_alpha.png"),
+        "cost": _curve(rows, "alpha", "tracking_cost",
+            title="alphas study: tracking cost vs alpha",
+            path=out / "cost_vs_alpha.png"),
     }
     return _finish("alphas", rows, out, figures)
 
@@ -171,8 +177,6 @@ ROBUST_MARGIN = 0.005
 
 def robustness_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
     """Model mismatch in V, bounded disturbance, delay mismatch; with and without a margin."""
-    from ..plotting import plot_rate_curves, save
-
     n = rollouts or 100
     common: dict[str, Any] = dict(scenario="unicycle", steps=600, rollouts=n, seed=2,
                                   low=tuple(_LOW), high=tuple(_HIGH), mode=("compensated",),
@@ -190,10 +194,9 @@ def robustness_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> S
         res = _sweep(cfg, out, opts)
         part = [_row(a, factor=factor) for a in res.aggregates]
         rows.extend(part)
-        figures[factor] = save(
-            plot_rate_curves(part, factor, "safety_rate", group="margin",
-                             title=f"robustness: safety rate vs {factor} (tau=1)"),
-            out / f"safety_vs_{factor}.png")
+        figures[factor] = _curve(part, factor, "safety_rate", group="margin",
+            title=f"robustness: safety rate vs {factor} (tau=1)",
+            path=out / f"safety_vs_{factor}.png")
     return _finish("robustness", rows, out, figures)
 
 
