@@ -240,8 +240,14 @@ def test_from_continuous_euler_equals_eq22(unicycle_system):
     rng = np.random.default_rng(3)
     for s in _random_states(rng, 100):
         u = [rng.uniform(-50.0, 50.0)]
-        np.testing.assert_allclose(euler.step(s, u), unicycle_system.step(s, u),
-                                   rtol=0, atol=1e-15)
+        # bit for bit: x + T (V cos theta) with V = 1 is the same float as x + T V cos theta
+        np.testing.assert_array_equal(euler.step(s, u), unicycle_system.step(s, u))
+    # and symbolically the same expression graph evaluates identically along a trajectory
+    s_e = s_p = unicycle.X0.copy()
+    for _ in range(600):
+        s_e = euler.step(s_e, unicycle.nominal(s_e))
+        s_p = unicycle_system.step(s_p, unicycle.nominal(s_p))
+    np.testing.assert_array_equal(s_e, s_p)
 
 
 def _zoh(a, b, dt):
@@ -290,3 +296,82 @@ def test_from_continuous_bad_method_raises(method):
 def test_from_continuous_bad_dt_raises(dt):
     with pytest.raises(InvalidInputError, match="dt"):
         DiscreteSystem.from_continuous(lambda x, u: [u[0]], 1, 1, dt)
+
+
+def test_from_continuous_rk4_is_classical_runge_kutta():
+    """CasADi's ``rk`` integrator is the textbook RK4 step (checked against a hand-written one)."""
+    dt = 0.05
+
+    def fc(s, u):
+        return np.array([np.cos(s[2]), np.sin(s[2]), u[0] - 0.1 * s[2]])
+
+    rk4 = DiscreteSystem.from_continuous(fc, 3, 1, dt=dt, method="rk4")
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        s, u = rng.normal(size=3), rng.normal(size=1)
+        k1 = fc(s, u)
+        k2 = fc(s + dt / 2 * k1, u)
+        k3 = fc(s + dt / 2 * k2, u)
+        k4 = fc(s + dt * k3, u)
+        np.testing.assert_allclose(rk4.step(s, u), s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4),
+                                   rtol=0, atol=1e-15)
+
+
+def test_from_continuous_substeps_converge_to_exact_zoh():
+    a = np.array([[0.0, 1.0], [-4.0, -0.4]])
+    b = np.array([[0.0], [1.0]])
+    exact = DiscreteSystem.from_continuous(lambda x, u: a @ x + b @ u, 2, 1, 0.2,
+                                           method="exact_zoh_linear")
+    x, u = np.array([1.0, -0.5]), np.array([0.7])
+    errors = []
+    for n in (1, 2, 4, 8):
+        euler = DiscreteSystem.from_continuous(lambda x, u: a @ x + b @ u, 2, 1, 0.2,
+                                               method="euler", substeps=n)
+        errors.append(float(np.max(np.abs(euler.step(x, u) - exact.step(x, u)))))
+    # first order: halving the step roughly halves the error
+    assert all(0.4 < errors[k + 1] / errors[k] < 0.6 for k in range(3))
+    rk = DiscreteSystem.from_continuous(lambda x, u: a @ x + b @ u, 2, 1, 0.2, substeps=10)
+    assert np.max(np.abs(rk.step(x, u) - exact.step(x, u))) < 1e-8
+
+
+def test_exact_zoh_double_integrator_closed_form():
+    dt = 0.1
+    sys_ = DiscreteSystem.from_continuous(lambda x, u: [x[1], u[0]], 2, 1, dt,
+                                          method="exact_zoh_linear")
+    rng = np.random.default_rng(6)
+    for _ in range(20):
+        x, u = rng.normal(size=2), rng.normal(size=1)
+        expected = [x[0] + dt * x[1] + dt**2 / 2 * u[0], x[1] + dt * u[0]]
+        np.testing.assert_allclose(sys_.step(x, u), expected, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.3])
+def test_exact_zoh_matches_matrix_exponential_with_affine_term(dt):
+    a = np.array([[0.0, 1.0, 0.0], [-2.0, -0.5, 1.0], [0.3, 0.0, -1.0]])
+    b = np.array([[0.0, 0.2], [1.0, 0.0], [0.5, -1.0]])
+    c = np.array([0.1, -9.81, 0.0])
+    sys_ = DiscreteSystem.from_continuous(lambda x, u: a @ x + b @ u + c, 3, 2, dt,
+                                          method="exact_zoh_linear")
+    ad, bd = _zoh(a, b, dt)
+    # the affine term enters like a constant input: c_d = (int_0^dt e^{A s} ds) c
+    _, cd = _zoh(a, c.reshape(3, 1), dt)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        x, u = rng.normal(size=3), rng.normal(size=2)
+        np.testing.assert_allclose(sys_.step(x, u), ad @ x + bd @ u + cd[:, 0],
+                                   rtol=1e-13, atol=1e-13)
+
+
+def test_exact_zoh_rejects_nonlinear_model():
+    with pytest.raises(InvalidInputError, match="affine"):
+        DiscreteSystem.from_continuous(lambda s, u: [np.cos(s[1]), u[0]], 2, 1, 0.1,
+                                       method="exact_zoh_linear")
+    with pytest.raises(InvalidInputError, match="affine"):
+        DiscreteSystem.from_continuous(lambda s, u: [s[1] * u[0], u[0]], 2, 1, 0.1,
+                                       method="exact_zoh_linear")
+
+
+@pytest.mark.parametrize("substeps", [0, -1, 1.5, True])
+def test_from_continuous_bad_substeps_raise(substeps):
+    with pytest.raises(InvalidInputError, match="substeps"):
+        DiscreteSystem.from_continuous(lambda x, u: [u[0]], 1, 1, 0.1, substeps=substeps)

@@ -46,6 +46,30 @@ def _parse_bounds(bounds: BoundsLike | None, n_u: int) -> tuple[FloatArray, Floa
     return lb, ub
 
 
+def _exact_zoh(rhs: ca.SX, x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
+    """``A_d x + B_d u + c_d``: exact zero-order hold of the affine field ``rhs`` over ``dt``."""
+    from scipy.linalg import expm
+
+    z = ca.vertcat(x, u)
+    jac = ca.jacobian(rhs, z)
+    if ca.depends_on(jac, z):
+        raise InvalidInputError(
+            "method 'exact_zoh_linear' needs fc(x, u) = A x + B u + c (affine); this fc is "
+            "nonlinear: use method='rk4' (with substeps) or 'euler'"
+        )
+    n, m = x.numel(), u.numel()
+    const = ca.Function("affine", [z], [jac, ca.substitute(rhs, z, ca.DM.zeros(n + m))])
+    jac_v, c_v = (np.array(v, dtype=float) for v in const(np.zeros(n + m)))
+    if not (np.isfinite(jac_v).all() and np.isfinite(c_v).all()):
+        raise InvalidInputError("method 'exact_zoh_linear': A, B or c is not finite")
+    big = np.zeros((n + m + 1, n + m + 1))
+    big[:n, : n + m] = jac_v
+    big[:n, n + m] = c_v.reshape(-1)
+    phi = expm(big * dt)
+    a_d, b_d, c_d = phi[:n, :n], phi[:n, n : n + m], phi[:n, n + m]
+    return ca.mtimes(ca.DM(a_d), x) + ca.mtimes(ca.DM(b_d), u) + ca.DM(c_d)
+
+
 class DiscreteSystem:
     """A nonlinear discrete-time system ``x(t+1) = f(x(t), u(t))`` (paper, eq. 1).
 
@@ -130,8 +154,13 @@ class DiscreteSystem:
         method: str = "rk4",
         input_bounds: BoundsLike | None = None,
         name: str | None = None,
+        *,
+        substeps: int = 1,
     ) -> DiscreteSystem:
         """Discretise ``dx/dt = fc(x, u)`` with the input held over each period ``dt``.
+
+        The input is held constant over ``[k dt, (k + 1) dt)`` (zero-order hold), which is
+        how a digital controller drives the plant of eq. 1.
 
         Parameters
         ----------
@@ -141,28 +170,61 @@ class DiscreteSystem:
             Dimensions.
         dt : float
             Sampling period (positive).
-        method : {"euler", "rk4"}
-            Explicit Euler ``x + dt fc(x, u)`` or one classical Runge-Kutta 4 step.
+        method : {"rk4", "euler", "exact_zoh_linear"}
+            * ``"rk4"``: classical Runge-Kutta 4, CasADi's ``rk`` integrator expanded to
+              an expression graph (so barriers can be differentiated and code generated);
+            * ``"euler"``: explicit Euler ``x + dt fc(x, u)``; for the unicycle this is
+              exactly the paper's eq. 22;
+            * ``"exact_zoh_linear"``: the exact zero-order-hold discretisation of an affine
+              ``fc(x, u) = A x + B u + c``: ``x(t+1) = A_d x + B_d u + c_d`` with
+              ``[[A_d, B_d, c_d], [0, I, 0], [0, 0, 1]] = expm([[A, B, c], [0, 0, 0],
+              [0, 0, 0]] dt)``. ``fc`` must be affine (checked structurally).
         input_bounds, name
             As for :class:`DiscreteSystem`.
+        substeps : int
+            Integration steps per period for ``"rk4"`` and ``"euler"`` (step ``dt /
+            substeps``); ignored by the exact method.
+
+        Raises
+        ------
+        InvalidInputError
+            Non-positive ``dt`` or ``substeps``, an unknown method, or a non-affine ``fc``
+            with ``"exact_zoh_linear"``.
+
+        Examples
+        --------
+        >>> from delayshield import DiscreteSystem
+        >>> sys = DiscreteSystem.from_continuous(lambda x, u: [x[1], u[0]], 2, 1, dt=0.1,
+        ...                                      method="exact_zoh_linear")
+        >>> sys.step([0.0, 0.0], [1.0]).round(12).tolist()
+        [0.005, 0.1]
         """
         if isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating)) or (
             not np.isfinite(dt) or dt <= 0
         ):
             raise InvalidInputError(f"dt must be a positive finite number, got {dt!r}")
+        steps = as_nonnegative_int(substeps, "substeps", allow_zero=False)
         x = ca.SX.sym("x", as_nonnegative_int(n_x, "n_x", allow_zero=False))
         u = ca.SX.sym("u", as_nonnegative_int(n_u, "n_u", allow_zero=False))
-        fcx = ca.Function("fc", [x, u], [trace(fc, [x, u], n_x, "fc(x, u)")])
+        rhs = trace(fc, [x, u], n_x, "fc(x, u)")
         if method == "euler":
-            x_next = x + dt * fcx(x, u)
+            fcx = ca.Function("fc", [x, u], [rhs])
+            h = float(dt) / steps
+            x_next = x
+            for _ in range(steps):
+                x_next = x_next + h * fcx(x_next, u)
         elif method == "rk4":
-            k1 = fcx(x, u)
-            k2 = fcx(x + dt / 2 * k1, u)
-            k3 = fcx(x + dt / 2 * k2, u)
-            k4 = fcx(x + dt * k3, u)
-            x_next = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            integrator = ca.integrator(
+                "rk4", "rk", {"x": x, "p": u, "ode": rhs}, 0.0, float(dt),
+                {"simplify": True, "number_of_finite_elements": steps},
+            ).expand()
+            x_next = integrator(x0=x, p=u)["xf"]
+        elif method == "exact_zoh_linear":
+            x_next = _exact_zoh(rhs, x, u, float(dt))
         else:
-            raise InvalidInputError(f"method must be 'euler' or 'rk4', got {method!r}")
+            raise InvalidInputError(
+                f"method must be 'rk4', 'euler' or 'exact_zoh_linear', got {method!r}"
+            )
         fd = ca.Function("f", [x, u], [x_next])
         return cls(fd, n_x, n_u, input_bounds=input_bounds, name=name)
 
