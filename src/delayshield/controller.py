@@ -104,6 +104,7 @@ class SafeController:
         ``"auto"`` (default) takes the compiled path whenever a compiler is available.
         The attribute :attr:`backend` tells which one is in use. Several inputs: the
         pass-through test runs natively, an active step calls the Python NLP back-end.
+        A shield over a finite action set always runs in Python (one vectorised call).
     trace_nominal : bool
         Trace ``nominal`` once with CasADi so that it runs inside the compiled step. Only
         for pure functions of the state (checked against the Python call at ``reset``).
@@ -179,13 +180,16 @@ class SafeController:
         self.augmented_shield: Shield | None = None
         if mode == "augmented":
             self.augmented_shield = self._augmented_shield(augmented_alphas)
-        self._fused = self._build_fused() if mode in ("compensated", "uncompensated") else None
+        native_modes = ("compensated", "uncompensated")
+        finite = self.shield.actions is not None
+        self._fused = self._build_fused() if mode in native_modes and not finite else None
         self._native: NativeStep | None = None
         self.backend: Literal["python", "compiled"] = "python"
-        if backend == "compiled" and mode not in ("compensated", "uncompensated"):
-            warnings.warn(f"mode {mode!r} has no compiled backend; using the Python backend",
+        if backend == "compiled" and (mode not in native_modes or finite):
+            what = "a finite action set" if finite else f"mode {mode!r}"
+            warnings.warn(f"{what} has no compiled backend; using the Python backend",
                           RuntimeWarning, stacklevel=2)
-        elif backend != "python" and mode in ("compensated", "uncompensated"):
+        elif backend != "python" and mode in native_modes and not finite:
             self._native = self._build_native(required=backend == "compiled")
             if self._native is not None:
                 self.backend = "compiled"

@@ -16,6 +16,7 @@ from ._tracing import as_vector
 from .barrier import HighOrderCBF
 from .errors import InvalidInputError, ShieldInfeasible
 from .solvers.base import Projection, ProjectionSolver
+from .solvers.finite import FiniteInputSolver, as_action_table
 from .solvers.nlp import MultiStartSolver, NLPSolver
 from .solvers.scalar import ScalarExactSolver
 
@@ -23,7 +24,8 @@ __all__ = ["SOLVER_NAMES", "Shield", "ShieldResult"]
 
 InfeasiblePolicy = Literal["raise", "best_effort"]
 _POLICIES = ("raise", "best_effort")
-SOLVER_NAMES = ("auto", "scalar", "sqpmethod", "ipopt", "multistart", "multistart-ipopt")
+SOLVER_NAMES = (
+    "auto", "scalar", "sqpmethod", "ipopt", "multistart", "multistart-ipopt", "finite")
 """Back-end names accepted by :class:`Shield` (``solver=``)."""
 
 
@@ -49,6 +51,9 @@ class ShieldResult:
         ``min_i psi_r^i(x, u)`` of the returned input (``psi_r(x, u)`` for one barrier).
     psi_values : (m,) ndarray
         ``psi_r^i(x, u)`` for each of the ``m`` barriers.
+    action_index : int or None
+        For a shield over a finite action set: the index of ``u`` in ``Shield.actions``;
+        None otherwise.
     """
 
     u: NDArray[np.float64]
@@ -58,6 +63,7 @@ class ShieldResult:
     feasible: bool
     psi: float
     psi_values: NDArray[np.float64]
+    action_index: int | None = None
 
 
 class Shield:
@@ -81,7 +87,10 @@ class Shield:
         * ``"sqpmethod"`` / ``"ipopt"``: one local CasADi NLP solve, warm-started;
         * ``"multistart"`` / ``"multistart-ipopt"``: the local solve from several starts
           (``u_H``, the last answer, box corners, the box centre, samples), nearest kept;
-        * ``"auto"`` (default): ``"scalar"`` for ``n_u == 1``, else ``"multistart"``.
+        * ``"finite"``: exact search over the candidate inputs ``actions`` (all evaluated
+          in one vectorised call);
+        * ``"auto"`` (default): ``"finite"`` when ``actions`` is given, else ``"scalar"``
+          for ``n_u == 1`` and ``"multistart"`` for several inputs.
 
         Any object with ``solve(x, u_H) -> Projection`` is accepted too.
     on_infeasible : {"raise", "best_effort"}
@@ -101,6 +110,12 @@ class Shield:
         Grid size of the scalar solver.
     solver_options : dict, optional
         Options for the NLP plugin (merged over quiet defaults).
+    actions : (N, n_u) array_like, optional
+        A finite action set: the plant accepts only these inputs (e.g. a Gymnasium
+        ``Discrete`` space mapped to input vectors). The shield then keeps ``u_H`` if it is
+        one of the candidates and permissive, else returns the permissive candidate
+        nearest to ``u_H`` (ties: smallest index); :meth:`filter_action` works with
+        indices. Candidates must lie inside the input bounds.
 
     Examples
     --------
@@ -111,6 +126,13 @@ class Shield:
     >>> result = shield.filter([-1.2, 0.0, 0.0], [0.0])
     >>> result.modified, result.certified
     (True, True)
+
+    A finite action set (five turn rates):
+
+    >>> discrete = Shield(unicycle.make_barrier(system), actions=[-40, -20, 0, 20, 40])
+    >>> r = discrete.filter_action([-1.2, 0.0, 0.0], 2)
+    >>> r.action_index, r.u.tolist(), r.certified
+    (1, [-20.0], True)
     """
 
     def __init__(
@@ -124,6 +146,7 @@ class Shield:
         search_radius: float = 100.0,
         grid_points: int = 1001,
         solver_options: dict[str, Any] | None = None,
+        actions: Any = None,
     ) -> None:
         items = [barriers] if isinstance(barriers, HighOrderCBF) else list(barriers)
         if not items or not all(isinstance(b, HighOrderCBF) for b in items):
@@ -158,11 +181,21 @@ class Shield:
         ):
             raise InvalidInputError(f"grid_points must be an integer >= 4, got {grid_points!r}")
         self.barriers: tuple[HighOrderCBF, ...] = tuple(items)
+        self.actions: NDArray[np.float64] | None = None
+        """The finite action set as an ``(N, n_u)`` array, or None for continuous inputs."""
+        if actions is not None:
+            self.actions = as_action_table(actions, system.n_u, system.lower_bounds,
+                                           system.upper_bounds)
+            if solver not in ("auto", "finite"):
+                raise InvalidInputError(
+                    f"a shield with a finite action set uses solver 'finite', got {solver!r}")
+        elif solver == "finite":
+            raise InvalidInputError("solver 'finite' needs the candidate inputs: actions=...")
         self.settings: dict[str, Any] = {
             "solver": solver if isinstance(solver, str) else "auto",
             "on_infeasible": on_infeasible, "margin": float(margin), "tol": float(tol),
             "search_radius": float(search_radius), "grid_points": int(grid_points),
-            "solver_options": solver_options,
+            "solver_options": solver_options, "actions": self.actions,
         }
         """The constructor settings (a custom solver object is recorded as ``"auto"``), so
         that a shield with the same configuration can be built on other barriers."""
@@ -203,6 +236,8 @@ class Shield:
             raise InvalidInputError(f"solver must be one of {SOLVER_NAMES}, got {solver!r}")
         n_u = self.system.n_u
         lb, ub = self.system.lower_bounds, self.system.upper_bounds
+        if self.actions is not None:
+            return FiniteInputSolver(self.min_constraint, self.actions, margin=self.margin)
         if solver == "auto":
             solver = "scalar" if n_u == 1 else "multistart"
         if solver == "scalar":
@@ -314,12 +349,61 @@ class Shield:
     ) -> ShieldResult:
         """:meth:`filter` for arguments already validated as finite float vectors (no copies)."""
         values = self._fast_constraints(xv, uh)[0]
+        if self.actions is not None:
+            index = self._index_of(uh)
+            if index is not None and values.min() >= self.margin:
+                return ShieldResult(u=uh, u_nominal=uh.copy(), modified=False, certified=True,
+                                    feasible=True, psi=float(values.min()),
+                                    psi_values=values.copy(), action_index=index)
+            return self._project(xv, uh)
         if values.min() >= self.margin and self._within_bounds(uh):
             return ShieldResult(u=uh, u_nominal=uh.copy(), modified=False, certified=True,
                                 feasible=True, psi=float(values.min()), psi_values=values.copy())
         return self._project(xv, uh)
 
+    def _index_of(self, u: NDArray[np.float64]) -> int | None:
+        assert self.actions is not None
+        hits = np.flatnonzero((self.actions == u).all(axis=1))
+        return int(hits[0]) if hits.size else None
+
+    def filter_action(self, x: Any, action: int) -> ShieldResult:
+        """Filter the candidate with index ``action`` of a finite action set.
+
+        Returns the :class:`ShieldResult` of :meth:`filter` for ``u_H = actions[action]``;
+        its ``action_index`` is the index to send to the plant.
+
+        Raises
+        ------
+        InvalidInputError
+            If the shield has no finite action set or ``action`` is not a valid index.
+        ShieldInfeasible
+            With ``on_infeasible="raise"``, when no candidate is permissive.
+        """
+        if self.actions is None:
+            raise InvalidInputError("filter_action needs a shield built with actions=...")
+        if isinstance(action, bool) or not isinstance(action, (int, np.integer)) or not (
+            0 <= action < self.actions.shape[0]
+        ):
+            raise InvalidInputError(
+                f"action must be an integer index in [0, {self.actions.shape[0]}), got "
+                f"{action!r}"
+            )
+        xv = as_vector(x, self.system.n_x, "x")
+        return self.filter_validated(xv, self.actions[int(action)].copy())
+
     def _project(self, xv: NDArray[np.float64], uh: NDArray[np.float64]) -> ShieldResult:
+        result = self._project_continuous(xv, uh)
+        if self.actions is None:
+            return result
+        return ShieldResult(u=result.u, u_nominal=result.u_nominal,
+                            modified=bool(result.modified and not np.array_equal(result.u, uh)),
+                            certified=result.certified, feasible=result.feasible,
+                            psi=result.psi, psi_values=result.psi_values,
+                            action_index=self._index_of(result.u))
+
+    def _project_continuous(
+        self, xv: NDArray[np.float64], uh: NDArray[np.float64]
+    ) -> ShieldResult:
         projection = self.solver.solve(xv, uh)
         u = np.asarray(projection.u, dtype=float).reshape(self.system.n_u)
         finite = bool(np.all(np.isfinite(u)))

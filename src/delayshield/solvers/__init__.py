@@ -4,7 +4,10 @@ Every back-end implements :class:`ProjectionSolver`: ``solve(x, u_H) -> Projecti
 """
 
 from .base import Projection, ProjectionSolver
+from .finite import FiniteInputSolver
 from .nlp import MultiStartSolver, NLPSolver
 from .scalar import ScalarExactSolver
 
-__all__ = ["MultiStartSolver", "NLPSolver", "Projection", "ProjectionSolver", "ScalarExactSolver"]
+__all__ = [
+    "FiniteInputSolver",
+    "MultiStartSolver", "NLPSolver", "Projection", "ProjectionSolver", "ScalarExactSolver"]
