@@ -10,4 +10,9 @@ from .scalar import ScalarExactSolver
 
 __all__ = [
     "FiniteInputSolver",
-    "MultiStartSolver", "NLPSolver", "Projection", "ProjectionSolver", "ScalarExactSolver"]
+    "MultiStartSolver",
+    "NLPSolver",
+    "Projection",
+    "ProjectionSolver",
+    "ScalarExactSolver",
+]
