@@ -55,13 +55,22 @@ DELAY = 1
 """The paper's computation delay ``tau``."""
 
 
-def make_system(T: float = T, V: float = 1.0) -> DiscreteSystem:
-    """The unicycle of eq. 22 with sampling period ``T`` and speed ``V`` (unbounded input)."""
+def make_system(
+    T: float = T, V: float = 1.0, max_turn_rate: float | None = None
+) -> DiscreteSystem:
+    """The unicycle of eq. 22 with sampling period ``T`` and speed ``V``.
+
+    The turn rate is unbounded (as in the paper) unless ``max_turn_rate`` is given; a bound
+    of ``pi / T`` or more still lets one step turn the heading by any angle, so the
+    permissive set is not restricted by it.
+    """
 
     def f(s: Any, u: Any) -> Any:
         return [s[0] + T * V * np.cos(s[2]), s[1] + T * V * np.sin(s[2]), s[2] + T * u[0]]
 
-    return DiscreteSystem(f, n_x=3, n_u=1, name=f"unicycle(T={T:g}, V={V:g})")
+    bounds = None if max_turn_rate is None else (-max_turn_rate, max_turn_rate)
+    return DiscreteSystem(f, n_x=3, n_u=1, input_bounds=bounds,
+                          name=f"unicycle(T={T:g}, V={V:g})")
 
 
 def h(s: Any) -> Any:

@@ -1,0 +1,44 @@
+"""Gymnasium integration (extra ``gym``): shield any agent, create computation delays.
+
+* :class:`ShieldWrapper` filters an agent's actions through a :class:`~delayshield.Shield`
+  on an environment whose model is known; with ``delay > 0`` it runs the paper's delay
+  compensation: the agent observes the predicted state ``xhat(t + tau)`` (eq. 18) and the
+  shield acts at that state (eqs. 20-21).
+* :class:`DelayedActionWrapper` makes any environment apply each action ``tau`` steps
+  late: the computation-delay setting of the paper, for benchmarking.
+* ``delayshield/UnicycleObstacle-v0`` (:class:`UnicycleObstacleEnv`): the paper's unicycle
+  (eq. 22) that should reach the x-axis without entering the unit disc.
+
+Importing this module registers the environment id::
+
+    import gymnasium as gym
+    import delayshield.gym  # noqa: F401  (registers delayshield/UnicycleObstacle-v0)
+
+    env = gym.make("delayshield/UnicycleObstacle-v0")
+
+or, without the import, ``gym.make("delayshield.gym:delayshield/UnicycleObstacle-v0")``.
+"""
+
+from __future__ import annotations
+
+try:
+    import gymnasium
+except ImportError as exc:  # pragma: no cover - exercised only without the extra
+    raise ImportError(
+        "delayshield.gym needs Gymnasium: pip install 'delayshield[gym]'"
+    ) from exc
+
+from .envs import UnicycleObstacleEnv
+from .wrappers import DelayedActionWrapper, ShieldWrapper
+
+__all__ = ["ENV_ID", "DelayedActionWrapper", "ShieldWrapper", "UnicycleObstacleEnv"]
+
+ENV_ID = "delayshield/UnicycleObstacle-v0"
+"""The registered id of :class:`UnicycleObstacleEnv` (400 steps per episode)."""
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(
+        id=ENV_ID,
+        entry_point="delayshield.gym.envs:UnicycleObstacleEnv",
+        max_episode_steps=400,
+    )

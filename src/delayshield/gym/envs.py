@@ -1,0 +1,158 @@
+"""``delayshield/UnicycleObstacle-v0``: the paper's unicycle (eq. 22) and the unit disc."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from .._tracing import as_vector
+from ..classk import ClassKFunction
+from ..errors import InvalidInputError
+from ..systems import unicycle
+
+__all__ = ["UnicycleObstacleEnv"]
+
+
+class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
+    """The paper's Section 5 example as a Gymnasium environment.
+
+    A unicycle at constant speed (eq. 22, state ``(x, y, heading)``, input: turn rate)
+    starts left of the unit disc and should drive along the x-axis; the disc is unsafe.
+
+    * **Observation**: the state ``(x, y, theta)`` (float64, unbounded).
+    * **Action**: the turn rate in ``[-pi/T, pi/T]`` (``Box``), or with ``n_actions`` one of
+      ``n_actions`` evenly spaced turn rates in that range (``Discrete``;
+      :attr:`action_inputs` maps indices to inputs). The bound lets one step turn by any
+      angle, so it does not restrict the permissive set.
+    * **Reward**: ``1 - min(|y|, 1)`` after each step: 1 on the x-axis.
+    * **Info**: ``"h"``, the barrier value ``x^2 + y^2 - 1`` of the new state, and
+      ``"cost"``, 1.0 when inside the disc (``h < 0``) else 0.0.
+    * **Episode**: never terminates; the registered id truncates after 400 steps.
+    * **Start**: the paper's ``(-5.5, 0.5, 0)`` with ``y`` drawn from ``U(-0.8, 0.8)`` and
+      ``theta`` from ``U(-0.2, 0.2)``; ``reset(options={"x0": ...})`` sets it exactly.
+
+    Attributes
+    ----------
+    system : DiscreteSystem
+        The model (eq. 22) with the action bounds as input bounds.
+    barrier : HighOrderCBF
+        ``h = x^2 + y^2 - 1`` with the alphas given (the paper's ``0.5 l`` by default).
+    action_inputs : (N, 1) ndarray or None
+        The turn rate of each discrete action (None for the continuous action space).
+
+    Parameters
+    ----------
+    render_mode : {None, "rgb_array"}
+        ``"rgb_array"`` renders the scene as an image (Matplotlib, Agg).
+    n_actions : int, optional
+        Number of discrete actions (at least 2); default: continuous actions.
+    T : float
+        Sampling period.
+    alphas : sequence
+        The barrier's class-K functions (gains or :class:`~delayshield.ClassKFunction`).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # noqa: RUF012
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        n_actions: int | None = None,
+        T: float = unicycle.T,
+        alphas: tuple[float | ClassKFunction, ...] = unicycle.ALPHAS,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise InvalidInputError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self.T = float(T)
+        limit = math.pi / self.T
+        self.system = unicycle.make_system(T=self.T, max_turn_rate=limit)
+        self.barrier = unicycle.make_barrier(self.system, alphas)
+        self.action_inputs: NDArray[np.float64] | None = None
+        self.action_space: spaces.Space[Any]
+        if n_actions is None:
+            self.action_space = spaces.Box(-limit, limit, shape=(1,), dtype=np.float64)
+        else:
+            if isinstance(n_actions, bool) or not isinstance(n_actions, (int, np.integer)) or (
+                n_actions < 2
+            ):
+                raise InvalidInputError(f"n_actions must be an integer >= 2, got {n_actions!r}")
+            self.action_space = spaces.Discrete(int(n_actions))
+            self.action_inputs = np.linspace(-limit, limit, int(n_actions)).reshape(-1, 1)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
+        self.state = unicycle.X0.copy()
+        self._figure: Any = None
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float64], dict[str, Any]]:
+        """Start an episode (``options={"x0": [x, y, theta]}`` fixes the initial state)."""
+        super().reset(seed=seed)
+        if options is not None and options.get("x0") is not None:
+            self.state = as_vector(options["x0"], 3, "options['x0']")
+        else:
+            self.state = np.array([unicycle.X0[0], self.np_random.uniform(-0.8, 0.8),
+                                   self.np_random.uniform(-0.2, 0.2)])
+        return self.state.copy(), self._info()
+
+    def input_of(self, action: Any) -> NDArray[np.float64]:
+        """The turn rate (as a ``(1,)`` array) that ``action`` stands for."""
+        if self.action_inputs is not None:
+            if isinstance(action, bool) or not isinstance(action, (int, np.integer)) or not (
+                0 <= int(action) < self.action_inputs.shape[0]
+            ):
+                raise InvalidInputError(f"action must be an index of {self.action_space}, "
+                                        f"got {action!r}")
+            return self.action_inputs[int(action)].copy()
+        return as_vector(action, 1, "action")
+
+    def step(
+        self, action: Any
+    ) -> tuple[NDArray[np.float64], float, bool, bool, dict[str, Any]]:
+        """Apply ``action`` for one period."""
+        u = self.input_of(action)
+        self.state = self.system.step(self.state, u)
+        reward = 1.0 - min(abs(float(self.state[1])), 1.0)
+        return self.state.copy(), reward, False, False, self._info()
+
+    def _info(self) -> dict[str, Any]:
+        h = float(unicycle.h(self.state))
+        return {"h": h, "cost": 1.0 if h < 0 else 0.0}
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """An RGB image of the scene (``render_mode="rgb_array"``), else None."""
+        if self.render_mode != "rgb_array":
+            return None
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        from matplotlib.patches import Circle
+
+        if self._figure is None:
+            fig = Figure(figsize=(4, 3), dpi=80)
+            FigureCanvasAgg(fig)
+            ax = fig.add_subplot()
+            ax.add_patch(Circle((0, 0), 1.0, color="tab:red", alpha=0.4))
+            ax.axhline(0.0, color="0.6", lw=0.8)
+            ax.set_xlim(-7, 5)
+            ax.set_ylim(-3, 3)
+            ax.set_aspect("equal")
+            (marker,) = ax.plot([], [], "o", color="tab:blue")
+            arrow = ax.quiver([0], [0], [1], [0], color="tab:blue", scale=12)
+            self._figure = (fig, marker, arrow)
+        fig, marker, arrow = self._figure
+        x, y, th = self.state
+        marker.set_data([x], [y])
+        arrow.set_offsets([[x, y]])
+        arrow.set_UVC([math.cos(th)], [math.sin(th)])
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+    def close(self) -> None:
+        """Release the rendering figure."""
+        self._figure = None

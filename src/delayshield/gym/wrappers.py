@@ -1,0 +1,349 @@
+"""Gymnasium wrappers: a shield in front of any agent, and computation delays for any env."""
+
+from __future__ import annotations
+
+import collections
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import RecordConstructorArgs
+from numpy.typing import NDArray
+
+from .._tracing import as_nonnegative_int, as_vector
+from ..barrier import HighOrderCBF
+from ..delay import Predictor
+from ..errors import InvalidInputError, ShieldInfeasible, UnsafeInitialStateError
+from ..shield import Shield, ShieldResult
+from ..system import DiscreteSystem
+
+__all__ = ["DelayedActionWrapper", "ShieldWrapper"]
+
+FloatArray = NDArray[np.float64]
+
+
+def _default_action(space: spaces.Space[Any]) -> Any:
+    """Zero clipped into a ``Box``; the first index of a ``Discrete`` space."""
+    if isinstance(space, spaces.Box):
+        return np.clip(np.zeros(space.shape), space.low, space.high).astype(space.dtype)
+    if isinstance(space, spaces.Discrete):
+        return np.int64(space.start)
+    raise InvalidInputError(
+        f"initial_action is required for action spaces of type {type(space).__name__}"
+    )
+
+
+class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs):
+    """Apply every action ``tau`` steps late: ``u_applied(t) = a(t - tau)``.
+
+    This creates the computation-delay setting of the paper (the plant of eq. 1 driven by
+    ``u(t - tau)``) around any environment, e.g. to benchmark a policy or a shield under
+    delay. During the first ``tau`` steps the env applies the initial actions (``tau``
+    copies of ``initial_action``, or what :meth:`set_pending_actions` loaded after reset).
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        Any environment.
+    tau : int
+        The delay in steps (non-negative; 0 passes actions straight through).
+    initial_action : action, optional
+        The action applied before the agent's first action arrives. Default: zero clipped
+        into a ``Box`` space, index ``start`` of a ``Discrete`` space.
+
+    Notes
+    -----
+    ``info["applied_action"]`` is the action the environment applied at this step.
+    """
+
+    def __init__(self, env: gymnasium.Env[Any, Any], tau: int, initial_action: Any = None) -> None:
+        RecordConstructorArgs.__init__(self, tau=tau, initial_action=initial_action)
+        gymnasium.Wrapper.__init__(self, env)
+        self.delay = as_nonnegative_int(tau, "tau")
+        action = _default_action(env.action_space) if initial_action is None else initial_action
+        if not env.action_space.contains(action):
+            raise InvalidInputError(
+                f"initial_action {action!r} is not in the action space {env.action_space}"
+            )
+        self.initial_action = action
+        self._pending: collections.deque[Any] = collections.deque()
+
+    @property
+    def pending_actions(self) -> list[Any]:
+        """The actions not yet applied, oldest first (``tau`` of them)."""
+        return list(self._pending)
+
+    def set_pending_actions(self, actions: Sequence[Any]) -> None:
+        """Replace the ``tau`` pending actions (call after :meth:`reset`)."""
+        actions = list(actions)
+        if len(actions) != self.delay:
+            raise InvalidInputError(f"need {self.delay} pending actions, got {len(actions)}")
+        for a in actions:
+            if not self.env.action_space.contains(a):
+                raise InvalidInputError(f"pending action {a!r} is not in {self.env.action_space}")
+        self._pending = collections.deque(actions)
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Reset the env and load ``tau`` copies of the initial action."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._pending = collections.deque(
+            [self._copy(self.initial_action) for _ in range(self.delay)])
+        return obs, info
+
+    @staticmethod
+    def _copy(action: Any) -> Any:
+        return action.copy() if isinstance(action, np.ndarray) else action
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        """Queue ``action``; the env applies the one queued ``tau`` steps ago."""
+        self._pending.append(self._copy(action))
+        applied = self._pending.popleft()
+        obs, reward, terminated, truncated, info = self.env.step(applied)
+        info = dict(info)
+        info["applied_action"] = applied
+        return obs, reward, terminated, truncated, info
+
+
+class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs):
+    """Shield an agent's actions on an environment whose model is known (eqs. 18-21).
+
+    At every step the agent's action is read as the candidate ``u_H``; the shield keeps it
+    if it is permissive (``psi_r^i(xhat, u_H) >= margin`` for every barrier) and otherwise
+    sends the nearest permissive input to the environment. ``Box`` actions use the exact
+    continuous shield; ``Discrete`` actions the finite-set shield over
+    ``env.unwrapped.action_inputs`` (or ``action_inputs``).
+
+    With ``delay = tau > 0`` the environment must apply actions ``tau`` steps late (wrap it
+    in :class:`DelayedActionWrapper` first). The wrapper then runs the paper's
+    compensation: it keeps the ``tau`` inputs in flight, the agent observes the predicted
+    state ``xhat(t + tau)`` (Mita's method, eq. 18) and the shield acts at that state. On
+    reset it computes chained-permissive initial inputs (Step 2) from the delayed env's
+    ``initial_action`` and loads them into the env.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        The environment; its observation is the state unless ``observation_to_state`` is
+        given.
+    barrier : HighOrderCBF or sequence of HighOrderCBF, optional
+        The barrier(s); default ``env.unwrapped.barrier``.
+    delay : int
+        The computation delay ``tau`` the environment applies.
+    system : DiscreteSystem, optional
+        The model used for prediction; default ``env.unwrapped.system``, else the
+        barrier's system.
+    shield : Shield, optional
+        A configured shield on the same barrier(s); built from the arguments below if not
+        given.
+    on_infeasible : {"raise", "best_effort"}
+        What to do when no permissive action exists (see :class:`~delayshield.Shield`).
+    margin : float
+        Robust margin ``delta >= 0`` of the shield.
+    action_inputs : (N, n_u) array_like, optional
+        For ``Discrete`` action spaces: the input of each action index; default
+        ``env.unwrapped.action_inputs``.
+    observation_to_state : callable, optional
+        Maps the env's observation to the state ``x(t)``; default: the observation itself.
+
+    Notes
+    -----
+    ``info`` gains ``"u_H"`` (the agent's candidate input), ``"u"`` (the input sent, which
+    the plant applies ``tau`` steps later), ``"shield_active"``, ``"psi"`` (the smallest
+    ``psi_r^i`` of ``u``), ``"psi_values"``, ``"certified"``, ``"feasible"`` and
+    ``"x_predicted"``. The observation space is the env's when ``delay == 0``; with a delay
+    the agent observes the predicted state, an unbounded ``Box`` of shape ``(n_x,)``.
+    """
+
+    def __init__(
+        self,
+        env: gymnasium.Env[Any, Any],
+        barrier: HighOrderCBF | Sequence[HighOrderCBF] | None = None,
+        delay: int = 0,
+        system: DiscreteSystem | None = None,
+        *,
+        shield: Shield | None = None,
+        on_infeasible: str = "raise",
+        margin: float = 0.0,
+        action_inputs: Any = None,
+        observation_to_state: Callable[[Any], Any] | None = None,
+    ) -> None:
+        # the kwargs hold CasADi objects, which cannot be deep-copied
+        RecordConstructorArgs.__init__(
+            self, _disable_deepcopy=True, barrier=barrier, delay=delay, system=system,
+            shield=shield, on_infeasible=on_infeasible, margin=margin, action_inputs=action_inputs,
+            observation_to_state=observation_to_state)
+        gymnasium.Wrapper.__init__(self, env)
+        unwrapped = env.unwrapped
+        if barrier is None:
+            barrier = shield.barriers if shield is not None else getattr(unwrapped, "barrier", None)
+            if barrier is None:
+                raise InvalidInputError(
+                    "barrier not given and the env has no attribute 'barrier'")
+        barriers = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
+        if system is None:
+            system = getattr(unwrapped, "system", None) or barriers[0].system
+        if not isinstance(system, DiscreteSystem):
+            raise InvalidInputError(f"system must be a DiscreteSystem, got {system!r}")
+        self.system = system
+        self.delay = as_nonnegative_int(delay, "delay")
+        space = env.action_space
+        self._discrete = isinstance(space, spaces.Discrete)
+        if self._discrete:
+            assert isinstance(space, spaces.Discrete)
+            table = action_inputs if action_inputs is not None else getattr(
+                unwrapped, "action_inputs", None)
+            if table is None:
+                raise InvalidInputError(
+                    "a Discrete action space needs the input of every action: pass "
+                    "action_inputs=... or give the env an attribute 'action_inputs'")
+            table = np.asarray(table, dtype=float)
+            if table.ndim == 1:
+                table = table.reshape(-1, 1)
+            if table.shape[0] != int(space.n):
+                raise InvalidInputError(
+                    f"action_inputs has {table.shape[0]} rows for {int(space.n)} actions")
+            self._start = int(space.start)
+        elif isinstance(space, spaces.Box):
+            if space.shape != (system.n_u,):
+                raise InvalidInputError(
+                    f"the Box action space has shape {space.shape}, the system n_u = "
+                    f"{system.n_u}")
+            low, high = space.low.astype(float), space.high.astype(float)
+            if np.any(system.lower_bounds < low) or np.any(system.upper_bounds > high):
+                raise InvalidInputError(
+                    f"the system's input bounds ({system.lower_bounds.tolist()}, "
+                    f"{system.upper_bounds.tolist()}) are wider than the action space "
+                    f"[{low.tolist()}, {high.tolist()}]: declare input_bounds on the "
+                    "DiscreteSystem so that every shielded input is a valid action")
+            table = None
+        else:
+            raise InvalidInputError(
+                f"ShieldWrapper supports Box and Discrete action spaces, got {space}")
+        if shield is None:
+            shield = Shield(barriers, on_infeasible=on_infeasible,  # type: ignore[arg-type]
+                            margin=margin, actions=table)
+        elif self._discrete and (shield.actions is None or not np.array_equal(
+                shield.actions, np.asarray(table, dtype=float).reshape(shield.actions.shape))):
+            raise InvalidInputError("shield must be built with actions=action_inputs")
+        self.shield = shield
+        self._box_dtype = None if self._discrete else space.dtype
+        self._to_state = observation_to_state
+        self.predictor = Predictor(system, self.delay)
+        if self.delay > 0:
+            try:
+                self._set_pending = env.get_wrapper_attr("set_pending_actions")
+                env_delay = env.get_wrapper_attr("delay")
+                self._initial_action = env.get_wrapper_attr("initial_action")
+            except AttributeError:
+                raise InvalidInputError(
+                    "delay > 0 needs an env that applies actions late: wrap it in "
+                    "DelayedActionWrapper(env, tau) before ShieldWrapper") from None
+            if env_delay != self.delay:
+                warnings.warn(
+                    f"the env delays actions by {env_delay} steps, the shield compensates "
+                    f"{self.delay}: the predicted state is then not the true future state",
+                    RuntimeWarning, stacklevel=2)
+            self.observation_space = spaces.Box(-np.inf, np.inf, shape=(system.n_x,),
+                                                dtype=np.float64)
+        self._x_pred = np.zeros(system.n_x)
+
+    # ------------------------------------------------------------------ conversions
+    def _state(self, obs: Any) -> FloatArray:
+        raw = obs if self._to_state is None else self._to_state(obs)
+        return as_vector(raw, self.system.n_x, "state (observation)")
+
+    def _input(self, action: Any) -> FloatArray:
+        if self._discrete:
+            assert self.shield.actions is not None
+            if isinstance(action, bool) or not isinstance(action, (int, np.integer)):
+                raise InvalidInputError(f"action must be an integer index, got {action!r}")
+            index = int(action) - self._start
+            if not 0 <= index < self.shield.actions.shape[0]:
+                raise InvalidInputError(f"action {action!r} is not in {self.env.action_space}")
+            return self.shield.actions[index].copy()
+        return as_vector(action, self.system.n_u, "action")
+
+    def _action(self, result: ShieldResult) -> Any:
+        """The env action for a shield result; a float32 cast is re-certified."""
+        if self._discrete:
+            assert result.action_index is not None
+            return np.int64(result.action_index + self._start)
+        action = result.u.astype(self._box_dtype)
+        if self._box_dtype == np.float64 or not result.certified:
+            return action
+        # A narrower float type may round the certified input out of K(x): step away from
+        # u_H one ulp at a time until psi_r >= margin holds for the rounded value.
+        away = np.where(result.u >= result.u_nominal, np.inf, -np.inf).astype(self._box_dtype)
+        for _ in range(64):
+            u = action.astype(float)
+            if self.shield.psi(self._x_pred, u) >= self.shield.margin and (
+                self.env.action_space.contains(action)):
+                return action
+            action = np.nextafter(action, away)
+        raise ShieldInfeasible(
+            f"the certified input {result.u.tolist()} cannot be represented in "
+            f"{self._box_dtype} without leaving the permissive set",
+            state=self._x_pred, best_input=result.u, psi=result.psi,
+            psi_values=result.psi_values)
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Reset; with a delay, compute and load chained-permissive initial inputs (Step 2)."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        x0 = self._state(obs)
+        for b in self.shield.barriers:
+            if not b.in_safe_set(x0):
+                raise UnsafeInitialStateError(
+                    f"the initial state {x0.tolist()} is not in C_hat of barrier {b.name!r}")
+        self.shield.reset()
+        inputs = np.zeros((self.delay, self.system.n_u))
+        if self.delay > 0:
+            u_init = self._input(self._initial_action)
+            x, actions = x0, []
+            for k in range(self.delay):
+                result = self.shield.filter(x, u_init)
+                if not result.certified:
+                    raise ShieldInfeasible(
+                        f"Step 2: no permissive initial input at predicted state {x.tolist()}",
+                        state=x, best_input=result.u, psi=result.psi,
+                        psi_values=result.psi_values)
+                self._x_pred = x
+                actions.append(self._action(result))
+                inputs[k] = np.asarray(actions[-1], dtype=float).reshape(-1) if not (
+                    self._discrete) else result.u
+                x = self.system.step(x, inputs[k])
+            self._set_pending(actions)
+        self.predictor.reset(inputs)
+        self._x_pred = self.predictor.predict(x0) if self.delay > 0 else x0
+        info = dict(info)
+        info["x_predicted"] = self._x_pred.copy()
+        return (self._x_pred.copy() if self.delay > 0 else obs), info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        """Shield ``action`` at the predicted state, send it, predict the next state."""
+        u_h = self._input(action)
+        result = self.shield.filter(self._x_pred, u_h)
+        env_action = self._action(result)
+        u_sent = result.u if self._discrete else np.asarray(env_action, dtype=float).reshape(-1)
+        obs, reward, terminated, truncated, info = self.env.step(env_action)
+        info = dict(info)
+        info.update({
+            "u_H": u_h, "u": u_sent, "shield_active": bool(result.modified),
+            "psi": result.psi, "psi_values": result.psi_values.copy(),
+            "certified": result.certified, "feasible": result.feasible,
+            "x_predicted": self._x_pred.copy(),
+        })
+        if self._discrete:
+            info["action"] = env_action
+        if self.delay > 0:
+            self.predictor.push(u_sent)
+            x = self._state(obs)
+            self._x_pred = self.predictor.predict(x)
+            return self._x_pred.copy(), reward, terminated, truncated, info
+        self._x_pred = self._state(obs)
+        return obs, reward, terminated, truncated, info

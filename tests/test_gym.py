@@ -1,0 +1,266 @@
+"""Gymnasium integration: the registered env, DelayedActionWrapper, ShieldWrapper."""
+
+import math
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+from gymnasium import spaces  # noqa: E402
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+import delayshield as ds  # noqa: E402
+import delayshield.gym as dsg  # noqa: E402
+from delayshield.systems import unicycle  # noqa: E402
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")  # check_env's advice on spaces
+
+
+def kamikaze(obs):
+    """Steer straight at the centre of the unsafe disc."""
+    bearing = math.atan2(-obs[1], -obs[0])
+    error = math.atan2(math.sin(bearing - obs[2]), math.cos(bearing - obs[2]))
+    return np.array([np.clip(4.0 * error, -math.pi / 0.05, math.pi / 0.05)])
+
+
+def run(env, policy, seed=0, steps=None):
+    obs, info = env.reset(seed=seed)
+    infos, observations = [info], [obs]
+    done, t = False, 0
+    while not done and (steps is None or t < steps):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        infos.append(info)
+        observations.append(obs)
+        done = terminated or truncated
+        t += 1
+    return observations, infos
+
+
+# --------------------------------------------------------------------------- the env
+def test_registered_env_and_attributes():
+    env = gym.make(dsg.ENV_ID)
+    assert env.spec.max_episode_steps == 400
+    raw = env.unwrapped
+    assert isinstance(raw, dsg.UnicycleObstacleEnv)
+    assert isinstance(raw.system, ds.DiscreteSystem) and isinstance(raw.barrier, ds.HighOrderCBF)
+    assert raw.barrier.relative_degree == 2
+    assert env.action_space.high[0] == pytest.approx(math.pi / 0.05)
+    np.testing.assert_allclose(raw.system.upper_bounds, [math.pi / 0.05])
+    check_env(raw)
+    # the "module:id" form imports delayshield.gym itself
+    assert gym.make("delayshield.gym:delayshield/UnicycleObstacle-v0").unwrapped.T == 0.05
+
+
+def test_env_dynamics_are_eq22_with_reward_h_and_cost():
+    env = dsg.UnicycleObstacleEnv()
+    paper = unicycle.make_system()
+    obs, info = env.reset(options={"x0": [0.5, 0.3, 0.0]})
+    assert info == {"h": pytest.approx(0.25 + 0.09 - 1.0), "cost": 1.0}
+    obs2, reward, terminated, truncated, info2 = env.step(np.array([2.0]))
+    np.testing.assert_array_equal(obs2, paper.step(obs, [2.0]))
+    assert reward == pytest.approx(1.0 - abs(obs2[1]))
+    assert info2["h"] == pytest.approx(obs2[0] ** 2 + obs2[1] ** 2 - 1.0)
+    assert info2["cost"] == 1.0 and not terminated and not truncated
+    env.reset(options={"x0": [-5.0, 0.0, 0.0]})
+    _, reward, *_ = env.step(np.array([0.0]))
+    assert reward == 1.0  # on the x-axis
+    env.reset(options={"x0": [-5.0, 3.0, 0.0]})
+    _, reward, _, _, info = env.step(np.array([0.0]))
+    assert reward == 0.0 and info["cost"] == 0.0
+
+
+def test_env_reset_is_seeded_and_near_the_paper_start():
+    env = dsg.UnicycleObstacleEnv()
+    a, _ = env.reset(seed=3)
+    b, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(a, b)
+    assert a[0] == -5.5 and -0.8 <= a[1] <= 0.8 and abs(a[2]) <= 0.2
+    assert not np.array_equal(a, env.reset(seed=4)[0])
+
+
+def test_discrete_env_and_render():
+    env = dsg.UnicycleObstacleEnv(n_actions=9, render_mode="rgb_array")
+    assert env.action_space == spaces.Discrete(9)
+    np.testing.assert_allclose(env.action_inputs[:, 0], np.linspace(-62.83185307, 62.83185307, 9))
+    assert env.action_inputs[4, 0] == 0.0
+    check_env(env)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.shape == (240, 320, 3) and frame.std() > 0
+    with pytest.raises(ds.InvalidInputError):
+        env.step(9)
+    with pytest.raises(ds.InvalidInputError):
+        dsg.UnicycleObstacleEnv(n_actions=1)
+
+
+# --------------------------------------------------------------------------- delayed actions
+@pytest.mark.parametrize("tau", [0, 1, 3])
+def test_delayed_action_wrapper_applies_actions_tau_steps_late(tau):
+    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), tau, initial_action=np.array([1.5]))
+    check_env(env)
+    env.reset(seed=0)
+    sent = [np.array([float(k)]) for k in range(10)]
+    applied = [env.step(a)[4]["applied_action"] for a in sent]
+    expected = [np.array([1.5])] * tau + sent[: 10 - tau]
+    for got, want in zip(applied, expected, strict=True):
+        np.testing.assert_array_equal(got, want)
+    assert len(env.pending_actions) == tau
+
+
+def test_delayed_action_wrapper_matches_the_delayed_plant():
+    """Plant x(t+1) = f(x(t), u(t - tau)) with the initial inputs applied first."""
+    tau = 2
+    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), tau)
+    x, _ = env.reset(options={"x0": unicycle.X0})
+    inputs = [np.array([0.0])] * tau + [np.array([v]) for v in (3.0, -2.0, 5.0, 0.5)]
+    system = unicycle.make_system()
+    for k in range(4):
+        obs, *_ = env.step(inputs[k + tau])
+        x = system.step(x, inputs[k])
+        np.testing.assert_array_equal(obs, x)
+
+
+def test_delayed_action_wrapper_validation():
+    base = dsg.UnicycleObstacleEnv()
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ds.InvalidInputError, match="tau"):
+            dsg.DelayedActionWrapper(base, bad)
+    with pytest.raises(ds.InvalidInputError, match="initial_action"):
+        dsg.DelayedActionWrapper(base, 1, initial_action=np.array([1e6]))
+    env = dsg.DelayedActionWrapper(base, 2)
+    env.reset(seed=0)
+    with pytest.raises(ds.InvalidInputError, match="2 pending"):
+        env.set_pending_actions([np.array([0.0])])
+
+
+# --------------------------------------------------------------------------- shield wrapper
+@pytest.mark.parametrize("tau", [0, 1, 2])
+def test_shield_wrapper_keeps_a_kamikaze_agent_safe(tau):
+    def make(shielded):
+        env = gym.make(dsg.ENV_ID)
+        if tau:
+            env = dsg.DelayedActionWrapper(env, tau)
+        return dsg.ShieldWrapper(env, delay=tau) if shielded else env
+
+    _, unshielded = run(make(False), kamikaze)
+    assert sum(i["cost"] for i in unshielded) > 10  # it drives into the disc
+    env = make(True)
+    check_env(env, skip_render_check=True)
+    _, infos = run(env, kamikaze)
+    steps = infos[1:]
+    assert len(steps) == 400
+    assert all(i["cost"] == 0.0 and i["h"] >= 0 for i in steps)
+    assert all(i["certified"] and i["feasible"] and i["psi"] >= 0 for i in steps)
+    assert sum(i["shield_active"] for i in steps) > 20
+    active = next(i for i in steps if i["shield_active"])
+    assert not np.array_equal(active["u_H"], active["u"])
+    np.testing.assert_array_equal(active["psi_values"], [active["psi"]])
+    if tau:
+        # the input sent at t is the one the plant applies at t + tau
+        for t in range(len(steps) - tau):
+            np.testing.assert_array_equal(steps[t]["u"], steps[t + tau]["applied_action"])
+
+
+def test_agent_observes_the_predicted_state():
+    tau = 2
+    env = dsg.ShieldWrapper(dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), tau), delay=tau)
+    observations, _ = run(env, kamikaze, steps=150)
+    raw = env.unwrapped
+    states = [observations[0]]
+    env.reset(seed=0)
+    for obs in observations[:-1]:
+        env.step(kamikaze(obs))
+        states.append(raw.state.copy())
+    # xhat(t + tau) seen at t equals the true state at t + tau (exact model)
+    for t in range(len(observations) - tau):
+        np.testing.assert_allclose(observations[t], states[t + tau], rtol=0, atol=1e-12)
+
+
+def test_shield_wrapper_reproduces_the_safe_controller():
+    """The wrapper with the paper's H as agent is the paper's compensated controller."""
+    tau = 1
+    raw = dsg.UnicycleObstacleEnv()
+    env = dsg.ShieldWrapper(
+        dsg.DelayedActionWrapper(raw, tau, initial_action=unicycle.nominal(unicycle.X0)),
+        delay=tau)
+    obs, _ = env.reset(options={"x0": unicycle.X0})
+    wrapper_states = [raw.state.copy()]
+    for _ in range(300):
+        obs, *_ = env.step(unicycle.nominal(obs))
+        wrapper_states.append(raw.state.copy())
+    controller = ds.SafeController(raw.system, raw.barrier, unicycle.nominal, delay=tau,
+                                   backend="python")
+    reference = ds.simulate(raw.system, controller, x0=unicycle.X0, steps=300, delay=tau)
+    np.testing.assert_allclose(np.array(wrapper_states), reference.states, rtol=0, atol=1e-12)
+    assert reference.shield_active.sum() > 20  # the comparison covers shield-active steps
+
+
+def test_discrete_shield_wrapper_is_safe():
+    tau = 2
+    raw = dsg.UnicycleObstacleEnv(n_actions=15)
+    env = dsg.ShieldWrapper(dsg.DelayedActionWrapper(raw, tau, initial_action=7), delay=tau)
+    check_env(env, skip_render_check=True)
+    inputs = raw.action_inputs[:, 0]
+
+    def nearest_index(obs):
+        return int(np.argmin(np.abs(inputs - kamikaze(obs)[0])))
+
+    _, infos = run(env, nearest_index, steps=400)
+    steps = infos[1:]
+    assert all(i["cost"] == 0.0 and i["certified"] for i in steps)
+    assert any(i["shield_active"] for i in steps)
+    for i in steps:
+        assert isinstance(i["action"], (int, np.integer))
+        np.testing.assert_array_equal(i["u"], raw.action_inputs[i["action"]])
+
+
+def test_shield_wrapper_configuration_errors():
+    base = dsg.UnicycleObstacleEnv()
+    with pytest.raises(ds.InvalidInputError, match="DelayedActionWrapper"):
+        dsg.ShieldWrapper(base, delay=1)
+    with pytest.warns(RuntimeWarning, match="delays actions by 1"):
+        dsg.ShieldWrapper(dsg.DelayedActionWrapper(base, 1), delay=2)
+    unbounded = unicycle.make_system()
+    with pytest.raises(ds.InvalidInputError, match="wider than the action space"):
+        dsg.ShieldWrapper(base, unicycle.make_barrier(unbounded), system=unbounded)
+    discrete = dsg.UnicycleObstacleEnv(n_actions=5)
+    discrete.action_inputs = None
+    with pytest.raises(ds.InvalidInputError, match="action_inputs"):
+        dsg.ShieldWrapper(discrete)
+    env = dsg.ShieldWrapper(dsg.UnicycleObstacleEnv())
+    with pytest.raises(ds.UnsafeInitialStateError):
+        env.reset(options={"x0": [0.2, 0.0, 0.0]})
+
+
+class _Float32Wall(gym.Env):
+    """x(t+1) = x(t) + 0.1 u, wall at x = 1, float32 actions in [-1, 1]."""
+
+    def __init__(self):
+        self.system = ds.DiscreteSystem(lambda x, u: [x[0] + 0.1 * u[0]], 1, 1,
+                                        input_bounds=(-1.0, 1.0))
+        self.barrier = ds.HighOrderCBF(self.system, lambda x: 1.0 - x[0], alphas=[0.3])
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(1,), dtype=np.float64)
+        self.x = np.zeros(1)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = np.array([0.0])
+        return self.x.copy(), {}
+
+    def step(self, action):
+        self.x = self.system.step(self.x, np.asarray(action, dtype=float))
+        return self.x.copy(), 0.0, False, False, {"h": 1.0 - self.x[0]}
+
+
+def test_float32_actions_are_recertified_after_rounding():
+    env = dsg.ShieldWrapper(_Float32Wall())
+    check_env(env, skip_render_check=True)
+    env.reset(seed=0)
+    for _ in range(60):
+        obs, _, _, _, info = env.step(np.array([1.0], dtype=np.float32))
+        assert info["u"].dtype == np.float64
+        # the float32 value actually sent keeps psi_1 = 0.1 u - 0.3 (x - 1)... >= 0
+        assert env.shield.psi(info["x_predicted"], info["u"]) >= 0
+        assert info["h"] >= 0
+    assert obs[0] > 0.99  # it approaches the wall without crossing it
