@@ -23,6 +23,7 @@ from .errors import DelayShieldError
 __all__ = ["main"]
 
 EXIT_OK, EXIT_UNSAFE, EXIT_USAGE, EXIT_ERROR = 0, 1, 2, 3
+_DEFAULT_FRAMES = 150  # --animate-frames
 
 
 def _non_negative_int(text: str) -> int:
@@ -75,7 +76,9 @@ def _build_parser() -> argparse.ArgumentParser:
             "Simulate the paper's unicycle example (x0 = (-5.5, 0.5, 0), T = 0.05, "
             "H = -25 y - 10 theta, alpha_j(l) = 0.5 l) with the proposed delay-compensated "
             "safe controller and without compensation. Writes fig2_trajectory.png, "
-            "fig3_theta_sh.png, fig4_uncompensated.png and summary.json to --out."
+            "fig3_theta_sh.png, fig4_uncompensated.png and summary.json to --out; with "
+            "--animate also reproduction.gif (both runs moving, with the unsafe disc and the "
+            "shield's activity)."
         ),
         epilog="exit code 0 when the compensated run is safe for all steps, 1 otherwise",
     )
@@ -88,13 +91,16 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="sampling period T (default: 0.05)")
     rep.add_argument("--json", action="store_true",
                      help="print the summary as JSON on stdout instead of a text report")
+    _add_animation_options(rep, "reproduction.gif")
     run = sub.add_parser(
         "run",
         help="run a ready-made scenario (unicycle, bicycle, double_integrator)",
         description=(
             "Simulate a scenario with the delay-compensated safe controller and without "
             "compensation; writes trajectory.png, shield_activity.png and summary.json "
-            "({\"compensated\": RUN, \"uncompensated\": RUN}) to --out. Scenarios: unicycle "
+            "({\"compensated\": RUN, \"uncompensated\": RUN}) to --out, and with --animate "
+            "trajectory.gif (both runs moving, with the obstacles and the shield's activity). "
+            "Scenarios: unicycle "
             "(the paper's), bicycle (kinematic bicycle, inputs acceleration and steering angle "
             "with bounds, 3 circular obstacles), double_integrator (planar, bounded "
             "accelerations, 1 obstacle)."
@@ -116,6 +122,7 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="robust margin: require psi_r >= DELTA (default: 0)")
     run.add_argument("--json", action="store_true",
                      help="print the summary as JSON on stdout instead of a text report")
+    _add_animation_options(run, "trajectory.gif")
     sw = sub.add_parser(
         "sweep",
         help="run a parameter sweep from a TOML file (grid x Monte Carlo, resumable)",
@@ -151,6 +158,16 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _add_animation_options(p: argparse.ArgumentParser, name: str) -> None:
+    p.add_argument("--animate", action="store_true",
+                   help=f"also write {name}: an animated GIF of both runs with the unsafe set, "
+                        "the path (orange where the shield modified the input), the robot and "
+                        "a timeline of the shield's activity")
+    p.add_argument("--animate-frames", type=_positive_int, default=None, metavar="N",
+                   help="at most N frames in the GIF, times subsampled evenly (default: 150; "
+                        "needs --animate)")
+
+
 def _add_execution_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--resume", action="store_true",
@@ -178,9 +195,14 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from .experiments.reproduction import reproduce, write_reproduction
 
     result = reproduce(steps=args.steps, tau=args.tau, T=args.T)
-    paths = write_reproduction(result, args.out)
+    paths = write_reproduction(result, args.out, **_animation_kwargs(args))
     header = f"delayshield reproduce: tau={args.tau}, steps={args.steps}, T={args.T:g}"
     return _emit(args.json, header, result.summary(), paths, result.compensated.is_safe)
+
+
+def _animation_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    frames = _DEFAULT_FRAMES if args.animate_frames is None else args.animate_frames
+    return {"animate": args.animate, "animate_frames": frames}
 
 
 def _emit(as_json: bool, header: str, summary: dict[str, Any], paths: dict[str, Any],
@@ -202,7 +224,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     result = run_scenario(args.scenario, args.tau, steps=args.steps, solver=args.solver,
                           margin=args.margin)
-    paths = write_scenario_run(result, args.out)
+    paths = write_scenario_run(result, args.out, **_animation_kwargs(args))
     header = f"delayshield run {args.scenario}: tau={args.tau}, solver={args.solver}"
     return _emit(args.json, header, result.summary(), paths, result.compensated.is_safe)
 
@@ -244,6 +266,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``delayshield`` console script; returns the exit code."""
     parser = _build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "animate_frames", None) is not None and not args.animate:
+        parser.error("--animate-frames needs --animate")
     try:
         if args.command == "reproduce":
             return _cmd_reproduce(args)

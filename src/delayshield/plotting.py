@@ -2,23 +2,34 @@
 
 Figures are built with :class:`matplotlib.figure.Figure` directly (no ``pyplot``, no global
 backend switch), so plotting works headless and never opens a window. Every function
-returns the figure; :func:`save` writes it where the caller asks.
+returns the figure; :func:`save` writes it where the caller asks. :func:`animate_trajectories`
+writes an animated GIF of one or more runs (Matplotlib animation, Pillow writer).
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
+from numbers import Integral, Real
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
+from matplotlib.animation import FuncAnimation, PillowWriter
+from matplotlib.artist import Artist
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Circle
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Patch
+from numpy.typing import NDArray
+from PIL import Image
 
+from .errors import InvalidInputError
 from .simulate import Trajectory
 
-__all__ = ["plot_rate_curves", "plot_safety_heatmap", "plot_shield_activity", "plot_xy", "save"]
+__all__ = ["animate_trajectories", "plot_rate_curves", "plot_safety_heatmap",
+           "plot_shield_activity", "plot_xy", "save"]
 
 Disc = tuple[float, float, float]
 
@@ -199,3 +210,443 @@ def plot_safety_heatmap(
     if title:
         fig.suptitle(title, fontsize=10)
     return fig
+
+
+_RUN_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:brown", "tab:olive", "tab:cyan",
+               "tab:pink", "tab:gray")
+_SHIELD_COLOR = "tab:orange"
+_MAX_FPS = 100  # GIF frame durations are stored in units of 10 ms
+
+
+def _frame_times(length: int, max_frames: int) -> NDArray[np.int_]:
+    """``min(length, max_frames)`` distinct increasing time indices in ``[0, length)``.
+
+    The first and the last time are included (a single frame shows the last time).
+    """
+    n = min(length, max_frames)
+    if n == 1:
+        return np.array([length - 1], dtype=int)
+    # spacing >= 1, so the rounded indices are distinct
+    return np.round(np.linspace(0.0, length - 1.0, n)).astype(int)
+
+
+def _runs_to_animate(
+    trajectories: Mapping[str, Trajectory] | Sequence[tuple[str, Trajectory]] | Trajectory,
+) -> list[tuple[str, Trajectory]]:
+    if isinstance(trajectories, Trajectory):
+        runs = [("trajectory", trajectories)]
+    elif isinstance(trajectories, Mapping):
+        runs = [(str(label), traj) for label, traj in trajectories.items()]
+    elif isinstance(trajectories, Sequence) and not isinstance(trajectories, str | bytes):
+        runs = []
+        for item in trajectories:
+            if not (isinstance(item, tuple) and len(item) == 2):
+                raise InvalidInputError(
+                    f"trajectories must be (label, Trajectory) pairs, got {item!r:.60}")
+            runs.append((str(item[0]), item[1]))
+    else:
+        raise InvalidInputError(
+            "trajectories must be a Trajectory, a mapping label -> Trajectory or a sequence of "
+            f"(label, Trajectory) pairs, got {type(trajectories).__name__}")
+    if not runs:
+        raise InvalidInputError("no trajectories to animate")
+    for label, traj in runs:
+        if not isinstance(traj, Trajectory):
+            raise InvalidInputError(
+                f"trajectory {label!r} must be a Trajectory, got {type(traj).__name__}")
+        if traj.states.ndim != 2 or traj.states.shape[1] < 2:
+            raise InvalidInputError(
+                f"trajectory {label!r} needs states with at least 2 components (x, y), got "
+                f"shape {traj.states.shape}")
+    return runs
+
+
+def _halo(traj: Trajectory, shown: NDArray[np.float64]) -> tuple[NDArray[np.float64],
+                                                                   NDArray[np.float64]]:
+    """Polyline through the path segments of the shield's windows, NaN between windows.
+
+    Returns the points ``(m, 2)`` and the time of each point (nondecreasing), so that the
+    part drawn up to time ``t`` is a prefix.
+    """
+    points: list[NDArray[np.float64]] = []
+    times: list[NDArray[np.float64]] = []
+    for a, b in traj.shield_windows():
+        points += [shown[a : b + 1], np.full((1, 2), np.nan)]
+        times += [np.arange(a, b + 1, dtype=float), np.array([b + 0.5])]
+    if not points:
+        return np.empty((0, 2)), np.empty(0)
+    return np.vstack(points), np.concatenate(times)
+
+
+def _check_positive(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise InvalidInputError(f"{name} must be a number, got {type(value).__name__}")
+    out = float(value)
+    if not (out > 0.0 and math.isfinite(out)):
+        raise InvalidInputError(f"{name} must be positive and finite, got {value!r}")
+    return out
+
+
+def animate_trajectories(
+    trajectories: Mapping[str, Trajectory] | Sequence[tuple[str, Trajectory]] | Trajectory,
+    path: str | Path,
+    *,
+    unsafe_discs: Sequence[Disc] = ((0.0, 0.0, 1.0),),
+    heading_index: int | None = None,
+    dt: float | None = None,
+    fps: int = 20,
+    max_frames: int = 150,
+    title: str = "",
+    zoom: tuple[float, float, float, float] | None = None,
+    dpi: int = 80,
+) -> Path:
+    """Write an animated GIF of closed-loop runs in the ``x``-``y`` plane.
+
+    Each frame shows the unsafe discs (filled), every run's path so far (state components 0
+    and 1) with the steps where the shield modified ``u_H(t)`` highlighted in orange, the
+    robot as a marker (filled orange while the shield is active; with ``heading_index`` an
+    arrow gives the heading), a time label with each run's ``h(x(t))``, and below the plane a
+    timeline of the shield's activity per run with a moving cursor. Runs that end early
+    (``stop_reason != "completed"``) freeze at their last finite state, drawn as a cross.
+
+    Parameters
+    ----------
+    trajectories : Trajectory, mapping label -> Trajectory, or sequence of (label, Trajectory)
+        The runs, drawn in the same animation with different colours and a legend.
+    path : str or Path
+        Output file; must end in ``.gif``. Parent folders are created.
+    unsafe_discs : sequence of (cx, cy, radius)
+        The unsafe set, drawn as filled red discs.
+    heading_index : int, optional
+        State component holding the heading angle (2 for the unicycle and the bicycle);
+        ``None`` (e.g. for the double integrator, whose component 2 is ``v_x``) draws
+        the position only.
+    dt : float, optional
+        Sampling period; when given the time label also shows ``t * dt`` in seconds.
+    fps : int
+        Frames per second of the GIF, from 1 to 100.
+    max_frames : int
+        At most this many frames (``>= 1``). The times ``0 .. K`` (``K``: steps of the
+        longest run) are subsampled evenly to ``min(K + 1, max_frames)`` frames, the first
+        and the last included (a single frame shows the last time).
+    title : str
+        Title above the plane.
+    zoom : (x_min, x_max, y_min, y_max), optional
+        Add an inset (lower right) magnifying this region (e.g. around the obstacle),
+        animated too.
+    dpi : int
+        Resolution; the figure is 8 x 6 inches (640 x 480 pixels at the default 80).
+
+    Returns
+    -------
+    Path
+        The written file.
+
+    Raises
+    ------
+    InvalidInputError
+        Bad ``fps``, ``max_frames``, ``dpi``, ``dt``, ``heading_index``, ``unsafe_discs``,
+        ``zoom`` or ``path``, or no trajectory.
+
+    Notes
+    -----
+    A step ``t`` is highlighted when ``Trajectory.shield_active[t]`` is set, i.e. at the
+    step where the controller computed the modified input (as in the paper's ``SH(t)``),
+    not at the step ``t + tau`` where the plant applies it.
+
+    The static part of the figure is rendered once; each frame redraws only the moving
+    artists on it (blitting), so a 150-frame GIF takes a few seconds.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from delayshield import SafeController, simulate
+    >>> from delayshield.systems import unicycle
+    >>> system = unicycle.make_system()
+    >>> ctrl = SafeController(system, unicycle.make_barrier(system), unicycle.nominal, delay=1)
+    >>> traj = simulate(system, ctrl, unicycle.X0, steps=40, delay=1)
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     gif = animate_trajectories({"compensated": traj}, f"{folder}/run.gif",
+    ...                                heading_index=2, max_frames=5)
+    ...     gif.stat().st_size > 0
+    True
+    """
+    runs = _runs_to_animate(trajectories)
+    if isinstance(fps, bool) or not isinstance(fps, Integral) or not 1 <= fps <= _MAX_FPS:
+        raise InvalidInputError(f"fps must be an integer from 1 to {_MAX_FPS}, got {fps!r}")
+    if isinstance(max_frames, bool) or not isinstance(max_frames, Integral) or max_frames < 1:
+        raise InvalidInputError(f"max_frames must be an integer >= 1, got {max_frames!r}")
+    if isinstance(dpi, bool) or not isinstance(dpi, Integral) or dpi < 1:
+        raise InvalidInputError(f"dpi must be an integer >= 1, got {dpi!r}")
+    if dt is not None:
+        dt = _check_positive(dt, "dt")
+    if heading_index is not None:
+        if isinstance(heading_index, bool) or not isinstance(heading_index, Integral):
+            raise InvalidInputError(f"heading_index must be an integer or None, got "
+                                    f"{heading_index!r}")
+        for label, traj in runs:
+            if not 0 <= heading_index < traj.states.shape[1]:
+                raise InvalidInputError(
+                    f"heading_index {heading_index} is not a state component of {label!r} "
+                    f"(n_x = {traj.states.shape[1]})")
+    discs: list[Disc] = []
+    for disc in unsafe_discs:
+        try:
+            cx, cy, radius = (float(v) for v in disc)
+        except (TypeError, ValueError):
+            raise InvalidInputError(f"unsafe discs are (cx, cy, radius), got {disc!r}") from None
+        if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(radius)
+                and radius >= 0):
+            raise InvalidInputError(f"unsafe disc {disc!r} must be finite with radius >= 0")
+        discs.append((cx, cy, radius))
+    if zoom is not None:
+        try:
+            x0, x1, y0, y1 = (float(v) for v in zoom)
+        except (TypeError, ValueError):
+            raise InvalidInputError(f"zoom is (x_min, x_max, y_min, y_max), got {zoom!r}") from None
+        if not (math.isfinite(x0 + x1 + y0 + y1) and x0 < x1 and y0 < y1):
+            raise InvalidInputError(f"zoom {zoom!r} must be finite with x_min < x_max, "
+                                    "y_min < y_max")
+        zoom = (x0, x1, y0, y1)
+    target = Path(path)
+    if target.suffix.lower() != ".gif":
+        raise InvalidInputError(f"path must end in .gif, got {str(path)!r}")
+
+    # per run: the positions drawn (up to the last finite state) and that state's index
+    cols = [0, 1] if heading_index is None else [0, 1, heading_index]
+    shown: list[NDArray[np.float64]] = []
+    last: list[int] = []
+    for label, traj in runs:
+        bad = np.flatnonzero(~np.all(np.isfinite(traj.states[:, cols]), axis=1))
+        # a diverged run is drawn up to the state before its first non-finite one
+        stop = traj.states.shape[0] - 1 if bad.size == 0 else int(bad[0]) - 1
+        if stop < 0:
+            raise InvalidInputError(f"trajectory {label!r} does not start at a finite state")
+        last.append(stop)
+        shown.append(np.asarray(traj.states[: stop + 1, :2], dtype=float))
+    colors = [_RUN_COLORS[i % len(_RUN_COLORS)] for i in range(len(runs))]
+    length = max(traj.states.shape[0] for _, traj in runs)
+    times = _frame_times(length, int(max_frames))
+
+    # fixed view: every run's path and every disc, padded
+    lo, hi = np.vstack(shown).min(axis=0), np.vstack(shown).max(axis=0)
+    for cx, cy, radius in discs:
+        lo = np.minimum(lo, [cx - radius, cy - radius])
+        hi = np.maximum(hi, [cx + radius, cy + radius])
+    pad = 0.08 * max(float(np.max(hi - lo)), 1.0)
+    lo, hi = lo - pad, hi + pad
+
+    fig = Figure(figsize=(8.0, 6.0), dpi=dpi, layout="constrained")
+    ax, ax_sh = fig.subplots(2, 1, height_ratios=(4, 1))
+    planes = [ax]
+    inset = None
+    if zoom is not None:
+        inset = ax.inset_axes((0.55, 0.06, 0.43, 0.44))
+        inset.set_xlim(zoom[0], zoom[1])
+        inset.set_ylim(zoom[2], zoom[3])
+        inset.set_aspect("equal", adjustable="box")
+        inset.tick_params(labelsize=7)
+        planes.append(inset)
+    for plane in planes:
+        for cx, cy, radius in discs:
+            plane.add_patch(Circle((cx, cy), radius, facecolor="tab:red", alpha=0.25,
+                                   edgecolor="tab:red", linewidth=1.2, zorder=1))
+        for pts, color in zip(shown, colors, strict=True):
+            plane.plot(pts[0, 0], pts[0, 1], "o", color=color, markersize=3, zorder=3)
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.grid(True, alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=10)
+
+    # moving artists of run k in plane p: sprites[p][k] = (halo, path, marker, arrow or None)
+    halos = [_halo(traj, pts) for (_, traj), pts in zip(runs, shown, strict=True)]
+    sprites: list[list[tuple[Any, Any, Any, Any]]] = []
+    for plane in planes:
+        row = []
+        for pts, color in zip(shown, colors, strict=True):
+            (halo,) = plane.plot([], [], color=_SHIELD_COLOR, linewidth=6, alpha=0.55,
+                                 solid_capstyle="round", zorder=2)
+            (line,) = plane.plot([], [], color=color, linewidth=1.6, zorder=3)
+            (marker,) = plane.plot([], [], "o", color=color, markeredgecolor=color,
+                                   markersize=9, markeredgewidth=2, zorder=5)
+            arrow = None
+            if heading_index is not None:
+                arrow = plane.quiver([pts[0, 0]], [pts[0, 1]], [0.0], [0.0], color=color,
+                                     angles="xy", scale_units="xy", scale=1.0, width=0.004,
+                                     zorder=4)
+            row.append((halo, line, marker, arrow))
+        sprites.append(row)
+    arrow_length = [0.05 * float(np.max(hi - lo))]
+    if zoom is not None:
+        arrow_length.append(0.08 * max(zoom[1] - zoom[0], zoom[3] - zoom[2]))
+    if inset is not None:
+        ax.indicate_inset_zoom(inset, edgecolor="0.4")
+
+    handles: list[Any] = [Line2D([], [], color=c, marker="o", linewidth=1.6, label=label)
+                          for (label, _), c in zip(runs, colors, strict=True)]
+    handles += [Line2D([], [], color=_SHIELD_COLOR, linewidth=6, alpha=0.55,
+                       label="shield modified u_H"),
+                Patch(facecolor="tab:red", alpha=0.25, edgecolor="tab:red", label="unsafe set")]
+    legend = ax.legend(handles=handles, loc="lower left", fontsize=8, framealpha=0.85)
+    label_text = ax.text(0.015, 0.98, "", transform=ax.transAxes, va="top", ha="left",
+                         fontsize=8, family="monospace", zorder=6,
+                         bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.8"})
+
+    # timeline of the shield's activity, first run on top
+    n = len(runs)
+    for i, ((_, traj), color) in enumerate(zip(runs, colors, strict=True)):
+        row_y = n - 1 - i
+        ax_sh.plot([0, traj.steps], [row_y, row_y], color=color, linewidth=1.2)
+        windows = traj.shield_windows()
+        if windows:
+            ax_sh.broken_barh([(a, b - a) for a, b in windows], (row_y - 0.3, 0.6),
+                              facecolors=_SHIELD_COLOR)
+        if traj.stop_reason != "completed":
+            ax_sh.plot([traj.steps], [row_y], "x", color=color, markersize=7,
+                       markeredgewidth=2)
+    cursor = ax_sh.axvline(0.0, color="black", linewidth=1.0)
+    ax_sh.set_xlim(0, max(length - 1, 1))
+    ax_sh.set_ylim(-0.6, n - 0.4)
+    ax_sh.set_yticks(range(n), [label[:16] for label, _ in reversed(runs)], fontsize=8)
+    ax_sh.set_xlabel("t (steps)")
+    ax_sh.set_title("shield active (orange)", fontsize=8)
+    ax_sh.grid(True, axis="x", alpha=0.3)
+    width = max(len(label) for label, _ in runs)
+
+    def draw(t: int) -> list[Any]:
+        lines = [f"t = {t}" + (f"  ({t * dt:.2f} s)" if dt is not None else "")]
+        for k, (label, traj) in enumerate(runs):
+            i = min(t, last[k])
+            pts = shown[k]
+            halo_pts, halo_t = halos[k]
+            m = int(np.searchsorted(halo_t, i, side="right"))
+            active = i < traj.steps and bool(traj.shield_active[i])
+            stopped = t > last[k] and traj.stop_reason != "completed"
+            for p, row in enumerate(sprites):
+                halo, line, marker, arrow = row[k]
+                halo.set_data(halo_pts[:m, 0], halo_pts[:m, 1])
+                line.set_data(pts[: i + 1, 0], pts[: i + 1, 1])
+                marker.set_data([pts[i, 0]], [pts[i, 1]])
+                marker.set_marker("X" if stopped else "o")
+                marker.set_markerfacecolor(_SHIELD_COLOR if active else colors[k])
+                if arrow is not None:
+                    heading = float(traj.states[i, cols[2]])
+                    arrow.set_offsets([[pts[i, 0], pts[i, 1]]])
+                    arrow.set_UVC([arrow_length[p] * math.cos(heading)],
+                                  [arrow_length[p] * math.sin(heading)])
+            state = (f"stopped at t={traj.stop_step} ({traj.stop_reason})" if stopped
+                     else "shield active" if active else "")
+            lines.append(f"{label:<{width}}  h={float(traj.h[i]):+.3e}  {state}".rstrip())
+        label_text.set_text("\n".join(lines))
+        cursor.set_xdata([t, t])
+        return [a for row in sprites for run in row for a in run if a is not None]
+
+    # Lay the figure out once (with the last frame's label), then freeze it so that frames
+    # do not jitter. The view is the padded bounding box widened to the axes' shape, so
+    # that an equal aspect fills the axes without the limits moving.
+    # (Twice: the widened limits change the tick labels, hence the layout.)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    draw(int(times[-1]))
+    for _ in range(2):
+        fig.draw_without_rendering()
+        box = ax.get_position()
+        box_ratio = (box.height * fig.get_figheight()) / (box.width * fig.get_figwidth())
+        span, centre = hi - lo, (lo + hi) / 2.0
+        if span[1] / span[0] < box_ratio:
+            span[1] = span[0] * box_ratio
+        else:
+            span[0] = span[1] / box_ratio
+        ax.set_xlim(centre[0] - span[0] / 2.0, centre[0] + span[0] / 2.0)
+        ax.set_ylim(centre[1] - span[1] / 2.0, centre[1] + span[1] / 2.0)
+    fig.set_layout_engine("none")
+    ax.set_aspect("equal", adjustable="box")
+
+    # per frame: the main plane's moving artists, then what must stay on top of them
+    moving = [a for run in sprites[0] for a in run if a is not None]
+    hidden = [a for row in sprites for run in row for a in run if a is not None]
+    layers: list[Any] = [*sorted(moving, key=lambda a: a.get_zorder()), _Pixels(legend)]
+    if inset is not None:  # the inset's static pixels back on top, then its moving artists
+        layers += [_Pixels(inset), *sorted((a for run in sprites[1] for a in run if a is not None),
+                                  key=lambda a: a.get_zorder())]
+    layers += [label_text, cursor]
+    animation = FuncAnimation(fig, draw, frames=[int(t) for t in times], blit=False,
+                              repeat=False, cache_frame_data=False)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    writer = _BlittingPillowWriter(layers, hidden=[*hidden, label_text, cursor], fps=int(fps))
+    animation.save(target, writer=writer, dpi=dpi)
+    return target
+
+
+class _Pixels(NamedTuple):
+    """In the layers of :class:`_BlittingPillowWriter`: the static pixels of ``artist``."""
+
+    artist: Artist
+
+
+class _BlittingPillowWriter(PillowWriter):
+    """A :class:`~matplotlib.animation.PillowWriter` that renders the static part once.
+
+    The figure is drawn once with Agg with the ``hidden`` artists made invisible; each frame
+    restores that background and draws ``layers`` on it in order (blitting, as for an
+    interactive animation), which is several times faster than a full ``savefig`` per frame.
+    A :class:`_Pixels` in ``layers`` stands for the static pixels of its artist (its tight
+    bounding box in the background, e.g. the legend or an inset), restored at that point
+    of the order.
+    The figure keeps its own canvas (a non-drawing base canvas), so the ``draw_idle`` of
+    :class:`FuncAnimation` between frames costs nothing. All frames share one 256-colour
+    palette, computed from a few frames spread over the animation (a per-frame adaptive
+    palette would cost more than the drawing).
+    """
+
+    def __init__(self, layers: Sequence[Any], *, hidden: Sequence[Any], fps: int) -> None:
+        super().__init__(fps=fps)
+        self._layers = list(layers)
+        self._hidden = list(hidden)
+        self._canvas: FigureCanvasAgg | None = None
+        self._background: Any = None
+        self._regions: dict[int, Any] = {}
+        self._rgb: list[Image.Image] = []
+
+    def grab_frame(self, **savefig_kwargs: Any) -> None:
+        if self._canvas is None:
+            own = self.fig.canvas
+            self._canvas = FigureCanvasAgg(self.fig)  # sets fig.canvas: put it back
+            self.fig.set_canvas(own)
+            for artist in self._hidden:
+                artist.set_visible(False)
+            self._canvas.draw()
+            for artist in self._hidden:
+                artist.set_visible(True)
+            self._background = self._canvas.copy_from_bbox(self.fig.bbox)
+            renderer = self._canvas.get_renderer()
+            for k, artist in enumerate(self._layers):
+                if isinstance(artist, _Pixels):
+                    bbox = artist.artist.get_tightbbox(renderer)
+                    if bbox is not None:
+                        self._regions[k] = self._canvas.copy_from_bbox(bbox)
+        canvas = self._canvas
+        canvas.restore_region(self._background)
+        renderer = canvas.get_renderer()
+        for k, artist in enumerate(self._layers):
+            if isinstance(artist, _Pixels):
+                if k in self._regions:
+                    canvas.restore_region(self._regions[k])
+            else:
+                artist.draw(renderer)
+        self._rgb.append(Image.fromarray(np.asarray(canvas.buffer_rgba())).convert("RGB"))
+
+    def finish(self) -> None:
+        if not self._rgb:
+            return
+        picks = sorted({round(q * (len(self._rgb) - 1)) for q in (0.0, 1 / 3, 2 / 3, 1.0)})
+        w, h = self._rgb[0].size
+        sample = Image.new("RGB", (w * len(picks), h))
+        for k, i in enumerate(picks):
+            sample.paste(self._rgb[i], (k * w, 0))
+        palette = sample.quantize(colors=256, method=Image.Quantize.MEDIANCUT,
+                                  dither=Image.Dither.NONE)
+        frames = [f.quantize(palette=palette, dither=Image.Dither.NONE) for f in self._rgb]
+        frames[0].save(self.outfile, format="GIF", save_all=True, append_images=frames[1:],
+                       duration=round(1000 / self.fps), loop=0)

@@ -83,15 +83,23 @@ def reproduce(
                         tau=tau, steps=steps, T=T, V=V, alphas=tuple(float(a) for a in alphas))
 
 
-def write_reproduction(result: Reproduction, out_dir: str | Path) -> dict[str, Path]:
+def write_reproduction(
+    result: Reproduction,
+    out_dir: str | Path,
+    *,
+    animate: bool = False,
+    animate_frames: int = 150,
+) -> dict[str, Path]:
     """Write the figures and ``summary.json`` of the reproduction to ``out_dir``.
 
     Files: ``fig2_trajectory.png``, ``fig3_theta_sh.png``, ``fig4_uncompensated.png``,
-    ``summary.json``.
+    ``summary.json``; with ``animate`` also ``reproduction.gif``, both runs animated with
+    the unsafe disc and the shield's activity (at most ``animate_frames`` frames, see
+    :func:`~delayshield.plotting.animate_trajectories`).
 
-    Returns the written paths by name.
+    Returns the written paths by name (the GIF under ``"animation"``).
     """
-    from ..plotting import plot_shield_activity, plot_xy, save
+    from ..plotting import animate_trajectories, plot_shield_activity, plot_xy, save
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -110,6 +118,12 @@ def write_reproduction(result: Reproduction, out_dir: str | Path) -> dict[str, P
                              zoom=_ZOOM),
                      out / "fig4_uncompensated.png"),
     }
+    if animate:
+        paths["animation"] = animate_trajectories(
+            {"compensated": result.compensated, "uncompensated": result.uncompensated},
+            out / "reproduction.gif", unsafe_discs=((0.0, 0.0, 1.0),), heading_index=2,
+            dt=result.T, max_frames=animate_frames, zoom=_ZOOM,
+            title=f"unicycle, with and without delay compensation, {tag}")
     summary_path = out / "summary.json"
     summary_path.write_text(json.dumps(result.summary(), indent=2) + "\n")
     paths["summary"] = summary_path

@@ -16,6 +16,9 @@ from ..systems import SCENARIOS, Scenario
 
 __all__ = ["ScenarioRun", "run_scenario", "write_scenario_run"]
 
+# the unicycle's path runs far past its disc: the animation magnifies the disc in an inset
+_UNICYCLE_ZOOM = (-2.0, 2.0, -1.6, 1.6)
+
 
 @dataclass(frozen=True, kw_only=True)
 class ScenarioRun:
@@ -71,9 +74,24 @@ def run_scenario(
                        uncompensated=runs["uncompensated"])
 
 
-def write_scenario_run(result: ScenarioRun, out_dir: str | Path) -> dict[str, Path]:
-    """Write ``trajectory.png`` and ``summary.json``; return the paths by name."""
-    from ..plotting import plot_shield_activity, plot_xy, save
+def write_scenario_run(
+    result: ScenarioRun,
+    out_dir: str | Path,
+    *,
+    animate: bool = False,
+    animate_frames: int = 150,
+) -> dict[str, Path]:
+    """Write ``trajectory.png``, ``shield_activity.png`` and ``summary.json``.
+
+    With ``animate`` also ``trajectory.gif``: both runs animated with the obstacles and the
+    shield's activity (at most ``animate_frames`` frames, see
+    :func:`~delayshield.plotting.animate_trajectories`; a heading arrow for the unicycle and
+    the bicycle, whose state component 2 is the heading; for the unicycle an inset
+    magnifies its disc).
+
+    Returns the written paths by name (the GIF under ``"animation"``).
+    """
+    from ..plotting import animate_trajectories, plot_shield_activity, plot_xy, save
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -91,6 +109,13 @@ def write_scenario_run(result: ScenarioRun, out_dir: str | Path) -> dict[str, Pa
                                             title=f"{sc.name}: shield activity, tau={result.tau}"),
                        out / "shield_activity.png"),
     }
+    if animate:
+        paths["animation"] = animate_trajectories(
+            {"compensated": result.compensated, "uncompensated": result.uncompensated},
+            out / "trajectory.gif", unsafe_discs=sc.obstacles,
+            heading_index=2 if sc.name in ("unicycle", "bicycle") else None,
+            dt=sc.T, max_frames=animate_frames, title=f"{sc.name}: tau={result.tau}",
+            zoom=_UNICYCLE_ZOOM if sc.name == "unicycle" else None)
     path = out / "summary.json"
     path.write_text(json.dumps(result.summary(), indent=2) + "\n")
     paths["summary"] = path
