@@ -142,6 +142,7 @@ class DiscreteSystem:
         )
         self._user_f = f
         self._fast = FastFunction(self.function)
+        self._jacobians: ca.Function | None = None
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -258,6 +259,31 @@ class DiscreteSystem:
         xv = as_vector(x, self.n_x, "x")
         uv = as_vector(u, self.n_u, "u")
         return self._fast(xv, uv)[0].copy()
+
+    def linearize(self, x: Any, u: Any) -> tuple[FloatArray, FloatArray]:
+        """Exact Jacobians ``A = df/dx`` and ``B = df/du`` at ``(x, u)`` (CasADi AD).
+
+        Returns
+        -------
+        A : (n_x, n_x) ndarray
+        B : (n_x, n_u) ndarray
+
+        Examples
+        --------
+        >>> from delayshield.systems import unicycle
+        >>> A, B = unicycle.make_system().linearize([0.0, 0.0, 0.0], [0.0])
+        >>> A.tolist(), B.ravel().tolist()
+        ([[1.0, 0.0, -0.0], [0.0, 1.0, 0.05], [0.0, 0.0, 1.0]], [0.0, 0.0, 0.05])
+        """
+        xv = as_vector(x, self.n_x, "x")
+        uv = as_vector(u, self.n_u, "u")
+        if self._jacobians is None:
+            self._jacobians = ca.Function(
+                "f_jac", [self.x_sym, self.u_sym],
+                [ca.jacobian(self.next_state_expr, self.x_sym),
+                 ca.jacobian(self.next_state_expr, self.u_sym)])
+        a, b = self._jacobians(xv, uv)
+        return np.array(a, dtype=float), np.array(b, dtype=float)
 
     def symbolic(self, x: ca.SX, u: ca.SX) -> ca.SX:
         """``f`` applied to CasADi expressions (for building derived functions)."""
