@@ -37,8 +37,10 @@ def _sampling_period(sys: Any) -> float | bool:
     dt = sys.dt
     if dt is True:
         return True
-    if isinstance(dt, numbers.Real) and not isinstance(dt, bool) and np.isfinite(dt) and dt > 0:
-        return float(dt)
+    if isinstance(dt, numbers.Real) and not isinstance(dt, bool):
+        value = float(dt)
+        if np.isfinite(value) and value > 0:
+            return value
     raise InvalidInputError(
         f"the python-control system must be discrete-time (dt > 0), got dt = {dt!r}; "
         "discretise it first (control.sample_system) or use "
