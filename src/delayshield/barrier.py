@@ -128,12 +128,13 @@ class HighOrderCBF:
     Parameters
     ----------
     system : DiscreteSystem
-        The plant (or an augmented system from :func:`delayshield.augment`).
+        The plant (or an augmented system from :func:`~delayshield.delay.augment`).
     h : callable
         ``h(x) -> float`` defining the safe set ``C = {h >= 0}`` (eq. 2), traced once.
     alphas : sequence
-        ``r`` extended class-K functions (:class:`Linear`, :class:`Tanh`, :class:`Custom`,
-        a float ``a`` meaning ``Linear(a)``, or a callable), one per order.
+        ``r`` extended class-K functions (:class:`~delayshield.classk.Linear`,
+        :class:`~delayshield.classk.Tanh`, :class:`~delayshield.classk.Custom`, a float ``a``
+        meaning ``Linear(a)``, or a callable), one per order.
     max_relative_degree : int, optional
         Search bound for the relative degree (default ``n_x + 2``).
     sample_states : (k, n_x) array_like, optional

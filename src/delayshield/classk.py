@@ -37,7 +37,10 @@ class ClassKFunction:
         raise NotImplementedError
 
     def validate(self) -> None:
-        """Check the defining properties on sample points; raise :class:`NotClassKError`."""
+        """Check the defining properties on sample points.
+
+        Raises :class:`~delayshield.errors.NotClassKError` naming the violated property.
+        """
         check_class_k(self)
 
 

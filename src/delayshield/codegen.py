@@ -1,6 +1,6 @@
 """C code generation and the native (compiled) controller step.
 
-The per-step computation of :class:`~delayshield.SafeController` (predictor, eq. 18;
+The per-step computation of :class:`~delayshield.controller.SafeController` (predictor, eq. 18;
 nominal controller when it is given symbolically; shield, eqs. 20-21) is emitted as C:
 CasADi's code generator writes the model functions (``ds_predict``, ``ds_nominal``,
 ``ds_psi``, ``ds_psi_min``) and a small runtime (``_runtime.c``) implements the pass-through
@@ -8,7 +8,7 @@ test and the exact scalar solver on top of them, step for step like the Python s
 
 :func:`export_c` writes these sources for embedding (e.g. in firmware);
 :class:`NativeStep` compiles them once with the system C compiler into a shared library
-(cached on disk by a hash of the sources) and calls it through :mod:`ctypes` with
+(cached on disk by a hash of the sources) and calls it through ``ctypes`` with
 preallocated buffers, so that one controller step is one native call.
 """
 
@@ -240,7 +240,7 @@ def _library_lock(path: Path) -> threading.Lock:
 
 
 class NativeStep:
-    """The compiled controller step, called through :mod:`ctypes` with preallocated buffers.
+    """The compiled controller step, called through ``ctypes`` with preallocated buffers.
 
     Controllers with the same configuration share one loaded library and its static work
     memory; each call holds that library's lock, so controllers may run in different
@@ -315,7 +315,7 @@ class NativeStep:
         self.out_size = 2 * self.n_u + self.n_x + self.m
 
     def step(self, x: NDArray[np.float64], buf: NDArray[np.float64]) -> int:
-        """``ds_step``: one whole controller step; results in :attr:`step_out`.
+        """``ds_step``: one whole controller step; results in ``step_out``.
 
         ``buf`` (``(n_u, tau)``, Fortran order) is updated in place on status 0 or 1.
         """
@@ -347,14 +347,14 @@ class NativeStep:
             self._lib.ds_h_batch(X.shape[0], X.ctypes.data, out.ctypes.data)
 
     def predict(self, x: NDArray[np.float64], buf: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``ds_predict_state``; returns a view of :attr:`xhat`."""
+        """``ds_predict_state``; returns a view of ``xhat``."""
         with self._lock:
             self.x[:] = x
             self._predict(self._px, buf.ctypes.data, self._pxhat)
             return self.xhat
 
     def filter(self, x: NDArray[np.float64], uh: NDArray[np.float64]) -> int:
-        """``ds_filter``; results (``u``, then the ``psi`` values) in :attr:`filter_out`."""
+        """``ds_filter``; results (``u``, then the ``psi`` values) in ``filter_out``."""
         with self._lock:
             self.x[:] = x
             self.uh[:] = uh

@@ -86,8 +86,8 @@ def augment(system: DiscreteSystem, tau: int) -> AugmentedSystem:
     Returns
     -------
     AugmentedSystem
-        A :class:`DiscreteSystem` of dimension ``n_x + tau * n_u``. With ``h_tau =
-        aug.lift(h)``, ``h_tau`` has relative degree ``r + tau`` (Prop. 1), so the
+        A :class:`~delayshield.system.DiscreteSystem` of dimension ``n_x + tau * n_u``.
+        With ``h_tau = aug.lift(h)``, ``h_tau`` has relative degree ``r + tau`` (Prop. 1), so the
         "existing method" baseline is
         ``HighOrderCBF(aug, aug.lift(h), alphas_of_length_r_plus_tau)``.
 

@@ -35,7 +35,7 @@ class InvalidInputError(DelayShieldError, ValueError):
 class NonFiniteError(InvalidInputError):
     """A computed quantity (predicted state, nominal input) became NaN or infinite.
 
-    :func:`~delayshield.simulate` ends such a run with ``stop_reason="diverged"``.
+    :func:`~delayshield.simulate.simulate` ends such a run with ``stop_reason="diverged"``.
     """
 
 

@@ -67,7 +67,7 @@ class ShieldResult:
 
 
 class Shield:
-    """Runtime safety filter for one or several :class:`HighOrderCBF` (eqs. 20-21).
+    """Runtime safety filter for :class:`~delayshield.barrier.HighOrderCBF` barriers (eqs. 20-21).
 
     ``filter(x, u_H)`` returns ``u_H`` when ``psi_r^i(x, u_H) >= margin`` for every barrier
     ``i`` and ``u_H`` is inside the input bounds; otherwise the permissive input nearest to
@@ -94,9 +94,10 @@ class Shield:
 
         Any object with ``solve(x, u_H) -> Projection`` is accepted too.
     on_infeasible : {"raise", "best_effort"}
-        ``"raise"`` raises :class:`ShieldInfeasible` carrying the state, the best input
-        found and its ``psi`` values; ``"best_effort"`` returns the input maximising
-        ``min_i psi_r^i`` that the solver found, flagged ``certified=False, feasible=False``.
+        ``"raise"`` raises :class:`~delayshield.errors.ShieldInfeasible` carrying the
+        state, the best input found and its ``psi`` values; ``"best_effort"`` returns the
+        input maximising ``min_i psi_r^i`` that the solver found, flagged
+        ``certified=False, feasible=False``.
     margin : float
         Robust margin ``delta >= 0``: inputs must satisfy ``psi_r^i >= delta``. A positive
         margin absorbs model error: with ``|psi_r(x_true, u) - psi_r(x_model, u)| <= delta``
@@ -265,8 +266,8 @@ class Shield:
     def reset(self) -> None:
         """Forget the back-end's memory of earlier solves (warm starts, multi-start seed).
 
-        :meth:`SafeController.reset` calls it, so that a run's answers do not depend on the
-        runs before it.
+        :meth:`~delayshield.controller.SafeController.reset` calls it, so that a run's
+        answers do not depend on the runs before it.
         """
         fn = getattr(self.solver, "reset", None)
         if callable(fn):

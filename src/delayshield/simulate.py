@@ -155,8 +155,9 @@ def simulate(
     -------
     Trajectory
         Stops early with ``stop_reason="no_permissive_input"`` when the shield raises
-        :class:`ShieldInfeasible`, or ``"diverged"`` if the state, the prediction or the
-        nominal input becomes non-finite (:class:`NonFiniteError`).
+        :class:`~delayshield.errors.ShieldInfeasible`, or ``"diverged"`` if the state, the
+        prediction or the nominal input becomes non-finite
+        (:class:`~delayshield.errors.NonFiniteError`).
 
     Examples
     --------

@@ -2,13 +2,14 @@
 
 Every time step is one native call for all live rollouts (``ds_step_batch``: predictor,
 nominal controller, permissive test and, for one input, the exact scalar solver, compiled
-from the same sources as :class:`~delayshield.SafeController`'s compiled backend) plus one
-vectorised CasADi call for the plant (``f.map(n)``). Rollouts whose step needs Python (an
-active step with several inputs, or no permissive input) are handed to the controller's
-Python shield one by one, exactly as :func:`~delayshield.simulate` would.
+from the same sources as the compiled backend of
+:class:`~delayshield.controller.SafeController`) plus one vectorised CasADi call for the
+plant (``f.map(n)``). Rollouts whose step needs Python (an active step with several inputs,
+or no permissive input) are handed to the controller's Python shield one by one, exactly as
+:func:`~delayshield.simulate.simulate` would.
 
-The result of each rollout equals that of :func:`~delayshield.simulate` with the compiled
-backend (tested): the per-rollout loop is the reference and the fallback.
+The result of each rollout equals that of :func:`~delayshield.simulate.simulate` with the
+compiled backend (tested): the per-rollout loop is the reference and the fallback.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ def simulate_batch(
 ) -> BatchOutcome:
     """Run ``len(x0s)`` closed loops of ``controller`` on ``plant`` in lockstep.
 
-    Same semantics as calling :func:`~delayshield.simulate` once per initial state
+    Same semantics as calling :func:`~delayshield.simulate.simulate` once per initial state
     (initial inputs from ``controller.reset``, plant delay ``delay`` with the same buffer
     padding rule, optional per-rollout disturbance callables).
     """

@@ -43,7 +43,10 @@ class Reproduction:
     alphas: tuple[float, ...]
 
     def summary(self) -> dict[str, Any]:
-        """``{"compensated": RUN, "uncompensated": RUN}`` (``RUN``: :meth:`Trajectory.summary`)."""
+        """``{"compensated": RUN, "uncompensated": RUN}``.
+
+        ``RUN`` is :meth:`~delayshield.simulate.Trajectory.summary` of that run.
+        """
         return {
             "compensated": self.compensated.summary(),
             "uncompensated": self.uncompensated.summary(),

@@ -378,8 +378,8 @@ def run_rollouts(
     With ``vectorise`` (default) the rollouts run in lockstep through
     :func:`~delayshield.experiments.batch.simulate_batch` when the controller allows it
     (compiled backend, symbolic nominal, mode compensated/uncompensated); otherwise, and
-    as the reference, one :func:`~delayshield.simulate` call per rollout. Both give the same
-    rows. A top-level function (picklable) so that processes and Dask workers can run it.
+    as the reference, one :func:`~delayshield.simulate.simulate` call per rollout. Both give
+    the same rows. A top-level function (picklable) so that processes and Dask workers can run it.
     """
     from ..controller import SafeController
     from ..shield import Shield

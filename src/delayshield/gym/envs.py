@@ -27,7 +27,7 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
     * **Observation**: the state ``(x, y, theta)`` (float64, unbounded).
     * **Action**: the turn rate in ``[-pi/T, pi/T]`` (``Box``), or with ``n_actions`` one of
       ``n_actions`` evenly spaced turn rates in that range (``Discrete``;
-      :attr:`action_inputs` maps indices to inputs). The bound lets one step turn by any
+      ``action_inputs`` maps indices to inputs). The bound lets one step turn by any
       angle, so it does not restrict the permissive set.
     * **Reward**: ``1 - min(|y|, 1)`` after each step: 1 on the x-axis.
     * **Info**: ``"h"``, the barrier value ``x^2 + y^2 - 1`` of the new state, and

@@ -1,6 +1,7 @@
 """Back-ends that solve the shield's projection problem (eq. 21).
 
-Every back-end implements :class:`ProjectionSolver`: ``solve(x, u_H) -> Projection``.
+Every back-end implements :class:`~delayshield.solvers.base.ProjectionSolver`:
+``solve(x, u_H) -> Projection``.
 """
 
 from .base import Projection, ProjectionSolver

@@ -9,7 +9,7 @@
   permissive regions); it runs the local solver from several starts (``u_H``, the last
   answer, box corners, random samples) and keeps the nearest feasible answer.
 
-Both also offer :meth:`maximize_margin`, the best-effort problem
+Both also offer :meth:`NLPSolver.maximize_margin`, the best-effort problem
 ``max_u min_i psi_r^i(x, u)`` (epigraph form) used when no permissive input exists.
 """
 

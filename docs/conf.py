@@ -1,0 +1,132 @@
+"""Sphinx configuration of the delayshield user guide.
+
+Build (warnings are errors, nitpicky cross-references):
+
+    sphinx-build -W --keep-going -n -b html docs docs/_build/html
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from sphinx.util.nodes import make_refnode
+
+import delayshield
+
+# -- project -----------------------------------------------------------------------------
+project = "delayshield"
+author = "delayshield developers"
+copyright = "delayshield developers"
+version = release = delayshield.__version__
+
+# -- general -----------------------------------------------------------------------------
+# Only Sphinx built-ins: no intersphinx (CI has no network), no MyST.
+extensions = [
+    "sphinx.ext.autodoc",
+    "sphinx.ext.napoleon",
+    "sphinx.ext.mathjax",
+    "sphinx.ext.viewcode",
+]
+exclude_patterns = ["_build"]
+nitpicky = True
+pygments_style = "sphinx"
+
+# Names outside the package that cannot resolve without intersphinx (third-party only).
+nitpick_ignore = [
+    ("py:class", "matplotlib.figure.Figure"),
+]
+
+# -- autodoc / napoleon ------------------------------------------------------------------
+# The numpydoc docstrings carry the types in prose ("(n_x,) array_like", "callable",
+# "casadi.Function"), which is what a reader needs; the annotations (NDArray[np.float64],
+# Any) add noise. So signatures are shown without annotations and the docstring types are
+# rendered as text (napoleon_use_param/use_rtype = False, Attributes in the same style),
+# which keeps free-form types from being turned into cross-references.
+autodoc_typehints = "none"
+autodoc_member_order = "bysource"
+napoleon_google_docstring = False
+napoleon_numpy_docstring = True
+napoleon_use_param = False
+napoleon_use_rtype = False
+napoleon_use_admonition_for_examples = False
+napoleon_custom_sections = [("Attributes", "params_style")]
+
+# -- HTML ----------------------------------------------------------------------------------
+html_theme = "alabaster"
+html_title = f"delayshield {release}"
+html_theme_options = {
+    "description": "Shield-based safe control with computation-delay compensation",
+    "fixed_sidebar": True,
+    "page_width": "1100px",
+    "sidebar_width": "240px",
+}
+html_static_path: list[str] = []
+
+
+# -- cross-references to re-exported names -------------------------------------------------
+def _canonical_name(target: str) -> str | None:
+    """``delayshield.SafeController`` -> ``delayshield.controller.SafeController``.
+
+    The package re-exports its public objects at the top level (and in subpackages); the
+    API reference documents each one once, in its defining module. A reference written
+    with the short public path is resolved to that canonical entry.
+    """
+    if not target.startswith("delayshield."):
+        return None
+    module_name, _, attr = target.rpartition(".")
+    try:
+        owner: Any = importlib.import_module(module_name)
+    except ImportError:
+        return None
+    obj = getattr(owner, attr, None)
+    real_module = getattr(obj, "__module__", None)
+    qualname = getattr(obj, "__qualname__", None)
+    if not (isinstance(real_module, str) and isinstance(qualname, str)):
+        return None
+    canonical = f"{real_module}.{qualname}"
+    return canonical if canonical != target else None
+
+
+def _unique_package_object(env: Any, name: str, objtypes: list[str]) -> str | None:
+    """The one documented ``delayshield`` object whose dotted name ends with ``.name``."""
+    domain = env.domains["py"]
+    suffix = "." + name
+    matches = [
+        full
+        for full, entry in domain.objects.items()
+        if full.startswith("delayshield.") and full.endswith(suffix)
+        and entry.objtype in objtypes and not entry.aliased
+    ]
+    return matches[0] if len(matches) == 1 else None
+
+
+def _resolve_missing(app: Any, env: Any, node: Any, contnode: Any) -> Any:
+    """Resolve package references that Sphinx's exact lookup missed.
+
+    1. Re-exported public paths (``delayshield.Shield``) go to the defining module.
+    2. A short name used in a docstring (``:class:`HighOrderCBF``` in another module than
+       the one defining it) goes to the single package object of that name; ambiguous or
+       unknown names are left alone, so Sphinx still reports them.
+    """
+    if node.get("refdomain") != "py":
+        return None
+    domain = env.domains["py"]
+    target = node["reftarget"]
+    objtypes = domain.objtypes_for_role(node["reftype"]) or []
+    candidates = [_canonical_name(target)]
+    if not target.startswith("delayshield."):
+        candidates.append(_unique_package_object(env, target, objtypes))
+    for candidate in candidates:
+        if candidate is None or candidate not in domain.objects:
+            continue
+        entry = domain.objects[candidate]
+        if entry.objtype not in objtypes:
+            continue
+        return make_refnode(app.builder, node["refdoc"], entry.docname, entry.node_id,
+                            contnode, candidate)
+    return None
+
+
+def setup(app: Any) -> None:
+    app.connect("missing-reference", _resolve_missing)
