@@ -33,3 +33,14 @@ def test_python_example_runs_and_prints_what_it_claims(capsys):
     assert traj.is_safe
     assert abs(traj.states[:, 0].max() - 2.0) < 1e-9
     assert capsys.readouterr().out.startswith("True 2.0")
+
+
+def test_gymnasium_example_runs():
+    code = next(b for b in re.findall(r"```python\n(.*?)```", README, flags=re.S)
+                if "ShieldWrapper" in b)
+    namespace: dict = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    info = namespace["info"]
+    assert info["certified"] and info["psi"] >= 0
+    assert namespace["obs"].shape == (3,)
+    assert set(info) >= {"u_H", "u", "shield_active", "psi", "psi_values", "h", "cost"}
