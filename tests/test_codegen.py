@@ -151,3 +151,33 @@ def test_backend_and_trace_errors(uni):
     ctrl = ds.SafeController(system, barrier, impure, delay=1, trace_nominal=True)
     with pytest.raises(ds.TracingError, match="not a pure function"):
         ctrl.reset(unicycle.X0)
+
+
+@needs_cc
+def test_controller_filter_compiled_equals_python():
+    """SafeController.filter (Step 5 alone, for external candidates) on both backends."""
+    system = unicycle.make_system()
+    barrier = unicycle.make_barrier(system)
+    compiled = ds.SafeController(system, barrier, unicycle.nominal, delay=0,
+                                 backend="compiled")
+    python = ds.SafeController(system, barrier, unicycle.nominal, delay=0, backend="python")
+    assert compiled.backend == "compiled"
+    rng = np.random.default_rng(11)
+    modified = 0
+    for _ in range(300):
+        r, a = rng.uniform(1.02, 2.0), rng.uniform(-np.pi, np.pi)
+        x = np.array([r * np.cos(a), r * np.sin(a), a + np.pi + rng.uniform(-1.5, 1.5)])
+        u_h = rng.uniform(-30, 30, size=1)
+        try:
+            ref = python.filter(x, u_h)
+        except ds.ShieldInfeasible:
+            with pytest.raises(ds.ShieldInfeasible):
+                compiled.filter(x, u_h)
+            continue
+        got = compiled.filter(x, u_h)
+        assert got.certified and got.psi >= 0 and got.modified == ref.modified
+        np.testing.assert_allclose(got.u, ref.u, rtol=0, atol=1e-12)
+        modified += ref.modified
+    assert modified > 20  # 31 of the 300 samples need the projection
+    with pytest.raises(ds.InvalidInputError):
+        compiled.filter([np.nan, 0.0, 0.0], [0.0])

@@ -81,6 +81,16 @@ def test_bad_arguments():
         from_control("plant")
     with pytest.raises(ds.InvalidInputError, match="DiscreteSystem"):
         to_statespace("plant", [0.0], [0.0])
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + u[0]], 1, 1)
+    for dt in (0, None, -1.0, "x", False, math.nan):
+        with pytest.raises(ds.InvalidInputError, match="dt"):
+            to_statespace(system, [0.0], [0.0], dt=dt)
+    a = ct.nlsys(lambda t, x, u, p: np.array([x[0] + 0.1 * u[0]]), lambda t, x, u, p: x,
+                 states=1, inputs=1, outputs=1, dt=0.1, name="a")
+    b = ct.nlsys(lambda t, x, u, p: np.array([0.5 * x[0] + u[0]]), lambda t, x, u, p: x,
+                 states=1, inputs=1, outputs=1, dt=0.1, name="b")
+    with pytest.raises(ds.InvalidInputError, match="interconnected"):
+        from_control(ct.series(a, b))
     traced_badly = ct.nlsys(lambda t, x, u, p: [math.cos(x[0]) + u[0]], None, states=1,
                             inputs=1, dt=0.1)
     with pytest.raises(ds.TracingError):

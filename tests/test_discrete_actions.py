@@ -205,3 +205,18 @@ def test_actions_outside_bounds_and_solver_mismatch_raise():
     # the wall at x = 1 with alpha 0.5: from x = 0.95 only u <= 0.25 is permissive
     r = shield.filter_action([0.95], 2)
     assert r.u.tolist() == [0.0] and r.action_index == 1
+
+
+def test_candidates_just_below_the_margin_are_not_certified():
+    """No tolerance for exact candidates: psi = -5e-10 is not permissive (tol is 1e-9)."""
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + 0.1 * u[0]], 1, 1)
+    wall = ds.HighOrderCBF(system, lambda x: 1.0 - x[0], alphas=[0.3])  # psi = 0.3 - 0.1 u
+    shield = ds.Shield(wall, actions=[3.0 + 5e-9, 10.0])
+    assert -1e-9 < shield.psi([0.0], [3.0 + 5e-9]) < 0
+    with pytest.raises(ds.ShieldInfeasible):
+        shield.filter_action([0.0], 1)
+    lenient = ds.Shield(wall, actions=[3.0 + 5e-9, 10.0], on_infeasible="best_effort")
+    r = lenient.filter_action([0.0], 1)
+    assert (r.action_index, r.certified, r.feasible) == (0, False, False)
+    # the continuous shield keeps its root-refinement tolerance
+    assert ds.Shield(wall).filter([0.0], [10.0]).certified

@@ -218,11 +218,25 @@ def test_shield_wrapper_configuration_errors():
     base = dsg.UnicycleObstacleEnv()
     with pytest.raises(ds.InvalidInputError, match="DelayedActionWrapper"):
         dsg.ShieldWrapper(base, delay=1)
-    with pytest.warns(RuntimeWarning, match="delays actions by 1"):
-        dsg.ShieldWrapper(dsg.DelayedActionWrapper(base, 1), delay=2)
+    # a delay the env declares must be the one compensated, 0 included
+    for env_tau, tau in ((1, 2), (2, 0), (0, 1)):
+        with pytest.raises(ds.InvalidInputError, match="steps late"):
+            dsg.ShieldWrapper(dsg.DelayedActionWrapper(base, env_tau), delay=tau)
     unbounded = unicycle.make_system()
     with pytest.raises(ds.InvalidInputError, match="wider than the action space"):
         dsg.ShieldWrapper(base, unicycle.make_barrier(unbounded), system=unbounded)
+    # the shield projects inside its barrier's system's bounds: those must match the model
+    with pytest.raises(ds.InvalidInputError, match="same dimensions and input bounds"):
+        dsg.ShieldWrapper(base, unicycle.make_barrier(unbounded))
+    with pytest.raises(ds.InvalidInputError, match="finite action set needs a Discrete"):
+        dsg.ShieldWrapper(base, shield=ds.Shield(base.barrier, actions=[0.0, 1.0]))
+    five = dsg.UnicycleObstacleEnv(n_actions=5)
+    with pytest.raises(ds.InvalidInputError, match="actions=action_inputs"):
+        dsg.ShieldWrapper(five, shield=ds.Shield(five.barrier, actions=[0.0, 1.0, 2.0]))
+    with pytest.raises(ds.InvalidInputError, match=r"shape \(5, 1\)"):
+        dsg.ShieldWrapper(five, action_inputs=[0.0, 1.0])
+    with pytest.raises(ds.InvalidInputError, match="T must be"):
+        dsg.UnicycleObstacleEnv(T=0)
     discrete = dsg.UnicycleObstacleEnv(n_actions=5)
     discrete.action_inputs = None
     with pytest.raises(ds.InvalidInputError, match="action_inputs"):
@@ -245,7 +259,7 @@ class _Float32Wall(gym.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        self.x = np.array([0.0])
+        self.x = np.array([(options or {}).get("x0", 0.0)])
         return self.x.copy(), {}
 
     def step(self, action):
@@ -264,3 +278,101 @@ def test_float32_actions_are_recertified_after_rounding():
         assert env.shield.psi(info["x_predicted"], info["u"]) >= 0
         assert info["h"] >= 0
     assert obs[0] > 0.99  # it approaches the wall without crossing it
+
+
+def test_float32_permissive_candidate_that_rounds_out_is_moved_inside():
+    """A permissive float64 u_H whose float32 value is not permissive is nudged, not refused."""
+    env = dsg.ShieldWrapper(_Float32Wall())
+    env.reset(seed=0, options={"x0": 0.8})
+    # psi_1 = 0.3 (1 - x) - 0.1 u: K(0.8) = {u <= 0.6}. Find a float64 u_H just inside
+    # whose float32 value is outside.
+    x = np.array([0.8])
+    boundary = 3 * (1 - x[0])
+    u_h = None
+    for k in range(400):
+        u = np.nextafter(boundary, -np.inf) - k * 1e-15
+        if env.shield.psi(x, [u]) >= 0 and env.shield.psi(x, [float(np.float32(u))]) < 0:
+            u_h = u
+            break
+    assert u_h is not None
+    _, _, _, _, info = env.step(np.array([u_h]))
+    assert info["certified"] and info["psi"] >= 0
+    assert info["u"][0] == float(np.float32(info["u"][0])) and info["u"][0] < u_h
+    assert info["psi"] == env.shield.psi(x, info["u"])  # psi describes the input sent
+
+
+def test_float32_space_with_the_models_own_limits_is_accepted():
+    raw = dsg.UnicycleObstacleEnv()
+    limit = math.pi / 0.05
+    raw.action_space = spaces.Box(-limit, limit, shape=(1,), dtype=np.float32)
+    env = dsg.ShieldWrapper(raw)
+    _, infos = run(env, lambda obs: kamikaze(obs).astype(np.float32), steps=300)
+    assert all(i["certified"] and i["cost"] == 0 for i in infos[1:])
+    assert all(i["psi"] == env.shield.psi(i["x_predicted"], i["u"]) for i in infos[1:])
+
+
+class _ShiftedDiscreteWall(gym.Env):
+    """Discrete(3, start=-1): actions -1, 0, 1 mean u = -1, 0, 1."""
+
+    def __init__(self):
+        self.system = ds.DiscreteSystem(lambda x, u: [x[0] + 0.1 * u[0]], 1, 1,
+                                        input_bounds=(-1, 1))
+        self.barrier = ds.HighOrderCBF(self.system, lambda x: 1.0 - x[0], alphas=[0.3])
+        self.action_space = spaces.Discrete(3, start=-1)
+        self.action_inputs = np.array([[-1.0], [0.0], [1.0]])
+        self.observation_space = spaces.Box(-np.inf, np.inf, (1,), np.float64)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = np.zeros(1)
+        return self.x.copy(), {}
+
+    def step(self, a):
+        assert self.action_space.contains(a), a
+        self.x = self.system.step(self.x, self.action_inputs[int(a) + 1])
+        return self.x.copy(), 0.0, False, False, {}
+
+
+@pytest.mark.parametrize("tau", [0, 2])
+def test_discrete_space_with_start_and_zero_d_array_actions(tau):
+    inner = _ShiftedDiscreteWall() if tau == 0 else dsg.DelayedActionWrapper(
+        _ShiftedDiscreteWall(), tau, initial_action=0)
+    env = dsg.ShieldWrapper(inner, delay=tau)
+    check_env(env, skip_render_check=True)
+    env.reset(seed=0)
+    for t in range(40):
+        action = np.array(1) if t % 2 else 1  # SB3's predict returns 0-d arrays
+        _, _, _, _, info = env.step(action)
+        assert info["certified"] and info["action"] in (-1, 0, 1)
+    assert env.unwrapped.x[0] <= 1.0
+    # full speed ahead is refused near the wall: the shield picks u = 0 (index 0)
+    assert info["shield_active"] and info["action"] == 0 and info["u"].tolist() == [0.0]
+    raw = dsg.UnicycleObstacleEnv(n_actions=5)
+    raw.reset(seed=0)
+    raw.step(np.array(2))
+
+
+def test_delayed_action_wrapper_refuses_bad_actions_when_queued():
+    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), 3)
+    env.reset(seed=0)
+    for bad in (np.array([np.nan]), "left", np.zeros(2)):
+        with pytest.raises(ds.InvalidInputError, match="action"):
+            env.step(bad)
+    discrete = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(n_actions=3), 1)
+    discrete.reset(seed=0)
+    with pytest.raises(ds.InvalidInputError, match="not in the action space"):
+        discrete.step(7)
+
+
+def test_compiled_and_python_shield_wrappers_agree():
+    pytest.importorskip("delayshield.codegen")
+    if ds.codegen.find_compiler() is None:
+        pytest.skip("no C compiler")
+    runs = {}
+    for backend in ("compiled", "python"):
+        env = dsg.ShieldWrapper(dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID), 2), delay=2,
+                                backend=backend)
+        assert env.controller.backend == backend
+        observations, infos = run(env, kamikaze, seed=5)
+        runs[backend] = (np.array(observations), [i.get("u") for i in infos[1:]])
+    np.testing.assert_allclose(runs["compiled"][0], runs["python"][0], rtol=0, atol=1e-12)

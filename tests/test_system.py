@@ -369,6 +369,11 @@ def test_exact_zoh_rejects_nonlinear_model():
     with pytest.raises(InvalidInputError, match="affine"):
         DiscreteSystem.from_continuous(lambda s, u: [s[1] * u[0], u[0]], 2, 1, 0.1,
                                        method="exact_zoh_linear")
+    # piecewise-constant terms have a zero Jacobian but are not affine either
+    for fc in (lambda s, u: [ca.if_else(s[0] > 0, 0.1, -0.1) + u[0]],
+               lambda s, u: [np.sign(s[0]) + u[0]], lambda s, u: [np.floor(s[0]) + u[0]]):
+        with pytest.raises(InvalidInputError, match="affine"):
+            DiscreteSystem.from_continuous(fc, 1, 1, 0.1, method="exact_zoh_linear")
 
 
 @pytest.mark.parametrize("substeps", [0, -1, 1.5, True])

@@ -108,6 +108,11 @@ def from_control(
         x, u = ca.SX.sym("x", n_x), ca.SX.sym("u", n_u)
         linear = ca.Function("f", [x, u], [ca.mtimes(a, x) + ca.mtimes(b, u)])
         return DiscreteSystem(linear, n_x, n_u, input_bounds=input_bounds, name=label)
+    if isinstance(sys, ct.InterconnectedSystem):
+        raise InvalidInputError(
+            "interconnected python-control systems (series, feedback, interconnect) are "
+            "evaluated numerically by python-control and cannot be traced: write the combined "
+            "update x(t+1) = f(x(t), u(t)) as one control.nlsys (or a DiscreteSystem)")
     if sys.updfcn is None:
         raise InvalidInputError("the NonlinearIOSystem has no update function (updfcn)")
     values = {**(sys.params or {}), **(params or {})}
@@ -138,5 +143,12 @@ def to_statespace(system: DiscreteSystem, x: Any, u: Any, dt: float | bool = Tru
     """
     if not isinstance(system, DiscreteSystem):
         raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
+    if dt is not True and not (
+        isinstance(dt, numbers.Real) and not isinstance(dt, bool) and np.isfinite(float(dt))
+        and float(dt) > 0
+    ):
+        raise InvalidInputError(
+            f"dt must be the (positive) sampling period or True, got {dt!r}: the "
+            "linearisation of a discrete-time system is discrete-time")
     a, b = system.linearize(x, u)
     return ct.ss(a, b, np.eye(system.n_x), np.zeros((system.n_x, system.n_u)), dt=dt)

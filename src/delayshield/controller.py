@@ -30,7 +30,7 @@ from .errors import (
     TracingError,
     UnsafeInitialStateError,
 )
-from .shield import Shield
+from .shield import Shield, ShieldResult
 from .system import DiscreteSystem
 
 __all__ = ["ControlStep", "SafeController"]
@@ -384,6 +384,37 @@ class SafeController:
         self.predictor.push_validated(result.u)
         return ControlStep(u=result.u, u_nominal=u_h, modified=result.modified,
                            certified=result.certified, psi=result.psi, x_predicted=x_pred)
+
+    def filter(self, x_predicted: Any, u_nominal: Any) -> ShieldResult:
+        """Step 5 alone: shield a candidate ``u_H`` at the predicted state (eqs. 20-21).
+
+        For loops where the candidate comes from outside (an RL agent that observes
+        ``xhat(t + tau)``, a remote planner): the caller predicts (:attr:`predictor`) and
+        this applies :attr:`shield` through the compiled backend when it is in use (else
+        the Python shield), with the shield's infeasibility policy. It does not touch the
+        predictor's buffer.
+
+        Returns
+        -------
+        ShieldResult
+
+        Raises
+        ------
+        ShieldInfeasible
+            As :meth:`Shield.filter`.
+        """
+        xv = as_vector(x_predicted, self.system.n_x, "x_predicted")
+        uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
+        native = self._native
+        if native is not None:
+            status = native.filter(xv, uh)
+            if status <= STATUS_MODIFIED:
+                n_u = self.system.n_u
+                u, values = native.filter_out[:n_u].copy(), native.filter_out[n_u:].copy()
+                return ShieldResult(u=u, u_nominal=uh, modified=status == STATUS_MODIFIED,
+                                    certified=True, feasible=True, psi=float(values.min()),
+                                    psi_values=values)
+        return self.shield.filter_validated(xv, uh)
 
     def _build_fused(self) -> FastFunction | None:
         """One CasADi function for the pass-through step: (x, buf) -> (x_hat, u_H, psi_r^i)."""

@@ -205,6 +205,9 @@ class Shield:
         self.on_infeasible: InfeasiblePolicy = on_infeasible
         self.margin = float(margin)
         self.tol = float(tol)
+        # Certification threshold of refined roots. Candidates of a finite action set are
+        # exact values: _filter_finite requires psi_r >= margin itself, with no tolerance.
+        self._accept = self.margin - self.tol
         x, u = system.x_sym, system.u_sym
         values = ca.vertcat(*[b.psi_r_function(x, u) for b in items])
         self.constraints = ca.Function("psi_r_all", [x, u], [values], ["x", "u"], ["psi"])
@@ -349,22 +352,58 @@ class Shield:
         self, xv: NDArray[np.float64], uh: NDArray[np.float64]
     ) -> ShieldResult:
         """:meth:`filter` for arguments already validated as finite float vectors (no copies)."""
-        values = self._fast_constraints(xv, uh)[0]
         if self.actions is not None:
-            index = self._index_of(uh)
-            if index is not None and values.min() >= self.margin:
-                return ShieldResult(u=uh, u_nominal=uh.copy(), modified=False, certified=True,
-                                    feasible=True, psi=float(values.min()),
-                                    psi_values=values.copy(), action_index=index)
-            return self._project(xv, uh)
+            return self._filter_finite(xv, uh)
+        values = self._fast_constraints(xv, uh)[0]
         if values.min() >= self.margin and self._within_bounds(uh):
             return ShieldResult(u=uh, u_nominal=uh.copy(), modified=False, certified=True,
                                 feasible=True, psi=float(values.min()), psi_values=values.copy())
         return self._project(xv, uh)
 
+    def _filter_finite(self, xv: NDArray[np.float64], uh: NDArray[np.float64]) -> ShieldResult:
+        """Eq. 21 over the finite action set: one vectorised evaluation of all candidates."""
+        actions = self.actions
+        assert actions is not None and isinstance(self.solver, FiniteInputSolver)
+        scores = self.solver.values(xv)  # min_i psi_r^i per candidate, NaN -> -inf
+        permissive = scores >= self.margin
+        index = self._index_of(uh)
+        if index is not None and permissive[index]:
+            values = self._fast_constraints(xv, uh)[0].copy()
+            return ShieldResult(u=uh, u_nominal=uh.copy(), modified=False, certified=True,
+                                feasible=True, psi=float(values.min()), psi_values=values,
+                                action_index=index)
+        if permissive.any():
+            if actions.shape[1] == 1:
+                dist = np.abs(actions[:, 0] - uh[0])
+            else:
+                dist = np.sqrt(((actions - uh) ** 2).sum(axis=1))
+            dist[~permissive] = math.inf
+            k = int(np.argmin(dist))  # the first minimum: ties go to the smaller index
+        else:
+            k = int(np.argmax(scores))
+        u = actions[k].copy()
+        values = self._fast_constraints(xv, u)[0].copy()
+        psi = float(values.min())
+        if permissive[k] and psi >= self.margin:
+            return ShieldResult(u=u, u_nominal=uh, modified=True, certified=True,
+                                feasible=True, psi=psi, psi_values=values, action_index=k)
+        if self.on_infeasible == "raise":
+            raise ShieldInfeasible(
+                f"no permissive action (psi_r >= {self.margin} for all {len(self.barriers)} "
+                f"barrier(s)) among the {actions.shape[0]} candidates at state {xv.tolist()}; "
+                f"the best, {u.tolist()}, has psi_r = {values.tolist()}",
+                state=xv, best_input=u, psi=psi, psi_values=values,
+            )
+        return ShieldResult(u=u, u_nominal=uh, modified=not np.array_equal(u, uh),
+                            certified=False, feasible=False, psi=psi, psi_values=values,
+                            action_index=k)
+
     def _index_of(self, u: NDArray[np.float64]) -> int | None:
         assert self.actions is not None
-        hits = np.flatnonzero((self.actions == u).all(axis=1))
+        if self.actions.shape[1] == 1:
+            hits = np.flatnonzero(self.actions[:, 0] == u[0])
+        else:
+            hits = np.flatnonzero((self.actions == u).all(axis=1))
         return int(hits[0]) if hits.size else None
 
     def filter_action(self, x: Any, action: int) -> ShieldResult:
@@ -393,25 +432,13 @@ class Shield:
         return self.filter_validated(xv, self.actions[int(action)].copy())
 
     def _project(self, xv: NDArray[np.float64], uh: NDArray[np.float64]) -> ShieldResult:
-        result = self._project_continuous(xv, uh)
-        if self.actions is None:
-            return result
-        return ShieldResult(u=result.u, u_nominal=result.u_nominal,
-                            modified=bool(result.modified and not np.array_equal(result.u, uh)),
-                            certified=result.certified, feasible=result.feasible,
-                            psi=result.psi, psi_values=result.psi_values,
-                            action_index=self._index_of(result.u))
-
-    def _project_continuous(
-        self, xv: NDArray[np.float64], uh: NDArray[np.float64]
-    ) -> ShieldResult:
         projection = self.solver.solve(xv, uh)
         u = np.asarray(projection.u, dtype=float).reshape(self.system.n_u)
         finite = bool(np.all(np.isfinite(u)))
         values = self._fast_constraints(xv, u)[0].copy() if finite else np.full(
             len(self.barriers), -math.inf)
         psi = float(values.min())
-        certified = bool(projection.found and finite and psi >= self.margin - self.tol
+        certified = bool(projection.found and finite and psi >= self._accept
                          and self._within_bounds(u))
         if certified:
             return ShieldResult(u=u, u_nominal=uh, modified=True, certified=True,
@@ -419,7 +446,7 @@ class Shield:
         u = self._best_effort(xv, uh, projection)
         values = self._fast_constraints(xv, u)[0].copy() if np.all(np.isfinite(u)) else values
         psi = float(values.min())
-        if psi >= self.margin - self.tol and self._within_bounds(u):
+        if psi >= self._accept and self._within_bounds(u):
             # the best-effort search found a permissive input the projection missed
             return ShieldResult(u=u, u_nominal=uh, modified=True, certified=True,
                                 feasible=True, psi=psi, psi_values=values)

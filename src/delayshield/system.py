@@ -62,6 +62,20 @@ def _exact_zoh(rhs: ca.SX, x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
     jac_v, c_v = (np.array(v, dtype=float) for v in const(np.zeros(n + m)))
     if not (np.isfinite(jac_v).all() and np.isfinite(c_v).all()):
         raise InvalidInputError("method 'exact_zoh_linear': A, B or c is not finite")
+    # Piecewise-constant terms (if_else, sign, floor) have a zero Jacobian but are not
+    # affine: the remainder rhs - (J z + c) must vanish identically.
+    remainder = ca.simplify(rhs - ca.mtimes(ca.DM(jac_v), z) - ca.DM(c_v))
+    check = ca.Function("remainder", [z], [remainder])
+    rng = np.random.default_rng(0)
+    samples = [rng.normal(scale=scale, size=n + m) for scale in (0.1, 1.0, 10.0, 100.0)]
+    if ca.depends_on(remainder, z) and any(
+        np.abs(np.array(check(p), dtype=float)).max() > 1e-9 * (1.0 + np.abs(p).max())
+        for p in samples
+    ):
+        raise InvalidInputError(
+            "method 'exact_zoh_linear' needs fc(x, u) = A x + B u + c (affine); this fc has "
+            "piecewise or nonlinear terms: use method='rk4' (with substeps) or 'euler'"
+        )
     big = np.zeros((n + m + 1, n + m + 1))
     big[:n, : n + m] = jac_v
     big[:n, n + m] = c_v.reshape(-1)

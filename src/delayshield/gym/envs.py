@@ -69,6 +69,9 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise InvalidInputError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
+        if isinstance(T, bool) or not isinstance(T, (int, float)) or not (
+                math.isfinite(T) and T > 0):
+            raise InvalidInputError(f"T must be a positive finite number, got {T!r}")
         self.T = float(T)
         limit = math.pi / self.T
         self.system = unicycle.make_system(T=self.T, max_turn_rate=limit)
@@ -104,6 +107,9 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
     def input_of(self, action: Any) -> NDArray[np.float64]:
         """The turn rate (as a ``(1,)`` array) that ``action`` stands for."""
         if self.action_inputs is not None:
+            if isinstance(action, np.ndarray) and action.shape == () and np.issubdtype(
+                    action.dtype, np.integer):
+                action = int(action.item())
             if isinstance(action, bool) or not isinstance(action, (int, np.integer)) or not (
                 0 <= int(action) < self.action_inputs.shape[0]
             ):

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 from .._tracing import as_nonnegative_int, as_vector
 from ..barrier import HighOrderCBF
+from ..controller import SafeController
 from ..delay import Predictor
 from ..errors import InvalidInputError, ShieldInfeasible, UnsafeInitialStateError
 from ..shield import Shield, ShieldResult
@@ -98,8 +99,23 @@ class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstruc
     def _copy(action: Any) -> Any:
         return action.copy() if isinstance(action, np.ndarray) else action
 
+    def _check(self, action: Any) -> None:
+        space = self.env.action_space
+        if isinstance(space, spaces.Box):
+            # shape and finiteness only: the dtype and the bounds are the env's business
+            try:
+                values = np.asarray(action, dtype=float)
+            except (TypeError, ValueError):
+                raise InvalidInputError(f"action {action!r} is not numeric") from None
+            if values.shape != space.shape or not np.isfinite(values).all():
+                raise InvalidInputError(
+                    f"action must be a finite array of shape {space.shape}, got {action!r}")
+        elif not space.contains(action):
+            raise InvalidInputError(f"action {action!r} is not in the action space {space}")
+
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Queue ``action``; the env applies the one queued ``tau`` steps ago."""
+        self._check(action)
         self._pending.append(self._copy(action))
         applied = self._pending.popleft()
         obs, reward, terminated, truncated, info = self.env.step(applied)
@@ -114,15 +130,17 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     At every step the agent's action is read as the candidate ``u_H``; the shield keeps it
     if it is permissive (``psi_r^i(xhat, u_H) >= margin`` for every barrier) and otherwise
     sends the nearest permissive input to the environment. ``Box`` actions use the exact
-    continuous shield; ``Discrete`` actions the finite-set shield over
-    ``env.unwrapped.action_inputs`` (or ``action_inputs``).
+    continuous shield (through the compiled backend when a C compiler is available);
+    ``Discrete`` actions the finite-set shield over ``env.unwrapped.action_inputs`` (or
+    ``action_inputs``).
 
     With ``delay = tau > 0`` the environment must apply actions ``tau`` steps late (wrap it
     in :class:`DelayedActionWrapper` first). The wrapper then runs the paper's
     compensation: it keeps the ``tau`` inputs in flight, the agent observes the predicted
     state ``xhat(t + tau)`` (Mita's method, eq. 18) and the shield acts at that state. On
     reset it computes chained-permissive initial inputs (Step 2) from the delayed env's
-    ``initial_action`` and loads them into the env.
+    ``initial_action`` and loads them into the env. A delay declared by the env (an
+    attribute ``delay`` in its wrapper stack) must equal ``delay``.
 
     Parameters
     ----------
@@ -135,7 +153,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         The computation delay ``tau`` the environment applies.
     system : DiscreteSystem, optional
         The model used for prediction; default ``env.unwrapped.system``, else the
-        barrier's system.
+        barrier's system. It must have the dimensions and input bounds of the barrier's
+        system.
     shield : Shield, optional
         A configured shield on the same barrier(s); built from the arguments below if not
         given.
@@ -148,14 +167,19 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         ``env.unwrapped.action_inputs``.
     observation_to_state : callable, optional
         Maps the env's observation to the state ``x(t)``; default: the observation itself.
+    backend : {"auto", "python", "compiled"}
+        For ``Box`` actions: run the shield through the compiled backend of
+        :class:`~delayshield.SafeController` (``"auto"``: when a compiler is found).
 
     Notes
     -----
     ``info`` gains ``"u_H"`` (the agent's candidate input), ``"u"`` (the input sent, which
     the plant applies ``tau`` steps later), ``"shield_active"``, ``"psi"`` (the smallest
-    ``psi_r^i`` of ``u``), ``"psi_values"``, ``"certified"``, ``"feasible"`` and
-    ``"x_predicted"``. The observation space is the env's when ``delay == 0``; with a delay
-    the agent observes the predicted state, an unbounded ``Box`` of shape ``(n_x,)``.
+    ``psi_r^i`` of the input sent), ``"psi_values"``, ``"certified"``, ``"feasible"`` and
+    ``"x_predicted"`` (the state the shield acted at); for ``Discrete`` spaces also
+    ``"action"``, the index sent. The observation space is the env's when ``delay == 0``;
+    with a delay the agent observes the predicted state, an unbounded ``Box`` of shape
+    ``(n_x,)``.
     """
 
     def __init__(
@@ -170,12 +194,14 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         margin: float = 0.0,
         action_inputs: Any = None,
         observation_to_state: Callable[[Any], Any] | None = None,
+        backend: str = "auto",
     ) -> None:
         # the kwargs hold CasADi objects, which cannot be deep-copied
         RecordConstructorArgs.__init__(
             self, _disable_deepcopy=True, barrier=barrier, delay=delay, system=system,
-            shield=shield, on_infeasible=on_infeasible, margin=margin, action_inputs=action_inputs,
-            observation_to_state=observation_to_state)
+            shield=shield, on_infeasible=on_infeasible, margin=margin,
+            action_inputs=action_inputs, observation_to_state=observation_to_state,
+            backend=backend)
         gymnasium.Wrapper.__init__(self, env)
         unwrapped = env.unwrapped
         if barrier is None:
@@ -184,16 +210,27 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 raise InvalidInputError(
                     "barrier not given and the env has no attribute 'barrier'")
         barriers = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
+        if not barriers or not all(isinstance(b, HighOrderCBF) for b in barriers):
+            raise InvalidInputError(f"barrier must be a HighOrderCBF or a sequence of them, "
+                                    f"got {barrier!r}")
+        model = barriers[0].system
         if system is None:
-            system = getattr(unwrapped, "system", None) or barriers[0].system
+            system = getattr(unwrapped, "system", None) or model
         if not isinstance(system, DiscreteSystem):
             raise InvalidInputError(f"system must be a DiscreteSystem, got {system!r}")
+        if (system.n_x, system.n_u) != (model.n_x, model.n_u) or not (
+            np.array_equal(system.lower_bounds, model.lower_bounds)
+            and np.array_equal(system.upper_bounds, model.upper_bounds)
+        ):
+            raise InvalidInputError(
+                "system and the barrier's system must have the same dimensions and input "
+                f"bounds, got {system!r} and {model!r}")
         self.system = system
         self.delay = as_nonnegative_int(delay, "delay")
         space = env.action_space
         self._discrete = isinstance(space, spaces.Discrete)
-        if self._discrete:
-            assert isinstance(space, spaces.Discrete)
+        table = None
+        if isinstance(space, spaces.Discrete):
             table = action_inputs if action_inputs is not None else getattr(
                 unwrapped, "action_inputs", None)
             if table is None:
@@ -203,50 +240,68 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             table = np.asarray(table, dtype=float)
             if table.ndim == 1:
                 table = table.reshape(-1, 1)
-            if table.shape[0] != int(space.n):
+            if table.shape != (int(space.n), model.n_u):
                 raise InvalidInputError(
-                    f"action_inputs has {table.shape[0]} rows for {int(space.n)} actions")
+                    f"action_inputs must have shape ({int(space.n)}, {model.n_u}) for "
+                    f"{space}, got {table.shape}")
             self._start = int(space.start)
         elif isinstance(space, spaces.Box):
-            if space.shape != (system.n_u,):
+            if space.shape != (model.n_u,):
                 raise InvalidInputError(
                     f"the Box action space has shape {space.shape}, the system n_u = "
-                    f"{system.n_u}")
-            low, high = space.low.astype(float), space.high.astype(float)
-            if np.any(system.lower_bounds < low) or np.any(system.upper_bounds > high):
+                    f"{model.n_u}")
+            # every shielded input, once cast to the space's dtype, must be a valid action
+            low, high = space.low, space.high
+            if np.any(model.lower_bounds.astype(space.dtype) < low) or np.any(
+                    model.upper_bounds.astype(space.dtype) > high):
                 raise InvalidInputError(
-                    f"the system's input bounds ({system.lower_bounds.tolist()}, "
-                    f"{system.upper_bounds.tolist()}) are wider than the action space "
+                    f"the system's input bounds ({model.lower_bounds.tolist()}, "
+                    f"{model.upper_bounds.tolist()}) are wider than the action space "
                     f"[{low.tolist()}, {high.tolist()}]: declare input_bounds on the "
                     "DiscreteSystem so that every shielded input is a valid action")
-            table = None
         else:
             raise InvalidInputError(
                 f"ShieldWrapper supports Box and Discrete action spaces, got {space}")
         if shield is None:
             shield = Shield(barriers, on_infeasible=on_infeasible,  # type: ignore[arg-type]
                             margin=margin, actions=table)
-        elif self._discrete and (shield.actions is None or not np.array_equal(
-                shield.actions, np.asarray(table, dtype=float).reshape(shield.actions.shape))):
-            raise InvalidInputError("shield must be built with actions=action_inputs")
+        elif not isinstance(shield, Shield) or set(map(id, shield.barriers)) != set(
+                map(id, barriers)):
+            raise InvalidInputError("shield must be a Shield built on the same barrier(s)")
+        if table is not None and (shield.actions is None or not np.array_equal(
+                shield.actions, table)):
+            raise InvalidInputError("for a Discrete space the shield must be built with "
+                                    "actions=action_inputs")
+        if table is None and shield.actions is not None:
+            raise InvalidInputError("a shield over a finite action set needs a Discrete "
+                                    "action space")
         self.shield = shield
-        self._box_dtype = None if self._discrete else space.dtype
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # finite sets run in Python
+            self.controller = SafeController(
+                model, shield.barriers, _no_nominal, delay=0, mode="uncompensated",
+                shield=shield, backend=backend if table is None else "python")  # type: ignore[arg-type]
+        """Runs the shield (compiled when :attr:`SafeController.backend` says so)."""
+        self._box_dtype: Any = None if self._discrete else space.dtype
         self._to_state = observation_to_state
         self.predictor = Predictor(system, self.delay)
+        try:
+            env_delay = env.get_wrapper_attr("delay")
+        except AttributeError:
+            env_delay = None
+        if env_delay is not None and env_delay != self.delay:
+            raise InvalidInputError(
+                f"the env applies actions {env_delay} steps late but delay={self.delay}: "
+                "the shield would act at the wrong state; pass delay="
+                f"{env_delay}")
         if self.delay > 0:
             try:
                 self._set_pending = env.get_wrapper_attr("set_pending_actions")
-                env_delay = env.get_wrapper_attr("delay")
                 self._initial_action = env.get_wrapper_attr("initial_action")
             except AttributeError:
                 raise InvalidInputError(
                     "delay > 0 needs an env that applies actions late: wrap it in "
                     "DelayedActionWrapper(env, tau) before ShieldWrapper") from None
-            if env_delay != self.delay:
-                warnings.warn(
-                    f"the env delays actions by {env_delay} steps, the shield compensates "
-                    f"{self.delay}: the predicted state is then not the true future state",
-                    RuntimeWarning, stacklevel=2)
             self.observation_space = spaces.Box(-np.inf, np.inf, shape=(system.n_x,),
                                                 dtype=np.float64)
         self._x_pred = np.zeros(system.n_x)
@@ -259,36 +314,51 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     def _input(self, action: Any) -> FloatArray:
         if self._discrete:
             assert self.shield.actions is not None
-            if isinstance(action, bool) or not isinstance(action, (int, np.integer)):
-                raise InvalidInputError(f"action must be an integer index, got {action!r}")
-            index = int(action) - self._start
+            index = _as_index(action) - self._start
             if not 0 <= index < self.shield.actions.shape[0]:
                 raise InvalidInputError(f"action {action!r} is not in {self.env.action_space}")
             return self.shield.actions[index].copy()
         return as_vector(action, self.system.n_u, "action")
 
-    def _action(self, result: ShieldResult) -> Any:
-        """The env action for a shield result; a float32 cast is re-certified."""
+    def _filter(self, x: FloatArray, u_h: FloatArray) -> tuple[Any, ShieldResult]:
+        """(env action, shield result for the input actually sent)."""
+        result = self.controller.filter(x, u_h)
         if self._discrete:
             assert result.action_index is not None
-            return np.int64(result.action_index + self._start)
+            return np.int64(result.action_index + self._start), result
         action = result.u.astype(self._box_dtype)
-        if self._box_dtype == np.float64 or not result.certified:
-            return action
-        # A narrower float type may round the certified input out of K(x): step away from
-        # u_H one ulp at a time until psi_r >= margin holds for the rounded value.
-        away = np.where(result.u >= result.u_nominal, np.inf, -np.inf).astype(self._box_dtype)
-        for _ in range(64):
-            u = action.astype(float)
-            if self.shield.psi(self._x_pred, u) >= self.shield.margin and (
-                self.env.action_space.contains(action)):
-                return action
-            action = np.nextafter(action, away)
-        raise ShieldInfeasible(
-            f"the certified input {result.u.tolist()} cannot be represented in "
-            f"{self._box_dtype} without leaving the permissive set",
-            state=self._x_pred, best_input=result.u, psi=result.psi,
-            psi_values=result.psi_values)
+        if self._box_dtype == np.float64:
+            return action, result
+        sent = action.astype(float)
+        values = self.shield.psi_values(x, sent)
+        if not result.certified or (values.min() >= self.shield.margin
+                                    and self.env.action_space.contains(action)):
+            return action, _with_input(result, sent, values)
+        # A narrower float type rounded the certified input out of K(x): search the
+        # representable neighbours, one more ulp at a time along each axis and each
+        # direction, for the nearest permissive one.
+        dtype = self._box_dtype
+        for steps in range(1, 65):
+            for i in range(self.system.n_u):
+                for toward in (np.inf, -np.inf):
+                    cand = action.copy()
+                    for _ in range(steps):
+                        cand[i] = np.nextafter(cand[i], dtype.type(toward))
+                    sent = cand.astype(float)
+                    values = self.shield.psi_values(x, sent)
+                    if values.min() >= self.shield.margin and (
+                            self.env.action_space.contains(cand)):
+                        return cand, _with_input(result, sent, values)
+        message = (f"the certified input {result.u.tolist()} cannot be represented in "
+                   f"{self._box_dtype} without leaving the permissive set")
+        if self.shield.on_infeasible == "raise":
+            raise ShieldInfeasible(message, state=x, best_input=result.u, psi=result.psi,
+                                   psi_values=result.psi_values)
+        sent = action.astype(float)
+        values = self.shield.psi_values(x, sent)
+        return action, ShieldResult(u=sent, u_nominal=result.u_nominal, modified=True,
+                                    certified=False, feasible=False, psi=float(values.min()),
+                                    psi_values=values)
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None,
@@ -306,16 +376,14 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             u_init = self._input(self._initial_action)
             x, actions = x0, []
             for k in range(self.delay):
-                result = self.shield.filter(x, u_init)
+                action, result = self._filter(x, u_init)
                 if not result.certified:
                     raise ShieldInfeasible(
                         f"Step 2: no permissive initial input at predicted state {x.tolist()}",
                         state=x, best_input=result.u, psi=result.psi,
                         psi_values=result.psi_values)
-                self._x_pred = x
-                actions.append(self._action(result))
-                inputs[k] = np.asarray(actions[-1], dtype=float).reshape(-1) if not (
-                    self._discrete) else result.u
+                actions.append(action)
+                inputs[k] = result.u
                 x = self.system.step(x, inputs[k])
             self._set_pending(actions)
         self.predictor.reset(inputs)
@@ -327,13 +395,11 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Shield ``action`` at the predicted state, send it, predict the next state."""
         u_h = self._input(action)
-        result = self.shield.filter(self._x_pred, u_h)
-        env_action = self._action(result)
-        u_sent = result.u if self._discrete else np.asarray(env_action, dtype=float).reshape(-1)
+        env_action, result = self._filter(self._x_pred, u_h)
         obs, reward, terminated, truncated, info = self.env.step(env_action)
         info = dict(info)
         info.update({
-            "u_H": u_h, "u": u_sent, "shield_active": bool(result.modified),
+            "u_H": u_h, "u": result.u.copy(), "shield_active": bool(result.modified),
             "psi": result.psi, "psi_values": result.psi_values.copy(),
             "certified": result.certified, "feasible": result.feasible,
             "x_predicted": self._x_pred.copy(),
@@ -341,9 +407,32 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         if self._discrete:
             info["action"] = env_action
         if self.delay > 0:
-            self.predictor.push(u_sent)
+            self.predictor.push(result.u)
             x = self._state(obs)
             self._x_pred = self.predictor.predict(x)
             return self._x_pred.copy(), reward, terminated, truncated, info
         self._x_pred = self._state(obs)
         return obs, reward, terminated, truncated, info
+
+
+def _no_nominal(x: FloatArray) -> FloatArray:  # pragma: no cover - never called
+    raise AssertionError("ShieldWrapper's controller only filters")
+
+
+def _as_index(action: Any) -> int:
+    """An integer action index (Python/NumPy integers and 0-d integer arrays)."""
+    if isinstance(action, np.ndarray) and action.shape == () and np.issubdtype(
+            action.dtype, np.integer):
+        return int(action.item())
+    if isinstance(action, bool) or not isinstance(action, (int, np.integer)):
+        raise InvalidInputError(f"action must be an integer index, got {action!r}")
+    return int(action)
+
+
+def _with_input(result: ShieldResult, u: FloatArray, values: FloatArray) -> ShieldResult:
+    """``result`` for the input ``u`` actually sent (after a cast to the action dtype)."""
+    return ShieldResult(u=u, u_nominal=result.u_nominal,
+                        modified=bool(result.modified or not np.array_equal(u, result.u_nominal)),
+                        certified=result.certified, feasible=result.feasible,
+                        psi=float(values.min()), psi_values=values,
+                        action_index=result.action_index)
