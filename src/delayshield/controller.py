@@ -389,8 +389,8 @@ class SafeController:
         """Step 5 alone: shield a candidate ``u_H`` at the predicted state (eqs. 20-21).
 
         For loops where the candidate comes from outside (an RL agent that observes
-        ``xhat(t + tau)``, a remote planner): the caller predicts (:attr:`predictor`) and
-        this applies :attr:`shield` through the compiled backend when it is in use (else
+        ``xhat(t + tau)``, a remote planner): the caller predicts (``predictor``) and
+        this applies ``shield`` through the compiled backend when it is in use (else
         the Python shield), with the shield's infeasibility policy. It does not touch the
         predictor's buffer.
 
