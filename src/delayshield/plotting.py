@@ -34,6 +34,17 @@ __all__ = ["animate_trajectories", "plot_rate_curves", "plot_safety_heatmap",
 Disc = tuple[float, float, float]
 
 
+def _zoom_inset(ax: Any, zoom: tuple[float, float, float, float],
+                bounds: tuple[float, float, float, float]) -> Any:
+    """An equal-aspect inset of ``ax`` at ``bounds`` showing ``zoom = (x0, x1, y0, y1)``."""
+    inset = ax.inset_axes(bounds)
+    inset.set_xlim(zoom[0], zoom[1])
+    inset.set_ylim(zoom[2], zoom[3])
+    inset.set_aspect("equal", adjustable="box")
+    inset.tick_params(labelsize=7)
+    return inset
+
+
 def plot_xy(
     trajectories: Sequence[tuple[str, Trajectory]],
     *,
@@ -59,12 +70,7 @@ def plot_xy(
     ax = fig.add_subplot()
     axes = [ax]
     if zoom is not None:
-        inset = ax.inset_axes((0.55, 0.5, 0.43, 0.46))
-        inset.set_xlim(zoom[0], zoom[1])
-        inset.set_ylim(zoom[2], zoom[3])
-        inset.set_aspect("equal", adjustable="box")
-        inset.tick_params(labelsize=7)
-        axes.append(inset)
+        axes.append(_zoom_inset(ax, zoom, (0.55, 0.5, 0.43, 0.46)))
     for axis in axes:
         for cx, cy, radius in unsafe_discs:
             axis.add_patch(Circle((cx, cy), radius, facecolor="tab:red", alpha=0.12,
@@ -441,11 +447,7 @@ def animate_trajectories(
     planes = [ax]
     inset = None
     if zoom is not None:
-        inset = ax.inset_axes((0.55, 0.06, 0.43, 0.44))
-        inset.set_xlim(zoom[0], zoom[1])
-        inset.set_ylim(zoom[2], zoom[3])
-        inset.set_aspect("equal", adjustable="box")
-        inset.tick_params(labelsize=7)
+        inset = _zoom_inset(ax, zoom, (0.55, 0.06, 0.43, 0.44))
         planes.append(inset)
     for plane in planes:
         for cx, cy, radius in discs:
