@@ -117,6 +117,9 @@ def test_robot_is_coloured_while_the_shield_is_active(tmp_path):
     assert _orange_pixels(frames[20]) == 0  # before the shield acts
     assert _orange_pixels(frames[28]) > 20  # the robot's fill while it acts
     assert _orange_pixels(frames[40]) == 0  # after the window (the path keeps a light halo)
+    # frame t shows x(t) and the flag of the input computed at t: exactly the window 25..31
+    coloured = [t for t in range(41) if _orange_pixels(frames[t]) > 20]
+    assert coloured == list(range(25, 32))
 
 
 def test_run_that_stops_early_freezes_at_its_last_state(tmp_path):
@@ -128,9 +131,42 @@ def test_run_that_stops_early_freezes_at_its_last_state(tmp_path):
                                           unsafe_discs=[(0, 2, 1)], max_frames=100))
     assert len(frames) == 41  # the longest run sets the length
     band = [_plane_band(f) for f in frames]
-    assert not np.array_equal(band[5], band[10])  # still moving
-    assert not np.array_equal(band[10], band[11])  # marker turns into a cross
-    assert np.array_equal(band[11], band[40])  # frozen
+    assert not np.array_equal(band[5], band[9])  # still moving
+    assert not np.array_equal(band[9], band[10])  # the last state, drawn as a cross
+    assert np.array_equal(band[10], band[40])  # frozen from the stop on
+
+
+def test_a_single_run_that_stops_is_drawn_stopped(tmp_path):
+    """The stopped run is the longest one: its last frame still shows the cross."""
+    states = _line(10)
+    states[10] = states[9]  # no motion in the last step: only the marker can change
+    stopped = _trajectory(states, stop_reason="no_permissive_input", stop_step=10)
+    completed = _trajectory(states)
+    a = _frames(animate_trajectories({"a": stopped}, tmp_path / "a.gif", heading_index=2,
+                                     max_frames=11))
+    b = _frames(animate_trajectories({"a": completed}, tmp_path / "b.gif", heading_index=2,
+                                     max_frames=11))
+    assert np.array_equal(_plane_band(b[9]), _plane_band(b[10]))
+    assert not np.array_equal(_plane_band(a[9]), _plane_band(a[10]))
+
+
+def test_no_file_is_left_behind_when_drawing_fails(tmp_path, monkeypatch):
+    from delayshield import plotting
+
+    original = plotting._BlittingPillowWriter.grab_frame
+    calls = {"n": 0}
+
+    def failing(self, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt
+        original(self, **kwargs)
+
+    monkeypatch.setattr(plotting._BlittingPillowWriter, "grab_frame", failing)
+    target = tmp_path / "run.gif"
+    with pytest.raises(KeyboardInterrupt):
+        animate_trajectories(_trajectory(_line(40)), target, max_frames=41)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_diverged_run_and_double_integrator_states(tmp_path):
@@ -143,7 +179,7 @@ def test_diverged_run_and_double_integrator_states(tmp_path):
 
 
 @pytest.mark.parametrize(("kwargs", "match"), [
-    ({"fps": 0}, "fps"), ({"fps": 101}, "fps"), ({"fps": 2.5}, "fps"), ({"fps": True}, "fps"),
+    ({"fps": 0}, "fps"), ({"fps": 51}, "fps"), ({"fps": 2.5}, "fps"), ({"fps": True}, "fps"),
     ({"max_frames": 0}, "max_frames"), ({"max_frames": 1.5}, "max_frames"),
     ({"max_frames": None}, "max_frames"), ({"dpi": 0}, "dpi"), ({"dt": 0.0}, "dt"),
     ({"dt": float("nan")}, "dt"), ({"heading_index": 3}, "heading_index"),

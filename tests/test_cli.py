@@ -96,3 +96,11 @@ def test_run_refused_configuration_exits_3(tmp_path, capsys):
     code = main(["run", "bicycle", "--out", str(tmp_path), "--solver", "scalar"])
     assert code == 3
     assert "n_u == 1" in capsys.readouterr().err
+
+
+def test_unwritable_output_exits_4(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    code = main(["reproduce", "--out", str(blocker / "res"), "--steps", "20"])
+    assert code == 4
+    assert "delayshield: error:" in capsys.readouterr().err

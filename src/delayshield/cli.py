@@ -7,6 +7,7 @@ Exit codes
    permissive inputs)
 2  usage error (bad arguments)
 3  the library refused the configuration (a :class:`DelayShieldError`)
+4  an output could not be written or an input file read (``OSError``)
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from .errors import DelayShieldError
 
 __all__ = ["main"]
 
-EXIT_OK, EXIT_UNSAFE, EXIT_USAGE, EXIT_ERROR = 0, 1, 2, 3
+EXIT_OK, EXIT_UNSAFE, EXIT_USAGE, EXIT_ERROR, EXIT_IO = 0, 1, 2, 3, 4
 _DEFAULT_FRAMES = 150  # --animate-frames
 
 
@@ -62,7 +63,8 @@ def _build_parser() -> argparse.ArgumentParser:
         ),
         epilog=(
             "exit codes: 0 success, 1 safety claim failed (e.g. the compensated run left the "
-            "safe set), 2 usage error, 3 configuration refused by the library"
+            "safe set), 2 usage error, 3 configuration refused by the library, 4 a file could "
+            "not be read or written"
         ),
     )
     parser.add_argument("--version", action="version", version=f"delayshield {__version__}")
@@ -280,6 +282,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DelayShieldError as exc:
         print(f"delayshield: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
+    except OSError as exc:
+        print(f"delayshield: error: {exc}", file=sys.stderr)
+        return EXIT_IO
     parser.error(f"unknown command {args.command!r}")
     return EXIT_USAGE  # pragma: no cover - parser.error exits
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Mapping, Sequence
 from numbers import Integral, Real
 from pathlib import Path
@@ -221,7 +222,7 @@ def plot_safety_heatmap(
 _RUN_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:brown", "tab:olive", "tab:cyan",
                "tab:pink", "tab:gray")
 _SHIELD_COLOR = "tab:orange"
-_MAX_FPS = 100  # GIF frame durations are stored in units of 10 ms
+_MAX_FPS = 50  # GIF delays are stored in units of 10 ms; viewers stretch 10 ms to 100 ms
 
 
 def _frame_times(length: int, max_frames: int) -> NDArray[np.int_]:
@@ -277,6 +278,7 @@ def _halo(traj: Trajectory, shown: NDArray[np.float64]) -> tuple[NDArray[np.floa
     points: list[NDArray[np.float64]] = []
     times: list[NDArray[np.float64]] = []
     for a, b in traj.shield_windows():
+        b = min(b, shown.shape[0] - 1)  # a diverged run shows fewer states
         points += [shown[a : b + 1], np.full((1, 2), np.nan)]
         times += [np.arange(a, b + 1, dtype=float), np.array([b + 0.5])]
     if not points:
@@ -447,7 +449,8 @@ def animate_trajectories(
     planes = [ax]
     inset = None
     if zoom is not None:
-        inset = _zoom_inset(ax, zoom, (0.55, 0.06, 0.43, 0.44))
+        # upper right: the runs of the shipped scenarios end on or below the x-axis
+        inset = _zoom_inset(ax, zoom, (0.56, 0.6, 0.42, 0.38))
         planes.append(inset)
     for plane in planes:
         for cx, cy, radius in discs:
@@ -524,7 +527,7 @@ def animate_trajectories(
             halo_pts, halo_t = halos[k]
             m = int(np.searchsorted(halo_t, i, side="right"))
             active = i < traj.steps and bool(traj.shield_active[i])
-            stopped = t > last[k] and traj.stop_reason != "completed"
+            stopped = t >= last[k] and traj.stop_reason != "completed"
             for p, row in enumerate(sprites):
                 halo, line, marker, arrow = row[k]
                 halo.set_data(halo_pts[:m, 0], halo_pts[:m, 1])
@@ -577,7 +580,14 @@ def animate_trajectories(
                               repeat=False, cache_frame_data=False)
     target.parent.mkdir(parents=True, exist_ok=True)
     writer = _BlittingPillowWriter(layers, hidden=[*hidden, label_text, cursor], fps=int(fps))
-    animation.save(target, writer=writer, dpi=dpi)
+    # Matplotlib's writer still saves the frames collected so far when drawing fails or is
+    # interrupted: write to a temporary name and move the file only when it is complete.
+    partial = target.with_name(f".{target.stem}.partial{target.suffix}")
+    try:
+        animation.save(partial, writer=writer, dpi=dpi)
+        os.replace(partial, target)
+    finally:
+        partial.unlink(missing_ok=True)
     return target
 
 
@@ -593,13 +603,14 @@ class _BlittingPillowWriter(PillowWriter):
     The figure is drawn once with Agg with the ``hidden`` artists made invisible; each frame
     restores that background and draws ``layers`` on it in order (blitting, as for an
     interactive animation), which is several times faster than a full ``savefig`` per frame.
-    A :class:`_Pixels` in ``layers`` stands for the static pixels of its artist (its tight
-    bounding box in the background, e.g. the legend or an inset), restored at that point
-    of the order.
+    A :class:`_Pixels` in ``layers`` stands for the static pixels of its artist (its window
+    extent in the background, e.g. the legend or an inset), restored at that point of the
+    order.
     The figure keeps its own canvas (a non-drawing base canvas), so the ``draw_idle`` of
     :class:`FuncAnimation` between frames costs nothing. All frames share one 256-colour
-    palette, computed from a few frames spread over the animation (a per-frame adaptive
-    palette would cost more than the drawing).
+    palette, that of the first frame, which shows every colour of the legend (a per-frame
+    adaptive palette would cost more than the drawing); each frame is quantised as it
+    arrives, so memory grows by one byte per pixel and frame.
     """
 
     def __init__(self, layers: Sequence[Any], *, hidden: Sequence[Any], fps: int) -> None:
@@ -609,7 +620,8 @@ class _BlittingPillowWriter(PillowWriter):
         self._canvas: FigureCanvasAgg | None = None
         self._background: Any = None
         self._regions: dict[int, Any] = {}
-        self._rgb: list[Image.Image] = []
+        self._palette: Image.Image | None = None
+        self._frames: list[Image.Image] = []
 
     def grab_frame(self, **savefig_kwargs: Any) -> None:
         if self._canvas is None:
@@ -625,7 +637,9 @@ class _BlittingPillowWriter(PillowWriter):
             renderer = self._canvas.get_renderer()
             for k, artist in enumerate(self._layers):
                 if isinstance(artist, _Pixels):
-                    bbox = artist.artist.get_tightbbox(renderer)
+                    # the artist's own box: a tight box would add the inset's tick labels
+                    # and hide the moving artists of the main plane below them
+                    bbox = artist.artist.get_window_extent(renderer)
                     if bbox is not None:
                         self._regions[k] = self._canvas.copy_from_bbox(bbox)
         canvas = self._canvas
@@ -637,18 +651,15 @@ class _BlittingPillowWriter(PillowWriter):
                     canvas.restore_region(self._regions[k])
             else:
                 artist.draw(renderer)
-        self._rgb.append(Image.fromarray(np.asarray(canvas.buffer_rgba())).convert("RGB"))
+        rgb = Image.fromarray(np.asarray(canvas.buffer_rgba())).convert("RGB")
+        if self._palette is None:
+            self._palette = rgb.quantize(colors=256, method=Image.Quantize.MEDIANCUT,
+                                         dither=Image.Dither.NONE)
+        self._frames.append(rgb.quantize(palette=self._palette, dither=Image.Dither.NONE))
 
     def finish(self) -> None:
-        if not self._rgb:
+        if not self._frames:
             return
-        picks = sorted({round(q * (len(self._rgb) - 1)) for q in (0.0, 1 / 3, 2 / 3, 1.0)})
-        w, h = self._rgb[0].size
-        sample = Image.new("RGB", (w * len(picks), h))
-        for k, i in enumerate(picks):
-            sample.paste(self._rgb[i], (k * w, 0))
-        palette = sample.quantize(colors=256, method=Image.Quantize.MEDIANCUT,
-                                  dither=Image.Dither.NONE)
-        frames = [f.quantize(palette=palette, dither=Image.Dither.NONE) for f in self._rgb]
+        frames = self._frames
         frames[0].save(self.outfile, format="GIF", save_all=True, append_images=frames[1:],
                        duration=round(1000 / self.fps), loop=0)

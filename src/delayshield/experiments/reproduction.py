@@ -121,13 +121,13 @@ def write_reproduction(
                              zoom=_ZOOM),
                      out / "fig4_uncompensated.png"),
     }
-    if animate:
+    summary_path = out / "summary.json"
+    summary_path.write_text(json.dumps(result.summary(), indent=2) + "\n")
+    if animate:  # after the summary: the slowest output must not cost the others
         paths["animation"] = animate_trajectories(
             {"compensated": result.compensated, "uncompensated": result.uncompensated},
             out / "reproduction.gif", unsafe_discs=((0.0, 0.0, 1.0),), heading_index=2,
             dt=result.T, max_frames=animate_frames, zoom=_ZOOM,
             title=f"unicycle, with and without delay compensation, {tag}")
-    summary_path = out / "summary.json"
-    summary_path.write_text(json.dumps(result.summary(), indent=2) + "\n")
     paths["summary"] = summary_path
     return paths

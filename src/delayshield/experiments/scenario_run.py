@@ -109,14 +109,14 @@ def write_scenario_run(
                                             title=f"{sc.name}: shield activity, tau={result.tau}"),
                        out / "shield_activity.png"),
     }
-    if animate:
+    path = out / "summary.json"
+    path.write_text(json.dumps(result.summary(), indent=2) + "\n")
+    if animate:  # after the summary: the slowest output must not cost the others
         paths["animation"] = animate_trajectories(
             {"compensated": result.compensated, "uncompensated": result.uncompensated},
             out / "trajectory.gif", unsafe_discs=sc.obstacles,
             heading_index=2 if sc.name in ("unicycle", "bicycle") else None,
             dt=sc.T, max_frames=animate_frames, title=f"{sc.name}: tau={result.tau}",
             zoom=_UNICYCLE_ZOOM if sc.name == "unicycle" else None)
-    path = out / "summary.json"
-    path.write_text(json.dumps(result.summary(), indent=2) + "\n")
     paths["summary"] = path
     return paths
