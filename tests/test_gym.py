@@ -376,3 +376,19 @@ def test_compiled_and_python_shield_wrappers_agree():
         observations, infos = run(env, kamikaze, seed=5)
         runs[backend] = (np.array(observations), [i.get("u") for i in infos[1:]])
     np.testing.assert_allclose(runs["compiled"][0], runs["python"][0], rtol=0, atol=1e-12)
+
+
+def test_vector_env_of_shielded_delayed_envs():
+    tau = 2
+    envs = gym.make_vec(dsg.ENV_ID, num_envs=3, vectorization_mode="sync", wrappers=[
+        lambda e: dsg.ShieldWrapper(dsg.DelayedActionWrapper(e, tau), delay=tau)])
+    obs, _ = envs.reset(seed=0)
+    assert obs.shape == (3, 3)
+    active = np.zeros(3, dtype=int)
+    for _ in range(150):
+        actions = np.array([kamikaze(o) for o in obs])
+        obs, _, _, _, info = envs.step(actions)
+        assert info["certified"].all() and (info["cost"] == 0).all()
+        active += info["shield_active"]
+    assert (active > 10).all()
+    envs.close()
