@@ -3,6 +3,8 @@
 import re
 from pathlib import Path
 
+import pytest
+
 README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
 CI = (Path(__file__).resolve().parent.parent / ".ci" / "run").read_text()
 
@@ -36,6 +38,7 @@ def test_python_example_runs_and_prints_what_it_claims(capsys):
 
 
 def test_gymnasium_example_runs():
+    pytest.importorskip("gymnasium")
     code = next(b for b in re.findall(r"```python\n(.*?)```", README, flags=re.S)
                 if "ShieldWrapper" in b)
     namespace: dict = {}
