@@ -388,5 +388,5 @@ def test_aggregates_are_strict_json_and_resume_needs_the_fingerprint(small_confi
     with pytest.raises(InvalidInputError, match=r"sweep\.json"):
         run_sweep(cfg, tmp_path / "o", workers=0, resume=True)
     # a bad scheduler address is refused (without the dist extra: the hint to install it)
-    with pytest.raises(InvalidInputError, match="local:N|needs Dask distributed"):
+    with pytest.raises(InvalidInputError, match=r"local:N|needs Dask distributed"):
         run_sweep(SweepConfig.from_toml(small_config), tmp_path / "d", scheduler="local:0")
