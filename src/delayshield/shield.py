@@ -362,49 +362,24 @@ class Shield:
 
     def _filter_finite(self, xv: NDArray[np.float64], uh: NDArray[np.float64]) -> ShieldResult:
         """Eq. 21 over the finite action set: one vectorised evaluation of all candidates."""
-        actions = self.actions
-        assert actions is not None and isinstance(self.solver, FiniteInputSolver)
-        scores = self.solver.values(xv)  # min_i psi_r^i per candidate, NaN -> -inf
-        permissive = scores >= self.margin
-        index = self._index_of(uh)
-        if index is not None and permissive[index]:
-            values = self._fast_constraints(xv, uh)[0].copy()
-            return ShieldResult(u=uh, u_nominal=uh.copy(), modified=False, certified=True,
-                                feasible=True, psi=float(values.min()), psi_values=values,
-                                action_index=index)
-        if permissive.any():
-            if actions.shape[1] == 1:
-                dist = np.abs(actions[:, 0] - uh[0])
-            else:
-                dist = np.sqrt(((actions - uh) ** 2).sum(axis=1))
-            dist[~permissive] = math.inf
-            k = int(np.argmin(dist))  # the first minimum: ties go to the smaller index
-        else:
-            k = int(np.argmax(scores))
-        u = actions[k].copy()
-        values = self._fast_constraints(xv, u)[0].copy()
+        assert self.actions is not None and isinstance(self.solver, FiniteInputSolver)
+        k, scores = self.solver.select(xv, uh)
+        u = self.actions[k].copy()
+        values = self._fast_constraints(xv, u)[0].copy()  # re-certify the chosen candidate
         psi = float(values.min())
-        if permissive[k] and psi >= self.margin:
-            return ShieldResult(u=u, u_nominal=uh, modified=True, certified=True,
+        modified = not np.array_equal(u, uh)
+        if scores[k] >= self.margin and psi >= self.margin:
+            return ShieldResult(u=u, u_nominal=uh, modified=modified, certified=True,
                                 feasible=True, psi=psi, psi_values=values, action_index=k)
         if self.on_infeasible == "raise":
             raise ShieldInfeasible(
                 f"no permissive action (psi_r >= {self.margin} for all {len(self.barriers)} "
-                f"barrier(s)) among the {actions.shape[0]} candidates at state {xv.tolist()}; "
-                f"the best, {u.tolist()}, has psi_r = {values.tolist()}",
+                f"barrier(s)) among the {self.actions.shape[0]} candidates at state "
+                f"{xv.tolist()}; the best, {u.tolist()}, has psi_r = {values.tolist()}",
                 state=xv, best_input=u, psi=psi, psi_values=values,
             )
-        return ShieldResult(u=u, u_nominal=uh, modified=not np.array_equal(u, uh),
-                            certified=False, feasible=False, psi=psi, psi_values=values,
-                            action_index=k)
-
-    def _index_of(self, u: NDArray[np.float64]) -> int | None:
-        assert self.actions is not None
-        if self.actions.shape[1] == 1:
-            hits = np.flatnonzero(self.actions[:, 0] == u[0])
-        else:
-            hits = np.flatnonzero((self.actions == u).all(axis=1))
-        return int(hits[0]) if hits.size else None
+        return ShieldResult(u=u, u_nominal=uh, modified=modified, certified=False,
+                            feasible=False, psi=psi, psi_values=values, action_index=k)
 
     def filter_action(self, x: Any, action: int) -> ShieldResult:
         """Filter the candidate with index ``action`` of a finite action set.

@@ -83,8 +83,6 @@ class FiniteInputSolver:
         self.function = ca.Function("psi_r_actions", [x], [ca.vec(values)], ["x"], ["psi"])
         """``x -> (N,)`` values ``min_i psi_r^i(x, a_k)`` of every candidate."""
         self._fast = FastFunction(self.function)
-        self.last_index: int | None = None
-        """Index of the candidate returned by the last :meth:`solve` call."""
 
     def values(self, x: FloatArray) -> FloatArray:
         """``min_i psi_r^i(x, a_k)`` for every candidate ``k`` (one call; NaN -> -inf)."""
@@ -92,32 +90,26 @@ class FiniteInputSolver:
         out[np.isnan(out)] = -math.inf
         return out
 
-    def index_of(self, u: FloatArray) -> int | None:
-        """Index of the first candidate equal to ``u``, or None."""
-        hits = np.flatnonzero((self.actions == u).all(axis=1))
-        return int(hits[0]) if hits.size else None
+    def select(self, x: FloatArray, u_nominal: FloatArray) -> tuple[int, FloatArray]:
+        """Index of the candidate to return, and the values of all candidates.
+
+        The permissive candidate nearest to ``u_nominal`` (``u_nominal`` itself when it is
+        a permissive candidate: distance 0), ties to the smallest index; when none is
+        permissive, the candidate with the largest ``min_i psi_r^i``.
+        """
+        scores = self.values(x)
+        permissive = scores >= self.margin
+        if not permissive.any():
+            return int(np.argmax(scores)), scores
+        if self.actions.shape[1] == 1:
+            dist = np.abs(self.actions[:, 0] - u_nominal[0])
+        else:
+            dist = np.sqrt(((self.actions - u_nominal) ** 2).sum(axis=1))
+        dist[~permissive] = math.inf
+        return int(np.argmin(dist)), scores  # the first minimum: ties to the smaller index
 
     def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
         """The candidate nearest to ``u_nominal`` with ``psi >= margin``; else the best one."""
-        values = self.values(x)
-        permissive = values >= self.margin
-        n = values.size
-        if permissive.any():
-            dist = np.linalg.norm(self.actions - u_nominal, axis=1)
-            dist[~permissive] = math.inf
-            k = int(np.argmin(dist))  # first minimum: ties go to the smallest index
-            self.last_index = k
-            return Projection(u=self.actions[k].copy(), psi=float(values[k]), found=True,
-                              evaluations=n)
-        k = int(np.argmax(values))
-        self.last_index = k
-        return Projection(u=self.actions[k].copy(), psi=float(values[k]), found=False,
-                          evaluations=n)
-
-    def maximize_margin(self, x: FloatArray, start: FloatArray) -> Projection:
-        """The candidate with the largest ``min_i psi_r^i`` (``best_effort``)."""
-        values = self.values(x)
-        k = int(np.argmax(values))
-        self.last_index = k
-        return Projection(u=self.actions[k].copy(), psi=float(values[k]),
-                          found=bool(values[k] >= self.margin), evaluations=values.size)
+        k, scores = self.select(x, u_nominal)
+        return Projection(u=self.actions[k].copy(), psi=float(scores[k]),
+                          found=bool(scores[k] >= self.margin), evaluations=scores.size)
