@@ -335,20 +335,18 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                                     and self.env.action_space.contains(action)):
             return action, _with_input(result, sent, values)
         # A narrower float type rounded the certified input out of K(x): search the
-        # representable neighbours, one more ulp at a time along each axis and each
-        # direction, for the nearest permissive one.
+        # representable neighbours nearest first: one cursor per axis and direction, each
+        # moved one ulp per round.
         dtype = self._box_dtype
-        for steps in range(1, 65):
-            for i in range(self.system.n_u):
-                for toward in (np.inf, -np.inf):
-                    cand = action.copy()
-                    for _ in range(steps):
-                        cand[i] = np.nextafter(cand[i], dtype.type(toward))
-                    sent = cand.astype(float)
-                    values = self.shield.psi_values(x, sent)
-                    if values.min() >= self.shield.margin and (
-                            self.env.action_space.contains(cand)):
-                        return cand, _with_input(result, sent, values)
+        cursors = [(i, dtype.type(toward), action.copy())
+                   for i in range(self.system.n_u) for toward in (np.inf, -np.inf)]
+        for _ in range(64):
+            for i, toward, cand in cursors:
+                cand[i] = np.nextafter(cand[i], toward)
+                sent = cand.astype(float)
+                values = self.shield.psi_values(x, sent)
+                if values.min() >= self.shield.margin and self.env.action_space.contains(cand):
+                    return cand.copy(), _with_input(result, sent, values)
         message = (f"the certified input {result.u.tolist()} cannot be represented in "
                    f"{self._box_dtype} without leaving the permissive set")
         if self.shield.on_infeasible == "raise":
