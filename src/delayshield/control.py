@@ -33,19 +33,12 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
 __all__ = ["from_control", "to_statespace"]
 
 
-def _sampling_period(sys: Any) -> float | bool:
-    dt = sys.dt
+def _is_discrete_period(dt: Any) -> bool:
+    """python-control's discrete-time timebases: ``True`` (unspecified) or a period > 0."""
     if dt is True:
         return True
-    if isinstance(dt, numbers.Real) and not isinstance(dt, bool):
-        value = float(dt)
-        if np.isfinite(value) and value > 0:
-            return value
-    raise InvalidInputError(
-        f"the python-control system must be discrete-time (dt > 0), got dt = {dt!r}; "
-        "discretise it first (control.sample_system) or use "
-        "DiscreteSystem.from_continuous"
-    )
+    return isinstance(dt, numbers.Real) and not isinstance(dt, bool) and bool(
+        np.isfinite(float(dt)) and float(dt) > 0)
 
 
 def from_control(
@@ -97,7 +90,12 @@ def from_control(
             f"sys must be a control.NonlinearIOSystem or control.StateSpace, got "
             f"{type(sys).__name__}"
         )
-    _sampling_period(sys)
+    if not _is_discrete_period(sys.dt):
+        raise InvalidInputError(
+            f"the python-control system must be discrete-time (dt > 0), got dt = {sys.dt!r}; "
+            "discretise it first (control.sample_system) or use "
+            "DiscreteSystem.from_continuous"
+        )
     n_x, n_u = int(sys.nstates), int(sys.ninputs)
     if n_x < 1 or n_u < 1:
         raise InvalidInputError(
@@ -143,10 +141,7 @@ def to_statespace(system: DiscreteSystem, x: Any, u: Any, dt: float | bool = Tru
     """
     if not isinstance(system, DiscreteSystem):
         raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
-    if dt is not True and not (
-        isinstance(dt, numbers.Real) and not isinstance(dt, bool) and np.isfinite(float(dt))
-        and float(dt) > 0
-    ):
+    if not _is_discrete_period(dt):
         raise InvalidInputError(
             f"dt must be the (positive) sampling period or True, got {dt!r}: the "
             "linearisation of a discrete-time system is discrete-time")
