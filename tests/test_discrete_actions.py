@@ -220,3 +220,17 @@ def test_candidates_just_below_the_margin_are_not_certified():
     assert (r.action_index, r.certified, r.feasible) == (0, False, False)
     # the continuous shield keeps its root-refinement tolerance
     assert ds.Shield(wall).filter([0.0], [10.0]).certified
+
+
+def test_finite_solver_as_a_projection_back_end(discrete):
+    """FiniteInputSolver.solve implements the ProjectionSolver interface (eq. 21)."""
+    solver = discrete.solver
+    x = np.array([-1.2, 0.0, 0.0])
+    k, scores = solver.select(x, np.array([0.0]))
+    projection = solver.solve(x, np.array([0.0]))
+    assert projection.found and projection.evaluations == 25
+    assert projection.u.tolist() == TURN_RATES[k : k + 1].tolist() == [-5.0]
+    assert projection.psi == scores[k] >= 0 > scores[12]  # u = 0 itself is not permissive
+    infeasible = ds.Shield(discrete.barrier, actions=[-1.0, 0.0, 1.0]).solver
+    far = infeasible.solve(np.array([-1.05, 0.0, 0.0]), np.array([0.0]))
+    assert not far.found and far.psi < 0
