@@ -9,12 +9,17 @@ from .classk import ClassKFunction, Custom, Linear, Tanh, check_class_k
 from .controller import ControlStep, SafeController
 from .delay import AugmentedSystem, Predictor, augment, in_induced_safe_set
 from .errors import (
+    CompilerNotFoundError,
     DelayShieldError,
     InvalidInputError,
     NonFiniteError,
+    NativeLibraryError,
     NotClassKError,
     RelativeDegreeError,
     ShieldInfeasible,
+    SizeLimitError,
+    SweepConfigError,
+    SweepLockedError,
     TracingError,
     UnsafeInitialStateError,
 )
@@ -27,6 +32,7 @@ __version__ = "0.1.0"
 __all__ = [
     "AugmentedSystem",
     "ClassKFunction",
+    "CompilerNotFoundError",
     "ControlStep",
     "Custom",
     "DelayShieldError",
@@ -34,6 +40,7 @@ __all__ = [
     "HighOrderCBF",
     "InvalidInputError",
     "Linear",
+    "NativeLibraryError",
     "NonFiniteError",
     "NotClassKError",
     "Predictor",
@@ -42,6 +49,9 @@ __all__ = [
     "Shield",
     "ShieldInfeasible",
     "ShieldResult",
+    "SizeLimitError",
+    "SweepConfigError",
+    "SweepLockedError",
     "Tanh",
     "TracingError",
     "Trajectory",

@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import DelayShieldError, InvalidInputError
+from .errors import CompilerNotFoundError, DelayShieldError, InvalidInputError
 
 if TYPE_CHECKING:
     from .controller import SafeController
@@ -40,10 +40,6 @@ __all__ = ["CompilerNotFoundError", "NativeStep", "export_c", "find_compiler", "
 
 CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99")
 STATUS_PASS, STATUS_MODIFIED, STATUS_FALLBACK, STATUS_INFEASIBLE, STATUS_BAD_NOMINAL = range(5)
-
-
-class CompilerNotFoundError(DelayShieldError, RuntimeError):
-    """No C compiler was found (set ``CC`` or install ``gcc``/``clang``)."""
 
 
 def find_compiler() -> str | None:

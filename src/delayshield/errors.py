@@ -13,12 +13,17 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "CompilerNotFoundError",
     "DelayShieldError",
     "InvalidInputError",
     "NonFiniteError",
     "NotClassKError",
     "RelativeDegreeError",
+    "NativeLibraryError",
     "ShieldInfeasible",
+    "SizeLimitError",
+    "SweepConfigError",
+    "SweepLockedError",
     "TracingError",
     "UnsafeInitialStateError",
 ]
@@ -36,6 +41,15 @@ class NonFiniteError(InvalidInputError):
     """A computed quantity (predicted state, nominal input) became NaN or infinite.
 
     :func:`~delayshield.simulate.simulate` ends such a run with ``stop_reason="diverged"``.
+    """
+
+
+class SizeLimitError(InvalidInputError):
+    """A size (steps, rollouts, grid points, delay, state dimension) exceeds its documented limit.
+
+    The message states the limit, an estimate of the time or memory the request would take
+    and how to override the limit (:func:`delayshield.limits.allow_large`, or ``--force`` on
+    the command line).
     """
 
 
@@ -90,3 +104,24 @@ class ShieldInfeasible(DelayShieldError, RuntimeError):
         if psi_values is None and psi is not None:
             psi_values = [psi]
         self.psi_values = None if psi_values is None else np.array(psi_values, dtype=float)
+
+
+class CompilerNotFoundError(DelayShieldError, RuntimeError):
+    """No C compiler was found (set ``CC`` or install ``gcc``/``clang``)."""
+
+
+class NativeLibraryError(DelayShieldError, RuntimeError):
+    """The native (compiled) backend cannot be built, verified or loaded.
+
+    Raised with ``backend="compiled"`` when the build cache is unusable (not private, not
+    writable), a build fails or a library fails its integrity or signature check; with
+    ``backend="auto"`` the same conditions warn and fall back to the Python backend.
+    """
+
+
+class SweepConfigError(InvalidInputError):
+    """A sweep configuration is malformed; the message names the offending key."""
+
+
+class SweepLockedError(DelayShieldError, RuntimeError):
+    """Another sweep holds the lock on the output directory (the message names its pid)."""

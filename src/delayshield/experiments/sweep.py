@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import DelayShieldError, InvalidInputError
+from ..errors import DelayShieldError, InvalidInputError, SweepConfigError
 
 __all__ = [
     "MODES",
@@ -80,10 +80,6 @@ _SWEEP_KEYS = {"name", "scenario", "steps", "rollouts", "seed"}
 _STATE_KEYS = {"kind", "low", "high", "base", "axes"}
 _GRID_KEYS = {"mode", "tau", "alphas", "T", "mismatch", "disturbance", "delay_mismatch",
               "margin"}
-
-
-class SweepConfigError(InvalidInputError):
-    """A sweep configuration is malformed; the message names the offending key."""
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,0 +1,109 @@
+"""Documented size limits, checked before anything is allocated.
+
+Requests far beyond what a closed-loop study on one machine needs (``steps=1e12``, a grid
+of ten million rollouts, a delay of ten thousand steps, a million states) would otherwise
+raise a raw :class:`MemoryError` deep inside NumPy or CasADi, or run for hours without a
+word. Each size below has a limit; a request above it raises
+:class:`~delayshield.errors.SizeLimitError` naming the size, the limit, an estimate of the
+cost where one is known, and the override.
+
+The override is explicit: wrap the call in :func:`allow_large` (the command line's
+``--force`` does this), and the checks are skipped for the calls made inside it.
+
+=================  ==========  =====================================================
+size               limit       what it bounds
+=================  ==========  =====================================================
+``steps``          1,000,000   time steps of one closed loop or rollout
+``rollouts``       1,000,000   rollouts of one sweep (grid x Monte Carlo)
+``grid_points``    100,000     grid of the exact scalar solver, or of a state grid
+``delay``          1,000       delay ``tau`` in sampling periods (any of the delays)
+``state_dim``      1,000       state dimension ``n_x`` (also ``n_x + tau n_u``)
+``input_dim``      100         input dimension ``n_u``
+=================  ==========  =====================================================
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+from collections.abc import Iterator
+from typing import Final
+
+from .errors import SizeLimitError
+
+__all__ = ["LIMITS", "allow_large", "check_size", "large_allowed"]
+
+LIMITS: Final[dict[str, int]] = {
+    "steps": 1_000_000,
+    "rollouts": 1_000_000,
+    "grid_points": 100_000,
+    "delay": 1_000,
+    "state_dim": 1_000,
+    "input_dim": 100,
+}
+"""The limit of each size (inclusive)."""
+
+_ALLOW: contextvars.ContextVar[bool] = contextvars.ContextVar("delayshield_allow_large",
+                                                              default=False)
+
+
+@contextlib.contextmanager
+def allow_large() -> Iterator[None]:
+    """Skip the size checks for the calls made inside the ``with`` block.
+
+    Examples
+    --------
+    >>> from delayshield.limits import allow_large, check_size
+    >>> with allow_large():
+    ...     check_size("steps", 5_000_000)
+    """
+    token = _ALLOW.set(True)
+    try:
+        yield
+    finally:
+        _ALLOW.reset(token)
+
+
+def large_allowed() -> bool:
+    """True inside :func:`allow_large`."""
+    return _ALLOW.get()
+
+
+def check_size(name: str, value: int, *, what: str | None = None,
+               estimate: str | None = None) -> None:
+    """Refuse ``value`` if it exceeds ``LIMITS[name]`` (unless :func:`allow_large` is active).
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`LIMITS`.
+    value : int
+        The requested size.
+    what : str, optional
+        How the caller calls it in the message (e.g. ``"--steps"`` or ``"sweep.rollouts"``);
+        default ``name``.
+    estimate : str, optional
+        What the request would cost (e.g. ``"about 3 h and 12 GB"``), added to the message.
+
+    Raises
+    ------
+    SizeLimitError
+        If ``value > LIMITS[name]`` outside :func:`allow_large`.
+
+    Examples
+    --------
+    >>> from delayshield.limits import check_size
+    >>> check_size("delay", 8)
+    >>> check_size("delay", 10_000, what="--tau")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    delayshield.errors.SizeLimitError: --tau = 10000 exceeds the limit of 1000 (delay); ...
+    """
+    limit = LIMITS[name]
+    if value <= limit or _ALLOW.get():
+        return
+    cost = f"; it would take {estimate}" if estimate else ""
+    raise SizeLimitError(
+        f"{what or name} = {value} exceeds the limit of {limit} ({name}){cost}; to run it "
+        "anyway, call it inside delayshield.limits.allow_large() (command line: --force)"
+    )
