@@ -166,15 +166,14 @@ def time_baselines(base: Baselines, records: list[Record], shield: ds.Shield, li
 
 def time_native(ctrl: ds.SafeController, records: list[Record]) -> Samples:
     """The raw ds_step call through ctypes with preallocated buffers (one native call)."""
-    native = ctrl._native
+    native = ctrl.compiled
     samples = Samples()
     if native is None or not native.has_nominal:
         return samples
-    lib = native.raw_pointers()["lib"]
-    fn = lib.ds_step
+    fn = native.cstep
     x = np.zeros(ctrl.system.n_x)
     buf = np.zeros_like(ctrl.predictor.matrix)
-    out = np.zeros_like(native.step_out)
+    out = np.zeros_like(native.out_step)
     px, pb, po = (ctypes.c_void_p(a.ctypes.data) for a in (x, buf, out))
     clock = time.perf_counter_ns
     for rec in records:
@@ -215,7 +214,7 @@ def main() -> None:
     parser.add_argument("--baseline-steps", type=int, default=10000,
                         help="states on which the baselines are timed per case (default 10000)")
     args = parser.parse_args()
-    print(f"compiler: {ds.codegen.find_compiler()}")
+    print(f"compiler: {ds.native.find_compiler()}")
 
     # ---------------------------------------------------------------- unicycle
     system = unicycle.make_system()

@@ -31,7 +31,7 @@ print(f"shielded:   min h = {traj.min_h:+.4f}, shield active on {int(traj.shield
       f"of {traj.steps} steps, all certified: {bool(traj.certified.all())}, "
       f"backend: {controller.backend}")
 
-unshielded = ds.SafeController(system, barriers, policy, delay=tau, mode="no_shield")
+unshielded = ds.UnshieldedController(system, barriers, policy, delay=tau)
 raw = ds.simulate(system, unshielded, x0, steps=200, delay=tau)
 print(f"unshielded: min h = {raw.min_h:+.4f} (first unsafe step: {raw.first_unsafe_step})")
 assert traj.is_safe and raw.first_unsafe_step is not None

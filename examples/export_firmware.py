@@ -1,6 +1,7 @@
 """Export the compiled shield step as C for embedding, and check it against Python.
 
-Writes ds_model.c, ds_model.h, ds_config.h, ds_runtime.c and ds_shield.h to ./shield_c/,
+Writes ds_model.c, ds_model.h, ds_config.h, ds_runtime.c, ds_shield.h and ds_signature.c
+to ./shield_c/,
 then (if a C compiler is present) builds a tiny program calling ds_step() and compares its
 answer with SafeController.step on the same state.
 
@@ -13,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 import delayshield as ds
-from delayshield.codegen import find_compiler
+from delayshield.native import find_compiler
 from delayshield.systems import unicycle
 
 system = unicycle.make_system()
@@ -33,11 +34,12 @@ else:
         "int main(void) {\n"
         "  double x[3] = {-1.2, 0.0, 0.0};  /* measured state */\n"
         "  double buf[1] = {0.0};           /* u(t-1), already sent */\n"
-        "  double out[6];                   /* u, u_H, x_hat (3), psi */\n"
+        "  double out[7];                   /* u, u_H, x_hat (3), psi, min psi */\n"
         "  int status = ds_step(x, buf, out);\n"
         '  printf("%d %.17g\\n", status, out[0]);\n'
         "  return 0;\n}\n")
-    subprocess.run([cc, "-O2", "-o", "demo", "main.c", "ds_model.c", "ds_runtime.c", "-lm"],
+    subprocess.run([cc, "-O2", "-o", "demo", "main.c", "ds_model.c", "ds_runtime.c",
+                    "ds_signature.c", "-lm"],
                    cwd=out, check=True)
     status, u_c = subprocess.run(["./demo"], cwd=out, capture_output=True, text=True,
                                  check=True).stdout.split()

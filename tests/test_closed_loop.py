@@ -173,7 +173,7 @@ def test_delay_mismatch_pads_the_plant_buffer(system, barrier):
 @pytest.mark.parametrize("tau", [1, 2])
 def test_augmented_mode_is_the_existing_method_with_r_plus_tau_alphas(system, barrier, tau):
     """Baseline 'augmented': HOCBF of relative degree r + tau on F_tau (Prop. 1)."""
-    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=tau, mode="augmented")
+    ctrl = ds.AugmentedController(system, barrier, unicycle.nominal, delay=tau)
     aug_barrier = ctrl.augmented_shield.barriers[0]
     assert aug_barrier.relative_degree == 2 + tau
     assert len(aug_barrier.alphas) == 2 + tau
@@ -189,18 +189,20 @@ def test_augmented_mode_is_the_existing_method_with_r_plus_tau_alphas(system, ba
 
 def test_augmented_alphas_are_validated(system, barrier):
     with pytest.raises(ds.RelativeDegreeError, match="3 class-K"):
-        ds.SafeController(system, barrier, unicycle.nominal, delay=1, mode="augmented",
+        ds.AugmentedController(system, barrier, unicycle.nominal, delay=1,
                           augmented_alphas=[0.5, 0.5])
-    with pytest.raises(ds.InvalidInputError, match="augmented_alphas"):
-        ds.SafeController(system, barrier, unicycle.nominal, delay=1,
+    with pytest.raises(TypeError, match="augmented_alphas"):
+        ds.SafeController(system, barrier, unicycle.nominal, delay=1,  # type: ignore[call-arg]
                           augmented_alphas=[0.5, 0.5, 0.5])
-    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, mode="augmented",
+    with pytest.raises(ds.InvalidInputError, match="AugmentedController"):
+        ds.SafeController(system, barrier, unicycle.nominal, delay=1, mode="augmented")
+    ctrl = ds.AugmentedController(system, barrier, unicycle.nominal, delay=1,
                              augmented_alphas=[0.3, 0.4, 0.5])
     assert [a.a for a in ctrl.augmented_shield.barriers[0].alphas] == [0.3, 0.4, 0.5]
 
 
 def test_no_shield_mode_is_the_nominal_controller_with_prediction(system, barrier):
-    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=2, mode="no_shield")
+    ctrl = ds.UnshieldedController(system, barrier, unicycle.nominal, delay=2)
     traj = ds.simulate(system, ctrl, unicycle.X0, 300, 2)
     assert not traj.shield_active.any()
     np.testing.assert_array_equal(traj.inputs, traj.nominal_inputs)
@@ -222,7 +224,9 @@ def test_nominal_that_blows_up_ends_the_run_as_diverged(system, barrier):
 
     for backend in ("python", "compiled"):
         calls["n"] = 0
-        ctrl = ds.SafeController(system, barrier, nominal, delay=1, backend=backend)
+        # a nominal with internal state: never traced
+        ctrl = ds.SafeController(system, barrier, nominal, delay=1, backend=backend,
+                                 trace_nominal=False)
         traj = ds.simulate(system, ctrl, unicycle.X0, 100, 1)
         assert traj.stop_reason == "diverged" and traj.stop_step == 20 - 1
         assert np.isfinite(traj.states).all()

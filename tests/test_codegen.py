@@ -1,4 +1,4 @@
-"""The compiled backend (codegen.py, _runtime.c) matches the Python path."""
+"""The compiled backend (native/, runtime.c) matches the Python path."""
 
 import subprocess
 import warnings
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import delayshield as ds
-from delayshield import codegen
+from delayshield import native
 from delayshield.systems import bicycle, unicycle
 
-needs_cc = pytest.mark.skipif(codegen.find_compiler() is None, reason="no C compiler")
+needs_cc = pytest.mark.skipif(native.find_compiler() is None, reason="no C compiler")
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def test_native_filter_equals_python_shield_on_random_states(uni):
     """Pass-through, modified and infeasible (best input) answers agree to 1e-12."""
     system, barrier = uni
     ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="compiled")
-    native = ctrl._native
+    call = ctrl.compiled
     shield = ds.Shield(barrier, on_infeasible="best_effort")
     rng = np.random.default_rng(0)
     seen = {0: 0, 1: 0, 3: 0}
@@ -58,11 +58,12 @@ def test_native_filter_equals_python_shield_on_random_states(uni):
         x = np.array([r * np.cos(a), r * np.sin(a), a + np.pi + rng.uniform(-1.5, 1.5)])
         u_h = np.array([rng.uniform(-40.0, 40.0)])
         expected = shield.filter(x, u_h)
-        status = native.filter(x, u_h)
+        status = call(x, u_h)
         seen[status] += 1
-        assert abs(native.filter_out[0] - expected.u[0]) <= 1e-12
+        assert abs(call.view("u")[0] - expected.u[0]) <= 1e-12
         assert status == (0 if not expected.modified else 1 if expected.certified else 3)
-        np.testing.assert_allclose(native.filter_out[1:], expected.psi_values, atol=1e-12)
+        np.testing.assert_allclose(call.view("psi"), expected.psi_values, atol=1e-12)
+        assert call.view("psi_min")[0] == expected.psi
     assert min(seen.values()) >= 20  # every branch was exercised
 
 
@@ -85,19 +86,21 @@ def test_exported_c_compiles_and_runs_standalone(uni, tmp_path):
     ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, trace_nominal=True)
     paths = ctrl.export_c(tmp_path)
     names = sorted(p.name for p in paths)
-    assert names == ["ds_config.h", "ds_model.c", "ds_model.h", "ds_runtime.c", "ds_shield.h"]
+    assert names == ["ds_config.h", "ds_model.c", "ds_model.h", "ds_runtime.c", "ds_shield.h",
+                     "ds_signature.c"]
     main = tmp_path / "main.c"
     main.write_text(
         '#include <stdio.h>\n#include "ds_shield.h"\n'
         "int main(void) {\n"
-        "  double x[3] = {-1.2, 0.0, 0.0}, buf[1] = {0.0}, out[6];\n"
+        "  double x[3] = {-1.2, 0.0, 0.0}, buf[1] = {0.0}, out[7];\n"
         "  int status = ds_step(x, buf, out);\n"
         '  printf("%d %.17g %.17g %.17g\\n", status, out[0], out[1], buf[0]);\n'
         "  return 0;\n}\n"
     )
-    cc = codegen.find_compiler()
+    cc = native.find_compiler()
     exe = tmp_path / "demo"
-    subprocess.run([cc, "-O2", "-o", str(exe), "main.c", "ds_model.c", "ds_runtime.c", "-lm"],
+    subprocess.run([cc, "-O2", "-o", str(exe), "main.c", "ds_model.c", "ds_runtime.c",
+                    "ds_signature.c", "-lm"],
                    cwd=tmp_path, check=True, capture_output=True)
     status, u, u_h, pushed = subprocess.run([str(exe)], capture_output=True, text=True,
                                             check=True).stdout.split()
@@ -117,14 +120,14 @@ def test_library_is_cached_by_hash(uni):
     a = ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="compiled")
     b = ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="compiled")
     c = ds.SafeController(system, barrier, unicycle.nominal, delay=2, backend="compiled")
-    assert a._native.library_path == b._native.library_path
-    assert a._native.library_path != c._native.library_path
-    assert a._native.library_path.parent == codegen.cache_dir()
+    assert a.compiled.library is b.compiled.library  # one loaded library per process
+    assert a.compiled.library.path != c.compiled.library.path
+    assert a.compiled.library.path.parent == native.cache_dir()
 
 
 def test_without_compiler_compiled_warns_and_auto_falls_back(uni, monkeypatch):
     system, barrier = uni
-    monkeypatch.setattr(codegen, "find_compiler", lambda: None)
+    monkeypatch.setattr(native.cache, "find_compiler", lambda: None)
     with pytest.warns(RuntimeWarning, match="no C compiler"):
         ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="compiled")
     assert ctrl.backend == "python"
@@ -134,8 +137,8 @@ def test_without_compiler_compiled_warns_and_auto_falls_back(uni, monkeypatch):
     assert auto.backend == "python"
     traj = ds.simulate(system, auto, unicycle.X0, 200, 1)
     assert traj.is_safe
-    with pytest.raises(codegen.CompilerNotFoundError):
-        codegen.NativeStep(ctrl)
+    with pytest.raises(ds.CompilerNotFoundError):
+        native.StepCall(ctrl.step_spec())
 
 
 def test_backend_and_trace_errors(uni):

@@ -168,8 +168,7 @@ def test_compiled_backend_falls_back_with_a_warning(paper, discrete):
 
 def test_augmented_mode_keeps_the_action_set(paper, discrete):
     system, barrier = paper
-    c = ds.SafeController(system, barrier, unicycle.nominal, delay=1, shield=discrete,
-                          mode="augmented")
+    c = ds.AugmentedController(system, barrier, unicycle.nominal, delay=1, shield=discrete)
     assert c.augmented_shield is not None
     np.testing.assert_array_equal(c.augmented_shield.actions, discrete.actions)
     c.reset(unicycle.X0)

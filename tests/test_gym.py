@@ -365,8 +365,8 @@ def test_delayed_action_wrapper_refuses_bad_actions_when_queued():
 
 
 def test_compiled_and_python_shield_wrappers_agree():
-    pytest.importorskip("delayshield.codegen")
-    if ds.codegen.find_compiler() is None:
+    pytest.importorskip("delayshield.native")
+    if ds.native.find_compiler() is None:
         pytest.skip("no C compiler")
     runs = {}
     for backend in ("compiled", "python"):

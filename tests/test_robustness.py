@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 import delayshield as ds
-from delayshield import codegen
+from delayshield import native
 from delayshield.systems import unicycle
 
-needs_cc = pytest.mark.skipif(codegen.find_compiler() is None, reason="no C compiler")
+needs_cc = pytest.mark.skipif(native.find_compiler() is None, reason="no C compiler")
 
 
 @pytest.fixture(scope="module")
@@ -59,10 +59,10 @@ def test_ties_are_broken_the_same_way_in_c_and_python():
         ctrl = ds.SafeController(system, cbf, lambda x: np.array([0.0]), delay=0,
                                  shield=shield, backend="compiled")
         py = shield.filter([0.0], [0.0])
-        status = ctrl._native.filter(np.array([0.0]), np.array([0.0]))
+        status = ctrl.compiled(np.array([0.0]), np.array([0.0]))
         assert status == 1
         assert py.u[0] == pytest.approx(-1.0, abs=1e-12)
-        assert ctrl._native.filter_out[0] == py.u[0]
+        assert ctrl.compiled.view("u")[0] == py.u[0]
 
 
 @needs_cc
@@ -84,8 +84,8 @@ def test_compiled_controllers_in_threads_agree_with_sequential_runs():
         out = []
         for _ in range(3):
             for x, u in zip(states, inputs, strict=True):
-                ctrl._native.filter(x, u)
-                out.append(float(ctrl._native.filter_out[0]))
+                ctrl.compiled(x, u)
+                out.append(float(ctrl.compiled.view("u")[0]))
         results[k] = out
 
     threads = [threading.Thread(target=worker, args=(k,)) for k in range(3)]
@@ -102,7 +102,7 @@ def test_augmented_mode_keeps_the_users_shield_settings():
     barrier = unicycle.make_barrier(system)
     shield = ds.Shield(barrier, search_radius=5.0, grid_points=11, margin=0.01,
                        on_infeasible="best_effort")
-    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, mode="augmented",
+    ctrl = ds.AugmentedController(system, barrier, unicycle.nominal, delay=1,
                              shield=shield)
     aug = ctrl.augmented_shield
     assert aug.solver.grid_points == 11 and aug.solver.search_radius == 5.0

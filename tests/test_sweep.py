@@ -257,9 +257,9 @@ def test_cli_sweep_and_study_json(small_config, tmp_path, capsys):
 def test_vectorised_rollouts_equal_the_per_rollout_loop(mode):
     """Batch rollouts (one native call per step for all) give exactly simulate()'s rows,
     with disturbance and delay mismatch too."""
-    from delayshield import codegen
+    from delayshield import native
 
-    if codegen.find_compiler() is None:
+    if native.find_compiler() is None:
         pytest.skip("no C compiler")
     cfg = SweepConfig.from_dict({
         "sweep": {"scenario": "unicycle", "steps": 400, "rollouts": 12, "seed": 5},
@@ -279,9 +279,9 @@ def test_vectorised_rollouts_equal_the_per_rollout_loop(mode):
 
 def test_vectorised_bicycle_with_python_fallback_equals_loop():
     """Two inputs: active steps leave the batch for the Python NLP and come back."""
-    from delayshield import codegen
+    from delayshield import native
 
-    if codegen.find_compiler() is None:
+    if native.find_compiler() is None:
         pytest.skip("no C compiler")
     cfg = SweepConfig.from_dict({
         "sweep": {"scenario": "bicycle", "steps": 150, "rollouts": 4, "seed": 1},

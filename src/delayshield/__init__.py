@@ -5,8 +5,9 @@ The public API is re-exported here; see the README for a tour.
 
 from . import systems
 from .barrier import HighOrderCBF, relative_degree
+from .baselines import AugmentedController, UnshieldedController
 from .classk import ClassKFunction, Custom, Linear, Tanh, check_class_k
-from .controller import ControlStep, SafeController
+from .controller import ControlStep, InitialInputs, SafeController, initial_inputs
 from .delay import AugmentedSystem, Predictor, augment, in_induced_safe_set
 from .errors import (
     CompilerNotFoundError,
@@ -23,21 +24,24 @@ from .errors import (
     TracingError,
     UnsafeInitialStateError,
 )
-from .shield import Shield, ShieldResult
+from .shield import CompiledFilter, Shield, ShieldResult
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "AugmentedController",
     "AugmentedSystem",
     "ClassKFunction",
+    "CompiledFilter",
     "CompilerNotFoundError",
     "ControlStep",
     "Custom",
     "DelayShieldError",
     "DiscreteSystem",
     "HighOrderCBF",
+    "InitialInputs",
     "InvalidInputError",
     "Linear",
     "NativeLibraryError",
@@ -56,10 +60,12 @@ __all__ = [
     "TracingError",
     "Trajectory",
     "UnsafeInitialStateError",
+    "UnshieldedController",
     "__version__",
     "augment",
     "check_class_k",
     "in_induced_safe_set",
+    "initial_inputs",
     "relative_degree",
     "simulate",
     "systems",

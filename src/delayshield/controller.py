@@ -1,4 +1,11 @@
-"""The paper's safe controller (Section 4, Steps 1-5): predictor, nominal controller, shield."""
+"""The paper's safe controller (Section 4, Steps 1-5): predictor, nominal controller, shield.
+
+:class:`SafeController` is the paper's controller (``"compensated"``) and its
+uncompensated variant (Fig. 4). :func:`initial_inputs` is Step 2 on its own (used by the
+controllers and the Gymnasium wrapper). :class:`ShieldedController` is the machinery they
+share with the baselines of :mod:`delayshield.baselines`: validation, the traced nominal,
+the compiled step (one native call: predict, nominal, shield, push) and the Python path.
+"""
 
 from __future__ import annotations
 
@@ -15,35 +22,44 @@ from numpy.typing import NDArray
 from ._fast import FastFunction
 from ._tracing import as_nonnegative_int, as_vector, trace
 from .barrier import HighOrderCBF
-from .codegen import (
-    STATUS_BAD_NOMINAL,
-    STATUS_MODIFIED,
-    CompilerNotFoundError,
-    NativeStep,
-)
-from .delay import Predictor, augment
+from .delay import Predictor
 from .errors import (
-    DelayShieldError,
+    CompilerNotFoundError,
     InvalidInputError,
+    NativeLibraryError,
     NonFiniteError,
     ShieldInfeasible,
     TracingError,
     UnsafeInitialStateError,
 )
-from .shield import Shield, ShieldResult
+from .native import (
+    STATUS_BAD_NOMINAL,
+    STATUS_BAD_STATE,
+    STATUS_FALLBACK,
+    STATUS_INFEASIBLE,
+    STATUS_MODIFIED,
+    StepCall,
+    StepSpec,
+    export_c,
+)
+from .shield import CompiledFilter, Shield, ShieldResult
 from .system import DiscreteSystem
 
-__all__ = ["ControlStep", "SafeController"]
+__all__ = ["ControlStep", "InitialInputs", "SafeController", "ShieldedController",
+           "initial_inputs"]
 
-Mode = Literal["compensated", "uncompensated", "augmented", "no_shield"]
+Mode = Literal["compensated", "uncompensated"]
 Backend = Literal["auto", "python", "compiled"]
-_MODES = ("compensated", "uncompensated", "augmented", "no_shield")
-_BACKENDS = ("auto", "python", "compiled")
+TraceNominal = bool | Literal["auto"]
+MODES: tuple[str, ...] = ("compensated", "uncompensated")
+"""Modes of :class:`SafeController`."""
+BACKENDS: tuple[str, ...] = ("auto", "python", "compiled")
+_F64 = np.dtype(np.float64)
+FloatArray = NDArray[np.float64]
 
 
-@dataclass(frozen=True, kw_only=True)
 class ControlStep:
-    """What the safe controller decided at one time step.
+    """What a safe controller decided at one time step (read-only, ``__slots__``).
 
     Attributes
     ----------
@@ -56,89 +72,154 @@ class ControlStep:
     certified : bool
         ``psi_r(x_predicted, u) >= margin - tol`` was verified.
     psi : float
-        ``min_i psi_r^i(x_predicted, u)``; in mode ``"augmented"`` the augmented barrier's
-        ``psi_{r+tau}`` at ``[x(t), u(t-tau), ..., u(t-1)]``.
+        ``min_i psi_r^i(x_predicted, u)``; for the augmented baseline the augmented
+        barrier's ``psi_{r+tau}`` at ``[x(t), u(t-tau), ..., u(t-1)]``.
     x_predicted : (n_x,) ndarray
         ``xhat(t + tau)`` (eq. 18); the measured state in ``uncompensated`` mode.
     """
 
-    u: NDArray[np.float64]
-    u_nominal: NDArray[np.float64]
-    modified: bool
+    __slots__ = ("_certified", "_modified", "_psi", "_u", "_u_nominal", "_x_predicted")
+
+    def __init__(self, u: FloatArray, u_nominal: FloatArray, x_predicted: FloatArray,
+                 modified: bool, certified: bool, psi: float) -> None:
+        self._u = u
+        self._u_nominal = u_nominal
+        self._x_predicted = x_predicted
+        self._modified = modified
+        self._certified = certified
+        self._psi = psi
+
+    u = property(lambda self: self._u, doc="The input u(t).")
+    u_nominal = property(lambda self: self._u_nominal, doc="The candidate u_H(t).")
+    x_predicted = property(lambda self: self._x_predicted, doc="xhat(t + tau), eq. 18.")
+    modified = property(lambda self: self._modified, doc="The shield replaced u_H.")
+    certified = property(lambda self: self._certified, doc="psi_r >= margin - tol verified.")
+    psi = property(lambda self: self._psi, doc="min_i psi_r^i at the predicted state.")
+
+    def __repr__(self) -> str:
+        return (f"ControlStep(u={self._u.tolist()}, u_nominal={self._u_nominal.tolist()}, "
+                f"modified={self._modified}, certified={self._certified}, psi={self._psi!r}, "
+                f"x_predicted={self._x_predicted.tolist()})")
+
+
+@dataclass(frozen=True, kw_only=True)
+class InitialInputs:
+    """Step 2's answer: chained-permissive initial inputs ``u(-tau), ..., u(-1)``.
+
+    Attributes
+    ----------
+    inputs : (tau, n_u) ndarray
+        Oldest first.
+    states : (tau + 1, n_x) ndarray
+        ``x(0)`` and the model states the chain passes through (the last is the predicted
+        ``xhat(tau)``).
+    certified : bool
+        Every input was certified at its state (False only with ``allow_uncertified``).
+    results : tuple of ShieldResult
+        The shield's answer for each input.
+    """
+
+    inputs: FloatArray
+    states: FloatArray
     certified: bool
-    psi: float
-    x_predicted: NDArray[np.float64]
+    results: tuple[ShieldResult, ...]
 
 
-class SafeController:
-    """Shield-based safe controller with computation-delay compensation (Fig. 1, Steps 1-5).
+def initial_inputs(
+    system: DiscreteSystem,
+    barriers: Sequence[HighOrderCBF],
+    shield_filter: Callable[[FloatArray, FloatArray], ShieldResult],
+    nominal: Callable[[FloatArray], FloatArray],
+    x0: Any,
+    tau: int,
+    *,
+    allow_uncertified: bool = False,
+) -> InitialInputs:
+    """Step 2: chained-permissive initial inputs ``u(-tau), ..., u(-1)``.
+
+    ``u(-tau+j)`` is the shielded nominal input at the state the model reaches from
+    ``x(0)`` after the earlier initial inputs, so ``[x(0), u(-tau), ..., u(-1)]`` lies in
+    ``C_hat_tau`` (eq. 15) and Prop. 2 applies from ``t = 0``.
 
     Parameters
     ----------
     system : DiscreteSystem
-        Model of the plant ``x(t+1) = f(x(t), u(t))`` used for prediction.
-    barrier : HighOrderCBF or sequence of HighOrderCBF
-        The barrier(s) of the plant (relative degree ``r``, ``r`` alphas; Step 1). With
-        several, the shield enforces all of them at the predicted state.
+        The model the chain is rolled with.
+    barriers : sequence of HighOrderCBF
+        ``x(0)`` must lie in ``C_hat`` (eq. 5) of each.
+    shield_filter : callable
+        ``(x, u_H) -> ShieldResult``: :meth:`Shield.filter` or
+        :meth:`CompiledFilter.filter` (its infeasibility policy applies).
     nominal : callable
-        The predesigned controller ``H(x) -> u`` (any callable on NumPy arrays).
-    delay : int
-        Computation delay ``tau`` in steps (non-negative integer).
-    mode : {"compensated", "uncompensated", "augmented", "no_shield"}
-        ``"compensated"`` is the paper's controller: ``H`` and the shield act on the
-        predicted state ``xhat(t + tau)``. ``"uncompensated"`` skips the predictor and
-        acts on the measured state ``x(t)`` (the paper's Fig. 4). ``"augmented"`` is the
-        "existing method" the paper improves on: the shield uses a HOCBF of relative
-        degree ``r + tau`` of the lifted ``h`` on the augmented system ``F_tau`` (eq. 9,
-        Prop. 1), evaluated at ``[x(t), u(t-tau), ..., u(t-1)]``, with ``r + tau`` alphas
-        (``augmented_alphas``); ``H`` still acts on ``xhat(t + tau)``. ``"no_shield"``
-        applies ``H(xhat(t + tau))`` unfiltered (a reference for the cost of safety).
-    shield : Shield, optional
-        A configured shield on the same barrier(s) (solver, margin, infeasibility
-        policy); default ``Shield(barrier)``.
-    backend : {"auto", "python", "compiled"}
-        ``"compiled"`` generates C code for the step (predictor, the nominal controller
-        when it is symbolic, the permissive test and the exact scalar solver), compiles it
-        once with the system C compiler (cached on disk by a hash of the sources) and calls
-        it natively; without a compiler it warns and falls back to ``"python"``.
-        ``"auto"`` (default) takes the compiled path whenever a compiler is available.
-        The attribute :attr:`backend` tells which one is in use. Several inputs: the
-        pass-through test runs natively, an active step calls the Python NLP back-end.
-        A shield over a finite action set always runs in Python (one vectorised call).
-    trace_nominal : bool
-        Trace ``nominal`` once with CasADi so that it runs inside the compiled step. Only
-        for pure functions of the state (checked against the Python call at ``reset``).
-        A ``casadi.Function`` nominal is used symbolically without this flag.
-    augmented_alphas : sequence, optional
-        Mode ``"augmented"`` only: the ``r + tau`` class-K functions of the augmented HOCBF
-        (the same for every barrier). Default: the barrier's own ``r`` alphas followed by
-        ``tau`` copies of its last one.
+        ``x -> u_H`` (validated float vectors).
+    x0 : (n_x,) array_like
+    tau : int
+    allow_uncertified : bool
+        Keep going with an uncertified (``best_effort``) input instead of raising; the
+        answer is then flagged ``certified=False``.
 
-    Examples
-    --------
-    >>> from delayshield import SafeController
-    >>> from delayshield.systems import unicycle
-    >>> system = unicycle.make_system()
-    >>> ctrl = SafeController(system, unicycle.make_barrier(system), unicycle.nominal, delay=1)
-    >>> ctrl.reset(unicycle.X0).round(3).tolist()
-    [[-12.5]]
-    >>> step = ctrl.step(unicycle.X0)
-    >>> step.modified
-    False
+    Returns
+    -------
+    InitialInputs
+
+    Raises
+    ------
+    UnsafeInitialStateError
+        If ``x0`` is not in ``C_hat``.
+    ShieldInfeasible
+        If the chain has no permissive input at some step (and not ``allow_uncertified``).
     """
+    x = as_vector(x0, system.n_x, "x0")
+    tau = as_nonnegative_int(tau, "tau")
+    for b in barriers:
+        if not b.in_safe_set(x):
+            raise UnsafeInitialStateError(
+                f"x0 = {x.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
+                f"for j < r = {b.levels(x).tolist()}")
+    inputs = np.zeros((tau, system.n_u))
+    states = np.zeros((tau + 1, system.n_x))
+    states[0] = x
+    results = []
+    certified = True
+    for k in range(tau):
+        result = shield_filter(x, nominal(x))
+        if not result.certified:
+            if not allow_uncertified:
+                raise ShieldInfeasible(
+                    f"Step 2: no permissive initial input u({k - tau}) at predicted state "
+                    f"{x.tolist()}",
+                    state=x, best_input=result.u, psi=result.psi,
+                    psi_values=result.psi_values)
+            certified = False
+        results.append(result)
+        inputs[k] = result.u
+        x = system.step(x, result.u)
+        states[k + 1] = x
+    return InitialInputs(inputs=inputs, states=states, certified=certified,
+                         results=tuple(results))
+
+
+class ShieldedController:
+    """Machinery shared by :class:`SafeController` and the baselines (not used directly).
+
+    Subclasses say where the shield acts (:meth:`_make_filter_shield`), how far the
+    compiled predictor looks ahead (:attr:`horizon`) and what their shield state is
+    (``"predicted"`` or ``"augmented"``).
+    """
+
+    shield_state: Literal["predicted", "augmented"] = "predicted"
+    label = "controller"
 
     def __init__(
         self,
         system: DiscreteSystem,
         barrier: HighOrderCBF | Sequence[HighOrderCBF],
-        nominal: Callable[[NDArray[np.float64]], Any],
+        nominal: Callable[[FloatArray], Any],
         delay: int,
-        mode: Mode = "compensated",
         *,
         shield: Shield | None = None,
         backend: Backend = "auto",
-        trace_nominal: bool = False,
-        augmented_alphas: Sequence[Any] | None = None,
+        trace_nominal: TraceNominal = "auto",
     ) -> None:
         if not isinstance(system, DiscreteSystem):
             raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
@@ -146,110 +227,159 @@ class SafeController:
         if not barriers or not all(isinstance(b, HighOrderCBF) for b in barriers):
             raise InvalidInputError(
                 "barrier must be a HighOrderCBF or a non-empty sequence of them, got "
-                f"{type(barrier).__name__}"
-            )
+                f"{type(barrier).__name__}")
         for b in barriers:
             if b.system.n_x != system.n_x or b.system.n_u != system.n_u:
                 raise InvalidInputError(
                     "barrier was built for a system of different dimensions "
-                    f"({b.system.n_x}, {b.system.n_u}) than ({system.n_x}, {system.n_u})"
-                )
+                    f"({b.system.n_x}, {b.system.n_u}) than ({system.n_x}, {system.n_u})")
         if not callable(nominal):
             raise InvalidInputError("nominal must be a callable H(x) -> u")
-        if backend not in _BACKENDS:
-            raise InvalidInputError(f"backend must be one of {_BACKENDS}, got {backend!r}")
-        if mode not in _MODES:
-            raise InvalidInputError(f"mode must be one of {_MODES}, got {mode!r}")
-        if shield is not None and set(map(id, shield.barriers)) != set(map(id, barriers)):
-            raise InvalidInputError("shield must be built on the same barrier(s)")
+        if backend not in BACKENDS:
+            raise InvalidInputError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if trace_nominal not in (True, False, "auto"):
+            raise InvalidInputError(
+                f"trace_nominal must be True, False or 'auto', got {trace_nominal!r}")
+        if shield is not None and (not isinstance(shield, Shield) or set(
+                map(id, shield.barriers)) != set(map(id, barriers))):
+            raise InvalidInputError("shield must be a Shield built on the same barrier(s)")
         self.system = system
         self.barriers: tuple[HighOrderCBF, ...] = tuple(barriers)
         self.barrier = barriers[0]
         self.nominal = nominal
         self.delay = as_nonnegative_int(delay, "delay")
-        self.mode: Mode = mode
         self.shield = shield if shield is not None else Shield(self.barriers)
         self.predictor = Predictor(system, self.delay)
         xs = system.x_sym
         self._h_all = FastFunction(
-            ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])])
-        )
-        self.nominal_function = self._symbolic_nominal(nominal, trace_nominal)
-        if augmented_alphas is not None and mode != "augmented":
-            raise InvalidInputError("augmented_alphas is only used with mode='augmented'")
-        self.augmented_shield: Shield | None = None
-        if mode == "augmented":
-            self.augmented_shield = self._augmented_shield(augmented_alphas)
-        native_modes = ("compensated", "uncompensated")
-        finite = self.shield.actions is not None
-        self._fused = self._build_fused() if mode in native_modes and not finite else None
-        self._native: NativeStep | None = None
+            ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])]))
+        self._trace_nominal = trace_nominal
+        # "auto" traces only for the compiled step (the Python path calls the nominal)
+        self.nominal_function = self._symbolic_nominal(
+            nominal, False if trace_nominal == "auto" and backend == "python" else trace_nominal)
+        self.filter_shield = self._make_filter_shield()
+        """The shield that filters: :attr:`shield`, or the augmented one of the baseline."""
+        self.compiled: StepCall | None = None
+        """The compiled step (library, buffers, named views), or None on the Python path."""
+        self.compiled_filter: CompiledFilter | None = None
+        """:attr:`filter_shield` as one native call (from the same library), or None."""
         self.backend: Literal["python", "compiled"] = "python"
-        if backend == "compiled" and (mode not in native_modes or finite):
-            what = "a finite action set" if finite else f"mode {mode!r}"
-            warnings.warn(f"{what} has no compiled backend; using the Python backend",
-                          RuntimeWarning, stacklevel=2)
-        elif backend != "python" and mode in native_modes and not finite:
-            self._native = self._build_native(required=backend == "compiled")
-            if self._native is not None:
+        finite = self.filter_shield.actions is not None
+        if backend == "compiled" and finite:
+            warnings.warn("a finite action set has no compiled backend; using the Python "
+                          "backend", RuntimeWarning, stacklevel=3)
+        elif backend != "python" and not finite:
+            self.compiled = self._build_native(required=backend == "compiled")
+            if self.compiled is not None:
+                self.compiled_filter = self.filter_shield.compiled_from(self.compiled)
                 self.backend = "compiled"
         self._ready = False
         self._nominal_checked = False
+        self._fused = False
+        self._bind_buffers()
 
-    def _augmented_shield(self, alphas: Sequence[Any] | None) -> Shield:
-        """The existing method's shield: HOCBF of degree r + tau on F_tau (eq. 9, Prop. 1)."""
-        aug = augment(self.system, self.delay)
-        x_tau = aug.x_sym
-        barriers = []
-        for b in self.barriers:
-            h_tau = ca.Function("h_tau", [x_tau], [b.h_function(x_tau[: self.system.n_x])])
-            chosen = list(alphas) if alphas is not None else [
-                *b.alphas, *([b.alphas[-1]] * self.delay)]
-            barriers.append(HighOrderCBF(aug, h_tau, chosen, name=f"{b.name} (augmented)"))
-        settings = dict(self.shield.settings)
-        if settings["solver"] == "scalar" and self.system.n_u != 1:
-            settings["solver"] = "auto"
-        return Shield(barriers, **settings)
+    # ------------------------------------------------------------------ set-up
+    @property
+    def horizon(self) -> int:
+        """Prediction steps of the compiled predictor (``delay``; 0 when uncompensated)."""
+        return self.delay
 
-    def _symbolic_nominal(self, nominal: Any, trace_nominal: bool) -> ca.Function | None:
+    def _make_filter_shield(self) -> Shield:
+        return self.shield
+
+    @property
+    def nominal_mode(self) -> Literal["fused", "python", "pending"]:
+        """How the nominal runs: ``"fused"`` into the native step (traced, checked against
+        the Python call), ``"python"`` between native calls or on the Python path, or
+        ``"pending"`` until the first ``reset`` checks the traced nominal."""
+        if self.nominal_function is not None and not self._nominal_checked:
+            return "pending" if self.compiled is not None else "python"
+        return "fused" if self._fused else "python"
+
+    def _symbolic_nominal(self, nominal: Any, trace_nominal: TraceNominal) -> ca.Function | None:
         x = self.system.x_sym
         if isinstance(nominal, ca.Function):
             if nominal.n_in() != 1 or nominal.numel_in(0) != self.system.n_x or (
-                nominal.numel_out(0) != self.system.n_u
-            ):
+                    nominal.numel_out(0) != self.system.n_u):
                 raise InvalidInputError(
                     f"nominal as a casadi.Function must map ({self.system.n_x},) to "
-                    f"({self.system.n_u},)"
-                )
+                    f"({self.system.n_u},)")
             fn = nominal
             self.nominal = lambda s: np.asarray(fn(s), dtype=float).reshape(-1)
+            if _has_black_box(fn):
+                # e.g. an IPOPT MPC: callable from Python, not code-generable
+                return None
             return fn
-        if not trace_nominal:
+        if trace_nominal is False:
             return None
-        expr = trace(nominal, [x], self.system.n_u, "nominal(x)")
+        try:
+            expr = trace(nominal, [x], self.system.n_u, "nominal(x)")
+        except TracingError:
+            if trace_nominal is True:
+                raise
+            return None  # "auto": not traceable; it runs in Python
         return ca.Function("nominal", [x], [expr], ["x"], ["u"])
 
-    def _build_native(self, required: bool) -> NativeStep | None:
+    def step_spec(self) -> StepSpec:
+        """The plain specification of this controller's compiled step."""
+        system = self.system
+        xs = system.x_sym
+        h_min = ca.Function("h_min", [xs], [ca.mmin(ca.vertcat(
+            *[b.h_function(xs) for b in self.barriers]))])
+        levels = []
+        for b in self.barriers:
+            levels.extend(b.psi_functions[j](xs, ca.DM.zeros(system.n_u))
+                          for j in range(b.relative_degree))
+        levels_min = ca.Function("levels_min", [xs], [ca.mmin(ca.vertcat(*levels))])
+        return StepSpec(
+            filter=self.filter_shield.filter_spec(), n_x=system.n_x, horizon=self.horizon,
+            chain=self.delay, model=system.function, nominal=self.nominal_function,
+            h_min=h_min, levels_min=levels_min, shield_state=self.shield_state,
+            label=f"{self.label}:tau={self.delay}")
+
+    def _build_native(self, required: bool) -> StepCall | None:
         try:
-            return NativeStep(self)
+            return StepCall(self.step_spec())
         except CompilerNotFoundError as exc:
             if required:
                 warnings.warn(f"{exc}; falling back to the Python backend", RuntimeWarning,
-                              stacklevel=3)
+                              stacklevel=4)
             return None
-        except DelayShieldError as exc:
+        except NativeLibraryError as exc:
+            if required:
+                raise
             warnings.warn(f"{exc}; falling back to the Python backend", RuntimeWarning,
-                          stacklevel=3)
+                          stacklevel=4)
             return None
 
+    def _bind_buffers(self) -> None:
+        """Cache what the per-step path needs (pointers, slices)."""
+        self._shape_x = (self.system.n_x,)
+        call = self.compiled
+        if call is None:
+            return
+        self._buf = self.predictor.matrix if self.horizon else np.zeros(call.buffer_size)
+        self._ptr_buf = self._buf.ctypes.data
+        lay = call.step_layout
+        self._su, self._suh, self._sx = lay["u"], lay["u_nominal"], lay["x_predicted"]
+        self._ipsi = lay["psi_min"].start
+
+    # ------------------------------------------------------------------ helpers
     def safety_value(self, x: Any) -> float:
         """``min_i h_i(x)`` over the barriers (``h(x)`` for one barrier)."""
         return float(self._h_all(as_vector(x, self.system.n_x, "x"))[0].min())
 
-    def _nominal(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+    def nominal_input(self, x: FloatArray) -> FloatArray:
+        """``H(x)`` validated: a finite ``(n_u,)`` float array (clear errors otherwise)."""
         if not np.isfinite(x).all():
             raise NonFiniteError(f"the predicted state is not finite: {x.tolist()}")
         raw = self.nominal(x)
+        if raw is None:
+            raise InvalidInputError(
+                f"nominal(x) returned None; it must return a ({self.system.n_u},) array of "
+                "numbers")
+        if isinstance(raw, (str, bytes)):
+            raise InvalidInputError(f"nominal(x) must return numbers, got the string {raw!r}")
         try:
             values = np.array(raw, dtype=float).reshape(-1)
         except (TypeError, ValueError):
@@ -257,17 +387,47 @@ class SafeController:
         if values.shape != (self.system.n_u,):
             return as_vector(raw, self.system.n_u, "nominal(x)")  # raises with a message
         if not np.isfinite(values).all():
-            raise NonFiniteError(
-                f"nominal(x) must be finite, got {values.tolist()} at {x.tolist()}"
-            )
+            raise NonFiniteError(f"nominal(x) must be finite, got {values.tolist()} at "
+                                 f"{x.tolist()}")
         return values
 
-    def reset(self, x0: Any) -> NDArray[np.float64]:
+    def _check_traced_nominal(self, x0: FloatArray) -> bool:
+        """Does the traced nominal agree with the Python one (pure function of the state)?"""
+        assert self.nominal_function is not None
+        rng = np.random.default_rng(0)
+        for k in range(4):
+            xs = x0 if k == 0 else x0 + rng.normal(scale=0.1, size=x0.shape)
+            ref = self.nominal_input(xs)
+            got = np.asarray(self.nominal_function(xs), dtype=float).reshape(-1)
+            if not np.allclose(got, ref, rtol=1e-9, atol=1e-9):
+                if self._trace_nominal is True:
+                    raise TracingError(
+                        f"the traced nominal controller disagrees with the Python one at "
+                        f"{xs.tolist()} ({got.tolist()} vs {ref.tolist()}): it is not a pure "
+                        "function of the state; use trace_nominal=False")
+                return False
+        return True
+
+    def _filter(self, s: FloatArray, uh: FloatArray) -> ShieldResult:
+        """The acting shield at state ``s``: compiled when available, else Python."""
+        if self.compiled_filter is not None:
+            return self.compiled_filter.filter(s, uh)
+        return self.filter_shield.filter_validated(s, uh)
+
+    def _chain_filter(self, x: FloatArray, uh: FloatArray) -> ShieldResult:
+        """Step 2's filter (the plant's own shield at the chain's states)."""
+        if self.compiled_filter is not None and self.filter_shield is self.shield:
+            return self.compiled_filter.filter(x, uh)
+        return self.shield.filter(x, uh)
+
+    # ------------------------------------------------------------------ the loop
+    def reset(self, x0: Any) -> FloatArray:
         """Step 2: compute chained-permissive initial inputs ``u(-tau), ..., u(-1)``.
 
         ``u(-tau+j)`` is the shielded nominal input at the state the model reaches from
         ``x(0)`` after the previous initial inputs, so ``[x(0), u(-tau), ..., u(-1)]`` lies
-        in ``C_hat_tau`` (eq. 15) and Prop. 2 applies from ``t = 0``.
+        in ``C_hat_tau`` (eq. 15) and Prop. 2 applies from ``t = 0`` (see
+        :func:`initial_inputs`).
 
         Parameters
         ----------
@@ -288,68 +448,40 @@ class SafeController:
         """
         x = as_vector(x0, self.system.n_x, "x0")
         self.shield.reset()
-        if self.augmented_shield is not None:
-            self.augmented_shield.reset()
-        if self.mode == "no_shield":
-            return self._reset_unshielded(x)
+        if self.filter_shield is not self.shield:
+            self.filter_shield.reset()
         for b in self.barriers:
             if not b.in_safe_set(x):
                 raise UnsafeInitialStateError(
                     f"x0 = {x.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
-                    f"for j < r = {b.levels(x).tolist()}"
-                )
+                    f"for j < r = {b.levels(x).tolist()}")
         if self.nominal_function is not None and not self._nominal_checked:
-            self._check_traced_nominal(x)
+            self._fused = self._check_traced_nominal(x)
             self._nominal_checked = True
-        inputs = np.zeros((self.delay, self.system.n_u))
-        for k in range(self.delay):
-            result = self.shield.filter(x, self._nominal(x))
-            if not result.certified:
-                raise ShieldInfeasible(
-                    f"Step 2: no permissive initial input u({k - self.delay}) at predicted "
-                    f"state {x.tolist()}",
-                    state=x, best_input=result.u, psi=result.psi, psi_values=result.psi_values,
-                )
-            inputs[k] = result.u
-            x = self.system.step(x, result.u)
-        if self.augmented_shield is not None:
-            x_tau = np.concatenate([as_vector(x0, self.system.n_x, "x0"), inputs.ravel()])
-            for b in self.augmented_shield.barriers:
-                if not b.in_safe_set(x_tau):
-                    raise UnsafeInitialStateError(
-                        f"[x0, u(-tau..-1)] is not in C_hat of the augmented barrier "
-                        f"{b.name!r}: psi_j = {b.levels(x_tau).tolist()}"
-                    )
-            self.augmented_shield.warm_up()
+        call = self.compiled
+        self._fused = bool(self._fused and call is not None and call.has_nominal)
+        inputs = None
+        if self._fused and call is not None and call.native_reset:
+            status = call.reset(x)
+            if status <= STATUS_MODIFIED:
+                inputs = call.inputs[: self.delay].copy()
+        if inputs is None:
+            inputs = initial_inputs(self.system, self.barriers, self._chain_filter,
+                                    self.nominal_input, x, self.delay).inputs
+        self._after_chain(x, inputs)
         self.predictor.reset(inputs)
-        self.shield.warm_up()
+        if call is None:
+            self.filter_shield.warm_up()
         self._ready = True
         return inputs
 
-    def _reset_unshielded(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Initial inputs of the ``no_shield`` reference: the nominal along the model chain."""
-        inputs = np.zeros((self.delay, self.system.n_u))
-        for k in range(self.delay):
-            inputs[k] = self._nominal(x)
-            x = self.system.step(x, inputs[k])
-        self.predictor.reset(inputs)
-        self._ready = True
-        return inputs
+    def _after_chain(self, x0: FloatArray, inputs: FloatArray) -> None:
+        """Hook for subclasses (checks of the augmented state)."""
 
-    def _check_traced_nominal(self, x0: NDArray[np.float64]) -> None:
-        """The traced nominal must agree with the Python one (catches impure callables)."""
-        assert self.nominal_function is not None
-        rng = np.random.default_rng(0)
-        for k in range(4):
-            xs = x0 if k == 0 else x0 + rng.normal(scale=0.1, size=x0.shape)
-            ref = self._nominal(xs)
-            got = np.asarray(self.nominal_function(xs), dtype=float).reshape(-1)
-            if not np.allclose(got, ref, rtol=1e-9, atol=1e-9):
-                raise TracingError(
-                    f"the traced nominal controller disagrees with the Python one at {xs.tolist()}"
-                    f" ({got.tolist()} vs {ref.tolist()}): it is not a pure function of the "
-                    "state; use trace_nominal=False"
-                )
+    def _shield_state_of(self, xv: FloatArray, x_pred: FloatArray) -> FloatArray:
+        if self.shield_state == "augmented":
+            return np.concatenate([xv, self.predictor.matrix[:, : self.delay].ravel(order="F")])
+        return x_pred
 
     def step(self, x: Any) -> ControlStep:
         """Steps 3-5 at the measured state ``x(t)``: predict, nominal input, shield.
@@ -359,128 +491,179 @@ class SafeController:
         ShieldInfeasible
             If no permissive input exists at the (predicted) state and the shield is
             configured to raise.
+        InvalidInputError
+            If ``x`` has the wrong shape or is not finite; :class:`NonFiniteError` if the
+            prediction or the nominal input is not finite.
         """
         if not self._ready:
             raise InvalidInputError("call reset(x0) before step(x)")
-        xv = as_vector(x, self.system.n_x, "x")
-        if self._native is not None:
-            return self._native_step(xv)
-        if self._fused is not None:
-            return self._fused_step(xv)
-        x_pred = self.predictor.predict_validated(xv) if self.mode != "uncompensated" else xv
-        u_h = self._nominal(x_pred)
-        if self.mode == "no_shield":
-            self.predictor.push_validated(u_h)
-            psi = float(self.shield.psi_values(x_pred, u_h).min())
-            permissive = bool(psi >= self.shield.margin - self.shield.tol
-                              and self.shield._within_bounds(u_h))
-            return ControlStep(u=u_h, u_nominal=u_h.copy(), modified=False,
-                               certified=permissive, psi=psi, x_predicted=x_pred)
-        if self.augmented_shield is not None:
-            x_tau = np.concatenate([xv, self.predictor.matrix[:, : self.delay].ravel(order="F")])
-            result = self.augmented_shield.filter_validated(x_tau, u_h)
+        xv = x if (x.__class__ is np.ndarray and x.dtype == _F64 and x.shape == self._shape_x
+                   ) else as_vector(x, self.system.n_x, "x")
+        call = self.compiled
+        if call is None:
+            return self._python_step(as_vector(xv, self.system.n_x, "x"))
+        if self._fused:
+            with call.lock:
+                call.x[:] = xv
+                status = call.cstep(call.ptr_x, self._ptr_buf, call.ptr_out_step)
         else:
-            result = self.shield.filter_validated(x_pred, u_h)
+            with call.lock:
+                call.x[:] = xv
+                status = call.cbegin(call.ptr_x, self._ptr_buf, call.ptr_out_step)
+            if status == 0:
+                out = call.out_step
+                uh = self.nominal_input(out[self._sx].copy())
+                with call.lock:
+                    out[self._suh] = uh
+                    status = call.cfinish(call.ptr_x, self._ptr_buf, call.ptr_out_step)
+        if status <= STATUS_MODIFIED:
+            o = call.out_step.copy()
+            if self.horizon != self.delay:
+                self.predictor.push_validated(o[self._su])  # the record of sent inputs
+            return ControlStep(o[self._su], o[self._suh], o[self._sx],
+                               status == STATUS_MODIFIED, True, float(o[self._ipsi]))
+        return self._native_other(status, xv)
+
+    def _native_other(self, status: int, xv: FloatArray) -> ControlStep:
+        call = self.compiled
+        assert call is not None
+        o = call.out_step.copy()
+        if status == STATUS_BAD_STATE:
+            as_vector(xv, self.system.n_x, "x")  # raises for a non-finite measurement
+            raise NonFiniteError(f"the predicted state is not finite: {o[self._sx].tolist()}")
+        if status == STATUS_BAD_NOMINAL:
+            raise NonFiniteError(f"nominal(x) must be finite, got {o[self._suh].tolist()} at "
+                                 f"{o[self._sx].tolist()}")
+        x_pred, uh = o[self._sx], o[self._suh]
+        s = self._shield_state_of(xv, x_pred)
+        if status == STATUS_INFEASIBLE and self.compiled_filter is not None:
+            result = self.compiled_filter.filter(s, uh)  # applies the policy
+        else:
+            assert status == STATUS_FALLBACK
+            result = self.filter_shield.filter_validated(s.copy(), uh.copy())
         self.predictor.push_validated(result.u)
-        return ControlStep(u=result.u, u_nominal=u_h, modified=result.modified,
-                           certified=result.certified, psi=result.psi, x_predicted=x_pred)
+        return ControlStep(result.u, uh, x_pred, result.modified, result.certified, result.psi)
+
+    def _predicted(self, xv: FloatArray) -> FloatArray:
+        return self.predictor.predict_validated(xv) if self.horizon else xv
+
+    def _python_step(self, xv: FloatArray) -> ControlStep:
+        x_pred = self._predicted(xv)
+        u_h = self.nominal_input(x_pred)
+        result = self.filter_shield.filter_validated(self._shield_state_of(xv, x_pred), u_h)
+        self.predictor.push_validated(result.u)
+        return ControlStep(result.u, u_h, x_pred, result.modified, result.certified, result.psi)
 
     def filter(self, x_predicted: Any, u_nominal: Any) -> ShieldResult:
         """Step 5 alone: shield a candidate ``u_H`` at the predicted state (eqs. 20-21).
 
-        For loops where the candidate comes from outside (an RL agent that observes
-        ``xhat(t + tau)``, a remote planner): the caller predicts (``predictor``) and
-        this applies ``shield`` through the compiled backend when it is in use (else
-        the Python shield), with the shield's infeasibility policy. It does not touch the
-        predictor's buffer.
-
-        Returns
-        -------
-        ShieldResult
+        The compiled filter when the compiled backend is in use, else the Python shield;
+        the shield's infeasibility policy applies. It does not touch the predictor.
 
         Raises
         ------
         ShieldInfeasible
             As :meth:`Shield.filter`.
         """
-        xv = as_vector(x_predicted, self.system.n_x, "x_predicted")
+        xv = as_vector(x_predicted, self.filter_shield.system.n_x, "x_predicted")
         uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
-        native = self._native
-        if native is not None:
-            status = native.filter(xv, uh)
-            if status <= STATUS_MODIFIED:
-                n_u = self.system.n_u
-                u, values = native.filter_out[:n_u].copy(), native.filter_out[n_u:].copy()
-                return ShieldResult(u=u, u_nominal=uh, modified=status == STATUS_MODIFIED,
-                                    certified=True, feasible=True, psi=float(values.min()),
-                                    psi_values=values)
-        return self.shield.filter_validated(xv, uh)
-
-    def _build_fused(self) -> FastFunction | None:
-        """One CasADi function for the pass-through step: (x, buf) -> (x_hat, u_H, psi_r^i)."""
-        if self.nominal_function is None:
-            return None
-        system = self.system
-        x = ca.SX.sym("x", system.n_x)
-        buf = ca.SX.sym("buf", system.n_u, max(self.delay, 1))
-        x_hat = x
-        if self.mode == "compensated":
-            for k in range(self.delay):
-                x_hat = system.symbolic(x_hat, buf[:, k])
-        u_h = self.nominal_function(x_hat)
-        psi = self.shield.constraints(x_hat, u_h)
-        return FastFunction(ca.Function("fused_step", [x, buf], [x_hat, u_h, psi]))
-
-    def _fused_step(self, xv: NDArray[np.float64]) -> ControlStep:
-        assert self._fused is not None
-        x_hat, u_h, psi = self._fused(xv, self.predictor.matrix)
-        if not np.isfinite(u_h).all():
-            raise NonFiniteError(f"nominal(x) must be finite, got {u_h.tolist()}")
-        x_pred, uh = x_hat.copy(), u_h.copy()
-        if psi.min() >= self.shield.margin and self.shield._within_bounds(uh):
-            self.predictor.push_validated(uh)
-            return ControlStep(u=uh, u_nominal=uh.copy(), modified=False, certified=True,
-                               psi=float(psi.min()), x_predicted=x_pred)
-        result = self.shield.filter_validated(x_pred, uh)
-        self.predictor.push_validated(result.u)
-        return ControlStep(u=result.u, u_nominal=uh, modified=result.modified,
-                           certified=result.certified, psi=result.psi, x_predicted=x_pred)
-
-    def _native_step(self, xv: NDArray[np.float64]) -> ControlStep:
-        native = self._native
-        assert native is not None
-        n_u, n_x = self.system.n_u, self.system.n_x
-        buf = self.predictor.matrix
-        if native.has_nominal:
-            status = native.step(xv, buf)
-            out = native.step_out
-            if status == STATUS_BAD_NOMINAL:
-                raise NonFiniteError(f"nominal(x) must be finite, got {out[n_u:2 * n_u]}")
-            u, u_h = out[:n_u].copy(), out[n_u : 2 * n_u].copy()
-            x_pred = out[2 * n_u : 2 * n_u + n_x].copy()
-            psi = out[2 * n_u + n_x :]
-            if self.mode == "uncompensated" and status <= STATUS_MODIFIED:
-                # compiled without prediction (horizon 0): keep the record of sent inputs
-                self.predictor.push_validated(u)
-        else:
-            x_pred = native.predict(xv, buf).copy()
-            u_h = self._nominal(x_pred)
-            status = native.filter(x_pred, u_h)
-            u, psi = native.filter_out[:n_u].copy(), native.filter_out[n_u:]
-            if status <= STATUS_MODIFIED:
-                self.predictor.push_validated(u)
-        if status <= STATUS_MODIFIED:
-            return ControlStep(u=u, u_nominal=u_h, modified=status == STATUS_MODIFIED,
-                               certified=True, psi=float(psi.min()), x_predicted=x_pred)
-        # No native answer (several inputs, or infeasible): the Python shield decides and
-        # applies the infeasibility policy.
-        result = self.shield.filter_validated(x_pred, u_h)
-        self.predictor.push_validated(result.u)
-        return ControlStep(u=result.u, u_nominal=u_h, modified=result.modified,
-                           certified=result.certified, psi=result.psi, x_predicted=x_pred)
+        return self._filter(xv, uh)
 
     def export_c(self, path: str | Path) -> list[Path]:
-        """Write the C sources of this controller's step to folder ``path`` (see ``codegen``)."""
-        from .codegen import export_c
+        """Write the C sources of this controller's step to folder ``path``.
 
-        return export_c(self, path)
+        See :func:`delayshield.native.export_c`.
+        """
+        return export_c(self.step_spec(), path)
+
+
+class SafeController(ShieldedController):
+    """Shield-based safe controller with computation-delay compensation (Fig. 1, Steps 1-5).
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        Model of the plant ``x(t+1) = f(x(t), u(t))`` used for prediction.
+    barrier : HighOrderCBF or sequence of HighOrderCBF
+        The barrier(s) of the plant (relative degree ``r``, ``r`` alphas; Step 1). With
+        several, the shield enforces all of them at the predicted state.
+    nominal : callable or casadi.Function
+        The predesigned controller ``H(x) -> u``.
+    delay : int
+        Computation delay ``tau`` in steps (non-negative integer).
+    mode : {"compensated", "uncompensated"}
+        ``"compensated"`` is the paper's controller: ``H`` and the shield act on the
+        predicted state ``xhat(t + tau)``. ``"uncompensated"`` skips the predictor and acts
+        on the measured state ``x(t)`` (the paper's Fig. 4). The existing method and the
+        unshielded reference are :class:`~delayshield.baselines.AugmentedController` and
+        :class:`~delayshield.baselines.UnshieldedController`.
+    shield : Shield, optional
+        A configured shield on the same barrier(s) (solver, margin, infeasibility policy);
+        default ``Shield(barrier)``.
+    backend : {"auto", "python", "compiled"}
+        ``"compiled"`` generates C code for the step, compiles it once with the system C
+        compiler into the verified cache (:mod:`delayshield.native.cache`) and calls it
+        natively; without a compiler it warns and falls back to ``"python"``, and an
+        unusable cache raises :class:`~delayshield.errors.NativeLibraryError`.
+        ``"auto"`` (default) takes the compiled path whenever it can and otherwise warns
+        (unusable cache) or silently (no compiler) uses Python. :attr:`backend` tells which
+        is in use. A shield over a finite action set always runs in Python.
+    trace_nominal : bool or "auto"
+        ``"auto"`` (default): trace ``nominal`` once with CasADi; if it traces and agrees
+        with its Python call at ``reset`` (four states near ``x0``), each step is one native
+        call (predict, nominal, shield, push); otherwise the nominal runs in Python between
+        two native calls. ``True`` raises :class:`~delayshield.errors.TracingError` where
+        ``"auto"`` falls back; ``False`` never traces: use it for a nominal with internal
+        state (a counter, a warm-started solver), which a trace would freeze. A ``casadi.Function`` nominal is used
+        symbolically unless it contains a solver or other black box (an IPOPT MPC), which is
+        called from Python.
+
+    Examples
+    --------
+    >>> from delayshield import SafeController
+    >>> from delayshield.systems import unicycle
+    >>> system = unicycle.make_system()
+    >>> ctrl = SafeController(system, unicycle.make_barrier(system), unicycle.nominal, delay=1)
+    >>> ctrl.reset(unicycle.X0).round(3).tolist()
+    [[-12.5]]
+    >>> step = ctrl.step(unicycle.X0)
+    >>> step.modified
+    False
+    """
+
+    def __init__(
+        self,
+        system: DiscreteSystem,
+        barrier: HighOrderCBF | Sequence[HighOrderCBF],
+        nominal: Callable[[FloatArray], Any],
+        delay: int,
+        mode: Mode = "compensated",
+        *,
+        shield: Shield | None = None,
+        backend: Backend = "auto",
+        trace_nominal: TraceNominal = "auto",
+    ) -> None:
+        if mode not in MODES:
+            hint = (" (the baselines are delayshield.baselines.AugmentedController and "
+                    "UnshieldedController)" if mode in ("augmented", "no_shield") else "")
+            raise InvalidInputError(f"mode must be one of {MODES}, got {mode!r}{hint}")
+        self.mode: Mode = mode
+        self.label = mode
+        super().__init__(system, barrier, nominal, delay, shield=shield, backend=backend,
+                         trace_nominal=trace_nominal)
+
+    @property
+    def horizon(self) -> int:
+        """Prediction steps: ``delay`` when compensated, 0 when uncompensated."""
+        return self.delay if self.mode == "compensated" else 0
+
+
+def _has_black_box(fn: ca.Function) -> bool:
+    """Does ``fn`` call something CasADi cannot generate C for (a solver, a callback)?"""
+    if fn.is_a("SXFunction"):
+        return False
+    try:
+        fn.expand()
+    except RuntimeError:
+        return True
+    return False

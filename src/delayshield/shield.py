@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any, Literal
 
 import casadi as ca
@@ -15,23 +14,32 @@ from ._fast import FastFunction
 from ._tracing import as_vector
 from .barrier import HighOrderCBF
 from .errors import InvalidInputError, ShieldInfeasible
+from .native import (
+    STATUS_BAD_NOMINAL,
+    STATUS_BAD_STATE,
+    STATUS_INFEASIBLE,
+    STATUS_MODIFIED,
+    FilterCall,
+    FilterSpec,
+)
 from .solvers.base import Projection, ProjectionSolver
 from .solvers.finite import FiniteInputSolver, as_action_table
 from .solvers.nlp import MultiStartSolver, NLPSolver
 from .solvers.scalar import ScalarExactSolver
 
-__all__ = ["SOLVER_NAMES", "Shield", "ShieldResult"]
+__all__ = ["MAX_TOL", "SOLVER_NAMES", "CompiledFilter", "Shield", "ShieldResult"]
 
 InfeasiblePolicy = Literal["raise", "best_effort"]
 _POLICIES = ("raise", "best_effort")
+MAX_TOL = 1e-6
+"""Largest certification tolerance :class:`Shield` accepts."""
 SOLVER_NAMES = (
     "auto", "scalar", "sqpmethod", "ipopt", "multistart", "multistart-ipopt", "finite")
 """Back-end names accepted by :class:`Shield` (``solver=``)."""
 
 
-@dataclass(frozen=True, kw_only=True)
 class ShieldResult:
-    """The shield's answer at one state.
+    """The shield's answer at one state (read-only; ``__slots__``, cheap to create).
 
     Attributes
     ----------
@@ -56,14 +64,35 @@ class ShieldResult:
         None otherwise.
     """
 
-    u: NDArray[np.float64]
-    u_nominal: NDArray[np.float64]
-    modified: bool
-    certified: bool
-    feasible: bool
-    psi: float
-    psi_values: NDArray[np.float64]
-    action_index: int | None = None
+    __slots__ = ("_action_index", "_certified", "_feasible", "_modified", "_psi",
+                 "_psi_values", "_u", "_u_nominal")
+
+    def __init__(self, *, u: NDArray[np.float64], u_nominal: NDArray[np.float64],
+                 modified: bool, certified: bool, feasible: bool, psi: float,
+                 psi_values: NDArray[np.float64], action_index: int | None = None) -> None:
+        self._u = u
+        self._u_nominal = u_nominal
+        self._modified = modified
+        self._certified = certified
+        self._feasible = feasible
+        self._psi = psi
+        self._psi_values = psi_values
+        self._action_index = action_index
+
+    u = property(lambda self: self._u, doc="The input to apply.")
+    u_nominal = property(lambda self: self._u_nominal, doc="The candidate u_H.")
+    modified = property(lambda self: self._modified, doc="u differs from u_H.")
+    certified = property(lambda self: self._certified, doc="psi_r >= margin - tol verified.")
+    feasible = property(lambda self: self._feasible, doc="A permissive input was found.")
+    psi = property(lambda self: self._psi, doc="min_i psi_r^i(x, u).")
+    psi_values = property(lambda self: self._psi_values, doc="psi_r^i(x, u) per barrier.")
+    action_index = property(lambda self: self._action_index, doc="Index in a finite set.")
+
+    def __repr__(self) -> str:
+        return (f"ShieldResult(u={self._u.tolist()}, u_nominal={self._u_nominal.tolist()}, "
+                f"modified={self._modified}, certified={self._certified}, "
+                f"feasible={self._feasible}, psi={self._psi!r}, "
+                f"psi_values={self._psi_values.tolist()}, action_index={self._action_index})")
 
 
 class Shield:
@@ -103,7 +132,12 @@ class Shield:
         margin absorbs model error: with ``|psi_r(x_true, u) - psi_r(x_model, u)| <= delta``
         the true ``psi_r`` stays non-negative.
     tol : float
-        Certification tolerance: certified means ``psi_r^i >= margin - tol``.
+        Certification tolerance, ``0 <= tol <= MAX_TOL`` (``1e-6``): a refined root is
+        certified when ``psi_r^i >= margin - tol``; the pass-through test and finite action
+        sets use ``psi_r^i >= margin`` exactly. The bound keeps the certificate meaningful:
+        roots are already nudged to ``psi_r >= margin`` exactly where the function allows,
+        so ``tol`` only absorbs round-off (about ``1e-15`` relative), and a larger value
+        would certify inputs that leave the permissive set (see the docs, "Certification").
     search_radius : float
         Unbounded inputs are searched over ``u_H ± search_radius``; no permissive input in
         that range counts as infeasible.
@@ -167,9 +201,11 @@ class Shield:
         ):
             raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
         if isinstance(tol, bool) or not (
-            isinstance(tol, (int, float)) and math.isfinite(tol) and tol >= 0
+            isinstance(tol, (int, float)) and math.isfinite(tol) and 0 <= tol <= MAX_TOL
         ):
-            raise InvalidInputError(f"tol must be a finite number >= 0, got {tol!r}")
+            raise InvalidInputError(
+                f"tol must be a number in [0, {MAX_TOL}] (a certification tolerance, not a "
+                f"search setting; use margin for robustness), got {tol!r}")
         if isinstance(search_radius, bool) or not (
             isinstance(search_radius, (int, float)) and math.isfinite(search_radius)
             and search_radius > 0
@@ -224,6 +260,7 @@ class Shield:
         self._lower, self._upper = system.lower_bounds, system.upper_bounds
         self._bounded = system.has_input_bounds
         self.solver = self._make_solver(solver, search_radius, grid_points, solver_options)
+        self._compiled: CompiledFilter | None = None
 
     def _make_solver(
         self,
@@ -235,6 +272,9 @@ class Shield:
         if not isinstance(solver, str):
             if not callable(getattr(solver, "solve", None)):
                 raise InvalidInputError("solver must be a name or an object with a solve() method")
+            configure = getattr(solver, "configure", None)
+            if callable(configure):
+                configure(margin=self.margin)
             return solver
         if solver not in SOLVER_NAMES:
             raise InvalidInputError(f"solver must be one of {SOLVER_NAMES}, got {solver!r}")
@@ -287,6 +327,59 @@ class Shield:
         if callable(fn):
             fn(state)
 
+    # ------------------------------------------------------------------ compiled filter
+    def filter_spec(self) -> FilterSpec:
+        """The plain specification of this shield for the native code generator.
+
+        Raises
+        ------
+        InvalidInputError
+            For a finite action set (it has no compiled filter).
+        """
+        if self.actions is not None:
+            raise InvalidInputError("a shield over a finite action set has no compiled filter")
+        search = getattr(self.solver, "native_search", None)
+        functions = getattr(self.solver, "native_functions", None)
+        return FilterSpec(
+            n_s=self.system.n_x, n_u=self.system.n_u, m=len(self.barriers),
+            psi=self.constraints, psi_min=self.min_constraint,
+            lower=tuple(float(v) for v in self._lower),
+            upper=tuple(float(v) for v in self._upper),
+            margin=self.margin, tol=self.tol,
+            scalar=search() if callable(search) else None,
+            extra=tuple(functions()) if callable(functions) else ())
+
+    def compile(self, compiler: str | None = None) -> CompiledFilter:
+        """This shield as one native call: :class:`CompiledFilter` (built once, then reused).
+
+        The C code is generated from :meth:`filter_spec`, compiled with the system C
+        compiler into the verified build cache (:mod:`delayshield.native.cache`) and loaded
+        after its provenance and signature are checked.
+
+        Raises
+        ------
+        CompilerNotFoundError
+            If no C compiler is available.
+        NativeLibraryError
+            If the build cache is unusable or the library fails its checks.
+        InvalidInputError
+            For a finite action set.
+        """
+        if self._compiled is None:
+            self._compiled = self.compiled_from(FilterCall(self.filter_spec(), compiler))
+        return self._compiled
+
+    def compiled_from(self, call: FilterCall) -> CompiledFilter:
+        """A :class:`CompiledFilter` on a library already built from :meth:`filter_spec`
+        (for instance a controller's step library, which contains the same ``ds_filter``)."""
+        if (call.n_s, call.n_u, call.m) != (self.system.n_x, self.system.n_u,
+                                            len(self.barriers)):
+            raise InvalidInputError("the compiled library was not built for this shield")
+        attach = getattr(self.solver, "attach_native", None)
+        if callable(attach):
+            attach(call)
+        return CompiledFilter(self, call)
+
     def warm_up(self) -> None:
         """Build everything the first shield-active step would otherwise build (no-op if done)."""
         warm = getattr(self.solver, "warm_up", None)
@@ -303,6 +396,10 @@ class Shield:
     def psi(self, x: Any, u: Any) -> float:
         """``min_i psi_r^i(x, u)`` (``psi_r(x, u)`` for a single barrier)."""
         return float(np.min(self.psi_values(x, u)))
+
+    def within_bounds(self, u: NDArray[np.float64]) -> bool:
+        """``lower <= u <= upper`` (a validated ``(n_u,)`` array)."""
+        return self._within_bounds(u)
 
     def _within_bounds(self, u: NDArray[np.float64]) -> bool:
         if not self._bounded:
@@ -434,3 +531,90 @@ class Shield:
             )
         return ShieldResult(u=u, u_nominal=uh, modified=True, certified=False, feasible=False,
                             psi=psi, psi_values=values)
+
+
+_F64 = np.dtype(np.float64)
+
+
+class CompiledFilter:
+    """A :class:`Shield`'s filter (eqs. 20-21) as one native call, same answers and policy.
+
+    Built by :meth:`Shield.compile`. The pass-through test, the exact scalar search
+    (``n_u == 1``) and the certification run in C, compiled from the shield's own
+    settings (margin, tolerance, bounds, solver). Where the C code has no solver (several
+    inputs, or a custom solver), the call falls back to the Python shield, which applies
+    its solver and the infeasibility policy; so does nothing else.
+
+    Calls are serialised per library (its work memory is static), so a compiled filter may
+    be shared between threads.
+
+    Examples
+    --------
+    >>> from delayshield import Shield
+    >>> from delayshield.systems import unicycle
+    >>> system = unicycle.make_system()
+    >>> fast = Shield(unicycle.make_barrier(system)).compile()  # doctest: +SKIP
+    >>> fast.filter([-1.2, 0.0, 0.0], [0.0]).certified  # doctest: +SKIP
+    True
+    """
+
+    def __init__(self, shield: Shield, call: FilterCall) -> None:
+        self.shield = shield
+        self.call = call
+        """The thin native caller (buffers, library, lock)."""
+        self.library_path = call.library.path
+        self._n_s, self._n_u = call.n_s, call.n_u
+        self._shape_s, self._shape_u = (call.n_s,), (call.n_u,)
+        lay = call.layout
+        self._su, self._spsi = lay["u"], lay["psi"]
+        self._ipsi = lay["psi_min"].start
+
+    def filter(self, x: Any, u_nominal: Any) -> ShieldResult:
+        """:meth:`Shield.filter` through the native code.
+
+        Raises
+        ------
+        ShieldInfeasible
+            With ``on_infeasible="raise"``, when no permissive input was found.
+        InvalidInputError
+            On wrong shapes or non-finite values.
+        """
+        xv = x if (x.__class__ is np.ndarray and x.dtype == _F64 and x.shape == self._shape_s
+                   ) else as_vector(x, self._n_s, "x")
+        uh = u_nominal if (u_nominal.__class__ is np.ndarray and u_nominal.dtype == _F64
+                           and u_nominal.shape == self._shape_u
+                           ) else as_vector(u_nominal, self._n_u, "u_nominal")
+        call = self.call
+        with call.lock:
+            call.s[:] = xv
+            call.uh[:] = uh
+            status = call.cfunc(call.ptr_s, call.ptr_uh, call.ptr_out)
+        if status <= STATUS_MODIFIED:
+            out = call.out.copy()
+            return ShieldResult(u=out[self._su], u_nominal=call.uh.copy(),
+                                modified=status == STATUS_MODIFIED, certified=True,
+                                feasible=True, psi=float(out[self._ipsi]),
+                                psi_values=out[self._spsi])
+        return self._other(status, xv, uh)
+
+    def _other(self, status: int, xv: NDArray[np.float64],
+               uh: NDArray[np.float64]) -> ShieldResult:
+        if status == STATUS_BAD_STATE:
+            as_vector(xv, self._n_s, "x")  # raises, naming the problem
+        if status == STATUS_BAD_NOMINAL:
+            as_vector(uh, self._n_u, "u_nominal")
+        shield = self.shield
+        if status != STATUS_INFEASIBLE:
+            # no native solver for this problem: the Python shield solves and decides
+            return shield.filter_validated(xv.copy(), uh.copy())
+        out = self.call.out.copy()
+        u, values = out[self._su], out[self._spsi]
+        psi = float(out[self._ipsi])
+        if shield.on_infeasible == "raise":
+            raise ShieldInfeasible(
+                f"no permissive input (psi_r >= {shield.margin} for all "
+                f"{len(shield.barriers)} barrier(s)) found at state {xv.tolist()} for u_H = "
+                f"{uh.tolist()}; best input {u.tolist()} has psi_r = {values.tolist()}",
+                state=xv, best_input=u, psi=psi, psi_values=values)
+        return ShieldResult(u=u, u_nominal=uh.copy(), modified=True, certified=False,
+                            feasible=False, psi=psi, psi_values=values)

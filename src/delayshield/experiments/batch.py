@@ -22,9 +22,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._fast import FastFunction
-from ..codegen import STATUS_BAD_NOMINAL, STATUS_MODIFIED
-from ..controller import SafeController
+from ..controller import ShieldedController
 from ..errors import DelayShieldError, ShieldInfeasible
+from ..native import STATUS_BAD_NOMINAL, STATUS_INFEASIBLE, STATUS_MODIFIED
 from ..system import DiscreteSystem
 
 __all__ = ["BatchOutcome", "batch_supported", "simulate_batch"]
@@ -42,16 +42,16 @@ class BatchOutcome:
     errors: list[str | None]
 
 
-def batch_supported(controller: SafeController) -> bool:
-    """Whether ``controller`` can run vectorised (compiled backend with a symbolic nominal)."""
-    native = controller._native
-    return native is not None and native.has_nominal and controller.mode in (
-        "compensated", "uncompensated")
+def batch_supported(controller: Any) -> bool:
+    """Whether ``controller`` can run vectorised (compiled step with a symbolic nominal)."""
+    compiled = getattr(controller, "compiled", None)
+    return isinstance(controller, ShieldedController) and compiled is not None and (
+        compiled.has_nominal)
 
 
 def simulate_batch(
     plant: DiscreteSystem,
-    controller: SafeController,
+    controller: ShieldedController,
     x0s: NDArray[np.float64],
     steps: int,
     delay: int,
@@ -66,29 +66,52 @@ def simulate_batch(
     if not batch_supported(controller):
         raise DelayShieldError("simulate_batch needs a compiled controller with a symbolic "
                                "nominal (trace_nominal=True) in mode compensated/uncompensated")
-    native = controller._native
+    native = controller.compiled
     assert native is not None
+    shield = controller.filter_shield
     x0s = np.asarray(x0s, dtype=float)
     n, n_x, n_u = x0s.shape[0], plant.n_x, plant.n_u
     dist: list[Callable[[int, NDArray[np.float64]], Any] | None] = (
         list(disturbances) if disturbances is not None else [None] * n)
+    if len(dist) != n:
+        raise DelayShieldError(f"disturbances must have one entry per rollout ({n}), got "
+                               f"{len(dist)}")
 
-    # Step 2 per rollout (Python), then the shared native buffers.
+    # Step 2: one native call for all rollouts where the library has it (the controller's
+    # own reset decides the rest, and checks the traced nominal once).
     buf = np.zeros((n, native.buffer_size))
     pbuf = np.zeros((n, max(delay, 1), n_u))
     alive = np.ones(n, dtype=np.int32)
     started: list[bool] = [True] * n
     errors: list[str | None] = [None] * n
     solver_states: list[Any] = [None] * n
-    for k in range(n):
+    chain = controller.delay
+    native_inputs = None
+    if native.native_reset and n:
         try:
-            initial = np.asarray(controller.reset(x0s[k]), dtype=float).reshape(-1, n_u)
-        except DelayShieldError as exc:
-            alive[k], started[k], errors[k] = 0, False, type(exc).__name__
-            continue
+            controller.reset(x0s[0])
+        except DelayShieldError:
+            pass
+        if controller.nominal_mode == "python":
+            raise DelayShieldError("simulate_batch needs a traced nominal that agrees with "
+                                   "its Python call; run simulate() per rollout instead")
+        if controller.nominal_mode == "fused":
+            native_inputs = np.zeros((n, n_u * max(chain, 1)))
+            reset_status = np.zeros(n, dtype=np.int32)
+            native.reset_batch(np.ascontiguousarray(x0s), native_inputs, reset_status)
+    for k in range(n):
+        if native_inputs is not None and reset_status[k] <= STATUS_MODIFIED:
+            initial = native_inputs[k, : n_u * chain].reshape(chain, n_u)
+        else:
+            try:
+                initial = np.asarray(controller.reset(x0s[k]), dtype=float).reshape(-1, n_u)
+            except DelayShieldError as exc:
+                alive[k], started[k], errors[k] = 0, False, type(exc).__name__
+                continue
         # each rollout keeps its own back-end memory, as in a run of its own
-        solver_states[k] = controller.shield.solver_state()
-        if controller.mode == "compensated" and controller.delay > 0:
+        shield.reset()
+        solver_states[k] = shield.solver_state()
+        if controller.horizon > 0:
             buf[k] = initial.ravel()
         if delay > initial.shape[0]:
             if initial.shape[0] == 0:
@@ -116,6 +139,9 @@ def simulate_batch(
         if not started[k]:
             last[k], reason[k] = 0, "not_started"
     head = 0
+    lay = native.step_layout
+    s_uh, s_x = lay["u_nominal"], lay["x_predicted"]
+    raise_policy = shield.on_infeasible == "raise"
     for t in range(steps):
         live = np.flatnonzero(alive)
         if live.size == 0:
@@ -125,14 +151,23 @@ def simulate_batch(
         active[t, live] = status[live] == STATUS_MODIFIED
         for k in map(int, live[status[live] > STATUS_MODIFIED]):
             st = int(status[k])
-            u_h, x_hat = out[k, n_u : 2 * n_u], out[k, 2 * n_u : 2 * n_u + n_x]
-            if st == STATUS_BAD_NOMINAL:
+            u_h, x_hat = out[k, s_uh], out[k, s_x]
+            if st >= STATUS_BAD_NOMINAL:
                 alive[k], last[k], reason[k] = 0, t, "diverged"
                 continue
-            controller.shield.set_solver_state(solver_states[k])
+            if st == STATUS_INFEASIBLE and raise_policy:
+                # the native search is exact and the Python one would find the same: stop
+                alive[k], last[k], reason[k] = 0, t, "no_permissive_input"
+                continue
+            s = (np.concatenate([x[k], buf[k]]) if controller.shield_state == "augmented"
+                 else x_hat.copy())
+            shield.set_solver_state(solver_states[k])
             try:
-                result = controller.shield.filter_validated(x_hat.copy(), u_h.copy())
-                solver_states[k] = controller.shield.solver_state()
+                if st == STATUS_INFEASIBLE and controller.compiled_filter is not None:
+                    result = controller.compiled_filter.filter(s, u_h.copy())
+                else:
+                    result = shield.filter_validated(s, u_h.copy())
+                solver_states[k] = shield.solver_state()
             except ShieldInfeasible as exc:
                 finite = exc.state is None or bool(np.all(np.isfinite(exc.state)))
                 alive[k], last[k] = 0, t
@@ -140,7 +175,7 @@ def simulate_batch(
                 continue
             out[k, :n_u] = result.u
             active[t, k] = result.modified
-            if native.buffer_size and controller.mode == "compensated" and controller.delay:
+            if controller.horizon > 0:
                 buf[k, :-n_u] = buf[k, n_u:].copy()
                 buf[k, -n_u:] = result.u
         live = np.flatnonzero(alive)
@@ -161,8 +196,9 @@ def simulate_batch(
         if any_disturbance:
             for k in map(int, live):
                 w = dist[k]
-                if w is not None:
-                    w_k = np.asarray(w(t, x[k]), dtype=float).reshape(n_x)
+                if w is None:
+                    continue
+                w_k = np.asarray(w(t, x[k]), dtype=float).reshape(n_x)
                 if not np.isfinite(w_k).all():
                     raise DelayShieldError(f"disturbance(t, x) must be finite, got {w_k}")
                 x_next[k] = x_next[k] + w_k

@@ -36,7 +36,26 @@ class Projection:
 
 
 class ProjectionSolver(Protocol):
-    """A back-end that solves eq. 21 at one state."""
+    """A back-end that solves eq. 21 at one state: what :class:`~delayshield.shield.Shield`
+    calls.
+
+    Required: :meth:`solve`. Optional hooks, each looked up on the object and called only
+    if present:
+
+    * ``configure(margin=...)``: the shield tells a solver object it did not build the
+      margin ``delta`` it enforces (answers must have ``min_i psi_r^i >= delta``);
+    * ``reset()``: forget warm starts and seeds (start of a closed loop);
+    * ``warm_up()``: build what the first active step would build (Python path only);
+    * ``maximize_margin(x, start) -> Projection``: the input maximising ``min_i psi_r^i``
+      (``best_effort`` policy);
+    * ``get_state()`` / ``set_state(state)``: the memory between solves (lockstep rollouts);
+    * ``native_search() -> ScalarSearchSpec | None``: settings of an exact scalar search the
+      compiled filter runs natively, step for step like this solver;
+    * ``native_functions() -> tuple[casadi.Function, ...]`` and ``attach_native(call)``:
+      CasADi functions to compile into the shield's library, and the hook to use them.
+
+    Whatever a solver claims, the shield re-certifies every answer.
+    """
 
     name: str
 

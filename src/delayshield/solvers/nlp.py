@@ -143,15 +143,18 @@ class NLPSolver:
         self._zero_lam_g = np.zeros(self.m)
         self._p = np.zeros(self.n_x + self.n_u)
 
-    def native_candidates(self) -> list[ca.Function]:
+    def native_functions(self) -> tuple[ca.Function, ...]:
         """The CasADi functions of this solver that code generation can compile."""
-        return [self._solver, self._margin_solver] if self.plugin == "sqpmethod" else []
+        return (self._solver, self._margin_solver) if self.plugin == "sqpmethod" else ()
 
-    def attach_native(self, projection: ca.Function, margin: ca.Function) -> None:
-        """Use compiled versions of the projection and best-effort solvers (same algorithm)."""
-        self._fast = FastFunction(projection)
+    def attach_native(self, call: Any) -> None:
+        """Use the compiled projection and best-effort solvers (same algorithm) of ``call``'s
+        library (an object with ``external(name) -> casadi.Function``)."""
+        if self.plugin != "sqpmethod":
+            return
+        self._fast = FastFunction(call.external(self._solver.name()))
         self._primed = False
-        self._fast_margin = FastFunction(margin)
+        self._fast_margin = FastFunction(call.external(self._margin_solver.name()))
         self.native = True
 
     def reset(self) -> None:
@@ -254,6 +257,14 @@ class MultiStartSolver:
         self._previous: FloatArray | None = None
         self._corners: list[FloatArray] | None = None
         self._finite_box = False
+
+    def native_functions(self) -> tuple[ca.Function, ...]:
+        """The local solver's compilable functions."""
+        return self.local_solver.native_functions()
+
+    def attach_native(self, call: Any) -> None:
+        """Let the local solver use its compiled functions."""
+        self.local_solver.attach_native(call)
 
     def reset(self) -> None:
         """Forget the previous answer and restart the random starts from the seed."""

@@ -19,7 +19,7 @@ maximum is not near a sampled local maximum; the shield never returns such a mis
 permissive, because it re-certifies every answer.
 
 The same algorithm, step for step, is implemented in C for the compiled back-end
-(``_runtime.c``); :func:`brent_root` and :func:`golden_max` are the shared definitions.
+(``native/runtime.c``); :func:`brent_root` and :func:`golden_max` are the shared definitions.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from .._fast import FastFunction
 from ..errors import InvalidInputError
+from ..native.spec import ScalarSearchSpec
 from .base import Projection
 
 __all__ = ["ScalarExactSolver", "brent_root", "golden_max", "scalar_grid"]
@@ -120,7 +121,7 @@ def scalar_grid(lo: float, hi: float, n: int, u_clip: float) -> FloatArray:
 _GRID_CACHE: dict[tuple[str, int], ca.Function] = {}
 
 
-def _grid_function(psi_min: ca.Function, n: int) -> ca.Function:
+def grid_function(psi_min: ca.Function, n: int) -> ca.Function:
     """``psi_min`` on ``n`` inputs at once, expanded to SX with common subexpressions shared.
 
     Terms that depend on ``x`` only are computed once per call, not once per grid point.
@@ -214,10 +215,17 @@ class ScalarExactSolver:
             hi = max(hi, self.lower + 2 * self.search_radius)
         return lo, hi
 
+    def native_search(self) -> ScalarSearchSpec:
+        """The same search for the compiled filter: grid size, radius, an 8-point block."""
+        block = 8 if self.grid_points >= 8 else 1
+        return ScalarSearchSpec(
+            grid_points=self.grid_points, search_radius=self.search_radius,
+            block=grid_function(self.psi_min, block) if block > 1 else None, block_size=block)
+
     def warm_up(self) -> None:
         """Build the vectorised grid function now instead of at the first active step."""
         if self._batch is None:
-            self._batch = FastFunction(_grid_function(self.psi_min, self.grid_points))
+            self._batch = FastFunction(grid_function(self.psi_min, self.grid_points))
 
     def _grid_values(self, x: FloatArray, grid: FloatArray) -> FloatArray:
         if self._batch is None:

@@ -1,8 +1,10 @@
 /*
- * delayshield native runtime: predictor (eq. 18), nominal controller, shield (eqs. 20-21).
+ * delayshield native runtime: predictor (eq. 18), nominal controller, shield (eqs. 20-21),
+ * Step 2 (chained-permissive initial inputs).
  *
- * Compiled together with ds_model.c (CasADi-generated: ds_predict, ds_nominal, ds_psi,
- * ds_psi_min) and ds_config.h (dimensions, bounds, margin, solver settings).
+ * Compiled together with ds_model.c (CasADi-generated: ds_psi, ds_psi_min, optionally
+ * ds_psi_block; with a step: ds_predict, ds_f, ds_h, ds_levels, optionally ds_nominal),
+ * ds_config.h (dimensions, bounds, margin, tolerance, solver settings) and ds_signature.c.
  *
  * The scalar solver below gives the answer of delayshield/solvers/scalar.py with the same
  * building blocks (grid with the clipped u_H inserted, Brent's method as in SciPy's brentq,
@@ -12,11 +14,21 @@
  * Not thread-safe: work memory is static. Serialise calls (the Python wrapper holds a lock
  * per loaded library).
  *
- * Status codes returned by ds_filter / ds_step:
- *   0  u_H permissive, passed through
+ * Status codes returned by ds_filter / ds_step / ds_reset:
+ *   0  u_H permissive, passed through (ds_reset: every initial input certified)
  *   1  u_H replaced by the nearest permissive input (certified)
  *   2  u_H not permissive and no native solver for this problem (caller must solve)
  *   3  no permissive input found; out holds the input with the largest psi found
+ *   4  the nominal input is not finite
+ *   5  the state (measured or predicted) is not finite
+ *   6  ds_reset: the initial state is not in C_hat
+ * Certified (0 or 1) means min_i psi_r^i >= DS_MARGIN (pass-through) or >= DS_MARGIN - DS_TOL
+ * (a refined root), NaN never certifying, and the input inside the bounds.
+ *
+ * Layouts (doubles):
+ *   ds_filter out  = [u (NU), psi_r^i (M), min_i psi_r^i (1)]
+ *   ds_step   out  = [u (NU), u_H (NU), x_hat (NX), psi_r^i (M), min_i psi_r^i (1)]
+ *   buf            = NU x TAU, column-major, oldest input first
  */
 #include <math.h>
 #include <string.h>
@@ -320,18 +332,29 @@ static int ds_scalar_solve(const double *x, double uh, double *u) {
 }
 #endif
 
-/* Shield at state x for candidate uh. out = [u (NU), psi_r^i (M)]. */
-int ds_filter(const double *x, const double *uh, double *out) {
-    double *u = out, *psi = out + DS_NU;
-    ds_psi_all(x, uh, psi);
-    if (ds_min(psi, DS_M) >= DS_MARGIN && ds_within_bounds(uh)) {
+static int ds_all_finite(const double *v, int n) {
+    for (int i = 0; i < n; ++i) {
+        if (!isfinite(v[i])) return 0;
+    }
+    return 1;
+}
+
+/* Shield at state s (DS_NS) for candidate uh. out = [u (NU), psi_r^i (M), min psi (1)]. */
+int ds_filter(const double *s, const double *uh, double *out) {
+    double *u = out, *psi = out + DS_NU, *pmin = out + DS_NU + DS_M;
+    if (!ds_all_finite(s, DS_NS)) return 5;
+    if (!ds_all_finite(uh, DS_NU)) return 4;
+    ds_psi_all(s, uh, psi);
+    *pmin = ds_min(psi, DS_M);
+    if (*pmin >= DS_MARGIN && ds_within_bounds(uh)) {
         memcpy(u, uh, sizeof(double) * DS_NU);
         return 0;
     }
 #if DS_SCALAR_SOLVER
-    int have = ds_scalar_solve(x, uh[0], u);
-    ds_psi_all(x, u, psi);
-    if (have && ds_min(psi, DS_M) >= DS_MARGIN - DS_TOL && ds_within_bounds(u)) return 1;
+    int have = ds_scalar_solve(s, uh[0], u);
+    ds_psi_all(s, u, psi);
+    *pmin = ds_min(psi, DS_M);
+    if (have && *pmin >= DS_MARGIN - DS_TOL && ds_within_bounds(u)) return 1;
     return 3;
 #else
     memcpy(u, uh, sizeof(double) * DS_NU);
@@ -339,6 +362,7 @@ int ds_filter(const double *x, const double *uh, double *out) {
 #endif
 }
 
+#if DS_HAS_STEP
 /* x_hat (eq. 18) from the measured x and the buffer (NU x TAU, column-major, oldest first). */
 void ds_predict_state(const double *x, const double *buf, double *xhat) {
     ds_arg[0] = x;
@@ -358,48 +382,117 @@ void ds_push(double *buf, const double *u) {
 #endif
 }
 
+static void ds_model_step(const double *x, const double *u, double *xn) {
+    ds_arg[0] = x;
+    ds_arg[1] = u;
+    ds_res[0] = xn;
+    ds_f(ds_arg, ds_res, ds_iw, ds_w, 0);
+}
+
+static double ds_levels_min(const double *x) {
+    double out;
+    ds_arg[0] = x;
+    ds_res[0] = &out;
+    ds_levels(ds_arg, ds_res, ds_iw, ds_w, 0);
+    return out;
+}
+
+#define DS_BUF (DS_NU * (DS_TAU > 0 ? DS_TAU : 1))
+#define DS_OUT (2 * DS_NU + DS_NX + DS_M + 1)
+#define DS_FOUT (DS_NU + DS_M + 1)
+
 #if DS_HAS_NOMINAL
-/* One controller step (Steps 3-5): out = [u (NU), u_H (NU), x_hat (NX), psi_r^i (M)].
- * The buffer is updated in place when the step is certified (status 0 or 1). */
-int ds_step(const double *x, double *buf, double *out) {
-    double *xhat = out + 2 * DS_NU, *uh = out + DS_NU;
-    double filt[DS_NU + DS_M];
-    ds_predict_state(x, buf, xhat);
+static int ds_nominal_at(const double *xhat, double *uh) {
     ds_arg[0] = xhat;
     ds_res[0] = uh;
     ds_nominal(ds_arg, ds_res, ds_iw, ds_w, 0);
-    for (int i = 0; i < DS_NU; ++i) {
-        if (!isfinite(uh[i])) return 4;
-    }
+    return ds_all_finite(uh, DS_NU);
+}
+
+#endif
+
+/* Step 3 alone: out's x_hat = prediction from x and buf. Status 0, or 5 if not finite. */
+int ds_begin(const double *x, const double *buf, double *out) {
+    double *xhat = out + 2 * DS_NU;
+    if (!ds_all_finite(x, DS_NX)) return 5;
+    ds_predict_state(x, buf, xhat);
+    return ds_all_finite(xhat, DS_NX) ? 0 : 5;
+}
+
+/* Step 5 after a nominal input computed elsewhere: filter out's u_H (at out's x_hat, or at
+ * [x, buf] for the augmented system), write u and psi, push u into buf when certified. */
+int ds_finish(const double *x, double *buf, double *out) {
+    double *uh = out + DS_NU, *xhat = out + 2 * DS_NU;
+    double filt[DS_FOUT];
+    if (!ds_all_finite(uh, DS_NU)) return 4;
+#if DS_AUGMENTED
+    double s[DS_NS];
+    memcpy(s, x, sizeof(double) * DS_NX);
+    memcpy(s + DS_NX, buf, sizeof(double) * DS_NU * DS_TAU);
+    (void)xhat;
+    int status = ds_filter(s, uh, filt);
+#else
+    (void)x;
     int status = ds_filter(xhat, uh, filt);
+#endif
     memcpy(out, filt, sizeof(double) * DS_NU);
-    memcpy(out + 2 * DS_NU + DS_NX, filt + DS_NU, sizeof(double) * DS_M);
+    memcpy(out + 2 * DS_NU + DS_NX, filt + DS_NU, sizeof(double) * (DS_M + 1));
     if (status <= 1) ds_push(buf, out);
     return status;
 }
-#endif
 
 #if DS_HAS_NOMINAL
-#define DS_BUF (DS_NU * (DS_TAU > 0 ? DS_TAU : 1))
-#define DS_OUT (2 * DS_NU + DS_NX + DS_M)
-/* ds_step for n rollouts at once (X: n x NX, BUF: n x DS_BUF, OUT: n x DS_OUT, row-major);
- * rollouts with alive[k] == 0 are skipped. status[k] receives ds_step's status. */
+/* One controller step (Steps 3-5). out = [u, u_H, x_hat, psi_r^i, min psi] (see above).
+ * The buffer is updated in place when the step is certified (status 0 or 1). */
+int ds_step(const double *x, double *buf, double *out) {
+    int status = ds_begin(x, buf, out);
+    if (status) return status;
+    if (!ds_nominal_at(out + 2 * DS_NU, out + DS_NU)) return 4;
+    return ds_finish(x, buf, out);
+}
+
+/* ds_step for n rollouts (X: n x NX, BUF: n x DS_BUF, OUT: n x DS_OUT, row-major); rollouts
+ * with alive[k] == 0 are skipped. status[k] receives ds_step's status. */
 void ds_step_batch(int n, const double *X, double *BUF, double *OUT, int *status,
                    const int *alive) {
     for (int k = 0; k < n; ++k) {
         if (alive[k]) status[k] = ds_step(X + k * DS_NX, BUF + k * DS_BUF, OUT + k * DS_OUT);
     }
 }
+
+#if !DS_AUGMENTED
+/* Step 2: inputs (NU x CHAIN, column-major) u(-CHAIN..-1), each the shielded nominal input at
+ * the state the model reaches from x0 after the earlier ones, so that [x0, inputs] lies in
+ * C_hat_tau (eq. 15). Status 0 when all are certified; 6 when x0 is not in C_hat; 3, 4 or 5
+ * as ds_filter/ds_step (inputs then holds the chain up to the failing input). */
+int ds_reset(const double *x0, double *inputs) {
+    double x[DS_NX], xn[DS_NX], uh[DS_NU], filt[DS_FOUT];
+    if (!ds_all_finite(x0, DS_NX)) return 5;
+    if (!(ds_levels_min(x0) >= 0.0)) return 6;
+    memcpy(x, x0, sizeof(double) * DS_NX);
+    for (int k = 0; k < DS_CHAIN; ++k) {
+        if (!ds_nominal_at(x, uh)) return 4;
+        int status = ds_filter(x, uh, filt);
+        memcpy(inputs + k * DS_NU, filt, sizeof(double) * DS_NU);
+        if (status > 1) return status == 2 ? 2 : (status == 5 ? 5 : 3);
+        ds_model_step(x, filt, xn);
+        memcpy(x, xn, sizeof(double) * DS_NX);
+    }
+    return 0;
+}
+
+/* ds_reset for n initial states (X0: n x NX; INPUTS: n x NU*CHAIN). */
+void ds_reset_batch(int n, const double *X0, double *INPUTS, int *status) {
+    for (int k = 0; k < n; ++k) {
+        status[k] = ds_reset(X0 + k * DS_NX, INPUTS + k * DS_NU * (DS_CHAIN > 0 ? DS_CHAIN : 1));
+    }
+}
+#endif
 #endif
 
 /* The model's step and min_i h_i over n states (row-major), for vectorised rollouts. */
 void ds_f_batch(int n, const double *X, const double *U, double *XN) {
-    for (int k = 0; k < n; ++k) {
-        ds_arg[0] = X + k * DS_NX;
-        ds_arg[1] = U + k * DS_NU;
-        ds_res[0] = XN + k * DS_NX;
-        ds_f(ds_arg, ds_res, ds_iw, ds_w, 0);
-    }
+    for (int k = 0; k < n; ++k) ds_model_step(X + k * DS_NX, U + k * DS_NU, XN + k * DS_NX);
 }
 
 void ds_h_batch(int n, const double *X, double *H) {
@@ -409,3 +502,4 @@ void ds_h_batch(int n, const double *X, double *H) {
         ds_h(ds_arg, ds_res, ds_iw, ds_w, 0);
     }
 }
+#endif

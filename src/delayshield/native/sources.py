@@ -1,0 +1,198 @@
+"""C sources of a compiled artefact: CasADi-generated functions plus the handwritten runtime.
+
+:func:`generate_sources` turns a :class:`~delayshield.native.spec.FilterSpec` or
+:class:`~delayshield.native.spec.StepSpec` into ``{filename: text}``; :func:`export_c`
+writes them to a folder for embedding (firmware); :func:`source_key` is the hash that names
+the build in the cache and is compiled into the library's signature.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import tempfile
+from importlib import resources
+from pathlib import Path
+
+import casadi as ca
+
+from ..errors import InvalidInputError
+from .spec import FilterSpec, StepSpec
+
+__all__ = ["SIGNATURE_VERSION", "export_c", "generate_sources", "signature_text", "source_key"]
+
+SIGNATURE_VERSION = 2
+"""Bumped whenever the runtime's interface (layouts, status codes) changes."""
+
+
+def _c_double(v: float) -> str:
+    if math.isinf(v):
+        return "INFINITY" if v > 0 else "(-INFINITY)"
+    if math.isnan(v):
+        raise InvalidInputError("a compiled constant must not be NaN")
+    return repr(float(v))
+
+
+def _generate_model(funcs: list[ca.Function]) -> tuple[str, str]:
+    """``ds_model.c`` and ``ds_model.h`` from CasADi's code generator."""
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = ca.CodeGenerator("ds_model.c", {"with_header": True})
+        for fn in funcs:
+            gen.add(fn)
+        gen.generate(tmp + os.sep)
+        return (Path(tmp) / "ds_model.c").read_text(), (Path(tmp) / "ds_model.h").read_text()
+
+
+def _renamed(fn: ca.Function, name: str) -> ca.Function:
+    """``fn`` under the C name ``name`` (a wrapper; CasADi names the generated symbol)."""
+    sym = ca.SX.sym if fn.is_a("SXFunction") else ca.MX.sym
+    args = [sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
+    return ca.Function(name, args, fn.call(args))
+
+
+def _dims(spec: FilterSpec | StepSpec) -> dict[str, int | str]:
+    flt = spec.filter if isinstance(spec, StepSpec) else spec
+    step = spec if isinstance(spec, StepSpec) else None
+    return {
+        "ns": flt.n_s, "nu": flt.n_u, "m": flt.m,
+        "nx": step.n_x if step else flt.n_s,
+        "tau": step.horizon if step else 0,
+        "chain": step.chain if step else 0,
+        "mode": step.label if step else "filter",
+    }
+
+
+def signature_text(spec: FilterSpec | StepSpec, key: str) -> str:
+    """The text ``ds_signature()`` of the library built from ``spec`` returns."""
+    d = _dims(spec)
+    return (f"delayshield-native v{SIGNATURE_VERSION} key={key} nx={d['nx']} ns={d['ns']} "
+            f"nu={d['nu']} tau={d['tau']} chain={d['chain']} m={d['m']} mode={d['mode']}")
+
+
+def source_key(sources: dict[str, str], build: tuple[str, ...] = ()) -> str:
+    """SHA-256 (hex) of the sources (all files except the signature) and the build command."""
+    digest = hashlib.sha256()
+    for name in sorted(sources):
+        if name == "ds_signature.c":
+            continue
+        digest.update(name.encode() + b"\0" + sources[name].encode() + b"\0")
+    digest.update("\0".join(build).encode())
+    return digest.hexdigest()
+
+
+def signature_source(text: str) -> str:
+    """``ds_signature.c``: the function that returns ``text``."""
+    escaped = text.replace("\\", "\\\\").replace('"', '\\"')
+    return ("/* delayshield: signature of this build, checked after loading */\n"
+            f'const char *ds_signature(void) {{ return "{escaped}"; }}\n')
+
+
+def generate_sources(spec: FilterSpec | StepSpec) -> dict[str, str]:
+    """C sources of the compiled filter or step: ``{filename: text}``.
+
+    Files: ``ds_model.c``/``ds_model.h`` (CasADi-generated functions), ``ds_config.h``
+    (dimensions, bounds, margin, tolerance, solver settings), ``ds_runtime.c`` (pass-through
+    test, exact scalar solver, ``ds_filter``; with a step: ``ds_predict_state``, ``ds_push``,
+    ``ds_step``, ``ds_reset`` and their batched forms) and ``ds_shield.h`` (the public C
+    interface). :func:`export_c` writes them; the build cache adds ``ds_signature.c``.
+    """
+    step = spec if isinstance(spec, StepSpec) else None
+    flt = step.filter if step is not None else spec
+    assert isinstance(flt, FilterSpec)
+    funcs = [_renamed(flt.psi, "ds_psi"), _renamed(flt.psi_min, "ds_psi_min")]
+    block = 1
+    scalar = flt.scalar
+    if scalar is not None and scalar.block is not None and scalar.block_size > 1:
+        block = scalar.block_size
+        funcs.append(_renamed(scalar.block, "ds_psi_block"))
+    funcs.extend(flt.extra)
+    has_nominal = False
+    if step is not None:
+        x = ca.SX.sym("x", step.n_x)
+        buf = ca.SX.sym("buf", flt.n_u, max(step.horizon, 1))
+        z = x
+        for k in range(step.horizon):
+            z = step.model(z, buf[:, k])
+        funcs.append(ca.Function("ds_predict", [x, buf], [z]))
+        funcs.append(_renamed(step.model, "ds_f"))
+        funcs.append(_renamed(step.h_min, "ds_h"))
+        funcs.append(_renamed(step.levels_min, "ds_levels"))
+        if step.nominal is not None:
+            has_nominal = True
+            funcs.append(_renamed(step.nominal, "ds_nominal"))
+    model_c, model_h = _generate_model(funcs)
+    sz = {name: max(getattr(fn, f"sz_{name}")() for fn in funcs)
+          for name in ("arg", "res", "iw", "w")}
+    d = _dims(spec)
+    n_u = flt.n_u
+    config = "\n".join([
+        "/* delayshield: generated configuration */",
+        "#ifndef DS_CONFIG_H", "#define DS_CONFIG_H", "#include <math.h>",
+        f"#define DS_NX {d['nx']}", f"#define DS_NS {d['ns']}", f"#define DS_NU {n_u}",
+        f"#define DS_TAU {d['tau']}", f"#define DS_CHAIN {d['chain']}", f"#define DS_M {flt.m}",
+        f"#define DS_MARGIN {_c_double(flt.margin)}", f"#define DS_TOL {_c_double(flt.tol)}",
+        f"#define DS_HAS_STEP {int(step is not None)}",
+        f"#define DS_HAS_NOMINAL {int(has_nominal)}",
+        f"#define DS_AUGMENTED {int(step is not None and step.shield_state == 'augmented')}",
+        f"#define DS_SCALAR_SOLVER {int(scalar is not None)}",
+        f"#define DS_GRID {scalar.grid_points if scalar is not None else 4}",
+        f"#define DS_BLOCK {block}",
+        f"#define DS_RADIUS {_c_double(scalar.search_radius if scalar is not None else 1.0)}",
+        *(f"#define DS_SZ_{k.upper()} {v}" for k, v in sz.items()),
+        f"static const double DS_LB[{n_u}] = {{{', '.join(_c_double(v) for v in flt.lower)}}};",
+        f"static const double DS_UB[{n_u}] = {{{', '.join(_c_double(v) for v in flt.upper)}}};",
+        "#endif", "",
+    ])
+    runtime = resources.files("delayshield.native").joinpath("runtime.c").read_text()
+    api = "\n".join([
+        "/* delayshield: native shield interface (see ds_runtime.c for layouts and status) */",
+        "#ifndef DS_SHIELD_H", "#define DS_SHIELD_H",
+        "const char *ds_signature(void);",
+        "int ds_filter(const double *s, const double *uh, double *out);",
+        *([
+            "void ds_predict_state(const double *x, const double *buf, double *xhat);",
+            "void ds_push(double *buf, const double *u);",
+            "int ds_begin(const double *x, const double *buf, double *out);",
+            "int ds_finish(const double *x, double *buf, double *out);",
+            "int ds_reset(const double *x0, double *inputs);",
+        ] if step is not None else []),
+        *(["int ds_step(const double *x, double *buf, double *out);"] if has_nominal else []),
+        "#endif", "",
+    ])
+    return {"ds_model.c": model_c, "ds_model.h": model_h, "ds_config.h": config,
+            "ds_runtime.c": runtime, "ds_shield.h": api}
+
+
+def export_c(spec: FilterSpec | StepSpec, path: str | Path) -> list[Path]:
+    """Write the C sources of ``spec`` (plus ``ds_signature.c``) to the folder ``path``.
+
+    Compile them with, e.g., ``cc -O2 -c ds_model.c ds_runtime.c ds_signature.c`` and call
+    ``ds_step(x, buf, out)`` (symbolic nominal) or ``ds_filter(s, u_H, out)`` from your
+    code; ``ds_shield.h`` declares them and ``ds_runtime.c`` documents the layouts.
+
+    Returns
+    -------
+    list of Path
+        The written files.
+
+    Raises
+    ------
+    InvalidInputError
+        If ``path`` exists and is not a folder.
+    """
+    target = Path(path)
+    if str(path) == "":
+        raise InvalidInputError("export_c needs a folder path, got ''")
+    if target.exists() and not target.is_dir():
+        raise InvalidInputError(f"export_c needs a folder, but {str(target)!r} is a file")
+    target.mkdir(parents=True, exist_ok=True)
+    sources = generate_sources(spec)
+    key = source_key(sources)
+    sources["ds_signature.c"] = signature_source(signature_text(spec, key))
+    written = []
+    for name, text in sources.items():
+        p = target / name
+        p.write_text(text)
+        written.append(p)
+    return written
