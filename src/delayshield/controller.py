@@ -276,6 +276,7 @@ class ShieldedController:
         self._ready = False
         self._nominal_checked = False
         self._fused = False
+        self._fast: Callable[[Any], ControlStep] | None = None
         self._bind_buffers()
 
     # ------------------------------------------------------------------ set-up
@@ -447,6 +448,8 @@ class ShieldedController:
             If the chain has no permissive input at some step.
         """
         x = as_vector(x0, self.system.n_x, "x0")
+        self._ready = False
+        self._fast = None
         self.shield.reset()
         if self.filter_shield is not self.shield:
             self.filter_shield.reset()
@@ -473,6 +476,7 @@ class ShieldedController:
         if call is None:
             self.filter_shield.warm_up()
         self._ready = True
+        self._fast = self._make_fast_step() if self._fused else None
         return inputs
 
     def _after_chain(self, x0: FloatArray, inputs: FloatArray) -> None:
@@ -495,27 +499,24 @@ class ShieldedController:
             If ``x`` has the wrong shape or is not finite; :class:`NonFiniteError` if the
             prediction or the nominal input is not finite.
         """
+        fast = self._fast
+        if fast is not None:
+            return fast(x)
         if not self._ready:
             raise InvalidInputError("call reset(x0) before step(x)")
-        xv = x if (x.__class__ is np.ndarray and x.dtype == _F64 and x.shape == self._shape_x
-                   ) else as_vector(x, self.system.n_x, "x")
+        xv = as_vector(x, self.system.n_x, "x")
         call = self.compiled
         if call is None:
-            return self._python_step(as_vector(xv, self.system.n_x, "x"))
-        if self._fused:
+            return self._python_step(xv)
+        with call.lock:
+            call.x[:] = xv
+            status = call.cbegin(call.ptr_x, self._ptr_buf, call.ptr_out_step)
+        if status == 0:
+            out = call.out_step
+            uh = self.nominal_input(out[self._sx].copy())
             with call.lock:
-                call.x[:] = xv
-                status = call.cstep(call.ptr_x, self._ptr_buf, call.ptr_out_step)
-        else:
-            with call.lock:
-                call.x[:] = xv
-                status = call.cbegin(call.ptr_x, self._ptr_buf, call.ptr_out_step)
-            if status == 0:
-                out = call.out_step
-                uh = self.nominal_input(out[self._sx].copy())
-                with call.lock:
-                    out[self._suh] = uh
-                    status = call.cfinish(call.ptr_x, self._ptr_buf, call.ptr_out_step)
+                out[self._suh] = uh
+                status = call.cfinish(call.ptr_x, self._ptr_buf, call.ptr_out_step)
         if status <= STATUS_MODIFIED:
             o = call.out_step.copy()
             if self.horizon != self.delay:
@@ -523,6 +524,32 @@ class ShieldedController:
             return ControlStep(o[self._su], o[self._suh], o[self._sx],
                                status == STATUS_MODIFIED, True, float(o[self._ipsi]))
         return self._native_other(status, xv)
+
+    def _make_fast_step(self) -> Callable[[Any], ControlStep]:
+        """The fused native step with everything it needs bound as locals (the hot path)."""
+        call = self.compiled
+        assert call is not None
+        lock, xbuf, cstep, out = call.lock, call.x, call.cstep, call.out_step
+        px, pb, po = call.ptr_x, self._ptr_buf, call.ptr_out_step
+        su, suh, sx, ipsi = self._su, self._suh, self._sx, self._ipsi
+        shape, n_x, ndarray, f64 = self._shape_x, self.system.n_x, np.ndarray, _F64
+        record = self.predictor.push_validated if self.horizon != self.delay else None
+        make, other, modified = ControlStep, self._native_other, STATUS_MODIFIED
+
+        def fast_step(x: Any) -> ControlStep:
+            if x.__class__ is not ndarray or x.dtype != f64 or x.shape != shape:
+                x = as_vector(x, n_x, "x")
+            with lock:
+                xbuf[:] = x
+                status = cstep(px, pb, po)
+            if status <= modified:
+                o = out.copy()
+                if record is not None:
+                    record(o[su])
+                return make(o[su], o[suh], o[sx], status == modified, True, float(o[ipsi]))
+            return other(status, x)
+
+        return fast_step
 
     def _native_other(self, status: int, xv: FloatArray) -> ControlStep:
         call = self.compiled
@@ -614,9 +641,9 @@ class SafeController(ShieldedController):
         call (predict, nominal, shield, push); otherwise the nominal runs in Python between
         two native calls. ``True`` raises :class:`~delayshield.errors.TracingError` where
         ``"auto"`` falls back; ``False`` never traces: use it for a nominal with internal
-        state (a counter, a warm-started solver), which a trace would freeze. A ``casadi.Function`` nominal is used
-        symbolically unless it contains a solver or other black box (an IPOPT MPC), which is
-        called from Python.
+        state (a counter, a warm-started solver), which a trace would freeze. A
+        ``casadi.Function`` nominal is used symbolically unless it contains a solver or
+        other black box (an IPOPT MPC), which is called from Python.
 
     Examples
     --------

@@ -12,7 +12,7 @@ It knows nothing of shields or controllers: :meth:`delayshield.Shield.compile` a
 :class:`delayshield.SafeController` hand it specs.
 """
 
-from .cache import CFLAGS, NativeLibrary, cache_dir, find_compiler, load_library
+from .cache import CFLAGS, NativeLibrary, build_library, cache_dir, find_compiler, load_library
 from .caller import (
     STATUS_BAD_NOMINAL,
     STATUS_BAD_STATE,
@@ -42,6 +42,7 @@ __all__ = [
     "ScalarSearchSpec",
     "StepCall",
     "StepSpec",
+    "build_library",
     "cache_dir",
     "export_c",
     "find_compiler",

@@ -43,7 +43,8 @@ from pathlib import Path
 from ..errors import CompilerNotFoundError, NativeLibraryError
 from .sources import signature_source, source_key
 
-__all__ = ["CFLAGS", "NativeLibrary", "cache_dir", "find_compiler", "load_library"]
+__all__ = ["CFLAGS", "NativeLibrary", "build_library", "cache_dir", "find_compiler",
+           "load_library"]
 
 CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99")
 _C_FILES = ("ds_model.c", "ds_runtime.c", "ds_signature.c")
@@ -280,6 +281,39 @@ def _open(path: Path, expected: str, key: str) -> NativeLibrary:
     return NativeLibrary(path, key, got, cdll)
 
 
+def _prepared(sources: dict[str, str], signature: str,
+              compiler: str | None) -> tuple[str, str, str, dict[str, str]]:
+    cc = compiler or find_compiler()
+    if cc is None:
+        raise CompilerNotFoundError(
+            "no C compiler found (looked for $CC, cc, gcc, clang); the compiled backend needs one")
+    key = source_key(sources, (cc, *CFLAGS))
+    expected = signature.format(key=key)
+    return cc, key, expected, {**sources, "ds_signature.c": signature_source(expected)}
+
+
+def build_library(sources: dict[str, str], signature: str, *,
+                  compiler: str | None = None) -> Path:
+    """Make sure a verified build of ``sources`` is in the cache; return its path.
+
+    Nothing is loaded (for tools and tests that inspect the cache). Arguments and errors as
+    :func:`load_library`; a cache that fails the provenance checks raises
+    :class:`~delayshield.errors.NativeLibraryError` here instead of being worked around.
+    """
+    cc, key, _, full = _prepared(sources, signature, compiler)
+    folder = cache_dir()
+    try:
+        _prepare_folder(folder)
+        name = f"ds_{key[:32]}"
+        lib, manifest = folder / f"{name}.so", folder / f"{name}.json"
+        with _file_lock(folder / f"{name}.lock"):
+            if not _verify(lib, manifest, key).ok:
+                _build(folder, key, full, cc, lib, manifest)
+        return lib
+    except (_Insecure, OSError) as exc:
+        raise NativeLibraryError(f"the native build cache {folder} cannot be used: {exc}") from None
+
+
 def load_library(sources: dict[str, str], signature: str, *,
                  compiler: str | None = None) -> NativeLibrary:
     """Build (or find in the verified cache) and load the library of ``sources``.
@@ -302,13 +336,7 @@ def load_library(sources: dict[str, str], signature: str, *,
         If the cache folder cannot be used (named in the message), the build fails, or the
         built library fails its checks.
     """
-    cc = compiler or find_compiler()
-    if cc is None:
-        raise CompilerNotFoundError(
-            "no C compiler found (looked for $CC, cc, gcc, clang); the compiled backend needs one")
-    key = source_key(sources, (cc, *CFLAGS))
-    expected = signature.format(key=key)
-    full = {**sources, "ds_signature.c": signature_source(expected)}
+    cc, key, expected, full = _prepared(sources, signature, compiler)
     with _LOADED_GUARD:
         folder = cache_dir()
         cached = _LOADED.get((str(folder), key))
