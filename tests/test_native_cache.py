@@ -107,7 +107,6 @@ def test_cache_folder_is_private_and_builds_carry_a_manifest(cache, paper):
 @as_root
 def test_planted_library_owned_by_another_user_is_never_loaded(cache, paper, tmp_path):
     lib = _built(paper)
-    sources, signature = _spec_sources(paper)
     _evil_library(lib, "anything")
     # a manifest that matches the planted bytes, so only provenance can refuse it
     manifest = lib.with_suffix(".json")
