@@ -8,8 +8,14 @@ cbf = unicycle.make_barrier(system)
 
 # [modes]
 tau = 2
-for mode in ("compensated", "uncompensated", "augmented", "no_shield"):
-    controller = ds.SafeController(system, cbf, unicycle.nominal, delay=tau, mode=mode)
+controllers = {
+    "compensated": ds.SafeController(system, cbf, unicycle.nominal, delay=tau),
+    "uncompensated": ds.SafeController(system, cbf, unicycle.nominal, delay=tau,
+                                       mode="uncompensated"),
+    "augmented": ds.AugmentedController(system, cbf, unicycle.nominal, delay=tau),
+    "no_shield": ds.UnshieldedController(system, cbf, unicycle.nominal, delay=tau),
+}
+for mode, controller in controllers.items():
     traj = ds.simulate(system, controller, unicycle.X0, steps=600, delay=tau)
     print(f"{mode:13} {traj.stop_reason:19} steps={traj.steps:3} min_h={traj.min_h:+.3f} "
           f"first_unsafe={traj.first_unsafe_step}")

@@ -37,7 +37,7 @@ def nominal(x):
 
 # [controller]
 tau = 2
-controller = ds.SafeController(system, [upper, lower], nominal, delay=tau, trace_nominal=True)
+controller = ds.SafeController(system, [upper, lower], nominal, delay=tau)
 # [/controller]
 
 # [simulate]

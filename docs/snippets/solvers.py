@@ -70,7 +70,7 @@ print(shield.filter([-1.2, 0.05, 0.0], [0.0]).u)        # [-5.]
 # [/custom]
 
 # [compiled]
-controller = ds.SafeController(system, cbf, unicycle.nominal, delay=1, trace_nominal=True)
+controller = ds.SafeController(system, cbf, unicycle.nominal, delay=1)
 print(controller.backend)            # compiled (python if no C compiler is found)
 with tempfile.TemporaryDirectory() as folder:
     files = controller.export_c(folder)

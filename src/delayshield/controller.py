@@ -202,7 +202,7 @@ def initial_inputs(
 class ShieldedController:
     """Machinery shared by :class:`SafeController` and the baselines (not used directly).
 
-    Subclasses say where the shield acts (:meth:`_make_filter_shield`), how far the
+    Subclasses say where the shield acts (the shield they filter with), how far the
     compiled predictor looks ahead (:attr:`horizon`) and what their shield state is
     (``"predicted"`` or ``"augmented"``).
     """
@@ -258,7 +258,8 @@ class ShieldedController:
         self.nominal_function = self._symbolic_nominal(
             nominal, False if trace_nominal == "auto" and backend == "python" else trace_nominal)
         self.filter_shield = self._make_filter_shield()
-        """The shield that filters: :attr:`shield`, or the augmented one of the baseline."""
+        """The shield that filters each step (``shield``, or the augmented one of the
+        baseline)."""
         self.compiled: StepCall | None = None
         """The compiled step (library, buffers, named views), or None on the Python path."""
         self.compiled_filter: CompiledFilter | None = None
@@ -282,7 +283,7 @@ class ShieldedController:
     # ------------------------------------------------------------------ set-up
     @property
     def horizon(self) -> int:
-        """Prediction steps of the compiled predictor (``delay``; 0 when uncompensated)."""
+        """Prediction steps of the compiled predictor (``delay`` here)."""
         return self.delay
 
     def _make_filter_shield(self) -> Shield:
@@ -290,7 +291,7 @@ class ShieldedController:
 
     @property
     def nominal_mode(self) -> Literal["fused", "python", "pending"]:
-        """How the nominal runs: ``"fused"`` into the native step (traced, checked against
+        """How the nominal runs, ``"fused"`` into the native step (traced, checked against
         the Python call), ``"python"`` between native calls or on the Python path, or
         ``"pending"`` until the first ``reset`` checks the traced nominal."""
         if self.nominal_function is not None and not self._nominal_checked:
@@ -681,7 +682,7 @@ class SafeController(ShieldedController):
 
     @property
     def horizon(self) -> int:
-        """Prediction steps: ``delay`` when compensated, 0 when uncompensated."""
+        """Prediction steps of the compiled predictor (``delay`` when compensated, else 0)."""
         return self.delay if self.mode == "compensated" else 0
 
 

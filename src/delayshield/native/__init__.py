@@ -8,7 +8,7 @@
   SHA-256 manifests, atomic builds, a signature checked after loading);
 * :mod:`~delayshield.native.caller`: thin callers with named output views.
 
-It knows nothing of shields or controllers: :meth:`delayshield.Shield.compile` and
+It knows nothing of shields or controllers: :meth:`delayshield.shield.Shield.compile` and
 :class:`delayshield.SafeController` hand it specs.
 """
 

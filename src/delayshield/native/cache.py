@@ -209,7 +209,7 @@ def _build(folder: Path, key: str, sources: dict[str, str], compiler: str,
 class NativeLibrary:
     """A loaded, verified native library (one per path and process) and its lock.
 
-    Its work memory is static, so every call into it must hold :attr:`lock`.
+    Its work memory is static, so every call into it must hold ``lock``.
 
     Attributes
     ----------

@@ -64,7 +64,7 @@ class FilterCall:
     out : (n_u + m + 1,) ndarray
         Output buffer of the last call.
     layout : dict of slice
-        ``{"u", "psi", "psi_min"}`` positions in :attr:`out`.
+        ``{"u", "psi", "psi_min"}`` positions in ``out``.
     """
 
     def __init__(self, spec: FilterSpec, compiler: str | None = None,
@@ -81,14 +81,14 @@ class FilterCall:
         self.lock = self.library.lock
 
     def __call__(self, s: FloatArray, uh: FloatArray) -> int:
-        """Run ``ds_filter(s, uh)``; the answer is in :attr:`out`. Returns the status."""
+        """Run ``ds_filter(s, uh)``; the answer is in ``out``. Returns the status."""
         with self.lock:
             self.s[:] = s
             self.uh[:] = uh
             return int(self.cfunc(self.ptr_s, self.ptr_uh, self.ptr_out))
 
     def view(self, name: str) -> FloatArray:
-        """The named part of :attr:`out` (a view)."""
+        """The named part of ``out`` (a view)."""
         return self.out[self.layout[name]]
 
     def external(self, name: str) -> Any:
@@ -104,7 +104,7 @@ class StepCall(FilterCall):
     Attributes
     ----------
     out_step : (2 n_u + n_x + m + 1,) ndarray
-        Output buffer of :meth:`step`; :attr:`step_layout` names its parts
+        Output buffer of :meth:`step`; ``step_layout`` names its parts
         ``{"u", "u_nominal", "x_predicted", "psi", "psi_min"}``.
     buffer_size : int
         Doubles in one input buffer (``n_u * max(horizon, 1)``).
@@ -148,11 +148,11 @@ class StepCall(FilterCall):
         self.xhat = np.zeros(n_x)
 
     def step_view(self, name: str) -> FloatArray:
-        """The named part of :attr:`out_step` (a view)."""
+        """The named part of ``out_step`` (a view)."""
         return self.out_step[self.step_layout[name]]
 
     def step(self, x: FloatArray, buf: FloatArray) -> int:
-        """``ds_step``: one whole controller step; the result in :attr:`out_step`.
+        """``ds_step``: one whole controller step; the result in ``out_step``.
 
         ``buf`` (``buffer_size`` doubles, C- or Fortran-contiguous) is updated in place on
         status 0 or 1.
@@ -162,7 +162,7 @@ class StepCall(FilterCall):
             return int(self.cstep(self.ptr_x, buf.ctypes.data, self.ptr_out_step))
 
     def reset(self, x0: FloatArray) -> int:
-        """``ds_reset``: Step 2 from ``x0``; the chain in :attr:`inputs` (oldest first)."""
+        """``ds_reset``: Step 2 from ``x0``; the chain in ``inputs`` (oldest first)."""
         with self.lock:
             self.x[:] = x0
             return int(self._reset(self.ptr_x, self.ptr_inputs))
