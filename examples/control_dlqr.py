@@ -38,8 +38,9 @@ def lqr(x):
 
 barrier = ds.HighOrderCBF(system, lambda x: x[0] ** 2 + x[1] ** 2 - 1.0, alphas=[0.5, 0.5])
 x0 = [-5.5, 0.5, 0.0]
-for mode in ("no_shield", "compensated"):
-    controller = ds.SafeController(system, barrier, lqr, delay=TAU, mode=mode)
+controllers = {"no_shield": ds.UnshieldedController(system, barrier, lqr, delay=TAU),
+               "compensated": ds.SafeController(system, barrier, lqr, delay=TAU)}
+for mode, controller in controllers.items():
     traj = ds.simulate(system, controller, x0=x0, steps=400, delay=TAU)
     s = traj.summary()
     print(f"{mode:>12}: safe={traj.is_safe}, min h={s['min_h']:.4f}, shield active "
