@@ -61,6 +61,8 @@ def _to_sx(value: Any) -> ca.SX:
     if isinstance(value, ca.DM):
         return ca.SX(ca.vec(value))
     if isinstance(value, ca.MX):
+        if ca.symvar(value):
+            raise _ReturnedMX(value)
         raise TracingError("user functions must not return CasADi MX expressions; use SX or numpy")
     if isinstance(value, numbers.Real):
         return ca.SX(float(value))
@@ -119,11 +121,17 @@ def trace(
             with numpy_mode(mode):
                 out = _to_sx(fn(*args))
             break
+        except _ReturnedMX as exc:
+            raise _free_symbol_error(what, _mx_names(exc.value)) from None
         except TracingError:
             raise
         except Exception as exc:  # user code: any failure means "retry, then report"
             errors.append(f"{type(exc).__name__}: {exc}")
     if out is None:
+        if any("MX" in e for e in errors):
+            names = _free_mx_symbols(fn, symbols)
+            if names:
+                raise _free_symbol_error(what, names) from None
         raise TracingError(
             f"could not trace {what} with CasADi symbols ({'; '.join(errors)}). Write it with "
             "arithmetic and numpy or casadi functions (np.cos or ca.cos, not math.cos), "
@@ -131,11 +139,57 @@ def trace(
         )
     if out.numel() != n_out:
         raise TracingError(f"{what} must return {n_out} value(s), got {out.numel()}")
-    _reject_nan_constants(out, symbols, what)
-    free = [s for s in ca.symvar(out) if not any(ca.depends_on(s, sym) for sym in symbols)]
+    # before anything builds a ca.Function, which raises CasADi's RuntimeError on free symbols
+    known = {s.element_hash() for sym in symbols for s in ca.symvar(sym)}
+    free = [s.name() for s in ca.symvar(out) if s.element_hash() not in known]
     if free:
-        raise TracingError(f"{what} depends on unknown symbols {free}")
+        raise _free_symbol_error(what, free)
+    _reject_nan_constants(out, symbols, what)
     return out
+
+
+class _ReturnedMX(TracingError):
+    """A traced function returned an MX expression (carried to name its free symbols)."""
+
+    def __init__(self, value: ca.MX) -> None:
+        super().__init__("user functions must not return CasADi MX expressions")
+        self.value = value
+
+
+def _mx_names(value: ca.MX) -> list[str]:
+    return [s.name() for s in ca.symvar(value)]
+
+
+def _free_mx_symbols(fn: Callable[..., Any], symbols: Sequence[ca.SX]) -> list[str]:
+    """Names of the MX symbols ``fn`` brings in, found by calling it on MX arguments.
+
+    Only used to explain a failed trace: ``MX * SX`` raises a bare ``TypeError`` that does not
+    say which symbol was foreign.
+    """
+    args = [ca.MX.sym(f"_ds_arg{k}", s.numel()) for k, s in enumerate(symbols)]
+    try:
+        with numpy_mode(-1):
+            value = fn(*args)
+        if isinstance(value, (list, tuple)):
+            value = ca.vertcat(*[ca.MX(float(v)) if isinstance(v, numbers.Real) else v
+                                 for v in value])
+        if not isinstance(value, ca.MX):
+            return []
+    except Exception:  # user code: the diagnosis is best effort
+        return []
+    own = {f"_ds_arg{k}" for k in range(len(symbols))}
+    return [name for name in _mx_names(value) if name not in own]
+
+
+def _free_symbol_error(what: str, names: Sequence[str]) -> TracingError:
+    listed = ", ".join(repr(n) for n in names) if names else "(unnamed)"
+    plural = "s" if len(names) != 1 else ""
+    return TracingError(
+        f"{what} uses free CasADi symbol{plural} {listed} besides its arguments: every "
+        "quantity other than the arguments must be a number when it is traced. Pass "
+        "parameters as constants or closure variables (p = 0.3; lambda x, u: x + p * u), "
+        "not as ca.SX.sym/ca.MX.sym"
+    )
 
 
 def _reject_nan_constants(expr: ca.SX, symbols: Sequence[ca.SX], what: str) -> None:
