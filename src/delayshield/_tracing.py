@@ -25,13 +25,22 @@ import math
 import numbers
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, NoReturn
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import InvalidInputError, TracingError
+from .errors import InvalidInputError, NonFiniteError, TracingError
+
+__all__ = [
+    "FloatArray",
+    "as_nominal_output",
+    "as_nonnegative_int",
+    "as_vector",
+    "numpy_mode",
+    "trace",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -230,6 +239,105 @@ def as_vector(value: Any, n: int, name: str) -> FloatArray:
     if not np.all(np.isfinite(arr)):
         raise InvalidInputError(f"{name} must be finite, got {arr.tolist()}")
     return arr
+
+
+def as_nominal_output(raw: Any, n_u: int, name: str = "nominal(x)", *,
+                      state: FloatArray | None = None) -> FloatArray:
+    """Validate what a nominal controller (or policy) returned as a finite ``(n_u,)`` input.
+
+    This is on the per-step path: a finite ``float64`` array of shape ``(n_u,)``, a list or
+    tuple of ``n_u`` Python floats or, for ``n_u == 1``, a float take a fast path of one or
+    two microseconds.
+
+    Parameters
+    ----------
+    raw : object
+        The returned value. Accepted: a real number (for ``n_u == 1``), or an array-like of
+        real numbers (NumPy integer or float arrays, lists, tuples, ``casadi.DM``, any object
+        with ``__array__``) of shape ``(n_u,)``, ``(n_u, 1)`` or ``(1, n_u)``.
+    n_u : int
+        The input dimension.
+    name : str
+        How the messages call the function, e.g. ``"nominal(x)"``.
+    state : (n_x,) ndarray, optional
+        The state the function was called at, added to the messages.
+
+    Returns
+    -------
+    (n_u,) ndarray of float64
+        A new array (never a view of ``raw``).
+
+    Raises
+    ------
+    InvalidInputError
+        ``raw`` is ``None``, a string or bytes, a boolean, a complex number, an object that
+        is not an array of real numbers, or has the wrong shape.
+    NonFiniteError
+        ``raw`` holds NaN or an infinity (a subclass of :class:`InvalidInputError`).
+
+    Examples
+    --------
+    >>> from delayshield._tracing import as_nominal_output
+    >>> as_nominal_output(0.5, 1).tolist()
+    [0.5]
+    >>> as_nominal_output(None, 2)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    delayshield.errors.InvalidInputError: nominal(x) returned None; it must return a (2,) ...
+    """
+    # the hot paths: a finite float vector, or a finite float for a single input
+    if type(raw) is np.ndarray and raw.dtype == np.float64 and raw.shape == (n_u,):
+        # a NaN or an infinity makes the sum non-finite; a finite sum that overflowed is
+        # sorted out by the full check below
+        if math.isfinite(sum(raw.tolist())):
+            return raw.copy()
+    elif isinstance(raw, float):
+        if n_u == 1 and math.isfinite(raw):
+            return np.array([raw], dtype=np.float64)
+    elif type(raw) is list or type(raw) is tuple:
+        if len(raw) == n_u and all(type(v) is float for v in raw) and math.isfinite(sum(raw)):
+            return np.array(raw, dtype=np.float64)
+    return _nominal_slow(raw, n_u, name, state)
+
+
+
+def _nominal_slow(raw: Any, n_u: int, name: str, state: FloatArray | None) -> FloatArray:
+    """:func:`as_nominal_output` for everything but the hot paths."""
+
+    def refuse(what: str, error: type[InvalidInputError] = InvalidInputError) -> NoReturn:
+        at = "" if state is None else f" at {np.asarray(state).tolist()}"
+        raise error(f"{name} {what}{at}; it must return a ({n_u},) array of numbers")
+
+    if raw is None:
+        refuse("returned None")
+    if isinstance(raw, (str, bytes, bytearray, bool, np.bool_)):
+        refuse(f"returned {raw!r} ({type(raw).__name__})")
+    try:
+        arr = np.asarray(raw)
+    except Exception as exc:  # any __array__ or sequence protocol failure
+        refuse(f"returned a {type(raw).__name__} that is not an array of numbers ({exc})")
+    if arr.dtype == object and arr.size and all(
+            isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
+            for v in arr.flat):
+        try:
+            arr = arr.astype(float)  # e.g. [np.float32(1.0), 2] or Fraction entries
+        except OverflowError:
+            refuse(f"returned a number too large for a float ({raw!r})", NonFiniteError)
+    if arr.dtype.kind not in "fiu":
+        kind = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes",
+                "O": "objects"}.get(arr.dtype.kind, f"dtype {arr.dtype}")
+        refuse(f"returned {kind} ({raw!r}, {type(raw).__name__})")
+    shape = arr.shape
+    if arr.ndim == 0 and n_u == 1:
+        arr = arr.reshape(1)
+    elif arr.ndim == 2 and 1 in shape:
+        arr = arr.reshape(-1)
+    if arr.shape != (n_u,):
+        refuse(f"must return shape ({n_u},), got shape {shape}")
+    values = np.array(arr, dtype=np.float64)  # a copy, never a view of raw
+    if not np.isfinite(values).all():
+        refuse(f"must be finite, got {values.tolist()}", NonFiniteError)
+    return values
 
 
 def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True) -> int:
