@@ -26,6 +26,25 @@ __all__ = ["DelayedActionWrapper", "ShieldWrapper"]
 FloatArray = NDArray[np.float64]
 
 
+def _box_problem(action: Any, space: spaces.Box) -> str | None:
+    """Why ``action`` is not a valid action of the ``Box`` ``space`` (values, not dtype)."""
+    expected = f"expected finite numbers of shape {space.shape} in [low, high]"
+    try:
+        values = np.asarray(action)
+    except Exception:  # any __array__ or sequence protocol failure
+        return f"{expected}, got a {type(action).__name__}"
+    if values.dtype.kind not in "fiu":
+        return f"{expected}, got dtype {values.dtype}"
+    if values.shape != space.shape:
+        return f"{expected}, got shape {values.shape}"
+    values = values.astype(float)
+    if not np.isfinite(values).all():
+        return f"{expected}, got non-finite values"
+    if np.any(values < space.low) or np.any(values > space.high):
+        return f"{expected}, got values outside the bounds"
+    return None
+
+
 def _default_action(space: spaces.Space[Any]) -> Any:
     """Zero clipped into a ``Box``; the first index of a ``Discrete`` space."""
     if isinstance(space, spaces.Box):
@@ -57,7 +76,9 @@ class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstruc
 
     Notes
     -----
-    ``info["applied_action"]`` is the action the environment applied at this step.
+    ``info["applied_action"]`` is the action the environment applied at this step. Every
+    action is checked against the env's action space when it is queued (see :meth:`step`),
+    so nothing outside the space reaches the env ``tau`` steps later.
     """
 
     def __init__(self, env: gymnasium.Env[Any, Any], tau: int, initial_action: Any = None) -> None:
@@ -71,6 +92,7 @@ class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstruc
             )
         self.initial_action = action
         self._pending: collections.deque[Any] = collections.deque()
+        self._needs_reset = True
 
     @property
     def pending_actions(self) -> list[Any]:
@@ -90,9 +112,11 @@ class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstruc
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         """Reset the env and load ``tau`` copies of the initial action."""
+        self._needs_reset = True
         obs, info = self.env.reset(seed=seed, options=options)
         self._pending = collections.deque(
             [self._copy(self.initial_action) for _ in range(self.delay)])
+        self._needs_reset = False
         return obs, info
 
     @staticmethod
@@ -100,21 +124,37 @@ class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstruc
         return action.copy() if isinstance(action, np.ndarray) else action
 
     def _check(self, action: Any) -> None:
+        """Refuse an action outside the env's action space before it is queued.
+
+        A queued action reaches the env ``tau`` steps later, when the agent that sent it can
+        no longer be told; so it is checked now. For a ``Box`` the values decide (numbers of
+        the space's shape, finite, inside ``[low, high]``), not the dtype: a float64 agent
+        on a float32 space is the env's business, as in the undelayed loop.
+        """
         space = self.env.action_space
         if isinstance(space, spaces.Box):
-            # shape and finiteness only: the dtype and the bounds are the env's business
-            try:
-                values = np.asarray(action, dtype=float)
-            except (TypeError, ValueError):
-                raise InvalidInputError(f"action {action!r} is not numeric") from None
-            if values.shape != space.shape or not np.isfinite(values).all():
+            problem = _box_problem(action, space)
+            if problem is not None:
                 raise InvalidInputError(
-                    f"action must be a finite array of shape {space.shape}, got {action!r}")
+                    f"action {action!r} is not in the action space {space}: {problem}")
         elif not space.contains(action):
             raise InvalidInputError(f"action {action!r} is not in the action space {space}")
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
-        """Queue ``action``; the env applies the one queued ``tau`` steps ago."""
+        """Queue ``action``; the env applies the one queued ``tau`` steps ago.
+
+        Raises
+        ------
+        gymnasium.error.ResetNeeded
+            Before the first :meth:`reset` (the queue of pending actions is not loaded).
+        InvalidInputError
+            If ``action`` is not in the env's action space (for a ``Box``: not numbers of
+            its shape, not finite, or outside ``[low, high]``); nothing is queued then.
+        """
+        if self._needs_reset:
+            raise gymnasium.error.ResetNeeded(
+                "DelayedActionWrapper.step was called before reset(): the pending actions "
+                "are loaded by reset(); call env.reset() first")
         self._check(action)
         self._pending.append(self._copy(action))
         applied = self._pending.popleft()
@@ -305,6 +345,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             self.observation_space = spaces.Box(-np.inf, np.inf, shape=(system.n_x,),
                                                 dtype=np.float64)
         self._x_pred = np.zeros(system.n_x)
+        self._needs_reset = True
 
     # ------------------------------------------------------------------ conversions
     def _state(self, obs: Any) -> FloatArray:
@@ -361,7 +402,23 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
-        """Reset; with a delay, compute and load chained-permissive initial inputs (Step 2)."""
+        """Reset; with a delay, compute and load chained-permissive initial inputs (Step 2).
+
+        ``info`` gains ``"x_predicted"``, ``"initial_inputs"`` (the ``(tau, n_u)`` inputs
+        ``u(-tau)..u(-1)`` loaded into the env), ``"initial_inputs_certified_each"`` (one
+        flag per input), and ``"initial_inputs_certified"`` and ``"certified"`` (all of
+        them certified; ``True`` without a delay).
+
+        Raises
+        ------
+        UnsafeInitialStateError
+            If the initial state is not in ``C_hat`` of every barrier.
+        ShieldInfeasible
+            With ``on_infeasible="raise"``, if no permissive initial input exists at one of
+            the predicted states; with ``"best_effort"`` the shield's best input is loaded
+            instead and flagged ``False`` in ``info``.
+        """
+        self._needs_reset = True  # until this reset has succeeded
         obs, info = self.env.reset(seed=seed, options=options)
         x0 = self._state(obs)
         for b in self.shield.barriers:
@@ -370,16 +427,26 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                     f"the initial state {x0.tolist()} is not in C_hat of barrier {b.name!r}")
         self.shield.reset()
         inputs = np.zeros((self.delay, self.system.n_u))
+        certified = np.ones(self.delay, dtype=bool)
         if self.delay > 0:
             u_init = self._input(self._initial_action)
             x, actions = x0, []
             for k in range(self.delay):
-                action, result = self._filter(x, u_init)
-                if not result.certified:
+                try:
+                    action, result = self._filter(x, u_init)
+                except ShieldInfeasible as exc:
+                    raise ShieldInfeasible(
+                        f"Step 2: initial input u({k - self.delay}): {exc}", state=exc.state,
+                        best_input=exc.best_input, psi=exc.psi,
+                        psi_values=exc.psi_values) from exc
+                # under best_effort the shield returns its best uncertified input: it is
+                # loaded and flagged in info; under raise there is none to load
+                if not result.certified and self.shield.on_infeasible == "raise":
                     raise ShieldInfeasible(
                         f"Step 2: no permissive initial input at predicted state {x.tolist()}",
                         state=x, best_input=result.u, psi=result.psi,
                         psi_values=result.psi_values)
+                certified[k] = result.certified
                 actions.append(action)
                 inputs[k] = result.u
                 x = self.system.step(x, inputs[k])
@@ -388,10 +455,24 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         self._x_pred = self.predictor.predict(x0) if self.delay > 0 else x0
         info = dict(info)
         info["x_predicted"] = self._x_pred.copy()
+        info["initial_inputs"] = inputs.copy()
+        info["initial_inputs_certified_each"] = certified
+        info["initial_inputs_certified"] = info["certified"] = bool(certified.all())
+        self._needs_reset = False
         return (self._x_pred.copy() if self.delay > 0 else obs), info
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
-        """Shield ``action`` at the predicted state, send it, predict the next state."""
+        """Shield ``action`` at the predicted state, send it, predict the next state.
+
+        Raises
+        ------
+        gymnasium.error.ResetNeeded
+            Before the first successful :meth:`reset` (there is no state to act at).
+        """
+        if self._needs_reset:
+            raise gymnasium.error.ResetNeeded(
+                "ShieldWrapper.step was called before a successful reset(): the shield has "
+                "no (predicted) state to act at; call env.reset() first")
         u_h = self._input(action)
         env_action, result = self._filter(self._x_pred, u_h)
         obs, reward, terminated, truncated, info = self.env.step(env_action)
