@@ -32,12 +32,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InvalidInputError, NonFiniteError, TracingError
+from .limits import LIMITS, check_size, large_allowed
 
 __all__ = [
     "FloatArray",
     "as_nominal_output",
     "as_nonnegative_int",
     "as_vector",
+    "check_limit",
+    "format_bytes",
     "numpy_mode",
     "trace",
 ]
@@ -340,10 +343,46 @@ def _nominal_slow(raw: Any, n_u: int, name: str, state: FloatArray | None) -> Fl
     return values
 
 
-def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True) -> int:
+def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True,
+                       limit: str | None = None,
+                       estimate: Callable[[int], str] | None = None) -> int:
     """Validate a non-negative (or, with ``allow_zero=False``, positive) integer.
 
     Floats such as ``2.0`` are refused on purpose: a delay counts whole sampling periods.
+
+    Parameters
+    ----------
+    value : object
+        The argument.
+    name : str
+        Its name in the messages (``"tau"``, ``"steps"``, ``"n_x"``).
+    allow_zero : bool
+        Accept ``0``.
+    limit : str, optional
+        A key of :data:`delayshield.limits.LIMITS` (``"delay"``, ``"steps"``,
+        ``"state_dim"``, ...): the value is also checked against that documented size
+        limit with :func:`delayshield.limits.check_size` (skipped inside
+        :func:`delayshield.limits.allow_large`).
+    estimate : callable, optional
+        ``estimate(value) -> str``, the cost of the request for the size-limit message
+        (e.g. ``"about 8.0 GB of trajectory arrays"``); called only when the limit is hit.
+
+    Raises
+    ------
+    InvalidInputError
+        Not an integer (booleans and floats included), or negative (or zero).
+    SizeLimitError
+        Above the limit ``limit`` outside :func:`~delayshield.limits.allow_large`.
+
+    Examples
+    --------
+    >>> from delayshield._tracing import as_nonnegative_int
+    >>> as_nonnegative_int(3, "tau", limit="delay")
+    3
+    >>> as_nonnegative_int(10**6, "tau", limit="delay")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    delayshield.errors.SizeLimitError: tau = 1000000 exceeds the limit of 1000 (delay); ...
     """
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise InvalidInputError(
@@ -353,4 +392,29 @@ def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True) -> int
     if value < 0 or (value == 0 and not allow_zero):
         bound = "non-negative" if allow_zero else "positive"
         raise InvalidInputError(f"{name} must be a {bound} integer, got {value}")
+    if limit is not None:
+        check_limit(limit, value, name, estimate)
     return value
+
+
+def check_limit(limit: str, value: int, what: str,
+                estimate: Callable[[int], str] | None = None) -> None:
+    """:func:`delayshield.limits.check_size` with the estimate computed only when needed."""
+    if value <= LIMITS[limit] or large_allowed():
+        return
+    check_size(limit, value, what=what, estimate=None if estimate is None else estimate(value))
+
+
+def format_bytes(n_bytes: float) -> str:
+    """``n_bytes`` in the largest binary-free unit that keeps it readable (``"8.0 GB"``).
+
+    Examples
+    --------
+    >>> from delayshield._tracing import format_bytes
+    >>> format_bytes(8e12), format_bytes(512)
+    ('8.0 TB', '512 bytes')
+    """
+    for unit, size in (("PB", 1e15), ("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n_bytes >= size:
+            return f"{n_bytes / size:.1f} {unit}"
+    return f"{int(n_bytes)} bytes"

@@ -9,12 +9,33 @@ import casadi as ca
 import numpy as np
 
 from ._fast import FastFunction
-from ._tracing import FloatArray, as_nonnegative_int, as_vector
+from ._tracing import FloatArray, as_nonnegative_int, as_vector, check_limit, format_bytes
 from .barrier import HighOrderCBF
 from .errors import InvalidInputError
 from .system import DiscreteSystem
 
 __all__ = ["AugmentedSystem", "Predictor", "augment", "in_induced_safe_set"]
+
+
+def _augmented_cost(n_x: int, n_u: int) -> Callable[[int], str]:
+    def cost(n: int) -> str:
+        return (f"a state x_tau of {n} entries ({n_x} + tau * {n_u}), dense Jacobians of "
+                f"{format_bytes(8.0 * n * n)} and a relative degree r + tau searched through "
+                "as many compositions of F_tau")
+    return cost
+
+
+def _unrolling_cost(system: DiscreteSystem) -> Callable[[int], str]:
+    def cost(tau: int) -> str:
+        size = system.function.n_instructions()
+        return (f"a CasADi graph of {tau} copies of f (about {tau * size:,} instructions, "
+                f"{size} per copy) built and evaluated at every step")
+    return cost
+
+
+def _validate_tau(system: DiscreteSystem, tau: Any, name: str = "tau") -> int:
+    """``tau`` as a non-negative integer within the ``delay`` size limit."""
+    return as_nonnegative_int(tau, name, limit="delay", estimate=_unrolling_cost(system))
 
 
 class AugmentedSystem(DiscreteSystem):
@@ -27,9 +48,15 @@ class AugmentedSystem(DiscreteSystem):
     """
 
     def __init__(self, base: DiscreteSystem, tau: int) -> None:
+        if not isinstance(base, DiscreteSystem):
+            raise InvalidInputError(f"base must be a DiscreteSystem, got {type(base).__name__}")
+        tau = _validate_tau(base, tau)
+        n_x, n_u = base.n_x, base.n_u
+        # before any symbol of the augmented state exists
+        check_limit("state_dim", n_x + tau * n_u, "the augmented dimension n_x + tau * n_u",
+                    _augmented_cost(n_x, n_u))
         self.base = base
         self.tau = tau
-        n_x, n_u = base.n_x, base.n_u
 
         x = ca.SX.sym("x", n_x + tau * n_u)
         u = ca.SX.sym("u", n_u)
@@ -95,6 +122,10 @@ def augment(system: DiscreteSystem, tau: int) -> AugmentedSystem:
     ------
     InvalidInputError
         If ``tau`` is not a non-negative integer.
+    SizeLimitError
+        If ``tau`` exceeds the ``delay`` limit (1000) or ``n_x + tau * n_u`` the
+        ``state_dim`` limit (1000) of :data:`delayshield.limits.LIMITS`, checked before
+        anything is built; :func:`delayshield.limits.allow_large` overrides both.
 
     Examples
     --------
@@ -106,8 +137,7 @@ def augment(system: DiscreteSystem, tau: int) -> AugmentedSystem:
     """
     if not isinstance(system, DiscreteSystem):
         raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
-    tau = as_nonnegative_int(tau, "tau")
-    return AugmentedSystem(system, tau)
+    return AugmentedSystem(system, _validate_tau(system, tau))
 
 
 class Predictor:
@@ -122,7 +152,15 @@ class Predictor:
     system : DiscreteSystem
         The model used for prediction.
     tau : int
-        The computation delay in steps.
+        The computation delay in steps (at most the ``delay`` limit, 1000, of
+        :data:`delayshield.limits.LIMITS` outside :func:`delayshield.limits.allow_large`).
+
+    Raises
+    ------
+    InvalidInputError
+        If ``tau`` is not a non-negative integer.
+    SizeLimitError
+        If ``tau`` exceeds the ``delay`` limit (checked before the prediction is unrolled).
 
     Examples
     --------
@@ -140,7 +178,7 @@ class Predictor:
                 f"system must be a DiscreteSystem, got {type(system).__name__}"
             )
         self.system = system
-        self.tau = as_nonnegative_int(tau, "tau")
+        self.tau = _validate_tau(system, tau)
         n_x, n_u = system.n_x, system.n_u
         x = ca.SX.sym("x", n_x)
         inputs = ca.SX.sym("inputs", n_u, max(self.tau, 1))

@@ -10,7 +10,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from ._tracing import as_nonnegative_int, as_vector
+from ._tracing import as_nonnegative_int, as_vector, format_bytes
 from .errors import InvalidInputError, NonFiniteError, ShieldInfeasible
 from .system import DiscreteSystem
 
@@ -115,6 +115,23 @@ class Trajectory:
         }
 
 
+def _trajectory_cost(steps: int, n_x: int, n_u: int) -> str:
+    """Memory of a :class:`Trajectory` of ``steps`` steps, and a rough time at 20 us/step."""
+    n_bytes = 8.0 * steps * (2 * n_x + 3 * n_u + 1) + 2.0 * steps
+    return (f"about {format_bytes(n_bytes)} of trajectory arrays ({steps} x (2 n_x + 3 n_u + 1)"
+            f" floats) and, at a typical 20 us per step, {_duration(20e-6 * steps)}")
+
+
+def _duration(seconds: float) -> str:
+    if seconds >= 86400:
+        return f"{seconds / 86400:.1f} days"
+    if seconds >= 3600:
+        return f"{seconds / 3600:.1f} h"
+    if seconds >= 60:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds:.1f} s"
+
+
 def simulate(
     system: DiscreteSystem,
     controller: _Controller,
@@ -159,6 +176,15 @@ def simulate(
         prediction or the nominal input becomes non-finite
         (:class:`~delayshield.errors.NonFiniteError`).
 
+    Raises
+    ------
+    InvalidInputError
+        Malformed arguments.
+    SizeLimitError
+        ``steps`` above 1,000,000 or ``delay`` above 1000 (:data:`delayshield.limits.LIMITS`),
+        refused before anything is allocated; :func:`delayshield.limits.allow_large`
+        overrides.
+
     Examples
     --------
     >>> from delayshield import SafeController, simulate
@@ -181,10 +207,15 @@ def simulate(
         raise InvalidInputError(
             f"the controller's model has n_u = {ctrl_system.n_u}, the plant n_u = {system.n_u}"
         )
-    steps = as_nonnegative_int(steps, "steps")
-    delay = as_nonnegative_int(delay, "delay")
-    x = as_vector(x0, system.n_x, "x0")
     n_x, n_u = system.n_x, system.n_u
+    # before the controller is reset and the trajectory arrays are allocated
+    steps = as_nonnegative_int(steps, "steps", limit="steps",
+                               estimate=lambda k: _trajectory_cost(k, n_x, n_u))
+    delay = as_nonnegative_int(
+        delay, "delay", limit="delay",
+        estimate=lambda d: f"a plant input buffer of {d} x {n_u} inputs "
+                           f"({format_bytes(8.0 * d * n_u)})")
+    x = as_vector(x0, n_x, "x0")
     safety_value = getattr(controller, "safety_value", None)
 
     def h_of(state: NDArray[np.float64]) -> float:

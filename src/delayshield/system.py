@@ -9,12 +9,42 @@ import casadi as ca
 import numpy as np
 
 from ._fast import FastFunction
-from ._tracing import FloatArray, as_nonnegative_int, as_vector, trace
+from ._tracing import FloatArray, as_nonnegative_int, as_vector, format_bytes, trace
 from .errors import InvalidInputError
 
 __all__ = ["DiscreteSystem"]
 
 BoundsLike = tuple[Any, Any] | Sequence[Any]
+
+
+def _state_dim_cost(n_x: int) -> str:
+    return (f"a trace of f on {n_x} symbols and, for linearize() and the barriers, dense "
+            f"Jacobians of {format_bytes(8.0 * n_x * n_x)} (n_x^2 floats)")
+
+
+def _input_dim_cost(n_u: int) -> str:
+    return (f"a shield solving eq. 21 over {n_u} inputs, with dense Hessians of "
+            f"{format_bytes(8.0 * n_u * n_u)} and {n_u}-dimensional searches per step")
+
+
+def _validate_dimensions(n_x: Any, n_u: Any) -> tuple[int, int]:
+    """``(n_x, n_u)`` validated as positive integers within the documented size limits.
+
+    Checked before anything is traced or allocated: ``state_dim`` and ``input_dim`` of
+    :data:`delayshield.limits.LIMITS` (override: :func:`delayshield.limits.allow_large`).
+
+    Raises
+    ------
+    InvalidInputError
+        Not positive integers.
+    SizeLimitError
+        ``n_x > 1000`` or ``n_u > 100`` outside :func:`~delayshield.limits.allow_large`.
+    """
+    n_x = as_nonnegative_int(n_x, "n_x", allow_zero=False, limit="state_dim",
+                             estimate=_state_dim_cost)
+    n_u = as_nonnegative_int(n_u, "n_u", allow_zero=False, limit="input_dim",
+                             estimate=_input_dim_cost)
+    return n_x, n_u
 
 
 def _parse_bounds(bounds: BoundsLike | None, n_u: int) -> tuple[FloatArray, FloatArray]:
@@ -114,6 +144,10 @@ class DiscreteSystem:
     ------
     InvalidInputError
         Non-positive dimensions or malformed bounds.
+    SizeLimitError
+        ``n_x`` above 1000 or ``n_u`` above 100 (:data:`delayshield.limits.LIMITS`),
+        refused before anything is traced; wrap the call in
+        :func:`delayshield.limits.allow_large` to build it anyway.
     TracingError
         ``f`` cannot be evaluated on symbols or returns the wrong number of entries.
 
@@ -134,8 +168,7 @@ class DiscreteSystem:
         input_bounds: BoundsLike | None = None,
         name: str | None = None,
     ) -> None:
-        self.n_x = as_nonnegative_int(n_x, "n_x", allow_zero=False)
-        self.n_u = as_nonnegative_int(n_u, "n_u", allow_zero=False)
+        self.n_x, self.n_u = _validate_dimensions(n_x, n_u)
         self.name = name or "system"
         self.lower_bounds, self.upper_bounds = _parse_bounds(input_bounds, self.n_u)
         self.x_sym = ca.SX.sym("x", self.n_x)
@@ -219,8 +252,9 @@ class DiscreteSystem:
         ):
             raise InvalidInputError(f"dt must be a positive finite number, got {dt!r}")
         steps = as_nonnegative_int(substeps, "substeps", allow_zero=False)
-        x = ca.SX.sym("x", as_nonnegative_int(n_x, "n_x", allow_zero=False))
-        u = ca.SX.sym("u", as_nonnegative_int(n_u, "n_u", allow_zero=False))
+        n_x, n_u = _validate_dimensions(n_x, n_u)
+        x = ca.SX.sym("x", n_x)
+        u = ca.SX.sym("u", n_u)
         rhs = trace(fc, [x, u], n_x, "fc(x, u)")
         if method == "euler":
             fcx = ca.Function("fc", [x, u], [rhs])

@@ -84,7 +84,7 @@ class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstruc
     def __init__(self, env: gymnasium.Env[Any, Any], tau: int, initial_action: Any = None) -> None:
         RecordConstructorArgs.__init__(self, tau=tau, initial_action=initial_action)
         gymnasium.Wrapper.__init__(self, env)
-        self.delay = as_nonnegative_int(tau, "tau")
+        self.delay = as_nonnegative_int(tau, "tau", limit="delay")
         action = _default_action(env.action_space) if initial_action is None else initial_action
         if not env.action_space.contains(action):
             raise InvalidInputError(
@@ -266,7 +266,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 "system and the barrier's system must have the same dimensions and input "
                 f"bounds, got {system!r} and {model!r}")
         self.system = system
-        self.delay = as_nonnegative_int(delay, "delay")
+        self.delay = as_nonnegative_int(delay, "delay", limit="delay")
         space = env.action_space
         self._discrete = isinstance(space, spaces.Discrete)
         table = None
