@@ -25,13 +25,25 @@ import math
 import numbers
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, NoReturn
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import InvalidInputError, TracingError
+from .errors import InvalidInputError, NonFiniteError, TracingError
+from .limits import LIMITS, check_size, large_allowed
+
+__all__ = [
+    "FloatArray",
+    "as_nominal_output",
+    "as_nonnegative_int",
+    "as_vector",
+    "check_limit",
+    "format_bytes",
+    "numpy_mode",
+    "trace",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -61,6 +73,8 @@ def _to_sx(value: Any) -> ca.SX:
     if isinstance(value, ca.DM):
         return ca.SX(ca.vec(value))
     if isinstance(value, ca.MX):
+        if ca.symvar(value):
+            raise _ReturnedMX(value)
         raise TracingError("user functions must not return CasADi MX expressions; use SX or numpy")
     if isinstance(value, numbers.Real):
         return ca.SX(float(value))
@@ -119,11 +133,17 @@ def trace(
             with numpy_mode(mode):
                 out = _to_sx(fn(*args))
             break
+        except _ReturnedMX as exc:
+            raise _free_symbol_error(what, _mx_names(exc.value)) from None
         except TracingError:
             raise
         except Exception as exc:  # user code: any failure means "retry, then report"
             errors.append(f"{type(exc).__name__}: {exc}")
     if out is None:
+        if any("MX" in e for e in errors):
+            names = _free_mx_symbols(fn, symbols)
+            if names:
+                raise _free_symbol_error(what, names) from None
         raise TracingError(
             f"could not trace {what} with CasADi symbols ({'; '.join(errors)}). Write it with "
             "arithmetic and numpy or casadi functions (np.cos or ca.cos, not math.cos), "
@@ -131,11 +151,57 @@ def trace(
         )
     if out.numel() != n_out:
         raise TracingError(f"{what} must return {n_out} value(s), got {out.numel()}")
-    _reject_nan_constants(out, symbols, what)
-    free = [s for s in ca.symvar(out) if not any(ca.depends_on(s, sym) for sym in symbols)]
+    # before anything builds a ca.Function, which raises CasADi's RuntimeError on free symbols
+    known = {s.element_hash() for sym in symbols for s in ca.symvar(sym)}
+    free = [s.name() for s in ca.symvar(out) if s.element_hash() not in known]
     if free:
-        raise TracingError(f"{what} depends on unknown symbols {free}")
+        raise _free_symbol_error(what, free)
+    _reject_nan_constants(out, symbols, what)
     return out
+
+
+class _ReturnedMX(TracingError):
+    """A traced function returned an MX expression (carried to name its free symbols)."""
+
+    def __init__(self, value: ca.MX) -> None:
+        super().__init__("user functions must not return CasADi MX expressions")
+        self.value = value
+
+
+def _mx_names(value: ca.MX) -> list[str]:
+    return [s.name() for s in ca.symvar(value)]
+
+
+def _free_mx_symbols(fn: Callable[..., Any], symbols: Sequence[ca.SX]) -> list[str]:
+    """Names of the MX symbols ``fn`` brings in, found by calling it on MX arguments.
+
+    Only used to explain a failed trace: ``MX * SX`` raises a bare ``TypeError`` that does not
+    say which symbol was foreign.
+    """
+    args = [ca.MX.sym(f"_ds_arg{k}", s.numel()) for k, s in enumerate(symbols)]
+    try:
+        with numpy_mode(-1):
+            value = fn(*args)
+        if isinstance(value, (list, tuple)):
+            value = ca.vertcat(*[ca.MX(float(v)) if isinstance(v, numbers.Real) else v
+                                 for v in value])
+        if not isinstance(value, ca.MX):
+            return []
+    except Exception:  # user code: the diagnosis is best effort
+        return []
+    own = {f"_ds_arg{k}" for k in range(len(symbols))}
+    return [name for name in _mx_names(value) if name not in own]
+
+
+def _free_symbol_error(what: str, names: Sequence[str]) -> TracingError:
+    listed = ", ".join(repr(n) for n in names) if names else "(unnamed)"
+    plural = "s" if len(names) != 1 else ""
+    return TracingError(
+        f"{what} uses free CasADi symbol{plural} {listed} besides its arguments: every "
+        "quantity other than the arguments must be a number when it is traced. Pass "
+        "parameters as constants or closure variables (p = 0.3; lambda x, u: x + p * u), "
+        "not as ca.SX.sym/ca.MX.sym"
+    )
 
 
 def _reject_nan_constants(expr: ca.SX, symbols: Sequence[ca.SX], what: str) -> None:
@@ -178,10 +244,145 @@ def as_vector(value: Any, n: int, name: str) -> FloatArray:
     return arr
 
 
-def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True) -> int:
+def as_nominal_output(raw: Any, n_u: int, name: str = "nominal(x)", *,
+                      state: FloatArray | None = None) -> FloatArray:
+    """Validate what a nominal controller (or policy) returned as a finite ``(n_u,)`` input.
+
+    This is on the per-step path: a finite ``float64`` array of shape ``(n_u,)``, a list or
+    tuple of ``n_u`` Python floats or, for ``n_u == 1``, a float take a fast path of one or
+    two microseconds.
+
+    Parameters
+    ----------
+    raw : object
+        The returned value. Accepted: a real number (for ``n_u == 1``), or an array-like of
+        real numbers (NumPy integer or float arrays, lists, tuples, ``casadi.DM``, any object
+        with ``__array__``) of shape ``(n_u,)``, ``(n_u, 1)`` or ``(1, n_u)``.
+    n_u : int
+        The input dimension.
+    name : str
+        How the messages call the function, e.g. ``"nominal(x)"``.
+    state : (n_x,) ndarray, optional
+        The state the function was called at, added to the messages.
+
+    Returns
+    -------
+    (n_u,) ndarray of float64
+        A new array (never a view of ``raw``).
+
+    Raises
+    ------
+    InvalidInputError
+        ``raw`` is ``None``, a string or bytes, a boolean, a complex number, an object that
+        is not an array of real numbers, or has the wrong shape.
+    NonFiniteError
+        ``raw`` holds NaN or an infinity (a subclass of :class:`InvalidInputError`).
+
+    Examples
+    --------
+    >>> from delayshield._tracing import as_nominal_output
+    >>> as_nominal_output(0.5, 1).tolist()
+    [0.5]
+    >>> as_nominal_output(None, 2)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    delayshield.errors.InvalidInputError: nominal(x) returned None; it must return a (2,) ...
+    """
+    # the hot paths: a finite float vector, or a finite float for a single input
+    if type(raw) is np.ndarray and raw.dtype == np.float64 and raw.shape == (n_u,):
+        # a NaN or an infinity makes the sum non-finite; a finite sum that overflowed is
+        # sorted out by the full check below
+        if math.isfinite(sum(raw.tolist())):
+            return raw.copy()
+    elif isinstance(raw, float):
+        if n_u == 1 and math.isfinite(raw):
+            return np.array([raw], dtype=np.float64)
+    elif type(raw) is list or type(raw) is tuple:
+        if len(raw) == n_u and all(type(v) is float for v in raw) and math.isfinite(sum(raw)):
+            return np.array(raw, dtype=np.float64)
+    return _nominal_slow(raw, n_u, name, state)
+
+
+
+def _nominal_slow(raw: Any, n_u: int, name: str, state: FloatArray | None) -> FloatArray:
+    """:func:`as_nominal_output` for everything but the hot paths."""
+
+    def refuse(what: str, error: type[InvalidInputError] = InvalidInputError) -> NoReturn:
+        at = "" if state is None else f" at {np.asarray(state).tolist()}"
+        raise error(f"{name} {what}{at}; it must return a ({n_u},) array of numbers")
+
+    if raw is None:
+        refuse("returned None")
+    if isinstance(raw, (str, bytes, bytearray, bool, np.bool_)):
+        refuse(f"returned {raw!r} ({type(raw).__name__})")
+    try:
+        arr = np.asarray(raw)
+    except Exception as exc:  # any __array__ or sequence protocol failure
+        refuse(f"returned a {type(raw).__name__} that is not an array of numbers ({exc})")
+    if arr.dtype == object and arr.size and all(
+            isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
+            for v in arr.flat):
+        try:
+            arr = arr.astype(float)  # e.g. [np.float32(1.0), 2] or Fraction entries
+        except OverflowError:
+            refuse(f"returned a number too large for a float ({raw!r})", NonFiniteError)
+    if arr.dtype.kind not in "fiu":
+        kind = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes",
+                "O": "objects"}.get(arr.dtype.kind, f"dtype {arr.dtype}")
+        refuse(f"returned {kind} ({raw!r}, {type(raw).__name__})")
+    shape = arr.shape
+    if arr.ndim == 0 and n_u == 1:
+        arr = arr.reshape(1)
+    elif arr.ndim == 2 and 1 in shape:
+        arr = arr.reshape(-1)
+    if arr.shape != (n_u,):
+        refuse(f"must return shape ({n_u},), got shape {shape}")
+    values = np.array(arr, dtype=np.float64)  # a copy, never a view of raw
+    if not np.isfinite(values).all():
+        refuse(f"must be finite, got {values.tolist()}", NonFiniteError)
+    return values
+
+
+def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True,
+                       limit: str | None = None,
+                       estimate: Callable[[int], str] | None = None) -> int:
     """Validate a non-negative (or, with ``allow_zero=False``, positive) integer.
 
     Floats such as ``2.0`` are refused on purpose: a delay counts whole sampling periods.
+
+    Parameters
+    ----------
+    value : object
+        The argument.
+    name : str
+        Its name in the messages (``"tau"``, ``"steps"``, ``"n_x"``).
+    allow_zero : bool
+        Accept ``0``.
+    limit : str, optional
+        A key of :data:`delayshield.limits.LIMITS` (``"delay"``, ``"steps"``,
+        ``"state_dim"``, ...): the value is also checked against that documented size
+        limit with :func:`delayshield.limits.check_size` (skipped inside
+        :func:`delayshield.limits.allow_large`).
+    estimate : callable, optional
+        ``estimate(value) -> str``, the cost of the request for the size-limit message
+        (e.g. ``"about 8.0 GB of trajectory arrays"``); called only when the limit is hit.
+
+    Raises
+    ------
+    InvalidInputError
+        Not an integer (booleans and floats included), or negative (or zero).
+    SizeLimitError
+        Above the limit ``limit`` outside :func:`~delayshield.limits.allow_large`.
+
+    Examples
+    --------
+    >>> from delayshield._tracing import as_nonnegative_int
+    >>> as_nonnegative_int(3, "tau", limit="delay")
+    3
+    >>> as_nonnegative_int(10**6, "tau", limit="delay")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    delayshield.errors.SizeLimitError: tau = 1000000 exceeds the limit of 1000 (delay); ...
     """
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise InvalidInputError(
@@ -191,4 +392,29 @@ def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True) -> int
     if value < 0 or (value == 0 and not allow_zero):
         bound = "non-negative" if allow_zero else "positive"
         raise InvalidInputError(f"{name} must be a {bound} integer, got {value}")
+    if limit is not None:
+        check_limit(limit, value, name, estimate)
     return value
+
+
+def check_limit(limit: str, value: int, what: str,
+                estimate: Callable[[int], str] | None = None) -> None:
+    """:func:`delayshield.limits.check_size` with the estimate computed only when needed."""
+    if value <= LIMITS[limit] or large_allowed():
+        return
+    check_size(limit, value, what=what, estimate=None if estimate is None else estimate(value))
+
+
+def format_bytes(n_bytes: float) -> str:
+    """``n_bytes`` in the largest binary-free unit that keeps it readable (``"8.0 GB"``).
+
+    Examples
+    --------
+    >>> from delayshield._tracing import format_bytes
+    >>> format_bytes(8e12), format_bytes(512)
+    ('8.0 TB', '512 bytes')
+    """
+    for unit, size in (("PB", 1e15), ("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n_bytes >= size:
+            return f"{n_bytes / size:.1f} {unit}"
+    return f"{int(n_bytes)} bytes"
