@@ -372,7 +372,7 @@ def test_compiled_and_python_shield_wrappers_agree():
     for backend in ("compiled", "python"):
         env = dsg.ShieldWrapper(dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID), 2), delay=2,
                                 backend=backend)
-        assert env.controller.backend == backend
+        assert env.backend == backend
         observations, infos = run(env, kamikaze, seed=5)
         runs[backend] = (np.array(observations), [i.get("u") for i in infos[1:]])
     np.testing.assert_allclose(runs["compiled"][0], runs["python"][0], rtol=0, atol=1e-12)

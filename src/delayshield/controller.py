@@ -20,13 +20,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._fast import FastFunction
-from ._tracing import as_nonnegative_int, as_vector, trace
+from ._tracing import as_nominal_output, as_nonnegative_int, as_vector, trace
 from .barrier import HighOrderCBF
 from .delay import Predictor
 from .errors import (
-    CompilerNotFoundError,
     InvalidInputError,
-    NativeLibraryError,
     NonFiniteError,
     ShieldInfeasible,
     TracingError,
@@ -40,6 +38,7 @@ from .native import (
     STATUS_MODIFIED,
     StepCall,
     StepSpec,
+    build_or_fall_back,
     export_c,
 )
 from .shield import CompiledFilter, Shield, ShieldResult
@@ -182,7 +181,12 @@ def initial_inputs(
     results = []
     certified = True
     for k in range(tau):
-        result = shield_filter(x, nominal(x))
+        try:
+            result = shield_filter(x, nominal(x))
+        except ShieldInfeasible as exc:
+            raise ShieldInfeasible(
+                f"Step 2: initial input u({k - tau}): {exc}", state=exc.state,
+                best_input=exc.best_input, psi=exc.psi, psi_values=exc.psi_values) from exc
         if not result.certified:
             if not allow_uncertified:
                 raise ShieldInfeasible(
@@ -340,19 +344,7 @@ class ShieldedController:
             label=f"{self.label}:tau={self.delay}")
 
     def _build_native(self, required: bool) -> StepCall | None:
-        try:
-            return StepCall(self.step_spec())
-        except CompilerNotFoundError as exc:
-            if required:
-                warnings.warn(f"{exc}; falling back to the Python backend", RuntimeWarning,
-                              stacklevel=4)
-            return None
-        except NativeLibraryError as exc:
-            if required:
-                raise
-            warnings.warn(f"{exc}; falling back to the Python backend", RuntimeWarning,
-                          stacklevel=4)
-            return None
+        return build_or_fall_back(lambda: StepCall(self.step_spec()), required, stacklevel=5)
 
     def _bind_buffers(self) -> None:
         """Cache what the per-step path needs (pointers, slices)."""
@@ -372,26 +364,18 @@ class ShieldedController:
         return float(self._h_all(as_vector(x, self.system.n_x, "x"))[0].min())
 
     def nominal_input(self, x: FloatArray) -> FloatArray:
-        """``H(x)`` validated: a finite ``(n_u,)`` float array (clear errors otherwise)."""
+        """``H(x)`` validated: a finite ``(n_u,)`` float array (clear errors otherwise).
+
+        Raises
+        ------
+        NonFiniteError
+            If ``x`` or the nominal's output is not finite.
+        InvalidInputError
+            If the output is None, a string, or has the wrong shape or type.
+        """
         if not np.isfinite(x).all():
             raise NonFiniteError(f"the predicted state is not finite: {x.tolist()}")
-        raw = self.nominal(x)
-        if raw is None:
-            raise InvalidInputError(
-                f"nominal(x) returned None; it must return a ({self.system.n_u},) array of "
-                "numbers")
-        if isinstance(raw, (str, bytes)):
-            raise InvalidInputError(f"nominal(x) must return numbers, got the string {raw!r}")
-        try:
-            values = np.array(raw, dtype=float).reshape(-1)
-        except (TypeError, ValueError):
-            return as_vector(raw, self.system.n_u, "nominal(x)")  # raises with a message
-        if values.shape != (self.system.n_u,):
-            return as_vector(raw, self.system.n_u, "nominal(x)")  # raises with a message
-        if not np.isfinite(values).all():
-            raise NonFiniteError(f"nominal(x) must be finite, got {values.tolist()} at "
-                                 f"{x.tolist()}")
-        return values
+        return as_nominal_output(self.nominal(x), self.system.n_u, "nominal(x)", state=x)
 
     def _check_traced_nominal(self, x0: FloatArray) -> bool:
         """Does the traced nominal agree with the Python one (pure function of the state)?"""

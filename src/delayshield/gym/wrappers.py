@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import collections
-import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -15,10 +14,11 @@ from numpy.typing import NDArray
 
 from .._tracing import as_nonnegative_int, as_vector
 from ..barrier import HighOrderCBF
-from ..controller import SafeController
+from ..controller import BACKENDS, initial_inputs
 from ..delay import Predictor
-from ..errors import InvalidInputError, ShieldInfeasible, UnsafeInitialStateError
-from ..shield import Shield, ShieldResult
+from ..errors import InvalidInputError, ShieldInfeasible
+from ..native import build_or_fall_back
+from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
 
 __all__ = ["DelayedActionWrapper", "ShieldWrapper"]
@@ -208,8 +208,9 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     observation_to_state : callable, optional
         Maps the env's observation to the state ``x(t)``; default: the observation itself.
     backend : {"auto", "python", "compiled"}
-        For ``Box`` actions: run the shield through the compiled backend of
-        :class:`~delayshield.SafeController` (``"auto"``: when a compiler is found).
+        For ``Box`` actions: run the shield as one native call
+        (:meth:`Shield.compile() <delayshield.shield.Shield.compile>`; ``"auto"``: when a
+        compiler is found and the cache is usable). :attr:`backend` says which is in use.
 
     Notes
     -----
@@ -316,12 +317,14 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             raise InvalidInputError("a shield over a finite action set needs a Discrete "
                                     "action space")
         self.shield = shield
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # finite sets run in Python
-            self.controller = SafeController(
-                model, shield.barriers, _no_nominal, delay=0, mode="uncompensated",
-                shield=shield, backend=backend if table is None else "python")  # type: ignore[arg-type]
-        """Runs the shield (compiled when :attr:`SafeController.backend` says so)."""
+        if backend not in BACKENDS:
+            raise InvalidInputError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.compiled_filter: CompiledFilter | None = None
+        """The shield as one native call (:meth:`Shield.compile`), or None (Python)."""
+        if table is None and backend != "python":
+            self.compiled_filter = build_or_fall_back(shield.compile, backend == "compiled")
+        self.backend = "compiled" if self.compiled_filter is not None else "python"
+        """``"compiled"`` or ``"python"``: how the shield runs (finite sets: Python)."""
         self._box_dtype: Any = None if self._discrete else space.dtype
         self._to_state = observation_to_state
         self.predictor = Predictor(system, self.delay)
@@ -363,7 +366,10 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
 
     def _filter(self, x: FloatArray, u_h: FloatArray) -> tuple[Any, ShieldResult]:
         """(env action, shield result for the input actually sent)."""
-        result = self.controller.filter(x, u_h)
+        if self.compiled_filter is not None:
+            result = self.compiled_filter.filter(x, u_h)
+        else:
+            result = self.shield.filter_validated(x, u_h)
         if self._discrete:
             assert result.action_index is not None
             return np.int64(result.action_index + self._start), result
@@ -421,35 +427,23 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         self._needs_reset = True  # until this reset has succeeded
         obs, info = self.env.reset(seed=seed, options=options)
         x0 = self._state(obs)
-        for b in self.shield.barriers:
-            if not b.in_safe_set(x0):
-                raise UnsafeInitialStateError(
-                    f"the initial state {x0.tolist()} is not in C_hat of barrier {b.name!r}")
         self.shield.reset()
-        inputs = np.zeros((self.delay, self.system.n_u))
-        certified = np.ones(self.delay, dtype=bool)
+        u_init = self._input(self._initial_action) if self.delay > 0 else None
+        actions: list[Any] = []
+
+        def sent(x: FloatArray, u_h: FloatArray) -> ShieldResult:
+            action, result = self._filter(x, u_h)
+            actions.append(action)
+            return result
+
+        # Step 2 (the public function): the env's initial action as the nominal input;
+        # under best_effort the shield's best uncertified input is loaded and flagged
+        chain = initial_inputs(self.system, self.shield.barriers, sent, lambda x: u_init,
+                               x0, self.delay,
+                               allow_uncertified=self.shield.on_infeasible == "best_effort")
+        inputs = chain.inputs
+        certified = np.array([r.certified for r in chain.results], dtype=bool)
         if self.delay > 0:
-            u_init = self._input(self._initial_action)
-            x, actions = x0, []
-            for k in range(self.delay):
-                try:
-                    action, result = self._filter(x, u_init)
-                except ShieldInfeasible as exc:
-                    raise ShieldInfeasible(
-                        f"Step 2: initial input u({k - self.delay}): {exc}", state=exc.state,
-                        best_input=exc.best_input, psi=exc.psi,
-                        psi_values=exc.psi_values) from exc
-                # under best_effort the shield returns its best uncertified input: it is
-                # loaded and flagged in info; under raise there is none to load
-                if not result.certified and self.shield.on_infeasible == "raise":
-                    raise ShieldInfeasible(
-                        f"Step 2: no permissive initial input at predicted state {x.tolist()}",
-                        state=x, best_input=result.u, psi=result.psi,
-                        psi_values=result.psi_values)
-                certified[k] = result.certified
-                actions.append(action)
-                inputs[k] = result.u
-                x = self.system.step(x, inputs[k])
             self._set_pending(actions)
         self.predictor.reset(inputs)
         self._x_pred = self.predictor.predict(x0) if self.delay > 0 else x0
@@ -492,10 +486,6 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             return self._x_pred.copy(), reward, terminated, truncated, info
         self._x_pred = self._state(obs)
         return obs, reward, terminated, truncated, info
-
-
-def _no_nominal(x: FloatArray) -> FloatArray:  # pragma: no cover - never called
-    raise AssertionError("ShieldWrapper's controller only filters")
 
 
 def _as_index(action: Any) -> int:

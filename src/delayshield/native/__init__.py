@@ -23,6 +23,7 @@ from .caller import (
     STATUS_PASS,
     FilterCall,
     StepCall,
+    build_or_fall_back,
 )
 from .sources import export_c, generate_sources, signature_text, source_key
 from .spec import FilterSpec, ScalarSearchSpec, StepSpec
@@ -43,6 +44,7 @@ __all__ = [
     "StepCall",
     "StepSpec",
     "build_library",
+    "build_or_fall_back",
     "cache_dir",
     "export_c",
     "find_compiler",

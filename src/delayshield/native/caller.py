@@ -9,11 +9,14 @@ through named views of the output buffer (``u``, ``psi``, ...), never through of
 from __future__ import annotations
 
 import ctypes
-from typing import Any
+import warnings
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
+from ..errors import CompilerNotFoundError, NativeLibraryError
 from .cache import NativeLibrary, load_library
 from .sources import generate_sources, signature_text
 from .spec import FilterSpec, StepSpec
@@ -28,7 +31,33 @@ __all__ = [
     "STATUS_PASS",
     "FilterCall",
     "StepCall",
+    "build_or_fall_back",
 ]
+
+T = TypeVar("T")
+
+
+def build_or_fall_back(build: Callable[[], T], required: bool, *, stacklevel: int = 3) -> T | None:
+    """The one policy of ``backend="auto"`` / ``"compiled"`` for building native code.
+
+    ``build()`` is tried; without a compiler it returns None (with a warning when
+    ``required``, i.e. ``backend="compiled"``); an unusable cache or failed build
+    (:class:`~delayshield.errors.NativeLibraryError`) raises when ``required`` and otherwise
+    warns and returns None, so that the caller runs in Python.
+    """
+    try:
+        return build()
+    except CompilerNotFoundError as exc:
+        if required:
+            warnings.warn(f"{exc}; falling back to the Python backend", RuntimeWarning,
+                          stacklevel=stacklevel)
+        return None
+    except NativeLibraryError as exc:
+        if required:
+            raise
+        warnings.warn(f"{exc}; falling back to the Python backend", RuntimeWarning,
+                      stacklevel=stacklevel)
+        return None
 
 (STATUS_PASS, STATUS_MODIFIED, STATUS_FALLBACK, STATUS_INFEASIBLE, STATUS_BAD_NOMINAL,
  STATUS_BAD_STATE, STATUS_NOT_IN_SAFE_SET) = range(7)
