@@ -40,6 +40,95 @@ def _sample_points(
     return xs, us
 
 
+def _validate_rel_tol(rel_tol: Any) -> float:
+    if isinstance(rel_tol, bool) or not isinstance(rel_tol, numbers.Real) or not (
+        0.0 <= float(rel_tol) < 1.0
+    ):
+        raise InvalidInputError(
+            f"rel_tol must be a real number in [0, 1), got {rel_tol!r}: it is the smallest "
+            "ratio |d/du h(...)| / (rounding-error bound of its computation / eps) that "
+            "counts as a dependency (default 1e-12)"
+        )
+    return float(rel_tol)
+
+
+_PARTIALS: dict[tuple[int, int], tuple[ca.SX, list[ca.SX]]] = {}
+
+
+def _partials(op: int, arity: int) -> tuple[ca.SX, list[ca.SX]]:
+    """``(args, [d op / d arg_i])`` of one CasADi operation on fresh scalar symbols."""
+    key = (op, arity)
+    if key not in _PARTIALS:
+        args = ca.SX.sym("a", arity)
+        out = ca.SX.unary(op, args[0]) if arity == 1 else ca.SX.binary(op, args[0], args[1])
+        _PARTIALS[key] = (args, [ca.jacobian(out, args[i]) for i in range(arity)])
+    return _PARTIALS[key]
+
+
+def _with_error_bound(fn: ca.Function) -> ca.Function:
+    """``fn`` (one SX output) extended by a running rounding-error bound of that output.
+
+    Rebuilds ``fn``'s algorithm instruction by instruction (Wilkinson's running error
+    analysis, first order): each value ``v`` carries ``m`` with ``|error(v)| <= eps * m``;
+    inputs and constants are exact (``m = 0``), and an operation ``v = op(a, b)`` has
+    ``m = |d op/d a| m_a + |d op/d b| m_b + |v|`` (its own rounding). A derivative that is
+    zero identically but built from cancelling terms (``2 sin u cos u - 2 cos u sin u``)
+    then shows a value tiny against its bound, whatever the units of ``x`` and ``u``.
+
+    Returns the function ``(inputs) -> (value, bound)``.
+    """
+    ins = [ca.SX.sym(f"in{i}", fn.sparsity_in(i)) for i in range(fn.n_in())]
+    value: dict[int, ca.SX] = {}
+    bound: dict[int, ca.SX] = {}
+    out_v = ca.SX.zeros(fn.sparsity_out(0))
+    out_m = ca.SX.zeros(fn.sparsity_out(0))
+    zero = ca.SX(0.0)
+    for k in range(fn.n_instructions()):
+        op = fn.instruction_id(k)
+        i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
+        if op == ca.OP_INPUT:
+            value[i_out[0]], bound[i_out[0]] = ins[i_in[0]].nz[i_in[1]], zero
+        elif op == ca.OP_CONST:
+            value[i_out[0]], bound[i_out[0]] = ca.SX(fn.instruction_constant(k)), zero
+        elif op == ca.OP_OUTPUT:
+            out_v.nz[i_out[1]] = value[i_in[0]]
+            out_m.nz[i_out[1]] = bound[i_in[0]]
+        else:
+            args, partials = _partials(op, len(i_in))
+            vals = [value[i] for i in i_in]
+            v = (ca.SX.unary(op, vals[0]) if len(vals) == 1
+                 else ca.SX.binary(op, vals[0], vals[1]))
+            m = ca.fabs(v)
+            for j, i in enumerate(i_in):
+                if op == ca.OP_CONSTPOW and j == 1:
+                    continue  # the exponent is an exact constant
+                d = ca.substitute(partials[j], args, ca.vertcat(*vals, *[zero] * (
+                    args.numel() - len(vals))))
+                # if_else_zero: an infinite slope times an exact (m = 0) argument adds nothing
+                m = m + ca.if_else(bound[i] == 0, 0, ca.fabs(d) * bound[i])
+            value[i_out[0]], bound[i_out[0]] = v, m
+    return ca.Function(f"{fn.name()}_bound", ins, [out_v, out_m])
+
+
+def _depends_numerically(jac_bound: ca.Function, xs: FloatArray, us: FloatArray,
+                         rel_tol: float, j: int) -> bool:
+    """Some ``|d/du h(fbar^j(f(x, u)))| > rel_tol * bound`` at a sample point."""
+    n = xs.shape[0]
+    jac_out, bound_out = jac_bound.map(n)(xs.T, us.T)
+    jvals = np.asarray(jac_out, dtype=float).reshape(n, -1)
+    bvals = np.asarray(bound_out, dtype=float).reshape(n, -1)
+    finite = np.isfinite(jvals).all(axis=1)
+    if not finite.any():
+        raise RelativeDegreeError(
+            "could not confirm the relative degree numerically: d/du h(fbar^"
+            f"{j}(f(x, u))) is not finite at any sample point; pass sample_states "
+            "inside the domain of f and h"
+        )
+    jvals, bvals = np.abs(jvals[finite]), bvals[finite]
+    bvals = np.where(np.isfinite(bvals), bvals, jvals)  # an unknown bound: trust the value
+    return bool(np.any((jvals > 0) & (jvals > rel_tol * bvals)))
+
+
 def relative_degree(
     system: DiscreteSystem,
     h_expr: ca.SX,
@@ -48,15 +137,22 @@ def relative_degree(
     n_samples: int = 48,
     seed: int = 0,
     sample_states: Any | None = None,
-    tol: float = 1e-10,
+    rel_tol: float = 1e-12,
 ) -> int:
     """Relative degree of ``h`` with respect to ``system`` (paper, Section 2, conditions 1-2).
 
     ``r`` is the smallest ``r >= 1`` with ``d/du [h(fbar^{r-1}(f(x, u)))] != 0`` while the
     same derivative vanishes identically for every smaller index. Each candidate is
-    tested structurally (CasADi's sparsity-based ``depends_on``); a structural dependency
-    is then confirmed numerically on sample points, so that expressions such as
-    ``sin(u)**2 + cos(u)**2`` that depend on ``u`` only formally do not count.
+    tested structurally (CasADi's sparsity-based ``depends_on``), then confirmed:
+
+    * exactly when the Jacobian ``d/du h(fbar^j(f(x, u)))`` is a constant expression (a
+      linear or affine model): it counts if any entry is nonzero, however small (a chain of
+      integrators at ``T = 1e-3`` has ``T^n``);
+    * otherwise numerically on sample points, relative to a running bound of the rounding
+      error of the Jacobian's own computation, so that expressions such as
+      ``sin(u)**2 + cos(u)**2`` that depend on ``u`` only formally (their derivative is
+      rounding noise of cancelling terms) do not count. The test is scale-free: rescaling
+      ``x``, ``u`` or ``h`` does not change the answer.
 
     Parameters
     ----------
@@ -68,13 +164,29 @@ def relative_degree(
         plus 2.
     n_samples, seed, sample_states
         Where the numeric confirmation evaluates the Jacobian.
-    tol : float
-        A Jacobian entry counts as nonzero above ``tol * (1 + |h|)``.
+    rel_tol : float
+        In ``[0, 1)``. A non-constant Jacobian entry counts as nonzero where
+        ``|entry| > rel_tol * bound``, with ``eps * bound`` the first-order bound of its
+        rounding error (``eps = 2.2e-16``). The rounding noise of a formal dependency stays
+        below ``eps * bound``, so the default ``1e-12`` keeps a safety factor of about 4500
+        over it; a genuine dependency has ``|entry|`` close to ``bound`` unless about
+        ``-log10(rel_tol)`` digits cancel in it. ``0`` counts every nonzero value.
 
     Raises
     ------
+    InvalidInputError
+        Malformed arguments (``rel_tol`` outside ``[0, 1)``, ...).
     RelativeDegreeError
         If no finite relative degree up to ``max_degree`` exists.
+
+    Examples
+    --------
+    >>> from delayshield import DiscreteSystem, relative_degree
+    >>> T = 1e-3  # four integrators: d/du x_1(t + 4) = T^4 = 1e-12
+    >>> chain = DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * x[2],
+    ...                                      x[2] + T * x[3], x[3] + T * u[0]], 4, 1)
+    >>> relative_degree(chain, chain.x_sym[0])
+    4
     """
     if not isinstance(system, DiscreteSystem):
         raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
@@ -84,6 +196,7 @@ def relative_degree(
         n_samples < 1
     ):
         raise InvalidInputError(f"n_samples must be a positive integer, got {n_samples!r}")
+    rel_tol = _validate_rel_tol(rel_tol)
     x, u = system.x_sym, system.u_sym
     limit = system.n_x + 2 if max_degree is None else as_nonnegative_int(max_degree, "max_degree")
     h_fun = ca.Function("h", [x], [h_expr])
@@ -93,22 +206,15 @@ def relative_degree(
     for j in range(limit):
         expr = h_fun(z)
         if ca.depends_on(expr, u):
-            jac = ca.Function("dh_du", [x, u], [ca.jacobian(expr, u), expr])
-            jm = jac.map(xs.shape[0])
-            jac_out, h_out = jm(xs.T, us.T)
-            # the map stacks the (1, n_u) Jacobians side by side: one row per sample
-            jvals = np.asarray(jac_out, dtype=float).reshape(xs.shape[0], system.n_u)
-            hvals = np.asarray(h_out, dtype=float).reshape(-1)
-            finite = np.isfinite(jvals).all(axis=1) & np.isfinite(hvals)
-            if not finite.any():
-                raise RelativeDegreeError(
-                    "could not confirm the relative degree numerically: d/du h(fbar^"
-                    f"{j}(f(x, u))) is not finite at any sample point; pass sample_states "
-                    "inside the domain of f and h"
-                )
-            scale = tol * (1.0 + np.abs(hvals[finite]))
-            if np.any(np.abs(jvals[finite]) > scale[:, None]):
-                return j + 1
+            jac = ca.jacobian(expr, u)
+            if not ca.depends_on(jac, ca.vertcat(x, u)):
+                # a constant Jacobian (linear in u): decided exactly, at any scale
+                if np.any(np.asarray(ca.evalf(jac), dtype=float) != 0.0):
+                    return j + 1
+            else:
+                jac_bound = _with_error_bound(ca.Function("dh_du", [x, u], [jac]))
+                if _depends_numerically(jac_bound, xs, us, rel_tol, j):
+                    return j + 1
         z = system.symbolic(z, zero_u)
     raise RelativeDegreeError(
         f"h has no finite relative degree <= {limit} with respect to {system.name}: "
@@ -139,6 +245,11 @@ class HighOrderCBF:
         Search bound for the relative degree (default ``n_x + 2``).
     sample_states : (k, n_x) array_like, optional
         Points for the numeric confirmation of the relative degree.
+    rel_tol : float
+        Tolerance of that confirmation, in ``[0, 1)``: a derivative counts as nonzero above
+        ``rel_tol`` times the bound of its own rounding error (see
+        :func:`relative_degree`); scale-free, so the sampling period and the units of the
+        state and input do not matter.
     name : str, optional
         Label for messages.
 
@@ -176,12 +287,14 @@ class HighOrderCBF:
         *,
         max_relative_degree: int | None = None,
         sample_states: Any | None = None,
+        rel_tol: float = 1e-12,
         name: str | None = None,
     ) -> None:
         if not isinstance(system, DiscreteSystem):
             raise InvalidInputError(
                 f"system must be a DiscreteSystem, got {type(system).__name__}"
             )
+        rel_tol = _validate_rel_tol(rel_tol)
         self.system = system
         self.name = name or "h"
         x, u = system.x_sym, system.u_sym
@@ -198,7 +311,8 @@ class HighOrderCBF:
         self.h_expr: ca.SX = h_expr
         self.h_function = ca.Function("h", [x], [h_expr], ["x"], ["h"])
         self.relative_degree = relative_degree(
-            system, h_expr, max_degree=max_relative_degree, sample_states=sample_states
+            system, h_expr, max_degree=max_relative_degree, sample_states=sample_states,
+            rel_tol=rel_tol,
         )
         given: Any = alphas
         if isinstance(given, (ClassKFunction, numbers.Real)) or callable(given):
