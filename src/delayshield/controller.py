@@ -332,7 +332,7 @@ class ShieldedController:
         xs = system.x_sym
         h_min = ca.Function("h_min", [xs], [ca.mmin(ca.vertcat(
             *[b.h_function(xs) for b in self.barriers]))])
-        levels = []
+        levels: list[Any] = []
         for b in self.barriers:
             levels.extend(b.psi_functions[j](xs, ca.DM.zeros(system.n_u))
                           for j in range(b.relative_degree))

@@ -428,7 +428,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         obs, info = self.env.reset(seed=seed, options=options)
         x0 = self._state(obs)
         self.shield.reset()
-        u_init = self._input(self._initial_action) if self.delay > 0 else None
+        u_init = self._input(self._initial_action) if self.delay > 0 else np.zeros(
+            self.system.n_u)  # no chain without a delay
         actions: list[Any] = []
 
         def sent(x: FloatArray, u_h: FloatArray) -> ShieldResult:

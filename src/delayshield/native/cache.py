@@ -39,6 +39,7 @@ import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from ..errors import CompilerNotFoundError, NativeLibraryError
 from .sources import signature_source, source_key
@@ -232,7 +233,7 @@ class NativeLibrary:
         self.cdll = cdll
         self.lock = threading.Lock()
 
-    def function(self, name: str, argtypes: list[type], restype: type | None) -> ctypes._CFuncPtr:
+    def function(self, name: str, argtypes: list[Any], restype: Any) -> Any:
         """The C function ``name`` with its ctypes signature set."""
         fn = getattr(self.cdll, name)
         fn.argtypes = argtypes

@@ -14,6 +14,7 @@ import os
 import tempfile
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 
@@ -47,7 +48,7 @@ def _generate_model(funcs: list[ca.Function]) -> tuple[str, str]:
 def _renamed(fn: ca.Function, name: str) -> ca.Function:
     """``fn`` under the C name ``name`` (a wrapper; CasADi names the generated symbol)."""
     sym = ca.SX.sym if fn.is_a("SXFunction") else ca.MX.sym
-    args = [sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
+    args: list[Any] = [sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
     return ca.Function(name, args, fn.call(args))
 
 
