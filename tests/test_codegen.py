@@ -184,3 +184,95 @@ def test_controller_filter_compiled_equals_python():
     assert modified > 20  # 31 of the 300 samples need the projection
     with pytest.raises(ds.InvalidInputError):
         compiled.filter([np.nan, 0.0, 0.0], [0.0])
+
+
+@needs_cc
+@pytest.mark.parametrize("tau", [1, 3])
+def test_compiled_augmented_baseline_equals_python(uni, tau):
+    """The existing method now has a compiled step (shield state [x, buffer]); same run."""
+    system, barrier = uni
+    py = ds.AugmentedController(system, barrier, unicycle.nominal, delay=tau, backend="python")
+    nat = ds.AugmentedController(system, barrier, unicycle.nominal, delay=tau,
+                                 backend="compiled")
+    assert nat.backend == "compiled" and nat.compiled.spec.shield_state == "augmented"
+    t_py = ds.simulate(system, py, unicycle.X0, 600, tau)
+    t_nat = ds.simulate(system, nat, unicycle.X0, 600, tau)
+    assert nat.nominal_mode == "fused"
+    assert t_nat.stop_reason == t_py.stop_reason == "completed"
+    assert t_nat.shield_active.sum() == t_py.shield_active.sum() > 0
+    np.testing.assert_allclose(t_nat.states, t_py.states, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(t_nat.inputs, t_py.inputs, rtol=0, atol=1e-12)
+
+
+@needs_cc
+def test_python_nominal_runs_between_two_native_calls(uni):
+    """A nominal that cannot be traced: predict natively, H in Python, filter natively."""
+    system, barrier = uni
+
+    def untraceable(x):
+        return np.array([-25.0 * float(x[1]) - 10.0 * float(x[2])])  # float() breaks tracing
+
+    ctrl = ds.SafeController(system, barrier, untraceable, delay=2)
+    ref = ds.SafeController(system, barrier, unicycle.nominal, delay=2, backend="python")
+    assert ctrl.backend == "compiled" and ctrl.nominal_function is None
+    t = ds.simulate(system, ctrl, unicycle.X0, 600, 2)
+    t_ref = ds.simulate(system, ref, unicycle.X0, 600, 2)
+    assert ctrl.nominal_mode == "python"
+    np.testing.assert_allclose(t.states, t_ref.states, rtol=0, atol=1e-12)
+    assert t.shield_active.sum() == 56
+
+
+@needs_cc
+def test_shield_compile_is_the_same_filter(uni):
+    system, barrier = uni
+    shield = ds.Shield(barrier)
+    fast = shield.compile()
+    assert shield.compile() is fast
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        r, a = rng.uniform(1.02, 2.0), rng.uniform(-np.pi, np.pi)
+        x = np.array([r * np.cos(a), r * np.sin(a), a + np.pi + rng.uniform(-1.5, 1.5)])
+        u_h = rng.uniform(-30, 30, size=1)
+        try:
+            ref = shield.filter(x, u_h)
+        except ds.ShieldInfeasible:
+            with pytest.raises(ds.ShieldInfeasible):
+                fast.filter(x, u_h)
+            continue
+        got = fast.filter(x, u_h)
+        assert (got.modified, got.certified, got.feasible) == (ref.modified, True, True)
+        assert got.u[0] == ref.u[0] and got.psi == ref.psi
+        np.testing.assert_array_equal(got.psi_values, ref.psi_values)
+    with pytest.raises(ds.InvalidInputError):
+        fast.filter([0.0, np.inf, 0.0], [0.0])
+    with pytest.raises(ds.InvalidInputError):
+        fast.filter([2.0, 0.0, 0.0], [np.nan])
+
+
+def test_results_are_read_only(uni):
+    system, barrier = uni
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1)
+    ctrl.reset(unicycle.X0)
+    step = ctrl.step(unicycle.X0)
+    with pytest.raises(AttributeError):
+        step.certified = False
+    result = ds.Shield(barrier).filter([-1.2, 0.0, 0.0], [0.0])
+    with pytest.raises(AttributeError):
+        result.certified = False
+    assert "certified=True" in repr(result) and "certified=True" in repr(step)
+
+
+@pytest.mark.parametrize(("returned", "error", "match"), [
+    (None, ds.InvalidInputError, "returned None"),
+    ("1.0", ds.InvalidInputError, r"\(str\)"),
+    ([np.nan], ds.NonFiniteError, "finite"),
+    ([1.0, 2.0], ds.InvalidInputError, "shape"),
+])
+@pytest.mark.parametrize("backend", ["python", "auto"])
+def test_bad_nominal_outputs_are_refused_by_the_controller(uni, returned, error, match,
+                                                           backend):
+    system, barrier = uni
+    ctrl = ds.SafeController(system, barrier, lambda x: returned, delay=1, backend=backend,
+                             trace_nominal=False)
+    with pytest.raises(error, match=match):
+        ctrl.reset(unicycle.X0)
