@@ -105,7 +105,8 @@ def test_config_file_errors(tmp_path):
     bad.write_text("[sweep\nname = 1")
     with pytest.raises(SweepConfigError, match="not valid TOML"):
         SweepConfig.from_toml(bad)
-    with pytest.raises(SweepConfigError, match="cannot read"):
+    # an unreadable file is an I/O error (the command line's exit code 4), not a bad config
+    with pytest.raises(FileNotFoundError, match=r"missing\.toml"):
         SweepConfig.from_toml(tmp_path / "missing.toml")
     assert issubclass(SweepConfigError, InvalidInputError)
 

@@ -19,9 +19,12 @@ from typing import Any
 import numpy as np
 
 from ..errors import InvalidInputError
-from .sweep import SweepConfig, markdown_table, run_sweep, strict_json
+from .config import SweepConfig
+from .executors import output_lock
+from .sweep import run_sweep
+from .tables import markdown_table, strict_json
 
-__all__ = ["STUDIES", "StudyResult", "feasible_region_fraction", "run_study"]
+__all__ = ["STUDIES", "STUDY_OPTIONS", "StudyResult", "feasible_region_fraction", "run_study"]
 
 ROW_KEYS = ("mode", "tau", "params", "rollouts", "safety_rate", "feasibility_rate",
             "shield_active_fraction", "min_h", "tracking_cost")
@@ -205,6 +208,14 @@ STUDIES: dict[str, Callable[[Path, int | None, dict[str, Any]], StudyResult]] = 
     "alphas": alphas_study,
     "robustness": robustness_study,
 }
+"""The shipped studies by name (``delayshield study NAME``)."""
+
+STUDY_OPTIONS: dict[str, frozenset[str]] = {
+    "delay": frozenset({"taus"}),
+    "alphas": frozenset({"gains", "region_samples"}),
+    "robustness": frozenset(),
+}
+"""The extra keyword options each study accepts (:func:`run_study` refuses others)."""
 
 
 def run_study(
@@ -218,13 +229,46 @@ def run_study(
     progress: bool = False,
     **options: Any,
 ) -> StudyResult:
-    """Run a shipped study (``delay``, ``alphas``, ``robustness``) into ``out_dir``."""
+    """Run a shipped study (``delay``, ``alphas``, ``robustness``) into ``out_dir``.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`STUDIES`.
+    out_dir : path
+        Output folder (locked for the length of the study, see
+        :func:`~delayshield.experiments.executors.output_lock`); the sweeps run in
+        ``out_dir/sweeps/NAME``.
+    rollouts : int, optional
+        Initial states per configuration (default: the study's).
+    workers, scheduler, resume, progress
+        As for :func:`~delayshield.experiments.sweep.run_sweep`.
+    **options
+        The study's own options (:data:`STUDY_OPTIONS`): ``taus`` for ``delay``; ``gains``
+        and ``region_samples`` for ``alphas``.
+
+    Raises
+    ------
+    InvalidInputError
+        For an unknown study, an option the study does not know (named in the message) or
+        a bad ``rollouts``.
+    SweepLockedError
+        If another process works in ``out_dir``.
+    """
     if name not in STUDIES:
         raise InvalidInputError(f"unknown study {name!r}; choose from {sorted(STUDIES)}")
-    if rollouts is not None and (not isinstance(rollouts, int) or rollouts < 1):
+    unknown = sorted(set(options) - STUDY_OPTIONS[name])
+    if unknown:
+        allowed = ", ".join(sorted(STUDY_OPTIONS[name])) or "none"
+        raise InvalidInputError(
+            f"study {name!r} does not know the option(s) {', '.join(unknown)} "
+            f"(its options: {allowed})")
+    if rollouts is not None and (isinstance(rollouts, bool) or not isinstance(rollouts, int)
+                                 or rollouts < 1):
         raise InvalidInputError(f"rollouts must be a positive integer, got {rollouts!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     opts = {"workers": workers, "scheduler": scheduler, "resume": resume,
             "progress": progress, **options}
-    return STUDIES[name](out, rollouts, opts)
+    with output_lock(out):
+        return STUDIES[name](out, rollouts, opts)

@@ -1,0 +1,182 @@
+"""Rollouts of one sweep configuration: controller construction, disturbances, result rows.
+
+:data:`MODES` and :func:`build_controller` are the one place of the experiments layer that
+maps a mode name to the construction of a controller; the sweep schema, the rollouts and
+the studies use them.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import DelayShieldError, InvalidInputError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..controller import SafeController
+    from ..systems import Scenario
+    from .config import Configuration
+
+__all__ = ["MODES", "build_controller", "disturbance", "run_rollouts"]
+
+MODES = ("compensated", "uncompensated", "augmented", "no_shield")
+"""The controller modes a sweep can run (see :func:`build_controller`)."""
+
+
+def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float = 0.0,
+                     solver: str = "auto", trace_nominal: bool | None = None) -> SafeController:
+    """The controller of ``mode`` for ``scenario`` with delay ``tau``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its model, barriers and nominal controller are used.
+    mode : str
+        One of :data:`MODES`: ``"compensated"`` (the paper's), ``"uncompensated"``,
+        ``"augmented"`` (the existing method with ``r + tau`` alphas) or ``"no_shield"``.
+    tau : int
+        The controller's delay.
+    margin : float
+        Robust margin of the shield.
+    solver : str
+        Back-end of the shield's projection (:data:`delayshield.shield.SOLVER_NAMES`).
+    trace_nominal : bool, optional
+        Compile the nominal controller with the model (default: for the modes the compiled
+        backend serves, ``"compensated"`` and ``"uncompensated"``).
+
+    Raises
+    ------
+    InvalidInputError
+        For an unknown ``mode``.
+    """
+    from ..controller import SafeController
+    from ..shield import Shield
+
+    if mode not in MODES:
+        raise InvalidInputError(f"unknown mode {mode!r}; choose from {MODES}")
+    shield = Shield(scenario.barriers, solver=solver, margin=margin)
+    return SafeController(scenario.system, scenario.barriers, scenario.nominal, delay=tau,
+                          mode=mode, shield=shield,  # type: ignore[arg-type]
+                          trace_nominal=(mode in ("compensated", "uncompensated")
+                                         if trace_nominal is None else trace_nominal))
+
+
+def disturbance(bound: float, seed: int, rollout: int,
+                n_x: int) -> Callable[[int, NDArray[np.float64]], NDArray[np.float64]] | None:
+    """Uniform disturbance in ``[-bound, bound]^n_x`` per step (``None`` for ``bound <= 0``).
+
+    Seeded by ``(seed, rollout)`` only: every configuration sees the same noise pattern for
+    a given initial state (scaled by its bound), so modes and margins are compared on paired
+    realisations.
+    """
+    if bound <= 0:
+        return None
+    rng = np.random.default_rng([seed, rollout, 104729])
+
+    def w(t: int, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return bound * rng.uniform(-1.0, 1.0, size=n_x)
+
+    return w
+
+
+def run_rollouts(
+    config: Configuration,
+    x0s: Any,
+    rollout_ids: Sequence[int],
+    seed: int,
+    vectorise: bool = True,
+) -> list[dict[str, Any]]:
+    """Simulate the given initial states under one configuration; one row per rollout.
+
+    With ``vectorise`` (default) the rollouts run in lockstep through
+    :func:`~delayshield.experiments.batch.simulate_batch` when the controller allows it
+    (compiled backend, symbolic nominal, mode compensated/uncompensated); otherwise, and
+    as the reference, one :func:`~delayshield.simulate.simulate` call per rollout. Both give
+    the same rows. A top-level function (picklable) so that processes and Dask workers can
+    run it.
+
+    Parameters
+    ----------
+    config : Configuration
+    x0s : (len(rollout_ids), n_x) array_like
+        The initial states, one per rollout id.
+    rollout_ids : sequence of int
+        The rollouts' ids (they seed the disturbances).
+    seed : int
+        The sweep's seed.
+    vectorise : bool
+        Use the vectorised batch when possible.
+
+    Returns
+    -------
+    list of dict
+        One row (the keys of :data:`~delayshield.experiments.tables.ROW_FIELDS`) per rollout.
+    """
+    from ..simulate import simulate
+    from ..systems import SCENARIOS
+    from .batch import batch_supported, simulate_batch
+
+    sc = SCENARIOS[config.scenario](T=config.T, alphas=config.alphas, mismatch=config.mismatch)
+    plant = sc.plant_system
+    ctrl = build_controller(sc, config.mode, config.tau, margin=config.margin)
+    x0s = np.asarray(x0s, dtype=float).reshape(len(rollout_ids), -1)
+    plant_delay = config.tau + config.delay_mismatch
+    disturbances = [disturbance(config.disturbance, seed, int(rid), x0.size)
+                    for x0, rid in zip(x0s, rollout_ids, strict=True)]
+
+    def base_row(x0: NDArray[np.float64], rid: int) -> dict[str, Any]:
+        return {
+            "config_id": config.config_id, "rollout": int(rid), "mode": config.mode,
+            "tau": config.tau, "alphas": json.dumps(list(config.alphas)), "T": config.T,
+            "mismatch": config.mismatch, "disturbance": config.disturbance,
+            "delay_mismatch": config.delay_mismatch, "margin": config.margin,
+            "x0": json.dumps([float(v) for v in x0]),
+        }
+
+    def not_started(x0: NDArray[np.float64], error: str) -> dict[str, Any]:
+        # no chained-permissive initial inputs, or x0 outside C_hat: the run never starts
+        h0 = float(min(b.h(x0) for b in sc.barriers))
+        return {"steps": 0, "stop_reason": f"not_started:{error}", "safe": h0 >= -1e-9,
+                "feasible": False, "min_h": h0,
+                "shield_active_fraction": 0.0, "tracking_cost": float("nan"),
+                "converge_time": None}
+
+    def finished(states: NDArray[np.float64], h: NDArray[np.float64],
+                 active: NDArray[np.bool_], reason: str) -> dict[str, Any]:
+        return {
+            "steps": int(active.size), "stop_reason": reason,
+            "safe": not bool(np.any(h < -1e-9)), "feasible": reason == "completed",
+            "min_h": float(np.min(h)),
+            "shield_active_fraction": float(np.mean(active)) if active.size else 0.0,
+            "tracking_cost": sc.tracking_cost(states) if sc.tracking_cost else float("nan"),
+            "converge_time": sc.converged_at(states) if sc.converged_at else None,
+        }
+
+    rows = []
+    if vectorise and batch_supported(ctrl):
+        out = simulate_batch(plant, ctrl, x0s, config.steps, plant_delay, disturbances)
+        for k, (x0, rid) in enumerate(zip(x0s, rollout_ids, strict=True)):
+            row = base_row(x0, rid)
+            if not out.started[k]:
+                row.update(not_started(x0, out.errors[k] or "DelayShieldError"))
+            else:
+                row.update(finished(out.states[k], out.h[k], out.shield_active[k],
+                                    out.stop_reason[k]))
+            rows.append(row)
+        return rows
+    for k, (x0, rid) in enumerate(zip(x0s, rollout_ids, strict=True)):
+        row = base_row(x0, rid)
+        try:
+            traj = simulate(plant, ctrl, x0, config.steps, plant_delay,
+                            disturbance=disturbances[k])
+        except DelayShieldError as exc:
+            row.update(not_started(x0, type(exc).__name__))
+            rows.append(row)
+            continue
+        row.update(finished(traj.states, traj.h, traj.shield_active, traj.stop_reason))
+        rows.append(row)
+    return rows
