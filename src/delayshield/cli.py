@@ -6,13 +6,20 @@ Exit codes
 1  the run completed but the safety claim failed (compensated run unsafe or out of
    permissive inputs)
 2  usage error (bad arguments)
-3  the library refused the configuration (a :class:`DelayShieldError`)
-4  an output could not be written or an input file read (``OSError``)
+3  the library refused the configuration (a :class:`DelayShieldError`: a malformed sweep
+   file or ``rollouts.csv``, a size above the limits of :mod:`delayshield.limits` without
+   ``--force``, another sweep holding the output folder's lock, ...)
+4  an output could not be written or an input file (the sweep file) read (``OSError``)
+
+Scenario, solver and study names are read from their registries
+(:data:`delayshield.systems.SCENARIOS`, :data:`delayshield.shield.SOLVER_NAMES`,
+:data:`delayshield.experiments.studies.STUDIES`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from collections.abc import Sequence
@@ -20,6 +27,7 @@ from typing import Any
 
 from . import __version__
 from .errors import DelayShieldError
+from .limits import allow_large
 
 __all__ = ["main"]
 
@@ -44,6 +52,12 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _out_dir(text: str) -> str:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a directory, got an empty string")
+    return text
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -55,6 +69,10 @@ def _positive_float(text: str) -> float:
 
 
 def _build_parser() -> argparse.ArgumentParser:
+    from .experiments.studies import STUDIES
+    from .shield import SOLVER_NAMES
+    from .systems import SCENARIOS
+
     parser = argparse.ArgumentParser(
         prog="delayshield",
         description=(
@@ -63,8 +81,10 @@ def _build_parser() -> argparse.ArgumentParser:
         ),
         epilog=(
             "exit codes: 0 success, 1 safety claim failed (e.g. the compensated run left the "
-            "safe set), 2 usage error, 3 configuration refused by the library, 4 a file could "
-            "not be read or written"
+            "safe set), 2 usage error, 3 configuration refused by the library (including "
+            "sizes above the documented limits without --force, and an output folder locked "
+            "by another sweep), 4 a file could not be read or written (e.g. a missing sweep "
+            "file)"
         ),
     )
     parser.add_argument("--version", action="version", version=f"delayshield {__version__}")
@@ -84,7 +104,8 @@ def _build_parser() -> argparse.ArgumentParser:
         ),
         epilog="exit code 0 when the compensated run is safe for all steps, 1 otherwise",
     )
-    rep.add_argument("--out", required=True, metavar="DIR", help="directory for figures and JSON")
+    rep.add_argument("--out", required=True, type=_out_dir, metavar="DIR",
+                     help="directory for figures and JSON")
     rep.add_argument("--steps", type=_non_negative_int, default=600, metavar="N",
                      help="closed-loop steps (default: 600)")
     rep.add_argument("--tau", type=_non_negative_int, default=1, metavar="K",
@@ -94,37 +115,34 @@ def _build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--json", action="store_true",
                      help="print the summary as JSON on stdout instead of a text report")
     _add_animation_options(rep, "reproduction.gif")
+    _add_force_option(rep)
     run = sub.add_parser(
         "run",
-        help="run a ready-made scenario (unicycle, bicycle, double_integrator)",
+        help=f"run a ready-made scenario ({', '.join(SCENARIOS)})",
         description=(
             "Simulate a scenario with the delay-compensated safe controller and without "
             "compensation; writes trajectory.png, shield_activity.png and summary.json "
             "({\"compensated\": RUN, \"uncompensated\": RUN}) to --out, and with --animate "
             "trajectory.gif (both runs moving, with the obstacles and the shield's activity). "
-            "Scenarios: unicycle "
-            "(the paper's), bicycle (kinematic bicycle, inputs acceleration and steering angle "
-            "with bounds, 3 circular obstacles), double_integrator (planar, bounded "
-            "accelerations, 1 obstacle)."
+            f"Scenarios: {', '.join(SCENARIOS)} (delayshield.systems)."
         ),
         epilog="exit code 0 when the compensated run is safe for all steps, 1 otherwise",
     )
-    run.add_argument("scenario", choices=["unicycle", "bicycle", "double_integrator"],
-                     help="which scenario")
-    run.add_argument("--out", required=True, metavar="DIR", help="directory for figures and JSON")
+    run.add_argument("scenario", choices=list(SCENARIOS), help="which scenario")
+    run.add_argument("--out", required=True, type=_out_dir, metavar="DIR",
+                     help="directory for figures and JSON")
     run.add_argument("--tau", type=_non_negative_int, default=2, metavar="K",
                      help="computation delay in sampling periods (default: 2)")
     run.add_argument("--steps", type=_non_negative_int, default=None, metavar="N",
                      help="closed-loop steps (default: the scenario's)")
-    run.add_argument("--solver", default="auto",
-                     choices=["auto", "scalar", "sqpmethod", "ipopt", "multistart",
-                              "multistart-ipopt"],
+    run.add_argument("--solver", default="auto", choices=list(SOLVER_NAMES),
                      help="back-end of the shield's projection (default: auto)")
     run.add_argument("--margin", type=float, default=0.0, metavar="DELTA",
                      help="robust margin: require psi_r >= DELTA (default: 0)")
     run.add_argument("--json", action="store_true",
                      help="print the summary as JSON on stdout instead of a text report")
     _add_animation_options(run, "trajectory.gif")
+    _add_force_option(run)
     sw = sub.add_parser(
         "sweep",
         help="run a parameter sweep from a TOML file (grid x Monte Carlo, resumable)",
@@ -133,16 +151,18 @@ def _build_parser() -> argparse.ArgumentParser:
             "T, mismatch, disturbance, delay_mismatch, margin) on every initial state of "
             "[initial_states]. One CSV row per rollout is appended to DIR/rollouts.csv as it "
             "finishes; --resume continues an interrupted sweep. Aggregates per configuration go "
-            "to DIR/aggregates.json and DIR/aggregates.md. See delayshield.experiments.sweep "
+            "to DIR/aggregates.json and DIR/aggregates.md. See delayshield.experiments.config "
             "for the file format."
         ),
-        epilog="exit code 0 on success, 3 when the configuration is refused",
+        epilog=("exit code 0 on success, 3 when the configuration or a row of a resumed "
+                "rollouts.csv is refused or another sweep holds DIR's lock, 4 when CONFIG.toml "
+                "cannot be read"),
     )
     sw.add_argument("config", metavar="CONFIG.toml", help="the sweep file")
     _add_execution_options(sw)
     st = sub.add_parser(
         "study",
-        help="run a shipped study: delay, alphas or robustness (table + figures)",
+        help=f"run a shipped study: {', '.join(STUDIES)} (table + figures)",
         description=(
             "delay: unicycle, tau in {0,1,2,3,5,8}, compensated vs uncompensated vs augmented "
             "vs no_shield (default 200 rollouts). alphas: proposed (2 alphas) vs augmented "
@@ -151,9 +171,10 @@ def _build_parser() -> argparse.ArgumentParser:
             "disturbance and delay mismatch, with and without a robust margin (default 100). "
             "Writes study.json, study.md and PNG figures to --out."
         ),
-        epilog="exit code 0 on success, 3 when the configuration is refused",
+        epilog="exit code 0 on success, 3 when the configuration is refused or another "
+               "process holds DIR's lock",
     )
-    st.add_argument("name", choices=["delay", "alphas", "robustness"], help="which study")
+    st.add_argument("name", choices=list(STUDIES), help="which study")
     st.add_argument("--rollouts", type=_positive_int, default=None, metavar="N",
                     help="initial states per configuration (default: the study's)")
     _add_execution_options(st)
@@ -170,8 +191,15 @@ def _add_animation_options(p: argparse.ArgumentParser, name: str) -> None:
                         "needs --animate)")
 
 
+def _add_force_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--force", action="store_true",
+                   help="run even above the documented size limits (steps, rollouts, grid "
+                        "points, delay; see delayshield.limits)")
+
+
 def _add_execution_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--out", required=True, type=_out_dir, metavar="DIR",
+                   help="output directory (locked while the command runs)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in DIR (keeps finished rollouts)")
     p.add_argument("--workers", type=_non_negative_int, default=None, metavar="N",
@@ -181,6 +209,7 @@ def _add_execution_options(p: argparse.ArgumentParser) -> None:
                         "anything else is a scheduler address (needs the 'dist' extra)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--json", action="store_true", help="print the result rows as JSON")
+    _add_force_option(p)
 
 
 def _report(name: str, run: dict[str, object]) -> str:
@@ -194,7 +223,7 @@ def _report(name: str, run: dict[str, object]) -> str:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from .experiments.reproduction import reproduce, write_reproduction
+    from .experiments.scenario_run import reproduce, write_reproduction
 
     result = reproduce(steps=args.steps, tau=args.tau, T=args.T)
     paths = write_reproduction(result, args.out, **_animation_kwargs(args))
@@ -232,7 +261,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .experiments.sweep import SweepConfig, markdown_table, run_sweep, strict_json
+    from .experiments.config import SweepConfig
+    from .experiments.sweep import run_sweep
+    from .experiments.tables import markdown_table, strict_json
 
     config = SweepConfig.from_toml(args.config)
     result = run_sweep(config, args.out, resume=args.resume, workers=args.workers,
@@ -250,7 +281,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 def _cmd_study(args: argparse.Namespace) -> int:
     from .experiments.studies import run_study
-    from .experiments.sweep import markdown_table, strict_json
+    from .experiments.tables import markdown_table, strict_json
 
     result = run_study(args.name, args.out, rollouts=args.rollouts, workers=args.workers,
                        scheduler=args.scheduler, resume=args.resume,
@@ -270,23 +301,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if getattr(args, "animate_frames", None) is not None and not args.animate:
         parser.error("--animate-frames needs --animate")
+    commands = {"reproduce": _cmd_reproduce, "run": _cmd_run, "sweep": _cmd_sweep,
+                "study": _cmd_study}
+    if args.command not in commands:  # pragma: no cover - argparse checks the choices
+        parser.error(f"unknown command {args.command!r}")
     try:
-        if args.command == "reproduce":
-            return _cmd_reproduce(args)
-        if args.command == "run":
-            return _cmd_run(args)
-        if args.command == "sweep":
-            return _cmd_sweep(args)
-        if args.command == "study":
-            return _cmd_study(args)
+        with allow_large() if args.force else contextlib.nullcontext():
+            return commands[args.command](args)
     except DelayShieldError as exc:
         print(f"delayshield: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
     except OSError as exc:
         print(f"delayshield: error: {exc}", file=sys.stderr)
         return EXIT_IO
-    parser.error(f"unknown command {args.command!r}")
-    return EXIT_USAGE  # pragma: no cover - parser.error exits
 
 
 if __name__ == "__main__":  # pragma: no cover

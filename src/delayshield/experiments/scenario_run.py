@@ -1,40 +1,125 @@
-"""Closed-loop runs of a ready-made scenario (``delayshield run NAME``)."""
+"""Closed-loop runs with and without delay compensation.
+
+* :func:`run_scenario` / :func:`write_scenario_run`: a ready-made scenario of
+  :data:`delayshield.systems.SCENARIOS` (``delayshield run NAME``);
+* :func:`reproduce` / :func:`write_reproduction`: the paper's Section 5 (Figs. 2-4), the
+  unicycle with a computation delay (``delayshield reproduce``).
+
+Both run the same pair of closed loops (:func:`run_pair`): the proposed controller
+(``"compensated"``: predictor, nominal controller and shield on ``xhat(t + tau)``) and
+``"uncompensated"`` (nominal controller and shield on the measured state).
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .._tracing import as_nonnegative_int
-from ..controller import SafeController
 from ..errors import InvalidInputError
-from ..shield import Shield
+from ..limits import check_size
 from ..simulate import Trajectory, simulate
-from ..systems import SCENARIOS, Scenario
+from ..systems import SCENARIOS, Scenario, unicycle
+from .rollouts import build_controller
 
-__all__ = ["ScenarioRun", "run_scenario", "write_scenario_run"]
+__all__ = ["Reproduction", "ScenarioRun", "reproduce", "run_pair", "run_scenario",
+           "write_reproduction", "write_scenario_run"]
 
-# the unicycle's path runs far past its disc: the animation magnifies the disc in an inset
-_UNICYCLE_ZOOM = (-2.0, 2.0, -1.6, 1.6)
+
+def _check_sizes(steps: int, tau: int) -> None:
+    check_size("steps", steps, what="steps",
+               estimate=f"about {max(steps / 20_000, 1.0):.0f} s per run at ~2e4 steps/s")
+    check_size("delay", tau, what="tau")
+
+
+def run_pair(scenario: Scenario, tau: int, steps: int, *, solver: str = "auto",
+             margin: float = 0.0) -> tuple[Trajectory, Trajectory]:
+    """The ``(compensated, uncompensated)`` closed loops of ``scenario`` on its model.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    tau : int
+        Computation delay (plant and controller).
+    steps : int
+    solver, margin
+        Passed to :class:`~delayshield.Shield`.
+
+    Raises
+    ------
+    SizeLimitError
+        For ``steps`` or ``tau`` above the limits of :mod:`delayshield.limits`.
+    """
+    tau = as_nonnegative_int(tau, "tau")
+    steps = as_nonnegative_int(steps, "steps")
+    _check_sizes(steps, tau)
+    runs = []
+    for mode in ("compensated", "uncompensated"):
+        controller = build_controller(scenario, mode, tau, solver=solver, margin=margin,
+                                      trace_nominal=False)
+        runs.append(simulate(scenario.system, controller, scenario.x0, steps, tau))
+    return runs[0], runs[1]
 
 
 @dataclass(frozen=True, kw_only=True)
-class ScenarioRun:
-    """The compensated and uncompensated runs of one scenario."""
-
-    scenario: Scenario
-    tau: int
+class _Pair:
     compensated: Trajectory
     uncompensated: Trajectory
+    tau: int
 
     def summary(self) -> dict[str, Any]:
-        """``{"compensated": RUN, "uncompensated": RUN}`` as for the reproduction."""
+        """``{"compensated": RUN, "uncompensated": RUN}``.
+
+        ``RUN`` is :meth:`~delayshield.simulate.Trajectory.summary` of that run.
+        """
         return {"compensated": self.compensated.summary(),
                 "uncompensated": self.uncompensated.summary()}
 
 
+@dataclass(frozen=True, kw_only=True)
+class ScenarioRun(_Pair):
+    """The compensated and uncompensated runs of one scenario.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    tau : int
+    compensated, uncompensated : Trajectory
+    """
+
+    scenario: Scenario
+
+
+@dataclass(frozen=True, kw_only=True)
+class Reproduction(_Pair):
+    """The two runs of the paper's example.
+
+    Attributes
+    ----------
+    compensated : Trajectory
+        The proposed controller (predictor + ``H`` + shield on ``xhat(t + tau)``), Figs. 2-3.
+    uncompensated : Trajectory
+        ``H`` and the shield on the measured state ``x(t)``, Fig. 4.
+    tau, steps : int
+    T, V : float
+    alphas : tuple of float
+    scenario : Scenario or None
+        The paper's example as a scenario (its drawing hints serve the figures).
+    """
+
+    steps: int
+    T: float
+    V: float
+    alphas: tuple[float, ...]
+    scenario: Scenario | None = None
+
+
+# ------------------------------------------------------------------------------ scenarios
 def run_scenario(
     name: str | Scenario,
     tau: int,
@@ -55,6 +140,13 @@ def run_scenario(
         Defaults to the scenario's own.
     solver, margin
         Passed to :class:`~delayshield.Shield`.
+
+    Raises
+    ------
+    InvalidInputError
+        For an unknown scenario name or a bad ``tau``/``steps``.
+    SizeLimitError
+        For ``steps`` or ``tau`` above the limits of :mod:`delayshield.limits`.
     """
     if isinstance(name, str):
         if name not in SCENARIOS:
@@ -64,14 +156,8 @@ def run_scenario(
         scenario = name
     tau = as_nonnegative_int(tau, "tau")
     n = scenario.steps if steps is None else as_nonnegative_int(steps, "steps")
-    runs = {}
-    for mode in ("compensated", "uncompensated"):
-        shield = Shield(scenario.barriers, solver=solver, margin=margin)
-        controller = SafeController(scenario.system, scenario.barriers, scenario.nominal,
-                                    delay=tau, mode=mode, shield=shield)
-        runs[mode] = simulate(scenario.system, controller, scenario.x0, n, tau)
-    return ScenarioRun(scenario=scenario, tau=tau, compensated=runs["compensated"],
-                       uncompensated=runs["uncompensated"])
+    comp, unc = run_pair(scenario, tau, n, solver=solver, margin=margin)
+    return ScenarioRun(scenario=scenario, tau=tau, compensated=comp, uncompensated=unc)
 
 
 def write_scenario_run(
@@ -85,13 +171,13 @@ def write_scenario_run(
 
     With ``animate`` also ``trajectory.gif``: both runs animated with the obstacles and the
     shield's activity (at most ``animate_frames`` frames, see
-    :func:`~delayshield.plotting.animate_trajectories`; a heading arrow for the unicycle and
-    the bicycle, whose state component 2 is the heading; for the unicycle an inset
-    magnifies its disc).
+    :func:`~delayshield.plotting.animate_trajectories`). The scenario's drawing hints decide
+    the heading arrow (``heading_index``), the inset (``zoom``) and the state shown above
+    the shield's activity (``activity_index``, ``activity_label``).
 
     Returns the written paths by name (the GIF under ``"animation"``).
     """
-    from ..plotting import animate_trajectories, plot_shield_activity, plot_xy, save
+    from ..plotting import plot_shield_activity, plot_xy, save
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -103,20 +189,109 @@ def write_scenario_run(
                     unsafe_discs=sc.obstacles,
                     title=f"{sc.name}: tau={result.tau}"),
             out / "trajectory.png"),
-        "shield": save(plot_shield_activity(result.compensated, state_index=2,
-                                            state_label="heading" if sc.name != "double_integrator"
-                                            else "v_x",
+        "shield": save(plot_shield_activity(result.compensated, state_index=sc.activity_index,
+                                            state_label=sc.activity_label,
                                             title=f"{sc.name}: shield activity, tau={result.tau}"),
                        out / "shield_activity.png"),
     }
-    path = out / "summary.json"
-    path.write_text(json.dumps(result.summary(), indent=2) + "\n")
-    if animate:  # after the summary: the slowest output must not cost the others
+    return _finish(result, paths, out, "trajectory.gif", sc, animate, animate_frames,
+                   title=f"{sc.name}: tau={result.tau}")
+
+
+def _finish(result: _Pair, paths: dict[str, Path], out: Path, gif: str, sc: Scenario,
+            animate: bool, frames: int, *, title: str) -> dict[str, Path]:
+    """Write ``summary.json``, then (the slowest output last) the optional animation."""
+    from ..plotting import animate_trajectories
+
+    summary_path = out / "summary.json"
+    summary_path.write_text(json.dumps(result.summary(), indent=2) + "\n")
+    if animate:
         paths["animation"] = animate_trajectories(
             {"compensated": result.compensated, "uncompensated": result.uncompensated},
-            out / "trajectory.gif", unsafe_discs=sc.obstacles,
-            heading_index=2 if sc.name in ("unicycle", "bicycle") else None,
-            dt=sc.T, max_frames=animate_frames, title=f"{sc.name}: tau={result.tau}",
-            zoom=_UNICYCLE_ZOOM if sc.name == "unicycle" else None)
-    paths["summary"] = path
+            out / gif, unsafe_discs=sc.obstacles, heading_index=sc.heading_index, dt=sc.T,
+            max_frames=frames, zoom=sc.zoom, title=title)
+    paths["summary"] = summary_path
     return paths
+
+
+# ------------------------------------------------------------------------------ the paper
+def _paper_scenario(T: float, V: float, alphas: tuple[float, ...], x0: Any) -> Scenario:
+    system = unicycle.make_system(T=T, V=V)
+    start = unicycle.X0 if x0 is None else np.asarray(x0, dtype=float)
+    return dataclasses.replace(unicycle.make_scenario(T=T, alphas=alphas), system=system,
+                               barriers=(unicycle.make_barrier(system, alphas),),
+                               x0=np.array(start, dtype=float))
+
+
+def reproduce(
+    steps: int = 600,
+    tau: int = unicycle.DELAY,
+    *,
+    T: float = unicycle.T,
+    V: float = 1.0,
+    alphas: tuple[float, ...] = unicycle.ALPHAS,
+    x0: Any = None,
+) -> Reproduction:
+    """Run the paper's example with and without delay compensation.
+
+    Parameters
+    ----------
+    steps : int
+        Number of closed-loop steps (the paper plots about 600).
+    tau : int
+        Computation delay (the paper uses 1).
+    T, V, alphas, x0
+        Model and barrier parameters; defaults are the paper's.
+
+    Raises
+    ------
+    SizeLimitError
+        For ``steps`` or ``tau`` above the limits of :mod:`delayshield.limits`.
+    """
+    steps = as_nonnegative_int(steps, "steps")
+    tau = as_nonnegative_int(tau, "tau")
+    _check_sizes(steps, tau)
+    scenario = _paper_scenario(T, V, tuple(alphas), x0)
+    comp, unc = run_pair(scenario, tau, steps)
+    return Reproduction(compensated=comp, uncompensated=unc, tau=tau, steps=steps, T=T, V=V,
+                        alphas=tuple(float(a) for a in alphas), scenario=scenario)
+
+
+def write_reproduction(
+    result: Reproduction,
+    out_dir: str | Path,
+    *,
+    animate: bool = False,
+    animate_frames: int = 150,
+) -> dict[str, Path]:
+    """Write the figures and ``summary.json`` of the reproduction to ``out_dir``.
+
+    Files: ``fig2_trajectory.png``, ``fig3_theta_sh.png``, ``fig4_uncompensated.png``,
+    ``summary.json``; with ``animate`` also ``reproduction.gif``, both runs animated with
+    the unsafe disc and the shield's activity (at most ``animate_frames`` frames, see
+    :func:`~delayshield.plotting.animate_trajectories`).
+
+    Returns the written paths by name (the GIF under ``"animation"``).
+    """
+    from ..plotting import plot_shield_activity, plot_xy, save
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sc = result.scenario or _paper_scenario(result.T, result.V, result.alphas, None)
+    tag = f"tau={result.tau}, T={result.T:g}, a=({', '.join(f'{a:g}' for a in result.alphas)})"
+    paths = {
+        "fig2": save(plot_xy([("compensated (proposed)", result.compensated)],
+                             title=f"Fig. 2: proposed safe controller, {tag}",
+                             zoom=sc.zoom),
+                     out / "fig2_trajectory.png"),
+        "fig3": save(plot_shield_activity(result.compensated,
+                                          title=f"Fig. 3: theta and SH, {tag}"),
+                     out / "fig3_theta_sh.png"),
+        "fig4": save(plot_xy([("uncompensated", result.uncompensated),
+                              ("compensated", result.compensated)],
+                             title=f"Fig. 4: without delay compensation, {tag}",
+                             zoom=sc.zoom),
+                     out / "fig4_uncompensated.png"),
+    }
+    return _finish(result, paths, out, "reproduction.gif", sc, animate, animate_frames,
+                   title=f"unicycle, with and without delay compensation, {tag}")

@@ -44,6 +44,19 @@ class Scenario:
         The sampling period the scenario was built with.
     alphas : tuple of float or None
         The gains of the barriers' linear alphas.
+
+    The drawing hints (read by ``delayshield run`` and the figures; no code branches on a
+    scenario's name):
+
+    heading_index : int or None
+        The state component that is the heading (a direction arrow in animations), or
+        ``None`` when there is none.
+    zoom : (x_min, x_max, y_min, y_max) or None
+        A region of the position plane that animations magnify in an inset.
+    activity_index : int
+        The state component plotted above the shield's activity (``shield_activity.png``).
+    activity_label : str
+        Its label.
     """
 
     name: str
@@ -58,6 +71,10 @@ class Scenario:
     alphas: tuple[float, ...] | None = None
     tracking_cost: Callable[[NDArray[np.float64]], float] | None = None
     converged_at: Callable[[NDArray[np.float64]], int | None] | None = None
+    heading_index: int | None = None
+    zoom: tuple[float, float, float, float] | None = None
+    activity_index: int = 0
+    activity_label: str = "x_0"
 
     @property
     def plant_system(self) -> DiscreteSystem:

@@ -75,4 +75,5 @@ def make_scenario(
         tracking_cost=lambda states: float(np.sum((states[:, :2] - GOAL) ** 2)),
         converged_at=lambda states: settle_time(
             np.linalg.norm(states[:, :2] - GOAL, axis=1), 0.05),
+        activity_index=2, activity_label="v_x",
     )

@@ -31,6 +31,7 @@ __all__ = [
     "ALPHAS",
     "DELAY",
     "X0",
+    "ZOOM",
     "T",
     "h",
     "make_barrier",
@@ -53,6 +54,9 @@ ALPHAS = (0.5, 0.5)
 
 DELAY = 1
 """The paper's computation delay ``tau``."""
+
+ZOOM = (-2.0, 2.0, -1.6, 1.6)
+"""A window around the unit disc (the path runs far past it; figures magnify it)."""
 
 
 def make_system(
@@ -151,4 +155,5 @@ def make_scenario(
         tracking_cost=lambda states: float(np.sum(states[:, 1] ** 2)),
         converged_at=lambda states: settle_time(
             np.maximum(np.abs(states[:, 1]), np.abs(states[:, 2])), 1e-2),
+        heading_index=2, zoom=ZOOM, activity_index=2, activity_label="heading",
     )
