@@ -445,3 +445,21 @@ def test_run_study_refuses_unknown_options(tmp_path):
     with pytest.raises(InvalidInputError, match=r"gains.*\(its options: none\)"):
         run_study("robustness", tmp_path, gains=(0.5,))
     assert not (tmp_path / "study.json").exists()
+
+
+def test_resume_after_a_torn_header_starts_the_file_afresh(tiny_sweep):
+    cfg, out, lines = tiny_sweep
+    (out / "rollouts.csv").write_text(lines[0][:20])
+    res = run_sweep(cfg, out, workers=0, resume=True)
+    assert res.skipped == 0 and len(res.rows) == 6
+    text = (out / "rollouts.csv").read_text().splitlines(keepends=True)
+    assert text[0] == lines[0] and sorted(text[1:]) == sorted(lines[1:])
+
+
+def test_a_study_above_the_limits_is_refused(tmp_path):
+    from delayshield.errors import SizeLimitError
+    from delayshield.experiments.studies import run_study
+
+    with pytest.raises(SizeLimitError, match=r"10 configurations x 10000000 initial states"):
+        run_study("robustness", tmp_path, rollouts=10_000_000, workers=0)
+    assert not (tmp_path / "sweeps").exists()

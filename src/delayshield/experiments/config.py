@@ -54,7 +54,7 @@ from ..errors import DelayShieldError, SweepConfigError
 from ..limits import check_size
 from .rollouts import MODES
 
-__all__ = ["Configuration", "SweepConfig", "SweepConfigError"]
+__all__ = ["STEPS_PER_SECOND", "Configuration", "SweepConfig", "SweepConfigError", "cost_estimate"]
 
 _SWEEP_KEYS = {"name", "scenario", "steps", "rollouts", "seed"}
 _STATE_KEYS = {"kind", "low", "high", "base", "axes"}

@@ -28,7 +28,9 @@ MODES = ("compensated", "uncompensated", "augmented", "no_shield")
 
 
 def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float = 0.0,
-                     solver: str = "auto", trace_nominal: bool | None = None) -> SafeController:
+                     solver: str = "auto", on_infeasible: str = "raise",
+                     backend: str = "auto",
+                     trace_nominal: bool | None = None) -> SafeController:
     """The controller of ``mode`` for ``scenario`` with delay ``tau``.
 
     Parameters
@@ -44,6 +46,12 @@ def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float =
         Robust margin of the shield.
     solver : str
         Back-end of the shield's projection (:data:`delayshield.shield.SOLVER_NAMES`).
+    on_infeasible : str
+        The shield's policy when no permissive input exists (``"raise"`` or
+        ``"best_effort"``).
+    backend : str
+        ``"auto"``, ``"python"`` or ``"compiled"`` (see
+        :class:`~delayshield.controller.SafeController`).
     trace_nominal : bool, optional
         Compile the nominal controller with the model (default: for the modes the compiled
         backend serves, ``"compensated"`` and ``"uncompensated"``).
@@ -58,9 +66,10 @@ def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float =
 
     if mode not in MODES:
         raise InvalidInputError(f"unknown mode {mode!r}; choose from {MODES}")
-    shield = Shield(scenario.barriers, solver=solver, margin=margin)
+    shield = Shield(scenario.barriers, solver=solver, margin=margin,
+                    on_infeasible=on_infeasible)  # type: ignore[arg-type]
     return SafeController(scenario.system, scenario.barriers, scenario.nominal, delay=tau,
-                          mode=mode, shield=shield,  # type: ignore[arg-type]
+                          mode=mode, shield=shield, backend=backend,  # type: ignore[arg-type]
                           trace_nominal=(mode in ("compensated", "uncompensated")
                                          if trace_nominal is None else trace_nominal))
 

@@ -111,13 +111,13 @@ def feasible_region_fraction(
     method those in the augmented ``C_hat`` with a permissive input for its HOCBF of degree
     ``2 + tau``. A smaller fraction means a more conservative method.
     """
-    from ..controller import SafeController
     from ..delay import in_induced_safe_set
     from ..shield import Shield
     from ..systems import unicycle
+    from .rollouts import build_controller
 
-    system = unicycle.make_system()
-    barrier = unicycle.make_barrier(system, (alpha, alpha))
+    scenario = unicycle.make_scenario(alphas=(alpha, alpha))
+    system, barrier = scenario.system, scenario.barriers[0]
     rng = np.random.default_rng([seed, int(alpha * 1000), tau])
     xs = np.column_stack([rng.uniform(-2.5, 2.5, (samples, 2)),
                           rng.uniform(-np.pi, np.pi, samples),
@@ -133,8 +133,8 @@ def feasible_region_fraction(
                 z = system.step(z, [v])
             ok += shield.filter(z, [0.0]).feasible
     else:
-        ctrl = SafeController(system, barrier, unicycle.nominal, delay=tau, mode="augmented",
-                              backend="python", shield=Shield(barrier, on_infeasible="best_effort"))
+        ctrl = build_controller(scenario, "augmented", tau, backend="python",
+                                on_infeasible="best_effort")
         aug_shield = ctrl.augmented_shield
         assert aug_shield is not None
         aug_barrier = aug_shield.barriers[0]

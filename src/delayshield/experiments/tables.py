@@ -151,7 +151,9 @@ def read_rows(path: str | Path, configurations: Sequence[Configuration],
     if torn:
         text = text[: text.rfind("\n") + 1]
     lines = text.splitlines()
-    if not lines:
+    if not lines:  # nothing, or a torn header: the writer starts the file afresh
+        if torn:
+            path.write_text("")
         return []
     reader = csv.reader(lines)
     header = next(reader)
