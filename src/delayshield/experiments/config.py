@@ -284,7 +284,7 @@ class SweepConfig:
 
     @property
     def n_initial_states(self) -> int:
-        """Initial states per configuration: ``rollouts``, or the points of the grid."""
+        """The number of initial states per configuration (``rollouts``, or the grid's points)."""
         if self.state_kind == "grid":
             return math.prod(int(ax[3]) for ax in self.axes)
         return int(self.rollouts)

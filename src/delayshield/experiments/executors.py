@@ -36,7 +36,7 @@ LOCK_NAME = ".delayshield.lock"
 """The lock file inside a sweep's or study's output folder."""
 
 Task = tuple[Configuration, list[int]]
-"""One unit of work: a configuration and the ids (row indices of ``x0s``) of its rollouts."""
+"""A unit of work (a configuration and the ids, row indices of ``x0s``, of its rollouts)."""
 
 _PARENT_POLL = 0.5  # seconds between two checks of the parent's pid in a worker
 _PR_SET_PDEATHSIG = 1
