@@ -164,12 +164,8 @@ def _build_parser() -> argparse.ArgumentParser:
         "study",
         help=f"run a shipped study: {', '.join(STUDIES)} (table + figures)",
         description=(
-            "delay: unicycle, tau in {0,1,2,3,5,8}, compensated vs uncompensated vs augmented "
-            "vs no_shield (default 200 rollouts). alphas: proposed (2 alphas) vs augmented "
-            "(2 + tau alphas) over a grid of alphas, with the size of the region where each "
-            "has a permissive input (default 100). robustness: speed mismatch, bounded "
-            "disturbance and delay mismatch, with and without a robust margin (default 100). "
-            "Writes study.json, study.md and PNG figures to --out."
+            " ".join(f"{name}: {_first_line(study.__doc__)}" for name, study in STUDIES.items())
+            + " Writes study.json, study.md and PNG figures to --out."
         ),
         epilog="exit code 0 on success, 3 when the configuration is refused or another "
                "process holds DIR's lock",
@@ -189,6 +185,10 @@ def _add_animation_options(p: argparse.ArgumentParser, name: str) -> None:
     p.add_argument("--animate-frames", type=_positive_int, default=None, metavar="N",
                    help="at most N frames in the GIF, times subsampled evenly (default: 150; "
                         "needs --animate)")
+
+
+def _first_line(doc: str | None) -> str:
+    return (doc or "").strip().splitlines()[0] if doc and doc.strip() else ""
 
 
 def _add_force_option(p: argparse.ArgumentParser) -> None:
