@@ -427,6 +427,13 @@ def test_empty_out_is_a_usage_error(command, capsys, tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_binary_sweep_file_is_a_refused_configuration(tmp_path, capsys):
+    path = tmp_path / "binary.toml"
+    path.write_bytes(b"\xff\xfe\x00garbage")
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o")]) == 3
+    assert "is not UTF-8 text" in capsys.readouterr().err
+
+
 def test_missing_sweep_file_exits_4_as_the_help_says(tmp_path, capsys):
     code = main(["sweep", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o")])
     assert code == 4

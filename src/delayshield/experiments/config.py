@@ -299,9 +299,12 @@ class SweepConfig:
         OSError
             If the file cannot be read (the command line's exit code 4).
         SweepConfigError
-            If it is not valid TOML or a value is malformed (exit code 3).
+            If it is not UTF-8 text, not valid TOML or a value is malformed (exit code 3).
         """
-        text = Path(path).read_text()
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise SweepConfigError(f"sweep config: {path} is not UTF-8 text: {exc}") from None
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:

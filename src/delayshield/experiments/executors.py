@@ -13,6 +13,7 @@ Also the two guards of a running sweep:
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
 import sys
 import threading
@@ -101,21 +102,27 @@ def _set_parent_death_signal() -> None:
         pass
 
 
-def _watch_parent(parent: int) -> None:
+def _watch_parent(parent: int, sweep_pid: int) -> None:
     while True:
         time.sleep(_PARENT_POLL)
-        if os.getppid() != parent:
+        if os.getppid() != parent or not _pid_alive(sweep_pid):
             os._exit(1)
 
 
-def _worker_init(sweep_pid: int) -> None:
-    """Initializer of local worker processes: exit when the sweep process dies."""
+def _worker_init(sweep_pid: int, direct_child: bool) -> None:
+    """Initializer of local worker processes: exit when the sweep process dies.
+
+    ``direct_child`` is true when the sweep process starts the workers itself (the
+    ``fork`` and ``spawn`` start methods); with ``forkserver`` their parent is the fork
+    server, which ends with the sweep process.
+    """
     _set_parent_death_signal()
     parent = os.getppid()
-    # the parent may have died before the death signal was armed
-    if parent != sweep_pid and not _pid_alive(sweep_pid):
+    # the sweep may have died before the death signal was armed (the worker has already
+    # been re-parented then)
+    if (direct_child and parent != sweep_pid) or not _pid_alive(sweep_pid):
         os._exit(1)
-    threading.Thread(target=_watch_parent, args=(parent,), daemon=True,
+    threading.Thread(target=_watch_parent, args=(parent, sweep_pid), daemon=True,
                      name="delayshield-parent-watch").start()
 
 
@@ -178,8 +185,10 @@ def execute(
         for cfg, chunk in tasks:
             yield run_rollouts(cfg, x0s[chunk], chunk, seed)
         return
-    with ProcessPoolExecutor(max_workers=n, initializer=_worker_init,
-                             initargs=(os.getpid(),)) as pool:
+    context = multiprocessing.get_context()  # what ProcessPoolExecutor would take
+    direct = context.get_start_method() != "forkserver"
+    with ProcessPoolExecutor(max_workers=n, mp_context=context, initializer=_worker_init,
+                             initargs=(os.getpid(), direct)) as pool:
         futures = [pool.submit(_run_task, cfg, x0s[chunk], chunk, seed, large)
                    for cfg, chunk in tasks]
         try:
