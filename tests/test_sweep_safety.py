@@ -321,7 +321,7 @@ def test_keyword_construction_is_validated_the_same_way():
          r"1000000000"),
         ("[sweep]\nsteps = 1e12\n", r"sweep\.steps: expected an integer, got the float"),
         ("[sweep]\nrollouts = 1000000000\n",
-         r"sweep: grid x rollouts \(1 configurations x 1000000000 initial states\) = "
+         r"sweep: grid x rollouts \(1 configuration x 1000000000 initial states\) = "
          r"1000000000 exceeds the limit of 1000000 \(rollouts\); it would take about "
          r"\d+ days at ~1e\+06 steps/s and 1\.0 TB of result rows"),
         ('[sweep]\nrollouts = 2000\n[grid]\nmode = ["compensated", "no_shield"]\n'

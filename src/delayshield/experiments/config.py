@@ -133,6 +133,10 @@ def _listify(value: Any) -> list[Any]:
     return value if isinstance(value, list) else [value]
 
 
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _duration(seconds: float) -> str:
     if seconds < 120:
         return f"{seconds:.0f} s"
@@ -270,8 +274,8 @@ class SweepConfig:
                             f"{_size(per_rollout)} per rollout")
         total = self.n_configurations * self.n_initial_states
         check_size("rollouts", total,
-                   what=f"sweep: grid x rollouts ({self.n_configurations} configurations x "
-                        f"{self.n_initial_states} initial states)",
+                   what=f"sweep: grid x rollouts ({_plural(self.n_configurations, 'configuration')}"
+                        f" x {_plural(self.n_initial_states, 'initial state')})",
                    estimate=cost_estimate(total, steps))
 
     # ------------------------------------------------------------------ sizes
