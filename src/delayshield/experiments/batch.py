@@ -46,7 +46,7 @@ def batch_supported(controller: Any) -> bool:
     """Whether ``controller`` can run vectorised (compiled step with a symbolic nominal)."""
     compiled = getattr(controller, "compiled", None)
     return isinstance(controller, ShieldedController) and compiled is not None and (
-        compiled.has_nominal)
+        compiled.has_nominal) and controller.nominal_mode != "python"
 
 
 def simulate_batch(

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from ..errors import DelayShieldError, InvalidInputError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ..controller import SafeController
+    from ..controller import ShieldedController
     from ..systems import Scenario
     from .config import Configuration
 
@@ -30,7 +30,7 @@ MODES = ("compensated", "uncompensated", "augmented", "no_shield")
 def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float = 0.0,
                      solver: str = "auto", on_infeasible: str = "raise",
                      backend: str = "auto",
-                     trace_nominal: bool | None = None) -> SafeController:
+                     trace_nominal: bool | str = "auto") -> ShieldedController:
     """The controller of ``mode`` for ``scenario`` with delay ``tau``.
 
     Parameters
@@ -38,8 +38,10 @@ def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float =
     scenario : Scenario
         Its model, barriers and nominal controller are used.
     mode : str
-        One of :data:`MODES`: ``"compensated"`` (the paper's), ``"uncompensated"``,
-        ``"augmented"`` (the existing method with ``r + tau`` alphas) or ``"no_shield"``.
+        One of :data:`MODES`: ``"compensated"`` (the paper's) and ``"uncompensated"``
+        (:class:`~delayshield.controller.SafeController`), ``"augmented"`` (the existing
+        method with ``r + tau`` alphas, :class:`~delayshield.baselines.AugmentedController`)
+        or ``"no_shield"`` (:class:`~delayshield.baselines.UnshieldedController`).
     tau : int
         The controller's delay.
     margin : float
@@ -52,15 +54,16 @@ def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float =
     backend : str
         ``"auto"``, ``"python"`` or ``"compiled"`` (see
         :class:`~delayshield.controller.SafeController`).
-    trace_nominal : bool, optional
-        Compile the nominal controller with the model (default: for the modes the compiled
-        backend serves, ``"compensated"`` and ``"uncompensated"``).
+    trace_nominal : bool or "auto"
+        Trace the nominal controller into the compiled step (see
+        :class:`~delayshield.controller.SafeController`).
 
     Raises
     ------
     InvalidInputError
         For an unknown ``mode``.
     """
+    from ..baselines import AugmentedController, UnshieldedController
     from ..controller import SafeController
     from ..shield import Shield
 
@@ -68,10 +71,14 @@ def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float =
         raise InvalidInputError(f"unknown mode {mode!r}; choose from {MODES}")
     shield = Shield(scenario.barriers, solver=solver, margin=margin,
                     on_infeasible=on_infeasible)  # type: ignore[arg-type]
-    return SafeController(scenario.system, scenario.barriers, scenario.nominal, delay=tau,
-                          mode=mode, shield=shield, backend=backend,  # type: ignore[arg-type]
-                          trace_nominal=(mode in ("compensated", "uncompensated")
-                                         if trace_nominal is None else trace_nominal))
+    args = (scenario.system, scenario.barriers, scenario.nominal, tau)
+    if mode == "no_shield":
+        return UnshieldedController(*args, shield=shield)
+    options: dict[str, Any] = {"shield": shield, "backend": backend,
+                               "trace_nominal": trace_nominal}
+    if mode == "augmented":
+        return AugmentedController(*args, **options)
+    return SafeController(*args, mode=mode, **options)  # type: ignore[arg-type]
 
 
 def disturbance(bound: float, seed: int, rollout: int,

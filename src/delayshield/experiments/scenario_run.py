@@ -60,8 +60,7 @@ def run_pair(scenario: Scenario, tau: int, steps: int, *, solver: str = "auto",
     _check_sizes(steps, tau)
     runs = []
     for mode in ("compensated", "uncompensated"):
-        controller = build_controller(scenario, mode, tau, solver=solver, margin=margin,
-                                      trace_nominal=False)
+        controller = build_controller(scenario, mode, tau, solver=solver, margin=margin)
         runs.append(simulate(scenario.system, controller, scenario.x0, steps, tau))
     return runs[0], runs[1]
 

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from ..baselines import AugmentedController
 from ..errors import InvalidInputError
 from .config import SweepConfig
 from .executors import output_lock
@@ -135,8 +136,8 @@ def feasible_region_fraction(
     else:
         ctrl = build_controller(scenario, "augmented", tau, backend="python",
                                 on_infeasible="best_effort")
+        assert isinstance(ctrl, AugmentedController)
         aug_shield = ctrl.augmented_shield
-        assert aug_shield is not None
         aug_barrier = aug_shield.barriers[0]
         for x_tau in xs:
             if aug_barrier.in_safe_set(x_tau):
