@@ -82,6 +82,75 @@ class Linear(ClassKFunction):
     def __call__(self, level: Any) -> Any:
         return self.a * level
 
+    @classmethod
+    def from_rate(cls, rate: float, T: float) -> Linear:
+        """The discrete gain of the continuous-time condition ``dh/dt >= -rate * h``.
+
+        With the input held over a period ``T``, the boundary case ``dh/dt = -rate h``
+        gives ``h(t + T) = exp(-rate T) h(t)``, i.e. ``Delta h = -(1 - exp(-rate T)) h``:
+        the exact discretisation is ``alpha(l) = a l`` with
+
+        ``a = 1 - exp(-rate * T)``,
+
+        which lies in ``(0, 1)`` for every ``rate > 0`` and ``T > 0`` (``a -> 1`` is an
+        infinitely fast decay: the level may reach the boundary in one step).
+
+        Parameters
+        ----------
+        rate : float
+            Continuous-time decay rate ``> 0`` (1/s).
+        T : float
+            Sampling period ``> 0`` (s).
+
+        Raises
+        ------
+        InvalidInputError
+            If ``rate`` or ``T`` is not a finite number ``> 0``.
+
+        Examples
+        --------
+        >>> from delayshield import Linear
+        >>> round(Linear.from_rate(10.0, 0.05).a, 6)   # 1 - exp(-0.5)
+        0.393469
+        >>> round(Linear(0.5).rate(0.05), 4)             # ln(2) / 0.05
+        13.8629
+        """
+        for name, value in (("rate", rate), ("T", T)):
+            if isinstance(value, bool) or not isinstance(
+                value, (int, float, np.floating, np.integer)
+            ) or not math.isfinite(float(value)) or float(value) <= 0.0:
+                raise InvalidInputError(
+                    f"Linear.from_rate: {name} must be a finite number > 0, got {value!r}"
+                )
+        a = -math.expm1(-float(rate) * float(T))
+        if a <= 0.0:  # rate * T below the resolution of a double
+            raise InvalidInputError(
+                f"Linear.from_rate: rate * T = {float(rate) * float(T):g} is too small to "
+                "give a gain > 0 in double precision"
+            )
+        return cls(a)
+
+    def rate(self, T: float) -> float:
+        """The continuous-time rate of :meth:`from_rate`: ``-ln(1 - a) / T`` (``inf`` at ``a = 1``).
+
+        Parameters
+        ----------
+        T : float
+            Sampling period ``> 0``.
+
+        Raises
+        ------
+        InvalidInputError
+            If ``T`` is not a finite number ``> 0``.
+        """
+        if isinstance(T, bool) or not isinstance(T, (int, float, np.floating, np.integer)) or (
+            not math.isfinite(float(T)) or float(T) <= 0.0
+        ):
+            raise InvalidInputError(f"Linear.rate: T must be a finite number > 0, got {T!r}")
+        if self.a >= 1.0:
+            return math.inf
+        return -math.log1p(-self.a) / float(T)
+
 
 @dataclass(frozen=True)
 class Tanh(ClassKFunction):
