@@ -406,6 +406,8 @@ class ModelErrorEstimate:
     norm : float
     residuals : (N, n_x) ndarray
         ``x_next - f(x, u)`` of every transition, in the given order.
+    holdout_indices : (n_holdout,) ndarray of int
+        Which transitions were held out (a function of ``N``, ``holdout`` and ``seed``).
     """
 
     w: float
@@ -417,6 +419,7 @@ class ModelErrorEstimate:
     n_holdout: int
     norm: float
     residuals: FloatArray
+    holdout_indices: NDArray[np.intp]
 
 
 # --------------------------------------------------------------------------- public API
@@ -750,5 +753,5 @@ def estimate_model_error(
     return ModelErrorEstimate(
         w=w_est, w_components=w_comp, holdout_w=hold_w, holdout_components=hold_comp,
         underestimates=under, n_fit=int(fit.size), n_holdout=int(n_hold), norm=order,
-        residuals=residuals,
+        residuals=residuals, holdout_indices=np.sort(hold),
     )
