@@ -1,0 +1,355 @@
+"""Is ``h`` a discrete-time HOCBF on a region? Sampled checks of eqs. 5-7, and of the alphas.
+
+The shield's guarantee (Prop. 2) holds "as long as a permissive control input exists": a
+function ``h`` with its alphas is a discrete-time HOCBF only if ``K(x) = {u | psi_r(x, u) >=
+0}`` (eq. 7) is non-empty for every ``x`` in ``C_hat`` (eq. 5) under the input bounds.
+:func:`check_barrier` samples a state box, keeps the samples in ``C_hat`` and maximises
+``psi_r`` over the input box at each of them:
+
+* one input: a dense grid of the input interval, then a bounded scalar refinement around
+  the best grid points (a permissive window narrower than the grid spacing can be missed:
+  "empty" means "no permissive input found");
+* several inputs: sampled inputs (box corners, centre, uniform samples), then, where none is
+  permissive, the shield's own search (:class:`~delayshield.shield.Shield` with
+  ``on_infeasible="best_effort"``, whose ``feasible`` flag decides).
+
+It is a sampled check, not a proof: a fraction of 0 on the samples does not exclude small
+regions without permissive inputs.
+
+It also reports the continuous-time rates equivalent to the linear alphas
+(:meth:`~delayshield.classk.Linear.rate`, the inverse of
+:meth:`~delayshield.classk.Linear.from_rate`) and warns when ``rate * T`` exceeds
+:data:`AGGRESSIVE_RATE_T`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import minimize_scalar
+
+from ._tracing import as_nonnegative_int
+from .barrier import HighOrderCBF
+from .classk import Linear, Tanh
+from .errors import InvalidInputError
+from .shield import Shield
+from .system import DiscreteSystem
+
+__all__ = ["AGGRESSIVE_RATE_T", "BarrierCheck", "alpha_rates", "check_barrier"]
+
+FloatArray = NDArray[np.float64]
+
+AGGRESSIVE_RATE_T = 1.0
+"""``rate * T`` above which an alpha counts as aggressive: ``a > 1 - 1/e = 0.632``, the level
+may shrink by more than a factor ``e`` per sampling period, faster than the sampling resolves
+(``a = 1``, an infinite rate, lets it reach the boundary in one step)."""
+
+_CHUNK = 1 << 18
+
+
+@dataclass(frozen=True, kw_only=True)
+class BarrierCheck:
+    """Result of :func:`check_barrier`.
+
+    Attributes
+    ----------
+    samples : int
+        Number of sampled states.
+    in_c_hat : int
+        How many lie in ``C_hat`` (eq. 5) of every barrier.
+    empty : int
+        How many of those have no permissive input (eq. 7) found in the input box.
+    empty_fraction : float
+        ``empty / in_c_hat`` (``nan`` if no sample is in ``C_hat``).
+    states : (in_c_hat, n_x) ndarray
+        The samples in ``C_hat``.
+    max_psi : (in_c_hat,) ndarray
+        The largest ``min_i psi_r^i(x, u)`` found over the input box at each of them (for
+        several inputs a lower bound of the maximum).
+    best_inputs : (in_c_hat, n_u) ndarray
+        Where it was found.
+    worst_states : (k, n_x) ndarray
+        The ``k`` samples of ``C_hat`` with the lowest ``max_psi``, lowest first.
+    worst_psi : (k,) ndarray
+        Their ``max_psi``.
+    margin : float
+        Permissive meant ``psi_r >= margin``.
+    method : str
+        ``"grid"`` (one input) or ``"shield"`` (several inputs).
+    alpha_rates : tuple of tuple of float
+        Per barrier, the continuous-time rate ``-ln(1 - a) / T`` of each alpha (the slope at
+        0 for :class:`~delayshield.classk.Tanh`; ``nan`` for other alphas); empty when no
+        ``T`` was given.
+    warnings : tuple of str
+        Aggressive alphas (``rate * T > AGGRESSIVE_RATE_T``) and empty permissive sets.
+    """
+
+    samples: int
+    in_c_hat: int
+    empty: int
+    empty_fraction: float
+    states: FloatArray
+    max_psi: FloatArray
+    best_inputs: FloatArray
+    worst_states: FloatArray
+    worst_psi: FloatArray
+    margin: float
+    method: str
+    alpha_rates: tuple[tuple[float, ...], ...]
+    warnings: tuple[str, ...]
+
+
+def alpha_rates(barrier: HighOrderCBF, T: float) -> tuple[float, ...]:
+    """The continuous-time rates of a barrier's alphas at sampling period ``T``.
+
+    ``Linear(a)`` and ``Tanh(a, s)`` (slope ``a`` at 0) give ``-ln(1 - a) / T``
+    (:meth:`~delayshield.classk.Linear.rate`); other alphas ``nan``.
+
+    Examples
+    --------
+    >>> from delayshield.systems import unicycle
+    >>> from delayshield.validity import alpha_rates
+    >>> cbf = unicycle.make_barrier(unicycle.make_system())
+    >>> [round(r, 4) for r in alpha_rates(cbf, 0.05)]     # ln(2) / 0.05
+    [13.8629, 13.8629]
+    """
+    if not isinstance(barrier, HighOrderCBF):
+        raise InvalidInputError(f"barrier must be a HighOrderCBF, got {type(barrier).__name__}")
+    rates = []
+    for alpha in barrier.alphas:
+        if isinstance(alpha, (Linear, Tanh)):
+            rates.append(Linear(alpha.a).rate(T))
+        else:
+            Linear(0.5).rate(T)  # validates T
+            rates.append(math.nan)
+    return tuple(rates)
+
+
+def _box(box: Any, n: int, name: str) -> tuple[FloatArray, FloatArray]:
+    try:
+        low, high = box
+        lo = np.broadcast_to(np.asarray(low, dtype=float), (n,)).copy()
+        hi = np.broadcast_to(np.asarray(high, dtype=float), (n,)).copy()
+    except (TypeError, ValueError):
+        raise InvalidInputError(
+            f"{name} must be a pair (low, high) of scalars or ({n},) arrays, got {box!r}"
+        ) from None
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()) or np.any(lo > hi):
+        raise InvalidInputError(f"{name} must be finite with low <= high, got {lo}, {hi}")
+    return lo, hi
+
+
+def _evaluate(fn: ca.Function, xs: FloatArray, us: FloatArray) -> FloatArray:
+    """``fn`` on the columns of ``xs.T``, ``us.T`` in chunks; NaN counts as ``-inf``."""
+    out = np.empty(xs.shape[0])
+    for start in range(0, xs.shape[0], _CHUNK):
+        k = min(_CHUNK, xs.shape[0] - start)
+        vals = np.asarray(fn.map(k)(xs[start:start + k].T, us[start:start + k].T), dtype=float)
+        out[start:start + k] = vals.reshape(-1)
+    out[np.isnan(out)] = -math.inf
+    return out
+
+
+def check_barrier(
+    system: DiscreteSystem,
+    barrier: HighOrderCBF | Sequence[HighOrderCBF],
+    region: Any,
+    *,
+    samples: int = 2000,
+    seed: int = 0,
+    input_region: Any = None,
+    margin: float = 0.0,
+    T: float | None = None,
+    grid_points: int = 2001,
+    input_samples: int = 256,
+    worst: int = 5,
+    solver: str = "auto",
+) -> BarrierCheck:
+    """Sample how often the permissive set ``K(x)`` (eq. 7) is empty in ``C_hat`` (eq. 5).
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The model the barriers are built on.
+    barrier : HighOrderCBF or sequence of HighOrderCBF
+        With several barriers, ``C_hat`` is the intersection and ``K(x)`` asks
+        ``psi_r^i >= margin`` for all of them.
+    region : (low, high)
+        State box sampled uniformly, scalars or ``(n_x,)`` arrays.
+    samples : int
+        Number of sampled states.
+    seed : int
+        Sampler seed.
+    input_region : (low, high), optional
+        Input box; default the system's input bounds (required when they are unbounded;
+        with several inputs it must equal them, since the shield searches those).
+    margin : float
+        Count ``psi_r >= margin`` as permissive (the shield's robust margin).
+    T : float, optional
+        Sampling period, to report the alphas' continuous-time rates and warn about
+        aggressive ones.
+    grid_points : int
+        Grid size over the input interval (one input).
+    input_samples : int
+        Uniform input samples per state before the shield's search (several inputs).
+    worst : int
+        How many worst states to report.
+    solver : str
+        The shield's back-end for several inputs (``"auto"`` means multi-start SQP).
+
+    Returns
+    -------
+    BarrierCheck
+
+    Raises
+    ------
+    InvalidInputError
+        Malformed arguments, barriers on another system, or unbounded inputs without
+        ``input_region``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from delayshield.systems import pendulum
+    >>> from delayshield.validity import check_barrier
+    >>> system = pendulum.make_system()
+    >>> check = check_barrier(system, pendulum.make_barrier(system),
+    ...                       ([-0.4, -4.0], [0.4, 4.0]), samples=500, T=pendulum.T)
+    >>> check.empty > 0, bool(np.all(np.abs(check.worst_states[:, 1]) > 2.0))
+    (True, True)
+    """
+    if not isinstance(system, DiscreteSystem):
+        raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
+    items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
+    if not items or not all(isinstance(b, HighOrderCBF) for b in items):
+        raise InvalidInputError(
+            f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
+    if any(b.system is not system for b in items):
+        raise InvalidInputError("every barrier must be built on the given system")
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (
+            math.isfinite(margin) and margin >= 0):
+        raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
+    samples = as_nonnegative_int(samples, "samples", allow_zero=False)
+    grid_points = as_nonnegative_int(grid_points, "grid_points", allow_zero=False)
+    if grid_points < 3:
+        raise InvalidInputError(f"grid_points must be >= 3, got {grid_points}")
+    input_samples = as_nonnegative_int(input_samples, "input_samples")
+    worst = as_nonnegative_int(worst, "worst")
+    n_x, n_u = system.n_x, system.n_u
+    xlo, xhi = _box(region, n_x, "region")
+    if input_region is None:
+        ulo, uhi = system.input_bounds
+        if not (np.isfinite(ulo).all() and np.isfinite(uhi).all()):
+            raise InvalidInputError(
+                f"{system.name} has unbounded inputs; pass input_region=(low, high), the "
+                "inputs the shield may apply")
+    else:
+        ulo, uhi = _box(input_region, n_u, "input_region")
+        if n_u > 1 and not (np.array_equal(ulo, system.lower_bounds)
+                            and np.array_equal(uhi, system.upper_bounds)):
+            raise InvalidInputError(
+                "with several inputs the shield searches the system's input bounds; build "
+                "the system with input_bounds equal to input_region")
+    rates: tuple[tuple[float, ...], ...] = ()
+    notes: list[str] = []
+    if T is not None:
+        rates = tuple(alpha_rates(b, T) for b in items)
+        for b, rs in zip(items, rates, strict=True):
+            for j, rate in enumerate(rs, start=1):
+                if math.isfinite(rate) and rate * T <= AGGRESSIVE_RATE_T:
+                    continue
+                if math.isnan(rate):
+                    continue
+                notes.append(
+                    f"{b.name}: alpha_{j} has gain {b.alphas[j - 1].a:g}, a continuous-time "  # type: ignore[attr-defined]
+                    f"rate of {rate:.4g}/s at T = {T:g} (rate*T = {rate * T:.3g} > "
+                    f"{AGGRESSIVE_RATE_T:g}): faster than the sampling resolves; "
+                    f"Linear.from_rate({min(rate, AGGRESSIVE_RATE_T / T):.4g}, {T:g}) gives "
+                    f"a = {-math.expm1(-min(rate * T, AGGRESSIVE_RATE_T)):.4g}")
+
+    rng = np.random.default_rng(seed)
+    xs = rng.uniform(xlo, xhi, size=(samples, n_x))
+    x, u = system.x_sym, system.u_sym
+    zero_u = ca.DM.zeros(n_u)
+    lowest = ca.mmin(ca.vertcat(*[b.psi_functions[j](x, zero_u) for b in items
+                                  for j in range(b.relative_degree)]))
+    levels = ca.Function("c_hat_min_level", [x, u], [lowest])
+    inside = _evaluate(levels, xs, np.zeros((samples, n_u))) >= 0.0
+    states = xs[inside]
+    m = states.shape[0]
+    psi_min = ca.Function("psi_r_min", [x, u], [ca.mmin(ca.vertcat(
+        *[b.psi_r_function(x, u) for b in items]))])
+
+    best_psi = np.full(m, -math.inf)
+    best_u = np.zeros((m, n_u))
+    if n_u == 1:
+        method = "grid"
+        grid = np.linspace(ulo[0], uhi[0], grid_points)
+        per = max(1, _CHUNK // grid_points)
+        for start in range(0, m, per):
+            block = states[start:start + per]
+            k = block.shape[0]
+            vals = _evaluate(psi_min, np.repeat(block, grid_points, axis=0),
+                             np.tile(grid, k)[:, None]).reshape(k, grid_points)
+            idx = np.argmax(vals, axis=1)
+            best_psi[start:start + k] = vals[np.arange(k), idx]
+            best_u[start:start + k, 0] = grid[idx]
+            for i in np.flatnonzero(best_psi[start:start + k] < margin):
+                row = vals[i]
+                # refine around the three best local maxima of the grid
+                interior = np.flatnonzero(
+                    (row >= np.roll(row, 1)) & (row >= np.roll(row, -1)))
+                candidates = np.union1d(interior, [idx[i]])
+                candidates = candidates[np.argsort(row[candidates])[::-1][:3]]
+                xi = block[i]
+                for c in candidates:
+                    a, b_ = grid[max(c - 1, 0)], grid[min(c + 1, grid_points - 1)]
+                    res = minimize_scalar(
+                        lambda v, xi=xi: -_scalar(psi_min, xi, v), bounds=(a, b_),
+                        method="bounded", options={"xatol": 1e-12})
+                    value = -float(res.fun)
+                    if value > best_psi[start + i]:
+                        best_psi[start + i], best_u[start + i, 0] = value, float(res.x)
+    else:
+        method = "shield"
+        shield = Shield(items, on_infeasible="best_effort", margin=float(margin),
+                        solver=solver)
+        corners = np.where(((np.arange(2**n_u)[:, None] >> np.arange(n_u)) & 1) == 1,
+                           uhi, ulo) if n_u <= 10 else np.empty((0, n_u))
+        for i, xi in enumerate(states):
+            cand = np.vstack([corners, ((ulo + uhi) / 2)[None, :],
+                              rng.uniform(ulo, uhi, size=(input_samples, n_u))])
+            vals = _evaluate(psi_min, np.repeat(xi[None, :], cand.shape[0], axis=0), cand)
+            j = int(np.argmax(vals))
+            best_psi[i], best_u[i] = vals[j], cand[j]
+            if best_psi[i] < margin:
+                shield.reset()
+                result = shield.filter(xi, cand[j])
+                psi = -math.inf if math.isnan(result.psi) else float(result.psi)
+                if result.feasible or psi > best_psi[i]:
+                    best_psi[i], best_u[i] = max(psi, best_psi[i]), result.u
+                if result.feasible:
+                    best_psi[i] = max(best_psi[i], margin)
+    empty_mask = best_psi < margin
+    empty = int(empty_mask.sum())
+    order = np.argsort(best_psi, kind="stable")[:worst]
+    if empty:
+        notes.append(f"{empty} of {m} sampled states of C_hat ({empty / m:.1%}) have no "
+                     f"permissive input in the input box")
+    return BarrierCheck(
+        samples=samples, in_c_hat=m, empty=empty,
+        empty_fraction=empty / m if m else math.nan, states=states, max_psi=best_psi,
+        best_inputs=best_u, worst_states=states[order], worst_psi=best_psi[order],
+        margin=float(margin), method=method, alpha_rates=rates, warnings=tuple(notes),
+    )
+
+
+def _scalar(fn: ca.Function, x: FloatArray, u: float) -> float:
+    value = float(fn(x, u))
+    return -math.inf if math.isnan(value) else value
