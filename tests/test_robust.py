@@ -170,7 +170,7 @@ def test_several_barriers_take_the_largest_margin():
 def test_barrier_of_another_system_is_refused():
     system = cruise.make_system()
     other = cruise.make_system()
-    with pytest.raises(ds.InvalidInputError, match="same|given system"):
+    with pytest.raises(ds.InvalidInputError, match="given system"):
         robust_margin(system, cruise.make_barrier(other), 0.01, 1, CRUISE_REGION)
 
 

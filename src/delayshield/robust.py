@@ -321,7 +321,7 @@ class PredictionErrorBound:
 
 @dataclass(frozen=True, kw_only=True)
 class BarrierMargin:
-    """The margin one barrier needs (an entry of :attr:`RobustMargin.details`).
+    """The margin one barrier needs (an entry of ``RobustMargin.details``).
 
     Attributes
     ----------
@@ -723,7 +723,7 @@ def estimate_model_error(
         raise InvalidInputError(f"holdout must be a number in [0, 1), got {holdout!r}")
     tol = _positive_number(rtol, "rtol")
     n = xs.shape[0]
-    n_hold = int(round(float(holdout) * n))
+    n_hold = round(float(holdout) * n)
     if n - n_hold < 1:
         raise InvalidInputError(f"{n} transitions leave nothing to fit with holdout={holdout}")
     predicted = np.empty_like(xn)

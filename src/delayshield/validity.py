@@ -300,7 +300,7 @@ def check_barrier(
             idx = np.argmax(vals, axis=1)
             best_psi[start:start + k] = vals[np.arange(k), idx]
             best_u[start:start + k, 0] = grid[idx]
-            for i in np.flatnonzero(best_psi[start:start + k] < margin):
+            for i in np.flatnonzero(best_psi[start:start + k] < margin).tolist():
                 row = vals[i]
                 # refine around the three best local maxima of the grid
                 interior = np.flatnonzero(
@@ -326,11 +326,11 @@ def check_barrier(
             cand = np.vstack([corners, ((ulo + uhi) / 2)[None, :],
                               rng.uniform(ulo, uhi, size=(input_samples, n_u))])
             vals = _evaluate(psi_min, np.repeat(xi[None, :], cand.shape[0], axis=0), cand)
-            j = int(np.argmax(vals))
-            best_psi[i], best_u[i] = vals[j], cand[j]
+            top = int(np.argmax(vals))
+            best_psi[i], best_u[i] = vals[top], cand[top]
             if best_psi[i] < margin:
                 shield.reset()
-                result = shield.filter(xi, cand[j])
+                result = shield.filter(xi, cand[top])
                 psi = -math.inf if math.isnan(result.psi) else float(result.psi)
                 if result.feasible or psi > best_psi[i]:
                     best_psi[i], best_u[i] = max(psi, best_psi[i]), result.u

@@ -24,8 +24,21 @@ from ..classk import ClassKFunction
 from ..system import DiscreteSystem
 from ._scenario import Scenario, settle_time
 
-__all__ = ["ACCEL", "ALPHAS", "BRAKE", "HEADWAY", "T", "V_DES", "V_LEAD", "X0",
-           "make_barrier", "make_barriers", "make_scenario", "make_system", "nominal"]
+__all__ = [
+    "ACCEL",
+    "ALPHAS",
+    "BRAKE",
+    "HEADWAY",
+    "V_DES",
+    "V_LEAD",
+    "X0",
+    "T",
+    "make_barrier",
+    "make_barriers",
+    "make_scenario",
+    "make_system",
+    "nominal",
+]
 
 T = 0.1
 """Sampling period (s)."""
@@ -80,6 +93,13 @@ def nominal(s: Any) -> Any:
     return np.stack([a])
 
 
+def _gain(alpha: float | ClassKFunction) -> float:
+    """The slope at zero of an alpha given as a gain or a Linear/Tanh function."""
+    if isinstance(alpha, ClassKFunction):
+        return float(getattr(alpha, "a", float("nan")))
+    return float(alpha)
+
+
 def make_scenario(
     T: float = T,
     alphas: Sequence[float | ClassKFunction] = ALPHAS,
@@ -92,7 +112,7 @@ def make_scenario(
     """
     system = make_system(T=T)
     plant = None if mismatch == 1.0 else make_system(T=T, gain=mismatch)
-    gains = tuple(float(getattr(a, "a", a)) for a in alphas)
+    gains = tuple(_gain(a) for a in alphas)
     return Scenario(
         name="cruise", system=system, barriers=make_barriers(system, alphas),
         nominal=nominal, x0=X0.copy(), obstacles=(), steps=300, plant=plant, T=T,

@@ -1,0 +1,49 @@
+import numpy as np
+
+import delayshield as ds
+from delayshield.robust import estimate_model_error, robust_margin
+from delayshield.systems import cruise, pendulum
+from delayshield.validity import check_barrier
+
+# [margin]
+scenario = cruise.make_scenario()                  # ACC, h = D - 1.8 v, tau = 3 below
+system, barriers = scenario.system, list(scenario.barriers)
+w, tau = 0.02, 3                                   # |x_plant(t+1) - f(x, u)|_inf <= w
+region = ([0.0, 0.0], [30.0, 100.0])               # box of (v, D) the loop stays in
+m = robust_margin(system, barriers, w, tau, region)
+print(f"L_f={m.lipschitz_f:.3f} e_tau={m.e_tau:.4f} L_psi={m.lipschitz_psi:.3f} "
+      f"delta={m.delta:.4f}")
+# L_f=1.210 e_tau=0.0735 L_psi=0.726 delta=0.1149
+
+push = np.array([w, -w])                           # the plant drifts towards the lead
+for delta in (0.0, m.delta):
+    ctrl = ds.SafeController(system, barriers, scenario.nominal, delay=tau,
+                             shield=ds.Shield(barriers, margin=delta))
+    traj = ds.simulate(system, ctrl, scenario.x0, steps=300, delay=tau,
+                       disturbance=lambda t, x: push)
+    print(f"margin {delta:.4f}: safe={traj.is_safe}, min h={traj.min_h:.3f}")
+# margin 0.0000: safe=False, min h=-0.484
+# margin 0.1149: safe=True, min h=0.091
+# [/margin]
+
+# [estimate]
+rng = np.random.default_rng(0)
+X = rng.uniform([0.0, 0.0], [30.0, 100.0], size=(2000, 2))
+U = rng.uniform(-6.0, 2.0, size=(2000, 1))
+X_next = np.array([system.step(x, u) for x, u in zip(X, U)])
+X_next += rng.uniform(-w, w, size=X_next.shape)    # logged plant data
+est = estimate_model_error(system, (X, U, X_next))
+print(f"w={est.w:.5f} held-out={est.holdout_w:.5f} underestimates={est.underestimates}")
+# w=0.02000 held-out=0.01998 underestimates=False
+# [/estimate]
+
+# [check]
+plant = pendulum.make_system()                     # |torque| <= 15, |theta| <= 0.4
+check = check_barrier(plant, pendulum.make_barrier(plant), ([-0.4, -4.0], [0.4, 4.0]),
+                      samples=1000, T=pendulum.T)
+print(f"{check.empty} of {check.in_c_hat} states of C_hat without a permissive input; "
+      f"worst at omega={check.worst_states[0, 1]:.2f}")
+print(ds.Linear.from_rate(10.0, 0.05))             # a = 1 - exp(-0.5)
+# 302 of 692 states of C_hat without a permissive input; worst at omega=3.96
+# Linear(a=0.3934693402873666)
+# [/check]
