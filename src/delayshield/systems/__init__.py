@@ -4,15 +4,18 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from . import bicycle, double_integrator, unicycle
+from . import bicycle, cruise, double_integrator, pendulum, unicycle
 from ._scenario import Scenario, disc_barrier
 
-__all__ = ["SCENARIOS", "Scenario", "bicycle", "disc_barrier", "double_integrator", "unicycle"]
+__all__ = ["SCENARIOS", "Scenario", "bicycle", "cruise", "disc_barrier", "double_integrator",
+           "pendulum", "unicycle"]
 
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "unicycle": unicycle.make_scenario,
     "bicycle": bicycle.make_scenario,
     "double_integrator": double_integrator.make_scenario,
+    "cruise": cruise.make_scenario,
+    "pendulum": pendulum.make_scenario,
 }
 """Scenario factories by name (``delayshield run NAME``, sweeps); each takes
 ``T``, ``alphas`` and ``mismatch`` (a plant-parameter factor) as keywords."""
