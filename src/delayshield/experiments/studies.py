@@ -25,7 +25,8 @@ from .executors import output_lock
 from .sweep import run_sweep
 from .tables import markdown_table, strict_json
 
-__all__ = ["STUDIES", "STUDY_OPTIONS", "StudyResult", "feasible_region_fraction", "run_study"]
+__all__ = ["MARGIN_RULES", "MISMATCH_CASES", "STUDIES", "STUDY_OPTIONS", "StudyResult",
+           "case_margins", "feasible_region_fraction", "mismatch_study", "run_study"]
 
 ROW_KEYS = ("mode", "tau", "params", "rollouts", "safety_rate", "feasibility_rate",
             "shield_active_fraction", "min_h", "tracking_cost")
@@ -204,10 +205,107 @@ def robustness_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> S
     return _finish("robustness", rows, out, figures)
 
 
+# ------------------------------------------------------------------------------ mismatch
+MISMATCH_CASES: dict[str, dict[str, Any]] = {
+    "unicycle": {"mismatch": 1.1, "low": (-6.0, -1.0, -0.5), "high": (-3.0, 1.0, 0.5),
+                 "region": ((-7.0, -2.0, -np.pi), (3.0, 2.0, np.pi)),
+                 "inputs": ((-30.0,), (30.0,)), "what": "plant speed V x 1.1"},
+    "cruise": {"mismatch": 0.8, "low": (18.0, 45.0), "high": (22.0, 60.0),
+               "region": ((10.0, 0.0), (25.0, 80.0)), "inputs": None,
+               "what": "actuator gain x 0.8"},
+    "pendulum": {"mismatch": 0.99, "low": (-0.1, -0.2), "high": (0.1, 0.2),
+                 "region": ((-0.5, -2.0), (0.5, 2.0)), "inputs": None,
+                 "what": "torque gain x 0.99"},
+}
+"""The cases of the ``mismatch`` study: the plant's parameter error, initial states, and
+the region (states, inputs) where the model error ``w`` and the Lipschitz constants are
+estimated."""
+
+MARGIN_RULES = ("none", "constant", "horizon")
+"""``none``: no margin; ``constant``: the delay-free robust margin
+(:func:`~delayshield.robust.robust_margin` with ``tau = 0``) at every delay; ``horizon``: the
+horizon-aware margin for the controller's own ``tau``."""
+
+
+def case_margins(name: str, taus: Sequence[int], samples: int = 3000,
+                 seed: int = 0) -> tuple[float, dict[str, dict[int, float]]]:
+    """``w`` from logged transitions of the case's plant, and each rule's margin per tau.
+
+    ``w`` is :func:`~delayshield.robust.estimate_model_error` on ``samples`` transitions of
+    the mismatched plant at uniform states and inputs of the case's region (what a user
+    would log); the margins are :func:`~delayshield.robust.robust_margin` over the same
+    region.
+    """
+    from ..robust import estimate_model_error, robust_margin
+    from ..systems import SCENARIOS
+
+    case = MISMATCH_CASES[name]
+    sc = SCENARIOS[name](mismatch=case["mismatch"])
+    low, high = (np.array(v, dtype=float) for v in case["region"])
+    if case["inputs"] is None:
+        u_low, u_high = sc.system.lower_bounds, sc.system.upper_bounds
+    else:
+        u_low, u_high = (np.array(v, dtype=float) for v in case["inputs"])
+    rng = np.random.default_rng(seed)
+    xs = rng.uniform(low, high, (samples, low.size))
+    us = rng.uniform(u_low, u_high, (samples, u_low.size))
+    plant = sc.plant_system
+    nxt = np.array([plant.step(x, u) for x, u in zip(xs, us, strict=True)])
+    w = estimate_model_error(sc.system, (xs, us, nxt), warn=False).w
+
+    def margin(tau: int) -> float:
+        return float(robust_margin(sc.system, list(sc.barriers), w, tau, (low, high),
+                                   input_region=(u_low, u_high)).delta)
+
+    delay_free = margin(0)
+    margins = {"none": {t: 0.0 for t in taus}, "constant": {t: delay_free for t in taus},
+               "horizon": {t: margin(t) for t in taus}}
+    return float(w), margins
+
+
+def mismatch_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
+    """Model error over the prediction horizon: tau x model error x margin rule, 3 systems.
+
+    For the unicycle (speed +10 %), cruise control (actuator gain 0.8) and the pendulum
+    (torque gain 0.99): the compensated controller with no margin, the delay-free robust
+    margin, and the horizon-aware margin of :func:`~delayshield.robust.robust_margin`, for
+    every tau in ``taus`` (default 0..8).
+    """
+    n = rollouts or 20
+    taus = tuple(opts.get("taus", tuple(range(9))))
+    cases = tuple(opts.get("cases", tuple(MISMATCH_CASES)))
+    unknown = sorted(set(cases) - set(MISMATCH_CASES))
+    if unknown:
+        raise InvalidInputError(f"mismatch study: unknown case(s) {unknown}; choose from "
+                                f"{sorted(MISMATCH_CASES)}")
+    rows: list[dict[str, Any]] = []
+    figures: dict[str, Path] = {}
+    for name in cases:
+        case = MISMATCH_CASES[name]
+        w, margins = case_margins(name, taus)
+        part = []
+        for rule in MARGIN_RULES:
+            for tau in taus:
+                delta = margins[rule][tau]
+                cfg = SweepConfig(name=f"mismatch-{name}-{rule}-tau{tau}", scenario=name,
+                                  rollouts=n, seed=3, low=case["low"], high=case["high"],
+                                  mode=("compensated",), tau=(tau,),
+                                  mismatch=(case["mismatch"],), margin=(delta,))
+                res = _sweep(cfg, out, opts)
+                part.extend(_row(a, case=name, rule=rule, w=w, model_error=case["what"])
+                            for a in res.aggregates)
+        rows.extend(part)
+        figures[name] = _curve(part, "tau", "safety_rate", group="rule",
+                               title=f"mismatch: {name} ({case['what']}, w = {w:.3g})",
+                               path=out / f"safety_vs_tau_{name}.png")
+    return _finish("mismatch", rows, out, figures)
+
+
 STUDIES: dict[str, Callable[[Path, int | None, dict[str, Any]], StudyResult]] = {
     "delay": delay_study,
     "alphas": alphas_study,
     "robustness": robustness_study,
+    "mismatch": mismatch_study,
 }
 """The shipped studies by name (``delayshield study NAME``)."""
 
@@ -215,6 +313,7 @@ STUDY_OPTIONS: dict[str, frozenset[str]] = {
     "delay": frozenset({"taus"}),
     "alphas": frozenset({"gains", "region_samples"}),
     "robustness": frozenset(),
+    "mismatch": frozenset({"taus", "cases"}),
 }
 """The extra keyword options each study accepts (:func:`run_study` refuses others)."""
 
