@@ -18,9 +18,17 @@ Prints (never asserts):
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
+
+# cbfpy's recommended CPU settings (its best reasonable configuration); they must be set
+# before NumPy and JAX are imported, and do not affect delayshield's single-threaded path
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("JAX_ENABLE_X64", "True")
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import numpy as np
 
@@ -31,14 +39,19 @@ sys.path.insert(0, str(Path(__file__).parent))
 from latency import Baselines
 
 
-def record_states(n_states: int, steps: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(x, buffer) pairs along closed loops of the paper's controller from random starts."""
+def record_states(n_states: int, steps: int, seed: int,
+                  paper: bool = False) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(x, buffer) pairs along closed loops of the paper's controller: from random starts,
+    or (``paper``) the paper's example from ``X0`` (600 steps)."""
     system = unicycle.make_system()
     barrier = unicycle.make_barrier(system)
     rng = np.random.default_rng(seed)
     out = []
-    for _ in range(n_states):
-        x = np.array([rng.uniform(-6, -2), rng.uniform(-0.6, 0.6), rng.uniform(-0.3, 0.3)])
+    for _ in range(1 if paper else n_states):
+        x = unicycle.X0.copy() if paper else np.array(
+            [rng.uniform(-6, -2), rng.uniform(-0.6, 0.6), rng.uniform(-0.3, 0.3)])
+        if paper:
+            steps = 600
         ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1)
         try:
             pending = list(ctrl.reset(x))
@@ -64,10 +77,6 @@ def median_us(samples: list[float]) -> float:
 def cbfpy_filter(alpha: float):
     """cbfpy's jitted CBF-QP for the continuous-time unicycle, or None without cbfpy."""
     try:
-        import os
-
-        os.environ.setdefault("JAX_ENABLE_X64", "True")
-        os.environ.setdefault("JAX_PLATFORMS", "cpu")
         import jax
         import jax.numpy as jnp
         from cbfpy import CBF, CBFConfig
@@ -79,7 +88,7 @@ def cbfpy_filter(alpha: float):
             super().__init__(n=3, m=1)
 
         def f(self, z, *args, **kwargs):
-            return jnp.array([unicycle.V * jnp.cos(z[2]), unicycle.V * jnp.sin(z[2]), 0.0])
+            return jnp.array([jnp.cos(z[2]), jnp.sin(z[2]), 0.0])  # V = 1
 
         def g(self, z, *args, **kwargs):
             return jnp.array([[0.0], [0.0], [1.0]])
@@ -102,24 +111,20 @@ def cbfpy_filter(alpha: float):
     return run
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--states", type=int, default=40)
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--ipopt-limit", type=int, default=2000)
-    args = parser.parse_args()
-
+def compare(label: str, records: list[tuple[np.ndarray, np.ndarray]], passes: int,
+            ipopt_limit: int, cbf) -> None:
+    """Time the default step, IPOPT and cbfpy on the same recorded states; print a table."""
     system = unicycle.make_system()
     barrier = unicycle.make_barrier(system)
-    records = record_states(args.states, args.steps, seed=0)
     ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1)
     ctrl.reset(unicycle.X0)
-    print(f"backend={ctrl.backend} nominal={ctrl.nominal_mode} states={len(records)}")
+    print(f"{label}: backend={ctrl.backend} nominal={ctrl.nominal_mode} "
+          f"states={len(records)}")
     buf = ctrl.predictor.matrix
     timed: dict[str, list[float]] = {"pass": [], "active": []}
     replay = []
     clock = time.perf_counter
-    for _ in range(3):  # three passes over the states; keep every sample
+    for _ in range(passes):  # several passes over the states; keep every sample
         for x, b in records:
             buf[...] = b
             t0 = clock()
@@ -129,19 +134,16 @@ def main() -> None:
             if len(replay) < len(records):
                 replay.append((step.x_predicted.copy(), step.u_nominal.copy(), step.modified))
     ours = {k: median_us(v) for k, v in timed.items()}
-
     base = Baselines(ctrl.shield)
     ipopt: dict[str, list[float]] = {"pass": [], "active": []}
     rng = np.random.default_rng(1)
-    picks = rng.permutation(len(replay))[: args.ipopt_limit]
+    picks = rng.permutation(len(replay))[:ipopt_limit]
     for i in picks:
         xhat, uh, modified = replay[i]
         t0 = clock()
         base.ipopt_solve(xhat, uh)
         ipopt["active" if modified else "pass"].append(clock() - t0)
     theirs = {k: median_us(v) for k, v in ipopt.items()}
-
-    cbf = cbfpy_filter(0.5 / unicycle.T)
     cbfpy = {"pass": float("nan"), "active": float("nan")}
     if cbf is not None:
         cbf(*replay[0][:2])  # compile
@@ -152,17 +154,33 @@ def main() -> None:
             cbf(xhat, uh)
             samples["active" if modified else "pass"].append(clock() - t0)
         cbfpy = {k: median_us(v) for k, v in samples.items()}
-
-    print(f"{'case':<14}{'n':>8}{'delayshield':>14}{'IPOPT':>12}{'cbfpy':>10}"
-          f"{'x IPOPT':>10}{'x cbfpy':>9}{'target':>22}")
+    print(f"  {'case':<10}{'n':>8}{'delayshield':>14}{'IPOPT':>12}{'cbfpy':>10}"
+          f"{'x IPOPT':>10}{'x cbfpy':>9}{'target':>24}")
     targets = {"pass": "<= 3 us, >=250x, >=4x", "active": "<= 8 us, >=100x, >=4x"}
     for k in ("pass", "active"):
-        print(f"{k:<14}{len(timed[k]):>8}{ours[k]:>11.2f} us{theirs[k]:>9.0f} us"
+        print(f"  {k:<10}{len(timed[k]):>8}{ours[k]:>11.2f} us{theirs[k]:>9.0f} us"
               f"{cbfpy[k]:>7.1f} us{theirs[k] / ours[k]:>9.0f}x{cbfpy[k] / ours[k]:>8.1f}x"
-              f"{targets[k]:>22}")
+              f"{targets[k]:>24}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--states", type=int, default=40)
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--ipopt-limit", type=int, default=2000)
+    args = parser.parse_args()
+
+    system = unicycle.make_system()
+    cbf = cbfpy_filter(0.5 / unicycle.T)
     if cbf is None:
         print("cbfpy not installed (pip install cbfpy): its column is nan")
+    for label, records, passes in (
+            ("the paper's example (X0, 600 steps)", record_states(0, 0, 0, paper=True), 30),
+            (f"{args.states} random starts x {args.steps} steps",
+             record_states(args.states, args.steps, seed=0), 3)):
+        compare(label, records, passes, args.ipopt_limit, cbf)
 
+    clock = time.perf_counter
     # first reset with 20 discs (cache warm: the second build of the same configuration)
     rng = np.random.default_rng(0)
     centres = list(zip(np.linspace(2.0, 40.0, 20), rng.uniform(-3.0, 3.0, 20), strict=True))

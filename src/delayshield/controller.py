@@ -31,6 +31,7 @@ from .errors import (
     UnsafeInitialStateError,
 )
 from .native import (
+    GIL_SERIALISES,
     STATUS_BAD_NOMINAL,
     STATUS_BAD_STATE,
     STATUS_FALLBACK,
@@ -96,9 +97,27 @@ class ControlStep:
     psi = property(lambda self: self._psi, doc="min_i psi_r^i at the predicted state.")
 
     def __repr__(self) -> str:
-        return (f"ControlStep(u={self._u.tolist()}, u_nominal={self._u_nominal.tolist()}, "
+        return (f"ControlStep(u={self.u.tolist()}, u_nominal={self.u_nominal.tolist()}, "
                 f"modified={self._modified}, certified={self._certified}, psi={self._psi!r}, "
-                f"x_predicted={self._x_predicted.tolist()})")
+                f"x_predicted={self.x_predicted.tolist()})")
+
+
+class _StepView(ControlStep):
+    """A :class:`ControlStep` of the compiled step: views of one copy of its output."""
+
+    __slots__ = ("_lay", "_o")
+
+    def __init__(self, o: FloatArray, lay: tuple[slice, slice, slice], modified: bool,
+                 psi: float) -> None:
+        self._o = o
+        self._lay = lay
+        self._modified = modified
+        self._certified = True
+        self._psi = psi
+
+    u = property(lambda self: self._o[self._lay[0]], doc="The input u(t).")
+    u_nominal = property(lambda self: self._o[self._lay[1]], doc="The candidate u_H(t).")
+    x_predicted = property(lambda self: self._o[self._lay[2]], doc="xhat(t + tau), eq. 18.")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -516,22 +535,27 @@ class ShieldedController:
         assert call is not None
         lock, xbuf, cstep, out = call.lock, call.x, call.cstep, call.out_step
         px, pb, po = call.ptr_x, self._ptr_buf, call.ptr_out_step
-        su, suh, sx, ipsi = self._su, self._suh, self._sx, self._ipsi
+        layout, ipsi = (self._su, self._suh, self._sx), self._ipsi
         shape, n_x, ndarray, f64 = self._shape_x, self.system.n_x, np.ndarray, _F64
         record = self.predictor.push_validated if self.horizon != self.delay else None
-        make, other, modified = ControlStep, self._native_other, STATUS_MODIFIED
+        make, other, modified = _StepView, self._native_other, STATUS_MODIFIED
+        serialised = GIL_SERIALISES
 
         def fast_step(x: Any) -> ControlStep:
-            if x.__class__ is not ndarray or x.dtype != f64 or x.shape != shape:
+            if x.__class__ is not ndarray or x.dtype is not f64 or x.shape != shape:
                 x = as_vector(x, n_x, "x")
-            with lock:
+            if serialised:  # the interpreter lock serialises the native call
                 xbuf[:] = x
                 status = cstep(px, pb, po)
+            else:
+                with lock:
+                    xbuf[:] = x
+                    status = cstep(px, pb, po)
             if status <= modified:
                 o = out.copy()
                 if record is not None:
-                    record(o[su])
-                return make(o[su], o[suh], o[sx], status == modified, True, float(o[ipsi]))
+                    record(o[layout[0]])
+                return make(o, layout, status == modified, o.item(ipsi))
             return other(status, x)
 
         return fast_step

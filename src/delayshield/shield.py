@@ -15,6 +15,7 @@ from ._tracing import as_vector
 from .barrier import HighOrderCBF
 from .errors import InvalidInputError, ShieldInfeasible
 from .native import (
+    GIL_SERIALISES,
     STATUS_BAD_NOMINAL,
     STATUS_BAD_STATE,
     STATUS_INFEASIBLE,
@@ -545,8 +546,9 @@ class CompiledFilter:
     inputs, or a custom solver), the call falls back to the Python shield, which applies
     its solver and the infeasibility policy; so does nothing else.
 
-    Calls are serialised per library (its work memory is static), so a compiled filter may
-    be shared between threads.
+    Calls into one library are serialised (its work memory is static; the interpreter lock
+    does it, or the library's lock on a free-threaded build). One compiled filter's buffers
+    are its own: do not call the same object from two threads at once.
 
     Examples
     --------
@@ -579,16 +581,21 @@ class CompiledFilter:
         InvalidInputError
             On wrong shapes or non-finite values.
         """
-        xv = x if (x.__class__ is np.ndarray and x.dtype == _F64 and x.shape == self._shape_s
+        xv = x if (x.__class__ is np.ndarray and x.dtype is _F64 and x.shape == self._shape_s
                    ) else as_vector(x, self._n_s, "x")
-        uh = u_nominal if (u_nominal.__class__ is np.ndarray and u_nominal.dtype == _F64
+        uh = u_nominal if (u_nominal.__class__ is np.ndarray and u_nominal.dtype is _F64
                            and u_nominal.shape == self._shape_u
                            ) else as_vector(u_nominal, self._n_u, "u_nominal")
         call = self.call
-        with call.lock:
+        if GIL_SERIALISES:  # the interpreter lock serialises the native call
             call.s[:] = xv
             call.uh[:] = uh
             status = call.cfunc(call.ptr_s, call.ptr_uh, call.ptr_out)
+        else:
+            with call.lock:
+                call.s[:] = xv
+                call.uh[:] = uh
+                status = call.cfunc(call.ptr_s, call.ptr_uh, call.ptr_out)
         if status <= STATUS_MODIFIED:
             out = call.out.copy()
             return ShieldResult(u=out[self._su], u_nominal=call.uh.copy(),

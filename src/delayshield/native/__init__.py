@@ -12,7 +12,15 @@ It knows nothing of shields or controllers: :meth:`delayshield.shield.Shield.com
 :class:`delayshield.SafeController` hand it specs.
 """
 
-from .cache import CFLAGS, NativeLibrary, build_library, cache_dir, find_compiler, load_library
+from .cache import (
+    CFLAGS,
+    GIL_SERIALISES,
+    NativeLibrary,
+    build_library,
+    cache_dir,
+    find_compiler,
+    load_library,
+)
 from .caller import (
     STATUS_BAD_NOMINAL,
     STATUS_BAD_STATE,
@@ -30,6 +38,7 @@ from .spec import FilterSpec, ScalarSearchSpec, StepSpec
 
 __all__ = [
     "CFLAGS",
+    "GIL_SERIALISES",
     "STATUS_BAD_NOMINAL",
     "STATUS_BAD_STATE",
     "STATUS_FALLBACK",

@@ -33,6 +33,7 @@ import os
 import shutil
 import stat
 import subprocess
+import sys
 import tempfile
 import threading
 import warnings
@@ -44,8 +45,12 @@ from typing import Any
 from ..errors import CompilerNotFoundError, NativeLibraryError
 from .sources import signature_source, source_key
 
-__all__ = ["CFLAGS", "NativeLibrary", "build_library", "cache_dir", "find_compiler",
-           "load_library"]
+__all__ = ["CFLAGS", "GIL_SERIALISES", "NativeLibrary", "build_library", "cache_dir",
+           "find_compiler", "load_library"]
+
+GIL_SERIALISES: bool = bool(getattr(sys, "_is_gil_enabled", lambda: True)())
+"""True when the interpreter lock serialises native calls (every standard CPython build);
+False on a free-threaded build, where the callers hold :attr:`NativeLibrary.lock`."""
 
 CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99")
 _C_FILES = ("ds_model.c", "ds_runtime.c", "ds_signature.c")
@@ -220,10 +225,13 @@ class NativeLibrary:
         SHA-256 of its sources and build command.
     signature : str
         What its ``ds_signature()`` returned (checked equal to the expected text).
-    cdll : ctypes.CDLL
-        The handle.
+    cdll : ctypes.PyDLL
+        The handle. Loaded with ``ctypes.PyDLL``: the interpreter lock is held during every
+        call, so calls into the library's static work memory are serialised by the
+        interpreter itself (the calls take microseconds).
     lock : threading.Lock
-        Serialises calls.
+        Serialises calls where the interpreter does not (a free-threaded Python build, see
+        :data:`GIL_SERIALISES`); batched calls hold it too.
     """
 
     def __init__(self, path: Path, key: str, signature: str, cdll: ctypes.CDLL) -> None:
@@ -267,7 +275,7 @@ def _fresh_folder() -> Path:
 
 def _open(path: Path, expected: str, key: str) -> NativeLibrary:
     try:
-        cdll = ctypes.CDLL(str(path))
+        cdll = ctypes.PyDLL(str(path))
     except OSError as exc:
         raise NativeLibraryError(f"cannot load the native library {path}: {exc}") from None
     try:
