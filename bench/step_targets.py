@@ -28,7 +28,7 @@ import delayshield as ds
 from delayshield.systems import unicycle
 
 sys.path.insert(0, str(Path(__file__).parent))
-from latency import Baselines  # noqa: E402
+from latency import Baselines
 
 
 def record_states(n_states: int, steps: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -161,9 +161,12 @@ def main() -> None:
     # first reset with 20 discs (cache warm: the second build of the same configuration)
     rng = np.random.default_rng(0)
     centres = list(zip(np.linspace(2.0, 40.0, 20), rng.uniform(-3.0, 3.0, 20), strict=True))
-    discs = [ds.HighOrderCBF(system, (lambda c: lambda s: (s[0] - c[0]) ** 2
-                                      + (s[1] - c[1]) ** 2 - 0.25)(c), alphas=[0.5, 0.5],
-                             name=f"disc {k}") for k, c in enumerate(centres)]
+
+    def disc_h(cx: float, cy: float) -> object:
+        return lambda s: (s[0] - cx) ** 2 + (s[1] - cy) ** 2 - 0.25
+
+    discs = [ds.HighOrderCBF(system, disc_h(cx, cy), alphas=[0.5, 0.5], name=f"disc {k}")
+             for k, (cx, cy) in enumerate(centres)]
     for label in ("first build in this process", "same configuration again"):
         t0 = clock()
         many = ds.SafeController(system, discs, unicycle.nominal, delay=1)

@@ -224,7 +224,7 @@ def test_python_nominal_runs_between_two_native_calls(uni):
 
 @needs_cc
 def test_shield_compile_is_the_same_filter(uni):
-    system, barrier = uni
+    _system, barrier = uni
     shield = ds.Shield(barrier)
     fast = shield.compile()
     assert shield.compile() is fast

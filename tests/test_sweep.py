@@ -218,8 +218,8 @@ def test_robustness_study_rows_and_files(tmp_path):
     nominal = [r for r in study["rows"] if r["params"]["factor"] == "mismatch"
                and r["params"]["mismatch"] == 1.0]
     assert all(r["safety_rate"] == 1.0 for r in nominal)
-    for name in ("safety_vs_mismatch.png", "safety_vs_disturbance.png",
-                 "safety_vs_delay_mismatch.png", "study.md"):
+    for name in ("success_vs_mismatch.png", "success_vs_disturbance.png",
+                 "success_vs_delay_mismatch.png", "study.md"):
         assert (tmp_path / name).exists()
     assert res.rows == study["rows"]
 
@@ -227,16 +227,27 @@ def test_robustness_study_rows_and_files(tmp_path):
 def test_delay_and_alphas_studies_small(tmp_path):
     res = run_study("delay", tmp_path / "delay", rollouts=2, workers=0, taus=(0, 2))
     assert {(r["mode"], r["tau"]) for r in res.rows} == {
-        (m, t) for m in ("compensated", "uncompensated", "augmented", "no_shield")
+        (m, t) for m in ("compensated", "uncompensated", "augmented", "augmented_identity",
+                         "no_shield")
         for t in (0, 2)}
     comp = [r for r in res.rows if r["mode"] == "compensated"]
-    assert all(r["safety_rate"] == 1.0 for r in comp)
-    assert (tmp_path / "delay" / "success_heatmap.png").exists()
+    assert all(r["safety_rate"] == 1.0 and r["success_rate"] == 1.0 for r in comp)
+    # the identity variant of the augmented method is the proposed controller
+    ident = {r["tau"]: r for r in res.rows if r["mode"] == "augmented_identity"}
+    for r in comp:
+        for key in ("success_rate", "cost_per_step", "projected_fraction", "min_h"):
+            assert ident[r["tau"]][key] == r[key], key
+    for name in ("success_heatmap.png", "success_vs_tau.png", "completion_vs_tau.png"):
+        assert (tmp_path / "delay" / name).exists()
     res = run_study("alphas", tmp_path / "alphas", rollouts=1, workers=0, gains=(0.5,),
-                    region_samples=30)
+                    delay_gains=(0.5, 1.0), region_samples=30)
     by_mode = {r["mode"]: r for r in res.rows}
+    assert set(by_mode) == {"compensated", "augmented", "augmented_identity",
+                            "augmented_tuned"}
     assert by_mode["compensated"]["params"]["n_alphas"] == 2
     assert by_mode["augmented"]["params"]["n_alphas"] == 4
+    tuned = by_mode["augmented_tuned"]["params"]
+    assert set(tuned["tuning"]) == {"0.5", "1.0"} and tuned["delay_gain"] in (0.5, 1.0)
     for r in res.rows:
         assert 0.0 <= r["params"]["feasible_region_fraction"] <= 1.0
     with pytest.raises(InvalidInputError, match="unknown study"):

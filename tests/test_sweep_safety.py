@@ -218,15 +218,26 @@ def _to_toml(data: dict) -> str:
 @pytest.mark.parametrize(
     ("line", "edit", "message"),
     [
-        (3, lambda f: f.__setitem__(15, "low"), r"line 3: min_h: expected a number, got 'low'"),
-        (2, lambda f: f.pop(), r"line 2: expected 19 fields, got 18"),
+        (3, lambda f: f.__setitem__(ROW_FIELDS.index("min_h"), "low"),
+         r"line 3: min_h: expected a number, got 'low'"),
+        (2, lambda f: f.pop(), rf"line 2: expected {len(ROW_FIELDS)} fields, got "
+                               rf"{len(ROW_FIELDS) - 1}"),
+        (3, lambda f: f.__setitem__(ROW_FIELDS.index("cost_per_step"), "cheap"),
+         r"line 3: cost_per_step: expected a number, got 'cheap'"),
+        (3, lambda f: f.__setitem__(ROW_FIELDS.index("completed"), "maybe"),
+         r"line 3: completed: expected True or False"),
+        (4, lambda f: f.__setitem__(ROW_FIELDS.index("success"), "True"),
+         r"line 4: success = True is not safe and completed and task_met"),
+        (4, lambda f: f.__setitem__(ROW_FIELDS.index("delay_gain"), "0.5"),
+         r"line 4: delay_gain = 0.5 does not match configuration"),
         (4, lambda f: f.__setitem__(2, "warp"), r"line 4: mode: unknown mode 'warp'"),
         (5, lambda f: f.__setitem__(0, "9"), r"line 5: config_id 9 is not a configuration"),
         (5, lambda f: f.__setitem__(0, "x"), r"line 5: config_id: expected an integer"),
         (3, lambda f: f.__setitem__(2, "no_shield"),
          r"line 3: mode = 'no_shield' does not match configuration 0"),
         (6, lambda f: f.__setitem__(1, "7"), r"line 6: rollout 7 is not an initial state"),
-        (2, lambda f: f.__setitem__(13, "maybe"), r"line 2: safe: expected True or False"),
+        (2, lambda f: f.__setitem__(ROW_FIELDS.index("safe"), "maybe"),
+         r"line 2: safe: expected True or False"),
     ],
 )
 def test_resume_refuses_a_garbage_row_naming_file_and_line(tiny_sweep, capsys, line, edit,
@@ -470,3 +481,24 @@ def test_a_study_above_the_limits_is_refused(tmp_path):
     with pytest.raises(SizeLimitError, match=r"10 configurations x 10000000 initial states"):
         run_study("robustness", tmp_path, rollouts=10_000_000, workers=0)
     assert not (tmp_path / "sweeps").exists()
+
+
+def test_resume_refuses_a_csv_of_an_older_version_by_name(tiny_sweep, capsys):
+    """A rollouts.csv written before the completion/success/cost-per-step columns existed
+    is refused with a message that names the missing columns (it cannot be validated)."""
+    import csv
+    import io
+
+    cfg, out, lines = tiny_sweep
+    old = [f for f in ROW_FIELDS if f not in (
+        "delay_gain", "completed", "task_met", "success", "projected_fraction",
+        "clipped_fraction", "horizon_cost", "cost_per_step")]
+    assert len(old) == 19  # the previous format
+    rows = list(csv.DictReader(lines))
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=old, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    text = _resume_error(cfg, out, buf.getvalue().splitlines(keepends=True), capsys)
+    assert "older delayshield" in text and "completed, task_met, success" in text, text
+    assert "new folder" in text

@@ -41,8 +41,22 @@ class AugmentedController(ShieldedController):
         settings (solver, margin, policy) of the augmented shield and runs Step 2.
     augmented_alphas : sequence, optional
         The ``r + tau`` class-K functions of the augmented HOCBF (the same for every
-        barrier). Default: the barrier's own ``r`` alphas followed by ``tau`` copies of its
-        last one.
+        barrier), ``augmented_alphas[j - 1]`` defining ``psi_j`` of the augmented barrier.
+        Default: the barrier's own ``r`` alphas followed by ``tau`` copies of its last one.
+    delay_alpha : ClassKFunction or float, optional
+        Instead of ``augmented_alphas``: one class-K function (or gain) for the ``tau``
+        *delay levels*, placed first, followed by each barrier's own ``r`` alphas, i.e.
+        ``[delay_alpha] * tau + barrier.alphas``. The augmented barrier's first ``tau``
+        levels then look ahead through the buffered inputs: with the identity
+        ``delay_alpha = Linear(1)`` (or ``1.0``), ``psi_j(x_tau) = h(xhat(t + j))`` for
+        ``j <= tau`` and ``psi_{tau + r}(x_tau, u) = psi_r(xhat(t + tau), u)``, so the
+        method coincides with the proposed controller (bit for bit on the unicycle; see
+        the docs, "Method"). Any other gain is more conservative.
+
+    Raises
+    ------
+    InvalidInputError
+        If both ``augmented_alphas`` and ``delay_alpha`` are given.
 
     Examples
     --------
@@ -69,8 +83,12 @@ class AugmentedController(ShieldedController):
         backend: Backend = "auto",
         trace_nominal: TraceNominal = "auto",
         augmented_alphas: Sequence[Any] | None = None,
+        delay_alpha: Any = None,
     ) -> None:
+        if augmented_alphas is not None and delay_alpha is not None:
+            raise InvalidInputError("give augmented_alphas or delay_alpha, not both")
         self._augmented_alphas = None if augmented_alphas is None else list(augmented_alphas)
+        self._delay_alpha = delay_alpha
         super().__init__(system, barrier, nominal, delay, shield=shield, backend=backend,
                          trace_nominal=trace_nominal)
         self.mode = "augmented"
@@ -86,8 +104,12 @@ class AugmentedController(ShieldedController):
         barriers = []
         for b in self.barriers:
             h_tau = ca.Function("h_tau", [x_tau], [b.h_function(x_tau[: self.system.n_x])])
-            chosen = self._augmented_alphas if self._augmented_alphas is not None else [
-                *b.alphas, *([b.alphas[-1]] * self.delay)]
+            if self._augmented_alphas is not None:
+                chosen = self._augmented_alphas
+            elif self._delay_alpha is not None:
+                chosen = [*([self._delay_alpha] * self.delay), *b.alphas]
+            else:
+                chosen = [*b.alphas, *([b.alphas[-1]] * self.delay)]
             barriers.append(HighOrderCBF(aug, h_tau, chosen, name=f"{b.name} (augmented)"))
         settings = dict(self.shield.settings)
         if settings["solver"] == "scalar" and self.system.n_u != 1:

@@ -14,7 +14,7 @@ from .barrier import HighOrderCBF
 from .errors import InvalidInputError
 from .system import DiscreteSystem
 
-__all__ = ["AugmentedSystem", "Predictor", "augment", "in_induced_safe_set"]
+__all__ = ["CERTIFICATION_TOL", "AugmentedSystem", "Predictor", "augment", "in_induced_safe_set"]
 
 
 def _augmented_cost(n_x: int, n_u: int) -> Callable[[int], str]:
@@ -260,12 +260,30 @@ class Predictor:
             self.matrix[:, -1] = uv
 
 
-def in_induced_safe_set(barrier: HighOrderCBF, x_tau: Any, tol: float = 0.0) -> bool:
+CERTIFICATION_TOL = 1e-9
+"""The default certification tolerance of :class:`~delayshield.shield.Shield` (``tol``)."""
+
+
+def in_induced_safe_set(
+    barrier: HighOrderCBF, x_tau: Any, tol: float = CERTIFICATION_TOL
+) -> bool:
     """``x_tau in C_hat_tau`` (eq. 15) for a barrier of the *plant* (not the augmented system).
 
     ``x_tau = [x, v_1, ..., v_tau]`` is in ``C_hat_tau`` when ``x in C_hat``,
     ``v_1 in K(x)`` and each ``v_j`` is permissive at the state reached by
-    ``v_1..v_{j-1}``. ``tau`` is inferred from the length of ``x_tau``.
+    ``v_1..v_{j-1}``, every level and ``psi_r`` being allowed down to ``-tol``. ``tau`` is
+    inferred from the length of ``x_tau``.
+
+    Parameters
+    ----------
+    barrier : HighOrderCBF
+    x_tau : (n_x + tau * n_u,) array_like
+    tol : float
+        Default ``1e-9``, the shield's default certification tolerance: the shield
+        certifies a refined root with ``psi_r >= margin - tol``, so a closed loop of
+        certified inputs can carry buffered inputs with ``psi_r`` just below zero (round-off
+        on the boundary). With ``tol = 0`` such states of certified runs are rejected.
+        Pass the ``tol`` of your shield if it differs.
     """
     if not isinstance(barrier, HighOrderCBF):
         raise InvalidInputError(f"barrier must be a HighOrderCBF, got {type(barrier).__name__}")

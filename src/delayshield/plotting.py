@@ -178,11 +178,13 @@ def plot_safety_heatmap(
     bins: int = 6,
     title: str = "",
     require_feasible: bool = False,
+    key: str | None = None,
 ) -> Figure:
     """Fraction of safe rollouts over two initial-state components, one panel per mode.
 
     With ``require_feasible`` a rollout counts only if it was also never out of permissive
-    inputs (safe *and* completed).
+    inputs (safe *and* feasible). With ``key`` (e.g. ``"success"``: safe, completed and
+    task met) a rollout counts when its row's ``key`` is true; it overrides the other rule.
     """
     rows = [r for r in rollout_rows if int(r["tau"]) == tau]
     modes = sorted({str(r["mode"]) for r in rows})
@@ -198,7 +200,8 @@ def plot_safety_heatmap(
     for k, mode in enumerate(modes):
         ax = fig.add_subplot(1, len(modes), k + 1)
         sel = np.array([str(r["mode"]) == mode for r in rows])
-        safe = np.array([bool(r["safe"]) and (bool(r["feasible"]) or not require_feasible)
+        safe = np.array([bool(r[key]) if key is not None else
+                         bool(r["safe"]) and (bool(r["feasible"]) or not require_feasible)
                          for r in rows])[sel]
         total, _, _ = np.histogram2d(a[sel], b[sel], bins=(edges_a, edges_b))
         good, _, _ = np.histogram2d(a[sel][safe], b[sel][safe], bins=(edges_a, edges_b))
@@ -212,8 +215,9 @@ def plot_safety_heatmap(
         if k == 0:
             ax.set_ylabel(labels[1])
     if image is not None:
-        fig.colorbar(image, ax=fig.axes, shrink=0.8,
-                     label="safe and feasible fraction" if require_feasible else "safe fraction")
+        label = (f"{key.replace('_', ' ')} fraction" if key is not None else
+                 "safe and feasible fraction" if require_feasible else "safe fraction")
+        fig.colorbar(image, ax=fig.axes, shrink=0.8, label=label)
     if title:
         fig.suptitle(title, fontsize=10)
     return fig

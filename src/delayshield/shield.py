@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 from ._fast import FastFunction
 from ._tracing import as_vector
 from .barrier import HighOrderCBF
+from .delay import CERTIFICATION_TOL
 from .errors import InvalidInputError, ShieldInfeasible
 from .native import (
     STATUS_BAD_NOMINAL,
@@ -177,7 +178,7 @@ class Shield:
         solver: str | ProjectionSolver = "auto",
         on_infeasible: InfeasiblePolicy = "raise",
         margin: float = 0.0,
-        tol: float = 1e-9,
+        tol: float = CERTIFICATION_TOL,
         search_radius: float = 100.0,
         grid_points: int = 1001,
         solver_options: dict[str, Any] | None = None,

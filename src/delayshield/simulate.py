@@ -11,12 +11,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._tracing import as_nonnegative_int, as_vector, format_bytes
-from .errors import InvalidInputError, NonFiniteError, ShieldInfeasible
+from .errors import InvalidInputError, NonFiniteError, ShieldInfeasible, UnsafeInitialStateError
 from .system import DiscreteSystem
 
-__all__ = ["Trajectory", "simulate"]
+__all__ = ["Trajectory", "clipped_to_bounds", "simulate"]
 
-StopReason = Literal["completed", "no_permissive_input", "diverged"]
+StopReason = Literal["completed", "no_permissive_input", "diverged", "unsafe_initial_state"]
+UnsafeStart = Literal["raise", "stop"]
+_CLIP_TOL = 1e-9
 
 
 class _Controller(Protocol):
@@ -28,6 +30,16 @@ class _Controller(Protocol):
 @dataclass(frozen=True, kw_only=True)
 class Trajectory:
     """A closed-loop run. ``k`` is the number of completed steps (``steps`` unless stopped early).
+
+    **Time indices.** The per-step arrays (``inputs``, ``nominal_inputs``,
+    ``predicted_states``, ``shield_active``, ``clipped``, ``projected``, ``certified``) are
+    indexed by *computation time*: entry ``t`` is what the controller decided at step ``t``,
+    looking at ``xhat(t + tau)``; the plant applies that input at ``t + delay``.
+    ``states``, ``h`` and ``applied_inputs`` are indexed by plant time. With an exact model
+    the compensated controller's states do not depend on ``tau``, but its shield activity
+    is shifted by ``-tau`` in computation time; :attr:`applied_shield_active` and
+    ``shield_windows(time="plant")`` give it in plant (application) time ``t + delay``, where
+    windows do not move with the delay.
 
     Attributes
     ----------
@@ -42,7 +54,16 @@ class Trajectory:
     predicted_states : (k, n_x) ndarray
         ``xhat(t + tau)`` the controller worked on.
     shield_active : (k,) bool ndarray
-        The shield modified ``u_H(t)`` (the paper's ``SH(t) = -1``).
+        The shield modified ``u_H(t)`` (the paper's ``SH(t) = -1``): ``clipped | projected``.
+    clipped : (k,) bool ndarray
+        The shield only clipped ``u_H(t)`` to the input bounds: ``u_H`` was outside the
+        bounds and the returned input is the clipped ``u_H`` (to ``1e-9``, relative), which
+        was permissive. Not a safety intervention.
+    projected : (k,) bool ndarray
+        The shield replaced ``u_H(t)`` for safety (the barrier constraint, not only the
+        bounds, decided the input): ``shield_active & ~clipped``. Both default, when a
+        Trajectory is built by hand without them, to "no clipping information"
+        (``clipped`` all False, ``projected = shield_active``).
     certified : (k,) bool ndarray
         Each ``u(t)`` was certified permissive.
     h : (k+1,) ndarray
@@ -52,8 +73,9 @@ class Trajectory:
         ``u(-delay), ..., u(-1)`` loaded into the plant's buffer.
     delay : int
         The plant's delay.
-    stop_reason : {"completed", "no_permissive_input", "diverged"}
-        Why the run ended.
+    stop_reason : {"completed", "no_permissive_input", "diverged", "unsafe_initial_state"}
+        Why the run ended (``"unsafe_initial_state"``: ``x(0)`` was not in ``C_hat``, the run
+        never started; only with ``simulate(..., on_unsafe_start="stop")``).
     stop_step : int or None
         The step at which it stopped early (``None`` when completed).
     """
@@ -70,6 +92,16 @@ class Trajectory:
     delay: int
     stop_reason: StopReason
     stop_step: int | None
+    clipped: NDArray[np.bool_] = None  # type: ignore[assignment]
+    projected: NDArray[np.bool_] = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        # built without the distinction (older callers): every modification counts as a
+        # projection
+        if self.clipped is None:
+            object.__setattr__(self, "clipped", np.zeros_like(self.shield_active))
+        if self.projected is None:
+            object.__setattr__(self, "projected", self.shield_active & ~self.clipped)
 
     @property
     def steps(self) -> int:
@@ -92,9 +124,53 @@ class Trajectory:
         """Completed without leaving the safe set (``h >= -1e-9`` throughout)."""
         return self.stop_reason == "completed" and self.first_unsafe_step is None
 
-    def shield_windows(self) -> list[tuple[int, int]]:
-        """Maximal runs ``[start, end)`` of consecutive steps where the shield was active."""
-        active = np.concatenate([[False], self.shield_active, [False]]).astype(int)
+    @property
+    def applied_shield_active(self) -> NDArray[np.bool_]:
+        """``(k,)``: the input the plant applied at ``t`` had been modified by the shield.
+
+        ``shield_active`` in plant (application) time: entry ``t`` is
+        ``shield_active[t - delay]``; the first ``delay`` entries (the initial inputs of
+        Step 2) are False.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from delayshield.simulate import Trajectory
+        >>> z = np.zeros(4, dtype=bool)
+        >>> traj = Trajectory(states=np.zeros((5, 1)), inputs=np.zeros((4, 1)),
+        ...     applied_inputs=np.zeros((4, 1)), nominal_inputs=np.zeros((4, 1)),
+        ...     predicted_states=np.zeros((4, 1)), shield_active=np.array([0, 1, 0, 0], bool),
+        ...     clipped=z, projected=np.array([0, 1, 0, 0], bool), certified=~z,
+        ...     h=np.ones(5), initial_inputs=np.zeros((2, 1)), delay=2,
+        ...     stop_reason="completed", stop_step=None)
+        >>> traj.applied_shield_active.tolist()
+        [False, False, False, True]
+        >>> traj.shield_windows(), traj.shield_windows(time="plant")
+        ([(1, 2)], [(3, 4)])
+        """
+        k, d = self.steps, self.delay
+        out = np.zeros(k, dtype=bool)
+        if k > d:
+            out[d:] = self.shield_active[: k - d]
+        return out
+
+    def shield_windows(
+        self, time: Literal["computation", "plant"] = "computation"
+    ) -> list[tuple[int, int]]:
+        """Maximal runs ``[start, end)`` of consecutive steps where the shield was active.
+
+        Parameters
+        ----------
+        time : {"computation", "plant"}
+            ``"computation"`` (default): the steps ``t`` at which the modified inputs were
+            computed (the index of ``shield_active``). ``"plant"``: the steps ``t + delay``
+            at which the plant applied them (:attr:`applied_shield_active`); a window whose
+            inputs would be applied after the last step is cut there.
+        """
+        if time not in ("computation", "plant"):
+            raise InvalidInputError(f"time must be 'computation' or 'plant', got {time!r}")
+        flags = self.shield_active if time == "computation" else self.applied_shield_active
+        active = np.concatenate([[False], flags, [False]]).astype(int)
         edges = np.flatnonzero(np.diff(active))
         return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
@@ -140,6 +216,7 @@ def simulate(
     delay: int,
     *,
     disturbance: Callable[[int, NDArray[np.float64]], Any] | None = None,
+    on_unsafe_start: UnsafeStart = "raise",
 ) -> Trajectory:
     """Run the closed loop ``x(t+1) = f(x(t), u(t - delay))`` for ``steps`` steps (eq. 8).
 
@@ -167,6 +244,14 @@ def simulate(
     disturbance : callable, optional
         ``w = disturbance(t, x(t))`` (``(n_x,)``) is added to the plant's next state:
         ``x(t+1) = f(x(t), u(t - delay)) + w`` (model error the controller does not know).
+    on_unsafe_start : {"raise", "stop"}
+        What to do when ``controller.reset(x0)`` raises
+        :class:`~delayshield.errors.UnsafeInitialStateError` (``x(0)`` not in ``C_hat``):
+        ``"raise"`` (default) lets it propagate; ``"stop"`` returns a Trajectory of 0 steps
+        with ``stop_reason="unsafe_initial_state"`` (``states = [x(0)]``, no initial
+        inputs), the form sweeps record as ``not_started:UnsafeInitialStateError``. A
+        failure of Step 2 itself (:class:`~delayshield.errors.ShieldInfeasible` while
+        computing the initial inputs) always raises.
 
     Returns
     -------
@@ -174,10 +259,14 @@ def simulate(
         Stops early with ``stop_reason="no_permissive_input"`` when the shield raises
         :class:`~delayshield.errors.ShieldInfeasible`, or ``"diverged"`` if the state, the
         prediction or the nominal input becomes non-finite
-        (:class:`~delayshield.errors.NonFiniteError`).
+        (:class:`~delayshield.errors.NonFiniteError`). ``clipped`` and ``projected`` are
+        computed after the run from ``u``, ``u_H`` and the bounds of the controller's model
+        (the plant's when the controller has none), so the loop does no extra work per step.
 
     Raises
     ------
+    UnsafeInitialStateError
+        ``x(0)`` is not in ``C_hat`` (with ``on_unsafe_start="raise"``).
     InvalidInputError
         Malformed arguments.
     SizeLimitError
@@ -215,6 +304,9 @@ def simulate(
         delay, "delay", limit="delay",
         estimate=lambda d: f"a plant input buffer of {d} x {n_u} inputs "
                            f"({format_bytes(8.0 * d * n_u)})")
+    if on_unsafe_start not in ("raise", "stop"):
+        raise InvalidInputError(
+            f"on_unsafe_start must be 'raise' or 'stop', got {on_unsafe_start!r}")
     x = as_vector(x0, n_x, "x0")
     safety_value = getattr(controller, "safety_value", None)
 
@@ -223,7 +315,18 @@ def simulate(
             return float("nan")
         return float(safety_value(state))
 
-    initial = np.asarray(controller.reset(x), dtype=float).reshape(-1, n_u)
+    try:
+        initial = np.asarray(controller.reset(x), dtype=float).reshape(-1, n_u)
+    except UnsafeInitialStateError:
+        if on_unsafe_start == "raise":
+            raise
+        none_b, none_u = np.zeros(0, dtype=bool), np.zeros((0, n_u))
+        return Trajectory(
+            states=x[None].copy(), inputs=none_u, applied_inputs=none_u.copy(),
+            nominal_inputs=none_u.copy(), predicted_states=np.zeros((0, n_x)),
+            shield_active=none_b, clipped=none_b.copy(), projected=none_b.copy(),
+            certified=none_b.copy(), h=np.array([h_of(x)]), initial_inputs=none_u.copy(),
+            delay=delay, stop_reason="unsafe_initial_state", stop_step=0)
     if delay > 0 and initial.shape[0] == 0:
         raise InvalidInputError(
             f"the plant has delay {delay} but the controller returned no initial inputs to "
@@ -277,9 +380,54 @@ def simulate(
         if not np.all(np.isfinite(x)):
             stop_reason, stop_step = "diverged", t + 1
             break
+    bounds_of = ctrl_system if isinstance(ctrl_system, DiscreteSystem) else system
+    clipped = active[:k] & clipped_to_bounds(inputs[:k], nominal[:k], bounds_of)
     return Trajectory(
         states=states[: k + 1], inputs=inputs[:k], applied_inputs=applied[:k],
         nominal_inputs=nominal[:k], predicted_states=predicted[:k], shield_active=active[:k],
+        clipped=clipped, projected=active[:k] & ~clipped,
         certified=certified[:k], h=h[: k + 1], initial_inputs=initial, delay=delay,
         stop_reason=stop_reason, stop_step=stop_step,
     )
+
+
+def clipped_to_bounds(
+    u: NDArray[np.float64], u_nominal: NDArray[np.float64], system: DiscreteSystem
+) -> NDArray[np.bool_]:
+    """Which rows of ``u`` are only ``u_nominal`` clipped to the input bounds of ``system``.
+
+    Row ``t`` is True when ``u_nominal[t]`` lies outside the bounds and ``u[t]`` equals
+    ``clip(u_nominal[t], lower, upper)`` to ``1e-9`` (absolute plus relative). For a box
+    the clipped candidate is the nearest input inside the bounds, so when it is permissive
+    the shield returns it: such a step is shield-active only because of the bounds, not
+    for safety. Vectorised; used after a run, never per step.
+
+    Parameters
+    ----------
+    u, u_nominal : (k, n_u) ndarray
+        The inputs returned and the nominal candidates.
+    system : DiscreteSystem
+        Supplies the bounds (no bounds: every row is False).
+
+    Returns
+    -------
+    (k,) bool ndarray
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from delayshield import DiscreteSystem
+    >>> sys_ = DiscreteSystem(lambda x, u: [x[0] + u[0]], 1, 1, input_bounds=(-1.0, 1.0))
+    >>> clipped_to_bounds(np.array([[1.0], [0.5], [1.0]]), np.array([[3.0], [3.0], [1.0]]),
+    ...                   sys_).tolist()
+    [True, False, False]
+    """
+    u = np.asarray(u, dtype=float).reshape(-1, system.n_u)
+    uh = np.asarray(u_nominal, dtype=float).reshape(-1, system.n_u)
+    if not system.has_input_bounds or u.shape[0] == 0:
+        return np.zeros(u.shape[0], dtype=bool)
+    lower, upper = system.lower_bounds, system.upper_bounds
+    outside = np.any((uh < lower) | (uh > upper), axis=1)
+    clip = np.clip(uh, lower, upper)
+    close = np.all(np.abs(u - clip) <= _CLIP_TOL * (1.0 + np.abs(clip)), axis=1)
+    return np.asarray(outside & close, dtype=bool)

@@ -25,6 +25,7 @@ from .._fast import FastFunction
 from ..controller import ShieldedController
 from ..errors import DelayShieldError, ShieldInfeasible
 from ..native import STATUS_BAD_NOMINAL, STATUS_INFEASIBLE, STATUS_MODIFIED
+from ..simulate import clipped_to_bounds
 from ..system import DiscreteSystem
 
 __all__ = ["BatchOutcome", "batch_supported", "simulate_batch"]
@@ -37,6 +38,7 @@ class BatchOutcome:
     states: list[NDArray[np.float64]]  # (k_i + 1, n_x) each
     h: list[NDArray[np.float64]]
     shield_active: list[NDArray[np.bool_]]
+    clipped: list[NDArray[np.bool_]]  # active steps that only clipped u_H to the bounds
     stop_reason: list[str]
     started: list[bool]
     errors: list[str | None]
@@ -128,6 +130,9 @@ def simulate_batch(
     plant_map = None if native_plant else FastFunction(plant.function.map(n))
     states = np.empty((steps + 1, n, n_x))
     active = np.zeros((steps, n), dtype=bool)
+    clipped = np.zeros((steps, n), dtype=bool)
+    model = controller.system
+    bounded = model.has_input_bounds
     states[0] = x0s
     x = x0s.copy()
     out = np.zeros((n, native.out_size))
@@ -180,6 +185,10 @@ def simulate_batch(
                 buf[k, -n_u:] = result.u
         live = np.flatnonzero(alive)
         u = out[:, :n_u]
+        if bounded:
+            acted = np.flatnonzero(active[t])
+            if acted.size:
+                clipped[t, acted] = clipped_to_bounds(u[acted], out[acted][:, s_uh], model)
         if delay:
             # the plant's FIFO as a ring: slot `head` holds the oldest input u(t - delay)
             applied[:] = pbuf[:, head]
@@ -220,5 +229,6 @@ def simulate_batch(
         states=[states[: last[k] + 1, k] for k in range(n)],
         h=[h[: last[k] + 1, k] for k in range(n)],
         shield_active=[active[: last[k], k] for k in range(n)],
+        clipped=[clipped[: last[k], k] for k in range(n)],
         stop_reason=reason, started=started, errors=errors,
     )

@@ -26,6 +26,7 @@ times a set of *initial states* (uniform Monte Carlo or a grid). Config file (TO
     disturbance = [0.0]          # bound of a uniform additive state disturbance per step
     delay_mismatch = [0]         # plant delay = tau + delay_mismatch
     margin = [0.0]               # robust margin delta
+    delay_gain = [0.5, 1.0]      # mode "augmented" only: Linear(g) on its tau delay levels
 
 Every value is checked when the configuration is built, before any file is written: types
 (counts must be integers, ``1e9`` is a float and refused), finiteness (TOML allows ``nan``
@@ -59,7 +60,7 @@ __all__ = ["STEPS_PER_SECOND", "Configuration", "SweepConfig", "SweepConfigError
 _SWEEP_KEYS = {"name", "scenario", "steps", "rollouts", "seed"}
 _STATE_KEYS = {"kind", "low", "high", "base", "axes"}
 _GRID_KEYS = {"mode", "tau", "alphas", "T", "mismatch", "disturbance", "delay_mismatch",
-              "margin"}
+              "margin", "delay_gain"}
 
 STEPS_PER_SECOND = 1e6
 """Rough throughput of vectorised rollouts on one core, for the cost estimates."""
@@ -81,12 +82,13 @@ class Configuration:
     delay_mismatch: int
     margin: float
     steps: int
+    delay_gain: float | None = None
 
     def params(self) -> dict[str, Any]:
         """The swept parameters other than mode and tau (for study rows)."""
         return {"alphas": list(self.alphas), "T": self.T, "mismatch": self.mismatch,
                 "disturbance": self.disturbance, "delay_mismatch": self.delay_mismatch,
-                "margin": self.margin}
+                "margin": self.margin, "delay_gain": self.delay_gain}
 
 
 # ---------------------------------------------------------------------------- checks
@@ -196,6 +198,7 @@ class SweepConfig:
     disturbance: tuple[float, ...] = (0.0,)
     delay_mismatch: tuple[int, ...] = (0,)
     margin: tuple[float, ...] = (0.0,)
+    delay_gain: tuple[float, ...] = ()
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -233,6 +236,11 @@ class SweepConfig:
                 _real(v, f"grid.{key}", low=0.0)
         for v in self.mismatch:
             _real(v, "grid.mismatch", low=0.0, open_low=True)
+        for v in self.delay_gain:
+            _real(v, "grid.delay_gain", low=0.0, high=1.0, open_low=True)
+        if self.delay_gain:
+            _require(set(self.mode) == {"augmented"}, "grid.delay_gain",
+                     f"applies to mode 'augmented' only, got modes {list(self.mode)}")
         for key in ("low", "high", "base"):
             value = getattr(self, key)
             if value is not None:
@@ -284,7 +292,7 @@ class SweepConfig:
         """The number of configurations of the grid (without building them)."""
         return math.prod(max(1, len(getattr(self, key))) for key in
                          ("mode", "tau", "alphas", "T", "mismatch", "disturbance",
-                          "delay_mismatch", "margin"))
+                          "delay_mismatch", "margin", "delay_gain"))
 
     @property
     def n_initial_states(self) -> int:
@@ -379,7 +387,7 @@ class SweepConfig:
         for key in ("tau", "delay_mismatch"):
             if key in grid:
                 kw[key] = tuple(_int(v, f"grid.{key}", minimum=0) for v in _listify(grid[key]))
-        for key in ("T", "mismatch", "disturbance", "margin"):
+        for key in ("T", "mismatch", "disturbance", "margin", "delay_gain"):
             if key in grid:
                 kw[key] = tuple(_real(v, f"grid.{key}") for v in _listify(grid[key]))
         if "alphas" in grid:
@@ -406,12 +414,14 @@ class SweepConfig:
         periods = self.T or (float(default.T or 0.0),)
         steps = self.steps if self.steps is not None else default.steps
         out = []
+        gains: tuple[float | None, ...] = self.delay_gain or (None,)
         combos = itertools.product(self.mode, self.tau, alpha_grid, periods, self.mismatch,
-                                   self.disturbance, self.delay_mismatch, self.margin)
-        for k, (mode, tau, alphas, t, mis, dist, dmis, margin) in enumerate(combos):
+                                   self.disturbance, self.delay_mismatch, self.margin, gains)
+        for k, (mode, tau, alphas, t, mis, dist, dmis, margin, gain) in enumerate(combos):
             out.append(Configuration(config_id=k, scenario=self.scenario, mode=mode, tau=tau,
                                      alphas=alphas, T=t, mismatch=mis, disturbance=dist,
-                                     delay_mismatch=dmis, margin=margin, steps=steps))
+                                     delay_mismatch=dmis, margin=margin, steps=steps,
+                                     delay_gain=gain))
         return out
 
     def initial_states(self) -> NDArray[np.float64]:

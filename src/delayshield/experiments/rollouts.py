@@ -23,14 +23,15 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = ["MODES", "build_controller", "disturbance", "run_rollouts"]
 
-MODES = ("compensated", "uncompensated", "augmented", "no_shield")
+MODES = ("compensated", "uncompensated", "augmented", "augmented_identity", "no_shield")
 """The controller modes a sweep can run (see :func:`build_controller`)."""
 
 
 def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float = 0.0,
                      solver: str = "auto", on_infeasible: str = "raise",
                      backend: str = "auto",
-                     trace_nominal: bool | str = "auto") -> ShieldedController:
+                     trace_nominal: bool | str = "auto",
+                     delay_gain: float | None = None) -> ShieldedController:
     """The controller of ``mode`` for ``scenario`` with delay ``tau``.
 
     Parameters
@@ -40,8 +41,12 @@ def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float =
     mode : str
         One of :data:`MODES`: ``"compensated"`` (the paper's) and ``"uncompensated"``
         (:class:`~delayshield.controller.SafeController`), ``"augmented"`` (the existing
-        method with ``r + tau`` alphas, :class:`~delayshield.baselines.AugmentedController`)
-        or ``"no_shield"`` (:class:`~delayshield.baselines.UnshieldedController`).
+        method with ``r + tau`` alphas, :class:`~delayshield.baselines.AugmentedController`,
+        default alphas: the barrier's ``r`` alphas then ``tau`` copies of its last one),
+        ``"augmented_identity"`` (the existing method with identity class-K functions
+        ``alpha(l) = l`` on its ``tau`` delay levels, then the barrier's alphas; it
+        coincides with ``"compensated"``) or ``"no_shield"``
+        (:class:`~delayshield.baselines.UnshieldedController`).
     tau : int
         The controller's delay.
     margin : float
@@ -57,18 +62,26 @@ def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float =
     trace_nominal : bool or "auto"
         Trace the nominal controller into the compiled step (see
         :class:`~delayshield.controller.SafeController`).
+    delay_gain : float, optional
+        Mode ``"augmented"`` only: use ``Linear(delay_gain)`` on the ``tau`` delay levels,
+        followed by the barrier's alphas (``delay_alpha`` of
+        :class:`~delayshield.baselines.AugmentedController`), instead of the default
+        alphas; ``1.0`` is ``"augmented_identity"``. The alphas study tunes it.
 
     Raises
     ------
     InvalidInputError
-        For an unknown ``mode``.
+        For an unknown ``mode``, or ``delay_gain`` with another mode.
     """
     from ..baselines import AugmentedController, UnshieldedController
+    from ..classk import Linear
     from ..controller import SafeController
     from ..shield import Shield
 
     if mode not in MODES:
         raise InvalidInputError(f"unknown mode {mode!r}; choose from {MODES}")
+    if delay_gain is not None and mode != "augmented":
+        raise InvalidInputError(f"delay_gain applies to mode 'augmented' only, not {mode!r}")
     shield = Shield(scenario.barriers, solver=solver, margin=margin,
                     on_infeasible=on_infeasible)  # type: ignore[arg-type]
     args = (scenario.system, scenario.barriers, scenario.nominal, tau)
@@ -77,7 +90,9 @@ def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float =
     options: dict[str, Any] = {"shield": shield, "backend": backend,
                                "trace_nominal": trace_nominal}
     if mode == "augmented":
-        return AugmentedController(*args, **options)
+        return AugmentedController(*args, **options, delay_alpha=delay_gain)
+    if mode == "augmented_identity":
+        return AugmentedController(*args, **options, delay_alpha=Linear(1.0))
     return SafeController(*args, mode=mode, **options)  # type: ignore[arg-type]
 
 
@@ -133,12 +148,13 @@ def run_rollouts(
         One row (the keys of :data:`~delayshield.experiments.tables.ROW_FIELDS`) per rollout.
     """
     from ..simulate import simulate
-    from ..systems import SCENARIOS
+    from ..systems import SCENARIOS, horizon_cost
     from .batch import batch_supported, simulate_batch
 
     sc = SCENARIOS[config.scenario](T=config.T, alphas=config.alphas, mismatch=config.mismatch)
     plant = sc.plant_system
-    ctrl = build_controller(sc, config.mode, config.tau, margin=config.margin)
+    ctrl = build_controller(sc, config.mode, config.tau, margin=config.margin,
+                            delay_gain=config.delay_gain)
     x0s = np.asarray(x0s, dtype=float).reshape(len(rollout_ids), -1)
     plant_delay = config.tau + config.delay_mismatch
     disturbances = [disturbance(config.disturbance, seed, int(rid), x0.size)
@@ -150,25 +166,38 @@ def run_rollouts(
             "tau": config.tau, "alphas": json.dumps(list(config.alphas)), "T": config.T,
             "mismatch": config.mismatch, "disturbance": config.disturbance,
             "delay_mismatch": config.delay_mismatch, "margin": config.margin,
-            "x0": json.dumps([float(v) for v in x0]),
+            "delay_gain": config.delay_gain, "x0": json.dumps([float(v) for v in x0]),
         }
 
     def not_started(x0: NDArray[np.float64], error: str) -> dict[str, Any]:
         # no chained-permissive initial inputs, or x0 outside C_hat: the run never starts
         h0 = float(min(b.h(x0) for b in sc.barriers))
         return {"steps": 0, "stop_reason": f"not_started:{error}", "safe": h0 >= -1e-9,
-                "feasible": False, "min_h": h0,
-                "shield_active_fraction": 0.0, "tracking_cost": float("nan"),
+                "feasible": False, "completed": False, "task_met": False, "success": False,
+                "min_h": h0, "shield_active_fraction": 0.0, "projected_fraction": 0.0,
+                "clipped_fraction": 0.0, "tracking_cost": float("nan"),
+                "horizon_cost": float("nan"), "cost_per_step": float("nan"),
                 "converge_time": None}
 
     def finished(states: NDArray[np.float64], h: NDArray[np.float64],
-                 active: NDArray[np.bool_], reason: str) -> dict[str, Any]:
+                 active: NDArray[np.bool_], clipped: NDArray[np.bool_],
+                 reason: str) -> dict[str, Any]:
+        safe = not bool(np.any(h < -1e-9))
+        completed = reason == "completed"
+        task = bool(sc.task_met(states)) if sc.task_met is not None else True
+        total, per_step = (horizon_cost(sc.stage_cost(states), config.steps)
+                           if sc.stage_cost is not None else (float("nan"), float("nan")))
+        n = active.size
         return {
-            "steps": int(active.size), "stop_reason": reason,
-            "safe": not bool(np.any(h < -1e-9)), "feasible": reason == "completed",
+            "steps": int(n), "stop_reason": reason, "safe": safe,
+            "feasible": reason != "no_permissive_input", "completed": completed,
+            "task_met": task, "success": safe and completed and task,
             "min_h": float(np.min(h)),
-            "shield_active_fraction": float(np.mean(active)) if active.size else 0.0,
+            "shield_active_fraction": float(np.mean(active)) if n else 0.0,
+            "projected_fraction": float(np.mean(active & ~clipped)) if n else 0.0,
+            "clipped_fraction": float(np.mean(clipped)) if n else 0.0,
             "tracking_cost": sc.tracking_cost(states) if sc.tracking_cost else float("nan"),
+            "horizon_cost": total, "cost_per_step": per_step,
             "converge_time": sc.converged_at(states) if sc.converged_at else None,
         }
 
@@ -181,18 +210,23 @@ def run_rollouts(
                 row.update(not_started(x0, out.errors[k] or "DelayShieldError"))
             else:
                 row.update(finished(out.states[k], out.h[k], out.shield_active[k],
-                                    out.stop_reason[k]))
+                                    out.clipped[k], out.stop_reason[k]))
             rows.append(row)
         return rows
     for k, (x0, rid) in enumerate(zip(x0s, rollout_ids, strict=True)):
         row = base_row(x0, rid)
         try:
             traj = simulate(plant, ctrl, x0, config.steps, plant_delay,
-                            disturbance=disturbances[k])
-        except DelayShieldError as exc:
+                            disturbance=disturbances[k], on_unsafe_start="stop")
+        except DelayShieldError as exc:  # Step 2 found no chained-permissive inputs
             row.update(not_started(x0, type(exc).__name__))
             rows.append(row)
             continue
-        row.update(finished(traj.states, traj.h, traj.shield_active, traj.stop_reason))
+        if traj.stop_reason == "unsafe_initial_state":  # as the batch names it
+            row.update(not_started(x0, "UnsafeInitialStateError"))
+            rows.append(row)
+            continue
+        row.update(finished(traj.states, traj.h, traj.shield_active, traj.clipped,
+                            traj.stop_reason))
         rows.append(row)
     return rows

@@ -3,9 +3,15 @@
 Each study runs one or more sweeps (:mod:`delayshield.experiments.sweep`) and writes
 ``study.json`` (``{"study": NAME, "rows": [ROW, ...]}``, one ROW per configuration with
 ``mode``, ``tau``, ``params``, ``rollouts``, ``safety_rate``, ``feasibility_rate``,
-``shield_active_fraction``, ``min_h``, ``tracking_cost``), ``study.md`` (the same as a table)
-and its figures, all in the output folder; the sweeps' raw rows stay in sub-folders so that
-an interrupted study resumes.
+``completion_rate``, ``success_rate``, ``shield_active_fraction``, ``projected_fraction``,
+``clipped_fraction``, ``min_h``, ``tracking_cost``, ``horizon_cost``, ``cost_per_step``; see
+:mod:`~delayshield.experiments.tables` for their definitions), ``study.md`` (the same as a
+table) and its figures, all in the output folder; the sweeps' raw rows stay in sub-folders
+so that an interrupted study resumes.
+
+The figures and heat maps show the *success* rate (safe, ran the full horizon and met the
+scenario's task), not the safety rate: a run that stops or never reaches the obstacle is
+safe without doing its job.
 """
 
 from __future__ import annotations
@@ -28,7 +34,8 @@ from .tables import markdown_table, strict_json
 __all__ = ["STUDIES", "STUDY_OPTIONS", "StudyResult", "feasible_region_fraction", "run_study"]
 
 ROW_KEYS = ("mode", "tau", "params", "rollouts", "safety_rate", "feasibility_rate",
-            "shield_active_fraction", "min_h", "tracking_cost")
+            "completion_rate", "success_rate", "shield_active_fraction", "projected_fraction",
+            "clipped_fraction", "min_h", "tracking_cost", "horizon_cost", "cost_per_step")
 
 # Initial states left of the obstacle (x, y, theta), as in the paper's example.
 _LOW, _HIGH = [-6.0, -1.0, -0.5], [-3.0, 1.0, 0.5]
@@ -74,26 +81,34 @@ def _finish(name: str, rows: list[dict[str, Any]], out: Path,
 
 
 # ------------------------------------------------------------------------------ delay
+DELAY_TAUS = tuple(range(9))
+"""The delay study's grid, ``tau = 0..8``."""
+DELAY_MODES = ("compensated", "uncompensated", "augmented", "augmented_identity", "no_shield")
+
+
 def delay_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
-    """Unicycle, tau in {0,1,2,3,5,8}: compensated vs uncompensated vs augmented vs no_shield."""
+    """Unicycle, tau = 0..8: compensated, uncompensated, both augmented variants, no_shield."""
     from ..plotting import plot_safety_heatmap, save
 
     cfg = SweepConfig(name="delay", scenario="unicycle", steps=600,
                       rollouts=rollouts or 200, seed=0, low=tuple(_LOW), high=tuple(_HIGH),
-                      mode=("compensated", "uncompensated", "augmented", "no_shield"),
-                      tau=tuple(opts.get("taus", (0, 1, 2, 3, 5, 8))))
+                      mode=DELAY_MODES, tau=tuple(opts.get("taus", DELAY_TAUS)))
     res = _sweep(cfg, out, opts)
     rows = [_row(a) for a in res.aggregates]
     figures = {
+        "success": _curve(rows, "tau", "success_rate",
+            title="delay study: success rate (safe, completed, task met) vs tau",
+            path=out / "success_vs_tau.png"),
         "safety": _curve(rows, "tau", "safety_rate",
-            title="delay study: safety rate vs tau",
+            title="delay study: safety rate vs tau (includes runs that stop or never "
+                  "reach the obstacle)",
             path=out / "safety_vs_tau.png"),
-        "feasibility": _curve(rows, "tau", "feasibility_rate",
-            title="delay study: feasibility rate vs tau",
-            path=out / "feasibility_vs_tau.png"),
+        "completion": _curve(rows, "tau", "completion_rate",
+            title="delay study: completion rate vs tau",
+            path=out / "completion_vs_tau.png"),
         "heatmap": save(plot_safety_heatmap(res.rows, tau=max(cfg.tau), axes=(1, 2),
-                                            labels=("y(0)", "theta(0)"), require_feasible=True,
-                                            title="delay study: safe and feasible fraction over "
+                                            labels=("y(0)", "theta(0)"), key="success",
+                                            title="delay study: success fraction over "
                                                   f"x(0), tau={max(cfg.tau)}"),
                         out / "success_heatmap.png"),
     }
@@ -102,15 +117,17 @@ def delay_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyR
 
 # ------------------------------------------------------------------------------ alphas
 def feasible_region_fraction(
-    mode: str, alpha: float, tau: int, samples: int = 400, seed: int = 0
+    mode: str, alpha: float, tau: int, samples: int = 400, seed: int = 0,
+    delay_gain: float | None = None,
 ) -> float:
     """Fraction of sampled augmented states where the method has a permissive input.
 
     States ``x_tau = [x, v_1..v_tau]`` are drawn uniformly (position in ``[-2.5, 2.5]^2``,
     heading in ``[-pi, pi]``, inputs in ``[-10, 10]``). The proposed method counts those in
     ``C_hat_tau`` (eq. 15) with a permissive input at the predicted state; the augmented
-    method those in the augmented ``C_hat`` with a permissive input for its HOCBF of degree
-    ``2 + tau``. A smaller fraction means a more conservative method.
+    methods (``"augmented"``, with ``delay_gain`` if given, ``"augmented_identity"``) those
+    in the augmented ``C_hat`` with a permissive input for its HOCBF of degree ``2 + tau``.
+    A smaller fraction means a more conservative method.
     """
     from ..delay import in_induced_safe_set
     from ..shield import Shield
@@ -134,8 +151,8 @@ def feasible_region_fraction(
                 z = system.step(z, [v])
             ok += shield.filter(z, [0.0]).feasible
     else:
-        ctrl = build_controller(scenario, "augmented", tau, backend="python",
-                                on_infeasible="best_effort")
+        ctrl = build_controller(scenario, mode, tau, backend="python",
+                                on_infeasible="best_effort", delay_gain=delay_gain)
         assert isinstance(ctrl, AugmentedController)
         aug_shield = ctrl.augmented_shield
         aug_barrier = aug_shield.barriers[0]
@@ -145,15 +162,40 @@ def feasible_region_fraction(
     return ok / samples
 
 
+TUNED_DELAY_GAINS = (0.1, 0.3, 0.5, 0.7, 1.0)
+"""The grid of delay-level gains the alphas study tunes the augmented baseline over."""
+
+
+def _tuned(candidates: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The best candidate by success rate, then lower cost per step, then larger gain."""
+    def score(a: dict[str, Any]) -> tuple[float, float, float]:
+        cost = a["cost_per_step"]
+        return (a["success_rate"], -cost if np.isfinite(cost) else -np.inf,
+                a["params"]["delay_gain"])
+    return max(candidates, key=score)
+
+
 def alphas_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
-    """Proposed (2 alphas) vs augmented (2 + tau alphas) over a grid of alphas, tau = 2."""
+    """Proposed (2 alphas) vs augmented (2 + tau alphas) over a grid of alphas, tau = 2.
+
+    The augmented method runs with its default alphas (``"augmented"``: ``tau`` more copies
+    of the last one), with identity alphas on its ``tau`` delay levels
+    (``"augmented_identity"``, which coincides with the proposed method) and tuned
+    (``"augmented_tuned"``): for each alpha, ``Linear(g)`` on the delay levels for every
+    ``g`` of :data:`TUNED_DELAY_GAINS`, the best ``g`` by success rate (then cost per step)
+    reported; its row's params hold the chosen ``delay_gain`` and the success rate of every
+    ``g`` (``tuning``). A tuned row is selected on the same rollouts it reports (in-sample).
+    """
     gains = tuple(opts.get("gains", (0.1, 0.3, 0.5, 0.7, 1.0)))
+    tune = tuple(opts.get("delay_gains", TUNED_DELAY_GAINS))
     tau = 2
-    cfg = SweepConfig(name="alphas", scenario="unicycle", steps=600, rollouts=rollouts or 100,
-                      seed=1, low=tuple(_LOW), high=tuple(_HIGH),
-                      mode=("compensated", "augmented"), tau=(tau,),
-                      alphas=tuple((a, a) for a in gains))
-    res = _sweep(cfg, out, opts)
+    common: dict[str, Any] = dict(scenario="unicycle", steps=600, rollouts=rollouts or 100,
+                                  seed=1, low=tuple(_LOW), high=tuple(_HIGH), tau=(tau,),
+                                  alphas=tuple((a, a) for a in gains))
+    res = _sweep(SweepConfig(name="alphas", mode=("compensated", "augmented",
+                                                  "augmented_identity"), **common), out, opts)
+    tuning = _sweep(SweepConfig(name="alphas-tuning", mode=("augmented",), delay_gain=tune,
+                                **common), out, opts)
     samples = opts.get("region_samples", 400)
     rows = []
     for agg in res.aggregates:
@@ -161,15 +203,24 @@ def alphas_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
         n_alphas = 2 if agg["mode"] == "compensated" else 2 + tau
         region = feasible_region_fraction(agg["mode"], a, tau, samples=samples)
         rows.append(_row(agg, alpha=a, n_alphas=n_alphas, feasible_region_fraction=region))
+    for a in gains:
+        candidates = [t for t in tuning.aggregates if t["params"]["alphas"][0] == a]
+        best = dict(_tuned(candidates))
+        best["mode"] = "augmented_tuned"
+        g = best["params"]["delay_gain"]
+        region = feasible_region_fraction("augmented", a, tau, samples=samples, delay_gain=g)
+        rows.append(_row(best, alpha=a, n_alphas=2 + tau, feasible_region_fraction=region,
+                         tuning={str(c["params"]["delay_gain"]): c["success_rate"]
+                                 for c in candidates}))
     figures = {
-        "safety": _curve(rows, "alpha", "safety_rate",
-            title="alphas study: safety rate vs alpha (tau=2)",
-            path=out / "safety_vs_alpha.png"),
+        "success": _curve(rows, "alpha", "success_rate",
+            title="alphas study: success rate vs alpha (tau=2)",
+            path=out / "success_vs_alpha.png"),
         "region": _curve(rows, "alpha", "feasible_region_fraction",
             title="alphas study: states with a permissive input",
             path=out / "feasible_region_vs_alpha.png"),
-        "cost": _curve(rows, "alpha", "tracking_cost",
-            title="alphas study: tracking cost vs alpha",
+        "cost": _curve(rows, "alpha", "cost_per_step",
+            title="alphas study: cost per step (stopped runs charged to the horizon)",
             path=out / "cost_vs_alpha.png"),
     }
     return _finish("alphas", rows, out, figures)
@@ -198,9 +249,9 @@ def robustness_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> S
         res = _sweep(cfg, out, opts)
         part = [_row(a, factor=factor) for a in res.aggregates]
         rows.extend(part)
-        figures[factor] = _curve(part, factor, "safety_rate", group="margin",
-            title=f"robustness: safety rate vs {factor} (tau=1)",
-            path=out / f"safety_vs_{factor}.png")
+        figures[factor] = _curve(part, factor, "success_rate", group="margin",
+            title=f"robustness: success rate vs {factor} (tau=1)",
+            path=out / f"success_vs_{factor}.png")
     return _finish("robustness", rows, out, figures)
 
 
@@ -213,7 +264,7 @@ STUDIES: dict[str, Callable[[Path, int | None, dict[str, Any]], StudyResult]] = 
 
 STUDY_OPTIONS: dict[str, frozenset[str]] = {
     "delay": frozenset({"taus"}),
-    "alphas": frozenset({"gains", "region_samples"}),
+    "alphas": frozenset({"gains", "delay_gains", "region_samples"}),
     "robustness": frozenset(),
 }
 """The extra keyword options each study accepts (:func:`run_study` refuses others)."""
@@ -245,8 +296,8 @@ def run_study(
     workers, scheduler, resume, progress
         As for :func:`~delayshield.experiments.sweep.run_sweep`.
     **options
-        The study's own options (:data:`STUDY_OPTIONS`): ``taus`` for ``delay``; ``gains``
-        and ``region_samples`` for ``alphas``.
+        The study's own options (:data:`STUDY_OPTIONS`): ``taus`` for ``delay``; ``gains``,
+        ``delay_gains`` (the tuning grid) and ``region_samples`` for ``alphas``.
 
     Raises
     ------

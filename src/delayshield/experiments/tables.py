@@ -1,5 +1,26 @@
 """Sweep tables: the rollout rows (CSV, appended and fsynced), their validation on resume,
-the per-configuration aggregates and their JSON and Markdown forms."""
+the per-configuration aggregates and their JSON and Markdown forms.
+
+What a rollout row says (one closed-loop run of ``steps`` steps, the *horizon*):
+
+* ``safe``: ``h(x(t)) >= -1e-9`` at every state the run reached (a run that stopped early
+  or never moved can be safe: safety alone is not a success);
+* ``feasible``: it never ran out of permissive inputs (``stop_reason`` is not
+  ``no_permissive_input``; a run that could not start is not feasible);
+* ``completed``: it ran the full horizon (no infeasibility or divergence stop);
+* ``task_met``: the scenario's task (:attr:`~delayshield.systems.Scenario.task_met`) holds
+  at its last state (always True for a scenario without a task);
+* ``success``: ``safe and completed and task_met``, the measure the studies' figures use;
+* ``shield_active_fraction`` = ``projected_fraction + clipped_fraction``: the fraction of
+  steps where the shield changed ``u_H``, for safety (``projected``) or only to clip it to
+  the input bounds (``clipped``, see :func:`~delayshield.simulate.clipped_to_bounds`);
+* ``tracking_cost``: the scenario's cost summed over the states the run reached (runs of
+  different lengths are *not* comparable by it); ``horizon_cost``: the same over the full
+  horizon, a stopped run being charged its largest stage cost for every missing step
+  (:func:`~delayshield.systems.horizon_cost`); ``cost_per_step = horizon_cost /
+  (steps + 1)``. A run that never started has NaN costs and is left out of the cost
+  means (it counts as not completed and not successful).
+"""
 
 from __future__ import annotations
 
@@ -23,8 +44,10 @@ __all__ = ["ROW_FIELDS", "RowWriter", "aggregate", "has_rows", "markdown_table",
 
 ROW_FIELDS = (
     "config_id", "rollout", "mode", "tau", "alphas", "T", "mismatch", "disturbance",
-    "delay_mismatch", "margin", "x0", "steps", "stop_reason", "safe", "feasible", "min_h",
-    "shield_active_fraction", "tracking_cost", "converge_time",
+    "delay_mismatch", "margin", "delay_gain", "x0", "steps", "stop_reason", "safe",
+    "feasible", "completed", "task_met", "success", "min_h", "shield_active_fraction",
+    "projected_fraction", "clipped_fraction", "tracking_cost", "horizon_cost",
+    "cost_per_step", "converge_time",
 )
 """The columns of ``rollouts.csv``, in order."""
 
@@ -91,22 +114,32 @@ def _parse_row(raw: Sequence[str], configs: Mapping[int, Configuration],
         "mismatch": _float(f["mismatch"], "mismatch"),
         "disturbance": _float(f["disturbance"], "disturbance"),
         "delay_mismatch": _int(f["delay_mismatch"], "delay_mismatch"),
-        "margin": _float(f["margin"], "margin"), "x0": f["x0"],
+        "margin": _float(f["margin"], "margin"),
+        "delay_gain": None if f["delay_gain"] in ("", "None") else
+        _float(f["delay_gain"], "delay_gain"), "x0": f["x0"],
         "steps": _int(f["steps"], "steps"), "stop_reason": f["stop_reason"],
         "safe": _bool(f["safe"], "safe"), "feasible": _bool(f["feasible"], "feasible"),
+        "completed": _bool(f["completed"], "completed"),
+        "task_met": _bool(f["task_met"], "task_met"),
+        "success": _bool(f["success"], "success"),
         "min_h": _float(f["min_h"], "min_h", missing_ok=True),
-        "shield_active_fraction": _float(f["shield_active_fraction"],
-                                         "shield_active_fraction", missing_ok=True),
-        "tracking_cost": _float(f["tracking_cost"], "tracking_cost", missing_ok=True),
+        **{key: _float(f[key], key, missing_ok=True) for key in (
+            "shield_active_fraction", "projected_fraction", "clipped_fraction",
+            "tracking_cost", "horizon_cost", "cost_per_step")},
         "converge_time": None if f["converge_time"] in ("", "None") else
         _int(f["converge_time"], "converge_time"),
     }
     if not row["stop_reason"]:
         raise _BadRow("stop_reason: empty")
+    if row["success"] != (row["safe"] and row["completed"] and row["task_met"]):
+        raise _BadRow(f"success = {row['success']} is not safe and completed and task_met")
+    if row["completed"] != (row["stop_reason"] == "completed"):
+        raise _BadRow(f"completed = {row['completed']} disagrees with stop_reason "
+                      f"{row['stop_reason']!r}")
     # the row must be the one this sweep would have computed: same settings, same x(0)
     expected = {"mode": cfg.mode, "tau": cfg.tau, "T": cfg.T, "mismatch": cfg.mismatch,
                 "disturbance": cfg.disturbance, "delay_mismatch": cfg.delay_mismatch,
-                "margin": cfg.margin}
+                "margin": cfg.margin, "delay_gain": cfg.delay_gain}
     for key, value in expected.items():
         if row[key] != value:
             raise _BadRow(f"{key} = {row[key]!r} does not match configuration {config_id} "
@@ -157,6 +190,12 @@ def read_rows(path: str | Path, configurations: Sequence[Configuration],
         return []
     reader = csv.reader(lines)
     header = next(reader)
+    if tuple(header) != ROW_FIELDS and set(header) < set(ROW_FIELDS):
+        missing = [f for f in ROW_FIELDS if f not in header]
+        raise InvalidInputError(
+            f"cannot resume: {path} was written by an older delayshield without the columns "
+            f"{', '.join(missing)}; its rows cannot be validated, so run the sweep into a new "
+            "folder (or delete the file to start afresh)")
     if tuple(header) != ROW_FIELDS:
         raise InvalidInputError(f"cannot resume: {path} line 1: expected the header "
                                 f"{','.join(ROW_FIELDS)}, got {','.join(header)}")
@@ -229,16 +268,26 @@ def aggregate(rows: Iterable[Mapping[str, Any]],
         group = by_id.get(cfg.config_id, [])
         if not group:
             continue
-        costs = [r["tracking_cost"] for r in group if math.isfinite(r["tracking_cost"])]
         conv = [r["converge_time"] for r in group if r["converge_time"] is not None]
+
+        def rate(key: str, rows: Sequence[Mapping[str, Any]] = group) -> float:
+            return float(np.mean([bool(r[key]) for r in rows]))
+
+        def mean(key: str, rows: Sequence[Mapping[str, Any]] = group) -> float:
+            values = [r[key] for r in rows if math.isfinite(r[key])]
+            return float(np.mean(values)) if values else float("nan")
+
         out.append({
             "config_id": cfg.config_id, "mode": cfg.mode, "tau": cfg.tau, "params": cfg.params(),
             "rollouts": len(group),
-            "safety_rate": float(np.mean([bool(r["safe"]) for r in group])),
-            "feasibility_rate": float(np.mean([bool(r["feasible"]) for r in group])),
-            "shield_active_fraction": float(np.mean([r["shield_active_fraction"] for r in group])),
+            "safety_rate": rate("safe"), "feasibility_rate": rate("feasible"),
+            "completion_rate": rate("completed"), "success_rate": rate("success"),
+            "shield_active_fraction": mean("shield_active_fraction"),
+            "projected_fraction": mean("projected_fraction"),
+            "clipped_fraction": mean("clipped_fraction"),
             "min_h": float(np.min([r["min_h"] for r in group])),
-            "tracking_cost": float(np.mean(costs)) if costs else float("nan"),
+            "tracking_cost": mean("tracking_cost"), "horizon_cost": mean("horizon_cost"),
+            "cost_per_step": mean("cost_per_step"),
             "converged_rate": len(conv) / len(group),
             "converge_time": float(np.mean(conv)) if conv else None,
         })
@@ -264,8 +313,9 @@ def strict_json(value: Any) -> Any:
 
 def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """The aggregates as a Markdown table (parameters shown only where they vary)."""
-    head = ("| mode | tau | params | rollouts | safety | feasibility | shield active | min h | "
-            "tracking cost |\n|---|---|---|---|---|---|---|---|---|\n")
+    head = ("| mode | tau | params | rollouts | safety | feasibility | completion | success | "
+            "projected | clipped | min h | cost per step |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     keys = [k for k in (rows[0]["params"] if rows else {})
             if len({json.dumps(r["params"].get(k), default=str) for r in rows}) > 1]
     lines = []
@@ -273,6 +323,7 @@ def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
         params = ", ".join(f"{k}={r['params'][k]}" for k in keys) or "-"
         lines.append(f"| {r['mode']} | {r['tau']} | {params} | {r['rollouts']} | "
                      f"{r['safety_rate']:.3f} | {r['feasibility_rate']:.3f} | "
-                     f"{r['shield_active_fraction']:.3f} | {r['min_h']:.3g} | "
-                     f"{r['tracking_cost']:.4g} |")
+                     f"{r['completion_rate']:.3f} | {r['success_rate']:.3f} | "
+                     f"{r['projected_fraction']:.3f} | {r['clipped_fraction']:.3f} | "
+                     f"{r['min_h']:.3g} | {r['cost_per_step']:.4g} |")
     return head + "\n".join(lines) + "\n"

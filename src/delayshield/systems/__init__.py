@@ -5,9 +5,10 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from . import bicycle, double_integrator, unicycle
-from ._scenario import Scenario, disc_barrier
+from ._scenario import Scenario, disc_barrier, horizon_cost
 
-__all__ = ["SCENARIOS", "Scenario", "bicycle", "disc_barrier", "double_integrator", "unicycle"]
+__all__ = ["SCENARIOS", "Scenario", "bicycle", "disc_barrier", "double_integrator",
+           "horizon_cost", "unicycle"]
 
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "unicycle": unicycle.make_scenario,

@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 from ..barrier import HighOrderCBF
 from ..system import DiscreteSystem
 
-__all__ = ["Scenario", "disc_barrier", "disc_barriers", "settle_time"]
+__all__ = ["Scenario", "disc_barrier", "disc_barriers", "horizon_cost", "settle_time"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -36,7 +36,19 @@ class Scenario:
         The simulated plant when it differs from the controller's model (model mismatch);
         ``None`` means the model itself.
     tracking_cost : callable
-        ``cost(states) -> float``, the scenario's performance measure of a run.
+        ``cost(states) -> float``, the scenario's performance measure of a run (the sum of
+        ``stage_cost`` over the states of the run; runs of different lengths are not
+        comparable by it, see ``stage_cost``).
+    stage_cost : callable or None
+        ``stage_cost(states) -> (k+1,) ndarray``, the cost of each state; the studies'
+        ``cost_per_step`` charges a run that stopped early for the rest of the horizon with
+        it (see :func:`horizon_cost`).
+    task_met : callable or None
+        ``task_met(states) -> bool``: the run did what the nominal controller is for
+        (unicycle: past the obstacle and back on the x-axis; bicycle, double integrator:
+        at the goal) at its last state. A study counts a rollout as a *success* only when
+        it is safe, ran the full horizon and met its task; ``None``: no task (success is
+        then safe and completed).
     converged_at : callable
         ``converged_at(states) -> int or None``: first step after which the run stays at
         its target.
@@ -71,6 +83,8 @@ class Scenario:
     alphas: tuple[float, ...] | None = None
     tracking_cost: Callable[[NDArray[np.float64]], float] | None = None
     converged_at: Callable[[NDArray[np.float64]], int | None] | None = None
+    stage_cost: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None = None
+    task_met: Callable[[NDArray[np.float64]], bool] | None = None
     heading_index: int | None = None
     zoom: tuple[float, float, float, float] | None = None
     activity_index: int = 0
@@ -80,6 +94,33 @@ class Scenario:
     def plant_system(self) -> DiscreteSystem:
         """The plant to simulate (``plant`` or, without mismatch, ``system``)."""
         return self.plant if self.plant is not None else self.system
+
+
+def horizon_cost(stage: NDArray[np.float64], horizon: int) -> tuple[float, float]:
+    """The cost of a run over the full horizon, and per step: ``(total, total / (horizon + 1))``.
+
+    ``stage`` holds the cost of each state ``x(0..k)`` of a run of ``k`` steps out of
+    ``horizon``. A run that stopped early (no permissive input, divergence) is charged for
+    each of its ``horizon - k`` missing steps the *largest* stage cost it reached (its worst
+    finite state), so that stopping can never look cheaper than running on: with the
+    plain sum, a run that stops after a few steps has a small cost only because it is
+    short. Non-finite stage costs (a diverged state) are left out of the maximum. A run
+    with no finite stage cost has cost NaN.
+
+    Examples
+    --------
+    >>> horizon_cost(np.array([4.0, 1.0, 2.0]), horizon=2)   # completed: plain sum
+    (7.0, 2.3333333333333335)
+    >>> horizon_cost(np.array([4.0, 1.0]), horizon=3)        # stopped after 1 of 3 steps
+    (13.0, 3.25)
+    """
+    stage = np.asarray(stage, dtype=float).reshape(-1)
+    finite = stage[np.isfinite(stage)]
+    if finite.size == 0:
+        return float("nan"), float("nan")
+    missing = max(horizon + 1 - stage.size, 0)
+    total = float(np.sum(finite) + missing * np.max(finite))
+    return total, total / (horizon + 1)
 
 
 def settle_time(error: NDArray[np.float64], tol: float) -> int | None:

@@ -108,7 +108,8 @@ def make_scenario(
     """The ``bicycle`` scenario: three obstacles between start and goal.
 
     ``mismatch`` scales the plant's wheelbase. Tracking cost: ``sum_t |p(t) - goal|^2``;
-    converged when within 0.5 of the goal from then on.
+    converged when within 0.5 of the goal from then on. Task: within 1 of the goal (the
+    goal region) at the end.
     """
     system = make_system(T=T)
     plant = None if mismatch == 1.0 else make_system(T=T, L=WHEELBASE * mismatch)
@@ -117,6 +118,8 @@ def make_scenario(
         nominal=nominal, x0=X0.copy(), obstacles=OBSTACLES, steps=300, plant=plant,
         T=T, alphas=tuple(float(a) for a in alphas),
         tracking_cost=lambda states: float(np.sum((states[:, :2] - GOAL) ** 2)),
+        stage_cost=lambda states: np.sum((states[:, :2] - GOAL) ** 2, axis=1),
+        task_met=lambda states: bool(np.linalg.norm(states[-1, :2] - GOAL) < 1.0),
         converged_at=lambda states: settle_time(
             np.linalg.norm(states[:, :2] - GOAL, axis=1), 0.5),
         heading_index=2, activity_index=2, activity_label="heading",

@@ -64,7 +64,8 @@ def make_scenario(
 ) -> Scenario:
     """The ``double_integrator`` scenario; ``mismatch`` scales the plant's actuator gain.
 
-    Tracking cost: ``sum_t |p(t) - goal|^2``; converged within 0.05 of the goal.
+    Tracking cost: ``sum_t |p(t) - goal|^2``; converged within 0.05 of the goal. Task:
+    within 0.2 of the goal at the end.
     """
     system = make_system(T=T)
     plant = None if mismatch == 1.0 else make_system(T=T, gain=mismatch)
@@ -73,6 +74,8 @@ def make_scenario(
         nominal=nominal, x0=X0.copy(), obstacles=OBSTACLES, steps=200, plant=plant,
         T=T, alphas=tuple(float(a) for a in alphas),
         tracking_cost=lambda states: float(np.sum((states[:, :2] - GOAL) ** 2)),
+        stage_cost=lambda states: np.sum((states[:, :2] - GOAL) ** 2, axis=1),
+        task_met=lambda states: bool(np.linalg.norm(states[-1, :2] - GOAL) < 0.2),
         converged_at=lambda states: settle_time(
             np.linalg.norm(states[:, :2] - GOAL, axis=1), 0.05),
         activity_index=2, activity_label="v_x",

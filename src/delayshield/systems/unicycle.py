@@ -143,8 +143,10 @@ def make_scenario(
     """The paper's example as a scenario (600 steps).
 
     ``mismatch`` scales the plant's speed: the controller's model has ``V = 1``, the
-    simulated plant ``V = mismatch``. Tracking cost: ``sum_t y(t)^2``; converged when
-    ``|y|, |theta| <= 1e-2`` from then on.
+    simulated plant ``V = mismatch``. Tracking cost: ``sum_t y(t)^2`` (stage cost
+    ``y(t)^2``); converged when ``|y|, |theta| <= 1e-2`` from then on. Task: past the
+    obstacle and back on the x-axis at the end, ``x > 1`` (beyond the unit disc) and
+    ``|y| < 0.1`` at the last state.
     """
     system = make_system(T=T)
     plant = None if mismatch == 1.0 else make_system(T=T, V=mismatch)
@@ -153,6 +155,8 @@ def make_scenario(
         nominal=nominal, x0=X0.copy(), obstacles=((0.0, 0.0, 1.0),), steps=600, plant=plant,
         T=T, alphas=tuple(_gain(a) for a in alphas),
         tracking_cost=lambda states: float(np.sum(states[:, 1] ** 2)),
+        stage_cost=lambda states: states[:, 1] ** 2,
+        task_met=lambda states: bool(states[-1, 0] > 1.0 and abs(states[-1, 1]) < 0.1),
         converged_at=lambda states: settle_time(
             np.maximum(np.abs(states[:, 1]), np.abs(states[:, 2])), 1e-2),
         heading_index=2, zoom=ZOOM, activity_index=2, activity_label="heading",
