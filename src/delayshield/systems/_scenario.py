@@ -104,8 +104,8 @@ def horizon_cost(stage: NDArray[np.float64], horizon: int) -> tuple[float, float
     each of its ``horizon - k`` missing steps the *largest* stage cost it reached (its worst
     finite state), so that stopping can never look cheaper than running on: with the
     plain sum, a run that stops after a few steps has a small cost only because it is
-    short. Non-finite stage costs (a diverged state) are left out of the maximum. A run
-    with no finite stage cost has cost NaN.
+    short. A non-finite stage cost (a diverged state) counts as a missing step too, and is
+    left out of the maximum. A run with no finite stage cost has cost NaN.
 
     Examples
     --------
@@ -118,7 +118,7 @@ def horizon_cost(stage: NDArray[np.float64], horizon: int) -> tuple[float, float
     finite = stage[np.isfinite(stage)]
     if finite.size == 0:
         return float("nan"), float("nan")
-    missing = max(horizon + 1 - stage.size, 0)
+    missing = max(horizon + 1 - finite.size, 0)
     total = float(np.sum(finite) + missing * np.max(finite))
     return total, total / (horizon + 1)
 

@@ -1,0 +1,125 @@
+"""simulate() and Trajectory: time indices, projected vs clipped shield activity, a run that
+cannot start, and the closed-loop states of certified runs in C_hat_tau."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import delayshield as ds
+from delayshield.simulate import clipped_to_bounds
+from delayshield.systems import SCENARIOS, unicycle
+
+
+@pytest.fixture(scope="module")
+def paper():
+    system = unicycle.make_system()
+    return system, unicycle.make_barrier(system)
+
+
+def test_arrays_are_indexed_by_computation_time_windows_by_plant_time(paper):
+    """With an exact model the compensated states do not depend on tau; the shield's
+    activity, indexed by computation time t (deciding for x(t + tau)), moves by -tau, and
+    in plant time t + tau it does not move at all."""
+    system, barrier = paper
+    runs = {}
+    for tau in (0, 2, 5):
+        ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=tau)
+        runs[tau] = ds.simulate(system, ctrl, unicycle.X0, 600, tau)
+    ref = runs[0]
+    assert ref.shield_windows() == ref.shield_windows(time="plant") == [(90, 146)]
+    assert np.array_equal(ref.applied_shield_active, ref.shield_active)
+    for tau, traj in runs.items():
+        assert np.array_equal(traj.states, ref.states)
+        assert traj.shield_windows() == [(90 - tau, 146 - tau)]
+        assert traj.shield_windows(time="plant") == [(90, 146)]
+        assert np.array_equal(traj.applied_shield_active, ref.shield_active)
+        # inputs[t] is applied at t + tau: applied_inputs is the same series shifted
+        assert np.array_equal(traj.applied_inputs[tau:], traj.inputs[: 600 - tau])
+        assert np.array_equal(traj.applied_inputs, ref.applied_inputs)
+    with pytest.raises(ds.InvalidInputError, match="time"):
+        ref.shield_windows(time="wall")
+
+
+def _wall(backend: str):
+    """A double integrator with |u| <= 4 and a wall at p = 2, driven towards p = 1.9 by a
+    PD law so strong that its output leaves the bounds far from the wall."""
+    T = 0.1
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * u[0]], n_x=2, n_u=1,
+                               input_bounds=(-4.0, 4.0))
+    barrier = ds.HighOrderCBF(system, lambda x: 2.0 - x[0], alphas=[0.1, 0.1])
+    ctrl = ds.SafeController(system, barrier,
+                             lambda x: np.array([-20 * (x[0] - 1.9) - 9 * x[1]]),
+                             delay=1, backend=backend)
+    return system, ds.simulate(system, ctrl, [-8.0, 0.0], 150, 1)
+
+
+@pytest.mark.parametrize("backend", ["python", "auto"])
+def test_clipping_to_the_bounds_is_not_counted_as_projection(backend):
+    system, traj = _wall(backend)
+    assert traj.is_safe
+    assert np.array_equal(traj.clipped | traj.projected, traj.shield_active)
+    assert not np.any(traj.clipped & traj.projected)
+    n_clip, n_proj = int(traj.clipped.sum()), int(traj.projected.sum())
+    # far from the wall u_H (198 at first) is only clipped to the bound 4; nearer the
+    # wall the barrier decides the input
+    assert (n_clip, n_proj) == (6, 55)
+    assert np.all(np.abs(traj.inputs[traj.clipped, 0]) == 4.0)
+    assert np.all(np.abs(traj.nominal_inputs[traj.clipped, 0]) > 4.0)
+    assert np.all(np.abs(traj.inputs[traj.projected, 0]) < 4.0)
+    first = int(np.argmax(traj.projected))
+    assert np.all(traj.clipped[:first] == traj.shield_active[:first])  # clipping came first
+
+
+def test_both_backends_agree_on_clipped_and_projected():
+    _, a = _wall("python")
+    _, b = _wall("auto")
+    assert np.array_equal(a.clipped, b.clipped) and np.array_equal(a.projected, b.projected)
+
+
+def test_clipped_to_bounds_rule():
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + u[0] + u[1]], 1, 2,
+                               input_bounds=([-1.0, -2.0], [1.0, 2.0]))
+    u = np.array([[1.0, 0.5], [0.5, 2.0], [1.0, 2.0], [0.0, 0.0]])
+    uh = np.array([[5.0, 0.5], [0.5, 9.0], [3.0, 3.0], [0.0, 0.0]])
+    assert clipped_to_bounds(u, uh, system).tolist() == [True, True, True, False]
+    # the barrier moved the input off the clipped candidate: a projection
+    assert clipped_to_bounds(np.array([[0.9, 0.5]]), np.array([[5.0, 0.5]]),
+                             system).tolist() == [False]
+    free = ds.DiscreteSystem(lambda x, u: [x[0] + u[0]], 1, 1)
+    assert clipped_to_bounds(np.array([[1.0]]), np.array([[5.0]]), free).tolist() == [False]
+
+
+def test_an_unsafe_initial_state_can_end_the_run_with_a_stop_reason(paper):
+    system, barrier = paper
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=2)
+    inside = [0.0, 0.5, 0.0]
+    with pytest.raises(ds.UnsafeInitialStateError, match="C_hat"):
+        ds.simulate(system, ctrl, inside, 50, 2)
+    traj = ds.simulate(system, ctrl, inside, 50, 2, on_unsafe_start="stop")
+    assert traj.stop_reason == "unsafe_initial_state" and traj.stop_step == 0
+    assert traj.steps == 0 and traj.states.tolist() == [inside]
+    assert traj.h.tolist() == [pytest.approx(-0.75)] and not traj.is_safe
+    assert traj.shield_windows() == [] and traj.clipped.shape == (0,)
+    with pytest.raises(ds.InvalidInputError, match="on_unsafe_start"):
+        ds.simulate(system, ctrl, inside, 50, 2, on_unsafe_start="ignore")
+
+
+def test_certified_closed_loop_states_are_in_c_hat_tau_by_default():
+    """The shield certifies psi_r >= -1e-9 (round-off on the boundary), so the buffered
+    inputs of a certified run may have psi_r slightly below zero: with tol = 0 many of the
+    double integrator's closed-loop states are rejected, with the default (the shield's
+    certification tolerance) none is."""
+    sc = SCENARIOS["double_integrator"]()
+    tau = 2
+    ctrl = ds.SafeController(sc.system, sc.barriers, sc.nominal, tau)
+    traj = ds.simulate(sc.system, ctrl, sc.x0, sc.steps, tau)
+    assert traj.stop_reason == "completed" and traj.certified.all()
+    inputs = np.vstack([traj.initial_inputs, traj.inputs])
+    barrier = sc.barriers[0]
+    x_taus = [np.concatenate([traj.states[t], inputs[t : t + tau].ravel()])
+              for t in range(traj.steps)]
+    strict = sum(not ds.in_induced_safe_set(barrier, x, tol=0.0) for x in x_taus)
+    default = sum(not ds.in_induced_safe_set(barrier, x) for x in x_taus)
+    assert strict > 20 and default == 0, (strict, default)
+    assert ds.in_induced_safe_set.__defaults__ == (ds.Shield(barrier).tol,)
