@@ -35,6 +35,7 @@ pygments_style = "sphinx"
 # Names outside the package that cannot resolve without intersphinx (third-party only).
 nitpick_ignore = [
     ("py:class", "matplotlib.figure.Figure"),
+    ("py:exc", "gymnasium.error.ResetNeeded"),
 ]
 
 # -- autodoc / napoleon ------------------------------------------------------------------

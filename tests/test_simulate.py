@@ -56,7 +56,7 @@ def _wall(backend: str):
 
 @pytest.mark.parametrize("backend", ["python", "auto"])
 def test_clipping_to_the_bounds_is_not_counted_as_projection(backend):
-    system, traj = _wall(backend)
+    _, traj = _wall(backend)
     assert traj.is_safe
     assert np.array_equal(traj.clipped | traj.projected, traj.shield_active)
     assert not np.any(traj.clipped & traj.projected)

@@ -8,7 +8,7 @@ What a rollout row says (one closed-loop run of ``steps`` steps, the *horizon*):
 * ``feasible``: it never ran out of permissive inputs (``stop_reason`` is not
   ``no_permissive_input``; a run that could not start is not feasible);
 * ``completed``: it ran the full horizon (no infeasibility or divergence stop);
-* ``task_met``: the scenario's task (:attr:`~delayshield.systems.Scenario.task_met`) holds
+* ``task_met``: the scenario's task (``task_met`` of :class:`~delayshield.systems.Scenario`) holds
   at its last state (always True for a scenario without a task);
 * ``success``: ``safe and completed and task_met``, the measure the studies' figures use;
 * ``shield_active_fraction`` = ``projected_fraction + clipped_fraction``: the fraction of
