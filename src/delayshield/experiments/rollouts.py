@@ -92,7 +92,9 @@ def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float =
     if mode == "augmented":
         return AugmentedController(*args, **options, delay_alpha=delay_gain)
     if mode == "augmented_identity":
-        return AugmentedController(*args, **options, delay_alpha=Linear(1.0))
+        identity = AugmentedController(*args, **options, delay_alpha=Linear(1.0))
+        identity.mode = mode
+        return identity
     return SafeController(*args, mode=mode, **options)  # type: ignore[arg-type]
 
 
