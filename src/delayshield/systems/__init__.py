@@ -5,10 +5,10 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from . import bicycle, cruise, double_integrator, pendulum, unicycle
-from ._scenario import Scenario, disc_barrier
+from ._scenario import Scenario, disc_barrier, horizon_cost
 
 __all__ = ["SCENARIOS", "Scenario", "bicycle", "cruise", "disc_barrier", "double_integrator",
-           "pendulum", "unicycle"]
+           "horizon_cost", "pendulum", "unicycle"]
 
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "unicycle": unicycle.make_scenario,
