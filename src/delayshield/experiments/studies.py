@@ -334,7 +334,7 @@ def mismatch_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Stu
     for name in cases:
         case = MISMATCH_CASES[name]
         w, margins = case_margins(name, taus)
-        part = []
+        part: list[dict[str, Any]] = []
         for rule in MARGIN_RULES:
             for tau in taus:
                 delta = margins[rule][tau]
