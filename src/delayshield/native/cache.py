@@ -50,7 +50,7 @@ __all__ = ["CFLAGS", "GIL_SERIALISES", "NativeLibrary", "build_library", "cache_
 
 GIL_SERIALISES: bool = bool(getattr(sys, "_is_gil_enabled", lambda: True)())
 """True when the interpreter lock serialises native calls (every standard CPython build);
-False on a free-threaded build, where the callers hold :attr:`NativeLibrary.lock`."""
+False on a free-threaded build, where the callers hold ``NativeLibrary.lock``."""
 
 CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99")
 _C_FILES = ("ds_model.c", "ds_runtime.c", "ds_signature.c")

@@ -10,9 +10,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..barrier import HighOrderCBF
+from ..classk import ClassKFunction
 from ..system import DiscreteSystem
 
-__all__ = ["Scenario", "disc_barrier", "disc_barriers", "horizon_cost", "settle_time"]
+__all__ = ["Scenario", "alpha_gain", "disc_barrier", "disc_barriers", "horizon_cost", "settle_time"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -150,3 +151,11 @@ def disc_barriers(
 ) -> tuple[HighOrderCBF, ...]:
     """One :func:`disc_barrier` per ``(cx, cy, radius)``."""
     return tuple(disc_barrier(system, cx, cy, r, alphas) for cx, cy, r in obstacles)
+
+
+def alpha_gain(alpha: float | ClassKFunction) -> float:
+    """The slope at zero of an alpha given as a gain or a ``Linear``/``Tanh`` function
+    (what :attr:`Scenario.alphas` records); NaN for a custom function."""
+    if isinstance(alpha, ClassKFunction):
+        return float(getattr(alpha, "a", float("nan")))
+    return float(alpha)

@@ -22,7 +22,7 @@ import numpy as np
 from ..barrier import HighOrderCBF
 from ..classk import ClassKFunction
 from ..system import DiscreteSystem
-from ._scenario import Scenario, settle_time
+from ._scenario import Scenario, alpha_gain, settle_time
 
 __all__ = [
     "ACCEL",
@@ -93,13 +93,6 @@ def nominal(s: Any) -> Any:
     return np.stack([a])
 
 
-def _gain(alpha: float | ClassKFunction) -> float:
-    """The slope at zero of an alpha given as a gain or a Linear/Tanh function."""
-    if isinstance(alpha, ClassKFunction):
-        return float(getattr(alpha, "a", float("nan")))
-    return float(alpha)
-
-
 def make_scenario(
     T: float = T,
     alphas: Sequence[float | ClassKFunction] = ALPHAS,
@@ -112,7 +105,7 @@ def make_scenario(
     """
     system = make_system(T=T)
     plant = None if mismatch == 1.0 else make_system(T=T, gain=mismatch)
-    gains = tuple(_gain(a) for a in alphas)
+    gains = tuple(alpha_gain(a) for a in alphas)
     return Scenario(
         name="cruise", system=system, barriers=make_barriers(system, alphas),
         nominal=nominal, x0=X0.copy(), obstacles=(), steps=300, plant=plant, T=T,

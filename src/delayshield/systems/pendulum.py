@@ -24,7 +24,7 @@ import numpy as np
 from ..barrier import HighOrderCBF
 from ..classk import ClassKFunction
 from ..system import DiscreteSystem
-from ._scenario import Scenario, settle_time
+from ._scenario import Scenario, alpha_gain, settle_time
 
 __all__ = [
     "ALPHAS",
@@ -100,13 +100,6 @@ def nominal(s: Any) -> Any:
     return np.stack([np.minimum(np.maximum(u, -U_MAX), U_MAX)])
 
 
-def _gain(alpha: float | ClassKFunction) -> float:
-    """The slope at zero of an alpha given as a gain or a Linear/Tanh function."""
-    if isinstance(alpha, ClassKFunction):
-        return float(getattr(alpha, "a", float("nan")))
-    return float(alpha)
-
-
 def make_scenario(
     T: float = T,
     alphas: Sequence[float | ClassKFunction] = ALPHAS,
@@ -119,7 +112,7 @@ def make_scenario(
     """
     system = make_system(T=T)
     plant = None if mismatch == 1.0 else make_system(T=T, gain=mismatch)
-    gains = tuple(_gain(a) for a in alphas)
+    gains = tuple(alpha_gain(a) for a in alphas)
     return Scenario(
         name="pendulum", system=system, barriers=make_barriers(system, alphas),
         nominal=nominal, x0=X0.copy(), obstacles=(), steps=200, plant=plant, T=T,

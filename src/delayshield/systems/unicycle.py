@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from ..barrier import HighOrderCBF
 from ..classk import ClassKFunction
 from ..system import DiscreteSystem
-from ._scenario import Scenario, settle_time
+from ._scenario import Scenario, alpha_gain, settle_time
 
 __all__ = [
     "ALPHAS",
@@ -128,13 +128,6 @@ def paper_psi2(s: Any, u: float, a1: float = 0.5, a2: float = 0.5, T: float = T)
     return float(c + amplitude * np.sin(T * u + s[2] + phi))
 
 
-def _gain(alpha: float | ClassKFunction) -> float:
-    """The slope at zero of an alpha given as a gain or a Linear/Tanh function."""
-    if isinstance(alpha, ClassKFunction):
-        return float(getattr(alpha, "a", float("nan")))
-    return float(alpha)
-
-
 def make_scenario(
     T: float = T,
     alphas: Sequence[float | ClassKFunction] = ALPHAS,
@@ -153,7 +146,7 @@ def make_scenario(
     return Scenario(
         name="unicycle", system=system, barriers=(make_barrier(system, alphas),),
         nominal=nominal, x0=X0.copy(), obstacles=((0.0, 0.0, 1.0),), steps=600, plant=plant,
-        T=T, alphas=tuple(_gain(a) for a in alphas),
+        T=T, alphas=tuple(alpha_gain(a) for a in alphas),
         tracking_cost=lambda states: float(np.sum(states[:, 1] ** 2)),
         stage_cost=lambda states: states[:, 1] ** 2,
         task_met=lambda states: bool(states[-1, 0] > 1.0 and abs(states[-1, 1]) < 0.1),
