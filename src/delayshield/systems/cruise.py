@@ -100,7 +100,8 @@ def make_scenario(
 ) -> Scenario:
     """The ``cruise`` scenario (300 steps); ``mismatch`` scales the plant's actuator gain.
 
-    Tracking cost: ``sum_t (v(t) - V_DES)^2``; converged when the ego follows at the lead's
+    Task: at the lead's speed (within 0.1 m/s) at the end. Tracking cost:
+    ``sum_t (v(t) - V_DES)^2``; converged when the ego follows at the lead's
     speed, ``|v - V_LEAD| <= 0.05`` from then on.
     """
     system = make_system(T=T)
@@ -111,5 +112,8 @@ def make_scenario(
         nominal=nominal, x0=X0.copy(), obstacles=(), steps=300, plant=plant, T=T,
         alphas=gains,
         tracking_cost=lambda states: float(np.sum((states[:, 0] - V_DES) ** 2)),
+        stage_cost=lambda states: (states[:, 0] - V_DES) ** 2,
+        # following: at the lead's speed at the end (the headway rule keeps the gap)
+        task_met=lambda states: bool(abs(states[-1, 0] - V_LEAD) < 0.1),
         converged_at=lambda states: settle_time(states[:, 0] - V_LEAD, 0.05),
     )

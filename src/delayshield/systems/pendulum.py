@@ -107,6 +107,7 @@ def make_scenario(
 ) -> Scenario:
     """The ``pendulum`` scenario (200 steps); ``mismatch`` scales the plant's torque gain.
 
+    Task: within 0.02 rad of ``THETA_MAX``, the closest safe angle to the target, at the end.
     Tracking cost: ``sum_t (theta(t) - THETA_REF)^2``; converged when
     ``|theta - THETA_MAX| <= 1e-2`` from then on (the closest safe angle to the target).
     """
@@ -118,5 +119,8 @@ def make_scenario(
         nominal=nominal, x0=X0.copy(), obstacles=(), steps=200, plant=plant, T=T,
         alphas=gains,
         tracking_cost=lambda states: float(np.sum((states[:, 0] - THETA_REF) ** 2)),
+        stage_cost=lambda states: (states[:, 0] - THETA_REF) ** 2,
+        # as close to the target as the barrier allows, at the end
+        task_met=lambda states: bool(abs(states[-1, 0] - THETA_MAX) <= 0.02),
         converged_at=lambda states: settle_time(states[:, 0] - THETA_MAX, 1e-2),
     )
