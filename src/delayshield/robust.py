@@ -58,6 +58,7 @@ __all__ = [
     "ModelErrorWarning",
     "PredictionErrorBound",
     "RobustMargin",
+    "as_box",
     "error_recursion",
     "estimate_model_error",
     "lipschitz_estimate",
@@ -109,7 +110,8 @@ def _positive_number(value: Any, name: str, *, allow_zero: bool = True) -> float
     return v
 
 
-def _box(box: Any, n: int, name: str) -> tuple[FloatArray, FloatArray]:
+def as_box(box: Any, n: int, name: str) -> tuple[FloatArray, FloatArray]:
+    """Validate ``(low, high)`` (scalars or ``(n,)`` arrays) as a finite box ``low <= high``."""
     try:
         low, high = box
         lo = np.broadcast_to(np.asarray(low, dtype=float), (n,)).copy()
@@ -127,7 +129,7 @@ def _box(box: Any, n: int, name: str) -> tuple[FloatArray, FloatArray]:
 
 def _input_box(system: DiscreteSystem, input_region: Any) -> tuple[FloatArray, FloatArray]:
     if input_region is not None:
-        return _box(input_region, system.n_u, "input_region")
+        return as_box(input_region, system.n_u, "input_region")
     lo, hi = system.input_bounds
     if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
         raise InvalidInputError(
@@ -217,8 +219,8 @@ def lipschitz_estimate(
     """
     order = _norm_order(norm)
     n_x, n_u = x.numel(), u.numel()
-    xlo, xhi = _box(region, n_x, "region")
-    ulo, uhi = _box(input_region, n_u, "input_region")
+    xlo, xhi = as_box(region, n_x, "region")
+    ulo, uhi = as_box(input_region, n_u, "input_region")
     samples = as_nonnegative_int(samples, "samples", allow_zero=False)
     rng = np.random.default_rng(seed)
     points = _samples(np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi]), samples, rng)
@@ -497,7 +499,7 @@ def prediction_error_bound(
     factor = _positive_number(safety_factor, "safety_factor")
     if factor < 1.0:
         raise InvalidInputError(f"safety_factor must be >= 1, got {safety_factor!r}")
-    xbox = _box(region, system.n_x, "region")
+    xbox = as_box(region, system.n_x, "region")
     if lipschitz_f is not None:
         lip = _positive_number(lipschitz_f, "lipschitz_f")
         sampled = None
@@ -605,7 +607,7 @@ def robust_margin(
         system, w, tau, region, input_region=input_region, norm=order, samples=samples,
         seed=seed, safety_factor=safety_factor, lipschitz_f=lipschitz_f)
     factor = float(safety_factor)
-    xbox = _box(region, system.n_x, "region")
+    xbox = as_box(region, system.n_x, "region")
     ubox = _input_box(system, input_region)
     zero_box = (np.zeros(system.n_u), np.zeros(system.n_u))
     given_psi = None if lipschitz_psi is None else _positive_number(

@@ -38,6 +38,7 @@ from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import Linear, Tanh
 from .errors import InvalidInputError
+from .robust import as_box
 from .shield import Shield
 from .system import DiscreteSystem
 
@@ -129,20 +130,6 @@ def alpha_rates(barrier: HighOrderCBF, T: float) -> tuple[float, ...]:
             Linear(0.5).rate(T)  # validates T
             rates.append(math.nan)
     return tuple(rates)
-
-
-def _box(box: Any, n: int, name: str) -> tuple[FloatArray, FloatArray]:
-    try:
-        low, high = box
-        lo = np.broadcast_to(np.asarray(low, dtype=float), (n,)).copy()
-        hi = np.broadcast_to(np.asarray(high, dtype=float), (n,)).copy()
-    except (TypeError, ValueError):
-        raise InvalidInputError(
-            f"{name} must be a pair (low, high) of scalars or ({n},) arrays, got {box!r}"
-        ) from None
-    if not (np.isfinite(lo).all() and np.isfinite(hi).all()) or np.any(lo > hi):
-        raise InvalidInputError(f"{name} must be finite with low <= high, got {lo}, {hi}")
-    return lo, hi
 
 
 def _evaluate(fn: ca.Function, xs: FloatArray, us: FloatArray) -> FloatArray:
@@ -242,7 +229,7 @@ def check_barrier(
     input_samples = as_nonnegative_int(input_samples, "input_samples")
     worst = as_nonnegative_int(worst, "worst")
     n_x, n_u = system.n_x, system.n_u
-    xlo, xhi = _box(region, n_x, "region")
+    xlo, xhi = as_box(region, n_x, "region")
     if input_region is None:
         ulo, uhi = system.input_bounds
         if not (np.isfinite(ulo).all() and np.isfinite(uhi).all()):
@@ -250,7 +237,7 @@ def check_barrier(
                 f"{system.name} has unbounded inputs; pass input_region=(low, high), the "
                 "inputs the shield may apply")
     else:
-        ulo, uhi = _box(input_region, n_u, "input_region")
+        ulo, uhi = as_box(input_region, n_u, "input_region")
         if n_u > 1 and not (np.array_equal(ulo, system.lower_bounds)
                             and np.array_equal(uhi, system.upper_bounds)):
             raise InvalidInputError(
