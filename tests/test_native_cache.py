@@ -40,9 +40,37 @@ int ds_step(const double *x, double *buf, double *out) { memset(out, 0, 7 * 8); 
 """
 
 
+@pytest.fixture(scope="module")
+def template(tmp_path_factory):
+    """A verified cache with the libraries of the tau = 1 and tau = 2 controllers, built once
+    (each test copies it, so that only the cases that must rebuild compile)."""
+    folder = tmp_path_factory.mktemp("template") / "cache"
+    old = os.environ.get("DELAYSHIELD_CACHE_DIR")
+    os.environ["DELAYSHIELD_CACHE_DIR"] = str(folder)
+    try:
+        system = unicycle.make_system()
+        barrier = unicycle.make_barrier(system)
+        for tau in (1, 2):
+            probe = ds.SafeController(system, barrier, unicycle.nominal, delay=tau,
+                                      backend="python", trace_nominal=True)
+            spec = probe.step_spec()
+            native.build_library(native.generate_sources(spec),
+                                 native.signature_text(spec, "{key}"))
+    finally:
+        if old is None:
+            os.environ.pop("DELAYSHIELD_CACHE_DIR", None)
+        else:
+            os.environ["DELAYSHIELD_CACHE_DIR"] = old
+    return folder
+
+
 @pytest.fixture()
-def cache(tmp_path, monkeypatch):
+def cache(tmp_path, monkeypatch, template):
     folder = tmp_path / "cache"
+    folder.mkdir(mode=0o700)
+    for item in template.iterdir():
+        if item.suffix in (".so", ".json"):
+            shutil.copy2(item, folder / item.name)
     monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(folder))
     return folder
 
@@ -247,10 +275,12 @@ def test_unusable_cache_falls_back_under_auto_and_raises_under_compiled(tmp_path
 @needs_cc
 def test_unwritable_cache_falls_back_under_auto(cache, paper, monkeypatch):
     """Root ignores permission bits, so the refusal of the file system is simulated."""
+    target = cache / "not-yet-made"
+    monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(target))
     real_mkdir = Path.mkdir
 
     def refuse(self, *args, **kwargs):
-        if str(self).startswith(str(cache)):
+        if str(self).startswith(str(target)):
             raise PermissionError(13, "Permission denied", str(self))
         return real_mkdir(self, *args, **kwargs)
 
