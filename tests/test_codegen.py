@@ -276,3 +276,17 @@ def test_bad_nominal_outputs_are_refused_by_the_controller(uni, returned, error,
                              trace_nominal=False)
     with pytest.raises(error, match=match):
         ctrl.reset(unicycle.X0)
+
+
+def test_auto_does_not_compile_a_nominal_that_ignores_the_state(uni):
+    """A random policy traces to constants; "auto" keeps it in Python (no library per
+    instance), while a real state feedback is traced."""
+    system, barrier = uni
+    rng = np.random.default_rng(0)
+    random_policy = ds.SafeController(system, barrier, lambda x: rng.uniform(-1, 1, 1),
+                                      delay=1)
+    assert random_policy.nominal_function is None
+    random_policy.reset(unicycle.X0)
+    assert random_policy.nominal_mode == "python"
+    feedback = ds.SafeController(system, barrier, unicycle.nominal, delay=1)
+    assert feedback.nominal_function is not None

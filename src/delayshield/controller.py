@@ -343,6 +343,11 @@ class ShieldedController:
             if trace_nominal is True:
                 raise
             return None  # "auto": not traceable; it runs in Python
+        if trace_nominal == "auto" and not ca.depends_on(expr, x):
+            # a policy that ignores the state traces to constants: most likely it draws
+            # random numbers or keeps its own state; compiling those constants would build
+            # a library per instance for a nominal that the check at reset then rejects
+            return None
         return ca.Function("nominal", [x], [expr], ["x"], ["u"])
 
     def step_spec(self) -> StepSpec:
@@ -649,7 +654,8 @@ class SafeController(ShieldedController):
         with its Python call at ``reset`` (four states near ``x0``), each step is one native
         call (predict, nominal, shield, push); otherwise the nominal runs in Python between
         two native calls. ``True`` raises :class:`~delayshield.errors.TracingError` where
-        ``"auto"`` falls back; ``False`` never traces: use it for a nominal with internal
+        ``"auto"`` falls back (also for a nominal whose trace does not depend on the state,
+        such as a random policy); ``False`` never traces: use it for a nominal with internal
         state (a counter, a warm-started solver), which a trace would freeze. A
         ``casadi.Function`` nominal is used symbolically unless it contains a solver or
         other black box (an IPOPT MPC), which is called from Python.
