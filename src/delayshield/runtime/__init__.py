@@ -1,0 +1,50 @@
+"""Real time: a slow nominal stage, a fast certified shield stage, timestamped actuation.
+
+The nominal controller (an MPC, a neural policy) may take several periods, jitter and
+overrun; the shield runs at every sampling instant on an exactly predicted state and
+commits certified inputs to the actuator's slots; nothing is applied on arrival. The same
+:class:`Runtime` runs on a :class:`VirtualClock` (deterministic, simulated compute times)
+and on a :class:`RealClock`. See the docs page "Running for real".
+"""
+
+from .actuator import ActuatorBuffer, Release
+from .clock import Clock, RealClock, VirtualClock
+from .core import RUNTIME_MODES, Runtime, RuntimeConfig
+from .plant import GymPlant, Plant, SimulatedPlant
+from .stages import EXECUTORS, NominalOutcome
+from .telemetry import Telemetry
+from .timing import (
+    ComputeTime,
+    Fixed,
+    LogNormal,
+    Never,
+    Overrunning,
+    Pareto,
+    Uniform,
+    parse_compute_time,
+)
+
+__all__ = [
+    "EXECUTORS",
+    "RUNTIME_MODES",
+    "ActuatorBuffer",
+    "Clock",
+    "ComputeTime",
+    "Fixed",
+    "GymPlant",
+    "LogNormal",
+    "Never",
+    "NominalOutcome",
+    "Overrunning",
+    "Pareto",
+    "Plant",
+    "RealClock",
+    "Release",
+    "Runtime",
+    "RuntimeConfig",
+    "SimulatedPlant",
+    "Telemetry",
+    "Uniform",
+    "VirtualClock",
+    "parse_compute_time",
+]

@@ -1,0 +1,492 @@
+"""The two-stage real-time runtime: a slow nominal stage and a fast certified shield stage.
+
+At every sampling instant ``k`` (period ``T``):
+
+1. the plant's state ``x(k)`` is read and the actuator releases slot ``k``: the input
+   committed to it in time, else the certified backup chained for it, else the last value
+   (flagged);
+2. the proposals that finished by now are collected;
+3. the **fast stage** predicts ``xhat(k + tau_s)`` exactly from ``x(k)`` and the inputs
+   already committed to slots ``k .. k + tau_s - 1`` (eq. 18 with the shield's delay
+   ``tau_s``), takes the freshest proposal for slot ``k + tau_s`` (else the fallback),
+   filters it with the compiled shield at ``xhat(k + tau_s)`` (eqs. 20-21) and commits it,
+   with a chain of certified backups for the following slots (Step 2's construction);
+4. the **slow stage**, when a worker is free, starts the nominal on the state predicted for
+   slot ``k + tau_s + tau_h`` (the inputs committed by now, then the plan: proposals
+   already received, backups, held values); its output is a proposal for that slot.
+
+Every committed input is certified at an exactly predicted state (exact model), so Prop. 2
+holds with delay ``tau_s`` however long the nominal takes: its delay ``tau_h`` (large,
+jittery, overrunning, or a nominal that never answers) affects performance only. A
+computation uses only inputs committed when it starts: the runtime never predicts with an
+input that is still being computed.
+
+``mode="paper"`` is the paper's single-stage controller for comparison: the nominal runs
+inside the fast stage on ``xhat(k + tau)`` and the shield's delay is ``tau``; its compute
+time must fit in ``tau`` periods, and the loop falls behind when it does not.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from .._fast import FastFunction
+from .._tracing import as_nominal_output, as_vector
+from ..barrier import HighOrderCBF
+from ..controller import initial_inputs
+from ..errors import InvalidInputError, ShieldInfeasible
+from ..native import build_or_fall_back
+from ..shield import CompiledFilter, Shield, ShieldResult
+from ..system import DiscreteSystem
+from .actuator import ActuatorBuffer
+from .clock import Clock, RealClock, VirtualClock
+from .plant import Plant
+from .stages import EXECUTORS, NominalOutcome, make_stage
+from .telemetry import Telemetry
+from .timing import ComputeTime, Never
+
+__all__ = ["RUNTIME_MODES", "Runtime", "RuntimeConfig"]
+
+FloatArray = NDArray[np.float64]
+RUNTIME_MODES: tuple[str, ...] = ("two_stage", "paper")
+"""Modes of :class:`Runtime`."""
+
+
+def _int(value: Any, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise InvalidInputError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RuntimeConfig:
+    """Settings of a :class:`Runtime`.
+
+    Parameters
+    ----------
+    period : float
+        Sampling period ``T`` in seconds.
+    shield_delay : int
+        ``tau_s >= 1``: the fast stage at instant ``k`` commits slot ``k + tau_s``; the
+        guarantee (Prop. 2) is stated for this delay. 1 unless the fast stage itself needs
+        more than a period.
+    nominal_delay : int
+        ``tau_h >= 1``: periods the nominal may take (e.g.
+        :func:`~delayshield.runtime.suggest_delay` of its measured latency). A computation
+        started at instant ``k`` is for slot ``k + tau_s + tau_h``. Ignored in paper mode.
+    mode : {"two_stage", "paper"}
+        ``"paper"``: the nominal runs inside the fast stage (the paper's controller with
+        ``tau = shield_delay``).
+    backup_chain : int
+        Certified backups chained with each commit (for the next ``backup_chain`` slots).
+    executor : {"simulated", "thread", "process"}
+        How the slow stage runs (see :mod:`delayshield.runtime.stages`); ``"simulated"``
+        needs the virtual clock, the others the real one.
+    workers : int
+        Concurrent nominal computations.
+    nominal_compute_time, fast_compute_time : ComputeTime, optional
+        Simulated compute times (virtual clock only); ``None``: the measured wall time.
+    seed : int, optional
+        Seed of the compute-time samples.
+    """
+
+    period: float
+    shield_delay: int = 1
+    nominal_delay: int = 1
+    mode: Literal["two_stage", "paper"] = "two_stage"
+    backup_chain: int = 1
+    executor: Literal["simulated", "thread", "process"] = "thread"
+    workers: int = 1
+    nominal_compute_time: ComputeTime | None = None
+    fast_compute_time: ComputeTime | None = None
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.period, (int, float)) and math.isfinite(self.period)
+                and self.period > 0):
+            raise InvalidInputError(f"period must be a positive number of seconds, got "
+                                    f"{self.period!r}")
+        _int(self.shield_delay, "shield_delay", 1)
+        _int(self.nominal_delay, "nominal_delay", 1 if self.mode == "two_stage" else 0)
+        _int(self.backup_chain, "backup_chain", 0)
+        _int(self.workers, "workers", 1)
+        if self.mode not in RUNTIME_MODES:
+            raise InvalidInputError(f"mode must be one of {RUNTIME_MODES}, got {self.mode!r}")
+        if self.executor not in EXECUTORS:
+            raise InvalidInputError(f"executor must be one of {EXECUTORS}, got "
+                                    f"{self.executor!r}")
+        if self.executor != "simulated" and (self.nominal_compute_time is not None
+                                             or self.fast_compute_time is not None):
+            raise InvalidInputError("simulated compute times need executor='simulated' (the "
+                                    "virtual clock); real executors measure them")
+        if self.mode == "paper" and isinstance(self.nominal_compute_time, Never):
+            raise InvalidInputError("in paper mode the nominal runs inside the loop: a nominal "
+                                    "that never answers would stop it")
+
+    @property
+    def tau_s(self) -> int:
+        return int(self.shield_delay)
+
+    @property
+    def tau_h(self) -> int:
+        """The nominal's delay (paper mode: the shield's, the two are one)."""
+        return int(self.shield_delay if self.mode == "paper" else self.nominal_delay)
+
+    @classmethod
+    def paper(cls, period: float, tau: int, **kw: Any) -> RuntimeConfig:
+        """The paper's controller: one stage, ``tau_s = tau_h = tau``."""
+        return cls(period=period, shield_delay=tau, nominal_delay=tau, mode="paper", **kw)
+
+
+class Runtime:
+    """The two-stage runtime (see the module documentation).
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The model (prediction, backup chain).
+    barriers : HighOrderCBF or sequence of HighOrderCBF
+    nominal : callable
+        ``H(x) -> u``, the slow controller (an MPC, a policy). For ``executor="process"``
+        it must be picklable.
+    config : RuntimeConfig
+    shield : Shield or CompiledFilter, optional
+        Default ``Shield(barriers)``. A :class:`~delayshield.shield.Shield` is compiled
+        (:meth:`~delayshield.shield.Shield.compile`; without a C compiler, under
+        ``backend="auto"``, its Python filter is used, with a warning). Its
+        ``on_infeasible`` policy applies: ``"raise"`` stops the run with
+        :class:`~delayshield.errors.ShieldInfeasible`; ``"best_effort"`` commits the best
+        input flagged uncertified.
+    fallback : callable, optional
+        A fast backup policy ``x -> u`` used when no proposal for a slot arrived in time
+        (and as the backup chain's nominal); default: hold the last proposal.
+    clock : Clock, optional
+        Default: :class:`VirtualClock` for ``executor="simulated"``, else
+        :class:`RealClock`.
+    backend : {"auto", "compiled", "python"}
+        For a :class:`Shield`: compile it (``"auto"`` falls back to Python without a
+        compiler), require the compiled filter, or use the Python filter.
+
+    Examples
+    --------
+    >>> from delayshield.runtime import Runtime, RuntimeConfig, SimulatedPlant, Fixed
+    >>> from delayshield.systems import unicycle
+    >>> system = unicycle.make_system()
+    >>> config = RuntimeConfig(period=0.05, nominal_delay=3, executor="simulated",
+    ...                        nominal_compute_time=Fixed(0.12))
+    >>> rt = Runtime(system, unicycle.make_barrier(system), unicycle.nominal, config)
+    >>> tel = rt.run(SimulatedPlant(system, unicycle.X0), steps=200)  # doctest: +SKIP
+    >>> tel.safe, tel.summary()["uncertified_steps"]  # doctest: +SKIP
+    (True, 0)
+    """
+
+    def __init__(self, system: DiscreteSystem, barriers: HighOrderCBF | Sequence[HighOrderCBF],
+                 nominal: Callable[[FloatArray], Any], config: RuntimeConfig, *,
+                 shield: Shield | CompiledFilter | None = None,
+                 fallback: Callable[[FloatArray], Any] | None = None,
+                 clock: Clock | None = None,
+                 backend: Literal["auto", "compiled", "python"] = "auto") -> None:
+        if not isinstance(system, DiscreteSystem):
+            raise InvalidInputError(f"system must be a DiscreteSystem, got "
+                                    f"{type(system).__name__}")
+        if not isinstance(config, RuntimeConfig):
+            raise InvalidInputError(f"config must be a RuntimeConfig, got "
+                                    f"{type(config).__name__}")
+        if not callable(nominal):
+            raise InvalidInputError("nominal must be callable: x -> u")
+        if fallback is not None and not callable(fallback):
+            raise InvalidInputError("fallback must be callable (x -> u) or None")
+        self.barriers = (barriers,) if isinstance(barriers, HighOrderCBF) else tuple(barriers)
+        if not self.barriers or not all(isinstance(b, HighOrderCBF) for b in self.barriers):
+            raise InvalidInputError("barriers must be one or more HighOrderCBF")
+        self.system = system
+        self.nominal = nominal
+        self.config = config
+        self.fallback = fallback
+        if backend not in ("auto", "compiled", "python"):
+            raise InvalidInputError(f"backend must be auto, compiled or python, got {backend!r}")
+        if shield is None:
+            shield = Shield(list(self.barriers))
+        if isinstance(shield, CompiledFilter):
+            self.shield = shield.shield
+            self.compiled: CompiledFilter | None = shield
+        elif isinstance(shield, Shield):
+            self.shield = shield
+            self.compiled = None if backend == "python" else build_or_fall_back(
+                shield.compile, backend == "compiled")
+        else:
+            raise InvalidInputError(f"shield must be a Shield or CompiledFilter, got "
+                                    f"{type(shield).__name__}")
+        if self.shield.barriers[0].system.n_x != system.n_x:
+            raise InvalidInputError("the shield's state dimension differs from the system's")
+        self.filter: Callable[[Any, Any], ShieldResult] = (
+            self.compiled.filter if self.compiled is not None else self.shield.filter)
+        if clock is None:
+            clock = VirtualClock() if config.executor == "simulated" else RealClock()
+        if not isinstance(clock, Clock):
+            raise InvalidInputError("clock must implement the Clock protocol (now, "
+                                    "sleep_until, virtual)")
+        if bool(clock.virtual) != (config.executor == "simulated"):
+            raise InvalidInputError(
+                "executor='simulated' runs on a virtual clock and the real executors on a real "
+                f"one; got executor={config.executor!r} with a "
+                f"{'virtual' if clock.virtual else 'real'} clock")
+        self.clock = clock
+        n_x, n_u = system.n_x, system.n_u
+        xs = ca.SX.sym("x", n_x)
+        h_min = ca.mmin(ca.vertcat(*[b.h_function(xs) for b in self.barriers]))
+        self._h = FastFunction(ca.Function("h_min", [xs], [h_min]))
+        tau_s = config.tau_s
+        inputs = ca.SX.sym("inputs", n_u, tau_s)
+        z = xs
+        for k in range(tau_s):
+            z = system.symbolic(z, inputs[:, k])
+        self._predict = FastFunction(ca.Function("predict", [xs, inputs], [z]))
+        self._f = FastFunction(system.function)
+
+    # -- helpers ------------------------------------------------------------------------
+    def _h_of(self, x: FloatArray) -> float:
+        return float(self._h(x)[0][0])
+
+    def _step_model(self, x: FloatArray, u: FloatArray) -> FloatArray:
+        return self._f(x, u)[0].copy()
+
+    def _validated_nominal(self, fn: Callable[[FloatArray], Any], x: FloatArray,
+                           name: str) -> FloatArray:
+        return as_nominal_output(fn(x.copy()), self.system.n_u, name, state=x)
+
+    def _chain(self, x_pred: FloatArray, result: ShieldResult) -> list[tuple[FloatArray, bool]]:
+        """Certified backups for the slots after the commit (Step 2's chain)."""
+        out: list[tuple[FloatArray, bool]] = []
+        x, u = x_pred, result.u
+        for _ in range(self.config.backup_chain):
+            x = self._step_model(x, u)
+            try:
+                uh = (self._validated_nominal(self.fallback, x, "fallback(x)")
+                      if self.fallback is not None else u)
+                res = self.filter(x, uh)
+            except ShieldInfeasible:
+                break
+            if not res.certified:
+                break
+            u = res.u
+            out.append((u, True))
+        return out
+
+    # -- the loop -----------------------------------------------------------------------
+    def run(self, plant: Plant, steps: int, *, progress: bool = False) -> Telemetry:
+        """Run ``steps`` sampling instants on ``plant`` (stops early when ``plant.done``).
+
+        Returns
+        -------
+        Telemetry
+
+        Raises
+        ------
+        UnsafeInitialStateError
+            If the plant's first state is outside ``C_hat``.
+        ShieldInfeasible
+            With the shield's ``on_infeasible="raise"``, when a commit (or Step 2) has no
+            permissive input; the workers are stopped first.
+        """
+        steps = _int(steps, "steps", 1)
+        cfg = self.config
+        system, clock = self.system, self.clock
+        n_x, n_u = system.n_x, system.n_u
+        T, tau_s, tau_h, L = float(cfg.period), cfg.tau_s, cfg.tau_h, cfg.backup_chain
+        paper = cfg.mode == "paper"
+        rng = np.random.default_rng(cfg.seed)
+        x0 = as_vector(plant.read_state(), n_x, "plant state x(0)")
+
+        # Step 2: chained-permissive inputs for slots 0 .. tau_s - 1 and their backups
+        init_nominal = self.fallback if self.fallback is not None else self.nominal
+        init = initial_inputs(
+            system, self.barriers, self.filter,
+            lambda x: self._validated_nominal(init_nominal, x, "nominal(x)"), x0, tau_s + L,
+            allow_uncertified=self.shield.on_infeasible == "best_effort")
+        buffer = ActuatorBuffer(n_u)
+        buffer.load_initial(init.inputs[:tau_s], certified=init.certified,
+                            backups=[(init.inputs[i], init.results[i].certified)
+                                     for i in range(tau_s, tau_s + L)])
+        last_proposal: FloatArray = init.results[tau_s - 1].u_nominal.copy()
+        last_age_start = -1
+
+        stage = None if paper else make_stage(
+            cfg.executor, self.nominal, n_u, workers=cfg.workers,
+            compute_time=cfg.nominal_compute_time, rng=rng)
+        inline_rng = rng
+
+        # recorders
+        lateness = np.zeros(steps)
+        states = np.zeros((steps + 1, n_x))
+        applied = np.zeros((steps, n_u))
+        applied_source = np.empty(steps, dtype=object)
+        applied_certified = np.zeros(steps, dtype=bool)
+        x_pred = np.zeros((steps, n_x))
+        prop_source = np.empty(steps, dtype=object)
+        prop_age = np.full(steps, -1, dtype=np.int64)
+        u_nom = np.zeros((steps, n_u))
+        u_com = np.zeros((steps, n_u))
+        active = np.zeros(steps, dtype=bool)
+        certified = np.zeros(steps, dtype=bool)
+        psi = np.zeros(steps)
+        fast_latency = np.zeros(steps)
+        fast_duration = np.zeros(steps)
+        overrun = np.zeros(steps, dtype=bool)
+        comps: dict[int, list[Any]] = {}  # start_instant -> [slot, started, finished, status]
+        errors: list[str] = []
+        received: dict[int, NominalOutcome] = {}  # slot -> freshest arrived proposal
+
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=steps, desc=f"runtime ({cfg.mode})", unit="step")
+        n = steps
+        t0 = clock.now()
+        perf = time.perf_counter
+        plan = np.zeros(n_u * tau_s)  # slots k .. k + tau_s - 1, column-major (n_u, tau_s)
+        predict = self._predict
+        try:
+            for k in range(steps):
+                t_k = t0 + k * T
+                clock.sleep_until(t_k)
+                now = clock.now()
+                lateness[k] = now - t_k
+                x = as_vector(plant.read_state(), n_x, f"plant state x({k})")
+                states[k] = x
+                rel = buffer.release(k)
+                plant.apply(rel.u)
+                applied[k] = rel.u
+                applied_source[k] = rel.source
+                applied_certified[k] = rel.certified
+
+                # proposals that finished by now
+                if stage is not None:
+                    for o in stage.poll(now):
+                        rec = comps[o.start_instant]
+                        rec[2] = o.finished
+                        if o.u is None:
+                            rec[3] = "failed"
+                            if len(errors) < 10:
+                                errors.append(f"instant {o.start_instant}: {o.error}")
+                            continue
+                        rec[3] = "on_time" if o.slot - tau_s >= k else "late"
+                        if o.start_instant > last_age_start:
+                            last_proposal, last_age_start = o.u, o.start_instant
+                        if o.slot - tau_s >= k:
+                            old = received.get(o.slot)
+                            if old is None or o.start_instant > old.start_instant:
+                                received[o.slot] = o
+
+                # fast stage
+                f0 = perf()
+                j = k + tau_s
+                plan[:n_u] = rel.u
+                for i in range(1, tau_s):
+                    plan[i * n_u:(i + 1) * n_u] = buffer.planned(k + i)
+                xh = predict(x, plan)[0].copy()
+                extra = 0.0
+                prop = received.pop(j, None)
+                if paper:
+                    n0 = perf()
+                    try:
+                        uh = self._validated_nominal(self.nominal, xh, "nominal(x)")
+                        src = "inline"
+                        age = 0
+                    except Exception as exc:
+                        if len(errors) < 10:
+                            errors.append(f"instant {k}: {type(exc).__name__}: {exc}")
+                        uh, src, age = self._fallback_input(xh, last_proposal), "held", -1
+                    measured_nominal = perf() - n0
+                    extra = (measured_nominal if cfg.nominal_compute_time is None
+                             else cfg.nominal_compute_time.sample(inline_rng))
+                    last_proposal = uh
+                elif prop is not None and prop.u is not None:
+                    uh, src, age = prop.u, "fresh", j - prop.start_instant
+                elif self.fallback is not None:
+                    uh = self._validated_nominal(self.fallback, xh, "fallback(x)")
+                    src, age = "backup_policy", 0
+                else:
+                    uh, src = last_proposal, "held"
+                    age = j - last_age_start if last_age_start >= 0 else -1
+                result = self.filter(xh, uh)
+                backups = self._chain(xh, result) if L else []
+                measured = perf() - f0
+                fast_latency[k] = measured
+                duration = (measured if cfg.fast_compute_time is None
+                            else cfg.fast_compute_time.sample(rng)) + extra
+                fast_duration[k] = duration
+                if clock.virtual:
+                    clock.advance(duration)  # type: ignore[attr-defined]
+                commit_at = clock.now()
+                ok = buffer.commit(j, result.u, certified=result.certified, at=commit_at,
+                                   deadline=t0 + j * T, backups=backups)
+                overrun[k] = not ok
+                x_pred[k] = xh
+                prop_source[k] = src
+                prop_age[k] = age
+                u_nom[k] = uh
+                u_com[k] = result.u
+                active[k] = result.modified
+                certified[k] = result.certified
+                psi[k] = result.psi
+                for s in [s for s in received if s <= j]:
+                    del received[s]
+
+                # slow stage
+                if stage is not None and not stage.busy:
+                    target = j + tau_h
+                    z = xh
+                    for s in range(j, target):
+                        got = received.get(s)
+                        u_s = (got.u if (got is not None and got.u is not None)
+                               else buffer.planned(s))
+                        z = self._step_model(z, u_s)
+                    started = clock.now()
+                    comps[k] = [target, started, math.inf, "unfinished"]
+                    stage.submit(z, target, k, started)
+                if bar is not None:
+                    bar.update(1)
+                if getattr(plant, "done", False):
+                    n = k + 1
+                    break
+            states[n] = as_vector(plant.read_state(), n_x, f"plant state x({n})")
+        finally:
+            if stage is not None:
+                stage.close()
+            if bar is not None:
+                bar.close()
+
+        starts = sorted(comps)
+        h = np.array([self._h_of(states[i]) for i in range(n + 1)])
+        return Telemetry(
+            period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode, executor=cfg.executor,
+            clock="virtual" if clock.virtual else "real", backup_chain=L,
+            margin=float(self.shield.margin),
+            time=np.arange(n, dtype=np.float64) * T, lateness=lateness[:n], states=states[:n + 1], h=h,
+            applied=applied[:n], applied_source=applied_source[:n].astype(str),
+            applied_certified=applied_certified[:n],
+            target_slot=np.arange(n, dtype=np.int64) + tau_s, x_predicted=x_pred[:n],
+            proposal_source=prop_source[:n].astype(str), proposal_age=prop_age[:n],
+            u_nominal=u_nom[:n], u_committed=u_com[:n], shield_active=active[:n],
+            certified=certified[:n], psi=psi[:n], fast_latency=fast_latency[:n],
+            fast_duration=fast_duration[:n], fast_overrun=overrun[:n],
+            nominal_start_instant=np.array(starts, dtype=np.int64),
+            nominal_slot=np.array([comps[s][0] for s in starts], dtype=np.int64),
+            nominal_started=np.array([comps[s][1] - t0 for s in starts], dtype=float),
+            nominal_finished=np.array([comps[s][2] - t0 for s in starts], dtype=float),
+            nominal_status=np.array([comps[s][3] for s in starts], dtype=str),
+            nominal_errors=tuple(errors))
+
+    def _fallback_input(self, xh: FloatArray, last: FloatArray) -> FloatArray:
+        if self.fallback is not None:
+            return self._validated_nominal(self.fallback, xh, "fallback(x)")
+        return last

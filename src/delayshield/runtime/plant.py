@@ -1,0 +1,122 @@
+"""The plant the runtime controls: a protocol, a simulated plant, a Gymnasium adapter.
+
+For hardware, implement :class:`Plant`: ``read_state()`` samples the sensors at the
+sampling instant, ``apply(u)`` writes the input the actuator holds until the next instant.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._tracing import as_vector
+from ..system import DiscreteSystem
+
+__all__ = ["GymPlant", "Plant", "SimulatedPlant"]
+
+FloatArray = NDArray[np.float64]
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """A plant sampled and actuated at every sampling instant.
+
+    ``done`` (optional attribute) tells the runtime to stop early (an episode ended).
+    """
+
+    def read_state(self) -> FloatArray:
+        """The measured state ``x(k)`` at the current instant."""
+        ...
+
+    def apply(self, u: FloatArray) -> None:
+        """Apply ``u`` from this instant to the next (zero-order hold)."""
+        ...
+
+
+class SimulatedPlant:
+    """A :class:`~delayshield.system.DiscreteSystem` as a plant, one step per :meth:`apply`.
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The true dynamics (it may differ from the controller's model: model mismatch).
+    x0 : (n_x,) array_like
+        The initial state.
+    disturbance : callable, optional
+        ``disturbance(k, x, u, rng) -> (n_x,)`` added to ``f(x, u)`` at step ``k``.
+    seed : int, optional
+        Seed of the generator passed to ``disturbance``.
+
+    Examples
+    --------
+    >>> from delayshield.systems import unicycle
+    >>> plant = SimulatedPlant(unicycle.make_system(), [0.0, 0.0, 0.0])
+    >>> plant.apply([0.0]); plant.read_state().round(3).tolist()
+    [0.05, 0.0, 0.0]
+    """
+
+    def __init__(self, system: DiscreteSystem, x0: Any, *,
+                 disturbance: Callable[[int, FloatArray, FloatArray, np.random.Generator], Any]
+                 | None = None, seed: int | None = None) -> None:
+        self.system = system
+        self._x = as_vector(x0, system.n_x, "x0")
+        self.disturbance = disturbance
+        self.rng = np.random.default_rng(seed)
+        self.k = 0
+        self.done = False
+
+    def read_state(self) -> FloatArray:
+        return self._x.copy()
+
+    def apply(self, u: FloatArray) -> None:
+        x = self.system.step(self._x, u)
+        if self.disturbance is not None:
+            x = x + as_vector(self.disturbance(self.k, self._x.copy(), np.asarray(u, float),
+                                               self.rng), self.system.n_x, "disturbance")
+        self._x = x
+        self.k += 1
+
+
+class GymPlant:
+    """A Gymnasium environment as a plant: ``apply(u)`` is ``env.step(u)``.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        An environment whose observation is the state (e.g.
+        ``delayshield/UnicycleObstacle-v0``), or give ``state``.
+    state : callable, optional
+        ``state(observation, env) -> x``; default: the observation itself.
+    seed, options :
+        Passed to ``env.reset`` (done here, at construction).
+
+    Attributes
+    ----------
+    rewards : list of float
+    infos : list of dict
+    done : bool
+        The episode terminated or was truncated; the runtime stops.
+    """
+
+    def __init__(self, env: Any, *, state: Callable[[Any, Any], Any] | None = None,
+                 seed: int | None = None, options: dict[str, Any] | None = None) -> None:
+        self.env = env
+        self._state = state or (lambda obs, _env: obs)
+        self._obs, info = env.reset(seed=seed, options=options)
+        self.rewards: list[float] = []
+        self.infos: list[dict[str, Any]] = [info]
+        self.done = False
+
+    def read_state(self) -> FloatArray:
+        return np.asarray(self._state(self._obs, self.env), dtype=float).reshape(-1).copy()
+
+    def apply(self, u: FloatArray) -> None:
+        space = getattr(self.env, "action_space", None)
+        action = np.asarray(u, dtype=getattr(space, "dtype", None) or float)
+        self._obs, reward, terminated, truncated, info = self.env.step(action)
+        self.rewards.append(float(reward))
+        self.infos.append(info)
+        self.done = bool(terminated or truncated)

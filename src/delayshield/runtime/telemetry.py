@@ -1,0 +1,234 @@
+"""What a runtime run recorded: per step, per nominal computation, and a summary."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["Telemetry"]
+
+FloatArray = NDArray[np.float64]
+
+
+def _stats(values: FloatArray) -> dict[str, float | None]:
+    v = values[np.isfinite(values)]
+    if v.size == 0:
+        return {"p50": None, "p99": None, "max": None, "mean": None, "count": 0}
+    return {"p50": float(np.quantile(v, 0.5)), "p99": float(np.quantile(v, 0.99)),
+            "max": float(v.max()), "mean": float(v.mean()), "count": int(v.size)}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return _jsonable(value.item())
+    return value
+
+
+@dataclass(frozen=True, kw_only=True)
+class Telemetry:
+    """A run of :class:`~delayshield.runtime.Runtime`, step by step.
+
+    Step ``k`` is the sampling instant ``k``: the actuator released slot ``k``, the fast
+    stage committed slot ``k + tau_s`` (``target_slot``).
+
+    Attributes
+    ----------
+    period, tau_s, tau_h, mode, executor, clock, backup_chain, margin :
+        The run's settings (``clock`` is ``"virtual"`` or ``"real"``).
+    time : (n,) ndarray
+        Scheduled instant times ``k T`` (seconds from the start).
+    lateness : (n,) ndarray
+        How late the loop woke up for each instant (seconds; 0 on the virtual clock).
+    states : (n + 1, n_x) ndarray
+        Measured states ``x(0), ..., x(n)``.
+    h : (n + 1,) ndarray
+        ``min_i h_i`` of each measured state.
+    applied, applied_source, applied_certified :
+        What the actuator released in slot ``k`` (``"initial"``, ``"committed"``,
+        ``"backup"``, ``"held"``) and whether it was certified.
+    target_slot : (n,) int ndarray
+    x_predicted : (n, n_x) ndarray
+        ``xhat(k + tau_s)`` the commit of step ``k`` was certified at (eq. 18).
+    proposal_source : (n,) str ndarray
+        ``"fresh"`` (a proposal for this slot arrived in time), ``"held"`` (the last
+        proposal held), ``"backup_policy"`` (the fast backup policy), ``"inline"`` (paper
+        mode: the nominal ran in the fast stage).
+    proposal_age : (n,) int ndarray
+        Slots between the instant the filtered proposal's computation started and the slot
+        it was used for (``-1`` when none had arrived yet).
+    u_nominal, u_committed : (n, n_u) ndarray
+        The filtered proposal and the shield's answer.
+    shield_active, certified : (n,) bool ndarray
+        The shield modified the proposal; the answer was certified
+        (``psi_r >= margin - tol`` at ``x_predicted``).
+    psi : (n,) ndarray
+        ``min_i psi_r^i(x_predicted, u_committed)``.
+    fast_latency : (n,) ndarray
+        Measured wall time of the fast stage (predict, filter, backup chain), seconds.
+    fast_duration : (n,) ndarray
+        The duration that timed the commit (simulated on the virtual clock when a fast
+        compute time was given, else the measured one; paper mode adds the nominal's).
+    fast_overrun : (n,) bool ndarray
+        The commit came after its slot's release time and was refused.
+    nominal_start_instant, nominal_slot : (m,) int ndarray
+        Per nominal computation: the instant it started and the slot it was for.
+    nominal_started, nominal_finished : (m,) ndarray
+        Clock times relative to the start (``inf``: not finished when the run ended).
+    nominal_status : (m,) str ndarray
+        ``"on_time"``, ``"late"`` (arrived after its slot's fast stage ran), ``"failed"``
+        (raised or returned an invalid input), ``"unfinished"``.
+    nominal_errors : tuple of str
+        The first few failure messages.
+    """
+
+    period: float
+    tau_s: int
+    tau_h: int
+    mode: str
+    executor: str
+    clock: str
+    backup_chain: int
+    margin: float
+    time: FloatArray
+    lateness: FloatArray
+    states: FloatArray
+    h: FloatArray
+    applied: FloatArray
+    applied_source: NDArray[np.str_]
+    applied_certified: NDArray[np.bool_]
+    target_slot: NDArray[np.int64]
+    x_predicted: FloatArray
+    proposal_source: NDArray[np.str_]
+    proposal_age: NDArray[np.int64]
+    u_nominal: FloatArray
+    u_committed: FloatArray
+    shield_active: NDArray[np.bool_]
+    certified: NDArray[np.bool_]
+    psi: FloatArray
+    fast_latency: FloatArray
+    fast_duration: FloatArray
+    fast_overrun: NDArray[np.bool_]
+    nominal_start_instant: NDArray[np.int64]
+    nominal_slot: NDArray[np.int64]
+    nominal_started: FloatArray
+    nominal_finished: FloatArray
+    nominal_status: NDArray[np.str_]
+    nominal_errors: tuple[str, ...] = field(default=())
+
+    @property
+    def steps(self) -> int:
+        """Sampling instants run."""
+        return int(self.time.size)
+
+    @property
+    def nominal_latency(self) -> FloatArray:
+        """Latencies of the nominal computations that finished (seconds)."""
+        done = np.isfinite(self.nominal_finished)
+        return self.nominal_finished[done] - self.nominal_started[done]
+
+    @property
+    def deadline_misses(self) -> int:
+        """Nominal computations that missed their slot: arrived late, or were still
+        running when their slot's fast stage ran."""
+        deadline_passed = self.nominal_slot - self.tau_s < self.steps
+        unfinished = (self.nominal_status == "unfinished") & deadline_passed
+        return int(np.sum(self.nominal_status == "late") + np.sum(unfinished))
+
+    @property
+    def safe(self) -> bool:
+        """Every measured state had ``h >= 0``."""
+        return bool(np.all(self.h >= 0.0))
+
+    def summary(self) -> dict[str, Any]:
+        """The run in numbers (JSON-ready)."""
+        n_comp = int(self.nominal_status.size)
+        deadline_passed = int(np.sum(self.nominal_slot - self.tau_s < self.steps))
+        released = self.applied_source
+        return _jsonable({
+            "steps": self.steps,
+            "safe": self.safe,
+            "min_h": float(self.h.min()),
+            "uncertified_steps": int(np.sum(~self.applied_certified)),
+            "uncertified_commits": int(np.sum(~self.certified)),
+            "deadline_misses": self.deadline_misses,
+            "deadline_miss_rate": self.deadline_misses / deadline_passed if deadline_passed
+            else 0.0,
+            "fallback_steps": int(np.sum(self.proposal_source != "fresh")
+                                  - np.sum(self.proposal_source == "inline")),
+            "fast_overruns": int(np.sum(self.fast_overrun)),
+            "backup_releases": int(np.sum(released == "backup")),
+            "held_releases": int(np.sum(released == "held")),
+            "shield_active_steps": int(np.sum(self.shield_active)),
+            "nominal_computations": n_comp,
+            "nominal_failures": int(np.sum(self.nominal_status == "failed")),
+            "nominal_latency": _stats(self.nominal_latency),
+            "shield_latency": _stats(self.fast_latency),
+            "max_lateness": float(self.lateness.max()) if self.steps else 0.0,
+            "proposal_age": {"mean": float(self.proposal_age[self.proposal_age >= 0].mean())
+                             if np.any(self.proposal_age >= 0) else None,
+                             "max": int(self.proposal_age.max()) if self.steps else None},
+            "tau_h": self.tau_h,
+            "tau_s": self.tau_s,
+            "mode": self.mode,
+            "executor": self.executor,
+            "clock": self.clock,
+            "period": self.period,
+            "backup_chain": self.backup_chain,
+            "nominal_errors": list(self.nominal_errors),
+        })
+
+    _STEP_FIELDS = ("time", "lateness", "applied_source", "applied_certified", "target_slot",
+                    "proposal_source", "proposal_age", "shield_active", "certified", "psi",
+                    "fast_latency", "fast_duration", "fast_overrun")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Summary, per-step series and per-computation records (JSON-ready)."""
+        steps = {name: getattr(self, name) for name in self._STEP_FIELDS}
+        steps.update(states=self.states, h=self.h, applied=self.applied,
+                     x_predicted=self.x_predicted, u_nominal=self.u_nominal,
+                     u_committed=self.u_committed)
+        nominal = {"start_instant": self.nominal_start_instant, "slot": self.nominal_slot,
+                   "started": self.nominal_started, "finished": self.nominal_finished,
+                   "status": self.nominal_status}
+        return _jsonable({"summary": self.summary(), "steps": steps, "nominal": nominal})
+
+    def to_json(self, path: str | Path) -> Path:
+        """Write :meth:`to_dict` as JSON (``inf``/``nan`` as ``null``)."""
+        p = Path(path)
+        p.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        return p
+
+    def to_csv(self, path: str | Path) -> Path:
+        """Write one row per step (vectors as ``name_0, name_1, ...`` columns)."""
+        p = Path(path)
+        n = self.steps
+        cols: dict[str, Any] = {"k": np.arange(n)}
+        for name in self._STEP_FIELDS:
+            cols[name] = getattr(self, name)
+        cols["h"] = self.h[:n]
+        for name, arr in (("x", self.states[:n]), ("u", self.applied),
+                          ("x_predicted", self.x_predicted), ("u_nominal", self.u_nominal),
+                          ("u_committed", self.u_committed)):
+            for i in range(arr.shape[1]):
+                cols[f"{name}_{i}"] = arr[:, i]
+        with p.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(cols)
+            for k in range(n):
+                w.writerow([_jsonable(col[k]) for col in cols.values()])
+        return p
