@@ -49,7 +49,7 @@ from ..system import DiscreteSystem
 from .actuator import ActuatorBuffer
 from .clock import Clock, RealClock, VirtualClock
 from .plant import Plant
-from .stages import EXECUTORS, NominalOutcome, make_stage
+from .stages import EXECUTORS, make_stage, validated_plan
 from .telemetry import Telemetry
 from .timing import ComputeTime, Never
 
@@ -308,9 +308,14 @@ class Runtime:
 
         # Step 2: chained-permissive inputs for slots 0 .. tau_s - 1 and their backups
         init_nominal = self.fallback if self.fallback is not None else self.nominal
+        def first_input(x: FloatArray) -> FloatArray:
+            plan, err = validated_plan(init_nominal(x.copy()), n_u, x)
+            if plan is None:
+                raise InvalidInputError(f"Step 2: the nominal's output at {x.tolist()}: {err}")
+            return plan[0]
+
         init = initial_inputs(
-            system, self.barriers, self.filter,
-            lambda x: self._validated_nominal(init_nominal, x, "nominal(x)"), x0, tau_s + L,
+            system, self.barriers, self.filter, first_input, x0, tau_s + L,
             allow_uncertified=self.shield.on_infeasible == "best_effort")
         buffer = ActuatorBuffer(n_u)
         buffer.load_initial(init.inputs[:tau_s], certified=init.certified,
@@ -343,7 +348,9 @@ class Runtime:
         overrun = np.zeros(steps, dtype=bool)
         comps: dict[int, list[Any]] = {}  # start_instant -> [slot, started, finished, status]
         errors: list[str] = []
-        received: dict[int, NominalOutcome] = {}  # slot -> freshest arrived proposal
+        # slot -> (start instant, input, index in its plan) of the freshest arrived proposal
+        received: dict[int, tuple[int, FloatArray, int]] = {}
+        given: dict[int, FloatArray] = {}  # slot -> state given to its latest computation
 
         bar = None
         if progress:
@@ -373,18 +380,21 @@ class Runtime:
                     for o in stage.poll(now):
                         rec = comps[o.start_instant]
                         rec[2] = o.finished
-                        if o.u is None:
+                        if o.plan is None:
                             rec[3] = "failed"
                             if len(errors) < 10:
                                 errors.append(f"instant {o.start_instant}: {o.error}")
                             continue
                         rec[3] = "on_time" if o.slot - tau_s >= k else "late"
                         if o.start_instant > last_age_start:
-                            last_proposal, last_age_start = o.u, o.start_instant
-                        if o.slot - tau_s >= k:
-                            old = received.get(o.slot)
-                            if old is None or o.start_instant > old.start_instant:
-                                received[o.slot] = o
+                            last_proposal, last_age_start = o.plan[0], o.start_instant
+                        for i in range(o.plan.shape[0]):
+                            s_i = o.slot + i
+                            if s_i < k + tau_s:
+                                continue  # that slot's fast stage has run
+                            old = received.get(s_i)
+                            if old is None or o.start_instant > old[0]:
+                                received[s_i] = (o.start_instant, o.plan[i], i)
 
                 # fast stage
                 f0 = perf()
@@ -398,7 +408,10 @@ class Runtime:
                 if paper:
                     n0 = perf()
                     try:
-                        uh = self._validated_nominal(self.nominal, xh, "nominal(x)")
+                        plan_k, err = validated_plan(self.nominal(xh.copy()), n_u, xh)
+                        if plan_k is None:
+                            raise InvalidInputError(err)
+                        uh = plan_k[0]
                         src = "inline"
                         age = 0
                     except Exception as exc:
@@ -409,8 +422,8 @@ class Runtime:
                     extra = (measured_nominal if cfg.nominal_compute_time is None
                              else cfg.nominal_compute_time.sample(inline_rng))
                     last_proposal = uh
-                elif prop is not None and prop.u is not None:
-                    uh, src, age = prop.u, "fresh", j - prop.start_instant
+                elif prop is not None:
+                    uh, src, age = prop[1], ("fresh" if prop[2] == 0 else "plan"), j - prop[0]
                 elif self.fallback is not None:
                     uh = self._validated_nominal(self.fallback, xh, "fallback(x)")
                     src, age = "backup_policy", 0
@@ -446,12 +459,23 @@ class Runtime:
                     target = j + tau_h
                     z = xh
                     for s in range(j, target):
-                        got = received.get(s)
-                        u_s = (got.u if (got is not None and got.u is not None)
-                               else buffer.planned(s))
+                        # slot j is committed. Later slots: a proposal already received;
+                        # else the fast backup policy's guess of the in-flight computation
+                        # for the slot (at the state that computation was given) or, with
+                        # none in flight, at the predicted state; else what the buffer holds
+                        got = received.get(s) if s > j else None
+                        if got is not None:
+                            u_s = got[1]
+                        elif s > j and self.fallback is not None:
+                            u_s = self._validated_nominal(
+                                self.fallback, given.get(s, z), "fallback(x)")
+                        else:
+                            u_s = buffer.planned(s)
                         z = self._step_model(z, u_s)
                     started = clock.now()
                     comps[k] = [target, started, math.inf, "unfinished"]
+                    given[target] = z
+                    given.pop(j, None)
                     stage.submit(z, target, k, started)
                 if bar is not None:
                     bar.update(1)
@@ -471,7 +495,8 @@ class Runtime:
             period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode, executor=cfg.executor,
             clock="virtual" if clock.virtual else "real", backup_chain=L,
             margin=float(self.shield.margin),
-            time=np.arange(n, dtype=np.float64) * T, lateness=lateness[:n], states=states[:n + 1], h=h,
+            time=np.arange(n, dtype=np.float64) * T, lateness=lateness[:n],
+            states=states[:n + 1], h=h,
             applied=applied[:n], applied_source=applied_source[:n].astype(str),
             applied_certified=applied_certified[:n],
             target_slot=np.arange(n, dtype=np.int64) + tau_s, x_predicted=x_pred[:n],

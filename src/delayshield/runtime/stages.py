@@ -53,18 +53,25 @@ class NominalOutcome:
         The sampling instant the computation started at.
     started, finished : float
         Clock times (seconds).
-    u : (n_u,) ndarray or None
-        The proposal; None when the nominal raised or returned an invalid input.
+    plan : (N, n_u) ndarray or None
+        The proposal for slots ``slot, ..., slot + N - 1`` (``N = 1`` for a nominal that
+        returns one input; an MPC may return its whole plan); None when the nominal raised
+        or returned an invalid input.
     error : str or None
-        What went wrong (one line), when ``u`` is None.
+        What went wrong (one line), when ``plan`` is None.
     """
 
     slot: int
     start_instant: int
     started: float
     finished: float
-    u: FloatArray | None
+    plan: FloatArray | None
     error: str | None = None
+
+    @property
+    def u(self) -> FloatArray | None:
+        """The proposal for ``slot`` (the plan's first input)."""
+        return None if self.plan is None else self.plan[0]
 
     @property
     def latency(self) -> float:
@@ -73,6 +80,22 @@ class NominalOutcome:
 
 def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+
+
+def validated_plan(raw: Any, n_u: int, x: FloatArray) -> tuple[FloatArray | None, str | None]:
+    """A nominal's output as an ``(N, n_u)`` plan: one input (``(n_u,)``) or ``(N, n_u)``
+    inputs for successive slots; ``(None, message)`` when it is not valid."""
+    try:
+        if isinstance(raw, np.ndarray) and raw.ndim == 2 and raw.shape[0] > 1:
+            plan = np.array(raw, dtype=float)
+            if plan.shape[1] != n_u or not np.all(np.isfinite(plan)):
+                raise InvalidInputError(
+                    f"a nominal plan must be a finite (N, {n_u}) array, got shape {plan.shape}"
+                    + ("" if plan.shape[1] != n_u else " with non-finite entries"))
+            return plan, None
+        return as_nominal_output(raw, n_u, state=x).reshape(1, n_u), None
+    except Exception as exc:  # a wrong output is an outcome, not a crash of the loop
+        return None, _one_line(exc)
 
 
 class NominalStage:
@@ -105,10 +128,7 @@ class NominalStage:
         """Stop the workers (a computation still running is abandoned)."""
 
     def _validated(self, raw: Any, x: FloatArray) -> tuple[FloatArray | None, str | None]:
-        try:
-            return as_nominal_output(raw, self.n_u, state=x), None
-        except Exception as exc:  # a wrong output is an outcome, not a crash of the loop
-            return None, _one_line(exc)
+        return validated_plan(raw, self.n_u, x)
 
 
 class _SimulatedStage(NominalStage):

@@ -65,7 +65,8 @@ class Telemetry:
     x_predicted : (n, n_x) ndarray
         ``xhat(k + tau_s)`` the commit of step ``k`` was certified at (eq. 18).
     proposal_source : (n,) str ndarray
-        ``"fresh"`` (a proposal for this slot arrived in time), ``"held"`` (the last
+        ``"fresh"`` (a proposal for this slot arrived in time), ``"plan"`` (a later entry of
+        an earlier computation's plan), ``"held"`` (the last
         proposal held), ``"backup_policy"`` (the fast backup policy), ``"inline"`` (paper
         mode: the nominal ran in the fast stage).
     proposal_age : (n,) int ndarray
@@ -168,8 +169,8 @@ class Telemetry:
             "deadline_misses": self.deadline_misses,
             "deadline_miss_rate": self.deadline_misses / deadline_passed if deadline_passed
             else 0.0,
-            "fallback_steps": int(np.sum(self.proposal_source != "fresh")
-                                  - np.sum(self.proposal_source == "inline")),
+            "fallback_steps": int(np.sum(~np.isin(self.proposal_source,
+                                                  ("fresh", "plan", "inline")))),
             "fast_overruns": int(np.sum(self.fast_overrun)),
             "backup_releases": int(np.sum(released == "backup")),
             "held_releases": int(np.sum(released == "held")),

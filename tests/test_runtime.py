@@ -1,0 +1,471 @@
+"""The two-stage runtime on the virtual clock: certification, causality, timing faults.
+
+Every test runs on :class:`~delayshield.runtime.VirtualClock` with simulated compute times,
+so the runs are deterministic; the real clock has one short smoke test at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from delayshield import SafeController, Shield, simulate
+from delayshield.errors import InvalidInputError, ShieldInfeasible, UnsafeInitialStateError
+from delayshield.runtime import (
+    ActuatorBuffer,
+    Fixed,
+    GymPlant,
+    LogNormal,
+    Never,
+    Overrunning,
+    Pareto,
+    RealClock,
+    Runtime,
+    RuntimeConfig,
+    SimulatedPlant,
+    Uniform,
+    VirtualClock,
+    parse_compute_time,
+)
+from delayshield.systems import unicycle
+
+T = 0.05
+STEPS = 600
+
+
+def virtual(**kw):
+    kw.setdefault("fast_compute_time", Fixed(0.0))
+    return RuntimeConfig(period=T, executor="simulated", **kw)
+
+
+def run(system, barrier, config, *, plant_system=None, steps=STEPS, x0=unicycle.X0,
+        nominal=unicycle.nominal, **kw):
+    rt = Runtime(system, barrier, nominal, config, **kw)
+    return rt.run(SimulatedPlant(plant_system or system, x0), steps)
+
+
+def assert_certified_at_true_states(tel, barrier, tol=1e-9):
+    """Exact model: each committed input is permissive at the state the plant is really in
+    when the input is applied, and every release is certified."""
+    n = tel.steps
+    assert tel.applied_certified.all()
+    assert (tel.applied_source != "held").all()
+    for k in range(n - tel.tau_s):
+        j = k + tel.tau_s
+        np.testing.assert_allclose(tel.x_predicted[k], tel.states[j], atol=1e-12)
+        if tel.applied_source[j] == "committed":
+            np.testing.assert_array_equal(tel.applied[j], tel.u_committed[k])
+            psi = barrier.psi(barrier.relative_degree, tel.states[j], tel.applied[j])
+            assert psi >= tel.margin - tol, (k, psi)
+
+
+# ---------------------------------------------------------------------------- reference runs
+
+@pytest.mark.parametrize("tau", [1, 2, 3])
+def test_paper_mode_reproduces_the_paper_controller(unicycle_system, unicycle_barrier, tau):
+    """tau_s = tau_h = tau, nominal inside the fast stage: the paper's loop, step for step."""
+    cfg = RuntimeConfig.paper(T, tau, executor="simulated", nominal_compute_time=Fixed(0.0),
+                              fast_compute_time=Fixed(0.0))
+    tel = run(unicycle_system, unicycle_barrier, cfg)
+    ref = simulate(unicycle_system, SafeController(unicycle_system, unicycle_barrier,
+                                                   unicycle.nominal, delay=tau),
+                   unicycle.X0, STEPS, tau)
+    np.testing.assert_allclose(tel.states, ref.states, atol=1e-12)
+    assert tel.summary()["shield_active_steps"] == int(np.sum(ref.shield_active)) == 56
+    assert tel.tau_s == tel.tau_h == tau and (tel.proposal_source == "inline").all()
+
+
+@pytest.mark.parametrize(("tau_h", "compute", "guess"), [
+    (1, 0.04, False), (2, 0.09, False), (4, 0.19, True), (8, 0.39, True)])
+def test_slow_nominal_every_commit_certified_at_the_true_state(
+        unicycle_system, unicycle_barrier, tau_h, compute, guess):
+    cfg = virtual(nominal_delay=tau_h, workers=tau_h, nominal_compute_time=Fixed(compute))
+    tel = run(unicycle_system, unicycle_barrier, cfg,
+              fallback=unicycle.nominal if guess else None)
+    s = tel.summary()
+    assert s["safe"] and s["uncertified_steps"] == 0 and s["deadline_misses"] == 0
+    assert s["min_h"] >= 0.0 and s["shield_active_steps"] > 20  # it meets the obstacle
+    # with a worker per period, a fresh proposal reaches every slot after the first tau_h
+    assert s["fallback_steps"] == tau_h
+    assert (tel.proposal_age[tau_h:] == 1 + tau_h).all()
+    assert_certified_at_true_states(tel, unicycle_barrier)
+    assert unicycle.make_scenario().task_met(tel.states)
+
+
+def test_in_flight_inputs_unknown_degrade_performance_not_safety(
+        unicycle_system, unicycle_barrier):
+    """tau_h = 4 with the paper's high-gain H and no guess of the in-flight inputs (the
+    slow stage's prediction holds the last committed input over them): the loop spins, it
+    never completes the task, but it stays safe and certified."""
+    cfg = virtual(nominal_delay=4, workers=4, nominal_compute_time=Fixed(0.19))
+    tel = run(unicycle_system, unicycle_barrier, cfg)
+    assert not unicycle.make_scenario().task_met(tel.states)
+    assert tel.safe and tel.summary()["uncertified_steps"] == 0
+    assert_certified_at_true_states(tel, unicycle_barrier)
+
+
+def test_a_nominal_that_returns_plans(unicycle_system, unicycle_barrier):
+    """One worker, tau_h = 3: each computation returns H along its model roll-out for the
+    next 3 slots, so the plan's tail covers the slots between computations."""
+    def planner(x):
+        z, plan = x.copy(), []
+        for _ in range(3):
+            u = unicycle.nominal(z)
+            plan.append(u)
+            z = unicycle_system.step(z, u)
+        return np.array(plan)
+
+    cfg = virtual(nominal_delay=3, nominal_compute_time=Fixed(0.14))
+    tel = run(unicycle_system, unicycle_barrier, cfg, nominal=planner)
+    s = tel.summary()
+    assert s["fallback_steps"] == 3  # only before the first plan arrives
+    assert set(tel.proposal_source[3:]) == {"fresh", "plan"}
+    assert np.sum(tel.proposal_source == "plan") == 2 * np.sum(tel.proposal_source == "fresh")
+    assert s["safe"] and s["uncertified_steps"] == 0
+    assert unicycle.make_scenario().task_met(tel.states)
+    assert_certified_at_true_states(tel, unicycle_barrier)
+
+
+def test_one_worker_slow_nominal_holds_between_proposals(unicycle_system, unicycle_barrier):
+    cfg = virtual(nominal_delay=3, nominal_compute_time=Fixed(0.12))
+    tel = run(unicycle_system, unicycle_barrier, cfg)
+    s = tel.summary()
+    # one computation per 3 instants (busy until its outcome is collected)
+    assert s["nominal_computations"] == STEPS // 3
+    assert s["fallback_steps"] == STEPS - (STEPS // 3 - 1)
+    assert s["safe"] and s["uncertified_steps"] == 0
+    assert_certified_at_true_states(tel, unicycle_barrier)
+
+
+# ------------------------------------------------------------------------------ jitter, faults
+
+@pytest.mark.parametrize("compute", [
+    Uniform(0.01, 0.1),
+    LogNormal(0.04, 0.6),
+    Overrunning(Fixed(0.04), 0.2, Pareto(0.0, 0.05, 1.5)),
+])
+def test_jitter_and_overruns_stay_certified(unicycle_system, unicycle_barrier, compute):
+    cfg = virtual(nominal_delay=1, workers=2, nominal_compute_time=compute, seed=7)
+    tel = run(unicycle_system, unicycle_barrier, cfg)
+    s = tel.summary()
+    assert s["deadline_misses"] > 0 and s["fallback_steps"] > s["deadline_misses"] // 2
+    assert s["safe"] and s["uncertified_steps"] == 0 and s["uncertified_commits"] == 0
+    assert_certified_at_true_states(tel, unicycle_barrier)
+    late = tel.nominal_status == "late"
+    lat = tel.nominal_finished - tel.nominal_started
+    # a proposal is late exactly when it finished after its slot's fast stage ran
+    deadline = (tel.nominal_slot - tel.tau_s) * T
+    np.testing.assert_array_equal(late, (tel.nominal_finished > deadline + 1e-12)
+                                  & np.isfinite(lat))
+
+
+def test_seeded_runs_are_reproducible(unicycle_system, unicycle_barrier):
+    cfg = virtual(nominal_delay=1, nominal_compute_time=LogNormal(0.04, 0.8), seed=11)
+    a = run(unicycle_system, unicycle_barrier, cfg, steps=200)
+    b = run(unicycle_system, unicycle_barrier, cfg, steps=200)
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.nominal_finished, b.nominal_finished)
+
+
+def test_nominal_that_never_answers(unicycle_system, unicycle_barrier):
+    cfg = virtual(nominal_delay=2, nominal_compute_time=Never())
+    tel = run(unicycle_system, unicycle_barrier, cfg, steps=300)
+    s = tel.summary()
+    assert s["nominal_computations"] == 1 and tel.nominal_status.tolist() == ["unfinished"]
+    assert s["deadline_misses"] == 1 and s["fallback_steps"] == 300
+    assert s["safe"] and s["uncertified_steps"] == 0
+    assert_certified_at_true_states(tel, unicycle_barrier)
+
+
+def test_nominal_never_answers_with_a_backup_policy(unicycle_system, unicycle_barrier):
+    """The fast backup policy (here the paper's H itself) takes over."""
+    cfg = virtual(nominal_delay=2, nominal_compute_time=Never())
+    tel = run(unicycle_system, unicycle_barrier, cfg, fallback=unicycle.nominal)
+    assert (tel.proposal_source == "backup_policy").all()
+    assert tel.safe and unicycle.make_scenario().task_met(tel.states)
+
+
+def test_nominal_that_raises_or_returns_garbage(unicycle_system, unicycle_barrier):
+    calls = {"n": 0}
+
+    def flaky(x):
+        calls["n"] += 1
+        if calls["n"] % 3 == 0:
+            raise RuntimeError("solver diverged")
+        if calls["n"] % 5 == 0:
+            return np.array([np.nan])
+        return unicycle.nominal(x)
+
+    cfg = virtual(nominal_delay=1, workers=2, nominal_compute_time=Fixed(0.03))
+    tel = run(unicycle_system, unicycle_barrier, cfg, nominal=flaky)
+    s = tel.summary()
+    assert s["nominal_failures"] > 100
+    assert any("solver diverged" in e for e in s["nominal_errors"])
+    assert any("finite" in e for e in s["nominal_errors"])
+    assert s["safe"] and s["uncertified_steps"] == 0
+    assert_certified_at_true_states(tel, unicycle_barrier)
+
+
+# ------------------------------------------------------------------------ fast-stage overruns
+
+def test_fast_stage_overruns_release_certified_backups(unicycle_system, unicycle_barrier):
+    cfg = virtual(nominal_delay=1, nominal_compute_time=Fixed(0.04), backup_chain=3,
+                  fast_compute_time=Overrunning(Fixed(1e-4), 0.15, Fixed(0.06)), seed=5)
+    tel = run(unicycle_system, unicycle_barrier, cfg)
+    s = tel.summary()
+    assert s["fast_overruns"] > 40
+    # every refused commit's slot released the backup chained for it, certified
+    assert s["backup_releases"] == s["fast_overruns"] and s["held_releases"] == 0
+    assert s["uncertified_steps"] == 0 and s["safe"]
+    refused = np.flatnonzero(tel.fast_overrun) + tel.tau_s
+    refused = refused[refused < tel.steps]
+    assert (tel.applied_source[refused] == "backup").all()
+    assert tel.applied_certified[refused].all()
+    for j in refused:  # the backup is permissive at the state it is applied in
+        assert unicycle_barrier.psi(2, tel.states[j], tel.applied[j]) >= -1e-9
+
+
+def test_fast_stage_overruns_without_a_chain_are_flagged(unicycle_system, unicycle_barrier):
+    cfg = virtual(nominal_delay=1, nominal_compute_time=Fixed(0.04), backup_chain=0,
+                  fast_compute_time=Overrunning(Fixed(1e-4), 0.1, Fixed(0.06)), seed=5)
+    tel = run(unicycle_system, unicycle_barrier, cfg)
+    s = tel.summary()
+    assert s["fast_overruns"] > 20 and s["backup_releases"] == 0
+    assert s["held_releases"] == s["fast_overruns"] == s["uncertified_steps"]
+    held = tel.applied_source == "held"
+    assert not tel.applied_certified[held].any()  # never reported as certified
+
+
+def test_loop_that_falls_behind(unicycle_system, unicycle_barrier):
+    """A fast stage slower than the period: every commit is late; Step 2's backups run out,
+    then the actuator holds, flagged."""
+    cfg = virtual(nominal_delay=1, nominal_compute_time=Fixed(0.04), backup_chain=2,
+                  fast_compute_time=Fixed(0.07))
+    tel = run(unicycle_system, unicycle_barrier, cfg, steps=50)
+    assert tel.fast_overrun.all()
+    assert tel.applied_source[:1].tolist() == ["initial"]
+    assert tel.applied_source[1:3].tolist() == ["backup", "backup"]
+    assert (tel.applied_source[3:] == "held").all() and tel.summary()["uncertified_steps"] == 47
+    assert tel.lateness[-1] == pytest.approx(49 * 0.02)
+
+
+# ---------------------------------------------------------------------------- infeasibility
+
+def _bounded():
+    system = unicycle.make_system(max_turn_rate=1.0)
+    return system, unicycle.make_barrier(system)
+
+
+def test_infeasible_shield_raises():
+    system, barrier = _bounded()
+    cfg = virtual(nominal_compute_time=Fixed(0.04))
+    with pytest.raises(ShieldInfeasible):
+        run(system, barrier, cfg, x0=[-2.0, 0.0, 0.0], steps=100)
+
+
+def test_infeasible_best_effort_is_flagged():
+    system, barrier = _bounded()
+    cfg = virtual(nominal_compute_time=Fixed(0.04))
+    tel = run(system, barrier, cfg, x0=[-2.0, 0.0, 0.0], steps=100,
+              shield=Shield(barrier, on_infeasible="best_effort"))
+    s = tel.summary()
+    assert not s["safe"] and s["uncertified_commits"] > 0
+    assert s["uncertified_steps"] == s["uncertified_commits"]
+    bad = ~tel.certified
+    assert (tel.psi[bad] < 0).all()  # flagged exactly where psi_r < margin
+
+
+# ---------------------------------------------------------------------------------- Step 2
+
+def test_step2_fills_the_first_slots(unicycle_system, unicycle_barrier):
+    cfg = virtual(shield_delay=3, nominal_delay=2, workers=2, nominal_compute_time=Fixed(0.09))
+    tel = run(unicycle_system, unicycle_barrier, cfg)
+    assert tel.applied_source[:3].tolist() == ["initial"] * 3
+    assert tel.safe and tel.summary()["uncertified_steps"] == 0
+    assert_certified_at_true_states(tel, unicycle_barrier)
+    # the initial inputs are chained-permissive: each is permissive at its true state
+    for k in range(3):
+        assert unicycle_barrier.psi(2, tel.states[k], tel.applied[k]) >= -1e-12
+
+
+def test_unsafe_initial_state(unicycle_system, unicycle_barrier):
+    with pytest.raises(UnsafeInitialStateError):
+        run(unicycle_system, unicycle_barrier, virtual(nominal_compute_time=Fixed(0.01)),
+            x0=[0.5, 0.0, 0.0], steps=5)
+
+
+# ---------------------------------------------------------------------------------- causality
+
+def test_a_computation_sees_only_what_was_committed_when_it_started(
+        unicycle_system, unicycle_barrier):
+    """Change the nominal's m-th output: every computation that started before that output
+    arrived gets exactly the same predicted state."""
+    seen: dict[str, list[np.ndarray]] = {"a": [], "b": []}
+    m = 40
+
+    def nominal_for(key):
+        def nominal(x):
+            seen[key].append(x.copy())
+            u = unicycle.nominal(x)
+            return u + 3.0 if (key == "b" and len(seen[key]) == m) else u
+        return nominal
+
+    cfg = virtual(nominal_delay=3, workers=3, nominal_compute_time=Fixed(0.14))
+    ta = run(unicycle_system, unicycle_barrier, cfg, nominal=nominal_for("a"), steps=120)
+    run(unicycle_system, unicycle_barrier, cfg, nominal=nominal_for("b"), steps=120)
+    # computation m - 1 (0-based) started at instant m - 1 and arrives at instant m - 1 + 3
+    first_affected = m - 1 + 3
+    assert ta.nominal_start_instant[m - 1] == m - 1
+    starts = ta.nominal_start_instant
+    for i, k in enumerate(starts):
+        if k <= first_affected - 1:
+            np.testing.assert_array_equal(seen["a"][i], seen["b"][i])
+    assert not np.array_equal(seen["a"][first_affected + 1], seen["b"][first_affected + 1])
+
+
+# ---------------------------------------------------------------------------- model mismatch
+
+def test_mismatch_short_shield_horizon_beats_the_worst_case_delay(unicycle_system,
+                                                                  unicycle_barrier):
+    """Plant speed +10 %: the runtime predicts over tau_s = 1 step, the paper's controller
+    set to the nominal's worst case over 5; the longer prediction errs more."""
+    plant = unicycle.make_system(V=1.1)
+    rt = run(unicycle_system, unicycle_barrier,
+             virtual(nominal_delay=4, workers=4, nominal_compute_time=Fixed(0.19)),
+             plant_system=plant)
+    paper = run(unicycle_system, unicycle_barrier,
+                RuntimeConfig.paper(T, 5, executor="simulated",
+                                    nominal_compute_time=Fixed(0.0),
+                                    fast_compute_time=Fixed(0.0)), plant_system=plant)
+    err_rt = np.abs(rt.x_predicted[:-1] - rt.states[1:-1]).max()
+    err_paper = np.abs(paper.x_predicted[:-5] - paper.states[5:-1]).max()
+    assert 0 < err_rt < err_paper / 3
+    assert rt.summary()["min_h"] > paper.summary()["min_h"]
+    assert paper.summary()["min_h"] < 0  # the worst-case delay's long prediction violates
+    assert rt.summary()["uncertified_steps"] == 0  # certified at the predicted states
+
+
+def test_disturbed_plant(unicycle_system, unicycle_barrier):
+    def push(k, x, u, rng):
+        return rng.normal(0.0, 1e-3, 3)
+
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal,
+                 virtual(nominal_compute_time=Fixed(0.04)), shield=Shield(unicycle_barrier,
+                                                                          margin=0.01))
+    tel = rt.run(SimulatedPlant(unicycle_system, unicycle.X0, disturbance=push, seed=1), 600)
+    assert tel.safe and tel.summary()["uncertified_steps"] == 0
+
+
+# ---------------------------------------------------------------------- actuator, telemetry
+
+def test_actuator_buffer_rules():
+    buf = ActuatorBuffer(1)
+    buf.load_initial([[0.1], [0.2]], certified=True, backups=[([0.3], True)])
+    assert buf.planned(3).tolist() == [0.3]  # held from the backup of slot 2
+    assert not buf.commit(2, [9.0], certified=True, at=1.0, deadline=0.5,
+                          backups=[([9.0], True)])
+    assert buf.planned(2).tolist() == [0.3]  # a refused commit and its chain are dropped
+    assert buf.commit(3, [0.4], certified=True, at=0.0, deadline=0.5)
+    with pytest.raises(InvalidInputError, match="already committed"):
+        buf.commit(3, [0.5], certified=True, at=0.0, deadline=0.5)
+    with pytest.raises(InvalidInputError, match="next"):
+        buf.release(1)
+    got = [buf.release(k) for k in range(5)]
+    assert [r.source for r in got] == ["initial", "initial", "backup", "committed", "held"]
+    assert [r.certified for r in got] == [True, True, True, True, False]
+    with pytest.raises(InvalidInputError, match="already released"):
+        buf.commit(2, [0.0], certified=True, at=0.0, deadline=1.0)
+    with pytest.raises(InvalidInputError, match="finite"):
+        buf.commit(9, [np.inf], certified=True, at=0.0, deadline=1.0)
+
+
+def test_telemetry_exports(tmp_path, unicycle_system, unicycle_barrier):
+    cfg = virtual(nominal_delay=1, nominal_compute_time=Overrunning(Fixed(0.04), 0.2,
+                                                                     Fixed(0.05)), seed=2)
+    tel = run(unicycle_system, unicycle_barrier, cfg, steps=100)
+    data = json.loads(tel.to_json(tmp_path / "t.json").read_text())
+    s = data["summary"]
+    for key in ("steps", "safe", "min_h", "uncertified_steps", "deadline_misses",
+                "fallback_steps", "fast_overruns", "shield_active_steps", "tau_h", "tau_s"):
+        assert key in s
+    for key in ("p50", "p99", "max"):
+        assert s["nominal_latency"][key] > 0 and s["shield_latency"][key] > 0
+    assert s["nominal_latency"]["max"] == pytest.approx(0.09)
+    assert len(data["steps"]["psi"]) == 100 and len(data["steps"]["states"]) == 101
+    assert data["nominal"]["status"].count("late") == s["deadline_misses"]
+    rows = (tmp_path / "t.csv")
+    tel.to_csv(rows)
+    lines = rows.read_text().splitlines()
+    assert len(lines) == 101 and lines[0].startswith("k,time,lateness,")
+    assert "x_predicted_2" in lines[0]
+
+
+def test_gym_plant():
+    gym = pytest.importorskip("gymnasium")
+    import delayshield.gym  # noqa: F401  (registers the envs)
+
+    env = gym.make("delayshield/UnicycleObstacle-v0")
+    system = env.unwrapped.system
+    barrier = env.unwrapped.barrier
+    cfg = virtual(nominal_delay=1, nominal_compute_time=Fixed(0.04))
+    tel = Runtime(system, barrier, unicycle.nominal, cfg).run(GymPlant(env, seed=0), 200)
+    assert tel.steps == 200 and tel.safe
+    plant_h = [info["h"] for info in GymPlant(env, seed=0).infos]
+    assert plant_h[0] == pytest.approx(tel.h[0])
+
+
+# -------------------------------------------------------------------------------- validation
+
+@pytest.mark.parametrize("kw", [
+    {"period": 0.0}, {"period": math.nan}, {"shield_delay": 0}, {"shield_delay": 1.5},
+    {"shield_delay": True}, {"nominal_delay": 0}, {"backup_chain": -1}, {"workers": 0},
+    {"mode": "fast"}, {"executor": "gpu"},
+    {"executor": "thread", "nominal_compute_time": Fixed(0.01)},
+])
+def test_bad_config(kw):
+    base = {"period": T, "executor": "simulated"}
+    base.update(kw)
+    with pytest.raises(InvalidInputError):
+        RuntimeConfig(**base)
+
+
+def test_clock_must_match_the_executor(unicycle_system, unicycle_barrier):
+    with pytest.raises(InvalidInputError, match="virtual clock"):
+        Runtime(unicycle_system, unicycle_barrier, unicycle.nominal,
+                RuntimeConfig(period=T, executor="simulated"), clock=RealClock())
+    with pytest.raises(InvalidInputError, match="virtual clock"):
+        Runtime(unicycle_system, unicycle_barrier, unicycle.nominal,
+                RuntimeConfig(period=T, executor="thread"), clock=VirtualClock())
+
+
+@pytest.mark.parametrize(("text", "value"), [
+    ("fixed:0.02", Fixed(0.02)), ("uniform:0.01,0.03", Uniform(0.01, 0.03)),
+    ("lognormal:0.02,0.5", LogNormal(0.02, 0.5)), ("pareto:0.0,0.05,1.5", Pareto(0, 0.05, 1.5)),
+    ("overrun:0.04,0.1,0.05", Overrunning(Fixed(0.04), 0.1, Fixed(0.05))), ("never", Never()),
+])
+def test_parse_compute_time(text, value):
+    assert parse_compute_time(text) == value
+
+
+@pytest.mark.parametrize("text", ["fixed:-1", "uniform:0.2,0.1", "weibull:1", "fixed:",
+                                  "overrun:0.1,2,0.1", "pareto:0,1,0"])
+def test_parse_compute_time_refuses(text):
+    with pytest.raises(InvalidInputError):
+        parse_compute_time(text)
+
+
+# ------------------------------------------------------------------------- real clock (smoke)
+
+def test_real_clock_thread_executor_smoke(unicycle_system, unicycle_barrier):
+    """A short real-time run: no timing asserts, only safety and complete telemetry."""
+    cfg = RuntimeConfig(period=0.02, nominal_delay=2, executor="thread")
+    tel = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, cfg).run(
+        SimulatedPlant(unicycle_system, unicycle.X0), 30)
+    s = tel.summary()
+    assert tel.steps == 30 and s["clock"] == "real" and s["safe"]
+    assert s["nominal_computations"] > 0 and s["nominal_latency"]["count"] > 0
+    assert np.isfinite(tel.fast_latency).all() and (tel.lateness >= 0).all()
+    assert s["uncertified_steps"] == 0
