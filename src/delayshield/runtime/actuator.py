@@ -125,6 +125,14 @@ class ActuatorBuffer:
             self._backups[slot + i] = (self._vec(b), bool(cert))
         return True
 
+    def chain_backups(self, slot: int, backups: Sequence[tuple[object, bool]]) -> None:
+        """Add the certified backups chained from the accepted commit of ``slot`` (for
+        ``slot + 1, slot + 2, ...``; they replace the older chain's)."""
+        if self._slots.get(slot, (None, None, ""))[2] != "committed":
+            raise InvalidInputError(f"slot {slot} holds no accepted commit to chain from")
+        for i, (b, cert) in enumerate(backups, start=1):
+            self._backups[slot + i] = (self._vec(b), bool(cert))
+
     def planned(self, slot: int) -> FloatArray:
         """The input ``slot`` will release as things stand (committed, else backup, else the
         value held from the slot before)."""

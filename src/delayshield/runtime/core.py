@@ -345,6 +345,7 @@ class Runtime:
         psi = np.zeros(steps)
         fast_latency = np.zeros(steps)
         fast_duration = np.zeros(steps)
+        chain_latency = np.zeros(steps)
         overrun = np.zeros(steps, dtype=bool)
         comps: dict[int, list[Any]] = {}  # start_instant -> [slot, started, finished, status]
         errors: list[str] = []
@@ -376,6 +377,7 @@ class Runtime:
                 applied_certified[k] = rel.certified
 
                 # proposals that finished by now
+                f0 = perf()
                 if stage is not None:
                     for o in stage.poll(now):
                         rec = comps[o.start_instant]
@@ -397,7 +399,6 @@ class Runtime:
                                 received[s_i] = (o.start_instant, o.plan[i], i)
 
                 # fast stage
-                f0 = perf()
                 j = k + tau_s
                 plan[:n_u] = rel.u
                 for i in range(1, tau_s):
@@ -431,7 +432,6 @@ class Runtime:
                     uh, src = last_proposal, "held"
                     age = j - last_age_start if last_age_start >= 0 else -1
                 result = self.filter(xh, uh)
-                backups = self._chain(xh, result) if L else []
                 measured = perf() - f0
                 fast_latency[k] = measured
                 duration = (measured if cfg.fast_compute_time is None
@@ -441,8 +441,14 @@ class Runtime:
                     clock.advance(duration)  # type: ignore[attr-defined]
                 commit_at = clock.now()
                 ok = buffer.commit(j, result.u, certified=result.certified, at=commit_at,
-                                   deadline=t0 + j * T, backups=backups)
+                                   deadline=t0 + j * T)
                 overrun[k] = not ok
+                if ok and L:
+                    # the backup chain, in the slack after the commit (it is needed only
+                    # from slot j + 1 on)
+                    b0 = perf()
+                    buffer.chain_backups(j, self._chain(xh, result))
+                    chain_latency[k] = perf() - b0
                 x_pred[k] = xh
                 prop_source[k] = src
                 prop_age[k] = age
@@ -503,6 +509,7 @@ class Runtime:
             proposal_source=prop_source[:n].astype(str), proposal_age=prop_age[:n],
             u_nominal=u_nom[:n], u_committed=u_com[:n], shield_active=active[:n],
             certified=certified[:n], psi=psi[:n], fast_latency=fast_latency[:n],
+            chain_latency=chain_latency[:n],
             fast_duration=fast_duration[:n], fast_overrun=overrun[:n],
             nominal_start_instant=np.array(starts, dtype=np.int64),
             nominal_slot=np.array([comps[s][0] for s in starts], dtype=np.int64),

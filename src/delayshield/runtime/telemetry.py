@@ -80,7 +80,10 @@ class Telemetry:
     psi : (n,) ndarray
         ``min_i psi_r^i(x_predicted, u_committed)``.
     fast_latency : (n,) ndarray
-        Measured wall time of the fast stage (predict, filter, backup chain), seconds.
+        Measured wall time of the fast stage, from the release of slot ``k`` to the commit
+        of slot ``k + tau_s`` (collect proposals, predict, select, filter), seconds.
+    chain_latency : (n,) ndarray
+        Measured wall time of the backup chain, computed after the commit (seconds).
     fast_duration : (n,) ndarray
         The duration that timed the commit (simulated on the virtual clock when a fast
         compute time was given, else the measured one; paper mode adds the nominal's).
@@ -122,6 +125,7 @@ class Telemetry:
     certified: NDArray[np.bool_]
     psi: FloatArray
     fast_latency: FloatArray
+    chain_latency: FloatArray
     fast_duration: FloatArray
     fast_overrun: NDArray[np.bool_]
     nominal_start_instant: NDArray[np.int64]
@@ -179,6 +183,7 @@ class Telemetry:
             "nominal_failures": int(np.sum(self.nominal_status == "failed")),
             "nominal_latency": _stats(self.nominal_latency),
             "shield_latency": _stats(self.fast_latency),
+            "backup_chain_latency": _stats(self.chain_latency),
             "max_lateness": float(self.lateness.max()) if self.steps else 0.0,
             "proposal_age": {"mean": float(self.proposal_age[self.proposal_age >= 0].mean())
                              if np.any(self.proposal_age >= 0) else None,
@@ -195,7 +200,7 @@ class Telemetry:
 
     _STEP_FIELDS = ("time", "lateness", "applied_source", "applied_certified", "target_slot",
                     "proposal_source", "proposal_age", "shield_active", "certified", "psi",
-                    "fast_latency", "fast_duration", "fast_overrun")
+                    "fast_latency", "chain_latency", "fast_duration", "fast_overrun")
 
     def to_dict(self) -> dict[str, Any]:
         """Summary, per-step series and per-computation records (JSON-ready)."""
