@@ -37,6 +37,15 @@ def test_python_example_runs_and_prints_what_it_claims(capsys):
     assert capsys.readouterr().out.startswith("True 2.0")
 
 
+def test_runtime_example_runs_and_prints_what_it_claims(capsys):
+    block = next(b for b in re.findall(r"```python\n(.*?)```", README, flags=re.S)
+             if "delayshield.runtime" in b)
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)
+    assert capsys.readouterr().out.startswith("True 0 True")
+    assert namespace["s"]["fast_overruns"] == 0
+
+
 def test_gymnasium_example_runs():
     pytest.importorskip("gymnasium")
     code = next(b for b in re.findall(r"```python\n(.*?)```", README, flags=re.S)
