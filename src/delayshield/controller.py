@@ -279,7 +279,8 @@ class ShieldedController:
         self._trace_nominal = trace_nominal
         # "auto" traces only for the compiled step (the Python path calls the nominal)
         self.nominal_function = self._symbolic_nominal(
-            nominal, False if trace_nominal == "auto" and backend == "python" else trace_nominal)
+            nominal, False if trace_nominal == "auto" and backend == "python" else trace_nominal,
+            backend=backend)
         self.filter_shield = self._make_filter_shield()
         """The shield that filters each step (``shield``, or the augmented one of the
         baseline)."""
@@ -321,7 +322,8 @@ class ShieldedController:
             return "pending" if self.compiled is not None else "python"
         return "fused" if self._fused else "python"
 
-    def _symbolic_nominal(self, nominal: Any, trace_nominal: TraceNominal) -> ca.Function | None:
+    def _symbolic_nominal(self, nominal: Any, trace_nominal: TraceNominal, *,
+                          backend: Backend = "python") -> ca.Function | None:
         x = self.system.x_sym
         if isinstance(nominal, ca.Function):
             if nominal.n_in() != 1 or nominal.numel_in(0) != self.system.n_x or (
@@ -333,6 +335,11 @@ class ShieldedController:
             self.nominal = lambda s: np.asarray(fn(s), dtype=float).reshape(-1)
             if _has_black_box(fn):
                 # e.g. an IPOPT MPC: callable from Python, not code-generable
+                if backend != "python":
+                    warnings.warn(
+                        f"nominal {fn.name()!r} calls {_black_box_label(fn)} (not "
+                        "code-generable): it runs in Python between the compiled prediction "
+                        "and shield", RuntimeWarning, stacklevel=4)
                 return None
             return fn
         if trace_nominal is False:
@@ -701,7 +708,13 @@ class SafeController(ShieldedController):
 
 
 def _has_black_box(fn: ca.Function) -> bool:
-    """Does ``fn`` call something CasADi cannot generate C for (a solver, a callback)?"""
+    """Does ``fn`` call something CasADi cannot generate C for (a solver, a callback)?
+
+    CasADi >= 3.6 expands such a call into an SX call node instead of raising, so the
+    embedded functions are inspected as well (:func:`_black_boxes`).
+    """
+    if _black_boxes(fn):
+        return True
     if fn.is_a("SXFunction"):
         return False
     try:
@@ -709,3 +722,31 @@ def _has_black_box(fn: ca.Function) -> bool:
     except RuntimeError:
         return True
     return False
+
+
+def _black_boxes(fn: ca.Function) -> list[ca.Function]:
+    """The functions ``fn`` embeds (itself included) that wrap an external library
+    (``IpoptInterface``, ``QpoasesInterface``, ``CvodesInterface``, ...), Python callbacks
+    or compiled externals. CasADi's own solvers (``sqpmethod``, ``qrqp``) generate C."""
+    try:
+        functions = [fn, *fn.find_functions()]
+    except (AttributeError, RuntimeError):  # no find_functions: rely on expand()
+        functions = [fn]
+    return [g for g in functions if g.class_name().endswith("Interface")
+            or g.class_name() in ("CallbackInternal", "GenericExternal")]
+
+
+def _black_box_label(fn: ca.Function) -> str:
+    """What ``fn`` calls that blocks code generation: ``"IPOPT"``, ``"a callback"``, ..."""
+    labels: list[str] = []
+    for g in _black_boxes(fn):
+        cls = g.class_name()
+        if cls.endswith("Interface"):  # a plugin: IpoptInterface -> IPOPT
+            label = cls[: -len("Interface")].upper()
+        elif cls == "CallbackInternal":
+            label = "a callback"
+        else:
+            label = f"an external library ({g.name()})"
+        if label not in labels:
+            labels.append(label)
+    return " and ".join(labels) or "a black box"
