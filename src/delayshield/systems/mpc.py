@@ -1,0 +1,283 @@
+"""A model-predictive nominal controller for the paper's unicycle (CasADi ``Opti`` + IPOPT).
+
+:class:`UnicycleMPC` is a realistic *slow* nominal controller ``H(x)`` for the unicycle of
+:mod:`delayshield.systems.unicycle` (eq. 22): at each call it solves, with IPOPT, ::
+
+    min   sum_{k<N} (q_y y_k^2 + q_theta theta_k^2 + r u_k^2) + q_yN y_N^2 + q_thetaN theta_N^2
+    s.t.  s_0 = x,  s_{k+1} = f(s_k, u_k)  (eq. 22, period T, speed V),  |u_k| <= u_max
+
+over ``N = horizon`` steps and returns ``u_0``: it tracks the x-axis ``y = 0`` heading
+``theta = 0``. It knows nothing of the obstacle: safety is the shield's job. Unlike the
+paper's linear law, its computation takes milliseconds (more with a long horizon), which
+is what :mod:`delayshield.runtime` and :func:`delayshield.runtime.latency.suggest_delay`
+are for.
+
+``theta`` is penalised as is (not wrapped to ``(-pi, pi]``): a heading of ``2 pi`` is
+steered back to ``0``, which is right for the paper's scenario.
+
+The object is picklable (it pickles its parameters only and rebuilds the ``Opti`` problem),
+so it can run in a process pool; :meth:`UnicycleMPC.as_function` gives the same cold-start
+solve as a ``casadi.Function`` (it contains IPOPT: it cannot be code-generated, and a
+:class:`~delayshield.SafeController` given it calls it from Python).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from .._tracing import as_vector
+from ..errors import InvalidInputError, NonFiniteError
+
+__all__ = ["DEFAULT_U_MAX", "UnicycleMPC", "make_mpc"]
+
+FloatArray = NDArray[np.float64]
+
+DEFAULT_U_MAX = 20.0
+"""Default turn-rate bound (rad/s): at ``T = 0.05`` one step turns the heading by up to
+1 rad, far more than the tracking needs (the paper's law starts at ``-12.5``), so the bound
+shapes only violent manoeuvres; it keeps IPOPT's problem bounded."""
+
+_PARAMETERS = ("horizon", "T", "V", "q_y", "q_theta", "r", "q_y_terminal", "q_theta_terminal",
+               "u_max", "max_iter", "tol")
+
+
+class UnicycleMPC:
+    """Obstacle-unaware MPC tracking ``y = 0`` for the unicycle of eq. 22 (IPOPT).
+
+    Parameters
+    ----------
+    horizon : int
+        Prediction steps ``N`` (positive).
+    T : float
+        Sampling period of the model (seconds, positive); the paper's ``0.05``.
+    V : float
+        Constant speed of the model (positive); the paper's ``1``.
+    q_y, q_theta, r : float
+        Stage weights of ``y^2``, ``theta^2`` and ``u^2`` (non-negative; ``r > 0``).
+    q_y_terminal, q_theta_terminal : float
+        Terminal weights of ``y_N^2`` and ``theta_N^2`` (non-negative).
+    u_max : float
+        Turn-rate bound ``|u| <= u_max`` (positive; ``inf`` for none); default
+        :data:`DEFAULT_U_MAX`.
+    max_iter : int
+        IPOPT iteration limit per solve (positive).
+    tol : float
+        IPOPT's convergence tolerance (positive).
+
+    Attributes
+    ----------
+    last_stats : dict or None
+        Of the last call: ``success`` (bool), ``return_status`` (IPOPT's) and
+        ``iter_count``; None before the first call.
+
+    Notes
+    -----
+    Each call warm-starts IPOPT from the previous plan shifted by one step (its inputs, the
+    last one repeated, and the states rolled out from the new ``x`` under them); the first
+    call, and the first after :meth:`reset`, start from ``u = 0`` rolled out from ``x``, so
+    they are deterministic. When IPOPT fails (iteration limit, restoration failure), the
+    call returns the first input of its last iterate if that is finite, with
+    ``last_stats["success"] = False``.
+
+    Examples
+    --------
+    >>> from delayshield.systems import unicycle
+    >>> from delayshield.systems.mpc import UnicycleMPC
+    >>> mpc = UnicycleMPC(horizon=10)
+    >>> u = mpc(unicycle.X0)
+    >>> u.shape, bool(u[0] < 0), mpc.last_stats["success"]
+    ((1,), True, True)
+    """
+
+    def __init__(
+        self,
+        horizon: int = 30,
+        *,
+        T: float = 0.05,
+        V: float = 1.0,
+        q_y: float = 1.0,
+        q_theta: float = 0.1,
+        r: float = 0.01,
+        q_y_terminal: float = 10.0,
+        q_theta_terminal: float = 1.0,
+        u_max: float = DEFAULT_U_MAX,
+        max_iter: int = 100,
+        tol: float = 1e-8,
+    ) -> None:
+        self.horizon = _positive_int(horizon, "horizon")
+        self.T = _positive(T, "T")
+        self.V = _positive(V, "V")
+        self.q_y = _positive(q_y, "q_y", allow_zero=True)
+        self.q_theta = _positive(q_theta, "q_theta", allow_zero=True)
+        self.r = _positive(r, "r")
+        self.q_y_terminal = _positive(q_y_terminal, "q_y_terminal", allow_zero=True)
+        self.q_theta_terminal = _positive(q_theta_terminal, "q_theta_terminal", allow_zero=True)
+        self.u_max = _positive(u_max, "u_max", allow_inf=True)
+        self.max_iter = _positive_int(max_iter, "max_iter")
+        self.tol = _positive(tol, "tol")
+        self.last_stats: dict[str, Any] | None = None
+        self._plan: FloatArray | None = None
+        self._build()
+
+    # ------------------------------------------------------------------ problem
+    def _model(self, s: Any, u: Any) -> Any:
+        """One step of eq. 22 (works on CasADi symbols and numpy arrays)."""
+        step = self.T * self.V
+        if isinstance(s, np.ndarray):
+            return np.array([s[0] + step * np.cos(s[2]), s[1] + step * np.sin(s[2]),
+                             s[2] + self.T * u])
+        return ca.vertcat(s[0] + step * ca.cos(s[2]), s[1] + step * ca.sin(s[2]),
+                          s[2] + self.T * u)
+
+    def _build(self) -> None:
+        n = self.horizon
+        opti = ca.Opti()
+        X = opti.variable(3, n + 1)
+        U = opti.variable(1, n)
+        p = opti.parameter(3)
+        opti.subject_to(X[:, 0] == p)
+        cost: Any = 0
+        for k in range(n):
+            opti.subject_to(X[:, k + 1] == self._model(X[:, k], U[0, k]))
+            cost += (self.q_y * X[1, k] ** 2 + self.q_theta * X[2, k] ** 2
+                     + self.r * U[0, k] ** 2)
+        cost += self.q_y_terminal * X[1, n] ** 2 + self.q_theta_terminal * X[2, n] ** 2
+        opti.minimize(cost)
+        if math.isfinite(self.u_max):
+            opti.subject_to(opti.bounded(-self.u_max, U, self.u_max))
+        opti.solver("ipopt", {
+            "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+            "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol})
+        self._opti, self._X, self._U, self._p = opti, X, U, p
+
+    def _rollout(self, x: FloatArray, inputs: FloatArray) -> FloatArray:
+        states = np.empty((3, inputs.size + 1))
+        states[:, 0] = x
+        for k, u in enumerate(inputs):
+            states[:, k + 1] = self._model(states[:, k], u)
+        return states
+
+    # ------------------------------------------------------------------ calls
+    def __call__(self, x: Any) -> FloatArray:
+        """The first input ``u_0`` of the optimal plan from state ``x``.
+
+        Parameters
+        ----------
+        x : (3,) array_like
+            The state ``(x, y, theta)`` (finite).
+
+        Returns
+        -------
+        (1,) ndarray
+            The turn rate, within ``[-u_max, u_max]``.
+
+        Raises
+        ------
+        InvalidInputError
+            ``x`` not a finite vector of length 3.
+        NonFiniteError
+            IPOPT failed and its last iterate is not finite (the warm start is dropped);
+            :func:`~delayshield.simulate.simulate` ends such a run as ``"diverged"``.
+        """
+        xv = as_vector(x, 3, "x")
+        n = self.horizon
+        if self._plan is None:
+            guess = np.zeros(n)
+        else:
+            guess = np.concatenate([self._plan[1:], self._plan[-1:]])
+        opti = self._opti
+        opti.set_value(self._p, xv)
+        opti.set_initial(self._U, guess.reshape(1, n))
+        opti.set_initial(self._X, self._rollout(xv, guess))
+        try:
+            sol = opti.solve()
+            plan = np.atleast_1d(np.asarray(sol.value(self._U), dtype=float)).reshape(-1)
+        except RuntimeError:
+            plan = np.atleast_1d(np.asarray(opti.debug.value(self._U), dtype=float)).reshape(-1)
+        stats = opti.stats()
+        self.last_stats = {"success": bool(stats.get("success", False)),
+                           "return_status": str(stats.get("return_status", "unknown")),
+                           "iter_count": int(stats.get("iter_count", -1))}
+        if not np.isfinite(plan).all():
+            self._plan = None
+            raise NonFiniteError(
+                f"UnicycleMPC: IPOPT failed ({self.last_stats['return_status']}) at x = "
+                f"{xv.tolist()} and its last iterate is not finite")
+        self._plan = plan
+        return plan[:1].copy()
+
+    def reset(self) -> None:
+        """Forget the previous plan: the next call starts cold (deterministically)."""
+        self._plan = None
+
+    def as_function(self, name: str = "unicycle_mpc") -> ca.Function:
+        """The cold-start solve as a ``casadi.Function`` ``x -> u`` (``opti.to_function``).
+
+        It starts IPOPT from ``u = 0`` rolled out from ``x`` at every call (no warm start),
+        so it returns what the first call of a fresh :class:`UnicycleMPC` returns. It
+        contains IPOPT: it cannot be code-generated, and on failure it returns the last
+        iterate without raising.
+
+        Parameters
+        ----------
+        name : str
+            Name of the function.
+
+        Returns
+        -------
+        casadi.Function
+            ``(x[3]) -> (u[1])``.
+        """
+        plan = self._opti.to_function(f"{name}_plan", [self._p, self._X, self._U],
+                                      [self._U[0, 0]], ["x", "X0", "U0"], ["u"])
+        x = ca.MX.sym("x", 3)
+        states = [x]
+        for _ in range(self.horizon):
+            states.append(self._model(states[-1], 0.0))
+        u = plan(x, ca.horzcat(*states), ca.DM.zeros(1, self.horizon))
+        return ca.Function(name, [x], [u], ["x"], ["u"])
+
+    # ------------------------------------------------------------------ pickling
+    def parameters(self) -> dict[str, Any]:
+        """The constructor's arguments (``UnicycleMPC(**mpc.parameters())`` rebuilds it)."""
+        return {name: getattr(self, name) for name in _PARAMETERS}
+
+    def __getstate__(self) -> dict[str, Any]:
+        return self.parameters()
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        params = dict(state)
+        self.__init__(params.pop("horizon"), **params)  # type: ignore[misc]
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.parameters().items())
+        return f"UnicycleMPC({args})"
+
+
+def make_mpc(horizon: int = 30, **kw: Any) -> UnicycleMPC:
+    """``UnicycleMPC(horizon, **kw)``: the unicycle MPC nominal (see :class:`UnicycleMPC`)."""
+    return UnicycleMPC(horizon, **kw)
+
+
+def _positive(value: Any, name: str, *, allow_zero: bool = False,
+              allow_inf: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise InvalidInputError(f"{name} must be a real number, got {value!r}")
+    v = float(value)
+    ok = (v >= 0 if allow_zero else v > 0) and (math.isfinite(v) or (allow_inf and v > 0))
+    if not ok:
+        what = "non-negative" if allow_zero else "positive"
+        raise InvalidInputError(f"{name} must be {what} and finite, got {value!r}")
+    return v
+
+
+def _positive_int(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise InvalidInputError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
