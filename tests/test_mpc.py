@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pickle
 import warnings
-from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
@@ -102,19 +101,15 @@ def test_solver_failure_returns_the_last_iterate():
     assert np.isfinite(u).all() and u.shape == (1,)
 
 
-class _FailingOpti:
-    """Stands in for the Opti problem: IPOPT fails and its last iterate is NaN."""
+class _FailingSolver:
+    """Stands in for an IPOPT instance that fails with a NaN iterate."""
 
-    debug = SimpleNamespace(value=lambda variable: np.full(N, np.nan))
+    def __init__(self):
+        self.calls = 0
 
-    def set_value(self, *args):
-        pass
-
-    def set_initial(self, *args):
-        pass
-
-    def solve(self):
-        raise RuntimeError("Solver failed")
+    def __call__(self, **args):
+        self.calls += 1
+        return {"x": np.full(args["x0"].shape, np.nan), "lam_g": None, "lam_x": None}
 
     def stats(self):
         return {"success": False, "return_status": "Restoration_Failed", "iter_count": 3}
@@ -123,12 +118,37 @@ class _FailingOpti:
 def test_non_finite_failure_raises_nonfinite_error(monkeypatch):
     mpc = UnicycleMPC(N)
     mpc(unicycle.X0)
-    monkeypatch.setattr(mpc, "_opti", _FailingOpti())
+    warm, cold = _FailingSolver(), _FailingSolver()
+    monkeypatch.setattr(mpc, "_warm_solver", warm)
+    monkeypatch.setattr(mpc, "_cold_solver", cold)
     with pytest.raises(NonFiniteError, match=r"Restoration_Failed.*not finite"):
         mpc(unicycle.X0)
+    assert warm.calls == cold.calls == 1  # the warm start failed, then the cold one
     assert mpc._plan is None and not mpc.last_stats["success"]
     monkeypatch.undo()
     assert mpc(unicycle.X0)[0] == UnicycleMPC(N)(unicycle.X0)[0]  # a cold start again
+    assert not mpc.last_stats["warm"]
+
+
+def test_a_failed_warm_start_is_solved_again_cold(monkeypatch):
+    mpc = UnicycleMPC(N)
+    x1 = np.array([-5.0, 0.4, -0.1])
+    mpc(unicycle.X0)
+    mpc(x1)
+    assert mpc.last_stats["warm"] and mpc.last_stats["success"]
+    warm = _FailingSolver()
+    monkeypatch.setattr(mpc, "_warm_solver", warm)
+    u = mpc(x1)
+    assert warm.calls == 1 and not mpc.last_stats["warm"] and mpc.last_stats["success"]
+    assert np.array_equal(u, UnicycleMPC(N)(x1))
+
+
+def test_warm_start_matches_the_cold_solution():
+    mpc, x = UnicycleMPC(N), np.array([-5.0, 0.4, -0.1])
+    mpc(unicycle.X0)
+    warm = mpc(x)
+    assert mpc.last_stats["warm"]
+    assert warm[0] == pytest.approx(UnicycleMPC(N)(x)[0], abs=1e-6)
 
 
 @pytest.mark.parametrize("kwargs", [

@@ -73,17 +73,23 @@ class UnicycleMPC:
     Attributes
     ----------
     last_stats : dict or None
-        Of the last call: ``success`` (bool), ``return_status`` (IPOPT's) and
-        ``iter_count``; None before the first call.
+        Of the last call: ``success`` (bool), ``return_status`` (IPOPT's),
+        ``iter_count`` and ``warm`` (the warm start was used); None before the first call.
 
     Notes
     -----
-    Each call warm-starts IPOPT from the previous plan shifted by one step (its inputs, the
-    last one repeated, and the states rolled out from the new ``x`` under them); the first
-    call, and the first after :meth:`reset`, start from ``u = 0`` rolled out from ``x``, so
-    they are deterministic. When IPOPT fails (iteration limit, restoration failure), the
-    call returns the first input of its last iterate if that is finite, with
-    ``last_stats["success"] = False``.
+    A call after a successful one warm-starts IPOPT (``warm_start_init_point``, a small
+    initial barrier parameter) from the previous solution: its inputs shifted by one step
+    (the last one repeated), the states rolled out from the new ``x`` under them, and its
+    multipliers as they were. If that solve fails, the call solves again cold. A cold start
+    (the first call, the first after :meth:`reset` or after a failure) begins at ``u = 0``
+    rolled out from ``x``: it is deterministic. When the cold solve fails too (iteration
+    limit, restoration failure), the call returns the first input of IPOPT's last iterate
+    if that is finite, with ``last_stats["success"] = False``.
+
+    Both IPOPT instances (cold, warm) are built by the constructor, so no call pays for
+    building them; their set-up makes the first call of each a little slower (warm up
+    twice before timing).
 
     Examples
     --------
@@ -123,6 +129,7 @@ class UnicycleMPC:
         self.tol = _positive(tol, "tol")
         self.last_stats: dict[str, Any] | None = None
         self._plan: FloatArray | None = None
+        self._duals: tuple[Any, Any] | None = None
         self._build()
 
     # ------------------------------------------------------------------ problem
@@ -151,10 +158,23 @@ class UnicycleMPC:
         opti.minimize(cost)
         if math.isfinite(self.u_max):
             opti.subject_to(opti.bounded(-self.u_max, U, self.u_max))
-        opti.solver("ipopt", {
-            "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
-            "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol})
+        options: dict[str, Any] = {
+            "expand": True, "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+            "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol}
+        opti.solver("ipopt", options)  # for as_function
         self._opti, self._X, self._U, self._p = opti, X, U, p
+        # the calls use the NLP of the same Opti problem through two IPOPT instances, built
+        # now (not at the first solve): a cold one, and one that starts from the previous
+        # primal-dual solution (IPOPT's warm_start_init_point)
+        nlp = {"x": opti.x, "p": opti.p, "f": opti.f, "g": opti.g}
+        options["error_on_fail"] = False
+        self._cold_solver = ca.nlpsol("unicycle_mpc_cold", "ipopt", nlp, options)
+        self._warm_solver = ca.nlpsol("unicycle_mpc_warm", "ipopt", nlp, {
+            **options, "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-5,
+            "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6})
+        self._bounds = ca.Function("bounds", [opti.p], [opti.lbg, opti.ubg])
+        self._pack = ca.Function("pack", [X, U], [opti.x])
+        self._n_states = 3 * (n + 1)  # opti.x = [vec(X); vec(U)]
 
     def _rollout(self, x: FloatArray, inputs: FloatArray) -> FloatArray:
         states = np.empty((3, inputs.size + 1))
@@ -162,6 +182,25 @@ class UnicycleMPC:
         for k, u in enumerate(inputs):
             states[:, k + 1] = self._model(states[:, k], u)
         return states
+
+    def _solve(self, solver: Any, xv: FloatArray, guess: FloatArray,
+               duals: tuple[Any, Any] | None) -> tuple[FloatArray, dict[str, Any], Any]:
+        """One IPOPT solve: the plan (NaN if IPOPT raised), its stats, the raw result."""
+        lbg, ubg = self._bounds(xv)
+        args: dict[str, Any] = {"x0": self._pack(self._rollout(xv, guess), guess.reshape(1, -1)),
+                                "p": xv, "lbg": lbg, "ubg": ubg}
+        if duals is not None:
+            args["lam_g0"], args["lam_x0"] = duals
+        try:
+            result = solver(**args)
+            plan = np.array(result["x"], dtype=float).reshape(-1)[self._n_states:]
+            stats = solver.stats()
+        except RuntimeError as exc:
+            result, plan = None, np.full(self.horizon, np.nan)
+            stats = {"success": False, "return_status": f"error: {exc}", "iter_count": -1}
+        return plan, {"success": bool(stats.get("success", False)),
+                      "return_status": str(stats.get("return_status", "unknown")),
+                      "iter_count": int(stats.get("iter_count", -1))}, result
 
     # ------------------------------------------------------------------ calls
     def __call__(self, x: Any) -> FloatArray:
@@ -186,35 +225,29 @@ class UnicycleMPC:
             :func:`~delayshield.simulate.simulate` ends such a run as ``"diverged"``.
         """
         xv = as_vector(x, 3, "x")
-        n = self.horizon
-        if self._plan is None:
-            guess = np.zeros(n)
-        else:
+        used_warm = False
+        if self._plan is not None and self._duals is not None:
             guess = np.concatenate([self._plan[1:], self._plan[-1:]])
-        opti = self._opti
-        opti.set_value(self._p, xv)
-        opti.set_initial(self._U, guess.reshape(1, n))
-        opti.set_initial(self._X, self._rollout(xv, guess))
-        try:
-            sol = opti.solve()
-            plan = np.atleast_1d(np.asarray(sol.value(self._U), dtype=float)).reshape(-1)
-        except RuntimeError:
-            plan = np.atleast_1d(np.asarray(opti.debug.value(self._U), dtype=float)).reshape(-1)
-        stats = opti.stats()
-        self.last_stats = {"success": bool(stats.get("success", False)),
-                           "return_status": str(stats.get("return_status", "unknown")),
-                           "iter_count": int(stats.get("iter_count", -1))}
+            plan, stats, result = self._solve(self._warm_solver, xv, guess, self._duals)
+            used_warm = stats["success"]
+        if not used_warm:  # a cold start, or the warm start failed
+            plan, stats, result = self._solve(self._cold_solver, xv, np.zeros(self.horizon),
+                                              None)
+        stats["warm"] = used_warm
+        self.last_stats = stats
         if not np.isfinite(plan).all():
-            self._plan = None
+            self._plan = self._duals = None
             raise NonFiniteError(
-                f"UnicycleMPC: IPOPT failed ({self.last_stats['return_status']}) at x = "
+                f"UnicycleMPC: IPOPT failed ({stats['return_status']}) at x = "
                 f"{xv.tolist()} and its last iterate is not finite")
         self._plan = plan
+        self._duals = ((result["lam_g"], result["lam_x"])
+                       if stats["success"] and result is not None else None)
         return plan[:1].copy()
 
     def reset(self) -> None:
         """Forget the previous plan: the next call starts cold (deterministically)."""
-        self._plan = None
+        self._plan = self._duals = None
 
     def as_function(self, name: str = "unicycle_mpc") -> ca.Function:
         """The cold-start solve as a ``casadi.Function`` ``x -> u`` (``opti.to_function``).
