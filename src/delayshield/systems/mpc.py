@@ -285,8 +285,7 @@ class UnicycleMPC:
         return self.parameters()
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        params = dict(state)
-        self.__init__(params.pop("horizon"), **params)  # type: ignore[misc]
+        self.__init__(**state)  # type: ignore[misc]
 
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self.parameters().items())
