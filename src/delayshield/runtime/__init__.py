@@ -10,6 +10,7 @@ and on a :class:`RealClock`. See the docs page "Running for real".
 from .actuator import ActuatorBuffer, Release
 from .clock import Clock, RealClock, VirtualClock
 from .core import RUNTIME_MODES, Runtime, RuntimeConfig
+from .latency import LatencyProfile, measure_latency, suggest_delay
 from .plant import GymPlant, Plant, SimulatedPlant
 from .stages import EXECUTORS, NominalOutcome
 from .telemetry import Telemetry
@@ -32,6 +33,7 @@ __all__ = [
     "ComputeTime",
     "Fixed",
     "GymPlant",
+    "LatencyProfile",
     "LogNormal",
     "Never",
     "NominalOutcome",
@@ -46,5 +48,7 @@ __all__ = [
     "Telemetry",
     "Uniform",
     "VirtualClock",
+    "measure_latency",
     "parse_compute_time",
+    "suggest_delay",
 ]
