@@ -17,12 +17,14 @@ safe without doing its job.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ..baselines import AugmentedController
 from ..errors import InvalidInputError
@@ -72,11 +74,11 @@ def _curve(rows: Sequence[dict[str, Any]], x_key: str, y_key: str, *, path: Path
     return save(plot_rate_curves(rows, x_key, y_key, **options), path)
 
 
-def _finish(name: str, rows: list[dict[str, Any]], out: Path,
-            figures: dict[str, Path]) -> StudyResult:
+def _finish(name: str, rows: list[dict[str, Any]], out: Path, figures: dict[str, Path], *,
+            table: Callable[[Sequence[dict[str, Any]]], str] = markdown_table) -> StudyResult:
     study = {"study": name, "rows": rows}
     (out / "study.json").write_text(json.dumps(strict_json(study), indent=2) + "\n")
-    (out / "study.md").write_text(f"# Study `{name}`\n\n" + markdown_table(rows))
+    (out / "study.md").write_text(f"# Study `{name}`\n\n" + table(rows))
     return StudyResult(name=name, rows=rows,
                        files={"json": out / "study.json", "md": out / "study.md", **figures})
 
@@ -352,11 +354,537 @@ def mismatch_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Stu
     return _finish("mismatch", rows, out, figures)
 
 
+# ------------------------------------------------------------------------------ jitter
+JITTER_PROBABILITIES = (0.02, 0.05, 0.1, 0.2, 0.5)
+"""The jitter study's overrun probabilities ``p``."""
+JITTER_TAIL_INDICES = (3.0, 1.5)
+"""Tail indices ``a`` of the overruns' Pareto extra time (1.5: the heavier tail)."""
+JITTER_SPEED_FACTORS = (1.0, 1.1, 0.9)
+"""Plant speed factors ``V`` (the controllers' model has ``V = 1``; 1.0 is the exact model)."""
+JITTER_MODES = ("on_arrival", "worst_case", "runtime")
+"""The jitter study's modes (see :func:`jitter_study`)."""
+JITTER_ROW_KEYS = (*ROW_KEYS, "deadline_miss_rate", "uncertified_rate", "fallback_rate")
+"""The keys of a jitter study row."""
+JITTER_T = 0.05
+"""The unicycle's sampling period in the jitter study."""
+JITTER_WORST_CASE_QUANTILE = 0.999
+"""The quantile of the compute time taken as the worst case of ``worst_case``."""
+JITTER_NOMINAL_QUANTILE = 0.9
+"""The quantile of the compute time that sets the runtime's nominal delay ``tau_h``."""
+JITTER_QUANTILE_SAMPLES = 20000
+"""Samples of the compute-time distribution the quantiles are estimated from."""
+_JITTER_SEED = 4
+_UNSAFE_TOL = 1e-9  # the sweeps' tolerance on h
+
+
+def jitter_compute_time(p: float, a: float, T: float = JITTER_T) -> Any:
+    """The jitter study's nominal compute time: ``0.8 T``, plus with probability ``p`` an
+    overrun of ``Pareto(minimum=0, scale=T, tail_index=a)`` seconds.
+
+    Returns
+    -------
+    Overrunning
+    """
+    from ..runtime import Fixed, Overrunning, Pareto
+
+    return Overrunning(Fixed(0.8 * T), p, Pareto(0.0, T, a))
+
+
+def periods(seconds: float, T: float) -> int:
+    """Whole periods a computation of ``seconds`` occupies, ``max(1, ceil(seconds / T))``.
+
+    A relative tolerance of ``1e-9`` absorbs rounding (``0.1 / 0.05`` is two periods).
+
+    Examples
+    --------
+    >>> periods(0.04, 0.05), periods(0.05, 0.05), periods(0.051, 0.05), periods(0.0, 0.05)
+    (1, 1, 2, 1)
+    """
+    if not math.isfinite(seconds):
+        raise InvalidInputError(f"a compute time must be finite, got {seconds!r}")
+    return max(1, math.ceil(seconds / T - 1e-9))
+
+
+def compute_time_quantile(compute_time: Any, q: float,
+                          samples: int = JITTER_QUANTILE_SAMPLES, seed: int = 0) -> float:
+    """The ``q`` quantile of ``compute_time``, estimated from ``samples`` seeded draws."""
+    rng = np.random.default_rng([seed, 65537])
+    draws = np.array([compute_time.sample(rng) for _ in range(samples)])
+    return float(np.quantile(draws, q))
+
+
+def _seed(*keys: int) -> int:
+    return int(np.random.SeedSequence([_JITTER_SEED, *keys]).generate_state(1)[0])
+
+
+@dataclass(frozen=True, kw_only=True)
+class _LoopResult:
+    """A rollout of a baseline loop: plant states, shield flags per computed input."""
+
+    states: NDArray[np.float64]
+    inputs: NDArray[np.float64]
+    nominal_inputs: NDArray[np.float64]
+    applied: NDArray[np.float64]
+    shield_active: NDArray[np.bool_]
+    late: NDArray[np.bool_]
+    on_time: NDArray[np.bool_]
+    compute_periods: NDArray[np.int64]
+    stop_reason: str
+
+
+def _release_loop(plant: Any, controller: Any, x0: Any, steps: int, compute_time: Any,
+                  rng: np.random.Generator, T: float, release: str) -> _LoopResult:
+    """The paper's controller with random compute times: shared loop of the baselines.
+
+    At every instant ``k`` the controller computes ``u_k`` from ``x(k)`` (its predictor
+    assumes its earlier inputs are applied exactly ``tau = controller.delay`` later), and
+    its compute time ``c_k`` is drawn from ``compute_time`` with ``rng``: the input is ready
+    ``d_k = periods(c_k, T)`` slots later. ``release="on_arrival"``: the actuator applies
+    ``u_k`` in slot ``k + d_k`` (the latest computed one when several arrive in a slot; it
+    holds the last value when none does); ``u_k`` is late when ``d_k > tau``.
+    ``release="timestamped"``: ``u_k`` is applied in slot ``k + tau`` when ``d_k <= tau``;
+    otherwise it is late and that slot holds the previous value. Slots ``0 .. tau - 1``
+    hold Step 2's initial inputs. The loop stops on :class:`ShieldInfeasible`
+    (``"no_permissive_input"``, or ``"diverged"`` with a non-finite state) and
+    :class:`NonFiniteError` (``"diverged"``), before the plant moves, as
+    :func:`~delayshield.simulate.simulate` does.
+    """
+    from .._fast import FastFunction
+    from .._tracing import as_vector
+    from ..errors import NonFiniteError, ShieldInfeasible
+
+    n_x, n_u = plant.n_x, plant.n_u
+    f = FastFunction(plant.function)  # plant.step without its per-call checks
+    x = as_vector(x0, n_x, "x0")
+    initial = np.asarray(controller.reset(x), dtype=float).reshape(-1, n_u)
+    tau = int(controller.delay)
+    if tau < 1 or initial.shape[0] != tau:
+        raise InvalidInputError("the baseline loops need a controller with delay >= 1")
+    # slot -> (instant the input was computed at, input); Step 2's inputs come first
+    arrivals: dict[int, tuple[int, NDArray[np.float64]]] = {
+        i: (i - tau, initial[i].copy()) for i in range(tau)}
+    states = np.empty((steps + 1, n_x))
+    inputs, nominal, applied = (np.empty((steps, n_u)) for _ in range(3))
+    active, late, on_time = (np.zeros(steps, dtype=bool) for _ in range(3))
+    d_of = np.zeros(steps, dtype=np.int64)
+    states[0] = x
+    u_last = initial[0].copy()
+    reason, n = "completed", 0
+    for k in range(steps):
+        try:
+            decision = controller.step(x)
+        except ShieldInfeasible as exc:
+            finite = exc.state is None or bool(np.all(np.isfinite(exc.state)))
+            reason = "no_permissive_input" if finite else "diverged"
+            break
+        except NonFiniteError:
+            reason = "diverged"
+            break
+        u = np.asarray(decision.u, dtype=float).reshape(n_u).copy()
+        d = periods(compute_time.sample(rng), T)
+        d_of[k], late[k] = d, d > tau
+        if release == "on_arrival":
+            slot = k + d
+            if slot not in arrivals or arrivals[slot][0] < k:
+                arrivals[slot] = (k, u)
+        elif d <= tau:
+            arrivals[k + tau] = (k, u)
+        got = arrivals.pop(k, None)
+        if got is not None:
+            u_last = got[1]
+        on_time[k] = got is not None and got[0] == k - tau  # computed for this slot
+        x = f(x, u_last)[0].copy()
+        inputs[k], nominal[k], applied[k] = u, decision.u_nominal, u_last
+        active[k] = bool(decision.modified)
+        states[k + 1] = x
+        n = k + 1
+        if not np.all(np.isfinite(x)):
+            reason = "diverged"
+            break
+    return _LoopResult(states=states[:n + 1], inputs=inputs[:n], nominal_inputs=nominal[:n],
+                       applied=applied[:n], shield_active=active[:n], late=late[:n],
+                       on_time=on_time[:n],
+                       compute_periods=d_of[:n], stop_reason=reason)
+
+
+def _on_arrival_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute_time: Any,
+                        rng: np.random.Generator, T: float = JITTER_T) -> _LoopResult:
+    """The paper's controller (``tau = 1``) whose inputs are applied when they arrive.
+
+    At every sampling instant ``k`` the controller (``controller.delay == 1``, e.g.
+    ``SafeController(system, barrier, nominal, delay=1)``) computes ``u_k`` from ``x(k)``;
+    the computation takes ``c_k`` seconds (drawn from ``compute_time`` with ``rng``), so
+    ``u_k`` *arrives* ``d_k = max(1, ceil(c_k / T))`` slots later and the actuator applies
+    it in slot ``k + d_k``, whenever that is. If several inputs arrive in one slot it
+    applies the one computed latest; if none arrives, it holds the last value. An input is
+    late (a deadline miss) when ``d_k > 1``.
+
+    The controller is idealised **in the baseline's favour**: a new computation starts at
+    every instant even while earlier ones are still in flight (pipelined, as many workers as
+    needed), and its predictor uses every earlier input as if it had been applied exactly
+    one period after its computation, i.e. as if the in-flight inputs were known and on
+    time. When ``u_k`` is late the plant does not follow that prediction: the input was
+    certified at ``xhat(k + 1)`` but applied at another state, so its certificate says
+    nothing about the state it meets (no shield output is uncertified, yet safety is not
+    guaranteed).
+
+    With a compute time of at most one period (``Fixed(0.8 T)``) every input arrives after
+    exactly one period and this is the paper's loop, ``simulate(plant, controller, x0,
+    steps, delay=1)``, state for state.
+
+    Parameters
+    ----------
+    plant : DiscreteSystem
+        The true dynamics (they may differ from the controller's model).
+    controller : SafeController
+        Reset here with ``x0`` (Step 2 gives the input of slot 0).
+    x0 : (n_x,) array_like
+    steps : int
+    compute_time : ComputeTime
+        E.g. :func:`jitter_compute_time`.
+    rng : numpy.random.Generator
+        Draws one compute time per instant.
+    T : float
+        The sampling period.
+
+    Returns
+    -------
+    _LoopResult
+        ``states`` (plant time), ``inputs``/``nominal_inputs``/``shield_active``/``late``/
+        ``compute_periods`` per computed input, ``applied`` per slot, ``stop_reason``.
+    """
+    if int(controller.delay) != 1:
+        raise InvalidInputError(f"on_arrival assumes tau = 1, the controller has delay "
+                                f"{controller.delay}")
+    return _release_loop(plant, controller, x0, steps, compute_time, rng, T, "on_arrival")
+
+
+def _worst_case_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute_time: Any,
+                        rng: np.random.Generator, T: float = JITTER_T) -> _LoopResult:
+    """The paper's controller with ``tau = controller.delay`` and timestamped release.
+
+    As :func:`_on_arrival_rollout` (same pipelined controller, same compute-time draws),
+    but the input computed at ``k`` is released exactly in slot ``k + tau``; a computation
+    that took more than ``tau`` periods misses that slot, which then holds the previous
+    value (a deadline miss; the controller's predictor, which assumed it applied, is then
+    wrong). With compute times of at most ``tau`` periods this is
+    ``simulate(plant, controller, x0, steps, delay=tau)``.
+    """
+    return _release_loop(plant, controller, x0, steps, compute_time, rng, T, "timestamped")
+
+
+class _RecordingPlant:
+    """A simulated plant (as :class:`~delayshield.runtime.SimulatedPlant`, without a
+    disturbance) that keeps every state it reaches, so that a run that raises still has its
+    trajectory."""
+
+    def __init__(self, system: Any, x0: Any) -> None:
+        from .._fast import FastFunction
+        from .._tracing import as_vector
+
+        self._f = FastFunction(system.function)
+        self._x = as_vector(x0, system.n_x, "x0")
+        self.states = [self._x.copy()]
+
+    def read_state(self) -> NDArray[np.float64]:
+        return self._x.copy()
+
+    def apply(self, u: NDArray[np.float64]) -> None:
+        self._x = self._f(self._x, u)[0].copy()
+        self.states.append(self._x.copy())
+
+
+def _h_min(barriers: Sequence[Any]) -> Any:
+    """``min_i h_i(x)`` as a :class:`~delayshield._fast.FastFunction` (cached per barriers)."""
+    import casadi as ca
+
+    from .._fast import FastFunction
+
+    key = tuple(map(id, barriers))
+    if key not in _H_MIN:
+        xs = ca.SX.sym("x", barriers[0].system.n_x)
+        expr = ca.mmin(ca.vertcat(*[b.h_function(xs) for b in barriers]))
+        _H_MIN.clear()
+        _H_MIN[key] = (tuple(barriers), FastFunction(ca.Function("h_min", [xs], [expr])))
+    return _H_MIN[key][1]
+
+
+_H_MIN: dict[tuple[int, ...], tuple[tuple[Any, ...], Any]] = {}
+
+
+def _jitter_record(sc: Any, steps: int, states: NDArray[np.float64] | None,
+                   active: NDArray[np.bool_], clipped: NDArray[np.bool_], reason: str,
+                   deadline_miss_rate: float, uncertified_rate: float,
+                   fallback_rate: float) -> dict[str, Any]:
+    """One rollout's measures, as the sweeps define them (:mod:`.tables`)."""
+    from ..systems import horizon_cost
+
+    assert states is not None
+    h_min = _h_min(sc.barriers)
+    h = np.array([h_min.scalar(x) if np.all(np.isfinite(x)) else np.nan for x in states])
+    if reason.startswith("not_started"):
+        return {"safe": bool(h[0] >= -_UNSAFE_TOL), "feasible": False, "completed": False,
+                "task_met": False, "success": False, "min_h": float(h[0]),
+                "shield_active_fraction": 0.0, "projected_fraction": 0.0,
+                "clipped_fraction": 0.0, "tracking_cost": float("nan"),
+                "horizon_cost": float("nan"), "cost_per_step": float("nan"),
+                "deadline_miss_rate": float("nan"), "uncertified_rate": float("nan"),
+                "fallback_rate": float("nan")}
+    safe = not bool(np.any(h[np.isfinite(h)] < -_UNSAFE_TOL))
+    completed = reason == "completed"
+    task = bool(sc.task_met(states)) if sc.task_met is not None else True
+    total, per_step = horizon_cost(sc.stage_cost(states), steps)
+    n = active.size
+    return {
+        "safe": safe, "feasible": reason != "no_permissive_input", "completed": completed,
+        "task_met": task, "success": safe and completed and task,
+        "min_h": float(np.nanmin(h)),
+        "shield_active_fraction": float(np.mean(active)) if n else 0.0,
+        "projected_fraction": float(np.mean(active & ~clipped)) if n else 0.0,
+        "clipped_fraction": float(np.mean(clipped)) if n else 0.0,
+        "tracking_cost": float(sc.tracking_cost(states)), "horizon_cost": total,
+        "cost_per_step": per_step, "deadline_miss_rate": deadline_miss_rate,
+        "uncertified_rate": uncertified_rate, "fallback_rate": fallback_rate,
+    }
+
+
+def _baseline_record(sc: Any, steps: int, res: _LoopResult) -> dict[str, Any]:
+    from ..simulate import clipped_to_bounds
+
+    clipped = res.shield_active & clipped_to_bounds(res.inputs, res.nominal_inputs, sc.system)
+    miss = float(np.mean(res.late)) if res.late.size else 0.0
+    fallback = 1.0 - float(np.mean(res.on_time)) if res.on_time.size else 0.0
+    return _jitter_record(sc, steps, res.states, res.shield_active, clipped, res.stop_reason,
+                          miss, 0.0, fallback)
+
+
+def _runtime_record(sc: Any, steps: int, x0: NDArray[np.float64], tau_h: int,
+                    compute_time: Any, seed: int, compiled: Any) -> dict[str, Any]:
+    """One rollout of the two-stage runtime (``tau_s = 1``, ``tau_h`` workers)."""
+    from ..errors import DelayShieldError, NonFiniteError, ShieldInfeasible
+    from ..runtime import Fixed, Runtime, RuntimeConfig
+    from ..simulate import clipped_to_bounds
+
+    cfg = RuntimeConfig(period=JITTER_T, shield_delay=1, nominal_delay=tau_h,
+                        executor="simulated", workers=tau_h, nominal_compute_time=compute_time,
+                        fast_compute_time=Fixed(0.0), seed=seed)
+    compiled.shield.reset()
+    runtime = Runtime(sc.system, sc.barriers, sc.nominal, cfg, shield=compiled)
+    plant = _RecordingPlant(sc.plant_system, x0)
+    no_flags = np.zeros(0, dtype=bool)
+    try:
+        tel = runtime.run(plant, steps)
+    except DelayShieldError as exc:
+        states = np.array(plant.states)
+        if len(states) == 1:  # Step 2 failed or x(0) outside C_hat: the run never started
+            return _jitter_record(sc, steps, states, no_flags, no_flags,
+                                  f"not_started:{type(exc).__name__}", 0.0, 0.0, 0.0)
+        finite = bool(np.all(np.isfinite(states[-1])))
+        if isinstance(exc, ShieldInfeasible) and finite:
+            reason = "no_permissive_input"
+        elif isinstance(exc, (ShieldInfeasible, NonFiniteError)):
+            reason = "diverged"
+        else:
+            raise
+        # the telemetry is lost with the exception: shield flags and rates unknown
+        return {**_jitter_record(sc, steps, states, no_flags, no_flags, reason, float("nan"),
+                                 float("nan"), float("nan")),
+                "shield_active_fraction": float("nan"), "projected_fraction": float("nan"),
+                "clipped_fraction": float("nan")}
+    summary = tel.summary()
+    clipped = tel.shield_active & clipped_to_bounds(tel.u_committed, tel.u_nominal, sc.system)
+    return _jitter_record(sc, steps, tel.states, tel.shield_active, clipped, "completed",
+                          float(summary["deadline_miss_rate"]),
+                          summary["uncertified_steps"] / max(tel.steps, 1),
+                          summary["fallback_steps"] / max(tel.steps, 1))
+
+
+def _jitter_aggregate(mode: str, tau: int, params: dict[str, Any],
+                      records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """A study row from the rollouts of one (mode, p, a, V), as
+    :func:`~delayshield.experiments.tables.aggregate` does it."""
+    def rate(key: str) -> float:
+        return float(np.mean([bool(r[key]) for r in records]))
+
+    def mean(key: str) -> float:
+        values = [r[key] for r in records if math.isfinite(r[key])]
+        return float(np.mean(values)) if values else float("nan")
+
+    row: dict[str, Any] = {"mode": mode, "tau": tau, "params": params,
+                           "rollouts": len(records)}
+    for key, flag in (("safety_rate", "safe"), ("feasibility_rate", "feasible"),
+                      ("completion_rate", "completed"), ("success_rate", "success")):
+        row[key] = rate(flag)
+    for key in ("shield_active_fraction", "projected_fraction", "clipped_fraction"):
+        row[key] = mean(key)
+    row["min_h"] = float(np.min([r["min_h"] for r in records]))
+    for key in ("tracking_cost", "horizon_cost", "cost_per_step", "deadline_miss_rate",
+                "uncertified_rate", "fallback_rate"):
+        row[key] = mean(key)
+    return {k: row[k] for k in JITTER_ROW_KEYS}
+
+
+def jitter_markdown_table(rows: Sequence[dict[str, Any]]) -> str:
+    """The jitter study's rows as a Markdown table (with deadline misses, uncertified)."""
+    head = ("| mode | tau | p | a | V | rollouts | safety | feasibility | completion | "
+            "success | min h | cost per step | deadline miss | uncertified | fallback |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+    lines = []
+    for r in rows:
+        p = r["params"]
+        lines.append(f"| {r['mode']} | {r['tau']} | {p['overrun_probability']} | "
+                     f"{p['tail_index']} | {p['speed_factor']} | {r['rollouts']} | "
+                     f"{r['safety_rate']:.3f} | {r['feasibility_rate']:.3f} | "
+                     f"{r['completion_rate']:.3f} | {r['success_rate']:.3f} | "
+                     f"{r['min_h']:.3g} | {r['cost_per_step']:.4g} | "
+                     f"{r['deadline_miss_rate']:.4f} | {r['uncertified_rate']:.4f} | "
+                     f"{r['fallback_rate']:.4f} |")
+    return head + "\n".join(lines) + "\n"
+
+
+def _jitter_figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
+    """Success and safety rate vs ``p`` per mode and tail index, exact model."""
+    from matplotlib.figure import Figure
+
+    from ..plotting import save
+
+    fig = Figure(figsize=(11.0, 4.2), layout="constrained")
+    exact = [r for r in rows if r["params"]["speed_factor"] == 1.0]
+    for i, key in enumerate(("success_rate", "safety_rate")):
+        ax = fig.add_subplot(1, 2, i + 1)
+        curves: dict[str, list[tuple[float, float]]] = {}
+        for r in exact:
+            label = f"{r['mode']}, a={r['params']['tail_index']:g}"
+            curves.setdefault(label, []).append((r["params"]["overrun_probability"], r[key]))
+        for label, pts in sorted(curves.items()):
+            pts.sort()
+            style = "--" if label.endswith("a=3") else "-"
+            ax.plot([q[0] for q in pts], [q[1] for q in pts], "o" + style, label=label)
+        ax.set_xscale("log")
+        ax.set_xlabel("overrun probability p")
+        ax.set_ylabel(key.replace("_", " "))
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(True, alpha=0.3)
+        ax.set_title(f"jitter study, exact model (V = 1): {key.replace('_', ' ')}")
+        ax.legend(fontsize=7)
+    return save(fig, path)
+
+
+def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
+    """Random compute times with heavy-tailed overruns: on arrival, worst case, runtime.
+
+    On the unicycle (``T = 0.05``, 600 steps, initial states drawn from the delay study's
+    box), the nominal's compute time is ``0.8 T`` plus, with probability ``p``, a
+    ``Pareto(0, T, a)`` overrun (:func:`jitter_compute_time`), for every ``p`` of
+    ``probabilities`` (:data:`JITTER_PROBABILITIES`), ``a`` of ``tail_indices``
+    (:data:`JITTER_TAIL_INDICES`) and plant speed factor ``V`` of ``speed_factors``
+    (:data:`JITTER_SPEED_FACTORS`; the controllers' model has ``V = 1``). Modes:
+
+    * ``on_arrival``: the paper's controller with ``tau = 1``, each input applied when it
+      arrives (:func:`_on_arrival_rollout`; pipelined and idealised in its favour);
+    * ``worst_case``: the paper's controller with ``tau = tau_wc``, the
+      :data:`JITTER_WORST_CASE_QUANTILE` quantile of the compute time in periods, and
+      timestamped release (:func:`_worst_case_rollout`); computations beyond it miss their
+      slot, which holds the previous value;
+    * ``runtime``: the two-stage :class:`~delayshield.runtime.Runtime` with
+      ``shield_delay = 1``, ``nominal_delay = tau_h = max(1, ceil(q_0.9 / T))`` and
+      ``tau_h`` workers, on the virtual clock with the same compute times (fast stage: 0 s).
+
+    A row's ``tau`` is the slot, counted from the instant ``k`` of the measurement, the
+    nominal's input is meant for: 1, ``tau_wc``, ``1 + tau_h``. Rows have
+    :data:`JITTER_ROW_KEYS`: those of the other studies plus ``deadline_miss_rate`` (the
+    fraction of computations that missed their slot: baselines, one computation per
+    instant, late beyond ``tau``; runtime, ``Telemetry.summary()["deadline_miss_rate"]``,
+    per computation started, and a long overrun blocks its worker, so fewer start),
+    ``uncertified_rate`` (applied inputs not certified at a predicted state, per step; 0
+    for the baselines by construction, although ``on_arrival`` applies certified inputs at
+    states they were not certified at) and ``fallback_rate`` (the fraction of slots that did
+    not get an on-time input computed for them: held or late in the baselines, a held
+    proposal filtered by the fast stage in the runtime). Options: ``probabilities``,
+    ``tail_indices``,
+    ``speed_factors``, ``steps`` (default 600), ``modes`` (default :data:`JITTER_MODES`).
+    Compute-time draws are seeded by ``(p, a, rollout)``: the modes and speed factors of a
+    cell see the same jitter.
+    """
+    from ..controller import SafeController
+    from ..shield import Shield
+    from ..systems import unicycle
+
+    n = rollouts or 10
+    probabilities = tuple(float(p) for p in opts.get("probabilities", JITTER_PROBABILITIES))
+    tails = tuple(float(a) for a in opts.get("tail_indices", JITTER_TAIL_INDICES))
+    speeds = tuple(float(v) for v in opts.get("speed_factors", JITTER_SPEED_FACTORS))
+    modes = tuple(opts.get("modes", JITTER_MODES))
+    steps = int(opts.get("steps", 600))
+    unknown = sorted(set(modes) - set(JITTER_MODES))
+    if unknown or not modes:
+        raise InvalidInputError(f"jitter study: unknown mode(s) {unknown}; choose from "
+                                f"{JITTER_MODES}")
+    if steps < 1:
+        raise InvalidInputError(f"jitter study: steps must be >= 1, got {steps}")
+    rng = np.random.default_rng([_JITTER_SEED, 7919])
+    x0s = rng.uniform(_LOW, _HIGH, size=(n, 3))
+    scenarios = {v: unicycle.make_scenario(T=JITTER_T, mismatch=v) for v in speeds}
+    model = scenarios[speeds[0]]
+    controllers: dict[int, Any] = {}
+
+    def controller(tau: int) -> Any:
+        if tau not in controllers:
+            controllers[tau] = SafeController(model.system, model.barriers, model.nominal,
+                                              delay=tau)
+        return controllers[tau]
+
+    compiled = (Shield(list(model.barriers)).compile() if "runtime" in modes else None)
+    total = len(modes) * len(probabilities) * len(tails) * len(speeds) * n
+    bar = None
+    if opts.get("progress"):
+        from .executors import progress_bar
+        bar = progress_bar(total, "jitter")
+    cells = {}  # (p, a) -> compute time, tau_wc, tau_h
+    for a in tails:
+        for p in probabilities:
+            ct = jitter_compute_time(p, a)
+            cells[p, a] = (ct, periods(compute_time_quantile(ct, JITTER_WORST_CASE_QUANTILE),
+                                       JITTER_T),
+                           periods(compute_time_quantile(ct, JITTER_NOMINAL_QUANTILE), JITTER_T))
+    rows: list[dict[str, Any]] = []
+    try:
+        for mode in modes:
+            for ia, a in enumerate(tails):
+                for ip, p in enumerate(probabilities):
+                    ct, tau_wc, tau_h = cells[p, a]
+                    tau = {"on_arrival": 1, "worst_case": tau_wc, "runtime": 1 + tau_h}[mode]
+                    for v in speeds:
+                        sc = scenarios[v]
+                        records = []
+                        for r, x0 in enumerate(x0s):
+                            seed = _seed(ip, ia, r)
+                            if mode == "runtime":
+                                rec = _runtime_record(sc, steps, x0, tau_h, ct, seed, compiled)
+                            else:
+                                loop = (_on_arrival_rollout if mode == "on_arrival"
+                                        else _worst_case_rollout)
+                                res = loop(sc.plant_system, controller(tau), x0, steps, ct,
+                                           np.random.default_rng(seed))
+                                rec = _baseline_record(sc, steps, res)
+                            records.append(rec)
+                            if bar is not None:
+                                bar.update(1)
+                        params = {"overrun_probability": p, "tail_index": a, "speed_factor": v}
+                        rows.append(_jitter_aggregate(mode, tau, params, records))
+    finally:
+        if bar is not None:
+            bar.close()
+    figures = {"rates": _jitter_figure(rows, out / "rates_vs_overrun_probability.png")}
+    return _finish("jitter", rows, out, figures, table=jitter_markdown_table)
+
+
 STUDIES: dict[str, Callable[[Path, int | None, dict[str, Any]], StudyResult]] = {
     "delay": delay_study,
     "alphas": alphas_study,
     "robustness": robustness_study,
     "mismatch": mismatch_study,
+    "jitter": jitter_study,
 }
 """The shipped studies by name (``delayshield study NAME``)."""
 
@@ -365,6 +893,7 @@ STUDY_OPTIONS: dict[str, frozenset[str]] = {
     "alphas": frozenset({"gains", "delay_gains", "region_samples"}),
     "robustness": frozenset(),
     "mismatch": frozenset({"taus", "cases"}),
+    "jitter": frozenset({"probabilities", "tail_indices", "speed_factors", "steps", "modes"}),
 }
 """The extra keyword options each study accepts (:func:`run_study` refuses others)."""
 
