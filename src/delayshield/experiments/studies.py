@@ -1,6 +1,8 @@
-"""The shipped studies: ``delay``, ``alphas`` and ``robustness`` (``delayshield study NAME``).
+"""The shipped studies: ``delay``, ``alphas``, ``robustness``, ``mismatch`` and ``jitter``
+(``delayshield study NAME``).
 
-Each study runs one or more sweeps (:mod:`delayshield.experiments.sweep`) and writes
+Each study runs one or more sweeps (:mod:`delayshield.experiments.sweep`; ``jitter`` runs
+its own loops in this process, see :func:`jitter_study`) and writes
 ``study.json`` (``{"study": NAME, "rows": [ROW, ...]}``, one ROW per configuration with
 ``mode``, ``tau``, ``params``, ``rollouts``, ``safety_rate``, ``feasibility_rate``,
 ``completion_rate``, ``success_rate``, ``shield_active_fraction``, ``projected_fraction``,
@@ -756,11 +758,19 @@ def _jitter_figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
         for r in exact:
             label = f"{r['mode']}, a={r['params']['tail_index']:g}"
             curves.setdefault(label, []).append((r["params"]["overrun_probability"], r[key]))
-        for label, pts in sorted(curves.items()):
+        marks = {"on_arrival": ("o", 9), "worst_case": ("s", 6.5), "runtime": ("^", 4)}
+        order = sorted(curves.items(),
+                       key=lambda c: (-marks.get(c[0].split(",")[0], ("o", 5))[1], c[0]))
+        for label, pts in order:  # larger markers first, the smaller ones on top
             pts.sort()
+            marker, size = marks.get(label.split(",")[0], ("o", 5))
             style = "--" if label.endswith("a=3") else "-"
-            ax.plot([q[0] for q in pts], [q[1] for q in pts], "o" + style, label=label)
+            ax.plot([q[0] for q in pts], [q[1] for q in pts], marker + style, ms=size,
+                    label=label)  # overlapping curves stay visible: markers shrink by mode
+        ps = sorted({r["params"]["overrun_probability"] for r in exact})
         ax.set_xscale("log")
+        ax.set_xticks(ps, [f"{q:g}" for q in ps])
+        ax.minorticks_off()
         ax.set_xlabel("overrun probability p")
         ax.set_ylabel(key.replace("_", " "))
         ax.set_ylim(-0.05, 1.05)
@@ -909,7 +919,7 @@ def run_study(
     progress: bool = False,
     **options: Any,
 ) -> StudyResult:
-    """Run a shipped study (``delay``, ``alphas``, ``robustness``) into ``out_dir``.
+    """Run a shipped study (a key of :data:`STUDIES`) into ``out_dir``.
 
     Parameters
     ----------
@@ -925,7 +935,9 @@ def run_study(
         As for :func:`~delayshield.experiments.sweep.run_sweep`.
     **options
         The study's own options (:data:`STUDY_OPTIONS`): ``taus`` for ``delay``; ``gains``,
-        ``delay_gains`` (the tuning grid) and ``region_samples`` for ``alphas``.
+        ``delay_gains`` (the tuning grid) and ``region_samples`` for ``alphas``; ``taus``
+        and ``cases`` for ``mismatch``; ``probabilities``, ``tail_indices``,
+        ``speed_factors``, ``steps`` and ``modes`` for ``jitter``.
 
     Raises
     ------
