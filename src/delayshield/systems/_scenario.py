@@ -70,6 +70,10 @@ class Scenario:
         The state component plotted above the shield's activity (``shield_activity.png``).
     activity_label : str
         Its label.
+    make_mpc : callable or None
+        ``make_mpc(horizon) -> H``: an obstacle-unaware model-predictive nominal controller
+        for this scenario (picklable, IPOPT; :mod:`delayshield.systems.mpc`), the slow
+        nominal of ``delayshield realtime NAME --nominal mpc``; ``None``: none.
     """
 
     name: str
@@ -90,6 +94,7 @@ class Scenario:
     zoom: tuple[float, float, float, float] | None = None
     activity_index: int = 0
     activity_label: str = "x_0"
+    make_mpc: Callable[[int], Callable[[NDArray[np.float64]], NDArray[np.float64]]] | None = None
 
     @property
     def plant_system(self) -> DiscreteSystem:

@@ -16,6 +16,7 @@ point at a reference speed, ignoring the obstacles.
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -31,6 +32,7 @@ __all__ = [
     "STEER_LIMIT",
     "X0",
     "make_barriers",
+    "make_mpc",
     "make_nominal",
     "make_scenario",
     "make_system",
@@ -100,6 +102,16 @@ nominal = make_nominal()
 """The default nominal controller (goal ``(8, 0)``, ``v_ref = 1.5``)."""
 
 
+def make_mpc(horizon: int = 30, T: float = T) -> Any:
+    """An obstacle-unaware MPC nominal to ``GOAL`` at rest:
+    :class:`~delayshield.systems.mpc.TrackingMPC` with ``x_ref = (8, 0, free, 0)``,
+    ``Q = diag(1, 1, 0, 0.5)``, ``R = diag(0.1, 0.1)``, the model's bounds."""
+    from .mpc import TrackingMPC
+
+    return TrackingMPC(make_system(T=T), [GOAL[0], GOAL[1], 0.0, 0.0], Q=[1.0, 1.0, 0.0, 0.5],
+                       R=[0.1, 0.1], horizon=horizon)
+
+
 def make_scenario(
     T: float = T,
     alphas: tuple[float, ...] = ALPHAS,
@@ -123,4 +135,5 @@ def make_scenario(
         converged_at=lambda states: settle_time(
             np.linalg.norm(states[:, :2] - GOAL, axis=1), 0.5),
         heading_index=2, activity_index=2, activity_label="heading",
+        make_mpc=partial(make_mpc, T=T),
     )

@@ -15,6 +15,7 @@ the shield the gap closes and the headway rule is violated.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,7 @@ __all__ = [
     "T",
     "make_barrier",
     "make_barriers",
+    "make_mpc",
     "make_scenario",
     "make_system",
     "nominal",
@@ -93,6 +95,15 @@ def nominal(s: Any) -> Any:
     return np.stack([a])
 
 
+def make_mpc(horizon: int = 30, T: float = T) -> Any:
+    """An MPC nominal that ignores the headway rule and tracks ``V_DES``:
+    :class:`~delayshield.systems.mpc.TrackingMPC` with ``x_ref = (V_DES, free)``,
+    ``Q = diag(1, 0)``, ``R = 0.1``, the model's bounds."""
+    from .mpc import TrackingMPC
+
+    return TrackingMPC(make_system(T=T), [V_DES, 0.0], Q=[1.0, 0.0], R=0.1, horizon=horizon)
+
+
 def make_scenario(
     T: float = T,
     alphas: Sequence[float | ClassKFunction] = ALPHAS,
@@ -116,4 +127,5 @@ def make_scenario(
         # following: at the lead's speed at the end (the headway rule keeps the gap)
         task_met=lambda states: bool(abs(states[-1, 0] - V_LEAD) < 0.1),
         converged_at=lambda states: settle_time(states[:, 0] - V_LEAD, 0.05),
+        make_mpc=partial(make_mpc, T=T),
     )

@@ -11,6 +11,7 @@ towards a goal.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -19,8 +20,8 @@ from ..barrier import HighOrderCBF
 from ..system import DiscreteSystem
 from ._scenario import Scenario, disc_barriers, settle_time
 
-__all__ = ["A_MAX", "GOAL", "OBSTACLES", "X0", "make_barriers", "make_scenario", "make_system",
-           "nominal"]
+__all__ = ["A_MAX", "GOAL", "OBSTACLES", "X0", "make_barriers", "make_mpc", "make_scenario",
+           "make_system", "nominal"]
 
 T = 0.1
 A_MAX = 2.0
@@ -57,6 +58,16 @@ def nominal(s: Any) -> Any:
     return np.stack([ax, ay])
 
 
+def make_mpc(horizon: int = 30, T: float = T) -> Any:
+    """An obstacle-unaware MPC nominal to ``GOAL`` at rest:
+    :class:`~delayshield.systems.mpc.TrackingMPC` with ``x_ref = (4, 0, 0, 0)``,
+    ``Q = diag(1, 1, 0.2, 0.2)``, ``R = diag(0.1, 0.1)``, the model's bounds."""
+    from .mpc import TrackingMPC
+
+    return TrackingMPC(make_system(T=T), [GOAL[0], GOAL[1], 0.0, 0.0], Q=[1.0, 1.0, 0.2, 0.2],
+                       R=[0.1, 0.1], horizon=horizon)
+
+
 def make_scenario(
     T: float = T,
     alphas: tuple[float, ...] = ALPHAS,
@@ -79,4 +90,5 @@ def make_scenario(
         converged_at=lambda states: settle_time(
             np.linalg.norm(states[:, :2] - GOAL, axis=1), 0.05),
         activity_index=2, activity_label="v_x",
+        make_mpc=partial(make_mpc, T=T),
     )

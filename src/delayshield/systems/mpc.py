@@ -19,6 +19,11 @@ The object is picklable (it pickles its parameters only and rebuilds the ``Opti`
 so it can run in a process pool; :meth:`UnicycleMPC.as_function` gives the same cold-start
 solve as a ``casadi.Function`` (it contains IPOPT: it cannot be code-generated, and a
 :class:`~delayshield.SafeController` given it calls it from Python).
+
+:class:`TrackingMPC` is the same kind of nominal for any
+:class:`~delayshield.system.DiscreteSystem`: it drives the model to a reference state with
+quadratic weights. Every ready-made scenario gives one as :attr:`Scenario.make_mpc
+<delayshield.systems.Scenario.make_mpc>` (``delayshield realtime NAME --nominal mpc``).
 """
 
 from __future__ import annotations
@@ -33,8 +38,9 @@ from numpy.typing import NDArray
 
 from .._tracing import as_vector
 from ..errors import InvalidInputError, NonFiniteError
+from ..system import DiscreteSystem
 
-__all__ = ["DEFAULT_U_MAX", "UnicycleMPC", "make_mpc"]
+__all__ = ["DEFAULT_U_MAX", "TrackingMPC", "UnicycleMPC", "make_mpc"]
 
 FloatArray = NDArray[np.float64]
 
@@ -281,3 +287,247 @@ def _positive_int(value: Any, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
         raise InvalidInputError(f"{name} must be a positive integer, got {value!r}")
     return int(value)
+
+
+# --------------------------------------------------------------------------- TrackingMPC
+_TRACKING_PARAMETERS = ("x_ref", "Q", "R", "horizon", "u_bounds", "terminal_weight",
+                        "max_iter", "tol")
+
+
+def _weight_matrix(value: Any, n: int, name: str, *, positive: bool = False) -> FloatArray:
+    """A symmetric weight matrix from a scalar, a diagonal ``(n,)`` or an ``(n, n)`` matrix."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be numbers: {exc}") from exc
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.ndim == 1:
+        if arr.shape != (n,):
+            raise InvalidInputError(f"{name} as a diagonal must have length {n}, got "
+                                    f"{arr.shape[0]}")
+        arr = np.diag(arr)
+    if arr.shape != (n, n) or not np.isfinite(arr).all():
+        raise InvalidInputError(f"{name} must be a finite ({n}, {n}) matrix, a diagonal of "
+                                f"length {n} or a scalar, got shape {arr.shape}")
+    if not np.allclose(arr, arr.T):
+        raise InvalidInputError(f"{name} must be symmetric")
+    eig = np.linalg.eigvalsh(arr)
+    if eig.min() < -1e-12 or (positive and eig.min() <= 0.0):
+        what = "positive definite" if positive else "positive semidefinite"
+        raise InvalidInputError(f"{name} must be {what}, smallest eigenvalue {eig.min():g}")
+    return arr
+
+
+class TrackingMPC:
+    """Obstacle-unaware MPC driving any :class:`~delayshield.system.DiscreteSystem` to a
+    reference state (CasADi ``Opti`` + IPOPT).
+
+    At each call it solves, over ``N = horizon`` steps of the model ``f``, ::
+
+        min   sum_{k<N} (s_k - x_ref)' Q (s_k - x_ref) + u_k' R u_k
+              + terminal_weight (s_N - x_ref)' Q (s_N - x_ref)
+        s.t.  s_0 = x,  s_{k+1} = f(s_k, u_k),  lower <= u_k <= upper
+
+    and returns ``u_0``. Like :class:`UnicycleMPC` it knows nothing of the barriers (safety
+    is the shield's job), warm-starts from the previous plan shifted by one step, and is
+    picklable: it pickles the model's ``casadi.Function`` and its parameters and rebuilds
+    the ``Opti`` problem, so it can run in a process pool.
+
+    Parameters
+    ----------
+    system : DiscreteSystem or casadi.Function
+        The model; a ``casadi.Function`` ``(x[n_x], u[n_u]) -> x_next[n_x]`` is taken as
+        is (that is what is pickled).
+    x_ref : (n_x,) array_like
+        The reference state (finite).
+    Q : float, (n_x,) or (n_x, n_x) array_like
+        State weight (positive semidefinite; a vector is a diagonal). A zero weight leaves
+        a component free (e.g. the heading on the way to a goal).
+    R : float, (n_u,) or (n_u, n_u) array_like
+        Input weight (positive definite).
+    horizon : int
+        Prediction steps ``N`` (positive).
+    u_bounds : (lower, upper), optional
+        Input bounds, scalars or ``(n_u,)`` arrays (``±inf`` for none). Default: the
+        system's input bounds (none for a ``casadi.Function``).
+    terminal_weight : float
+        Factor of ``Q`` on the last predicted state (non-negative).
+    max_iter : int
+        IPOPT iteration limit per solve (positive).
+    tol : float
+        IPOPT's convergence tolerance (positive).
+
+    Attributes
+    ----------
+    n_x, n_u : int
+    last_stats : dict or None
+        Of the last call: ``success``, ``return_status`` and ``iter_count``.
+
+    Notes
+    -----
+    When IPOPT fails, the call returns the first input of its last iterate if that is
+    finite (``last_stats["success"] = False``), else raises
+    :class:`~delayshield.errors.NonFiniteError`.
+
+    Examples
+    --------
+    >>> import pickle
+    >>> from delayshield.systems import double_integrator as di
+    >>> from delayshield.systems.mpc import TrackingMPC
+    >>> mpc = TrackingMPC(di.make_system(), [4.0, 0.0, 0.0, 0.0], Q=[1, 1, 0.1, 0.1],
+    ...                   R=0.1, horizon=10)
+    >>> u = mpc(di.X0)
+    >>> u.shape, bool(u[0] > 0), mpc.last_stats["success"]
+    ((2,), True, True)
+    >>> bool(np.allclose(pickle.loads(pickle.dumps(mpc))(di.X0), TrackingMPC(
+    ...     di.make_system(), [4, 0, 0, 0], [1, 1, 0.1, 0.1], 0.1, 10)(di.X0)))
+    True
+    """
+
+    def __init__(
+        self,
+        system: Any,
+        x_ref: Any,
+        Q: Any,
+        R: Any,
+        horizon: int = 30,
+        u_bounds: tuple[Any, Any] | None = None,
+        *,
+        terminal_weight: float = 10.0,
+        max_iter: int = 100,
+        tol: float = 1e-8,
+    ) -> None:
+        if isinstance(system, DiscreteSystem):
+            f = system.function
+            if u_bounds is None:
+                u_bounds = (system.lower_bounds, system.upper_bounds)
+        elif isinstance(system, ca.Function):
+            f = system
+        else:
+            raise InvalidInputError(f"system must be a DiscreteSystem or a casadi.Function, "
+                                    f"got {type(system).__name__}")
+        if f.n_in() != 2 or f.n_out() < 1 or f.numel_out(0) != f.numel_in(0):
+            raise InvalidInputError("the model must be a function (x, u) -> x_next")
+        self.f: ca.Function = f
+        self.n_x, self.n_u = int(f.numel_in(0)), int(f.numel_in(1))
+        self.x_ref = as_vector(x_ref, self.n_x, "x_ref")
+        self.Q = _weight_matrix(Q, self.n_x, "Q")
+        self.R = _weight_matrix(R, self.n_u, "R", positive=True)
+        self.horizon = _positive_int(horizon, "horizon")
+        lower, upper = (-np.inf, np.inf) if u_bounds is None else u_bounds
+        lo = np.broadcast_to(np.asarray(lower, dtype=np.float64), (self.n_u,)).copy()
+        hi = np.broadcast_to(np.asarray(upper, dtype=np.float64), (self.n_u,)).copy()
+        if np.isnan(lo).any() or np.isnan(hi).any() or (lo > hi).any():
+            raise InvalidInputError(f"u_bounds must have lower <= upper, got {lo}, {hi}")
+        self.u_bounds = (lo, hi)
+        self.terminal_weight = _positive(terminal_weight, "terminal_weight", allow_zero=True)
+        self.max_iter = _positive_int(max_iter, "max_iter")
+        self.tol = _positive(tol, "tol")
+        self.last_stats: dict[str, Any] | None = None
+        self._plan: FloatArray | None = None
+        self._build()
+
+    def _build(self) -> None:
+        n, n_x, n_u = self.horizon, self.n_x, self.n_u
+        opti = ca.Opti()
+        X = opti.variable(n_x, n + 1)
+        U = opti.variable(n_u, n)
+        p = opti.parameter(n_x)
+        opti.subject_to(X[:, 0] == p)
+        Q, R, ref = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.x_ref)
+        cost: Any = 0
+        for k in range(n):
+            opti.subject_to(X[:, k + 1] == self.f(X[:, k], U[:, k]))
+            e = X[:, k] - ref
+            cost += ca.bilin(Q, e, e) + ca.bilin(R, U[:, k], U[:, k])
+        e = X[:, n] - ref
+        cost += self.terminal_weight * ca.bilin(Q, e, e)
+        opti.minimize(cost)
+        lo, hi = self.u_bounds
+        for i in range(n_u):
+            if np.isfinite(lo[i]):
+                opti.subject_to(U[i, :] >= lo[i])
+            if np.isfinite(hi[i]):
+                opti.subject_to(U[i, :] <= hi[i])
+        opti.solver("ipopt", {
+            "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+            "ipopt.max_iter": self.max_iter, "ipopt.tol": self.tol})
+        self._opti, self._X, self._U, self._p = opti, X, U, p
+
+    def _rollout(self, x: FloatArray, inputs: FloatArray) -> FloatArray:
+        states = np.empty((self.n_x, inputs.shape[1] + 1))
+        states[:, 0] = x
+        for k in range(inputs.shape[1]):
+            states[:, k + 1] = np.asarray(self.f(states[:, k], inputs[:, k])).reshape(-1)
+        return states
+
+    def __call__(self, x: Any) -> FloatArray:
+        """The first input ``u_0`` of the optimal plan from state ``x``.
+
+        Parameters
+        ----------
+        x : (n_x,) array_like
+            The state (finite).
+
+        Returns
+        -------
+        (n_u,) ndarray
+            Within ``u_bounds``.
+
+        Raises
+        ------
+        InvalidInputError
+            ``x`` not a finite vector of length ``n_x``.
+        NonFiniteError
+            IPOPT failed and its last iterate is not finite.
+        """
+        xv = as_vector(x, self.n_x, "x")
+        n = self.horizon
+        lo, hi = self.u_bounds
+        if self._plan is None:
+            guess = np.tile(np.clip(0.0, lo, hi)[:, None], (1, n))
+        else:
+            guess = np.concatenate([self._plan[:, 1:], self._plan[:, -1:]], axis=1)
+        opti = self._opti
+        opti.set_value(self._p, xv)
+        opti.set_initial(self._U, guess)
+        states = self._rollout(xv, guess)
+        if np.isfinite(states).all():
+            opti.set_initial(self._X, states)
+        try:
+            sol = opti.solve()
+            plan = np.asarray(sol.value(self._U), dtype=float).reshape(self.n_u, n)
+        except RuntimeError:
+            plan = np.asarray(opti.debug.value(self._U), dtype=float).reshape(self.n_u, n)
+        stats = opti.stats()
+        self.last_stats = {"success": bool(stats.get("success", False)),
+                           "return_status": str(stats.get("return_status", "unknown")),
+                           "iter_count": int(stats.get("iter_count", -1))}
+        if not np.isfinite(plan).all():
+            self._plan = None
+            raise NonFiniteError(
+                f"TrackingMPC: IPOPT failed ({self.last_stats['return_status']}) at x = "
+                f"{xv.tolist()} and its last iterate is not finite")
+        self._plan = plan
+        return np.clip(plan[:, 0], lo, hi)
+
+    def reset(self) -> None:
+        """Forget the previous plan: the next call starts cold (deterministically)."""
+        self._plan = None
+
+    def parameters(self) -> dict[str, Any]:
+        """The constructor's arguments but the model (``TrackingMPC(mpc.f, **mpc.parameters())``
+        rebuilds it)."""
+        return {name: getattr(self, name) for name in _TRACKING_PARAMETERS}
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"f": self.f, **self.parameters()}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        params = dict(state)
+        self.__init__(params.pop("f"), **params)  # type: ignore[misc]
+
+    def __repr__(self) -> str:
+        return (f"TrackingMPC(n_x={self.n_x}, n_u={self.n_u}, x_ref={self.x_ref.tolist()}, "
+                f"horizon={self.horizon})")

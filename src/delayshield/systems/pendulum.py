@@ -17,6 +17,7 @@ finds.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,7 @@ __all__ = [
     "T",
     "make_barrier",
     "make_barriers",
+    "make_mpc",
     "make_scenario",
     "make_system",
     "nominal",
@@ -100,6 +102,16 @@ def nominal(s: Any) -> Any:
     return np.stack([np.minimum(np.maximum(u, -U_MAX), U_MAX)])
 
 
+def make_mpc(horizon: int = 30, T: float = T) -> Any:
+    """An MPC nominal that ignores the angle limit and tracks ``THETA_REF`` at rest:
+    :class:`~delayshield.systems.mpc.TrackingMPC` with ``x_ref = (THETA_REF, 0)``,
+    ``Q = diag(1, 0.01)``, ``R = 0.01``, the model's bounds."""
+    from .mpc import TrackingMPC
+
+    return TrackingMPC(make_system(T=T), [THETA_REF, 0.0], Q=[1.0, 0.01], R=0.01,
+                       horizon=horizon)
+
+
 def make_scenario(
     T: float = T,
     alphas: Sequence[float | ClassKFunction] = ALPHAS,
@@ -123,4 +135,5 @@ def make_scenario(
         # as close to the target as the barrier allows, at the end
         task_met=lambda states: bool(abs(states[-1, 0] - THETA_MAX) <= 0.02),
         converged_at=lambda states: settle_time(states[:, 0] - THETA_MAX, 1e-2),
+        make_mpc=partial(make_mpc, T=T),
     )

@@ -17,6 +17,7 @@ the heading, so we call it the turn rate.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,7 @@ __all__ = [
     "T",
     "h",
     "make_barrier",
+    "make_mpc",
     "make_scenario",
     "make_system",
     "nominal",
@@ -128,6 +130,14 @@ def paper_psi2(s: Any, u: float, a1: float = 0.5, a2: float = 0.5, T: float = T)
     return float(c + amplitude * np.sin(T * u + s[2] + phi))
 
 
+def make_mpc(horizon: int = 30, T: float = T) -> Any:
+    """An obstacle-unaware MPC nominal: :class:`~delayshield.systems.mpc.UnicycleMPC`
+    (track the x-axis, IPOPT) with ``horizon`` steps at period ``T``."""
+    from .mpc import UnicycleMPC
+
+    return UnicycleMPC(horizon, T=T)
+
+
 def make_scenario(
     T: float = T,
     alphas: Sequence[float | ClassKFunction] = ALPHAS,
@@ -153,4 +163,5 @@ def make_scenario(
         converged_at=lambda states: settle_time(
             np.maximum(np.abs(states[:, 1]), np.abs(states[:, 2])), 1e-2),
         heading_index=2, zoom=ZOOM, activity_index=2, activity_label="heading",
+        make_mpc=partial(make_mpc, T=T),
     )
