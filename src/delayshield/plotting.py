@@ -14,7 +14,7 @@ import os
 from collections.abc import Mapping, Sequence
 from numbers import Integral, Real
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from matplotlib.animation import FuncAnimation, PillowWriter
@@ -29,8 +29,11 @@ from PIL import Image
 from .errors import InvalidInputError
 from .simulate import Trajectory
 
+if TYPE_CHECKING:
+    from .runtime.telemetry import Telemetry
+
 __all__ = ["animate_trajectories", "plot_rate_curves", "plot_safety_heatmap",
-           "plot_shield_activity", "plot_xy", "save"]
+           "plot_shield_activity", "plot_timeline", "plot_xy", "save"]
 
 Disc = tuple[float, float, float]
 
@@ -130,6 +133,137 @@ def save(fig: Figure, path: str | Path, dpi: int = 150) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(target, dpi=dpi)
     return target
+
+
+_MISS_STATUSES = ("late", "unfinished", "failed")
+
+
+def plot_timeline(telemetry: Telemetry, path: str | Path, *, title: str | None = None) -> Path:
+    """Write the timeline of a real-time run (:class:`~delayshield.runtime.Telemetry`).
+
+    Four stacked panels over time (seconds from the start):
+
+    (a) the nominal's compute time per computation, at its start time, against its
+        deadline ``tau_h T`` (dashed); the computations that missed their slot (late,
+        failed, or still running when their slot's fast stage ran: drawn at the time they
+        had run by the end) in red;
+    (b) the fast stage's latency per step (microseconds, log scale) against the period:
+        the duration that timed its commit (:attr:`~delayshield.runtime.Telemetry.fast_duration`;
+        the measured one in grey when they differ: a simulated fast compute time, or paper
+        mode's inline nominal); the commits refused as too late (fast-stage overruns) in
+        red;
+    (c) the shield's activity: steps where it modified the proposal shaded, and rows of
+        marks for the steps that filtered a fallback (no fresh proposal), the fast-stage
+        overruns, the slots that released a certified backup and those that held an
+        uncertified value;
+    (d) ``h`` (the minimum over the barriers) of the measured states, with the ``0`` line.
+
+    Parameters
+    ----------
+    telemetry : Telemetry
+        What :meth:`Runtime.run <delayshield.runtime.Runtime.run>` returned.
+    path : str or Path
+        Where to write the figure (format from the suffix, e.g. ``.png``).
+    title : str, optional
+        Default: the run's mode, clock, executor, ``tau_s``, ``tau_h`` and period.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    tel = telemetry
+    T = float(tel.period)
+    n = tel.steps
+    t_steps = np.asarray(tel.time, dtype=float)
+    t_end = n * T
+    fig = Figure(figsize=(8.0, 8.6), layout="constrained")
+    ax_nom, ax_fast, ax_act, ax_h = fig.subplots(
+        4, 1, sharex=True, gridspec_kw={"height_ratios": [1.2, 1.0, 0.8, 1.0]})
+
+    # (a) nominal compute times
+    started = np.asarray(tel.nominal_started, dtype=float)
+    finished = np.asarray(tel.nominal_finished, dtype=float)
+    status = np.asarray(tel.nominal_status).astype(str)
+    slot_passed = np.asarray(tel.nominal_slot) - tel.tau_s < n
+    ran = np.where(np.isfinite(finished), finished, t_end) - started
+    miss = np.isin(status, _MISS_STATUSES) & ((status != "unfinished") | slot_passed)
+    ok = ~miss & np.isfinite(finished)
+    deadline = tel.tau_h * T
+    ax_nom.plot(started[ok], ran[ok], ".", color="tab:blue", markersize=4,
+                label=f"in time ({int(ok.sum())})")
+    for kind, marker in (("late", "v"), ("failed", "x"), ("unfinished", "^")):
+        sel = miss & (status == kind)
+        if sel.any():
+            ax_nom.plot(started[sel], ran[sel], marker, color="tab:red", markersize=5,
+                        linestyle="none", label=f"{kind} ({int(sel.sum())})")
+    ax_nom.axhline(deadline, color="0.3", linestyle="--", linewidth=1.0,
+                   label=f"deadline tau_h T = {deadline:g} s")
+    top = max(deadline, float(ran.max()) if ran.size else 0.0)
+    ax_nom.set_ylim(0.0, 1.45 * top)  # room for the legend above the points
+    ax_nom.set_ylabel("nominal compute (s)")
+    ax_nom.set_title("(a) nominal computations", fontsize=9, loc="left")
+    ax_nom.legend(fontsize=7, loc="upper right", ncols=2)
+
+    # (b) fast-stage latency
+    measured_us = np.maximum(np.asarray(tel.fast_latency, dtype=float), 1e-9) * 1e6
+    fast_us = np.maximum(np.asarray(tel.fast_duration, dtype=float), 1e-9) * 1e6
+    overrun = np.asarray(tel.fast_overrun, dtype=bool)
+    simulated = not np.allclose(fast_us, measured_us)
+    if simulated:  # a simulated fast compute time (or paper mode's inline nominal) timed it
+        ax_fast.plot(t_steps, measured_us, color="0.6", linewidth=0.6, label="measured")
+    ax_fast.plot(t_steps, fast_us, color="tab:green", linewidth=0.8,
+                 label="duration (timed the commit)" if simulated else "fast stage")
+    if overrun.any():
+        ax_fast.plot(t_steps[overrun], fast_us[overrun], "o", color="tab:red", markersize=4,
+                     label=f"overrun ({int(overrun.sum())})")
+    ax_fast.axhline(T * 1e6, color="0.3", linestyle="--", linewidth=1.0,
+                    label=f"period T = {T * 1e3:g} ms")
+    if n:
+        ax_fast.set_yscale("log")
+        ax_fast.set_ylim(top=T * 1e6 * 30)  # room for the legend above the period
+    ax_fast.set_ylabel("fast latency (µs)")
+    ax_fast.set_title("(b) fast stage: predict, filter, backup chain", fontsize=9, loc="left")
+    ax_fast.legend(fontsize=7, loc="upper right", ncols=3)
+
+    # (c) shield activity and events
+    active = np.asarray(tel.shield_active, dtype=bool)
+    source = np.asarray(tel.proposal_source).astype(str)
+    released = np.asarray(tel.applied_source).astype(str)
+    if n:
+        ax_act.fill_between(np.append(t_steps, t_end), 0, 5,
+                            where=np.append(active, active[-1:]), step="post",
+                            color=_SHIELD_COLOR, alpha=0.3, linewidth=0,
+                            label=f"shield active ({int(active.sum())})")
+    rows = (("fallback", (source != "fresh") & (source != "inline"), "tab:purple"),
+            ("fast overrun", overrun, "tab:red"),
+            ("backup release", released == "backup", "tab:blue"),
+            ("held release", released == "held", "black"))
+    for level, (name, mask, color) in enumerate(rows):
+        if mask.any():
+            ax_act.plot(t_steps[mask], np.full(int(mask.sum()), level + 0.5), "|",
+                        color=color, markersize=7, markeredgewidth=1.2,
+                        label=f"{name} ({int(mask.sum())})")
+    ax_act.set_yticks([i + 0.5 for i in range(len(rows))], [r[0] for r in rows], fontsize=7)
+    ax_act.set_ylim(0, len(rows) + 1)  # the top row holds the legend
+    ax_act.set_title("(c) shield activity and fallbacks", fontsize=9, loc="left")
+    ax_act.legend(fontsize=7, loc="upper right", ncols=3)
+
+    # (d) h
+    h = np.asarray(tel.h, dtype=float)
+    ax_h.plot(np.arange(h.size) * T, h, color="tab:blue", linewidth=1.2, label="min_i h_i(x)")
+    ax_h.axhline(0.0, color="tab:red", linestyle=":", linewidth=1.2)
+    ax_h.set_ylabel("h")
+    ax_h.set_xlabel("time (s)")
+    ax_h.set_title(f"(d) barrier, min h = {h.min():.3g}" if h.size else "(d) barrier",
+                   fontsize=9, loc="left")
+    for ax in (ax_nom, ax_fast, ax_act, ax_h):
+        ax.grid(True, alpha=0.3)
+    ax_h.set_xlim(0.0, max(t_end, T))
+    fig.suptitle(title if title is not None else
+                 f"{tel.mode} runtime, {tel.clock} clock, {tel.executor} executor: "
+                 f"tau_s = {tel.tau_s}, tau_h = {tel.tau_h}, T = {T:g} s", fontsize=10)
+    return save(fig, path, dpi=120)
 
 
 def _value(row: Mapping[str, Any], key: str) -> Any:
