@@ -2,13 +2,15 @@
 
 Exit codes
 ----------
-0  success (for ``reproduce``: the compensated run stayed safe for all steps)
+0  success (for ``reproduce``: the compensated run stayed safe for all steps; for
+   ``realtime``: the run stayed safe and every applied input was certified)
 1  the run completed but the safety claim failed (compensated run unsafe or out of
-   permissive inputs)
+   permissive inputs; ``realtime``: unsafe, or an uncertified input was applied)
 2  usage error (bad arguments)
 3  the library refused the configuration (a :class:`DelayShieldError`: a malformed sweep
    file or ``rollouts.csv``, a size above the limits of :mod:`delayshield.limits` without
-   ``--force``, another sweep holding the output folder's lock, ...)
+   ``--force``, another sweep holding the output folder's lock, for ``realtime`` no
+   permissive input under the shield's default ``on_infeasible="raise"``, ...)
 4  an output could not be written or an input file (the sweep file) read (``OSError``)
 
 Scenario, solver and study names are read from their registries
@@ -21,9 +23,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import sys
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
+
+import numpy as np
 
 from . import __version__
 from .errors import DelayShieldError
@@ -66,6 +71,25 @@ def _positive_float(text: str) -> float:
     if not value > 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
     return value
+
+
+def _compute_time(text: str) -> Any:
+    from .runtime import parse_compute_time
+
+    try:
+        return parse_compute_time(text)
+    except DelayShieldError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _nominal_delay(text: str) -> int | str:
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return _positive_int(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(
+            f"expected 'auto' or a positive integer, got {text!r}") from None
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -174,7 +198,84 @@ def _build_parser() -> argparse.ArgumentParser:
     st.add_argument("--rollouts", type=_positive_int, default=None, metavar="N",
                     help="initial states per configuration (default: the study's)")
     _add_execution_options(st)
+    _add_realtime_parser(sub, list(SCENARIOS))
     return parser
+
+
+_REALTIME_QUANTILE = 0.99  # --nominal-delay auto covers this quantile of the latency
+_REALTIME_SAMPLES = 5000  # samples of --compute-time for --nominal-delay auto
+_REALTIME_STATES = 50  # states --nominal-delay auto times the nominal on
+
+
+def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
+    rt = sub.add_parser(
+        "realtime",
+        help="run a scenario with the two-stage real-time runtime (slow nominal, fast shield)",
+        description=(
+            "Run a scenario with delayshield.runtime: the nominal controller runs "
+            "asynchronously (the slow stage, delay tau_h, on the state predicted for the slot "
+            "its input is for) and the shield filters the freshest proposal at every "
+            "sampling instant on the exactly predicted state (the fast stage, delay tau_s) "
+            "and commits it, with certified backups, to a timestamped actuator buffer. "
+            "Safety (Prop. 2 with tau_s) does not depend on how long the nominal takes; "
+            "tau_h, deadline misses and nominal failures affect performance only. Writes "
+            "summary.json, telemetry.csv, telemetry.json and timeline.png to --out. "
+            f"Scenarios: {', '.join(scenarios)} (delayshield.systems)."
+        ),
+        epilog=("exit code 0 when the run stayed safe and every applied input was certified, "
+                "1 otherwise, 2 on a usage error, 3 when the library refused the run (e.g. "
+                "no permissive input: ShieldInfeasible), 4 when an output cannot be written"),
+    )
+    rt.add_argument("scenario", choices=scenarios, help="which scenario")
+    rt.add_argument("--nominal", choices=("paper", "mpc"), default="paper",
+                    help="the slow controller: 'paper' is the scenario's own nominal law, "
+                         "'mpc' an obstacle-unaware IPOPT MPC (Scenario.make_mpc, "
+                         "delayshield.systems.mpc) (default: paper)")
+    rt.add_argument("--period", type=_positive_float, default=None, metavar="SECONDS",
+                    help="sampling period T; the scenario is built with it (default: the "
+                         "scenario's)")
+    rt.add_argument("--steps", type=_positive_int, default=None, metavar="N",
+                    help="sampling instants to run (default: the scenario's)")
+    rt.add_argument("--clock", choices=("virtual", "real"), default="virtual",
+                    help="'virtual': simulated time, deterministic, as fast as the computer "
+                         "runs it (executor 'simulated'); 'real': wall-clock time, the loop "
+                         "sleeps to each instant and the nominal runs in --executor "
+                         "(default: virtual)")
+    rt.add_argument("--compute-time", type=_compute_time, default=None, metavar="DIST",
+                    help="simulated compute time of each nominal call, in seconds (virtual "
+                         "clock only): fixed:S, uniform:LOW,HIGH, lognormal:MEDIAN,SIGMA, "
+                         "pareto:MIN,SCALE,TAIL_INDEX, overrun:BASE,P,EXTRA or never "
+                         "(default: the measured wall time of each call)")
+    rt.add_argument("--shield-delay", type=_positive_int, default=1, metavar="K",
+                    help="tau_s: the fast stage at instant k commits slot k + K; the guarantee "
+                         "is for this delay (default: 1)")
+    rt.add_argument("--nominal-delay", type=_nominal_delay, default="auto", metavar="K|auto",
+                    help="tau_h: periods a nominal computation may take. 'auto' times the "
+                         f"nominal on {_REALTIME_STATES} states (the scenario's x0 and the "
+                         "states of a short run of its own nominal law, shielded at the "
+                         "current state) and covers the "
+                         f"{_REALTIME_QUANTILE:g} quantile of that latency; with "
+                         f"--compute-time, of {_REALTIME_SAMPLES} samples of DIST "
+                         "(default: auto)")
+    rt.add_argument("--executor", choices=("thread", "process"), default=None,
+                    help="where the nominal runs on the real clock: worker threads or "
+                         "worker processes (spawn; the nominal must be picklable). IPOPT "
+                         "holds the interpreter lock, so prefer 'process' for the MPC "
+                         "(default: process for mpc, thread for paper)")
+    rt.add_argument("--workers", type=_positive_int, default=1, metavar="N",
+                    help="concurrent nominal computations (default: 1)")
+    rt.add_argument("--backup-chain", type=_non_negative_int, default=1, metavar="N",
+                    help="certified backups chained with each commit, for the N slots after "
+                         "it; they are released when a later commit is late (default: 1)")
+    rt.add_argument("--horizon", type=_positive_int, default=30, metavar="N",
+                    help="prediction steps of the MPC (--nominal mpc; default: 30)")
+    rt.add_argument("--seed", type=int, default=0, metavar="S",
+                    help="seed of the simulated compute times (default: 0)")
+    rt.add_argument("--json", action="store_true",
+                    help="print summary.json on stdout instead of a text report")
+    rt.add_argument("--out", required=True, type=_out_dir, metavar="DIR",
+                    help="directory for summary.json, telemetry.csv, telemetry.json and "
+                         "timeline.png")
 
 
 def _add_animation_options(p: argparse.ArgumentParser, name: str) -> None:
@@ -295,18 +396,187 @@ def _cmd_study(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _realtime_usage(args: argparse.Namespace) -> str | None:
+    """The usage error of a ``realtime`` command line, if any (checked before any work)."""
+    if args.clock == "real" and args.compute_time is not None:
+        return ("--compute-time simulates compute times on the virtual clock; on the real "
+                "clock they are measured (drop --compute-time or use --clock virtual)")
+    if args.clock == "virtual" and args.executor is not None:
+        return "--executor is for --clock real (the virtual clock simulates the nominal stage)"
+    if (args.nominal_delay == "auto" and args.compute_time is not None
+            and not math.isfinite(_sampled_quantile(args.compute_time, args.seed))):
+        return (f"--nominal-delay auto: the {_REALTIME_QUANTILE:g} quantile of --compute-time "
+                "is infinite (a nominal that never answers); give --nominal-delay K")
+    return None
+
+
+def _sampled_quantile(compute_time: Any, seed: int) -> float:
+    rng = np.random.default_rng(seed)
+    samples = np.array([compute_time.sample(rng) for _ in range(_REALTIME_SAMPLES)])
+    return float(np.quantile(samples, _REALTIME_QUANTILE)) if np.all(np.isfinite(samples)) \
+        else math.inf
+
+
+def _latency_states(scenario: Any, filter_: Any, count: int) -> list[Any]:
+    """``x0`` and the states of a short model run of the scenario's own nominal, shielded at
+    the current state (stops early when the shield has no permissive input)."""
+    from .errors import ShieldInfeasible
+
+    x = np.asarray(scenario.x0, dtype=float)
+    states = [x]
+    while len(states) < count:
+        try:
+            u = filter_(x, np.asarray(scenario.nominal(x), dtype=float).reshape(-1)).u
+        except ShieldInfeasible:
+            break
+        x = scenario.system.step(x, u)
+        if not np.all(np.isfinite(x)):
+            break
+        states.append(x)
+    return states
+
+
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value * 1e3:.3g}"
+
+
+def _cmd_realtime(args: argparse.Namespace) -> int:
+    import pickle
+    from pathlib import Path
+
+    from .native import build_or_fall_back
+    from .plotting import plot_timeline
+    from .runtime import Runtime, RuntimeConfig, SimulatedPlant
+    from .runtime.latency import LatencyProfile, measure_latency, suggest_delay
+    from .shield import Shield
+    from .systems import SCENARIOS
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)  # before the run: an unwritable DIR fails at once
+    factory = SCENARIOS[args.scenario]
+    default_period = factory().T
+    period = float(args.period if args.period is not None else
+                   default_period if default_period is not None else 0.05)
+    scenario = factory(T=period)
+    steps = args.steps if args.steps is not None else scenario.steps
+    virtual = args.clock == "virtual"
+    executor: Literal["simulated", "thread", "process"] = "simulated" if virtual else (
+        args.executor or ("process" if args.nominal == "mpc" else "thread"))
+
+    def make_nominal() -> Any:
+        if args.nominal == "paper":
+            return scenario.nominal
+        assert scenario.make_mpc is not None
+        return scenario.make_mpc(args.horizon)
+
+    nominal = make_nominal()
+    if executor == "process":
+        try:
+            pickle.dumps(nominal)
+        except Exception as exc:
+            print(f"delayshield realtime: error: the {args.nominal} nominal of "
+                  f"{args.scenario} cannot be sent to a worker process ({type(exc).__name__}: "
+                  f"{exc}); use --executor thread", file=sys.stderr)
+            return EXIT_USAGE
+
+    shield = Shield(list(scenario.barriers))
+    compiled = build_or_fall_back(shield.compile, False)
+    filter_ = compiled.filter if compiled is not None else shield.filter
+
+    profile = None
+    if args.nominal_delay != "auto":
+        tau_h, basis = int(args.nominal_delay), "given"
+    elif args.compute_time is not None:
+        rng = np.random.default_rng(args.seed)
+        sampled = LatencyProfile.from_samples(
+            [args.compute_time.sample(rng) for _ in range(_REALTIME_SAMPLES)])
+        tau_h = suggest_delay(sampled, period, _REALTIME_QUANTILE)
+        basis = (f"auto: {_REALTIME_QUANTILE:g} quantile of {_REALTIME_SAMPLES} samples of "
+                 "--compute-time")
+        if not args.json:
+            print(f"compute time ({_REALTIME_SAMPLES} samples): p50 {_ms(sampled.p50)} ms, "
+                  f"p99 {_ms(sampled.p99)} ms, max {_ms(sampled.max)} ms")
+    else:
+        states = _latency_states(scenario, filter_, _REALTIME_STATES)
+        profile = measure_latency(make_nominal(), states, repeats=1, warmup=1)
+        tau_h = suggest_delay(profile, period, _REALTIME_QUANTILE)
+        basis = (f"auto: {_REALTIME_QUANTILE:g} quantile of the latency measured on "
+                 f"{profile.n} states")
+        if not args.json:
+            print(f"nominal latency ({args.nominal}, {profile.n} calls on x0 and a shielded run "
+                  f"of the scenario's nominal): p50 {_ms(profile.p50)} ms, p90 "
+                  f"{_ms(profile.p90)} ms, p99 {_ms(profile.p99)} ms, p99.9 "
+                  f"{_ms(profile.p999)} ms, max {_ms(profile.max)} ms"
+                  + (f", {profile.errors} calls raised" if profile.errors else ""))
+    if not args.json:
+        print(f"tau_h = {tau_h} ({basis}; T = {period:g} s), tau_s = {args.shield_delay}")
+
+    config = RuntimeConfig(
+        period=period, shield_delay=args.shield_delay, nominal_delay=tau_h,
+        backup_chain=args.backup_chain, executor=executor, workers=args.workers,
+        nominal_compute_time=args.compute_time, seed=args.seed)
+    runtime = Runtime(scenario.system, scenario.barriers, nominal, config,
+                      shield=compiled if compiled is not None else shield,
+                      backend="auto" if compiled is not None else "python")
+    tel = runtime.run(SimulatedPlant(scenario.plant_system, scenario.x0, seed=args.seed), steps)
+
+    summary = tel.summary()
+    summary.update(
+        scenario=args.scenario, nominal=args.nominal,
+        horizon=args.horizon if args.nominal == "mpc" else None,
+        nominal_profile=profile.to_dict() if profile is not None else None,
+        nominal_delay_basis=basis, clock=args.clock,
+        compute_time=repr(args.compute_time) if args.compute_time is not None else None)
+    paths = {"summary": out / "summary.json", "telemetry_csv": out / "telemetry.csv",
+             "telemetry_json": out / "telemetry.json", "timeline": out / "timeline.png"}
+    paths["summary"].write_text(json.dumps(summary, indent=2) + "\n")
+    tel.to_csv(paths["telemetry_csv"])
+    tel.to_json(paths["telemetry_json"])
+    plot_timeline(tel, paths["timeline"],
+                  title=f"{args.scenario}, {args.nominal} nominal, {args.clock} clock "
+                        f"({executor}): tau_s = {tel.tau_s}, tau_h = {tel.tau_h}, "
+                        f"T = {period:g} s")
+    ok = bool(summary["safe"]) and summary["uncertified_steps"] == 0
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        nl, sl = summary["nominal_latency"], summary["shield_latency"]
+        miss_rate = 100.0 * summary["deadline_miss_rate"]
+        print(f"delayshield realtime {args.scenario}: nominal={args.nominal}, clock={args.clock} "
+              f"({executor}), T={period:g} s, tau_s={tel.tau_s}, tau_h={tel.tau_h}, "
+              f"{summary['steps']} steps")
+        print(f"  safe={'yes' if summary['safe'] else 'NO'} min_h={summary['min_h']:+.3e} "
+              f"uncertified_steps={summary['uncertified_steps']} "
+              f"shield_active_steps={summary['shield_active_steps']}")
+        print(f"  nominal: {summary['nominal_computations']} computations, "
+              f"deadline_misses={summary['deadline_misses']} ({miss_rate:.1f}%), "
+              f"failures={summary['nominal_failures']}, latency p50/p99/max = "
+              f"{_ms(nl['p50'])}/{_ms(nl['p99'])}/{_ms(nl['max'])} ms")
+        print(f"  fast stage: latency p50/p99/max = {_ms(sl['p50'])}/{_ms(sl['p99'])}/"
+              f"{_ms(sl['max'])} ms, overruns={summary['fast_overruns']}, "
+              f"fallback_steps={summary['fallback_steps']}, "
+              f"backup_releases={summary['backup_releases']}, "
+              f"held_releases={summary['held_releases']}, "
+              f"max_lateness={_ms(summary['max_lateness'])} ms")
+        print("wrote " + ", ".join(str(p) for p in paths.values()))
+        print("safe and certified: " + ("yes" if ok else "NO"))
+    return EXIT_OK if ok else EXIT_UNSAFE
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``delayshield`` console script; returns the exit code."""
     parser = _build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "animate_frames", None) is not None and not args.animate:
         parser.error("--animate-frames needs --animate")
+    if args.command == "realtime" and (problem := _realtime_usage(args)) is not None:
+        parser.error(problem)
     commands = {"reproduce": _cmd_reproduce, "run": _cmd_run, "sweep": _cmd_sweep,
-                "study": _cmd_study}
+                "study": _cmd_study, "realtime": _cmd_realtime}
     if args.command not in commands:  # pragma: no cover - argparse checks the choices
         parser.error(f"unknown command {args.command!r}")
     try:
-        with allow_large() if args.force else contextlib.nullcontext():
+        with allow_large() if getattr(args, "force", False) else contextlib.nullcontext():
             return commands[args.command](args)
     except DelayShieldError as exc:
         print(f"delayshield: error: {exc}", file=sys.stderr)

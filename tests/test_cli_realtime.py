@@ -1,0 +1,133 @@
+"""``delayshield realtime`` (virtual clock runs, outputs, usage errors) and the timeline figure.
+
+Everything runs on the virtual clock: no timing assertions.
+"""
+
+import json
+
+import pytest
+
+from delayshield.cli import main
+
+SUMMARY_KEYS = {
+    "steps", "safe", "min_h", "uncertified_steps", "deadline_misses", "fallback_steps",
+    "fast_overruns", "shield_active_steps", "nominal_latency", "shield_latency", "tau_h",
+    "tau_s", "scenario", "nominal", "nominal_profile", "clock",
+}
+FILES = ("summary.json", "telemetry.csv", "telemetry.json", "timeline.png")
+
+
+@pytest.fixture(scope="module")
+def overrun_run(tmp_path_factory):
+    """The unicycle, paper nominal, simulated compute times that overrun (200 steps)."""
+    out = tmp_path_factory.mktemp("realtime")
+    code = main(["realtime", "unicycle", "--nominal", "paper", "--clock", "virtual",
+                 "--compute-time", "overrun:0.04,0.2,0.06", "--steps", "200", "--out",
+                 str(out)])
+    return code, out
+
+
+def test_virtual_overrun_run_is_safe_with_deadline_misses(overrun_run):
+    code, out = overrun_run
+    assert code == 0
+    for name in FILES:
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "timeline.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["steps"] == 200
+    assert summary["safe"] is True and summary["min_h"] >= 0.0
+    assert summary["uncertified_steps"] == 0
+    assert summary["deadline_misses"] > 0
+    assert summary["scenario"] == "unicycle" and summary["nominal"] == "paper"
+    assert summary["clock"] == "virtual"
+    assert summary["nominal_profile"] is None  # the delay came from --compute-time
+    # 0.99 quantile of the distribution is 0.1 s = 2 periods
+    assert summary["tau_h"] == 2 and summary["tau_s"] == 1
+    for key in ("p50", "p99", "max"):
+        assert summary["nominal_latency"][key] > 0
+        assert summary["shield_latency"][key] > 0
+    assert summary["nominal_latency"]["max"] == pytest.approx(0.1)
+    telemetry = json.loads((out / "telemetry.json").read_text())
+    assert telemetry["summary"]["steps"] == 200
+    lines = (out / "telemetry.csv").read_text().splitlines()
+    assert lines[0].startswith("k,") and len(lines) == 201
+
+
+def test_json_output_parses_and_measures_the_nominal(tmp_path, capsys):
+    code = main(["realtime", "unicycle", "--steps", "30", "--json", "--out", str(tmp_path)])
+    assert code == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == json.loads((tmp_path / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(printed)
+    profile = printed["nominal_profile"]  # --nominal-delay auto measured the nominal
+    assert profile["n"] == 50 and profile["p99"] > 0
+    assert printed["tau_h"] >= 1
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--compute-time", "gamma:1"], "unknown compute-time model"),
+    (["--compute-time", "overrun:0.04,0.2"], "expected overrun"),
+    (["--compute-time", "fixed:0.01", "--clock", "real"], "--compute-time"),
+    (["--executor", "process"], "--executor is for --clock real"),
+    (["--compute-time", "never"], "give --nominal-delay K"),
+    (["--nominal-delay", "soon"], "expected 'auto'"),
+])
+def test_usage_errors_exit_2(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["realtime", "unicycle", *argv, "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "summary.json").exists()
+
+
+def test_unknown_scenario_exits_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["realtime", "no_such_scenario", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_mpc_nominal_virtual_clock(tmp_path, capsys):
+    code = main(["realtime", "unicycle", "--nominal", "mpc", "--clock", "virtual", "--steps",
+                 "40", "--horizon", "10", "--out", str(tmp_path)])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "nominal latency (mpc" in text and "tau_h = " in text
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["nominal"] == "mpc" and summary["horizon"] == 10
+    assert summary["safe"] and summary["uncertified_steps"] == 0
+    assert summary["nominal_profile"]["n"] == 50
+    assert summary["nominal_computations"] > 0
+
+
+def test_plot_timeline_writes_a_png(tmp_path):
+    from delayshield.plotting import plot_timeline
+    from delayshield.runtime import Fixed, Runtime, RuntimeConfig, SimulatedPlant
+    from delayshield.systems import unicycle
+
+    system = unicycle.make_system()
+    config = RuntimeConfig(period=0.05, nominal_delay=1, executor="simulated",
+                           nominal_compute_time=Fixed(0.07), fast_compute_time=Fixed(0.001))
+    tel = Runtime(system, unicycle.make_barrier(system), unicycle.nominal, config,
+                  backend="python").run(SimulatedPlant(system, unicycle.X0), steps=20)
+    assert tel.deadline_misses > 0
+    path = plot_timeline(tel, tmp_path / "sub" / "timeline.png", title="t")
+    assert path == tmp_path / "sub" / "timeline.png"
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_unpicklable_nominal_with_the_process_executor_exits_2(tmp_path, capsys):
+    # the bicycle's own nominal is a closure: it cannot be sent to a worker process
+    code = main(["realtime", "bicycle", "--clock", "real", "--executor", "process",
+                 "--out", str(tmp_path)])
+    assert code == 2
+    assert "--executor thread" in capsys.readouterr().err
+
+
+def test_unwritable_output_exits_4(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    code = main(["realtime", "unicycle", "--steps", "5", "--out", str(blocker / "res")])
+    assert code == 4
+    assert "delayshield: error:" in capsys.readouterr().err
