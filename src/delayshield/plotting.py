@@ -148,7 +148,7 @@ def plot_timeline(telemetry: Telemetry, path: str | Path, *, title: str | None =
         failed, or still running when their slot's fast stage ran: drawn at the time they
         had run by the end) in red;
     (b) the fast stage's latency per step (microseconds, log scale) against the period:
-        the duration that timed its commit (:attr:`~delayshield.runtime.Telemetry.fast_duration`;
+        the duration that timed its commit (``Telemetry.fast_duration``;
         the measured one in grey when they differ: a simulated fast compute time, or paper
         mode's inline nominal); the commits refused as too late (fast-stage overruns) in
         red;
@@ -161,7 +161,7 @@ def plot_timeline(telemetry: Telemetry, path: str | Path, *, title: str | None =
     Parameters
     ----------
     telemetry : Telemetry
-        What :meth:`Runtime.run <delayshield.runtime.Runtime.run>` returned.
+        What :meth:`Runtime.run <delayshield.runtime.core.Runtime.run>` returned.
     path : str or Path
         Where to write the figure (format from the suffix, e.g. ``.png``).
     title : str, optional

@@ -80,7 +80,7 @@ class RuntimeConfig:
         more than a period.
     nominal_delay : int
         ``tau_h >= 1``: periods the nominal may take (e.g.
-        :func:`~delayshield.runtime.suggest_delay` of its measured latency). A computation
+        :func:`~delayshield.runtime.latency.suggest_delay` of its measured latency). A computation
         started at instant ``k`` is for slot ``k + tau_s + tau_h``. Ignored in paper mode.
     mode : {"two_stage", "paper"}
         ``"paper"``: the nominal runs inside the fast stage (the paper's controller with
@@ -137,7 +137,7 @@ class RuntimeConfig:
 
     @property
     def tau_h(self) -> int:
-        """The nominal's delay (paper mode: the shield's, the two are one)."""
+        """The nominal's delay; in paper mode the shield's (the two are one)."""
         return int(self.shield_delay if self.mode == "paper" else self.nominal_delay)
 
     @classmethod

@@ -141,7 +141,7 @@ class LatencyProfile:
         Parameters
         ----------
         q : float
-            In ``[0, 1]``; ``1`` gives :attr:`max`.
+            In ``[0, 1]``; ``1`` gives ``max``.
 
         Raises
         ------
@@ -194,7 +194,7 @@ def measure_latency(
     First ``warmup`` untimed calls on the first state (a solver's set-up, caches); their
     exceptions are ignored. Then, state by state, ``repeats`` timed calls: ``clock()`` is
     read right before each call and right after each call that returns. A call that raises
-    counts in :attr:`LatencyProfile.errors` and is not timed.
+    counts in ``LatencyProfile.errors`` and is not timed.
 
     Parameters
     ----------
@@ -208,7 +208,7 @@ def measure_latency(
     warmup : int
         Untimed calls on the first state before timing (``>= 0``).
     clock : callable
-        ``clock() -> float`` seconds; default :func:`time.perf_counter`.
+        ``clock() -> float`` seconds; default ``time.perf_counter``.
     progress : bool
         Show a tqdm progress bar on standard error.
 

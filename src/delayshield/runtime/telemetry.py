@@ -143,8 +143,8 @@ class Telemetry:
 
     @property
     def deadline_misses(self) -> int:
-        """Nominal computations that missed their slot: arrived late, or were still
-        running when their slot's fast stage ran."""
+        """Nominal computations that missed their slot (arrived late, or were still
+        running when their slot's fast stage ran)."""
         deadline_passed = self.nominal_slot - self.tau_s < self.steps
         unfinished = (self.nominal_status == "unfinished") & deadline_passed
         return int(np.sum(self.nominal_status == "late") + np.sum(unfinished))

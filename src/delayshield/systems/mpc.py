@@ -22,8 +22,8 @@ solve as a ``casadi.Function`` (it contains IPOPT: it cannot be code-generated, 
 
 :class:`TrackingMPC` is the same kind of nominal for any
 :class:`~delayshield.system.DiscreteSystem`: it drives the model to a reference state with
-quadratic weights. Every ready-made scenario gives one as :attr:`Scenario.make_mpc
-<delayshield.systems.Scenario.make_mpc>` (``delayshield realtime NAME --nominal mpc``).
+quadratic weights. Every ready-made scenario gives one as ``make_mpc`` of its
+:class:`~delayshield.systems.Scenario` (``delayshield realtime NAME --nominal mpc``).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ __all__ = ["DEFAULT_U_MAX", "TrackingMPC", "UnicycleMPC", "make_mpc"]
 FloatArray = NDArray[np.float64]
 
 DEFAULT_U_MAX = 20.0
-"""Default turn-rate bound (rad/s): at ``T = 0.05`` one step turns the heading by up to
+"""Default turn-rate bound in rad/s. At ``T = 0.05`` one step turns the heading by up to
 1 rad, far more than the tracking needs (the paper's law starts at ``-12.5``), so the bound
 shapes only violent manoeuvres; it keeps IPOPT's problem bounded."""
 
