@@ -262,8 +262,11 @@ def _bounded():
 def test_infeasible_shield_raises():
     system, barrier = _bounded()
     cfg = virtual(nominal_compute_time=Fixed(0.04))
-    with pytest.raises(ShieldInfeasible):
+    with pytest.raises(ShieldInfeasible) as info:
         run(system, barrier, cfg, x0=[-2.0, 0.0, 0.0], steps=100)
+    tel = info.value.telemetry  # the run up to the infeasible instant
+    assert tel.stop_reason == "infeasible" and 0 < tel.steps < 100
+    assert tel.states.shape == (tel.steps + 1, 3) and tel.certified.all()
 
 
 def test_infeasible_best_effort_is_flagged():

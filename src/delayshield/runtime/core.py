@@ -295,7 +295,9 @@ class Runtime:
             If the plant's first state is outside ``C_hat``.
         ShieldInfeasible
             With the shield's ``on_infeasible="raise"``, when a commit (or Step 2) has no
-            permissive input; the workers are stopped first.
+            permissive input; the workers are stopped first, and the exception's
+            ``telemetry`` attribute holds the run up to that instant
+            (``stop_reason="infeasible"``).
         """
         steps = _int(steps, "steps", 1)
         cfg = self.config
@@ -362,6 +364,9 @@ class Runtime:
         perf = time.perf_counter
         plan = np.zeros(n_u * tau_s)  # slots k .. k + tau_s - 1, column-major (n_u, tau_s)
         predict = self._predict
+        stop_reason = "completed"
+        infeasible: ShieldInfeasible | None = None
+        k = 0
         try:
             for k in range(steps):
                 t_k = t0 + k * T
@@ -487,8 +492,12 @@ class Runtime:
                     bar.update(1)
                 if getattr(plant, "done", False):
                     n = k + 1
+                    stop_reason = "plant_done"
                     break
             states[n] = as_vector(plant.read_state(), n_x, f"plant state x({n})")
+        except ShieldInfeasible as exc:
+            # the commit of step k found no permissive input: keep what was recorded
+            infeasible, stop_reason, n = exc, "infeasible", k
         finally:
             if stage is not None:
                 stage.close()
@@ -497,7 +506,7 @@ class Runtime:
 
         starts = sorted(comps)
         h = np.array([self._h_of(states[i]) for i in range(n + 1)])
-        return Telemetry(
+        telemetry = Telemetry(
             period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode, executor=cfg.executor,
             clock="virtual" if clock.virtual else "real", backup_chain=L,
             margin=float(self.shield.margin),
@@ -516,7 +525,11 @@ class Runtime:
             nominal_started=np.array([comps[s][1] - t0 for s in starts], dtype=float),
             nominal_finished=np.array([comps[s][2] - t0 for s in starts], dtype=float),
             nominal_status=np.array([comps[s][3] for s in starts], dtype=str),
-            nominal_errors=tuple(errors))
+            nominal_errors=tuple(errors), stop_reason=stop_reason)
+        if infeasible is not None:
+            infeasible.telemetry = telemetry  # type: ignore[attr-defined]
+            raise infeasible
+        return telemetry
 
     def _fallback_input(self, xh: FloatArray, last: FloatArray) -> FloatArray:
         if self.fallback is not None:

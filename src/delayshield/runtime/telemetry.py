@@ -15,6 +15,8 @@ from numpy.typing import NDArray
 __all__ = ["Telemetry"]
 
 FloatArray = NDArray[np.float64]
+SAFE_TOL = 1e-9
+"""A state is safe when ``h >= -SAFE_TOL`` (round-off on the boundary)."""
 
 
 def _stats(values: FloatArray) -> dict[str, float | None]:
@@ -98,6 +100,9 @@ class Telemetry:
         (raised or returned an invalid input), ``"unfinished"``.
     nominal_errors : tuple of str
         The first few failure messages.
+    stop_reason : {"completed", "plant_done", "infeasible"}
+        Why the run ended (``"infeasible"``: the shield raised; the telemetry is attached
+        to the exception).
     """
 
     period: float
@@ -134,6 +139,7 @@ class Telemetry:
     nominal_finished: FloatArray
     nominal_status: NDArray[np.str_]
     nominal_errors: tuple[str, ...] = field(default=())
+    stop_reason: str = "completed"
 
     @property
     def steps(self) -> int:
@@ -156,8 +162,9 @@ class Telemetry:
 
     @property
     def safe(self) -> bool:
-        """Every measured state had ``h >= 0``."""
-        return bool(np.all(self.h >= 0.0))
+        """Every measured state had ``h >= -1e-9`` (the tolerance of
+        :attr:`delayshield.simulate.Trajectory.is_safe` and the studies)."""
+        return bool(np.all(self.h >= -SAFE_TOL))
 
     def summary(self) -> dict[str, Any]:
         """The run in numbers (JSON-ready)."""
@@ -173,6 +180,9 @@ class Telemetry:
             "deadline_misses": self.deadline_misses,
             "deadline_miss_rate": self.deadline_misses / deadline_passed if deadline_passed
             else 0.0,
+            "fallback_rate": float(np.mean(~np.isin(self.proposal_source,
+                                                    ("fresh", "plan", "inline"))))
+            if self.steps else 0.0,
             "fallback_steps": int(np.sum(~np.isin(self.proposal_source,
                                                   ("fresh", "plan", "inline")))),
             "fast_overruns": int(np.sum(self.fast_overrun)),
@@ -196,6 +206,7 @@ class Telemetry:
             "period": self.period,
             "backup_chain": self.backup_chain,
             "nominal_errors": list(self.nominal_errors),
+            "stop_reason": self.stop_reason,
         })
 
     _STEP_FIELDS = ("time", "lateness", "applied_source", "applied_certified", "target_slot",
