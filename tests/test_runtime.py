@@ -472,3 +472,32 @@ def test_real_clock_thread_executor_smoke(unicycle_system, unicycle_barrier):
     assert s["nominal_computations"] > 0 and s["nominal_latency"]["count"] > 0
     assert np.isfinite(tel.fast_latency).all() and (tel.lateness >= 0).all()
     assert s["uncertified_steps"] == 0
+
+
+def test_real_clock_mpc_nominal_in_a_process():
+    """The shipped IPOPT MPC as the slow stage, in a worker process, T = 50 ms, 40 steps
+    from a state close enough to the disc for the shield to act. No timing asserts."""
+    from delayshield.systems.mpc import UnicycleMPC
+
+    system = unicycle.make_system()
+    barrier = unicycle.make_barrier(system)
+    cfg = RuntimeConfig(period=0.05, nominal_delay=2, executor="process")
+    tel = Runtime(system, barrier, UnicycleMPC(horizon=20), cfg).run(
+        SimulatedPlant(system, [-2.2, 0.15, 0.0]), 40)
+    s = tel.summary()
+    assert tel.steps == 40 and s["clock"] == "real" and s["executor"] == "process"
+    assert s["safe"] and s["uncertified_steps"] == 0 and s["shield_active_steps"] > 0
+    assert s["nominal_failures"] == 0 and s["nominal_latency"]["count"] > 0
+    assert s["nominal_latency"]["max"] > 0 and s["shield_latency"]["max"] > 0
+    finished = np.isfinite(tel.nominal_finished)
+    assert finished.sum() >= s["nominal_latency"]["count"] > 5
+    assert set(tel.proposal_source) <= {"fresh", "held", "plan"}
+    for name in ("lateness", "fast_latency", "psi", "h"):
+        assert np.isfinite(getattr(tel, name)).all()
+    # what the actuator applied is certified, or flagged (a fast-stage overrun on a loaded
+    # machine may exhaust the backup chain; then the held value is flagged uncertified)
+    assert (tel.applied_certified == (tel.applied_source != "held")).all()
+    for k in range(tel.steps - 1):
+        np.testing.assert_allclose(tel.x_predicted[k], tel.states[k + 1], atol=1e-12)
+        if tel.applied_certified[k + 1]:
+            assert barrier.psi(2, tel.states[k + 1], tel.applied[k + 1]) >= -1e-9
