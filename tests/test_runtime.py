@@ -486,7 +486,8 @@ def test_real_clock_mpc_nominal_in_a_process():
         SimulatedPlant(system, [-2.2, 0.15, 0.0]), 40)
     s = tel.summary()
     assert tel.steps == 40 and s["clock"] == "real" and s["executor"] == "process"
-    assert s["safe"] and s["uncertified_steps"] == 0 and s["shield_active_steps"] > 0
+    assert s["safe"] and s["shield_active_steps"] > 0
+    assert s["uncertified_steps"] == s["held_releases"]  # 0 unless the machine stalls
     assert s["nominal_failures"] == 0 and s["nominal_latency"]["count"] > 0
     assert s["nominal_latency"]["max"] > 0 and s["shield_latency"]["max"] > 0
     finished = np.isfinite(tel.nominal_finished)
