@@ -8,6 +8,7 @@ Build (warnings are errors, nitpicky cross-references):
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 from typing import Any
 
 from sphinx.util.nodes import make_refnode
@@ -129,5 +130,36 @@ def _resolve_missing(app: Any, env: Any, node: Any, contnode: Any) -> Any:
     return None
 
 
+# -- figures generated at build time (never committed) -------------------------------------
+GENERATED = Path(__file__).resolve().parent / "_generated"
+
+
+def _timeline_figure(app: Any) -> None:
+    """The timeline figure of "Running for real": the unicycle on the virtual clock with a
+    nominal that takes 0.8 periods and, with probability 0.2, overruns by a heavy tail."""
+    from delayshield.plotting import plot_timeline
+    from delayshield.runtime import (
+        Fixed,
+        Overrunning,
+        Pareto,
+        Runtime,
+        RuntimeConfig,
+        SimulatedPlant,
+    )
+    from delayshield.systems import unicycle
+
+    GENERATED.mkdir(exist_ok=True)
+    system = unicycle.make_system()
+    config = RuntimeConfig(period=0.05, nominal_delay=1, workers=2, executor="simulated",
+                           nominal_compute_time=Overrunning(Fixed(0.04), 0.2,
+                                                            Pareto(0.0, 0.05, 1.5)),
+                           fast_compute_time=Fixed(2e-5), seed=1)
+    runtime = Runtime(system, unicycle.make_barrier(system), unicycle.nominal, config)
+    telemetry = runtime.run(SimulatedPlant(system, unicycle.X0), 300)
+    plot_timeline(telemetry, GENERATED / "timeline.png",
+                  title="unicycle, virtual clock, nominal overruns with p = 0.2")
+
+
 def setup(app: Any) -> None:
     app.connect("missing-reference", _resolve_missing)
+    app.connect("builder-inited", _timeline_figure)

@@ -10,10 +10,10 @@ import pytest
 from delayshield import InvalidInputError, SafeController, simulate
 from delayshield.experiments.studies import (
     JITTER_ROW_KEYS,
-    _on_arrival_rollout,
     _worst_case_rollout,
     compute_time_quantile,
     jitter_compute_time,
+    on_arrival_rollout,
     periods,
     run_study,
 )
@@ -63,7 +63,7 @@ def test_on_arrival_with_one_period_compute_time_is_the_papers_loop(model):
     system, _ = model
     ctrl = _controller(model, 1)
     ref = simulate(system, ctrl, X0, 200, delay=1)
-    res = _on_arrival_rollout(system, ctrl, X0, 200, Fixed(0.04), np.random.default_rng(0))
+    res = on_arrival_rollout(system, ctrl, X0, 200, Fixed(0.04), np.random.default_rng(0))
     assert res.stop_reason == "completed" and not res.late.any() and res.on_time.all()
     np.testing.assert_array_equal(res.states, ref.states)
     np.testing.assert_array_equal(res.applied, ref.applied_inputs)
@@ -74,7 +74,7 @@ def test_on_arrival_with_two_period_compute_time_is_a_delay_mismatch(model):
     system, _ = model
     ctrl = _controller(model, 1)
     ref = simulate(system, ctrl, X0, 200, delay=2)
-    res = _on_arrival_rollout(system, ctrl, X0, 200, Fixed(0.06), np.random.default_rng(0))
+    res = on_arrival_rollout(system, ctrl, X0, 200, Fixed(0.06), np.random.default_rng(0))
     assert res.late.all()
     np.testing.assert_array_equal(res.states, ref.states)
 

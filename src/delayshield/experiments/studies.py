@@ -36,7 +36,8 @@ from .sweep import run_sweep
 from .tables import markdown_table, strict_json
 
 __all__ = ["MARGIN_RULES", "MISMATCH_CASES", "STUDIES", "STUDY_OPTIONS", "StudyResult",
-           "case_margins", "feasible_region_fraction", "mismatch_study", "run_study"]
+           "case_margins", "feasible_region_fraction", "jitter_compute_time", "jitter_study",
+           "mismatch_study", "on_arrival_rollout", "run_study"]
 
 ROW_KEYS = ("mode", "tau", "params", "rollouts", "safety_rate", "feasibility_rate",
             "completion_rate", "success_rate", "shield_active_fraction", "projected_fraction",
@@ -509,7 +510,7 @@ def _release_loop(plant: Any, controller: Any, x0: Any, steps: int, compute_time
                        compute_periods=d_of[:n], stop_reason=reason)
 
 
-def _on_arrival_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute_time: Any,
+def on_arrival_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute_time: Any,
                         rng: np.random.Generator, T: float = JITTER_T) -> _LoopResult:
     """The paper's controller (``tau = 1``) whose inputs are applied when they arrive.
 
@@ -565,7 +566,7 @@ def _worst_case_rollout(plant: Any, controller: Any, x0: Any, steps: int, comput
                         rng: np.random.Generator, T: float = JITTER_T) -> _LoopResult:
     """The paper's controller with ``tau = controller.delay`` and timestamped release.
 
-    As :func:`_on_arrival_rollout` (same pipelined controller, same compute-time draws),
+    As :func:`on_arrival_rollout` (same pipelined controller, same compute-time draws),
     but the input computed at ``k`` is released exactly in slot ``k + tau``; a computation
     that took more than ``tau`` periods misses that slot, which then holds the previous
     value (a deadline miss; the controller's predictor, which assumed it applied, is then
@@ -786,15 +787,15 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
     On the unicycle (``T = 0.05``, 600 steps, initial states drawn from the delay study's
     box), the nominal's compute time is ``0.8 T`` plus, with probability ``p``, a
     ``Pareto(0, T, a)`` overrun (:func:`jitter_compute_time`), for every ``p`` of
-    ``probabilities`` (:data:`JITTER_PROBABILITIES`), ``a`` of ``tail_indices``
-    (:data:`JITTER_TAIL_INDICES`) and plant speed factor ``V`` of ``speed_factors``
-    (:data:`JITTER_SPEED_FACTORS`; the controllers' model has ``V = 1``). Modes:
+    ``probabilities`` (``JITTER_PROBABILITIES``), ``a`` of ``tail_indices``
+    (``JITTER_TAIL_INDICES``) and plant speed factor ``V`` of ``speed_factors``
+    (``JITTER_SPEED_FACTORS``; the controllers' model has ``V = 1``). Modes:
 
     * ``on_arrival``: the paper's controller with ``tau = 1``, each input applied when it
-      arrives (:func:`_on_arrival_rollout`; pipelined and idealised in its favour);
+      arrives (:func:`on_arrival_rollout`; pipelined and idealised in its favour);
     * ``worst_case``: the paper's controller with ``tau = tau_wc``, the
-      :data:`JITTER_WORST_CASE_QUANTILE` quantile of the compute time in periods, and
-      timestamped release (:func:`_worst_case_rollout`); computations beyond it miss their
+      ``JITTER_WORST_CASE_QUANTILE`` quantile of the compute time in periods, and
+      timestamped release (``_worst_case_rollout``); computations beyond it miss their
       slot, which holds the previous value;
     * ``runtime``: the two-stage :class:`~delayshield.runtime.Runtime` with
       ``shield_delay = 1``, ``nominal_delay = tau_h = max(1, ceil(q_0.9 / T))`` and
@@ -802,7 +803,7 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
 
     A row's ``tau`` is the slot, counted from the instant ``k`` of the measurement, the
     nominal's input is meant for: 1, ``tau_wc``, ``1 + tau_h``. Rows have
-    :data:`JITTER_ROW_KEYS`: those of the other studies plus ``deadline_miss_rate`` (the
+    ``JITTER_ROW_KEYS``: those of the other studies plus ``deadline_miss_rate`` (the
     fraction of computations that missed their slot: baselines, one computation per
     instant, late beyond ``tau``; runtime, ``Telemetry.summary()["deadline_miss_rate"]``,
     per computation started, and a long overrun blocks its worker, so fewer start),
@@ -812,7 +813,7 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
     not get an on-time input computed for them: held or late in the baselines, a held
     proposal filtered by the fast stage in the runtime). Options: ``probabilities``,
     ``tail_indices``,
-    ``speed_factors``, ``steps`` (default 600), ``modes`` (default :data:`JITTER_MODES`).
+    ``speed_factors``, ``steps`` (default 600), ``modes`` (default ``JITTER_MODES``).
     Compute-time draws are seeded by ``(p, a, rollout)``: the modes and speed factors of a
     cell see the same jitter.
     """
@@ -872,7 +873,7 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
                             if mode == "runtime":
                                 rec = _runtime_record(sc, steps, x0, tau_h, ct, seed, compiled)
                             else:
-                                loop = (_on_arrival_rollout if mode == "on_arrival"
+                                loop = (on_arrival_rollout if mode == "on_arrival"
                                         else _worst_case_rollout)
                                 res = loop(sc.plant_system, controller(tau), x0, steps, ct,
                                            np.random.default_rng(seed))
