@@ -502,3 +502,30 @@ def test_real_clock_mpc_nominal_in_a_process():
         np.testing.assert_allclose(tel.x_predicted[k], tel.states[k + 1], atol=1e-12)
         if tel.applied_certified[k + 1]:
             assert barrier.psi(2, tel.states[k + 1], tel.applied[k + 1]) >= -1e-9
+
+
+def test_process_executor_refuses_an_unpicklable_nominal(unicycle_system, unicycle_barrier):
+    rt = Runtime(unicycle_system, unicycle_barrier, lambda x: unicycle.nominal(x),
+                 RuntimeConfig(period=T, executor="process"))
+    with pytest.raises(InvalidInputError, match="picklable"):
+        rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 5)
+
+
+def test_process_executor_script_without_main_guard_fails_clearly(tmp_path):
+    """Under 'spawn' a worker re-imports the script; without the main guard it would start
+    the runtime again. The runtime reports it instead of restarting workers forever."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "noguard.py"
+    script.write_text(
+        "from delayshield.runtime import Runtime, RuntimeConfig, SimulatedPlant\n"
+        "from delayshield.systems import unicycle\n"
+        "system = unicycle.make_system()\n"
+        "rt = Runtime(system, unicycle.make_barrier(system), unicycle.nominal,\n"
+        "             RuntimeConfig(period=0.05, executor='process'))\n"
+        "rt.run(SimulatedPlant(system, unicycle.X0), 5)\n")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=240, cwd=tmp_path)
+    assert proc.returncode != 0
+    assert 'if __name__ == "__main__":' in proc.stderr

@@ -234,14 +234,50 @@ def _call_installed(x: FloatArray) -> tuple[Any, str | None, float]:
     return raw, err, time.monotonic()
 
 
+PROCESS_START_TIMEOUT = 120.0
+"""Seconds a worker process may take to start (imports, the nominal's set-up)."""
+
+_SPAWN_HINT = (
+    "with executor='process' the nominal is sent to worker processes started with "
+    "multiprocessing's 'spawn' method: it must be picklable (no lambdas or closures) and its "
+    "module importable, and a script that starts the runtime must guard its entry point "
+    "with `if __name__ == \"__main__\":`")
+
+
+def _probe_worker(ctx: Any, nominal: Callable[[FloatArray], Any]) -> None:
+    """Start one worker the way the pool will and check it comes up (a pool would restart
+    a worker that dies at start-up forever: a script without the main guard, say)."""
+    proc = ctx.Process(target=_install, args=(nominal,), daemon=True)
+    try:
+        proc.start()
+    except Exception as exc:  # pickling the nominal failed in this process
+        raise InvalidInputError(f"{_SPAWN_HINT}; starting a worker failed: "
+                                f"{_one_line(exc)}") from exc
+    proc.join(PROCESS_START_TIMEOUT)
+    if proc.exitcode is None:
+        proc.kill()
+        raise InvalidInputError(f"a worker process did not start within "
+                                f"{PROCESS_START_TIMEOUT:g} s; {_SPAWN_HINT}")
+    if proc.exitcode != 0:
+        raise InvalidInputError(f"a worker process failed to start (exit code "
+                                f"{proc.exitcode}); {_SPAWN_HINT}")
+
+
 class _ProcessStage(NominalStage):
     def __init__(self, nominal: Callable[[FloatArray], Any], n_u: int, workers: int) -> None:
         super().__init__(nominal, n_u, workers)
         ctx = multiprocessing.get_context("spawn")
+        _probe_worker(ctx, nominal)
         self._pool = ctx.Pool(workers, initializer=_install, initargs=(nominal,))
         self._running: list[tuple[Any, int, int, float, FloatArray]] = []
         # start the workers (imports, the nominal's set-up) before the loop does
-        self._pool.apply(time.monotonic)
+        try:
+            self._pool.apply_async(time.monotonic).get(timeout=PROCESS_START_TIMEOUT)
+        except multiprocessing.TimeoutError:
+            self._pool.terminate()
+            raise InvalidInputError(
+                f"the nominal's worker processes did not start within "
+                f"{PROCESS_START_TIMEOUT:g} s") from None
 
     def submit(self, x_predicted: FloatArray, slot: int, start_instant: int,
                now: float) -> None:
