@@ -200,6 +200,8 @@ class _ThreadStage(NominalStage):
         self._jobs.put((x_predicted.copy(), slot, start_instant, now))
 
     def poll(self, now: float) -> list[NominalOutcome]:
+        if not self._done:  # nothing finished (a list's truth value is read atomically)
+            return []
         with self._lock:
             done = [o for o in self._done if o.finished <= now]
             self._done = [o for o in self._done if o.finished > now]
@@ -286,6 +288,8 @@ class _ProcessStage(NominalStage):
         self.in_flight += 1
 
     def poll(self, now: float) -> list[NominalOutcome]:
+        if not self._running:
+            return []
         out: list[NominalOutcome] = []
         keep = []
         for item in self._running:
