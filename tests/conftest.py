@@ -21,10 +21,19 @@ def unicycle_barrier(unicycle_system):
 
 @pytest.fixture(scope="session", autouse=True)
 def _private_native_cache(tmp_path_factory):
-    """Compiled libraries of the test run go to a fresh folder, not the user's cache."""
+    """Compiled libraries of the test run go to a fresh folder, not the user's cache.
+
+    Under pytest-xdist the workers share one folder in the run's common base folder, so a
+    library is compiled once per run, not once per worker (builds are atomic and serialised
+    by a per-build file lock, see :mod:`delayshield.native.cache`).
+    """
     import os
 
-    folder = tmp_path_factory.mktemp("native-cache")
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        folder = tmp_path_factory.getbasetemp().parent / "native-cache"
+        folder.mkdir(mode=0o700, exist_ok=True)
+    else:
+        folder = tmp_path_factory.mktemp("native-cache")
     old = os.environ.get("DELAYSHIELD_CACHE_DIR")
     os.environ["DELAYSHIELD_CACHE_DIR"] = str(folder)
     yield folder
