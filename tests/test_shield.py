@@ -29,6 +29,31 @@ def _psi_r_on_grid(barrier, x, grid):
     return np.asarray(batch(np.asarray(x, dtype=float), grid[None, :]), dtype=float).reshape(-1)
 
 
+def _nearest_on_grid(barrier, x, u_h, level=0.0, half_width=100.0, n=200001, ring=2000):
+    """``min |u - u_h|`` over the ``u`` of ``linspace(u_h - half_width, u_h + half_width, n)``
+    with ``psi_r(x, u) >= level`` (None if there is none): the brute-force answer.
+
+    The grid is searched outwards from its centre ``u_h`` in rings of ``ring`` points per
+    side; every point of a later ring is farther from ``u_h`` than every point of an earlier
+    one, so the first ring with a permissive point holds the global minimum. The result is
+    the same number as evaluating the whole grid, at a fraction of the cost.
+    """
+    grid = np.linspace(u_h - half_width, u_h + half_width, n)
+    c = (n - 1) // 2
+    assert (n - 1) % 2 == 0 and c % ring == 0
+    for k in range(c // ring):
+        if k == 0:
+            idx = np.arange(c - ring, c + ring + 1)
+        else:
+            idx = np.concatenate([np.arange(c - (k + 1) * ring, c - k * ring),
+                                  np.arange(c + k * ring + 1, c + (k + 1) * ring + 1)])
+        pts = grid[idx]
+        ok = _psi_r_on_grid(barrier, x, pts) >= level
+        if ok.any():
+            return float(np.min(np.abs(pts[ok] - u_h)))
+    return None
+
+
 def _near_obstacle_state(rng, r_lo=1.0, r_hi=2.0):
     r, ang = rng.uniform(r_lo, r_hi), rng.uniform(-np.pi, np.pi)
     return np.array([r * np.cos(ang), r * np.sin(ang), rng.uniform(-np.pi, np.pi)])
@@ -105,10 +130,8 @@ def test_shield_returns_globally_nearest_permissive_input(shield, unicycle_barri
         c, amp, _ = unicycle.paper_psi2_terms(x)
         if c + amp < 1e-4 or unicycle_barrier.is_permissive(x, [u_h]):
             continue
-        grid = np.linspace(u_h - 100.0, u_h + 100.0, 200001)
-        ok = _psi_r_on_grid(unicycle_barrier, x, grid) >= 0.0
-        assert ok.any()
-        brute = float(np.min(np.abs(grid[ok] - u_h)))
+        brute = _nearest_on_grid(unicycle_barrier, x, u_h)  # 0.001 steps over u_h +- 100
+        assert brute is not None
         res = shield.filter(x, [u_h])
         assert res.modified and res.certified and res.feasible
         assert unicycle_barrier.is_permissive(x, res.u)
@@ -283,9 +306,9 @@ def test_margin_is_enforced(unicycle_barrier, margin):
         assert res.modified == (psi_h < margin)
         if res.modified:
             n_modified += 1
-            grid = np.linspace(u_h - 100.0, u_h + 100.0, 200001)
-            ok = _psi_r_on_grid(unicycle_barrier, x, grid) >= margin
-            assert abs(res.u[0] - u_h) <= float(np.min(np.abs(grid[ok] - u_h))) + 1e-6
+            brute = _nearest_on_grid(unicycle_barrier, x, u_h, level=margin)
+            assert brute is not None
+            assert abs(res.u[0] - u_h) <= brute + 1e-6
         checked += 1
     assert n_modified >= 5
 
