@@ -41,36 +41,30 @@ int ds_step(const double *x, double *buf, double *out) { memset(out, 0, 7 * 8); 
 
 
 @pytest.fixture(scope="module")
-def template(tmp_path_factory):
-    """A verified cache with the libraries of the tau = 1 and tau = 2 controllers, built once
-    (each test copies it, so that only the cases that must rebuild compile)."""
-    folder = tmp_path_factory.mktemp("template") / "cache"
-    old = os.environ.get("DELAYSHIELD_CACHE_DIR")
-    os.environ["DELAYSHIELD_CACHE_DIR"] = str(folder)
-    try:
-        system = unicycle.make_system()
-        barrier = unicycle.make_barrier(system)
-        for tau in (1, 2):
-            probe = ds.SafeController(system, barrier, unicycle.nominal, delay=tau,
-                                      backend="python", trace_nominal=True)
-            spec = probe.step_spec()
-            native.build_library(native.generate_sources(spec),
-                                 native.signature_text(spec, "{key}"))
-    finally:
-        if old is None:
-            os.environ.pop("DELAYSHIELD_CACHE_DIR", None)
-        else:
-            os.environ["DELAYSHIELD_CACHE_DIR"] = old
-    return folder
+def template(_private_native_cache):
+    """The verified libraries of the tau = 1 and tau = 2 controllers, built once per run in
+    the run's private cache (each test copies them into a fresh folder, so that only the
+    cases that must rebuild compile)."""
+    system = unicycle.make_system()
+    barrier = unicycle.make_barrier(system)
+    files = []
+    for tau in (1, 2):
+        probe = ds.SafeController(system, barrier, unicycle.nominal, delay=tau,
+                                  backend="python", trace_nominal=True)
+        spec = probe.step_spec()
+        lib = native.build_library(native.generate_sources(spec),
+                                   native.signature_text(spec, "{key}"))
+        assert lib.parent == _private_native_cache
+        files += [lib, lib.with_suffix(".json")]
+    return files
 
 
 @pytest.fixture()
 def cache(tmp_path, monkeypatch, template):
     folder = tmp_path / "cache"
     folder.mkdir(mode=0o700)
-    for item in template.iterdir():
-        if item.suffix in (".so", ".json"):
-            shutil.copy2(item, folder / item.name)
+    for item in template:
+        shutil.copy2(item, folder / item.name)
     monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(folder))
     return folder
 
