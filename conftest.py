@@ -1,7 +1,9 @@
 """Doctest collection of the optional integrations only where their extras are installed.
 
 The ``dev`` extra installs both, so CI collects everything; a user with only the core
-dependencies can still run the suite (the integration tests skip themselves).
+dependencies can still run the suite (the integration tests skip themselves). The same goes
+for pytest-xdist: without it the ``addopts`` options that ask for parallel workers are
+accepted and ignored, and the suite runs in one process.
 """
 
 import importlib.util
@@ -11,3 +13,12 @@ if importlib.util.find_spec("gymnasium") is None:
     collect_ignore.append("src/delayshield/gym")
 if importlib.util.find_spec("control") is None:
     collect_ignore.append("src/delayshield/control.py")
+
+
+def pytest_addoption(parser, pluginmanager):
+    if not pluginmanager.has_plugin("xdist"):
+        group = parser.getgroup("xdist (not installed)")
+        group.addoption("--numprocesses", default=None,
+                        help="ignored: pytest-xdist is not installed, the tests run serially")
+        group.addoption("--dist", default="no",
+                        help="ignored: pytest-xdist is not installed, the tests run serially")
