@@ -8,12 +8,16 @@ with the compiled shield, commit. The backup chain runs after the commit (it is 
 the next slot on) and is timed separately. Target: p99 <= 50 us per step from Python.
 
 Part 1 runs the paper's unicycle on the virtual clock (a nominal with jittery compute
-times, tau_h = 2); part 2 a short real-clock run (T = 10 ms, thread executor).
+times, tau_h = 2); part 2 times one bare compiled filter call back to back and after a
+pause of 1 and 10 ms (on a virtual machine the first call after a pause can be 20x slower:
+that is the machine, not the runtime); part 3 a short real-clock run (T = 10 ms, thread
+executor), whose fast stage pays that wake-up cost at every instant.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 
@@ -55,6 +59,19 @@ def main() -> None:
     _report("backup chain (after commit)", np.concatenate(chain))
     p99 = float(np.quantile(np.concatenate(fast), 0.99))
     print(f"  p99 / target ({TARGET_P99_US:.0f} us): {p99 / TARGET_P99_US:.2f}")
+
+    # what the machine does to any short call after a pause of one period
+    x, u = unicycle.X0.copy(), np.array([0.1])
+    filt = rt.filter
+    for label, pause in (("back to back", 0.0), ("after 1 ms", 1e-3), ("after 10 ms", 1e-2)):
+        us = []
+        for _ in range(300):
+            if pause:
+                time.sleep(pause)
+            t = time.perf_counter()
+            filt(x, u)
+            us.append((time.perf_counter() - t) * 1e6)
+        _report(f"one filter call, {label}", np.array(us))
 
     real = RuntimeConfig(period=0.01, nominal_delay=2, workers=2, executor="thread")
     tel = Runtime(system, barrier, unicycle.nominal, real).run(
