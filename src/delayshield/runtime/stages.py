@@ -17,6 +17,7 @@ available when it finishes. Three executors:
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import queue
 import threading
@@ -138,6 +139,7 @@ class _SimulatedStage(NominalStage):
         self.compute_time = compute_time
         self.rng = rng
         self._pending: list[NominalOutcome] = []
+        self._next_due = math.inf
 
     def submit(self, x_predicted: FloatArray, slot: int, start_instant: int,
                now: float) -> None:
@@ -151,13 +153,17 @@ class _SimulatedStage(NominalStage):
         if not duration >= 0.0:
             raise InvalidInputError(f"a compute time must be >= 0 seconds, got {duration!r}")
         self._pending.append(NominalOutcome(slot, start_instant, now, now + duration, u, err))
+        self._next_due = min(self._next_due, now + duration)
         self.in_flight += 1
 
     def poll(self, now: float) -> list[NominalOutcome]:
+        if now < self._next_due:  # nothing can have finished
+            return []
         done = [o for o in self._pending if o.finished <= now]
         if done:
             self._pending = [o for o in self._pending if o.finished > now]
             self.in_flight -= len(done)
+        self._next_due = min((o.finished for o in self._pending), default=math.inf)
         return done
 
     def pending(self) -> list[tuple[int, int, float]]:
