@@ -131,3 +131,56 @@ def test_unwritable_output_exits_4(tmp_path, capsys):
     code = main(["realtime", "unicycle", "--steps", "5", "--out", str(blocker / "res")])
     assert code == 4
     assert "delayshield: error:" in capsys.readouterr().err
+
+
+def test_paper_mode_falls_behind_when_the_nominal_is_slower_than_a_period(tmp_path):
+    """--mode paper: the nominal runs inside the loop; at 0.09 s per call against T = 0.05
+    the serial loop falls further behind every step, its commits come too late and the
+    actuator holds (flagged): the run is not certified (exit 1)."""
+    code = main(["realtime", "unicycle", "--mode", "paper", "--shield-delay", "2",
+                 "--compute-time", "fixed:0.09", "--steps", "60", "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert code == 1
+    assert summary["mode"] == "paper" and summary["tau_h"] == summary["tau_s"] == 2
+    assert summary["nominal_computations"] == 0  # no slow stage
+    assert summary["fast_overruns"] >= 55 and summary["uncertified_steps"] > 0
+    assert summary["max_lateness"] == pytest.approx(59 * 0.04, abs=0.05)  # + fast stages
+
+
+def test_paper_mode_keeps_up_with_a_nominal_faster_than_a_period(tmp_path):
+    code = main(["realtime", "unicycle", "--mode", "paper", "--compute-time", "fixed:0.04",
+                 "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert code == 0 and summary["fast_overruns"] == 0
+    assert summary["shield_active_steps"] == 56  # the paper's run, step for step
+
+
+def test_mpc_plan_fills_the_slots_between_computations(tmp_path):
+    code = main(["realtime", "unicycle", "--nominal", "mpc", "--plan", "--horizon", "10",
+                 "--compute-time", "fixed:0.12", "--nominal-delay", "3", "--workers", "1",
+                 "--steps", "60", "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert code == 0 and summary["plan"] is True
+    assert summary["fallback_steps"] == 3  # before the first plan arrived
+    assert summary["nominal_computations"] == 20
+
+
+def test_infeasible_run_writes_its_outputs_and_exits_1(tmp_path, monkeypatch):
+    from delayshield.systems import SCENARIOS, unicycle
+
+    def tight(**kw):
+        system = unicycle.make_system(max_turn_rate=1.0)
+        base = unicycle.make_scenario(**kw)
+        return base.__class__(**{**base.__dict__, "system": system, "plant": None,
+                                 "barriers": (unicycle.make_barrier(system),),
+                                 "x0": unicycle.X0 * 0 + [-2.0, 0.0, 0.0], "steps": 100})
+
+    monkeypatch.setitem(SCENARIOS, "tight_unicycle", tight)
+    code = main(["realtime", "tight_unicycle", "--compute-time", "fixed:0.04",
+                 "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert code == 1
+    assert summary["stop_reason"] == "infeasible" and "no permissive input" in summary[
+        "infeasible"]
+    assert 0 < summary["steps"] < 100 and summary["uncertified_steps"] == 0
+    assert (tmp_path / "timeline.png").stat().st_size > 0

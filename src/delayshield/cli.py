@@ -5,12 +5,12 @@ Exit codes
 0  success (for ``reproduce``: the compensated run stayed safe for all steps; for
    ``realtime``: the run stayed safe and every applied input was certified)
 1  the run completed but the safety claim failed (compensated run unsafe or out of
-   permissive inputs; ``realtime``: unsafe, or an uncertified input was applied)
+   permissive inputs; ``realtime``: unsafe, an uncertified input was applied, or the shield
+   found no permissive input; the outputs are written up to that instant)
 2  usage error (bad arguments)
 3  the library refused the configuration (a :class:`DelayShieldError`: a malformed sweep
    file or ``rollouts.csv``, a size above the limits of :mod:`delayshield.limits` without
-   ``--force``, another sweep holding the output folder's lock, for ``realtime`` no
-   permissive input under the shield's default ``on_infeasible="raise"``, ...)
+   ``--force``, another sweep holding the output folder's lock, ...)
 4  an output could not be written or an input file (the sweep file) read (``OSError``)
 
 Scenario, solver and study names are read from their registries
@@ -223,8 +223,9 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
             f"Scenarios: {', '.join(scenarios)} (delayshield.systems)."
         ),
         epilog=("exit code 0 when the run stayed safe and every applied input was certified, "
-                "1 otherwise, 2 on a usage error, 3 when the library refused the run (e.g. "
-                "no permissive input: ShieldInfeasible), 4 when an output cannot be written"),
+                "1 otherwise (also when the shield found no permissive input: the outputs "
+                "are written up to that instant), 2 on a usage error, 3 when the library "
+                "refused the configuration, 4 when an output cannot be written"),
     )
     rt.add_argument("scenario", choices=scenarios, help="which scenario")
     rt.add_argument("--nominal", choices=("paper", "mpc"), default="paper",
@@ -262,8 +263,18 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
                          "worker processes (spawn; the nominal must be picklable). IPOPT "
                          "holds the interpreter lock, so prefer 'process' for the MPC "
                          "(default: process for mpc, thread for paper)")
-    rt.add_argument("--workers", type=_positive_int, default=1, metavar="N",
-                    help="concurrent nominal computations (default: 1)")
+    rt.add_argument("--mode", choices=("two_stage", "paper"), default="two_stage",
+                    help="'two_stage': the runtime (slow nominal stage, fast certified stage); "
+                         "'paper': the paper's single-stage controller for comparison, the "
+                         "nominal inside the loop and the shield's delay tau = --shield-delay "
+                         "(--nominal-delay and --workers do not apply) (default: two_stage)")
+    rt.add_argument("--plan", action="store_true",
+                    help="with --nominal mpc: the MPC proposes its whole plan (inputs for the "
+                         "next --horizon slots), so slots that no fresher computation reaches "
+                         "filter the plan's later entries instead of a held input")
+    rt.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                    help="concurrent nominal computations (default: tau_h, so that a "
+                         "computation can start at every instant)")
     rt.add_argument("--backup-chain", type=_non_negative_int, default=1, metavar="N",
                     help="certified backups chained with each commit, for the N slots after "
                          "it; they are released when a later commit is late (default: 1)")
@@ -401,6 +412,8 @@ def _realtime_usage(args: argparse.Namespace) -> str | None:
     if args.clock == "real" and args.compute_time is not None:
         return ("--compute-time simulates compute times on the virtual clock; on the real "
                 "clock they are measured (drop --compute-time or use --clock virtual)")
+    if args.plan and args.nominal != "mpc":
+        return "--plan is for --nominal mpc (the MPC's whole plan as proposals)"
     if args.clock == "virtual" and args.executor is not None:
         return "--executor is for --clock real (the virtual clock simulates the nominal stage)"
     if (args.nominal_delay == "auto" and args.compute_time is not None
@@ -444,6 +457,7 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
     import pickle
     from pathlib import Path
 
+    from .errors import ShieldInfeasible
     from .native import build_or_fall_back
     from .plotting import plot_timeline
     from .runtime import Runtime, RuntimeConfig, SimulatedPlant
@@ -467,7 +481,8 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
         if args.nominal == "paper":
             return scenario.nominal
         assert scenario.make_mpc is not None
-        return scenario.make_mpc(args.horizon)
+        mpc: Any = scenario.make_mpc(args.horizon)
+        return mpc.plan if args.plan else mpc
 
     nominal = make_nominal()
     if executor == "process":
@@ -508,24 +523,39 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
                   f"{_ms(profile.p90)} ms, p99 {_ms(profile.p99)} ms, p99.9 "
                   f"{_ms(profile.p999)} ms, max {_ms(profile.max)} ms"
                   + (f", {profile.errors} calls raised" if profile.errors else ""))
+    paper = args.mode == "paper"
+    if paper:
+        tau_h, basis = args.shield_delay, "paper mode: the nominal runs inside the loop"
     if not args.json:
         print(f"tau_h = {tau_h} ({basis}; T = {period:g} s), tau_s = {args.shield_delay}")
 
-    config = RuntimeConfig(
-        period=period, shield_delay=args.shield_delay, nominal_delay=tau_h,
-        backup_chain=args.backup_chain, executor=executor, workers=args.workers,
-        nominal_compute_time=args.compute_time, seed=args.seed)
+    if paper:
+        config = RuntimeConfig.paper(
+            period, args.shield_delay, backup_chain=args.backup_chain, executor="simulated"
+            if virtual else "thread", nominal_compute_time=args.compute_time, seed=args.seed)
+    else:
+        config = RuntimeConfig(
+            period=period, shield_delay=args.shield_delay, nominal_delay=tau_h,
+            backup_chain=args.backup_chain, executor=executor,
+            workers=args.workers if args.workers is not None else tau_h,
+            nominal_compute_time=args.compute_time, seed=args.seed)
     runtime = Runtime(scenario.system, scenario.barriers, nominal, config,
                       shield=compiled if compiled is not None else shield,
                       backend="auto" if compiled is not None else "python")
-    tel = runtime.run(SimulatedPlant(scenario.plant_system, scenario.x0, seed=args.seed), steps)
+    infeasible = None
+    try:
+        tel = runtime.run(SimulatedPlant(scenario.plant_system, scenario.x0, seed=args.seed),
+                          steps)
+    except ShieldInfeasible as exc:  # the run up to that instant is kept and written
+        infeasible, tel = exc, exc.telemetry  # type: ignore[attr-defined]
 
     summary = tel.summary()
     summary.update(
         scenario=args.scenario, nominal=args.nominal,
         horizon=args.horizon if args.nominal == "mpc" else None,
         nominal_profile=profile.to_dict() if profile is not None else None,
-        nominal_delay_basis=basis, clock=args.clock,
+        nominal_delay_basis=basis, clock=args.clock, plan=bool(args.plan),
+        infeasible=str(infeasible).splitlines()[0] if infeasible is not None else None,
         compute_time=repr(args.compute_time) if args.compute_time is not None else None)
     paths = {"summary": out / "summary.json", "telemetry_csv": out / "telemetry.csv",
              "telemetry_json": out / "telemetry.json", "timeline": out / "timeline.png"}
@@ -536,7 +566,8 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
                   title=f"{args.scenario}, {args.nominal} nominal, {args.clock} clock "
                         f"({executor}): tau_s = {tel.tau_s}, tau_h = {tel.tau_h}, "
                         f"T = {period:g} s")
-    ok = bool(summary["safe"]) and summary["uncertified_steps"] == 0
+    ok = (bool(summary["safe"]) and summary["uncertified_steps"] == 0
+          and infeasible is None)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -559,6 +590,8 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
               f"held_releases={summary['held_releases']}, "
               f"max_lateness={_ms(summary['max_lateness'])} ms")
         print("wrote " + ", ".join(str(p) for p in paths.values()))
+        if infeasible is not None:
+            print(f"  stopped at step {tel.steps}: {str(infeasible).splitlines()[0]}")
         print("safe and certified: " + ("yes" if ok else "NO"))
     return EXIT_OK if ok else EXIT_UNSAFE
 

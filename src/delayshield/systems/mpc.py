@@ -251,6 +251,17 @@ class UnicycleMPC:
                        if stats["success"] and result is not None else None)
         return plan[:1].copy()
 
+    def plan(self, x: Any) -> FloatArray:
+        """The whole optimal plan ``u_0, ..., u_{N-1}`` from ``x``, shape ``(N, 1)``.
+
+        Given to :class:`~delayshield.runtime.Runtime` as the nominal (``mpc.plan``), it
+        proposes inputs for the ``N`` slots from the one the computation is for: the slots
+        no fresher computation reaches filter the plan's later entries.
+        """
+        self(x)
+        assert self._plan is not None
+        return self._plan.reshape(-1, 1).copy()
+
     def reset(self) -> None:
         """Forget the previous plan: the next call starts cold (deterministically)."""
         self._plan = self._duals = None
@@ -543,6 +554,14 @@ class TrackingMPC:
                 f"{xv.tolist()} and its last iterate is not finite")
         self._plan = plan
         return np.clip(plan[:, 0], lo, hi)
+
+    def plan(self, x: Any) -> FloatArray:
+        """The whole optimal plan from ``x``, shape ``(N, n_u)``, within ``u_bounds`` (see
+        :meth:`UnicycleMPC.plan`)."""
+        self(x)
+        assert self._plan is not None
+        lo, hi = self.u_bounds
+        return np.clip(self._plan.T, lo, hi)
 
     def reset(self) -> None:
         """Forget the previous plan: the next call starts cold (deterministically)."""
