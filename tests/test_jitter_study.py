@@ -36,13 +36,14 @@ def _controller(model, tau):
 
 def test_the_exact_model_runtime_is_safe_and_on_arrival_is_not(tmp_path):
     result = run_study("jitter", tmp_path, rollouts=3, probabilities=(0.5,),
-                       tail_indices=(1.5,), speed_factors=(1.0,), steps=300)
+                       tail_indices=(1.5,), speed_factors=(1.0,), steps=300,
+                       modes=("on_arrival", "worst_case", "runtime"))
     rows = {r["mode"]: r for r in result.rows}
     assert len(result.rows) == 3 and set(rows) == {"on_arrival", "worst_case", "runtime"}
     for r in result.rows:
         assert tuple(r) == JITTER_ROW_KEYS
         assert r["params"] == {"overrun_probability": 0.5, "tail_index": 1.5,
-                               "speed_factor": 1.0}
+                               "speed_factor": 1.0, "margin": 0.0}
         assert r["rollouts"] == 3
     runtime = rows["runtime"]
     assert runtime["safety_rate"] == 1.0 and runtime["uncertified_rate"] == 0.0
@@ -57,6 +58,23 @@ def test_the_exact_model_runtime_is_safe_and_on_arrival_is_not(tmp_path):
     for name in ("study.json", "study.md", "rates_vs_overrun_probability.png"):
         assert (tmp_path / name).exists()
     assert "deadline miss" in (tmp_path / "study.md").read_text()
+
+
+def test_robust_margins_under_speed_mismatch(tmp_path):
+    """Plant speed -10 %: the runtime with the horizon-aware margin of its one-step
+    prediction is safe and does its task; the worst-case controller's margin over its long
+    horizon is so large that it never passes the obstacle (or cannot start)."""
+    result = run_study("jitter", tmp_path, rollouts=2, probabilities=(0.05,),
+                       tail_indices=(1.5,), speed_factors=(0.9,), steps=600,
+                       modes=("runtime", "runtime_margin", "worst_case_margin"))
+    rows = {r["mode"]: r for r in result.rows}
+    assert rows["runtime"]["safety_rate"] == 0.0  # the one-step model error, no margin
+    m = rows["runtime_margin"]
+    assert m["params"]["margin"] == pytest.approx(0.0816, abs=2e-3)
+    assert m["safety_rate"] == 1.0 and m["success_rate"] == 1.0
+    wc = rows["worst_case_margin"]
+    assert wc["params"]["margin"] > 10 * m["params"]["margin"]
+    assert wc["safety_rate"] == 1.0 and wc["success_rate"] == 0.0
 
 
 def test_on_arrival_with_one_period_compute_time_is_the_papers_loop(model):

@@ -364,7 +364,7 @@ JITTER_TAIL_INDICES = (3.0, 1.5)
 """Tail indices ``a`` of the overruns' Pareto extra time (1.5: the heavier tail)."""
 JITTER_SPEED_FACTORS = (1.0, 1.1, 0.9)
 """Plant speed factors ``V`` (the controllers' model has ``V = 1``; 1.0 is the exact model)."""
-JITTER_MODES = ("on_arrival", "worst_case", "runtime")
+JITTER_MODES = ("on_arrival", "worst_case", "runtime", "worst_case_margin", "runtime_margin")
 """The jitter study's modes (see :func:`jitter_study`)."""
 JITTER_ROW_KEYS = (*ROW_KEYS, "deadline_miss_rate", "uncertified_rate", "fallback_rate")
 """The keys of a jitter study row."""
@@ -661,6 +661,22 @@ def _baseline_record(sc: Any, steps: int, res: _LoopResult) -> dict[str, Any]:
                           miss, 0.0, fallback)
 
 
+def _baseline_or_refusal(sc: Any, steps: int, x0: NDArray[np.float64], controller: Any,
+                         compute_time: Any, seed: int, loop: Any) -> dict[str, Any]:
+    """A baseline rollout; a controller whose Step 2 has no permissive input (a margin too
+    large for the state) never starts: infeasible, not completed."""
+    from ..errors import ShieldInfeasible
+
+    try:
+        res = loop(sc.plant_system, controller, x0, steps, compute_time,
+                   np.random.default_rng(seed))
+    except ShieldInfeasible:
+        no_flags = np.zeros(0, dtype=bool)
+        return _jitter_record(sc, steps, np.asarray(x0, dtype=float)[None], no_flags,
+                              no_flags, "not_started:ShieldInfeasible", 0.0, 0.0, 0.0)
+    return _baseline_record(sc, steps, res)
+
+
 def _runtime_record(sc: Any, steps: int, x0: NDArray[np.float64], tau_h: int,
                     compute_time: Any, seed: int, compiled: Any) -> dict[str, Any]:
     """One rollout of the two-stage runtime (``tau_s = 1``, ``tau_h`` workers)."""
@@ -759,7 +775,8 @@ def _jitter_figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
         for r in exact:
             label = f"{r['mode']}, a={r['params']['tail_index']:g}"
             curves.setdefault(label, []).append((r["params"]["overrun_probability"], r[key]))
-        marks = {"on_arrival": ("o", 9), "worst_case": ("s", 6.5), "runtime": ("^", 4)}
+        marks = {"on_arrival": ("o", 9), "worst_case": ("s", 6.5), "runtime": ("^", 4),
+                 "worst_case_margin": ("D", 5), "runtime_margin": ("v", 3)}
         order = sorted(curves.items(),
                        key=lambda c: (-marks.get(c[0].split(",")[0], ("o", 5))[1], c[0]))
         for label, pts in order:  # larger markers first, the smaller ones on top
@@ -777,7 +794,8 @@ def _jitter_figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
         ax.set_ylim(-0.05, 1.05)
         ax.grid(True, alpha=0.3)
         ax.set_title(f"jitter study, exact model (V = 1): {key.replace('_', ' ')}")
-        ax.legend(fontsize=7)
+        if curves:
+            ax.legend(fontsize=7)
     return save(fig, path)
 
 
@@ -799,7 +817,13 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
       slot, which holds the previous value;
     * ``runtime``: the two-stage :class:`~delayshield.runtime.Runtime` with
       ``shield_delay = 1``, ``nominal_delay = tau_h = max(1, ceil(q_0.9 / T))`` and
-      ``tau_h`` workers, on the virtual clock with the same compute times (fast stage: 0 s).
+      ``tau_h`` workers, on the virtual clock with the same compute times (fast stage: 0 s);
+    * ``worst_case_margin``, ``runtime_margin``: the same with the shield's margin set to
+      the horizon-aware robust margin for a 10 % speed error
+      (:func:`case_margins`, rule ``"horizon"``) over each one's own prediction horizon:
+      ``tau_wc`` for the worst-case controller, ``tau_s = 1`` for the runtime (the row's
+      ``params["margin"]``). A worst-case controller whose Step 2 has no permissive input
+      under its margin never starts (infeasible).
 
     A row's ``tau`` is the slot, counted from the instant ``k`` of the measurement, the
     nominal's input is meant for: 1, ``tau_wc``, ``1 + tau_h``. Rows have
@@ -837,13 +861,14 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
     x0s = rng.uniform(_LOW, _HIGH, size=(n, 3))
     scenarios = {v: unicycle.make_scenario(T=JITTER_T, mismatch=v) for v in speeds}
     model = scenarios[speeds[0]]
-    controllers: dict[int, Any] = {}
+    controllers: dict[tuple[int, float], Any] = {}
 
-    def controller(tau: int) -> Any:
-        if tau not in controllers:
-            controllers[tau] = SafeController(model.system, model.barriers, model.nominal,
-                                              delay=tau)
-        return controllers[tau]
+    def controller(tau: int, margin: float = 0.0) -> Any:
+        if (tau, margin) not in controllers:
+            controllers[tau, margin] = SafeController(
+                model.system, model.barriers, model.nominal, delay=tau,
+                shield=Shield(list(model.barriers), margin=margin))
+        return controllers[tau, margin]
 
     compiled = (Shield(list(model.barriers)).compile() if "runtime" in modes else None)
     total = len(modes) * len(probabilities) * len(tails) * len(speeds) * n
@@ -858,30 +883,46 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
             cells[p, a] = (ct, periods(compute_time_quantile(ct, JITTER_WORST_CASE_QUANTILE),
                                        JITTER_T),
                            periods(compute_time_quantile(ct, JITTER_NOMINAL_QUANTILE), JITTER_T))
+    # the "_margin" modes: the horizon-aware robust margin for a +-10 % speed error over
+    # each controller's own prediction horizon (tau_wc for worst_case, tau_s = 1 for the
+    # runtime), as the mismatch study computes it
+    margin_of: dict[int, float] = {}
+    if any(m.endswith("_margin") for m in modes):
+        horizons = sorted({1} | {cells[c][1] for c in cells})
+        _, rules = case_margins("unicycle", horizons)
+        margin_of = rules["horizon"]
+    margin_compiled: Any = None
+    if "runtime_margin" in modes:
+        margin_compiled = Shield(list(model.barriers), margin=margin_of[1]).compile()
     rows: list[dict[str, Any]] = []
     try:
         for mode in modes:
+            base = mode.removesuffix("_margin")
             for ia, a in enumerate(tails):
                 for ip, p in enumerate(probabilities):
                     ct, tau_wc, tau_h = cells[p, a]
-                    tau = {"on_arrival": 1, "worst_case": tau_wc, "runtime": 1 + tau_h}[mode]
+                    tau = {"on_arrival": 1, "worst_case": tau_wc, "runtime": 1 + tau_h}[base]
+                    margin = (margin_of[1 if base == "runtime" else tau]
+                              if mode.endswith("_margin") else 0.0)
                     for v in speeds:
                         sc = scenarios[v]
                         records = []
                         for r, x0 in enumerate(x0s):
                             seed = _seed(ip, ia, r)
-                            if mode == "runtime":
-                                rec = _runtime_record(sc, steps, x0, tau_h, ct, seed, compiled)
+                            if base == "runtime":
+                                rec = _runtime_record(
+                                    sc, steps, x0, tau_h, ct, seed,
+                                    margin_compiled if margin else compiled)
                             else:
-                                loop = (on_arrival_rollout if mode == "on_arrival"
-                                        else _worst_case_rollout)
-                                res = loop(sc.plant_system, controller(tau), x0, steps, ct,
-                                           np.random.default_rng(seed))
-                                rec = _baseline_record(sc, steps, res)
+                                rec = _baseline_or_refusal(
+                                    sc, steps, x0, controller(tau, margin), ct, seed,
+                                    on_arrival_rollout if base == "on_arrival"
+                                    else _worst_case_rollout)
                             records.append(rec)
                             if bar is not None:
                                 bar.update(1)
-                        params = {"overrun_probability": p, "tail_index": a, "speed_factor": v}
+                        params = {"overrun_probability": p, "tail_index": a, "speed_factor": v,
+                                  "margin": margin}
                         rows.append(_jitter_aggregate(mode, tau, params, records))
     finally:
         if bar is not None:
