@@ -338,7 +338,7 @@ def test_mismatch_short_shield_horizon_beats_the_worst_case_delay(unicycle_syste
     plant = unicycle.make_system(V=1.1)
     rt = run(unicycle_system, unicycle_barrier,
              virtual(nominal_delay=4, workers=4, nominal_compute_time=Fixed(0.19)),
-             plant_system=plant)
+             plant_system=plant, fallback=unicycle.nominal)
     paper = run(unicycle_system, unicycle_barrier,
                 RuntimeConfig.paper(T, 5, executor="simulated",
                                     nominal_compute_time=Fixed(0.0),
@@ -346,7 +346,10 @@ def test_mismatch_short_shield_horizon_beats_the_worst_case_delay(unicycle_syste
     err_rt = np.abs(rt.x_predicted[:-1] - rt.states[1:-1]).max()
     err_paper = np.abs(paper.x_predicted[:-5] - paper.states[5:-1]).max()
     assert 0 < err_rt < err_paper / 3
-    assert rt.summary()["min_h"] > paper.summary()["min_h"]
+    # both pass the obstacle (the comparison is not won by staying away)
+    assert rt.summary()["shield_active_steps"] > 20 and paper.summary()["shield_active_steps"] > 20
+    assert unicycle.make_scenario().task_met(rt.states)
+    assert rt.summary()["min_h"] >= 0.0 > paper.summary()["min_h"]
     assert paper.summary()["min_h"] < 0  # the worst-case delay's long prediction violates
     assert rt.summary()["uncertified_steps"] == 0  # certified at the predicted states
 
