@@ -10,12 +10,12 @@ import pytest
 from delayshield import InvalidInputError, SafeController, simulate
 from delayshield.experiments.studies import (
     JITTER_ROW_KEYS,
-    _worst_case_rollout,
     compute_time_quantile,
     jitter_compute_time,
     on_arrival_rollout,
     periods,
     run_study,
+    worst_case_rollout,
 )
 from delayshield.runtime import Fixed
 from delayshield.systems import unicycle
@@ -101,7 +101,7 @@ def test_worst_case_with_fixed_compute_time_is_simulate_at_tau_wc(model):
     system, _ = model
     ctrl = _controller(model, 3)
     ref = simulate(system, ctrl, X0, 200, delay=3)
-    res = _worst_case_rollout(system, ctrl, X0, 200, Fixed(0.12), np.random.default_rng(0))
+    res = worst_case_rollout(system, ctrl, X0, 200, Fixed(0.12), np.random.default_rng(0))
     assert not res.late.any() and res.compute_periods.max() == 3
     np.testing.assert_array_equal(res.states, ref.states)
 
@@ -109,7 +109,7 @@ def test_worst_case_with_fixed_compute_time_is_simulate_at_tau_wc(model):
 def test_worst_case_holds_the_last_value_when_every_computation_misses(model):
     system, _ = model
     ctrl = _controller(model, 3)
-    res = _worst_case_rollout(system, ctrl, X0, 20, Fixed(0.2), np.random.default_rng(0))
+    res = worst_case_rollout(system, ctrl, X0, 20, Fixed(0.2), np.random.default_rng(0))
     initial = ctrl.reset(X0)
     assert res.late.all() and res.on_time[:3].all() and not res.on_time[3:].any()
     np.testing.assert_array_equal(res.applied[:3], initial)

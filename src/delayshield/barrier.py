@@ -14,7 +14,7 @@ from .classk import ClassKFunction, as_class_k
 from .errors import InvalidInputError, RelativeDegreeError
 from .system import DiscreteSystem
 
-__all__ = ["HighOrderCBF", "relative_degree"]
+__all__ = ["HighOrderCBF", "min_h_function", "relative_degree"]
 
 
 def _sample_points(
@@ -397,3 +397,21 @@ class HighOrderCBF:
             f"HighOrderCBF(name={self.name!r}, system={self.system.name!r}, "
             f"relative_degree={self.relative_degree}, alphas={list(self.alphas)})"
         )
+
+
+def min_h_function(barriers: Sequence[HighOrderCBF]) -> ca.Function:
+    """``x -> min_i h_i(x)`` over barriers of one system, as a ``casadi.Function``.
+
+    Examples
+    --------
+    >>> from delayshield.systems import unicycle
+    >>> system = unicycle.make_system()
+    >>> float(min_h_function([unicycle.make_barrier(system)])([2.0, 0.0, 0.0]))
+    3.0
+    """
+    barriers = list(barriers)
+    if not barriers:
+        raise InvalidInputError("min_h_function needs at least one barrier")
+    xs = ca.SX.sym("x", barriers[0].system.n_x)
+    return ca.Function("h_min", [xs], [ca.mmin(ca.vertcat(*[b.h_function(xs)
+                                                           for b in barriers]))])

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from ._fast import FastFunction
 from ._tracing import as_nominal_output, as_nonnegative_int, as_vector, trace
-from .barrier import HighOrderCBF
+from .barrier import HighOrderCBF, min_h_function
 from .delay import Predictor
 from .errors import (
     InvalidInputError,
@@ -361,8 +361,7 @@ class ShieldedController:
         """The plain specification of this controller's compiled step."""
         system = self.system
         xs = system.x_sym
-        h_min = ca.Function("h_min", [xs], [ca.mmin(ca.vertcat(
-            *[b.h_function(xs) for b in self.barriers]))])
+        h_min = min_h_function(self.barriers)
         levels: list[Any] = []
         for b in self.barriers:
             levels.extend(b.psi_functions[j](xs, ca.DM.zeros(system.n_u))

@@ -37,7 +37,7 @@ from .tables import markdown_table, strict_json
 
 __all__ = ["MARGIN_RULES", "MISMATCH_CASES", "STUDIES", "STUDY_OPTIONS", "StudyResult",
            "case_margins", "feasible_region_fraction", "jitter_compute_time", "jitter_study",
-           "mismatch_study", "on_arrival_rollout", "run_study"]
+           "mismatch_study", "on_arrival_rollout", "run_study", "worst_case_rollout"]
 
 ROW_KEYS = ("mode", "tau", "params", "rollouts", "safety_rate", "feasibility_rate",
             "completion_rate", "success_rate", "shield_active_fraction", "projected_fraction",
@@ -562,7 +562,7 @@ def on_arrival_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute
     return _release_loop(plant, controller, x0, steps, compute_time, rng, T, "on_arrival")
 
 
-def _worst_case_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute_time: Any,
+def worst_case_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute_time: Any,
                         rng: np.random.Generator, T: float = JITTER_T) -> _LoopResult:
     """The paper's controller with ``tau = controller.delay`` and timestamped release.
 
@@ -599,16 +599,13 @@ class _RecordingPlant:
 
 def _h_min(barriers: Sequence[Any]) -> Any:
     """``min_i h_i(x)`` as a :class:`~delayshield._fast.FastFunction` (cached per barriers)."""
-    import casadi as ca
-
     from .._fast import FastFunction
+    from ..barrier import min_h_function
 
     key = tuple(map(id, barriers))
     if key not in _H_MIN:
-        xs = ca.SX.sym("x", barriers[0].system.n_x)
-        expr = ca.mmin(ca.vertcat(*[b.h_function(xs) for b in barriers]))
         _H_MIN.clear()
-        _H_MIN[key] = (tuple(barriers), FastFunction(ca.Function("h_min", [xs], [expr])))
+        _H_MIN[key] = (tuple(barriers), FastFunction(min_h_function(barriers)))
     return _H_MIN[key][1]
 
 
@@ -813,7 +810,7 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
       arrives (:func:`on_arrival_rollout`; pipelined and idealised in its favour);
     * ``worst_case``: the paper's controller with ``tau = tau_wc``, the
       ``JITTER_WORST_CASE_QUANTILE`` quantile of the compute time in periods, and
-      timestamped release (``_worst_case_rollout``); computations beyond it miss their
+      timestamped release (:func:`worst_case_rollout`); computations beyond it miss their
       slot, which holds the previous value;
     * ``runtime``: the two-stage :class:`~delayshield.runtime.Runtime` with
       ``shield_delay = 1``, ``nominal_delay = tau_h = max(1, ceil(q_0.9 / T))`` and
@@ -917,7 +914,7 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
                                 rec = _baseline_or_refusal(
                                     sc, steps, x0, controller(tau, margin), ct, seed,
                                     on_arrival_rollout if base == "on_arrival"
-                                    else _worst_case_rollout)
+                                    else worst_case_rollout)
                             records.append(rec)
                             if bar is not None:
                                 bar.update(1)

@@ -149,10 +149,6 @@ class ActuatorBuffer:
             raise InvalidInputError(f"nothing committed or released before slot {slot}")
         return self._last.u.copy()
 
-    def is_committed(self, slot: int) -> bool:
-        """A commit (or Step 2's input) holds ``slot``."""
-        return slot in self._slots
-
     def release(self, slot: int) -> Release:
         """Release ``slot`` (slots are released in order, one per sampling instant)."""
         if slot != self._next:

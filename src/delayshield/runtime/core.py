@@ -34,14 +34,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
 from .._fast import FastFunction
 from .._tracing import as_nominal_output, as_vector
-from ..barrier import HighOrderCBF
+from ..barrier import HighOrderCBF, min_h_function
 from ..controller import initial_inputs
+from ..delay import Predictor
 from ..errors import InvalidInputError, ShieldInfeasible
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
@@ -240,16 +240,9 @@ class Runtime:
                 f"one; got executor={config.executor!r} with a "
                 f"{'virtual' if clock.virtual else 'real'} clock")
         self.clock = clock
-        n_x, n_u = system.n_x, system.n_u
-        xs = ca.SX.sym("x", n_x)
-        h_min = ca.mmin(ca.vertcat(*[b.h_function(xs) for b in self.barriers]))
-        self._h = FastFunction(ca.Function("h_min", [xs], [h_min]))
-        tau_s = config.tau_s
-        inputs = ca.SX.sym("inputs", n_u, tau_s)
-        z = xs
-        for k in range(tau_s):
-            z = system.symbolic(z, inputs[:, k])
-        self._predict = FastFunction(ca.Function("predict", [xs, inputs], [z]))
+        self._h = FastFunction(min_h_function(self.barriers))
+        # eq. 18 over the shield's delay; its inputs column-major (n_u, tau_s), slot order
+        self._predict = FastFunction(Predictor(system, config.tau_s).function)
         self._f = FastFunction(system.function)
 
     # -- helpers ------------------------------------------------------------------------

@@ -121,9 +121,6 @@ class NominalStage:
         """The computations that finished by ``now``, oldest start first."""
         raise NotImplementedError
 
-    def pending(self) -> list[tuple[int, int, float]]:
-        """``(slot, start_instant, started)`` of the computations not finished yet."""
-        raise NotImplementedError
 
     def close(self) -> None:
         """Stop the workers (a computation still running is abandoned)."""
@@ -166,8 +163,6 @@ class _SimulatedStage(NominalStage):
         self._next_due = min((o.finished for o in self._pending), default=math.inf)
         return done
 
-    def pending(self) -> list[tuple[int, int, float]]:
-        return [(o.slot, o.start_instant, o.started) for o in self._pending]
 
 
 class _ThreadStage(NominalStage):
@@ -177,7 +172,6 @@ class _ThreadStage(NominalStage):
             queue.SimpleQueue())
         self._done: list[NominalOutcome] = []
         self._lock = threading.Lock()
-        self._running: dict[int, tuple[int, int, float]] = {}
         self._threads = [threading.Thread(target=self._work, name=f"delayshield-nominal-{i}",
                                           daemon=True) for i in range(workers)]
         for t in self._threads:
@@ -195,13 +189,10 @@ class _ThreadStage(NominalStage):
                 u, err = None, _one_line(exc)
             finished = time.monotonic()
             with self._lock:
-                self._running.pop(start_instant, None)
                 self._done.append(NominalOutcome(slot, start_instant, started, finished, u, err))
 
     def submit(self, x_predicted: FloatArray, slot: int, start_instant: int,
                now: float) -> None:
-        with self._lock:
-            self._running[start_instant] = (slot, start_instant, now)
         self.in_flight += 1
         self._jobs.put((x_predicted.copy(), slot, start_instant, now))
 
@@ -214,10 +205,6 @@ class _ThreadStage(NominalStage):
         self.in_flight -= len(done)
         return sorted(done, key=lambda o: o.start_instant)
 
-    def pending(self) -> list[tuple[int, int, float]]:
-        with self._lock:
-            return list(self._running.values()) + [
-                (o.slot, o.start_instant, o.started) for o in self._done]
 
     def close(self) -> None:
         for _ in self._threads:
@@ -315,8 +302,6 @@ class _ProcessStage(NominalStage):
         self.in_flight -= len(out)
         return out
 
-    def pending(self) -> list[tuple[int, int, float]]:
-        return [(slot, k, started) for _, slot, k, started, _ in self._running]
 
     def close(self) -> None:
         self._pool.terminate()
