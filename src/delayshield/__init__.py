@@ -25,6 +25,7 @@ from .errors import (
     UnsafeInitialStateError,
 )
 from .shield import CompiledFilter, Shield, ShieldResult
+from .signals import ExogenousSignal
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
 
@@ -40,6 +41,7 @@ __all__ = [
     "Custom",
     "DelayShieldError",
     "DiscreteSystem",
+    "ExogenousSignal",
     "HighOrderCBF",
     "InitialInputs",
     "InvalidInputError",

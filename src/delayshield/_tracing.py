@@ -21,6 +21,7 @@ symbols in a float array); for such code we retry in the silent legacy mode, whe
 
 from __future__ import annotations
 
+import inspect
 import math
 import numbers
 from collections.abc import Callable, Iterator, Sequence
@@ -42,6 +43,7 @@ __all__ = [
     "check_limit",
     "format_bytes",
     "numpy_mode",
+    "takes_positional",
     "trace",
 ]
 
@@ -158,6 +160,27 @@ def trace(
         raise _free_symbol_error(what, free)
     _reject_nan_constants(out, symbols, what)
     return out
+
+
+def takes_positional(fn: Any, count: int) -> bool:
+    """``fn`` has (at least) ``count`` positional parameters without defaults.
+
+    How :meth:`~delayshield.system.DiscreteSystem.with_signal` and
+    :class:`~delayshield.barrier.HighOrderCBF` tell ``f(x, u, p)`` from ``f(x, u)`` and
+    ``h(x, p)`` from ``h(z)``: a parameter with a default (``h(s, radius=1.0)``) is
+    not a signal argument.
+    """
+    if isinstance(fn, ca.Function):
+        return bool(fn.n_in() >= count)
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):  # builtins without a signature
+        return False
+    if any(q.kind is q.VAR_POSITIONAL for q in params):
+        return False
+    required = [q for q in params if q.default is q.empty
+                and q.kind in (q.POSITIONAL_ONLY, q.POSITIONAL_OR_KEYWORD)]
+    return len(required) >= count
 
 
 class _ReturnedMX(TracingError):

@@ -9,7 +9,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ._tracing import FloatArray, as_nonnegative_int, as_vector, trace
+from ._tracing import FloatArray, as_nonnegative_int, as_vector, takes_positional, trace
 from .classk import ClassKFunction, as_class_k
 from .errors import InvalidInputError, RelativeDegreeError
 from .system import DiscreteSystem
@@ -237,6 +237,10 @@ class HighOrderCBF:
         The plant (or an augmented system from :func:`~delayshield.delay.augment`).
     h : callable
         ``h(x) -> float`` defining the safe set ``C = {h >= 0}`` (eq. 2), traced once.
+        On a system with an exogenous signal
+        (:meth:`~delayshield.system.DiscreteSystem.with_signal`), ``h(x, p)`` (two
+        positional parameters without defaults) receives the plant state and the signal;
+        ``h(z)`` receives the full state ``z = [x, p]``.
     alphas : sequence
         ``r`` extended class-K functions (:class:`~delayshield.classk.Linear`,
         :class:`~delayshield.classk.Tanh`, :class:`~delayshield.classk.Custom`, a float ``a``
@@ -306,6 +310,8 @@ class HighOrderCBF:
                     f"{h.numel_out(0)}"
                 )
             h_expr = h(x)
+        elif system.n_p and takes_positional(h, 2):
+            h_expr = trace(h, [x[: system.n_plant], x[system.n_plant:]], 1, "h(x, p)")
         else:
             h_expr = trace(h, [x], 1, "h(x)")
         self.h_expr: ca.SX = h_expr
@@ -354,11 +360,11 @@ class HighOrderCBF:
         """``psi_r(x, u)`` as a CasADi function (the permissive test of eq. 7)."""
         return self.psi_functions[-1]
 
-    def h(self, x: Any) -> float:
-        """``h(x)``."""
-        return float(self.h_function(as_vector(x, self.system.n_x, "x")))
+    def h(self, x: Any, p: Any = None) -> float:
+        """``h(x)`` (``h(x, p)`` with the measured signal ``p`` on a system with a signal)."""
+        return float(self.h_function(self.system.state_of(x, p)))
 
-    def psi(self, j: int, x: Any, u: Any = None) -> float:
+    def psi(self, j: int, x: Any, u: Any = None, p: Any = None) -> float:
         """``psi_j(x, u)`` of eq. 3 (``u`` defaults to zero; it matters only for ``j = r``).
 
         Raises
@@ -369,13 +375,13 @@ class HighOrderCBF:
         r = self.relative_degree
         if isinstance(j, bool) or not isinstance(j, (int, np.integer)) or not 0 <= j <= r:
             raise InvalidInputError(f"j must be an integer in 0..{r}, got {j!r}")
-        xv = as_vector(x, self.system.n_x, "x")
+        xv = self.system.state_of(x, p)
         uv = np.zeros(self.system.n_u) if u is None else as_vector(u, self.system.n_u, "u")
         return float(self.psi_functions[int(j)](xv, uv))
 
-    def levels(self, x: Any) -> FloatArray:
+    def levels(self, x: Any, p: Any = None) -> FloatArray:
         """``[psi_0(x, 0), ..., psi_{r-1}(x, 0)]``: membership margins of ``C_0..C_{r-1}``."""
-        return np.asarray(self._levels(as_vector(x, self.system.n_x, "x")), dtype=float).reshape(-1)
+        return np.asarray(self._levels(self.system.state_of(x, p)), dtype=float).reshape(-1)
 
     def in_set(self, j: int, x: Any, tol: float = 0.0) -> bool:
         """``x in C_j`` (eq. 4), i.e. ``psi_j(x, 0) >= -tol``, for ``j < r``."""
@@ -384,13 +390,13 @@ class HighOrderCBF:
             raise InvalidInputError(f"C_j is defined for integer j in 0..{r - 1}, got {j!r}")
         return bool(self.levels(x)[j] >= -tol)
 
-    def in_safe_set(self, x: Any, tol: float = 0.0) -> bool:
+    def in_safe_set(self, x: Any, tol: float = 0.0, p: Any = None) -> bool:
         """``x in C_hat`` (eq. 5): ``psi_j(x, 0) >= -tol`` for every ``j < r``."""
-        return bool(np.all(self.levels(x) >= -tol))
+        return bool(np.all(self.levels(x, p) >= -tol))
 
-    def is_permissive(self, x: Any, u: Any, tol: float = 0.0) -> bool:
+    def is_permissive(self, x: Any, u: Any, tol: float = 0.0, p: Any = None) -> bool:
         """``u in K_psi_r(x)`` (eq. 7): ``psi_r(x, u) >= -tol``."""
-        return self.psi(self.relative_degree, x, u) >= -tol
+        return self.psi(self.relative_degree, x, u, p) >= -tol
 
     def __repr__(self) -> str:
         return (

@@ -389,9 +389,9 @@ class ShieldedController:
         self._ipsi = lay["psi_min"].start
 
     # ------------------------------------------------------------------ helpers
-    def safety_value(self, x: Any) -> float:
+    def safety_value(self, x: Any, p: Any = None) -> float:
         """``min_i h_i(x)`` over the barriers (``h(x)`` for one barrier)."""
-        return float(self._h_all(as_vector(x, self.system.n_x, "x"))[0].min())
+        return float(self._h_all(self.system.state_of(x, p))[0].min())
 
     def nominal_input(self, x: FloatArray) -> FloatArray:
         """``H(x)`` validated: a finite ``(n_u,)`` float array (clear errors otherwise).
@@ -437,7 +437,7 @@ class ShieldedController:
         return self.shield.filter(x, uh)
 
     # ------------------------------------------------------------------ the loop
-    def reset(self, x0: Any) -> FloatArray:
+    def reset(self, x0: Any, p0: Any = None) -> FloatArray:
         """Step 2: compute chained-permissive initial inputs ``u(-tau), ..., u(-1)``.
 
         ``u(-tau+j)`` is the shielded nominal input at the state the model reaches from
@@ -449,6 +449,10 @@ class ShieldedController:
         ----------
         x0 : (n_x,) array_like
             The initial state; must lie in ``C_hat`` (eq. 5).
+        p0 : (n_p,) array_like, optional
+            The measured exogenous signal at ``t = 0`` for a model built by
+            :meth:`~delayshield.system.DiscreteSystem.with_signal` (``x0`` is then the
+            plant state); without it ``x0`` is the full state ``[x, p]``.
 
         Returns
         -------
@@ -462,7 +466,7 @@ class ShieldedController:
         ShieldInfeasible
             If the chain has no permissive input at some step.
         """
-        x = as_vector(x0, self.system.n_x, "x0")
+        x = self.system.state_of(x0, p0, "x0")
         self._ready = False
         self._fast = None
         self.shield.reset()
@@ -502,8 +506,12 @@ class ShieldedController:
             return np.concatenate([xv, self.predictor.matrix[:, : self.delay].ravel(order="F")])
         return x_pred
 
-    def step(self, x: Any) -> ControlStep:
+    def step(self, x: Any, p: Any = None) -> ControlStep:
         """Steps 3-5 at the measured state ``x(t)``: predict, nominal input, shield.
+
+        ``p`` is the measured exogenous signal ``p(t)`` of a model built by
+        :meth:`~delayshield.system.DiscreteSystem.with_signal` (``x`` is then the plant
+        state); the predictor rolls it forward with the signal's declared predictor.
 
         Raises
         ------
@@ -514,12 +522,14 @@ class ShieldedController:
             If ``x`` has the wrong shape or is not finite; :class:`NonFiniteError` if the
             prediction or the nominal input is not finite.
         """
+        if p is not None:
+            x = self.system.join_signal(x, p)
         fast = self._fast
         if fast is not None:
             return fast(x)
         if not self._ready:
             raise InvalidInputError("call reset(x0) before step(x)")
-        xv = as_vector(x, self.system.n_x, "x")
+        xv = self.system.state_of(x)
         call = self.compiled
         if call is None:
             return self._python_step(xv)

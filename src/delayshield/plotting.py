@@ -56,6 +56,7 @@ def plot_xy(
     title: str = "",
     mark_stop: bool = True,
     zoom: tuple[float, float, float, float] | None = None,
+    moving_discs: Sequence[tuple[int, int, float]] = (),
 ) -> Figure:
     """Paths in the ``x``-``y`` plane (state components 0 and 1) with the unsafe discs.
 
@@ -69,6 +70,10 @@ def plot_xy(
         Mark the last state of runs that stopped early with a cross.
     zoom : (x_min, x_max, y_min, y_max), optional
         Add an inset magnifying this region (e.g. around the obstacle).
+    moving_discs : sequence of (i_cx, i_cy, radius)
+        Discs that move with an exogenous signal (state components of the centre,
+        :attr:`~delayshield.systems.Scenario.moving_obstacles`): the centre's path in the
+        first trajectory (dashed) and the disc where that run came closest to it.
     """
     fig = Figure(figsize=(7.5, 5.0), layout="constrained")
     ax = fig.add_subplot()
@@ -81,6 +86,15 @@ def plot_xy(
                                   edgecolor="none"))
             axis.add_patch(Circle((cx, cy), radius, fill=False, edgecolor="tab:red",
                                   linestyle=":", linewidth=1.5))
+    if moving_discs and trajectories:
+        states = trajectories[0][1].states
+        for i_cx, i_cy, radius in moving_discs:
+            centre = states[:, [i_cx, i_cy]]
+            ax.plot(centre[:, 0], centre[:, 1], "--", color="tab:red", linewidth=0.8,
+                    alpha=0.6)
+            k = int(np.argmin(np.hypot(*(states[:, :2] - centre).T)))
+            ax.add_patch(Circle(tuple(centre[k]), radius, facecolor="tab:red", alpha=0.12,
+                                edgecolor="tab:red", linestyle=":"))
     for label, traj in trajectories:
         (line,) = ax.plot(traj.states[:, 0], traj.states[:, 1], label=label, linewidth=1.6)
         color = line.get_color()

@@ -389,15 +389,15 @@ class Shield:
             warm()
 
     # ------------------------------------------------------------------ evaluation
-    def psi_values(self, x: Any, u: Any) -> NDArray[np.float64]:
-        """``[psi_r^1(x, u), ..., psi_r^m(x, u)]`` (validated inputs)."""
-        xv = as_vector(x, self.system.n_x, "x")
+    def psi_values(self, x: Any, u: Any, p: Any = None) -> NDArray[np.float64]:
+        """``[psi_r^1(x, u), ..., psi_r^m(x, u)]`` (validated inputs; ``p``: the signal)."""
+        xv = self.system.state_of(x, p)
         uv = as_vector(u, self.system.n_u, "u")
         return self._fast_constraints(xv, uv)[0].copy()
 
-    def psi(self, x: Any, u: Any) -> float:
+    def psi(self, x: Any, u: Any, p: Any = None) -> float:
         """``min_i psi_r^i(x, u)`` (``psi_r(x, u)`` for a single barrier)."""
-        return float(np.min(self.psi_values(x, u)))
+        return float(np.min(self.psi_values(x, u, p)))
 
     def within_bounds(self, u: NDArray[np.float64]) -> bool:
         """``lower <= u <= upper`` (a validated ``(n_u,)`` array)."""
@@ -421,7 +421,7 @@ class Shield:
         scores = [-math.inf if math.isnan(v) else v for v in scores]
         return candidates[int(np.argmax(scores))]
 
-    def filter(self, x: Any, u_nominal: Any) -> ShieldResult:
+    def filter(self, x: Any, u_nominal: Any, p: Any = None) -> ShieldResult:
         """Filter a candidate input ``u_H`` at state ``x`` (eq. 20).
 
         Parameters
@@ -431,6 +431,10 @@ class Shield:
             ``xhat(t + tau)`` in the delay-compensated controller).
         u_nominal : (n_u,) array_like or float
             The candidate ``u_H``.
+        p : (n_p,) array_like, optional
+            The exogenous signal at that state, for a system built by
+            :meth:`~delayshield.system.DiscreteSystem.with_signal`; ``x`` is then the
+            plant state (without ``p``, ``x`` is the full state ``[x, p]``).
 
         Returns
         -------
@@ -443,7 +447,7 @@ class Shield:
         InvalidInputError
             On wrong shapes or non-finite values.
         """
-        xv = as_vector(x, self.system.n_x, "x")
+        xv = self.system.state_of(x, p)
         uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
         return self.filter_validated(xv, uh)
 
@@ -480,7 +484,7 @@ class Shield:
         return ShieldResult(u=u, u_nominal=uh, modified=modified, certified=False,
                             feasible=False, psi=psi, psi_values=values, action_index=k)
 
-    def filter_action(self, x: Any, action: int) -> ShieldResult:
+    def filter_action(self, x: Any, action: int, p: Any = None) -> ShieldResult:
         """Filter the candidate with index ``action`` of a finite action set.
 
         Returns the :class:`ShieldResult` of :meth:`filter` for ``u_H = actions[action]``;
@@ -502,7 +506,7 @@ class Shield:
                 f"action must be an integer index in [0, {self.actions.shape[0]}), got "
                 f"{action!r}"
             )
-        xv = as_vector(x, self.system.n_x, "x")
+        xv = self.system.state_of(x, p)
         return self.filter_validated(xv, self.actions[int(action)].copy())
 
     def _project(self, xv: NDArray[np.float64], uh: NDArray[np.float64]) -> ShieldResult:
@@ -572,8 +576,8 @@ class CompiledFilter:
         self._su, self._spsi = lay["u"], lay["psi"]
         self._ipsi = lay["psi_min"].start
 
-    def filter(self, x: Any, u_nominal: Any) -> ShieldResult:
-        """:meth:`Shield.filter` through the native code.
+    def filter(self, x: Any, u_nominal: Any, p: Any = None) -> ShieldResult:
+        """:meth:`Shield.filter` through the native code (``p``: the measured signal).
 
         Raises
         ------
@@ -582,6 +586,8 @@ class CompiledFilter:
         InvalidInputError
             On wrong shapes or non-finite values.
         """
+        if p is not None:
+            x = self.shield.system.join_signal(x, p)
         xv = x if (x.__class__ is np.ndarray and x.dtype is _F64 and x.shape == self._shape_s
                    ) else as_vector(x, self._n_s, "x")
         uh = u_nominal if (u_nominal.__class__ is np.ndarray and u_nominal.dtype is _F64

@@ -217,6 +217,7 @@ def simulate(
     *,
     disturbance: Callable[[int, NDArray[np.float64]], Any] | None = None,
     on_unsafe_start: UnsafeStart = "raise",
+    signal: Callable[[int], Any] | Any | None = None,
 ) -> Trajectory:
     """Run the closed loop ``x(t+1) = f(x(t), u(t - delay))`` for ``steps`` steps (eq. 8).
 
@@ -252,6 +253,13 @@ def simulate(
         inputs), the form sweeps record as ``not_started:UnsafeInitialStateError``. A
         failure of Step 2 itself (:class:`~delayshield.errors.ShieldInfeasible` while
         computing the initial inputs) always raises.
+    signal : callable or (steps + 1, n_p) array_like, optional
+        The true exogenous signal ``p(t)`` of a plant built by
+        :meth:`~delayshield.system.DiscreteSystem.with_signal`: ``signal(t)`` or row ``t``.
+        It replaces the signal part of the plant's state at every ``t`` (including ``x0``,
+        which may then be the plant state alone), so the controller measures it while its
+        model predicts it with the declared predictor. Without it the signal evolves by
+        that predictor (an exact signal model).
 
     Returns
     -------
@@ -307,7 +315,12 @@ def simulate(
     if on_unsafe_start not in ("raise", "stop"):
         raise InvalidInputError(
             f"on_unsafe_start must be 'raise' or 'stop', got {on_unsafe_start!r}")
-    x = as_vector(x0, n_x, "x0")
+    true_signal = _signal_source(system, signal, steps)
+    if true_signal is not None:
+        x = system.join_signal(x0, true_signal(0)) if np.size(x0) == system.n_plant else (
+            system.join_signal(as_vector(x0, n_x, "x0")[: system.n_plant], true_signal(0)))
+    else:
+        x = as_vector(x0, n_x, "x0")
     safety_value = getattr(controller, "safety_value", None)
 
     def h_of(state: NDArray[np.float64]) -> float:
@@ -370,6 +383,8 @@ def simulate(
         x_next = system.step(x, u_applied)
         if disturbance is not None:
             x_next = x_next + as_vector(disturbance(t, x), n_x, "disturbance(t, x)")
+        if true_signal is not None:
+            x_next[system.n_plant:] = true_signal(t + 1)
         x = x_next
         inputs[t], applied[t] = u, u_applied
         nominal[t] = np.asarray(decision.u_nominal, dtype=float).reshape(n_u)
@@ -389,6 +404,27 @@ def simulate(
         certified=certified[:k], h=h[: k + 1], initial_inputs=initial, delay=delay,
         stop_reason=stop_reason, stop_step=stop_step,
     )
+
+
+def _signal_source(system: DiscreteSystem, signal: Any,
+                   steps: int) -> Callable[[int], NDArray[np.float64]] | None:
+    """``t -> p(t)`` validated, from a callable or a ``(steps + 1, n_p)`` table."""
+    if signal is None:
+        return None
+    if system.n_p == 0:
+        raise InvalidInputError(
+            f"signal= needs a plant with an exogenous signal (DiscreteSystem.with_signal); "
+            f"{system.name} has none")
+    n_p = system.n_p
+    if callable(signal):
+        return lambda t: as_vector(signal(t), n_p, f"signal({t})")
+    table = np.asarray(signal, dtype=float)
+    if table.ndim != 2 or table.shape[1] != n_p or table.shape[0] < steps + 1:
+        raise InvalidInputError(
+            f"signal must be callable or have shape ({steps + 1}, {n_p}), got {table.shape}")
+    if not np.isfinite(table[: steps + 1]).all():
+        raise InvalidInputError("signal must be finite")
+    return lambda t: table[t].copy()
 
 
 def clipped_to_bounds(

@@ -3,14 +3,24 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import casadi as ca
 import numpy as np
 
 from ._fast import FastFunction
-from ._tracing import FloatArray, as_nonnegative_int, as_vector, format_bytes, trace
+from ._tracing import (
+    FloatArray,
+    as_nonnegative_int,
+    as_vector,
+    format_bytes,
+    takes_positional,
+    trace,
+)
 from .errors import InvalidInputError
+
+if TYPE_CHECKING:
+    from .signals import ExogenousSignal
 
 __all__ = ["DiscreteSystem"]
 
@@ -190,6 +200,118 @@ class DiscreteSystem:
         self._user_f = f
         self._fast = FastFunction(self.function)
         self._jacobians: ca.Function | None = None
+        self.signal: ExogenousSignal | None = None
+        """The exogenous signal of a system built by :meth:`with_signal` (else None)."""
+        self.n_p = 0
+        """Number of signal components at the end of the state (0 without a signal)."""
+
+    @classmethod
+    def with_signal(
+        cls,
+        f: Callable[..., Any],
+        n_x: int,
+        n_u: int,
+        signal: ExogenousSignal,
+        input_bounds: BoundsLike | None = None,
+        name: str | None = None,
+    ) -> DiscreteSystem:
+        """A plant ``x(t+1) = f(x, u, p)`` driven by an exogenous signal ``p(t)``.
+
+        Returns the model of ``z = [x, p]``,
+        ``z(t+1) = [f(x(t), u(t), p(t)), g(p(t))]`` with ``g`` the signal's declared
+        predictor (:class:`~delayshield.signals.ExogenousSignal`). Everything downstream
+        (barriers, relative degree, the ``psi`` recursion of eq. 3, the predictor of eq. 18,
+        the compiled filter, the runtime) works on ``z``; the measured signal enters as
+        ``p=`` in :meth:`step`, :meth:`~delayshield.shield.Shield.filter`,
+        :meth:`~delayshield.controller.ShieldedController.step` and friends, or as the
+        last ``n_p`` entries of a full state ``z``.
+
+        Parameters
+        ----------
+        f : callable
+            ``f(x, u, p) -> x_next`` (three positional parameters without defaults), or
+            ``f(x, u)`` when only the barriers depend on the signal (moving obstacles).
+        n_x, n_u : int
+            Plant state and input dimensions; the returned system has
+            ``n_x + signal.n_p`` states.
+        signal : ExogenousSignal
+        input_bounds, name
+            As for :class:`DiscreteSystem`.
+
+        Raises
+        ------
+        InvalidInputError, TracingError
+            As for :class:`DiscreteSystem`.
+
+        Examples
+        --------
+        A point on a line and an obstacle moving at constant velocity:
+
+        >>> from delayshield import DiscreteSystem, ExogenousSignal
+        >>> obstacle = ExogenousSignal.constant_velocity(1, dt=0.1)
+        >>> sys = DiscreteSystem.with_signal(lambda x, u: [x[0] + 0.1 * u[0]], 1, 1, obstacle)
+        >>> sys.n_x, sys.n_p, sys.n_plant
+        (3, 2, 1)
+        >>> sys.step([0.0], [1.0], p=[2.0, -1.0]).round(12).tolist()
+        [0.1, 1.9, -1.0]
+        """
+        from .signals import ExogenousSignal
+
+        if not isinstance(signal, ExogenousSignal):
+            raise InvalidInputError(
+                f"signal must be an ExogenousSignal, got {type(signal).__name__}")
+        n_x, n_u = _validate_dimensions(n_x, n_u)
+        n_p = signal.n_p
+        z = ca.SX.sym("z", n_x + n_p)
+        u = ca.SX.sym("u", n_u)
+        x, p = z[:n_x], z[n_x:]
+        if isinstance(f, ca.Function):
+            if f.n_in() not in (2, 3):
+                raise InvalidInputError("f as a casadi.Function must take (x, u) or (x, u, p)")
+            x_next = f(x, u, p) if f.n_in() == 3 else f(x, u)
+        elif takes_positional(f, 3):
+            x_next = trace(f, [x, u, p], n_x, "f(x, u, p)")
+        else:
+            x_next = trace(f, [x, u], n_x, "f(x, u)")
+        fz = ca.Function("f", [z, u], [ca.vertcat(x_next, signal.predictor(p))])
+        system = cls(fz, n_x + n_p, n_u, input_bounds=input_bounds,
+                     name=name or f"system+{signal.name}")
+        system._user_f = f
+        system.signal = signal
+        system.n_p = n_p
+        return system
+
+    @property
+    def n_plant(self) -> int:
+        """Dimension of the plant state ``x`` without the signal (``n_x - n_p``)."""
+        return self.n_x - self.n_p
+
+    def join_signal(self, x: Any, p: Any) -> FloatArray:
+        """``z = [x, p]`` from a plant state ``(n_plant,)`` and a measured signal ``(n_p,)``."""
+        if self.n_p == 0:
+            raise InvalidInputError(
+                f"{self.name} has no exogenous signal: pass the state alone, without p")
+        return np.concatenate([as_vector(x, self.n_plant, "x"), as_vector(p, self.n_p, "p")])
+
+    def split_signal(self, z: Any) -> tuple[FloatArray, FloatArray]:
+        """``(x, p)``: the plant state and the signal of a full state ``z``."""
+        zv = as_vector(z, self.n_x, "z")
+        return zv[: self.n_plant], zv[self.n_plant:]
+
+    def state_of(self, x: Any, p: Any = None, name: str = "x") -> FloatArray:
+        """The model state as a validated ``(n_x,)`` array: ``x`` itself, or ``[x, p]``.
+
+        With a signal, ``x`` is either the full state ``z`` (``p=None``) or the plant state
+        with ``p`` the measured signal.
+        """
+        if p is None:
+            if self.n_p and np.size(x) == self.n_plant:
+                raise InvalidInputError(
+                    f"{name} has the plant's {self.n_plant} entries but {self.name} also "
+                    f"carries an exogenous signal of {self.n_p}: pass p=... (the measured "
+                    f"signal) or the full state [x, p] of {self.n_x}")
+            return as_vector(x, self.n_x, name)
+        return self.join_signal(x, p)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -290,7 +412,7 @@ class DiscreteSystem:
         return self.lower_bounds.copy(), self.upper_bounds.copy()
 
     # ------------------------------------------------------------------ evaluation
-    def step(self, x: Any, u: Any) -> FloatArray:
+    def step(self, x: Any, u: Any, p: Any = None) -> FloatArray:
         """Next state ``f(x, u)``.
 
         Parameters
@@ -299,12 +421,16 @@ class DiscreteSystem:
             Current state (finite).
         u : (n_u,) array_like or float
             Input (finite; a float is accepted when ``n_u == 1``).
+        p : (n_p,) array_like, optional
+            The measured exogenous signal (systems built by :meth:`with_signal`); ``x`` is
+            then the plant state of ``n_plant`` entries.
 
         Returns
         -------
         (n_x,) ndarray
+            With a signal, the next full state ``[x(t+1), g(p)]``.
         """
-        xv = as_vector(x, self.n_x, "x")
+        xv = self.state_of(x, p)
         uv = as_vector(u, self.n_u, "u")
         return self._fast(xv, uv)[0].copy()
 

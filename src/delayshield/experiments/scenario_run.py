@@ -185,7 +185,7 @@ def write_scenario_run(
         "trajectory": save(
             plot_xy([("compensated (proposed)", result.compensated),
                      ("uncompensated", result.uncompensated)],
-                    unsafe_discs=sc.obstacles,
+                    unsafe_discs=sc.obstacles, moving_discs=sc.moving_obstacles,
                     title=f"{sc.name}: tau={result.tau}"),
             out / "trajectory.png"),
         "shield": save(plot_shield_activity(result.compensated, state_index=sc.activity_index,

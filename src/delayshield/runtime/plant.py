@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._tracing import as_vector
+from ..errors import InvalidInputError
 from ..system import DiscreteSystem
 
 __all__ = ["GymPlant", "Plant", "SimulatedPlant"]
@@ -49,6 +50,11 @@ class SimulatedPlant:
         ``disturbance(k, x, u, rng) -> (n_x,)`` added to ``f(x, u)`` at step ``k``.
     seed : int, optional
         Seed of the generator passed to ``disturbance``.
+    signal : callable, optional
+        ``signal(k) -> (n_p,)``: the true exogenous signal at step ``k`` of a system built
+        by :meth:`~delayshield.system.DiscreteSystem.with_signal`; it replaces the signal
+        part of the state (as in :func:`~delayshield.simulate.simulate`). Without it the
+        signal evolves by the system's own signal model.
 
     Examples
     --------
@@ -60,9 +66,16 @@ class SimulatedPlant:
 
     def __init__(self, system: DiscreteSystem, x0: Any, *,
                  disturbance: Callable[[int, FloatArray, FloatArray, np.random.Generator], Any]
-                 | None = None, seed: int | None = None) -> None:
+                 | None = None, seed: int | None = None,
+                 signal: Callable[[int], Any] | None = None) -> None:
         self.system = system
+        if signal is not None and system.n_p == 0:
+            raise InvalidInputError(
+                f"signal= needs a system with an exogenous signal; {system.name} has none")
+        self.signal = signal
         self._x = as_vector(x0, system.n_x, "x0")
+        if signal is not None:
+            self._x[system.n_plant:] = as_vector(signal(0), system.n_p, "signal(0)")
         self.disturbance = disturbance
         self.rng = np.random.default_rng(seed)
         self.k = 0
@@ -76,6 +89,9 @@ class SimulatedPlant:
         if self.disturbance is not None:
             x = x + as_vector(self.disturbance(self.k, self._x.copy(), np.asarray(u, float),
                                                self.rng), self.system.n_x, "disturbance")
+        if self.signal is not None:
+            x[self.system.n_plant:] = as_vector(self.signal(self.k + 1), self.system.n_p,
+                                                f"signal({self.k + 1})")
         self._x = x
         self.k += 1
 

@@ -4,11 +4,19 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from . import bicycle, cruise, double_integrator, pendulum, unicycle
+from . import (
+           bicycle,
+           cruise,
+           cruise_braking,
+           double_integrator,
+           moving_obstacles,
+           pendulum,
+           unicycle,
+)
 from ._scenario import Scenario, disc_barrier, horizon_cost
 
-__all__ = ["SCENARIOS", "Scenario", "bicycle", "cruise", "disc_barrier", "double_integrator",
-           "horizon_cost", "pendulum", "unicycle"]
+__all__ = ["SCENARIOS", "Scenario", "bicycle", "cruise", "cruise_braking", "disc_barrier",
+           "double_integrator", "horizon_cost", "moving_obstacles", "pendulum", "unicycle"]
 
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "unicycle": unicycle.make_scenario,
@@ -16,6 +24,8 @@ SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "double_integrator": double_integrator.make_scenario,
     "cruise": cruise.make_scenario,
     "pendulum": pendulum.make_scenario,
+    "moving_obstacles": moving_obstacles.make_scenario,
+    "cruise_braking": cruise_braking.make_scenario,
 }
 """Scenario factories by name (``delayshield run NAME``, sweeps); each takes
 ``T``, ``alphas`` and ``mismatch`` (a plant-parameter factor) as keywords."""

@@ -31,6 +31,9 @@ class Scenario:
     x0 : (n_x,) ndarray
     obstacles : tuple of (cx, cy, radius)
         Unsafe discs in the position plane (state components 0 and 1), for figures.
+    moving_obstacles : tuple of (i_cx, i_cy, radius)
+        Discs that move with an exogenous signal: the state components of each centre
+        (in ``z = [x, p]``) and the radius, for figures.
     steps : int
         Default number of closed-loop steps.
     plant : DiscreteSystem or None
@@ -95,6 +98,7 @@ class Scenario:
     activity_index: int = 0
     activity_label: str = "x_0"
     make_mpc: Callable[[int], Callable[[NDArray[np.float64]], NDArray[np.float64]]] | None = None
+    moving_obstacles: tuple[tuple[int, int, float], ...] = ()
 
     @property
     def plant_system(self) -> DiscreteSystem:

@@ -1,0 +1,328 @@
+"""Exogenous signals p(t) in models and barriers (issue #13, item 1).
+
+The model of ``z = [x, p]`` built by ``DiscreteSystem.with_signal`` is checked against
+closed forms (the paper's eq. 23-24 for a parked obstacle, the relative-coordinates
+``psi_1`` for a moving one), and the shipped scenarios ``moving_obstacles`` and
+``cruise_braking`` are run closed loop with every step certified.
+"""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from delayshield import (
+    DiscreteSystem,
+    ExogenousSignal,
+    HighOrderCBF,
+    InvalidInputError,
+    SafeController,
+    Shield,
+    TracingError,
+    native,
+    simulate,
+)
+from delayshield.runtime import Fixed, Runtime, RuntimeConfig, SimulatedPlant, VirtualClock
+from delayshield.systems import SCENARIOS, cruise_braking, moving_obstacles, unicycle
+
+T = 0.05
+needs_cc = pytest.mark.skipif(native.find_compiler() is None, reason="no C compiler")
+
+
+def _unicycle_with_obstacles(n: int) -> DiscreteSystem:
+    return moving_obstacles.make_system(n, T=T)
+
+
+# --------------------------------------------------------------------------- signals
+def test_constant_velocity_predicts_positions_linearly():
+    sig = ExogenousSignal.constant_velocity(2, dt=0.1)
+    assert sig.n_p == 4 and sig.kind == "constant_velocity"
+    np.testing.assert_allclose(sig.predict([1.0, 2.0, 3.0, -4.0], steps=5),
+                               [2.5, 0.0, 3.0, -4.0], atol=1e-12)
+
+
+def test_constant_signal_holds_and_custom_is_traced_with_numpy():
+    np.testing.assert_array_equal(ExogenousSignal.constant(3).predict([1.0, 2.0, 3.0], 7),
+                                  [1.0, 2.0, 3.0])
+    brake = ExogenousSignal.custom(lambda p: [np.maximum(p[0] - 0.5, 0.0)], 1)
+    assert brake.predict([1.2], 1).tolist() == pytest.approx([0.7])
+    assert brake.predict([1.2], 3).tolist() == [0.0]
+
+
+def test_stack_keeps_each_predictor_and_labels():
+    sig = ExogenousSignal.stack(ExogenousSignal.constant(1, name="limit"),
+                                ExogenousSignal.constant_velocity(1, 0.5, name="lead"))
+    assert sig.labels == ("limit[0]", "lead.q0", "lead.v0")
+    np.testing.assert_allclose(sig.predict([7.0, 0.0, 2.0], 2), [7.0, 2.0, 2.0])
+
+
+@pytest.mark.parametrize("make", [
+    lambda: ExogenousSignal.constant(0),
+    lambda: ExogenousSignal.constant_velocity(2, dt=0.0),
+    lambda: ExogenousSignal.constant_velocity(2, dt=float("nan")),
+    lambda: ExogenousSignal.constant(2, labels=["a"]),
+    lambda: ExogenousSignal.stack(),
+])
+def test_malformed_signals_are_refused(make):
+    with pytest.raises(InvalidInputError):
+        make()
+
+
+def test_a_predictor_of_the_wrong_size_is_a_tracing_error():
+    with pytest.raises(TracingError, match="g\\(p\\) must return 2"):
+        ExogenousSignal.custom(lambda p: [p[0]], 2)
+
+
+def test_signals_pickle():
+    sig = ExogenousSignal.constant_velocity(2, 0.1, name="o")
+    back = pickle.loads(pickle.dumps(sig))
+    assert back.labels == sig.labels
+    np.testing.assert_array_equal(back.predict([1, 2, 3, 4], 3), sig.predict([1, 2, 3, 4], 3))
+
+
+# --------------------------------------------------------------------------- model of z
+def test_with_signal_builds_the_model_of_z_and_passes_p_to_f():
+    lead = ExogenousSignal.constant_velocity(1, dt=0.1, name="lead")
+    sys = DiscreteSystem.with_signal(
+        lambda x, u, p: [x[0] + 0.1 * u[0], x[1] + 0.1 * (p[1] - x[0])], 2, 1, lead)
+    assert (sys.n_x, sys.n_p, sys.n_plant, sys.signal is lead) == (4, 2, 2, True)
+    z1 = sys.step([10.0, 30.0], [2.0], p=[5.0, 14.0])
+    np.testing.assert_allclose(z1, [10.2, 30.4, 6.4, 14.0], atol=1e-12)
+    np.testing.assert_array_equal(sys.step(sys.join_signal([10.0, 30.0], [5.0, 14.0]), [2.0]), z1)
+    x, p = sys.split_signal(z1)
+    np.testing.assert_array_equal(np.concatenate([x, p]), z1)
+
+
+def test_forgetting_p_names_the_signal():
+    sys = _unicycle_with_obstacles(1)
+    with pytest.raises(InvalidInputError, match="pass p="):
+        sys.step([0.0, 0.0, 0.0], [0.0])
+    with pytest.raises(InvalidInputError, match="no exogenous signal"):
+        unicycle.make_system().join_signal([0.0, 0.0, 0.0], [1.0])
+    with pytest.raises(InvalidInputError, match="p must be finite"):
+        sys.step([0.0, 0.0, 0.0], [0.0], p=[0.0, np.nan, 0.0, 0.0])
+
+
+def test_a_parked_obstacle_reproduces_the_papers_closed_forms():
+    """Velocity 0, centre at the origin, R = 1: eqs. 23-24 of the paper (V = 1)."""
+    sys = _unicycle_with_obstacles(1)
+    cbf = moving_obstacles.make_barriers(sys, (0.5, 0.5), radius=1.0)[0]
+    assert cbf.relative_degree == 2
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        s = rng.uniform([-3, -3, -np.pi], [3, 3, np.pi])
+        u = rng.uniform(-30, 30)
+        p = [0.0, 0.0, 0.0, 0.0]
+        assert cbf.psi(1, s, p=p) == pytest.approx(unicycle.paper_psi1(s), abs=1e-12)
+        if s[1] + T * np.sin(s[2]) >= 0:  # where the paper's arcsin phase is right
+            assert cbf.psi(2, s, [u], p=p) == pytest.approx(unicycle.paper_psi2(s, u), abs=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-3, 3), min_size=3, max_size=3),
+       st.lists(st.floats(-3, 3), min_size=2, max_size=2),
+       st.lists(st.floats(-1, 1), min_size=2, max_size=2))
+def test_psi1_of_a_moving_obstacle_is_the_relative_closed_form(s, c, v):
+    """psi_1 = a1 w + (w' - w) with w = |q - c|^2 - R^2 and q', c' one step ahead."""
+    sys = _unicycle_with_obstacles(1)
+    cbf = _moving_barrier(sys)
+    q = np.array(s[:2])
+    c, v = np.array(c), np.array(v)
+    w = np.sum((q - c) ** 2) - 0.25
+    q1 = q + T * np.array([np.cos(s[2]), np.sin(s[2])])
+    w1 = np.sum((q1 - c - T * v) ** 2) - 0.25
+    assert cbf.psi(1, s, p=[*c, *v]) == pytest.approx(0.5 * w + w1 - w, abs=1e-10)
+
+
+_BARRIERS: dict[int, HighOrderCBF] = {}
+
+
+def _moving_barrier(sys: DiscreteSystem) -> HighOrderCBF:
+    if id(sys) not in _BARRIERS:
+        _BARRIERS.clear()
+        _BARRIERS[id(sys)] = moving_obstacles.make_barriers(sys)[0]
+    return _BARRIERS[id(sys)]
+
+
+def test_h_of_z_and_h_of_x_p_agree():
+    sys = _unicycle_with_obstacles(1)
+    two = HighOrderCBF(sys, lambda x, p: (x[0] - p[0]) ** 2 + (x[1] - p[1]) ** 2 - 0.25,
+                       (0.5, 0.5))
+    one = HighOrderCBF(sys, lambda z: (z[0] - z[3]) ** 2 + (z[1] - z[4]) ** 2 - 0.25,
+                       (0.5, 0.5))
+    z = [0.3, -1.0, 0.2, 1.0, 0.5, 0.1, -0.2]
+    assert two.h(z) == one.h(z) == pytest.approx(0.7 ** 2 + 1.5 ** 2 - 0.25)
+    assert two.psi(2, z, [3.0]) == pytest.approx(one.psi(2, z, [3.0]), abs=1e-13)
+    assert two.h(z[:3], p=z[3:]) == two.h(z)
+
+
+def test_a_barrier_with_a_default_argument_is_not_given_p():
+    sys = _unicycle_with_obstacles(1)
+    cbf = HighOrderCBF(sys, lambda z, r=0.5: (z[0] - z[3]) ** 2 + (z[1] - z[4]) ** 2 - r ** 2,
+                       (0.5, 0.5))
+    assert cbf.h([0.0] * 7) == pytest.approx(-0.25)
+
+
+def test_relative_degree_counts_the_input_path_not_the_signal():
+    """h depends on the signal directly (relative degree 0 in p), on u after r steps."""
+    limit = ExogenousSignal.constant(1, name="limit")
+    sys = DiscreteSystem.with_signal(lambda x, u: [x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]],
+                                     2, 1, limit)
+    cbf = HighOrderCBF(sys, lambda x, p: p[0] - x[0], (0.3, 0.3))
+    assert cbf.relative_degree == 2
+
+
+# --------------------------------------------------------------------------- shield
+def test_shield_filter_with_p_equals_filter_of_z():
+    sys = _unicycle_with_obstacles(2)
+    shield = Shield(moving_obstacles.make_barriers(sys))
+    x, p = [-1.6, 0.05, 0.0], moving_obstacles.initial_signal(2) * 0 + [-1.0, 0.0, 0, 0,
+                                                                          3.0, 1.0, 0, 0]
+    a = shield.filter(x, [0.0], p=p)
+    b = shield.filter(np.concatenate([x, p]), [0.0])
+    assert a.modified and a.certified
+    assert a.u.tolist() == b.u.tolist()
+    assert shield.psi(x, a.u, p=p) >= -1e-9
+
+
+@needs_cc
+def test_the_compiled_filter_takes_p():
+    sys = _unicycle_with_obstacles(2)
+    shield = Shield(moving_obstacles.make_barriers(sys))
+    fast = shield.compile()
+    x, p = [-1.6, 0.05, 0.0], [-1.0, 0.0, 0.2, 0.1, 3.0, 1.0, 0.0, -0.3]
+    a, b = fast.filter(x, [0.0], p=p), shield.filter(x, [0.0], p=p)
+    assert a.certified and a.modified
+    assert a.u == pytest.approx(b.u, abs=1e-9)
+
+
+# --------------------------------------------------------------------------- closed loops
+@pytest.mark.parametrize("backend", ["python", pytest.param("compiled", marks=needs_cc)])
+@pytest.mark.parametrize("tau", [1, 3])
+def test_moving_obstacles_closed_loop_is_certified_at_every_step(tau, backend):
+    sc = SCENARIOS["moving_obstacles"](n_obstacles=3)
+    ctrl = SafeController(sc.system, sc.barriers, sc.nominal, delay=tau, backend=backend)
+    traj = simulate(sc.plant_system, ctrl, sc.x0, sc.steps, tau)
+    assert traj.stop_reason == "completed"
+    assert traj.certified.all() and traj.shield_active.sum() > 20
+    assert traj.min_h >= -1e-9
+    assert sc.task_met(traj.states)
+    # the model is exact (constant-velocity obstacles): prediction = the state tau later
+    np.testing.assert_allclose(traj.predicted_states[: -tau], traj.states[tau:-1], atol=1e-9)
+    # every applied input is permissive at the true state it meets
+    for k in range(len(traj.applied_inputs)):
+        for b in sc.barriers:
+            assert b.psi(2, traj.states[k], traj.applied_inputs[k]) >= -1e-9
+    # unshielded, the nominal runs into the first obstacle
+    free = simulate(sc.plant_system, _Unshielded(sc), sc.x0, sc.steps, 0)
+    assert free.min_h < -0.2
+
+
+class _Unshielded:
+    def __init__(self, sc):
+        self.sc = sc
+        self.safety_value = lambda z: min(b.h(z) for b in sc.barriers)
+
+    def reset(self, x0):
+        return np.zeros((0, 1))
+
+    def step(self, x):
+        from delayshield import ControlStep
+
+        u = np.asarray(self.sc.nominal(x), dtype=float)
+        return ControlStep(u, u, np.asarray(x, dtype=float), False, False, 0.0)
+
+
+def test_step_with_p_equals_step_with_z():
+    sc = SCENARIOS["moving_obstacles"](n_obstacles=2)
+    a = SafeController(sc.system, sc.barriers, sc.nominal, delay=2, backend="python")
+    b = SafeController(sc.system, sc.barriers, sc.nominal, delay=2, backend="python")
+    x, p = sc.system.split_signal(sc.x0)
+    buffer = list(a.reset(x, p))
+    np.testing.assert_array_equal(buffer, b.reset(sc.x0))
+    z = sc.x0.copy()
+    for _ in range(100):
+        sa = a.step(z[:3], p=z[3:])
+        sb = b.step(z)
+        assert sa.u.tolist() == sb.u.tolist()
+        buffer.append(sa.u)
+        z = sc.system.step(z, buffer.pop(0))
+
+
+def test_simulate_takes_the_true_signal_from_a_table_or_a_callable():
+    sc = SCENARIOS["moving_obstacles"](n_obstacles=1)
+    steps = 120
+    p0 = sc.x0[3:]
+    # the obstacle stops at t = 40 although the model predicts constant velocity
+    table = np.array([p0 + np.array([0.0, min(t, 40) * T * p0[3], 0.0,
+                                        0.0 if t < 40 else -p0[3]])
+                      for t in range(steps + 1)])
+    ctrl = SafeController(sc.system, sc.barriers, sc.nominal, delay=1, backend="python")
+    tr = simulate(sc.system, ctrl, sc.x0[:3], steps, 1, signal=table)
+    np.testing.assert_array_equal(tr.states[:, 3:], table)
+    ctrl2 = SafeController(sc.system, sc.barriers, sc.nominal, delay=1, backend="python")
+    tr2 = simulate(sc.system, ctrl2, sc.x0, steps, 1, signal=lambda t: table[t])
+    np.testing.assert_array_equal(tr.states, tr2.states)
+    with pytest.raises(InvalidInputError, match="shape"):
+        simulate(sc.system, ctrl, sc.x0, steps, 1, signal=table[:10])
+    with pytest.raises(InvalidInputError, match="exogenous signal"):
+        simulate(unicycle.make_system(), ctrl, sc.x0, steps, 1, signal=table)
+
+
+# --------------------------------------------------------------------------- braking lead
+@pytest.mark.parametrize("tau", [0, 1, 3, 8])
+def test_braking_lead_worst_case_predictor_is_safe_for_every_delay(tau):
+    sc = cruise_braking.make_scenario(predictor="worst_case")
+    ctrl = SafeController(sc.system, sc.barriers, sc.nominal, delay=tau, backend="python")
+    tr = simulate(sc.plant_system, ctrl, sc.x0, sc.steps, tau)
+    assert tr.stop_reason == "completed" and tr.certified.all()
+    assert tr.min_h >= -1e-9
+    assert sc.task_met(tr.states)
+    # the lead really braked: 14 -> 4 m/s
+    assert tr.states[0, 3] == 14.0 and tr.states[-1, 3] == pytest.approx(4.0)
+
+
+def test_braking_lead_constant_velocity_predictor_fails_under_delay():
+    """Exact until the lead brakes; then psi_1 misses T * 4 m/s^2 * T per step of delay."""
+    sc = cruise_braking.make_scenario(predictor="constant_velocity")
+    mins = []
+    for tau in (0, 1, 3):
+        ctrl = SafeController(sc.system, sc.barriers, sc.nominal, delay=tau, backend="python")
+        tr = simulate(sc.plant_system, ctrl, sc.x0, sc.steps, tau)
+        mins.append(tr.min_h)
+    assert mins[0] >= -1e-9
+    assert mins[1] == pytest.approx(-0.199, abs=0.01)
+    assert mins[2] == pytest.approx(-0.716, abs=0.02)
+
+
+def test_unknown_predictor_is_refused():
+    with pytest.raises(InvalidInputError, match="predictor"):
+        cruise_braking.make_scenario(predictor="psychic")
+
+
+# --------------------------------------------------------------------------- runtime
+def test_runtime_measures_the_signal_and_certifies_every_release():
+    sc = SCENARIOS["moving_obstacles"](n_obstacles=3)
+    cfg = RuntimeConfig(period=T, shield_delay=1, nominal_delay=3, executor="simulated",
+                        nominal_compute_time=Fixed(0.12))
+    rt = Runtime(sc.system, sc.barriers, sc.nominal, cfg, clock=VirtualClock(),
+                 backend="python")
+    tel = rt.run(SimulatedPlant(sc.plant_system, sc.x0), sc.steps)
+    summary = tel.summary()
+    assert summary["safe"] and summary["uncertified_steps"] == 0
+    assert summary["shield_active_steps"] > 10
+    assert sc.task_met(tel.states)
+
+
+def test_simulated_plant_takes_a_true_signal():
+    sc = SCENARIOS["moving_obstacles"](n_obstacles=1)
+    plant = SimulatedPlant(sc.system, sc.x0, signal=lambda k: [0.0, 0.0, 0.0, float(k)])
+    plant.apply([0.0])
+    plant.apply([0.0])
+    assert plant.read_state()[3:].tolist() == [0.0, 0.0, 0.0, 2.0]
+    with pytest.raises(InvalidInputError, match="signal"):
+        SimulatedPlant(unicycle.make_system(), [0, 0, 0], signal=lambda k: [0.0])
