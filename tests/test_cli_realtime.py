@@ -138,18 +138,19 @@ def test_paper_mode_falls_behind_when_the_nominal_is_slower_than_a_period(tmp_pa
     the serial loop falls further behind every step, its commits come too late and the
     actuator holds (flagged): the run is not certified (exit 1)."""
     code = main(["realtime", "unicycle", "--mode", "paper", "--shield-delay", "2",
-                 "--compute-time", "fixed:0.09", "--steps", "60", "--out", str(tmp_path)])
+                 "--compute-time", "fixed:0.09", "--fast-compute-time", "fixed:0.0001",
+                 "--steps", "60", "--out", str(tmp_path)])
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert code == 1
     assert summary["mode"] == "paper" and summary["tau_h"] == summary["tau_s"] == 2
     assert summary["nominal_computations"] == 0  # no slow stage
     assert summary["fast_overruns"] >= 55 and summary["uncertified_steps"] > 0
-    assert summary["max_lateness"] == pytest.approx(59 * 0.04, abs=0.05)  # + fast stages
+    assert summary["max_lateness"] == pytest.approx(59 * 0.0401, abs=1e-6)  # 0.09 + 1e-4 - T
 
 
 def test_paper_mode_keeps_up_with_a_nominal_faster_than_a_period(tmp_path):
     code = main(["realtime", "unicycle", "--mode", "paper", "--compute-time", "fixed:0.04",
-                 "--out", str(tmp_path)])
+                 "--fast-compute-time", "fixed:0.0001", "--out", str(tmp_path)])
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert code == 0 and summary["fast_overruns"] == 0
     assert summary["shield_active_steps"] == 56  # the paper's run, step for step

@@ -326,3 +326,18 @@ def test_simulated_plant_takes_a_true_signal():
     assert plant.read_state()[3:].tolist() == [0.0, 0.0, 0.0, 2.0]
     with pytest.raises(InvalidInputError, match="signal"):
         SimulatedPlant(unicycle.make_system(), [0, 0, 0], signal=lambda k: [0.0])
+
+
+def test_the_docs_snippet_shows_the_worst_case_predictor_keeping_the_gap(capsys):
+    """docs/snippets/signals.py: the obstacle brakes; constant velocity is certified for its
+    model but violates h, the worst-case predictor keeps h >= 0 (docs/signals.rst)."""
+    import re
+    import runpy
+    from pathlib import Path
+
+    runpy.run_path(str(Path(__file__).parents[1] / "docs" / "snippets" / "signals.py"))
+    out = capsys.readouterr().out
+    cv, wc = (float(v) for v in re.findall(r"min h = ([-+0-9.e]+)", out))
+    assert cv == pytest.approx(-0.227, abs=0.002)
+    assert wc >= -1e-9
+    assert out.count("certified: True") == 3

@@ -31,7 +31,7 @@ def test_every_scenario_declares_a_task_its_compensated_run_meets(name):
     sc = SCENARIOS[name]()
     assert sc.task_met is not None and sc.stage_cost is not None
     ctrl = ds.SafeController(sc.system, sc.barriers, sc.nominal, 1)
-    traj = ds.simulate(sc.system, ctrl, sc.x0, sc.steps, 1)
+    traj = ds.simulate(sc.plant_system, ctrl, sc.x0, sc.steps, 1)  # cruise_braking: true lead
     assert traj.is_safe and sc.task_met(traj.states)
     assert not sc.task_met(traj.states[:2])  # not at the start
     assert sc.tracking_cost is not None

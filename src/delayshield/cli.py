@@ -247,6 +247,11 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
                          "clock only): fixed:S, uniform:LOW,HIGH, lognormal:MEDIAN,SIGMA, "
                          "pareto:MIN,SCALE,TAIL_INDEX, overrun:BASE,P,EXTRA or never "
                          "(default: the measured wall time of each call)")
+    rt.add_argument("--fast-compute-time", type=_compute_time, default=None, metavar="DIST",
+                    help="simulated compute time of each fast (shield) stage, same forms as "
+                         "--compute-time (virtual clock only; default: its measured wall "
+                         "time, so a loaded machine can cause overruns; give e.g. "
+                         "fixed:0.0001 for a run that does not depend on this machine)")
     rt.add_argument("--shield-delay", type=_positive_int, default=1, metavar="K",
                     help="tau_s: the fast stage at instant k commits slot k + K; the guarantee "
                          "is for this delay (default: 1)")
@@ -412,6 +417,9 @@ def _realtime_usage(args: argparse.Namespace) -> str | None:
     if args.clock == "real" and args.compute_time is not None:
         return ("--compute-time simulates compute times on the virtual clock; on the real "
                 "clock they are measured (drop --compute-time or use --clock virtual)")
+    if args.clock == "real" and args.fast_compute_time is not None:
+        return ("--fast-compute-time simulates the fast stage on the virtual clock; on the "
+                "real clock it is measured (drop it or use --clock virtual)")
     if args.plan and args.nominal != "mpc":
         return "--plan is for --nominal mpc (the MPC's whole plan as proposals)"
     if args.clock == "virtual" and args.executor is not None:
@@ -532,13 +540,15 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
     if paper:
         config = RuntimeConfig.paper(
             period, args.shield_delay, backup_chain=args.backup_chain, executor="simulated"
-            if virtual else "thread", nominal_compute_time=args.compute_time, seed=args.seed)
+            if virtual else "thread", nominal_compute_time=args.compute_time,
+            fast_compute_time=args.fast_compute_time, seed=args.seed)
     else:
         config = RuntimeConfig(
             period=period, shield_delay=args.shield_delay, nominal_delay=tau_h,
             backup_chain=args.backup_chain, executor=executor,
             workers=args.workers if args.workers is not None else tau_h,
-            nominal_compute_time=args.compute_time, seed=args.seed)
+            nominal_compute_time=args.compute_time,
+            fast_compute_time=args.fast_compute_time, seed=args.seed)
     runtime = Runtime(scenario.system, scenario.barriers, nominal, config,
                       shield=compiled if compiled is not None else shield,
                       backend="auto" if compiled is not None else "python")

@@ -72,7 +72,7 @@ def plot_xy(
         Add an inset magnifying this region (e.g. around the obstacle).
     moving_discs : sequence of (i_cx, i_cy, radius)
         Discs that move with an exogenous signal (state components of the centre,
-        :attr:`~delayshield.systems.Scenario.moving_obstacles`): the centre's path in the
+        ``Scenario.moving_obstacles``): the centre's path in the
         first trajectory (dashed) and the disc where that run came closest to it.
     """
     fig = Figure(figsize=(7.5, 5.0), layout="constrained")
