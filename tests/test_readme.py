@@ -56,3 +56,12 @@ def test_gymnasium_example_runs():
     assert info["certified"] and info["psi"] >= 0
     assert namespace["obs"].shape == (3,)
     assert set(info) >= {"u_H", "u", "shield_active", "psi", "psi_values", "h", "cost"}
+
+
+def test_signals_example_runs_and_prints_what_it_claims(capsys):
+    block = next(b for b in re.findall(r"```python\n(.*?)```", README, flags=re.S)
+                 if "with_signal" in b)
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)
+    assert capsys.readouterr().out.startswith("True True")
+    assert namespace["system"].n_x == 11 and namespace["system"].n_p == 8
