@@ -286,7 +286,7 @@ class HighOrderCBF:
     def __init__(
         self,
         system: DiscreteSystem,
-        h: Callable[[Any], Any],
+        h: Callable[..., Any],
         alphas: Sequence[ClassKFunction | float | Callable[[Any], Any]],
         *,
         max_relative_degree: int | None = None,

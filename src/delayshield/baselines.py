@@ -18,7 +18,6 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from ._tracing import as_vector
 from .barrier import HighOrderCBF
 from .controller import Backend, ControlStep, ShieldedController, TraceNominal
 from .delay import augment
@@ -165,9 +164,9 @@ class UnshieldedController(ShieldedController):
                          trace_nominal=False)
         self.mode = "no_shield"
 
-    def reset(self, x0: Any) -> FloatArray:
+    def reset(self, x0: Any, p0: Any = None) -> FloatArray:
         """Initial inputs: the nominal along the model chain from ``x0`` (oldest first)."""
-        x = as_vector(x0, self.system.n_x, "x0")
+        x = self.system.state_of(x0, p0, "x0")
         inputs = np.zeros((self.delay, self.system.n_u))
         for k in range(self.delay):
             inputs[k] = self.nominal_input(x)
@@ -176,11 +175,11 @@ class UnshieldedController(ShieldedController):
         self._ready = True
         return inputs
 
-    def step(self, x: Any) -> ControlStep:
-        """``u(t) = H(xhat(t + tau))``, unfiltered."""
+    def step(self, x: Any, p: Any = None) -> ControlStep:
+        """``u(t) = H(xhat(t + tau))``, unfiltered (``p``: the measured signal, if any)."""
         if not self._ready:
             raise InvalidInputError("call reset(x0) before step(x)")
-        xv = as_vector(x, self.system.n_x, "x")
+        xv = self.system.state_of(x, p)
         x_pred = self.predictor.predict_validated(xv)
         u_h = self.nominal_input(x_pred)
         self.predictor.push_validated(u_h)
