@@ -341,3 +341,15 @@ def test_the_docs_snippet_shows_the_worst_case_predictor_keeping_the_gap(capsys)
     assert cv == pytest.approx(-0.227, abs=0.002)
     assert wc >= -1e-9
     assert out.count("certified: True") == 3
+
+
+@pytest.mark.parametrize("method", ["euler", "rk4", "exact_zoh_linear"])
+def test_from_continuous_holds_the_signal_over_the_period(method):
+    """dv/dt = a, dD/dt = v_l - v with p = (s_l, v_l) held: exact for this affine field."""
+    lead = ExogenousSignal.constant_velocity(1, dt=0.1, name="lead")
+    sys = DiscreteSystem.from_continuous(lambda x, u, p: [u[0], p[1] - x[0]], 2, 1, 0.1,
+                                         method=method, signal=lead)
+    assert (sys.n_x, sys.n_p) == (4, 2)
+    z1 = sys.step([10.0, 30.0], [2.0], p=[5.0, 14.0])
+    gap = 30.0 + 0.1 * (14.0 - 10.0) - (0.0 if method == "euler" else 0.5 * 2.0 * 0.1 ** 2)
+    np.testing.assert_allclose(z1, [10.2, gap, 6.4, 14.0], atol=1e-12)

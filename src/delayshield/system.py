@@ -326,6 +326,7 @@ class DiscreteSystem:
         name: str | None = None,
         *,
         substeps: int = 1,
+        signal: ExogenousSignal | None = None,
     ) -> DiscreteSystem:
         """Discretise ``dx/dt = fc(x, u)`` with the input held over each period ``dt``.
 
@@ -354,6 +355,10 @@ class DiscreteSystem:
         substeps : int
             Integration steps per period for ``"rk4"`` and ``"euler"`` (step ``dt /
             substeps``); ignored by the exact method.
+        signal : ExogenousSignal, optional
+            An exogenous signal (see :meth:`with_signal`): ``fc(x, u, p)`` (or ``fc(x, u)``)
+            is integrated with ``p`` held over the period like the input, and the result is
+            the model of ``z = [x, p]`` with the signal's own predictor.
 
         Raises
         ------
@@ -377,25 +382,42 @@ class DiscreteSystem:
         n_x, n_u = _validate_dimensions(n_x, n_u)
         x = ca.SX.sym("x", n_x)
         u = ca.SX.sym("u", n_u)
-        rhs = trace(fc, [x, u], n_x, "fc(x, u)")
+        held = u  # what is held over the period: the input, and the signal if any
+        if signal is not None:
+            from .signals import ExogenousSignal
+
+            if not isinstance(signal, ExogenousSignal):
+                raise InvalidInputError(
+                    f"signal must be an ExogenousSignal, got {type(signal).__name__}")
+            p = ca.SX.sym("p", signal.n_p)
+            held = ca.vertcat(u, p)
+            if takes_positional(fc, 3):
+                rhs = trace(fc, [x, u, p], n_x, "fc(x, u, p)")
+            else:
+                rhs = trace(fc, [x, u], n_x, "fc(x, u)")
+        else:
+            rhs = trace(fc, [x, u], n_x, "fc(x, u)")
         if method == "euler":
-            fcx = ca.Function("fc", [x, u], [rhs])
+            fcx = ca.Function("fc", [x, held], [rhs])
             h = float(dt) / steps
             x_next = x
             for _ in range(steps):
-                x_next = x_next + h * fcx(x_next, u)
+                x_next = x_next + h * fcx(x_next, held)
         elif method == "rk4":
             integrator = ca.integrator(
-                "rk4", "rk", {"x": x, "p": u, "ode": rhs}, 0.0, float(dt),
+                "rk4", "rk", {"x": x, "p": held, "ode": rhs}, 0.0, float(dt),
                 {"simplify": True, "number_of_finite_elements": steps},
             ).expand()
-            x_next = integrator(x0=x, p=u)["xf"]
+            x_next = integrator(x0=x, p=held)["xf"]
         elif method == "exact_zoh_linear":
-            x_next = _exact_zoh(rhs, x, u, float(dt))
+            x_next = _exact_zoh(rhs, x, held, float(dt))
         else:
             raise InvalidInputError(
                 f"method must be 'rk4', 'euler' or 'exact_zoh_linear', got {method!r}"
             )
+        if signal is not None:
+            fdp = ca.Function("f", [x, u, held[n_u:]], [x_next])
+            return cls.with_signal(fdp, n_x, n_u, signal, input_bounds=input_bounds, name=name)
         fd = ca.Function("f", [x, u], [x_next])
         return cls(fd, n_x, n_u, input_bounds=input_bounds, name=name)
 
