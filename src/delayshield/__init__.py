@@ -24,6 +24,7 @@ from .errors import (
     TracingError,
     UnsafeInitialStateError,
 )
+from .identify import IdentifiedModel, identify
 from .shield import CompiledFilter, Shield, ShieldResult
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
@@ -41,6 +42,7 @@ __all__ = [
     "DelayShieldError",
     "DiscreteSystem",
     "HighOrderCBF",
+    "IdentifiedModel",
     "InitialInputs",
     "InvalidInputError",
     "Linear",
@@ -64,6 +66,7 @@ __all__ = [
     "__version__",
     "augment",
     "check_class_k",
+    "identify",
     "in_induced_safe_set",
     "initial_inputs",
     "relative_degree",
