@@ -519,6 +519,7 @@ def identify(
     n_x: int | None = None,
     n_u: int | None = None,
     increment: bool = True,
+    mask: Any = None,
     regularization: float = 0.0,
     validation: Any = 0.25,
     error_holdout: float = 0.2,
@@ -558,6 +559,14 @@ def identify(
         Dimensions, checked against the data (default: from the data).
     increment : bool
         Predict ``x_next - x`` (default) rather than ``x_next``.
+    mask : (n_x, n_features) array_like of bool, optional
+        Known structure: ``False`` fixes a weight at zero (component ``i`` of the target
+        does not depend on feature ``j``); each row is then fitted on its own features.
+        This matters for barriers: an input weight that should be zero (the position of a
+        sampled mechanical system, ``theta(t+1) = theta + T omega``) comes out of the fit
+        as a tiny nonzero number, and the relative degree of a barrier on that component
+        drops from 2 to 1 with almost no control authority. Fixing it at zero moves that
+        small effect into the model error ``w`` instead.
     regularization : float
         Ridge weight ``lambda >= 0`` on the raw weights (0: plain least squares).
     validation : float or transitions
@@ -660,6 +669,16 @@ def identify(
     x_sym, u_sym = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
     phi_expr, names, affine = _feature_expr(features, x_sym, u_sym)
     p = phi_expr.numel()
+    mask_arr = None
+    if mask is not None:
+        try:
+            mask_arr = np.asarray(mask)
+        except (TypeError, ValueError):
+            mask_arr = None
+        if mask_arr is None or mask_arr.dtype != bool or mask_arr.shape != (nx, p):
+            raise InvalidInputError(
+                f"mask must be a ({nx}, {p}) array of bools (state components x features "
+                f"{', '.join(names)}), got {mask!r}")
     phi_fn = ca.Function("features", [x_sym, u_sym], [phi_expr])
     n = xs.shape[0]
     if n < p and lam == 0.0:
@@ -691,7 +710,14 @@ def identify(
         rhs = np.vstack([target, np.zeros((p, nx))])
     else:
         lhs, rhs = phi_s, target
-    coef_s = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+    if mask_arr is None:
+        coef_s = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+    else:
+        coef_s = np.zeros((p, nx))
+        for i in range(nx):
+            cols = np.flatnonzero(mask_arr[i])
+            if cols.size:
+                coef_s[cols, i] = np.linalg.lstsq(lhs[:, cols], rhs[:, i], rcond=None)[0]
     weights = (coef_s / scale[:, None]).T  # (n_x, p)
     if warn and not full and lam == 0.0:
         unused = [names[j] for j in np.flatnonzero(zero)]
