@@ -16,9 +16,10 @@ EXAMPLES = sorted((ROOT / "examples").glob("*.py")) + sorted(
 @pytest.mark.parametrize("script", EXAMPLES, ids=[f"{p.parent.name}/{p.name}" for p in EXAMPLES])
 def test_example_runs(script, tmp_path):
     text = script.read_text()
-    for module in ("gymnasium", "control", "dask"):
+    for module in ("gymnasium", "control", "dask", "mujoco"):
         if re.search(rf"^\s*(import|from) {module}\b", text, flags=re.M):
-            pytest.importorskip(module)  # the example needs an extra (all are in dev)
+            # the example needs an extra: all are in dev but mujoco (the mujoco extra)
+            pytest.importorskip(module)
     env = dict(os.environ, MPLBACKEND="Agg")
     result = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env,
                             capture_output=True, text=True, timeout=300)
