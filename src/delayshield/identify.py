@@ -162,11 +162,11 @@ class IdentifiedModel:
 
     @property
     def n_features(self) -> int:
-        """Number of features (columns of :attr:`weights`)."""
+        """Number of features (columns of ``weights``)."""
         return int(self.weights.shape[1])
 
     def model_error(self, transitions: Any, **kwargs: Any) -> ModelErrorEstimate:
-        """:func:`~delayshield.robust.estimate_model_error` of :attr:`system` on new data.
+        """:func:`~delayshield.robust.estimate_model_error` of ``system`` on new data.
 
         Parameters
         ----------
@@ -186,19 +186,19 @@ class IdentifiedModel:
         region: Any,
         **kwargs: Any,
     ) -> RobustMargin:
-        """:func:`~delayshield.robust.robust_margin` of :attr:`system` with ``w = self.w``.
+        """:func:`~delayshield.robust.robust_margin` of ``system`` with ``w = self.w``.
 
         Parameters
         ----------
         barrier : HighOrderCBF or sequence of HighOrderCBF
-            Barriers built on :attr:`system`.
+            Barriers built on ``system``.
         tau : int
             The delay.
         region : (low, high)
             The state box the loop stays in (it should lie inside the data's range).
         **kwargs
             Other arguments of :func:`~delayshield.robust.robust_margin`; ``norm``
-            defaults to the norm of :attr:`error`, ``w`` may be overridden (e.g. inflated).
+            defaults to the norm of ``error``, ``w`` may be overridden (e.g. inflated).
 
         Returns
         -------
