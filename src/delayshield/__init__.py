@@ -24,6 +24,7 @@ from .errors import (
     TracingError,
     UnsafeInitialStateError,
 )
+from .identify import IdentifiedModel, identify
 from .shield import CompiledFilter, Shield, ShieldResult
 from .signals import ExogenousSignal
 from .simulate import Trajectory, simulate
@@ -43,6 +44,7 @@ __all__ = [
     "DiscreteSystem",
     "ExogenousSignal",
     "HighOrderCBF",
+    "IdentifiedModel",
     "InitialInputs",
     "InvalidInputError",
     "Linear",
@@ -66,6 +68,7 @@ __all__ = [
     "__version__",
     "augment",
     "check_class_k",
+    "identify",
     "in_induced_safe_set",
     "initial_inputs",
     "relative_degree",
