@@ -22,11 +22,13 @@ copyright = "delayshield developers"
 version = release = delayshield.__version__
 
 # -- general -----------------------------------------------------------------------------
-# Only Sphinx built-ins: no intersphinx (CI has no network), no MyST.
+# Sphinx built-ins plus one bundle of MathJax: no intersphinx (CI has no network), no MyST.
 extensions = [
     "sphinx.ext.autodoc",
+    "sphinx.ext.autosummary",
     "sphinx.ext.napoleon",
     "sphinx.ext.mathjax",
+    "sphinx-mathjax-offline",  # PyPI sphinx-mathjax-offline (docs extra): MathJax 3.2.2
     "sphinx.ext.viewcode",
 ]
 exclude_patterns = ["_build"]
@@ -64,6 +66,17 @@ html_theme_options = {
     "sidebar_width": "240px",
 }
 html_static_path: list[str] = []
+
+# -- math, offline -------------------------------------------------------------------------
+# The pages must render their math without a network (a laptop on a train, an air-gapped
+# lab): nothing may be loaded from a CDN. sphinx-mathjax-offline copies MathJax 3.2.2
+# (Apache-2.0) into _static/mathjax/ after a successful build; the pages load it by a
+# relative path. The SVG output is used, not its default CommonHTML: SVG carries the glyphs
+# in the script, whereas CommonHTML loads web fonts, which browsers may refuse to load from
+# file:// pages (and from a parent folder, as the pages in api/ would).
+# (The extension sets mathjax_path to its tex-chtml.js when it is loaded, after this file is
+# read; setup() below sets it back.)
+mathjax_path = "mathjax/tex-svg.js"
 
 
 # -- cross-references to re-exported names -------------------------------------------------
@@ -161,5 +174,6 @@ def _timeline_figure(app: Any) -> None:
 
 
 def setup(app: Any) -> None:
+    app.config.mathjax_path = mathjax_path
     app.connect("missing-reference", _resolve_missing)
     app.connect("builder-inited", _timeline_figure)
