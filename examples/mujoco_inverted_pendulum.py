@@ -101,10 +101,11 @@ system = model.system
 barriers = [ds.HighOrderCBF(system, lambda x: X_STOP - ell @ x, [ALPHA], name="right"),
             ds.HighOrderCBF(system, lambda x: X_STOP + ell @ x, [ALPHA], name="left")]
 region = ([-0.6, -0.2, -2.0, -3.0], [0.6, 0.2, 2.0, 3.0])
-margin = model.robust_margin(barriers, TAU, region)
-print(f"robust margin at tau = {TAU}: delta = {margin.delta:.4f} (L_f = "
-      f"{margin.lipschitz_f:.3f}, e_tau = {margin.e_tau:.4f}, L_psi = "
-      f"{margin.lipschitz_psi:.3f})")
+margin = model.robust_margin(barriers, TAU, region)   # norm scaled by each component's error
+plain = model.robust_margin(barriers, TAU, region, scaled=False)   # every component by max w
+print(f"robust margin at tau = {TAU}: delta = {margin.delta:.4f} in the norm scaled by the "
+      f"components' errors (L_f = {margin.lipschitz_f:.3f}, e_tau = {margin.e_tau:.3f}, "
+      f"L_psi = {margin.lipschitz_psi:.4f}); unscaled max norm: {plain.delta:.4f}")
 
 
 def run(controller, seed):

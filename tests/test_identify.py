@@ -196,10 +196,16 @@ def test_error_estimate_feeds_robust_margin():
                      input_bounds=(-15.0, 15.0))
     barrier = pendulum.make_barrier(model.system)
     region = ([-0.5, -3.0], [0.5, 3.0])
-    m = model.robust_margin(barrier, 2, region)
+    plain = model.robust_margin(barrier, 2, region, scaled=False)
     direct = robust_margin(model.system, barrier, model.w, 2, region)
-    assert m.delta == direct.delta > 0
-    assert model.robust_margin(barrier, 2, region, w=2 * model.w).delta > m.delta
+    assert plain.delta == direct.delta > 0
+    assert model.robust_margin(barrier, 2, region, w=2 * model.w).delta > plain.delta
+    # the default also tries norms scaled by the components' errors and keeps the smallest
+    m = model.robust_margin(barrier, 2, region)
+    assert 0 < m.delta < plain.delta and m.prediction.scale is not None
+    again = robust_margin(model.system, barrier, model.w_components, 2, region,
+                          scale=m.prediction.scale)
+    assert again.delta == m.delta
 
 
 # --------------------------------------------------------------------------- closed loop
@@ -216,17 +222,20 @@ def test_identified_model_shields_the_true_plant_with_the_margin():
     barrier = pendulum.make_barrier(model.system, alphas=(0.5, 0.5))
     assert barrier.relative_degree == 2
     tau = 2
-    margin = model.robust_margin(barrier, tau, region)
-    assert 0.005 < model.w < 0.01 and 0.01 < margin.delta < 0.03
+    margin = model.robust_margin(barrier, tau, region)   # scaled norm: 0.0045
+    plain = model.robust_margin(barrier, tau, region, scaled=False)   # max norm: 0.0218
+    assert 0.005 < model.w < 0.01
+    assert 0.003 < margin.delta < 0.006 and 0.015 < plain.delta < 0.03
     results = {}
-    for label, delta in (("none", 0.0), ("robust", margin.delta)):
+    for label, delta in (("none", 0.0), ("robust", margin.delta), ("plain", plain.delta)):
         ctrl = ds.SafeController(model.system, barrier, pendulum.nominal, delay=tau,
                                  shield=ds.Shield(barrier, margin=delta), backend="python")
         traj = ds.simulate(plant, ctrl, pendulum.X0, steps=150, delay=tau)
         assert traj.stop_reason == "completed"
         results[label] = np.abs(traj.states[:, 0]).max()
     assert results["none"] > pendulum.THETA_MAX         # the model error shows
-    assert results["robust"] <= pendulum.THETA_MAX       # the margin absorbs it
+    assert results["robust"] <= pendulum.THETA_MAX       # the margin absorbs it (0.381)
+    assert results["plain"] < results["robust"] - 0.05    # more conservative (0.274)
     unshielded = ds.UnshieldedController(model.system, barrier, pendulum.nominal, delay=tau)
     free = ds.simulate(plant, unshielded, pendulum.X0, steps=150, delay=tau)
     assert np.abs(free.states[:, 0]).max() > 0.55

@@ -276,3 +276,66 @@ def test_holdout_must_leave_data_to_fit():
         estimate_model_error(cruise.make_system(), data, holdout=0.9)
     with pytest.raises(ds.InvalidInputError):
         estimate_model_error(cruise.make_system(), data, holdout=1.0)
+
+
+# --------------------------------------------------------------------------- scaled norms
+def test_a_unit_scale_changes_nothing(linear_system):
+    a = prediction_error_bound(linear_system, 0.01, 3, (-10.0, 10.0), samples=64)
+    b = prediction_error_bound(linear_system, 0.01, 3, (-10.0, 10.0), samples=64,
+                               scale=[1.0, 1.0])
+    assert a.e_tau == b.e_tau and a.lipschitz_f == b.lipschitz_f
+
+
+@pytest.mark.parametrize("scale, expected", [((1.0, 10.0), 1.2 + 3.0), ((10.0, 1.0), 1.23),
+                                             ((2.0, 2.0), 1.5)])
+def test_scaled_lipschitz_is_the_norm_of_s_inverse_a_s(linear_system, scale, expected):
+    """||S^-1 A S||_inf for A = [[1.2, 0.3], [0, 0.9]]: row 0 is 1.2 + 0.3 s_1 / s_0."""
+    b = prediction_error_bound(linear_system, [0.001, 0.01], 2, (-10.0, 10.0),
+                               safety_factor=1.0, samples=64, scale=scale)
+    assert b.lipschitz_f == pytest.approx(expected, rel=1e-12)
+    assert b.w == pytest.approx(max(0.001 / scale[0], 0.01 / scale[1]), rel=1e-12)
+    np.testing.assert_array_equal(b.scale, scale)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.05, 20.0), st.integers(1, 5), st.integers(0, 2**31 - 1))
+def test_scaled_bound_holds_for_disturbed_linear_rollouts(ratio, tau, seed):
+    """Per-component errors |w_i| <= (1e-3, 1e-3 * ratio): the scaled prediction error
+    max_i |e_i| / s_i stays below e_tau for random rollouts (any positive scale is valid)."""
+    system = ds.DiscreteSystem(lambda x, u: A @ x + B @ u, n_x=2, n_u=1,
+                               input_bounds=(-1.0, 1.0))
+    w = np.array([1e-3, 1e-3 * ratio])
+    scale = np.array([1.0, ratio])
+    bound = prediction_error_bound(system, w, tau, (-10.0, 10.0), samples=16,
+                                   safety_factor=1.0, scale=scale)
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, 2)
+    xhat = x.copy()
+    for _ in range(tau):
+        u = rng.uniform(-1, 1, 1)
+        x = A @ x + B @ u + rng.uniform(-1, 1, 2) * w
+        xhat = A @ xhat + B @ u
+    assert np.max(np.abs(x - xhat) / scale) <= bound.e_tau * (1 + 1e-12)
+
+
+def test_scaled_margin_is_smaller_when_errors_differ_by_orders_of_magnitude():
+    """Cruise control: the gap's error is 100 times the speed's; bounding both by the largest
+    (max norm) overstates the speed's error, which the headway rule weighs by t_h = 1.8 and
+    which feeds the gap; the norm scaled by the components does not. (The other way round,
+    a large speed error driving a gap with a tiny one, scaling makes it worse: 0.63 against
+    0.05; no scale is best for every system, IdentifiedModel.robust_margin tries several.)"""
+    system = cruise.make_system()
+    (barrier,) = cruise.make_barriers(system)
+    w = np.array([0.0001, 0.01])
+    box = ([0.0, 0.0], [30.0, 100.0])
+    plain = robust_margin(system, barrier, w, 3, box, safety_factor=1.0)
+    scaled = robust_margin(system, barrier, w, 3, box, safety_factor=1.0, scale=w)
+    assert plain.delta == pytest.approx(0.049846, abs=1e-6)
+    assert scaled.delta == pytest.approx(0.016324, abs=1e-6)
+    assert scaled.prediction.w == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("scale", [0.0, -1.0, [1.0, np.nan], [1.0, 2.0, 3.0], "big"])
+def test_malformed_scales_are_refused(linear_system, scale):
+    with pytest.raises(ds.InvalidInputError, match="scale"):
+        prediction_error_bound(linear_system, 0.01, 2, (-1.0, 1.0), scale=scale)

@@ -42,7 +42,7 @@ for delta in (0.0, margin.delta):
                              shield=ds.Shield(barrier, margin=delta))
     traj = ds.simulate(plant, ctrl, pendulum.X0, steps=150, delay=tau)   # the true plant
     print(f"margin {delta:.4f}: max |theta| = {np.abs(traj.states[:, 0]).max():.4f}")
-# w = 0.0078, delta = 0.0236
+# w = 0.0078, delta = 0.0049
 # margin 0.0000: max |theta| = 0.4045
-# margin 0.0236: max |theta| = 0.2599
+# margin 0.0049: max |theta| = 0.3795
 # [/margin]

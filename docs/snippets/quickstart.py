@@ -1,4 +1,5 @@
 import numpy as np
+
 import delayshield as ds
 
 T = 0.1

@@ -30,7 +30,7 @@ for delta in (0.0, m.delta):
 rng = np.random.default_rng(0)
 X = rng.uniform([0.0, 0.0], [30.0, 100.0], size=(2000, 2))
 U = rng.uniform(-6.0, 2.0, size=(2000, 1))
-X_next = np.array([system.step(x, u) for x, u in zip(X, U)])
+X_next = np.array([system.step(x, u) for x, u in zip(X, U, strict=True)])
 X_next += rng.uniform(-w, w, size=X_next.shape)    # logged plant data
 est = estimate_model_error(system, (X, U, X_next))
 print(f"w={est.w:.5f} held-out={est.holdout_w:.5f} underestimates={est.underestimates}")

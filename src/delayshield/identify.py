@@ -184,9 +184,11 @@ class IdentifiedModel:
         barrier: HighOrderCBF | Sequence[HighOrderCBF],
         tau: int,
         region: Any,
+        *,
+        scaled: bool = True,
         **kwargs: Any,
     ) -> RobustMargin:
-        """:func:`~delayshield.robust.robust_margin` of ``system`` with ``w = self.w``.
+        """:func:`~delayshield.robust.robust_margin` of ``system`` with the identified error.
 
         Parameters
         ----------
@@ -196,6 +198,15 @@ class IdentifiedModel:
             The delay.
         region : (low, high)
             The state box the loop stays in (it should lie inside the data's range).
+        scaled : bool
+            Also try norms scaled by the components' errors (default): with
+            ``scale = max(w_components, f max(w_components))`` for ``f`` in 0.1, 0.01 and
+            0.001 each component's one-step error counts by its own size instead of
+            bounding every component by the largest, ``self.w``. Every scale gives a valid
+            bound (given the same sampled Lipschitz estimates), so the smallest margin of
+            these and of the unscaled norm is returned; its ``prediction.scale`` says
+            which (``None``: unscaled). ``scaled=False``, ``w=`` or ``scale=``: the one
+            given.
         **kwargs
             Other arguments of :func:`~delayshield.robust.robust_margin`; ``norm``
             defaults to the norm of ``error``, ``w`` may be overridden (e.g. inflated).
@@ -205,9 +216,23 @@ class IdentifiedModel:
         RobustMargin
             Pass ``Shield(barrier, margin=result.delta)``.
         """
-        w = kwargs.pop("w", self.w)
         kwargs.setdefault("norm", self.error.norm)
-        return robust_margin(self.system, barrier, w, tau, region, **kwargs)
+        if "w" in kwargs or "scale" in kwargs or not scaled:
+            w = kwargs.pop("w", self.w)
+            return robust_margin(self.system, barrier, w, tau, region, **kwargs)
+        # Every positive scale gives a valid bound; the best one depends on the coupling of
+        # the components (a component with no error next to one it is driven by makes a
+        # pure w_components scale blow up), so try a few and keep the smallest margin.
+        comps = np.asarray(self.w_components, dtype=float)
+        best = robust_margin(self.system, barrier, self.w, tau, region, **kwargs)
+        top = float(comps.max())
+        if top > 0:
+            for floor in (1e-1, 1e-2, 1e-3):
+                candidate = robust_margin(self.system, barrier, comps, tau, region,
+                                          scale=np.maximum(comps, floor * top), **kwargs)
+                if candidate.delta < best.delta:
+                    best = candidate
+        return best
 
     def __repr__(self) -> str:
         val = "" if self.validation is None else (

@@ -32,6 +32,16 @@ Norms: ``norm=np.inf`` (default) measures states in the max norm (``w`` is then 
 every component of the one-step error); ``norm=1`` and ``norm=2`` are offered too. ``L_f``
 is the induced matrix norm of ``df/dx``, ``L_psi`` the dual norm of ``dpsi_r/dx``
 (1-norm of the gradient for the max norm).
+
+Scaled norms: ``scale=s`` (a positive ``(n_x,)`` vector) measures states in
+``||x||_s = ||x / s||`` (componentwise division), i.e. the same recursion in the
+coordinates ``y = S^-1 x`` with ``S = diag(s)``: ``L_f`` becomes the norm of
+``S^-1 (df/dx) S`` and ``L_psi`` the dual norm of ``(dpsi_r/dx) S``. When the one-step error
+differs by orders of magnitude between components (a position error of ``1e-5`` beside an
+angular-velocity error of ``1e-2``), ``scale = w_components`` makes ``w = 1`` in every
+scaled component instead of bounding every component by the largest one, which can shrink
+the margin by as much as that ratio. The guarantee is unchanged: any positive scale gives a
+valid bound, the best one depends on the system.
 """
 
 from __future__ import annotations
@@ -145,8 +155,23 @@ def _system(system: Any) -> DiscreteSystem:
     return system
 
 
-def _w_norm(w: Any, n_x: int, order: float) -> float:
-    """``w`` as a bound in the chosen norm: a scalar as is, a per-component vector via its norm."""
+def _scale(scale: Any, n_x: int) -> FloatArray | None:
+    """``scale`` validated as a positive finite ``(n_x,)`` vector (or ``None``)."""
+    if scale is None:
+        return None
+    try:
+        arr = np.broadcast_to(np.asarray(scale, dtype=float), (n_x,)).copy()
+    except (TypeError, ValueError):
+        raise InvalidInputError(
+            f"scale must be a positive number or a ({n_x},) array, got {scale!r}") from None
+    if not (np.isfinite(arr).all() and np.all(arr > 0)):
+        raise InvalidInputError(f"scale must be positive and finite, got {arr.tolist()}")
+    return arr
+
+
+def _w_norm(w: Any, n_x: int, order: float, scale: FloatArray | None = None) -> float:
+    """``w`` as a bound in the chosen norm: a scalar as is, a per-component vector via its norm
+    (of ``w / scale`` for a scaled norm)."""
     if isinstance(w, bool):
         raise InvalidInputError(f"w must be a number or an array, got {w!r}")
     try:
@@ -160,7 +185,7 @@ def _w_norm(w: Any, n_x: int, order: float) -> float:
             f"w must be a number >= 0 or a ({n_x},) array of per-component bounds >= 0, "
             f"got {w!r}"
         )
-    return float(np.linalg.norm(arr, ord=order))
+    return float(np.linalg.norm(arr if scale is None else arr / scale, ord=order))
 
 
 def _samples(lo: FloatArray, hi: FloatArray, n: int, rng: np.random.Generator) -> FloatArray:
@@ -184,6 +209,7 @@ def lipschitz_estimate(
     norm: Any = np.inf,
     samples: int = 4096,
     seed: int = 0,
+    scale: Any = None,
 ) -> tuple[float, FloatArray, FloatArray]:
     """Sampled maximum of the induced norm of ``d expr / dx`` over a state box x input box.
 
@@ -209,6 +235,10 @@ def lipschitz_estimate(
         the centre are added).
     seed : int
         Seed of the sampler.
+    scale : (n_x,) array_like, optional
+        States measured in ``||x / scale||``: the Jacobian ``J`` of a vector ``expr`` of
+        ``n_x`` entries becomes ``S^-1 J S``, the gradient ``g`` of a scalar ``g S``
+        (``S = diag(scale)``).
 
     Returns
     -------
@@ -222,6 +252,11 @@ def lipschitz_estimate(
     xlo, xhi = as_box(region, n_x, "region")
     ulo, uhi = as_box(input_region, n_u, "input_region")
     samples = as_nonnegative_int(samples, "samples", allow_zero=False)
+    s = _scale(scale, n_x)
+    if s is not None and expr.numel() not in (1, n_x):
+        raise InvalidInputError(
+            f"a scaled norm needs a scalar expression or one of {n_x} entries (the state), "
+            f"got {expr.numel()}")
     rng = np.random.default_rng(seed)
     points = _samples(np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi]), samples, rng)
     jac = ca.Function("lipschitz_jac", [x, u], [ca.jacobian(expr, x)])
@@ -234,6 +269,10 @@ def lipschitz_estimate(
         k = chunk.shape[0]
         out = np.asarray(jac.map(k)(chunk[:, :n_x].T, chunk[:, n_x:].T), dtype=float)
         stack = out.reshape(rows, k, n_x).transpose(1, 0, 2)
+        if s is not None:
+            stack = stack * s[None, None, :]
+            if not scalar:
+                stack = stack / s[None, :, None]
         if scalar:
             vals = _vector_norm(stack[:, 0, :], _dual(order))
         else:
@@ -307,6 +346,8 @@ class PredictionErrorBound:
         ``1.0``, ``2.0`` or ``inf``.
     estimated : bool
         True when ``L`` comes from samples (an estimate); False when it was given.
+    scale : (n_x,) ndarray or None
+        The scale of a scaled norm ``||x / scale||`` (``None``: unscaled).
     """
 
     e_tau: float
@@ -319,6 +360,7 @@ class PredictionErrorBound:
     tau: int
     norm: float
     estimated: bool
+    scale: FloatArray | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -437,6 +479,7 @@ def prediction_error_bound(
     seed: int = 0,
     safety_factor: float = 1.1,
     lipschitz_f: float | None = None,
+    scale: Any = None,
 ) -> PredictionErrorBound:
     """Bound the error of the ``tau``-step prediction (eq. 18) under a one-step model error ``w``.
 
@@ -470,7 +513,12 @@ def prediction_error_bound(
         ``>= 1``; multiplies the sampled maximum (an allowance for unsampled points, not a
         proof).
     lipschitz_f : float, optional
-        A known Lipschitz constant; used as is (no sampling, ``estimated=False``).
+        A known Lipschitz constant; used as is (no sampling, ``estimated=False``), in the
+        (scaled) norm.
+    scale : float or (n_x,) array_like, optional
+        Measure states in the scaled norm ``||x / scale||`` (see the module notes); ``w``
+        and ``e_tau`` are then in that norm. ``scale = w_components`` of a
+        :class:`ModelErrorEstimate` makes every component's error count by its own size.
 
     Returns
     -------
@@ -494,7 +542,8 @@ def prediction_error_bound(
     """
     system = _system(system)
     order = _norm_order(norm)
-    wv = _w_norm(w, system.n_x, order)
+    s = _scale(scale, system.n_x)
+    wv = _w_norm(w, system.n_x, order, s)
     tau = as_nonnegative_int(tau, "tau", limit="delay")
     factor = _positive_number(safety_factor, "safety_factor")
     if factor < 1.0:
@@ -508,13 +557,13 @@ def prediction_error_bound(
         ubox = _input_box(system, input_region)
         sampled, state, inp = lipschitz_estimate(
             system.next_state_expr, system.x_sym, system.u_sym, xbox, ubox, norm=order,
-            samples=samples, seed=seed)
+            samples=samples, seed=seed, scale=s)
         lip = factor * sampled
     errors = error_recursion(lip, wv, tau)
     return PredictionErrorBound(
         e_tau=float(errors[-1]), errors=errors, lipschitz_f=lip, sampled_max=sampled,
         worst_state=state, worst_input=inp, w=wv, tau=tau, norm=order,
-        estimated=lipschitz_f is None,
+        estimated=lipschitz_f is None, scale=s,
     )
 
 
@@ -533,6 +582,7 @@ def robust_margin(
     include_step: bool = True,
     lipschitz_f: float | None = None,
     lipschitz_psi: float | None = None,
+    scale: Any = None,
 ) -> RobustMargin:
     """The shield margin ``delta`` that absorbs a one-step model error ``w`` under delay ``tau``.
 
@@ -571,6 +621,10 @@ def robust_margin(
     lipschitz_psi : float, optional
         A known ``L_psi`` for every barrier (then ``L_lower`` is still sampled when
         ``include_step``).
+    scale : float or (n_x,) array_like, optional
+        The scaled norm ``||x / scale||`` for ``w``, ``e_tau`` and every Lipschitz constant
+        (see :func:`prediction_error_bound`); the margin ``delta`` is in units of ``psi``
+        either way.
 
     Returns
     -------
@@ -605,7 +659,8 @@ def robust_margin(
     order = _norm_order(norm)
     prediction = prediction_error_bound(
         system, w, tau, region, input_region=input_region, norm=order, samples=samples,
-        seed=seed, safety_factor=safety_factor, lipschitz_f=lipschitz_f)
+        seed=seed, safety_factor=safety_factor, lipschitz_f=lipschitz_f, scale=scale)
+    s = prediction.scale
     factor = float(safety_factor)
     xbox = as_box(region, system.n_x, "region")
     ubox = _input_box(system, input_region)
@@ -618,13 +673,15 @@ def robust_margin(
         r = b.relative_degree
         if given_psi is None:
             lip_psi = factor * lipschitz_estimate(
-                b.psi_exprs[r], x, u, xbox, ubox, norm=order, samples=samples, seed=seed)[0]
+                b.psi_exprs[r], x, u, xbox, ubox, norm=order, samples=samples, seed=seed,
+                scale=s)[0]
         else:
             lip_psi = given_psi
         if include_step:
             lower = ca.substitute(b.psi_exprs[r - 1], u, ca.DM.zeros(system.n_u))
             lip_lower = factor * lipschitz_estimate(
-                lower, x, u, xbox, zero_box, norm=order, samples=samples, seed=seed)[0]
+                lower, x, u, xbox, zero_box, norm=order, samples=samples, seed=seed,
+                scale=s)[0]
         else:
             lip_lower = 0.0
         pred_term = lip_psi * prediction.e_tau
