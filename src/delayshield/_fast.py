@@ -39,6 +39,10 @@ class FastFunction:
         for i, arr in enumerate(self._outputs):
             buffer.set_res(i, arr.data)
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickle the function only; unpickling allocates fresh buffers."""
+        return (FastFunction, (self.function,))
+
     def __call__(self, *args: Any) -> list[NDArray[np.float64]]:
         """Evaluate; an argument given as ``None`` keeps the value of the previous call."""
         for dst, src in zip(self._inputs, args, strict=True):

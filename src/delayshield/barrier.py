@@ -9,6 +9,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._pickling import SymbolicState
 from ._tracing import FloatArray, as_nonnegative_int, as_vector, trace
 from .classk import ClassKFunction, as_class_k
 from .errors import InvalidInputError, RelativeDegreeError
@@ -223,7 +224,7 @@ def relative_degree(
     )
 
 
-class HighOrderCBF:
+class HighOrderCBF(SymbolicState):
     """Discrete-time high-order control barrier function (paper, eqs. 3-7).
 
     Builds ``psi_0 = h`` and, for ``j = 1..r`` (eq. 3),

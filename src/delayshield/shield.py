@@ -534,6 +534,26 @@ class Shield:
         return ShieldResult(u=u, u_nominal=uh, modified=True, certified=False, feasible=False,
                             psi=psi, psi_values=values)
 
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict[str, Any]:
+        """The barriers, the settings and the solver's memory: a shield is rebuilt, never
+        copied attribute by attribute (its solvers may hold native functions)."""
+        builtin = isinstance(self.solver, (ScalarExactSolver, NLPSolver, MultiStartSolver,
+                                           FiniteInputSolver))
+        return {"barriers": self.barriers, "settings": dict(self.settings),
+                "solver": None if builtin else self.solver,
+                "solver_state": self.solver_state(), "compiled": self._compiled is not None}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Rebuild; a compiled shield is compiled again through the verified cache."""
+        settings = dict(state["settings"])
+        if state["solver"] is not None:
+            settings["solver"] = state["solver"]
+        Shield.__init__(self, state["barriers"], **settings)
+        self.set_solver_state(state["solver_state"])
+        if state["compiled"]:
+            self.compile()
+
 
 _F64 = np.dtype(np.float64)
 
@@ -571,6 +591,11 @@ class CompiledFilter:
         lay = call.layout
         self._su, self._spsi = lay["u"], lay["psi"]
         self._ipsi = lay["psi_min"].start
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickle the shield only: unpickling loads the library again through
+        :meth:`Shield.compile` (the verified cache), never a pointer."""
+        return (_recompiled, (self.shield,))
 
     def filter(self, x: Any, u_nominal: Any) -> ShieldResult:
         """:meth:`Shield.filter` through the native code.
@@ -626,3 +651,8 @@ class CompiledFilter:
                 state=xv, best_input=u, psi=psi, psi_values=values)
         return ShieldResult(u=u, u_nominal=uh.copy(), modified=True, certified=False,
                             feasible=False, psi=psi, psi_values=values)
+
+
+def _recompiled(shield: Shield) -> CompiledFilter:
+    """``shield.compile()``: how an unpickled :class:`CompiledFilter` comes back."""
+    return shield.compile()

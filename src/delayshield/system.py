@@ -9,6 +9,7 @@ import casadi as ca
 import numpy as np
 
 from ._fast import FastFunction
+from ._pickling import SymbolicState
 from ._tracing import FloatArray, as_nonnegative_int, as_vector, format_bytes, trace
 from .errors import InvalidInputError
 
@@ -114,7 +115,7 @@ def _exact_zoh(rhs: ca.SX, x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
     return ca.mtimes(ca.DM(a_d), x) + ca.mtimes(ca.DM(b_d), u) + ca.DM(c_d)
 
 
-class DiscreteSystem:
+class DiscreteSystem(SymbolicState):
     """A nonlinear discrete-time system ``x(t+1) = f(x(t), u(t))`` (paper, eq. 1).
 
     ``f`` is traced once with CasADi symbols; afterwards the system evaluates and
@@ -158,7 +159,12 @@ class DiscreteSystem:
     >>> sys = DiscreteSystem(lambda x, u: [x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]], n_x=2, n_u=1)
     >>> sys.step([1.0, 0.0], [1.0]).tolist()
     [1.0, 0.1]
+
+    A system pickles and deep-copies (its CasADi functions and expressions are
+    serialised); the user's ``f`` is not kept: ``_user_f`` is None after unpickling.
     """
+
+    _pickle_drop = ("_user_f",)
 
     def __init__(
         self,
