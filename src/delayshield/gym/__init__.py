@@ -6,6 +6,10 @@
   shield acts at that state (eqs. 20-21).
 * :class:`DelayedActionWrapper` makes any environment apply each action ``tau`` steps
   late: the computation-delay setting of the paper, for benchmarking.
+* :class:`PredictionWrapper` gives an unshielded agent the same observation
+  ``xhat(t + tau)`` as a shielded one (a fair baseline).
+* :class:`AffineActionMap` (and ``RescaleAction``/``ClipAction`` in the stack, read
+  automatically) map the agent's actions to the system inputs the shield certifies.
 * ``delayshield/UnicycleObstacle-v0`` (:class:`UnicycleObstacleEnv`): the paper's unicycle
   (eq. 22) that should reach the x-axis without entering the unit disc.
 
@@ -28,10 +32,22 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
         "delayshield.gym needs Gymnasium: pip install 'delayshield[gym]'"
     ) from exc
 
+from .action_maps import ActionMap, AffineActionMap, IdentityActionMap, action_map_of
 from .envs import UnicycleObstacleEnv
-from .wrappers import DelayedActionWrapper, ShieldWrapper
+from .wrappers import DelayedActionWrapper, InterventionPenalty, PredictionWrapper, ShieldWrapper
 
-__all__ = ["ENV_ID", "DelayedActionWrapper", "ShieldWrapper", "UnicycleObstacleEnv"]
+__all__ = [
+    "ENV_ID",
+    "ActionMap",
+    "AffineActionMap",
+    "DelayedActionWrapper",
+    "IdentityActionMap",
+    "InterventionPenalty",
+    "PredictionWrapper",
+    "ShieldWrapper",
+    "UnicycleObstacleEnv",
+    "action_map_of",
+]
 
 ENV_ID = "delayshield/UnicycleObstacle-v0"
 """The registered id of :class:`UnicycleObstacleEnv` (400 steps per episode)."""

@@ -24,14 +24,20 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
     A unicycle at constant speed (eq. 22, state ``(x, y, heading)``, input: turn rate)
     starts left of the unit disc and should drive along the x-axis; the disc is unsafe.
 
-    * **Observation**: the state ``(x, y, theta)`` (float64, unbounded).
-    * **Action**: the turn rate in ``[-pi/T, pi/T]`` (``Box``), or with ``n_actions`` one of
-      ``n_actions`` evenly spaced turn rates in that range (``Discrete``;
-      ``action_inputs`` maps indices to inputs). The bound lets one step turn by any
-      angle, so it does not restrict the permissive set.
+    * **Observation**: the state ``(x, y, theta)`` (unbounded, of type ``dtype``).
+    * **Action**: the turn rate in ``[-max_turn_rate, max_turn_rate]`` (``Box`` of type
+      ``dtype``), or with ``n_actions`` one of ``n_actions`` evenly spaced turn rates in
+      that range (``Discrete``; ``action_inputs`` maps indices to inputs). The default
+      bound ``pi/T`` lets one step turn by any angle, so it does not restrict the
+      permissive set; a lower bound does (the shield may then find no permissive input
+      close to the disc: ``ShieldInfeasible``).
     * **Reward**: ``1 - min(|y|, 1)`` after each step: 1 on the x-axis.
     * **Info**: ``"h"``, the barrier value ``x^2 + y^2 - 1`` of the new state, and
-      ``"cost"``, 1.0 when inside the disc (``h < 0``) else 0.0.
+      ``"cost"``, 1.0 when inside the disc (``h < 0``) else 0.0; with a ``dtype`` other
+      than float64 also ``"state"``, the exact float64 state (the shield reads it: a
+      rounded observation is not the state it certifies at).
+    * **Dynamics**: always in float64 (the model's); a ``float32`` action is applied as
+      its exact float64 value.
     * **Episode**: never terminates; the registered id truncates after 400 steps.
     * **Start**: the paper's ``(-5.5, 0.5, 0)`` with ``y`` drawn from ``U(-0.8, 0.8)`` and
       ``theta`` from ``U(-0.2, 0.2)``; ``reset(options={"x0": ...})`` sets it exactly.
@@ -55,6 +61,15 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
         Sampling period.
     alphas : sequence
         The barrier's class-K functions (gains or :class:`~delayshield.ClassKFunction`).
+    max_turn_rate : float, optional
+        The input bound ``|u| <= max_turn_rate`` (positive); default ``pi/T``.
+    dtype : {numpy.float64, numpy.float32}
+        Type of the observation and (``Box``) action spaces.
+
+    Notes
+    -----
+    The env pickles and deep-copies (mid-episode too: state and random generator are
+    kept); a rendering figure is dropped and drawn again.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # noqa: RUF012
@@ -65,6 +80,8 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
         n_actions: int | None = None,
         T: float = unicycle.T,
         alphas: tuple[float | ClassKFunction, ...] = unicycle.ALPHAS,
+        max_turn_rate: float | None = None,
+        dtype: Any = np.float64,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise InvalidInputError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -73,13 +90,35 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
                 math.isfinite(T) and T > 0):
             raise InvalidInputError(f"T must be a positive finite number, got {T!r}")
         self.T = float(T)
-        limit = math.pi / self.T
+        if max_turn_rate is None:
+            limit = math.pi / self.T
+        elif isinstance(max_turn_rate, bool) or not isinstance(
+                max_turn_rate, (int, float, np.floating)) or not (
+                math.isfinite(max_turn_rate) and max_turn_rate > 0):
+            raise InvalidInputError(
+                f"max_turn_rate must be a positive finite number, got {max_turn_rate!r}")
+        else:
+            limit = float(max_turn_rate)
+        try:
+            self.dtype = np.dtype(dtype)
+        except TypeError:
+            raise InvalidInputError(f"dtype must be float64 or float32, got {dtype!r}") from None
+        if self.dtype not in (np.float64, np.float32):
+            raise InvalidInputError(f"dtype must be float64 or float32, got {dtype!r}")
+        if self.dtype != np.float64:
+            # the largest representable bound inside the model's: every action is an input
+            bound = self.dtype.type(limit)
+            if float(bound) > limit:
+                bound = np.nextafter(bound, self.dtype.type(0))
+            limit = float(bound)
+        self.max_turn_rate = limit
+        """The input bound (for float32: the largest float32 not above the one asked)."""
         self.system = unicycle.make_system(T=self.T, max_turn_rate=limit)
         self.barrier = unicycle.make_barrier(self.system, alphas)
         self.action_inputs: NDArray[np.float64] | None = None
         self.action_space: spaces.Space[Any]
         if n_actions is None:
-            self.action_space = spaces.Box(-limit, limit, shape=(1,), dtype=np.float64)
+            self.action_space = spaces.Box(-limit, limit, shape=(1,), dtype=self.dtype)
         else:
             if isinstance(n_actions, bool) or not isinstance(n_actions, (int, np.integer)) or (
                 n_actions < 2
@@ -87,7 +126,7 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
                 raise InvalidInputError(f"n_actions must be an integer >= 2, got {n_actions!r}")
             self.action_space = spaces.Discrete(int(n_actions))
             self.action_inputs = np.linspace(-limit, limit, int(n_actions)).reshape(-1, 1)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=self.dtype)
         self.state = unicycle.X0.copy()
         self._figure: Any = None
 
@@ -102,7 +141,10 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
         else:
             self.state = np.array([unicycle.X0[0], self.np_random.uniform(-0.8, 0.8),
                                    self.np_random.uniform(-0.2, 0.2)])
-        return self.state.copy(), self._info()
+        return self._observation(), self._info()
+
+    def _observation(self) -> NDArray[Any]:
+        return self.state.astype(self.dtype)
 
     def input_of(self, action: Any) -> NDArray[np.float64]:
         """The turn rate (as a ``(1,)`` array) that ``action`` stands for."""
@@ -125,11 +167,19 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
         u = self.input_of(action)
         self.state = self.system.step(self.state, u)
         reward = 1.0 - min(abs(float(self.state[1])), 1.0)
-        return self.state.copy(), reward, False, False, self._info()
+        return self._observation(), reward, False, False, self._info()
 
     def _info(self) -> dict[str, Any]:
         h = float(unicycle.h(self.state))
-        return {"h": h, "cost": 1.0 if h < 0 else 0.0}
+        info: dict[str, Any] = {"h": h, "cost": 1.0 if h < 0 else 0.0}
+        if self.dtype != np.float64:
+            info["state"] = self.state.copy()
+        return info
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_figure"] = None  # Matplotlib artists: drawn again on the next render()
+        return state
 
     def render(self) -> NDArray[np.uint8] | None:
         """An RGB image of the scene (``render_mode="rgb_array"``), else None."""

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import collections
+import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import gymnasium
 import numpy as np
@@ -12,18 +14,81 @@ from gymnasium import spaces
 from gymnasium.utils import RecordConstructorArgs
 from numpy.typing import NDArray
 
+from .._fast import FastFunction
 from .._tracing import as_nonnegative_int, as_vector
-from ..barrier import HighOrderCBF
+from ..barrier import HighOrderCBF, min_h_function
 from ..controller import BACKENDS, initial_inputs
 from ..delay import Predictor
 from ..errors import InvalidInputError, ShieldInfeasible
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
+from .action_maps import ActionMap, IdentityActionMap, action_map_of, input_range
 
-__all__ = ["DelayedActionWrapper", "ShieldWrapper"]
+__all__ = ["DelayedActionWrapper", "InterventionPenalty", "PredictionWrapper", "ShieldWrapper"]
 
 FloatArray = NDArray[np.float64]
+
+SAFE_TOL = 1e-9
+"""A true state violates a barrier when ``h < -SAFE_TOL`` (as ``Trajectory`` counts)."""
+
+
+@dataclass(frozen=True)
+class InterventionPenalty:
+    """A reward penalty for shield interventions (:class:`ShieldWrapper`, ``penalty=``).
+
+    Parameters
+    ----------
+    weight : float
+        Non-negative factor.
+    kind : {"indicator", "distance"}
+        ``"indicator"``: ``reward -= weight`` on every step the shield modified the action;
+        ``"distance"``: ``reward -= weight * ||u - u_H||_2``, the Euclidean distance between
+        the input sent and the agent's candidate, in system-input units.
+    """
+
+    weight: float
+    kind: Literal["indicator", "distance"] = "indicator"
+
+    def __post_init__(self) -> None:
+        w = self.weight
+        if isinstance(w, bool) or not isinstance(w, (int, float, np.floating)) or not (
+                math.isfinite(w) and w >= 0):
+            raise InvalidInputError(f"weight must be a finite number >= 0, got {w!r}")
+        if self.kind not in ("indicator", "distance"):
+            raise InvalidInputError(
+                f"kind must be 'indicator' or 'distance', got {self.kind!r}")
+        object.__setattr__(self, "weight", float(w))
+
+    def __call__(self, u: FloatArray, u_h: FloatArray, modified: bool) -> float:
+        """The amount subtracted from the reward."""
+        if self.kind == "indicator":
+            return self.weight if modified else 0.0
+        return self.weight * float(np.linalg.norm(u - u_h))
+
+
+def _delay_layer(env: gymnasium.Env[Any, Any]) -> Any:
+    """The outermost layer of the stack with ``set_pending_actions`` (a delayed wrapper)."""
+    layer: Any = env
+    while True:
+        if callable(getattr(layer, "set_pending_actions", None)) and hasattr(
+                layer, "initial_action"):
+            return layer
+        if not isinstance(layer, gymnasium.Wrapper):
+            return None
+        layer = layer.env
+
+
+def _true_state(obs: Any, info: dict[str, Any], to_state: Callable[[Any], Any] | None,
+                n_x: int) -> FloatArray:
+    """``x(t)``: ``to_state(obs)``, else the env's exact ``info["state"]``, else ``obs``."""
+    if to_state is not None:
+        raw = to_state(obs)
+    elif "state" in info:
+        raw = info["state"]
+    else:
+        raw = obs
+    return as_vector(raw, n_x, "state (observation)")
 
 
 def _box_problem(action: Any, space: spaces.Box) -> str | None:
@@ -182,11 +247,21 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     ``initial_action`` and loads them into the env. A delay declared by the env (an
     attribute ``delay`` in its wrapper stack) must equal ``delay``.
 
+    **Actions and inputs.** The shield certifies the *system input*. For a ``Box`` space
+    the wrapper reads the map from its actions to inputs off the stack
+    (:func:`~delayshield.gym.action_maps.action_map_of`): ``gymnasium.wrappers.RescaleAction``
+    and ``ClipAction`` between this wrapper and the base env are applied through their own
+    functions, on top of the base env's map (``action_map``, else
+    ``env.unwrapped.action_map``, else the identity). Every input reported as certified is
+    the value the plant applies: the action sent is mapped back through the stack and
+    re-certified (for a ``float32`` space or a rescaled one, the nearest representable
+    action that stays permissive is sent).
+
     Parameters
     ----------
     env : gymnasium.Env
         The environment; its observation is the state unless ``observation_to_state`` is
-        given.
+        given or the env reports the exact state in ``info["state"]``.
     barrier : HighOrderCBF or sequence of HighOrderCBF, optional
         The barrier(s); default ``env.unwrapped.barrier``.
     delay : int
@@ -206,21 +281,36 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         For ``Discrete`` action spaces: the input of each action index; default
         ``env.unwrapped.action_inputs``.
     observation_to_state : callable, optional
-        Maps the env's observation to the state ``x(t)``; default: the observation itself.
+        Maps the env's observation to the state ``x(t)``; default: ``info["state"]`` if the
+        env reports it, else the observation itself.
     backend : {"auto", "python", "compiled"}
         For ``Box`` actions: run the shield as one native call
         (:meth:`Shield.compile() <delayshield.shield.Shield.compile>`; ``"auto"``: when a
         compiler is found and the cache is usable). :attr:`backend` says which is in use.
+    action_map : ActionMap, optional
+        For ``Box`` spaces: how the *base* environment's actions map to system inputs
+        (:class:`~delayshield.gym.action_maps.AffineActionMap`, ...); default
+        ``env.unwrapped.action_map`` or the identity. Action wrappers in the stack are
+        composed on top of it.
+    penalty : InterventionPenalty, optional
+        Subtract a penalty for interventions from the reward (default: none).
 
     Notes
     -----
     ``info`` gains ``"u_H"`` (the agent's candidate input), ``"u"`` (the input sent, which
     the plant applies ``tau`` steps later), ``"shield_active"``, ``"psi"`` (the smallest
-    ``psi_r^i`` of the input sent), ``"psi_values"``, ``"certified"``, ``"feasible"`` and
-    ``"x_predicted"`` (the state the shield acted at); for ``Discrete`` spaces also
-    ``"action"``, the index sent. The observation space is the env's when ``delay == 0``;
-    with a delay the agent observes the predicted state, an unbounded ``Box`` of shape
-    ``(n_x,)``.
+    ``psi_r^i`` of the input sent), ``"psi_values"``, ``"certified"``, ``"feasible"``,
+    ``"x_predicted"`` (the state the shield acted at), ``"episode_interventions"`` and
+    ``"episode_violations"`` (steps of this episode on which the shield was active, and on
+    which the true state left the safe set, ``min_i h_i < -1e-9``; both reset by
+    :meth:`reset`) and, with a penalty, ``"intervention_penalty"``; for ``Discrete`` spaces
+    also ``"action"``, the index sent. The observation space is the env's when
+    ``delay == 0``; with a delay the agent observes the predicted state, an unbounded
+    float64 ``Box`` of shape ``(n_x,)``.
+
+    The wrapper pickles and deep-copies with its env (CasADi objects are serialised, a
+    compiled shield is loaded again through the verified cache), as long as the env and
+    ``observation_to_state`` do (``RescaleAction``/``ClipAction`` hold lambdas and do not).
     """
 
     def __init__(
@@ -236,13 +326,15 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         action_inputs: Any = None,
         observation_to_state: Callable[[Any], Any] | None = None,
         backend: str = "auto",
+        action_map: ActionMap | None = None,
+        penalty: InterventionPenalty | None = None,
     ) -> None:
-        # the kwargs hold CasADi objects, which cannot be deep-copied
+        # the kwargs hold CasADi objects: recorded, not deep-copied
         RecordConstructorArgs.__init__(
             self, _disable_deepcopy=True, barrier=barrier, delay=delay, system=system,
             shield=shield, on_infeasible=on_infeasible, margin=margin,
             action_inputs=action_inputs, observation_to_state=observation_to_state,
-            backend=backend)
+            backend=backend, action_map=action_map, penalty=penalty)
         gymnasium.Wrapper.__init__(self, env)
         unwrapped = env.unwrapped
         if barrier is None:
@@ -266,12 +358,24 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             raise InvalidInputError(
                 "system and the barrier's system must have the same dimensions and input "
                 f"bounds, got {system!r} and {model!r}")
+        if penalty is not None and not isinstance(penalty, InterventionPenalty):
+            raise InvalidInputError(f"penalty must be an InterventionPenalty, got {penalty!r}")
+        self.penalty = penalty
         self.system = system
         self.delay = as_nonnegative_int(delay, "delay", limit="delay")
         space = env.action_space
         self._discrete = isinstance(space, spaces.Discrete)
+        layer = _delay_layer(env) if self.delay > 0 else None
+        self.action_map: ActionMap | None = None
+        """The map from this wrapper's actions to system inputs (``Box`` spaces)."""
+        self._pending_map: ActionMap | None = None
+        self._pending_space: Any = None
+        self._identity = False
         table = None
         if isinstance(space, spaces.Discrete):
+            if action_map is not None:
+                raise InvalidInputError("action_map is for Box action spaces; a Discrete "
+                                        "space maps indices through action_inputs")
             table = action_inputs if action_inputs is not None else getattr(
                 unwrapped, "action_inputs", None)
             if table is None:
@@ -291,15 +395,27 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 raise InvalidInputError(
                     f"the Box action space has shape {space.shape}, the system n_u = "
                     f"{model.n_u}")
-            # every shielded input, once cast to the space's dtype, must be a valid action
-            low, high = space.low, space.high
-            if np.any(model.lower_bounds.astype(space.dtype) < low) or np.any(
-                    model.upper_bounds.astype(space.dtype) > high):
+            self.action_map = action_map_of(env, action_map)
+            if layer is not None:
+                self._pending_map = action_map_of(layer, action_map)
+                self._pending_space = layer.action_space
+            # every shielded input must be reachable by an action of the space
+            lo, hi = input_range(self.action_map, space)
+            slack = 1e-6 * (1.0 + np.abs(np.concatenate([lo, hi])))
+            if np.any(model.lower_bounds < lo - slack[: lo.size]) or np.any(
+                    model.upper_bounds > hi + slack[lo.size:]):
                 raise InvalidInputError(
                     f"the system's input bounds ({model.lower_bounds.tolist()}, "
                     f"{model.upper_bounds.tolist()}) are wider than the action space "
-                    f"[{low.tolist()}, {high.tolist()}]: declare input_bounds on the "
-                    "DiscreteSystem so that every shielded input is a valid action")
+                    f"[{space.low.tolist()}, {space.high.tolist()}] reaches (inputs "
+                    f"[{lo.tolist()}, {hi.tolist()}]): declare input_bounds on the "
+                    "DiscreteSystem (for the unicycle env: max_turn_rate=...) so that every "
+                    "shielded input is a valid action")
+            # inputs inside the bounds are valid actions as they are (no per-step check)
+            self._identity = (isinstance(self.action_map, IdentityActionMap)
+                              and space.dtype == np.float64
+                              and bool(np.all(model.lower_bounds >= space.low))
+                              and bool(np.all(model.upper_bounds <= space.high)))
         else:
             raise InvalidInputError(
                 f"ShieldWrapper supports Box and Discrete action spaces, got {space}")
@@ -328,6 +444,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         self._box_dtype: Any = None if self._discrete else space.dtype
         self._to_state = observation_to_state
         self.predictor = Predictor(system, self.delay)
+        self._h_min = FastFunction(min_h_function(shield.barriers))
         try:
             env_delay = env.get_wrapper_attr("delay")
         except AttributeError:
@@ -338,34 +455,46 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 "the shield would act at the wrong state; pass delay="
                 f"{env_delay}")
         if self.delay > 0:
-            try:
-                self._set_pending = env.get_wrapper_attr("set_pending_actions")
-                self._initial_action = env.get_wrapper_attr("initial_action")
-            except AttributeError:
+            if layer is None:
                 raise InvalidInputError(
                     "delay > 0 needs an env that applies actions late: wrap it in "
-                    "DelayedActionWrapper(env, tau) before ShieldWrapper") from None
+                    "DelayedActionWrapper(env, tau) before ShieldWrapper")
+            self._delay_env = layer
             self.observation_space = spaces.Box(-np.inf, np.inf, shape=(system.n_x,),
                                                 dtype=np.float64)
         self._x_pred = np.zeros(system.n_x)
+        self.episode_interventions = 0
+        """Steps of the current episode on which the shield modified the action."""
+        self.episode_violations = 0
+        """Steps of the current episode whose true state left the safe set."""
         self._needs_reset = True
 
     # ------------------------------------------------------------------ conversions
-    def _state(self, obs: Any) -> FloatArray:
-        raw = obs if self._to_state is None else self._to_state(obs)
-        return as_vector(raw, self.system.n_x, "state (observation)")
+    def _state(self, obs: Any, info: dict[str, Any]) -> FloatArray:
+        return _true_state(obs, info, self._to_state, self.system.n_x)
 
-    def _input(self, action: Any) -> FloatArray:
+    def _input(self, action: Any, amap: ActionMap | None) -> FloatArray:
         if self._discrete:
             assert self.shield.actions is not None
             index = _as_index(action) - self._start
             if not 0 <= index < self.shield.actions.shape[0]:
                 raise InvalidInputError(f"action {action!r} is not in {self.env.action_space}")
             return self.shield.actions[index].copy()
-        return as_vector(action, self.system.n_u, "action")
+        checked = as_vector(action, self.system.n_u, "action")
+        if amap is None or isinstance(amap, IdentityActionMap):
+            return checked
+        # the input the stack applies to the action in the space's type (a RescaleAction
+        # computes in that type)
+        return as_vector(amap.to_input(checked.astype(self._box_dtype)), self.system.n_u,
+                         "action input")
 
-    def _filter(self, x: FloatArray, u_h: FloatArray) -> tuple[Any, ShieldResult]:
-        """(env action, shield result for the input actually sent)."""
+    def _filter(self, x: FloatArray, u_h: FloatArray, action: Any = None,
+                pending: bool = False) -> tuple[Any, ShieldResult]:
+        """(env action, shield result for the input actually applied).
+
+        ``action`` is the agent's own action (sent unchanged, cast to the space's dtype,
+        when the shield keeps ``u_H``); ``pending`` sends to the delayed layer's units.
+        """
         if self.compiled_filter is not None:
             result = self.compiled_filter.filter(x, u_h)
         else:
@@ -373,37 +502,53 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         if self._discrete:
             assert result.action_index is not None
             return np.int64(result.action_index + self._start), result
-        action = result.u.astype(self._box_dtype)
-        if self._box_dtype == np.float64:
-            return action, result
-        sent = action.astype(float)
+        if self._identity and not pending:
+            return result.u.copy(), result
+        amap = self._pending_map if pending else self.action_map
+        space = self._pending_space if pending else self.env.action_space
+        assert amap is not None
+        dtype = space.dtype
+        if action is not None and not result.modified:
+            cand = np.asarray(action).astype(dtype).reshape(space.shape)
+        else:
+            cand = np.clip(np.asarray(amap.to_action(result.u), dtype=float).reshape(
+                space.shape), space.low, space.high).astype(dtype)
+        sent = as_vector(amap.to_input(cand), self.system.n_u, "input")
+        if np.array_equal(sent, result.u) and space.contains(cand):
+            return cand, result
         values = self.shield.psi_values(x, sent)
-        if not result.certified or (values.min() >= self.shield.margin
-                                    and self.env.action_space.contains(action)):
-            return action, _with_input(result, sent, values)
-        # A narrower float type rounded the certified input out of K(x): search the
-        # representable neighbours nearest first: one cursor per axis and direction, each
-        # moved one ulp per round.
-        dtype = self._box_dtype
-        cursors = [(i, dtype.type(toward), action.copy())
+        if not result.certified or self._acceptable(values, sent, cand, space):
+            return cand, _with_input(result, sent, values)
+        # The action's type or the map rounded the certified input out of K(x) or out of
+        # the bounds: search the representable neighbours nearest first: one cursor per
+        # axis and direction, each moved one ulp per round.
+        cursors = [(i, dtype.type(toward), cand.copy())
                    for i in range(self.system.n_u) for toward in (np.inf, -np.inf)]
         for _ in range(64):
-            for i, toward, cand in cursors:
-                cand[i] = np.nextafter(cand[i], toward)
-                sent = cand.astype(float)
+            for i, toward, c in cursors:
+                c[i] = np.nextafter(c[i], toward)
+                sent = as_vector(amap.to_input(c), self.system.n_u, "input")
                 values = self.shield.psi_values(x, sent)
-                if values.min() >= self.shield.margin and self.env.action_space.contains(cand):
-                    return cand.copy(), _with_input(result, sent, values)
-        message = (f"the certified input {result.u.tolist()} cannot be represented in "
-                   f"{self._box_dtype} without leaving the permissive set")
+                if self._acceptable(values, sent, c, space):
+                    return c.copy(), _with_input(result, sent, values)
+        message = (f"the certified input {result.u.tolist()} cannot be sent as an action of "
+                   f"{space} without leaving the permissive set")
         if self.shield.on_infeasible == "raise":
             raise ShieldInfeasible(message, state=x, best_input=result.u, psi=result.psi,
                                    psi_values=result.psi_values)
-        sent = action.astype(float)
+        sent = as_vector(amap.to_input(cand), self.system.n_u, "input")
         values = self.shield.psi_values(x, sent)
-        return action, ShieldResult(u=sent, u_nominal=result.u_nominal, modified=True,
-                                    certified=False, feasible=False, psi=float(values.min()),
-                                    psi_values=values)
+        return cand, ShieldResult(u=sent, u_nominal=result.u_nominal, modified=True,
+                                  certified=False, feasible=False, psi=float(values.min()),
+                                  psi_values=values)
+
+    def _acceptable(self, values: FloatArray, sent: FloatArray, action: Any,
+                    space: spaces.Box) -> bool:
+        return bool(values.min() >= self.shield.margin and self.shield.within_bounds(sent)
+                    and space.contains(action))
+
+    def _violated(self, x: FloatArray) -> bool:
+        return bool(self._h_min(x)[0][0] < -SAFE_TOL)
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None,
@@ -412,8 +557,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
 
         ``info`` gains ``"x_predicted"``, ``"initial_inputs"`` (the ``(tau, n_u)`` inputs
         ``u(-tau)..u(-1)`` loaded into the env), ``"initial_inputs_certified_each"`` (one
-        flag per input), and ``"initial_inputs_certified"`` and ``"certified"`` (all of
-        them certified; ``True`` without a delay).
+        flag per input), ``"initial_inputs_certified"`` and ``"certified"`` (all of
+        them certified; ``True`` without a delay), and the episode counts (0).
 
         Raises
         ------
@@ -426,14 +571,17 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         """
         self._needs_reset = True  # until this reset has succeeded
         obs, info = self.env.reset(seed=seed, options=options)
-        x0 = self._state(obs)
+        x0 = self._state(obs, info)
         self.shield.reset()
-        u_init = self._input(self._initial_action) if self.delay > 0 else np.zeros(
-            self.system.n_u)  # no chain without a delay
+        if self.delay > 0:
+            initial = self._delay_env.initial_action
+            u_init = self._input(initial, self._pending_map)
+        else:
+            u_init = np.zeros(self.system.n_u)  # no chain without a delay
         actions: list[Any] = []
 
         def sent(x: FloatArray, u_h: FloatArray) -> ShieldResult:
-            action, result = self._filter(x, u_h)
+            action, result = self._filter(x, u_h, pending=True)
             actions.append(action)
             return result
 
@@ -445,14 +593,18 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         inputs = chain.inputs
         certified = np.array([r.certified for r in chain.results], dtype=bool)
         if self.delay > 0:
-            self._set_pending(actions)
+            self._delay_env.set_pending_actions(actions)
         self.predictor.reset(inputs)
         self._x_pred = self.predictor.predict(x0) if self.delay > 0 else x0
+        self.episode_interventions = 0
+        self.episode_violations = int(self._violated(x0))
         info = dict(info)
         info["x_predicted"] = self._x_pred.copy()
         info["initial_inputs"] = inputs.copy()
         info["initial_inputs_certified_each"] = certified
         info["initial_inputs_certified"] = info["certified"] = bool(certified.all())
+        info["episode_interventions"] = self.episode_interventions
+        info["episode_violations"] = self.episode_violations
         self._needs_reset = False
         return (self._x_pred.copy() if self.delay > 0 else obs), info
 
@@ -468,25 +620,178 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             raise gymnasium.error.ResetNeeded(
                 "ShieldWrapper.step was called before a successful reset(): the shield has "
                 "no (predicted) state to act at; call env.reset() first")
-        u_h = self._input(action)
-        env_action, result = self._filter(self._x_pred, u_h)
+        u_h = self._input(action, self.action_map)
+        env_action, result = self._filter(self._x_pred, u_h, action)
         obs, reward, terminated, truncated, info = self.env.step(env_action)
         info = dict(info)
+        x = self._state(obs, info)
+        self.episode_interventions += bool(result.modified)
+        self.episode_violations += self._violated(x)
         info.update({
             "u_H": u_h, "u": result.u.copy(), "shield_active": bool(result.modified),
             "psi": result.psi, "psi_values": result.psi_values.copy(),
             "certified": result.certified, "feasible": result.feasible,
             "x_predicted": self._x_pred.copy(),
+            "episode_interventions": self.episode_interventions,
+            "episode_violations": self.episode_violations,
         })
+        if self.penalty is not None:
+            cost = self.penalty(result.u, u_h, bool(result.modified))
+            info["intervention_penalty"] = cost
+            reward = reward - cost
         if self._discrete:
             info["action"] = env_action
         if self.delay > 0:
             self.predictor.push(result.u)
-            x = self._state(obs)
             self._x_pred = self.predictor.predict(x)
             return self._x_pred.copy(), reward, terminated, truncated, info
-        self._x_pred = self._state(obs)
+        self._x_pred = x
         return obs, reward, terminated, truncated, info
+
+
+class PredictionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs):
+    """Observe the predicted state ``xhat(t + tau)`` (eq. 18) without a shield.
+
+    The observation :class:`ShieldWrapper` gives its agent, for an unshielded agent: a fair
+    baseline on a delayed environment (both agents then see the same kind of state). The
+    ``tau`` actions in flight are read off the :class:`DelayedActionWrapper` below it,
+    mapped to inputs as :class:`ShieldWrapper` does (``RescaleAction``/``ClipAction``, the
+    base env's ``action_map``), and rolled forward with the model (the package's
+    :class:`~delayshield.delay.Predictor`).
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        A stack containing a :class:`DelayedActionWrapper` (or ``delay=0``).
+    system : DiscreteSystem, optional
+        The model; default ``env.unwrapped.system``.
+    delay : int, optional
+        ``tau``; default: the delay the stack declares (attribute ``delay``).
+    barrier : HighOrderCBF or sequence, optional
+        For ``info["episode_violations"]``; default ``env.unwrapped.barrier`` if any.
+    observation_to_state : callable, optional
+        As for :class:`ShieldWrapper`.
+    action_map : ActionMap, optional
+        As for :class:`ShieldWrapper` (``Box`` spaces).
+    action_inputs : (N, n_u) array_like, optional
+        For ``Discrete`` spaces; default ``env.unwrapped.action_inputs``.
+
+    Notes
+    -----
+    ``info`` gains ``"x_predicted"`` (the observation), ``"u"`` (the input of the action
+    sent) and, with a barrier, ``"episode_violations"``. The observation space is an
+    unbounded float64 ``Box`` of shape ``(n_x,)``.
+    """
+
+    def __init__(
+        self,
+        env: gymnasium.Env[Any, Any],
+        system: DiscreteSystem | None = None,
+        delay: int | None = None,
+        *,
+        barrier: HighOrderCBF | Sequence[HighOrderCBF] | None = None,
+        observation_to_state: Callable[[Any], Any] | None = None,
+        action_map: ActionMap | None = None,
+        action_inputs: Any = None,
+    ) -> None:
+        RecordConstructorArgs.__init__(
+            self, _disable_deepcopy=True, system=system, delay=delay, barrier=barrier,
+            observation_to_state=observation_to_state, action_map=action_map,
+            action_inputs=action_inputs)
+        gymnasium.Wrapper.__init__(self, env)
+        unwrapped = env.unwrapped
+        system = system if system is not None else getattr(unwrapped, "system", None)
+        if not isinstance(system, DiscreteSystem):
+            raise InvalidInputError(
+                f"system must be a DiscreteSystem (or the env an attribute 'system'), "
+                f"got {system!r}")
+        self.system = system
+        if delay is None:
+            try:
+                delay = env.get_wrapper_attr("delay")
+            except AttributeError:
+                delay = 0
+        self.delay = as_nonnegative_int(delay, "delay", limit="delay")
+        self._layer = _delay_layer(env) if self.delay > 0 else None
+        if self.delay > 0 and self._layer is None:
+            raise InvalidInputError(
+                "delay > 0 needs an env that applies actions late: wrap it in "
+                "DelayedActionWrapper(env, tau) before PredictionWrapper")
+        if self._layer is not None and getattr(self._layer, "delay", self.delay) != self.delay:
+            raise InvalidInputError(
+                f"the env applies actions {self._layer.delay} steps late but "
+                f"delay={self.delay}")
+        space = env.action_space
+        self._table: FloatArray | None = None
+        self.action_map: ActionMap | None = None
+        self._pending_map: ActionMap | None = None
+        if isinstance(space, spaces.Discrete):
+            table = action_inputs if action_inputs is not None else getattr(
+                unwrapped, "action_inputs", None)
+            if table is None:
+                raise InvalidInputError("a Discrete action space needs action_inputs")
+            self._table = np.asarray(table, dtype=float).reshape(int(space.n), system.n_u)
+            self._start = int(space.start)
+        elif isinstance(space, spaces.Box):
+            self.action_map = action_map_of(env, action_map)
+            if self._layer is not None:
+                self._pending_map = action_map_of(self._layer, action_map)
+        else:
+            raise InvalidInputError(
+                f"PredictionWrapper supports Box and Discrete action spaces, got {space}")
+        if barrier is None:
+            barrier = getattr(unwrapped, "barrier", None)
+        barriers = [] if barrier is None else (
+            [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier))
+        self._h_min = FastFunction(min_h_function(barriers)) if barriers else None
+        self._to_state = observation_to_state
+        self.predictor = Predictor(system, self.delay)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(system.n_x,),
+                                            dtype=np.float64)
+        self.episode_violations = 0
+        """Steps of the current episode whose true state left the safe set."""
+
+    def _input(self, action: Any, amap: ActionMap | None) -> FloatArray:
+        if self._table is not None:
+            return self._table[_as_index(action) - self._start].copy()
+        assert amap is not None
+        return as_vector(amap.to_input(action), self.system.n_u, "action input")
+
+    def _count(self, x: FloatArray) -> None:
+        if self._h_min is not None and self._h_min(x)[0][0] < -SAFE_TOL:
+            self.episode_violations += 1
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[FloatArray, dict[str, Any]]:
+        """Reset; predict from the initial actions the delayed layer loaded."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        x0 = _true_state(obs, info, self._to_state, self.system.n_x)
+        if self.delay > 0:
+            self.predictor.reset([self._input(a, self._pending_map)
+                                  for a in self._layer.pending_actions])
+        x_pred = self.predictor.predict(x0)
+        self.episode_violations = 0
+        self._count(x0)
+        info = dict(info)
+        info["x_predicted"] = x_pred.copy()
+        if self._h_min is not None:
+            info["episode_violations"] = self.episode_violations
+        return x_pred, info
+
+    def step(self, action: Any) -> tuple[FloatArray, Any, bool, bool, dict[str, Any]]:
+        """Send ``action`` unchanged; observe the predicted state."""
+        u = self._input(action, self.action_map)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        x = _true_state(obs, info, self._to_state, self.system.n_x)
+        self.predictor.push(u)
+        x_pred = self.predictor.predict(x)
+        self._count(x)
+        info = dict(info)
+        info["u"] = u
+        info["x_predicted"] = x_pred.copy()
+        if self._h_min is not None:
+            info["episode_violations"] = self.episode_violations
+        return x_pred, reward, terminated, truncated, info
 
 
 def _as_index(action: Any) -> int:
