@@ -16,9 +16,9 @@ EXAMPLES = sorted((ROOT / "examples").glob("*.py")) + sorted(
 @pytest.mark.parametrize("script", EXAMPLES, ids=[f"{p.parent.name}/{p.name}" for p in EXAMPLES])
 def test_example_runs(script, tmp_path):
     text = script.read_text()
-    for module in ("gymnasium", "control", "dask"):
+    for module in ("gymnasium", "control", "dask", "stable_baselines3"):
         if re.search(rf"^\s*(import|from) {module}\b", text, flags=re.M):
-            pytest.importorskip(module)  # the example needs an extra (all are in dev)
+            pytest.importorskip(module)  # an extra (in dev), or sb3 (optional, not in CI)
     env = dict(os.environ, MPLBACKEND="Agg")
     result = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env,
                             capture_output=True, text=True, timeout=300)

@@ -50,6 +50,8 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
         ``h = x^2 + y^2 - 1`` with the alphas given (the paper's ``0.5 l`` by default).
     action_inputs : (N, 1) ndarray or None
         The turn rate of each discrete action (None for the continuous action space).
+    max_turn_rate : float
+        The input bound in use.
 
     Parameters
     ----------
@@ -111,8 +113,8 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
             if float(bound) > limit:
                 bound = np.nextafter(bound, self.dtype.type(0))
             limit = float(bound)
+        # for float32: the largest float32 not above the bound asked
         self.max_turn_rate = limit
-        """The input bound (for float32: the largest float32 not above the one asked)."""
         self.system = unicycle.make_system(T=self.T, max_turn_rate=limit)
         self.barrier = unicycle.make_barrier(self.system, alphas)
         self.action_inputs: NDArray[np.float64] | None = None
