@@ -4,7 +4,8 @@ Run: python bench/gym_overhead.py [--steps N]
 
 1. Steps per second of ``delayshield/UnicycleObstacle-v0`` through ``gym.make`` alone, with
    ``DelayedActionWrapper(tau=2)``, and with ``ShieldWrapper`` (tau = 0 and 2, Box and
-   Discrete actions), driven by an agent that steers at the disc, so the shield acts often.
+   Discrete actions; a float32 RescaleAction inside the shield with a penalty;
+   PredictionWrapper), driven by an agent that steers at the disc, so the shield acts often.
 2. One finite-set shield call (``Shield(actions=...)``: psi_r of all N candidates in one
    vectorised CasADi call) against N separate psi_r evaluations, for N = 9 ... 1001.
 """
@@ -17,10 +18,13 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.wrappers import RescaleAction
 
 import delayshield as ds
 import delayshield.gym as dsg
 from delayshield.systems import unicycle
+
+LIMIT = math.pi / 0.05
 
 
 def steer_at_disc(obs: np.ndarray) -> np.ndarray:
@@ -35,9 +39,9 @@ def rate(env: gym.Env, steps: int, discrete: np.ndarray | None = None) -> tuple[
     active = 0
     t0 = time.perf_counter()
     for _ in range(steps):
-        action = steer_at_disc(obs)
+        action = steer_at_disc(obs).astype(env.action_space.dtype) if discrete is None else None
         if discrete is not None:
-            action = int(np.argmin(np.abs(discrete - action[0])))
+            action = int(np.argmin(np.abs(discrete - steer_at_disc(obs)[0])))
         obs, _, terminated, truncated, info = env.step(action)
         active += bool(info.get("shield_active", False))
         if terminated or truncated:
@@ -58,6 +62,12 @@ def main() -> None:
         "ShieldWrapper, tau=0": lambda: dsg.ShieldWrapper(gym.make(dsg.ENV_ID)),
         "ShieldWrapper, tau=2": lambda: dsg.ShieldWrapper(
             dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID), 2), delay=2),
+        "ShieldWrapper(RescaleAction), f32, tau=2": lambda: dsg.ShieldWrapper(
+            RescaleAction(dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID, dtype=np.float32), 2),
+                          np.float32(-LIMIT), np.float32(LIMIT)), delay=2,
+            penalty=dsg.InterventionPenalty(0.1)),
+        "PredictionWrapper, tau=2": lambda: dsg.PredictionWrapper(
+            dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID), 2)),
         "ShieldWrapper, tau=2, Discrete(25)": lambda: dsg.ShieldWrapper(
             dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID, n_actions=25), 2, initial_action=12),
             delay=2),
@@ -68,7 +78,7 @@ def main() -> None:
         results = [rate(make(), args.steps, discrete) for _ in range(3)]
         best, active = max(r[0] for r in results), results[0][1]
         base = base or best
-        print(f"   {name:<36} {best:>9,.0f} steps/s  {1e6 / best:6.1f} us/step  "
+        print(f"   {name:<42} {best:>9,.0f} steps/s  {1e6 / best:6.1f} us/step  "
               f"x{base / best:4.1f} of gym.make  shield active {100 * active:4.1f} %")
 
     print("2. finite-set shield: one vectorised call vs N scalar evaluations (median)")
