@@ -16,9 +16,9 @@ EXAMPLES = sorted((ROOT / "examples").glob("*.py")) + sorted(
 @pytest.mark.parametrize("script", EXAMPLES, ids=[f"{p.parent.name}/{p.name}" for p in EXAMPLES])
 def test_example_runs(script, tmp_path):
     text = script.read_text()
-    for module in ("gymnasium", "control", "dask", "mujoco"):
+    for module in ("gymnasium", "control", "dask", "mujoco", "stable_baselines3"):
         if re.search(rf"^\s*(import|from) {module}\b", text, flags=re.M):
-            # the example needs an extra: all are in dev but mujoco (the mujoco extra)
+            # an extra: all are in dev but mujoco (extra mujoco) and sb3 (optional, not in CI)
             pytest.importorskip(module)
     env = dict(os.environ, MPLBACKEND="Agg")
     result = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env,

@@ -353,3 +353,19 @@ def test_from_continuous_holds_the_signal_over_the_period(method):
     z1 = sys.step([10.0, 30.0], [2.0], p=[5.0, 14.0])
     gap = 30.0 + 0.1 * (14.0 - 10.0) - (0.0 if method == "euler" else 0.5 * 2.0 * 0.1 ** 2)
     np.testing.assert_allclose(z1, [10.2, gap, 6.4, 14.0], atol=1e-12)
+
+
+def test_a_signal_system_its_barriers_and_shield_pickle():
+    import copy
+
+    sc = SCENARIOS["moving_obstacles"](n_obstacles=2)
+    shield = Shield(sc.barriers)
+    back = pickle.loads(pickle.dumps(shield))
+    twin = copy.deepcopy(shield)
+    assert back.system.n_p == 8 and back.system.signal.labels == sc.system.signal.labels
+    x, p = sc.x0[:3], sc.x0[3:]
+    for other in (back, twin):
+        for u in ([0.0], [20.0], [-35.0]):
+            a, b = shield.filter(x, u, p=p), other.filter(x, u, p=p)
+            assert a.u.tolist() == b.u.tolist() and a.psi == b.psi
+    np.testing.assert_array_equal(back.system.step(x, [1.0], p=p), sc.system.step(x, [1.0], p=p))
