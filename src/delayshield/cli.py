@@ -11,7 +11,15 @@ Exit codes
 3  the library refused the configuration (a :class:`DelayShieldError`: a malformed sweep
    file or ``rollouts.csv``, a size above the limits of :mod:`delayshield.limits` without
    ``--force``, another sweep holding the output folder's lock, ...)
-4  an output could not be written or an input file (the sweep file) read (``OSError``)
+4  an output could not be written or an input file (the sweep file, a scenario file) read
+   (``OSError``)
+
+A scenario (``run``, ``check``, ``realtime``, ``study --scenario``, a sweep file's
+``scenario``) is a key of :data:`delayshield.systems.SCENARIOS`, ``MODULE:FUNCTION`` or
+``FILE.py:FUNCTION`` (:func:`delayshield.systems.resolve_scenario`): a malformed spec or an
+unknown name is a usage error (2), a scenario file that does not exist an I/O error (4), and
+a module that cannot be imported, a missing function, a function that raises, refuses a
+keyword the command sets or does not return a ``Scenario`` a refused configuration (3).
 
 Scenario, solver and study names are read from their registries
 (:data:`delayshield.systems.SCENARIOS`, :data:`delayshield.shield.SOLVER_NAMES`,
@@ -33,6 +41,7 @@ import numpy as np
 from . import __version__
 from .errors import DelayShieldError
 from .limits import allow_large
+from .systems._resolve import ScenarioFileNotFoundError
 
 __all__ = ["main"]
 
@@ -92,8 +101,43 @@ def _nominal_delay(text: str) -> int | str:
             f"expected 'auto' or a positive integer, got {text!r}") from None
 
 
+def _scenario_spec(text: str) -> str:
+    """A scenario spec, checked for its form only (resolved by the command)."""
+    from .systems._resolve import ScenarioSpecError, parse_scenario_spec
+
+    try:
+        parse_scenario_spec(text)
+    except ScenarioSpecError as exc:
+        raise argparse.ArgumentTypeError(f"invalid choice: {exc}") from None
+    return text.strip()
+
+
+def _vector(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
+    return values
+
+
+def _scenario_help(scenarios: Sequence[str]) -> str:
+    return (f"a shipped scenario ({', '.join(scenarios)}), or your own: MODULE:FUNCTION (an "
+            "importable module, e.g. mypkg.scenarios:make) or FILE.py:FUNCTION (e.g. "
+            "my_scenarios.py:make, relative to the current directory), a function returning "
+            "a delayshield.systems.Scenario")
+
+
+_SCENARIO_FORMS = ("SCENARIO is a shipped scenario name, MODULE:FUNCTION or FILE.py:FUNCTION "
+                   "(a function returning a delayshield.systems.Scenario; it is called with "
+                   "the keywords the command sets, T, alphas, mismatch; see "
+                   "examples/my_scenarios.py)")
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    from .experiments.studies import STUDIES
+    from .experiments.studies import SCENARIO_STUDIES, STUDIES
     from .shield import SOLVER_NAMES
     from .systems import SCENARIOS
 
@@ -142,17 +186,23 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_force_option(rep)
     run = sub.add_parser(
         "run",
-        help=f"run a ready-made scenario ({', '.join(SCENARIOS)})",
+        help=f"run a scenario ({', '.join(SCENARIOS)}, or your own MODULE:FUNCTION or "
+             "FILE.py:FUNCTION)",
         description=(
             "Simulate a scenario with the delay-compensated safe controller and without "
             "compensation; writes trajectory.png, shield_activity.png and summary.json "
             "({\"compensated\": RUN, \"uncompensated\": RUN}) to --out, and with --animate "
             "trajectory.gif (both runs moving, with the obstacles and the shield's activity). "
-            f"Scenarios: {', '.join(SCENARIOS)} (delayshield.systems)."
+            f"Scenarios: {', '.join(SCENARIOS)} (delayshield.systems). " + _SCENARIO_FORMS
+            + "; run calls FUNCTION()."
         ),
-        epilog="exit code 0 when the compensated run is safe for all steps, 1 otherwise",
+        epilog="exit code 0 when the compensated run is safe for all steps, 1 otherwise, 2 "
+               "for a malformed SCENARIO, 3 when the scenario cannot be built (import error, "
+               "missing function, the function raised or did not return a Scenario), 4 "
+               "when a scenario file does not exist or an output cannot be written",
     )
-    run.add_argument("scenario", choices=list(SCENARIOS), help="which scenario")
+    run.add_argument("scenario", type=_scenario_spec, metavar="SCENARIO",
+                     help=_scenario_help(list(SCENARIOS)))
     run.add_argument("--out", required=True, type=_out_dir, metavar="DIR",
                      help="directory for figures and JSON")
     run.add_argument("--tau", type=_non_negative_int, default=2, metavar="K",
@@ -176,11 +226,14 @@ def _build_parser() -> argparse.ArgumentParser:
             "[initial_states]. One CSV row per rollout is appended to DIR/rollouts.csv as it "
             "finishes; --resume continues an interrupted sweep. Aggregates per configuration go "
             "to DIR/aggregates.json and DIR/aggregates.md. See delayshield.experiments.config "
-            "for the file format."
+            "for the file format. [sweep] scenario is a shipped scenario name, "
+            "MODULE:FUNCTION or FILE.py:FUNCTION; a relative FILE.py is relative to the "
+            "folder of CONFIG.toml, and FUNCTION is called with the T, alphas and mismatch "
+            "of each configuration that the grid sets."
         ),
-        epilog=("exit code 0 on success, 3 when the configuration or a row of a resumed "
-                "rollouts.csv is refused or another sweep holds DIR's lock, 4 when CONFIG.toml "
-                "cannot be read"),
+        epilog=("exit code 0 on success, 3 when the configuration (including its scenario) or "
+                "a row of a resumed rollouts.csv is refused or another sweep holds DIR's lock, "
+                "4 when CONFIG.toml or its scenario file cannot be read"),
     )
     sw.add_argument("config", metavar="CONFIG.toml", help="the sweep file")
     _add_execution_options(sw)
@@ -189,17 +242,68 @@ def _build_parser() -> argparse.ArgumentParser:
         help=f"run a shipped study: {', '.join(STUDIES)} (table + figures)",
         description=(
             " ".join(f"{name}: {_first_line(study.__doc__)}" for name, study in STUDIES.items())
-            + " Writes study.json, study.md and PNG figures to --out."
+            + " Writes study.json, study.md and PNG figures to --out. The studies "
+            f"{', '.join(SCENARIO_STUDIES)} also run on another scenario (--scenario), from "
+            "the initial states of the box --low..--high (default: its x0)."
         ),
-        epilog="exit code 0 on success, 3 when the configuration is refused or another "
-               "process holds DIR's lock",
+        epilog="exit code 0 on success, 2 for a malformed --scenario or a study that does not "
+               "take one, 3 when the configuration (including the scenario) is refused or "
+               "another process holds DIR's lock, 4 when a scenario file does not exist",
     )
     st.add_argument("name", choices=list(STUDIES), help="which study")
     st.add_argument("--rollouts", type=_positive_int, default=None, metavar="N",
                     help="initial states per configuration (default: the study's)")
+    st.add_argument("--scenario", type=_scenario_spec, default=None, metavar="SCENARIO",
+                    help=f"studies {', '.join(SCENARIO_STUDIES)} only: run on this scenario "
+                         "instead of the unicycle: " + _scenario_help(list(SCENARIOS)))
+    st.add_argument("--low", type=_vector, default=None, metavar="X,...",
+                    help="with --scenario: lower corner of the box the initial states are "
+                         "drawn from, uniformly (default: the scenario's x0)")
+    st.add_argument("--high", type=_vector, default=None, metavar="X,...",
+                    help="with --scenario: upper corner of that box (default: the "
+                         "scenario's x0)")
     _add_execution_options(st)
+    _add_check_parser(sub, list(SCENARIOS))
     _add_realtime_parser(sub, list(SCENARIOS))
     return parser
+
+
+def _add_check_parser(sub: Any, scenarios: list[str]) -> None:
+    ck = sub.add_parser(
+        "check",
+        help="check a scenario before running it (builds it, x0, nominal, permissive inputs)",
+        description=(
+            "Build SCENARIO and check it: x0 in C_hat of every barrier, the nominal controller "
+            "at x0 (n_u finite entries), the alphas' continuous-time rates, and how often the "
+            "permissive set K(x) is empty on samples of C_hat in a state box "
+            "(delayshield.validity.check_barrier, a sampled check, not a proof). "
+            + _SCENARIO_FORMS + "; check calls FUNCTION()."
+        ),
+        epilog="exit code 0 when every check passed, 1 when x0 is outside C_hat, the nominal "
+               "fails at x0 or a sampled state of C_hat has no permissive input, 2 for a "
+               "usage error, 3 when the scenario cannot be built, 4 when a scenario file "
+               "does not exist",
+    )
+    ck.add_argument("scenario", type=_scenario_spec, metavar="SCENARIO",
+                    help=_scenario_help(scenarios))
+    ck.add_argument("--low", type=_vector, default=None, metavar="X,...",
+                    help="lower corner of the sampled state box (default: the bounding box of "
+                         "a short shielded run of the scenario's nominal from x0, widened by "
+                         "10 %% of its width, at least 0.1, on each side)")
+    ck.add_argument("--high", type=_vector, default=None, metavar="X,...",
+                    help="upper corner of the sampled state box (default: as --low)")
+    ck.add_argument("--input-low", type=_vector, default=None, metavar="U,...",
+                    help="lower corner of the input box searched for permissive inputs "
+                         "(default: the system's input bounds; needed when they are unbounded)")
+    ck.add_argument("--input-high", type=_vector, default=None, metavar="U,...",
+                    help="upper corner of that input box")
+    ck.add_argument("--samples", type=_positive_int, default=2000, metavar="N",
+                    help="sampled states (default: 2000)")
+    ck.add_argument("--margin", type=float, default=0.0, metavar="DELTA",
+                    help="count psi_r >= DELTA as permissive (default: 0)")
+    ck.add_argument("--seed", type=int, default=0, metavar="S", help="sampler seed (default: 0)")
+    ck.add_argument("--json", action="store_true",
+                    help="print the result as JSON on stdout instead of a text report")
 
 
 _REALTIME_QUANTILE = 0.99  # --nominal-delay auto covers this quantile of the latency
@@ -220,21 +324,24 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
             "Safety (Prop. 2 with tau_s) does not depend on how long the nominal takes; "
             "tau_h, deadline misses and nominal failures affect performance only. Writes "
             "summary.json, telemetry.csv, telemetry.json and timeline.png to --out. "
-            f"Scenarios: {', '.join(scenarios)} (delayshield.systems)."
+            f"Scenarios: {', '.join(scenarios)} (delayshield.systems). " + _SCENARIO_FORMS
+            + "; realtime calls FUNCTION(), or FUNCTION(T=SECONDS) with --period."
         ),
         epilog=("exit code 0 when the run stayed safe and every applied input was certified, "
                 "1 otherwise (also when the shield found no permissive input: the outputs "
                 "are written up to that instant), 2 on a usage error, 3 when the library "
-                "refused the configuration, 4 when an output cannot be written"),
+                "refused the configuration (including a scenario that cannot be built), 4 when "
+                "a scenario file does not exist or an output cannot be written"),
     )
-    rt.add_argument("scenario", choices=scenarios, help="which scenario")
+    rt.add_argument("scenario", type=_scenario_spec, metavar="SCENARIO",
+                    help=_scenario_help(scenarios))
     rt.add_argument("--nominal", choices=("paper", "mpc"), default="paper",
                     help="the slow controller: 'paper' is the scenario's own nominal law, "
                          "'mpc' an obstacle-unaware IPOPT MPC (Scenario.make_mpc, "
                          "delayshield.systems.mpc) (default: paper)")
     rt.add_argument("--period", type=_positive_float, default=None, metavar="SECONDS",
-                    help="sampling period T; the scenario is built with it (default: the "
-                         "scenario's)")
+                    help="sampling period T; the scenario is built with it, FUNCTION(T=SECONDS) "
+                         "(default: the scenario's)")
     rt.add_argument("--steps", type=_positive_int, default=None, metavar="N",
                     help="sampling instants to run (default: the scenario's)")
     rt.add_argument("--clock", choices=("virtual", "real"), default="virtual",
@@ -395,9 +502,15 @@ def _cmd_study(args: argparse.Namespace) -> int:
     from .experiments.studies import run_study
     from .experiments.tables import markdown_table, strict_json
 
+    options: dict[str, Any] = {}
+    if args.scenario is not None:
+        options["scenario"] = args.scenario
+        for key in ("low", "high"):
+            if getattr(args, key) is not None:
+                options[key] = getattr(args, key)
     result = run_study(args.name, args.out, rollouts=args.rollouts, workers=args.workers,
                        scheduler=args.scheduler, resume=args.resume,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, **options)
     if args.json:
         print(json.dumps(strict_json({"study": result.name, "rows": result.rows}), indent=2))
     else:
@@ -405,6 +518,106 @@ def _cmd_study(args: argparse.Namespace) -> int:
         print(markdown_table(result.rows), end="")
         print("wrote " + ", ".join(str(p) for p in result.files.values()))
     return EXIT_OK
+
+
+_CHECK_PAD = 0.1  # check's default box: widened by this fraction of its width (and absolute)
+
+
+def _check_region(scenario: Any, filter_: Any) -> tuple[Any, Any]:
+    """``check``'s default state box: the states of a short shielded nominal run, padded."""
+    states = np.array(_latency_states(scenario, filter_, max(int(scenario.steps), 2)))
+    states = states[np.all(np.isfinite(states), axis=1)]
+    low, high = states.min(axis=0), states.max(axis=0)
+    pad = np.maximum(_CHECK_PAD * (high - low), _CHECK_PAD)
+    return low - pad, high + pad
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from .shield import Shield
+    from .systems import resolve_scenario
+    from .validity import check_barrier
+
+    scenario = resolve_scenario(args.scenario)()
+    system, barriers = scenario.system, list(scenario.barriers)
+    x0 = np.asarray(scenario.x0, dtype=float).reshape(-1)
+    problems: list[str] = []
+    if x0.size != system.n_x:
+        raise DelayShieldError(f"scenario {args.scenario}: x0 has {x0.size} entries, the "
+                               f"system {system.n_x} states")
+    x0_levels = {b.name: [float(v) for v in b.levels(x0)] for b in barriers}
+    if not all(b.in_safe_set(x0) for b in barriers):
+        problems.append("x0 is outside C_hat (some psi_j(x0) < 0)")
+    try:
+        u0 = np.asarray(scenario.nominal(x0), dtype=float).reshape(-1)
+        if u0.size != system.n_u or not np.all(np.isfinite(u0)):
+            problems.append(f"the nominal at x0 returned {u0.tolist()} (expected {system.n_u} "
+                            "finite entries)")
+    except Exception as exc:  # the user's nominal: report it, do not crash
+        u0 = None
+        problems.append(f"the nominal raised at x0: {type(exc).__name__}: {exc}")
+    for key in ("low", "high"):
+        value = getattr(args, key)
+        if value is not None and len(value) != system.n_x:
+            raise DelayShieldError(f"--{key}: expected {system.n_x} numbers for scenario "
+                                   f"{args.scenario}, got {len(value)}")
+    if args.low is None or args.high is None:
+        default_low, default_high = _check_region(scenario, Shield(barriers).filter) \
+            if u0 is not None else (x0 - _CHECK_PAD, x0 + _CHECK_PAD)
+    low = np.asarray(args.low, dtype=float) if args.low is not None else default_low
+    high = np.asarray(args.high, dtype=float) if args.high is not None else default_high
+    if np.any(low > high):
+        raise DelayShieldError("--low must be <= --high componentwise")
+    inputs = None
+    if args.input_low is not None or args.input_high is not None:
+        if args.input_low is None or args.input_high is None:
+            raise DelayShieldError("--input-low and --input-high go together")
+        inputs = (np.asarray(args.input_low, dtype=float), np.asarray(args.input_high,
+                                                                      dtype=float))
+    elif not (np.all(np.isfinite(system.lower_bounds))
+              and np.all(np.isfinite(system.upper_bounds))):
+        raise DelayShieldError(
+            f"scenario {args.scenario}: the system has unbounded inputs; give the inputs the "
+            "shield may apply with --input-low and --input-high")
+    result = check_barrier(system, barriers, (low, high), samples=args.samples, seed=args.seed,
+                           margin=args.margin, T=scenario.T, input_region=inputs)
+    if result.empty:
+        problems.append(f"{result.empty} of {result.in_c_hat} sampled states of C_hat have no "
+                        "permissive input")
+    summary = {
+        "scenario": args.scenario, "name": scenario.name, "n_x": system.n_x,
+        "n_u": system.n_u, "T": scenario.T, "steps": scenario.steps,
+        "barriers": [{"name": b.name, "relative_degree": b.relative_degree} for b in barriers],
+        "x0": x0.tolist(), "x0_levels": x0_levels,
+        "nominal_x0": u0.tolist() if u0 is not None else None,
+        "region": {"low": low.tolist(), "high": high.tolist()},
+        "samples": result.samples, "in_c_hat": result.in_c_hat, "empty": result.empty,
+        "empty_fraction": result.empty_fraction, "method": result.method,
+        "alpha_rates": [list(r) for r in result.alpha_rates],
+        "worst_states": result.worst_states.tolist(), "worst_psi": result.worst_psi.tolist(),
+        "warnings": list(result.warnings), "problems": problems, "ok": not problems,
+    }
+    if args.json:
+        from .experiments.tables import strict_json
+
+        print(json.dumps(strict_json(summary), indent=2))
+    else:
+        print(f"delayshield check {args.scenario}: {scenario.name}, n_x={system.n_x}, "
+              f"n_u={system.n_u}, T={scenario.T}, steps={scenario.steps}")
+        for b in barriers:
+            levels = ", ".join(f"{v:+.3g}" for v in x0_levels[b.name])
+            print(f"  barrier {b.name}: relative degree {b.relative_degree}, psi_j(x0) = "
+                  f"({levels})")
+        print("  nominal(x0) = " + (str([round(v, 6) for v in u0.tolist()]) if u0 is not None
+                                    else "-"))
+        box = ", ".join(f"[{lo:.3g}, {hi:.3g}]" for lo, hi in zip(low, high, strict=True))
+        print(f"  permissive inputs: {result.empty} of {result.in_c_hat} states of C_hat "
+              f"without one ({result.samples} samples of the box {box}, {result.method})")
+        for note in result.warnings:
+            print(f"  warning: {note}")
+        for problem in problems:
+            print(f"  problem: {problem}")
+        print("scenario check passed: " + ("yes" if not problems else "NO"))
+    return EXIT_OK if not problems else EXIT_UNSAFE
 
 
 def _realtime_usage(args: argparse.Namespace) -> str | None:
@@ -463,15 +676,21 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
     from .runtime import Runtime, RuntimeConfig, SimulatedPlant
     from .runtime.latency import LatencyProfile, measure_latency, suggest_delay
     from .shield import Shield
-    from .systems import SCENARIOS
+    from .systems import resolve_scenario
 
+    factory = resolve_scenario(args.scenario)
+    if args.period is not None:
+        scenario = factory(T=args.period)
+        period = float(args.period)
+    else:
+        scenario = factory()
+        period = float(scenario.T if scenario.T is not None else 0.05)
+    if args.nominal == "mpc" and scenario.make_mpc is None:
+        print(f"delayshield realtime: error: --nominal mpc: the scenario {args.scenario} has "
+              "no MPC (Scenario.make_mpc is None); use --nominal paper", file=sys.stderr)
+        return EXIT_USAGE
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)  # before the run: an unwritable DIR fails at once
-    factory = SCENARIOS[args.scenario]
-    default_period = factory().T
-    period = float(args.period if args.period is not None else
-                   default_period if default_period is not None else 0.05)
-    scenario = factory(T=period)
     steps = args.steps if args.steps is not None else scenario.steps
     virtual = args.clock == "virtual"
     executor: Literal["simulated", "thread", "process"] = "simulated" if virtual else (
@@ -604,13 +823,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--animate-frames needs --animate")
     if args.command == "realtime" and (problem := _realtime_usage(args)) is not None:
         parser.error(problem)
+    if args.command == "study" and args.scenario is not None:
+        from .experiments.studies import SCENARIO_STUDIES
+
+        if args.name not in SCENARIO_STUDIES:
+            parser.error(f"study {args.name} runs on its own scenarios; --scenario is for "
+                         f"the studies {', '.join(SCENARIO_STUDIES)}")
+    if (args.command == "study" and args.scenario is None
+            and (args.low is not None or args.high is not None)):
+        parser.error("--low and --high are for --scenario (the shipped studies fix their "
+                     "initial states)")
     commands = {"reproduce": _cmd_reproduce, "run": _cmd_run, "sweep": _cmd_sweep,
-                "study": _cmd_study, "realtime": _cmd_realtime}
+                "study": _cmd_study, "check": _cmd_check, "realtime": _cmd_realtime}
     if args.command not in commands:  # pragma: no cover - argparse checks the choices
         parser.error(f"unknown command {args.command!r}")
     try:
         with allow_large() if getattr(args, "force", False) else contextlib.nullcontext():
             return commands[args.command](args)
+    except ScenarioFileNotFoundError as exc:  # a DelayShieldError and an OSError
+        print(f"delayshield: error: {exc}", file=sys.stderr)
+        return EXIT_IO
     except DelayShieldError as exc:
         print(f"delayshield: error: {exc}", file=sys.stderr)
         return EXIT_ERROR

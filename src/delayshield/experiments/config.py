@@ -6,7 +6,9 @@ times a set of *initial states* (uniform Monte Carlo or a grid). Config file (TO
 
     [sweep]
     name = "delay"
-    scenario = "unicycle"        # a key of delayshield.systems.SCENARIOS
+    scenario = "unicycle"        # a key of delayshield.systems.SCENARIOS, or your own
+                                 # "MODULE:FUNCTION" / "FILE.py:FUNCTION" (a relative FILE
+                                 # is relative to this file's folder)
     steps = 600
     rollouts = 200               # initial states per configuration (uniform kind)
     seed = 0
@@ -27,6 +29,13 @@ times a set of *initial states* (uniform Monte Carlo or a grid). Config file (TO
     delay_mismatch = [0]         # plant delay = tau + delay_mismatch
     margin = [0.0]               # robust margin delta
     delay_gain = [0.5, 1.0]      # mode "augmented" only: Linear(g) on its tau delay levels
+
+A scenario of your own (:func:`delayshield.systems.resolve_scenario`) is called with the
+keywords the grid sets: ``T`` when ``grid.T`` is given, ``alphas`` when ``grid.alphas`` is,
+``mismatch`` when ``grid.mismatch`` is not ``[1.0]``; a function without such a parameter is
+refused, naming the key. Keywords the grid does not set are left out for a function that does
+not take them (its defaults apply). The spec is stored with a file's path made absolute, so
+that worker processes resolve it wherever they run.
 
 Every value is checked when the configuration is built, before any file is written: types
 (counts must be integers, ``1e9`` is a float and refused), finiteness (TOML allows ``nan``
@@ -53,6 +62,14 @@ from numpy.typing import NDArray
 
 from ..errors import DelayShieldError, SweepConfigError
 from ..limits import check_size
+from ..systems import Scenario
+from ..systems._resolve import (
+    ScenarioFactory,
+    ScenarioFileNotFoundError,
+    ScenarioSpecError,
+    normalize_scenario_spec,
+    resolve_scenario,
+)
 from .rollouts import MODES
 
 __all__ = ["STEPS_PER_SECOND", "Configuration", "SweepConfig", "SweepConfigError", "cost_estimate"]
@@ -163,6 +180,24 @@ def cost_estimate(rollouts: int, steps: int) -> str:
             f"{_size(rollouts * _ROW_BYTES)} of result rows")
 
 
+def _scenario_factory(spec: str) -> ScenarioFactory:
+    """The factory of ``sweep.scenario``; errors name the key (a missing file stays an
+    ``OSError``, exit code 4)."""
+    try:
+        return resolve_scenario(spec)
+    except ScenarioFileNotFoundError as exc:
+        raise ScenarioFileNotFoundError(f"sweep config: sweep.scenario: {exc}") from exc
+    except ScenarioSpecError as exc:
+        raise SweepConfigError(f"sweep config: sweep.scenario: {exc}") from exc
+
+
+def _build(factory: ScenarioFactory, key: str, **kwargs: Any) -> Scenario:
+    try:
+        return factory(**kwargs)
+    except ScenarioSpecError as exc:
+        raise SweepConfigError(f"sweep config: {key}: {exc}") from exc
+
+
 # ---------------------------------------------------------------------------- schema
 @dataclass(frozen=True, kw_only=True)
 class SweepConfig:
@@ -202,13 +237,16 @@ class SweepConfig:
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        from ..systems import SCENARIOS
-
         _require(isinstance(self.name, str), "sweep.name", f"expected a string, got "
                  f"{self.name!r}")
-        _require(isinstance(self.scenario, str) and self.scenario in SCENARIOS,
-                 "sweep.scenario",
-                 f"unknown scenario {self.scenario!r}; choose from {sorted(SCENARIOS)}")
+        _require(isinstance(self.scenario, str), "sweep.scenario",
+                 f"expected a string, got {self.scenario!r}")
+        try:
+            spec = normalize_scenario_spec(self.scenario)
+        except ScenarioSpecError as exc:
+            raise SweepConfigError(f"sweep config: sweep.scenario: {exc}") from None
+        object.__setattr__(self, "scenario", spec)  # a file's path absolute, for workers
+        factory = _scenario_factory(spec)
         if self.steps is not None:
             _int(self.steps, "sweep.steps", minimum=1)
         _int(self.rollouts, "sweep.rollouts", minimum=1)
@@ -257,7 +295,14 @@ class SweepConfig:
             _require(len(self.axes) > 0, "initial_states.axes", "a grid needs at least one axis")
             check_size("grid_points", self.n_initial_states,
                        what="initial_states.axes (points of the state grid)")
-        default = SCENARIOS[self.scenario]()
+        for key, keyword, varied in (("grid.T", "T", bool(self.T)),
+                                     ("grid.alphas", "alphas", bool(self.alphas)),
+                                     ("grid.mismatch", "mismatch", self.mismatch != (1.0,))):
+            _require(not varied or factory.accepts(keyword), key,
+                     f"the scenario function {factory.spec} does not accept the keyword "
+                     f"{keyword!r} this key sets; add a parameter {keyword}=... to it or "
+                     "remove the key")
+        default = _build(factory, "sweep.scenario")
         degree = default.barriers[0].relative_degree
         for a in self.alphas:
             _require(len(a) == degree and all(_is_number(v) and 0.0 < v <= 1.0 for v in a),
@@ -306,6 +351,9 @@ class SweepConfig:
     def from_toml(cls, path: str | Path) -> SweepConfig:
         """Read and validate a TOML sweep file.
 
+        A relative ``FILE.py:FUNCTION`` in ``sweep.scenario`` is relative to the folder of
+        the sweep file.
+
         Raises
         ------
         OSError
@@ -321,13 +369,18 @@ class SweepConfig:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise SweepConfigError(f"sweep config: {path} is not valid TOML: {exc}") from None
-        return cls.from_dict(data)
+        return cls.from_dict(data, base_dir=Path(path).resolve().parent)
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> SweepConfig:
-        """Validate a parsed configuration (the TOML structure) and build the sweep."""
+    def from_dict(cls, data: Mapping[str, Any], *,
+                  base_dir: str | Path | None = None) -> SweepConfig:
+        """Validate a parsed configuration (the TOML structure) and build the sweep.
+
+        ``base_dir`` is the folder a relative ``FILE.py:FUNCTION`` scenario is relative to
+        (default: the current directory).
+        """
         try:
-            return cls._from_dict(data)
+            return cls._from_dict(data, base_dir)
         except SweepConfigError:
             raise
         except (TypeError, ValueError, AttributeError, KeyError) as exc:
@@ -336,7 +389,7 @@ class SweepConfig:
             raise SweepConfigError(f"sweep config: malformed value ({exc})") from None
 
     @classmethod
-    def _from_dict(cls, data: Mapping[str, Any]) -> SweepConfig:
+    def _from_dict(cls, data: Mapping[str, Any], base_dir: str | Path | None) -> SweepConfig:
         _require(isinstance(data, Mapping), "(top level)", "expected tables")
         for section in ("sweep", "initial_states", "grid"):
             _require(isinstance(data.get(section, {}), Mapping), section,
@@ -358,6 +411,11 @@ class SweepConfig:
             if key in sweep:
                 _require(isinstance(sweep[key], str), f"sweep.{key}", "expected a string")
                 kw[key] = sweep[key]
+        if "scenario" in kw:
+            try:
+                kw["scenario"] = normalize_scenario_spec(kw["scenario"], base_dir)
+            except ScenarioSpecError as exc:
+                raise SweepConfigError(f"sweep config: sweep.scenario: {exc}") from None
         for key, minimum in (("steps", 1), ("rollouts", 1), ("seed", 0)):
             if key in sweep:
                 kw[key] = _int(sweep[key], f"sweep.{key}", minimum=minimum)
@@ -407,9 +465,7 @@ class SweepConfig:
     # ------------------------------------------------------------------ expansion
     def configurations(self) -> list[Configuration]:
         """The grid, in a fixed order (``config_id`` is the position)."""
-        from ..systems import SCENARIOS
-
-        default = SCENARIOS[self.scenario]()
+        default = _build(_scenario_factory(self.scenario), "sweep.scenario")
         alpha_grid = self.alphas or (tuple(default.alphas or ()),)
         periods = self.T or (float(default.T or 0.0),)
         steps = self.steps if self.steps is not None else default.steps
@@ -426,9 +482,7 @@ class SweepConfig:
 
     def initial_states(self) -> NDArray[np.float64]:
         """``(n_initial_states, n_x)`` initial states (uniform: seeded; grid: cartesian)."""
-        from ..systems import SCENARIOS
-
-        x0 = SCENARIOS[self.scenario]().x0
+        x0 = _build(_scenario_factory(self.scenario), "sweep.scenario").x0
         n_x = x0.size
         if self.state_kind == "uniform":
             low = np.asarray(self.low if self.low is not None else x0, dtype=float)

@@ -150,10 +150,13 @@ def run_rollouts(
         One row (the keys of :data:`~delayshield.experiments.tables.ROW_FIELDS`) per rollout.
     """
     from ..simulate import simulate
-    from ..systems import SCENARIOS, horizon_cost
+    from ..systems import horizon_cost, resolve_scenario
     from .batch import batch_supported, simulate_batch
 
-    sc = SCENARIOS[config.scenario](T=config.T, alphas=config.alphas, mismatch=config.mismatch)
+    # a user's function may leave out a keyword the sweep does not vary (SweepConfig checks)
+    factory = resolve_scenario(config.scenario)
+    sc = factory(**factory.supported(T=config.T, alphas=config.alphas,
+                                     mismatch=config.mismatch))
     plant = sc.plant_system
     ctrl = build_controller(sc, config.mode, config.tau, margin=config.margin,
                             delay_gain=config.delay_gain)

@@ -1,7 +1,7 @@
 """Closed-loop runs with and without delay compensation.
 
 * :func:`run_scenario` / :func:`write_scenario_run`: a ready-made scenario of
-  :data:`delayshield.systems.SCENARIOS` (``delayshield run NAME``);
+  :data:`delayshield.systems.SCENARIOS` or your own (``delayshield run SCENARIO``);
 * :func:`reproduce` / :func:`write_reproduction`: the paper's Section 5 (Figs. 2-4), the
   unicycle with a computation delay (``delayshield reproduce``).
 
@@ -21,10 +21,9 @@ from typing import Any
 import numpy as np
 
 from .._tracing import as_nonnegative_int
-from ..errors import InvalidInputError
 from ..limits import check_size
 from ..simulate import Trajectory, simulate
-from ..systems import SCENARIOS, Scenario, unicycle
+from ..systems import Scenario, resolve_scenario, unicycle
 from .rollouts import build_controller
 
 __all__ = ["Reproduction", "ScenarioRun", "reproduce", "run_pair", "run_scenario",
@@ -132,7 +131,10 @@ def run_scenario(
     Parameters
     ----------
     name : str or Scenario
-        A key of :data:`delayshield.systems.SCENARIOS` or a scenario object.
+        A scenario spec (a key of :data:`delayshield.systems.SCENARIOS`,
+        ``"MODULE:FUNCTION"`` or ``"FILE.py:FUNCTION"``, see
+        :func:`~delayshield.systems.resolve_scenario`; the function is called without
+        arguments) or a scenario object.
     tau : int
         Computation delay (plant and controller).
     steps : int, optional
@@ -143,14 +145,15 @@ def run_scenario(
     Raises
     ------
     InvalidInputError
-        For an unknown scenario name or a bad ``tau``/``steps``.
+        For a bad ``tau``/``steps``, or a spec that cannot be resolved
+        (:class:`~delayshield.systems.ScenarioSpecError`, a subclass).
+    ScenarioFileNotFoundError
+        For a ``FILE.py:FUNCTION`` whose file does not exist.
     SizeLimitError
         For ``steps`` or ``tau`` above the limits of :mod:`delayshield.limits`.
     """
     if isinstance(name, str):
-        if name not in SCENARIOS:
-            raise InvalidInputError(f"unknown scenario {name!r}; choose from {sorted(SCENARIOS)}")
-        scenario = SCENARIOS[name]()
+        scenario = resolve_scenario(name)()
     else:
         scenario = name
     tau = as_nonnegative_int(tau, "tau")

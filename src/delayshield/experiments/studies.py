@@ -35,7 +35,8 @@ from .executors import output_lock
 from .sweep import run_sweep
 from .tables import markdown_table, strict_json
 
-__all__ = ["MARGIN_RULES", "MISMATCH_CASES", "STUDIES", "STUDY_OPTIONS", "StudyResult",
+__all__ = ["MARGIN_RULES", "MISMATCH_CASES", "SCENARIO_STUDIES", "STUDIES", "STUDY_OPTIONS",
+           "StudyResult",
            "case_margins", "feasible_region_fraction", "jitter_compute_time", "jitter_study",
            "mismatch_study", "on_arrival_rollout", "run_study", "worst_case_rollout"]
 
@@ -54,6 +55,22 @@ class StudyResult:
     name: str
     rows: list[dict[str, Any]]
     files: dict[str, Path]
+
+
+def _scenario_options(opts: dict[str, Any], steps: int) -> dict[str, Any]:
+    """The sweep keywords of a study's scenario: the unicycle of the paper (``steps`` and
+    its initial-state box), or ``opts["scenario"]`` with its own steps and the box
+    ``opts["low"]..opts["high"]`` (default: its ``x0``)."""
+    if opts.get("scenario") is None:
+        return {"scenario": "unicycle", "steps": steps, "low": tuple(_LOW),
+                "high": tuple(_HIGH)}
+    return {"scenario": opts["scenario"], "steps": None,
+            "low": tuple(opts["low"]) if opts.get("low") is not None else None,
+            "high": tuple(opts["high"]) if opts.get("high") is not None else None}
+
+
+def _title(cfg: SweepConfig) -> str:
+    return "" if cfg.scenario == "unicycle" else f" ({cfg.scenario.rsplit('/', 1)[-1]})"
 
 
 def _row(aggregate: dict[str, Any], **extra_params: Any) -> dict[str, Any]:
@@ -96,28 +113,37 @@ def delay_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyR
     """Unicycle, tau = 0..8: compensated, uncompensated, both augmented variants, no_shield."""
     from ..plotting import plot_safety_heatmap, save
 
-    cfg = SweepConfig(name="delay", scenario="unicycle", steps=600,
-                      rollouts=rollouts or 200, seed=0, low=tuple(_LOW), high=tuple(_HIGH),
-                      mode=DELAY_MODES, tau=tuple(opts.get("taus", DELAY_TAUS)))
+    cfg = SweepConfig(name="delay", rollouts=rollouts or 200, seed=0, mode=DELAY_MODES,
+                      tau=tuple(opts.get("taus", DELAY_TAUS)), **_scenario_options(opts, 600))
     res = _sweep(cfg, out, opts)
     rows = [_row(a) for a in res.aggregates]
+    tag = _title(cfg)
     figures = {
         "success": _curve(rows, "tau", "success_rate",
-            title="delay study: success rate (safe, completed, task met) vs tau",
+            title=f"delay study{tag}: success rate (safe, completed, task met) vs tau",
             path=out / "success_vs_tau.png"),
         "safety": _curve(rows, "tau", "safety_rate",
-            title="delay study: safety rate vs tau (includes runs that stop or never "
+            title=f"delay study{tag}: safety rate vs tau (includes runs that stop or never "
                   "reach the obstacle)",
             path=out / "safety_vs_tau.png"),
         "completion": _curve(rows, "tau", "completion_rate",
-            title="delay study: completion rate vs tau",
+            title=f"delay study{tag}: completion rate vs tau",
             path=out / "completion_vs_tau.png"),
-        "heatmap": save(plot_safety_heatmap(res.rows, tau=max(cfg.tau), axes=(1, 2),
-                                            labels=("y(0)", "theta(0)"), key="success",
-                                            title="delay study: success fraction over "
-                                                  f"x(0), tau={max(cfg.tau)}"),
-                        out / "success_heatmap.png"),
     }
+    axes: tuple[int, int] | None = (1, 2)
+    labels = ("y(0)", "theta(0)")
+    if cfg.scenario != "unicycle":  # the two widest sides of the initial-state box, if any
+        widths = (np.asarray(cfg.high, dtype=float) - np.asarray(cfg.low, dtype=float)
+                  if cfg.low is not None and cfg.high is not None else np.zeros(0))
+        wide = sorted(int(i) for i in np.argsort(-widths, kind="stable")[:2] if widths[i] > 0)
+        axes = (wide[0], wide[1]) if len(wide) == 2 else None
+        labels = (f"x{wide[0]}(0)", f"x{wide[1]}(0)") if axes is not None else labels
+    if axes is not None:
+        figures["heatmap"] = save(
+            plot_safety_heatmap(res.rows, tau=max(cfg.tau), axes=axes, labels=labels,
+                                key="success", title=f"delay study{tag}: success fraction "
+                                                     f"over x(0), tau={max(cfg.tau)}"),
+            out / "success_heatmap.png")
     return _finish("delay", rows, out, figures)
 
 
@@ -239,9 +265,8 @@ ROBUST_MARGIN = 0.005
 def robustness_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyResult:
     """Model mismatch in V, bounded disturbance, delay mismatch; with and without a margin."""
     n = rollouts or 100
-    common: dict[str, Any] = dict(scenario="unicycle", steps=600, rollouts=n, seed=2,
-                                  low=tuple(_LOW), high=tuple(_HIGH), mode=("compensated",),
-                                  tau=(1,), margin=(0.0, ROBUST_MARGIN))
+    common: dict[str, Any] = dict(rollouts=n, seed=2, mode=("compensated",), tau=(1,),
+                                  margin=(0.0, ROBUST_MARGIN), **_scenario_options(opts, 600))
     sweeps = {
         "mismatch": SweepConfig(name="robust-mismatch", mismatch=(0.8, 0.95, 1.0, 1.05, 1.2),
                                 **common),
@@ -256,7 +281,7 @@ def robustness_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> S
         part = [_row(a, factor=factor) for a in res.aggregates]
         rows.extend(part)
         figures[factor] = _curve(part, factor, "success_rate", group="margin",
-            title=f"robustness: success rate vs {factor} (tau=1)",
+            title=f"robustness{_title(cfg)}: success rate vs {factor} (tau=1)",
             path=out / f"success_vs_{factor}.png")
     return _finish("robustness", rows, out, figures)
 
@@ -293,10 +318,10 @@ def case_margins(name: str, taus: Sequence[int], samples: int = 3000,
     region.
     """
     from ..robust import estimate_model_error, robust_margin
-    from ..systems import SCENARIOS
+    from ..systems import resolve_scenario
 
     case = MISMATCH_CASES[name]
-    sc = SCENARIOS[name](mismatch=case["mismatch"])
+    sc = resolve_scenario(name)(mismatch=case["mismatch"])
     low, high = (np.array(v, dtype=float) for v in case["region"])
     if case["inputs"] is None:
         u_low, u_high = sc.system.lower_bounds, sc.system.upper_bounds
@@ -937,10 +962,18 @@ STUDIES: dict[str, Callable[[Path, int | None, dict[str, Any]], StudyResult]] = 
 }
 """The shipped studies by name (``delayshield study NAME``)."""
 
+SCENARIO_STUDIES = ("delay", "robustness")
+"""The studies that also run on another scenario: options ``scenario`` (a spec, see
+:func:`~delayshield.systems.resolve_scenario`; its own steps) and ``low``, ``high`` (the box
+of initial states, default the scenario's ``x0``). The others are built around the
+unicycle (``alphas``, ``jitter``) or their own cases (``mismatch``)."""
+
+_SCENARIO_OPTIONS = frozenset({"scenario", "low", "high"})
+
 STUDY_OPTIONS: dict[str, frozenset[str]] = {
-    "delay": frozenset({"taus"}),
+    "delay": frozenset({"taus"}) | _SCENARIO_OPTIONS,
     "alphas": frozenset({"gains", "delay_gains", "region_samples"}),
-    "robustness": frozenset(),
+    "robustness": _SCENARIO_OPTIONS,
     "mismatch": frozenset({"taus", "cases"}),
     "jitter": frozenset({"probabilities", "tail_indices", "speed_factors", "steps", "modes"}),
 }
@@ -973,7 +1006,8 @@ def run_study(
     workers, scheduler, resume, progress
         As for :func:`~delayshield.experiments.sweep.run_sweep`.
     **options
-        The study's own options (:data:`STUDY_OPTIONS`): ``taus`` for ``delay``; ``gains``,
+        The study's own options (:data:`STUDY_OPTIONS`): ``scenario``, ``low`` and ``high``
+        for the studies of :data:`SCENARIO_STUDIES`; ``taus`` for ``delay``; ``gains``,
         ``delay_gains`` (the tuning grid) and ``region_samples`` for ``alphas``; ``taus``
         and ``cases`` for ``mismatch``; ``probabilities``, ``tail_indices``,
         ``speed_factors``, ``steps`` and ``modes`` for ``jitter``.

@@ -5,10 +5,19 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from . import bicycle, cruise, double_integrator, pendulum, unicycle
+from ._resolve import (
+    ScenarioFactory,
+    ScenarioFileNotFoundError,
+    ScenarioSpecError,
+    normalize_scenario_spec,
+    resolve_scenario,
+)
 from ._scenario import Scenario, disc_barrier, horizon_cost
 
-__all__ = ["SCENARIOS", "Scenario", "bicycle", "cruise", "disc_barrier", "double_integrator",
-           "horizon_cost", "pendulum", "unicycle"]
+__all__ = ["SCENARIOS", "Scenario", "ScenarioFactory", "ScenarioFileNotFoundError",
+           "ScenarioSpecError", "bicycle", "cruise", "disc_barrier", "double_integrator",
+           "horizon_cost", "normalize_scenario_spec", "pendulum", "resolve_scenario",
+           "unicycle"]
 
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "unicycle": unicycle.make_scenario,
@@ -18,4 +27,5 @@ SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "pendulum": pendulum.make_scenario,
 }
 """Scenario factories by name (``delayshield run NAME``, sweeps); each takes
-``T``, ``alphas`` and ``mismatch`` (a plant-parameter factor) as keywords."""
+``T``, ``alphas`` and ``mismatch`` (a plant-parameter factor) as keywords. Commands also
+take your own ``MODULE:FUNCTION`` or ``FILE.py:FUNCTION`` (:func:`resolve_scenario`)."""
