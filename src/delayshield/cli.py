@@ -257,8 +257,9 @@ def _build_parser() -> argparse.ArgumentParser:
                     help=f"studies {', '.join(SCENARIO_STUDIES)} only: run on this scenario "
                          "instead of the unicycle: " + _scenario_help(list(SCENARIOS)))
     st.add_argument("--low", type=_vector, default=None, metavar="X,...",
-                    help="with --scenario: lower corner of the box the initial states are "
-                         "drawn from, uniformly (default: the scenario's x0)")
+                    help="with --scenario: lower corner (e.g. --low=-1,0) of the box the "
+                         "initial states are drawn from, uniformly (default: the scenario's "
+                         "x0)")
     st.add_argument("--high", type=_vector, default=None, metavar="X,...",
                     help="with --scenario: upper corner of that box (default: the "
                          "scenario's x0)")
@@ -287,9 +288,9 @@ def _add_check_parser(sub: Any, scenarios: list[str]) -> None:
     ck.add_argument("scenario", type=_scenario_spec, metavar="SCENARIO",
                     help=_scenario_help(scenarios))
     ck.add_argument("--low", type=_vector, default=None, metavar="X,...",
-                    help="lower corner of the sampled state box (default: the bounding box of "
-                         "a short shielded run of the scenario's nominal from x0, widened by "
-                         "10 %% of its width, at least 0.1, on each side)")
+                    help="lower corner of the sampled state box, e.g. --low=-1,0 (default: "
+                         "the bounding box of a short shielded run of the scenario's nominal "
+                         "from x0, widened by 10 %% of its width, at least 0.1, on each side)")
     ck.add_argument("--high", type=_vector, default=None, metavar="X,...",
                     help="upper corner of the sampled state box (default: as --low)")
     ck.add_argument("--input-low", type=_vector, default=None, metavar="U,...",

@@ -257,11 +257,12 @@ class ScenarioFactory:
         The user's function (or the registry factory).
     """
 
-    __slots__ = ("function", "spec")
+    __slots__ = ("_label", "function", "spec")
 
-    def __init__(self, spec: str, function: Callable[..., Any]) -> None:
+    def __init__(self, spec: str, function: Callable[..., Any], label: str | None = None) -> None:
         self.spec = spec
         self.function = function
+        self._label = label if label is not None else spec  # the spec as the user wrote it
 
     def __repr__(self) -> str:
         return f"ScenarioFactory({self.spec!r})"
@@ -292,26 +293,26 @@ class ScenarioFactory:
         if refused:
             accepted = _accepted(self.function) or frozenset()
             raise ScenarioSpecError(
-                f"scenario {self.spec!r}: the function {self._name()} does not accept the "
+                f"scenario {self._label!r}: the function {self._name()}() does not accept the "
                 f"keyword {refused[0]!r}, which this command sets (its parameters: "
                 f"{', '.join(sorted(accepted)) or 'none'}); add the parameter "
-                f"{refused[0]}=... to {self._name()}")
+                f"{refused[0]}=... to {self._name()}()")
         try:
             result = self.function(**kwargs)
         except Exception as exc:
             raise ScenarioSpecError(
-                f"scenario {self.spec!r}: {self._name()}("
+                f"scenario {self._label!r}: {self._name()}("
                 f"{', '.join(f'{k}={_short_repr(v, 30)}' for k, v in kwargs.items())}) raised "
                 f"{_user_traceback(exc, __file__)}") from exc
         if not isinstance(result, Scenario):
             raise ScenarioSpecError(
-                f"scenario {self.spec!r}: {self._name()} returned "
+                f"scenario {self._label!r}: {self._name()}() returned "
                 f"{type(result).__name__} ({_short_repr(result)}), not a "
                 "delayshield.systems.Scenario")
         return result
 
     def _name(self) -> str:
-        return f"{getattr(self.function, '__name__', 'function')}()"
+        return str(getattr(self.function, "__name__", "function"))
 
 
 def resolve_scenario(spec: str, *, base_dir: str | Path | None = None) -> ScenarioFactory:
@@ -369,4 +370,4 @@ def resolve_scenario(spec: str, *, base_dir: str | Path | None = None) -> Scenar
         raise ScenarioSpecError(
             f"scenario {spec!r}: {function!r} in {where} is a {type(value).__name__}, not a "
             "function returning a Scenario")
-    return ScenarioFactory(normal, value)
+    return ScenarioFactory(normal, value, label=spec.strip())
