@@ -963,7 +963,7 @@ STUDIES: dict[str, Callable[[Path, int | None, dict[str, Any]], StudyResult]] = 
 """The shipped studies by name (``delayshield study NAME``)."""
 
 SCENARIO_STUDIES = ("delay", "robustness")
-"""The studies that also run on another scenario: options ``scenario`` (a spec, see
+"""The studies that also run on another scenario, with the options ``scenario`` (a spec, see
 :func:`~delayshield.systems.resolve_scenario`; its own steps) and ``low``, ``high`` (the box
 of initial states, default the scenario's ``x0``). The others are built around the
 unicycle (``alphas``, ``jitter``) or their own cases (``mismatch``)."""

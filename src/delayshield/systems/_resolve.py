@@ -134,7 +134,7 @@ def normalize_scenario_spec(spec: str, base_dir: str | Path | None = None) -> st
     Raises
     ------
     ScenarioSpecError
-        As :func:`parse_scenario_spec`.
+        For an empty or malformed spec or an unknown registry name.
     """
     kind, target, function = parse_scenario_spec(spec)
     if kind != "file":
