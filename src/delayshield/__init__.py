@@ -24,7 +24,9 @@ from .errors import (
     TracingError,
     UnsafeInitialStateError,
 )
+from .identify import IdentifiedModel, identify
 from .shield import CompiledFilter, Shield, ShieldResult
+from .signals import ExogenousSignal
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
 
@@ -40,7 +42,9 @@ __all__ = [
     "Custom",
     "DelayShieldError",
     "DiscreteSystem",
+    "ExogenousSignal",
     "HighOrderCBF",
+    "IdentifiedModel",
     "InitialInputs",
     "InvalidInputError",
     "Linear",
@@ -64,6 +68,7 @@ __all__ = [
     "__version__",
     "augment",
     "check_class_k",
+    "identify",
     "in_induced_safe_set",
     "initial_inputs",
     "relative_degree",

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from . import bicycle, cruise, double_integrator, pendulum, unicycle
+from . import (
+    bicycle,
+    cruise,
+    cruise_braking,
+    double_integrator,
+    moving_obstacles,
+    pendulum,
+    unicycle,
+)
 from ._resolve import (
     ScenarioFactory,
     ScenarioFileNotFoundError,
@@ -15,9 +23,9 @@ from ._resolve import (
 from ._scenario import Scenario, disc_barrier, horizon_cost
 
 __all__ = ["SCENARIOS", "Scenario", "ScenarioFactory", "ScenarioFileNotFoundError",
-           "ScenarioSpecError", "bicycle", "cruise", "disc_barrier", "double_integrator",
-           "horizon_cost", "normalize_scenario_spec", "pendulum", "resolve_scenario",
-           "unicycle"]
+           "ScenarioSpecError", "bicycle", "cruise", "cruise_braking", "disc_barrier",
+           "double_integrator", "horizon_cost", "moving_obstacles", "normalize_scenario_spec",
+           "pendulum", "resolve_scenario", "unicycle"]
 
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "unicycle": unicycle.make_scenario,
@@ -25,6 +33,8 @@ SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "double_integrator": double_integrator.make_scenario,
     "cruise": cruise.make_scenario,
     "pendulum": pendulum.make_scenario,
+    "moving_obstacles": moving_obstacles.make_scenario,
+    "cruise_braking": cruise_braking.make_scenario,
 }
 """Scenario factories by name (``delayshield run NAME``, sweeps); each takes
 ``T``, ``alphas`` and ``mismatch`` (a plant-parameter factor) as keywords. Commands also
