@@ -5,18 +5,27 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from . import (
-           bicycle,
-           cruise,
-           cruise_braking,
-           double_integrator,
-           moving_obstacles,
-           pendulum,
-           unicycle,
+    bicycle,
+    cruise,
+    cruise_braking,
+    double_integrator,
+    moving_obstacles,
+    pendulum,
+    unicycle,
+)
+from ._resolve import (
+    ScenarioFactory,
+    ScenarioFileNotFoundError,
+    ScenarioSpecError,
+    normalize_scenario_spec,
+    resolve_scenario,
 )
 from ._scenario import Scenario, disc_barrier, horizon_cost
 
-__all__ = ["SCENARIOS", "Scenario", "bicycle", "cruise", "cruise_braking", "disc_barrier",
-           "double_integrator", "horizon_cost", "moving_obstacles", "pendulum", "unicycle"]
+__all__ = ["SCENARIOS", "Scenario", "ScenarioFactory", "ScenarioFileNotFoundError",
+           "ScenarioSpecError", "bicycle", "cruise", "cruise_braking", "disc_barrier",
+           "double_integrator", "horizon_cost", "moving_obstacles", "normalize_scenario_spec",
+           "pendulum", "resolve_scenario", "unicycle"]
 
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "unicycle": unicycle.make_scenario,
@@ -28,4 +37,5 @@ SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "cruise_braking": cruise_braking.make_scenario,
 }
 """Scenario factories by name (``delayshield run NAME``, sweeps); each takes
-``T``, ``alphas`` and ``mismatch`` (a plant-parameter factor) as keywords."""
+``T``, ``alphas`` and ``mismatch`` (a plant-parameter factor) as keywords. Commands also
+take your own ``MODULE:FUNCTION`` or ``FILE.py:FUNCTION`` (:func:`resolve_scenario`)."""
