@@ -48,9 +48,19 @@ TAU = 2
 KINDS = ("unshielded", "prediction", "shielded")
 
 
-def make_env(kind: str, penalty: float = 0.0) -> gym.Env:
+MAX_TURN_RATE = 5.0
+"""rad/s: a robot's turn-rate limit. The env's default, pi/T = 62.8 rad/s, rescaled to
+[-1, 1] makes PPO's initial exploration (std 1) spin the robot in place: it never reaches
+the disc, and no comparison is possible."""
+ALPHAS = (0.2, 0.2)
+"""With the turn rate bounded, the paper's 0.5 l leaves states near the disc without a
+permissive input (ShieldInfeasible); 0.2 l keeps every episode feasible."""
+
+
+def make_env(kind: str, penalty: float = 0.0, max_turn_rate: float = MAX_TURN_RATE) -> gym.Env:
     """The delayed env with float32 actions in [-1, 1], shielded or not."""
-    env = dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID, dtype=np.float32), TAU)
+    base = gym.make(dsg.ENV_ID, dtype=np.float32, max_turn_rate=max_turn_rate, alphas=ALPHAS)
+    env = dsg.DelayedActionWrapper(base, TAU)
     env = RescaleAction(env, np.float32(-1.0), np.float32(1.0))
     if kind == "prediction":
         return dsg.PredictionWrapper(env)
@@ -75,9 +85,10 @@ class Counter(BaseCallback):
         return True
 
 
-def evaluate(model: PPO, kind: str, episodes: int) -> tuple[int, int, float]:
+def evaluate(model: PPO, kind: str, episodes: int,
+             max_turn_rate: float = MAX_TURN_RATE) -> tuple[int, int, float]:
     """(violating steps, interventions, mean return) of the deterministic policy."""
-    env = make_env(kind)
+    env = make_env(kind, max_turn_rate=max_turn_rate)
     violations = interventions = 0
     returns = []
     for episode in range(episodes):
@@ -123,12 +134,16 @@ def main() -> None:
     parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
     parser.add_argument("--penalty", type=float, default=0.0,
                         help="intervention penalty of the shielded agent (indicator)")
+    parser.add_argument("--max-turn-rate", type=float, default=MAX_TURN_RATE,
+                        help="turn-rate bound of the env in rad/s (the action [-1, 1] maps "
+                             "onto it)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"stable-baselines3 {stable_baselines3.__version__}, torch {torch.__version__}, "
           f"PPO, {args.timesteps} timesteps, {args.n_envs} envs, tau = {TAU}, "
-          f"{args.episodes} evaluation episodes of 400 steps")
+          f"{args.episodes} evaluation episodes of 400 steps, |u| <= {args.max_turn_rate:g} "
+          f"rad/s, alphas {ALPHAS}")
     header = (f"{'agent':<11} {'vec env':<8} {'train viol.':>11} {'train interv.':>13} "
               f"{'eval viol.':>10} {'eval interv.':>12} {'mean return':>11} "
               f"{'wall s':>7} {'overhead us/step':>16}")
@@ -137,7 +152,7 @@ def main() -> None:
     overhead = {kind: overhead_us(kind) for kind in args.kinds}
     for kind in args.kinds:
         for vec in args.vec:
-            factory = functools.partial(make_env, kind, args.penalty)
+            factory = functools.partial(make_env, kind, args.penalty, args.max_turn_rate)
             vec_cls = DummyVecEnv if vec == "dummy" else SubprocVecEnv
             envs = make_vec_env(factory, n_envs=args.n_envs, seed=args.seed,
                                 vec_env_cls=vec_cls)
@@ -148,7 +163,7 @@ def main() -> None:
             model.learn(total_timesteps=args.timesteps, callback=counter)
             wall = time.perf_counter() - t0
             envs.close()
-            viol, interv, ret = evaluate(model, kind, args.episodes)
+            viol, interv, ret = evaluate(model, kind, args.episodes, args.max_turn_rate)
             print(f"{kind:<11} {vec:<8} {counter.violations:>11} {counter.interventions:>13} "
                   f"{viol:>10} {interv:>12} {ret:>11.2f} {wall:>7.1f} {overhead[kind]:>16.1f}",
                   flush=True)

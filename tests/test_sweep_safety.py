@@ -452,7 +452,8 @@ def test_missing_sweep_file_exits_4_as_the_help_says(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
     help_text = subprocess.run([sys.executable, "-m", "delayshield", "sweep", "--help"],
                                capture_output=True, text=True, check=True).stdout
-    assert "4 when CONFIG.toml cannot be read" in " ".join(help_text.split())
+    assert "4 when CONFIG.toml or its scenario file cannot be read" in " ".join(
+        help_text.split())
 
 
 def test_run_study_refuses_unknown_options(tmp_path):
