@@ -461,7 +461,7 @@ def test_run_study_refuses_unknown_options(tmp_path):
 
     with pytest.raises(InvalidInputError, match=r"does not know the option\(s\) tau_list"):
         run_study("delay", tmp_path, rollouts=1, workers=0, tau_list=(1,))
-    with pytest.raises(InvalidInputError, match=r"gains.*\(its options: none\)"):
+    with pytest.raises(InvalidInputError, match=r"gains.*\(its options: high, low, scenario\)"):
         run_study("robustness", tmp_path, gains=(0.5,))
     assert not (tmp_path / "study.json").exists()
 
