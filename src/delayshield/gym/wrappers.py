@@ -506,7 +506,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             return result.u.copy(), result
         amap = self._pending_map if pending else self.action_map
         space = self._pending_space if pending else self.env.action_space
-        assert amap is not None
+        assert amap is not None and isinstance(space, spaces.Box) and space.dtype is not None
         dtype = space.dtype
         if action is not None and not result.modified:
             cand = np.asarray(action).astype(dtype).reshape(space.shape)
@@ -638,7 +638,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         if self.penalty is not None:
             cost = self.penalty(result.u, u_h, bool(result.modified))
             info["intervention_penalty"] = cost
-            reward = reward - cost
+            reward = float(reward) - cost
         if self._discrete:
             info["action"] = env_action
         if self.delay > 0:
@@ -767,6 +767,7 @@ class PredictionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructor
         obs, info = self.env.reset(seed=seed, options=options)
         x0 = _true_state(obs, info, self._to_state, self.system.n_x)
         if self.delay > 0:
+            assert self._layer is not None
             self.predictor.reset([self._input(a, self._pending_map)
                                   for a in self._layer.pending_actions])
         x_pred = self.predictor.predict(x0)
