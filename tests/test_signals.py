@@ -369,3 +369,60 @@ def test_a_signal_system_its_barriers_and_shield_pickle():
             a, b = shield.filter(x, u, p=p), other.filter(x, u, p=p)
             assert a.u.tolist() == b.u.tolist() and a.psi == b.psi
     np.testing.assert_array_equal(back.system.step(x, [1.0], p=p), sc.system.step(x, [1.0], p=p))
+
+
+class _CrossingEnv:
+    """A plain Gymnasium env a user might have: the unicycle among crossing obstacles, the
+    observation [x, y, theta, obstacle centres and velocities] (no delayshield inside)."""
+
+    def __new__(cls):
+        gym = pytest.importorskip("gymnasium")
+
+        class CrossingEnv(gym.Env):
+            metadata: dict = {"render_modes": []}  # noqa: RUF012
+
+            def __init__(self):
+                self.sc = SCENARIOS["moving_obstacles"](n_obstacles=3)
+                n = self.sc.system.n_x
+                self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n,), np.float64)
+                self.action_space = gym.spaces.Box(-60.0, 60.0, (1,), np.float64)
+
+            def reset(self, *, seed=None, options=None):
+                super().reset(seed=seed)
+                self.z = self.sc.x0.copy()
+                self.z[1] += self.np_random.uniform(-0.2, 0.2)
+                return self.z.copy(), {}
+
+            def step(self, action):
+                self.z = self.sc.system.step(self.z, np.asarray(action, dtype=float))
+                h = min(b.h(self.z) for b in self.sc.barriers)
+                return self.z.copy(), 1.0 - min(abs(self.z[1]), 1.0), False, False, {
+                    "cost": float(h < 0)}
+
+        return CrossingEnv()
+
+
+def test_a_users_gymnasium_env_with_moving_obstacles_is_shielded_through_the_signal():
+    """The practitioner's complaint (highway-env): obstacles could not enter a barrier. With
+    the signal in the model, ShieldWrapper(DelayedActionWrapper(env)) shields them."""
+    dsg = pytest.importorskip("delayshield.gym")
+    counts = {}
+    for shielded in (False, True):
+        env = _CrossingEnv()
+        sc = env.sc
+        wrapped = dsg.DelayedActionWrapper(env, 2)
+        if shielded:  # the model with the env's action bounds
+            model = moving_obstacles.make_system(3, max_turn_rate=60.0)
+            wrapped = dsg.ShieldWrapper(wrapped, moving_obstacles.make_barriers(model),
+                                        delay=2, system=model)
+        obs, _ = wrapped.reset(seed=0)
+        violations = 0
+        for _ in range(sc.steps):
+            obs, _, _, _, info = wrapped.step(np.clip(sc.nominal(obs), -60.0, 60.0))
+            violations += info["cost"] > 0
+            if shielded:
+                assert info["certified"]
+        counts[shielded] = violations
+        if shielded:
+            assert info["episode_violations"] == 0 and info["episode_interventions"] > 10
+    assert counts[False] > 10 and counts[True] == 0

@@ -74,14 +74,17 @@ def make_signal(n_obstacles: int = N_OBSTACLES, T: float = T) -> ExogenousSignal
                                    for i in range(int(n_obstacles))], name="obstacles")
 
 
-def make_system(n_obstacles: int = N_OBSTACLES, T: float = T, V: float = 1.0) -> DiscreteSystem:
-    """The unicycle of eq. 22 with the obstacles' signal (``3 + 4 n`` states)."""
+def make_system(n_obstacles: int = N_OBSTACLES, T: float = T, V: float = 1.0,
+                max_turn_rate: float | None = None) -> DiscreteSystem:
+    """The unicycle of eq. 22 with the obstacles' signal (``3 + 4 n`` states); the turn
+    rate is unbounded unless ``max_turn_rate`` is given."""
 
     def f(s: Any, u: Any) -> Any:
         return [s[0] + T * V * np.cos(s[2]), s[1] + T * V * np.sin(s[2]), s[2] + T * u[0]]
 
+    bounds = None if max_turn_rate is None else (-max_turn_rate, max_turn_rate)
     return DiscreteSystem.with_signal(
-        f, 3, 1, make_signal(n_obstacles, T),
+        f, 3, 1, make_signal(n_obstacles, T), input_bounds=bounds,
         name=f"unicycle(T={T:g}, V={V:g}) + {int(n_obstacles)} moving obstacles")
 
 
