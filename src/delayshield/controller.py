@@ -304,6 +304,37 @@ class ShieldedController:
         self._fast: Callable[[Any], ControlStep] | None = None
         self._bind_buffers()
 
+    # ------------------------------------------------------------------ pickling
+    _NATIVE = ("compiled", "compiled_filter", "_fast", "_buf", "_ptr_buf")
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Everything but the native library and its pointers (never pickled).
+
+        The nominal controller must be picklable (a module-level function, not a lambda).
+        """
+        state = self.__dict__.copy()
+        for key in self._NATIVE:
+            state.pop(key, None)
+        state["_rebuild_native"] = self.compiled is not None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore, then load the compiled step again through the verified cache.
+
+        The predictor's buffer (the inputs in flight) comes back with the state, so a
+        controller pickled mid-run continues where it was.
+        """
+        rebuild = state.pop("_rebuild_native", False)
+        self.__dict__.update(state)
+        self.compiled = self.compiled_filter = None
+        self._fast = None
+        if rebuild:
+            self.compiled = self._build_native(required=True)
+            self.compiled_filter = self.filter_shield.compiled_from(self.compiled)
+        self._bind_buffers()
+        if self._ready and self._fused and self.compiled is not None:
+            self._fast = self._make_fast_step()
+
     # ------------------------------------------------------------------ set-up
     @property
     def horizon(self) -> int:
