@@ -329,8 +329,10 @@ class ShieldedController:
         self.compiled = self.compiled_filter = None
         self._fast = None
         if rebuild:
-            self.compiled = self._build_native(required=True)
-            self.compiled_filter = self.filter_shield.compiled_from(self.compiled)
+            call = self._build_native(required=True)
+            assert call is not None  # required=True raises instead
+            self.compiled = call
+            self.compiled_filter = self.filter_shield.compiled_from(call)
         self._bind_buffers()
         if self._ready and self._fused and self.compiled is not None:
             self._fast = self._make_fast_step()
