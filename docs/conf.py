@@ -66,6 +66,10 @@ html_theme_options = {
     "sidebar_width": "240px",
 }
 html_static_path: list[str] = []
+# MathJax's licence and notice, copied to the root of the HTML build (the bundled MathJax
+# is redistributed with the pages; the wheel of sphinx-mathjax-offline carries no licence).
+_EXTRA = Path(__file__).resolve().parent / "_extra"
+html_extra_path: list[str] = [str(_EXTRA)] if _EXTRA.is_dir() else []
 
 # -- math, offline -------------------------------------------------------------------------
 # The pages must render their math without a network (a laptop on a train, an air-gapped

@@ -190,3 +190,12 @@ def test_tutorial_gym_runs_and_prints_what_the_page_says(capsys):
     page = (DOCS / "tutorial_gym.rst").read_text()
     for line in out.strip().splitlines():
         assert line.strip() in page, line
+
+
+def test_the_bundled_mathjax_ships_with_its_licence():
+    """MathJax (Apache-2.0) is redistributed in the HTML: its licence and a notice are
+    copied to the build's root (html_extra_path)."""
+    licence = (DOCS / "_extra" / "MATHJAX-LICENSE.txt").read_text()
+    assert "Apache License" in licence and "Version 2.0, January 2004" in licence
+    assert "MathJax Consortium" in (DOCS / "_extra" / "MATHJAX-NOTICE.txt").read_text()
+    assert "html_extra_path" in (DOCS / "conf.py").read_text()
