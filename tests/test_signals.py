@@ -22,6 +22,7 @@ from delayshield import (
     InvalidInputError,
     SafeController,
     Shield,
+    ShieldInfeasible,
     TracingError,
     native,
     simulate,
@@ -426,3 +427,31 @@ def test_a_users_gymnasium_env_with_moving_obstacles_is_shielded_through_the_sig
         if shielded:
             assert info["episode_violations"] == 0 and info["episode_interventions"] > 10
     assert counts[False] > 10 and counts[True] == 0
+
+
+def test_a_robust_margin_for_the_signal_error_is_safe_but_worse_than_a_worst_case_predictor():
+    """The constant-velocity lead with the robust margin of its one-step error (the lead
+    brakes at up to 4 m/s^2: w = (0, 0, 2 T^2, 4 T) on z = [v, D, s_l, v_l], scaled norm):
+    safe at tau = 1 (delta 0.082) and 3 (1.98, far from the limit), infeasible from the
+    start at tau = 8; the worst-case predictor is safe at every tau with a small gap."""
+    from delayshield.robust import robust_margin
+
+    sc = cruise_braking.make_scenario(predictor="constant_velocity")
+    T = cruise_braking.T
+    w = np.array([0.0, 0.0, 0.5 * cruise_braking.LEAD_BRAKE * T ** 2,
+                  cruise_braking.LEAD_BRAKE * T])
+    region = ([0.0, 0.0, 0.0, 0.0], [25.0, 80.0, 400.0, 15.0])
+    results = {}
+    for tau in (1, 3, 8):
+        m = robust_margin(sc.system, sc.barriers[0], w, tau, region, scale=np.maximum(w, 0.01))
+        ctrl = SafeController(sc.system, sc.barriers, sc.nominal, delay=tau,
+                              shield=Shield(sc.barriers, margin=m.delta), backend="python")
+        try:
+            tr = simulate(sc.plant_system, ctrl, sc.x0, sc.steps, tau)
+            results[tau] = (m.delta, tr.min_h)
+        except ShieldInfeasible:
+            results[tau] = (m.delta, None)
+    assert results[1][0] == pytest.approx(0.0821, abs=1e-3) and results[1][1] > 0.2
+    assert results[3][0] == pytest.approx(1.983, abs=1e-2) and results[3][1] > 9.0
+    assert results[8][1] is None  # Step 2 finds no input with psi_1 >= delta
+
