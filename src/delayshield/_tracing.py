@@ -44,6 +44,7 @@ __all__ = [
     "format_bytes",
     "numpy_mode",
     "takes_positional",
+    "to_sx",
     "trace",
 ]
 
@@ -65,7 +66,7 @@ def numpy_mode(mode: int) -> Iterator[None]:
         options.setNumpyMode(previous)
 
 
-def _to_sx(value: Any) -> ca.SX:
+def to_sx(value: Any) -> ca.SX:
     """Convert whatever a traced user function returned into a column ``SX``."""
     array_interface = getattr(ca, "ArrayInterface", None)
     if array_interface is not None and isinstance(value, array_interface):
@@ -83,11 +84,11 @@ def _to_sx(value: Any) -> ca.SX:
     if isinstance(value, np.ndarray):
         if value.dtype != object:
             return ca.SX(ca.DM(np.asarray(value, dtype=float).reshape(-1, 1)))
-        return _to_sx(list(value.ravel()))
+        return to_sx(list(value.ravel()))
     if isinstance(value, (list, tuple)):
         if not value:
             return ca.SX(0, 1)
-        return ca.vertcat(*[_to_sx(v) for v in value])
+        return ca.vertcat(*[to_sx(v) for v in value])
     raise TracingError(
         f"cannot convert a value of type {type(value).__name__} to a CasADi expression"
     )
@@ -133,7 +134,7 @@ def trace(
         args = [_wrap_argument(s) if wrap else s for s in symbols]
         try:
             with numpy_mode(mode):
-                out = _to_sx(fn(*args))
+                out = to_sx(fn(*args))
             break
         except _ReturnedMX as exc:
             raise _free_symbol_error(what, _mx_names(exc.value)) from None

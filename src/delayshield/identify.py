@@ -35,7 +35,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from ._tracing import _to_sx, as_nonnegative_int, trace
+from ._tracing import as_nonnegative_int, to_sx, trace
 from .barrier import HighOrderCBF
 from .errors import InvalidInputError, TracingError
 from .robust import (
@@ -45,7 +45,7 @@ from .robust import (
     estimate_model_error,
     robust_margin,
 )
-from .system import BoundsLike, DiscreteSystem, _validate_dimensions
+from .system import BoundsLike, DiscreteSystem, validate_dimensions
 
 __all__ = [
     "FitStatistics",
@@ -489,7 +489,7 @@ def _trace_any_size(fn: Callable[..., Any], x: ca.SX, u: ca.SX, what: str) -> ca
     def probe(*args: Any) -> Any:
         out = fn(*args)
         try:
-            sizes.append(int(_to_sx(out).numel()))
+            sizes.append(int(to_sx(out).numel()))
         except Exception:  # an exotic return value: trace() reports it
             pass
         return out
@@ -673,11 +673,11 @@ def identify(
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
         raise InvalidInputError(f"seed must be an integer, got {seed!r}")
     if n_x is not None or n_u is not None:
-        checked = _validate_dimensions(1 if n_x is None else n_x, 1 if n_u is None else n_u)
+        checked = validate_dimensions(1 if n_x is None else n_x, 1 if n_u is None else n_u)
         n_x = None if n_x is None else checked[0]
         n_u = None if n_u is None else checked[1]
     xs, us, xn = _as_transitions(transitions, n_x, n_u, "transitions")
-    nx, nu = _validate_dimensions(xs.shape[1], us.shape[1])
+    nx, nu = validate_dimensions(xs.shape[1], us.shape[1])
     if isinstance(validation, numbers.Real) and not isinstance(validation, bool):
         fraction = _fraction(validation, "validation")
         perm = np.random.default_rng(seed).permutation(xs.shape[0])

@@ -38,7 +38,7 @@ def _input_dim_cost(n_u: int) -> str:
             f"{format_bytes(8.0 * n_u * n_u)} and {n_u}-dimensional searches per step")
 
 
-def _validate_dimensions(n_x: Any, n_u: Any) -> tuple[int, int]:
+def validate_dimensions(n_x: Any, n_u: Any) -> tuple[int, int]:
     """``(n_x, n_u)`` validated as positive integers within the documented size limits.
 
     Checked before anything is traced or allocated: ``state_dim`` and ``input_dim`` of
@@ -184,7 +184,7 @@ class DiscreteSystem(SymbolicState):
         input_bounds: BoundsLike | None = None,
         name: str | None = None,
     ) -> None:
-        self.n_x, self.n_u = _validate_dimensions(n_x, n_u)
+        self.n_x, self.n_u = validate_dimensions(n_x, n_u)
         self.name = name or "system"
         self.lower_bounds, self.upper_bounds = _parse_bounds(input_bounds, self.n_u)
         self.x_sym = ca.SX.sym("x", self.n_x)
@@ -266,7 +266,7 @@ class DiscreteSystem(SymbolicState):
         if not isinstance(signal, ExogenousSignal):
             raise InvalidInputError(
                 f"signal must be an ExogenousSignal, got {type(signal).__name__}")
-        n_x, n_u = _validate_dimensions(n_x, n_u)
+        n_x, n_u = validate_dimensions(n_x, n_u)
         n_p = signal.n_p
         z = ca.SX.sym("z", n_x + n_p)
         u = ca.SX.sym("u", n_u)
@@ -385,7 +385,7 @@ class DiscreteSystem(SymbolicState):
         ):
             raise InvalidInputError(f"dt must be a positive finite number, got {dt!r}")
         steps = as_nonnegative_int(substeps, "substeps", allow_zero=False)
-        n_x, n_u = _validate_dimensions(n_x, n_u)
+        n_x, n_u = validate_dimensions(n_x, n_u)
         x = ca.SX.sym("x", n_x)
         u = ca.SX.sym("u", n_u)
         held = u  # what is held over the period: the input, and the signal if any
