@@ -8,6 +8,7 @@ closed forms (the paper's eq. 23-24 for a parked obstacle, the relative-coordina
 
 from __future__ import annotations
 
+import functools
 import pickle
 
 import numpy as np
@@ -129,8 +130,7 @@ def test_a_parked_obstacle_reproduces_the_papers_closed_forms():
        st.lists(st.floats(-1, 1), min_size=2, max_size=2))
 def test_psi1_of_a_moving_obstacle_is_the_relative_closed_form(s, c, v):
     """psi_1 = a1 w + (w' - w) with w = |q - c|^2 - R^2 and q', c' one step ahead."""
-    sys = _unicycle_with_obstacles(1)
-    cbf = _moving_barrier(sys)
+    cbf = _moving_barrier()
     q = np.array(s[:2])
     c, v = np.array(c), np.array(v)
     w = np.sum((q - c) ** 2) - 0.25
@@ -139,14 +139,10 @@ def test_psi1_of_a_moving_obstacle_is_the_relative_closed_form(s, c, v):
     assert cbf.psi(1, s, p=[*c, *v]) == pytest.approx(0.5 * w + w1 - w, abs=1e-10)
 
 
-_BARRIERS: dict[int, HighOrderCBF] = {}
-
-
-def _moving_barrier(sys: DiscreteSystem) -> HighOrderCBF:
-    if id(sys) not in _BARRIERS:
-        _BARRIERS.clear()
-        _BARRIERS[id(sys)] = moving_obstacles.make_barriers(sys)[0]
-    return _BARRIERS[id(sys)]
+@functools.cache
+def _moving_barrier() -> HighOrderCBF:
+    """One obstacle's barrier (R = 0.5), built once for the property test's examples."""
+    return moving_obstacles.make_barriers(_unicycle_with_obstacles(1))[0]
 
 
 def test_h_of_z_and_h_of_x_p_agree():

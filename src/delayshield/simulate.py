@@ -316,9 +316,10 @@ def simulate(
         raise InvalidInputError(
             f"on_unsafe_start must be 'raise' or 'stop', got {on_unsafe_start!r}")
     true_signal = _signal_source(system, signal, steps)
-    if true_signal is not None:
-        x = system.join_signal(x0, true_signal(0)) if np.size(x0) == system.n_plant else (
-            system.join_signal(as_vector(x0, n_x, "x0")[: system.n_plant], true_signal(0)))
+    if true_signal is not None:  # x0: the plant state, or a full state whose signal is replaced
+        plant_x0 = x0 if np.size(x0) == system.n_plant else as_vector(x0, n_x, "x0")[
+            : system.n_plant]
+        x = system.join_signal(plant_x0, true_signal(0))
     else:
         x = as_vector(x0, n_x, "x0")
     safety_value = getattr(controller, "safety_value", None)
