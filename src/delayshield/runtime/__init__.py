@@ -10,10 +10,11 @@ and on a :class:`RealClock`. See the docs page "Running for real".
 from .actuator import ActuatorBuffer, Release
 from .clock import Clock, RealClock, VirtualClock
 from .core import RUNTIME_MODES, Runtime, RuntimeConfig
+from .fast import Commit, FastStage, PaperStage, Proposal
 from .latency import LatencyProfile, measure_latency, suggest_delay
 from .plant import GymPlant, Plant, SimulatedPlant
 from .stages import EXECUTORS, NominalOutcome
-from .telemetry import Telemetry
+from .telemetry import ComputationRecord, StepRecord, Telemetry, TelemetryRecorder
 from .timing import (
     ComputeTime,
     Fixed,
@@ -30,7 +31,10 @@ __all__ = [
     "RUNTIME_MODES",
     "ActuatorBuffer",
     "Clock",
+    "Commit",
+    "ComputationRecord",
     "ComputeTime",
+    "FastStage",
     "Fixed",
     "GymPlant",
     "LatencyProfile",
@@ -38,14 +42,18 @@ __all__ = [
     "Never",
     "NominalOutcome",
     "Overrunning",
+    "PaperStage",
     "Pareto",
     "Plant",
+    "Proposal",
     "RealClock",
     "Release",
     "Runtime",
     "RuntimeConfig",
     "SimulatedPlant",
+    "StepRecord",
     "Telemetry",
+    "TelemetryRecorder",
     "Uniform",
     "VirtualClock",
     "measure_latency",

@@ -38,19 +38,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._fast import FastFunction
-from .._tracing import as_nominal_output, as_vector
+from .._tracing import as_vector
 from ..barrier import HighOrderCBF, min_h_function
-from ..controller import initial_inputs
-from ..delay import Predictor
 from ..errors import InvalidInputError, ShieldInfeasible
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
-from .actuator import ActuatorBuffer
 from .clock import Clock, RealClock, VirtualClock
+from .fast import Commit, FastStage, PaperStage
 from .plant import Plant
-from .stages import EXECUTORS, make_stage, validated_plan
-from .telemetry import Telemetry
+from .stages import EXECUTORS, NominalOutcome, make_stage
+from .telemetry import StepRecord, Telemetry, TelemetryRecorder
 from .timing import ComputeTime, Never
 
 __all__ = ["RUNTIME_MODES", "Runtime", "RuntimeConfig"]
@@ -241,8 +239,6 @@ class Runtime:
                 f"{'virtual' if clock.virtual else 'real'} clock")
         self.clock = clock
         self._h = FastFunction(min_h_function(self.barriers))
-        # eq. 18 over the shield's delay; its inputs column-major (n_u, tau_s), slot order
-        self._predict = FastFunction(Predictor(system, config.tau_s).function)
         self._f = FastFunction(system.function)
 
     # -- helpers ------------------------------------------------------------------------
@@ -252,31 +248,76 @@ class Runtime:
     def _step_model(self, x: FloatArray, u: FloatArray) -> FloatArray:
         return self._f(x, u)[0].copy()
 
-    def _validated_nominal(self, fn: Callable[[FloatArray], Any], x: FloatArray,
-                           name: str) -> FloatArray:
-        return as_nominal_output(fn(x.copy()), self.system.n_u, name, state=x)
+    def make_fast_stage(self, *, clock: Clock | None = None,
+                        rng: np.random.Generator | None = None) -> FastStage:
+        """The fast stage this runtime drives, for a driver of your own (a ROS timer).
 
-    def _chain(self, x_pred: FloatArray, result: ShieldResult) -> list[tuple[FloatArray, bool]]:
-        """Certified backups for the slots after the commit (Step 2's chain)."""
-        out: list[tuple[FloatArray, bool]] = []
-        x, u = x_pred, result.u
-        for _ in range(self.config.backup_chain):
-            x = self._step_model(x, u)
-            try:
-                uh = (self._validated_nominal(self.fallback, x, "fallback(x)")
-                      if self.fallback is not None else u)
-                res = self.filter(x, uh)
-            except ShieldInfeasible:
-                break
-            if not res.certified:
-                break
-            u = res.u
-            out.append((u, True))
-        return out
+        A :class:`~delayshield.runtime.fast.PaperStage` in paper mode, else a
+        :class:`~delayshield.runtime.fast.FastStage`, configured from :attr:`config`
+        (delay, backup chain, fast compute time), the shield and the fallback.
+
+        Parameters
+        ----------
+        clock : Clock, optional
+            Default: the runtime's clock.
+        rng : numpy.random.Generator, optional
+            Draws the simulated compute times (default: seeded with ``config.seed``).
+        """
+        cfg = self.config
+        common: dict[str, Any] = dict(
+            period=float(cfg.period), shield_delay=cfg.tau_s, backup_chain=cfg.backup_chain,
+            fallback=self.fallback, barriers=self.barriers,
+            clock=clock if clock is not None else self.clock,
+            compute_time=cfg.fast_compute_time,
+            rng=rng if rng is not None else np.random.default_rng(cfg.seed))
+        shield: Shield | CompiledFilter = (self.compiled if self.compiled is not None
+                                           else self.shield)
+        if cfg.mode == "paper":
+            return PaperStage(self.system, shield, nominal=self.nominal,
+                              nominal_compute_time=cfg.nominal_compute_time, **common)
+        return FastStage(self.system, shield, **common)
+
+    def _collect(self, outcomes: list[NominalOutcome], stage: FastStage,
+                 recorder: TelemetryRecorder, k: int) -> None:
+        """Hand the proposals that finished by instant ``k`` to the fast stage."""
+        tau_s = self.config.tau_s
+        for o in outcomes:
+            if o.plan is None:
+                recorder.finished(o, "failed")
+                continue
+            recorder.finished(o, "on_time" if o.slot - tau_s >= k else "late")
+            stage.offer(o.slot, o.plan, start=o.start_instant)
+
+    def _target_state(self, stage: FastStage, commit: Commit, target: int,
+                      given: dict[int, FloatArray]) -> FloatArray:
+        """The state predicted for slot ``target`` from the commit of slot ``j``.
+
+        Slot ``j`` is committed. Later slots: a proposal already received; else the fast
+        backup policy's guess of the in-flight computation for the slot (at the state that
+        computation was given) or, with none in flight, at the predicted state; else what
+        the buffer holds.
+        """
+        j = commit.slot
+        z = commit.x_predicted
+        for s in range(j, target):
+            got = stage.proposal_for(s) if s > j else None
+            if got is not None:
+                u_s = got.u
+            elif s > j and self.fallback is not None:
+                u_s = stage.fallback_input(given.get(s, z))
+            else:
+                u_s = stage.planned(s)
+            z = self._step_model(z, u_s)
+        return z
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, plant: Plant, steps: int, *, progress: bool = False) -> Telemetry:
         """Run ``steps`` sampling instants on ``plant`` (stops early when ``plant.done``).
+
+        At each instant the driver sleeps to ``t0 + k T``, reads ``x(k)``, releases slot
+        ``k`` to the plant, hands the slow stage's finished proposals to the fast stage,
+        steps the fast stage (:meth:`FastStage.step`) and starts a nominal computation
+        when a worker is free.
 
         Returns
         -------
@@ -296,235 +337,71 @@ class Runtime:
         cfg = self.config
         system, clock = self.system, self.clock
         n_x, n_u = system.n_x, system.n_u
-        T, tau_s, tau_h, L = float(cfg.period), cfg.tau_s, cfg.tau_h, cfg.backup_chain
+        T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h
         paper = cfg.mode == "paper"
         rng = np.random.default_rng(cfg.seed)
         x0 = as_vector(plant.read_state(), n_x, "plant state x(0)")
 
+        stage = self.make_fast_stage(rng=rng)
         # Step 2: chained-permissive inputs for slots 0 .. tau_s - 1 and their backups
-        init_nominal = self.fallback if self.fallback is not None else self.nominal
-        def first_input(x: FloatArray) -> FloatArray:
-            plan, err = validated_plan(init_nominal(x.copy()), n_u, x)
-            if plan is None:
-                raise InvalidInputError(f"Step 2: the nominal's output at {x.tolist()}: {err}")
-            return plan[0]
-
-        init = initial_inputs(
-            system, self.barriers, self.filter, first_input, x0, tau_s + L,
-            allow_uncertified=self.shield.on_infeasible == "best_effort")
-        buffer = ActuatorBuffer(n_u)
-        buffer.load_initial(init.inputs[:tau_s], certified=init.certified,
-                            backups=[(init.inputs[i], init.results[i].certified)
-                                     for i in range(tau_s, tau_s + L)])
-        last_proposal: FloatArray = init.results[tau_s - 1].u_nominal.copy()
-        last_age_start = -1
-
-        stage = None if paper else make_stage(
+        stage.reset(x0, nominal=self.fallback if self.fallback is not None else self.nominal)
+        slow = None if paper else make_stage(
             cfg.executor, self.nominal, n_u, workers=cfg.workers,
             compute_time=cfg.nominal_compute_time, rng=rng)
-        inline_rng = rng
-
-        # recorders
-        lateness = np.zeros(steps)
-        states = np.zeros((steps + 1, n_x))
-        applied = np.zeros((steps, n_u))
-        applied_source = np.empty(steps, dtype=object)
-        applied_certified = np.zeros(steps, dtype=bool)
-        x_pred = np.zeros((steps, n_x))
-        prop_source = np.empty(steps, dtype=object)
-        prop_age = np.full(steps, -1, dtype=np.int64)
-        u_nom = np.zeros((steps, n_u))
-        u_com = np.zeros((steps, n_u))
-        active = np.zeros(steps, dtype=bool)
-        certified = np.zeros(steps, dtype=bool)
-        psi = np.zeros(steps)
-        fast_latency = np.zeros(steps)
-        fast_duration = np.zeros(steps)
-        chain_latency = np.zeros(steps)
-        overrun = np.zeros(steps, dtype=bool)
-        comps: dict[int, list[Any]] = {}  # start_instant -> [slot, started, finished, status]
-        errors: list[str] = []
-        # slot -> (start instant, input, index in its plan) of the freshest arrived proposal
-        received: dict[int, tuple[int, FloatArray, int]] = {}
+        recorder = TelemetryRecorder(
+            n_x, n_u, period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode,
+            executor=cfg.executor, clock="virtual" if clock.virtual else "real",
+            backup_chain=cfg.backup_chain, margin=float(self.shield.margin))
         given: dict[int, FloatArray] = {}  # slot -> state given to its latest computation
 
         bar = None
         if progress:
             from tqdm.auto import tqdm
             bar = tqdm(total=steps, desc=f"runtime ({cfg.mode})", unit="step")
-        n = steps
-        t0 = clock.now()
+        t0 = recorder.t0 = stage.start()
         perf = time.perf_counter
-        plan = np.zeros(n_u * tau_s)  # slots k .. k + tau_s - 1, column-major (n_u, tau_s)
-        predict = self._predict
         stop_reason = "completed"
         infeasible: ShieldInfeasible | None = None
-        k = 0
+        x = x0
         try:
             for k in range(steps):
                 t_k = t0 + k * T
                 clock.sleep_until(t_k)
                 now = clock.now()
-                lateness[k] = now - t_k
                 x = as_vector(plant.read_state(), n_x, f"plant state x({k})")
-                states[k] = x
-                rel = buffer.release(k)
+                rel = stage.release(k)
                 plant.apply(rel.u)
-                applied[k] = rel.u
-                applied_source[k] = rel.source
-                applied_certified[k] = rel.certified
-
-                # proposals that finished by now
                 f0 = perf()
-                if stage is not None:
-                    for o in stage.poll(now):
-                        rec = comps[o.start_instant]
-                        rec[2] = o.finished
-                        if o.plan is None:
-                            rec[3] = "failed"
-                            if len(errors) < 10:
-                                errors.append(f"instant {o.start_instant}: {o.error}")
-                            continue
-                        rec[3] = "on_time" if o.slot - tau_s >= k else "late"
-                        if o.start_instant > last_age_start:
-                            last_proposal, last_age_start = o.plan[0], o.start_instant
-                        for i in range(o.plan.shape[0]):
-                            s_i = o.slot + i
-                            if s_i < k + tau_s:
-                                continue  # that slot's fast stage has run
-                            old = received.get(s_i)
-                            if old is None or o.start_instant > old[0]:
-                                received[s_i] = (o.start_instant, o.plan[i], i)
-
-                # fast stage
-                j = k + tau_s
-                plan[:n_u] = rel.u
-                for i in range(1, tau_s):
-                    plan[i * n_u:(i + 1) * n_u] = buffer.planned(k + i)
-                xh = predict(x, plan)[0].copy()
-                extra = 0.0
-                prop = received.pop(j, None)
-                if paper:
-                    n0 = perf()
-                    try:
-                        plan_k, err = validated_plan(self.nominal(xh.copy()), n_u, xh)
-                        if plan_k is None:
-                            raise InvalidInputError(err)
-                        uh = plan_k[0]
-                        src = "inline"
-                        age = 0
-                    except Exception as exc:
-                        if len(errors) < 10:
-                            errors.append(f"instant {k}: {type(exc).__name__}: {exc}")
-                        uh, src, age = self._fallback_input(xh, last_proposal), "held", -1
-                    measured_nominal = perf() - n0
-                    extra = (measured_nominal if cfg.nominal_compute_time is None
-                             else cfg.nominal_compute_time.sample(inline_rng))
-                    last_proposal = uh
-                elif prop is not None:
-                    uh, src, age = prop[1], ("fresh" if prop[2] == 0 else "plan"), j - prop[0]
-                elif self.fallback is not None:
-                    uh = self._validated_nominal(self.fallback, xh, "fallback(x)")
-                    src, age = "backup_policy", 0
-                else:
-                    uh, src = last_proposal, "held"
-                    age = j - last_age_start if last_age_start >= 0 else -1
-                result = self.filter(xh, uh)
-                measured = perf() - f0
-                fast_latency[k] = measured
-                duration = (measured if cfg.fast_compute_time is None
-                            else cfg.fast_compute_time.sample(rng)) + extra
-                fast_duration[k] = duration
-                if clock.virtual:
-                    clock.advance(duration)  # type: ignore[attr-defined]
-                commit_at = clock.now()
-                ok = buffer.commit(j, result.u, certified=result.certified, at=commit_at,
-                                   deadline=t0 + j * T)
-                overrun[k] = not ok
-                if ok and L:
-                    # the backup chain, in the slack after the commit (it is needed only
-                    # from slot j + 1 on)
-                    b0 = perf()
-                    buffer.chain_backups(j, self._chain(xh, result))
-                    chain_latency[k] = perf() - b0
-                x_pred[k] = xh
-                prop_source[k] = src
-                prop_age[k] = age
-                u_nom[k] = uh
-                u_com[k] = result.u
-                active[k] = result.modified
-                certified[k] = result.certified
-                psi[k] = result.psi
-                for s in [s for s in received if s <= j]:
-                    del received[s]
-
-                # slow stage
-                if stage is not None and not stage.busy:
-                    target = j + tau_h
-                    z = xh
-                    for s in range(j, target):
-                        # slot j is committed. Later slots: a proposal already received;
-                        # else the fast backup policy's guess of the in-flight computation
-                        # for the slot (at the state that computation was given) or, with
-                        # none in flight, at the predicted state; else what the buffer holds
-                        got = received.get(s) if s > j else None
-                        if got is not None:
-                            u_s = got[1]
-                        elif s > j and self.fallback is not None:
-                            u_s = self._validated_nominal(
-                                self.fallback, given.get(s, z), "fallback(x)")
-                        else:
-                            u_s = buffer.planned(s)
-                        z = self._step_model(z, u_s)
+                if slow is not None:
+                    self._collect(slow.poll(now), stage, recorder, k)
+                commit = stage.step(k, x, started=f0)
+                recorder.record(StepRecord(k, now - t_k, x, rel, commit))
+                if slow is not None and not slow.busy:
+                    target = commit.slot + tau_h
+                    z = self._target_state(stage, commit, target, given)
                     started = clock.now()
-                    comps[k] = [target, started, math.inf, "unfinished"]
+                    recorder.started(k, target, started)
                     given[target] = z
-                    given.pop(j, None)
-                    stage.submit(z, target, k, started)
+                    given.pop(commit.slot, None)
+                    slow.submit(z, target, k, started)
                 if bar is not None:
                     bar.update(1)
                 if getattr(plant, "done", False):
-                    n = k + 1
                     stop_reason = "plant_done"
                     break
-            states[n] = as_vector(plant.read_state(), n_x, f"plant state x({n})")
+            x = as_vector(plant.read_state(), n_x, f"plant state x({len(recorder.steps)})")
         except ShieldInfeasible as exc:
             # the commit of step k found no permissive input: keep what was recorded
-            infeasible, stop_reason, n = exc, "infeasible", k
+            infeasible, stop_reason = exc, "infeasible"
         finally:
-            if stage is not None:
-                stage.close()
+            if slow is not None:
+                slow.close()
             if bar is not None:
                 bar.close()
 
-        starts = sorted(comps)
-        h = np.array([self._h_of(states[i]) for i in range(n + 1)])
-        telemetry = Telemetry(
-            period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode, executor=cfg.executor,
-            clock="virtual" if clock.virtual else "real", backup_chain=L,
-            margin=float(self.shield.margin),
-            time=np.arange(n, dtype=np.float64) * T, lateness=lateness[:n],
-            states=states[:n + 1], h=h,
-            applied=applied[:n], applied_source=applied_source[:n].astype(str),
-            applied_certified=applied_certified[:n],
-            target_slot=np.arange(n, dtype=np.int64) + tau_s, x_predicted=x_pred[:n],
-            proposal_source=prop_source[:n].astype(str), proposal_age=prop_age[:n],
-            u_nominal=u_nom[:n], u_committed=u_com[:n], shield_active=active[:n],
-            certified=certified[:n], psi=psi[:n], fast_latency=fast_latency[:n],
-            chain_latency=chain_latency[:n],
-            fast_duration=fast_duration[:n], fast_overrun=overrun[:n],
-            nominal_start_instant=np.array(starts, dtype=np.int64),
-            nominal_slot=np.array([comps[s][0] for s in starts], dtype=np.int64),
-            nominal_started=np.array([comps[s][1] - t0 for s in starts], dtype=float),
-            nominal_finished=np.array([comps[s][2] - t0 for s in starts], dtype=float),
-            nominal_status=np.array([comps[s][3] for s in starts], dtype=str),
-            nominal_errors=tuple(errors), stop_reason=stop_reason)
+        telemetry = recorder.finish(x, self._h_of, stop_reason=stop_reason)
         if infeasible is not None:
             infeasible.telemetry = telemetry  # type: ignore[attr-defined]
             raise infeasible
         return telemetry
 
-    def _fallback_input(self, xh: FloatArray, last: FloatArray) -> FloatArray:
-        if self.fallback is not None:
-            return self._validated_nominal(self.fallback, xh, "fallback(x)")
-        return last

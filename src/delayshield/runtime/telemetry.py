@@ -1,18 +1,30 @@
-"""What a runtime run recorded: per step, per nominal computation, and a summary."""
+"""What a runtime run recorded: per step, per nominal computation, and a summary.
+
+:class:`TelemetryRecorder` sits beside the fast stage: the driver hands it one
+:class:`StepRecord` per instant (the release, the commit, the measured state) and the
+nominal computations as they start and finish; :meth:`TelemetryRecorder.finish` builds the
+:class:`Telemetry` arrays once, at the end.
+"""
 
 from __future__ import annotations
 
 import csv
 import json
 import math
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Telemetry"]
+if TYPE_CHECKING:
+    from .actuator import Release
+    from .fast import Commit
+    from .stages import NominalOutcome
+
+__all__ = ["ComputationRecord", "StepRecord", "Telemetry", "TelemetryRecorder"]
 
 FloatArray = NDArray[np.float64]
 SAFE_TOL = 1e-9
@@ -249,3 +261,147 @@ class Telemetry:
             for k in range(n):
                 w.writerow([_jsonable(col[k]) for col in cols.values()])
         return p
+
+
+@dataclass(frozen=True, slots=True)
+class StepRecord:
+    """One sampling instant as the driver saw it.
+
+    Attributes
+    ----------
+    instant : int
+    lateness : float
+        How late the driver woke up for the instant (seconds).
+    state : (n_x,) ndarray
+        The measured ``x(k)``.
+    release : Release
+        What the actuator released in slot ``k``.
+    commit : Commit
+        What the fast stage committed to slot ``k + tau_s``.
+    """
+
+    instant: int
+    lateness: float
+    state: FloatArray
+    release: Release
+    commit: Commit
+
+
+@dataclass(frozen=True, slots=True)
+class ComputationRecord:
+    """One nominal computation of the slow stage.
+
+    Attributes
+    ----------
+    start_instant, slot : int
+        The instant it started at and the slot it was for.
+    started, finished : float
+        Clock times (``finished = inf`` while it runs).
+    status : {"unfinished", "on_time", "late", "failed"}
+    """
+
+    start_instant: int
+    slot: int
+    started: float
+    finished: float = math.inf
+    status: str = "unfinished"
+
+
+class TelemetryRecorder:
+    """Collects a run's records; :meth:`finish` turns them into :class:`Telemetry`.
+
+    Parameters
+    ----------
+    n_x, n_u : int
+        Dimensions (for empty runs).
+    max_errors : int
+        Failure messages kept (the first ones).
+    **settings
+        The :class:`Telemetry` settings fields (``period``, ``tau_s``, ``tau_h``, ``mode``,
+        ``executor``, ``clock``, ``backup_chain``, ``margin``).
+    """
+
+    def __init__(self, n_x: int, n_u: int, *, max_errors: int = 10, **settings: Any) -> None:
+        self.n_x, self.n_u = int(n_x), int(n_u)
+        self.settings = settings
+        self.steps: list[StepRecord] = []
+        self.computations: dict[int, ComputationRecord] = {}
+        self.errors: list[str] = []
+        self.max_errors = int(max_errors)
+        self.t0 = 0.0
+
+    def record(self, step: StepRecord) -> None:
+        """Record one instant (its commit included)."""
+        self.steps.append(step)
+        if step.commit.error is not None:
+            self.error(step.commit.error)
+
+    def error(self, message: str) -> None:
+        """Keep a failure message (the first ``max_errors``)."""
+        if len(self.errors) < self.max_errors:
+            self.errors.append(message)
+
+    def started(self, start_instant: int, slot: int, started: float) -> None:
+        """A nominal computation started (clock time ``started``)."""
+        self.computations[start_instant] = ComputationRecord(start_instant, slot, started)
+
+    def finished(self, outcome: NominalOutcome, status: str) -> None:
+        """A computation's outcome arrived with ``status`` (``on_time``/``late``/
+        ``failed``)."""
+        rec = self.computations[outcome.start_instant]
+        self.computations[outcome.start_instant] = replace(rec, finished=outcome.finished,
+                                                           status=status)
+        if outcome.plan is None:
+            self.error(f"instant {outcome.start_instant}: {outcome.error}")
+
+    def finish(self, final_state: FloatArray, h_of: Callable[[FloatArray], float], *,
+               stop_reason: str = "completed") -> Telemetry:
+        """The :class:`Telemetry` of the recorded steps and ``final_state`` (``x(n)``)."""
+        steps = self.steps
+        n, n_x, n_u = len(steps), self.n_x, self.n_u
+        T = float(self.settings["period"])
+        states = np.empty((n + 1, n_x))
+        for i, s in enumerate(steps):
+            states[i] = s.state
+        states[n] = final_state
+
+        def floats(get: Callable[[StepRecord], Any], width: int = 0) -> FloatArray:
+            if width:
+                out = np.empty((n, width))
+                for i, s in enumerate(steps):
+                    out[i] = get(s)
+                return out
+            return np.array([get(s) for s in steps], dtype=np.float64).reshape(n)
+
+        def typed(get: Callable[[StepRecord], Any], dtype: Any) -> NDArray[Any]:
+            return np.array([get(s) for s in steps], dtype=dtype).reshape(n)
+
+        comps = [self.computations[k] for k in sorted(self.computations)]
+        t0 = self.t0
+        return Telemetry(
+            **self.settings,
+            time=np.arange(n, dtype=np.float64) * T,
+            lateness=floats(lambda s: s.lateness),
+            states=states, h=np.array([h_of(states[i]) for i in range(n + 1)]),
+            applied=floats(lambda s: s.release.u, n_u),
+            applied_source=typed(lambda s: s.release.source, str),
+            applied_certified=typed(lambda s: s.release.certified, bool),
+            target_slot=typed(lambda s: s.commit.slot, np.int64),
+            x_predicted=floats(lambda s: s.commit.x_predicted, n_x),
+            proposal_source=typed(lambda s: s.commit.source, str),
+            proposal_age=typed(lambda s: s.commit.age, np.int64),
+            u_nominal=floats(lambda s: s.commit.u_nominal, n_u),
+            u_committed=floats(lambda s: s.commit.u, n_u),
+            shield_active=typed(lambda s: s.commit.modified, bool),
+            certified=typed(lambda s: s.commit.certified, bool),
+            psi=floats(lambda s: s.commit.psi),
+            fast_latency=floats(lambda s: s.commit.latency),
+            chain_latency=floats(lambda s: s.commit.chain_latency),
+            fast_duration=floats(lambda s: s.commit.duration),
+            fast_overrun=typed(lambda s: not s.commit.accepted, bool),
+            nominal_start_instant=np.array([c.start_instant for c in comps], dtype=np.int64),
+            nominal_slot=np.array([c.slot for c in comps], dtype=np.int64),
+            nominal_started=np.array([c.started - t0 for c in comps], dtype=float),
+            nominal_finished=np.array([c.finished - t0 for c in comps], dtype=float),
+            nominal_status=np.array([c.status for c in comps], dtype=str),
+            nominal_errors=tuple(self.errors), stop_reason=stop_reason)

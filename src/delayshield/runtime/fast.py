@@ -1,0 +1,568 @@
+"""The fast stage: one object per deployment that turns a measured state into a commit.
+
+At sampling instant ``k`` (period ``T``) the fast stage
+
+1. **releases** slot ``k`` (:meth:`FastStage.release`): the input committed to it in time,
+   else the certified backup chained for it, else the last value (flagged uncertified);
+2. **steps** (:meth:`FastStage.step`): predicts ``xhat(k + tau_s)`` from the measured
+   ``x(k)`` and the inputs committed to slots ``k .. k + tau_s - 1`` (eq. 18), takes the
+   freshest proposal for slot ``j = k + tau_s`` (else the fast backup policy at ``xhat``,
+   else the last proposal held), filters it with the shield at ``xhat`` (eqs. 20-21),
+   commits it to slot ``j`` when the commit is in time (before ``t0 + j T``), and chains
+   certified backups for the next ``backup_chain`` slots (Step 2's construction).
+
+The stage owns the actuator buffer, the predictor, the filter, the backup chain and the
+table of proposals (:meth:`FastStage.offer`); it does not own the clock's schedule or the
+slow nominal stage: a driver calls :meth:`~FastStage.release` and :meth:`~FastStage.step`
+once per instant (:class:`~delayshield.runtime.Runtime`, a ROS timer callback, a test).
+:meth:`FastStage.reset` is Step 2. :class:`PaperStage` is the paper's single-stage
+controller (the nominal runs inside the stage, ``tau_s = tau_h = tau``).
+
+The native fast stage (:class:`~delayshield.runtime.native_stage.NativeFastStage`), the
+native real-time loop and the exported C fast stage (``ds_fast_init / ds_fast_release /
+ds_fast_step``) implement the same rules; one recorded run replayed through each gives
+equal arrays.
+
+Examples
+--------
+>>> from delayshield import Shield
+>>> from delayshield.runtime import FastStage, VirtualClock
+>>> from delayshield.systems import unicycle
+>>> system = unicycle.make_system()
+>>> stage = FastStage(system, Shield(unicycle.make_barrier(system)), period=0.05,
+...                   fallback=unicycle.nominal, clock=VirtualClock())
+>>> init = stage.reset(unicycle.X0)
+>>> t0 = stage.start()
+>>> stage.release(0).source
+'initial'
+>>> commit = stage.step(0, unicycle.X0, [0.1])  # a proposal for slot 1
+>>> commit.slot, commit.source, commit.certified, commit.accepted
+(1, 'fresh', True, True)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._fast import FastFunction
+from .._tracing import as_nominal_output, as_nonnegative_int, as_vector
+from ..barrier import HighOrderCBF
+from ..controller import InitialInputs, initial_inputs
+from ..delay import Predictor
+from ..errors import InvalidInputError, ShieldInfeasible
+from ..shield import CompiledFilter, Shield, ShieldResult
+from ..system import DiscreteSystem
+from .actuator import ActuatorBuffer, Release
+from .clock import Clock, RealClock
+from .stages import validated_plan
+from .timing import ComputeTime
+
+__all__ = ["PLAN_SLOTS", "PROPOSAL_SOURCES", "Commit", "FastStage", "PaperStage", "Proposal",
+           "ProposalSource", "ProposalTable"]
+
+FloatArray = NDArray[np.float64]
+ProposalSource = Literal["fresh", "plan", "held", "backup_policy", "inline"]
+PROPOSAL_SOURCES: tuple[str, ...] = ("fresh", "plan", "held", "backup_policy", "inline")
+"""Where the filtered proposal of a commit came from (the index is the native code)."""
+PLAN_SLOTS = 256
+"""Slots ahead of the next commit a proposal may be for; entries further out are dropped
+(the native stage's table has this many entries)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Proposal:
+    """A nominal input offered for one slot.
+
+    Attributes
+    ----------
+    slot : int
+        The slot the input is meant for.
+    u : (n_u,) ndarray
+    start : int
+        The instant its computation started (``-1``: Step 2's nominal).
+    index : int
+        Its position in the plan it came with (0: the plan's first entry).
+    """
+
+    slot: int
+    u: FloatArray
+    start: int
+    index: int = 0
+
+
+class ProposalTable:
+    """The freshest proposal per slot, and the proposal held when a slot has none.
+
+    For each slot the entry from the computation that started latest wins; entries for a
+    slot whose commit has run (``slot < open_slot``) or more than ``capacity`` slots ahead
+    of it are dropped. The held proposal is the first entry of the latest-started plan
+    that arrived (Step 2's nominal until one does).
+    """
+
+    def __init__(self, n_u: int, capacity: int = PLAN_SLOTS) -> None:
+        self.n_u = int(n_u)
+        self.capacity = as_nonnegative_int(capacity, "capacity", allow_zero=False)
+        self._entries: dict[int, Proposal] = {}
+        self.held: Proposal | None = None
+
+    def clear(self, held: Proposal | None = None) -> None:
+        self._entries.clear()
+        self.held = held
+
+    def offer(self, slot: int, plan: FloatArray, start: int, open_slot: int) -> None:
+        """Record the ``(N, n_u)`` plan of a computation started at ``start`` for slots
+        ``slot .. slot + N - 1`` (validated by the caller)."""
+        held = self.held
+        if held is None or start > held.start:
+            self.held = Proposal(slot, plan[0], start, 0)
+        entries = self._entries
+        last = open_slot + self.capacity
+        for i in range(plan.shape[0]):
+            s = slot + i
+            if s < open_slot or s >= last:
+                continue
+            old = entries.get(s)
+            if old is None or start > old.start:
+                entries[s] = Proposal(s, plan[i], start, i)
+
+    def take(self, slot: int) -> Proposal | None:
+        """Remove and return the entry for ``slot`` (with every older slot's)."""
+        p = self._entries.pop(slot, None)
+        if self._entries:
+            for s in [s for s in self._entries if s <= slot]:
+                del self._entries[s]
+        return p
+
+    def peek(self, slot: int) -> Proposal | None:
+        """The entry for ``slot``, left in the table."""
+        return self._entries.get(slot)
+
+
+@dataclass(frozen=True, slots=True)
+class Commit:
+    """What the fast stage did at one instant.
+
+    Attributes
+    ----------
+    instant : int
+        The sampling instant ``k``.
+    slot : int
+        ``j = k + tau_s``, the slot committed.
+    x_predicted : (n_x,) ndarray
+        ``xhat(j)`` (eq. 18), where the input was certified.
+    u_nominal : (n_u,) ndarray
+        The filtered proposal.
+    u : (n_u,) ndarray
+        The shield's answer (eqs. 20-21).
+    source : {"fresh", "plan", "held", "backup_policy", "inline"}
+        Where ``u_nominal`` came from (see :class:`~delayshield.runtime.Telemetry`).
+    age : int
+        Slots between the instant the proposal's computation started and ``j`` (``-1``:
+        none had arrived; 0 for the backup policy and inline).
+    modified, certified : bool
+        The shield replaced the proposal; ``u`` is certified at ``x_predicted``.
+    psi : float
+        ``min_i psi_r^i(x_predicted, u)``.
+    accepted : bool
+        The commit reached the actuator before slot ``j``'s release time (else it was
+        refused: a fast-stage overrun, and the slot releases its backup).
+    at : float
+        Clock time of the commit.
+    duration : float
+        The duration that timed the commit (simulated on a virtual clock when a compute
+        time is configured, else the measured one).
+    latency : float
+        Measured wall time of the stage from its start to the commit (seconds).
+    chain : int
+        Certified backups chained after the commit.
+    chain_latency : float
+        Measured wall time of the backup chain (seconds; 0 when none ran).
+    error : str or None
+        Paper mode: why the inline nominal failed (the held or backup input was used).
+    """
+
+    instant: int
+    slot: int
+    x_predicted: FloatArray
+    u_nominal: FloatArray
+    u: FloatArray
+    source: ProposalSource
+    age: int
+    modified: bool
+    certified: bool
+    psi: float
+    accepted: bool
+    at: float
+    duration: float
+    latency: float
+    chain: int
+    chain_latency: float
+    error: str | None = None
+
+
+class FastStage:
+    """The certified fast stage (see the module documentation).
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The model (prediction, backup chain).
+    shield : Shield or CompiledFilter
+        The filter: a :class:`~delayshield.shield.CompiledFilter` (one native call) or a
+        :class:`~delayshield.shield.Shield` (its Python filter). Its ``on_infeasible``
+        policy applies: ``"raise"`` makes :meth:`step` raise
+        :class:`~delayshield.errors.ShieldInfeasible`; ``"best_effort"`` commits the best
+        input flagged uncertified.
+    period : float
+        ``T`` in seconds: slot ``j``'s commit deadline is ``t0 + j T``.
+    shield_delay : int
+        ``tau_s >= 1``.
+    backup_chain : int
+        Certified backups chained with each commit.
+    fallback : callable, optional
+        ``x -> u``: the fast backup policy for a slot without a proposal (and the backup
+        chain's nominal); default: hold the last proposal.
+    barriers : sequence of HighOrderCBF, optional
+        For Step 2's check of ``x(0)`` (default: the shield's).
+    clock : Clock, optional
+        Times the commits (default :class:`~delayshield.runtime.RealClock`). On a virtual
+        clock the stage advances it by each step's duration.
+    compute_time : ComputeTime, optional
+        Virtual clock only: the simulated duration of each step (default: measured).
+    rng : numpy.random.Generator, optional
+        Draws ``compute_time``.
+    plan_slots : int
+        Capacity of the proposal table (:data:`PLAN_SLOTS`).
+    """
+
+    mode = "two_stage"
+
+    def __init__(self, system: DiscreteSystem, shield: Shield | CompiledFilter, *,
+                 period: float, shield_delay: int = 1, backup_chain: int = 1,
+                 fallback: Callable[[FloatArray], Any] | None = None,
+                 barriers: Sequence[HighOrderCBF] | None = None,
+                 clock: Clock | None = None, compute_time: ComputeTime | None = None,
+                 rng: np.random.Generator | None = None,
+                 plan_slots: int = PLAN_SLOTS) -> None:
+        if not isinstance(system, DiscreteSystem):
+            raise InvalidInputError(f"system must be a DiscreteSystem, got "
+                                    f"{type(system).__name__}")
+        self.compiled: CompiledFilter | None
+        if isinstance(shield, CompiledFilter):
+            self.shield, self.compiled = shield.shield, shield
+        elif isinstance(shield, Shield):
+            self.shield, self.compiled = shield, None
+        else:
+            raise InvalidInputError(f"shield must be a Shield or CompiledFilter, got "
+                                    f"{type(shield).__name__}")
+        if self.shield.barriers[0].system.n_x != system.n_x:
+            raise InvalidInputError("the shield's state dimension differs from the system's")
+        if not (isinstance(period, (int, float)) and np.isfinite(period) and period > 0):
+            raise InvalidInputError(f"period must be a positive number of seconds, got "
+                                    f"{period!r}")
+        if fallback is not None and not callable(fallback):
+            raise InvalidInputError("fallback must be callable (x -> u) or None")
+        self.system = system
+        self.barriers = tuple(barriers) if barriers is not None else tuple(self.shield.barriers)
+        self.period = float(period)
+        self.tau_s = as_nonnegative_int(shield_delay, "shield_delay", allow_zero=False)
+        self.backup_chain = as_nonnegative_int(backup_chain, "backup_chain")
+        self.fallback = fallback
+        self.clock: Clock = clock if clock is not None else RealClock()
+        if compute_time is not None and not self.clock.virtual:
+            raise InvalidInputError("a simulated compute time needs a virtual clock")
+        self.compute_time = compute_time
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.filter: Callable[[Any, Any], ShieldResult] = (
+            self.compiled.filter if self.compiled is not None else self.shield.filter)
+        n_u = system.n_u
+        self.buffer = ActuatorBuffer(n_u)
+        self.proposals = ProposalTable(n_u, plan_slots)
+        # eq. 18 over tau_s steps; its inputs column-major (n_u, tau_s), slot order
+        self._predict = FastFunction(Predictor(system, self.tau_s).function)
+        self._f = FastFunction(system.function)
+        self._plan = np.zeros(n_u * self.tau_s)
+        self._next_commit = self.tau_s
+        self.t0: float | None = None
+        self._ready = False
+
+    # -- helpers ------------------------------------------------------------------------
+    def model_step(self, x: FloatArray, u: FloatArray) -> FloatArray:
+        """``f(x, u)`` of the model (a new array)."""
+        return self._f(x, u)[0].copy()
+
+    def fallback_input(self, x: FloatArray) -> FloatArray:
+        """The backup policy's input at ``x``, validated (requires a ``fallback``)."""
+        assert self.fallback is not None
+        return as_nominal_output(self.fallback(x.copy()), self.system.n_u, "fallback(x)",
+                                 state=x)
+
+    def planned(self, slot: int) -> FloatArray:
+        """The input ``slot`` will release as things stand (see
+        :meth:`ActuatorBuffer.planned`)."""
+        return self.buffer.planned(slot)
+
+    def proposal_for(self, slot: int) -> Proposal | None:
+        """The proposal the table holds for ``slot`` (not removed)."""
+        return self.proposals.peek(slot)
+
+    @property
+    def open_slot(self) -> int:
+        """The first slot whose commit has not run (proposals for earlier ones are dropped)."""
+        return max(self._next_commit, self.buffer.next_slot - 1 + self.tau_s)
+
+    def _chain(self, x_pred: FloatArray, result: ShieldResult) -> list[tuple[FloatArray, bool]]:
+        """Certified backups for the slots after the commit (Step 2's chain)."""
+        out: list[tuple[FloatArray, bool]] = []
+        x, u = x_pred, result.u
+        for _ in range(self.backup_chain):
+            x = self.model_step(x, u)
+            try:
+                uh = self.fallback_input(x) if self.fallback is not None else u
+                res = self.filter(x, uh)
+            except ShieldInfeasible:
+                break
+            if not res.certified:
+                break
+            u = res.u
+            out.append((u, True))
+        return out
+
+    # -- the interface ------------------------------------------------------------------
+    def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None
+              ) -> InitialInputs:
+        """Step 2: chained-permissive inputs for slots ``0 .. tau_s - 1`` and their backups.
+
+        Parameters
+        ----------
+        x0 : (n_x,) array_like
+            The measured initial state (must lie in ``C_hat``).
+        nominal : callable, optional
+            ``x -> u`` (or a plan) for the chain; default the ``fallback``. Its input at the
+            last slot's state is the proposal held until one arrives.
+
+        Returns
+        -------
+        InitialInputs
+            ``tau_s + backup_chain`` chained inputs (the first ``tau_s`` fill the slots).
+
+        Raises
+        ------
+        UnsafeInitialStateError
+            If ``x0`` is not in ``C_hat``.
+        ShieldInfeasible
+            If the chain has no permissive input (with ``on_infeasible="raise"``).
+        """
+        n_x, n_u, tau_s, L = self.system.n_x, self.system.n_u, self.tau_s, self.backup_chain
+        x0v = as_vector(x0, n_x, "plant state x(0)")
+        chain_nominal = nominal if nominal is not None else self.fallback
+        if chain_nominal is None:
+            raise InvalidInputError("reset needs a nominal for Step 2 (or a fallback)")
+
+        def first_input(x: FloatArray) -> FloatArray:
+            plan, err = validated_plan(chain_nominal(x.copy()), n_u, x)
+            if plan is None:
+                raise InvalidInputError(f"Step 2: the nominal's output at {x.tolist()}: {err}")
+            return plan[0]
+
+        self._ready = False
+        init = initial_inputs(
+            self.system, self.barriers, self.filter, first_input, x0v, tau_s + L,
+            allow_uncertified=self.shield.on_infeasible == "best_effort")
+        self.load(init)
+        return init
+
+    def load(self, init: InitialInputs) -> None:
+        """Load Step 2's answer (:meth:`reset` does; for a chain computed elsewhere)."""
+        tau_s, L = self.tau_s, self.backup_chain
+        if init.inputs.shape[0] != tau_s + L:
+            raise InvalidInputError(f"Step 2 must give tau_s + backup_chain = {tau_s + L} "
+                                    f"inputs, got {init.inputs.shape[0]}")
+        self.buffer = ActuatorBuffer(self.system.n_u)
+        self.buffer.load_initial(init.inputs[:tau_s], certified=init.certified,
+                                 backups=[(init.inputs[i], init.results[i].certified)
+                                          for i in range(tau_s, tau_s + L)])
+        self.proposals.clear(Proposal(tau_s - 1, init.results[tau_s - 1].u_nominal.copy(), -1))
+        self._next_commit = tau_s
+        self.t0 = None
+        self._ready = True
+
+    def start(self, t0: float | None = None) -> float:
+        """Set the time origin (slot ``j`` is released at ``t0 + j T``); default now."""
+        if not self._ready:
+            raise InvalidInputError("call reset(x0) before start()")
+        self.t0 = float(self.clock.now() if t0 is None else t0)
+        return self.t0
+
+    def offer(self, slot: int, plan: Any, *, start: int) -> None:
+        """Offer a proposal: ``(n_u,)`` for ``slot`` or an ``(N, n_u)`` plan for slots
+        ``slot .. slot + N - 1``, from a computation started at instant ``start``.
+
+        For each slot the proposal of the latest-started computation wins; slots whose
+        commit has run are ignored. The plan's first entry becomes the held proposal when
+        its computation is the latest to arrive.
+        """
+        arr, err = validated_plan(plan, self.system.n_u, np.zeros(0))
+        if arr is None:
+            raise InvalidInputError(f"a proposal must be a finite (n_u,) input or (N, n_u) "
+                                    f"plan: {err}")
+        self.proposals.offer(int(slot), arr, int(start), self.open_slot)
+
+    def release(self, k: int) -> Release:
+        """Release slot ``k`` (see :meth:`ActuatorBuffer.release`); apply the returned
+        input now, in slot ``k``."""
+        return self.buffer.release(k)
+
+    def _select(self, k: int, j: int, xh: FloatArray
+                ) -> tuple[FloatArray, ProposalSource, int, float, str | None]:
+        """(u_H, source, age, extra duration, error) for slot ``j``."""
+        prop = self.proposals.take(j)
+        if prop is not None:
+            return prop.u, ("fresh" if prop.index == 0 else "plan"), j - prop.start, 0.0, None
+        if self.fallback is not None:
+            return self.fallback_input(xh), "backup_policy", 0, 0.0, None
+        held = self.proposals.held
+        assert held is not None
+        return held.u, "held", (j - held.start if held.start >= 0 else -1), 0.0, None
+
+    def step(self, k: int, x: Any, proposal: Any = None, *,
+             started: float | None = None) -> Commit:
+        """The fast stage of instant ``k`` at the measured state ``x(k)`` (after
+        :meth:`release` of slot ``k``).
+
+        Parameters
+        ----------
+        k : int
+        x : (n_x,) array_like
+        proposal : (n_u,) array_like, optional
+            A proposal for slot ``k + tau_s`` arriving now (offered with ``start=k``).
+        started : float, optional
+            ``time.perf_counter()`` when this instant's fast work began (the commit's
+            measured duration counts from it); default: now.
+
+        Returns
+        -------
+        Commit
+
+        Raises
+        ------
+        ShieldInfeasible
+            With ``on_infeasible="raise"`` when no permissive input exists (nothing is
+            committed).
+        """
+        f0 = time.perf_counter() if started is None else started
+        if self.t0 is None:
+            raise InvalidInputError("call reset(x0) and start() before step()")
+        buffer = self.buffer
+        if buffer.next_slot != k + 1:
+            raise InvalidInputError(f"step({k}) must follow release({k}); the next slot to "
+                                    f"release is {buffer.next_slot}")
+        if proposal is not None:
+            self.offer(k + self.tau_s, proposal, start=k)
+        n_u, tau_s = self.system.n_u, self.tau_s
+        j = k + tau_s
+        plan = self._plan
+        last = buffer.last
+        assert last is not None
+        plan[:n_u] = last.u
+        for i in range(1, tau_s):
+            plan[i * n_u:(i + 1) * n_u] = buffer.planned(k + i)
+        xh = self._predict(x, plan)[0].copy()
+        uh, src, age, extra, error = self._select(k, j, xh)
+        result = self.filter(xh, uh)
+        measured = time.perf_counter() - f0
+        duration = (measured if self.compute_time is None
+                    else self.compute_time.sample(self.rng)) + extra
+        clock = self.clock
+        if clock.virtual:
+            clock.advance(duration)  # type: ignore[attr-defined]
+        at = clock.now()
+        ok = buffer.commit(j, result.u, certified=result.certified, at=at,
+                           deadline=self.t0 + j * self.period)
+        self._next_commit = j + 1
+        chain, chain_latency = 0, 0.0
+        if ok and self.backup_chain:
+            # in the slack after the commit: needed only from slot j + 1 on
+            b0 = time.perf_counter()
+            backups = self._chain(xh, result)
+            buffer.chain_backups(j, backups)
+            chain_latency = time.perf_counter() - b0
+            chain = len(backups)
+        return Commit(instant=k, slot=j, x_predicted=xh, u_nominal=uh, u=result.u, source=src,
+                      age=age, modified=result.modified, certified=result.certified,
+                      psi=result.psi, accepted=ok, at=at, duration=duration,
+                      latency=measured, chain=chain, chain_latency=chain_latency,
+                      error=error)
+
+
+class PaperStage(FastStage):
+    """The paper's controller as a fast stage: the nominal runs inside it.
+
+    ``tau_s = tau_h = tau``: at instant ``k`` the nominal is called on ``xhat(k + tau)``
+    and its input filtered and committed; if it raises or returns an invalid input, the
+    fallback (at ``xhat``) or the last input is used (source ``"held"``) and the error is
+    recorded. Its compute time counts towards the commit's deadline: the stage falls
+    behind when it does not fit in ``tau`` periods.
+
+    Parameters
+    ----------
+    nominal : callable
+        ``H(x) -> u`` (or a plan; its first entry is used).
+    nominal_compute_time : ComputeTime, optional
+        Virtual clock only: the nominal's simulated compute time (default: measured).
+    **kwargs
+        As :class:`FastStage`.
+    """
+
+    mode = "paper"
+
+    def __init__(self, system: DiscreteSystem, shield: Shield | CompiledFilter, *,
+                 nominal: Callable[[FloatArray], Any],
+                 nominal_compute_time: ComputeTime | None = None, **kwargs: Any) -> None:
+        super().__init__(system, shield, **kwargs)
+        if not callable(nominal):
+            raise InvalidInputError("nominal must be callable: x -> u")
+        if nominal_compute_time is not None and not self.clock.virtual:
+            raise InvalidInputError("a simulated compute time needs a virtual clock")
+        self.nominal = nominal
+        self.nominal_compute_time = nominal_compute_time
+
+    def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None
+              ) -> InitialInputs:
+        """Step 2 with the fallback, else the nominal (see :meth:`FastStage.reset`)."""
+        if nominal is None:
+            nominal = self.fallback if self.fallback is not None else self.nominal
+        return super().reset(x0, nominal=nominal)
+
+    def offer(self, slot: int, plan: Any, *, start: int) -> None:
+        raise InvalidInputError("the paper's stage computes its own proposals (the nominal "
+                                "runs inline); it takes no offers")
+
+    def _select(self, k: int, j: int, xh: FloatArray
+                ) -> tuple[FloatArray, ProposalSource, int, float, str | None]:
+        n_u = self.system.n_u
+        n0 = time.perf_counter()
+        error = None
+        src: ProposalSource
+        try:
+            plan, err = validated_plan(self.nominal(xh.copy()), n_u, xh)
+            if plan is None:
+                raise InvalidInputError(err)
+            uh, src, age = plan[0], "inline", 0
+        except Exception as exc:
+            error = f"instant {k}: {type(exc).__name__}: {exc}"
+            held = self.proposals.held
+            assert held is not None
+            uh = self.fallback_input(xh) if self.fallback is not None else held.u
+            src, age = "held", -1
+        measured = time.perf_counter() - n0
+        extra = (measured if self.nominal_compute_time is None
+                 else self.nominal_compute_time.sample(self.rng))
+        self.proposals.held = Proposal(j, uh, k, 0)
+        return uh, src, age, extra, error
