@@ -480,6 +480,7 @@ def _release_loop(plant: Any, controller: Any, x0: Any, steps: int, compute_time
     from .._fast import FastFunction
     from .._tracing import as_vector
     from ..errors import NonFiniteError, ShieldInfeasible
+    from ..runtime import ActuatorBuffer
 
     n_x, n_u = plant.n_x, plant.n_u
     f = FastFunction(plant.function)  # plant.step without its per-call checks
@@ -488,7 +489,10 @@ def _release_loop(plant: Any, controller: Any, x0: Any, steps: int, compute_time
     tau = int(controller.delay)
     if tau < 1 or initial.shape[0] != tau:
         raise InvalidInputError("the baseline loops need a controller with delay >= 1")
-    # slot -> (instant the input was computed at, input); Step 2's inputs come first
+    # timestamped: the runtime's actuator (a late commit is refused, the slot holds);
+    # on arrival: slot -> (instant the input was computed at, input), Step 2's first
+    actuator = ActuatorBuffer(n_u)
+    actuator.load_initial(initial, certified=True)
     arrivals: dict[int, tuple[int, NDArray[np.float64]]] = {
         i: (i - tau, initial[i].copy()) for i in range(tau)}
     states = np.empty((steps + 1, n_x))
@@ -515,12 +519,16 @@ def _release_loop(plant: Any, controller: Any, x0: Any, steps: int, compute_time
             slot = k + d
             if slot not in arrivals or arrivals[slot][0] < k:
                 arrivals[slot] = (k, u)
-        elif d <= tau:
-            arrivals[k + tau] = (k, u)
-        got = arrivals.pop(k, None)
-        if got is not None:
-            u_last = got[1]
-        on_time[k] = got is not None and got[0] == k - tau  # computed for this slot
+            got = arrivals.pop(k, None)
+            if got is not None:
+                u_last = got[1]
+            on_time[k] = got is not None and got[0] == k - tau  # computed for this slot
+        else:  # ready d slots after its instant, due in slot k + tau (times in periods)
+            actuator.commit(k + tau, u, certified=bool(decision.certified), at=k + d,
+                            deadline=k + tau)
+            rel = actuator.release(k)
+            u_last = rel.u
+            on_time[k] = rel.source != "held"
         x = f(x, u_last)[0].copy()
         inputs[k], nominal[k], applied[k] = u, decision.u_nominal, u_last
         active[k] = bool(decision.modified)
