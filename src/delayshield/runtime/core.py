@@ -50,6 +50,7 @@ from .plant import Plant
 from .stages import EXECUTORS, NominalOutcome, make_stage
 from .telemetry import StepRecord, Telemetry, TelemetryRecorder
 from .timing import ComputeTime, Never
+from .trace import TraceRecorder
 
 __all__ = ["RUNTIME_MODES", "Runtime", "RuntimeConfig"]
 
@@ -278,7 +279,7 @@ class Runtime:
         return FastStage(self.system, shield, **common)
 
     def _collect(self, outcomes: list[NominalOutcome], stage: FastStage,
-                 recorder: TelemetryRecorder, k: int) -> None:
+                 recorder: TelemetryRecorder, k: int, trace: TraceRecorder | None) -> None:
         """Hand the proposals that finished by instant ``k`` to the fast stage."""
         tau_s = self.config.tau_s
         for o in outcomes:
@@ -287,6 +288,8 @@ class Runtime:
                 continue
             recorder.finished(o, "on_time" if o.slot - tau_s >= k else "late")
             stage.offer(o.slot, o.plan, start=o.start_instant)
+            if trace is not None:
+                trace.offered(k, o.slot, o.plan, o.start_instant)
 
     def _target_state(self, stage: FastStage, commit: Commit, target: int,
                       given: dict[int, FloatArray]) -> FloatArray:
@@ -311,7 +314,8 @@ class Runtime:
         return z
 
     # -- the loop -----------------------------------------------------------------------
-    def run(self, plant: Plant, steps: int, *, progress: bool = False) -> Telemetry:
+    def run(self, plant: Plant, steps: int, *, progress: bool = False,
+            trace: TraceRecorder | None = None) -> Telemetry:
         """Run ``steps`` sampling instants on ``plant`` (stops early when ``plant.done``).
 
         At each instant the driver sleeps to ``t0 + k T``, reads ``x(k)``, releases slot
@@ -344,7 +348,8 @@ class Runtime:
 
         stage = self.make_fast_stage(rng=rng)
         # Step 2: chained-permissive inputs for slots 0 .. tau_s - 1 and their backups
-        stage.reset(x0, nominal=self.fallback if self.fallback is not None else self.nominal)
+        init = stage.reset(x0, nominal=self.fallback if self.fallback is not None
+                           else self.nominal)
         slow = None if paper else make_stage(
             cfg.executor, self.nominal, n_u, workers=cfg.workers,
             compute_time=cfg.nominal_compute_time, rng=rng)
@@ -359,6 +364,8 @@ class Runtime:
             from tqdm.auto import tqdm
             bar = tqdm(total=steps, desc=f"runtime ({cfg.mode})", unit="step")
         t0 = recorder.t0 = stage.start()
+        if trace is not None:
+            trace.started(stage, init, t0)
         perf = time.perf_counter
         stop_reason = "completed"
         infeasible: ShieldInfeasible | None = None
@@ -373,8 +380,10 @@ class Runtime:
                 plant.apply(rel.u)
                 f0 = perf()
                 if slow is not None:
-                    self._collect(slow.poll(now), stage, recorder, k)
+                    self._collect(slow.poll(now), stage, recorder, k, trace)
                 commit = stage.step(k, x, started=f0)
+                if trace is not None:
+                    trace.stepped(x, now, commit)
                 recorder.record(StepRecord(k, now - t_k, x, rel, commit))
                 if slow is not None and not slow.busy:
                     target = commit.slot + tau_h

@@ -408,10 +408,17 @@ class FastStage:
         commit has run are ignored. The plan's first entry becomes the held proposal when
         its computation is the latest to arrive.
         """
-        arr, err = validated_plan(plan, self.system.n_u, np.zeros(0))
-        if arr is None:
-            raise InvalidInputError(f"a proposal must be a finite (n_u,) input or (N, n_u) "
-                                    f"plan: {err}")
+        n_u = self.system.n_u
+        try:
+            arr = np.array(plan, dtype=float)
+        except (TypeError, ValueError):
+            arr = np.full(0, np.nan)
+        if arr.ndim < 2:
+            arr = arr.reshape(1, -1)
+        if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] != n_u or not np.all(
+                np.isfinite(arr)):
+            raise InvalidInputError(f"a proposal must be a finite ({n_u},) input or (N, "
+                                    f"{n_u}) plan, got {np.asarray(plan).tolist()!r}")
         self.proposals.offer(int(slot), arr, int(start), self.open_slot)
 
     def release(self, k: int) -> Release:
