@@ -1,9 +1,9 @@
 """Export the compiled shield step as C for embedding, and check it against Python.
 
-Writes ds_model.c, ds_model.h, ds_config.h, ds_runtime.c, ds_shield.h and ds_signature.c
-to ./shield_c/,
-then (if a C compiler is present) builds a tiny program calling ds_step() and compares its
-answer with SafeController.step on the same state.
+Writes the C sources (the CasADi-generated model, the configuration, the runtime and the
+public header ds_shield.h) to ./shield_c/, then (if a C compiler is present) builds a tiny
+program that keeps the shield's memory in a static capsule (no malloc), calls ds_step() and
+compares its answer with SafeController.step on the same state.
 
 Run: python examples/export_firmware.py
 """
@@ -31,15 +31,19 @@ if cc is None:
 else:
     (out / "main.c").write_text(
         '#include <stdio.h>\n#include "ds_shield.h"\n'
+        "static ds_capsule shield;          /* all of the shield's memory, static */\n"
         "int main(void) {\n"
         "  double x[3] = {-1.2, 0.0, 0.0};  /* measured state */\n"
         "  double buf[1] = {0.0};           /* u(t-1), already sent */\n"
         "  double out[7];                   /* u, u_H, x_hat (3), psi, min psi */\n"
-        "  int status = ds_step(x, buf, out);\n"
+        "  if (ds_init(&shield) != DS_OK) return 1;\n"
+        "  int status = ds_step(&shield, x, buf, out);\n"
         '  printf("%d %.17g\\n", status, out[0]);\n'
+        "  ds_deinit(&shield);\n"
         "  return 0;\n}\n")
-    subprocess.run([cc, "-O2", "-o", "demo", "main.c", "ds_model.c", "ds_runtime.c",
-                    "ds_signature.c", "-lm"],
+    c_files = sorted(p.name for p in files if p.suffix == ".c")
+    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Werror", "-DDS_NO_MALLOC", "-o", "demo",
+                    "main.c", *c_files, "-lm"],
                    cwd=out, check=True)
     status, u_c = subprocess.run(["./demo"], cwd=out, capture_output=True, text=True,
                                  check=True).stdout.split()

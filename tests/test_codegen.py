@@ -86,21 +86,26 @@ def test_exported_c_compiles_and_runs_standalone(uni, tmp_path):
     ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, trace_nominal=True)
     paths = ctrl.export_c(tmp_path)
     names = sorted(p.name for p in paths)
-    assert names == ["ds_config.h", "ds_model.c", "ds_model.h", "ds_runtime.c", "ds_shield.h",
-                     "ds_signature.c"]
+    assert names == ["ds_config.h", "ds_core.c", "ds_core.h", "ds_filter.c", "ds_functions.c",
+                     "ds_functions.h", "ds_model.c", "ds_model.h", "ds_parts.h", "ds_scalar.c",
+                     "ds_scalar.h", "ds_shield.h", "ds_signature.c", "ds_status.h", "ds_step.c"]
     main = tmp_path / "main.c"
     main.write_text(
         '#include <stdio.h>\n#include "ds_shield.h"\n'
+        "static ds_capsule shield; /* static memory: no malloc */\n"
         "int main(void) {\n"
         "  double x[3] = {-1.2, 0.0, 0.0}, buf[1] = {0.0}, out[7];\n"
-        "  int status = ds_step(x, buf, out);\n"
+        "  if (ds_init(&shield) != DS_OK) return 1;\n"
+        "  int status = ds_step(&shield, x, buf, out);\n"
         '  printf("%d %.17g %.17g %.17g\\n", status, out[0], out[1], buf[0]);\n'
+        "  ds_deinit(&shield);\n"
         "  return 0;\n}\n"
     )
     cc = native.find_compiler()
     exe = tmp_path / "demo"
-    subprocess.run([cc, "-O2", "-o", str(exe), "main.c", "ds_model.c", "ds_runtime.c",
-                    "ds_signature.c", "-lm"],
+    c_files = sorted(p.name for p in paths if p.suffix == ".c")
+    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Werror", "-DDS_NO_MALLOC", "-o", str(exe),
+                    "main.c", *c_files, "-lm"],
                    cwd=tmp_path, check=True, capture_output=True)
     status, u, u_h, pushed = subprocess.run([str(exe)], capture_output=True, text=True,
                                             check=True).stdout.split()

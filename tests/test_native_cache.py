@@ -121,7 +121,8 @@ def test_cache_folder_is_private_and_builds_carry_a_manifest(cache, paper):
     assert len(record["sources_sha256"]) == 64
     ctrl, traj = _closed_loop(paper)
     assert ctrl.compiled.library.path == lib
-    assert ctrl.compiled.library.signature.startswith("delayshield-native v2 key=")
+    version = native.sources.SIGNATURE_VERSION
+    assert ctrl.compiled.library.signature.startswith(f"delayshield-native v{version} key=")
     _assert_safe(traj)
 
 
@@ -299,6 +300,8 @@ def test_certification_tolerance_is_bounded(paper):
 
 def test_signature_names_the_configuration(paper):
     sources, signature = _spec_sources(paper)
-    assert signature.startswith("delayshield-native v2 key={key} nx=3 ns=3 nu=1 tau=1 chain=1")
+    version = native.sources.SIGNATURE_VERSION
+    assert signature.startswith(
+        f"delayshield-native v{version} key={{key}} nx=3 ns=3 nu=1 tau=1 chain=1 status=")
     assert signature.endswith("m=1 mode=compensated:tau=1")
     assert np.isfinite(len(sources["ds_model.c"]))

@@ -3,17 +3,39 @@
 ``casadi.Function.__call__`` converts every argument to ``DM`` and back, which costs about
 20 us per call; :meth:`casadi.Function.buffer` evaluates on memory we own, in well under a
 microsecond. :class:`FastFunction` wraps that for dense inputs and outputs.
+
+Lifetimes: a :class:`FastFunction` holds the function, the ``FunctionBuffer`` (which holds
+its own reference to the function and one checked-out memory of it) and the NumPy arrays
+whose addresses the buffer was given; the arrays are C-contiguous float64, never resized
+or replaced (inputs are copied *into* them), so the addresses stay valid for the buffer's
+whole life. Use it only on functions evaluated in this process (never on
+``casadi.external`` of a generated library: its memory is static and may be exhausted,
+see :mod:`delayshield.native.caller` for the checked path). One object is used by one
+thread at a time (the buffers are its own).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["FastFunction"]
+__all__ = ["FastFunction", "copy_inputs"]
+
+
+def copy_inputs(inputs: Sequence[NDArray[np.float64]], args: Sequence[Any]) -> None:
+    """Copy ``args`` into the preallocated ``inputs`` (column-major for 2-D arrays, as
+    CasADi stores matrices); an argument given as ``None`` keeps the previous value."""
+    for dst, src in zip(inputs, args, strict=True):
+        if src is None:
+            continue
+        if isinstance(src, np.ndarray) and src.ndim == 2:
+            dst[:] = src.ravel(order="F")
+        else:
+            dst[:] = src
 
 
 class FastFunction:
@@ -25,12 +47,15 @@ class FastFunction:
     """
 
     def __init__(self, fn: ca.Function) -> None:
-        self.function = fn
-        self._inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
-        self._outputs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
         for i in range(fn.n_in()):
             if fn.nnz_in(i) != fn.numel_in(i):
                 raise ValueError(f"input {i} of {fn.name()} is sparse; FastFunction needs dense")
+        if fn.class_name() == "GenericExternal":
+            raise ValueError(f"{fn.name()} is a casadi.external: call a delayshield library "
+                             "through delayshield.native.caller, not FastFunction")
+        self.function = fn
+        self._inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self._outputs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
         buffer: Any
         buffer, self._trigger = fn.buffer()
         self._buffer = buffer
@@ -45,13 +70,7 @@ class FastFunction:
 
     def __call__(self, *args: Any) -> list[NDArray[np.float64]]:
         """Evaluate; an argument given as ``None`` keeps the value of the previous call."""
-        for dst, src in zip(self._inputs, args, strict=True):
-            if src is None:
-                continue
-            if isinstance(src, np.ndarray) and src.ndim == 2:
-                dst[:] = src.ravel(order="F")
-            else:
-                dst[:] = src
+        copy_inputs(self._inputs, args)
         self._trigger()
         return self._outputs
 

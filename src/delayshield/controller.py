@@ -31,7 +31,6 @@ from .errors import (
     UnsafeInitialStateError,
 )
 from .native import (
-    GIL_SERIALISES,
     STATUS_BAD_NOMINAL,
     STATUS_BAD_STATE,
     STATUS_FALLBACK,
@@ -416,7 +415,7 @@ class ShieldedController:
         if call is None:
             return
         self._buf = self.predictor.matrix if self.horizon else np.zeros(call.buffer_size)
-        self._ptr_buf = self._buf.ctypes.data
+        self._ptr_buf = call.buffer_address(self._buf)  # checked: contiguous, float64, size
         lay = call.step_layout
         self._su, self._suh, self._sx = lay["u"], lay["u_nominal"], lay["x_predicted"]
         self._ipsi = lay["psi_min"].start
@@ -566,15 +565,13 @@ class ShieldedController:
         call = self.compiled
         if call is None:
             return self._python_step(xv)
-        with call.lock:
-            call.x[:] = xv
-            status = call.cbegin(call.ptr_x, self._ptr_buf, call.ptr_out_step)
+        call.x[:] = xv
+        status = call.cbegin(call.capsule, call.ptr_x, self._ptr_buf, call.ptr_out_step)
         if status == 0:
             out = call.out_step
             uh = self.nominal_input(out[self._sx].copy())
-            with call.lock:
-                out[self._suh] = uh
-                status = call.cfinish(call.ptr_x, self._ptr_buf, call.ptr_out_step)
+            out[self._suh] = uh
+            status = call.cfinish(call.capsule, call.ptr_x, self._ptr_buf, call.ptr_out_step)
         if status <= STATUS_MODIFIED:
             o = call.out_step.copy()
             if self.horizon != self.delay:
@@ -587,24 +584,18 @@ class ShieldedController:
         """The fused native step with everything it needs bound as locals (the hot path)."""
         call = self.compiled
         assert call is not None
-        lock, xbuf, cstep, out = call.lock, call.x, call.cstep, call.out_step
-        px, pb, po = call.ptr_x, self._ptr_buf, call.ptr_out_step
+        xbuf, cstep, out = call.x, call.cstep, call.out_step
+        capsule, px, pb, po = call.capsule, call.ptr_x, self._ptr_buf, call.ptr_out_step
         layout, ipsi = (self._su, self._suh, self._sx), self._ipsi
         shape, n_x, ndarray, f64 = self._shape_x, self.system.n_x, np.ndarray, _F64
         record = self.predictor.push_validated if self.horizon != self.delay else None
         make, other, modified = _StepView, self._native_other, STATUS_MODIFIED
-        serialised = GIL_SERIALISES
 
         def fast_step(x: Any) -> ControlStep:
             if x.__class__ is not ndarray or x.dtype is not f64 or x.shape != shape:
                 x = as_vector(x, n_x, "x")
-            if serialised:  # the interpreter lock serialises the native call
-                xbuf[:] = x
-                status = cstep(px, pb, po)
-            else:
-                with lock:
-                    xbuf[:] = x
-                    status = cstep(px, pb, po)
+            xbuf[:] = x
+            status = cstep(capsule, px, pb, po)
             if status <= modified:
                 o = out.copy()
                 if record is not None:
@@ -612,6 +603,7 @@ class ShieldedController:
                 return make(o, layout, status == modified, o.item(ipsi))
             return other(status, x)
 
+        fast_step.caller = call  # type: ignore[attr-defined]  # keeps the capsule alive
         return fast_step
 
     def _native_other(self, status: int, xv: FloatArray) -> ControlStep:

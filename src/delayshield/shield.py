@@ -16,7 +16,6 @@ from .barrier import HighOrderCBF
 from .delay import CERTIFICATION_TOL
 from .errors import InvalidInputError, ShieldInfeasible
 from .native import (
-    GIL_SERIALISES,
     STATUS_BAD_NOMINAL,
     STATUS_BAD_STATE,
     STATUS_INFEASIBLE,
@@ -571,9 +570,9 @@ class CompiledFilter:
     inputs, or a custom solver), the call falls back to the Python shield, which applies
     its solver and the infeasibility policy; so does nothing else.
 
-    Calls into one library are serialised (its work memory is static; the interpreter lock
-    does it, or the library's lock on a free-threaded build). One compiled filter's buffers
-    are its own: do not call the same object from two threads at once.
+    Each compiled filter owns its native work memory (a capsule), so compiled filters of
+    the same library are independent and need no lock; one compiled filter's buffers are
+    its own: do not call the same object from two threads at once.
 
     Examples
     --------
@@ -619,15 +618,9 @@ class CompiledFilter:
                            and u_nominal.shape == self._shape_u
                            ) else as_vector(u_nominal, self._n_u, "u_nominal")
         call = self.call
-        if GIL_SERIALISES:  # the interpreter lock serialises the native call
-            call.s[:] = xv
-            call.uh[:] = uh
-            status = call.cfunc(call.ptr_s, call.ptr_uh, call.ptr_out)
-        else:
-            with call.lock:
-                call.s[:] = xv
-                call.uh[:] = uh
-                status = call.cfunc(call.ptr_s, call.ptr_uh, call.ptr_out)
+        call.s[:] = xv
+        call.uh[:] = uh
+        status = call.cfunc(call.capsule, call.ptr_s, call.ptr_uh, call.ptr_out)
         if status <= STATUS_MODIFIED:
             out = call.out.copy()
             return ShieldResult(u=out[self._su], u_nominal=call.uh.copy(),

@@ -3,18 +3,21 @@
 * :mod:`~delayshield.native.spec`: :class:`FilterSpec` (the shield at one state) and
   :class:`StepSpec` (predictor, nominal controller, shield, Step 2), plain data;
 * :mod:`~delayshield.native.sources`: C sources (CasADi's code generator plus a small
-  handwritten runtime), :func:`export_c` for firmware;
+  handwritten runtime in ``native/c/``: a capsule that owns all work memory, the filter,
+  the solver parts, the step), :func:`export_c` for firmware;
+* :mod:`~delayshield.native.status`: the status codes, one table for C and Python;
+* :mod:`~delayshield.native.build`: compiler flags and the opt-in sanitizer build;
 * :mod:`~delayshield.native.cache`: the verified build cache (owner and mode checks,
   SHA-256 manifests, atomic builds, a signature checked after loading);
-* :mod:`~delayshield.native.caller`: thin callers with named output views.
+* :mod:`~delayshield.native.caller`: thin callers, a capsule each, with named output views.
 
 It knows nothing of shields or controllers: :meth:`delayshield.shield.Shield.compile` and
 :class:`delayshield.SafeController` hand it specs.
 """
 
+from .build import MAX_CAPSULES, compile_flags, sanitizers
 from .cache import (
     CFLAGS,
-    GIL_SERIALISES,
     NativeLibrary,
     build_library,
     cache_dir,
@@ -30,15 +33,17 @@ from .caller import (
     STATUS_NOT_IN_SAFE_SET,
     STATUS_PASS,
     FilterCall,
+    NativeFunction,
     StepCall,
     build_or_fall_back,
 )
 from .sources import export_c, generate_sources, signature_text, source_key
 from .spec import FilterSpec, ScalarSearchSpec, StepSpec
+from .status import Status
 
 __all__ = [
     "CFLAGS",
-    "GIL_SERIALISES",
+    "MAX_CAPSULES",
     "STATUS_BAD_NOMINAL",
     "STATUS_BAD_STATE",
     "STATUS_FALLBACK",
@@ -48,17 +53,21 @@ __all__ = [
     "STATUS_PASS",
     "FilterCall",
     "FilterSpec",
+    "NativeFunction",
     "NativeLibrary",
     "ScalarSearchSpec",
+    "Status",
     "StepCall",
     "StepSpec",
     "build_library",
     "build_or_fall_back",
     "cache_dir",
+    "compile_flags",
     "export_c",
     "find_compiler",
     "generate_sources",
     "load_library",
+    "sanitizers",
     "signature_text",
     "source_key",
 ]

@@ -33,7 +33,6 @@ import os
 import shutil
 import stat
 import subprocess
-import sys
 import tempfile
 import threading
 import warnings
@@ -43,17 +42,12 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import CompilerNotFoundError, NativeLibraryError
+from .build import BASE_CFLAGS as CFLAGS
+from .build import c_files, check_sanitizer_runtime, compile_flags
 from .sources import signature_source, source_key
 
-__all__ = ["CFLAGS", "GIL_SERIALISES", "NativeLibrary", "build_library", "cache_dir",
-           "find_compiler", "load_library"]
-
-GIL_SERIALISES: bool = bool(getattr(sys, "_is_gil_enabled", lambda: True)())
-"""True when the interpreter lock serialises native calls (every standard CPython build);
-False on a free-threaded build, where the callers hold ``NativeLibrary.lock``."""
-
-CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99")
-_C_FILES = ("ds_model.c", "ds_runtime.c", "ds_signature.c")
+__all__ = ["CFLAGS", "NativeLibrary", "build_library", "cache_dir", "find_compiler",
+           "load_library"]
 
 
 def find_compiler() -> str | None:
@@ -197,7 +191,8 @@ def _build(folder: Path, key: str, sources: dict[str, str], compiler: str,
         for name, text in sources.items():
             (Path(tmp) / name).write_text(text)
         out = Path(tmp) / "lib.so"
-        cmd = [compiler, *CFLAGS, "-o", str(out), *_C_FILES, "-lm"]
+        flags = compile_flags()
+        cmd = [compiler, *flags, "-o", str(out), *c_files(sources), "-lm"]
         try:
             proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, check=False)
         except OSError as exc:
@@ -209,13 +204,14 @@ def _build(folder: Path, key: str, sources: dict[str, str], compiler: str,
         os.replace(out, lib)
     _write_private(manifest, json.dumps({
         "library_sha256": digest, "sources_sha256": key, "compiler": compiler,
-        "cflags": list(CFLAGS)}, indent=1) + "\n")
+        "cflags": list(flags)}, indent=1) + "\n")
 
 
 class NativeLibrary:
-    """A loaded, verified native library (one per path and process) and its lock.
+    """A loaded, verified native library (one per path and process).
 
-    Its work memory is static, so every call into it must hold ``lock``.
+    It holds no work memory of its own: every caller creates a capsule
+    (:class:`~delayshield.native.caller.FilterCall`), so calls need no lock.
 
     Attributes
     ----------
@@ -226,12 +222,9 @@ class NativeLibrary:
     signature : str
         What its ``ds_signature()`` returned (checked equal to the expected text).
     cdll : ctypes.PyDLL
-        The handle. Loaded with ``ctypes.PyDLL``: the interpreter lock is held during every
-        call, so calls into the library's static work memory are serialised by the
-        interpreter itself (the calls take microseconds).
-    lock : threading.Lock
-        Serialises calls where the interpreter does not (a free-threaded Python build, see
-        :data:`GIL_SERIALISES`); batched calls hold it too.
+        The one handle of the library: every call of its code goes through it (nothing
+        opens it again by its path). ``ctypes.PyDLL`` keeps the interpreter lock during a
+        call (the calls take microseconds).
     """
 
     def __init__(self, path: Path, key: str, signature: str, cdll: ctypes.CDLL) -> None:
@@ -239,7 +232,6 @@ class NativeLibrary:
         self.key = key
         self.signature = signature
         self.cdll = cdll
-        self.lock = threading.Lock()
 
     def function(self, name: str, argtypes: list[Any], restype: Any) -> Any:
         """The C function ``name`` with its ctypes signature set."""
@@ -296,7 +288,7 @@ def _prepared(sources: dict[str, str], signature: str,
     if cc is None:
         raise CompilerNotFoundError(
             "no C compiler found (looked for $CC, cc, gcc, clang); the compiled backend needs one")
-    key = source_key(sources, (cc, *CFLAGS))
+    key = source_key(sources, (cc, *compile_flags()))
     expected = signature.format(key=key)
     return cc, key, expected, {**sources, "ds_signature.c": signature_source(expected)}
 
@@ -346,6 +338,7 @@ def load_library(sources: dict[str, str], signature: str, *,
         built library fails its checks.
     """
     cc, key, expected, full = _prepared(sources, signature, compiler)
+    check_sanitizer_runtime()
     with _LOADED_GUARD:
         folder = cache_dir()
         cached = _LOADED.get((str(folder), key))

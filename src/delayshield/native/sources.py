@@ -12,6 +12,8 @@ import hashlib
 import math
 import os
 import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -19,12 +21,17 @@ from typing import Any
 import casadi as ca
 
 from ..errors import InvalidInputError
+from . import status
+from .build import sanitizers
 from .spec import FilterSpec, StepSpec
 
-__all__ = ["SIGNATURE_VERSION", "export_c", "generate_sources", "signature_text", "source_key"]
+__all__ = ["CORE_HEADERS", "RUNTIME_PARTS", "SIGNATURE_VERSION", "SOLVERS", "RuntimePart",
+           "export_c", "generate_sources", "runtime_sources", "signature_text", "solver_of",
+           "source_key"]
 
-SIGNATURE_VERSION = 2
-"""Bumped whenever the runtime's interface (layouts, status codes) changes."""
+SIGNATURE_VERSION = 3
+"""Bumped whenever the runtime's interface (layouts, status codes, calling convention)
+changes (3: every call takes a capsule)."""
 
 
 def _c_double(v: float) -> str:
@@ -64,11 +71,20 @@ def _dims(spec: FilterSpec | StepSpec) -> dict[str, int | str]:
     }
 
 
-def signature_text(spec: FilterSpec | StepSpec, key: str) -> str:
-    """The text ``ds_signature()`` of the library built from ``spec`` returns."""
+def signature_text(spec: FilterSpec | StepSpec, key: str,
+                   sanitize: tuple[str, ...] | None = None) -> str:
+    """The text ``ds_signature()`` of the library built from ``spec`` returns.
+
+    It names the source hash, the dimensions, the delay, the mode, the barrier count, the
+    status table (:func:`~delayshield.native.status.table_hash`) and the sanitizers of the
+    build (``sanitize``; default: those of ``$DELAYSHIELD_SANITIZE``, see
+    :mod:`~delayshield.native.build`).
+    """
     d = _dims(spec)
+    san = ",".join(sanitizers() if sanitize is None else sanitize) or "none"
     return (f"delayshield-native v{SIGNATURE_VERSION} key={key} nx={d['nx']} ns={d['ns']} "
-            f"nu={d['nu']} tau={d['tau']} chain={d['chain']} m={d['m']} mode={d['mode']}")
+            f"nu={d['nu']} tau={d['tau']} chain={d['chain']} status={status.table_hash()} "
+            f"sanitize={san} m={d['m']} mode={d['mode']}")
 
 
 def source_key(sources: dict[str, str], build: tuple[str, ...] = ()) -> str:
@@ -89,13 +105,138 @@ def signature_source(text: str) -> str:
             f'const char *ds_signature(void) {{ return "{escaped}"; }}\n')
 
 
+@dataclass(frozen=True)
+class RuntimePart:
+    """A handwritten part of the native runtime (package files in ``native/c/``).
+
+    Attributes
+    ----------
+    name : str
+        Its name; with ``memory``, also its field in the capsule (``c->parts.<name>``).
+    sources : tuple of str
+        Its C files (compiled into the library, written by :func:`export_c`).
+    header : str or None
+        The header that declares its memory struct (included by ``ds_parts.h``).
+    memory : str or None
+        The C type of its memory in the capsule, e.g. ``"struct ds_scalar_mem"``.
+    needed : callable
+        ``needed(filter_spec, step_spec_or_None, solver_name) -> bool``: is it part of this
+        build?
+    """
+
+    name: str
+    sources: tuple[str, ...]
+    header: str | None = None
+    memory: str | None = None
+    needed: Callable[[FilterSpec, StepSpec | None, str], bool] = lambda f, s, solver: True
+
+
+SOLVERS = ("none", "scalar_grid")
+"""Native solvers a build can select (``DS_SOLVER`` in ``ds_config.h``: ``DS_SOLVER_NONE``,
+``DS_SOLVER_SCALAR_GRID``, ...); exactly one part defines ``ds_solve`` for the selected one
+(``"none"``: ``ds_filter.c``, which answers ``DS_FALLBACK``)."""
+
+CORE_HEADERS = ("ds_core.h", "ds_shield.h")
+"""Headers of every build (the capsule and shared helpers; the public interface)."""
+
+RUNTIME_PARTS: list[RuntimePart] = [
+    RuntimePart("core", ("ds_core.c", "ds_filter.c")),
+    RuntimePart("scalar", ("ds_scalar.c",), "ds_scalar.h", "struct ds_scalar_mem",
+                lambda f, s, solver: solver == "scalar_grid"),
+    RuntimePart("step", ("ds_step.c",), needed=lambda f, s, solver: s is not None),
+]
+"""The runtime parts, in build order. A new part (a solver, a fast stage) is one entry."""
+
+
+def solver_of(flt: FilterSpec) -> str:
+    """The native solver a :class:`FilterSpec` selects (one of :data:`SOLVERS`)."""
+    return "scalar_grid" if flt.scalar is not None else "none"
+
+
+def _runtime_file(name: str) -> str:
+    return resources.files("delayshield.native").joinpath("c", name).read_text()
+
+
+def _function_table(funcs: list[ca.Function]) -> tuple[str, str]:
+    """``ds_functions.h`` (index and work sizes of every generated function) and
+    ``ds_functions.c`` (the table ds_init and ds_call walk)."""
+    names = [fn.name() for fn in funcs]
+    sz = {k: max(1, *(int(getattr(fn, f"sz_{k}")()) for fn in funcs))
+          for k in ("arg", "res", "iw", "w")}
+    header = [
+        "/* delayshield: the generated functions of this build (generated) */",
+        "#ifndef DS_FUNCTIONS_H", "#define DS_FUNCTIONS_H",
+        f"#define DS_N_FUNCTIONS {len(funcs)}",
+        *(f"#define DS_FN_{name} {k}" for k, name in enumerate(names)),
+        "/* work memory of the largest (checked against ds_model.h in ds_functions.c) */",
+        *(f"#define DS_SZ_{k.upper()} {v}" for k, v in sz.items()),
+        "#endif", "",
+    ]
+    entries = ",\n".join(
+        f'    {{"{n}", {n}, {n}_checkout, {n}_release, {n}_incref, {n}_decref, '
+        f"{fn.n_in()}, {fn.n_out()}}}" for n, fn in zip(names, funcs, strict=True))
+    checks = "\n".join(f"DS_FITS({n});" for n in names)
+    source = (
+        "/* delayshield: the table of generated functions (generated) */\n"
+        '#include "ds_core.h"\n\n'
+        "/* compile-time check: the capsule's work memory fits every function */\n"
+        "#define DS_FITS(n) typedef char ds_fits_##n[(n##_SZ_ARG <= DS_SZ_ARG && "
+        "n##_SZ_RES <= DS_SZ_RES && n##_SZ_IW <= DS_SZ_IW && n##_SZ_W <= DS_SZ_W) ? 1 : -1]\n"
+        f"{checks}\n\n"
+        "const ds_function_entry ds_functions[DS_N_FUNCTIONS] = {\n"
+        f"{entries}\n}};\n")
+    return "\n".join(header), source
+
+
+def _parts_header(parts: list[RuntimePart]) -> str:
+    with_memory = [p for p in parts if p.memory is not None]
+    fields = [f"    {p.memory} {p.name};" for p in with_memory] or [
+        "    char unused; /* no part has memory: keeps the struct non-empty */"]
+    return "\n".join([
+        "/* delayshield: the runtime parts of this build and their memory (generated) */",
+        "#ifndef DS_PARTS_H", "#define DS_PARTS_H",
+        *(f'#include "{p.header}"' for p in with_memory if p.header),
+        "struct ds_parts {", *fields, "};", "#endif", ""])
+
+
+def _config_header(spec: FilterSpec | StepSpec, solver: str, has_nominal: bool,
+                   block: int) -> str:
+    """``ds_config.h``: dimensions, bounds, margin, tolerance, solver settings (macros only,
+    so that every file of the build can include it)."""
+    step = spec if isinstance(spec, StepSpec) else None
+    flt = step.filter if step is not None else spec
+    assert isinstance(flt, FilterSpec)
+    scalar = flt.scalar
+    d = _dims(spec)
+    return "\n".join([
+        "/* delayshield: generated configuration */",
+        "#ifndef DS_CONFIG_H", "#define DS_CONFIG_H", "#include <math.h>",
+        f"#define DS_NX {d['nx']}", f"#define DS_NS {d['ns']}", f"#define DS_NU {flt.n_u}",
+        f"#define DS_TAU {d['tau']}", f"#define DS_CHAIN {d['chain']}", f"#define DS_M {flt.m}",
+        f"#define DS_MARGIN {_c_double(flt.margin)}", f"#define DS_TOL {_c_double(flt.tol)}",
+        f"#define DS_HAS_STEP {int(step is not None)}",
+        f"#define DS_HAS_NOMINAL {int(has_nominal)}",
+        f"#define DS_AUGMENTED {int(step is not None and step.shield_state == 'augmented')}",
+        *(f"#define DS_SOLVER_{name.upper()} {k}" for k, name in enumerate(SOLVERS)),
+        f"#define DS_SOLVER DS_SOLVER_{solver.upper()}",
+        f"#define DS_GRID {scalar.grid_points if scalar is not None else 4}",
+        f"#define DS_BLOCK {block}",
+        f"#define DS_RADIUS {_c_double(scalar.search_radius if scalar is not None else 1.0)}",
+        f"#define DS_LB_VALUES {{{', '.join(_c_double(v) for v in flt.lower)}}}",
+        f"#define DS_UB_VALUES {{{', '.join(_c_double(v) for v in flt.upper)}}}",
+        "#endif", "",
+    ])
+
+
 def generate_sources(spec: FilterSpec | StepSpec) -> dict[str, str]:
     """C sources of the compiled filter or step: ``{filename: text}``.
 
     Files: ``ds_model.c``/``ds_model.h`` (CasADi-generated functions), ``ds_config.h``
-    (dimensions, bounds, margin, tolerance, solver settings), ``ds_runtime.c`` (pass-through
-    test, exact scalar solver, ``ds_filter``; with a step: ``ds_predict_state``, ``ds_push``,
-    ``ds_step``, ``ds_reset`` and their batched forms) and ``ds_shield.h`` (the public C
+    (dimensions, bounds, margin, tolerance, solver settings), ``ds_status.h`` (status codes,
+    from :mod:`~delayshield.native.status`), ``ds_functions.h``/``ds_functions.c`` (the
+    table of generated functions), ``ds_parts.h`` (the runtime parts' memory), the runtime
+    (``ds_core.h``/``ds_core.c``: the capsule; ``ds_filter.c``; the solver part, e.g.
+    ``ds_scalar.c``; with a step ``ds_step.c``) and ``ds_shield.h`` (the public C
     interface). :func:`export_c` writes them; the build cache adds ``ds_signature.c``.
     """
     step = spec if isinstance(spec, StepSpec) else None
@@ -122,55 +263,48 @@ def generate_sources(spec: FilterSpec | StepSpec) -> dict[str, str]:
         if step.nominal is not None:
             has_nominal = True
             funcs.append(_renamed(step.nominal, "ds_nominal"))
+    names = [fn.name() for fn in funcs]
+    clash = sorted({n for n in names if names.count(n) > 1})
+    if clash:
+        raise InvalidInputError(f"two functions of one build share the C name(s) {clash}")
     model_c, model_h = _generate_model(funcs)
-    sz = {name: max(getattr(fn, f"sz_{name}")() for fn in funcs)
-          for name in ("arg", "res", "iw", "w")}
-    d = _dims(spec)
-    n_u = flt.n_u
-    config = "\n".join([
-        "/* delayshield: generated configuration */",
-        "#ifndef DS_CONFIG_H", "#define DS_CONFIG_H", "#include <math.h>",
-        f"#define DS_NX {d['nx']}", f"#define DS_NS {d['ns']}", f"#define DS_NU {n_u}",
-        f"#define DS_TAU {d['tau']}", f"#define DS_CHAIN {d['chain']}", f"#define DS_M {flt.m}",
-        f"#define DS_MARGIN {_c_double(flt.margin)}", f"#define DS_TOL {_c_double(flt.tol)}",
-        f"#define DS_HAS_STEP {int(step is not None)}",
-        f"#define DS_HAS_NOMINAL {int(has_nominal)}",
-        f"#define DS_AUGMENTED {int(step is not None and step.shield_state == 'augmented')}",
-        f"#define DS_SCALAR_SOLVER {int(scalar is not None)}",
-        f"#define DS_GRID {scalar.grid_points if scalar is not None else 4}",
-        f"#define DS_BLOCK {block}",
-        f"#define DS_RADIUS {_c_double(scalar.search_radius if scalar is not None else 1.0)}",
-        *(f"#define DS_SZ_{k.upper()} {v}" for k, v in sz.items()),
-        f"static const double DS_LB[{n_u}] = {{{', '.join(_c_double(v) for v in flt.lower)}}};",
-        f"static const double DS_UB[{n_u}] = {{{', '.join(_c_double(v) for v in flt.upper)}}};",
-        "#endif", "",
-    ])
-    runtime = resources.files("delayshield.native").joinpath("runtime.c").read_text()
-    api = "\n".join([
-        "/* delayshield: native shield interface (see ds_runtime.c for layouts and status) */",
-        "#ifndef DS_SHIELD_H", "#define DS_SHIELD_H",
-        "const char *ds_signature(void);",
-        "int ds_filter(const double *s, const double *uh, double *out);",
-        *([
-            "void ds_predict_state(const double *x, const double *buf, double *xhat);",
-            "void ds_push(double *buf, const double *u);",
-            "int ds_begin(const double *x, const double *buf, double *out);",
-            "int ds_finish(const double *x, double *buf, double *out);",
-            "int ds_reset(const double *x0, double *inputs);",
-        ] if step is not None else []),
-        *(["int ds_step(const double *x, double *buf, double *out);"] if has_nominal else []),
-        "#endif", "",
-    ])
-    return {"ds_model.c": model_c, "ds_model.h": model_h, "ds_config.h": config,
-            "ds_runtime.c": runtime, "ds_shield.h": api}
+    return {"ds_model.c": model_c, "ds_model.h": model_h,
+            **runtime_sources(spec, funcs, has_nominal, block)}
+
+
+def runtime_sources(spec: FilterSpec | StepSpec, funcs: list[ca.Function], has_nominal: bool,
+                    block: int) -> dict[str, str]:
+    """The runtime files of a build (everything but ``ds_model.c``/``ds_model.h``)."""
+    step = spec if isinstance(spec, StepSpec) else None
+    flt = step.filter if step is not None else spec
+    assert isinstance(flt, FilterSpec)
+    solver = solver_of(flt)
+    parts = [p for p in RUNTIME_PARTS if p.needed(flt, step, solver)]
+    table_h, table_c = _function_table(funcs)
+    files = {"ds_config.h": _config_header(spec, solver, has_nominal, block),
+             "ds_status.h": status.c_header(), "ds_functions.h": table_h,
+             "ds_functions.c": table_c, "ds_parts.h": _parts_header(parts)}
+    for name in CORE_HEADERS:
+        files[name] = _runtime_file(name)
+    for part in parts:
+        for file in (part.header, *part.sources):
+            if file is not None:
+                files[file] = _runtime_file(file)
+    return files
 
 
 def export_c(spec: FilterSpec | StepSpec, path: str | Path) -> list[Path]:
     """Write the C sources of ``spec`` (plus ``ds_signature.c``) to the folder ``path``.
 
-    Compile them with, e.g., ``cc -O2 -c ds_model.c ds_runtime.c ds_signature.c`` and call
-    ``ds_step(x, buf, out)`` (symbolic nominal) or ``ds_filter(s, u_H, out)`` from your
-    code; ``ds_shield.h`` declares them and ``ds_runtime.c`` documents the layouts.
+    Compile every ``.c`` file with your code, e.g. ``cc -std=c99 -O2 -c *.c`` (add
+    ``-DDS_NO_MALLOC`` for firmware without ``malloc``), and call the shield through a
+    capsule that owns its memory (``ds_shield.h`` declares the interface and documents the
+    layouts; ``ds_status.h`` the status codes)::
+
+        static ds_capsule shield;               /* or ds_create(&ptr) / ds_free(ptr) */
+        if (ds_init(&shield) != DS_OK) { ... }
+        int status = ds_step(&shield, x, buf, out);   /* symbolic nominal */
+        int status = ds_filter(&shield, s, u_h, out); /* the shield alone */
 
     Returns
     -------
@@ -190,7 +324,7 @@ def export_c(spec: FilterSpec | StepSpec, path: str | Path) -> list[Path]:
     target.mkdir(parents=True, exist_ok=True)
     sources = generate_sources(spec)
     key = source_key(sources)
-    sources["ds_signature.c"] = signature_source(signature_text(spec, key))
+    sources["ds_signature.c"] = signature_source(signature_text(spec, key, sanitize=()))
     written = []
     for name, text in sources.items():
         p = target / name

@@ -149,12 +149,14 @@ class NLPSolver:
 
     def attach_native(self, call: Any) -> None:
         """Use the compiled projection and best-effort solvers (same algorithm) of ``call``'s
-        library (an object with ``external(name) -> casadi.Function``)."""
+        library: an object with ``native_function(fn) -> callable`` (a
+        :class:`~delayshield.native.caller.FilterCall`), whose functions run on the
+        caller's own native memory through the verified library handle."""
         if self.plugin != "sqpmethod":
             return
-        self._fast = FastFunction(call.external(self._solver.name()))
+        self._fast = call.native_function(self._solver)
         self._primed = False
-        self._fast_margin = FastFunction(call.external(self._margin_solver.name()))
+        self._fast_margin = call.native_function(self._margin_solver)
         self.native = True
 
     def reset(self) -> None:
