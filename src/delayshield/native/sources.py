@@ -23,6 +23,7 @@ import casadi as ca
 from ..errors import InvalidInputError
 from . import status
 from .build import sanitizers
+from .fast_layout import config_header as fast_config_header
 from .spec import FilterSpec, StepSpec
 
 __all__ = ["CORE_HEADERS", "RUNTIME_PARTS", "SIGNATURE_VERSION", "SOLVERS", "RuntimePart",
@@ -67,7 +68,8 @@ def _dims(spec: FilterSpec | StepSpec) -> dict[str, int | str]:
         "nx": step.n_x if step else flt.n_s,
         "tau": step.horizon if step else 0,
         "chain": step.chain if step else 0,
-        "mode": step.label if step else "filter",
+        "mode": (step.label + (f";{step.fast.label}" if step.fast else "")) if step
+        else "filter",
     }
 
 
@@ -144,6 +146,11 @@ RUNTIME_PARTS: list[RuntimePart] = [
     RuntimePart("scalar", ("ds_scalar.c",), "ds_scalar.h", "struct ds_scalar_mem",
                 lambda f, s, solver: solver == "scalar_grid"),
     RuntimePart("step", ("ds_step.c",), needed=lambda f, s, solver: s is not None),
+    RuntimePart("fast", ("ds_fast.c", "ds_fast_stage.h"), "ds_fast.h", "struct ds_fast_mem",
+                lambda f, s, solver: s is not None and s.fast is not None),
+    RuntimePart("loop", ("ds_loop.c", "ds_loop.h"),
+                needed=lambda f, s, solver: s is not None and s.fast is not None
+                and s.fast.loop),
 ]
 """The runtime parts, in build order. A new part (a solver, a fast stage) is one entry."""
 
@@ -286,6 +293,9 @@ def runtime_sources(spec: FilterSpec | StepSpec, funcs: list[ca.Function], has_n
              "ds_functions.c": table_c, "ds_parts.h": _parts_header(parts)}
     for name in CORE_HEADERS:
         files[name] = _runtime_file(name)
+    if step is not None and step.fast is not None:
+        files["ds_fast_config.h"] = fast_config_header(step.fast, step.n_x, flt.n_u,
+                                                       step.horizon)
     for part in parts:
         for file in (part.header, *part.sources):
             if file is not None:

@@ -14,6 +14,7 @@ from typing import Literal
 import casadi as ca
 
 from ..errors import InvalidInputError
+from .fast_layout import FastSpec
 
 __all__ = ["FilterSpec", "ScalarSearchSpec", "StepSpec"]
 
@@ -126,6 +127,9 @@ class StepSpec:
     levels_min: ca.Function
     shield_state: ShieldState = "predicted"
     label: str = "compensated"
+    fast: FastSpec | None = None
+    """The fast stage (``ds_fast_*``) compiled with the step: ``horizon`` is its
+    ``tau_s``, ``chain`` is ``tau_s + backup_chain`` (Step 2), ``nominal`` its policy."""
 
     def __post_init__(self) -> None:
         n_u = self.filter.n_u

@@ -45,18 +45,21 @@ from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
 from .clock import Clock, RealClock, VirtualClock
-from .fast import Commit, FastStage, PaperStage
+from .fast import Commit, FastStage, FastStageBase, PaperStage
+from .native_stage import NativeFastStage, native_stage_problem
 from .plant import Plant
 from .stages import EXECUTORS, NominalOutcome, make_stage
 from .telemetry import StepRecord, Telemetry, TelemetryRecorder
 from .timing import ComputeTime, Never
 from .trace import TraceRecorder
 
-__all__ = ["RUNTIME_MODES", "Runtime", "RuntimeConfig"]
+__all__ = ["FAST_STAGES", "RUNTIME_MODES", "Runtime", "RuntimeConfig"]
 
 FloatArray = NDArray[np.float64]
 RUNTIME_MODES: tuple[str, ...] = ("two_stage", "paper")
 """Modes of :class:`Runtime`."""
+FAST_STAGES: tuple[str, ...] = ("auto", "native", "python")
+"""Values of :attr:`RuntimeConfig.fast_stage`."""
 
 
 def _int(value: Any, name: str, minimum: int) -> int:
@@ -95,6 +98,15 @@ class RuntimeConfig:
         Simulated compute times (virtual clock only); ``None``: the measured wall time.
     seed : int, optional
         Seed of the compute-time samples.
+    fast_stage : {"auto", "native", "python"}
+        How the fast stage runs. ``"native"``: one native call per instant
+        (:class:`~delayshield.runtime.native_stage.NativeFastStage`: prediction, proposal
+        or backup policy, shield, commit and backup chain in C); it needs the compiled
+        filter with a native solver and a symbolic backup policy (a ``casadi.Function``, or
+        a Python function CasADi can trace; in paper mode a symbolic nominal), and raises
+        otherwise. ``"python"``: :class:`~delayshield.runtime.fast.FastStage` (the compiled
+        filter called from Python). ``"auto"``: native when the settings allow it without
+        tracing, else Python. Both give the same commits bit for bit.
     """
 
     period: float
@@ -107,6 +119,7 @@ class RuntimeConfig:
     nominal_compute_time: ComputeTime | None = None
     fast_compute_time: ComputeTime | None = None
     seed: int | None = None
+    fast_stage: Literal["auto", "native", "python"] = "auto"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.period, (int, float)) and math.isfinite(self.period)
@@ -126,6 +139,9 @@ class RuntimeConfig:
                                              or self.fast_compute_time is not None):
             raise InvalidInputError("simulated compute times need executor='simulated' (the "
                                     "virtual clock); real executors measure them")
+        if self.fast_stage not in FAST_STAGES:
+            raise InvalidInputError(f"fast_stage must be one of {FAST_STAGES}, got "
+                                    f"{self.fast_stage!r}")
         if self.mode == "paper" and isinstance(self.nominal_compute_time, Never):
             raise InvalidInputError("in paper mode the nominal runs inside the loop: a nominal "
                                     "that never answers would stop it")
@@ -241,6 +257,24 @@ class Runtime:
         self.clock = clock
         self._h = FastFunction(min_h_function(self.barriers))
         self._f = FastFunction(system.function)
+        self.fast_backend: Literal["native", "python"] = self._choose_fast_backend()
+        """How the fast stage runs (see :attr:`RuntimeConfig.fast_stage`)."""
+        self._native: NativeFastStage | None = None
+
+    def _choose_fast_backend(self) -> Literal["native", "python"]:
+        cfg = self.config
+        if cfg.fast_stage == "python":
+            return "python"
+        want = cfg.fast_stage == "native"
+        if self.compiled is None:
+            problem: str | None = "the shield is not compiled (backend='python' or no C " \
+                                  "compiler)"
+        else:
+            problem = native_stage_problem(self.compiled, self.fallback, self.system,
+                                           mode=cfg.mode, nominal=self.nominal, trace=want)
+        if problem is not None and want:
+            raise InvalidInputError(f"fast_stage='native' is not possible: {problem}")
+        return "python" if problem is not None else "native"
 
     # -- helpers ------------------------------------------------------------------------
     def _h_of(self, x: FloatArray) -> float:
@@ -250,10 +284,12 @@ class Runtime:
         return self._f(x, u)[0].copy()
 
     def make_fast_stage(self, *, clock: Clock | None = None,
-                        rng: np.random.Generator | None = None) -> FastStage:
+                        rng: np.random.Generator | None = None) -> FastStageBase:
         """The fast stage this runtime drives, for a driver of your own (a ROS timer).
 
-        A :class:`~delayshield.runtime.fast.PaperStage` in paper mode, else a
+        A :class:`~delayshield.runtime.native_stage.NativeFastStage` when
+        :attr:`fast_backend` is ``"native"``; else a
+        :class:`~delayshield.runtime.fast.PaperStage` in paper mode or a
         :class:`~delayshield.runtime.fast.FastStage`, configured from :attr:`config`
         (delay, backup chain, fast compute time), the shield and the fallback.
 
@@ -273,25 +309,29 @@ class Runtime:
             rng=rng if rng is not None else np.random.default_rng(cfg.seed))
         shield: Shield | CompiledFilter = (self.compiled if self.compiled is not None
                                            else self.shield)
+        if self.fast_backend == "native":
+            return NativeFastStage(self.system, shield, mode=cfg.mode, nominal=self.nominal,
+                                   nominal_compute_time=cfg.nominal_compute_time,
+                                   trace=cfg.fast_stage == "native", **common)
         if cfg.mode == "paper":
             return PaperStage(self.system, shield, nominal=self.nominal,
                               nominal_compute_time=cfg.nominal_compute_time, **common)
         return FastStage(self.system, shield, **common)
 
-    def _collect(self, outcomes: list[NominalOutcome], stage: FastStage,
-                 recorder: TelemetryRecorder, k: int, trace: TraceRecorder | None) -> None:
-        """Hand the proposals that finished by instant ``k`` to the fast stage."""
+    def _record_outcomes(self, outcomes: list[NominalOutcome], recorder: TelemetryRecorder,
+                         k: int, trace: TraceRecorder | None) -> None:
+        """Record the computations that finished by instant ``k`` (after the step: the
+        bookkeeping is not part of the fast stage's time)."""
         tau_s = self.config.tau_s
         for o in outcomes:
             if o.plan is None:
                 recorder.finished(o, "failed")
                 continue
             recorder.finished(o, "on_time" if o.slot - tau_s >= k else "late")
-            stage.offer(o.slot, o.plan, start=o.start_instant)
             if trace is not None:
                 trace.offered(k, o.slot, o.plan, o.start_instant)
 
-    def _target_state(self, stage: FastStage, commit: Commit, target: int,
+    def _target_state(self, stage: FastStageBase, commit: Commit, target: int,
                       given: dict[int, FloatArray]) -> FloatArray:
         """The state predicted for slot ``target`` from the commit of slot ``j``.
 
@@ -379,9 +419,16 @@ class Runtime:
                 rel = stage.release(k)
                 plant.apply(rel.u)
                 f0 = perf()
-                if slow is not None:
-                    self._collect(slow.poll(now), stage, recorder, k, trace)
-                commit = stage.step(k, x, started=f0)
+                # the proposals that finished by now (validated by the slow stage)
+                arrived = slow.poll(now) if slow is not None else ()
+                for o in arrived:
+                    if o.plan is not None:
+                        stage.offer_validated(o.slot, o.plan, o.start_instant)
+                try:
+                    commit = stage.step(k, x, started=f0)
+                finally:
+                    if arrived:
+                        self._record_outcomes(arrived, recorder, k, trace)
                 if trace is not None:
                     trace.stepped(x, now, commit)
                 recorder.record(StepRecord(k, now - t_k, x, rel, commit))

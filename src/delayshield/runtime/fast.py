@@ -206,42 +206,17 @@ class Commit:
     error: str | None = None
 
 
-class FastStage:
-    """The certified fast stage (see the module documentation).
+class FastStageBase:
+    """What every fast stage shares: settings, validation, Step 2, the model and fallback.
 
-    Parameters
-    ----------
-    system : DiscreteSystem
-        The model (prediction, backup chain).
-    shield : Shield or CompiledFilter
-        The filter: a :class:`~delayshield.shield.CompiledFilter` (one native call) or a
-        :class:`~delayshield.shield.Shield` (its Python filter). Its ``on_infeasible``
-        policy applies: ``"raise"`` makes :meth:`step` raise
-        :class:`~delayshield.errors.ShieldInfeasible`; ``"best_effort"`` commits the best
-        input flagged uncertified.
-    period : float
-        ``T`` in seconds: slot ``j``'s commit deadline is ``t0 + j T``.
-    shield_delay : int
-        ``tau_s >= 1``.
-    backup_chain : int
-        Certified backups chained with each commit.
-    fallback : callable, optional
-        ``x -> u``: the fast backup policy for a slot without a proposal (and the backup
-        chain's nominal); default: hold the last proposal.
-    barriers : sequence of HighOrderCBF, optional
-        For Step 2's check of ``x(0)`` (default: the shield's).
-    clock : Clock, optional
-        Times the commits (default :class:`~delayshield.runtime.RealClock`). On a virtual
-        clock the stage advances it by each step's duration.
-    compute_time : ComputeTime, optional
-        Virtual clock only: the simulated duration of each step (default: measured).
-    rng : numpy.random.Generator, optional
-        Draws ``compute_time``.
-    plan_slots : int
-        Capacity of the proposal table (:data:`PLAN_SLOTS`).
+    Subclasses (:class:`FastStage` in Python, :class:`~delayshield.runtime.native_stage.
+    NativeFastStage` as one native call) implement :meth:`load`, :meth:`start`,
+    :meth:`offer`, :meth:`release`, :meth:`step`, :meth:`planned` and
+    :meth:`proposal_for` with the same rules. The parameters are :class:`FastStage`'s.
     """
 
     mode = "two_stage"
+    backend = "python"
 
     def __init__(self, system: DiscreteSystem, shield: Shield | CompiledFilter, *,
                  period: float, shield_delay: int = 1, backup_chain: int = 1,
@@ -273,6 +248,7 @@ class FastStage:
         self.period = float(period)
         self.tau_s = as_nonnegative_int(shield_delay, "shield_delay", allow_zero=False)
         self.backup_chain = as_nonnegative_int(backup_chain, "backup_chain")
+        self.plan_slots = as_nonnegative_int(plan_slots, "plan_slots", allow_zero=False)
         self.fallback = fallback
         self.clock: Clock = clock if clock is not None else RealClock()
         if compute_time is not None and not self.clock.virtual:
@@ -281,16 +257,8 @@ class FastStage:
         self.rng = rng if rng is not None else np.random.default_rng()
         self.filter: Callable[[Any, Any], ShieldResult] = (
             self.compiled.filter if self.compiled is not None else self.shield.filter)
-        n_u = system.n_u
-        self.buffer = ActuatorBuffer(n_u)
-        self.proposals = ProposalTable(n_u, plan_slots)
-        # eq. 18 over tau_s steps; its inputs column-major (n_u, tau_s), slot order
-        self._predict = FastFunction(Predictor(system, self.tau_s).function)
         self._f = FastFunction(system.function)
-        self._plan = np.zeros(n_u * self.tau_s)
-        self._next_commit = self.tau_s
         self.t0: float | None = None
-        self._ready = False
 
     # -- helpers ------------------------------------------------------------------------
     def model_step(self, x: FloatArray, u: FloatArray) -> FloatArray:
@@ -303,36 +271,20 @@ class FastStage:
         return as_nominal_output(self.fallback(x.copy()), self.system.n_u, "fallback(x)",
                                  state=x)
 
-    def planned(self, slot: int) -> FloatArray:
-        """The input ``slot`` will release as things stand (see
-        :meth:`ActuatorBuffer.planned`)."""
-        return self.buffer.planned(slot)
-
-    def proposal_for(self, slot: int) -> Proposal | None:
-        """The proposal the table holds for ``slot`` (not removed)."""
-        return self.proposals.peek(slot)
-
-    @property
-    def open_slot(self) -> int:
-        """The first slot whose commit has not run (proposals for earlier ones are dropped)."""
-        return max(self._next_commit, self.buffer.next_slot - 1 + self.tau_s)
-
-    def _chain(self, x_pred: FloatArray, result: ShieldResult) -> list[tuple[FloatArray, bool]]:
-        """Certified backups for the slots after the commit (Step 2's chain)."""
-        out: list[tuple[FloatArray, bool]] = []
-        x, u = x_pred, result.u
-        for _ in range(self.backup_chain):
-            x = self.model_step(x, u)
-            try:
-                uh = self.fallback_input(x) if self.fallback is not None else u
-                res = self.filter(x, uh)
-            except ShieldInfeasible:
-                break
-            if not res.certified:
-                break
-            u = res.u
-            out.append((u, True))
-        return out
+    def _plan_of(self, plan: Any) -> FloatArray:
+        """An offered proposal as a validated ``(N, n_u)`` plan."""
+        n_u = self.system.n_u
+        try:
+            arr = np.array(plan, dtype=float)
+        except (TypeError, ValueError):
+            arr = np.full(0, np.nan)
+        if arr.ndim < 2:
+            arr = arr.reshape(1, -1)
+        if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] != n_u or not np.all(
+                np.isfinite(arr)):
+            raise InvalidInputError(f"a proposal must be a finite ({n_u},) input or (N, "
+                                    f"{n_u}) plan, got {np.asarray(plan).tolist()!r}")
+        return arr
 
     # -- the interface ------------------------------------------------------------------
     def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None
@@ -371,13 +323,128 @@ class FastStage:
                 raise InvalidInputError(f"Step 2: the nominal's output at {x.tolist()}: {err}")
             return plan[0]
 
-        self._ready = False
         init = initial_inputs(
             self.system, self.barriers, self.filter, first_input, x0v, tau_s + L,
             allow_uncertified=self.shield.on_infeasible == "best_effort")
         self.load(init)
         return init
 
+    def load(self, init: InitialInputs) -> None:
+        """Load Step 2's answer (:meth:`reset` does; for a chain computed elsewhere)."""
+        raise NotImplementedError
+
+    def start(self, t0: float | None = None) -> float:
+        """Set the time origin (slot ``j`` is released at ``t0 + j T``); default now."""
+        raise NotImplementedError
+
+    def offer(self, slot: int, plan: Any, *, start: int) -> None:
+        """Offer a proposal (see :meth:`FastStage.offer`)."""
+        self.offer_validated(int(slot), self._plan_of(plan), int(start))
+
+    def offer_validated(self, slot: int, plan: FloatArray, start: int) -> None:
+        """:meth:`offer` of a plan already validated: a finite C-contiguous float64
+        ``(N, n_u)`` array (the slow stage's outcomes are)."""
+        raise NotImplementedError
+
+    def release(self, k: int) -> Release:
+        """Release slot ``k``; apply the returned input now, in slot ``k``."""
+        raise NotImplementedError
+
+    def step(self, k: int, x: Any, proposal: Any = None, *,
+             started: float | None = None) -> Commit:
+        """The fast stage of instant ``k`` (see :meth:`FastStage.step`)."""
+        raise NotImplementedError
+
+    def planned(self, slot: int) -> FloatArray:
+        """The input ``slot`` will release as things stand."""
+        raise NotImplementedError
+
+    def proposal_for(self, slot: int) -> Proposal | None:
+        """The proposal the table holds for ``slot`` (not removed; None for a slot whose
+        commit has run)."""
+        raise NotImplementedError
+
+
+class FastStage(FastStageBase):
+    """The certified fast stage in Python (see the module documentation).
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The model (prediction, backup chain).
+    shield : Shield or CompiledFilter
+        The filter: a :class:`~delayshield.shield.CompiledFilter` (one native call) or a
+        :class:`~delayshield.shield.Shield` (its Python filter). Its ``on_infeasible``
+        policy applies: ``"raise"`` makes :meth:`step` raise
+        :class:`~delayshield.errors.ShieldInfeasible`; ``"best_effort"`` commits the best
+        input flagged uncertified.
+    period : float
+        ``T`` in seconds: slot ``j``'s commit deadline is ``t0 + j T``.
+    shield_delay : int
+        ``tau_s >= 1``.
+    backup_chain : int
+        Certified backups chained with each commit.
+    fallback : callable, optional
+        ``x -> u``: the fast backup policy for a slot without a proposal (and the backup
+        chain's nominal); default: hold the last proposal.
+    barriers : sequence of HighOrderCBF, optional
+        For Step 2's check of ``x(0)`` (default: the shield's).
+    clock : Clock, optional
+        Times the commits (default :class:`~delayshield.runtime.RealClock`). On a virtual
+        clock the stage advances it by each step's duration.
+    compute_time : ComputeTime, optional
+        Virtual clock only: the simulated duration of each step (default: measured).
+    rng : numpy.random.Generator, optional
+        Draws ``compute_time``.
+    plan_slots : int
+        Capacity of the proposal table (:data:`PLAN_SLOTS`).
+    """
+
+    def __init__(self, system: DiscreteSystem, shield: Shield | CompiledFilter, **kwargs: Any
+                 ) -> None:
+        super().__init__(system, shield, **kwargs)
+        n_u = system.n_u
+        self.buffer = ActuatorBuffer(n_u)
+        self.proposals = ProposalTable(n_u, self.plan_slots)
+        # eq. 18 over tau_s steps; its inputs column-major (n_u, tau_s), slot order
+        self._predict = FastFunction(Predictor(system, self.tau_s).function)
+        self._plan = np.zeros(n_u * self.tau_s)
+        self._next_commit = self.tau_s
+        self._ready = False
+
+    def planned(self, slot: int) -> FloatArray:
+        """The input ``slot`` will release as things stand (see
+        :meth:`ActuatorBuffer.planned`)."""
+        return self.buffer.planned(slot)
+
+    def proposal_for(self, slot: int) -> Proposal | None:
+        """The proposal the table holds for ``slot`` (not removed; None for a slot whose
+        commit has run)."""
+        return None if slot < self.open_slot else self.proposals.peek(slot)
+
+    @property
+    def open_slot(self) -> int:
+        """The first slot whose commit has not run (proposals for earlier ones are dropped)."""
+        return max(self._next_commit, self.buffer.next_slot - 1 + self.tau_s)
+
+    def _chain(self, x_pred: FloatArray, result: ShieldResult) -> list[tuple[FloatArray, bool]]:
+        """Certified backups for the slots after the commit (Step 2's chain)."""
+        out: list[tuple[FloatArray, bool]] = []
+        x, u = x_pred, result.u
+        for _ in range(self.backup_chain):
+            x = self.model_step(x, u)
+            try:
+                uh = self.fallback_input(x) if self.fallback is not None else u
+                res = self.filter(x, uh)
+            except ShieldInfeasible:
+                break
+            if not res.certified:
+                break
+            u = res.u
+            out.append((u, True))
+        return out
+
+    # -- the interface ------------------------------------------------------------------
     def load(self, init: InitialInputs) -> None:
         """Load Step 2's answer (:meth:`reset` does; for a chain computed elsewhere)."""
         tau_s, L = self.tau_s, self.backup_chain
@@ -408,18 +475,10 @@ class FastStage:
         commit has run are ignored. The plan's first entry becomes the held proposal when
         its computation is the latest to arrive.
         """
-        n_u = self.system.n_u
-        try:
-            arr = np.array(plan, dtype=float)
-        except (TypeError, ValueError):
-            arr = np.full(0, np.nan)
-        if arr.ndim < 2:
-            arr = arr.reshape(1, -1)
-        if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] != n_u or not np.all(
-                np.isfinite(arr)):
-            raise InvalidInputError(f"a proposal must be a finite ({n_u},) input or (N, "
-                                    f"{n_u}) plan, got {np.asarray(plan).tolist()!r}")
-        self.proposals.offer(int(slot), arr, int(start), self.open_slot)
+        self.offer_validated(int(slot), self._plan_of(plan), int(start))
+
+    def offer_validated(self, slot: int, plan: FloatArray, start: int) -> None:
+        self.proposals.offer(slot, plan, start, self.open_slot)
 
     def release(self, k: int) -> Release:
         """Release slot ``k`` (see :meth:`ActuatorBuffer.release`); apply the returned
@@ -547,7 +606,7 @@ class PaperStage(FastStage):
             nominal = self.fallback if self.fallback is not None else self.nominal
         return super().reset(x0, nominal=nominal)
 
-    def offer(self, slot: int, plan: Any, *, start: int) -> None:
+    def offer_validated(self, slot: int, plan: FloatArray, start: int) -> None:
         raise InvalidInputError("the paper's stage computes its own proposals (the nominal "
                                 "runs inline); it takes no offers")
 

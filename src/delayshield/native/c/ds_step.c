@@ -24,11 +24,13 @@ void ds_push(double *buf, const double *u) {
 #endif
 }
 
+#if DS_HAS_NOMINAL && !DS_AUGMENTED
 static double ds_levels_min(ds_capsule *c, const double *x) {
     double out = NAN;
     DS_EVAL1(c, ds_levels, x, &out);
     return out;
 }
+#endif
 
 #if DS_HAS_NOMINAL
 static int ds_nominal_at(ds_capsule *c, const double *xhat, double *uh) {

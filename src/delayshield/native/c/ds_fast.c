@@ -1,0 +1,399 @@
+/*
+ * delayshield native runtime, the fast stage (see ds_fast_stage.h): the actuator's slots and
+ * backups, the proposal table, prediction over the committed slots (eq. 18), the proposal or
+ * the backup policy or the held proposal, the shield (eqs. 20-21), the commit with its
+ * deadline and the chain of certified backups. The same rules as delayshield.runtime.fast
+ * and delayshield.runtime.actuator, operation for operation (a replayed run gives the same
+ * bits).
+ */
+#ifndef DS_FAST_NO_CLOCK
+#define _POSIX_C_SOURCE 200112L
+#include <time.h>
+#endif
+
+#include "ds_fast_stage.h"
+
+#define DS_FAST_MAGIC 0x64734631u /* "dsF1" */
+#define DS_RING_MASK (DS_FAST_RING - 1)
+
+int ds_fast_record_size(void) { return DS_REC_SIZE; }
+int ds_fast_release_size(void) { return DS_REL_SIZE; }
+
+double ds_fast_now(void) {
+#ifdef DS_FAST_NO_CLOCK
+    return 0.0;
+#else
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+#endif
+}
+
+static struct ds_fast_mem *ds_fast_of(ds_capsule *c) {
+    if (!ds_valid(c)) return NULL;
+    return &c->parts.fast;
+}
+
+static struct ds_fast_mem *ds_fast_loaded(ds_capsule *c) {
+    struct ds_fast_mem *m = ds_fast_of(c);
+    return m != NULL && m->magic == DS_FAST_MAGIC ? m : NULL;
+}
+
+static void ds_copy(double *dst, const double *src, int n) {
+    memcpy(dst, src, sizeof(double) * (size_t)n);
+}
+
+static struct ds_fast_entry *ds_slot_at(struct ds_fast_mem *m, long long s) {
+    struct ds_fast_entry *e = &m->slots[s & DS_RING_MASK];
+    return e->slot == s ? e : NULL;
+}
+
+static struct ds_fast_entry *ds_backup_at(struct ds_fast_mem *m, long long s) {
+    struct ds_fast_entry *e = &m->backups[s & DS_RING_MASK];
+    return e->slot == s ? e : NULL;
+}
+
+static void ds_set(struct ds_fast_entry *ring, long long s, const double *u, int certified,
+                   int kind, int mask) {
+    struct ds_fast_entry *e = &ring[s & mask];
+    e->slot = s;
+    e->start = 0;
+    e->kind = kind;
+    e->certified = certified;
+    ds_copy(e->u, u, DS_NU);
+}
+
+static void ds_fast_clear(struct ds_fast_mem *m, double period) {
+    int i;
+    memset(m, 0, sizeof *m);
+    for (i = 0; i < DS_FAST_RING; ++i) m->slots[i].slot = m->backups[i].slot = -1;
+    for (i = 0; i < DS_FAST_PLAN; ++i) m->proposals[i].slot = -1;
+    m->period = period;
+    m->next_commit = DS_FAST_TAU;
+}
+
+int ds_fast_load(ds_capsule *c, double period, const double *inputs, int certified,
+                 const int *backup_certified, const double *held) {
+    struct ds_fast_mem *m = ds_fast_of(c);
+    int i;
+    if (m == NULL || inputs == NULL || held == NULL || !(period > 0.0) ||
+        (DS_FAST_BACKUPS > 0 && backup_certified == NULL))
+        return DS_BAD_ARGUMENT;
+    if (!ds_all_finite(inputs, DS_NU * (DS_FAST_TAU + DS_FAST_BACKUPS)) ||
+        !ds_all_finite(held, DS_NU))
+        return DS_BAD_NOMINAL;
+    ds_fast_clear(m, period);
+    for (i = 0; i < DS_FAST_TAU; ++i)
+        ds_set(m->slots, i, inputs + i * DS_NU, certified != 0, DS_REL_INITIAL, DS_RING_MASK);
+    for (i = 0; i < DS_FAST_BACKUPS; ++i)
+        ds_set(m->backups, DS_FAST_TAU + i, inputs + (DS_FAST_TAU + i) * DS_NU,
+               backup_certified[i] != 0, DS_REL_BACKUP, DS_RING_MASK);
+    ds_copy(m->held_u, held, DS_NU);
+    m->held_start = -1;
+    m->magic = DS_FAST_MAGIC;
+    return DS_OK;
+}
+
+/* The policy compiled into this build (the backup policy, or the paper mode's nominal) at
+ * x into u: 1 when finite. */
+#if DS_FAST_POLICY != DS_FAST_POLICY_NONE
+static int ds_policy(ds_capsule *c, const double *x, double *u) {
+    int i;
+    for (i = 0; i < DS_NU; ++i) u[i] = NAN;
+    DS_EVAL1(c, ds_nominal, x, u);
+    return !c->failed && ds_all_finite(u, DS_NU);
+}
+#endif
+
+int ds_fast_init(ds_capsule *c, double period, const double *x0, const double *u0) {
+    enum { N = DS_FAST_TAU + DS_FAST_BACKUPS };
+    double inputs[N * DS_NU], x[DS_NX], xn[DS_NX], uh[DS_NU], filt[DS_FOUT], held[DS_NU];
+    double levels = NAN;
+    int backup_certified[DS_FAST_BACKUPS > 0 ? DS_FAST_BACKUPS : 1];
+    int certified = 1, k;
+    if (!ds_valid(c) || x0 == NULL) return DS_BAD_ARGUMENT;
+    c->failed = 0;
+    if (!ds_all_finite(x0, DS_NX)) return DS_BAD_STATE;
+    DS_EVAL1(c, ds_levels, x0, &levels);
+    if (c->failed) return DS_EVAL_FAILED;
+    if (!(levels >= 0.0)) return DS_NOT_IN_SAFE_SET;
+    ds_copy(x, x0, DS_NX);
+    for (k = 0; k < N; ++k) {
+        int status;
+#if DS_FAST_POLICY != DS_FAST_POLICY_NONE
+        (void)u0;
+        if (!ds_policy(c, x, uh)) return c->failed ? DS_EVAL_FAILED : DS_BAD_NOMINAL;
+#else
+        if (u0 == NULL) return DS_BAD_ARGUMENT;
+        ds_copy(uh, u0, DS_NU);
+#endif
+        status = ds_filter_unchecked(c, x, uh, filt);
+        if (status == DS_FALLBACK || status > DS_INFEASIBLE) return status;
+        if (status == DS_INFEASIBLE && DS_FAST_RAISE) return DS_INFEASIBLE;
+        /* as Python's Step 2: one flag for the whole chain, one per backup */
+        if (status == DS_INFEASIBLE) certified = 0;
+        if (k >= DS_FAST_TAU) backup_certified[k - DS_FAST_TAU] = status != DS_INFEASIBLE;
+        if (k == DS_FAST_TAU - 1) ds_copy(held, uh, DS_NU);
+        ds_copy(inputs + k * DS_NU, filt, DS_NU);
+        DS_EVAL2(c, ds_f, x, filt, xn);
+        if (c->failed) return DS_EVAL_FAILED;
+        ds_copy(x, xn, DS_NX);
+    }
+    return ds_fast_load(c, period, inputs, certified, backup_certified, held);
+}
+
+int ds_fast_start(ds_capsule *c, double t0) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    if (m == NULL || !isfinite(t0)) return DS_BAD_ARGUMENT;
+    m->t0 = t0;
+    m->started = 1;
+    return DS_OK;
+}
+
+/* The first slot whose commit has not run (offers for earlier ones are dropped). */
+static long long ds_open_slot(const struct ds_fast_mem *m) {
+    long long after_release = m->next_release - 1 + DS_FAST_TAU;
+    return m->next_commit > after_release ? m->next_commit : after_release;
+}
+
+int ds_fast_offer(ds_capsule *c, long long slot, long long start, int rows, const double *plan) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    long long open, last;
+    int i;
+    if (m == NULL || plan == NULL || rows < 1) return DS_BAD_ARGUMENT;
+    if (!ds_all_finite(plan, rows * DS_NU)) return DS_BAD_NOMINAL;
+    if (start > m->held_start) {
+        ds_copy(m->held_u, plan, DS_NU);
+        m->held_start = start;
+    }
+    open = ds_open_slot(m);
+    last = open + DS_FAST_PLAN;
+    for (i = 0; i < rows; ++i) {
+        long long s = slot + i;
+        struct ds_fast_entry *e;
+        if (s < open || s >= last) continue;
+        e = &m->proposals[s % DS_FAST_PLAN];
+        if (e->slot != s || start > e->start) {
+            e->slot = s;
+            e->start = start;
+            e->kind = i;
+            ds_copy(e->u, plan + i * DS_NU, DS_NU);
+        }
+    }
+    return DS_OK;
+}
+
+int ds_fast_peek(ds_capsule *c, long long slot, double *u, long long *start, int *index) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    const struct ds_fast_entry *e;
+    if (m == NULL || u == NULL || slot < ds_open_slot(m)) return 0;
+    e = &m->proposals[slot % DS_FAST_PLAN];
+    if (e->slot != slot) return 0;
+    ds_copy(u, e->u, DS_NU);
+    if (start != NULL) *start = e->start;
+    if (index != NULL) *index = e->kind;
+    return 1;
+}
+
+static const double *ds_planned_of(struct ds_fast_mem *m, long long slot) {
+    long long s;
+    for (s = slot; s >= m->next_release; --s) {
+        const struct ds_fast_entry *e = ds_slot_at(m, s);
+        if (e != NULL) return e->u;
+        e = ds_backup_at(m, s);
+        if (e != NULL) return e->u;
+    }
+    return m->have_last ? m->last_u : NULL;
+}
+
+int ds_fast_planned(ds_capsule *c, long long slot, double *u) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    const double *p;
+    if (m == NULL || u == NULL || slot < m->next_release) return DS_BAD_ARGUMENT;
+    p = ds_planned_of(m, slot);
+    if (p == NULL) return DS_BAD_ARGUMENT;
+    ds_copy(u, p, DS_NU);
+    return DS_OK;
+}
+
+int ds_fast_release(ds_capsule *c, long long k, double *rel) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    struct ds_fast_entry *e, *b;
+    if (m == NULL || rel == NULL || k != m->next_release) return DS_BAD_ARGUMENT;
+    e = ds_slot_at(m, k);
+    b = ds_backup_at(m, k);
+    if (e != NULL) {
+        ds_copy(rel + DS_REL_U, e->u, DS_NU);
+        rel[DS_REL_SOURCE] = e->kind;
+        rel[DS_REL_CERTIFIED] = e->certified;
+        e->slot = -1;
+        if (b != NULL) b->slot = -1;
+    } else if (b != NULL) {
+        ds_copy(rel + DS_REL_U, b->u, DS_NU);
+        rel[DS_REL_SOURCE] = DS_REL_BACKUP;
+        rel[DS_REL_CERTIFIED] = b->certified;
+        b->slot = -1;
+    } else if (m->have_last) {
+        ds_copy(rel + DS_REL_U, m->last_u, DS_NU);
+        rel[DS_REL_SOURCE] = DS_REL_HELD;
+        rel[DS_REL_CERTIFIED] = 0;
+    } else {
+        return DS_BAD_ARGUMENT;
+    }
+    rel[DS_REL_SLOT] = (double)k;
+    ds_copy(m->last_u, rel + DS_REL_U, DS_NU);
+    m->have_last = 1;
+    m->next_release = k + 1;
+    return DS_OK;
+}
+
+/* The backup chain after the accepted commit of slot j (u at xhat); returns the count, or
+ * -1 when the backup policy was not finite (the chain so far is kept). */
+static int ds_chain(ds_capsule *c, struct ds_fast_mem *m, long long j, const double *xh,
+                    const double *u0) {
+    double x[DS_NX], xn[DS_NX], u[DS_NU], uh[DS_NU], filt[DS_FOUT];
+    int i, status;
+    ds_copy(x, xh, DS_NX);
+    ds_copy(u, u0, DS_NU);
+    for (i = 0; i < DS_FAST_BACKUPS; ++i) {
+        DS_EVAL2(c, ds_f, x, u, xn);
+        if (c->failed) return i;
+        ds_copy(x, xn, DS_NX);
+#if DS_FAST_POLICY == DS_FAST_POLICY_FALLBACK
+        if (!ds_policy(c, x, uh)) return c->failed ? i : -1;
+#else
+        ds_copy(uh, u, DS_NU);
+#endif
+        status = ds_filter_unchecked(c, x, uh, filt);
+        if (status > DS_MODIFIED) return i; /* infeasible or uncertified: the chain ends */
+        ds_copy(u, filt, DS_NU);
+        ds_set(m->backups, j + 1 + i, u, 1, DS_REL_BACKUP, DS_RING_MASK);
+    }
+    return i;
+}
+
+#if DS_FAST_POLICY != DS_FAST_POLICY_NOMINAL
+/* Take the proposal for slot j (older ones are dead: their slots are below the open one). */
+static const struct ds_fast_entry *ds_take(struct ds_fast_mem *m, long long j) {
+    struct ds_fast_entry *e = &m->proposals[j % DS_FAST_PLAN];
+    if (e->slot != j) return NULL;
+    e->slot = -1;
+    return e;
+}
+#endif
+
+int ds_fast_step(ds_capsule *c, long long k, const double *x, double now, double duration,
+                 double extra, double *rec) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    double t_start = ds_fast_now();
+    double *xh, *uh, *u;
+    double filt[DS_FOUT], at, elapsed;
+#if DS_FAST_POLICY != DS_FAST_POLICY_NOMINAL
+    const struct ds_fast_entry *p;
+#endif
+    long long j = k + DS_FAST_TAU, age = 0;
+    int i, status, source, accepted, certified, chain = 0;
+    if (m == NULL || !m->started || x == NULL || rec == NULL || k + 1 != m->next_release ||
+        !m->have_last)
+        return DS_BAD_ARGUMENT;
+    if (ds_slot_at(m, j) != NULL) return DS_BAD_ARGUMENT; /* committed twice */
+    c->failed = 0;
+    xh = rec + DS_REC_X_PREDICTED;
+    uh = rec + DS_REC_U_NOMINAL;
+    u = rec + DS_REC_U;
+    rec[DS_REC_INSTANT] = (double)k;
+    rec[DS_REC_SLOT] = (double)j;
+    rec[DS_REC_CHAIN] = 0.0;
+    rec[DS_REC_CHAIN_LATENCY] = 0.0;
+    rec[DS_REC_ACCEPTED] = 0.0;
+    /* eq. 18 over the inputs of slots k .. k + tau_s - 1 */
+    ds_copy(m->plan, m->last_u, DS_NU);
+    for (i = 1; i < DS_FAST_TAU; ++i) {
+        const double *pu = ds_planned_of(m, k + i);
+        if (pu == NULL) return DS_BAD_ARGUMENT;
+        ds_copy(m->plan + i * DS_NU, pu, DS_NU);
+    }
+    if (!ds_all_finite(x, DS_NX)) return DS_BAD_STATE;
+    DS_EVAL2(c, ds_predict, x, m->plan, xh);
+    if (c->failed) return DS_EVAL_FAILED;
+    /* the proposal for slot j, else the policy, else the proposal held */
+#if DS_FAST_POLICY == DS_FAST_POLICY_NOMINAL
+    if (ds_policy(c, xh, uh)) {
+        source = DS_SRC_INLINE;
+        age = 0;
+    } else {
+        if (c->failed) return DS_EVAL_FAILED;
+        ds_copy(uh, m->held_u, DS_NU);
+        source = DS_SRC_HELD;
+        age = -1;
+    }
+    ds_copy(m->held_u, uh, DS_NU);
+    m->held_start = k;
+#else
+    p = ds_take(m, j);
+    if (p != NULL) {
+        ds_copy(uh, p->u, DS_NU);
+        source = p->kind == 0 ? DS_SRC_FRESH : DS_SRC_PLAN;
+        age = j - p->start;
+    } else {
+#if DS_FAST_POLICY == DS_FAST_POLICY_FALLBACK
+        if (!ds_policy(c, xh, uh)) return c->failed ? DS_EVAL_FAILED : DS_BAD_NOMINAL;
+        source = DS_SRC_BACKUP_POLICY;
+        age = 0;
+#else
+        ds_copy(uh, m->held_u, DS_NU);
+        source = DS_SRC_HELD;
+        age = m->held_start >= 0 ? j - m->held_start : -1;
+#endif
+    }
+#endif
+    rec[DS_REC_SOURCE] = source;
+    rec[DS_REC_AGE] = (double)age;
+    /* the shield at xhat (eqs. 20-21) */
+    status = ds_filter_unchecked(c, xh, uh, filt);
+    rec[DS_REC_STATUS] = status;
+    if (status == DS_FALLBACK || status > DS_INFEASIBLE) return status; /* nothing committed */
+    ds_copy(u, filt, DS_NU);
+    rec[DS_REC_PSI] = filt[DS_NU + DS_M];
+    certified = status <= DS_MODIFIED;
+    rec[DS_REC_CERTIFIED] = certified;
+    rec[DS_REC_MODIFIED] = status != DS_PASS;
+    if (status == DS_INFEASIBLE && DS_FAST_RAISE) return DS_INFEASIBLE;
+    /* the commit, refused after slot j's release time */
+    rec[DS_REC_LATENCY] = ds_fast_now() - t_start;
+    elapsed = duration < 0.0 ? rec[DS_REC_LATENCY] : duration;
+    rec[DS_REC_DURATION] = elapsed + extra;
+    at = now + (elapsed + extra);
+    rec[DS_REC_AT] = at;
+    accepted = !(at > m->t0 + (double)j * m->period);
+    rec[DS_REC_ACCEPTED] = accepted;
+    m->next_commit = j + 1;
+    if (accepted) {
+        double b0;
+        ds_set(m->slots, j, u, certified, DS_REL_COMMITTED, DS_RING_MASK);
+        if (DS_FAST_BACKUPS > 0) {
+            b0 = ds_fast_now();
+            chain = ds_chain(c, m, j, xh, u);
+            rec[DS_REC_CHAIN_LATENCY] = ds_fast_now() - b0;
+            rec[DS_REC_CHAIN] = chain < 0 ? 0 : chain;
+            if (chain < 0) return DS_BAD_NOMINAL;
+            if (c->failed) return DS_EVAL_FAILED;
+        }
+    }
+    return DS_OK;
+}
+
+int ds_fast_update(ds_capsule *c, long long k, const double *x, const double *proposal,
+                   long long proposal_slot, double now, double *command, double *rec,
+                   ds_fast_apply_fn apply, void *ctx) {
+    double rel[DS_REL_SIZE], own[DS_REC_SIZE];
+    int status = ds_fast_release(c, k, rel);
+    if (status != DS_OK) return status;
+    if (apply != NULL) apply(ctx, k, rel + DS_REL_U, rel[DS_REL_CERTIFIED] != 0.0);
+    if (command != NULL) ds_copy(command, rel + DS_REL_U, DS_NU);
+    if (proposal != NULL) {
+        status = ds_fast_offer(c, proposal_slot, k, 1, proposal);
+        if (status != DS_OK) return status;
+    }
+    return ds_fast_step(c, k, x, now, -1.0, 0.0, rec != NULL ? rec : own);
+}

@@ -1,0 +1,130 @@
+"""The thin caller of the native fast stage (``ds_fast_*``, see ``c/ds_fast_stage.h``).
+
+:class:`FastStageCall` owns a capsule of a library built from a
+:class:`~delayshield.native.spec.StepSpec` with a
+:class:`~delayshield.native.fast_layout.FastSpec`; each method is one C call on
+preallocated buffers, and records are read through the named slices of
+:mod:`~delayshield.native.fast_layout` (``record``, ``release``), never through offsets.
+It knows nothing of the runtime: :class:`~delayshield.runtime.native_stage.NativeFastStage`
+turns its records into :class:`~delayshield.runtime.fast.Commit` objects.
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import InvalidInputError
+from .caller import StepCall
+from .fast_layout import RECORD, RELEASE, layout, size
+from .spec import StepSpec
+
+__all__ = ["FastStageCall"]
+
+FloatArray = NDArray[np.float64]
+_VP = ctypes.c_void_p
+_INT = ctypes.c_int
+_LL = ctypes.c_longlong
+_D = ctypes.c_double
+
+
+class FastStageCall(StepCall):
+    """``ds_fast_*`` of a library built from a :class:`StepSpec` whose ``fast`` is set.
+
+    Attributes
+    ----------
+    rec : ndarray
+        The step record of the last :meth:`step` (``record`` names its fields).
+    rel : ndarray
+        The release record of the last :meth:`release` (``release`` names its fields).
+    record, release_layout : dict of slice
+        Named fields of ``rec`` and ``rel``.
+    """
+
+    def __init__(self, spec: StepSpec, compiler: str | None = None) -> None:
+        if spec.fast is None:
+            raise InvalidInputError("FastStageCall needs a StepSpec with fast= set")
+        super().__init__(spec, compiler)
+        fast = spec.fast
+        n_x, n_u = spec.n_x, spec.filter.n_u
+        self.fast = fast
+        self.tau_s, self.backup_chain = spec.horizon, fast.backup_chain
+        self.record = layout(RECORD, n_x, n_u)
+        self.release_layout = layout(RELEASE, n_x, n_u)
+        self.rec = np.zeros(size(RECORD, n_x, n_u))
+        self.rel = np.zeros(size(RELEASE, n_x, n_u))
+        self.u = np.zeros(n_u)
+        self.plan_buf = np.zeros((max(fast.plan_slots, 1) + 1, n_u))
+        self.ptr_rec, self.ptr_rel, self.ptr_u = (self.rec.ctypes.data, self.rel.ctypes.data,
+                                                  self.u.ctypes.data)
+        self.ptr_plan = self.plan_buf.ctypes.data
+        lib = self.library
+        f = lib.function
+        self._load = f("ds_fast_load", [_VP, _D, _VP, _INT, _VP, _VP], _INT)
+        self._init = f("ds_fast_init", [_VP, _D, _VP, _VP], _INT)
+        self._start = f("ds_fast_start", [_VP, _D], _INT)
+        self._offer = f("ds_fast_offer", [_VP, _LL, _LL, _INT, _VP], _INT)
+        self.crelease = f("ds_fast_release", [_VP, _LL, _VP], _INT)
+        self.cstep_fast = f("ds_fast_step", [_VP, _LL, _VP, _D, _D, _D, _VP], _INT)
+        self._peek = f("ds_fast_peek", [_VP, _LL, _VP, _VP, _VP], _INT)
+        self._peek_start, self._peek_index = _LL(), _INT()
+        self._planned = f("ds_fast_planned", [_VP, _LL, _VP], _INT)
+        sizes = (int(f("ds_fast_record_size", [], _INT)()),
+                 int(f("ds_fast_release_size", [], _INT)()))
+        if sizes != (self.rec.size, self.rel.size):
+            raise InvalidInputError(f"the library's record sizes {sizes} differ from the "
+                                    f"layout's ({self.rec.size}, {self.rel.size})")
+
+    def load(self, period: float, inputs: FloatArray, certified: bool,
+             backup_certified: NDArray[np.bool_], held: FloatArray) -> int:
+        """``ds_fast_load``: Step 2's chain (``(tau_s + backup_chain, n_u)``)."""
+        rows = np.ascontiguousarray(inputs, dtype=np.float64)
+        flags = np.ascontiguousarray(backup_certified, dtype=np.intc)
+        hv = np.ascontiguousarray(held, dtype=np.float64)
+        if rows.shape != (self.tau_s + self.backup_chain, self.n_u) or flags.shape != (
+                self.backup_chain,) or hv.shape != (self.n_u,):
+            raise InvalidInputError("ds_fast_load: wrong shapes of the chain")
+        return int(self._load(self.capsule, float(period), rows.ctypes.data, int(certified),
+                              flags.ctypes.data if flags.size else None, hv.ctypes.data))
+
+    def init(self, period: float, x0: FloatArray, u0: FloatArray | None) -> int:
+        """``ds_fast_init``: Step 2 in C (the compiled policy, else the constant ``u0``)."""
+        self.x[:] = x0
+        uv = None if u0 is None else np.ascontiguousarray(u0, dtype=np.float64)
+        return int(self._init(self.capsule, float(period), self.ptr_x,
+                              None if uv is None else uv.ctypes.data))
+
+    def start(self, t0: float) -> int:
+        return int(self._start(self.capsule, float(t0)))
+
+    def offer(self, slot: int, start: int, plan: FloatArray) -> int:
+        """``ds_fast_offer`` of an ``(N, n_u)`` plan."""
+        rows = np.ascontiguousarray(plan, dtype=np.float64)
+        return int(self._offer(self.capsule, int(slot), int(start), rows.shape[0],
+                               rows.ctypes.data))
+
+    def release(self, k: int) -> int:
+        """``ds_fast_release``; the record in ``rel``."""
+        return int(self.crelease(self.capsule, k, self.ptr_rel))
+
+    def step(self, k: int, x: FloatArray, now: float, duration: float,  # type: ignore[override]
+             extra: float = 0.0) -> int:
+        """``ds_fast_step``; the record in ``rec``."""
+        self.x[:] = x
+        return int(self.cstep_fast(self.capsule, k, self.ptr_x, now, duration, extra,
+                                   self.ptr_rec))
+
+    def peek(self, slot: int) -> tuple[FloatArray, int, int] | None:
+        """The proposal held for ``slot`` (a copy), its start instant and plan index."""
+        if self._peek(self.capsule, int(slot), self.ptr_u, ctypes.byref(self._peek_start),
+                      ctypes.byref(self._peek_index)):
+            return self.u.copy(), int(self._peek_start.value), int(self._peek_index.value)
+        return None
+
+    def planned(self, slot: int) -> FloatArray | None:
+        """The input ``slot`` will release as things stand (a copy), or None."""
+        if self._planned(self.capsule, int(slot), self.ptr_u) == 0:
+            return self.u.copy()
+        return None
