@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from ..errors import InvalidInputError
 from .caller import StepCall
-from .fast_layout import RECORD, RELEASE, layout, size
+from .fast_layout import IO, RECORD, RELEASE, layout, size
 from .spec import StepSpec
 
 __all__ = ["FastStageCall"]
@@ -39,8 +39,12 @@ class FastStageCall(StepCall):
         The step record of the last :meth:`step` (``record`` names its fields).
     rel : ndarray
         The release record of the last :meth:`release` (``release`` names its fields).
-    record, release_layout : dict of slice
-        Named fields of ``rec`` and ``rel``.
+    io : ndarray
+        The arguments of the bound calls (``io_layout`` names them): :meth:`release_io`,
+        :meth:`step_io` and :meth:`offer_io` take only the capsule (ctypes costs about
+        0.3 us per argument).
+    record, release_layout, io_layout : dict of slice
+        Named fields of ``rec``, ``rel`` and ``io``.
     """
 
     def __init__(self, spec: StepSpec, compiler: str | None = None) -> None:
@@ -55,6 +59,8 @@ class FastStageCall(StepCall):
         self.release_layout = layout(RELEASE, n_x, n_u)
         self.rec = np.zeros(size(RECORD, n_x, n_u))
         self.rel = np.zeros(size(RELEASE, n_x, n_u))
+        self.io_layout = layout(IO, n_x, n_u)
+        self.io = np.zeros(size(IO, n_x, n_u))
         self.u = np.zeros(n_u)
         self.plan_buf = np.zeros((max(fast.plan_slots, 1) + 1, n_u))
         self.ptr_rec, self.ptr_rel, self.ptr_u = (self.rec.ctypes.data, self.rel.ctypes.data,
@@ -71,6 +77,13 @@ class FastStageCall(StepCall):
         self._peek = f("ds_fast_peek", [_VP, _LL, _VP, _VP, _VP], _INT)
         self._peek_start, self._peek_index = _LL(), _INT()
         self._planned = f("ds_fast_planned", [_VP, _LL, _VP], _INT)
+        bind = f("ds_fast_bind", [_VP, _VP, _VP, _VP, _VP], _INT)
+        if bind(self.capsule, self.io.ctypes.data, self.ptr_rec, self.ptr_rel,
+                self.ptr_plan) != 0:
+            raise InvalidInputError("ds_fast_bind failed")
+        self.release_io = f("ds_fast_release_io", [_VP], _INT)
+        self.step_io = f("ds_fast_step_io", [_VP], _INT)
+        self.offer_io = f("ds_fast_offer_io", [_VP], _INT)
         sizes = (int(f("ds_fast_record_size", [], _INT)()),
                  int(f("ds_fast_release_size", [], _INT)()))
         if sizes != (self.rec.size, self.rel.size):

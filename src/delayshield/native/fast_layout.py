@@ -14,7 +14,7 @@ from typing import Literal
 
 from ..errors import InvalidInputError
 
-__all__ = ["LOOP_RECORD", "POLICIES", "PROPOSAL_SOURCES", "RECORD", "RELEASE",
+__all__ = ["IO", "LOOP_RECORD", "POLICIES", "PROPOSAL_SOURCES", "RECORD", "RELEASE",
            "RELEASE_SOURCES", "FastSpec", "config_header", "layout", "size"]
 
 PROPOSAL_SOURCES: tuple[str, ...] = ("fresh", "plan", "held", "backup_policy", "inline")
@@ -34,6 +34,10 @@ RECORD: tuple[Field, ...] = (
 """A step record (``ds_fast_step``): the commit of slot ``slot`` at instant ``instant``."""
 RELEASE: tuple[Field, ...] = (("slot", 1), ("source", 1), ("certified", 1), ("u", "nu"))
 """A release record (``ds_fast_release``)."""
+IO: tuple[Field, ...] = (("k", 1), ("now", 1), ("duration", 1), ("extra", 1), ("slot", 1),
+                         ("start", 1), ("rows", 1), ("x", "nx"))
+"""The arguments of the bound calls (``ds_fast_*_io``), for callers that pay per argument
+(Python's ctypes: about 0.3 us each)."""
 LOOP_RECORD: tuple[Field, ...] = (
     ("flags", 1), ("lateness", 1), ("state_age", 1), ("state_seq", 1), ("step_status", 1),
     ("state", "nx"))
@@ -144,6 +148,7 @@ def config_header(spec: FastSpec, n_x: int, n_u: int, tau_s: int) -> str:
         *(f"#define DS_REL_{s.upper()} {k}" for k, s in enumerate(RELEASE_SOURCES)),
         "/* a step record (ds_fast_step) */", *_defines("DS_REC_", RECORD, n_x, n_u),
         "/* a release record (ds_fast_release) */", *_defines("DS_REL_", RELEASE, n_x, n_u),
+        "/* the arguments of the bound calls (ds_fast_*_io) */", *_defines("DS_IO_", IO, n_x, n_u),
         "/* a loop ring entry: the loop's fields, then a release and a step record */",
         *_defines("DS_LOOP_", LOOP_RECORD, n_x, n_u),
         f"#define DS_LOOP_RELEASE {loop_len}",

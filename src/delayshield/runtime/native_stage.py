@@ -43,6 +43,7 @@ from .timing import ComputeTime
 __all__ = ["NativeFastStage", "fast_step_spec", "native_stage_problem", "symbolic_policy"]
 
 FloatArray = NDArray[np.float64]
+_F64 = np.dtype(np.float64)
 
 
 def symbolic_policy(fn: Any, system: DiscreteSystem, name: str, *, trace: bool = False
@@ -188,10 +189,19 @@ class NativeFastStage(FastStageBase):
         self._n_u = n_u
         self._loaded = False
         call = self.call
-        self._offer, self._cstep, self._crelease = call._offer, call.cstep_fast, call.crelease
+        self._capsule = call.capsule
+        self._io = call.io
+        io = call.io_layout
+        self._io_k, self._io_now, self._io_duration, self._io_extra = (
+            io["k"].start, io["now"].start, io["duration"].start, io["extra"].start)
+        self._io_slot, self._io_start, self._io_rows = (
+            io["slot"].start, io["start"].start, io["rows"].start)
+        self._io_x = io["x"]
+        self._offer_io, self._step_io, self._release_io = (
+            call.offer_io, call.step_io, call.release_io)
         self._pos = tuple(rec[name].start for name in (
             "source", "age", "modified", "certified", "psi", "accepted", "at", "duration",
-            "chain", "chain_latency"))
+            "chain", "chain_latency", "latency"))
 
     # -- Step 2 -------------------------------------------------------------------------
     def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None
@@ -261,12 +271,17 @@ class NativeFastStage(FastStageBase):
             plan = plan[:call.plan_buf.shape[0]]  # entries past the table are dropped anyway
             rows = plan.shape[0]
         call.plan_buf[:rows] = plan
-        if self._offer(call.capsule, slot, start, rows, call.ptr_plan) != 0:
+        io = self._io
+        io[self._io_slot] = slot
+        io[self._io_start] = start
+        io[self._io_rows] = rows
+        if self._offer_io(self._capsule) != 0:
             raise InvalidInputError(f"ds_fast_offer failed for slot {slot}")
 
     def release(self, k: int) -> Release:
         call = self.call
-        if self._crelease(call.capsule, k, call.ptr_rel) != 0:
+        self._io[self._io_k] = k
+        if self._release_io(self._capsule) != 0:
             raise InvalidInputError(f"slot {k} cannot be released now (slots are released in "
                                     "order, after reset)")
         rel, r = call.rel, self._rel
@@ -287,19 +302,25 @@ class NativeFastStage(FastStageBase):
         duration = -1.0 if self.compute_time is None else self.compute_time.sample(self.rng)
         clock = self.clock
         now = clock.now()
-        call = self.call
-        if x.__class__ is not np.ndarray or x.dtype != np.float64 or x.shape != self._shape_x:
+        io = self._io
+        if x.__class__ is not np.ndarray or x.dtype is not _F64 or x.shape != self._shape_x:
             x = np.asarray(x, dtype=float).reshape(self._shape_x)
-        call.x[:] = x
-        status = self._cstep(call.capsule, k, call.ptr_x, now, duration, extra, call.ptr_rec)
+        io[self._io_x] = x
+        io[self._io_k] = k
+        io[self._io_now] = now
+        io[self._io_duration] = duration
+        io[self._io_extra] = extra
+        c0 = time.perf_counter()
+        status = self._step_io(self._capsule)
         if status != 0:
             self._raise(status, k)
-        rec = call.rec
-        (source, age, modified, certified, psi, accepted, at, took, chain,
-         chain_latency) = rec.take(self._pos).tolist()
+        rec = self.call.rec
+        (source, age, modified, certified, psi, accepted, at, took, chain, chain_latency,
+         to_commit) = rec.take(self._pos).tolist()
         if clock.virtual:
             clock.advance(took)  # type: ignore[attr-defined]
-        measured = time.perf_counter() - f0
+        # from the start to the commit inside the call (the chain runs after it)
+        measured = c0 - f0 + to_commit
         src = PROPOSAL_SOURCES[int(source)]
         return Commit(instant=k, slot=k + self.tau_s, x_predicted=rec[self._sx].copy(),
                       u_nominal=rec[self._suh].copy(), u=rec[self._su].copy(),

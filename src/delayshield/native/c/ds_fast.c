@@ -82,7 +82,14 @@ int ds_fast_load(ds_capsule *c, double period, const double *inputs, int certifi
     if (!ds_all_finite(inputs, DS_NU * (DS_FAST_TAU + DS_FAST_BACKUPS)) ||
         !ds_all_finite(held, DS_NU))
         return DS_BAD_NOMINAL;
-    ds_fast_clear(m, period);
+    {
+        double *io = m->io, *rec = m->rec, *rel = m->rel, *offer = m->offer;
+        ds_fast_clear(m, period);
+        m->io = io;
+        m->rec = rec;
+        m->rel = rel;
+        m->offer = offer;
+    }
     for (i = 0; i < DS_FAST_TAU; ++i)
         ds_set(m->slots, i, inputs + i * DS_NU, certified != 0, DS_REL_INITIAL, DS_RING_MASK);
     for (i = 0; i < DS_FAST_BACKUPS; ++i)
@@ -396,4 +403,38 @@ int ds_fast_update(ds_capsule *c, long long k, const double *x, const double *pr
         if (status != DS_OK) return status;
     }
     return ds_fast_step(c, k, x, now, -1.0, 0.0, rec != NULL ? rec : own);
+}
+
+int ds_fast_bind(ds_capsule *c, double *io, double *rec, double *rel, double *offer) {
+    struct ds_fast_mem *m = ds_fast_of(c);
+    if (m == NULL) return DS_BAD_ARGUMENT;
+    m->io = io;
+    m->rec = rec;
+    m->rel = rel;
+    m->offer = offer;
+    return DS_OK;
+}
+
+int ds_fast_release_io(ds_capsule *c) {
+    struct ds_fast_mem *m = ds_fast_of(c);
+    if (m == NULL || m->io == NULL || m->rel == NULL) return DS_BAD_ARGUMENT;
+    return ds_fast_release(c, (long long)m->io[DS_IO_K], m->rel);
+}
+
+int ds_fast_step_io(ds_capsule *c) {
+    struct ds_fast_mem *m = ds_fast_of(c);
+    const double *io;
+    if (m == NULL || m->io == NULL || m->rec == NULL) return DS_BAD_ARGUMENT;
+    io = m->io;
+    return ds_fast_step(c, (long long)io[DS_IO_K], io + DS_IO_X, io[DS_IO_NOW],
+                        io[DS_IO_DURATION], io[DS_IO_EXTRA], m->rec);
+}
+
+int ds_fast_offer_io(ds_capsule *c) {
+    struct ds_fast_mem *m = ds_fast_of(c);
+    const double *io;
+    if (m == NULL || m->io == NULL || m->offer == NULL) return DS_BAD_ARGUMENT;
+    io = m->io;
+    return ds_fast_offer(c, (long long)io[DS_IO_SLOT], (long long)io[DS_IO_START],
+                         (int)io[DS_IO_ROWS], m->offer);
 }

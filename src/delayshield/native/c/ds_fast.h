@@ -32,6 +32,7 @@ struct ds_fast_mem {
     struct ds_fast_entry backups[DS_FAST_RING];
     struct ds_fast_entry proposals[DS_FAST_PLAN];
     double plan[DS_NU * DS_FAST_TAU]; /* inputs of slots k .. k + tau_s - 1, column-major */
+    double *io, *rec, *rel, *offer; /* the caller's buffers of the bound calls (or NULL) */
 };
 
 #endif

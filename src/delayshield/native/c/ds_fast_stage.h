@@ -93,6 +93,15 @@ int ds_fast_update(ds_capsule *c, long long k, const double *x, const double *pr
 int ds_fast_peek(ds_capsule *c, long long slot, double *u, long long *start, int *index);
 int ds_fast_planned(ds_capsule *c, long long slot, double *u);
 
+/* Bound calls, for callers that pay per argument (Python's ctypes): ds_fast_bind keeps the
+ * caller's buffers (io: DS_IO_SIZE doubles with the arguments, see ds_fast_config.h; rec,
+ * rel: records; offer: rows of a plan), then each call takes only the capsule. The buffers
+ * must outlive the binding (ds_fast_bind(c, NULL, NULL, NULL, NULL) unbinds). */
+int ds_fast_bind(ds_capsule *c, double *io, double *rec, double *rel, double *offer);
+int ds_fast_release_io(ds_capsule *c);
+int ds_fast_step_io(ds_capsule *c);
+int ds_fast_offer_io(ds_capsule *c);
+
 /* CLOCK_MONOTONIC in seconds (0 with -DDS_FAST_NO_CLOCK). */
 double ds_fast_now(void);
 
