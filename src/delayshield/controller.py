@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -36,6 +36,7 @@ from .native import (
     STATUS_FALLBACK,
     STATUS_INFEASIBLE,
     STATUS_MODIFIED,
+    FastSpec,
     StepCall,
     StepSpec,
     build_or_fall_back,
@@ -651,12 +652,37 @@ class ShieldedController:
         uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
         return self._filter(xv, uh)
 
-    def export_c(self, path: str | Path) -> list[Path]:
+    def export_c(self, path: str | Path, *, fast_stage: bool = False) -> list[Path]:
         """Write the C sources of this controller's step to folder ``path``.
 
         See :func:`delayshield.native.export_c`.
+
+        Parameters
+        ----------
+        path : str or Path
+        fast_stage : bool
+            Also write the fast stage (``ds_fast_stage.h``: ``ds_fast_init /
+            ds_fast_release / ds_fast_step``, actuator slots, static memory) running this
+            controller the paper's way: the nominal inside the stage, ``tau_s = delay``, no
+            backup chain (see :meth:`delayshield.runtime.Runtime.export_c` for the two-stage
+            runtime's). Needs the compensated mode and a traced nominal.
+
+        Raises
+        ------
+        InvalidInputError
+            With ``fast_stage=True``, for a controller that has no such stage.
         """
-        return export_c(self.step_spec(), path)
+        spec = self.step_spec()
+        if fast_stage:
+            if self.shield_state != "predicted" or self.horizon != self.delay or (
+                    self.delay < 1 or self.nominal_function is None):
+                raise InvalidInputError(
+                    "export_c(fast_stage=True) needs the compensated controller with delay "
+                    ">= 1 and a traced nominal (trace_nominal=True)")
+            spec = replace(spec, fast=FastSpec(
+                backup_chain=0, policy="nominal",
+                on_infeasible=self.filter_shield.on_infeasible))
+        return export_c(spec, path)
 
 
 class SafeController(ShieldedController):

@@ -9,7 +9,10 @@
 * :mod:`~delayshield.native.build`: compiler flags and the opt-in sanitizer build;
 * :mod:`~delayshield.native.cache`: the verified build cache (owner and mode checks,
   SHA-256 manifests, atomic builds, a signature checked after loading);
-* :mod:`~delayshield.native.caller`: thin callers, a capsule each, with named output views.
+* :mod:`~delayshield.native.caller`: thin callers, a capsule each, with named output views;
+* :mod:`~delayshield.native.fast_layout` and :mod:`~delayshield.native.fast`: the fast
+  stage (``ds_fast_*``: actuator slots, proposal table, prediction, shield, backup chain)
+  and the native real-time loop (``ds_loop_*``), their record layouts and callers.
 
 It knows nothing of shields or controllers: :meth:`delayshield.shield.Shield.compile` and
 :class:`delayshield.SafeController` hand it specs.
@@ -37,6 +40,8 @@ from .caller import (
     StepCall,
     build_or_fall_back,
 )
+from .fast import FastStageCall
+from .fast_layout import FastSpec
 from .sources import export_c, generate_sources, signature_text, source_key
 from .spec import FilterSpec, ScalarSearchSpec, StepSpec
 from .status import Status
@@ -51,6 +56,8 @@ __all__ = [
     "STATUS_MODIFIED",
     "STATUS_NOT_IN_SAFE_SET",
     "STATUS_PASS",
+    "FastSpec",
+    "FastStageCall",
     "FilterCall",
     "FilterSpec",
     "NativeFunction",

@@ -32,6 +32,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -46,7 +47,7 @@ from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
 from .clock import Clock, RealClock, VirtualClock
 from .fast import Commit, FastStage, FastStageBase, PaperStage
-from .native_stage import NativeFastStage, native_stage_problem
+from .native_stage import NativeFastStage, export_fast_stage, native_stage_problem
 from .plant import Plant
 from .stages import EXECUTORS, NominalOutcome, make_stage
 from .telemetry import StepRecord, Telemetry, TelemetryRecorder
@@ -317,6 +318,24 @@ class Runtime:
             return PaperStage(self.system, shield, nominal=self.nominal,
                               nominal_compute_time=cfg.nominal_compute_time, **common)
         return FastStage(self.system, shield, **common)
+
+    def export_c(self, path: str | Path) -> list[Path]:
+        """Write this runtime's fast stage as self-contained C to the folder ``path``.
+
+        The stage of :meth:`make_fast_stage` (its delay, backup chain, shield and backup
+        policy, which must be symbolic or traceable; in paper mode the nominal) for a C/C++
+        control loop: see :func:`~delayshield.runtime.native_stage.export_fast_stage`.
+
+        Raises
+        ------
+        InvalidInputError
+            If the fast stage cannot be compiled (no native solver, a policy that does not
+            trace).
+        """
+        cfg = self.config
+        return export_fast_stage(path, self.system, self.shield, shield_delay=cfg.tau_s,
+                                 backup_chain=cfg.backup_chain, fallback=self.fallback,
+                                 mode=cfg.mode, nominal=self.nominal, barriers=self.barriers)
 
     def _record_outcomes(self, outcomes: list[NominalOutcome], recorder: TelemetryRecorder,
                          k: int, trace: TraceRecorder | None) -> None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, Literal
 
 import casadi as ca
@@ -29,6 +30,7 @@ from .._tracing import trace as trace_function
 from ..barrier import HighOrderCBF, min_h_function
 from ..controller import InitialInputs
 from ..errors import InvalidInputError, NonFiniteError, TracingError
+from ..native import export_c
 from ..native.fast import FastStageCall
 from ..native.fast_layout import PROPOSAL_SOURCES, RELEASE_SOURCES, FastSpec
 from ..native.sources import solver_of
@@ -40,7 +42,8 @@ from .actuator import Release
 from .fast import Commit, FastStageBase, Proposal
 from .timing import ComputeTime
 
-__all__ = ["NativeFastStage", "fast_step_spec", "native_stage_problem", "symbolic_policy"]
+__all__ = ["NativeFastStage", "export_fast_stage", "fast_step_spec", "native_stage_problem",
+           "symbolic_policy"]
 
 FloatArray = NDArray[np.float64]
 _F64 = np.dtype(np.float64)
@@ -93,6 +96,60 @@ def fast_step_spec(system: DiscreteSystem, shield: Shield, barriers: Sequence[Hi
                     chain=shield_delay + backup_chain, model=system.function, nominal=policy,
                     h_min=min_h_function(list(barriers)), levels_min=levels_min,
                     label=f"fast_stage:tau_s={shield_delay}", fast=fast)
+
+
+def export_fast_stage(path: str | Path, system: DiscreteSystem, shield: Shield, *,
+                      shield_delay: int = 1, backup_chain: int = 1, fallback: Any = None,
+                      mode: Literal["two_stage", "paper"] = "two_stage", nominal: Any = None,
+                      barriers: Sequence[HighOrderCBF] | None = None,
+                      plan_slots: int = 256, loop: bool = False) -> list[Path]:
+    """Write a self-contained C fast stage to the folder ``path`` (static memory, C99).
+
+    The files are those of :func:`delayshield.native.export_c` plus ``ds_fast_stage.h``
+    (the interface: ``ds_fast_init``, ``ds_fast_release``, ``ds_fast_step``,
+    ``ds_fast_offer``, ``ds_fast_update``), ``ds_fast.c`` and ``ds_fast_config.h`` (the
+    settings and the record layouts); with ``loop=True`` also the native real-time loop
+    (``ds_loop.h``, POSIX threads). Compile them with your loop, e.g.
+    ``cc -std=c99 -O2 -DDS_NO_MALLOC -c *.c``; ``examples/fast_stage/loop.c`` is a complete
+    loop.
+
+    Parameters
+    ----------
+    path : str or Path
+    system : DiscreteSystem
+    shield : Shield
+        Its filter must have a native solver (:func:`native_stage_problem`).
+    shield_delay, backup_chain, plan_slots :
+        As :class:`~delayshield.runtime.fast.FastStage`.
+    fallback : casadi.Function or callable, optional
+        The backup policy, compiled in (a Python callable is traced).
+    mode : {"two_stage", "paper"}
+        ``"paper"``: ``nominal`` runs inside the stage.
+    nominal : casadi.Function or callable, optional
+    barriers : sequence of HighOrderCBF, optional
+        For Step 2's check of ``x(0)`` (default: the shield's).
+    loop : bool
+
+    Returns
+    -------
+    list of Path
+
+    Raises
+    ------
+    InvalidInputError
+        If these settings cannot run natively.
+    """
+    problem = native_stage_problem(shield, fallback, system, mode=mode, nominal=nominal,
+                                   trace=True)
+    if problem is not None:
+        raise InvalidInputError(f"no native fast stage to export: {problem}")
+    policy = symbolic_policy(nominal if mode == "paper" else fallback, system, "policy",
+                             trace=True)
+    spec = fast_step_spec(system, shield, barriers if barriers is not None else shield.barriers,
+                          shield_delay=shield_delay, backup_chain=backup_chain,
+                          policy=policy, role="nominal" if mode == "paper" else "fallback",
+                          plan_slots=plan_slots, loop=loop)
+    return export_c(spec, path)
 
 
 def native_stage_problem(shield: Shield | CompiledFilter, fallback: Any, system: DiscreteSystem,
