@@ -180,7 +180,7 @@ def time_native(ctrl: ds.SafeController, records: list[Record]) -> Samples:
         x[:] = rec.x
         buf[...] = rec.buf
         t0 = clock()
-        status = fn(px, pb, po)
+        status = fn(native.capsule, px, pb, po)
         dt = clock() - t0
         samples.add(dt * 1e-9, status <= 1)
     return samples

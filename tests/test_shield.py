@@ -350,3 +350,85 @@ def test_custom_solver_object_is_used_and_rechecked(unicycle_barrier):
     )
     assert not res.certified
     assert res.psi == pytest.approx(unicycle_barrier.psi(2, x, [0.0]), abs=1e-12)
+
+
+# -- the batched filter (one native call for N states) ---------------------------------
+needs_cc = pytest.mark.skipif(__import__("delayshield").native.find_compiler() is None,
+                              reason="no C compiler")
+
+
+def _unicycle_rows(n, seed=0):
+    """States around and inside the unit circle (deep inside: no permissive input), u_H."""
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.5, 1.6, n)
+    a = rng.uniform(-np.pi, np.pi, n)
+    states = np.column_stack([r * np.cos(a), r * np.sin(a), rng.uniform(-np.pi, np.pi, n)])
+    return states, rng.uniform(-30.0, 30.0, (n, 1))
+
+
+def _assert_row_equals(batch, k, single):
+    assert np.array_equal(batch.u[k], single.u)
+    assert np.array_equal(batch.u_nominal[k], single.u_nominal)
+    assert np.array_equal(batch.psi_values[k], single.psi_values)
+    assert batch.psi[k] == single.psi
+    assert (batch.modified[k], batch.certified[k], batch.feasible[k]) == (
+        single.modified, single.certified, single.feasible)
+
+
+@needs_cc
+def test_filter_batch_rows_equal_filter_bit_for_bit(unicycle_barrier):
+    """One native call for 256 states: every row is what CompiledFilter.filter answers."""
+    shield = Shield(unicycle_barrier, on_infeasible="best_effort")
+    fast = shield.compile()
+    states, inputs = _unicycle_rows(256)
+    batch = fast.filter_batch(states, inputs)
+    assert len(batch) == 256 and batch.u.shape == (256, 1) and batch.psi_values.shape == (256, 1)
+    for k in range(256):
+        _assert_row_equals(batch, k, fast.filter(states[k], inputs[k]))
+    # every branch was exercised: pass-through, projection, no permissive input
+    assert batch.modified.any() and (~batch.modified).any() and (~batch.feasible).any()
+    assert np.all(batch.psi[batch.certified] >= -shield.tol)
+    with pytest.raises(ValueError):
+        batch.u[0, 0] = 1.0  # read-only
+    assert shield.filter_batch(states[:3], inputs[:3, 0]).u.shape == (3, 1)  # Python loop
+
+
+@needs_cc
+def test_filter_batch_several_inputs_rows_equal_filter(unicycle_barrier):
+    """Two inputs: native pass-through, Python projection rows, the same answers per row."""
+    from delayshield.systems import double_integrator as di
+
+    sc = di.make_scenario()
+    shield = Shield(sc.barriers, on_infeasible="best_effort")
+    fast = shield.compile()
+    rng = np.random.default_rng(1)
+    states = np.column_stack([rng.uniform(-1, 5, (24, 2)), rng.uniform(-2, 2, (24, 2))])
+    inputs = rng.uniform(-3, 3, (24, 2))
+    memory = shield.solver_state()
+    batch = fast.filter_batch(states, inputs)
+    shield.set_solver_state(memory)  # the same solver memory, the same solves in order
+    for k in range(24):
+        _assert_row_equals(batch, k, fast.filter(states[k], inputs[k]))
+    assert batch.modified.any() and (~batch.modified).any()
+
+
+@needs_cc
+def test_filter_batch_raise_names_the_first_infeasible_row(unicycle_barrier):
+    states, inputs = _unicycle_rows(64, seed=2)
+    best = Shield(unicycle_barrier, on_infeasible="best_effort").compile().filter_batch(
+        states, inputs)
+    first = int(np.flatnonzero(~best.feasible)[0])
+    fast = Shield(unicycle_barrier).compile()
+    with pytest.raises(ShieldInfeasible, match=f"^row {first} of 64: no permissive input"):
+        fast.filter_batch(states, inputs)
+    ok = best.feasible
+    assert fast.filter_batch(states[ok], inputs[ok]).certified.all()
+    assert len(fast.filter_batch(np.zeros((0, 3)), np.zeros((0, 1)))) == 0
+    bad = states.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(InvalidInputError, match=r"states\[5\] must be finite"):
+        fast.filter_batch(bad, inputs)
+    with pytest.raises(InvalidInputError, match="same number of rows"):
+        fast.filter_batch(states, inputs[:3])
+    with pytest.raises(InvalidInputError, match=r"shape \(N, 3\)"):
+        fast.filter_batch(states[:, :2], inputs)

@@ -25,7 +25,7 @@ from .errors import (
     UnsafeInitialStateError,
 )
 from .identify import IdentifiedModel, identify
-from .shield import CompiledFilter, Shield, ShieldResult
+from .shield import CompiledFilter, Shield, ShieldBatchResult, ShieldResult
 from .signals import ExogenousSignal
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
@@ -56,6 +56,7 @@ __all__ = [
     "SafeController",
     "Shield",
     "ShieldInfeasible",
+    "ShieldBatchResult",
     "ShieldResult",
     "SizeLimitError",
     "SweepConfigError",

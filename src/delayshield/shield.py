@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import casadi as ca
@@ -14,21 +15,24 @@ from ._fast import FastFunction
 from ._tracing import as_vector
 from .barrier import HighOrderCBF
 from .delay import CERTIFICATION_TOL
-from .errors import InvalidInputError, ShieldInfeasible
+from .errors import InvalidInputError, NativeLibraryError, ShieldInfeasible
 from .native import (
     STATUS_BAD_NOMINAL,
     STATUS_BAD_STATE,
+    STATUS_FALLBACK,
     STATUS_INFEASIBLE,
     STATUS_MODIFIED,
     FilterCall,
     FilterSpec,
 )
+from .native.status import describe
 from .solvers.base import Projection, ProjectionSolver
 from .solvers.finite import FiniteInputSolver, as_action_table
 from .solvers.nlp import MultiStartSolver, NLPSolver
 from .solvers.scalar import ScalarExactSolver
 
-__all__ = ["MAX_TOL", "SOLVER_NAMES", "CompiledFilter", "Shield", "ShieldResult"]
+__all__ = ["MAX_TOL", "SOLVER_NAMES", "CompiledFilter", "Shield", "ShieldBatchResult",
+           "ShieldResult"]
 
 InfeasiblePolicy = Literal["raise", "best_effort"]
 _POLICIES = ("raise", "best_effort")
@@ -94,6 +98,118 @@ class ShieldResult:
                 f"modified={self._modified}, certified={self._certified}, "
                 f"feasible={self._feasible}, psi={self._psi!r}, "
                 f"psi_values={self._psi_values.tolist()}, action_index={self._action_index})")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ShieldBatchResult:
+    """The shield's answers for ``N`` states at once (:meth:`Shield.filter_batch`,
+    :meth:`CompiledFilter.filter_batch`); row ``k`` is what :meth:`Shield.filter` answers for
+    state ``k`` and candidate ``k``, bit for bit. The arrays are read-only.
+
+    Attributes
+    ----------
+    u : (N, n_u) ndarray
+        The inputs to apply.
+    u_nominal : (N, n_u) ndarray
+        The candidates ``u_H`` that were filtered.
+    modified : (N,) bool ndarray
+        ``u`` differs from ``u_H`` (the paper's ``SH = -1``).
+    certified : (N,) bool ndarray
+        ``psi_r^i(x, u) >= margin - tol`` re-checked for every barrier, ``u`` inside the
+        bounds. Only ``best_effort`` rows can be False.
+    feasible : (N,) bool ndarray
+        A permissive input was found.
+    psi : (N,) ndarray
+        ``min_i psi_r^i(x, u)`` of each returned input.
+    psi_values : (N, m) ndarray
+        ``psi_r^i(x, u)`` per row and barrier.
+    action_index : (N,) int ndarray or None
+        For a shield over a finite action set: the index of each ``u`` in
+        ``Shield.actions``; None otherwise.
+    """
+
+    u: NDArray[np.float64]
+    u_nominal: NDArray[np.float64]
+    modified: NDArray[np.bool_]
+    certified: NDArray[np.bool_]
+    feasible: NDArray[np.bool_]
+    psi: NDArray[np.float64]
+    psi_values: NDArray[np.float64]
+    action_index: NDArray[np.int64] | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("u", "u_nominal", "modified", "certified", "feasible", "psi",
+                     "psi_values", "action_index"):
+            value = getattr(self, name)
+            if value is not None:
+                value.setflags(write=False)
+
+    def __len__(self) -> int:
+        return int(self.psi.shape[0])
+
+    def row(self, k: int) -> ShieldResult:
+        """Row ``k`` as a :class:`ShieldResult` (copies)."""
+        index = None if self.action_index is None else int(self.action_index[k])
+        return ShieldResult(u=self.u[k].copy(), u_nominal=self.u_nominal[k].copy(),
+                            modified=bool(self.modified[k]), certified=bool(self.certified[k]),
+                            feasible=bool(self.feasible[k]), psi=float(self.psi[k]),
+                            psi_values=self.psi_values[k].copy(), action_index=index)
+
+
+def _batch_arrays(shield: Shield, states: Any, inputs: Any, signals: Any
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``states`` (with ``signals`` joined) and ``inputs`` as validated C-contiguous
+    ``(N, n_x)`` / ``(N, n_u)`` float arrays; errors name the first bad row."""
+    system = shield.system
+
+    def matrix(value: Any, width: int, name: str) -> NDArray[np.float64]:
+        if type(value) is np.ndarray and value.dtype == np.float64 and value.ndim == 2 and (
+                value.shape[1] == width and value.flags.c_contiguous):
+            arr = value  # the hot path: already rows of float64
+        else:
+            try:
+                arr = np.array(value, dtype=float, order="C", ndmin=1)
+            except (TypeError, ValueError) as exc:
+                raise InvalidInputError(
+                    f"{name} must be a real (N, {width}) array: {exc}") from None
+            if arr.ndim == 1 and width == 1:
+                arr = arr.reshape(-1, 1)
+            if arr.ndim != 2 or arr.shape[1] != width:
+                raise InvalidInputError(f"{name} must have shape (N, {width}), got shape "
+                                        f"{np.shape(value)}")
+        if not np.isfinite(arr).all():
+            k = int(np.argmax(~np.isfinite(arr).all(axis=1)))
+            raise InvalidInputError(f"{name}[{k}] must be finite, got {arr[k].tolist()}")
+        return arr
+
+    if signals is None:
+        if system.n_p and np.ndim(states) == 2 and np.shape(states)[1] == system.n_plant:
+            raise InvalidInputError(
+                f"states have the plant's {system.n_plant} columns but {system.name} also "
+                f"carries an exogenous signal of {system.n_p}: pass signals=... or the full "
+                f"states of {system.n_x}")
+        xs = matrix(states, system.n_x, "states")
+    else:
+        if system.n_p == 0:
+            raise InvalidInputError(
+                f"{system.name} has no exogenous signal: pass the states alone, no signals")
+        plant = matrix(states, system.n_plant, "states")
+        sig = matrix(signals, system.n_p, "signals")
+        if sig.shape[0] != plant.shape[0]:
+            raise InvalidInputError(f"states and signals must have the same number of rows, "
+                                    f"got {plant.shape[0]} and {sig.shape[0]}")
+        xs = np.ascontiguousarray(np.hstack([plant, sig]))
+    us = matrix(inputs, system.n_u, "inputs")
+    if us.shape[0] != xs.shape[0]:
+        raise InvalidInputError(f"states and inputs must have the same number of rows, got "
+                                f"{xs.shape[0]} and {us.shape[0]}")
+    return xs, us
+
+
+def _row_infeasible(exc: ShieldInfeasible, k: int, n: int) -> ShieldInfeasible:
+    """``exc`` (of row ``k`` of ``n``) with the row named first in its message."""
+    return ShieldInfeasible(f"row {k} of {n}: {exc}", state=exc.state,
+                            best_input=exc.best_input, psi=exc.psi, psi_values=exc.psi_values)
 
 
 class Shield:
@@ -450,6 +566,52 @@ class Shield:
         uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
         return self.filter_validated(xv, uh)
 
+    def filter_batch(self, states: Any, inputs: Any, signals: Any = None) -> ShieldBatchResult:
+        """:meth:`filter` for ``N`` states and candidates; row ``k`` as ``filter`` answers it.
+
+        The Python loop; :meth:`CompiledFilter.filter_batch` answers in one native call.
+
+        Parameters
+        ----------
+        states : (N, n_x) array_like
+            One state per row (with ``signals``: the plant states, ``(N, n_plant)``).
+        inputs : (N, n_u) array_like
+            The candidates ``u_H`` (``(N,)`` accepted for one input).
+        signals : (N, n_p) array_like, optional
+            The measured exogenous signal of each row, for a system built by
+            :meth:`~delayshield.system.DiscreteSystem.with_signal`.
+
+        Returns
+        -------
+        ShieldBatchResult
+
+        Raises
+        ------
+        ShieldInfeasible
+            With ``on_infeasible="raise"``, for the first row with no permissive input (its
+            message starts with ``"row k of N"``).
+        InvalidInputError
+            On wrong shapes or non-finite values (naming the first bad row).
+        """
+        xs, us = _batch_arrays(self, states, inputs, signals)
+        n = xs.shape[0]
+        results: list[ShieldResult] = []
+        for k in range(n):
+            try:
+                results.append(self.filter_validated(xs[k].copy(), us[k].copy()))
+            except ShieldInfeasible as exc:
+                raise _row_infeasible(exc, k, n) from None
+        m = len(self.barriers)
+        return ShieldBatchResult(
+            u=np.array([r.u for r in results]).reshape(n, self.system.n_u),
+            u_nominal=us.copy(), modified=np.array([r.modified for r in results], dtype=bool),
+            certified=np.array([r.certified for r in results], dtype=bool),
+            feasible=np.array([r.feasible for r in results], dtype=bool),
+            psi=np.array([r.psi for r in results], dtype=float),
+            psi_values=np.array([r.psi_values for r in results], dtype=float).reshape(n, m),
+            action_index=None if self.actions is None else np.array(
+                [r.action_index for r in results], dtype=np.int64))
+
     def filter_validated(
         self, xv: NDArray[np.float64], uh: NDArray[np.float64]
     ) -> ShieldResult:
@@ -629,17 +791,84 @@ class CompiledFilter:
                                 psi_values=out[self._spsi])
         return self._other(status, xv, uh)
 
-    def _other(self, status: int, xv: NDArray[np.float64],
-               uh: NDArray[np.float64]) -> ShieldResult:
-        if status == STATUS_BAD_STATE:
-            as_vector(xv, self._n_s, "x")  # raises, naming the problem
-        if status == STATUS_BAD_NOMINAL:
-            as_vector(uh, self._n_u, "u_nominal")
+    def filter_batch(self, states: Any, inputs: Any, signals: Any = None) -> ShieldBatchResult:
+        """:meth:`Shield.filter_batch` in one native call for all ``N`` rows.
+
+        Row ``k`` is answered exactly as :meth:`filter` answers state ``k`` and candidate
+        ``k`` (bit for bit): the pass-through test, the native solver and the
+        certification run in C for every row (``ds_filter_batch``); a row the C code has no
+        solver for (several inputs) is solved by the Python shield, and the shield's
+        ``on_infeasible`` policy applies per row. For a vectorised environment, one call
+        per step filters every sub-environment's action.
+
+        Parameters
+        ----------
+        states, inputs, signals
+            As :meth:`Shield.filter_batch`: ``(N, n_x)`` states, ``(N, n_u)`` candidates,
+            optional ``(N, n_p)`` signals.
+
+        Returns
+        -------
+        ShieldBatchResult
+
+        Raises
+        ------
+        ShieldInfeasible
+            With ``on_infeasible="raise"``, for the first row with no permissive input (its
+            message starts with ``"row k of N"``).
+        InvalidInputError
+            On wrong shapes or non-finite values (naming the first bad row).
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from delayshield import Shield
+        >>> from delayshield.systems import unicycle
+        >>> fast = Shield(unicycle.make_barrier(unicycle.make_system())).compile()  # doctest: +SKIP
+        >>> states = np.array([[-1.2, 0.0, 0.0], [-1.2, 0.5, 0.0], [-3.0, 0.0, 0.0]])
+        >>> res = fast.filter_batch(states, np.zeros((3, 1)))  # doctest: +SKIP
+        >>> res.certified.tolist(), res.modified.tolist()  # doctest: +SKIP
+        ([True, True, True], [True, True, False])
+        """
         shield = self.shield
-        if status != STATUS_INFEASIBLE:
-            # no native solver for this problem: the Python shield solves and decides
-            return shield.filter_validated(xv.copy(), uh.copy())
-        out = self.call.out.copy()
+        xs, us = _batch_arrays(shield, states, inputs, signals)
+        n = xs.shape[0]
+        call = self.call
+        out = np.empty((n, call.out_filter_size))
+        status = np.empty(n, dtype=np.int32)
+        if n:
+            call.filter_batch_unchecked(xs, us, out, status)
+        u, psi_values, psi = out[:, self._su], out[:, self._spsi], out[:, self._ipsi]
+        certified = status <= STATUS_MODIFIED
+        modified = status == STATUS_MODIFIED
+        feasible = certified.copy()
+        for k in np.flatnonzero(~certified):
+            code = int(status[k])
+            try:
+                if code == STATUS_INFEASIBLE:
+                    result = self._infeasible(xs[k], us[k], out[k])
+                elif code == STATUS_FALLBACK:
+                    # no native solver for this problem: the Python shield solves and decides
+                    result = shield.filter_validated(xs[k].copy(), us[k].copy())
+                else:
+                    raise NativeLibraryError(
+                        f"ds_filter_batch answered row {k} with {describe(code)}")
+            except ShieldInfeasible as exc:
+                raise _row_infeasible(exc, int(k), n) from None
+            u[k], psi_values[k], psi[k] = result.u, result.psi_values, result.psi
+            modified[k], certified[k], feasible[k] = (result.modified, result.certified,
+                                                      result.feasible)
+        return ShieldBatchResult(u=np.ascontiguousarray(u), u_nominal=us.copy(), modified=modified,
+                                 certified=certified, feasible=feasible,
+                                 psi=np.ascontiguousarray(psi),
+                                 psi_values=np.ascontiguousarray(psi_values))
+
+    def _infeasible(self, xv: NDArray[np.float64], uh: NDArray[np.float64],
+                    out: NDArray[np.float64]) -> ShieldResult:
+        """The answer to status ``INFEASIBLE`` (``out``: the C output row): raise under
+        ``on_infeasible="raise"``, else the best input found, flagged uncertified."""
+        shield = self.shield
+        out = out.copy()
         u, values = out[self._su], out[self._spsi]
         psi = float(out[self._ipsi])
         if shield.on_infeasible == "raise":
@@ -650,6 +879,19 @@ class CompiledFilter:
                 state=xv, best_input=u, psi=psi, psi_values=values)
         return ShieldResult(u=u, u_nominal=uh.copy(), modified=True, certified=False,
                             feasible=False, psi=psi, psi_values=values)
+
+    def _other(self, status: int, xv: NDArray[np.float64],
+               uh: NDArray[np.float64]) -> ShieldResult:
+        if status == STATUS_BAD_STATE:
+            as_vector(xv, self._n_s, "x")  # raises, naming the problem
+        if status == STATUS_BAD_NOMINAL:
+            as_vector(uh, self._n_u, "u_nominal")
+        if status == STATUS_INFEASIBLE:
+            return self._infeasible(xv, uh, self.call.out)
+        if status != STATUS_FALLBACK:
+            raise NativeLibraryError(f"ds_filter answered {describe(status)}")
+        # no native solver for this problem: the Python shield solves and decides
+        return self.shield.filter_validated(xv.copy(), uh.copy())
 
 
 def _recompiled(shield: Shield) -> CompiledFilter:

@@ -216,6 +216,13 @@ class FilterCall:
                 _c_array(status, np.int32, (n,), "status"))
         _check(self._filter_batch(self.capsule, n, *ptrs), "ds_filter_batch")
 
+    def filter_batch_unchecked(self, S: FloatArray, UH: FloatArray, OUT: FloatArray,
+                               status: NDArray[np.int32]) -> None:
+        """:meth:`filter_batch` for arrays the caller made itself: C-contiguous, of the
+        right dtype and shapes (not checked here)."""
+        _check(self._filter_batch(self.capsule, S.shape[0], S.ctypes.data, UH.ctypes.data,
+                                  OUT.ctypes.data, status.ctypes.data), "ds_filter_batch")
+
     def native_function(self, fn: ca.Function) -> NativeFunction:
         """``fn``, compiled into this library (a :class:`FilterSpec` ``extra``), called
         through this caller's capsule.
