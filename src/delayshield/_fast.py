@@ -10,12 +10,17 @@ whose addresses the buffer was given; the arrays are C-contiguous float64, never
 or replaced (inputs are copied *into* them), so the addresses stay valid for the buffer's
 whole life. Use it only on functions evaluated in this process (never on
 ``casadi.external`` of a generated library: its memory is static and may be exhausted,
-see :mod:`delayshield.native.caller` for the checked path). One object is used by one
-thread at a time (the buffers are its own).
+see :mod:`delayshield.native.caller` for the checked path).
+
+Threads: the buffers belong to the thread that created the object; a call from any other
+thread runs on a copy of its own (made on that thread's first call), so objects shared by
+threads (a :class:`~delayshield.system.DiscreteSystem` stepped by several simulations at
+once) never mix their inputs and outputs. The returned views belong to the calling thread.
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -54,6 +59,8 @@ class FastFunction:
             raise ValueError(f"{fn.name()} is a casadi.external: call a delayshield library "
                              "through delayshield.native.caller, not FastFunction")
         self.function = fn
+        self._owner = threading.get_ident()
+        self._local = threading.local()
         self._inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
         self._outputs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
         buffer: Any
@@ -69,10 +76,21 @@ class FastFunction:
         return (FastFunction, (self.function,))
 
     def __call__(self, *args: Any) -> list[NDArray[np.float64]]:
-        """Evaluate; an argument given as ``None`` keeps the value of the previous call."""
+        """Evaluate; an argument given as ``None`` keeps the value of the previous call
+        (of the same thread)."""
+        if threading.get_ident() != self._owner:
+            return self._for_this_thread()(*args)
         copy_inputs(self._inputs, args)
         self._trigger()
         return self._outputs
+
+    def _for_this_thread(self) -> FastFunction:
+        """This thread's copy (own FunctionBuffer, memory and arrays)."""
+        mine = getattr(self._local, "copy", None)
+        if mine is None:
+            mine = FastFunction(self.function)
+            self._local.copy = mine
+        return mine
 
     def scalar(self, *args: Any) -> float:
         """First output as a float (for scalar-valued functions)."""
