@@ -38,6 +38,7 @@ from delayshield.runtime import (
     SimulatedPlant,
     VirtualClock,
 )
+from delayshield.runtime.native_loop import NativeLoop, replay_loop
 from delayshield.runtime.native_stage import NativeFastStage, native_stage_problem
 from delayshield.runtime.trace import ReplayResult, TraceRecorder, replay
 from delayshield.systems import unicycle
@@ -140,6 +141,9 @@ def test_one_recorded_run_replays_equal_through_every_fast_stage(
     assert_equal(replay(FastStage(unicycle_system, compiled, **common), trace), tel, "python")
     assert_equal(replay(NativeFastStage(unicycle_system, compiled, **common), trace), tel,
                  "native")
+    looped = NativeFastStage(unicycle_system, compiled, loop=True, **common)
+    with NativeLoop(looped, steps=trace.steps, stepped=True) as loop:
+        assert_equal(replay_loop(loop, trace), tel, "native loop")
     if find_compiler() is not None:
         folder = tmp_path / "exported"
         rt.export_c(folder)

@@ -141,3 +141,152 @@ class FastStageCall(StepCall):
         if self._planned(self.capsule, int(slot), self.ptr_u) == 0:
             return self.u.copy()
         return None
+
+
+class _LoopConfig(ctypes.Structure):
+    _fields_ = [("period", _D), ("steps", _LL), ("stepped", _INT), ("realtime", _INT),
+                ("priority", _INT), ("lock_memory", _INT), ("start_delay", _D)]
+
+
+class _LoopStatus(ctypes.Structure):
+    _fields_ = [("running", _INT), ("stop_reason", _INT), ("step_status", _INT),
+                ("sched_fifo", _INT), ("memory_locked", _INT), ("instants", _LL),
+                ("dropped", _LL), ("rejected", _LL), ("t0", _D)]
+
+
+LOOP_STOP_REASONS = ("running", "completed", "stopped", "step_failed")
+"""``ds_loop_status.stop_reason`` by code."""
+
+
+class LoopCall:
+    """The native real-time loop (``ds_loop_*``, see ``c/ds_loop.h``) of a library built
+    with ``FastSpec(loop=True)``.
+
+    It owns a ``ds_loop`` (its thread, its own fast-stage capsule, the single-writer
+    buffers); :meth:`close` (or garbage collection) stops the thread and frees it.
+
+    Parameters
+    ----------
+    call : FastStageCall
+        A caller of the same library (its functions; the loop has a capsule of its own).
+    period : float
+    steps : int
+        Instants to run (0: until :meth:`stop`).
+    stepped : bool
+        Wait for :meth:`advance` instead of the clock.
+    realtime, lock_memory : bool
+        Ask for ``SCHED_FIFO`` (at ``priority``) and ``mlockall(MCL_CURRENT)``; whether they
+        were granted is in :meth:`info`.
+    start_delay : float
+        Seconds from :meth:`start` to ``t0``.
+    """
+
+    def __init__(self, call: FastStageCall, *, period: float, steps: int,
+                 stepped: bool = False, realtime: bool = True, priority: int = 80,
+                 lock_memory: bool = False, start_delay: float = 0.0) -> None:
+        spec = call.spec
+        if spec.fast is None or not spec.fast.loop:
+            raise InvalidInputError("the library has no native loop (FastSpec(loop=True))")
+        from .fast_layout import LOOP_RECORD
+
+        self.call = call
+        lib = call.library
+        f = lib.function
+        n_x, n_u, plan = spec.n_x, spec.filter.n_u, spec.fast.loop_plan
+        self.loop_layout = layout(LOOP_RECORD, n_x, n_u, plan=plan)
+        loop_len = size(LOOP_RECORD, n_x, n_u, plan)
+        self.release_layout = layout(RELEASE, n_x, n_u, start=loop_len)
+        rel_len = size(RELEASE, n_x, n_u)
+        self.record = layout(RECORD, n_x, n_u, start=loop_len + rel_len)
+        self.entry_size = loop_len + rel_len + size(RECORD, n_x, n_u)
+        self.ring_size = spec.fast.loop_ring
+        self.entries = np.zeros((self.ring_size, self.entry_size))
+        self.command_buf = np.zeros(size(RELEASE, n_x, n_u))
+        self._create = f("ds_loop_create", [_VP, _VP], _INT)
+        self._free = f("ds_loop_free", [_VP], None)
+        self._stage = f("ds_loop_stage", [_VP], _VP)
+        self._start = f("ds_loop_start", [_VP], _INT)
+        self._start_at = f("ds_loop_start_at", [_VP, _D], _INT)
+        self._stop = f("ds_loop_stop", [_VP], _INT)
+        self._info = f("ds_loop_info", [_VP, _VP], _INT)
+        self._write_state = f("ds_loop_write_state", [_VP, _VP, _D], _INT)
+        self._offer = f("ds_loop_offer", [_VP, _LL, _LL, _INT, _VP], _INT)
+        self._command = f("ds_loop_command", [_VP, _VP], _INT)
+        self._read = f("ds_loop_read", [_VP, _VP, _INT], _INT)
+        self._advance = f("ds_loop_advance", [_VP, _LL, _D, _D], _INT)
+        self._model_plant = f("ds_loop_set_model_plant", [_VP, _VP], _INT)
+        self._load = f("ds_fast_load", [_VP, _D, _VP, _INT, _VP, _VP], _INT)
+        cfg = _LoopConfig(float(period), int(steps), int(stepped), int(realtime),
+                          int(priority), int(lock_memory), float(start_delay))
+        ptr = _VP()
+        status = int(self._create(ctypes.byref(ptr), ctypes.byref(cfg)))
+        if status != 0 or not ptr.value:
+            raise InvalidInputError(f"ds_loop_create failed (status {status})")
+        self.loop = int(ptr.value)
+        self.stage_capsule = int(self._stage(self.loop))
+        self.x = np.zeros(n_x)
+        self.plan_buf = np.zeros_like(call.plan_buf)
+        self._status = _LoopStatus()
+        import weakref
+
+        self._finalizer = weakref.finalize(self, self._free, self.loop)
+
+    def load(self, period: float, inputs: FloatArray, certified: bool,
+             backup_certified: NDArray[np.bool_], held: FloatArray) -> int:
+        """``ds_fast_load`` on the loop's capsule (Step 2, before :meth:`start`)."""
+        rows = np.ascontiguousarray(inputs, dtype=np.float64)
+        flags = np.ascontiguousarray(backup_certified, dtype=np.intc)
+        hv = np.ascontiguousarray(held, dtype=np.float64)
+        return int(self._load(self.stage_capsule, float(period), rows.ctypes.data,
+                              int(certified), flags.ctypes.data if flags.size else None,
+                              hv.ctypes.data))
+
+    def start(self, t0: float | None = None) -> int:
+        return int(self._start(self.loop) if t0 is None else self._start_at(self.loop, t0))
+
+    def set_model_plant(self, x0: FloatArray) -> int:
+        """``ds_loop_set_model_plant``: the thread simulates the plant with the model."""
+        self.x[:] = x0
+        return int(self._model_plant(self.loop, self.x.ctypes.data))
+
+    def stop(self) -> None:
+        self._stop(self.loop)
+
+    def close(self) -> None:
+        """Stop the thread and free the loop."""
+        self._finalizer()
+
+    def info(self) -> dict[str, object]:
+        """``ds_loop_info`` as a dict (``stop_reason`` named)."""
+        self._info(self.loop, ctypes.byref(self._status))
+        s = self._status
+        return {"running": bool(s.running), "stop_reason": LOOP_STOP_REASONS[s.stop_reason],
+                "step_status": int(s.step_status), "sched_fifo": bool(s.sched_fifo),
+                "memory_locked": bool(s.memory_locked), "instants": int(s.instants),
+                "dropped": int(s.dropped), "rejected": int(s.rejected), "t0": float(s.t0)}
+
+    def write_state(self, x: FloatArray, stamp: float) -> None:
+        self.x[:] = x
+        self._write_state(self.loop, self.x.ctypes.data, float(stamp))
+
+    def offer(self, slot: int, start: int, plan: FloatArray) -> bool:
+        """Queue a plan; False when the inbox is full (the offer is dropped)."""
+        rows = plan.shape[0]
+        self.plan_buf[:rows] = plan[:self.plan_buf.shape[0]]
+        return self._offer(self.loop, int(slot), int(start), min(rows, self.plan_buf.shape[0]),
+                           self.plan_buf.ctypes.data) == 0
+
+    def command(self) -> FloatArray | None:
+        """The latest release record (a copy), or None before the first release."""
+        if self._command(self.loop, self.command_buf.ctypes.data):
+            return self.command_buf.copy()
+        return None
+
+    def read(self) -> FloatArray:
+        """The records the thread pushed since the last read (``(n, entry_size)``)."""
+        n = int(self._read(self.loop, self.entries.ctypes.data, self.ring_size))
+        return self.entries[:n].copy()
+
+    def advance(self, k: int, now: float, duration: float) -> int:
+        """Stepped mode: run instant ``k`` at clock time ``now``; returns when done."""
+        return int(self._advance(self.loop, int(k), float(now), float(duration)))

@@ -17,8 +17,11 @@ from ..errors import InvalidInputError
 __all__ = ["IO", "LOOP_RECORD", "POLICIES", "PROPOSAL_SOURCES", "RECORD", "RELEASE",
            "RELEASE_SOURCES", "FastSpec", "config_header", "layout", "size"]
 
-PROPOSAL_SOURCES: tuple[str, ...] = ("fresh", "plan", "held", "backup_policy", "inline")
-"""Where a commit's filtered proposal came from; the index is its code (``DS_SRC_*``)."""
+PROPOSAL_SOURCES: tuple[str, ...] = ("fresh", "plan", "held", "backup_policy", "inline",
+                                     "stale_state")
+"""Where a commit's filtered proposal came from; the index is its code (``DS_SRC_*``).
+``stale_state``: the native loop made no commit (the measured state was older than one
+period at the deadline)."""
 RELEASE_SOURCES: tuple[str, ...] = ("initial", "committed", "backup", "held")
 """What a slot released; the index is its code (``DS_REL_INITIAL`` ...)."""
 POLICIES: tuple[str, ...] = ("none", "fallback", "nominal")
@@ -39,22 +42,25 @@ IO: tuple[Field, ...] = (("k", 1), ("now", 1), ("duration", 1), ("extra", 1), ("
 """The arguments of the bound calls (``ds_fast_*_io``), for callers that pay per argument
 (Python's ctypes: about 0.3 us each)."""
 LOOP_RECORD: tuple[Field, ...] = (
-    ("flags", 1), ("lateness", 1), ("state_age", 1), ("state_seq", 1), ("step_status", 1),
-    ("state", "nx"))
+    ("flags", 1), ("lateness", 1), ("state_age", 1), ("step_status", 1), ("state", "nx"),
+    ("planned", "plan"))
 """The loop's part of a ring entry (followed by a release and a step record); ``flags``:
 bit 0 the state was fresh and the step ran, bit 1 the state was stale (older than one
-period at the deadline, or none yet), bit 2 the loop stopped after this instant."""
+period at the deadline, or none yet): no commit, bit 2 the loop stopped after this
+instant; ``planned``: the inputs slots ``k + tau_s .. k + tau_s + loop_plan - 1`` will
+release as things stand after the step (for the caller's slow stage)."""
 
 
-def size(fields: tuple[Field, ...], n_x: int, n_u: int) -> int:
-    """Doubles in a record of ``fields``."""
-    dims = {"nx": n_x, "nu": n_u}
+def size(fields: tuple[Field, ...], n_x: int, n_u: int, plan: int = 0) -> int:
+    """Doubles in a record of ``fields`` (``plan``: the loop's planned inputs)."""
+    dims = {"nx": n_x, "nu": n_u, "plan": n_u * plan}
     return sum(dims[s] if isinstance(s, str) else s for _, s in fields)
 
 
-def layout(fields: tuple[Field, ...], n_x: int, n_u: int, start: int = 0) -> dict[str, slice]:
+def layout(fields: tuple[Field, ...], n_x: int, n_u: int, start: int = 0,
+           plan: int = 0) -> dict[str, slice]:
     """Named slices of a record of ``fields`` starting at ``start``."""
-    dims = {"nx": n_x, "nu": n_u}
+    dims = {"nx": n_x, "nu": n_u, "plan": n_u * plan}
     out, at = {}, start
     for name, s in fields:
         n = dims[s] if isinstance(s, str) else s
@@ -85,6 +91,8 @@ class FastSpec:
         Entries of the loop's record ring (a power of two).
     loop_inbox : int
         Entries of the loop's proposal inbox (a power of two).
+    loop_plan : int
+        Planned inputs in each loop record (the slow stage needs ``tau_h``).
     """
 
     backup_chain: int
@@ -94,6 +102,7 @@ class FastSpec:
     loop: bool = False
     loop_ring: int = 4096
     loop_inbox: int = 256
+    loop_plan: int = 1
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -102,7 +111,7 @@ class FastSpec:
         if self.on_infeasible not in ("raise", "best_effort"):
             raise InvalidInputError(f"FastSpec.on_infeasible must be raise or best_effort, "
                                     f"got {self.on_infeasible!r}")
-        for name in ("backup_chain", "plan_slots", "loop_ring", "loop_inbox"):
+        for name in ("backup_chain", "plan_slots", "loop_ring", "loop_inbox", "loop_plan"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name ==
                                                                       "backup_chain" else 1):
@@ -116,14 +125,15 @@ class FastSpec:
     @property
     def label(self) -> str:
         return (f"fast:L={self.backup_chain},policy={self.policy},"
-                f"infeasible={self.on_infeasible}{',loop' if self.loop else ''}")
+                f"infeasible={self.on_infeasible}"
+                f"{f',loop(plan={self.loop_plan})' if self.loop else ''}")
 
 
 def _defines(prefix: str, fields: tuple[Field, ...], n_x: int, n_u: int,
-             start: int = 0) -> list[str]:
-    lay = layout(fields, n_x, n_u, start)
+             plan: int = 0) -> list[str]:
+    lay = layout(fields, n_x, n_u, plan=plan)
     return [f"#define {prefix}{name.upper()} {sl.start}" for name, sl in lay.items()] + [
-        f"#define {prefix}SIZE {size(fields, n_x, n_u)}"]
+        f"#define {prefix}SIZE {size(fields, n_x, n_u, plan)}"]
 
 
 def config_header(spec: FastSpec, n_x: int, n_u: int, tau_s: int) -> str:
@@ -131,7 +141,7 @@ def config_header(spec: FastSpec, n_x: int, n_u: int, tau_s: int) -> str:
     ring = 1
     while ring < tau_s + spec.backup_chain + 2:
         ring *= 2
-    loop_len = size(LOOP_RECORD, n_x, n_u)
+    loop_len = size(LOOP_RECORD, n_x, n_u, spec.loop_plan)
     rel_len = size(RELEASE, n_x, n_u)
     return "\n".join([
         "/* delayshield: the fast stage's settings and record layouts (generated from",
@@ -150,7 +160,8 @@ def config_header(spec: FastSpec, n_x: int, n_u: int, tau_s: int) -> str:
         "/* a release record (ds_fast_release) */", *_defines("DS_REL_", RELEASE, n_x, n_u),
         "/* the arguments of the bound calls (ds_fast_*_io) */", *_defines("DS_IO_", IO, n_x, n_u),
         "/* a loop ring entry: the loop's fields, then a release and a step record */",
-        *_defines("DS_LOOP_", LOOP_RECORD, n_x, n_u),
+        f"#define DS_LOOP_PLAN {spec.loop_plan}",
+        *_defines("DS_LOOP_", LOOP_RECORD, n_x, n_u, plan=spec.loop_plan),
         f"#define DS_LOOP_RELEASE {loop_len}",
         f"#define DS_LOOP_STEP {loop_len + rel_len}",
         f"#define DS_LOOP_ENTRY {loop_len + rel_len + size(RECORD, n_x, n_u)}",

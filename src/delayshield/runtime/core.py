@@ -47,6 +47,7 @@ from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
 from .clock import Clock, RealClock, VirtualClock
 from .fast import Commit, FastStage, FastStageBase, PaperStage
+from .native_loop import run_native_loop
 from .native_stage import NativeFastStage, export_fast_stage, native_stage_problem
 from .plant import Plant
 from .stages import EXECUTORS, NominalOutcome, make_stage
@@ -108,6 +109,17 @@ class RuntimeConfig:
         otherwise. ``"python"``: :class:`~delayshield.runtime.fast.FastStage` (the compiled
         filter called from Python). ``"auto"``: native when the settings allow it without
         tracing, else Python. Both give the same commits bit for bit.
+    loop : {"python", "native"}
+        Who runs the instants. ``"python"``: :meth:`Runtime.run`'s driver (sleeps to each
+        deadline, then releases and steps). ``"native"``: the native real-time loop
+        (:mod:`~delayshield.runtime.native_loop`): a C thread at absolute deadlines runs the
+        native fast stage outside the interpreter lock, fed with states and proposals
+        through single-writer buffers; it needs ``fast_stage`` native-capable and the
+        two-stage mode. On the virtual clock (``executor="simulated"``) the loop is stepped
+        and gives the Python driver's telemetry bit for bit.
+    realtime : bool
+        Native loop: ask for ``SCHED_FIFO`` scheduling of its thread (granted or not: the
+        telemetry's ``realtime``); never required.
     """
 
     period: float
@@ -121,6 +133,8 @@ class RuntimeConfig:
     fast_compute_time: ComputeTime | None = None
     seed: int | None = None
     fast_stage: Literal["auto", "native", "python"] = "auto"
+    loop: Literal["python", "native"] = "python"
+    realtime: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.period, (int, float)) and math.isfinite(self.period)
@@ -140,6 +154,11 @@ class RuntimeConfig:
                                              or self.fast_compute_time is not None):
             raise InvalidInputError("simulated compute times need executor='simulated' (the "
                                     "virtual clock); real executors measure them")
+        if self.loop not in ("python", "native"):
+            raise InvalidInputError(f"loop must be 'python' or 'native', got {self.loop!r}")
+        if self.loop == "native" and (self.mode != "two_stage" or self.fast_stage == "python"):
+            raise InvalidInputError("loop='native' runs the native fast stage of the two-stage "
+                                    "runtime (mode='two_stage', fast_stage 'auto' or 'native')")
         if self.fast_stage not in FAST_STAGES:
             raise InvalidInputError(f"fast_stage must be one of {FAST_STAGES}, got "
                                     f"{self.fast_stage!r}")
@@ -266,7 +285,7 @@ class Runtime:
         cfg = self.config
         if cfg.fast_stage == "python":
             return "python"
-        want = cfg.fast_stage == "native"
+        want = cfg.fast_stage == "native" or cfg.loop == "native"
         if self.compiled is None:
             problem: str | None = "the shield is not compiled (backend='python' or no C " \
                                   "compiler)"
@@ -274,7 +293,8 @@ class Runtime:
             problem = native_stage_problem(self.compiled, self.fallback, self.system,
                                            mode=cfg.mode, nominal=self.nominal, trace=want)
         if problem is not None and want:
-            raise InvalidInputError(f"fast_stage='native' is not possible: {problem}")
+            what = "loop='native'" if cfg.loop == "native" else "fast_stage='native'"
+            raise InvalidInputError(f"{what} is not possible: {problem}")
         return "python" if problem is not None else "native"
 
     # -- helpers ------------------------------------------------------------------------
@@ -313,7 +333,8 @@ class Runtime:
         if self.fast_backend == "native":
             return NativeFastStage(self.system, shield, mode=cfg.mode, nominal=self.nominal,
                                    nominal_compute_time=cfg.nominal_compute_time,
-                                   trace=cfg.fast_stage == "native", **common)
+                                   trace=cfg.fast_stage == "native" or cfg.loop == "native",
+                                   loop=cfg.loop == "native", loop_plan=cfg.tau_h, **common)
         if cfg.mode == "paper":
             return PaperStage(self.system, shield, nominal=self.nominal,
                               nominal_compute_time=cfg.nominal_compute_time, **common)
@@ -398,6 +419,11 @@ class Runtime:
         """
         steps = _int(steps, "steps", 1)
         cfg = self.config
+        if cfg.loop == "native":
+            if trace is not None:
+                raise InvalidInputError("trace= records the Python driver's fast stage; the "
+                                        "native loop records its own (Telemetry)")
+            return run_native_loop(self, plant, steps, progress=progress)
         system, clock = self.system, self.clock
         n_x, n_u = system.n_x, system.n_u
         T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h

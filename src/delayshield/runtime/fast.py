@@ -56,6 +56,7 @@ from ..barrier import HighOrderCBF
 from ..controller import InitialInputs, initial_inputs
 from ..delay import Predictor
 from ..errors import InvalidInputError, ShieldInfeasible
+from ..native.fast_layout import PROPOSAL_SOURCES
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
 from .actuator import ActuatorBuffer, Release
@@ -67,9 +68,7 @@ __all__ = ["PLAN_SLOTS", "PROPOSAL_SOURCES", "Commit", "FastStage", "PaperStage"
            "ProposalSource", "ProposalTable"]
 
 FloatArray = NDArray[np.float64]
-ProposalSource = Literal["fresh", "plan", "held", "backup_policy", "inline"]
-PROPOSAL_SOURCES: tuple[str, ...] = ("fresh", "plan", "held", "backup_policy", "inline")
-"""Where the filtered proposal of a commit came from (the index is the native code)."""
+ProposalSource = Literal["fresh", "plan", "held", "backup_policy", "inline", "stale_state"]
 PLAN_SLOTS = 256
 """Slots ahead of the next commit a proposal may be for; entries further out are dropped
 (the native stage's table has this many entries)."""

@@ -76,13 +76,18 @@ def symbolic_policy(fn: Any, system: DiscreteSystem, name: str, *, trace: bool =
     if not trace:
         return None
     expr = trace_function(fn, [system.x_sym], system.n_u, f"{name}(x)")
+    if not ca.depends_on(expr, system.x_sym):
+        # a policy that ignores the state traces to constants: most likely it draws random
+        # numbers or keeps a state of its own, which a compiled constant would freeze
+        raise TracingError(f"{name}(x) traces to a constant (it does not depend on the state "
+                           "as CasADi sees it); run it on the Python fast stage")
     return ca.Function(name, [system.x_sym], [expr])
 
 
 def fast_step_spec(system: DiscreteSystem, shield: Shield, barriers: Sequence[HighOrderCBF],
                    *, shield_delay: int, backup_chain: int, policy: ca.Function | None,
                    role: Literal["fallback", "nominal"], plan_slots: int,
-                   loop: bool = False) -> StepSpec:
+                   loop: bool = False, loop_plan: int = 1) -> StepSpec:
     """The plain specification of a native fast stage (see :class:`NativeFastStage`)."""
     xs = system.x_sym
     levels: list[Any] = []
@@ -91,7 +96,8 @@ def fast_step_spec(system: DiscreteSystem, shield: Shield, barriers: Sequence[Hi
                       for j in range(b.relative_degree))
     levels_min = ca.Function("levels_min", [xs], [ca.mmin(ca.vertcat(*levels))])
     fast = FastSpec(backup_chain=backup_chain, policy=role if policy is not None else "none",
-                    on_infeasible=shield.on_infeasible, plan_slots=plan_slots, loop=loop)
+                    on_infeasible=shield.on_infeasible, plan_slots=plan_slots, loop=loop,
+                    loop_plan=loop_plan)
     return StepSpec(filter=shield.filter_spec(), n_x=system.n_x, horizon=shield_delay,
                     chain=shield_delay + backup_chain, model=system.function, nominal=policy,
                     h_min=min_h_function(list(barriers)), levels_min=levels_min,
@@ -199,6 +205,8 @@ class NativeFastStage(FastStageBase):
     loop : bool
         Compile the native real-time loop into the same library
         (:class:`~delayshield.runtime.native_loop.NativeLoop`).
+    loop_plan : int
+        Planned inputs in each loop record (the slow stage's ``tau_h``).
 
     Raises
     ------
@@ -212,7 +220,7 @@ class NativeFastStage(FastStageBase):
                  mode: Literal["two_stage", "paper"] = "two_stage",
                  nominal: Callable[[FloatArray], Any] | None = None,
                  nominal_compute_time: ComputeTime | None = None, trace: bool = False,
-                 loop: bool = False, **kwargs: Any) -> None:
+                 loop: bool = False, loop_plan: int = 1, **kwargs: Any) -> None:
         super().__init__(system, shield, **kwargs)
         if mode not in ("two_stage", "paper"):
             raise InvalidInputError(f"mode must be two_stage or paper, got {mode!r}")
@@ -233,7 +241,7 @@ class NativeFastStage(FastStageBase):
             system, self.shield, self.barriers, shield_delay=self.tau_s,
             backup_chain=self.backup_chain, policy=policy,
             role="nominal" if mode == "paper" else "fallback", plan_slots=self.plan_slots,
-            loop=loop)
+            loop=loop, loop_plan=loop_plan)
         self.call = FastStageCall(self.spec)
         if self.compiled is None:
             self.compiled = self.shield.compiled_from(self.call)
@@ -286,14 +294,19 @@ class NativeFastStage(FastStageBase):
                     "state; run it on the Python fast stage")
         self._policy_checked = True
 
-    def load(self, init: InitialInputs) -> None:
+    def chain_of(self, init: InitialInputs) -> tuple[FloatArray, bool, NDArray[np.bool_],
+                                                      FloatArray]:
+        """Step 2's answer as ``ds_fast_load`` takes it: the inputs, whether they are all
+        certified, each backup's flag, the held proposal."""
         tau_s, L = self.tau_s, self.backup_chain
         if init.inputs.shape[0] != tau_s + L:
             raise InvalidInputError(f"Step 2 must give tau_s + backup_chain = {tau_s + L} "
                                     f"inputs, got {init.inputs.shape[0]}")
         flags = np.array([r.certified for r in init.results[tau_s:]], dtype=bool)
-        status = self.call.load(self.period, init.inputs, bool(init.certified), flags,
-                                init.results[tau_s - 1].u_nominal)
+        return init.inputs, bool(init.certified), flags, init.results[tau_s - 1].u_nominal
+
+    def load(self, init: InitialInputs) -> None:
+        status = self.call.load(self.period, *self.chain_of(init))
         if status != Status.PASS:
             raise InvalidInputError(f"ds_fast_load failed: {describe(status)}")
         self.t0 = None

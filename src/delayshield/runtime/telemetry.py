@@ -112,6 +112,16 @@ class Telemetry:
         (raised or returned an invalid input), ``"unfinished"``.
     nominal_errors : tuple of str
         The first few failure messages.
+    loop : {"python", "native"}
+        Who ran the instants: the Python driver or the native loop's thread.
+    stale_state : (n,) bool ndarray or None
+        Native loop: the state was older than one period at the deadline (no commit;
+        the slot released its backup or held, flagged). None for the Python loop.
+    state_age : (n,) ndarray or None
+        Native loop: deadline minus the time stamp of the state read (seconds).
+    realtime : dict
+        Native loop: ``sched_fifo`` and ``memory_locked`` (granted or not), records
+        ``dropped`` and offers ``rejected``.
     stop_reason : {"completed", "plant_done", "infeasible"}
         Why the run ended (``"infeasible"``: the shield raised; the telemetry is attached
         to the exception).
@@ -152,11 +162,21 @@ class Telemetry:
     nominal_status: NDArray[np.str_]
     nominal_errors: tuple[str, ...] = field(default=())
     stop_reason: str = "completed"
+    loop: str = "python"
+    stale_state: NDArray[np.bool_] | None = None
+    state_age: FloatArray | None = None
+    realtime: dict[str, Any] = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
         """Sampling instants run."""
         return int(self.time.size)
+
+    @property
+    def _stale(self) -> NDArray[np.bool_]:
+        if self.stale_state is None:
+            return np.zeros(self.steps, dtype=bool)
+        return self.stale_state
 
     @property
     def nominal_latency(self) -> FloatArray:
@@ -188,7 +208,8 @@ class Telemetry:
             "safe": self.safe,
             "min_h": float(self.h.min()),
             "uncertified_steps": int(np.sum(~self.applied_certified)),
-            "uncertified_commits": int(np.sum(~self.certified)),
+            "uncertified_commits": int(np.sum(~self.certified & ~self._stale)),
+            "stale_states": int(np.sum(self._stale)),
             "deadline_misses": self.deadline_misses,
             "deadline_miss_rate": self.deadline_misses / deadline_passed if deadline_passed
             else 0.0,
@@ -219,6 +240,9 @@ class Telemetry:
             "backup_chain": self.backup_chain,
             "nominal_errors": list(self.nominal_errors),
             "stop_reason": self.stop_reason,
+            "loop": self.loop,
+            "state_age": (_stats(self.state_age) if self.state_age is not None else None),
+            "realtime": dict(self.realtime),
         })
 
     _STEP_FIELDS = ("time", "lateness", "applied_source", "applied_certified", "target_slot",
@@ -329,6 +353,14 @@ class TelemetryRecorder:
         self.errors: list[str] = []
         self.max_errors = int(max_errors)
         self.t0 = 0.0
+        self.realtime: dict[str, Any] = {}
+        self._stale: list[bool] = []
+        self._age: list[float] = []
+
+    def stale(self, instant: int, stale: bool, state_age: float) -> None:
+        """Native loop: whether instant ``instant``'s state was stale, and its age."""
+        self._stale.append(bool(stale))
+        self._age.append(float(state_age))
 
     def record(self, step: StepRecord) -> None:
         """Record one instant (its commit included)."""
@@ -398,10 +430,14 @@ class TelemetryRecorder:
             fast_latency=floats(lambda s: s.commit.latency),
             chain_latency=floats(lambda s: s.commit.chain_latency),
             fast_duration=floats(lambda s: s.commit.duration),
-            fast_overrun=typed(lambda s: not s.commit.accepted, bool),
+            fast_overrun=typed(lambda s: not s.commit.accepted
+                               and s.commit.source != "stale_state", bool),
             nominal_start_instant=np.array([c.start_instant for c in comps], dtype=np.int64),
             nominal_slot=np.array([c.slot for c in comps], dtype=np.int64),
             nominal_started=np.array([c.started - t0 for c in comps], dtype=float),
             nominal_finished=np.array([c.finished - t0 for c in comps], dtype=float),
             nominal_status=np.array([c.status for c in comps], dtype=str),
-            nominal_errors=tuple(self.errors), stop_reason=stop_reason)
+            nominal_errors=tuple(self.errors), stop_reason=stop_reason,
+            stale_state=(np.array(self._stale[:n], dtype=bool) if self._stale else None),
+            state_age=(np.array(self._age[:n], dtype=float) if self._age else None),
+            realtime=dict(self.realtime))

@@ -163,30 +163,41 @@ static long long ds_open_slot(const struct ds_fast_mem *m) {
     return m->next_commit > after_release ? m->next_commit : after_release;
 }
 
+/* One plan entry (the proposal for `slot`, entry `index` of its plan); the plan's first
+ * entry becomes the held proposal when its computation is the latest to arrive. */
+static void ds_offer_entry(struct ds_fast_mem *m, long long slot, long long start, int index,
+                           const double *u) {
+    long long open = ds_open_slot(m);
+    struct ds_fast_entry *e;
+    if (index == 0 && start > m->held_start) {
+        ds_copy(m->held_u, u, DS_NU);
+        m->held_start = start;
+    }
+    if (slot < open || slot >= open + DS_FAST_PLAN) return;
+    e = &m->proposals[slot % DS_FAST_PLAN];
+    if (e->slot != slot || start > e->start) {
+        e->slot = slot;
+        e->start = start;
+        e->kind = index;
+        ds_copy(e->u, u, DS_NU);
+    }
+}
+
 int ds_fast_offer(ds_capsule *c, long long slot, long long start, int rows, const double *plan) {
     struct ds_fast_mem *m = ds_fast_loaded(c);
-    long long open, last;
     int i;
     if (m == NULL || plan == NULL || rows < 1) return DS_BAD_ARGUMENT;
     if (!ds_all_finite(plan, rows * DS_NU)) return DS_BAD_NOMINAL;
-    if (start > m->held_start) {
-        ds_copy(m->held_u, plan, DS_NU);
-        m->held_start = start;
-    }
-    open = ds_open_slot(m);
-    last = open + DS_FAST_PLAN;
-    for (i = 0; i < rows; ++i) {
-        long long s = slot + i;
-        struct ds_fast_entry *e;
-        if (s < open || s >= last) continue;
-        e = &m->proposals[s % DS_FAST_PLAN];
-        if (e->slot != s || start > e->start) {
-            e->slot = s;
-            e->start = start;
-            e->kind = i;
-            ds_copy(e->u, plan + i * DS_NU, DS_NU);
-        }
-    }
+    for (i = 0; i < rows; ++i) ds_offer_entry(m, slot + i, start, i, plan + i * DS_NU);
+    return DS_OK;
+}
+
+int ds_fast_offer_entry(ds_capsule *c, long long slot, long long start, int index,
+                        const double *u) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    if (m == NULL || u == NULL || index < 0) return DS_BAD_ARGUMENT;
+    if (!ds_all_finite(u, DS_NU)) return DS_BAD_NOMINAL;
+    ds_offer_entry(m, slot, start, index, u);
     return DS_OK;
 }
 

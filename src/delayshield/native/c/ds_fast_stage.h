@@ -70,6 +70,11 @@ int ds_fast_start(ds_capsule *c, double t0);
  * computation started at instant `start` (the latest start wins each slot). */
 int ds_fast_offer(ds_capsule *c, long long slot, long long start, int rows, const double *plan);
 
+/* One entry of such a plan: the input for `slot`, entry `index` of its plan (a plan sent
+ * entry by entry, in order, is offered as a whole). */
+int ds_fast_offer_entry(ds_capsule *c, long long slot, long long start, int index,
+                        const double *u);
+
 /* Release slot k (slots in order); rel: DS_REL_SIZE doubles. */
 int ds_fast_release(ds_capsule *c, long long k, double *rel);
 
