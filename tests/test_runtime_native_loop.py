@@ -7,7 +7,10 @@ tests are deterministic. The real-clock test asserts no timing (a loaded machine
 
 from __future__ import annotations
 
+import os
+import subprocess
 import time
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -16,6 +19,7 @@ import pytest
 from delayshield import Shield
 from delayshield._tracing import trace as trace_fn
 from delayshield.errors import InvalidInputError, ShieldInfeasible
+from delayshield.native import find_compiler
 from delayshield.runtime import (
     Fixed,
     LogNormal,
@@ -27,7 +31,7 @@ from delayshield.runtime import (
     VirtualClock,
 )
 from delayshield.runtime.native_loop import NativeLoop
-from delayshield.runtime.native_stage import NativeFastStage
+from delayshield.runtime.native_stage import NativeFastStage, export_fast_stage
 from delayshield.systems import unicycle
 
 T = 0.05
@@ -197,3 +201,25 @@ def test_real_clock_native_loop_smoke(unicycle_system, unicycle_barrier):
     assert [r.instant for r in recs] == list(range(40))
     for r in recs:  # every release certified, or flagged held
         assert r.release.certified or r.release.source == "held"
+
+
+@pytest.mark.skipif(os.environ.get("DELAYSHIELD_TSAN") != "1",
+                    reason="opt-in: DELAYSHIELD_TSAN=1 (the sanitizer run)")
+def test_loop_under_thread_sanitizer(tmp_path, unicycle_system, unicycle_barrier):
+    """The loop's thread against a writer and a reader, real clock and stepped, built with
+    -fsanitize=thread (tests/sanitizer/loop_tsan.c): no data race is reported."""
+    cc = find_compiler()
+    if cc is None:
+        pytest.skip("no C compiler")
+    folder = tmp_path / "loop"
+    export_fast_stage(folder, unicycle_system, Shield(unicycle_barrier), backup_chain=2,
+                      loop=True)
+    source = Path(__file__).resolve().parent / "sanitizer" / "loop_tsan.c"
+    c_files = sorted(p.name for p in folder.glob("*.c"))
+    subprocess.run([cc, "-std=c99", "-O1", "-g", "-fsanitize=thread", "-Wall", "-Werror", "-I.",
+                    "-o", "tsan", str(source), *c_files, "-lm", "-pthread"], cwd=folder,
+                   check=True)
+    run = subprocess.run(["./tsan"], cwd=folder, capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "TSAN_OPTIONS": "halt_on_error=1:exitcode=66"})
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "ThreadSanitizer" not in run.stderr and run.stdout.split() == ["ok", "800"]
