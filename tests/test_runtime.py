@@ -532,3 +532,252 @@ def test_process_executor_script_without_main_guard_fails_clearly(tmp_path):
                           timeout=240, cwd=tmp_path)
     assert proc.returncode != 0
     assert 'if __name__ == "__main__":' in proc.stderr
+
+
+# ----------------------------------------------------------- nothing lost (issue 18, item 4)
+
+class _FailingPlant(SimulatedPlant):
+    """Raises ``error`` from ``apply`` (or, with ``nan``, measures NaN) at step ``at``."""
+
+    def __init__(self, system, x0, at, error=None, nan=False):
+        super().__init__(system, x0)
+        self.at, self.error, self.nan = at, error, nan
+
+    def read_state(self):
+        x = super().read_state()
+        if self.nan and self.k == self.at:
+            x[0] = np.nan
+        return x
+
+    def apply(self, u):
+        if self.error is not None and self.k == self.at:
+            raise self.error
+        super().apply(u)
+
+
+def _quick(**kw):
+    return virtual(nominal_delay=1, nominal_compute_time=Fixed(0.01), **kw)
+
+
+def test_plant_raising_at_step_900_keeps_the_900_recorded_steps(unicycle_system,
+                                                                 unicycle_barrier):
+    """Issue 18: ``plant.apply`` raising at step 900 of 1000 lost all 900 recorded steps."""
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, _quick())
+    plant = _FailingPlant(unicycle_system, unicycle.X0, 900, OSError("bus error"))
+    with pytest.raises(OSError, match="bus error") as info:
+        rt.run(plant, 1000)
+    tel = info.value.telemetry
+    assert tel.steps == 900 and tel.stop_reason == "plant_error"
+    assert tel.stop_message == "OSError: bus error"
+    # x(900) was measured before the failing apply: the record is whole up to it
+    assert tel.states.shape == (901, 3) and np.isfinite(tel.states).all()
+    np.testing.assert_array_equal(tel.states[-1], plant.read_state())
+    assert tel.verdict().label == "aborted" and tel.summary()["verdict"] == "aborted"
+
+
+def test_nan_measurement_stops_the_run_with_the_record(unicycle_system, unicycle_barrier):
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, _quick())
+    with pytest.raises(InvalidInputError, match=r"plant state x\(37\)") as info:
+        rt.run(_FailingPlant(unicycle_system, unicycle.X0, 37, nan=True), 100)
+    tel = info.value.telemetry
+    assert tel.steps == 37 and tel.stop_reason == "plant_error"
+    assert np.isnan(tel.states[37]).all() and np.isfinite(tel.states[:37]).all()
+    assert not tel.safe  # a state nobody measured is not claimed safe
+
+
+def test_fallback_raising_stops_the_run_with_the_record(unicycle_system, unicycle_barrier):
+    calls = {"n": 0}
+
+    def fallback(x):
+        calls["n"] += 1
+        if calls["n"] > 60:
+            raise ZeroDivisionError("fallback broke")
+        return unicycle.nominal(x)
+
+    cfg = virtual(nominal_delay=2, nominal_compute_time=Never(), backup_chain=0)
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, cfg, fallback=fallback)
+    with pytest.raises(ZeroDivisionError) as info:
+        rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 200)
+    tel = info.value.telemetry
+    assert tel.stop_reason == "fallback_error" and 0 < tel.steps < 200
+    assert (tel.proposal_source == "backup_policy").all()
+
+
+def test_paper_mode_nominal_raising_stops_the_run_with_the_record(unicycle_system,
+                                                                  unicycle_barrier):
+    calls = {"n": 0}
+
+    def nominal(x):
+        calls["n"] += 1
+        if calls["n"] == 50:
+            raise RuntimeError("solver crashed")
+        return unicycle.nominal(x)
+
+    cfg = RuntimeConfig.paper(T, 2, executor="simulated", nominal_compute_time=Fixed(0.0),
+                              fast_compute_time=Fixed(0.0))
+    rt = Runtime(unicycle_system, unicycle_barrier, nominal, cfg)
+    with pytest.raises(RuntimeError, match="solver crashed") as info:
+        rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 100)
+    tel = info.value.telemetry
+    # Step 2 called it once per initial slot and backup (tau_s + backup_chain = 3)
+    assert tel.stop_reason == "nominal_error" and tel.steps == 50 - 3 - 1
+
+
+def test_keyboard_interrupt_keeps_the_record(unicycle_system, unicycle_barrier):
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, _quick())
+    with pytest.raises(KeyboardInterrupt) as info:
+        rt.run(_FailingPlant(unicycle_system, unicycle.X0, 120, KeyboardInterrupt()), 300)
+    tel = info.value.telemetry
+    assert tel.steps == 120 and tel.stop_reason == "interrupted"
+    assert tel.summary()["stop_message"] == "KeyboardInterrupt: "
+
+
+def test_step2_nominal_raising_is_named(unicycle_system, unicycle_barrier):
+    def broken(x):
+        raise KeyError("weights")
+
+    rt = Runtime(unicycle_system, unicycle_barrier, broken, _quick())
+    with pytest.raises(InvalidInputError, match=r"Step 2: nominal\(x\) raised at .*KeyError"):
+        rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 10)
+
+
+# ---------------------------------------------------------- nothing silent (issue 18, item 5)
+
+def test_inline_nominal_that_never_returns_does_not_hang_the_run(unicycle_system,
+                                                                 unicycle_barrier):
+    """Issue 18: under the simulated executor a nominal that never returns hung the run. Its
+    call is abandoned after nominal_time_limit, recorded failed, and not entered again while
+    it is stuck; the loop goes on."""
+    import threading
+
+    release = threading.Event()
+    calls = {"n": 0}
+
+    def sticky(x):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            release.wait()  # "never" returns (until the test lets it go)
+        return unicycle.nominal(x)
+
+    cfg = virtual(nominal_delay=1, workers=1, nominal_compute_time=Fixed(0.01),
+                  nominal_time_limit=0.05)
+    rt = Runtime(unicycle_system, unicycle_barrier, sticky, cfg)
+    try:
+        tel = rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 40)
+    finally:
+        release.set()
+    assert tel.steps == 40 and tel.stop_reason == "completed"
+    assert calls["n"] == 5  # never called again while the stuck call ran
+    # calls 1-2: Step 2 (slot 0 and its backup); 3-4: the computations of instants 0, 1;
+    # 5 (instant 2) sticks: it and every later one fail, the last is still unfinished
+    assert tel.nominal_status[:2].tolist() == ["on_time"] * 2
+    assert (tel.nominal_status[2:-1] == "failed").all()
+    assert tel.nominal_status[-1] == "unfinished"
+    assert "did not return within 0.05 s" in tel.nominal_errors[0]
+    assert "has not returned yet" in tel.nominal_errors[1]
+    assert tel.safe and tel.summary()["uncertified_steps"] == 0
+    assert tel.verdict().degraded
+
+
+def test_paper_mode_nominal_that_never_returns_does_not_hang_the_run(unicycle_system,
+                                                                     unicycle_barrier):
+    import threading
+
+    release = threading.Event()
+    calls = {"n": 0}
+
+    def sticky(x):
+        calls["n"] += 1
+        if calls["n"] == 10:
+            release.wait()
+        return unicycle.nominal(x)
+
+    cfg = RuntimeConfig.paper(T, 1, executor="simulated", nominal_compute_time=Fixed(0.0),
+                              fast_compute_time=Fixed(0.0), nominal_time_limit=0.05)
+    try:
+        tel = Runtime(unicycle_system, unicycle_barrier, sticky, cfg).run(
+            SimulatedPlant(unicycle_system, unicycle.X0), 30)
+    finally:
+        release.set()
+    assert tel.steps == 30 and calls["n"] == 10
+    # calls 1-2: Step 2; 3-9: instants 0-6; call 10 (instant 7) sticks, then held
+    assert (tel.proposal_source[:7] == "inline").all()
+    assert (tel.proposal_source[7:] == "held").all()
+    assert "did not return" in tel.nominal_errors[0]
+
+
+def test_thread_workers_are_warmed_up_on_the_first_state(unicycle_system, unicycle_barrier):
+    """Issue 18: the first call of a nominal (a network's first inference: seconds) ran in
+    the loop. It now runs before instant 0, on x(0), and its time is in the telemetry."""
+    seen = []
+
+    def nominal(x):
+        seen.append(np.array(x))
+        return unicycle.nominal(x)
+
+    cfg = RuntimeConfig(period=0.02, nominal_delay=2, executor="thread")
+    tel = Runtime(unicycle_system, unicycle_barrier, nominal, cfg, fallback=unicycle.nominal
+                  ).run(SimulatedPlant(unicycle_system, unicycle.X0), 5)
+    # with a fallback, Step 2 does not call the nominal: its first call is the warm-up on
+    # x(0) (every computation is on a predicted state)
+    np.testing.assert_array_equal(seen[0], unicycle.X0)
+    assert tel.warmup_time > 0 and tel.summary()["warmup_time"] == tel.warmup_time
+
+
+def test_warmup_past_its_timeout_is_a_clear_error(unicycle_system, unicycle_barrier):
+    import threading
+
+    from delayshield.errors import NominalStageError
+
+    release = threading.Event()
+
+    def slow_first_call(x):
+        release.wait()
+        return unicycle.nominal(x)
+
+    cfg = RuntimeConfig(period=0.02, executor="thread", warmup_timeout=0.05)
+    rt = Runtime(unicycle_system, unicycle_barrier, slow_first_call, cfg,
+                 fallback=unicycle.nominal)
+    try:
+        with pytest.raises(NominalStageError, match="warmup_timeout"):
+            rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 5)
+    finally:
+        release.set()
+
+
+def test_spinning_unicycle_is_safe_but_flagged_degraded(unicycle_system, unicycle_barrier):
+    """Issue 18: tau_h = 4 without a fallback, the heading reached -4.2e16 rad and the run
+    said only "safe". It is safe (h depends on the position, and the unicycle circles
+    clear of the disc), but the loop is unstable: the verdict says degraded, with the
+    divergence as the reason, and the task is not met."""
+    cfg = virtual(nominal_delay=4, workers=4, nominal_compute_time=Fixed(0.19))
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, cfg)
+    with pytest.warns(ds_errors().DegradedRunWarning, match="diverged"):
+        tel = rt.run(SimulatedPlant(unicycle_system, unicycle.X0), STEPS,
+                     task=unicycle.make_scenario().task_met)
+    v = tel.verdict()
+    assert v.safe and v.certified and v.degraded and v.task_met is False
+    assert v.label == "degraded"
+    assert any("|x[2]|" in r and "diverged" in r for r in v.reasons)
+    assert np.abs(tel.states[:, 2]).max() > 1e6 * (1 + np.abs(unicycle.X0).max())
+    s = tel.summary()
+    assert s["safe"] and s["degraded"] and s["verdict"] == "degraded" and not s["task_met"]
+
+
+def test_a_working_run_is_ok(unicycle_system, unicycle_barrier):
+    cfg = virtual(nominal_delay=1, workers=1, nominal_compute_time=Fixed(0.04))
+    tel = run(unicycle_system, unicycle_barrier, cfg)
+    assert tel.verdict().label == "ok" and tel.summary()["degraded_reasons"] == []
+
+
+def test_nominal_that_never_delivers_is_degraded(unicycle_system, unicycle_barrier):
+    cfg = virtual(nominal_delay=2, nominal_compute_time=Never())
+    with pytest.warns(ds_errors().DegradedRunWarning, match="never delivered"):
+        tel = run(unicycle_system, unicycle_barrier, cfg, steps=100)
+    assert tel.safe and tel.verdict().degraded
+
+
+def ds_errors():
+    import delayshield.errors as errors
+
+    return errors

@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from .errors import InvalidInputError, NonFiniteError, TracingError
 from .limits import LIMITS, check_size, large_allowed
+from .validation import as_int
 
 __all__ = [
     "FloatArray",
@@ -370,33 +371,10 @@ def _nominal_slow(raw: Any, n_u: int, name: str, state: FloatArray | None) -> Fl
 def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True,
                        limit: str | None = None,
                        estimate: Callable[[int], str] | None = None) -> int:
-    """Validate a non-negative (or, with ``allow_zero=False``, positive) integer.
+    """:func:`delayshield.validation.as_int` with ``minimum`` 0 (or 1 without ``allow_zero``).
 
-    Floats such as ``2.0`` are refused on purpose: a delay counts whole sampling periods.
-
-    Parameters
-    ----------
-    value : object
-        The argument.
-    name : str
-        Its name in the messages (``"tau"``, ``"steps"``, ``"n_x"``).
-    allow_zero : bool
-        Accept ``0``.
-    limit : str, optional
-        A key of :data:`delayshield.limits.LIMITS` (``"delay"``, ``"steps"``,
-        ``"state_dim"``, ...): the value is also checked against that documented size
-        limit with :func:`delayshield.limits.check_size` (skipped inside
-        :func:`delayshield.limits.allow_large`).
-    estimate : callable, optional
-        ``estimate(value) -> str``, the cost of the request for the size-limit message
-        (e.g. ``"about 8.0 GB of trajectory arrays"``); called only when the limit is hit.
-
-    Raises
-    ------
-    InvalidInputError
-        Not an integer (booleans and floats included), or negative (or zero).
-    SizeLimitError
-        Above the limit ``limit`` outside :func:`~delayshield.limits.allow_large`.
+    Kept for the modules that call it by this name; the check itself lives in
+    :func:`~delayshield.validation.as_int` (one integer check for the whole package).
 
     Examples
     --------
@@ -408,17 +386,7 @@ def as_nonnegative_int(value: Any, name: str, *, allow_zero: bool = True,
     ...
     delayshield.errors.SizeLimitError: tau = 1000000 exceeds the limit of 1000 (delay); ...
     """
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise InvalidInputError(
-            f"{name} must be an integer, got {value!r} ({type(value).__name__})"
-        )
-    value = int(value)
-    if value < 0 or (value == 0 and not allow_zero):
-        bound = "non-negative" if allow_zero else "positive"
-        raise InvalidInputError(f"{name} must be a {bound} integer, got {value}")
-    if limit is not None:
-        check_limit(limit, value, name, estimate)
-    return value
+    return as_int(value, name, minimum=0 if allow_zero else 1, limit=limit, estimate=estimate)
 
 
 def check_limit(limit: str, value: int, what: str,

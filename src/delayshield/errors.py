@@ -14,9 +14,13 @@ import numpy as np
 
 __all__ = [
     "CompilerNotFoundError",
+    "DegradedRunWarning",
     "DelayShieldError",
     "InvalidInputError",
+    "InvalidTypeError",
     "NativeLibraryError",
+    "NominalStageError",
+    "NominalTimeoutError",
     "NonFiniteError",
     "NotClassKError",
     "RelativeDegreeError",
@@ -25,6 +29,7 @@ __all__ = [
     "SweepConfigError",
     "SweepLockedError",
     "TracingError",
+    "UnattainableMarginWarning",
     "UnsafeInitialStateError",
 ]
 
@@ -35,6 +40,15 @@ class DelayShieldError(Exception):
 
 class InvalidInputError(DelayShieldError, ValueError):
     """An argument has the wrong shape, type or value (NaN, inf, negative delay, ...)."""
+
+
+class InvalidTypeError(InvalidInputError, TypeError):
+    """An argument has the wrong type (a string, ``None`` or a boolean where a number is meant).
+
+    Both an :class:`InvalidInputError` (so one ``except`` catches every bad argument) and a
+    ``TypeError`` (the built-in for a wrong type), as Gymnasium's wrappers split them: a wrong
+    type is a ``TypeError``, a wrong value a ``ValueError``.
+    """
 
 
 class NonFiniteError(InvalidInputError):
@@ -104,6 +118,37 @@ class ShieldInfeasible(DelayShieldError, RuntimeError):
         if psi_values is None and psi is not None:
             psi_values = [psi]
         self.psi_values = None if psi_values is None else np.array(psi_values, dtype=float)
+
+
+class NominalStageError(DelayShieldError, RuntimeError):
+    """The runtime's slow (nominal) stage cannot go on.
+
+    Its worker processes did not start or warm up within their timeouts
+    (:attr:`~delayshield.runtime.RuntimeConfig.warmup_timeout`), or died more often than
+    :attr:`~delayshield.runtime.RuntimeConfig.max_worker_restarts` allows. Raised by
+    :meth:`~delayshield.runtime.Runtime.run` with the record so far attached as
+    ``.telemetry`` (``stop_reason="worker_error"``) when it happens during the run.
+    """
+
+
+class NominalTimeoutError(DelayShieldError, RuntimeError):
+    """An inline nominal call (simulated executor, paper mode, Step 2) exceeded its time limit.
+
+    :attr:`~delayshield.runtime.RuntimeConfig.nominal_time_limit` bounds the wall time of a
+    call that runs inside the loop; the call is abandoned (its thread keeps running until
+    the nominal returns, and its result is dropped).
+    """
+
+
+class DegradedRunWarning(RuntimeWarning):
+    """A run was safe but degraded: mostly on the fallback, the nominal never delivered,
+    the state diverged, or the shield never found the margin (see
+    :meth:`delayshield.runtime.Telemetry.verdict`)."""
+
+
+class UnattainableMarginWarning(RuntimeWarning):
+    """A shield margin exceeds the largest ``psi_r`` attainable on sampled states of ``C_hat``:
+    the permissive set is empty everywhere sampled, so nothing can be certified."""
 
 
 class CompilerNotFoundError(DelayShieldError, RuntimeError):

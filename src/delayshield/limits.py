@@ -13,13 +13,28 @@ The override is explicit: wrap the call in :func:`allow_large` (the command line
 =================  ==========  =====================================================
 size               limit       what it bounds
 =================  ==========  =====================================================
-``steps``          1,000,000   time steps of one closed loop or rollout
+``steps``          1,000,000   time steps of one closed loop, rollout, runtime run or
+                               signal prediction (``ExogenousSignal.predict``)
 ``rollouts``       1,000,000   rollouts of one sweep (grid x Monte Carlo)
 ``grid_points``    100,000     grid of the exact scalar solver, or of a state grid
-``delay``          1,000       delay ``tau`` in sampling periods (any of the delays)
+``delay``          1,000       delay ``tau`` in sampling periods (any of the delays:
+                               ``shield_delay``, ``nominal_delay`` of the runtime)
+``backup_chain``   1,000       certified backups chained with each runtime commit
+``workers``        256         worker threads or processes of the runtime's slow stage
+``samples``        10,000,000  sampled states of a check (``check_barrier``,
+                               ``delayshield check --samples``)
+``barriers``       1,000       barriers of one shield (each adds a CasADi function and
+                               its share of the generated C)
 ``state_dim``      1,000       state dimension ``n_x`` (also ``n_x + tau n_u``)
 ``input_dim``      100         input dimension ``n_u``
 =================  ==========  =====================================================
+
+What a request near a limit costs (the estimates in the messages): a run keeps about 40
+floats per step (``steps = 10**6``: ~0.3 GB, tens of seconds); a worker process is a Python
+interpreter with the nominal's imports (~0.1-0.5 GB and 1-3 s to start each); a check
+evaluates ``psi_r`` on every sample times its input grid; the C of a shield grows with its
+barriers (``Shield.compile`` warns with an estimate from
+:data:`COMPILE_WARN_BARRIERS` barriers on).
 """
 
 from __future__ import annotations
@@ -31,17 +46,25 @@ from typing import Final
 
 from .errors import SizeLimitError
 
-__all__ = ["LIMITS", "allow_large", "check_size", "large_allowed"]
+__all__ = ["COMPILE_WARN_BARRIERS", "LIMITS", "allow_large", "check_size", "large_allowed"]
 
 LIMITS: Final[dict[str, int]] = {
     "steps": 1_000_000,
     "rollouts": 1_000_000,
     "grid_points": 100_000,
     "delay": 1_000,
+    "backup_chain": 1_000,
+    "workers": 256,
+    "samples": 10_000_000,
+    "barriers": 1_000,
     "state_dim": 1_000,
     "input_dim": 100,
 }
 """The limit of each size (inclusive)."""
+
+COMPILE_WARN_BARRIERS: Final[int] = 50
+"""From this many barriers on, compiling a shield warns first (with an estimate of the time),
+so a long build is never silent."""
 
 _ALLOW: contextvars.ContextVar[bool] = contextvars.ContextVar("delayshield_allow_large",
                                                               default=False)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -23,7 +24,7 @@ from .errors import InvalidInputError
 if TYPE_CHECKING:
     from .signals import ExogenousSignal
 
-__all__ = ["DiscreteSystem"]
+__all__ = ["DiscreteSystem", "require_same_model"]
 
 BoundsLike = tuple[Any, Any] | Sequence[Any]
 
@@ -172,9 +173,16 @@ class DiscreteSystem(SymbolicState):
 
     A system pickles and deep-copies (its CasADi functions and expressions are
     serialised); the user's ``f`` is not kept: ``_user_f`` is None after unpickling.
+    Unpickling runs code: only unpickle systems (controllers, shields) from a source you
+    trust, as for any pickle.
+
+    Two systems are the same model when their :attr:`fingerprint` is equal (the traced
+    ``f``, the dimensions, the input bounds, the signal); everything that combines a
+    system with barriers (controllers, the runtime, the Gym wrappers, the shield) refuses
+    barriers built on another model (:func:`require_same_model`).
     """
 
-    _pickle_drop = ("_user_f",)
+    _pickle_drop = ("_user_f", "_fingerprint")
 
     def __init__(
         self,
@@ -204,6 +212,7 @@ class DiscreteSystem(SymbolicState):
             "f", [self.x_sym, self.u_sym], [expr], ["x", "u"], ["x_next"]
         )
         self._user_f = f
+        self._fingerprint: str | None = None
         self._fast = FastFunction(self.function)
         self._jacobians: ca.Function | None = None
         self.signal: ExogenousSignal | None = None
@@ -285,6 +294,7 @@ class DiscreteSystem(SymbolicState):
         system._user_f = f
         system.signal = signal
         system.n_p = n_p
+        system._fingerprint = None  # it covers n_p
         return system
 
     @property
@@ -429,6 +439,37 @@ class DiscreteSystem(SymbolicState):
 
     # ------------------------------------------------------------------ properties
     @property
+    def fingerprint(self) -> str:
+        """SHA-256 (hex) of the model: the serialised CasADi function of ``f``, ``n_x``,
+        ``n_u``, ``n_p`` and the input bounds (not the ``name``).
+
+        Equal for the same system, a system rebuilt from the same ``f`` and parameters, and
+        a pickled and unpickled system; different when ``f`` differs anywhere (a sampling
+        period of 0.1 instead of 0.05 with the same dimensions, say). Computed once, when
+        first asked for.
+
+        Examples
+        --------
+        >>> from delayshield.systems import unicycle
+        >>> a, b = unicycle.make_system(), unicycle.make_system()
+        >>> a.fingerprint == b.fingerprint, a.fingerprint == unicycle.make_system(T=0.1).fingerprint
+        (True, False)
+        """
+        if getattr(self, "_fingerprint", None) is None:
+            digest = hashlib.sha256()
+            digest.update(f"n_x={self.n_x};n_u={self.n_u};n_p={self.n_p};".encode())
+            digest.update(np.ascontiguousarray(self.lower_bounds, dtype="<f8").tobytes())
+            digest.update(np.ascontiguousarray(self.upper_bounds, dtype="<f8").tobytes())
+            digest.update(self.function.serialize().encode())
+            self._fingerprint = digest.hexdigest()
+        return self._fingerprint  # type: ignore[return-value]
+
+    def same_model(self, other: Any) -> bool:
+        """``other`` is a :class:`DiscreteSystem` with the same :attr:`fingerprint`."""
+        return isinstance(other, DiscreteSystem) and (
+            other is self or other.fingerprint == self.fingerprint)
+
+    @property
     def has_input_bounds(self) -> bool:
         """True if any input component has a finite bound."""
         bounds = np.concatenate([self.lower_bounds, self.upper_bounds])
@@ -500,3 +541,55 @@ class DiscreteSystem(SymbolicState):
         if self.has_input_bounds:
             bounds = f", input_bounds=({self.lower_bounds.tolist()}, {self.upper_bounds.tolist()})"
         return f"DiscreteSystem(name={self.name!r}, n_x={self.n_x}, n_u={self.n_u}{bounds})"
+
+
+def require_same_model(system: DiscreteSystem, other: DiscreteSystem, what: str) -> None:
+    """Refuse ``other`` (the system ``what`` was built on) unless it is ``system``'s model.
+
+    The models are compared by :attr:`DiscreteSystem.fingerprint` (the traced functions),
+    not by their dimensions: a barrier built on a unicycle with ``T = 0.1`` certifies
+    inputs for that model, and with a ``T = 0.05`` system every release would be reported
+    certified while the plant leaves the safe set.
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The loop's model.
+    other : DiscreteSystem
+        The model of a barrier, a shield or a controller.
+    what : str
+        What was built on ``other``, for the message (``"barrier 'obstacle'"``).
+
+    Raises
+    ------
+    InvalidInputError
+        The models differ; the message says how (dimensions, input bounds, signal or ``f``).
+
+    Examples
+    --------
+    >>> from delayshield.system import require_same_model
+    >>> from delayshield.systems import unicycle
+    >>> fast, slow = unicycle.make_system(T=0.05), unicycle.make_system(T=0.1)
+    >>> require_same_model(fast, unicycle.make_system(T=0.05), "barrier 'b'")
+    >>> require_same_model(fast, slow, "barrier 'b'")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    delayshield.errors.InvalidInputError: barrier 'b' was built on another model than ...
+    """
+    if system.same_model(other):
+        return
+    if not isinstance(other, DiscreteSystem):
+        raise InvalidInputError(f"{what} is not built on a DiscreteSystem, got {other!r}")
+    if (other.n_x, other.n_u, other.n_p) != (system.n_x, system.n_u, system.n_p):
+        how = (f"dimensions (n_x, n_u, n_p) = {(other.n_x, other.n_u, other.n_p)} instead of "
+               f"{(system.n_x, system.n_u, system.n_p)}")
+    elif not (np.array_equal(other.lower_bounds, system.lower_bounds)
+              and np.array_equal(other.upper_bounds, system.upper_bounds)):
+        how = (f"input bounds ({other.lower_bounds.tolist()}, {other.upper_bounds.tolist()}) "
+               f"instead of ({system.lower_bounds.tolist()}, {system.upper_bounds.tolist()})")
+    else:
+        how = ("the same dimensions and bounds but a different f(x, u) (another sampling "
+               "period, parameter or discretisation; compared by the traced function)")
+    raise InvalidInputError(
+        f"{what} was built on another model than {system.name!r}: {other.name!r} has {how}; "
+        "build it on this system (its certificates hold only for the model it was built on)")

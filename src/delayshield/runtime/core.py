@@ -24,12 +24,18 @@ input that is still being computed.
 ``mode="paper"`` is the paper's single-stage controller for comparison: the nominal runs
 inside the fast stage on ``xhat(k + tau)`` and the shield's delay is ``tau``; its compute
 time must fit in ``tau`` periods, and the loop falls behind when it does not.
+
+Nothing is lost: whatever stops a run early (the plant or the fallback raising, a NaN
+measurement, the nominal raising in paper mode, the worker processes giving up, Ctrl-C), the
+exception is re-raised with the record up to that instant attached as ``.telemetry``, its
+``stop_reason`` naming the cause (see :class:`~delayshield.runtime.telemetry.Telemetry`).
 """
 
 from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -42,16 +48,32 @@ from .._tracing import as_nominal_output, as_vector
 from ..barrier import HighOrderCBF, min_h_function
 from ..controller import initial_inputs
 from ..delay import Predictor
-from ..errors import InvalidInputError, ShieldInfeasible
+from ..errors import (
+    DegradedRunWarning,
+    InvalidInputError,
+    NominalStageError,
+    NominalTimeoutError,
+    ShieldInfeasible,
+)
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
-from ..system import DiscreteSystem
+from ..system import DiscreteSystem, require_same_model
+from ..validation import as_int, as_number
 from .actuator import ActuatorBuffer
 from .clock import Clock, RealClock, VirtualClock
 from .plant import Plant
-from .stages import EXECUTORS, make_stage, validated_plan
+from .stages import (
+    EXECUTORS,
+    MAX_WORKER_RESTARTS,
+    NOMINAL_TIME_LIMIT,
+    WARMUP_TIMEOUT,
+    TimeLimitedCall,
+    WarmUp,
+    make_stage,
+    validated_plan,
+)
 from .telemetry import Telemetry
-from .timing import ComputeTime, Never
+from .timing import ComputeTime, Never, as_compute_time, sample_seconds
 
 __all__ = ["RUNTIME_MODES", "Runtime", "RuntimeConfig"]
 
@@ -60,10 +82,34 @@ RUNTIME_MODES: tuple[str, ...] = ("two_stage", "paper")
 """Modes of :class:`Runtime`."""
 
 
-def _int(value: Any, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise InvalidInputError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+_SOURCE = "_delayshield_source"  # the part of the loop an exception came from
+_STOP_REASONS = {"plant": "plant_error", "fallback": "fallback_error",
+                 "nominal": "nominal_error", "stage": "worker_error"}
+
+
+def _tag(exc: BaseException, source: str) -> None:
+    """Remember where ``exc`` came from (the first tag wins), for ``stop_reason``."""
+    if getattr(exc, _SOURCE, None) is None:
+        try:
+            setattr(exc, _SOURCE, source)
+        except AttributeError:  # pragma: no cover - an exception type without a __dict__
+            pass
+
+
+def stop_reason_of(exc: BaseException) -> str:
+    """The ``stop_reason`` of a run that ``exc`` ended (see :class:`Telemetry`)."""
+    if isinstance(exc, ShieldInfeasible):
+        return "infeasible"
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted"
+    if isinstance(exc, NominalStageError):
+        return "worker_error"
+    return _STOP_REASONS.get(getattr(exc, _SOURCE, None) or "", "error")
+
+
+def _run_cost(steps: int) -> str:
+    return (f"about {8.0 * steps * 40 / 1e9:.1f} GB of telemetry and, at a typical 50 us "
+            f"per step on the virtual clock, {50e-6 * steps / 3600:.1f} h")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -96,6 +142,37 @@ class RuntimeConfig:
         Simulated compute times (virtual clock only); ``None``: the measured wall time.
     seed : int, optional
         Seed of the compute-time samples.
+    warmup_timeout : float
+        Seconds the warm-up may take: before instant 0 every worker process (one worker
+        thread for ``"thread"``) calls the nominal once on the first state, so its
+        first-call costs (imports, JIT, a network's first inference) are paid before the
+        loop; past it the run raises :class:`~delayshield.errors.NominalStageError`.
+        ``0`` skips the warm-up. Default :data:`~delayshield.runtime.stages.WARMUP_TIMEOUT`
+        (60 s). The time taken is the telemetry's ``warmup_time``.
+    nominal_time_limit : float or None
+        Wall-time limit (seconds) of an inline nominal call: the simulated executor's calls,
+        paper mode's and Step 2's (:class:`~delayshield.runtime.stages.TimeLimitedCall`). A
+        call past it is abandoned (its thread finishes in the background) and recorded as a
+        failed computation; the loop goes on. ``None``: no limit (the call runs in the
+        loop's thread). Default
+        :data:`~delayshield.runtime.stages.NOMINAL_TIME_LIMIT` (60 s).
+    max_worker_restarts : int
+        Dead worker processes replaced during a run (each death is recorded as a failed
+        computation); the next death raises
+        :class:`~delayshield.errors.NominalStageError`. Default
+        :data:`~delayshield.runtime.stages.MAX_WORKER_RESTARTS`.
+
+    Raises
+    ------
+    InvalidTypeError
+        A field of the wrong type (``period=True``, ``workers="2"``, a compute time without
+        ``sample``).
+    InvalidInputError
+        A value out of range.
+    SizeLimitError
+        ``shield_delay``/``nominal_delay``/``backup_chain`` above the ``delay`` limit or
+        ``workers`` above the ``workers`` limit of :data:`delayshield.limits.LIMITS`
+        (override: :func:`delayshield.limits.allow_large`).
     """
 
     period: float
@@ -108,16 +185,30 @@ class RuntimeConfig:
     nominal_compute_time: ComputeTime | None = None
     fast_compute_time: ComputeTime | None = None
     seed: int | None = None
+    warmup_timeout: float = WARMUP_TIMEOUT
+    nominal_time_limit: float | None = NOMINAL_TIME_LIMIT
+    max_worker_restarts: int = MAX_WORKER_RESTARTS
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.period, (int, float)) and math.isfinite(self.period)
-                and self.period > 0):
-            raise InvalidInputError(f"period must be a positive number of seconds, got "
-                                    f"{self.period!r}")
-        _int(self.shield_delay, "shield_delay", 1)
-        _int(self.nominal_delay, "nominal_delay", 1 if self.mode == "two_stage" else 0)
-        _int(self.backup_chain, "backup_chain", 0)
-        _int(self.workers, "workers", 1)
+        as_number(self.period, "period", positive=True, unit=" seconds")
+        as_int(self.shield_delay, "shield_delay", minimum=1, limit="delay")
+        as_int(self.nominal_delay, "nominal_delay",
+               minimum=1 if self.mode == "two_stage" else 0, limit="delay")
+        as_int(self.backup_chain, "backup_chain", limit="backup_chain",
+               estimate=lambda n: f"{n} shield calls after every commit")
+        as_int(self.workers, "workers", minimum=1, limit="workers",
+               estimate=lambda n: f"{n} worker threads or processes")
+        if self.seed is not None:
+            as_int(self.seed, "seed")
+        for name in ("nominal_compute_time", "fast_compute_time"):
+            if getattr(self, name) is not None:
+                as_compute_time(getattr(self, name), name)
+        as_number(self.warmup_timeout, "warmup_timeout", minimum=0.0, allow_inf=True,
+                  unit=" seconds")
+        if self.nominal_time_limit is not None:
+            as_number(self.nominal_time_limit, "nominal_time_limit", positive=True,
+                      allow_inf=True, unit=" seconds")
+        as_int(self.max_worker_restarts, "max_worker_restarts")
         if self.mode not in RUNTIME_MODES:
             raise InvalidInputError(f"mode must be one of {RUNTIME_MODES}, got {self.mode!r}")
         if self.executor not in EXECUTORS:
@@ -225,8 +316,8 @@ class Runtime:
         else:
             raise InvalidInputError(f"shield must be a Shield or CompiledFilter, got "
                                     f"{type(shield).__name__}")
-        if self.shield.barriers[0].system.n_x != system.n_x:
-            raise InvalidInputError("the shield's state dimension differs from the system's")
+        for b in (*self.barriers, *self.shield.barriers):
+            require_same_model(system, b.system, f"barrier {b.name!r}")
         self.filter: Callable[[Any, Any], ShieldResult] = (
             self.compiled.filter if self.compiled is not None else self.shield.filter)
         if clock is None:
@@ -254,7 +345,27 @@ class Runtime:
 
     def _validated_nominal(self, fn: Callable[[FloatArray], Any], x: FloatArray,
                            name: str) -> FloatArray:
-        return as_nominal_output(fn(x.copy()), self.system.n_u, name, state=x)
+        try:
+            return as_nominal_output(fn(x.copy()), self.system.n_u, name, state=x)
+        except BaseException as exc:
+            _tag(exc, "fallback" if name.startswith("fallback") else "nominal")
+            raise
+
+    @staticmethod
+    def _read(plant: Plant, n_x: int, k: int) -> FloatArray:
+        try:
+            return as_vector(plant.read_state(), n_x, f"plant state x({k})")
+        except BaseException as exc:
+            _tag(exc, "plant")
+            raise
+
+    @staticmethod
+    def _apply(plant: Plant, u: FloatArray) -> None:
+        try:
+            plant.apply(u)
+        except BaseException as exc:
+            _tag(exc, "plant")
+            raise
 
     def _chain(self, x_pred: FloatArray, result: ShieldResult) -> list[tuple[FloatArray, bool]]:
         """Certified backups for the slots after the commit (Step 2's chain)."""
@@ -275,12 +386,32 @@ class Runtime:
         return out
 
     # -- the loop -----------------------------------------------------------------------
-    def run(self, plant: Plant, steps: int, *, progress: bool = False) -> Telemetry:
+    def run(self, plant: Plant, steps: int, *, progress: bool = False,
+            task: Callable[[FloatArray], Any] | None = None) -> Telemetry:
         """Run ``steps`` sampling instants on ``plant`` (stops early when ``plant.done``).
 
         Returns
         -------
         Telemetry
+
+        Parameters
+        ----------
+        plant : Plant
+        steps : int
+            Sampling instants (positive, at most the ``steps`` limit of
+            :data:`delayshield.limits.LIMITS`).
+        progress : bool
+            Show a progress bar.
+        task : callable, optional
+            ``task(states) -> bool``: whether the run did what it was for (e.g. a
+            scenario's ``task_met``); recorded as ``task_met`` in the telemetry and its
+            verdict (None without a task).
+
+        Returns
+        -------
+        Telemetry
+            Its :meth:`~delayshield.runtime.telemetry.Telemetry.verdict` says whether the
+            run was degraded; a degraded run also warns (:class:`DegradedRunWarning`).
 
         Raises
         ------
@@ -291,27 +422,64 @@ class Runtime:
             permissive input; the workers are stopped first, and the exception's
             ``telemetry`` attribute holds the run up to that instant
             (``stop_reason="infeasible"``).
+        InvalidInputError
+            Step 2's nominal (the fallback, if given) raised or returned no valid input at
+            the first state.
+        NominalStageError
+            The worker processes did not warm up in time or died more often than
+            ``max_worker_restarts`` (``stop_reason="worker_error"``).
+        Exception
+            Any other exception that stops the loop (``plant.apply`` or
+            ``plant.read_state`` raising or a non-finite measurement: ``"plant_error"``;
+            the fallback raising: ``"fallback_error"``; the nominal raising in paper mode:
+            ``"nominal_error"``; ``KeyboardInterrupt``: ``"interrupted"``; anything else:
+            ``"error"``) is re-raised unchanged after the workers are stopped, with the
+            run up to that instant attached as its ``telemetry`` attribute.
         """
-        steps = _int(steps, "steps", 1)
+        steps = as_int(steps, "steps", minimum=1, limit="steps", estimate=_run_cost)
         cfg = self.config
         system, clock = self.system, self.clock
         n_x, n_u = system.n_x, system.n_u
         T, tau_s, tau_h, L = float(cfg.period), cfg.tau_s, cfg.tau_h, cfg.backup_chain
         paper = cfg.mode == "paper"
         rng = np.random.default_rng(cfg.seed)
+        if task is not None and not callable(task):
+            raise InvalidInputError(f"task must be callable (states -> bool), got {task!r}")
         x0 = as_vector(plant.read_state(), n_x, "plant state x(0)")
+        notes: list[str] = []
 
         # Step 2: chained-permissive inputs for slots 0 .. tau_s - 1 and their backups
-        init_nominal = self.fallback if self.fallback is not None else self.nominal
+        init_name = "fallback(x)" if self.fallback is not None else "nominal(x)"
+        inline = TimeLimitedCall(self.nominal, cfg.nominal_time_limit)
+        init_call = (TimeLimitedCall(self.fallback, cfg.nominal_time_limit, init_name)
+                     if self.fallback is not None else inline)
         def first_input(x: FloatArray) -> FloatArray:
-            plan, err = validated_plan(init_nominal(x.copy()), n_u, x)
+            try:
+                raw = init_call(x.copy())
+            except Exception as exc:  # the user's controller: named, with the state
+                raise InvalidInputError(
+                    f"Step 2: {init_name} raised at {x.tolist()} ({type(exc).__name__}: "
+                    f"{exc}); the initial inputs need a {init_name[:-3]} that answers at the "
+                    "first state") from exc
+            plan, err = validated_plan(raw, n_u, x)
             if plan is None:
-                raise InvalidInputError(f"Step 2: the nominal's output at {x.tolist()}: {err}")
+                raise InvalidInputError(f"Step 2: {init_name} at {x.tolist()}: {err}")
             return plan[0]
 
-        init = initial_inputs(
-            system, self.barriers, self.filter, first_input, x0, tau_s + L,
-            allow_uncertified=self.shield.on_infeasible == "best_effort")
+        try:
+            init = initial_inputs(
+                system, self.barriers, self.filter, first_input, x0, tau_s + L,
+                allow_uncertified=self.shield.on_infeasible == "best_effort")
+        finally:
+            if init_call is not inline:
+                init_call.close()
+        if not init.certified:
+            worst = min(r.psi for r in init.results)
+            notes.append(
+                f"Step 2: no input reached the margin {float(self.shield.margin):g} at the "
+                f"first state (largest psi_r found {worst:.3g}); the initial inputs are "
+                "uncertified (best effort)")
+            warnings.warn(f"Runtime.run: {notes[-1]}", DegradedRunWarning, stacklevel=2)
         buffer = ActuatorBuffer(n_u)
         buffer.load_initial(init.inputs[:tau_s], certified=init.certified,
                             backups=[(init.inputs[i], init.results[i].certified)
@@ -319,9 +487,24 @@ class Runtime:
         last_proposal: FloatArray = init.results[tau_s - 1].u_nominal.copy()
         last_age_start = -1
 
-        stage = None if paper else make_stage(
-            cfg.executor, self.nominal, n_u, workers=cfg.workers,
-            compute_time=cfg.nominal_compute_time, rng=rng)
+        stage = None
+        try:
+            stage = None if paper else make_stage(
+                cfg.executor, self.nominal, n_u, workers=cfg.workers,
+                compute_time=cfg.nominal_compute_time, rng=rng,
+                time_limit=cfg.nominal_time_limit, max_restarts=cfg.max_worker_restarts,
+                warmup_timeout=cfg.warmup_timeout)
+            # the workers' first call (imports, JIT, a network's first inference) before
+            # instant 0, not in the loop's first periods
+            warm = (stage.warm_up(x0, cfg.warmup_timeout)
+                    if stage is not None and cfg.warmup_timeout > 0 else WarmUp())
+        except BaseException:
+            inline.close()
+            if stage is not None:
+                stage.close()
+            raise
+        if warm.error is not None:
+            notes.append(f"warm-up: the nominal failed on the first state: {warm.error}")
         inline_rng = rng
 
         # recorders
@@ -358,18 +541,19 @@ class Runtime:
         plan = np.zeros(n_u * tau_s)  # slots k .. k + tau_s - 1, column-major (n_u, tau_s)
         predict = self._predict
         stop_reason = "completed"
-        infeasible: ShieldInfeasible | None = None
-        k = 0
+        stopped: BaseException | None = None
+        k = recorded = 0
         try:
             for k in range(steps):
                 t_k = t0 + k * T
                 clock.sleep_until(t_k)
                 now = clock.now()
                 lateness[k] = now - t_k
-                x = as_vector(plant.read_state(), n_x, f"plant state x({k})")
+                x = self._read(plant, n_x, k)
                 states[k] = x
+                recorded = k
                 rel = buffer.release(k)
-                plant.apply(rel.u)
+                self._apply(plant, rel.u)
                 applied[k] = rel.u
                 applied_source[k] = rel.source
                 applied_certified[k] = rel.certified
@@ -407,19 +591,22 @@ class Runtime:
                 if paper:
                     n0 = perf()
                     try:
-                        plan_k, err = validated_plan(self.nominal(xh.copy()), n_u, xh)
-                        if plan_k is None:
-                            raise InvalidInputError(err)
-                        uh = plan_k[0]
-                        src = "inline"
-                        age = 0
-                    except Exception as exc:
+                        plan_k, err = validated_plan(inline(xh.copy()), n_u, xh)
+                    except NominalTimeoutError as exc:  # abandoned: like an overrun
+                        plan_k, err = None, str(exc)
+                    except BaseException as exc:  # the nominal raised: the run stops
+                        _tag(exc, "nominal")
+                        raise
+                    if plan_k is not None:
+                        uh, src, age = plan_k[0], "inline", 0
+                    else:
                         if len(errors) < 10:
-                            errors.append(f"instant {k}: {type(exc).__name__}: {exc}")
+                            errors.append(f"instant {k}: {err}")
                         uh, src, age = self._fallback_input(xh, last_proposal), "held", -1
                     measured_nominal = perf() - n0
                     extra = (measured_nominal if cfg.nominal_compute_time is None
-                             else cfg.nominal_compute_time.sample(inline_rng))
+                             else sample_seconds(cfg.nominal_compute_time, inline_rng,
+                                                 "nominal_compute_time"))
                     last_proposal = uh
                 elif prop is not None:
                     uh, src, age = prop[1], ("fresh" if prop[2] == 0 else "plan"), j - prop[0]
@@ -433,7 +620,8 @@ class Runtime:
                 measured = perf() - f0
                 fast_latency[k] = measured
                 duration = (measured if cfg.fast_compute_time is None
-                            else cfg.fast_compute_time.sample(rng)) + extra
+                            else sample_seconds(cfg.fast_compute_time, rng,
+                                                "fast_compute_time")) + extra
                 fast_duration[k] = duration
                 if clock.virtual:
                     clock.advance(duration)  # type: ignore[attr-defined]
@@ -487,11 +675,17 @@ class Runtime:
                     n = k + 1
                     stop_reason = "plant_done"
                     break
-            states[n] = as_vector(plant.read_state(), n_x, f"plant state x({n})")
-        except ShieldInfeasible as exc:
-            # the commit of step k found no permissive input: keep what was recorded
-            infeasible, stop_reason, n = exc, "infeasible", k
+            k = n  # a failure of this last read loses only x(n)
+            states[n] = self._read(plant, n_x, n)
+            recorded = n
+        except BaseException as exc:
+            # whatever stopped step k (the shield, the plant, the fallback, Ctrl-C): keep
+            # what was recorded up to it, attach it to the exception, re-raise
+            stopped, stop_reason, n = exc, stop_reason_of(exc), k
+            if recorded < n:  # x(k) was never read
+                states[n] = np.nan
         finally:
+            inline.close()
             if stage is not None:
                 stage.close()
             if bar is not None:
@@ -518,11 +712,34 @@ class Runtime:
             nominal_started=np.array([comps[s][1] - t0 for s in starts], dtype=float),
             nominal_finished=np.array([comps[s][2] - t0 for s in starts], dtype=float),
             nominal_status=np.array([comps[s][3] for s in starts], dtype=str),
-            nominal_errors=tuple(errors), stop_reason=stop_reason)
-        if infeasible is not None:
-            infeasible.telemetry = telemetry  # type: ignore[attr-defined]
-            raise infeasible
+            nominal_errors=tuple(errors), stop_reason=stop_reason,
+            stop_message=None if stopped is None else
+            f"{type(stopped).__name__}: {stopped}".splitlines()[0][:300],
+            warmup_time=warm.seconds,
+            worker_restarts=stage.restarts if stage is not None else 0,
+            task_met=self._task_met(task, states[:n + 1], notes), notes=tuple(notes))
+        if stopped is not None:
+            try:
+                stopped.telemetry = telemetry  # type: ignore[attr-defined]
+            except AttributeError:  # pragma: no cover - an exception without a __dict__
+                pass
+            raise stopped
+        verdict = telemetry.verdict()
+        if verdict.degraded:
+            warnings.warn("Runtime.run: the run was degraded: " + "; ".join(verdict.reasons),
+                          DegradedRunWarning, stacklevel=2)
         return telemetry
+
+    @staticmethod
+    def _task_met(task: Callable[[FloatArray], Any] | None, states: FloatArray,
+                  notes: list[str]) -> bool | None:
+        if task is None:
+            return None
+        try:
+            return bool(task(states.copy()))
+        except Exception as exc:  # the record matters more than the task's verdict
+            notes.append(f"task(states) raised {type(exc).__name__}: {exc}")
+            return None
 
     def _fallback_input(self, xh: FloatArray, last: FloatArray) -> FloatArray:
         if self.fallback is not None:

@@ -13,13 +13,42 @@ available when it finishes. Three executors:
   ``"process"`` for heavy Python nominals.
 * ``"process"``: worker processes (``spawn``); the nominal must be picklable and is sent once
   per worker, not per call. Worker time stamps use ``CLOCK_MONOTONIC``, the real clock.
+
+Nothing here fails silently:
+
+* **Warm-up.** Before instant 0 the runtime calls :meth:`NominalStage.warm_up` with the first
+  state: every worker process (and, for ``"thread"``, one worker thread) calls the nominal
+  once, so imports, JIT compilation or a neural network's first call (seconds, in each
+  spawned process) happen before the loop starts, not during its first periods. The warm-up
+  may take up to ``warmup_timeout`` seconds
+  (:attr:`~delayshield.runtime.RuntimeConfig.warmup_timeout`, default
+  :data:`WARMUP_TIMEOUT`); past it, :class:`~delayshield.errors.NominalStageError`. Its wall
+  time is the telemetry's ``warmup_time``. The simulated executor needs none (its compute
+  times are simulated, or measured per call).
+* **Dead workers.** A worker process that dies (killed, crashed in native code) is detected
+  at the next poll: its computation is recorded as ``"failed"`` (with the exit code or
+  signal), and the worker is replaced (started and warmed up again) while the others keep
+  working. After ``max_worker_restarts`` replacements
+  (:attr:`~delayshield.runtime.RuntimeConfig.max_worker_restarts`) the next death raises
+  :class:`~delayshield.errors.NominalStageError`.
+* **Inline time limit.** Where the nominal runs inside the loop (the simulated executor, and
+  the paper mode and Step 2 in :mod:`~delayshield.runtime.core`), it is called through
+  :class:`TimeLimitedCall`: a call that has not returned after ``nominal_time_limit``
+  seconds of wall time (:attr:`~delayshield.runtime.RuntimeConfig.nominal_time_limit`) fails
+  with :class:`~delayshield.errors.NominalTimeoutError`, recorded like any failed
+  computation, and the loop goes on. The stuck call is abandoned, not killed (Python cannot
+  stop a thread): it keeps running in its daemon thread until the nominal returns, its result
+  is dropped, and until then every further inline call fails at once, so the nominal is
+  never entered twice at the same time and at most one thread is ever stuck.
 """
 
 from __future__ import annotations
 
 import math
 import multiprocessing
+import multiprocessing.connection
 import queue
+import signal
 import threading
 import time
 import traceback
@@ -31,10 +60,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._tracing import as_nominal_output
-from ..errors import InvalidInputError
-from .timing import ComputeTime
+from ..errors import InvalidInputError, NominalStageError, NominalTimeoutError
+from .timing import ComputeTime, sample_seconds
 
-__all__ = ["EXECUTORS", "NominalOutcome", "NominalStage", "make_stage"]
+__all__ = ["EXECUTORS", "MAX_WORKER_RESTARTS", "NOMINAL_TIME_LIMIT", "PROCESS_START_TIMEOUT",
+           "WARMUP_TIMEOUT", "NominalOutcome", "NominalStage", "TimeLimitedCall", "WarmUp",
+           "make_stage"]
 
 FloatArray = NDArray[np.float64]
 Executor = Literal["simulated", "thread", "process"]
@@ -79,8 +110,145 @@ class NominalOutcome:
         return self.finished - self.started
 
 
+WARMUP_TIMEOUT = 60.0
+"""Default seconds the warm-up (the first call of the nominal in every worker) may take."""
+
+NOMINAL_TIME_LIMIT = 60.0
+"""Default wall-time limit (seconds) of an inline nominal call (:class:`TimeLimitedCall`)."""
+
+MAX_WORKER_RESTARTS = 3
+"""Default number of dead worker processes replaced before the stage gives up."""
+
+PROCESS_START_TIMEOUT = 120.0
+"""Seconds a worker process may take to start (imports, unpickling the nominal)."""
+
+
 def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+
+
+@dataclass(frozen=True, slots=True)
+class WarmUp:
+    """What :meth:`NominalStage.warm_up` did.
+
+    Attributes
+    ----------
+    seconds : float
+        Wall time from the start of the warm-up until the slowest worker answered (0 when
+        the stage needs no warm-up).
+    error : str or None
+        What the nominal raised (or why its output was invalid) on the first state; the run
+        goes on (a failing nominal is recorded call by call), the message is kept.
+    """
+
+    seconds: float = 0.0
+    error: str | None = None
+
+
+class _Job:
+    __slots__ = ("done", "error", "value", "x")
+
+    def __init__(self, x: Any) -> None:
+        self.x = x
+        self.done = threading.Event()
+        self.value: Any = None
+        self.error: BaseException | None = None
+
+
+class TimeLimitedCall:
+    """``fn(x)`` with a wall-time limit: run in one daemon worker thread, waited for at most
+    ``limit`` seconds.
+
+    A call that does not return in time raises
+    :class:`~delayshield.errors.NominalTimeoutError` and is abandoned: Python cannot stop a
+    thread, so the call keeps running in its (daemon) thread until ``fn`` returns, and its
+    result is then dropped. Until it has returned, every further call raises
+    :class:`~delayshield.errors.NominalTimeoutError` at once: ``fn`` is never entered twice
+    at the same time, and at most one thread is ever stuck. An exception of ``fn`` is
+    re-raised in the caller.
+
+    Parameters
+    ----------
+    fn : callable
+        ``fn(x) -> anything``.
+    limit : float or None
+        Seconds; ``None`` calls ``fn`` in the caller's thread, without a limit.
+    name : str
+        How the messages call ``fn``.
+
+    Examples
+    --------
+    >>> import time
+    >>> from delayshield.runtime.stages import TimeLimitedCall
+    >>> call = TimeLimitedCall(lambda x: 2 * x, limit=5.0)
+    >>> call(21)
+    42
+    >>> stuck = TimeLimitedCall(lambda x: time.sleep(0.3), limit=0.01, name="nominal(x)")
+    >>> stuck(0)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    delayshield.errors.NominalTimeoutError: nominal(x) did not return within 0.01 s ...
+    >>> call.close(); stuck.close()
+    """
+
+    def __init__(self, fn: Callable[[Any], Any], limit: float | None,
+                 name: str = "nominal(x)") -> None:
+        self.fn = fn
+        self.limit = limit
+        self.name = name
+        self._jobs: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._stuck: _Job | None = None
+        self.timeouts = 0
+        """Calls that timed out or were refused because an earlier one was still running."""
+
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            try:
+                job.value = self.fn(job.x)
+            except BaseException as exc:  # handed to the caller, whatever it is
+                job.error = exc
+            job.done.set()
+
+    def __call__(self, x: Any) -> Any:
+        if self.limit is None:
+            return self.fn(x)
+        if self._stuck is not None:
+            if not self._stuck.done.is_set():
+                self.timeouts += 1
+                raise NominalTimeoutError(
+                    f"{self.name}: an earlier call (abandoned after {self.limit:g} s) has not "
+                    "returned yet; the nominal is not called again until it has")
+            self._stuck = None
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._work, daemon=True,
+                                            name=f"delayshield-inline-{self.name}")
+            self._thread.start()
+        job = _Job(x)
+        self._jobs.put(job)
+        try:
+            finished = job.done.wait(self.limit)
+        except BaseException:  # KeyboardInterrupt while waiting: the call may still run
+            self._stuck = job
+            raise
+        if not finished:
+            self._stuck = job
+            self.timeouts += 1
+            raise NominalTimeoutError(
+                f"{self.name} did not return within {self.limit:g} s (wall time); the call "
+                "is abandoned (it finishes in the background and its result is dropped)")
+        if job.error is not None:
+            raise job.error
+        return job.value
+
+    def close(self) -> None:
+        """Stop the worker thread once it is idle (a stuck call keeps it until it returns)."""
+        if self._thread is not None:
+            self._jobs.put(None)
+            self._thread = None
 
 
 def validated_plan(raw: Any, n_u: int, x: FloatArray) -> tuple[FloatArray | None, str | None]:
@@ -100,18 +268,30 @@ def validated_plan(raw: Any, n_u: int, x: FloatArray) -> tuple[FloatArray | None
 
 
 class NominalStage:
-    """Base of the executors: submit, poll, close."""
+    """Base of the executors: warm up, submit, poll, close."""
 
     def __init__(self, nominal: Callable[[FloatArray], Any], n_u: int, workers: int) -> None:
         self.nominal = nominal
         self.n_u = n_u
         self.workers = workers
         self.in_flight = 0
+        self.restarts = 0
+        """Dead worker processes replaced so far."""
 
     @property
     def busy(self) -> bool:
         """Every worker is computing."""
         return self.in_flight >= self.workers
+
+    def warm_up(self, x: FloatArray, timeout: float) -> WarmUp:
+        """Call the nominal once on ``x`` in every worker before the loop starts.
+
+        Raises
+        ------
+        NominalStageError
+            A worker did not answer within ``timeout`` seconds, or died.
+        """
+        return WarmUp()
 
     def submit(self, x_predicted: FloatArray, slot: int, start_instant: int,
                now: float) -> None:
@@ -131,24 +311,25 @@ class NominalStage:
 
 class _SimulatedStage(NominalStage):
     def __init__(self, nominal: Callable[[FloatArray], Any], n_u: int, workers: int,
-                 compute_time: ComputeTime | None, rng: np.random.Generator) -> None:
+                 compute_time: ComputeTime | None, rng: np.random.Generator,
+                 time_limit: float | None = NOMINAL_TIME_LIMIT) -> None:
         super().__init__(nominal, n_u, workers)
         self.compute_time = compute_time
         self.rng = rng
         self._pending: list[NominalOutcome] = []
         self._next_due = math.inf
+        self._call = TimeLimitedCall(nominal, time_limit)
 
     def submit(self, x_predicted: FloatArray, slot: int, start_instant: int,
                now: float) -> None:
         t0 = time.perf_counter()
         try:
-            u, err = self._validated(self.nominal(x_predicted.copy()), x_predicted)
+            u, err = self._validated(self._call(x_predicted.copy()), x_predicted)
         except Exception as exc:
             u, err = None, _one_line(exc)
         measured = time.perf_counter() - t0
-        duration = measured if self.compute_time is None else self.compute_time.sample(self.rng)
-        if not duration >= 0.0:
-            raise InvalidInputError(f"a compute time must be >= 0 seconds, got {duration!r}")
+        duration = measured if self.compute_time is None else sample_seconds(
+            self.compute_time, self.rng, "nominal_compute_time")
         self._pending.append(NominalOutcome(slot, start_instant, now, now + duration, u, err))
         self._next_due = min(self._next_due, now + duration)
         self.in_flight += 1
@@ -163,6 +344,8 @@ class _SimulatedStage(NominalStage):
         self._next_due = min((o.finished for o in self._pending), default=math.inf)
         return done
 
+    def close(self) -> None:
+        self._call.close()
 
 
 class _ThreadStage(NominalStage):
@@ -191,6 +374,22 @@ class _ThreadStage(NominalStage):
             with self._lock:
                 self._done.append(NominalOutcome(slot, start_instant, started, finished, u, err))
 
+    def warm_up(self, x: FloatArray, timeout: float) -> WarmUp:
+        # the threads share one interpreter: one call loads what the nominal loads
+        call = TimeLimitedCall(self.nominal, timeout, name="the nominal's warm-up call")
+        t0 = time.monotonic()
+        try:
+            _, err = self._validated(call(x.copy()), x)
+        except NominalTimeoutError as exc:
+            raise NominalStageError(
+                f"{exc}; a first call that slow would stall the slow stage: raise "
+                "RuntimeConfig.warmup_timeout if it is expected") from None
+        except Exception as exc:
+            err = _one_line(exc)
+        finally:
+            call.close()
+        return WarmUp(time.monotonic() - t0, err)
+
     def submit(self, x_predicted: FloatArray, slot: int, start_instant: int,
                now: float) -> None:
         self.in_flight += 1
@@ -211,26 +410,30 @@ class _ThreadStage(NominalStage):
             self._jobs.put(None)
 
 
-_WORKER_NOMINAL: Callable[[FloatArray], Any] | None = None
-
-
-def _install(nominal: Callable[[FloatArray], Any]) -> None:
-    global _WORKER_NOMINAL
-    _WORKER_NOMINAL = nominal
-
-
-def _call_installed(x: FloatArray) -> tuple[Any, str | None, float]:
-    assert _WORKER_NOMINAL is not None
+def _call_nominal(nominal: Callable[[FloatArray], Any],
+                  x: FloatArray) -> tuple[Any, str | None, float]:
     try:
-        raw = np.asarray(_WORKER_NOMINAL(x), dtype=float)
+        raw = np.asarray(nominal(x), dtype=float)
         err = None
     except Exception as exc:
         raw, err = None, _one_line(exc) + "\n" + traceback.format_exc(limit=3)
     return raw, err, time.monotonic()
 
 
-PROCESS_START_TIMEOUT = 120.0
-"""Seconds a worker process may take to start (imports, the nominal's set-up)."""
+def _worker_main(conn: Any, nominal: Callable[[FloatArray], Any]) -> None:
+    """A worker process: answer each state sent with ``(output, error, finished)``."""
+    # Ctrl-C goes to the whole process group: the parent decides when workers stop
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        conn.send(("ready", time.monotonic()))
+        while True:
+            x = conn.recv()
+            if x is None:
+                return
+            conn.send(_call_nominal(nominal, x))
+    except (EOFError, OSError):  # the parent went away
+        return
+
 
 _SPAWN_HINT = (
     "with executor='process' the nominal is sent to worker processes started with "
@@ -239,81 +442,246 @@ _SPAWN_HINT = (
     "with `if __name__ == \"__main__\":`")
 
 
-def _probe_worker(ctx: Any, nominal: Callable[[FloatArray], Any]) -> None:
-    """Start one worker the way the pool will and check it comes up (a pool would restart
-    a worker that dies at start-up forever: a script without the main guard, say)."""
-    proc = ctx.Process(target=_install, args=(nominal,), daemon=True)
-    try:
-        proc.start()
-    except Exception as exc:  # pickling the nominal failed in this process
-        raise InvalidInputError(f"{_SPAWN_HINT}; starting a worker failed: "
-                                f"{_one_line(exc)}") from exc
-    proc.join(PROCESS_START_TIMEOUT)
-    if proc.exitcode is None:
-        proc.kill()
-        raise InvalidInputError(f"a worker process did not start within "
-                                f"{PROCESS_START_TIMEOUT:g} s; {_SPAWN_HINT}")
-    if proc.exitcode != 0:
-        raise InvalidInputError(f"a worker process failed to start (exit code "
-                                f"{proc.exitcode}); {_SPAWN_HINT}")
+def _death(exitcode: int | None) -> str:
+    if exitcode is None:
+        return "did not answer"
+    if exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        return f"was killed by {name}"
+    return f"exited with code {exitcode}"
+
+
+class _Worker:
+    """One worker process and the parent's end of its pipe."""
+
+    def __init__(self, ctx: Any, nominal: Callable[[FloatArray], Any], index: int) -> None:
+        parent, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, nominal), daemon=True,
+                                name=f"delayshield-nominal-{index}")
+        try:
+            self.proc.start()
+        except Exception as exc:  # pickling the nominal failed in this process
+            parent.close()
+            raise InvalidInputError(f"{_SPAWN_HINT}; starting a worker failed: "
+                                    f"{_one_line(exc)}") from exc
+        finally:
+            child.close()
+        self.conn = parent
+        # "starting" -> ("warming" ->) "idle" <-> "busy"; "closed"
+        self.state = "starting"
+        self.since = time.monotonic()
+        self.job: tuple[int, int, float, FloatArray] | None = None
+        self.result: tuple[Any, str | None, float] | None = None
+
+    def send(self, message: Any) -> bool:
+        try:
+            self.conn.send(message)
+            return True
+        except (OSError, ValueError):  # the worker died: noticed by the next poll
+            return False
+
+    def receive(self) -> Any:
+        """The next message, None if there is none yet; raises EOFError if the worker died."""
+        if self.conn.poll():
+            return self.conn.recv()
+        if self.proc.exitcode is not None:
+            raise EOFError
+        return None
+
+    def stop(self) -> None:
+        if self.state in ("idle", "starting"):
+            self.send(None)
+        else:
+            self.proc.terminate()
+        self.state = "closed"
+
+    def reap(self, deadline: float) -> None:
+        self.proc.join(max(0.0, deadline - time.monotonic()))
+        if self.proc.exitcode is None:
+            self.proc.kill()
+            self.proc.join(1.0)
+        self.conn.close()
 
 
 class _ProcessStage(NominalStage):
-    def __init__(self, nominal: Callable[[FloatArray], Any], n_u: int, workers: int) -> None:
+    """Worker processes of our own (not a ``multiprocessing.Pool``: a pool loses the task of
+    a worker that dies, and the stage would wait for it for ever)."""
+
+    def __init__(self, nominal: Callable[[FloatArray], Any], n_u: int, workers: int, *,
+                 max_restarts: int = MAX_WORKER_RESTARTS,
+                 warmup_timeout: float = WARMUP_TIMEOUT) -> None:
         super().__init__(nominal, n_u, workers)
-        ctx = multiprocessing.get_context("spawn")
-        _probe_worker(ctx, nominal)
-        self._pool = ctx.Pool(workers, initializer=_install, initargs=(nominal,))
-        self._running: list[tuple[Any, int, int, float, FloatArray]] = []
-        # start the workers (imports, the nominal's set-up) before the loop does
+        self._ctx = multiprocessing.get_context("spawn")
+        self.max_restarts = max_restarts
+        self.warmup_timeout = warmup_timeout
+        self._warm_state: FloatArray | None = None
+        self._gave_up: str | None = None
+        self._workers: list[_Worker] = []
         try:
-            self._pool.apply_async(time.monotonic).get(timeout=PROCESS_START_TIMEOUT)
-        except multiprocessing.TimeoutError:
-            self._pool.terminate()
-            raise InvalidInputError(
-                f"the nominal's worker processes did not start within "
-                f"{PROCESS_START_TIMEOUT:g} s") from None
+            for i in range(workers):
+                self._workers.append(_Worker(self._ctx, nominal, i))
+            self._wait_started()
+        except BaseException:
+            self.close()
+            raise
+
+    def _wait_started(self) -> None:
+        """Every worker up (imports, the nominal unpickled), or a clear error."""
+        deadline = time.monotonic() + PROCESS_START_TIMEOUT
+        for w in self._workers:
+            if not multiprocessing.connection.wait([w.conn, w.proc.sentinel],
+                                                   max(0.0, deadline - time.monotonic())):
+                raise NominalStageError(f"a worker process did not start within "
+                                        f"{PROCESS_START_TIMEOUT:g} s; {_SPAWN_HINT}")
+            try:
+                message = w.conn.recv() if w.conn.poll() else None
+            except (EOFError, OSError):
+                message = None
+            if message is None:
+                w.proc.join(5.0)
+                raise InvalidInputError(f"a worker process failed to start (it "
+                                        f"{_death(w.proc.exitcode)}); {_SPAWN_HINT}")
+            w.state = "idle"
+
+    @property
+    def busy(self) -> bool:
+        return not any(w.state == "idle" for w in self._workers)
+
+    def warm_up(self, x: FloatArray, timeout: float) -> WarmUp:
+        self._warm_state = x.copy()
+        t0 = time.monotonic()
+        for w in self._workers:
+            w.send(x.copy())
+        errors = []
+        deadline = t0 + timeout
+        for w in self._workers:
+            ready = multiprocessing.connection.wait([w.conn, w.proc.sentinel],
+                                                    max(0.0, deadline - time.monotonic()))
+            try:
+                raw, err, _ = w.conn.recv() if w.conn.poll() else (None, None, None)
+            except (EOFError, OSError):
+                raw = err = None
+            if raw is None and err is None:
+                if ready:  # the sentinel: it died (reap it for its exit code)
+                    w.proc.join(5.0)
+                what = (_death(w.proc.exitcode) if ready and w.proc.exitcode is not None
+                        else f"did not answer within {timeout:g} s")
+                raise NominalStageError(
+                    f"warm-up: a worker process {what} on its first call of the nominal (at "
+                    f"{x.tolist()}); a first call that slow would stall the slow stage: raise "
+                    "RuntimeConfig.warmup_timeout if it is expected")
+            if err is not None:
+                errors.append(err.splitlines()[0])
+            else:
+                _, verr = self._validated(raw, x)
+                if verr is not None:
+                    errors.append(verr)
+        return WarmUp(time.monotonic() - t0, errors[0] if errors else None)
 
     def submit(self, x_predicted: FloatArray, slot: int, start_instant: int,
                now: float) -> None:
-        res = self._pool.apply_async(_call_installed, (x_predicted.copy(),))
-        self._running.append((res, slot, start_instant, now, x_predicted.copy()))
+        w = next(w for w in self._workers if w.state == "idle")
+        w.state = "busy"
+        w.job = (slot, start_instant, now, x_predicted.copy())
+        w.result = None
+        w.send(x_predicted.copy())
         self.in_flight += 1
 
+    def _replace(self, i: int, what: str) -> str:
+        """Start a fresh worker in place of dead worker ``i`` (it warms up as it starts);
+        past the restart budget, the next :meth:`poll` raises instead."""
+        old = self._workers[i]
+        old.state = "closed"
+        old.reap(time.monotonic() + 1.0)
+        if self.restarts >= self.max_restarts:
+            self._gave_up = (
+                f"a nominal worker process {what}, after {self.restarts} replaced worker(s) "
+                f"(RuntimeConfig.max_worker_restarts = {self.max_restarts}); the slow stage "
+                "gives up")
+            return "not replaced: the restart budget is spent"
+        self.restarts += 1
+        self._workers[i] = _Worker(self._ctx, self.nominal, i)
+        return f"replaced: restart {self.restarts} of at most {self.max_restarts}"
+
     def poll(self, now: float) -> list[NominalOutcome]:
-        if not self._running:
-            return []
+        if self._gave_up is not None:
+            raise NominalStageError(self._gave_up)
         out: list[NominalOutcome] = []
-        keep = []
-        for item in self._running:
-            res, slot, start_instant, started, x = item
-            if res.ready():
+        for i, w in enumerate(self._workers):
+            if w.state in ("idle", "closed"):
+                continue
+            if w.state == "busy" and w.result is None:
                 try:
-                    raw, err, finished = res.get()
-                except Exception as exc:  # the worker died, or the result did not pickle
-                    raw, err, finished = None, _one_line(exc), time.monotonic()
-                if finished <= now:
+                    w.result = w.receive()
+                except (EOFError, OSError):
+                    assert w.job is not None
+                    slot, start_instant, started, _ = w.job
+                    what = _death(w.proc.exitcode)
+                    self.in_flight -= 1
+                    done = self._replace(i, what)
+                    out.append(NominalOutcome(
+                        slot, start_instant, started, now, None,
+                        f"the worker process {what} during this computation ({done})"))
+                    continue
+            if w.state == "busy":
+                if w.result is not None and w.result[2] <= now:
+                    assert w.job is not None
+                    slot, start_instant, started, x = w.job
+                    raw, err, finished = w.result
                     u, verr = (None, err) if raw is None else self._validated(raw, x)
                     out.append(NominalOutcome(slot, start_instant, started, finished, u,
                                               err.splitlines()[0] if err else verr))
-                    continue
-            keep.append(item)
-        self._running = keep
-        self.in_flight -= len(out)
+                    w.state, w.job, w.result = "idle", None, None
+                    self.in_flight -= 1
+                continue
+            # a replacement: starting, then warming up on the first state
+            try:
+                message = w.receive()
+            except (EOFError, OSError):
+                self._replace(i, f"{_death(w.proc.exitcode)} while it started")
+                continue
+            limit = PROCESS_START_TIMEOUT if w.state == "starting" else self.warmup_timeout
+            if message is None:
+                if time.monotonic() - w.since > limit:
+                    w.proc.kill()
+                    self._replace(i, f"did not {'start' if w.state == 'starting' else 'warm up'}"
+                                     f" within {limit:g} s")
+                continue
+            if w.state == "starting" and self._warm_state is not None:
+                w.state, w.since = "warming", time.monotonic()
+                w.send(self._warm_state.copy())
+            else:
+                w.state = "idle"
+        out.sort(key=lambda o: o.start_instant)
         return out
 
-
     def close(self) -> None:
-        self._pool.terminate()
+        for w in self._workers:
+            if w.state != "closed":
+                w.stop()
+        deadline = time.monotonic() + 1.0
+        for w in self._workers:
+            w.reap(deadline)
 
 
 def make_stage(executor: str, nominal: Callable[[FloatArray], Any], n_u: int, *,
                workers: int = 1, compute_time: ComputeTime | None = None,
-               rng: np.random.Generator | None = None) -> NominalStage:
-    """The slow stage for ``executor`` in :data:`EXECUTORS`."""
+               rng: np.random.Generator | None = None,
+               time_limit: float | None = NOMINAL_TIME_LIMIT,
+               max_restarts: int = MAX_WORKER_RESTARTS,
+               warmup_timeout: float = WARMUP_TIMEOUT) -> NominalStage:
+    """The slow stage for ``executor`` in :data:`EXECUTORS`.
+
+    ``time_limit`` bounds each call of the simulated executor (:class:`TimeLimitedCall`);
+    ``max_restarts`` and ``warmup_timeout`` are for the process executor's workers.
+    """
     if executor == "simulated":
         return _SimulatedStage(nominal, n_u, workers, compute_time,
-                               rng if rng is not None else np.random.default_rng())
+                               rng if rng is not None else np.random.default_rng(),
+                               time_limit)
     if compute_time is not None:
         raise InvalidInputError(
             "a simulated compute time needs the virtual clock (executor='simulated'); with "
@@ -321,6 +689,7 @@ def make_stage(executor: str, nominal: Callable[[FloatArray], Any], n_u: int, *,
     if executor == "thread":
         return _ThreadStage(nominal, n_u, workers)
     if executor == "process":
-        return _ProcessStage(nominal, n_u, workers)
+        return _ProcessStage(nominal, n_u, workers, max_restarts=max_restarts,
+                             warmup_timeout=warmup_timeout)
     raise InvalidInputError(f"executor must be one of {EXECUTORS}, got {executor!r}")
 

@@ -12,11 +12,70 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Telemetry"]
+__all__ = ["DEGRADED_FALLBACK_FRACTION", "DEGRADED_HELD_FRACTION", "DIVERGENCE_RATIO",
+           "Telemetry", "Verdict"]
 
 FloatArray = NDArray[np.float64]
 SAFE_TOL = 1e-9
 """A state is safe when ``h >= -SAFE_TOL`` (round-off on the boundary)."""
+
+DEGRADED_FALLBACK_FRACTION = 0.5
+"""A run is degraded when more than this fraction of its commits filtered a fallback (the
+held proposal or the backup policy) instead of a proposal of the nominal."""
+
+DEGRADED_HELD_FRACTION = 0.01
+"""A run is degraded when more than this fraction of its releases held the last value
+(uncertified: neither a commit nor a backup was there in time)."""
+
+DEGRADED_FAILURE_FRACTION = 0.5
+"""A run is degraded when more than this fraction of its nominal computations failed."""
+
+DIVERGENCE_RATIO = 1e6
+"""A run is degraded when a state entry grows beyond ``DIVERGENCE_RATIO * (1 + max |x(0)|)``
+(or becomes non-finite): safe as far as ``h`` can tell, but the loop is unstable and, far
+enough out, the model's arithmetic loses every digit (a heading of ``4e16`` rad has no
+fractional part left)."""
+
+_DELIVERED = ("fresh", "plan", "inline")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Verdict:
+    """The run judged beside ``safe`` (:meth:`Telemetry.verdict`).
+
+    Attributes
+    ----------
+    label : {"ok", "unsafe", "aborted", "degraded", "task_not_met"}
+        ``"unsafe"``: a state left the safe set or an applied input was uncertified;
+        ``"aborted"``: the run stopped early on an exception (``stop_reason``); else
+        ``"degraded"`` (see ``reasons``), ``"task_not_met"`` (a task was given and not met)
+        or ``"ok"``.
+    safe : bool
+        ``h >= -1e-9`` at every measured state.
+    certified : bool
+        Every applied input was certified.
+    completed : bool
+        The run ran all its steps (or the plant said it was done).
+    degraded : bool
+        Safe or not, the run did not do what a working loop does: more than
+        :data:`DEGRADED_FALLBACK_FRACTION` of the commits on the fallback, more than
+        :data:`DEGRADED_HELD_FRACTION` of the releases held, the nominal never delivered
+        or more than :data:`DEGRADED_FAILURE_FRACTION` of its computations failed, a
+        worker process died, the state diverged (:data:`DIVERGENCE_RATIO`), or commits
+        without an input reaching the margin.
+    task_met : bool or None
+        The run's task (``Runtime.run(..., task=...)``); None without one.
+    reasons : tuple of str
+        Why it is degraded, one sentence each (empty when it is not).
+    """
+
+    label: str
+    safe: bool
+    certified: bool
+    completed: bool
+    degraded: bool
+    task_met: bool | None
+    reasons: tuple[str, ...]
 
 
 def _stats(values: FloatArray) -> dict[str, float | None]:
@@ -100,9 +159,24 @@ class Telemetry:
         (raised or returned an invalid input), ``"unfinished"``.
     nominal_errors : tuple of str
         The first few failure messages.
-    stop_reason : {"completed", "plant_done", "infeasible"}
-        Why the run ended (``"infeasible"``: the shield raised; the telemetry is attached
-        to the exception).
+    stop_reason : str
+        Why the run ended: ``"completed"``, ``"plant_done"``; or, with the telemetry
+        attached to the exception that ended it (``.telemetry``): ``"infeasible"`` (the
+        shield raised), ``"plant_error"`` (the plant raised or measured a non-finite
+        state), ``"fallback_error"``, ``"nominal_error"`` (paper mode), ``"worker_error"``
+        (the worker processes gave up), ``"interrupted"`` (``KeyboardInterrupt``),
+        ``"error"`` (anything else).
+    stop_message : str or None
+        The exception that ended the run (type and first line), else None.
+    warmup_time : float
+        Wall time of the workers' warm-up before instant 0 (seconds; 0 without one).
+    worker_restarts : int
+        Dead worker processes replaced during the run.
+    task_met : bool or None
+        Whether the task given to :meth:`~delayshield.runtime.Runtime.run` was met.
+    notes : tuple of str
+        Other things worth knowing (Step 2 found no input reaching the margin, the warm-up
+        call failed, the task raised).
     """
 
     period: float
@@ -140,6 +214,11 @@ class Telemetry:
     nominal_status: NDArray[np.str_]
     nominal_errors: tuple[str, ...] = field(default=())
     stop_reason: str = "completed"
+    stop_message: str | None = None
+    warmup_time: float = 0.0
+    worker_restarts: int = 0
+    task_met: bool | None = None
+    notes: tuple[str, ...] = field(default=())
 
     @property
     def steps(self) -> int:
@@ -166,8 +245,93 @@ class Telemetry:
         :attr:`delayshield.simulate.Trajectory.is_safe` and the studies)."""
         return bool(np.all(self.h >= -SAFE_TOL))
 
+    def verdict(self) -> Verdict:
+        """The run judged: safe, certified, completed, degraded (and why), task met.
+
+        Examples
+        --------
+        >>> from delayshield.runtime import Fixed, Runtime, RuntimeConfig, SimulatedPlant
+        >>> from delayshield.systems import unicycle
+        >>> system = unicycle.make_system()
+        >>> config = RuntimeConfig(period=0.05, nominal_delay=1, executor="simulated",
+        ...                        nominal_compute_time=Fixed(0.04),
+        ...                        fast_compute_time=Fixed(1e-4))
+        >>> rt = Runtime(system, unicycle.make_barrier(system), unicycle.nominal, config,
+        ...              backend="python")
+        >>> tel = rt.run(SimulatedPlant(system, unicycle.X0), steps=600,
+        ...              task=unicycle.make_scenario().task_met)
+        >>> v = tel.verdict()
+        >>> v.label, v.safe, v.degraded, v.task_met
+        ('ok', True, False, True)
+        """
+        n = self.steps
+        reasons: list[str] = []
+        if n:
+            fallback = int(np.sum(~np.isin(self.proposal_source, _DELIVERED)))
+            if fallback > DEGRADED_FALLBACK_FRACTION * n:
+                reasons.append(
+                    f"{fallback} of {n} commits ({fallback / n:.0%}) filtered a fallback (the "
+                    "held proposal or the backup policy), not a proposal of the nominal "
+                    f"(more than {DEGRADED_FALLBACK_FRACTION:.0%})")
+            held = int(np.sum(self.applied_source == "held"))
+            if held > DEGRADED_HELD_FRACTION * n:
+                reasons.append(f"{held} of {n} releases ({held / n:.0%}) held the last value, "
+                               f"uncertified (more than {DEGRADED_HELD_FRACTION:.0%})")
+            # a proposal can be used from instant tau_h on (paper mode: at once)
+            could_deliver = n > (0 if self.mode == "paper" else self.tau_h)
+            if could_deliver and not np.any(np.isin(self.proposal_source, _DELIVERED)):
+                reasons.append(
+                    f"the nominal never delivered a proposal in {n} steps "
+                    f"({int(self.nominal_status.size)} computations started, "
+                    f"{int(np.sum(self.nominal_status == 'failed'))} failed)")
+        n_comp = int(self.nominal_status.size)
+        failed = int(np.sum(self.nominal_status == "failed"))
+        if n_comp and failed > DEGRADED_FAILURE_FRACTION * n_comp:
+            reasons.append(f"{failed} of {n_comp} nominal computations failed")
+        if self.worker_restarts:
+            reasons.append(f"{self.worker_restarts} worker process(es) died and were replaced")
+        scale = 1.0 + float(np.max(np.abs(self.states[0]))) if np.all(
+            np.isfinite(self.states[0])) else math.inf
+        finite = np.isfinite(self.states)
+        if not finite.all():
+            reasons.append("the state became non-finite")
+        elif self.states.size:
+            big = np.abs(self.states).max(axis=0)
+            i = int(np.argmax(big))
+            if big[i] > DIVERGENCE_RATIO * scale:
+                t = int(np.argmax(np.abs(self.states[:, i]) > DIVERGENCE_RATIO * scale))
+                reasons.append(
+                    f"the state diverged: |x[{i}]| reached {big[i]:.3g}, more than "
+                    f"{DIVERGENCE_RATIO:g} times the initial scale (from step {t}); "
+                    "h stayed safe but the loop is unstable")
+        short = int(np.sum(~self.certified))
+        if short:
+            best = float(np.max(self.psi[~self.certified]))
+            reasons.append(
+                f"{short} of {n} commits found no input with psi_r >= margin "
+                f"{self.margin:g} (the largest psi_r found there: {best:.3g}); "
+                + ("the margin may exceed what is attainable" if self.margin > 0 and
+                   best < self.margin and short == n else "best effort, uncertified"))
+        safe = self.safe
+        certified = bool(np.all(self.applied_certified))
+        completed = self.stop_reason in ("completed", "plant_done")
+        degraded = bool(reasons)
+        if not (safe and certified):
+            label = "unsafe"
+        elif not completed:
+            label = "aborted"
+        elif degraded:
+            label = "degraded"
+        elif self.task_met is False:
+            label = "task_not_met"
+        else:
+            label = "ok"
+        return Verdict(label=label, safe=safe, certified=certified, completed=completed,
+                       degraded=degraded, task_met=self.task_met, reasons=tuple(reasons))
+
     def summary(self) -> dict[str, Any]:
-        """The run in numbers (JSON-ready)."""
+        """The run in numbers (JSON-ready), with its :meth:`verdict`."""
+        verdict = self.verdict()
         n_comp = int(self.nominal_status.size)
         deadline_passed = int(np.sum(self.nominal_slot - self.tau_s < self.steps))
         released = self.applied_source
@@ -207,6 +371,16 @@ class Telemetry:
             "backup_chain": self.backup_chain,
             "nominal_errors": list(self.nominal_errors),
             "stop_reason": self.stop_reason,
+            "stop_message": self.stop_message,
+            "verdict": verdict.label,
+            "degraded": verdict.degraded,
+            "degraded_reasons": list(verdict.reasons),
+            "task_met": verdict.task_met,
+            "margin": self.margin,
+            "max_psi": float(self.psi.max()) if self.steps else None,
+            "warmup_time": self.warmup_time,
+            "worker_restarts": self.worker_restarts,
+            "notes": list(self.notes),
         })
 
     _STEP_FIELDS = ("time", "lateness", "applied_source", "applied_certified", "target_slot",

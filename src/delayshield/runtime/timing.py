@@ -4,15 +4,17 @@ overrunning, never answering; and a parser for the CLI's ``--compute-time``."""
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, InvalidTypeError
+from ..validation import as_number
 
 __all__ = ["ComputeTime", "Fixed", "LogNormal", "Never", "Overrunning", "Pareto", "Uniform",
-           "parse_compute_time"]
+           "as_compute_time", "parse_compute_time", "sample_seconds"]
 
 
 @runtime_checkable
@@ -22,13 +24,39 @@ class ComputeTime(Protocol):
     def sample(self, rng: np.random.Generator) -> float: ...
 
 
-def _seconds(value: float, name: str, *, allow_zero: bool = True) -> float:
+def _seconds(value: Any, name: str, *, allow_zero: bool = True) -> float:
+    return as_number(value, name, minimum=0.0 if allow_zero else None,
+                     positive=not allow_zero, unit=" seconds")
+
+
+def as_compute_time(value: Any, name: str) -> ComputeTime:
+    """``value`` if it has a ``sample(rng)`` method (a :class:`ComputeTime`), else the
+    package's :class:`~delayshield.errors.InvalidTypeError` naming ``name``."""
+    if not callable(getattr(value, "sample", None)):
+        raise InvalidTypeError(
+            f"{name} must be a compute-time model with a sample(rng) method (Fixed, Uniform, "
+            f"LogNormal, Pareto, Overrunning, Never), got {value!r} ({type(value).__name__})")
+    return value
+
+
+def sample_seconds(model: ComputeTime, rng: np.random.Generator, name: str) -> float:
+    """One sample of ``model``, checked: a number of seconds ``>= 0`` (``inf``: never).
+
+    A model of the user's that returns something else (a string, NaN, a negative time)
+    raises the package's error naming ``name`` instead of failing later in the loop.
+    """
+    value = model.sample(rng)
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise InvalidTypeError(f"{name}.sample(rng) must return a number of seconds, got "
+                               f"{value!r} ({type(value).__name__})")
     v = float(value)
-    if not math.isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
-        kind = "non-negative" if allow_zero else "positive"
-        raise InvalidInputError(f"{name} must be a finite {kind} number of seconds, "
-                                f"got {value!r}")
+    if not v >= 0.0:  # NaN included
+        raise InvalidInputError(f"{name}.sample(rng) must return seconds >= 0 (inf: never), "
+                                f"got {v!r}")
     return v
+
+
+_MAX_EXPONENT = 709.0  # math.exp overflows a float above ~709.78
 
 
 @dataclass(frozen=True)
@@ -72,7 +100,10 @@ class LogNormal:
         _seconds(self.sigma, "LogNormal.sigma")
 
     def sample(self, rng: np.random.Generator) -> float:
-        return float(self.median * math.exp(self.sigma * rng.standard_normal()))
+        exponent = self.sigma * rng.standard_normal()
+        if exponent > _MAX_EXPONENT:  # beyond any float: a computation that never ends
+            return math.inf
+        return float(self.median * math.exp(exponent))
 
 
 @dataclass(frozen=True)
@@ -87,8 +118,7 @@ class Pareto:
     def __post_init__(self) -> None:
         _seconds(self.minimum, "Pareto.minimum")
         _seconds(self.scale, "Pareto.scale")
-        if not (math.isfinite(self.tail_index) and self.tail_index > 0):
-            raise InvalidInputError(f"Pareto.tail_index must be positive, got {self.tail_index}")
+        as_number(self.tail_index, "Pareto.tail_index", positive=True)
 
     def sample(self, rng: np.random.Generator) -> float:
         return float(self.minimum + self.scale * rng.pareto(self.tail_index))
@@ -103,9 +133,9 @@ class Overrunning:
     extra: ComputeTime
 
     def __post_init__(self) -> None:
-        if not (0.0 <= self.probability <= 1.0):
-            raise InvalidInputError(
-                f"Overrunning.probability must be in [0, 1], got {self.probability!r}")
+        as_compute_time(self.base, "Overrunning.base")
+        as_compute_time(self.extra, "Overrunning.extra")
+        as_number(self.probability, "Overrunning.probability", minimum=0.0, maximum=1.0)
 
     def sample(self, rng: np.random.Generator) -> float:
         t = self.base.sample(rng)
@@ -144,6 +174,9 @@ def parse_compute_time(text: str) -> ComputeTime:
     >>> parse_compute_time("overrun:0.04,0.1,0.05")
     Overrunning(base=Fixed(seconds=0.04), probability=0.1, extra=Fixed(seconds=0.05))
     """
+    if not isinstance(text, str):
+        raise InvalidTypeError(f"a compute-time model must be given as text (e.g. "
+                               f"'fixed:0.04'), got {text!r} ({type(text).__name__})")
     kind, _, rest = text.strip().partition(":")
     kind = kind.lower()
     if kind == "never" and not rest:

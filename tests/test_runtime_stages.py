@@ -1,0 +1,140 @@
+"""delayshield.runtime.stages: the slow stage's executors, their warm-up, dead workers and the
+inline time limit. The process tests run on the real clock and assert no timing: each run
+ends on an event (a file the nominal writes, or the stage giving up), with a step budget
+far beyond what the event needs."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from _workers import KillsItsWorker
+from delayshield.errors import NominalStageError, NominalTimeoutError
+from delayshield.runtime import Runtime, RuntimeConfig, SimulatedPlant
+from delayshield.runtime.stages import TimeLimitedCall
+from delayshield.systems import unicycle
+
+
+class _UntilFile(SimulatedPlant):
+    """Done a few steps after ``path`` exists (so the outcome that wrote it is collected)."""
+
+    def __init__(self, system, x0, path, extra=20):
+        super().__init__(system, x0)
+        self.path, self.extra, self._left = Path(path), extra, None
+
+    @property
+    def done(self):
+        if self._left is None and self.path.exists():
+            self._left = self.extra
+        if self._left is not None:
+            self._left -= 1
+        return self._left is not None and self._left <= 0
+
+    @done.setter
+    def done(self, value):  # SimulatedPlant sets it in __init__
+        pass
+
+
+def test_a_killed_worker_is_recorded_failed_and_replaced(tmp_path, unicycle_system,
+                                                         unicycle_barrier):
+    """Issue 18: a worker killed with SIGKILL stalled the slow stage for good (3 nominal
+    computations in 200 steps, fallback on 198, no failure recorded). Now its computation
+    is recorded failed with the signal, a fresh worker takes its place, warms up and
+    delivers."""
+    nominal = KillsItsWorker(str(tmp_path), at=3, once=True)
+    cfg = RuntimeConfig(period=0.01, nominal_delay=2, workers=1, executor="process")
+    rt = Runtime(unicycle_system, unicycle_barrier, nominal, cfg, fallback=unicycle.nominal)
+    tel = rt.run(_UntilFile(unicycle_system, unicycle.X0, tmp_path / "delivered"), 100_000)
+    assert tel.stop_reason == "plant_done" and tel.worker_restarts == 1
+    status = tel.nominal_status.tolist()
+    i = status.index("failed")
+    assert status.count("failed") == 1
+    assert any("SIGKILL" in e and "restart 1 of at most 3" in e for e in tel.nominal_errors)
+    # the computation before the death and those of the replacement finished
+    assert status[:i] and set(status[:i]) <= {"on_time", "late"}
+    assert {"on_time", "late"} & set(status[i + 1:])
+    assert tel.summary()["worker_restarts"] == 1 and tel.verdict().degraded
+
+
+def test_workers_that_keep_dying_end_the_run_with_a_clear_error(tmp_path, unicycle_system,
+                                                                unicycle_barrier):
+    nominal = KillsItsWorker(str(tmp_path), at=3, once=False)
+    cfg = RuntimeConfig(period=0.01, nominal_delay=2, workers=1, executor="process",
+                        max_worker_restarts=1)
+    rt = Runtime(unicycle_system, unicycle_barrier, nominal, cfg, fallback=unicycle.nominal)
+    with pytest.raises(NominalStageError, match="max_worker_restarts = 1") as info:
+        rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 100_000)
+    tel = info.value.telemetry
+    assert tel.stop_reason == "worker_error" and tel.worker_restarts == 1
+    assert tel.nominal_status.tolist().count("failed") == 2  # both deaths recorded
+
+
+def test_process_workers_are_warmed_up_before_instant_0(tmp_path, unicycle_system,
+                                                        unicycle_barrier):
+    """The warm-up is each worker's first call (``KillsItsWorker`` counts it): with
+    ``at=1`` the worker dies in it, and the run refuses to start, naming the warm-up."""
+    nominal = KillsItsWorker(str(tmp_path), at=1)
+    cfg = RuntimeConfig(period=0.01, nominal_delay=2, workers=2, executor="process")
+    rt = Runtime(unicycle_system, unicycle_barrier, nominal, cfg, fallback=unicycle.nominal)
+    with pytest.raises(NominalStageError, match="warm-up: a worker process was killed by "
+                                                "SIGKILL"):
+        rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 10)
+
+
+# ------------------------------------------------------------------------ TimeLimitedCall
+
+def test_time_limited_call_abandons_a_stuck_call_and_refuses_until_it_returns():
+    release = threading.Event()
+    entered = []
+
+    def fn(x):
+        entered.append(x)
+        if x == "stick":
+            release.wait()
+        return x
+
+    call = TimeLimitedCall(fn, 0.05)
+    assert call("a") == "a"
+    with pytest.raises(NominalTimeoutError, match=r"did not return within 0\.05 s"):
+        call("stick")
+    with pytest.raises(NominalTimeoutError, match="has not returned yet"):
+        call("b")
+    assert entered == ["a", "stick"]  # never entered twice at once
+    release.set()
+    for _ in range(1000):  # the stuck call returns; then calls go through again
+        if call._stuck is None or call._stuck.done.is_set():
+            break
+        time.sleep(0.01)
+    assert call("c") == "c" and call.timeouts == 2
+    call.close()
+
+
+def test_time_limited_call_reraises_and_runs_inline_without_a_limit():
+    def fn(x):
+        raise ValueError(f"bad {x}")
+
+    with pytest.raises(ValueError, match="bad 1"):
+        TimeLimitedCall(fn, 1.0)(1)
+    caller = []
+    TimeLimitedCall(lambda x: caller.append(threading.current_thread()), None)(0)
+    assert caller == [threading.current_thread()]
+
+
+def test_simulated_compute_time_must_return_seconds(unicycle_system, unicycle_barrier):
+    """Issue 18: a compute-time model returning a string raised a raw TypeError."""
+    from delayshield.errors import InvalidTypeError
+
+    class Words:
+        def sample(self, rng):
+            return "fast"
+
+    cfg = RuntimeConfig(period=0.05, executor="simulated", nominal_compute_time=Words())
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, cfg)
+    with pytest.raises(InvalidTypeError, match=r"nominal_compute_time.sample\(rng\) must "
+                                               "return a number of seconds, got 'fast'"):
+        rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 5)
+    assert np.isfinite(unicycle.X0).all()
