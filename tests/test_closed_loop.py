@@ -230,3 +230,32 @@ def test_nominal_that_blows_up_ends_the_run_as_diverged(system, barrier):
         traj = ds.simulate(system, ctrl, unicycle.X0, 100, 1)
         assert traj.stop_reason == "diverged" and traj.stop_step == 20 - 1
         assert np.isfinite(traj.states).all()
+
+
+def test_controllers_refuse_a_barrier_of_another_model():
+    """Issue 18: a unicycle barrier built on a T = 0.1 model was accepted for a T = 0.05
+    system (only the dimensions were compared): every step reported certified, min h
+    -0.382. The controllers and the baselines now compare the traced models."""
+    from delayshield.baselines import AugmentedController, UnshieldedController
+
+    fast = unicycle.make_system(T=0.05)
+    slow_barrier = unicycle.make_barrier(unicycle.make_system(T=0.1))
+    for cls in (ds.SafeController, AugmentedController, UnshieldedController):
+        with pytest.raises(ds.InvalidInputError, match="another model"):
+            cls(fast, slow_barrier, unicycle.nominal, 1)
+
+
+def test_controllers_accept_the_same_model_rebuilt_or_unpickled():
+    import pickle
+
+    from delayshield.baselines import AugmentedController
+
+    system = unicycle.make_system()
+    barrier = unicycle.make_barrier(unicycle.make_system())  # an equal model, rebuilt
+    copied = pickle.loads(pickle.dumps(system))
+    for sys_ in (system, copied):
+        ctrl = ds.SafeController(sys_, barrier, unicycle.nominal, delay=1, backend="python")
+        traj = ds.simulate(sys_, ctrl, unicycle.X0, 50, 1)
+        assert traj.certified.all()
+    aug = AugmentedController(system, barrier, unicycle.nominal, 2, backend="python")
+    assert aug.filter_shield.barrier.relative_degree == 4

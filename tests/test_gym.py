@@ -226,8 +226,14 @@ def test_shield_wrapper_configuration_errors():
     with pytest.raises(ds.InvalidInputError, match="wider than the action space"):
         dsg.ShieldWrapper(base, unicycle.make_barrier(unbounded), system=unbounded)
     # the shield projects inside its barrier's system's bounds: those must match the model
-    with pytest.raises(ds.InvalidInputError, match="same dimensions and input bounds"):
+    with pytest.raises(ds.InvalidInputError, match=r"another model.*input bounds"):
         dsg.ShieldWrapper(base, unicycle.make_barrier(unbounded))
+    # issue 18: same dimensions and bounds, another sampling period: refused too
+    slow = unicycle.make_system(T=0.1, max_turn_rate=base.max_turn_rate)
+    with pytest.raises(ds.InvalidInputError, match=r"another model.*different f"):
+        dsg.ShieldWrapper(base, unicycle.make_barrier(slow))
+    with pytest.raises(ds.InvalidInputError, match="another model"):
+        dsg.ShieldWrapper(base, shield=ds.Shield(unicycle.make_barrier(slow)))
     with pytest.raises(ds.InvalidInputError, match="finite action set needs a Discrete"):
         dsg.ShieldWrapper(base, shield=ds.Shield(base.barrier, actions=[0.0, 1.0]))
     five = dsg.UnicycleObstacleEnv(n_actions=5)

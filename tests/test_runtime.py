@@ -781,3 +781,21 @@ def ds_errors():
     import delayshield.errors as errors
 
     return errors
+
+
+def test_runtime_refuses_a_barrier_of_another_model():
+    """Issue 18: with a barrier of the T = 0.1 unicycle and a T = 0.05 system the runtime
+    reported every release certified and reached min h -0.166. It refuses it now, and
+    takes the same model rebuilt."""
+    fast = unicycle.make_system(T=0.05)
+    cfg = _quick()
+    with pytest.raises(InvalidInputError, match="another model"):
+        Runtime(fast, unicycle.make_barrier(unicycle.make_system(T=0.1)), unicycle.nominal,
+                cfg)
+    with pytest.raises(InvalidInputError, match="another model"):
+        Runtime(fast, unicycle.make_barrier(fast), unicycle.nominal, cfg,
+                shield=Shield(unicycle.make_barrier(unicycle.make_system(T=0.1))))
+    rebuilt = unicycle.make_barrier(unicycle.make_system(T=0.05))
+    tel = Runtime(fast, rebuilt, unicycle.nominal, cfg, backend="python").run(
+        SimulatedPlant(fast, unicycle.X0), 20)
+    assert tel.applied_certified.all()

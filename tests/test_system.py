@@ -380,3 +380,51 @@ def test_exact_zoh_rejects_nonlinear_model():
 def test_from_continuous_bad_substeps_raise(substeps):
     with pytest.raises(InvalidInputError, match="substeps"):
         DiscreteSystem.from_continuous(lambda x, u: [u[0]], 1, 1, 0.1, substeps=substeps)
+
+
+# ------------------------------------------------------ one model per loop (issue 18, item 3)
+
+def test_fingerprint_is_the_model_not_the_object():
+    """Equal for the same f rebuilt, a pickled copy and a deep copy; different for another
+    sampling period with the same dimensions, and for other input bounds."""
+    import copy
+    import pickle
+
+    from delayshield.systems import unicycle
+
+    a = unicycle.make_system()
+    assert len(a.fingerprint) == 64 and a.fingerprint == a.fingerprint
+    for same in (unicycle.make_system(), pickle.loads(pickle.dumps(a)), copy.deepcopy(a)):
+        assert same.fingerprint == a.fingerprint and a.same_model(same)
+    for other in (unicycle.make_system(T=0.1), unicycle.make_system(max_turn_rate=1.0)):
+        assert other.fingerprint != a.fingerprint and not a.same_model(other)
+    assert not a.same_model("unicycle")
+
+
+def test_fingerprint_of_signal_and_augmented_systems():
+    from delayshield import ExogenousSignal, augment
+    from delayshield.systems import unicycle
+
+    def build(dt):
+        obstacle = ExogenousSignal.constant_velocity(2, dt=dt)
+        return DiscreteSystem.with_signal(lambda x, u: [x[0] + dt * u[0], x[1]], 2, 1,
+                                          obstacle)
+
+    assert build(0.1).fingerprint == build(0.1).fingerprint
+    assert build(0.1).fingerprint != build(0.2).fingerprint  # the signal model differs
+    system = unicycle.make_system()
+    assert augment(system, 2).fingerprint == augment(unicycle.make_system(), 2).fingerprint
+    assert augment(system, 2).fingerprint != augment(system, 3).fingerprint
+
+
+def test_require_same_model_says_what_differs():
+    from delayshield.system import require_same_model
+    from delayshield.systems import double_integrator, unicycle
+
+    system = unicycle.make_system()
+    with pytest.raises(InvalidInputError, match="different f"):
+        require_same_model(system, unicycle.make_system(T=0.1), "barrier 'b'")
+    with pytest.raises(InvalidInputError, match="input bounds"):
+        require_same_model(system, unicycle.make_system(max_turn_rate=2.0), "barrier 'b'")
+    with pytest.raises(InvalidInputError, match="dimensions"):
+        require_same_model(system, double_integrator.make_system(), "barrier 'b'")

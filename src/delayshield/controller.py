@@ -43,7 +43,7 @@ from .native import (
     export_c,
 )
 from .shield import CompiledFilter, Shield, ShieldResult
-from .system import DiscreteSystem
+from .system import DiscreteSystem, require_same_model
 
 __all__ = ["ControlStep", "InitialInputs", "SafeController", "ShieldedController",
            "initial_inputs"]
@@ -251,11 +251,8 @@ class ShieldedController:
             raise InvalidInputError(
                 "barrier must be a HighOrderCBF or a non-empty sequence of them, got "
                 f"{type(barrier).__name__}")
-        for b in barriers:
-            if b.system.n_x != system.n_x or b.system.n_u != system.n_u:
-                raise InvalidInputError(
-                    "barrier was built for a system of different dimensions "
-                    f"({b.system.n_x}, {b.system.n_u}) than ({system.n_x}, {system.n_u})")
+        for b in barriers:  # the traced models, not only the dimensions
+            require_same_model(system, b.system, f"barrier {b.name!r}")
         if not callable(nominal):
             raise InvalidInputError("nominal must be a callable H(x) -> u")
         if backend not in BACKENDS:

@@ -652,8 +652,9 @@ def robust_margin(
     if not items or not all(isinstance(b, HighOrderCBF) for b in items):
         raise InvalidInputError(
             f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
-    if any(b.system is not system for b in items):
-        raise InvalidInputError("every barrier must be built on the given system")
+    if any(not system.same_model(b.system) for b in items):
+        raise InvalidInputError("every barrier must be built on the given system (the same "
+                                "model: DiscreteSystem.fingerprint)")
     if not isinstance(include_step, bool):
         raise InvalidInputError(f"include_step must be a bool, got {include_step!r}")
     order = _norm_order(norm)

@@ -192,8 +192,9 @@ class Shield:
                 f"{barriers!r}"
             )
         system = items[0].system
-        if any(b.system is not system for b in items[1:]):
-            raise InvalidInputError("all barriers of a shield must be built on the same system")
+        if any(not system.same_model(b.system) for b in items[1:]):
+            raise InvalidInputError("all barriers of a shield must be built on the same system "
+                                    "(the same model: DiscreteSystem.fingerprint)")
         if on_infeasible not in _POLICIES:
             raise InvalidInputError(
                 f"on_infeasible must be one of {_POLICIES}, got {on_infeasible!r}"

@@ -40,7 +40,7 @@ from .classk import Linear, Tanh
 from .errors import InvalidInputError
 from .robust import as_box
 from .shield import Shield
-from .system import DiscreteSystem
+from .system import DiscreteSystem, require_same_model
 
 __all__ = ["AGGRESSIVE_RATE_T", "BarrierCheck", "alpha_rates", "check_barrier"]
 
@@ -217,8 +217,8 @@ def check_barrier(
     if not items or not all(isinstance(b, HighOrderCBF) for b in items):
         raise InvalidInputError(
             f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
-    if any(b.system is not system for b in items):
-        raise InvalidInputError("every barrier must be built on the given system")
+    for b in items:
+        require_same_model(system, b.system, f"barrier {b.name!r}")
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (
             math.isfinite(margin) and margin >= 0):
         raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")

@@ -22,7 +22,7 @@ from ..delay import Predictor
 from ..errors import InvalidInputError, ShieldInfeasible
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
-from ..system import DiscreteSystem
+from ..system import DiscreteSystem, require_same_model
 from .action_maps import ActionMap, IdentityActionMap, action_map_of, input_range
 
 __all__ = ["DelayedActionWrapper", "InterventionPenalty", "PredictionWrapper", "ShieldWrapper"]
@@ -268,8 +268,9 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         The computation delay ``tau`` the environment applies.
     system : DiscreteSystem, optional
         The model used for prediction; default ``env.unwrapped.system``, else the
-        barrier's system. It must have the dimensions and input bounds of the barrier's
-        system.
+        barrier's system. It must be the model the barriers (and ``shield``) are built on
+        (the same :attr:`~delayshield.system.DiscreteSystem.fingerprint`: the traced
+        ``f``, dimensions, bounds), or the shield would certify for another model.
     shield : Shield, optional
         A configured shield on the same barrier(s); built from the arguments below if not
         given.
@@ -351,13 +352,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             system = getattr(unwrapped, "system", None) or model
         if not isinstance(system, DiscreteSystem):
             raise InvalidInputError(f"system must be a DiscreteSystem, got {system!r}")
-        if (system.n_x, system.n_u) != (model.n_x, model.n_u) or not (
-            np.array_equal(system.lower_bounds, model.lower_bounds)
-            and np.array_equal(system.upper_bounds, model.upper_bounds)
-        ):
-            raise InvalidInputError(
-                "system and the barrier's system must have the same dimensions and input "
-                f"bounds, got {system!r} and {model!r}")
+        for b in (*barriers, *(shield.barriers if shield is not None else ())):
+            require_same_model(system, b.system, f"barrier {b.name!r}")
         if penalty is not None and not isinstance(penalty, InterventionPenalty):
             raise InvalidInputError(f"penalty must be an InterventionPenalty, got {penalty!r}")
         self.penalty = penalty
@@ -668,7 +664,9 @@ class PredictionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructor
     delay : int, optional
         ``tau``; default: the delay the stack declares (attribute ``delay``).
     barrier : HighOrderCBF or sequence, optional
-        For ``info["episode_violations"]``; default ``env.unwrapped.barrier`` if any.
+        For ``info["episode_violations"]``; default ``env.unwrapped.barrier`` if any. Only
+        its ``h`` is evaluated (nothing is certified here), so it may be built on another
+        model of the same state.
     observation_to_state : callable, optional
         As for :class:`ShieldWrapper`.
     action_map : ActionMap, optional
@@ -743,6 +741,11 @@ class PredictionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructor
             barrier = getattr(unwrapped, "barrier", None)
         barriers = [] if barrier is None else (
             [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier))
+        for b in barriers:  # only h(x) is evaluated here (no certificate): same state suffices
+            if b.system.n_x != system.n_x:
+                raise InvalidInputError(
+                    f"barrier {b.name!r} is on {b.system.n_x} states, the system has "
+                    f"{system.n_x}")
         self._h_min = FastFunction(min_h_function(barriers)) if barriers else None
         self._to_state = observation_to_state
         self.predictor = Predictor(system, self.delay)
