@@ -185,3 +185,141 @@ def test_infeasible_run_writes_its_outputs_and_exits_1(tmp_path, monkeypatch):
         "infeasible"]
     assert 0 < summary["steps"] < 100 and summary["uncertified_steps"] == 0
     assert (tmp_path / "timeline.png").stat().st_size > 0
+
+
+# ------------------------------------------- issue 18: limits, errors, verdicts, nothing lost
+
+_SCENARIOS = '''
+import dataclasses
+import numpy as np
+from delayshield.systems import unicycle
+
+CALLS = {"n": 0}
+
+
+def never_met(T=0.05):
+    return dataclasses.replace(unicycle.make_scenario(T=T), task_met=lambda states: False)
+
+
+def _failing(error, at):
+    def nominal(x):
+        x = np.asarray(x, dtype=float)  # numbers only: not traced, called at every step
+        CALLS["n"] += 1
+        if CALLS["n"] == at:
+            raise error
+        return unicycle.nominal(x)
+    return nominal
+
+
+def crashing(T=0.05):
+    return dataclasses.replace(unicycle.make_scenario(T=T),
+                               nominal=_failing(RuntimeError("policy crashed"), 40))
+
+
+def interrupted(T=0.05):
+    return dataclasses.replace(unicycle.make_scenario(T=T),
+                               nominal=_failing(KeyboardInterrupt(), 40))
+'''
+
+
+@pytest.fixture
+def scenarios(tmp_path):
+    path = tmp_path / "sc.py"
+    path.write_text(_SCENARIOS)
+    return path
+
+
+@pytest.mark.parametrize(("argv", "code", "message"), [
+    (["--steps", str(10**12)], 3, "exceeds the limit of 1000000 (steps)"),
+    (["--workers", str(10**6), "--nominal-delay", "2"], 3, "limit of 256 (workers)"),
+    (["--clock", "real", "--period", "1e10", "--steps", "3"], 3, "(real_time)"),
+    (["--compute-time", "lognormal:0,1000"], 2, "LogNormal.median must be a positive"),
+    (["--compute-time", "lognormal:0.01,1000"], 2, "quantile of --compute-time is infinite"),
+])
+def test_realtime_refuses_with_the_documented_code(tmp_path, capsys, argv, code, message):
+    """Issue 18: these exited 1 ("unsafe") with a raw traceback, or hung."""
+    try:
+        got = main(["realtime", "unicycle", *argv, "--out", str(tmp_path)])
+    except SystemExit as exc:  # argparse's usage errors
+        got = exc.code
+    assert got == code
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_realtime_overflowing_compute_time_runs_and_is_degraded(tmp_path, capsys):
+    """A log-normal with sigma 1000 overflows a float: those computations never end (no raw
+    OverflowError); the run is safe but degraded (exit 5)."""
+    code = main(["realtime", "unicycle", "--compute-time", "lognormal:0.01,1000",
+                 "--nominal-delay", "2", "--steps", "100", "--fast-compute-time",
+                 "fixed:0.0001", "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert code == 5 and summary["safe"] and summary["verdict"] == "degraded"
+    captured = capsys.readouterr()
+    assert "verdict: degraded" in captured.out and "warning:" in captured.out
+    assert "verdict degraded" in captured.err and "(exit code 5)" in captured.err
+
+
+def test_realtime_nominal_that_never_answers_exits_degraded(tmp_path):
+    code = main(["realtime", "unicycle", "--compute-time", "never", "--nominal-delay", "2",
+                 "--steps", "50", "--fast-compute-time", "fixed:0.0001", "--out",
+                 str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert code == 5 and summary["safe"] and summary["uncertified_steps"] == 0
+    assert any("never delivered" in r for r in summary["degraded_reasons"])
+
+
+def test_realtime_task_not_met_exits_6(tmp_path, scenarios):
+    code = main(["realtime", f"{scenarios}:never_met", "--compute-time", "fixed:0.04",
+                 "--nominal-delay", "1", "--fast-compute-time", "fixed:0.0001", "--out",
+                 str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert code == 6 and summary["task_met"] is False and summary["task_judged"] is True
+    assert summary["verdict"] == "task_not_met" and not summary["degraded"]
+
+
+def test_realtime_full_run_meets_its_task(tmp_path):
+    code = main(["realtime", "unicycle", "--compute-time", "fixed:0.04", "--nominal-delay",
+                 "1", "--fast-compute-time", "fixed:0.0001", "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert code == 0 and summary["task_met"] is True and summary["verdict"] == "ok"
+
+
+@pytest.mark.parametrize(("function", "code", "reason"), [
+    ("crashing", 7, "nominal_error"), ("interrupted", 130, "interrupted")])
+def test_realtime_writes_the_record_when_the_run_is_stopped(tmp_path, scenarios, capsys,
+                                                            function, code, reason):
+    """Issue 18: an exception in the run lost everything; the CLI now writes what was
+    recorded and exits with the documented code."""
+    assert main(["realtime", f"{scenarios}:{function}", "--mode", "paper",
+                 "--compute-time", "fixed:0.01", "--fast-compute-time", "fixed:0.0001",
+                 "--out", str(tmp_path)]) == code
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["stop_reason"] == reason and 0 < summary["steps"] < 600
+    lines = (tmp_path / "telemetry.csv").read_text().splitlines()
+    assert len(lines) == summary["steps"] + 1
+    assert f"stopped at step {summary['steps']} ({reason})" in capsys.readouterr().out
+
+
+def test_run_writes_the_record_when_the_nominal_crashes(tmp_path, scenarios, capsys):
+    assert main(["run", f"{scenarios}:crashing", "--out", str(tmp_path)]) == 7
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["aborted"]["mode"] == "compensated"
+    assert summary["aborted"]["error"] == "RuntimeError: policy crashed"
+    assert summary["compensated"]["stop_reason"] == "controller_error"
+    assert 0 < summary["compensated"]["steps"] < 600
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_check_and_sweep_refuse_with_code_3(tmp_path, capsys):
+    assert main(["check", "unicycle", "--samples", str(10**9), "--input-low=-10",
+                 "--input-high=10"]) == 3
+    assert "limit of 10000000 (samples)" in capsys.readouterr().err
+    config = tmp_path / "s.toml"
+    config.write_text('[sweep]\nname = "s"\nsteps = 5\nrollouts = 1\n[grid]\ntau = [1]\n'
+                      '[initial_states]\nkind = "uniform"\nlow = [-6.0, -1.0, -0.5]\n'
+                      'high = [-3.0, 1.0, 0.5]\n')
+    assert main(["sweep", str(config), "--scheduler", "bogus", "--out",
+                 str(tmp_path / "o"), "--no-progress"]) == 3
+    err = capsys.readouterr().err
+    assert "scheduler must be 'local:N'" in err and "Traceback" not in err

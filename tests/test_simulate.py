@@ -123,3 +123,49 @@ def test_certified_closed_loop_states_are_in_c_hat_tau_by_default():
     default = sum(not ds.in_induced_safe_set(barrier, x) for x in x_taus)
     assert strict > 20 and default == 0, (strict, default)
     assert ds.in_induced_safe_set.__defaults__ == (ds.Shield(barrier).tol,)
+
+
+# ----------------------------------------------------------- nothing lost (issue 18, item 4)
+
+def test_an_exception_in_the_loop_keeps_the_trajectory_so_far():
+    """Issue 18: an exception during a run lost every step computed before it. simulate
+    now re-raises it with the run so far attached (``exc.trajectory``)."""
+    SafeController, simulate = ds.SafeController, ds.simulate
+    system = unicycle.make_system()
+    barrier = unicycle.make_barrier(system)
+    calls = {"n": 0}
+
+    def nominal(x):
+        calls["n"] += 1
+        if calls["n"] == 41:  # Step 2 made call 1: this is step 39's
+            raise RuntimeError("policy crashed")
+        return unicycle.nominal(x)
+
+    ctrl = SafeController(system, barrier, nominal, delay=1, backend="python")
+    with pytest.raises(RuntimeError, match="policy crashed") as info:
+        simulate(system, ctrl, unicycle.X0, 100, 1)
+    traj = info.value.trajectory
+    assert traj.steps == 39 and traj.stop_reason == "controller_error" and traj.stop_step == 39
+    assert traj.states.shape == (40, 3) and np.isfinite(traj.states).all()
+    assert not traj.is_safe  # not completed
+
+    def disturbance(t, x):
+        if t == 25:
+            raise KeyboardInterrupt
+        return np.zeros(3)
+
+    ctrl = SafeController(system, barrier, unicycle.nominal, delay=1, backend="python")
+    with pytest.raises(KeyboardInterrupt) as info:
+        simulate(system, ctrl, unicycle.X0, 100, 1, disturbance=disturbance)
+    assert info.value.trajectory.steps == 25
+    assert info.value.trajectory.stop_reason == "interrupted"
+
+    def broken(t, x):
+        if t == 10:
+            raise ValueError("sensor model")
+        return np.zeros(3)
+
+    with pytest.raises(ValueError) as info:
+        simulate(system, ctrl, unicycle.X0, 100, 1, disturbance=broken)
+    assert info.value.trajectory.stop_reason == "plant_error"
+    assert info.value.trajectory.steps == 10

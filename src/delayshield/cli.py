@@ -2,17 +2,25 @@
 
 Exit codes
 ----------
-0  success (for ``reproduce``: the compensated run stayed safe for all steps; for
-   ``realtime``: the run stayed safe and every applied input was certified)
-1  the run completed but the safety claim failed (compensated run unsafe or out of
-   permissive inputs; ``realtime``: unsafe, an uncertified input was applied, or the shield
-   found no permissive input; the outputs are written up to that instant)
-2  usage error (bad arguments)
-3  the library refused the configuration (a :class:`DelayShieldError`: a malformed sweep
-   file or ``rollouts.csv``, a size above the limits of :mod:`delayshield.limits` without
-   ``--force``, another sweep holding the output folder's lock, ...)
-4  an output could not be written or an input file (the sweep file, a scenario file) read
-   (``OSError``)
+0    success (for ``reproduce``: the compensated run stayed safe for all steps; for
+     ``realtime``: the run stayed safe, every applied input was certified, it was not
+     degraded and met the scenario's task where it defines one)
+1    the run completed but the safety claim failed (compensated run unsafe or out of
+     permissive inputs; ``realtime``: unsafe, an uncertified input was applied, or the
+     shield found no permissive input; the outputs are written up to that instant)
+2    usage error (bad arguments)
+3    the library refused the configuration (a :class:`DelayShieldError`: a malformed sweep
+     file or ``rollouts.csv``, a size above the limits of :mod:`delayshield.limits` without
+     ``--force``, another sweep holding the output folder's lock, a request the machine
+     cannot allocate, ...)
+4    an output could not be written or an input file (the sweep file, a scenario file) read
+     (``OSError``)
+5    ``realtime``: safe and certified, but degraded (the verdict's reasons are printed:
+     mostly on the fallback, the nominal never delivered, dead workers, a divergent state)
+6    ``realtime``: safe, certified and not degraded, but the scenario's task was not met
+7    the run was aborted by an exception (the plant, the nominal or fallback, the worker
+     processes, or an unexpected error); what was recorded up to it is written
+130  interrupted (Ctrl-C); what was recorded up to it is written
 
 A scenario (``run``, ``check``, ``realtime``, ``study --scenario``, a sweep file's
 ``scenario``) is a key of :data:`delayshield.systems.SCENARIOS`, ``MODULE:FUNCTION`` or
@@ -33,6 +41,8 @@ import contextlib
 import json
 import math
 import sys
+import traceback
+import warnings
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -46,6 +56,7 @@ from .systems._resolve import ScenarioFileNotFoundError
 __all__ = ["main"]
 
 EXIT_OK, EXIT_UNSAFE, EXIT_USAGE, EXIT_ERROR, EXIT_IO = 0, 1, 2, 3, 4
+EXIT_DEGRADED, EXIT_TASK_NOT_MET, EXIT_ABORTED, EXIT_INTERRUPTED = 5, 6, 7, 130
 _DEFAULT_FRAMES = 150  # --animate-frames
 
 
@@ -152,7 +163,9 @@ def _build_parser() -> argparse.ArgumentParser:
             "safe set), 2 usage error, 3 configuration refused by the library (including "
             "sizes above the documented limits without --force, and an output folder locked "
             "by another sweep), 4 a file could not be read or written (e.g. a missing sweep "
-            "file)"
+            "file), 5 realtime: safe but degraded, 6 realtime: safe but the scenario's task "
+            "not met, 7 the run was aborted by an exception (outputs written up to it), 130 "
+            "interrupted (outputs written up to it)"
         ),
     )
     parser.add_argument("--version", action="version", version=f"delayshield {__version__}")
@@ -305,6 +318,7 @@ def _add_check_parser(sub: Any, scenarios: list[str]) -> None:
     ck.add_argument("--seed", type=int, default=0, metavar="S", help="sampler seed (default: 0)")
     ck.add_argument("--json", action="store_true",
                     help="print the result as JSON on stdout instead of a text report")
+    _add_force_option(ck)
 
 
 _REALTIME_QUANTILE = 0.99  # --nominal-delay auto covers this quantile of the latency
@@ -328,11 +342,20 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
             f"Scenarios: {', '.join(scenarios)} (delayshield.systems). " + _SCENARIO_FORMS
             + "; realtime calls FUNCTION(), or FUNCTION(T=SECONDS) with --period."
         ),
-        epilog=("exit code 0 when the run stayed safe and every applied input was certified, "
-                "1 otherwise (also when the shield found no permissive input: the outputs "
-                "are written up to that instant), 2 on a usage error, 3 when the library "
-                "refused the configuration (including a scenario that cannot be built), 4 when "
-                "a scenario file does not exist or an output cannot be written"),
+        epilog=("exit code 0 when the run stayed safe, every applied input was certified, the "
+                "verdict is not degraded and the scenario's task (judged on runs of at least "
+                "the scenario's steps) was met; 1 when it was unsafe or uncertified (also "
+                "when the shield found no permissive input: the outputs are written up to "
+                "that instant); 2 on a usage error; 3 when the library refused the "
+                "configuration (including a scenario that cannot be built and sizes above "
+                "the limits without --force); 4 when a scenario file does not exist or an "
+                "output cannot be written; 5 when safe and certified but degraded (more than "
+                "half of the commits on the fallback, the nominal never delivered, dead "
+                "worker processes, a divergent state; the reasons are printed); 6 when safe, "
+                "certified and not degraded but the task was not met; 7 when the run was "
+                "aborted by an exception (the plant, the nominal, the workers; the outputs "
+                "are written up to it); 130 when interrupted (Ctrl-C; the outputs are "
+                "written up to it)"),
     )
     rt.add_argument("scenario", type=_scenario_spec, metavar="SCENARIO",
                     help=_scenario_help(scenarios))
@@ -400,6 +423,7 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
     rt.add_argument("--out", required=True, type=_out_dir, metavar="DIR",
                     help="directory for summary.json, telemetry.csv, telemetry.json and "
                          "timeline.png")
+    _add_force_option(rt)
 
 
 def _add_animation_options(p: argparse.ArgumentParser, name: str) -> None:
@@ -419,7 +443,8 @@ def _first_line(doc: str | None) -> str:
 def _add_force_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true",
                    help="run even above the documented size limits (steps, rollouts, grid "
-                        "points, delay; see delayshield.limits)")
+                        "points, delay, workers, samples, run duration; see "
+                        "delayshield.limits)")
 
 
 def _add_execution_options(p: argparse.ArgumentParser) -> None:
@@ -447,12 +472,44 @@ def _report(name: str, run: dict[str, object]) -> str:
     )
 
 
+def _aborted(exc: BaseException, out: str, header: str, as_json: bool) -> int:
+    """Write what a two-run command computed before ``exc`` stopped it; its exit code."""
+    from pathlib import Path
+
+    runs = getattr(exc, "runs", None) or {}
+    summary: dict[str, Any] = {mode: traj.summary() for mode, traj in runs.items()
+                               if traj is not None}
+    summary["aborted"] = {"mode": getattr(exc, "mode", None),
+                          "error": f"{type(exc).__name__}: {exc}".splitlines()[0]}
+    path = Path(out)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if as_json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(header)
+        for mode, run in summary.items():
+            if mode != "aborted":
+                print(_report(mode, run))
+        print(f"wrote {path / 'summary.json'} (the runs up to the exception)")
+    interrupted = isinstance(exc, KeyboardInterrupt)
+    print(f"delayshield: {'interrupted' if interrupted else 'error'}: the "
+          f"{summary['aborted']['mode']} run stopped: {summary['aborted']['error']}",
+          file=sys.stderr)
+    return EXIT_INTERRUPTED if interrupted else EXIT_ABORTED
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from .experiments.scenario_run import reproduce, write_reproduction
 
-    result = reproduce(steps=args.steps, tau=args.tau, T=args.T)
-    paths = write_reproduction(result, args.out, **_animation_kwargs(args))
     header = f"delayshield reproduce: tau={args.tau}, steps={args.steps}, T={args.T:g}"
+    try:
+        result = reproduce(steps=args.steps, tau=args.tau, T=args.T)
+    except BaseException as exc:
+        if getattr(exc, "runs", None) is None:
+            raise
+        return _aborted(exc, args.out, header, args.json)
+    paths = write_reproduction(result, args.out, **_animation_kwargs(args))
     return _emit(args.json, header, result.summary(), paths, result.compensated.is_safe)
 
 
@@ -478,10 +535,15 @@ def _emit(as_json: bool, header: str, summary: dict[str, Any], paths: dict[str, 
 def _cmd_run(args: argparse.Namespace) -> int:
     from .experiments.scenario_run import run_scenario, write_scenario_run
 
-    result = run_scenario(args.scenario, args.tau, steps=args.steps, solver=args.solver,
-                          margin=args.margin)
-    paths = write_scenario_run(result, args.out, **_animation_kwargs(args))
     header = f"delayshield run {args.scenario}: tau={args.tau}, solver={args.solver}"
+    try:
+        result = run_scenario(args.scenario, args.tau, steps=args.steps, solver=args.solver,
+                              margin=args.margin)
+    except BaseException as exc:
+        if getattr(exc, "runs", None) is None:
+            raise
+        return _aborted(exc, args.out, header, args.json)
+    paths = write_scenario_run(result, args.out, **_animation_kwargs(args))
     return _emit(args.json, header, result.summary(), paths, result.compensated.is_safe)
 
 
@@ -679,7 +741,7 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
     import pickle
     from pathlib import Path
 
-    from .errors import ShieldInfeasible
+    from .errors import DegradedRunWarning, ShieldInfeasible
     from .native import build_or_fall_back
     from .plotting import plot_timeline
     from .runtime import Runtime, RuntimeConfig, SimulatedPlant
@@ -772,12 +834,21 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
     runtime = Runtime(scenario.system, scenario.barriers, nominal, config,
                       shield=compiled if compiled is not None else shield,
                       backend="auto" if compiled is not None else "python")
-    infeasible = None
-    try:
-        tel = runtime.run(SimulatedPlant(scenario.plant_system, scenario.x0, seed=args.seed),
-                          steps)
-    except ShieldInfeasible as exc:  # the run up to that instant is kept and written
-        infeasible, tel = exc, exc.telemetry  # type: ignore[attr-defined]
+    # the scenario's task is defined for its own horizon: judged on runs at least that long
+    judged = scenario.task_met is not None and steps >= int(scenario.steps)
+    stopped: BaseException | None = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DegradedRunWarning)  # the verdict is printed below
+        try:
+            tel = runtime.run(SimulatedPlant(scenario.plant_system, scenario.x0,
+                                             seed=args.seed), steps,
+                              task=scenario.task_met if judged else None)
+        except BaseException as exc:  # the run up to that instant is kept and written
+            if getattr(exc, "telemetry", None) is None:
+                raise
+            stopped, tel = exc, exc.telemetry  # type: ignore[attr-defined]
+    infeasible = stopped if isinstance(stopped, ShieldInfeasible) else None
+    verdict = tel.verdict()
 
     summary = tel.summary()
     summary.update(
@@ -786,6 +857,7 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
         nominal_profile=profile.to_dict() if profile is not None else None,
         nominal_delay_basis=basis, clock=args.clock, plan=bool(args.plan),
         infeasible=str(infeasible).splitlines()[0] if infeasible is not None else None,
+        task_judged=judged if scenario.task_met is not None else None,
         compute_time=repr(args.compute_time) if args.compute_time is not None else None)
     paths = {"summary": out / "summary.json", "telemetry_csv": out / "telemetry.csv",
              "telemetry_json": out / "telemetry.json", "timeline": out / "timeline.png"}
@@ -798,6 +870,18 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
                         f"T = {period:g} s")
     ok = (bool(summary["safe"]) and summary["uncertified_steps"] == 0
           and infeasible is None)
+    if isinstance(stopped, KeyboardInterrupt):
+        code = EXIT_INTERRUPTED
+    elif not ok:
+        code = EXIT_UNSAFE
+    elif stopped is not None:
+        code = EXIT_ABORTED
+    elif verdict.degraded:
+        code = EXIT_DEGRADED
+    elif verdict.task_met is False:
+        code = EXIT_TASK_NOT_MET
+    else:
+        code = EXIT_OK
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -812,7 +896,9 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
         print(f"  nominal: {summary['nominal_computations']} computations, "
               f"deadline_misses={summary['deadline_misses']} ({miss_rate:.1f}%), "
               f"failures={summary['nominal_failures']}, latency p50/p99/max = "
-              f"{_ms(nl['p50'])}/{_ms(nl['p99'])}/{_ms(nl['max'])} ms")
+              f"{_ms(nl['p50'])}/{_ms(nl['p99'])}/{_ms(nl['max'])} ms"
+              + (f", warm-up {summary['warmup_time']:.3g} s" if summary["warmup_time"]
+                 else ""))
         print(f"  fast stage: latency p50/p99/max = {_ms(sl['p50'])}/{_ms(sl['p99'])}/"
               f"{_ms(sl['max'])} ms, overruns={summary['fast_overruns']}, "
               f"fallback_steps={summary['fallback_steps']}, "
@@ -820,10 +906,25 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
               f"held_releases={summary['held_releases']}, "
               f"max_lateness={_ms(summary['max_lateness'])} ms")
         print("wrote " + ", ".join(str(p) for p in paths.values()))
-        if infeasible is not None:
-            print(f"  stopped at step {tel.steps}: {str(infeasible).splitlines()[0]}")
+        if stopped is not None:
+            print(f"  stopped at step {tel.steps} ({tel.stop_reason}): "
+                  f"{tel.stop_message or type(stopped).__name__}")
+        task = ("-" if scenario.task_met is None else
+                "not judged (the run is shorter than the scenario's "
+                f"{int(scenario.steps)} steps)" if not judged else
+                "yes" if verdict.task_met else "NO")
+        print(f"  verdict: {verdict.label} (degraded: {'yes' if verdict.degraded else 'no'}, "
+              f"task met: {task})")
+        for reason in verdict.reasons:
+            print(f"  warning: {reason}")
+        for note in tel.notes:
+            print(f"  note: {note}")
         print("safe and certified: " + ("yes" if ok else "NO"))
-    return EXIT_OK if ok else EXIT_UNSAFE
+    if verdict.degraded or code != EXIT_OK:
+        print(f"delayshield realtime: warning: verdict {verdict.label}"
+              + (": " + "; ".join(verdict.reasons) if verdict.reasons else "")
+              + f" (exit code {code})", file=sys.stderr)
+    return code
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -860,6 +961,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         print(f"delayshield: error: {exc}", file=sys.stderr)
         return EXIT_IO
+    except KeyboardInterrupt:
+        print("delayshield: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except MemoryError:
+        print("delayshield: error: not enough memory for this request (MemoryError); lower "
+              "the sizes asked for (--steps, the sweep's grid, ...)", file=sys.stderr)
+        return EXIT_ERROR
+    except Exception as exc:  # user code (a scenario's nominal, a plant) or a bug: one line
+        where = traceback.extract_tb(exc.__traceback__)[-1]
+        print(f"delayshield: error: the command was aborted by {type(exc).__name__}: {exc} "
+              f"(raised at {where.filename}:{where.lineno})", file=sys.stderr)
+        return EXIT_ABORTED
 
 
 if __name__ == "__main__":  # pragma: no cover

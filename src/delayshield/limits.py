@@ -25,6 +25,8 @@ size               limit       what it bounds
                                ``delayshield check --samples``)
 ``barriers``       1,000       barriers of one shield (each adds a CasADi function and
                                its share of the generated C)
+``real_time``      86,400      seconds of wall-clock time of one runtime run on the real
+                               clock (``steps x period``: ``--period 1e10`` is refused)
 ``state_dim``      1,000       state dimension ``n_x`` (also ``n_x + tau n_u``)
 ``input_dim``      100         input dimension ``n_u``
 =================  ==========  =====================================================
@@ -41,12 +43,14 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import warnings
 from collections.abc import Iterator
 from typing import Final
 
 from .errors import SizeLimitError
 
-__all__ = ["COMPILE_WARN_BARRIERS", "LIMITS", "allow_large", "check_size", "large_allowed"]
+__all__ = ["COMPILE_SECONDS_PER_BARRIER", "COMPILE_WARN_BARRIERS", "LIMITS", "allow_large",
+           "check_size", "large_allowed", "warn_long_build"]
 
 LIMITS: Final[dict[str, int]] = {
     "steps": 1_000_000,
@@ -57,6 +61,7 @@ LIMITS: Final[dict[str, int]] = {
     "workers": 256,
     "samples": 10_000_000,
     "barriers": 1_000,
+    "real_time": 86_400,
     "state_dim": 1_000,
     "input_dim": 100,
 }
@@ -65,6 +70,33 @@ LIMITS: Final[dict[str, int]] = {
 COMPILE_WARN_BARRIERS: Final[int] = 50
 """From this many barriers on, compiling a shield warns first (with an estimate of the time),
 so a long build is never silent."""
+
+COMPILE_SECONDS_PER_BARRIER: Final[float] = 0.07
+"""Measured cost of one barrier in a first native build (code generation and the C compiler,
+2 cores under load: 100 unicycle disc barriers took 7.3 s); the estimate of the warning."""
+
+
+def warn_long_build(barriers: int, what: str, stacklevel: int = 3) -> None:
+    """Warn before a native build of ``barriers`` barriers that will take long (a word of
+    progress instead of minutes of silence); nothing below :data:`COMPILE_WARN_BARRIERS`.
+
+    Examples
+    --------
+    >>> import warnings
+    >>> from delayshield.limits import warn_long_build
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     warnings.simplefilter("always")
+    ...     warn_long_build(1000, "Shield.compile")
+    >>> str(caught[0].message)  # doctest: +ELLIPSIS
+    'Shield.compile: building native code for 1000 barriers: about 70 s the first time ...'
+    """
+    if barriers < COMPILE_WARN_BARRIERS:
+        return
+    seconds = barriers * COMPILE_SECONDS_PER_BARRIER
+    warnings.warn(
+        f"{what}: building native code for {barriers} barriers: about {seconds:.0f} s the "
+        f"first time (~{COMPILE_SECONDS_PER_BARRIER * 1e3:.0f} ms per barrier; later builds "
+        "of the same shield load from the cache)", RuntimeWarning, stacklevel=stacklevel)
 
 _ALLOW: contextvars.ContextVar[bool] = contextvars.ContextVar("delayshield_allow_large",
                                                               default=False)

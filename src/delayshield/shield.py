@@ -15,6 +15,7 @@ from ._tracing import as_vector
 from .barrier import HighOrderCBF
 from .delay import CERTIFICATION_TOL
 from .errors import InvalidInputError, ShieldInfeasible
+from .limits import COMPILE_SECONDS_PER_BARRIER, check_size, warn_long_build
 from .native import (
     GIL_SERIALISES,
     STATUS_BAD_NOMINAL,
@@ -28,6 +29,7 @@ from .solvers.base import Projection, ProjectionSolver
 from .solvers.finite import FiniteInputSolver, as_action_table
 from .solvers.nlp import MultiStartSolver, NLPSolver
 from .solvers.scalar import ScalarExactSolver
+from .validation import as_int
 
 __all__ = ["MAX_TOL", "SOLVER_NAMES", "CompiledFilter", "Shield", "ShieldResult"]
 
@@ -216,10 +218,9 @@ class Shield:
             raise InvalidInputError(
                 f"search_radius must be a finite number > 0, got {search_radius!r}"
             )
-        if isinstance(grid_points, bool) or not isinstance(grid_points, (int, np.integer)) or (
-            grid_points < 4
-        ):
-            raise InvalidInputError(f"grid_points must be an integer >= 4, got {grid_points!r}")
+        grid_points = as_int(grid_points, "grid_points", minimum=4, limit="grid_points")
+        check_size("barriers", len(items), what="the number of barriers",
+                   estimate=f"about {len(items) * COMPILE_SECONDS_PER_BARRIER:.0f} s to compile")
         self.barriers: tuple[HighOrderCBF, ...] = tuple(items)
         self.actions: NDArray[np.float64] | None = None
         """The finite action set as an ``(N, n_u)`` array, or None for continuous inputs."""
@@ -369,6 +370,7 @@ class Shield:
             For a finite action set.
         """
         if self._compiled is None:
+            warn_long_build(len(self.barriers), "Shield.compile")
             self._compiled = self.compiled_from(FilterCall(self.filter_spec(), compiler))
         return self._compiled
 

@@ -200,7 +200,10 @@ class ExogenousSignal:
     def predict(self, p: Any, steps: int = 1) -> FloatArray:
         """``g`` applied ``steps`` times to ``p``: the predicted signal ``steps`` ahead."""
         value = as_vector(p, self.n_p, "p")
-        for _ in range(as_nonnegative_int(steps, "steps")):
+        count = as_nonnegative_int(
+            steps, "steps", limit="steps",
+            estimate=lambda k: f"{k} evaluations of the predictor (~1 us each)")
+        for _ in range(count):
             value = np.asarray(self.predictor(value), dtype=float).reshape(-1)
         return value
 

@@ -16,7 +16,8 @@ from .system import DiscreteSystem
 
 __all__ = ["Trajectory", "clipped_to_bounds", "simulate"]
 
-StopReason = Literal["completed", "no_permissive_input", "diverged", "unsafe_initial_state"]
+StopReason = Literal["completed", "no_permissive_input", "diverged", "unsafe_initial_state",
+                     "controller_error", "plant_error", "interrupted"]
 UnsafeStart = Literal["raise", "stop"]
 _CLIP_TOL = 1e-9
 
@@ -73,9 +74,14 @@ class Trajectory:
         ``u(-delay), ..., u(-1)`` loaded into the plant's buffer.
     delay : int
         The plant's delay.
-    stop_reason : {"completed", "no_permissive_input", "diverged", "unsafe_initial_state"}
-        Why the run ended (``"unsafe_initial_state"``: ``x(0)`` was not in ``C_hat``, the run
-        never started; only with ``simulate(..., on_unsafe_start="stop")``).
+    stop_reason : str
+        Why the run ended: ``"completed"``, ``"no_permissive_input"``, ``"diverged"``,
+        ``"unsafe_initial_state"`` (``x(0)`` was not in ``C_hat``, the run never started;
+        only with ``simulate(..., on_unsafe_start="stop")``); or, in the trajectory attached
+        to the exception that stopped the run (``exc.trajectory``):
+        ``"controller_error"`` (``controller.step`` raised, e.g. the nominal),
+        ``"plant_error"`` (the plant's step, the disturbance or the signal raised) or
+        ``"interrupted"`` (``KeyboardInterrupt``).
     stop_step : int or None
         The step at which it stopped early (``None`` when completed).
     """
@@ -277,6 +283,12 @@ def simulate(
         ``x(0)`` is not in ``C_hat`` (with ``on_unsafe_start="raise"``).
     InvalidInputError
         Malformed arguments.
+    Exception
+        Whatever else stops the loop (the controller or its nominal raising, the plant's
+        step, ``disturbance`` or ``signal`` raising, ``KeyboardInterrupt``) is re-raised
+        unchanged with the run up to that step attached as its ``trajectory`` attribute
+        (``stop_reason`` ``"controller_error"``, ``"plant_error"`` or ``"interrupted"``):
+        nothing computed is lost.
     SizeLimitError
         ``steps`` above 1,000,000 or ``delay`` above 1000 (:data:`delayshield.limits.LIMITS`),
         refused before anything is allocated; :func:`delayshield.limits.allow_large`
@@ -364,47 +376,65 @@ def simulate(
     stop_reason: StopReason = "completed"
     stop_step: int | None = None
     k = 0
-    for t in range(steps):
+
+    def record() -> Trajectory:
+        bounds_of = ctrl_system if isinstance(ctrl_system, DiscreteSystem) else system
+        clipped = active[:k] & clipped_to_bounds(inputs[:k], nominal[:k], bounds_of)
+        return Trajectory(
+            states=states[: k + 1], inputs=inputs[:k], applied_inputs=applied[:k],
+            nominal_inputs=nominal[:k], predicted_states=predicted[:k],
+            shield_active=active[:k], clipped=clipped, projected=active[:k] & ~clipped,
+            certified=certified[:k], h=h[: k + 1], initial_inputs=initial, delay=delay,
+            stop_reason=stop_reason, stop_step=stop_step,
+        )
+
+    part: Literal["controller", "plant"] = "controller"
+    try:
+        for t in range(steps):
+            part = "controller"
+            try:
+                decision = controller.step(x)
+            except ShieldInfeasible as exc:
+                # a prediction that blew up is divergence, not a lack of permissive inputs
+                finite = exc.state is None or bool(np.all(np.isfinite(exc.state)))
+                stop_reason, stop_step = ("no_permissive_input" if finite else "diverged"), t
+                break
+            except NonFiniteError:
+                stop_reason, stop_step = "diverged", t
+                break
+            u = np.asarray(decision.u, dtype=float).reshape(n_u)
+            u_h = np.asarray(decision.u_nominal, dtype=float).reshape(n_u)
+            x_pred = np.asarray(decision.x_predicted, dtype=float).reshape(n_x)
+            part = "plant"
+            if delay:
+                buffer.append(u)
+                u_applied = buffer.popleft()
+            else:
+                u_applied = u
+            x_next = system.step(x, u_applied)
+            if disturbance is not None:
+                x_next = x_next + as_vector(disturbance(t, x), n_x, "disturbance(t, x)")
+            if true_signal is not None:
+                x_next[system.n_plant:] = true_signal(t + 1)
+            x = x_next
+            inputs[t], applied[t] = u, u_applied
+            nominal[t], predicted[t] = u_h, x_pred
+            active[t], certified[t] = bool(decision.modified), bool(decision.certified)
+            states[t + 1], h[t + 1] = x, h_of(x)
+            k = t + 1
+            if not np.all(np.isfinite(x)):
+                stop_reason, stop_step = "diverged", t + 1
+                break
+    except BaseException as exc:  # nothing computed is lost: attach the run, re-raise
+        stop_reason = ("interrupted" if isinstance(exc, KeyboardInterrupt)
+                       else "controller_error" if part == "controller" else "plant_error")
+        stop_step = k
         try:
-            decision = controller.step(x)
-        except ShieldInfeasible as exc:
-            # a prediction that blew up is divergence, not a lack of permissive inputs
-            finite = exc.state is None or bool(np.all(np.isfinite(exc.state)))
-            stop_reason, stop_step = ("no_permissive_input" if finite else "diverged"), t
-            break
-        except NonFiniteError:
-            stop_reason, stop_step = "diverged", t
-            break
-        u = np.asarray(decision.u, dtype=float).reshape(n_u)
-        if delay:
-            buffer.append(u)
-            u_applied = buffer.popleft()
-        else:
-            u_applied = u
-        x_next = system.step(x, u_applied)
-        if disturbance is not None:
-            x_next = x_next + as_vector(disturbance(t, x), n_x, "disturbance(t, x)")
-        if true_signal is not None:
-            x_next[system.n_plant:] = true_signal(t + 1)
-        x = x_next
-        inputs[t], applied[t] = u, u_applied
-        nominal[t] = np.asarray(decision.u_nominal, dtype=float).reshape(n_u)
-        predicted[t] = np.asarray(decision.x_predicted, dtype=float).reshape(n_x)
-        active[t], certified[t] = bool(decision.modified), bool(decision.certified)
-        states[t + 1], h[t + 1] = x, h_of(x)
-        k = t + 1
-        if not np.all(np.isfinite(x)):
-            stop_reason, stop_step = "diverged", t + 1
-            break
-    bounds_of = ctrl_system if isinstance(ctrl_system, DiscreteSystem) else system
-    clipped = active[:k] & clipped_to_bounds(inputs[:k], nominal[:k], bounds_of)
-    return Trajectory(
-        states=states[: k + 1], inputs=inputs[:k], applied_inputs=applied[:k],
-        nominal_inputs=nominal[:k], predicted_states=predicted[:k], shield_active=active[:k],
-        clipped=clipped, projected=active[:k] & ~clipped,
-        certified=certified[:k], h=h[: k + 1], initial_inputs=initial, delay=delay,
-        stop_reason=stop_reason, stop_step=stop_step,
-    )
+            exc.trajectory = record()  # type: ignore[attr-defined]
+        except AttributeError:  # pragma: no cover - an exception type without a __dict__
+            pass
+        raise
+    return record()
 
 
 def _signal_source(system: DiscreteSystem, signal: Any,

@@ -19,7 +19,7 @@ from typing import Any
 from .errors import InvalidInputError, InvalidTypeError
 from .limits import LIMITS, check_size, large_allowed
 
-__all__ = ["as_int", "as_number"]
+__all__ = ["as_int", "as_number", "as_seed"]
 
 
 def as_int(value: Any, name: str, *, minimum: int = 0, maximum: int | None = None,
@@ -161,3 +161,19 @@ def as_number(value: Any, name: str, *, minimum: float | None = None,
     if maximum is not None and v > maximum:
         raise InvalidInputError(f"{name} must be a number <= {maximum:g}{unit}, got {v!r}")
     return v
+
+
+def as_seed(value: Any, name: str = "seed") -> int | None:
+    """A random seed: None (fresh entropy) or a non-negative integer, else the package's error.
+
+    Examples
+    --------
+    >>> from delayshield.validation import as_seed
+    >>> as_seed(7), as_seed(None)
+    (7, None)
+    >>> as_seed("x")
+    Traceback (most recent call last):
+    ...
+    delayshield.errors.InvalidTypeError: seed must be an integer, got 'x' (str)
+    """
+    return None if value is None else as_int(value, name)

@@ -41,6 +41,7 @@ from .errors import InvalidInputError
 from .robust import as_box
 from .shield import Shield
 from .system import DiscreteSystem, require_same_model
+from .validation import as_seed
 
 __all__ = ["AGGRESSIVE_RATE_T", "BarrierCheck", "alpha_rates", "check_barrier"]
 
@@ -199,6 +200,9 @@ def check_barrier(
     InvalidInputError
         Malformed arguments, barriers on another system, or unbounded inputs without
         ``input_region``.
+    SizeLimitError
+        ``samples`` or ``grid_points`` above the limits of :data:`delayshield.limits.LIMITS`
+        (override: :func:`delayshield.limits.allow_large`).
 
     Examples
     --------
@@ -222,8 +226,13 @@ def check_barrier(
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (
             math.isfinite(margin) and margin >= 0):
         raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
-    samples = as_nonnegative_int(samples, "samples", allow_zero=False)
-    grid_points = as_nonnegative_int(grid_points, "grid_points", allow_zero=False)
+    samples = as_nonnegative_int(
+        samples, "samples", allow_zero=False, limit="samples",
+        estimate=lambda n: f"{8.0 * n * system.n_x / 1e9:.1f} GB of sampled states and "
+                           "psi_r evaluated on each times its input grid")
+    grid_points = as_nonnegative_int(
+        grid_points, "grid_points", allow_zero=False, limit="grid_points",
+        estimate=lambda n: f"{n} evaluations of psi_r per sampled state")
     if grid_points < 3:
         raise InvalidInputError(f"grid_points must be >= 3, got {grid_points}")
     input_samples = as_nonnegative_int(input_samples, "input_samples")
@@ -260,7 +269,7 @@ def check_barrier(
                     f"Linear.from_rate({min(rate, AGGRESSIVE_RATE_T / T):.4g}, {T:g}) gives "
                     f"a = {-math.expm1(-min(rate * T, AGGRESSIVE_RATE_T)):.4g}")
 
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(as_seed(seed))
     xs = rng.uniform(xlo, xhi, size=(samples, n_x))
     x, u = system.x_sym, system.u_sym
     zero_u = ca.DM.zeros(n_u)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import re
 import sys
 import threading
 import time
@@ -26,12 +27,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import InvalidInputError, SweepLockedError
+from ..errors import InvalidInputError, InvalidTypeError, SweepLockedError
 from ..limits import allow_large, large_allowed
+from ..validation import as_int
 from .config import Configuration
 from .rollouts import run_rollouts
 
-__all__ = ["LOCK_NAME", "Task", "execute", "output_lock", "progress_bar"]
+__all__ = ["LOCK_NAME", "Task", "check_scheduler", "execute", "output_lock", "progress_bar"]
 
 LOCK_NAME = ".delayshield.lock"
 """The lock file inside a sweep's or study's output folder."""
@@ -199,6 +201,44 @@ def execute(
                 fut.cancel()
 
 
+_ADDRESS = re.compile(r"^(?:[a-z][a-z0-9+.-]*://)?[A-Za-z0-9_.\-\[\]:]+:\d+$")
+
+
+def check_scheduler(scheduler: Any) -> int | None:
+    """Validate a ``scheduler=`` value before anything runs.
+
+    Returns ``N`` for ``"local:N"`` (a local cluster of ``N`` workers), None for the address
+    of a running Dask scheduler (``"tcp://10.0.0.5:8786"``, ``"10.0.0.5:8786"``) or None.
+
+    Raises
+    ------
+    InvalidTypeError
+        Not a string.
+    InvalidInputError
+        Neither ``local:N`` (``N`` a positive integer within the ``workers`` limit) nor an
+        address ``[PROTOCOL://]HOST:PORT``.
+    """
+    if scheduler is None:
+        return None
+    if not isinstance(scheduler, str):
+        raise InvalidTypeError(f"scheduler must be a string ('local:N' or a Dask scheduler "
+                               f"address), got {scheduler!r} ({type(scheduler).__name__})")
+    if scheduler.startswith("local:"):
+        text = scheduler.split(":", 1)[1]
+        try:
+            n = int(text)
+        except ValueError:
+            raise InvalidInputError(
+                f"scheduler 'local:N' needs an integer N >= 1, got {scheduler!r}") from None
+        return as_int(n, "scheduler 'local:N': N", minimum=1, limit="workers")
+    if not _ADDRESS.match(scheduler):
+        raise InvalidInputError(
+            "scheduler must be 'local:N' (a local cluster of N workers) or the address of a "
+            f"running Dask scheduler, [PROTOCOL://]HOST:PORT (e.g. tcp://10.0.0.5:8786); got "
+            f"{scheduler!r}")
+    return None
+
+
 def _execute_dask(
     tasks: Sequence[Task],
     x0s: NDArray[np.float64],
@@ -214,15 +254,8 @@ def _execute_dask(
             "scheduler= needs Dask distributed: pip install 'delayshield[dist]'"
         ) from None
     cluster = None
-    if scheduler.startswith("local:"):
-        try:
-            n = int(scheduler.split(":", 1)[1])
-            if n < 1:
-                raise ValueError(n)
-        except ValueError:
-            raise InvalidInputError(
-                f"scheduler 'local:N' needs an integer N >= 1, got {scheduler!r}"
-            ) from None
+    n = check_scheduler(scheduler)
+    if n is not None:
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                dashboard_address=None)
         client = Client(cluster)

@@ -53,15 +53,29 @@ def run_pair(scenario: Scenario, tau: int, steps: int, *, solver: str = "auto",
     ------
     SizeLimitError
         For ``steps`` or ``tau`` above the limits of :mod:`delayshield.limits`.
+    Exception
+        What stopped a run (see :func:`~delayshield.simulate.simulate`), with the runs so
+        far attached as ``runs`` (``{"compensated": Trajectory, ...}``, the stopped one up
+        to its last step) and the mode that stopped as ``mode``.
     """
     tau = as_nonnegative_int(tau, "tau")
     steps = as_nonnegative_int(steps, "steps")
     _check_sizes(steps, tau)
-    runs = []
+    runs: dict[str, Trajectory | None] = {}
     for mode in ("compensated", "uncompensated"):
         controller = build_controller(scenario, mode, tau, solver=solver, margin=margin)
-        runs.append(simulate(scenario.system, controller, scenario.x0, steps, tau))
-    return runs[0], runs[1]
+        try:
+            runs[mode] = simulate(scenario.system, controller, scenario.x0, steps, tau)
+        except BaseException as exc:  # the runs so far go with it (the CLI writes them)
+            runs[mode] = getattr(exc, "trajectory", None)
+            try:
+                exc.runs, exc.mode = runs, mode  # type: ignore[attr-defined]
+            except AttributeError:  # pragma: no cover - an exception without a __dict__
+                pass
+            raise
+    comp, unc = runs["compensated"], runs["uncompensated"]
+    assert comp is not None and unc is not None
+    return comp, unc
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -35,8 +35,9 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InvalidInputError, SweepConfigError
+from ..validation import as_int
 from .config import Configuration, SweepConfig
-from .executors import Task, execute, output_lock, progress_bar
+from .executors import Task, check_scheduler, execute, output_lock, progress_bar
 from .rollouts import MODES, build_controller, run_rollouts
 from .tables import (
     ROW_FIELDS,
@@ -126,9 +127,10 @@ def run_sweep(
     """
     for name, value, minimum in (("chunk_size", chunk_size, 1), ("max_rollouts", max_rollouts, 0),
                                  ("workers", workers, 0)):
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int)
-                                  or value < minimum):
-            raise InvalidInputError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        if value is not None:
+            as_int(value, name, minimum=minimum,
+                   limit="workers" if name == "workers" else None)
+    check_scheduler(scheduler)  # before the lock and any work
     configs = config.configurations()
     x0s = config.initial_states()
     out = Path(out_dir)

@@ -30,6 +30,9 @@ class Clock(Protocol):
         ...
 
 
+_MAX_SLEEP = 3600.0  # seconds per time.sleep call
+
+
 class RealClock:
     """``time.monotonic`` (``CLOCK_MONOTONIC``: the same clock in every process).
 
@@ -57,8 +60,8 @@ class RealClock:
             remaining = t - time.monotonic()
             if remaining <= 0.0:
                 return
-            if remaining > self.spin:
-                time.sleep(remaining - self.spin)
+            if remaining > self.spin:  # in chunks: time.sleep refuses years (OverflowError)
+                time.sleep(min(remaining - self.spin, _MAX_SLEEP))
 
 
 class VirtualClock:

@@ -58,7 +58,7 @@ from ..errors import (
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem, require_same_model
-from ..validation import as_int, as_number
+from ..validation import as_int, as_number, as_seed
 from .actuator import ActuatorBuffer
 from .clock import Clock, RealClock, VirtualClock
 from .plant import Plant
@@ -198,8 +198,7 @@ class RuntimeConfig:
                estimate=lambda n: f"{n} shield calls after every commit")
         as_int(self.workers, "workers", minimum=1, limit="workers",
                estimate=lambda n: f"{n} worker threads or processes")
-        if self.seed is not None:
-            as_int(self.seed, "seed")
+        as_seed(self.seed)
         for name in ("nominal_compute_time", "fast_compute_time"):
             if getattr(self, name) is not None:
                 as_compute_time(getattr(self, name), name)
@@ -438,6 +437,9 @@ class Runtime:
         """
         steps = as_int(steps, "steps", minimum=1, limit="steps", estimate=_run_cost)
         cfg = self.config
+        if not self.clock.virtual:  # a real-clock run lasts steps x period of wall time
+            as_int(math.ceil(steps * cfg.period), "steps x period (seconds of real time)",
+                   limit="real_time", estimate=lambda s: f"{s / 86400:.3g} days of wall time")
         system, clock = self.system, self.clock
         n_x, n_u = system.n_x, system.n_u
         T, tau_s, tau_h, L = float(cfg.period), cfg.tau_s, cfg.tau_h, cfg.backup_chain

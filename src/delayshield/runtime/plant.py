@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from .._tracing import as_vector
 from ..errors import InvalidInputError
 from ..system import DiscreteSystem
+from ..validation import as_seed
 
 __all__ = ["GymPlant", "Plant", "SimulatedPlant"]
 
@@ -77,7 +78,7 @@ class SimulatedPlant:
         if signal is not None:
             self._x[system.n_plant:] = as_vector(signal(0), system.n_p, "signal(0)")
         self.disturbance = disturbance
-        self.rng = np.random.default_rng(seed)
+        self.rng = np.random.default_rng(as_seed(seed))
         self.k = 0
         self.done = False
 

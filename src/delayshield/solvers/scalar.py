@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 from .._fast import FastFunction
 from ..errors import InvalidInputError
 from ..native.spec import ScalarSearchSpec
+from ..validation import as_int
 from .base import Projection
 
 __all__ = ["ScalarExactSolver", "brent_root", "golden_max", "scalar_grid"]
@@ -186,10 +187,7 @@ class ScalarExactSolver:
             raise InvalidInputError("ScalarExactSolver needs a system with exactly one input")
         if not (math.isfinite(search_radius) and search_radius > 0):
             raise InvalidInputError(f"search_radius must be positive, got {search_radius!r}")
-        if isinstance(grid_points, bool) or not isinstance(grid_points, (int, np.integer)) or (
-            grid_points < 4
-        ):
-            raise InvalidInputError(f"grid_points must be an integer >= 4, got {grid_points!r}")
+        as_int(grid_points, "grid_points", minimum=4, limit="grid_points")
         if math.isnan(lower) or math.isnan(upper) or lower > upper or lower == math.inf or (
             upper == -math.inf
         ):

@@ -25,6 +25,7 @@ from ..barrier import HighOrderCBF
 from ..classk import ClassKFunction
 from ..signals import ExogenousSignal
 from ..system import DiscreteSystem
+from ..validation import as_int
 from ._scenario import Scenario, alpha_gain, settle_time
 from .unicycle import nominal
 
@@ -54,11 +55,16 @@ X0 = np.array([-5.5, 0.3, 0.0])
 """Initial unicycle state ``(x, y, theta)``."""
 
 
+def _count(n_obstacles: Any) -> int:
+    """``n_obstacles`` validated: a positive integer (one obstacle at least)."""
+    return as_int(n_obstacles, "n_obstacles", minimum=1, limit="state_dim")
+
+
 def initial_signal(n_obstacles: int = N_OBSTACLES) -> NDArray[np.float64]:
     """``p(0)``: obstacle ``i`` at ``x = -3 + 2.5 i``, crossing the x-axis when the
     unobstructed unicycle would pass it, from alternating sides at 0.3-0.45 m/s."""
     rows = []
-    for i in range(int(n_obstacles)):
+    for i in range(_count(n_obstacles)):
         cx = -3.0 + 2.5 * i
         speed = 0.3 + 0.05 * (i % 4)
         side = -1.0 if i % 2 == 0 else 1.0
@@ -71,7 +77,7 @@ def initial_signal(n_obstacles: int = N_OBSTACLES) -> NDArray[np.float64]:
 def make_signal(n_obstacles: int = N_OBSTACLES, T: float = T) -> ExogenousSignal:
     """``n_obstacles`` stacked constant-velocity signals ``[c_i, v_i]``."""
     return ExogenousSignal.stack(*[ExogenousSignal.constant_velocity(2, T, name=f"obstacle{i}")
-                                   for i in range(int(n_obstacles))], name="obstacles")
+                                   for i in range(_count(n_obstacles))], name="obstacles")
 
 
 def make_system(n_obstacles: int = N_OBSTACLES, T: float = T, V: float = 1.0,
@@ -85,7 +91,7 @@ def make_system(n_obstacles: int = N_OBSTACLES, T: float = T, V: float = 1.0,
     bounds = None if max_turn_rate is None else (-max_turn_rate, max_turn_rate)
     return DiscreteSystem.with_signal(
         f, 3, 1, make_signal(n_obstacles, T), input_bounds=bounds,
-        name=f"unicycle(T={T:g}, V={V:g}) + {int(n_obstacles)} moving obstacles")
+        name=f"unicycle(T={T:g}, V={V:g}) + {_count(n_obstacles)} moving obstacles")
 
 
 def make_barriers(system: DiscreteSystem, alphas: Sequence[float | ClassKFunction] = ALPHAS,
@@ -115,10 +121,10 @@ def make_scenario(
     """
     system = make_system(n_obstacles, T=T)
     plant = None if mismatch == 1.0 else make_system(n_obstacles, T=T, V=mismatch)
-    x_goal = -3.0 + 2.5 * (int(n_obstacles) - 1) + 1.0
+    x_goal = -3.0 + 2.5 * (_count(n_obstacles) - 1) + 1.0
     steps = max(400, int(np.ceil((x_goal + 3.0 - X0[0]) / T)))
     n_x = system.n_plant
-    moving = tuple((n_x + 4 * i, n_x + 4 * i + 1, RADIUS) for i in range(int(n_obstacles)))
+    moving = tuple((n_x + 4 * i, n_x + 4 * i + 1, RADIUS) for i in range(_count(n_obstacles)))
     return Scenario(
         name="moving_obstacles", system=system, barriers=make_barriers(system, alphas),
         nominal=nominal, x0=system.join_signal(X0, initial_signal(n_obstacles)),
