@@ -799,3 +799,31 @@ def test_runtime_refuses_a_barrier_of_another_model():
     tel = Runtime(fast, rebuilt, unicycle.nominal, cfg, backend="python").run(
         SimulatedPlant(fast, unicycle.X0), 20)
     assert tel.applied_certified.all()
+
+
+def test_raw_errors_of_issue_18_are_the_packages_own(unicycle_system):
+    """``Fixed('abc')``, ``Fixed(None)``, ``parse_compute_time(None)``, ``seed='x'`` raised
+    raw ValueError/TypeError/AttributeError; ``period=True`` was taken as 1 s."""
+    from delayshield.errors import InvalidTypeError
+
+    cases = [
+        (lambda: Fixed("abc"), "Fixed.seconds must be a number, got 'abc'"),
+        (lambda: Fixed(None), "Fixed.seconds must be a number, got None"),
+        (lambda: parse_compute_time(None), "must be given as text"),
+        (lambda: RuntimeConfig(period=0.05, seed="x"), "seed must be an integer, got 'x'"),
+        (lambda: SimulatedPlant(unicycle_system, unicycle.X0, seed="x"), "seed must be an"),
+        (lambda: RuntimeConfig(period=True), "period must be a number, got True"),
+        (lambda: RuntimeConfig(period=0.05, workers="2"), "workers must be an integer"),
+        (lambda: RuntimeConfig(period=0.05, executor="simulated",
+                               nominal_compute_time=0.04), "sample(rng) method"),
+    ]
+    for make, message in cases:
+        with pytest.raises(InvalidTypeError) as info:
+            make()
+        assert message in str(info.value)
+    with pytest.raises(InvalidInputError, match="warmup_timeout must be a number >= 0"):
+        RuntimeConfig(period=0.05, warmup_timeout=-1.0)
+    # a log-normal whose exponent overflows a float: a computation that never ends
+    rng = np.random.default_rng(3)
+    samples = [LogNormal(0.01, 1000.0).sample(rng) for _ in range(200)]
+    assert math.inf in samples and all(s >= 0 for s in samples)

@@ -451,3 +451,13 @@ def test_a_robust_margin_for_the_signal_error_is_safe_but_worse_than_a_worst_cas
     assert results[3][0] == pytest.approx(1.983, abs=1e-2) and results[3][1] > 9.0
     assert results[8][1] is None  # Step 2 finds no input with psi_1 >= delta
 
+
+
+def test_moving_obstacles_needs_at_least_one():
+    """Issue 18: ``n_obstacles=0`` failed with a message about ``stack``."""
+    from delayshield.errors import InvalidInputError, InvalidTypeError
+
+    with pytest.raises(InvalidInputError, match="n_obstacles must be a positive integer"):
+        moving_obstacles.make_scenario(n_obstacles=0)
+    with pytest.raises(InvalidTypeError, match=r"n_obstacles must be an integer, got 2\.5"):
+        moving_obstacles.make_system(n_obstacles=2.5)

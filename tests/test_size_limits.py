@@ -203,3 +203,72 @@ def test_simulate_above_the_steps_limit_inside_allow_large(unicycle_system, monk
     expected = np.asarray(unicycle.X0) + np.array([25 * 0.05, 0.0, 0.0])
     assert traj.states[-1] == pytest.approx(expected)
     assert ds.simulate(unicycle_system, _Recorder(1), unicycle.X0, steps=10, delay=1).steps == 10
+
+
+# ------------------------------------------------- issue 18: sizes that hung or raised raw
+
+def test_runtime_sizes_are_refused_before_anything_runs(unicycle_system, unicycle_barrier):
+    """Issue 18: ``nominal_delay=10**6``, ``backup_chain=10**6`` and ``steps=10**8`` hung."""
+    from delayshield.runtime import Fixed, Runtime, RuntimeConfig, SimulatedPlant
+
+    base = {"period": 0.05, "executor": "simulated", "nominal_compute_time": Fixed(0.01)}
+    for key, name in (("nominal_delay", "delay"), ("shield_delay", "delay"),
+                      ("backup_chain", "backup_chain"), ("workers", "workers")):
+        with pytest.raises(SizeLimitError, match=rf"^{key} = 1000000 exceeds the limit of "
+                                                 rf"\d+ \({name}\)"):
+            RuntimeConfig(**base, **{key: 10**6})
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, RuntimeConfig(**base),
+                 backend="python")
+    plant = SimulatedPlant(unicycle_system, unicycle.X0)
+    with pytest.raises(SizeLimitError, match=r"steps = 100000000 .*GB of telemetry"):
+        rt.run(plant, 10**8)
+    with limits.allow_large(), pytest.raises(SizeLimitError, match="more memory than"):
+        rt.run(plant, 10**14)  # no raw MemoryError
+    real = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal,
+                   RuntimeConfig(period=1e10, executor="thread"), backend="python")
+    with pytest.raises(SizeLimitError, match=r"\(real_time\).*days of wall time"):
+        real.run(plant, 3)
+
+
+def test_simulate_far_above_the_limit_is_not_a_raw_memory_error(unicycle_system):
+    with limits.allow_large(), pytest.raises(SizeLimitError, match="more memory than"):
+        ds.simulate(unicycle_system, _Recorder(1), unicycle.X0, steps=10**14, delay=1)
+
+
+def test_signal_predict_grid_points_and_samples_are_bounded(unicycle_system,
+                                                            unicycle_barrier):
+    """Issue 18: ``ExogenousSignal.predict(steps=10**9)``, ``grid_points=10**6`` and
+    ``check --samples 10**9`` hung."""
+    from delayshield.validity import check_barrier
+
+    signal = ds.ExogenousSignal.constant_velocity(1, dt=0.1)
+    with pytest.raises(SizeLimitError, match=r"steps = 1000000000 .*\(steps\)"):
+        signal.predict([0.0, 1.0], steps=10**9)
+    assert signal.predict([0.0, 1.0], steps=3).tolist() == pytest.approx([0.3, 1.0])
+    with pytest.raises(SizeLimitError, match=r"grid_points = 1000000 .*\(grid_points\)"):
+        ds.Shield(unicycle_barrier, solver="scalar", grid_points=10**6)
+    region = ([-3.0, -1.0, -1.0], [3.0, 1.0, 1.0])
+    for kw, name in (({"samples": 10**9}, "samples"), ({"grid_points": 10**6}, "grid_points")):
+        with pytest.raises(SizeLimitError, match=rf"\({name}\)"):
+            check_barrier(unicycle_system, unicycle_barrier, region,
+                          input_region=(-10.0, 10.0), **kw)
+
+
+def test_many_barriers_warn_before_compiling_and_are_bounded(unicycle_system, monkeypatch):
+    """Issue 18: 1000 barriers compiled for minutes without a word."""
+    import delayshield.shield
+
+    def no_build(*args, **kwargs):  # the warning is what is checked, not the build
+        raise ds.CompilerNotFoundError("not built in this test")
+
+    monkeypatch.setattr(delayshield.shield, "FilterCall", no_build)
+    barrier = unicycle.make_barrier(unicycle_system)
+    with pytest.warns(RuntimeWarning, match="building native code for 1000 barriers: about "
+                                            "70 s"):
+        limits.warn_long_build(1000, "Shield.compile")
+    with pytest.raises(SizeLimitError, match=r"1001 exceeds the limit of 1000 \(barriers\)"):
+        ds.Shield([barrier] * 1001)
+    shield = ds.Shield([barrier] * limits.COMPILE_WARN_BARRIERS)
+    with pytest.warns(RuntimeWarning, match=f"{limits.COMPILE_WARN_BARRIERS} barriers"):
+        with pytest.raises(ds.CompilerNotFoundError):
+            shield.compile()

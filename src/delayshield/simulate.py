@@ -11,7 +11,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._tracing import as_nonnegative_int, as_vector, format_bytes
-from .errors import InvalidInputError, NonFiniteError, ShieldInfeasible, UnsafeInitialStateError
+from .errors import (
+    InvalidInputError,
+    NonFiniteError,
+    ShieldInfeasible,
+    SizeLimitError,
+    UnsafeInitialStateError,
+)
 from .system import DiscreteSystem
 
 __all__ = ["Trajectory", "clipped_to_bounds", "simulate"]
@@ -364,14 +370,19 @@ def simulate(
     initial = initial[initial.shape[0] - delay :] if delay else initial[:0]
     buffer: deque[NDArray[np.float64]] = deque(initial.copy())
 
-    states = np.empty((steps + 1, n_x))
-    inputs = np.empty((steps, n_u))
-    applied = np.empty((steps, n_u))
-    nominal = np.empty((steps, n_u))
-    predicted = np.empty((steps, n_x))
-    active = np.zeros(steps, dtype=bool)
-    certified = np.zeros(steps, dtype=bool)
-    h = np.empty(steps + 1)
+    try:
+        states = np.empty((steps + 1, n_x))
+        inputs = np.empty((steps, n_u))
+        applied = np.empty((steps, n_u))
+        nominal = np.empty((steps, n_u))
+        predicted = np.empty((steps, n_x))
+        active = np.zeros(steps, dtype=bool)
+        certified = np.zeros(steps, dtype=bool)
+        h = np.empty(steps + 1)
+    except MemoryError:  # above the limit inside allow_large(): say so, not a raw error
+        raise SizeLimitError(
+            f"steps = {steps} needs {_trajectory_cost(steps, n_x, n_u)}: more memory than "
+            "this machine can allocate; run fewer steps (or in segments)") from None
     states[0], h[0] = x, h_of(x)
     stop_reason: StopReason = "completed"
     stop_step: int | None = None

@@ -54,6 +54,7 @@ from ..errors import (
     NominalStageError,
     NominalTimeoutError,
     ShieldInfeasible,
+    SizeLimitError,
 )
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
@@ -105,6 +106,18 @@ def stop_reason_of(exc: BaseException) -> str:
     if isinstance(exc, NominalStageError):
         return "worker_error"
     return _STOP_REASONS.get(getattr(exc, _SOURCE, None) or "", "error")
+
+
+def _check_memory(steps: int, n_x: int, n_u: int) -> None:
+    """The telemetry of ``steps`` steps can be allocated (above the limit, inside
+    ``allow_large()``): the package's error instead of a raw ``MemoryError`` mid-set-up."""
+    n_bytes = steps * (8 * (3 * n_x + 3 * n_u + 9) + 2 * 8 + 3)
+    try:
+        np.empty(n_bytes, dtype=np.uint8)
+    except MemoryError:
+        raise SizeLimitError(
+            f"steps = {steps} needs about {n_bytes / 1e9:.3g} GB of telemetry: more memory "
+            "than this machine can allocate; run fewer steps (or in segments)") from None
 
 
 def _run_cost(steps: int) -> str:
@@ -436,6 +449,7 @@ class Runtime:
             run up to that instant attached as its ``telemetry`` attribute.
         """
         steps = as_int(steps, "steps", minimum=1, limit="steps", estimate=_run_cost)
+        _check_memory(steps, self.system.n_x, self.system.n_u)
         cfg = self.config
         if not self.clock.virtual:  # a real-clock run lasts steps x period of wall time
             as_int(math.ceil(steps * cfg.period), "steps x period (seconds of real time)",
