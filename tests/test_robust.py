@@ -168,10 +168,15 @@ def test_several_barriers_take_the_largest_margin():
 
 
 def test_barrier_of_another_system_is_refused():
+    """Models are compared by their traced functions (issue 18): another sampling period is
+    refused, the same model rebuilt is accepted."""
     system = cruise.make_system()
-    other = cruise.make_system()
+    other = cruise.make_system(T=0.2)
     with pytest.raises(ds.InvalidInputError, match="given system"):
         robust_margin(system, cruise.make_barrier(other), 0.01, 1, CRUISE_REGION)
+    rebuilt = robust_margin(system, cruise.make_barrier(cruise.make_system()), 0.01, 1,
+                            CRUISE_REGION)
+    assert rebuilt.delta >= 0 and rebuilt.attainable_psi > rebuilt.delta
 
 
 def _cruise_run(delta: float, tau: int, disturbance):
@@ -339,3 +344,18 @@ def test_scaled_margin_is_smaller_when_errors_differ_by_orders_of_magnitude():
 def test_malformed_scales_are_refused(linear_system, scale):
     with pytest.raises(ds.InvalidInputError, match="scale"):
         prediction_error_bound(linear_system, 0.01, 2, (-1.0, 1.0), scale=scale)
+
+
+def test_robust_margin_above_the_attainable_psi_warns_at_once():
+    """Issue 18 (the Pendulum-v1 case): the margin is judged where it is computed."""
+    from delayshield.errors import UnattainableMarginWarning
+    from delayshield.systems import pendulum
+
+    system = pendulum.make_system()
+    barrier = pendulum.make_barrier(system)
+    box = ([-0.4, -4.0], [0.4, 4.0])
+    with pytest.warns(UnattainableMarginWarning, match="robust_margin: the margin delta"):
+        big = robust_margin(system, barrier, 0.1, 2, box)
+    assert big.delta > big.attainable_psi > 0
+    small = robust_margin(system, barrier, 1e-3, 2, box)
+    assert small.delta < small.attainable_psi == big.attainable_psi

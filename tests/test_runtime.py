@@ -827,3 +827,24 @@ def test_raw_errors_of_issue_18_are_the_packages_own(unicycle_system):
     rng = np.random.default_rng(3)
     samples = [LogNormal(0.01, 1000.0).sample(rng) for _ in range(200)]
     assert math.inf in samples and all(s >= 0 for s in samples)
+
+
+def test_runtime_with_an_unattainable_margin_says_so():
+    """Issue 18: a margin above every attainable psi_r ran uncertified under best_effort
+    with no warning. The run now warns at Step 2 and its verdict names the margin."""
+    from delayshield.errors import UnattainableMarginWarning
+    from delayshield.systems import pendulum
+    from delayshield.validity import largest_attainable_psi
+
+    system = pendulum.make_system()
+    barrier = pendulum.make_barrier(system)
+    best = largest_attainable_psi(system, barrier, ([-0.4, -4.0], [0.4, 4.0]))
+    shield = Shield(barrier, margin=2 * best, on_infeasible="best_effort")
+    rt = Runtime(system, barrier, pendulum.nominal, _quick(), shield=shield,
+                 backend="python")
+    with pytest.warns(UnattainableMarginWarning, match="Step 2: no input reached the margin"):
+        tel = rt.run(SimulatedPlant(system, pendulum.X0), 40)
+    s = tel.summary()
+    assert s["uncertified_commits"] == 40 and s["max_psi"] < s["margin"] == 2 * best
+    assert any("the margin may exceed what is attainable" in r for r in s["degraded_reasons"])
+    assert s["notes"] and s["verdict"] == "unsafe"  # uncertified releases

@@ -164,3 +164,26 @@ def test_from_rate_is_a_valid_gain_and_rate_inverts_it(rate, T):
         assert alpha.rate(T) == pytest.approx(rate, rel=1e-6)
     # the discrete condition is the exact sample of h(t) = exp(-rate t) h(0)
     assert 1.0 - alpha.a == pytest.approx(math.exp(-rate * T), rel=1e-12, abs=1e-15)
+
+
+def test_a_margin_above_the_attainable_psi_is_warned_about():
+    """Issue 18: on Pendulum-v1 a robust margin of 0.0059 exceeded the largest attainable
+    psi (0.003): every state had an empty permissive set and 1000 of 1000 steps ran
+    uncertified, without a word. Here on the shipped pendulum: its largest attainable psi_r
+    on C_hat of the box, a margin twice as large warned about, one below it not."""
+    import warnings
+
+    from delayshield.errors import UnattainableMarginWarning
+    from delayshield.validity import check_margin, largest_attainable_psi
+
+    system = pendulum.make_system()
+    barrier = pendulum.make_barrier(system)
+    box = ([-0.4, -4.0], [0.4, 4.0])
+    best = largest_attainable_psi(system, barrier, box)
+    exact = check_barrier(system, barrier, box, samples=256).max_psi.max()
+    assert best == pytest.approx(exact, rel=1e-3)  # the grid is close to the refined maximum
+    with pytest.warns(UnattainableMarginWarning, match="no sampled state has a permissive"):
+        assert check_margin(system, barrier, 2 * best, box) == best
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnattainableMarginWarning)
+        check_margin(system, barrier, 0.5 * best, box)

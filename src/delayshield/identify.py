@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from ._tracing import as_nonnegative_int, to_sx, trace
 from .barrier import HighOrderCBF
-from .errors import InvalidInputError, TracingError
+from .errors import InvalidInputError, TracingError, UnattainableMarginWarning
 from .robust import (
     ModelErrorEstimate,
     ModelErrorWarning,
@@ -224,14 +224,23 @@ class IdentifiedModel:
         # the components (a component with no error next to one it is driven by makes a
         # pure w_components scale blow up), so try a few and keep the smallest margin.
         comps = np.asarray(self.w_components, dtype=float)
-        best = robust_margin(self.system, barrier, self.w, tau, region, **kwargs)
-        top = float(comps.max())
-        if top > 0:
-            for floor in (1e-1, 1e-2, 1e-3):
-                candidate = robust_margin(self.system, barrier, comps, tau, region,
-                                          scale=np.maximum(comps, floor * top), **kwargs)
-                if candidate.delta < best.delta:
-                    best = candidate
+        with warnings.catch_warnings():  # judged once, on the margin kept
+            warnings.simplefilter("ignore", UnattainableMarginWarning)
+            best = robust_margin(self.system, barrier, self.w, tau, region, **kwargs)
+            top = float(comps.max())
+            if top > 0:
+                for floor in (1e-1, 1e-2, 1e-3):
+                    candidate = robust_margin(self.system, barrier, comps, tau, region,
+                                              scale=np.maximum(comps, floor * top), **kwargs)
+                    if candidate.delta < best.delta:
+                        best = candidate
+        if best.delta > best.attainable_psi:
+            warnings.warn(
+                f"IdentifiedModel.robust_margin: the margin delta = {best.delta:.4g} exceeds "
+                f"the largest psi_r attainable on sampled states of C_hat in the region "
+                f"({best.attainable_psi:.4g}): a shield with it certifies nothing there; "
+                "collect more (or more accurate) data, or shrink the delay or the region",
+                UnattainableMarginWarning, stacklevel=2)
         return best
 
     def __repr__(self) -> str:

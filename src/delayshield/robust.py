@@ -417,6 +417,8 @@ class RobustMargin:
     details : tuple of BarrierMargin
         One entry per barrier.
     prediction : PredictionErrorBound
+    attainable_psi : float
+        See below.
     """
 
     delta: float
@@ -427,6 +429,10 @@ class RobustMargin:
     step_term: float
     details: tuple[BarrierMargin, ...]
     prediction: PredictionErrorBound
+    attainable_psi: float = math.nan
+    """The largest ``psi_r`` found on sampled states of ``C_hat`` in the region
+    (:func:`~delayshield.validity.largest_attainable_psi`): a ``delta`` above it certifies
+    nothing there (:func:`robust_margin` warns, ``UnattainableMarginWarning``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -691,11 +697,17 @@ def robust_margin(
             name=b.name, relative_degree=r, lipschitz_psi=lip_psi, lipschitz_lower=lip_lower,
             prediction_term=pred_term, step_term=step_term, delta=pred_term + step_term))
     worst = max(details, key=lambda d: d.delta)
+    from .validity import check_margin  # validity builds on this module
+
+    # a margin above every attainable psi_r certifies nothing: say so now, not in the run
+    attainable = check_margin(system, items, worst.delta, region, seed=seed,
+                              input_region=input_region, stacklevel=3,
+                              what="robust_margin: the margin delta =")
     return RobustMargin(
         delta=worst.delta, e_tau=prediction.e_tau, lipschitz_f=prediction.lipschitz_f,
         lipschitz_psi=max(d.lipschitz_psi for d in details),
         prediction_term=worst.prediction_term, step_term=worst.step_term,
-        details=tuple(details), prediction=prediction,
+        details=tuple(details), prediction=prediction, attainable_psi=attainable,
     )
 
 

@@ -25,6 +25,7 @@ It also reports the continuous-time rates equivalent to the linear alphas
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -37,13 +38,14 @@ from scipy.optimize import minimize_scalar
 from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import Linear, Tanh
-from .errors import InvalidInputError
+from .errors import InvalidInputError, UnattainableMarginWarning
 from .robust import as_box
 from .shield import Shield
 from .system import DiscreteSystem, require_same_model
 from .validation import as_seed
 
-__all__ = ["AGGRESSIVE_RATE_T", "BarrierCheck", "alpha_rates", "check_barrier"]
+__all__ = ["AGGRESSIVE_RATE_T", "BarrierCheck", "alpha_rates", "check_barrier",
+           "check_margin", "largest_attainable_psi"]
 
 FloatArray = NDArray[np.float64]
 
@@ -349,3 +351,133 @@ def check_barrier(
 def _scalar(fn: ca.Function, x: FloatArray, u: float) -> float:
     value = float(fn(x, u))
     return -math.inf if math.isnan(value) else value
+
+
+def largest_attainable_psi(
+    system: DiscreteSystem,
+    barrier: HighOrderCBF | Sequence[HighOrderCBF],
+    region: Any,
+    *,
+    samples: int = 256,
+    seed: int = 0,
+    input_region: Any = None,
+    input_samples: int = 201,
+) -> float:
+    """The largest ``min_i psi_r^i(x, u)`` found on sampled states of ``C_hat`` in ``region``.
+
+    A margin above it (``Shield(margin=...)``, a robust margin) leaves every sampled state
+    without a permissive input: nothing can be certified there. States are drawn uniformly
+    from ``region`` and kept when in ``C_hat`` (eq. 5); inputs are a grid of
+    ``input_samples`` points over the input interval (one input) or the box's corners, its
+    centre and ``input_samples`` uniform samples (several). The value is a lower bound of
+    the true maximum (a sampled search), cheap enough to run wherever a margin is set.
+
+    Parameters
+    ----------
+    system, barrier, region, samples, seed, input_region
+        As for :func:`check_barrier`.
+    input_samples : int
+        Inputs tried per state.
+
+    Returns
+    -------
+    float
+        ``-inf`` when no sample lies in ``C_hat``.
+
+    Examples
+    --------
+    >>> from delayshield.systems import pendulum
+    >>> from delayshield.validity import largest_attainable_psi
+    >>> system = pendulum.make_system()
+    >>> best = largest_attainable_psi(system, pendulum.make_barrier(system),
+    ...                               ([-0.4, -4.0], [0.4, 4.0]))
+    >>> 0.02 < best < 0.03
+    True
+    """
+    if not isinstance(system, DiscreteSystem):
+        raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
+    items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
+    if not items or not all(isinstance(b, HighOrderCBF) for b in items):
+        raise InvalidInputError(
+            f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
+    for b in items:
+        require_same_model(system, b.system, f"barrier {b.name!r}")
+    samples = as_nonnegative_int(samples, "samples", allow_zero=False, limit="samples")
+    input_samples = as_nonnegative_int(input_samples, "input_samples", allow_zero=False,
+                                       limit="grid_points")
+    n_x, n_u = system.n_x, system.n_u
+    xlo, xhi = as_box(region, n_x, "region")
+    if input_region is None:
+        ulo, uhi = system.input_bounds
+        if not (np.isfinite(ulo).all() and np.isfinite(uhi).all()):
+            raise InvalidInputError(
+                f"{system.name} has unbounded inputs; pass input_region=(low, high), the "
+                "inputs the shield may apply")
+    else:
+        ulo, uhi = as_box(input_region, n_u, "input_region")
+    rng = np.random.default_rng(as_seed(seed))
+    xs = rng.uniform(xlo, xhi, size=(samples, n_x))
+    x, u = system.x_sym, system.u_sym
+    zero_u = ca.DM.zeros(n_u)
+    lowest = ca.mmin(ca.vertcat(*[b.psi_functions[j](x, zero_u) for b in items
+                                  for j in range(b.relative_degree)]))
+    inside = _evaluate(ca.Function("c_hat_min_level", [x, u], [lowest]), xs,
+                       np.zeros((samples, n_u))) >= 0.0
+    states = xs[inside]
+    if states.shape[0] == 0:
+        return -math.inf
+    if n_u == 1:
+        cand = np.linspace(ulo[0], uhi[0], input_samples)[:, None]
+    else:
+        corners = np.where(((np.arange(2**n_u)[:, None] >> np.arange(n_u)) & 1) == 1,
+                           uhi, ulo) if n_u <= 10 else np.empty((0, n_u))
+        cand = np.vstack([corners, ((ulo + uhi) / 2)[None, :],
+                          rng.uniform(ulo, uhi, size=(input_samples, n_u))])
+    psi_min = ca.Function("psi_r_min", [x, u], [ca.mmin(ca.vertcat(
+        *[b.psi_r_function(x, u) for b in items]))])
+    m, k = states.shape[0], cand.shape[0]
+    vals = _evaluate(psi_min, np.repeat(states, k, axis=0), np.tile(cand, (m, 1)))
+    vals = vals[np.isfinite(vals)]
+    return float(vals.max()) if vals.size else -math.inf
+
+
+def check_margin(
+    system: DiscreteSystem,
+    barrier: HighOrderCBF | Sequence[HighOrderCBF],
+    margin: float,
+    region: Any,
+    *,
+    what: str = "the margin",
+    stacklevel: int = 2,
+    **kwargs: Any,
+) -> float:
+    """Warn when ``margin`` exceeds :func:`largest_attainable_psi` on ``region``; return it.
+
+    :class:`~delayshield.errors.UnattainableMarginWarning` says that no sampled state of
+    ``C_hat`` has an input with ``psi_r >= margin``: a shield with that margin certifies
+    nothing there (``"raise"`` stops at once, ``"best_effort"`` runs uncertified).
+
+    Examples
+    --------
+    >>> import warnings
+    >>> from delayshield.systems import pendulum
+    >>> from delayshield.validity import check_margin
+    >>> system = pendulum.make_system()
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     warnings.simplefilter("always")
+    ...     best = check_margin(system, pendulum.make_barrier(system), 0.1,
+    ...                         ([-0.4, -4.0], [0.4, 4.0]))
+    >>> print(caught[0].message)  # doctest: +ELLIPSIS
+    the margin 0.1 exceeds the largest psi_r attainable on 256 sampled states ... (0.02515): ...
+    """
+    best = largest_attainable_psi(system, barrier, region, **kwargs)
+    if margin > best:
+        samples = kwargs.get("samples", 256)
+        warnings.warn(
+            f"{what} {margin:.4g} exceeds the largest psi_r attainable on {samples} sampled "
+            f"states of C_hat in the region ({best:.4g}): no sampled state has a permissive "
+            "input, so the shield can certify nothing there (on_infeasible='raise' stops, "
+            "'best_effort' runs uncertified); shrink the margin (a smaller model error, "
+            "delay or region) or relax the barrier", UnattainableMarginWarning,
+            stacklevel=stacklevel)
+    return best

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -19,7 +20,7 @@ from .._tracing import as_nonnegative_int, as_vector
 from ..barrier import HighOrderCBF, min_h_function
 from ..controller import BACKENDS, initial_inputs
 from ..delay import Predictor
-from ..errors import InvalidInputError, ShieldInfeasible
+from ..errors import InvalidInputError, ShieldInfeasible, UnattainableMarginWarning
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem, require_same_model
@@ -588,6 +589,14 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                                allow_uncertified=self.shield.on_infeasible == "best_effort")
         inputs = chain.inputs
         certified = np.array([r.certified for r in chain.results], dtype=bool)
+        if not certified.all():  # best effort: say so (a margin above what is attainable?)
+            worst = min(r.psi for r in chain.results)
+            warnings.warn(
+                f"ShieldWrapper.reset: Step 2 found no input with psi_r >= margin "
+                f"{self.shield.margin:g} at the first state (largest psi_r found {worst:.3g}); "
+                "the initial inputs are uncertified (best effort)",
+                UnattainableMarginWarning if self.shield.margin > 0 else RuntimeWarning,
+                stacklevel=2)
         if self.delay > 0:
             self._delay_env.set_pending_actions(actions)
         self.predictor.reset(inputs)

@@ -55,6 +55,7 @@ from ..errors import (
     NominalTimeoutError,
     ShieldInfeasible,
     SizeLimitError,
+    UnattainableMarginWarning,
 )
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
@@ -495,7 +496,8 @@ class Runtime:
                 f"Step 2: no input reached the margin {float(self.shield.margin):g} at the "
                 f"first state (largest psi_r found {worst:.3g}); the initial inputs are "
                 "uncertified (best effort)")
-            warnings.warn(f"Runtime.run: {notes[-1]}", DegradedRunWarning, stacklevel=2)
+            warnings.warn(f"Runtime.run: {notes[-1]}", UnattainableMarginWarning
+                          if self.shield.margin > 0 else DegradedRunWarning, stacklevel=2)
         buffer = ActuatorBuffer(n_u)
         buffer.load_initial(init.inputs[:tau_s], certified=init.certified,
                             backups=[(init.inputs[i], init.results[i].certified)
