@@ -13,8 +13,7 @@ from delayshield.systems import unicycle
 class KillsItsWorker:
     """The paper's nominal, except that on its ``at``-th call in a worker process it kills
     that process with SIGKILL (the warm-up is call 1). With ``once`` only the first worker
-    to get there dies (a flag file in ``folder``); replacements then work, and each call
-    of a replacement after its warm-up touches ``folder / "delivered"``."""
+    to get there dies (a flag file in ``folder``)."""
 
     def __init__(self, folder: str, at: int = 3, once: bool = True) -> None:
         self.folder = folder
@@ -28,6 +27,4 @@ class KillsItsWorker:
         if self.calls == self.at and not (self.once and killed.exists()):
             killed.touch()
             os.kill(os.getpid(), signal.SIGKILL)
-        if killed.exists() and self.calls >= 2:
-            (Path(self.folder) / "delivered").touch()
         return unicycle.nominal(x)

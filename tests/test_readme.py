@@ -43,7 +43,11 @@ def test_runtime_example_runs_and_prints_what_it_claims(capsys):
     namespace: dict = {}
     exec(compile(block, "README.md", "exec"), namespace)
     assert capsys.readouterr().out.startswith("True 0 True")
-    assert namespace["s"]["fast_overruns"] == 0
+    # on the virtual clock throughout (simulated compute times for both stages): the run
+    # is the same on any machine, so these are facts of the run, not timing claims
+    s = namespace["s"]
+    assert s["clock"] == "virtual" and s["fast_overruns"] == 0 and s["held_releases"] == 0
+    assert s["uncertified_steps"] == 0 and s["deadline_misses"] > 0
 
 
 def test_gymnasium_example_runs():

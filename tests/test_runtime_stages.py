@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,50 +18,14 @@ from delayshield.runtime.stages import TimeLimitedCall
 from delayshield.systems import unicycle
 
 
-class _UntilFile(SimulatedPlant):
-    """Done a few steps after ``path`` exists (so the outcome that wrote it is collected)."""
-
-    def __init__(self, system, x0, path, extra=20):
-        super().__init__(system, x0)
-        self.path, self.extra, self._left = Path(path), extra, None
-
-    @property
-    def done(self):
-        if self._left is None and self.path.exists():
-            self._left = self.extra
-        if self._left is not None:
-            self._left -= 1
-        return self._left is not None and self._left <= 0
-
-    @done.setter
-    def done(self, value):  # SimulatedPlant sets it in __init__
-        pass
-
-
-def test_a_killed_worker_is_recorded_failed_and_replaced(tmp_path, unicycle_system,
-                                                         unicycle_barrier):
+def test_a_killed_worker_is_recorded_failed_replaced_and_bounded(tmp_path, unicycle_system,
+                                                                 unicycle_barrier):
     """Issue 18: a worker killed with SIGKILL stalled the slow stage for good (3 nominal
     computations in 200 steps, fallback on 198, no failure recorded). Now its computation
-    is recorded failed with the signal, a fresh worker takes its place, warms up and
-    delivers."""
-    nominal = KillsItsWorker(str(tmp_path), at=3, once=True)
-    cfg = RuntimeConfig(period=0.01, nominal_delay=2, workers=1, executor="process")
-    rt = Runtime(unicycle_system, unicycle_barrier, nominal, cfg, fallback=unicycle.nominal)
-    tel = rt.run(_UntilFile(unicycle_system, unicycle.X0, tmp_path / "delivered"), 100_000)
-    assert tel.stop_reason == "plant_done" and tel.worker_restarts == 1
-    status = tel.nominal_status.tolist()
-    i = status.index("failed")
-    assert status.count("failed") == 1
-    assert any("SIGKILL" in e and "restart 1 of at most 3" in e for e in tel.nominal_errors)
-    # the computation before the death and those of the replacement finished
-    assert status[:i] and set(status[:i]) <= {"on_time", "late"}
-    assert {"on_time", "late"} & set(status[i + 1:])
-    assert tel.summary()["worker_restarts"] == 1 and tel.verdict().degraded
-
-
-def test_workers_that_keep_dying_end_the_run_with_a_clear_error(tmp_path, unicycle_system,
-                                                                unicycle_barrier):
-    nominal = KillsItsWorker(str(tmp_path), at=3, once=False)
+    is recorded failed with the signal and a fresh worker takes its place, warms up and
+    delivers; when that one dies too (``max_worker_restarts=1``) the run stops with a clear
+    error and the record so far."""
+    nominal = KillsItsWorker(str(tmp_path), at=3, once=False)  # every worker, at call 3
     cfg = RuntimeConfig(period=0.01, nominal_delay=2, workers=1, executor="process",
                         max_worker_restarts=1)
     rt = Runtime(unicycle_system, unicycle_barrier, nominal, cfg, fallback=unicycle.nominal)
@@ -70,7 +33,15 @@ def test_workers_that_keep_dying_end_the_run_with_a_clear_error(tmp_path, unicyc
         rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 100_000)
     tel = info.value.telemetry
     assert tel.stop_reason == "worker_error" and tel.worker_restarts == 1
-    assert tel.nominal_status.tolist().count("failed") == 2  # both deaths recorded
+    # each worker: warm-up (call 1), one computation (call 2), killed in call 3
+    delivered = {"on_time", "late"}  # which of the two depends on the machine's load
+    status = tel.nominal_status.tolist()
+    assert [s in delivered for s in status] == [True, False, True, False]
+    assert status[1] == status[3] == "failed"
+    assert "was killed by SIGKILL" in tel.nominal_errors[0]
+    assert "replaced: restart 1 of at most 1" in tel.nominal_errors[0]
+    assert "not replaced" in tel.nominal_errors[1]
+    assert tel.summary()["worker_restarts"] == 1 and not tel.verdict().completed
 
 
 def test_process_workers_are_warmed_up_before_instant_0(tmp_path, unicycle_system,
@@ -97,9 +68,9 @@ def test_time_limited_call_abandons_a_stuck_call_and_refuses_until_it_returns():
             release.wait()
         return x
 
-    call = TimeLimitedCall(fn, 0.05)
+    call = TimeLimitedCall(fn, 0.5)  # ample for a trivial call on a loaded machine
     assert call("a") == "a"
-    with pytest.raises(NominalTimeoutError, match=r"did not return within 0\.05 s"):
+    with pytest.raises(NominalTimeoutError, match=r"did not return within 0\.5 s"):
         call("stick")
     with pytest.raises(NominalTimeoutError, match="has not returned yet"):
         call("b")

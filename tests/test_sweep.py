@@ -402,3 +402,19 @@ def test_aggregates_are_strict_json_and_resume_needs_the_fingerprint(small_confi
     # a bad scheduler address is refused (without the dist extra: the hint to install it)
     with pytest.raises(InvalidInputError, match=r"local:N|needs Dask distributed"):
         run_sweep(SweepConfig.from_toml(small_config), tmp_path / "d", scheduler="local:0")
+
+
+def test_the_config_schema_does_not_import_the_rollouts():
+    """Issue 18: experiments.config and experiments.rollouts imported each other (the
+    schema needed MODES). MODES now lives with the schema; the import goes one way."""
+    import ast
+    from pathlib import Path
+
+    import delayshield.experiments.config as config
+    import delayshield.experiments.rollouts as rollouts
+
+    tree = ast.parse(Path(config.__file__).read_text())
+    imported = {node.module for node in ast.walk(tree)
+                if isinstance(node, ast.ImportFrom) and node.module}
+    assert "rollouts" not in imported and not any("rollouts" in m for m in imported)
+    assert rollouts.MODES is config.MODES

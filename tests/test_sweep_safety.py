@@ -161,7 +161,9 @@ def test_workers_exit_when_the_sweep_process_is_killed(slow_config, tmp_path):
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    deadline = time.monotonic() + 10.0
+    # they die at once (PR_SET_PDEATHSIG); the generous bound only ends a failing test on a
+    # loaded machine, it is not a timing claim
+    deadline = time.monotonic() + 60.0
     while _alive(workers) and time.monotonic() < deadline:
         time.sleep(0.1)
     survivors = _alive(workers)

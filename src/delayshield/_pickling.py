@@ -22,6 +22,12 @@ after a round trip, or ``ca.substitute`` and ``ca.jacobian`` on them silently go
   buffers).
 
 ``copy.deepcopy`` goes through the same two methods.
+
+Security: unpickling runs code. Any pickle can call arbitrary callables while it loads (that
+is how pickle rebuilds objects), and ours deserialise CasADi functions and may build and load
+native code (through the verified cache). The documentation says so wherever pickling is
+described (docs/gym.rst, the README, the docstrings of the picklable classes): only
+unpickle data from a source you trust, as NumPy's and PyTorch's documentation say.
 """
 
 from __future__ import annotations

@@ -309,6 +309,11 @@ class ShieldedController:
         """Everything but the native library and its pointers (never pickled).
 
         The nominal controller must be picklable (a module-level function, not a lambda).
+
+        .. warning:: Unpickling runs code (any pickle can, and this one calls the verified
+           native build and the user's unpickled nominal): only unpickle controllers from
+           a source you trust, as for NumPy's ``allow_pickle`` and PyTorch's
+           ``torch.load``.
         """
         state = self.__dict__.copy()
         for key in self._NATIVE:

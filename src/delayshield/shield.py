@@ -544,7 +544,13 @@ class Shield:
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:
         """The barriers, the settings and the solver's memory: a shield is rebuilt, never
-        copied attribute by attribute (its solvers may hold native functions)."""
+        copied attribute by attribute (its solvers may hold native functions).
+
+        .. warning:: Unpickling runs code (any pickle can; this one rebuilds the shield,
+           deserialises CasADi functions and, for a compiled shield, builds and loads
+           native code through the verified cache): only unpickle shields from a source
+           you trust.
+        """
         builtin = isinstance(self.solver, (ScalarExactSolver, NLPSolver, MultiStartSolver,
                                            FiniteInputSolver))
         return {"barriers": self.barriers, "settings": dict(self.settings),

@@ -70,9 +70,12 @@ from ..systems._resolve import (
     normalize_scenario_spec,
     resolve_scenario,
 )
-from .rollouts import MODES
 
-__all__ = ["STEPS_PER_SECOND", "Configuration", "SweepConfig", "SweepConfigError", "cost_estimate"]
+__all__ = ["MODES", "STEPS_PER_SECOND", "Configuration", "SweepConfig", "SweepConfigError",
+           "cost_estimate"]
+
+MODES = ("compensated", "uncompensated", "augmented", "augmented_identity", "no_shield")
+"""The controller modes a sweep can run (see :func:`.rollouts.build_controller`)."""
 
 _SWEEP_KEYS = {"name", "scenario", "steps", "rollouts", "seed"}
 _STATE_KEYS = {"kind", "low", "high", "base", "axes"}

@@ -1,8 +1,9 @@
 """Rollouts of one sweep configuration: controller construction, disturbances, result rows.
 
-:data:`MODES` and :func:`build_controller` are the one place of the experiments layer that
-maps a mode name to the construction of a controller; the sweep schema, the rollouts and
-the studies use them.
+:func:`build_controller` is the one place of the experiments layer that maps a mode name
+to the construction of a controller; the sweep schema, the rollouts and the studies use it.
+:data:`MODES` (the names) is defined with the schema (:mod:`.config`) and re-exported here,
+so the import goes one way: ``rollouts -> config``.
 """
 
 from __future__ import annotations
@@ -15,16 +16,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import DelayShieldError, InvalidInputError
+from .config import MODES, Configuration  # one direction: the schema knows no rollouts
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..controller import ShieldedController
     from ..systems import Scenario
-    from .config import Configuration
 
 __all__ = ["MODES", "build_controller", "disturbance", "run_rollouts"]
-
-MODES = ("compensated", "uncompensated", "augmented", "augmented_identity", "no_shield")
-"""The controller modes a sweep can run (see :func:`build_controller`)."""
 
 
 def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float = 0.0,

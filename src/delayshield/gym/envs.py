@@ -71,7 +71,8 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
     Notes
     -----
     The env pickles and deep-copies (mid-episode too: state and random generator are
-    kept); a rendering figure is dropped and drawn again.
+    kept); a rendering figure is dropped and drawn again. Unpickling runs code, as any
+    pickle can: only unpickle data from a source you trust.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # noqa: RUF012

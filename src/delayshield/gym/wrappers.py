@@ -313,6 +313,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     The wrapper pickles and deep-copies with its env (CasADi objects are serialised, a
     compiled shield is loaded again through the verified cache), as long as the env and
     ``observation_to_state`` do (``RescaleAction``/``ClipAction`` hold lambdas and do not).
+    Unpickling runs code, as any pickle can: only unpickle wrappers (and vector-env
+    payloads) from a source you trust.
     """
 
     def __init__(

@@ -506,6 +506,27 @@ class _Worker:
         self.conn.close()
 
 
+class _Spawning:
+    """A replacement worker being started in a background thread: ``Process.start`` under
+    ``spawn`` writes the pickled nominal to the child and may block until the child reads
+    it (its interpreter starting up), which must not stall the fast stage."""
+
+    state = "spawning"
+
+    def __init__(self, ctx: Any, nominal: Callable[[FloatArray], Any], index: int) -> None:
+        self.worker: _Worker | None = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._start, args=(ctx, nominal, index),
+                                       daemon=True, name=f"delayshield-spawn-{index}")
+        self.thread.start()
+
+    def _start(self, ctx: Any, nominal: Callable[[FloatArray], Any], index: int) -> None:
+        try:
+            self.worker = _Worker(ctx, nominal, index)
+        except BaseException as exc:  # reported by the next poll
+            self.error = exc
+
+
 class _ProcessStage(NominalStage):
     """Worker processes of our own (not a ``multiprocessing.Pool``: a pool loses the task of
     a worker that dies, and the stage would wait for it for ever)."""
@@ -519,7 +540,7 @@ class _ProcessStage(NominalStage):
         self.warmup_timeout = warmup_timeout
         self._warm_state: FloatArray | None = None
         self._gave_up: str | None = None
-        self._workers: list[_Worker] = []
+        self._workers: list[Any] = []  # _Worker, or _Spawning while a replacement starts
         try:
             for i in range(workers):
                 self._workers.append(_Worker(self._ctx, nominal, i))
@@ -603,7 +624,7 @@ class _ProcessStage(NominalStage):
                 "gives up")
             return "not replaced: the restart budget is spent"
         self.restarts += 1
-        self._workers[i] = _Worker(self._ctx, self.nominal, i)
+        self._workers[i] = _Spawning(self._ctx, self.nominal, i)
         return f"replaced: restart {self.restarts} of at most {self.max_restarts}"
 
     def poll(self, now: float) -> list[NominalOutcome]:
@@ -611,6 +632,14 @@ class _ProcessStage(NominalStage):
             raise NominalStageError(self._gave_up)
         out: list[NominalOutcome] = []
         for i, w in enumerate(self._workers):
+            if isinstance(w, _Spawning):
+                if not w.thread.is_alive():
+                    if w.worker is None:
+                        self._gave_up = (f"a dead nominal worker could not be replaced: "
+                                         f"{_one_line(w.error or RuntimeError('?'))}")
+                    else:
+                        self._workers[i] = w.worker  # "starting": it warms up next
+                continue
             if w.state in ("idle", "closed"):
                 continue
             if w.state == "busy" and w.result is None:
@@ -659,12 +688,18 @@ class _ProcessStage(NominalStage):
         return out
 
     def close(self) -> None:
-        for w in self._workers:
+        for i, w in enumerate(self._workers):
+            if isinstance(w, _Spawning):
+                w.thread.join(PROCESS_START_TIMEOUT)
+                if w.worker is None:
+                    continue
+                self._workers[i] = w = w.worker
             if w.state != "closed":
                 w.stop()
         deadline = time.monotonic() + 1.0
         for w in self._workers:
-            w.reap(deadline)
+            if isinstance(w, _Worker):
+                w.reap(deadline)
 
 
 def make_stage(executor: str, nominal: Callable[[FloatArray], Any], n_u: int, *,
