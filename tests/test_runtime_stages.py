@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from _workers import KillsItsWorker
-from delayshield.errors import NominalStageError, NominalTimeoutError
+from delayshield.errors import DegradedRunWarning, NominalStageError, NominalTimeoutError
 from delayshield.runtime import Runtime, RuntimeConfig, SimulatedPlant
 from delayshield.runtime.stages import TimeLimitedCall
 from delayshield.systems import unicycle
@@ -109,3 +109,33 @@ def test_simulated_compute_time_must_return_seconds(unicycle_system, unicycle_ba
                                                "return a number of seconds, got 'fast'"):
         rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 5)
     assert np.isfinite(unicycle.X0).all()
+
+
+def test_a_slow_first_call_is_paid_before_instant_0(unicycle_system, unicycle_barrier):
+    """Issue 18: a torch policy's first call took ~15 s in each fresh worker; the run spent
+    291 of 300 steps on the fallback and said only ``safe: true``. The warm-up pays the
+    first call before instant 0 (its time is in the telemetry); without it (timeout 0) the
+    verdict now says what happened."""
+
+    class FirstCallSlow:
+        def __init__(self, seconds):
+            self.seconds, self.calls = seconds, 0
+
+        def __call__(self, x):
+            self.calls += 1
+            if self.calls == 1:
+                time.sleep(self.seconds)  # loading weights, JIT, a first inference
+            return unicycle.nominal(x)
+
+    cfg = RuntimeConfig(period=0.01, nominal_delay=2, executor="thread")
+    rt = Runtime(unicycle_system, unicycle_barrier, FirstCallSlow(0.3), cfg,
+                 fallback=unicycle.nominal, backend="python")
+    tel = rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 5)
+    assert tel.warmup_time >= 0.3  # the slow call ran before instant 0
+    cold = RuntimeConfig(period=0.01, nominal_delay=2, executor="thread", warmup_timeout=0)
+    rt = Runtime(unicycle_system, unicycle_barrier, FirstCallSlow(5.0), cold,
+                 fallback=unicycle.nominal, backend="python")
+    with pytest.warns(DegradedRunWarning, match="never delivered"):
+        tel = rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 20)
+    assert tel.warmup_time == 0 and tel.safe
+    assert tel.verdict().degraded and (tel.proposal_source == "backup_policy").all()

@@ -124,9 +124,9 @@ class NominalStageError(DelayShieldError, RuntimeError):
     """The runtime's slow (nominal) stage cannot go on.
 
     Its worker processes did not start or warm up within their timeouts
-    (:attr:`~delayshield.runtime.RuntimeConfig.warmup_timeout`), or died more often than
-    :attr:`~delayshield.runtime.RuntimeConfig.max_worker_restarts` allows. Raised by
-    :meth:`~delayshield.runtime.Runtime.run` with the record so far attached as
+    (``warmup_timeout`` of :class:`~delayshield.runtime.core.RuntimeConfig`), or died more
+    often than its ``max_worker_restarts`` allows. Raised by
+    :meth:`~delayshield.runtime.core.Runtime.run` with the record so far attached as
     ``.telemetry`` (``stop_reason="worker_error"``) when it happens during the run.
     """
 
@@ -134,16 +134,16 @@ class NominalStageError(DelayShieldError, RuntimeError):
 class NominalTimeoutError(DelayShieldError, RuntimeError):
     """An inline nominal call (simulated executor, paper mode, Step 2) exceeded its time limit.
 
-    :attr:`~delayshield.runtime.RuntimeConfig.nominal_time_limit` bounds the wall time of a
-    call that runs inside the loop; the call is abandoned (its thread keeps running until
-    the nominal returns, and its result is dropped).
+    ``nominal_time_limit`` of :class:`~delayshield.runtime.core.RuntimeConfig` bounds the
+    wall time of a call that runs inside the loop; the call is abandoned (its thread keeps
+    running until the nominal returns, and its result is dropped).
     """
 
 
 class DegradedRunWarning(RuntimeWarning):
     """A run was safe but degraded: mostly on the fallback, the nominal never delivered,
     the state diverged, or the shield never found the margin (see
-    :meth:`delayshield.runtime.Telemetry.verdict`)."""
+    :meth:`delayshield.runtime.telemetry.Telemetry.verdict`)."""
 
 
 class UnattainableMarginWarning(RuntimeWarning):

@@ -440,8 +440,8 @@ class DiscreteSystem(SymbolicState):
     # ------------------------------------------------------------------ properties
     @property
     def fingerprint(self) -> str:
-        """SHA-256 (hex) of the model: the serialised CasADi function of ``f``, ``n_x``,
-        ``n_u``, ``n_p`` and the input bounds (not the ``name``).
+        """The model's SHA-256 in hex, over the serialised CasADi function of ``f``,
+        ``n_x``, ``n_u``, ``n_p`` and the input bounds (not the ``name``).
 
         Equal for the same system, a system rebuilt from the same ``f`` and parameters, and
         a pickled and unpickled system; different when ``f`` differs anywhere (a sampling

@@ -2,8 +2,8 @@
 
 :func:`build_controller` is the one place of the experiments layer that maps a mode name
 to the construction of a controller; the sweep schema, the rollouts and the studies use it.
-:data:`MODES` (the names) is defined with the schema (:mod:`.config`) and re-exported here,
-so the import goes one way: ``rollouts -> config``.
+:data:`~delayshield.experiments.config.MODES` (the names) is defined with the schema
+(:mod:`.config`) and re-exported here, so the import goes one way: ``rollouts -> config``.
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ def build_controller(scenario: Scenario, mode: str, tau: int, *, margin: float =
     scenario : Scenario
         Its model, barriers and nominal controller are used.
     mode : str
-        One of :data:`MODES`: ``"compensated"`` (the paper's) and ``"uncompensated"``
+        One of :data:`~delayshield.experiments.config.MODES`: ``"compensated"`` (the
+        paper's) and ``"uncompensated"``
         (:class:`~delayshield.controller.SafeController`), ``"augmented"`` (the existing
         method with ``r + tau`` alphas, :class:`~delayshield.baselines.AugmentedController`,
         default alphas: the barrier's ``r`` alphas then ``tau`` copies of its last one),

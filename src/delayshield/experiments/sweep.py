@@ -10,7 +10,7 @@ pieces live in
 * :mod:`~delayshield.experiments.config`: the TOML schema and its validation
   (:class:`SweepConfig`, :class:`Configuration`);
 * :mod:`~delayshield.experiments.rollouts`: the rollouts of one configuration
-  (:func:`run_rollouts`, :data:`MODES`, :func:`build_controller`);
+  (:func:`run_rollouts`, :data:`~delayshield.experiments.config.MODES`, :func:`build_controller`);
 * :mod:`~delayshield.experiments.tables`: the CSV rows, their validation on resume and the
   aggregates;
 * :mod:`~delayshield.experiments.executors`: where rollouts run (this process, local

@@ -20,21 +20,21 @@ Nothing here fails silently:
   state: every worker process (and, for ``"thread"``, one worker thread) calls the nominal
   once, so imports, JIT compilation or a neural network's first call (seconds, in each
   spawned process) happen before the loop starts, not during its first periods. The warm-up
-  may take up to ``warmup_timeout`` seconds
-  (:attr:`~delayshield.runtime.RuntimeConfig.warmup_timeout`, default
-  :data:`WARMUP_TIMEOUT`); past it, :class:`~delayshield.errors.NominalStageError`. Its wall
-  time is the telemetry's ``warmup_time``. The simulated executor needs none (its compute
+  may take up to ``warmup_timeout`` seconds (a field of
+  :class:`~delayshield.runtime.core.RuntimeConfig`, default :data:`WARMUP_TIMEOUT`); past
+  it, :class:`~delayshield.errors.NominalStageError`. Its wall time is the telemetry's
+  ``warmup_time``. The simulated executor needs none (its compute
   times are simulated, or measured per call).
 * **Dead workers.** A worker process that dies (killed, crashed in native code) is detected
   at the next poll: its computation is recorded as ``"failed"`` (with the exit code or
   signal), and the worker is replaced (started and warmed up again) while the others keep
-  working. After ``max_worker_restarts`` replacements
-  (:attr:`~delayshield.runtime.RuntimeConfig.max_worker_restarts`) the next death raises
+  working. After ``max_worker_restarts`` replacements (a field of
+  :class:`~delayshield.runtime.core.RuntimeConfig`) the next death raises
   :class:`~delayshield.errors.NominalStageError`.
 * **Inline time limit.** Where the nominal runs inside the loop (the simulated executor, and
   the paper mode and Step 2 in :mod:`~delayshield.runtime.core`), it is called through
   :class:`TimeLimitedCall`: a call that has not returned after ``nominal_time_limit``
-  seconds of wall time (:attr:`~delayshield.runtime.RuntimeConfig.nominal_time_limit`) fails
+  seconds of wall time (a field of :class:`~delayshield.runtime.core.RuntimeConfig`) fails
   with :class:`~delayshield.errors.NominalTimeoutError`, recorded like any failed
   computation, and the loop goes on. The stuck call is abandoned, not killed (Python cannot
   stop a thread): it keeps running in its daemon thread until the nominal returns, its result

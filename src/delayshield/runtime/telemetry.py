@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["DEGRADED_FALLBACK_FRACTION", "DEGRADED_HELD_FRACTION", "DIVERGENCE_RATIO",
-           "Telemetry", "Verdict"]
+__all__ = ["DEGRADED_FAILURE_FRACTION", "DEGRADED_FALLBACK_FRACTION", "DEGRADED_HELD_FRACTION",
+           "DIVERGENCE_RATIO", "Telemetry", "Verdict"]
 
 FloatArray = NDArray[np.float64]
 SAFE_TOL = 1e-9
@@ -173,7 +173,7 @@ class Telemetry:
     worker_restarts : int
         Dead worker processes replaced during the run.
     task_met : bool or None
-        Whether the task given to :meth:`~delayshield.runtime.Runtime.run` was met.
+        Whether the task given to :meth:`~delayshield.runtime.core.Runtime.run` was met.
     notes : tuple of str
         Other things worth knowing (Step 2 found no input reaching the margin, the warm-up
         call failed, the task raised).
