@@ -71,6 +71,7 @@ __all__ = [
     "as_box",
     "error_recursion",
     "estimate_model_error",
+    "input_box",
     "lipschitz_estimate",
     "prediction_error_bound",
     "robust_margin",
@@ -137,7 +138,9 @@ def as_box(box: Any, n: int, name: str) -> tuple[FloatArray, FloatArray]:
     return lo, hi
 
 
-def _input_box(system: DiscreteSystem, input_region: Any) -> tuple[FloatArray, FloatArray]:
+def input_box(system: DiscreteSystem, input_region: Any) -> tuple[FloatArray, FloatArray]:
+    """The inputs a check searches: ``input_region`` (a box), else the system's input bounds,
+    which must then be finite."""
     if input_region is not None:
         return as_box(input_region, system.n_u, "input_region")
     lo, hi = system.input_bounds
@@ -560,7 +563,7 @@ def prediction_error_bound(
         sampled = None
         state = inp = None
     else:
-        ubox = _input_box(system, input_region)
+        ubox = input_box(system, input_region)
         sampled, state, inp = lipschitz_estimate(
             system.next_state_expr, system.x_sym, system.u_sym, xbox, ubox, norm=order,
             samples=samples, seed=seed, scale=s)
@@ -670,7 +673,7 @@ def robust_margin(
     s = prediction.scale
     factor = float(safety_factor)
     xbox = as_box(region, system.n_x, "region")
-    ubox = _input_box(system, input_region)
+    ubox = input_box(system, input_region)
     zero_box = (np.zeros(system.n_u), np.zeros(system.n_u))
     given_psi = None if lipschitz_psi is None else _positive_number(
         lipschitz_psi, "lipschitz_psi")

@@ -39,7 +39,7 @@ from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import Linear, Tanh
 from .errors import InvalidInputError, UnattainableMarginWarning
-from .robust import as_box
+from .robust import as_box, input_box
 from .shield import Shield
 from .system import DiscreteSystem, require_same_model
 from .validation import as_seed
@@ -146,6 +146,48 @@ def _evaluate(fn: ca.Function, xs: FloatArray, us: FloatArray) -> FloatArray:
     return out
 
 
+def _checked_barriers(system: Any, barrier: Any) -> list[HighOrderCBF]:
+    """``barrier`` as a non-empty list of barriers on ``system``'s model."""
+    if not isinstance(system, DiscreteSystem):
+        raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
+    items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
+    if not items or not all(isinstance(b, HighOrderCBF) for b in items):
+        raise InvalidInputError(
+            f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
+    for b in items:
+        require_same_model(system, b.system, f"barrier {b.name!r}")
+    return items
+
+
+def _c_hat_samples(system: DiscreteSystem, items: Sequence[HighOrderCBF], region: Any,
+                   samples: int, rng: np.random.Generator) -> FloatArray:
+    """``samples`` uniform states of ``region``, those in ``C_hat`` (eq. 5) of every barrier."""
+    n_x, n_u = system.n_x, system.n_u
+    xlo, xhi = as_box(region, n_x, "region")
+    xs = rng.uniform(xlo, xhi, size=(samples, n_x))
+    x, u = system.x_sym, system.u_sym
+    zero_u = ca.DM.zeros(n_u)
+    lowest = ca.mmin(ca.vertcat(*[b.psi_functions[j](x, zero_u) for b in items
+                                  for j in range(b.relative_degree)]))
+    levels = ca.Function("c_hat_min_level", [x, u], [lowest])
+    return xs[_evaluate(levels, xs, np.zeros((samples, n_u))) >= 0.0]
+
+
+def _psi_r_min(system: DiscreteSystem, items: Sequence[HighOrderCBF]) -> ca.Function:
+    """``min_i psi_r^i(x, u)`` as one function."""
+    x, u = system.x_sym, system.u_sym
+    return ca.Function("psi_r_min", [x, u], [ca.mmin(ca.vertcat(
+        *[b.psi_r_function(x, u) for b in items]))])
+
+
+def _corners(ulo: FloatArray, uhi: FloatArray) -> FloatArray:
+    """The ``2^n_u`` corners of the input box (none above 10 inputs)."""
+    n_u = ulo.size
+    if n_u > 10:
+        return np.empty((0, n_u))
+    return np.where(((np.arange(2**n_u)[:, None] >> np.arange(n_u)) & 1) == 1, uhi, ulo)
+
+
 def check_barrier(
     system: DiscreteSystem,
     barrier: HighOrderCBF | Sequence[HighOrderCBF],
@@ -217,14 +259,7 @@ def check_barrier(
     >>> check.empty > 0, bool(np.all(np.abs(check.worst_states[:, 1]) > 2.0))
     (True, True)
     """
-    if not isinstance(system, DiscreteSystem):
-        raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
-    items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
-    if not items or not all(isinstance(b, HighOrderCBF) for b in items):
-        raise InvalidInputError(
-            f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
-    for b in items:
-        require_same_model(system, b.system, f"barrier {b.name!r}")
+    items = _checked_barriers(system, barrier)
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (
             math.isfinite(margin) and margin >= 0):
         raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
@@ -239,21 +274,15 @@ def check_barrier(
         raise InvalidInputError(f"grid_points must be >= 3, got {grid_points}")
     input_samples = as_nonnegative_int(input_samples, "input_samples")
     worst = as_nonnegative_int(worst, "worst")
-    n_x, n_u = system.n_x, system.n_u
-    xlo, xhi = as_box(region, n_x, "region")
-    if input_region is None:
-        ulo, uhi = system.input_bounds
-        if not (np.isfinite(ulo).all() and np.isfinite(uhi).all()):
-            raise InvalidInputError(
-                f"{system.name} has unbounded inputs; pass input_region=(low, high), the "
-                "inputs the shield may apply")
-    else:
-        ulo, uhi = as_box(input_region, n_u, "input_region")
-        if n_u > 1 and not (np.array_equal(ulo, system.lower_bounds)
-                            and np.array_equal(uhi, system.upper_bounds)):
-            raise InvalidInputError(
-                "with several inputs the shield searches the system's input bounds; build "
-                "the system with input_bounds equal to input_region")
+    n_u = system.n_u
+    as_box(region, system.n_x, "region")  # checked before anything runs
+    ulo, uhi = input_box(system, input_region)
+    if input_region is not None and n_u > 1 and not (
+            np.array_equal(ulo, system.lower_bounds)
+            and np.array_equal(uhi, system.upper_bounds)):
+        raise InvalidInputError(
+            "with several inputs the shield searches the system's input bounds; build "
+            "the system with input_bounds equal to input_region")
     rates: tuple[tuple[float, ...], ...] = ()
     notes: list[str] = []
     if T is not None:
@@ -272,17 +301,9 @@ def check_barrier(
                     f"a = {-math.expm1(-min(rate * T, AGGRESSIVE_RATE_T)):.4g}")
 
     rng = np.random.default_rng(as_seed(seed))
-    xs = rng.uniform(xlo, xhi, size=(samples, n_x))
-    x, u = system.x_sym, system.u_sym
-    zero_u = ca.DM.zeros(n_u)
-    lowest = ca.mmin(ca.vertcat(*[b.psi_functions[j](x, zero_u) for b in items
-                                  for j in range(b.relative_degree)]))
-    levels = ca.Function("c_hat_min_level", [x, u], [lowest])
-    inside = _evaluate(levels, xs, np.zeros((samples, n_u))) >= 0.0
-    states = xs[inside]
+    states = _c_hat_samples(system, items, region, samples, rng)
     m = states.shape[0]
-    psi_min = ca.Function("psi_r_min", [x, u], [ca.mmin(ca.vertcat(
-        *[b.psi_r_function(x, u) for b in items]))])
+    psi_min = _psi_r_min(system, items)
 
     best_psi = np.full(m, -math.inf)
     best_u = np.zeros((m, n_u))
@@ -318,8 +339,7 @@ def check_barrier(
         method = "shield"
         shield = Shield(items, on_infeasible="best_effort", margin=float(margin),
                         solver=solver)
-        corners = np.where(((np.arange(2**n_u)[:, None] >> np.arange(n_u)) & 1) == 1,
-                           uhi, ulo) if n_u <= 10 else np.empty((0, n_u))
+        corners = _corners(ulo, uhi)
         for i, xi in enumerate(states):
             cand = np.vstack([corners, ((ulo + uhi) / 2)[None, :],
                               rng.uniform(ulo, uhi, size=(input_samples, n_u))])
@@ -394,49 +414,23 @@ def largest_attainable_psi(
     >>> 0.02 < best < 0.03
     True
     """
-    if not isinstance(system, DiscreteSystem):
-        raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
-    items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
-    if not items or not all(isinstance(b, HighOrderCBF) for b in items):
-        raise InvalidInputError(
-            f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
-    for b in items:
-        require_same_model(system, b.system, f"barrier {b.name!r}")
+    items = _checked_barriers(system, barrier)
     samples = as_nonnegative_int(samples, "samples", allow_zero=False, limit="samples")
     input_samples = as_nonnegative_int(input_samples, "input_samples", allow_zero=False,
                                        limit="grid_points")
-    n_x, n_u = system.n_x, system.n_u
-    xlo, xhi = as_box(region, n_x, "region")
-    if input_region is None:
-        ulo, uhi = system.input_bounds
-        if not (np.isfinite(ulo).all() and np.isfinite(uhi).all()):
-            raise InvalidInputError(
-                f"{system.name} has unbounded inputs; pass input_region=(low, high), the "
-                "inputs the shield may apply")
-    else:
-        ulo, uhi = as_box(input_region, n_u, "input_region")
+    ulo, uhi = input_box(system, input_region)
     rng = np.random.default_rng(as_seed(seed))
-    xs = rng.uniform(xlo, xhi, size=(samples, n_x))
-    x, u = system.x_sym, system.u_sym
-    zero_u = ca.DM.zeros(n_u)
-    lowest = ca.mmin(ca.vertcat(*[b.psi_functions[j](x, zero_u) for b in items
-                                  for j in range(b.relative_degree)]))
-    inside = _evaluate(ca.Function("c_hat_min_level", [x, u], [lowest]), xs,
-                       np.zeros((samples, n_u))) >= 0.0
-    states = xs[inside]
+    states = _c_hat_samples(system, items, region, samples, rng)
     if states.shape[0] == 0:
         return -math.inf
-    if n_u == 1:
+    if system.n_u == 1:
         cand = np.linspace(ulo[0], uhi[0], input_samples)[:, None]
     else:
-        corners = np.where(((np.arange(2**n_u)[:, None] >> np.arange(n_u)) & 1) == 1,
-                           uhi, ulo) if n_u <= 10 else np.empty((0, n_u))
-        cand = np.vstack([corners, ((ulo + uhi) / 2)[None, :],
-                          rng.uniform(ulo, uhi, size=(input_samples, n_u))])
-    psi_min = ca.Function("psi_r_min", [x, u], [ca.mmin(ca.vertcat(
-        *[b.psi_r_function(x, u) for b in items]))])
+        cand = np.vstack([_corners(ulo, uhi), ((ulo + uhi) / 2)[None, :],
+                          rng.uniform(ulo, uhi, size=(input_samples, system.n_u))])
     m, k = states.shape[0], cand.shape[0]
-    vals = _evaluate(psi_min, np.repeat(states, k, axis=0), np.tile(cand, (m, 1)))
+    vals = _evaluate(_psi_r_min(system, items), np.repeat(states, k, axis=0),
+                     np.tile(cand, (m, 1)))
     vals = vals[np.isfinite(vals)]
     return float(vals.max()) if vals.size else -math.inf
 
