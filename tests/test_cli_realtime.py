@@ -323,3 +323,13 @@ def test_check_and_sweep_refuse_with_code_3(tmp_path, capsys):
                  str(tmp_path / "o"), "--no-progress"]) == 3
     err = capsys.readouterr().err
     assert "scheduler must be 'local:N'" in err and "Traceback" not in err
+
+
+def test_help_documents_the_exit_codes(capsys):
+    with pytest.raises(SystemExit):
+        main(["realtime", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for phrase in ("5 when safe and certified but degraded", "6 when safe, certified and not "
+                   "degraded but the task was not met", "7 when the run was aborted by an "
+                   "exception", "130 when interrupted"):
+        assert phrase in text

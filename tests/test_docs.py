@@ -199,3 +199,15 @@ def test_the_bundled_mathjax_ships_with_its_licence():
     assert "Apache License" in licence and "Version 2.0, January 2004" in licence
     assert "MathJax Consortium" in (DOCS / "_extra" / "MATHJAX-NOTICE.txt").read_text()
     assert "html_extra_path" in (DOCS / "conf.py").read_text()
+
+
+def test_pickling_docs_warn_that_unpickling_runs_code():
+    """Issue 18: nothing warned that unpickling a controller or shield runs code."""
+    from delayshield import SafeController, Shield
+
+    gym_page = (DOCS / "gym.rst").read_text()
+    assert "**Unpickling runs code.**" in gym_page and "source you trust" in gym_page
+    readme = (DOCS.parent / "README.md").read_text()
+    assert "**Unpickling runs code**" in readme
+    for method in (SafeController.__getstate__, Shield.__getstate__):
+        assert "Unpickling runs code" in (method.__doc__ or "")
