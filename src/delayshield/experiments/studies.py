@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -702,7 +703,7 @@ def _baseline_or_refusal(sc: Any, steps: int, x0: NDArray[np.float64], controlle
 def _runtime_record(sc: Any, steps: int, x0: NDArray[np.float64], tau_h: int,
                     compute_time: Any, seed: int, compiled: Any) -> dict[str, Any]:
     """One rollout of the two-stage runtime (``tau_s = 1``, ``tau_h`` workers)."""
-    from ..errors import DelayShieldError, NonFiniteError, ShieldInfeasible
+    from ..errors import DegradedRunWarning, DelayShieldError, NonFiniteError, ShieldInfeasible
     from ..runtime import Fixed, Runtime, RuntimeConfig
     from ..simulate import clipped_to_bounds
 
@@ -714,7 +715,9 @@ def _runtime_record(sc: Any, steps: int, x0: NDArray[np.float64], tau_h: int,
     plant = _RecordingPlant(sc.plant_system, x0)
     no_flags = np.zeros(0, dtype=bool)
     try:
-        tel = runtime.run(plant, steps)
+        with warnings.catch_warnings():  # the study reports its rates; no warning per run
+            warnings.simplefilter("ignore", DegradedRunWarning)
+            tel = runtime.run(plant, steps)
     except DelayShieldError as exc:
         states = np.array(plant.states)
         if len(states) == 1:  # Step 2 failed or x(0) outside C_hat: the run never started
