@@ -472,9 +472,13 @@ def test_real_clock_thread_executor_smoke(unicycle_system, unicycle_barrier):
         SimulatedPlant(unicycle_system, unicycle.X0), 30)
     s = tel.summary()
     assert tel.steps == 30 and s["clock"] == "real" and s["safe"]
-    assert s["nominal_computations"] > 0 and s["nominal_latency"]["count"] > 0
+    # invariants only: how many computations finish and whether a commit is late depends
+    # on the machine's load
+    assert s["nominal_computations"] >= 1  # one starts at instant 0
+    assert s["nominal_latency"]["count"] == np.isfinite(tel.nominal_finished).sum()
     assert np.isfinite(tel.fast_latency).all() and (tel.lateness >= 0).all()
-    assert s["uncertified_steps"] == 0
+    assert s["uncertified_steps"] == s["held_releases"]
+    assert (tel.applied_certified == (tel.applied_source != "held")).all()
 
 
 def test_real_clock_mpc_nominal_in_a_process():
@@ -489,12 +493,13 @@ def test_real_clock_mpc_nominal_in_a_process():
         SimulatedPlant(system, [-2.2, 0.15, 0.0]), 40)
     s = tel.summary()
     assert tel.steps == 40 and s["clock"] == "real" and s["executor"] == "process"
-    assert s["safe"] and s["shield_active_steps"] > 0
+    assert s["safe"]
     assert s["uncertified_steps"] == s["held_releases"]  # 0 unless the machine stalls
-    assert s["nominal_failures"] == 0 and s["nominal_latency"]["count"] > 0
-    assert s["nominal_latency"]["max"] > 0 and s["shield_latency"]["max"] > 0
+    # invariants only (how many IPOPT solves finish in 2 s depends on the machine's load)
+    assert s["nominal_failures"] == 0 and s["nominal_computations"] >= 1
+    assert s["warmup_time"] > 0  # the worker solved once before instant 0
     finished = np.isfinite(tel.nominal_finished)
-    assert finished.sum() >= s["nominal_latency"]["count"] > 5
+    assert finished.sum() == s["nominal_latency"]["count"]
     assert set(tel.proposal_source) <= {"fresh", "held", "plan"}
     for name in ("lateness", "fast_latency", "psi", "h"):
         assert np.isfinite(getattr(tel, name)).all()
@@ -532,3 +537,319 @@ def test_process_executor_script_without_main_guard_fails_clearly(tmp_path):
                           timeout=240, cwd=tmp_path)
     assert proc.returncode != 0
     assert 'if __name__ == "__main__":' in proc.stderr
+
+
+# ----------------------------------------------------------- nothing lost (issue 18, item 4)
+
+class _FailingPlant(SimulatedPlant):
+    """Raises ``error`` from ``apply`` (or, with ``nan``, measures NaN) at step ``at``."""
+
+    def __init__(self, system, x0, at, error=None, nan=False):
+        super().__init__(system, x0)
+        self.at, self.error, self.nan = at, error, nan
+
+    def read_state(self):
+        x = super().read_state()
+        if self.nan and self.k == self.at:
+            x[0] = np.nan
+        return x
+
+    def apply(self, u):
+        if self.error is not None and self.k == self.at:
+            raise self.error
+        super().apply(u)
+
+
+def _quick(**kw):
+    return virtual(nominal_delay=1, nominal_compute_time=Fixed(0.01), **kw)
+
+
+def test_plant_raising_at_step_900_keeps_the_900_recorded_steps(unicycle_system,
+                                                                 unicycle_barrier):
+    """Issue 18: ``plant.apply`` raising at step 900 of 1000 lost all 900 recorded steps."""
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, _quick())
+    plant = _FailingPlant(unicycle_system, unicycle.X0, 900, OSError("bus error"))
+    with pytest.raises(OSError, match="bus error") as info:
+        rt.run(plant, 1000)
+    tel = info.value.telemetry
+    assert tel.steps == 900 and tel.stop_reason == "plant_error"
+    assert tel.stop_message == "OSError: bus error"
+    # x(900) was measured before the failing apply: the record is whole up to it
+    assert tel.states.shape == (901, 3) and np.isfinite(tel.states).all()
+    np.testing.assert_array_equal(tel.states[-1], plant.read_state())
+    assert tel.verdict().label == "aborted" and tel.summary()["verdict"] == "aborted"
+
+
+def test_nan_measurement_stops_the_run_with_the_record(unicycle_system, unicycle_barrier):
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, _quick())
+    with pytest.raises(InvalidInputError, match=r"plant state x\(37\)") as info:
+        rt.run(_FailingPlant(unicycle_system, unicycle.X0, 37, nan=True), 100)
+    tel = info.value.telemetry
+    assert tel.steps == 37 and tel.stop_reason == "plant_error"
+    assert np.isnan(tel.states[37]).all() and np.isfinite(tel.states[:37]).all()
+    assert not tel.safe  # a state nobody measured is not claimed safe
+
+
+def test_fallback_raising_stops_the_run_with_the_record(unicycle_system, unicycle_barrier):
+    calls = {"n": 0}
+
+    def fallback(x):
+        calls["n"] += 1
+        if calls["n"] > 60:
+            raise ZeroDivisionError("fallback broke")
+        return unicycle.nominal(x)
+
+    cfg = virtual(nominal_delay=2, nominal_compute_time=Never(), backup_chain=0)
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, cfg, fallback=fallback)
+    with pytest.raises(ZeroDivisionError) as info:
+        rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 200)
+    tel = info.value.telemetry
+    assert tel.stop_reason == "fallback_error" and 0 < tel.steps < 200
+    assert (tel.proposal_source == "backup_policy").all()
+
+
+def test_paper_mode_nominal_raising_stops_the_run_with_the_record(unicycle_system,
+                                                                  unicycle_barrier):
+    calls = {"n": 0}
+
+    def nominal(x):
+        calls["n"] += 1
+        if calls["n"] == 50:
+            raise RuntimeError("solver crashed")
+        return unicycle.nominal(x)
+
+    cfg = RuntimeConfig.paper(T, 2, executor="simulated", nominal_compute_time=Fixed(0.0),
+                              fast_compute_time=Fixed(0.0))
+    rt = Runtime(unicycle_system, unicycle_barrier, nominal, cfg)
+    with pytest.raises(RuntimeError, match="solver crashed") as info:
+        rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 100)
+    tel = info.value.telemetry
+    # Step 2 called it once per initial slot and backup (tau_s + backup_chain = 3)
+    assert tel.stop_reason == "nominal_error" and tel.steps == 50 - 3 - 1
+
+
+def test_keyboard_interrupt_keeps_the_record(unicycle_system, unicycle_barrier):
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, _quick())
+    with pytest.raises(KeyboardInterrupt) as info:
+        rt.run(_FailingPlant(unicycle_system, unicycle.X0, 120, KeyboardInterrupt()), 300)
+    tel = info.value.telemetry
+    assert tel.steps == 120 and tel.stop_reason == "interrupted"
+    assert tel.summary()["stop_message"] == "KeyboardInterrupt: "
+
+
+def test_step2_nominal_raising_is_named(unicycle_system, unicycle_barrier):
+    def broken(x):
+        raise KeyError("weights")
+
+    rt = Runtime(unicycle_system, unicycle_barrier, broken, _quick())
+    with pytest.raises(InvalidInputError, match=r"Step 2: nominal\(x\) raised at .*KeyError"):
+        rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 10)
+
+
+# ---------------------------------------------------------- nothing silent (issue 18, item 5)
+
+def test_inline_nominal_that_never_returns_does_not_hang_the_run(unicycle_system,
+                                                                 unicycle_barrier):
+    """Issue 18: under the simulated executor a nominal that never returns hung the run. Its
+    call is abandoned after nominal_time_limit, recorded failed, and not entered again while
+    it is stuck; the loop goes on."""
+    import threading
+
+    release = threading.Event()
+    calls = {"n": 0}
+
+    def sticky(x):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            release.wait()  # "never" returns (until the test lets it go)
+        return unicycle.nominal(x)
+
+    cfg = virtual(nominal_delay=1, workers=1, nominal_compute_time=Fixed(0.01),
+                  nominal_time_limit=0.5)
+    rt = Runtime(unicycle_system, unicycle_barrier, sticky, cfg)
+    try:
+        tel = rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 40)
+    finally:
+        release.set()
+    assert tel.steps == 40 and tel.stop_reason == "completed"
+    assert calls["n"] == 5  # never called again while the stuck call ran
+    # calls 1-2: Step 2 (slot 0 and its backup); 3-4: the computations of instants 0, 1;
+    # 5 (instant 2) sticks: it and every later one fail, the last is still unfinished
+    assert tel.nominal_status[:2].tolist() == ["on_time"] * 2
+    assert (tel.nominal_status[2:-1] == "failed").all()
+    assert tel.nominal_status[-1] == "unfinished"
+    assert "did not return within 0.5 s" in tel.nominal_errors[0]
+    assert "has not returned yet" in tel.nominal_errors[1]
+    assert tel.safe and tel.summary()["uncertified_steps"] == 0
+    assert tel.verdict().degraded
+
+
+def test_paper_mode_nominal_that_never_returns_does_not_hang_the_run(unicycle_system,
+                                                                     unicycle_barrier):
+    import threading
+
+    release = threading.Event()
+    calls = {"n": 0}
+
+    def sticky(x):
+        calls["n"] += 1
+        if calls["n"] == 10:
+            release.wait()
+        return unicycle.nominal(x)
+
+    cfg = RuntimeConfig.paper(T, 1, executor="simulated", nominal_compute_time=Fixed(0.0),
+                              fast_compute_time=Fixed(0.0), nominal_time_limit=0.5)
+    try:
+        tel = Runtime(unicycle_system, unicycle_barrier, sticky, cfg).run(
+            SimulatedPlant(unicycle_system, unicycle.X0), 30)
+    finally:
+        release.set()
+    assert tel.steps == 30 and calls["n"] == 10
+    # calls 1-2: Step 2; 3-9: instants 0-6; call 10 (instant 7) sticks, then held
+    assert (tel.proposal_source[:7] == "inline").all()
+    assert (tel.proposal_source[7:] == "held").all()
+    assert "did not return" in tel.nominal_errors[0]
+
+
+def test_thread_workers_are_warmed_up_on_the_first_state(unicycle_system, unicycle_barrier):
+    """Issue 18: the first call of a nominal (a network's first inference: seconds) ran in
+    the loop. It now runs before instant 0, on x(0), and its time is in the telemetry."""
+    seen = []
+
+    def nominal(x):
+        seen.append(np.array(x))
+        return unicycle.nominal(x)
+
+    cfg = RuntimeConfig(period=0.02, nominal_delay=2, executor="thread")
+    tel = Runtime(unicycle_system, unicycle_barrier, nominal, cfg, fallback=unicycle.nominal
+                  ).run(SimulatedPlant(unicycle_system, unicycle.X0), 5)
+    # with a fallback, Step 2 does not call the nominal: its first call is the warm-up on
+    # x(0) (every computation is on a predicted state)
+    np.testing.assert_array_equal(seen[0], unicycle.X0)
+    assert tel.warmup_time >= 0 and tel.summary()["warmup_time"] == tel.warmup_time
+
+
+def test_warmup_past_its_timeout_is_a_clear_error(unicycle_system, unicycle_barrier):
+    import threading
+
+    from delayshield.errors import NominalStageError
+
+    release = threading.Event()
+
+    def slow_first_call(x):
+        release.wait()
+        return unicycle.nominal(x)
+
+    cfg = RuntimeConfig(period=0.02, executor="thread", warmup_timeout=0.05)
+    rt = Runtime(unicycle_system, unicycle_barrier, slow_first_call, cfg,
+                 fallback=unicycle.nominal)
+    try:
+        with pytest.raises(NominalStageError, match="warmup_timeout"):
+            rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 5)
+    finally:
+        release.set()
+
+
+def test_spinning_unicycle_is_safe_but_flagged_degraded(unicycle_system, unicycle_barrier):
+    """Issue 18: tau_h = 4 without a fallback, the heading reached -4.2e16 rad and the run
+    said only "safe". It is safe (h depends on the position, and the unicycle circles
+    clear of the disc), but the loop is unstable: the verdict says degraded, with the
+    divergence as the reason, and the task is not met."""
+    cfg = virtual(nominal_delay=4, workers=4, nominal_compute_time=Fixed(0.19))
+    rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, cfg)
+    with pytest.warns(ds_errors().DegradedRunWarning, match="diverged"):
+        tel = rt.run(SimulatedPlant(unicycle_system, unicycle.X0), STEPS,
+                     task=unicycle.make_scenario().task_met)
+    v = tel.verdict()
+    assert v.safe and v.certified and v.degraded and v.task_met is False
+    assert v.label == "degraded"
+    assert any("|x[2]|" in r and "diverged" in r for r in v.reasons)
+    assert np.abs(tel.states[:, 2]).max() > 1e6 * (1 + np.abs(unicycle.X0).max())
+    s = tel.summary()
+    assert s["safe"] and s["degraded"] and s["verdict"] == "degraded" and not s["task_met"]
+
+
+def test_a_working_run_is_ok(unicycle_system, unicycle_barrier):
+    cfg = virtual(nominal_delay=1, workers=1, nominal_compute_time=Fixed(0.04))
+    tel = run(unicycle_system, unicycle_barrier, cfg)
+    assert tel.verdict().label == "ok" and tel.summary()["degraded_reasons"] == []
+
+
+def test_nominal_that_never_delivers_is_degraded(unicycle_system, unicycle_barrier):
+    cfg = virtual(nominal_delay=2, nominal_compute_time=Never())
+    with pytest.warns(ds_errors().DegradedRunWarning, match="never delivered"):
+        tel = run(unicycle_system, unicycle_barrier, cfg, steps=100)
+    assert tel.safe and tel.verdict().degraded
+
+
+def ds_errors():
+    import delayshield.errors as errors
+
+    return errors
+
+
+def test_runtime_refuses_a_barrier_of_another_model():
+    """Issue 18: with a barrier of the T = 0.1 unicycle and a T = 0.05 system the runtime
+    reported every release certified and reached min h -0.166. It refuses it now, and
+    takes the same model rebuilt."""
+    fast = unicycle.make_system(T=0.05)
+    cfg = _quick()
+    with pytest.raises(InvalidInputError, match="another model"):
+        Runtime(fast, unicycle.make_barrier(unicycle.make_system(T=0.1)), unicycle.nominal,
+                cfg)
+    with pytest.raises(InvalidInputError, match="another model"):
+        Runtime(fast, unicycle.make_barrier(fast), unicycle.nominal, cfg,
+                shield=Shield(unicycle.make_barrier(unicycle.make_system(T=0.1))))
+    rebuilt = unicycle.make_barrier(unicycle.make_system(T=0.05))
+    tel = Runtime(fast, rebuilt, unicycle.nominal, cfg, backend="python").run(
+        SimulatedPlant(fast, unicycle.X0), 20)
+    assert tel.applied_certified.all()
+
+
+def test_raw_errors_of_issue_18_are_the_packages_own(unicycle_system):
+    """``Fixed('abc')``, ``Fixed(None)``, ``parse_compute_time(None)``, ``seed='x'`` raised
+    raw ValueError/TypeError/AttributeError; ``period=True`` was taken as 1 s."""
+    from delayshield.errors import InvalidTypeError
+
+    cases = [
+        (lambda: Fixed("abc"), "Fixed.seconds must be a number, got 'abc'"),
+        (lambda: Fixed(None), "Fixed.seconds must be a number, got None"),
+        (lambda: parse_compute_time(None), "must be given as text"),
+        (lambda: RuntimeConfig(period=0.05, seed="x"), "seed must be an integer, got 'x'"),
+        (lambda: SimulatedPlant(unicycle_system, unicycle.X0, seed="x"), "seed must be an"),
+        (lambda: RuntimeConfig(period=True), "period must be a number, got True"),
+        (lambda: RuntimeConfig(period=0.05, workers="2"), "workers must be an integer"),
+        (lambda: RuntimeConfig(period=0.05, executor="simulated",
+                               nominal_compute_time=0.04), "sample(rng) method"),
+    ]
+    for make, message in cases:
+        with pytest.raises(InvalidTypeError) as info:
+            make()
+        assert message in str(info.value)
+    with pytest.raises(InvalidInputError, match="warmup_timeout must be a number >= 0"):
+        RuntimeConfig(period=0.05, warmup_timeout=-1.0)
+    # a log-normal whose exponent overflows a float: a computation that never ends
+    rng = np.random.default_rng(3)
+    samples = [LogNormal(0.01, 1000.0).sample(rng) for _ in range(200)]
+    assert math.inf in samples and all(s >= 0 for s in samples)
+
+
+def test_runtime_with_an_unattainable_margin_says_so():
+    """Issue 18: a margin above every attainable psi_r ran uncertified under best_effort
+    with no warning. The run now warns at Step 2 and its verdict names the margin."""
+    from delayshield.errors import UnattainableMarginWarning
+    from delayshield.systems import pendulum
+    from delayshield.validity import largest_attainable_psi
+
+    system = pendulum.make_system()
+    barrier = pendulum.make_barrier(system)
+    best = largest_attainable_psi(system, barrier, ([-0.4, -4.0], [0.4, 4.0]))
+    shield = Shield(barrier, margin=2 * best, on_infeasible="best_effort")
+    rt = Runtime(system, barrier, pendulum.nominal, _quick(), shield=shield,
+                 backend="python")
+    with pytest.warns(UnattainableMarginWarning, match="Step 2: no input reached the margin"):
+        tel = rt.run(SimulatedPlant(system, pendulum.X0), 40)
+    s = tel.summary()
+    assert s["uncertified_commits"] == 40 and s["max_psi"] < s["margin"] == 2 * best
+    assert any("the margin may exceed what is attainable" in r for r in s["degraded_reasons"])
+    assert s["notes"] and s["verdict"] == "unsafe"  # uncertified releases

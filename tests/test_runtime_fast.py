@@ -26,6 +26,8 @@ from delayshield.runtime import (
 from delayshield.runtime.trace import FastTrace, ReplayResult, TraceRecorder, replay
 from delayshield.systems import unicycle
 
+# the recorded runs are degraded on purpose (overruns, held proposals): the warning is known
+pytestmark = pytest.mark.filterwarnings("ignore::delayshield.errors.DegradedRunWarning")
 T = 0.05
 COMPARED = ("applied", "applied_source", "applied_certified", "x_predicted",
             "proposal_source", "proposal_age", "u_nominal", "u_committed", "shield_active",

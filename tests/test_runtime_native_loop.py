@@ -34,6 +34,8 @@ from delayshield.runtime.native_loop import NativeLoop
 from delayshield.runtime.native_stage import NativeFastStage, export_fast_stage
 from delayshield.systems import unicycle
 
+# the recorded runs are degraded on purpose (overruns, held proposals): the warning is known
+pytestmark = pytest.mark.filterwarnings("ignore::delayshield.errors.DegradedRunWarning")
 T = 0.05
 COMPARED = ("states", "applied", "applied_source", "applied_certified", "x_predicted",
             "proposal_source", "proposal_age", "u_nominal", "u_committed", "shield_active",

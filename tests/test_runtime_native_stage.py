@@ -43,6 +43,8 @@ from delayshield.runtime.native_stage import NativeFastStage, native_stage_probl
 from delayshield.runtime.trace import ReplayResult, TraceRecorder, replay
 from delayshield.systems import unicycle
 
+# the recorded runs are degraded on purpose (overruns, held proposals): the warning is known
+pytestmark = pytest.mark.filterwarnings("ignore::delayshield.errors.DegradedRunWarning")
 T = 0.05
 ROOT = Path(__file__).resolve().parent.parent
 REPLAY_C = ROOT / "examples" / "fast_stage" / "replay.c"

@@ -24,14 +24,20 @@ input that is still being computed.
 ``mode="paper"`` is the paper's single-stage controller for comparison: the nominal runs
 inside the fast stage on ``xhat(k + tau)`` and the shield's delay is ``tau``; its compute
 time must fit in ``tau`` periods, and the loop falls behind when it does not.
+
+Nothing is lost: whatever stops a run early (the plant or the fallback raising, a NaN
+measurement, the nominal raising in paper mode, the worker processes giving up, Ctrl-C), the
+exception is re-raised with the record up to that instant attached as ``.telemetry``, its
+``stop_reason`` naming the cause (see :class:`~delayshield.runtime.telemetry.Telemetry`).
 """
 
 from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -41,18 +47,34 @@ from numpy.typing import NDArray
 from .._fast import FastFunction
 from .._tracing import as_vector
 from ..barrier import HighOrderCBF, min_h_function
-from ..errors import InvalidInputError, ShieldInfeasible
+from ..controller import InitialInputs
+from ..errors import (
+    DegradedRunWarning,
+    InvalidInputError,
+    SizeLimitError,
+    UnattainableMarginWarning,
+)
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
-from ..system import DiscreteSystem
+from ..system import DiscreteSystem, require_same_model
+from ..validation import as_int, as_number, as_seed
 from .clock import Clock, RealClock, VirtualClock
-from .fast import Commit, FastStage, FastStageBase, PaperStage
-from .native_loop import run_native_loop
+from .fast import Commit, FastStage, FastStageBase, PaperStage, ProposalTable
+from .native_loop import LoopRecord, NativeLoop
 from .native_stage import NativeFastStage, export_fast_stage, native_stage_problem
 from .plant import Plant
-from .stages import EXECUTORS, NominalOutcome, make_stage
-from .telemetry import StepRecord, Telemetry, TelemetryRecorder
-from .timing import ComputeTime, Never
+from .stages import (
+    EXECUTORS,
+    MAX_WORKER_RESTARTS,
+    NOMINAL_TIME_LIMIT,
+    WARMUP_TIMEOUT,
+    NominalOutcome,
+    TimeLimitedCall,
+    WarmUp,
+    make_stage,
+)
+from .telemetry import StepRecord, Telemetry, TelemetryRecorder, stop_reason_of, tag_source
+from .timing import ComputeTime, Never, as_compute_time, sample_seconds
 from .trace import TraceRecorder
 
 __all__ = ["FAST_STAGES", "RUNTIME_MODES", "Runtime", "RuntimeConfig"]
@@ -64,10 +86,21 @@ FAST_STAGES: tuple[str, ...] = ("auto", "native", "python")
 """Values of :attr:`RuntimeConfig.fast_stage`."""
 
 
-def _int(value: Any, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise InvalidInputError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+def _check_memory(steps: int, n_x: int, n_u: int) -> None:
+    """The telemetry of ``steps`` steps can be allocated (above the limit, inside
+    ``allow_large()``): the package's error instead of a raw ``MemoryError`` mid-set-up."""
+    n_bytes = steps * (8 * (3 * n_x + 3 * n_u + 9) + 2 * 8 + 3)
+    try:
+        np.empty(n_bytes, dtype=np.uint8)
+    except MemoryError:
+        raise SizeLimitError(
+            f"steps = {steps} needs about {n_bytes / 1e9:.3g} GB of telemetry: more memory "
+            "than this machine can allocate; run fewer steps (or in segments)") from None
+
+
+def _run_cost(steps: int) -> str:
+    return (f"about {8.0 * steps * 40 / 1e9:.1f} GB of telemetry and, at a typical 50 us "
+            f"per step on the virtual clock, {50e-6 * steps / 3600:.1f} h")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -100,6 +133,37 @@ class RuntimeConfig:
         Simulated compute times (virtual clock only); ``None``: the measured wall time.
     seed : int, optional
         Seed of the compute-time samples.
+    warmup_timeout : float
+        Seconds the warm-up may take: before instant 0 every worker process (one worker
+        thread for ``"thread"``) calls the nominal once on the first state, so its
+        first-call costs (imports, JIT, a network's first inference) are paid before the
+        loop; past it the run raises :class:`~delayshield.errors.NominalStageError`.
+        ``0`` skips the warm-up. Default :data:`~delayshield.runtime.stages.WARMUP_TIMEOUT`
+        (60 s). The time taken is the telemetry's ``warmup_time``.
+    nominal_time_limit : float or None
+        Wall-time limit (seconds) of an inline nominal call: the simulated executor's calls,
+        paper mode's and Step 2's (:class:`~delayshield.runtime.stages.TimeLimitedCall`). A
+        call past it is abandoned (its thread finishes in the background) and recorded as a
+        failed computation; the loop goes on. ``None``: no limit (the call runs in the
+        loop's thread). Default
+        :data:`~delayshield.runtime.stages.NOMINAL_TIME_LIMIT` (60 s).
+    max_worker_restarts : int
+        Dead worker processes replaced during a run (each death is recorded as a failed
+        computation); the next death raises
+        :class:`~delayshield.errors.NominalStageError`. Default
+        :data:`~delayshield.runtime.stages.MAX_WORKER_RESTARTS`.
+
+    Raises
+    ------
+    InvalidTypeError
+        A field of the wrong type (``period=True``, ``workers="2"``, a compute time without
+        ``sample``).
+    InvalidInputError
+        A value out of range.
+    SizeLimitError
+        ``shield_delay``/``nominal_delay``/``backup_chain`` above the ``delay`` limit or
+        ``workers`` above the ``workers`` limit of :data:`delayshield.limits.LIMITS`
+        (override: :func:`delayshield.limits.allow_large`).
     fast_stage : {"auto", "native", "python"}
         How the fast stage runs. ``"native"``: one native call per instant
         (:class:`~delayshield.runtime.native_stage.NativeFastStage`: prediction, proposal
@@ -132,19 +196,32 @@ class RuntimeConfig:
     nominal_compute_time: ComputeTime | None = None
     fast_compute_time: ComputeTime | None = None
     seed: int | None = None
+    warmup_timeout: float = WARMUP_TIMEOUT
+    nominal_time_limit: float | None = NOMINAL_TIME_LIMIT
+    max_worker_restarts: int = MAX_WORKER_RESTARTS
     fast_stage: Literal["auto", "native", "python"] = "auto"
     loop: Literal["python", "native"] = "python"
     realtime: bool = True
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.period, (int, float)) and math.isfinite(self.period)
-                and self.period > 0):
-            raise InvalidInputError(f"period must be a positive number of seconds, got "
-                                    f"{self.period!r}")
-        _int(self.shield_delay, "shield_delay", 1)
-        _int(self.nominal_delay, "nominal_delay", 1 if self.mode == "two_stage" else 0)
-        _int(self.backup_chain, "backup_chain", 0)
-        _int(self.workers, "workers", 1)
+        as_number(self.period, "period", positive=True, unit=" seconds")
+        as_int(self.shield_delay, "shield_delay", minimum=1, limit="delay")
+        as_int(self.nominal_delay, "nominal_delay",
+               minimum=1 if self.mode == "two_stage" else 0, limit="delay")
+        as_int(self.backup_chain, "backup_chain", limit="backup_chain",
+               estimate=lambda n: f"{n} shield calls after every commit")
+        as_int(self.workers, "workers", minimum=1, limit="workers",
+               estimate=lambda n: f"{n} worker threads or processes")
+        as_seed(self.seed)
+        for name in ("nominal_compute_time", "fast_compute_time"):
+            if getattr(self, name) is not None:
+                as_compute_time(getattr(self, name), name)
+        as_number(self.warmup_timeout, "warmup_timeout", minimum=0.0, allow_inf=True,
+                  unit=" seconds")
+        if self.nominal_time_limit is not None:
+            as_number(self.nominal_time_limit, "nominal_time_limit", positive=True,
+                      allow_inf=True, unit=" seconds")
+        as_int(self.max_worker_restarts, "max_worker_restarts")
         if self.mode not in RUNTIME_MODES:
             raise InvalidInputError(f"mode must be one of {RUNTIME_MODES}, got {self.mode!r}")
         if self.executor not in EXECUTORS:
@@ -260,8 +337,8 @@ class Runtime:
         else:
             raise InvalidInputError(f"shield must be a Shield or CompiledFilter, got "
                                     f"{type(shield).__name__}")
-        if self.shield.barriers[0].system.n_x != system.n_x:
-            raise InvalidInputError("the shield's state dimension differs from the system's")
+        for b in (*self.barriers, *self.shield.barriers):
+            require_same_model(system, b.system, f"barrier {b.name!r}")
         self.filter: Callable[[Any, Any], ShieldResult] = (
             self.compiled.filter if self.compiled is not None else self.shield.filter)
         if clock is None:
@@ -305,7 +382,8 @@ class Runtime:
         return self._f(x, u)[0].copy()
 
     def make_fast_stage(self, *, clock: Clock | None = None,
-                        rng: np.random.Generator | None = None) -> FastStageBase:
+                        rng: np.random.Generator | None = None,
+                        nominal: Callable[[FloatArray], Any] | None = None) -> FastStageBase:
         """The fast stage this runtime drives, for a driver of your own (a ROS timer).
 
         A :class:`~delayshield.runtime.native_stage.NativeFastStage` when
@@ -320,6 +398,9 @@ class Runtime:
             Default: the runtime's clock.
         rng : numpy.random.Generator, optional
             Draws the simulated compute times (default: seeded with ``config.seed``).
+        nominal : callable, optional
+            Paper mode: the inline nominal (default the runtime's; :meth:`run` passes it
+            wrapped in its wall-time limit).
         """
         cfg = self.config
         common: dict[str, Any] = dict(
@@ -336,7 +417,8 @@ class Runtime:
                                    trace=cfg.fast_stage == "native" or cfg.loop == "native",
                                    loop=cfg.loop == "native", loop_plan=cfg.tau_h, **common)
         if cfg.mode == "paper":
-            return PaperStage(self.system, shield, nominal=self.nominal,
+            return PaperStage(self.system, shield,
+                              nominal=nominal if nominal is not None else self.nominal,
                               nominal_compute_time=cfg.nominal_compute_time, **common)
         return FastStage(self.system, shield, **common)
 
@@ -395,17 +477,38 @@ class Runtime:
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, plant: Plant, steps: int, *, progress: bool = False,
+            task: Callable[[FloatArray], Any] | None = None,
             trace: TraceRecorder | None = None) -> Telemetry:
         """Run ``steps`` sampling instants on ``plant`` (stops early when ``plant.done``).
 
         At each instant the driver sleeps to ``t0 + k T``, reads ``x(k)``, releases slot
         ``k`` to the plant, hands the slow stage's finished proposals to the fast stage,
-        steps the fast stage (:meth:`FastStage.step`) and starts a nominal computation
-        when a worker is free.
+        steps the fast stage (:meth:`~delayshield.runtime.fast.FastStage.step`) and starts
+        a nominal computation when a worker is free. With ``config.loop="native"`` the
+        instants run in the native loop's thread instead
+        (:func:`~delayshield.runtime.native_loop.run_native_loop`).
+
+        Parameters
+        ----------
+        plant : Plant
+        steps : int
+            Sampling instants (positive, at most the ``steps`` limit of
+            :data:`delayshield.limits.LIMITS`).
+        progress : bool
+            Show a progress bar.
+        task : callable, optional
+            ``task(states) -> bool``: whether the run did what it was for (e.g. a
+            scenario's ``task_met``); recorded as ``task_met`` in the telemetry and its
+            verdict (None without a task).
+        trace : TraceRecorder, optional
+            Records the fast stage's inputs (:mod:`delayshield.runtime.trace`), to replay
+            the run through another implementation of the fast stage (Python driver only).
 
         Returns
         -------
         Telemetry
+            Its :meth:`~delayshield.runtime.telemetry.Telemetry.verdict` says whether the
+            run was degraded; a degraded run also warns (:class:`DegradedRunWarning`).
 
         Raises
         ------
@@ -416,28 +519,67 @@ class Runtime:
             permissive input; the workers are stopped first, and the exception's
             ``telemetry`` attribute holds the run up to that instant
             (``stop_reason="infeasible"``).
+        InvalidInputError
+            Step 2's nominal (the fallback, if given) raised or returned no valid input at
+            the first state.
+        NominalStageError
+            The worker processes did not warm up in time or died more often than
+            ``max_worker_restarts`` (``stop_reason="worker_error"``).
+        Exception
+            Any other exception that stops the loop (``plant.apply`` or
+            ``plant.read_state`` raising or a non-finite measurement: ``"plant_error"``;
+            the fallback raising: ``"fallback_error"``; the nominal raising in paper mode:
+            ``"nominal_error"``; ``KeyboardInterrupt``: ``"interrupted"``; anything else:
+            ``"error"``) is re-raised unchanged after the workers are stopped, with the
+            run up to that instant attached as its ``telemetry`` attribute.
         """
-        steps = _int(steps, "steps", 1)
+        steps = as_int(steps, "steps", minimum=1, limit="steps", estimate=_run_cost)
+        _check_memory(steps, self.system.n_x, self.system.n_u)
         cfg = self.config
+        if not self.clock.virtual:  # a real-clock run lasts steps x period of wall time
+            as_int(math.ceil(steps * cfg.period), "steps x period (seconds of real time)",
+                   limit="real_time", estimate=lambda s: f"{s / 86400:.3g} days of wall time")
+        if task is not None and not callable(task):
+            raise InvalidInputError(f"task must be callable (states -> bool), got {task!r}")
         if cfg.loop == "native":
             if trace is not None:
                 raise InvalidInputError("trace= records the Python driver's fast stage; the "
                                         "native loop records its own (Telemetry)")
-            return run_native_loop(self, plant, steps, progress=progress)
+            return self._run_native(plant, steps, progress=progress, task=task)
         system, clock = self.system, self.clock
         n_x, n_u = system.n_x, system.n_u
         T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h
         paper = cfg.mode == "paper"
         rng = np.random.default_rng(cfg.seed)
         x0 = as_vector(plant.read_state(), n_x, "plant state x(0)")
+        notes: list[str] = []
 
-        stage = self.make_fast_stage(rng=rng)
-        # Step 2: chained-permissive inputs for slots 0 .. tau_s - 1 and their backups
-        init = stage.reset(x0, nominal=self.fallback if self.fallback is not None
-                           else self.nominal)
-        slow = None if paper else make_stage(
-            cfg.executor, self.nominal, n_u, workers=cfg.workers,
-            compute_time=cfg.nominal_compute_time, rng=rng)
+        # the paper mode's nominal runs inline, under its wall-time limit
+        inline = TimeLimitedCall(self.nominal, cfg.nominal_time_limit)
+        try:
+            stage = self.make_fast_stage(rng=rng, nominal=inline)
+            init = self._step2(stage, x0, notes)
+        except BaseException:
+            inline.close()
+            raise
+        slow = None
+        try:
+            slow = None if paper else make_stage(
+                cfg.executor, self.nominal, n_u, workers=cfg.workers,
+                compute_time=cfg.nominal_compute_time, rng=rng,
+                time_limit=cfg.nominal_time_limit, max_restarts=cfg.max_worker_restarts,
+                warmup_timeout=cfg.warmup_timeout)
+            # the workers' first call (imports, JIT, a network's first inference) before
+            # instant 0, not in the loop's first periods
+            warm = (slow.warm_up(x0, cfg.warmup_timeout)
+                    if slow is not None and cfg.warmup_timeout > 0 else WarmUp())
+        except BaseException:
+            inline.close()
+            if slow is not None:
+                slow.close()
+            raise
+        if warm.error is not None:
+            notes.append(f"warm-up: the nominal failed on the first state: {warm.error}")
         recorder = TelemetryRecorder(
             n_x, n_u, period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode,
             executor=cfg.executor, clock="virtual" if clock.virtual else "real",
@@ -453,16 +595,19 @@ class Runtime:
             trace.started(stage, init, t0)
         perf = time.perf_counter
         stop_reason = "completed"
-        infeasible: ShieldInfeasible | None = None
-        x = x0
+        stopped: BaseException | None = None
+        x: FloatArray = x0
+        read = True  # the last state the loop needed was read
         try:
             for k in range(steps):
                 t_k = t0 + k * T
                 clock.sleep_until(t_k)
                 now = clock.now()
-                x = as_vector(plant.read_state(), n_x, f"plant state x({k})")
+                read = False
+                x = self._read(plant, n_x, k)
+                read = True
                 rel = stage.release(k)
-                plant.apply(rel.u)
+                self._apply(plant, rel.u)
                 f0 = perf()
                 # the proposals that finished by now (validated by the slow stage)
                 arrived = slow.poll(now) if slow is not None else ()
@@ -490,19 +635,268 @@ class Runtime:
                 if getattr(plant, "done", False):
                     stop_reason = "plant_done"
                     break
-            x = as_vector(plant.read_state(), n_x, f"plant state x({len(recorder.steps)})")
-        except ShieldInfeasible as exc:
-            # the commit of step k found no permissive input: keep what was recorded
-            infeasible, stop_reason = exc, "infeasible"
+            read = False  # a failure of this last read loses only x(n)
+            x = self._read(plant, n_x, len(recorder.steps))
+            read = True
+        except BaseException as exc:
+            # whatever stopped step k (the shield, the plant, the fallback, Ctrl-C): keep
+            # what was recorded up to it, attach it to the exception, re-raise
+            stopped, stop_reason = exc, stop_reason_of(exc)
         finally:
+            inline.close()
             if slow is not None:
                 slow.close()
             if bar is not None:
                 bar.close()
 
-        telemetry = recorder.finish(x, self._h_of, stop_reason=stop_reason)
-        if infeasible is not None:
-            infeasible.telemetry = telemetry  # type: ignore[attr-defined]
-            raise infeasible
+        states = [s.state for s in recorder.steps] + [x if read else np.full(n_x, np.nan)]
+        telemetry = recorder.finish(
+            states[-1], self._h_of, stop_reason=stop_reason,
+            stop_message=None if stopped is None else
+            f"{type(stopped).__name__}: {stopped}".splitlines()[0][:300],
+            warmup_time=warm.seconds,
+            worker_restarts=slow.restarts if slow is not None else 0,
+            task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes))
+        return self._finished(telemetry, stopped)
+
+    def _run_native(self, plant: Plant, steps: int, *, progress: bool,
+                    task: Callable[[FloatArray], Any] | None) -> Telemetry:
+        """:meth:`run` with the instants in the native loop's thread (see
+        :mod:`~delayshield.runtime.native_loop`): stepped on the virtual clock (the Python
+        driver's telemetry bit for bit), at its own deadlines on the real clock."""
+        cfg = self.config
+        system, clock = self.system, self.clock
+        n_x, n_u = system.n_x, system.n_u
+        T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h
+        rng = np.random.default_rng(cfg.seed)
+        x0 = as_vector(plant.read_state(), n_x, "plant state x(0)")
+        notes: list[str] = []
+        stage = self.make_fast_stage(rng=rng)
+        assert isinstance(stage, NativeFastStage)
+        init = self._step2(stage, x0, notes)
+        virtual = bool(clock.virtual)
+        loop = NativeLoop(stage, steps=steps, stepped=virtual, realtime=cfg.realtime)
+        slow = None
+        try:
+            loop.load(init)
+            slow = make_stage(
+                cfg.executor, self.nominal, n_u, workers=cfg.workers,
+                compute_time=cfg.nominal_compute_time, rng=rng,
+                time_limit=cfg.nominal_time_limit, max_restarts=cfg.max_worker_restarts,
+                warmup_timeout=cfg.warmup_timeout)
+            warm = slow.warm_up(x0, cfg.warmup_timeout) if cfg.warmup_timeout > 0 else WarmUp()
+        except BaseException:
+            loop.close()
+            if slow is not None:
+                slow.close()
+            raise
+        if warm.error is not None:
+            notes.append(f"warm-up: the nominal failed on the first state: {warm.error}")
+        recorder = TelemetryRecorder(
+            n_x, n_u, period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode,
+            executor=cfg.executor, clock="virtual" if virtual else "real",
+            backup_chain=cfg.backup_chain, margin=float(self.shield.margin), loop="native")
+        mirror = ProposalTable(n_u, stage.plan_slots)  # what was offered: the slow stage's
+        given: dict[int, FloatArray] = {}                # guess of the slots ahead
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=steps, desc="runtime (native loop)", unit="step")
+        perf = time.perf_counter
+
+        def hand_over(arrived: list[NominalOutcome], k: int) -> None:
+            for o in arrived:
+                if o.plan is None:
+                    recorder.finished(o, "failed")
+                    continue
+                recorder.finished(o, "on_time" if o.slot - tau_s >= k else "late")
+                loop.offer(o.slot, o.plan, start=o.start_instant)
+                mirror.offer(o.slot, o.plan, o.start_instant, k + tau_s)
+
+        def take(rec: LoopRecord, latency: float | None = None) -> None:
+            commit = rec.step_commit(tau_s)
+            if latency is not None and rec.commit is not None:
+                commit = replace(commit, latency=latency)
+            recorder.record(StepRecord(rec.instant, rec.lateness, rec.state, rec.release,
+                                       commit))
+            recorder.stale(rec.instant, rec.stale, rec.state_age)
+            mirror.take(rec.instant + tau_s)
+
+        def submit(rec: LoopRecord, started: float) -> None:
+            commit = rec.commit
+            if commit is None or slow is None or slow.busy:
+                return
+            j, target = commit.slot, commit.slot + tau_h
+            z = commit.x_predicted
+            for s in range(j, target):  # as _target_state, the planned inputs from the loop
+                got = mirror.peek(s) if s > j else None
+                if got is not None:
+                    u_s = got.u
+                elif s > j and self.fallback is not None:
+                    u_s = stage.fallback_input(given.get(s, z))
+                else:
+                    u_s = rec.planned[s - j]
+                z = stage.model_step(z, u_s)
+            recorder.started(rec.instant, target, started)
+            given[target] = z
+            given.pop(j, None)
+            slow.submit(z, target, rec.instant, started)
+
+        stop_reason = "completed"
+        stopped: BaseException | None = None
+        x: FloatArray = x0
+        read = True
+        try:
+            if virtual:
+                t0 = recorder.t0 = clock.now()
+                loop.start(t0)
+                for k in range(steps):
+                    t_k = t0 + k * T
+                    clock.sleep_until(t_k)
+                    now = clock.now()
+                    read = False
+                    x = self._read(plant, n_x, k)
+                    read = True
+                    loop.write_state(x, now)
+                    f0 = perf()
+                    arrived = slow.poll(now)
+                    hand_over(arrived, k)
+                    duration = (-1.0 if cfg.fast_compute_time is None
+                                else sample_seconds(cfg.fast_compute_time, rng,
+                                                    "fast_compute_time"))
+                    loop.advance(k, now, duration)
+                    (rec,) = loop.read()
+                    self._apply(plant, rec.release.u)
+                    if rec.stopped:
+                        raise loop.failure(rec)
+                    assert rec.commit is not None
+                    clock.advance(rec.commit.duration)  # type: ignore[attr-defined]
+                    take(rec, perf() - f0)
+                    submit(rec, clock.now())
+                    if bar is not None:
+                        bar.update(1)
+                    if getattr(plant, "done", False):
+                        stop_reason = "plant_done"
+                        break
+            else:
+                t0 = recorder.t0 = loop.start()
+                clock.sleep_until(t0 - T / 2)
+                x = self._read(plant, n_x, 0)
+                loop.write_state(x, clock.now())
+                done = 0
+                while done < steps:
+                    pause = t0 + (done + 0.25) * T - clock.now()
+                    if pause > 0:  # no spinning: the loop's thread keeps the time
+                        time.sleep(pause)
+                    recs = loop.read()
+                    for rec in recs:  # each release in slot order, each once
+                        self._apply(plant, rec.release.u)
+                    if recs:
+                        read = False
+                        x = self._read(plant, n_x, done + len(recs))
+                        read = True
+                        loop.write_state(x, clock.now())
+                    now = clock.now()
+                    hand_over(slow.poll(now), done + len(recs))
+                    for rec in recs:
+                        if rec.stopped:
+                            x, read = rec.state, True
+                            raise loop.failure(rec)
+                        take(rec)
+                        done += 1
+                    if bar is not None:
+                        bar.update(len(recs))
+                    if recs:
+                        submit(recs[-1], now)
+                    if getattr(plant, "done", False):
+                        stop_reason = "plant_done"
+                        break
+                    if not recs and not loop.info()["running"]:
+                        break
+            read = False
+            x = self._read(plant, n_x, len(recorder.steps))
+            read = True
+        except BaseException as exc:
+            stopped, stop_reason = exc, stop_reason_of(exc)
+        finally:
+            loop.stop()
+            info = loop.info()
+            loop.close()
+            slow.close()
+            if bar is not None:
+                bar.close()
+        recorder.realtime = {key: info[key] for key in ("sched_fifo", "memory_locked",
+                                                         "dropped", "rejected")}
+        states = [s.state for s in recorder.steps] + [x if read else np.full(n_x, np.nan)]
+        telemetry = recorder.finish(
+            states[-1], self._h_of, stop_reason=stop_reason,
+            stop_message=None if stopped is None else
+            f"{type(stopped).__name__}: {stopped}".splitlines()[0][:300],
+            warmup_time=warm.seconds, worker_restarts=slow.restarts,
+            task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes))
+        return self._finished(telemetry, stopped)
+
+    def _step2(self, stage: FastStageBase, x0: FloatArray, notes: list[str]
+               ) -> InitialInputs:
+        """Step 2 on ``stage`` with the fallback (else the nominal) under the time limit;
+        an uncertified (best-effort) chain is noted and warned about."""
+        cfg = self.config
+        name = "fallback(x)" if self.fallback is not None else "nominal(x)"
+        call = TimeLimitedCall(self.fallback if self.fallback is not None else self.nominal,
+                               cfg.nominal_time_limit, name)
+        try:
+            init = stage.reset(x0, nominal=call, name=name)
+        finally:
+            call.close()
+        if not init.certified:
+            worst = min(r.psi for r in init.results)
+            notes.append(
+                f"Step 2: no input reached the margin {float(self.shield.margin):g} at the "
+                f"first state (largest psi_r found {worst:.3g}); the initial inputs are "
+                "uncertified (best effort)")
+            warnings.warn(f"Runtime.run: {notes[-1]}", UnattainableMarginWarning
+                          if self.shield.margin > 0 else DegradedRunWarning, stacklevel=3)
+        return init
+
+    @staticmethod
+    def _finished(telemetry: Telemetry, stopped: BaseException | None) -> Telemetry:
+        """Attach the record to the exception that stopped the run and re-raise it; warn
+        about a degraded run."""
+        if stopped is not None:
+            try:
+                stopped.telemetry = telemetry  # type: ignore[attr-defined]
+            except AttributeError:  # pragma: no cover - an exception without a __dict__
+                pass
+            raise stopped
+        verdict = telemetry.verdict()
+        if verdict.degraded:
+            warnings.warn("Runtime.run: the run was degraded: " + "; ".join(verdict.reasons),
+                          DegradedRunWarning, stacklevel=3)
         return telemetry
 
+    @staticmethod
+    def _task_met(task: Callable[[FloatArray], Any] | None, states: FloatArray,
+                  notes: list[str]) -> bool | None:
+        if task is None:
+            return None
+        try:
+            return bool(task(states.copy()))
+        except Exception as exc:  # the record matters more than the task's verdict
+            notes.append(f"task(states) raised {type(exc).__name__}: {exc}")
+            return None
+
+    @staticmethod
+    def _read(plant: Plant, n_x: int, k: int) -> FloatArray:
+        try:
+            return as_vector(plant.read_state(), n_x, f"plant state x({k})")
+        except BaseException as exc:
+            tag_source(exc, "plant")
+            raise
+
+    @staticmethod
+    def _apply(plant: Plant, u: FloatArray) -> None:
+        try:
+            plant.apply(u)
+        except BaseException as exc:
+            tag_source(exc, "plant")
+            raise

@@ -55,14 +55,15 @@ from .._tracing import as_nominal_output, as_nonnegative_int, as_vector
 from ..barrier import HighOrderCBF
 from ..controller import InitialInputs, initial_inputs
 from ..delay import Predictor
-from ..errors import InvalidInputError, ShieldInfeasible
+from ..errors import InvalidInputError, NominalTimeoutError, ShieldInfeasible
 from ..native.fast_layout import PROPOSAL_SOURCES
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
 from .actuator import ActuatorBuffer, Release
 from .clock import Clock, RealClock
 from .stages import validated_plan
-from .timing import ComputeTime
+from .telemetry import tag_source
+from .timing import ComputeTime, sample_seconds
 
 __all__ = ["PLAN_SLOTS", "PROPOSAL_SOURCES", "Commit", "FastStage", "PaperStage", "Proposal",
            "ProposalSource", "ProposalTable"]
@@ -265,10 +266,15 @@ class FastStageBase:
         return self._f(x, u)[0].copy()
 
     def fallback_input(self, x: FloatArray) -> FloatArray:
-        """The backup policy's input at ``x``, validated (requires a ``fallback``)."""
+        """The backup policy's input at ``x``, validated (requires a ``fallback``); an
+        exception is tagged ``"fallback"`` (the run's ``stop_reason``)."""
         assert self.fallback is not None
-        return as_nominal_output(self.fallback(x.copy()), self.system.n_u, "fallback(x)",
-                                 state=x)
+        try:
+            return as_nominal_output(self.fallback(x.copy()), self.system.n_u, "fallback(x)",
+                                     state=x)
+        except BaseException as exc:
+            tag_source(exc, "fallback")
+            raise
 
     def _plan_of(self, plan: Any) -> FloatArray:
         """An offered proposal as a validated ``(N, n_u)`` plan."""
@@ -286,8 +292,8 @@ class FastStageBase:
         return arr
 
     # -- the interface ------------------------------------------------------------------
-    def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None
-              ) -> InitialInputs:
+    def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None,
+              name: str | None = None) -> InitialInputs:
         """Step 2: chained-permissive inputs for slots ``0 .. tau_s - 1`` and their backups.
 
         Parameters
@@ -297,6 +303,9 @@ class FastStageBase:
         nominal : callable, optional
             ``x -> u`` (or a plan) for the chain; default the ``fallback``. Its input at the
             last slot's state is the proposal held until one arrives.
+        name : str, optional
+            How the messages call ``nominal`` (default ``"fallback(x)"`` or
+            ``"nominal(x)"``).
 
         Returns
         -------
@@ -309,17 +318,28 @@ class FastStageBase:
             If ``x0`` is not in ``C_hat``.
         ShieldInfeasible
             If the chain has no permissive input (with ``on_infeasible="raise"``).
+        InvalidInputError
+            If the chain's nominal raised or returned no valid input.
         """
         n_x, n_u, tau_s, L = self.system.n_x, self.system.n_u, self.tau_s, self.backup_chain
         x0v = as_vector(x0, n_x, "plant state x(0)")
         chain_nominal = nominal if nominal is not None else self.fallback
         if chain_nominal is None:
             raise InvalidInputError("reset needs a nominal for Step 2 (or a fallback)")
+        label = name if name is not None else (
+            "nominal(x)" if nominal is not None else "fallback(x)")
 
         def first_input(x: FloatArray) -> FloatArray:
-            plan, err = validated_plan(chain_nominal(x.copy()), n_u, x)
+            try:
+                raw = chain_nominal(x.copy())
+            except Exception as exc:  # the user's controller: named, with the state
+                raise InvalidInputError(
+                    f"Step 2: {label} raised at {x.tolist()} ({type(exc).__name__}: "
+                    f"{exc}); the initial inputs need a {label[:-3]} that answers at the "
+                    "first state") from exc
+            plan, err = validated_plan(raw, n_u, x)
             if plan is None:
-                raise InvalidInputError(f"Step 2: the nominal's output at {x.tolist()}: {err}")
+                raise InvalidInputError(f"Step 2: {label} at {x.tolist()}: {err}")
             return plan[0]
 
         init = initial_inputs(
@@ -543,7 +563,8 @@ class FastStage(FastStageBase):
         result = self.filter(xh, uh)
         measured = time.perf_counter() - f0
         duration = (measured if self.compute_time is None
-                    else self.compute_time.sample(self.rng)) + extra
+                    else sample_seconds(self.compute_time, self.rng, "fast_compute_time")
+                    ) + extra
         clock = self.clock
         if clock.virtual:
             clock.advance(duration)  # type: ignore[attr-defined]
@@ -570,10 +591,12 @@ class PaperStage(FastStage):
     """The paper's controller as a fast stage: the nominal runs inside it.
 
     ``tau_s = tau_h = tau``: at instant ``k`` the nominal is called on ``xhat(k + tau)``
-    and its input filtered and committed; if it raises or returns an invalid input, the
-    fallback (at ``xhat``) or the last input is used (source ``"held"``) and the error is
-    recorded. Its compute time counts towards the commit's deadline: the stage falls
-    behind when it does not fit in ``tau`` periods.
+    and its input filtered and committed; if it returns an invalid input or times out
+    (:class:`~delayshield.errors.NominalTimeoutError`, e.g. under
+    :class:`~delayshield.runtime.stages.TimeLimitedCall`), the fallback (at ``xhat``) or
+    the last input is used (source ``"held"``) and the error is recorded; if it raises, the
+    exception stops the run (tagged ``"nominal"``). Its compute time counts towards the
+    commit's deadline: the stage falls behind when it does not fit in ``tau`` periods.
 
     Parameters
     ----------
@@ -598,12 +621,12 @@ class PaperStage(FastStage):
         self.nominal = nominal
         self.nominal_compute_time = nominal_compute_time
 
-    def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None
-              ) -> InitialInputs:
+    def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None,
+              name: str | None = None) -> InitialInputs:
         """Step 2 with the fallback, else the nominal (see :meth:`FastStage.reset`)."""
         if nominal is None:
             nominal = self.fallback if self.fallback is not None else self.nominal
-        return super().reset(x0, nominal=nominal)
+        return super().reset(x0, nominal=nominal, name=name)
 
     def offer_validated(self, slot: int, plan: FloatArray, start: int) -> None:
         raise InvalidInputError("the paper's stage computes its own proposals (the nominal "
@@ -617,17 +640,22 @@ class PaperStage(FastStage):
         src: ProposalSource
         try:
             plan, err = validated_plan(self.nominal(xh.copy()), n_u, xh)
-            if plan is None:
-                raise InvalidInputError(err)
+        except NominalTimeoutError as exc:  # abandoned: like an overrun
+            plan, err = None, str(exc)
+        except BaseException as exc:  # the nominal raised: the run stops
+            tag_source(exc, "nominal")
+            raise
+        if plan is not None:
             uh, src, age = plan[0], "inline", 0
-        except Exception as exc:
-            error = f"instant {k}: {type(exc).__name__}: {exc}"
+        else:  # an invalid output or a timeout: recorded, the fallback or the last input
+            error = f"instant {k}: {err}"
             held = self.proposals.held
             assert held is not None
             uh = self.fallback_input(xh) if self.fallback is not None else held.u
             src, age = "held", -1
         measured = time.perf_counter() - n0
         extra = (measured if self.nominal_compute_time is None
-                 else self.nominal_compute_time.sample(self.rng))
+                 else sample_seconds(self.nominal_compute_time, self.rng,
+                                     "nominal_compute_time"))
         self.proposals.held = Proposal(j, uh, k, 0)
         return uh, src, age, extra, error

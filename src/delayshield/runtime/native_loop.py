@@ -17,19 +17,19 @@ asked for when ``realtime`` / ``lock_memory`` are set and reported (:meth:`~Nati
 never required. The stepped mode (``stepped=True``) replaces the clock by
 :meth:`~NativeLoop.advance` (virtual time, tests): the same thread and the same code.
 
-:func:`run_native_loop` is :meth:`Runtime.run <delayshield.runtime.Runtime.run>` for
+:meth:`Runtime.run <delayshield.runtime.Runtime.run>` drives it for
 ``RuntimeConfig(loop="native")``: on the virtual clock it steps the loop and gives the
 telemetry of the Python fast stage bit for bit; on the real clock the plant adapter applies
 each released input in slot order from the ring (for a simulated plant that is exact; for
-hardware, put the actuator in the C callback, ``ds_loop_set_apply``).
+hardware, put the actuator in the C callback, ``ds_loop_set_apply``, or let the thread
+simulate the model, :meth:`NativeLoop.simulate_plant`).
 """
 
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,18 +41,11 @@ from ..native.fast import LoopCall
 from ..native.fast_layout import PROPOSAL_SOURCES, RELEASE_SOURCES
 from ..native.status import Status, describe
 from .actuator import Release
-from .clock import Clock
-from .fast import Commit, ProposalTable
+from .fast import Commit
 from .native_stage import NativeFastStage
-from .plant import Plant
-from .telemetry import StepRecord, Telemetry, TelemetryRecorder
 from .trace import FastTrace, ReplayResult
 
-if TYPE_CHECKING:
-    from .core import Runtime
-    from .stages import NominalOutcome
-
-__all__ = ["LoopRecord", "NativeLoop", "replay_loop", "run_native_loop"]
+__all__ = ["LoopRecord", "NativeLoop", "replay_loop"]
 
 FloatArray = NDArray[np.float64]
 
@@ -97,6 +90,18 @@ class LoopRecord:
     step_status: int
     step_x_predicted: FloatArray
     step_u_nominal: FloatArray
+
+    def step_commit(self, tau_s: int) -> Commit:
+        """The commit, or for a stale instant the record of no commit (source
+        ``"stale_state"``, NaN input, uncertified, not an overrun)."""
+        if self.commit is not None:
+            return self.commit
+        n_x, n_u = self.state.size, self.release.u.size
+        nan_x, nan_u = np.full(n_x, np.nan), np.full(n_u, np.nan)
+        return Commit(instant=self.instant, slot=self.instant + tau_s, x_predicted=nan_x,
+                      u_nominal=nan_u, u=nan_u.copy(), source="stale_state", age=-1,
+                      modified=False, certified=False, psi=math.nan, accepted=False,
+                      at=math.nan, duration=0.0, latency=0.0, chain=0, chain_latency=0.0)
 
 
 class NativeLoop:
@@ -238,6 +243,18 @@ class NativeLoop:
                 step_u_nominal=row[rec["u_nominal"]].copy()))
         return out
 
+    def failure(self, rec: LoopRecord) -> Exception:
+        """The exception of the step that stopped the loop (the one the Python fast stage
+        raises for the same failure: :class:`~delayshield.errors.ShieldInfeasible` with the
+        shield's message when no permissive input existed)."""
+        if rec.step_status == Status.INFEASIBLE:
+            try:
+                self.stage.filter(rec.step_x_predicted, rec.step_u_nominal)
+            except ShieldInfeasible as exc:
+                return exc
+        return InvalidInputError(f"the native loop stopped at instant {rec.instant}: "
+                                 f"{describe(rec.step_status)}")
+
     def __enter__(self) -> NativeLoop:
         return self
 
@@ -249,15 +266,6 @@ def _release(row: FloatArray, r: dict[str, slice]) -> Release:
     return Release(int(row[r["slot"].start]), row[r["u"]].copy(),
                    RELEASE_SOURCES[int(row[r["source"].start])],  # type: ignore[arg-type]
                    bool(row[r["certified"].start]))
-
-
-def _stale_commit(k: int, tau_s: int, n_x: int, n_u: int) -> Commit:
-    """The record of an instant without a commit (the state was stale)."""
-    nan_x, nan_u = np.full(n_x, np.nan), np.full(n_u, np.nan)
-    return Commit(instant=k, slot=k + tau_s, x_predicted=nan_x, u_nominal=nan_u,
-                  u=nan_u.copy(), source="stale_state", age=-1, modified=False,
-                  certified=False, psi=math.nan, accepted=False, at=math.nan, duration=0.0,
-                  latency=0.0, chain=0, chain_latency=0.0)
 
 
 def replay_loop(loop: NativeLoop, trace: FastTrace) -> ReplayResult:
@@ -287,189 +295,3 @@ def replay_loop(loop: NativeLoop, trace: FastTrace) -> ReplayResult:
         commits.append(rec.commit)
     loop.stop()
     return ReplayResult.of(releases, commits)
-
-
-def run_native_loop(runtime: Runtime, plant: Plant, steps: int, *,
-                    progress: bool = False) -> Telemetry:
-    """:meth:`Runtime.run` with the fast stage in the native loop (see the module
-    documentation; the arguments and the result are :meth:`Runtime.run`'s)."""
-    from .stages import make_stage
-
-    cfg = runtime.config
-    system, clock = runtime.system, runtime.clock
-    n_x, n_u = system.n_x, system.n_u
-    T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h
-    if cfg.mode == "paper":
-        raise InvalidInputError("loop='native' runs the two-stage runtime (paper mode: use the "
-                                "native fast stage, loop='python')")
-    rng = np.random.default_rng(cfg.seed)
-    x0 = as_vector(plant.read_state(), n_x, "plant state x(0)")
-    stage = runtime.make_fast_stage(rng=rng)
-    assert isinstance(stage, NativeFastStage)
-    init = stage.reset(x0, nominal=runtime.fallback if runtime.fallback is not None
-                       else runtime.nominal)
-    virtual = bool(clock.virtual)
-    loop = NativeLoop(stage, steps=steps, stepped=virtual, realtime=cfg.realtime)
-    loop.load(init)
-    slow = make_stage(cfg.executor, runtime.nominal, n_u, workers=cfg.workers,
-                      compute_time=cfg.nominal_compute_time, rng=rng)
-    recorder = TelemetryRecorder(
-        n_x, n_u, period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode, executor=cfg.executor,
-        clock="virtual" if virtual else "real", backup_chain=cfg.backup_chain,
-        margin=float(runtime.shield.margin), loop="native")
-    mirror = ProposalTable(n_u, stage.plan_slots)  # what was offered (the slow stage's guess)
-    given: dict[int, FloatArray] = {}
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=steps, desc="runtime (native loop)", unit="step")
-    stop_reason = "completed"
-    infeasible: ShieldInfeasible | None = None
-    x = x0
-    perf = time.perf_counter
-
-    def hand_over(arrived: list[NominalOutcome], k: int, open_slot: int) -> None:
-        for o in arrived:
-            if o.plan is None:
-                recorder.finished(o, "failed")
-                continue
-            recorder.finished(o, "on_time" if o.slot - tau_s >= k else "late")
-            loop.offer(o.slot, o.plan, start=o.start_instant)
-            mirror.offer(o.slot, o.plan, o.start_instant, open_slot)
-
-    def submit(rec: LoopRecord, started: float) -> None:
-        commit = rec.commit
-        if commit is None or slow.busy:
-            return
-        j, target = commit.slot, commit.slot + tau_h
-        z = commit.x_predicted
-        for s in range(j, target):
-            got = mirror.peek(s) if s > j else None
-            if got is not None:
-                u_s = got.u
-            elif s > j and runtime.fallback is not None:
-                u_s = stage.fallback_input(given.get(s, z))
-            else:
-                u_s = rec.planned[s - j]
-            z = stage.model_step(z, u_s)
-        recorder.started(rec.instant, target, started)
-        given[target] = z
-        given.pop(j, None)
-        slow.submit(z, target, rec.instant, started)
-
-    def take(rec: LoopRecord) -> None:
-        recorder.record(StepRecord(rec.instant, rec.lateness, rec.state, rec.release,
-                                   rec.commit if rec.commit is not None else
-                                   _stale_commit(rec.instant, tau_s, n_x, n_u)))
-        recorder.stale(rec.instant, rec.stale, rec.state_age)
-        mirror.take(rec.instant + tau_s)
-
-    try:
-        if virtual:
-            t0 = recorder.t0 = clock.now()
-            loop.start(t0)
-            for k in range(steps):
-                t_k = t0 + k * T
-                clock.sleep_until(t_k)
-                now = clock.now()
-                x = as_vector(plant.read_state(), n_x, f"plant state x({k})")
-                loop.write_state(x, now)
-                f0 = perf()
-                arrived = slow.poll(now)
-                hand_over(arrived, k, k + tau_s)
-                duration = (-1.0 if cfg.fast_compute_time is None
-                            else cfg.fast_compute_time.sample(rng))
-                loop.advance(k, now, duration)
-                (rec,) = loop.read()
-                plant.apply(rec.release.u)
-                if rec.stopped:
-                    infeasible, stop_reason = _failure(stage, rec), "infeasible"
-                    break
-                assert rec.commit is not None
-                clock.advance(rec.commit.duration)  # type: ignore[attr-defined]
-                rec = _with_latency(rec, perf() - f0)
-                take(rec)
-                submit(rec, clock.now())
-                if bar is not None:
-                    bar.update(1)
-                if getattr(plant, "done", False):
-                    stop_reason = "plant_done"
-                    break
-        else:
-            t0 = loop.start()
-            recorder.t0 = t0
-            clock.sleep_until(t0 - T / 2)
-            loop.write_state(as_vector(plant.read_state(), n_x, "plant state x(0)"),
-                             clock.now())
-            done = 0
-            while done < steps:
-                _nap(clock, t0 + (done + 0.25) * T)
-                recs = loop.read()
-                for rec in recs:
-                    plant.apply(rec.release.u)  # in slot order, each once
-                if recs:
-                    x = as_vector(plant.read_state(), n_x, f"plant state x({done + len(recs)})")
-                    loop.write_state(x, clock.now())
-                now = clock.now()
-                hand_over(slow.poll(now), done + len(recs), done + len(recs) + tau_s)
-                for rec in recs:
-                    if rec.stopped:
-                        infeasible, stop_reason = _failure(stage, rec), "infeasible"
-                        x = rec.state
-                        break
-                    take(rec)
-                done += len(recs)
-                if bar is not None:
-                    bar.update(len(recs))
-                if infeasible is not None:
-                    break
-                if recs:
-                    submit(recs[-1], now)
-                if getattr(plant, "done", False):
-                    stop_reason = "plant_done"
-                    break
-                if not recs and not loop.info()["running"]:
-                    break
-        if infeasible is None:
-            x = as_vector(plant.read_state(), n_x, f"plant state x({len(recorder.steps)})")
-    finally:
-        loop.stop()
-        info = loop.info()
-        loop.close()
-        slow.close()
-        if bar is not None:
-            bar.close()
-    recorder.realtime = {key: info[key] for key in ("sched_fifo", "memory_locked", "dropped",
-                                                     "rejected")}
-    telemetry = recorder.finish(x, runtime._h_of, stop_reason=stop_reason)
-    if infeasible is not None:
-        infeasible.telemetry = telemetry  # type: ignore[attr-defined]
-        raise infeasible
-    return telemetry
-
-
-def _with_latency(rec: LoopRecord, latency: float) -> LoopRecord:
-    """The record with the commit's latency measured from Python (virtual clock)."""
-    if rec.commit is None:
-        return rec
-    from dataclasses import replace
-
-    return replace(rec, commit=replace(rec.commit, latency=latency))
-
-
-def _nap(clock: Clock, t: float) -> None:
-    """Sleep to ``t`` without spinning (the driver is not the one that keeps time)."""
-    remaining = t - clock.now()
-    if remaining > 0:
-        time.sleep(remaining)
-
-
-def _failure(stage: NativeFastStage, rec: LoopRecord) -> ShieldInfeasible:
-    """The exception of the step that stopped the loop (the one the Python stage raises)."""
-    if rec.step_status == Status.INFEASIBLE:
-        try:
-            stage.filter(rec.step_x_predicted, rec.step_u_nominal)
-        except ShieldInfeasible as exc:
-            return exc
-    raise InvalidInputError(f"the native loop stopped at instant {rec.instant}: "
-                            f"{describe(rec.step_status)}")

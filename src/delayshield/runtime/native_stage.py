@@ -40,7 +40,7 @@ from ..shield import CompiledFilter, Shield
 from ..system import DiscreteSystem
 from .actuator import Release
 from .fast import Commit, FastStageBase, Proposal
-from .timing import ComputeTime
+from .timing import ComputeTime, sample_seconds
 
 __all__ = ["NativeFastStage", "export_fast_stage", "fast_step_spec", "native_stage_problem",
            "symbolic_policy"]
@@ -269,15 +269,15 @@ class NativeFastStage(FastStageBase):
             "chain", "chain_latency", "latency"))
 
     # -- Step 2 -------------------------------------------------------------------------
-    def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None
-              ) -> InitialInputs:
+    def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None,
+              name: str | None = None) -> InitialInputs:
         """Step 2 (as :meth:`FastStage.reset`; paper mode: the fallback, else the
         nominal)."""
         if nominal is None and self.mode == "paper":
             nominal = self.fallback if self.fallback is not None else self.nominal
         if not self._policy_checked:
             self._check_policy(np.asarray(x0, dtype=float).reshape(-1))
-        return super().reset(x0, nominal=nominal)
+        return super().reset(x0, nominal=nominal, name=name)
 
     def _check_policy(self, x0: FloatArray) -> None:
         """A traced policy agrees with its Python call near ``x0``."""
@@ -368,8 +368,9 @@ class NativeFastStage(FastStageBase):
             self.offer(k + self.tau_s, proposal, start=k)
         extra = 0.0
         if self.nominal_compute_time is not None and self.mode == "paper":
-            extra = self.nominal_compute_time.sample(self.rng)
-        duration = -1.0 if self.compute_time is None else self.compute_time.sample(self.rng)
+            extra = sample_seconds(self.nominal_compute_time, self.rng, "nominal_compute_time")
+        duration = (-1.0 if self.compute_time is None
+                    else sample_seconds(self.compute_time, self.rng, "fast_compute_time"))
         clock = self.clock
         now = clock.now()
         io = self._io
