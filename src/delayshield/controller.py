@@ -668,7 +668,7 @@ class ShieldedController:
             Also write the fast stage (``ds_fast_stage.h``: ``ds_fast_init /
             ds_fast_release / ds_fast_step``, actuator slots, static memory) running this
             controller the paper's way: the nominal inside the stage, ``tau_s = delay``, no
-            backup chain (see :meth:`delayshield.runtime.Runtime.export_c` for the two-stage
+            backup chain (see :meth:`delayshield.runtime.core.Runtime.export_c` for the two-stage
             runtime's). Needs the compensated mode and a traced nominal.
 
         Raises

@@ -40,9 +40,9 @@ class FastStageCall(StepCall):
     rel : ndarray
         The release record of the last :meth:`release` (``release`` names its fields).
     io : ndarray
-        The arguments of the bound calls (``io_layout`` names them): :meth:`release_io`,
-        :meth:`step_io` and :meth:`offer_io` take only the capsule (ctypes costs about
-        0.3 us per argument).
+        The arguments of the bound calls (``io_layout`` names them): ``release_io``,
+        ``step_io`` and ``offer_io`` take only the capsule (ctypes costs about 0.3 us per
+        argument).
     record, release_layout, io_layout : dict of slice
         Named fields of ``rec``, ``rel`` and ``io``.
     """

@@ -83,7 +83,7 @@ FloatArray = NDArray[np.float64]
 RUNTIME_MODES: tuple[str, ...] = ("two_stage", "paper")
 """Modes of :class:`Runtime`."""
 FAST_STAGES: tuple[str, ...] = ("auto", "native", "python")
-"""Values of :attr:`RuntimeConfig.fast_stage`."""
+"""Values of ``RuntimeConfig.fast_stage``."""
 
 
 def _check_memory(steps: int, n_x: int, n_u: int) -> None:
@@ -153,17 +153,6 @@ class RuntimeConfig:
         :class:`~delayshield.errors.NominalStageError`. Default
         :data:`~delayshield.runtime.stages.MAX_WORKER_RESTARTS`.
 
-    Raises
-    ------
-    InvalidTypeError
-        A field of the wrong type (``period=True``, ``workers="2"``, a compute time without
-        ``sample``).
-    InvalidInputError
-        A value out of range.
-    SizeLimitError
-        ``shield_delay``/``nominal_delay``/``backup_chain`` above the ``delay`` limit or
-        ``workers`` above the ``workers`` limit of :data:`delayshield.limits.LIMITS`
-        (override: :func:`delayshield.limits.allow_large`).
     fast_stage : {"auto", "native", "python"}
         How the fast stage runs. ``"native"``: one native call per instant
         (:class:`~delayshield.runtime.native_stage.NativeFastStage`: prediction, proposal
@@ -184,6 +173,18 @@ class RuntimeConfig:
     realtime : bool
         Native loop: ask for ``SCHED_FIFO`` scheduling of its thread (granted or not: the
         telemetry's ``realtime``); never required.
+
+    Raises
+    ------
+    InvalidTypeError
+        A field of the wrong type (``period=True``, ``workers="2"``, a compute time without
+        ``sample``).
+    InvalidInputError
+        A value out of range.
+    SizeLimitError
+        ``shield_delay``/``nominal_delay``/``backup_chain`` above the ``delay`` limit or
+        ``workers`` above the ``workers`` limit of :data:`delayshield.limits.LIMITS`
+        (override: :func:`delayshield.limits.allow_large`).
     """
 
     period: float
@@ -355,8 +356,7 @@ class Runtime:
         self._h = FastFunction(min_h_function(self.barriers))
         self._f = FastFunction(system.function)
         self.fast_backend: Literal["native", "python"] = self._choose_fast_backend()
-        """How the fast stage runs (see :attr:`RuntimeConfig.fast_stage`)."""
-        self._native: NativeFastStage | None = None
+        """How the fast stage runs (see ``RuntimeConfig.fast_stage``)."""
 
     def _choose_fast_backend(self) -> Literal["native", "python"]:
         cfg = self.config
@@ -389,7 +389,7 @@ class Runtime:
         A :class:`~delayshield.runtime.native_stage.NativeFastStage` when
         :attr:`fast_backend` is ``"native"``; else a
         :class:`~delayshield.runtime.fast.PaperStage` in paper mode or a
-        :class:`~delayshield.runtime.fast.FastStage`, configured from :attr:`config`
+        :class:`~delayshield.runtime.fast.FastStage`, configured from ``config``
         (delay, backup chain, fast compute time), the shield and the fallback.
 
         Parameters
@@ -486,7 +486,7 @@ class Runtime:
         steps the fast stage (:meth:`~delayshield.runtime.fast.FastStage.step`) and starts
         a nominal computation when a worker is free. With ``config.loop="native"`` the
         instants run in the native loop's thread instead
-        (:func:`~delayshield.runtime.native_loop.run_native_loop`).
+        (:class:`~delayshield.runtime.native_loop.NativeLoop`).
 
         Parameters
         ----------

@@ -15,7 +15,7 @@ The stage owns the actuator buffer, the predictor, the filter, the backup chain 
 table of proposals (:meth:`FastStage.offer`); it does not own the clock's schedule or the
 slow nominal stage: a driver calls :meth:`~FastStage.release` and :meth:`~FastStage.step`
 once per instant (:class:`~delayshield.runtime.Runtime`, a ROS timer callback, a test).
-:meth:`FastStage.reset` is Step 2. :class:`PaperStage` is the paper's single-stage
+:meth:`FastStageBase.reset` is Step 2. :class:`PaperStage` is the paper's single-stage
 controller (the nominal runs inside the stage, ``tau_s = tau_h = tau``).
 
 The native fast stage (:class:`~delayshield.runtime.native_stage.NativeFastStage`), the
@@ -65,8 +65,8 @@ from .stages import validated_plan
 from .telemetry import tag_source
 from .timing import ComputeTime, sample_seconds
 
-__all__ = ["PLAN_SLOTS", "PROPOSAL_SOURCES", "Commit", "FastStage", "PaperStage", "Proposal",
-           "ProposalSource", "ProposalTable"]
+__all__ = ["PLAN_SLOTS", "PROPOSAL_SOURCES", "Commit", "FastStage", "FastStageBase",
+           "PaperStage", "Proposal", "ProposalSource", "ProposalTable"]
 
 FloatArray = NDArray[np.float64]
 ProposalSource = Literal["fresh", "plan", "held", "backup_policy", "inline", "stale_state"]
@@ -209,10 +209,11 @@ class Commit:
 class FastStageBase:
     """What every fast stage shares: settings, validation, Step 2, the model and fallback.
 
-    Subclasses (:class:`FastStage` in Python, :class:`~delayshield.runtime.native_stage.
-    NativeFastStage` as one native call) implement :meth:`load`, :meth:`start`,
-    :meth:`offer`, :meth:`release`, :meth:`step`, :meth:`planned` and
-    :meth:`proposal_for` with the same rules. The parameters are :class:`FastStage`'s.
+    Subclasses (:class:`FastStage` in Python,
+    :class:`~delayshield.runtime.native_stage.NativeFastStage` as one native call) implement
+    :meth:`load`, :meth:`start`, :meth:`offer`, :meth:`release`, :meth:`step`,
+    :meth:`planned` and :meth:`proposal_for` with the same rules. The parameters are
+    :class:`FastStage`'s.
     """
 
     mode = "two_stage"
@@ -349,7 +350,8 @@ class FastStageBase:
         return init
 
     def load(self, init: InitialInputs) -> None:
-        """Load Step 2's answer (:meth:`reset` does; for a chain computed elsewhere)."""
+        """Load Step 2's answer (:meth:`FastStageBase.reset` does; for a chain computed
+        elsewhere)."""
         raise NotImplementedError
 
     def start(self, t0: float | None = None) -> float:
@@ -361,8 +363,8 @@ class FastStageBase:
         self.offer_validated(int(slot), self._plan_of(plan), int(start))
 
     def offer_validated(self, slot: int, plan: FloatArray, start: int) -> None:
-        """:meth:`offer` of a plan already validated: a finite C-contiguous float64
-        ``(N, n_u)`` array (the slow stage's outcomes are)."""
+        """:meth:`FastStageBase.offer` of a plan already validated: a finite
+        C-contiguous float64 ``(N, n_u)`` array (the slow stage's outcomes are)."""
         raise NotImplementedError
 
     def release(self, k: int) -> Release:
@@ -465,7 +467,8 @@ class FastStage(FastStageBase):
 
     # -- the interface ------------------------------------------------------------------
     def load(self, init: InitialInputs) -> None:
-        """Load Step 2's answer (:meth:`reset` does; for a chain computed elsewhere)."""
+        """Load Step 2's answer (:meth:`FastStageBase.reset` does; for a chain computed
+        elsewhere)."""
         tau_s, L = self.tau_s, self.backup_chain
         if init.inputs.shape[0] != tau_s + L:
             raise InvalidInputError(f"Step 2 must give tau_s + backup_chain = {tau_s + L} "
@@ -623,7 +626,7 @@ class PaperStage(FastStage):
 
     def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None,
               name: str | None = None) -> InitialInputs:
-        """Step 2 with the fallback, else the nominal (see :meth:`FastStage.reset`)."""
+        """Step 2 with the fallback, else the nominal (see :meth:`FastStageBase.reset`)."""
         if nominal is None:
             nominal = self.fallback if self.fallback is not None else self.nominal
         return super().reset(x0, nominal=nominal, name=name)

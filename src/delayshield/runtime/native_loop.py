@@ -17,7 +17,7 @@ asked for when ``realtime`` / ``lock_memory`` are set and reported (:meth:`~Nati
 never required. The stepped mode (``stepped=True``) replaces the clock by
 :meth:`~NativeLoop.advance` (virtual time, tests): the same thread and the same code.
 
-:meth:`Runtime.run <delayshield.runtime.Runtime.run>` drives it for
+:meth:`Runtime.run <delayshield.runtime.core.Runtime.run>` drives it for
 ``RuntimeConfig(loop="native")``: on the virtual clock it steps the loop and gives the
 telemetry of the Python fast stage bit for bit; on the real clock the plant adapter applies
 each released input in slot order from the ring (for a simulated plant that is exact; for

@@ -4,15 +4,16 @@
 :class:`~delayshield.runtime.fast.FastStage`; the actuator's slots, the proposal table, the
 prediction (eq. 18), the proposal or backup policy, the shield (eqs. 20-21), the commit and
 the backup chain run in C (``c/ds_fast.c``), compiled with the model and the shield into
-one library of the verified cache. Python keeps Step 2 (:meth:`reset`, the same function as
-the Python stage) and turns the C records into :class:`~delayshield.runtime.fast.Commit`
-and :class:`~delayshield.runtime.actuator.Release` objects.
+one library of the verified cache. Python keeps Step 2
+(:meth:`~delayshield.runtime.fast.FastStageBase.reset`, the same function as the Python
+stage) and turns the C records into :class:`~delayshield.runtime.fast.Commit` and
+:class:`~delayshield.runtime.actuator.Release` objects.
 
 The backup policy (two-stage mode) or the nominal (paper mode) runs inside the C call, so it
 must be symbolic: a ``casadi.Function`` (compiled as it is) or, with ``trace=True``, a
-Python function CasADi can trace (checked against its Python call at :meth:`reset`). A
-Python fallback that does not trace runs on the Python stage (see
-:func:`native_stage_problem`).
+Python function CasADi can trace (checked against its Python call at
+:meth:`~delayshield.runtime.fast.FastStageBase.reset`). A Python fallback that does not
+trace runs on the Python stage (see :func:`native_stage_problem`).
 """
 
 from __future__ import annotations
@@ -271,7 +272,8 @@ class NativeFastStage(FastStageBase):
     # -- Step 2 -------------------------------------------------------------------------
     def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None,
               name: str | None = None) -> InitialInputs:
-        """Step 2 (as :meth:`FastStage.reset`; paper mode: the fallback, else the
+        """Step 2 (as :meth:`~delayshield.runtime.fast.FastStageBase.reset`; paper mode: the
+        fallback, else the
         nominal)."""
         if nominal is None and self.mode == "paper":
             nominal = self.fallback if self.fallback is not None else self.nominal
