@@ -1,47 +1,45 @@
-"""Model error over the prediction horizon, and the robust margin it calls for.
+"""Model error over the prediction horizon, and the sound robust margin it calls for.
 
-The compensated controller acts on the prediction ``xhat(t + tau)`` of eq. 18, rolled out on
-the *model* ``f``. If the plant differs from the model by at most ``w`` per step,
+The plant is ``x(t+1) = f(x(t), v(t)) + d(t)`` with the model ``f``, the applied input
+``v(t) = u(t - tau)`` and a disturbance in the box ``W = {|d_i| <= w_i}``.
+:func:`robust_margin` returns the shield margin ``delta`` for which the compensated
+controller keeps the plant in the tightened set ``C_hat(c) = {psi_j(x, 0) >= c_j, j < r}``
+(inside ``C``) for every such disturbance, for as long as inputs with
+``psi_r(xhat(t+tau), u) >= delta`` exist (the derivation is in the documentation's
+*Robustness* page, "The sound margin: derivation"):
 
-``||x_plant(t+1) - f(x(t), u(t - tau))|| <= w``,
+* every level ``j < r`` gets a threshold, ``c_0 = 0`` and
+  ``c_{j+1} = alpha_{j+1}(c_j) + beta_j + gamma_j`` (linear or tanh alphas; ``c_j + beta_j +
+  gamma_j`` for other alphas), where ``beta_j`` bounds the one-step loss of ``psi_j(., 0)`` to
+  the disturbance and ``gamma_j`` its loss to the input (zero at the structural relative
+  degree, see ``HighOrderCBF(relative_degree=...)``);
+* the prediction error ``x(t+k) - xhat(t+k)`` lies in a zonotope tube ``E_k``
+  (:func:`error_tube`), and ``Delta_tau`` bounds the drop of ``psi_r`` over it;
+* ``delta = c_r + Delta_tau``.
 
-the prediction error ``e_k = ||x(t+k) - xhat(t+k)||`` obeys, on a convex region where ``f`` is
-``L``-Lipschitz in ``x`` (for every input of the input box),
+Each bound only covers drops that *start* near the boundary of its level set (Lemma 1 of
+the derivation): a branch and bound over the region discards boxes where the level is
+surely large, which is what keeps the margin tight.
 
-``e_k <= L e_{k-1} + w``,  ``e_0 = 0``,  so  ``e_tau <= w (L^tau - 1) / (L - 1)``
+What is proven and what is estimated
+------------------------------------
+* ``method="interval"`` (default): every supremum is an interval enclosure
+  (:mod:`delayshield.interval`, outward rounding) of the traced CasADi graph over boxes
+  covering the region: the margin is a theorem for the region, the input box and ``W``,
+  provided the states the plant visits and the model predicts stay in the region.
+* ``method="sampled"``: the same quantities at sampled points of the region, times
+  ``safety_factor``: an **estimate** (``RobustMargin.estimated``), kept for models whose
+  graphs have no interval extension (external calls).
+* ``w`` from :func:`estimate_model_error` is the largest residual in logged data: an
+  estimate too; its held-out check only detects a clearly too small ``w``.
 
-(``tau w`` for ``L = 1``). A shield margin ``delta >= L_psi e_tau``, with ``L_psi`` the
-Lipschitz constant of ``psi_r(., u)`` (eq. 3), makes ``psi_r(x(t+tau), u) >= 0`` at the
-plant's state whenever the shield certified ``psi_r(xhat(t+tau), u) >= delta``.
-
-What is guaranteed and what is estimated
-----------------------------------------
-* The recursion and the margin are exact consequences of the mean-value theorem **given** a
-  valid ``w`` and valid Lipschitz constants on a convex box that contains the plant's and
-  the model's states over the horizon.
-* The Lipschitz constants computed here are **estimates**: the largest induced norm of the
-  exact (CasADi) Jacobian over sampled points of the box (uniform samples, the box corners
-  when there are at most 2^12 of them, and the centre), times ``safety_factor``. A sample
-  maximum is a lower bound of the true supremum; the factor is a heuristic allowance, not a
-  proof. Pass ``lipschitz_f=`` / ``lipschitz_psi=`` to use constants you have proved.
-* ``w`` from :func:`estimate_model_error` is the largest residual seen in logged data: an
-  estimate too. Its held-out check detects a ``w`` that is clearly too small; it cannot
-  prove that ``w`` is large enough.
-
-Norms: ``norm=np.inf`` (default) measures states in the max norm (``w`` is then a bound on
-every component of the one-step error); ``norm=1`` and ``norm=2`` are offered too. ``L_f``
-is the induced matrix norm of ``df/dx``, ``L_psi`` the dual norm of ``dpsi_r/dx``
-(1-norm of the gradient for the max norm).
-
-Scaled norms: ``scale=s`` (a positive ``(n_x,)`` vector) measures states in
-``||x||_s = ||x / s||`` (componentwise division), i.e. the same recursion in the
-coordinates ``y = S^-1 x`` with ``S = diag(s)``: ``L_f`` becomes the norm of
-``S^-1 (df/dx) S`` and ``L_psi`` the dual norm of ``(dpsi_r/dx) S``. When the one-step error
-differs by orders of magnitude between components (a position error of ``1e-5`` beside an
-angular-velocity error of ``1e-2``), ``scale = w_components`` makes ``w = 1`` in every
-scaled component instead of bounding every component by the largest one, which can shrink
-the margin by as much as that ratio. The guarantee is unchanged: any positive scale gives a
-valid bound, the best one depends on the system.
+Norms
+-----
+The disturbance set is a box. A scalar ``w`` bounds every component (max norm); a vector
+``w`` gives per-component bounds, the tightest description; ``scale=s`` turns a scalar into
+the box ``w s``; ``norm=1`` or ``norm=2`` balls of radius ``w`` are covered by the box of
+half-width ``w``. :func:`prediction_error_bound` keeps the classical norm recursion
+``e_k = L e_{k-1} + w`` with a proven (``"interval"``) or sampled ``L``.
 """
 
 from __future__ import annotations
@@ -49,9 +47,9 @@ from __future__ import annotations
 import math
 import numbers
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -59,26 +57,40 @@ from numpy.typing import NDArray
 
 from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
+from .classk import ClassKFunction, Linear, Tanh
 from .errors import InvalidInputError
+from .interval import IntervalFunction
 from .system import DiscreteSystem
 
 __all__ = [
     "BarrierMargin",
+    "ErrorTube",
     "ModelErrorEstimate",
     "ModelErrorWarning",
     "PredictionErrorBound",
     "RobustMargin",
     "as_box",
     "error_recursion",
+    "error_tube",
     "estimate_model_error",
+    "lipschitz_bound",
     "lipschitz_estimate",
     "prediction_error_bound",
     "robust_margin",
 ]
 
 FloatArray = NDArray[np.float64]
+Method = Literal["interval", "sampled"]
+METHODS = ("interval", "sampled")
 _CHUNK = 4096
 _MAX_CORNERS = 4096
+_EPS = float(np.finfo(float).eps)
+_BOOKKEEPING = 1e-12
+"""Final relative inflation of the margin: covers the rounding of the floating-point
+bookkeeping (sums and products of the enclosures' bounds, a few thousand operations at
+most, each off by at most ``eps / 2`` relative)."""
+DEFAULT_MAX_BOXES = 20000
+"""Boxes the branch and bound of :func:`robust_margin` may use per bound."""
 
 
 class ModelErrorWarning(UserWarning):
@@ -94,6 +106,12 @@ def _norm_order(norm: Any) -> float:
 
 def _dual(order: float) -> float:
     return {1.0: math.inf, 2.0: 2.0, math.inf: 1.0}[order]
+
+
+def _method(method: Any) -> Method:
+    if method not in METHODS:
+        raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
+    return method
 
 
 def _vector_norm(v: FloatArray, order: float) -> FloatArray:
@@ -169,9 +187,8 @@ def _scale(scale: Any, n_x: int) -> FloatArray | None:
     return arr
 
 
-def _w_norm(w: Any, n_x: int, order: float, scale: FloatArray | None = None) -> float:
-    """``w`` as a bound in the chosen norm: a scalar as is, a per-component vector via its norm
-    (of ``w / scale`` for a scaled norm)."""
+def _w_array(w: Any, n_x: int) -> FloatArray | float:
+    """``w`` as a number or a ``(n_x,)`` vector of per-component bounds, validated."""
     if isinstance(w, bool):
         raise InvalidInputError(f"w must be a number or an array, got {w!r}")
     try:
@@ -185,7 +202,26 @@ def _w_norm(w: Any, n_x: int, order: float, scale: FloatArray | None = None) -> 
             f"w must be a number >= 0 or a ({n_x},) array of per-component bounds >= 0, "
             f"got {w!r}"
         )
+    return arr.copy()
+
+
+def _w_norm(w: Any, n_x: int, order: float, scale: FloatArray | None = None) -> float:
+    """``w`` as a bound in the chosen norm: a scalar as is, a per-component vector via its norm
+    (of ``w / scale`` for a scaled norm)."""
+    arr = _w_array(w, n_x)
+    if isinstance(arr, float):
+        return arr
     return float(np.linalg.norm(arr if scale is None else arr / scale, ord=order))
+
+
+def _w_box(w: Any, n_x: int, scale: FloatArray | None) -> FloatArray:
+    """The half-widths of the disturbance box ``W``: a vector as is; a scalar ``w`` bounds
+    every component (``w * scale`` for a scaled norm; a 1- or 2-norm ball of radius ``w``
+    lies in the box of half-width ``w``)."""
+    arr = _w_array(w, n_x)
+    if isinstance(arr, float):
+        return np.full(n_x, arr) * (1.0 if scale is None else scale)
+    return arr
 
 
 def _samples(lo: FloatArray, hi: FloatArray, n: int, rng: np.random.Generator) -> FloatArray:
@@ -196,6 +232,22 @@ def _samples(lo: FloatArray, hi: FloatArray, n: int, rng: np.random.Generator) -
         bits = (np.arange(2**dim)[:, None] >> np.arange(dim)[None, :]) & 1
         points.append(np.where(bits == 1, hi, lo))
     return np.vstack(points)
+
+
+def _up(x: Any) -> Any:
+    return np.nextafter(x, math.inf)
+
+
+def _mag(lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """``max(|lo|, |hi|)``: the largest magnitude in ``[lo, hi]``."""
+    return np.maximum(np.abs(lo), np.abs(hi))
+
+
+def _mid_rad(lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """A centre and a radius (rounded up) with ``[lo, hi] inside [c - r, c + r]``."""
+    c = 0.5 * lo + 0.5 * hi
+    c = np.where(np.isfinite(c), c, 0.0)
+    return c, _up(np.maximum(hi - c, c - lo))
 
 
 # --------------------------------------------------------------------------- Lipschitz
@@ -216,7 +268,7 @@ def lipschitz_estimate(
     For a vector ``expr`` the induced matrix norm of its Jacobian is used; for a scalar, the
     dual norm of its gradient (so that ``|g(x) - g(y)| <= L ||x - y||`` in the norm
     ``norm``). This is an **estimate** of the Lipschitz constant (a lower bound of the true
-    supremum), not a bound.
+    supremum), not a bound: :func:`lipschitz_bound` is the proven one.
 
     Parameters
     ----------
@@ -253,31 +305,18 @@ def lipschitz_estimate(
     ulo, uhi = as_box(input_region, n_u, "input_region")
     samples = as_nonnegative_int(samples, "samples", allow_zero=False)
     s = _scale(scale, n_x)
-    if s is not None and expr.numel() not in (1, n_x):
-        raise InvalidInputError(
-            f"a scaled norm needs a scalar expression or one of {n_x} entries (the state), "
-            f"got {expr.numel()}")
+    _check_scaled_expr(expr, n_x, s)
     rng = np.random.default_rng(seed)
     points = _samples(np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi]), samples, rng)
     jac = ca.Function("lipschitz_jac", [x, u], [ca.jacobian(expr, x)])
     rows = expr.numel()
-    scalar = rows == 1
-    best, where = -math.inf, 0
     values = np.empty(points.shape[0])
     for start in range(0, points.shape[0], _CHUNK):
         chunk = points[start:start + _CHUNK]
         k = chunk.shape[0]
         out = np.asarray(jac.map(k)(chunk[:, :n_x].T, chunk[:, n_x:].T), dtype=float)
         stack = out.reshape(rows, k, n_x).transpose(1, 0, 2)
-        if s is not None:
-            stack = stack * s[None, None, :]
-            if not scalar:
-                stack = stack / s[None, :, None]
-        if scalar:
-            vals = _vector_norm(stack[:, 0, :], _dual(order))
-        else:
-            vals = _matrix_norms(stack, order)
-        values[start:start + k] = vals
+        values[start:start + k] = _induced(stack, order, s)
     if not np.isfinite(values).all():
         bad = points[int(np.argmax(~np.isfinite(values)))]
         raise InvalidInputError(
@@ -285,8 +324,105 @@ def lipschitz_estimate(
             f"{bad[n_x:].tolist()} of the region; shrink the region"
         )
     where = int(np.argmax(values))
-    best = float(values[where])
-    return best, points[where, :n_x].copy(), points[where, n_x:].copy()
+    return float(values[where]), points[where, :n_x].copy(), points[where, n_x:].copy()
+
+
+def _check_scaled_expr(expr: ca.SX, n_x: int, s: FloatArray | None) -> None:
+    if s is not None and expr.numel() not in (1, n_x):
+        raise InvalidInputError(
+            f"a scaled norm needs a scalar expression or one of {n_x} entries (the state), "
+            f"got {expr.numel()}")
+
+
+def _induced(stack: FloatArray, order: float, s: FloatArray | None) -> FloatArray:
+    """Induced (or dual, for one row) norms of ``(N, rows, n_x)`` Jacobians, scaled."""
+    if s is not None:
+        stack = stack * s[None, None, :]
+        if stack.shape[1] != 1:
+            stack = stack / s[None, :, None]
+    if stack.shape[1] == 1:
+        return _vector_norm(stack[:, 0, :], _dual(order))
+    return _matrix_norms(stack, order)
+
+
+def lipschitz_bound(
+    expr: ca.SX,
+    x: ca.SX,
+    u: ca.SX,
+    region: Any,
+    input_region: Any,
+    *,
+    norm: Any = np.inf,
+    scale: Any = None,
+    max_boxes: int = 256,
+) -> float:
+    """A proven Lipschitz constant of ``expr`` in ``x`` over a state box x input box.
+
+    The Jacobian ``d expr / dx`` is enclosed by interval arithmetic
+    (:class:`~delayshield.interval.IntervalFunction`) over a uniform subdivision of the
+    box into at most ``max_boxes`` boxes; the induced norm of the entrywise magnitude
+    ``|J| <= M`` bounds ``||J||`` for the 1, 2 and max norms, so the largest such norm over
+    the boxes is a Lipschitz constant on the (convex) box: ``|g(x) - g(y)| <= L ||x - y||``
+    (a vector ``expr``: ``||g(x) - g(y)|| <= L ||x - y||``).
+
+    Parameters
+    ----------
+    expr, x, u, region, input_region, norm, scale
+        As for :func:`lipschitz_estimate`.
+    max_boxes : int
+        Size of the subdivision (a tighter bound with more boxes).
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    InvalidInputError
+        Malformed arguments, or an enclosure that is not finite (a pole in the region).
+    UnsupportedOperationError
+        An operation without an interval extension.
+
+    Examples
+    --------
+    >>> import casadi as ca, numpy as np
+    >>> from delayshield.robust import lipschitz_bound
+    >>> x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    >>> L = lipschitz_bound(x + 0.2 * ca.sin(x) + u, x, u, (-1.0, 1.0), (-1.0, 1.0))
+    >>> 1.2 <= L <= 1.2 * (1 + 1e-12)      # 1 + 0.2 cos(0)
+    True
+    """
+    order = _norm_order(norm)
+    n_x, n_u = x.numel(), u.numel()
+    xlo, xhi = as_box(region, n_x, "region")
+    ulo, uhi = as_box(input_region, n_u, "input_region")
+    s = _scale(scale, n_x)
+    _check_scaled_expr(expr, n_x, s)
+    max_boxes = as_nonnegative_int(max_boxes, "max_boxes", allow_zero=False)
+    jac = IntervalFunction(ca.Function("lipschitz_jac", [x, u], [ca.jacobian(expr, x)]))
+    lo, hi = _grid(np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi]), max_boxes)
+    (jl,), (jh,) = jac([lo[:, :n_x], lo[:, n_x:]], [hi[:, :n_x], hi[:, n_x:]])
+    values = _induced(_mag(jl, jh), order, s)
+    if not np.isfinite(values).all():
+        raise InvalidInputError(
+            "the Jacobian's enclosure is not finite on the region (a pole or a division by "
+            "zero?); shrink the region")
+    return float(_up(values.max() * (1 + _BOOKKEEPING)))
+
+
+def _grid(lo: FloatArray, hi: FloatArray, max_boxes: int) -> tuple[FloatArray, FloatArray]:
+    """A uniform subdivision of ``[lo, hi]`` into at most ``max_boxes`` boxes (only the sides
+    of nonzero width are cut)."""
+    wide = hi > lo
+    k = int(wide.sum())
+    per = max(1, math.floor(max_boxes ** (1.0 / k))) if k else 1
+    axes = [np.linspace(lo[i], hi[i], per + 1) if wide[i] else np.array([lo[i], hi[i]])
+            for i in range(lo.size)]
+    cells = np.meshgrid(*[np.arange(len(a) - 1) for a in axes], indexing="ij")
+    idx = np.stack([c.reshape(-1) for c in cells], axis=1)
+    blo = np.stack([axes[i][idx[:, i]] for i in range(lo.size)], axis=1)
+    bhi = np.stack([axes[i][idx[:, i] + 1] for i in range(lo.size)], axis=1)
+    return blo, bhi
 
 
 def error_recursion(lipschitz: float, w: float, tau: int) -> FloatArray:
@@ -325,18 +461,21 @@ def error_recursion(lipschitz: float, w: float, tau: int) -> FloatArray:
 # --------------------------------------------------------------------------- results
 @dataclass(frozen=True, kw_only=True)
 class PredictionErrorBound:
-    """Result of :func:`prediction_error_bound`.
+    """Result of :func:`prediction_error_bound` (and ``RobustMargin.prediction``).
 
     Attributes
     ----------
     e_tau : float
         Bound on ``||x(t + tau) - xhat(t + tau)||`` (eq. 18), in the norm ``norm``.
     errors : (tau + 1,) ndarray
-        ``e_0 = 0, e_1 = w, ..., e_tau``.
+        ``e_0 = 0, e_1, ..., e_tau``: the recursion ``e_k = L e_{k-1} + w``
+        (:func:`prediction_error_bound`) or the norms of the tube's box radii
+        (``RobustMargin.prediction``).
     lipschitz_f : float
-        The ``L`` used: the sampled maximum times ``safety_factor``, or the given constant.
+        ``L``: proven (``method="interval"``), the sampled maximum times
+        ``safety_factor`` (``"sampled"``), or the given constant.
     sampled_max : float or None
-        The sampled maximum of ``||df/dx||`` (``None`` if ``L`` was given).
+        The sampled maximum of ``||df/dx||`` (``None`` unless sampled).
     worst_state, worst_input : ndarray or None
         Where the sampled maximum was found.
     w : float
@@ -345,9 +484,11 @@ class PredictionErrorBound:
     norm : float
         ``1.0``, ``2.0`` or ``inf``.
     estimated : bool
-        True when ``L`` comes from samples (an estimate); False when it was given.
+        True when ``L`` comes from samples (an estimate).
     scale : (n_x,) ndarray or None
         The scale of a scaled norm ``||x / scale||`` (``None``: unscaled).
+    method : str
+        ``"interval"``, ``"sampled"`` or ``"given"`` (``lipschitz_f`` was passed).
     """
 
     e_tau: float
@@ -361,6 +502,43 @@ class PredictionErrorBound:
     norm: float
     estimated: bool
     scale: FloatArray | None = None
+    method: str = "sampled"
+
+
+@dataclass(frozen=True, kw_only=True)
+class ErrorTube:
+    """Result of :func:`error_tube`: zonotopes ``E_0..E_tau`` containing the prediction error.
+
+    ``x(t + k) - xhat(t + k)`` lies in ``E_k = {G_k z : ||z||_inf <= 1}`` for every
+    disturbance in the box ``|d_i| <= w_i`` (derivation: the documentation's *Robustness*
+    page).
+
+    Attributes
+    ----------
+    generators : tuple of (n_x, m_k) ndarray
+        ``G_0`` (no columns), ..., ``G_tau``.
+    radii : (tau + 1, n_x) ndarray
+        The box radius of each ``E_k`` (row sums of ``|G_k|``, rounded up).
+    jacobian_center, jacobian_radius : (n_x, n_x) ndarray or None
+        The interval matrix ``J_c +- J_r`` enclosing ``df/dx`` over the region x inputs
+        (``None`` with a given ``lipschitz_f``).
+    w : (n_x,) ndarray
+        The half-widths of the disturbance box.
+    tau : int
+    method : str
+        ``"interval"``, ``"sampled"`` or ``"given"``.
+    estimated : bool
+        True for ``"sampled"``.
+    """
+
+    generators: tuple[FloatArray, ...]
+    radii: FloatArray
+    jacobian_center: FloatArray | None
+    jacobian_radius: FloatArray | None
+    w: FloatArray
+    tau: int
+    method: str
+    estimated: bool
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -372,27 +550,36 @@ class BarrierMargin:
     name : str
         The barrier's name.
     relative_degree : int
-    lipschitz_psi : float
-        ``L_psi``: Lipschitz constant of ``psi_r(., u)`` in ``x`` (dual norm of the gradient,
-        over the region x input box), times ``safety_factor`` when estimated.
-    lipschitz_lower : float
-        Lipschitz constant of ``psi_{r-1}(., 0)`` (``h`` itself for ``r = 1``), used by the
-        step term.
+        ``r`` (the barrier's, possibly above the structural one).
+    thresholds : (r + 1,) ndarray
+        ``c_0 = 0, c_1, ..., c_r``: the plant stays in ``psi_j(x, 0) >= c_j`` (``j < r``)
+        and meets ``psi_r >= c_r`` with the applied input.
+    level_terms : (r,) ndarray
+        ``beta_j``: the largest one-step loss of ``psi_j(., 0)`` to the disturbance, near
+        the level's boundary.
+    input_terms : (r,) ndarray
+        ``gamma_j``: the largest loss of ``psi_j(f(x, u), 0)`` against ``u = 0`` near the
+        boundary (zero at the structural relative degree).
     prediction_term : float
-        ``L_psi * e_tau``.
+        ``Delta_tau``: the largest drop of ``psi_r`` over the prediction error tube near
+        its boundary.
     step_term : float
-        ``lipschitz_lower * w`` if ``include_step`` else ``0``.
+        ``c_r`` (0 with ``include_step=False``).
     delta : float
-        ``prediction_term + step_term``.
+        ``step_term + prediction_term``, rounded up.
+    boxes : int
+        Boxes (or samples) the bounds used.
     """
 
     name: str
     relative_degree: int
-    lipschitz_psi: float
-    lipschitz_lower: float
+    thresholds: FloatArray
+    level_terms: FloatArray
+    input_terms: FloatArray
     prediction_term: float
     step_term: float
     delta: float
+    boxes: int
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -403,23 +590,38 @@ class RobustMargin:
     ----------
     delta : float
         The margin: the largest ``delta`` over the barriers.
+    method : str
+        ``"interval"`` (proven) or ``"sampled"`` (an estimate); ``"given"`` when both
+        ``lipschitz_f`` and ``lipschitz_psi`` were passed.
+    estimated : bool
+        True when some bound comes from samples.
+    w : (n_x,) ndarray
+        The half-widths of the disturbance box ``W``.
+    tube : ErrorTube
+        The prediction error tube.
     e_tau : float
-        The prediction error bound (see :class:`PredictionErrorBound`).
+        The norm (the one of ``norm``, scaled by ``scale``) of the tube's box radius at
+        ``tau``.
     lipschitz_f : float
-        ``L`` of ``f`` in ``x``.
+        A bound of ``||df/dx||`` over the region (from the tube's interval Jacobian).
     lipschitz_psi : float
-        The largest ``L_psi`` over the barriers.
+        A bound of the dual norm of ``d psi_r / dx`` over the region x inputs (largest over
+        the barriers; for information, the margin uses the tube).
     prediction_term : float
-        The part of ``delta`` due to the prediction error, ``L_psi * e_tau`` (the barrier
-        with the largest ``delta``).
+        ``Delta_tau`` of the barrier with the largest ``delta``.
     step_term : float
-        The part due to the error of the step in which the input is applied.
+        ``c_r`` of that barrier.
     details : tuple of BarrierMargin
         One entry per barrier.
     prediction : PredictionErrorBound
+        The tube's radii as norms (``errors``), with ``lipschitz_f``.
     """
 
     delta: float
+    method: str
+    estimated: bool
+    w: FloatArray
+    tube: ErrorTube
     e_tau: float
     lipschitz_f: float
     lipschitz_psi: float
@@ -427,7 +629,6 @@ class RobustMargin:
     step_term: float
     details: tuple[BarrierMargin, ...]
     prediction: PredictionErrorBound
-
 
 @dataclass(frozen=True, kw_only=True)
 class ModelErrorEstimate:
@@ -466,6 +667,474 @@ class ModelErrorEstimate:
     holdout_indices: NDArray[np.intp]
 
 
+
+# --------------------------------------------------------------------------- error tube
+def _jacobian_enclosure(system: DiscreteSystem, xbox: tuple[FloatArray, FloatArray],
+                        ubox: tuple[FloatArray, FloatArray], method: Method, *,
+                        max_boxes: int, samples: int, seed: int,
+                        factor: float) -> tuple[FloatArray, FloatArray]:
+    """``(J_c, J_r)`` with ``df/dx`` in ``J_c +- J_r`` over the region x inputs."""
+    x, u, n_x = system.x_sym, system.u_sym, system.n_x
+    jac = ca.jacobian(system.next_state_expr, x)
+    lo = np.concatenate([xbox[0], ubox[0]])
+    hi = np.concatenate([xbox[1], ubox[1]])
+    if method == "interval":
+        fn = IntervalFunction(ca.Function("f_jac", [x, u], [jac]))
+        blo, bhi = _grid(lo, hi, max_boxes)
+        (jl,), (jh,) = fn([blo[:, :n_x], blo[:, n_x:]], [bhi[:, :n_x], bhi[:, n_x:]])
+        jlo, jhi = jl.min(axis=0), jh.max(axis=0)
+        if not (np.isfinite(jlo).all() and np.isfinite(jhi).all()):
+            raise InvalidInputError(
+                "the enclosure of df/dx is not finite on the region (a pole or a division "
+                "by zero?); shrink the region")
+        return _mid_rad(jlo, jhi)
+    pts = _samples(lo, hi, samples, np.random.default_rng(seed))
+    vals = np.asarray(ca.Function("f_jac", [x, u], [jac]).map(pts.shape[0])(
+        pts[:, :n_x].T, pts[:, n_x:].T), dtype=float).reshape(n_x, pts.shape[0], n_x)
+    vals = vals.transpose(1, 0, 2)
+    if not np.isfinite(vals).all():
+        raise InvalidInputError("df/dx is not finite at a sample of the region")
+    jc, jr = _mid_rad(vals.min(axis=0), vals.max(axis=0))
+    return jc, jr + (factor - 1.0) * (np.abs(jc) + jr)
+
+
+def _propagate(jc: FloatArray, jr: FloatArray, wbox: FloatArray,
+               tau: int) -> tuple[tuple[FloatArray, ...], FloatArray]:
+    """Zonotope tube ``E_k = J_c E_{k-1} (+) box(J_r rho_{k-1} + w)``, rounded outwards."""
+    n = wbox.size
+    gens = [np.zeros((n, 0))]
+    radii = np.zeros((tau + 1, n))
+    for k in range(1, tau + 1):
+        prev = gens[-1]
+        mapped = jc @ prev
+        # rounding of the product: |fl(J G) - J G| <= n eps |J| |G| (entrywise), boxed
+        slack = (n + 1) * _EPS * (np.abs(jc) @ np.abs(prev)).sum(axis=1)
+        rho = _up((jr @ radii[k - 1] + wbox + slack) * (1 + 4 * n * _EPS))
+        gens.append(np.hstack([mapped, np.diag(rho)]))
+        m = gens[-1].shape[1]
+        radii[k] = _up(np.abs(gens[-1]).sum(axis=1) * (1 + (m + 1) * _EPS))
+    return tuple(gens), radii
+
+
+def error_tube(
+    system: DiscreteSystem,
+    w: Any,
+    tau: int,
+    region: Any,
+    *,
+    input_region: Any = None,
+    scale: Any = None,
+    norm: Any = np.inf,
+    method: Method = "interval",
+    max_boxes: int = 256,
+    samples: int = 4096,
+    seed: int = 0,
+    safety_factor: float = 1.1,
+    lipschitz_f: float | None = None,
+) -> ErrorTube:
+    """Zonotopes ``E_k`` that contain the ``k``-step prediction error (eq. 18), ``k <= tau``.
+
+    With ``df/dx`` enclosed in the interval matrix ``J_c +- J_r`` over the region x input
+    box, ``e_k = x(t+k) - xhat(t+k)`` obeys ``e_k = M e_{k-1} + d`` with ``M`` in that
+    matrix (mean value theorem on the box), so ``e_k`` lies in
+    ``E_k = J_c E_{k-1} (+) {|q| <= J_r rho_{k-1} + w}``, ``E_0 = {0}``, ``rho`` the box
+    radius. For a linear model ``J_r = 0`` and ``E_tau = sum_k A^k W`` exactly.
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The model.
+    w : float or (n_x,) array_like
+        The disturbance box (see :func:`robust_margin`).
+    tau : int
+        Horizon.
+    region : (low, high)
+        The state box containing the plant's and the model's states.
+    input_region : (low, high), optional
+        Input box; default the system's bounds.
+    scale, norm
+        For a scalar ``w``: the box ``w * scale``; ``norm`` only matters with
+        ``lipschitz_f`` (the ball of that norm).
+    method : {"interval", "sampled"}
+        Proven enclosure of ``df/dx`` over ``max_boxes`` boxes, or sampled extremes widened
+        by ``safety_factor`` (an estimate).
+    lipschitz_f : float, optional
+        A known Lipschitz constant in the (scaled) norm: the tube is then the norm ball of
+        radius ``e_k = L e_{k-1} + ||w||``, boxed.
+
+    Returns
+    -------
+    ErrorTube
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from delayshield.robust import error_tube
+    >>> from delayshield.systems import cruise
+    >>> tube = error_tube(cruise.make_system(), [0.1, 0.0], 2, ([0, 0], [30, 100]))
+    >>> np.round(tube.radii[-1], 12).tolist()    # v: 2 w; D: T w (the speed error of step 1)
+    [0.2, 0.01]
+    """
+    system = _system(system)
+    tau = as_nonnegative_int(tau, "tau", limit="delay")
+    s = _scale(scale, system.n_x)
+    order = _norm_order(norm)
+    wbox = _w_box(w, system.n_x, s)
+    xbox = as_box(region, system.n_x, "region")
+    if lipschitz_f is not None:
+        lip = _positive_number(lipschitz_f, "lipschitz_f")
+        e = error_recursion(lip, _w_norm(w, system.n_x, order, s), tau)
+        box = np.ones(system.n_x) if s is None else s
+        gens = tuple(np.diag(_up(ek * box)) if k else np.zeros((system.n_x, 0))
+                     for k, ek in enumerate(e))
+        radii = np.array([_up(ek * box) for ek in e])
+        return ErrorTube(generators=gens, radii=radii, jacobian_center=None,
+                         jacobian_radius=None, w=wbox, tau=tau, method="given",
+                         estimated=False)
+    method = _method(method)
+    factor = _safety_factor(safety_factor)
+    jc, jr = _jacobian_enclosure(system, xbox, _input_box(system, input_region), method,
+                                 max_boxes=as_nonnegative_int(max_boxes, "max_boxes",
+                                                              allow_zero=False),
+                                 samples=samples, seed=seed, factor=factor)
+    gens, radii = _propagate(jc, jr, wbox, tau)
+    return ErrorTube(generators=gens, radii=radii, jacobian_center=jc, jacobian_radius=jr,
+                     w=wbox, tau=tau, method=method, estimated=method == "sampled")
+
+
+def _safety_factor(value: Any) -> float:
+    factor = _positive_number(value, "safety_factor")
+    if factor < 1.0:
+        raise InvalidInputError(f"safety_factor must be >= 1, got {value!r}")
+    return factor
+
+
+# --------------------------------------------------------------------------- localised bounds
+Evaluate = Callable[[FloatArray, FloatArray], tuple[FloatArray, FloatArray, FloatArray,
+                                                     FloatArray]]
+
+
+def _blocking(lower: FloatArray, upper: FloatArray, drops: FloatArray,
+              base: float) -> tuple[FloatArray, FloatArray]:
+    """The values of ``b`` each cell rules out: ``[lower - base, upper - base]`` (the levels
+    ``base + b`` the cell meets) below its drop, as half-open ``[left, right)``."""
+    left = np.maximum(lower - base, 0.0)
+    top = upper - base
+    right = np.where(top < drops, np.nextafter(top, math.inf), drops)
+    return left, right
+
+
+def _fixed_point(lower: FloatArray, upper: FloatArray, drops: FloatArray, base: float,
+                 localize: bool) -> float:
+    """The smallest ``b >= 0`` with ``b >= max{drop : lower <= base + b <= upper}``.
+
+    That is Lemma 1's hypothesis: its proof lands *on* the level ``{g = base + b}`` by
+    continuity, so only the cells whose enclosure ``[lower, upper]`` of ``g`` meets
+    ``base + b`` count. A cell rules out the ``b`` in ``[lower - base, upper - base]``
+    below its drop; the answer is the smallest ``b >= 0`` no cell rules out (a sweep over
+    the intervals sorted by their left ends). Without ``localize``: the largest drop."""
+    if not drops.size:
+        return 0.0
+    if not localize:
+        return float(drops.max())
+    left, right = _blocking(lower, upper, drops, base)
+    keep = right > left
+    if not keep.any():
+        return 0.0
+    left, right = left[keep], right[keep]
+    order = np.argsort(left, kind="stable")
+    left, right = left[order], right[order]
+    reach = np.maximum.accumulate(right)
+    covered = np.concatenate([[0.0], reach[:-1]])  # everything below it is ruled out
+    gap = left > covered
+    return float(covered[int(np.argmax(gap))] if gap.any() else reach[-1])
+
+
+def _bisect(lo: FloatArray, hi: FloatArray, axis: NDArray[np.intp]) -> tuple[FloatArray,
+                                                                            FloatArray]:
+    """Both halves of every box, cut across ``axis`` (one per box)."""
+    rows = np.arange(lo.shape[0])
+    mid = 0.5 * (lo[rows, axis] + hi[rows, axis])
+    left_hi = hi.copy()
+    left_hi[rows, axis] = mid
+    right_lo = lo.copy()
+    right_lo[rows, axis] = mid
+    return np.vstack([lo, right_lo]), np.vstack([left_hi, hi])
+
+
+def _localized_bound(evaluate: Evaluate, lo: FloatArray, hi: FloatArray, base: float, *,
+                     localize: bool, refine: bool, max_boxes: int, what: str,
+                     frozen: NDArray[np.bool_] | None = None) -> tuple[float, int]:
+    """``b >= drop`` over the cells where the level can be ``<= base + b`` (Lemma 1).
+
+    ``evaluate(lo, hi)`` returns, per cell, a lower and an upper bound of the level, an
+    upper bound of the drop and the level's *smear* per side (width times the largest
+    slope: how much that side's width blurs the level's bound). With ``refine`` (interval
+    method) the cells are boxes, bisected where they decide ``b`` (drop >= 0.9 b, active at
+    ``b`` or ruling out a smaller value) across the side of the largest smear plus a
+    quarter of its relative width, until ``max_boxes`` boxes or the bound settles (less
+    than 0.2 % lower over six rounds, ten rounds at least); the bound of every round is
+    valid. ``frozen`` sides are never cut.
+    """
+    boxes_lo, boxes_hi = lo, hi
+    values, tops, drops, smear = evaluate(boxes_lo, boxes_hi)
+    width = np.max(hi - lo, axis=0) if lo.shape[0] else np.ones(lo.shape[1])
+    cuttable = width > 0
+    if frozen is not None:
+        cuttable &= ~frozen
+    scale = np.where(width > 0, width, 1.0)
+    history: list[float] = []
+    while True:
+        b = _fixed_point(values, tops, drops, base, localize)
+        history.append(b)
+        n = values.size
+        room = max_boxes - n
+        if not refine or room <= 0 or b == 0.0 or not cuttable.any():
+            break
+        if (len(history) >= 10 and math.isfinite(b)
+                and history[-7] - b <= 2e-3 * history[-7]):
+            break
+        if localize:  # the cells that rule out values below b, and those active at b
+            left, right = _blocking(values, tops, drops, base)
+            select = (((right > left) & (left < b)) | (
+                (values <= base + b) & (tops >= base + b))) & (drops >= 0.9 * b)
+        else:
+            select = drops >= 0.9 * b
+        if not select.any():
+            break
+        if int(select.sum()) > room:
+            keep = np.argsort(np.where(select, -drops, np.inf), kind="stable")[:room]
+            select = np.zeros(n, dtype=bool)
+            select[keep] = True
+        rel = (boxes_hi[select] - boxes_lo[select]) / scale
+        sm = np.where(np.isfinite(smear[select]), smear[select], 1e300)
+        top = sm.max(axis=1, keepdims=True)
+        score = np.where(top > 0, sm / np.where(top > 0, top, 1.0), 0.0) + 0.25 * rel / (
+            rel.max(axis=1, keepdims=True) + 1e-300)
+        score = np.where(cuttable[None, :] & (rel > 0), score, -1.0)
+        new_lo, new_hi = _bisect(boxes_lo[select], boxes_hi[select], np.argmax(score, axis=1))
+        new_values, new_tops, new_drops, new_smear = evaluate(new_lo, new_hi)
+        boxes_lo = np.vstack([boxes_lo[~select], new_lo])
+        boxes_hi = np.vstack([boxes_hi[~select], new_hi])
+        values = np.concatenate([values[~select], new_values])
+        tops = np.concatenate([tops[~select], new_tops])
+        drops = np.concatenate([drops[~select], new_drops])
+        smear = np.vstack([smear[~select], new_smear])
+    if not math.isfinite(b):
+        raise InvalidInputError(
+            f"the bound of {what} is not finite on the region (an enclosure is unbounded: a "
+            "pole or a division by zero?); shrink the region or raise max_boxes")
+    return b, int(values.size)
+
+
+def _centered(at_lo: FloatArray, at_hi: FloatArray, grad_lo: FloatArray, grad_hi: FloatArray,
+              radius: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Mean-value (centred) bounds ``g(c) -+ sum_i |g_i| r_i`` of a box, rounded outwards
+    (``[at_lo, at_hi]`` encloses ``g`` at the centre)."""
+    spread = (_mag(grad_lo, grad_hi) * radius).sum(axis=1)
+    spread = spread * (1 + (radius.shape[1] + 2) * _EPS)
+    with np.errstate(invalid="ignore"):
+        lo = np.nextafter(at_lo - spread, -math.inf)
+        hi = np.nextafter(at_hi + spread, math.inf)
+    return np.where(np.isnan(lo), -math.inf, lo), np.where(np.isnan(hi), math.inf, hi)
+
+
+@dataclass(frozen=True)
+class _Search:
+    """How the bounds of :func:`robust_margin` are searched (its keyword arguments)."""
+
+    method: Method
+    localize: bool
+    max_boxes: int
+    samples: int
+    seed: int
+    factor: float
+
+
+def _level_bound(expr: ca.SX, system: DiscreteSystem, lo: FloatArray, hi: FloatArray,
+                 base: float, drop_of: Callable[[FloatArray, FloatArray, FloatArray,
+                                                 FloatArray], FloatArray],
+                 grow: FloatArray, search: _Search, *, what: str,
+                 frozen_inputs: bool = False,
+                 guard: tuple[ca.Function, FloatArray, FloatArray] | None = None
+                 ) -> tuple[float, int]:
+    """A localised bound (Lemma 1) for a level ``g = expr(x, u)`` on the cells ``[lo, hi]``
+    of ``(x, u)``.
+
+    ``drop_of(dg/dx lo, hi, dg/du lo, hi)`` gives the drop bound of a cell from the
+    enclosure of the derivatives over the cell with its ``x`` part grown by ``grow`` (the
+    displacement set); that enclosure is the intersection of the natural one and the
+    mean-value form ``grad g(c) +- |Hessian| r`` (which removes the dependency effect of
+    expressions like ``x^2 - (1 - a) x^2``). ``frozen_inputs`` keeps every cell's input
+    part whole (a displacement in ``u`` may cross the cell). ``guard = (levels, minimum,
+    grow)``: a cell whose ``x`` part, grown by ``grow``, has some ``levels(x)_i < minimum_i``
+    everywhere cannot hold a start of the drop and is dropped (the lower levels the
+    induction already guarantees)."""
+    method, localize, max_boxes = search.method, search.localize, search.max_boxes
+    x, u, n_x = system.x_sym, system.u_sym, system.n_x
+    z = ca.vertcat(x, u)
+    grad = ca.gradient(expr, z)
+    fn = IntervalFunction(ca.Function("level", [x, u], [expr, grad, ca.jacobian(grad, z)]))
+    gfn = None if guard is None else IntervalFunction(guard[0])
+
+    def excluded(blo: FloatArray, bhi: FloatArray) -> NDArray[np.bool_]:
+        if gfn is None or guard is None:
+            return np.zeros(blo.shape[0], dtype=bool)
+        _, minimum, g_grow = guard
+        (_,), (gh,) = gfn([np.nextafter(blo[:, :n_x] - g_grow, -math.inf)],
+                          [np.nextafter(bhi[:, :n_x] + g_grow, math.inf)])
+        return np.any(gh[:, :, 0] < minimum[None, :], axis=1)
+
+    def split(a: FloatArray) -> list[FloatArray]:
+        return [a[:, :n_x], a[:, n_x:]]
+
+    if method == "interval":
+        def evaluate(blo: FloatArray, bhi: FloatArray) -> tuple[FloatArray, FloatArray,
+                                                                FloatArray, FloatArray]:
+            glo, ghi = blo.copy(), bhi.copy()
+            glo[:, :n_x] = np.nextafter(glo[:, :n_x] - grow, -math.inf)
+            ghi[:, :n_x] = np.nextafter(ghi[:, :n_x] + grow, math.inf)
+            (vl, dl, hl), (vh, dh, hh) = fn(split(glo), split(ghi))
+            c, r = _mid_rad(blo, bhi)
+            _, rg = _mid_rad(glo, ghi)
+            (cl, dcl, _), (ch, dch, _) = fn(split(c), split(c))
+            spread = (_mag(hl, hh) * rg[:, None, :]).sum(axis=2)
+            spread = spread * (1 + (rg.shape[1] + 2) * _EPS)
+            with np.errstate(invalid="ignore"):
+                dlo = np.maximum(dl[:, :, 0], np.nextafter(dcl[:, :, 0] - spread, -math.inf))
+                dhi = np.minimum(dh[:, :, 0], np.nextafter(dch[:, :, 0] + spread, math.inf))
+            dlo = np.where(np.isnan(dlo), dl[:, :, 0], dlo)
+            dhi = np.where(np.isnan(dhi), dh[:, :, 0], dhi)
+            mlo, mhi = _centered(cl[:, 0, 0], ch[:, 0, 0], dlo, dhi, r)
+            values = np.maximum(vl[:, 0, 0], mlo)
+            tops = np.minimum(vh[:, 0, 0], mhi)
+            out = excluded(blo, bhi)
+            values, tops = np.where(out, math.inf, values), np.where(out, -math.inf, tops)
+            drops = drop_of(dlo[:, :n_x], dhi[:, :n_x], dlo[:, n_x:], dhi[:, n_x:])
+            return (values, tops, np.where(np.isnan(drops), math.inf, drops),
+                    _mag(dlo, dhi) * (bhi - blo))
+
+        frozen = np.arange(lo.size) >= n_x if frozen_inputs else None
+        return _localized_bound(evaluate, lo[None, :], hi[None, :], base, localize=localize,
+                                refine=True, max_boxes=max_boxes, what=what, frozen=frozen)
+    pts = _samples(lo, hi, search.samples, np.random.default_rng(search.seed))
+    factor = search.factor
+
+    def sampled(blo: FloatArray, bhi: FloatArray) -> tuple[FloatArray, FloatArray,
+                                                           FloatArray, FloatArray]:
+        (v, d, _), _ = fn(split(blo), split(blo))
+        d = d[:, :, 0]
+        drops = factor * drop_of(d[:, :n_x], d[:, :n_x], d[:, n_x:], d[:, n_x:])
+        out = excluded(blo, bhi)
+        return (np.where(out, math.inf, v[:, 0, 0]), np.where(out, -math.inf, v[:, 0, 0]),
+                drops, np.zeros_like(blo))
+
+    return _localized_bound(sampled, pts, pts, base, localize=localize, refine=False,
+                            max_boxes=pts.shape[0], what=what)
+
+
+def _next_threshold(alpha: ClassKFunction, c: float) -> float:
+    """``c - inf_{l >= c} (l - alpha(l))``, rounded up: ``alpha(c)`` when ``l - alpha(l)`` is
+    nondecreasing (``Linear``, ``Tanh``), else ``c`` (``alpha(l) <= l`` gives ``inf >= 0``)."""
+    if c == 0.0:
+        return 0.0
+    if isinstance(alpha, Linear):
+        return float(_up(alpha.a * c))
+    if isinstance(alpha, Tanh):
+        return float(_up(float(alpha(c)) * (1 + 2.0**-44)))
+    return c
+
+
+def _barrier_margin(system: DiscreteSystem, b: HighOrderCBF, wbox: FloatArray,
+                    tube: ErrorTube, xbox: tuple[FloatArray, FloatArray],
+                    ubox: tuple[FloatArray, FloatArray], *, method: Method, localize: bool,
+                    include_step: bool, max_boxes: int, samples: int, seed: int,
+                    factor: float, lipschitz_psi: float | None, order: float,
+                    s: FloatArray | None) -> BarrierMargin:
+    x, u = system.x_sym, system.u_sym
+    n_x, n_u = system.n_x, system.n_u
+    r = b.relative_degree
+    zero_u = ca.DM.zeros(n_u)
+    ulo, uhi = ubox
+    ulo0, uhi0 = np.minimum(ulo, 0.0), np.maximum(uhi, 0.0)  # hull of U and 0
+    umax = np.maximum(-ulo0, uhi0)
+    search = _Search(method, localize, max_boxes, samples, seed, factor)
+    c = [0.0]
+    betas, gammas = np.zeros(r), np.zeros(r)
+    boxes = 0
+    levels = [b.psi_functions[i](x, zero_u) for i in range(r)]
+
+    def guard(upto: int, grow: FloatArray) -> tuple[ca.Function, FloatArray, FloatArray] | None:
+        """Levels ``0..upto - 1`` at their thresholds ``c`` (the induction's invariant)."""
+        if upto <= 0 or not localize:
+            return None
+        return (ca.Function("guard", [x], [ca.vertcat(*levels[:upto])]),
+                np.array(c[:upto]), grow)
+
+    for j in range(r):
+        level = b.psi_functions[j](x, zero_u)
+        if include_step and np.any(wbox > 0):
+            def beta_drop(dxl: FloatArray, dxh: FloatArray, dul: FloatArray,
+                          duh: FloatArray) -> FloatArray:
+                return _up((_mag(dxl, dxh) * wbox).sum(axis=1) * (1 + (n_x + 2) * _EPS))
+
+            betas[j], k = _level_bound(
+                level, system, np.concatenate([xbox[0], np.zeros(n_u)]),
+                np.concatenate([xbox[1], np.zeros(n_u)]), c[j], beta_drop, wbox,
+                search, what=f"{b.name}: the disturbance's effect on psi_{j}",
+                guard=guard(j, np.zeros(n_x)))
+            boxes += k
+        moved = b.psi_functions[j](system.next_state_expr, zero_u)
+        if j < r - 1 and ca.depends_on(moved, u):
+            def gamma_drop(dxl: FloatArray, dxh: FloatArray, dul: FloatArray,
+                           duh: FloatArray) -> FloatArray:
+                return _up((_mag(dul, duh) * umax).sum(axis=1) * (1 + (n_u + 2) * _EPS))
+
+            gammas[j], k = _level_bound(
+                moved, system, np.concatenate([xbox[0], ulo0]),
+                np.concatenate([xbox[1], uhi0]), c[j] + betas[j], gamma_drop,
+                np.zeros(n_x), search, what=f"{b.name}: the input's effect on psi_{j}",
+                frozen_inputs=True, guard=guard(j + 1, np.zeros(n_x)))
+            boxes += k
+        nxt = _next_threshold(b.alphas[j], c[j]) if include_step else 0.0
+        c.append(float(_up((nxt + betas[j] + gammas[j]) * (1 + 4 * _EPS))))
+    step = c[r] if include_step else 0.0
+    pred = 0.0
+    if tube.tau > 0:
+        if lipschitz_psi is not None:
+            radius = max(float(np.linalg.norm(rk if s is None else rk / s, ord=order))
+                         for rk in tube.radii[1:])
+            pred = float(_up(lipschitz_psi * radius))
+        else:
+            top = b.psi_exprs[r]
+            gens = tube.generators[1:]
+            rads = tube.radii[1:]
+            hull = rads.max(axis=0)
+
+            def delta_drop(dxl: FloatArray, dxh: FloatArray, dul: FloatArray,
+                           duh: FloatArray) -> FloatArray:
+                gc, gr = _mid_rad(dxl, dxh)
+                best = np.zeros(dxl.shape[0])
+                for g, rad in zip(gens, rads, strict=True):
+                    lin = np.abs(gc @ g).sum(axis=1)
+                    slack = (n_x + g.shape[1] + 2) * _EPS * (np.abs(gc) @ np.abs(g)).sum(axis=1)
+                    best = np.maximum(best, lin + gr @ rad + slack)
+                return _up(best * (1 + 4 * _EPS))
+
+            pred, k = _level_bound(
+                top, system, np.concatenate([xbox[0], ulo]), np.concatenate([xbox[1], uhi]),
+                step, delta_drop, hull if method == "interval" else np.zeros(n_x), search,
+                what=f"{b.name}: the prediction error's effect on psi_{r}",
+                guard=guard(r if include_step else 0,
+                            hull if method == "interval" else np.zeros(n_x)))
+            boxes += k
+    delta = float(_up((step + pred) * (1 + _BOOKKEEPING)))
+    return BarrierMargin(
+        name=b.name, relative_degree=r, thresholds=np.array(c), level_terms=betas,
+        input_terms=gammas, prediction_term=float(pred), step_term=float(step), delta=delta,
+        boxes=boxes)
+
+
 # --------------------------------------------------------------------------- public API
 def prediction_error_bound(
     system: DiscreteSystem,
@@ -475,20 +1144,20 @@ def prediction_error_bound(
     *,
     input_region: Any = None,
     norm: Any = np.inf,
+    method: Method = "interval",
     samples: int = 4096,
     seed: int = 0,
     safety_factor: float = 1.1,
     lipschitz_f: float | None = None,
     scale: Any = None,
+    max_boxes: int = 256,
 ) -> PredictionErrorBound:
-    """Bound the error of the ``tau``-step prediction (eq. 18) under a one-step model error ``w``.
+    """Bound the error of the ``tau``-step prediction (eq. 18) in a norm: ``e_k = L e_{k-1} + w``.
 
-    ``e_k = L e_{k-1} + w``, ``e_0 = 0``; ``e_tau = w (L^tau - 1) / (L - 1)`` (``tau w`` if
-    ``L = 1``). The recursion is exact given a valid ``w`` and a valid ``L`` on a convex box
-    containing the plant's and the model's states over the horizon. ``L`` is
-    **estimated** (the largest induced norm of the CasADi Jacobian ``df/dx`` over sampled
-    states of ``region`` and inputs of ``input_region``, times ``safety_factor``) unless
-    ``lipschitz_f`` is given.
+    ``e_tau = w (L^tau - 1) / (L - 1)`` (``tau w`` if ``L = 1``), exact given a valid ``w``
+    and a Lipschitz constant ``L`` of ``f`` in ``x`` on a convex box containing the plant's
+    and the model's states over the horizon. :func:`error_tube` is the tighter, per
+    component description :func:`robust_margin` uses.
 
     Parameters
     ----------
@@ -505,20 +1174,17 @@ def prediction_error_bound(
         Input box; default the system's input bounds (required if they are unbounded).
     norm : {np.inf, 1, 2}
         Norm on states (default: max norm, i.e. per-component bounds).
-    samples : int
-        Uniform samples of the box (corners and centre added).
-    seed : int
-        Sampler seed.
-    safety_factor : float
-        ``>= 1``; multiplies the sampled maximum (an allowance for unsampled points, not a
-        proof).
+    method : {"interval", "sampled"}
+        ``L`` from :func:`lipschitz_bound` (proven, over ``max_boxes`` boxes) or from
+        :func:`lipschitz_estimate` times ``safety_factor`` (an estimate).
+    samples, seed, safety_factor
+        Of the sampled method.
     lipschitz_f : float, optional
-        A known Lipschitz constant; used as is (no sampling, ``estimated=False``), in the
-        (scaled) norm.
+        A known Lipschitz constant, used as is, in the (scaled) norm.
     scale : float or (n_x,) array_like, optional
-        Measure states in the scaled norm ``||x / scale||`` (see the module notes); ``w``
-        and ``e_tau`` are then in that norm. ``scale = w_components`` of a
-        :class:`ModelErrorEstimate` makes every component's error count by its own size.
+        Measure states in ``||x / scale||``; ``w`` and ``e_tau`` are then in that norm.
+    max_boxes : int
+        Subdivision of the interval method.
 
     Returns
     -------
@@ -536,34 +1202,40 @@ def prediction_error_bound(
     >>> from delayshield.robust import prediction_error_bound
     >>> from delayshield.systems import double_integrator
     >>> system = double_integrator.make_system(T=0.1)
-    >>> b = prediction_error_bound(system, 0.01, 3, (-5.0, 5.0), safety_factor=1.0)
-    >>> round(b.lipschitz_f, 12), round(b.e_tau, 12)      # ||A||_inf = 1 + T
-    (1.1, 0.0331)
+    >>> b = prediction_error_bound(system, 0.01, 3, (-5.0, 5.0))
+    >>> round(b.lipschitz_f, 9), round(b.e_tau, 9), b.estimated  # ||A||_inf = 1 + T
+    (1.1, 0.0331, False)
     """
     system = _system(system)
     order = _norm_order(norm)
     s = _scale(scale, system.n_x)
     wv = _w_norm(w, system.n_x, order, s)
     tau = as_nonnegative_int(tau, "tau", limit="delay")
-    factor = _positive_number(safety_factor, "safety_factor")
-    if factor < 1.0:
-        raise InvalidInputError(f"safety_factor must be >= 1, got {safety_factor!r}")
+    factor = _safety_factor(safety_factor)
+    method = _method(method)
     xbox = as_box(region, system.n_x, "region")
+    sampled = None
+    state = inp = None
     if lipschitz_f is not None:
         lip = _positive_number(lipschitz_f, "lipschitz_f")
-        sampled = None
-        state = inp = None
+        used = "given"
+    elif method == "interval":
+        lip = lipschitz_bound(system.next_state_expr, system.x_sym, system.u_sym, xbox,
+                              _input_box(system, input_region), norm=order, scale=s,
+                              max_boxes=max_boxes)
+        used = "interval"
     else:
-        ubox = _input_box(system, input_region)
         sampled, state, inp = lipschitz_estimate(
-            system.next_state_expr, system.x_sym, system.u_sym, xbox, ubox, norm=order,
-            samples=samples, seed=seed, scale=s)
+            system.next_state_expr, system.x_sym, system.u_sym, xbox,
+            _input_box(system, input_region), norm=order, samples=samples, seed=seed,
+            scale=s)
         lip = factor * sampled
+        used = "sampled"
     errors = error_recursion(lip, wv, tau)
     return PredictionErrorBound(
         e_tau=float(errors[-1]), errors=errors, lipschitz_f=lip, sampled_max=sampled,
         worst_state=state, worst_input=inp, w=wv, tau=tau, norm=order,
-        estimated=lipschitz_f is None, scale=s,
+        estimated=used == "sampled", scale=s, method=used,
     )
 
 
@@ -576,37 +1248,43 @@ def robust_margin(
     *,
     input_region: Any = None,
     norm: Any = np.inf,
+    scale: Any = None,
+    method: Method = "interval",
+    localize: bool = True,
+    max_boxes: int = DEFAULT_MAX_BOXES,
     samples: int = 4096,
     seed: int = 0,
     safety_factor: float = 1.1,
     include_step: bool = True,
     lipschitz_f: float | None = None,
     lipschitz_psi: float | None = None,
-    scale: Any = None,
 ) -> RobustMargin:
-    """The shield margin ``delta`` that absorbs a one-step model error ``w`` under delay ``tau``.
+    """The shield margin ``delta`` that keeps the plant safe under model error ``w``, delay ``tau``.
 
-    ``delta = L_psi e_tau + L_lower w`` per barrier, the largest over the barriers, where
+    For a plant ``x(t+1) = f(x(t), v(t)) + d(t)`` with ``d`` in the box ``W``, the
+    compensated controller whose every input satisfies ``psi_r(xhat(t + tau), u) >= delta``
+    (eq. 18 prediction; Step 2's inputs too) keeps the plant in
+    ``C_hat(c) = {psi_j(x, 0) >= c_j, j < r}`` from any start in it, for as long as such
+    inputs exist (the theorem of the documentation's *Robustness* page). Per barrier,
 
-    * ``e_tau`` is :func:`prediction_error_bound` (the error of ``xhat(t + tau)``, eq. 18);
-    * ``L_psi`` is the Lipschitz constant of ``psi_r(x, u)`` (eq. 3) in ``x`` over ``region``
-      x ``input_region``, so that ``|psi_r(x(t+tau), u) - psi_r(xhat(t+tau), u)| <= L_psi
-      e_tau``: an input the shield certifies with ``psi_r(xhat, u) >= delta`` satisfies
-      ``psi_r >= 0`` (eq. 6) at the plant's state;
-    * the step term ``L_lower w`` (``include_step=True``, default), with ``L_lower`` the
-      Lipschitz constant of ``psi_{r-1}(x, 0)``, covers the error of the step in which the
-      input is applied: then the *plant's* top-level condition
-      ``psi_{r-1}(x(t+1)) - psi_{r-1}(x(t)) + alpha_r(psi_{r-1}(x(t))) >= 0`` holds. For
-      ``r = 1`` (``psi_0 = h``) this keeps ``C = {h >= 0}`` invariant for the plant (for
-      as long as permissive inputs exist). For ``r >= 2`` the lower levels
-      ``psi_j, j < r - 1`` still lose up to ``L_j w`` per step, which no margin on ``psi_r``
-      can prevent: expect violations of order ``w / a`` at most, not a guarantee. With
-      ``include_step=False``, ``delta = L_psi e_tau`` exactly (prediction error only; note
-      that it is 0 at ``tau = 0``).
+    ``delta = c_r + Delta_tau``,  ``c_0 = 0``,  ``c_{j+1} = alpha_{j+1}(c_j) + beta_j + gamma_j``
 
-    All of this is exact given valid ``w`` and Lipschitz constants on a convex region that
-    contains the states visited and predicted; the constants computed here are sampled
-    **estimates** (see :func:`lipschitz_estimate`) unless given.
+    (``c_j + beta_j + gamma_j`` for alphas other than :class:`~delayshield.classk.Linear` and
+    :class:`~delayshield.classk.Tanh`), the largest over the barriers, where
+
+    * ``beta_j`` bounds ``psi_j(y, 0) - psi_j(y + d, 0)`` over ``d`` in ``W``, for ``y`` near
+      the boundary of level ``j`` (``psi_j(y, 0) <= c_j + beta_j``): the disturbance's
+      one-step effect on *every* level, not only the top one;
+    * ``gamma_j`` bounds ``psi_j(f(x, 0), 0) - psi_j(f(x, u), 0)`` near that boundary: zero at
+      the structural relative degree, the input leak of an effective degree
+      (``HighOrderCBF(relative_degree=...)``);
+    * ``Delta_tau`` bounds ``psi_r(xhat, u) - psi_r(xhat + e, u)`` over the prediction error
+      tube ``e in E_k``, ``k <= tau`` (:func:`error_tube`), for ``(xhat, u)`` near the
+      boundary (``psi_r <= c_r + Delta``).
+
+    "Near the boundary" is Lemma 1 of the derivation: a drop only matters where it starts
+    below the level it could push through, so a branch and bound over the region keeps the
+    boxes where the level may be small and bounds the drop there.
 
     Parameters
     ----------
@@ -614,17 +1292,44 @@ def robust_margin(
         The model.
     barrier : HighOrderCBF or sequence of HighOrderCBF
         The shield's barriers (on ``system``).
-    w, tau, region, input_region, norm, samples, seed, safety_factor, lipschitz_f
-        As for :func:`prediction_error_bound`.
+    w : float or (n_x,) array_like
+        The disturbance box: per-component bounds ``|d_i| <= w_i`` (a vector, the tightest
+        description), or a number bounding every component (``norm=np.inf``; with
+        ``scale=s`` the box ``w s``; a ``norm=1`` or ``norm=2`` ball of radius ``w`` is
+        covered by the box of half-width ``w``). ``0`` is allowed (an exact model; an
+        effective relative degree still needs its ``gamma``).
+    tau : int
+        The delay the controller compensates (for the runtime: the shield's own delay
+        ``tau_s``).
+    region : (low, high)
+        A box containing every state the plant visits and the model predicts.
+    input_region : (low, high), optional
+        The inputs the shield may apply; default the system's input bounds (required
+        when they are unbounded).
+    norm, scale
+        How a scalar ``w`` is read (above); also the norm of ``e_tau``,
+        ``lipschitz_f`` and ``lipschitz_psi``.
+    method : {"interval", "sampled"}
+        ``"interval"`` (default): proven enclosures (:mod:`delayshield.interval`) over a
+        branch and bound, the margin is a theorem for the region. ``"sampled"``: the same
+        bounds at ``samples`` sampled points times ``safety_factor``, an estimate.
+    localize : bool
+        Bound the drops only near each level's boundary (Lemma 1; default). ``False``
+        bounds them over the whole region (sound, larger).
+    max_boxes : int
+        Boxes per bound of the branch and bound (more: tighter, slower).
+    samples, seed, safety_factor
+        Of the sampled method.
     include_step : bool
-        Add the step term (see above).
+        ``False`` returns the prediction term ``Delta_tau`` alone, with every threshold 0:
+        **not a guarantee** (it ignores the step in which the input acts and every lower
+        level), kept as the comparison the documentation makes.
+    lipschitz_f : float, optional
+        A known Lipschitz constant of ``f`` (norm ``norm``, scaled): the tube becomes the
+        norm recursion, boxed.
     lipschitz_psi : float, optional
-        A known ``L_psi`` for every barrier (then ``L_lower`` is still sampled when
-        ``include_step``).
-    scale : float or (n_x,) array_like, optional
-        The scaled norm ``||x / scale||`` for ``w``, ``e_tau`` and every Lipschitz constant
-        (see :func:`prediction_error_bound`); the margin ``delta`` is in units of ``psi``
-        either way.
+        A known Lipschitz constant of ``psi_r(., u)`` (dual of the norm): ``Delta_tau =
+        L_psi ||radius of E||`` instead of the localised bound.
 
     Returns
     -------
@@ -633,8 +1338,10 @@ def robust_margin(
     Raises
     ------
     InvalidInputError
-        Malformed arguments, a barrier on another system, or unbounded inputs without
-        ``input_region``.
+        Malformed arguments, a barrier on another system, unbounded inputs without
+        ``input_region``, or an enclosure that is not finite on the region.
+    UnsupportedOperationError
+        ``method="interval"`` on a graph with an operation that has no interval extension.
 
     Examples
     --------
@@ -642,10 +1349,9 @@ def robust_margin(
     >>> from delayshield.systems import cruise
     >>> system = cruise.make_system()
     >>> (barrier,) = cruise.make_barriers(system)
-    >>> m = robust_margin(system, barrier, 0.01, 3, ([0.0, 0.0], [30.0, 100.0]),
-    ...                   safety_factor=1.0)
-    >>> round(m.e_tau, 6), round(m.lipschitz_psi, 6), round(m.delta, 6)
-    (0.0331, 0.66, 0.049846)
+    >>> m = robust_margin(system, barrier, [0.01, 0.0], 3, ([0.0, 0.0], [30.0, 100.0]))
+    >>> round(m.step_term, 9), round(m.prediction_term, 9), round(m.delta, 9)
+    (0.018, 0.0258, 0.0438)
     """
     system = _system(system)
     items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
@@ -654,48 +1360,64 @@ def robust_margin(
             f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
     if any(b.system is not system for b in items):
         raise InvalidInputError("every barrier must be built on the given system")
-    if not isinstance(include_step, bool):
-        raise InvalidInputError(f"include_step must be a bool, got {include_step!r}")
+    for name, flag in (("include_step", include_step), ("localize", localize)):
+        if not isinstance(flag, bool):
+            raise InvalidInputError(f"{name} must be a bool, got {flag!r}")
+    method = _method(method)
     order = _norm_order(norm)
-    prediction = prediction_error_bound(
-        system, w, tau, region, input_region=input_region, norm=order, samples=samples,
-        seed=seed, safety_factor=safety_factor, lipschitz_f=lipschitz_f, scale=scale)
-    s = prediction.scale
-    factor = float(safety_factor)
+    s = _scale(scale, system.n_x)
+    tau = as_nonnegative_int(tau, "tau", limit="delay")
+    factor = _safety_factor(safety_factor)
+    max_boxes = as_nonnegative_int(max_boxes, "max_boxes", allow_zero=False)
+    samples = as_nonnegative_int(samples, "samples", allow_zero=False)
     xbox = as_box(region, system.n_x, "region")
     ubox = _input_box(system, input_region)
-    zero_box = (np.zeros(system.n_u), np.zeros(system.n_u))
+    wbox = _w_box(w, system.n_x, s)
     given_psi = None if lipschitz_psi is None else _positive_number(
         lipschitz_psi, "lipschitz_psi")
-    details = []
-    x, u = system.x_sym, system.u_sym
-    for b in items:
-        r = b.relative_degree
-        if given_psi is None:
-            lip_psi = factor * lipschitz_estimate(
-                b.psi_exprs[r], x, u, xbox, ubox, norm=order, samples=samples, seed=seed,
-                scale=s)[0]
-        else:
-            lip_psi = given_psi
-        if include_step:
-            lower = ca.substitute(b.psi_exprs[r - 1], u, ca.DM.zeros(system.n_u))
-            lip_lower = factor * lipschitz_estimate(
-                lower, x, u, xbox, zero_box, norm=order, samples=samples, seed=seed,
-                scale=s)[0]
-        else:
-            lip_lower = 0.0
-        pred_term = lip_psi * prediction.e_tau
-        step_term = lip_lower * prediction.w if include_step else 0.0
-        details.append(BarrierMargin(
-            name=b.name, relative_degree=r, lipschitz_psi=lip_psi, lipschitz_lower=lip_lower,
-            prediction_term=pred_term, step_term=step_term, delta=pred_term + step_term))
+    tube = error_tube(system, w, tau, xbox, input_region=ubox, scale=s, norm=order,
+                      method=method, samples=samples, seed=seed, safety_factor=factor,
+                      lipschitz_f=lipschitz_f)
+    details = tuple(
+        _barrier_margin(system, b, wbox, tube, xbox, ubox, method=method, localize=localize,
+                        include_step=include_step, max_boxes=max_boxes, samples=samples,
+                        seed=seed, factor=factor, lipschitz_psi=given_psi, order=order, s=s)
+        for b in items)
     worst = max(details, key=lambda d: d.delta)
+    if tube.jacobian_center is not None:
+        assert tube.jacobian_radius is not None
+        lip_f = float(_induced((np.abs(tube.jacobian_center) + tube.jacobian_radius)[None],
+                               order, s)[0])
+    else:
+        lip_f = float(lipschitz_f)  # type: ignore[arg-type]
+    lip_psi = given_psi if given_psi is not None else max(
+        _psi_lipschitz(b, xbox, ubox, method, order, s, samples, seed, factor) for b in items)
+    errors = np.array([float(np.linalg.norm(rk if s is None else rk / s, ord=order))
+                       for rk in tube.radii])
+    estimated = method == "sampled"
+    used = method
+    prediction = PredictionErrorBound(
+        e_tau=float(errors[-1]), errors=errors, lipschitz_f=lip_f, sampled_max=None,
+        worst_state=None, worst_input=None, w=_w_norm(w, system.n_x, order, s), tau=tau,
+        norm=order, estimated=tube.estimated, scale=s, method=tube.method)
     return RobustMargin(
-        delta=worst.delta, e_tau=prediction.e_tau, lipschitz_f=prediction.lipschitz_f,
-        lipschitz_psi=max(d.lipschitz_psi for d in details),
-        prediction_term=worst.prediction_term, step_term=worst.step_term,
-        details=tuple(details), prediction=prediction,
+        delta=worst.delta, method=used, estimated=estimated, w=wbox, tube=tube,
+        e_tau=float(errors[-1]), lipschitz_f=lip_f, lipschitz_psi=float(lip_psi),
+        prediction_term=worst.prediction_term, step_term=worst.step_term, details=details,
+        prediction=prediction,
     )
+
+
+def _psi_lipschitz(b: HighOrderCBF, xbox: tuple[FloatArray, FloatArray],
+                   ubox: tuple[FloatArray, FloatArray], method: Method, order: float,
+                   s: FloatArray | None, samples: int, seed: int, factor: float) -> float:
+    x, u = b.system.x_sym, b.system.u_sym
+    top = b.psi_exprs[b.relative_degree]
+    if method == "interval":
+        return lipschitz_bound(top, x, u, xbox, ubox, norm=order, scale=s)
+    return factor * lipschitz_estimate(top, x, u, xbox, ubox, norm=order, samples=samples,
+                                       seed=seed, scale=s)[0]
+
 
 
 def estimate_model_error(
