@@ -10,10 +10,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import delayshield as ds
+from delayshield.experiments.adversary import adversaries, adversarial_rollout
 from delayshield.robust import (
     ModelErrorWarning,
     error_recursion,
+    error_tube,
     estimate_model_error,
+    lipschitz_bound,
+    lipschitz_estimate,
     prediction_error_bound,
     robust_margin,
 )
@@ -30,22 +34,26 @@ def linear_system():
                              input_bounds=(-1.0, 1.0), name="linear")
 
 
+@pytest.mark.parametrize("method", ["interval", "sampled"])
 @pytest.mark.parametrize("norm, expected", [(np.inf, 1.5), (1, 1.2),
                                             (2, float(np.linalg.norm(A, 2)))])
 @pytest.mark.parametrize("tau", [0, 1, 3, 5])
 def test_linear_system_lipschitz_is_the_norm_of_a_and_e_tau_the_closed_form(
-        linear_system, norm, expected, tau):
+        linear_system, norm, expected, tau, method):
+    """For x+ = A x + B u the Jacobian is A everywhere: both methods give ||A|| (the
+    interval bound of the 2-norm is the norm of |A|, equal to ||A||_2 for this A >= 0)."""
     w = 0.01
     bound = prediction_error_bound(linear_system, w, tau, (-10.0, 10.0), norm=norm,
-                                   safety_factor=1.0, samples=64)
-    assert bound.lipschitz_f == pytest.approx(expected, rel=1e-12)
-    assert bound.e_tau == pytest.approx(w * (expected**tau - 1) / (expected - 1), rel=1e-12)
-    assert bound.errors[0] == 0.0 and bound.estimated
-    assert bound.tau == tau and bound.norm == float(norm)
+                                   safety_factor=1.0, samples=64, method=method)
+    assert bound.lipschitz_f == pytest.approx(expected, rel=1e-11)
+    assert bound.lipschitz_f >= expected * (1 - 1e-15) or method == "sampled"
+    assert bound.e_tau == pytest.approx(w * (expected**tau - 1) / (expected - 1), rel=1e-11)
+    assert bound.errors[0] == 0.0 and bound.estimated is (method == "sampled")
+    assert bound.tau == tau and bound.norm == float(norm) and bound.method == method
 
 
 def test_safety_factor_scales_the_sampled_maximum(linear_system):
-    bound = prediction_error_bound(linear_system, 0.01, 2, (-1.0, 1.0))
+    bound = prediction_error_bound(linear_system, 0.01, 2, (-1.0, 1.0), method="sampled")
     assert bound.sampled_max == pytest.approx(1.5)
     assert bound.lipschitz_f == pytest.approx(1.1 * 1.5)
     assert bound.e_tau == pytest.approx(0.01 * (1 + 1.65))
@@ -54,13 +62,13 @@ def test_safety_factor_scales_the_sampled_maximum(linear_system):
 def test_given_lipschitz_constant_is_used_as_is(linear_system):
     bound = prediction_error_bound(linear_system, 0.02, 4, (-1.0, 1.0), lipschitz_f=1.0)
     assert bound.e_tau == pytest.approx(4 * 0.02)   # tau w for L = 1
-    assert not bound.estimated and bound.sampled_max is None
+    assert not bound.estimated and bound.sampled_max is None and bound.method == "given"
 
 
 def test_per_component_w_is_converted_to_the_norm(linear_system):
     w = [0.01, 0.03]
-    inf = prediction_error_bound(linear_system, w, 1, (-1.0, 1.0), safety_factor=1.0)
-    two = prediction_error_bound(linear_system, w, 1, (-1.0, 1.0), norm=2, safety_factor=1.0)
+    inf = prediction_error_bound(linear_system, w, 1, (-1.0, 1.0))
+    two = prediction_error_bound(linear_system, w, 1, (-1.0, 1.0), norm=2)
     assert inf.w == pytest.approx(0.03) and inf.e_tau == pytest.approx(0.03)
     assert two.w == pytest.approx(math.hypot(0.01, 0.03))
 
@@ -70,31 +78,56 @@ def test_scalar_system_with_known_lipschitz_constant():
     T = 0.2
     system = ds.DiscreteSystem(lambda x, u: [x[0] + T * np.sin(x[0]) + u[0]], n_x=1, n_u=1,
                                input_bounds=(-1.0, 1.0))
-    bound = prediction_error_bound(system, 0.1, 3, (-1.0, 1.0), safety_factor=1.0)
-    assert bound.lipschitz_f == pytest.approx(1 + T, rel=1e-12)
-    assert bound.worst_state[0] == pytest.approx(0.0)
+    sampled = prediction_error_bound(system, 0.1, 3, (-1.0, 1.0), safety_factor=1.0,
+                                     method="sampled")
+    assert sampled.lipschitz_f == pytest.approx(1 + T, rel=1e-12)
+    assert sampled.worst_state[0] == pytest.approx(0.0)
+    proven = prediction_error_bound(system, 0.1, 3, (-1.0, 1.0))
+    assert 1 + T <= proven.lipschitz_f <= (1 + T) * (1 + 1e-9)
     L = 1 + T
-    assert bound.e_tau == pytest.approx(0.1 * (L**3 - 1) / (L - 1), rel=1e-12)
+    assert sampled.e_tau == pytest.approx(0.1 * (L**3 - 1) / (L - 1), rel=1e-12)
 
 
 def test_unicycle_lipschitz_constant_is_one_plus_tv():
     """Jacobian of eq. 22: [[1, 0, -TV sin], [0, 1, TV cos], [0, 0, 1]].
 
     Max norm: max row sum 1 + TV max(|sin|, |cos|), largest 1 + TV (theta = 0, +-pi/2, +-pi).
-    2-norm: the same for every theta, (TV + sqrt(T^2 V^2 + 4)) / 2 <= 1 + TV.
+    2-norm: the same for every theta, (TV + sqrt(T^2 V^2 + 4)) / 2 <= 1 + TV (sampled); the
+    interval bound, the 2-norm of the entrywise magnitude, is at most sqrt(2) TV above.
     """
     T, V = unicycle.T, 2.0
     system = unicycle.make_system(T=T, V=V)
     box = ([-3.0, -3.0, -np.pi], [3.0, 3.0, np.pi])
     inputs = (-10.0, 10.0)
     inf = prediction_error_bound(system, 1e-3, 2, box, input_region=inputs,
-                                 safety_factor=1.0, samples=256)
+                                 safety_factor=1.0, samples=256, method="sampled")
     assert inf.lipschitz_f == pytest.approx(1 + T * V, rel=1e-12)
+    proven = prediction_error_bound(system, 1e-3, 2, box, input_region=inputs)
+    assert 1 + T * V <= proven.lipschitz_f <= (1 + T * V) * (1 + 1e-9)
     two = prediction_error_bound(system, 1e-3, 2, box, input_region=inputs, norm=2,
-                                 safety_factor=1.0, samples=256)
+                                 safety_factor=1.0, samples=256, method="sampled")
     tv = T * V
     assert two.lipschitz_f == pytest.approx((tv + math.sqrt(tv**2 + 4)) / 2, rel=1e-12)
     assert two.lipschitz_f <= 1 + tv
+
+
+def test_steep_model_is_underestimated_by_sampling_and_bounded_by_intervals():
+    """f = x + (2000 / k) tanh(k (x - c)) + u: df/dx = 1 + 2000 sech^2(k (x - c)) peaks at
+    2001 in a window of width ~1/k that 4096 uniform samples straddle: the sampled estimate
+    (even times 1.1) falls short; the interval bound covers the supremum, within 1e-9."""
+    k, c = 4000.0, 0.123456789
+    system = ds.DiscreteSystem(
+        lambda x, u: [x[0] + 2000.0 / k * np.tanh(k * (x[0] - c)) + u[0]], n_x=1, n_u=1,
+        input_bounds=(-1.0, 1.0))
+    x, u = system.x_sym, system.u_sym
+    sampled, where, _ = lipschitz_estimate(system.next_state_expr, x, u, (-1.0, 1.0),
+                                           (-1.0, 1.0))
+    assert 1.1 * sampled < 2001.0
+    proven = lipschitz_bound(system.next_state_expr, x, u, (-1.0, 1.0), (-1.0, 1.0))
+    assert 2001.0 <= proven <= 2001.0 * (1 + 1e-9)
+    est = prediction_error_bound(system, 1e-3, 1, (-1.0, 1.0), method="sampled")
+    assert est.estimated and est.lipschitz_f < 2001.0
+    assert prediction_error_bound(system, 1e-3, 1, (-1.0, 1.0)).lipschitz_f >= 2001.0
 
 
 def test_unbounded_inputs_need_an_input_region():
@@ -105,7 +138,8 @@ def test_unbounded_inputs_need_an_input_region():
 
 @pytest.mark.parametrize("kwargs", [dict(w=-0.1), dict(w=float("nan")), dict(tau=-1),
                                     dict(tau=1.5), dict(norm=3), dict(safety_factor=0.5),
-                                    dict(region=(1.0, -1.0)), dict(w=[0.1, 0.2, 0.3])])
+                                    dict(region=(1.0, -1.0)), dict(w=[0.1, 0.2, 0.3]),
+                                    dict(method="guess")])
 def test_invalid_arguments_are_refused(linear_system, kwargs):
     args = dict(w=0.01, tau=2, region=(-1.0, 1.0)) | kwargs
     with pytest.raises(ds.InvalidInputError):
@@ -133,35 +167,163 @@ CRUISE_REGION = ([0.0, 0.0], [30.0, 100.0])
 
 
 def test_cruise_margin_closed_form():
-    """h = D - t_h v, psi_1 = T (v_l - v) - t_h T u + a (D - t_h v) (+ the u-free part).
+    """h = D - t_h v (r = 1), f linear with A = [[1, 0], [-T, 1]]; psi_1 = T (v_l - v) - t_h T u
+    + a (D - t_h v), grad_x psi_1 = g = (-T - a t_h, a).
 
-    grad_x psi_1 = (-T - a t_h, a): 1-norm T + a t_h + a = 0.66; grad h = (-t_h, 1): 2.8;
-    ||df/dx||_inf = 1 + T = 1.1, e_3 = w (1 + 1.1 + 1.21).
-    """
+    c_1 = beta_0 = t_h w_v + w_D (grad h = (-t_h, 1)); the tube is exact, E_tau = sum_i A^i W,
+    and Delta_tau = sum_{i < tau} |g A^i| . w with g A^i = (-T - a t_h - i T a, a):
+    Delta_3 = sum_i ((T + a t_h + i T a) w_v + a w_D)."""
     system = cruise.make_system()
     (barrier,) = cruise.make_barriers(system)
-    w, a, th, T = 0.02, cruise.ALPHAS[0], cruise.HEADWAY, cruise.T
-    m = robust_margin(system, barrier, w, 3, CRUISE_REGION, safety_factor=1.0)
-    e3 = w * (1 + 1.1 + 1.21)
-    assert m.e_tau == pytest.approx(e3, rel=1e-12)
-    assert m.lipschitz_f == pytest.approx(1 + T, rel=1e-12)
-    assert m.lipschitz_psi == pytest.approx(T + a * th + a, rel=1e-12)
-    assert m.details[0].lipschitz_lower == pytest.approx(1 + th, rel=1e-12)
-    assert m.prediction_term == pytest.approx((T + a * th + a) * e3, rel=1e-12)
-    assert m.step_term == pytest.approx((1 + th) * w, rel=1e-12)
-    assert m.delta == pytest.approx(m.prediction_term + m.step_term, rel=1e-15)
-    only = robust_margin(system, barrier, w, 3, CRUISE_REGION, safety_factor=1.0,
-                         include_step=False)
-    assert only.delta == pytest.approx((T + a * th + a) * e3, rel=1e-12)
-    assert robust_margin(system, barrier, w, 0, CRUISE_REGION,
+    a, th, T = cruise.ALPHAS[0], cruise.HEADWAY, cruise.T
+    for w in ([0.02, 0.02], [0.01, 0.0], [0.0, 0.03]):
+        wv, wd = w
+        m = robust_margin(system, barrier, w, 3, CRUISE_REGION)
+        beta0 = th * wv + wd
+        delta3 = sum((T + a * th + i * T * a) * wv + a * wd for i in range(3))
+        assert m.step_term == pytest.approx(beta0, rel=1e-12, abs=1e-15)
+        assert m.prediction_term == pytest.approx(delta3, rel=1e-12, abs=1e-15)
+        assert m.delta >= beta0 + delta3
+        assert m.delta == pytest.approx(beta0 + delta3, rel=1e-11, abs=1e-15)
+        np.testing.assert_allclose(m.details[0].thresholds, [0.0, beta0], rtol=1e-12,
+                                   atol=1e-15)
+        assert m.method == "interval" and not m.estimated
+        # the tube's radius at tau: v: 3 w_v; D: 3 w_D + T (0 + 1 + 2) w_v
+        np.testing.assert_allclose(m.tube.radii[-1], [3 * wv, 3 * wd + 3 * T * wv],
+                                   rtol=1e-12, atol=1e-15)
+    only = robust_margin(system, barrier, 0.02, 3, CRUISE_REGION, include_step=False)
+    assert only.delta == pytest.approx(
+        sum((T + a * th + i * T * a) * 0.02 + a * 0.02 for i in range(3)), rel=1e-11)
+    assert robust_margin(system, barrier, 0.02, 0, CRUISE_REGION,
                          include_step=False).delta == 0.0
+    assert robust_margin(system, barrier, 0.0, 4, CRUISE_REGION).delta == 0.0
+
+
+def test_error_tube_of_a_linear_model_is_the_exact_sum_of_its_powers():
+    """E_tau = sum_k A^k W: the generators are A^k diag(w) (up to the outward rounding)."""
+    system = ds.DiscreteSystem(lambda x, u: A @ x + B @ u, n_x=2, n_u=1,
+                               input_bounds=(-1.0, 1.0))
+    w = np.array([0.01, 0.002])
+    tube = error_tube(system, w, 3, (-5.0, 5.0))
+    assert np.all(tube.jacobian_radius <= 1e-15)
+    gens = tube.generators[3]
+    expected = np.hstack([np.linalg.matrix_power(A, k) @ np.diag(w) for k in (2, 1, 0)])
+    np.testing.assert_allclose(gens, expected, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(tube.radii[3], np.abs(expected).sum(axis=1), rtol=1e-12)
+
+
+# --------------------------------------------------------------------------- the wall
+WALL_T, WALL_A = 0.1, 0.1
+
+
+@pytest.fixture(scope="module")
+def wall():
+    """The issue's double integrator against a wall: p+ = p + T v, v+ = v + T a, |a| <= 2,
+    h = 1 - p, alphas 0.1; a nominal that always pushes into the wall."""
+    T = WALL_T
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * u[0]], 2, 1,
+                               input_bounds=(-2.0, 2.0), name="wall")
+    barrier = ds.HighOrderCBF(system, lambda x: 1 - x[0], [WALL_A, WALL_A], name="wall")
+    return system, barrier
+
+
+def _wall_run(wall, delta, tau, disturbance, steps=1500):
+    system, barrier = wall
+    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=tau,
+                             shield=ds.Shield(barrier, margin=delta))
+    return ds.simulate(system, ctrl, [0.0, 0.0], steps=steps, delay=tau,
+                       disturbance=disturbance)
+
+
+def _wall_fixed_point(delta, w, tau):
+    """h* of the shielded loop under the constant push d = (w, w), in closed form.
+
+    psi_2 = a1 a2 (1 - p) - (a1 + a2) T v - T^2 u, so at rest on the margin the plant's
+    psi_2 is delta minus the prediction term Delta_tau = w sum_{k<tau} (a1 a2 (1 + k T) +
+    (a1 + a2) T); level 1 loses beta_1 = (a1 + T) w per step, h loses beta_0 = w:
+    l_1* = (delta - Delta_tau - beta_1) / a2 and h* = (l_1* - beta_0) / a1."""
+    a1 = a2 = WALL_A
+    T = WALL_T
+    pred = w * sum(a1 * a2 * (1 + k * T) + (a1 + a2) * T for k in range(tau))
+    level1 = (delta - pred - (a1 + T) * w) / a2
+    return (level1 - w) / a1, pred
+
+
+@pytest.mark.parametrize("w", [0.002, 0.01])
+def test_the_old_margin_lets_the_wall_example_settle_below_zero(wall, w):
+    """Regression record of the unsound margin (before issue 21): delta = 1.1 L_1 w with L_1
+    = a1 + T the Lipschitz constant of psi_1 protected psi_1 only; h settled at -0.016
+    (w = 0.002, margin 0.00044; 0.00060 needed) and -0.080 (w = 0.01), the closed form."""
+    old = 1.1 * (WALL_A + WALL_T) * w
+    traj = _wall_run(wall, old, 0, lambda t, x: np.array([w, w]))
+    expected, _ = _wall_fixed_point(old, w, 0)
+    assert expected == pytest.approx({0.002: -0.016, 0.01: -0.080}[w], rel=1e-9)
+    assert traj.h[-1] == pytest.approx(expected, abs=1e-9)
+    assert traj.min_h == pytest.approx(expected, abs=1e-9)
+
+
+@pytest.mark.parametrize("w", [0.002, 0.01, 0.05])
+@pytest.mark.parametrize("tau", [0, 1, 3])
+def test_the_sound_margin_is_the_closed_form_and_keeps_the_wall_safe(wall, w, tau):
+    """c = (0, beta_0, a2 beta_0 + beta_1), delta = c_2 + Delta_tau: the constant push then
+    settles exactly on the boundary (h* = 0, the closed form), never below it."""
+    system, barrier = wall
+    m = robust_margin(system, barrier, w, tau, ([-5.0, -3.0], [1.5, 3.0]))
+    d = m.details[0]
+    np.testing.assert_allclose(d.thresholds, [0.0, w, WALL_A * w + (WALL_A + WALL_T) * w],
+                               rtol=1e-12)
+    hstar, pred = _wall_fixed_point(m.delta, w, tau)
+    assert d.prediction_term == pytest.approx(pred, rel=1e-12, abs=1e-18)
+    assert hstar == pytest.approx(0.0, abs=1e-9) and hstar >= -1e-15
+    traj = _wall_run(wall, m.delta, tau, lambda t, x: np.array([w, w]))
+    assert traj.stop_reason == "completed" and bool(np.all(traj.certified))
+    assert traj.min_h >= -1e-12
+    assert traj.h[-1] == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("tau", [0, 2])
+def test_no_adversary_breaks_the_sound_margin_on_the_wall(wall, tau):
+    """Every constant vertex push and the greedy adversaries (greedy[0] picks the d of W
+    that minimises h at every step; greedy[1], greedy[2] the lower levels) leave h >= 0;
+    a margin 10 % smaller is broken by one of them."""
+    system, barrier = wall
+    w = 0.01
+    m = robust_margin(system, barrier, w, tau, ([-5.0, -3.0], [1.5, 3.0]))
+    advs = adversaries(system, [barrier], w)
+    assert {a.name for a in advs} >= {"greedy[0]", "greedy[1]", "greedy[2]", "constant[3]"}
+    for delta, safe in ((m.delta, True), (0.9 * m.delta, False)):
+        ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=tau,
+                                 backend="python", shield=ds.Shield(barrier, margin=delta))
+        lowest = min(adversarial_rollout(system, ctrl, [0.0, 0.0], 600, adv, [barrier]).min_h
+                     for adv in advs)
+        assert (lowest >= -1e-12) is safe, (delta, lowest)
+
+
+def test_localisation_and_the_sampled_estimate(unicycle_system, unicycle_barrier):
+    """On the unicycle (a speed error of 10 %) the localised bound is several times smaller
+    than the global one (sound both); the sampled method is flagged as an estimate."""
+    w = np.array([0.005, 0.005, 0.0])
+    box = ((-7.0, -2.0, -np.pi), (3.0, 2.0, np.pi))
+    inputs = ((-30.0,), (30.0,))
+    local = robust_margin(unicycle_system, unicycle_barrier, w, 1, box, input_region=inputs,
+                          max_boxes=4000)
+    wide = robust_margin(unicycle_system, unicycle_barrier, w, 1, box, input_region=inputs,
+                         localize=False, max_boxes=4000)
+    est = robust_margin(unicycle_system, unicycle_barrier, w, 1, box, input_region=inputs,
+                        method="sampled", samples=2000)
+    assert 3 * local.delta < wide.delta
+    assert est.estimated and est.method == "sampled" and not local.estimated
+    # h = x^2 + y^2 - 1 near its boundary: |dh/dx| + |dh/dy| <= 2 sqrt(2) (1 + beta_0)
+    beta0 = local.details[0].level_terms[0]
+    assert 2 * math.sqrt(2) * 0.005 <= beta0 <= 2 * math.sqrt(2) * 0.005 * 1.03
+    assert 0.5 * local.delta < est.delta < 1.5 * local.delta
 
 
 def test_several_barriers_take_the_largest_margin():
     system = cruise.make_system()
     near = cruise.make_barrier(system, headway=1.0)
     far = cruise.make_barrier(system, headway=3.0)
-    m = robust_margin(system, [near, far], 0.02, 2, CRUISE_REGION, safety_factor=1.0)
+    m = robust_margin(system, [near, far], 0.02, 2, CRUISE_REGION)
     assert len(m.details) == 2
     assert m.delta == max(d.delta for d in m.details) == m.details[1].delta
     assert m.details[0].delta < m.details[1].delta
@@ -184,12 +346,11 @@ def _cruise_run(delta: float, tau: int, disturbance):
 
 
 def test_robust_margin_keeps_the_perturbed_cruise_safe_at_tau_3():
-    """A constant model error (+w on the speed, -w on the gap each step) at tau = 3.
-
-    With margin 0 the headway rule is violated (min h = -0.484, about 24 w); with
-    robust_margin's delta it holds. The prediction-only margin (include_step=False) does
-    not suffice: the error of the step in which the input acts needs the step term.
-    """
+    """A constant model error (+w on the speed, -w on the gap each step) at tau = 3, the worst
+    vertex of W for every level: with margin 0 the headway rule is violated (min h =
+    -0.484, about 24 w); with robust_margin's delta h settles exactly at 0, the closed
+    form h* = (delta - Delta_3 - beta_0) / a. The prediction-only margin
+    (include_step=False) leaves h* = -beta_0 / a = -0.28."""
     w, tau = 0.02, 3
     push = np.array([w, -w])
     scenario = cruise.make_scenario()
@@ -198,10 +359,13 @@ def test_robust_margin_keeps_the_perturbed_cruise_safe_at_tau_3():
     assert unsafe.stop_reason == "completed"
     assert unsafe.min_h == pytest.approx(-0.484, abs=1e-9)
     safe = _cruise_run(m.delta, tau, lambda t, x: push)
-    assert safe.stop_reason == "completed" and safe.is_safe and safe.min_h > 0.05
+    assert safe.stop_reason == "completed" and safe.min_h >= -1e-9
+    assert safe.h[-1] == pytest.approx(0.0, abs=1e-6)
     only = robust_margin(scenario.system, scenario.barriers, w, tau, CRUISE_REGION,
                          include_step=False)
-    assert _cruise_run(only.delta, tau, lambda t, x: push).min_h < -0.1
+    beta0 = (cruise.HEADWAY + 1) * w
+    assert _cruise_run(only.delta, tau, lambda t, x: push).h[-1] == pytest.approx(
+        -beta0 / cruise.ALPHAS[0], abs=1e-6)
 
 
 def test_robust_margin_with_uniform_noise():
@@ -292,7 +456,7 @@ def test_scaled_lipschitz_is_the_norm_of_s_inverse_a_s(linear_system, scale, exp
     """||S^-1 A S||_inf for A = [[1.2, 0.3], [0, 0.9]]: row 0 is 1.2 + 0.3 s_1 / s_0."""
     b = prediction_error_bound(linear_system, [0.001, 0.01], 2, (-10.0, 10.0),
                                safety_factor=1.0, samples=64, scale=scale)
-    assert b.lipschitz_f == pytest.approx(expected, rel=1e-12)
+    assert expected <= b.lipschitz_f == pytest.approx(expected, rel=1e-11)
     assert b.w == pytest.approx(max(0.001 / scale[0], 0.01 / scale[1]), rel=1e-12)
     np.testing.assert_array_equal(b.scale, scale)
 
@@ -318,21 +482,22 @@ def test_scaled_bound_holds_for_disturbed_linear_rollouts(ratio, tau, seed):
     assert np.max(np.abs(x - xhat) / scale) <= bound.e_tau * (1 + 1e-12)
 
 
-def test_scaled_margin_is_smaller_when_errors_differ_by_orders_of_magnitude():
-    """Cruise control: the gap's error is 100 times the speed's; bounding both by the largest
-    (max norm) overstates the speed's error, which the headway rule weighs by t_h = 1.8 and
-    which feeds the gap; the norm scaled by the components does not. (The other way round,
-    a large speed error driving a gap with a tiny one, scaling makes it worse: 0.63 against
-    0.05; no scale is best for every system, IdentifiedModel.robust_margin tries several.)"""
+def test_the_disturbance_box_is_per_component():
+    """Cruise control with a gap error 100 times the speed's: the margin uses each
+    component's own bound (a vector w is the box itself, ``scale`` only reads a scalar w
+    as the box w * scale), far below the margin of the max norm (every component bounded
+    by the largest)."""
     system = cruise.make_system()
     (barrier,) = cruise.make_barriers(system)
     w = np.array([0.0001, 0.01])
     box = ([0.0, 0.0], [30.0, 100.0])
-    plain = robust_margin(system, barrier, w, 3, box, safety_factor=1.0)
-    scaled = robust_margin(system, barrier, w, 3, box, safety_factor=1.0, scale=w)
-    assert plain.delta == pytest.approx(0.049846, abs=1e-6)
-    assert scaled.delta == pytest.approx(0.016324, abs=1e-6)
-    assert scaled.prediction.w == pytest.approx(1.0)
+    per = robust_margin(system, barrier, w, 3, box)
+    plain = robust_margin(system, barrier, 0.01, 3, box)
+    scaled = robust_margin(system, barrier, 0.01, 3, box, scale=w / 0.01)
+    assert per.delta == pytest.approx(scaled.delta, rel=1e-12)
+    np.testing.assert_allclose(per.w, w) and np.testing.assert_allclose(scaled.w, w)
+    assert 2.5 * per.delta < plain.delta
+    assert robust_margin(system, barrier, w, 3, box, scale=[7.0, 3.0]).delta == per.delta
 
 
 @pytest.mark.parametrize("scale", [0.0, -1.0, [1.0, np.nan], [1.0, 2.0, 3.0], "big"])

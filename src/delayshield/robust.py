@@ -235,7 +235,9 @@ def _samples(lo: FloatArray, hi: FloatArray, n: int, rng: np.random.Generator) -
 
 
 def _up(x: Any) -> Any:
-    return np.nextafter(x, math.inf)
+    """One ulp up; an exact zero stays zero (the bounds rounded with it are sums of
+    nonnegative products, zero only when every term is)."""
+    return np.where(np.asarray(x) == 0.0, 0.0, np.nextafter(x, math.inf))
 
 
 def _mag(lo: FloatArray, hi: FloatArray) -> FloatArray:
@@ -389,7 +391,7 @@ def lipschitz_bound(
     >>> from delayshield.robust import lipschitz_bound
     >>> x, u = ca.SX.sym("x"), ca.SX.sym("u")
     >>> L = lipschitz_bound(x + 0.2 * ca.sin(x) + u, x, u, (-1.0, 1.0), (-1.0, 1.0))
-    >>> 1.2 <= L <= 1.2 * (1 + 1e-12)      # 1 + 0.2 cos(0)
+    >>> 1.2 <= L <= 1.2 * (1 + 1e-11)      # 1 + 0.2 cos(0)
     True
     """
     order = _norm_order(norm)
@@ -1026,7 +1028,8 @@ def _level_bound(expr: ca.SX, system: DiscreteSystem, lo: FloatArray, hi: FloatA
         d = d[:, :, 0]
         drops = factor * drop_of(d[:, :n_x], d[:, :n_x], d[:, n_x:], d[:, n_x:])
         out = excluded(blo, bhi)
-        return (np.where(out, math.inf, v[:, 0, 0]), np.where(out, -math.inf, v[:, 0, 0]),
+        # a sample never lies exactly on the level: count it on every level above it
+        return (np.where(out, math.inf, v[:, 0, 0]), np.where(out, -math.inf, math.inf),
                 drops, np.zeros_like(blo))
 
     return _localized_bound(sampled, pts, pts, base, localize=localize, refine=False,
@@ -1351,7 +1354,7 @@ def robust_margin(
     >>> (barrier,) = cruise.make_barriers(system)
     >>> m = robust_margin(system, barrier, [0.01, 0.0], 3, ([0.0, 0.0], [30.0, 100.0]))
     >>> round(m.step_term, 9), round(m.prediction_term, 9), round(m.delta, 9)
-    (0.018, 0.0258, 0.0438)
+    (0.018, 0.0144, 0.0324)
     """
     system = _system(system)
     items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
