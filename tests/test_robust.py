@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import delayshield as ds
-from delayshield.experiments.adversary import adversaries, adversarial_rollout
+from delayshield.experiments.adversary import adversarial_rollout, adversaries
 from delayshield.robust import (
     ModelErrorWarning,
     error_recursion,

@@ -23,7 +23,6 @@ from delayshield import (
     InvalidInputError,
     SafeController,
     Shield,
-    ShieldInfeasible,
     TracingError,
     native,
     simulate,
@@ -284,8 +283,9 @@ def test_braking_lead_worst_case_predictor_is_safe_for_every_delay(tau):
 
 
 def test_braking_lead_constant_velocity_predictor_fails_under_delay():
-    """Exact until the lead brakes; then psi_1 misses T * 4 m/s^2 * T per step of delay."""
-    sc = cruise_braking.make_scenario(predictor="constant_velocity")
+    """Exact until the lead brakes; then psi_1 misses T * 4 m/s^2 * T per step of delay
+    (the time-headway rule h = D - 1.8 v)."""
+    sc = cruise_braking.make_scenario(predictor="constant_velocity", barrier="headway")
     mins = []
     for tau in (0, 1, 3):
         ctrl = SafeController(sc.system, sc.barriers, sc.nominal, delay=tau, backend="python")
@@ -294,6 +294,72 @@ def test_braking_lead_constant_velocity_predictor_fails_under_delay():
     assert mins[0] >= -1e-9
     assert mins[1] == pytest.approx(-0.199, abs=0.01)
     assert mins[2] == pytest.approx(-0.716, abs=0.02)
+
+
+def _stopping_lead(t0: float, b: float, steps: int) -> np.ndarray:
+    """The lead at 14 m/s braking at ``b`` to a stop from ``t0`` on: rows (s_l, v_l)."""
+    T = cruise_braking.T
+    s, v, rows = 0.0, cruise_braking.V_LEAD, [(0.0, cruise_braking.V_LEAD)]
+    for k in range(steps):
+        nxt = max(v - T * b, 0.0) if k * T >= t0 else v
+        s, v = s + T * v, nxt
+        rows.append((s, v))
+    return np.array(rows)
+
+
+def test_braking_distance_barrier_has_full_braking_permissive_in_closed_form():
+    """With a = -B and the worst-case lead, h(x+) - h(x) = t_r T B - T^2 B / 2 + T^2 b / 2
+    (v_l >= T b), >= t_r T B - T^2 B / 2 otherwise: psi_1(x, -B) - alpha h(x) is that,
+    at every state, so full braking is permissive on all of C."""
+    sc = cruise_braking.make_scenario()
+    (b,) = sc.barriers
+    T, B, bl = cruise_braking.T, cruise_braking.BRAKE, cruise_braking.LEAD_BRAKE_MAX
+    tr = cruise_braking.REACTION_TIME
+    rng = np.random.default_rng(3)
+    z = rng.uniform([0.0, 0.0, 0.0, 0.0], [30.0, 120.0, 500.0, 20.0], size=(400, 4))
+    a = cruise_braking.ALPHAS[0]
+    for zi in z:
+        gain = b.psi(1, zi, [-B]) - a * b.h(zi)
+        if zi[3] >= T * bl:
+            assert gain == pytest.approx(tr * T * B - T**2 * B / 2 + T**2 * bl / 2, abs=1e-9)
+        assert gain >= tr * T * B - T**2 * B / 2 - 1e-9
+
+
+@pytest.mark.parametrize("tau", [1, 3, 8])
+def test_braking_distance_barrier_never_lacks_a_permissive_input(tau):
+    """Leads braking at 6 m/s^2 (the worst case) to a stop from t0 = 0, 1, 4 s, and the
+    scenario's lead: every run completes, certified, the ego stops at least D_0 behind; the
+    time-headway rule has no permissive input when the lead stops within the first second."""
+    sc = cruise_braking.make_scenario()
+    ctrl = SafeController(sc.system, sc.barriers, sc.nominal, delay=tau, backend="python")
+    for t0 in (0.0, 1.0, 4.0):
+        tr = simulate(sc.plant_system, ctrl, sc.x0, sc.steps, tau,
+                      signal=_stopping_lead(t0, cruise_braking.LEAD_BRAKE_MAX, sc.steps))
+        assert tr.stop_reason == "completed" and tr.certified.all()
+        assert tr.min_h >= -1e-9
+        assert tr.states[:, 1].min() >= cruise_braking.STANDSTILL - 1e-6
+    old = cruise_braking.make_scenario(barrier="headway")
+    ctrl = SafeController(old.system, old.barriers, old.nominal, delay=tau, backend="python")
+    tr = simulate(old.plant_system, ctrl, old.x0, old.steps, tau,
+                  signal=_stopping_lead(0.0, cruise_braking.LEAD_BRAKE_MAX, old.steps))
+    assert tr.stop_reason == "no_permissive_input"
+
+
+def test_check_passes_for_the_braking_distance_rule_and_catches_the_headway_rule(capsys):
+    from delayshield.cli import main
+    from delayshield.validity import check_barrier
+
+    assert main(["check", "cruise_braking", "--samples", "300"]) == 0
+    assert "check passed: yes" in capsys.readouterr().out
+    old = cruise_braking.make_scenario(barrier="headway")
+    region = ([0.0, 0.0, 0.0, 0.0], [25.0, 60.0, 300.0, 15.0])
+    found = check_barrier(old.system, old.barriers[0], region, samples=400, grid_points=201)
+    assert found.empty > 0                      # a fast ego close behind a stopping lead
+    worst = found.worst_states[0]
+    assert worst[0] - worst[3] > 5.0
+    new = cruise_braking.make_scenario()
+    assert check_barrier(new.system, new.barriers[0], region, samples=400,
+                         grid_points=201).empty == 0
 
 
 def test_unknown_predictor_is_refused():
@@ -425,29 +491,26 @@ def test_a_users_gymnasium_env_with_moving_obstacles_is_shielded_through_the_sig
     assert counts[False] > 10 and counts[True] == 0
 
 
-def test_a_robust_margin_for_the_signal_error_is_safe_but_worse_than_a_worst_case_predictor():
+def test_a_robust_margin_for_the_signal_error_is_safe_at_every_delay():
     """The constant-velocity lead with the robust margin of its one-step error (the lead
-    brakes at up to 4 m/s^2: w = (0, 0, 2 T^2, 4 T) on z = [v, D, s_l, v_l], scaled norm):
-    safe at tau = 1 (delta 0.082) and 3 (1.98, far from the limit), infeasible from the
-    start at tau = 8; the worst-case predictor is safe at every tau with a small gap."""
+    brakes at up to 4 m/s^2: the box w = (0, 0, 2 T^2, 4 T) on z = [v, D, s_l, v_l]) and the
+    time-headway rule: the tube is exact (a linear model) and Delta_tau = sum_{i < tau}
+    (T + a T i) 4 T, psi_1's gradient being (., a, 0, T): 0.04, 0.144, 0.544 at tau = 1, 3,
+    8, all safe and feasible (the norm-based margin of before was infeasible at tau = 8)."""
     from delayshield.robust import robust_margin
 
-    sc = cruise_braking.make_scenario(predictor="constant_velocity")
+    sc = cruise_braking.make_scenario(predictor="constant_velocity", barrier="headway")
     T = cruise_braking.T
+    a = cruise_braking.ALPHAS[0]
     w = np.array([0.0, 0.0, 0.5 * cruise_braking.LEAD_BRAKE * T ** 2,
                   cruise_braking.LEAD_BRAKE * T])
     region = ([0.0, 0.0, 0.0, 0.0], [25.0, 80.0, 400.0, 15.0])
-    results = {}
     for tau in (1, 3, 8):
-        m = robust_margin(sc.system, sc.barriers[0], w, tau, region, scale=np.maximum(w, 0.01))
+        m = robust_margin(sc.system, sc.barriers[0], w, tau, region)
+        assert m.delta == pytest.approx(sum((T + a * T * i) * w[3] for i in range(tau)),
+                                        rel=1e-9)
         ctrl = SafeController(sc.system, sc.barriers, sc.nominal, delay=tau,
                               shield=Shield(sc.barriers, margin=m.delta), backend="python")
-        try:
-            tr = simulate(sc.plant_system, ctrl, sc.x0, sc.steps, tau)
-            results[tau] = (m.delta, tr.min_h)
-        except ShieldInfeasible:
-            results[tau] = (m.delta, None)
-    assert results[1][0] == pytest.approx(0.0821, abs=1e-3) and results[1][1] > 0.2
-    assert results[3][0] == pytest.approx(1.983, abs=1e-2) and results[3][1] > 9.0
-    assert results[8][1] is None  # Step 2 finds no input with psi_1 >= delta
+        tr = simulate(sc.plant_system, ctrl, sc.x0, sc.steps, tau)
+        assert tr.stop_reason == "completed" and tr.min_h >= -1e-9
 

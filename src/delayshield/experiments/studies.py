@@ -314,7 +314,9 @@ def case_margins(name: str, taus: Sequence[int], samples: int = 3000,
 
     ``w`` is :func:`~delayshield.robust.estimate_model_error` on ``samples`` transitions of
     the mismatched plant at uniform states and inputs of the case's region (what a user
-    would log); the margins are :func:`~delayshield.robust.robust_margin` over the same
+    would log): the per-component bounds ``w_components`` (the box the margins are proven
+    for) and, returned, their largest entry; the margins are
+    :func:`~delayshield.robust.robust_margin` (proven, ``method="interval"``) over the same
     region.
     """
     from ..robust import estimate_model_error, robust_margin
@@ -332,11 +334,12 @@ def case_margins(name: str, taus: Sequence[int], samples: int = 3000,
     us = rng.uniform(u_low, u_high, (samples, u_low.size))
     plant = sc.plant_system
     nxt = np.array([plant.step(x, u) for x, u in zip(xs, us, strict=True)])
-    w = estimate_model_error(sc.system, (xs, us, nxt), warn=False).w
+    est = estimate_model_error(sc.system, (xs, us, nxt), warn=False)
+    w = est.w
 
     def margin(tau: int) -> float:
-        return float(robust_margin(sc.system, list(sc.barriers), w, tau, (low, high),
-                                   input_region=(u_low, u_high)).delta)
+        return float(robust_margin(sc.system, list(sc.barriers), est.w_components, tau,
+                                   (low, high), input_region=(u_low, u_high)).delta)
 
     delay_free = margin(0)
     margins = {"none": {t: 0.0 for t in taus}, "constant": {t: delay_free for t in taus},

@@ -6,9 +6,31 @@ are measured at every step, and the gap follows them::
 
     v(t+1) = v + T g a,    D(t+1) = D + T (v_l - v),    (model state z = [v, D, s_l, v_l])
 
-The safe set is the time-headway rule ``h = D - t_h v >= 0`` (relative degree 1). The true
-lead drives at 14 m/s and, from ``s_l = 112`` m on (after 8 s), brakes at 4 m/s^2 down
-to 4 m/s. The controller does not know when or how hard; it declares a predictor for
+The safe set (relative degree 1) is, by default, the *braking-distance* rule
+(:func:`make_barrier`, ``kind="braking"``)::
+
+    h = D - D_0 - t_r v - v^2 / (2 B) + v_l^2 / (2 b_max) >= 0,
+
+the gap exceeds a standstill distance ``D_0``, a reaction distance ``t_r v`` and the
+difference of the two stopping distances when the ego brakes at its limit ``B = BRAKE`` and
+the lead at the worst case ``b_max = LEAD_BRAKE_MAX`` (the form of the environmental-CBF
+literature). It is *viable*: full braking is permissive at every state of ``C``, whatever the
+lead does within ``b_max``. With ``a = -B`` the model gives exactly
+
+``h(x+) - h(x) = t_r T B - T^2 B / 2 + T^2 b_max / 2``         (``v_l >= T b_max``),
+``h(x+) - h(x) >= t_r T B - T^2 B / 2``                       (``v_l < T b_max``, the lead stops),
+
+both ``>= 0`` for ``t_r >= T / 2``, so ``psi_1(x, -B) = h(x+) - h(x) + alpha(h(x)) >= 0`` on ``C``.
+With the worst-case predictor the model's lead is slower and closer than the true one, ``h``
+grows with the lead's gap and speed, and the model is monotone in them, so every prediction
+``xhat(t + tau)`` has ``h >= 0`` and a permissive input exists at every step, for every delay.
+
+The old time-headway rule ``h = D - t_h v`` (``kind="headway"``) is **not** viable for a lead
+that can stop: ``delayshield check`` finds states of its ``C_hat`` without a permissive input
+(a fast ego close behind a braking lead), the example the documentation uses.
+
+The true lead drives at 14 m/s and, from ``s_l = 112`` m on (after 8 s), brakes at 4 m/s^2
+down to 4 m/s. The controller does not know when or how hard; it declares a predictor for
 the signal over the delay:
 
 * ``"worst_case"`` (default): the lead may brake at up to ``LEAD_BRAKE_MAX = 6`` m/s^2 at
@@ -36,7 +58,10 @@ from ._scenario import Scenario, alpha_gain, settle_time
 from .cruise import ACCEL, ALPHAS, BRAKE, GAIN, HEADWAY, V_DES
 
 __all__ = [
+    "BARRIERS",
     "BRAKE_AT",
+    "REACTION_TIME",
+    "STANDSTILL",
     "LEAD_BRAKE",
     "LEAD_BRAKE_MAX",
     "P0",
@@ -70,6 +95,13 @@ P0 = np.array([0.0, V_LEAD])
 """Initial signal ``(s_l, v_l)``."""
 PREDICTORS = ("worst_case", "constant_velocity")
 """The declared predictors of the lead's signal."""
+BARRIERS = ("braking", "headway")
+"""The barriers of :func:`make_barrier`: the viable braking-distance rule (default) and the
+time-headway rule."""
+STANDSTILL = 2.0
+"""Standstill distance ``D_0`` of the braking-distance rule (m)."""
+REACTION_TIME = 1.0
+"""Reaction time ``t_r`` of the braking-distance rule (s; viable for ``t_r >= T / 2``)."""
 
 
 def lead_signal(predictor: Literal["worst_case", "constant_velocity", "true"] = "worst_case",
@@ -103,13 +135,39 @@ def make_system(predictor: Literal["worst_case", "constant_velocity", "true"] = 
 
 
 def make_barrier(system: DiscreteSystem, alphas: Sequence[float | ClassKFunction] = ALPHAS,
-                 headway: float = HEADWAY) -> HighOrderCBF:
-    """``h = D - headway * v`` (relative degree 1)."""
+                 headway: float = HEADWAY, *,
+                 kind: Literal["braking", "headway"] = "braking",
+                 standstill: float = STANDSTILL, reaction_time: float = REACTION_TIME,
+                 brake: float = BRAKE, lead_brake: float = LEAD_BRAKE_MAX) -> HighOrderCBF:
+    """The safe set (relative degree 1).
 
-    def h(x: Any, p: Any) -> Any:
-        return x[1] - headway * x[0]
+    ``kind="braking"`` (default): ``h = D - standstill - reaction_time v - v^2 / (2 brake)
+    + v_l^2 / (2 lead_brake)``, viable against any lead braking at most ``lead_brake``
+    when ``reaction_time >= T / 2`` (module notes). ``kind="headway"``: ``h = D - headway
+    v``, not viable for a lead that can stop.
 
-    return HighOrderCBF(system, h, alphas, name=f"headway({headway:g} s)")
+    Raises
+    ------
+    InvalidInputError
+        An unknown ``kind``, or non-positive braking limits.
+    """
+    if kind == "headway":
+        def headway_rule(x: Any, p: Any) -> Any:
+            return x[1] - headway * x[0]
+
+        return HighOrderCBF(system, headway_rule, alphas, name=f"headway({headway:g} s)")
+    if kind != "braking":
+        raise InvalidInputError(f"kind must be one of {BARRIERS}, got {kind!r}")
+    if not (brake > 0 and lead_brake > 0):
+        raise InvalidInputError(
+            f"brake and lead_brake must be positive, got {brake!r}, {lead_brake!r}")
+
+    def braking_rule(x: Any, p: Any) -> Any:
+        return (x[1] - standstill - reaction_time * x[0] - x[0] ** 2 / (2 * brake)
+                + p[1] ** 2 / (2 * lead_brake))
+
+    return HighOrderCBF(system, braking_rule, alphas,
+                        name=f"braking(D0={standstill:g}, t_r={reaction_time:g} s)")
 
 
 def nominal(z: Any) -> Any:
@@ -123,19 +181,24 @@ def make_scenario(
     alphas: Sequence[float | ClassKFunction] = ALPHAS,
     mismatch: float = 1.0,
     predictor: Literal["worst_case", "constant_velocity"] = "worst_case",
+    barrier: Literal["braking", "headway"] = "braking",
 ) -> Scenario:
     """``cruise_braking`` (300 steps): the model with ``predictor``, the plant with the
-    true braking lead; ``mismatch`` scales the plant's actuator gain.
+    true braking lead; ``mismatch`` scales the plant's actuator gain; ``barrier`` picks the
+    safe set (:func:`make_barrier`: the viable braking-distance rule by default).
 
     Task: following the braked lead at the end (``|v - V_FINAL| < 0.1``). Tracking cost
     ``sum_t (v(t) - V_DES)^2``.
     """
     if predictor not in PREDICTORS:
         raise InvalidInputError(f"predictor must be one of {PREDICTORS}, got {predictor!r}")
+    if barrier not in BARRIERS:
+        raise InvalidInputError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
     system = make_system(predictor, T=T)
     plant = make_system("true", T=T, gain=mismatch)
     return Scenario(
-        name="cruise_braking", system=system, barriers=(make_barrier(system, alphas),),
+        name="cruise_braking", system=system,
+        barriers=(make_barrier(system, alphas, kind=barrier),),
         nominal=nominal, x0=system.join_signal(X0, P0), obstacles=(), steps=300, plant=plant,
         T=T, alphas=tuple(alpha_gain(a) for a in alphas),
         tracking_cost=lambda states: float(np.sum((states[:, 0] - V_DES) ** 2)),
