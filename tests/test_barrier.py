@@ -369,3 +369,16 @@ def test_bad_alpha_raises(unicycle_system):
         HighOrderCBF(unicycle_system, unicycle.h, [0.5, lambda level: 2 * level])
     with pytest.raises(NotClassKError):
         HighOrderCBF(unicycle_system, unicycle.h, [0.5, "a"])
+
+
+def test_a_relative_degree_below_the_structural_one_is_refused():
+    import delayshield as ds
+
+    system = ds.DiscreteSystem.from_continuous(lambda x, u: [x[1], u[0]], 2, 1, dt=0.05)
+    with pytest.raises(ds.InvalidInputError, match="positive integer"):
+        ds.HighOrderCBF(system, lambda x: x[1], [0.5, 0.5], relative_degree=0)
+    euler = ds.DiscreteSystem(lambda x, u: [x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]], 2, 1)
+    with pytest.raises(ds.RelativeDegreeError, match="below the structural"):
+        ds.HighOrderCBF(euler, lambda x: 1 - x[0], [0.5], relative_degree=1)
+    same = ds.HighOrderCBF(euler, lambda x: 1 - x[0], [0.5, 0.5], relative_degree=2)
+    assert same.relative_degree == same.structural_relative_degree == 2

@@ -504,3 +504,57 @@ def test_the_disturbance_box_is_per_component():
 def test_malformed_scales_are_refused(linear_system, scale):
     with pytest.raises(ds.InvalidInputError, match="scale"):
         prediction_error_bound(linear_system, 0.01, 2, (-1.0, 1.0), scale=scale)
+
+
+# --------------------------------------------------------------------------- effective degree
+def _point_robot(method, bound):
+    """cbfpy's point robot along one axis (a double integrator, force = acceleration),
+    dt = 0.05, PD nominal towards p = 2 beyond the wall p <= 1."""
+    return ds.DiscreteSystem.from_continuous(
+        lambda x, u: [x[1], u[0]], 2, 1, dt=0.05, method=method,
+        input_bounds=None if bound is None else (-bound, bound))
+
+
+def _point_robot_run(system, barrier, delta, tau=1, disturbance=None):
+    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0 - x[0] - x[1]]),
+                             delay=tau, shield=ds.Shield(barrier, margin=delta),
+                             backend="python")
+    traj = ds.simulate(system, ctrl, [-2.0, 0.0], 300, tau, disturbance=disturbance)
+    return traj, float(np.sum(traj.applied_inputs**2) * 0.05)
+
+
+def test_an_effective_relative_degree_is_absorbed_by_the_margin():
+    """RK4 (exact here) gives p+ = p + T v + T^2 u / 2: h = 1 - p has relative degree 1. The
+    degree-1 shield brakes late and hard (unbounded force: cost 6x Euler's; |u| <= 10: no
+    permissive input on the way). relative_degree=2 keeps eq. 3's two levels; psi_1 then
+    leaks gamma_0 = T^2 U / 2 to the input, and robust_margin's thresholds absorb it:
+    c = (0, gamma_0, a_2 gamma_0) for an exact model (w = 0), the closed form; with it the
+    loop is safe and costs what the Euler model's degree-2 shield costs."""
+    euler = _point_robot("euler", 10.0)
+    _, euler_cost = _point_robot_run(euler, ds.HighOrderCBF(euler, lambda x: 1 - x[0],
+                                                            [0.2, 0.2]), 0.0)
+    free = _point_robot("rk4", None)
+    one = ds.HighOrderCBF(free, lambda x: 1 - x[0], [0.5])
+    assert one.relative_degree == one.structural_relative_degree == 1
+    traj, cost = _point_robot_run(free, one, 0.0)
+    assert traj.is_safe and cost > 5 * euler_cost and np.abs(traj.applied_inputs).max() > 30
+    rk4 = _point_robot("rk4", 10.0)
+    traj, _ = _point_robot_run(rk4, ds.HighOrderCBF(rk4, lambda x: 1 - x[0], [0.5]), 0.0)
+    assert traj.stop_reason == "no_permissive_input"
+    with pytest.warns(ds.EffectiveDegreeWarning, match="robust_margin"):
+        two = ds.HighOrderCBF(rk4, lambda x: 1 - x[0], [0.2, 0.2], relative_degree=2)
+    assert two.relative_degree == 2 and two.structural_relative_degree == 1
+    m = robust_margin(rk4, two, 0.0, 1, ([-3.0, -4.0], [1.5, 4.0]))
+    gamma0 = 0.05**2 / 2 * 10.0
+    np.testing.assert_allclose(m.details[0].input_terms, [gamma0, 0.0], rtol=1e-9)
+    np.testing.assert_allclose(m.details[0].thresholds, [0.0, gamma0, 0.2 * gamma0],
+                               rtol=1e-9)
+    traj, cost = _point_robot_run(rk4, two, m.delta)
+    assert traj.stop_reason == "completed" and traj.min_h >= -1e-12
+    assert cost == pytest.approx(euler_cost, rel=0.1)
+    # with a disturbance too: the box w adds its beta terms, pushes towards the wall
+    w = 0.001
+    m = robust_margin(rk4, two, w, 1, ([-3.0, -4.0], [1.5, 4.0]))
+    assert m.details[0].thresholds[1] == pytest.approx(gamma0 + w, rel=1e-9)
+    traj, _ = _point_robot_run(rk4, two, m.delta, disturbance=lambda t, x: np.array([w, w]))
+    assert traj.stop_reason == "completed" and traj.min_h >= -1e-12

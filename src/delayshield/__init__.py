@@ -4,7 +4,7 @@ The public API is re-exported here; see the README for a tour.
 """
 
 from . import systems
-from .barrier import HighOrderCBF, relative_degree
+from .barrier import EffectiveDegreeWarning, HighOrderCBF, relative_degree
 from .baselines import AugmentedController, UnshieldedController
 from .classk import ClassKFunction, Custom, Linear, Tanh, check_class_k
 from .controller import ControlStep, InitialInputs, SafeController, initial_inputs
@@ -42,6 +42,7 @@ __all__ = [
     "Custom",
     "DelayShieldError",
     "DiscreteSystem",
+    "EffectiveDegreeWarning",
     "ExogenousSignal",
     "HighOrderCBF",
     "IdentifiedModel",

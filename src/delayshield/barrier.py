@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numbers
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
@@ -15,7 +16,12 @@ from .classk import ClassKFunction, as_class_k
 from .errors import InvalidInputError, RelativeDegreeError
 from .system import DiscreteSystem
 
-__all__ = ["HighOrderCBF", "min_h_function", "relative_degree"]
+__all__ = ["EffectiveDegreeWarning", "HighOrderCBF", "min_h_function", "relative_degree"]
+
+
+class EffectiveDegreeWarning(UserWarning):
+    """A barrier built with a relative degree above the structural one: its lower levels
+    depend on the input, and the guarantee needs the robust margin that absorbs it."""
 
 
 def _sample_points(
@@ -224,6 +230,9 @@ def relative_degree(
     )
 
 
+_structural_degree = relative_degree
+
+
 class HighOrderCBF(SymbolicState):
     """Discrete-time high-order control barrier function (paper, eqs. 3-7).
 
@@ -255,13 +264,26 @@ class HighOrderCBF(SymbolicState):
         ``rel_tol`` times the bound of its own rounding error (see
         :func:`relative_degree`); scale-free, so the sampling period and the units of the
         state and input do not matter.
+    relative_degree : int, optional
+        An *effective* relative degree ``r`` at or above the structural one (default: the
+        structural one). With ``from_continuous(method="rk4")`` or an exact zero-order hold
+        a position barrier has relative degree 1 through a ``T^2 u / 2`` term, and a shield
+        of degree 1 commands huge inputs; ``relative_degree=2`` builds eq. 3 with two
+        alphas anyway. The levels below the top then depend (a little) on ``u``: the plant
+        can lose up to ``gamma_j = sup [psi_j(f(x, 0), 0) - psi_j(f(x, u), 0)]`` per step at
+        level ``j``, which the induction of Prop. 2 does not allow for. It is *sound* only
+        with the shield margin of :func:`~delayshield.robust.robust_margin`, which bounds
+        ``gamma_j`` over the input box and absorbs it like a disturbance (``w = 0`` for an
+        exact model): an :class:`EffectiveDegreeWarning` says so.
     name : str, optional
         Label for messages.
 
     Attributes
     ----------
     relative_degree : int
-        ``r`` of the paper's conditions 1-2.
+        ``r``: the paper's conditions 1-2, or the effective degree asked for.
+    structural_relative_degree : int
+        The relative degree of conditions 1-2.
     alphas : tuple of ClassKFunction
     psi_functions : tuple of casadi.Function
         ``psi_functions[j](x, u)`` for ``j = 0..r``.
@@ -293,6 +315,7 @@ class HighOrderCBF(SymbolicState):
         max_relative_degree: int | None = None,
         sample_states: Any | None = None,
         rel_tol: float = 1e-12,
+        relative_degree: int | None = None,
         name: str | None = None,
     ) -> None:
         if not isinstance(system, DiscreteSystem):
@@ -317,10 +340,32 @@ class HighOrderCBF(SymbolicState):
             h_expr = trace(h, [x], 1, "h(x)")
         self.h_expr: ca.SX = h_expr
         self.h_function = ca.Function("h", [x], [h_expr], ["x"], ["h"])
-        self.relative_degree = relative_degree(
+        structural = _structural_degree(
             system, h_expr, max_degree=max_relative_degree, sample_states=sample_states,
             rel_tol=rel_tol,
         )
+        self.structural_relative_degree = structural
+        if relative_degree is None:
+            self.relative_degree = structural
+        else:
+            chosen = as_nonnegative_int(relative_degree, "relative_degree", allow_zero=False)
+            if chosen < structural:
+                raise RelativeDegreeError(
+                    f"relative_degree={chosen} is below h's structural relative degree "
+                    f"{structural} with respect to {system.name}: psi_{chosen} would not "
+                    "depend on u")
+            if chosen > structural + system.n_x + 2:
+                raise RelativeDegreeError(
+                    f"relative_degree={chosen} is far above the structural {structural} "
+                    f"(at most n_x + 2 more, {structural + system.n_x + 2})")
+            self.relative_degree = chosen
+            if chosen > structural:
+                warnings.warn(
+                    f"{name or 'h'}: relative_degree={chosen} above the structural "
+                    f"{structural}: psi_1..psi_{chosen - 1} depend on u, which the plain "
+                    "guarantee does not cover; shield with Shield(..., margin=robust_margin("
+                    "system, barrier, w, tau, region).delta), which absorbs that dependence "
+                    "(w = 0 for an exact model)", EffectiveDegreeWarning, stacklevel=2)
         given: Any = alphas
         if isinstance(given, (ClassKFunction, numbers.Real)) or callable(given):
             given = [given]

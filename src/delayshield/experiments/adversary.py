@@ -102,7 +102,7 @@ class MarginSearch:
     upper_safe : bool
         No adversary made ``h < 0`` with ``upper`` (the soundness check).
     upper_min_h : float
-        The lowest ``h`` over the rollouts with ``upper``.
+        The lowest ``h`` over the rollouts with ``upper`` (all of them are run).
     upper_infeasible : int
         Rollouts with ``upper`` that stopped for lack of a permissive input.
     rollouts : int
@@ -111,7 +111,8 @@ class MarginSearch:
         The adversary that decided the bisection (the one that violated at the largest
         unsafe margin tried).
     unsafe_min_h : float
-        The lowest ``h`` at the largest unsafe margin tried (``nan`` if none was unsafe).
+        The lowest ``h`` found at the largest unsafe margin tried (``nan`` if none was
+        unsafe; the search stops at the first violation, so a lower one may exist).
     tried : tuple of (float, bool)
         Every margin tried and whether it was safe.
     """
@@ -282,6 +283,7 @@ def smallest_safe_margin(
     tol: float = 1e-9,
     adversary_set: Sequence[Adversary] | None = None,
     make_controller: Callable[[float], Any] | None = None,
+    backend: str = "auto",
 ) -> MarginSearch:
     """Bisect the shield margin for the smallest one no adversary breaks.
 
@@ -315,8 +317,14 @@ def smallest_safe_margin(
     adversary_set : sequence of Adversary, optional
         Default :func:`adversaries` for ``w``.
     make_controller : callable, optional
-        ``make_controller(margin) -> controller``; default a Python-backend
-        :class:`~delayshield.SafeController` with ``Shield(barriers, margin=margin)``.
+        ``make_controller(margin) -> controller``; default a
+        :class:`~delayshield.SafeController` with ``Shield(barriers, margin=margin)`` and
+        ``backend``.
+    backend : {"auto", "python", "compiled"}
+        Of the default controller (a compiled step is built once per margin tried).
+
+    A margin is rejected at the first rollout that violates (the adversary that broke the
+    previous margin is tried first), so only the safe margins cost every rollout.
 
     Returns
     -------
@@ -331,22 +339,28 @@ def smallest_safe_margin(
         system, items, w, starts[0])
     if make_controller is None:
         def make_controller(margin: float) -> Any:
-            return SafeController(system, items, nominal, delay=tau, backend="python",
+            return SafeController(system, items, nominal, delay=tau, backend=backend,
                                   shield=Shield(items, margin=margin))
 
-    def trial(margin: float) -> tuple[bool, float, int, str]:
+    order = list(range(len(advs)))
+
+    def trial(margin: float, exhaustive: bool = False) -> tuple[bool, float, int, str]:
         ctrl = make_controller(margin)
         lowest, infeasible, who = math.inf, 0, ""
         for x0 in starts:
-            for adv in advs:
-                run = adversarial_rollout(system, ctrl, x0, steps, adv, items)
+            for i in list(order):
+                run = adversarial_rollout(system, ctrl, x0, steps, advs[i], items)
                 infeasible += run.stop_reason == "no_permissive_input"
                 if run.min_h < lowest:
-                    lowest, who = run.min_h, adv.name
+                    lowest, who = run.min_h, advs[i].name
+                if lowest < -tol and not exhaustive:
+                    order.remove(i)
+                    order.insert(0, i)  # the next margin meets this adversary first
+                    return False, lowest, infeasible, who
         return lowest >= -tol, lowest, infeasible, who
 
     tried: list[tuple[float, bool]] = []
-    ok, upper_min, upper_inf, _ = trial(upper)
+    ok, upper_min, upper_inf, _ = trial(upper, exhaustive=True)
     tried.append((upper, ok))
     worst, unsafe_min = "", math.nan
     safe0, low0, _, who0 = trial(0.0)
