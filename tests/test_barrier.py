@@ -378,7 +378,7 @@ def test_a_relative_degree_below_the_structural_one_is_refused():
     with pytest.raises(ds.InvalidInputError, match="positive integer"):
         ds.HighOrderCBF(system, lambda x: x[1], [0.5, 0.5], relative_degree=0)
     euler = ds.DiscreteSystem(lambda x, u: [x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]], 2, 1)
-    with pytest.raises(ds.RelativeDegreeError, match="below the structural"):
+    with pytest.raises(ds.RelativeDegreeError, match="below h's structural"):
         ds.HighOrderCBF(euler, lambda x: 1 - x[0], [0.5], relative_degree=1)
     same = ds.HighOrderCBF(euler, lambda x: 1 - x[0], [0.5, 0.5], relative_degree=2)
     assert same.relative_degree == same.structural_relative_degree == 2
