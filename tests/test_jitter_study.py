@@ -61,20 +61,22 @@ def test_the_exact_model_runtime_is_safe_and_on_arrival_is_not(tmp_path):
 
 
 def test_robust_margins_under_speed_mismatch(tmp_path):
-    """Plant speed -10 %: the runtime with the horizon-aware margin of its one-step
-    prediction is safe and does its task; the worst-case controller's margin over its long
-    horizon is so large that it never passes the obstacle (or cannot start)."""
+    """Plant speed -10 %: the runtime with the sound margin for its own delay tau_s = 1 is
+    safe and does its task; the worst-case controller's margin over its horizon
+    (tau_wc = 13) is four times larger, and with the localised tube bounds it still does
+    its task (the norm-based margin of before, 0.08 at tau_s and more than ten times that
+    at tau_wc, kept it from passing the obstacle)."""
     result = run_study("jitter", tmp_path, rollouts=2, probabilities=(0.05,),
                        tail_indices=(1.5,), speed_factors=(0.9,), steps=600,
                        modes=("runtime", "runtime_margin", "worst_case_margin"))
     rows = {r["mode"]: r for r in result.rows}
     assert rows["runtime"]["safety_rate"] == 0.0  # the one-step model error, no margin
     m = rows["runtime_margin"]
-    assert m["params"]["margin"] == pytest.approx(0.0816, abs=2e-3)
+    assert m["params"]["margin"] == pytest.approx(0.0199, abs=1e-3)
     assert m["safety_rate"] == 1.0 and m["success_rate"] == 1.0
     wc = rows["worst_case_margin"]
-    assert wc["params"]["margin"] > 10 * m["params"]["margin"]
-    assert wc["safety_rate"] == 1.0 and wc["success_rate"] == 0.0
+    assert wc["tau"] == 13 and wc["params"]["margin"] > 4 * m["params"]["margin"]
+    assert wc["safety_rate"] == 1.0 and wc["success_rate"] == 1.0
 
 
 def test_on_arrival_with_one_period_compute_time_is_the_papers_loop(model):
@@ -85,6 +87,30 @@ def test_on_arrival_with_one_period_compute_time_is_the_papers_loop(model):
     assert res.stop_reason == "completed" and not res.late.any() and res.on_time.all()
     np.testing.assert_array_equal(res.states, ref.states)
     np.testing.assert_array_equal(res.applied, ref.applied_inputs)
+
+
+def test_causal_on_arrival_with_one_period_compute_time_is_the_papers_loop(model):
+    system, _ = model
+    ctrl = _controller(model, 1)
+    ref = simulate(system, ctrl, X0, 200, delay=1)
+    res = on_arrival_rollout(system, ctrl, X0, 200, Fixed(0.04), np.random.default_rng(0),
+                             causal=True)
+    np.testing.assert_array_equal(res.states, ref.states)
+
+
+def test_the_causal_predictor_is_the_stronger_on_arrival_baseline(tmp_path):
+    """Overruns with p = 0.2: predicting with the input actually applied in the next slot
+    (not the controller's own last output, late or not) is safe in 5 of 8 runs against 3,
+    and misses h by 0.002 instead of 0.12; the runtime stays safe in every run."""
+    result = run_study("jitter", tmp_path, rollouts=8, probabilities=(0.2,),
+                       tail_indices=(1.5,), speed_factors=(1.0,), steps=600,
+                       modes=("on_arrival", "on_arrival_causal"))
+    rows = {r["mode"]: r for r in result.rows}
+    plain, causal = rows["on_arrival"], rows["on_arrival_causal"]
+    assert causal["tau"] == plain["tau"] == 1
+    assert causal["deadline_miss_rate"] == plain["deadline_miss_rate"]  # the same jitter
+    assert causal["safety_rate"] == 0.625 and plain["safety_rate"] == 0.375
+    assert plain["min_h"] < causal["min_h"] < 0
 
 
 def test_on_arrival_with_two_period_compute_time_is_a_delay_mismatch(model):

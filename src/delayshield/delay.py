@@ -253,6 +253,20 @@ class Predictor:
             raise InvalidInputError("the predictor buffer is empty: call reset() first")
         return self._fast(xv, self.matrix)[0].copy()
 
+    def replace(self, index: int, u: Any) -> None:
+        """Overwrite the buffered input ``u(t - tau + index)`` (``index = -1``: the newest).
+
+        For a loop whose inputs do not all arrive as sent: a causal predictor records the
+        input actually applied in a slot instead of the one it computed for it.
+        """
+        if self.tau == 0:
+            raise InvalidInputError("a predictor with tau = 0 buffers no inputs")
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not (
+                -self.tau <= index < self.tau):
+            raise InvalidInputError(
+                f"index must be an integer in [-{self.tau}, {self.tau}), got {index!r}")
+        self.matrix[:, int(index)] = as_vector(u, self.system.n_u, "u")
+
     def push_validated(self, uv: FloatArray) -> None:
         """:meth:`push` for an already validated input."""
         if self.tau:

@@ -1048,28 +1048,27 @@ def _next_threshold(alpha: ClassKFunction, c: float) -> float:
     return c
 
 
-def _barrier_margin(system: DiscreteSystem, b: HighOrderCBF, wbox: FloatArray,
-                    tube: ErrorTube, xbox: tuple[FloatArray, FloatArray],
-                    ubox: tuple[FloatArray, FloatArray], *, method: Method, localize: bool,
-                    include_step: bool, max_boxes: int, samples: int, seed: int,
-                    factor: float, lipschitz_psi: float | None, order: float,
-                    s: FloatArray | None) -> BarrierMargin:
+_THRESHOLDS: dict[tuple[Any, ...], tuple[HighOrderCBF, tuple[Any, ...]]] = {}
+"""The thresholds of recent :func:`robust_margin` calls: they do not depend on ``tau``, so
+a margin for several delays bounds the levels once."""
+
+
+def _thresholds(b: HighOrderCBF, system: DiscreteSystem, wbox: FloatArray,
+                xbox: tuple[FloatArray, FloatArray], ulo0: FloatArray, uhi0: FloatArray,
+                umax: FloatArray, levels: list[ca.SX], search: _Search,
+                include_step: bool) -> tuple[list[float], FloatArray, FloatArray, int]:
+    """``c_0..c_r``, ``beta_j`` and ``gamma_j`` of one barrier (module notes)."""
     x, u = system.x_sym, system.u_sym
     n_x, n_u = system.n_x, system.n_u
     r = b.relative_degree
     zero_u = ca.DM.zeros(n_u)
-    ulo, uhi = ubox
-    ulo0, uhi0 = np.minimum(ulo, 0.0), np.maximum(uhi, 0.0)  # hull of U and 0
-    umax = np.maximum(-ulo0, uhi0)
-    search = _Search(method, localize, max_boxes, samples, seed, factor)
     c = [0.0]
     betas, gammas = np.zeros(r), np.zeros(r)
     boxes = 0
-    levels = [b.psi_functions[i](x, zero_u) for i in range(r)]
 
     def guard(upto: int, grow: FloatArray) -> tuple[ca.Function, FloatArray, FloatArray] | None:
         """Levels ``0..upto - 1`` at their thresholds ``c`` (the induction's invariant)."""
-        if upto <= 0 or not localize:
+        if upto <= 0 or not search.localize:
             return None
         return (ca.Function("guard", [x], [ca.vertcat(*levels[:upto])]),
                 np.array(c[:upto]), grow)
@@ -1101,6 +1100,44 @@ def _barrier_margin(system: DiscreteSystem, b: HighOrderCBF, wbox: FloatArray,
             boxes += k
         nxt = _next_threshold(b.alphas[j], c[j]) if include_step else 0.0
         c.append(float(_up((nxt + betas[j] + gammas[j]) * (1 + 4 * _EPS))))
+    return c, betas, gammas, boxes
+
+
+def _barrier_margin(system: DiscreteSystem, b: HighOrderCBF, wbox: FloatArray,
+                    tube: ErrorTube, xbox: tuple[FloatArray, FloatArray],
+                    ubox: tuple[FloatArray, FloatArray], *, method: Method, localize: bool,
+                    include_step: bool, max_boxes: int, samples: int, seed: int,
+                    factor: float, lipschitz_psi: float | None, order: float,
+                    s: FloatArray | None) -> BarrierMargin:
+    x = system.x_sym
+    n_x, n_u = system.n_x, system.n_u
+    r = b.relative_degree
+    zero_u = ca.DM.zeros(n_u)
+    ulo, uhi = ubox
+    ulo0, uhi0 = np.minimum(ulo, 0.0), np.maximum(uhi, 0.0)  # hull of U and 0
+    umax = np.maximum(-ulo0, uhi0)
+    search = _Search(method, localize, max_boxes, samples, seed, factor)
+    levels = [b.psi_functions[i](x, zero_u) for i in range(r)]
+    key = (id(b), wbox.tobytes(), xbox[0].tobytes(), xbox[1].tobytes(), ulo.tobytes(),
+           uhi.tobytes(), search, include_step)
+    cached = _THRESHOLDS.get(key)
+    if cached is not None and cached[0] is b:  # the same barrier object (ids are reused)
+        c, betas, gammas, boxes = cached[1]
+        c = list(c)
+    else:
+        c, betas, gammas, boxes = _thresholds(b, system, wbox, xbox, ulo0, uhi0, umax,
+                                              levels, search, include_step)
+        if len(_THRESHOLDS) >= 64:
+            _THRESHOLDS.pop(next(iter(_THRESHOLDS)))
+        _THRESHOLDS[key] = (b, (tuple(c), betas.copy(), gammas.copy(), boxes))
+
+    def guard(upto: int, grow: FloatArray) -> tuple[ca.Function, FloatArray, FloatArray] | None:
+        """Levels ``0..upto - 1`` at their thresholds ``c`` (the induction's invariant)."""
+        if upto <= 0 or not localize:
+            return None
+        return (ca.Function("guard", [x], [ca.vertcat(*levels[:upto])]),
+                np.array(c[:upto]), grow)
+
     step = c[r] if include_step else 0.0
     pred = 0.0
     if tube.tau > 0:

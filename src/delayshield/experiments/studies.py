@@ -22,6 +22,7 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -392,7 +393,8 @@ JITTER_TAIL_INDICES = (3.0, 1.5)
 """Tail indices ``a`` of the overruns' Pareto extra time (1.5: the heavier tail)."""
 JITTER_SPEED_FACTORS = (1.0, 1.1, 0.9)
 """Plant speed factors ``V`` (the controllers' model has ``V = 1``; 1.0 is the exact model)."""
-JITTER_MODES = ("on_arrival", "worst_case", "runtime", "worst_case_margin", "runtime_margin")
+JITTER_MODES = ("on_arrival", "on_arrival_causal", "worst_case", "runtime",
+                "worst_case_margin", "runtime_margin")
 """The jitter study's modes (see :func:`jitter_study`)."""
 JITTER_ROW_KEYS = (*ROW_KEYS, "deadline_miss_rate", "uncertified_rate", "fallback_rate")
 """The keys of a jitter study row."""
@@ -464,7 +466,8 @@ class _LoopResult:
 
 
 def _release_loop(plant: Any, controller: Any, x0: Any, steps: int, compute_time: Any,
-                  rng: np.random.Generator, T: float, release: str) -> _LoopResult:
+                  rng: np.random.Generator, T: float, release: str,
+                  causal: bool = False) -> _LoopResult:
     """The paper's controller with random compute times: shared loop of the baselines.
 
     At every instant ``k`` the controller computes ``u_k`` from ``x(k)`` (its predictor
@@ -475,7 +478,11 @@ def _release_loop(plant: Any, controller: Any, x0: Any, steps: int, compute_time
     holds the last value when none does); ``u_k`` is late when ``d_k > tau``.
     ``release="timestamped"``: ``u_k`` is applied in slot ``k + tau`` when ``d_k <= tau``;
     otherwise it is late and that slot holds the previous value. Slots ``0 .. tau - 1``
-    hold Step 2's initial inputs. The loop stops on :class:`ShieldInfeasible`
+    hold Step 2's initial inputs. With ``causal``, before computing at ``k`` the controller's
+    predictor records the input the actuator applies in slot ``k`` (known then: it arrived
+    from an earlier computation, or the held value) in place of its own output for that
+    slot (:meth:`~delayshield.delay.Predictor.replace`). The loop stops on
+    :class:`ShieldInfeasible`
     (``"no_permissive_input"``, or ``"diverged"`` with a non-finite state) and
     :class:`NonFiniteError` (``"diverged"``), before the plant moves, as
     :func:`~delayshield.simulate.simulate` does.
@@ -502,6 +509,9 @@ def _release_loop(plant: Any, controller: Any, x0: Any, steps: int, compute_time
     u_last = initial[0].copy()
     reason, n = "completed", 0
     for k in range(steps):
+        if causal:  # the slot-k input is decided by earlier computations: record it
+            ready = arrivals.get(k)
+            controller.predictor.replace(-1, u_last if ready is None else ready[1])
         try:
             decision = controller.step(x)
         except ShieldInfeasible as exc:
@@ -539,7 +549,8 @@ def _release_loop(plant: Any, controller: Any, x0: Any, steps: int, compute_time
 
 
 def on_arrival_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute_time: Any,
-                        rng: np.random.Generator, T: float = JITTER_T) -> _LoopResult:
+                        rng: np.random.Generator, T: float = JITTER_T, *,
+                        causal: bool = False) -> _LoopResult:
     """The paper's controller (``tau = 1``) whose inputs are applied when they arrive.
 
     At every sampling instant ``k`` the controller (``controller.delay == 1``, e.g.
@@ -559,9 +570,16 @@ def on_arrival_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute
     nothing about the state it meets (no shield output is uncertified, yet safety is not
     guaranteed).
 
+    With ``causal=True`` the predictor is causal instead: at ``k`` it rolls ``x(k)`` forward
+    with the input the actuator *applies* in slot ``k`` (it is known then: it arrived from
+    an earlier computation, or the last value is held), not with the controller's own
+    ``u_{k-1}``; the certificate of ``u_k`` is then about the right prediction whenever
+    ``u_k`` itself arrives on time, which makes the baseline stronger (the jitter study's
+    ``on_arrival_causal``).
+
     With a compute time of at most one period (``Fixed(0.8 T)``) every input arrives after
     exactly one period and this is the paper's loop, ``simulate(plant, controller, x0,
-    steps, delay=1)``, state for state.
+    steps, delay=1)``, state for state (causal or not).
 
     Parameters
     ----------
@@ -587,7 +605,8 @@ def on_arrival_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute
     if int(controller.delay) != 1:
         raise InvalidInputError(f"on_arrival assumes tau = 1, the controller has delay "
                                 f"{controller.delay}")
-    return _release_loop(plant, controller, x0, steps, compute_time, rng, T, "on_arrival")
+    return _release_loop(plant, controller, x0, steps, compute_time, rng, T, "on_arrival",
+                         causal=causal)
 
 
 def worst_case_rollout(plant: Any, controller: Any, x0: Any, steps: int, compute_time: Any,
@@ -800,7 +819,8 @@ def _jitter_figure(rows: Sequence[dict[str, Any]], path: Path) -> Path:
         for r in exact:
             label = f"{r['mode']}, a={r['params']['tail_index']:g}"
             curves.setdefault(label, []).append((r["params"]["overrun_probability"], r[key]))
-        marks = {"on_arrival": ("o", 9), "worst_case": ("s", 6.5), "runtime": ("^", 4),
+        marks = {"on_arrival": ("o", 9), "on_arrival_causal": ("P", 7.5),
+                 "worst_case": ("s", 6.5), "runtime": ("^", 4),
                  "worst_case_margin": ("D", 5), "runtime_margin": ("v", 3)}
         order = sorted(curves.items(),
                        key=lambda c: (-marks.get(c[0].split(",")[0], ("o", 5))[1], c[0]))
@@ -836,6 +856,9 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
 
     * ``on_arrival``: the paper's controller with ``tau = 1``, each input applied when it
       arrives (:func:`on_arrival_rollout`; pipelined and idealised in its favour);
+    * ``on_arrival_causal``: the same with a causal predictor, which rolls the state
+      forward with the input actually applied in the next slot instead of the controller's
+      own last output (``causal=True``), the stronger baseline;
     * ``worst_case``: the paper's controller with ``tau = tau_wc``, the
       ``JITTER_WORST_CASE_QUANTILE`` quantile of the compute time in periods, and
       timestamped release (:func:`worst_case_rollout`); computations beyond it miss their
@@ -926,7 +949,8 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
             for ia, a in enumerate(tails):
                 for ip, p in enumerate(probabilities):
                     ct, tau_wc, tau_h = cells[p, a]
-                    tau = {"on_arrival": 1, "worst_case": tau_wc, "runtime": 1 + tau_h}[base]
+                    tau = {"on_arrival": 1, "on_arrival_causal": 1, "worst_case": tau_wc,
+                           "runtime": 1 + tau_h}[base]
                     margin = (margin_of[1 if base == "runtime" else tau]
                               if mode.endswith("_margin") else 0.0)
                     for v in speeds:
@@ -939,10 +963,12 @@ def jitter_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
                                     sc, steps, x0, tau_h, ct, seed,
                                     margin_compiled if margin else compiled)
                             else:
+                                loop = {"on_arrival": on_arrival_rollout,
+                                        "on_arrival_causal": partial(on_arrival_rollout,
+                                                                     causal=True),
+                                        "worst_case": worst_case_rollout}[base]
                                 rec = _baseline_or_refusal(
-                                    sc, steps, x0, controller(tau, margin), ct, seed,
-                                    on_arrival_rollout if base == "on_arrival"
-                                    else worst_case_rollout)
+                                    sc, steps, x0, controller(tau, margin), ct, seed, loop)
                             records.append(rec)
                             if bar is not None:
                                 bar.update(1)
