@@ -73,11 +73,10 @@ def test_every_operation_encloses_the_exact_value(name, expr, exact, dom_a, dom_
     rng = np.random.default_rng(abs(hash(name)) % 2**32)
     n = 60
     a0 = rng.uniform(*dom_a, n)
-    a1 = np.minimum(a0 + rng.uniform(0, 1, n) * (dom_a[1] - dom_a[0]) * rng.choice([0, 0.01, 0.3], n),
-                    dom_a[1])
+    widths = rng.choice([0, 0.01, 0.3], (2, n)) * rng.uniform(0, 1, (2, n))
+    a1 = np.minimum(a0 + widths[0] * (dom_a[1] - dom_a[0]), dom_a[1])
     b0 = rng.uniform(*dom_b, n)
-    b1 = np.minimum(b0 + rng.uniform(0, 1, n) * (dom_b[1] - dom_b[0]) * rng.choice([0, 0.01, 0.3], n),
-                    dom_b[1])
+    b1 = np.minimum(b0 + widths[1] * (dom_b[1] - dom_b[0]), dom_b[1])
     (lo,), (hi,) = fn([a0, b0], [a1, b1])
     lo, hi = lo[:, 0, 0], hi[:, 0, 0]
     assert np.all(lo <= hi)

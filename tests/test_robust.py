@@ -120,8 +120,8 @@ def test_steep_model_is_underestimated_by_sampling_and_bounded_by_intervals():
         lambda x, u: [x[0] + 2000.0 / k * np.tanh(k * (x[0] - c)) + u[0]], n_x=1, n_u=1,
         input_bounds=(-1.0, 1.0))
     x, u = system.x_sym, system.u_sym
-    sampled, where, _ = lipschitz_estimate(system.next_state_expr, x, u, (-1.0, 1.0),
-                                           (-1.0, 1.0))
+    sampled, _, _ = lipschitz_estimate(system.next_state_expr, x, u, (-1.0, 1.0),
+                                       (-1.0, 1.0))
     assert 1.1 * sampled < 2001.0
     proven = lipschitz_bound(system.next_state_expr, x, u, (-1.0, 1.0), (-1.0, 1.0))
     assert 2001.0 <= proven <= 2001.0 * (1 + 1e-9)

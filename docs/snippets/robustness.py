@@ -8,12 +8,12 @@ from delayshield.validity import check_barrier
 # [margin]
 scenario = cruise.make_scenario()                  # ACC, h = D - 1.8 v, tau = 3 below
 system, barriers = scenario.system, list(scenario.barriers)
-w, tau = 0.02, 3                                   # |x_plant(t+1) - f(x, u)|_inf <= w
+w, tau = 0.02, 3                                   # |x_plant(t+1) - f(x, u)|_i <= w
 region = ([0.0, 0.0], [30.0, 100.0])               # box of (v, D) the loop stays in
-m = robust_margin(system, barriers, w, tau, region)
-print(f"L_f={m.lipschitz_f:.3f} e_tau={m.e_tau:.4f} L_psi={m.lipschitz_psi:.3f} "
-      f"delta={m.delta:.4f}")
-# L_f=1.210 e_tau=0.0735 L_psi=0.726 delta=0.1149
+m = robust_margin(system, barriers, w, tau, region)  # proven (method="interval")
+print(f"thresholds c={m.details[0].thresholds.round(4).tolist()} "
+      f"Delta_tau={m.prediction_term:.4f} delta={m.delta:.4f}")
+# thresholds c=[0.0, 0.056] Delta_tau=0.0408 delta=0.0968
 
 push = np.array([w, -w])                           # the plant drifts towards the lead
 for delta in (0.0, m.delta):
@@ -23,7 +23,7 @@ for delta in (0.0, m.delta):
                        disturbance=lambda t, x: push)
     print(f"margin {delta:.4f}: safe={traj.is_safe}, min h={traj.min_h:.3f}")
 # margin 0.0000: safe=False, min h=-0.484
-# margin 0.1149: safe=True, min h=0.091
+# margin 0.0968: safe=True, min h=0.000
 # [/margin]
 
 # [estimate]

@@ -29,7 +29,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -283,7 +283,7 @@ def smallest_safe_margin(
     tol: float = 1e-9,
     adversary_set: Sequence[Adversary] | None = None,
     make_controller: Callable[[float], Any] | None = None,
-    backend: str = "auto",
+    backend: Literal["auto", "python", "compiled"] = "auto",
 ) -> MarginSearch:
     """Bisect the shield margin for the smallest one no adversary breaks.
 
