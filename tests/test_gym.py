@@ -392,3 +392,60 @@ def test_vector_env_of_shielded_delayed_envs():
         active += info["shield_active"]
     assert (active > 10).all()
     envs.close()
+
+
+class _RandomStartWall(gym.Env):
+    """x(t+1) = x(t) + 0.1 u, wall at x = 1 (h = 1 - x, alpha 0.3), starts uniform in
+    [0, 1.6]: more than a third of the starts are outside the safe set."""
+
+    def __init__(self):
+        self.system = ds.DiscreteSystem(lambda x, u: [x[0] + 0.1 * u[0]], 1, 1,
+                                        input_bounds=(-1.0, 1.0))
+        self.barrier = ds.HighOrderCBF(self.system, lambda x: 1.0 - x[0], alphas=[0.3])
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float64)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(1,), dtype=np.float64)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = np.array([self.np_random.uniform(0.0, 1.6)])
+        return self.x.copy(), {}
+
+    def step(self, action):
+        self.x = self.system.step(self.x, np.asarray(action, dtype=float))
+        return self.x.copy(), 0.0, False, False, {}
+
+
+def _unsafe_seed():
+    env = _RandomStartWall()
+    return next(s for s in range(100) if env.reset(seed=s)[0][0] > 1.0)
+
+
+def test_an_unsafe_start_raises_recovers_or_is_resampled():
+    """A vectorised training run must not die on a random unsafe start: "recover" shields
+    from it (h(t+1) >= (1 - a) h(t), geometric return, flagged until h >= 0),
+    "resample" draws another start; "raise" (the default) refuses it."""
+    seed = _unsafe_seed()
+    with pytest.raises(ds.UnsafeInitialStateError):
+        dsg.ShieldWrapper(_RandomStartWall()).reset(seed=seed)
+    env = dsg.ShieldWrapper(_RandomStartWall(), on_unsafe_start="recover")
+    obs, info = env.reset(seed=seed)
+    h = [1.0 - obs[0]]
+    assert h[0] < 0 and info["recovering"] and env.recovering
+    flags = []
+    for _ in range(80):
+        obs, _, _, _, info = env.step(np.array([1.0]))     # the agent pushes into the wall
+        h.append(1.0 - obs[0])
+        flags.append(info["recovering"])
+        assert info["certified"]
+    t = np.arange(len(h))
+    assert np.all(np.array(h) >= 0.7**t * h[0] - 1e-12)
+    back = flags.index(False)
+    assert all(flags[:back]) and not any(flags[back:]) and min(h[back + 1:]) >= -1e-9
+    env = dsg.ShieldWrapper(_RandomStartWall(), on_unsafe_start="resample")
+    obs, info = env.reset(seed=seed)
+    assert obs[0] <= 1.0 and info["resamples"] >= 1 and not info["recovering"]
+    again, info2 = dsg.ShieldWrapper(_RandomStartWall(), on_unsafe_start="resample").reset(
+        seed=seed)
+    assert again[0] == obs[0] and info2["resamples"] == info["resamples"]  # reproducible
+    with pytest.raises(ds.InvalidInputError, match="on_unsafe_start"):
+        dsg.ShieldWrapper(_RandomStartWall(), on_unsafe_start="ignore")

@@ -300,6 +300,45 @@ def test_unsafe_initial_state(unicycle_system, unicycle_barrier):
             x0=[0.5, 0.0, 0.0], steps=5)
 
 
+def test_the_runtime_recovers_from_outside_the_safe_set():
+    """cbfpy's adaptive cruise control from h(z0) = -4.72 in the two-stage runtime
+    (tau_s = 1, tau_h = 2): the fast stage's condition drives the state back,
+    h(t) >= (1 - a)^t h(0) with a = 1 - exp(-T), every release certified, flagged as
+    recovering until a measured state is in C_hat."""
+    m, g, dt = 1650.0, 9.81, 0.1
+    from delayshield import DiscreteSystem, HighOrderCBF, Linear
+
+    def f(z, u):
+        drag = 0.1 + 5.0 * z[0] + 0.25 * z[0] ** 2
+        return [z[0] + dt * (u[0] - drag) / m, z[1], z[2] + dt * (z[1] - z[0])]
+
+    system = DiscreteSystem(f, 3, 1, input_bounds=(-0.3 * m * g, 0.3 * m * g))
+    a = Linear.from_rate(1.0, dt)
+    barrier = HighOrderCBF(system, lambda z: z[2] - 1.8 * z[0] - (z[1] - z[0]) ** 2 /
+                           (2 * 0.3 * g), [a])
+    z0 = np.array([20.0, 14.0, 36.0 + 36.0 / (2 * 0.3 * 9.81) - 4.72])
+
+    def nominal(z):
+        return np.array([np.clip(m * (24.0 - z[0]), -0.3 * m * g, 0.3 * m * g)])
+
+    cfg = RuntimeConfig(period=dt, executor="simulated", nominal_delay=2,
+                        nominal_compute_time=Fixed(0.15), fast_compute_time=Fixed(0.0))
+    rt = Runtime(system, barrier, nominal, cfg)
+    with pytest.raises(UnsafeInitialStateError):
+        rt.run(SimulatedPlant(system, z0), 10)
+    tel = Runtime(system, barrier, nominal, cfg).run(SimulatedPlant(system, z0), 300,
+                                                       on_unsafe_start="recover")
+    assert tel.stop_reason == "completed" and tel.applied_certified.all()
+    t = np.arange(tel.h.size)
+    assert tel.h[0] == pytest.approx(-4.72)
+    assert np.all(tel.h >= (1 - a.a) ** t * tel.h[0] - 1e-9)
+    back = int(np.argmin(tel.recovering))
+    assert back > 0 and tel.recovering[:back].all() and not tel.recovering[back:].any()
+    assert np.all(tel.h[back:] >= -1e-9)
+    with pytest.raises(InvalidInputError, match="on_unsafe_start"):
+        rt.run(SimulatedPlant(system, z0), 10, on_unsafe_start="ignore")
+
+
 # ---------------------------------------------------------------------------------- causality
 
 def test_a_computation_sees_only_what_was_committed_when_it_started(

@@ -123,3 +123,100 @@ def test_certified_closed_loop_states_are_in_c_hat_tau_by_default():
     default = sum(not ds.in_induced_safe_set(barrier, x) for x in x_taus)
     assert strict > 20 and default == 0, (strict, default)
     assert ds.in_induced_safe_set.__defaults__ == (ds.Shield(barrier).tol,)
+
+
+# --------------------------------------------------------------------------- recovery
+def _cbfpy_acc(T=0.1):
+    """cbfpy's adaptive cruise control (its ACC demo): z = (v_f, v_l, D), drag
+    0.1 + 5 v + 0.25 v^2 on a 1650 kg car, wheel force within +-0.3 m g,
+    h = D - 1.8 v_f - (v_l - v_f)^2 / (2 0.3 g) (relative degree 1), Euler at T."""
+    m, g = 1650.0, 9.81
+
+    def f(z, u):
+        drag = 0.1 + 5.0 * z[0] + 0.25 * z[0] ** 2
+        return [z[0] + T * (u[0] - drag) / m, z[1], z[2] + T * (z[1] - z[0])]
+
+    system = ds.DiscreteSystem(f, 3, 1, input_bounds=(-0.3 * m * g, 0.3 * m * g), name="acc")
+    a = ds.Linear.from_rate(1.0, T)
+    barrier = ds.HighOrderCBF(
+        system, lambda z: z[2] - 1.8 * z[0] - (z[1] - z[0]) ** 2 / (2 * 0.3 * g), [a],
+        name="acc")
+    nominal = lambda z: np.array([np.clip(m * 1.0 * (24.0 - z[0]), -0.3 * m * g,  # noqa: E731
+                                          0.3 * m * g)])
+    return system, barrier, nominal, a.a
+
+
+@pytest.mark.parametrize("tau", [0, 2])
+def test_cbfpy_adaptive_cruise_control_recovers_from_outside_the_safe_set(tau):
+    """From h(z0) = -4.72 (cbfpy's start outside the safe set) the same condition drives
+    the state back: psi_1 >= 0 gives h(t+1) >= (1 - a) h(t), so h(t) >= (1 - a)^t h(0)
+    at every step, every input certified; flagged as recovering until h >= 0."""
+    system, barrier, nominal, a = _cbfpy_acc()
+    z0 = np.array([20.0, 14.0, 0.0])
+    z0[2] = 1.8 * 20.0 + 36.0 / (2 * 0.3 * 9.81) - 4.72          # h(z0) = -4.72
+    assert barrier.h(z0) == pytest.approx(-4.72)
+    ctrl = ds.SafeController(system, barrier, nominal, delay=tau)
+    with pytest.raises(ds.UnsafeInitialStateError):
+        ctrl.reset(z0)
+    traj = ds.simulate(system, ctrl, z0, 400, tau, on_unsafe_start="recover")
+    assert traj.stop_reason == "completed" and traj.certified.all()
+    t = np.arange(traj.h.size)
+    assert np.all(traj.h >= (1 - a) ** t * traj.h[0] - 1e-9)
+    back = traj.recovered_at
+    assert back is not None and traj.recovering[:back].all() and not traj.recovering[back:].any()
+    assert traj.h[back] >= -1e-9 and np.all(traj.h[back:] >= -1e-9)
+    assert not ctrl.recovering
+
+
+def test_cbfpy_point_robot_recovers_from_outside_its_obstacle_barrier():
+    """cbfpy's point robot and moving obstacle (its demo's default start: robot at rest at
+    the origin, obstacle at (1, 1, 1) moving at (-0.5, -0.6, -0.7)): h_1 = distance -
+    2 s of closing speed - radii - padding = -0.95 at the start, relative degree 1 in the
+    force (alpha 3 h in continuous time); it dodges and h_1(t) >= (1 - a)^t h_1(0)."""
+    T = 0.01
+    a = ds.Linear.from_rate(3.0, T)
+
+    def f(z, u):
+        return ([z[i] + T * z[3 + i] for i in range(3)]
+                + [z[3 + i] + T * u[i] for i in range(3)]
+                + [z[6 + i] + T * z[9 + i] for i in range(3)] + [z[9 + i] for i in range(3)])
+
+    system = ds.DiscreteSystem(f, 12, 3, name="point robot")
+
+    def h1(z):
+        d = [z[6 + i] - z[i] for i in range(3)]
+        dist = np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+        closing = -sum((z[9 + i] - z[3 + i]) * d[i] for i in range(3)) / dist
+        return dist - 2.0 * closing - 0.6
+
+    barrier = ds.HighOrderCBF(system, h1, [a], name="h_1")
+    z0 = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1, -0.5, -0.6, -0.7], dtype=float)
+    assert barrier.h(z0) == pytest.approx(-0.946, abs=1e-3)
+    ctrl = ds.SafeController(system, barrier, lambda z: -1.0 * z[0:3] - 1.0 * z[3:6], delay=1)
+    traj = ds.simulate(system, ctrl, z0, 900, 1, on_unsafe_start="recover")
+    assert traj.stop_reason == "completed" and traj.certified.all()
+    t = np.arange(traj.h.size)
+    assert np.all(traj.h >= (1 - a.a) ** t * traj.h[0] - 1e-9)
+    assert traj.recovered_at is not None and traj.h[-1] >= 0
+
+
+def test_recovery_of_a_relative_degree_two_barrier_follows_the_deficit_bound():
+    """The wall (h = 1 - p, alphas 0.1) from p = 1.2 at rest: both levels start negative.
+    Their deficits m_j = max(0, -psi_j) obey m(t+1) <= M m(t), M = [[1 - a1, 1], [0,
+    1 - a2]]: h(t) >= -(M^t m(0))_0 at every step, and the loop returns to C_hat."""
+    T, a1, a2 = 0.1, 0.1, 0.1
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * u[0]], 2, 1,
+                               input_bounds=(-2.0, 2.0))
+    barrier = ds.HighOrderCBF(system, lambda x: 1 - x[0], [a1, a2])
+    x0 = np.array([1.2, 0.0])
+    m = np.maximum(0.0, -barrier.levels(x0))
+    assert np.all(m > 0)
+    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=1)
+    traj = ds.simulate(system, ctrl, x0, 400, 1, on_unsafe_start="recover")
+    assert traj.stop_reason == "completed" and traj.certified.all()
+    M = np.array([[1 - a1, 1.0], [0.0, 1 - a2]])
+    for t, x in enumerate(traj.states):
+        deficit = np.linalg.matrix_power(M, t) @ m
+        assert barrier.h(x) >= -deficit[0] - 1e-9
+        assert np.all(barrier.levels(x) >= -deficit - 1e-9)
+    assert traj.recovered_at is not None and traj.min_h < 0 and traj.h[-1] >= -1e-9

@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -164,8 +164,15 @@ class UnshieldedController(ShieldedController):
                          trace_nominal=False)
         self.mode = "no_shield"
 
-    def reset(self, x0: Any, p0: Any = None) -> FloatArray:
-        """Initial inputs: the nominal along the model chain from ``x0`` (oldest first)."""
+    def reset(self, x0: Any, p0: Any = None, *,
+              on_unsafe_start: Literal["raise", "recover"] = "raise") -> FloatArray:
+        """Initial inputs: the nominal along the model chain from ``x0`` (oldest first).
+
+        The unshielded reference accepts every ``x0`` (``on_unsafe_start`` is validated
+        for the common signature, it changes nothing)."""
+        if on_unsafe_start not in ("raise", "recover"):
+            raise InvalidInputError(
+                f"on_unsafe_start must be 'raise' or 'recover', got {on_unsafe_start!r}")
         x = self.system.state_of(x0, p0, "x0")
         inputs = np.zeros((self.delay, self.system.n_u))
         for k in range(self.delay):

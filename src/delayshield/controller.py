@@ -152,6 +152,7 @@ def initial_inputs(
     tau: int,
     *,
     allow_uncertified: bool = False,
+    require_safe: bool = True,
 ) -> InitialInputs:
     """Step 2: chained-permissive initial inputs ``u(-tau), ..., u(-1)``.
 
@@ -175,6 +176,10 @@ def initial_inputs(
     allow_uncertified : bool
         Keep going with an uncertified (``best_effort``) input instead of raising; the
         answer is then flagged ``certified=False``.
+    require_safe : bool
+        Refuse an ``x0`` outside ``C_hat`` (default). ``False`` chains permissive inputs
+        from any ``x0`` (a start outside the safe set, which the same condition drives
+        back: see :meth:`SafeController.reset`'s ``on_unsafe_start="recover"``).
 
     Returns
     -------
@@ -183,13 +188,13 @@ def initial_inputs(
     Raises
     ------
     UnsafeInitialStateError
-        If ``x0`` is not in ``C_hat``.
+        If ``x0`` is not in ``C_hat`` (with ``require_safe``).
     ShieldInfeasible
         If the chain has no permissive input at some step (and not ``allow_uncertified``).
     """
     x = as_vector(x0, system.n_x, "x0")
     tau = as_nonnegative_int(tau, "tau")
-    for b in barriers:
+    for b in barriers if require_safe else ():
         if not b.in_safe_set(x):
             raise UnsafeInitialStateError(
                 f"x0 = {x.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
@@ -470,7 +475,8 @@ class ShieldedController:
         return self.shield.filter(x, uh)
 
     # ------------------------------------------------------------------ the loop
-    def reset(self, x0: Any, p0: Any = None) -> FloatArray:
+    def reset(self, x0: Any, p0: Any = None, *,
+              on_unsafe_start: Literal["raise", "recover"] = "raise") -> FloatArray:
         """Step 2: compute chained-permissive initial inputs ``u(-tau), ..., u(-1)``.
 
         ``u(-tau+j)`` is the shielded nominal input at the state the model reaches from
@@ -481,11 +487,21 @@ class ShieldedController:
         Parameters
         ----------
         x0 : (n_x,) array_like
-            The initial state; must lie in ``C_hat`` (eq. 5).
+            The initial state; must lie in ``C_hat`` (eq. 5) unless
+            ``on_unsafe_start="recover"``.
         p0 : (n_p,) array_like, optional
             The measured exogenous signal at ``t = 0`` for a model built by
             :meth:`~delayshield.system.DiscreteSystem.with_signal` (``x0`` is then the
             plant state); without it ``x0`` is the full state ``[x, p]``.
+        on_unsafe_start : {"raise", "recover"}
+            ``"recover"``: a start outside ``C_hat`` is accepted and the same condition,
+            ``psi_r >= margin`` at every step, drives the state back; :attr:`recovering`
+            is True until a measured state lies in ``C_hat`` (to ``1e-9``). For linear
+            alphas every level's deficit ``m_j = max(0, -psi_j(x, 0))`` obeys
+            ``m(t+1) <= M m(t)`` (``M``: ``1 - a_{j+1}`` on the diagonal, ones above it),
+            so ``h(t) >= -(M^t m(0))_0``: geometric return (``h(t) >= (1 - a)^t h(0)`` for
+            ``r = 1``), for as long as permissive inputs exist (documentation:
+            *Robustness*, "Outside the safe set").
 
         Returns
         -------
@@ -495,41 +511,59 @@ class ShieldedController:
         Raises
         ------
         UnsafeInitialStateError
-            If ``x0`` is not in ``C_hat``.
+            If ``x0`` is not in ``C_hat`` (with ``on_unsafe_start="raise"``).
         ShieldInfeasible
             If the chain has no permissive input at some step.
         """
+        if on_unsafe_start not in ("raise", "recover"):
+            raise InvalidInputError(
+                f"on_unsafe_start must be 'raise' or 'recover', got {on_unsafe_start!r}")
         x = self.system.state_of(x0, p0, "x0")
         self._ready = False
         self._fast = None
         self.shield.reset()
         if self.filter_shield is not self.shield:
             self.filter_shield.reset()
-        for b in self.barriers:
-            if not b.in_safe_set(x):
-                raise UnsafeInitialStateError(
-                    f"x0 = {x.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
-                    f"for j < r = {b.levels(x).tolist()}")
+        outside = [b for b in self.barriers if not b.in_safe_set(x)]
+        if outside and on_unsafe_start == "raise":
+            b = outside[0]
+            raise UnsafeInitialStateError(
+                f"x0 = {x.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
+                f"for j < r = {b.levels(x).tolist()}")
+        self._recovering = bool(outside)
         if self.nominal_function is not None and not self._nominal_checked:
             self._fused = self._check_traced_nominal(x)
             self._nominal_checked = True
         call = self.compiled
         self._fused = bool(self._fused and call is not None and call.has_nominal)
         inputs = None
-        if self._fused and call is not None and call.native_reset:
+        if self._fused and call is not None and call.native_reset and not outside:
             status = call.reset(x)
             if status <= STATUS_MODIFIED:
                 inputs = call.inputs[: self.delay].copy()
         if inputs is None:
             inputs = initial_inputs(self.system, self.barriers, self._chain_filter,
-                                    self.nominal_input, x, self.delay).inputs
+                                    self.nominal_input, x, self.delay,
+                                    require_safe=not outside).inputs
         self._after_chain(x, inputs)
         self.predictor.reset(inputs)
         if call is None:
             self.filter_shield.warm_up()
         self._ready = True
-        self._fast = self._make_fast_step() if self._fused else None
+        # the fused hot path once back in C_hat (while recovering, step() checks C_hat)
+        self._fast = self._make_fast_step() if self._fused and not outside else None
         return inputs
+
+    @property
+    def recovering(self) -> bool:
+        """Started outside ``C_hat`` (``reset(..., on_unsafe_start="recover")``) and no
+        measured state has been back in ``C_hat`` (to ``1e-9``) yet."""
+        return bool(getattr(self, "_recovering", False))
+
+    def _check_recovered(self, x: FloatArray) -> None:
+        if all(b.in_safe_set(x, tol=1e-9) for b in self.barriers):
+            self._recovering = False
+            self._fast = self._make_fast_step() if self._fused else None
 
     def _after_chain(self, x0: FloatArray, inputs: FloatArray) -> None:
         """Hook for subclasses (checks of the augmented state)."""
@@ -563,6 +597,8 @@ class ShieldedController:
         if not self._ready:
             raise InvalidInputError("call reset(x0) before step(x)")
         xv = self.system.state_of(x)
+        if getattr(self, "_recovering", False):
+            self._check_recovered(xv)
         call = self.compiled
         if call is None:
             return self._python_step(xv)

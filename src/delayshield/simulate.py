@@ -17,7 +17,7 @@ from .system import DiscreteSystem
 __all__ = ["Trajectory", "clipped_to_bounds", "simulate"]
 
 StopReason = Literal["completed", "no_permissive_input", "diverged", "unsafe_initial_state"]
-UnsafeStart = Literal["raise", "stop"]
+UnsafeStart = Literal["raise", "stop", "recover"]
 _CLIP_TOL = 1e-9
 
 
@@ -78,6 +78,9 @@ class Trajectory:
         never started; only with ``simulate(..., on_unsafe_start="stop")``).
     stop_step : int or None
         The step at which it stopped early (``None`` when completed).
+    recovering : (k,) bool ndarray
+        The run started outside ``C_hat`` (``on_unsafe_start="recover"``) and ``x(t)`` was
+        not back in it yet when ``u(t)`` was computed (all False otherwise).
     """
 
     states: NDArray[np.float64]
@@ -94,6 +97,7 @@ class Trajectory:
     stop_step: int | None
     clipped: NDArray[np.bool_] = None  # type: ignore[assignment]
     projected: NDArray[np.bool_] = None  # type: ignore[assignment]
+    recovering: NDArray[np.bool_] = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         # built without the distinction (older callers): every modification counts as a
@@ -102,6 +106,15 @@ class Trajectory:
             object.__setattr__(self, "clipped", np.zeros_like(self.shield_active))
         if self.projected is None:
             object.__setattr__(self, "projected", self.shield_active & ~self.clipped)
+        if self.recovering is None:
+            object.__setattr__(self, "recovering", np.zeros_like(self.shield_active))
+
+    @property
+    def recovered_at(self) -> int | None:
+        """The first ``t`` at which a recovering run was back in ``C_hat`` (0 for a run that
+        started inside it; ``None`` if it never got back within the run)."""
+        back = np.flatnonzero(~self.recovering)
+        return int(back[0]) if back.size else None
 
     @property
     def steps(self) -> int:
@@ -245,14 +258,17 @@ def simulate(
     disturbance : callable, optional
         ``w = disturbance(t, x(t))`` (``(n_x,)``) is added to the plant's next state:
         ``x(t+1) = f(x(t), u(t - delay)) + w`` (model error the controller does not know).
-    on_unsafe_start : {"raise", "stop"}
+    on_unsafe_start : {"raise", "stop", "recover"}
         What to do when ``controller.reset(x0)`` raises
         :class:`~delayshield.errors.UnsafeInitialStateError` (``x(0)`` not in ``C_hat``):
         ``"raise"`` (default) lets it propagate; ``"stop"`` returns a Trajectory of 0 steps
         with ``stop_reason="unsafe_initial_state"`` (``states = [x(0)]``, no initial
-        inputs), the form sweeps record as ``not_started:UnsafeInitialStateError``. A
-        failure of Step 2 itself (:class:`~delayshield.errors.ShieldInfeasible` while
-        computing the initial inputs) always raises.
+        inputs), the form sweeps record as ``not_started:UnsafeInitialStateError``;
+        ``"recover"`` resets the controller with ``on_unsafe_start="recover"`` (the same
+        condition drives the state back; ``Trajectory.recovering`` flags the steps before
+        it is in ``C_hat`` again). A failure of Step 2 itself
+        (:class:`~delayshield.errors.ShieldInfeasible` while computing the initial inputs)
+        always raises.
     signal : callable or (steps + 1, n_p) array_like, optional
         The true exogenous signal ``p(t)`` of a plant built by
         :meth:`~delayshield.system.DiscreteSystem.with_signal`: ``signal(t)`` or row ``t``.
@@ -312,9 +328,9 @@ def simulate(
         delay, "delay", limit="delay",
         estimate=lambda d: f"a plant input buffer of {d} x {n_u} inputs "
                            f"({format_bytes(8.0 * d * n_u)})")
-    if on_unsafe_start not in ("raise", "stop"):
+    if on_unsafe_start not in ("raise", "stop", "recover"):
         raise InvalidInputError(
-            f"on_unsafe_start must be 'raise' or 'stop', got {on_unsafe_start!r}")
+            f"on_unsafe_start must be 'raise', 'stop' or 'recover', got {on_unsafe_start!r}")
     true_signal = _signal_source(system, signal, steps)
     if true_signal is not None:  # x0: the plant state, or a full state whose signal is replaced
         plant_x0 = x0 if np.size(x0) == system.n_plant else as_vector(x0, n_x, "x0")[
@@ -334,13 +350,16 @@ def simulate(
     except UnsafeInitialStateError:
         if on_unsafe_start == "raise":
             raise
-        none_b, none_u = np.zeros(0, dtype=bool), np.zeros((0, n_u))
-        return Trajectory(
-            states=x[None].copy(), inputs=none_u, applied_inputs=none_u.copy(),
-            nominal_inputs=none_u.copy(), predicted_states=np.zeros((0, n_x)),
-            shield_active=none_b, clipped=none_b.copy(), projected=none_b.copy(),
-            certified=none_b.copy(), h=np.array([h_of(x)]), initial_inputs=none_u.copy(),
-            delay=delay, stop_reason="unsafe_initial_state", stop_step=0)
+        if on_unsafe_start == "stop":
+            none_b, none_u = np.zeros(0, dtype=bool), np.zeros((0, n_u))
+            return Trajectory(
+                states=x[None].copy(), inputs=none_u, applied_inputs=none_u.copy(),
+                nominal_inputs=none_u.copy(), predicted_states=np.zeros((0, n_x)),
+                shield_active=none_b, clipped=none_b.copy(), projected=none_b.copy(),
+                certified=none_b.copy(), h=np.array([h_of(x)]),
+                initial_inputs=none_u.copy(), delay=delay,
+                stop_reason="unsafe_initial_state", stop_step=0)
+        initial = np.asarray(_reset_recovering(controller, x), dtype=float).reshape(-1, n_u)
     if delay > 0 and initial.shape[0] == 0:
         raise InvalidInputError(
             f"the plant has delay {delay} but the controller returned no initial inputs to "
@@ -359,6 +378,7 @@ def simulate(
     predicted = np.empty((steps, n_x))
     active = np.zeros(steps, dtype=bool)
     certified = np.zeros(steps, dtype=bool)
+    recovering = np.zeros(steps, dtype=bool)
     h = np.empty(steps + 1)
     states[0], h[0] = x, h_of(x)
     stop_reason: StopReason = "completed"
@@ -391,6 +411,7 @@ def simulate(
         nominal[t] = np.asarray(decision.u_nominal, dtype=float).reshape(n_u)
         predicted[t] = np.asarray(decision.x_predicted, dtype=float).reshape(n_x)
         active[t], certified[t] = bool(decision.modified), bool(decision.certified)
+        recovering[t] = bool(getattr(controller, "recovering", False))
         states[t + 1], h[t + 1] = x, h_of(x)
         k = t + 1
         if not np.all(np.isfinite(x)):
@@ -403,8 +424,22 @@ def simulate(
         nominal_inputs=nominal[:k], predicted_states=predicted[:k], shield_active=active[:k],
         clipped=clipped, projected=active[:k] & ~clipped,
         certified=certified[:k], h=h[: k + 1], initial_inputs=initial, delay=delay,
-        stop_reason=stop_reason, stop_step=stop_step,
+        stop_reason=stop_reason, stop_step=stop_step, recovering=recovering[:k],
     )
+
+
+def _reset_recovering(controller: _Controller, x: NDArray[np.float64]) -> Any:
+    """``controller.reset(x, on_unsafe_start="recover")``, or a clear error for a controller
+    without it."""
+    try:
+        return controller.reset(x, on_unsafe_start="recover")  # type: ignore[call-arg]
+    except TypeError as exc:
+        if "on_unsafe_start" not in str(exc):
+            raise
+        raise InvalidInputError(
+            f"on_unsafe_start='recover' needs a controller whose reset() takes "
+            f"on_unsafe_start= (SafeController does); {type(controller).__name__} does "
+            "not") from None
 
 
 def _signal_source(system: DiscreteSystem, signal: Any,

@@ -19,7 +19,7 @@ from .._tracing import as_nonnegative_int, as_vector
 from ..barrier import HighOrderCBF, min_h_function
 from ..controller import BACKENDS, initial_inputs
 from ..delay import Predictor
-from ..errors import InvalidInputError, ShieldInfeasible
+from ..errors import InvalidInputError, ShieldInfeasible, UnsafeInitialStateError
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
@@ -28,6 +28,8 @@ from .action_maps import ActionMap, IdentityActionMap, action_map_of, input_rang
 __all__ = ["DelayedActionWrapper", "InterventionPenalty", "PredictionWrapper", "ShieldWrapper"]
 
 FloatArray = NDArray[np.float64]
+UNSAFE_STARTS = ("raise", "recover", "resample")
+"""What :meth:`ShieldWrapper.reset` does with an initial state outside ``C_hat``."""
 
 SAFE_TOL = 1e-9
 """A true state violates a barrier when ``h < -SAFE_TOL`` (as ``Trajectory`` counts)."""
@@ -294,6 +296,17 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         composed on top of it.
     penalty : InterventionPenalty, optional
         Subtract a penalty for interventions from the reward (default: none).
+    on_unsafe_start : {"raise", "recover", "resample"}
+        What :meth:`reset` does when the env's initial state is outside ``C_hat``:
+        ``"raise"`` (default) raises :class:`~delayshield.errors.UnsafeInitialStateError`;
+        ``"recover"`` starts anyway and the same condition drives the state back (the rate
+        is stated at :meth:`SafeController.reset <delayshield.SafeController.reset>`),
+        ``info["recovering"]`` flags the steps until the state is in ``C_hat``;
+        ``"resample"`` resets the env again (with the seed of the first call, then the
+        env's own random stream) until the start is in ``C_hat``, at most
+        ``max_resamples`` times, then raises.
+    max_resamples : int
+        Resets tried by ``on_unsafe_start="resample"``.
 
     Notes
     -----
@@ -328,13 +341,24 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         backend: str = "auto",
         action_map: ActionMap | None = None,
         penalty: InterventionPenalty | None = None,
+        on_unsafe_start: str = "raise",
+        max_resamples: int = 100,
     ) -> None:
         # the kwargs hold CasADi objects: recorded, not deep-copied
         RecordConstructorArgs.__init__(
             self, _disable_deepcopy=True, barrier=barrier, delay=delay, system=system,
             shield=shield, on_infeasible=on_infeasible, margin=margin,
             action_inputs=action_inputs, observation_to_state=observation_to_state,
-            backend=backend, action_map=action_map, penalty=penalty)
+            backend=backend, action_map=action_map, penalty=penalty,
+            on_unsafe_start=on_unsafe_start, max_resamples=max_resamples)
+        if on_unsafe_start not in UNSAFE_STARTS:
+            raise InvalidInputError(
+                f"on_unsafe_start must be one of {UNSAFE_STARTS}, got {on_unsafe_start!r}")
+        self.on_unsafe_start = on_unsafe_start
+        self.max_resamples = as_nonnegative_int(max_resamples, "max_resamples",
+                                                allow_zero=False)
+        self.recovering = False
+        """The episode started outside ``C_hat`` and has not been back in it yet."""
         gymnasium.Wrapper.__init__(self, env)
         unwrapped = env.unwrapped
         if barrier is None:
@@ -558,12 +582,15 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         ``info`` gains ``"x_predicted"``, ``"initial_inputs"`` (the ``(tau, n_u)`` inputs
         ``u(-tau)..u(-1)`` loaded into the env), ``"initial_inputs_certified_each"`` (one
         flag per input), ``"initial_inputs_certified"`` and ``"certified"`` (all of
-        them certified; ``True`` without a delay), and the episode counts (0).
+        them certified; ``True`` without a delay), ``"recovering"`` and ``"resamples"``
+        (see ``on_unsafe_start``), and the episode counts (0).
 
         Raises
         ------
         UnsafeInitialStateError
-            If the initial state is not in ``C_hat`` of every barrier.
+            If the initial state is not in ``C_hat`` of every barrier (with
+            ``on_unsafe_start="raise"``, or after ``max_resamples`` resets with
+            ``"resample"``).
         ShieldInfeasible
             With ``on_infeasible="raise"``, if no permissive initial input exists at one of
             the predicted states; with ``"best_effort"`` the shield's best input is loaded
@@ -572,6 +599,21 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         self._needs_reset = True  # until this reset has succeeded
         obs, info = self.env.reset(seed=seed, options=options)
         x0 = self._state(obs, info)
+        resamples = 0
+        while self.on_unsafe_start == "resample" and not self._in_c_hat(x0):
+            if resamples == self.max_resamples:
+                raise UnsafeInitialStateError(
+                    f"no initial state in C_hat after {resamples} resets of the env (the "
+                    f"last: {x0.tolist()})")
+            resamples += 1
+            obs, info = self.env.reset(seed=None, options=options)
+            x0 = self._state(obs, info)
+        if self.on_unsafe_start == "raise" and not self._in_c_hat(x0):
+            b = next(b for b in self.shield.barriers if not b.in_safe_set(x0))
+            raise UnsafeInitialStateError(
+                f"x0 = {x0.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
+                f"for j < r = {b.levels(x0).tolist()}")
+        self.recovering = not self._in_c_hat(x0)
         self.shield.reset()
         if self.delay > 0:
             initial = self._delay_env.initial_action
@@ -589,7 +631,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         # under best_effort the shield's best uncertified input is loaded and flagged
         chain = initial_inputs(self.system, self.shield.barriers, sent, lambda x: u_init,
                                x0, self.delay,
-                               allow_uncertified=self.shield.on_infeasible == "best_effort")
+                               allow_uncertified=self.shield.on_infeasible == "best_effort",
+                               require_safe=False)  # C_hat decided above
         inputs = chain.inputs
         certified = np.array([r.certified for r in chain.results], dtype=bool)
         if self.delay > 0:
@@ -605,8 +648,13 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         info["initial_inputs_certified"] = info["certified"] = bool(certified.all())
         info["episode_interventions"] = self.episode_interventions
         info["episode_violations"] = self.episode_violations
+        info["recovering"] = self.recovering
+        info["resamples"] = resamples
         self._needs_reset = False
         return (self._x_pred.copy() if self.delay > 0 else obs), info
+
+    def _in_c_hat(self, x: FloatArray) -> bool:
+        return all(b.in_safe_set(x, tol=1e-9) for b in self.shield.barriers)
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Shield ``action`` at the predicted state, send it, predict the next state.
@@ -625,6 +673,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         obs, reward, terminated, truncated, info = self.env.step(env_action)
         info = dict(info)
         x = self._state(obs, info)
+        if self.recovering and self._in_c_hat(x):
+            self.recovering = False
         self.episode_interventions += bool(result.modified)
         self.episode_violations += self._violated(x)
         info.update({
@@ -633,7 +683,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             "certified": result.certified, "feasible": result.feasible,
             "x_predicted": self._x_pred.copy(),
             "episode_interventions": self.episode_interventions,
-            "episode_violations": self.episode_violations,
+            "episode_violations": self.episode_violations, "recovering": self.recovering,
         })
         if self.penalty is not None:
             cost = self.penalty(result.u, u_h, bool(result.modified))

@@ -275,8 +275,14 @@ class Runtime:
         return out
 
     # -- the loop -----------------------------------------------------------------------
-    def run(self, plant: Plant, steps: int, *, progress: bool = False) -> Telemetry:
+    def run(self, plant: Plant, steps: int, *, progress: bool = False,
+            on_unsafe_start: Literal["raise", "recover"] = "raise") -> Telemetry:
         """Run ``steps`` sampling instants on ``plant`` (stops early when ``plant.done``).
+
+        ``on_unsafe_start="recover"`` accepts a first state outside ``C_hat``: the fast
+        stage's condition drives it back (:meth:`SafeController.reset
+        <delayshield.SafeController.reset>` states the rate), and ``Telemetry.recovering``
+        flags the instants before a measured state is in ``C_hat`` again.
 
         Returns
         -------
@@ -285,7 +291,7 @@ class Runtime:
         Raises
         ------
         UnsafeInitialStateError
-            If the plant's first state is outside ``C_hat``.
+            If the plant's first state is outside ``C_hat`` (``on_unsafe_start="raise"``).
         ShieldInfeasible
             With the shield's ``on_infeasible="raise"``, when a commit (or Step 2) has no
             permissive input; the workers are stopped first, and the exception's
@@ -293,6 +299,9 @@ class Runtime:
             (``stop_reason="infeasible"``).
         """
         steps = _int(steps, "steps", 1)
+        if on_unsafe_start not in ("raise", "recover"):
+            raise InvalidInputError(
+                f"on_unsafe_start must be 'raise' or 'recover', got {on_unsafe_start!r}")
         cfg = self.config
         system, clock = self.system, self.clock
         n_x, n_u = system.n_x, system.n_u
@@ -311,7 +320,8 @@ class Runtime:
 
         init = initial_inputs(
             system, self.barriers, self.filter, first_input, x0, tau_s + L,
-            allow_uncertified=self.shield.on_infeasible == "best_effort")
+            allow_uncertified=self.shield.on_infeasible == "best_effort",
+            require_safe=on_unsafe_start == "raise")
         buffer = ActuatorBuffer(n_u)
         buffer.load_initial(init.inputs[:tau_s], certified=init.certified,
                             backups=[(init.inputs[i], init.results[i].certified)
@@ -499,6 +509,11 @@ class Runtime:
 
         starts = sorted(comps)
         h = np.array([self._h_of(states[i]) for i in range(n + 1)])
+        recovering = np.zeros(n + 1, dtype=bool)
+        for i in range(n + 1):  # from the start until a measured state is in C_hat
+            if all(b.in_safe_set(states[i], tol=1e-9) for b in self.barriers):
+                break
+            recovering[i] = True
         telemetry = Telemetry(
             period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode, executor=cfg.executor,
             clock="virtual" if clock.virtual else "real", backup_chain=L,
@@ -518,7 +533,7 @@ class Runtime:
             nominal_started=np.array([comps[s][1] - t0 for s in starts], dtype=float),
             nominal_finished=np.array([comps[s][2] - t0 for s in starts], dtype=float),
             nominal_status=np.array([comps[s][3] for s in starts], dtype=str),
-            nominal_errors=tuple(errors), stop_reason=stop_reason)
+            nominal_errors=tuple(errors), stop_reason=stop_reason, recovering=recovering)
         if infeasible is not None:
             infeasible.telemetry = telemetry  # type: ignore[attr-defined]
             raise infeasible

@@ -103,6 +103,9 @@ class Telemetry:
     stop_reason : {"completed", "plant_done", "infeasible"}
         Why the run ended (``"infeasible"``: the shield raised; the telemetry is attached
         to the exception).
+    recovering : (n + 1,) bool ndarray
+        The run started outside ``C_hat`` (``run(..., on_unsafe_start="recover")``) and the
+        measured state was not back in it yet (all False otherwise).
     """
 
     period: float
@@ -140,6 +143,11 @@ class Telemetry:
     nominal_status: NDArray[np.str_]
     nominal_errors: tuple[str, ...] = field(default=())
     stop_reason: str = "completed"
+    recovering: NDArray[np.bool_] = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.recovering is None:
+            object.__setattr__(self, "recovering", np.zeros(self.h.shape, dtype=bool))
 
     @property
     def steps(self) -> int:
