@@ -222,10 +222,10 @@ def test_identified_model_shields_the_true_plant_with_the_margin():
     barrier = pendulum.make_barrier(model.system, alphas=(0.5, 0.5))
     assert barrier.relative_degree == 2
     tau = 2
-    margin = model.robust_margin(barrier, tau, region)   # scaled norm: 0.0045
-    plain = model.robust_margin(barrier, tau, region, scaled=False)   # max norm: 0.0218
+    margin = model.robust_margin(barrier, tau, region)   # per-component box: 0.00097
+    plain = model.robust_margin(barrier, tau, region, scaled=False)   # max norm: 0.013
     assert 0.005 < model.w < 0.01
-    assert 0.003 < margin.delta < 0.006 and 0.015 < plain.delta < 0.03
+    assert 0.0008 < margin.delta < 0.0012 and 0.01 < plain.delta < 0.016
     results = {}
     for label, delta in (("none", 0.0), ("robust", margin.delta), ("plain", plain.delta)):
         ctrl = ds.SafeController(model.system, barrier, pendulum.nominal, delay=tau,
@@ -234,8 +234,8 @@ def test_identified_model_shields_the_true_plant_with_the_margin():
         assert traj.stop_reason == "completed"
         results[label] = np.abs(traj.states[:, 0]).max()
     assert results["none"] > pendulum.THETA_MAX         # the model error shows
-    assert results["robust"] <= pendulum.THETA_MAX       # the margin absorbs it (0.381)
-    assert results["plain"] < results["robust"] - 0.05    # more conservative (0.274)
+    assert results["robust"] <= pendulum.THETA_MAX       # the margin absorbs it (0.3996)
+    assert results["plain"] < results["robust"] - 0.05    # more conservative (0.333)
     unshielded = ds.UnshieldedController(model.system, barrier, pendulum.nominal, delay=tau)
     free = ds.simulate(plant, unshielded, pendulum.X0, steps=150, delay=tau)
     assert np.abs(free.states[:, 0]).max() > 0.55
