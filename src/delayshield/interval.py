@@ -12,7 +12,7 @@ Outward rounding
 ----------------
 * ``+ - * /``, ``sqrt`` and squares are correctly rounded in IEEE 754 double precision
   (round to nearest): the exact result lies within half an ulp of the computed one, so one
-  step of :func:`numpy.nextafter` away from the interval widens it enough.
+  step of ``numpy.nextafter`` away from the interval widens it enough.
 * Elementary functions (``sin``, ``exp``, ``log``, ``tanh``, ``pow``, ...) come from the
   platform's maths library, which IEEE 754 does not require to be correctly rounded. Their
   results are widened by a relative ``2**-44`` (about 80 ulps) and one further ulp, far
@@ -29,7 +29,7 @@ Continuity
 ----------
 Mean-value arguments (``|g(x) - g(y)| <= sup |g'| |x - y|``) need a function that is
 continuous along segments; a graph with jumps (``floor``, comparisons, ``if_else``,
-``sign``) is reported by :attr:`IntervalFunction.discontinuous_ops`. Derivatives of
+``sign``) is reported by ``IntervalFunction.discontinuous_ops``. Derivatives of
 continuous, piecewise smooth functions (``fabs``, ``fmin``, ``fmax``) contain such operations
 and are fine: their enclosure contains the one-sided derivatives, which bound the function's
 variation.

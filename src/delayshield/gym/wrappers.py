@@ -300,7 +300,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         What :meth:`reset` does when the env's initial state is outside ``C_hat``:
         ``"raise"`` (default) raises :class:`~delayshield.errors.UnsafeInitialStateError`;
         ``"recover"`` starts anyway and the same condition drives the state back (the rate
-        is stated at :meth:`SafeController.reset <delayshield.SafeController.reset>`),
+        is stated at :meth:`SafeController.reset <delayshield.controller.SafeController.reset>`),
         ``info["recovering"]`` flags the steps until the state is in ``C_hat``;
         ``"resample"`` resets the env again (with the seed of the first call, then the
         env's own random stream) until the start is in ``C_hat``, at most

@@ -281,8 +281,9 @@ class Runtime:
 
         ``on_unsafe_start="recover"`` accepts a first state outside ``C_hat``: the fast
         stage's condition drives it back (:meth:`SafeController.reset
-        <delayshield.SafeController.reset>` states the rate), and ``Telemetry.recovering``
-        flags the instants before a measured state is in ``C_hat`` again.
+        <delayshield.controller.SafeController.reset>` states the rate), and
+        ``Telemetry.recovering`` flags the instants before a measured state is in ``C_hat``
+        again.
 
         Returns
         -------
