@@ -365,3 +365,20 @@ def test_prop2_is_exercised_where_the_shield_acts(
             modified += outcome
     assert checked >= 50
     assert modified >= 10
+
+
+def test_replace_overwrites_a_buffered_input():
+    """A causal predictor records the input actually applied in a slot (Predictor.replace)."""
+    from delayshield import InvalidInputError, Predictor
+    from delayshield.systems import unicycle
+
+    p = Predictor(unicycle.make_system(), tau=2)
+    p.reset([[1.0], [2.0]])
+    p.replace(-1, [5.0])
+    np.testing.assert_array_equal(p.buffer, [[1.0], [5.0]])
+    p.replace(0, [3.0])
+    np.testing.assert_array_equal(p.buffer, [[3.0], [5.0]])
+    with pytest.raises(InvalidInputError, match="index"):
+        p.replace(2, [0.0])
+    with pytest.raises(InvalidInputError, match="tau = 0"):
+        Predictor(unicycle.make_system(), tau=0).replace(-1, [0.0])

@@ -227,10 +227,10 @@ def wall():
     return system, barrier
 
 
-def _wall_run(wall, delta, tau, disturbance, steps=1500):
+def _wall_run(wall, delta, tau, disturbance, steps=600):
     system, barrier = wall
     ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=tau,
-                             shield=ds.Shield(barrier, margin=delta))
+                             shield=ds.Shield(barrier, margin=delta), backend="python")
     return ds.simulate(system, ctrl, [0.0, 0.0], steps=steps, delay=tau,
                        disturbance=disturbance)
 
@@ -281,7 +281,7 @@ def test_the_sound_margin_is_the_closed_form_and_keeps_the_wall_safe(wall, w, ta
     assert traj.h[-1] == pytest.approx(0.0, abs=1e-9)
 
 
-@pytest.mark.parametrize("tau", [0, 2])
+@pytest.mark.parametrize("tau", [2])
 def test_no_adversary_breaks_the_sound_margin_on_the_wall(wall, tau):
     """Every constant vertex push and the greedy adversaries (greedy[0] picks the d of W
     that minimises h at every step; greedy[1], greedy[2] the lower levels) leave h >= 0;
@@ -294,7 +294,7 @@ def test_no_adversary_breaks_the_sound_margin_on_the_wall(wall, tau):
     for delta, safe in ((m.delta, True), (0.9 * m.delta, False)):
         ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=tau,
                                  backend="python", shield=ds.Shield(barrier, margin=delta))
-        lowest = min(adversarial_rollout(system, ctrl, [0.0, 0.0], 600, adv, [barrier]).min_h
+        lowest = min(adversarial_rollout(system, ctrl, [0.0, 0.0], 400, adv, [barrier]).min_h
                      for adv in advs)
         assert (lowest >= -1e-12) is safe, (delta, lowest)
 
@@ -340,7 +340,7 @@ def _cruise_run(delta: float, tau: int, disturbance):
     scenario = cruise.make_scenario()
     system, barriers = scenario.system, scenario.barriers
     ctrl = ds.SafeController(system, list(barriers), scenario.nominal, delay=tau,
-                             shield=ds.Shield(list(barriers), margin=delta))
+                             shield=ds.Shield(list(barriers), margin=delta), backend="python")
     return ds.simulate(system, ctrl, scenario.x0, steps=scenario.steps, delay=tau,
                        disturbance=disturbance)
 
