@@ -518,22 +518,16 @@ class IntervalFunction:
         return out
 
 
-def box_split(lo: FloatArray, hi: FloatArray, which: NDArray[np.bool_],
-              scale: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Bisect the boxes ``which`` along their widest side (widths divided by ``scale``).
+def box_split(lo: FloatArray, hi: FloatArray,
+              axis: NDArray[np.intp]) -> tuple[FloatArray, FloatArray]:
+    """Both halves of every box ``[lo_i, hi_i]``, cut across its own ``axis[i]``.
 
-    Returns the new list of boxes: the untouched ones, then both halves of each split one.
+    Returns ``(lo, hi)`` of ``2 N`` boxes: the lower halves first, then the upper ones.
     """
-    keep_lo, keep_hi = lo[~which], hi[~which]
-    slo, shi = lo[which], hi[which]
-    if slo.shape[0] == 0:
-        return lo, hi
-    width = (shi - slo) / scale
-    axis = np.argmax(width, axis=1)
-    rows = np.arange(slo.shape[0])
-    mid = 0.5 * (slo[rows, axis] + shi[rows, axis])
-    left_hi = shi.copy()
+    rows = np.arange(lo.shape[0])
+    mid = 0.5 * (lo[rows, axis] + hi[rows, axis])
+    left_hi = hi.copy()
     left_hi[rows, axis] = mid
-    right_lo = slo.copy()
+    right_lo = lo.copy()
     right_lo[rows, axis] = mid
-    return (np.vstack([keep_lo, slo, right_lo]), np.vstack([keep_hi, left_hi, shi]))
+    return np.vstack([lo, right_lo]), np.vstack([left_hi, hi])

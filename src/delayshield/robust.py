@@ -59,7 +59,7 @@ from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import ClassKFunction, Linear, Tanh
 from .errors import InvalidInputError
-from .interval import IntervalFunction
+from .interval import IntervalFunction, box_split
 from .system import DiscreteSystem
 
 __all__ = [
@@ -852,18 +852,6 @@ def _fixed_point(lower: FloatArray, upper: FloatArray, drops: FloatArray, base: 
     return float(covered[int(np.argmax(gap))] if gap.any() else reach[-1])
 
 
-def _bisect(lo: FloatArray, hi: FloatArray, axis: NDArray[np.intp]) -> tuple[FloatArray,
-                                                                            FloatArray]:
-    """Both halves of every box, cut across ``axis`` (one per box)."""
-    rows = np.arange(lo.shape[0])
-    mid = 0.5 * (lo[rows, axis] + hi[rows, axis])
-    left_hi = hi.copy()
-    left_hi[rows, axis] = mid
-    right_lo = lo.copy()
-    right_lo[rows, axis] = mid
-    return np.vstack([lo, right_lo]), np.vstack([left_hi, hi])
-
-
 def _localized_bound(evaluate: Evaluate, lo: FloatArray, hi: FloatArray, base: float, *,
                      localize: bool, refine: bool, max_boxes: int, what: str,
                      frozen: NDArray[np.bool_] | None = None) -> tuple[float, int]:
@@ -914,7 +902,8 @@ def _localized_bound(evaluate: Evaluate, lo: FloatArray, hi: FloatArray, base: f
         score = np.where(top > 0, sm / np.where(top > 0, top, 1.0), 0.0) + 0.25 * rel / (
             rel.max(axis=1, keepdims=True) + 1e-300)
         score = np.where(cuttable[None, :] & (rel > 0), score, -1.0)
-        new_lo, new_hi = _bisect(boxes_lo[select], boxes_hi[select], np.argmax(score, axis=1))
+        new_lo, new_hi = box_split(boxes_lo[select], boxes_hi[select],
+                                   np.argmax(score, axis=1))
         new_values, new_tops, new_drops, new_smear = evaluate(new_lo, new_hi)
         boxes_lo = np.vstack([boxes_lo[~select], new_lo])
         boxes_hi = np.vstack([boxes_hi[~select], new_hi])
