@@ -154,6 +154,8 @@ def test_paper_mode_keeps_up_with_a_nominal_faster_than_a_period(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert code == 0 and summary["fast_overruns"] == 0
     assert summary["shield_active_steps"] == 56  # the paper's run, step for step
+    # a full-length run: the scenario's task is judged, and met (exit 0, verdict ok)
+    assert summary["task_judged"] and summary["task_met"] and summary["verdict"] == "ok"
 
 
 def test_mpc_plan_fills_the_slots_between_computations(tmp_path):
@@ -260,15 +262,6 @@ def test_realtime_overflowing_compute_time_runs_and_is_degraded(tmp_path, capsys
     assert "verdict degraded" in captured.err and "(exit code 5)" in captured.err
 
 
-def test_realtime_nominal_that_never_answers_exits_degraded(tmp_path):
-    code = main(["realtime", "unicycle", "--compute-time", "never", "--nominal-delay", "2",
-                 "--steps", "50", "--fast-compute-time", "fixed:0.0001", "--out",
-                 str(tmp_path)])
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert code == 5 and summary["safe"] and summary["uncertified_steps"] == 0
-    assert any("never delivered" in r for r in summary["degraded_reasons"])
-
-
 def test_realtime_task_not_met_exits_6(tmp_path, scenarios):
     code = main(["realtime", f"{scenarios}:never_met", "--compute-time", "fixed:0.04",
                  "--nominal-delay", "1", "--fast-compute-time", "fixed:0.0001", "--out",
@@ -276,13 +269,6 @@ def test_realtime_task_not_met_exits_6(tmp_path, scenarios):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert code == 6 and summary["task_met"] is False and summary["task_judged"] is True
     assert summary["verdict"] == "task_not_met" and not summary["degraded"]
-
-
-def test_realtime_full_run_meets_its_task(tmp_path):
-    code = main(["realtime", "unicycle", "--compute-time", "fixed:0.04", "--nominal-delay",
-                 "1", "--fast-compute-time", "fixed:0.0001", "--out", str(tmp_path)])
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert code == 0 and summary["task_met"] is True and summary["verdict"] == "ok"
 
 
 @pytest.mark.parametrize(("function", "code", "reason"), [

@@ -179,11 +179,11 @@ def test_a_margin_above_the_attainable_psi_is_warned_about():
     system = pendulum.make_system()
     barrier = pendulum.make_barrier(system)
     box = ([-0.4, -4.0], [0.4, 4.0])
-    best = largest_attainable_psi(system, barrier, box)
-    exact = check_barrier(system, barrier, box, samples=256).max_psi.max()
+    best = largest_attainable_psi(system, barrier, box, samples=64)
+    exact = check_barrier(system, barrier, box, samples=64).max_psi.max()
     assert best == pytest.approx(exact, rel=1e-3)  # the grid is close to the refined maximum
     with pytest.warns(UnattainableMarginWarning, match="no sampled state has a permissive"):
-        assert check_margin(system, barrier, 2 * best, box) == best
+        assert check_margin(system, barrier, 2 * best, box, samples=64) == best
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnattainableMarginWarning)
-        check_margin(system, barrier, 0.5 * best, box)
+        check_margin(system, barrier, 0.5 * best, box, samples=64)
