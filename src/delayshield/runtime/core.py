@@ -621,7 +621,10 @@ class Runtime:
                         if len(errors) < 10:
                             errors.append(f"instant {k}: {err}")
                         uh, src, age = self._fallback_input(xh, last_proposal), "held", -1
-                    measured_nominal = perf() - n0
+                    # the nominal's own time (its thread's hand-over excluded), the
+                    # fallback's when it stood in
+                    measured_nominal = (inline.last_elapsed if src == "inline"
+                                        else perf() - n0)
                     extra = (measured_nominal if cfg.nominal_compute_time is None
                              else sample_seconds(cfg.nominal_compute_time, inline_rng,
                                                  "nominal_compute_time"))

@@ -146,13 +146,14 @@ class WarmUp:
 
 
 class _Job:
-    __slots__ = ("done", "error", "value", "x")
+    __slots__ = ("done", "elapsed", "error", "value", "x")
 
     def __init__(self, x: Any) -> None:
         self.x = x
         self.done = threading.Event()
         self.value: Any = None
         self.error: BaseException | None = None
+        self.elapsed = 0.0
 
 
 class TimeLimitedCall:
@@ -201,24 +202,34 @@ class TimeLimitedCall:
         self._stuck: _Job | None = None
         self.timeouts = 0
         """Calls that timed out or were refused because an earlier one was still running."""
+        self.last_elapsed = 0.0
+        """Wall time of the last call inside its thread (the hand-over excluded; the limit
+        for a call that timed out, 0 for one refused)."""
 
     def _work(self) -> None:
         while True:
             job = self._jobs.get()
             if job is None:
                 return
+            t0 = time.perf_counter()
             try:
                 job.value = self.fn(job.x)
             except BaseException as exc:  # handed to the caller, whatever it is
                 job.error = exc
+            job.elapsed = time.perf_counter() - t0
             job.done.set()
 
     def __call__(self, x: Any) -> Any:
         if self.limit is None:
-            return self.fn(x)
+            t0 = time.perf_counter()
+            try:
+                return self.fn(x)
+            finally:
+                self.last_elapsed = time.perf_counter() - t0
         if self._stuck is not None:
             if not self._stuck.done.is_set():
                 self.timeouts += 1
+                self.last_elapsed = 0.0
                 raise NominalTimeoutError(
                     f"{self.name}: an earlier call (abandoned after {self.limit:g} s) has not "
                     "returned yet; the nominal is not called again until it has")
@@ -234,6 +245,7 @@ class TimeLimitedCall:
         except BaseException:  # KeyboardInterrupt while waiting: the call may still run
             self._stuck = job
             raise
+        self.last_elapsed = job.elapsed if finished else self.limit
         if not finished:
             self._stuck = job
             self.timeouts += 1
@@ -322,12 +334,11 @@ class _SimulatedStage(NominalStage):
 
     def submit(self, x_predicted: FloatArray, slot: int, start_instant: int,
                now: float) -> None:
-        t0 = time.perf_counter()
         try:
             u, err = self._validated(self._call(x_predicted.copy()), x_predicted)
         except Exception as exc:
             u, err = None, _one_line(exc)
-        measured = time.perf_counter() - t0
+        measured = self._call.last_elapsed  # the nominal's own time, not the hand-over
         duration = measured if self.compute_time is None else sample_seconds(
             self.compute_time, self.rng, "nominal_compute_time")
         self._pending.append(NominalOutcome(slot, start_instant, now, now + duration, u, err))
