@@ -514,3 +514,13 @@ def test_a_robust_margin_for_the_signal_error_is_safe_at_every_delay():
         tr = simulate(sc.plant_system, ctrl, sc.x0, sc.steps, tau)
         assert tr.stop_reason == "completed" and tr.min_h >= -1e-9
 
+
+
+def test_moving_obstacles_needs_at_least_one():
+    """Issue 18: ``n_obstacles=0`` failed with a message about ``stack``."""
+    from delayshield.errors import InvalidInputError, InvalidTypeError
+
+    with pytest.raises(InvalidInputError, match="n_obstacles must be a positive integer"):
+        moving_obstacles.make_scenario(n_obstacles=0)
+    with pytest.raises(InvalidTypeError, match=r"n_obstacles must be an integer, got 2\.5"):
+        moving_obstacles.make_system(n_obstacles=2.5)

@@ -73,6 +73,7 @@ __all__ = [
     "error_recursion",
     "error_tube",
     "estimate_model_error",
+    "input_box",
     "lipschitz_bound",
     "lipschitz_estimate",
     "prediction_error_bound",
@@ -155,7 +156,9 @@ def as_box(box: Any, n: int, name: str) -> tuple[FloatArray, FloatArray]:
     return lo, hi
 
 
-def _input_box(system: DiscreteSystem, input_region: Any) -> tuple[FloatArray, FloatArray]:
+def input_box(system: DiscreteSystem, input_region: Any) -> tuple[FloatArray, FloatArray]:
+    """The inputs a check searches: ``input_region`` (a box), else the system's input bounds,
+    which must then be finite."""
     if input_region is not None:
         return as_box(input_region, system.n_u, "input_region")
     lo, hi = system.input_bounds
@@ -617,6 +620,8 @@ class RobustMargin:
         One entry per barrier.
     prediction : PredictionErrorBound
         The tube's radii as norms (``errors``), with ``lipschitz_f``.
+    attainable_psi : float
+        See below.
     """
 
     delta: float
@@ -631,6 +636,10 @@ class RobustMargin:
     step_term: float
     details: tuple[BarrierMargin, ...]
     prediction: PredictionErrorBound
+    attainable_psi: float = math.nan
+    """The largest ``psi_r`` found on sampled states of ``C_hat`` in the region
+    (:func:`~delayshield.validity.largest_attainable_psi`): a ``delta`` above it certifies
+    nothing there (:func:`robust_margin` warns, ``UnattainableMarginWarning``)."""
 
 @dataclass(frozen=True, kw_only=True)
 class ModelErrorEstimate:
@@ -795,7 +804,7 @@ def error_tube(
                          estimated=False)
     method = _method(method)
     factor = _safety_factor(safety_factor)
-    jc, jr = _jacobian_enclosure(system, xbox, _input_box(system, input_region), method,
+    jc, jr = _jacobian_enclosure(system, xbox, input_box(system, input_region), method,
                                  max_boxes=as_nonnegative_int(max_boxes, "max_boxes",
                                                               allow_zero=False),
                                  samples=samples, seed=seed, factor=factor)
@@ -1250,13 +1259,13 @@ def prediction_error_bound(
         used = "given"
     elif method == "interval":
         lip = lipschitz_bound(system.next_state_expr, system.x_sym, system.u_sym, xbox,
-                              _input_box(system, input_region), norm=order, scale=s,
+                              input_box(system, input_region), norm=order, scale=s,
                               max_boxes=max_boxes)
         used = "interval"
     else:
         sampled, state, inp = lipschitz_estimate(
             system.next_state_expr, system.x_sym, system.u_sym, xbox,
-            _input_box(system, input_region), norm=order, samples=samples, seed=seed,
+            input_box(system, input_region), norm=order, samples=samples, seed=seed,
             scale=s)
         lip = factor * sampled
         used = "sampled"
@@ -1387,8 +1396,9 @@ def robust_margin(
     if not items or not all(isinstance(b, HighOrderCBF) for b in items):
         raise InvalidInputError(
             f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
-    if any(b.system is not system for b in items):
-        raise InvalidInputError("every barrier must be built on the given system")
+    if any(not system.same_model(b.system) for b in items):
+        raise InvalidInputError("every barrier must be built on the given system (the same "
+                                "model: DiscreteSystem.fingerprint)")
     for name, flag in (("include_step", include_step), ("localize", localize)):
         if not isinstance(flag, bool):
             raise InvalidInputError(f"{name} must be a bool, got {flag!r}")
@@ -1400,7 +1410,7 @@ def robust_margin(
     max_boxes = as_nonnegative_int(max_boxes, "max_boxes", allow_zero=False)
     samples = as_nonnegative_int(samples, "samples", allow_zero=False)
     xbox = as_box(region, system.n_x, "region")
-    ubox = _input_box(system, input_region)
+    ubox = input_box(system, input_region)
     wbox = _w_box(w, system.n_x, s)
     given_psi = None if lipschitz_psi is None else _positive_number(
         lipschitz_psi, "lipschitz_psi")
@@ -1423,17 +1433,21 @@ def robust_margin(
         _psi_lipschitz(b, xbox, ubox, method, order, s, samples, seed, factor) for b in items)
     errors = np.array([float(np.linalg.norm(rk if s is None else rk / s, ord=order))
                        for rk in tube.radii])
-    estimated = method == "sampled"
-    used = method
     prediction = PredictionErrorBound(
         e_tau=float(errors[-1]), errors=errors, lipschitz_f=lip_f, sampled_max=None,
         worst_state=None, worst_input=None, w=_w_norm(w, system.n_x, order, s), tau=tau,
         norm=order, estimated=tube.estimated, scale=s, method=tube.method)
+    from .validity import check_margin  # validity builds on this module
+
+    # a margin above every attainable psi_r certifies nothing: say so now, not in the run
+    attainable = check_margin(system, items, worst.delta, region, seed=seed,
+                              input_region=input_region, stacklevel=3,
+                              what="robust_margin: the margin delta =")
     return RobustMargin(
-        delta=worst.delta, method=used, estimated=estimated, w=wbox, tube=tube,
+        delta=worst.delta, method=method, estimated=method == "sampled", w=wbox, tube=tube,
         e_tau=float(errors[-1]), lipschitz_f=lip_f, lipschitz_psi=float(lip_psi),
         prediction_term=worst.prediction_term, step_term=worst.step_term, details=details,
-        prediction=prediction,
+        prediction=prediction, attainable_psi=attainable,
     )
 
 
