@@ -1144,7 +1144,7 @@ def _barrier_margin(system: DiscreteSystem, b: HighOrderCBF, wbox: FloatArray,
                          for rk in tube.radii[1:])
             pred = float(_up(lipschitz_psi * radius))
         else:
-            top = b.psi_exprs[r]
+            top = b.psi_functions[r](x, system.u_sym)
             gens = tube.generators[1:]
             rads = tube.radii[1:]
             hull = rads.max(axis=0)
