@@ -478,8 +478,15 @@ class Runtime:
     # -- the loop -----------------------------------------------------------------------
     def run(self, plant: Plant, steps: int, *, progress: bool = False,
             task: Callable[[FloatArray], Any] | None = None,
+            on_unsafe_start: Literal["raise", "recover"] = "raise",
             trace: TraceRecorder | None = None) -> Telemetry:
         """Run ``steps`` sampling instants on ``plant`` (stops early when ``plant.done``).
+
+        ``on_unsafe_start="recover"`` accepts a first state outside ``C_hat``: the fast
+        stage's condition drives it back (:meth:`SafeController.reset
+        <delayshield.controller.SafeController.reset>` states the rate), and
+        ``Telemetry.recovering`` flags the instants before a measured state is in ``C_hat``
+        again.
 
         At each instant the driver sleeps to ``t0 + k T``, reads ``x(k)``, releases slot
         ``k`` to the plant, hands the slow stage's finished proposals to the fast stage,
@@ -500,6 +507,8 @@ class Runtime:
             ``task(states) -> bool``: whether the run did what it was for (e.g. a
             scenario's ``task_met``); recorded as ``task_met`` in the telemetry and its
             verdict (None without a task).
+        on_unsafe_start : {"raise", "recover"}
+            What a first state outside ``C_hat`` does (see above).
         trace : TraceRecorder, optional
             Records the fast stage's inputs (:mod:`delayshield.runtime.trace`), to replay
             the run through another implementation of the fast stage (Python driver only).
@@ -513,7 +522,7 @@ class Runtime:
         Raises
         ------
         UnsafeInitialStateError
-            If the plant's first state is outside ``C_hat``.
+            If the plant's first state is outside ``C_hat`` (``on_unsafe_start="raise"``).
         ShieldInfeasible
             With the shield's ``on_infeasible="raise"``, when a commit (or Step 2) has no
             permissive input; the workers are stopped first, and the exception's
@@ -535,6 +544,9 @@ class Runtime:
         """
         steps = as_int(steps, "steps", minimum=1, limit="steps", estimate=_run_cost)
         _check_memory(steps, self.system.n_x, self.system.n_u)
+        if on_unsafe_start not in ("raise", "recover"):
+            raise InvalidInputError(
+                f"on_unsafe_start must be 'raise' or 'recover', got {on_unsafe_start!r}")
         cfg = self.config
         if not self.clock.virtual:  # a real-clock run lasts steps x period of wall time
             as_int(math.ceil(steps * cfg.period), "steps x period (seconds of real time)",
@@ -545,7 +557,8 @@ class Runtime:
             if trace is not None:
                 raise InvalidInputError("trace= records the Python driver's fast stage; the "
                                         "native loop records its own (Telemetry)")
-            return self._run_native(plant, steps, progress=progress, task=task)
+            return self._run_native(plant, steps, progress=progress, task=task,
+                                    require_safe=on_unsafe_start == "raise")
         system, clock = self.system, self.clock
         n_x, n_u = system.n_x, system.n_u
         T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h
@@ -558,7 +571,7 @@ class Runtime:
         inline = TimeLimitedCall(self.nominal, cfg.nominal_time_limit)
         try:
             stage = self.make_fast_stage(rng=rng, nominal=inline)
-            init = self._step2(stage, x0, notes)
+            init = self._step2(stage, x0, notes, require_safe=on_unsafe_start == "raise")
         except BaseException:
             inline.close()
             raise
@@ -656,11 +669,13 @@ class Runtime:
             f"{type(stopped).__name__}: {stopped}".splitlines()[0][:300],
             warmup_time=warm.seconds,
             worker_restarts=slow.restarts if slow is not None else 0,
-            task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes))
+            task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes),
+            recovering=self._recovering(states))
         return self._finished(telemetry, stopped)
 
     def _run_native(self, plant: Plant, steps: int, *, progress: bool,
-                    task: Callable[[FloatArray], Any] | None) -> Telemetry:
+                    task: Callable[[FloatArray], Any] | None,
+                    require_safe: bool) -> Telemetry:
         """:meth:`run` with the instants in the native loop's thread (see
         :mod:`~delayshield.runtime.native_loop`): stepped on the virtual clock (the Python
         driver's telemetry bit for bit), at its own deadlines on the real clock."""
@@ -673,7 +688,7 @@ class Runtime:
         notes: list[str] = []
         stage = self.make_fast_stage(rng=rng)
         assert isinstance(stage, NativeFastStage)
-        init = self._step2(stage, x0, notes)
+        init = self._step2(stage, x0, notes, require_safe=require_safe)
         virtual = bool(clock.virtual)
         loop = NativeLoop(stage, steps=steps, stepped=virtual, realtime=cfg.realtime)
         slow = None
@@ -833,11 +848,12 @@ class Runtime:
             stop_message=None if stopped is None else
             f"{type(stopped).__name__}: {stopped}".splitlines()[0][:300],
             warmup_time=warm.seconds, worker_restarts=slow.restarts,
-            task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes))
+            task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes),
+            recovering=self._recovering(states))
         return self._finished(telemetry, stopped)
 
-    def _step2(self, stage: FastStageBase, x0: FloatArray, notes: list[str]
-               ) -> InitialInputs:
+    def _step2(self, stage: FastStageBase, x0: FloatArray, notes: list[str], *,
+               require_safe: bool = True) -> InitialInputs:
         """Step 2 on ``stage`` with the fallback (else the nominal) under the time limit;
         an uncertified (best-effort) chain is noted and warned about."""
         cfg = self.config
@@ -845,7 +861,7 @@ class Runtime:
         call = TimeLimitedCall(self.fallback if self.fallback is not None else self.nominal,
                                cfg.nominal_time_limit, name)
         try:
-            init = stage.reset(x0, nominal=call, name=name)
+            init = stage.reset(x0, nominal=call, name=name, require_safe=require_safe)
         finally:
             call.close()
         if not init.certified:
@@ -873,6 +889,15 @@ class Runtime:
             warnings.warn("Runtime.run: the run was degraded: " + "; ".join(verdict.reasons),
                           DegradedRunWarning, stacklevel=3)
         return telemetry
+
+    def _recovering(self, states: list[FloatArray]) -> NDArray[np.bool_]:
+        """From the start until a measured state is in ``C_hat`` (to ``1e-9``)."""
+        out = np.zeros(len(states), dtype=bool)
+        for i, x in enumerate(states):
+            if all(b.in_safe_set(x, tol=1e-9) for b in self.barriers):
+                break
+            out[i] = True
+        return out
 
     @staticmethod
     def _task_met(task: Callable[[FloatArray], Any] | None, states: FloatArray,

@@ -294,7 +294,7 @@ class FastStageBase:
 
     # -- the interface ------------------------------------------------------------------
     def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None,
-              name: str | None = None) -> InitialInputs:
+              name: str | None = None, require_safe: bool = True) -> InitialInputs:
         """Step 2: chained-permissive inputs for slots ``0 .. tau_s - 1`` and their backups.
 
         Parameters
@@ -307,6 +307,9 @@ class FastStageBase:
         name : str, optional
             How the messages call ``nominal`` (default ``"fallback(x)"`` or
             ``"nominal(x)"``).
+        require_safe : bool
+            Refuse an ``x0`` outside ``C_hat`` (default); ``False`` chains permissive inputs
+            from any ``x0`` (a recovery start, see :func:`~delayshield.controller.initial_inputs`).
 
         Returns
         -------
@@ -345,7 +348,8 @@ class FastStageBase:
 
         init = initial_inputs(
             self.system, self.barriers, self.filter, first_input, x0v, tau_s + L,
-            allow_uncertified=self.shield.on_infeasible == "best_effort")
+            allow_uncertified=self.shield.on_infeasible == "best_effort",
+            require_safe=require_safe)
         self.load(init)
         return init
 
@@ -625,11 +629,11 @@ class PaperStage(FastStage):
         self.nominal_compute_time = nominal_compute_time
 
     def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None,
-              name: str | None = None) -> InitialInputs:
+              name: str | None = None, require_safe: bool = True) -> InitialInputs:
         """Step 2 with the fallback, else the nominal (see :meth:`FastStageBase.reset`)."""
         if nominal is None:
             nominal = self.fallback if self.fallback is not None else self.nominal
-        return super().reset(x0, nominal=nominal, name=name)
+        return super().reset(x0, nominal=nominal, name=name, require_safe=require_safe)
 
     def offer_validated(self, slot: int, plan: FloatArray, start: int) -> None:
         raise InvalidInputError("the paper's stage computes its own proposals (the nominal "
@@ -656,7 +660,10 @@ class PaperStage(FastStage):
             assert held is not None
             uh = self.fallback_input(xh) if self.fallback is not None else held.u
             src, age = "held", -1
-        measured = time.perf_counter() - n0
+        # the nominal's own time (a TimeLimitedCall's hand-over excluded), the fallback's
+        # when it stood in
+        own = getattr(self.nominal, "last_elapsed", None) if src == "inline" else None
+        measured = float(own) if own is not None else time.perf_counter() - n0
         extra = (measured if self.nominal_compute_time is None
                  else sample_seconds(self.nominal_compute_time, self.rng,
                                      "nominal_compute_time"))

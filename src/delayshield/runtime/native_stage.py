@@ -271,7 +271,7 @@ class NativeFastStage(FastStageBase):
 
     # -- Step 2 -------------------------------------------------------------------------
     def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None,
-              name: str | None = None) -> InitialInputs:
+              name: str | None = None, require_safe: bool = True) -> InitialInputs:
         """Step 2 (as :meth:`~delayshield.runtime.fast.FastStageBase.reset`; paper mode: the
         fallback, else the
         nominal)."""
@@ -279,7 +279,7 @@ class NativeFastStage(FastStageBase):
             nominal = self.fallback if self.fallback is not None else self.nominal
         if not self._policy_checked:
             self._check_policy(np.asarray(x0, dtype=float).reshape(-1))
-        return super().reset(x0, nominal=nominal, name=name)
+        return super().reset(x0, nominal=nominal, name=name, require_safe=require_safe)
 
     def _check_policy(self, x0: FloatArray) -> None:
         """A traced policy agrees with its Python call near ``x0``."""
