@@ -199,6 +199,7 @@ def test_status_codes_are_one_table_for_c_and_python(unicycle_barrier):
 
 
 def test_sanitizer_flags_enter_the_build_and_the_signature(monkeypatch, unicycle_barrier):
+    monkeypatch.delenv(build.SANITIZE_ENV, raising=False)
     spec = ds.Shield(unicycle_barrier).filter_spec()
     plain = native.compile_flags()
     assert "sanitize=none" in native.signature_text(spec, "k")
@@ -206,7 +207,7 @@ def test_sanitizer_flags_enter_the_build_and_the_signature(monkeypatch, unicycle
     assert native.sanitizers() == ("address", "undefined")
     flags = native.compile_flags()
     assert "-fsanitize=address,undefined" in flags and "-fno-sanitize-recover=undefined" in flags
-    assert flags != plain
+    assert "-O0" in flags and "-O2" not in flags and "-O2" in plain
     assert "sanitize=address,undefined" in native.signature_text(spec, "k")
     assert "sanitize=none" in native.signature_text(spec, "k", sanitize=())
     monkeypatch.setenv(build.SANITIZE_ENV, "thread")

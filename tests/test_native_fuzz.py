@@ -44,7 +44,6 @@ pytestmark = [
 ]
 
 T = 0.1
-CASES = 14
 
 
 def record(case: str, **outcome) -> None:
@@ -109,17 +108,21 @@ def _speed(j, vmax):
     return h
 
 
+COMBOS = [(n_u, policy, kind) for n_u in (1, 2, 3) for policy in ("raise", "best_effort")
+          for kind in ("traced", "python", "ipopt")]
+"""Every input count with every policy and every kind of nominal: one case each."""
+CASES = len(COMBOS)
+
+
 def random_case(seed: int):
-    """A random system, barriers, delay, policy and nominal kind (seeded)."""
+    """A random system, barriers, delay and goal for combination ``seed`` (seeded)."""
     rng = np.random.default_rng(seed)
-    n_u = int(rng.integers(1, 4))
-    m = int(rng.integers(1, 6))
-    tau = int(rng.integers(0, 4))
-    policy = ("raise", "best_effort")[seed % 2]
-    nominal_kind = ("traced", "python", "ipopt")[seed % 3]
+    n_u, policy, nominal_kind = COMBOS[seed % len(COMBOS)]
+    m = 1 + seed % 5
+    tau = seed % 4
     coupling = rng.uniform(-0.3, 0.3, (n_u, n_u))
     eps = float(rng.uniform(0.0, 0.2))
-    bounded = n_u > 1 or seed % 4 != 1  # one input: bounded or not
+    bounded = n_u > 1 or seed % 4 != 0  # one input: bounded or not
     umax = float(rng.uniform(1.5, 3.0))
 
     def f(x, u):
@@ -133,10 +136,11 @@ def random_case(seed: int):
     system = ds.DiscreteSystem(f, n_x=2 * n_u, n_u=n_u, input_bounds=bounds,
                                name=f"fuzz{seed}")
     barriers = []
+    goal_of_first = rng.uniform(-2.0, 2.0, n_u)
     for i in range(m):
         kind = rng.choice(["disc", "plane", "speed"], p=[0.5, 0.3, 0.2])
         if kind == "disc":
-            c = rng.uniform(-2.0, 2.0, n_u)
+            c = rng.uniform(-2.0, 2.0, n_u) if i else goal_of_first
             r = float(rng.uniform(0.3, 0.8))
             h = _disc(c, r)
             alphas = [float(rng.uniform(0.2, 0.8)), float(rng.uniform(0.2, 0.8))]
@@ -153,13 +157,25 @@ def random_case(seed: int):
             alphas = [float(rng.uniform(0.2, 0.8))]
         barriers.append(ds.HighOrderCBF(system, h, alphas=[ds.Linear(a) for a in alphas],
                                         name=f"{kind}{i}"))
-    return rng, system, barriers, tau, policy, nominal_kind
+    # the nominal drives at the first barrier's disc (or across its plane): the shield acts
+    goal = goal_of_first
+    return rng, system, barriers, tau, policy, nominal_kind, goal
 
 
-def _pd(n_u):
+def _pd(n_u, goal):
+    """PD towards ``goal``, up to 4 (beyond the input bounds: clipping is exercised too)."""
     def nominal(x):
-        return np.clip(-0.8 * x[:n_u] - 1.2 * x[n_u:], -2.0, 2.0)
+        return np.clip(-0.8 * (x[:n_u] - goal) - 1.2 * x[n_u:], -4.0, 4.0)
     return nominal
+
+
+def _shifted(nominal, goal):
+    """An IPOPT nominal (PD towards the origin) moved to ``goal``."""
+    offset = np.concatenate([goal, np.zeros_like(goal)])
+
+    def shifted(x):
+        return nominal(np.asarray(x, dtype=float) - offset)
+    return shifted
 
 
 def _start(rng, system, barriers, n_u):
@@ -182,11 +198,45 @@ def _certified_steps_hold(ctrl, traj) -> int:
     return checked
 
 
+def _batch_equals_filter(fast, shield, states, inputs) -> dict:
+    """filter_batch against filter row by row (the same solver memory before each pass);
+    under ``raise``, on the rows that do not raise, after checking that the batch names the
+    first row that does."""
+    memory = shield.solver_state()
+    feasible, first_raise = [], None
+    for k in range(states.shape[0]):
+        try:
+            fast.filter(states[k], inputs[k])
+            feasible.append(k)
+        except ds.ShieldInfeasible:
+            first_raise = k if first_raise is None else first_raise
+    if first_raise is not None:
+        shield.set_solver_state(memory)
+        with pytest.raises(ds.ShieldInfeasible, match=f"^row {first_raise} of "):
+            fast.filter_batch(states, inputs)
+    rows = np.asarray(feasible, dtype=int)
+    shield.set_solver_state(memory)
+    batch = fast.filter_batch(states[rows], inputs[rows])
+    shield.set_solver_state(memory)
+    for i, k in enumerate(rows):
+        single = fast.filter(states[k], inputs[k])
+        assert np.array_equal(batch.u[i], single.u) and batch.psi[i] == single.psi, k
+        assert np.array_equal(batch.psi_values[i], single.psi_values), k
+        assert (batch.modified[i], batch.certified[i], batch.feasible[i]) == (
+            single.modified, single.certified, single.feasible), k
+    for i in np.flatnonzero(batch.certified):
+        assert shield.psi(states[rows[i]], batch.u[i]) >= shield.margin - shield.tol
+        assert shield.within_bounds(batch.u[i])
+    return {"rows": int(states.shape[0]), "raised_at": first_raise,
+            "certified": int(batch.certified.sum()), "modified": int(batch.modified.sum()),
+            "infeasible": int((~batch.feasible).sum())}
+
+
 @pytest.mark.parametrize("seed", range(CASES))
 def test_random_system_closed_loop_and_batch(seed, ipopt_nominals):
-    rng, system, barriers, tau, policy, kind = random_case(seed)
+    rng, system, barriers, tau, policy, kind, goal = random_case(seed)
     n_u = system.n_u
-    nominal = {"traced": _pd(n_u), "python": _pd(n_u), "ipopt": ipopt_nominals[n_u]}[kind]
+    nominal = (_shifted(ipopt_nominals[n_u], goal) if kind == "ipopt" else _pd(n_u, goal))
     shield = ds.Shield(barriers, on_infeasible=policy)
     ctrl = ds.SafeController(system, barriers, nominal, delay=tau, shield=shield,
                              backend="compiled", trace_nominal=kind == "traced")
@@ -195,45 +245,31 @@ def test_random_system_closed_loop_and_batch(seed, ipopt_nominals):
     if x0 is None:
         record(label, outcome="no start state in C_hat found (skipped)")
         pytest.skip("no start state in C_hat")
-    traj = ds.simulate(system, ctrl, x0, steps=15 if kind != "ipopt" else 6, delay=tau)
+    traj = ds.simulate(system, ctrl, x0, steps=20 if kind != "ipopt" else 6, delay=tau)
     checked = _certified_steps_hold(ctrl, traj)
-    # the batched filter on random states near the barriers: each row as filter answers it
-    states = np.concatenate([rng.uniform(-3.5, 3.5, (24, n_u)), rng.uniform(-3, 3, (24, n_u))],
+    # the batched filter on random states: each row as filter answers it
+    states = np.concatenate([rng.uniform(-3.5, 3.5, (24, n_u)), rng.uniform(-2, 2, (24, n_u))],
                             axis=1)
     inputs = rng.uniform(-4.0, 4.0, (24, n_u))
-    fast = ctrl.compiled_filter
-    rows = {"certified": 0, "modified": 0, "infeasible": 0}
-    try:
-        memory = shield.solver_state()
-        batch = fast.filter_batch(states, inputs)
-        shield.set_solver_state(memory)
-        for k in range(24):
-            single = fast.filter(states[k], inputs[k])
-            assert np.array_equal(batch.u[k], single.u) and batch.psi[k] == single.psi
-            assert batch.certified[k] == single.certified
-        rows = {"certified": int(batch.certified.sum()), "modified": int(batch.modified.sum()),
-                "infeasible": int((~batch.feasible).sum())}
-        for k in np.flatnonzero(batch.certified):
-            assert shield.psi(states[k], batch.u[k]) >= shield.margin - shield.tol
-    except ds.ShieldInfeasible as exc:
-        assert policy == "raise" and str(exc).startswith("row ")
-        rows["raised"] = str(exc).split(":")[0]
+    batch = _batch_equals_filter(ctrl.compiled_filter, shield, states, inputs)
     record(label, steps=int(traj.inputs.shape[0]), stop=traj.stop_reason,
            certified_steps=checked, uncertified_steps=int((~traj.certified).sum()),
-           shield_active=int(traj.shield_active.sum()), min_h=float(np.min(traj.h)),
-           batch=rows, backend=ctrl.backend, nominal_mode=ctrl.nominal_mode,
+           shield_active=int(traj.shield_active.sum()), min_h=round(float(np.min(traj.h)), 4),
+           batch=batch, backend=ctrl.backend, nominal_mode=ctrl.nominal_mode,
            outcome="no report, no signal")
+    assert ctrl.backend == "compiled"
 
 
 # -- several controllers on one library ---------------------------------------------------
 def test_controllers_sharing_a_library_are_independent(ipopt_nominals):
     """Four controllers of one spec (one library, four capsules): in lockstep, from threads
     and alone, each gives the same trajectory."""
-    _, system, barriers, tau, _, _ = random_case(3)
+    _, system, barriers, tau, _, _, goal = random_case(10)
     n_u = system.n_u
 
     def make():
-        return ds.SafeController(system, barriers, _pd(n_u), delay=tau, backend="compiled",
+        return ds.SafeController(system, barriers, _pd(n_u, goal), delay=tau,
+                                 backend="compiled",
                                  trace_nominal=False,
                                  shield=ds.Shield(barriers, on_infeasible="best_effort"))
 

@@ -15,9 +15,11 @@ sanitizer runtime preloaded, because CPython itself is not instrumented::
     DELAYSHIELD_SANITIZE=address,undefined python ...
 
 Every generated library (CasADi's code and the runtime) is then compiled with
-``-fsanitize=... -fno-omit-frame-pointer -fno-sanitize-recover=undefined -g``: any
+``-O0 -fsanitize=... -fno-omit-frame-pointer -fno-sanitize-recover=undefined -g``: any
 out-of-bounds access, use after free or undefined behaviour in native code aborts the
-process with a report instead of corrupting memory.
+process with a report instead of corrupting memory. ``tests/sanitizer/run.sh`` sets all
+of this up (including a shim that lets CasADi load IPOPT under the sanitizer) and runs the
+native fuzz battery.
 """
 
 from __future__ import annotations
@@ -78,10 +80,22 @@ def compile_flags() -> tuple[str, ...]:
     flags = [*BASE_CFLAGS, f"-DCASADI_MAX_NUM_THREADS={MAX_CAPSULES}"]
     san = sanitizers()
     if san:
-        flags += [f"-fsanitize={','.join(san)}", "-fno-omit-frame-pointer", "-g"]
+        # -O0: the instrumented build of a generated nlpsol takes 5x less time to compile
+        # than at -O2 and gives the same numbers (IEEE operations, no contraction)
+        flags = [f for f in flags if f != "-O2"]
+        flags += ["-O0", f"-fsanitize={','.join(san)}", "-fno-omit-frame-pointer", "-g"]
         if "undefined" in san:
             flags.append("-fno-sanitize-recover=undefined")
     return tuple(flags)
+
+
+def compiler_env() -> dict[str, str] | None:
+    """The environment of the compiler process: in a sanitizer run without the preloaded
+    sanitizer runtimes (an instrumented Python needs them, the compiler would only be
+    slowed down by them); else None (inherit)."""
+    if not sanitizers() or "LD_PRELOAD" not in os.environ:
+        return None
+    return {k: v for k, v in os.environ.items() if k != "LD_PRELOAD"}
 
 
 def c_files(sources: dict[str, str]) -> list[str]:

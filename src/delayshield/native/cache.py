@@ -43,7 +43,7 @@ from typing import Any
 
 from ..errors import CompilerNotFoundError, NativeLibraryError
 from .build import BASE_CFLAGS as CFLAGS
-from .build import c_files, check_sanitizer_runtime, compile_flags
+from .build import c_files, check_sanitizer_runtime, compile_flags, compiler_env
 from .sources import signature_source, source_key
 
 __all__ = ["CFLAGS", "NativeLibrary", "build_library", "cache_dir", "find_compiler",
@@ -194,7 +194,8 @@ def _build(folder: Path, key: str, sources: dict[str, str], compiler: str,
         flags = compile_flags()
         cmd = [compiler, *flags, "-o", str(out), *c_files(sources), "-lm"]
         try:
-            proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, check=False)
+            proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, check=False,
+                                  env=compiler_env())
         except OSError as exc:
             raise NativeLibraryError(f"cannot run the C compiler {compiler!r}: {exc}") from None
         if proc.returncode != 0:
