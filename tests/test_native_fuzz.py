@@ -47,7 +47,8 @@ T = 0.1
 
 
 def record(case: str, **outcome) -> None:
-    line = json.dumps({"case": case, **outcome}, default=str)
+    build = ",".join(native.sanitizers()) or "plain"
+    line = json.dumps({"case": case, "build": build, **outcome}, default=str)
     print(line)
     path = os.environ.get("DELAYSHIELD_FUZZ_RECORD")
     if path:
@@ -252,6 +253,8 @@ def test_random_system_closed_loop_and_batch(seed, ipopt_nominals):
                             axis=1)
     inputs = rng.uniform(-4.0, 4.0, (24, n_u))
     batch = _batch_equals_filter(ctrl.compiled_filter, shield, states, inputs)
+    sanitize = ",".join(native.sanitizers()) or "none"
+    assert f" sanitize={sanitize} " in ctrl.compiled.library.signature
     record(label, steps=int(traj.inputs.shape[0]), stop=traj.stop_reason,
            certified_steps=checked, uncertified_steps=int((~traj.certified).sum()),
            shield_active=int(traj.shield_active.sum()), min_h=round(float(np.min(traj.h)), 4),

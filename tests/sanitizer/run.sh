@@ -14,6 +14,7 @@
 #   detect_leaks=0            CPython and CasADi keep memory until exit on purpose
 #   verify_asan_link_order=0  the shim is preloaded before the ASan runtime
 #   abort_on_error=1, UBSan halt_on_error=1: the first report ends the run (non-zero exit)
+# pytest captures sys.stdout/stderr only (--capture=sys): a report on fd 2 is never lost.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PYTHON:-.venv/bin/python}
@@ -37,7 +38,7 @@ env LD_PRELOAD="$work/libno_deepbind.so $asan $ubsan" \
     UBSAN_OPTIONS=halt_on_error=1:abort_on_error=1:print_stacktrace=1 \
     DELAYSHIELD_SANITIZE=address,undefined DELAYSHIELD_FUZZ=1 \
     DELAYSHIELD_FUZZ_RECORD="$record" \
-    "$PY" -X faulthandler -m pytest -p no:xdist -p no:cacheprovider -q \
+    "$PY" -X faulthandler -m pytest -p no:xdist -p no:cacheprovider -q --capture=sys \
     tests/test_native_fuzz.py tests/test_native_caller.py "$@"
 status=$?
 set -e
