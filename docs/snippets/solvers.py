@@ -75,5 +75,7 @@ print(controller.backend)            # compiled (python if no C compiler is foun
 with tempfile.TemporaryDirectory() as folder:
     files = controller.export_c(folder)
     print(sorted(p.name for p in files))
-# ['ds_config.h', 'ds_model.c', 'ds_model.h', 'ds_runtime.c', 'ds_shield.h']
+# ['ds_config.h', 'ds_core.c', 'ds_core.h', 'ds_filter.c', 'ds_functions.c', 'ds_functions.h',
+#  'ds_model.c', 'ds_model.h', 'ds_parts.h', 'ds_scalar.c', 'ds_scalar.h', 'ds_shield.h',
+#  'ds_signature.c', 'ds_status.h', 'ds_step.c']
 # [/compiled]

@@ -254,7 +254,7 @@ def _check(status: int, what: str) -> None:
 class NativeFunction:
     """A CasADi function compiled into a loaded library, called through a capsule.
 
-    The interface of :class:`~delayshield._fast.FastFunction` (inputs copied into
+    The interface of ``delayshield._fast.FastFunction`` (inputs copied into
     preallocated column-major buffers; outputs returned as *views of internal buffers*;
     ``None`` keeps the previous value of an input), but the call goes through the verified
     library handle (``ds_call``) on the caller's capsule, which holds this function's
