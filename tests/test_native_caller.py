@@ -213,3 +213,31 @@ def test_sanitizer_flags_enter_the_build_and_the_signature(monkeypatch, unicycle
     monkeypatch.setenv(build.SANITIZE_ENV, "thread")
     with pytest.raises(ds.NativeLibraryError, match="thread"):
         native.sanitizers()
+
+
+@needs_cc
+def test_batched_calls_run_in_threads_at_once(unicycle_barrier):
+    """ds_filter_batch releases the interpreter lock: compiled filters of one library in
+    four threads at once give each the answers it gives alone."""
+    import threading
+
+    filters = [ds.Shield(unicycle_barrier, on_infeasible="best_effort").compile()
+               for _ in range(4)]
+    rng = np.random.default_rng(0)
+    rows = [(np.column_stack([rng.uniform(-2, 2, (300, 2)), rng.uniform(-3, 3, 300)]),
+             rng.uniform(-20, 20, (300, 1))) for _ in filters]
+    alone = [f.filter_batch(s, u) for f, (s, u) in zip(filters, rows, strict=True)]
+    together = [None] * 4
+
+    def worker(k):
+        for _ in range(5):
+            together[k] = filters[k].filter_batch(*rows[k])
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    for a, b in zip(alone, together, strict=True):
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.psi_values, b.psi_values)

@@ -4,7 +4,8 @@
 :class:`StepCall` runs ``ds_step`` (one controller step), ``ds_reset`` (Step 2) and their
 batched forms; :class:`NativeFunction` calls any other function compiled into the library
 (a solver's ``nlpsol``). Each caller owns a capsule (``ds_create``/``ds_free``: all work
-memory of the C code), so callers need no lock and never share memory. Inputs are copied
+memory of the C code), so callers need no lock and never share memory (the batched calls
+even release the interpreter lock while they run). Inputs are copied
 into preallocated buffers (batched arrays are checked: C-contiguous, dtype, shape) and
 results are read through named views of the output buffer (``u``, ``psi``, ...), never
 through offsets. Nothing here opens a library by its path: every call goes through the
@@ -106,6 +107,13 @@ def _load(spec: FilterSpec | StepSpec, compiler: str | None) -> tuple[NativeLibr
     return load_library(sources, signature_text(spec, "{key}"), compiler=compiler), sources
 
 
+def _releasing_gil(library: NativeLibrary, name: str, argtypes: list[Any], restype: Any) -> Any:
+    """The C function ``name`` of the verified handle, called *without* the interpreter
+    lock: for the batched calls, which may run for milliseconds. Safe because the memory
+    they touch is the caller's capsule and arrays, never shared state of the library."""
+    return ctypes.CFUNCTYPE(restype, *argtypes)((name, library.cdll))
+
+
 def _free_capsule(free: Any, capsule: int) -> None:
     with _CAPSULE_GUARD:
         free(capsule)
@@ -166,8 +174,8 @@ class FilterCall:
             self.s.ctypes.data, self.uh.ctypes.data, self.out.ctypes.data)
         lib = self.library
         self.cfunc = lib.function("ds_filter", [_VP, _VP, _VP, _VP], _INT)
-        self._filter_batch = lib.function("ds_filter_batch", [_VP, _INT, _VP, _VP, _VP, _VP],
-                                          _INT)
+        self._filter_batch = _releasing_gil(lib, "ds_filter_batch",
+                                            [_VP, _INT, _VP, _VP, _VP, _VP], _INT)
         self._call_fn = lib.function("ds_call", [_VP, _INT, _VP, _VP], _INT)
         self._index = lib.function("ds_function_index", [ctypes.c_char_p], _INT)
         self._arity = lib.function("ds_function_arity", [_INT, _VP, _VP], _INT)
@@ -340,16 +348,16 @@ class StepCall(FilterCall):
         self._predict = lib.function("ds_predict_state", [_VP, _VP, _VP, _VP], _INT)
         self.cbegin = lib.function("ds_begin", [_VP, _VP, _VP, _VP], _INT)
         self.cfinish = lib.function("ds_finish", [_VP, _VP, _VP, _VP], _INT)
-        self._f_batch = lib.function("ds_f_batch", [_VP, _INT, _VP, _VP, _VP], _INT)
-        self._h_batch = lib.function("ds_h_batch", [_VP, _INT, _VP, _VP], _INT)
+        self._f_batch = _releasing_gil(lib, "ds_f_batch", [_VP, _INT, _VP, _VP, _VP], _INT)
+        self._h_batch = _releasing_gil(lib, "ds_h_batch", [_VP, _INT, _VP, _VP], _INT)
         if self.has_nominal:
             self.cstep = lib.function("ds_step", [_VP, _VP, _VP, _VP], _INT)
-            self._step_batch = lib.function("ds_step_batch",
-                                            [_VP, _INT, _VP, _VP, _VP, _VP, _VP], _INT)
+            self._step_batch = _releasing_gil(lib, "ds_step_batch",
+                                              [_VP, _INT, _VP, _VP, _VP, _VP, _VP], _INT)
         if self.native_reset:
             self._reset = lib.function("ds_reset", [_VP, _VP, _VP], _INT)
-            self._reset_batch = lib.function("ds_reset_batch", [_VP, _INT, _VP, _VP, _VP],
-                                             _INT)
+            self._reset_batch = _releasing_gil(lib, "ds_reset_batch",
+                                               [_VP, _INT, _VP, _VP, _VP], _INT)
         self.xhat = np.zeros(n_x)
 
     def step_view(self, name: str) -> FloatArray:
