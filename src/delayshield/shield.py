@@ -801,23 +801,9 @@ class CompiledFilter:
         ``on_infeasible`` policy applies per row. For a vectorised environment, one call
         per step filters every sub-environment's action.
 
-        Parameters
-        ----------
-        states, inputs, signals
-            As :meth:`Shield.filter_batch`: ``(N, n_x)`` states, ``(N, n_u)`` candidates,
-            optional ``(N, n_p)`` signals.
-
-        Returns
-        -------
-        ShieldBatchResult
-
-        Raises
-        ------
-        ShieldInfeasible
-            With ``on_infeasible="raise"``, for the first row with no permissive input (its
-            message starts with ``"row k of N"``).
-        InvalidInputError
-            On wrong shapes or non-finite values (naming the first bad row).
+        Parameters, return value and errors are those of :meth:`Shield.filter_batch`
+        (``(N, n_x)`` states, ``(N, n_u)`` candidates, optional ``(N, n_p)`` signals; a
+        :class:`ShieldBatchResult`; ``ShieldInfeasible`` names the first infeasible row).
 
         Examples
         --------

@@ -116,7 +116,8 @@ class RuntimePart:
     sources : tuple of str
         Its C files (compiled into the library, written by :func:`export_c`).
     header : str or None
-        The header that declares its memory struct (included by ``ds_parts.h``).
+        Its header (its memory struct, its public functions), included by ``ds_parts.h`` and
+        so by every file of the build.
     memory : str or None
         The C type of its memory in the capsule, e.g. ``"struct ds_scalar_mem"``.
     needed : callable
@@ -195,7 +196,7 @@ def _parts_header(parts: list[RuntimePart]) -> str:
     return "\n".join([
         "/* delayshield: the runtime parts of this build and their memory (generated) */",
         "#ifndef DS_PARTS_H", "#define DS_PARTS_H",
-        *(f'#include "{p.header}"' for p in with_memory if p.header),
+        *(f'#include "{p.header}"' for p in parts if p.header),
         "struct ds_parts {", *fields, "};", "#endif", ""])
 
 
