@@ -814,7 +814,9 @@ class CompiledFilter:
         >>> states = np.array([[-1.2, 0.0, 0.0], [-1.2, 0.5, 0.0], [-3.0, 0.0, 0.0]])
         >>> res = fast.filter_batch(states, np.zeros((3, 1)))  # doctest: +SKIP
         >>> res.certified.tolist(), res.modified.tolist()  # doctest: +SKIP
-        ([True, True, True], [True, True, False])
+        ([True, True, True], [True, False, False])
+        >>> res.row(0).u.round(3).tolist()  # the first state heads into the disc  # doctest: +SKIP
+        [-4.178]
         """
         shield = self.shield
         xs, us = _batch_arrays(shield, states, inputs, signals)
