@@ -182,6 +182,13 @@ def test_batched_arrays_are_checked_before_c_reads_them(unicycle_system, unicycl
         call.h_batch(X, np.zeros(3))
     with pytest.raises(ds.InvalidInputError, match="input buffer"):
         call.step(X[0], np.zeros(5))
+    import copy
+    import pickle
+
+    for clone in (copy.copy, copy.deepcopy, pickle.dumps):  # would share the capsule
+        with pytest.raises(TypeError, match="native memory"):
+            clone(call)
+    assert pickle.loads(pickle.dumps(ctrl)).compiled.capsule != call.capsule
 
 
 def test_status_codes_are_one_table_for_c_and_python(unicycle_barrier):

@@ -197,6 +197,11 @@ class FilterCall:
         weakref.finalize(self, _free_capsule, free, ptr.value)
         return int(ptr.value)
 
+    def __reduce__(self) -> Any:
+        """Refused: a copy would share (and outlive) this caller's capsule."""
+        raise TypeError(f"{type(self).__name__} owns native memory and cannot be copied or "
+                        "pickled; pickle the shield or controller, which compiles again")
+
     def __call__(self, s: FloatArray, uh: FloatArray) -> int:
         """Run ``ds_filter(s, uh)``; the answer is in ``out``. Returns the status."""
         self.s[:] = s
@@ -292,6 +297,10 @@ class NativeFunction:
         self._res = (_VP * max(1, fn.n_out()))(*(a.ctypes.data for a in self._outputs))
         self._cfn = call._call_fn
         self.status = int(Status.PASS)
+
+    def __reduce__(self) -> Any:
+        """Refused: it runs on a caller's capsule (see :meth:`FilterCall.__reduce__`)."""
+        raise TypeError("NativeFunction runs on native memory and cannot be copied or pickled")
 
     def __call__(self, *args: Any) -> list[FloatArray]:
         """Evaluate; an argument given as ``None`` keeps the value of the previous call.
