@@ -23,9 +23,14 @@
  * other on capsules of the same build (the generated checkout is not thread-safe).
  *
  * Adding a runtime part (a solver, a fast stage, a loop): write ds_<part>.h (its memory
- * struct, included through ds_parts.h) and ds_<part>.c (including ds_core.h), and register
- * it in delayshield/native/sources.py (RUNTIME_PARTS). A solver part defines ds_solve
- * (below) when DS_SOLVER selects it. Its memory is c->parts.<part>.
+ * struct and public functions, included through ds_parts.h) and ds_<part>.c (including
+ * ds_shield.h), and register it in delayshield/native/sources.py (RUNTIME_PARTS; a solver
+ * also in SOLVERS and solver_of). A solver part defines ds_solve (below) when DS_SOLVER
+ * selects it. Its memory is c->parts.<part>. A generated function NAME (compiled into the
+ * build from the spec) is called as DS_EVAL2(c, NAME, in0, in1, out0) or DS_EVAL1(...): on
+ * the capsule's work memory and its own memory slot c->mem[DS_FN_NAME]; a failure sets
+ * c->failed, which the public entry points turn into DS_EVAL_FAILED. Public entry points
+ * check the capsule (ds_valid) and clear c->failed; internal ones (*_unchecked) do not.
  */
 #ifndef DS_CORE_H
 #define DS_CORE_H
