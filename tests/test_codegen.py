@@ -295,3 +295,40 @@ def test_auto_does_not_compile_a_nominal_that_ignores_the_state(uni):
     assert random_policy.nominal_mode == "python"
     feedback = ds.SafeController(system, barrier, unicycle.nominal, delay=1)
     assert feedback.nominal_function is not None
+
+
+@needs_cc
+def test_exported_capsules_check_their_memory_slots(tmp_path):
+    """Standalone C, two inputs (the build contains nlpsol, whose memory is CasADi's static
+    slots): a second capsule gets DS_NO_SLOT with the default one slot, never mem[-1]; with
+    -DCASADI_MAX_NUM_THREADS=2 both work and answer alike; ds_call refuses a bad index."""
+    from delayshield.systems import double_integrator as di
+
+    sc = di.make_scenario()
+    paths = native.export_c(ds.Shield(sc.barriers).filter_spec(), tmp_path)
+    (tmp_path / "main.c").write_text(
+        '#include <stdio.h>\n#include "ds_shield.h"\n'
+        "int main(void) {\n"
+        "  ds_capsule *a = 0, *b = 0;\n"
+        "  double s[4] = {0.0, 0.0, 0.0, 0.0}, uh[2] = {0.0, 0.0}, oa[8], ob[8];\n"
+        "  int sa = ds_create(&a), sb = ds_create(&b);\n"
+        "  int fa = ds_filter(a, s, uh, oa), fb = b ? ds_filter(b, s, uh, ob) : -1;\n"
+        "  int bad = ds_call(a, ds_function_count(), 0, 0);\n"
+        '  printf("%d %d %d %d %d %d\\n", sa, sb, b == 0, fa, fb, bad);\n'
+        "  ds_free(a);\n  ds_free(b);\n  return 0;\n}\n")
+    c_files = sorted(p.name for p in paths if p.suffix == ".c")
+    cc = native.find_compiler()
+    results = {}
+    for slots in (1, 2):
+        exe = tmp_path / f"demo{slots}"
+        subprocess.run([cc, "-std=c99", "-O0", "-Wall", "-Werror",  # -O0: a quick build
+                        f"-DCASADI_MAX_NUM_THREADS={slots}", "-o", str(exe), "main.c", *c_files,
+                        "-lm"], cwd=tmp_path, check=True, capture_output=True)
+        results[slots] = subprocess.run([str(exe)], capture_output=True, text=True,
+                                        check=True).stdout.split()
+    ok, no_slot, bad = (str(int(native.Status.PASS)), str(int(native.Status.NO_SLOT)),
+                        str(int(native.Status.BAD_ARGUMENT)))
+    answer = results[1][3]  # the filter's status at that state (the same for both capsules)
+    assert int(answer) in (native.STATUS_PASS, native.STATUS_MODIFIED, native.STATUS_FALLBACK)
+    assert results[1] == [ok, no_slot, "1", answer, "-1", bad]
+    assert results[2] == [ok, ok, "0", answer, answer, bad]
