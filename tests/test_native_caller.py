@@ -182,6 +182,13 @@ def test_batched_arrays_are_checked_before_c_reads_them(unicycle_system, unicycl
         call.h_batch(X, np.zeros(3))
     with pytest.raises(ds.InvalidInputError, match="input buffer"):
         call.step(X[0], np.zeros(5))
+    import copy
+    import pickle
+
+    for clone in (copy.copy, copy.deepcopy, pickle.dumps):  # would share the capsule
+        with pytest.raises(TypeError, match="native memory"):
+            clone(call)
+    assert pickle.loads(pickle.dumps(ctrl)).compiled.capsule != call.capsule
 
 
 def test_status_codes_are_one_table_for_c_and_python(unicycle_barrier):
@@ -199,6 +206,7 @@ def test_status_codes_are_one_table_for_c_and_python(unicycle_barrier):
 
 
 def test_sanitizer_flags_enter_the_build_and_the_signature(monkeypatch, unicycle_barrier):
+    monkeypatch.delenv(build.SANITIZE_ENV, raising=False)
     spec = ds.Shield(unicycle_barrier).filter_spec()
     plain = native.compile_flags()
     assert "sanitize=none" in native.signature_text(spec, "k")
@@ -206,9 +214,37 @@ def test_sanitizer_flags_enter_the_build_and_the_signature(monkeypatch, unicycle
     assert native.sanitizers() == ("address", "undefined")
     flags = native.compile_flags()
     assert "-fsanitize=address,undefined" in flags and "-fno-sanitize-recover=undefined" in flags
-    assert flags != plain
+    assert "-O0" in flags and "-O2" not in flags and "-O2" in plain
     assert "sanitize=address,undefined" in native.signature_text(spec, "k")
     assert "sanitize=none" in native.signature_text(spec, "k", sanitize=())
     monkeypatch.setenv(build.SANITIZE_ENV, "thread")
     with pytest.raises(ds.NativeLibraryError, match="thread"):
         native.sanitizers()
+
+
+@needs_cc
+def test_batched_calls_run_in_threads_at_once(unicycle_barrier):
+    """ds_filter_batch releases the interpreter lock: compiled filters of one library in
+    four threads at once give each the answers it gives alone."""
+    import threading
+
+    filters = [ds.Shield(unicycle_barrier, on_infeasible="best_effort").compile()
+               for _ in range(4)]
+    rng = np.random.default_rng(0)
+    rows = [(np.column_stack([rng.uniform(-2, 2, (300, 2)), rng.uniform(-3, 3, 300)]),
+             rng.uniform(-20, 20, (300, 1))) for _ in filters]
+    alone = [f.filter_batch(s, u) for f, (s, u) in zip(filters, rows, strict=True)]
+    together = [None] * 4
+
+    def worker(k):
+        for _ in range(5):
+            together[k] = filters[k].filter_batch(*rows[k])
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    for a, b in zip(alone, together, strict=True):
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.psi_values, b.psi_values)
