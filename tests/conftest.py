@@ -19,6 +19,33 @@ def unicycle_barrier(unicycle_system):
     return unicycle.make_barrier(unicycle_system, unicycle.ALPHAS)
 
 
+@pytest.fixture(scope="session")
+def unicycle_symbolic_nominal(unicycle_system):
+    """The paper's H as a ``casadi.Function`` (it can run inside the native fast stage)."""
+    import casadi as ca
+
+    from delayshield._tracing import trace
+
+    x = unicycle_system.x_sym
+    return ca.Function("H", [x], [trace(unicycle.nominal, [x], 1, "H")])
+
+
+@pytest.fixture(scope="session")
+def unicycle_planner(unicycle_system):
+    """A nominal that returns plans: H along its own model roll-out for 3 slots."""
+    import numpy as np
+
+    def planner(x):
+        z, plan = x.copy(), []
+        for _ in range(3):
+            u = unicycle.nominal(z)
+            plan.append(u)
+            z = unicycle_system.step(z, u)
+        return np.array(plan)
+
+    return planner
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _private_native_cache(tmp_path_factory):
     """Compiled libraries of the test run go to a fresh folder, not the user's cache.

@@ -29,20 +29,7 @@ from delayshield.systems import unicycle
 # the recorded runs are degraded on purpose (overruns, held proposals): the warning is known
 pytestmark = pytest.mark.filterwarnings("ignore::delayshield.errors.DegradedRunWarning")
 T = 0.05
-COMPARED = ("applied", "applied_source", "applied_certified", "x_predicted",
-            "proposal_source", "proposal_age", "u_nominal", "u_committed", "shield_active",
-            "certified", "psi", "fast_overrun")
 
-
-def planner_for(system):
-    def planner(x):
-        z, plan = x.copy(), []
-        for _ in range(3):
-            u = unicycle.nominal(z)
-            plan.append(u)
-            z = system.step(z, u)
-        return np.array(plan)
-    return planner
 
 
 def recorded(system, barrier, config, steps=200, nominal=unicycle.nominal, x0=unicycle.X0,
@@ -57,8 +44,7 @@ def recorded(system, barrier, config, steps=200, nominal=unicycle.nominal, x0=un
 
 
 def assert_replay_equals(result: ReplayResult, tel):
-    for name in COMPARED:
-        np.testing.assert_array_equal(getattr(result, name), getattr(tel, name), err_msg=name)
+    assert result.differences(tel) == []
 
 
 def stage_for(system, barrier, **kw):
@@ -70,12 +56,13 @@ def stage_for(system, barrier, **kw):
 # ------------------------------------------------------------------------------ replay
 
 @pytest.mark.parametrize("case", ["plans", "fallback_overruns", "jitter_held", "step2_tau3"])
-def test_a_recorded_run_replays_bit_for_bit(unicycle_system, unicycle_barrier, case):
+def test_a_recorded_run_replays_bit_for_bit(unicycle_system, unicycle_barrier,
+                                            unicycle_planner, case):
     kw = {}
     if case == "plans":  # plans cover the slots between computations
         cfg = RuntimeConfig(period=T, executor="simulated", nominal_delay=3,
                             nominal_compute_time=Fixed(0.14), fast_compute_time=Fixed(0.0))
-        kw["nominal"] = planner_for(unicycle_system)
+        kw["nominal"] = unicycle_planner
     elif case == "fallback_overruns":  # refused commits release chained backups
         cfg = RuntimeConfig(period=T, executor="simulated", nominal_delay=2, backup_chain=3,
                             nominal_compute_time=LogNormal(0.06, 0.5), seed=5,
@@ -118,11 +105,12 @@ def test_best_effort_run_replays():
     assert_replay_equals(replay(rt.make_fast_stage(), trace), tel)
 
 
-def test_trace_files_round_trip(tmp_path, unicycle_system, unicycle_barrier):
+def test_trace_files_round_trip(tmp_path, unicycle_system, unicycle_barrier,
+                                unicycle_planner):
     cfg = RuntimeConfig(period=T, executor="simulated", nominal_delay=3,
                         nominal_compute_time=Fixed(0.14), fast_compute_time=Fixed(1e-4))
     rt, tel, trace = recorded(unicycle_system, unicycle_barrier, cfg, steps=40,
-                              nominal=planner_for(unicycle_system))
+                              nominal=unicycle_planner)
     again = FastTrace.load(trace.save(tmp_path / "trace.npz"))
     assert_replay_equals(replay(rt.make_fast_stage(), again), tel)
     text = trace.to_text().splitlines()

@@ -12,12 +12,10 @@ import subprocess
 import time
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 import pytest
 
 from delayshield import Shield
-from delayshield._tracing import trace as trace_fn
 from delayshield.errors import InvalidInputError, ShieldInfeasible
 from delayshield.native import find_compiler
 from delayshield.runtime import (
@@ -43,11 +41,6 @@ COMPARED = ("states", "applied", "applied_source", "applied_certified", "x_predi
             "nominal_slot", "nominal_started", "nominal_finished", "nominal_status")
 
 
-@pytest.fixture(scope="module")
-def symbolic_nominal(unicycle_system):
-    x = unicycle_system.x_sym
-    return ca.Function("H", [x], [trace_fn(unicycle.nominal, [x], 1, "H")])
-
 
 def stepped_loop(system, barrier, *, steps, backup_chain=1, fallback=None, period=T,
                  x0=unicycle.X0):
@@ -63,7 +56,7 @@ def stepped_loop(system, barrier, *, steps, backup_chain=1, fallback=None, perio
 
 @pytest.mark.parametrize("case", ["jitter_overruns_fallback", "infeasible"])
 def test_native_loop_on_the_virtual_clock_gives_the_python_drivers_telemetry(
-        unicycle_system, unicycle_barrier, symbolic_nominal, case):
+        unicycle_system, unicycle_barrier, unicycle_symbolic_nominal, case):
     system, barrier, x0 = unicycle_system, unicycle_barrier, unicycle.X0
     kw = {}
     if case == "infeasible":
@@ -75,7 +68,7 @@ def test_native_loop_on_the_virtual_clock_gives_the_python_drivers_telemetry(
         base = dict(nominal_delay=3, workers=2, backup_chain=2,
                     nominal_compute_time=LogNormal(0.1, 0.6), seed=4,
                     fast_compute_time=Overrunning(Fixed(1e-4), 0.1, Fixed(0.06)))
-        kw["fallback"] = symbolic_nominal
+        kw["fallback"] = unicycle_symbolic_nominal
     runs = {}
     for loop in ("python", "native"):
         cfg = RuntimeConfig(period=T, executor="simulated", loop=loop, **base)
@@ -133,9 +126,10 @@ def test_a_stale_state_means_no_commit_backups_then_held_flagged(unicycle_system
     assert not info["sched_fifo"]  # stepped: no real-time request
 
 
-def test_loop_offers_and_commands(unicycle_system, unicycle_barrier, symbolic_nominal):
+def test_loop_offers_and_commands(unicycle_system, unicycle_barrier,
+                                  unicycle_symbolic_nominal):
     loop = stepped_loop(unicycle_system, unicycle_barrier, steps=4,
-                               fallback=symbolic_nominal)
+                               fallback=unicycle_symbolic_nominal)
     with loop:
         assert loop.command() is None
         with pytest.raises(InvalidInputError):

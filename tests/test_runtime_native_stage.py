@@ -13,14 +13,12 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 import pytest
 
 from delayshield import SafeController, Shield
-from delayshield._tracing import trace as trace_fn
 from delayshield.errors import InvalidInputError, ShieldInfeasible
-from delayshield.native import find_compiler
+from delayshield.native import find_compiler, sanitizers
 from delayshield.native.fast_layout import (
     PROPOSAL_SOURCES,
     RECORD,
@@ -48,27 +46,8 @@ pytestmark = pytest.mark.filterwarnings("ignore::delayshield.errors.DegradedRunW
 T = 0.05
 ROOT = Path(__file__).resolve().parent.parent
 REPLAY_C = ROOT / "examples" / "fast_stage" / "replay.c"
-COMPARED = ("applied", "applied_source", "applied_certified", "x_predicted",
-            "proposal_source", "proposal_age", "u_nominal", "u_committed", "shield_active",
-            "certified", "psi", "fast_overrun")
 
 
-@pytest.fixture(scope="module")
-def symbolic_nominal(unicycle_system):
-    """The paper's H as a casadi.Function (it runs inside the native stage)."""
-    x = unicycle_system.x_sym
-    return ca.Function("H", [x], [trace_fn(unicycle.nominal, [x], 1, "H")])
-
-
-def planner_for(system):
-    def planner(x):
-        z, plan = x.copy(), []
-        for _ in range(3):
-            u = unicycle.nominal(z)
-            plan.append(u)
-            z = system.step(z, u)
-        return np.array(plan)
-    return planner
 
 
 def recorded_run(system, barrier, config, steps=160, **kw):
@@ -84,18 +63,18 @@ def recorded_run(system, barrier, config, steps=160, **kw):
 
 
 def assert_equal(result: ReplayResult, tel, what):
-    n = tel.steps
-    for name in COMPARED:
-        np.testing.assert_array_equal(getattr(result, name)[:n], getattr(tel, name),
-                                      err_msg=f"{what}: {name}")
+    assert result.differences(tel) == [], what
 
 
 def c_replay(folder: Path, trace) -> ReplayResult:
     """Build replay.c against the exported sources in ``folder`` and run ``trace``."""
     cc = find_compiler()
     c_files = sorted(p.name for p in folder.glob("*.c"))
-    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Werror", "-DDS_NO_MALLOC", "-I.", "-o",
-                    "replay", str(REPLAY_C), *c_files, "-lm"], cwd=folder, check=True)
+    san = sanitizers()  # the sanitizer run builds the exported code sanitized too
+    flags = [f"-fsanitize={','.join(san)}", "-fno-omit-frame-pointer", "-g",
+             "-fno-sanitize-recover=all"] if san else []
+    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Werror", "-DDS_NO_MALLOC", *flags, "-I.",
+                    "-o", "replay", str(REPLAY_C), *c_files, "-lm"], cwd=folder, check=True)
     out = subprocess.run(["./replay"], cwd=folder, input=trace.to_text(), text=True,
                          capture_output=True, check=True).stdout.splitlines()
     n_x, n_u = trace.states.shape[1], trace.initial_inputs.shape[1]
@@ -121,18 +100,19 @@ def c_replay(folder: Path, trace) -> ReplayResult:
 
 @pytest.mark.parametrize("case", ["held_plans_overruns", "backup_policy_jitter"])
 def test_one_recorded_run_replays_equal_through_every_fast_stage(
-        tmp_path, unicycle_system, unicycle_barrier, symbolic_nominal, case):
+        tmp_path, unicycle_system, unicycle_barrier, unicycle_symbolic_nominal,
+        unicycle_planner, case):
     if case == "held_plans_overruns":  # no backup policy: the last proposal is held
         cfg = RuntimeConfig(period=T, executor="simulated", nominal_delay=3, backup_chain=2,
                             nominal_compute_time=Fixed(0.14), seed=3, fast_stage="python",
                             fast_compute_time=Overrunning(Fixed(1e-4), 0.15, Fixed(0.06)))
-        kw = {"nominal": planner_for(unicycle_system)}
+        kw = {"nominal": unicycle_planner}
     else:
         cfg = RuntimeConfig(period=T, executor="simulated", nominal_delay=2, workers=2,
                             backup_chain=1, nominal_compute_time=LogNormal(0.06, 0.6), seed=8,
                             fast_compute_time=Overrunning(Fixed(1e-4), 0.1, Fixed(0.06)),
                             fast_stage="python")
-        kw = {"fallback": symbolic_nominal}
+        kw = {"fallback": unicycle_symbolic_nominal}
     rt, tel, trace = recorded_run(unicycle_system, unicycle_barrier, cfg, **kw)
     assert tel.fast_overrun.sum() > 5 and (tel.applied_source == "backup").sum() > 0
     assert tel.shield_active.sum() > 10
@@ -152,9 +132,8 @@ def test_one_recorded_run_replays_equal_through_every_fast_stage(
         assert_equal(c_replay(folder, trace), tel, "exported C")
 
 
-def test_runtime_picks_the_native_stage_and_it_matches_python(unicycle_system,
-                                                              unicycle_barrier,
-                                                              symbolic_nominal):
+def test_runtime_picks_the_native_stage_and_it_matches_python(
+        unicycle_system, unicycle_barrier, unicycle_symbolic_nominal):
     cfg = RuntimeConfig(period=T, executor="simulated", nominal_delay=2, backup_chain=2,
                         nominal_compute_time=LogNormal(0.07, 0.5), seed=1,
                         fast_compute_time=Fixed(1e-4))
@@ -162,10 +141,11 @@ def test_runtime_picks_the_native_stage_and_it_matches_python(unicycle_system,
     for fast in ("native", "python"):
         c = RuntimeConfig(**{**cfg.__dict__, "fast_stage": fast})
         rt = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, c,
-                     fallback=symbolic_nominal)
+                     fallback=unicycle_symbolic_nominal)
         assert rt.fast_backend == fast
         runs[fast] = rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 200)
-    for name in (*COMPARED, "states", "nominal_finished", "nominal_status"):
+    for name in (*ReplayResult.TELEMETRY_FIELDS, "states", "nominal_finished",
+                 "nominal_status"):
         np.testing.assert_array_equal(getattr(runs["native"], name),
                                       getattr(runs["python"], name), err_msg=name)
     auto = Runtime(unicycle_system, unicycle_barrier, unicycle.nominal, cfg)
@@ -175,8 +155,9 @@ def test_runtime_picks_the_native_stage_and_it_matches_python(unicycle_system,
     assert with_python_fallback.fast_backend == "python"
 
 
-def test_native_step2_in_c_equals_python(unicycle_system, unicycle_barrier, symbolic_nominal):
-    kw = dict(period=T, shield_delay=3, backup_chain=2, fallback=symbolic_nominal,
+def test_native_step2_in_c_equals_python(unicycle_system, unicycle_barrier,
+                                         unicycle_symbolic_nominal):
+    kw = dict(period=T, shield_delay=3, backup_chain=2, fallback=unicycle_symbolic_nominal,
               clock=VirtualClock(), compute_time=Fixed(0.0))
     stage = NativeFastStage(unicycle_system, Shield(unicycle_barrier), **kw)
     ref = FastStage(unicycle_system, stage.compiled, **kw)

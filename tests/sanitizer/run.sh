@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The native fuzz battery under AddressSanitizer and UBSan (issue 18; CI's sanitizer step).
+# The native fuzz battery, the fast stage and the native loop under AddressSanitizer and
+# UBSan, then the loop's thread under ThreadSanitizer (issues 18, 20; CI's sanitizer step).
 #
 # Usage (from a checkout with the project installed in .venv):
 #     bash tests/sanitizer/run.sh [extra pytest arguments]
@@ -39,8 +40,16 @@ env LD_PRELOAD="$work/libno_deepbind.so $asan $ubsan" \
     DELAYSHIELD_SANITIZE=address,undefined DELAYSHIELD_FUZZ=1 \
     DELAYSHIELD_FUZZ_RECORD="$record" \
     "$PY" -X faulthandler -m pytest -p no:xdist -p no:cacheprovider -q --capture=sys \
-    tests/test_native_fuzz.py tests/test_native_caller.py "$@"
+    tests/test_native_fuzz.py tests/test_native_caller.py \
+    tests/test_runtime_native_stage.py tests/test_runtime_native_loop.py "$@"
 status=$?
+# the native loop's thread against a writer and a reader under ThreadSanitizer (a separate
+# process: TSan and ASan do not mix); tests/sanitizer/loop_tsan.c
+if [ "$status" -eq 0 ]; then
+    DELAYSHIELD_TSAN=1 TSAN_OPTIONS=halt_on_error=1 "$PY" -m pytest -p no:xdist \
+        -p no:cacheprovider -q tests/test_runtime_native_loop.py -k thread_sanitizer
+    status=$?
+fi
 set -e
 echo "-- native fuzz battery under ASan/UBSan: $(wc -l < "$record") recorded cases"
 cat "$record"

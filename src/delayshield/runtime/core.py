@@ -59,7 +59,7 @@ from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem, require_same_model
 from ..validation import as_int, as_number, as_seed
 from .clock import Clock, RealClock, VirtualClock
-from .fast import Commit, FastStage, FastStageBase, PaperStage, ProposalTable
+from .fast import Commit, FastStage, FastStageBase, PaperStage, Proposal, ProposalTable
 from .native_loop import LoopRecord, NativeLoop
 from .native_stage import NativeFastStage, export_fast_stage, native_stage_problem
 from .plant import Plant
@@ -69,6 +69,7 @@ from .stages import (
     NOMINAL_TIME_LIMIT,
     WARMUP_TIMEOUT,
     NominalOutcome,
+    NominalStage,
     TimeLimitedCall,
     WarmUp,
     make_stage,
@@ -454,26 +455,72 @@ class Runtime:
                 trace.offered(k, o.slot, o.plan, o.start_instant)
 
     def _target_state(self, stage: FastStageBase, commit: Commit, target: int,
-                      given: dict[int, FloatArray]) -> FloatArray:
+                      given: dict[int, FloatArray], *,
+                      proposal_for: Callable[[int], Proposal | None] | None = None,
+                      planned: Callable[[int], FloatArray] | None = None) -> FloatArray:
         """The state predicted for slot ``target`` from the commit of slot ``j``.
 
         Slot ``j`` is committed. Later slots: a proposal already received; else the fast
         backup policy's guess of the in-flight computation for the slot (at the state that
         computation was given) or, with none in flight, at the predicted state; else what
-        the buffer holds.
+        the buffer holds. ``proposal_for`` and ``planned`` default to the stage's (the
+        native loop's driver passes what it offered and what the loop reported).
         """
+        proposal_for = proposal_for or stage.proposal_for
+        planned = planned or stage.planned
         j = commit.slot
         z = commit.x_predicted
         for s in range(j, target):
-            got = stage.proposal_for(s) if s > j else None
+            got = proposal_for(s) if s > j else None
             if got is not None:
                 u_s = got.u
             elif s > j and self.fallback is not None:
                 u_s = stage.fallback_input(given.get(s, z))
             else:
-                u_s = stage.planned(s)
+                u_s = planned(s)
             z = self._step_model(z, u_s)
         return z
+
+    def _slow_stage(self, x0: FloatArray, rng: np.random.Generator, notes: list[str],
+                    cleanup: Callable[[], None]) -> tuple[NominalStage, WarmUp]:
+        """The slow stage, warmed up on the first state (its first call's costs before
+        instant 0); on failure ``cleanup`` runs before the exception propagates."""
+        cfg = self.config
+        slow = None
+        try:
+            slow = make_stage(
+                cfg.executor, self.nominal, self.system.n_u, workers=cfg.workers,
+                compute_time=cfg.nominal_compute_time, rng=rng,
+                time_limit=cfg.nominal_time_limit, max_restarts=cfg.max_worker_restarts,
+                warmup_timeout=cfg.warmup_timeout)
+            warm = slow.warm_up(x0, cfg.warmup_timeout) if cfg.warmup_timeout > 0 else WarmUp()
+        except BaseException:
+            cleanup()
+            if slow is not None:
+                slow.close()
+            raise
+        if warm.error is not None:
+            notes.append(f"warm-up: the nominal failed on the first state: {warm.error}")
+        return slow, warm
+
+    def _telemetry(self, recorder: TelemetryRecorder, last: FloatArray | None,
+                   stopped: BaseException | None, stop_reason: str, warm: WarmUp,
+                   slow: NominalStage | None, task: Callable[[FloatArray], Any] | None,
+                   notes: list[str]) -> Telemetry:
+        """The record of a run: its steps, the last state (None: it was never read), why and
+        how it ended; re-raises ``stopped`` with the record attached."""
+        n_x = self.system.n_x
+        states = [s.state for s in recorder.steps] + [
+            last if last is not None else np.full(n_x, np.nan)]
+        telemetry = recorder.finish(
+            states[-1], self._h_of, stop_reason=stop_reason,
+            stop_message=None if stopped is None else
+            f"{type(stopped).__name__}: {stopped}".splitlines()[0][:300],
+            warmup_time=warm.seconds,
+            worker_restarts=slow.restarts if slow is not None else 0,
+            task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes),
+            recovering=self._recovering(states))
+        return self._finished(telemetry, stopped)
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, plant: Plant, steps: int, *, progress: bool = False,
@@ -575,24 +622,10 @@ class Runtime:
         except BaseException:
             inline.close()
             raise
-        slow = None
-        try:
-            slow = None if paper else make_stage(
-                cfg.executor, self.nominal, n_u, workers=cfg.workers,
-                compute_time=cfg.nominal_compute_time, rng=rng,
-                time_limit=cfg.nominal_time_limit, max_restarts=cfg.max_worker_restarts,
-                warmup_timeout=cfg.warmup_timeout)
-            # the workers' first call (imports, JIT, a network's first inference) before
-            # instant 0, not in the loop's first periods
-            warm = (slow.warm_up(x0, cfg.warmup_timeout)
-                    if slow is not None and cfg.warmup_timeout > 0 else WarmUp())
-        except BaseException:
-            inline.close()
-            if slow is not None:
-                slow.close()
-            raise
-        if warm.error is not None:
-            notes.append(f"warm-up: the nominal failed on the first state: {warm.error}")
+        slow: NominalStage | None = None
+        warm = WarmUp()
+        if not paper:
+            slow, warm = self._slow_stage(x0, rng, notes, inline.close)
         recorder = TelemetryRecorder(
             n_x, n_u, period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode,
             executor=cfg.executor, clock="virtual" if clock.virtual else "real",
@@ -662,16 +695,8 @@ class Runtime:
             if bar is not None:
                 bar.close()
 
-        states = [s.state for s in recorder.steps] + [x if read else np.full(n_x, np.nan)]
-        telemetry = recorder.finish(
-            states[-1], self._h_of, stop_reason=stop_reason,
-            stop_message=None if stopped is None else
-            f"{type(stopped).__name__}: {stopped}".splitlines()[0][:300],
-            warmup_time=warm.seconds,
-            worker_restarts=slow.restarts if slow is not None else 0,
-            task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes),
-            recovering=self._recovering(states))
-        return self._finished(telemetry, stopped)
+        return self._telemetry(recorder, x if read else None, stopped, stop_reason, warm,
+                               slow, task, notes)
 
     def _run_native(self, plant: Plant, steps: int, *, progress: bool,
                     task: Callable[[FloatArray], Any] | None,
@@ -691,22 +716,12 @@ class Runtime:
         init = self._step2(stage, x0, notes, require_safe=require_safe)
         virtual = bool(clock.virtual)
         loop = NativeLoop(stage, steps=steps, stepped=virtual, realtime=cfg.realtime)
-        slow = None
         try:
             loop.load(init)
-            slow = make_stage(
-                cfg.executor, self.nominal, n_u, workers=cfg.workers,
-                compute_time=cfg.nominal_compute_time, rng=rng,
-                time_limit=cfg.nominal_time_limit, max_restarts=cfg.max_worker_restarts,
-                warmup_timeout=cfg.warmup_timeout)
-            warm = slow.warm_up(x0, cfg.warmup_timeout) if cfg.warmup_timeout > 0 else WarmUp()
         except BaseException:
             loop.close()
-            if slow is not None:
-                slow.close()
             raise
-        if warm.error is not None:
-            notes.append(f"warm-up: the nominal failed on the first state: {warm.error}")
+        slow, warm = self._slow_stage(x0, rng, notes, loop.close)
         recorder = TelemetryRecorder(
             n_x, n_u, period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode,
             executor=cfg.executor, clock="virtual" if virtual else "real",
@@ -739,22 +754,14 @@ class Runtime:
 
         def submit(rec: LoopRecord, started: float) -> None:
             commit = rec.commit
-            if commit is None or slow is None or slow.busy:
+            if commit is None or slow.busy:
                 return
-            j, target = commit.slot, commit.slot + tau_h
-            z = commit.x_predicted
-            for s in range(j, target):  # as _target_state, the planned inputs from the loop
-                got = mirror.peek(s) if s > j else None
-                if got is not None:
-                    u_s = got.u
-                elif s > j and self.fallback is not None:
-                    u_s = stage.fallback_input(given.get(s, z))
-                else:
-                    u_s = rec.planned[s - j]
-                z = stage.model_step(z, u_s)
+            target = commit.slot + tau_h
+            z = self._target_state(stage, commit, target, given, proposal_for=mirror.peek,
+                                   planned=lambda s: rec.planned[s - commit.slot])
             recorder.started(rec.instant, target, started)
             given[target] = z
-            given.pop(j, None)
+            given.pop(commit.slot, None)
             slow.submit(z, target, rec.instant, started)
 
         stop_reason = "completed"
@@ -842,15 +849,8 @@ class Runtime:
                 bar.close()
         recorder.realtime = {key: info[key] for key in ("sched_fifo", "memory_locked",
                                                          "dropped", "rejected")}
-        states = [s.state for s in recorder.steps] + [x if read else np.full(n_x, np.nan)]
-        telemetry = recorder.finish(
-            states[-1], self._h_of, stop_reason=stop_reason,
-            stop_message=None if stopped is None else
-            f"{type(stopped).__name__}: {stopped}".splitlines()[0][:300],
-            warmup_time=warm.seconds, worker_restarts=slow.restarts,
-            task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes),
-            recovering=self._recovering(states))
-        return self._finished(telemetry, stopped)
+        return self._telemetry(recorder, x if read else None, stopped, stop_reason, warm,
+                               slow, task, notes)
 
     def _step2(self, stage: FastStageBase, x0: FloatArray, notes: list[str], *,
                require_safe: bool = True) -> InitialInputs:

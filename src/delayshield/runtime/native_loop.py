@@ -276,17 +276,12 @@ def replay_loop(loop: NativeLoop, trace: FastTrace) -> ReplayResult:
         raise InvalidInputError("replay_loop needs a stepped loop (stepped=True)")
     loop.load(trace.initial())
     loop.start(trace.t0)
-    starts = np.concatenate([[0], np.cumsum(trace.offer_rows)]).astype(int)
-    by_instant: dict[int, list[int]] = {}
-    for i in np.argsort(trace.offer_instant, kind="stable"):
-        by_instant.setdefault(int(trace.offer_instant[i]), []).append(int(i))
     releases, commits = [], []
-    for k in range(trace.steps):
+    for k, offers in enumerate(trace.offers()):
         now = float(trace.now[k])
         loop.write_state(trace.states[k], now)
-        for i in by_instant.get(k, []):
-            loop.offer(int(trace.offer_slot[i]), trace.offer_inputs[starts[i]:starts[i + 1]],
-                       start=int(trace.offer_start[i]))
+        for slot, start, plan in offers:
+            loop.offer(slot, plan, start=start)
         loop.advance(k, now, float(trace.duration[k]))
         (rec,) = loop.read()
         if rec.commit is None:

@@ -133,6 +133,16 @@ class FastTrace:
                              states=np.zeros((n + 1, self.states.shape[1])),
                              certified=bool(self.initial_certified), results=tuple(results))
 
+    def offers(self) -> list[list[tuple[int, int, FloatArray]]]:
+        """Per instant, the plans offered before its step: ``(slot, start, plan)``."""
+        starts = np.concatenate([[0], np.cumsum(self.offer_rows)]).astype(int)
+        out: list[list[tuple[int, int, FloatArray]]] = [[] for _ in range(self.steps)]
+        for i in np.argsort(self.offer_instant, kind="stable"):
+            out[int(self.offer_instant[i])].append(
+                (int(self.offer_slot[i]), int(self.offer_start[i]),
+                 self.offer_inputs[starts[i]:starts[i + 1]]))
+        return out
+
     def save(self, path: str | Path) -> Path:
         """Write the trace as ``.npz``."""
         p = Path(path)
@@ -170,20 +180,13 @@ class FastTrace:
         for i, row in enumerate(self.initial_inputs):
             lines.append(" ".join([str(int(certs[i]))] + [hx(float(v)) for v in row]))
         lines.append(" ".join(hx(float(v)) for v in self.held))
-        starts = np.concatenate([[0], np.cumsum(self.offer_rows)]).astype(int)
-        order = np.argsort(self.offer_instant, kind="stable")
-        by_instant: dict[int, list[int]] = {}
-        for i in order:
-            by_instant.setdefault(int(self.offer_instant[i]), []).append(int(i))
-        for k in range(self.steps):
-            offers = by_instant.get(k, [])
+        for k, offers in enumerate(self.offers()):
             lines.append(" ".join([str(len(offers)), hx(float(self.now[k])),
                                    hx(float(self.duration[k]))]
                                   + [hx(float(v)) for v in self.states[k]]))
-            for i in offers:
-                lines.append(f"{int(self.offer_slot[i])} {int(self.offer_start[i])} "
-                             f"{int(self.offer_rows[i])}")
-                for row in self.offer_inputs[starts[i]:starts[i + 1]]:
+            for slot, start, plan in offers:
+                lines.append(f"{slot} {start} {plan.shape[0]}")
+                for row in plan:
                     lines.append(" ".join(hx(float(v)) for v in row))
         return "\n".join(lines) + "\n"
 
@@ -272,9 +275,11 @@ class ReplayResult:
     commit_time: FloatArray
     chain: NDArray[np.int64]
 
-    FIELDS = ("applied", "applied_source", "applied_certified", "x_predicted",
-              "proposal_source", "proposal_age", "u_nominal", "u_committed", "shield_active",
-              "certified", "psi", "fast_overrun", "commit_time", "chain")
+    TELEMETRY_FIELDS = ("applied", "applied_source", "applied_certified", "x_predicted",
+                        "proposal_source", "proposal_age", "u_nominal", "u_committed",
+                        "shield_active", "certified", "psi", "fast_overrun")
+    """The fields a :class:`~delayshield.runtime.Telemetry` has too (same names)."""
+    FIELDS = (*TELEMETRY_FIELDS, "commit_time", "chain")
 
     @classmethod
     def of(cls, releases: list[Release], commits: list[Commit]) -> ReplayResult:
@@ -295,11 +300,18 @@ class ReplayResult:
             commit_time=np.array([c.at for c in commits], dtype=float),
             chain=np.array([c.chain for c in commits], dtype=np.int64))
 
-    def differences(self, other: ReplayResult) -> list[str]:
-        """The fields that differ from ``other`` (bit for bit; NaN equal to NaN)."""
+    def differences(self, other: Any) -> list[str]:
+        """The fields that differ from ``other`` (bit for bit; NaN equal to NaN): another
+        :class:`ReplayResult` (every field), or the
+        :class:`~delayshield.runtime.Telemetry` of the recorded run (:attr:`TELEMETRY_FIELDS`,
+        over its steps)."""
+        names = self.FIELDS if isinstance(other, ReplayResult) else self.TELEMETRY_FIELDS
+        n = getattr(other, "steps", None)
         out = []
-        for name in self.FIELDS:
-            a, b = getattr(self, name), getattr(other, name)
+        for name in names:
+            a, b = getattr(self, name), np.asarray(getattr(other, name))
+            if n is not None and not isinstance(other, ReplayResult):
+                a = a[:n]
             if a.shape != b.shape or not np.array_equal(a, b, equal_nan=a.dtype.kind == "f"):
                 out.append(name)
         return out
@@ -340,16 +352,11 @@ def replay(stage: _Stage, trace: FastTrace) -> ReplayResult:
         stage.nominal_compute_time = Fixed(0.0)
     stage.load(trace.initial())
     stage.start(trace.t0)
-    starts = np.concatenate([[0], np.cumsum(trace.offer_rows)]).astype(int)
-    by_instant: dict[int, list[int]] = {}
-    for i in np.argsort(trace.offer_instant, kind="stable"):
-        by_instant.setdefault(int(trace.offer_instant[i]), []).append(int(i))
     releases, commits = [], []
-    for k in range(trace.steps):
+    for k, offers in enumerate(trace.offers()):
         clock.sleep_until(float(trace.now[k]))
         releases.append(stage.release(k))
-        for i in by_instant.get(k, []):
-            stage.offer(int(trace.offer_slot[i]), trace.offer_inputs[starts[i]:starts[i + 1]],
-                        start=int(trace.offer_start[i]))
+        for slot, start, plan in offers:
+            stage.offer(slot, plan, start=start)
         commits.append(stage.step(k, trace.states[k]))
     return ReplayResult.of(releases, commits)
