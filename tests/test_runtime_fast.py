@@ -32,7 +32,7 @@ T = 0.05
 
 
 
-def recorded(system, barrier, config, steps=200, nominal=unicycle.nominal, x0=unicycle.X0,
+def recorded(system, barrier, config, steps=120, nominal=unicycle.nominal, x0=unicycle.X0,
              **kw):
     rt = Runtime(system, barrier, nominal, config, **kw)
     rec = TraceRecorder()

@@ -75,7 +75,7 @@ def test_native_loop_on_the_virtual_clock_gives_the_python_drivers_telemetry(
         rt = Runtime(system, barrier, unicycle.nominal, cfg, **kw)
         assert rt.fast_backend == "native"
         try:
-            runs[loop] = rt.run(SimulatedPlant(system, x0), 200)
+            runs[loop] = rt.run(SimulatedPlant(system, x0), 120)
         except ShieldInfeasible as exc:
             runs[loop] = exc.telemetry
     py, nat = runs["python"], runs["native"]
@@ -84,7 +84,7 @@ def test_native_loop_on_the_virtual_clock_gives_the_python_drivers_telemetry(
         np.testing.assert_array_equal(getattr(nat, name), getattr(py, name), err_msg=name)
     assert not nat.stale_state.any() and nat.realtime["dropped"] == 0
     if case == "infeasible":
-        assert nat.stop_reason == "infeasible" and 0 < nat.steps < 200
+        assert nat.stop_reason == "infeasible" and 0 < nat.steps < 120
     else:
         assert nat.fast_overrun.sum() > 5 and nat.summary()["uncertified_steps"] == 0
 

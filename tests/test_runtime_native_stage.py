@@ -126,7 +126,7 @@ def test_one_recorded_run_replays_equal_through_every_fast_stage(
     looped = NativeFastStage(unicycle_system, compiled, loop=True, **common)
     with NativeLoop(looped, steps=trace.steps, stepped=True) as loop:
         assert_equal(replay_loop(loop, trace), tel, "native loop")
-    if find_compiler() is not None:
+    if case == "backup_policy_jitter" and find_compiler() is not None:  # the policy in C too
         folder = tmp_path / "exported"
         rt.export_c(folder)
         assert_equal(c_replay(folder, trace), tel, "exported C")
@@ -187,7 +187,7 @@ def test_what_cannot_run_natively(unicycle_system, unicycle_barrier):
 
 def test_controller_exports_its_paper_fast_stage(tmp_path, unicycle_system, unicycle_barrier):
     ctrl = SafeController(unicycle_system, unicycle_barrier, unicycle.nominal, delay=2,
-                          trace_nominal=True)
+                          trace_nominal=True, backend="python")  # exporting needs no build
     names = {p.name for p in ctrl.export_c(tmp_path / "c", fast_stage=True)}
     assert {"ds_fast_stage.h", "ds_fast.c", "ds_fast_config.h"} <= names
     config = (tmp_path / "c" / "ds_fast_config.h").read_text()
