@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import casadi as ca
@@ -25,19 +26,51 @@ from .native import (
     FilterSpec,
 )
 from .solvers.base import Projection, ProjectionSolver
+from .solvers.exact import AffineProjectionSolver, ClosedFormScalarSolver
 from .solvers.finite import FiniteInputSolver, as_action_table
 from .solvers.nlp import MultiStartSolver, NLPSolver
+from .solvers.priority import LexicographicBestEffort, lexicographic_key
 from .solvers.scalar import ScalarExactSolver
+from .solvers.structure import ShieldStructure, analyse_barrier, combine_structures
 
-__all__ = ["MAX_TOL", "SOLVER_NAMES", "CompiledFilter", "Shield", "ShieldResult"]
+__all__ = ["MAX_TOL", "SOLVER_NAMES", "Certificate", "CompiledFilter", "Shield",
+           "ShieldResult"]
 
 InfeasiblePolicy = Literal["raise", "best_effort"]
 _POLICIES = ("raise", "best_effort")
 MAX_TOL = 1e-6
 """Largest certification tolerance :class:`Shield` accepts."""
 SOLVER_NAMES = (
-    "auto", "scalar", "sqpmethod", "ipopt", "multistart", "multistart-ipopt", "finite")
+    "auto", "closed-form", "scalar", "qp", "sqpmethod", "ipopt", "multistart",
+    "multistart-ipopt", "finite")
 """Back-end names accepted by :class:`Shield` (``solver=``)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Certificate:
+    """The shield's verdict on one input at one state: :meth:`Shield.certify`.
+
+    Attributes
+    ----------
+    certified : bool
+        ``u`` is finite, inside the input bounds, and ``psi_r^i(x, u) >= threshold`` for
+        every barrier (a NaN ``psi_r^i`` never certifies).
+    psi : float
+        ``min_i psi_r^i(x, u)`` (``-inf`` for a non-finite ``u`` or a NaN value).
+    psi_values : (m,) ndarray
+        ``psi_r^i(x, u)`` per barrier.
+    within_bounds : bool
+        ``lower <= u <= upper``.
+    threshold : float
+        ``margin`` (a pass-through or finite-set candidate) or ``margin - tol`` (a refined
+        answer).
+    """
+
+    certified: bool
+    psi: float
+    psi_values: NDArray[np.float64]
+    within_bounds: bool
+    threshold: float
 
 
 class ShieldResult:
@@ -153,6 +186,18 @@ class Shield:
         one of the candidates and permissive, else returns the permissive candidate
         nearest to ``u_H`` (ties: smallest index); :meth:`filter_action` works with
         indices. Candidates must lie inside the input bounds.
+    priorities : sequence of int, optional
+        One priority per barrier (larger is more important), overriding each barrier's
+        own ``HighOrderCBF.priority`` (default 0). They matter only when no input is
+        permissive: the ``best_effort`` answer is then lexicographic, the barriers of the
+        highest priority first (see :class:`~delayshield.solvers.priority.LexicographicBestEffort`).
+
+    Attributes
+    ----------
+    structure : ShieldStructure
+        How every ``psi_r^i`` depends on ``u`` (affine, quadratic, trig-affine or general),
+        found symbolically at construction, and what the default solver guarantees
+        (:mod:`delayshield.solvers.structure`).
 
     Examples
     --------
@@ -184,6 +229,7 @@ class Shield:
         grid_points: int = 1001,
         solver_options: dict[str, Any] | None = None,
         actions: Any = None,
+        priorities: Sequence[int] | None = None,
     ) -> None:
         items = [barriers] if isinstance(barriers, HighOrderCBF) else list(barriers)
         if not items or not all(isinstance(b, HighOrderCBF) for b in items):
@@ -230,11 +276,25 @@ class Shield:
                     f"a shield with a finite action set uses solver 'finite', got {solver!r}")
         elif solver == "finite":
             raise InvalidInputError("solver 'finite' needs the candidate inputs: actions=...")
+        if priorities is None:
+            prio = tuple(int(getattr(b, "priority", 0)) for b in items)
+        else:
+            prio_list = list(priorities)
+            if len(prio_list) != len(items) or not all(
+                    isinstance(p, (int, np.integer)) and not isinstance(p, bool)
+                    for p in prio_list):
+                raise InvalidInputError(
+                    f"priorities must be {len(items)} integers (one per barrier), got "
+                    f"{priorities!r}")
+            prio = tuple(int(p) for p in prio_list)
+        self.priorities: tuple[int, ...] = prio
+        """The priority of each barrier (larger is more important; best effort only)."""
         self.settings: dict[str, Any] = {
             "solver": solver if isinstance(solver, str) else "auto",
             "on_infeasible": on_infeasible, "margin": float(margin), "tol": float(tol),
             "search_radius": float(search_radius), "grid_points": int(grid_points),
             "solver_options": solver_options, "actions": self.actions,
+            "priorities": None if priorities is None else prio,
         }
         """The constructor settings (a custom solver object is recorded as ``"auto"``), so
         that a shield with the same configuration can be built on other barriers."""
@@ -261,7 +321,16 @@ class Shield:
         self._fast_constraints = FastFunction(self.constraints)
         self._lower, self._upper = system.lower_bounds, system.upper_bounds
         self._bounded = system.has_input_bounds
+        self.structure: ShieldStructure = combine_structures(
+            tuple(analyse_barrier(b.name, b.psi_exprs[-1], x, u) for b in items), system.n_u)
         self.solver = self._make_solver(solver, search_radius, grid_points, solver_options)
+        self._lexicographic: LexicographicBestEffort | None = None
+        if len(set(self.priorities)) > 1:
+            self._lexicographic = LexicographicBestEffort(
+                self.constraints, self.priorities, self._lower, self._upper,
+                margin=self.margin, search_radius=float(search_radius),
+                grid_points=int(grid_points))
+        self._fallback_best: LexicographicBestEffort | None = None
         self._compiled: CompiledFilter | None = None
 
     def _make_solver(
@@ -284,17 +353,26 @@ class Shield:
         lb, ub = self.system.lower_bounds, self.system.upper_bounds
         if self.actions is not None:
             return FiniteInputSolver(self.min_constraint, self.actions, margin=self.margin)
+        structure = self.structure
         if solver == "auto":
-            solver = "scalar" if n_u == 1 else "multistart"
-        if solver == "scalar":
+            if n_u == 1:
+                solver = "closed-form" if structure.closed_form else "scalar"
+            else:
+                solver = "qp" if structure.kind == "affine" else "multistart"
+        if solver in ("scalar", "closed-form"):
             if n_u != 1:
                 raise InvalidInputError(
-                    f"solver 'scalar' needs n_u == 1, the system has n_u = {n_u}; use "
-                    "'multistart', 'sqpmethod' or 'ipopt'"
+                    f"solver {solver!r} needs n_u == 1, the system has n_u = {n_u}; use "
+                    "'multistart', 'qp', 'sqpmethod' or 'ipopt'"
                 )
-            return ScalarExactSolver(self.min_constraint, float(lb[0]), float(ub[0]),
+            grid = ScalarExactSolver(self.min_constraint, float(lb[0]), float(ub[0]),
                                      margin=self.margin, search_radius=search_radius,
                                      grid_points=int(grid_points))
+            if solver == "scalar":
+                return grid
+            return ClosedFormScalarSolver(structure, grid)
+        if solver == "qp":
+            return AffineProjectionSolver(structure, lb, ub, margin=self.margin)
         plugin = "ipopt" if solver.endswith("ipopt") else "sqpmethod"
         multistart = solver.startswith("multistart")
         # Multi-start seeds the previous answer as a start of its own; multipliers carried
@@ -408,17 +486,109 @@ class Shield:
             return True
         return bool((u >= self._lower).all() and (u <= self._upper).all())
 
+    # ------------------------------------------------------------------ the one verdict
+    def certify(self, x: Any, u: Any, *, refined: bool = True, p: Any = None) -> Certificate:
+        """Is ``u`` a certified answer at ``x``? The one rule every path of the shield uses.
+
+        ``u`` is certified when it is finite, inside the input bounds and
+        ``psi_r^i(x, u) >= threshold`` for every barrier, a NaN never certifying, with
+        ``threshold = margin - tol`` for a refined answer of a solver (``refined=True``)
+        and ``threshold = margin`` for an input taken as it is (``refined=False``: the
+        pass-through test of ``u_H``, a candidate of a finite action set). The native code
+        applies the same rule (``ds_certified``), and the tests compare the two.
+
+        Raises
+        ------
+        InvalidInputError
+            On wrong shapes or a non-finite state.
+        """
+        xv = self.system.state_of(x, p)
+        uv = np.asarray(u, dtype=float).reshape(-1)
+        if uv.shape != (self.system.n_u,):
+            as_vector(u, self.system.n_u, "u")  # raises, naming the problem
+        return self._certify(xv, uv.copy(), refined)
+
+    def _certify(self, xv: NDArray[np.float64], u: NDArray[np.float64],
+                 refined: bool) -> Certificate:
+        threshold = self._accept if refined else self.margin
+        if not np.isfinite(u).all():
+            values = np.full(len(self.barriers), -math.inf)
+            return Certificate(certified=False, psi=-math.inf, psi_values=values,
+                               within_bounds=self._within_bounds(u), threshold=threshold)
+        values = self._fast_constraints(xv, u)[0].copy()
+        psi = float(values.min())  # NaN propagates: it never certifies
+        if math.isnan(psi):
+            psi = -math.inf
+        inside = self._within_bounds(u)
+        return Certificate(certified=bool(psi >= threshold and inside), psi=psi,
+                           psi_values=values, within_bounds=inside, threshold=threshold)
+
+    def refuse(self, x: NDArray[np.float64], u_nominal: NDArray[np.float64],
+               best: NDArray[np.float64], psi_values: NDArray[np.float64], *,
+               modified: bool = True, action_index: int | None = None,
+               among: int | None = None) -> ShieldResult:
+        """No certified answer: apply ``on_infeasible`` (the one place that does).
+
+        ``"raise"`` raises :class:`~delayshield.errors.ShieldInfeasible` with the state, the
+        best input found and its ``psi_r^i`` values; ``"best_effort"`` returns that input,
+        flagged ``certified=False, feasible=False``. ``among`` is the number of candidates
+        of a finite action set (for the message).
+
+        Raises
+        ------
+        ShieldInfeasible
+            With ``on_infeasible="raise"``.
+        """
+        values = np.asarray(psi_values, dtype=float)
+        psi = float(values.min()) if values.size else -math.inf
+        if math.isnan(psi):
+            psi = -math.inf
+        if self.on_infeasible == "raise":
+            what = ("no permissive action" if among is not None else "no permissive input")
+            where = (f" among the {among} candidates" if among is not None else " found")
+            prio = ("" if len(set(self.priorities)) <= 1
+                    else f" (priorities {list(self.priorities)})")
+            raise ShieldInfeasible(
+                f"{what} (psi_r >= {self.margin} for all {len(self.barriers)} barrier(s))"
+                f"{where} at state {x.tolist()} for u_H = {u_nominal.tolist()}; best "
+                f"input {best.tolist()}{prio} has psi_r = {values.tolist()}",
+                state=x, best_input=best, psi=psi, psi_values=values)
+        return ShieldResult(u=best, u_nominal=u_nominal, modified=modified, certified=False,
+                            feasible=False, psi=psi, psi_values=values,
+                            action_index=action_index)
+
+    def best_effort(self, x: Any, start: Any, p: Any = None) -> NDArray[np.float64]:
+        """The input the ``best_effort`` policy returns when no input is permissive: the
+        largest smallest ``psi_r^i`` (equal priorities) or the lexicographic answer of
+        :class:`~delayshield.solvers.priority.LexicographicBestEffort` (priorities)."""
+        xv = self.system.state_of(x, p)
+        sv = as_vector(start, self.system.n_u, "start")
+        return self._best_effort(xv, sv, None)
+
     def _best_effort(self, xv: NDArray[np.float64], uh: NDArray[np.float64],
-                     projection: Projection) -> NDArray[np.float64]:
+                     projection: Projection | None) -> NDArray[np.float64]:
+        start = uh if projection is None else np.asarray(
+            projection.u, dtype=float).reshape(-1)
+        if not np.all(np.isfinite(start)):
+            start = uh
+        candidates = [start]
+        if self._lexicographic is not None:
+            candidates.append(self._lexicographic.solve(xv, start))
+            groups = self._lexicographic.groups
+            keys = [lexicographic_key(self._certify(xv, c, True).psi_values, groups,
+                                      self.margin) for c in candidates]
+            return candidates[max(range(len(candidates)), key=keys.__getitem__)]
         maximize = getattr(self.solver, "maximize_margin", None)
         if maximize is None:
-            return np.asarray(projection.u, dtype=float).reshape(self.system.n_u)
-        start = np.asarray(projection.u, dtype=float).reshape(-1)
-        best = maximize(xv, start if np.all(np.isfinite(start)) else uh)
-        candidates = [start, np.asarray(best.u, dtype=float).reshape(-1)]
-        scores = [float(np.min(self._fast_constraints(xv, c)[0])) if np.all(np.isfinite(c))
-                  else -math.inf for c in candidates]
-        scores = [-math.inf if math.isnan(v) else v for v in scores]
+            if self._fallback_best is None:
+                self._fallback_best = LexicographicBestEffort(
+                    self.constraints, self.priorities, self._lower, self._upper,
+                    margin=self.margin, search_radius=self.settings["search_radius"],
+                    grid_points=self.settings["grid_points"])
+            candidates.append(self._fallback_best.solve(xv, start))
+        else:
+            candidates.append(np.asarray(maximize(xv, start).u, dtype=float).reshape(-1))
+        scores = [self._certify(xv, c, True).psi for c in candidates]
         return candidates[int(np.argmax(scores))]
 
     def filter(self, x: Any, u_nominal: Any, p: Any = None) -> ShieldResult:
@@ -457,10 +627,10 @@ class Shield:
         """:meth:`filter` for arguments already validated as finite float vectors (no copies)."""
         if self.actions is not None:
             return self._filter_finite(xv, uh)
-        values = self._fast_constraints(xv, uh)[0]
-        if values.min() >= self.margin and self._within_bounds(uh):
+        cert = self._certify(xv, uh, False)
+        if cert.certified:
             return ShieldResult(u=uh, u_nominal=uh.copy(), modified=False, certified=True,
-                                feasible=True, psi=float(values.min()), psi_values=values.copy())
+                                feasible=True, psi=cert.psi, psi_values=cert.psi_values)
         return self._project(xv, uh)
 
     def _filter_finite(self, xv: NDArray[np.float64], uh: NDArray[np.float64]) -> ShieldResult:
@@ -468,21 +638,14 @@ class Shield:
         assert self.actions is not None and isinstance(self.solver, FiniteInputSolver)
         k, scores = self.solver.select(xv, uh)
         u = self.actions[k].copy()
-        values = self._fast_constraints(xv, u)[0].copy()  # re-certify the chosen candidate
-        psi = float(values.min())
+        cert = self._certify(xv, u, False)  # re-certify the chosen candidate, exactly
         modified = not np.array_equal(u, uh)
-        if scores[k] >= self.margin and psi >= self.margin:
+        if scores[k] >= self.margin and cert.certified:
             return ShieldResult(u=u, u_nominal=uh, modified=modified, certified=True,
-                                feasible=True, psi=psi, psi_values=values, action_index=k)
-        if self.on_infeasible == "raise":
-            raise ShieldInfeasible(
-                f"no permissive action (psi_r >= {self.margin} for all {len(self.barriers)} "
-                f"barrier(s)) among the {self.actions.shape[0]} candidates at state "
-                f"{xv.tolist()}; the best, {u.tolist()}, has psi_r = {values.tolist()}",
-                state=xv, best_input=u, psi=psi, psi_values=values,
-            )
-        return ShieldResult(u=u, u_nominal=uh, modified=modified, certified=False,
-                            feasible=False, psi=psi, psi_values=values, action_index=k)
+                                feasible=True, psi=cert.psi, psi_values=cert.psi_values,
+                                action_index=k)
+        return self.refuse(xv, uh, u, cert.psi_values, modified=modified, action_index=k,
+                           among=self.actions.shape[0])
 
     def filter_action(self, x: Any, action: int, p: Any = None) -> ShieldResult:
         """Filter the candidate with index ``action`` of a finite action set.
@@ -512,38 +675,25 @@ class Shield:
     def _project(self, xv: NDArray[np.float64], uh: NDArray[np.float64]) -> ShieldResult:
         projection = self.solver.solve(xv, uh)
         u = np.asarray(projection.u, dtype=float).reshape(self.system.n_u)
-        finite = bool(np.all(np.isfinite(u)))
-        values = self._fast_constraints(xv, u)[0].copy() if finite else np.full(
-            len(self.barriers), -math.inf)
-        psi = float(values.min())
-        certified = bool(projection.found and finite and psi >= self._accept
-                         and self._within_bounds(u))
-        if certified:
+        cert = self._certify(xv, u, True)
+        if projection.found and cert.certified:
             return ShieldResult(u=u, u_nominal=uh, modified=True, certified=True,
-                                feasible=True, psi=psi, psi_values=values)
+                                feasible=True, psi=cert.psi, psi_values=cert.psi_values)
         u = self._best_effort(xv, uh, projection)
-        values = self._fast_constraints(xv, u)[0].copy() if np.all(np.isfinite(u)) else values
-        psi = float(values.min())
-        if psi >= self._accept and self._within_bounds(u):
+        cert = self._certify(xv, u, True)
+        if cert.certified:
             # the best-effort search found a permissive input the projection missed
             return ShieldResult(u=u, u_nominal=uh, modified=True, certified=True,
-                                feasible=True, psi=psi, psi_values=values)
-        if self.on_infeasible == "raise":
-            raise ShieldInfeasible(
-                f"no permissive input (psi_r >= {self.margin} for all {len(self.barriers)} "
-                f"barrier(s)) found at state {xv.tolist()} for u_H = {uh.tolist()}; best "
-                f"input {u.tolist()} has psi_r = {values.tolist()}",
-                state=xv, best_input=u, psi=psi, psi_values=values,
-            )
-        return ShieldResult(u=u, u_nominal=uh, modified=True, certified=False, feasible=False,
-                            psi=psi, psi_values=values)
+                                feasible=True, psi=cert.psi, psi_values=cert.psi_values)
+        return self.refuse(xv, uh, u, cert.psi_values)
 
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:
         """The barriers, the settings and the solver's memory: a shield is rebuilt, never
         copied attribute by attribute (its solvers may hold native functions)."""
-        builtin = isinstance(self.solver, (ScalarExactSolver, NLPSolver, MultiStartSolver,
-                                           FiniteInputSolver))
+        builtin = isinstance(self.solver, (ScalarExactSolver, ClosedFormScalarSolver,
+                                           AffineProjectionSolver, NLPSolver,
+                                           MultiStartSolver, FiniteInputSolver))
         return {"barriers": self.barriers, "settings": dict(self.settings),
                 "solver": None if builtin else self.solver,
                 "solver_state": self.solver_state(), "compiled": self._compiled is not None}
@@ -647,16 +797,7 @@ class CompiledFilter:
             # no native solver for this problem: the Python shield solves and decides
             return shield.filter_validated(xv.copy(), uh.copy())
         out = self.call.out.copy()
-        u, values = out[self._su], out[self._spsi]
-        psi = float(out[self._ipsi])
-        if shield.on_infeasible == "raise":
-            raise ShieldInfeasible(
-                f"no permissive input (psi_r >= {shield.margin} for all "
-                f"{len(shield.barriers)} barrier(s)) found at state {xv.tolist()} for u_H = "
-                f"{uh.tolist()}; best input {u.tolist()} has psi_r = {values.tolist()}",
-                state=xv, best_input=u, psi=psi, psi_values=values)
-        return ShieldResult(u=u, u_nominal=uh.copy(), modified=True, certified=False,
-                            feasible=False, psi=psi, psi_values=values)
+        return shield.refuse(xv.copy(), uh.copy(), out[self._su], out[self._spsi])
 
 
 def _recompiled(shield: Shield) -> CompiledFilter:

@@ -1,0 +1,291 @@
+"""How ``psi_r`` depends on the input ``u``, found symbolically once at construction.
+
+The shield's projection (eq. 21) is easy or hard depending on how each ``psi_r^i(x, u)``
+depends on ``u``. :func:`analyse_barrier` decides, from the CasADi expression of
+``psi_r``, which of these classes it belongs to:
+
+* ``"affine"``: ``psi_r = a(x) + g(x)^T u`` (the Jacobian in ``u`` does not depend on
+  ``u``; for example a linear model and a half-space barrier);
+* ``"quadratic"``: ``psi_r = a(x) + g(x)^T u + u^T Q(x) u`` (the Hessian in ``u`` does not
+  depend on ``u``; for example a double integrator and a disc barrier);
+* ``"trig-affine"`` (one input): ``psi_r = A(x) + B(x) cos(c u) + C(x) sin(c u)`` with a
+  constant frequency ``c`` (the unicycle's ``psi_2`` with ``c = T``);
+* ``"general"``: anything else.
+
+Every class is *proved* from the expression graph, never guessed from samples: the
+dependence tests are CasADi's structural (sparsity-based) ones, which can only
+over-report a dependence, so a barrier that depends on ``u`` in a simple way but is
+written in a complicated one is classified ``"general"`` (still solved correctly, by the
+general solver), never the other way round. The trig-affine test rewrites the graph with
+the angles ``w_k = a_k(x) + c_k u`` of every ``cos``/``sin`` that depends on ``u``
+replaced by symbols ``P_k = cos(w_k)``, ``Q_k = sin(w_k)``; the result must no longer
+depend on ``u``, all ``|c_k|`` must be equal, and it must be a polynomial of degree at most
+two in ``(P_k, Q_k)`` whose squares enter as ``P_k^2 + Q_k^2`` (which is 1) and without
+products of different angles (checked on constant coefficients). Then the coefficients
+``A, B, C`` follow in closed form as CasADi functions of ``x`` (the angle-addition
+formulas), and a numeric spot check at construction guards the rewrite itself.
+
+The coefficient functions are what the exact solvers of :mod:`delayshield.solvers.exact`
+evaluate at each step (in Python, and compiled into the native library).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["KINDS", "BarrierStructure", "ShieldStructure", "analyse_barrier",
+           "combine_structures"]
+
+Kind = Literal["affine", "quadratic", "trig-affine", "general"]
+KINDS: tuple[Kind, ...] = ("affine", "quadratic", "trig-affine", "general")
+"""The classes, from the simplest to the most general."""
+
+
+@dataclass(frozen=True)
+class BarrierStructure:
+    """The class of one ``psi_r^i`` in ``u`` (see the module docstring).
+
+    Attributes
+    ----------
+    name : str
+        The barrier's name.
+    kind : {"affine", "quadratic", "trig-affine", "general"}
+    frequency : float or None
+        ``c`` of ``A + B cos(c u) + C sin(c u)`` (``c > 0``) for ``"trig-affine"``.
+    convex : bool
+        The permissive set ``{u | psi_r^i(x, u) >= delta}`` is convex for every ``x``:
+        affine, or quadratic with a constant negative semi-definite Hessian.
+    coefficients : casadi.Function or None
+        ``x -> coefficients`` for the closed-form solvers: ``[a, g]`` (affine, ``g`` of
+        size ``n_u``), ``[a, g, vec(Q)]`` (quadratic, ``psi = a + g^T u + u^T Q u``,
+        ``Q`` symmetric, column-major) or ``[A, B, C]`` (trig-affine); None for general.
+    """
+
+    name: str
+    kind: Kind
+    frequency: float | None = None
+    convex: bool = False
+    coefficients: ca.Function | None = field(default=None, compare=False, repr=False)
+
+
+@dataclass(frozen=True)
+class ShieldStructure:
+    """The classes of all barriers of a shield and what the shield's solver guarantees.
+
+    Attributes
+    ----------
+    barriers : tuple of BarrierStructure
+        One per barrier, in the shield's order.
+    kind : {"affine", "quadratic", "trig-affine", "general"}
+        The overall class: the most general of the barriers' (for one input, a mixture of
+        affine, quadratic and trig-affine barriers is still solved in closed form).
+    n_u : int
+        Number of inputs.
+    closed_form : bool
+        One input and every barrier affine, quadratic or trig-affine: the permissive set is
+        computed as a union of intervals in closed form.
+    convex : bool
+        Every barrier's permissive set is convex (so is their intersection with the box).
+    nearest : {"global", "grid", "local"}
+        What "nearest" means for the default solver: ``"global"`` (exact: closed forms,
+        the exact QP, or a convex problem), ``"grid"`` (globally nearest except inside
+        permissive windows narrower than the scalar search's grid spacing) or ``"local"``
+        (a local minimum of the distance, best of several starts).
+    """
+
+    barriers: tuple[BarrierStructure, ...]
+    kind: Kind
+    n_u: int
+    closed_form: bool
+    convex: bool
+    nearest: Literal["global", "grid", "local"]
+
+
+def combine_structures(barriers: tuple[BarrierStructure, ...], n_u: int) -> ShieldStructure:
+    """The :class:`ShieldStructure` of a shield on these barriers."""
+    kind = max((b.kind for b in barriers), key=KINDS.index)
+    closed = n_u == 1 and kind != "general"
+    convex = all(b.convex for b in barriers)
+    if closed or (n_u > 1 and convex and kind in ("affine", "quadratic")):
+        nearest: Literal["global", "grid", "local"] = "global"
+    elif n_u == 1:
+        nearest = "grid"
+    else:
+        nearest = "local"
+    return ShieldStructure(barriers=barriers, kind=kind, n_u=n_u, closed_form=closed,
+                           convex=convex, nearest=nearest)
+
+
+def _is_zero(expr: ca.SX, x: ca.SX) -> bool:
+    """``expr`` is identically zero: structurally, or a constant that evaluates to 0."""
+    if expr.is_zero():
+        return True
+    if ca.depends_on(expr, x):
+        return False
+    return bool(np.all(np.asarray(ca.evalf(expr), dtype=float) == 0.0))
+
+
+def _constant(expr: ca.SX, symbols: ca.SX) -> float | None:
+    """The value of ``expr`` if it depends on none of ``symbols`` (else None)."""
+    if ca.depends_on(expr, symbols):
+        return None
+    return float(ca.evalf(expr))
+
+
+def analyse_barrier(name: str, psi: ca.SX, x: ca.SX, u: ca.SX, *,
+                    check_states: np.ndarray | None = None) -> BarrierStructure:
+    """The class of ``psi(x, u)`` in ``u`` (one scalar SX expression).
+
+    Parameters
+    ----------
+    name : str
+        Label of the barrier.
+    psi : casadi.SX
+        ``psi_r`` as an expression of the symbols ``x`` and ``u``.
+    x, u : casadi.SX
+        The state and input symbols.
+    check_states : (k, n_x) ndarray, optional
+        States for the numeric spot check of the trig-affine rewrite (default: a few
+        random states of moderate size).
+    """
+    n_u = u.numel()
+    jac = ca.jacobian(psi, u)
+    a0 = ca.substitute(psi, u, ca.DM.zeros(n_u))
+    if not ca.depends_on(jac, u):
+        g = ca.substitute(jac, u, ca.DM.zeros(n_u)).T
+        coef = ca.Function(f"coef_{_c_name(name)}", [x], [ca.densify(ca.vertcat(a0, g))])
+        return BarrierStructure(name=name, kind="affine", convex=True, coefficients=coef)
+    hess, _ = ca.hessian(psi, u)
+    if not ca.depends_on(hess, u):
+        g = ca.substitute(jac, u, ca.DM.zeros(n_u)).T
+        q = 0.5 * ca.substitute(hess, u, ca.DM.zeros(n_u))
+        q = 0.5 * (q + q.T)
+        convex = False
+        if not ca.depends_on(q, x):
+            qv = np.asarray(ca.evalf(q), dtype=float).reshape(n_u, n_u)
+            convex = bool(np.all(np.linalg.eigvalsh(qv) <= 0.0))
+        coef = ca.Function(f"coef_{_c_name(name)}", [x], [ca.densify(ca.vertcat(a0, g, ca.vec(q)))])
+        return BarrierStructure(name=name, kind="quadratic", convex=convex, coefficients=coef)
+    if n_u == 1:
+        found = _trig_affine(psi, x, u)
+        if found is not None:
+            c, abc = found
+            coef = ca.Function(f"coef_{_c_name(name)}", [x], [ca.densify(abc)])
+            if _spot_check(psi, x, u, coef, c, check_states):
+                return BarrierStructure(name=name, kind="trig-affine", frequency=c,
+                                        coefficients=coef)
+    return BarrierStructure(name=name, kind="general")
+
+
+def _c_name(name: str) -> str:
+    """``name`` as a valid CasADi function name fragment."""
+    parts = "".join(ch if ch.isalnum() else " " for ch in name).split()
+    return "_".join(parts) or "psi"
+
+
+def _trig_affine(psi: ca.SX, x: ca.SX, u: ca.SX) -> tuple[float, ca.SX] | None:
+    """``(c, [A; B; C])`` if ``psi = A(x) + B(x) cos(c u) + C(x) sin(c u)`` is proved."""
+    fn = ca.Function("psi", [x, u], [psi])
+    ins = [x, u]
+    value: dict[int, ca.SX] = {}
+    angles: list[tuple[ca.SX, ca.SX, ca.SX, ca.SX, float]] = []  # (arg, P, Q, a0, c_k)
+    out = ca.SX(0.0)
+
+    def angle_symbols(arg: ca.SX) -> tuple[ca.SX, ca.SX] | None:
+        for known, p_sym, q_sym, _, _ in angles:
+            if ca.is_equal(known, arg, 64):
+                return p_sym, q_sym
+        if angles and ca.depends_on(arg, ca.vertcat(*[a[1] for a in angles],
+                                                    *[a[2] for a in angles])):
+            return None  # an angle inside an angle
+        slope = ca.jacobian(arg, u)
+        c_k = _constant(slope, ca.vertcat(x, u))
+        if c_k is None or c_k == 0.0 or not math.isfinite(c_k):
+            return None
+        k = len(angles)
+        p_sym, q_sym = ca.SX.sym(f"P{k}"), ca.SX.sym(f"Q{k}")
+        angles.append((arg, p_sym, q_sym, ca.substitute(arg, u, ca.DM.zeros(1)), c_k))
+        return p_sym, q_sym
+
+    for k in range(fn.n_instructions()):
+        op = fn.instruction_id(k)
+        i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
+        if op == ca.OP_INPUT:
+            value[i_out[0]] = ins[i_in[0]].nz[i_in[1]]
+        elif op == ca.OP_CONST:
+            value[i_out[0]] = ca.SX(fn.instruction_constant(k))
+        elif op == ca.OP_OUTPUT:
+            out = value[i_in[0]]
+        else:
+            vals = [value[i] for i in i_in]
+            if op in (ca.OP_COS, ca.OP_SIN) and ca.depends_on(vals[0], u):
+                syms = angle_symbols(vals[0])
+                if syms is None:
+                    return None
+                value[i_out[0]] = syms[0] if op == ca.OP_COS else syms[1]
+            elif len(vals) == 1:
+                value[i_out[0]] = ca.SX.unary(op, vals[0])
+            else:
+                value[i_out[0]] = ca.SX.binary(op, vals[0], vals[1])
+    if not angles or ca.depends_on(out, u):
+        return None
+    freqs = [abs(a[4]) for a in angles]
+    c = freqs[0]
+    if any(abs(f - c) > 4 * np.finfo(float).eps * c for f in freqs):
+        return None  # several frequencies: not of the form A + B cos(cu) + C sin(cu)
+    w = ca.vertcat(*[ca.vertcat(a[1], a[2]) for a in angles])
+    hess, grad = ca.hessian(out, w)
+    if ca.depends_on(hess, w):
+        return None  # of degree > 2 in the cosines and sines
+    n = len(angles)
+    for i in range(n):
+        for j in range(n):
+            block = hess[2 * i: 2 * i + 2, 2 * j: 2 * j + 2]
+            if i != j:
+                if not all(_is_zero(block[r, s], x) for r in range(2) for s in range(2)):
+                    return None
+            elif not (_is_zero(block[0, 1], x) and _is_zero(block[1, 0], x)
+                      and _is_zero(block[0, 0] - block[1, 1], x)):
+                return None
+    zero_w = ca.DM.zeros(2 * n)
+    grad0 = ca.substitute(grad, w, zero_w)
+    a_coef = ca.substitute(out, w, zero_w)
+    b_coef = ca.SX(0.0)
+    c_coef = ca.SX(0.0)
+    for i, (_, _, _, a0, c_k) in enumerate(angles):
+        # P^2 + Q^2 = 1: the square terms 1/2 h (P^2 + Q^2) add the constant 1/2 h
+        a_coef = a_coef + 0.5 * ca.substitute(hess[2 * i, 2 * i], w, zero_w)
+        p_k, q_k = grad0[2 * i], grad0[2 * i + 1]
+        s = 1.0 if c_k > 0 else -1.0
+        # cos(a0 + c_k u) = cos a0 cos(cu) - s sin a0 sin(cu); sin(...) = sin a0 cos(cu)
+        # + s cos a0 sin(cu)
+        b_coef = b_coef + p_k * ca.cos(a0) + q_k * ca.sin(a0)
+        c_coef = c_coef + s * (q_k * ca.cos(a0) - p_k * ca.sin(a0))
+    if ca.depends_on(ca.vertcat(a_coef, b_coef, c_coef), ca.vertcat(u, w)):
+        return None
+    return c, ca.vertcat(a_coef, b_coef, c_coef)
+
+
+def _spot_check(psi: ca.SX, x: ca.SX, u: ca.SX, coef: ca.Function, c: float,
+                states: np.ndarray | None) -> bool:
+    """The closed form agrees with ``psi`` at a few points (a guard on the rewrite)."""
+    rng = np.random.default_rng(0)
+    n_x = x.numel()
+    xs = rng.standard_normal((6, n_x)) if states is None else np.atleast_2d(states)
+    us = [float(v) / c for v in rng.uniform(-math.pi, math.pi, size=xs.shape[0])]
+    fpsi = ca.Function("psi", [x, u], [psi])
+    for xv, uv in zip(list(xs), us, strict=True):
+        ref = float(fpsi(xv, uv))
+        a, b, cc = (float(v) for v in np.asarray(coef(xv), dtype=float).reshape(-1))
+        if not all(math.isfinite(v) for v in (ref, a, b, cc)):
+            continue
+        got = a + b * math.cos(c * uv) + cc * math.sin(c * uv)
+        scale = abs(a) + abs(b) + abs(cc) + abs(ref) + 1.0
+        if abs(got - ref) > 1e-9 * scale:
+            return False
+    return True
