@@ -200,7 +200,8 @@ def test_solver_choice_and_errors(bike, bounded_unicycle):
     assert ds.Shield(bike.barriers, solver="ipopt").solver.name == "ipopt"
     assert ds.Shield(bike.barriers, solver="sqpmethod").solver.name == "sqpmethod"
     _, barrier = bounded_unicycle
-    assert isinstance(ds.Shield(barrier).solver, ds.solvers.ScalarExactSolver)
+    assert isinstance(ds.Shield(barrier).solver, ds.solvers.ClosedFormScalarSolver)
+    assert isinstance(ds.Shield(barrier, solver="scalar").solver, ds.solvers.ScalarExactSolver)
     with pytest.raises(ds.InvalidInputError, match="n_u == 1"):
         ds.Shield(bike.barriers, solver="scalar")
     with pytest.raises(ds.InvalidInputError, match="solver"):

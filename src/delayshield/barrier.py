@@ -257,6 +257,11 @@ class HighOrderCBF(SymbolicState):
         state and input do not matter.
     name : str, optional
         Label for messages.
+    priority : int
+        Importance of this barrier when no input satisfies every barrier of a shield
+        (larger is more important, default 0): the ``best_effort`` answer keeps the
+        barriers of the highest priority first (:mod:`delayshield.solvers.priority`).
+        It does not change a shield's answer while a permissive input exists.
 
     Attributes
     ----------
@@ -294,11 +299,15 @@ class HighOrderCBF(SymbolicState):
         sample_states: Any | None = None,
         rel_tol: float = 1e-12,
         name: str | None = None,
+        priority: int = 0,
     ) -> None:
         if not isinstance(system, DiscreteSystem):
             raise InvalidInputError(
                 f"system must be a DiscreteSystem, got {type(system).__name__}"
             )
+        if isinstance(priority, bool) or not isinstance(priority, (int, np.integer)):
+            raise InvalidInputError(f"priority must be an integer, got {priority!r}")
+        self.priority = int(priority)
         rel_tol = _validate_rel_tol(rel_tol)
         self.system = system
         self.name = name or "h"

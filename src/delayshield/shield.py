@@ -330,7 +330,6 @@ class Shield:
                 self.constraints, self.priorities, self._lower, self._upper,
                 margin=self.margin, search_radius=float(search_radius),
                 grid_points=int(grid_points))
-        self._fallback_best: LexicographicBestEffort | None = None
         self._compiled: CompiledFilter | None = None
 
     def _make_solver(
@@ -372,7 +371,9 @@ class Shield:
                 return grid
             return ClosedFormScalarSolver(structure, grid)
         if solver == "qp":
-            return AffineProjectionSolver(structure, lb, ub, margin=self.margin)
+            return AffineProjectionSolver(structure, lb, ub, margin=self.margin,
+                                          constraints=self.constraints,
+                                          search_radius=search_radius)
         plugin = "ipopt" if solver.endswith("ipopt") else "sqpmethod"
         multistart = solver.startswith("multistart")
         # Multi-start seeds the previous answer as a start of its own; multipliers carried
@@ -580,14 +581,8 @@ class Shield:
             return candidates[max(range(len(candidates)), key=keys.__getitem__)]
         maximize = getattr(self.solver, "maximize_margin", None)
         if maximize is None:
-            if self._fallback_best is None:
-                self._fallback_best = LexicographicBestEffort(
-                    self.constraints, self.priorities, self._lower, self._upper,
-                    margin=self.margin, search_radius=self.settings["search_radius"],
-                    grid_points=self.settings["grid_points"])
-            candidates.append(self._fallback_best.solve(xv, start))
-        else:
-            candidates.append(np.asarray(maximize(xv, start).u, dtype=float).reshape(-1))
+            return start  # a solver of the user's without a best-effort search
+        candidates.append(np.asarray(maximize(xv, start).u, dtype=float).reshape(-1))
         scores = [self._certify(xv, c, True).psi for c in candidates]
         return candidates[int(np.argmax(scores))]
 

@@ -21,7 +21,7 @@ from ..controller import BACKENDS, initial_inputs
 from ..delay import Predictor
 from ..errors import InvalidInputError, ShieldInfeasible
 from ..native import build_or_fall_back
-from ..shield import CompiledFilter, Shield, ShieldResult
+from ..shield import Certificate, CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
 from .action_maps import ActionMap, IdentityActionMap, action_map_of, input_range
 
@@ -516,9 +516,9 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         sent = as_vector(amap.to_input(cand), self.system.n_u, "input")
         if np.array_equal(sent, result.u) and space.contains(cand):
             return cand, result
-        values = self.shield.psi_values(x, sent)
-        if not result.certified or self._acceptable(values, sent, cand, space):
-            return cand, _with_input(result, sent, values)
+        cert = self.shield.certify(x, sent, refined=False)
+        if not result.certified or self._acceptable(cert, cand, space):
+            return cand, _with_input(result, sent, cert.psi_values)
         # The action's type or the map rounded the certified input out of K(x) or out of
         # the bounds: search the representable neighbours nearest first: one cursor per
         # axis and direction, each moved one ulp per round.
@@ -528,9 +528,9 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             for i, toward, c in cursors:
                 c[i] = np.nextafter(c[i], toward)
                 sent = as_vector(amap.to_input(c), self.system.n_u, "input")
-                values = self.shield.psi_values(x, sent)
-                if self._acceptable(values, sent, c, space):
-                    return c.copy(), _with_input(result, sent, values)
+                cert = self.shield.certify(x, sent, refined=False)
+                if self._acceptable(cert, c, space):
+                    return c.copy(), _with_input(result, sent, cert.psi_values)
         message = (f"the certified input {result.u.tolist()} cannot be sent as an action of "
                    f"{space} without leaving the permissive set")
         if self.shield.on_infeasible == "raise":
@@ -542,10 +542,11 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                                   certified=False, feasible=False, psi=float(values.min()),
                                   psi_values=values)
 
-    def _acceptable(self, values: FloatArray, sent: FloatArray, action: Any,
-                    space: spaces.Box) -> bool:
-        return bool(values.min() >= self.shield.margin and self.shield.within_bounds(sent)
-                    and space.contains(action))
+    @staticmethod
+    def _acceptable(cert: Certificate, action: Any, space: spaces.Box) -> bool:
+        """The sent input passes the shield's own test (:meth:`Shield.certify`, at the
+        margin itself: a rounded input is taken as it is) and the action is in the space."""
+        return bool(cert.certified and space.contains(action))
 
     def _violated(self, x: FloatArray) -> bool:
         return bool(self._h_min(x)[0][0] < -SAFE_TOL)

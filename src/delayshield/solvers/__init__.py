@@ -5,15 +5,24 @@ Every back-end implements :class:`~delayshield.solvers.base.ProjectionSolver`:
 """
 
 from .base import Projection, ProjectionSolver
+from .exact import AffineProjectionSolver, ClosedFormScalarSolver
 from .finite import FiniteInputSolver
 from .nlp import MultiStartSolver, NLPSolver
+from .priority import LexicographicBestEffort
 from .scalar import ScalarExactSolver
+from .structure import BarrierStructure, ShieldStructure, analyse_barrier
 
 __all__ = [
+    "AffineProjectionSolver",
+    "BarrierStructure",
+    "ClosedFormScalarSolver",
     "FiniteInputSolver",
+    "LexicographicBestEffort",
     "MultiStartSolver",
     "NLPSolver",
     "Projection",
     "ProjectionSolver",
     "ScalarExactSolver",
+    "ShieldStructure",
+    "analyse_barrier",
 ]

@@ -189,7 +189,7 @@ class ClosedFormScalarSolver:
     def __init__(self, structure: ShieldStructure, grid: ScalarExactSolver) -> None:
         if not structure.closed_form:
             raise InvalidInputError(
-                "the closed-form solver needs one input and every barrier affine, quadratic "
+                "solver 'closed-form' needs one input and every barrier affine, quadratic "
                 f"or trig-affine in u; this shield's class is {structure.kind!r}")
         self.structure = structure
         self.grid = grid
@@ -381,18 +381,22 @@ class AffineProjectionSolver:
         Input bounds (``±inf`` allowed).
     margin : float
         Required ``psi_r^i >= margin``.
+    constraints : casadi.Function, optional
+        ``(x, u) -> [psi_r^i]``, for :meth:`maximize_margin` (the best effort when the
+        polytope and the box do not meet).
     search_radius : float
-        Unused by the projection (kept for the best-effort search of the shield).
+        Search range of :meth:`maximize_margin` on unbounded sides.
     """
 
     name = "qp"
 
     def __init__(self, structure: ShieldStructure, lower: Any, upper: Any, *,
-                 margin: float = 0.0) -> None:
+                 margin: float = 0.0, constraints: ca.Function | None = None,
+                 search_radius: float = 100.0) -> None:
         if structure.kind != "affine":
             raise InvalidInputError(
-                f"the exact QP needs every barrier affine in u; this shield's class is "
-                f"{structure.kind!r}")
+                "solver 'qp' (the exact QP) needs every barrier affine in u; this shield's "
+                f"class is {structure.kind!r}")
         self.structure = structure
         self.margin = float(margin)
         n_u = structure.n_u
@@ -426,6 +430,24 @@ class AffineProjectionSolver:
         self._zeros_m = np.zeros(self.m)
         self._empty = np.zeros(0)
         self.refused = 0
+        self._constraints = constraints
+        self._search_radius = float(search_radius)
+        self._best: Any = None
+
+    def maximize_margin(self, x: FloatArray, start: FloatArray) -> Projection:
+        """Best effort: the largest ``min_i psi_r^i`` (the epigraph problem, local)."""
+        if self._constraints is None:
+            return Projection(u=start.clip(self.lower, self.upper), psi=-math.inf,
+                              found=False)
+        if self._best is None:
+            from .priority import LexicographicBestEffort
+
+            self._best = LexicographicBestEffort(
+                self._constraints, (0,) * self.m, self.lower, self.upper,
+                margin=self.margin, search_radius=self._search_radius)
+        u = self._best.solve(x, start)
+        psi = float(np.min(self._best.values(x, u)))
+        return Projection(u=u, psi=psi, found=psi >= self.margin, evaluations=1)
 
     def native_functions(self) -> tuple[ca.Function, ...]:
         """The coefficient function, compiled into the shield's library."""

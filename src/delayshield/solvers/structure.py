@@ -277,7 +277,7 @@ def _spot_check(psi: ca.SX, x: ca.SX, u: ca.SX, coef: ca.Function, c: float,
     rng = np.random.default_rng(0)
     n_x = x.numel()
     xs = rng.standard_normal((6, n_x)) if states is None else np.atleast_2d(states)
-    us = [float(v) / c for v in rng.uniform(-math.pi, math.pi, size=xs.shape[0])]
+    us = [float(v) / c for v in np.asarray(rng.uniform(-math.pi, math.pi, size=xs.shape[0]))]
     fpsi = ca.Function("psi", [x, u], [psi])
     for xv, uv in zip(list(xs), us, strict=True):
         ref = float(fpsi(xv, uv))
