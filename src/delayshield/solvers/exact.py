@@ -308,7 +308,7 @@ def polish(g_rows: FloatArray, e: FloatArray, active: Sequence[int], u_h: FloatA
     ``fixed`` lists bound indices: ``j`` for ``u_j = lower_j``, ``n + j`` for
     ``u_j = upper_j``. The free inputs solve ``u_F = u_h,F + G_F^T y`` with the Gram system
     ``(G_F G_F^T) y = -(e + G_fixed u_fixed + G_F u_h,F)`` (Cholesky, no pivoting); None
-    when that system is not positive definite.
+    when a pivot falls below ``1e-12`` times its diagonal entry (dependent active rows).
     """
     n = u_h.shape[0]
     u = [float(v) for v in u_h]
@@ -344,7 +344,7 @@ def polish(g_rows: FloatArray, e: FloatArray, active: Sequence[int], u_h: FloatA
             for t in range(s):
                 acc -= gram[r][t] * gram[s][t]
             if r == s:
-                if not acc > 0.0:
+                if not acc > 1e-12 * gram[r][r]:  # (nearly) dependent active rows
                     return None
                 gram[r][r] = math.sqrt(acc)
             else:
