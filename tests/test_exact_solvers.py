@@ -4,7 +4,6 @@
 import math
 
 import numpy as np
-import pytest
 
 import delayshield as ds
 from delayshield.solvers.exact import (
