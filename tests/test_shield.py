@@ -350,3 +350,47 @@ def test_custom_solver_object_is_used_and_rechecked(unicycle_barrier):
     )
     assert not res.certified
     assert res.psi == pytest.approx(unicycle_barrier.psi(2, x, [0.0]), abs=1e-12)
+
+
+# --------------------------------------------------------------------------- certify / refuse
+def test_certify_is_the_one_rule(unicycle_barrier):
+    """margin exactly for an input taken as it is, margin - tol for a refined answer;
+    bounds, non-finite inputs and NaN values never certify."""
+    shield = Shield(unicycle_barrier, margin=0.01, tol=1e-9)
+    x = np.array([-1.2, 0.0, 0.0])
+    res = shield.filter(x, [0.0])
+    cert = shield.certify(x, res.u)
+    assert cert.certified and cert.threshold == 0.01 - 1e-9 and cert.psi == res.psi
+    np.testing.assert_array_equal(cert.psi_values, res.psi_values)
+    # an input just inside the tolerance: certified as a refined answer only
+    lo, hi = res.u[0], 0.0  # permissive, not permissive (u_H)
+    for _ in range(200):  # bisect for psi = margin - tol / 2
+        mid = 0.5 * (lo + hi)
+        if shield.psi(x, [mid]) >= 0.01 - 0.5e-9:
+            lo = mid
+        else:
+            hi = mid
+    almost = shield.certify(x, [lo])
+    assert 0.01 - 1e-9 <= almost.psi < 0.01
+    assert almost.certified and not shield.certify(x, [lo], refined=False).certified
+    assert not shield.certify(x, [np.inf]).certified
+    assert shield.certify(x, [np.nan]).psi == -np.inf
+    bounded = Shield(unicycle_barrier.__class__(
+        DiscreteSystem(lambda s, u: [s[0] + T * np.cos(s[2]), s[1] + T * np.sin(s[2]),
+                                     s[2] + T * u[0]], 3, 1, input_bounds=(-1, 1)),
+        unicycle.h, unicycle.ALPHAS))
+    far = np.array([5.0, 5.0, 0.0])
+    out = bounded.certify(far, [2.0])
+    assert out.psi > 0 and not out.within_bounds and not out.certified
+    with pytest.raises(InvalidInputError):
+        shield.certify(x, [0.0, 1.0])
+
+
+def test_refuse_applies_the_policy_with_one_message(unicycle_barrier):
+    x, uh, best = np.array([-1.2, 0.0, 0.0]), np.array([0.0]), np.array([3.0])
+    values = np.array([-0.5])
+    with pytest.raises(ShieldInfeasible, match=r"no permissive input .* best input \[3.0\]") as e:
+        Shield(unicycle_barrier).refuse(x, uh, best, values)
+    assert e.value.psi == -0.5 and e.value.best_input.tolist() == [3.0]
+    res = Shield(unicycle_barrier, on_infeasible="best_effort").refuse(x, uh, best, values)
+    assert (res.certified, res.feasible, res.modified, res.psi) == (False, False, True, -0.5)
