@@ -420,6 +420,7 @@ class Shield:
             raise InvalidInputError("a shield over a finite action set has no compiled filter")
         search = getattr(self.solver, "native_search", None)
         functions = getattr(self.solver, "native_functions", None)
+        native = getattr(self.solver, "native_solver", None)
         return FilterSpec(
             n_s=self.system.n_x, n_u=self.system.n_u, m=len(self.barriers),
             psi=self.constraints, psi_min=self.min_constraint,
@@ -427,7 +428,8 @@ class Shield:
             upper=tuple(float(v) for v in self._upper),
             margin=self.margin, tol=self.tol,
             scalar=search() if callable(search) else None,
-            extra=tuple(functions()) if callable(functions) else ())
+            extra=tuple(functions()) if callable(functions) else (),
+            solver=native() if callable(native) else None)
 
     def compile(self, compiler: str | None = None) -> CompiledFilter:
         """This shield as one native call: :class:`CompiledFilter` (built once, then reused).
@@ -781,8 +783,10 @@ class CompiledFilter:
         if status == STATUS_BAD_NOMINAL:
             as_vector(uh, self._n_u, "u_nominal")
         shield = self.shield
-        if status != STATUS_INFEASIBLE:
-            # no native solver for this problem: the Python shield solves and decides
+        if status != STATUS_INFEASIBLE or (
+                shield._lexicographic is not None and shield.system.n_u == 1):
+            # no native solver for this problem (or, for one input, no native lexicographic
+            # best effort): the Python shield solves and decides
             return shield.filter_validated(xv.copy(), uh.copy())
         out = self.call.out.copy()
         return shield.refuse(xv.copy(), uh.copy(), out[self._su], out[self._spsi])

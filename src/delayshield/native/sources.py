@@ -25,7 +25,8 @@ from . import status
 from .build import sanitizers
 from .spec import FilterSpec, StepSpec
 
-__all__ = ["CORE_HEADERS", "RUNTIME_PARTS", "SIGNATURE_VERSION", "SOLVERS", "RuntimePart",
+__all__ = ["CORE_HEADERS", "DAQP_FILES", "RUNTIME_PARTS", "SIGNATURE_VERSION", "SOLVERS",
+           "RuntimePart",
            "export_c", "generate_sources", "runtime_sources", "signature_text", "solver_of",
            "source_key"]
 
@@ -131,10 +132,14 @@ class RuntimePart:
     needed: Callable[[FilterSpec, StepSpec | None, str], bool] = lambda f, s, solver: True
 
 
-SOLVERS = ("none", "scalar_grid")
+SOLVERS = ("none", "scalar_grid", "closed_form", "qp", "multistart")
 """Native solvers a build can select (``DS_SOLVER`` in ``ds_config.h``: ``DS_SOLVER_NONE``,
 ``DS_SOLVER_SCALAR_GRID``, ...); exactly one part defines ``ds_solve`` for the selected one
 (``"none"``: ``ds_filter.c``, which answers ``DS_FALLBACK``)."""
+
+DAQP_FILES = ("daqp.c", "auxiliary.c", "factorization.c", "daqp.h", "auxiliary.h",
+              "factorization.h", "types.h", "constants.h", "LICENSE")
+"""The vendored DAQP sources (``native/vendor/daqp/``) of a build with the exact QP."""
 
 CORE_HEADERS = ("ds_core.h", "ds_shield.h")
 """Headers of every build (the capsule and shared helpers; the public interface)."""
@@ -142,7 +147,16 @@ CORE_HEADERS = ("ds_core.h", "ds_shield.h")
 RUNTIME_PARTS: list[RuntimePart] = [
     RuntimePart("core", ("ds_core.c", "ds_filter.c")),
     RuntimePart("scalar", ("ds_scalar.c",), "ds_scalar.h", "struct ds_scalar_mem",
-                lambda f, s, solver: solver == "scalar_grid"),
+                lambda f, s, solver: solver in ("scalar_grid", "closed_form")),
+    RuntimePart("closed", ("ds_closed.c",), "ds_closed.h", "struct ds_closed_mem",
+                lambda f, s, solver: solver == "closed_form"),
+    RuntimePart("qp", ("ds_qp.c",), "ds_qp.h", "struct ds_qp_mem",
+                lambda f, s, solver: solver == "qp"),
+    RuntimePart("multistart", ("ds_multistart.c",), "ds_multistart.h",
+                "struct ds_multistart_mem", lambda f, s, solver: solver == "multistart"),
+    RuntimePart("lexicographic", ("ds_lexicographic.c",), "ds_lexicographic.h",
+                "struct ds_lexicographic_mem",
+                lambda f, s, solver: f.solver is not None and f.solver.best_effort is not None),
     RuntimePart("step", ("ds_step.c",), needed=lambda f, s, solver: s is not None),
 ]
 """The runtime parts, in build order. A new part (a solver, a fast stage) is one entry."""
@@ -150,11 +164,48 @@ RUNTIME_PARTS: list[RuntimePart] = [
 
 def solver_of(flt: FilterSpec) -> str:
     """The native solver a :class:`FilterSpec` selects (one of :data:`SOLVERS`)."""
+    if flt.solver is not None:
+        return flt.solver.kind
     return "scalar_grid" if flt.scalar is not None else "none"
 
 
 def _runtime_file(name: str) -> str:
+    if name in DAQP_FILES:
+        return resources.files("delayshield.native").joinpath(
+            "vendor", "daqp", name).read_text()
     return resources.files("delayshield.native").joinpath("c", name).read_text()
+
+
+def _c_list(values: Any, fmt: Callable[[Any], str] = str) -> str:
+    items = list(values)
+    return "{" + ", ".join(fmt(v) for v in items) + "}" if items else "{0}"
+
+
+def _solver_config(flt: FilterSpec) -> list[str]:
+    """``ds_config.h`` lines of a structured native solver (:class:`NativeSolverSpec`)."""
+    sol = flt.solver
+    if sol is None:
+        return ["#define DS_PRIORITIZED 0"]
+    groups = sol.groups or (tuple(range(flt.m)),)
+    group_of = [0] * flt.m
+    for k, members in enumerate(groups):
+        for i in members:
+            group_of[i] = k
+    lines = [f"#define DS_N_GROUPS {len(groups)}",
+             f"#define DS_PRIORITIZED {int(len(groups) > 1)}",
+             f"#define DS_GROUP_OF_VALUES {_c_list(group_of)}",
+             f"#define DS_SEARCH_RADIUS {_c_double(sol.search_radius)}",
+             f"#define DS_HAS_BEST_EFFORT {int(sol.best_effort is not None)}"]
+    if sol.coefficients is not None:
+        lines.append(f"#define DS_NCOEF {sol.coefficients.numel_out(0)}")
+    if sol.kind == "closed_form":
+        lines += [f"#define DS_CF_KIND_VALUES {_c_list(k for k, _, _ in sol.layout)}",
+                  f"#define DS_CF_OFFSET_VALUES {_c_list(o for _, o, _ in sol.layout)}",
+                  f"#define DS_CF_FREQ_VALUES {_c_list((f for _, _, f in sol.layout), _c_double)}"]
+    if sol.kind == "multistart":
+        lines += [f"#define DS_MS_CORNERS {sol.max_corners}",
+                  f"#define DS_MS_ACCEPT_TOL {_c_double(sol.accept_tol)}"]
+    return lines
 
 
 def _function_table(funcs: list[ca.Function]) -> tuple[str, str]:
@@ -224,6 +275,7 @@ def _config_header(spec: FilterSpec | StepSpec, solver: str, has_nominal: bool,
         f"#define DS_RADIUS {_c_double(scalar.search_radius if scalar is not None else 1.0)}",
         f"#define DS_LB_VALUES {{{', '.join(_c_double(v) for v in flt.lower)}}}",
         f"#define DS_UB_VALUES {{{', '.join(_c_double(v) for v in flt.upper)}}}",
+        *_solver_config(flt),
         "#endif", "",
     ])
 
@@ -249,6 +301,9 @@ def generate_sources(spec: FilterSpec | StepSpec) -> dict[str, str]:
         block = scalar.block_size
         funcs.append(_renamed(scalar.block, "ds_psi_block"))
     funcs.extend(flt.extra)
+    if flt.solver is not None:
+        known = {fn.name() for fn in funcs}
+        funcs.extend(fn for fn in flt.solver.functions() if fn.name() not in known)
     has_nominal = False
     if step is not None:
         x = ca.SX.sym("x", step.n_x)
@@ -290,6 +345,9 @@ def runtime_sources(spec: FilterSpec | StepSpec, funcs: list[ca.Function], has_n
         for file in (part.header, *part.sources):
             if file is not None:
                 files[file] = _runtime_file(file)
+    if solver == "qp":
+        for file in DAQP_FILES:
+            files["DAQP_LICENSE" if file == "LICENSE" else file] = _runtime_file(file)
     return files
 
 

@@ -15,7 +15,7 @@ import casadi as ca
 
 from ..errors import InvalidInputError
 
-__all__ = ["FilterSpec", "ScalarSearchSpec", "StepSpec"]
+__all__ = ["FilterSpec", "NativeSolverSpec", "ScalarSearchSpec", "StepSpec"]
 
 ShieldState = Literal["predicted", "augmented"]
 
@@ -43,6 +43,60 @@ class ScalarSearchSpec:
     block_size: int = 1
 
 
+NativeSolverKind = Literal["closed_form", "qp", "multistart"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class NativeSolverSpec:
+    """A structured native solver of eq. 21 (the exact solvers of
+    :mod:`delayshield.solvers.exact` and the multi-start local solver), as the Python
+    solver runs it, operation for operation.
+
+    Attributes
+    ----------
+    kind : {"closed_form", "qp", "multistart"}
+        ``"closed_form"``: one input, permissive sets in closed form (the grid search of
+        ``FilterSpec.scalar`` answers when refused); ``"qp"``: several inputs, every
+        barrier affine, the exact projection (DAQP) polished; ``"multistart"``: several
+        inputs, the local SQP ``projection`` from deterministic starts.
+    coefficients : casadi.Function or None
+        ``x -> `` the stacked coefficients of every barrier (closed form, QP).
+    layout : tuple of (int, int, float)
+        Closed form: per barrier (class code 0 affine / 1 quadratic / 2 trig-affine,
+        offset in the coefficients, frequency).
+    projection : casadi.Function or None
+        Multi-start: CasADi's ``sqpmethod`` for ``min |u - u_H|^2`` s.t. ``psi >= margin``,
+        bounds (inputs ``x0, p = [x, u_H], lbx, ubx, lbg, ubg, lam_x0, lam_g0``).
+    max_corners : int
+        Multi-start: box corners used as starts (after the clipped ``u_H``), 0 for one
+        start only (a convex problem).
+    accept_tol : float
+        Multi-start: a local solution counts as found when ``psi >= margin - accept_tol``.
+    best_effort : casadi.Function or None
+        Several inputs: the epigraph ``sqpmethod`` of the lexicographic best effort
+        (inputs ``x0 = [u, s], p = [x, w], lbx, ubx, lbg, ubg, lam_x0, lam_g0``).
+    groups : tuple of tuple of int
+        Barrier indices by priority, the highest first.
+    search_radius : float
+        Half-width of the searched box on unbounded sides (starts, best effort).
+    """
+
+    kind: NativeSolverKind
+    coefficients: ca.Function | None = None
+    layout: tuple[tuple[int, int, float], ...] = ()
+    projection: ca.Function | None = None
+    max_corners: int = 4
+    accept_tol: float = 1e-10
+    best_effort: ca.Function | None = None
+    groups: tuple[tuple[int, ...], ...] = ()
+    search_radius: float = 100.0
+
+    def functions(self) -> tuple[ca.Function, ...]:
+        """The CasADi functions the native solver calls (compiled into the library)."""
+        return tuple(f for f in (self.coefficients, self.projection, self.best_effort)
+                     if f is not None)
+
+
 @dataclass(frozen=True, kw_only=True)
 class FilterSpec:
     """The shield at one state: ``psi_r^i(s, u)``, bounds, margin, certification tolerance.
@@ -65,6 +119,9 @@ class FilterSpec:
     extra : tuple of casadi.Function
         Further functions the solver wants compiled into the same library (looked up by
         name with :meth:`NativeLibrary.function`).
+    solver : NativeSolverSpec or None
+        A structured native solver (closed forms, the exact QP, multi-start); it takes
+        precedence over ``scalar``, which a closed form keeps as its fallback.
     """
 
     n_s: int
@@ -78,12 +135,21 @@ class FilterSpec:
     tol: float
     scalar: ScalarSearchSpec | None = None
     extra: tuple[ca.Function, ...] = ()
+    solver: NativeSolverSpec | None = None
 
     def __post_init__(self) -> None:
         if len(self.lower) != self.n_u or len(self.upper) != self.n_u:
             raise InvalidInputError("FilterSpec: bounds must have n_u entries")
         if self.scalar is not None and self.n_u != 1:
             raise InvalidInputError("FilterSpec: the scalar search needs n_u == 1")
+        if self.solver is not None:
+            if self.solver.kind == "closed_form" and (self.n_u != 1 or self.scalar is None):
+                raise InvalidInputError(
+                    "FilterSpec: the closed form needs n_u == 1 and the scalar search as its "
+                    "fallback")
+            if self.solver.kind != "closed_form" and self.n_u < 2:
+                raise InvalidInputError(f"FilterSpec: solver {self.solver.kind!r} needs "
+                                        "n_u >= 2")
 
 
 @dataclass(frozen=True, kw_only=True)

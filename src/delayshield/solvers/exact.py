@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 
 from .._fast import FastFunction
 from ..errors import InvalidInputError
+from ..native.spec import NativeSolverSpec, ScalarSearchSpec
 from .base import Projection
 from .scalar import ScalarExactSolver
 from .structure import ShieldStructure
@@ -225,9 +226,15 @@ class ClosedFormScalarSolver:
         """The searched interval (the grid search's)."""
         return self.grid.interval(u_nominal)
 
-    def native_functions(self) -> tuple[ca.Function, ...]:
-        """The coefficient function, compiled into the shield's library."""
-        return (self.coefficients,)
+    def native_search(self) -> ScalarSearchSpec:
+        """The grid search the compiled closed form falls back to (the same as here)."""
+        return self.grid.native_search()
+
+    def native_solver(self) -> NativeSolverSpec:
+        """This solver for the compiled filter (``native/c/ds_closed.c``, the same
+        operations)."""
+        return NativeSolverSpec(kind="closed_form", coefficients=self.coefficients,
+                                layout=self.layout, search_radius=self.grid.search_radius)
 
     def permissive_set(self, x: FloatArray, u_nominal: float) -> Intervals | None:
         """``K(x)`` within the searched interval as sorted disjoint intervals (None: refused)."""
@@ -257,7 +264,9 @@ class ClosedFormScalarSolver:
             pieces = intersect(pieces, own)
             if not pieces:
                 return pieces
-        return pieces if len(pieces) <= MAX_INTERVALS else None
+            if len(pieces) > MAX_INTERVALS:
+                return None
+        return pieces
 
     def _nudge(self, x: FloatArray, p: float, lo: float, hi: float) -> float | None:
         """``p`` moved towards the middle of ``[lo, hi]`` until ``g >= 0`` (None: never)."""

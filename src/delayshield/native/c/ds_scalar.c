@@ -9,7 +9,7 @@
  */
 #include "ds_shield.h"
 
-#if DS_SOLVER == DS_SOLVER_SCALAR_GRID
+#if DS_SOLVER == DS_SOLVER_SCALAR_GRID || DS_SOLVER == DS_SOLVER_CLOSED_FORM
 
 #define DS_ROOT_XTOL 1e-15
 #define DS_ROOT_RTOL (4 * 2.220446049250313e-16)
@@ -114,6 +114,18 @@ static double ds_root(ds_capsule *c, const double *x, double a, double b, double
     return ds_to_permissive(c, x, ds_brent_root(c, x, a, b, ga, gb), safe_end);
 }
 
+/* The uniform point i (0 <= i <= DS_GRID - 2) and point i of the grid with the clipped u_H
+ * inserted: the values the Python solver's scalar_grid array holds, bit for bit. */
+static double ds_base_at(const struct ds_scalar_mem *m, int i) {
+    return i == DS_GRID - 2 ? m->hi : (double)i * m->step + m->lo;
+}
+
+static double ds_grid_at(const struct ds_scalar_mem *m, int i) {
+    if (i < m->cidx) return ds_base_at(m, i);
+    if (i == m->cidx) return m->uclip;
+    return ds_base_at(m, i - 1);
+}
+
 static double ds_distance(double p, double a, double b) {
     double lo = a <= b ? a : b, hi = a <= b ? b : a;
     if (p < lo) return lo - p;
@@ -149,8 +161,8 @@ static void ds_peak(ds_capsule *c, const double *x, int i) {
     struct ds_scalar_mem *m = &c->parts.scalar;
     double v = m->vals[i], a, b, gp, peak;
     if (!(isfinite(v) && v < 0.0 && v >= m->vals[i - 1] && v >= m->vals[i + 1])) return;
-    a = m->grid[i - 1];
-    b = m->grid[i + 1];
+    a = ds_grid_at(m, i - 1);
+    b = ds_grid_at(m, i + 1);
     /* with an answer in hand, a window here could not be closer: skip the refinement */
     if (m->have && ds_distance(m->uh, a, b) >= m->best_dist) return;
     peak = ds_golden_max(c, x, a, b, &gp);
@@ -174,7 +186,7 @@ static void ds_fill(ds_capsule *c, const double *x, int i0) {
     if (i0 < 0) i0 = 0;
     if (i0 > n - DS_BLOCK) i0 = n - DS_BLOCK;
     for (j = 0; j < DS_BLOCK; ++j) {
-        us[j] = m->grid[i0 + j];
+        us[j] = ds_grid_at(m, i0 + j);
         gs[j] = NAN;
     }
     DS_EVAL2(c, ds_psi_block, x, us, gs);
@@ -194,13 +206,16 @@ static void ds_point(ds_capsule *c, const double *x, int i, int direction) {
     if (!m->known[i]) ds_fill(c, x, direction > 0 ? i : i - DS_BLOCK + 1);
 #else
     (void)direction;
-    m->vals[i] = ds_g(c, x, m->grid[i]);
+    m->vals[i] = ds_g(c, x, ds_grid_at(m, i));
 #endif
     m->known[i] = 1;
-    if (m->vals[i] >= 0.0 && ds_better(m, m->grid[i])) {
-        m->found = m->grid[i];
-        m->best_dist = fabs(m->grid[i] - m->uh);
-        m->have = 1;
+    if (m->vals[i] >= 0.0) {
+        double gi = ds_grid_at(m, i);
+        if (ds_better(m, gi)) {
+            m->found = gi;
+            m->best_dist = fabs(gi - m->uh);
+            m->have = 1;
+        }
     }
 }
 
@@ -211,24 +226,28 @@ static void ds_point(ds_capsule *c, const double *x, int i, int direction) {
  * sampled outwards from the clipped u_H and the search stops on each side once no cell
  * further out can hold a point closer than the best one found, so a typical active step
  * evaluates a handful of grid points instead of all of them. */
-int ds_solve(ds_capsule *c, const double *x, const double *uhp, double *u) {
+int ds_grid_solve(ds_capsule *c, const double *x, const double *uhp, double *u) {
     struct ds_scalar_mem *m = &c->parts.scalar;
     const int n = DS_GRID;
     const double uh = uhp[0];
     double lo = isfinite(ds_lb[0]) ? ds_lb[0] : uh - DS_RADIUS;
     double hi = isfinite(ds_ub[0]) ? ds_ub[0] : uh + DS_RADIUS;
-    double uclip, step, best_u, best_g;
-    int k = 0, j = 0, cidx = 0, i, l, r;
+    double uclip, best_u, best_g, est;
+    int cidx = 0, i, l, r, j;
     if (!isfinite(ds_lb[0]) && isfinite(ds_ub[0])) lo = fmin(lo, ds_ub[0] - 2 * DS_RADIUS);
     if (isfinite(ds_lb[0]) && !isfinite(ds_ub[0])) hi = fmax(hi, ds_lb[0] + 2 * DS_RADIUS);
     uclip = uh < lo ? lo : (uh > hi ? hi : uh);
-    step = (hi - lo) / (n - 2);
-    for (i = 0; i < n - 1; ++i) {
-        double v = i == n - 2 ? hi : (double)i * step + lo;
-        if (!k && v > uclip) { cidx = j; m->grid[j++] = uclip; k = 1; }
-        m->grid[j++] = v;
-    }
-    if (!k) { cidx = j; m->grid[j++] = uclip; }
+    m->lo = lo;
+    m->hi = hi;
+    m->step = (hi - lo) / (n - 2);
+    m->uclip = uclip;
+    /* cidx: the number of uniform points <= uclip (where the Python solver inserts it) */
+    est = (uclip - lo) / m->step;
+    j = est > (double)(n - 2) ? n - 2 : (est < 0.0 ? -1 : (int)est);
+    while (j + 1 <= n - 2 && ds_base_at(m, j + 1) <= uclip) ++j;
+    while (j >= 0 && ds_base_at(m, j) > uclip) --j;
+    cidx = j + 1;
+    m->cidx = cidx;
     memset(m->known, 0, sizeof(m->known));
     memset(m->is_peak, 0, sizeof(m->is_peak));
     m->have = 0;
@@ -242,18 +261,18 @@ int ds_solve(ds_capsule *c, const double *x, const double *uhp, double *u) {
         /* a side needs more samples while its second-outermost point is closer than the
            best answer (cells and refined maxima beyond it cannot be closer) */
         int inner_r = r > cidx ? r - 1 : r, inner_l = l < cidx ? l + 1 : l;
-        int grow_r = r < n - 1 && (!m->have || fabs(m->grid[inner_r] - uh) < m->best_dist);
-        int grow_l = l > 0 && (!m->have || fabs(m->grid[inner_l] - uh) < m->best_dist);
+        int grow_r = r < n - 1 && (!m->have || fabs(ds_grid_at(m, inner_r) - uh) < m->best_dist);
+        int grow_l = l > 0 && (!m->have || fabs(ds_grid_at(m, inner_l) - uh) < m->best_dist);
         int right;
         if (!grow_r && !grow_l) break;
-        right = grow_r && (!grow_l || fabs(m->grid[r + 1] - uh) <= fabs(m->grid[l - 1] - uh));
+        right = grow_r && (!grow_l || fabs(ds_grid_at(m, r + 1) - uh) <= fabs(ds_grid_at(m, l - 1) - uh));
         if (right) {
             ds_point(c, x, ++r, 1);
-            ds_cell_root(c, x, m->grid[r - 1], m->grid[r], m->vals[r - 1], m->vals[r]);
+            ds_cell_root(c, x, ds_grid_at(m, r - 1), ds_grid_at(m, r), m->vals[r - 1], m->vals[r]);
             if (r - 1 > l) ds_peak(c, x, r - 1);
         } else {
             ds_point(c, x, --l, -1);
-            ds_cell_root(c, x, m->grid[l], m->grid[l + 1], m->vals[l], m->vals[l + 1]);
+            ds_cell_root(c, x, ds_grid_at(m, l), ds_grid_at(m, l + 1), m->vals[l], m->vals[l + 1]);
             if (l + 1 < r) ds_peak(c, x, l + 1);
         }
     }
@@ -262,10 +281,10 @@ int ds_solve(ds_capsule *c, const double *x, const double *uhp, double *u) {
         return DS_MODIFIED;
     }
     /* Not found: the whole grid is known; best effort in the Python solver's order. */
-    best_u = m->grid[0];
+    best_u = ds_grid_at(m, 0);
     best_g = m->vals[0];
     for (i = 1; i < n; ++i) {
-        if (m->vals[i] > best_g) { best_g = m->vals[i]; best_u = m->grid[i]; }
+        if (m->vals[i] > best_g) { best_g = m->vals[i]; best_u = ds_grid_at(m, i); }
     }
     for (i = 1; i + 1 < n; ++i) {
         if (m->is_peak[i] && m->peak_g[i] > best_g) {
@@ -277,4 +296,10 @@ int ds_solve(ds_capsule *c, const double *x, const double *uhp, double *u) {
     return DS_INFEASIBLE;
 }
 
+#endif
+
+#if DS_SOLVER == DS_SOLVER_SCALAR_GRID
+int ds_solve(ds_capsule *c, const double *x, const double *uh, double *u) {
+    return ds_grid_solve(c, x, uh, u);
+}
 #endif

@@ -5,7 +5,10 @@
 #include "ds_config.h"
 
 struct ds_scalar_mem {
-    double grid[DS_GRID];    /* the grid, the clipped u_H inserted */
+    /* the grid: DS_GRID - 1 uniform points on [lo, hi] (the last one hi itself) with the
+       clipped u_H inserted at index cidx; point i is computed from i (ds_grid_at) */
+    double lo, hi, step, uclip;
+    int cidx;
     double vals[DS_GRID];    /* g at the grid points sampled so far */
     char known[DS_GRID];     /* 0 not sampled, 2 sampled by a block, 1 visited */
     char is_peak[DS_GRID];   /* a refined negative local maximum */
