@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -324,7 +325,12 @@ class Shield:
             tuple(analyse_barrier(b.name, b.psi_exprs[-1], x, u) for b in items), system.n_u)
         self.solver = self._make_solver(solver, search_radius, grid_points, solver_options)
         self._lexicographic: LexicographicBestEffort | None = None
-        if len(set(self.priorities)) > 1:
+        builtin = isinstance(self.solver, (ScalarExactSolver, ClosedFormScalarSolver,
+                                           AffineProjectionSolver, NLPSolver,
+                                           MultiStartSolver))
+        if len(set(self.priorities)) > 1 or (system.n_u > 1 and builtin):
+            # several inputs: the best effort is the lexicographic search (one group for
+            # equal priorities), in Python and in the compiled filter alike
             self._lexicographic = LexicographicBestEffort(
                 self.constraints, self.priorities, self._lower, self._upper,
                 margin=self.margin, search_radius=float(search_radius),
@@ -370,9 +376,7 @@ class Shield:
                 return grid
             return ClosedFormScalarSolver(structure, grid)
         if solver == "qp":
-            return AffineProjectionSolver(structure, lb, ub, margin=self.margin,
-                                          constraints=self.constraints,
-                                          search_radius=search_radius)
+            return AffineProjectionSolver(structure, lb, ub, margin=self.margin)
         plugin = "ipopt" if solver.endswith("ipopt") else "sqpmethod"
         multistart = solver.startswith("multistart")
         # Multi-start seeds the previous answer as a start of its own; multipliers carried
@@ -383,7 +387,10 @@ class Shield:
         except RuntimeError as exc:  # CasADi refuses unknown or ill-typed options
             raise InvalidInputError(f"solver_options refused by CasADi's {plugin}: {exc}") from None
         if multistart:
-            return MultiStartSolver(local, search_radius=search_radius)
+            # a convex problem (every permissive set convex): a local solution is the
+            # global one, u_H and the box centre suffice as starts
+            corners = 0 if structure.convex else 4
+            return MultiStartSolver(local, search_radius=search_radius, max_corners=corners)
         return local
 
     def reset(self) -> None:
@@ -421,6 +428,16 @@ class Shield:
         search = getattr(self.solver, "native_search", None)
         functions = getattr(self.solver, "native_functions", None)
         native = getattr(self.solver, "native_solver", None)
+        solver_spec = native() if callable(native) else None
+        if solver_spec is not None and self.system.n_u > 1:
+            lex = self._lexicographic
+            if lex is None or lex.nlp is None:
+                solver_spec = None  # no native best effort: the caller decides
+            else:
+                solver_spec = dataclasses.replace(
+                    solver_spec, best_effort=lex.nlp,
+                    groups=tuple(tuple(g) for g in lex.groups),
+                    search_radius=lex.search_radius)
         return FilterSpec(
             n_s=self.system.n_x, n_u=self.system.n_u, m=len(self.barriers),
             psi=self.constraints, psi_min=self.min_constraint,
@@ -429,7 +446,7 @@ class Shield:
             margin=self.margin, tol=self.tol,
             scalar=search() if callable(search) else None,
             extra=tuple(functions()) if callable(functions) else (),
-            solver=native() if callable(native) else None)
+            solver=solver_spec)
 
     def compile(self, compiler: str | None = None) -> CompiledFilter:
         """This shield as one native call: :class:`CompiledFilter` (built once, then reused).
@@ -579,7 +596,7 @@ class Shield:
             groups = self._lexicographic.groups
             keys = [lexicographic_key(self._certify(xv, c, True).psi_values, groups,
                                       self.margin) for c in candidates]
-            return candidates[max(range(len(candidates)), key=keys.__getitem__)]
+            return candidates[1] if keys[1] > keys[0] else candidates[0]
         maximize = getattr(self.solver, "maximize_margin", None)
         if maximize is None:
             return start  # a solver of the user's without a best-effort search

@@ -390,18 +390,12 @@ class AffineProjectionSolver:
         Input bounds (``±inf`` allowed).
     margin : float
         Required ``psi_r^i >= margin``.
-    constraints : casadi.Function, optional
-        ``(x, u) -> [psi_r^i]``, for :meth:`maximize_margin` (the best effort when the
-        polytope and the box do not meet).
-    search_radius : float
-        Search range of :meth:`maximize_margin` on unbounded sides.
     """
 
     name = "qp"
 
     def __init__(self, structure: ShieldStructure, lower: Any, upper: Any, *,
-                 margin: float = 0.0, constraints: ca.Function | None = None,
-                 search_radius: float = 100.0) -> None:
+                 margin: float = 0.0) -> None:
         if structure.kind != "affine":
             raise InvalidInputError(
                 "solver 'qp' (the exact QP) needs every barrier affine in u; this shield's "
@@ -429,6 +423,10 @@ class AffineProjectionSolver:
         h = ca.DM.ones(n_u, n_u)  # dense patterns: FastFunction passes dense buffers
         a = ca.DM.ones(self.m, n_u)
         opts: dict[str, Any] = {"error_on_fail": False}
+        if plugin == "daqp":  # the settings of the C twin (ds_qp.c)
+            opts["daqp"] = {"primal_tol": 1e-12, "dual_tol": 1e-12, "zero_tol": 1e-11,
+                            "pivot_tol": 1e-6, "progress_tol": 1e-14, "cycle_tol": 10,
+                            "iter_limit": 1000}
         if plugin == "qrqp":
             opts.update({"print_iter": False, "print_header": False, "print_info": False})
         self._qp = ca.conic("shield_qp", plugin, {"h": h.sparsity(), "a": a.sparsity()}, opts)
@@ -439,28 +437,15 @@ class AffineProjectionSolver:
         self._zeros_m = np.zeros(self.m)
         self._empty = np.zeros(0)
         self.refused = 0
-        self._constraints = constraints
-        self._search_radius = float(search_radius)
-        self._best: Any = None
-
-    def maximize_margin(self, x: FloatArray, start: FloatArray) -> Projection:
-        """Best effort: the largest ``min_i psi_r^i`` (the epigraph problem, local)."""
-        if self._constraints is None:
-            return Projection(u=start.clip(self.lower, self.upper), psi=-math.inf,
-                              found=False)
-        if self._best is None:
-            from .priority import LexicographicBestEffort
-
-            self._best = LexicographicBestEffort(
-                self._constraints, (0,) * self.m, self.lower, self.upper,
-                margin=self.margin, search_radius=self._search_radius)
-        u = self._best.solve(x, start)
-        psi = float(np.min(self._best.values(x, u)))
-        return Projection(u=u, psi=psi, found=psi >= self.margin, evaluations=1)
 
     def native_functions(self) -> tuple[ca.Function, ...]:
         """The coefficient function, compiled into the shield's library."""
         return (self.coefficients,)
+
+    def native_solver(self) -> NativeSolverSpec:
+        """The projection for the compiled filter (``native/c/ds_qp.c``: the vendored DAQP
+        on a static workspace, the same polish)."""
+        return NativeSolverSpec(kind="qp", coefficients=self.coefficients)
 
     def rows(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``(G, e)`` with ``psi_r^i(x, u) - margin = e_i + G[i] @ u``."""
@@ -472,16 +457,14 @@ class AffineProjectionSolver:
         g_rows, e = self.rows(x)
         if not (np.isfinite(g_rows).all() and np.isfinite(e).all()):
             self.refused += 1
-            return Projection(u=u_nominal.clip(self.lower, self.upper), psi=-math.inf,
-                              found=False, evaluations=1)
+            return self._not_found(u_nominal)
         # min 1/2 |u|^2 - u_h^T u  s.t.  -e <= G u, lower <= u <= upper
         out = self._qp_fast(self._h, -u_nominal, g_rows, -e, self._inf, self.lower,
                             self.upper, u_nominal.clip(self.lower, self.upper),
                             self._zeros_u, self._zeros_m, self._empty, self._empty)
         u_qp, lam_a, lam_x = out[0].copy(), out[2].copy(), out[3].copy()
         if not np.isfinite(u_qp).all():
-            return Projection(u=u_nominal.clip(self.lower, self.upper), psi=-math.inf,
-                              found=False, evaluations=1)
+            return self._not_found(u_nominal)
         active = [i for i in range(self.m) if lam_a[i] != 0.0]
         fixed = [j if lam_x[j] < 0.0 else self.n_u + j
                  for j in range(self.n_u) if lam_x[j] != 0.0]
@@ -493,6 +476,12 @@ class AffineProjectionSolver:
         # an infeasible QP ends with a point that violates the constraints by far more
         # than round-off; the shield re-certifies what is found either way
         scale = 1.0 + np.abs(e) + np.abs(g_rows) @ np.abs(u)
-        found = bool(np.all(residual >= -1e-9 * scale))
-        return Projection(u=u, psi=float(np.min(residual)) + self.margin, found=found,
+        if not bool(np.all(residual >= -1e-9 * scale)):
+            return self._not_found(u_nominal)
+        return Projection(u=u, psi=float(np.min(residual)) + self.margin, found=True,
                           evaluations=1)
+
+    def _not_found(self, u_nominal: FloatArray) -> Projection:
+        """The polytope and the box do not meet: the best effort starts from clip(u_H)."""
+        return Projection(u=u_nominal.clip(self.lower, self.upper), psi=-math.inf,
+                          found=False, evaluations=1)

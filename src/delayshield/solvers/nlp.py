@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from .._fast import FastFunction
 from ..errors import InvalidInputError
+from ..native.spec import NativeSolverSpec
 from .base import Projection
 
 __all__ = ["MultiStartSolver", "NLPSolver"]
@@ -226,9 +227,11 @@ class NLPSolver:
 class MultiStartSolver:
     """Nonconvex eq. 21: run a local solver from several starts, keep the nearest feasible.
 
-    Starts: ``u_H`` (clipped to the box), the previous answer, the box corners (at most
-    ``max_corners``; only for finite bounds), the box centre and ``n_random`` uniform
-    samples of the box (or of ``u_H ± search_radius`` where unbounded).
+    Starts: ``u_H`` (clipped to the box), optionally the previous answer, the box corners
+    (at most ``max_corners``; only for finite bounds), the box centre and ``n_random``
+    uniform samples of the box (or of ``u_H ± search_radius`` where unbounded). The default
+    set (no previous answer, no random samples) is deterministic and stateless: the
+    compiled filter runs the same starts in C (``native/c/ds_multistart.c``), bit for bit.
 
     Parameters
     ----------
@@ -238,19 +241,23 @@ class MultiStartSolver:
     search_radius : float
     seed : int
         Seed of the random starts (fixed, so runs are reproducible).
+    use_previous : bool
+        Also start from the previous answer (no native twin then).
     """
 
     def __init__(
         self,
         local: NLPSolver,
         *,
-        n_random: int = 1,
+        n_random: int = 0,
         max_corners: int = 4,
         search_radius: float = 10.0,
         seed: int = 0,
+        use_previous: bool = False,
     ) -> None:
         self.local_solver = local
         self.name = f"multistart({local.name})"
+        self.use_previous = bool(use_previous)
         self.n_random = int(n_random)
         self.max_corners = int(max_corners)
         self.search_radius = float(search_radius)
@@ -263,6 +270,17 @@ class MultiStartSolver:
     def native_functions(self) -> tuple[ca.Function, ...]:
         """The local solver's compilable functions."""
         return self.local_solver.native_functions()
+
+    def native_solver(self) -> NativeSolverSpec | None:
+        """The same multi-start loop for the compiled filter (deterministic starts and the
+        SQP plugin only; None otherwise)."""
+        local = self.local_solver
+        if local.plugin != "sqpmethod" or self.n_random or self.use_previous or (
+                local.warm_start):
+            return None
+        return NativeSolverSpec(kind="multistart", projection=local._solver,
+                                max_corners=self.max_corners, accept_tol=local.accept_tol,
+                                search_radius=self.search_radius)
 
     def attach_native(self, call: Any) -> None:
         """Let the local solver use its compiled functions."""
@@ -304,7 +322,7 @@ class MultiStartSolver:
             box_lo = np.where(np.isfinite(lo), lo, u_nominal - self.search_radius)
             box_hi = np.where(np.isfinite(hi), hi, u_nominal + self.search_radius)
         points: list[FloatArray] = [u_nominal.clip(lo, hi)]
-        if self._previous is not None:
+        if self.use_previous and self._previous is not None:
             points.append(self._previous)
         points.extend(self._corners)
         points.append(0.5 * (box_lo + box_hi))
@@ -328,8 +346,9 @@ class MultiStartSolver:
             res = self.local_solver.local(x, u_nominal, start)
             evaluations += res.evaluations
             if res.found:
-                d = res.u - u_nominal
-                dist = float(d @ d)
+                dist = 0.0  # in index order, as the C twin sums it
+                for a, b in zip(res.u.tolist(), u_nominal.tolist(), strict=True):
+                    dist += (a - b) * (a - b)
                 if best is None or dist < best_dist:
                     best, best_dist = res, dist
             if most_margin is None or res.psi > most_margin.psi:

@@ -223,6 +223,8 @@ class LexicographicBestEffort:
 
 def lexicographic_key(values: FloatArray, groups: list[list[int]], margin: float) -> tuple[
         float, ...]:
-    """The saturated lexicographic score of ``psi_r^i`` values (larger is better)."""
-    return tuple(min(float(np.min(values[g])), margin) for g in groups)
+    """The saturated lexicographic score of ``psi_r^i`` values (larger is better; a NaN
+    counts as ``-inf``)."""
+    clean = np.where(np.isnan(values), -math.inf, values)
+    return tuple(min(float(np.min(clean[g])), margin) for g in groups)
 
