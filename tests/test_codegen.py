@@ -86,9 +86,10 @@ def test_exported_c_compiles_and_runs_standalone(uni, tmp_path):
     ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, trace_nominal=True)
     paths = ctrl.export_c(tmp_path)
     names = sorted(p.name for p in paths)
-    assert names == ["ds_config.h", "ds_core.c", "ds_core.h", "ds_filter.c", "ds_functions.c",
-                     "ds_functions.h", "ds_model.c", "ds_model.h", "ds_parts.h", "ds_scalar.c",
-                     "ds_scalar.h", "ds_shield.h", "ds_signature.c", "ds_status.h", "ds_step.c"]
+    assert names == ["ds_closed.c", "ds_closed.h", "ds_config.h", "ds_core.c", "ds_core.h",
+                     "ds_filter.c", "ds_functions.c", "ds_functions.h", "ds_model.c",
+                     "ds_model.h", "ds_parts.h", "ds_scalar.c", "ds_scalar.h", "ds_shield.h",
+                     "ds_signature.c", "ds_status.h", "ds_step.c"]
     main = tmp_path / "main.c"
     main.write_text(
         '#include <stdio.h>\n#include "ds_shield.h"\n'
