@@ -196,7 +196,9 @@ def test_margin_makes_the_closed_loop_more_conservative():
 
 
 def test_solver_choice_and_errors(bike, bounded_unicycle):
-    assert isinstance(ds.Shield(bike.barriers).solver, ds.solvers.MultiStartSolver)
+    assert isinstance(ds.Shield(bike.barriers).solver, ds.solvers.SequentialProjectionSolver)
+    assert isinstance(ds.Shield(bike.barriers, solver="multistart").solver,
+                      ds.solvers.MultiStartSolver)
     assert ds.Shield(bike.barriers, solver="ipopt").solver.name == "ipopt"
     assert ds.Shield(bike.barriers, solver="sqpmethod").solver.name == "sqpmethod"
     _, barrier = bounded_unicycle

@@ -1,6 +1,7 @@
-"""The native solver parts (native/c/ds_closed.c, ds_qp.c, ds_multistart.c,
-ds_lexicographic.c) give the Python solvers' answers bit for bit, per class; the C
-certification rule is Shield.certify's; export_c builds a standalone multi-input filter."""
+"""The native solver parts (native/c/ds_closed.c, ds_qp.c, ds_projection.c, ds_ldp.c,
+ds_multistart.c, ds_lexicographic.c) give the Python solvers' answers bit for bit, per
+class; the C certification rule is Shield.certify's; export_c builds a standalone
+multi-input filter."""
 
 import subprocess
 
@@ -100,13 +101,13 @@ def test_exact_qp_native_is_bit_for_bit_including_the_best_effort():
 
 
 @needs_cc
-def test_multistart_native_is_bit_for_bit_including_the_best_effort():
+def test_sequential_projection_native_is_bit_for_bit_including_the_best_effort():
     sc = bicycle.make_scenario()
     # the library of test_codegen's compiled bicycle (built once per test session)
     ctrl = ds.SafeController(sc.system, sc.barriers, sc.nominal, delay=2, backend="compiled",
                              trace_nominal=True)
     shield = ctrl.shield
-    assert shield.filter_spec().solver.kind == "multistart"
+    assert shield.filter_spec().solver.kind == "projection"
     rng = np.random.default_rng(11)
     lb, ub = sc.system.lower_bounds, sc.system.upper_bounds
     states = [np.array([rng.uniform(-4.0, 5.0), rng.uniform(-2.5, 2.5),
@@ -118,13 +119,13 @@ def test_multistart_native_is_bit_for_bit_including_the_best_effort():
 
 @needs_cc
 def test_native_lexicographic_best_effort_keeps_the_priorities():
-    """The point robot of test_priority (quadratic: the multi-start part, as for the double
-    integrator): the native best effort keeps the box, bit for bit."""
+    """The point robot of test_priority (quadratic, as the double integrator: the sequential
+    projection): the native best effort keeps the box, bit for bit."""
     from test_priority import SQUEEZED, _barriers
 
     shield = ds.Shield(_barriers(1), on_infeasible="best_effort")
     compiled = shield.compile()
-    assert shield.filter_spec().solver.kind == "multistart"
+    assert shield.filter_spec().solver.kind == "projection"
     ref = shield.filter(SQUEEZED, [0.0, 0.0])
     res = compiled.filter(SQUEEZED, [0.0, 0.0])
     np.testing.assert_array_equal(res.u, ref.u)
@@ -171,7 +172,8 @@ def test_exported_bicycle_filter_is_standalone_and_bit_identical_on_a_recorded_r
     ctrl = ds.SafeController(sc.system, sc.barriers, nominal, delay=tau, backend="python")
     paths = ctrl.export_c(tmp_path)
     c_files = sorted(p.name for p in paths if p.suffix == ".c")
-    assert "ds_multistart.c" in c_files and "ds_lexicographic.c" in c_files
+    assert "ds_projection.c" in c_files and "ds_lexicographic.c" in c_files
+    assert "daqp.c" in c_files and (tmp_path / "DAQP_LICENSE").exists()
     n = traj.steps
     (tmp_path / "main.c").write_text(
         '#include <stdio.h>\n#include "ds_shield.h"\n'
@@ -202,3 +204,17 @@ def test_exported_bicycle_filter_is_standalone_and_bit_identical_on_a_recorded_r
     np.testing.assert_array_equal(statuses == 1, traj.shield_active)
     assert set(statuses.tolist()) <= {0, 1}
     np.testing.assert_array_equal(inputs, traj.inputs[:n])
+
+
+@needs_cc
+def test_multistart_sqpmethod_native_is_bit_for_bit():
+    """solver="multistart": CasADi's sqpmethod from deterministic starts, driven in C."""
+    from test_priority import SQUEEZED, _barriers
+
+    shield = ds.Shield(_barriers(0), solver="multistart", on_infeasible="best_effort")
+    assert shield.filter_spec().solver.kind == "multistart"
+    rng = np.random.default_rng(6)
+    states = [SQUEEZED + rng.normal(scale=[0.3, 0.1, 0.5, 0.3]) for _ in range(25)]
+    inputs = [rng.uniform(-2.5, 2.5, size=2) for _ in states]
+    seen = _same(shield, shield.compile(), states, inputs)
+    assert seen[1] >= 3

@@ -26,7 +26,11 @@ from .native import (
     FilterSpec,
 )
 from .solvers.base import Projection, ProjectionSolver
-from .solvers.exact import AffineProjectionSolver, ClosedFormScalarSolver
+from .solvers.exact import (
+    AffineProjectionSolver,
+    ClosedFormScalarSolver,
+    SequentialProjectionSolver,
+)
 from .solvers.finite import FiniteInputSolver, as_action_table
 from .solvers.nlp import MultiStartSolver, NLPSolver
 from .solvers.priority import LexicographicBestEffort, lexicographic_key
@@ -41,7 +45,7 @@ _POLICIES = ("raise", "best_effort")
 MAX_TOL = 1e-6
 """Largest certification tolerance :class:`Shield` accepts."""
 SOLVER_NAMES = (
-    "auto", "closed-form", "scalar", "qp", "sqpmethod", "ipopt", "multistart",
+    "auto", "closed-form", "scalar", "qp", "projection", "sqpmethod", "ipopt", "multistart",
     "multistart-ipopt", "finite")
 """Back-end names accepted by :class:`Shield` (``solver=``)."""
 
@@ -326,8 +330,8 @@ class Shield:
         self.solver = self._make_solver(solver, search_radius, grid_points, solver_options)
         self._lexicographic: LexicographicBestEffort | None = None
         builtin = isinstance(self.solver, (ScalarExactSolver, ClosedFormScalarSolver,
-                                           AffineProjectionSolver, NLPSolver,
-                                           MultiStartSolver))
+                                           AffineProjectionSolver, SequentialProjectionSolver,
+                                           NLPSolver, MultiStartSolver))
         if len(set(self.priorities)) > 1 or (system.n_u > 1 and builtin):
             # several inputs: the best effort is the lexicographic search (one group for
             # equal priorities), in Python and in the compiled filter alike
@@ -362,7 +366,7 @@ class Shield:
             if n_u == 1:
                 solver = "closed-form" if structure.closed_form else "scalar"
             else:
-                solver = "qp" if structure.kind == "affine" else "multistart"
+                solver = "qp" if structure.kind == "affine" else "projection"
         if solver in ("scalar", "closed-form"):
             if n_u != 1:
                 raise InvalidInputError(
@@ -377,6 +381,12 @@ class Shield:
             return ClosedFormScalarSolver(structure, grid)
         if solver == "qp":
             return AffineProjectionSolver(structure, lb, ub, margin=self.margin)
+        if solver == "projection":
+            # a convex problem (every permissive set convex): the local answer from u_H is
+            # the global one; otherwise corners and centre are tried when it finds nothing
+            return SequentialProjectionSolver(
+                self.constraints, lb, ub, margin=self.margin, search_radius=search_radius,
+                max_corners=4)
         plugin = "ipopt" if solver.endswith("ipopt") else "sqpmethod"
         multistart = solver.startswith("multistart")
         # Multi-start seeds the previous answer as a start of its own; multipliers carried
@@ -705,8 +715,8 @@ class Shield:
         """The barriers, the settings and the solver's memory: a shield is rebuilt, never
         copied attribute by attribute (its solvers may hold native functions)."""
         builtin = isinstance(self.solver, (ScalarExactSolver, ClosedFormScalarSolver,
-                                           AffineProjectionSolver, NLPSolver,
-                                           MultiStartSolver, FiniteInputSolver))
+                                           AffineProjectionSolver, SequentialProjectionSolver,
+                                           NLPSolver, MultiStartSolver, FiniteInputSolver))
         return {"barriers": self.barriers, "settings": dict(self.settings),
                 "solver": None if builtin else self.solver,
                 "solver_state": self.solver_state(), "compiled": self._compiled is not None}

@@ -132,7 +132,7 @@ class RuntimePart:
     needed: Callable[[FilterSpec, StepSpec | None, str], bool] = lambda f, s, solver: True
 
 
-SOLVERS = ("none", "scalar_grid", "closed_form", "qp", "multistart")
+SOLVERS = ("none", "scalar_grid", "closed_form", "qp", "projection", "multistart")
 """Native solvers a build can select (``DS_SOLVER`` in ``ds_config.h``: ``DS_SOLVER_NONE``,
 ``DS_SOLVER_SCALAR_GRID``, ...); exactly one part defines ``ds_solve`` for the selected one
 (``"none"``: ``ds_filter.c``, which answers ``DS_FALLBACK``)."""
@@ -150,8 +150,12 @@ RUNTIME_PARTS: list[RuntimePart] = [
                 lambda f, s, solver: solver in ("scalar_grid", "closed_form")),
     RuntimePart("closed", ("ds_closed.c",), "ds_closed.h", "struct ds_closed_mem",
                 lambda f, s, solver: solver == "closed_form"),
+    RuntimePart("ldp", ("ds_ldp.c",), "ds_ldp.h", "struct ds_ldp_mem",
+                lambda f, s, solver: solver in ("qp", "projection")),
     RuntimePart("qp", ("ds_qp.c",), "ds_qp.h", "struct ds_qp_mem",
                 lambda f, s, solver: solver == "qp"),
+    RuntimePart("projection", ("ds_projection.c",), "ds_projection.h",
+                "struct ds_projection_mem", lambda f, s, solver: solver == "projection"),
     RuntimePart("multistart", ("ds_multistart.c",), "ds_multistart.h",
                 "struct ds_multistart_mem", lambda f, s, solver: solver == "multistart"),
     RuntimePart("lexicographic", ("ds_lexicographic.c",), "ds_lexicographic.h",
@@ -198,6 +202,10 @@ def _solver_config(flt: FilterSpec) -> list[str]:
              f"#define DS_HAS_BEST_EFFORT {int(sol.best_effort is not None)}"]
     if sol.coefficients is not None:
         lines.append(f"#define DS_NCOEF {sol.coefficients.numel_out(0)}")
+    if sol.kind == "projection":
+        lines += [f"#define DS_MS_CORNERS {sol.max_corners}",
+                  f"#define DS_MS_ACCEPT_TOL {_c_double(sol.accept_tol)}",
+                  f"#define DS_PJ_MAX_ITER {sol.max_iter}"]
     if sol.kind == "closed_form":
         lines += [f"#define DS_CF_KIND_VALUES {_c_list(k for k, _, _ in sol.layout)}",
                   f"#define DS_CF_OFFSET_VALUES {_c_list(o for _, o, _ in sol.layout)}",
@@ -345,7 +353,7 @@ def runtime_sources(spec: FilterSpec | StepSpec, funcs: list[ca.Function], has_n
         for file in (part.header, *part.sources):
             if file is not None:
                 files[file] = _runtime_file(file)
-    if solver == "qp":
+    if solver in ("qp", "projection"):
         for file in DAQP_FILES:
             files["DAQP_LICENSE" if file == "LICENSE" else file] = _runtime_file(file)
     return files

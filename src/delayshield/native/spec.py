@@ -43,7 +43,7 @@ class ScalarSearchSpec:
     block_size: int = 1
 
 
-NativeSolverKind = Literal["closed_form", "qp", "multistart"]
+NativeSolverKind = Literal["closed_form", "qp", "projection", "multistart"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -58,7 +58,9 @@ class NativeSolverSpec:
         ``"closed_form"``: one input, permissive sets in closed form (the grid search of
         ``FilterSpec.scalar`` answers when refused); ``"qp"``: several inputs, every
         barrier affine, the exact projection (DAQP) polished; ``"multistart"``: several
-        inputs, the local SQP ``projection`` from deterministic starts.
+        inputs, the local SQP ``projection`` from deterministic starts; ``"projection"``:
+        several inputs, sequential exact projections onto the linearised barriers
+        (``coefficients`` is then the linearisation ``(x, u) -> (psi, jac)``).
     coefficients : casadi.Function or None
         ``x -> `` the stacked coefficients of every barrier (closed form, QP).
     layout : tuple of (int, int, float)
@@ -79,6 +81,8 @@ class NativeSolverSpec:
         Barrier indices by priority, the highest first.
     search_radius : float
         Half-width of the searched box on unbounded sides (starts, best effort).
+    max_iter : int
+        Sequential projection: iterations per start.
     """
 
     kind: NativeSolverKind
@@ -90,6 +94,7 @@ class NativeSolverSpec:
     best_effort: ca.Function | None = None
     groups: tuple[tuple[int, ...], ...] = ()
     search_radius: float = 100.0
+    max_iter: int = 50
 
     def functions(self) -> tuple[ca.Function, ...]:
         """The CasADi functions the native solver calls (compiled into the library)."""

@@ -5,7 +5,7 @@ Every back-end implements :class:`~delayshield.solvers.base.ProjectionSolver`:
 """
 
 from .base import Projection, ProjectionSolver
-from .exact import AffineProjectionSolver, ClosedFormScalarSolver
+from .exact import AffineProjectionSolver, ClosedFormScalarSolver, SequentialProjectionSolver
 from .finite import FiniteInputSolver
 from .nlp import MultiStartSolver, NLPSolver
 from .priority import LexicographicBestEffort
@@ -23,6 +23,7 @@ __all__ = [
     "Projection",
     "ProjectionSolver",
     "ScalarExactSolver",
+    "SequentialProjectionSolver",
     "ShieldStructure",
     "analyse_barrier",
 ]

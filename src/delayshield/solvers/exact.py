@@ -26,6 +26,7 @@ functions), the same order of operations, no NumPy ufuncs.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -42,6 +43,7 @@ from .scalar import ScalarExactSolver
 from .structure import ShieldStructure
 
 __all__ = ["MAX_INTERVALS", "AffineProjectionSolver", "ClosedFormScalarSolver",
+           "PolytopeProjector", "SequentialProjectionSolver",
            "affine_set", "intersect", "nearest_in", "polish", "quadratic_set", "trig_set"]
 
 FloatArray = NDArray[np.float64]
@@ -378,7 +380,77 @@ def polish(g_rows: FloatArray, e: FloatArray, active: Sequence[int], u_h: FloatA
     return np.array(u)
 
 
-class AffineProjectionSolver:
+class PolytopeProjector:
+    """The exact projection of ``u_H`` onto ``{u | e_i + g_i^T u >= 0} `` and the input box
+    (:meth:`project`): DAQP's dual active-set method through CasADi's ``conic``, the answer
+    polished (:func:`polish`); the twin of ``ds_ldp_project`` (``native/c/ds_ldp.c``).
+
+    Parameters
+    ----------
+    n_u, m : int
+        Inputs and rows.
+    lower, upper : (n_u,) array_like
+        Input bounds (``±inf`` allowed).
+    """
+
+    def __init__(self, n_u: int, m: int, lower: Any, upper: Any) -> None:
+        self.n_u = n_u
+        self.m = m
+        self.lower = np.broadcast_to(np.asarray(lower, dtype=float), (n_u,)).copy()
+        self.upper = np.broadcast_to(np.asarray(upper, dtype=float), (n_u,)).copy()
+        plugin = "daqp" if ca.has_conic("daqp") else "qrqp"
+        self.plugin = plugin
+        h = ca.DM.ones(n_u, n_u)  # dense patterns: FastFunction passes dense buffers
+        a = ca.DM.ones(m, n_u)
+        opts: dict[str, Any] = {"error_on_fail": False}
+        if plugin == "daqp":  # the settings of the C twin (ds_ldp.c)
+            opts["daqp"] = {"primal_tol": 1e-12, "dual_tol": 1e-12, "zero_tol": 1e-11,
+                            "pivot_tol": 1e-6, "progress_tol": 1e-14, "cycle_tol": 10,
+                            "iter_limit": 1000}
+        if plugin == "qrqp":
+            opts.update({"print_iter": False, "print_header": False, "print_info": False})
+        self._qp = ca.conic("shield_qp", plugin, {"h": h.sparsity(), "a": a.sparsity()}, opts)
+        self._qp_fast = FastFunction(self._qp)
+        self._h = np.eye(n_u)
+        self._inf = np.full(m, np.inf)
+        self._zeros_u = np.zeros(n_u)
+        self._zeros_m = np.zeros(m)
+        self._empty = np.zeros(0)
+
+    def project(self, g_rows: FloatArray, e: FloatArray,
+                u_nominal: FloatArray) -> FloatArray | None:
+        """The projection of ``u_nominal`` onto ``{u | e + G u >= 0}`` and the box, polished
+        and clipped (None: the polytope and the box do not meet, or a coefficient is not
+        finite); the twin of ``ds_ldp_project`` (``native/c/ds_ldp.c``)."""
+        if not (np.isfinite(g_rows).all() and np.isfinite(e).all()):
+            return None
+        # min 1/2 |u|^2 - u_h^T u  s.t.  -e <= G u, lower <= u <= upper
+        out = self._qp_fast(self._h, -u_nominal, g_rows, -e, self._inf, self.lower,
+                            self.upper, u_nominal.clip(self.lower, self.upper),
+                            self._zeros_u, self._zeros_m, self._empty, self._empty)
+        u_qp, lam_a, lam_x = out[0].copy(), out[2].copy(), out[3].copy()
+        if not np.isfinite(u_qp).all():
+            return None
+        active = [i for i in range(self.m) if lam_a[i] != 0.0]
+        fixed = [j if lam_x[j] < 0.0 else self.n_u + j
+                 for j in range(self.n_u) if lam_x[j] != 0.0]
+        u = polish(g_rows, e, active, u_nominal, self.lower, self.upper, fixed)
+        if u is None:
+            u = u_qp
+        u = u.clip(self.lower, self.upper)
+        # an infeasible QP ends with a point that violates the constraints by far more
+        # than round-off (the residual, summed in index order as in C)
+        for i in range(self.m):
+            res, scale = float(e[i]), 1.0 + abs(float(e[i]))
+            for j in range(self.n_u):
+                res += float(g_rows[i, j]) * float(u[j])
+                scale += abs(float(g_rows[i, j])) * abs(float(u[j]))
+            if not res >= -1e-9 * scale:
+                return None
+        return u
+
+
+class AffineProjectionSolver(PolytopeProjector):
     """Exact Euclidean projection of ``u_H`` onto ``K(x)`` for several inputs, every barrier
     affine in ``u`` (a strictly convex QP, solved by DAQP's dual active-set method).
 
@@ -400,13 +472,9 @@ class AffineProjectionSolver:
             raise InvalidInputError(
                 "solver 'qp' (the exact QP) needs every barrier affine in u; this shield's "
                 f"class is {structure.kind!r}")
+        super().__init__(structure.n_u, len(structure.barriers), lower, upper)
         self.structure = structure
         self.margin = float(margin)
-        n_u = structure.n_u
-        self.n_u = n_u
-        self.m = len(structure.barriers)
-        self.lower = np.broadcast_to(np.asarray(lower, dtype=float), (n_u,)).copy()
-        self.upper = np.broadcast_to(np.asarray(upper, dtype=float), (n_u,)).copy()
         first = structure.barriers[0].coefficients
         assert first is not None
         x = ca.SX.sym("x", first.numel_in(0))
@@ -418,24 +486,6 @@ class AffineProjectionSolver:
                                         ["x"], ["coefficients"])
         """``x -> [a_1, g_1, ..., a_m, g_m]`` (``psi_r^i = a_i + g_i^T u``)."""
         self._fast = FastFunction(self.coefficients)
-        plugin = "daqp" if ca.has_conic("daqp") else "qrqp"
-        self.plugin = plugin
-        h = ca.DM.ones(n_u, n_u)  # dense patterns: FastFunction passes dense buffers
-        a = ca.DM.ones(self.m, n_u)
-        opts: dict[str, Any] = {"error_on_fail": False}
-        if plugin == "daqp":  # the settings of the C twin (ds_qp.c)
-            opts["daqp"] = {"primal_tol": 1e-12, "dual_tol": 1e-12, "zero_tol": 1e-11,
-                            "pivot_tol": 1e-6, "progress_tol": 1e-14, "cycle_tol": 10,
-                            "iter_limit": 1000}
-        if plugin == "qrqp":
-            opts.update({"print_iter": False, "print_header": False, "print_info": False})
-        self._qp = ca.conic("shield_qp", plugin, {"h": h.sparsity(), "a": a.sparsity()}, opts)
-        self._qp_fast = FastFunction(self._qp)
-        self._h = np.eye(n_u)
-        self._inf = np.full(self.m, np.inf)
-        self._zeros_u = np.zeros(n_u)
-        self._zeros_m = np.zeros(self.m)
-        self._empty = np.zeros(0)
         self.refused = 0
 
     def native_functions(self) -> tuple[ca.Function, ...]:
@@ -455,33 +505,159 @@ class AffineProjectionSolver:
     def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
         """The exact projection; not found when the polytope and the box do not meet."""
         g_rows, e = self.rows(x)
-        if not (np.isfinite(g_rows).all() and np.isfinite(e).all()):
-            self.refused += 1
-            return self._not_found(u_nominal)
-        # min 1/2 |u|^2 - u_h^T u  s.t.  -e <= G u, lower <= u <= upper
-        out = self._qp_fast(self._h, -u_nominal, g_rows, -e, self._inf, self.lower,
-                            self.upper, u_nominal.clip(self.lower, self.upper),
-                            self._zeros_u, self._zeros_m, self._empty, self._empty)
-        u_qp, lam_a, lam_x = out[0].copy(), out[2].copy(), out[3].copy()
-        if not np.isfinite(u_qp).all():
-            return self._not_found(u_nominal)
-        active = [i for i in range(self.m) if lam_a[i] != 0.0]
-        fixed = [j if lam_x[j] < 0.0 else self.n_u + j
-                 for j in range(self.n_u) if lam_x[j] != 0.0]
-        u = polish(g_rows, e, active, u_nominal, self.lower, self.upper, fixed)
+        u = self.project(g_rows, e, u_nominal)
         if u is None:
-            u = u_qp
-        u = u.clip(self.lower, self.upper)
-        residual = e + g_rows @ u
-        # an infeasible QP ends with a point that violates the constraints by far more
-        # than round-off; the shield re-certifies what is found either way
-        scale = 1.0 + np.abs(e) + np.abs(g_rows) @ np.abs(u)
-        if not bool(np.all(residual >= -1e-9 * scale)):
+            if not (np.isfinite(g_rows).all() and np.isfinite(e).all()):
+                self.refused += 1
             return self._not_found(u_nominal)
-        return Projection(u=u, psi=float(np.min(residual)) + self.margin, found=True,
+        return Projection(u=u, psi=float(np.min(e + g_rows @ u)) + self.margin, found=True,
                           evaluations=1)
 
     def _not_found(self, u_nominal: FloatArray) -> Projection:
         """The polytope and the box do not meet: the best effort starts from clip(u_H)."""
         return Projection(u=u_nominal.clip(self.lower, self.upper), psi=-math.inf,
                           found=False, evaluations=1)
+
+
+class SequentialProjectionSolver(PolytopeProjector):
+    """Eq. 21 for several inputs and any barriers: sequential projection, from several
+    starts (locally nearest).
+
+    From a start ``u_0`` (clipped to the box), each iteration projects ``u_H`` exactly onto
+    the linearisation of every barrier at the current point intersected with the box,
+
+        ``u_{k+1} = argmin |u - u_H|  s.t.  psi_r^i(x, u_k) + J_i(x, u_k) (u - u_k) >= delta,
+        lower <= u <= upper``
+
+    (an SQP step with the objective's own Hessian; each step is the polished exact QP of
+    :class:`PolytopeProjector`). A fixed point is a KKT point of eq. 21. The iterations stop
+    when no input moves by more than ``1e-12 (1 + max |u_k|)`` or after ``max_iter``; the
+    answer counts when every ``psi_r^i >= delta - accept_tol``. Starts: ``u_H`` clipped;
+    only if that finds nothing, the box corners (at most ``max_corners``) and the box
+    centre; the nearest answer is kept. Deterministic and stateless, and the same
+    operations as its C twin (``native/c/ds_projection.c``).
+
+    Parameters
+    ----------
+    constraints : casadi.Function
+        ``(x, u) -> [psi_r^1, ..., psi_r^m]``.
+    lower, upper : (n_u,) array_like
+    margin : float
+    search_radius : float
+        Half-width of the start box on unbounded sides.
+    max_corners : int
+    max_iter : int
+    accept_tol : float
+    """
+
+    name = "projection"
+
+    def __init__(self, constraints: ca.Function, lower: Any, upper: Any, *,
+                 margin: float = 0.0, search_radius: float = 100.0, max_corners: int = 4,
+                 max_iter: int = 50, accept_tol: float = 1e-10) -> None:
+        n_x, n_u = constraints.size1_in(0), constraints.size1_in(1)
+        m = constraints.size1_out(0)
+        super().__init__(n_u, m, lower, upper)
+        self.constraints = constraints
+        self.margin = float(margin)
+        self.search_radius = float(search_radius)
+        self.max_corners = int(max_corners)
+        self.max_iter = int(max_iter)
+        self.accept_tol = float(accept_tol)
+        x, u = ca.SX.sym("x", n_x), ca.SX.sym("u", n_u)
+        g = constraints(x, u)
+        self.linearization = ca.Function(
+            "shield_linearization", [x, u], [ca.densify(g), ca.densify(ca.jacobian(g, u))],
+            ["x", "u"], ["psi", "jac"])
+        """``(x, u) -> (psi, d psi / d u)`` (the Jacobian dense, column-major)."""
+        self._lin = FastFunction(self.linearization)
+        self._g = FastFunction(constraints)
+        self.iterations = 0
+        """Iterations of the last solve, all starts (diagnostics)."""
+
+    def native_functions(self) -> tuple[ca.Function, ...]:
+        """The linearisation, compiled into the shield's library."""
+        return (self.linearization,)
+
+    def native_solver(self) -> NativeSolverSpec:
+        """This solver for the compiled filter (``native/c/ds_projection.c``)."""
+        return NativeSolverSpec(kind="projection", coefficients=self.linearization,
+                                max_corners=self.max_corners, accept_tol=self.accept_tol,
+                                max_iter=self.max_iter, search_radius=self.search_radius)
+
+    def _clip(self, u: FloatArray) -> FloatArray:
+        return np.array([min(max(float(v), float(lo)), float(hi)) for v, lo, hi in
+                         zip(u, self.lower, self.upper, strict=True)])
+
+    def local(self, x: FloatArray, u_nominal: FloatArray,
+              start: FloatArray) -> tuple[FloatArray, float, bool]:
+        """``(u, min psi, found)`` of the iterations from ``start``."""
+        n, m, margin = self.n_u, self.m, self.margin
+        u = self._clip(start)
+        for _ in range(self.max_iter):
+            self.iterations += 1
+            psi, jac = self._lin(x, u)
+            jr = jac.reshape(n, m).T  # (m, n)
+            e = np.empty(m)
+            for i in range(m):
+                acc = float(psi[i]) - margin
+                for j in range(n):
+                    acc -= float(jr[i, j]) * float(u[j])
+                e[i] = acc
+            new = self.project(jr.copy(), e, u_nominal)
+            if new is None:
+                return u, -math.inf, False
+            step = 0.0
+            size = 0.0
+            for j in range(n):
+                step = max(step, abs(float(new[j]) - float(u[j])))
+                size = max(size, abs(float(u[j])))
+            u = new
+            if step <= 1e-12 * (1.0 + size):
+                break
+        g = self._g(x, u)[0].copy()
+        found = bool(np.all(g >= margin - self.accept_tol))
+        return u, float(np.min(g)), found
+
+    def starts(self, u_nominal: FloatArray) -> list[FloatArray]:
+        """The further starts (after ``u_H``): corners, centre (deduplicated)."""
+        lo, hi = self.lower, self.upper
+        finite = bool(np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
+        box_lo = np.where(np.isfinite(lo), lo, u_nominal - self.search_radius)
+        box_hi = np.where(np.isfinite(hi), hi, u_nominal + self.search_radius)
+        points = [self._clip(u_nominal)]
+        if finite:
+            points.extend(np.asarray(c, dtype=float) for c in itertools.islice(
+                itertools.product(*zip(lo, hi, strict=True)), self.max_corners))
+        points.append(0.5 * (box_lo + box_hi))
+        unique: list[FloatArray] = []
+        seen: set[bytes] = set()
+        for p in points:
+            if p.tobytes() not in seen:
+                seen.add(p.tobytes())
+                unique.append(p)
+        return unique[1:]
+
+    def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
+        """The nearest local answer (from ``u_H``; other starts only if it finds none)."""
+        self.iterations = 0
+        u, psi, found = self.local(x, u_nominal, u_nominal)
+        if found:
+            return Projection(u=u, psi=psi, found=True, evaluations=self.iterations)
+        best: FloatArray | None = None
+        best_dist = math.inf
+        most_u, most_psi = u, psi
+        for start in self.starts(u_nominal):
+            u, psi, found = self.local(x, u_nominal, start)
+            if found:
+                dist = 0.0
+                for a, b in zip(u.tolist(), u_nominal.tolist(), strict=True):
+                    dist += (a - b) * (a - b)
+                if best is None or dist < best_dist:
+                    best, best_dist = u, dist
+            if psi > most_psi:
+                most_u, most_psi = u, psi
+        if best is not None:
+            return Projection(u=best, psi=float(np.min(self._g(x, best)[0])), found=True,
+                              evaluations=self.iterations)
+        return Projection(u=most_u, psi=most_psi, found=False, evaluations=self.iterations)
