@@ -7,11 +7,15 @@ Prints (never asserts):
 * the median of ``SafeController(...).step`` with default settings on the paper's unicycle
   (tau = 1), split into pass-through and shield-active steps, replayed on recorded
   closed-loop states (the predictor's buffer restored before each call);
-* the same states filtered by a CasADi/IPOPT NLP (eq. 21), and, when ``cbfpy`` (JAX) is
-  installed (``pip install cbfpy``; an optional benchmark dependency, not in ``dev``), by
-  cbfpy's jitted CBF-QP on the continuous-time unicycle with the same barrier and gains;
-* the ratios against the targets (<= 3 us pass-through, <= 8 us active; >= 250x and >= 100x
-  IPOPT; >= 4x cbfpy);
+* the same states filtered by a CasADi/IPOPT NLP (eq. 21), and, when ``cbfpy`` (JAX) and
+  ``elastiqp`` are installed (``pip install cbfpy elastiqp``; optional benchmark
+  dependencies, not in ``dev``), by cbfpy's jitted CBF-QP with the ElastiQP backend on the
+  continuous-time unicycle with the same barrier and gains;
+* the ratios against the targets of issue 19 (<= 2.5 us pass-through, <= 3 us active;
+  >= 400x IPOPT and >= 8x cbfpy on the active steps);
+* several inputs (bicycle with three obstacles, double integrator, a 4-input linear system
+  with half-space barriers): the default step's active steps against IPOPT on the same
+  states (targets <= 15 us, >= 100x IPOPT), with the solver the shield chose;
 * the first ``reset()`` with 20 discs (compiled backend, cache warm), target <= 50 ms.
 """
 
@@ -75,8 +79,10 @@ def median_us(samples: list[float]) -> float:
 
 
 def cbfpy_filter(alpha: float):
-    """cbfpy's jitted CBF-QP for the continuous-time unicycle, or None without cbfpy."""
+    """cbfpy's jitted CBF-QP (ElastiQP backend) for the continuous-time unicycle, or None
+    without cbfpy and elastiqp."""
     try:
+        import elastiqp  # noqa: F401  (the backend must be importable)
         import jax
         import jax.numpy as jnp
         from cbfpy import CBF, CBFConfig
@@ -85,7 +91,9 @@ def cbfpy_filter(alpha: float):
 
     class Unicycle(CBFConfig):
         def __init__(self) -> None:
-            super().__init__(n=3, m=1)
+            # ElastiQP is cbfpy's fastest CPU backend; it always relaxes the QP and wants a
+            # tolerance <= 1e-5 (its own recommendation)
+            super().__init__(n=3, m=1, backend="elastiqp", relax_qp=True, solver_tol=1e-6)
 
         def f(self, z, *args, **kwargs):
             return jnp.array([jnp.cos(z[2]), jnp.sin(z[2]), 0.0])  # V = 1
@@ -156,7 +164,7 @@ def compare(label: str, records: list[tuple[np.ndarray, np.ndarray]], passes: in
         cbfpy = {k: median_us(v) for k, v in samples.items()}
     print(f"  {'case':<10}{'n':>8}{'delayshield':>14}{'IPOPT':>12}{'cbfpy':>10}"
           f"{'x IPOPT':>10}{'x cbfpy':>9}{'target':>24}")
-    targets = {"pass": "<= 3 us, >=250x, >=4x", "active": "<= 8 us, >=100x, >=4x"}
+    targets = {"pass": "<= 2.5 us", "active": "<= 3 us, >=400x, >=8x"}
     for k in ("pass", "active"):
         print(f"  {k:<10}{len(timed[k]):>8}{ours[k]:>11.2f} us{theirs[k]:>9.0f} us"
               f"{cbfpy[k]:>7.1f} us{theirs[k] / ours[k]:>9.0f}x{cbfpy[k] / ours[k]:>8.1f}x"
@@ -173,12 +181,14 @@ def main() -> None:
     system = unicycle.make_system()
     cbf = cbfpy_filter(0.5 / unicycle.T)
     if cbf is None:
-        print("cbfpy not installed (pip install cbfpy): its column is nan")
+        print("cbfpy/elastiqp not installed (pip install cbfpy elastiqp): its column is nan")
     for label, records, passes in (
             ("the paper's example (X0, 600 steps)", record_states(0, 0, 0, paper=True), 30),
             (f"{args.states} random starts x {args.steps} steps",
              record_states(args.states, args.steps, seed=0), 3)):
         compare(label, records, passes, args.ipopt_limit, cbf)
+
+    multi_input(args.ipopt_limit)
 
     clock = time.perf_counter
     # first reset with 20 discs (cache warm: the second build of the same configuration)
@@ -195,6 +205,70 @@ def main() -> None:
         first = clock() - t0
         print(f"20 discs ({label}): construction {built * 1e3:.0f} ms, first "
               f"reset {first * 1e3:.1f} ms (target <= 50 ms), backend={many.backend}")
+
+
+def four_input_system() -> tuple[ds.DiscreteSystem, list[ds.HighOrderCBF], object, np.ndarray]:
+    """A 4-input linear system (three decoupled axes, one of them a double integrator with
+    two inputs) with half-space barriers: every psi_r affine in u (the exact QP)."""
+    T = 0.1
+
+    def f(x, u):
+        return [x[0] + T * x[1], x[1] + T * u[0], x[2] + T * x[3], x[3] + T * u[1],
+                x[4] + T * (u[2] + u[3]), x[5] + T * (u[2] - u[3])]
+
+    system = ds.DiscreteSystem(f, 6, 4, input_bounds=(-2.0, 2.0), name="4-input linear")
+    barriers = [ds.HighOrderCBF(system, lambda x: 1.0 - x[0] - 0.5 * x[2], [0.3, 0.3]),
+                ds.HighOrderCBF(system, lambda x: 1.0 + x[2], [0.3, 0.3]),
+                ds.HighOrderCBF(system, lambda x: 1.5 - x[4] - x[5], [0.5])]
+
+    def nominal(x):  # drive every axis to +1.5 (through the walls)
+        return np.clip([1.5 - x[0] - x[1], 1.5 - x[2] - x[3], 2.0, 0.5], -2.0, 2.0)
+
+    return system, barriers, nominal, np.zeros(6)
+
+
+def multi_input(ipopt_limit: int) -> None:
+    """Several inputs: the default step on the active steps of a closed loop vs IPOPT."""
+    from delayshield.systems import bicycle, double_integrator
+
+    cases = []
+    for sc in (bicycle.make_scenario(), double_integrator.make_scenario()):
+        cases.append((sc.name, sc.system, list(sc.barriers), sc.nominal, sc.x0, sc.steps))
+    system, barriers, nominal, x0 = four_input_system()
+    cases.append(("4-input linear", system, barriers, nominal, x0, 150))
+    clock = time.perf_counter
+    print(f"  {'several inputs':<18}{'solver':>12}{'n':>6}{'active':>11}{'IPOPT':>11}"
+          f"{'x IPOPT':>9}{'target':>22}")
+    tau = 2
+    for name, system, barriers, nominal, x0, steps in cases:
+        ctrl = ds.SafeController(system, barriers, nominal, delay=tau)
+        traj = ds.simulate(system, ctrl, x0, steps, tau)
+        # replay the recorded states with the predictor's buffer restored before each call
+        ctrl.reset(x0)
+        buf = ctrl.predictor.matrix
+        inputs = np.vstack([traj.initial_inputs, traj.inputs])
+        active: list[float] = []
+        replay = []
+        for _ in range(5):
+            for t in range(traj.steps):
+                buf[...] = inputs[t: t + tau].T
+                t0 = clock()
+                step = ctrl.step(traj.states[t])
+                dt = clock() - t0
+                if step.modified:
+                    active.append(dt)
+                    if len(replay) < traj.steps:
+                        replay.append((step.x_predicted.copy(), step.u_nominal.copy()))
+        base = Baselines(ctrl.shield)
+        ipopt = []
+        for xhat, uh in replay[:ipopt_limit]:
+            t0 = clock()
+            base.ipopt_solve(xhat, uh)
+            ipopt.append(clock() - t0)
+        ours, theirs = median_us(active), median_us(ipopt)
+        print(f"  {name:<18}{ctrl.shield.solver.name:>12}{len(active):>6}{ours:>8.2f} us"
+              f"{theirs:>8.0f} us{theirs / ours:>8.0f}x{'<= 15 us, >=100x':>22}"
+              f"  backend={ctrl.backend}")
 
 
 if __name__ == "__main__":
