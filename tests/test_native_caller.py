@@ -152,7 +152,8 @@ def test_no_library_is_opened_by_its_path(monkeypatch):
 
     monkeypatch.setattr(ca, "external", refuse)
     _, barrier = _system_and_barrier()
-    shield = ds.Shield([barrier], on_infeasible="best_effort")
+    # the CasADi-NLP multi-start (the default for two inputs is the sequential projection)
+    shield = ds.Shield([barrier], solver="multistart", on_infeasible="best_effort")
     fast = shield.compile()
     assert isinstance(shield.solver.local_solver._fast, native.NativeFunction)
     active = fast.filter([-2.0, -0.5, 0.0, -0.5], [0.0, 0.0])    # the shield projects
