@@ -218,3 +218,18 @@ def test_multistart_sqpmethod_native_is_bit_for_bit():
     inputs = [rng.uniform(-2.5, 2.5, size=2) for _ in states]
     seen = _same(shield, shield.compile(), states, inputs)
     assert seen[1] >= 3
+
+
+@needs_cc
+def test_grid_search_with_points_from_their_index_is_bit_for_bit():
+    """solver="scalar" (the general one-input case): the native grid, computed from the
+    index instead of a rebuilt array, gives the Python grid search's answers bit for bit."""
+    system = unicycle.make_system(max_turn_rate=30.0)
+    shield = ds.Shield(unicycle.make_barrier(system), solver="scalar",
+                       on_infeasible="best_effort")
+    assert shield.filter_spec().solver is None and shield.filter_spec().scalar is not None
+    rng = np.random.default_rng(9)
+    states = _unicycle_states(rng, 150)
+    inputs = [np.array([rng.uniform(-40.0, 40.0)]) for _ in states]
+    seen = _same(shield, shield.compile(), states, inputs)
+    assert min(seen.values()) >= 5

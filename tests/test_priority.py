@@ -103,3 +103,14 @@ def test_one_input_priorities_on_the_grid():
     vals = np.array([ranked.psi_values(x, [u]) for u in grid[::50]])
     keeps = vals[:, 0] >= 0.0
     assert vals[keeps, 1].max() <= res.psi_values[1] + 1e-6
+
+
+def test_priorities_and_structure_survive_pickling():
+    import pickle
+
+    shield = ds.Shield(_barriers(1), on_infeasible="best_effort")
+    again = pickle.loads(pickle.dumps(shield))
+    assert again.priorities == (1, 1, 1, 1, 0)
+    assert again.structure == shield.structure
+    np.testing.assert_array_equal(again.filter(SQUEEZED, [0.0, 0.0]).u,
+                                  shield.filter(SQUEEZED, [0.0, 0.0]).u)
