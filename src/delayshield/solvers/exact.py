@@ -271,21 +271,13 @@ class ClosedFormScalarSolver:
         return pieces
 
     def _nudge(self, x: FloatArray, p: float, lo: float, hi: float) -> float | None:
-        """``p`` moved towards the middle of ``[lo, hi]`` until ``g >= 0`` (None: never)."""
-        g = self.grid._g
-        if g(x, p) >= 0.0:
-            return p
+        """``p`` moved towards the middle of ``[lo, hi]`` until ``g >= 0`` (None: never), by
+        the grid search's own nudge (the same in C: ``ds_to_permissive``)."""
         mid = lo + 0.5 * (hi - lo)
-        direction = 1.0 if mid > p else -1.0
-        step = math.ulp(p)
-        for _ in range(64):
-            cand = p + direction * step
-            if (cand - mid) * direction >= 0.0:
-                break
-            if g(x, cand) >= 0.0:
-                return cand
-            step *= 2.0
-        return mid if g(x, mid) >= 0.0 else None
+        u = self.grid._to_permissive_side(x, p, mid)
+        if u == mid and self.grid._g(x, u) < 0.0:
+            return None  # the nudge gave up (or the piece is a point that fails)
+        return u
 
     def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
         """The nearest permissive input (closed form), or the grid search's answer."""

@@ -19,6 +19,7 @@
 #define DS_TWO_PI 6.283185307179586
 
 int ds_grid_solve(ds_capsule *c, const double *x, const double *uh, double *u);
+double ds_to_permissive(ds_capsule *c, const double *x, double root, double safe_end);
 
 static const int ds_cf_kind[DS_M] = DS_CF_KIND_VALUES;
 static const int ds_cf_offset[DS_M] = DS_CF_OFFSET_VALUES;
@@ -174,37 +175,15 @@ static int ds_permissive_set(ds_capsule *c, const double *x, double lo, double h
     return n;
 }
 
-static double ds_cf_ulp(double v) {
-    double a = fabs(v);
-    return nextafter(a, INFINITY) - a;
-}
-
-/* p moved towards the middle of [lo, hi] until g >= 0; returns 1 (written to *out) or 0. */
+/* p moved towards the middle of [lo, hi] until g >= 0 (ds_scalar.c's nudge); returns 1
+ * (written to *out) or 0. */
 static int ds_nudge(ds_capsule *c, const double *x, double p, double lo, double hi,
                     double *out) {
-    double mid, direction, step;
-    int i;
-    if (ds_g(c, x, p) >= 0.0) {
-        *out = p;
-        return 1;
-    }
-    mid = lo + 0.5 * (hi - lo);
-    direction = mid > p ? 1.0 : -1.0;
-    step = ds_cf_ulp(p);
-    for (i = 0; i < 64; ++i) {
-        double cand = p + direction * step;
-        if ((cand - mid) * direction >= 0.0) break;
-        if (ds_g(c, x, cand) >= 0.0) {
-            *out = cand;
-            return 1;
-        }
-        step *= 2.0;
-    }
-    if (ds_g(c, x, mid) >= 0.0) {
-        *out = mid;
-        return 1;
-    }
-    return 0;
+    double mid = lo + 0.5 * (hi - lo);
+    double u = ds_to_permissive(c, x, p, mid);
+    if (u == mid && ds_g(c, x, u) < 0.0) return 0;
+    *out = u;
+    return 1;
 }
 
 int ds_solve(ds_capsule *c, const double *x, const double *uhp, double *u) {

@@ -14,7 +14,30 @@
 
 #if DS_HAS_BEST_EFFORT
 
+int ds_best_effort(ds_capsule *c, const double *x, const double *start, double *u);
+
 static const int ds_group_of[DS_M] = DS_GROUP_OF_VALUES;
+
+/* Run a generated nlpsol (8 inputs, 6 outputs, CasADi's order) on the capsule's memory. */
+void ds_nlpsol_call(ds_capsule *c, ds_eval_fn fn, int index, const double *const *in,
+                    double *const *out) {
+    int i;
+    for (i = 0; i < 8; ++i) c->arg[i] = in[i];
+    for (i = 0; i < 6; ++i) c->res[i] = out[i];
+    if (fn(c->arg, c->res, c->iw, c->w, c->mem[index])) c->failed = 1;
+}
+
+/* The end of every several-input solver: a found answer u that certifies is the answer
+ * (DS_MODIFIED); otherwise the best effort starts from u (as Shield._project in Python). */
+int ds_finish_solve(ds_capsule *c, const double *x, double *u, int found) {
+    if (found) {
+        double psi[DS_M];
+        ds_psi_all(c, x, u, psi);
+        if (c->failed) return DS_EVAL_FAILED;
+        if (ds_certified(ds_min(psi, DS_M), u, 1)) return DS_MODIFIED;
+    }
+    return ds_best_effort(c, x, u, u);
+}
 
 static double ds_slack(double s) { return 1e-9 * (1.0 + fabs(s)); }
 
@@ -78,22 +101,13 @@ static int ds_lex_starts(struct ds_lexicographic_mem *m) {
 }
 
 static void ds_lex_nlp(ds_capsule *c, struct ds_lexicographic_mem *m) {
-    c->arg[0] = m->x0;
-    c->arg[1] = m->p;
-    c->arg[2] = m->lbx;
-    c->arg[3] = m->ubx;
-    c->arg[4] = m->lbg;
-    c->arg[5] = m->ubg;
-    c->arg[6] = m->lam_x0;
-    c->arg[7] = m->lam_g0;
-    c->res[0] = m->out_x;
-    c->res[1] = &m->out_f;
-    c->res[2] = m->out_g;
-    c->res[3] = m->out_lam_x;
-    c->res[4] = m->out_lam_g;
-    c->res[5] = m->out_lam_p;
-    if (shield_lexicographic(c->arg, c->res, c->iw, c->w, c->mem[DS_FN_shield_lexicographic]))
-        c->failed = 1;
+    const double *in[8];
+    double *out[6];
+    in[0] = m->x0; in[1] = m->p; in[2] = m->lbx; in[3] = m->ubx;
+    in[4] = m->lbg; in[5] = m->ubg; in[6] = m->lam_x0; in[7] = m->lam_g0;
+    out[0] = m->out_x; out[1] = &m->out_f; out[2] = m->out_g;
+    out[3] = m->out_lam_x; out[4] = m->out_lam_g; out[5] = m->out_lam_p;
+    ds_nlpsol_call(c, shield_lexicographic, DS_FN_shield_lexicographic, in, out);
 }
 
 static void ds_lex_key(ds_capsule *c, const double *x, const double *u, double *key) {

@@ -19,4 +19,9 @@ struct ds_lexicographic_mem {
     double key_a[DS_N_GROUPS], key_b[DS_N_GROUPS];
 };
 
+/* Shared by the several-input solver parts (defined in ds_lexicographic.c). */
+struct ds_capsule;
+int ds_finish_solve(struct ds_capsule *c, const double *x, double *u, int found);
+int ds_best_effort(struct ds_capsule *c, const double *x, const double *start, double *u);
+
 #endif

@@ -12,9 +12,8 @@
 
 #if DS_SOLVER == DS_SOLVER_MULTISTART
 
-#if DS_HAS_BEST_EFFORT
-int ds_best_effort(ds_capsule *c, const double *x, const double *start, double *u);
-#endif
+void ds_nlpsol_call(ds_capsule *c, ds_eval_fn fn, int index, const double *const *in,
+                    double *const *out);
 
 static void ds_ms_clip(const double *u, double *out) {
     int j;
@@ -66,23 +65,14 @@ int ds_solve(ds_capsule *c, const double *x, const double *uh, double *u) {
     for (k = 0; k < n; ++k) {
         double psi;
         int found = 1, clipped = 0;
+        const double *in[8];
+        double *out[6];
         ds_ms_clip(m->starts[k], m->x0);
-        c->arg[0] = m->x0;
-        c->arg[1] = m->p;
-        c->arg[2] = ds_lb;
-        c->arg[3] = ds_ub;
-        c->arg[4] = m->lbg;
-        c->arg[5] = m->ubg;
-        c->arg[6] = m->lam_x0;
-        c->arg[7] = m->lam_g0;
-        c->res[0] = m->out_x;
-        c->res[1] = &m->out_f;
-        c->res[2] = m->out_g;
-        c->res[3] = m->out_lam_x;
-        c->res[4] = m->out_lam_g;
-        c->res[5] = m->out_lam_p;
-        if (shield_projection(c->arg, c->res, c->iw, c->w, c->mem[DS_FN_shield_projection]))
-            c->failed = 1;
+        in[0] = m->x0; in[1] = m->p; in[2] = ds_lb; in[3] = ds_ub;
+        in[4] = m->lbg; in[5] = m->ubg; in[6] = m->lam_x0; in[7] = m->lam_g0;
+        out[0] = m->out_x; out[1] = &m->out_f; out[2] = m->out_g;
+        out[3] = m->out_lam_x; out[4] = m->out_lam_g; out[5] = m->out_lam_p;
+        ds_nlpsol_call(c, shield_projection, DS_FN_shield_projection, in, out);
         if (c->failed) return DS_EVAL_FAILED;
         if (!ds_all_finite(m->out_x, DS_NU)) {
             /* Projection(u=start, psi=-inf, found=False) */
@@ -125,20 +115,8 @@ int ds_solve(ds_capsule *c, const double *x, const double *uh, double *u) {
             have_most = 1;
         }
     }
-    if (have) {
-        double psi[DS_M];
-        memcpy(u, m->best, sizeof(double) * DS_NU);
-        ds_psi_all(c, x, u, psi);
-        if (c->failed) return DS_EVAL_FAILED;
-        if (ds_certified(ds_min(psi, DS_M), u, 1)) return DS_MODIFIED;
-    } else {
-        memcpy(u, m->most, sizeof(double) * DS_NU);
-    }
-#if DS_HAS_BEST_EFFORT
-    return ds_best_effort(c, x, u, u);
-#else
-    return DS_INFEASIBLE;
-#endif
+    memcpy(u, have ? m->best : m->most, sizeof(double) * DS_NU);
+    return ds_finish_solve(c, x, u, have);
 }
 
 #endif

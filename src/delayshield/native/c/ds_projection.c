@@ -14,9 +14,6 @@
 #if DS_SOLVER == DS_SOLVER_PROJECTION
 
 int ds_ldp_project(struct ds_ldp_mem *m, const double *uh, double *u);
-#if DS_HAS_BEST_EFFORT
-int ds_best_effort(ds_capsule *c, const double *x, const double *start, double *u);
-#endif
 
 static void ds_pj_clip(const double *u, double *out) {
     int j;
@@ -132,17 +129,7 @@ int ds_solve(ds_capsule *c, const double *x, const double *uh, double *u) {
         memcpy(u, have ? p->best : p->most, sizeof(double) * DS_NU);
         found = have;
     }
-    if (found) {
-        double vals[DS_M];
-        ds_psi_all(c, x, u, vals);
-        if (c->failed) return DS_EVAL_FAILED;
-        if (ds_certified(ds_min(vals, DS_M), u, 1)) return DS_MODIFIED;
-    }
-#if DS_HAS_BEST_EFFORT
-    return ds_best_effort(c, x, u, u);
-#else
-    return DS_INFEASIBLE;
-#endif
+    return ds_finish_solve(c, x, u, found);
 }
 
 #endif

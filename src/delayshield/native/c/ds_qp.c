@@ -11,9 +11,6 @@
 #if DS_SOLVER == DS_SOLVER_QP
 
 int ds_ldp_project(struct ds_ldp_mem *m, const double *uh, double *u);
-#if DS_HAS_BEST_EFFORT
-int ds_best_effort(ds_capsule *c, const double *x, const double *start, double *u);
-#endif
 
 int ds_solve(ds_capsule *c, const double *x, const double *uh, double *u) {
     struct ds_qp_mem *q = &c->parts.qp;
@@ -25,21 +22,10 @@ int ds_solve(ds_capsule *c, const double *x, const double *uh, double *u) {
         m->e[i] = q->coef[i * (DS_NU + 1)] - DS_MARGIN;
         for (j = 0; j < DS_NU; ++j) m->g[i * DS_NU + j] = q->coef[i * (DS_NU + 1) + 1 + j];
     }
-    if (ds_ldp_project(m, uh, u)) {
-        /* the shield's certificate decides as in Python: uncertified -> best effort */
-        double psi[DS_M];
-        ds_psi_all(c, x, u, psi);
-        if (c->failed) return DS_EVAL_FAILED;
-        if (ds_certified(ds_min(psi, DS_M), u, 1)) return DS_MODIFIED;
-    } else {
-        for (j = 0; j < DS_NU; ++j)
-            u[j] = uh[j] < ds_lb[j] ? ds_lb[j] : (uh[j] > ds_ub[j] ? ds_ub[j] : uh[j]);
-    }
-#if DS_HAS_BEST_EFFORT
-    return ds_best_effort(c, x, u, u);
-#else
-    return DS_INFEASIBLE;
-#endif
+    if (ds_ldp_project(m, uh, u)) return ds_finish_solve(c, x, u, 1);
+    for (j = 0; j < DS_NU; ++j)
+        u[j] = uh[j] < ds_lb[j] ? ds_lb[j] : (uh[j] > ds_ub[j] ? ds_ub[j] : uh[j]);
+    return ds_finish_solve(c, x, u, 0);
 }
 
 #endif
