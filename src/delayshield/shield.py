@@ -37,7 +37,7 @@ from .solvers.finite import FiniteInputSolver, as_action_table
 from .solvers.nlp import MultiStartSolver, NLPSolver
 from .solvers.priority import LexicographicBestEffort, lexicographic_key
 from .solvers.scalar import ScalarExactSolver
-from .solvers.structure import ShieldStructure, analyse_barrier, combine_structures
+from .solvers.structure import ShieldStructure, analyse_barriers, combine_structures
 
 __all__ = ["MAX_TOL", "SOLVER_NAMES", "Certificate", "CompiledFilter", "Shield",
            "ShieldBatchResult",
@@ -441,7 +441,8 @@ class Shield:
         self._lower, self._upper = system.lower_bounds, system.upper_bounds
         self._bounded = system.has_input_bounds
         self.structure: ShieldStructure = combine_structures(
-            tuple(analyse_barrier(b.name, b.psi_exprs[-1], x, u) for b in items), system.n_u)
+            tuple(analyse_barriers([(b.name, b.psi_exprs[-1]) for b in items], x, u)),
+            system.n_u)
         self.solver = self._make_solver(solver, search_radius, grid_points, solver_options)
         self._lexicographic: LexicographicBestEffort | None = None
         builtin = isinstance(self.solver, (ScalarExactSolver, ClosedFormScalarSolver,

@@ -39,7 +39,7 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["KINDS", "BarrierStructure", "ShieldStructure", "analyse_barrier",
-           "combine_structures"]
+           "analyse_barriers", "combine_structures"]
 
 Kind = Literal["affine", "quadratic", "trig-affine", "general"]
 KINDS: tuple[Kind, ...] = ("affine", "quadratic", "trig-affine", "general")
@@ -121,65 +121,144 @@ def combine_structures(barriers: tuple[BarrierStructure, ...], n_u: int) -> Shie
                            convex=convex, nearest=nearest)
 
 
-def _is_zero(expr: ca.SX, x: ca.SX) -> bool:
-    """``expr`` is identically zero: structurally, or a constant that evaluates to 0."""
-    if expr.is_zero():
-        return True
-    if ca.depends_on(expr, x):
-        return False
-    return bool(np.all(np.asarray(ca.evalf(expr), dtype=float) == 0.0))
+def analyse_barrier(name: str, psi: ca.SX, x: ca.SX, u: ca.SX) -> BarrierStructure:
+    """The class of ``psi(x, u)`` in ``u`` (one scalar SX expression of the symbols ``x``
+    and ``u``); :func:`analyse_barriers` for several."""
+    return analyse_barriers([(name, psi)], x, u)[0]
 
 
-def _constant(expr: ca.SX, symbols: ca.SX) -> float | None:
-    """The value of ``expr`` if it depends on none of ``symbols`` (else None)."""
-    if ca.depends_on(expr, symbols):
-        return None
-    return float(ca.evalf(expr))
+def analyse_barriers(items: list[tuple[str, ca.SX]], x: ca.SX, u: ca.SX) -> list[
+        BarrierStructure]:
+    """The classes of several ``psi(x, u)`` (``(name, expression)`` pairs).
 
-
-def analyse_barrier(name: str, psi: ca.SX, x: ca.SX, u: ca.SX, *,
-                    check_states: np.ndarray | None = None) -> BarrierStructure:
-    """The class of ``psi(x, u)`` in ``u`` (one scalar SX expression).
-
-    Parameters
-    ----------
-    name : str
-        Label of the barrier.
-    psi : casadi.SX
-        ``psi_r`` as an expression of the symbols ``x`` and ``u``.
-    x, u : casadi.SX
-        The state and input symbols.
-    check_states : (k, n_x) ndarray, optional
-        States for the numeric spot check of the trig-affine rewrite (default: a few
-        random states of moderate size).
+    Barriers whose expression graphs have the same shape (the same operations on the same
+    operands, only the numeric constants differ: a hundred discs) are analysed once, on a
+    template whose constants are symbols ``kappa``; each barrier's classification is then
+    confirmed by evaluating the template's side conditions (angle frequencies, cancelling
+    coefficients, the Hessian's sign) at its own constants.
     """
-    n_u = u.numel()
-    jac = ca.jacobian(psi, u)
-    a0 = ca.substitute(psi, u, ca.DM.zeros(n_u))
-    if not ca.depends_on(jac, u):
-        g = ca.substitute(jac, u, ca.DM.zeros(n_u)).T
-        coef = ca.Function(f"coef_{_c_name(name)}", [x], [ca.densify(ca.vertcat(a0, g))])
-        return BarrierStructure(name=name, kind="affine", convex=True, coefficients=coef)
-    hess, _ = ca.hessian(psi, u)
-    if not ca.depends_on(hess, u):
-        g = ca.substitute(jac, u, ca.DM.zeros(n_u)).T
-        q = 0.5 * ca.substitute(hess, u, ca.DM.zeros(n_u))
-        q = 0.5 * (q + q.T)
-        convex = False
-        if not ca.depends_on(q, x):
-            qv = np.asarray(ca.evalf(q), dtype=float).reshape(n_u, n_u)
-            convex = bool(np.all(np.linalg.eigvalsh(qv) <= 0.0))
-        coef = ca.Function(f"coef_{_c_name(name)}", [x], [ca.densify(ca.vertcat(a0, g, ca.vec(q)))])
-        return BarrierStructure(name=name, kind="quadratic", convex=convex, coefficients=coef)
-    if n_u == 1:
-        found = _trig_affine(psi, x, u)
-        if found is not None:
-            c, abc = found
-            coef = ca.Function(f"coef_{_c_name(name)}", [x], [ca.densify(abc)])
-            if _spot_check(psi, x, u, coef, c, check_states):
-                return BarrierStructure(name=name, kind="trig-affine", frequency=c,
-                                        coefficients=coef)
-    return BarrierStructure(name=name, kind="general")
+    groups: dict[tuple[object, ...], list[int]] = {}
+    functions = []
+    for k, (_, psi) in enumerate(items):
+        fn = ca.Function("psi", [x, u], [psi])
+        functions.append(fn)
+        key = tuple((fn.instruction_id(i), tuple(fn.instruction_input(i)),
+                     tuple(fn.instruction_output(i))) for i in range(fn.n_instructions()))
+        groups.setdefault(key, []).append(k)
+    out: list[BarrierStructure | None] = [None] * len(items)
+    for members in groups.values():
+        template = _Template(functions[members[0]], x, u)
+        for k in members:
+            out[k] = template.instantiate(items[k][0], functions[k])
+    return [s for s in out if s is not None]
+
+
+def _is_zero_or_kappa(expr: ca.SX, free: ca.SX) -> ca.SX | None:
+    """``expr`` if it is a function of the constants only (no ``free`` symbol): the side
+    condition ``expr == 0`` is then checked per barrier; structurally zero gives ``0``."""
+    if expr.is_zero():
+        return ca.SX(0.0)
+    if ca.depends_on(expr, free):
+        return None
+    return expr
+
+
+class _Template:
+    """The symbolic analysis of one expression shape, constants as symbols ``kappa``."""
+
+    def __init__(self, fn: ca.Function, x: ca.SX, u: ca.SX) -> None:
+        self.x, self.u = x, u
+        self.n_u = u.numel()
+        self.const_ids = [i for i in range(fn.n_instructions())
+                          if fn.instruction_id(i) == ca.OP_CONST]
+        kappa = ca.SX.sym("kappa", len(self.const_ids))
+        self.kappa = kappa
+        psi = self._rebuild(fn)
+        self.kind: Kind = "general"
+        self.coef: ca.Function | None = None
+        self.q: ca.Function | None = None
+        self.conditions: ca.Function | None = None  # must all be exactly 0
+        self.slopes: ca.Function | None = None  # must all have the same modulus
+        n_u = self.n_u
+        zero_u = ca.DM.zeros(n_u)
+        jac = ca.jacobian(psi, u)
+        if not ca.depends_on(jac, u):
+            g = ca.substitute(jac, u, zero_u).T
+            a0 = ca.substitute(psi, u, zero_u)
+            self.kind = "affine"
+            self.coef = ca.Function("coef", [x, kappa], [ca.densify(ca.vertcat(a0, g))])
+            return
+        hess, _ = ca.hessian(psi, u)
+        if not ca.depends_on(hess, u):
+            g = ca.substitute(jac, u, zero_u).T
+            a0 = ca.substitute(psi, u, zero_u)
+            q = 0.5 * ca.substitute(hess, u, zero_u)
+            q = 0.5 * (q + q.T)
+            self.kind = "quadratic"
+            self.coef = ca.Function("coef", [x, kappa],
+                                    [ca.densify(ca.vertcat(a0, g, ca.vec(q)))])
+            if not ca.depends_on(q, x):
+                self.q = ca.Function("q", [kappa], [ca.densify(q)])
+            return
+        if n_u == 1:
+            found = _trig_affine(psi, x, u, kappa)
+            if found is not None:
+                slopes, conditions, abc = found
+                self.kind = "trig-affine"
+                self.slopes = ca.Function("slopes", [kappa], [ca.densify(slopes)])
+                self.conditions = ca.Function("conditions", [kappa],
+                                              [ca.densify(conditions)])
+                self.coef = ca.Function("coef", [x, kappa], [ca.densify(abc)])
+
+    def _rebuild(self, fn: ca.Function) -> ca.SX:
+        ins = [self.x, self.u]
+        value: dict[int, ca.SX] = {}
+        out = ca.SX(0.0)
+        j = 0
+        for k in range(fn.n_instructions()):
+            op = fn.instruction_id(k)
+            i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
+            if op == ca.OP_INPUT:
+                value[i_out[0]] = ins[i_in[0]].nz[i_in[1]]
+            elif op == ca.OP_CONST:
+                value[i_out[0]] = self.kappa[j]
+                j += 1
+            elif op == ca.OP_OUTPUT:
+                out = value[i_in[0]]
+            else:
+                vals = [value[i] for i in i_in]
+                value[i_out[0]] = (ca.SX.unary(op, vals[0]) if len(vals) == 1
+                                   else ca.SX.binary(op, vals[0], vals[1]))
+        return out
+
+    def instantiate(self, name: str, fn: ca.Function) -> BarrierStructure:
+        """The structure of the barrier ``fn`` (this shape, its own constants)."""
+        kv = ca.DM([fn.instruction_constant(i) for i in self.const_ids])
+        x = self.x
+        if self.kind == "general" or self.coef is None:
+            return BarrierStructure(name=name, kind="general")
+        coef = ca.Function(f"coef_{_c_name(name)}", [x], [self.coef(x, kv)])
+        if self.kind == "affine":
+            return BarrierStructure(name=name, kind="affine", convex=True, coefficients=coef)
+        if self.kind == "quadratic":
+            convex = False
+            if self.q is not None:
+                qv = np.asarray(self.q(kv), dtype=float).reshape(self.n_u, self.n_u)
+                convex = bool(np.all(np.linalg.eigvalsh(qv) <= 0.0))
+            return BarrierStructure(name=name, kind="quadratic", convex=convex,
+                                    coefficients=coef)
+        assert self.slopes is not None and self.conditions is not None
+        slopes = np.abs(np.asarray(self.slopes(kv), dtype=float).reshape(-1))
+        zeros = np.asarray(self.conditions(kv), dtype=float).reshape(-1)
+        c = float(slopes[0])
+        if not (np.all(np.isfinite(slopes)) and c > 0.0
+                and np.all(np.abs(slopes - c) <= 4 * np.finfo(float).eps * c)
+                and np.all(zeros == 0.0)):
+            return BarrierStructure(name=name, kind="general")
+        psi = fn(x, self.u)
+        if not _spot_check(psi, x, self.u, coef, c):
+            return BarrierStructure(name=name, kind="general")
+        return BarrierStructure(name=name, kind="trig-affine", frequency=c, coefficients=coef)
 
 
 def _c_name(name: str) -> str:
@@ -188,12 +267,16 @@ def _c_name(name: str) -> str:
     return "_".join(parts) or "psi"
 
 
-def _trig_affine(psi: ca.SX, x: ca.SX, u: ca.SX) -> tuple[float, ca.SX] | None:
-    """``(c, [A; B; C])`` if ``psi = A(x) + B(x) cos(c u) + C(x) sin(c u)`` is proved."""
-    fn = ca.Function("psi", [x, u], [psi])
-    ins = [x, u]
+def _trig_affine(psi: ca.SX, x: ca.SX, u: ca.SX, kappa: ca.SX) -> tuple[
+        ca.SX, ca.SX, ca.SX] | None:
+    """``(slopes, conditions, [A; B; C])`` if ``psi = A + B cos(c u) + C sin(c u)`` holds
+    whenever every slope has modulus ``c`` and every condition is 0 (functions of the
+    constants ``kappa``; checked per barrier)."""
+    fn = ca.Function("psi", [x, u, kappa], [psi])
+    ins = [x, u, kappa]
+    free = ca.vertcat(x, u)
     value: dict[int, ca.SX] = {}
-    angles: list[tuple[ca.SX, ca.SX, ca.SX, ca.SX, float]] = []  # (arg, P, Q, a0, c_k)
+    angles: list[tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]] = []  # (arg, P, Q, a0, slope)
     out = ca.SX(0.0)
 
     def angle_symbols(arg: ca.SX) -> tuple[ca.SX, ca.SX] | None:
@@ -204,12 +287,11 @@ def _trig_affine(psi: ca.SX, x: ca.SX, u: ca.SX) -> tuple[float, ca.SX] | None:
                                                     *[a[2] for a in angles])):
             return None  # an angle inside an angle
         slope = ca.jacobian(arg, u)
-        c_k = _constant(slope, ca.vertcat(x, u))
-        if c_k is None or c_k == 0.0 or not math.isfinite(c_k):
-            return None
+        if ca.depends_on(slope, free):
+            return None  # not affine in u with a constant slope
         k = len(angles)
         p_sym, q_sym = ca.SX.sym(f"P{k}"), ca.SX.sym(f"Q{k}")
-        angles.append((arg, p_sym, q_sym, ca.substitute(arg, u, ca.DM.zeros(1)), c_k))
+        angles.append((arg, p_sym, q_sym, ca.substitute(arg, u, ca.DM.zeros(1)), slope))
         return p_sym, q_sym
 
     for k in range(fn.n_instructions()):
@@ -234,49 +316,49 @@ def _trig_affine(psi: ca.SX, x: ca.SX, u: ca.SX) -> tuple[float, ca.SX] | None:
                 value[i_out[0]] = ca.SX.binary(op, vals[0], vals[1])
     if not angles or ca.depends_on(out, u):
         return None
-    freqs = [abs(a[4]) for a in angles]
-    c = freqs[0]
-    if any(abs(f - c) > 4 * np.finfo(float).eps * c for f in freqs):
-        return None  # several frequencies: not of the form A + B cos(cu) + C sin(cu)
     w = ca.vertcat(*[ca.vertcat(a[1], a[2]) for a in angles])
     hess, grad = ca.hessian(out, w)
     if ca.depends_on(hess, w):
         return None  # of degree > 2 in the cosines and sines
     n = len(angles)
+    conditions: list[ca.SX] = []
     for i in range(n):
         for j in range(n):
             block = hess[2 * i: 2 * i + 2, 2 * j: 2 * j + 2]
-            if i != j:
-                if not all(_is_zero(block[r, s], x) for r in range(2) for s in range(2)):
+            # products of different angles vanish; within one angle the squares enter as
+            # P^2 + Q^2 (which is 1) and there is no P Q term
+            need = ([block[r, c] for r in range(2) for c in range(2)] if i != j
+                    else [block[0, 1], block[1, 0], block[0, 0] - block[1, 1]])
+            for expr in need:
+                cond = _is_zero_or_kappa(expr, free)
+                if cond is None:
                     return None
-            elif not (_is_zero(block[0, 1], x) and _is_zero(block[1, 0], x)
-                      and _is_zero(block[0, 0] - block[1, 1], x)):
-                return None
+                conditions.append(cond)
     zero_w = ca.DM.zeros(2 * n)
     grad0 = ca.substitute(grad, w, zero_w)
     a_coef = ca.substitute(out, w, zero_w)
     b_coef = ca.SX(0.0)
     c_coef = ca.SX(0.0)
-    for i, (_, _, _, a0, c_k) in enumerate(angles):
+    for i, (_, _, _, a0, slope) in enumerate(angles):
         # P^2 + Q^2 = 1: the square terms 1/2 h (P^2 + Q^2) add the constant 1/2 h
         a_coef = a_coef + 0.5 * ca.substitute(hess[2 * i, 2 * i], w, zero_w)
         p_k, q_k = grad0[2 * i], grad0[2 * i + 1]
-        s = 1.0 if c_k > 0 else -1.0
+        s = ca.sign(slope)
         # cos(a0 + c_k u) = cos a0 cos(cu) - s sin a0 sin(cu); sin(...) = sin a0 cos(cu)
-        # + s cos a0 sin(cu)
+        # + s cos a0 sin(cu), with c = |c_k| and s the sign of c_k
         b_coef = b_coef + p_k * ca.cos(a0) + q_k * ca.sin(a0)
         c_coef = c_coef + s * (q_k * ca.cos(a0) - p_k * ca.sin(a0))
     if ca.depends_on(ca.vertcat(a_coef, b_coef, c_coef), ca.vertcat(u, w)):
         return None
-    return c, ca.vertcat(a_coef, b_coef, c_coef)
+    slopes = ca.vertcat(*[a[4] for a in angles])
+    return slopes, ca.vertcat(ca.SX(0.0), *conditions), ca.vertcat(a_coef, b_coef, c_coef)
 
 
-def _spot_check(psi: ca.SX, x: ca.SX, u: ca.SX, coef: ca.Function, c: float,
-                states: np.ndarray | None) -> bool:
+def _spot_check(psi: ca.SX, x: ca.SX, u: ca.SX, coef: ca.Function, c: float) -> bool:
     """The closed form agrees with ``psi`` at a few points (a guard on the rewrite)."""
     rng = np.random.default_rng(0)
     n_x = x.numel()
-    xs = rng.standard_normal((6, n_x)) if states is None else np.atleast_2d(states)
+    xs = rng.standard_normal((4, n_x))
     us = [float(v) / c for v in np.asarray(rng.uniform(-math.pi, math.pi, size=xs.shape[0]))]
     fpsi = ca.Function("psi", [x, u], [psi])
     for xv, uv in zip(list(xs), us, strict=True):
