@@ -183,8 +183,5 @@ class UnshieldedController(ShieldedController):
         x_pred = self.predictor.predict_validated(xv)
         u_h = self.nominal_input(x_pred)
         self.predictor.push_validated(u_h)
-        values = self.shield.psi_values(x_pred, u_h)
-        psi = float(values.min())
-        permissive = bool(psi >= self.shield.margin - self.shield.tol
-                          and self.shield.within_bounds(u_h))
-        return ControlStep(u_h, u_h.copy(), x_pred, False, permissive, psi)
+        cert = self.shield.certify(x_pred, u_h)  # the shield's one rule (margin - tol)
+        return ControlStep(u_h, u_h.copy(), x_pred, False, cert.certified, cert.psi)
