@@ -219,6 +219,16 @@ class ClosedFormScalarSolver:
         self.refused = 0
         """Active steps answered by the grid search instead (diagnostics)."""
 
+    @property
+    def grid_points(self) -> int:
+        """The grid search's grid size (the fallback)."""
+        return self.grid.grid_points
+
+    @property
+    def search_radius(self) -> float:
+        """Half-width of the searched range on an unbounded side."""
+        return self.grid.search_radius
+
     # the grid search's hooks
     def warm_up(self) -> None:
         """Build the grid search's vectorised function (used when refused)."""
