@@ -30,6 +30,7 @@ from .errors import (
     TracingError,
     UnsafeInitialStateError,
 )
+from .limits import warn_long_build
 from .native import (
     STATUS_BAD_NOMINAL,
     STATUS_BAD_STATE,
@@ -42,7 +43,7 @@ from .native import (
     export_c,
 )
 from .shield import CompiledFilter, Shield, ShieldResult
-from .system import DiscreteSystem
+from .system import DiscreteSystem, require_same_model
 
 __all__ = ["ControlStep", "InitialInputs", "SafeController", "ShieldedController",
            "initial_inputs"]
@@ -250,11 +251,8 @@ class ShieldedController:
             raise InvalidInputError(
                 "barrier must be a HighOrderCBF or a non-empty sequence of them, got "
                 f"{type(barrier).__name__}")
-        for b in barriers:
-            if b.system.n_x != system.n_x or b.system.n_u != system.n_u:
-                raise InvalidInputError(
-                    "barrier was built for a system of different dimensions "
-                    f"({b.system.n_x}, {b.system.n_u}) than ({system.n_x}, {system.n_u})")
+        for b in barriers:  # the traced models, not only the dimensions
+            require_same_model(system, b.system, f"barrier {b.name!r}")
         if not callable(nominal):
             raise InvalidInputError("nominal must be a callable H(x) -> u")
         if backend not in BACKENDS:
@@ -310,6 +308,11 @@ class ShieldedController:
         """Everything but the native library and its pointers (never pickled).
 
         The nominal controller must be picklable (a module-level function, not a lambda).
+
+        .. warning:: Unpickling runs code (any pickle can, and this one calls the verified
+           native build and the user's unpickled nominal): only unpickle controllers from
+           a source you trust, as for NumPy's ``allow_pickle`` and PyTorch's
+           ``torch.load``.
         """
         state = self.__dict__.copy()
         for key in self._NATIVE:
@@ -406,6 +409,7 @@ class ShieldedController:
             label=f"{self.label}:tau={self.delay}")
 
     def _build_native(self, required: bool) -> StepCall | None:
+        warn_long_build(len(self.filter_shield.barriers), type(self).__name__, stacklevel=5)
         return build_or_fall_back(lambda: StepCall(self.step_spec()), required, stacklevel=5)
 
     def _bind_buffers(self) -> None:
