@@ -984,23 +984,9 @@ class CompiledFilter:
         ``on_infeasible`` policy applies per row. For a vectorised environment, one call
         per step filters every sub-environment's action.
 
-        Parameters
-        ----------
-        states, inputs, signals
-            As :meth:`Shield.filter_batch`: ``(N, n_x)`` states, ``(N, n_u)`` candidates,
-            optional ``(N, n_p)`` signals.
-
-        Returns
-        -------
-        ShieldBatchResult
-
-        Raises
-        ------
-        ShieldInfeasible
-            With ``on_infeasible="raise"``, for the first row with no permissive input (its
-            message starts with ``"row k of N"``).
-        InvalidInputError
-            On wrong shapes or non-finite values (naming the first bad row).
+        Parameters, return value and errors are those of :meth:`Shield.filter_batch`
+        (``(N, n_x)`` states, ``(N, n_u)`` candidates, optional ``(N, n_p)`` signals; a
+        :class:`ShieldBatchResult`; ``ShieldInfeasible`` names the first infeasible row).
 
         Examples
         --------
@@ -1011,7 +997,9 @@ class CompiledFilter:
         >>> states = np.array([[-1.2, 0.0, 0.0], [-1.2, 0.5, 0.0], [-3.0, 0.0, 0.0]])
         >>> res = fast.filter_batch(states, np.zeros((3, 1)))  # doctest: +SKIP
         >>> res.certified.tolist(), res.modified.tolist()  # doctest: +SKIP
-        ([True, True, True], [True, True, False])
+        ([True, True, True], [True, False, False])
+        >>> res.row(0).u.round(3).tolist()  # the first state heads into the disc  # doctest: +SKIP
+        [-4.178]
         """
         shield = self.shield
         xs, us = _batch_arrays(shield, states, inputs, signals)
