@@ -330,6 +330,7 @@ def test_exported_capsules_check_their_memory_slots(tmp_path):
     ok, no_slot, bad = (str(int(native.Status.PASS)), str(int(native.Status.NO_SLOT)),
                         str(int(native.Status.BAD_ARGUMENT)))
     answer = results[1][3]  # the filter's status at that state (the same for both capsules)
-    assert int(answer) in (native.STATUS_PASS, native.STATUS_MODIFIED, native.STATUS_FALLBACK)
+    assert int(answer) in (native.STATUS_PASS, native.STATUS_MODIFIED, native.STATUS_FALLBACK,
+                           native.STATUS_INFEASIBLE)  # s = 0 is inside the obstacle
     assert results[1] == [ok, no_slot, "1", answer, "-1", bad]
     assert results[2] == [ok, ok, "0", answer, answer, bad]
