@@ -32,6 +32,7 @@ evaluate at each step (in Python, and compiled into the native library).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -163,6 +164,37 @@ def _is_zero_or_kappa(expr: ca.SX, free: ca.SX) -> ca.SX | None:
     return expr
 
 
+class _Refused(Exception):
+    """A rewrite hook refuses the expression (it is not of the class looked for)."""
+
+
+def _replay(fn: ca.Function, ins: list[ca.SX], const: Callable[[int], ca.SX],
+            hook: Callable[[int, list[ca.SX]], ca.SX | None] | None = None) -> ca.SX:
+    """Rebuild the single output of the SX function ``fn`` instruction by instruction on
+    the symbols ``ins``: ``const(k)`` gives the value of constant instruction ``k``, and
+    ``hook(op, operands)`` may replace an operation (None keeps it; raising
+    :class:`_Refused` stops the rewrite)."""
+    value: dict[int, ca.SX] = {}
+    out = ca.SX(0.0)
+    for k in range(fn.n_instructions()):
+        op = fn.instruction_id(k)
+        i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
+        if op == ca.OP_INPUT:
+            value[i_out[0]] = ins[i_in[0]].nz[i_in[1]]
+        elif op == ca.OP_CONST:
+            value[i_out[0]] = const(k)
+        elif op == ca.OP_OUTPUT:
+            out = value[i_in[0]]
+        else:
+            vals = [value[i] for i in i_in]
+            new = hook(op, vals) if hook is not None else None
+            if new is None:
+                new = (ca.SX.unary(op, vals[0]) if len(vals) == 1
+                       else ca.SX.binary(op, vals[0], vals[1]))
+            value[i_out[0]] = new
+    return out
+
+
 class _Template:
     """The symbolic analysis of one expression shape, constants as symbols ``kappa``."""
 
@@ -211,25 +243,9 @@ class _Template:
                 self.coef = ca.Function("coef", [x, kappa], [ca.densify(abc)])
 
     def _rebuild(self, fn: ca.Function) -> ca.SX:
-        ins = [self.x, self.u]
-        value: dict[int, ca.SX] = {}
-        out = ca.SX(0.0)
-        j = 0
-        for k in range(fn.n_instructions()):
-            op = fn.instruction_id(k)
-            i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
-            if op == ca.OP_INPUT:
-                value[i_out[0]] = ins[i_in[0]].nz[i_in[1]]
-            elif op == ca.OP_CONST:
-                value[i_out[0]] = self.kappa[j]
-                j += 1
-            elif op == ca.OP_OUTPUT:
-                out = value[i_in[0]]
-            else:
-                vals = [value[i] for i in i_in]
-                value[i_out[0]] = (ca.SX.unary(op, vals[0]) if len(vals) == 1
-                                   else ca.SX.binary(op, vals[0], vals[1]))
-        return out
+        """``fn``'s expression with its constants replaced by ``kappa`` (in order)."""
+        index = {k: j for j, k in enumerate(self.const_ids)}
+        return _replay(fn, [self.x, self.u], lambda k: self.kappa[index[k]])
 
     def instantiate(self, name: str, fn: ca.Function) -> BarrierStructure:
         """The structure of the barrier ``fn`` (this shape, its own constants)."""
@@ -275,9 +291,7 @@ def _trig_affine(psi: ca.SX, x: ca.SX, u: ca.SX, kappa: ca.SX) -> tuple[
     fn = ca.Function("psi", [x, u, kappa], [psi])
     ins = [x, u, kappa]
     free = ca.vertcat(x, u)
-    value: dict[int, ca.SX] = {}
     angles: list[tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]] = []  # (arg, P, Q, a0, slope)
-    out = ca.SX(0.0)
 
     def angle_symbols(arg: ca.SX) -> tuple[ca.SX, ca.SX] | None:
         for known, p_sym, q_sym, _, _ in angles:
@@ -294,26 +308,18 @@ def _trig_affine(psi: ca.SX, x: ca.SX, u: ca.SX, kappa: ca.SX) -> tuple[
         angles.append((arg, p_sym, q_sym, ca.substitute(arg, u, ca.DM.zeros(1)), slope))
         return p_sym, q_sym
 
-    for k in range(fn.n_instructions()):
-        op = fn.instruction_id(k)
-        i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
-        if op == ca.OP_INPUT:
-            value[i_out[0]] = ins[i_in[0]].nz[i_in[1]]
-        elif op == ca.OP_CONST:
-            value[i_out[0]] = ca.SX(fn.instruction_constant(k))
-        elif op == ca.OP_OUTPUT:
-            out = value[i_in[0]]
-        else:
-            vals = [value[i] for i in i_in]
-            if op in (ca.OP_COS, ca.OP_SIN) and ca.depends_on(vals[0], u):
-                syms = angle_symbols(vals[0])
-                if syms is None:
-                    return None
-                value[i_out[0]] = syms[0] if op == ca.OP_COS else syms[1]
-            elif len(vals) == 1:
-                value[i_out[0]] = ca.SX.unary(op, vals[0])
-            else:
-                value[i_out[0]] = ca.SX.binary(op, vals[0], vals[1])
+    def trig(op: int, vals: list[ca.SX]) -> ca.SX | None:
+        if op not in (ca.OP_COS, ca.OP_SIN) or not ca.depends_on(vals[0], u):
+            return None
+        syms = angle_symbols(vals[0])
+        if syms is None:
+            raise _Refused
+        return syms[0] if op == ca.OP_COS else syms[1]
+
+    try:
+        out = _replay(fn, ins, lambda k: ca.SX(fn.instruction_constant(k)), trig)
+    except _Refused:
+        return None
     if not angles or ca.depends_on(out, u):
         return None
     w = ca.vertcat(*[ca.vertcat(a[1], a[2]) for a in angles])
