@@ -30,7 +30,7 @@ from .errors import (
     UnsafeInitialStateError,
 )
 from .identify import IdentifiedModel, identify
-from .shield import CompiledFilter, Shield, ShieldResult
+from .shield import CompiledFilter, Shield, ShieldBatchResult, ShieldResult
 from .signals import ExogenousSignal
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
@@ -65,6 +65,7 @@ __all__ = [
     "RelativeDegreeError",
     "SafeController",
     "Shield",
+    "ShieldBatchResult",
     "ShieldInfeasible",
     "ShieldResult",
     "SizeLimitError",
