@@ -177,6 +177,9 @@ class Telemetry:
     notes : tuple of str
         Other things worth knowing (Step 2 found no input reaching the margin, the warm-up
         call failed, the task raised).
+    recovering : (n + 1,) bool ndarray
+        The run started outside ``C_hat`` (``run(..., on_unsafe_start="recover")``) and the
+        measured state was not back in it yet (all False otherwise).
     """
 
     period: float
@@ -219,6 +222,11 @@ class Telemetry:
     worker_restarts: int = 0
     task_met: bool | None = None
     notes: tuple[str, ...] = field(default=())
+    recovering: NDArray[np.bool_] = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.recovering is None:
+            object.__setattr__(self, "recovering", np.zeros(self.h.shape, dtype=bool))
 
     @property
     def steps(self) -> int:
