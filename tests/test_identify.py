@@ -348,3 +348,134 @@ def test_identified_model_is_frozen_and_exported():
         model.w = 1.0  # type: ignore[misc]
     assert ds.identify is identify and ds.IdentifiedModel is type(model)
     assert "IdentifiedModel(" in repr(model) and model.n_features == 6
+
+
+# --------------------------------------------------------------------------- periodic, exclude
+def _pendulum_v1_data(episodes=12, steps=200, seed=0):
+    """Gymnasium's Pendulum-v1 written out (no gymnasium): ``g = 10, m = l = 1, dt = 0.05``,
+    ``thdot`` clipped at +-8 after the update, the torque at +-2, observation
+    ``(cos th, sin th, thdot)`` in float32; the state the user logs is
+    ``(atan2(sin, cos), thdot)``, an angle wrapped into (-pi, pi]. Half the episodes use
+    random torques, half pump energy (``2 sign(thdot)``), so the clip is reached."""
+    rng = np.random.default_rng(seed)
+    X, U, Xn = [], [], []
+
+    def observe(th, thdot):
+        obs = np.array([np.cos(th), np.sin(th), thdot], dtype=np.float32)
+        return np.array([np.arctan2(obs[1], obs[0]), obs[2]], dtype=float)
+
+    for ep in range(episodes):
+        th, thdot = rng.uniform(-np.pi, np.pi), rng.uniform(-1.0, 1.0)
+        x = observe(th, thdot)
+        for _ in range(steps):
+            a = np.float32(rng.uniform(-2, 2) if ep % 2 == 0 else 2.0 * np.sign(thdot or 1.0))
+            u = float(np.clip(a, -2.0, 2.0))
+            thdot = float(np.clip(thdot + (15.0 * np.sin(th) + 3.0 * u) * 0.05, -8.0, 8.0))
+            th = th + thdot * 0.05
+            x_next = observe(th, thdot)
+            X.append(x)
+            U.append([float(a)])
+            Xn.append(x_next)
+            x = x_next
+    return np.array(X), np.array(U), np.array(Xn)
+
+
+def test_pendulum_v1_from_raw_observations_reaches_w_below_0_02_without_hand_filtering():
+    """Issue 22: the raw observations gave w = 5.78 (wraps), 0.514 with the wraps filtered
+    by hand (the |thdot| <= 8 clip); ``periodic`` and ``exclude="auto"`` give the exact
+    model up to float32 rounding."""
+    data = _pendulum_v1_data()
+    # the wraps are in the data, and the clip
+    assert (np.abs(np.diff(np.c_[data[0][:, 0], data[2][:, 0]], axis=1)) > np.pi).sum() > 20
+    assert (np.abs(data[2][:, 1]) == 8.0).sum() > 20
+    with pytest.warns(IdentificationWarning, match="pass exclude='auto'"):
+        raw = identify(data)                          # what the user got
+    assert raw.w > 1.0
+    with pytest.warns(IdentificationWarning, match="saturation"):
+        wrapped = identify(data, periodic=[0])        # the wraps handled, not the clip
+    assert 0.05 < wrapped.w < 2.0 and wrapped.excluded.n > 0 and not wrapped.excluded.applied
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model = identify(data, periodic=[0], exclude="auto", input_bounds=(-2.0, 2.0))
+    assert model.w <= 0.02 and model.w < 1e-5        # float32 rounding only
+    assert model.feature_names == ("sin(x[0])", "cos(x[0])", "x[1]", "u[0]", "1")
+    assert model.A is None and model.periodic == ((0, 2 * np.pi),)
+    # Pendulum-v1's semi-implicit Euler: thdot += dt (15 sin th + 3 u), th += dt thdot_next
+    np.testing.assert_allclose(model.weights, [[0.0375, 0, 0.05, 0.0075, 0],
+                                               [0.75, 0, 0, 0.15, 0]], atol=2e-5)
+    # what was excluded, and why: only clipped transitions, every one of them
+    counts = dict(model.excluded.counts)
+    assert set(counts) == {"saturation"} and model.excluded.applied
+    clipped = np.flatnonzero(np.abs(data[2][:, 1]) == 8.0)
+    np.testing.assert_array_equal(model.excluded.indices, clipped)
+    assert "x_next[1] = 8 is the largest value" in "\n".join(model.excluded.reasons)
+    region = model.w_holds_on
+    assert region.source == "validation" and region.excluded == clipped.size
+    assert region.n == round(0.25 * (data[0].shape[0] - clipped.size))
+    assert region.state_high[1] <= 8.0 and region.contains([3.0, 1.0], [0.5])
+    assert not region.contains([0.0, 9.0])
+    text = model.report()
+    assert "w holds on" in text and "saturation:" in text and "x[0] (period 6.28319)" in text
+    # the model predicts a continuous angle across the wrap
+    step = model.system.step([np.pi - 0.01, 4.0], [0.0])
+    assert step[0] > np.pi
+
+
+def test_jumps_are_excluded_and_a_smooth_model_error_is_not():
+    """A contact (velocity reversed at a wall) is a jump; the cubic error of an affine
+    model of a pendulum is smooth and is kept (the gap test does not cut a tail)."""
+    rng = np.random.default_rng(7)
+    X = rng.uniform([-1.0, -2.0], [1.0, 2.0], size=(2000, 2))
+    U = rng.uniform(-1, 1, size=(2000, 1))
+    Xn = np.c_[X[:, 0] + 0.05 * X[:, 1], X[:, 1] + 0.05 * (-9.81 * np.sin(X[:, 0]) + U[:, 0])]
+    smooth = identify((X, U, Xn), exclude="auto")
+    assert smooth.excluded.n == 0 and smooth.w > 1e-3       # the tail of sin - linear stays
+    wall = X[:, 0] + 0.05 * X[:, 1] > 0.9                    # bounce: position kept, v reversed
+    Xw = Xn.copy()
+    Xw[wall, 1] = -0.8 * Xw[wall, 1]
+    with pytest.warns(IdentificationWarning, match="jump: "):
+        flagged = identify((X, U, Xw))
+    assert flagged.w > 1.0 and not flagged.excluded.applied
+    model = identify((X, U, Xw), exclude="auto")
+    # every bounce but the slowest (|v| of a few cm/s: within the model error) is out
+    jumps = model.excluded.indices
+    assert dict(model.excluded.counts) == {"jump": jumps.size}
+    assert set(jumps) <= set(np.flatnonzero(wall)) and jumps.size > 0.9 * wall.sum()
+    # what is left of the bounces is within 10 times the bulk's 90th percentile (0.012)
+    assert model.w < 0.15 < flagged.w / 20
+    tight = identify((X, U, Xw), exclude="auto", jump_factor=3.0)
+    assert tight.w < 2 * smooth.w and tight.excluded.n > model.excluded.n
+    # a user's own mask, and an explicit validation set checked the same way
+    own = identify((X, U, Xw), exclude=[wall, "jump"], validation=(X[:500], U[:500], Xw[:500]))
+    assert dict(own.excluded.counts) == {"user": int(wall.sum())}
+    n_val = own.validation_excluded.n
+    assert dict(own.validation_excluded.counts) == {"jump": n_val} and n_val > 0
+    assert set(own.validation_excluded.indices) <= set(np.flatnonzero(wall[:500]))
+    assert own.w_holds_on.excluded == n_val
+
+
+def test_inputs_outside_the_bounds_are_excluded_with_the_reason():
+    X, U, Xn = _linear_data(n=400)
+    U2 = U.copy()
+    U2[:5, 0] = 3.0                                        # logged 3, the plant clipped to 1
+    model = identify((X, U2, Xn), exclude=["input_bounds"], input_bounds=(-1.0, 1.0))
+    np.testing.assert_array_equal(model.excluded.indices, np.arange(5))
+    assert model.excluded.reasons[0].startswith("transition 0: input_bounds: u[0] = 3")
+    assert model.w < 1e-10
+
+
+def test_non_periodic_features_warn_and_bad_periodic_or_exclude_are_refused():
+    data = _pendulum_v1_data(episodes=2, steps=100)
+    with pytest.warns(IdentificationWarning, match=r"features phi0 are not periodic in x\[0\]"):
+        identify(data, [lambda x, u: x[0], lambda x, u: x[1], lambda x, u: u[0]],
+                 periodic={0: 2 * np.pi}, exclude="auto")
+    for bad, match in [(5, "not a state index"), ({0: -1.0}, "positive number"),
+                       ("x", "not a state index")]:
+        with pytest.raises(ds.InvalidInputError, match=match):
+            identify(data, periodic=bad)
+    with pytest.raises(ds.InvalidInputError, match="unknown criterion 'clip'"):
+        identify(data, exclude="clip")
+    with pytest.raises(ds.InvalidInputError, match="boolean array of shape"):
+        identify(data, exclude=np.ones(3, dtype=bool))
+    with pytest.raises(ds.InvalidInputError, match="jump_factor"):
+        identify(data, jump_factor=1.0)

@@ -48,6 +48,8 @@ from .robust import (
 from .system import BoundsLike, DiscreteSystem, validate_dimensions
 
 __all__ = [
+    "DataRegion",
+    "ExcludedTransitions",
     "FitStatistics",
     "IdentificationWarning",
     "IdentifiedModel",
@@ -60,6 +62,7 @@ FloatArray = NDArray[np.float64]
 Transitions = tuple[FloatArray, FloatArray, FloatArray]
 _CHUNK = 4096
 _COND_WARN = 1e10
+_JUMP_QUANTILE = 0.9
 
 
 class IdentificationWarning(UserWarning):
@@ -95,6 +98,95 @@ class FitStatistics:
     max_norm: float
     r_squared: FloatArray
     residuals: FloatArray
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExcludedTransitions:
+    """Which transitions :func:`identify` left out (or only flagged), and why.
+
+    Attributes
+    ----------
+    n_given : int
+        Number of transitions given (training data, or the explicit validation set).
+    indices : (k,) ndarray of int
+        Their positions in the data as given, sorted.
+    reasons : tuple of str
+        One line per index: the criterion and the evidence (``"saturation: x_next[1] =
+        8 is the largest value of that component, reached by 41 transitions"``).
+    counts : tuple of (str, int)
+        Transitions per criterion: ``"saturation"``, ``"jump"``, ``"input_bounds"``,
+        ``"user"``.
+    applied : bool
+        Whether they were left out of the fit and of ``w`` (``False``: ``exclude=None``,
+        detected and reported only).
+    """
+
+    n_given: int
+    indices: NDArray[np.int64]
+    reasons: tuple[str, ...]
+    counts: tuple[tuple[str, int], ...]
+    applied: bool
+
+    @property
+    def n(self) -> int:
+        """Number of transitions excluded (or flagged)."""
+        return int(self.indices.size)
+
+    def summary(self) -> str:
+        """One line: how many, by which criterion."""
+        if not self.n:
+            return f"none of the {self.n_given} transitions excluded"
+        parts = ", ".join(f"{k}: {v}" for k, v in self.counts)
+        verb = "excluded" if self.applied else "flagged (not excluded)"
+        return f"{self.n} of {self.n_given} transitions {verb} ({parts})"
+
+
+@dataclass(frozen=True, kw_only=True)
+class DataRegion:
+    """The data a model error ``w`` was computed from: what it holds for.
+
+    Attributes
+    ----------
+    n : int
+        Number of transitions.
+    source : {"validation", "training"}
+        Which transitions.
+    state_low, state_high : (n_x,) ndarray
+        The box of their states ``x``.
+    input_low, input_high : (n_u,) ndarray
+        The box of their inputs ``u``.
+    excluded : int
+        Transitions of that set left out (saturations, jumps, ...): ``w`` says nothing
+        about them.
+    """
+
+    n: int
+    source: str
+    state_low: FloatArray
+    state_high: FloatArray
+    input_low: FloatArray
+    input_high: FloatArray
+    excluded: int
+
+    def contains(self, x: Any, u: Any | None = None) -> bool:
+        """Whether ``x`` (and ``u``) lie in the data's box (a necessary condition only)."""
+        xa = np.asarray(x, dtype=float).ravel()
+        ok = bool(np.all(xa >= self.state_low) and np.all(xa <= self.state_high))
+        if u is not None:
+            ua = np.asarray(u, dtype=float).ravel()
+            ok = ok and bool(np.all(ua >= self.input_low) and np.all(ua <= self.input_high))
+        return ok
+
+    def describe(self) -> str:
+        """A sentence for reports."""
+        def box(lo: FloatArray, hi: FloatArray) -> str:
+            return ", ".join(f"[{a:.3g}, {b:.3g}]" for a, b in zip(lo, hi, strict=True))
+
+        left = (f"; {self.excluded} transitions of that set were excluded and are not "
+                "covered") if self.excluded else ""
+        states = box(self.state_low, self.state_high)
+        return (f"{self.n} {self.source} transitions, states in {states}"
+                f", inputs in {box(self.input_low, self.input_high)}{left}")
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -140,6 +232,17 @@ class IdentifiedModel:
         ``max(error.w, error.holdout_w)``. An estimate (a sample maximum), not a bound.
     w_components : (n_x,) ndarray
         The largest absolute residual of each component over the same transitions.
+    w_holds_on : DataRegion
+        The transitions ``w`` was computed from (their number, their state and input
+        box, and how many of that set were excluded): ``w`` says nothing outside them.
+    periodic : tuple of (int, float)
+        The periodic state components and their periods: their differences are taken on
+        the circle (``x_next - x`` wrapped into ``[-P/2, P/2)``).
+    excluded : ExcludedTransitions
+        The training data's transitions that were excluded (or, ``exclude=None``, only
+        flagged), with the reason of each.
+    validation_excluded : ExcludedTransitions or None
+        The same for an explicit validation set.
     """
 
     system: DiscreteSystem
@@ -159,6 +262,10 @@ class IdentifiedModel:
     error_source: Literal["validation", "training"]
     w: float
     w_components: FloatArray
+    w_holds_on: DataRegion
+    periodic: tuple[tuple[int, float], ...] = ()
+    excluded: ExcludedTransitions
+    validation_excluded: ExcludedTransitions | None = None
 
     @property
     def n_features(self) -> int:
@@ -177,7 +284,7 @@ class IdentifiedModel:
             :func:`~delayshield.robust.estimate_model_error`.
         """
         data = _as_transitions(transitions, self.system.n_x, self.system.n_u, "transitions")
-        return estimate_model_error(self.system, data, **kwargs)
+        return estimate_model_error(self.system, _unwrap(data, dict(self.periodic)), **kwargs)
 
     def robust_margin(
         self,
@@ -239,7 +346,24 @@ class IdentifiedModel:
             f", validation_rms={np.round(self.validation.rms, 6).tolist()}")
         return (f"IdentifiedModel(system={self.system!r}, n_features={self.n_features}, "
                 f"training_rms={np.round(self.training.rms, 6).tolist()}{val}, "
-                f"w={self.w:.6g})")
+                f"w={self.w:.6g}, excluded={self.excluded.n})")
+
+    def report(self) -> str:
+        """What was fitted, what was left out and why, and on what data ``w`` holds."""
+        lines = [f"w = {self.w:.4g} ({self.error.norm!s} norm), per component "
+                 f"{np.array2string(self.w_components, precision=3)}",
+                 f"w holds on {self.w_holds_on.describe()}",
+                 f"training data: {self.excluded.summary()}"]
+        if self.validation_excluded is not None:
+            lines.append(f"validation data: {self.validation_excluded.summary()}")
+        if self.periodic:
+            lines.append("periodic components: " + ", ".join(
+                f"x[{i}] (period {p:.6g})" for i, p in self.periodic))
+        shown = self.excluded.reasons[:5]
+        lines += [f"  {r}" for r in shown]
+        if self.excluded.n > len(shown):
+            lines.append(f"  ... and {self.excluded.n - len(shown)} more (see .excluded)")
+        return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- data
@@ -441,16 +565,32 @@ def collect_transitions(
 
 
 # --------------------------------------------------------------------------- features
-def _feature_expr(features: Any, x: ca.SX, u: ca.SX) -> tuple[ca.SX, tuple[str, ...], bool]:
-    """The feature column ``phi(x, u)``, its labels, and whether it is the affine default."""
+def _feature_expr(features: Any, x: ca.SX, u: ca.SX, periodic: dict[int, float] | None = None,
+                  ) -> tuple[ca.SX, tuple[str, ...], bool]:
+    """The feature column ``phi(x, u)``, its labels, and whether it is the affine default.
+
+    With periodic components the defaults put ``sin, cos`` of those in place of ``x_i``
+    (and are then not affine).
+    """
     n_x, n_u = x.numel(), u.numel()
+    periodic = periodic or {}
     if features is None or (isinstance(features, str) and features in ("affine", "linear")):
-        labels = [f"x[{i}]" for i in range(n_x)] + [f"u[{j}]" for j in range(n_u)]
-        parts = [x, u]
+        labels: list[str] = []
+        parts: list[Any] = []
+        for i in range(n_x):
+            if i in periodic:
+                arg = x[i] if periodic[i] == 2 * math.pi else 2 * math.pi * x[i] / periodic[i]
+                parts += [ca.sin(arg), ca.cos(arg)]
+                labels += [f"sin(x[{i}])", f"cos(x[{i}])"]
+            else:
+                parts.append(x[i])
+                labels.append(f"x[{i}]")
+        labels += [f"u[{j}]" for j in range(n_u)]
+        parts.append(u)
         if features != "linear":
             parts.append(ca.SX(1.0))
             labels.append("1")
-        return ca.vertcat(*parts), tuple(labels), True
+        return ca.vertcat(*parts), tuple(labels), not periodic
     if isinstance(features, str):
         raise InvalidInputError(
             f"features must be None, 'affine', 'linear', a callable phi(x, u) or a list of "
@@ -551,6 +691,9 @@ def identify(
     seed: int = 0,
     norm: Any = np.inf,
     input_bounds: BoundsLike | None = None,
+    periodic: Any = None,
+    exclude: Any = None,
+    jump_factor: float = 10.0,
     name: str | None = None,
     warn: bool = True,
 ) -> IdentifiedModel:
@@ -607,7 +750,34 @@ def identify(
         Norm of the residuals for ``w`` (default max norm, as
         :func:`~delayshield.robust.robust_margin` expects by default).
     input_bounds : (lower, upper), optional
-        Input bounds of the returned system (the shield's input box).
+        Input bounds of the returned system (the shield's input box). With ``exclude``,
+        transitions whose logged input lies outside them are criterion ``"input_bounds"``
+        (the plant applied another input, e.g. its own clip).
+    periodic : int, sequence of int or mapping {int: float}, optional
+        State components that live on a circle (angles), with their periods (default
+        ``2 pi``), e.g. ``periodic=[0]`` for an observation that wraps ``theta`` into
+        ``[-pi, pi)``. Their differences ``x_next - x`` are taken on the circle (wrapped
+        into ``[-P/2, P/2)``) in the fit and in every residual, so a wrap is not a jump;
+        the default features use ``sin(2 pi x_i / P), cos(2 pi x_i / P)`` instead of
+        ``x_i`` (``A, B, c`` are then ``None``), and your own features are checked to be
+        periodic in them (a warning names those that are not). The returned model
+        predicts a continuous angle: ``x + W phi`` is not wrapped.
+    exclude : None, "auto", criterion, sequence of them or (N,) bool array
+        Transitions to leave out of the fit and of ``w``, each reported with its reason in
+        ``.excluded``: ``"saturation"`` (a state component that reaches its largest or
+        smallest value exactly, from elsewhere, in three transitions or more: a clip such
+        as Pendulum-v1's ``|theta_dot| <= 8``), ``"jump"`` (residuals separated from the
+        bulk: more than ``jump_factor`` times the 90th percentile of the others, per
+        component, after a refit without them: contacts, joint limits, resets), and
+        ``"input_bounds"`` (see ``input_bounds``); ``"auto"`` is all three; a boolean
+        array marks your own (``True``: leave out). ``None`` (default) excludes nothing
+        but still detects the three and warns when it finds any. ``w`` then holds on the
+        transitions left (``.w_holds_on``), not on the excluded ones: a shield that
+        meets a saturation or a contact needs a model of it.
+    jump_factor : float
+        How many times the 90th percentile of the residuals a jump's residual exceeds
+        (> 1, default 10). A smooth model error or noise stays within a few times it; the
+        test tolerates up to about 10 % of jumps.
     name : str, optional
         Name of the returned system (default ``"identified"``).
     warn : bool
@@ -676,23 +846,20 @@ def identify(
         checked = validate_dimensions(1 if n_x is None else n_x, 1 if n_u is None else n_u)
         n_x = None if n_x is None else checked[0]
         n_u = None if n_u is None else checked[1]
+    if isinstance(jump_factor, bool) or not isinstance(jump_factor, numbers.Real) or not (
+            math.isfinite(float(jump_factor)) and float(jump_factor) > 1):
+        raise InvalidInputError(
+            f"jump_factor must be a finite number > 1, got {jump_factor!r}")
     xs, us, xn = _as_transitions(transitions, n_x, n_u, "transitions")
     nx, nu = validate_dimensions(xs.shape[1], us.shape[1])
-    if isinstance(validation, numbers.Real) and not isinstance(validation, bool):
-        fraction = _fraction(validation, "validation")
-        perm = np.random.default_rng(seed).permutation(xs.shape[0])
-        n_val = round(fraction * xs.shape[0])
-        val_idx, fit_idx = np.sort(perm[:n_val]), np.sort(perm[n_val:])
-        val_data: Transitions | None = (
-            (xs[val_idx], us[val_idx], xn[val_idx]) if n_val else None)
-        xs, us, xn = xs[fit_idx], us[fit_idx], xn[fit_idx]
-    elif validation is None:
-        val_data = None
-    else:
-        val_data = _as_transitions(validation, nx, nu, "validation")
+    period = _periodic_spec(periodic, nx)
+    xs, us, xn = _unwrap((xs, us, xn), period)
+    n_given = xs.shape[0]
+    criteria, user_mask = _exclude_spec(exclude, n_given)
+    applied = bool(criteria) or user_mask is not None
 
     x_sym, u_sym = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
-    phi_expr, names, affine = _feature_expr(features, x_sym, u_sym)
+    phi_expr, names, affine = _feature_expr(features, x_sym, u_sym, period)
     p = phi_expr.numel()
     mask_arr = None
     if mask is not None:
@@ -705,20 +872,81 @@ def identify(
                 f"mask must be a ({nx}, {p}) array of bools (state components x features "
                 f"{', '.join(names)}), got {mask!r}")
     phi_fn = ca.Function("features", [x_sym, u_sym], [phi_expr])
+    phi_all = _evaluate(phi_fn, xs, us)
+    bad = ~np.isfinite(phi_all).all(axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        cols = [names[j] for j in np.flatnonzero(~np.isfinite(phi_all[k]))]
+        raise InvalidInputError(
+            f"the features are not finite at transition {k} (x={xs[k].tolist()}, "
+            f"u={us[k].tolist()}): {', '.join(cols)}")
+    if warn and period and not affine:
+        _check_periodic_features(phi_fn, xs, us, phi_all, period, names)
+
+    # ---- saturations, input bounds, jumps: detected on all the data, before the split
+    detect = criteria if applied else _CRITERIA
+    reasons: dict[int, str] = {}
+    if user_mask is not None:
+        for k in np.flatnonzero(user_mask):
+            reasons[int(k)] = "user: marked in exclude"
+    bounds = _saturation_bounds(xs, xn) if "saturation" in detect else []
+    _saturated_rows(xn, bounds, reasons)
+    if "input_bounds" in detect:
+        _input_rows(us, input_bounds, reasons)
+    target_all = xn - xs if increment else xn
+    floor = 1e-10 * (1.0 + np.abs(target_all).max(axis=0))
+    if "jump" in detect:
+        for _ in range(10):
+            keep = np.setdiff1d(np.arange(n_given), np.fromiter(reasons, dtype=np.int64))
+            if keep.size < max(p, 20):
+                break
+            w_pre = _solve(phi_all[keep], target_all[keep], lam, mask_arr)
+            res = target_all - phi_all @ w_pre.T
+            rows, _ = _jump_rows(res, keep, float(jump_factor), floor)
+            if not rows.size:
+                break
+            bulk = np.maximum(np.quantile(np.abs(res[keep]), _JUMP_QUANTILE, axis=0), floor)
+            for k in rows:
+                i = int(np.argmax(np.abs(res[k]) / bulk))
+                reasons[int(k)] = (
+                    f"jump: residual {res[k, i]:.3g} of component {i}, more than "
+                    f"{jump_factor:g} times the 90th percentile {bulk[i]:.3g} of the others "
+                    "(a contact, a limit, a reset)")
+    excluded = _report(n_given, reasons, applied)
+    if warn and not applied and excluded.n:
+        warnings.warn(
+            f"{excluded.summary()}: they look like saturations, jumps or clipped inputs, "
+            "which no smooth model fits and which would dominate w; pass exclude='auto' to "
+            "leave them out (w then holds on the rest only), see .excluded for each",
+            IdentificationWarning, stacklevel=2)
+    if applied and excluded.n:
+        keep = np.setdiff1d(np.arange(n_given), excluded.indices)
+        if keep.size == 0:
+            raise InvalidInputError(
+                f"exclude left no transition ({excluded.summary()})")
+        xs, us, xn, phi_all = xs[keep], us[keep], xn[keep], phi_all[keep]
+
+    if isinstance(validation, numbers.Real) and not isinstance(validation, bool):
+        fraction = _fraction(validation, "validation")
+        perm = np.random.default_rng(seed).permutation(xs.shape[0])
+        n_val = round(fraction * xs.shape[0])
+        val_idx, fit_idx = np.sort(perm[:n_val]), np.sort(perm[n_val:])
+        val_data: Transitions | None = (
+            (xs[val_idx], us[val_idx], xn[val_idx]) if n_val else None)
+        xs, us, xn, phi = xs[fit_idx], us[fit_idx], xn[fit_idx], phi_all[fit_idx]
+    elif validation is None:
+        val_data = None
+        phi = phi_all
+    else:
+        val_data = _unwrap(_as_transitions(validation, nx, nu, "validation"), period)
+        phi = phi_all
+
     n = xs.shape[0]
     if n < p and lam == 0.0:
         raise InvalidInputError(
             f"underdetermined fit: {n} training transitions for {p} features "
             f"({', '.join(names)}); log at least {p} transitions (more than {p} in "
             "practice, plus the validation part), use fewer features or set regularization > 0")
-    phi = _evaluate(phi_fn, xs, us)
-    bad = ~np.isfinite(phi).all(axis=1)
-    if bad.any():
-        k = int(np.argmax(bad))
-        cols = [names[j] for j in np.flatnonzero(~np.isfinite(phi[k]))]
-        raise InvalidInputError(
-            f"the features are not finite at training transition {k} (x={xs[k].tolist()}, "
-            f"u={us[k].tolist()}): {', '.join(cols)}")
     target = xn - xs if increment else xn
 
     scale = np.linalg.norm(phi, axis=0)
@@ -730,20 +958,7 @@ def identify(
     rank = int((svals > tol).sum())
     full = rank == p
     cond = float(svals[0] / svals[-1]) if full and svals[-1] > 0 else math.inf
-    if lam > 0:
-        lhs = np.vstack([phi_s, math.sqrt(lam) * np.diag(1.0 / scale)])
-        rhs = np.vstack([target, np.zeros((p, nx))])
-    else:
-        lhs, rhs = phi_s, target
-    if mask_arr is None:
-        coef_s = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
-    else:
-        coef_s = np.zeros((p, nx))
-        for i in range(nx):
-            cols = np.flatnonzero(mask_arr[i])
-            if cols.size:
-                coef_s[cols, i] = np.linalg.lstsq(lhs[:, cols], rhs[:, i], rcond=None)[0]
-    weights = (coef_s / scale[:, None]).T  # (n_x, p)
+    weights = _solve(phi, target, lam, mask_arr)  # (n_x, p)
     if warn and not full and lam == 0.0:
         unused = [names[j] for j in np.flatnonzero(zero)]
         hint = f" (features zero on all the data: {', '.join(unused)})" if unused else ""
@@ -767,6 +982,40 @@ def identify(
                             input_bounds=input_bounds, name=name or "identified")
     training = _statistics(target - phi @ weights.T, target, order)
     validation_stats = None
+    val_excluded: ExcludedTransitions | None = None
+    explicit = val_data is not None and not (
+        isinstance(validation, numbers.Real) and not isinstance(validation, bool))
+    if explicit and val_data is not None:
+        # the same criteria on the explicit set: the training data's clip values, its own
+        # input bounds, and the gap test on the fitted model's residuals
+        vx, vu, vn = val_data
+        v_reasons: dict[int, str] = {}
+        _saturated_rows(vn, bounds, v_reasons, " in the training data")
+        if "input_bounds" in detect:
+            _input_rows(vu, input_bounds, v_reasons)
+        if "jump" in detect:
+            rest = np.setdiff1d(np.arange(vx.shape[0]), np.fromiter(v_reasons, dtype=np.int64))
+            v_res = vn - _evaluate(system.function, vx, vu)
+            rows, _ = _jump_rows(v_res, rest, float(jump_factor), floor)
+            bulk = np.maximum(np.quantile(np.abs(v_res[rest]), _JUMP_QUANTILE, axis=0)
+                              if rest.size else floor, floor)
+            for k in rows:
+                i = int(np.argmax(np.abs(v_res[k]) / bulk))
+                v_reasons[int(k)] = (
+                    f"jump: residual {v_res[k, i]:.3g} of component {i}, more than "
+                    f"{jump_factor:g} times the 90th percentile {bulk[i]:.3g} of the others")
+        val_excluded = _report(vx.shape[0], v_reasons, applied)
+        if warn and not applied and val_excluded.n:
+            warnings.warn(
+                f"validation data: {val_excluded.summary()}: saturations, jumps or clipped "
+                "inputs; pass exclude='auto' to leave them out", IdentificationWarning,
+                stacklevel=2)
+        if applied and val_excluded.n:
+            keep_v = np.setdiff1d(np.arange(vx.shape[0]), val_excluded.indices)
+            if keep_v.size == 0:
+                raise InvalidInputError(
+                    f"exclude left no validation transition ({val_excluded.summary()})")
+            val_data = (vx[keep_v], vu[keep_v], vn[keep_v])
     if val_data is not None:
         vx, vu, vn = val_data
         v_target = vn - vx if increment else vn
@@ -805,6 +1054,10 @@ def identify(
         A=a_mat, B=b_mat, c=c_vec, regularization=lam, rank=rank, condition_number=cond,
         singular_values=svals, training=training, validation=validation_stats, error=error,
         error_source=source, w=float(w), w_components=w_comp,
+        w_holds_on=_region(error_data, source, (
+            val_excluded.n if explicit and val_excluded is not None and applied
+            else excluded.n if applied else 0)),
+        periodic=tuple(period.items()), excluded=excluded, validation_excluded=val_excluded,
     )
 
 
@@ -812,3 +1065,207 @@ def _norm_from(norm: Any) -> float:
     if isinstance(norm, bool) or norm not in (1, 2, np.inf, math.inf, "inf"):
         raise InvalidInputError(f"norm must be 1, 2 or np.inf, got {norm!r}")
     return math.inf if norm in (np.inf, "inf") else float(norm)
+
+
+# --------------------------------------------------------------------------- periodic, exclusions
+_CRITERIA = ("saturation", "jump", "input_bounds")
+
+
+def _periodic_spec(periodic: Any, n_x: int) -> dict[int, float]:
+    """``{component: period}`` from ``None``, an index, indices or a mapping."""
+    if periodic is None:
+        return {}
+    items: list[tuple[Any, Any]]
+    if isinstance(periodic, dict):
+        items = list(periodic.items())
+    elif isinstance(periodic, (int, np.integer)) and not isinstance(periodic, bool):
+        items = [(periodic, 2 * math.pi)]
+    else:
+        try:
+            items = [(i, 2 * math.pi) for i in periodic]
+        except TypeError:
+            raise InvalidInputError(
+                f"periodic must be a state index, a sequence of indices or a mapping "
+                f"{{index: period}}, got {periodic!r}") from None
+    spec: dict[int, float] = {}
+    for i, period in items:
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < n_x:
+            raise InvalidInputError(
+                f"periodic: {i!r} is not a state index in 0..{n_x - 1}")
+        if isinstance(period, bool) or not isinstance(period, numbers.Real) or not (
+                math.isfinite(float(period)) and float(period) > 0):
+            raise InvalidInputError(
+                f"periodic: the period of x[{i}] must be a positive number, got {period!r}")
+        spec[int(i)] = float(period)
+    return dict(sorted(spec.items()))
+
+
+def _wrap(d: FloatArray, period: float) -> FloatArray:
+    """``d`` wrapped into ``[-period/2, period/2)``."""
+    return np.asarray((d + period / 2) % period - period / 2, dtype=float)
+
+
+def _unwrap(data: Transitions, periodic: dict[int, float]) -> Transitions:
+    """``x_next`` of the periodic components moved next to ``x``: ``x + wrap(x_next - x)``.
+
+    The model then predicts a continuous angle (no jump at the wrap), and every residual
+    below (fit, validation, ``estimate_model_error``) is the difference on the circle.
+    """
+    if not periodic:
+        return data
+    xs, us, xn = data
+    xn = xn.copy()
+    for i, period in periodic.items():
+        xn[:, i] = xs[:, i] + _wrap(xn[:, i] - xs[:, i], period)
+    return xs, us, xn
+
+
+def _exclude_spec(exclude: Any, n: int) -> tuple[tuple[str, ...], NDArray[np.bool_] | None]:
+    """The criteria to apply and a user's own mask (``True``: exclude)."""
+    if exclude is None:
+        return (), None
+    if isinstance(exclude, str):
+        exclude = [exclude]
+    if isinstance(exclude, np.ndarray) and exclude.dtype == bool:
+        exclude = [exclude]
+    criteria: list[str] = []
+    user: NDArray[np.bool_] | None = None
+    for item in exclude:
+        if isinstance(item, str):
+            if item == "auto":
+                criteria += list(_CRITERIA)
+            elif item in _CRITERIA:
+                criteria.append(item)
+            else:
+                raise InvalidInputError(
+                    f"exclude: unknown criterion {item!r}; expected 'auto', "
+                    f"{', '.join(map(repr, _CRITERIA))} or a boolean array of shape ({n},)")
+        else:
+            arr = np.asarray(item)
+            if arr.dtype != bool or arr.shape != (n,):
+                raise InvalidInputError(
+                    f"exclude: a mask must be a boolean array of shape ({n},) (True: leave "
+                    f"the transition out), got {item!r}")
+            user = arr if user is None else (user | arr)
+    return tuple(dict.fromkeys(criteria)), user
+
+
+def _saturation_bounds(xs: FloatArray, xn: FloatArray) -> list[tuple[int, float, str]]:
+    """State components that pile up at an extreme value: ``(component, value, side)``.
+
+    A measured continuous quantity does not take the same value twice; one that reaches its
+    largest (or smallest) value exactly, from elsewhere, in at least three transitions is
+    clipped there (a velocity limit, an observation clip). Components that never change
+    (a target's coordinate) are not flagged: they are not reached from elsewhere.
+    """
+    found = []
+    for i in range(xn.shape[1]):
+        col, prev = xn[:, i], xs[:, i]
+        for side, value in (("largest", float(col.max())), ("smallest", float(col.min()))):
+            tol = 1e-9 * max(1.0, abs(value))
+            at = np.abs(col - value) <= tol
+            reached = at & (np.abs(prev - value) > tol)
+            if at.sum() >= 3 and reached.sum() >= 2 and at.mean() < 0.5:
+                found.append((i, value, side))
+    return found
+
+
+def _saturated_rows(xn: FloatArray, bounds: list[tuple[int, float, str]],
+                    reasons: dict[int, str], what: str = "") -> None:
+    for i, value, side in bounds:
+        tol = 1e-9 * max(1.0, abs(value))
+        rows = np.flatnonzero(np.abs(xn[:, i] - value) <= tol)
+        for k in rows:
+            reasons.setdefault(int(k), (
+                f"saturation: x_next[{i}] = {value:.6g} is the {side} value of that "
+                f"component{what}, reached by {rows.size} transitions (clipped there)"))
+
+
+def _input_rows(us: FloatArray, input_bounds: Any, reasons: dict[int, str]) -> None:
+    if input_bounds is None:
+        return
+    lo, hi = (np.broadcast_to(np.asarray(b, dtype=float), (us.shape[1],)) for b in input_bounds)
+    tol = 1e-12 * np.maximum(1.0, np.maximum(np.abs(lo), np.abs(hi)))
+    out = (us < lo - tol) | (us > hi + tol)
+    for k in np.flatnonzero(out.any(axis=1)):
+        j = int(np.argmax(out[k]))
+        reasons.setdefault(int(k), (
+            f"input_bounds: u[{j}] = {us[k, j]:.6g} is outside the input bounds "
+            f"[{lo[j]:.6g}, {hi[j]:.6g}] (the plant applied something else, e.g. its clip)"))
+
+
+def _jump_rows(residuals: FloatArray, candidates: NDArray[np.int64], factor: float,
+               floor: FloatArray) -> tuple[NDArray[np.int64], float]:
+    """Rows whose residual is ``factor`` times beyond the bulk's.
+
+    Each component's residuals are scaled by their 90th percentile over ``candidates``
+    (robust to up to 10 % of jumps; floored at ``floor``, round-off); a transition's score
+    is its largest scaled residual. A smooth model error (the tail of ``sin`` against a
+    line) or noise stays within a few times its 90th percentile; contacts, joint limits,
+    resets do not. Returns the rows and the score's cut.
+    """
+    r = np.abs(residuals[candidates])
+    if r.shape[0] < 20:
+        return np.array([], dtype=np.int64), math.nan
+    scale = np.maximum(np.quantile(r, _JUMP_QUANTILE, axis=0), floor)
+    score = (r / scale).max(axis=1)
+    return np.sort(candidates[score > factor]), factor
+
+
+def _solve(phi: FloatArray, target: FloatArray, lam: float,
+           mask_arr: NDArray[np.bool_] | None) -> FloatArray:
+    """Least-squares weights ``(n_x, p)`` on column-scaled features (ridge ``lam``)."""
+    p, nx = phi.shape[1], target.shape[1]
+    scale = np.linalg.norm(phi, axis=0)
+    scale[scale == 0] = 1.0
+    phi_s = phi / scale
+    if lam > 0:
+        lhs = np.vstack([phi_s, math.sqrt(lam) * np.diag(1.0 / scale)])
+        rhs = np.vstack([target, np.zeros((p, nx))])
+    else:
+        lhs, rhs = phi_s, target
+    if mask_arr is None:
+        coef_s = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+    else:
+        coef_s = np.zeros((p, nx))
+        for i in range(nx):
+            cols = np.flatnonzero(mask_arr[i])
+            if cols.size:
+                coef_s[cols, i] = np.linalg.lstsq(lhs[:, cols], rhs[:, i], rcond=None)[0]
+    return np.asarray((coef_s / scale[:, None]).T)
+
+
+def _report(n: int, reasons: dict[int, str], applied: bool) -> ExcludedTransitions:
+    idx = np.array(sorted(reasons), dtype=np.int64)
+    counts: dict[str, int] = {}
+    for k in idx:
+        key = reasons[int(k)].split(":", 1)[0]
+        counts[key] = counts.get(key, 0) + 1
+    return ExcludedTransitions(
+        n_given=n, indices=idx, reasons=tuple(f"transition {k}: {reasons[int(k)]}" for k in idx),
+        counts=tuple(counts.items()), applied=applied)
+
+
+def _region(data: Transitions, source: str, excluded: int) -> DataRegion:
+    xs, us, _ = data
+    return DataRegion(n=int(xs.shape[0]), source=source, state_low=xs.min(axis=0),
+                      state_high=xs.max(axis=0), input_low=us.min(axis=0),
+                      input_high=us.max(axis=0), excluded=excluded)
+
+
+def _check_periodic_features(phi_fn: ca.Function, xs: FloatArray, us: FloatArray,
+                             phi: FloatArray, periodic: dict[int, float],
+                             names: tuple[str, ...]) -> None:
+    """Warn about features that change when a periodic component moves by its period."""
+    rows = np.linspace(0, xs.shape[0] - 1, min(xs.shape[0], 200)).astype(int)
+    for i, period in periodic.items():
+        shifted = xs[rows].copy()
+        shifted[:, i] += period
+        diff = np.abs(_evaluate(phi_fn, shifted, us[rows]) - phi[rows])
+        tol = 1e-8 * np.maximum(1.0, np.abs(phi[rows]))
+        bad = [names[j] for j in np.flatnonzero((diff > tol).any(axis=0))]
+        if bad:
+            warnings.warn(
+                f"features {', '.join(bad)} are not periodic in x[{i}] (period {period:.6g}): "
+                "the fit then depends on where the data wrap the angle; write them with "
+                f"sin/cos of x[{i}]", IdentificationWarning, stacklevel=3)
