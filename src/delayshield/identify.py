@@ -182,8 +182,8 @@ class DataRegion:
         def box(lo: FloatArray, hi: FloatArray) -> str:
             return ", ".join(f"[{a:.3g}, {b:.3g}]" for a, b in zip(lo, hi, strict=True))
 
-        left = (f"; {self.excluded} transitions of that set were excluded and are not "
-                "covered") if self.excluded else ""
+        left = (f"; {self.excluded} transitions of the data were excluded (see "
+                "IdentifiedModel.excluded) and are not covered") if self.excluded else ""
         states = box(self.state_low, self.state_high)
         return (f"{self.n} {self.source} transitions, states in {states}"
                 f", inputs in {box(self.input_low, self.input_high)}{left}")
