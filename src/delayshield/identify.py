@@ -905,13 +905,20 @@ def identify(
             rows, _ = _jump_rows(res, keep, float(jump_factor), floor)
             if not rows.size:
                 break
-            bulk = np.maximum(np.quantile(np.abs(res[keep]), _JUMP_QUANTILE, axis=0), floor)
             for k in rows:
+                reasons[int(k)] = "jump"
+        jumps = [k for k, r in reasons.items() if r == "jump"]
+        if jumps:  # the evidence against the final fit of the rest
+            keep = np.setdiff1d(np.arange(n_given), np.fromiter(reasons, dtype=np.int64))
+            res = target_all - phi_all @ _solve(phi_all[keep], target_all[keep], lam,
+                                                mask_arr).T
+            bulk = np.maximum(np.quantile(np.abs(res[keep]), _JUMP_QUANTILE, axis=0), floor)
+            for k in jumps:
                 i = int(np.argmax(np.abs(res[k]) / bulk))
-                reasons[int(k)] = (
-                    f"jump: residual {res[k, i]:.3g} of component {i}, more than "
-                    f"{jump_factor:g} times the 90th percentile {bulk[i]:.3g} of the others "
-                    "(a contact, a limit, a reset)")
+                reasons[k] = (
+                    f"jump: residual {res[k, i]:.3g} of component {i}, "
+                    f"{abs(res[k, i]) / bulk[i]:.3g} times the 90th percentile "
+                    f"{bulk[i]:.3g} of the others (a contact, a limit, a reset)")
     excluded = _report(n_given, reasons, applied)
     if warn and not applied and excluded.n:
         warnings.warn(
