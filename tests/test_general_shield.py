@@ -208,7 +208,38 @@ def test_solver_choice_and_errors(bike, bounded_unicycle):
     with pytest.raises(ds.InvalidInputError, match="same system"):
         ds.Shield([bike.barriers[0], barrier])
     with pytest.raises(ds.InvalidInputError, match="non-empty"):
-        ds.Shield([])
+        ds.Shield([barrier, "h"])
+
+
+def test_a_shield_without_barriers_is_a_certified_pass_through(bounded_unicycle):
+    """``Shield([])`` (no barrier in range, as CBFKit allows): u_H passes, certified, with a
+    warning; with a system, projected onto its input box (the nearest input, exactly)."""
+    import pickle
+
+    from delayshield.shield import PassThroughWarning
+
+    with pytest.warns(PassThroughWarning, match="passes every input through"):
+        empty = ds.Shield([])
+    r = empty.filter([1.0, 2.0, 0.0], [123.0])
+    assert r.u.tolist() == [123.0] and r.certified and r.feasible and not r.modified
+    assert r.psi == np.inf and r.psi_values.size == 0 and empty.psi([0.0], [0.0]) == np.inf
+    system, _ = bounded_unicycle
+    with pytest.warns(PassThroughWarning, match="projected onto the input bounds"):
+        boxed = ds.Shield([], system=system)
+    high = float(system.upper_bounds[0])
+    r = boxed.filter([0.0, 0.0, 0.0], [high + 5.0])
+    assert r.u.tolist() == [high] and r.modified and r.certified
+    assert boxed.filter([0.0, 0.0, 0.0], [0.5]).u.tolist() == [0.5]
+    with pytest.raises(ds.InvalidInputError, match=r"n_u|shape|size"):
+        boxed.filter([0.0, 0.0, 0.0], [0.5, 1.0])
+    with pytest.raises(ds.InvalidInputError, match="finite"):
+        empty.filter([np.nan], [0.0])
+    with pytest.raises(ds.InvalidInputError, match="nothing to compile"):
+        empty.compile()
+    with pytest.raises(ds.InvalidInputError, match="only for a shield without barriers"):
+        ds.Shield(bounded_unicycle[1], system=system)
+    again = pickle.loads(pickle.dumps(boxed))
+    assert again.filter([0.0, 0.0, 0.0], [high + 1]).u.tolist() == [high]
 
 
 @pytest.mark.parametrize("solver", ["sqpmethod", "ipopt"])

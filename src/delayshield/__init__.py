@@ -25,7 +25,7 @@ from .errors import (
     UnsafeInitialStateError,
 )
 from .identify import IdentifiedModel, identify
-from .shield import CompiledFilter, Shield, ShieldResult
+from .shield import CompiledFilter, PassThroughWarning, Shield, ShieldResult
 from .signals import ExogenousSignal
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
@@ -51,6 +51,7 @@ __all__ = [
     "NativeLibraryError",
     "NonFiniteError",
     "NotClassKError",
+    "PassThroughWarning",
     "Predictor",
     "RelativeDegreeError",
     "SafeController",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -29,7 +30,8 @@ from .solvers.finite import FiniteInputSolver, as_action_table
 from .solvers.nlp import MultiStartSolver, NLPSolver
 from .solvers.scalar import ScalarExactSolver
 
-__all__ = ["MAX_TOL", "SOLVER_NAMES", "CompiledFilter", "Shield", "ShieldResult"]
+__all__ = ["MAX_TOL", "SOLVER_NAMES", "CompiledFilter", "PassThroughWarning", "Shield",
+           "ShieldResult"]
 
 InfeasiblePolicy = Literal["raise", "best_effort"]
 _POLICIES = ("raise", "best_effort")
@@ -38,6 +40,10 @@ MAX_TOL = 1e-6
 SOLVER_NAMES = (
     "auto", "scalar", "sqpmethod", "ipopt", "multistart", "multistart-ipopt", "finite")
 """Back-end names accepted by :class:`Shield` (``solver=``)."""
+
+
+class PassThroughWarning(UserWarning):
+    """A :class:`Shield` without barriers: it passes every input through."""
 
 
 class ShieldResult:
@@ -153,6 +159,13 @@ class Shield:
         one of the candidates and permissive, else returns the permissive candidate
         nearest to ``u_H`` (ties: smallest index); :meth:`filter_action` works with
         indices. Candidates must lie inside the input bounds.
+    system : DiscreteSystem, optional
+        Only for a shield without barriers (``Shield([], system=...)``): the system whose
+        dimensions and input bounds it checks. ``Shield([])`` is a certified pass-through
+        (there is no constraint to violate; CBFKit does the same with no barrier in
+        range) and warns (:class:`PassThroughWarning`): every ``u_H`` is returned as it
+        is, certified, or with ``system`` its projection onto the input box (the exact
+        nearest input) when it lies outside. It cannot be compiled.
 
     Examples
     --------
@@ -184,8 +197,15 @@ class Shield:
         grid_points: int = 1001,
         solver_options: dict[str, Any] | None = None,
         actions: Any = None,
+        system: Any = None,
     ) -> None:
         items = [barriers] if isinstance(barriers, HighOrderCBF) else list(barriers)
+        if not items and not isinstance(barriers, (str, bytes)):
+            self._init_pass_through(system, on_infeasible, margin, tol, actions)
+            return
+        if system is not None:
+            raise InvalidInputError(
+                "system= is only for a shield without barriers (the barriers know theirs)")
         if not items or not all(isinstance(b, HighOrderCBF) for b in items):
             raise InvalidInputError(
                 "barriers must be a HighOrderCBF or a non-empty sequence of them, got "
@@ -263,6 +283,52 @@ class Shield:
         self._bounded = system.has_input_bounds
         self.solver = self._make_solver(solver, search_radius, grid_points, solver_options)
         self._compiled: CompiledFilter | None = None
+
+    def _init_pass_through(self, system: Any, on_infeasible: Any, margin: Any, tol: Any,
+                           actions: Any) -> None:
+        """``Shield([])``: no constraint; inputs pass (projected onto the box of ``system``)."""
+        from .system import DiscreteSystem
+
+        if system is not None and not isinstance(system, DiscreteSystem):
+            raise InvalidInputError(
+                f"system must be a DiscreteSystem, got {type(system).__name__}")
+        if actions is not None:
+            raise InvalidInputError("a shield without barriers takes no actions=")
+        warnings.warn(
+            "Shield([]) has no barrier: it passes every input through (certified, as there "
+            "is no constraint to check" + (", projected onto the input bounds)" if system
+                                           is not None else ")"),
+            PassThroughWarning, stacklevel=3)
+        self.barriers = ()
+        self.actions = None
+        self.settings = {"on_infeasible": on_infeasible, "margin": float(margin),
+                         "tol": float(tol), "system": system}
+        self.barrier = None  # type: ignore[assignment]
+        self.system = system
+        self.on_infeasible = on_infeasible
+        self.margin, self.tol = float(margin), float(tol)
+        self.solver = None  # type: ignore[assignment]
+        self._compiled = None
+        self._pass_through = True
+
+    _pass_through = False
+
+    def _pass(self, x: Any, u_nominal: Any, p: Any) -> ShieldResult:
+        if self.system is not None:
+            self.system.state_of(x, p)
+            uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
+            u = np.clip(uh, self.system.lower_bounds, self.system.upper_bounds)
+        else:
+            xv = np.atleast_1d(np.asarray(x, dtype=float))
+            uh = np.atleast_1d(np.asarray(u_nominal, dtype=float)).astype(float)
+            if xv.ndim != 1 or uh.ndim != 1 or not (
+                    np.isfinite(xv).all() and np.isfinite(uh).all()):
+                raise InvalidInputError(
+                    f"x and u_nominal must be finite vectors, got {x!r} and {u_nominal!r}")
+            u = uh
+        return ShieldResult(u=u, u_nominal=uh.copy(), modified=bool((u != uh).any()),
+                            certified=True, feasible=True, psi=math.inf,
+                            psi_values=np.empty(0))
 
     def _make_solver(
         self,
@@ -365,8 +431,11 @@ class Shield:
         NativeLibraryError
             If the build cache is unusable or the library fails its checks.
         InvalidInputError
-            For a finite action set.
+            For a finite action set, or a shield without barriers.
         """
+        if self._pass_through:
+            raise InvalidInputError(
+                "a shield without barriers has nothing to compile: it passes inputs through")
         if self._compiled is None:
             self._compiled = self.compiled_from(FilterCall(self.filter_spec(), compiler))
         return self._compiled
@@ -391,12 +460,16 @@ class Shield:
     # ------------------------------------------------------------------ evaluation
     def psi_values(self, x: Any, u: Any, p: Any = None) -> NDArray[np.float64]:
         """``[psi_r^1(x, u), ..., psi_r^m(x, u)]`` (validated inputs; ``p``: the signal)."""
+        if self._pass_through:
+            return np.empty(0)
         xv = self.system.state_of(x, p)
         uv = as_vector(u, self.system.n_u, "u")
         return self._fast_constraints(xv, uv)[0].copy()
 
     def psi(self, x: Any, u: Any, p: Any = None) -> float:
-        """``min_i psi_r^i(x, u)`` (``psi_r(x, u)`` for a single barrier)."""
+        """``min_i psi_r^i(x, u)`` (``psi_r(x, u)`` for a single barrier; ``inf`` for none)."""
+        if self._pass_through:
+            return math.inf
         return float(np.min(self.psi_values(x, u, p)))
 
     def within_bounds(self, u: NDArray[np.float64]) -> bool:
@@ -447,6 +520,8 @@ class Shield:
         InvalidInputError
             On wrong shapes or non-finite values.
         """
+        if self._pass_through:
+            return self._pass(x, u_nominal, p)
         xv = self.system.state_of(x, p)
         uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
         return self.filter_validated(xv, uh)
@@ -455,6 +530,8 @@ class Shield:
         self, xv: NDArray[np.float64], uh: NDArray[np.float64]
     ) -> ShieldResult:
         """:meth:`filter` for arguments already validated as finite float vectors (no copies)."""
+        if self._pass_through:
+            return self._pass(xv, uh, None)
         if self.actions is not None:
             return self._filter_finite(xv, uh)
         values = self._fast_constraints(xv, uh)[0]
@@ -542,6 +619,9 @@ class Shield:
     def __getstate__(self) -> dict[str, Any]:
         """The barriers, the settings and the solver's memory: a shield is rebuilt, never
         copied attribute by attribute (its solvers may hold native functions)."""
+        if self._pass_through:
+            return {"barriers": (), "settings": dict(self.settings), "solver": None,
+                    "solver_state": None, "compiled": False}
         builtin = isinstance(self.solver, (ScalarExactSolver, NLPSolver, MultiStartSolver,
                                            FiniteInputSolver))
         return {"barriers": self.barriers, "settings": dict(self.settings),
@@ -553,7 +633,9 @@ class Shield:
         settings = dict(state["settings"])
         if state["solver"] is not None:
             settings["solver"] = state["solver"]
-        Shield.__init__(self, state["barriers"], **settings)
+        with warnings.catch_warnings():  # warned when it was built
+            warnings.simplefilter("ignore", PassThroughWarning)
+            Shield.__init__(self, state["barriers"], **settings)
         self.set_solver_state(state["solver_state"])
         if state["compiled"]:
             self.compile()
