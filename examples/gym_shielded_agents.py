@@ -5,7 +5,8 @@ delay of ``tau = 2`` steps created by ``DelayedActionWrapper`` (then the shield 
 it as in the paper: the agent sees the predicted state ``xhat(t + 2)``):
 
 * a random agent (``action_space.sample()``);
-* a linear policy ``u = k_y y + k_theta theta + b`` trained by a short cross-entropy
+* a linear policy ``a = k_y y + k_theta theta + b`` (the env's normalised action, turn
+  rate ``a pi / T``) trained by a short cross-entropy
   search (NumPy only) that maximises the return ``sum 1 - min(|y|, 1)``: the fastest way
   to the x-axis runs through the unit disc, so unshielded training learns to violate it.
 
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 import gymnasium as gym
 import numpy as np
@@ -57,14 +57,14 @@ def episode(env: gym.Env, act, seed: int) -> tuple[float, bool]:
 def cross_entropy(env: gym.Env, iterations: int, population: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     limit = float(env.action_space.high[0])
-    mean, std = np.zeros(3), np.array([20.0, 20.0, 2.0])
+    mean, std = np.zeros(3), np.array([0.3, 0.3, 0.03])
     elite = max(2, population // 4)
     for it in range(iterations):
         candidates = mean + std * rng.standard_normal((population, 3))
         scores = [episode(env, linear_policy(c, limit), seed=1000 * it + k)[0]
                   for k, c in enumerate(candidates)]
         best = candidates[np.argsort(scores)[-elite:]]
-        mean, std = best.mean(axis=0), best.std(axis=0) + 0.5
+        mean, std = best.mean(axis=0), best.std(axis=0) + 0.008
     return mean
 
 
@@ -91,7 +91,8 @@ def main() -> None:
             random_row = evaluate(env, lambda obs, env=env: env.action_space.sample(),
                                   args.episodes)
             params = cross_entropy(env, args.iterations, args.population, seed=0)
-            cem_row = evaluate(env, linear_policy(params, math.pi / 0.05), args.episodes)
+            cem_row = evaluate(env, linear_policy(params, float(env.action_space.high[0])),
+                               args.episodes)
             for agent, row in (("random", random_row), ("cross-entropy", cem_row)):
                 rows.append({"tau": tau, "shielded": shielded, "agent": agent, **row})
             env.close()

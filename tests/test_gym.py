@@ -13,6 +13,9 @@ import delayshield as ds  # noqa: E402
 import delayshield.gym as dsg  # noqa: E402
 from delayshield.systems import unicycle  # noqa: E402
 
+# the env's turn rate itself in float64 (the default is a normalised float32 Box)
+PHYSICAL = {"action_space": "physical", "dtype": np.float64}
+
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")  # check_env's advice on spaces
 
 
@@ -38,7 +41,7 @@ def run(env, policy, seed=0, steps=None):
 
 # --------------------------------------------------------------------------- the env
 def test_registered_env_and_attributes():
-    env = gym.make(dsg.ENV_ID)
+    env = gym.make(dsg.ENV_ID, **PHYSICAL)
     assert env.spec.max_episode_steps == 400
     raw = env.unwrapped
     assert isinstance(raw, dsg.UnicycleObstacleEnv)
@@ -52,7 +55,7 @@ def test_registered_env_and_attributes():
 
 
 def test_env_dynamics_are_eq22_with_reward_h_and_cost():
-    env = dsg.UnicycleObstacleEnv()
+    env = dsg.UnicycleObstacleEnv(**PHYSICAL)
     paper = unicycle.make_system()
     obs, info = env.reset(options={"x0": [0.5, 0.3, 0.0]})
     assert info == {"h": pytest.approx(0.25 + 0.09 - 1.0), "cost": 1.0}
@@ -70,7 +73,7 @@ def test_env_dynamics_are_eq22_with_reward_h_and_cost():
 
 
 def test_env_reset_is_seeded_and_near_the_paper_start():
-    env = dsg.UnicycleObstacleEnv()
+    env = dsg.UnicycleObstacleEnv(**PHYSICAL)
     a, _ = env.reset(seed=3)
     b, _ = env.reset(seed=3)
     np.testing.assert_array_equal(a, b)
@@ -79,7 +82,7 @@ def test_env_reset_is_seeded_and_near_the_paper_start():
 
 
 def test_discrete_env_and_render():
-    env = dsg.UnicycleObstacleEnv(n_actions=9, render_mode="rgb_array")
+    env = dsg.UnicycleObstacleEnv(**PHYSICAL, n_actions=9, render_mode="rgb_array")
     assert env.action_space == spaces.Discrete(9)
     np.testing.assert_allclose(env.action_inputs[:, 0], np.linspace(-62.83185307, 62.83185307, 9))
     assert env.action_inputs[4, 0] == 0.0
@@ -90,13 +93,14 @@ def test_discrete_env_and_render():
     with pytest.raises(ds.InvalidInputError):
         env.step(9)
     with pytest.raises(ds.InvalidInputError):
-        dsg.UnicycleObstacleEnv(n_actions=1)
+        dsg.UnicycleObstacleEnv(**PHYSICAL, n_actions=1)
 
 
 # --------------------------------------------------------------------------- delayed actions
 @pytest.mark.parametrize("tau", [0, 1, 3])
 def test_delayed_action_wrapper_applies_actions_tau_steps_late(tau):
-    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), tau, initial_action=np.array([1.5]))
+    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL), tau,
+                                   initial_action=np.array([1.5]))
     check_env(env)
     env.reset(seed=0)
     sent = [np.array([float(k)]) for k in range(10)]
@@ -110,7 +114,7 @@ def test_delayed_action_wrapper_applies_actions_tau_steps_late(tau):
 def test_delayed_action_wrapper_matches_the_delayed_plant():
     """Plant x(t+1) = f(x(t), u(t - tau)) with the initial inputs applied first."""
     tau = 2
-    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), tau)
+    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL), tau)
     x, _ = env.reset(options={"x0": unicycle.X0})
     inputs = [np.array([0.0])] * tau + [np.array([v]) for v in (3.0, -2.0, 5.0, 0.5)]
     system = unicycle.make_system()
@@ -121,7 +125,7 @@ def test_delayed_action_wrapper_matches_the_delayed_plant():
 
 
 def test_delayed_action_wrapper_validation():
-    base = dsg.UnicycleObstacleEnv()
+    base = dsg.UnicycleObstacleEnv(**PHYSICAL)
     for bad in (-1, 1.5, True):
         with pytest.raises(ds.InvalidInputError, match="tau"):
             dsg.DelayedActionWrapper(base, bad)
@@ -137,7 +141,7 @@ def test_delayed_action_wrapper_validation():
 @pytest.mark.parametrize("tau", [0, 1, 2])
 def test_shield_wrapper_keeps_a_kamikaze_agent_safe(tau):
     def make(shielded):
-        env = gym.make(dsg.ENV_ID)
+        env = gym.make(dsg.ENV_ID, **PHYSICAL)
         if tau:
             env = dsg.DelayedActionWrapper(env, tau)
         return dsg.ShieldWrapper(env, delay=tau) if shielded else env
@@ -163,7 +167,8 @@ def test_shield_wrapper_keeps_a_kamikaze_agent_safe(tau):
 
 def test_agent_observes_the_predicted_state():
     tau = 2
-    env = dsg.ShieldWrapper(dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), tau), delay=tau)
+    env = dsg.ShieldWrapper(dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL), tau),
+                            delay=tau)
     observations, _ = run(env, kamikaze, steps=150)
     raw = env.unwrapped
     states = [observations[0]]
@@ -179,7 +184,7 @@ def test_agent_observes_the_predicted_state():
 def test_shield_wrapper_reproduces_the_safe_controller():
     """The wrapper with the paper's H as agent is the paper's compensated controller."""
     tau = 1
-    raw = dsg.UnicycleObstacleEnv()
+    raw = dsg.UnicycleObstacleEnv(**PHYSICAL)
     env = dsg.ShieldWrapper(
         dsg.DelayedActionWrapper(raw, tau, initial_action=unicycle.nominal(unicycle.X0)),
         delay=tau)
@@ -197,7 +202,7 @@ def test_shield_wrapper_reproduces_the_safe_controller():
 
 def test_discrete_shield_wrapper_is_safe():
     tau = 2
-    raw = dsg.UnicycleObstacleEnv(n_actions=15)
+    raw = dsg.UnicycleObstacleEnv(**PHYSICAL, n_actions=15)
     env = dsg.ShieldWrapper(dsg.DelayedActionWrapper(raw, tau, initial_action=7), delay=tau)
     check_env(env, skip_render_check=True)
     inputs = raw.action_inputs[:, 0]
@@ -215,7 +220,7 @@ def test_discrete_shield_wrapper_is_safe():
 
 
 def test_shield_wrapper_configuration_errors():
-    base = dsg.UnicycleObstacleEnv()
+    base = dsg.UnicycleObstacleEnv(**PHYSICAL)
     with pytest.raises(ds.InvalidInputError, match="DelayedActionWrapper"):
         dsg.ShieldWrapper(base, delay=1)
     # a delay the env declares must be the one compensated, 0 included
@@ -230,18 +235,18 @@ def test_shield_wrapper_configuration_errors():
         dsg.ShieldWrapper(base, unicycle.make_barrier(unbounded))
     with pytest.raises(ds.InvalidInputError, match="finite action set needs a Discrete"):
         dsg.ShieldWrapper(base, shield=ds.Shield(base.barrier, actions=[0.0, 1.0]))
-    five = dsg.UnicycleObstacleEnv(n_actions=5)
+    five = dsg.UnicycleObstacleEnv(**PHYSICAL, n_actions=5)
     with pytest.raises(ds.InvalidInputError, match="actions=action_inputs"):
         dsg.ShieldWrapper(five, shield=ds.Shield(five.barrier, actions=[0.0, 1.0, 2.0]))
     with pytest.raises(ds.InvalidInputError, match=r"shape \(5, 1\)"):
         dsg.ShieldWrapper(five, action_inputs=[0.0, 1.0])
     with pytest.raises(ds.InvalidInputError, match="T must be"):
-        dsg.UnicycleObstacleEnv(T=0)
-    discrete = dsg.UnicycleObstacleEnv(n_actions=5)
+        dsg.UnicycleObstacleEnv(**PHYSICAL, T=0)
+    discrete = dsg.UnicycleObstacleEnv(**PHYSICAL, n_actions=5)
     discrete.action_inputs = None
     with pytest.raises(ds.InvalidInputError, match="action_inputs"):
         dsg.ShieldWrapper(discrete)
-    env = dsg.ShieldWrapper(dsg.UnicycleObstacleEnv())
+    env = dsg.ShieldWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL))
     with pytest.raises(ds.UnsafeInitialStateError):
         env.reset(options={"x0": [0.2, 0.0, 0.0]})
 
@@ -302,7 +307,7 @@ def test_float32_permissive_candidate_that_rounds_out_is_moved_inside():
 
 
 def test_float32_space_with_the_models_own_limits_is_accepted():
-    raw = dsg.UnicycleObstacleEnv()
+    raw = dsg.UnicycleObstacleEnv(**PHYSICAL)
     limit = math.pi / 0.05
     raw.action_space = spaces.Box(-limit, limit, shape=(1,), dtype=np.float32)
     env = dsg.ShieldWrapper(raw)
@@ -347,18 +352,18 @@ def test_discrete_space_with_start_and_zero_d_array_actions(tau):
     assert env.unwrapped.x[0] <= 1.0
     # full speed ahead is refused near the wall: the shield picks u = 0 (index 0)
     assert info["shield_active"] and info["action"] == 0 and info["u"].tolist() == [0.0]
-    raw = dsg.UnicycleObstacleEnv(n_actions=5)
+    raw = dsg.UnicycleObstacleEnv(**PHYSICAL, n_actions=5)
     raw.reset(seed=0)
     raw.step(np.array(2))
 
 
 def test_delayed_action_wrapper_refuses_bad_actions_when_queued():
-    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), 3)
+    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL), 3)
     env.reset(seed=0)
     for bad in (np.array([np.nan]), "left", np.zeros(2)):
         with pytest.raises(ds.InvalidInputError, match="action"):
             env.step(bad)
-    discrete = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(n_actions=3), 1)
+    discrete = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL, n_actions=3), 1)
     discrete.reset(seed=0)
     with pytest.raises(ds.InvalidInputError, match="not in the action space"):
         discrete.step(7)
@@ -370,7 +375,8 @@ def test_compiled_and_python_shield_wrappers_agree():
         pytest.skip("no C compiler")
     runs = {}
     for backend in ("compiled", "python"):
-        env = dsg.ShieldWrapper(dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID), 2), delay=2,
+        env = dsg.ShieldWrapper(dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID, **PHYSICAL), 2),
+                                delay=2,
                                 backend=backend)
         assert env.backend == backend
         observations, infos = run(env, kamikaze, seed=5)
@@ -392,3 +398,22 @@ def test_vector_env_of_shielded_delayed_envs():
         active += info["shield_active"]
     assert (active > 10).all()
     envs.close()
+
+
+def test_default_action_space_is_normalised_float32_and_the_shield_certifies_the_turn_rate():
+    """Issue 22: the shipped env's default is Box(-1, 1, float32) (SB3 warns about +-62.8
+    float64); the action maps to max_turn_rate * action, and ShieldWrapper reads the map."""
+    env = gym.make(dsg.ENV_ID)
+    raw = env.unwrapped
+    assert env.action_space == spaces.Box(-1.0, 1.0, (1,), np.float32)
+    assert env.observation_space.dtype == np.float32
+    assert raw.input_of(np.float32(0.5)).tolist() == [0.5 * math.pi / 0.05]
+    assert raw.system.upper_bounds[0] == math.pi / 0.05     # the physical bound, unchanged
+    shielded = dsg.ShieldWrapper(dsg.DelayedActionWrapper(env, 1), delay=1)
+    _, info = shielded.reset(seed=0, options={"x0": [-1.3, 0.0, 0.0]})
+    for _ in range(20):                                     # straight into the disc
+        _, _, _, _, info = shielded.step(np.zeros(1, dtype=np.float32))
+        assert info["certified"] and info["h"] >= 0.0
+        assert info["u"].shape == (1,) and abs(info["u"][0]) <= math.pi / 0.05
+    with pytest.raises(ds.InvalidInputError, match="action_space must be"):
+        dsg.UnicycleObstacleEnv(action_space="raw")

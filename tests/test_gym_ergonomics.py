@@ -18,6 +18,9 @@ import delayshield as ds  # noqa: E402
 import delayshield.gym as dsg  # noqa: E402
 from delayshield.systems import unicycle  # noqa: E402
 
+# the env's turn rate itself in float64 (the default is a normalised float32 Box)
+PHYSICAL = {"action_space": "physical", "dtype": np.float64}
+
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")  # check_env's advice on spaces
 LIMIT = math.pi / 0.05
 TAU = 2
@@ -31,7 +34,8 @@ def steer_at_disc(obs, limit=1.0, dtype=np.float32):
 
 
 def delayed(dtype=np.float64, **kwargs):
-    return dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID, dtype=dtype, **kwargs), TAU)
+    return dsg.DelayedActionWrapper(
+        gym.make(dsg.ENV_ID, action_space="physical", dtype=dtype, **kwargs), TAU)
 
 
 def rollout(env, policy, steps, seed=0):
@@ -146,12 +150,13 @@ def test_explicit_action_map_for_an_env_with_normalised_actions():
 
 # --------------------------------------------------------------------------- the env options
 def test_env_input_bound_and_float32_spaces():
-    env = dsg.UnicycleObstacleEnv(max_turn_rate=10.0)
+    env = dsg.UnicycleObstacleEnv(**PHYSICAL, max_turn_rate=10.0)
     assert env.action_space == spaces.Box(-10.0, 10.0, (1,), np.float64)
     np.testing.assert_array_equal(env.system.upper_bounds, [10.0])
-    np.testing.assert_array_equal(dsg.UnicycleObstacleEnv(max_turn_rate=10.0, n_actions=3)
+    np.testing.assert_array_equal(
+        dsg.UnicycleObstacleEnv(**PHYSICAL, max_turn_rate=10.0, n_actions=3)
                                   .action_inputs[:, 0], [-10.0, 0.0, 10.0])
-    f32 = dsg.UnicycleObstacleEnv(dtype=np.float32)
+    f32 = dsg.UnicycleObstacleEnv(action_space="physical", dtype=np.float32)
     assert f32.action_space.dtype == np.float32 and f32.observation_space.dtype == np.float32
     # the bound is the largest float32 inside pi/T, and the model's bound is that value
     assert float(f32.action_space.high[0]) == f32.system.upper_bounds[0] <= LIMIT
@@ -162,10 +167,10 @@ def test_env_input_bound_and_float32_spaces():
     np.testing.assert_array_equal(obs, info["state"].astype(np.float32))
     for bad in (0, -1.0, math.inf, True, "fast"):
         with pytest.raises(ds.InvalidInputError, match="max_turn_rate"):
-            dsg.UnicycleObstacleEnv(max_turn_rate=bad)
+            dsg.UnicycleObstacleEnv(**PHYSICAL, max_turn_rate=bad)
     with pytest.raises(ds.InvalidInputError, match="dtype"):
-        dsg.UnicycleObstacleEnv(dtype=np.int32)
-    assert gym.make(dsg.ENV_ID, max_turn_rate=5.0).action_space.high[0] == 5.0
+        dsg.UnicycleObstacleEnv(action_space="physical", dtype=np.int32)
+    assert gym.make(dsg.ENV_ID, **PHYSICAL, max_turn_rate=5.0).action_space.high[0] == 5.0
 
 
 def test_a_lower_turn_rate_bound_is_shielded_within_it():
@@ -276,7 +281,8 @@ def test_core_classes_pickle_with_their_symbols(unicycle_barrier):
 
 
 def _make_shielded_env():
-    return dsg.ShieldWrapper(dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID), TAU), delay=TAU)
+    return dsg.ShieldWrapper(dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID, **PHYSICAL), TAU),
+                             delay=TAU)
 
 
 def test_async_vector_env_with_spawned_workers_matches_the_sync_one():
@@ -331,7 +337,7 @@ def test_prediction_wrapper_predicts_the_true_state_tau_steps_ahead():
     for t in range(len(observations) - TAU):
         np.testing.assert_allclose(observations[t], states[t + TAU], rtol=0, atol=1e-12)
     with pytest.raises(ds.InvalidInputError, match="DelayedActionWrapper"):
-        dsg.PredictionWrapper(dsg.UnicycleObstacleEnv(), delay=1)
+        dsg.PredictionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL), delay=1)
 
 
 # --------------------------------------------------------------------------- penalty, counts

@@ -10,6 +10,9 @@ from gymnasium.error import ResetNeeded  # noqa: E402
 import delayshield as ds  # noqa: E402
 import delayshield.gym as dsg  # noqa: E402
 
+# the env's turn rate itself in float64 (the default is a normalised float32 Box)
+PHYSICAL = {"action_space": "physical", "dtype": np.float64}
+
 LIMIT = np.pi / 0.05  # the unicycle env's Box(-62.83, 62.83)
 
 
@@ -43,7 +46,7 @@ class _ForwardOnlyWall(gym.Env):
 @pytest.mark.parametrize("bad", [np.array([1e6]), np.array([-1e6]), [LIMIT * (1 + 1e-12)], 1e6],
                          ids=["1e6", "-1e6", "just-above", "scalar"])
 def test_delayed_action_wrapper_refuses_an_action_outside_the_box(tau, bad):
-    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), tau)
+    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL), tau)
     env.reset(seed=0)
     state = env.unwrapped.state.copy()
     with pytest.raises(ds.InvalidInputError, match=r"not in the action space Box\(-62\.83") as info:
@@ -60,7 +63,7 @@ def test_delayed_action_wrapper_refuses_an_action_outside_the_box(tau, bad):
 def test_delayed_action_wrapper_forwards_nothing_out_of_the_box_over_an_episode():
     """The hole of issue #9: 1e6 queued at t reached the env at t + tau."""
     tau = 2
-    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), tau)
+    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL), tau)
     env.reset(seed=0)
     applied = []
     for a in (0.0, 1e6, 5.0, -1e6, 62.0, LIMIT, -LIMIT):
@@ -78,14 +81,14 @@ def test_delayed_action_wrapper_forwards_nothing_out_of_the_box_over_an_episode(
                          ids=["str-list", "str-array", "bool-list", "bool-array", "complex",
                               "none"])
 def test_delayed_action_wrapper_refuses_non_numeric_box_actions(bad):
-    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), 1)
+    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL), 1)
     env.reset(seed=0)
     with pytest.raises(ds.InvalidInputError, match="action"):
         env.step(bad)
 
 
 def test_delayed_action_wrapper_box_bounds_and_dtypes_that_are_accepted():
-    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), 1)
+    env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL), 1)
     env.reset(seed=0)
     for ok in ([LIMIT], np.array([-LIMIT]), np.array([3], dtype=np.int64),
                np.array([1.0], dtype=np.float32), [0.0]):
@@ -101,7 +104,7 @@ def test_delayed_action_wrapper_box_bounds_and_dtypes_that_are_accepted():
 
 def test_delayed_action_wrapper_step_before_reset_needs_reset():
     for tau in (0, 2):
-        env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(), tau)
+        env = dsg.DelayedActionWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL), tau)
         with pytest.raises(ResetNeeded, match="reset"):
             env.step(np.array([0.0]))
         env.reset(seed=0)
@@ -111,7 +114,7 @@ def test_delayed_action_wrapper_step_before_reset_needs_reset():
 # --------------------------------------------------------------------------- ShieldWrapper
 @pytest.mark.parametrize("tau", [0, 2])
 def test_shield_wrapper_step_before_reset_raises_reset_needed(tau):
-    inner = dsg.UnicycleObstacleEnv()
+    inner = dsg.UnicycleObstacleEnv(**PHYSICAL)
     env = dsg.ShieldWrapper(dsg.DelayedActionWrapper(inner, tau) if tau else inner, delay=tau)
     with pytest.raises(ResetNeeded, match=r"ShieldWrapper\.step.*reset\(\)"):
         env.step(np.array([0.0]))
@@ -121,7 +124,7 @@ def test_shield_wrapper_step_before_reset_raises_reset_needed(tau):
 
 
 def test_shield_wrapper_needs_a_new_reset_after_a_failed_one():
-    env = dsg.ShieldWrapper(dsg.UnicycleObstacleEnv())
+    env = dsg.ShieldWrapper(dsg.UnicycleObstacleEnv(**PHYSICAL))
     env.reset(seed=0)
     with pytest.raises(ds.UnsafeInitialStateError):
         env.reset(options={"x0": [0.2, 0.0, 0.0]})

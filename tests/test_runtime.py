@@ -32,6 +32,9 @@ from delayshield.runtime import (
 )
 from delayshield.systems import unicycle
 
+# the env's turn rate itself in float64 (the default is a normalised float32 Box)
+PHYSICAL = {"action_space": "physical", "dtype": np.float64}
+
 T = 0.05
 STEPS = 600
 
@@ -413,7 +416,7 @@ def test_gym_plant():
     gym = pytest.importorskip("gymnasium")
     import delayshield.gym  # noqa: F401  (registers the envs)
 
-    env = gym.make("delayshield/UnicycleObstacle-v0")
+    env = gym.make("delayshield/UnicycleObstacle-v0", **PHYSICAL)
     system = env.unwrapped.system
     barrier = env.unwrapped.barrier
     cfg = virtual(nominal_delay=1, nominal_compute_time=Fixed(0.04))

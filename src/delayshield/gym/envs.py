@@ -14,6 +14,7 @@ from .._tracing import as_vector
 from ..classk import ClassKFunction
 from ..errors import InvalidInputError
 from ..systems import unicycle
+from .action_maps import ActionMap, AffineActionMap, IdentityActionMap
 
 __all__ = ["UnicycleObstacleEnv"]
 
@@ -25,12 +26,16 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
     starts left of the unit disc and should drive along the x-axis; the disc is unsafe.
 
     * **Observation**: the state ``(x, y, theta)`` (unbounded, of type ``dtype``).
-    * **Action**: the turn rate in ``[-max_turn_rate, max_turn_rate]`` (``Box`` of type
-      ``dtype``), or with ``n_actions`` one of ``n_actions`` evenly spaced turn rates in
-      that range (``Discrete``; ``action_inputs`` maps indices to inputs). The default
-      bound ``pi/T`` lets one step turn by any angle, so it does not restrict the
-      permissive set; a lower bound does (the shield may then find no permissive input
-      close to the disc: ``ShieldInfeasible``).
+    * **Action**: by default a normalised ``Box(-1, 1, (1,), float32)`` (what RL libraries
+      expect; Stable-Baselines3 warns about other bounds), the turn rate
+      ``max_turn_rate * action`` (``action_map``, an
+      :class:`~delayshield.gym.action_maps.AffineActionMap` the shield wrappers read);
+      ``action_space="physical"`` gives the turn rate itself in
+      ``[-max_turn_rate, max_turn_rate]``. With ``n_actions``: one of ``n_actions``
+      evenly spaced turn rates in that range (``Discrete``; ``action_inputs`` maps
+      indices to inputs). The default bound ``pi/T`` lets one step turn by any angle, so
+      it does not restrict the permissive set; a lower bound does (the shield may then
+      find no permissive input close to the disc: ``ShieldInfeasible``).
     * **Reward**: ``1 - min(|y|, 1)`` after each step: 1 on the x-axis.
     * **Info**: ``"h"``, the barrier value ``x^2 + y^2 - 1`` of the new state, and
       ``"cost"``, 1.0 when inside the disc (``h < 0``) else 0.0; with a ``dtype`` other
@@ -52,6 +57,8 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
         The turn rate of each discrete action (None for the continuous action space).
     max_turn_rate : float
         The input bound in use.
+    action_map : ActionMap
+        How a ``Box`` action maps to the turn rate (identity for ``"physical"``).
 
     Parameters
     ----------
@@ -65,8 +72,16 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
         The barrier's class-K functions (gains or :class:`~delayshield.ClassKFunction`).
     max_turn_rate : float, optional
         The input bound ``|u| <= max_turn_rate`` (positive); default ``pi/T``.
-    dtype : {numpy.float64, numpy.float32}
-        Type of the observation and (``Box``) action spaces.
+    dtype : {numpy.float32, numpy.float64}
+        Type of the observation and (``Box``) action spaces (default float32; the
+        dynamics run in float64 and ``info["state"]`` has the exact state).
+    action_space : {"normalized", "physical"}
+        ``Box`` actions in ``[-1, 1]`` (default) or the turn rate itself.
+
+    .. versionchanged:: 0.3.0
+       The default action space is ``Box(-1, 1, (1,), float32)``; it was the physical
+       ``Box(-pi/T, pi/T, (1,), float64)``, now ``action_space="physical",
+       dtype=numpy.float64``.
 
     Notes
     -----
@@ -83,7 +98,8 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
         T: float = unicycle.T,
         alphas: tuple[float | ClassKFunction, ...] = unicycle.ALPHAS,
         max_turn_rate: float | None = None,
-        dtype: Any = np.float64,
+        dtype: Any = np.float32,
+        action_space: str = "normalized",
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise InvalidInputError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -107,7 +123,11 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
             raise InvalidInputError(f"dtype must be float64 or float32, got {dtype!r}") from None
         if self.dtype not in (np.float64, np.float32):
             raise InvalidInputError(f"dtype must be float64 or float32, got {dtype!r}")
-        if self.dtype != np.float64:
+        if action_space not in ("normalized", "physical"):
+            raise InvalidInputError(
+                f"action_space must be 'normalized' or 'physical', got {action_space!r}")
+        normalized = action_space == "normalized" and n_actions is None
+        if self.dtype != np.float64 and not normalized:
             # the largest representable bound inside the model's: every action is an input
             bound = self.dtype.type(limit)
             if float(bound) > limit:
@@ -119,7 +139,11 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
         self.barrier = unicycle.make_barrier(self.system, alphas)
         self.action_inputs: NDArray[np.float64] | None = None
         self.action_space: spaces.Space[Any]
-        if n_actions is None:
+        self.action_map: ActionMap = (AffineActionMap((limit,), (0.0,)) if normalized
+                                      else IdentityActionMap())
+        if normalized:
+            self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=self.dtype)
+        elif n_actions is None:
             self.action_space = spaces.Box(-limit, limit, shape=(1,), dtype=self.dtype)
         else:
             if isinstance(n_actions, bool) or not isinstance(n_actions, (int, np.integer)) or (
@@ -160,7 +184,8 @@ class UnicycleObstacleEnv(gymnasium.Env[NDArray[np.float64], Any]):
                 raise InvalidInputError(f"action must be an index of {self.action_space}, "
                                         f"got {action!r}")
             return self.action_inputs[int(action)].copy()
-        return as_vector(action, 1, "action")
+        return np.asarray(self.action_map.to_input(as_vector(action, 1, "action")),
+                          dtype=float)
 
     def step(
         self, action: Any
