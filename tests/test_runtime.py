@@ -510,10 +510,26 @@ def test_real_clock_mpc_nominal_in_a_process():
             assert barrier.psi(2, tel.states[k + 1], tel.applied[k + 1]) >= -1e-9
 
 
-def test_process_executor_refuses_an_unpicklable_nominal(unicycle_system, unicycle_barrier):
-    rt = Runtime(unicycle_system, unicycle_barrier, lambda x: unicycle.nominal(x),
+def test_process_executor_sends_a_closure_by_value_and_refuses_what_cannot_pickle(
+        unicycle_system, unicycle_barrier):
+    """Issue 22: a lambda or closure nominal goes to the spawned workers by value
+    (cloudpickle); a nominal holding a lock pickles in neither way and is refused."""
+    import threading
+
+    gain = 1.0
+    rt = Runtime(unicycle_system, unicycle_barrier, lambda x: gain * unicycle.nominal(x),
+                 RuntimeConfig(period=T, nominal_delay=2, executor="process"))
+    tel = rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 6)
+    assert tel.steps == 6 and tel.summary()["nominal_failures"] == 0
+    lock = threading.Lock()
+
+    def locked(x):
+        with lock:
+            return unicycle.nominal(x)
+
+    rt = Runtime(unicycle_system, unicycle_barrier, locked,
                  RuntimeConfig(period=T, executor="process"))
-    with pytest.raises(InvalidInputError, match="picklable"):
+    with pytest.raises(InvalidInputError, match="cloudpickle"):
         rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 5)
 
 

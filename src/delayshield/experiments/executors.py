@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .._portable import portable
 from ..errors import InvalidInputError, SweepLockedError
 from ..limits import allow_large, large_allowed
 from .config import Configuration
@@ -189,7 +190,8 @@ def execute(
     direct = context.get_start_method() != "forkserver"
     with ProcessPoolExecutor(max_workers=n, mp_context=context, initializer=_worker_init,
                              initargs=(os.getpid(), direct)) as pool:
-        futures = [pool.submit(_run_task, cfg, x0s[chunk], chunk, seed, large)
+        # user scenarios' factories, class-K lambdas: by value where pickle fails
+        futures = [pool.submit(_run_task, portable(cfg), x0s[chunk], chunk, seed, large)
                    for cfg, chunk in tasks]
         try:
             for fut in as_completed(futures):

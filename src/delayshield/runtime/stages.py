@@ -11,8 +11,8 @@ available when it finishes. Three executors:
 * ``"thread"``: daemon worker threads (a nominal that never answers does not keep the
   interpreter alive). NumPy/CasADi/IPOPT release the interpreter lock only partly; prefer
   ``"process"`` for heavy Python nominals.
-* ``"process"``: worker processes (``spawn``); the nominal must be picklable and is sent once
-  per worker, not per call. Worker time stamps use ``CLOCK_MONOTONIC``, the real clock.
+* ``"process"``: worker processes (``spawn``); the nominal must pickle (lambdas and closures
+  by value with cloudpickle) and is sent once per worker, not per call. Worker time stamps use ``CLOCK_MONOTONIC``, the real clock.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from .._portable import portable
 from .._tracing import as_nominal_output
 from ..errors import InvalidInputError
 from .timing import ComputeTime
@@ -234,8 +235,9 @@ PROCESS_START_TIMEOUT = 120.0
 
 _SPAWN_HINT = (
     "with executor='process' the nominal is sent to worker processes started with "
-    "multiprocessing's 'spawn' method: it must be picklable (no lambdas or closures) and its "
-    "module importable, and a script that starts the runtime must guard its entry point "
+    "multiprocessing's 'spawn' method: it must pickle (by the standard pickle, or by value "
+    "with cloudpickle for lambdas and closures; what it holds must pickle too, e.g. no open "
+    "solver handles or locks), and a script that starts the runtime must guard its entry point "
     "with `if __name__ == \"__main__\":`")
 
 
@@ -262,8 +264,9 @@ class _ProcessStage(NominalStage):
     def __init__(self, nominal: Callable[[FloatArray], Any], n_u: int, workers: int) -> None:
         super().__init__(nominal, n_u, workers)
         ctx = multiprocessing.get_context("spawn")
-        _probe_worker(ctx, nominal)
-        self._pool = ctx.Pool(workers, initializer=_install, initargs=(nominal,))
+        sent = portable(nominal)  # lambdas and closures by value (cloudpickle)
+        _probe_worker(ctx, sent)
+        self._pool = ctx.Pool(workers, initializer=_install, initargs=(sent,))
         self._running: list[tuple[Any, int, int, float, FloatArray]] = []
         # start the workers (imports, the nominal's set-up) before the loop does
         try:
