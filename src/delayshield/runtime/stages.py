@@ -12,7 +12,8 @@ available when it finishes. Three executors:
   interpreter alive). NumPy/CasADi/IPOPT release the interpreter lock only partly; prefer
   ``"process"`` for heavy Python nominals.
 * ``"process"``: worker processes (``spawn``); the nominal must pickle (lambdas and closures
-  by value with cloudpickle) and is sent once per worker, not per call. Worker time stamps use ``CLOCK_MONOTONIC``, the real clock.
+  by value with cloudpickle) and is sent once per worker, not per call. Worker time stamps
+  use ``CLOCK_MONOTONIC``, the real clock.
 """
 
 from __future__ import annotations
