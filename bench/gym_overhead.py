@@ -27,6 +27,12 @@ from delayshield.systems import unicycle
 LIMIT = math.pi / 0.05
 
 
+def physical(**kwargs):
+    """The env with the turn rate as its action (float64 unless asked), as measured before
+    the normalised float32 default."""
+    return gym.make(dsg.ENV_ID, **{"action_space": "physical", "dtype": np.float64, **kwargs})
+
+
 def steer_at_disc(obs: np.ndarray) -> np.ndarray:
     bearing = math.atan2(-obs[1], -obs[0])
     error = math.atan2(math.sin(bearing - obs[2]), math.cos(bearing - obs[2]))
@@ -55,21 +61,21 @@ def main() -> None:
     args = parser.parse_args()
 
     print(f"1. environment steps per second ({args.steps} steps each, best of 3)")
-    turn_rates = dsg.UnicycleObstacleEnv(n_actions=25).action_inputs[:, 0]
+    turn_rates = dsg.UnicycleObstacleEnv(n_actions=25, dtype=np.float64).action_inputs[:, 0]
     cases = {
-        "gym.make only": lambda: gym.make(dsg.ENV_ID),
-        "DelayedActionWrapper(tau=2)": lambda: dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID), 2),
-        "ShieldWrapper, tau=0": lambda: dsg.ShieldWrapper(gym.make(dsg.ENV_ID)),
+        "gym.make only": lambda: physical(),
+        "DelayedActionWrapper(tau=2)": lambda: dsg.DelayedActionWrapper(physical(), 2),
+        "ShieldWrapper, tau=0": lambda: dsg.ShieldWrapper(physical()),
         "ShieldWrapper, tau=2": lambda: dsg.ShieldWrapper(
-            dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID), 2), delay=2),
+            dsg.DelayedActionWrapper(physical(), 2), delay=2),
         "ShieldWrapper(RescaleAction), f32, tau=2": lambda: dsg.ShieldWrapper(
-            RescaleAction(dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID, dtype=np.float32), 2),
+            RescaleAction(dsg.DelayedActionWrapper(physical(dtype=np.float32), 2),
                           np.float32(-LIMIT), np.float32(LIMIT)), delay=2,
             penalty=dsg.InterventionPenalty(0.1)),
         "PredictionWrapper, tau=2": lambda: dsg.PredictionWrapper(
-            dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID), 2)),
+            dsg.DelayedActionWrapper(physical(), 2)),
         "ShieldWrapper, tau=2, Discrete(25)": lambda: dsg.ShieldWrapper(
-            dsg.DelayedActionWrapper(gym.make(dsg.ENV_ID, n_actions=25), 2, initial_action=12),
+            dsg.DelayedActionWrapper(physical(n_actions=25), 2, initial_action=12),
             delay=2),
     }
     base = None

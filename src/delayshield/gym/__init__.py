@@ -34,6 +34,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
 
 from .action_maps import ActionMap, AffineActionMap, IdentityActionMap, action_map_of
 from .envs import UnicycleObstacleEnv
+from .vector import ShieldVectorWrapper, filter_batch
 from .wrappers import DelayedActionWrapper, InterventionPenalty, PredictionWrapper, ShieldWrapper
 
 __all__ = [
@@ -44,9 +45,11 @@ __all__ = [
     "IdentityActionMap",
     "InterventionPenalty",
     "PredictionWrapper",
+    "ShieldVectorWrapper",
     "ShieldWrapper",
     "UnicycleObstacleEnv",
     "action_map_of",
+    "filter_batch",
 ]
 
 ENV_ID = "delayshield/UnicycleObstacle-v0"
