@@ -171,7 +171,7 @@ class ShieldVectorWrapper(VectorWrapper):
 
     def _attr(self, name: str, default: Any = None) -> Any:
         try:
-            values = self.env.get_attr(name)
+            values = self.env.get_attr(name)  # type: ignore[attr-defined]
         except (AttributeError, Exception):  # AsyncVectorEnv raises from the worker
             values = None
         if not values or values[0] is None:
@@ -191,7 +191,7 @@ class ShieldVectorWrapper(VectorWrapper):
                 f"{self.system.n_x}; the state must be the observation or infos['state']")
         self._states = states.copy()
 
-    def reset(self, *, seed: int | list[int] | None = None,
+    def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         """Reset every sub-environment."""
         obs, infos = self.env.reset(seed=seed, options=options)
