@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+import delayshield as ds
 from delayshield.cli import main
 from delayshield.errors import SweepConfigError
 from delayshield.experiments import executors
@@ -289,8 +290,29 @@ def test_studies_on_a_user_scenario(user_dir, capsys):
     with pytest.raises(SystemExit):
         main(["study", "delay", "--low=0,0", "--out", "j"])
     err = capsys.readouterr().err
-    assert "--scenario is for the studies delay, robustness" in err
+    assert "study 'jitter' does not run on another scenario: its design needs the" in err
+    assert "--scenario is for the studies delay, alphas, robustness" in err
     assert "--low and --high are for --scenario" in err
+    with pytest.raises(ds.InvalidInputError, match="study 'mismatch' does not run on another"):
+        run_study("mismatch", user_dir / "m", scenario="my_scenarios.py:make")
+
+
+def test_alphas_study_on_a_user_scenario(user_dir):
+    """Issue 22: the alphas study takes a scenario: its barrier's relative degree sets how
+    many alphas each method has, and the region fraction samples the box given."""
+    res = run_study("alphas", user_dir / "alphas", rollouts=2, workers=0, gains=(0.5,),
+                    delay_gains=(0.5,), region_samples=20, scenario="my_scenarios.py:make",
+                    low=(-1.2, 0.0), high=(-0.8, 0.2))
+    r = ds.systems.resolve_scenario("my_scenarios.py:make")().barriers[0].relative_degree
+    by_mode = {row["mode"]: row for row in res.rows}
+    assert set(by_mode) == {"compensated", "augmented", "augmented_identity",
+                            "augmented_tuned"}
+    assert by_mode["compensated"]["params"]["n_alphas"] == r
+    assert by_mode["augmented"]["params"]["n_alphas"] == r + 2
+    for row in res.rows:
+        assert 0.0 <= row["params"]["feasible_region_fraction"] <= 1.0
+        assert row["params"]["alphas"] == [0.5] * r
+    assert res.files["success"].exists() and res.files["region"].exists()
 
 
 def test_robustness_study_needs_mismatch_keyword(user_dir):

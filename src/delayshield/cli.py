@@ -835,11 +835,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "realtime" and (problem := _realtime_usage(args)) is not None:
         parser.error(problem)
     if args.command == "study" and args.scenario is not None:
-        from .experiments.studies import SCENARIO_STUDIES
+        from .experiments.studies import SCENARIO_STUDIES, scenario_refusal
 
         if args.name not in SCENARIO_STUDIES:
-            parser.error(f"study {args.name} runs on its own scenarios; --scenario is for "
-                         f"the studies {', '.join(SCENARIO_STUDIES)}")
+            parser.error(scenario_refusal(args.name))
     if (args.command == "study" and args.scenario is None
             and (args.low is not None or args.high is not None)):
         parser.error("--low and --high are for --scenario (the shipped studies fix their "

@@ -148,49 +148,73 @@ def delay_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> StudyR
 
 
 # ------------------------------------------------------------------------------ alphas
+def _relative_degree(spec: str) -> int:
+    """The relative degree of a scenario's (first) barrier: how many alphas it takes."""
+    from ..systems import resolve_scenario
+
+    return int(resolve_scenario(spec)().barriers[0].relative_degree)
+
+
 def feasible_region_fraction(
     mode: str, alpha: float, tau: int, samples: int = 400, seed: int = 0,
-    delay_gain: float | None = None,
+    delay_gain: float | None = None, *, scenario: str | None = None,
+    low: Sequence[float] | None = None, high: Sequence[float] | None = None,
 ) -> float:
     """Fraction of sampled augmented states where the method has a permissive input.
 
-    States ``x_tau = [x, v_1..v_tau]`` are drawn uniformly (position in ``[-2.5, 2.5]^2``,
-    heading in ``[-pi, pi]``, inputs in ``[-10, 10]``). The proposed method counts those in
+    States ``x_tau = [x, v_1..v_tau]`` are drawn uniformly: for the unicycle (default)
+    position in ``[-2.5, 2.5]^2``, heading in ``[-pi, pi]``, inputs in ``[-10, 10]``; for
+    another ``scenario`` (a spec), ``x`` in the box ``low..high`` and the in-flight inputs
+    in its input bounds (``[-10, 10]`` where unbounded), with ``alpha`` for every one of
+    its barrier's alphas (``nan`` without a box). The proposed method counts those in
     ``C_hat_tau`` (eq. 15) with a permissive input at the predicted state; the augmented
     methods (``"augmented"``, with ``delay_gain`` if given, ``"augmented_identity"``) those
-    in the augmented ``C_hat`` with a permissive input for its HOCBF of degree ``2 + tau``.
+    in the augmented ``C_hat`` with a permissive input for its HOCBF of degree ``r + tau``.
     A smaller fraction means a more conservative method.
     """
     from ..delay import in_induced_safe_set
     from ..shield import Shield
-    from ..systems import unicycle
+    from ..systems import resolve_scenario, unicycle
     from .rollouts import build_controller
 
-    scenario = unicycle.make_scenario(alphas=(alpha, alpha))
-    system, barrier = scenario.system, scenario.barriers[0]
     rng = np.random.default_rng([seed, int(alpha * 1000), tau])
-    xs = np.column_stack([rng.uniform(-2.5, 2.5, (samples, 2)),
-                          rng.uniform(-np.pi, np.pi, samples),
-                          rng.uniform(-10.0, 10.0, (samples, tau))])
+    if scenario is None or scenario == "unicycle":
+        sc = unicycle.make_scenario(alphas=(alpha, alpha))
+        states = np.column_stack([rng.uniform(-2.5, 2.5, (samples, 2)),
+                                  rng.uniform(-np.pi, np.pi, samples)])
+        lo_u, hi_u = np.full(1, -10.0), np.full(1, 10.0)
+    else:
+        if low is None or high is None:
+            return math.nan
+        r = _relative_degree(scenario)
+        sc = resolve_scenario(scenario)(alphas=(alpha,) * r)
+        states = rng.uniform(np.asarray(low, dtype=float), np.asarray(high, dtype=float),
+                             (samples, len(low)))
+        lo_u = np.where(np.isfinite(sc.system.lower_bounds), sc.system.lower_bounds, -10.0)
+        hi_u = np.where(np.isfinite(sc.system.upper_bounds), sc.system.upper_bounds, 10.0)
+    system, barrier = sc.system, sc.barriers[0]
+    n_x, n_u = system.n_x, system.n_u
+    xs = np.column_stack([states] + [rng.uniform(lo_u, hi_u, (samples, n_u))
+                                     for _ in range(tau)])
     ok = 0
     if mode == "compensated":
         shield = Shield(barrier, on_infeasible="best_effort")
         for x_tau in xs:
             if not in_induced_safe_set(barrier, x_tau):
                 continue
-            z = x_tau[:3]
-            for v in x_tau[3:]:
-                z = system.step(z, [v])
-            ok += shield.filter(z, [0.0]).feasible
+            z = x_tau[:n_x]
+            for k in range(tau):
+                z = system.step(z, x_tau[n_x + k * n_u:n_x + (k + 1) * n_u])
+            ok += shield.filter(z, np.zeros(n_u)).feasible
     else:
-        ctrl = build_controller(scenario, mode, tau, backend="python",
+        ctrl = build_controller(sc, mode, tau, backend="python",
                                 on_infeasible="best_effort", delay_gain=delay_gain)
         assert isinstance(ctrl, AugmentedController)
         aug_shield = ctrl.augmented_shield
         aug_barrier = aug_shield.barriers[0]
         for x_tau in xs:
             if aug_barrier.in_safe_set(x_tau):
-                ok += aug_shield.filter(x_tau, [0.0]).feasible
+                ok += aug_shield.filter(x_tau, np.zeros(n_u)).feasible
     return ok / samples
 
 
@@ -221,9 +245,11 @@ def alphas_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
     gains = tuple(opts.get("gains", (0.1, 0.3, 0.5, 0.7, 1.0)))
     tune = tuple(opts.get("delay_gains", TUNED_DELAY_GAINS))
     tau = 2
-    common: dict[str, Any] = dict(scenario="unicycle", steps=600, rollouts=rollouts or 100,
-                                  seed=1, low=tuple(_LOW), high=tuple(_HIGH), tau=(tau,),
-                                  alphas=tuple((a, a) for a in gains))
+    where = _scenario_options(opts, 600)
+    r = 2 if where["scenario"] == "unicycle" else _relative_degree(where["scenario"])
+    common: dict[str, Any] = dict(rollouts=rollouts or 100, seed=1, tau=(tau,),
+                                  alphas=tuple((a,) * r for a in gains), **where)
+    box = {"scenario": where["scenario"], "low": where["low"], "high": where["high"]}
     res = _sweep(SweepConfig(name="alphas", mode=("compensated", "augmented",
                                                   "augmented_identity"), **common), out, opts)
     tuning = _sweep(SweepConfig(name="alphas-tuning", mode=("augmented",), delay_gain=tune,
@@ -232,27 +258,29 @@ def alphas_study(out: Path, rollouts: int | None, opts: dict[str, Any]) -> Study
     rows = []
     for agg in res.aggregates:
         a = agg["params"]["alphas"][0]
-        n_alphas = 2 if agg["mode"] == "compensated" else 2 + tau
-        region = feasible_region_fraction(agg["mode"], a, tau, samples=samples)
+        n_alphas = r if agg["mode"] == "compensated" else r + tau
+        region = feasible_region_fraction(agg["mode"], a, tau, samples=samples, **box)
         rows.append(_row(agg, alpha=a, n_alphas=n_alphas, feasible_region_fraction=region))
     for a in gains:
         candidates = [t for t in tuning.aggregates if t["params"]["alphas"][0] == a]
         best = dict(_tuned(candidates))
         best["mode"] = "augmented_tuned"
         g = best["params"]["delay_gain"]
-        region = feasible_region_fraction("augmented", a, tau, samples=samples, delay_gain=g)
-        rows.append(_row(best, alpha=a, n_alphas=2 + tau, feasible_region_fraction=region,
+        region = feasible_region_fraction("augmented", a, tau, samples=samples, delay_gain=g,
+                                          **box)
+        rows.append(_row(best, alpha=a, n_alphas=r + tau, feasible_region_fraction=region,
                          tuning={str(c["params"]["delay_gain"]): c["success_rate"]
                                  for c in candidates}))
+    tag = _title(SweepConfig(name="alphas", mode=("compensated",), **common))
     figures = {
         "success": _curve(rows, "alpha", "success_rate",
-            title="alphas study: success rate vs alpha (tau=2)",
+            title=f"alphas study{tag}: success rate vs alpha (tau=2)",
             path=out / "success_vs_alpha.png"),
         "region": _curve(rows, "alpha", "feasible_region_fraction",
-            title="alphas study: states with a permissive input",
+            title=f"alphas study{tag}: states with a permissive input",
             path=out / "feasible_region_vs_alpha.png"),
         "cost": _curve(rows, "alpha", "cost_per_step",
-            title="alphas study: cost per step (stopped runs charged to the horizon)",
+            title=f"alphas study{tag}: cost per step (stopped runs charged to the horizon)",
             path=out / "cost_vs_alpha.png"),
     }
     return _finish("alphas", rows, out, figures)
@@ -962,17 +990,32 @@ STUDIES: dict[str, Callable[[Path, int | None, dict[str, Any]], StudyResult]] = 
 }
 """The shipped studies by name (``delayshield study NAME``)."""
 
-SCENARIO_STUDIES = ("delay", "robustness")
+SCENARIO_STUDIES = ("delay", "alphas", "robustness")
 """The studies that also run on another scenario, with the options ``scenario`` (a spec, see
 :func:`~delayshield.systems.resolve_scenario`; its own steps) and ``low``, ``high`` (the box
-of initial states, default the scenario's ``x0``). The others are built around the
-unicycle (``alphas``, ``jitter``) or their own cases (``mismatch``)."""
+of initial states, default the scenario's ``x0``). The others need a specific design, see
+:data:`SCENARIO_REFUSALS`."""
+
+SCENARIO_REFUSALS: dict[str, str] = {
+    "mismatch": "its design is a list of cases, each a scenario with the model errors of its "
+                "own (option cases=); a scenario of yours enters as a case",
+    "jitter": "its design needs the unicycle: the plant's speed is the mismatch varied, at "
+              "the study's own period",
+}
+"""Why a study does not take a scenario (the message :func:`run_study` and the CLI give)."""
 
 _SCENARIO_OPTIONS = frozenset({"scenario", "low", "high"})
 
+def scenario_refusal(name: str) -> str:
+    """The error for a scenario given to study ``name``, naming the study and the reason."""
+    return (f"study {name!r} does not run on another scenario: "
+            f"{SCENARIO_REFUSALS.get(name, 'it has its own')}; --scenario is for the studies "
+            f"{', '.join(SCENARIO_STUDIES)}")
+
+
 STUDY_OPTIONS: dict[str, frozenset[str]] = {
     "delay": frozenset({"taus"}) | _SCENARIO_OPTIONS,
-    "alphas": frozenset({"gains", "delay_gains", "region_samples"}),
+    "alphas": frozenset({"gains", "delay_gains", "region_samples"}) | _SCENARIO_OPTIONS,
     "robustness": _SCENARIO_OPTIONS,
     "mismatch": frozenset({"taus", "cases"}),
     "jitter": frozenset({"probabilities", "tail_indices", "speed_factors", "steps", "modes"}),
@@ -1022,6 +1065,8 @@ def run_study(
     """
     if name not in STUDIES:
         raise InvalidInputError(f"unknown study {name!r}; choose from {sorted(STUDIES)}")
+    if name in SCENARIO_REFUSALS and _SCENARIO_OPTIONS & set(options):
+        raise InvalidInputError(scenario_refusal(name))
     unknown = sorted(set(options) - STUDY_OPTIONS[name])
     if unknown:
         allowed = ", ".join(sorted(STUDY_OPTIONS[name])) or "none"
