@@ -185,3 +185,16 @@ def test_infeasible_run_writes_its_outputs_and_exits_1(tmp_path, monkeypatch):
         "infeasible"]
     assert 0 < summary["steps"] < 100 and summary["uncertified_steps"] == 0
     assert (tmp_path / "timeline.png").stat().st_size > 0
+
+
+def test_summary_explains_why_the_profile_and_the_in_run_latencies_differ(tmp_path, capsys):
+    """Issue 22: nominal_profile p50 against the in-run p50 without a word; the summary now
+    says which calls each timed, and gives the in-run p50 of the same first calls."""
+    assert main(["realtime", "unicycle", "--steps", "60", "--out", str(tmp_path),
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    note = summary["latency_note"]
+    assert note.startswith("latency: the two figures time different calls.")
+    assert f"timed {summary['nominal_profile']['n']} calls before the run" in note
+    assert "its first 50 computations had p50" in note and note in out

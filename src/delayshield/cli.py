@@ -397,6 +397,8 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
                     help="seed of the simulated compute times (default: 0)")
     rt.add_argument("--json", action="store_true",
                     help="print summary.json on stdout instead of a text report")
+    rt.add_argument("--no-progress", action="store_true",
+                    help="hide the progress bar (shown on a terminal: standard error is a tty)")
     rt.add_argument("--out", required=True, type=_out_dir, metavar="DIR",
                     help="directory for summary.json, telemetry.csv, telemetry.json and "
                          "timeline.png")
@@ -671,6 +673,27 @@ def _latency_states(scenario: Any, filter_: Any, count: int) -> list[Any]:
     return states
 
 
+def _latency_note(profile: Any, tel: Any, executor: str) -> str:
+    """Why the pre-run profile (which sized tau_h) and the in-run latencies differ."""
+    started = np.asarray(tel.nominal_started, dtype=float)
+    took = np.asarray(tel.nominal_finished, dtype=float) - started
+    took = took[np.isfinite(took)]
+    if took.size == 0:
+        return ""
+    first = took[:profile.n]
+    return (
+        f"latency: the two figures time different calls. nominal_profile (p50 "
+        f"{_ms(profile.p50)} ms) timed {profile.n} calls before the run, in this process, on "
+        f"x0 and the next {profile.n - 1} states of a model run of the scenario's own nominal: "
+        "the start, where the nominal corrects the initial state (an MPC needs the most "
+        "iterations there, and its warm start follows a path it did not steer), with the "
+        "start-up of a fresh solver in the first calls; the in-run latency (p50 "
+        f"{_ms(float(np.median(took)))} ms) covers all {took.size} computations of this run "
+        f"({executor} executor), most of them later, where the warm-started solver converges "
+        f"in a few iterations; its first {first.size} computations had p50 "
+        f"{_ms(float(np.median(first)))} ms. tau_h is sized on the profile: on the safe side")
+
+
 def _ms(value: float | None) -> str:
     return "-" if value is None else f"{value * 1e3:.3g}"
 
@@ -727,6 +750,7 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
     filter_ = compiled.filter if compiled is not None else shield.filter
 
     profile = None
+    show_progress = not args.no_progress and not args.json and sys.stderr.isatty()
     if args.nominal_delay != "auto":
         tau_h, basis = int(args.nominal_delay), "given"
     elif args.compute_time is not None:
@@ -740,6 +764,9 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
             print(f"compute time ({_REALTIME_SAMPLES} samples): p50 {_ms(sampled.p50)} ms, "
                   f"p99 {_ms(sampled.p99)} ms, max {_ms(sampled.max)} ms")
     else:
+        if show_progress:
+            print(f"measuring the {args.nominal} nominal's latency on {_REALTIME_STATES} "
+                  "states ...", file=sys.stderr, flush=True)
         states = _latency_states(scenario, filter_, _REALTIME_STATES)
         profile = measure_latency(make_nominal(), states, repeats=1, warmup=1)
         tau_h = suggest_delay(profile, period, _REALTIME_QUANTILE)
@@ -775,7 +802,7 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
     infeasible = None
     try:
         tel = runtime.run(SimulatedPlant(scenario.plant_system, scenario.x0, seed=args.seed),
-                          steps)
+                          steps, progress=show_progress)
     except ShieldInfeasible as exc:  # the run up to that instant is kept and written
         infeasible, tel = exc, exc.telemetry  # type: ignore[attr-defined]
 
@@ -784,6 +811,7 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
         scenario=args.scenario, nominal=args.nominal,
         horizon=args.horizon if args.nominal == "mpc" else None,
         nominal_profile=profile.to_dict() if profile is not None else None,
+        latency_note=_latency_note(profile, tel, executor) if profile is not None else None,
         nominal_delay_basis=basis, clock=args.clock, plan=bool(args.plan),
         infeasible=str(infeasible).splitlines()[0] if infeasible is not None else None,
         compute_time=repr(args.compute_time) if args.compute_time is not None else None)
@@ -819,6 +847,8 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
               f"backup_releases={summary['backup_releases']}, "
               f"held_releases={summary['held_releases']}, "
               f"max_lateness={_ms(summary['max_lateness'])} ms")
+        if summary["latency_note"]:
+            print("  " + summary["latency_note"])
         print("wrote " + ", ".join(str(p) for p in paths.values()))
         if infeasible is not None:
             print(f"  stopped at step {tel.steps}: {str(infeasible).splitlines()[0]}")

@@ -41,11 +41,18 @@ Disc = tuple[float, float, float]
 def _zoom_inset(ax: Any, zoom: tuple[float, float, float, float],
                 bounds: tuple[float, float, float, float]) -> Any:
     """An equal-aspect inset of ``ax`` at ``bounds`` showing ``zoom = (x0, x1, y0, y1)``."""
+    from matplotlib.ticker import MaxNLocator
+
     inset = ax.inset_axes(bounds)
     inset.set_xlim(zoom[0], zoom[1])
     inset.set_ylim(zoom[2], zoom[3])
     inset.set_aspect("equal", adjustable="box")
-    inset.tick_params(labelsize=7)
+    # tick labels on the top and right: the inset's lower edge sits just above the paths,
+    # whose labels would otherwise lie on them; few ticks, so that labels never touch
+    inset.tick_params(labelsize=7, labeltop=True, labelbottom=False, labelright=True,
+                      labelleft=False, top=True, right=True)
+    inset.xaxis.set_major_locator(MaxNLocator(5))
+    inset.yaxis.set_major_locator(MaxNLocator(5))
     return inset
 
 
@@ -79,7 +86,7 @@ def plot_xy(
     ax = fig.add_subplot()
     axes = [ax]
     if zoom is not None:
-        axes.append(_zoom_inset(ax, zoom, (0.55, 0.5, 0.43, 0.46)))
+        axes.append(_zoom_inset(ax, zoom, (0.5, 0.56, 0.42, 0.36)))
     for axis in axes:
         for cx, cy, radius in unsafe_discs:
             axis.add_patch(Circle((cx, cy), radius, facecolor="tab:red", alpha=0.12,
@@ -120,22 +127,31 @@ def plot_xy(
 
 
 def plot_shield_activity(
-    traj: Trajectory, *, state_index: int = 2, state_label: str = "theta", title: str = ""
+    traj: Trajectory, *, state_index: int = 2, state_label: str = "theta (rad)",
+    title: str = ""
 ) -> Figure:
     """One state component and ``SH(t)`` over time (the paper's Fig. 3).
 
     ``SH(t) = 1`` when the candidate ``u_H(t)`` was permissive and injected, ``-1`` when
-    the shield replaced it.
+    the shield replaced it. The state is read on the left axis (labelled
+    ``state_label``), ``SH`` on the right one, whose two ticks say what the values mean.
     """
     fig = Figure(figsize=(7.0, 3.6), layout="constrained")
     ax = fig.add_subplot()
     t = np.arange(traj.states.shape[0])
-    ax.plot(t, traj.states[:, state_index], color="tab:blue", label=state_label)
+    (state_line,) = ax.plot(t, traj.states[:, state_index], color="tab:blue",
+                            label=state_label)
+    ax.set_ylabel(state_label, color="tab:blue")
+    sh_ax = ax.twinx()
     sh = np.where(traj.shield_active, -1.0, 1.0)
-    ax.step(np.arange(sh.size), sh, where="post", color="tab:red", label="SH")
+    (sh_line,) = sh_ax.step(np.arange(sh.size), sh, where="post", color="tab:red",
+                            label="SH: +1 u_H injected, -1 replaced by the shield")
+    sh_ax.set_ylim(-1.4, 1.4)
+    sh_ax.set_yticks([-1.0, 1.0], ["-1\nreplaced", "+1\ninjected"], fontsize=8)
+    sh_ax.set_ylabel("SH (shield)", color="tab:red")
     ax.set_xlabel("t (steps)")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(handles=[state_line, sh_line], loc="lower right", fontsize=8)
     if title:
         ax.set_title(title)
     return fig
@@ -170,7 +186,14 @@ def plot_timeline(telemetry: Telemetry, path: str | Path, *, title: str | None =
         marks for the steps that filtered a fallback (no fresh proposal), the fast-stage
         overruns, the slots that released a certified backup and those that held an
         uncertified value;
-    (d) ``h`` (the minimum over the barriers) of the measured states, with the ``0`` line.
+    (d) ``h`` (the minimum over the barriers) of the measured states, with the ``0`` line
+        and the minimum marked, on a symmetric log scale (linear near 0) when ``h`` spans
+        far more than its approach to the boundary.
+
+    A computation is late when it arrives after its slot's fast stage, ``tau_h T`` after its
+    start *instant*; it starts after that instant (the fast stage runs first; a worker still
+    busy with another call may start it later still), so it can be late with a compute
+    time under the line: a segment then shows its arrival counted from the start instant.
 
     Parameters
     ----------
@@ -206,14 +229,28 @@ def plot_timeline(telemetry: Telemetry, path: str | Path, *, title: str | None =
     deadline = tel.tau_h * T
     ax_nom.plot(started[ok], ran[ok], ".", color="tab:blue", markersize=4,
                 label=f"in time ({int(ok.sum())})")
+    labels = {"late": "late (after its slot's fast stage)",
+              "failed": "failed", "unfinished": "unfinished"}
     for kind, marker in (("late", "v"), ("failed", "x"), ("unfinished", "^")):
         sel = miss & (status == kind)
         if sel.any():
             ax_nom.plot(started[sel], ran[sel], marker, color="tab:red", markersize=5,
-                        linestyle="none", label=f"{kind} ({int(sel.sum())})")
+                        linestyle="none", label=f"{labels[kind]} ({int(sel.sum())})")
+    # The deadline counts from the computation's start instant k T; one that started later
+    # (the fast stage runs first; a busy worker may start it later still) can be late with
+    # a compute time under the line: a segment up to its arrival, counted from k T.
+    instant = np.asarray(tel.nominal_start_instant, dtype=float) * T
+    arrival = np.where(np.isfinite(finished), finished, t_end) - instant
+    waited = miss & (status == "late") & (ran < deadline) & (arrival > ran)
+    if waited.any():
+        ax_nom.vlines(started[waited], ran[waited], arrival[waited], color="tab:red",
+                      linewidth=0.8, alpha=0.6,
+                      label=f"arrival from instant k T ({int(waited.sum())} late under "
+                            "the line: started after k T)")
     ax_nom.axhline(deadline, color="0.3", linestyle="--", linewidth=1.0,
-                   label=f"deadline tau_h T = {deadline:g} s")
-    top = max(deadline, float(ran.max()) if ran.size else 0.0)
+                   label=f"deadline tau_h T = {deadline:g} s from k T")
+    top = max(deadline, float(ran.max()) if ran.size else 0.0,
+              float(arrival[waited].max()) if waited.any() else 0.0)
     ax_nom.set_ylim(0.0, 1.45 * top)  # room for the legend above the points
     ax_nom.set_ylabel("nominal compute (s)")
     ax_nom.set_title("(a) nominal computations", fontsize=9, loc="left")
@@ -267,7 +304,18 @@ def plot_timeline(telemetry: Telemetry, path: str | Path, *, title: str | None =
     h = np.asarray(tel.h, dtype=float)
     ax_h.plot(np.arange(h.size) * T, h, color="tab:blue", linewidth=1.2, label="min_i h_i(x)")
     ax_h.axhline(0.0, color="tab:red", linestyle=":", linewidth=1.2)
-    ax_h.set_ylabel("h")
+    if h.size and np.isfinite(h).any():
+        # symmetric log: h far from the boundary (hundreds) no longer flattens the part
+        # that matters, its approach to 0; linear within +-linthresh of 0
+        span = float(np.nanmax(np.abs(h)))
+        linthresh = max(1e-3 * span, 2.0 * abs(float(np.nanmin(h))), 1e-12)
+        if span > 20 * linthresh:
+            ax_h.set_yscale("symlog", linthresh=linthresh)
+        k_min = int(np.nanargmin(h))
+        ax_h.plot(k_min * T, h[k_min], "o", color="tab:red", markersize=4,
+                  label=f"min h = {h[k_min]:.3g} at t = {k_min * T:.3g} s")
+        ax_h.legend(fontsize=7, loc="upper right")
+    ax_h.set_ylabel("h (symlog)" if ax_h.get_yscale() == "symlog" else "h")
     ax_h.set_xlabel("time (s)")
     ax_h.set_title(f"(d) barrier, min h = {h.min():.3g}" if h.size else "(d) barrier",
                    fontsize=9, loc="left")

@@ -287,7 +287,7 @@ def write_reproduction(
                              zoom=sc.zoom),
                      out / "fig2_trajectory.png"),
         "fig3": save(plot_shield_activity(result.compensated,
-                                          title=f"Fig. 3: theta and SH, {tag}"),
+                                          title=f"Fig. 3: heading theta and shield flag SH, {tag}"),
                      out / "fig3_theta_sh.png"),
         "fig4": save(plot_xy([("uncompensated", result.uncompensated),
                               ("compensated", result.compensated)],
