@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -43,7 +45,7 @@ def test_fig4_inset_tick_labels_sit_on_its_top_and_right(traj):
     path_y = ax.transData.transform((10.0, 0.0))[1]
     assert inset.get_window_extent(renderer).y0 > path_y + 5
     labels = [t.label2.get_window_extent(renderer) for t in ticks if t.label2.get_text()]
-    assert all(a.x1 < b.x0 for a, b in zip(labels, labels[1:], strict=False))  # no overlap
+    assert all(a.x1 < b.x0 for a, b in itertools.pairwise(labels))  # no overlap
 
 
 def test_timeline_h_panel_is_symlog_marks_min_h_and_explains_late_under_the_line(tmp_path):
