@@ -194,8 +194,9 @@ def test_augmented_alphas_are_validated(system, barrier):
     with pytest.raises(TypeError, match="augmented_alphas"):
         ds.SafeController(system, barrier, unicycle.nominal, delay=1,  # type: ignore[call-arg]
                           augmented_alphas=[0.5, 0.5, 0.5])
-    with pytest.raises(ds.InvalidInputError, match="AugmentedController"):
-        ds.SafeController(system, barrier, unicycle.nominal, delay=1, mode="augmented")
+    with pytest.warns(DeprecationWarning, match="AugmentedController"):  # a shim for 0.3
+        old = ds.SafeController(system, barrier, unicycle.nominal, delay=1, mode="augmented")
+    assert isinstance(old, ds.AugmentedController)
     ctrl = ds.AugmentedController(system, barrier, unicycle.nominal, delay=1,
                              augmented_alphas=[0.3, 0.4, 0.5])
     assert [a.a for a in ctrl.augmented_shield.barriers[0].alphas] == [0.3, 0.4, 0.5]

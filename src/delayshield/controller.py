@@ -667,6 +667,10 @@ class ShieldedController:
         return export_c(self.step_spec(), path)
 
 
+_DEPRECATED_MODES = {"no_shield": "UnshieldedController", "augmented": "AugmentedController"}
+"""The first release's ``SafeController`` modes that are now classes of their own."""
+
+
 class SafeController(ShieldedController):
     """Shield-based safe controller with computation-delay compensation (Fig. 1, Steps 1-5).
 
@@ -721,6 +725,30 @@ class SafeController(ShieldedController):
     >>> step.modified
     False
     """
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> Any:
+        """Deprecated modes of the first release: ``"no_shield"`` gives an
+        :class:`~delayshield.baselines.UnshieldedController`, ``"augmented"`` an
+        :class:`~delayshield.baselines.AugmentedController` (with a ``DeprecationWarning``;
+        the modes go in the next release)."""
+        mode = args[4] if len(args) > 4 else kwargs.get("mode", "compensated")
+        if cls is SafeController and mode in _DEPRECATED_MODES:
+            from . import baselines
+
+            replacement = _DEPRECATED_MODES[mode]
+            warnings.warn(
+                f"SafeController(mode={mode!r}) is deprecated and will be removed in 0.4.0: "
+                f"use delayshield.{replacement}(system, barrier, nominal, delay, ...)",
+                DeprecationWarning, stacklevel=2)
+            rest = dict(kwargs)
+            rest.pop("mode", None)
+            positional = args[:4]
+            if mode == "no_shield":  # no shield: nothing to compile or trace
+                rest.pop("backend", None)
+                rest.pop("trace_nominal", None)
+                rest.pop("augmented_alphas", None)
+            return getattr(baselines, replacement)(*positional, **rest)
+        return super().__new__(cls)
 
     def __init__(
         self,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -547,6 +548,18 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         return bool(values.min() >= self.shield.margin and self.shield.within_bounds(sent)
                     and space.contains(action))
 
+    @property
+    def controller(self) -> Any:
+        """Deprecated (the first release's ``SafeController`` inside the wrapper): what it
+        was used for is now :attr:`backend` (``"compiled"`` or ``"python"``), :attr:`shield`
+        and :attr:`compiled_filter`; this view serves ``.backend``, ``.shield`` and
+        ``.filter(x, u_H)`` for one more release."""
+        warnings.warn(
+            "ShieldWrapper.controller is deprecated and will be removed in 0.4.0: use "
+            "ShieldWrapper.backend ('compiled' or 'python'), .shield or .compiled_filter",
+            DeprecationWarning, stacklevel=2)
+        return _ControllerView(self.backend, self.shield, self.compiled_filter)
+
     def _violated(self, x: FloatArray) -> bool:
         return bool(self._h_min(x)[0][0] < -SAFE_TOL)
 
@@ -812,3 +825,18 @@ def _with_input(result: ShieldResult, u: FloatArray, values: FloatArray) -> Shie
                         certified=result.certified, feasible=result.feasible,
                         psi=float(values.min()), psi_values=values,
                         action_index=result.action_index)
+
+
+class _ControllerView:
+    """What ``ShieldWrapper.controller`` offered in the first release (deprecated)."""
+
+    def __init__(self, backend: str, shield: Shield, compiled: CompiledFilter | None) -> None:
+        self.backend = backend
+        self.shield = shield
+        self._compiled = compiled
+
+    def filter(self, x: Any, u_nominal: Any) -> ShieldResult:
+        """The shield's answer at ``x`` (compiled where the wrapper's shield is)."""
+        if self._compiled is not None:
+            return self._compiled.filter(x, u_nominal)
+        return self.shield.filter(x, u_nominal)
