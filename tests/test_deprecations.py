@@ -71,3 +71,20 @@ def test_codegen_module_forwards_to_native(plant, tmp_path):
     with pytest.warns(DeprecationWarning, match="native.find_compiler"):
         assert codegen.find_compiler() == native.find_compiler()
     assert codegen.CompilerNotFoundError is ds.CompilerNotFoundError
+
+
+def test_the_changelog_lists_every_shim_and_breaking_change_with_its_replacement():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parent.parent / "CHANGELOG.md").read_text()
+    assert text.startswith("# Changelog") and "keepachangelog.com" in text
+    for heading in ("## [Unreleased] (0.3.0)", "## [0.2.0] - 2026-12-16",
+                    "## [0.1.0] - 2026-12-12", "### Deprecated"):
+        assert heading in text
+    for old, new in [('mode="no_shield"', "UnshieldedController"),
+                     ('mode="augmented"', "AugmentedController"),
+                     ("ShieldWrapper.controller", ".backend"),
+                     ("delayshield.codegen", "delayshield.native"),
+                     ("relative_degree(..., tol=)", "rel_tol="),
+                     ('action_space="physical", dtype=np.float64', "Box(-1, 1, (1,), float32)")]:
+        assert old in text and new in text, old
