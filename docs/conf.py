@@ -8,6 +8,7 @@ Build (warnings are errors, nitpicky cross-references):
 from __future__ import annotations
 
 import importlib
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,13 @@ author = "delayshield developers"
 copyright = "delayshield developers"
 version = release = delayshield.__version__
 
+# The guide's own directives (lists from the registries, figures drawn at build time):
+# docs/_ext, found next to this file or, for a copy of this file, next to the package.
+_EXT = Path(__file__).resolve().parent / "_ext"
+if not _EXT.is_dir():
+    _EXT = Path(delayshield.__file__).resolve().parents[2] / "docs" / "_ext"
+sys.path.insert(0, str(_EXT))
+
 # -- general -----------------------------------------------------------------------------
 # Sphinx built-ins plus one bundle of MathJax: no intersphinx (CI has no network), no MyST.
 extensions = [
@@ -30,6 +38,7 @@ extensions = [
     "sphinx.ext.mathjax",
     "sphinx-mathjax-offline",  # PyPI sphinx-mathjax-offline (docs extra): MathJax 3.2.2
     "sphinx.ext.viewcode",
+    "delayshield_docs",  # docs/_ext: the registries' lists, figures drawn at build time
 ]
 exclude_patterns = ["_build"]
 nitpicky = True
@@ -39,6 +48,7 @@ pygments_style = "sphinx"
 nitpick_ignore = [
     ("py:class", "matplotlib.figure.Figure"),
     ("py:exc", "gymnasium.error.ResetNeeded"),
+    ("py:class", "gymnasium.vector.VectorEnv"),
 ]
 
 # -- autodoc / napoleon ------------------------------------------------------------------
@@ -57,13 +67,12 @@ napoleon_use_admonition_for_examples = False
 napoleon_custom_sections = [("Attributes", "params_style")]
 
 # -- HTML ----------------------------------------------------------------------------------
-html_theme = "alabaster"
+# Furo (docs extra): a maintained theme whose code blocks scroll sideways instead of being
+# cut, with the page's width following the window, and previous/next links on every page.
+html_theme = "furo"
 html_title = f"delayshield {release}"
-html_theme_options = {
-    "description": "Shield-based safe control with computation-delay compensation",
-    "fixed_sidebar": True,
-    "page_width": "1100px",
-    "sidebar_width": "240px",
+html_theme_options: dict[str, Any] = {
+    "navigation_with_keys": True,
 }
 html_static_path: list[str] = []
 # MathJax's licence and notice, copied to the root of the HTML build (the bundled MathJax
@@ -147,37 +156,6 @@ def _resolve_missing(app: Any, env: Any, node: Any, contnode: Any) -> Any:
     return None
 
 
-# -- figures generated at build time (never committed) -------------------------------------
-GENERATED = Path(__file__).resolve().parent / "_generated"
-
-
-def _timeline_figure(app: Any) -> None:
-    """The timeline figure of "Running for real": the unicycle on the virtual clock with a
-    nominal that takes 0.8 periods and, with probability 0.2, overruns by a heavy tail."""
-    from delayshield.plotting import plot_timeline
-    from delayshield.runtime import (
-        Fixed,
-        Overrunning,
-        Pareto,
-        Runtime,
-        RuntimeConfig,
-        SimulatedPlant,
-    )
-    from delayshield.systems import unicycle
-
-    GENERATED.mkdir(exist_ok=True)
-    system = unicycle.make_system()
-    config = RuntimeConfig(period=0.05, nominal_delay=1, workers=2, executor="simulated",
-                           nominal_compute_time=Overrunning(Fixed(0.04), 0.2,
-                                                            Pareto(0.0, 0.05, 1.5)),
-                           fast_compute_time=Fixed(2e-5), seed=1)
-    runtime = Runtime(system, unicycle.make_barrier(system), unicycle.nominal, config)
-    telemetry = runtime.run(SimulatedPlant(system, unicycle.X0), 300)
-    plot_timeline(telemetry, GENERATED / "timeline.png",
-                  title="unicycle, virtual clock, nominal overruns with p = 0.2")
-
-
 def setup(app: Any) -> None:
     app.config.mathjax_path = mathjax_path
     app.connect("missing-reference", _resolve_missing)
-    app.connect("builder-inited", _timeline_figure)

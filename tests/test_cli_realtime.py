@@ -22,8 +22,8 @@ def overrun_run(tmp_path_factory):
     """The unicycle, paper nominal, simulated compute times that overrun (200 steps)."""
     out = tmp_path_factory.mktemp("realtime")
     code = main(["realtime", "unicycle", "--nominal", "paper", "--clock", "virtual",
-                 "--compute-time", "overrun:0.04,0.2,0.06", "--steps", "200", "--out",
-                 str(out)])
+                 "--compute-time", "overrun:0.04,0.2,0.06", "--nominal-delay", "2",
+                 "--steps", "200", "--out", str(out)])
     return code, out
 
 
@@ -41,8 +41,8 @@ def test_virtual_overrun_run_is_safe_with_deadline_misses(overrun_run):
     assert summary["deadline_misses"] > 0
     assert summary["scenario"] == "unicycle" and summary["nominal"] == "paper"
     assert summary["clock"] == "virtual"
-    assert summary["nominal_profile"] is None  # the delay came from --compute-time
-    # 0.99 quantile of the distribution is 0.1 s = 2 periods
+    assert summary["nominal_profile"] is None  # the delay was given
+    # tau_h = 2: the 0.1 s overruns start after their instant and miss their slot
     assert summary["tau_h"] == 2 and summary["tau_s"] == 1
     for key in ("p50", "p99", "max"):
         assert summary["nominal_latency"][key] > 0
@@ -198,3 +198,15 @@ def test_summary_explains_why_the_profile_and_the_in_run_latencies_differ(tmp_pa
     assert note.startswith("latency: the two figures time different calls.")
     assert f"timed {summary['nominal_profile']['n']} calls before the run" in note
     assert "its first 50 computations had p50" in note and note in out
+
+
+def test_auto_nominal_delay_covers_the_0999_quantile_with_slack(tmp_path, capsys):
+    """Issue 22: with the 0.99 quantile and no slack, computations of exactly 0.1 s got
+    tau_h = 2 at T = 0.05 s and missed every slot (they start after the fast stage); the
+    0.999 quantile plus 5 % of the period (2.5 ms) gives tau_h = 3: no misses."""
+    assert main(["realtime", "unicycle", "--compute-time", "overrun:0.04,0.2,0.06",
+                 "--steps", "200", "--out", str(tmp_path), "--no-progress"]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["tau_h"] == 3 and summary["deadline_misses"] == 0
+    assert "0.999 quantile of 5000 samples of --compute-time + 2.5 ms slack" in (
+        capsys.readouterr().out)

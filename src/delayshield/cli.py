@@ -307,7 +307,9 @@ def _add_check_parser(sub: Any, scenarios: list[str]) -> None:
                     help="print the result as JSON on stdout instead of a text report")
 
 
-_REALTIME_QUANTILE = 0.99  # --nominal-delay auto covers this quantile of the latency
+_REALTIME_QUANTILE = 0.999  # --nominal-delay auto covers this quantile of the latency ...
+_REALTIME_SLACK = 0.05  # ... plus this fraction of the period (min 1 ms): a computation
+# starts after its instant's fast stage and must arrive before its slot's fast stage
 _REALTIME_SAMPLES = 5000  # samples of --compute-time for --nominal-delay auto
 _REALTIME_STATES = 50  # states --nominal-delay auto times the nominal on
 
@@ -368,9 +370,10 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
                          f"nominal on {_REALTIME_STATES} states (the scenario's x0 and the "
                          "states of a short run of its own nominal law, shielded at the "
                          "current state) and covers the "
-                         f"{_REALTIME_QUANTILE:g} quantile of that latency; with "
-                         f"--compute-time, of {_REALTIME_SAMPLES} samples of DIST "
-                         "(default: auto)")
+                         f"{_REALTIME_QUANTILE:g} quantile of that latency (with "
+                         f"--compute-time, of {_REALTIME_SAMPLES} samples of DIST) plus a "
+                         f"slack of {100 * _REALTIME_SLACK:g} %% of the period, at least "
+                         "1 ms, for the fast stages around the computation (default: auto)")
     rt.add_argument("--executor", choices=("thread", "process"), default=None,
                     help="where the nominal runs on the real clock: worker threads or "
                          "worker processes (spawn; the nominal must be picklable). IPOPT "
@@ -647,6 +650,12 @@ def _realtime_usage(args: argparse.Namespace) -> str | None:
     return None
 
 
+def _realtime_slack(period: float) -> float:
+    """Seconds added to the latency quantile for ``--nominal-delay auto``: the computation
+    starts after its instant's fast stage and must arrive before its slot's."""
+    return max(1e-3, _REALTIME_SLACK * period)
+
+
 def _sampled_quantile(compute_time: Any, seed: int) -> float:
     rng = np.random.default_rng(seed)
     samples = np.array([compute_time.sample(rng) for _ in range(_REALTIME_SAMPLES)])
@@ -757,9 +766,10 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
         rng = np.random.default_rng(args.seed)
         sampled = LatencyProfile.from_samples(
             [args.compute_time.sample(rng) for _ in range(_REALTIME_SAMPLES)])
-        tau_h = suggest_delay(sampled, period, _REALTIME_QUANTILE)
+        slack = _realtime_slack(period)
+        tau_h = suggest_delay(sampled, period, _REALTIME_QUANTILE, margin=slack)
         basis = (f"auto: {_REALTIME_QUANTILE:g} quantile of {_REALTIME_SAMPLES} samples of "
-                 "--compute-time")
+                 f"--compute-time + {_ms(slack)} ms slack")
         if not args.json:
             print(f"compute time ({_REALTIME_SAMPLES} samples): p50 {_ms(sampled.p50)} ms, "
                   f"p99 {_ms(sampled.p99)} ms, max {_ms(sampled.max)} ms")
@@ -769,9 +779,10 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
                   "states ...", file=sys.stderr, flush=True)
         states = _latency_states(scenario, filter_, _REALTIME_STATES)
         profile = measure_latency(make_nominal(), states, repeats=1, warmup=1)
-        tau_h = suggest_delay(profile, period, _REALTIME_QUANTILE)
+        slack = _realtime_slack(period)
+        tau_h = suggest_delay(profile, period, _REALTIME_QUANTILE, margin=slack)
         basis = (f"auto: {_REALTIME_QUANTILE:g} quantile of the latency measured on "
-                 f"{profile.n} states")
+                 f"{profile.n} states + {_ms(slack)} ms slack")
         if not args.json:
             print(f"nominal latency ({args.nominal}, {profile.n} calls on x0 and a shielded run "
                   f"of the scenario's nominal): p50 {_ms(profile.p50)} ms, p90 "

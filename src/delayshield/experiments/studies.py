@@ -35,10 +35,11 @@ from .executors import output_lock
 from .sweep import run_sweep
 from .tables import markdown_table, strict_json
 
-__all__ = ["MARGIN_RULES", "MISMATCH_CASES", "SCENARIO_STUDIES", "STUDIES", "STUDY_OPTIONS",
-           "StudyResult",
+__all__ = ["MARGIN_RULES", "MISMATCH_CASES", "SCENARIO_REFUSALS", "SCENARIO_STUDIES", "STUDIES",
+           "STUDY_OPTIONS", "StudyResult",
            "case_margins", "feasible_region_fraction", "jitter_compute_time", "jitter_study",
-           "mismatch_study", "on_arrival_rollout", "run_study", "worst_case_rollout"]
+           "mismatch_study", "on_arrival_rollout", "run_study", "scenario_refusal",
+           "worst_case_rollout"]
 
 ROW_KEYS = ("mode", "tau", "params", "rollouts", "safety_rate", "feasibility_rate",
             "completion_rate", "success_rate", "shield_active_fraction", "projected_fraction",

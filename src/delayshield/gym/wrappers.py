@@ -551,7 +551,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     @property
     def controller(self) -> Any:
         """Deprecated (the first release's ``SafeController`` inside the wrapper): what it
-        was used for is now :attr:`backend` (``"compiled"`` or ``"python"``), :attr:`shield`
+        was used for is now :attr:`backend` (``"compiled"`` or ``"python"``), ``shield``
         and :attr:`compiled_filter`; this view serves ``.backend``, ``.shield`` and
         ``.filter(x, u_H)`` for one more release."""
         warnings.warn(
