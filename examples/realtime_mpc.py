@@ -4,7 +4,8 @@ The nominal is :class:`~delayshield.systems.mpc.UnicycleMPC` (horizon 30, obstac
 a realistic *slow* controller: each solve takes milliseconds and jitters. The script
 
 1. measures its latency on states along a model run (``measure_latency``) and turns the
-   0.99 quantile into the nominal's delay ``tau_h`` (``suggest_delay``);
+   0.999 quantile plus a slack of 10 % of the period (the fast stages around the
+   computation) into the nominal's delay ``tau_h`` (``suggest_delay``);
 2. runs the runtime on the real clock at T = 50 ms, the MPC in a worker process (IPOPT
    holds the interpreter lock: a thread would stall the fast stage), the shield at every
    instant on the exactly predicted state (``tau_s = 1``);
@@ -48,11 +49,11 @@ def main():
 
     profile = measure_latency(UnicycleMPC(args.horizon, T=T),
                               latency_states(system, UnicycleMPC(args.horizon, T=T)))
-    tau_h = suggest_delay(profile, T, quantile=0.99)
+    tau_h = suggest_delay(profile, T, quantile=0.999, margin=0.1 * T)
     ms = {k: 1e3 * getattr(profile, k) for k in ("p50", "p90", "p99", "max")}
     print(f"MPC latency over {profile.n} calls (ms): "
           + ", ".join(f"{k} {v:.2f}" for k, v in ms.items()))
-    print(f"suggested tau_h = {tau_h} period(s) of {T * 1e3:g} ms (0.99 quantile)")
+    print(f"suggested tau_h = {tau_h} period(s) of {T * 1e3:g} ms (0.999 quantile + 10 % slack)")
 
     config = RuntimeConfig(period=T, shield_delay=1, nominal_delay=tau_h, backup_chain=2,
                            executor="process")

@@ -1,4 +1,8 @@
-"""Every script in examples/ and every code snippet of the user guide runs and exits 0."""
+"""Every script in examples/ and every code snippet of the user guide runs and exits 0.
+
+A script with a ``--clock`` option (real or virtual) runs on the virtual clock here: tests
+assert no timing, and a timing-dependent feature is tested on the virtual clock.
+"""
 
 import os
 import re
@@ -21,7 +25,8 @@ def test_example_runs(script, tmp_path):
             # an extra: all are in dev but mujoco (extra mujoco) and sb3 (optional, not in CI)
             pytest.importorskip(module)
     env = dict(os.environ, MPLBACKEND="Agg")
-    result = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env,
+    args = ["--clock", "virtual"] if '"--clock"' in text else []
+    result = subprocess.run([sys.executable, str(script), *args], cwd=tmp_path, env=env,
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip()

@@ -6,6 +6,7 @@ drawn at build time.
 * ``.. delayshield-studies::``: the shipped studies (``experiments.studies.STUDIES``), with
   their first docstring line and whether they take ``--scenario``;
 * ``.. delayshield-commands::``: the subcommands of ``delayshield`` (its argparse parser);
+* ``.. delayshield-usage:: COMMAND``: a subcommand's usage line, from the same parser;
 * ``.. delayshield-figure:: NAME`` (content: the caption): a figure drawn with Matplotlib
   when the page is built, written into the HTML build folder (``_figures/NAME.png``) and
   nowhere else: nothing generated is in the source tree or in git. Names:
@@ -97,6 +98,38 @@ class CommandList(Directive):
         lines.append("")
         lines.append(f"({len(sub.choices)} subcommands.)")
         return _paragraph("\n".join(lines), self)
+
+
+class CommandUsage(Directive):
+    """``.. delayshield-usage:: COMMAND``: the usage line argparse prints for a subcommand."""
+
+    required_arguments = 1
+    has_content = False
+
+    def run(self) -> list[nodes.Node]:
+        import argparse
+        import os
+
+        from delayshield.cli import _build_parser
+
+        parser = _build_parser()
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        name = self.arguments[0]
+        if name not in sub.choices:
+            raise self.error(f"no subcommand {name!r}; known: {', '.join(sub.choices)}")
+        old = os.environ.get("COLUMNS")
+        os.environ["COLUMNS"] = "88"  # the width argparse wraps at (fits the code column)
+        try:
+            usage = sub.choices[name].format_usage()
+        finally:
+            if old is None:
+                del os.environ["COLUMNS"]
+            else:
+                os.environ["COLUMNS"] = old
+        text = usage.replace("usage: ", "", 1).rstrip()
+        block = nodes.literal_block(text, text)
+        block["language"] = "text"
+        return [block]
 
 
 # ------------------------------------------------------------------ the figures
@@ -198,5 +231,6 @@ def setup(app: Any) -> dict[str, Any]:
     app.add_directive("delayshield-scenarios", ScenarioList)
     app.add_directive("delayshield-studies", StudyList)
     app.add_directive("delayshield-commands", CommandList)
+    app.add_directive("delayshield-usage", CommandUsage)
     app.add_directive("delayshield-figure", GeneratedFigure)
     return {"parallel_read_safe": False, "parallel_write_safe": True}
