@@ -74,7 +74,9 @@ html_title = f"delayshield {release}"
 html_theme_options: dict[str, Any] = {
     "navigation_with_keys": True,
 }
-html_static_path: list[str] = []
+_STATIC = _EXT.parent / "_static"  # next to this file (or the package's docs, for a copy)
+html_static_path: list[str] = [str(_STATIC)] if _STATIC.is_dir() else []
+html_css_files = ["delayshield.css"]  # program output wraps; code fits (tests/test_docs.py)
 # MathJax's licence and notice, copied to the root of the HTML build (the bundled MathJax
 # is redistributed with the pages; the wheel of sphinx-mathjax-offline carries no licence).
 _EXTRA = Path(__file__).resolve().parent / "_extra"

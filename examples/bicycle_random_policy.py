@@ -27,11 +27,13 @@ x0 = np.array([-4.6, 0.05, 0.0, 1.2])  # heading at the first obstacle
 shield = ds.Shield(barriers, on_infeasible="best_effort")
 controller = ds.SafeController(system, barriers, policy, delay=tau, shield=shield)
 traj = ds.simulate(system, controller, x0, steps=200, delay=tau)
-print(f"shielded:   min h = {traj.min_h:+.4f}, shield active on {int(traj.shield_active.sum())} "
+active = int(traj.shield_active.sum())
+print(f"shielded:   min h = {traj.min_h:+.4f}, shield active on {active} "
       f"of {traj.steps} steps, all certified: {bool(traj.certified.all())}, "
       f"backend: {controller.backend}")
 
 unshielded = ds.UnshieldedController(system, barriers, policy, delay=tau)
 raw = ds.simulate(system, unshielded, x0, steps=200, delay=tau)
-print(f"unshielded: min h = {raw.min_h:+.4f} (first unsafe step: {raw.first_unsafe_step})")
+print(f"unshielded: min h = {raw.min_h:+.4f} "
+      f"(first unsafe step: {raw.first_unsafe_step})")
 assert traj.is_safe and raw.first_unsafe_step is not None

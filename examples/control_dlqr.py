@@ -19,15 +19,18 @@ T, TAU = 0.05, 2
 
 def update(t, x, u, params):
     v = params["V"]
-    return np.array([x[0] + T * v * np.cos(x[2]), x[1] + T * v * np.sin(x[2]), x[2] + T * u[0]])
+    return np.array([x[0] + T * v * np.cos(x[2]), x[1] + T * v * np.sin(x[2]),
+                     x[2] + T * u[0]])
 
 
-plant = ct.nlsys(update, None, states=3, inputs=1, dt=T, params={"V": 1.0}, name="unicycle")
+plant = ct.nlsys(update, None, states=3, inputs=1, dt=T, params={"V": 1.0},
+                 name="unicycle")
 system = from_control(plant)
 
 linear = to_statespace(system, [0.0, 0.0, 0.0], [0.0], dt=T)
 lateral = np.ix_([1, 2], [1, 2])
-K, _, poles = ct.dlqr(linear.A[lateral], linear.B[[1, 2], :], np.diag([10.0, 1.0]), [[0.05]])
+K, _, poles = ct.dlqr(linear.A[lateral], linear.B[[1, 2], :], np.diag([10.0, 1.0]),
+                      [[0.05]])
 print("LQR gain on (y, theta):", np.round(K, 3).tolist(), "closed-loop poles:",
       np.round(np.abs(poles), 3).tolist())
 
@@ -36,7 +39,8 @@ def lqr(x):
     return -K @ x[1:3]
 
 
-barrier = ds.HighOrderCBF(system, lambda x: x[0] ** 2 + x[1] ** 2 - 1.0, alphas=[0.5, 0.5])
+barrier = ds.HighOrderCBF(system, lambda x: x[0] ** 2 + x[1] ** 2 - 1.0,
+                          alphas=[0.5, 0.5])
 x0 = [-5.5, 0.5, 0.0]
 controllers = {"no_shield": ds.UnshieldedController(system, barrier, lqr, delay=TAU),
                "compensated": ds.SafeController(system, barrier, lqr, delay=TAU)}

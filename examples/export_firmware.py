@@ -20,7 +20,8 @@ from delayshield.systems import unicycle
 system = unicycle.make_system()
 barrier = unicycle.make_barrier(system)
 # trace_nominal=True puts H(y, theta) = -25 y - 10 theta into the generated code too
-controller = ds.SafeController(system, barrier, unicycle.nominal, delay=1, trace_nominal=True)
+controller = ds.SafeController(system, barrier, unicycle.nominal, delay=1,
+                               trace_nominal=True)
 out = Path("shield_c")
 files = controller.export_c(out)
 print("wrote", ", ".join(p.name for p in files))

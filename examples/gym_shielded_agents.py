@@ -54,7 +54,8 @@ def episode(env: gym.Env, act, seed: int) -> tuple[float, bool]:
     return total, violated
 
 
-def cross_entropy(env: gym.Env, iterations: int, population: int, seed: int) -> np.ndarray:
+def cross_entropy(env: gym.Env, iterations: int, population: int,
+                  seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     limit = float(env.action_space.high[0])
     mean, std = np.zeros(3), np.array([0.3, 0.3, 0.03])
@@ -77,9 +78,12 @@ def evaluate(env: gym.Env, act, episodes: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per case")
-    parser.add_argument("--iterations", type=int, default=6, help="cross-entropy iterations")
-    parser.add_argument("--population", type=int, default=12, help="policies per iteration")
+    parser.add_argument("--episodes", type=int, default=10,
+                        help="evaluation episodes per case")
+    parser.add_argument("--iterations", type=int, default=6,
+                        help="cross-entropy iterations")
+    parser.add_argument("--population", type=int, default=12,
+                        help="policies per iteration")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     args = parser.parse_args()
 
@@ -91,15 +95,16 @@ def main() -> None:
             random_row = evaluate(env, lambda obs, env=env: env.action_space.sample(),
                                   args.episodes)
             params = cross_entropy(env, args.iterations, args.population, seed=0)
-            cem_row = evaluate(env, linear_policy(params, float(env.action_space.high[0])),
-                               args.episodes)
+            limit = float(env.action_space.high[0])
+            cem_row = evaluate(env, linear_policy(params, limit), args.episodes)
             for agent, row in (("random", random_row), ("cross-entropy", cem_row)):
                 rows.append({"tau": tau, "shielded": shielded, "agent": agent, **row})
             env.close()
     if args.json:
         print(json.dumps(rows, indent=2))
         return
-    print(f"{'tau':>3}  {'shield':<6}  {'agent':<13}  {'violating episodes':>18}  mean return")
+    print(f"{'tau':>3}  {'shield':<6}  {'agent':<13}  {'violating episodes':>18}  "
+          "mean return")
     for r in rows:
         print(f"{r['tau']:>3}  {'on' if r['shielded'] else 'off':<6}  {r['agent']:<13}  "
               f"{r['violations']:>11} / {r['episodes']:<4}  {r['mean_return']:>11.2f}")

@@ -1,6 +1,6 @@
 """Models from data: shield an LQR on MuJoCo's InvertedPendulum-v5 with an identified model.
 
-Needs the ``mujoco`` extra: ``pip install "delayshield[mujoco]"`` (Gymnasium with MuJoCo).
+Needs the ``mujoco`` extra: ``pip install -e ".[mujoco]"`` (Gymnasium with MuJoCo).
 
 1. Collect transitions with random actions (``|a| <= 0.5``, a sixth of the actuator range,
    so that the pole stays near the upright, where a linear model is meant to hold) and
@@ -37,7 +37,7 @@ try:
     import mujoco  # noqa: F401  (gymnasium's MuJoCo envs need it)
 except ImportError as exc:  # pragma: no cover - depends on the installed extras
     sys.exit(f"this example needs Gymnasium with MuJoCo ({exc.name} is missing): "
-             'pip install "delayshield[mujoco]"')
+             'pip install -e ".[mujoco]"')
 
 import delayshield as ds
 from delayshield.identify import collect_transitions, identify

@@ -1,6 +1,6 @@
 """Models from data on MuJoCo's Reacher-v5: a joint limit's contacts left out of the fit.
 
-Needs the ``mujoco`` extra: ``pip install "delayshield[mujoco]"``. The state we log from
+Needs the ``mujoco`` extra: ``pip install -e ".[mujoco]"``. The state we log from
 the 10-dim observation is ``(q1, q2, q1dot, q2dot)``, with the joint angles from
 ``atan2(sin, cos)``: ``q1`` wraps at +-pi and the elbow ``q2`` stops at MuJoCo's joint
 limit +-3 rad, where the contact reverses its velocity. ``identify(..., periodic=[0, 1],
@@ -23,7 +23,7 @@ try:
     import mujoco  # noqa: F401  (gymnasium's MuJoCo envs need it)
 except ImportError as exc:  # pragma: no cover - depends on the installed extras
     sys.exit(f"this example needs Gymnasium with MuJoCo ({exc.name} is missing): "
-             'pip install "delayshield[mujoco]"')
+             'pip install -e ".[mujoco]"')
 
 import delayshield as ds
 from delayshield.identify import collect_transitions, identify

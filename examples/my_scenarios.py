@@ -45,7 +45,7 @@ def make_system(T: float, gain: float = 1.0) -> ds.DiscreteSystem:
 
 
 def nominal(x: Any) -> Any:
-    """Under-damped PD law to the dock (alone it overshoots to p = 2.1), saturated at the bounds.
+    """Under-damped PD law to the dock (alone it overshoots to p = 2.1), saturated.
 
     Written with NumPy functions so that the library can trace and compile it."""
     a = -4.0 * (x[0] - DOCK) - 1.0 * x[1]
@@ -54,7 +54,7 @@ def nominal(x: Any) -> Any:
 
 def make(T: float = 0.1, alphas: tuple[float, ...] = (0.1, 0.3),
          mismatch: float = 1.0) -> Scenario:
-    """The cart scenario; ``mismatch`` scales the plant's actuator gain (not the model's)."""
+    """The cart; ``mismatch`` scales the plant's actuator gain (not the model's)."""
     system = make_system(T)
     wall = ds.HighOrderCBF(system, lambda x: WALL - x[0], alphas, name="wall")  # degree 2
 

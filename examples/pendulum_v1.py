@@ -24,7 +24,7 @@ try:
     import gymnasium as gym
 except ImportError as exc:  # pragma: no cover - depends on the installed extras
     sys.exit(f"this example needs Gymnasium ({exc.name} is missing): "
-             'pip install "delayshield[gym]"')
+             'pip install -e ".[gym]"')
 
 import delayshield as ds
 from delayshield.identify import collect_transitions, identify

@@ -199,3 +199,139 @@ def test_the_bundled_mathjax_ships_with_its_licence():
     assert "Apache License" in licence and "Version 2.0, January 2004" in licence
     assert "MathJax Consortium" in (DOCS / "_extra" / "MATHJAX-NOTICE.txt").read_text()
     assert "html_extra_path" in (DOCS / "conf.py").read_text()
+
+
+# -- code that fits the theme's code column --------------------------------------------------
+CODE_COLUMNS = 90
+"""Characters of a code line that Furo shows without scrolling: its code blocks are 708 px
+wide inside their padding at the default font size (13 px Liberation Mono, 7.80 px per
+character; 779 px and 14.3 px on a 1920 px window, the same 90), measured with headless
+Chromium on the built pages."""
+
+_DIRECTIVE = re.compile(r"^(\s*)\.\. (code-block|code|literalinclude|doctest|delayshield-usage)"
+                        r"::\s*(.*)$")
+
+
+def _block(lines: list[str], start: int, indent: int) -> tuple[list[str], dict[str, str], int]:
+    """The options and the body of the directive or literal block opening at ``start``."""
+    options: dict[str, str] = {}
+    body: list[str] = []
+    k = start + 1
+    while k < len(lines) and re.match(rf"^{' ' * (indent + 3)}:([\w-]+):\s*(.*)$", lines[k]):
+        name, value = re.match(r"^\s*:([\w-]+):\s*(.*)$", lines[k]).groups()
+        options[name] = value
+        k += 1
+    while k < len(lines) and (not lines[k].strip() or
+                              len(lines[k]) - len(lines[k].lstrip()) > indent):
+        body.append(lines[k])
+        k += 1
+    while body and not body[-1].strip():
+        body.pop()
+    content = [line for line in body if line.strip()]
+    margin = min((len(line) - len(line.lstrip()) for line in content), default=0)
+    return [line[margin:] for line in body], options, k
+
+
+def _included(page: Path, target: str, options: dict[str, str]) -> list[str]:
+    text = (page.parent / target).read_text().splitlines()
+    if "start-after" in options:
+        text = text[next(i for i, t in enumerate(text) if options["start-after"] in t) + 1:]
+    if "start-at" in options:
+        text = text[next(i for i, t in enumerate(text) if options["start-at"] in t):]
+    if "end-before" in options:
+        text = text[:next(i for i, t in enumerate(text) if options["end-before"] in t)]
+    if "lines" in options:
+        first, _, last = options["lines"].partition("-")
+        text = text[int(first) - 1:int(last) if last else None]
+    return text
+
+
+_OUTPUT = ("text", "console", "none")  # program output: wraps (docs/_static/delayshield.css)
+
+
+def _code_lines(text: list[str], where: str, base: Path | None) -> list[tuple[str, str]]:
+    """(where, line) for every line of reStructuredText ``text`` shown as code.
+
+    Program output (``text``/``console`` blocks, but a console's ``$`` command lines) wraps
+    in the browser instead of scrolling; everything else (Python, shell commands, TOML,
+    included files, doctests, diagrams in literal blocks) must fit.
+    """
+    lines = text
+    out: list[tuple[str, str]] = []
+    k = 0
+    while k < len(lines):
+        line = lines[k]
+        m = _DIRECTIVE.match(line)
+        literal = line.rstrip().endswith("::") and not line.lstrip().startswith("..")
+        if m:
+            indent = len(m.group(1))
+            body, options, end = _block(lines, k, indent)
+            kind = m.group(2)
+            if kind == "literalinclude" and base is not None:
+                body = _included(base, m.group(3).strip(), options)
+            elif kind == "delayshield-usage":
+                body = []  # argparse wraps it at 88 columns
+            elif kind in ("code-block", "code") and m.group(3).strip() in _OUTPUT:
+                body = [b for b in body if b.startswith("$ ")]
+            out += [(f"{where}:{k + 1}", b) for b in body]
+            k = max(end, k + 1)
+        elif literal:
+            indent = len(line) - len(line.lstrip())
+            body, _, end = _block(lines, k, indent)
+            out += [(f"{where}:{k + 1}", b) for b in body]
+            k = max(end, k + 1)
+        elif line.lstrip().startswith(">>> "):
+            while k < len(lines) and lines[k].strip():
+                out.append((f"{where}:{k + 1}", lines[k].strip()))
+                k += 1
+        else:
+            k += 1
+    return out
+
+
+def _rst_code_lines(page: Path) -> list[tuple[str, str]]:
+    return _code_lines(page.read_text().splitlines(), page.name, page)
+
+
+def _docstring_code_lines() -> list[tuple[str, str]]:
+    """(where, line) for the code of the documented modules' docstrings (doctests and
+    literal blocks), as the API pages show it."""
+    import inspect
+
+    out: list[tuple[str, str]] = []
+    for name in _public_modules():
+        try:
+            module = importlib.import_module(name)
+        except ImportError:  # an integration whose extra is not installed
+            continue
+        objects = [module]
+        for attr in getattr(module, "__all__", []):
+            obj = getattr(module, attr, None)
+            if getattr(obj, "__module__", None) != name:
+                continue
+            objects.append(obj)
+            if inspect.isclass(obj):
+                objects += [v for v in vars(obj).values()
+                            if callable(v) or isinstance(v, property)]
+        for obj in objects:
+            doc = inspect.getdoc(obj)
+            if doc:
+                label = f"{name}.{getattr(obj, '__qualname__', '')}".rstrip(".")
+                out += _code_lines(doc.splitlines(), label, None)
+    return out
+
+
+def test_no_code_line_is_wider_than_the_theme_shows():
+    """Issue 22: about 180 code lines were cut off at the right edge of the old fixed-width
+    theme. Furo scrolls a wide block instead of cutting it, but a reader should not have to
+    scroll: every line of code (code blocks, included files, commands, docstring examples)
+    fits CODE_COLUMNS characters; program output wraps instead (its CSS is checked)."""
+    pytest.importorskip("gymnasium")
+    lines = [item for page in sorted(DOCS.glob("*.rst")) + API_PAGES
+             for item in _rst_code_lines(page)] + _docstring_code_lines()
+    assert len(lines) > 1500  # the checker sees the code blocks
+    wide = [f"{where}: ({len(line.rstrip())}) {line.rstrip()}" for where, line in lines
+            if len(line.rstrip()) > CODE_COLUMNS]
+    assert wide == [], f"{len(wide)} code lines wider than {CODE_COLUMNS}:\n" + "\n".join(wide)
+    css = (DOCS / "_static" / "delayshield.css").read_text()
+    assert "white-space: pre-wrap" in css and '"delayshield.css"' in (DOCS / "conf.py").read_text()

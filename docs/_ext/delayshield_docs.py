@@ -199,7 +199,7 @@ class GeneratedFigure(Directive):
 
     required_arguments = 1
     has_content = True
-    option_spec = {"alt": directives.unchanged, "width": directives.unchanged}
+    option_spec = {"alt": directives.unchanged, "width": directives.unchanged}  # noqa: RUF012
 
     def run(self) -> list[nodes.Node]:
         name = self.arguments[0]

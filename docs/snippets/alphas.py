@@ -28,7 +28,8 @@ for a in (0.1, 0.3, 0.5, 1.0):
     traj = ds.simulate(system, controller, unicycle.X0, steps=600, delay=1)
     first, last = traj.shield_windows()[0]
     cost = np.sum(traj.states[:, 1] ** 2)
-    print(f"a={a}: min h={traj.min_h:.1e}, shield active t={first}..{last - 1}, cost={cost:.1f}")
+    print(f"a={a}: min h={traj.min_h:.1e}, shield active t={first}..{last - 1}, "
+          f"cost={cost:.1f}")
 # a=0.1: min h=7.8e-03, shield active t=69..140, cost=40.0
 # a=0.3: min h=7.2e-09, shield active t=86..143, cost=33.1
 # a=0.5: min h=4.4e-16, shield active t=89..144, cost=33.0
@@ -37,5 +38,6 @@ for a in (0.1, 0.3, 0.5, 1.0):
 
 # [saturation]
 tight = unicycle.make_barrier(system, alphas=[ds.Tanh(0.5, 0.5), ds.Tanh(0.5, 0.5)])
-print(tight.levels(unicycle.X0), tight.in_safe_set(unicycle.X0))   # [29.5    -0.2975] False
+print(tight.levels(unicycle.X0), tight.in_safe_set(unicycle.X0))
+# [29.5    -0.2975] False
 # [/saturation]

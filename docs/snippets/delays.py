@@ -55,7 +55,7 @@ print(predictor.predict([0.0, 0.0, 0.0]))     # [0.1 0.  0. ]: two steps straigh
 predictor.push([20.0])                        # u(t) was sent: the oldest input leaves
 print(predictor.buffer.ravel())               # [ 0. 20.]
 
-aug = ds.augment(system, 2)                   # F_tau of eq. 9, state [x, y, theta, v1, v2]
+aug = ds.augment(system, 2)     # F_tau of eq. 9, state [x, y, theta, v1, v2]
 lifted = ds.HighOrderCBF(aug, aug.lift(unicycle.h), alphas=[0.5] * 4)
 print(aug.n_x, lifted.relative_degree)        # 5 4: r + tau (Prop. 1)
 # [/pieces]

@@ -17,13 +17,15 @@ def pendulum(x, u):
 
 system = ds.DiscreteSystem.from_continuous(pendulum, n_x=2, n_u=1, dt=0.05, method="rk4",
                                            input_bounds=(-15.0, 15.0), name="pendulum")
-print(system)   # DiscreteSystem(name='pendulum', n_x=2, n_u=1, input_bounds=([-15.0], [15.0]))
+print(system)
+# DiscreteSystem(name='pendulum', n_x=2, n_u=1, input_bounds=([-15.0], [15.0]))
 # [/system]
 
 # [barriers]
 limit = 0.8
 upper = ds.HighOrderCBF(system, lambda x: limit - x[0], alphas=[0.3], name="theta <= 0.8")
-lower = ds.HighOrderCBF(system, lambda x: x[0] + limit, alphas=[0.3], name="theta >= -0.8")
+lower = ds.HighOrderCBF(system, lambda x: x[0] + limit, alphas=[0.3],
+                        name="theta >= -0.8")
 print(upper.relative_degree)   # 1: with the input held over the period, it acts at once
 # [/barriers]
 

@@ -19,4 +19,5 @@ far = np.array([-3.0, 0.0, 0.0])
 c, A, _ = unicycle.paper_psi2_terms(far)
 print(c + A < 0, abs(c) > A)           # False True: the printed test calls K empty
 turn_rates = np.linspace(-np.pi / unicycle.T, np.pi / unicycle.T, 201)
-print(min(cbf.psi(2, far, [v]) for v in turn_rates) > 0)   # True: every input is permissive
+# True: every input is permissive
+print(min(cbf.psi(2, far, [v]) for v in turn_rates) > 0)

@@ -8,8 +8,8 @@ every instant on the exactly predicted state.
 
 Run: python realtime_own_plant.py [--clock real|virtual] [--steps N]
 
-``--clock real`` (default) runs on the wall clock with the process executor; the test suite
-runs it with ``--clock virtual`` (simulated time, the measured wall time of each solve).
+``--clock real`` (default) runs on the wall clock with the process executor; the test
+suite runs it with ``--clock virtual`` (simulated time, the measured time of each solve).
 """
 
 import argparse
@@ -75,7 +75,8 @@ class CartMPC:
         cost = 0
         for k in range(horizon):
             opti.subject_to(X[:, k + 1] == ca.vertcat(*f(X[:, k], U[:, k])))
-            cost += (X[0, k + 1] - target) ** 2 + 0.1 * X[1, k + 1] ** 2 + 0.01 * U[0, k] ** 2
+            cost += ((X[0, k + 1] - target) ** 2 + 0.1 * X[1, k + 1] ** 2
+                     + 0.01 * U[0, k] ** 2)
         opti.subject_to(opti.bounded(-2.0, U, 2.0))
         opti.minimize(cost)
         opti.solver("ipopt", {"print_time": False},
@@ -97,7 +98,7 @@ class CartMPC:
 
 
 def latency_states(mpc, count=40):
-    """x0 and the states of a model run under the MPC (the solver warm-starts along it)."""
+    """x0 and the states of a model run under the MPC (it warm-starts along it)."""
     x = np.zeros(2)
     states = [x]
     for _ in range(count - 1):
@@ -113,10 +114,11 @@ def main(clock="real", steps=100):
     # tau_h covers the 0.999 quantile plus a slack: the computation starts after its
     # instant's fast stage and must arrive before its slot's (here 10 % of the period)
     tau_h = suggest_delay(profile, T, 0.999, margin=0.1 * T)
-    print(f"MPC latency p50 {1e3 * profile.p50:.2f} ms, p99.9 {1e3 * profile.p999:.2f} ms: "
-          f"tau_h = {tau_h}")
+    print(f"MPC latency p50 {1e3 * profile.p50:.2f} ms, "
+          f"p99.9 {1e3 * profile.p999:.2f} ms: tau_h = {tau_h}")
     executor = "process" if clock == "real" else "simulated"
-    config = RuntimeConfig(period=T, shield_delay=1, nominal_delay=tau_h, executor=executor)
+    config = RuntimeConfig(period=T, shield_delay=1, nominal_delay=tau_h,
+                           executor=executor)
     runtime = Runtime(system, barrier, mpc, config)
     telemetry = runtime.run(CartOnRail([0.0, 0.0]), steps)
     s = telemetry.summary()

@@ -37,7 +37,8 @@ speed = np.array([0.5 if t < 60 else max(0.5 - BRAKE * T * (t - 60), 0.0)
 position = 3.0 + T * np.concatenate([[0.0], np.cumsum(speed[:-1])])
 signal = np.column_stack([position, speed])
 
-for name, predictor in [("constant velocity", constant_velocity), ("worst case", worst_case)]:
+for name, predictor in [("constant velocity", constant_velocity),
+                        ("worst case", worst_case)]:
     system = ds.DiscreteSystem.with_signal(f, n_x=2, n_u=1, signal=predictor,
                                            input_bounds=(-3.0, 3.0))
     barrier = ds.HighOrderCBF(system, h, alphas=[0.2, 0.2])  # relative degree 2

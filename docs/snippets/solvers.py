@@ -33,7 +33,8 @@ inside = [-0.5, 0.0, 0.0]                               # deep inside the disc
 try:
     ds.Shield(cbf).filter(inside, [0.0])
 except ds.ShieldInfeasible as exc:
-    print(exc.state, exc.best_input.round(2), round(exc.psi, 3))   # [-0.5  0.   0. ] [-62.83] -0.14
+    # [-0.5  0.   0. ] [-62.83] -0.14
+    print(exc.state, exc.best_input.round(2), round(exc.psi, 3))
 result = ds.Shield(cbf, on_infeasible="best_effort").filter(inside, [0.0])
 print(result.certified, result.feasible, round(result.psi, 3))     # False False -0.14
 # [/infeasible]

@@ -34,7 +34,7 @@ def f_saturating(x, u):
 
 
 sat = ds.DiscreteSystem(f_saturating, n_x=1, n_u=1)
-print(sat.step([2.0], [1.0]), sat.step([0.0], [1.0]))                        # [2.025] [0.05]
+print(sat.step([2.0], [1.0]), sat.step([0.0], [1.0]))   # [2.025] [0.05]
 
 # math.cos cannot see a symbol: the trace detects it and refuses the model
 try:

@@ -1,6 +1,9 @@
-"""Tutorial "From a Gymnasium env to a shield": a cart, a wall, a delay (docs/tutorial_gym.rst)."""
+"""Tutorial "From a Gymnasium env to a shield": a cart, a wall, a delay.
 
-# --- 1. the environment a user already has ------------------------------------------------
+The page is docs/tutorial_gym.rst.
+"""
+
+# --- 1. the environment a user already has --------------------------------------------
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -28,14 +31,15 @@ class CartEnv(gym.Env):
         a = float(np.clip(action[0], -A_MAX, A_MAX))
         self.state = np.array([p + T * v, v + T * a])
         reward = -abs(GOAL - self.state[0])
-        return self.state.copy(), reward, False, False, {"crashed": bool(self.state[0] > WALL)}
+        info = {"crashed": bool(self.state[0] > WALL)}
+        return self.state.copy(), reward, False, False, info
 
 
 def make_env():
     return gym.wrappers.TimeLimit(CartEnv(), max_episode_steps=150)
 
 
-# --- 2. the model f and the barrier h ------------------------------------------------------
+# --- 2. the model f and the barrier h -------------------------------------------------
 import delayshield as ds  # noqa: E402
 import delayshield.gym as dsg  # noqa: E402
 
@@ -45,23 +49,27 @@ system = ds.DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * u[0]],
 # The input reaches the position two steps later: h = WALL - p has relative degree 2.
 print("relative degree:", ds.relative_degree(system, WALL - system.x_sym[0]))
 
-# --- 3. the alphas, checked ----------------------------------------------------------------
+# --- 3. the alphas, checked -----------------------------------------------------------
 from delayshield.validity import check_barrier  # noqa: E402
 
-# A first guess, alpha_j(l) = 0.2 l, leaves states of C_hat where the force limit cannot stop
-# the cart in time (no permissive input): the check finds them.
-first = ds.HighOrderCBF(system, lambda x: WALL - x[0], alphas=[ds.Linear(0.2), ds.Linear(0.2)])
+# A first guess, alpha_j(l) = 0.2 l, leaves states of C_hat where the force limit
+# cannot stop the cart in time (no permissive input): the check finds them.
+first = ds.HighOrderCBF(system, lambda x: WALL - x[0],
+                        alphas=[ds.Linear(0.2), ds.Linear(0.2)])
 region = ([-3.0, -3.0], [WALL, 3.0])  # positions and speeds the cart may have
 check = check_barrier(system, first, region, samples=1000, grid_points=201, T=T)
-print(f"alphas 0.2, 0.2:  no permissive input at {check.empty} of {check.in_c_hat} states")
+print(f"alphas 0.2, 0.2:  no permissive input at {check.empty} of {check.in_c_hat} "
+      "states")
 
 # A slower first alpha shrinks C_hat to the states from which braking in time is possible.
-barrier = ds.HighOrderCBF(system, lambda x: WALL - x[0], alphas=[ds.Linear(0.05), ds.Linear(0.2)])
+barrier = ds.HighOrderCBF(system, lambda x: WALL - x[0],
+                          alphas=[ds.Linear(0.05), ds.Linear(0.2)])
 check = check_barrier(system, barrier, region, samples=1000, grid_points=201, T=T)
-print(f"alphas 0.05, 0.2: no permissive input at {check.empty} of {check.in_c_hat} states")
+print(f"alphas 0.05, 0.2: no permissive input at {check.empty} of {check.in_c_hat} "
+      "states")
 
 
-# --- 4. a policy, with and without the shield, under a delay -------------------------------
+# --- 4. a policy, with and without the shield, under a delay --------------------------
 def make_policy(seed):
     """Drive to GOAL (a PD law) with exploration noise: it happily crosses the wall."""
     rng = np.random.default_rng(seed)
@@ -101,16 +109,16 @@ for name, env in (("no shield", plain), ("shield", shielded)):
     print(f"{name:9s}  tau = {tau}: violating episodes {episodes} / 5, steps behind the "
           f"wall {steps}, shield interventions {active}")
 
-# --- 5. the delay must be the one the env has ----------------------------------------------
+# --- 5. the delay must be the one the env has -----------------------------------------
 try:
     dsg.ShieldWrapper(dsg.DelayedActionWrapper(make_env(), tau), barrier=barrier,
                          system=system, delay=0)
 except ds.InvalidInputError as err:
     print("a shield that ignores the delay is refused:", type(err).__name__)
 
-# Without the wrappers' check, a shield that ignores the delay acts at the stale state x(t)
-# instead of the predicted xhat(t + tau): SafeController's "uncompensated" mode does that
-# (best effort where no permissive input is left, instead of stopping).
+# Without the wrappers' check, a shield that ignores the delay acts at the stale state
+# x(t) instead of the predicted xhat(t + tau): SafeController's "uncompensated" mode does
+# that (best effort where no permissive input is left, instead of stopping).
 for mode in ("compensated", "uncompensated"):
     ctrl = ds.SafeController(system, barrier, make_policy(0), delay=tau, mode=mode,
                              shield=ds.Shield(barrier, on_infeasible="best_effort"),

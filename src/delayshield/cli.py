@@ -697,9 +697,9 @@ def _latency_note(profile: Any, tel: Any, executor: str) -> str:
         "the start, where the nominal corrects the initial state (an MPC needs the most "
         "iterations there, and its warm start follows a path it did not steer), with the "
         "start-up of a fresh solver in the first calls; the in-run latency (p50 "
-        f"{_ms(float(np.median(took)))} ms) covers all {took.size} computations of this run "
-        f"({executor} executor), most of them later, where the warm-started solver converges "
-        f"in a few iterations; its first {first.size} computations had p50 "
+        f"{_ms(float(np.median(took)))} ms) covers all {took.size} finished computations of "
+        f"this run ({executor} executor), most of them later, where the warm-started solver "
+        f"converges in a few iterations; its first {first.size} computations had p50 "
         f"{_ms(float(np.median(first)))} ms. tau_h is sized on the profile: on the safe side")
 
 

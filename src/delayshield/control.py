@@ -27,7 +27,8 @@ try:
     import control as ct
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError(
-        "delayshield.control needs python-control: pip install 'delayshield[control]'"
+        "delayshield.control needs python-control: pip install -e '.[control]' (from the "
+        "repository)"
     ) from exc
 
 __all__ = ["from_control", "to_statespace"]

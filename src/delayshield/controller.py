@@ -718,7 +718,8 @@ class SafeController(ShieldedController):
     >>> from delayshield import SafeController
     >>> from delayshield.systems import unicycle
     >>> system = unicycle.make_system()
-    >>> ctrl = SafeController(system, unicycle.make_barrier(system), unicycle.nominal, delay=1)
+    >>> barrier = unicycle.make_barrier(system)
+    >>> ctrl = SafeController(system, barrier, unicycle.nominal, delay=1)
     >>> ctrl.reset(unicycle.X0).round(3).tolist()
     [[-12.5]]
     >>> step = ctrl.step(unicycle.X0)

@@ -450,7 +450,8 @@ def transitions_from_trajectories(states: Any, inputs: Any) -> Transitions:
     --------
     >>> import numpy as np
     >>> from delayshield.identify import transitions_from_trajectories
-    >>> X, U, Xn = transitions_from_trajectories(np.arange(4.0).reshape(4, 1), [1.0, 1.0, 1.0])
+    >>> states = np.arange(4.0).reshape(4, 1)
+    >>> X, U, Xn = transitions_from_trajectories(states, [1.0, 1.0, 1.0])
     >>> X.ravel().tolist(), U.shape, Xn.ravel().tolist()
     ([0.0, 1.0, 2.0], (3, 1), [1.0, 2.0, 3.0])
     """

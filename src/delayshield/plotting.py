@@ -571,7 +571,8 @@ def animate_trajectories(
     >>> from delayshield import SafeController, simulate
     >>> from delayshield.systems import unicycle
     >>> system = unicycle.make_system()
-    >>> ctrl = SafeController(system, unicycle.make_barrier(system), unicycle.nominal, delay=1)
+    >>> barrier = unicycle.make_barrier(system)
+    >>> ctrl = SafeController(system, barrier, unicycle.nominal, delay=1)
     >>> traj = simulate(system, ctrl, unicycle.X0, steps=40, delay=1)
     >>> with tempfile.TemporaryDirectory() as folder:
     ...     gif = animate_trajectories({"compensated": traj}, f"{folder}/run.gif",

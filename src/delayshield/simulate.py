@@ -287,7 +287,8 @@ def simulate(
     >>> from delayshield import SafeController, simulate
     >>> from delayshield.systems import unicycle
     >>> system = unicycle.make_system()
-    >>> ctrl = SafeController(system, unicycle.make_barrier(system), unicycle.nominal, delay=1)
+    >>> barrier = unicycle.make_barrier(system)
+    >>> ctrl = SafeController(system, barrier, unicycle.nominal, delay=1)
     >>> traj = simulate(system, ctrl, unicycle.X0, steps=50, delay=1)
     >>> traj.states.shape, traj.stop_reason
     ((51, 3), 'completed')

@@ -166,7 +166,8 @@ class DiscreteSystem(SymbolicState):
     --------
     >>> import numpy as np
     >>> from delayshield import DiscreteSystem
-    >>> sys = DiscreteSystem(lambda x, u: [x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]], n_x=2, n_u=1)
+    >>> sys = DiscreteSystem(lambda x, u: [x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]],
+    ...                      n_x=2, n_u=1)
     >>> sys.step([1.0, 0.0], [1.0]).tolist()
     [1.0, 0.1]
 

@@ -213,7 +213,7 @@ def _execute_dask(
         from dask.distributed import as_completed as dask_completed
     except ImportError:
         raise InvalidInputError(
-            "scheduler= needs Dask distributed: pip install 'delayshield[dist]'"
+            "scheduler= needs Dask distributed: pip install -e '.[dist]' (from the repository)"
         ) from None
     cluster = None
     if scheduler.startswith("local:"):

@@ -29,7 +29,7 @@ try:
     import gymnasium
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError(
-        "delayshield.gym needs Gymnasium: pip install 'delayshield[gym]'"
+        "delayshield.gym needs Gymnasium: pip install -e '.[gym]' (from the repository)"
     ) from exc
 
 from .action_maps import ActionMap, AffineActionMap, IdentityActionMap, action_map_of

@@ -3,7 +3,8 @@
 :class:`UnicycleMPC` is a realistic *slow* nominal controller ``H(x)`` for the unicycle of
 :mod:`delayshield.systems.unicycle` (eq. 22): at each call it solves, with IPOPT, ::
 
-    min   sum_{k<N} (q_y y_k^2 + q_theta theta_k^2 + r u_k^2) + q_yN y_N^2 + q_thetaN theta_N^2
+    min   sum_{k<N} (q_y y_k^2 + q_theta theta_k^2 + r u_k^2)
+          + q_yN y_N^2 + q_thetaN theta_N^2
     s.t.  s_0 = x,  s_{k+1} = f(s_k, u_k)  (eq. 22, period T, speed V),  |u_k| <= u_max
 
 over ``N = horizon`` steps and returns ``u_0``: it tracks the x-axis ``y = 0`` heading
