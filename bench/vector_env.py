@@ -11,8 +11,9 @@ by an agent that steers at the disc (the shield acts in most steps), it times
 * N ``ShieldWrapper``: a ``SyncVectorEnv`` of individually shielded environments;
 * the bare vector env (no shield).
 
-It prints env steps per second (N env steps per vector step) and the ratio of the two
-shielded forms, and which batch path was used.
+It prints env steps per second (N env steps per vector step; the best of ``--repeat``
+runs, as the machine is shared) and the ratio of the two shielded forms, and which batch
+path was used.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=60, help="vector steps per measurement")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 8, 64])
+    parser.add_argument("--repeat", type=int, default=3, help="runs per figure (best kept)")
     args = parser.parse_args()
     print(f"load average: {os.getloadavg()[0]:.2f} (1 min)")
     probe = dsg.ShieldVectorWrapper(gym.make_vec(dsg.ENV_ID, num_envs=1))
@@ -62,12 +64,16 @@ def main() -> None:
     rate(gym.make_vec(dsg.ENV_ID, num_envs=2), 5)  # warm-up (imports, first calls)
     for n in args.sizes:
         steps = args.steps
-        bare, _ = rate(gym.make_vec(dsg.ENV_ID, num_envs=n), steps)
-        batched, active = rate(dsg.ShieldVectorWrapper(gym.make_vec(dsg.ENV_ID, num_envs=n)),
-                               steps)
-        single = gym.vector.SyncVectorEnv(
-            [lambda: dsg.ShieldWrapper(gym.make(dsg.ENV_ID)) for _ in range(n)])
-        each, _ = rate(single, steps)
+
+        def best(make, steps=steps):
+            runs = [rate(make(), steps) for _ in range(args.repeat)]
+            return max(r[0] for r in runs), runs[0][1]
+
+        bare, _ = best(lambda n=n: gym.make_vec(dsg.ENV_ID, num_envs=n))
+        batched, active = best(
+            lambda n=n: dsg.ShieldVectorWrapper(gym.make_vec(dsg.ENV_ID, num_envs=n)))
+        each, _ = best(lambda n=n: gym.vector.SyncVectorEnv(
+            [lambda: dsg.ShieldWrapper(gym.make(dsg.ENV_ID)) for _ in range(n)]))
         print(f"{n:>4}  {bare:>11.0f}  {batched:>20.0f}  {each:>22.0f}  "
               f"{batched / each:>5.2f}  {100 * active:>5.1f}%")
 

@@ -25,7 +25,7 @@ from ..errors import InvalidInputError, ShieldInfeasible
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
-from .action_maps import ActionMap, IdentityActionMap
+from .action_maps import ActionMap, AffineActionMap, IdentityActionMap
 
 __all__ = ["ShieldVectorWrapper", "filter_batch"]
 
@@ -240,18 +240,23 @@ class ShieldVectorWrapper(VectorWrapper):
         if not np.isfinite(agent).all():
             raise InvalidInputError("actions must be finite")
         amap = self.action_map
-        u_h = agent.copy() if isinstance(amap, IdentityActionMap) else np.array(
-            [amap.to_input(a.astype(self._dtype)) for a in agent], dtype=float)
+        typed = agent.astype(self._dtype)  # the actions as the space holds them
+        if isinstance(amap, IdentityActionMap):
+            u_h = typed.astype(float)
+        elif isinstance(amap, AffineActionMap):  # all rows at once, as to_input computes
+            u_h = np.asarray(amap.offset) + np.asarray(amap.scale) * typed.astype(float)
+        else:
+            u_h = np.array([amap.to_input(a) for a in typed], dtype=float)
         filt: Shield | CompiledFilter = (
             self.compiled_filter if self.compiled_filter is not None else self.shield)
         results = filter_batch(filt, self._states, u_h)
         self.shield_calls += 1
-        sent_actions = np.empty((n, *self._space.shape), dtype=self._dtype)
-        applied: list[ShieldResult] = []
-        for k in range(n):
-            action, res = self._action(self._states[k], results[k], agent[k])
-            sent_actions[k] = action
-            applied.append(res)
+        sent_actions = typed.reshape(n, *self._space.shape).copy()
+        applied: list[ShieldResult] = list(results)
+        for k in range(n):  # a kept u_H is the agent's own action: sent as it is
+            if results[k].modified or not results[k].certified:
+                sent_actions[k], applied[k] = self._action(self._states[k], results[k],
+                                                           agent[k])
         obs, rewards, terminations, truncations, infos = self.env.step(sent_actions)
         infos = dict(infos)
         infos["u_H"] = u_h
