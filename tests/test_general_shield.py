@@ -240,6 +240,9 @@ def test_a_shield_without_barriers_is_a_certified_pass_through(bounded_unicycle)
         ds.Shield(bounded_unicycle[1], system=system)
     again = pickle.loads(pickle.dumps(boxed))
     assert again.filter([0.0, 0.0, 0.0], [high + 1]).u.tolist() == [high]
+    batch = boxed.filter_batch(np.zeros((2, 3)), [[0.5], [high + 2.0]])
+    assert batch.u.ravel().tolist() == [0.5, high] and batch.modified.tolist() == [False, True]
+    assert batch.certified.all() and batch.psi_values.shape == (2, 0)
 
 
 @pytest.mark.parametrize("solver", ["sqpmethod", "ipopt"])

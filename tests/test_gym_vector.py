@@ -49,30 +49,31 @@ def test_vector_wrapper_makes_one_call_per_step_and_matches_the_single_env_shiel
     assert active > 50 and envs.backend in ("python", "compiled")
 
 
-def test_filter_batch_equals_the_per_row_filter_and_uses_a_native_batch_when_there():
+def test_filter_batch_is_one_call_of_the_filter_and_loops_over_a_filter_of_your_own():
     system = ds.systems.unicycle.make_system()
     shield = ds.Shield(ds.systems.unicycle.make_barrier(system), on_infeasible="best_effort")
     rng = np.random.default_rng(0)
     xs = np.c_[rng.uniform(-2, 2, (40, 2)), rng.uniform(-np.pi, np.pi, 40)]
     xs = xs[np.hypot(xs[:, 0], xs[:, 1]) > 1.05]
     us = rng.uniform(-20, 20, (xs.shape[0], 1))
-    rows = filter_batch(shield, xs, us)
-    for k, r in enumerate(rows):
+    batch = filter_batch(shield, xs, us)
+    for k in range(len(batch)):
         one = shield.filter(xs[k], us[k])
-        assert r.u.tolist() == one.u.tolist() and r.certified == one.certified
+        assert batch.u[k].tolist() == one.u.tolist() and batch.certified[k] == one.certified
 
-    class Batched:
+    class OnlyFilter:  # no filter_batch: looped over, same rows
         calls = 0
 
-        def filter_batch(self, states, inputs):
-            Batched.calls += 1
-            return [shield.filter(s, u) for s, u in zip(states, inputs, strict=True)]
+        def filter(self, x, u):
+            OnlyFilter.calls += 1
+            return shield.filter(x, u)
 
-    assert [r.u.tolist() for r in filter_batch(Batched(), xs, us)] == [r.u.tolist()
-                                                                        for r in rows]
-    assert Batched.calls == 1
+    own = filter_batch(OnlyFilter(), xs, us)
+    np.testing.assert_array_equal(own.u, batch.u)
+    np.testing.assert_array_equal(own.modified, batch.modified)
+    assert OnlyFilter.calls == xs.shape[0]
     with pytest.raises(ds.InvalidInputError, match="same N"):
-        filter_batch(shield, xs, us[:-1])
+        filter_batch(OnlyFilter(), xs, us[:-1])
 
 
 def test_vector_wrapper_refuses_what_it_cannot_shield():

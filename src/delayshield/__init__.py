@@ -25,7 +25,7 @@ from .errors import (
     UnsafeInitialStateError,
 )
 from .identify import IdentifiedModel, identify
-from .shield import CompiledFilter, PassThroughWarning, Shield, ShieldResult
+from .shield import CompiledFilter, PassThroughWarning, Shield, ShieldBatchResult, ShieldResult
 from .signals import ExogenousSignal
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
@@ -56,6 +56,7 @@ __all__ = [
     "RelativeDegreeError",
     "SafeController",
     "Shield",
+    "ShieldBatchResult",
     "ShieldInfeasible",
     "ShieldResult",
     "SizeLimitError",

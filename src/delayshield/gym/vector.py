@@ -3,11 +3,10 @@
 :class:`ShieldVectorWrapper` wraps a Gymnasium :class:`~gymnasium.vector.VectorEnv` (e.g.
 ``gymnasium.make_vec(ENV_ID, num_envs=N)``, ``SyncVectorEnv``, ``AsyncVectorEnv``) of
 environments with a known model, and filters the ``N`` actions of a step with **one** call
-of the shield (:func:`filter_batch`): through the compiled filter's batched native call
-``CompiledFilter.filter_batch(states, inputs)`` where the installed package has it, else
-through a loop over :meth:`CompiledFilter.filter <delayshield.shield.CompiledFilter.filter>`
-(or :meth:`Shield.filter_validated <delayshield.shield.Shield.filter_validated>` for the
-Python backend) behind the same function, with the same per-row answers.
+of the shield (:func:`filter_batch`): the compiled filter's batched native call
+:meth:`CompiledFilter.filter_batch <delayshield.shield.CompiledFilter.filter_batch>` (or
+:meth:`Shield.filter_batch <delayshield.shield.Shield.filter_batch>`, its Python loop, for
+the Python backend), with the per-row answers of ``filter``.
 """
 
 from __future__ import annotations
@@ -23,7 +22,7 @@ from numpy.typing import NDArray
 from ..barrier import HighOrderCBF
 from ..errors import InvalidInputError, ShieldInfeasible
 from ..native import build_or_fall_back
-from ..shield import CompiledFilter, Shield, ShieldResult
+from ..shield import CompiledFilter, Shield, ShieldBatchResult, ShieldResult
 from ..system import DiscreteSystem
 from .action_maps import ActionMap, AffineActionMap, IdentityActionMap
 
@@ -32,42 +31,44 @@ __all__ = ["ShieldVectorWrapper", "filter_batch"]
 FloatArray = NDArray[np.float64]
 
 
-def filter_batch(filt: Shield | CompiledFilter, states: Any,
-                 inputs: Any) -> list[ShieldResult]:
-    """Filter ``N`` candidate inputs at ``N`` states: one :class:`ShieldResult` per row.
+def filter_batch(filt: Any, states: Any, inputs: Any) -> ShieldBatchResult:
+    """Filter ``N`` candidate inputs at ``N`` states in one call: a :class:`ShieldBatchResult`.
 
-    Uses ``filt.filter_batch(states, inputs)`` (one native call for all rows) where the
-    filter has it, else a loop of ``filt.filter`` over the rows; the rows' answers are the
-    same either way (``on_infeasible`` applies per row: ``"raise"`` raises for the first
-    infeasible row, ``"best_effort"`` flags that row).
+    ``filt.filter_batch(states, inputs)``: for a
+    :class:`~delayshield.shield.CompiledFilter` one native call for all rows, for a
+    :class:`~delayshield.shield.Shield` its loop; row ``k`` is what ``filt.filter`` answers
+    (``on_infeasible`` applies per row: ``"raise"`` names the first infeasible row,
+    ``"best_effort"`` flags that row). A filter of your own with only ``filter(x, u_H)`` is
+    looped over here, with the same result.
 
     Parameters
     ----------
-    filt : Shield or CompiledFilter
+    filt : Shield, CompiledFilter or an object with ``filter(x, u_H)``
     states : (N, n_s) array_like
     inputs : (N, n_u) array_like
 
     Returns
     -------
-    list of ShieldResult
+    ShieldBatchResult
     """
+    batched = getattr(filt, "filter_batch", None)
+    if callable(batched):
+        return batched(states, inputs)
     xs = np.ascontiguousarray(states, dtype=float)
     us = np.ascontiguousarray(inputs, dtype=float)
     if xs.ndim != 2 or us.ndim != 2 or xs.shape[0] != us.shape[0]:
         raise InvalidInputError(
             f"states and inputs must be (N, n_x) and (N, n_u) arrays with the same N, got "
             f"shapes {xs.shape} and {us.shape}")
-    batched = getattr(filt, "filter_batch", None)
-    if callable(batched):
-        out = batched(xs, us)
-        if isinstance(out, Sequence):
-            return list(out)
-        return [out[k] for k in range(xs.shape[0])]  # a batch result indexed by row
-    if isinstance(filt, Shield):
-        if not np.isfinite(xs).all() or not np.isfinite(us).all():
-            raise InvalidInputError("states and inputs must be finite")
-        return [filt.filter_validated(xs[k], us[k]) for k in range(xs.shape[0])]
-    return [filt.filter(xs[k], us[k]) for k in range(xs.shape[0])]
+    rows = [filt.filter(xs[k], us[k]) for k in range(xs.shape[0])]
+    n = len(rows)
+    return ShieldBatchResult(
+        u=np.array([r.u for r in rows], dtype=float).reshape(n, -1), u_nominal=us.copy(),
+        modified=np.array([r.modified for r in rows], dtype=bool),
+        certified=np.array([r.certified for r in rows], dtype=bool),
+        feasible=np.array([r.feasible for r in rows], dtype=bool),
+        psi=np.array([r.psi for r in rows], dtype=float),
+        psi_values=np.array([r.psi_values for r in rows], dtype=float).reshape(n, -1))
 
 
 class ShieldVectorWrapper(VectorWrapper):
@@ -249,22 +250,25 @@ class ShieldVectorWrapper(VectorWrapper):
             u_h = np.array([amap.to_input(a) for a in typed], dtype=float)
         filt: Shield | CompiledFilter = (
             self.compiled_filter if self.compiled_filter is not None else self.shield)
-        results = filter_batch(filt, self._states, u_h)
+        batch = filter_batch(filt, self._states, u_h)
         self.shield_calls += 1
         sent_actions = typed.reshape(n, *self._space.shape).copy()
-        applied: list[ShieldResult] = list(results)
-        for k in range(n):  # a kept u_H is the agent's own action: sent as it is
-            if results[k].modified or not results[k].certified:
-                sent_actions[k], applied[k] = self._action(self._states[k], results[k],
-                                                           agent[k])
+        u_sent = np.array(batch.u, dtype=float)
+        psi = np.array(batch.psi, dtype=float)
+        certified = np.array(batch.certified, dtype=bool)
+        # a kept u_H is the agent's own action, sent as it is; the others are mapped back
+        # to actions and re-certified as the space holds them
+        for k in np.flatnonzero(batch.modified | ~batch.certified):
+            sent_actions[k], res = self._action(self._states[k], batch.row(int(k)), agent[k])
+            u_sent[k], psi[k], certified[k] = res.u, res.psi, res.certified
         obs, rewards, terminations, truncations, infos = self.env.step(sent_actions)
         infos = dict(infos)
         infos["u_H"] = u_h
-        infos["u"] = np.array([r.u for r in applied])
-        infos["shield_active"] = np.array([r.modified for r in applied])
-        infos["certified"] = np.array([r.certified for r in applied])
-        infos["feasible"] = np.array([r.feasible for r in applied])
-        infos["psi"] = np.array([r.psi for r in applied])
+        infos["u"] = u_sent
+        infos["shield_active"] = np.array(batch.modified, dtype=bool)
+        infos["certified"] = certified
+        infos["feasible"] = np.array(batch.feasible, dtype=bool)
+        infos["psi"] = psi
         self._read_states(obs, infos)
         return obs, rewards, terminations, truncations, infos
 
