@@ -79,3 +79,16 @@ def test_timeline_h_panel_is_symlog_marks_min_h_and_explains_late_under_the_line
     assert any(s.startswith("late (after its slot's fast stage)") for s in nom)
     assert any("late under the line: started after k T" in s for s in nom)
     assert (tmp_path / "timeline.png").stat().st_size > 0
+
+
+def test_rate_curves_that_coincide_stay_visible_and_long_titles_wrap():
+    from delayshield.plotting import plot_rate_curves
+
+    rows = [{"mode": m, "tau": t, "success_rate": 1.0 if m != "late" else 0.0, "params": {}}
+            for m in ("compensated", "augmented", "late") for t in (0, 1, 2)]
+    fig = plot_rate_curves(rows, "tau", "success_rate", title="x " * 60)
+    lines = fig.axes[0].get_lines()
+    assert len({ln.get_marker() for ln in lines}) == 3                 # one marker each
+    assert lines[0].get_markersize() > lines[1].get_markersize()         # nested when equal
+    assert "\n" in fig.axes[0].get_title()
+    assert all(float(t).is_integer() for t in fig.axes[0].get_xticks())

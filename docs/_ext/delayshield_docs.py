@@ -183,7 +183,7 @@ def _delay_study(folder: Path) -> dict[str, Path]:
     with tempfile.TemporaryDirectory() as tmp:
         res = run_study("delay", tmp, rollouts=6, workers=0, taus=(0, 1, 2, 4))
         target = folder / "delay_study.png"
-        target.write_bytes(Path(res.files["safety"]).read_bytes())
+        target.write_bytes(Path(res.files["success"]).read_bytes())
     return {"delay_study": target}
 
 

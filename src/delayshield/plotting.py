@@ -345,23 +345,37 @@ def plot_rate_curves(
     """Curves of a study metric (``y_key``) against a parameter (``x_key``), one per mode.
 
     Keys are looked up in the row, then in its ``params``; ``group`` adds a second key to
-    the curve labels (e.g. ``"margin"``).
+    the curve labels (e.g. ``"margin"``). Curves that coincide stay visible: each has its
+    own marker, line style and a smaller marker than the one before, so equal points show
+    as nested markers. Integer parameters get integer ticks; a long title wraps.
     """
+    import textwrap
+
+    from matplotlib.ticker import MaxNLocator
+
     fig = Figure(figsize=(6.5, 4.0), layout="constrained")
     ax = fig.add_subplot()
     curves: dict[str, list[tuple[float, float]]] = {}
+    integer_x = True
     for r in rows:
         label = str(r["mode"]) if group is None else f"{r['mode']}, {group}={_value(r, group)}"
-        curves.setdefault(label, []).append((float(_value(r, x_key)), float(_value(r, y_key))))
-    for label, pts in curves.items():
+        x = _value(r, x_key)
+        integer_x &= isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+        curves.setdefault(label, []).append((float(x), float(_value(r, y_key))))
+    markers, styles = "osD^vP*X", ("-", "--", "-.", ":")
+    for i, (label, pts) in enumerate(curves.items()):
         pts.sort()
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=label)
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=markers[i % len(markers)],
+                linestyle=styles[i % len(styles)], markersize=max(3.0, 10.0 - 1.5 * i),
+                markerfacecolor="none" if i % 2 else None, label=label)
+    if integer_x and rows:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel(x_key)
     ax.set_ylabel(y_key.replace("_", " "))
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     if title:
-        ax.set_title(title)
+        ax.set_title(textwrap.fill(title, 70), fontsize=10)
     return fig
 
 
