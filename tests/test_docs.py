@@ -335,3 +335,15 @@ def test_no_code_line_is_wider_than_the_theme_shows():
     assert wide == [], f"{len(wide)} code lines wider than {CODE_COLUMNS}:\n" + "\n".join(wide)
     css = (DOCS / "_static" / "delayshield.css").read_text()
     assert "white-space: pre-wrap" in css and '"delayshield.css"' in (DOCS / "conf.py").read_text()
+
+
+def test_pickling_docs_warn_that_unpickling_runs_code():
+    """Issue 18: nothing warned that unpickling a controller or shield runs code."""
+    from delayshield import SafeController, Shield
+
+    gym_page = (DOCS / "gym.rst").read_text()
+    assert "**Unpickling runs code.**" in gym_page and "source you trust" in gym_page
+    readme = (DOCS.parent / "README.md").read_text()
+    assert "**Unpickling runs code**" in readme
+    for method in (SafeController.__getstate__, Shield.__getstate__):
+        assert "Unpickling runs code" in (method.__doc__ or "")

@@ -71,6 +71,7 @@ __all__ = [
     "as_box",
     "error_recursion",
     "estimate_model_error",
+    "input_box",
     "lipschitz_estimate",
     "prediction_error_bound",
     "robust_margin",
@@ -137,7 +138,9 @@ def as_box(box: Any, n: int, name: str) -> tuple[FloatArray, FloatArray]:
     return lo, hi
 
 
-def _input_box(system: DiscreteSystem, input_region: Any) -> tuple[FloatArray, FloatArray]:
+def input_box(system: DiscreteSystem, input_region: Any) -> tuple[FloatArray, FloatArray]:
+    """The inputs a check searches: ``input_region`` (a box), else the system's input bounds,
+    which must then be finite."""
     if input_region is not None:
         return as_box(input_region, system.n_u, "input_region")
     lo, hi = system.input_bounds
@@ -417,6 +420,8 @@ class RobustMargin:
     details : tuple of BarrierMargin
         One entry per barrier.
     prediction : PredictionErrorBound
+    attainable_psi : float
+        See below.
     """
 
     delta: float
@@ -427,6 +432,10 @@ class RobustMargin:
     step_term: float
     details: tuple[BarrierMargin, ...]
     prediction: PredictionErrorBound
+    attainable_psi: float = math.nan
+    """The largest ``psi_r`` found on sampled states of ``C_hat`` in the region
+    (:func:`~delayshield.validity.largest_attainable_psi`): a ``delta`` above it certifies
+    nothing there (:func:`robust_margin` warns, ``UnattainableMarginWarning``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -554,7 +563,7 @@ def prediction_error_bound(
         sampled = None
         state = inp = None
     else:
-        ubox = _input_box(system, input_region)
+        ubox = input_box(system, input_region)
         sampled, state, inp = lipschitz_estimate(
             system.next_state_expr, system.x_sym, system.u_sym, xbox, ubox, norm=order,
             samples=samples, seed=seed, scale=s)
@@ -652,8 +661,9 @@ def robust_margin(
     if not items or not all(isinstance(b, HighOrderCBF) for b in items):
         raise InvalidInputError(
             f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
-    if any(b.system is not system for b in items):
-        raise InvalidInputError("every barrier must be built on the given system")
+    if any(not system.same_model(b.system) for b in items):
+        raise InvalidInputError("every barrier must be built on the given system (the same "
+                                "model: DiscreteSystem.fingerprint)")
     if not isinstance(include_step, bool):
         raise InvalidInputError(f"include_step must be a bool, got {include_step!r}")
     order = _norm_order(norm)
@@ -663,7 +673,7 @@ def robust_margin(
     s = prediction.scale
     factor = float(safety_factor)
     xbox = as_box(region, system.n_x, "region")
-    ubox = _input_box(system, input_region)
+    ubox = input_box(system, input_region)
     zero_box = (np.zeros(system.n_u), np.zeros(system.n_u))
     given_psi = None if lipschitz_psi is None else _positive_number(
         lipschitz_psi, "lipschitz_psi")
@@ -690,11 +700,17 @@ def robust_margin(
             name=b.name, relative_degree=r, lipschitz_psi=lip_psi, lipschitz_lower=lip_lower,
             prediction_term=pred_term, step_term=step_term, delta=pred_term + step_term))
     worst = max(details, key=lambda d: d.delta)
+    from .validity import check_margin  # validity builds on this module
+
+    # a margin above every attainable psi_r certifies nothing: say so now, not in the run
+    attainable = check_margin(system, items, worst.delta, region, seed=seed,
+                              input_region=input_region, stacklevel=3,
+                              what="robust_margin: the margin delta =")
     return RobustMargin(
         delta=worst.delta, e_tau=prediction.e_tau, lipschitz_f=prediction.lipschitz_f,
         lipschitz_psi=max(d.lipschitz_psi for d in details),
         prediction_term=worst.prediction_term, step_term=worst.step_term,
-        details=tuple(details), prediction=prediction,
+        details=tuple(details), prediction=prediction, attainable_psi=attainable,
     )
 
 

@@ -25,6 +25,7 @@ It also reports the continuous-time rates equivalent to the linear alphas
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -37,12 +38,14 @@ from scipy.optimize import minimize_scalar
 from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import Linear, Tanh
-from .errors import InvalidInputError
-from .robust import as_box
+from .errors import InvalidInputError, UnattainableMarginWarning
+from .robust import as_box, input_box
 from .shield import Shield
-from .system import DiscreteSystem
+from .system import DiscreteSystem, require_same_model
+from .validation import as_seed
 
-__all__ = ["AGGRESSIVE_RATE_T", "BarrierCheck", "alpha_rates", "check_barrier"]
+__all__ = ["AGGRESSIVE_RATE_T", "BarrierCheck", "alpha_rates", "check_barrier",
+           "check_margin", "largest_attainable_psi"]
 
 FloatArray = NDArray[np.float64]
 
@@ -143,6 +146,48 @@ def _evaluate(fn: ca.Function, xs: FloatArray, us: FloatArray) -> FloatArray:
     return out
 
 
+def _checked_barriers(system: Any, barrier: Any) -> list[HighOrderCBF]:
+    """``barrier`` as a non-empty list of barriers on ``system``'s model."""
+    if not isinstance(system, DiscreteSystem):
+        raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
+    items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
+    if not items or not all(isinstance(b, HighOrderCBF) for b in items):
+        raise InvalidInputError(
+            f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
+    for b in items:
+        require_same_model(system, b.system, f"barrier {b.name!r}")
+    return items
+
+
+def _c_hat_samples(system: DiscreteSystem, items: Sequence[HighOrderCBF], region: Any,
+                   samples: int, rng: np.random.Generator) -> FloatArray:
+    """``samples`` uniform states of ``region``, those in ``C_hat`` (eq. 5) of every barrier."""
+    n_x, n_u = system.n_x, system.n_u
+    xlo, xhi = as_box(region, n_x, "region")
+    xs = rng.uniform(xlo, xhi, size=(samples, n_x))
+    x, u = system.x_sym, system.u_sym
+    zero_u = ca.DM.zeros(n_u)
+    lowest = ca.mmin(ca.vertcat(*[b.psi_functions[j](x, zero_u) for b in items
+                                  for j in range(b.relative_degree)]))
+    levels = ca.Function("c_hat_min_level", [x, u], [lowest])
+    return xs[_evaluate(levels, xs, np.zeros((samples, n_u))) >= 0.0]
+
+
+def _psi_r_min(system: DiscreteSystem, items: Sequence[HighOrderCBF]) -> ca.Function:
+    """``min_i psi_r^i(x, u)`` as one function."""
+    x, u = system.x_sym, system.u_sym
+    return ca.Function("psi_r_min", [x, u], [ca.mmin(ca.vertcat(
+        *[b.psi_r_function(x, u) for b in items]))])
+
+
+def _corners(ulo: FloatArray, uhi: FloatArray) -> FloatArray:
+    """The ``2^n_u`` corners of the input box (none above 10 inputs)."""
+    n_u = ulo.size
+    if n_u > 10:
+        return np.empty((0, n_u))
+    return np.where(((np.arange(2**n_u)[:, None] >> np.arange(n_u)) & 1) == 1, uhi, ulo)
+
+
 def check_barrier(
     system: DiscreteSystem,
     barrier: HighOrderCBF | Sequence[HighOrderCBF],
@@ -199,6 +244,9 @@ def check_barrier(
     InvalidInputError
         Malformed arguments, barriers on another system, or unbounded inputs without
         ``input_region``.
+    SizeLimitError
+        ``samples`` or ``grid_points`` above the limits of :data:`delayshield.limits.LIMITS`
+        (override: :func:`delayshield.limits.allow_large`).
 
     Examples
     --------
@@ -211,38 +259,30 @@ def check_barrier(
     >>> check.empty > 0, bool(np.all(np.abs(check.worst_states[:, 1]) > 2.0))
     (True, True)
     """
-    if not isinstance(system, DiscreteSystem):
-        raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
-    items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
-    if not items or not all(isinstance(b, HighOrderCBF) for b in items):
-        raise InvalidInputError(
-            f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
-    if any(b.system is not system for b in items):
-        raise InvalidInputError("every barrier must be built on the given system")
+    items = _checked_barriers(system, barrier)
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (
             math.isfinite(margin) and margin >= 0):
         raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
-    samples = as_nonnegative_int(samples, "samples", allow_zero=False)
-    grid_points = as_nonnegative_int(grid_points, "grid_points", allow_zero=False)
+    samples = as_nonnegative_int(
+        samples, "samples", allow_zero=False, limit="samples",
+        estimate=lambda n: f"{8.0 * n * system.n_x / 1e9:.1f} GB of sampled states and "
+                           "psi_r evaluated on each times its input grid")
+    grid_points = as_nonnegative_int(
+        grid_points, "grid_points", allow_zero=False, limit="grid_points",
+        estimate=lambda n: f"{n} evaluations of psi_r per sampled state")
     if grid_points < 3:
         raise InvalidInputError(f"grid_points must be >= 3, got {grid_points}")
     input_samples = as_nonnegative_int(input_samples, "input_samples")
     worst = as_nonnegative_int(worst, "worst")
-    n_x, n_u = system.n_x, system.n_u
-    xlo, xhi = as_box(region, n_x, "region")
-    if input_region is None:
-        ulo, uhi = system.input_bounds
-        if not (np.isfinite(ulo).all() and np.isfinite(uhi).all()):
-            raise InvalidInputError(
-                f"{system.name} has unbounded inputs; pass input_region=(low, high), the "
-                "inputs the shield may apply")
-    else:
-        ulo, uhi = as_box(input_region, n_u, "input_region")
-        if n_u > 1 and not (np.array_equal(ulo, system.lower_bounds)
-                            and np.array_equal(uhi, system.upper_bounds)):
-            raise InvalidInputError(
-                "with several inputs the shield searches the system's input bounds; build "
-                "the system with input_bounds equal to input_region")
+    n_u = system.n_u
+    as_box(region, system.n_x, "region")  # checked before anything runs
+    ulo, uhi = input_box(system, input_region)
+    if input_region is not None and n_u > 1 and not (
+            np.array_equal(ulo, system.lower_bounds)
+            and np.array_equal(uhi, system.upper_bounds)):
+        raise InvalidInputError(
+            "with several inputs the shield searches the system's input bounds; build "
+            "the system with input_bounds equal to input_region")
     rates: tuple[tuple[float, ...], ...] = ()
     notes: list[str] = []
     if T is not None:
@@ -260,18 +300,10 @@ def check_barrier(
                     f"Linear.from_rate({min(rate, AGGRESSIVE_RATE_T / T):.4g}, {T:g}) gives "
                     f"a = {-math.expm1(-min(rate * T, AGGRESSIVE_RATE_T)):.4g}")
 
-    rng = np.random.default_rng(seed)
-    xs = rng.uniform(xlo, xhi, size=(samples, n_x))
-    x, u = system.x_sym, system.u_sym
-    zero_u = ca.DM.zeros(n_u)
-    lowest = ca.mmin(ca.vertcat(*[b.psi_functions[j](x, zero_u) for b in items
-                                  for j in range(b.relative_degree)]))
-    levels = ca.Function("c_hat_min_level", [x, u], [lowest])
-    inside = _evaluate(levels, xs, np.zeros((samples, n_u))) >= 0.0
-    states = xs[inside]
+    rng = np.random.default_rng(as_seed(seed))
+    states = _c_hat_samples(system, items, region, samples, rng)
     m = states.shape[0]
-    psi_min = ca.Function("psi_r_min", [x, u], [ca.mmin(ca.vertcat(
-        *[b.psi_r_function(x, u) for b in items]))])
+    psi_min = _psi_r_min(system, items)
 
     best_psi = np.full(m, -math.inf)
     best_u = np.zeros((m, n_u))
@@ -307,8 +339,7 @@ def check_barrier(
         method = "shield"
         shield = Shield(items, on_infeasible="best_effort", margin=float(margin),
                         solver=solver)
-        corners = np.where(((np.arange(2**n_u)[:, None] >> np.arange(n_u)) & 1) == 1,
-                           uhi, ulo) if n_u <= 10 else np.empty((0, n_u))
+        corners = _corners(ulo, uhi)
         for i, xi in enumerate(states):
             cand = np.vstack([corners, ((ulo + uhi) / 2)[None, :],
                               rng.uniform(ulo, uhi, size=(input_samples, n_u))])
@@ -340,3 +371,107 @@ def check_barrier(
 def _scalar(fn: ca.Function, x: FloatArray, u: float) -> float:
     value = float(fn(x, u))
     return -math.inf if math.isnan(value) else value
+
+
+def largest_attainable_psi(
+    system: DiscreteSystem,
+    barrier: HighOrderCBF | Sequence[HighOrderCBF],
+    region: Any,
+    *,
+    samples: int = 256,
+    seed: int = 0,
+    input_region: Any = None,
+    input_samples: int = 201,
+) -> float:
+    """The largest ``min_i psi_r^i(x, u)`` found on sampled states of ``C_hat`` in ``region``.
+
+    A margin above it (``Shield(margin=...)``, a robust margin) leaves every sampled state
+    without a permissive input: nothing can be certified there. States are drawn uniformly
+    from ``region`` and kept when in ``C_hat`` (eq. 5); inputs are a grid of
+    ``input_samples`` points over the input interval (one input) or the box's corners, its
+    centre and ``input_samples`` uniform samples (several). The value is a lower bound of
+    the true maximum (a sampled search), cheap enough to run wherever a margin is set.
+
+    Parameters
+    ----------
+    system, barrier, region, samples, seed, input_region
+        As for :func:`check_barrier`.
+    input_samples : int
+        Inputs tried per state.
+
+    Returns
+    -------
+    float
+        ``-inf`` when no sample lies in ``C_hat``.
+
+    Examples
+    --------
+    >>> from delayshield.systems import pendulum
+    >>> from delayshield.validity import largest_attainable_psi
+    >>> system = pendulum.make_system()
+    >>> best = largest_attainable_psi(system, pendulum.make_barrier(system),
+    ...                               ([-0.4, -4.0], [0.4, 4.0]))
+    >>> 0.02 < best < 0.03
+    True
+    """
+    items = _checked_barriers(system, barrier)
+    samples = as_nonnegative_int(samples, "samples", allow_zero=False, limit="samples")
+    input_samples = as_nonnegative_int(input_samples, "input_samples", allow_zero=False,
+                                       limit="grid_points")
+    ulo, uhi = input_box(system, input_region)
+    rng = np.random.default_rng(as_seed(seed))
+    states = _c_hat_samples(system, items, region, samples, rng)
+    if states.shape[0] == 0:
+        return -math.inf
+    if system.n_u == 1:
+        cand = np.linspace(ulo[0], uhi[0], input_samples)[:, None]
+    else:
+        cand = np.vstack([_corners(ulo, uhi), ((ulo + uhi) / 2)[None, :],
+                          rng.uniform(ulo, uhi, size=(input_samples, system.n_u))])
+    m, k = states.shape[0], cand.shape[0]
+    vals = _evaluate(_psi_r_min(system, items), np.repeat(states, k, axis=0),
+                     np.tile(cand, (m, 1)))
+    vals = vals[np.isfinite(vals)]
+    return float(vals.max()) if vals.size else -math.inf
+
+
+def check_margin(
+    system: DiscreteSystem,
+    barrier: HighOrderCBF | Sequence[HighOrderCBF],
+    margin: float,
+    region: Any,
+    *,
+    what: str = "the margin",
+    stacklevel: int = 2,
+    **kwargs: Any,
+) -> float:
+    """Warn when ``margin`` exceeds :func:`largest_attainable_psi` on ``region``; return it.
+
+    :class:`~delayshield.errors.UnattainableMarginWarning` says that no sampled state of
+    ``C_hat`` has an input with ``psi_r >= margin``: a shield with that margin certifies
+    nothing there (``"raise"`` stops at once, ``"best_effort"`` runs uncertified).
+
+    Examples
+    --------
+    >>> import warnings
+    >>> from delayshield.systems import pendulum
+    >>> from delayshield.validity import check_margin
+    >>> system = pendulum.make_system()
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     warnings.simplefilter("always")
+    ...     best = check_margin(system, pendulum.make_barrier(system), 0.1,
+    ...                         ([-0.4, -4.0], [0.4, 4.0]))
+    >>> print(caught[0].message)  # doctest: +ELLIPSIS
+    the margin 0.1 exceeds the largest psi_r attainable on 256 sampled ... (0.02515): ...
+    """
+    best = largest_attainable_psi(system, barrier, region, **kwargs)
+    if margin > best:
+        samples = kwargs.get("samples", 256)
+        warnings.warn(
+            f"{what} {margin:.4g} exceeds the largest psi_r attainable on {samples} sampled "
+            f"states of C_hat in the region ({best:.4g}): no sampled state has a permissive "
+            "input, so the shield can certify nothing there (on_infeasible='raise' stops, "
+            "'best_effort' runs uncertified); shrink the margin (a smaller model error, "
+            "delay or region) or relax the barrier", UnattainableMarginWarning,
+            stacklevel=stacklevel)
+    return best
