@@ -33,7 +33,8 @@ inside = [-0.5, 0.0, 0.0]                               # deep inside the disc
 try:
     ds.Shield(cbf).filter(inside, [0.0])
 except ds.ShieldInfeasible as exc:
-    print(exc.state, exc.best_input.round(2), round(exc.psi, 3))   # [-0.5  0.   0. ] [-62.83] -0.14
+    # [-0.5  0.   0. ] [-62.83] -0.14
+    print(exc.state, exc.best_input.round(2), round(exc.psi, 3))
 result = ds.Shield(cbf, on_infeasible="best_effort").filter(inside, [0.0])
 print(result.certified, result.feasible, round(result.psi, 3))     # False False -0.14
 # [/infeasible]
@@ -75,7 +76,7 @@ print(controller.backend)            # compiled (python if no C compiler is foun
 with tempfile.TemporaryDirectory() as folder:
     files = controller.export_c(folder)
     print(sorted(p.name for p in files))
-# ['ds_config.h', 'ds_core.c', 'ds_core.h', 'ds_filter.c', 'ds_functions.c', 'ds_functions.h',
-#  'ds_model.c', 'ds_model.h', 'ds_parts.h', 'ds_scalar.c', 'ds_scalar.h', 'ds_shield.h',
-#  'ds_signature.c', 'ds_status.h', 'ds_step.c']
+# ['ds_config.h', 'ds_core.c', 'ds_core.h', 'ds_filter.c', 'ds_functions.c',
+#  'ds_functions.h', 'ds_model.c', 'ds_model.h', 'ds_parts.h', 'ds_scalar.c',
+#  'ds_scalar.h', 'ds_shield.h', 'ds_signature.c', 'ds_status.h', 'ds_step.c']
 # [/compiled]

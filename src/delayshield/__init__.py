@@ -30,7 +30,7 @@ from .errors import (
     UnsafeInitialStateError,
 )
 from .identify import IdentifiedModel, identify
-from .shield import CompiledFilter, Shield, ShieldBatchResult, ShieldResult
+from .shield import CompiledFilter, PassThroughWarning, Shield, ShieldBatchResult, ShieldResult
 from .signals import ExogenousSignal
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
@@ -61,6 +61,7 @@ __all__ = [
     "NominalTimeoutError",
     "NonFiniteError",
     "NotClassKError",
+    "PassThroughWarning",
     "Predictor",
     "RelativeDegreeError",
     "SafeController",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -41,9 +42,8 @@ from .solvers.scalar import ScalarExactSolver
 from .solvers.structure import ShieldStructure, analyse_barriers, combine_structures
 from .validation import as_int
 
-__all__ = ["MAX_TOL", "SOLVER_NAMES", "Certificate", "CompiledFilter", "Shield",
-           "ShieldBatchResult",
-           "ShieldResult"]
+__all__ = ["MAX_TOL", "SOLVER_NAMES", "Certificate", "CompiledFilter", "PassThroughWarning",
+           "Shield", "ShieldBatchResult", "ShieldResult"]
 
 InfeasiblePolicy = Literal["raise", "best_effort"]
 _POLICIES = ("raise", "best_effort")
@@ -80,6 +80,10 @@ class Certificate:
     psi_values: NDArray[np.float64]
     within_bounds: bool
     threshold: float
+
+
+class PassThroughWarning(UserWarning):
+    """A :class:`Shield` without barriers: it passes every input through."""
 
 
 class ShieldResult:
@@ -312,6 +316,13 @@ class Shield:
         own ``HighOrderCBF.priority`` (default 0). They matter only when no input is
         permissive: the ``best_effort`` answer is then lexicographic, the barriers of the
         highest priority first (see :class:`~delayshield.solvers.priority.LexicographicBestEffort`).
+    system : DiscreteSystem, optional
+        Only for a shield without barriers (``Shield([], system=...)``): the system whose
+        dimensions and input bounds it checks. ``Shield([])`` is a certified pass-through
+        (there is no constraint to violate; CBFKit does the same with no barrier in
+        range) and warns (:class:`PassThroughWarning`): every ``u_H`` is returned as it
+        is, certified, or with ``system`` its projection onto the input box (the exact
+        nearest input) when it lies outside. It cannot be compiled.
 
     Attributes
     ----------
@@ -351,8 +362,15 @@ class Shield:
         solver_options: dict[str, Any] | None = None,
         actions: Any = None,
         priorities: Sequence[int] | None = None,
+        system: Any = None,
     ) -> None:
         items = [barriers] if isinstance(barriers, HighOrderCBF) else list(barriers)
+        if not items and not isinstance(barriers, (str, bytes)):
+            self._init_pass_through(system, on_infeasible, margin, tol, actions)
+            return
+        if system is not None:
+            raise InvalidInputError(
+                "system= is only for a shield without barriers (the barriers know theirs)")
         if not items or not all(isinstance(b, HighOrderCBF) for b in items):
             raise InvalidInputError(
                 "barriers must be a HighOrderCBF or a non-empty sequence of them, got "
@@ -458,6 +476,52 @@ class Shield:
                 margin=self.margin, search_radius=float(search_radius),
                 grid_points=int(grid_points))
         self._compiled: CompiledFilter | None = None
+
+    def _init_pass_through(self, system: Any, on_infeasible: Any, margin: Any, tol: Any,
+                           actions: Any) -> None:
+        """``Shield([])``: no constraint; inputs pass (projected onto the box of ``system``)."""
+        from .system import DiscreteSystem
+
+        if system is not None and not isinstance(system, DiscreteSystem):
+            raise InvalidInputError(
+                f"system must be a DiscreteSystem, got {type(system).__name__}")
+        if actions is not None:
+            raise InvalidInputError("a shield without barriers takes no actions=")
+        warnings.warn(
+            "Shield([]) has no barrier: it passes every input through (certified, as there "
+            "is no constraint to check" + (", projected onto the input bounds)" if system
+                                           is not None else ")"),
+            PassThroughWarning, stacklevel=3)
+        self.barriers = ()
+        self.actions = None
+        self.settings = {"on_infeasible": on_infeasible, "margin": float(margin),
+                         "tol": float(tol), "system": system}
+        self.barrier = None  # type: ignore[assignment]
+        self.system = system
+        self.on_infeasible = on_infeasible
+        self.margin, self.tol = float(margin), float(tol)
+        self.solver = None  # type: ignore[assignment]
+        self._compiled = None
+        self._pass_through = True
+
+    _pass_through = False
+
+    def _pass(self, x: Any, u_nominal: Any, p: Any) -> ShieldResult:
+        if self.system is not None:
+            self.system.state_of(x, p)
+            uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
+            u = np.clip(uh, self.system.lower_bounds, self.system.upper_bounds)
+        else:
+            xv = np.atleast_1d(np.asarray(x, dtype=float))
+            uh = np.atleast_1d(np.asarray(u_nominal, dtype=float)).astype(float)
+            if xv.ndim != 1 or uh.ndim != 1 or not (
+                    np.isfinite(xv).all() and np.isfinite(uh).all()):
+                raise InvalidInputError(
+                    f"x and u_nominal must be finite vectors, got {x!r} and {u_nominal!r}")
+            u = uh
+        return ShieldResult(u=u, u_nominal=uh.copy(), modified=bool((u != uh).any()),
+                            certified=True, feasible=True, psi=math.inf,
+                            psi_values=np.empty(0))
 
     def _make_solver(
         self,
@@ -590,8 +654,11 @@ class Shield:
         NativeLibraryError
             If the build cache is unusable or the library fails its checks.
         InvalidInputError
-            For a finite action set.
+            For a finite action set, or a shield without barriers.
         """
+        if self._pass_through:
+            raise InvalidInputError(
+                "a shield without barriers has nothing to compile: it passes inputs through")
         if self._compiled is None:
             warn_long_build(len(self.barriers), "Shield.compile")
             self._compiled = self.compiled_from(FilterCall(self.filter_spec(), compiler))
@@ -617,12 +684,16 @@ class Shield:
     # ------------------------------------------------------------------ evaluation
     def psi_values(self, x: Any, u: Any, p: Any = None) -> NDArray[np.float64]:
         """``[psi_r^1(x, u), ..., psi_r^m(x, u)]`` (validated inputs; ``p``: the signal)."""
+        if self._pass_through:
+            return np.empty(0)
         xv = self.system.state_of(x, p)
         uv = as_vector(u, self.system.n_u, "u")
         return self._fast_constraints(xv, uv)[0].copy()
 
     def psi(self, x: Any, u: Any, p: Any = None) -> float:
-        """``min_i psi_r^i(x, u)`` (``psi_r(x, u)`` for a single barrier)."""
+        """``min_i psi_r^i(x, u)`` (``psi_r(x, u)`` for a single barrier; ``inf`` for none)."""
+        if self._pass_through:
+            return math.inf
         return float(np.min(self.psi_values(x, u, p)))
 
     def within_bounds(self, u: NDArray[np.float64]) -> bool:
@@ -759,6 +830,8 @@ class Shield:
         InvalidInputError
             On wrong shapes or non-finite values.
         """
+        if self._pass_through:
+            return self._pass(x, u_nominal, p)
         xv = self.system.state_of(x, p)
         uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
         return self.filter_validated(xv, uh)
@@ -790,6 +863,17 @@ class Shield:
         InvalidInputError
             On wrong shapes or non-finite values (naming the first bad row).
         """
+        if self._pass_through:  # Shield([]): every row passes (see _pass)
+            rows = [self._pass(x, u, None) for x, u in zip(
+                np.atleast_2d(np.asarray(states, dtype=float)),
+                np.asarray(inputs, dtype=float).reshape(len(states), -1), strict=True)]
+            n = len(rows)
+            return ShieldBatchResult(
+                u=np.array([r.u for r in rows]).reshape(n, -1),
+                u_nominal=np.array([r.u_nominal for r in rows]).reshape(n, -1),
+                modified=np.array([r.modified for r in rows], dtype=bool),
+                certified=np.ones(n, dtype=bool), feasible=np.ones(n, dtype=bool),
+                psi=np.full(n, math.inf), psi_values=np.empty((n, 0)), action_index=None)
         xs, us = _batch_arrays(self, states, inputs, signals)
         n = xs.shape[0]
         results: list[ShieldResult] = []
@@ -813,6 +897,8 @@ class Shield:
         self, xv: NDArray[np.float64], uh: NDArray[np.float64]
     ) -> ShieldResult:
         """:meth:`filter` for arguments already validated as finite float vectors (no copies)."""
+        if self._pass_through:
+            return self._pass(xv, uh, None)
         if self.actions is not None:
             return self._filter_finite(xv, uh)
         cert = self._certify(xv, uh, False)
@@ -885,6 +971,9 @@ class Shield:
            native code through the verified cache): only unpickle shields from a source
            you trust.
         """
+        if self._pass_through:
+            return {"barriers": (), "settings": dict(self.settings), "solver": None,
+                    "solver_state": None, "compiled": False}
         builtin = isinstance(self.solver, (ScalarExactSolver, ClosedFormScalarSolver,
                                            AffineProjectionSolver, SequentialProjectionSolver,
                                            NLPSolver, MultiStartSolver, FiniteInputSolver))
@@ -897,7 +986,9 @@ class Shield:
         settings = dict(state["settings"])
         if state["solver"] is not None:
             settings["solver"] = state["solver"]
-        Shield.__init__(self, state["barriers"], **settings)
+        with warnings.catch_warnings():  # warned when it was built
+            warnings.simplefilter("ignore", PassThroughWarning)
+            Shield.__init__(self, state["barriers"], **settings)
         self.set_solver_state(state["solver_state"])
         if state["compiled"]:
             self.compile()
@@ -993,12 +1084,14 @@ class CompiledFilter:
         >>> import numpy as np
         >>> from delayshield import Shield
         >>> from delayshield.systems import unicycle
-        >>> fast = Shield(unicycle.make_barrier(unicycle.make_system())).compile()  # doctest: +SKIP
+        >>> system = unicycle.make_system()
+        >>> fast = Shield(unicycle.make_barrier(system)).compile()  # doctest: +SKIP
         >>> states = np.array([[-1.2, 0.0, 0.0], [-1.2, 0.5, 0.0], [-3.0, 0.0, 0.0]])
         >>> res = fast.filter_batch(states, np.zeros((3, 1)))  # doctest: +SKIP
         >>> res.certified.tolist(), res.modified.tolist()  # doctest: +SKIP
         ([True, True, True], [True, False, False])
-        >>> res.row(0).u.round(3).tolist()  # the first state heads into the disc  # doctest: +SKIP
+        >>> # the first state heads into the disc
+        >>> res.row(0).u.round(3).tolist()  # doctest: +SKIP
         [-4.178]
         """
         shield = self.shield

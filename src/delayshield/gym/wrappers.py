@@ -576,6 +576,18 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         margin itself: a rounded input is taken as it is) and the action is in the space."""
         return bool(cert.certified and space.contains(action))
 
+    @property
+    def controller(self) -> Any:
+        """Deprecated (the first release's ``SafeController`` inside the wrapper): what it
+        was used for is now :attr:`backend` (``"compiled"`` or ``"python"``), ``shield``
+        and :attr:`compiled_filter`; this view serves ``.backend``, ``.shield`` and
+        ``.filter(x, u_H)`` for one more release."""
+        warnings.warn(
+            "ShieldWrapper.controller is deprecated and will be removed in 0.4.0: use "
+            "ShieldWrapper.backend ('compiled' or 'python'), .shield or .compiled_filter",
+            DeprecationWarning, stacklevel=2)
+        return _ControllerView(self.backend, self.shield, self.compiled_filter)
+
     def _violated(self, x: FloatArray) -> bool:
         return bool(self._h_min(x)[0][0] < -SAFE_TOL)
 
@@ -882,3 +894,18 @@ def _with_input(result: ShieldResult, u: FloatArray, values: FloatArray) -> Shie
                         certified=result.certified, feasible=result.feasible,
                         psi=float(values.min()), psi_values=values,
                         action_index=result.action_index)
+
+
+class _ControllerView:
+    """What ``ShieldWrapper.controller`` offered in the first release (deprecated)."""
+
+    def __init__(self, backend: str, shield: Shield, compiled: CompiledFilter | None) -> None:
+        self.backend = backend
+        self.shield = shield
+        self._compiled = compiled
+
+    def filter(self, x: Any, u_nominal: Any) -> ShieldResult:
+        """The shield's answer at ``x`` (compiled where the wrapper's shield is)."""
+        if self._compiled is not None:
+            return self._compiled.filter(x, u_nominal)
+        return self.shield.filter(x, u_nominal)
