@@ -20,7 +20,8 @@ from delayshield.systems import unicycle
 system = unicycle.make_system()
 barrier = unicycle.make_barrier(system)
 # trace_nominal=True puts H(y, theta) = -25 y - 10 theta into the generated code too
-controller = ds.SafeController(system, barrier, unicycle.nominal, delay=1, trace_nominal=True)
+controller = ds.SafeController(system, barrier, unicycle.nominal, delay=1,
+                               trace_nominal=True)
 out = Path("shield_c")
 files = controller.export_c(out)
 print("wrote", ", ".join(p.name for p in files))
@@ -42,9 +43,8 @@ else:
         "  ds_deinit(&shield);\n"
         "  return 0;\n}\n")
     c_files = sorted(p.name for p in files if p.suffix == ".c")
-    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Werror", "-DDS_NO_MALLOC", "-o", "demo",
-                    "main.c", *c_files, "-lm"],
-                   cwd=out, check=True)
+    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Werror", "-DDS_NO_MALLOC",
+                    "-o", "demo", "main.c", *c_files, "-lm"], cwd=out, check=True)
     status, u_c = subprocess.run(["./demo"], cwd=out, capture_output=True, text=True,
                                  check=True).stdout.split()
     controller.reset(unicycle.X0)

@@ -167,7 +167,8 @@ class DiscreteSystem(SymbolicState):
     --------
     >>> import numpy as np
     >>> from delayshield import DiscreteSystem
-    >>> sys = DiscreteSystem(lambda x, u: [x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]], n_x=2, n_u=1)
+    >>> sys = DiscreteSystem(lambda x, u: [x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]],
+    ...                      n_x=2, n_u=1)
     >>> sys.step([1.0, 0.0], [1.0]).tolist()
     [1.0, 0.1]
 
@@ -452,7 +453,8 @@ class DiscreteSystem(SymbolicState):
         --------
         >>> from delayshield.systems import unicycle
         >>> a, b = unicycle.make_system(), unicycle.make_system()
-        >>> a.fingerprint == b.fingerprint, a.fingerprint == unicycle.make_system(T=0.1).fingerprint
+        >>> other = unicycle.make_system(T=0.1)
+        >>> a.fingerprint == b.fingerprint, a.fingerprint == other.fingerprint
         (True, False)
         """
         if getattr(self, "_fingerprint", None) is None:

@@ -29,11 +29,12 @@ try:
     import gymnasium
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError(
-        "delayshield.gym needs Gymnasium: pip install 'delayshield[gym]'"
+        "delayshield.gym needs Gymnasium: pip install -e '.[gym]' (from the repository)"
     ) from exc
 
 from .action_maps import ActionMap, AffineActionMap, IdentityActionMap, action_map_of
 from .envs import UnicycleObstacleEnv
+from .vector import ShieldVectorWrapper, filter_batch
 from .wrappers import DelayedActionWrapper, InterventionPenalty, PredictionWrapper, ShieldWrapper
 
 __all__ = [
@@ -44,9 +45,11 @@ __all__ = [
     "IdentityActionMap",
     "InterventionPenalty",
     "PredictionWrapper",
+    "ShieldVectorWrapper",
     "ShieldWrapper",
     "UnicycleObstacleEnv",
     "action_map_of",
+    "filter_batch",
 ]
 
 ENV_ID = "delayshield/UnicycleObstacle-v0"
