@@ -506,7 +506,7 @@ class Runtime:
     def _telemetry(self, recorder: TelemetryRecorder, last: FloatArray | None,
                    stopped: BaseException | None, stop_reason: str, warm: WarmUp,
                    slow: NominalStage | None, task: Callable[[FloatArray], Any] | None,
-                   notes: list[str]) -> Telemetry:
+                   notes: list[str], *, depth: int = 0) -> Telemetry:
         """The record of a run: its steps, the last state (None: it was never read), why and
         how it ended; re-raises ``stopped`` with the record attached."""
         n_x = self.system.n_x
@@ -520,7 +520,7 @@ class Runtime:
             worker_restarts=slow.restarts if slow is not None else 0,
             task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes),
             recovering=self._recovering(states))
-        return self._finished(telemetry, stopped)
+        return self._finished(telemetry, stopped, stacklevel=4 + depth)
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, plant: Plant, steps: int, *, progress: bool = False,
@@ -713,7 +713,7 @@ class Runtime:
         notes: list[str] = []
         stage = self.make_fast_stage(rng=rng)
         assert isinstance(stage, NativeFastStage)
-        init = self._step2(stage, x0, notes, require_safe=require_safe)
+        init = self._step2(stage, x0, notes, require_safe=require_safe, depth=1)
         virtual = bool(clock.virtual)
         loop = NativeLoop(stage, steps=steps, stepped=virtual, realtime=cfg.realtime)
         try:
@@ -850,10 +850,10 @@ class Runtime:
         recorder.realtime = {key: info[key] for key in ("sched_fifo", "memory_locked",
                                                          "dropped", "rejected")}
         return self._telemetry(recorder, x if read else None, stopped, stop_reason, warm,
-                               slow, task, notes)
+                               slow, task, notes, depth=1)
 
     def _step2(self, stage: FastStageBase, x0: FloatArray, notes: list[str], *,
-               require_safe: bool = True) -> InitialInputs:
+               require_safe: bool = True, depth: int = 0) -> InitialInputs:
         """Step 2 on ``stage`` with the fallback (else the nominal) under the time limit;
         an uncertified (best-effort) chain is noted and warned about."""
         cfg = self.config
@@ -871,11 +871,13 @@ class Runtime:
                 f"first state (largest psi_r found {worst:.3g}); the initial inputs are "
                 "uncertified (best effort)")
             warnings.warn(f"Runtime.run: {notes[-1]}", UnattainableMarginWarning
-                          if self.shield.margin > 0 else DegradedRunWarning, stacklevel=3)
+                          if self.shield.margin > 0 else DegradedRunWarning,
+                          stacklevel=3 + depth)
         return init
 
     @staticmethod
-    def _finished(telemetry: Telemetry, stopped: BaseException | None) -> Telemetry:
+    def _finished(telemetry: Telemetry, stopped: BaseException | None, *,
+                  stacklevel: int = 3) -> Telemetry:
         """Attach the record to the exception that stopped the run and re-raise it; warn
         about a degraded run."""
         if stopped is not None:
@@ -887,7 +889,7 @@ class Runtime:
         verdict = telemetry.verdict()
         if verdict.degraded:
             warnings.warn("Runtime.run: the run was degraded: " + "; ".join(verdict.reasons),
-                          DegradedRunWarning, stacklevel=3)
+                          DegradedRunWarning, stacklevel=stacklevel)
         return telemetry
 
     def _recovering(self, states: list[FloatArray]) -> NDArray[np.bool_]:
