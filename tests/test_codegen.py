@@ -316,7 +316,16 @@ def test_exported_capsules_check_their_memory_slots(tmp_path):
         "  int fa = ds_filter(a, s, uh, oa), fb = b ? ds_filter(b, s, uh, ob) : -1;\n"
         "  int bad = ds_call(a, ds_function_count(), 0, 0);\n"
         '  printf("%d %d %d %d %d %d\\n", sa, sb, b == 0, fa, fb, bad);\n'
-        "  ds_free(a);\n  ds_free(b);\n  return 0;\n}\n")
+        "  ds_free(a);\n  ds_free(b);\n"
+        "  /* the life cycle: ds_init twice takes one slot, ds_deinit twice gives it back once,\n"
+        "     a byte copy of a live capsule is no capsule */\n"
+        "  static ds_capsule p, q, r;\n"
+        "  int i1 = ds_init(&p), i2 = ds_init(&p);\n"
+        "  ds_deinit(&p);\n  ds_deinit(&p);\n"
+        "  int i3 = ds_init(&q);\n  r = q;\n"
+        "  int fr = ds_filter(&r, s, uh, ob), fq = ds_filter(&q, s, uh, oa);\n"
+        '  printf("%d %d %d %d %d\\n", i1, i2, i3, fr, fq == fa);\n'
+        "  ds_deinit(&q);\n  return 0;\n}\n")
     c_files = sorted(p.name for p in paths if p.suffix == ".c")
     cc = native.find_compiler()
     results = {}
@@ -332,5 +341,5 @@ def test_exported_capsules_check_their_memory_slots(tmp_path):
     answer = results[1][3]  # the filter's status at that state (the same for both capsules)
     assert int(answer) in (native.STATUS_PASS, native.STATUS_MODIFIED, native.STATUS_FALLBACK,
                            native.STATUS_INFEASIBLE)  # s = 0 is inside the obstacle
-    assert results[1] == [ok, no_slot, "1", answer, "-1", bad]
-    assert results[2] == [ok, ok, "0", answer, answer, bad]
+    assert results[1] == [ok, no_slot, "1", answer, "-1", bad, ok, ok, ok, bad, "1"]
+    assert results[2] == [ok, ok, "0", answer, answer, bad, ok, ok, ok, bad, "1"]

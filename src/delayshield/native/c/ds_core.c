@@ -13,13 +13,18 @@ const double ds_ub[DS_NU] = DS_UB_VALUES;
 
 size_t ds_capsule_size(void) { return sizeof(ds_capsule); }
 
-int ds_valid(const ds_capsule *c) { return c != NULL && c->magic == DS_CAPSULE_MAGIC; }
+int ds_valid(const ds_capsule *c) {
+    return c != NULL && c->magic == DS_CAPSULE_MAGIC && c->self == c;
+}
 
 /* Take a reference to every generated function and check out one memory slot of each; on
- * a refused slot give back what was taken and report DS_NO_SLOT. */
+ * a refused slot give back what was taken and report DS_NO_SLOT. On a capsule that is
+ * already initialised it does nothing and answers DS_OK (it keeps its slots and memory:
+ * calling it twice takes no second slot); ds_deinit first to start afresh. */
 int ds_init(ds_capsule *c) {
     int k;
     if (c == NULL) return DS_BAD_ARGUMENT;
+    if (ds_valid(c)) return DS_OK;
     memset(c, 0, sizeof *c);
     for (k = 0; k < DS_N_FUNCTIONS; ++k) {
         const ds_function_entry *f = &ds_functions[k];
@@ -35,14 +40,18 @@ int ds_init(ds_capsule *c) {
             return DS_NO_SLOT;
         }
     }
+    c->self = c;
     c->magic = DS_CAPSULE_MAGIC;
     return DS_OK;
 }
 
+/* Give the slots and references back; the capsule is then uninitialised (a second call, or
+ * one on memory that was never initialised, does nothing). */
 void ds_deinit(ds_capsule *c) {
     int k;
     if (!ds_valid(c)) return;
     c->magic = 0;
+    c->self = NULL;
     for (k = DS_N_FUNCTIONS; k-- > 0;) {
         ds_functions[k].release(c->mem[k]);
         ds_functions[k].decref();
@@ -57,6 +66,7 @@ int ds_create(ds_capsule **out) {
     *out = NULL;
     c = (ds_capsule *)malloc(sizeof *c);
     if (c == NULL) return DS_NO_MEMORY;
+    c->magic = 0; /* fresh memory is no capsule yet (ds_init reads the magic) */
     status = ds_init(c);
     if (status != DS_OK) {
         free(c);

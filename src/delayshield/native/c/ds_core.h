@@ -61,6 +61,7 @@ extern "C" {
  * memory of your own (static, stack: no malloc); do not touch its fields. */
 typedef struct ds_capsule {
     unsigned magic;                  /* DS_CAPSULE_MAGIC while initialised */
+    const struct ds_capsule *self;   /* its own address while initialised (a copy is not) */
     int failed;                      /* a generated function failed during this call */
     int mem[DS_N_FUNCTIONS];         /* memory slot of each generated function */
     const casadi_real *arg[DS_SZ_ARG];
@@ -89,7 +90,8 @@ extern const double ds_ub[DS_NU];
 
 /* ---- shared helpers (ds_core.c) ---- */
 
-/* Is c an initialised capsule? */
+/* Is c an initialised capsule (the magic and its own address: a byte copy of a capsule, or
+ * stale memory, is not one)? */
 int ds_valid(const ds_capsule *c);
 
 /* Evaluate the generated function `name` (inputs a0[, a1], output r0) on the capsule's work

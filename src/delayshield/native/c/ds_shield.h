@@ -15,6 +15,17 @@
  * CASADI_MAX_NUM_THREADS, default 1, to use several capsules of a build that contains
  * functions with memory such as CasADi's nlpsol; DS_NO_MEMORY when malloc fails).
  *
+ * Life cycle of a capsule: uninitialised -> ds_init (or ds_create) -> live -> ds_deinit (or
+ * ds_free) -> uninitialised. A live capsule owns one memory slot of every generated
+ * function that has memory; ds_deinit gives them back. Give ds_init zeroed memory (static
+ * storage is zeroed) or a capsule that ds_deinit released. ds_init on a live capsule does
+ * nothing and answers DS_OK (it takes no second slot and keeps the capsule's memory: to
+ * start afresh, ds_deinit then ds_init); ds_deinit on an uninitialised capsule does
+ * nothing. A capsule is tied to its address: a byte copy is not a live capsule (every call
+ * on it answers DS_BAD_ARGUMENT), so move the pointer, never the struct. Free with ds_free
+ * only what ds_create made. The calls that check out and give back slots (ds_init,
+ * ds_deinit, ds_create, ds_free) must not run concurrently on capsules of one build.
+ *
  * Status codes: ds_status.h (DS_PASS and DS_MODIFIED are certified). Certified means
  * min_i psi_r^i >= DS_MARGIN (pass-through) or >= DS_MARGIN - DS_TOL (a refined answer),
  * NaN never certifying, and the input inside the bounds.
