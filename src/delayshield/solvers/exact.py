@@ -216,6 +216,7 @@ class ClosedFormScalarSolver:
         self.layout: tuple[tuple[int, int, float], ...] = tuple(layout)
         """Per barrier: (class code of :data:`KIND_CODES`, offset, frequency)."""
         self._fast = FastFunction(self.coefficients)
+        self._coef: FloatArray = np.zeros(offset)
         self.refused = 0
         """Active steps answered by the grid search instead (diagnostics)."""
 
@@ -252,6 +253,7 @@ class ClosedFormScalarSolver:
         """``K(x)`` within the searched interval as sorted disjoint intervals (None: refused)."""
         lo, hi = self.interval(u_nominal)
         coef = self._fast(x)[0]
+        self._coef = coef
         margin = self.margin
         pieces: Intervals = [(lo, hi)]
         for code, k, freq in self.layout:
@@ -280,14 +282,64 @@ class ClosedFormScalarSolver:
                 return None
         return pieces
 
+    def slope_at(self, coef: FloatArray, p: float) -> float:
+        """``d psi / d u`` at ``p`` of the barrier whose closed form is smallest there (the
+        one that bounds the permissive set at ``p``; ties: the first), from the
+        coefficients ``coef`` (the same operations in C: ``ds_cf_slope``)."""
+        best, slope = math.inf, math.nan
+        for code, k, freq in self.layout:
+            if code == 0:
+                a, g = float(coef[k]), float(coef[k + 1])
+                v, s = a + g * p, g
+            elif code == 1:
+                a, g, q = float(coef[k]), float(coef[k + 1]), float(coef[k + 2])
+                v, s = a + g * p + q * p * p, g + 2.0 * q * p
+            else:
+                a, b, c = float(coef[k]), float(coef[k + 1]), float(coef[k + 2])
+                fp = freq * p
+                cs, sn = math.cos(fp), math.sin(fp)
+                v, s = a + b * cs + c * sn, freq * (c * cs - b * sn)
+            if v < best:
+                best, slope = v, s
+        return slope
+
     def _nudge(self, x: FloatArray, p: float, lo: float, hi: float) -> float | None:
-        """``p`` moved towards the middle of ``[lo, hi]`` until ``g >= 0`` (None: never), by
-        the grid search's own nudge (the same in C: ``ds_to_permissive``)."""
+        """``p`` (an end of the piece ``[lo, hi]``, or ``u_H`` inside it) moved towards the
+        middle of the piece until the generated ``g = min_i psi_r^i - delta >= 0`` (None:
+        never); the same in C (``ds_cf_nudge``).
+
+        The closed-form end is off the root of the generated function by its round-off
+        (often a few hundred ulps), so one Newton step on the generated ``g`` with the
+        closed form's slope (:meth:`slope_at`) comes first: taken when it moves towards
+        the middle, by at most ``1e-6 (1 + |p|)``, and lands permissive; otherwise the
+        search doubles its step (from half the Newton step, or from one ulp of ``p``)
+        towards the middle, as the grid search's nudge does.
+        """
         mid = lo + 0.5 * (hi - lo)
-        u = self.grid._to_permissive_side(x, p, mid)
-        if u == mid and self.grid._g(x, u) < 0.0:
+        g = self.grid._g
+        gp = g(x, p)
+        if gp >= 0.0:
+            return p
+        direction = 1.0 if mid > p else -1.0
+        start, step = p, math.ulp(p)
+        slope = self.slope_at(self._coef, p)
+        if math.isfinite(slope) and slope != 0.0:
+            q = p - gp / slope
+            if ((q - p) * direction > 0.0 and (q - mid) * direction < 0.0
+                    and abs(q - p) <= 1e-6 * (1.0 + abs(p))):
+                if g(x, q) >= 0.0:
+                    return q
+                start, step = q, max(math.ulp(q), 0.5 * abs(q - p))
+        for _ in range(64):
+            candidate = start + direction * step
+            if (candidate - mid) * direction >= 0.0:
+                break
+            if g(x, candidate) >= 0.0:
+                return candidate
+            step *= 2.0
+        if g(x, mid) < 0.0:
             return None  # the nudge gave up (or the piece is a point that fails)
-        return u
+        return mid
 
     def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
         """The nearest permissive input (closed form), or the grid search's answer."""

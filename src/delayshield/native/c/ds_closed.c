@@ -19,7 +19,6 @@
 #define DS_TWO_PI 6.283185307179586
 
 int ds_grid_solve(ds_capsule *c, const double *x, const double *uh, double *u);
-double ds_to_permissive(ds_capsule *c, const double *x, double root, double safe_end);
 
 static const int ds_cf_kind[DS_M] = DS_CF_KIND_VALUES;
 static const int ds_cf_offset[DS_M] = DS_CF_OFFSET_VALUES;
@@ -175,14 +174,78 @@ static int ds_permissive_set(ds_capsule *c, const double *x, double lo, double h
     return n;
 }
 
-/* p moved towards the middle of [lo, hi] until g >= 0 (ds_scalar.c's nudge); returns 1
- * (written to *out) or 0. */
-static int ds_nudge(ds_capsule *c, const double *x, double p, double lo, double hi,
-                    double *out) {
-    double mid = lo + 0.5 * (hi - lo);
-    double u = ds_to_permissive(c, x, p, mid);
-    if (u == mid && ds_g(c, x, u) < 0.0) return 0;
-    *out = u;
+/* d psi / d u at p of the barrier whose closed form is smallest there (ties: the first);
+ * ClosedFormScalarSolver.slope_at. */
+static double ds_cf_slope(const double *coef, double p) {
+    double best = INFINITY, slope = NAN;
+    int i;
+    for (i = 0; i < DS_M; ++i) {
+        const double *k = coef + ds_cf_offset[i];
+        double v, sl;
+        if (ds_cf_kind[i] == 0) {
+            v = k[0] + k[1] * p;
+            sl = k[1];
+        } else if (ds_cf_kind[i] == 1) {
+            v = (k[0] + k[1] * p) + (k[2] * p) * p;
+            sl = k[1] + (2.0 * k[2]) * p;
+        } else {
+            double fp = ds_cf_freq[i] * p, cs = cos(fp), sn = sin(fp);
+            v = (k[0] + k[1] * cs) + k[2] * sn;
+            sl = ds_cf_freq[i] * (k[2] * cs - k[1] * sn);
+        }
+        if (v < best) {
+            best = v;
+            slope = sl;
+        }
+    }
+    return slope;
+}
+
+static double ds_cf_ulp(double v) {
+    double a = fabs(v);
+    return nextafter(a, INFINITY) - a;
+}
+
+/* p moved towards the middle of [lo, hi] until g >= 0: one Newton step on the generated g
+ * with the closed form's slope, then a doubling step (ClosedFormScalarSolver._nudge);
+ * returns 1 (written to *out) or 0. */
+static int ds_cf_nudge(ds_capsule *c, const double *x, double p, double lo, double hi,
+                       double *out) {
+    const struct ds_closed_mem *m = &c->parts.closed;
+    double mid = lo + 0.5 * (hi - lo), gp = ds_g(c, x, p), direction, start, step, slope;
+    int i;
+    if (gp >= 0.0) {
+        *out = p;
+        return 1;
+    }
+    direction = mid > p ? 1.0 : -1.0;
+    start = p;
+    step = ds_cf_ulp(p);
+    slope = ds_cf_slope(m->coef, p);
+    if (isfinite(slope) && slope != 0.0) {
+        double q = p - gp / slope;
+        if ((q - p) * direction > 0.0 && (q - mid) * direction < 0.0 &&
+            fabs(q - p) <= 1e-6 * (1.0 + fabs(p))) {
+            double half = 0.5 * fabs(q - p), uq = ds_cf_ulp(q);
+            if (ds_g(c, x, q) >= 0.0) {
+                *out = q;
+                return 1;
+            }
+            start = q;
+            step = uq > half ? uq : half;
+        }
+    }
+    for (i = 0; i < 64; ++i) {
+        double cand = start + direction * step;
+        if ((cand - mid) * direction >= 0.0) break;
+        if (ds_g(c, x, cand) >= 0.0) {
+            *out = cand;
+            return 1;
+        }
+        step *= 2.0;
+    }
+    if (ds_g(c, x, mid) < 0.0) return 0;
+    *out = mid;
     return 1;
 }
 
@@ -216,7 +279,7 @@ int ds_solve(ds_capsule *c, const double *x, const double *uhp, double *u) {
             a = m->pieces[best][0];
             b = m->pieces[best][1];
             p = uh < a ? a : (uh > b ? b : uh);
-            if (ds_nudge(c, x, p, a, b, u)) return c->failed ? DS_EVAL_FAILED : DS_MODIFIED;
+            if (ds_cf_nudge(c, x, p, a, b, u)) return c->failed ? DS_EVAL_FAILED : DS_MODIFIED;
             m->skip[best] = 1;
         }
     }

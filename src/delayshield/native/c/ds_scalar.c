@@ -91,7 +91,7 @@ static double ds_ulp(double v) {
     return nextafter(a, INFINITY) - a;
 }
 
-double ds_to_permissive(ds_capsule *c, const double *x, double root, double safe_end) {
+static double ds_to_permissive(ds_capsule *c, const double *x, double root, double safe_end) {
     double direction, step;
     int i;
     if (ds_g(c, x, root) >= 0.0) return root;
