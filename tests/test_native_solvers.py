@@ -75,6 +75,40 @@ def test_closed_form_with_bounds_and_mixed_classes_is_bit_for_bit():
     assert seen[1] >= 30
 
 
+@needs_cc
+@pytest.mark.parametrize("solver", ["closed-form", "scalar"])
+def test_one_input_priorities_native_is_bit_for_bit(solver):
+    """One input with priorities: the lexicographic best effort (grid, golden-section
+    refinement, the better of it and the solver's own best input) runs in the same native
+    call (ds_priority.c) and gives the Python shield's answers; bounded (best effort) and
+    unbounded (raise: the exception's best input)."""
+    T = 0.1
+    lin = ds.DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * u[0]], 2, 1,
+                            input_bounds=(-1.0, 1.0))
+    bounded = ds.Shield([ds.HighOrderCBF(lin, lambda x: 1.0 - x[0], [0.5, 0.5], priority=1),
+                         ds.HighOrderCBF(lin, lambda x: x[1] - 0.9, [0.9]),
+                         ds.HighOrderCBF(lin, lambda x: 1.5 - x[1], [0.5], priority=1)],
+                        solver=solver, on_infeasible="best_effort")
+    system = unicycle.make_system()
+    discs = [ds.HighOrderCBF(system, lambda s, c=c: (s[0] - c) ** 2 + s[1] ** 2 - 1.0,
+                             [0.5, 0.5], priority=p) for c, p in ((0.0, 1), (1.2, 0))]
+    free = ds.Shield(discs, solver=solver)
+    assert free.filter_spec().scalar.priority_groups == ((0,), (1,))
+    rng = np.random.default_rng(3)
+    states = [np.array([rng.uniform(0.3, 0.95), rng.uniform(0.7, 1.4)]) for _ in range(250)]
+    inputs = [np.array([rng.uniform(-1.5, 1.5)]) for _ in states]
+    seen = _same(bounded, bounded.compile(), states, inputs)
+    assert seen[1] >= 20 and seen[3] >= 20
+    # the priorities shape the answer: the wall and the cap kept, "keep speed" given up
+    kept = [r for r in (bounded.filter(x, u) for x, u in zip(states, inputs, strict=True))
+            if not r.certified and min(r.psi_values[0], r.psi_values[2]) >= -1e-9]
+    assert len(kept) >= 20 and all(r.psi_values[1] < 0.0 for r in kept)
+    states = _unicycle_states(rng, 150)
+    inputs = [np.array([rng.uniform(-40.0, 40.0)]) for _ in states]
+    seen = _same(free, free.compile(), states, inputs)
+    assert seen[3] >= 10
+
+
 def _four_input_shield():
     T = 0.1
 

@@ -566,13 +566,21 @@ class Shield:
                     solver_spec, best_effort=lex.nlp,
                     groups=tuple(tuple(g) for g in lex.groups),
                     search_radius=lex.search_radius)
+        scalar = search() if callable(search) else None
+        lex = self._lexicographic
+        if scalar is not None and self.system.n_u == 1 and lex is not None:
+            # one input with priorities: the lexicographic best effort in the same call
+            scalar = dataclasses.replace(
+                scalar, priority_groups=tuple(tuple(g) for g in lex.groups),
+                priority_grid_points=lex.grid_points,
+                priority_search_radius=lex.search_radius)
         return FilterSpec(
             n_s=self.system.n_x, n_u=self.system.n_u, m=len(self.barriers),
             psi=self.constraints, psi_min=self.min_constraint,
             lower=tuple(float(v) for v in self._lower),
             upper=tuple(float(v) for v in self._upper),
             margin=self.margin, tol=self.tol,
-            scalar=search() if callable(search) else None,
+            scalar=scalar,
             extra=tuple(functions()) if callable(functions) else (),
             solver=solver_spec)
 
@@ -1038,11 +1046,9 @@ class CompiledFilter:
                     out: NDArray[np.float64]) -> ShieldResult:
         """The answer to status ``INFEASIBLE`` (``out``: the C output row): the shield's one
         policy (:meth:`Shield.refuse`): raise under ``on_infeasible="raise"``, else the best
-        input found, flagged uncertified. For one input with priorities the best effort is
-        the Python shield's (the native code has no lexicographic search for one input)."""
+        input found (the native best effort, lexicographic with priorities), flagged
+        uncertified."""
         shield = self.shield
-        if shield._lexicographic is not None and shield.system.n_u == 1:
-            return shield.filter_validated(xv.copy(), uh.copy())
         out = out.copy()
         return shield.refuse(xv.copy(), uh.copy(), out[self._su], out[self._spsi])
 

@@ -133,6 +133,11 @@ class RuntimePart:
     needed: Callable[[FilterSpec, StepSpec | None, str], bool] = lambda f, s, solver: True
 
 
+def _one_input_priorities(flt: FilterSpec) -> bool:
+    """One input, and a lexicographic best effort (barriers of different priorities)."""
+    return flt.n_u == 1 and flt.scalar is not None and len(flt.scalar.priority_groups) > 1
+
+
 SOLVERS = ("none", "scalar_grid", "closed_form", "qp", "projection", "multistart")
 """Native solvers a build can select (``DS_SOLVER`` in ``ds_config.h``: ``DS_SOLVER_NONE``,
 ``DS_SOLVER_SCALAR_GRID``, ...); exactly one part defines ``ds_solve`` for the selected one
@@ -162,6 +167,8 @@ RUNTIME_PARTS: list[RuntimePart] = [
     RuntimePart("lexicographic", ("ds_lexicographic.c",), "ds_lexicographic.h",
                 "struct ds_lexicographic_mem",
                 lambda f, s, solver: f.solver is not None and f.solver.best_effort is not None),
+    RuntimePart("priority", ("ds_priority.c",), "ds_priority.h", "struct ds_priority_mem",
+                lambda f, s, solver: _one_input_priorities(f)),
     RuntimePart("step", ("ds_step.c",), needed=lambda f, s, solver: s is not None),
 ]
 """The runtime parts, in build order. A new part (a solver, a fast stage) is one entry."""
@@ -215,6 +222,22 @@ def _solver_config(flt: FilterSpec) -> list[str]:
         lines += [f"#define DS_MS_CORNERS {sol.max_corners}",
                   f"#define DS_MS_ACCEPT_TOL {_c_double(sol.accept_tol)}"]
     return lines
+
+
+def _priority_config(flt: FilterSpec) -> list[str]:
+    """``ds_config.h`` lines of the one-input lexicographic best effort (``ds_priority.c``)."""
+    if not _one_input_priorities(flt):
+        return ["#define DS_LEX1 0"]
+    assert flt.scalar is not None
+    groups = flt.scalar.priority_groups
+    group_of = [0] * flt.m
+    for k, members in enumerate(groups):
+        for i in members:
+            group_of[i] = k
+    return ["#define DS_LEX1 1", f"#define DS_LEX1_GROUPS {len(groups)}",
+            f"#define DS_LEX1_GROUP_OF_VALUES {_c_list(group_of)}",
+            f"#define DS_LEX1_GRID {flt.scalar.priority_grid_points}",
+            f"#define DS_LEX1_RADIUS {_c_double(flt.scalar.priority_search_radius)}"]
 
 
 def _function_table(funcs: list[ca.Function]) -> tuple[str, str]:
@@ -285,6 +308,7 @@ def _config_header(spec: FilterSpec | StepSpec, solver: str, has_nominal: bool,
         f"#define DS_LB_VALUES {{{', '.join(_c_double(v) for v in flt.lower)}}}",
         f"#define DS_UB_VALUES {{{', '.join(_c_double(v) for v in flt.upper)}}}",
         *_solver_config(flt),
+        *_priority_config(flt),
         "#endif", "",
     ])
 

@@ -35,12 +35,21 @@ class ScalarSearchSpec:
         depend on ``x`` only shared); None to sample point by point.
     block_size : int
         Inputs per block call (1 without ``block``).
+    priority_groups : tuple of tuple of int
+        Barrier indices by priority, the highest first, when the best effort is
+        lexicographic (barriers of different priorities); ``()`` otherwise.
+    priority_grid_points, priority_search_radius : int, float
+        The grid of the lexicographic best effort (``np.linspace`` over the bounds, or the
+        start ``± priority_search_radius`` on an unbounded side).
     """
 
     grid_points: int
     search_radius: float
     block: ca.Function | None = None
     block_size: int = 1
+    priority_groups: tuple[tuple[int, ...], ...] = ()
+    priority_grid_points: int = 0
+    priority_search_radius: float = 100.0
 
 
 NativeSolverKind = Literal["closed_form", "qp", "projection", "multistart"]

@@ -4,9 +4,10 @@
   trig-affine in ``u``): each barrier's permissive set ``{u | psi_r^i(x, u) >= delta}`` is a
   union of intervals computed in closed form from the barrier's coefficient functions;
   the sets are intersected with each other and with the input bounds and the point nearest
-  to ``u_H`` is taken (ties: the smaller input). The boundary point is then moved, ulp by
-  ulp, to the side where the true ``psi_r`` (the generated function, not the closed form)
-  is ``>= delta``, and certified by the shield. Refused (the exact grid search of
+  to ``u_H`` is taken (ties: the smaller input). The boundary point is then moved (one
+  Newton step on the generated function, then steps doubling from an ulp) to the side
+  where the true ``psi_r`` (the generated function, not the closed form) is ``>= delta``,
+  and certified by the shield. Refused (the exact grid search of
   :class:`~delayshield.solvers.scalar.ScalarExactSolver` answers instead) when a
   coefficient is not finite, a barrier's set has more than :data:`MAX_INTERVALS` pieces
   in the searched range, or no candidate survives the nudge.

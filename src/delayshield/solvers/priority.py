@@ -188,7 +188,7 @@ class LexicographicBestEffort:
         lo = float(self.lower[0]) if math.isfinite(self.lower[0]) else u_h - self.search_radius
         hi = float(self.upper[0]) if math.isfinite(self.upper[0]) else u_h + self.search_radius
         n = self.grid_points
-        grid = np.linspace(lo, hi, n)
+        grid = linspace(lo, hi, n)
         if self._grid_fn is None:
             xs, us = ca.SX.sym("x", self.n_x), ca.SX.sym("u", 1, n)
             self._grid_fn = FastFunction(ca.Function(
@@ -219,6 +219,19 @@ class LexicographicBestEffort:
             peak, g_peak = golden_max(phi, float(a), float(b))
             return np.array([peak if g_peak > cand[best] else float(grid[best])])
         return np.array([float(grid[best])])
+
+
+def linspace(lo: float, hi: float, n: int) -> FloatArray:
+    """``np.linspace(lo, hi, n)`` by its own formula (``i * step + lo``, the last point
+    ``hi``; a step that underflows to zero: ``(i / (n - 1)) * (hi - lo) + lo``), written out
+    so that the C twin (``ds_priority.c``) computes the same points."""
+    delta = hi - lo
+    div = n - 1
+    step = delta / div
+    idx = np.arange(n, dtype=float)
+    grid = idx / div * delta + lo if step == 0.0 else idx * step + lo
+    grid[-1] = hi
+    return grid
 
 
 def lexicographic_key(values: FloatArray, groups: list[list[int]], margin: float) -> tuple[

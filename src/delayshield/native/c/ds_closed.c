@@ -6,8 +6,9 @@
  * permissive set {u | psi_r^i(x, u) >= margin} is computed from its coefficient function
  * (affine a + g u, quadratic a + g u + q u^2, trig-affine A + B cos(c u) + C sin(c u)) as
  * sorted disjoint intervals of the searched range, the sets are intersected, and the point
- * nearest to u_H (ties: the smaller) is moved towards the middle of its interval until the
- * generated psi_r (not the closed form) is >= margin. Refused (the exact grid search of
+ * nearest to u_H (ties: the smaller) is moved towards the middle of its interval (one
+ * Newton step, then doubling steps) until the generated psi_r (not the closed form) is
+ * >= margin. Refused (the exact grid search of
  * ds_scalar.c answers) when a coefficient is not finite, a set has more than
  * DS_MAX_INTERVALS pieces, the set is empty, or no candidate survives the nudge.
  * Its memory is c->parts.closed (ds_closed.h).
@@ -249,7 +250,7 @@ static int ds_cf_nudge(ds_capsule *c, const double *x, double p, double lo, doub
     return 1;
 }
 
-int ds_solve(ds_capsule *c, const double *x, const double *uhp, double *u) {
+static int ds_cf_solve(ds_capsule *c, const double *x, const double *uhp, double *u) {
     struct ds_closed_mem *m = &c->parts.closed;
     const double uh = uhp[0];
     double lo = isfinite(ds_lb[0]) ? ds_lb[0] : uh - DS_RADIUS;
@@ -285,6 +286,14 @@ int ds_solve(ds_capsule *c, const double *x, const double *uhp, double *u) {
     }
     /* refused, or K(x) empty in closed form: the exact grid search decides */
     return ds_grid_solve(c, x, uhp, u);
+}
+
+int ds_solve(ds_capsule *c, const double *x, const double *uh, double *u) {
+#if DS_LEX1
+    return ds_priority_finish(c, x, uh, u, ds_cf_solve(c, x, uh, u));
+#else
+    return ds_cf_solve(c, x, uh, u);
+#endif
 }
 
 #endif

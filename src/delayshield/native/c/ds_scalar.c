@@ -300,6 +300,10 @@ int ds_grid_solve(ds_capsule *c, const double *x, const double *uhp, double *u) 
 
 #if DS_SOLVER == DS_SOLVER_SCALAR_GRID
 int ds_solve(ds_capsule *c, const double *x, const double *uh, double *u) {
+#if DS_LEX1
+    return ds_priority_finish(c, x, uh, u, ds_grid_solve(c, x, uh, u));
+#else
     return ds_grid_solve(c, x, uh, u);
+#endif
 }
 #endif
