@@ -82,7 +82,8 @@ def simulate_batch(
     # Step 2: one native call for all rollouts where the library has it (the controller's
     # own reset decides the rest, and checks the traced nominal once).
     buf = np.zeros((n, native.buffer_size))
-    pbuf = np.zeros((n, max(delay, 1), n_u))
+    # the plant's FIFO, slot-major: pbuf[j] holds the n rollouts' inputs of one slot
+    pbuf = np.zeros((max(delay, 1), n, n_u))
     alive = np.ones(n, dtype=np.int32)
     started: list[bool] = [True] * n
     errors: list[str | None] = [None] * n
@@ -101,7 +102,28 @@ def simulate_batch(
             native_inputs = np.zeros((n, n_u * max(chain, 1)))
             reset_status = np.zeros(n, dtype=np.int32)
             native.reset_batch(np.ascontiguousarray(x0s), native_inputs, reset_status)
+    # a back-end with memory (warm starts) is reset and saved per rollout, as in a run of
+    # its own; one without (the exact solvers) has nothing to save
+    solver = shield.solver
+    stateful = callable(getattr(solver, "reset", None)) or callable(
+        getattr(solver, "get_state", None))
+    fast = np.zeros(n, dtype=bool)
+    if native_inputs is not None and chain > 0 and not stateful:
+        # Step 2 answered natively: the rows' buffers in one go (the loop below does the
+        # same row by row for the others)
+        fast = reset_status <= STATUS_MODIFIED
+        rows = np.flatnonzero(fast)
+        initial_all = native_inputs[rows, : n_u * chain].reshape(rows.size, chain, n_u)
+        if controller.horizon > 0:
+            buf[rows] = native_inputs[rows, : n_u * chain]
+        if delay > chain:
+            initial_all = np.concatenate(
+                [np.repeat(initial_all[:, :1], delay - chain, axis=1), initial_all], axis=1)
+        if delay:
+            pbuf[:, rows] = initial_all[:, initial_all.shape[1] - delay :].transpose(1, 0, 2)
     for k in range(n):
+        if fast[k]:
+            continue
         if native_inputs is not None and reset_status[k] <= STATUS_MODIFIED:
             initial = native_inputs[k, : n_u * chain].reshape(chain, n_u)
         else:
@@ -122,19 +144,20 @@ def simulate_batch(
             initial = np.vstack([np.repeat(initial[:1], delay - initial.shape[0], axis=0),
                                  initial])
         if delay:
-            pbuf[k] = initial[initial.shape[0] - delay :]
+            pbuf[:, k] = initial[initial.shape[0] - delay :]
 
     any_disturbance = any(w is not None for w in dist)
     # the plant is the controller's own model (no mismatch): step it natively
     native_plant = plant is controller.system
     plant_map = None if native_plant else FastFunction(plant.function.map(n))
+    # states[t] is the (n, n_x) state of every rollout at time t (C-contiguous): the native
+    # calls read x(t) and write x(t + 1) there directly
     states = np.empty((steps + 1, n, n_x))
     active = np.zeros((steps, n), dtype=bool)
     clipped = np.zeros((steps, n), dtype=bool)
     model = controller.system
     bounded = model.has_input_bounds
     states[0] = x0s
-    x = x0s.copy()
     out = np.zeros((n, native.out_size))
     status = np.zeros(n, dtype=np.int32)
     applied = np.zeros((n, n_u))
@@ -147,14 +170,27 @@ def simulate_batch(
     lay = native.step_layout
     s_uh, s_x = lay["u_nominal"], lay["x_predicted"]
     raise_policy = shield.on_infeasible == "raise"
+    # the arrays the native calls see, made here (C-contiguous float64/int32, the shapes
+    # ds_step_batch and ds_f_batch expect): their addresses once
+    row_bytes = n * n_x * states.itemsize
+    p_states, p_buf, p_out = states.ctypes.data, buf.ctypes.data, out.ctypes.data
+    p_status, p_alive = status.ctypes.data, alive.ctypes.data
+    p_applied, p_pbuf = applied.ctypes.data, pbuf.ctypes.data
+    slot_bytes = n * n_u * pbuf.itemsize
+    ran = 0  # time steps run
     for t in range(steps):
         live = np.flatnonzero(alive)
         if live.size == 0:
             last = np.minimum(last, t)
             break
-        native.step_batch(x, buf, out, status, alive)
-        active[t, live] = status[live] == STATUS_MODIFIED
-        for k in map(int, live[status[live] > STATUS_MODIFIED]):
+        ran = t + 1
+        x = states[t]
+        native.step_batch_unchecked(n, p_states + t * row_bytes, p_buf, p_out, p_status,
+                                    p_alive)
+        st_live = status[live]
+        active[t, live] = st_live == STATUS_MODIFIED
+        other = live[st_live > STATUS_MODIFIED]
+        for k in map(int, other):
             st = int(status[k])
             u_h, x_hat = out[k, s_uh], out[k, s_x]
             if st >= STATUS_BAD_NOMINAL:
@@ -183,25 +219,32 @@ def simulate_batch(
             if controller.horizon > 0:
                 buf[k, :-n_u] = buf[k, n_u:].copy()
                 buf[k, -n_u:] = result.u
-        live = np.flatnonzero(alive)
+        if other.size:
+            live = np.flatnonzero(alive)
         u = out[:, :n_u]
         if bounded:
             acted = np.flatnonzero(active[t])
             if acted.size:
                 clipped[t, acted] = clipped_to_bounds(u[acted], out[acted][:, s_uh], model)
+        x_next = states[t + 1]
         if delay:
-            # the plant's FIFO as a ring: slot `head` holds the oldest input u(t - delay)
-            applied[:] = pbuf[:, head]
-            pbuf[:, head] = u
-            head = (head + 1) % delay
+            # the plant's FIFO as a ring: slot `head` holds the oldest input u(t - delay),
+            # applied now; u takes its place
+            p_input = p_pbuf + head * slot_bytes
+            if plant_map is not None:
+                applied[:] = pbuf[head]
         else:
             applied[:] = u
+            p_input = p_applied
         if plant_map is None:
-            x_next = np.empty((n, n_x))
-            native.model_step_batch(x, applied, x_next)
+            native.model_step_batch_unchecked(n, p_states + t * row_bytes, p_input,
+                                              p_states + (t + 1) * row_bytes)
         else:
             # FastFunction takes arrays shaped like the CasADi matrices: (n_x, n), (n_u, n)
-            x_next = plant_map(x.T, applied.T)[0].reshape(n, n_x).copy()
+            x_next[:] = plant_map(x.T, applied.T)[0].reshape(n, n_x)
+        if delay:
+            pbuf[head] = u
+            head = (head + 1) % delay
         if any_disturbance:
             for k in map(int, live):
                 w = dist[k]
@@ -211,19 +254,19 @@ def simulate_batch(
                 if not np.isfinite(w_k).all():
                     raise DelayShieldError(f"disturbance(t, x) must be finite, got {w_k}")
                 x_next[k] = x_next[k] + w_k
-        dead = alive == 0
-        if dead.any():
+        if live.size < n:
+            dead = alive == 0
             x_next[dead] = x[dead]
-        x = x_next
-        states[t + 1] = x
-        bad = live[~np.isfinite(x[live]).all(axis=1)]
+        bad = np.flatnonzero(~np.isfinite(x_next).all(axis=1) & (alive != 0))
         for k in map(int, bad):
             alive[k], last[k], reason[k] = 0, t + 1, "diverged"
-    h = np.empty((steps + 1) * n)
+    # h of the states the rollouts reached (rows past the last step run are not computed)
+    reached = states[: ran + 1]
+    h = np.empty((ran + 1) * n)
     native.h_batch(np.ascontiguousarray(
-        np.nan_to_num(states, nan=0.0, posinf=0.0, neginf=0.0).reshape(-1, n_x)), h)
-    h = h.reshape(steps + 1, n)
-    finite = np.all(np.isfinite(states), axis=2)
+        np.nan_to_num(reached, nan=0.0, posinf=0.0, neginf=0.0).reshape(-1, n_x)), h)
+    h = h.reshape(ran + 1, n)
+    finite = np.all(np.isfinite(reached), axis=2)
     h[~finite] = np.nan
     return BatchOutcome(
         states=[states[: last[k] + 1, k] for k in range(n)],

@@ -9,6 +9,7 @@ to the construction of a controller; the sweep schema, the rollouts and the stud
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -115,6 +116,15 @@ def disturbance(bound: float, seed: int, rollout: int,
     return w
 
 
+def _json_floats(values: Any) -> str:
+    """``json.dumps([float(v) for v in values])`` (faster for finite values: the same text,
+    since JSON writes a finite float as its ``repr``)."""
+    items = [float(v) for v in values]
+    if all(math.isfinite(v) for v in items):
+        return "[" + ", ".join([repr(v) for v in items]) + "]"
+    return json.dumps(items)
+
+
 def run_rollouts(
     config: Configuration,
     x0s: Any,
@@ -164,13 +174,15 @@ def run_rollouts(
     disturbances = [disturbance(config.disturbance, seed, int(rid), x0.size)
                     for x0, rid in zip(x0s, rollout_ids, strict=True)]
 
+    alphas = json.dumps(list(config.alphas))
+
     def base_row(x0: NDArray[np.float64], rid: int) -> dict[str, Any]:
         return {
             "config_id": config.config_id, "rollout": int(rid), "mode": config.mode,
-            "tau": config.tau, "alphas": json.dumps(list(config.alphas)), "T": config.T,
+            "tau": config.tau, "alphas": alphas, "T": config.T,
             "mismatch": config.mismatch, "disturbance": config.disturbance,
             "delay_mismatch": config.delay_mismatch, "margin": config.margin,
-            "delay_gain": config.delay_gain, "x0": json.dumps([float(v) for v in x0]),
+            "delay_gain": config.delay_gain, "x0": _json_floats(x0),
         }
 
     def not_started(x0: NDArray[np.float64], error: str) -> dict[str, Any]:
@@ -186,20 +198,22 @@ def run_rollouts(
     def finished(states: NDArray[np.float64], h: NDArray[np.float64],
                  active: NDArray[np.bool_], clipped: NDArray[np.bool_],
                  reason: str) -> dict[str, Any]:
-        safe = not bool(np.any(h < -1e-9))
+        safe = not bool((h < -1e-9).any())
         completed = reason == "completed"
         task = bool(sc.task_met(states)) if sc.task_met is not None else True
         total, per_step = (horizon_cost(sc.stage_cost(states), config.steps)
                            if sc.stage_cost is not None else (float("nan"), float("nan")))
         n = active.size
+        # fractions as counts / n: the same floats as np.mean of the boolean arrays (exact
+        # integer sums, one correctly rounded division), several times faster per row
         return {
             "steps": int(n), "stop_reason": reason, "safe": safe,
             "feasible": reason != "no_permissive_input", "completed": completed,
             "task_met": task, "success": safe and completed and task,
-            "min_h": float(np.min(h)),
-            "shield_active_fraction": float(np.mean(active)) if n else 0.0,
-            "projected_fraction": float(np.mean(active & ~clipped)) if n else 0.0,
-            "clipped_fraction": float(np.mean(clipped)) if n else 0.0,
+            "min_h": float(h.min()),
+            "shield_active_fraction": np.count_nonzero(active) / n if n else 0.0,
+            "projected_fraction": np.count_nonzero(active & ~clipped) / n if n else 0.0,
+            "clipped_fraction": np.count_nonzero(clipped) / n if n else 0.0,
             "tracking_cost": sc.tracking_cost(states) if sc.tracking_cost else float("nan"),
             "horizon_cost": total, "cost_per_step": per_step,
             "converge_time": sc.converged_at(states) if sc.converged_at else None,

@@ -425,6 +425,17 @@ class StepCall(FilterCall):
                 _c_array(alive, np.int32, (n,), "in:alive"))
         _check(self._step_batch(self.capsule, n, *ptrs), "ds_step_batch")
 
+    def step_batch_unchecked(self, n: int, X: int, BUF: int, OUT: int, status: int,
+                             alive: int) -> None:
+        """:meth:`step_batch` on the addresses of arrays the caller made itself (C-contiguous,
+        float64/int32, the shapes :meth:`step_batch` checks; not checked here): for a loop
+        that steps the same arrays many times."""
+        _check(self._step_batch(self.capsule, n, X, BUF, OUT, status, alive), "ds_step_batch")
+
+    def model_step_batch_unchecked(self, n: int, X: int, U: int, out: int) -> None:
+        """:meth:`model_step_batch` on addresses (see :meth:`step_batch_unchecked`)."""
+        _check(self._f_batch(self.capsule, n, X, U, out), "ds_f_batch")
+
     def reset_batch(self, X0: FloatArray, INPUTS: FloatArray,
                     status: NDArray[np.int32]) -> None:
         """``ds_reset_batch``: ``X0 (n, n_x)``, ``INPUTS (n, n_u * max(chain, 1))``."""
