@@ -116,11 +116,11 @@ static double ds_root(ds_capsule *c, const double *x, double a, double b, double
 
 /* The uniform point i (0 <= i <= DS_GRID - 2) and point i of the grid with the clipped u_H
  * inserted: the values the Python solver's scalar_grid array holds, bit for bit. */
-static double ds_base_at(const struct ds_scalar_mem *m, int i) {
+static inline double ds_base_at(const struct ds_scalar_mem *m, int i) {
     return i == DS_GRID - 2 ? m->hi : (double)i * m->step + m->lo;
 }
 
-static double ds_grid_at(const struct ds_scalar_mem *m, int i) {
+static inline double ds_grid_at(const struct ds_scalar_mem *m, int i) {
     if (i < m->cidx) return ds_base_at(m, i);
     if (i == m->cidx) return m->uclip;
     return ds_base_at(m, i - 1);
@@ -161,8 +161,8 @@ static void ds_peak(ds_capsule *c, const double *x, int i) {
     struct ds_scalar_mem *m = &c->parts.scalar;
     double v = m->vals[i], a, b, gp, peak;
     if (!(isfinite(v) && v < 0.0 && v >= m->vals[i - 1] && v >= m->vals[i + 1])) return;
-    a = ds_grid_at(m, i - 1);
-    b = ds_grid_at(m, i + 1);
+    a = m->pts[i - 1];
+    b = m->pts[i + 1];
     /* with an answer in hand, a window here could not be closer: skip the refinement */
     if (m->have && ds_distance(m->uh, a, b) >= m->best_dist) return;
     peak = ds_golden_max(c, x, a, b, &gp);
@@ -187,6 +187,7 @@ static void ds_fill(ds_capsule *c, const double *x, int i0) {
     if (i0 > n - DS_BLOCK) i0 = n - DS_BLOCK;
     for (j = 0; j < DS_BLOCK; ++j) {
         us[j] = ds_grid_at(m, i0 + j);
+        m->pts[i0 + j] = us[j];
         gs[j] = NAN;
     }
     DS_EVAL2(c, ds_psi_block, x, us, gs);
@@ -206,11 +207,12 @@ static void ds_point(ds_capsule *c, const double *x, int i, int direction) {
     if (!m->known[i]) ds_fill(c, x, direction > 0 ? i : i - DS_BLOCK + 1);
 #else
     (void)direction;
-    m->vals[i] = ds_g(c, x, ds_grid_at(m, i));
+    m->pts[i] = ds_grid_at(m, i);
+    m->vals[i] = ds_g(c, x, m->pts[i]);
 #endif
     m->known[i] = 1;
     if (m->vals[i] >= 0.0) {
-        double gi = ds_grid_at(m, i);
+        double gi = m->pts[i];
         if (ds_better(m, gi)) {
             m->found = gi;
             m->best_dist = fabs(gi - m->uh);
@@ -261,19 +263,21 @@ int ds_grid_solve(ds_capsule *c, const double *x, const double *uhp, double *u) 
         /* a side needs more samples while its second-outermost point is closer than the
            best answer (cells and refined maxima beyond it cannot be closer) */
         int inner_r = r > cidx ? r - 1 : r, inner_l = l < cidx ? l + 1 : l;
-        int grow_r = r < n - 1 && (!m->have || fabs(ds_grid_at(m, inner_r) - uh) < m->best_dist);
-        int grow_l = l > 0 && (!m->have || fabs(ds_grid_at(m, inner_l) - uh) < m->best_dist);
+        int grow_r = r < n - 1 && (!m->have || fabs(m->pts[inner_r] - uh) < m->best_dist);
+        int grow_l = l > 0 && (!m->have || fabs(m->pts[inner_l] - uh) < m->best_dist);
         int right;
         if (!grow_r && !grow_l) break;
         right = grow_r && (!grow_l || fabs(ds_grid_at(m, r + 1) - uh) <= fabs(ds_grid_at(m, l - 1) - uh));
         if (right) {
             ds_point(c, x, ++r, 1);
-            ds_cell_root(c, x, ds_grid_at(m, r - 1), ds_grid_at(m, r), m->vals[r - 1], m->vals[r]);
-            if (r - 1 > l) ds_peak(c, x, r - 1);
+            if ((m->vals[r - 1] >= 0.0) != (m->vals[r] >= 0.0))
+                ds_cell_root(c, x, m->pts[r - 1], m->pts[r], m->vals[r - 1], m->vals[r]);
+            if (r - 1 > l && m->vals[r - 1] < 0.0) ds_peak(c, x, r - 1);
         } else {
             ds_point(c, x, --l, -1);
-            ds_cell_root(c, x, ds_grid_at(m, l), ds_grid_at(m, l + 1), m->vals[l], m->vals[l + 1]);
-            if (l + 1 < r) ds_peak(c, x, l + 1);
+            if ((m->vals[l] >= 0.0) != (m->vals[l + 1] >= 0.0))
+                ds_cell_root(c, x, m->pts[l], m->pts[l + 1], m->vals[l], m->vals[l + 1]);
+            if (l + 1 < r && m->vals[l + 1] < 0.0) ds_peak(c, x, l + 1);
         }
     }
     if (m->have) {
@@ -281,10 +285,10 @@ int ds_grid_solve(ds_capsule *c, const double *x, const double *uhp, double *u) 
         return DS_MODIFIED;
     }
     /* Not found: the whole grid is known; best effort in the Python solver's order. */
-    best_u = ds_grid_at(m, 0);
+    best_u = m->pts[0];
     best_g = m->vals[0];
     for (i = 1; i < n; ++i) {
-        if (m->vals[i] > best_g) { best_g = m->vals[i]; best_u = ds_grid_at(m, i); }
+        if (m->vals[i] > best_g) { best_g = m->vals[i]; best_u = m->pts[i]; }
     }
     for (i = 1; i + 1 < n; ++i) {
         if (m->is_peak[i] && m->peak_g[i] > best_g) {

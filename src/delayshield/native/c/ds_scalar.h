@@ -9,6 +9,7 @@ struct ds_scalar_mem {
        clipped u_H inserted at index cidx; point i is computed from i (ds_grid_at) */
     double lo, hi, step, uclip;
     int cidx;
+    double pts[DS_GRID];     /* the grid points sampled so far (ds_grid_at of each) */
     double vals[DS_GRID];    /* g at the grid points sampled so far */
     char known[DS_GRID];     /* 0 not sampled, 2 sampled by a block, 1 visited */
     char is_peak[DS_GRID];   /* a refined negative local maximum */
