@@ -162,6 +162,8 @@ def compare(label: str, records: list[tuple[np.ndarray, np.ndarray]], passes: in
             cbf(xhat, uh)
             samples["active" if modified else "pass"].append(clock() - t0)
         cbfpy = {k: median_us(v) for k, v in samples.items()}
+    if cbf is not None:
+        interleaved(ctrl, records, replay, cbf)
     print(f"  {'case':<10}{'n':>8}{'delayshield':>14}{'IPOPT':>12}{'cbfpy':>10}"
           f"{'x IPOPT':>10}{'x cbfpy':>9}{'target':>24}")
     targets = {"pass": "<= 2.5 us", "active": "<= 3 us, >=400x, >=8x"}
@@ -169,6 +171,39 @@ def compare(label: str, records: list[tuple[np.ndarray, np.ndarray]], passes: in
         print(f"  {k:<10}{len(timed[k]):>8}{ours[k]:>11.2f} us{theirs[k]:>9.0f} us"
               f"{cbfpy[k]:>7.1f} us{theirs[k] / ours[k]:>9.0f}x{cbfpy[k] / ours[k]:>8.1f}x"
               f"{targets[k]:>24}")
+
+
+def interleaved(ctrl, records, replay, cbf, rounds: int = 7) -> None:
+    """The cbfpy ratio on the active steps, robust to a shared machine's load: ``rounds``
+    rounds, each our step over the active states then cbfpy on them (at most 300), the
+    ratio of the two medians per round; prints their median and range."""
+    buf = ctrl.predictor.matrix
+    active = [(x, b, r) for (x, b), r in zip(records, replay, strict=False) if r[2]]
+    if not active:
+        return
+    clock = time.perf_counter
+    ratios, ours_all, theirs_all = [], [], []
+    repeat = max(1, 1000 // len(active))
+    for _ in range(rounds):
+        ours = []
+        for _ in range(repeat):
+            for x, b, _r in active:
+                buf[...] = b
+                t0 = clock()
+                ctrl.step(x)
+                ours.append(clock() - t0)
+        theirs = []
+        for _x, _b, (xhat, uh, _m) in active[:300]:
+            t0 = clock()
+            cbf(xhat, uh)
+            theirs.append(clock() - t0)
+        o, c = median_us(ours), median_us(theirs)
+        ours_all.append(o)
+        theirs_all.append(c)
+        ratios.append(c / o)
+    print(f"  interleaved ({rounds} rounds, {len(active)} active states): ours "
+          f"{np.median(ours_all):.2f} us, cbfpy {np.median(theirs_all):.1f} us, ratio "
+          f"{np.median(ratios):.1f}x (rounds {min(ratios):.1f}-{max(ratios):.1f}x)")
 
 
 def main() -> None:
