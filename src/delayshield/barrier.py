@@ -347,7 +347,11 @@ class HighOrderCBF(SymbolicState):
         for j, alpha in enumerate(self.alphas, start=1):
             prev = psi_funs[-1]
             at_x = prev(x, zero_u)
-            expr = prev(fxu, zero_u) - at_x + alpha(at_x)
+            # Each level calls the previous one twice, so the expanded graph doubles per
+            # order (393k instructions at r = 16); merging the identical subexpressions
+            # (psi_i at the same predicted state) at every level keeps it O(r^2). CSE only
+            # shares nodes, so the values are the same bit for bit.
+            expr = ca.cse(prev(fxu, zero_u) - at_x + alpha(at_x))
             psi_exprs.append(expr)
             psi_funs.append(ca.Function(f"psi_{j}", [x, u], [expr], ["x", "u"], ["psi"]))
         self.psi_exprs: tuple[ca.SX, ...] = tuple(psi_exprs)
