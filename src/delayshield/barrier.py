@@ -53,71 +53,91 @@ def _validate_rel_tol(rel_tol: Any) -> float:
     return float(rel_tol)
 
 
-_PARTIALS: dict[tuple[int, int], tuple[ca.SX, list[ca.SX]]] = {}
+_PARTIALS: dict[tuple[int, int], ca.Function] = {}
 
 
-def _partials(op: int, arity: int) -> tuple[ca.SX, list[ca.SX]]:
-    """``(args, [d op / d arg_i])`` of one CasADi operation on fresh scalar symbols."""
+def _partials(op: int, arity: int) -> ca.Function:
+    """``(a[, b]) -> [d op / d a[, d op / d b]]`` of one CasADi operation (scalars; called
+    on ``(1, n)`` rows it evaluates ``n`` points at once)."""
     key = (op, arity)
     if key not in _PARTIALS:
-        args = ca.SX.sym("a", arity)
+        args = [ca.SX.sym(f"a{i}") for i in range(arity)]
         out = ca.SX.unary(op, args[0]) if arity == 1 else ca.SX.binary(op, args[0], args[1])
-        _PARTIALS[key] = (args, [ca.jacobian(out, args[i]) for i in range(arity)])
+        _PARTIALS[key] = ca.Function(f"d_op{op}", args, [ca.jacobian(out, a) for a in args])
     return _PARTIALS[key]
 
 
-def _with_error_bound(fn: ca.Function) -> ca.Function:
-    """``fn`` (one SX output) extended by a running rounding-error bound of that output.
+def _error_bounds(fn: ca.Function, xs: FloatArray,
+                  us: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Values of ``fn(x, u)`` (one SX output) and a running bound of their rounding error
+    at the sample points: two ``(n, nnz)`` arrays.
 
-    Rebuilds ``fn``'s algorithm instruction by instruction (Wilkinson's running error
+    Follows ``fn``'s algorithm instruction by instruction (Wilkinson's running error
     analysis, first order): each value ``v`` carries ``m`` with ``|error(v)| <= eps * m``;
     inputs and constants are exact (``m = 0``), and an operation ``v = op(a, b)`` has
     ``m = |d op/d a| m_a + |d op/d b| m_b + |v|`` (its own rounding). A derivative that is
     zero identically but built from cancelling terms (``2 sin u cos u - 2 cos u sin u``)
     then shows a value tiny against its bound, whatever the units of ``x`` and ``u``.
 
-    Returns the function ``(inputs) -> (value, bound)``.
+    Evaluated numerically: every intermediate value in one call of ``fn``'s instructions,
+    the local partials in one call per kind of operation, the bound in NumPy.
     """
-    ins = [ca.SX.sym(f"in{i}", fn.sparsity_in(i)) for i in range(fn.n_in())]
-    value: dict[int, ca.SX] = {}
-    bound: dict[int, ca.SX] = {}
-    out_v = ca.SX.zeros(fn.sparsity_out(0))
-    out_m = ca.SX.zeros(fn.sparsity_out(0))
-    zero = ca.SX(0.0)
-    for k in range(fn.n_instructions()):
-        op = fn.instruction_id(k)
+    n = xs.shape[0]
+    inputs = [np.ascontiguousarray(xs.T), np.ascontiguousarray(us.T)]
+    steps = fn.n_instructions()
+    every = ca.Function("steps", fn.sx_in(), [fn.instructions_sx()])
+    values = np.array(every.map(n)(*inputs), dtype=float).reshape(steps, n)
+    ops = [fn.instruction_id(k) for k in range(steps)]
+    operands: list[list[int]] = []  # the instructions whose results each one reads
+    writer: dict[int, int] = {}
+    for k, op in enumerate(ops):
         i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
         if op == ca.OP_INPUT:
-            value[i_out[0]], bound[i_out[0]] = ins[i_in[0]].nz[i_in[1]], zero
+            values[k] = inputs[i_in[0]][i_in[1]]
+            operands.append([])
         elif op == ca.OP_CONST:
-            value[i_out[0]], bound[i_out[0]] = ca.SX(fn.instruction_constant(k)), zero
-        elif op == ca.OP_OUTPUT:
-            out_v.nz[i_out[1]] = value[i_in[0]]
-            out_m.nz[i_out[1]] = bound[i_in[0]]
+            operands.append([])
         else:
-            args, partials = _partials(op, len(i_in))
-            vals = [value[i] for i in i_in]
-            v = (ca.SX.unary(op, vals[0]) if len(vals) == 1
-                 else ca.SX.binary(op, vals[0], vals[1]))
-            m = ca.fabs(v)
-            for j, i in enumerate(i_in):
-                if op == ca.OP_CONSTPOW and j == 1:
-                    continue  # the exponent is an exact constant
-                d = ca.substitute(partials[j], args, ca.vertcat(*vals, *[zero] * (
-                    args.numel() - len(vals))))
-                # if_else_zero: an infinite slope times an exact (m = 0) argument adds nothing
-                m = m + ca.if_else(bound[i] == 0, 0, ca.fabs(d) * bound[i])
-            value[i_out[0]], bound[i_out[0]] = v, m
-    return ca.Function(f"{fn.name()}_bound", ins, [out_v, out_m])
+            operands.append([writer[i] for i in i_in])
+        if op != ca.OP_OUTPUT:
+            writer[i_out[0]] = k
+    partials: dict[int, list[FloatArray]] = {}
+    by_op: dict[tuple[int, int], list[int]] = {}
+    for k, op in enumerate(ops):
+        if op not in (ca.OP_INPUT, ca.OP_CONST, ca.OP_OUTPUT):
+            by_op.setdefault((op, len(operands[k])), []).append(k)
+    for (op, arity), ks in by_op.items():
+        rows = [values[[operands[k][j] for k in ks]].reshape(1, -1) for j in range(arity)]
+        out = _partials(op, arity).map(rows[0].shape[1])(*rows)
+        d = [np.array(o, dtype=float).reshape(len(ks), n) for o in (
+            out if isinstance(out, tuple) else (out,))]
+        for i, k in enumerate(ks):
+            partials[k] = [dj[i] for dj in d]
+    nnz = fn.sparsity_out(0).nnz()
+    out_v, out_m = np.zeros((nnz, n)), np.zeros((nnz, n))
+    bound = np.zeros((steps, n))
+    for k, op in enumerate(ops):
+        if op in (ca.OP_INPUT, ca.OP_CONST):
+            continue
+        if op == ca.OP_OUTPUT:
+            nz = fn.instruction_output(k)[1]
+            out_v[nz], out_m[nz] = values[operands[k][0]], bound[operands[k][0]]
+            continue
+        m = np.abs(values[k])
+        for j, i in enumerate(operands[k]):
+            if op == ca.OP_CONSTPOW and j == 1:
+                continue  # the exponent is an exact constant
+            # an infinite slope times an exact (m = 0) argument adds nothing
+            with np.errstate(invalid="ignore", over="ignore"):
+                m = m + np.where(bound[i] == 0, 0.0, np.abs(partials[k][j]) * bound[i])
+        bound[k] = m
+    return out_v.T, out_m.T
 
 
-def _depends_numerically(jac_bound: ca.Function, xs: FloatArray, us: FloatArray,
+def _depends_numerically(jac: ca.Function, xs: FloatArray, us: FloatArray,
                          rel_tol: float, j: int) -> bool:
     """Some ``|d/du h(fbar^j(f(x, u)))| > rel_tol * bound`` at a sample point."""
-    n = xs.shape[0]
-    jac_out, bound_out = jac_bound.map(n)(xs.T, us.T)
-    jvals = np.asarray(jac_out, dtype=float).reshape(n, -1)
-    bvals = np.asarray(bound_out, dtype=float).reshape(n, -1)
+    jvals, bvals = _error_bounds(jac, xs, us)
     finite = np.isfinite(jvals).all(axis=1)
     if not finite.any():
         raise RelativeDegreeError(
@@ -213,8 +233,8 @@ def relative_degree(
                 if np.any(np.asarray(ca.evalf(jac), dtype=float) != 0.0):
                     return j + 1
             else:
-                jac_bound = _with_error_bound(ca.Function("dh_du", [x, u], [jac]))
-                if _depends_numerically(jac_bound, xs, us, rel_tol, j):
+                if _depends_numerically(ca.Function("dh_du", [x, u], [jac]), xs, us,
+                                        rel_tol, j):
                     return j + 1
         z = system.symbolic(z, zero_u)
     raise RelativeDegreeError(
