@@ -52,7 +52,7 @@ def template(_private_native_cache):
         probe = ds.SafeController(system, barrier, unicycle.nominal, delay=tau,
                                   backend="python", trace_nominal=True)
         spec = probe.step_spec()
-        lib = native.build_library(native.generate_sources(spec),
+        lib = native.build_library(*native.keyed_sources(spec),
                                    native.signature_text(spec, "{key}"))
         assert lib.parent == _private_native_cache
         files += [lib, lib.with_suffix(".json")]
@@ -81,12 +81,12 @@ def _spec_sources(paper):
     probe = ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="python",
                               trace_nominal=True)
     spec = probe.step_spec()
-    return native.generate_sources(spec), native.signature_text(spec, "{key}")
+    return native.keyed_sources(spec), native.signature_text(spec, "{key}")
 
 
 def _built(paper) -> Path:
-    sources, signature = _spec_sources(paper)
-    return native.build_library(sources, signature)
+    (key, sources), signature = _spec_sources(paper)
+    return native.build_library(key, sources, signature)
 
 
 def _closed_loop(paper, backend="auto"):
@@ -271,14 +271,14 @@ def test_unwritable_cache_falls_back_under_auto(cache, paper, monkeypatch):
     """Root ignores permission bits, so the refusal of the file system is simulated."""
     target = cache / "not-yet-made"
     monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(target))
-    real_mkdir = Path.mkdir
+    real_mkdir = os.mkdir
 
-    def refuse(self, *args, **kwargs):
-        if str(self).startswith(str(target)):
-            raise PermissionError(13, "Permission denied", str(self))
-        return real_mkdir(self, *args, **kwargs)
+    def refuse(path, *args, **kwargs):
+        if os.fspath(path) == target.name:  # made relative to the folder above (dir_fd)
+            raise PermissionError(13, "Permission denied", os.fspath(path))
+        return real_mkdir(path, *args, **kwargs)
 
-    monkeypatch.setattr(Path, "mkdir", refuse)
+    monkeypatch.setattr(os, "mkdir", refuse)
     with pytest.warns(RuntimeWarning, match="cannot be used"):
         ctrl, traj = _closed_loop(paper, backend="auto")
     assert ctrl.backend == "python"
@@ -298,7 +298,8 @@ def test_certification_tolerance_is_bounded(paper):
 
 
 def test_signature_names_the_configuration(paper):
-    sources, signature = _spec_sources(paper)
+    (key, sources), signature = _spec_sources(paper)
+    assert len(key) == 64 and callable(sources)
     assert signature.startswith("delayshield-native v2 key={key} nx=3 ns=3 nu=1 tau=1 chain=1")
     assert signature.endswith("m=1 mode=compensated:tau=1")
-    assert np.isfinite(len(sources["ds_model.c"]))
+    assert "ds_psi" in sources()["ds_model.c"]

@@ -4,8 +4,10 @@
   :class:`StepSpec` (predictor, nominal controller, shield, Step 2), plain data;
 * :mod:`~delayshield.native.sources`: C sources (CasADi's code generator plus a small
   handwritten runtime), :func:`export_c` for firmware;
-* :mod:`~delayshield.native.cache`: the verified build cache (owner and mode checks,
-  SHA-256 manifests, atomic builds, a signature checked after loading);
+* :mod:`~delayshield.native.cache`: the verified build cache (every component of the path
+  checked, libraries hashed and loaded from the same checked descriptor, SHA-256
+  manifests, atomic builds, a signature checked after loading; keyed before any code is
+  generated);
 * :mod:`~delayshield.native.caller`: thin callers with named output views.
 
 It knows nothing of shields or controllers: :meth:`delayshield.shield.Shield.compile` and
@@ -33,7 +35,7 @@ from .caller import (
     StepCall,
     build_or_fall_back,
 )
-from .sources import export_c, generate_sources, signature_text, source_key
+from .sources import export_c, generate_sources, keyed_sources, signature_text, source_key, spec_key
 from .spec import FilterSpec, ScalarSearchSpec, StepSpec
 
 __all__ = [
@@ -58,7 +60,9 @@ __all__ = [
     "export_c",
     "find_compiler",
     "generate_sources",
+    "keyed_sources",
     "load_library",
     "signature_text",
     "source_key",
+    "spec_key",
 ]

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from ..errors import CompilerNotFoundError, NativeLibraryError
 from .cache import NativeLibrary, load_library
-from .sources import generate_sources, signature_text
+from .sources import keyed_sources, signature_text
 from .spec import FilterSpec, StepSpec
 
 __all__ = [
@@ -76,10 +76,10 @@ def _slices(sizes: list[tuple[str, int]]) -> dict[str, slice]:
     return out
 
 
-def _load(spec: FilterSpec | StepSpec, compiler: str | None) -> tuple[NativeLibrary,
-                                                                       dict[str, str]]:
-    sources = generate_sources(spec)
-    return load_library(sources, signature_text(spec, "{key}"), compiler=compiler), sources
+def _load(spec: FilterSpec | StepSpec,
+          compiler: str | None) -> tuple[NativeLibrary, dict[str, str] | None]:
+    lib = load_library(*keyed_sources(spec), signature_text(spec, "{key}"), compiler=compiler)
+    return lib, lib.sources
 
 
 class FilterCall:
@@ -88,8 +88,9 @@ class FilterCall:
     Attributes
     ----------
     library : NativeLibrary
-    sources : dict
-        The C sources it was built from (without the signature file).
+    sources : dict or None
+        The C sources, when this process generated them (without the signature file);
+        None when the verified cache had the build (a warm cache generates nothing).
     out : (n_u + m + 1,) ndarray
         Output buffer of the last call.
     layout : dict of slice
@@ -97,7 +98,7 @@ class FilterCall:
     """
 
     def __init__(self, spec: FilterSpec, compiler: str | None = None,
-                 library: tuple[NativeLibrary, dict[str, str]] | None = None) -> None:
+                 library: tuple[NativeLibrary, dict[str, str] | None] | None = None) -> None:
         self.library, self.sources = library or _load(spec, compiler)
         self.n_s, self.n_u, self.m = spec.n_s, spec.n_u, spec.m
         self.layout = _slices([("u", spec.n_u), ("psi", spec.m), ("psi_min", 1)])

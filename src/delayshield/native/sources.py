@@ -2,16 +2,20 @@
 
 :func:`generate_sources` turns a :class:`~delayshield.native.spec.FilterSpec` or
 :class:`~delayshield.native.spec.StepSpec` into ``{filename: text}``; :func:`export_c`
-writes them to a folder for embedding (firmware); :func:`source_key` is the hash that names
-the build in the cache and is compiled into the library's signature.
+writes them to a folder for embedding (firmware). :func:`spec_key` names the build in the
+cache before any C is generated (so a warm cache generates nothing); :func:`source_key`
+hashes generated sources (recorded in the cache's manifest, and the key of
+:func:`export_c`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import os
 import tempfile
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -21,7 +25,8 @@ import casadi as ca
 from ..errors import InvalidInputError
 from .spec import FilterSpec, StepSpec
 
-__all__ = ["SIGNATURE_VERSION", "export_c", "generate_sources", "signature_text", "source_key"]
+__all__ = ["SIGNATURE_VERSION", "export_c", "generate_sources", "keyed_sources", "signature_text",
+           "source_key", "spec_key"]
 
 SIGNATURE_VERSION = 2
 """Bumped whenever the runtime's interface (layouts, status codes) changes."""
@@ -46,9 +51,21 @@ def _generate_model(funcs: list[ca.Function]) -> tuple[str, str]:
 
 
 def _renamed(fn: ca.Function, name: str) -> ca.Function:
-    """``fn`` under the C name ``name`` (a wrapper; CasADi names the generated symbol)."""
-    sym = ca.SX.sym if fn.is_a("SXFunction") else ca.MX.sym
-    args: list[Any] = [sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
+    """``fn`` under the C name ``name`` (a wrapper; CasADi names the generated symbol).
+
+    An SX function is rebuilt with its common subexpressions shared (CasADi's ``cse``):
+    a subexpression that appears several times (the predicted state in every barrier's
+    ``psi_r``, ``psi_j`` at the same point in ``C_hat``'s levels) is generated once. CSE
+    only merges identical computations; CasADi then folds ``a - a`` to 0 and ``a / a`` to 1
+    for the merged node, so the values are the same bit for bit wherever every intermediate
+    is finite (and the work sizes are those of the function that is generated). Other
+    functions (MX: an NLP solver, a user's MX function) are wrapped as they are: expanding
+    them to SX would change the order of the sums in matrix products, and so the rounding.
+    """
+    if fn.is_a("SXFunction"):
+        sx_args = [ca.SX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
+        return ca.Function(name, sx_args, fn.call(sx_args), {"cse": True})
+    args = [ca.MX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
     return ca.Function(name, args, fn.call(args))
 
 
@@ -80,6 +97,94 @@ def source_key(sources: dict[str, str], build: tuple[str, ...] = ()) -> str:
         digest.update(name.encode() + b"\0" + sources[name].encode() + b"\0")
     digest.update("\0".join(build).encode())
     return digest.hexdigest()
+
+
+def _feed(digest: Any, value: Any) -> None:
+    """Add ``value`` (a spec, a field of one) to ``digest``, unambiguously and the same in
+    every process: functions by their serialisation, floats by ``repr`` (exact)."""
+    if isinstance(value, ca.Function):
+        text = value.serialize()
+        digest.update(f"F{len(text)}:".encode() + text.encode())
+    elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+        digest.update(f"D{type(value).__qualname__}(".encode())
+        for field in dataclasses.fields(value):
+            digest.update(field.name.encode() + b"=")
+            _feed(digest, getattr(value, field.name))
+        digest.update(b")")
+    elif isinstance(value, (tuple, list)):
+        digest.update(f"T{len(value)}(".encode())
+        for item in value:
+            _feed(digest, item)
+        digest.update(b")")
+    elif value is None or isinstance(value, (bool, int, float, str)):
+        text = repr(value)
+        digest.update(f"{type(value).__name__}{len(text)}:{text}".encode())
+    else:
+        raise TypeError(f"cannot key a {type(value).__name__} of a native spec")
+
+
+_CODE_DIGEST: list[str] = []
+
+
+def _native_code_digest() -> str:
+    """SHA-256 of the code that turns a spec into C: every file of this package (the
+    generator, the runtime's C files, the status table) and CasADi's version and revision."""
+    if not _CODE_DIGEST:
+        digest = hashlib.sha256()
+        digest.update(f"casadi {ca.CasadiMeta.version()} {ca.CasadiMeta.git_revision()}\0"
+                      .encode())
+        stack: list[tuple[str, Any]] = [("", resources.files("delayshield.native"))]
+        files = []
+        while stack:
+            prefix, folder = stack.pop()
+            for item in folder.iterdir():
+                if item.is_dir():
+                    if item.name != "__pycache__":
+                        stack.append((f"{prefix}{item.name}/", item))
+                elif item.name.endswith((".py", ".c", ".h")):
+                    files.append((prefix + item.name, item))
+        for name, item in sorted(files, key=lambda pair: pair[0]):
+            data = item.read_bytes()
+            digest.update(f"{name}\0{len(data)}\0".encode() + data)
+        _CODE_DIGEST.append(digest.hexdigest())
+    return _CODE_DIGEST[0]
+
+
+def spec_key(spec: FilterSpec | StepSpec) -> str:
+    """SHA-256 (hex) naming the C sources of ``spec``, computed without generating them.
+
+    It covers everything :func:`generate_sources` reads: the spec's functions (CasADi
+    serialisations), dimensions and settings, SIGNATURE_VERSION, the package's native code
+    (generator and runtime files) and CasADi's version. The build cache adds the compiler
+    and its flags (:func:`~delayshield.native.cache.load_library`). The serialisation is the
+    same in every process for the same model (tested), so a warm cache generates nothing.
+
+    Raises
+    ------
+    TypeError
+        If the spec holds a value that has no stable serialisation (the caller then keys
+        the build by its generated sources instead).
+    """
+    digest = hashlib.sha256()
+    digest.update(f"delayshield-native-spec v{SIGNATURE_VERSION}\0".encode())
+    digest.update(_native_code_digest().encode() + b"\0")
+    _feed(digest, spec)
+    return digest.hexdigest()
+
+
+def keyed_sources(spec: FilterSpec | StepSpec) -> tuple[
+        str, dict[str, str] | Callable[[], dict[str, str]]]:
+    """The key of ``spec``'s build and its sources, generated only when called:
+    ``(spec_key(spec), lambda: generate_sources(spec))``.
+
+    A spec that cannot be keyed symbolically (a function without a serialisation) is keyed
+    by its generated sources instead (then they are generated here).
+    """
+    try:
+        return spec_key(spec), lambda: generate_sources(spec)
+    except (TypeError, RuntimeError):
+        made = generate_sources(spec)
+        return source_key(made), made
 
 
 def signature_source(text: str) -> str:
