@@ -21,7 +21,12 @@ __all__ = ["HighOrderCBF", "min_h_function", "relative_degree"]
 def _sample_points(
     system: DiscreteSystem, n: int, seed: int, sample_states: Any | None
 ) -> tuple[FloatArray, FloatArray]:
-    """States and inputs at which structural dependencies are confirmed numerically."""
+    """States and inputs at which structural dependencies are confirmed numerically
+    (read-only arrays; the default ones are drawn once per dimensions, bounds and seed)."""
+    lb, ub = system.lower_bounds, system.upper_bounds
+    key = (system.n_x, system.n_u, lb.tobytes(), ub.tobytes(), n, seed)
+    if sample_states is None and key in _SAMPLES:
+        return _SAMPLES[key]
     rng = np.random.default_rng(seed)
     if sample_states is not None:
         xs = np.atleast_2d(np.asarray(sample_states, dtype=float))
@@ -33,12 +38,17 @@ def _sample_points(
     else:
         scales = np.repeat([0.5, 2.0, 5.0], -(-n // 3))[:n, None]
         xs = rng.standard_normal((n, system.n_x)) * scales
-    lb, ub = system.lower_bounds, system.upper_bounds
     us = rng.standard_normal((n, system.n_u)) * 2.0
     finite = np.isfinite(lb) & np.isfinite(ub)
     us[:, finite] = rng.uniform(lb[finite], ub[finite], size=(n, int(finite.sum())))
     us = np.clip(us, lb, ub)
+    if sample_states is None:
+        xs.flags.writeable = us.flags.writeable = False
+        _SAMPLES[key] = (xs, us)
     return xs, us
+
+
+_SAMPLES: dict[tuple[Any, ...], tuple[FloatArray, FloatArray]] = {}
 
 
 def _validate_rel_tol(rel_tol: Any) -> float:
@@ -53,17 +63,52 @@ def _validate_rel_tol(rel_tol: Any) -> float:
     return float(rel_tol)
 
 
-_PARTIALS: dict[tuple[int, int], ca.Function] = {}
+_CHUNK = 256
 
 
-def _partials(op: int, arity: int) -> ca.Function:
-    """``(a[, b]) -> [d op / d a[, d op / d b]]`` of one CasADi operation (scalars; called
-    on ``(1, n)`` rows it evaluates ``n`` points at once)."""
+class _Partials:
+    """``d op / d a`` (and ``d op / d b``) of one CasADi operation, elementwise on
+    ``_CHUNK`` points per evaluation (CasADi's own derivative rules, evaluated through a
+    ``FunctionBuffer`` on NumPy memory: no conversions)."""
+
+    def __init__(self, op: int, arity: int) -> None:
+        args = [ca.SX.sym(f"a{i}", _CHUNK) for i in range(arity)]
+        out = ca.SX.unary(op, args[0]) if arity == 1 else ca.SX.binary(op, args[0], args[1])
+        ones = ca.DM.ones(_CHUNK)
+        # the Jacobian of an elementwise operation is diagonal: J 1 is its diagonal
+        fn = ca.Function(f"d_op{op}", args, [ca.jtimes(out, a, ones) for a in args])
+        self._inputs = [np.ones(_CHUNK) for _ in range(arity)]
+        self._outputs = [np.zeros(_CHUNK) for _ in range(arity)]
+        buffer: Any
+        buffer, self._trigger = fn.buffer()
+        self._keep = (fn, buffer)
+        for i, arr in enumerate(self._inputs):
+            buffer.set_arg(i, arr.data)
+        for i, arr in enumerate(self._outputs):
+            buffer.set_res(i, arr.data)
+
+    def __call__(self, rows: list[FloatArray]) -> list[FloatArray]:
+        size = rows[0].size
+        result = [np.empty(size) for _ in rows]
+        for start in range(0, size, _CHUNK):
+            stop = min(start + _CHUNK, size)
+            for dst, src in zip(self._inputs, rows, strict=True):
+                dst[: stop - start] = src[start:stop]
+                dst[stop - start:] = 1.0
+            self._trigger()
+            for dst, src in zip(result, self._outputs, strict=True):
+                dst[start:stop] = src[: stop - start]
+        return result
+
+
+_PARTIALS: dict[tuple[int, int], _Partials] = {}
+
+
+def _partials(op: int, arity: int) -> _Partials:
+    """The cached :class:`_Partials` of one operation."""
     key = (op, arity)
     if key not in _PARTIALS:
-        args = [ca.SX.sym(f"a{i}") for i in range(arity)]
-        out = ca.SX.unary(op, args[0]) if arity == 1 else ca.SX.binary(op, args[0], args[1])
-        _PARTIALS[key] = ca.Function(f"d_op{op}", args, [ca.jacobian(out, a) for a in args])
+        _PARTIALS[key] = _Partials(op, arity)
     return _PARTIALS[key]
 
 
@@ -80,7 +125,8 @@ def _error_bounds(fn: ca.Function, xs: FloatArray,
     then shows a value tiny against its bound, whatever the units of ``x`` and ``u``.
 
     Evaluated numerically: every intermediate value in one call of ``fn``'s instructions,
-    the local partials in one call per kind of operation, the bound in NumPy.
+    the local partials by CasADi's derivative rules per kind of operation (vectorised), the
+    bound in NumPy.
     """
     n = xs.shape[0]
     inputs = [np.ascontiguousarray(xs.T), np.ascontiguousarray(us.T)]
@@ -107,30 +153,28 @@ def _error_bounds(fn: ca.Function, xs: FloatArray,
         if op not in (ca.OP_INPUT, ca.OP_CONST, ca.OP_OUTPUT):
             by_op.setdefault((op, len(operands[k])), []).append(k)
     for (op, arity), ks in by_op.items():
-        rows = [values[[operands[k][j] for k in ks]].reshape(1, -1) for j in range(arity)]
-        out = _partials(op, arity).map(rows[0].shape[1])(*rows)
-        d = [np.array(o, dtype=float).reshape(len(ks), n) for o in (
-            out if isinstance(out, tuple) else (out,))]
+        rows = [values[[operands[k][j] for k in ks]].reshape(-1) for j in range(arity)]
+        d = [dj.reshape(len(ks), n) for dj in _partials(op, arity)(rows)]
         for i, k in enumerate(ks):
             partials[k] = [dj[i] for dj in d]
     nnz = fn.sparsity_out(0).nnz()
     out_v, out_m = np.zeros((nnz, n)), np.zeros((nnz, n))
     bound = np.zeros((steps, n))
-    for k, op in enumerate(ops):
-        if op in (ca.OP_INPUT, ca.OP_CONST):
-            continue
-        if op == ca.OP_OUTPUT:
-            nz = fn.instruction_output(k)[1]
-            out_v[nz], out_m[nz] = values[operands[k][0]], bound[operands[k][0]]
-            continue
-        m = np.abs(values[k])
-        for j, i in enumerate(operands[k]):
-            if op == ca.OP_CONSTPOW and j == 1:
-                continue  # the exponent is an exact constant
-            # an infinite slope times an exact (m = 0) argument adds nothing
-            with np.errstate(invalid="ignore", over="ignore"):
-                m = m + np.where(bound[i] == 0, 0.0, np.abs(partials[k][j]) * bound[i])
-        bound[k] = m
+    exact = {k for k, op in enumerate(ops) if op in (ca.OP_INPUT, ca.OP_CONST)}
+    with np.errstate(invalid="ignore", over="ignore"):
+        for k, op in enumerate(ops):
+            if k in exact:
+                continue
+            if op == ca.OP_OUTPUT:
+                nz = fn.instruction_output(k)[1]
+                out_v[nz], out_m[nz] = values[operands[k][0]], bound[operands[k][0]]
+                continue
+            m = np.abs(values[k])
+            for j, i in enumerate(operands[k]):
+                if i in exact or (op == ca.OP_CONSTPOW and j == 1):
+                    continue  # an exact argument (m = 0) adds nothing, even at infinite slope
+                m += np.where(bound[i] == 0, 0.0, np.abs(partials[k][j]) * bound[i])
+            bound[k] = m
     return out_v.T, out_m.T
 
 

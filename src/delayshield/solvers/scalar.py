@@ -131,7 +131,14 @@ def grid_function(psi_min: ca.Function, n: int) -> ca.Function:
     fn = _GRID_CACHE.get(key)
     if fn is None:
         xs, us = ca.SX.sym("x", psi_min.numel_in(0)), ca.SX.sym("u", 1, n)
-        expr = ca.cse(psi_min.map(n)(xs, us))
+        u = ca.SX.sym("u")
+        # the subexpressions of x alone are built once and shared by the n points (the
+        # same function as cse(psi_min.map(n)), without building n copies to merge)
+        at_u, symbols, of_x = ca.extract_parametric(ca.cse(psi_min(xs, u)), xs,
+                                                    {"extract_trivial": True})
+        rest = ca.Function("psi_rest", [u, ca.vertcat(*symbols)], [at_u])
+        shared = ca.vertcat(*of_x)
+        expr = ca.cse(ca.horzcat(*[rest(us[k], shared) for k in range(n)]))
         fn = ca.Function("psi_grid", [xs, us], [expr])
         _GRID_CACHE[key] = fn
     return fn
