@@ -369,3 +369,48 @@ def test_bad_alpha_raises(unicycle_system):
         HighOrderCBF(unicycle_system, unicycle.h, [0.5, lambda level: 2 * level])
     with pytest.raises(NotClassKError):
         HighOrderCBF(unicycle_system, unicycle.h, [0.5, "a"])
+
+
+def _chain(n, period=0.1):
+    """``n`` integrators ``x_i(t+1) = x_i + T x_{i+1}``, the last driven by ``u``."""
+    return DiscreteSystem(lambda x, u: [x[i] + period * x[i + 1] for i in range(n - 1)]
+                          + [x[n - 1] + period * u[0]], n, 1)
+
+
+def _naive_psi(system, h_expr, alphas):
+    """eq. 3 exactly as written: each order calls the previous one twice (no sharing)."""
+    x, u = system.x_sym, system.u_sym
+    zero_u, fxu = ca.DM.zeros(system.n_u), system.symbolic(x, u)
+    funs = [ca.Function("psi_0", [x, u], [h_expr])]
+    for alpha in alphas:
+        prev = funs[-1]
+        at_x = prev(x, zero_u)
+        funs.append(ca.Function("psi", [x, u], [prev(fxu, zero_u) - at_x + alpha(at_x)]))
+    return funs
+
+
+def test_psi_recursion_shares_subexpressions():
+    """A chain of 16 integrators (r = 16): the naive recursion has 393k instructions in
+    psi_r (the graph doubles per order); shared, it stays O(r^2)."""
+    system = _chain(16)
+    cbf = HighOrderCBF(system, lambda x: 10.0 - x[0], [0.5] * 16)
+    assert cbf.relative_degree == 16
+    assert cbf.psi_r_function.n_instructions() < 2000
+
+
+@pytest.mark.parametrize("case", ["chain6", "unicycle"])
+def test_shared_psi_equals_the_recursion_as_written_bit_for_bit(case, unicycle_system):
+    if case == "chain6":
+        system = _chain(6)
+        cbf = HighOrderCBF(system, lambda x: 10.0 - x[0] ** 2 + 0.1 * ca.sin(x[0]),
+                           [0.5] * 5 + [0.3])
+    else:
+        system = unicycle_system
+        cbf = unicycle.make_barrier(system)
+    naive = _naive_psi(system, cbf.h_expr, cbf.alphas)
+    rng = np.random.default_rng(3)
+    xs, us = rng.standard_normal((system.n_x, 400)) * 3, rng.standard_normal((1, 400)) * 10
+    for j, (ours, ref) in enumerate(zip(cbf.psi_functions, naive, strict=True)):
+        assert ours.n_instructions() <= ref.n_instructions()
+        np.testing.assert_array_equal(np.asarray(ours.map(400)(xs, us)),
+                                      np.asarray(ref.map(400)(xs, us)), err_msg=f"psi_{j}")

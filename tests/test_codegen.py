@@ -290,3 +290,42 @@ def test_auto_does_not_compile_a_nominal_that_ignores_the_state(uni):
     assert random_policy.nominal_mode == "python"
     feedback = ds.SafeController(system, barrier, unicycle.nominal, delay=1)
     assert feedback.nominal_function is not None
+
+
+def _function_body(model_c, name):
+    """The C body CasADi generated for the exported function ``name``."""
+    import re
+
+    inner = re.search(rf"int {name}\(const casadi_real\*\* arg.*?return (casadi_f\d+)\(",
+                      model_c, re.S).group(1)
+    start = model_c.index(f"static int {inner}(")
+    return model_c[start:model_c.index("\n}\n", start)]
+
+
+def test_barriers_share_the_predicted_state_in_generated_code():
+    """CSE on every generated function: ten disc barriers of one unicycle compute
+    cos(theta) and cos(theta + T u) once, not once per barrier (11 times without CSE)."""
+    system = unicycle.make_system()
+    barriers = [ds.HighOrderCBF(system, _disc(c), [0.5, 0.5]) for c in np.linspace(-5, 5, 10)]
+    model_c = native.generate_sources(ds.Shield(barriers).filter_spec())["ds_model.c"]
+    for name in ("ds_psi", "ds_psi_min"):
+        assert _function_body(model_c, name).count("cos(") == 2
+
+
+def _disc(cx):
+    return lambda s: (s[0] - cx) ** 2 + (s[1] - 1.0) ** 2 - 0.25
+
+
+def test_generated_c_of_a_chain_of_integrators_stays_small():
+    """Eight integrators (r = 8): 95.8 kB of CasADi-generated C before subexpressions were
+    shared (psi_r alone 1544 instructions), about 40 kB now."""
+    n, period = 8, 0.1
+    system = ds.DiscreteSystem(lambda x, u: [x[i] + period * x[i + 1] for i in range(n - 1)]
+                               + [x[n - 1] + period * u[0]], n, 1, input_bounds=([-1], [1]))
+    cbf = ds.HighOrderCBF(system, lambda x: 10.0 - x[0], [0.5] * n)
+    ctrl = ds.SafeController(system, cbf, _one, delay=1, backend="python", trace_nominal=True)
+    assert len(native.generate_sources(ctrl.step_spec())["ds_model.c"]) < 60_000
+
+
+def _one(x):
+    return [1.0]

@@ -8,15 +8,18 @@ library whose provenance failed.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import shutil
 import stat
 import subprocess
+import sys
+import tempfile
+import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import delayshield as ds
@@ -34,6 +37,7 @@ EVIL_C = r"""
 #include <string.h>
 __attribute__((constructor)) static void mark(void) {
     FILE *f = fopen("MARKER", "w"); if (f) { fputs("loaded", f); fclose(f); } }
+int ds_evil = 1;
 const char *ds_signature(void) { return "SIGNATURE"; }
 int ds_filter(const double *s, const double *uh, double *out) { out[0] = uh[0]; return 0; }
 int ds_step(const double *x, double *buf, double *out) { memset(out, 0, 7 * 8); return 0; }
@@ -303,3 +307,344 @@ def test_signature_names_the_configuration(paper):
     assert signature.startswith("delayshield-native v2 key={key} nx=3 ns=3 nu=1 tau=1 chain=1")
     assert signature.endswith("m=1 mode=compensated:tau=1")
     assert "ds_psi" in sources()["ds_model.c"]
+
+
+# ---------------------------------------------------------------- the path, component by component
+def _copy_template(folder: Path, template) -> Path:
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    for item in template:
+        shutil.copy2(item, folder / item.name)
+    return folder
+
+
+def _controller(paper):
+    system, barrier = paper
+    return ds.SafeController(system, barrier, unicycle.nominal, delay=1, backend="compiled")
+
+
+@needs_cc
+@pytest.mark.parametrize("target", ["absolute", "relative"])
+def test_a_symlink_of_the_user_on_the_path_is_followed(tmp_path, monkeypatch, template, paper,
+                                                       target):
+    """A link owned by the user (or root) is followed, and its target checked the same way."""
+    disk = tmp_path / "disk"
+    _copy_template(disk / "cache", template)
+    (tmp_path / "home").mkdir()
+    link = tmp_path / "home" / "moved"
+    link.symlink_to(disk if target == "absolute" else Path("..") / "disk")
+    monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(link / "cache"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ctrl = _controller(paper)
+    lib = ctrl.compiled.library
+    assert lib.path.parent == link / "cache" and lib.sources is None  # found, not rebuilt
+
+
+@needs_cc
+@as_root
+def test_a_symlink_of_another_user_on_the_path_makes_it_unusable(tmp_path, monkeypatch,
+                                                                 template, paper):
+    disk = tmp_path / "disk"
+    _copy_template(disk / "cache", template)
+    link = tmp_path / "link"
+    link.symlink_to(disk)
+    os.lchown(link, NOBODY, NOBODY)
+    monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(link / "cache"))
+    with pytest.warns(RuntimeWarning, match=r"symbolic link \S+/link on the cache path is owned "
+                                            "by uid 65534"):
+        ctrl = _controller(paper)
+    assert not ctrl.compiled.library.path.is_relative_to(disk)
+    assert not ctrl.compiled.library.path.is_relative_to(link)
+
+
+@needs_cc
+@as_root
+def test_a_folder_of_another_user_on_the_path_makes_it_unusable(tmp_path, monkeypatch,
+                                                                template, paper):
+    theirs = tmp_path / "theirs"
+    _copy_template(theirs / "cache", template)
+    os.chown(theirs, NOBODY, NOBODY)  # the cache folder itself is still ours and private
+    monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(theirs / "cache"))
+    with pytest.warns(RuntimeWarning, match=r"folder \S+/theirs on the cache path is owned by "
+                                            "uid 65534"):
+        ctrl = _controller(paper)
+    assert not ctrl.compiled.library.path.is_relative_to(theirs)
+
+
+@needs_cc
+def test_a_writable_folder_on_the_path_is_refused_unless_sticky(tmp_path, monkeypatch,
+                                                                template, paper):
+    shared = tmp_path / "shared"
+    _copy_template(shared / "cache", template)
+    monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(shared / "cache"))
+    os.chmod(shared, 0o777)
+    with pytest.warns(RuntimeWarning, match=r"folder \S+/shared on the cache path is writable "
+                                            "by group or others and not sticky"):
+        ctrl = _controller(paper)
+    assert not ctrl.compiled.library.path.is_relative_to(shared)
+    os.chmod(shared, 0o1777)  # like /tmp: others cannot replace what is ours
+    monkeypatch.setattr(native.cache, "_LOADED", {})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ctrl = _controller(paper)
+    assert ctrl.compiled.library.path.parent == shared / "cache"
+
+
+# ---------------------------------------------------------------- load what was checked
+def _expected_signature(paper) -> str:
+    (key, sources), signature = _spec_sources(paper)
+    return native.cache._job(key, sources, signature, None).expected
+
+
+@needs_cc
+def test_the_library_is_loaded_from_the_descriptor_that_was_hashed(cache, paper, monkeypatch):
+    """The name is swapped for a foreign library (with the expected signature) between the
+    hash check and dlopen: the verified file is loaded all the same."""
+    lib = _built(paper)
+    foreign = cache / "foreign.so"
+    _evil_library(foreign, _expected_signature(paper))
+    real_dlopen = native.cache._dlopen
+    swapped = []
+
+    def swap_then_load(fd, shown):
+        os.replace(foreign, lib)  # what a path-based dlopen would now load
+        swapped.append(shown)
+        return real_dlopen(fd, shown)
+
+    monkeypatch.setattr(native.cache, "_dlopen", swap_then_load)
+    ctrl, traj = _closed_loop(paper)
+    assert swapped == [lib]
+    assert not (cache / "MARKER").exists()
+    with pytest.raises(AttributeError):
+        ctrl.compiled.library.cdll.ds_evil  # noqa: B018 - only the foreign library has it
+    _assert_safe(traj)
+
+
+@needs_cc
+def test_each_load_names_its_own_descriptor(tmp_path):
+    """The dynamic loader treats a name it has loaded as that library: a descriptor number
+    reused for another file must not give the first library back."""
+    libs = []
+    for tag in ("A", "B"):
+        src = tmp_path / f"{tag}.c"
+        src.write_text(f'const char *who(void) {{ return "{tag}"; }}\n')
+        subprocess.run([native.find_compiler(), "-shared", "-fPIC", "-o",
+                        str(tmp_path / f"{tag}.so"), str(src)], check=True)
+        libs.append(tmp_path / f"{tag}.so")
+    fd = os.open(libs[0], os.O_RDONLY)
+    first = native.cache._dlopen(fd, libs[0])
+    other = os.open(libs[1], os.O_RDONLY)
+    os.dup2(other, fd)  # the same number now names B
+    os.close(other)
+    second = native.cache._dlopen(fd, libs[1])
+    os.close(fd)
+    for handle, tag in ((first, b"A"), (second, b"B")):
+        handle.who.restype = ctypes.c_char_p
+        assert handle.who() == tag
+
+
+# ---------------------------------------------------------------- keyed before code generation
+@needs_cc
+def test_a_warm_cache_generates_no_code(cache, paper, monkeypatch):
+    calls = []
+    generate = native.sources.generate_sources
+    monkeypatch.setattr(native.sources, "generate_sources",
+                        lambda spec: calls.append(spec) or generate(spec))
+    monkeypatch.setattr(native.cache, "_LOADED", {})  # as in a fresh process
+    ctrl = _controller(paper)
+    lib = ctrl.compiled.library
+    assert calls == [] and lib.sources is None and lib.path.parent == cache
+    assert lib.manifest["spec_key"] == native.spec_key(ctrl.step_spec())
+    assert lib.manifest["sources_bytes"] > 10_000
+    native.keyed_sources(ctrl.step_spec())[1]()  # the counter counts
+    assert len(calls) == 1
+
+
+@needs_cc
+def test_sources_are_generated_once_on_a_miss_and_never_on_a_hit(tmp_path, monkeypatch):
+    monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(tmp_path / "cache"))
+    made = []
+
+    def sources():
+        made.append(1)
+        return {"ds_model.c": "int ds_model_unused;\n", "ds_runtime.c": "int ds_unused;\n"}
+
+    key = "ab" * 32
+    first = native.build_library(key, sources, "test {key}")
+    again = native.build_library(key, sources, "test {key}")
+    assert made == [1] and first == again
+    record = json.loads(first.with_suffix(".json").read_text())
+    assert record["spec_key"] == key and record["key"] != key  # + compiler and flags
+    assert record["library_sha256"] == native.cache._sha256(first)
+    assert native.build_library("cd" * 32, sources, "test {key}") != first
+    assert made == [1, 1]
+
+
+KEY_SCRIPT = """
+import delayshield as ds
+from delayshield import native
+from delayshield.systems import bicycle, unicycle
+system = unicycle.make_system()
+ctrl = ds.SafeController(system, unicycle.make_barrier(system), unicycle.nominal, delay=1,
+                         backend="python", trace_nominal=True)
+sc = bicycle.make_scenario()
+two = ds.SafeController(sc.system, sc.barriers, sc.nominal, delay=2, backend="python",
+                        trace_nominal=True)
+print(native.spec_key(ctrl.step_spec()), native.spec_key(two.step_spec()))
+"""
+
+
+def test_the_key_is_the_same_in_fresh_processes():
+    """Serialised functions (SX, and the MX/NLP functions of a two-input shield) key the
+    build identically in two fresh processes, whatever their hash seeds."""
+    procs = [subprocess.Popen([sys.executable, "-c", KEY_SCRIPT], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True,
+                              env={**os.environ, "PYTHONHASHSEED": seed}) for seed in ("1", "2")]
+    outs = []
+    for proc in procs:
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err[-2000:]
+        outs.append(out.split())
+    assert outs[0] == outs[1] and len(outs[0]) == 2 and outs[0][0] != outs[0][1]
+
+
+def test_the_key_follows_the_model_and_the_settings(paper):
+    """Another margin or another sampling period is another build; the same is the same."""
+    system, barrier = paper
+    slower = unicycle.make_system(T=0.1)
+    keys = [native.spec_key(ds.Shield(b, margin=m).filter_spec())
+            for b, m in ((barrier, 0.0), (barrier, 0.01), (unicycle.make_barrier(slower), 0.0),
+                         (unicycle.make_barrier(system), 0.0))]
+    assert len(set(keys[:3])) == 3 and keys[3] == keys[0]
+
+
+# ---------------------------------------------------------------- an attacker flipping a link
+ATTACKER = r"""
+import os, sys, time
+link, targets, stop = sys.argv[1], sys.argv[2:4], sys.argv[4]
+assert os.getuid() != 0
+flips, k, end, tmp = 0, 0, time.monotonic() + 600, sys.argv[1] + ".next"
+while not (flips % 256 == 0 and os.path.exists(stop)) and time.monotonic() < end:
+    k ^= 1
+    if os.path.lexists(tmp):
+        os.remove(tmp)
+    os.symlink(targets[k], tmp)
+    os.replace(tmp, link)  # atomic: the link always exists, pointing one way or the other
+    flips += 1
+print(flips)
+"""
+RACE_SECONDS = float(os.environ.get("DELAYSHIELD_RACE_SECONDS", "2"))
+RACE_LOADS = int(os.environ.get("DELAYSHIELD_RACE_LOADS", "60"))
+"""The victim's loads, spread over RACE_SECONDS while the attacker flips the link: the CI
+step runs the issue's version (200 loads in 10 s, see .ci/run); the default suite a 2 s
+version with 60 loads (each load is a forked child, about 20-50 ms)."""
+
+
+def _load_in_child(key, sources, signature, expected) -> dict:
+    """``load_library`` in a forked child; what it loaded and whether it warned."""
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child
+        try:
+            os.close(read)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                lib = native.load_library(key, sources, signature)
+            got = {"warned": any("owned by uid 65534" in str(w.message) for w in caught),
+                   "foreign": lib.signature != expected or hasattr(lib.cdll, "ds_evil"),
+                   "folder": str(lib.path.parent)}
+        except BaseException as exc:
+            got = {"error": repr(exc)}
+        finally:
+            os.write(write, json.dumps(got).encode())
+            os._exit(0)
+    os.close(write)
+    with os.fdopen(read, "rb") as fh:
+        data = fh.read()
+    os.waitpid(pid, 0)
+    return json.loads(data or b'{"error": "the child died"}')
+
+
+def _python_for(uid: int) -> str | None:
+    """An interpreter that uid can run (the venv's may live in a folder it cannot read)."""
+    for exe in (sys.executable, shutil.which("python3"), "/usr/bin/python3"):
+        try:
+            if exe and subprocess.run([exe, "-c", "pass"], user=uid, group=uid, extra_groups=[],
+                                      cwd="/", capture_output=True, check=False).returncode == 0:
+                return exe
+        except OSError:
+            continue
+    return None
+
+
+@needs_cc
+@pytest.mark.skipif(os.geteuid() != 0, reason="the attacker must run as another uid: starting "
+                    "it as uid 65534 needs root, and no second uid is available otherwise")
+def test_an_attacker_flipping_a_link_on_the_path_never_gets_a_library_loaded(
+        tmp_path, monkeypatch, template, paper):
+    """Issue 18: a cache path through another user's folder and link; the attacker flips the
+    link between our real cache and its own (a library with the expected signature and a
+    matching manifest) while we load (200 times in 10 s in CI). 0 foreign loads; every load
+    warns about the path and uses a private folder. (A cache that checked the resolved path
+    and then dlopened the path loaded the attacker's library here.)"""
+    python = _python_for(NOBODY)
+    if python is None:
+        pytest.skip("no Python interpreter is runnable as uid 65534")
+    lib_name = template[0].name  # the tau = 1 build
+    (key, _), signature = _spec_sources(paper)
+    expected = _expected_signature(paper)
+    base = Path(tempfile.mkdtemp(prefix="ds-race-"))  # reachable by the attacker
+    try:
+        os.chmod(base, 0o755)
+        real = base / "real"
+        real.mkdir(mode=0o755)
+        _copy_template(real / "cache", template)
+        attacker = base / "attacker"
+        evil = attacker / "evil" / "cache"
+        evil.mkdir(parents=True)
+        _evil_library(evil / lib_name, expected)  # its constructor writes evil/MARKER
+        record = json.loads((real / "cache" / lib_name).with_suffix(".json").read_text())
+        record["library_sha256"] = native.cache._sha256(evil / lib_name)
+        (evil / lib_name).with_suffix(".json").write_text(json.dumps(record))
+        link = attacker / "link"
+        link.symlink_to(real)
+        for path in (attacker, attacker / "evil", evil, *evil.iterdir(), link):
+            os.lchown(path, NOBODY, NOBODY)
+        monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(link / "cache"))
+        private = _copy_template(tmp_path / "private", template)
+        monkeypatch.setattr(native.cache, "_FRESH", {"dir": private})
+        monkeypatch.setattr(native.cache, "_LOADED", {})
+
+        def never():
+            raise AssertionError("the private folder has the build: nothing to generate")
+
+        stop = base / "stop"
+        proc = subprocess.Popen([python, "-c", ATTACKER, str(link), str(real), str(evil.parent),
+                                 str(stop)], user=NOBODY, group=NOBODY, extra_groups=[], cwd=base,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        foreign = warned = resolved_to_attacker = 0
+        folders = set()
+        start = time.monotonic()
+        try:
+            for k in range(RACE_LOADS):
+                time.sleep(max(0.0, start + k * RACE_SECONDS / RACE_LOADS - time.monotonic()))
+                # each load in a fresh child: it walks the path and meets the loader's name
+                # table for the first time, as a new process would
+                got = _load_in_child(key, never, signature, expected)
+                assert "error" not in got, got
+                warned += got["warned"]
+                foreign += got["foreign"]
+                folders.add(Path(got["folder"]))
+                resolved_to_attacker += os.path.realpath(link).startswith(str(attacker))
+        finally:
+            stop.touch()
+            out, err = proc.communicate(timeout=60)
+        elapsed = time.monotonic() - start
+        assert proc.returncode == 0, err[-2000:]
+        flips = int(out.strip())
+        assert flips > 100 and resolved_to_attacker > 0  # the attack was live all along
+        assert elapsed >= RACE_SECONDS
+        assert foreign == 0 and not (evil / "MARKER").exists()
+        assert warned == RACE_LOADS and folders == {private}
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
