@@ -10,6 +10,8 @@ Every function here can be applied to floats, NumPy arrays and CasADi symbols.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,7 +20,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ._tracing import trace
+from ._tracing import FloatArray, trace
 from .errors import InvalidInputError, NotClassKError
 
 __all__ = ["ClassKFunction", "Custom", "Linear", "Tanh", "check_class_k"]
@@ -40,8 +42,19 @@ class ClassKFunction:
         """Check the defining properties on sample points.
 
         Raises :class:`~delayshield.errors.NotClassKError` naming the violated property.
+        (A function found valid once is not sampled again: they are frozen.)
         """
-        check_class_k(self)
+        try:
+            known = self in _VALID
+        except TypeError:  # unhashable parameters
+            known = False
+        if not known:
+            check_class_k(self)
+            with contextlib.suppress(TypeError):
+                _VALID.add(self)
+
+
+_VALID: set[ClassKFunction] = set()
 
 
 @dataclass(frozen=True, kw_only=False)
@@ -266,10 +279,7 @@ def check_class_k(
         raise InvalidInputError(
             f"sample_range must be a finite number > 1e-6, got {sample_range!r}"
         )
-    grid = np.concatenate(
-        [-np.logspace(-6, np.log10(sample_range), n_samples // 2)[::-1], [0.0],
-         np.logspace(-6, np.log10(sample_range), n_samples // 2)]
-    )
+    grid = _sample_grid(float(sample_range), int(n_samples))
     try:
         values = np.asarray(alpha(grid), dtype=float).reshape(-1)
         if values.shape != grid.shape:
@@ -306,6 +316,14 @@ def check_class_k(
             f"{name} violates alpha(l) <= l for l >= 0: alpha({grid[pos][i]:.6g}) = "
             f"{values[pos][i]:.6g}"
         )
+
+
+@functools.lru_cache(maxsize=16)
+def _sample_grid(sample_range: float, n_samples: int) -> FloatArray:
+    half = np.logspace(-6, np.log10(sample_range), n_samples // 2)
+    grid = np.concatenate([-half[::-1], [0.0], half])
+    grid.flags.writeable = False
+    return grid
 
 
 def as_class_k(alpha: Any, position: int) -> ClassKFunction:
