@@ -476,12 +476,14 @@ def _dlopen(fd: int, shown: Path) -> ctypes.CDLL:
     """``dlopen`` the file open as ``fd`` through ``/proc/self/fd``.
 
     The dynamic loader treats a name it has loaded before as that library, so a descriptor
-    number used for an earlier load is spelled differently (``/proc/self/fd/./N``): each
-    load names exactly the descriptor that was checked.
+    number used for an earlier load is spelled differently (the ``k``-th time with the bits
+    of ``k`` as ``./`` and ``../fd/`` components: ``/proc/self/fd/../fd/./N``): each load
+    names exactly the descriptor that was checked.
     """
     uses = _FD_NAMES.get(fd, 0)
     _FD_NAMES[fd] = uses + 1
-    name = "/proc/self/fd/" + "./" * uses + str(fd)
+    spelled = "".join("../fd/" if bit == "1" else "./" for bit in f"{uses:b}") if uses else ""
+    name = f"/proc/self/fd/{spelled}{fd}"
     if not os.path.exists(name):
         raise NativeLibraryError(
             f"cannot load {shown} from its checked descriptor: /proc/self/fd is not "
