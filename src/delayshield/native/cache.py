@@ -86,7 +86,10 @@ SourceFactory = Mapping[str, str] | Callable[[], Mapping[str, str]]
 """The C sources of a build, ``{filename: text}``, or a function that generates them (called
 only when the cache has no verified build for the key)."""
 
-_DIR_FLAGS = os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC
+# O_PATH: a folder on the way may be searchable but not readable (0711); the descriptor
+# is only used as the anchor of *at() calls and for fstat
+_DIR_FLAGS = getattr(os, "O_PATH", os.O_RDONLY) | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC
+_LIST_FLAGS = os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC
 _READ_FLAGS = os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK
 _NEW_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
 _MAX_LINKS = 40  # as the kernel's ELOOP limit
@@ -357,7 +360,7 @@ def _build(dfd: int, folder: Path, name: str, record: dict[str, Any],
     sub = f".build-{secrets.token_hex(8)}"
     os.mkdir(sub, 0o700, dir_fd=dfd)
     try:
-        bfd = os.open(sub, _DIR_FLAGS, dir_fd=dfd)
+        bfd = os.open(sub, _LIST_FLAGS, dir_fd=dfd)
         try:
             _check_private(os.fstat(bfd), folder / sub, "build folder")
             for fname, text in sources.items():
