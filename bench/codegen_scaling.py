@@ -17,6 +17,9 @@ Cases:
 Targets: chain of 16 integrators, generated C <= 2 MB, warm construction <= 2 s, cold
 <= 30 s; 100 barriers, warm construction <= 0.5 s.
 
+The machine is shared, so the warm figure is the fastest of ``--repeat`` runs, and the load
+average is printed with the figures.
+
 Usage::
 
     python bench/codegen_scaling.py                 # chain16, barriers100, barriers300
@@ -28,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -72,11 +76,13 @@ def _build(case: str) -> dict[str, object]:
     t_bar = time.perf_counter()
     ctrl = ds.SafeController(system, barriers, nominal, delay=1, backend="compiled")
     wall1, cpu1 = time.perf_counter(), time.process_time()
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
     if ctrl.compiled is None:
         raise SystemExit("the compiled backend is not available (no C compiler?)")
     lib = ctrl.compiled.library
     return {
         "case": case, "construction_s": wall1 - wall0, "cpu_s": cpu1 - cpu0,
+        "compiler_cpu_s": children.ru_utime + children.ru_stime,
         "system_s": t_sys - wall0, "barriers_s": t_bar - t_sys, "controller_s": wall1 - t_bar,
         "generated": lib.sources is not None,
         "c_bytes": int(lib.manifest.get("sources_bytes", -1)),
@@ -108,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cases", default="chain16,barriers100,barriers300",
                         help="comma-separated cases: chainN, barriersN (default: %(default)s)")
+    parser.add_argument("--repeat", type=int, default=3,
+                        help="warm runs per case; the fastest is reported (default: %(default)s)")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -119,13 +127,15 @@ def main(argv: list[str] | None = None) -> int:
     for case in [c.strip() for c in args.cases.split(",") if c.strip()]:
         with tempfile.TemporaryDirectory(prefix="ds-bench-cache-") as cache:
             cold = _child(case, cache)
-            warm = _child(case, cache)
+            warm = min((_child(case, cache) for _ in range(max(1, args.repeat))),
+                       key=lambda run: run["construction_s"])
         rows.append({"case": case, "cold": cold, "warm": warm, "targets": TARGETS.get(case, {})})
     if args.json:
         print(json.dumps({"loadavg": load, "cpus": os.cpu_count(), "rows": rows}, indent=1))
         return 0
     print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} CPUs "
-          "(wall-clock seconds; CPU seconds in brackets)")
+          "(wall-clock seconds; in brackets the CPU seconds of the process, and of the C "
+          "compiler when it ran)")
     for row in rows:
         cold, warm, tgt = row["cold"], row["warm"], row["targets"]
         print(f"\n{row['case']}: psi_r {cold['psi_r_instructions']} instructions, generated C "
@@ -136,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
             key = f"{label}_s"
             ratio = (f"  target <= {tgt[key]:g} s, ratio {run['construction_s'] / tgt[key]:.2f}"
                      if key in tgt else "")
-            print(f"  {label}: {run['construction_s']:7.3f} s ({run['cpu_s']:.3f} CPU)  "
+            cc = f" + {run['compiler_cpu_s']:.2f} cc" if run["compiler_cpu_s"] else ""
+            print(f"  {label}: {run['construction_s']:7.3f} s ({run['cpu_s']:.3f} CPU{cc})  "
                   f"system {run['system_s']:.3f}  barriers {run['barriers_s']:.3f}  "
                   f"controller {run['controller_s']:.3f}  generated code: "
                   f"{'yes' if run['generated'] else 'no'}{ratio}")
