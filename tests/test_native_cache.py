@@ -342,33 +342,28 @@ def test_a_symlink_of_the_user_on_the_path_is_followed(tmp_path, monkeypatch, te
 
 @needs_cc
 @as_root
-def test_a_symlink_of_another_user_on_the_path_makes_it_unusable(tmp_path, monkeypatch,
-                                                                 template, paper):
+@pytest.mark.parametrize("theirs", ["link", "folder"])
+def test_a_link_or_folder_of_another_user_on_the_path_makes_it_unusable(
+        tmp_path, monkeypatch, template, paper, theirs):
+    """Another user could repoint their link, or swap what is in their folder, at any time
+    (the cache folder itself is still ours and private)."""
     disk = tmp_path / "disk"
     _copy_template(disk / "cache", template)
-    link = tmp_path / "link"
-    link.symlink_to(disk)
-    os.lchown(link, NOBODY, NOBODY)
-    monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(link / "cache"))
-    with pytest.warns(RuntimeWarning, match=r"symbolic link \S+/link on the cache path is owned "
+    via = tmp_path / theirs
+    if theirs == "link":
+        via.symlink_to(disk)
+        os.lchown(via, NOBODY, NOBODY)
+        kind = "symbolic link"
+    else:
+        disk.rename(via)
+        os.chown(via, NOBODY, NOBODY)
+        kind = "folder"
+    monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(via / "cache"))
+    with pytest.warns(RuntimeWarning, match=rf"{kind} \S+/{theirs} on the cache path is owned "
                                             "by uid 65534"):
         ctrl = _controller(paper)
-    assert not ctrl.compiled.library.path.is_relative_to(disk)
-    assert not ctrl.compiled.library.path.is_relative_to(link)
-
-
-@needs_cc
-@as_root
-def test_a_folder_of_another_user_on_the_path_makes_it_unusable(tmp_path, monkeypatch,
-                                                                template, paper):
-    theirs = tmp_path / "theirs"
-    _copy_template(theirs / "cache", template)
-    os.chown(theirs, NOBODY, NOBODY)  # the cache folder itself is still ours and private
-    monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(theirs / "cache"))
-    with pytest.warns(RuntimeWarning, match=r"folder \S+/theirs on the cache path is owned by "
-                                            "uid 65534"):
-        ctrl = _controller(paper)
-    assert not ctrl.compiled.library.path.is_relative_to(theirs)
+    for folder in (disk, via):
+        assert not ctrl.compiled.library.path.is_relative_to(folder)
 
 
 @needs_cc
