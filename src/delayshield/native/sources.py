@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import numbers
 import os
 import tempfile
 from collections.abc import Callable
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import casadi as ca
+import numpy as np
 
 from ..errors import InvalidInputError
 from .spec import FilterSpec, StepSpec
@@ -116,9 +118,16 @@ def _feed(digest: Any, value: Any) -> None:
         for item in value:
             _feed(digest, item)
         digest.update(b")")
-    elif value is None or isinstance(value, (bool, int, float, str)):
+    elif value is None or isinstance(value, (bool, str)):
         text = repr(value)
         digest.update(f"{type(value).__name__}{len(text)}:{text}".encode())
+    elif isinstance(value, numbers.Integral):
+        digest.update(f"int:{int(value)};".encode())
+    elif isinstance(value, numbers.Real):
+        digest.update(f"float:{float(value)!r};".encode())
+    elif isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
+        data = np.ascontiguousarray(value)
+        digest.update(f"A{data.dtype.str}{data.shape}:".encode() + data.tobytes())
     else:
         raise TypeError(f"cannot key a {type(value).__name__} of a native spec")
 
