@@ -531,6 +531,9 @@ class _Job:
     def sources(self) -> dict[str, str]:
         if self.generated is None:
             made = self.factory() if callable(self.factory) else self.factory
+            bad = [k for k in made if not k or "/" in k or k.startswith(".") or "\0" in k]
+            if bad:
+                raise NativeLibraryError(f"source file names must be plain names, got {bad}")
             self.generated = {k: v for k, v in made.items() if k != "ds_signature.c"}
         return self.generated
 
