@@ -136,8 +136,8 @@ def grid_function(psi_min: ca.Function, n: int) -> ca.Function:
         # same function as cse(psi_min.map(n)), without building n copies to merge)
         at_u, symbols, of_x = ca.extract_parametric(ca.cse(psi_min(xs, u)), xs,
                                                     {"extract_trivial": True})
-        rest = ca.Function("psi_rest", [u, ca.vertcat(*symbols)], [at_u])
-        shared = ca.vertcat(*of_x)
+        rest = ca.Function("psi_rest", [u, ca.vertcat(ca.SX(0, 1), *symbols)], [at_u])
+        shared = ca.vertcat(ca.SX(0, 1), *of_x)
         expr = ca.cse(ca.horzcat(*[rest(us[k], shared) for k in range(n)]))
         fn = ca.Function("psi_grid", [xs, us], [expr])
         _GRID_CACHE[key] = fn
