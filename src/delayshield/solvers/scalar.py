@@ -138,7 +138,7 @@ def grid_function(psi_min: ca.Function, n: int) -> ca.Function:
                                                     {"extract_trivial": True})
         rest = ca.Function("psi_rest", [u, ca.vertcat(ca.SX(0, 1), *symbols)], [at_u])
         shared = ca.vertcat(ca.SX(0, 1), *of_x)
-        expr = ca.cse(ca.horzcat(*[rest(us[k], shared) for k in range(n)]))
+        expr = ca.horzcat(*[rest(us[k], shared) for k in range(n)])
         fn = ca.Function("psi_grid", [xs, us], [expr])
         _GRID_CACHE[key] = fn
     return fn
