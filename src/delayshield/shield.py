@@ -15,6 +15,7 @@ from ._tracing import as_vector
 from .barrier import HighOrderCBF
 from .delay import CERTIFICATION_TOL
 from .errors import InvalidInputError, ShieldInfeasible
+from .limits import COMPILE_SECONDS_PER_BARRIER, check_size, warn_long_build
 from .native import (
     GIL_SERIALISES,
     STATUS_BAD_NOMINAL,
@@ -28,6 +29,7 @@ from .solvers.base import Projection, ProjectionSolver
 from .solvers.finite import FiniteInputSolver, as_action_table
 from .solvers.nlp import MultiStartSolver, NLPSolver
 from .solvers.scalar import ScalarExactSolver
+from .validation import as_int
 
 __all__ = ["MAX_TOL", "SOLVER_NAMES", "CompiledFilter", "Shield", "ShieldResult"]
 
@@ -192,8 +194,9 @@ class Shield:
                 f"{barriers!r}"
             )
         system = items[0].system
-        if any(b.system is not system for b in items[1:]):
-            raise InvalidInputError("all barriers of a shield must be built on the same system")
+        if any(not system.same_model(b.system) for b in items[1:]):
+            raise InvalidInputError("all barriers of a shield must be built on the same system "
+                                    "(the same model: DiscreteSystem.fingerprint)")
         if on_infeasible not in _POLICIES:
             raise InvalidInputError(
                 f"on_infeasible must be one of {_POLICIES}, got {on_infeasible!r}"
@@ -215,10 +218,9 @@ class Shield:
             raise InvalidInputError(
                 f"search_radius must be a finite number > 0, got {search_radius!r}"
             )
-        if isinstance(grid_points, bool) or not isinstance(grid_points, (int, np.integer)) or (
-            grid_points < 4
-        ):
-            raise InvalidInputError(f"grid_points must be an integer >= 4, got {grid_points!r}")
+        grid_points = as_int(grid_points, "grid_points", minimum=4, limit="grid_points")
+        check_size("barriers", len(items), what="the number of barriers",
+                   estimate=f"about {len(items) * COMPILE_SECONDS_PER_BARRIER:.0f} s to compile")
         self.barriers: tuple[HighOrderCBF, ...] = tuple(items)
         self.actions: NDArray[np.float64] | None = None
         """The finite action set as an ``(N, n_u)`` array, or None for continuous inputs."""
@@ -368,6 +370,7 @@ class Shield:
             For a finite action set.
         """
         if self._compiled is None:
+            warn_long_build(len(self.barriers), "Shield.compile")
             self._compiled = self.compiled_from(FilterCall(self.filter_spec(), compiler))
         return self._compiled
 
@@ -541,7 +544,13 @@ class Shield:
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:
         """The barriers, the settings and the solver's memory: a shield is rebuilt, never
-        copied attribute by attribute (its solvers may hold native functions)."""
+        copied attribute by attribute (its solvers may hold native functions).
+
+        .. warning:: Unpickling runs code (any pickle can; this one rebuilds the shield,
+           deserialises CasADi functions and, for a compiled shield, builds and loads
+           native code through the verified cache): only unpickle shields from a source
+           you trust.
+        """
         builtin = isinstance(self.solver, (ScalarExactSolver, NLPSolver, MultiStartSolver,
                                            FiniteInputSolver))
         return {"barriers": self.barriers, "settings": dict(self.settings),
