@@ -297,6 +297,55 @@ def relative_degree(
 _structural_degree = relative_degree
 
 
+def _psi_recursion(system: DiscreteSystem, h_expr: ca.SX, h_function: ca.Function,
+                   alphas: Sequence[ClassKFunction]) -> tuple[list[ca.SX], list[ca.SX]]:
+    """``[psi_0(x, u), ..., psi_r(x, u)]`` of eq. 3 and the levels ``psi_j(x, 0)``, j < r.
+
+    Written as in eq. 3, each order calls the previous one twice, so the graph doubles with
+    every order (393k instructions in ``psi_r`` for a chain of 16 integrators). Every
+    ``psi_i(fbar^k(z), 0)`` is a value at one of the predicted states
+    ``z in {x, f(x, u)}``, ``k`` steps of ``f(., 0)`` on, so each is built once and shared:
+    ``O(r^2)`` nodes (then one CSE pass). The operations are those of the recursion as
+    written, so the values are the same bit for bit wherever every intermediate is finite
+    (CasADi folds ``a - a`` to 0 on a shared node, where an overflowing ``a`` would have
+    given NaN).
+    """
+    x, u = system.x_sym, system.u_sym
+    zero_u = ca.DM.zeros(system.n_u)
+    roots = (x, system.symbolic(x, u))
+    states: dict[tuple[int, int], ca.SX] = {}
+    values: dict[tuple[int, int, int], ca.SX] = {}
+    gains: dict[tuple[int, int, int], ca.SX] = {}
+
+    def state(b: int, k: int) -> ca.SX:  # fbar^k(roots[b])
+        if k == 0:
+            return roots[b]
+        if (b, k) not in states:
+            states[b, k] = system.function(state(b, k - 1), zero_u)
+        return states[b, k]
+
+    def gain(i: int, b: int, k: int) -> ca.SX:  # alpha_i(psi_{i-1}(fbar^k(root), 0))
+        if (i, b, k) not in gains:
+            gains[i, b, k] = alphas[i - 1](value(i - 1, b, k))
+        return gains[i, b, k]
+
+    def value(i: int, b: int, k: int) -> ca.SX:  # psi_i(fbar^k(root), 0)
+        if (i, b, k) not in values:
+            if i == 0:
+                values[i, b, k] = h_expr if (b, k) == (0, 0) else h_function(state(b, k))
+            else:
+                values[i, b, k] = (value(i - 1, b, k + 1) - value(i - 1, b, k)
+                                   + gain(i, b, k))
+        return values[i, b, k]
+
+    r = len(alphas)
+    psi = [value(j - 1, 1, 0) - value(j - 1, 0, 0) + gain(j, 0, 0) for j in range(1, r + 1)]
+    # one CSE pass merges what the memo cannot see: equal subexpressions of different
+    # predicted states (f(x, u) and f(x, 0) agree in every component u does not enter)
+    shared = ca.cse([*psi, *(value(j, 0, 0) for j in range(r))])
+    return [h_expr, *shared[:r]], shared[r:]
+
+
 class HighOrderCBF(SymbolicState):
     """Discrete-time high-order control barrier function (paper, eqs. 3-7).
 
@@ -449,24 +498,12 @@ class HighOrderCBF(SymbolicState):
         )
         for a in self.alphas:
             a.validate()
-        zero_u = ca.DM.zeros(system.n_u)
-        fxu = system.symbolic(x, u)
-        psi_exprs = [h_expr]
-        psi_funs = [ca.Function("psi_0", [x, u], [h_expr], ["x", "u"], ["psi"])]
-        for j, alpha in enumerate(self.alphas, start=1):
-            prev = psi_funs[-1]
-            at_x = prev(x, zero_u)
-            # Each level calls the previous one twice, so the expanded graph doubles per
-            # order (393k instructions at r = 16); merging the identical subexpressions
-            # (psi_i at the same predicted state) at every level keeps it O(r^2). CSE only
-            # shares nodes, so the values are the same bit for bit.
-            expr = ca.cse(prev(fxu, zero_u) - at_x + alpha(at_x))
-            psi_exprs.append(expr)
-            psi_funs.append(ca.Function(f"psi_{j}", [x, u], [expr], ["x", "u"], ["psi"]))
+        psi_exprs, levels = _psi_recursion(system, h_expr, self.h_function, self.alphas)
         self.psi_exprs: tuple[ca.SX, ...] = tuple(psi_exprs)
-        self.psi_functions: tuple[ca.Function, ...] = tuple(psi_funs)
-        lower = ca.vertcat(*[psi_funs[j](x, zero_u) for j in range(r)])
-        self._levels = ca.Function("c_hat_levels", [x], [lower], ["x"], ["psi"])
+        self.psi_functions: tuple[ca.Function, ...] = tuple(
+            ca.Function(f"psi_{j}", [x, u], [expr], ["x", "u"], ["psi"])
+            for j, expr in enumerate(psi_exprs))
+        self._levels = ca.Function("c_hat_levels", [x], [ca.vertcat(*levels)], ["x"], ["psi"])
 
     # ------------------------------------------------------------------ evaluation
     @property
