@@ -59,7 +59,6 @@ import secrets
 import shutil
 import stat
 import subprocess
-import sys
 import tempfile
 import threading
 import warnings
@@ -70,17 +69,12 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import CompilerNotFoundError, NativeLibraryError
+from .build import BASE_CFLAGS as CFLAGS
+from .build import c_files, check_sanitizer_runtime, compile_flags, compiler_env
 from .sources import signature_source, source_key
 
-__all__ = ["CFLAGS", "GIL_SERIALISES", "NativeLibrary", "SourceFactory", "build_library",
-           "cache_dir", "find_compiler", "load_library"]
-
-GIL_SERIALISES: bool = bool(getattr(sys, "_is_gil_enabled", lambda: True)())
-"""True when the interpreter lock serialises native calls (every standard CPython build);
-False on a free-threaded build, where the callers hold ``NativeLibrary.lock``."""
-
-CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99")
-_C_FILES = ("ds_model.c", "ds_runtime.c", "ds_signature.c")
+__all__ = ["CFLAGS", "NativeLibrary", "SourceFactory", "build_library", "cache_dir",
+           "find_compiler", "load_library"]
 
 SourceFactory = Mapping[str, str] | Callable[[], Mapping[str, str]]
 """The C sources of a build, ``{filename: text}``, or a function that generates them (called
@@ -354,7 +348,7 @@ def _compiler_identity(cc: str) -> str:
 
 
 def _build(dfd: int, folder: Path, name: str, record: dict[str, Any],
-           sources: Mapping[str, str], cc: str) -> None:
+           sources: dict[str, str], cc: str) -> None:
     """Compile ``sources`` in a private sub-folder of ``dfd`` and rename the library and its
     manifest into place. The compiler works in that sub-folder through its descriptor."""
     sub = f".build-{secrets.token_hex(8)}"
@@ -365,11 +359,11 @@ def _build(dfd: int, folder: Path, name: str, record: dict[str, Any],
             _check_private(os.fstat(bfd), folder / sub, "build folder")
             for fname, text in sources.items():
                 _write_new(bfd, fname, text.encode())
-            files = [f for f in _C_FILES if f in sources]
-            cmd = [cc, *CFLAGS, "-o", "lib.so", *files, "-lm"]
+            cmd = [cc, *record["cflags"], "-o", "lib.so", *c_files(sources), "-lm"]
             try:
                 proc = subprocess.run(cmd, cwd=f"/proc/self/fd/{bfd}", pass_fds=(bfd,),
-                                      capture_output=True, text=True, check=False)
+                                      capture_output=True, text=True, check=False,
+                                      env=compiler_env())
             except OSError as exc:
                 raise NativeLibraryError(
                     f"cannot run the C compiler {cc!r}: {exc}") from None
@@ -398,9 +392,10 @@ def _build(dfd: int, folder: Path, name: str, record: dict[str, Any],
 
 
 class NativeLibrary:
-    """A loaded, verified native library (one per build and process) and its lock.
+    """A loaded, verified native library (one per build and process).
 
-    Its work memory is static, so every call into it must hold ``lock``.
+    It holds no work memory of its own: every caller creates a capsule
+    (:class:`~delayshield.native.caller.FilterCall`), so calls need no lock.
 
     Attributes
     ----------
@@ -412,12 +407,10 @@ class NativeLibrary:
     signature : str
         What its ``ds_signature()`` returned (checked equal to the expected text).
     cdll : ctypes.PyDLL
-        The handle. Loaded with ``ctypes.PyDLL``: the interpreter lock is held during every
-        call, so calls into the library's static work memory are serialised by the
-        interpreter itself (the calls take microseconds).
-    lock : threading.Lock
-        Serialises calls where the interpreter does not (a free-threaded Python build, see
-        :data:`GIL_SERIALISES`); batched calls hold it too.
+        The one handle of the library: every call of its code goes through it (nothing
+        opens it again by its path; it was loaded from its checked descriptor).
+        ``ctypes.PyDLL`` keeps the interpreter lock during a call (the calls take
+        microseconds).
     manifest : dict
         The manifest the library was verified against (key, hashes, size of the sources,
         compiler and flags).
@@ -433,7 +426,6 @@ class NativeLibrary:
         self.key = key
         self.signature = signature
         self.cdll = cdll
-        self.lock = threading.Lock()
         self.manifest = manifest or {}
         self.sources = sources
 
@@ -521,6 +513,7 @@ class _Job:
     build_key: str
     expected: str
     cc: str
+    flags: tuple[str, ...]
     factory: SourceFactory
     generated: dict[str, str] | None = None
 
@@ -543,7 +536,7 @@ class _Job:
         full = {**src, "ds_signature.c": signature_source(self.expected)}
         return {"key": self.build_key, "spec_key": self.key, "sources_sha256": source_key(src),
                 "sources_bytes": sum(len(t.encode()) for t in src.values()),
-                "compiler": self.cc, "cflags": list(CFLAGS)}, full
+                "compiler": self.cc, "cflags": list(self.flags)}, full
 
 
 def _job(key: str, sources: SourceFactory, signature: str, compiler: str | None) -> _Job:
@@ -553,11 +546,12 @@ def _job(key: str, sources: SourceFactory, signature: str, compiler: str | None)
             "no C compiler found (looked for $CC, cc, gcc, clang); the compiled backend needs one")
     if not (isinstance(key, str) and len(key) == 64 and all(c in "0123456789abcdef" for c in key)):
         raise NativeLibraryError(f"the build key must be a SHA-256 in hex, got {key!r}")
+    flags = compile_flags()
     digest = hashlib.sha256()
-    for part in ("delayshield-build", key, _compiler_identity(cc), *CFLAGS):
+    for part in ("delayshield-build", key, _compiler_identity(cc), *flags):
         digest.update(part.encode() + b"\0")
     build_key = digest.hexdigest()
-    return _Job(key, build_key, signature.format(key=build_key), cc, sources)
+    return _Job(key, build_key, signature.format(key=build_key), cc, flags, sources)
 
 
 def _ensure_built(dfd: int, folder: Path, job: _Job) -> _Verdict:
@@ -624,6 +618,7 @@ def load_library(key: str, sources: SourceFactory, signature: str, *,
         built library fails its checks.
     """
     job = _job(key, sources, signature, compiler)
+    check_sanitizer_runtime()
     with _LOADED_GUARD:
         folder = cache_dir()
         cached = _LOADED.get((str(folder), job.build_key))

@@ -19,7 +19,7 @@ maximum is not near a sampled local maximum; the shield never returns such a mis
 permissive, because it re-certifies every answer.
 
 The same algorithm, step for step, is implemented in C for the compiled back-end
-(``native/runtime.c``); :func:`brent_root` and :func:`golden_max` are the shared definitions.
+(``native/c/ds_scalar.c``); :func:`brent_root` and :func:`golden_max` are the shared definitions.
 """
 
 from __future__ import annotations
