@@ -86,9 +86,10 @@ def test_exported_c_compiles_and_runs_standalone(uni, tmp_path):
     ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, trace_nominal=True)
     paths = ctrl.export_c(tmp_path)
     names = sorted(p.name for p in paths)
-    assert names == ["ds_config.h", "ds_core.c", "ds_core.h", "ds_filter.c", "ds_functions.c",
-                     "ds_functions.h", "ds_model.c", "ds_model.h", "ds_parts.h", "ds_scalar.c",
-                     "ds_scalar.h", "ds_shield.h", "ds_signature.c", "ds_status.h", "ds_step.c"]
+    assert names == ["ds_closed.c", "ds_closed.h", "ds_config.h", "ds_core.c", "ds_core.h",
+                     "ds_filter.c", "ds_functions.c", "ds_functions.h", "ds_model.c",
+                     "ds_model.h", "ds_parts.h", "ds_scalar.c", "ds_scalar.h", "ds_shield.h",
+                     "ds_signature.c", "ds_status.h", "ds_step.c"]
     main = tmp_path / "main.c"
     main.write_text(
         '#include <stdio.h>\n#include "ds_shield.h"\n'
@@ -329,7 +330,8 @@ def test_exported_capsules_check_their_memory_slots(tmp_path):
     ok, no_slot, bad = (str(int(native.Status.PASS)), str(int(native.Status.NO_SLOT)),
                         str(int(native.Status.BAD_ARGUMENT)))
     answer = results[1][3]  # the filter's status at that state (the same for both capsules)
-    assert int(answer) in (native.STATUS_PASS, native.STATUS_MODIFIED, native.STATUS_FALLBACK)
+    assert int(answer) in (native.STATUS_PASS, native.STATUS_MODIFIED, native.STATUS_FALLBACK,
+                           native.STATUS_INFEASIBLE)  # s = 0 is inside the obstacle
     assert results[1] == [ok, no_slot, "1", answer, "-1", bad]
     assert results[2] == [ok, ok, "0", answer, answer, bad]
 
