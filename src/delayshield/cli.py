@@ -321,7 +321,9 @@ def _add_check_parser(sub: Any, scenarios: list[str]) -> None:
     _add_force_option(ck)
 
 
-_REALTIME_QUANTILE = 0.99  # --nominal-delay auto covers this quantile of the latency
+_REALTIME_QUANTILE = 0.999  # --nominal-delay auto covers this quantile of the latency ...
+_REALTIME_SLACK = 0.05  # ... plus this fraction of the period (min 1 ms): a computation
+# starts after its instant's fast stage and must arrive before its slot's fast stage
 _REALTIME_SAMPLES = 5000  # samples of --compute-time for --nominal-delay auto
 _REALTIME_STATES = 50  # states --nominal-delay auto times the nominal on
 
@@ -391,9 +393,10 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
                          f"nominal on {_REALTIME_STATES} states (the scenario's x0 and the "
                          "states of a short run of its own nominal law, shielded at the "
                          "current state) and covers the "
-                         f"{_REALTIME_QUANTILE:g} quantile of that latency; with "
-                         f"--compute-time, of {_REALTIME_SAMPLES} samples of DIST "
-                         "(default: auto)")
+                         f"{_REALTIME_QUANTILE:g} quantile of that latency (with "
+                         f"--compute-time, of {_REALTIME_SAMPLES} samples of DIST) plus a "
+                         f"slack of {100 * _REALTIME_SLACK:g} %% of the period, at least "
+                         "1 ms, for the fast stages around the computation (default: auto)")
     rt.add_argument("--executor", choices=("thread", "process"), default=None,
                     help="where the nominal runs on the real clock: worker threads or "
                          "worker processes (spawn; the nominal must be picklable). IPOPT "
@@ -420,6 +423,8 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
                     help="seed of the simulated compute times (default: 0)")
     rt.add_argument("--json", action="store_true",
                     help="print summary.json on stdout instead of a text report")
+    rt.add_argument("--no-progress", action="store_true",
+                    help="hide the progress bar (shown on a terminal: standard error is a tty)")
     rt.add_argument("--out", required=True, type=_out_dir, metavar="DIR",
                     help="directory for summary.json, telemetry.csv, telemetry.json and "
                          "timeline.png")
@@ -707,6 +712,12 @@ def _realtime_usage(args: argparse.Namespace) -> str | None:
     return None
 
 
+def _realtime_slack(period: float) -> float:
+    """Seconds added to the latency quantile for ``--nominal-delay auto``: the computation
+    starts after its instant's fast stage and must arrive before its slot's."""
+    return max(1e-3, _REALTIME_SLACK * period)
+
+
 def _sampled_quantile(compute_time: Any, seed: int) -> float:
     rng = np.random.default_rng(seed)
     samples = np.array([compute_time.sample(rng) for _ in range(_REALTIME_SAMPLES)])
@@ -731,6 +742,27 @@ def _latency_states(scenario: Any, filter_: Any, count: int) -> list[Any]:
             break
         states.append(x)
     return states
+
+
+def _latency_note(profile: Any, tel: Any, executor: str) -> str:
+    """Why the pre-run profile (which sized tau_h) and the in-run latencies differ."""
+    started = np.asarray(tel.nominal_started, dtype=float)
+    took = np.asarray(tel.nominal_finished, dtype=float) - started
+    took = took[np.isfinite(took)]
+    if took.size == 0:
+        return ""
+    first = took[:profile.n]
+    return (
+        f"latency: the two figures time different calls. nominal_profile (p50 "
+        f"{_ms(profile.p50)} ms) timed {profile.n} calls before the run, in this process, on "
+        f"x0 and the next {profile.n - 1} states of a model run of the scenario's own nominal: "
+        "the start, where the nominal corrects the initial state (an MPC needs the most "
+        "iterations there, and its warm start follows a path it did not steer), with the "
+        "start-up of a fresh solver in the first calls; the in-run latency (p50 "
+        f"{_ms(float(np.median(took)))} ms) covers all {took.size} finished computations of "
+        f"this run ({executor} executor), most of them later, where the warm-started solver "
+        f"converges in a few iterations; its first {first.size} computations had p50 "
+        f"{_ms(float(np.median(first)))} ms. tau_h is sized on the profile: on the safe side")
 
 
 def _ms(value: float | None) -> str:
@@ -789,24 +821,30 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
     filter_ = compiled.filter if compiled is not None else shield.filter
 
     profile = None
+    show_progress = not args.no_progress and not args.json and sys.stderr.isatty()
     if args.nominal_delay != "auto":
         tau_h, basis = int(args.nominal_delay), "given"
     elif args.compute_time is not None:
         rng = np.random.default_rng(args.seed)
         sampled = LatencyProfile.from_samples(
             [args.compute_time.sample(rng) for _ in range(_REALTIME_SAMPLES)])
-        tau_h = suggest_delay(sampled, period, _REALTIME_QUANTILE)
+        slack = _realtime_slack(period)
+        tau_h = suggest_delay(sampled, period, _REALTIME_QUANTILE, margin=slack)
         basis = (f"auto: {_REALTIME_QUANTILE:g} quantile of {_REALTIME_SAMPLES} samples of "
-                 "--compute-time")
+                 f"--compute-time + {_ms(slack)} ms slack")
         if not args.json:
             print(f"compute time ({_REALTIME_SAMPLES} samples): p50 {_ms(sampled.p50)} ms, "
                   f"p99 {_ms(sampled.p99)} ms, max {_ms(sampled.max)} ms")
     else:
+        if show_progress:
+            print(f"measuring the {args.nominal} nominal's latency on {_REALTIME_STATES} "
+                  "states ...", file=sys.stderr, flush=True)
         states = _latency_states(scenario, filter_, _REALTIME_STATES)
         profile = measure_latency(make_nominal(), states, repeats=1, warmup=1)
-        tau_h = suggest_delay(profile, period, _REALTIME_QUANTILE)
+        slack = _realtime_slack(period)
+        tau_h = suggest_delay(profile, period, _REALTIME_QUANTILE, margin=slack)
         basis = (f"auto: {_REALTIME_QUANTILE:g} quantile of the latency measured on "
-                 f"{profile.n} states")
+                 f"{profile.n} states + {_ms(slack)} ms slack")
         if not args.json:
             print(f"nominal latency ({args.nominal}, {profile.n} calls on x0 and a shielded run "
                   f"of the scenario's nominal): p50 {_ms(profile.p50)} ms, p90 "
@@ -842,7 +880,8 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
         try:
             tel = runtime.run(SimulatedPlant(scenario.plant_system, scenario.x0,
                                              seed=args.seed), steps,
-                              task=scenario.task_met if judged else None)
+                              task=scenario.task_met if judged else None,
+                              progress=show_progress)
         except BaseException as exc:  # the run up to that instant is kept and written
             if getattr(exc, "telemetry", None) is None:
                 raise
@@ -855,6 +894,7 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
         scenario=args.scenario, nominal=args.nominal,
         horizon=args.horizon if args.nominal == "mpc" else None,
         nominal_profile=profile.to_dict() if profile is not None else None,
+        latency_note=_latency_note(profile, tel, executor) if profile is not None else None,
         nominal_delay_basis=basis, clock=args.clock, plan=bool(args.plan),
         infeasible=str(infeasible).splitlines()[0] if infeasible is not None else None,
         task_judged=judged if scenario.task_met is not None else None,
@@ -905,6 +945,8 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
               f"backup_releases={summary['backup_releases']}, "
               f"held_releases={summary['held_releases']}, "
               f"max_lateness={_ms(summary['max_lateness'])} ms")
+        if summary["latency_note"]:
+            print("  " + summary["latency_note"])
         print("wrote " + ", ".join(str(p) for p in paths.values()))
         if stopped is not None:
             print(f"  stopped at step {tel.steps} ({tel.stop_reason}): "
@@ -936,11 +978,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "realtime" and (problem := _realtime_usage(args)) is not None:
         parser.error(problem)
     if args.command == "study" and args.scenario is not None:
-        from .experiments.studies import SCENARIO_STUDIES
+        from .experiments.studies import SCENARIO_STUDIES, scenario_refusal
 
         if args.name not in SCENARIO_STUDIES:
-            parser.error(f"study {args.name} runs on its own scenarios; --scenario is for "
-                         f"the studies {', '.join(SCENARIO_STUDIES)}")
+            parser.error(scenario_refusal(args.name))
     if (args.command == "study" and args.scenario is None
             and (args.low is not None or args.high is not None)):
         parser.error("--low and --high are for --scenario (the shipped studies fix their "
