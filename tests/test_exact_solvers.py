@@ -217,3 +217,23 @@ def test_qp_with_four_inputs_satisfies_kkt_and_beats_multistart():
         np.testing.assert_allclose(res.u, ref.u, atol=1e-8)
         compared += 1
     assert compared >= 30
+
+
+def test_trig_set_refuses_ranges_where_the_period_index_cannot_count():
+    # An unstable nominal (the paper's H at T = 0.3) sends u_H to 1e18 and beyond: the
+    # period indices of cos(T u) then exceed 2^52, where a float counter would not move
+    # (the C twin looped for ever). Both refuse, and the grid search answers instead.
+    assert trig_set(-0.5, 1.0, 0.0, 0.05, 1e20, 1e20 + 100.0) is None
+    assert trig_set(-0.5, 1.0, 0.0, 0.05, -math.inf, math.inf) is None
+    assert trig_set(-0.5, 1.0, 0.0, 0.05, -10.0, 10.0) == [(-10.0, 10.0)]
+
+
+def test_huge_nominal_inputs_get_the_same_answer_natively_and_in_python():
+    system = unicycle.make_system()
+    shield = ds.Shield(unicycle.make_barrier(system), on_infeasible="best_effort")
+    compiled = shield.compile()
+    for x, uh in [([-1.2, 0.0, 2e17], [1e19]), ([-1.2, 0.05, 3.0], [-4e18]),
+                  ([-1.2, 0.0, 0.0], [1e300])]:
+        py, c = shield.filter(x, uh), compiled.filter(x, uh)
+        assert py.u.tobytes() == c.u.tobytes() and py.certified == c.certified
+        assert c.certified == (c.psi >= shield.margin - shield.tol)

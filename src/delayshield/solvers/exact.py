@@ -54,6 +54,7 @@ MAX_INTERVALS = 64
 TWO_PI = 6.283185307179586
 KIND_CODES = {"affine": 0, "quadratic": 1, "trig-affine": 2}
 """How the compiled configuration names each class of barrier."""
+_EXACT_INTEGERS = 2.0 ** 52  # floats below it in magnitude step by at most 1
 
 
 # --------------------------------------------------------------------------- closed forms
@@ -125,8 +126,14 @@ def trig_set(e: float, b: float, c: float, freq: float, lo: float,
         return [(lo, hi)]
     w = math.acos(k)
     phi = math.atan2(c, b)
-    n_lo = math.floor((freq * lo - phi - w) / TWO_PI)
-    n_hi = math.ceil((freq * hi - phi + w) / TWO_PI)
+    lo_turns = (freq * lo - phi - w) / TWO_PI
+    hi_turns = (freq * hi - phi + w) / TWO_PI
+    # refused (the grid search answers) unless every period index is an exact integer,
+    # as in the C twin (beyond 2^52, or with infinite bounds, its loop could not count)
+    if not (abs(lo_turns) < _EXACT_INTEGERS and abs(hi_turns) < _EXACT_INTEGERS):
+        return None
+    n_lo = math.floor(lo_turns)
+    n_hi = math.ceil(hi_turns)
     if n_hi - n_lo + 1 > MAX_INTERVALS:
         return None
     out: Intervals = []

@@ -118,6 +118,9 @@ static int ds_trig_set(double e, double b, double cc, double f, double lo, doubl
     phi = atan2(cc, b);
     n_lo = floor((f * lo - phi - w) / DS_TWO_PI);
     n_hi = ceil((f * hi - phi + w) / DS_TWO_PI);
+    /* refuse (the grid search answers) unless every period index is an exact integer:
+     * beyond 2^52, or with infinite bounds, nn += 1 would not move */
+    if (!(fabs(n_lo) < 4503599627370496.0 && fabs(n_hi) < 4503599627370496.0)) return -1;
     if (n_hi - n_lo + 1.0 > (double)DS_MAX_INTERVALS) return -1;
     for (nn = n_lo; nn <= n_hi; nn += 1.0) {
         double a = (phi - w + DS_TWO_PI * nn) / f;
