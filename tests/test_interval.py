@@ -99,6 +99,19 @@ def test_sine_extrema_are_included_whatever_the_rounding_of_pi(c, width):
     assert -1.0 <= lo[0, 0, 0] <= hi[0, 0, 0] <= 1.0
 
 
+def test_pow_with_a_negative_base_and_a_varying_exponent_encloses_the_model():
+    """``x^y`` is defined for a negative base and an integer ``y`` (``(-2)^3 = -8`` in the
+    model); an exponent that is not one constant for every box once took ``exp(y log x)``
+    on the base clipped to ``x >= 0``, ``[0, 1]`` here, which misses -8 (review R1)."""
+    fn = IntervalFunction(ca.Function("p", [A, B], [A**B]))
+    model = ca.Function("p", [A, B], [A**B])
+    (lo,), (hi,) = fn([np.array([-2.0, 0.5]), np.array([2.9, 2.0])],
+                      [np.array([1.0, 2.0]), np.array([3.1, 2.0])])
+    assert float(model(-2.0, 3.0)) == -8.0
+    assert lo[0, 0, 0] <= -8.0 <= hi[0, 0, 0]
+    assert lo[1, 0, 0] <= 0.25 and 4.0 <= hi[1, 0, 0] < 4.01   # a positive base: tight
+
+
 def test_division_by_an_interval_containing_zero_is_unbounded():
     fn = IntervalFunction(ca.Function("d", [A, B], [A / B]))
     (lo,), (hi,) = fn([np.array([1.0]), np.array([-1.0])], [np.array([2.0]), np.array([1.0])])

@@ -216,14 +216,17 @@ def _pow_const(lo: FloatArray, hi: FloatArray, c: float) -> tuple[FloatArray, Fl
 
 def _pow(al: FloatArray, ah: FloatArray, bl: FloatArray,
          bh: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``x^y`` for a general exponent: ``exp(y log x)`` on ``x > 0``."""
+    """``x^y`` for a general exponent: ``exp(y log x)`` on ``x > 0``.
+
+    A base that may be negative gets the whole line: ``pow`` is defined there for integer
+    exponents (``(-2)^3 = -8``, which the model evaluates), and its sign alternates."""
     if np.all(bl == bh) and np.all(bl == bl[0]):
         return _pow_const(al, ah, float(bl[0]))
     plo, phi, empty = _clip_domain(al, ah, 0.0, _INF)
     llo, lhi = _lib(np.log, plo, phi)
     mlo, mhi = _mul(llo, lhi, bl, bh)
     rlo, rhi = _lib(np.exp, mlo, mhi)
-    return _unbounded_where(empty, np.maximum(rlo, 0.0), rhi)
+    return _unbounded_where(empty | ~(al >= 0.0), np.maximum(rlo, 0.0), rhi)
 
 
 def _atan2(yl: FloatArray, yh: FloatArray, xl: FloatArray,
