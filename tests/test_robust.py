@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 import delayshield as ds
 from delayshield.experiments.adversary import adversarial_rollout, adversaries
+from delayshield.interval import UnsupportedOperationError
 from delayshield.robust import (
     ModelErrorWarning,
     error_recursion,
@@ -578,3 +579,67 @@ def test_robust_margin_above_the_attainable_psi_warns_at_once():
     assert big.delta > big.attainable_psi > 0
     small = robust_margin(system, barrier, 1e-3, 2, box)
     assert small.delta < small.attainable_psi == big.attainable_psi
+
+
+# --------------------------------------------------------------------------- kinks (review R1)
+_KINK_W = 0.01
+_KINK_AT = 1.0 - 5 * _KINK_W  # h = 5 w at the kink: slope 1 inside, 10 beyond
+
+
+@pytest.mark.parametrize("form", [
+    lambda x: 1 - x[0] - 9 * np.maximum(x[0] - _KINK_AT, 0.0),
+    lambda x: np.minimum(1 - x[0], 1 - _KINK_AT - 10 * (x[0] - _KINK_AT)),
+    lambda x: 1 - x[0] - 4.5 * (x[0] - _KINK_AT + np.abs(x[0] - _KINK_AT)),
+], ids=["fmax", "fmin", "fabs"])
+def test_a_kink_near_the_boundary_is_not_smoothed_away(form):
+    """h = 1 - x with slope 10 beyond the kink at h = 5 w (x+ = x + T u, r = 1). A drop of w
+    from the level h = b stays in C only for b >= w + 0.9 * 5 w = 5.5 w. The gradient of a
+    kinked graph contains sign or comparisons, whose CasADi derivative is 0: the mean-value
+    form grad(centre) +- |Hessian| r then claimed the centre's slope over the whole box and
+    gave beta_0 = 0.019, and the loop under the constant push d = +w ended at h = -0.16,
+    every input certified. The Hessian refines only gradients that cannot jump now."""
+    T, w = 0.1, _KINK_W
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + T * u[0]], 1, 1, input_bounds=(-1.0, 1.0))
+    barrier = ds.HighOrderCBF(system, form, [0.5])
+    m = robust_margin(system, barrier, w, 0, ([-2.0], [2.0]))
+    assert m.details[0].level_terms[0] >= 5.5 * w
+    shield = ds.Shield(barrier, margin=m.delta)
+    h = barrier.psi_functions[0]
+    x, lowest = np.zeros(1), math.inf
+    for _ in range(200):
+        result = shield.filter(x, np.array([1.0]))
+        assert result.certified
+        x = system.step(x, result.u) + w
+        lowest = min(lowest, float(h(x, 0.0)))
+    assert lowest >= -1e-9
+
+
+def test_a_model_that_may_jump_is_refused_by_the_interval_method():
+    """The mean-value bounds need a continuous function: np.where (if_else) may jump."""
+    system = ds.DiscreteSystem(
+        lambda x, u: [x[0] + 0.1 * u[0] + np.where(x[0] > 0.5, 0.1, 0.0)], 1, 1,
+        input_bounds=(-1.0, 1.0))
+    barrier = ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.5])
+    with pytest.raises(UnsupportedOperationError, match="may jump"):
+        robust_margin(system, barrier, 0.01, 1, ([-2.0], [2.0]))
+    est = robust_margin(system, barrier, 0.01, 1, ([-2.0], [2.0]), method="sampled",
+                        samples=64)
+    assert est.estimated
+
+
+def test_cruise_braking_gets_a_proven_margin_through_its_kink():
+    """The worst-case lead predictor max(v_l - T b_max, 0) is a kink in the model: the
+    derivative of fmax enclosed to the whole line, and robust_margin refused the scenario
+    ("not finite"). Through fabs it is bounded: beta_0 = sum_i sup |dh/dx_i| w_i =
+    (t_r + (v_max + w) / B + 1) w (gap and speed errors w, the supremum over the region
+    grown by W, v <= 25 + w)."""
+    from delayshield.systems import cruise_braking
+
+    system = cruise_braking.make_system()
+    barrier = cruise_braking.make_barrier(system)
+    w = [0.01, 0.01, 0.0, 0.0]
+    m = robust_margin(system, barrier, w, 1, ([0, 0, 0, 0], [25, 100, 500, 15]),
+                      max_boxes=2000)
+    beta0 = (cruise_braking.REACTION_TIME + 25.01 / cruise_braking.BRAKE + 1) * 0.01
+    assert m.details[0].level_terms[0] == pytest.approx(beta0, rel=1e-6)
+    assert m.delta > m.step_term > 0 and math.isfinite(m.delta)

@@ -32,7 +32,12 @@ continuous along segments; a graph with jumps (``floor``, comparisons, ``if_else
 ``sign``) is reported by ``IntervalFunction.discontinuous_ops``. Derivatives of
 continuous, piecewise smooth functions (``fabs``, ``fmin``, ``fmax``) contain such operations
 and are fine: their enclosure contains the one-sided derivatives, which bound the function's
-variation.
+variation. Their *second* derivatives are not: CasADi differentiates ``sign`` and the
+comparisons to 0, so a Hessian of such a graph says nothing about how its gradient jumps
+(a mean-value form of the gradient needs a gradient graph without jumps). CasADi's
+derivative of ``fmax`` is a ratio of comparisons whose enclosure at the kink is the whole
+line; :func:`minmax_as_abs` rewrites ``fmin``/``fmax`` through ``fabs``, the same real
+function, whose derivative ``sign`` encloses to ``[-1, 1]`` there.
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ from numpy.typing import NDArray
 
 from .errors import InvalidInputError
 
-__all__ = ["IntervalFunction", "UnsupportedOperationError", "box_split"]
+__all__ = ["IntervalFunction", "UnsupportedOperationError", "box_split", "minmax_as_abs"]
 
 FloatArray = NDArray[np.float64]
 
@@ -534,3 +539,59 @@ def box_split(lo: FloatArray, hi: FloatArray,
     right_lo = lo.copy()
     right_lo[rows, axis] = mid
     return np.vstack([lo, right_lo]), np.vstack([left_hi, hi])
+
+
+def minmax_as_abs(fn: ca.Function) -> ca.Function:
+    """``fn`` with every ``fmin``/``fmax`` written through ``fabs``: the same real function.
+
+    ``max(a, b) = (a + b + |a - b|) / 2`` and ``min(a, b) = (a + b - |a - b|) / 2`` hold over
+    the reals, so enclosures of the rewritten graph enclose ``fn``; its derivatives differ
+    at the kinks only, where the rewritten one (``sign(a - b)``, enclosed by ``[-1, 1]``)
+    stays bounded and CasADi's derivative of ``fmax`` (a ratio of comparisons) does not.
+
+    Parameters
+    ----------
+    fn : casadi.Function
+        An ``SX`` function (or one that expands to it).
+
+    Returns
+    -------
+    casadi.Function
+        Same inputs and outputs.
+
+    Examples
+    --------
+    >>> import casadi as ca
+    >>> from delayshield.interval import minmax_as_abs
+    >>> x = ca.SX.sym("x")
+    >>> g = minmax_as_abs(ca.Function("g", [x], [ca.fmax(x, 0)]))
+    >>> float(g(-2.0)), float(g(3.0))
+    (0.0, 3.0)
+    """
+    if not fn.is_a("SXFunction"):
+        fn = fn.expand()
+    ins = [ca.SX.sym(f"in{i}", fn.sparsity_in(i)) for i in range(fn.n_in())]
+    outs = [ca.SX.zeros(fn.sparsity_out(i)) for i in range(fn.n_out())]
+    work: dict[int, ca.SX] = {}
+    for k in range(fn.n_instructions()):
+        op = fn.instruction_id(k)
+        i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
+        if op == ca.OP_INPUT:
+            work[i_out[0]] = ins[i_in[0]].nz[i_in[1]]
+        elif op == ca.OP_CONST:
+            work[i_out[0]] = ca.SX(fn.instruction_constant(k))
+        elif op == ca.OP_OUTPUT:
+            outs[i_out[0]].nz[i_out[1]] = work[i_in[0]]
+        elif op in (ca.OP_FMIN, ca.OP_FMAX):
+            a, b = work[i_in[0]], work[i_in[1]]
+            gap = ca.fabs(a - b)
+            work[i_out[0]] = 0.5 * (a + b + (gap if op == ca.OP_FMAX else -gap))
+        elif len(i_in) == 1:
+            work[i_out[0]] = ca.SX.unary(op, work[i_in[0]])
+        elif len(i_in) == 2:
+            work[i_out[0]] = ca.SX.binary(op, work[i_in[0]], work[i_in[1]])
+        else:
+            raise UnsupportedOperationError(
+                f"minmax_as_abs: CasADi's operation {_OPS.get(op, op)!r} with {len(i_in)} "
+                "arguments")
+    return ca.Function(f"{fn.name()}_abs", ins, outs)

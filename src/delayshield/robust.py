@@ -59,7 +59,7 @@ from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import ClassKFunction, Linear, Tanh
 from .errors import InvalidInputError
-from .interval import IntervalFunction, box_split
+from .interval import IntervalFunction, UnsupportedOperationError, box_split, minmax_as_abs
 from .system import DiscreteSystem
 
 __all__ = [
@@ -255,6 +255,32 @@ def _mid_rad(lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray]:
     return c, _up(np.maximum(hi - c, c - lo))
 
 
+def _radius_about(c: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """A radius (rounded up) with ``[lo, hi] inside [c - r, c + r]`` for the given centre."""
+    return np.asarray(_up(np.maximum(hi - c, c - lo)), dtype=float)
+
+
+def _continuous(expr: ca.SX, syms: Sequence[ca.SX], what: str) -> ca.SX:
+    """``expr`` prepared for mean-value bounds: refused if its graph may jump, with every
+    ``fmin``/``fmax`` written through ``fabs`` (the same real function, whose derivative
+    encloses to ``[-1, 1]`` at a kink instead of the whole line)."""
+    fn = ca.Function("g", list(syms), [expr])
+    jumps = IntervalFunction(fn).discontinuous_ops
+    if jumps:
+        raise UnsupportedOperationError(
+            f"{what} has operations that may jump ({', '.join(sorted(jumps))}): the "
+            "mean-value bounds of method='interval' need a continuous function (write "
+            "saturations with np.minimum/np.maximum, which are continuous), or use "
+            "method='sampled' (an estimate)")
+    return minmax_as_abs(fn)(*syms)
+
+
+def _smooth_gradient(grad: ca.SX, syms: Sequence[ca.SX]) -> bool:
+    """Whether the gradient graph has no jumps, so that its Hessian bounds its variation
+    (``sign`` or a comparison in it, from ``fabs``/``fmin``/``fmax``, differentiates to 0)."""
+    return not IntervalFunction(ca.Function("grad", list(syms), [grad])).discontinuous_ops
+
+
 # --------------------------------------------------------------------------- Lipschitz
 def lipschitz_estimate(
     expr: ca.SX,
@@ -404,7 +430,8 @@ def lipschitz_bound(
     s = _scale(scale, n_x)
     _check_scaled_expr(expr, n_x, s)
     max_boxes = as_nonnegative_int(max_boxes, "max_boxes", allow_zero=False)
-    jac = IntervalFunction(ca.Function("lipschitz_jac", [x, u], [ca.jacobian(expr, x)]))
+    smooth = _continuous(expr, [x, u], "the expression")
+    jac = IntervalFunction(ca.Function("lipschitz_jac", [x, u], [ca.jacobian(smooth, x)]))
     lo, hi = _grid(np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi]), max_boxes)
     (jl,), (jh,) = jac([lo[:, :n_x], lo[:, n_x:]], [hi[:, :n_x], hi[:, n_x:]])
     values = _induced(_mag(jl, jh), order, s)
@@ -690,7 +717,8 @@ def _jacobian_enclosure(system: DiscreteSystem, xbox: tuple[FloatArray, FloatArr
     lo = np.concatenate([xbox[0], ubox[0]])
     hi = np.concatenate([xbox[1], ubox[1]])
     if method == "interval":
-        fn = IntervalFunction(ca.Function("f_jac", [x, u], [jac]))
+        smooth = _continuous(system.next_state_expr, [x, u], f"the model of {system.name}")
+        fn = IntervalFunction(ca.Function("f_jac", [x, u], [ca.jacobian(smooth, x)]))
         blo, bhi = _grid(lo, hi, max_boxes)
         (jl,), (jh,) = fn([blo[:, :n_x], blo[:, n_x:]], [bhi[:, :n_x], bhi[:, n_x:]])
         jlo, jhi = jl.min(axis=0), jh.max(axis=0)
@@ -973,8 +1001,13 @@ def _level_bound(expr: ca.SX, system: DiscreteSystem, lo: FloatArray, hi: FloatA
     method, localize, max_boxes = search.method, search.localize, search.max_boxes
     x, u, n_x = system.x_sym, system.u_sym, system.n_x
     z = ca.vertcat(x, u)
-    grad = ca.gradient(expr, z)
-    fn = IntervalFunction(ca.Function("level", [x, u], [expr, grad, ca.jacobian(grad, z)]))
+    # the derivatives of the same real function with fmin/fmax through fabs (bounded at
+    # the kinks); its Hessian refines the gradient only if the gradient cannot jump
+    smooth = _continuous(expr, [x, u], what) if method == "interval" else expr
+    grad = ca.gradient(smooth, z)
+    use_hessian = _smooth_gradient(grad, [x, u])
+    hess = ca.jacobian(grad, z) if use_hessian else ca.SX.zeros(z.numel(), z.numel())
+    fn = IntervalFunction(ca.Function("level", [x, u], [expr, grad, hess]))
     gfn = None if guard is None else IntervalFunction(guard[0])
 
     def excluded(blo: FloatArray, bhi: FloatArray) -> NDArray[np.bool_]:
@@ -996,15 +1029,17 @@ def _level_bound(expr: ca.SX, system: DiscreteSystem, lo: FloatArray, hi: FloatA
             ghi[:, :n_x] = np.nextafter(ghi[:, :n_x] + grow, math.inf)
             (vl, dl, hl), (vh, dh, hh) = fn(split(glo), split(ghi))
             c, r = _mid_rad(blo, bhi)
-            _, rg = _mid_rad(glo, ghi)
             (cl, dcl, _), (ch, dch, _) = fn(split(c), split(c))
-            spread = (_mag(hl, hh) * rg[:, None, :]).sum(axis=2)
-            spread = spread * (1 + (rg.shape[1] + 2) * _EPS)
-            with np.errstate(invalid="ignore"):
-                dlo = np.maximum(dl[:, :, 0], np.nextafter(dcl[:, :, 0] - spread, -math.inf))
-                dhi = np.minimum(dh[:, :, 0], np.nextafter(dch[:, :, 0] + spread, math.inf))
-            dlo = np.where(np.isnan(dlo), dl[:, :, 0], dlo)
-            dhi = np.where(np.isnan(dhi), dh[:, :, 0], dhi)
+            dlo, dhi = dl[:, :, 0], dh[:, :, 0]
+            if use_hessian:  # mean-value form of the gradient about the same centre c
+                rg = _radius_about(c, glo, ghi)
+                spread = (_mag(hl, hh) * rg[:, None, :]).sum(axis=2)
+                spread = spread * (1 + (rg.shape[1] + 2) * _EPS)
+                with np.errstate(invalid="ignore"):
+                    dlo = np.maximum(dlo, np.nextafter(dcl[:, :, 0] - spread, -math.inf))
+                    dhi = np.minimum(dhi, np.nextafter(dch[:, :, 0] + spread, math.inf))
+                dlo = np.where(np.isnan(dlo), dl[:, :, 0], dlo)
+                dhi = np.where(np.isnan(dhi), dh[:, :, 0], dhi)
             mlo, mhi = _centered(cl[:, 0, 0], ch[:, 0, 0], dlo, dhi, r)
             values = np.maximum(vl[:, 0, 0], mlo)
             tops = np.minimum(vh[:, 0, 0], mhi)
