@@ -259,3 +259,45 @@ def test_controllers_accept_the_same_model_rebuilt_or_unpickled():
         assert traj.certified.all()
     aug = AugmentedController(system, barrier, unicycle.nominal, 2, backend="python")
     assert aug.filter_shield.barrier.relative_degree == 4
+
+
+# ------------------------------------------------- the robust margin's hypotheses (review R1)
+def _robust_wall(region_high_p):
+    from delayshield.robust import robust_margin
+
+    T = 0.1
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * u[0]], 2, 1,
+                               input_bounds=(-2.0, 2.0), name="wall")
+    barrier = ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.1, 0.1], name="wall")
+    m = robust_margin(system, barrier, 0.01, 0, ([-5.0, -3.0], [region_high_p, 3.0]))
+    return system, barrier, m
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "design (review R1): the theorem of robust_margin starts in C_hat(c), but the controller "
+    "only knows a float margin and accepts any start in C_hat without flagging it; from the "
+    "wall's x0 = (1, 0) the constant push takes h to -3.9 c_1 (tests/test_robust.py). Fix: "
+    "Shield(margin=RobustMargin) keeps the thresholds, reset flags recovering outside "
+    "C_hat(c)"))
+def test_a_start_outside_the_tightened_set_is_flagged_by_the_controller():
+    system, barrier, m = _robust_wall(1.5)
+    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=0,
+                             shield=ds.Shield(barrier, margin=m), backend="python")
+    ctrl.reset([1.0, 0.0], on_unsafe_start="recover")
+    assert ctrl.recovering
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "design (review R1): the theorem of robust_margin assumes the states, predictions and "
+    "inputs stay in its region and input box; nothing in the loop checks it, and a region "
+    "short of the boundary gives h = -0.1 with every input certified "
+    "(tests/test_robust.py). Fix: with Shield(margin=RobustMargin) the controller checks "
+    "x(t), xhat(t + tau) and the input against the region each step and reports it "
+    "(ControlStep/Trajectory.outside_region, a warning or an error as configured)"))
+def test_leaving_the_margins_region_is_reported_by_the_loop():
+    system, barrier, m = _robust_wall(0.5)
+    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=0,
+                             shield=ds.Shield(barrier, margin=m), backend="python")
+    traj = ds.simulate(system, ctrl, [0.0, 0.0], 300, 0,
+                       disturbance=lambda t, x: np.array([0.01, 0.01]))
+    assert traj.outside_region.any()

@@ -643,3 +643,61 @@ def test_cruise_braking_gets_a_proven_margin_through_its_kink():
     beta0 = (cruise_braking.REACTION_TIME + 25.01 / cruise_braking.BRAKE + 1) * 0.01
     assert m.details[0].level_terms[0] == pytest.approx(beta0, rel=1e-6)
     assert m.delta > m.step_term > 0 and math.isfinite(m.delta)
+
+
+# ---------------------------------------------------- the theorem's hypotheses (review R1)
+def _wall():
+    T = 0.1
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * u[0]], 2, 1,
+                               input_bounds=(-2.0, 2.0), name="wall")
+    return system, ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.1, 0.1], name="wall")
+
+
+def _wall_run(system, barrier, delta, x0, steps, tau, w):
+    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=tau,
+                             shield=ds.Shield(barrier, margin=delta), backend="python")
+    return ds.simulate(system, ctrl, x0, steps, tau,
+                       disturbance=lambda t, x: np.array([w, w]))
+
+
+def test_a_region_short_of_the_boundary_proves_nothing_and_covers_says_so():
+    """The theorem assumes the plant stays in the region; nothing in the loop checks it.
+    A region that stops at p = 0.5, short of the wall at p = 1, has no level set of h near
+    0 in it: the localised bounds find nothing to bound (c_1 = 0), and under the constant
+    push every input is certified while h falls to -0.1. RobustMargin.covers tells the
+    states apart from those of the region where the margin is a theorem."""
+    system, barrier = _wall()
+    w = 0.01
+    short = robust_margin(system, barrier, w, 1, ([-5.0, -3.0], [0.5, 3.0]))
+    assert short.details[0].thresholds[1] == 0.0 and not short.estimated
+    traj = _wall_run(system, barrier, short.delta, [0.0, 0.0], 300, 1, w)
+    assert traj.stop_reason == "completed" and traj.min_h < -0.09
+    assert not short.covers(traj.states)
+    full = robust_margin(system, barrier, w, 1, ([-5.0, -3.0], [1.5, 3.0]))
+    traj = _wall_run(system, barrier, full.delta, [0.0, 0.0], 300, 1, w)
+    assert full.covers(traj.states, traj.applied_inputs) and traj.min_h >= -1e-9
+    np.testing.assert_array_equal(full.region[1], [1.5, 3.0])
+    np.testing.assert_array_equal(full.input_region[0], [-2.0])
+
+
+@pytest.mark.parametrize("localize", [True, False])
+def test_a_start_in_c_hat_but_not_in_the_tightened_set_dips_as_the_deficit_recursion_says(
+        localize):
+    """x0 = (1, 0): h = psi_1 = 0, in C_hat (the controller accepts it, not recovering) but
+    not in C_hat(c) (c_1 = w). Under the push (w, w) the deficits below the thresholds
+    obey m(t+1) = M m(t) exactly (linear model, global = localised bounds), so h reaches
+    -max_t (M^t (0, c_1))_0 = -0.0387 = -3.9 c_1: not "up to the thresholds' size"."""
+    system, barrier = _wall()
+    w = 0.01
+    m = robust_margin(system, barrier, w, 0, ([-5.0, -3.0], [1.5, 3.0]), localize=localize)
+    c1 = m.details[0].thresholds[1]
+    x0 = np.array([1.0, 0.0])
+    assert barrier.in_safe_set(x0) and not m.in_tightened_set(x0)
+    assert m.in_tightened_set([1.0 - 1e-3, (0.1e-3 - c1) / 0.1 - 1e-9])
+    M = np.array([[0.9, 1.0], [0.0, 0.9]])
+    deficit, worst = np.array([0.0, c1]), 0.0
+    for _ in range(400):
+        worst, deficit = max(worst, deficit[0]), M @ deficit
+    traj = _wall_run(system, barrier, m.delta, x0, 400, 0, w)
+    assert traj.min_h == pytest.approx(-worst, rel=1e-9)
+    assert traj.min_h < -3.8 * c1

@@ -48,7 +48,7 @@ import math
 import numbers
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import casadi as ca
@@ -667,6 +667,49 @@ class RobustMargin:
     """The largest ``psi_r`` found on sampled states of ``C_hat`` in the region
     (:func:`~delayshield.validity.largest_attainable_psi`): a ``delta`` above it certifies
     nothing there (:func:`robust_margin` warns, ``UnattainableMarginWarning``)."""
+    region: tuple[FloatArray, FloatArray] | None = None
+    """The state box ``X`` the margin is proven for (``(low, high)``)."""
+    input_region: tuple[FloatArray, FloatArray] | None = None
+    """The input box ``U`` the margin is proven for."""
+    barriers: tuple[HighOrderCBF, ...] = field(default=(), repr=False, compare=False)
+    """The barriers, in the order of ``details``."""
+
+    def covers(self, states: Any, inputs: Any = None) -> bool:
+        """Whether the states (and inputs) lie in the region the margin is proven for.
+
+        The theorem assumes every state the plant visits, every model prediction
+        ``xhat(t + k)`` and every one-step prediction ``f(x(t), v(t))`` lie in ``X`` and every
+        applied input in ``U``; nothing in the loop checks it. Outside, the margin proves
+        nothing (a region short of ``C``'s boundary yields a margin that lets ``h`` go
+        negative). Check logged trajectories with this.
+
+        Parameters
+        ----------
+        states : (n_x,) or (N, n_x) array_like
+        inputs : (n_u,) or (N, n_u) array_like, optional
+
+        Returns
+        -------
+        bool
+        """
+        if self.region is None:
+            raise InvalidInputError("this RobustMargin does not record its region")
+        xs = np.atleast_2d(np.asarray(states, dtype=float))
+        ok = bool(np.all((xs >= self.region[0]) & (xs <= self.region[1])))
+        if inputs is not None and self.input_region is not None:
+            us = np.atleast_2d(np.asarray(inputs, dtype=float))
+            ok = ok and bool(np.all((us >= self.input_region[0])
+                                    & (us <= self.input_region[1])))
+        return ok
+
+    def in_tightened_set(self, x: Any, p: Any = None) -> bool:
+        """``x`` in ``C_hat(c) = {psi_j(x, 0) >= c_j, j < r}`` for every barrier: the set the
+        theorem starts from (``C_hat`` itself is not enough: from its boundary a constant
+        push takes ``h`` below 0 while the levels climb back to their thresholds)."""
+        if not self.barriers:
+            raise InvalidInputError("this RobustMargin does not record its barriers")
+        return all(bool(np.all(b.levels(x, p) >= d.thresholds[:d.relative_degree]))
+                   for b, d in zip(self.barriers, self.details, strict=True))
 
 @dataclass(frozen=True, kw_only=True)
 class ModelErrorEstimate:
@@ -1482,7 +1525,8 @@ def robust_margin(
         delta=worst.delta, method=method, estimated=method == "sampled", w=wbox, tube=tube,
         e_tau=float(errors[-1]), lipschitz_f=lip_f, lipschitz_psi=float(lip_psi),
         prediction_term=worst.prediction_term, step_term=worst.step_term, details=details,
-        prediction=prediction, attainable_psi=attainable,
+        prediction=prediction, attainable_psi=attainable, region=(xbox[0].copy(), xbox[1].copy()),
+        input_region=(ubox[0].copy(), ubox[1].copy()), barriers=tuple(items),
     )
 
 
