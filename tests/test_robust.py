@@ -228,11 +228,11 @@ def wall():
     return system, barrier
 
 
-def _wall_run(wall, delta, tau, disturbance, steps=600):
+def _wall_run(wall, delta, tau, disturbance, steps=600, x0=(0.0, 0.0)):
     system, barrier = wall
     ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=tau,
                              shield=ds.Shield(barrier, margin=delta), backend="python")
-    return ds.simulate(system, ctrl, [0.0, 0.0], steps=steps, delay=tau,
+    return ds.simulate(system, ctrl, list(x0), steps=steps, delay=tau,
                        disturbance=disturbance)
 
 
@@ -646,35 +646,21 @@ def test_cruise_braking_gets_a_proven_margin_through_its_kink():
 
 
 # ---------------------------------------------------- the theorem's hypotheses (review R1)
-def _wall():
-    T = 0.1
-    system = ds.DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * u[0]], 2, 1,
-                               input_bounds=(-2.0, 2.0), name="wall")
-    return system, ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.1, 0.1], name="wall")
-
-
-def _wall_run(system, barrier, delta, x0, steps, tau, w):
-    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=tau,
-                             shield=ds.Shield(barrier, margin=delta), backend="python")
-    return ds.simulate(system, ctrl, x0, steps, tau,
-                       disturbance=lambda t, x: np.array([w, w]))
-
-
-def test_a_region_short_of_the_boundary_proves_nothing_and_covers_says_so():
+def test_a_region_short_of_the_boundary_proves_nothing_and_covers_says_so(wall):
     """The theorem assumes the plant stays in the region; nothing in the loop checks it.
     A region that stops at p = 0.5, short of the wall at p = 1, has no level set of h near
     0 in it: the localised bounds find nothing to bound (c_1 = 0), and under the constant
     push every input is certified while h falls to -0.1. RobustMargin.covers tells the
     states apart from those of the region where the margin is a theorem."""
-    system, barrier = _wall()
+    system, barrier = wall
     w = 0.01
     short = robust_margin(system, barrier, w, 1, ([-5.0, -3.0], [0.5, 3.0]))
     assert short.details[0].thresholds[1] == 0.0 and not short.estimated
-    traj = _wall_run(system, barrier, short.delta, [0.0, 0.0], 300, 1, w)
+    traj = _wall_run(wall, short.delta, 1, lambda t, x: np.array([w, w]), 300)
     assert traj.stop_reason == "completed" and traj.min_h < -0.09
     assert not short.covers(traj.states)
     full = robust_margin(system, barrier, w, 1, ([-5.0, -3.0], [1.5, 3.0]))
-    traj = _wall_run(system, barrier, full.delta, [0.0, 0.0], 300, 1, w)
+    traj = _wall_run(wall, full.delta, 1, lambda t, x: np.array([w, w]), 300)
     assert full.covers(traj.states, traj.applied_inputs) and traj.min_h >= -1e-9
     np.testing.assert_array_equal(full.region[1], [1.5, 3.0])
     np.testing.assert_array_equal(full.input_region[0], [-2.0])
@@ -682,12 +668,12 @@ def test_a_region_short_of_the_boundary_proves_nothing_and_covers_says_so():
 
 @pytest.mark.parametrize("localize", [True, False])
 def test_a_start_in_c_hat_but_not_in_the_tightened_set_dips_as_the_deficit_recursion_says(
-        localize):
+        wall, localize):
     """x0 = (1, 0): h = psi_1 = 0, in C_hat (the controller accepts it, not recovering) but
     not in C_hat(c) (c_1 = w). Under the push (w, w) the deficits below the thresholds
     obey m(t+1) = M m(t) exactly (linear model, global = localised bounds), so h reaches
     -max_t (M^t (0, c_1))_0 = -0.0387 = -3.9 c_1: not "up to the thresholds' size"."""
-    system, barrier = _wall()
+    system, barrier = wall
     w = 0.01
     m = robust_margin(system, barrier, w, 0, ([-5.0, -3.0], [1.5, 3.0]), localize=localize)
     c1 = m.details[0].thresholds[1]
@@ -698,6 +684,36 @@ def test_a_start_in_c_hat_but_not_in_the_tightened_set_dips_as_the_deficit_recur
     deficit, worst = np.array([0.0, c1]), 0.0
     for _ in range(400):
         worst, deficit = max(worst, deficit[0]), M @ deficit
-    traj = _wall_run(system, barrier, m.delta, x0, 400, 0, w)
+    traj = _wall_run(wall, m.delta, 0, lambda t, x: np.array([w, w]), 400, x0)
     assert traj.min_h == pytest.approx(-worst, rel=1e-9)
     assert traj.min_h < -3.8 * c1
+
+
+def test_an_alpha_above_the_identity_beyond_its_samples_is_bounded_over_the_region():
+    """Custom alphas are checked (alpha(l) <= l) on samples of |l| <= 100 only. This one
+    passes and exceeds l beyond l = 900 (l - alpha(l) = -60 at l = 1500). robust_margin took
+    inf (l - alpha(l)) >= 0 for granted: delta = w, and from h = 1000 the shield certified
+    an input to h = -10. It now bounds l - alpha(l) over the levels of the region by
+    interval arithmetic: c_1 = 60 + w, and the step stays safe (review R1)."""
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + u[0]], 1, 1,
+                               input_bounds=(-2000.0, 2000.0))
+    alpha = ds.Custom(lambda v: 0.5 * v + 0.6 * np.maximum(v - 150.0, 0.0))
+    barrier = ds.HighOrderCBF(system, lambda x: -x[0], [alpha])
+    w = 0.01
+    m = robust_margin(system, barrier, w, 0, ([-1500.0], [100.0]))
+    assert m.details[0].thresholds[1] == pytest.approx(60.0 + w, rel=1e-8)
+    assert m.details[0].thresholds[1] >= 60.0 + w
+    result = ds.Shield(barrier, margin=m.delta).filter(np.array([-1000.0]), np.array([1500.0]))
+    assert result.certified and -(system.step([-1000.0], result.u)[0] + w) >= 0.0
+
+
+def test_a_custom_alpha_with_a_nondecreasing_gap_gets_the_closed_form_threshold(wall):
+    """l - alpha(l) nondecreasing: inf_{l >= c} (l - alpha(l)) = c - alpha(c), so c_2 =
+    alpha(c_1) + beta_1 as for Linear (it was c_1 + beta_1 for every non-linear alpha)."""
+    system, _ = wall
+    alpha = ds.Custom(lambda v: 0.05 * v + 0.05 * np.tanh(v))
+    barrier = ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.1, alpha])
+    m = robust_margin(system, barrier, 0.01, 0, ([-5.0, -3.0], [1.5, 3.0]))
+    c1, beta1 = m.details[0].thresholds[1], m.details[0].level_terms[1]
+    expected = float(alpha(c1)) + beta1
+    assert expected <= m.details[0].thresholds[2] <= expected + 1e-9

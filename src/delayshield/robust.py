@@ -9,8 +9,9 @@ controller keeps the plant in the tightened set ``C_hat(c) = {psi_j(x, 0) >= c_j
 *Robustness* page, "The sound margin: derivation"):
 
 * every level ``j < r`` gets a threshold, ``c_0 = 0`` and
-  ``c_{j+1} = alpha_{j+1}(c_j) + beta_j + gamma_j`` (linear or tanh alphas; ``c_j + beta_j +
-  gamma_j`` for other alphas), where ``beta_j`` bounds the one-step loss of ``psi_j(., 0)`` to
+  ``c_{j+1} = alpha_{j+1}(c_j) + beta_j + gamma_j`` (linear or tanh alphas; for other
+  alphas ``c_j - m`` with ``m`` a proven lower bound of ``l - alpha(l)`` over the levels
+  ``l >= c_j`` of the region), where ``beta_j`` bounds the one-step loss of ``psi_j(., 0)`` to
   the disturbance and ``gamma_j`` its loss to the input (zero at the structural relative
   degree, see ``HighOrderCBF(relative_degree=...)``);
 * the prediction error ``x(t+k) - xhat(t+k)`` lies in a zonotope tube ``E_k``
@@ -1112,16 +1113,87 @@ def _level_bound(expr: ca.SX, system: DiscreteSystem, lo: FloatArray, hi: FloatA
                             max_boxes=pts.shape[0], what=what)
 
 
-def _next_threshold(alpha: ClassKFunction, c: float) -> float:
+def _next_threshold(alpha: ClassKFunction, c: float,
+                    level_range: Callable[[], float], search: _Search) -> float:
     """``c - inf_{l >= c} (l - alpha(l))``, rounded up: ``alpha(c)`` when ``l - alpha(l)`` is
-    nondecreasing (``Linear``, ``Tanh``), else ``c`` (``alpha(l) <= l`` gives ``inf >= 0``)."""
-    if c == 0.0:
-        return 0.0
+    nondecreasing (``Linear``, ``Tanh``, proven by their form). For any other alpha the
+    infimum is bounded over ``c <= l <= level_range()`` (the largest value of the level in
+    the region): ``alpha(l) <= l`` is only *checked on samples* of ``[0, sample_range]`` by
+    :class:`~delayshield.classk.Custom`, and an alpha that exceeds ``l`` further out lets a
+    level fall from far inside to below 0 in one step."""
     if isinstance(alpha, Linear):
-        return float(_up(alpha.a * c))
+        return 0.0 if c == 0.0 else float(_up(alpha.a * c))
     if isinstance(alpha, Tanh):
-        return float(_up(float(alpha(c)) * (1 + 2.0**-44)))
-    return c
+        return 0.0 if c == 0.0 else float(_up(float(alpha(c)) * (1 + 2.0**-44)))
+    top = level_range()
+    if not top > c:  # no state of the region reaches the level c: nothing to bound
+        return c
+    gap = _alpha_gap_bound(alpha, c, top, search)
+    return max(0.0, float(_up(c - gap)))
+
+
+def _alpha_gap_bound(alpha: ClassKFunction, lo: float, hi: float, search: _Search) -> float:
+    """A lower bound of ``min_{lo <= l <= hi} (l - alpha(l))`` (interval method: proven, by
+    bisection of the pieces that decide it; sampled: the smallest sampled value)."""
+    level = ca.SX.sym("l")
+    try:
+        expr = level - alpha(level)
+    except Exception as exc:  # a user's alpha that cannot be traced
+        raise UnsupportedOperationError(
+            f"{alpha!r} cannot be traced on a CasADi symbol ({exc}): robust_margin needs "
+            "l - alpha(l) over the levels of the region") from None
+    if search.method == "sampled":
+        pts = np.linspace(lo, hi, search.samples + 1)
+        vals = np.asarray(ca.Function("gap", [level], [expr]).map(pts.size)(pts[None, :]),
+                          dtype=float).reshape(-1)
+        return float(vals.min())
+    fn = IntervalFunction(ca.Function("gap", [level], [_continuous(expr, [level],
+                                                                    f"{alpha!r}")]))
+    edges = np.linspace(lo, hi, 257)
+    blo, bhi = edges[:-1, None].copy(), edges[1:, None].copy()
+    blo[0, 0], bhi[-1, 0] = lo, hi
+    best = -math.inf
+    for _ in range(80):  # branch and bound: pieces whose lower bound is below a known value
+        (vl,), _ = fn([blo], [bhi])
+        low = vl[:, 0, 0]
+        mid = 0.5 * (blo + bhi)
+        (_,), (vm,) = fn([mid], [mid])
+        known = float(vm[:, 0, 0].min())  # >= the minimum
+        best = float(low.min())
+        if not math.isfinite(best):
+            raise InvalidInputError(f"l - alpha(l) of {alpha!r} is not bounded on [{lo}, {hi}]")
+        if known - best <= 1e-9 * max(1.0, abs(known)):
+            break
+        keep = low <= known  # the others cannot hold the minimum
+        if 2 * int(keep.sum()) > 20000:
+            break
+        blo, bhi, mid = blo[keep], bhi[keep], mid[keep]
+        blo, bhi = np.vstack([blo, mid]), np.vstack([mid, bhi])
+    return best
+
+
+def _level_top(level: ca.SX, system: DiscreteSystem, xbox: tuple[FloatArray, FloatArray],
+               search: _Search) -> float:
+    """The largest value of a level over the region (an enclosure; sampled: the largest
+    sample times the safety factor)."""
+    x, u = system.x_sym, system.u_sym
+    fn = ca.Function("level", [x, u], [level])
+    n_u = system.n_u
+    if search.method == "interval":
+        blo, bhi = _grid(xbox[0], xbox[1], min(search.max_boxes, 4096))
+        zeros = np.zeros((blo.shape[0], n_u))
+        (_,), (vh,) = IntervalFunction(fn)([blo, zeros], [bhi, zeros])
+        top = float(vh.max())
+    else:
+        pts = _samples(xbox[0], xbox[1], search.samples, np.random.default_rng(search.seed))
+        vals = np.asarray(fn.map(pts.shape[0])(pts.T, np.zeros((n_u, pts.shape[0]))),
+                          dtype=float)
+        top = float(vals.max())
+        top = top * search.factor if top > 0 else top
+    if not math.isfinite(top):
+        raise InvalidInputError("a level is not bounded on the region (its enclosure is "
+                                "infinite); shrink the region")
+    return top
 
 
 _THRESHOLDS: dict[tuple[Any, ...], tuple[HighOrderCBF, tuple[Any, ...]]] = {}
@@ -1174,7 +1246,10 @@ def _thresholds(b: HighOrderCBF, system: DiscreteSystem, wbox: FloatArray,
                 np.zeros(n_x), search, what=f"{b.name}: the input's effect on psi_{j}",
                 frozen_inputs=True, guard=guard(j + 1, np.zeros(n_x)))
             boxes += k
-        nxt = _next_threshold(b.alphas[j], c[j]) if include_step else 0.0
+        def top(level: ca.SX = level) -> float:
+            return _level_top(level, system, xbox, search)
+
+        nxt = _next_threshold(b.alphas[j], c[j], top, search) if include_step else 0.0
         c.append(float(_up((nxt + betas[j] + gammas[j]) * (1 + 4 * _EPS))))
     return c, betas, gammas, boxes
 
@@ -1385,8 +1460,10 @@ def robust_margin(
 
     ``delta = c_r + Delta_tau``,  ``c_0 = 0``,  ``c_{j+1} = alpha_{j+1}(c_j) + beta_j + gamma_j``
 
-    (``c_j + beta_j + gamma_j`` for alphas other than :class:`~delayshield.classk.Linear` and
-    :class:`~delayshield.classk.Tanh`), the largest over the barriers, where
+    (for alphas other than :class:`~delayshield.classk.Linear` and
+    :class:`~delayshield.classk.Tanh`: ``c_j - m + beta_j + gamma_j``, ``m`` a proven lower
+    bound of ``l - alpha_{j+1}(l)`` over the levels ``l >= c_j`` the region holds), the
+    largest over the barriers, where
 
     * ``beta_j`` bounds ``psi_j(y, 0) - psi_j(y + d, 0)`` over ``d`` in ``W``, for ``y`` near
       the boundary of level ``j`` (``psi_j(y, 0) <= c_j + beta_j``): the disturbance's
