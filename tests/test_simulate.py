@@ -222,6 +222,40 @@ def test_recovery_of_a_relative_degree_two_barrier_follows_the_deficit_bound():
     assert traj.recovered_at is not None and traj.min_h < 0 and traj.h[-1] >= -1e-9
 
 
+def test_the_deficit_bound_needs_the_structural_relative_degree():
+    """Review R1: the recursion uses psi_j(x+, 0) = (1 - a) psi_j + psi_{j+1} below the top,
+    false at an effective relative degree (its levels leak gamma_j to the input). cbfpy's
+    point robot with RK4 (h = 1 - p, structural degree 1, built with 2) from p = 1.2: with
+    margin 0, h falls below -(M^t m(0))_0; with robust_margin's global margin (which
+    absorbs gamma_0) the deficits below its thresholds obey the recursion."""
+    import warnings
+
+    from delayshield.robust import robust_margin
+
+    system = ds.DiscreteSystem.from_continuous(lambda x, u: [x[1], u[0]], 2, 1, dt=0.05,
+                                               method="rk4", input_bounds=(-10.0, 10.0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ds.EffectiveDegreeWarning)
+        barrier = ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.2, 0.2], relative_degree=2)
+    M = np.array([[0.8, 1.0], [0.0, 0.8]])
+    x0 = np.array([1.2, 0.5])
+    robust = robust_margin(system, barrier, 0.0, 0, ([-3.0, -4.0], [3.0, 4.0]), localize=False)
+    below = []
+    # margin 0: deficits below 0; the global margin: deficits below its thresholds c_j
+    for delta, c in ((0.0, np.zeros(2)), (robust.delta, robust.details[0].thresholds[:2])):
+        ctrl = ds.SafeController(system, barrier, lambda x: np.array([10.0]), delay=0,
+                                 shield=ds.Shield(barrier, margin=delta), backend="python")
+        traj = ds.simulate(system, ctrl, x0, 300, 0, on_unsafe_start="recover")
+        assert traj.stop_reason == "completed" and traj.certified.all()
+        m = np.maximum(0.0, c - barrier.levels(x0))
+        gaps = []
+        for x in traj.states:
+            gaps.append(-m[0] - barrier.h(x))
+            m = M @ m
+        below.append(max(gaps))
+    assert below[0] > 1e-3 and below[1] <= 1e-12
+
+
 # ----------------------------------------------------------- nothing lost (issue 18, item 4)
 
 def test_an_exception_in_the_loop_keeps_the_trajectory_so_far():

@@ -501,11 +501,12 @@ class ShieldedController:
             ``"recover"``: a start outside ``C_hat`` is accepted and the same condition,
             ``psi_r >= margin`` at every step, drives the state back; :attr:`recovering`
             is True until a measured state lies in ``C_hat`` (to ``1e-9``). For linear
-            alphas every level's deficit ``m_j = max(0, -psi_j(x, 0))`` obeys
-            ``m(t+1) <= M m(t)`` (``M``: ``1 - a_{j+1}`` on the diagonal, ones above it),
-            so ``h(t) >= -(M^t m(0))_0``: geometric return (``h(t) >= (1 - a)^t h(0)`` for
-            ``r = 1``), for as long as permissive inputs exist (documentation:
-            *Robustness*, "Outside the safe set").
+            alphas at the structural relative degree every level's deficit
+            ``m_j = max(0, -psi_j(x, 0))`` obeys ``m(t+1) <= M m(t)`` (``M``:
+            ``1 - a_{j+1}`` on the diagonal, ones above it), so ``h(t) >= -(M^t m(0))_0``:
+            geometric return (``h(t) >= (1 - a)^t h(0)`` for ``r = 1``), for as long as
+            permissive inputs exist (documentation: *Robustness*, "Outside the safe
+            set").
 
         Returns
         -------
