@@ -11,6 +11,8 @@ at every step, the vertex minimising a level at the next state) makes ``h < 0`` 
 model plus the adversary's disturbance, from ``--starts`` initial states. Printed per row:
 the library's margin, the smallest safe one, their ratio (the target is <= 1.5), whether
 the library's margin held (it must: the margin is a theorem) and the lowest ``h`` with it,
+how many of those rollouts left the region (where the theorem stops applying: the
+unicycle's runs all drive past ``x = 3`` after the obstacle),
 the global (``localize=False``) and the sampled margins for comparison, and the seconds
 spent. Figures are printed, never asserted.
 
@@ -83,7 +85,7 @@ def main() -> None:
     args = parser.parse_args()
     print(f"load average: {os.getloadavg()[0]:.2f} (1 min), {os.cpu_count()} cores")
     head = ("| case | tau | library margin | smallest safe | ratio | held | min h with it | "
-            "global | sampled | s |")
+            "left region | global | sampled | s |")
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
     rows = []
@@ -100,17 +102,19 @@ def main() -> None:
                                     method="sampled", **kw)
                 res = smallest_safe_margin(s["system"], s["barriers"], s["nominal"], s["x0s"],
                                            tau, s["w"], s["steps"], m.delta,
-                                           iterations=args.iterations)
+                                           iterations=args.iterations, region=s["region"])
                 dt = time.perf_counter() - t0
                 row = dict(case=s["label"], tau=tau, margin=m.delta, smallest=res.smallest,
                            ratio=res.ratio, held=res.upper_safe, min_h=res.upper_min_h,
                            infeasible=res.upper_infeasible, rollouts=res.rollouts,
+                           left_region=res.upper_left_region,
                            worst=res.worst, global_margin=wide.delta, sampled=est.delta,
                            seconds=dt)
                 rows.append(row)
                 print(f"| {s['label']} | {tau} | {m.delta:.5g} | {res.smallest:.5g} | "
                       f"{res.ratio:.3f} | {res.upper_safe} | {res.upper_min_h:.3g} | "
-                      f"{wide.delta:.4g} | {est.delta:.4g} | {dt:.0f} |", flush=True)
+                      f"{res.upper_left_region}/{res.rollouts} | {wide.delta:.4g} | "
+                      f"{est.delta:.4g} | {dt:.0f} |", flush=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2, default=float)

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import delayshield as ds
-from delayshield.experiments.adversary import adversarial_rollout, adversaries
+from delayshield.experiments.adversary import Adversary, adversarial_rollout, adversaries
 from delayshield.interval import UnsupportedOperationError
 from delayshield.robust import (
     ModelErrorWarning,
@@ -659,6 +659,14 @@ def test_a_region_short_of_the_boundary_proves_nothing_and_covers_says_so(wall):
     traj = _wall_run(wall, short.delta, 1, lambda t, x: np.array([w, w]), 300)
     assert traj.stop_reason == "completed" and traj.min_h < -0.09
     assert not short.covers(traj.states)
+    push = Adversary("push", lambda t, x, v, y: np.array([w, w]))
+    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=1,
+                             shield=ds.Shield(barrier, margin=short.delta), backend="python")
+    run = adversarial_rollout(system, ctrl, [0.0, 0.0], 300, push, [barrier],
+                              region=short.region)
+    assert run.min_h < -0.09 and run.left_region is not None
+    assert not short.covers(run.states[run.left_region])
+    assert short.covers(run.states[:run.left_region])
     full = robust_margin(system, barrier, w, 1, ([-5.0, -3.0], [1.5, 3.0]))
     traj = _wall_run(wall, full.delta, 1, lambda t, x: np.array([w, w]), 300)
     assert full.covers(traj.states, traj.applied_inputs) and traj.min_h >= -1e-9

@@ -77,6 +77,11 @@ class AdversarialRun:
         ``"completed"``, ``"no_permissive_input"`` (the shield found no input with the
         margin, Step 2 included) or ``"diverged"``.
     states : (steps + 1, n_x) ndarray
+    left_region : int or None
+        The first step whose state, or the model's one-step prediction ``f(x, v)``, lies
+        outside the ``region`` given to :func:`adversarial_rollout` (``None``: it never
+        left, or no region was given). A margin proven for that region says nothing
+        about the run from there on.
     """
 
     adversary: str
@@ -84,6 +89,7 @@ class AdversarialRun:
     steps: int
     stop_reason: str
     states: FloatArray
+    left_region: int | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -105,6 +111,9 @@ class MarginSearch:
         The lowest ``h`` over the rollouts with ``upper`` (all of them are run).
     upper_infeasible : int
         Rollouts with ``upper`` that stopped for lack of a permissive input.
+    upper_left_region : int
+        Rollouts with ``upper`` that left ``region`` (0 without one): past that point the
+        margin's theorem does not apply, so "safe" there is an observation, not a check.
     rollouts : int
         Rollouts per margin tried (initial states x adversaries).
     worst : str
@@ -127,6 +136,7 @@ class MarginSearch:
     worst: str
     unsafe_min_h: float
     tried: tuple[tuple[float, bool], ...]
+    upper_left_region: int = 0
 
 
 class _Constant:
@@ -219,13 +229,15 @@ def adversaries(system: DiscreteSystem, barriers: Sequence[HighOrderCBF], w: Any
 
 
 def adversarial_rollout(system: DiscreteSystem, controller: Any, x0: Any, steps: int,
-                        adversary: Adversary, barriers: Sequence[HighOrderCBF]
-                        ) -> AdversarialRun:
+                        adversary: Adversary, barriers: Sequence[HighOrderCBF],
+                        region: Any | None = None) -> AdversarialRun:
     """Run ``controller`` (delay ``controller.delay``) on ``f + adversary`` for ``steps`` steps.
 
     As :func:`~delayshield.simulate.simulate`: ``controller.reset(x0)`` gives Step 2's
     inputs, at every ``t`` the controller computes ``u(t)`` from ``x(t)`` and the plant
-    applies ``v(t) = u(t - tau)``; then ``x(t+1) = f(x(t), v(t)) + d(t)``.
+    applies ``v(t) = u(t - tau)``; then ``x(t+1) = f(x(t), v(t)) + d(t)``. With ``region``
+    (``(low, high)``, the box a margin is proven for) the run records the first step at
+    which a state or a one-step prediction leaves it (``left_region``).
     """
     from ..barrier import min_h_function
 
@@ -234,11 +246,20 @@ def adversarial_rollout(system: DiscreteSystem, controller: Any, x0: Any, steps:
     x = as_vector(x0, system.n_x, "x0")
     states = [x.copy()]
     min_h = h.scalar(x)
+    if region is not None:
+        low, high = (np.broadcast_to(np.asarray(b, dtype=float), (system.n_x,))
+                     for b in region)
+
+    def outside(z: FloatArray) -> bool:
+        return region is not None and bool(np.any(z < low) or np.any(z > high))
+
+    left = 0 if outside(x) else None
     try:
         initial = np.asarray(controller.reset(x), dtype=float).reshape(-1, system.n_u)
     except ShieldInfeasible:
         return AdversarialRun(adversary=adversary.name, min_h=min_h, steps=0,
-                              stop_reason="no_permissive_input", states=np.array(states))
+                              stop_reason="no_permissive_input", states=np.array(states),
+                              left_region=left)
     tau = int(controller.delay)
     buffer: deque[FloatArray] = deque(initial[initial.shape[0] - tau:] if tau else [])
     reason, n = "completed", 0
@@ -261,12 +282,14 @@ def adversarial_rollout(system: DiscreteSystem, controller: Any, x0: Any, steps:
         x = y + adversary.choose(t, x, v, y)
         states.append(x.copy())
         n = t + 1
+        if left is None and (outside(y) or outside(x)):
+            left = n
         if not np.all(np.isfinite(x)):
             reason = "diverged"
             break
         min_h = min(min_h, h.scalar(x))
     return AdversarialRun(adversary=adversary.name, min_h=float(min_h), steps=n,
-                          stop_reason=reason, states=np.array(states))
+                          stop_reason=reason, states=np.array(states), left_region=left)
 
 
 def smallest_safe_margin(
@@ -284,6 +307,7 @@ def smallest_safe_margin(
     adversary_set: Sequence[Adversary] | None = None,
     make_controller: Callable[[float], Any] | None = None,
     backend: Literal["auto", "python", "compiled"] = "auto",
+    region: Any | None = None,
 ) -> MarginSearch:
     """Bisect the shield margin for the smallest one no adversary breaks.
 
@@ -322,6 +346,9 @@ def smallest_safe_margin(
         ``backend``.
     backend : {"auto", "python", "compiled"}
         Of the default controller (a compiled step is built once per margin tried).
+    region : (low, high), optional
+        The state box the margin ``upper`` is proven for: the rollouts with ``upper`` that
+        leave it are counted (``upper_left_region``).
 
     A margin is rejected at the first rollout that violates (the adversary that broke the
     previous margin is tried first), so only the safe margins cost every rollout.
@@ -344,13 +371,17 @@ def smallest_safe_margin(
 
     order = list(range(len(advs)))
 
+    left = [0]
+
     def trial(margin: float, exhaustive: bool = False) -> tuple[bool, float, int, str]:
         ctrl = make_controller(margin)
         lowest, infeasible, who = math.inf, 0, ""
         for x0 in starts:
             for i in list(order):
-                run = adversarial_rollout(system, ctrl, x0, steps, advs[i], items)
+                run = adversarial_rollout(system, ctrl, x0, steps, advs[i], items,
+                                          region=region if exhaustive else None)
                 infeasible += run.stop_reason == "no_permissive_input"
+                left[0] += run.left_region is not None
                 if run.min_h < lowest:
                     lowest, who = run.min_h, advs[i].name
                 if lowest < -tol and not exhaustive:
@@ -392,4 +423,4 @@ def smallest_safe_margin(
         smallest=smallest, upper=upper, ratio=upper / smallest if smallest > 0 else math.inf,
         upper_safe=ok, upper_min_h=upper_min, upper_infeasible=upper_inf,
         rollouts=starts.shape[0] * len(advs), worst=worst, unsafe_min_h=unsafe_min,
-        tried=tuple(tried))
+        tried=tuple(tried), upper_left_region=left[0])
