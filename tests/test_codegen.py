@@ -86,21 +86,27 @@ def test_exported_c_compiles_and_runs_standalone(uni, tmp_path):
     ctrl = ds.SafeController(system, barrier, unicycle.nominal, delay=1, trace_nominal=True)
     paths = ctrl.export_c(tmp_path)
     names = sorted(p.name for p in paths)
-    assert names == ["ds_config.h", "ds_model.c", "ds_model.h", "ds_runtime.c", "ds_shield.h",
-                     "ds_signature.c"]
+    assert names == ["ds_closed.c", "ds_closed.h", "ds_config.h", "ds_core.c", "ds_core.h",
+                     "ds_filter.c", "ds_functions.c", "ds_functions.h", "ds_model.c",
+                     "ds_model.h", "ds_parts.h", "ds_scalar.c", "ds_scalar.h", "ds_shield.h",
+                     "ds_signature.c", "ds_status.h", "ds_step.c"]
     main = tmp_path / "main.c"
     main.write_text(
         '#include <stdio.h>\n#include "ds_shield.h"\n'
+        "static ds_capsule shield; /* static memory: no malloc */\n"
         "int main(void) {\n"
         "  double x[3] = {-1.2, 0.0, 0.0}, buf[1] = {0.0}, out[7];\n"
-        "  int status = ds_step(x, buf, out);\n"
+        "  if (ds_init(&shield) != DS_OK) return 1;\n"
+        "  int status = ds_step(&shield, x, buf, out);\n"
         '  printf("%d %.17g %.17g %.17g\\n", status, out[0], out[1], buf[0]);\n'
+        "  ds_deinit(&shield);\n"
         "  return 0;\n}\n"
     )
     cc = native.find_compiler()
     exe = tmp_path / "demo"
-    subprocess.run([cc, "-O2", "-o", str(exe), "main.c", "ds_model.c", "ds_runtime.c",
-                    "ds_signature.c", "-lm"],
+    c_files = sorted(p.name for p in paths if p.suffix == ".c")
+    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Werror", "-DDS_NO_MALLOC", "-o", str(exe),
+                    "main.c", *c_files, "-lm"],
                    cwd=tmp_path, check=True, capture_output=True)
     status, u, u_h, pushed = subprocess.run([str(exe)], capture_output=True, text=True,
                                             check=True).stdout.split()
@@ -290,3 +296,80 @@ def test_auto_does_not_compile_a_nominal_that_ignores_the_state(uni):
     assert random_policy.nominal_mode == "python"
     feedback = ds.SafeController(system, barrier, unicycle.nominal, delay=1)
     assert feedback.nominal_function is not None
+
+
+@needs_cc
+def test_exported_capsules_check_their_memory_slots(tmp_path):
+    """Standalone C, two inputs (the build contains nlpsol, whose memory is CasADi's static
+    slots): a second capsule gets DS_NO_SLOT with the default one slot, never mem[-1]; with
+    -DCASADI_MAX_NUM_THREADS=2 both work and answer alike; ds_call refuses a bad index."""
+    from delayshield.systems import double_integrator as di
+
+    sc = di.make_scenario()
+    paths = native.export_c(ds.Shield(sc.barriers).filter_spec(), tmp_path)
+    (tmp_path / "main.c").write_text(
+        '#include <stdio.h>\n#include "ds_shield.h"\n'
+        "int main(void) {\n"
+        "  ds_capsule *a = 0, *b = 0;\n"
+        "  double s[4] = {0.0, 0.0, 0.0, 0.0}, uh[2] = {0.0, 0.0}, oa[8], ob[8];\n"
+        "  int sa = ds_create(&a), sb = ds_create(&b);\n"
+        "  int fa = ds_filter(a, s, uh, oa), fb = b ? ds_filter(b, s, uh, ob) : -1;\n"
+        "  int bad = ds_call(a, ds_function_count(), 0, 0);\n"
+        '  printf("%d %d %d %d %d %d\\n", sa, sb, b == 0, fa, fb, bad);\n'
+        "  ds_free(a);\n  ds_free(b);\n  return 0;\n}\n")
+    c_files = sorted(p.name for p in paths if p.suffix == ".c")
+    cc = native.find_compiler()
+    results = {}
+    for slots in (1, 2):
+        exe = tmp_path / f"demo{slots}"
+        subprocess.run([cc, "-std=c99", "-O0", "-Wall", "-Werror",  # -O0: a quick build
+                        f"-DCASADI_MAX_NUM_THREADS={slots}", "-o", str(exe), "main.c", *c_files,
+                        "-lm"], cwd=tmp_path, check=True, capture_output=True)
+        results[slots] = subprocess.run([str(exe)], capture_output=True, text=True,
+                                        check=True).stdout.split()
+    ok, no_slot, bad = (str(int(native.Status.PASS)), str(int(native.Status.NO_SLOT)),
+                        str(int(native.Status.BAD_ARGUMENT)))
+    answer = results[1][3]  # the filter's status at that state (the same for both capsules)
+    assert int(answer) in (native.STATUS_PASS, native.STATUS_MODIFIED, native.STATUS_FALLBACK,
+                           native.STATUS_INFEASIBLE)  # s = 0 is inside the obstacle
+    assert results[1] == [ok, no_slot, "1", answer, "-1", bad]
+    assert results[2] == [ok, ok, "0", answer, answer, bad]
+
+
+def _function_body(model_c, name):
+    """The C body CasADi generated for the exported function ``name``."""
+    import re
+
+    inner = re.search(rf"int {name}\(const casadi_real\*\* arg.*?return (casadi_f\d+)\(",
+                      model_c, re.S).group(1)
+    start = model_c.index(f"static int {inner}(")
+    return model_c[start:model_c.index("\n}\n", start)]
+
+
+def test_barriers_share_the_predicted_state_in_generated_code():
+    """CSE on every generated function: ten disc barriers of one unicycle compute
+    cos(theta) and cos(theta + T u) once, not once per barrier (11 times without CSE)."""
+    system = unicycle.make_system()
+    barriers = [ds.HighOrderCBF(system, _disc(c), [0.5, 0.5]) for c in np.linspace(-5, 5, 10)]
+    model_c = native.generate_sources(ds.Shield(barriers).filter_spec())["ds_model.c"]
+    for name in ("ds_psi", "ds_psi_min"):
+        assert _function_body(model_c, name).count("cos(") == 2
+
+
+def _disc(cx):
+    return lambda s: (s[0] - cx) ** 2 + (s[1] - 1.0) ** 2 - 0.25
+
+
+def test_generated_c_of_a_chain_of_integrators_stays_small():
+    """Eight integrators (r = 8): 95.8 kB of CasADi-generated C before subexpressions were
+    shared (psi_r alone 1544 instructions), about 40 kB now."""
+    n, period = 8, 0.1
+    system = ds.DiscreteSystem(lambda x, u: [x[i] + period * x[i + 1] for i in range(n - 1)]
+                               + [x[n - 1] + period * u[0]], n, 1, input_bounds=([-1], [1]))
+    cbf = ds.HighOrderCBF(system, lambda x: 10.0 - x[0], [0.5] * n)
+    ctrl = ds.SafeController(system, cbf, _one, delay=1, backend="python", trace_nominal=True)
+    assert len(native.generate_sources(ctrl.step_spec())["ds_model.c"]) < 60_000
+
+
+def _one(x):
+    return [1.0]

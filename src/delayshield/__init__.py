@@ -30,7 +30,7 @@ from .errors import (
     UnsafeInitialStateError,
 )
 from .identify import IdentifiedModel, identify
-from .shield import CompiledFilter, Shield, ShieldResult
+from .shield import CompiledFilter, PassThroughWarning, Shield, ShieldBatchResult, ShieldResult
 from .signals import ExogenousSignal
 from .simulate import Trajectory, simulate
 from .system import DiscreteSystem
@@ -61,10 +61,12 @@ __all__ = [
     "NominalTimeoutError",
     "NonFiniteError",
     "NotClassKError",
+    "PassThroughWarning",
     "Predictor",
     "RelativeDegreeError",
     "SafeController",
     "Shield",
+    "ShieldBatchResult",
     "ShieldInfeasible",
     "ShieldResult",
     "SizeLimitError",

@@ -138,7 +138,8 @@ def as_number(value: Any, name: str, *, minimum: float | None = None,
     Traceback (most recent call last):
     ...
     delayshield.errors.InvalidTypeError: period must be a number, got True (bool)
-    >>> as_number(float("nan"), "period", positive=True, unit=" seconds")  # doctest: +ELLIPSIS
+    >>> as_number(float("nan"), "period", positive=True,
+    ...           unit=" seconds")  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
     delayshield.errors.InvalidInputError: period must be a finite positive number of ...

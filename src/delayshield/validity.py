@@ -462,7 +462,7 @@ def check_margin(
     ...     best = check_margin(system, pendulum.make_barrier(system), 0.1,
     ...                         ([-0.4, -4.0], [0.4, 4.0]))
     >>> print(caught[0].message)  # doctest: +ELLIPSIS
-    the margin 0.1 exceeds the largest psi_r attainable on 256 sampled states ... (0.02515): ...
+    the margin 0.1 exceeds the largest psi_r attainable on 256 sampled ... (0.02515): ...
     """
     best = largest_attainable_psi(system, barrier, region, **kwargs)
     if margin > best:
