@@ -271,7 +271,10 @@ def _robust_wall(region_high_p):
                                input_bounds=(-2.0, 2.0), name="wall")
     barrier = ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.1, 0.1], name="wall")
     m = robust_margin(system, barrier, 0.01, 0, ([-5.0, -3.0], [region_high_p, 3.0]))
-    return system, barrier, m
+    # the robust margin itself, not its float: what the fix would pass the shield
+    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=0,
+                             shield=ds.Shield(barrier, margin=m), backend="python")
+    return system, ctrl
 
 
 @pytest.mark.xfail(strict=True, reason=(
@@ -281,9 +284,7 @@ def _robust_wall(region_high_p):
     "Shield(margin=RobustMargin) keeps the thresholds, reset flags recovering outside "
     "C_hat(c)"))
 def test_a_start_outside_the_tightened_set_is_flagged_by_the_controller():
-    system, barrier, m = _robust_wall(1.5)
-    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=0,
-                             shield=ds.Shield(barrier, margin=m), backend="python")
+    _, ctrl = _robust_wall(1.5)
     ctrl.reset([1.0, 0.0], on_unsafe_start="recover")
     assert ctrl.recovering
 
@@ -296,9 +297,7 @@ def test_a_start_outside_the_tightened_set_is_flagged_by_the_controller():
     "x(t), xhat(t + tau) and the input against the region each step and reports it "
     "(ControlStep/Trajectory.outside_region, a warning or an error as configured)"))
 def test_leaving_the_margins_region_is_reported_by_the_loop():
-    system, barrier, m = _robust_wall(0.5)
-    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=0,
-                             shield=ds.Shield(barrier, margin=m), backend="python")
+    system, ctrl = _robust_wall(0.5)
     traj = ds.simulate(system, ctrl, [0.0, 0.0], 300, 0,
                        disturbance=lambda t, x: np.array([0.01, 0.01]))
     assert traj.outside_region.any()
