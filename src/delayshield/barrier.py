@@ -27,7 +27,12 @@ class EffectiveDegreeWarning(UserWarning):
 def _sample_points(
     system: DiscreteSystem, n: int, seed: int, sample_states: Any | None
 ) -> tuple[FloatArray, FloatArray]:
-    """States and inputs at which structural dependencies are confirmed numerically."""
+    """States and inputs at which structural dependencies are confirmed numerically
+    (read-only arrays; the default ones are drawn once per dimensions, bounds and seed)."""
+    lb, ub = system.lower_bounds, system.upper_bounds
+    key = (system.n_x, system.n_u, lb.tobytes(), ub.tobytes(), n, seed)
+    if sample_states is None and key in _SAMPLES:
+        return _SAMPLES[key]
     rng = np.random.default_rng(seed)
     if sample_states is not None:
         xs = np.atleast_2d(np.asarray(sample_states, dtype=float))
@@ -39,12 +44,17 @@ def _sample_points(
     else:
         scales = np.repeat([0.5, 2.0, 5.0], -(-n // 3))[:n, None]
         xs = rng.standard_normal((n, system.n_x)) * scales
-    lb, ub = system.lower_bounds, system.upper_bounds
     us = rng.standard_normal((n, system.n_u)) * 2.0
     finite = np.isfinite(lb) & np.isfinite(ub)
     us[:, finite] = rng.uniform(lb[finite], ub[finite], size=(n, int(finite.sum())))
     us = np.clip(us, lb, ub)
+    if sample_states is None:
+        xs.flags.writeable = us.flags.writeable = False
+        _SAMPLES[key] = (xs, us)
     return xs, us
+
+
+_SAMPLES: dict[tuple[Any, ...], tuple[FloatArray, FloatArray]] = {}
 
 
 def _validate_rel_tol(rel_tol: Any) -> float:
@@ -59,71 +69,125 @@ def _validate_rel_tol(rel_tol: Any) -> float:
     return float(rel_tol)
 
 
-_PARTIALS: dict[tuple[int, int], tuple[ca.SX, list[ca.SX]]] = {}
+_CHUNK = 256
 
 
-def _partials(op: int, arity: int) -> tuple[ca.SX, list[ca.SX]]:
-    """``(args, [d op / d arg_i])`` of one CasADi operation on fresh scalar symbols."""
+class _Partials:
+    """``d op / d a`` (and ``d op / d b``) of one CasADi operation, elementwise on
+    ``_CHUNK`` points per evaluation (CasADi's own derivative rules, evaluated through a
+    ``FunctionBuffer`` on NumPy memory: no conversions)."""
+
+    def __init__(self, op: int, arity: int) -> None:
+        args = [ca.SX.sym(f"a{i}", _CHUNK) for i in range(arity)]
+        out = ca.SX.unary(op, args[0]) if arity == 1 else ca.SX.binary(op, args[0], args[1])
+        ones = ca.DM.ones(_CHUNK)
+        # the Jacobian of an elementwise operation is diagonal: J 1 is its diagonal
+        fn = ca.Function(f"d_op{op}", args, [ca.jtimes(out, a, ones) for a in args])
+        self._inputs = [np.ones(_CHUNK) for _ in range(arity)]
+        self._outputs = [np.zeros(_CHUNK) for _ in range(arity)]
+        buffer: Any
+        buffer, self._trigger = fn.buffer()
+        self._keep = (fn, buffer)
+        for i, arr in enumerate(self._inputs):
+            buffer.set_arg(i, arr.data)
+        for i, arr in enumerate(self._outputs):
+            buffer.set_res(i, arr.data)
+
+    def __call__(self, rows: list[FloatArray]) -> list[FloatArray]:
+        size = rows[0].size
+        result = [np.empty(size) for _ in rows]
+        for start in range(0, size, _CHUNK):
+            stop = min(start + _CHUNK, size)
+            for dst, src in zip(self._inputs, rows, strict=True):
+                dst[: stop - start] = src[start:stop]
+                dst[stop - start:] = 1.0
+            self._trigger()
+            for dst, src in zip(result, self._outputs, strict=True):
+                dst[start:stop] = src[: stop - start]
+        return result
+
+
+_PARTIALS: dict[tuple[int, int], _Partials] = {}
+
+
+def _partials(op: int, arity: int) -> _Partials:
+    """The cached :class:`_Partials` of one operation."""
     key = (op, arity)
     if key not in _PARTIALS:
-        args = ca.SX.sym("a", arity)
-        out = ca.SX.unary(op, args[0]) if arity == 1 else ca.SX.binary(op, args[0], args[1])
-        _PARTIALS[key] = (args, [ca.jacobian(out, args[i]) for i in range(arity)])
+        _PARTIALS[key] = _Partials(op, arity)
     return _PARTIALS[key]
 
 
-def _with_error_bound(fn: ca.Function) -> ca.Function:
-    """``fn`` (one SX output) extended by a running rounding-error bound of that output.
+def _error_bounds(fn: ca.Function, xs: FloatArray,
+                  us: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Values of ``fn(x, u)`` (one SX output) and a running bound of their rounding error
+    at the sample points: two ``(n, nnz)`` arrays.
 
-    Rebuilds ``fn``'s algorithm instruction by instruction (Wilkinson's running error
+    Follows ``fn``'s algorithm instruction by instruction (Wilkinson's running error
     analysis, first order): each value ``v`` carries ``m`` with ``|error(v)| <= eps * m``;
     inputs and constants are exact (``m = 0``), and an operation ``v = op(a, b)`` has
     ``m = |d op/d a| m_a + |d op/d b| m_b + |v|`` (its own rounding). A derivative that is
     zero identically but built from cancelling terms (``2 sin u cos u - 2 cos u sin u``)
     then shows a value tiny against its bound, whatever the units of ``x`` and ``u``.
 
-    Returns the function ``(inputs) -> (value, bound)``.
+    Evaluated numerically: every intermediate value in one call of ``fn``'s instructions,
+    the local partials by CasADi's derivative rules per kind of operation (vectorised), the
+    bound in NumPy.
     """
-    ins = [ca.SX.sym(f"in{i}", fn.sparsity_in(i)) for i in range(fn.n_in())]
-    value: dict[int, ca.SX] = {}
-    bound: dict[int, ca.SX] = {}
-    out_v = ca.SX.zeros(fn.sparsity_out(0))
-    out_m = ca.SX.zeros(fn.sparsity_out(0))
-    zero = ca.SX(0.0)
-    for k in range(fn.n_instructions()):
-        op = fn.instruction_id(k)
+    n = xs.shape[0]
+    inputs = [np.ascontiguousarray(xs.T), np.ascontiguousarray(us.T)]
+    steps = fn.n_instructions()
+    every = ca.Function("steps", fn.sx_in(), [fn.instructions_sx()])
+    values = np.array(every.map(n)(*inputs), dtype=float).reshape(steps, n)
+    ops = [fn.instruction_id(k) for k in range(steps)]
+    operands: list[list[int]] = []  # the instructions whose results each one reads
+    writer: dict[int, int] = {}
+    for k, op in enumerate(ops):
         i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
         if op == ca.OP_INPUT:
-            value[i_out[0]], bound[i_out[0]] = ins[i_in[0]].nz[i_in[1]], zero
+            values[k] = inputs[i_in[0]][i_in[1]]
+            operands.append([])
         elif op == ca.OP_CONST:
-            value[i_out[0]], bound[i_out[0]] = ca.SX(fn.instruction_constant(k)), zero
-        elif op == ca.OP_OUTPUT:
-            out_v.nz[i_out[1]] = value[i_in[0]]
-            out_m.nz[i_out[1]] = bound[i_in[0]]
+            operands.append([])
         else:
-            args, partials = _partials(op, len(i_in))
-            vals = [value[i] for i in i_in]
-            v = (ca.SX.unary(op, vals[0]) if len(vals) == 1
-                 else ca.SX.binary(op, vals[0], vals[1]))
-            m = ca.fabs(v)
-            for j, i in enumerate(i_in):
-                if op == ca.OP_CONSTPOW and j == 1:
-                    continue  # the exponent is an exact constant
-                d = ca.substitute(partials[j], args, ca.vertcat(*vals, *[zero] * (
-                    args.numel() - len(vals))))
-                # if_else_zero: an infinite slope times an exact (m = 0) argument adds nothing
-                m = m + ca.if_else(bound[i] == 0, 0, ca.fabs(d) * bound[i])
-            value[i_out[0]], bound[i_out[0]] = v, m
-    return ca.Function(f"{fn.name()}_bound", ins, [out_v, out_m])
+            operands.append([writer[i] for i in i_in])
+        if op != ca.OP_OUTPUT:
+            writer[i_out[0]] = k
+    partials: dict[int, list[FloatArray]] = {}
+    by_op: dict[tuple[int, int], list[int]] = {}
+    for k, op in enumerate(ops):
+        if op not in (ca.OP_INPUT, ca.OP_CONST, ca.OP_OUTPUT):
+            by_op.setdefault((op, len(operands[k])), []).append(k)
+    for (op, arity), ks in by_op.items():
+        rows = [values[[operands[k][j] for k in ks]].reshape(-1) for j in range(arity)]
+        d = [dj.reshape(len(ks), n) for dj in _partials(op, arity)(rows)]
+        for i, k in enumerate(ks):
+            partials[k] = [dj[i] for dj in d]
+    nnz = fn.sparsity_out(0).nnz()
+    out_v, out_m = np.zeros((nnz, n)), np.zeros((nnz, n))
+    bound = np.zeros((steps, n))
+    exact = {k for k, op in enumerate(ops) if op in (ca.OP_INPUT, ca.OP_CONST)}
+    with np.errstate(invalid="ignore", over="ignore"):
+        for k, op in enumerate(ops):
+            if k in exact:
+                continue
+            if op == ca.OP_OUTPUT:
+                nz = fn.instruction_output(k)[1]
+                out_v[nz], out_m[nz] = values[operands[k][0]], bound[operands[k][0]]
+                continue
+            m = np.abs(values[k])
+            for j, i in enumerate(operands[k]):
+                if i in exact or (op == ca.OP_CONSTPOW and j == 1):
+                    continue  # an exact argument (m = 0) adds nothing, even at infinite slope
+                m += np.where(bound[i] == 0, 0.0, np.abs(partials[k][j]) * bound[i])
+            bound[k] = m
+    return out_v.T, out_m.T
 
 
-def _depends_numerically(jac_bound: ca.Function, xs: FloatArray, us: FloatArray,
+def _depends_numerically(jac: ca.Function, xs: FloatArray, us: FloatArray,
                          rel_tol: float, j: int) -> bool:
     """Some ``|d/du h(fbar^j(f(x, u)))| > rel_tol * bound`` at a sample point."""
-    n = xs.shape[0]
-    jac_out, bound_out = jac_bound.map(n)(xs.T, us.T)
-    jvals = np.asarray(jac_out, dtype=float).reshape(n, -1)
-    bvals = np.asarray(bound_out, dtype=float).reshape(n, -1)
+    jvals, bvals = _error_bounds(jac, xs, us)
     finite = np.isfinite(jvals).all(axis=1)
     if not finite.any():
         raise RelativeDegreeError(
@@ -219,8 +283,8 @@ def relative_degree(
                 if np.any(np.asarray(ca.evalf(jac), dtype=float) != 0.0):
                     return j + 1
             else:
-                jac_bound = _with_error_bound(ca.Function("dh_du", [x, u], [jac]))
-                if _depends_numerically(jac_bound, xs, us, rel_tol, j):
+                if _depends_numerically(ca.Function("dh_du", [x, u], [jac]), xs, us,
+                                        rel_tol, j):
                     return j + 1
         z = system.symbolic(z, zero_u)
     raise RelativeDegreeError(
@@ -231,6 +295,55 @@ def relative_degree(
 
 
 _structural_degree = relative_degree
+
+
+def _psi_recursion(system: DiscreteSystem, h_expr: ca.SX, h_function: ca.Function,
+                   alphas: Sequence[ClassKFunction]) -> tuple[list[ca.SX], list[ca.SX]]:
+    """``[psi_0(x, u), ..., psi_r(x, u)]`` of eq. 3 and the levels ``psi_j(x, 0)``, j < r.
+
+    Written as in eq. 3, each order calls the previous one twice, so the graph doubles with
+    every order (393k instructions in ``psi_r`` for a chain of 16 integrators). Every
+    ``psi_i(fbar^k(z), 0)`` is a value at one of the predicted states
+    ``z in {x, f(x, u)}``, ``k`` steps of ``f(., 0)`` on, so each is built once and shared:
+    ``O(r^2)`` nodes (then one CSE pass). The operations are those of the recursion as
+    written, so the values are the same bit for bit wherever every intermediate is finite
+    (CasADi folds ``a - a`` to 0 on a shared node, where an overflowing ``a`` would have
+    given NaN).
+    """
+    x, u = system.x_sym, system.u_sym
+    zero_u = ca.DM.zeros(system.n_u)
+    roots = (x, system.symbolic(x, u))
+    states: dict[tuple[int, int], ca.SX] = {}
+    values: dict[tuple[int, int, int], ca.SX] = {}
+    gains: dict[tuple[int, int, int], ca.SX] = {}
+
+    def state(b: int, k: int) -> ca.SX:  # fbar^k(roots[b])
+        if k == 0:
+            return roots[b]
+        if (b, k) not in states:
+            states[b, k] = system.function(state(b, k - 1), zero_u)
+        return states[b, k]
+
+    def gain(i: int, b: int, k: int) -> ca.SX:  # alpha_i(psi_{i-1}(fbar^k(root), 0))
+        if (i, b, k) not in gains:
+            gains[i, b, k] = alphas[i - 1](value(i - 1, b, k))
+        return gains[i, b, k]
+
+    def value(i: int, b: int, k: int) -> ca.SX:  # psi_i(fbar^k(root), 0)
+        if (i, b, k) not in values:
+            if i == 0:
+                values[i, b, k] = h_expr if (b, k) == (0, 0) else h_function(state(b, k))
+            else:
+                values[i, b, k] = (value(i - 1, b, k + 1) - value(i - 1, b, k)
+                                   + gain(i, b, k))
+        return values[i, b, k]
+
+    r = len(alphas)
+    psi = [value(j - 1, 1, 0) - value(j - 1, 0, 0) + gain(j, 0, 0) for j in range(1, r + 1)]
+    # one CSE pass merges what the memo cannot see: equal subexpressions of different
+    # predicted states (f(x, u) and f(x, 0) agree in every component u does not enter)
+    shared = ca.cse([*psi, *(value(j, 0, 0) for j in range(r))])
+    return [h_expr, *shared[:r]], shared[r:]
 
 
 class HighOrderCBF(SymbolicState):
@@ -394,20 +507,12 @@ class HighOrderCBF(SymbolicState):
         )
         for a in self.alphas:
             a.validate()
-        zero_u = ca.DM.zeros(system.n_u)
-        fxu = system.symbolic(x, u)
-        psi_exprs = [h_expr]
-        psi_funs = [ca.Function("psi_0", [x, u], [h_expr], ["x", "u"], ["psi"])]
-        for j, alpha in enumerate(self.alphas, start=1):
-            prev = psi_funs[-1]
-            at_x = prev(x, zero_u)
-            expr = prev(fxu, zero_u) - at_x + alpha(at_x)
-            psi_exprs.append(expr)
-            psi_funs.append(ca.Function(f"psi_{j}", [x, u], [expr], ["x", "u"], ["psi"]))
+        psi_exprs, levels = _psi_recursion(system, h_expr, self.h_function, self.alphas)
         self.psi_exprs: tuple[ca.SX, ...] = tuple(psi_exprs)
-        self.psi_functions: tuple[ca.Function, ...] = tuple(psi_funs)
-        lower = ca.vertcat(*[psi_funs[j](x, zero_u) for j in range(r)])
-        self._levels = ca.Function("c_hat_levels", [x], [lower], ["x"], ["psi"])
+        self.psi_functions: tuple[ca.Function, ...] = tuple(
+            ca.Function(f"psi_{j}", [x, u], [expr], ["x", "u"], ["psi"])
+            for j, expr in enumerate(psi_exprs))
+        self._levels = ca.Function("c_hat_levels", [x], [ca.vertcat(*levels)], ["x"], ["psi"])
 
     # ------------------------------------------------------------------ evaluation
     @property

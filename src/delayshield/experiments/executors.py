@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .._portable import portable
 from ..errors import InvalidInputError, InvalidTypeError, SweepLockedError
 from ..limits import allow_large, large_allowed
 from ..validation import as_int
@@ -191,7 +192,8 @@ def execute(
     direct = context.get_start_method() != "forkserver"
     with ProcessPoolExecutor(max_workers=n, mp_context=context, initializer=_worker_init,
                              initargs=(os.getpid(), direct)) as pool:
-        futures = [pool.submit(_run_task, cfg, x0s[chunk], chunk, seed, large)
+        # user scenarios' factories, class-K lambdas: by value where pickle fails
+        futures = [pool.submit(_run_task, portable(cfg), x0s[chunk], chunk, seed, large)
                    for cfg, chunk in tasks]
         try:
             for fut in as_completed(futures):
@@ -251,7 +253,7 @@ def _execute_dask(
         from dask.distributed import as_completed as dask_completed
     except ImportError:
         raise InvalidInputError(
-            "scheduler= needs Dask distributed: pip install 'delayshield[dist]'"
+            "scheduler= needs Dask distributed: pip install -e '.[dist]' (from the repository)"
         ) from None
     cluster = None
     n = check_scheduler(scheduler)

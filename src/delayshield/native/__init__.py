@@ -7,8 +7,10 @@
   the solver parts, the step), :func:`export_c` for firmware;
 * :mod:`~delayshield.native.status`: the status codes, one table for C and Python;
 * :mod:`~delayshield.native.build`: compiler flags and the opt-in sanitizer build;
-* :mod:`~delayshield.native.cache`: the verified build cache (owner and mode checks,
-  SHA-256 manifests, atomic builds, a signature checked after loading);
+* :mod:`~delayshield.native.cache`: the verified build cache (every component of the path
+  checked, libraries hashed and loaded from the same checked descriptor, SHA-256
+  manifests, atomic builds, a signature checked after loading; keyed before any code is
+  generated);
 * :mod:`~delayshield.native.caller`: thin callers, a capsule each, with named output views.
 
 It knows nothing of shields or controllers: :meth:`delayshield.shield.Shield.compile` and
@@ -37,7 +39,7 @@ from .caller import (
     StepCall,
     build_or_fall_back,
 )
-from .sources import export_c, generate_sources, signature_text, source_key
+from .sources import export_c, generate_sources, keyed_sources, signature_text, source_key, spec_key
 from .spec import FilterSpec, ScalarSearchSpec, StepSpec
 from .status import Status
 
@@ -66,8 +68,10 @@ __all__ = [
     "export_c",
     "find_compiler",
     "generate_sources",
+    "keyed_sources",
     "load_library",
     "sanitizers",
     "signature_text",
     "source_key",
+    "spec_key",
 ]

@@ -11,8 +11,9 @@ available when it finishes. Three executors:
 * ``"thread"``: daemon worker threads (a nominal that never answers does not keep the
   interpreter alive). NumPy/CasADi/IPOPT release the interpreter lock only partly; prefer
   ``"process"`` for heavy Python nominals.
-* ``"process"``: worker processes (``spawn``); the nominal must be picklable and is sent once
-  per worker, not per call. Worker time stamps use ``CLOCK_MONOTONIC``, the real clock.
+* ``"process"``: worker processes (``spawn``); the nominal must pickle (lambdas and closures
+  by value with cloudpickle) and is sent once per worker, not per call. Worker time stamps
+  use ``CLOCK_MONOTONIC``, the real clock.
 
 Nothing here fails silently:
 
@@ -59,6 +60,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from .._portable import portable
 from .._tracing import as_nominal_output
 from ..errors import InvalidInputError, NominalStageError, NominalTimeoutError
 from .timing import ComputeTime, sample_seconds
@@ -448,8 +450,9 @@ def _worker_main(conn: Any, nominal: Callable[[FloatArray], Any]) -> None:
 
 _SPAWN_HINT = (
     "with executor='process' the nominal is sent to worker processes started with "
-    "multiprocessing's 'spawn' method: it must be picklable (no lambdas or closures) and its "
-    "module importable, and a script that starts the runtime must guard its entry point "
+    "multiprocessing's 'spawn' method: it must pickle (by the standard pickle, or by value "
+    "with cloudpickle for lambdas and closures; what it holds must pickle too, e.g. no open "
+    "solver handles or locks), and a script that starts the runtime must guard its entry point "
     "with `if __name__ == \"__main__\":`")
 
 
@@ -470,7 +473,8 @@ class _Worker:
 
     def __init__(self, ctx: Any, nominal: Callable[[FloatArray], Any], index: int) -> None:
         parent, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_worker_main, args=(child, nominal), daemon=True,
+        # lambdas and closures go by value (cloudpickle) where the standard pickle fails
+        self.proc = ctx.Process(target=_worker_main, args=(child, portable(nominal)), daemon=True,
                                 name=f"delayshield-nominal-{index}")
         try:
             self.proc.start()
