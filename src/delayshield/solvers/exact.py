@@ -27,7 +27,6 @@ functions), the same order of operations, no NumPy ufuncs.
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 from collections.abc import Sequence
@@ -41,7 +40,7 @@ from .._fast import FastFunction
 from ..errors import InvalidInputError
 from ..native.spec import NativeSolverSpec, ScalarSearchSpec
 from .base import Projection
-from .scalar import ScalarExactSolver, grid_function
+from .scalar import ScalarExactSolver
 from .structure import ShieldStructure
 
 __all__ = ["MAX_INTERVALS", "AffineProjectionSolver", "ClosedFormScalarSolver",
@@ -249,16 +248,8 @@ class ClosedFormScalarSolver:
         return self.grid.interval(u_nominal)
 
     def native_search(self) -> ScalarSearchSpec:
-        """The grid search the compiled closed form falls back to (the same as here), on
-        blocks of 32 grid points: the closed form answers the active steps, so its grid
-        search runs when ``K(x)`` is empty and scans the whole grid (the block's terms
-        that depend on ``x`` only are computed once per block; its values are those of
-        single evaluations, bit for bit)."""
-        spec = self.grid.native_search()
-        if spec.block_size > 1 and self.grid.grid_points >= 4 * 32:
-            spec = dataclasses.replace(spec, block=grid_function(self.grid.psi_min, 32),
-                                       block_size=32)
-        return spec
+        """The grid search the compiled closed form falls back to (the same as here)."""
+        return self.grid.native_search()
 
     def native_solver(self) -> NativeSolverSpec:
         """This solver for the compiled filter (``native/c/ds_closed.c``, the same
