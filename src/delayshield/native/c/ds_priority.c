@@ -16,8 +16,6 @@
 
 #if DS_LEX1
 
-#define DS_LEX1_INV_PHI 0.6180339887498949
-
 static const int ds_lex1_group_of[DS_M] = DS_LEX1_GROUP_OF_VALUES;
 
 /* psi_r^i at u into m->v (NaN -> -inf) and each group's smallest into m->score. */
@@ -45,29 +43,6 @@ static double ds_lex1_phi(ds_capsule *c, const double *x, double u, int grp) {
         if (ds_lex1_group_of[i] < grp && m->v[i] < floor_) return -INFINITY;
     }
     return m->score[grp];
-}
-
-/* golden_max of delayshield/solvers/scalar.py on phi of group grp. */
-static double ds_lex1_golden(ds_capsule *c, const double *x, double a, double b, int grp,
-                             double *g_out) {
-    double cc = b - DS_LEX1_INV_PHI * (b - a), d = a + DS_LEX1_INV_PHI * (b - a);
-    double gc = ds_lex1_phi(c, x, cc, grp), gd = ds_lex1_phi(c, x, d, grp);
-    int i;
-    for (i = 0; i < 200; ++i) {
-        if (b - a <= 1e-12 * DS_MAX(1.0, fabs(a) + fabs(b))) break;
-        if (gc > gd) {
-            b = d; d = cc; gd = gc;
-            cc = b - DS_LEX1_INV_PHI * (b - a);
-            gc = ds_lex1_phi(c, x, cc, grp);
-        } else {
-            a = cc; cc = d; gc = gd;
-            d = a + DS_LEX1_INV_PHI * (b - a);
-            gd = ds_lex1_phi(c, x, d, grp);
-        }
-    }
-    if (gc > gd) { *g_out = gc; return cc; }
-    *g_out = gd;
-    return d;
 }
 
 /* Point i of np.linspace(lo, hi, n): i * step + lo, the last one hi (numpy's special case of
@@ -108,7 +83,7 @@ static double ds_lex1_solve(ds_capsule *c, const double *x, double start) {
         /* this group cannot be satisfied: refine its best grid cell, higher groups kept */
         a_ = ds_lex1_grid(lo, hi, n, b > 0 ? b - 1 : 0);
         b_ = ds_lex1_grid(lo, hi, n, b + 1 < n ? b + 1 : n - 1);
-        peak = ds_lex1_golden(c, x, a_, b_, g, &g_peak);
+        peak = ds_golden(c, x, a_, b_, ds_lex1_phi, g, &g_peak);
         return g_peak > m->best_v[g] ? peak : ds_lex1_grid(lo, hi, n, b);
     }
     return ds_lex1_grid(lo, hi, n, last);

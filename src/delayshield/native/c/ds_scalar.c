@@ -64,26 +64,33 @@ static double ds_brent_root(ds_capsule *c, const double *x, double xa, double xb
     return xcur;
 }
 
-static double ds_golden_max(ds_capsule *c, const double *x, double a, double b,
-                            double *g_out) {
+/* golden_max of delayshield/solvers/scalar.py: a maximum of fn(c, x, u, arg) on [a, b];
+ * returns u, its value in *g_out (shared with ds_priority.c). */
+double ds_golden(ds_capsule *c, const double *x, double a, double b, ds_objective fn, int arg,
+                 double *g_out) {
     double cc = b - DS_INV_PHI * (b - a), d = a + DS_INV_PHI * (b - a);
-    double gc = ds_g(c, x, cc), gd = ds_g(c, x, d);
+    double gc = fn(c, x, cc, arg), gd = fn(c, x, d, arg);
     int i;
     for (i = 0; i < 200; ++i) {
         if (b - a <= 1e-12 * DS_MAX(1.0, fabs(a) + fabs(b))) break;
         if (gc > gd) {
             b = d; d = cc; gd = gc;
             cc = b - DS_INV_PHI * (b - a);
-            gc = ds_g(c, x, cc);
+            gc = fn(c, x, cc, arg);
         } else {
             a = cc; cc = d; gc = gd;
             d = a + DS_INV_PHI * (b - a);
-            gd = ds_g(c, x, d);
+            gd = fn(c, x, d, arg);
         }
     }
     if (gc > gd) { *g_out = gc; return cc; }
     *g_out = gd;
     return d;
+}
+
+static double ds_g_objective(ds_capsule *c, const double *x, double u, int arg) {
+    (void)arg;
+    return ds_g(c, x, u);
 }
 
 static double ds_ulp(double v) {
@@ -165,7 +172,7 @@ static void ds_peak(ds_capsule *c, const double *x, int i) {
     b = m->pts[i + 1];
     /* with an answer in hand, a window here could not be closer: skip the refinement */
     if (m->have && ds_distance(m->uh, a, b) >= m->best_dist) return;
-    peak = ds_golden_max(c, x, a, b, &gp);
+    peak = ds_golden(c, x, a, b, ds_g_objective, 0, &gp);
     m->is_peak[i] = 1;
     m->peak_u[i] = peak;
     m->peak_g[i] = gp;

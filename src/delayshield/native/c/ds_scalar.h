@@ -19,4 +19,10 @@ struct ds_scalar_mem {
     double found, best_dist, uh;
 };
 
+/* golden-section search for a maximum of fn(c, x, u, arg) on [a, b] (ds_scalar.c) */
+struct ds_capsule;
+typedef double (*ds_objective)(struct ds_capsule *c, const double *x, double u, int arg);
+double ds_golden(struct ds_capsule *c, const double *x, double a, double b, ds_objective fn,
+                 int arg, double *g_out);
+
 #endif
