@@ -116,6 +116,37 @@ def test_closed_form_is_globally_nearest_against_brute_force_and_the_grid_search
     assert exact.solver.refused < 5  # refusals are K(x) empty (the grid decides)
 
 
+def test_the_nudge_takes_a_newton_step_on_the_generated_psi():
+    """The closed-form end of a piece is off the generated psi_r's root by round-off; the
+    nudge (one Newton step with the closed form's slope, then doubling steps) lands on the
+    permissive side within 1e-9 of it. Where the end itself is not permissive it takes
+    about 3 psi_r evaluations on these states (the doubling steps alone took 5.4)."""
+    from delayshield.solvers.exact import nearest_in
+
+    shield = ds.Shield(unicycle.make_barrier(unicycle.make_system()))
+    solver, grid = shield.solver, shield.solver.grid
+    rng = np.random.default_rng(5)
+    evaluations = []
+    for x in _unicycle_states(rng, 300):
+        u_h = float(rng.uniform(-5.0, 5.0))
+        pieces = solver.permissive_set(x, u_h)
+        if not pieces:
+            continue
+        lo, hi = pieces[nearest_in(pieces, u_h, [False] * len(pieces))]
+        p = min(max(u_h, lo), hi)
+        if p == u_h:
+            continue
+        end_fails = grid._g(x, p) < 0.0
+        before = grid._evaluations
+        u = solver._nudge(x, p, lo, hi)
+        if end_fails:
+            evaluations.append(grid._evaluations - before)
+        assert u is not None and lo <= u <= hi and abs(u - p) <= 1e-9 * (1.0 + abs(p))
+        assert grid._g(x, u) >= 0.0
+    assert len(evaluations) >= 40
+    assert np.mean(evaluations) < 4.0
+
+
 def test_closed_form_mixes_affine_quadratic_and_trig_barriers_with_bounds():
     """A 1-D double integrator: a wall (affine), a forbidden slab (quadratic, convex psi)
     and a speed cap (quadratic, concave psi), one input in [-3, 3]."""
