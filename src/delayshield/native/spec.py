@@ -62,7 +62,8 @@ class NativeSolverSpec:
         several inputs, sequential exact projections onto the linearised barriers
         (``coefficients`` is then the linearisation ``(x, u) -> (psi, jac)``).
     coefficients : casadi.Function or None
-        ``x -> `` the stacked coefficients of every barrier (closed form, QP).
+        The stacked coefficients of every barrier as a function of ``x`` (closed form,
+        QP).
     layout : tuple of (int, int, float)
         Closed form: per barrier (class code 0 affine / 1 quadratic / 2 trig-affine,
         offset in the coefficients, frequency).

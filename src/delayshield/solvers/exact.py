@@ -219,9 +219,9 @@ class ClosedFormScalarSolver:
             offset += b.coefficients.numel_out(0)
         self.coefficients = ca.Function("psi_coefficients", [x], [ca.vertcat(*parts)],
                                         ["x"], ["coefficients"])
-        """``x -> `` the coefficients of every barrier, stacked (see ``layout``)."""
+        """The coefficients of every barrier, stacked, as a function of ``x`` (see ``layout``)."""
         self.layout: tuple[tuple[int, int, float], ...] = tuple(layout)
-        """Per barrier: (class code of :data:`KIND_CODES`, offset, frequency)."""
+        """One ``(class code, offset, frequency)`` triple per barrier (codes: ``KIND_CODES``)."""
         self._fast = FastFunction(self.coefficients)
         self.refused = 0
         """Active steps answered by the grid search instead (diagnostics)."""
