@@ -116,6 +116,37 @@ def test_closed_form_is_globally_nearest_against_brute_force_and_the_grid_search
     assert exact.solver.refused < 5  # refusals are K(x) empty (the grid decides)
 
 
+def test_the_nudge_takes_a_newton_step_on_the_generated_psi():
+    """The closed-form end of a piece is off the generated psi_r's root by round-off; the
+    nudge (one Newton step with the closed form's slope, then doubling steps) lands on the
+    permissive side within 1e-9 of it. Where the end itself is not permissive it takes
+    about 3 psi_r evaluations on these states (the doubling steps alone took 5.4)."""
+    from delayshield.solvers.exact import nearest_in
+
+    shield = ds.Shield(unicycle.make_barrier(unicycle.make_system()))
+    solver, grid = shield.solver, shield.solver.grid
+    rng = np.random.default_rng(5)
+    evaluations = []
+    for x in _unicycle_states(rng, 300):
+        u_h = float(rng.uniform(-5.0, 5.0))
+        pieces = solver.permissive_set(x, u_h)
+        if not pieces:
+            continue
+        lo, hi = pieces[nearest_in(pieces, u_h, [False] * len(pieces))]
+        p = min(max(u_h, lo), hi)
+        if p == u_h:
+            continue
+        end_fails = grid._g(x, p) < 0.0
+        before = grid._evaluations
+        u = solver._nudge(x, p, lo, hi)
+        if end_fails:
+            evaluations.append(grid._evaluations - before)
+        assert u is not None and lo <= u <= hi and abs(u - p) <= 1e-9 * (1.0 + abs(p))
+        assert grid._g(x, u) >= 0.0
+    assert len(evaluations) >= 40
+    assert np.mean(evaluations) < 4.0
+
+
 def test_closed_form_mixes_affine_quadratic_and_trig_barriers_with_bounds():
     """A 1-D double integrator: a wall (affine), a forbidden slab (quadratic, convex psi)
     and a speed cap (quadratic, concave psi), one input in [-3, 3]."""
@@ -217,3 +248,23 @@ def test_qp_with_four_inputs_satisfies_kkt_and_beats_multistart():
         np.testing.assert_allclose(res.u, ref.u, atol=1e-8)
         compared += 1
     assert compared >= 30
+
+
+def test_trig_set_refuses_ranges_where_the_period_index_cannot_count():
+    # An unstable nominal (the paper's H at T = 0.3) sends u_H to 1e18 and beyond: the
+    # period indices of cos(T u) then exceed 2^52, where a float counter would not move
+    # (the C twin looped for ever). Both refuse, and the grid search answers instead.
+    assert trig_set(-0.5, 1.0, 0.0, 0.05, 1e20, 1e20 + 100.0) is None
+    assert trig_set(-0.5, 1.0, 0.0, 0.05, -math.inf, math.inf) is None
+    assert trig_set(-0.5, 1.0, 0.0, 0.05, -10.0, 10.0) == [(-10.0, 10.0)]
+
+
+def test_huge_nominal_inputs_get_the_same_answer_natively_and_in_python():
+    system = unicycle.make_system()
+    shield = ds.Shield(unicycle.make_barrier(system), on_infeasible="best_effort")
+    compiled = shield.compile()
+    for x, uh in [([-1.2, 0.0, 2e17], [1e19]), ([-1.2, 0.05, 3.0], [-4e18]),
+                  ([-1.2, 0.0, 0.0], [1e300])]:
+        py, c = shield.filter(x, uh), compiled.filter(x, uh)
+        assert py.u.tobytes() == c.u.tobytes() and py.certified == c.certified
+        assert c.certified == (c.psi >= shield.margin - shield.tol)

@@ -10,7 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import delayshield as ds
-from delayshield.experiments.adversary import adversarial_rollout, adversaries
+from delayshield.experiments.adversary import Adversary, adversarial_rollout, adversaries
+from delayshield.interval import UnsupportedOperationError
 from delayshield.robust import (
     ModelErrorWarning,
     error_recursion,
@@ -227,11 +228,11 @@ def wall():
     return system, barrier
 
 
-def _wall_run(wall, delta, tau, disturbance, steps=600):
+def _wall_run(wall, delta, tau, disturbance, steps=600, x0=(0.0, 0.0)):
     system, barrier = wall
     ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=tau,
                              shield=ds.Shield(barrier, margin=delta), backend="python")
-    return ds.simulate(system, ctrl, [0.0, 0.0], steps=steps, delay=tau,
+    return ds.simulate(system, ctrl, list(x0), steps=steps, delay=tau,
                        disturbance=disturbance)
 
 
@@ -578,3 +579,149 @@ def test_robust_margin_above_the_attainable_psi_warns_at_once():
     assert big.delta > big.attainable_psi > 0
     small = robust_margin(system, barrier, 1e-3, 2, box)
     assert small.delta < small.attainable_psi == big.attainable_psi
+
+
+# --------------------------------------------------------------------------- kinks (review R1)
+_KINK_W = 0.01
+_KINK_AT = 1.0 - 5 * _KINK_W  # h = 5 w at the kink: slope 1 inside, 10 beyond
+
+
+@pytest.mark.parametrize("form", [
+    lambda x: 1 - x[0] - 9 * np.maximum(x[0] - _KINK_AT, 0.0),
+    lambda x: np.minimum(1 - x[0], 1 - _KINK_AT - 10 * (x[0] - _KINK_AT)),
+    lambda x: 1 - x[0] - 4.5 * (x[0] - _KINK_AT + np.abs(x[0] - _KINK_AT)),
+], ids=["fmax", "fmin", "fabs"])
+def test_a_kink_near_the_boundary_is_not_smoothed_away(form):
+    """h = 1 - x with slope 10 beyond the kink at h = 5 w (x+ = x + T u, r = 1). A drop of w
+    from the level h = b stays in C only for b >= w + 0.9 * 5 w = 5.5 w. The gradient of a
+    kinked graph contains sign or comparisons, whose CasADi derivative is 0: the mean-value
+    form grad(centre) +- |Hessian| r then claimed the centre's slope over the whole box and
+    gave beta_0 = 0.019, and the loop under the constant push d = +w ended at h = -0.16,
+    every input certified. The Hessian refines only gradients that cannot jump now."""
+    T, w = 0.1, _KINK_W
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + T * u[0]], 1, 1, input_bounds=(-1.0, 1.0))
+    barrier = ds.HighOrderCBF(system, form, [0.5])
+    m = robust_margin(system, barrier, w, 0, ([-2.0], [2.0]))
+    assert m.details[0].level_terms[0] >= 5.5 * w
+    shield = ds.Shield(barrier, margin=m.delta)
+    h = barrier.psi_functions[0]
+    x, lowest = np.zeros(1), math.inf
+    for _ in range(200):
+        result = shield.filter(x, np.array([1.0]))
+        assert result.certified
+        x = system.step(x, result.u) + w
+        lowest = min(lowest, float(h(x, 0.0)))
+    assert lowest >= -1e-9
+
+
+def test_a_model_that_may_jump_is_refused_by_the_interval_method():
+    """The mean-value bounds need a continuous function: np.where (if_else) may jump."""
+    system = ds.DiscreteSystem(
+        lambda x, u: [x[0] + 0.1 * u[0] + np.where(x[0] > 0.5, 0.1, 0.0)], 1, 1,
+        input_bounds=(-1.0, 1.0))
+    barrier = ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.5])
+    with pytest.raises(UnsupportedOperationError, match="may jump"):
+        robust_margin(system, barrier, 0.01, 1, ([-2.0], [2.0]))
+    est = robust_margin(system, barrier, 0.01, 1, ([-2.0], [2.0]), method="sampled",
+                        samples=64)
+    assert est.estimated
+
+
+def test_cruise_braking_gets_a_proven_margin_through_its_kink():
+    """The worst-case lead predictor max(v_l - T b_max, 0) is a kink in the model: the
+    derivative of fmax enclosed to the whole line, and robust_margin refused the scenario
+    ("not finite"). Through fabs it is bounded: beta_0 = sum_i sup |dh/dx_i| w_i =
+    (t_r + (v_max + w) / B + 1) w (gap and speed errors w, the supremum over the region
+    grown by W, v <= 25 + w)."""
+    from delayshield.systems import cruise_braking
+
+    system = cruise_braking.make_system()
+    barrier = cruise_braking.make_barrier(system)
+    w = [0.01, 0.01, 0.0, 0.0]
+    m = robust_margin(system, barrier, w, 1, ([0, 0, 0, 0], [25, 100, 500, 15]),
+                      max_boxes=2000)
+    beta0 = (cruise_braking.REACTION_TIME + 25.01 / cruise_braking.BRAKE + 1) * 0.01
+    assert m.details[0].level_terms[0] == pytest.approx(beta0, rel=1e-6)
+    assert m.delta > m.step_term > 0 and math.isfinite(m.delta)
+
+
+# ---------------------------------------------------- the theorem's hypotheses (review R1)
+def test_a_region_short_of_the_boundary_proves_nothing_and_covers_says_so(wall):
+    """The theorem assumes the plant stays in the region; nothing in the loop checks it.
+    A region that stops at p = 0.5, short of the wall at p = 1, has no level set of h near
+    0 in it: the localised bounds find nothing to bound (c_1 = 0), and under the constant
+    push every input is certified while h falls to -0.1. RobustMargin.covers tells the
+    states apart from those of the region where the margin is a theorem."""
+    system, barrier = wall
+    w = 0.01
+    short = robust_margin(system, barrier, w, 1, ([-5.0, -3.0], [0.5, 3.0]))
+    assert short.details[0].thresholds[1] == 0.0 and not short.estimated
+    traj = _wall_run(wall, short.delta, 1, lambda t, x: np.array([w, w]), 300)
+    assert traj.stop_reason == "completed" and traj.min_h < -0.09
+    assert not short.covers(traj.states)
+    push = Adversary("push", lambda t, x, v, y: np.array([w, w]))
+    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=1,
+                             shield=ds.Shield(barrier, margin=short.delta), backend="python")
+    run = adversarial_rollout(system, ctrl, [0.0, 0.0], 300, push, [barrier],
+                              region=short.region)
+    assert run.min_h < -0.09 and run.left_region is not None
+    assert not short.covers(run.states[run.left_region])
+    assert short.covers(run.states[:run.left_region])
+    full = robust_margin(system, barrier, w, 1, ([-5.0, -3.0], [1.5, 3.0]))
+    traj = _wall_run(wall, full.delta, 1, lambda t, x: np.array([w, w]), 300)
+    assert full.covers(traj.states, traj.applied_inputs) and traj.min_h >= -1e-9
+    np.testing.assert_array_equal(full.region[1], [1.5, 3.0])
+    np.testing.assert_array_equal(full.input_region[0], [-2.0])
+
+
+@pytest.mark.parametrize("localize", [True, False])
+def test_a_start_in_c_hat_but_not_in_the_tightened_set_dips_as_the_deficit_recursion_says(
+        wall, localize):
+    """x0 = (1, 0): h = psi_1 = 0, in C_hat (the controller accepts it, not recovering) but
+    not in C_hat(c) (c_1 = w). Under the push (w, w) the deficits below the thresholds
+    obey m(t+1) = M m(t) exactly (linear model, global = localised bounds), so h reaches
+    -max_t (M^t (0, c_1))_0 = -0.0387 = -3.9 c_1: not "up to the thresholds' size"."""
+    system, barrier = wall
+    w = 0.01
+    m = robust_margin(system, barrier, w, 0, ([-5.0, -3.0], [1.5, 3.0]), localize=localize)
+    c1 = m.details[0].thresholds[1]
+    x0 = np.array([1.0, 0.0])
+    assert barrier.in_safe_set(x0) and not m.in_tightened_set(x0)
+    assert m.in_tightened_set([1.0 - 1e-3, (0.1e-3 - c1) / 0.1 - 1e-9])
+    M = np.array([[0.9, 1.0], [0.0, 0.9]])
+    deficit, worst = np.array([0.0, c1]), 0.0
+    for _ in range(400):
+        worst, deficit = max(worst, deficit[0]), M @ deficit
+    traj = _wall_run(wall, m.delta, 0, lambda t, x: np.array([w, w]), 400, x0)
+    assert traj.min_h == pytest.approx(-worst, rel=1e-9)
+    assert traj.min_h < -3.8 * c1
+
+
+def test_an_alpha_above_the_identity_beyond_its_samples_is_bounded_over_the_region():
+    """Custom alphas are checked (alpha(l) <= l) on samples of |l| <= 100 only. This one
+    passes and exceeds l beyond l = 900 (l - alpha(l) = -60 at l = 1500). robust_margin took
+    inf (l - alpha(l)) >= 0 for granted: delta = w, and from h = 1000 the shield certified
+    an input to h = -10. It now bounds l - alpha(l) over the levels of the region by
+    interval arithmetic: c_1 = 60 + w, and the step stays safe (review R1)."""
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + u[0]], 1, 1,
+                               input_bounds=(-2000.0, 2000.0))
+    alpha = ds.Custom(lambda v: 0.5 * v + 0.6 * np.maximum(v - 150.0, 0.0))
+    barrier = ds.HighOrderCBF(system, lambda x: -x[0], [alpha])
+    w = 0.01
+    m = robust_margin(system, barrier, w, 0, ([-1500.0], [100.0]))
+    assert m.details[0].thresholds[1] == pytest.approx(60.0 + w, rel=1e-8)
+    assert m.details[0].thresholds[1] >= 60.0 + w
+    result = ds.Shield(barrier, margin=m.delta).filter(np.array([-1000.0]), np.array([1500.0]))
+    assert result.certified and -(system.step([-1000.0], result.u)[0] + w) >= 0.0
+
+
+def test_a_custom_alpha_with_a_nondecreasing_gap_gets_the_closed_form_threshold(wall):
+    """l - alpha(l) nondecreasing: inf_{l >= c} (l - alpha(l)) = c - alpha(c), so c_2 =
+    alpha(c_1) + beta_1 as for Linear (it was c_1 + beta_1 for every non-linear alpha)."""
+    system, _ = wall
+    alpha = ds.Custom(lambda v: 0.05 * v + 0.05 * np.tanh(v))
+    barrier = ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.1, alpha])
+    m = robust_margin(system, barrier, 0.01, 0, ([-5.0, -3.0], [1.5, 3.0]))
+    c1, beta1 = m.details[0].thresholds[1], m.details[0].level_terms[1]
+    expected = float(alpha(c1)) + beta1
+    assert expected <= m.details[0].thresholds[2] <= expected + 1e-9

@@ -9,8 +9,9 @@ controller keeps the plant in the tightened set ``C_hat(c) = {psi_j(x, 0) >= c_j
 *Robustness* page, "The sound margin: derivation"):
 
 * every level ``j < r`` gets a threshold, ``c_0 = 0`` and
-  ``c_{j+1} = alpha_{j+1}(c_j) + beta_j + gamma_j`` (linear or tanh alphas; ``c_j + beta_j +
-  gamma_j`` for other alphas), where ``beta_j`` bounds the one-step loss of ``psi_j(., 0)`` to
+  ``c_{j+1} = alpha_{j+1}(c_j) + beta_j + gamma_j`` (linear or tanh alphas; for other
+  alphas ``c_j - m`` with ``m`` a proven lower bound of ``l - alpha(l)`` over the levels
+  ``l >= c_j`` of the region), where ``beta_j`` bounds the one-step loss of ``psi_j(., 0)`` to
   the disturbance and ``gamma_j`` its loss to the input (zero at the structural relative
   degree, see ``HighOrderCBF(relative_degree=...)``);
 * the prediction error ``x(t+k) - xhat(t+k)`` lies in a zonotope tube ``E_k``
@@ -48,7 +49,7 @@ import math
 import numbers
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import casadi as ca
@@ -59,7 +60,7 @@ from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import ClassKFunction, Linear, Tanh
 from .errors import InvalidInputError
-from .interval import IntervalFunction, box_split
+from .interval import IntervalFunction, UnsupportedOperationError, box_split, minmax_as_abs
 from .system import DiscreteSystem
 
 __all__ = [
@@ -255,6 +256,32 @@ def _mid_rad(lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray]:
     return c, _up(np.maximum(hi - c, c - lo))
 
 
+def _radius_about(c: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """A radius (rounded up) with ``[lo, hi] inside [c - r, c + r]`` for the given centre."""
+    return np.asarray(_up(np.maximum(hi - c, c - lo)), dtype=float)
+
+
+def _continuous(expr: ca.SX, syms: Sequence[ca.SX], what: str) -> ca.SX:
+    """``expr`` prepared for mean-value bounds: refused if its graph may jump, with every
+    ``fmin``/``fmax`` written through ``fabs`` (the same real function, whose derivative
+    encloses to ``[-1, 1]`` at a kink instead of the whole line)."""
+    fn = ca.Function("g", list(syms), [expr])
+    jumps = IntervalFunction(fn).discontinuous_ops
+    if jumps:
+        raise UnsupportedOperationError(
+            f"{what} has operations that may jump ({', '.join(sorted(jumps))}): the "
+            "mean-value bounds of method='interval' need a continuous function (write "
+            "saturations with np.minimum/np.maximum, which are continuous), or use "
+            "method='sampled' (an estimate)")
+    return minmax_as_abs(fn)(*syms)
+
+
+def _smooth_gradient(grad: ca.SX, syms: Sequence[ca.SX]) -> bool:
+    """Whether the gradient graph has no jumps, so that its Hessian bounds its variation
+    (``sign`` or a comparison in it, from ``fabs``/``fmin``/``fmax``, differentiates to 0)."""
+    return not IntervalFunction(ca.Function("grad", list(syms), [grad])).discontinuous_ops
+
+
 # --------------------------------------------------------------------------- Lipschitz
 def lipschitz_estimate(
     expr: ca.SX,
@@ -404,7 +431,8 @@ def lipschitz_bound(
     s = _scale(scale, n_x)
     _check_scaled_expr(expr, n_x, s)
     max_boxes = as_nonnegative_int(max_boxes, "max_boxes", allow_zero=False)
-    jac = IntervalFunction(ca.Function("lipschitz_jac", [x, u], [ca.jacobian(expr, x)]))
+    smooth = _continuous(expr, [x, u], "the expression")
+    jac = IntervalFunction(ca.Function("lipschitz_jac", [x, u], [ca.jacobian(smooth, x)]))
     lo, hi = _grid(np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi]), max_boxes)
     (jl,), (jh,) = jac([lo[:, :n_x], lo[:, n_x:]], [hi[:, :n_x], hi[:, n_x:]])
     values = _induced(_mag(jl, jh), order, s)
@@ -640,6 +668,49 @@ class RobustMargin:
     """The largest ``psi_r`` found on sampled states of ``C_hat`` in the region
     (:func:`~delayshield.validity.largest_attainable_psi`): a ``delta`` above it certifies
     nothing there (:func:`robust_margin` warns, ``UnattainableMarginWarning``)."""
+    region: tuple[FloatArray, FloatArray] | None = None
+    """The state box ``X`` the margin is proven for (``(low, high)``)."""
+    input_region: tuple[FloatArray, FloatArray] | None = None
+    """The input box ``U`` the margin is proven for."""
+    barriers: tuple[HighOrderCBF, ...] = field(default=(), repr=False, compare=False)
+    """The barriers, in the order of ``details``."""
+
+    def covers(self, states: Any, inputs: Any = None) -> bool:
+        """Whether the states (and inputs) lie in the region the margin is proven for.
+
+        The theorem assumes every state the plant visits, every model prediction
+        ``xhat(t + k)`` and every one-step prediction ``f(x(t), v(t))`` lie in ``X`` and every
+        applied input in ``U``; nothing in the loop checks it. Outside, the margin proves
+        nothing (a region short of ``C``'s boundary yields a margin that lets ``h`` go
+        negative). Check logged trajectories with this.
+
+        Parameters
+        ----------
+        states : (n_x,) or (N, n_x) array_like
+        inputs : (n_u,) or (N, n_u) array_like, optional
+
+        Returns
+        -------
+        bool
+        """
+        if self.region is None:
+            raise InvalidInputError("this RobustMargin does not record its region")
+        xs = np.atleast_2d(np.asarray(states, dtype=float))
+        ok = bool(np.all((xs >= self.region[0]) & (xs <= self.region[1])))
+        if inputs is not None and self.input_region is not None:
+            us = np.atleast_2d(np.asarray(inputs, dtype=float))
+            ok = ok and bool(np.all((us >= self.input_region[0])
+                                    & (us <= self.input_region[1])))
+        return ok
+
+    def in_tightened_set(self, x: Any, p: Any = None) -> bool:
+        """``x`` in ``C_hat(c) = {psi_j(x, 0) >= c_j, j < r}`` for every barrier: the set the
+        theorem starts from (``C_hat`` itself is not enough: from its boundary a constant
+        push takes ``h`` below 0 while the levels climb back to their thresholds)."""
+        if not self.barriers:
+            raise InvalidInputError("this RobustMargin does not record its barriers")
+        return all(bool(np.all(b.levels(x, p) >= d.thresholds[:d.relative_degree]))
+                   for b, d in zip(self.barriers, self.details, strict=True))
 
 @dataclass(frozen=True, kw_only=True)
 class ModelErrorEstimate:
@@ -690,7 +761,8 @@ def _jacobian_enclosure(system: DiscreteSystem, xbox: tuple[FloatArray, FloatArr
     lo = np.concatenate([xbox[0], ubox[0]])
     hi = np.concatenate([xbox[1], ubox[1]])
     if method == "interval":
-        fn = IntervalFunction(ca.Function("f_jac", [x, u], [jac]))
+        smooth = _continuous(system.next_state_expr, [x, u], f"the model of {system.name}")
+        fn = IntervalFunction(ca.Function("f_jac", [x, u], [ca.jacobian(smooth, x)]))
         blo, bhi = _grid(lo, hi, max_boxes)
         (jl,), (jh,) = fn([blo[:, :n_x], blo[:, n_x:]], [bhi[:, :n_x], bhi[:, n_x:]])
         jlo, jhi = jl.min(axis=0), jh.max(axis=0)
@@ -973,8 +1045,13 @@ def _level_bound(expr: ca.SX, system: DiscreteSystem, lo: FloatArray, hi: FloatA
     method, localize, max_boxes = search.method, search.localize, search.max_boxes
     x, u, n_x = system.x_sym, system.u_sym, system.n_x
     z = ca.vertcat(x, u)
-    grad = ca.gradient(expr, z)
-    fn = IntervalFunction(ca.Function("level", [x, u], [expr, grad, ca.jacobian(grad, z)]))
+    # the derivatives of the same real function with fmin/fmax through fabs (bounded at
+    # the kinks); its Hessian refines the gradient only if the gradient cannot jump
+    smooth = _continuous(expr, [x, u], what) if method == "interval" else expr
+    grad = ca.gradient(smooth, z)
+    use_hessian = _smooth_gradient(grad, [x, u])
+    hess = ca.jacobian(grad, z) if use_hessian else ca.SX.zeros(z.numel(), z.numel())
+    fn = IntervalFunction(ca.Function("level", [x, u], [expr, grad, hess]))
     gfn = None if guard is None else IntervalFunction(guard[0])
 
     def excluded(blo: FloatArray, bhi: FloatArray) -> NDArray[np.bool_]:
@@ -996,15 +1073,17 @@ def _level_bound(expr: ca.SX, system: DiscreteSystem, lo: FloatArray, hi: FloatA
             ghi[:, :n_x] = np.nextafter(ghi[:, :n_x] + grow, math.inf)
             (vl, dl, hl), (vh, dh, hh) = fn(split(glo), split(ghi))
             c, r = _mid_rad(blo, bhi)
-            _, rg = _mid_rad(glo, ghi)
             (cl, dcl, _), (ch, dch, _) = fn(split(c), split(c))
-            spread = (_mag(hl, hh) * rg[:, None, :]).sum(axis=2)
-            spread = spread * (1 + (rg.shape[1] + 2) * _EPS)
-            with np.errstate(invalid="ignore"):
-                dlo = np.maximum(dl[:, :, 0], np.nextafter(dcl[:, :, 0] - spread, -math.inf))
-                dhi = np.minimum(dh[:, :, 0], np.nextafter(dch[:, :, 0] + spread, math.inf))
-            dlo = np.where(np.isnan(dlo), dl[:, :, 0], dlo)
-            dhi = np.where(np.isnan(dhi), dh[:, :, 0], dhi)
+            dlo, dhi = dl[:, :, 0], dh[:, :, 0]
+            if use_hessian:  # mean-value form of the gradient about the same centre c
+                rg = _radius_about(c, glo, ghi)
+                spread = (_mag(hl, hh) * rg[:, None, :]).sum(axis=2)
+                spread = spread * (1 + (rg.shape[1] + 2) * _EPS)
+                with np.errstate(invalid="ignore"):
+                    dlo = np.maximum(dlo, np.nextafter(dcl[:, :, 0] - spread, -math.inf))
+                    dhi = np.minimum(dhi, np.nextafter(dch[:, :, 0] + spread, math.inf))
+                dlo = np.where(np.isnan(dlo), dl[:, :, 0], dlo)
+                dhi = np.where(np.isnan(dhi), dh[:, :, 0], dhi)
             mlo, mhi = _centered(cl[:, 0, 0], ch[:, 0, 0], dlo, dhi, r)
             values = np.maximum(vl[:, 0, 0], mlo)
             tops = np.minimum(vh[:, 0, 0], mhi)
@@ -1034,16 +1113,87 @@ def _level_bound(expr: ca.SX, system: DiscreteSystem, lo: FloatArray, hi: FloatA
                             max_boxes=pts.shape[0], what=what)
 
 
-def _next_threshold(alpha: ClassKFunction, c: float) -> float:
+def _next_threshold(alpha: ClassKFunction, c: float,
+                    level_range: Callable[[], float], search: _Search) -> float:
     """``c - inf_{l >= c} (l - alpha(l))``, rounded up: ``alpha(c)`` when ``l - alpha(l)`` is
-    nondecreasing (``Linear``, ``Tanh``), else ``c`` (``alpha(l) <= l`` gives ``inf >= 0``)."""
-    if c == 0.0:
-        return 0.0
+    nondecreasing (``Linear``, ``Tanh``, proven by their form). For any other alpha the
+    infimum is bounded over ``c <= l <= level_range()`` (the largest value of the level in
+    the region): ``alpha(l) <= l`` is only *checked on samples* of ``[0, sample_range]`` by
+    :class:`~delayshield.classk.Custom`, and an alpha that exceeds ``l`` further out lets a
+    level fall from far inside to below 0 in one step."""
     if isinstance(alpha, Linear):
-        return float(_up(alpha.a * c))
+        return 0.0 if c == 0.0 else float(_up(alpha.a * c))
     if isinstance(alpha, Tanh):
-        return float(_up(float(alpha(c)) * (1 + 2.0**-44)))
-    return c
+        return 0.0 if c == 0.0 else float(_up(float(alpha(c)) * (1 + 2.0**-44)))
+    top = level_range()
+    if not top > c:  # no state of the region reaches the level c: nothing to bound
+        return c
+    gap = _alpha_gap_bound(alpha, c, top, search)
+    return max(0.0, float(_up(c - gap)))
+
+
+def _alpha_gap_bound(alpha: ClassKFunction, lo: float, hi: float, search: _Search) -> float:
+    """A lower bound of ``min_{lo <= l <= hi} (l - alpha(l))`` (interval method: proven, by
+    bisection of the pieces that decide it; sampled: the smallest sampled value)."""
+    level = ca.SX.sym("l")
+    try:
+        expr = level - alpha(level)
+    except Exception as exc:  # a user's alpha that cannot be traced
+        raise UnsupportedOperationError(
+            f"{alpha!r} cannot be traced on a CasADi symbol ({exc}): robust_margin needs "
+            "l - alpha(l) over the levels of the region") from None
+    if search.method == "sampled":
+        pts = np.linspace(lo, hi, search.samples + 1)
+        vals = np.asarray(ca.Function("gap", [level], [expr]).map(pts.size)(pts[None, :]),
+                          dtype=float).reshape(-1)
+        return float(vals.min())
+    fn = IntervalFunction(ca.Function("gap", [level], [_continuous(expr, [level],
+                                                                    f"{alpha!r}")]))
+    edges = np.linspace(lo, hi, 257)
+    blo, bhi = edges[:-1, None].copy(), edges[1:, None].copy()
+    blo[0, 0], bhi[-1, 0] = lo, hi
+    best = -math.inf
+    for _ in range(80):  # branch and bound: pieces whose lower bound is below a known value
+        (vl,), _ = fn([blo], [bhi])
+        low = vl[:, 0, 0]
+        mid = 0.5 * (blo + bhi)
+        (_,), (vm,) = fn([mid], [mid])
+        known = float(vm[:, 0, 0].min())  # >= the minimum
+        best = float(low.min())
+        if not math.isfinite(best):
+            raise InvalidInputError(f"l - alpha(l) of {alpha!r} is not bounded on [{lo}, {hi}]")
+        if known - best <= 1e-9 * max(1.0, abs(known)):
+            break
+        keep = low <= known  # the others cannot hold the minimum
+        if 2 * int(keep.sum()) > 20000:
+            break
+        blo, bhi, mid = blo[keep], bhi[keep], mid[keep]
+        blo, bhi = np.vstack([blo, mid]), np.vstack([mid, bhi])
+    return best
+
+
+def _level_top(level: ca.SX, system: DiscreteSystem, xbox: tuple[FloatArray, FloatArray],
+               search: _Search) -> float:
+    """The largest value of a level over the region (an enclosure; sampled: the largest
+    sample times the safety factor)."""
+    x, u = system.x_sym, system.u_sym
+    fn = ca.Function("level", [x, u], [level])
+    n_u = system.n_u
+    if search.method == "interval":
+        blo, bhi = _grid(xbox[0], xbox[1], min(search.max_boxes, 4096))
+        zeros = np.zeros((blo.shape[0], n_u))
+        (_,), (vh,) = IntervalFunction(fn)([blo, zeros], [bhi, zeros])
+        top = float(vh.max())
+    else:
+        pts = _samples(xbox[0], xbox[1], search.samples, np.random.default_rng(search.seed))
+        vals = np.asarray(fn.map(pts.shape[0])(pts.T, np.zeros((n_u, pts.shape[0]))),
+                          dtype=float)
+        top = float(vals.max())
+        top = top * search.factor if top > 0 else top
+    if not math.isfinite(top):
+        raise InvalidInputError("a level is not bounded on the region (its enclosure is "
+                                "infinite); shrink the region")
+    return top
 
 
 _THRESHOLDS: dict[tuple[Any, ...], tuple[HighOrderCBF, tuple[Any, ...]]] = {}
@@ -1096,7 +1246,10 @@ def _thresholds(b: HighOrderCBF, system: DiscreteSystem, wbox: FloatArray,
                 np.zeros(n_x), search, what=f"{b.name}: the input's effect on psi_{j}",
                 frozen_inputs=True, guard=guard(j + 1, np.zeros(n_x)))
             boxes += k
-        nxt = _next_threshold(b.alphas[j], c[j]) if include_step else 0.0
+        def top(level: ca.SX = level) -> float:
+            return _level_top(level, system, xbox, search)
+
+        nxt = _next_threshold(b.alphas[j], c[j], top, search) if include_step else 0.0
         c.append(float(_up((nxt + betas[j] + gammas[j]) * (1 + 4 * _EPS))))
     return c, betas, gammas, boxes
 
@@ -1307,8 +1460,10 @@ def robust_margin(
 
     ``delta = c_r + Delta_tau``,  ``c_0 = 0``,  ``c_{j+1} = alpha_{j+1}(c_j) + beta_j + gamma_j``
 
-    (``c_j + beta_j + gamma_j`` for alphas other than :class:`~delayshield.classk.Linear` and
-    :class:`~delayshield.classk.Tanh`), the largest over the barriers, where
+    (for alphas other than :class:`~delayshield.classk.Linear` and
+    :class:`~delayshield.classk.Tanh`: ``c_j - m + beta_j + gamma_j``, ``m`` a proven lower
+    bound of ``l - alpha_{j+1}(l)`` over the levels ``l >= c_j`` the region holds), the
+    largest over the barriers, where
 
     * ``beta_j`` bounds ``psi_j(y, 0) - psi_j(y + d, 0)`` over ``d`` in ``W``, for ``y`` near
       the boundary of level ``j`` (``psi_j(y, 0) <= c_j + beta_j``): the disturbance's
@@ -1447,7 +1602,8 @@ def robust_margin(
         delta=worst.delta, method=method, estimated=method == "sampled", w=wbox, tube=tube,
         e_tau=float(errors[-1]), lipschitz_f=lip_f, lipschitz_psi=float(lip_psi),
         prediction_term=worst.prediction_term, step_term=worst.step_term, details=details,
-        prediction=prediction, attainable_psi=attainable,
+        prediction=prediction, attainable_psi=attainable, region=(xbox[0].copy(), xbox[1].copy()),
+        input_region=(ubox[0].copy(), ubox[1].copy()), barriers=tuple(items),
     )
 
 

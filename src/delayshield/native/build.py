@@ -1,7 +1,8 @@
 """How the native sources are compiled: flags, the files to compile, the sanitizer build.
 
-The flags are part of the cache key (:func:`~delayshield.native.sources.source_key` hashes
-the build command) and the sanitizers are named in the library's signature, so a sanitized
+The flags are part of the cache key (:func:`~delayshield.native.cache.load_library` adds
+them, with the compiler, to the spec's key) and the sanitizers are named in the library's
+signature, so a sanitized
 and a plain build never share a cache entry, and a library is never loaded under the other
 configuration.
 

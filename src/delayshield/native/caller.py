@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from .._fast import copy_inputs
 from ..errors import CompilerNotFoundError, InvalidInputError, NativeLibraryError
 from .cache import NativeLibrary, load_library
-from .sources import generate_sources, signature_text
+from .sources import keyed_sources, signature_text
 from .spec import FilterSpec, StepSpec
 from .status import Status, describe
 
@@ -101,10 +101,10 @@ def _slices(sizes: list[tuple[str, int]]) -> dict[str, slice]:
     return out
 
 
-def _load(spec: FilterSpec | StepSpec, compiler: str | None) -> tuple[NativeLibrary,
-                                                                       dict[str, str]]:
-    sources = generate_sources(spec)
-    return load_library(sources, signature_text(spec, "{key}"), compiler=compiler), sources
+def _load(spec: FilterSpec | StepSpec,
+          compiler: str | None) -> tuple[NativeLibrary, dict[str, str] | None]:
+    lib = load_library(*keyed_sources(spec), signature_text(spec, "{key}"), compiler=compiler)
+    return lib, lib.sources
 
 
 def _releasing_gil(library: NativeLibrary, name: str, argtypes: list[Any], restype: Any) -> Any:
@@ -144,8 +144,9 @@ class FilterCall:
     Attributes
     ----------
     library : NativeLibrary
-    sources : dict
-        The C sources it was built from (without the signature file).
+    sources : dict or None
+        The C sources, when this process generated them (without the signature file);
+        None when the verified cache had the build (a warm cache generates nothing).
     capsule : int
         Address of this caller's capsule (pass it as the first argument of every C call).
     out : (n_u + m + 1,) ndarray
@@ -162,7 +163,7 @@ class FilterCall:
     """
 
     def __init__(self, spec: FilterSpec, compiler: str | None = None,
-                 library: tuple[NativeLibrary, dict[str, str]] | None = None) -> None:
+                 library: tuple[NativeLibrary, dict[str, str] | None] | None = None) -> None:
         self.library, self.sources = library or _load(spec, compiler)
         self.n_s, self.n_u, self.m = spec.n_s, spec.n_u, spec.m
         self.layout = _slices([("u", spec.n_u), ("psi", spec.m), ("psi_min", 1)])
@@ -424,6 +425,17 @@ class StepCall(FilterCall):
                 _c_array(status, np.int32, (n,), "status"),
                 _c_array(alive, np.int32, (n,), "in:alive"))
         _check(self._step_batch(self.capsule, n, *ptrs), "ds_step_batch")
+
+    def step_batch_unchecked(self, n: int, X: int, BUF: int, OUT: int, status: int,
+                             alive: int) -> None:
+        """:meth:`step_batch` on the addresses of arrays the caller made itself (C-contiguous,
+        float64/int32, the shapes :meth:`step_batch` checks; not checked here): for a loop
+        that steps the same arrays many times."""
+        _check(self._step_batch(self.capsule, n, X, BUF, OUT, status, alive), "ds_step_batch")
+
+    def model_step_batch_unchecked(self, n: int, X: int, U: int, out: int) -> None:
+        """:meth:`model_step_batch` on addresses (see :meth:`step_batch_unchecked`)."""
+        _check(self._f_batch(self.capsule, n, X, U, out), "ds_f_batch")
 
     def reset_batch(self, X0: FloatArray, INPUTS: FloatArray,
                     status: NDArray[np.int32]) -> None:

@@ -4,9 +4,10 @@
   trig-affine in ``u``): each barrier's permissive set ``{u | psi_r^i(x, u) >= delta}`` is a
   union of intervals computed in closed form from the barrier's coefficient functions;
   the sets are intersected with each other and with the input bounds and the point nearest
-  to ``u_H`` is taken (ties: the smaller input). The boundary point is then moved, ulp by
-  ulp, to the side where the true ``psi_r`` (the generated function, not the closed form)
-  is ``>= delta``, and certified by the shield. Refused (the exact grid search of
+  to ``u_H`` is taken (ties: the smaller input). The boundary point is then moved (one
+  Newton step on the generated function, then steps doubling from an ulp) to the side
+  where the true ``psi_r`` (the generated function, not the closed form) is ``>= delta``,
+  and certified by the shield. Refused (the exact grid search of
   :class:`~delayshield.solvers.scalar.ScalarExactSolver` answers instead) when a
   coefficient is not finite, a barrier's set has more than :data:`MAX_INTERVALS` pieces
   in the searched range, or no candidate survives the nudge.
@@ -54,6 +55,7 @@ MAX_INTERVALS = 64
 TWO_PI = 6.283185307179586
 KIND_CODES = {"affine": 0, "quadratic": 1, "trig-affine": 2}
 """How the compiled configuration names each class of barrier."""
+_EXACT_INTEGERS = 2.0 ** 52  # floats below it in magnitude step by at most 1
 
 
 # --------------------------------------------------------------------------- closed forms
@@ -125,8 +127,14 @@ def trig_set(e: float, b: float, c: float, freq: float, lo: float,
         return [(lo, hi)]
     w = math.acos(k)
     phi = math.atan2(c, b)
-    n_lo = math.floor((freq * lo - phi - w) / TWO_PI)
-    n_hi = math.ceil((freq * hi - phi + w) / TWO_PI)
+    lo_turns = (freq * lo - phi - w) / TWO_PI
+    hi_turns = (freq * hi - phi + w) / TWO_PI
+    # refused (the grid search answers) unless every period index is an exact integer,
+    # as in the C twin (beyond 2^52, or with infinite bounds, its loop could not count)
+    if not (abs(lo_turns) < _EXACT_INTEGERS and abs(hi_turns) < _EXACT_INTEGERS):
+        return None
+    n_lo = math.floor(lo_turns)
+    n_hi = math.ceil(hi_turns)
     if n_hi - n_lo + 1 > MAX_INTERVALS:
         return None
     out: Intervals = []
@@ -212,10 +220,11 @@ class ClosedFormScalarSolver:
             offset += b.coefficients.numel_out(0)
         self.coefficients = ca.Function("psi_coefficients", [x], [ca.vertcat(*parts)],
                                         ["x"], ["coefficients"])
-        """``x -> `` the coefficients of every barrier, stacked (see ``layout``)."""
+        """The coefficients of every barrier, stacked, as a function of ``x`` (see ``layout``)."""
         self.layout: tuple[tuple[int, int, float], ...] = tuple(layout)
-        """Per barrier: (class code of :data:`KIND_CODES`, offset, frequency)."""
+        """One ``(class code, offset, frequency)`` triple per barrier (codes: ``KIND_CODES``)."""
         self._fast = FastFunction(self.coefficients)
+        self._coef: FloatArray = np.zeros(offset)
         self.refused = 0
         """Active steps answered by the grid search instead (diagnostics)."""
 
@@ -252,6 +261,7 @@ class ClosedFormScalarSolver:
         """``K(x)`` within the searched interval as sorted disjoint intervals (None: refused)."""
         lo, hi = self.interval(u_nominal)
         coef = self._fast(x)[0]
+        self._coef = coef
         margin = self.margin
         pieces: Intervals = [(lo, hi)]
         for code, k, freq in self.layout:
@@ -280,14 +290,64 @@ class ClosedFormScalarSolver:
                 return None
         return pieces
 
+    def slope_at(self, coef: FloatArray, p: float) -> float:
+        """``d psi / d u`` at ``p`` of the barrier whose closed form is smallest there (the
+        one that bounds the permissive set at ``p``; ties: the first), from the
+        coefficients ``coef`` (the same operations in C: ``ds_cf_slope``)."""
+        best, slope = math.inf, math.nan
+        for code, k, freq in self.layout:
+            if code == 0:
+                a, g = float(coef[k]), float(coef[k + 1])
+                v, s = a + g * p, g
+            elif code == 1:
+                a, g, q = float(coef[k]), float(coef[k + 1]), float(coef[k + 2])
+                v, s = a + g * p + q * p * p, g + 2.0 * q * p
+            else:
+                a, b, c = float(coef[k]), float(coef[k + 1]), float(coef[k + 2])
+                fp = freq * p
+                cs, sn = math.cos(fp), math.sin(fp)
+                v, s = a + b * cs + c * sn, freq * (c * cs - b * sn)
+            if v < best:
+                best, slope = v, s
+        return slope
+
     def _nudge(self, x: FloatArray, p: float, lo: float, hi: float) -> float | None:
-        """``p`` moved towards the middle of ``[lo, hi]`` until ``g >= 0`` (None: never), by
-        the grid search's own nudge (the same in C: ``ds_to_permissive``)."""
+        """``p`` (an end of the piece ``[lo, hi]``, or ``u_H`` inside it) moved towards the
+        middle of the piece until the generated ``g = min_i psi_r^i - delta >= 0`` (None:
+        never); the same in C (``ds_cf_nudge``).
+
+        The closed-form end is off the root of the generated function by its round-off
+        (often a few hundred ulps), so one Newton step on the generated ``g`` with the
+        closed form's slope (:meth:`slope_at`) comes first: taken when it moves towards
+        the middle, by at most ``1e-6 (1 + |p|)``, and lands permissive; otherwise the
+        search doubles its step (from half the Newton step, or from one ulp of ``p``)
+        towards the middle, as the grid search's nudge does.
+        """
         mid = lo + 0.5 * (hi - lo)
-        u = self.grid._to_permissive_side(x, p, mid)
-        if u == mid and self.grid._g(x, u) < 0.0:
+        g = self.grid._g
+        gp = g(x, p)
+        if gp >= 0.0:
+            return p
+        direction = 1.0 if mid > p else -1.0
+        start, step = p, math.ulp(p)
+        slope = self.slope_at(self._coef, p)
+        if math.isfinite(slope) and slope != 0.0:
+            q = p - gp / slope
+            if ((q - p) * direction > 0.0 and (q - mid) * direction < 0.0
+                    and abs(q - p) <= 1e-6 * (1.0 + abs(p))):
+                if g(x, q) >= 0.0:
+                    return q
+                start, step = q, max(math.ulp(q), 0.5 * abs(q - p))
+        for _ in range(64):
+            candidate = start + direction * step
+            if (candidate - mid) * direction >= 0.0:
+                break
+            if g(x, candidate) >= 0.0:
+                return candidate
+            step *= 2.0
+        if g(x, mid) < 0.0:
             return None  # the nudge gave up (or the piece is a point that fails)
-        return u
+        return mid
 
     def solve(self, x: FloatArray, u_nominal: FloatArray) -> Projection:
         """The nearest permissive input (closed form), or the grid search's answer."""
