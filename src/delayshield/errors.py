@@ -16,6 +16,7 @@ __all__ = [
     "CompilerNotFoundError",
     "DelayShieldError",
     "InvalidInputError",
+    "MissingExtraError",
     "NativeLibraryError",
     "NonFiniteError",
     "NotClassKError",
@@ -125,3 +126,8 @@ class SweepConfigError(InvalidInputError):
 
 class SweepLockedError(DelayShieldError, RuntimeError):
     """Another sweep holds the lock on the output directory (the message names its pid)."""
+
+
+class MissingExtraError(DelayShieldError, ImportError):
+    """An optional integration's packages are not installed; the message names the extra
+    to install (``pip install "delayshield[ros2]"``)."""

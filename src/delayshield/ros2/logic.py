@@ -1,0 +1,480 @@
+"""The shield node's logic as a plain object: measurements and proposals in, one tick per instant.
+
+:class:`ShieldLogic` is what the node's timer callback calls (rclpy's pattern: the executor
+owns the loop, the node supplies one callback, the logic lives in an object testable without
+ROS). It keeps the latest measured state and signal with their stamps, the proposals by the
+slot they are for, and drives the runtime's fast stage (:class:`~delayshield.ros2.fast.FastStage`):
+
+* at instant ``k`` it releases slot ``k`` (the command published now: what was committed to
+  the slot in time, else the certified backup chained for it, else the last value, flagged
+  uncertified); nothing is applied on arrival;
+* it takes the latest state; if that state belongs to an instant more than
+  ``max_state_age`` before ``k`` (or there is none, or the signal is stale), it commits
+  nothing: slot ``k + tau_s`` will release the backup chained for it, or the held value,
+  flagged. A stale input leads to the safe action, never to a guess (Nav2's
+  ``Source::sourceValid``);
+* otherwise it brings the state to instant ``k`` over the inputs released since it was
+  measured (the model, exactly as eq. 18 does over the committed ones), takes the freshest
+  proposal for slot ``k + tau_s`` and lets the fast stage predict, filter and commit it.
+
+Times are seconds on one clock (the node's ROS clock); a measurement's *instant* is the
+sampling instant nearest its stamp.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._tracing import as_nonnegative_int, as_vector
+from ..errors import InvalidInputError
+from ..runtime.actuator import Release
+from ..system import DiscreteSystem
+from .fast import Commit, FastStage
+
+__all__ = ["TICK_STATUSES", "ShieldLogic", "ShieldSettings", "Tick"]
+
+FloatArray = NDArray[np.float64]
+
+TICK_STATUSES: tuple[str, ...] = ("committed", "overrun", "no_state", "stale_state",
+                                  "future_state", "no_signal", "stale_signal")
+"""What a tick did with slot ``k + tau_s``: committed it (``"committed"``), or the commit came
+after the slot's release time and was refused (``"overrun"``), or it committed nothing
+because the state or the signal was missing, too old, or stamped after the instant."""
+
+_HISTORY = 32  # released inputs and signal measurements kept (instants)
+
+
+def _seconds(value: Any, name: str, *, allow_none: bool = False) -> float | None:
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not (
+            math.isfinite(float(value)) and float(value) > 0):
+        raise InvalidInputError(f"{name} must be a positive number of seconds, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ShieldSettings:
+    """Settings of the shield node (its ROS parameters, see :class:`ShieldNode`).
+
+    Parameters
+    ----------
+    period : float
+        Sampling period ``T`` in seconds.
+    shield_delay : int
+        ``tau_s >= 1``: the tick of instant ``k`` commits slot ``k + tau_s``.
+    backup_chain : int
+        Certified backups chained with each commit.
+    max_state_age : float, optional
+        The oldest state (seconds before the instant, rounded to instants) the fast stage
+        uses; default one period.
+    max_signal_age : float, optional
+        The same for the exogenous signal; default one period.
+    max_plan : int
+        The longest plan accepted in one proposal message (rows).
+    """
+
+    period: float
+    shield_delay: int = 1
+    backup_chain: int = 1
+    max_state_age: float | None = None
+    max_signal_age: float | None = None
+    max_plan: int = 1000
+
+    def __post_init__(self) -> None:
+        _seconds(self.period, "period")
+        as_nonnegative_int(self.shield_delay, "shield_delay", allow_zero=False)
+        as_nonnegative_int(self.backup_chain, "backup_chain")
+        as_nonnegative_int(self.max_plan, "max_plan", allow_zero=False)
+        _seconds(self.max_state_age, "max_state_age", allow_none=True)
+        _seconds(self.max_signal_age, "max_signal_age", allow_none=True)
+
+    def _slots(self, age: float | None) -> int:
+        return 1 if age is None else int(math.floor(age / self.period + 1e-9))
+
+    @property
+    def max_state_instants(self) -> int:
+        """``max_state_age`` in whole periods."""
+        return self._slots(self.max_state_age)
+
+    @property
+    def max_signal_instants(self) -> int:
+        """``max_signal_age`` in whole periods."""
+        return self._slots(self.max_signal_age)
+
+
+@dataclass(frozen=True, slots=True)
+class Tick:
+    """One sampling instant of the shield node.
+
+    Attributes
+    ----------
+    instant : int
+        ``k``.
+    time : float
+        The instant's scheduled time ``t0 + k T``.
+    now : float
+        When the tick ran (``now - time`` is its lateness).
+    release : Release
+        Slot ``k``: the command published now.
+    missed : int
+        Slots before ``k`` released without being published (the tick came more than a
+        period late).
+    status : str
+        One of :data:`TICK_STATUSES`.
+    commit : Commit or None
+        What the fast stage committed to slot ``k + tau_s`` (None when nothing was).
+    state_age : float
+        ``time`` minus the stamp of the latest state (seconds; NaN with none).
+    state_instant : int
+        The instant the state used belongs to (``-1`` with none).
+    signal_age : float
+        The same for the signal (NaN without one).
+    proposal_source : str
+        ``"fresh"`` (a proposal for the slot), ``"plan"`` (a later row of a plan),
+        ``"held"``, ``"backup_policy"``, or ``"none"`` when nothing was committed.
+    proposal_age : int
+        Instants since the proposal used arrived (``-1``: none).
+    latency : float
+        Wall time of the tick's fast stage (bring the state up, select, predict, filter,
+        commit, chain), seconds.
+    """
+
+    instant: int
+    time: float
+    now: float
+    release: Release
+    missed: int
+    status: str
+    commit: Commit | None
+    state_age: float
+    state_instant: int
+    signal_age: float
+    proposal_source: str
+    proposal_age: int
+    latency: float
+
+    @property
+    def lateness(self) -> float:
+        return self.now - self.time
+
+
+@dataclass
+class _Counts:
+    states: int = 0
+    states_rejected: int = 0
+    signals: int = 0
+    signals_rejected: int = 0
+    proposals: int = 0
+    proposals_rejected: int = 0
+    proposal_rows_late: int = 0
+    ticks: int = 0
+    missed_releases: int = 0
+    uncertified_releases: int = 0
+    statuses: dict[str, int] = field(default_factory=lambda: dict.fromkeys(TICK_STATUSES, 0))
+
+
+class ShieldLogic:
+    """The safety filter between a planner and a robot, one :meth:`tick` per instant.
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The model (of ``z = [x, p]`` when it carries an exogenous signal).
+    fast_stage : FastStage
+        The runtime's fast stage on the same model (not reset yet).
+    settings : ShieldSettings
+    record : int
+        Ticks kept in :attr:`ticks` (the oldest are dropped; the counts are kept whole).
+
+    Examples
+    --------
+    The unicycle, a proposal of a constant turn rate and a robot simulated by hand:
+
+    >>> from delayshield import Shield
+    >>> from delayshield.ros2 import FastStage, ShieldLogic, ShieldSettings
+    >>> from delayshield.systems import unicycle
+    >>> system = unicycle.make_system()
+    >>> shield = Shield([unicycle.make_barrier(system)])
+    >>> logic = ShieldLogic(system, FastStage.from_shield(system, shield),
+    ...                     ShieldSettings(period=0.05))
+    >>> x = unicycle.X0.copy()
+    >>> logic.on_state(x, stamp=0.0)
+    True
+    >>> for k in range(40):
+    ...     now = 0.05 * k
+    ...     tick = logic.tick(now)
+    ...     _ = logic.on_proposal(tick.instant + 2, [[1.0]])   # a planner turning left
+    ...     x = system.step(x, tick.release.u)             # the robot applies slot k
+    ...     _ = logic.on_state(x, stamp=now + 0.01)
+    >>> tick.status, tick.release.source, tick.release.certified
+    ('committed', 'committed', True)
+    """
+
+    def __init__(self, system: DiscreteSystem, fast_stage: FastStage,
+                 settings: ShieldSettings, *, record: int = 100_000) -> None:
+        if not isinstance(system, DiscreteSystem):
+            raise InvalidInputError(f"system must be a DiscreteSystem, got "
+                                    f"{type(system).__name__}")
+        if not isinstance(settings, ShieldSettings):
+            raise InvalidInputError(f"settings must be ShieldSettings, got "
+                                    f"{type(settings).__name__}")
+        self.system = system
+        self.fast = fast_stage
+        self.settings = settings
+        self.ticks: deque[Tick] = deque(maxlen=as_nonnegative_int(record, "record",
+                                                                  allow_zero=False))
+        self.counts = _Counts()
+        self.t0: float | None = None
+        self._next = 0  # the next instant
+        self._state: tuple[float, FloatArray] | None = None
+        self._history = max(_HISTORY, settings.max_state_instants + 2,
+                            settings.max_signal_instants + 2)
+        self._signals: deque[tuple[float, FloatArray]] = deque(maxlen=self._history)
+        self._released: dict[int, FloatArray] = {}
+        # slot -> (arrival order, input, row in its plan, arrival instant)
+        self._proposals: dict[int, tuple[int, FloatArray, int, int]] = {}
+        self._arrivals = 0
+        self.perf: Callable[[], float] = time.perf_counter
+
+    # ------------------------------------------------------------------ time base
+    @property
+    def started(self) -> bool:
+        """The first tick with a state ran (slot 0 was released at :attr:`t0`)."""
+        return self.t0 is not None
+
+    @property
+    def next_instant(self) -> int:
+        return self._next
+
+    def time_of(self, instant: int) -> float:
+        """The scheduled time ``t0 + k T`` of an instant (its slot's release time)."""
+        if self.t0 is None:
+            raise InvalidInputError("the shield has not started (no state yet)")
+        return self.t0 + instant * self.settings.period
+
+    def instant_of(self, t: float) -> int:
+        """The sampling instant nearest the time ``t``."""
+        if self.t0 is None:
+            raise InvalidInputError("the shield has not started (no state yet)")
+        return int(round((t - self.t0) / self.settings.period))
+
+    # ------------------------------------------------------------------ inputs
+    @property
+    def n_state(self) -> int:
+        """Entries of a measured state: the plant's (``n_plant``) when the model has a
+        signal (it arrives on its own), else ``n_x``."""
+        return self.system.n_plant
+
+    def on_state(self, x: Any, stamp: float) -> bool:
+        """A measured state (the plant's, without the signal) with its measurement time.
+
+        Returns False (and counts it) for a malformed or non-finite state, or one older
+        than the latest.
+        """
+        try:
+            xv = as_vector(x, self.n_state, "state")
+        except InvalidInputError:
+            self.counts.states_rejected += 1
+            return False
+        if self._state is not None and stamp < self._state[0]:
+            self.counts.states_rejected += 1
+            return False
+        self._state = (float(stamp), xv)
+        self.counts.states += 1
+        return True
+
+    def on_signal(self, p: Any, stamp: float) -> bool:
+        """A measured exogenous signal ``p`` with its measurement time (systems built by
+        :meth:`~delayshield.system.DiscreteSystem.with_signal`)."""
+        if self.system.n_p == 0:
+            self.counts.signals_rejected += 1
+            return False
+        try:
+            pv = as_vector(p, self.system.n_p, "signal")
+        except InvalidInputError:
+            self.counts.signals_rejected += 1
+            return False
+        if self._signals and stamp < self._signals[-1][0]:
+            self.counts.signals_rejected += 1
+            return False
+        self._signals.append((float(stamp), pv))
+        self.counts.signals += 1
+        return True
+
+    def on_proposal(self, slot: int, plan: Any) -> int:
+        """A proposal for ``slot`` (one input) or a plan for ``slot, slot + 1, ...``
+        (``(N, n_u)`` rows). Rows for slots whose fast stage has run are dropped; a later
+        arrival replaces an earlier one for the same slot.
+
+        Returns
+        -------
+        int
+            Rows kept (0 before the shield has started or for a malformed proposal).
+        """
+        n_u = self.system.n_u
+        arr = np.asarray(plan, dtype=float)
+        if arr.ndim == 1:
+            arr = arr.reshape(1, -1)
+        if (arr.ndim != 2 or arr.shape[1] != n_u or arr.shape[0] < 1
+                or arr.shape[0] > self.settings.max_plan or not np.all(np.isfinite(arr))
+                or isinstance(slot, bool) or not isinstance(slot, (int, np.integer))):
+            self.counts.proposals_rejected += 1
+            return 0
+        self.counts.proposals += 1
+        if not self.started:
+            self.counts.proposal_rows_late += arr.shape[0]
+            return 0
+        first_open = self._next + self.settings.shield_delay  # the next slot to commit
+        self._arrivals += 1
+        arrived = self._next - 1
+        kept = 0
+        for i in range(arr.shape[0]):
+            s = int(slot) + i
+            if s < first_open:
+                self.counts.proposal_rows_late += 1
+                continue
+            self._proposals[s] = (self._arrivals, arr[i].copy(), i, arrived)
+            kept += 1
+        return kept
+
+    # ------------------------------------------------------------------ one instant
+    def _signal_at(self, m: int) -> tuple[FloatArray | None, str, float]:
+        """The signal at instant ``m`` from the newest measurement not after it."""
+        if self.system.n_p == 0:
+            return np.zeros(0), "", math.nan
+        if not self._signals:
+            return None, "no_signal", math.nan
+        for stamp, p in reversed(self._signals):
+            m_p = self.instant_of(stamp)
+            if m_p <= m:
+                if m - m_p > self.settings.max_signal_instants:
+                    return None, "stale_signal", self.time_of(m) - stamp
+                signal = self.system.signal
+                assert signal is not None
+                return signal.predict(p, m - m_p), "", self.time_of(m) - stamp
+        return None, "no_signal", math.nan
+
+    def _state_now(self, k: int) -> tuple[FloatArray | None, str, float, int, float]:
+        """``(z(k), status, state age, state instant, signal age)``."""
+        if self._state is None:
+            return None, "no_state", math.nan, -1, math.nan
+        stamp, x = self._state
+        m = self.instant_of(stamp)
+        age = self.time_of(k) - stamp
+        if m > k:
+            return None, "future_state", age, m, math.nan
+        if k - m > self.settings.max_state_instants:
+            return None, "stale_state", age, m, math.nan
+        m = max(m, 0)  # before slot 0 the robot held still (it had no command)
+        p, problem, p_age = self._signal_at(m)
+        if p is None:
+            return None, problem, age, m, p_age
+        z = np.concatenate([x, p]) if self.system.n_p else x
+        for s in range(m, k):
+            z = self.system.step(z, self._released[s])
+        return z, "committed", age, m, p_age
+
+    def tick(self, now: float) -> Tick | None:
+        """Run the sampling instant due at ``now``: release, then commit.
+
+        The first call with a usable state starts the shield: ``t0 = now``, Step 2 at that
+        state (:meth:`FastStage.reset`) and instant 0. Before that it returns None (nothing
+        is released: the robot holds still). A tick that comes more than a period late
+        releases the slots it missed without publishing them and runs the instant due now.
+
+        Raises
+        ------
+        UnsafeInitialStateError
+            At the start, when the state is outside ``C_hat``.
+        ShieldInfeasible
+            Under the shield's ``on_infeasible="raise"``, no permissive input.
+        """
+        T = self.settings.period
+        if self.t0 is None:
+            if self._state is None:
+                return None
+            stamp = self._state[0]
+            if now - stamp > (self.settings.max_state_instants + 0.5) * T:
+                return None  # too old to start from
+            self.t0 = float(now)
+            z0, status, _, _, _ = self._state_now(0)
+            if z0 is None:
+                self.t0 = None
+                return None
+            self.fast.reset(z0)
+        k = max(self._next, int(math.floor((now - self.t0) / T + 1e-6)))
+        missed = k - self._next
+        for s in range(self._next, k):
+            self._remember(s, self.fast.release(s))
+        release = self.fast.release(k)
+        self._remember(k, release)
+        self._next = k + 1
+        self.counts.ticks += 1
+        self.counts.missed_releases += missed
+        self.counts.uncertified_releases += int(not release.certified)
+
+        f0 = self.perf()
+        j = k + self.settings.shield_delay
+        z, status, age, m, p_age = self._state_now(k)
+        prop = self._proposals.pop(j, None)
+        for s in [s for s in self._proposals if s <= j]:
+            del self._proposals[s]
+        commit = None
+        source, prop_age = "none", -1
+        if z is not None:
+            commit = self.fast.step(k, z, None if prop is None else prop[1],
+                                    deadline=self.time_of(j),
+                                    clock=lambda: now + (self.perf() - f0))
+            if prop is not None:
+                source, prop_age = ("fresh" if prop[2] == 0 else "plan"), k - prop[3]
+            else:
+                source = commit.proposal_source
+            status = "committed" if commit.accepted else "overrun"
+        latency = self.perf() - f0
+        self.counts.statuses[status] += 1
+        tick = Tick(instant=k, time=self.time_of(k), now=float(now), release=release,
+                    missed=missed, status=status, commit=commit, state_age=age,
+                    state_instant=m, signal_age=p_age, proposal_source=source,
+                    proposal_age=prop_age, latency=latency)
+        self.ticks.append(tick)
+        return tick
+
+    def _remember(self, slot: int, release: Release) -> None:
+        self._released[slot] = release.u
+        self._released.pop(slot - self._history, None)
+
+    # ------------------------------------------------------------------ reporting
+    def summary(self) -> dict[str, Any]:
+        """Counts and state ages of the run so far (JSON-ready)."""
+        c = self.counts
+        ages = np.array([t.state_age for t in self.ticks], dtype=float)
+        ages = ages[np.isfinite(ages)]
+        latency = np.array([t.latency for t in self.ticks], dtype=float)
+        lateness = np.array([t.lateness for t in self.ticks], dtype=float)
+
+        def q(v: FloatArray, p: float) -> float | None:
+            return float(np.quantile(v, p)) if v.size else None
+
+        return {
+            "instants": c.ticks, "missed_releases": c.missed_releases,
+            "uncertified_releases": c.uncertified_releases,
+            "tick_status": dict(c.statuses),
+            "states_received": c.states, "states_rejected": c.states_rejected,
+            "signals_received": c.signals, "signals_rejected": c.signals_rejected,
+            "proposals_received": c.proposals, "proposals_rejected": c.proposals_rejected,
+            "proposal_rows_late": c.proposal_rows_late,
+            "state_age": {"p50": q(ages, 0.5), "p99": q(ages, 0.99),
+                          "max": float(ages.max()) if ages.size else None},
+            "tick_latency": {"p50": q(latency, 0.5), "p99": q(latency, 0.99)},
+            "tick_lateness": {"p50": q(lateness, 0.5), "p99": q(lateness, 0.99),
+                              "max": float(lateness.max()) if lateness.size else None},
+        }
