@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._tracing import as_nonnegative_int, as_vector
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, ShieldInfeasible
 from ..runtime.actuator import Release
 from ..system import DiscreteSystem
 from .fast import Commit, FastStage
@@ -43,11 +43,13 @@ __all__ = ["TICK_STATUSES", "ShieldLogic", "ShieldSettings", "Tick"]
 
 FloatArray = NDArray[np.float64]
 
-TICK_STATUSES: tuple[str, ...] = ("committed", "overrun", "no_state", "stale_state",
-                                  "future_state", "no_signal", "stale_signal")
-"""What a tick did with slot ``k + tau_s``: committed it (``"committed"``), or the commit came
-after the slot's release time and was refused (``"overrun"``), or it committed nothing
-because the state or the signal was missing, too old, or stamped after the instant."""
+TICK_STATUSES: tuple[str, ...] = ("committed", "overrun", "infeasible", "no_state",
+                                  "stale_state", "future_state", "no_signal", "stale_signal")
+"""What a tick did with slot ``k + tau_s``: committed it (``"committed"``); the commit came
+after the slot's release time and was refused (``"overrun"``); the shield found no
+permissive input and its policy is ``on_infeasible="raise"`` (``"infeasible"``, see
+:attr:`ShieldLogic.last_error`); or it committed nothing because the state or the signal was
+missing, too old, or stamped after the instant."""
 
 _HISTORY = 32  # released inputs and signal measurements kept (instants)
 
@@ -243,6 +245,8 @@ class ShieldLogic:
         # slot -> (arrival order, input, row in its plan, arrival instant)
         self._proposals: dict[int, tuple[int, FloatArray, int, int]] = {}
         self._arrivals = 0
+        self.last_error: str | None = None
+        """The last infeasibility the fast stage reported (one line), if any."""
         self.perf: Callable[[], float] = time.perf_counter
 
     # ------------------------------------------------------------------ time base
@@ -310,10 +314,12 @@ class ShieldLogic:
         self.counts.signals += 1
         return True
 
-    def on_proposal(self, slot: int, plan: Any) -> int:
+    def on_proposal(self, slot: int | None, plan: Any) -> int:
         """A proposal for ``slot`` (one input) or a plan for ``slot, slot + 1, ...``
-        (``(N, n_u)`` rows). Rows for slots whose fast stage has run are dropped; a later
-        arrival replaces an earlier one for the same slot.
+        (``(N, n_u)`` rows); ``slot=None``: for the first slot still open (a planner that
+        does not stamp its commands, such as a Nav2 controller on ``cmd_vel``). Rows for
+        slots whose fast stage has run are dropped; a later arrival replaces an earlier one
+        for the same slot.
 
         Returns
         -------
@@ -326,7 +332,8 @@ class ShieldLogic:
             arr = arr.reshape(1, -1)
         if (arr.ndim != 2 or arr.shape[1] != n_u or arr.shape[0] < 1
                 or arr.shape[0] > self.settings.max_plan or not np.all(np.isfinite(arr))
-                or isinstance(slot, bool) or not isinstance(slot, (int, np.integer))):
+                or isinstance(slot, bool)
+                or not (slot is None or isinstance(slot, (int, np.integer)))):
             self.counts.proposals_rejected += 1
             return 0
         self.counts.proposals += 1
@@ -334,11 +341,12 @@ class ShieldLogic:
             self.counts.proposal_rows_late += arr.shape[0]
             return 0
         first_open = self._next + self.settings.shield_delay  # the next slot to commit
+        start = first_open if slot is None else int(slot)
         self._arrivals += 1
         arrived = self._next - 1
         kept = 0
         for i in range(arr.shape[0]):
-            s = int(slot) + i
+            s = start + i
             if s < first_open:
                 self.counts.proposal_rows_late += 1
                 continue
@@ -391,12 +399,17 @@ class ShieldLogic:
         is released: the robot holds still). A tick that comes more than a period late
         releases the slots it missed without publishing them and runs the instant due now.
 
+        Under the shield's ``on_infeasible="raise"`` an instant without a permissive input
+        commits nothing (status ``"infeasible"``): its slot releases the certified backup
+        chained for it, or the held value, flagged.
+
         Raises
         ------
         UnsafeInitialStateError
-            At the start, when the state is outside ``C_hat``.
+            At the start, when the state is outside ``C_hat`` (the shield does not start;
+            the next tick tries again).
         ShieldInfeasible
-            Under the shield's ``on_infeasible="raise"``, no permissive input.
+            At the start, when Step 2 finds no permissive input (``"raise"``).
         """
         T = self.settings.period
         if self.t0 is None:
@@ -410,7 +423,11 @@ class ShieldLogic:
             if z0 is None:
                 self.t0 = None
                 return None
-            self.fast.reset(z0)
+            try:
+                self.fast.reset(z0)
+            except Exception:
+                self.t0 = None  # not started: the next tick tries again
+                raise
         k = max(self._next, int(math.floor((now - self.t0) / T + 1e-6)))
         missed = k - self._next
         for s in range(self._next, k):
@@ -431,14 +448,19 @@ class ShieldLogic:
         commit = None
         source, prop_age = "none", -1
         if z is not None:
-            commit = self.fast.step(k, z, None if prop is None else prop[1],
-                                    deadline=self.time_of(j),
-                                    clock=lambda: now + (self.perf() - f0))
-            if prop is not None:
-                source, prop_age = ("fresh" if prop[2] == 0 else "plan"), k - prop[3]
+            try:
+                commit = self.fast.step(k, z, None if prop is None else prop[1],
+                                        deadline=self.time_of(j),
+                                        clock=lambda: now + (self.perf() - f0))
+            except ShieldInfeasible as exc:  # the slot releases its backup (or is held)
+                self.last_error = f"instant {k}: {str(exc).splitlines()[0]}"
+                status = "infeasible"
             else:
-                source = commit.proposal_source
-            status = "committed" if commit.accepted else "overrun"
+                if prop is not None:
+                    source, prop_age = ("fresh" if prop[2] == 0 else "plan"), k - prop[3]
+                else:
+                    source = commit.proposal_source
+                status = "committed" if commit.accepted else "overrun"
         latency = self.perf() - f0
         self.counts.statuses[status] += 1
         tick = Tick(instant=k, time=self.time_of(k), now=float(now), release=release,
