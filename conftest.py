@@ -13,6 +13,9 @@ if importlib.util.find_spec("gymnasium") is None:
     collect_ignore.append("src/delayshield/gym")
 if importlib.util.find_spec("control") is None:
     collect_ignore.append("src/delayshield/control.py")
+if importlib.util.find_spec("rclpy") is None:  # extra ros2: the nodes import rclpy
+    collect_ignore += [f"src/delayshield/ros2/{name}.py" for name in
+                       ("node", "demo_nodes", "spin", "__main__")]
 
 
 def pytest_addoption(parser, pluginmanager):

@@ -266,6 +266,7 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_execution_options(st)
     _add_check_parser(sub, list(SCENARIOS))
     _add_realtime_parser(sub, list(SCENARIOS))
+    _add_ros2_parser(sub, list(SCENARIOS))
     return parser
 
 
@@ -825,6 +826,101 @@ def _cmd_realtime(args: argparse.Namespace) -> int:
         print("safe and certified: " + ("yes" if ok else "NO"))
     return EXIT_OK if ok else EXIT_UNSAFE
 
+# --------------------------------------------------------------------------- ros2
+def _add_ros2_parser(sub: Any, scenarios: list[str]) -> None:
+    r2 = sub.add_parser(
+        "ros2",
+        help="run a scenario over ROS 2: a simulated robot, its MPC and the shield node "
+             "(extra ros2)",
+        description=(
+            "Start three ROS 2 nodes on the local host only (ROS_AUTOMATIC_DISCOVERY_RANGE="
+            "LOCALHOST, a ROS domain of its own), each in its own process: a simulated robot "
+            "(the scenario's plant, with --mismatch), a nominal planner (the scenario's MPC, "
+            "or its nominal law) and delayshield.ros2.ShieldNode between them, which commits "
+            "certified commands to slots, releases one per period and publishes diagnostics. "
+            "Writes summary.json (the fields of 'delayshield realtime' on the robot's true "
+            "states, plus the messages published, received and dropped per topic and the "
+            "state age at the instants), telemetry.csv, telemetry.json, timeline.png, the "
+            "three nodes' records and logs to --out. Needs pip install 'delayshield[ros2]'. "
+            + _SCENARIO_FORMS + "."
+        ),
+        epilog=("exit code 0 when the robot stayed safe and every released command was "
+                "certified, 1 otherwise, 2 on a usage error, 3 when the library refused the "
+                "configuration (including a missing ros2 extra or a node that failed; its log "
+                "is in DIR/logs), 4 when an output cannot be written"),
+    )
+    r2.add_argument("scenario", type=_scenario_spec, metavar="SCENARIO",
+                    help=_scenario_help(scenarios))
+    r2.add_argument("--duration", type=_positive_float, default=10.0, metavar="S",
+                    help="seconds of shield instants (default: 10)")
+    r2.add_argument("--out", required=True, type=_out_dir, metavar="DIR",
+                    help="directory for summary.json, the telemetry, timeline.png and the "
+                         "nodes' records and logs")
+    r2.add_argument("--period", type=_positive_float, default=None, metavar="SECONDS",
+                    help="sampling period T (default: the scenario's)")
+    r2.add_argument("--shield-delay", type=_positive_int, default=1, metavar="K",
+                    help="tau_s: the instant k commits slot k + K (default: 1)")
+    r2.add_argument("--backup-chain", type=_non_negative_int, default=1, metavar="N",
+                    help="certified backups chained with each commit (default: 1)")
+    r2.add_argument("--nominal", choices=("mpc", "paper"), default="mpc",
+                    help="the planner node: the scenario's MPC proposing whole plans, or its "
+                         "nominal law (default: mpc)")
+    r2.add_argument("--horizon", type=_positive_int, default=30, metavar="N",
+                    help="MPC prediction steps (default: 30)")
+    r2.add_argument("--mismatch", type=_positive_float, default=1.0, metavar="FACTOR",
+                    help="the robot's plant-parameter factor (the scenario's mismatch; "
+                         "default: 1, the model itself)")
+    r2.add_argument("--state-map", default=None, metavar="FIELDS",
+                    help="send the state as nav_msgs/Odometry with this declared map, one "
+                         "field per state component, e.g. position.x,position.y,"
+                         "orientation.yaw for the unicycle (default: a stamped "
+                         "Float64MultiArray)")
+    r2.add_argument("--input-map", default=None, metavar="FIELDS",
+                    help="send the commands as geometry_msgs/TwistStamped with this map, e.g. "
+                         "angular.z for the unicycle (default: Float64MultiArray)")
+    r2.add_argument("--domain-id", type=_non_negative_int, default=None, metavar="N",
+                    help="ROS_DOMAIN_ID of the run (default: one drawn in 1..100)")
+    r2.add_argument("--json", action="store_true",
+                    help="print summary.json on stdout instead of a text report")
+
+
+def _cmd_ros2(args: argparse.Namespace) -> int:
+    from .ros2.demo import DemoConfig, run_demo
+
+    config = DemoConfig(scenario=args.scenario, duration=args.duration, period=args.period,
+                        shield_delay=args.shield_delay, backup_chain=args.backup_chain,
+                        mismatch=args.mismatch, nominal=args.nominal, horizon=args.horizon,
+                        state_map=args.state_map, input_map=args.input_map,
+                        domain_id=args.domain_id)
+    summary = run_demo(config, args.out)
+    ok = bool(summary["safe"]) and summary["uncertified_steps"] == 0 and summary["steps"] > 0
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return EXIT_OK if ok else EXIT_UNSAFE
+    ages, msgs = summary["state_age"], summary["messages"]
+    print(f"delayshield ros2 {args.scenario}: {summary['steps']} instants at T = "
+          f"{summary['period']:g} s, tau_s = {summary['tau_s']}, domain {summary['domain_id']}, "
+          f"backend {summary['backend']}")
+    print(f"  safe={'yes' if summary['safe'] else 'NO'} min_h={summary['min_h']:+.3e} "
+          f"uncertified_steps={summary['uncertified_steps']} "
+          f"uncertified_commits={summary['uncertified_commits']} "
+          f"shield_active_steps={summary['shield_active_steps']} "
+          f"fallback_steps={summary['fallback_steps']} "
+          f"backup_releases={summary['backup_releases']} "
+          f"held_releases={summary['held_releases']}")
+    print(f"  state age p50/p99 = {_ms(ages['p50'])}/{_ms(ages['p99'])} ms; fast stage "
+          f"p50/p99 = {_ms(summary['shield_latency']['p50'])}/"
+          f"{_ms(summary['shield_latency']['p99'])} ms; nominal p50/p99 = "
+          f"{_ms(summary['nominal_latency']['p50'])}/{_ms(summary['nominal_latency']['p99'])} "
+          "ms")
+    print("  messages (published/received/dropped): " + ", ".join(
+        f"{topic} {m['published']}/{m['received']}/{m.get('dropped', m.get('skipped', 0))}"
+        for topic, m in msgs.items()))
+    print(f"wrote {args.out}/summary.json, telemetry.csv, telemetry.json, timeline.png")
+    print("safe and certified: " + ("yes" if ok else "NO"))
+    return EXIT_OK if ok else EXIT_UNSAFE
+
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``delayshield`` console script; returns the exit code."""
@@ -845,7 +941,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--low and --high are for --scenario (the shipped studies fix their "
                      "initial states)")
     commands = {"reproduce": _cmd_reproduce, "run": _cmd_run, "sweep": _cmd_sweep,
-                "study": _cmd_study, "check": _cmd_check, "realtime": _cmd_realtime}
+                "study": _cmd_study, "check": _cmd_check, "realtime": _cmd_realtime,
+                "ros2": _cmd_ros2}
     if args.command not in commands:  # pragma: no cover - argparse checks the choices
         parser.error(f"unknown command {args.command!r}")
     try:

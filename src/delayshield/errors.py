@@ -15,6 +15,7 @@ import numpy as np
 __all__ = [
     "CompilerNotFoundError",
     "DelayShieldError",
+    "DemoProcessError",
     "InvalidInputError",
     "MissingExtraError",
     "NativeLibraryError",
@@ -131,3 +132,8 @@ class SweepLockedError(DelayShieldError, RuntimeError):
 class MissingExtraError(DelayShieldError, ImportError):
     """An optional integration's packages are not installed; the message names the extra
     to install (``pip install "delayshield[ros2]"``)."""
+
+
+class DemoProcessError(DelayShieldError, RuntimeError):
+    """A process of a multi-process demo (``delayshield ros2``) failed or did not finish;
+    the message names its log."""

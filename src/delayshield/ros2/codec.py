@@ -43,8 +43,8 @@ __all__ = [
     "input_from_twist",
     "parse_fields",
     "quaternion_from_euler",
-    "state_from_odometry",
     "stamp_seconds",
+    "state_from_odometry",
 ]
 
 FloatArray = NDArray[np.float64]

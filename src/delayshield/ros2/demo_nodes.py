@@ -17,12 +17,10 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
@@ -78,7 +76,7 @@ class RobotNode(Node):
     ``command_interface``/``input_map`` (as :class:`ShieldNode`'s), ``record_path``.
     """
 
-    PARAMETERS: dict[str, tuple[Any, str]] = {
+    PARAMETERS: ClassVar[dict[str, tuple[Any, str]]] = {
         "scenario": ("unicycle", "the scenario whose plant is simulated"),
         "period": (0.0, "sampling period in seconds (0: the scenario's)"),
         "mismatch": (1.0, "the scenario's plant-parameter factor (1: the model itself)"),
@@ -125,6 +123,7 @@ class RobotNode(Node):
         self._first_stamp = 0.0
         self.held = np.zeros(self.model.n_u)
         self.rows: list[dict[str, Any]] = []
+        self.state_stamps: list[int] = []
         self.counts = {"commands_received": 0, "commands_dropped": 0, "commands_duplicate": 0,
                        "states_published": 0}
 
@@ -146,6 +145,7 @@ class RobotNode(Node):
             msg = Float64MultiArray()
             encode_stamped_array(msg, now.nanoseconds * 1e-9, x, _dim, ("time", "state"))
         self.state_pub.publish(msg)
+        self.state_stamps.append(now.nanoseconds)
         if self.signal_pub is not None:
             sig = Float64MultiArray()
             encode_stamped_array(sig, now.nanoseconds * 1e-9, z[self.model.n_plant:], _dim,
@@ -156,7 +156,7 @@ class RobotNode(Node):
     def _slot_and_input(self, msg: Any) -> tuple[int, np.ndarray]:
         if self.command_interface == "array":
             value, rows = decode_stamped_array(msg, self.model.n_u)
-            return int(round(value)), rows[0]
+            return round(value), rows[0]
         if self.command_interface == "twist":
             return (0 if self.slot is None else self.slot + 1), input_from_twist(
                 msg, self.input_map)
@@ -164,7 +164,7 @@ class RobotNode(Node):
         if self.slot is None:
             self._first_stamp = t
             return 0, input_from_twist(msg.twist, self.input_map)
-        return (int(round((t - self._first_stamp) / self.period)),
+        return (round((t - self._first_stamp) / self.period),
                 input_from_twist(msg.twist, self.input_map))
 
     def _on_command(self, msg: Any) -> None:
@@ -193,6 +193,7 @@ class RobotNode(Node):
     def record(self) -> dict[str, Any]:
         """The true states at the start of each slot, the inputs applied, the counts."""
         return {"period": self.period, "counts": dict(self.counts), "rows": self.rows,
+                "state_stamps_ns": self.state_stamps,
                 "final_state": self.plant.read_state().tolist(),
                 "final_slot": None if self.slot is None else self.slot + 1}
 
@@ -212,7 +213,7 @@ class NominalNode(Node):
     plan, not its first input), ``record_path``.
     """
 
-    PARAMETERS: dict[str, tuple[Any, str]] = {
+    PARAMETERS: ClassVar[dict[str, tuple[Any, str]]] = {
         "scenario": ("unicycle", "the scenario whose nominal plans"),
         "period": (0.0, "sampling period in seconds (0: the scenario's)"),
         "nominal": ("mpc", "'mpc' (Scenario.make_mpc) or 'paper' (the scenario's law)"),
@@ -256,7 +257,7 @@ class NominalNode(Node):
         self.counts["requests_received"] += 1
         started = self.get_clock().now().nanoseconds
         z = self.model.step(rows[0, :n_x], rows[0, n_x:])  # the state at the slot after
-        target = int(round(slot)) + 1
+        target = round(slot) + 1
         error = None
         try:
             plan = np.asarray(self.nominal(z), dtype=float).reshape(-1, n_u)
@@ -285,18 +286,3 @@ class NominalNode(Node):
         out = Path(self.record_path)
         out.write_text(json.dumps(self.record()) + "\n")
         return out
-
-
-def main(role: str, args: Sequence[str] | None = None) -> None:  # pragma: no cover
-    """``python -m delayshield.ros2 robot|nominal --ros-args -p scenario:=unicycle``."""
-    from .spin import spin_until_stopped
-
-    rclpy.init(args=list(args) if args is not None else None,
-               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-    node = RobotNode() if role == "robot" else NominalNode()
-    try:
-        spin_until_stopped([node])
-    finally:
-        node.write_record()
-        node.destroy_node()
-        rclpy.try_shutdown()

@@ -100,7 +100,7 @@ class ShieldSettings:
         _seconds(self.max_signal_age, "max_signal_age", allow_none=True)
 
     def _slots(self, age: float | None) -> int:
-        return 1 if age is None else int(math.floor(age / self.period + 1e-9))
+        return 1 if age is None else math.floor(age / self.period + 1e-9)
 
     @property
     def max_state_instants(self) -> int:
@@ -269,7 +269,7 @@ class ShieldLogic:
         """The sampling instant nearest the time ``t``."""
         if self.t0 is None:
             raise InvalidInputError("the shield has not started (no state yet)")
-        return int(round((t - self.t0) / self.settings.period))
+        return round((t - self.t0) / self.settings.period)
 
     # ------------------------------------------------------------------ inputs
     @property
@@ -428,7 +428,7 @@ class ShieldLogic:
             except Exception:
                 self.t0 = None  # not started: the next tick tries again
                 raise
-        k = max(self._next, int(math.floor((now - self.t0) / T + 1e-6)))
+        k = max(self._next, math.floor((now - self.t0) / T + 1e-6))
         missed = k - self._next
         for s in range(self._next, k):
             self._remember(s, self.fast.release(s))

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import json
 import math
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry
@@ -37,7 +37,6 @@ from .codec import (
     fill_twist,
     input_from_twist,
     parse_fields,
-    stamp_seconds,
     state_from_odometry,
 )
 from .fast import FastStage
@@ -231,13 +230,17 @@ class ShieldNode(Node):
         self.timer = self.create_timer(period, self._on_timer)
         self.last_tick: Tick | None = None
         self.errors: list[str] = []
+        # what arrived after the start, for the accounting of lost messages: the stamps of
+        # the states (ROS nanoseconds) and the slots of the proposals
+        self.arrivals: dict[str, deque[int]] = {"state": deque(maxlen=100_000),
+                                                "proposal": deque(maxlen=100_000)}
 
     # ------------------------------------------------------------------ clock
     def _seconds(self, ns: int) -> float:
         return (int(ns) - self._epoch_ns) * 1e-9
 
     def _ns(self, seconds: float) -> int:
-        return self._epoch_ns + int(round(seconds * 1e9))
+        return self._epoch_ns + round(seconds * 1e9)
 
     def _stamp(self, stamp: Any) -> float:
         return self._seconds(int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec))
@@ -253,13 +256,15 @@ class ShieldNode(Node):
                 if rows.shape[0] != 1:
                     raise InvalidInputError(f"a state message holds one state, got "
                                             f"{rows.shape[0]}")
-                x, stamp = rows[0], self._seconds(int(round(t * 1e9)))
+                x, stamp = rows[0], self._seconds(round(t * 1e9))
         except (InvalidInputError, ValueError, AttributeError) as exc:
             self.logic.counts.states_rejected += 1
             self._warn(f"state refused: {exc}")
             return
         if self.logic.on_state(x, stamp):
             self._previous_state = x
+            if self.logic.started:
+                self.arrivals["state"].append(self._ns(stamp))
 
     def _on_signal(self, msg: Any) -> None:
         try:
@@ -270,7 +275,7 @@ class ShieldNode(Node):
             self.logic.counts.signals_rejected += 1
             self._warn(f"signal refused: {exc}")
             return
-        self.logic.on_signal(rows[0], self._seconds(int(round(t * 1e9))))
+        self.logic.on_signal(rows[0], self._seconds(round(t * 1e9)))
 
     def _on_proposal(self, msg: Any) -> None:
         if not self.logic.started:
@@ -294,7 +299,8 @@ class ShieldNode(Node):
             self.logic.counts.proposals_rejected += 1
             self._warn(f"proposal refused: {exc}")
             return
-        self.logic.on_proposal(slot, plan)
+        if self.logic.on_proposal(slot, plan) or slot is not None:
+            self.arrivals["proposal"].append(-1 if slot is None else int(slot))
 
     def _warn(self, text: str) -> None:
         self.get_logger().warning(text, throttle_duration_sec=5.0)
@@ -398,7 +404,8 @@ class ShieldNode(Node):
                 "margin": self.margin,
                 "t0": self.logic.t0, "epoch_ns": self._epoch_ns,
                 "summary": self.logic.summary(), "errors": list(self.errors),
-                "last_error": self.logic.last_error, "ticks": rows}
+                "last_error": self.logic.last_error,
+                "arrivals": {k: list(v) for k, v in self.arrivals.items()}, "ticks": rows}
 
     def write_record(self, path: str | Path | None = None) -> Path | None:
         """Write :meth:`record` as JSON (to ``path``, else the ``record_path`` parameter)."""
@@ -408,18 +415,3 @@ class ShieldNode(Node):
         out = Path(target)
         out.write_text(json.dumps(self.record(), allow_nan=True) + "\n")
         return out
-
-
-def main(args: Sequence[str] | None = None) -> None:  # pragma: no cover - a process
-    """``python -m delayshield.ros2 shield --ros-args -p scenario:=unicycle ...``."""
-    from .spin import spin_until_stopped
-
-    rclpy.init(args=list(args) if args is not None else None,
-               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-    node = ShieldNode()
-    try:
-        spin_until_stopped([node])
-    finally:
-        node.write_record()
-        node.destroy_node()
-        rclpy.try_shutdown()
