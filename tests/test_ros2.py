@@ -17,7 +17,7 @@ import pytest
 
 from delayshield import InvalidInputError, Shield, UnsafeInitialStateError
 from delayshield.barrier import min_h_function
-from delayshield.ros2 import FastStage, ShieldLogic, ShieldSettings
+from delayshield.ros2 import ShieldLogic, ShieldSettings
 from delayshield.ros2.codec import (
     ODOMETRY_FIELDS,
     decode_stamped_array,
@@ -28,16 +28,16 @@ from delayshield.ros2.codec import (
     parse_fields,
     state_from_odometry,
 )
+from delayshield.runtime import Fixed, VirtualClock
 from delayshield.systems import moving_obstacles, unicycle
 
 T = 0.05
 
 
-def _logic(system, barriers, **settings):
-    shield = Shield(list(barriers))
-    fast = FastStage.from_shield(system, shield, shield_delay=settings.get("shield_delay", 1),
-                                 backup_chain=settings.get("backup_chain", 1))
-    return ShieldLogic(system, fast, ShieldSettings(period=T, **settings))
+def _logic(system, barriers, compute_time=None, **settings):
+    return ShieldLogic.create(system, Shield(list(barriers)),
+                              ShieldSettings(period=T, **settings), clock=VirtualClock(),
+                              compute_time=compute_time)
 
 
 @pytest.fixture
@@ -79,7 +79,7 @@ def test_every_release_certified_and_the_commit_certified_at_the_true_state(
     assert err < 1e-12
     h = min_h_function([unicycle_barrier])
     assert min(float(h(true[k])) for k in true) >= -1e-9
-    assert sum(t.commit.shield_active for t in ticks) > 10  # the nominal heads into the disc
+    assert sum(t.commit.modified for t in ticks) > 10  # the nominal heads into the disc
     # the state used is the one reported at the instant before, one period old
     assert all(t.state_instant == t.instant - 1 for t in ticks[1:])
     np.testing.assert_allclose([t.state_age for t in ticks[1:]], T - 0.01, atol=1e-12)
@@ -141,18 +141,18 @@ def test_a_tick_more_than_a_period_late_releases_the_missed_slots_without_publis
 def test_plans_fill_later_slots_and_a_later_arrival_replaces_an_earlier_one(uni):
     uni.on_state(unicycle.X0, 0.0)
     uni.tick(0.0)
-    assert uni.on_proposal(0, [[0.1], [0.2], [0.3], [0.4]]) == 2  # slots 0, 1 are past
-    assert uni.counts.proposal_rows_late == 2
-    assert uni.on_proposal(3, [0.7]) == 1  # replaces the plan's row for slot 3
-    assert uni.on_proposal(None, [0.9]) == 1  # the first slot still open: 2
+    assert uni.on_proposal(0, [[0.1], [0.2], [0.3], [0.4]])  # rows for slots 0..3
+    assert uni.on_proposal(3, [0.7])  # arrives later: replaces the plan's row for slot 3
+    assert uni.on_proposal(None, [0.9])  # for the first slot still open: 2
     got = []
     for k in (1, 2, 3):
         uni.on_state(unicycle.X0, k * T - 0.01)
         got.append(uni.tick(k * T))
+    assert uni.counts.proposal_rows_late == 2  # slots 0 and 1 had been committed
     assert [g.proposal_source for g in got] == ["fresh", "fresh", "held"]
-    assert [float(g.commit.u_nominal[0]) for g in got[:2]] == [0.9, 0.7]
-    assert uni.on_proposal(5, [[np.inf]]) == 0 and uni.counts.proposals_rejected == 1
-    assert uni.on_proposal(5, [[1.0, 2.0]]) == 0 and uni.counts.proposals_rejected == 2
+    assert [float(g.commit.u_nominal[0]) for g in got] == [0.9, 0.7, 0.9]  # then held
+    assert not uni.on_proposal(5, [[np.inf]]) and uni.counts.proposals_rejected == 1
+    assert not uni.on_proposal(5, [[1.0, 2.0]]) and uni.counts.proposals_rejected == 2
 
 
 def test_a_plan_row_used_for_a_later_slot_is_marked_plan(uni):
@@ -164,21 +164,20 @@ def test_a_plan_row_used_for_a_later_slot_is_marked_plan(uni):
         uni.on_state(unicycle.X0, k * T - 0.01)
         ticks.append(uni.tick(k * T))
     assert [t.proposal_source for t in ticks] == ["fresh", "plan"]
-    assert [t.proposal_age for t in ticks] == [1, 2]  # instants since it arrived
+    # slots between the instant it arrived in (0) and the slot it was used for
+    assert [t.proposal_age for t in ticks] == [2, 3]
     assert [float(t.commit.u_nominal[0]) for t in ticks] == [0.5, 0.25]
 
 
-def test_a_commit_after_its_slot_release_time_is_refused_and_the_backup_released(uni):
-    uni.on_state(unicycle.X0, 0.0)
-    uni.tick(0.0)
-    clock = iter(np.arange(0.0, 100.0, 2 * T))  # every reading of the fast stage's timer
-    uni.perf = lambda: float(next(clock))         # moves two periods on
-    uni.on_state(unicycle.X0, 0.01)
-    tick = uni.tick(T)
-    assert tick.status == "overrun" and not tick.commit.accepted
-    uni.perf = __import__("time").perf_counter
-    nxt = uni.tick(2 * T)
-    assert nxt.release.source == "backup" and nxt.release.certified
+def test_a_commit_after_its_slot_release_time_is_refused_and_the_backup_released(
+        unicycle_system, unicycle_barrier):
+    logic = _logic(unicycle_system, [unicycle_barrier], compute_time=Fixed(2 * T))
+    logic.on_state(unicycle.X0, 0.0)
+    first = logic.tick(0.0)  # the fast stage takes two periods: slot 1 is past by then
+    assert first.status == "overrun" and not first.commit.accepted
+    nxt = logic.tick(T)  # slot 1 releases the backup Step 2 chained for it
+    assert (nxt.release.source, nxt.release.certified) == ("backup", True)
+    assert logic.tick(2 * T).release.source == "held"  # slot 2's commit was late too
 
 
 def test_an_unsafe_start_raises_and_leaves_the_shield_unstarted(uni):

@@ -6,7 +6,8 @@ the nominal proposals (stamped with the slot they are for) and the exogenous sig
 the runtime's fast stage in its timer callback and publishes, at every period, the certified
 command of the slot (stamped with it) and a diagnostic status. See the docs page "ROS 2".
 
-The logic (:class:`ShieldLogic`, :class:`FastStage`) and the message maps
+The logic (:class:`ShieldLogic`, driving the runtime's
+:class:`~delayshield.runtime.FastStage`) and the message maps
 (:mod:`delayshield.ros2.codec`) do not import ROS; the nodes (:class:`ShieldNode`,
 :class:`RobotNode`, :class:`NominalNode`) need ``pip install "delayshield[ros2]"``.
 """
@@ -15,11 +16,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from .fast import Commit, FastStage
 from .logic import TICK_STATUSES, ShieldLogic, ShieldSettings, Tick
 
-__all__ = ["TICK_STATUSES", "Commit", "FastStage", "NominalNode", "RobotNode", "ShieldLogic",
-           "ShieldNode", "ShieldSettings", "Tick"]
+__all__ = ["TICK_STATUSES", "NominalNode", "RobotNode", "ShieldLogic", "ShieldNode",
+           "ShieldSettings", "Tick"]
 
 _NODES = {"ShieldNode": "node", "RobotNode": "demo_nodes", "NominalNode": "demo_nodes"}
 

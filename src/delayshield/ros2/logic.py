@@ -2,8 +2,10 @@
 
 :class:`ShieldLogic` is what the node's timer callback calls (rclpy's pattern: the executor
 owns the loop, the node supplies one callback, the logic lives in an object testable without
-ROS). It keeps the latest measured state and signal with their stamps, the proposals by the
-slot they are for, and drives the runtime's fast stage (:class:`~delayshield.ros2.fast.FastStage`):
+ROS). It keeps the latest measured state and signal with their stamps and the proposals
+that arrived since the last instant, and drives the runtime's fast stage
+(:class:`~delayshield.runtime.FastStage`, which owns the actuator buffer, the proposal table,
+the predictor, the filter and the backup chain):
 
 * at instant ``k`` it releases slot ``k`` (the command published now: what was committed to
   the slot in time, else the certified backup chained for it, else the last value, flagged
@@ -36,8 +38,10 @@ from numpy.typing import NDArray
 from .._tracing import as_nonnegative_int, as_vector
 from ..errors import InvalidInputError, ShieldInfeasible
 from ..runtime.actuator import Release
+from ..runtime.clock import Clock
+from ..runtime.fast import Commit, FastStage
+from ..shield import CompiledFilter, Shield
 from ..system import DiscreteSystem
-from .fast import Commit, FastStage
 
 __all__ = ["TICK_STATUSES", "ShieldLogic", "ShieldSettings", "Tick"]
 
@@ -189,48 +193,52 @@ class ShieldLogic:
 
     Parameters
     ----------
-    system : DiscreteSystem
-        The model (of ``z = [x, p]`` when it carries an exogenous signal).
-    fast_stage : FastStage
-        The runtime's fast stage on the same model (not reset yet).
+    stage : FastStage
+        The runtime's fast stage (not reset yet); its period, ``tau_s`` and backup chain
+        must be the settings'. :meth:`create` builds one.
     settings : ShieldSettings
     record : int
         Ticks kept in :attr:`ticks` (the oldest are dropped; the counts are kept whole).
 
     Examples
     --------
-    The unicycle, a proposal of a constant turn rate and a robot simulated by hand:
+    The unicycle, a planner turning left and a robot simulated by hand, on a virtual clock:
 
     >>> from delayshield import Shield
-    >>> from delayshield.ros2 import FastStage, ShieldLogic, ShieldSettings
+    >>> from delayshield.ros2 import ShieldLogic, ShieldSettings
+    >>> from delayshield.runtime import VirtualClock
     >>> from delayshield.systems import unicycle
     >>> system = unicycle.make_system()
-    >>> shield = Shield([unicycle.make_barrier(system)])
-    >>> logic = ShieldLogic(system, FastStage.from_shield(system, shield),
-    ...                     ShieldSettings(period=0.05))
+    >>> logic = ShieldLogic.create(system, Shield([unicycle.make_barrier(system)]),
+    ...                            ShieldSettings(period=0.05), clock=VirtualClock())
     >>> x = unicycle.X0.copy()
     >>> logic.on_state(x, stamp=0.0)
     True
     >>> for k in range(40):
     ...     now = 0.05 * k
     ...     tick = logic.tick(now)
-    ...     _ = logic.on_proposal(tick.instant + 2, [[1.0]])   # a planner turning left
-    ...     x = system.step(x, tick.release.u)             # the robot applies slot k
+    ...     _ = logic.on_proposal(tick.instant + 2, [[1.0]])   # for the next open slot
+    ...     x = system.step(x, tick.release.u)                 # the robot applies slot k
     ...     _ = logic.on_state(x, stamp=now + 0.01)
-    >>> tick.status, tick.release.source, tick.release.certified
-    ('committed', 'committed', True)
+    >>> tick.status, tick.release.source, tick.release.certified, tick.proposal_source
+    ('committed', 'committed', True, 'fresh')
     """
 
-    def __init__(self, system: DiscreteSystem, fast_stage: FastStage,
-                 settings: ShieldSettings, *, record: int = 100_000) -> None:
-        if not isinstance(system, DiscreteSystem):
-            raise InvalidInputError(f"system must be a DiscreteSystem, got "
-                                    f"{type(system).__name__}")
+    def __init__(self, stage: FastStage, settings: ShieldSettings, *,
+                 record: int = 100_000) -> None:
+        if not isinstance(stage, FastStage):
+            raise InvalidInputError(f"stage must be a FastStage, got {type(stage).__name__}")
         if not isinstance(settings, ShieldSettings):
             raise InvalidInputError(f"settings must be ShieldSettings, got "
                                     f"{type(settings).__name__}")
-        self.system = system
-        self.fast = fast_stage
+        if (stage.period, stage.tau_s, stage.backup_chain) != (
+                float(settings.period), int(settings.shield_delay), int(settings.backup_chain)):
+            raise InvalidInputError(
+                f"the stage runs at T = {stage.period}, tau_s = {stage.tau_s}, backup chain "
+                f"{stage.backup_chain}; the settings say {settings.period}, "
+                f"{settings.shield_delay}, {settings.backup_chain}")
+        self.system: DiscreteSystem = stage.system
+        self.fast = stage
         self.settings = settings
         self.ticks: deque[Tick] = deque(maxlen=as_nonnegative_int(record, "record",
                                                                   allow_zero=False))
@@ -242,12 +250,23 @@ class ShieldLogic:
                             settings.max_signal_instants + 2)
         self._signals: deque[tuple[float, FloatArray]] = deque(maxlen=self._history)
         self._released: dict[int, FloatArray] = {}
-        # slot -> (arrival order, input, row in its plan, arrival instant)
-        self._proposals: dict[int, tuple[int, FloatArray, int, int]] = {}
-        self._arrivals = 0
+        self._pending: list[tuple[int | None, FloatArray]] = []
         self.last_error: str | None = None
         """The last infeasibility the fast stage reported (one line), if any."""
         self.perf: Callable[[], float] = time.perf_counter
+
+    @classmethod
+    def create(cls, system: DiscreteSystem, shield: Shield | CompiledFilter,
+               settings: ShieldSettings, *, fallback: Callable[[Any], Any] | None = None,
+               clock: Clock | None = None, **kw: Any) -> ShieldLogic:
+        """The logic on a new :class:`~delayshield.runtime.FastStage` of ``system`` and
+        ``shield`` with the settings' period, ``tau_s`` and backup chain (``clock``:
+        the clock the commits are timed on, the one ``tick`` is given times of)."""
+        stage = FastStage(system, shield, period=settings.period,
+                          shield_delay=settings.shield_delay,
+                          backup_chain=settings.backup_chain, fallback=fallback, clock=clock,
+                          **kw)
+        return cls(stage, settings)
 
     # ------------------------------------------------------------------ time base
     @property
@@ -274,8 +293,8 @@ class ShieldLogic:
     # ------------------------------------------------------------------ inputs
     @property
     def n_state(self) -> int:
-        """Entries of a measured state: the plant's (``n_plant``) when the model has a
-        signal (it arrives on its own), else ``n_x``."""
+        """Entries of a measured state: the plant's (``n_plant``; with a signal, the signal
+        arrives on its own)."""
         return self.system.n_plant
 
     def on_state(self, x: Any, stamp: float) -> bool:
@@ -314,17 +333,20 @@ class ShieldLogic:
         self.counts.signals += 1
         return True
 
-    def on_proposal(self, slot: int | None, plan: Any) -> int:
+    def on_proposal(self, slot: int | None, plan: Any) -> bool:
         """A proposal for ``slot`` (one input) or a plan for ``slot, slot + 1, ...``
-        (``(N, n_u)`` rows); ``slot=None``: for the first slot still open (a planner that
-        does not stamp its commands, such as a Nav2 controller on ``cmd_vel``). Rows for
-        slots whose fast stage has run are dropped; a later arrival replaces an earlier one
-        for the same slot.
+        (``(N, n_u)`` rows); ``slot=None``: for the first slot still open at the next
+        instant (a planner that does not stamp its commands, such as a Nav2 controller on
+        ``cmd_vel``).
+
+        It is handed to the fast stage's proposal table at the next :meth:`tick`, as a
+        computation started at the instant before (the latest arrival wins a slot; rows for
+        slots whose commit has run are dropped and counted).
 
         Returns
         -------
-        int
-            Rows kept (0 before the shield has started or for a malformed proposal).
+        bool
+            False (counted) before the start or for a malformed proposal.
         """
         n_u = self.system.n_u
         arr = np.asarray(plan, dtype=float)
@@ -335,24 +357,26 @@ class ShieldLogic:
                 or isinstance(slot, bool)
                 or not (slot is None or isinstance(slot, (int, np.integer)))):
             self.counts.proposals_rejected += 1
-            return 0
+            return False
         self.counts.proposals += 1
         if not self.started:
             self.counts.proposal_rows_late += arr.shape[0]
-            return 0
-        first_open = self._next + self.settings.shield_delay  # the next slot to commit
-        start = first_open if slot is None else int(slot)
-        self._arrivals += 1
-        arrived = self._next - 1
-        kept = 0
-        for i in range(arr.shape[0]):
-            s = start + i
-            if s < first_open:
-                self.counts.proposal_rows_late += 1
-                continue
-            self._proposals[s] = (self._arrivals, arr[i].copy(), i, arrived)
-            kept += 1
-        return kept
+            return False
+        self._pending.append((None if slot is None else int(slot), arr.copy()))
+        return True
+
+    def _offer_pending(self, k: int) -> None:
+        """The proposals that arrived since instant ``k - 1``, newest first: the stage keeps
+        the first offer per slot among computations of the same start instant."""
+        stage = self.fast
+        open_slot = stage.open_slot
+        for slot, arr in reversed(self._pending):
+            start = open_slot if slot is None else slot
+            late = min(max(open_slot - start, 0), arr.shape[0])
+            self.counts.proposal_rows_late += late
+            if late < arr.shape[0]:
+                stage.offer(start, arr, start=k - 1)
+        self._pending.clear()
 
     # ------------------------------------------------------------------ one instant
     def _signal_at(self, m: int) -> tuple[FloatArray | None, str, float]:
@@ -387,9 +411,31 @@ class ShieldLogic:
         if p is None:
             return None, problem, age, m, p_age
         z = np.concatenate([x, p]) if self.system.n_p else x
-        for s in range(m, k):
-            z = self.system.step(z, self._released[s])
+        for s in range(m, k):  # eq. 18 over the inputs released since the measurement
+            z = self.fast.model_step(z, self._released[s])
         return z, "committed", age, m, p_age
+
+    def _start(self, now: float) -> bool:
+        assert self._state is not None
+        if now - self._state[0] > (self.settings.max_state_instants + 0.5) * \
+                self.settings.period:
+            return False  # too old to start from
+        self.t0 = float(now)
+        z0 = self._state_now(0)[0]
+        if z0 is None:
+            self.t0 = None
+            return False
+        stage = self.fast
+        n_u = self.system.n_u
+        try:
+            # Step 2 filters the fallback's inputs, else zero
+            stage.reset(z0, nominal=None if stage.fallback is not None
+                        else (lambda _x: np.zeros(n_u)))
+        except Exception:
+            self.t0 = None  # not started: the next tick tries again
+            raise
+        stage.start(self.t0)
+        return True
 
     def tick(self, now: float) -> Tick | None:
         """Run the sampling instant due at ``now``: release, then commit.
@@ -398,7 +444,6 @@ class ShieldLogic:
         state (:meth:`FastStage.reset`) and instant 0. Before that it returns None (nothing
         is released: the robot holds still). A tick that comes more than a period late
         releases the slots it missed without publishing them and runs the instant due now.
-
         Under the shield's ``on_infeasible="raise"`` an instant without a permissive input
         commits nothing (status ``"infeasible"``): its slot releases the certified backup
         chained for it, or the held value, flagged.
@@ -412,27 +457,17 @@ class ShieldLogic:
             At the start, when Step 2 finds no permissive input (``"raise"``).
         """
         T = self.settings.period
-        if self.t0 is None:
-            if self._state is None:
-                return None
-            stamp = self._state[0]
-            if now - stamp > (self.settings.max_state_instants + 0.5) * T:
-                return None  # too old to start from
-            self.t0 = float(now)
-            z0, status, _, _, _ = self._state_now(0)
-            if z0 is None:
-                self.t0 = None
-                return None
-            try:
-                self.fast.reset(z0)
-            except Exception:
-                self.t0 = None  # not started: the next tick tries again
-                raise
+        stage = self.fast
+        if stage.clock.virtual:
+            stage.clock.sleep_until(now)
+        if self.t0 is None and (self._state is None or not self._start(now)):
+            return None
+        assert self.t0 is not None
         k = max(self._next, math.floor((now - self.t0) / T + 1e-6))
         missed = k - self._next
         for s in range(self._next, k):
-            self._remember(s, self.fast.release(s))
-        release = self.fast.release(k)
+            self._remember(s, stage.release(s))
+        release = stage.release(k)
         self._remember(k, release)
         self._next = k + 1
         self.counts.ticks += 1
@@ -440,33 +475,24 @@ class ShieldLogic:
         self.counts.uncertified_releases += int(not release.certified)
 
         f0 = self.perf()
-        j = k + self.settings.shield_delay
+        self._offer_pending(k)
         z, status, age, m, p_age = self._state_now(k)
-        prop = self._proposals.pop(j, None)
-        for s in [s for s in self._proposals if s <= j]:
-            del self._proposals[s]
         commit = None
-        source, prop_age = "none", -1
         if z is not None:
             try:
-                commit = self.fast.step(k, z, None if prop is None else prop[1],
-                                        deadline=self.time_of(j),
-                                        clock=lambda: now + (self.perf() - f0))
+                commit = stage.step(k, z, started=f0)
             except ShieldInfeasible as exc:  # the slot releases its backup (or is held)
                 self.last_error = f"instant {k}: {str(exc).splitlines()[0]}"
                 status = "infeasible"
             else:
-                if prop is not None:
-                    source, prop_age = ("fresh" if prop[2] == 0 else "plan"), k - prop[3]
-                else:
-                    source = commit.proposal_source
                 status = "committed" if commit.accepted else "overrun"
         latency = self.perf() - f0
         self.counts.statuses[status] += 1
         tick = Tick(instant=k, time=self.time_of(k), now=float(now), release=release,
                     missed=missed, status=status, commit=commit, state_age=age,
-                    state_instant=m, signal_age=p_age, proposal_source=source,
-                    proposal_age=prop_age, latency=latency)
+                    state_instant=m, signal_age=p_age,
+                    proposal_source=commit.source if commit is not None else "none",
+                    proposal_age=commit.age if commit is not None else -1, latency=latency)
         self.ticks.append(tick)
         return tick
 

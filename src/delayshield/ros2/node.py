@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -39,7 +40,6 @@ from .codec import (
     parse_fields,
     state_from_odometry,
 )
-from .fast import FastStage
 from .logic import ShieldLogic, ShieldSettings, Tick
 
 __all__ = ["COMMAND_INTERFACES", "PARAMETERS", "STATE_INTERFACES", "ShieldNode",
@@ -112,6 +112,23 @@ def parse_constants(text: str) -> dict[str, float]:
                                     f"{', '.join(TWIST_FIELDS)}, got {item!r}")
         out[name.strip()] = float(value)
     return out
+
+
+class _NodeClock:
+    """The node's ROS clock in seconds since the node started: the clock the fast stage
+    times its commits on (the same one the timer fires on and the stamps are read in)."""
+
+    virtual = False
+
+    def __init__(self, node: ShieldNode) -> None:
+        self._node = node
+
+    def now(self) -> float:
+        return self._node._seconds(self._node.get_clock().now().nanoseconds)
+
+    def sleep_until(self, t: float) -> None:
+        while (remaining := t - self.now()) > 0:
+            time.sleep(min(remaining, 0.01))
 
 
 def _time_msg(ns: int) -> Any:
@@ -194,10 +211,9 @@ class ShieldNode(Node):
             backup_chain=int(p["backup_chain"]),
             max_state_age=float(p["max_state_age"]) or None,
             max_signal_age=float(p["max_signal_age"]) or None)
-        fast = FastStage.from_shield(system, shield, shield_delay=self.settings.shield_delay,
-                                     backup_chain=self.settings.backup_chain,
-                                     fallback=fallback)
-        self.logic = ShieldLogic(system, fast, self.settings)
+        self._epoch_ns = self.get_clock().now().nanoseconds
+        self.logic = ShieldLogic.create(system, shield, self.settings, fallback=fallback,
+                                        clock=_NodeClock(self))
         self.state_interface = _choice(p, "state_interface", STATE_INTERFACES)
         self.proposal_interface = _choice(p, "proposal_interface", COMMAND_INTERFACES)
         self.command_interface = _choice(p, "command_interface", COMMAND_INTERFACES)
@@ -210,7 +226,6 @@ class ShieldNode(Node):
         self.command_constants = parse_constants(str(p["command_constants"]))
         self.frame_id = str(p["frame_id"])
         self.record_path = str(p["record_path"])
-        self._epoch_ns = self.get_clock().now().nanoseconds
         self._previous_state: np.ndarray | None = None
 
         depth = int(p["qos_depth"])
@@ -368,7 +383,7 @@ class ShieldNode(Node):
             values = {
                 "started": True, "slot": rel.slot, "release_source": rel.source,
                 "certified": rel.certified, "status": tick.status,
-                "shield_active": bool(c.shield_active) if c is not None else False,
+                "shield_active": bool(c.modified) if c is not None else False,
                 "fallback": fallback, "proposal_source": tick.proposal_source,
                 "min_psi": c.psi if c is not None else math.nan,
                 "state_age": tick.state_age, "latency": tick.latency,
@@ -396,8 +411,9 @@ class ShieldNode(Node):
                 "commit": None if c is None else {
                     "slot": c.slot, "x_predicted": c.x_predicted.tolist(),
                     "u_nominal": c.u_nominal.tolist(), "u": c.u.tolist(),
-                    "shield_active": c.shield_active, "certified": c.certified,
-                    "psi": c.psi, "accepted": c.accepted, "backups": c.backups},
+                    "shield_active": c.modified, "certified": c.certified,
+                    "psi": c.psi, "accepted": c.accepted, "backups": c.chain,
+                    "chain_latency": c.chain_latency},
             })
         return {"period": self.settings.period, "tau_s": self.settings.shield_delay,
                 "backup_chain": self.settings.backup_chain, "backend": self.backend,
