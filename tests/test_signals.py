@@ -451,3 +451,103 @@ def test_a_robust_margin_for_the_signal_error_is_safe_but_worse_than_a_worst_cas
     assert results[3][0] == pytest.approx(1.983, abs=1e-2) and results[3][1] > 9.0
     assert results[8][1] is None  # Step 2 finds no input with psi_1 >= delta
 
+
+
+# ------------------------------------------------------------------ signals from outside
+class _SplitPlant:
+    """A robot whose driver measures the other agents on their own: ``read_state()`` is the
+    plant's x, ``read_signal()`` the obstacles' p (issue #20.5)."""
+
+    def __init__(self, system, z0):
+        self.inner = SimulatedPlant(system, z0)
+        self.n = system.n_plant
+
+    def read_state(self):
+        return self.inner.read_state()[: self.n]
+
+    def read_signal(self):
+        return self.inner.read_state()[self.n:]
+
+    def apply(self, u):
+        self.inner.apply(u)
+
+
+def test_runtime_reads_the_signal_from_the_plant_on_its_own_with_the_same_run():
+    from delayshield.runtime import SignalPlant, read_measured_state
+
+    sc = SCENARIOS["moving_obstacles"](n_obstacles=2)
+    cfg = RuntimeConfig(period=T, shield_delay=1, nominal_delay=2, executor="simulated",
+                        nominal_compute_time=Fixed(0.07), fast_compute_time=Fixed(1e-4))
+    runs = []
+    for plant in (SimulatedPlant(sc.plant_system, sc.x0), _SplitPlant(sc.plant_system, sc.x0)):
+        rt = Runtime(sc.system, sc.barriers, sc.nominal, cfg, clock=VirtualClock(),
+                     backend="python")
+        runs.append(rt.run(plant, 120))
+    assert isinstance(_SplitPlant(sc.system, sc.x0), SignalPlant)
+    np.testing.assert_array_equal(runs[0].states, runs[1].states)
+    np.testing.assert_array_equal(runs[0].u_committed, runs[1].u_committed)
+    assert runs[1].summary()["uncertified_steps"] == 0
+    # a signal of the wrong size is refused with its name
+    bad = _SplitPlant(sc.system, sc.x0)
+    bad.read_signal = lambda: np.zeros(3)
+    with pytest.raises(InvalidInputError, match="signal"):
+        read_measured_state(bad, sc.system, "x(0)")
+
+
+def test_gym_plant_and_shield_wrapper_take_the_signal_on_its_own():
+    """The env reports the obstacles in ``info`` (its observation is the robot alone): the
+    wrapper given ``signal="obstacles"`` sends exactly what it sends when the observation
+    carries ``z = [x, p]``; a GymPlant given ``signal=`` runs the same runtime."""
+    gym = pytest.importorskip("gymnasium")
+    dsg = pytest.importorskip("delayshield.gym")
+    from delayshield.runtime import GymPlant
+
+    class RobotOnly(gym.Wrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float64)
+
+        def reset(self, **kw):
+            z, info = self.env.reset(**kw)
+            return z[:3], {**info, "obstacles": z[3:]}
+
+        def step(self, action):
+            z, r, term, trunc, info = self.env.step(action)
+            return z[:3], r, term, trunc, {**info, "obstacles": z[3:]}
+
+    model = moving_obstacles.make_system(3, max_turn_rate=60.0)
+    sent = []
+    for split in (False, True):
+        env = _CrossingEnv()
+        inner = RobotOnly(env) if split else env
+        wrapped = dsg.ShieldWrapper(dsg.DelayedActionWrapper(inner, 2),
+                                    moving_obstacles.make_barriers(model), delay=2,
+                                    system=model, signal="obstacles" if split else None)
+        obs, _ = wrapped.reset(seed=3)
+        us = []
+        for _ in range(60):
+            obs, _, _, _, info = wrapped.step(np.clip(env.sc.nominal(obs), -60.0, 60.0))
+            us.append(info["u"])
+        sent.append(np.array(us))
+    np.testing.assert_array_equal(sent[0], sent[1])
+    with pytest.raises(InvalidInputError, match="exogenous signal"):
+        dsg.ShieldWrapper(dsg.DelayedActionWrapper(_CrossingEnv(), 1),
+                          unicycle.make_barrier(unicycle.make_system(max_turn_rate=60.0)),
+                          delay=1, signal="obstacles")
+    wrapped = dsg.ShieldWrapper(dsg.DelayedActionWrapper(RobotOnly(_CrossingEnv()), 1),
+                                moving_obstacles.make_barriers(model), delay=1, system=model,
+                                signal="nowhere")
+    with pytest.raises(InvalidInputError, match="nowhere"):
+        wrapped.reset(seed=0)
+
+    sc = SCENARIOS["moving_obstacles"](n_obstacles=3)
+    cfg = RuntimeConfig(period=T, nominal_delay=1, executor="simulated",
+                        nominal_compute_time=Fixed(0.02), fast_compute_time=Fixed(1e-4))
+    tels = []
+    for plant in (GymPlant(_CrossingEnv(), seed=1),
+                  GymPlant(_CrossingEnv(), state=lambda o, e: o[:3],
+                           signal=lambda o, e: o[3:], seed=1)):
+        rt = Runtime(sc.system, sc.barriers, sc.nominal, cfg, clock=VirtualClock(),
+                     backend="python")
+        tels.append(rt.run(plant, 40))
+    np.testing.assert_array_equal(tels[0].states, tels[1].states)

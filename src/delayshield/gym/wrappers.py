@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import collections
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -294,6 +294,14 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         composed on top of it.
     penalty : InterventionPenalty, optional
         Subtract a penalty for interventions from the reward (default: none).
+    signal : str or callable, optional
+        For a model with an exogenous signal (:meth:`DiscreteSystem.with_signal
+        <delayshield.system.DiscreteSystem.with_signal>`: other agents, a lead vehicle): where
+        the measured ``p(t)`` comes from, on its own instead of packed into the state. A key
+        of a ``Dict`` observation, else of ``info`` (``"obstacles"``), or
+        ``signal(observation, info) -> p``. The state (``observation_to_state``,
+        ``info["state"]`` or the observation) is then the plant's ``x`` without it, and the
+        shield works on ``z = [x, p]``. Default: the state carries the signal.
 
     Notes
     -----
@@ -328,13 +336,14 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         backend: str = "auto",
         action_map: ActionMap | None = None,
         penalty: InterventionPenalty | None = None,
+        signal: str | Callable[[Any, dict[str, Any]], Any] | None = None,
     ) -> None:
         # the kwargs hold CasADi objects: recorded, not deep-copied
         RecordConstructorArgs.__init__(
             self, _disable_deepcopy=True, barrier=barrier, delay=delay, system=system,
             shield=shield, on_infeasible=on_infeasible, margin=margin,
             action_inputs=action_inputs, observation_to_state=observation_to_state,
-            backend=backend, action_map=action_map, penalty=penalty)
+            backend=backend, action_map=action_map, penalty=penalty, signal=signal)
         gymnasium.Wrapper.__init__(self, env)
         unwrapped = env.unwrapped
         if barrier is None:
@@ -360,6 +369,15 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 f"bounds, got {system!r} and {model!r}")
         if penalty is not None and not isinstance(penalty, InterventionPenalty):
             raise InvalidInputError(f"penalty must be an InterventionPenalty, got {penalty!r}")
+        if signal is not None:
+            if not (isinstance(signal, str) or callable(signal)):
+                raise InvalidInputError(f"signal must be a key (str) or callable "
+                                        f"(observation, info) -> p, got {signal!r}")
+            if system.n_p == 0:
+                raise InvalidInputError(
+                    f"signal= is for a model with an exogenous signal "
+                    f"(DiscreteSystem.with_signal); {system.name} has none")
+        self._signal = signal
         self.penalty = penalty
         self.system = system
         self.delay = as_nonnegative_int(delay, "delay", limit="delay")
@@ -471,7 +489,20 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
 
     # ------------------------------------------------------------------ conversions
     def _state(self, obs: Any, info: dict[str, Any]) -> FloatArray:
-        return _true_state(obs, info, self._to_state, self.system.n_x)
+        signal = self._signal
+        if signal is None:
+            return _true_state(obs, info, self._to_state, self.system.n_x)
+        x = _true_state(obs, info, self._to_state, self.system.n_plant)
+        if callable(signal):
+            raw = signal(obs, info)
+        elif isinstance(obs, Mapping) and signal in obs:
+            raw = obs[signal]
+        elif signal in info:
+            raw = info[signal]
+        else:
+            raise InvalidInputError(f"signal={signal!r}: neither the observation nor info "
+                                    "has that key")
+        return np.concatenate([x, as_vector(raw, self.system.n_p, f"signal {signal!r}")])
 
     def _input(self, action: Any, amap: ActionMap | None) -> FloatArray:
         if self._discrete:

@@ -144,6 +144,9 @@ def run_demo(config: DemoConfig, out: str | Path) -> dict[str, Any]:
     factory = resolve_scenario(config.scenario)  # fails here, before any process starts
     scenario = factory(T=config.period) if config.period is not None else factory()
     period = float(config.period or scenario.T or 0.05)
+    if config.nominal == "mpc" and scenario.make_mpc is None:
+        raise InvalidInputError(f"the scenario {config.scenario} has no MPC "
+                                "(Scenario.make_mpc is None); use the nominal 'paper'")
     domain = config.domain_id if config.domain_id is not None else random.randint(1, 100)
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
@@ -244,7 +247,11 @@ def assemble(scenario: Any, shield: dict[str, Any], robot: dict[str, Any],
         return [default if c is None else c[key] for c in commits]
 
     x_pred = np.array(col("x_predicted", nan_x), dtype=float).reshape(-1, n_x)
-    latency = np.array([t["latency"] for t in ticks], dtype=float)
+    # the fast stage's own time (release to commit) where it committed, else the tick's
+    latency = np.array([t["latency"] if t["commit"] is None else t["commit"]["latency"]
+                        for t in ticks], dtype=float)
+    duration = np.array([t["latency"] if t["commit"] is None else t["commit"]["duration"]
+                         for t in ticks], dtype=float)
     nom_rows = nominal["rows"]
     nom_started = np.array([(r["started_ns"] - t0_ns) * 1e-9 for r in nom_rows], dtype=float)
     nom_finished = np.array([(r["finished_ns"] - t0_ns) * 1e-9 for r in nom_rows], dtype=float)
@@ -270,7 +277,8 @@ def assemble(scenario: Any, shield: dict[str, Any], robot: dict[str, Any],
         shield_active=np.array(col("shield_active", False), dtype=bool),
         certified=np.array(col("certified", False), dtype=bool),
         psi=np.array(col("psi", np.nan), dtype=float),
-        fast_latency=latency, chain_latency=np.zeros(n), fast_duration=latency,
+        fast_latency=latency, chain_latency=np.array(col("chain_latency", 0.0), dtype=float),
+        fast_duration=duration,
         fast_overrun=np.array([t["status"] == "overrun" for t in ticks], dtype=bool),
         nominal_start_instant=np.floor(nom_started / T + 1e-9).astype(np.int64),
         nominal_slot=nom_slot, nominal_started=nom_started, nominal_finished=nom_finished,

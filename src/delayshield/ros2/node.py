@@ -413,6 +413,7 @@ class ShieldNode(Node):
                     "u_nominal": c.u_nominal.tolist(), "u": c.u.tolist(),
                     "shield_active": c.modified, "certified": c.certified,
                     "psi": c.psi, "accepted": c.accepted, "backups": c.chain,
+                    "latency": c.latency, "duration": c.duration,
                     "chain_latency": c.chain_latency},
             })
         return {"period": self.settings.period, "tau_s": self.settings.shield_delay,

@@ -12,7 +12,7 @@ from .clock import Clock, RealClock, VirtualClock
 from .core import RUNTIME_MODES, Runtime, RuntimeConfig
 from .fast import Commit, FastStage, PaperStage, Proposal
 from .latency import LatencyProfile, measure_latency, suggest_delay
-from .plant import GymPlant, Plant, SimulatedPlant
+from .plant import GymPlant, Plant, SignalPlant, SimulatedPlant, read_measured_state
 from .stages import EXECUTORS, NominalOutcome
 from .telemetry import ComputationRecord, StepRecord, Telemetry, TelemetryRecorder
 from .timing import (
@@ -50,6 +50,7 @@ __all__ = [
     "Release",
     "Runtime",
     "RuntimeConfig",
+    "SignalPlant",
     "SimulatedPlant",
     "StepRecord",
     "Telemetry",
@@ -58,5 +59,6 @@ __all__ = [
     "VirtualClock",
     "measure_latency",
     "parse_compute_time",
+    "read_measured_state",
     "suggest_delay",
 ]

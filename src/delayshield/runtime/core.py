@@ -38,7 +38,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._fast import FastFunction
-from .._tracing import as_vector
 from ..barrier import HighOrderCBF, min_h_function
 from ..errors import InvalidInputError, ShieldInfeasible
 from ..native import build_or_fall_back
@@ -46,7 +45,7 @@ from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
 from .clock import Clock, RealClock, VirtualClock
 from .fast import Commit, FastStage, PaperStage
-from .plant import Plant
+from .plant import Plant, read_measured_state
 from .stages import EXECUTORS, NominalOutcome, make_stage
 from .telemetry import StepRecord, Telemetry, TelemetryRecorder
 from .timing import ComputeTime, Never
@@ -344,7 +343,7 @@ class Runtime:
         T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h
         paper = cfg.mode == "paper"
         rng = np.random.default_rng(cfg.seed)
-        x0 = as_vector(plant.read_state(), n_x, "plant state x(0)")
+        x0 = read_measured_state(plant, system, "x(0)")
 
         stage = self.make_fast_stage(rng=rng)
         # Step 2: chained-permissive inputs for slots 0 .. tau_s - 1 and their backups
@@ -375,7 +374,7 @@ class Runtime:
                 t_k = t0 + k * T
                 clock.sleep_until(t_k)
                 now = clock.now()
-                x = as_vector(plant.read_state(), n_x, f"plant state x({k})")
+                x = read_measured_state(plant, system, f"x({k})")
                 rel = stage.release(k)
                 plant.apply(rel.u)
                 f0 = perf()
@@ -398,7 +397,7 @@ class Runtime:
                 if getattr(plant, "done", False):
                     stop_reason = "plant_done"
                     break
-            x = as_vector(plant.read_state(), n_x, f"plant state x({len(recorder.steps)})")
+            x = read_measured_state(plant, system, f"x({len(recorder.steps)})")
         except ShieldInfeasible as exc:
             # the commit of step k found no permissive input: keep what was recorded
             infeasible, stop_reason = exc, "infeasible"

@@ -2,6 +2,10 @@
 
 For hardware, implement :class:`Plant`: ``read_state()`` samples the sensors at the
 sampling instant, ``apply(u)`` writes the input the actuator holds until the next instant.
+A model with an exogenous signal (:meth:`~delayshield.system.DiscreteSystem.with_signal`)
+needs the measured signal ``p(k)`` too: either ``read_state()`` returns the joint state
+``z = [x, p]``, or the plant also has ``read_signal()`` (optional, see
+:class:`SignalPlant`), and ``read_state()`` returns the plant's own state ``x``.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from .._tracing import as_vector
 from ..errors import InvalidInputError
 from ..system import DiscreteSystem
 
-__all__ = ["GymPlant", "Plant", "SimulatedPlant"]
+__all__ = ["GymPlant", "Plant", "SignalPlant", "SimulatedPlant", "read_measured_state"]
 
 FloatArray = NDArray[np.float64]
 
@@ -35,6 +39,51 @@ class Plant(Protocol):
     def apply(self, u: FloatArray) -> None:
         """Apply ``u`` from this instant to the next (zero-order hold)."""
         ...
+
+
+@runtime_checkable
+class SignalPlant(Plant, Protocol):
+    """A :class:`Plant` that measures the exogenous signal on its own.
+
+    ``read_signal()`` returns ``p(k)`` at the current instant (the other agents' states, a
+    lead vehicle's speed), and ``read_state()`` the plant's ``x(k)`` without it; the runtime
+    joins them into ``z = [x, p]`` (:func:`read_measured_state`). ``read_signal()`` may
+    return None: the signal is then inside ``read_state()`` (the full ``z``). Plants without
+    ``read_signal`` keep working (their ``read_state()`` is ``z``).
+    """
+
+    def read_signal(self) -> FloatArray | None:
+        """The measured signal ``p(k)`` (``(n_p,)``), or None when ``read_state`` has it."""
+        ...
+
+
+def read_measured_state(plant: Plant, system: DiscreteSystem, name: str = "x") -> FloatArray:
+    """The model state the plant measures now: ``read_state()``, joined with
+    ``read_signal()`` when the plant has one and the model carries a signal.
+
+    Raises
+    ------
+    InvalidInputError
+        A state or signal of the wrong size or not finite (``name`` in the message).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from delayshield.systems import moving_obstacles
+    >>> system = moving_obstacles.make_system(1)
+    >>> class Robot:
+    ...     def read_state(self): return np.array([-4.0, 0.0, 0.0])
+    ...     def read_signal(self): return np.array([0.0, 1.0, 0.0, -0.4])
+    ...     def apply(self, u): pass
+    >>> read_measured_state(Robot(), system).tolist()
+    [-4.0, 0.0, 0.0, 0.0, 1.0, 0.0, -0.4]
+    """
+    reader = getattr(plant, "read_signal", None)
+    p = reader() if system.n_p and callable(reader) else None
+    if p is None:
+        return as_vector(plant.read_state(), system.n_x, f"plant state {name}")
+    return np.concatenate([as_vector(plant.read_state(), system.n_plant, f"plant state {name}"),
+                           as_vector(p, system.n_p, f"plant signal p at {name}")])
 
 
 class SimulatedPlant:
@@ -106,6 +155,10 @@ class GymPlant:
         ``delayshield/UnicycleObstacle-v0``), or give ``state``.
     state : callable, optional
         ``state(observation, env) -> x``; default: the observation itself.
+    signal : callable, optional
+        ``signal(observation, env) -> p``: the exogenous signal measured on its own
+        (:meth:`read_signal`); ``state`` then gives the plant's ``x`` without it. Default:
+        none (the state carries the signal, if the model has one).
     seed, options :
         Passed to ``env.reset`` (done here, at construction).
 
@@ -118,9 +171,13 @@ class GymPlant:
     """
 
     def __init__(self, env: Any, *, state: Callable[[Any, Any], Any] | None = None,
+                 signal: Callable[[Any, Any], Any] | None = None,
                  seed: int | None = None, options: dict[str, Any] | None = None) -> None:
+        if signal is not None and not callable(signal):
+            raise InvalidInputError("signal must be callable: (observation, env) -> p")
         self.env = env
         self._state = state or (lambda obs, _env: obs)
+        self._signal = signal
         self._obs, info = env.reset(seed=seed, options=options)
         self.rewards: list[float] = []
         self.infos: list[dict[str, Any]] = [info]
@@ -128,6 +185,12 @@ class GymPlant:
 
     def read_state(self) -> FloatArray:
         return np.asarray(self._state(self._obs, self.env), dtype=float).reshape(-1).copy()
+
+    def read_signal(self) -> FloatArray | None:
+        """``signal(observation, env)``, or None without a ``signal``."""
+        if self._signal is None:
+            return None
+        return np.asarray(self._signal(self._obs, self.env), dtype=float).reshape(-1).copy()
 
     def apply(self, u: FloatArray) -> None:
         space = getattr(self.env, "action_space", None)
