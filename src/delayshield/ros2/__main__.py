@@ -11,6 +11,7 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
+from typing import Any
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -31,7 +32,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rclpy.init(args=[sys.argv[0], *ros_args],
                signal_handler_options=SignalHandlerOptions.NO)
     deadline = time.monotonic() + args.timeout
-    node: object
+    node: Any
     try:
         if args.role == "shield":
             from .node import ShieldNode
@@ -54,8 +55,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             spin_until_stopped([node], until=done)
         finally:
-            node.write_record()  # type: ignore[attr-defined]
-            node.destroy_node()  # type: ignore[attr-defined]
+            node.write_record()
+            node.destroy_node()
     finally:
         rclpy.try_shutdown()
     return 0

@@ -173,10 +173,11 @@ def run_demo(config: DemoConfig, out: str | Path) -> dict[str, Any]:
     started = time.monotonic()
     try:
         for role in ("robot", "nominal", "shield"):
-            extra = (["--duration", repr(float(config.duration))] if role == "shield" else [])
+            duration = (["--duration", repr(float(config.duration))] if role == "shield"
+                        else [])
             procs[role] = subprocess.Popen(
                 [sys.executable, "-m", "delayshield.ros2", role, "--timeout",
-                 repr(float(timeout)), *extra, *_ros_args(params[role])],
+                 repr(float(timeout)), *duration, *_ros_args(params[role])],
                 env=env, stdout=logs[role], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         try:
             code = procs["shield"].wait(timeout=timeout + 30.0)
@@ -198,7 +199,8 @@ def run_demo(config: DemoConfig, out: str | Path) -> dict[str, Any]:
             raise DemoProcessError(f"the {role} node wrote no record (exit code "
                                    f"{procs[role].returncode}); see "
                                    f"{out / 'logs' / (role + '.log')}")
-    loaded = {role: json.loads(path.read_text()) for role, path in records.items()}
+    loaded: dict[str, dict[str, Any]] = {role: json.loads(path.read_text())
+                                         for role, path in records.items()}
     tel, extra = assemble(scenario, loaded["shield"], loaded["robot"], loaded["nominal"])
     summary = tel.summary()
     summary.update(extra)
@@ -263,7 +265,8 @@ def assemble(scenario: Any, shield: dict[str, Any], robot: dict[str, Any],
     tel = Telemetry(
         period=T, tau_s=tau_s, tau_h=1, mode="two_stage", executor="ros2", clock="real",
         backup_chain=int(shield["backup_chain"]), margin=float(shield["margin"]),
-        time=instants * T, lateness=np.array([t["now"] - t["time"] for t in ticks], float),
+        time=(instants * T).astype(np.float64),
+        lateness=np.array([t["now"] - t["time"] for t in ticks], dtype=float),
         states=states, h=h,
         applied=np.array([t["release_u"] for t in ticks], dtype=float).reshape(-1, n_u),
         applied_source=np.array([t["release_source"] for t in ticks], dtype=str),

@@ -25,7 +25,7 @@ def spin_until_stopped(nodes: Sequence[Any], *, duration: float | None = None,
     """Spin ``nodes`` until ``duration`` seconds have passed, ``until()`` is true, or SIGINT or
     SIGTERM arrives (handlers installed only in the main thread). Returns the seconds spun."""
     stop = threading.Event()
-    previous: dict[int, Any] = {}
+    previous: dict[signal.Signals, Any] = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
