@@ -8,6 +8,7 @@ Build (warnings are errors, nitpicky cross-references):
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,11 @@ nitpick_ignore = [
     ("py:class", "matplotlib.figure.Figure"),
     ("py:exc", "gymnasium.error.ResetNeeded"),
 ]
+
+# The ROS 2 nodes import rclpy (extra ros2); without it their pages are built from mocks.
+if importlib.util.find_spec("rclpy") is None:
+    autodoc_mock_imports = ["rclpy", "rcl_interfaces", "std_msgs", "geometry_msgs",
+                            "nav_msgs", "diagnostic_msgs"]
 
 # -- autodoc / napoleon ------------------------------------------------------------------
 # The numpydoc docstrings carry the types in prose ("(n_x,) array_like", "callable",

@@ -198,7 +198,8 @@ class ShieldLogic:
         must be the settings'. :meth:`create` builds one.
     settings : ShieldSettings
     record : int
-        Ticks kept in :attr:`ticks` (the oldest are dropped; the counts are kept whole).
+        Ticks kept in the attribute ``ticks`` (the oldest are dropped; the counts are kept
+        whole).
 
     Examples
     --------
@@ -271,7 +272,7 @@ class ShieldLogic:
     # ------------------------------------------------------------------ time base
     @property
     def started(self) -> bool:
-        """The first tick with a state ran (slot 0 was released at :attr:`t0`)."""
+        """Whether the first tick with a state has run (slot 0 was released at ``t0``)."""
         return self.t0 is not None
 
     @property
@@ -293,8 +294,8 @@ class ShieldLogic:
     # ------------------------------------------------------------------ inputs
     @property
     def n_state(self) -> int:
-        """Entries of a measured state: the plant's (``n_plant``; with a signal, the signal
-        arrives on its own)."""
+        """The number of entries of a measured state, the plant's ``n_plant`` (with a
+        signal, the signal arrives on its own)."""
         return self.system.n_plant
 
     def on_state(self, x: Any, stamp: float) -> bool:
@@ -441,7 +442,7 @@ class ShieldLogic:
         """Run the sampling instant due at ``now``: release, then commit.
 
         The first call with a usable state starts the shield: ``t0 = now``, Step 2 at that
-        state (:meth:`FastStage.reset`) and instant 0. Before that it returns None (nothing
+        state (:meth:`~delayshield.runtime.fast.FastStage.reset`) and instant 0. Before that it returns None (nothing
         is released: the robot holds still). A tick that comes more than a period late
         releases the slots it missed without publishing them and runs the instant due now.
         Under the shield's ``on_infeasible="raise"`` an instant without a permissive input

@@ -46,10 +46,10 @@ __all__ = ["COMMAND_INTERFACES", "PARAMETERS", "STATE_INTERFACES", "ShieldNode",
            "parse_constants"]
 
 STATE_INTERFACES: tuple[str, ...] = ("array", "odometry")
-"""Message types of the measured state: a stamped ``Float64MultiArray`` (``data[0]`` the
+"""The message types of the measured state, a stamped ``Float64MultiArray`` (``data[0]`` the
 measurement time, seconds on the ROS clock) or a ``nav_msgs/Odometry`` (``state_map``)."""
 COMMAND_INTERFACES: tuple[str, ...] = ("array", "twist_stamped", "twist")
-"""Message types of proposals and commands: a slot-stamped ``Float64MultiArray``, a
+"""The message types of proposals and commands, a slot-stamped ``Float64MultiArray``, a
 ``geometry_msgs/TwistStamped`` or a ``geometry_msgs/Twist`` (``input_map``)."""
 _MESSAGE: dict[str, Any] = {"array": Float64MultiArray, "twist_stamped": TwistStamped,
                             "twist": Twist, "odometry": Odometry}
@@ -91,7 +91,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "frame_id": ("base_link", "header.frame_id of the commands"),
     "record_path": ("", "write the ticks and counts as JSON here at shutdown (empty: no)"),
 }
-"""The node's ROS parameters: name -> (default, description)."""
+"""The node's ROS parameters, each name with its default and its description."""
 
 
 def parse_constants(text: str) -> dict[str, float]:
@@ -155,7 +155,7 @@ class ShieldNode(Node):
         Default ``Shield(barriers)`` (compiled per the ``backend`` parameter).
     node_name : str
     **node_kwargs
-        Passed to :class:`rclpy.node.Node` (``context``, ``namespace``,
+        Passed to ``rclpy.node.Node`` (``context``, ``namespace``,
         ``parameter_overrides``, ``cli_args``).
 
     Notes

@@ -1,6 +1,6 @@
 """Spinning nodes until a duration has passed or the process is told to stop.
 
-rclpy's pattern: the executor owns the loop. A :class:`~rclpy.executors.SingleThreadedExecutor`
+rclpy's pattern: the executor owns the loop. A ``rclpy.executors.SingleThreadedExecutor``
 spins in the calling thread (the events executor of this ROS version hung and ignored
 SIGTERM), SIGINT and SIGTERM end the loop, and the executor is shut down before the caller
 destroys its nodes (a spinning daemon thread at interpreter exit aborts the process).
