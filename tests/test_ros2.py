@@ -284,3 +284,26 @@ def test_the_command_names_the_extra_when_ros_is_missing(tmp_path, capsys, monke
     monkeypatch.setattr(_rclpy, "ROS_PACKAGES", ("delayshield_no_such_package_rclpy",))
     assert main(["ros2", "unicycle", "--duration", "1", "--out", str(tmp_path)]) == 3
     assert "delayshield[ros2]" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(__import__("delayshield").native.find_compiler() is None,
+                    reason="no C compiler")
+def test_the_native_fast_stage_gives_the_same_ticks_bit_for_bit(unicycle_system,
+                                                                unicycle_barrier):
+    """The node drives the runtime's fast stage in Python or as one native call per
+    instant; the same closed loop gives the same commands and commits either way."""
+    compiled = Shield([unicycle_barrier]).compile()
+    runs = {}
+    for kind in ("python", "native"):
+        logic = ShieldLogic.create(unicycle_system, compiled, ShieldSettings(period=T),
+                                   clock=VirtualClock(), fast_stage=kind)
+        assert logic.fast.backend == kind
+        ticks, _ = _closed_loop(logic, unicycle_system, unicycle.X0, 120, stop_states_at=100)
+        runs[kind] = ticks
+    a, b = runs["python"], runs["native"]
+    assert [t.status for t in a] == [t.status for t in b]
+    assert [t.release.source for t in a] == [t.release.source for t in b]
+    np.testing.assert_array_equal([t.release.u for t in a], [t.release.u for t in b])
+    np.testing.assert_array_equal([t.commit.x_predicted for t in a if t.commit],
+                                  [t.commit.x_predicted for t in b if t.commit])
+    assert [t.proposal_source for t in a] == [t.proposal_source for t in b]

@@ -339,6 +339,6 @@ def assemble(scenario: Any, shield: dict[str, Any], robot: dict[str, Any],
         "prediction_error_max": max(errors) if errors else None,
         "instants_recorded": len(shield["ticks"]), "instants_with_true_state": n,
         "shield_errors": shield.get("errors", []), "last_error": shield.get("last_error"),
-        "backend": shield.get("backend"),
+        "backend": shield.get("backend"), "fast_stage": shield.get("fast_stage"),
     }
     return tel, extra

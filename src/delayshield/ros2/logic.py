@@ -30,7 +30,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,7 +39,7 @@ from .._tracing import as_nonnegative_int, as_vector
 from ..errors import InvalidInputError, ShieldInfeasible
 from ..runtime.actuator import Release
 from ..runtime.clock import Clock
-from ..runtime.fast import Commit, FastStage
+from ..runtime.fast import Commit, FastStage, FastStageBase
 from ..shield import CompiledFilter, Shield
 from ..system import DiscreteSystem
 
@@ -193,9 +193,9 @@ class ShieldLogic:
 
     Parameters
     ----------
-    stage : FastStage
-        The runtime's fast stage (not reset yet); its period, ``tau_s`` and backup chain
-        must be the settings'. :meth:`create` builds one.
+    stage : FastStage or NativeFastStage
+        The runtime's fast stage (not reset yet), in Python or as one native call; its
+        period, ``tau_s`` and backup chain must be the settings'. :meth:`create` builds one.
     settings : ShieldSettings
     record : int
         Ticks kept in the attribute ``ticks`` (the oldest are dropped; the counts are kept
@@ -225,9 +225,9 @@ class ShieldLogic:
     ('committed', 'committed', True, 'fresh')
     """
 
-    def __init__(self, stage: FastStage, settings: ShieldSettings, *,
+    def __init__(self, stage: FastStageBase, settings: ShieldSettings, *,
                  record: int = 100_000) -> None:
-        if not isinstance(stage, FastStage):
+        if not isinstance(stage, FastStageBase):
             raise InvalidInputError(f"stage must be a FastStage, got {type(stage).__name__}")
         if not isinstance(settings, ShieldSettings):
             raise InvalidInputError(f"settings must be ShieldSettings, got "
@@ -259,15 +259,41 @@ class ShieldLogic:
     @classmethod
     def create(cls, system: DiscreteSystem, shield: Shield | CompiledFilter,
                settings: ShieldSettings, *, fallback: Callable[[Any], Any] | None = None,
-               clock: Clock | None = None, **kw: Any) -> ShieldLogic:
-        """The logic on a new :class:`~delayshield.runtime.FastStage` of ``system`` and
-        ``shield`` with the settings' period, ``tau_s`` and backup chain (``clock``:
-        the clock the commits are timed on, the one ``tick`` is given times of)."""
-        stage = FastStage(system, shield, period=settings.period,
-                          shield_delay=settings.shield_delay,
-                          backup_chain=settings.backup_chain, fallback=fallback, clock=clock,
-                          **kw)
-        return cls(stage, settings)
+               clock: Clock | None = None,
+               fast_stage: Literal["auto", "native", "python"] = "auto",
+               **kw: Any) -> ShieldLogic:
+        """The logic on a new fast stage of ``system`` and ``shield`` with the settings'
+        period, ``tau_s`` and backup chain.
+
+        Parameters
+        ----------
+        clock : Clock, optional
+            The clock the commits are timed on (the one :meth:`tick` is given times of).
+        fast_stage : {"auto", "native", "python"}
+            As :attr:`RuntimeConfig.fast_stage <delayshield.runtime.RuntimeConfig>`: one
+            native call per instant (:class:`~delayshield.runtime.native_stage.
+            NativeFastStage`) when the shield is compiled and the fallback is symbolic
+            (``"auto"``), required (``"native"``), or the Python stage.
+        **kw
+            Passed to the stage (``compute_time``, ``rng`` on a virtual clock).
+        """
+        common: dict[str, Any] = dict(
+            period=settings.period, shield_delay=settings.shield_delay,
+            backup_chain=settings.backup_chain, fallback=fallback, clock=clock, **kw)
+        if fast_stage not in ("auto", "native", "python"):
+            raise InvalidInputError(f"fast_stage must be auto, native or python, got "
+                                    f"{fast_stage!r}")
+        if fast_stage != "python":
+            from ..runtime.native_stage import NativeFastStage, native_stage_problem
+
+            want = fast_stage == "native"
+            problem = ("the shield is not compiled" if not isinstance(shield, CompiledFilter)
+                       else native_stage_problem(shield, fallback, system, trace=want))
+            if problem is None:
+                return cls(NativeFastStage(system, shield, trace=want, **common), settings)
+            if want:
+                raise InvalidInputError(f"fast_stage='native' is not possible: {problem}")
+        return cls(FastStage(system, shield, **common), settings)
 
     # ------------------------------------------------------------------ time base
     @property
@@ -370,7 +396,7 @@ class ShieldLogic:
         """The proposals that arrived since instant ``k - 1``, newest first: the stage keeps
         the first offer per slot among computations of the same start instant."""
         stage = self.fast
-        open_slot = stage.open_slot
+        open_slot = k + self.settings.shield_delay  # slot k + tau_s commits next
         for slot, arr in reversed(self._pending):
             start = open_slot if slot is None else slot
             late = min(max(open_slot - start, 0), arr.shape[0])
@@ -442,9 +468,10 @@ class ShieldLogic:
         """Run the sampling instant due at ``now``: release, then commit.
 
         The first call with a usable state starts the shield: ``t0 = now``, Step 2 at that
-        state (:meth:`~delayshield.runtime.fast.FastStage.reset`) and instant 0. Before that it returns None (nothing
-        is released: the robot holds still). A tick that comes more than a period late
-        releases the slots it missed without publishing them and runs the instant due now.
+        state (:meth:`~delayshield.runtime.fast.FastStage.reset`) and instant 0. Before
+        that it returns None (nothing is released: the robot holds still). A tick that
+        comes more than a period late releases the slots it missed without publishing them
+        and runs the instant due now.
         Under the shield's ``on_infeasible="raise"`` an instant without a permissive input
         commits nothing (status ``"infeasible"``): its slot releases the certified backup
         chained for it, or the held value, flagged.

@@ -87,6 +87,9 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                               "comma-separated (e.g. linear.x=1.0)"),
     "backend": ("auto", "the filter: 'compiled' (native, verified cache), 'python', or "
                         "'auto' (compiled when a C compiler is found)"),
+    "fast_stage": ("auto", "the whole fast stage as one native call per instant: 'auto' "
+                           "(when the filter is compiled and the fallback symbolic), "
+                           "'native' (required) or 'python'"),
     "qos_depth": (10, "history depth of the reliable topics"),
     "frame_id": ("base_link", "header.frame_id of the commands"),
     "record_path": ("", "write the ticks and counts as JSON here at shutdown (empty: no)"),
@@ -213,7 +216,11 @@ class ShieldNode(Node):
             max_signal_age=float(p["max_signal_age"]) or None)
         self._epoch_ns = self.get_clock().now().nanoseconds
         self.logic = ShieldLogic.create(system, shield, self.settings, fallback=fallback,
-                                        clock=_NodeClock(self))
+                                        clock=_NodeClock(self),
+                                        fast_stage=_choice(p, "fast_stage",
+                                                           ("auto", "native", "python")))
+        self.fast_stage = self.logic.fast.backend
+        """``"native"`` (one C call per instant) or ``"python"``."""
         self.state_interface = _choice(p, "state_interface", STATE_INTERFACES)
         self.proposal_interface = _choice(p, "proposal_interface", COMMAND_INTERFACES)
         self.command_interface = _choice(p, "command_interface", COMMAND_INTERFACES)
@@ -388,6 +395,7 @@ class ShieldNode(Node):
                 "min_psi": c.psi if c is not None else math.nan,
                 "state_age": tick.state_age, "latency": tick.latency,
                 "lateness": tick.lateness, "backend": self.backend,
+                "fast_stage": self.fast_stage,
             }
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         array = DiagnosticArray()
@@ -418,6 +426,7 @@ class ShieldNode(Node):
             })
         return {"period": self.settings.period, "tau_s": self.settings.shield_delay,
                 "backup_chain": self.settings.backup_chain, "backend": self.backend,
+                "fast_stage": self.fast_stage,
                 "margin": self.margin,
                 "t0": self.logic.t0, "epoch_ns": self._epoch_ns,
                 "summary": self.logic.summary(), "errors": list(self.errors),
