@@ -134,6 +134,13 @@ class _NodeClock:
             time.sleep(min(remaining, 0.01))
 
 
+def _plain(value: Any) -> Any:
+    """NumPy scalars and arrays in a record as plain JSON values."""
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
 def _time_msg(ns: int) -> Any:
     return Time(nanoseconds=int(ns)).to_msg()
 
@@ -217,8 +224,8 @@ class ShieldNode(Node):
         self._epoch_ns = self.get_clock().now().nanoseconds
         self.logic = ShieldLogic.create(system, shield, self.settings, fallback=fallback,
                                         clock=_NodeClock(self),
-                                        fast_stage=_choice(p, "fast_stage",
-                                                           ("auto", "native", "python")))
+                                        fast_stage=_choice(  # type: ignore[arg-type]
+                                            p, "fast_stage", ("auto", "native", "python")))
         self.fast_stage = self.logic.fast.backend
         """``"native"`` (one C call per instant) or ``"python"``."""
         self.state_interface = _choice(p, "state_interface", STATE_INTERFACES)
@@ -410,19 +417,20 @@ class ShieldNode(Node):
         for t in self.logic.ticks:
             c = t.commit
             rows.append({
-                "instant": t.instant, "time": t.time, "now": t.now, "missed": t.missed,
-                "status": t.status, "release_u": t.release.u.tolist(),
-                "release_source": t.release.source, "release_certified": t.release.certified,
-                "state_age": t.state_age, "state_instant": t.state_instant,
-                "signal_age": t.signal_age, "proposal_source": t.proposal_source,
-                "proposal_age": t.proposal_age, "latency": t.latency,
+                "instant": int(t.instant), "time": float(t.time), "now": float(t.now),
+                "missed": int(t.missed), "status": t.status,
+                "release_u": t.release.u.tolist(), "release_source": str(t.release.source),
+                "release_certified": bool(t.release.certified),
+                "state_age": float(t.state_age), "state_instant": int(t.state_instant),
+                "signal_age": float(t.signal_age), "proposal_source": str(t.proposal_source),
+                "proposal_age": int(t.proposal_age), "latency": float(t.latency),
                 "commit": None if c is None else {
-                    "slot": c.slot, "x_predicted": c.x_predicted.tolist(),
+                    "slot": int(c.slot), "x_predicted": c.x_predicted.tolist(),
                     "u_nominal": c.u_nominal.tolist(), "u": c.u.tolist(),
-                    "shield_active": c.modified, "certified": c.certified,
-                    "psi": c.psi, "accepted": c.accepted, "backups": c.chain,
-                    "latency": c.latency, "duration": c.duration,
-                    "chain_latency": c.chain_latency},
+                    "shield_active": bool(c.modified), "certified": bool(c.certified),
+                    "psi": float(c.psi), "accepted": bool(c.accepted),
+                    "backups": int(c.chain), "latency": float(c.latency),
+                    "duration": float(c.duration), "chain_latency": float(c.chain_latency)},
             })
         return {"period": self.settings.period, "tau_s": self.settings.shield_delay,
                 "backup_chain": self.settings.backup_chain, "backend": self.backend,
@@ -439,5 +447,5 @@ class ShieldNode(Node):
         if not target:
             return None
         out = Path(target)
-        out.write_text(json.dumps(self.record(), allow_nan=True) + "\n")
+        out.write_text(json.dumps(self.record(), default=_plain) + "\n")
         return out
