@@ -4,7 +4,9 @@
 step (the scenario's plant, with optional model mismatch), and the state at the start of
 that slot is published first (its exogenous signal, if any, on its own topic). Before the
 first command it holds still and publishes its initial state every period. A command that
-never arrives is replaced by the held one (counted as dropped).
+never arrives is replaced by the held one (counted as dropped). Array commands carry their
+slot; with ``twist_stamped`` the slot is read off the stamp, the first command received
+being slot 0; with a plain ``twist`` each command is the next slot.
 
 :class:`NominalNode` plans from where the shield says the robot will be: on each
 ``plan_state`` (the slot just committed, the state predicted there and its input) it steps
@@ -47,6 +49,14 @@ __all__ = ["NominalNode", "RobotNode", "load_scenario"]
 
 def _dim(label: str, size: int, stride: int) -> MultiArrayDimension:
     return MultiArrayDimension(label=label, size=int(size), stride=int(stride))
+
+
+def _write_json(path: str, record: dict[str, Any]) -> Path | None:
+    if not path:
+        return None
+    out = Path(path)
+    out.write_text(json.dumps(record) + "\n")
+    return out
 
 
 def load_scenario(spec: str, period: float, mismatch: float = 1.0) -> tuple[Scenario, float]:
@@ -198,11 +208,8 @@ class RobotNode(Node):
                 "final_slot": None if self.slot is None else self.slot + 1}
 
     def write_record(self) -> Path | None:
-        if not self.record_path:
-            return None
-        out = Path(self.record_path)
-        out.write_text(json.dumps(self.record()) + "\n")
-        return out
+        """Write :meth:`record` to the ``record_path`` parameter (if set)."""
+        return _write_json(self.record_path, self.record())
 
 
 class NominalNode(Node):
@@ -281,8 +288,5 @@ class NominalNode(Node):
         return {"nominal": self.kind, "counts": dict(self.counts), "rows": self.rows}
 
     def write_record(self) -> Path | None:
-        if not self.record_path:
-            return None
-        out = Path(self.record_path)
-        out.write_text(json.dumps(self.record()) + "\n")
-        return out
+        """Write :meth:`record` to the ``record_path`` parameter (if set)."""
+        return _write_json(self.record_path, self.record())
