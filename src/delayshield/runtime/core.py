@@ -45,7 +45,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._fast import FastFunction
-from .._tracing import as_vector
 from ..barrier import HighOrderCBF, min_h_function
 from ..controller import InitialInputs
 from ..errors import (
@@ -62,7 +61,7 @@ from .clock import Clock, RealClock, VirtualClock
 from .fast import Commit, FastStage, FastStageBase, PaperStage, Proposal, ProposalTable
 from .native_loop import LoopRecord, NativeLoop
 from .native_stage import NativeFastStage, export_fast_stage, native_stage_problem
-from .plant import Plant
+from .plant import Plant, read_measured_state
 from .stages import (
     EXECUTORS,
     MAX_WORKER_RESTARTS,
@@ -611,7 +610,7 @@ class Runtime:
         T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h
         paper = cfg.mode == "paper"
         rng = np.random.default_rng(cfg.seed)
-        x0 = as_vector(plant.read_state(), n_x, "plant state x(0)")
+        x0 = read_measured_state(plant, system, "x(0)")
         notes: list[str] = []
 
         # the paper mode's nominal runs inline, under its wall-time limit
@@ -650,7 +649,7 @@ class Runtime:
                 clock.sleep_until(t_k)
                 now = clock.now()
                 read = False
-                x = self._read(plant, n_x, k)
+                x = self._read(plant, k)
                 read = True
                 rel = stage.release(k)
                 self._apply(plant, rel.u)
@@ -682,7 +681,7 @@ class Runtime:
                     stop_reason = "plant_done"
                     break
             read = False  # a failure of this last read loses only x(n)
-            x = self._read(plant, n_x, len(recorder.steps))
+            x = self._read(plant, len(recorder.steps))
             read = True
         except BaseException as exc:
             # whatever stopped step k (the shield, the plant, the fallback, Ctrl-C): keep
@@ -709,7 +708,7 @@ class Runtime:
         n_x, n_u = system.n_x, system.n_u
         T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h
         rng = np.random.default_rng(cfg.seed)
-        x0 = as_vector(plant.read_state(), n_x, "plant state x(0)")
+        x0 = read_measured_state(plant, system, "x(0)")
         notes: list[str] = []
         stage = self.make_fast_stage(rng=rng)
         assert isinstance(stage, NativeFastStage)
@@ -777,7 +776,7 @@ class Runtime:
                     clock.sleep_until(t_k)
                     now = clock.now()
                     read = False
-                    x = self._read(plant, n_x, k)
+                    x = self._read(plant, k)
                     read = True
                     loop.write_state(x, now)
                     f0 = perf()
@@ -803,7 +802,7 @@ class Runtime:
             else:
                 t0 = recorder.t0 = loop.start()
                 clock.sleep_until(t0 - T / 2)
-                x = self._read(plant, n_x, 0)
+                x = self._read(plant, 0)
                 loop.write_state(x, clock.now())
                 done = 0
                 while done < steps:
@@ -815,7 +814,7 @@ class Runtime:
                         self._apply(plant, rec.release.u)
                     if recs:
                         read = False
-                        x = self._read(plant, n_x, done + len(recs))
+                        x = self._read(plant, done + len(recs))
                         read = True
                         loop.write_state(x, clock.now())
                     now = clock.now()
@@ -836,7 +835,7 @@ class Runtime:
                     if not recs and not loop.info()["running"]:
                         break
             read = False
-            x = self._read(plant, n_x, len(recorder.steps))
+            x = self._read(plant, len(recorder.steps))
             read = True
         except BaseException as exc:
             stopped, stop_reason = exc, stop_reason_of(exc)
@@ -912,10 +911,9 @@ class Runtime:
             notes.append(f"task(states) raised {type(exc).__name__}: {exc}")
             return None
 
-    @staticmethod
-    def _read(plant: Plant, n_x: int, k: int) -> FloatArray:
+    def _read(self, plant: Plant, k: int) -> FloatArray:
         try:
-            return as_vector(plant.read_state(), n_x, f"plant state x({k})")
+            return read_measured_state(plant, self.system, f"x({k})")
         except BaseException as exc:
             tag_source(exc, "plant")
             raise
