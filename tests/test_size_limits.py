@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -256,19 +258,23 @@ def test_signal_predict_grid_points_and_samples_are_bounded(unicycle_system,
 
 def test_many_barriers_warn_before_compiling_and_are_bounded(unicycle_system, monkeypatch):
     """Issue 18: 1000 barriers compiled for minutes without a word."""
-    import delayshield.shield
 
-    def no_build(*args, **kwargs):  # the warning is what is checked, not the build
-        raise ds.CompilerNotFoundError("not built in this test")
-
-    monkeypatch.setattr(delayshield.shield, "FilterCall", no_build)
     barrier = unicycle.make_barrier(unicycle_system)
     with pytest.warns(RuntimeWarning, match="building native code for 1000 barriers: about "
                                             "70 s"):
         limits.warn_long_build(1000, "Shield.compile")
     with pytest.raises(SizeLimitError, match=r"1001 exceeds the limit of 1000 \(barriers\)"):
         ds.Shield([barrier] * 1001)
-    shield = ds.Shield([barrier] * limits.COMPILE_WARN_BARRIERS)
-    with pytest.warns(RuntimeWarning, match=f"{limits.COMPILE_WARN_BARRIERS} barriers"):
-        with pytest.raises(ds.CompilerNotFoundError):
-            shield.compile()
+
+
+def test_a_long_build_is_announced_on_a_cache_miss_only(unicycle_system, monkeypatch,
+                                                         tmp_path):
+    """The warning comes just before code is generated: a warm load is silent."""
+    monkeypatch.setattr(limits, "COMPILE_WARN_BARRIERS", 1)
+    monkeypatch.setenv("DELAYSHIELD_CACHE_DIR", str(tmp_path / "cache"))
+    barrier = unicycle.make_barrier(unicycle_system)
+    with pytest.warns(RuntimeWarning, match="building native code for 1 barriers"):
+        ds.Shield(barrier).compile()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        ds.Shield(barrier).compile()

@@ -30,7 +30,6 @@ from .errors import (
     TracingError,
     UnsafeInitialStateError,
 )
-from .limits import warn_long_build
 from .native import (
     STATUS_BAD_NOMINAL,
     STATUS_BAD_STATE,
@@ -415,7 +414,6 @@ class ShieldedController:
             label=f"{self.label}:tau={self.delay}")
 
     def _build_native(self, required: bool) -> StepCall | None:
-        warn_long_build(len(self.filter_shield.barriers), type(self).__name__, stacklevel=5)
         return build_or_fall_back(lambda: StepCall(self.step_spec()), required, stacklevel=5)
 
     def _bind_buffers(self) -> None:

@@ -80,6 +80,9 @@ def warn_long_build(barriers: int, what: str, stacklevel: int = 3) -> None:
     """Warn before a native build of ``barriers`` barriers that will take long (a word of
     progress instead of minutes of silence); nothing below :data:`COMPILE_WARN_BARRIERS`.
 
+    The native layer calls it on a cache miss only, just before generating the code: a
+    library found in the verified cache loads without a word.
+
     Examples
     --------
     >>> import warnings

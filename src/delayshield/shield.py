@@ -18,7 +18,7 @@ from ._tracing import as_vector
 from .barrier import HighOrderCBF
 from .delay import CERTIFICATION_TOL
 from .errors import InvalidInputError, NativeLibraryError, ShieldInfeasible
-from .limits import COMPILE_SECONDS_PER_BARRIER, check_size, warn_long_build
+from .limits import COMPILE_SECONDS_PER_BARRIER, check_size
 from .native import (
     STATUS_BAD_NOMINAL,
     STATUS_BAD_STATE,
@@ -668,7 +668,6 @@ class Shield:
             raise InvalidInputError(
                 "a shield without barriers has nothing to compile: it passes inputs through")
         if self._compiled is None:
-            warn_long_build(len(self.barriers), "Shield.compile")
             self._compiled = self.compiled_from(FilterCall(self.filter_spec(), compiler))
         return self._compiled
 

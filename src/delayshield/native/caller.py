@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from .._fast import copy_inputs
 from ..errors import CompilerNotFoundError, InvalidInputError, NativeLibraryError
+from ..limits import warn_long_build
 from .cache import NativeLibrary, load_library
 from .sources import keyed_sources, signature_text
 from .spec import FilterSpec, StepSpec
@@ -103,7 +104,18 @@ def _slices(sizes: list[tuple[str, int]]) -> dict[str, slice]:
 
 def _load(spec: FilterSpec | StepSpec,
           compiler: str | None) -> tuple[NativeLibrary, dict[str, str] | None]:
-    lib = load_library(*keyed_sources(spec), signature_text(spec, "{key}"), compiler=compiler)
+    key, sources = keyed_sources(spec)
+    if callable(sources):
+        generate = sources
+        barriers = spec.filter.m if isinstance(spec, StepSpec) else spec.m
+
+        def sources() -> dict[str, str]:
+            # called on a cache miss only: a long first build is announced, a warm load is
+            # silent
+            warn_long_build(barriers, "delayshield native build", stacklevel=6)
+            return generate()
+
+    lib = load_library(key, sources, signature_text(spec, "{key}"), compiler=compiler)
     return lib, lib.sources
 
 
