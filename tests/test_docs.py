@@ -306,7 +306,10 @@ def _docstring_code_lines() -> list[tuple[str, str]]:
             continue
         objects = [module]
         for attr in getattr(module, "__all__", []):
-            obj = getattr(module, attr, None)
+            try:
+                obj = getattr(module, attr, None)
+            except ImportError:  # a lazily imported name whose extra is not installed
+                continue
             if getattr(obj, "__module__", None) != name:
                 continue
             objects.append(obj)
