@@ -4,6 +4,7 @@ The public API is re-exported here; see the README for a tour.
 """
 
 from . import systems
+from ._casadi_lock import CASADI_LOCK as casadi_lock
 from .barrier import EffectiveDegreeWarning, HighOrderCBF, relative_degree
 from .baselines import AugmentedController, UnshieldedController
 from .classk import ClassKFunction, Custom, Linear, Tanh, check_class_k
@@ -80,6 +81,7 @@ __all__ = [
     "UnshieldedController",
     "__version__",
     "augment",
+    "casadi_lock",
     "check_class_k",
     "identify",
     "in_induced_safe_set",

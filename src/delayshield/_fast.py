@@ -28,6 +28,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ._casadi_lock import casadi_guarded
+
 __all__ = ["FastFunction", "copy_inputs"]
 
 
@@ -51,6 +53,7 @@ class FastFunction:
     across calls.
     """
 
+    @casadi_guarded
     def __init__(self, fn: ca.Function) -> None:
         for i in range(fn.n_in()):
             if fn.nnz_in(i) != fn.numel_in(i):

@@ -36,6 +36,8 @@ from typing import Any, ClassVar
 
 import casadi as ca
 
+from ._casadi_lock import casadi_guarded
+
 __all__ = ["SymbolicState"]
 
 _OWN, _FOREIGN = "own", "foreign"
@@ -75,6 +77,7 @@ class SymbolicState:
     _pickle_drop: ClassVar[tuple[str, ...]] = ()
     """Attributes restored as ``None`` (user callables, which cannot be pickled)."""
 
+    @casadi_guarded
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
         inputs: list[ca.SX] = []
@@ -112,6 +115,7 @@ class SymbolicState:
             state["__casadi_state__"] = (packed.serialize(), sources, layout)
         return state
 
+    @casadi_guarded
     def __setstate__(self, state: dict[str, Any]) -> None:
         state = dict(state)
         packed_state = state.pop("__casadi_state__", None)

@@ -32,6 +32,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ._casadi_lock import casadi_guarded
 from .errors import InvalidInputError, NonFiniteError, TracingError
 from .limits import LIMITS, check_size, large_allowed
 from .validation import as_int
@@ -103,6 +104,7 @@ def _wrap_argument(sym: ca.SX) -> Any:
     return array_interface.SX(sym, shape=(sym.numel(),))
 
 
+@casadi_guarded
 def trace(
     fn: Callable[..., Any],
     symbols: Sequence[ca.SX],

@@ -10,6 +10,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._casadi_lock import casadi_guarded
 from ._pickling import SymbolicState
 from ._tracing import FloatArray, as_nonnegative_int, as_vector, takes_positional, trace
 from .classk import ClassKFunction, as_class_k
@@ -200,6 +201,7 @@ def _depends_numerically(jac: ca.Function, xs: FloatArray, us: FloatArray,
     return bool(np.any((jvals > 0) & (jvals > rel_tol * bvals)))
 
 
+@casadi_guarded
 def relative_degree(
     system: DiscreteSystem,
     h_expr: ca.SX,
@@ -424,6 +426,7 @@ class HighOrderCBF(SymbolicState):
     True
     """
 
+    @casadi_guarded
     def __init__(
         self,
         system: DiscreteSystem,
@@ -565,6 +568,7 @@ class HighOrderCBF(SymbolicState):
         )
 
 
+@casadi_guarded
 def min_h_function(barriers: Sequence[HighOrderCBF]) -> ca.Function:
     """``x -> min_i h_i(x)`` over barriers of one system, as a ``casadi.Function``.
 

@@ -20,6 +20,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._casadi_lock import casadi_guarded
 from ._tracing import FloatArray, trace
 from .errors import InvalidInputError, NotClassKError
 
@@ -244,6 +245,7 @@ class Custom(ClassKFunction):
     sample_range: float = 100.0
     _function: ca.Function = field(init=False, repr=False, compare=False)
 
+    @casadi_guarded
     def __post_init__(self) -> None:
         level = ca.SX.sym("l")
         expr = trace(self.fn, [level], 1, f"class-K function {self.name!r}")

@@ -23,6 +23,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from ._casadi_lock import casadi_guarded
 from .errors import CompilerNotFoundError
 
 __all__ = ["CompilerNotFoundError", "cache_dir", "export_c", "find_compiler",
@@ -34,12 +35,14 @@ def _deprecated(old: str, new: str) -> None:
                   f"use {new}", DeprecationWarning, stacklevel=3)
 
 
+@casadi_guarded
 def export_c(controller: Any, path: str | Path) -> list[Path]:
     """Deprecated: ``controller.export_c(path)``."""
     _deprecated("export_c(controller, path)", "controller.export_c(path)")
     return list(controller.export_c(path))
 
 
+@casadi_guarded
 def generate_sources(controller: Any) -> dict[str, str]:
     """Deprecated: ``delayshield.native.generate_sources(controller.step_spec())``."""
     from .native import generate_sources as generate

@@ -20,6 +20,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._casadi_lock import casadi_guarded
 from .errors import InvalidInputError
 from .system import BoundsLike, DiscreteSystem
 
@@ -42,6 +43,7 @@ def _is_discrete_period(dt: Any) -> bool:
         np.isfinite(float(dt)) and float(dt) > 0)
 
 
+@casadi_guarded
 def from_control(
     sys: Any,
     *,

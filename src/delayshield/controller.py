@@ -19,6 +19,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ._casadi_lock import casadi_guarded
 from ._fast import FastFunction
 from ._tracing import as_nominal_output, as_nonnegative_int, as_vector, trace
 from .barrier import HighOrderCBF, min_h_function
@@ -238,6 +239,7 @@ class ShieldedController:
     shield_state: Literal["predicted", "augmented"] = "predicted"
     label = "controller"
 
+    @casadi_guarded
     def __init__(
         self,
         system: DiscreteSystem,
@@ -325,6 +327,7 @@ class ShieldedController:
         state["_rebuild_native"] = self.compiled is not None
         return state
 
+    @casadi_guarded
     def __setstate__(self, state: dict[str, Any]) -> None:
         """Restore, then load the compiled step again through the verified cache.
 
@@ -397,6 +400,7 @@ class ShieldedController:
             return None
         return ca.Function("nominal", [x], [expr], ["x"], ["u"])
 
+    @casadi_guarded
     def step_spec(self) -> StepSpec:
         """The plain specification of this controller's compiled step."""
         system = self.system
@@ -691,6 +695,7 @@ class ShieldedController:
         uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
         return self._filter(xv, uh)
 
+    @casadi_guarded
     def export_c(self, path: str | Path, *, fast_stage: bool = False) -> list[Path]:
         """Write the C sources of this controller's step to folder ``path``.
 

@@ -8,6 +8,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._casadi_lock import casadi_guarded
 from ._fast import FastFunction
 from ._tracing import FloatArray, as_nonnegative_int, as_vector, check_limit, format_bytes
 from .barrier import HighOrderCBF
@@ -47,6 +48,7 @@ class AugmentedSystem(DiscreteSystem):
     Use :func:`augment` to build one. ``base`` is the original system and ``tau`` the delay.
     """
 
+    @casadi_guarded
     def __init__(self, base: DiscreteSystem, tau: int) -> None:
         if not isinstance(base, DiscreteSystem):
             raise InvalidInputError(f"base must be a DiscreteSystem, got {type(base).__name__}")
@@ -172,6 +174,7 @@ class Predictor:
     [0.05, 0.0, 0.0]
     """
 
+    @casadi_guarded
     def __init__(self, system: DiscreteSystem, tau: int) -> None:
         if not isinstance(system, DiscreteSystem):
             raise InvalidInputError(

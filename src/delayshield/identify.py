@@ -35,6 +35,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ._casadi_lock import casadi_guarded
 from ._tracing import as_nonnegative_int, to_sx, trace
 from .barrier import HighOrderCBF
 from .errors import InvalidInputError, TracingError, UnattainableMarginWarning
@@ -687,6 +688,7 @@ def _fraction(value: Any, name: str) -> float:
 
 
 # --------------------------------------------------------------------------- identify
+@casadi_guarded
 def identify(
     transitions: Any,
     features: Any = None,

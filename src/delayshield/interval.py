@@ -50,6 +50,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ._casadi_lock import casadi_guarded
 from .errors import InvalidInputError
 
 __all__ = ["IntervalFunction", "UnsupportedOperationError", "box_split", "minmax_as_abs"]
@@ -428,6 +429,7 @@ class IntervalFunction:
     True
     """
 
+    @casadi_guarded
     def __init__(self, fn: ca.Function) -> None:
         if not isinstance(fn, ca.Function):
             raise InvalidInputError(f"fn must be a casadi.Function, got {type(fn).__name__}")
@@ -541,6 +543,7 @@ def box_split(lo: FloatArray, hi: FloatArray,
     return np.vstack([lo, right_lo]), np.vstack([left_hi, hi])
 
 
+@casadi_guarded
 def minmax_as_abs(fn: ca.Function) -> ca.Function:
     """``fn`` with every ``fmin``/``fmax`` written through ``fabs``: the same real function.
 

@@ -56,6 +56,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ._casadi_lock import casadi_guarded
 from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import ClassKFunction, Linear, Tanh
@@ -283,6 +284,7 @@ def _smooth_gradient(grad: ca.SX, syms: Sequence[ca.SX]) -> bool:
 
 
 # --------------------------------------------------------------------------- Lipschitz
+@casadi_guarded
 def lipschitz_estimate(
     expr: ca.SX,
     x: ca.SX,
@@ -377,6 +379,7 @@ def _induced(stack: FloatArray, order: float, s: FloatArray | None) -> FloatArra
     return _matrix_norms(stack, order)
 
 
+@casadi_guarded
 def lipschitz_bound(
     expr: ca.SX,
     x: ca.SX,
@@ -799,6 +802,7 @@ def _propagate(jc: FloatArray, jr: FloatArray, wbox: FloatArray,
     return tuple(gens), radii
 
 
+@casadi_guarded
 def error_tube(
     system: DiscreteSystem,
     w: Any,
@@ -1327,6 +1331,7 @@ def _barrier_margin(system: DiscreteSystem, b: HighOrderCBF, wbox: FloatArray,
 
 
 # --------------------------------------------------------------------------- public API
+@casadi_guarded
 def prediction_error_bound(
     system: DiscreteSystem,
     w: Any,
@@ -1430,6 +1435,7 @@ def prediction_error_bound(
     )
 
 
+@casadi_guarded
 def robust_margin(
     system: DiscreteSystem,
     barrier: HighOrderCBF | Sequence[HighOrderCBF],
@@ -1619,6 +1625,7 @@ def _psi_lipschitz(b: HighOrderCBF, xbox: tuple[FloatArray, FloatArray],
 
 
 
+@casadi_guarded
 def estimate_model_error(
     system: DiscreteSystem,
     transitions: Any,

@@ -13,6 +13,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ._casadi_lock import casadi_guarded
 from ._fast import FastFunction
 from ._tracing import as_vector
 from .barrier import HighOrderCBF
@@ -349,6 +350,7 @@ class Shield:
     (1, [-20.0], True)
     """
 
+    @casadi_guarded
     def __init__(
         self,
         barriers: HighOrderCBF | Sequence[HighOrderCBF],
@@ -607,6 +609,7 @@ class Shield:
             fn(state)
 
     # ------------------------------------------------------------------ compiled filter
+    @casadi_guarded
     def filter_spec(self) -> FilterSpec:
         """The plain specification of this shield for the native code generator.
 
@@ -648,6 +651,7 @@ class Shield:
             extra=tuple(functions()) if callable(functions) else (),
             solver=solver_spec)
 
+    @casadi_guarded
     def compile(self, compiler: str | None = None) -> CompiledFilter:
         """This shield as one native call: :class:`CompiledFilter` (built once, then reused).
 
@@ -671,6 +675,7 @@ class Shield:
             self._compiled = self.compiled_from(FilterCall(self.filter_spec(), compiler))
         return self._compiled
 
+    @casadi_guarded
     def compiled_from(self, call: FilterCall) -> CompiledFilter:
         """A :class:`CompiledFilter` on a library already built from :meth:`filter_spec`
         (for instance a controller's step library, which contains the same ``ds_filter``)."""
@@ -988,6 +993,7 @@ class Shield:
                 "solver": None if builtin else self.solver,
                 "solver_state": self.solver_state(), "compiled": self._compiled is not None}
 
+    @casadi_guarded
     def __setstate__(self, state: dict[str, Any]) -> None:
         """Rebuild; a compiled shield is compiled again through the verified cache."""
         settings = dict(state["settings"])

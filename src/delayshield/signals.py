@@ -33,6 +33,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._casadi_lock import casadi_guarded
 from ._tracing import FloatArray, as_nonnegative_int, as_vector, trace
 from .errors import InvalidInputError
 
@@ -93,6 +94,7 @@ class ExogenousSignal:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
+    @casadi_guarded
     def constant(cls, n_p: int, *, name: str = "p",
                  labels: Sequence[str] | None = None) -> ExogenousSignal:
         """``p(t+1) = p(t)``: the signal is predicted to hold its last measured value.
@@ -112,6 +114,7 @@ class ExogenousSignal:
                    name)
 
     @classmethod
+    @casadi_guarded
     def constant_velocity(cls, n_q: int, dt: float, *, name: str = "p") -> ExogenousSignal:
         """``p = [q, q_dot]`` with ``q(t+1) = q(t) + dt q_dot(t)`` and ``q_dot(t+1) = q_dot(t)``.
 
@@ -133,6 +136,7 @@ class ExogenousSignal:
         return cls(2 * n, fn, "constant_velocity", labels, name)
 
     @classmethod
+    @casadi_guarded
     def custom(cls, g: Callable[[Any], Any], n_p: int, *, name: str = "p",
                labels: Sequence[str] | None = None) -> ExogenousSignal:
         """A user predictor ``p(t+1) = g(p(t))``, traced once like a model.
@@ -174,6 +178,7 @@ class ExogenousSignal:
                    name)
 
     @classmethod
+    @casadi_guarded
     def stack(cls, *signals: ExogenousSignal, name: str = "p") -> ExogenousSignal:
         """Several signals side by side, ``p = [p_1, p_2, ...]``, each with its predictor.
 

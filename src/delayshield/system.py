@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import casadi as ca
 import numpy as np
 
+from ._casadi_lock import CASADI_LOCK, casadi_guarded
 from ._fast import FastFunction
 from ._pickling import SymbolicState
 from ._tracing import (
@@ -185,6 +186,7 @@ class DiscreteSystem(SymbolicState):
 
     _pickle_drop = ("_user_f", "_fingerprint")
 
+    @casadi_guarded
     def __init__(
         self,
         f: Callable[[Any, Any], Any],
@@ -222,6 +224,7 @@ class DiscreteSystem(SymbolicState):
         """Number of signal components at the end of the state (0 without a signal)."""
 
     @classmethod
+    @casadi_guarded
     def with_signal(
         cls,
         f: Callable[..., Any],
@@ -332,6 +335,7 @@ class DiscreteSystem(SymbolicState):
 
     # ------------------------------------------------------------------ constructors
     @classmethod
+    @casadi_guarded
     def from_continuous(
         cls,
         fc: Callable[[Any, Any], Any],
@@ -523,13 +527,15 @@ class DiscreteSystem(SymbolicState):
         xv = as_vector(x, self.n_x, "x")
         uv = as_vector(u, self.n_u, "u")
         if self._jacobians is None:
-            self._jacobians = ca.Function(
-                "f_jac", [self.x_sym, self.u_sym],
-                [ca.jacobian(self.next_state_expr, self.x_sym),
-                 ca.jacobian(self.next_state_expr, self.u_sym)])
+            with CASADI_LOCK:  # built at the first call (construction: locked)
+                self._jacobians = ca.Function(
+                    "f_jac", [self.x_sym, self.u_sym],
+                    [ca.jacobian(self.next_state_expr, self.x_sym),
+                     ca.jacobian(self.next_state_expr, self.u_sym)])
         a, b = self._jacobians(xv, uv)
         return np.array(a, dtype=float), np.array(b, dtype=float)
 
+    @casadi_guarded
     def symbolic(self, x: ca.SX, u: ca.SX) -> ca.SX:
         """``f`` applied to CasADi expressions (for building derived functions)."""
         return self.function(x, u)

@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize_scalar
 
+from ._casadi_lock import casadi_guarded
 from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import Linear, Tanh
@@ -188,6 +189,7 @@ def _corners(ulo: FloatArray, uhi: FloatArray) -> FloatArray:
     return np.where(((np.arange(2**n_u)[:, None] >> np.arange(n_u)) & 1) == 1, uhi, ulo)
 
 
+@casadi_guarded
 def check_barrier(
     system: DiscreteSystem,
     barrier: HighOrderCBF | Sequence[HighOrderCBF],
@@ -373,6 +375,7 @@ def _scalar(fn: ca.Function, x: FloatArray, u: float) -> float:
     return -math.inf if math.isnan(value) else value
 
 
+@casadi_guarded
 def largest_attainable_psi(
     system: DiscreteSystem,
     barrier: HighOrderCBF | Sequence[HighOrderCBF],
@@ -435,6 +438,7 @@ def largest_attainable_psi(
     return float(vals.max()) if vals.size else -math.inf
 
 
+@casadi_guarded
 def check_margin(
     system: DiscreteSystem,
     barrier: HighOrderCBF | Sequence[HighOrderCBF],

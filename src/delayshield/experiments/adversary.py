@@ -35,6 +35,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .._casadi_lock import casadi_guarded
 from .._fast import FastFunction
 from .._tracing import as_vector
 from ..barrier import HighOrderCBF
@@ -158,6 +159,7 @@ def _vertices(w: FloatArray) -> FloatArray:
     return out
 
 
+@casadi_guarded
 def adversaries(system: DiscreteSystem, barriers: Sequence[HighOrderCBF], w: Any,
                 x0: Any | None = None) -> tuple[Adversary, ...]:
     """The constant and greedy adversaries of the module notes for the box ``|d_i| <= w_i``.

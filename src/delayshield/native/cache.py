@@ -68,6 +68,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .._casadi_lock import casadi_guarded
 from ..errors import CompilerNotFoundError, NativeLibraryError
 from .build import BASE_CFLAGS as CFLAGS
 from .build import c_files, check_sanitizer_runtime, compile_flags, compiler_env
@@ -569,6 +570,7 @@ def _ensure_built(dfd: int, folder: Path, job: _Job) -> _Verdict:
         return verdict
 
 
+@casadi_guarded
 def build_library(key: str, sources: SourceFactory, signature: str, *,
                   compiler: str | None = None) -> Path:
     """Make sure a verified build of ``key`` is in the cache; return its path.
@@ -589,6 +591,7 @@ def build_library(key: str, sources: SourceFactory, signature: str, *,
         raise NativeLibraryError(f"the native build cache {folder} cannot be used: {exc}") from None
 
 
+@casadi_guarded
 def load_library(key: str, sources: SourceFactory, signature: str, *,
                  compiler: str | None = None) -> NativeLibrary:
     """Find in the verified cache (or build) and load the library of ``key``.

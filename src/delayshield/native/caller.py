@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .._casadi_lock import casadi_guarded
 from .._fast import copy_inputs
 from ..errors import CompilerNotFoundError, InvalidInputError, NativeLibraryError
 from ..limits import warn_long_build
@@ -90,8 +91,9 @@ _INT = ctypes.c_int
 
 # ds_create/ds_free check memory slots of the generated functions out and in again; the
 # generated checkout is not thread-safe, so creation and release are serialised (calls are
-# not: each capsule is used by its own caller).
-_CAPSULE_GUARD = threading.Lock()
+# not: each capsule is used by its own caller). Re-entrant: a capsule's finalizer (ds_free,
+# run by the garbage collector) may fire on a thread that holds the guard.
+_CAPSULE_GUARD = threading.RLock()
 
 
 def _slices(sizes: list[tuple[str, int]]) -> dict[str, slice]:
@@ -174,6 +176,7 @@ class FilterCall:
         library alive).
     """
 
+    @casadi_guarded
     def __init__(self, spec: FilterSpec, compiler: str | None = None,
                  library: tuple[NativeLibrary, dict[str, str] | None] | None = None) -> None:
         self.library, self.sources = library or _load(spec, compiler)
@@ -198,9 +201,10 @@ class FilterCall:
         create = self.library.function("ds_create", [_VP], _INT)
         free = self.library.function("ds_free", [_VP], None)
         ptr = _VP()
+        ref = ctypes.byref(ptr)
         for attempt in range(2):
             with _CAPSULE_GUARD:
-                status = int(create(ctypes.byref(ptr)))
+                status = int(create(ref))
             if status != Status.NO_SLOT or attempt:
                 break
             gc.collect()  # callers that are unreachable but not yet collected hold slots
@@ -294,6 +298,7 @@ class NativeFunction:
         then NaN).
     """
 
+    @casadi_guarded
     def __init__(self, call: FilterCall, fn: ca.Function) -> None:
         for kind, n, nnz, numel in (("input", fn.n_in(), fn.nnz_in, fn.numel_in),
                                     ("output", fn.n_out(), fn.nnz_out, fn.numel_out)):
@@ -349,6 +354,7 @@ class StepCall(FilterCall):
         ``ds_reset`` exists (not for the augmented shield state).
     """
 
+    @casadi_guarded
     def __init__(self, spec: StepSpec, compiler: str | None = None) -> None:
         super().__init__(spec.filter, compiler, _load(spec, compiler))
         self.spec = spec

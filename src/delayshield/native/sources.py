@@ -25,6 +25,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from .._casadi_lock import casadi_guarded
 from ..errors import InvalidInputError
 from . import status
 from .build import sanitizers
@@ -431,6 +432,7 @@ def _config_header(spec: FilterSpec | StepSpec, solver: str, has_nominal: bool,
     ])
 
 
+@casadi_guarded
 def generate_sources(spec: FilterSpec | StepSpec) -> dict[str, str]:
     """C sources of the compiled filter or step: ``{filename: text}``.
 

@@ -27,6 +27,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .._casadi_lock import casadi_guarded
 from .._tracing import trace as trace_function
 from ..barrier import HighOrderCBF, min_h_function
 from ..controller import InitialInputs
@@ -50,6 +51,7 @@ FloatArray = NDArray[np.float64]
 _F64 = np.dtype(np.float64)
 
 
+@casadi_guarded
 def symbolic_policy(fn: Any, system: DiscreteSystem, name: str, *, trace: bool = False
                     ) -> ca.Function | None:
     """``fn`` as a ``casadi.Function`` the fast stage can compile, or None.
@@ -85,6 +87,7 @@ def symbolic_policy(fn: Any, system: DiscreteSystem, name: str, *, trace: bool =
     return ca.Function(name, [system.x_sym], [expr])
 
 
+@casadi_guarded
 def fast_step_spec(system: DiscreteSystem, shield: Shield, barriers: Sequence[HighOrderCBF],
                    *, shield_delay: int, backup_chain: int, policy: ca.Function | None,
                    role: Literal["fallback", "nominal"], plan_slots: int,
@@ -217,6 +220,7 @@ class NativeFastStage(FastStageBase):
 
     backend = "native"
 
+    @casadi_guarded
     def __init__(self, system: DiscreteSystem, shield: Shield | CompiledFilter, *,
                  mode: Literal["two_stage", "paper"] = "two_stage",
                  nominal: Callable[[FloatArray], Any] | None = None,

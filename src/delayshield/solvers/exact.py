@@ -36,6 +36,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .._casadi_lock import casadi_guarded
 from .._fast import FastFunction
 from ..errors import InvalidInputError
 from ..native.spec import NativeSolverSpec, ScalarSearchSpec
@@ -197,6 +198,7 @@ class ClosedFormScalarSolver:
 
     name = "closed-form"
 
+    @casadi_guarded
     def __init__(self, structure: ShieldStructure, grid: ScalarExactSolver) -> None:
         if not structure.closed_form:
             raise InvalidInputError(
@@ -455,6 +457,7 @@ class PolytopeProjector:
         Input bounds (``±inf`` allowed).
     """
 
+    @casadi_guarded
     def __init__(self, n_u: int, m: int, lower: Any, upper: Any) -> None:
         self.n_u = n_u
         self.m = m
@@ -528,6 +531,7 @@ class AffineProjectionSolver(PolytopeProjector):
 
     name = "qp"
 
+    @casadi_guarded
     def __init__(self, structure: ShieldStructure, lower: Any, upper: Any, *,
                  margin: float = 0.0) -> None:
         if structure.kind != "affine":
@@ -614,6 +618,7 @@ class SequentialProjectionSolver(PolytopeProjector):
 
     name = "projection"
 
+    @casadi_guarded
     def __init__(self, constraints: ca.Function, lower: Any, upper: Any, *,
                  margin: float = 0.0, search_radius: float = 100.0, max_corners: int = 4,
                  max_iter: int = 50, accept_tol: float = 1e-10) -> None:

@@ -19,6 +19,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .._casadi_lock import casadi_guarded
 from .._fast import FastFunction
 from ..errors import InvalidInputError
 from .base import Projection
@@ -73,6 +74,7 @@ class FiniteInputSolver:
 
     name = "finite"
 
+    @casadi_guarded
     def __init__(self, min_constraint: ca.Function, actions: Any, margin: float = 0.0) -> None:
         n_x, n_u = min_constraint.numel_in(0), min_constraint.numel_in(1)
         self.actions = as_action_table(actions, n_u)

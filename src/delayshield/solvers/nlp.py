@@ -23,6 +23,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .._casadi_lock import casadi_guarded
 from .._fast import FastFunction
 from ..errors import InvalidInputError
 from ..native.spec import NativeSolverSpec
@@ -83,6 +84,7 @@ class NLPSolver:
         on the boundary up to round-off); keep it below the shield's ``tol``.
     """
 
+    @casadi_guarded
     def __init__(
         self,
         constraints: ca.Function,
@@ -245,6 +247,7 @@ class MultiStartSolver:
         Also start from the previous answer (no native twin then).
     """
 
+    @casadi_guarded
     def __init__(
         self,
         local: NLPSolver,

@@ -31,6 +31,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .._casadi_lock import CASADI_LOCK, casadi_guarded
 from .._fast import FastFunction
 from .nlp import _default_options
 from .scalar import golden_max
@@ -70,6 +71,7 @@ class LexicographicBestEffort:
         Grid size for one input.
     """
 
+    @casadi_guarded
     def __init__(self, constraints: ca.Function, priorities: tuple[int, ...],
                  lower: FloatArray, upper: FloatArray, *, margin: float = 0.0,
                  search_radius: float = 100.0, grid_points: int = 1001) -> None:
@@ -190,9 +192,10 @@ class LexicographicBestEffort:
         n = self.grid_points
         grid = linspace(lo, hi, n)
         if self._grid_fn is None:
-            xs, us = ca.SX.sym("x", self.n_x), ca.SX.sym("u", 1, n)
-            self._grid_fn = FastFunction(ca.Function(
-                "psi_grid_all", [xs, us], [ca.cse(self.constraints.map(n)(xs, us))]))
+            with CASADI_LOCK:  # built at the first call (construction: locked)
+                xs, us = ca.SX.sym("x", self.n_x), ca.SX.sym("u", 1, n)
+                self._grid_fn = FastFunction(ca.Function(
+                    "psi_grid_all", [xs, us], [ca.cse(self.constraints.map(n)(xs, us))]))
         vals = np.asarray(self._grid_fn(x, grid)[0], dtype=float).reshape(n, self.m)
         vals = np.where(np.isnan(vals), -math.inf, vals)
         mask = np.ones(n, dtype=bool)

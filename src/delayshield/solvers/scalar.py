@@ -31,6 +31,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .._casadi_lock import casadi_guarded
 from .._fast import FastFunction
 from ..errors import InvalidInputError
 from ..native.spec import ScalarSearchSpec
@@ -122,6 +123,7 @@ def scalar_grid(lo: float, hi: float, n: int, u_clip: float) -> FloatArray:
 _GRID_CACHE: dict[tuple[str, int], ca.Function] = {}
 
 
+@casadi_guarded
 def grid_function(psi_min: ca.Function, n: int) -> ca.Function:
     """``psi_min`` on ``n`` inputs at once, expanded to SX with common subexpressions shared.
 
@@ -180,6 +182,7 @@ class ScalarExactSolver:
 
     name = "scalar"
 
+    @casadi_guarded
     def __init__(
         self,
         psi_min: ca.Function,

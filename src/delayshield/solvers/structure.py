@@ -39,6 +39,8 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from .._casadi_lock import casadi_guarded
+
 __all__ = ["KINDS", "BarrierStructure", "ShieldStructure", "analyse_barrier",
            "analyse_barriers", "combine_structures"]
 
@@ -122,12 +124,14 @@ def combine_structures(barriers: tuple[BarrierStructure, ...], n_u: int) -> Shie
                            convex=convex, nearest=nearest)
 
 
+@casadi_guarded
 def analyse_barrier(name: str, psi: ca.SX, x: ca.SX, u: ca.SX) -> BarrierStructure:
     """The class of ``psi(x, u)`` in ``u`` (one scalar SX expression of the symbols ``x``
     and ``u``); :func:`analyse_barriers` for several."""
     return analyse_barriers([(name, psi)], x, u)[0]
 
 
+@casadi_guarded
 def analyse_barriers(items: list[tuple[str, ca.SX]], x: ca.SX, u: ca.SX) -> list[
         BarrierStructure]:
     """The classes of several ``psi(x, u)`` (``(name, expression)`` pairs).
@@ -198,6 +202,7 @@ def _replay(fn: ca.Function, ins: list[ca.SX], const: Callable[[int], ca.SX],
 class _Template:
     """The symbolic analysis of one expression shape, constants as symbols ``kappa``."""
 
+    @casadi_guarded
     def __init__(self, fn: ca.Function, x: ca.SX, u: ca.SX) -> None:
         self.x, self.u = x, u
         self.n_u = u.numel()
@@ -247,6 +252,7 @@ class _Template:
         index = {k: j for j, k in enumerate(self.const_ids)}
         return _replay(fn, [self.x, self.u], lambda k: self.kappa[index[k]])
 
+    @casadi_guarded
     def instantiate(self, name: str, fn: ca.Function) -> BarrierStructure:
         """The structure of the barrier ``fn`` (this shape, its own constants)."""
         kv = ca.DM([fn.instruction_constant(i) for i in self.const_ids])

@@ -37,6 +37,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .._casadi_lock import casadi_guarded
 from .._tracing import as_vector
 from ..errors import InvalidInputError, NonFiniteError
 from ..system import DiscreteSystem
@@ -149,6 +150,7 @@ class UnicycleMPC:
         return ca.vertcat(s[0] + step * ca.cos(s[2]), s[1] + step * ca.sin(s[2]),
                           s[2] + self.T * u)
 
+    @casadi_guarded
     def _build(self) -> None:
         n = self.horizon
         opti = ca.Opti()
@@ -267,6 +269,7 @@ class UnicycleMPC:
         """Forget the previous plan: the next call starts cold (deterministically)."""
         self._plan = self._duals = None
 
+    @casadi_guarded
     def as_function(self, name: str = "unicycle_mpc") -> ca.Function:
         """The cold-start solve as a ``casadi.Function`` ``x -> u`` (``opti.to_function``).
 
@@ -302,6 +305,7 @@ class UnicycleMPC:
     def __getstate__(self) -> dict[str, Any]:
         return self.parameters()
 
+    @casadi_guarded
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(**state)  # type: ignore[misc]
 
@@ -429,6 +433,7 @@ class TrackingMPC:
     True
     """
 
+    @casadi_guarded
     def __init__(
         self,
         system: Any,
@@ -472,6 +477,7 @@ class TrackingMPC:
         self._plan: FloatArray | None = None
         self._build()
 
+    @casadi_guarded
     def _build(self) -> None:
         n, n_x, n_u = self.horizon, self.n_x, self.n_u
         opti = ca.Opti()
@@ -576,6 +582,7 @@ class TrackingMPC:
     def __getstate__(self) -> dict[str, Any]:
         return {"f": self.f, **self.parameters()}
 
+    @casadi_guarded
     def __setstate__(self, state: dict[str, Any]) -> None:
         params = dict(state)
         self.__init__(params.pop("f"), **params)  # type: ignore[misc]
