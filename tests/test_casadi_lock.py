@@ -191,3 +191,16 @@ def test_a_forked_child_gets_a_free_lock():
         release.set()
         holder.join()
     assert os.waitstatus_to_exitcode(status) == 0
+
+
+def test_warnings_of_guarded_constructors_point_at_the_caller():
+    """The lock is taken inside the constructors (no wrapper frame): a warning's stacklevel
+    still names the line that called them."""
+    system = ds.DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * u[0]], n_x=2, n_u=1,
+                               name="di")
+    with pytest.warns(ds.PassThroughWarning) as passed:
+        ds.Shield([])
+    with pytest.warns(ds.EffectiveDegreeWarning) as degree:
+        ds.HighOrderCBF(system, lambda x: 1.0 - x[0], alphas=[0.5, 0.5, 0.5],
+                        relative_degree=3)
+    assert {w.filename for w in (*passed, *degree)} == {__file__}

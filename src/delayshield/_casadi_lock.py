@@ -81,7 +81,12 @@ if hasattr(os, "register_at_fork"):  # POSIX
 
 
 def casadi_guarded(fn: F) -> F:
-    """Run ``fn`` under :data:`CASADI_LOCK` (for constructors and symbolic builders)."""
+    """Run ``fn`` under :data:`CASADI_LOCK` (for constructors and symbolic builders).
+
+    The wrapper is one more frame on the stack: a function that warns with a
+    ``stacklevel`` pointing at its caller (or calls code that does, through it) takes
+    ``with CASADI_LOCK:`` in its body instead, so the warning still names the caller's line.
+    """
 
     @functools.wraps(fn)
     def guarded(*args: Any, **kwargs: Any) -> Any:

@@ -10,7 +10,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ._casadi_lock import casadi_guarded
+from ._casadi_lock import CASADI_LOCK, casadi_guarded
 from ._pickling import SymbolicState
 from ._tracing import FloatArray, as_nonnegative_int, as_vector, takes_positional, trace
 from .classk import ClassKFunction, as_class_k
@@ -426,7 +426,6 @@ class HighOrderCBF(SymbolicState):
     True
     """
 
-    @casadi_guarded
     def __init__(
         self,
         system: DiscreteSystem,
@@ -440,82 +439,84 @@ class HighOrderCBF(SymbolicState):
         name: str | None = None,
         priority: int = 0,
     ) -> None:
-        if not isinstance(system, DiscreteSystem):
-            raise InvalidInputError(
-                f"system must be a DiscreteSystem, got {type(system).__name__}"
-            )
-        if isinstance(priority, bool) or not isinstance(priority, (int, np.integer)):
-            raise InvalidInputError(f"priority must be an integer, got {priority!r}")
-        self.priority = int(priority)
-        rel_tol = _validate_rel_tol(rel_tol)
-        self.system = system
-        self.name = name or "h"
-        x, u = system.x_sym, system.u_sym
-        if isinstance(h, ca.Function):
-            if h.n_in() != 1 or h.numel_in(0) != system.n_x or h.numel_out(0) != 1:
+        with CASADI_LOCK:
+            if not isinstance(system, DiscreteSystem):
                 raise InvalidInputError(
-                    f"h as a casadi.Function must map ({system.n_x},) to a scalar, got "
-                    f"{h.n_in()} input(s) of size {h.numel_in(0)} and output size "
-                    f"{h.numel_out(0)}"
+                    f"system must be a DiscreteSystem, got {type(system).__name__}"
                 )
-            h_expr = h(x)
-        elif system.n_p and takes_positional(h, 2):
-            h_expr = trace(h, [x[: system.n_plant], x[system.n_plant:]], 1, "h(x, p)")
-        else:
-            h_expr = trace(h, [x], 1, "h(x)")
-        self.h_expr: ca.SX = h_expr
-        self.h_function = ca.Function("h", [x], [h_expr], ["x"], ["h"])
-        structural = _structural_degree(
-            system, h_expr, max_degree=max_relative_degree, sample_states=sample_states,
-            rel_tol=rel_tol,
-        )
-        self.structural_relative_degree = structural
-        if relative_degree is None:
-            self.relative_degree = structural
-        else:
-            chosen = as_nonnegative_int(relative_degree, "relative_degree", allow_zero=False)
-            if chosen < structural:
-                raise RelativeDegreeError(
-                    f"relative_degree={chosen} is below h's structural relative degree "
-                    f"{structural} with respect to {system.name}: psi_{chosen} would not "
-                    "depend on u")
-            if chosen > structural + system.n_x + 2:
-                raise RelativeDegreeError(
-                    f"relative_degree={chosen} is far above the structural {structural} "
-                    f"(at most n_x + 2 more, {structural + system.n_x + 2})")
-            self.relative_degree = chosen
-            if chosen > structural:
-                warnings.warn(
-                    f"{name or 'h'}: relative_degree={chosen} above the structural "
-                    f"{structural}: psi_1..psi_{chosen - 1} depend on u, which the plain "
-                    "guarantee does not cover; shield with Shield(..., margin=robust_margin("
-                    "system, barrier, w, tau, region).delta), which absorbs that dependence "
-                    "(w = 0 for an exact model)", EffectiveDegreeWarning, stacklevel=2)
-        given: Any = alphas
-        if isinstance(given, (ClassKFunction, numbers.Real)) or callable(given):
-            given = [given]
-        if given is None or isinstance(given, (str, bytes)) or not isinstance(given, Iterable):
-            raise InvalidInputError(
-                f"alphas must be a sequence of class-K functions or gains, got {alphas!r}"
+            if isinstance(priority, bool) or not isinstance(priority, (int, np.integer)):
+                raise InvalidInputError(f"priority must be an integer, got {priority!r}")
+            self.priority = int(priority)
+            rel_tol = _validate_rel_tol(rel_tol)
+            self.system = system
+            self.name = name or "h"
+            x, u = system.x_sym, system.u_sym
+            if isinstance(h, ca.Function):
+                if h.n_in() != 1 or h.numel_in(0) != system.n_x or h.numel_out(0) != 1:
+                    raise InvalidInputError(
+                        f"h as a casadi.Function must map ({system.n_x},) to a scalar, got "
+                        f"{h.n_in()} input(s) of size {h.numel_in(0)} and output size "
+                        f"{h.numel_out(0)}"
+                    )
+                h_expr = h(x)
+            elif system.n_p and takes_positional(h, 2):
+                h_expr = trace(h, [x[: system.n_plant], x[system.n_plant:]], 1, "h(x, p)")
+            else:
+                h_expr = trace(h, [x], 1, "h(x)")
+            self.h_expr: ca.SX = h_expr
+            self.h_function = ca.Function("h", [x], [h_expr], ["x"], ["h"])
+            structural = _structural_degree(
+                system, h_expr, max_degree=max_relative_degree, sample_states=sample_states,
+                rel_tol=rel_tol,
             )
-        alphas = list(given)
-        r = self.relative_degree
-        if len(alphas) != r:
-            raise RelativeDegreeError(
-                f"h has relative degree {r} with respect to {system.name}, so exactly {r} "
-                f"class-K function{'s' if r != 1 else ''} (alphas) are needed; got {len(alphas)}"
+            self.structural_relative_degree = structural
+            if relative_degree is None:
+                self.relative_degree = structural
+            else:
+                chosen = as_nonnegative_int(relative_degree, "relative_degree", allow_zero=False)
+                if chosen < structural:
+                    raise RelativeDegreeError(
+                        f"relative_degree={chosen} is below h's structural relative degree "
+                        f"{structural} with respect to {system.name}: psi_{chosen} would not "
+                        "depend on u")
+                if chosen > structural + system.n_x + 2:
+                    raise RelativeDegreeError(
+                        f"relative_degree={chosen} is far above the structural {structural} "
+                        f"(at most n_x + 2 more, {structural + system.n_x + 2})")
+                self.relative_degree = chosen
+                if chosen > structural:
+                    warnings.warn(
+                        f"{name or 'h'}: relative_degree={chosen} above the structural "
+                        f"{structural}: psi_1..psi_{chosen - 1} depend on u, which the plain "
+                        "guarantee does not cover; shield with Shield(..., margin=robust_margin("
+                        "system, barrier, w, tau, region).delta), which absorbs that dependence "
+                        "(w = 0 for an exact model)", EffectiveDegreeWarning, stacklevel=2)
+            given: Any = alphas
+            if isinstance(given, (ClassKFunction, numbers.Real)) or callable(given):
+                given = [given]
+            if given is None or isinstance(given, (str, bytes)) or not isinstance(given, Iterable):
+                raise InvalidInputError(
+                    f"alphas must be a sequence of class-K functions or gains, got {alphas!r}"
+                )
+            alphas = list(given)
+            r = self.relative_degree
+            if len(alphas) != r:
+                raise RelativeDegreeError(
+                    f"h has relative degree {r} with respect to {system.name}, so exactly {r} "
+                    f"class-K function{'s' if r != 1 else ''} (alphas) are needed; got "
+                    f"{len(alphas)}"
+                )
+            self.alphas: tuple[ClassKFunction, ...] = tuple(
+                as_class_k(a, j + 1) for j, a in enumerate(alphas)
             )
-        self.alphas: tuple[ClassKFunction, ...] = tuple(
-            as_class_k(a, j + 1) for j, a in enumerate(alphas)
-        )
-        for a in self.alphas:
-            a.validate()
-        psi_exprs, levels = _psi_recursion(system, h_expr, self.h_function, self.alphas)
-        self.psi_exprs: tuple[ca.SX, ...] = tuple(psi_exprs)
-        self.psi_functions: tuple[ca.Function, ...] = tuple(
-            ca.Function(f"psi_{j}", [x, u], [expr], ["x", "u"], ["psi"])
-            for j, expr in enumerate(psi_exprs))
-        self._levels = ca.Function("c_hat_levels", [x], [ca.vertcat(*levels)], ["x"], ["psi"])
+            for a in self.alphas:
+                a.validate()
+            psi_exprs, levels = _psi_recursion(system, h_expr, self.h_function, self.alphas)
+            self.psi_exprs: tuple[ca.SX, ...] = tuple(psi_exprs)
+            self.psi_functions: tuple[ca.Function, ...] = tuple(
+                ca.Function(f"psi_{j}", [x, u], [expr], ["x", "u"], ["psi"])
+                for j, expr in enumerate(psi_exprs))
+            self._levels = ca.Function("c_hat_levels", [x], [ca.vertcat(*levels)], ["x"], ["psi"])
 
     # ------------------------------------------------------------------ evaluation
     @property

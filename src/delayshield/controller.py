@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from ._casadi_lock import casadi_guarded
+from ._casadi_lock import CASADI_LOCK
 from ._fast import FastFunction
 from ._tracing import as_nominal_output, as_nonnegative_int, as_vector, trace
 from .barrier import HighOrderCBF, min_h_function
@@ -239,7 +239,6 @@ class ShieldedController:
     shield_state: Literal["predicted", "augmented"] = "predicted"
     label = "controller"
 
-    @casadi_guarded
     def __init__(
         self,
         system: DiscreteSystem,
@@ -251,62 +250,65 @@ class ShieldedController:
         backend: Backend = "auto",
         trace_nominal: TraceNominal = "auto",
     ) -> None:
-        if not isinstance(system, DiscreteSystem):
-            raise InvalidInputError(f"system must be a DiscreteSystem, got {type(system).__name__}")
-        barriers = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
-        if not barriers or not all(isinstance(b, HighOrderCBF) for b in barriers):
-            raise InvalidInputError(
-                "barrier must be a HighOrderCBF or a non-empty sequence of them, got "
-                f"{type(barrier).__name__}")
-        for b in barriers:  # the traced models, not only the dimensions
-            require_same_model(system, b.system, f"barrier {b.name!r}")
-        if not callable(nominal):
-            raise InvalidInputError("nominal must be a callable H(x) -> u")
-        if backend not in BACKENDS:
-            raise InvalidInputError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if trace_nominal not in (True, False, "auto"):
-            raise InvalidInputError(
-                f"trace_nominal must be True, False or 'auto', got {trace_nominal!r}")
-        if shield is not None and (not isinstance(shield, Shield) or set(
-                map(id, shield.barriers)) != set(map(id, barriers))):
-            raise InvalidInputError("shield must be a Shield built on the same barrier(s)")
-        self.system = system
-        self.barriers: tuple[HighOrderCBF, ...] = tuple(barriers)
-        self.barrier = barriers[0]
-        self.nominal = nominal
-        self.delay = as_nonnegative_int(delay, "delay")
-        self.shield = shield if shield is not None else Shield(self.barriers)
-        self.predictor = Predictor(system, self.delay)
-        xs = system.x_sym
-        self._h_all = FastFunction(
-            ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])]))
-        self._trace_nominal = trace_nominal
-        # "auto" traces only for the compiled step (the Python path calls the nominal)
-        self.nominal_function = self._symbolic_nominal(
-            nominal, False if trace_nominal == "auto" and backend == "python" else trace_nominal,
-            backend=backend)
-        self.filter_shield = self._make_filter_shield()
-        """The shield that filters each step (``shield``, or the augmented one of the
-        baseline)."""
-        self.compiled: StepCall | None = None
-        """The compiled step (library, buffers, named views), or None on the Python path."""
-        self.compiled_filter: CompiledFilter | None = None
-        """:attr:`filter_shield` as one native call (from the same library), or None."""
-        self.backend: Literal["python", "compiled"] = "python"
-        finite = self.filter_shield.actions is not None
-        if backend == "compiled" and finite:
-            warnings.warn("a finite action set has no compiled backend; using the Python "
-                          "backend", RuntimeWarning, stacklevel=3)
-        elif backend != "python" and not finite:
-            self.compiled = self._build_native(required=backend == "compiled")
-            if self.compiled is not None:
-                self.compiled_filter = self.filter_shield.compiled_from(self.compiled)
-                self.backend = "compiled"
-        self._ready = False
-        self._nominal_checked = False
-        self._fused = False
-        self._fast: Callable[[Any], ControlStep] | None = None
-        self._bind_buffers()
+        with CASADI_LOCK:
+            if not isinstance(system, DiscreteSystem):
+                raise InvalidInputError(
+                    f"system must be a DiscreteSystem, got {type(system).__name__}")
+            barriers = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
+            if not barriers or not all(isinstance(b, HighOrderCBF) for b in barriers):
+                raise InvalidInputError(
+                    "barrier must be a HighOrderCBF or a non-empty sequence of them, got "
+                    f"{type(barrier).__name__}")
+            for b in barriers:  # the traced models, not only the dimensions
+                require_same_model(system, b.system, f"barrier {b.name!r}")
+            if not callable(nominal):
+                raise InvalidInputError("nominal must be a callable H(x) -> u")
+            if backend not in BACKENDS:
+                raise InvalidInputError(f"backend must be one of {BACKENDS}, got {backend!r}")
+            if trace_nominal not in (True, False, "auto"):
+                raise InvalidInputError(
+                    f"trace_nominal must be True, False or 'auto', got {trace_nominal!r}")
+            if shield is not None and (not isinstance(shield, Shield) or set(
+                    map(id, shield.barriers)) != set(map(id, barriers))):
+                raise InvalidInputError("shield must be a Shield built on the same barrier(s)")
+            self.system = system
+            self.barriers: tuple[HighOrderCBF, ...] = tuple(barriers)
+            self.barrier = barriers[0]
+            self.nominal = nominal
+            self.delay = as_nonnegative_int(delay, "delay")
+            self.shield = shield if shield is not None else Shield(self.barriers)
+            self.predictor = Predictor(system, self.delay)
+            xs = system.x_sym
+            self._h_all = FastFunction(
+                ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])]))
+            self._trace_nominal = trace_nominal
+            # "auto" traces only for the compiled step (the Python path calls the nominal)
+            self.nominal_function = self._symbolic_nominal(
+                nominal,
+                False if trace_nominal == "auto" and backend == "python" else trace_nominal,
+                backend=backend)
+            self.filter_shield = self._make_filter_shield()
+            """The shield that filters each step (``shield``, or the augmented one of the
+            baseline)."""
+            self.compiled: StepCall | None = None
+            """The compiled step (library, buffers, named views), or None on the Python path."""
+            self.compiled_filter: CompiledFilter | None = None
+            """:attr:`filter_shield` as one native call (from the same library), or None."""
+            self.backend: Literal["python", "compiled"] = "python"
+            finite = self.filter_shield.actions is not None
+            if backend == "compiled" and finite:
+                warnings.warn("a finite action set has no compiled backend; using the Python "
+                              "backend", RuntimeWarning, stacklevel=3)
+            elif backend != "python" and not finite:
+                self.compiled = self._build_native(required=backend == "compiled")
+                if self.compiled is not None:
+                    self.compiled_filter = self.filter_shield.compiled_from(self.compiled)
+                    self.backend = "compiled"
+            self._ready = False
+            self._nominal_checked = False
+            self._fused = False
+            self._fast: Callable[[Any], ControlStep] | None = None
+            self._bind_buffers()
 
     # ------------------------------------------------------------------ pickling
     _NATIVE = ("compiled", "compiled_filter", "_fast", "_buf", "_ptr_buf")
@@ -327,25 +329,25 @@ class ShieldedController:
         state["_rebuild_native"] = self.compiled is not None
         return state
 
-    @casadi_guarded
     def __setstate__(self, state: dict[str, Any]) -> None:
         """Restore, then load the compiled step again through the verified cache.
 
         The predictor's buffer (the inputs in flight) comes back with the state, so a
         controller pickled mid-run continues where it was.
         """
-        rebuild = state.pop("_rebuild_native", False)
-        self.__dict__.update(state)
-        self.compiled = self.compiled_filter = None
-        self._fast = None
-        if rebuild:
-            call = self._build_native(required=True)
-            assert call is not None  # required=True raises instead
-            self.compiled = call
-            self.compiled_filter = self.filter_shield.compiled_from(call)
-        self._bind_buffers()
-        if self._ready and self._fused and self.compiled is not None:
-            self._fast = self._make_fast_step()
+        with CASADI_LOCK:
+            rebuild = state.pop("_rebuild_native", False)
+            self.__dict__.update(state)
+            self.compiled = self.compiled_filter = None
+            self._fast = None
+            if rebuild:
+                call = self._build_native(required=True)
+                assert call is not None  # required=True raises instead
+                self.compiled = call
+                self.compiled_filter = self.filter_shield.compiled_from(call)
+            self._bind_buffers()
+            if self._ready and self._fused and self.compiled is not None:
+                self._fast = self._make_fast_step()
 
     # ------------------------------------------------------------------ set-up
     @property
@@ -400,22 +402,22 @@ class ShieldedController:
             return None
         return ca.Function("nominal", [x], [expr], ["x"], ["u"])
 
-    @casadi_guarded
     def step_spec(self) -> StepSpec:
         """The plain specification of this controller's compiled step."""
-        system = self.system
-        xs = system.x_sym
-        h_min = min_h_function(self.barriers)
-        levels: list[Any] = []
-        for b in self.barriers:
-            levels.extend(b.psi_functions[j](xs, ca.DM.zeros(system.n_u))
-                          for j in range(b.relative_degree))
-        levels_min = ca.Function("levels_min", [xs], [ca.mmin(ca.vertcat(*levels))])
-        return StepSpec(
-            filter=self.filter_shield.filter_spec(), n_x=system.n_x, horizon=self.horizon,
-            chain=self.delay, model=system.function, nominal=self.nominal_function,
-            h_min=h_min, levels_min=levels_min, shield_state=self.shield_state,
-            label=f"{self.label}:tau={self.delay}")
+        with CASADI_LOCK:
+            system = self.system
+            xs = system.x_sym
+            h_min = min_h_function(self.barriers)
+            levels: list[Any] = []
+            for b in self.barriers:
+                levels.extend(b.psi_functions[j](xs, ca.DM.zeros(system.n_u))
+                              for j in range(b.relative_degree))
+            levels_min = ca.Function("levels_min", [xs], [ca.mmin(ca.vertcat(*levels))])
+            return StepSpec(
+                filter=self.filter_shield.filter_spec(), n_x=system.n_x, horizon=self.horizon,
+                chain=self.delay, model=system.function, nominal=self.nominal_function,
+                h_min=h_min, levels_min=levels_min, shield_state=self.shield_state,
+                label=f"{self.label}:tau={self.delay}")
 
     def _build_native(self, required: bool) -> StepCall | None:
         return build_or_fall_back(lambda: StepCall(self.step_spec()), required, stacklevel=5)
@@ -695,7 +697,6 @@ class ShieldedController:
         uh = as_vector(u_nominal, self.system.n_u, "u_nominal")
         return self._filter(xv, uh)
 
-    @casadi_guarded
     def export_c(self, path: str | Path, *, fast_stage: bool = False) -> list[Path]:
         """Write the C sources of this controller's step to folder ``path``.
 
@@ -716,17 +717,18 @@ class ShieldedController:
         InvalidInputError
             With ``fast_stage=True``, for a controller that has no such stage.
         """
-        spec = self.step_spec()
-        if fast_stage:
-            if self.shield_state != "predicted" or self.horizon != self.delay or (
-                    self.delay < 1 or self.nominal_function is None):
-                raise InvalidInputError(
-                    "export_c(fast_stage=True) needs the compensated controller with delay "
-                    ">= 1 and a traced nominal (trace_nominal=True)")
-            spec = replace(spec, fast=FastSpec(
-                backup_chain=0, policy="nominal",
-                on_infeasible=self.filter_shield.on_infeasible))
-        return export_c(spec, path)
+        with CASADI_LOCK:
+            spec = self.step_spec()
+            if fast_stage:
+                if self.shield_state != "predicted" or self.horizon != self.delay or (
+                        self.delay < 1 or self.nominal_function is None):
+                    raise InvalidInputError(
+                        "export_c(fast_stage=True) needs the compensated controller with delay "
+                        ">= 1 and a traced nominal (trace_nominal=True)")
+                spec = replace(spec, fast=FastSpec(
+                    backup_chain=0, policy="nominal",
+                    on_infeasible=self.filter_shield.on_infeasible))
+            return export_c(spec, path)
 
 
 _DEPRECATED_MODES = {"no_shield": "UnshieldedController", "augmented": "AugmentedController"}

@@ -35,7 +35,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from ._casadi_lock import casadi_guarded
+from ._casadi_lock import CASADI_LOCK
 from ._tracing import as_nonnegative_int, to_sx, trace
 from .barrier import HighOrderCBF
 from .errors import InvalidInputError, TracingError, UnattainableMarginWarning
@@ -688,7 +688,6 @@ def _fraction(value: Any, name: str) -> float:
 
 
 # --------------------------------------------------------------------------- identify
-@casadi_guarded
 def identify(
     transitions: Any,
     features: Any = None,
@@ -841,243 +840,244 @@ def identify(
     >>> bool(model.w < 1e-12), model.feature_names
     (True, ('phi0', 'phi1', 'phi2'))
     """
-    if not isinstance(increment, bool):
-        raise InvalidInputError(f"increment must be a bool, got {increment!r}")
-    if not isinstance(warn, bool):
-        raise InvalidInputError(f"warn must be a bool, got {warn!r}")
-    if isinstance(regularization, bool) or not isinstance(regularization, numbers.Real) or (
-            not math.isfinite(float(regularization)) or float(regularization) < 0):
-        raise InvalidInputError(
-            f"regularization must be a finite number >= 0, got {regularization!r}")
-    lam = float(regularization)
-    order = _norm_from(norm)
-    hold_fraction = _fraction(error_holdout, "error_holdout")
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
-        raise InvalidInputError(f"seed must be an integer, got {seed!r}")
-    if n_x is not None or n_u is not None:
-        checked = validate_dimensions(1 if n_x is None else n_x, 1 if n_u is None else n_u)
-        n_x = None if n_x is None else checked[0]
-        n_u = None if n_u is None else checked[1]
-    if isinstance(jump_factor, bool) or not isinstance(jump_factor, numbers.Real) or not (
-            math.isfinite(float(jump_factor)) and float(jump_factor) > 1):
-        raise InvalidInputError(
-            f"jump_factor must be a finite number > 1, got {jump_factor!r}")
-    xs, us, xn = _as_transitions(transitions, n_x, n_u, "transitions")
-    nx, nu = validate_dimensions(xs.shape[1], us.shape[1])
-    period = _periodic_spec(periodic, nx)
-    xs, us, xn = _unwrap((xs, us, xn), period)
-    n_given = xs.shape[0]
-    criteria, user_mask = _exclude_spec(exclude, n_given)
-    applied = bool(criteria) or user_mask is not None
-
-    x_sym, u_sym = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
-    phi_expr, names, affine = _feature_expr(features, x_sym, u_sym, period)
-    p = phi_expr.numel()
-    mask_arr = None
-    if mask is not None:
-        try:
-            mask_arr = np.asarray(mask)
-        except (TypeError, ValueError):
-            mask_arr = None
-        if mask_arr is None or mask_arr.dtype != bool or mask_arr.shape != (nx, p):
+    with CASADI_LOCK:
+        if not isinstance(increment, bool):
+            raise InvalidInputError(f"increment must be a bool, got {increment!r}")
+        if not isinstance(warn, bool):
+            raise InvalidInputError(f"warn must be a bool, got {warn!r}")
+        if isinstance(regularization, bool) or not isinstance(regularization, numbers.Real) or (
+                not math.isfinite(float(regularization)) or float(regularization) < 0):
             raise InvalidInputError(
-                f"mask must be a ({nx}, {p}) array of bools (state components x features "
-                f"{', '.join(names)}), got {mask!r}")
-    phi_fn = ca.Function("features", [x_sym, u_sym], [phi_expr])
-    phi_all = _evaluate(phi_fn, xs, us)
-    bad = ~np.isfinite(phi_all).all(axis=1)
-    if bad.any():
-        k = int(np.argmax(bad))
-        cols = [names[j] for j in np.flatnonzero(~np.isfinite(phi_all[k]))]
-        raise InvalidInputError(
-            f"the features are not finite at transition {k} (x={xs[k].tolist()}, "
-            f"u={us[k].tolist()}): {', '.join(cols)}")
-    if warn and period and not affine:
-        _check_periodic_features(phi_fn, xs, us, phi_all, period, names)
-
-    # ---- saturations, input bounds, jumps: detected on all the data, before the split
-    detect = criteria if applied else _CRITERIA
-    reasons: dict[int, str] = {}
-    if user_mask is not None:
-        for k in np.flatnonzero(user_mask):
-            reasons[int(k)] = "user: marked in exclude"
-    bounds = _saturation_bounds(xs, xn) if "saturation" in detect else []
-    _saturated_rows(xn, bounds, reasons)
-    if "input_bounds" in detect:
-        _input_rows(us, input_bounds, reasons)
-    target_all = xn - xs if increment else xn
-    floor = 1e-10 * (1.0 + np.abs(target_all).max(axis=0))
-    if "jump" in detect:
-        for _ in range(10):
-            keep = np.setdiff1d(np.arange(n_given), np.fromiter(reasons, dtype=np.int64))
-            if keep.size < max(p, 20):
-                break
-            w_pre = _solve(phi_all[keep], target_all[keep], lam, mask_arr)
-            res = target_all - phi_all @ w_pre.T
-            rows, _ = _jump_rows(res, keep, float(jump_factor), floor)
-            if not rows.size:
-                break
-            for k in rows:
-                reasons[int(k)] = "jump"
-        jumps = [k for k, r in reasons.items() if r == "jump"]
-        if jumps:  # the evidence against the final fit of the rest
-            keep = np.setdiff1d(np.arange(n_given), np.fromiter(reasons, dtype=np.int64))
-            res = target_all - phi_all @ _solve(phi_all[keep], target_all[keep], lam,
-                                                mask_arr).T
-            bulk = np.maximum(np.quantile(np.abs(res[keep]), _JUMP_QUANTILE, axis=0), floor)
-            for k in jumps:
-                i = int(np.argmax(np.abs(res[k]) / bulk))
-                reasons[k] = (
-                    f"jump: residual {res[k, i]:.3g} of component {i}, "
-                    f"{abs(res[k, i]) / bulk[i]:.3g} times the 90th percentile "
-                    f"{bulk[i]:.3g} of the others (a contact, a limit, a reset)")
-    excluded = _report(n_given, reasons, applied)
-    if warn and not applied and excluded.n:
-        warnings.warn(
-            f"{excluded.summary()}: they look like saturations, jumps or clipped inputs, "
-            "which no smooth model fits and which would dominate w; pass exclude='auto' to "
-            "leave them out (w then holds on the rest only), see .excluded for each",
-            IdentificationWarning, stacklevel=2)
-    if applied and excluded.n:
-        keep = np.setdiff1d(np.arange(n_given), excluded.indices)
-        if keep.size == 0:
+                f"regularization must be a finite number >= 0, got {regularization!r}")
+        lam = float(regularization)
+        order = _norm_from(norm)
+        hold_fraction = _fraction(error_holdout, "error_holdout")
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+            raise InvalidInputError(f"seed must be an integer, got {seed!r}")
+        if n_x is not None or n_u is not None:
+            checked = validate_dimensions(1 if n_x is None else n_x, 1 if n_u is None else n_u)
+            n_x = None if n_x is None else checked[0]
+            n_u = None if n_u is None else checked[1]
+        if isinstance(jump_factor, bool) or not isinstance(jump_factor, numbers.Real) or not (
+                math.isfinite(float(jump_factor)) and float(jump_factor) > 1):
             raise InvalidInputError(
-                f"exclude left no transition ({excluded.summary()})")
-        xs, us, xn, phi_all = xs[keep], us[keep], xn[keep], phi_all[keep]
+                f"jump_factor must be a finite number > 1, got {jump_factor!r}")
+        xs, us, xn = _as_transitions(transitions, n_x, n_u, "transitions")
+        nx, nu = validate_dimensions(xs.shape[1], us.shape[1])
+        period = _periodic_spec(periodic, nx)
+        xs, us, xn = _unwrap((xs, us, xn), period)
+        n_given = xs.shape[0]
+        criteria, user_mask = _exclude_spec(exclude, n_given)
+        applied = bool(criteria) or user_mask is not None
 
-    if isinstance(validation, numbers.Real) and not isinstance(validation, bool):
-        fraction = _fraction(validation, "validation")
-        perm = np.random.default_rng(seed).permutation(xs.shape[0])
-        n_val = round(fraction * xs.shape[0])
-        val_idx, fit_idx = np.sort(perm[:n_val]), np.sort(perm[n_val:])
-        val_data: Transitions | None = (
-            (xs[val_idx], us[val_idx], xn[val_idx]) if n_val else None)
-        xs, us, xn, phi = xs[fit_idx], us[fit_idx], xn[fit_idx], phi_all[fit_idx]
-    elif validation is None:
-        val_data = None
-        phi = phi_all
-    else:
-        val_data = _unwrap(_as_transitions(validation, nx, nu, "validation"), period)
-        phi = phi_all
-
-    n = xs.shape[0]
-    if n < p and lam == 0.0:
-        raise InvalidInputError(
-            f"underdetermined fit: {n} training transitions for {p} features "
-            f"({', '.join(names)}); log at least {p} transitions (more than {p} in "
-            "practice, plus the validation part), use fewer features or set regularization > 0")
-    target = xn - xs if increment else xn
-
-    scale = np.linalg.norm(phi, axis=0)
-    zero = scale == 0
-    scale[zero] = 1.0
-    phi_s = phi / scale
-    svals = np.linalg.svd(phi_s, compute_uv=False)
-    tol = svals[0] * max(phi_s.shape) * np.finfo(float).eps if svals.size and svals[0] else 0
-    rank = int((svals > tol).sum())
-    full = rank == p
-    cond = float(svals[0] / svals[-1]) if full and svals[-1] > 0 else math.inf
-    weights = _solve(phi, target, lam, mask_arr)  # (n_x, p)
-    if warn and not full and lam == 0.0:
-        unused = [names[j] for j in np.flatnonzero(zero)]
-        hint = f" (features zero on all the data: {', '.join(unused)})" if unused else ""
-        warnings.warn(
-            f"rank-deficient fit: the {p} features have rank {rank} on the {n} training "
-            f"transitions{hint}; the data cannot tell some features apart, so the weights are "
-            "the minimum-norm solution and the model is unreliable away from the data. Excite "
-            "the system more, drop features or set regularization > 0",
-            IdentificationWarning, stacklevel=2)
-    elif warn and cond > _COND_WARN and lam == 0.0:
-        warnings.warn(
-            f"ill-conditioned fit: condition number {cond:.3g} of the (column-scaled) "
-            f"features on the {n} training transitions; the weights are sensitive to noise. "
-            "Excite the system more, drop features or set regularization > 0",
-            IdentificationWarning, stacklevel=2)
-
-    model_expr = ca.mtimes(ca.DM(weights), phi_expr)
-    if increment:
-        model_expr = x_sym + model_expr
-    system = DiscreteSystem(ca.Function("f_hat", [x_sym, u_sym], [model_expr]), nx, nu,
-                            input_bounds=input_bounds, name=name or "identified")
-    training = _statistics(target - phi @ weights.T, target, order)
-    validation_stats = None
-    val_excluded: ExcludedTransitions | None = None
-    explicit = val_data is not None and not (
-        isinstance(validation, numbers.Real) and not isinstance(validation, bool))
-    if explicit and val_data is not None:
-        # the same criteria on the explicit set: the training data's clip values, its own
-        # input bounds, and the gap test on the fitted model's residuals
-        vx, vu, vn = val_data
-        v_reasons: dict[int, str] = {}
-        _saturated_rows(vn, bounds, v_reasons, " in the training data")
-        if "input_bounds" in detect:
-            _input_rows(vu, input_bounds, v_reasons)
-        if "jump" in detect:
-            rest = np.setdiff1d(np.arange(vx.shape[0]), np.fromiter(v_reasons, dtype=np.int64))
-            v_res = vn - _evaluate(system.function, vx, vu)
-            rows, _ = _jump_rows(v_res, rest, float(jump_factor), floor)
-            bulk = np.maximum(np.quantile(np.abs(v_res[rest]), _JUMP_QUANTILE, axis=0)
-                              if rest.size else floor, floor)
-            for k in rows:
-                i = int(np.argmax(np.abs(v_res[k]) / bulk))
-                v_reasons[int(k)] = (
-                    f"jump: residual {v_res[k, i]:.3g} of component {i}, more than "
-                    f"{jump_factor:g} times the 90th percentile {bulk[i]:.3g} of the others")
-        val_excluded = _report(vx.shape[0], v_reasons, applied)
-        if warn and not applied and val_excluded.n:
-            warnings.warn(
-                f"validation data: {val_excluded.summary()}: saturations, jumps or clipped "
-                "inputs; pass exclude='auto' to leave them out", IdentificationWarning,
-                stacklevel=2)
-        if applied and val_excluded.n:
-            keep_v = np.setdiff1d(np.arange(vx.shape[0]), val_excluded.indices)
-            if keep_v.size == 0:
+        x_sym, u_sym = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        phi_expr, names, affine = _feature_expr(features, x_sym, u_sym, period)
+        p = phi_expr.numel()
+        mask_arr = None
+        if mask is not None:
+            try:
+                mask_arr = np.asarray(mask)
+            except (TypeError, ValueError):
+                mask_arr = None
+            if mask_arr is None or mask_arr.dtype != bool or mask_arr.shape != (nx, p):
                 raise InvalidInputError(
-                    f"exclude left no validation transition ({val_excluded.summary()})")
-            val_data = (vx[keep_v], vu[keep_v], vn[keep_v])
-    if val_data is not None:
-        vx, vu, vn = val_data
-        v_target = vn - vx if increment else vn
-        v_res = vn - _evaluate(system.function, vx, vu)
-        validation_stats = _statistics(v_res, v_target, order)
-        error_data, source = val_data, "validation"
-    else:
-        error_data, source = (xs, us, xn), "training"
-        if warn:
+                    f"mask must be a ({nx}, {p}) array of bools (state components x features "
+                    f"{', '.join(names)}), got {mask!r}")
+        phi_fn = ca.Function("features", [x_sym, u_sym], [phi_expr])
+        phi_all = _evaluate(phi_fn, xs, us)
+        bad = ~np.isfinite(phi_all).all(axis=1)
+        if bad.any():
+            k = int(np.argmax(bad))
+            cols = [names[j] for j in np.flatnonzero(~np.isfinite(phi_all[k]))]
+            raise InvalidInputError(
+                f"the features are not finite at transition {k} (x={xs[k].tolist()}, "
+                f"u={us[k].tolist()}): {', '.join(cols)}")
+        if warn and period and not affine:
+            _check_periodic_features(phi_fn, xs, us, phi_all, period, names)
+
+        # ---- saturations, input bounds, jumps: detected on all the data, before the split
+        detect = criteria if applied else _CRITERIA
+        reasons: dict[int, str] = {}
+        if user_mask is not None:
+            for k in np.flatnonzero(user_mask):
+                reasons[int(k)] = "user: marked in exclude"
+        bounds = _saturation_bounds(xs, xn) if "saturation" in detect else []
+        _saturated_rows(xn, bounds, reasons)
+        if "input_bounds" in detect:
+            _input_rows(us, input_bounds, reasons)
+        target_all = xn - xs if increment else xn
+        floor = 1e-10 * (1.0 + np.abs(target_all).max(axis=0))
+        if "jump" in detect:
+            for _ in range(10):
+                keep = np.setdiff1d(np.arange(n_given), np.fromiter(reasons, dtype=np.int64))
+                if keep.size < max(p, 20):
+                    break
+                w_pre = _solve(phi_all[keep], target_all[keep], lam, mask_arr)
+                res = target_all - phi_all @ w_pre.T
+                rows, _ = _jump_rows(res, keep, float(jump_factor), floor)
+                if not rows.size:
+                    break
+                for k in rows:
+                    reasons[int(k)] = "jump"
+            jumps = [k for k, r in reasons.items() if r == "jump"]
+            if jumps:  # the evidence against the final fit of the rest
+                keep = np.setdiff1d(np.arange(n_given), np.fromiter(reasons, dtype=np.int64))
+                res = target_all - phi_all @ _solve(phi_all[keep], target_all[keep], lam,
+                                                    mask_arr).T
+                bulk = np.maximum(np.quantile(np.abs(res[keep]), _JUMP_QUANTILE, axis=0), floor)
+                for k in jumps:
+                    i = int(np.argmax(np.abs(res[k]) / bulk))
+                    reasons[k] = (
+                        f"jump: residual {res[k, i]:.3g} of component {i}, "
+                        f"{abs(res[k, i]) / bulk[i]:.3g} times the 90th percentile "
+                        f"{bulk[i]:.3g} of the others (a contact, a limit, a reset)")
+        excluded = _report(n_given, reasons, applied)
+        if warn and not applied and excluded.n:
             warnings.warn(
-                "no validation transitions: the model error w is estimated from the training "
-                "residuals, which underestimate it; pass validation=0.25 or a validation set",
+                f"{excluded.summary()}: they look like saturations, jumps or clipped inputs, "
+                "which no smooth model fits and which would dominate w; pass exclude='auto' to "
+                "leave them out (w then holds on the rest only), see .excluded for each",
                 IdentificationWarning, stacklevel=2)
-    n_err = error_data[0].shape[0]
-    holdout = hold_fraction if n_err - round(hold_fraction * n_err) >= 1 else 0.0
-    error = estimate_model_error(system, error_data, holdout=holdout, seed=seed, norm=norm,
-                                 warn=False)
-    scale_x = float(np.abs(error_data[2]).max()) or 1.0
-    if warn and error.underestimates and error.holdout_w > 1e3 * np.finfo(float).eps * scale_x:
-        warnings.warn(
-            f"the model error estimate is not settled: on the {source} transitions, the "
-            f"held-out check part has residuals up to {error.holdout_w:.3g} against "
-            f"{error.w:.3g} on the rest; w = {max(error.w, error.holdout_w):.3g} (the larger) "
-            "is used, but more data or an inflated w would be safer",
-            ModelErrorWarning, stacklevel=2)
-    w = error.w if math.isnan(error.holdout_w) else max(error.w, error.holdout_w)
-    w_comp = error.w_components if math.isnan(error.holdout_w) else np.maximum(
-        error.w_components, error.holdout_components)
-    a_mat = b_mat = c_vec = None
-    if affine:
-        a_mat = weights[:, :nx] + (np.eye(nx) if increment else 0.0)
-        b_mat = weights[:, nx:nx + nu].copy()
-        c_vec = weights[:, nx + nu].copy() if p == nx + nu + 1 else np.zeros(nx)
-    return IdentifiedModel(
-        system=system, weights=weights, feature_names=names, increment=increment,
-        A=a_mat, B=b_mat, c=c_vec, regularization=lam, rank=rank, condition_number=cond,
-        singular_values=svals, training=training, validation=validation_stats, error=error,
-        error_source=source, w=float(w), w_components=w_comp,
-        w_holds_on=_region(error_data, source, (
-            val_excluded.n if explicit and val_excluded is not None and applied
-            else excluded.n if applied else 0)),
-        periodic=tuple(period.items()), excluded=excluded, validation_excluded=val_excluded,
-    )
+        if applied and excluded.n:
+            keep = np.setdiff1d(np.arange(n_given), excluded.indices)
+            if keep.size == 0:
+                raise InvalidInputError(
+                    f"exclude left no transition ({excluded.summary()})")
+            xs, us, xn, phi_all = xs[keep], us[keep], xn[keep], phi_all[keep]
+
+        if isinstance(validation, numbers.Real) and not isinstance(validation, bool):
+            fraction = _fraction(validation, "validation")
+            perm = np.random.default_rng(seed).permutation(xs.shape[0])
+            n_val = round(fraction * xs.shape[0])
+            val_idx, fit_idx = np.sort(perm[:n_val]), np.sort(perm[n_val:])
+            val_data: Transitions | None = (
+                (xs[val_idx], us[val_idx], xn[val_idx]) if n_val else None)
+            xs, us, xn, phi = xs[fit_idx], us[fit_idx], xn[fit_idx], phi_all[fit_idx]
+        elif validation is None:
+            val_data = None
+            phi = phi_all
+        else:
+            val_data = _unwrap(_as_transitions(validation, nx, nu, "validation"), period)
+            phi = phi_all
+
+        n = xs.shape[0]
+        if n < p and lam == 0.0:
+            raise InvalidInputError(
+                f"underdetermined fit: {n} training transitions for {p} features "
+                f"({', '.join(names)}); log at least {p} transitions (more than {p} in "
+                "practice, plus the validation part), use fewer features or set regularization > 0")
+        target = xn - xs if increment else xn
+
+        scale = np.linalg.norm(phi, axis=0)
+        zero = scale == 0
+        scale[zero] = 1.0
+        phi_s = phi / scale
+        svals = np.linalg.svd(phi_s, compute_uv=False)
+        tol = svals[0] * max(phi_s.shape) * np.finfo(float).eps if svals.size and svals[0] else 0
+        rank = int((svals > tol).sum())
+        full = rank == p
+        cond = float(svals[0] / svals[-1]) if full and svals[-1] > 0 else math.inf
+        weights = _solve(phi, target, lam, mask_arr)  # (n_x, p)
+        if warn and not full and lam == 0.0:
+            unused = [names[j] for j in np.flatnonzero(zero)]
+            hint = f" (features zero on all the data: {', '.join(unused)})" if unused else ""
+            warnings.warn(
+                f"rank-deficient fit: the {p} features have rank {rank} on the {n} training "
+                f"transitions{hint}; the data cannot tell some features apart, so the weights are "
+                "the minimum-norm solution and the model is unreliable away from the data. Excite "
+                "the system more, drop features or set regularization > 0",
+                IdentificationWarning, stacklevel=2)
+        elif warn and cond > _COND_WARN and lam == 0.0:
+            warnings.warn(
+                f"ill-conditioned fit: condition number {cond:.3g} of the (column-scaled) "
+                f"features on the {n} training transitions; the weights are sensitive to noise. "
+                "Excite the system more, drop features or set regularization > 0",
+                IdentificationWarning, stacklevel=2)
+
+        model_expr = ca.mtimes(ca.DM(weights), phi_expr)
+        if increment:
+            model_expr = x_sym + model_expr
+        system = DiscreteSystem(ca.Function("f_hat", [x_sym, u_sym], [model_expr]), nx, nu,
+                                input_bounds=input_bounds, name=name or "identified")
+        training = _statistics(target - phi @ weights.T, target, order)
+        validation_stats = None
+        val_excluded: ExcludedTransitions | None = None
+        explicit = val_data is not None and not (
+            isinstance(validation, numbers.Real) and not isinstance(validation, bool))
+        if explicit and val_data is not None:
+            # the same criteria on the explicit set: the training data's clip values, its own
+            # input bounds, and the gap test on the fitted model's residuals
+            vx, vu, vn = val_data
+            v_reasons: dict[int, str] = {}
+            _saturated_rows(vn, bounds, v_reasons, " in the training data")
+            if "input_bounds" in detect:
+                _input_rows(vu, input_bounds, v_reasons)
+            if "jump" in detect:
+                rest = np.setdiff1d(np.arange(vx.shape[0]), np.fromiter(v_reasons, dtype=np.int64))
+                v_res = vn - _evaluate(system.function, vx, vu)
+                rows, _ = _jump_rows(v_res, rest, float(jump_factor), floor)
+                bulk = np.maximum(np.quantile(np.abs(v_res[rest]), _JUMP_QUANTILE, axis=0)
+                                  if rest.size else floor, floor)
+                for k in rows:
+                    i = int(np.argmax(np.abs(v_res[k]) / bulk))
+                    v_reasons[int(k)] = (
+                        f"jump: residual {v_res[k, i]:.3g} of component {i}, more than "
+                        f"{jump_factor:g} times the 90th percentile {bulk[i]:.3g} of the others")
+            val_excluded = _report(vx.shape[0], v_reasons, applied)
+            if warn and not applied and val_excluded.n:
+                warnings.warn(
+                    f"validation data: {val_excluded.summary()}: saturations, jumps or clipped "
+                    "inputs; pass exclude='auto' to leave them out", IdentificationWarning,
+                    stacklevel=2)
+            if applied and val_excluded.n:
+                keep_v = np.setdiff1d(np.arange(vx.shape[0]), val_excluded.indices)
+                if keep_v.size == 0:
+                    raise InvalidInputError(
+                        f"exclude left no validation transition ({val_excluded.summary()})")
+                val_data = (vx[keep_v], vu[keep_v], vn[keep_v])
+        if val_data is not None:
+            vx, vu, vn = val_data
+            v_target = vn - vx if increment else vn
+            v_res = vn - _evaluate(system.function, vx, vu)
+            validation_stats = _statistics(v_res, v_target, order)
+            error_data, source = val_data, "validation"
+        else:
+            error_data, source = (xs, us, xn), "training"
+            if warn:
+                warnings.warn(
+                    "no validation transitions: the model error w is estimated from the training "
+                    "residuals, which underestimate it; pass validation=0.25 or a validation set",
+                    IdentificationWarning, stacklevel=2)
+        n_err = error_data[0].shape[0]
+        holdout = hold_fraction if n_err - round(hold_fraction * n_err) >= 1 else 0.0
+        error = estimate_model_error(system, error_data, holdout=holdout, seed=seed, norm=norm,
+                                     warn=False)
+        scale_x = float(np.abs(error_data[2]).max()) or 1.0
+        if warn and error.underestimates and error.holdout_w > 1e3 * np.finfo(float).eps * scale_x:
+            warnings.warn(
+                f"the model error estimate is not settled: on the {source} transitions, the "
+                f"held-out check part has residuals up to {error.holdout_w:.3g} against "
+                f"{error.w:.3g} on the rest; w = {max(error.w, error.holdout_w):.3g} (the larger) "
+                "is used, but more data or an inflated w would be safer",
+                ModelErrorWarning, stacklevel=2)
+        w = error.w if math.isnan(error.holdout_w) else max(error.w, error.holdout_w)
+        w_comp = error.w_components if math.isnan(error.holdout_w) else np.maximum(
+            error.w_components, error.holdout_components)
+        a_mat = b_mat = c_vec = None
+        if affine:
+            a_mat = weights[:, :nx] + (np.eye(nx) if increment else 0.0)
+            b_mat = weights[:, nx:nx + nu].copy()
+            c_vec = weights[:, nx + nu].copy() if p == nx + nu + 1 else np.zeros(nx)
+        return IdentifiedModel(
+            system=system, weights=weights, feature_names=names, increment=increment,
+            A=a_mat, B=b_mat, c=c_vec, regularization=lam, rank=rank, condition_number=cond,
+            singular_values=svals, training=training, validation=validation_stats, error=error,
+            error_source=source, w=float(w), w_components=w_comp,
+            w_holds_on=_region(error_data, source, (
+                val_excluded.n if explicit and val_excluded is not None and applied
+                else excluded.n if applied else 0)),
+            periodic=tuple(period.items()), excluded=excluded, validation_excluded=val_excluded,
+        )
 
 
 def _norm_from(norm: Any) -> float:

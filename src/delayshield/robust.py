@@ -56,7 +56,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from ._casadi_lock import casadi_guarded
+from ._casadi_lock import CASADI_LOCK
 from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import ClassKFunction, Linear, Tanh
@@ -284,7 +284,6 @@ def _smooth_gradient(grad: ca.SX, syms: Sequence[ca.SX]) -> bool:
 
 
 # --------------------------------------------------------------------------- Lipschitz
-@casadi_guarded
 def lipschitz_estimate(
     expr: ca.SX,
     x: ca.SX,
@@ -333,32 +332,33 @@ def lipschitz_estimate(
     state, input : ndarray
         Where it was found.
     """
-    order = _norm_order(norm)
-    n_x, n_u = x.numel(), u.numel()
-    xlo, xhi = as_box(region, n_x, "region")
-    ulo, uhi = as_box(input_region, n_u, "input_region")
-    samples = as_nonnegative_int(samples, "samples", allow_zero=False)
-    s = _scale(scale, n_x)
-    _check_scaled_expr(expr, n_x, s)
-    rng = np.random.default_rng(seed)
-    points = _samples(np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi]), samples, rng)
-    jac = ca.Function("lipschitz_jac", [x, u], [ca.jacobian(expr, x)])
-    rows = expr.numel()
-    values = np.empty(points.shape[0])
-    for start in range(0, points.shape[0], _CHUNK):
-        chunk = points[start:start + _CHUNK]
-        k = chunk.shape[0]
-        out = np.asarray(jac.map(k)(chunk[:, :n_x].T, chunk[:, n_x:].T), dtype=float)
-        stack = out.reshape(rows, k, n_x).transpose(1, 0, 2)
-        values[start:start + k] = _induced(stack, order, s)
-    if not np.isfinite(values).all():
-        bad = points[int(np.argmax(~np.isfinite(values)))]
-        raise InvalidInputError(
-            f"the Jacobian is not finite at state {bad[:n_x].tolist()}, input "
-            f"{bad[n_x:].tolist()} of the region; shrink the region"
-        )
-    where = int(np.argmax(values))
-    return float(values[where]), points[where, :n_x].copy(), points[where, n_x:].copy()
+    with CASADI_LOCK:
+        order = _norm_order(norm)
+        n_x, n_u = x.numel(), u.numel()
+        xlo, xhi = as_box(region, n_x, "region")
+        ulo, uhi = as_box(input_region, n_u, "input_region")
+        samples = as_nonnegative_int(samples, "samples", allow_zero=False)
+        s = _scale(scale, n_x)
+        _check_scaled_expr(expr, n_x, s)
+        rng = np.random.default_rng(seed)
+        points = _samples(np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi]), samples, rng)
+        jac = ca.Function("lipschitz_jac", [x, u], [ca.jacobian(expr, x)])
+        rows = expr.numel()
+        values = np.empty(points.shape[0])
+        for start in range(0, points.shape[0], _CHUNK):
+            chunk = points[start:start + _CHUNK]
+            k = chunk.shape[0]
+            out = np.asarray(jac.map(k)(chunk[:, :n_x].T, chunk[:, n_x:].T), dtype=float)
+            stack = out.reshape(rows, k, n_x).transpose(1, 0, 2)
+            values[start:start + k] = _induced(stack, order, s)
+        if not np.isfinite(values).all():
+            bad = points[int(np.argmax(~np.isfinite(values)))]
+            raise InvalidInputError(
+                f"the Jacobian is not finite at state {bad[:n_x].tolist()}, input "
+                f"{bad[n_x:].tolist()} of the region; shrink the region"
+            )
+        where = int(np.argmax(values))
+        return float(values[where]), points[where, :n_x].copy(), points[where, n_x:].copy()
 
 
 def _check_scaled_expr(expr: ca.SX, n_x: int, s: FloatArray | None) -> None:
@@ -379,7 +379,6 @@ def _induced(stack: FloatArray, order: float, s: FloatArray | None) -> FloatArra
     return _matrix_norms(stack, order)
 
 
-@casadi_guarded
 def lipschitz_bound(
     expr: ca.SX,
     x: ca.SX,
@@ -427,23 +426,24 @@ def lipschitz_bound(
     >>> 1.2 <= L <= 1.2 * (1 + 1e-11)      # 1 + 0.2 cos(0)
     True
     """
-    order = _norm_order(norm)
-    n_x, n_u = x.numel(), u.numel()
-    xlo, xhi = as_box(region, n_x, "region")
-    ulo, uhi = as_box(input_region, n_u, "input_region")
-    s = _scale(scale, n_x)
-    _check_scaled_expr(expr, n_x, s)
-    max_boxes = as_nonnegative_int(max_boxes, "max_boxes", allow_zero=False)
-    smooth = _continuous(expr, [x, u], "the expression")
-    jac = IntervalFunction(ca.Function("lipschitz_jac", [x, u], [ca.jacobian(smooth, x)]))
-    lo, hi = _grid(np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi]), max_boxes)
-    (jl,), (jh,) = jac([lo[:, :n_x], lo[:, n_x:]], [hi[:, :n_x], hi[:, n_x:]])
-    values = _induced(_mag(jl, jh), order, s)
-    if not np.isfinite(values).all():
-        raise InvalidInputError(
-            "the Jacobian's enclosure is not finite on the region (a pole or a division by "
-            "zero?); shrink the region")
-    return float(_up(values.max() * (1 + _BOOKKEEPING)))
+    with CASADI_LOCK:
+        order = _norm_order(norm)
+        n_x, n_u = x.numel(), u.numel()
+        xlo, xhi = as_box(region, n_x, "region")
+        ulo, uhi = as_box(input_region, n_u, "input_region")
+        s = _scale(scale, n_x)
+        _check_scaled_expr(expr, n_x, s)
+        max_boxes = as_nonnegative_int(max_boxes, "max_boxes", allow_zero=False)
+        smooth = _continuous(expr, [x, u], "the expression")
+        jac = IntervalFunction(ca.Function("lipschitz_jac", [x, u], [ca.jacobian(smooth, x)]))
+        lo, hi = _grid(np.concatenate([xlo, ulo]), np.concatenate([xhi, uhi]), max_boxes)
+        (jl,), (jh,) = jac([lo[:, :n_x], lo[:, n_x:]], [hi[:, :n_x], hi[:, n_x:]])
+        values = _induced(_mag(jl, jh), order, s)
+        if not np.isfinite(values).all():
+            raise InvalidInputError(
+                "the Jacobian's enclosure is not finite on the region (a pole or a division by "
+                "zero?); shrink the region")
+        return float(_up(values.max() * (1 + _BOOKKEEPING)))
 
 
 def _grid(lo: FloatArray, hi: FloatArray, max_boxes: int) -> tuple[FloatArray, FloatArray]:
@@ -802,7 +802,6 @@ def _propagate(jc: FloatArray, jr: FloatArray, wbox: FloatArray,
     return tuple(gens), radii
 
 
-@casadi_guarded
 def error_tube(
     system: DiscreteSystem,
     w: Any,
@@ -862,31 +861,32 @@ def error_tube(
     >>> np.round(tube.radii[-1], 12).tolist()    # v: 2 w; D: T w (the speed error of step 1)
     [0.2, 0.01]
     """
-    system = _system(system)
-    tau = as_nonnegative_int(tau, "tau", limit="delay")
-    s = _scale(scale, system.n_x)
-    order = _norm_order(norm)
-    wbox = _w_box(w, system.n_x, s)
-    xbox = as_box(region, system.n_x, "region")
-    if lipschitz_f is not None:
-        lip = _positive_number(lipschitz_f, "lipschitz_f")
-        e = error_recursion(lip, _w_norm(w, system.n_x, order, s), tau)
-        box = np.ones(system.n_x) if s is None else s
-        gens = tuple(np.diag(_up(ek * box)) if k else np.zeros((system.n_x, 0))
-                     for k, ek in enumerate(e))
-        radii = np.array([_up(ek * box) for ek in e])
-        return ErrorTube(generators=gens, radii=radii, jacobian_center=None,
-                         jacobian_radius=None, w=wbox, tau=tau, method="given",
-                         estimated=False)
-    method = _method(method)
-    factor = _safety_factor(safety_factor)
-    jc, jr = _jacobian_enclosure(system, xbox, input_box(system, input_region), method,
-                                 max_boxes=as_nonnegative_int(max_boxes, "max_boxes",
-                                                              allow_zero=False),
-                                 samples=samples, seed=seed, factor=factor)
-    gens, radii = _propagate(jc, jr, wbox, tau)
-    return ErrorTube(generators=gens, radii=radii, jacobian_center=jc, jacobian_radius=jr,
-                     w=wbox, tau=tau, method=method, estimated=method == "sampled")
+    with CASADI_LOCK:
+        system = _system(system)
+        tau = as_nonnegative_int(tau, "tau", limit="delay")
+        s = _scale(scale, system.n_x)
+        order = _norm_order(norm)
+        wbox = _w_box(w, system.n_x, s)
+        xbox = as_box(region, system.n_x, "region")
+        if lipschitz_f is not None:
+            lip = _positive_number(lipschitz_f, "lipschitz_f")
+            e = error_recursion(lip, _w_norm(w, system.n_x, order, s), tau)
+            box = np.ones(system.n_x) if s is None else s
+            gens = tuple(np.diag(_up(ek * box)) if k else np.zeros((system.n_x, 0))
+                         for k, ek in enumerate(e))
+            radii = np.array([_up(ek * box) for ek in e])
+            return ErrorTube(generators=gens, radii=radii, jacobian_center=None,
+                             jacobian_radius=None, w=wbox, tau=tau, method="given",
+                             estimated=False)
+        method = _method(method)
+        factor = _safety_factor(safety_factor)
+        jc, jr = _jacobian_enclosure(system, xbox, input_box(system, input_region), method,
+                                     max_boxes=as_nonnegative_int(max_boxes, "max_boxes",
+                                                                  allow_zero=False),
+                                     samples=samples, seed=seed, factor=factor)
+        gens, radii = _propagate(jc, jr, wbox, tau)
+        return ErrorTube(generators=gens, radii=radii, jacobian_center=jc, jacobian_radius=jr,
+                         w=wbox, tau=tau, method=method, estimated=method == "sampled")
 
 
 def _safety_factor(value: Any) -> float:
@@ -1331,7 +1331,6 @@ def _barrier_margin(system: DiscreteSystem, b: HighOrderCBF, wbox: FloatArray,
 
 
 # --------------------------------------------------------------------------- public API
-@casadi_guarded
 def prediction_error_bound(
     system: DiscreteSystem,
     w: Any,
@@ -1402,40 +1401,40 @@ def prediction_error_bound(
     >>> round(b.lipschitz_f, 9), round(b.e_tau, 9), b.estimated  # ||A||_inf = 1 + T
     (1.1, 0.0331, False)
     """
-    system = _system(system)
-    order = _norm_order(norm)
-    s = _scale(scale, system.n_x)
-    wv = _w_norm(w, system.n_x, order, s)
-    tau = as_nonnegative_int(tau, "tau", limit="delay")
-    factor = _safety_factor(safety_factor)
-    method = _method(method)
-    xbox = as_box(region, system.n_x, "region")
-    sampled = None
-    state = inp = None
-    if lipschitz_f is not None:
-        lip = _positive_number(lipschitz_f, "lipschitz_f")
-        used = "given"
-    elif method == "interval":
-        lip = lipschitz_bound(system.next_state_expr, system.x_sym, system.u_sym, xbox,
-                              input_box(system, input_region), norm=order, scale=s,
-                              max_boxes=max_boxes)
-        used = "interval"
-    else:
-        sampled, state, inp = lipschitz_estimate(
-            system.next_state_expr, system.x_sym, system.u_sym, xbox,
-            input_box(system, input_region), norm=order, samples=samples, seed=seed,
-            scale=s)
-        lip = factor * sampled
-        used = "sampled"
-    errors = error_recursion(lip, wv, tau)
-    return PredictionErrorBound(
-        e_tau=float(errors[-1]), errors=errors, lipschitz_f=lip, sampled_max=sampled,
-        worst_state=state, worst_input=inp, w=wv, tau=tau, norm=order,
-        estimated=used == "sampled", scale=s, method=used,
-    )
+    with CASADI_LOCK:
+        system = _system(system)
+        order = _norm_order(norm)
+        s = _scale(scale, system.n_x)
+        wv = _w_norm(w, system.n_x, order, s)
+        tau = as_nonnegative_int(tau, "tau", limit="delay")
+        factor = _safety_factor(safety_factor)
+        method = _method(method)
+        xbox = as_box(region, system.n_x, "region")
+        sampled = None
+        state = inp = None
+        if lipschitz_f is not None:
+            lip = _positive_number(lipschitz_f, "lipschitz_f")
+            used = "given"
+        elif method == "interval":
+            lip = lipschitz_bound(system.next_state_expr, system.x_sym, system.u_sym, xbox,
+                                  input_box(system, input_region), norm=order, scale=s,
+                                  max_boxes=max_boxes)
+            used = "interval"
+        else:
+            sampled, state, inp = lipschitz_estimate(
+                system.next_state_expr, system.x_sym, system.u_sym, xbox,
+                input_box(system, input_region), norm=order, samples=samples, seed=seed,
+                scale=s)
+            lip = factor * sampled
+            used = "sampled"
+        errors = error_recursion(lip, wv, tau)
+        return PredictionErrorBound(
+            e_tau=float(errors[-1]), errors=errors, lipschitz_f=lip, sampled_max=sampled,
+            worst_state=state, worst_input=inp, w=wv, tau=tau, norm=order,
+            estimated=used == "sampled", scale=s, method=used,
+        )
 
 
-@casadi_guarded
 def robust_margin(
     system: DiscreteSystem,
     barrier: HighOrderCBF | Sequence[HighOrderCBF],
@@ -1552,65 +1551,67 @@ def robust_margin(
     >>> round(m.step_term, 9), round(m.prediction_term, 9), round(m.delta, 9)
     (0.018, 0.0144, 0.0324)
     """
-    system = _system(system)
-    items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
-    if not items or not all(isinstance(b, HighOrderCBF) for b in items):
-        raise InvalidInputError(
-            f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
-    if any(not system.same_model(b.system) for b in items):
-        raise InvalidInputError("every barrier must be built on the given system (the same "
-                                "model: DiscreteSystem.fingerprint)")
-    for name, flag in (("include_step", include_step), ("localize", localize)):
-        if not isinstance(flag, bool):
-            raise InvalidInputError(f"{name} must be a bool, got {flag!r}")
-    method = _method(method)
-    order = _norm_order(norm)
-    s = _scale(scale, system.n_x)
-    tau = as_nonnegative_int(tau, "tau", limit="delay")
-    factor = _safety_factor(safety_factor)
-    max_boxes = as_nonnegative_int(max_boxes, "max_boxes", allow_zero=False)
-    samples = as_nonnegative_int(samples, "samples", allow_zero=False)
-    xbox = as_box(region, system.n_x, "region")
-    ubox = input_box(system, input_region)
-    wbox = _w_box(w, system.n_x, s)
-    given_psi = None if lipschitz_psi is None else _positive_number(
-        lipschitz_psi, "lipschitz_psi")
-    tube = error_tube(system, w, tau, xbox, input_region=ubox, scale=s, norm=order,
-                      method=method, samples=samples, seed=seed, safety_factor=factor,
-                      lipschitz_f=lipschitz_f)
-    details = tuple(
-        _barrier_margin(system, b, wbox, tube, xbox, ubox, method=method, localize=localize,
-                        include_step=include_step, max_boxes=max_boxes, samples=samples,
-                        seed=seed, factor=factor, lipschitz_psi=given_psi, order=order, s=s)
-        for b in items)
-    worst = max(details, key=lambda d: d.delta)
-    if tube.jacobian_center is not None:
-        assert tube.jacobian_radius is not None
-        lip_f = float(_induced((np.abs(tube.jacobian_center) + tube.jacobian_radius)[None],
-                               order, s)[0])
-    else:
-        lip_f = float(lipschitz_f)  # type: ignore[arg-type]
-    lip_psi = given_psi if given_psi is not None else max(
-        _psi_lipschitz(b, xbox, ubox, method, order, s, samples, seed, factor) for b in items)
-    errors = np.array([float(np.linalg.norm(rk if s is None else rk / s, ord=order))
-                       for rk in tube.radii])
-    prediction = PredictionErrorBound(
-        e_tau=float(errors[-1]), errors=errors, lipschitz_f=lip_f, sampled_max=None,
-        worst_state=None, worst_input=None, w=_w_norm(w, system.n_x, order, s), tau=tau,
-        norm=order, estimated=tube.estimated, scale=s, method=tube.method)
-    from .validity import check_margin  # validity builds on this module
+    with CASADI_LOCK:
+        system = _system(system)
+        items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
+        if not items or not all(isinstance(b, HighOrderCBF) for b in items):
+            raise InvalidInputError(
+                f"barrier must be a HighOrderCBF or a non-empty sequence of them, got {barrier!r}")
+        if any(not system.same_model(b.system) for b in items):
+            raise InvalidInputError("every barrier must be built on the given system (the same "
+                                    "model: DiscreteSystem.fingerprint)")
+        for name, flag in (("include_step", include_step), ("localize", localize)):
+            if not isinstance(flag, bool):
+                raise InvalidInputError(f"{name} must be a bool, got {flag!r}")
+        method = _method(method)
+        order = _norm_order(norm)
+        s = _scale(scale, system.n_x)
+        tau = as_nonnegative_int(tau, "tau", limit="delay")
+        factor = _safety_factor(safety_factor)
+        max_boxes = as_nonnegative_int(max_boxes, "max_boxes", allow_zero=False)
+        samples = as_nonnegative_int(samples, "samples", allow_zero=False)
+        xbox = as_box(region, system.n_x, "region")
+        ubox = input_box(system, input_region)
+        wbox = _w_box(w, system.n_x, s)
+        given_psi = None if lipschitz_psi is None else _positive_number(
+            lipschitz_psi, "lipschitz_psi")
+        tube = error_tube(system, w, tau, xbox, input_region=ubox, scale=s, norm=order,
+                          method=method, samples=samples, seed=seed, safety_factor=factor,
+                          lipschitz_f=lipschitz_f)
+        details = tuple(
+            _barrier_margin(system, b, wbox, tube, xbox, ubox, method=method, localize=localize,
+                            include_step=include_step, max_boxes=max_boxes, samples=samples,
+                            seed=seed, factor=factor, lipschitz_psi=given_psi, order=order, s=s)
+            for b in items)
+        worst = max(details, key=lambda d: d.delta)
+        if tube.jacobian_center is not None:
+            assert tube.jacobian_radius is not None
+            lip_f = float(_induced((np.abs(tube.jacobian_center) + tube.jacobian_radius)[None],
+                                   order, s)[0])
+        else:
+            lip_f = float(lipschitz_f)  # type: ignore[arg-type]
+        lip_psi = given_psi if given_psi is not None else max(
+            _psi_lipschitz(b, xbox, ubox, method, order, s, samples, seed, factor) for b in items)
+        errors = np.array([float(np.linalg.norm(rk if s is None else rk / s, ord=order))
+                           for rk in tube.radii])
+        prediction = PredictionErrorBound(
+            e_tau=float(errors[-1]), errors=errors, lipschitz_f=lip_f, sampled_max=None,
+            worst_state=None, worst_input=None, w=_w_norm(w, system.n_x, order, s), tau=tau,
+            norm=order, estimated=tube.estimated, scale=s, method=tube.method)
+        from .validity import check_margin  # validity builds on this module
 
-    # a margin above every attainable psi_r certifies nothing: say so now, not in the run
-    attainable = check_margin(system, items, worst.delta, region, seed=seed,
-                              input_region=input_region, stacklevel=3,
-                              what="robust_margin: the margin delta =")
-    return RobustMargin(
-        delta=worst.delta, method=method, estimated=method == "sampled", w=wbox, tube=tube,
-        e_tau=float(errors[-1]), lipschitz_f=lip_f, lipschitz_psi=float(lip_psi),
-        prediction_term=worst.prediction_term, step_term=worst.step_term, details=details,
-        prediction=prediction, attainable_psi=attainable, region=(xbox[0].copy(), xbox[1].copy()),
-        input_region=(ubox[0].copy(), ubox[1].copy()), barriers=tuple(items),
-    )
+        # a margin above every attainable psi_r certifies nothing: say so now, not in the run
+        attainable = check_margin(system, items, worst.delta, region, seed=seed,
+                                  input_region=input_region, stacklevel=3,
+                                  what="robust_margin: the margin delta =")
+        return RobustMargin(
+            delta=worst.delta, method=method, estimated=method == "sampled", w=wbox, tube=tube,
+            e_tau=float(errors[-1]), lipschitz_f=lip_f, lipschitz_psi=float(lip_psi),
+            prediction_term=worst.prediction_term, step_term=worst.step_term, details=details,
+            prediction=prediction, attainable_psi=attainable,
+            region=(xbox[0].copy(), xbox[1].copy()),
+            input_region=(ubox[0].copy(), ubox[1].copy()), barriers=tuple(items),
+        )
 
 
 def _psi_lipschitz(b: HighOrderCBF, xbox: tuple[FloatArray, FloatArray],
@@ -1625,7 +1626,6 @@ def _psi_lipschitz(b: HighOrderCBF, xbox: tuple[FloatArray, FloatArray],
 
 
 
-@casadi_guarded
 def estimate_model_error(
     system: DiscreteSystem,
     transitions: Any,
@@ -1688,57 +1688,58 @@ def estimate_model_error(
     >>> round(est.w, 3), est.underestimates
     (0.01, False)
     """
-    system = _system(system)
-    order = _norm_order(norm)
-    try:
-        xs, us, xn = (np.asarray(a, dtype=float) for a in transitions)
-    except (TypeError, ValueError):
-        raise InvalidInputError(
-            "transitions must be a tuple (X, U, X_next) of real arrays") from None
-    n_x, n_u = system.n_x, system.n_u
-    if us.ndim == 1 and n_u == 1:
-        us = us[:, None]
-    if (xs.ndim != 2 or xs.shape[1] != n_x or xn.shape != xs.shape or us.ndim != 2
-            or us.shape != (xs.shape[0], n_u)):
-        raise InvalidInputError(
-            f"transitions must have shapes (N, {n_x}), (N, {n_u}), (N, {n_x}); got "
-            f"{xs.shape}, {us.shape}, {xn.shape}")
-    if not (np.isfinite(xs).all() and np.isfinite(us).all() and np.isfinite(xn).all()):
-        raise InvalidInputError("transitions must be finite")
-    if isinstance(holdout, bool) or not isinstance(holdout, numbers.Real) or not (
-            0.0 <= float(holdout) < 1.0):
-        raise InvalidInputError(f"holdout must be a number in [0, 1), got {holdout!r}")
-    tol = _positive_number(rtol, "rtol")
-    n = xs.shape[0]
-    n_hold = round(float(holdout) * n)
-    if n - n_hold < 1:
-        raise InvalidInputError(f"{n} transitions leave nothing to fit with holdout={holdout}")
-    predicted = np.empty_like(xn)
-    for start in range(0, n, _CHUNK):
-        k = min(_CHUNK, n - start)
-        out = system.function.map(k)(xs[start:start + k].T, us[start:start + k].T)
-        predicted[start:start + k] = np.asarray(out, dtype=float).T
-    residuals = xn - predicted
-    perm = np.random.default_rng(seed).permutation(n)
-    hold, fit = perm[:n_hold], perm[n_hold:]
-    fit_norms = _vector_norm(residuals[fit], order)
-    w_est = float(fit_norms.max())
-    w_comp = np.abs(residuals[fit]).max(axis=0)
-    if n_hold:
-        hold_w = float(_vector_norm(residuals[hold], order).max())
-        hold_comp = np.abs(residuals[hold]).max(axis=0)
-        under = bool(hold_w > w_est * (1 + tol)
-                     or np.any(hold_comp > w_comp * (1 + tol)))
-    else:
-        hold_w, hold_comp, under = math.nan, np.full(n_x, np.nan), False
-    if under and warn:
-        warnings.warn(
-            f"the held-out residuals (max {hold_w:.3g}, per component {hold_comp.tolist()}) "
-            f"exceed the fitted w = {w_est:.3g} (per component {w_comp.tolist()}) by more "
-            f"than rtol = {tol:g}: w underestimates the model error; log more data or "
-            "inflate w", ModelErrorWarning, stacklevel=2)
-    return ModelErrorEstimate(
-        w=w_est, w_components=w_comp, holdout_w=hold_w, holdout_components=hold_comp,
-        underestimates=under, n_fit=int(fit.size), n_holdout=int(n_hold), norm=order,
-        residuals=residuals, holdout_indices=np.sort(hold),
-    )
+    with CASADI_LOCK:
+        system = _system(system)
+        order = _norm_order(norm)
+        try:
+            xs, us, xn = (np.asarray(a, dtype=float) for a in transitions)
+        except (TypeError, ValueError):
+            raise InvalidInputError(
+                "transitions must be a tuple (X, U, X_next) of real arrays") from None
+        n_x, n_u = system.n_x, system.n_u
+        if us.ndim == 1 and n_u == 1:
+            us = us[:, None]
+        if (xs.ndim != 2 or xs.shape[1] != n_x or xn.shape != xs.shape or us.ndim != 2
+                or us.shape != (xs.shape[0], n_u)):
+            raise InvalidInputError(
+                f"transitions must have shapes (N, {n_x}), (N, {n_u}), (N, {n_x}); got "
+                f"{xs.shape}, {us.shape}, {xn.shape}")
+        if not (np.isfinite(xs).all() and np.isfinite(us).all() and np.isfinite(xn).all()):
+            raise InvalidInputError("transitions must be finite")
+        if isinstance(holdout, bool) or not isinstance(holdout, numbers.Real) or not (
+                0.0 <= float(holdout) < 1.0):
+            raise InvalidInputError(f"holdout must be a number in [0, 1), got {holdout!r}")
+        tol = _positive_number(rtol, "rtol")
+        n = xs.shape[0]
+        n_hold = round(float(holdout) * n)
+        if n - n_hold < 1:
+            raise InvalidInputError(f"{n} transitions leave nothing to fit with holdout={holdout}")
+        predicted = np.empty_like(xn)
+        for start in range(0, n, _CHUNK):
+            k = min(_CHUNK, n - start)
+            out = system.function.map(k)(xs[start:start + k].T, us[start:start + k].T)
+            predicted[start:start + k] = np.asarray(out, dtype=float).T
+        residuals = xn - predicted
+        perm = np.random.default_rng(seed).permutation(n)
+        hold, fit = perm[:n_hold], perm[n_hold:]
+        fit_norms = _vector_norm(residuals[fit], order)
+        w_est = float(fit_norms.max())
+        w_comp = np.abs(residuals[fit]).max(axis=0)
+        if n_hold:
+            hold_w = float(_vector_norm(residuals[hold], order).max())
+            hold_comp = np.abs(residuals[hold]).max(axis=0)
+            under = bool(hold_w > w_est * (1 + tol)
+                         or np.any(hold_comp > w_comp * (1 + tol)))
+        else:
+            hold_w, hold_comp, under = math.nan, np.full(n_x, np.nan), False
+        if under and warn:
+            warnings.warn(
+                f"the held-out residuals (max {hold_w:.3g}, per component {hold_comp.tolist()}) "
+                f"exceed the fitted w = {w_est:.3g} (per component {w_comp.tolist()}) by more "
+                f"than rtol = {tol:g}: w underestimates the model error; log more data or "
+                "inflate w", ModelErrorWarning, stacklevel=2)
+        return ModelErrorEstimate(
+            w=w_est, w_components=w_comp, holdout_w=hold_w, holdout_components=hold_comp,
+            underestimates=under, n_fit=int(fit.size), n_holdout=int(n_hold), norm=order,
+            residuals=residuals, holdout_indices=np.sort(hold),
+        )

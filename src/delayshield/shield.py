@@ -13,7 +13,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from ._casadi_lock import casadi_guarded
+from ._casadi_lock import CASADI_LOCK
 from ._fast import FastFunction
 from ._tracing import as_vector
 from .barrier import HighOrderCBF
@@ -350,7 +350,6 @@ class Shield:
     (1, [-20.0], True)
     """
 
-    @casadi_guarded
     def __init__(
         self,
         barriers: HighOrderCBF | Sequence[HighOrderCBF],
@@ -366,118 +365,120 @@ class Shield:
         priorities: Sequence[int] | None = None,
         system: Any = None,
     ) -> None:
-        items = [barriers] if isinstance(barriers, HighOrderCBF) else list(barriers)
-        if not items and not isinstance(barriers, (str, bytes)):
-            self._init_pass_through(system, on_infeasible, margin, tol, actions)
-            return
-        if system is not None:
-            raise InvalidInputError(
-                "system= is only for a shield without barriers (the barriers know theirs)")
-        if not items or not all(isinstance(b, HighOrderCBF) for b in items):
-            raise InvalidInputError(
-                "barriers must be a HighOrderCBF or a non-empty sequence of them, got "
-                f"{barriers!r}"
-            )
-        system = items[0].system
-        if any(not system.same_model(b.system) for b in items[1:]):
-            raise InvalidInputError("all barriers of a shield must be built on the same system "
-                                    "(the same model: DiscreteSystem.fingerprint)")
-        if on_infeasible not in _POLICIES:
-            raise InvalidInputError(
-                f"on_infeasible must be one of {_POLICIES}, got {on_infeasible!r}"
-            )
-        if isinstance(margin, bool) or not (
-            isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0
-        ):
-            raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
-        if isinstance(tol, bool) or not (
-            isinstance(tol, (int, float)) and math.isfinite(tol) and 0 <= tol <= MAX_TOL
-        ):
-            raise InvalidInputError(
-                f"tol must be a number in [0, {MAX_TOL}] (a certification tolerance, not a "
-                f"search setting; use margin for robustness), got {tol!r}")
-        if isinstance(search_radius, bool) or not (
-            isinstance(search_radius, (int, float)) and math.isfinite(search_radius)
-            and search_radius > 0
-        ):
-            raise InvalidInputError(
-                f"search_radius must be a finite number > 0, got {search_radius!r}"
-            )
-        grid_points = as_int(grid_points, "grid_points", minimum=4, limit="grid_points")
-        check_size("barriers", len(items), what="the number of barriers",
-                   estimate=f"about {len(items) * COMPILE_SECONDS_PER_BARRIER:.0f} s to compile")
-        self.barriers: tuple[HighOrderCBF, ...] = tuple(items)
-        self.actions: NDArray[np.float64] | None = None
-        """The finite action set as an ``(N, n_u)`` array, or None for continuous inputs."""
-        if actions is not None:
-            self.actions = as_action_table(actions, system.n_u, system.lower_bounds,
-                                           system.upper_bounds)
-            if solver not in ("auto", "finite"):
+        with CASADI_LOCK:
+            items = [barriers] if isinstance(barriers, HighOrderCBF) else list(barriers)
+            if not items and not isinstance(barriers, (str, bytes)):
+                self._init_pass_through(system, on_infeasible, margin, tol, actions)
+                return
+            if system is not None:
                 raise InvalidInputError(
-                    f"a shield with a finite action set uses solver 'finite', got {solver!r}")
-        elif solver == "finite":
-            raise InvalidInputError("solver 'finite' needs the candidate inputs: actions=...")
-        if priorities is None:
-            prio = tuple(int(getattr(b, "priority", 0)) for b in items)
-        else:
-            prio_list = list(priorities)
-            if len(prio_list) != len(items) or not all(
-                    isinstance(p, (int, np.integer)) and not isinstance(p, bool)
-                    for p in prio_list):
+                    "system= is only for a shield without barriers (the barriers know theirs)")
+            if not items or not all(isinstance(b, HighOrderCBF) for b in items):
                 raise InvalidInputError(
-                    f"priorities must be {len(items)} integers (one per barrier), got "
-                    f"{priorities!r}")
-            prio = tuple(int(p) for p in prio_list)
-        self.priorities: tuple[int, ...] = prio
-        """The priority of each barrier (larger is more important; best effort only)."""
-        self.settings: dict[str, Any] = {
-            "solver": solver if isinstance(solver, str) else "auto",
-            "on_infeasible": on_infeasible, "margin": float(margin), "tol": float(tol),
-            "search_radius": float(search_radius), "grid_points": int(grid_points),
-            "solver_options": solver_options, "actions": self.actions,
-            "priorities": None if priorities is None else prio,
-        }
-        """The constructor settings (a custom solver object is recorded as ``"auto"``), so
-        that a shield with the same configuration can be built on other barriers."""
-        self.barrier = items[0]
-        self.system = system
-        self.on_infeasible: InfeasiblePolicy = on_infeasible
-        self.margin = float(margin)
-        self.tol = float(tol)
-        # Certification threshold of refined roots. Candidates of a finite action set are
-        # exact values: _filter_finite requires psi_r >= margin itself, with no tolerance.
-        self._accept = self.margin - self.tol
-        x, u = system.x_sym, system.u_sym
-        values = ca.vertcat(*[b.psi_r_function(x, u) for b in items])
-        self.constraints = ca.Function("psi_r_all", [x, u], [values], ["x", "u"], ["psi"])
-        # min_i psi_r^i, with NaN in any barrier meaning "not permissive" (-inf): CasADi's
-        # min, like C's fmin, would silently skip a NaN entry. (``v >= -inf`` is false only
-        # for NaN; CasADi would simplify the usual ``v != v`` away.)
-        all_numbers = values[0] >= -ca.inf
-        for i in range(1, values.numel()):
-            all_numbers = ca.logic_and(all_numbers, values[i] >= -ca.inf)
-        self.min_constraint = ca.Function(
-            "psi_r_min", [x, u], [ca.if_else(all_numbers, ca.mmin(values), -ca.inf)],
-            ["x", "u"], ["psi"])
-        self._fast_constraints = FastFunction(self.constraints)
-        self._lower, self._upper = system.lower_bounds, system.upper_bounds
-        self._bounded = system.has_input_bounds
-        self.structure: ShieldStructure = combine_structures(
-            tuple(analyse_barriers([(b.name, b.psi_r_function(x, u)) for b in items], x, u)),
-            system.n_u)
-        self.solver = self._make_solver(solver, search_radius, grid_points, solver_options)
-        self._lexicographic: LexicographicBestEffort | None = None
-        builtin = isinstance(self.solver, (ScalarExactSolver, ClosedFormScalarSolver,
-                                           AffineProjectionSolver, SequentialProjectionSolver,
-                                           NLPSolver, MultiStartSolver))
-        if len(set(self.priorities)) > 1 or (system.n_u > 1 and builtin):
-            # several inputs: the best effort is the lexicographic search (one group for
-            # equal priorities), in Python and in the compiled filter alike
-            self._lexicographic = LexicographicBestEffort(
-                self.constraints, self.priorities, self._lower, self._upper,
-                margin=self.margin, search_radius=float(search_radius),
-                grid_points=int(grid_points))
-        self._compiled: CompiledFilter | None = None
+                    "barriers must be a HighOrderCBF or a non-empty sequence of them, got "
+                    f"{barriers!r}"
+                )
+            system = items[0].system
+            if any(not system.same_model(b.system) for b in items[1:]):
+                raise InvalidInputError("all barriers of a shield must be built on the same system "
+                                        "(the same model: DiscreteSystem.fingerprint)")
+            if on_infeasible not in _POLICIES:
+                raise InvalidInputError(
+                    f"on_infeasible must be one of {_POLICIES}, got {on_infeasible!r}"
+                )
+            if isinstance(margin, bool) or not (
+                isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0
+            ):
+                raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
+            if isinstance(tol, bool) or not (
+                isinstance(tol, (int, float)) and math.isfinite(tol) and 0 <= tol <= MAX_TOL
+            ):
+                raise InvalidInputError(
+                    f"tol must be a number in [0, {MAX_TOL}] (a certification tolerance, not a "
+                    f"search setting; use margin for robustness), got {tol!r}")
+            if isinstance(search_radius, bool) or not (
+                isinstance(search_radius, (int, float)) and math.isfinite(search_radius)
+                and search_radius > 0
+            ):
+                raise InvalidInputError(
+                    f"search_radius must be a finite number > 0, got {search_radius!r}"
+                )
+            grid_points = as_int(grid_points, "grid_points", minimum=4, limit="grid_points")
+            check_size("barriers", len(items), what="the number of barriers",
+                       estimate=f"about {len(items) * COMPILE_SECONDS_PER_BARRIER:.0f} s to "
+                                "compile")
+            self.barriers: tuple[HighOrderCBF, ...] = tuple(items)
+            self.actions: NDArray[np.float64] | None = None
+            """The finite action set as an ``(N, n_u)`` array, or None for continuous inputs."""
+            if actions is not None:
+                self.actions = as_action_table(actions, system.n_u, system.lower_bounds,
+                                               system.upper_bounds)
+                if solver not in ("auto", "finite"):
+                    raise InvalidInputError(
+                        f"a shield with a finite action set uses solver 'finite', got {solver!r}")
+            elif solver == "finite":
+                raise InvalidInputError("solver 'finite' needs the candidate inputs: actions=...")
+            if priorities is None:
+                prio = tuple(int(getattr(b, "priority", 0)) for b in items)
+            else:
+                prio_list = list(priorities)
+                if len(prio_list) != len(items) or not all(
+                        isinstance(p, (int, np.integer)) and not isinstance(p, bool)
+                        for p in prio_list):
+                    raise InvalidInputError(
+                        f"priorities must be {len(items)} integers (one per barrier), got "
+                        f"{priorities!r}")
+                prio = tuple(int(p) for p in prio_list)
+            self.priorities: tuple[int, ...] = prio
+            """The priority of each barrier (larger is more important; best effort only)."""
+            self.settings: dict[str, Any] = {
+                "solver": solver if isinstance(solver, str) else "auto",
+                "on_infeasible": on_infeasible, "margin": float(margin), "tol": float(tol),
+                "search_radius": float(search_radius), "grid_points": int(grid_points),
+                "solver_options": solver_options, "actions": self.actions,
+                "priorities": None if priorities is None else prio,
+            }
+            """The constructor settings (a custom solver object is recorded as ``"auto"``), so
+            that a shield with the same configuration can be built on other barriers."""
+            self.barrier = items[0]
+            self.system = system
+            self.on_infeasible: InfeasiblePolicy = on_infeasible
+            self.margin = float(margin)
+            self.tol = float(tol)
+            # Certification threshold of refined roots. Candidates of a finite action set are
+            # exact values: _filter_finite requires psi_r >= margin itself, with no tolerance.
+            self._accept = self.margin - self.tol
+            x, u = system.x_sym, system.u_sym
+            values = ca.vertcat(*[b.psi_r_function(x, u) for b in items])
+            self.constraints = ca.Function("psi_r_all", [x, u], [values], ["x", "u"], ["psi"])
+            # min_i psi_r^i, with NaN in any barrier meaning "not permissive" (-inf): CasADi's
+            # min, like C's fmin, would silently skip a NaN entry. (``v >= -inf`` is false only
+            # for NaN; CasADi would simplify the usual ``v != v`` away.)
+            all_numbers = values[0] >= -ca.inf
+            for i in range(1, values.numel()):
+                all_numbers = ca.logic_and(all_numbers, values[i] >= -ca.inf)
+            self.min_constraint = ca.Function(
+                "psi_r_min", [x, u], [ca.if_else(all_numbers, ca.mmin(values), -ca.inf)],
+                ["x", "u"], ["psi"])
+            self._fast_constraints = FastFunction(self.constraints)
+            self._lower, self._upper = system.lower_bounds, system.upper_bounds
+            self._bounded = system.has_input_bounds
+            self.structure: ShieldStructure = combine_structures(
+                tuple(analyse_barriers([(b.name, b.psi_r_function(x, u)) for b in items], x, u)),
+                system.n_u)
+            self.solver = self._make_solver(solver, search_radius, grid_points, solver_options)
+            self._lexicographic: LexicographicBestEffort | None = None
+            builtin = isinstance(self.solver, (ScalarExactSolver, ClosedFormScalarSolver,
+                                               AffineProjectionSolver, SequentialProjectionSolver,
+                                               NLPSolver, MultiStartSolver))
+            if len(set(self.priorities)) > 1 or (system.n_u > 1 and builtin):
+                # several inputs: the best effort is the lexicographic search (one group for
+                # equal priorities), in Python and in the compiled filter alike
+                self._lexicographic = LexicographicBestEffort(
+                    self.constraints, self.priorities, self._lower, self._upper,
+                    margin=self.margin, search_radius=float(search_radius),
+                    grid_points=int(grid_points))
+            self._compiled: CompiledFilter | None = None
 
     def _init_pass_through(self, system: Any, on_infeasible: Any, margin: Any, tol: Any,
                            actions: Any) -> None:
@@ -609,7 +610,6 @@ class Shield:
             fn(state)
 
     # ------------------------------------------------------------------ compiled filter
-    @casadi_guarded
     def filter_spec(self) -> FilterSpec:
         """The plain specification of this shield for the native code generator.
 
@@ -618,40 +618,40 @@ class Shield:
         InvalidInputError
             For a finite action set (it has no compiled filter).
         """
-        if self.actions is not None:
-            raise InvalidInputError("a shield over a finite action set has no compiled filter")
-        search = getattr(self.solver, "native_search", None)
-        functions = getattr(self.solver, "native_functions", None)
-        native = getattr(self.solver, "native_solver", None)
-        solver_spec = native() if callable(native) else None
-        if solver_spec is not None and self.system.n_u > 1:
+        with CASADI_LOCK:
+            if self.actions is not None:
+                raise InvalidInputError("a shield over a finite action set has no compiled filter")
+            search = getattr(self.solver, "native_search", None)
+            functions = getattr(self.solver, "native_functions", None)
+            native = getattr(self.solver, "native_solver", None)
+            solver_spec = native() if callable(native) else None
+            if solver_spec is not None and self.system.n_u > 1:
+                lex = self._lexicographic
+                if lex is None or lex.nlp is None:
+                    solver_spec = None  # no native best effort: the caller decides
+                else:
+                    solver_spec = dataclasses.replace(
+                        solver_spec, best_effort=lex.nlp,
+                        groups=tuple(tuple(g) for g in lex.groups),
+                        search_radius=lex.search_radius)
+            scalar = search() if callable(search) else None
             lex = self._lexicographic
-            if lex is None or lex.nlp is None:
-                solver_spec = None  # no native best effort: the caller decides
-            else:
-                solver_spec = dataclasses.replace(
-                    solver_spec, best_effort=lex.nlp,
-                    groups=tuple(tuple(g) for g in lex.groups),
-                    search_radius=lex.search_radius)
-        scalar = search() if callable(search) else None
-        lex = self._lexicographic
-        if scalar is not None and self.system.n_u == 1 and lex is not None:
-            # one input with priorities: the lexicographic best effort in the same call
-            scalar = dataclasses.replace(
-                scalar, priority_groups=tuple(tuple(g) for g in lex.groups),
-                priority_grid_points=lex.grid_points,
-                priority_search_radius=lex.search_radius)
-        return FilterSpec(
-            n_s=self.system.n_x, n_u=self.system.n_u, m=len(self.barriers),
-            psi=self.constraints, psi_min=self.min_constraint,
-            lower=tuple(float(v) for v in self._lower),
-            upper=tuple(float(v) for v in self._upper),
-            margin=self.margin, tol=self.tol,
-            scalar=scalar,
-            extra=tuple(functions()) if callable(functions) else (),
-            solver=solver_spec)
+            if scalar is not None and self.system.n_u == 1 and lex is not None:
+                # one input with priorities: the lexicographic best effort in the same call
+                scalar = dataclasses.replace(
+                    scalar, priority_groups=tuple(tuple(g) for g in lex.groups),
+                    priority_grid_points=lex.grid_points,
+                    priority_search_radius=lex.search_radius)
+            return FilterSpec(
+                n_s=self.system.n_x, n_u=self.system.n_u, m=len(self.barriers),
+                psi=self.constraints, psi_min=self.min_constraint,
+                lower=tuple(float(v) for v in self._lower),
+                upper=tuple(float(v) for v in self._upper),
+                margin=self.margin, tol=self.tol,
+                scalar=scalar,
+                extra=tuple(functions()) if callable(functions) else (),
+                solver=solver_spec)
 
-    @casadi_guarded
     def compile(self, compiler: str | None = None) -> CompiledFilter:
         """This shield as one native call: :class:`CompiledFilter` (built once, then reused).
 
@@ -668,24 +668,25 @@ class Shield:
         InvalidInputError
             For a finite action set, or a shield without barriers.
         """
-        if self._pass_through:
-            raise InvalidInputError(
-                "a shield without barriers has nothing to compile: it passes inputs through")
-        if self._compiled is None:
-            self._compiled = self.compiled_from(FilterCall(self.filter_spec(), compiler))
-        return self._compiled
+        with CASADI_LOCK:
+            if self._pass_through:
+                raise InvalidInputError(
+                    "a shield without barriers has nothing to compile: it passes inputs through")
+            if self._compiled is None:
+                self._compiled = self.compiled_from(FilterCall(self.filter_spec(), compiler))
+            return self._compiled
 
-    @casadi_guarded
     def compiled_from(self, call: FilterCall) -> CompiledFilter:
         """A :class:`CompiledFilter` on a library already built from :meth:`filter_spec`
         (for instance a controller's step library, which contains the same ``ds_filter``)."""
-        if (call.n_s, call.n_u, call.m) != (self.system.n_x, self.system.n_u,
-                                            len(self.barriers)):
-            raise InvalidInputError("the compiled library was not built for this shield")
-        attach = getattr(self.solver, "attach_native", None)
-        if callable(attach):
-            attach(call)
-        return CompiledFilter(self, call)
+        with CASADI_LOCK:
+            if (call.n_s, call.n_u, call.m) != (self.system.n_x, self.system.n_u,
+                                                len(self.barriers)):
+                raise InvalidInputError("the compiled library was not built for this shield")
+            attach = getattr(self.solver, "attach_native", None)
+            if callable(attach):
+                attach(call)
+            return CompiledFilter(self, call)
 
     def warm_up(self) -> None:
         """Build everything the first shield-active step would otherwise build (no-op if done)."""
@@ -993,18 +994,18 @@ class Shield:
                 "solver": None if builtin else self.solver,
                 "solver_state": self.solver_state(), "compiled": self._compiled is not None}
 
-    @casadi_guarded
     def __setstate__(self, state: dict[str, Any]) -> None:
         """Rebuild; a compiled shield is compiled again through the verified cache."""
-        settings = dict(state["settings"])
-        if state["solver"] is not None:
-            settings["solver"] = state["solver"]
-        with warnings.catch_warnings():  # warned when it was built
-            warnings.simplefilter("ignore", PassThroughWarning)
-            Shield.__init__(self, state["barriers"], **settings)
-        self.set_solver_state(state["solver_state"])
-        if state["compiled"]:
-            self.compile()
+        with CASADI_LOCK:
+            settings = dict(state["settings"])
+            if state["solver"] is not None:
+                settings["solver"] = state["solver"]
+            with warnings.catch_warnings():  # warned when it was built
+                warnings.simplefilter("ignore", PassThroughWarning)
+                Shield.__init__(self, state["barriers"], **settings)
+            self.set_solver_state(state["solver_state"])
+            if state["compiled"]:
+                self.compile()
 
 
 _F64 = np.dtype(np.float64)

@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize_scalar
 
-from ._casadi_lock import casadi_guarded
+from ._casadi_lock import CASADI_LOCK
 from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import Linear, Tanh
@@ -189,7 +189,6 @@ def _corners(ulo: FloatArray, uhi: FloatArray) -> FloatArray:
     return np.where(((np.arange(2**n_u)[:, None] >> np.arange(n_u)) & 1) == 1, uhi, ulo)
 
 
-@casadi_guarded
 def check_barrier(
     system: DiscreteSystem,
     barrier: HighOrderCBF | Sequence[HighOrderCBF],
@@ -261,113 +260,114 @@ def check_barrier(
     >>> check.empty > 0, bool(np.all(np.abs(check.worst_states[:, 1]) > 2.0))
     (True, True)
     """
-    items = _checked_barriers(system, barrier)
-    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (
-            math.isfinite(margin) and margin >= 0):
-        raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
-    samples = as_nonnegative_int(
-        samples, "samples", allow_zero=False, limit="samples",
-        estimate=lambda n: f"{8.0 * n * system.n_x / 1e9:.1f} GB of sampled states and "
-                           "psi_r evaluated on each times its input grid")
-    grid_points = as_nonnegative_int(
-        grid_points, "grid_points", allow_zero=False, limit="grid_points",
-        estimate=lambda n: f"{n} evaluations of psi_r per sampled state")
-    if grid_points < 3:
-        raise InvalidInputError(f"grid_points must be >= 3, got {grid_points}")
-    input_samples = as_nonnegative_int(input_samples, "input_samples")
-    worst = as_nonnegative_int(worst, "worst")
-    n_u = system.n_u
-    as_box(region, system.n_x, "region")  # checked before anything runs
-    ulo, uhi = input_box(system, input_region)
-    if input_region is not None and n_u > 1 and not (
-            np.array_equal(ulo, system.lower_bounds)
-            and np.array_equal(uhi, system.upper_bounds)):
-        raise InvalidInputError(
-            "with several inputs the shield searches the system's input bounds; build "
-            "the system with input_bounds equal to input_region")
-    rates: tuple[tuple[float, ...], ...] = ()
-    notes: list[str] = []
-    if T is not None:
-        rates = tuple(alpha_rates(b, T) for b in items)
-        for b, rs in zip(items, rates, strict=True):
-            for j, rate in enumerate(rs, start=1):
-                if math.isfinite(rate) and rate * T <= AGGRESSIVE_RATE_T:
-                    continue
-                if math.isnan(rate):
-                    continue
-                notes.append(
-                    f"{b.name}: alpha_{j} has gain {b.alphas[j - 1].a:g}, a continuous-time "  # type: ignore[attr-defined]
-                    f"rate of {rate:.4g}/s at T = {T:g} (rate*T = {rate * T:.3g} > "
-                    f"{AGGRESSIVE_RATE_T:g}): faster than the sampling resolves; "
-                    f"Linear.from_rate({min(rate, AGGRESSIVE_RATE_T / T):.4g}, {T:g}) gives "
-                    f"a = {-math.expm1(-min(rate * T, AGGRESSIVE_RATE_T)):.4g}")
+    with CASADI_LOCK:
+        items = _checked_barriers(system, barrier)
+        if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (
+                math.isfinite(margin) and margin >= 0):
+            raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
+        samples = as_nonnegative_int(
+            samples, "samples", allow_zero=False, limit="samples",
+            estimate=lambda n: f"{8.0 * n * system.n_x / 1e9:.1f} GB of sampled states and "
+                               "psi_r evaluated on each times its input grid")
+        grid_points = as_nonnegative_int(
+            grid_points, "grid_points", allow_zero=False, limit="grid_points",
+            estimate=lambda n: f"{n} evaluations of psi_r per sampled state")
+        if grid_points < 3:
+            raise InvalidInputError(f"grid_points must be >= 3, got {grid_points}")
+        input_samples = as_nonnegative_int(input_samples, "input_samples")
+        worst = as_nonnegative_int(worst, "worst")
+        n_u = system.n_u
+        as_box(region, system.n_x, "region")  # checked before anything runs
+        ulo, uhi = input_box(system, input_region)
+        if input_region is not None and n_u > 1 and not (
+                np.array_equal(ulo, system.lower_bounds)
+                and np.array_equal(uhi, system.upper_bounds)):
+            raise InvalidInputError(
+                "with several inputs the shield searches the system's input bounds; build "
+                "the system with input_bounds equal to input_region")
+        rates: tuple[tuple[float, ...], ...] = ()
+        notes: list[str] = []
+        if T is not None:
+            rates = tuple(alpha_rates(b, T) for b in items)
+            for b, rs in zip(items, rates, strict=True):
+                for j, rate in enumerate(rs, start=1):
+                    if math.isfinite(rate) and rate * T <= AGGRESSIVE_RATE_T:
+                        continue
+                    if math.isnan(rate):
+                        continue
+                    notes.append(
+                        f"{b.name}: alpha_{j} has gain {b.alphas[j - 1].a:g}, a continuous-time "  # type: ignore[attr-defined]
+                        f"rate of {rate:.4g}/s at T = {T:g} (rate*T = {rate * T:.3g} > "
+                        f"{AGGRESSIVE_RATE_T:g}): faster than the sampling resolves; "
+                        f"Linear.from_rate({min(rate, AGGRESSIVE_RATE_T / T):.4g}, {T:g}) gives "
+                        f"a = {-math.expm1(-min(rate * T, AGGRESSIVE_RATE_T)):.4g}")
 
-    rng = np.random.default_rng(as_seed(seed))
-    states = _c_hat_samples(system, items, region, samples, rng)
-    m = states.shape[0]
-    psi_min = _psi_r_min(system, items)
+        rng = np.random.default_rng(as_seed(seed))
+        states = _c_hat_samples(system, items, region, samples, rng)
+        m = states.shape[0]
+        psi_min = _psi_r_min(system, items)
 
-    best_psi = np.full(m, -math.inf)
-    best_u = np.zeros((m, n_u))
-    if n_u == 1:
-        method = "grid"
-        grid = np.linspace(ulo[0], uhi[0], grid_points)
-        per = max(1, _CHUNK // grid_points)
-        for start in range(0, m, per):
-            block = states[start:start + per]
-            k = block.shape[0]
-            vals = _evaluate(psi_min, np.repeat(block, grid_points, axis=0),
-                             np.tile(grid, k)[:, None]).reshape(k, grid_points)
-            idx = np.argmax(vals, axis=1)
-            best_psi[start:start + k] = vals[np.arange(k), idx]
-            best_u[start:start + k, 0] = grid[idx]
-            for i in np.flatnonzero(best_psi[start:start + k] < margin).tolist():
-                row = vals[i]
-                # refine around the three best local maxima of the grid
-                interior = np.flatnonzero(
-                    (row >= np.roll(row, 1)) & (row >= np.roll(row, -1)))
-                candidates = np.union1d(interior, [idx[i]])
-                candidates = candidates[np.argsort(row[candidates])[::-1][:3]]
-                xi = block[i]
-                for c in candidates:
-                    a, b_ = grid[max(c - 1, 0)], grid[min(c + 1, grid_points - 1)]
-                    res = minimize_scalar(
-                        lambda v, xi=xi: -_scalar(psi_min, xi, v), bounds=(a, b_),
-                        method="bounded", options={"xatol": 1e-12})
-                    value = -float(res.fun)
-                    if value > best_psi[start + i]:
-                        best_psi[start + i], best_u[start + i, 0] = value, float(res.x)
-    else:
-        method = "shield"
-        shield = Shield(items, on_infeasible="best_effort", margin=float(margin),
-                        solver=solver)
-        corners = _corners(ulo, uhi)
-        for i, xi in enumerate(states):
-            cand = np.vstack([corners, ((ulo + uhi) / 2)[None, :],
-                              rng.uniform(ulo, uhi, size=(input_samples, n_u))])
-            vals = _evaluate(psi_min, np.repeat(xi[None, :], cand.shape[0], axis=0), cand)
-            top = int(np.argmax(vals))
-            best_psi[i], best_u[i] = vals[top], cand[top]
-            if best_psi[i] < margin:
-                shield.reset()
-                result = shield.filter(xi, cand[top])
-                psi = -math.inf if math.isnan(result.psi) else float(result.psi)
-                if result.feasible or psi > best_psi[i]:
-                    best_psi[i], best_u[i] = max(psi, best_psi[i]), result.u
-                if result.feasible:
-                    best_psi[i] = max(best_psi[i], margin)
-    empty_mask = best_psi < margin
-    empty = int(empty_mask.sum())
-    order = np.argsort(best_psi, kind="stable")[:worst]
-    if empty:
-        notes.append(f"{empty} of {m} sampled states of C_hat ({empty / m:.1%}) have no "
-                     f"permissive input in the input box")
-    return BarrierCheck(
-        samples=samples, in_c_hat=m, empty=empty,
-        empty_fraction=empty / m if m else math.nan, states=states, max_psi=best_psi,
-        best_inputs=best_u, worst_states=states[order], worst_psi=best_psi[order],
-        margin=float(margin), method=method, alpha_rates=rates, warnings=tuple(notes),
-    )
+        best_psi = np.full(m, -math.inf)
+        best_u = np.zeros((m, n_u))
+        if n_u == 1:
+            method = "grid"
+            grid = np.linspace(ulo[0], uhi[0], grid_points)
+            per = max(1, _CHUNK // grid_points)
+            for start in range(0, m, per):
+                block = states[start:start + per]
+                k = block.shape[0]
+                vals = _evaluate(psi_min, np.repeat(block, grid_points, axis=0),
+                                 np.tile(grid, k)[:, None]).reshape(k, grid_points)
+                idx = np.argmax(vals, axis=1)
+                best_psi[start:start + k] = vals[np.arange(k), idx]
+                best_u[start:start + k, 0] = grid[idx]
+                for i in np.flatnonzero(best_psi[start:start + k] < margin).tolist():
+                    row = vals[i]
+                    # refine around the three best local maxima of the grid
+                    interior = np.flatnonzero(
+                        (row >= np.roll(row, 1)) & (row >= np.roll(row, -1)))
+                    candidates = np.union1d(interior, [idx[i]])
+                    candidates = candidates[np.argsort(row[candidates])[::-1][:3]]
+                    xi = block[i]
+                    for c in candidates:
+                        a, b_ = grid[max(c - 1, 0)], grid[min(c + 1, grid_points - 1)]
+                        res = minimize_scalar(
+                            lambda v, xi=xi: -_scalar(psi_min, xi, v), bounds=(a, b_),
+                            method="bounded", options={"xatol": 1e-12})
+                        value = -float(res.fun)
+                        if value > best_psi[start + i]:
+                            best_psi[start + i], best_u[start + i, 0] = value, float(res.x)
+        else:
+            method = "shield"
+            shield = Shield(items, on_infeasible="best_effort", margin=float(margin),
+                            solver=solver)
+            corners = _corners(ulo, uhi)
+            for i, xi in enumerate(states):
+                cand = np.vstack([corners, ((ulo + uhi) / 2)[None, :],
+                                  rng.uniform(ulo, uhi, size=(input_samples, n_u))])
+                vals = _evaluate(psi_min, np.repeat(xi[None, :], cand.shape[0], axis=0), cand)
+                top = int(np.argmax(vals))
+                best_psi[i], best_u[i] = vals[top], cand[top]
+                if best_psi[i] < margin:
+                    shield.reset()
+                    result = shield.filter(xi, cand[top])
+                    psi = -math.inf if math.isnan(result.psi) else float(result.psi)
+                    if result.feasible or psi > best_psi[i]:
+                        best_psi[i], best_u[i] = max(psi, best_psi[i]), result.u
+                    if result.feasible:
+                        best_psi[i] = max(best_psi[i], margin)
+        empty_mask = best_psi < margin
+        empty = int(empty_mask.sum())
+        order = np.argsort(best_psi, kind="stable")[:worst]
+        if empty:
+            notes.append(f"{empty} of {m} sampled states of C_hat ({empty / m:.1%}) have no "
+                         f"permissive input in the input box")
+        return BarrierCheck(
+            samples=samples, in_c_hat=m, empty=empty,
+            empty_fraction=empty / m if m else math.nan, states=states, max_psi=best_psi,
+            best_inputs=best_u, worst_states=states[order], worst_psi=best_psi[order],
+            margin=float(margin), method=method, alpha_rates=rates, warnings=tuple(notes),
+        )
 
 
 def _scalar(fn: ca.Function, x: FloatArray, u: float) -> float:
@@ -375,7 +375,6 @@ def _scalar(fn: ca.Function, x: FloatArray, u: float) -> float:
     return -math.inf if math.isnan(value) else value
 
 
-@casadi_guarded
 def largest_attainable_psi(
     system: DiscreteSystem,
     barrier: HighOrderCBF | Sequence[HighOrderCBF],
@@ -417,28 +416,28 @@ def largest_attainable_psi(
     >>> 0.02 < best < 0.03
     True
     """
-    items = _checked_barriers(system, barrier)
-    samples = as_nonnegative_int(samples, "samples", allow_zero=False, limit="samples")
-    input_samples = as_nonnegative_int(input_samples, "input_samples", allow_zero=False,
-                                       limit="grid_points")
-    ulo, uhi = input_box(system, input_region)
-    rng = np.random.default_rng(as_seed(seed))
-    states = _c_hat_samples(system, items, region, samples, rng)
-    if states.shape[0] == 0:
-        return -math.inf
-    if system.n_u == 1:
-        cand = np.linspace(ulo[0], uhi[0], input_samples)[:, None]
-    else:
-        cand = np.vstack([_corners(ulo, uhi), ((ulo + uhi) / 2)[None, :],
-                          rng.uniform(ulo, uhi, size=(input_samples, system.n_u))])
-    m, k = states.shape[0], cand.shape[0]
-    vals = _evaluate(_psi_r_min(system, items), np.repeat(states, k, axis=0),
-                     np.tile(cand, (m, 1)))
-    vals = vals[np.isfinite(vals)]
-    return float(vals.max()) if vals.size else -math.inf
+    with CASADI_LOCK:
+        items = _checked_barriers(system, barrier)
+        samples = as_nonnegative_int(samples, "samples", allow_zero=False, limit="samples")
+        input_samples = as_nonnegative_int(input_samples, "input_samples", allow_zero=False,
+                                           limit="grid_points")
+        ulo, uhi = input_box(system, input_region)
+        rng = np.random.default_rng(as_seed(seed))
+        states = _c_hat_samples(system, items, region, samples, rng)
+        if states.shape[0] == 0:
+            return -math.inf
+        if system.n_u == 1:
+            cand = np.linspace(ulo[0], uhi[0], input_samples)[:, None]
+        else:
+            cand = np.vstack([_corners(ulo, uhi), ((ulo + uhi) / 2)[None, :],
+                              rng.uniform(ulo, uhi, size=(input_samples, system.n_u))])
+        m, k = states.shape[0], cand.shape[0]
+        vals = _evaluate(_psi_r_min(system, items), np.repeat(states, k, axis=0),
+                         np.tile(cand, (m, 1)))
+        vals = vals[np.isfinite(vals)]
+        return float(vals.max()) if vals.size else -math.inf
 
 
-@casadi_guarded
 def check_margin(
     system: DiscreteSystem,
     barrier: HighOrderCBF | Sequence[HighOrderCBF],
@@ -468,14 +467,15 @@ def check_margin(
     >>> print(caught[0].message)  # doctest: +ELLIPSIS
     the margin 0.1 exceeds the largest psi_r attainable on 256 sampled ... (0.02515): ...
     """
-    best = largest_attainable_psi(system, barrier, region, **kwargs)
-    if margin > best:
-        samples = kwargs.get("samples", 256)
-        warnings.warn(
-            f"{what} {margin:.4g} exceeds the largest psi_r attainable on {samples} sampled "
-            f"states of C_hat in the region ({best:.4g}): no sampled state has a permissive "
-            "input, so the shield can certify nothing there (on_infeasible='raise' stops, "
-            "'best_effort' runs uncertified); shrink the margin (a smaller model error, "
-            "delay or region) or relax the barrier", UnattainableMarginWarning,
-            stacklevel=stacklevel)
-    return best
+    with CASADI_LOCK:
+        best = largest_attainable_psi(system, barrier, region, **kwargs)
+        if margin > best:
+            samples = kwargs.get("samples", 256)
+            warnings.warn(
+                f"{what} {margin:.4g} exceeds the largest psi_r attainable on {samples} sampled "
+                f"states of C_hat in the region ({best:.4g}): no sampled state has a permissive "
+                "input, so the shield can certify nothing there (on_infeasible='raise' stops, "
+                "'best_effort' runs uncertified); shrink the margin (a smaller model error, "
+                "delay or region) or relax the barrier", UnattainableMarginWarning,
+                stacklevel=stacklevel)
+        return best

@@ -68,7 +68,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .._casadi_lock import casadi_guarded
+from .._casadi_lock import CASADI_LOCK
 from ..errors import CompilerNotFoundError, NativeLibraryError
 from .build import BASE_CFLAGS as CFLAGS
 from .build import c_files, check_sanitizer_runtime, compile_flags, compiler_env
@@ -570,7 +570,6 @@ def _ensure_built(dfd: int, folder: Path, job: _Job) -> _Verdict:
         return verdict
 
 
-@casadi_guarded
 def build_library(key: str, sources: SourceFactory, signature: str, *,
                   compiler: str | None = None) -> Path:
     """Make sure a verified build of ``key`` is in the cache; return its path.
@@ -579,19 +578,20 @@ def build_library(key: str, sources: SourceFactory, signature: str, *,
     :func:`load_library`; a cache that fails the provenance checks raises
     :class:`~delayshield.errors.NativeLibraryError` here instead of being worked around.
     """
-    job = _job(key, sources, signature, compiler)
-    folder = cache_dir()
-    try:
-        with _folder(folder) as dfd:
-            verdict = _ensure_built(dfd, folder, job)
-            assert verdict.fd is not None
-            os.close(verdict.fd)
-            return folder / f"{job.name}.so"
-    except (_Insecure, OSError) as exc:
-        raise NativeLibraryError(f"the native build cache {folder} cannot be used: {exc}") from None
+    with CASADI_LOCK:
+        job = _job(key, sources, signature, compiler)
+        folder = cache_dir()
+        try:
+            with _folder(folder) as dfd:
+                verdict = _ensure_built(dfd, folder, job)
+                assert verdict.fd is not None
+                os.close(verdict.fd)
+                return folder / f"{job.name}.so"
+        except (_Insecure, OSError) as exc:
+            raise NativeLibraryError(
+                f"the native build cache {folder} cannot be used: {exc}") from None
 
 
-@casadi_guarded
 def load_library(key: str, sources: SourceFactory, signature: str, *,
                  compiler: str | None = None) -> NativeLibrary:
     """Find in the verified cache (or build) and load the library of ``key``.
@@ -620,30 +620,31 @@ def load_library(key: str, sources: SourceFactory, signature: str, *,
         If the cache folder cannot be used (named in the message), the build fails, or the
         built library fails its checks.
     """
-    job = _job(key, sources, signature, compiler)
-    check_sanitizer_runtime()
-    with _LOADED_GUARD:
-        folder = cache_dir()
-        cached = _LOADED.get((str(folder), job.build_key))
-        if cached is not None:
-            return cached
-        try:
-            lib = _load_from(folder, job)
-        except _Insecure as exc:
-            _warn_once(f"delayshield: not loading native code from {folder}: {exc}; building "
-                       "into a fresh private folder instead")
-            lib = _load_fresh(job)
-        except NativeLibraryError as exc:
-            if "signature" not in str(exc):
-                raise
-            _warn_once(f"delayshield: {exc}; rebuilding into a fresh private folder")
-            lib = _load_fresh(job)
-        except OSError as exc:
-            raise NativeLibraryError(
-                f"the native build cache {folder} cannot be used ({exc}); set "
-                "DELAYSHIELD_CACHE_DIR to a private, writable folder") from None
-        _LOADED[(str(folder), job.build_key)] = lib
-        return lib
+    with CASADI_LOCK:
+        job = _job(key, sources, signature, compiler)
+        check_sanitizer_runtime()
+        with _LOADED_GUARD:
+            folder = cache_dir()
+            cached = _LOADED.get((str(folder), job.build_key))
+            if cached is not None:
+                return cached
+            try:
+                lib = _load_from(folder, job)
+            except _Insecure as exc:
+                _warn_once(f"delayshield: not loading native code from {folder}: {exc}; building "
+                           "into a fresh private folder instead")
+                lib = _load_fresh(job)
+            except NativeLibraryError as exc:
+                if "signature" not in str(exc):
+                    raise
+                _warn_once(f"delayshield: {exc}; rebuilding into a fresh private folder")
+                lib = _load_fresh(job)
+            except OSError as exc:
+                raise NativeLibraryError(
+                    f"the native build cache {folder} cannot be used ({exc}); set "
+                    "DELAYSHIELD_CACHE_DIR to a private, writable folder") from None
+            _LOADED[(str(folder), job.build_key)] = lib
+            return lib
 
 
 def _load_fresh(job: _Job) -> NativeLibrary:

@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .._casadi_lock import casadi_guarded
+from .._casadi_lock import CASADI_LOCK
 from .._fast import copy_inputs
 from ..errors import CompilerNotFoundError, InvalidInputError, NativeLibraryError
 from ..limits import warn_long_build
@@ -106,19 +106,20 @@ def _slices(sizes: list[tuple[str, int]]) -> dict[str, slice]:
 
 def _load(spec: FilterSpec | StepSpec,
           compiler: str | None) -> tuple[NativeLibrary, dict[str, str] | None]:
-    key, sources = keyed_sources(spec)
-    if callable(sources):
-        generate = sources
-        barriers = spec.filter.m if isinstance(spec, StepSpec) else spec.m
+    with CASADI_LOCK:  # the key, the code generation and the load build CasADi objects
+        key, sources = keyed_sources(spec)
+        if callable(sources):
+            generate = sources
+            barriers = spec.filter.m if isinstance(spec, StepSpec) else spec.m
 
-        def sources() -> dict[str, str]:
-            # called on a cache miss only: a long first build is announced, a warm load is
-            # silent
-            warn_long_build(barriers, "delayshield native build", stacklevel=6)
-            return generate()
+            def sources() -> dict[str, str]:
+                # called on a cache miss only: a long first build is announced, a warm load
+                # is silent
+                warn_long_build(barriers, "delayshield native build", stacklevel=6)
+                return generate()
 
-    lib = load_library(key, sources, signature_text(spec, "{key}"), compiler=compiler)
-    return lib, lib.sources
+        lib = load_library(key, sources, signature_text(spec, "{key}"), compiler=compiler)
+        return lib, lib.sources
 
 
 def _releasing_gil(library: NativeLibrary, name: str, argtypes: list[Any], restype: Any) -> Any:
@@ -176,7 +177,6 @@ class FilterCall:
         library alive).
     """
 
-    @casadi_guarded
     def __init__(self, spec: FilterSpec, compiler: str | None = None,
                  library: tuple[NativeLibrary, dict[str, str] | None] | None = None) -> None:
         self.library, self.sources = library or _load(spec, compiler)
@@ -298,7 +298,6 @@ class NativeFunction:
         then NaN).
     """
 
-    @casadi_guarded
     def __init__(self, call: FilterCall, fn: ca.Function) -> None:
         for kind, n, nnz, numel in (("input", fn.n_in(), fn.nnz_in, fn.numel_in),
                                     ("output", fn.n_out(), fn.nnz_out, fn.numel_out)):
@@ -354,7 +353,6 @@ class StepCall(FilterCall):
         ``ds_reset`` exists (not for the augmented shield state).
     """
 
-    @casadi_guarded
     def __init__(self, spec: StepSpec, compiler: str | None = None) -> None:
         super().__init__(spec.filter, compiler, _load(spec, compiler))
         self.spec = spec
