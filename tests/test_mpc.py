@@ -231,3 +231,43 @@ def test_a_callback_nominal_is_named_in_the_note(unicycle_system, unicycle_barri
         ctrl = ds.SafeController(unicycle_system, unicycle_barrier, fn, delay=1)
     assert ctrl.nominal_mode == "python"
     assert ctrl.reset(unicycle.X0).round(3).tolist() == [[-12.5]]
+
+
+@pytest.mark.parametrize("kind", ["unicycle", "tracking"])
+def test_one_mpc_called_from_threads_at_once_does_not_crash(kind):
+    """The runtime's thread executor calls one nominal from several workers: the calls of
+    one MPC are serialized (a CasADi solver called from two threads at once crashed with a
+    SIGSEGV), each returning what a fresh MPC returns at that state."""
+    import threading
+
+    from delayshield.systems import double_integrator as di
+    from delayshield.systems.mpc import TrackingMPC
+
+    if kind == "unicycle":
+        def make():
+            return UnicycleMPC(N)
+        states = [np.array([-2.0, 0.1 * k, 0.05 * k]) for k in range(4)]
+    else:
+        def make():
+            return TrackingMPC(di.make_system(), [4.0, 0.0, 0.0, 0.0], Q=[1, 1, 0.1, 0.1],
+                               R=0.1, horizon=N)
+        states = [di.X0 + 0.1 * k for k in range(4)]
+    cold = [make()(x) for x in states]
+    shared, got, errors = make(), [[] for _ in states], []
+
+    def work(k):
+        try:
+            for _ in range(8):
+                got[k].append(shared(states[k]))
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(len(states))]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert not errors
+    for k, x in enumerate(states):  # warm or cold, each call solves the problem at its state
+        for u in got[k]:
+            np.testing.assert_allclose(u, cold[k], atol=1e-5)

@@ -29,15 +29,19 @@ quadratic weights. Every ready-made scenario gives one as ``make_mpc`` of its
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 import numbers
+import threading
+from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .._casadi_lock import casadi_guarded
+from .._casadi_lock import CASADI_LOCK, casadi_guarded
 from .._tracing import as_vector
 from ..errors import InvalidInputError, NonFiniteError
 from ..system import DiscreteSystem
@@ -53,6 +57,20 @@ shapes only violent manoeuvres; it keeps IPOPT's problem bounded."""
 
 _PARAMETERS = ("horizon", "T", "V", "q_y", "q_theta", "r", "q_y_terminal", "q_theta_terminal",
                "u_max", "max_iter", "tol")
+
+
+def _one_call_at_a_time(method: Callable[..., Any]) -> Callable[..., Any]:
+    """Serialize the calls of one MPC object (the runtime's thread executor calls one nominal
+    from several workers): a CasADi solver called from two threads at once crashes (its
+    ordinary calls share one memory), and the warm start is the object's state. Calls of
+    different objects still run in parallel (IPOPT releases the interpreter lock)."""
+
+    @functools.wraps(method)
+    def serialized(self: Any, *args: Any, **kwargs: Any) -> Any:
+        with self._call_lock:
+            return method(self, *args, **kwargs)
+
+    return serialized
 
 
 class UnicycleMPC:
@@ -138,6 +156,7 @@ class UnicycleMPC:
         self.last_stats: dict[str, Any] | None = None
         self._plan: FloatArray | None = None
         self._duals: tuple[Any, Any] | None = None
+        self._call_lock = threading.RLock()
         self._build()
 
     # ------------------------------------------------------------------ problem
@@ -212,6 +231,7 @@ class UnicycleMPC:
                       "iter_count": int(stats.get("iter_count", -1))}, result
 
     # ------------------------------------------------------------------ calls
+    @_one_call_at_a_time
     def __call__(self, x: Any) -> FloatArray:
         """The first input ``u_0`` of the optimal plan from state ``x``.
 
@@ -254,6 +274,7 @@ class UnicycleMPC:
                        if stats["success"] and result is not None else None)
         return plan[:1].copy()
 
+    @_one_call_at_a_time
     def plan(self, x: Any) -> FloatArray:
         """The whole optimal plan ``u_0, ..., u_{N-1}`` from ``x``, shape ``(N, 1)``.
 
@@ -265,6 +286,7 @@ class UnicycleMPC:
         assert self._plan is not None
         return self._plan.reshape(-1, 1).copy()
 
+    @_one_call_at_a_time
     def reset(self) -> None:
         """Forget the previous plan: the next call starts cold (deterministically)."""
         self._plan = self._duals = None
@@ -475,6 +497,8 @@ class TrackingMPC:
         self.tol = _positive(tol, "tol")
         self.last_stats: dict[str, Any] | None = None
         self._plan: FloatArray | None = None
+        self._call_lock = threading.RLock()
+        self._solved = False  # the first opti.solve() constructs IPOPT: under CASADI_LOCK
         self._build()
 
     @casadi_guarded
@@ -512,6 +536,7 @@ class TrackingMPC:
             states[:, k + 1] = np.asarray(self.f(states[:, k], inputs[:, k])).reshape(-1)
         return states
 
+    @_one_call_at_a_time
     def __call__(self, x: Any) -> FloatArray:
         """The first input ``u_0`` of the optimal plan from state ``x``.
 
@@ -546,7 +571,9 @@ class TrackingMPC:
         if np.isfinite(states).all():
             opti.set_initial(self._X, states)
         try:
-            sol = opti.solve()
+            with contextlib.nullcontext() if self._solved else CASADI_LOCK:
+                self._solved = True
+                sol = opti.solve()
             plan = np.asarray(sol.value(self._U), dtype=float).reshape(self.n_u, n)
         except RuntimeError:
             plan = np.asarray(opti.debug.value(self._U), dtype=float).reshape(self.n_u, n)
@@ -562,6 +589,7 @@ class TrackingMPC:
         self._plan = plan
         return np.clip(plan[:, 0], lo, hi)
 
+    @_one_call_at_a_time
     def plan(self, x: Any) -> FloatArray:
         """The whole optimal plan from ``x``, shape ``(N, n_u)``, within ``u_bounds`` (see
         :meth:`UnicycleMPC.plan`)."""
@@ -570,6 +598,7 @@ class TrackingMPC:
         lo, hi = self.u_bounds
         return np.clip(self._plan.T, lo, hi)
 
+    @_one_call_at_a_time
     def reset(self) -> None:
         """Forget the previous plan: the next call starts cold (deterministically)."""
         self._plan = None
