@@ -181,6 +181,8 @@ def test_batched_arrays_are_checked_before_c_reads_them(unicycle_system, unicycl
         call.step_batch(X, BUF, OUT, st.astype(np.int64), alive)
     with pytest.raises(ds.InvalidInputError, match=r"shape \(4,\)"):
         call.h_batch(X, np.zeros(3))
+    with pytest.raises(ds.NativeLibraryError, match="vector=True"):  # not a vector build
+        call.predict_batch(X, BUF, np.zeros((n, 3)))
     with pytest.raises(ds.InvalidInputError, match="input buffer"):
         call.step(X[0], np.zeros(5))
     import copy

@@ -169,8 +169,13 @@ class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstruc
 
     @property
     def pending_actions(self) -> list[Any]:
-        """The actions not yet applied, oldest first (``tau`` of them)."""
+        """The actions not yet applied, oldest first (``tau`` of them); assigning a list
+        is :meth:`set_pending_actions` (so that a vector env's ``set_attr`` loads them)."""
         return list(self._pending)
+
+    @pending_actions.setter
+    def pending_actions(self, actions: Sequence[Any]) -> None:
+        self.set_pending_actions(actions)
 
     def set_pending_actions(self, actions: Sequence[Any]) -> None:
         """Replace the ``tau`` pending actions (call after :meth:`reset`)."""

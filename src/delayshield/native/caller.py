@@ -372,6 +372,9 @@ class StepCall(FilterCall):
         self.cfinish = lib.function("ds_finish", [_VP, _VP, _VP, _VP], _INT)
         self._f_batch = _releasing_gil(lib, "ds_f_batch", [_VP, _INT, _VP, _VP, _VP], _INT)
         self._h_batch = _releasing_gil(lib, "ds_h_batch", [_VP, _INT, _VP, _VP], _INT)
+        self._predict_batch = _releasing_gil(lib, "ds_predict_batch",
+                                             [_VP, _INT, _VP, _VP, _VP], _INT
+                                             ) if spec.vector else None
         if self.has_nominal:
             self.cstep = lib.function("ds_step", [_VP, _VP, _VP, _VP], _INT)
             self._step_batch = _releasing_gil(lib, "ds_step_batch",
@@ -465,6 +468,31 @@ class StepCall(FilterCall):
                 _c_array(U, np.float64, (n, self.n_u), "in:U"),
                 _c_array(out, np.float64, (n, self.n_x), "out"))
         _check(self._f_batch(self.capsule, n, *ptrs), "ds_f_batch")
+
+    def predict_batch(self, X: FloatArray, BUF: FloatArray, out: FloatArray) -> None:
+        """``ds_predict_batch``: ``out[k] = xhat`` (eq. 18) from ``X[k]`` and the buffer
+        ``BUF[k]`` (``buffer_size`` doubles, oldest input first, as :meth:`predict` reads
+        one) for C-contiguous ``(n, n_x)``, ``(n, buffer_size)`` and ``(n, n_x)`` arrays, in
+        one call (a vector environment's rows; a library built with
+        ``StepSpec(vector=True)``).
+
+        Raises
+        ------
+        InvalidInputError
+            If an array is not C-contiguous or has the wrong dtype or shape.
+        NativeLibraryError
+            If a row's prediction could not be evaluated (its row of ``out`` is then NaN), or
+        the library has no ``ds_predict_batch``.
+        """
+        if self._predict_batch is None:
+            raise NativeLibraryError(
+                f"{self.library.path.name} has no ds_predict_batch: build the step with "
+                "StepSpec(vector=True)")
+        n = X.shape[0] if isinstance(X, np.ndarray) and X.ndim == 2 else -1
+        ptrs = (_c_array(X, np.float64, (n, self.n_x), "in:X"),
+                _c_array(BUF, np.float64, (n, self.buffer_size), "in:BUF"),
+                _c_array(out, np.float64, (n, self.n_x), "out"))
+        _check(self._predict_batch(self.capsule, n, *ptrs), "ds_predict_batch")
 
     def h_batch(self, X: FloatArray, out: FloatArray) -> None:
         """``out[k] = min_i h_i(X[k])`` for a C-contiguous ``(n, n_x)`` array."""

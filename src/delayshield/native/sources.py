@@ -283,6 +283,8 @@ RUNTIME_PARTS: list[RuntimePart] = [
     RuntimePart("priority", ("ds_priority.c",), "ds_priority.h", "struct ds_priority_mem",
                 lambda f, s, solver: _one_input_priorities(f)),
     RuntimePart("step", ("ds_step.c",), needed=lambda f, s, solver: s is not None),
+    RuntimePart("vector", ("ds_vector.c", "ds_vector.h"),
+                needed=lambda f, s, solver: s is not None and s.vector),
     RuntimePart("fast", ("ds_fast.c", "ds_fast_stage.h"), "ds_fast.h", "struct ds_fast_mem",
                 lambda f, s, solver: s is not None and s.fast is not None),
     RuntimePart("loop", ("ds_loop.c", "ds_loop.h"),

@@ -211,6 +211,9 @@ class StepSpec:
     fast: FastSpec | None = None
     """The fast stage (``ds_fast_*``) compiled with the step: ``horizon`` is its
     ``tau_s``, ``chain`` is ``tau_s + backup_chain`` (Step 2), ``nominal`` its policy."""
+    vector: bool = False
+    """Compile the batched calls of a vector environment (``ds_vector.c``:
+    ``ds_predict_batch``) with the step."""
 
     def __post_init__(self) -> None:
         n_u = self.filter.n_u
