@@ -73,7 +73,8 @@ def parse_fields(fields: Sequence[str] | str, allowed: Sequence[str], n: int,
 
     Examples
     --------
-    >>> parse_fields("position.x, position.y, orientation.yaw", ODOMETRY_FIELDS, 3, "state_map")
+    >>> fields = "position.x, position.y, orientation.yaw"
+    >>> parse_fields(fields, ODOMETRY_FIELDS, 3, "state_map")
     ('position.x', 'position.y', 'orientation.yaw')
     """
     items = [s.strip() for s in fields.split(",")] if isinstance(fields, str) else [
@@ -138,12 +139,15 @@ def state_from_odometry(msg: Any, fields: Sequence[str],
     Examples
     --------
     >>> from types import SimpleNamespace as NS
-    >>> pose = NS(position=NS(x=1.0, y=2.0, z=0.0), orientation=NS(x=0.0, y=0.0, z=1.0, w=0.0))
+    >>> pose = NS(position=NS(x=1.0, y=2.0, z=0.0),
+    ...           orientation=NS(x=0.0, y=0.0, z=1.0, w=0.0))
     >>> odom = NS(pose=NS(pose=pose), twist=NS(twist=NS(linear=NS(x=0.5, y=0, z=0),
     ...                                                  angular=NS(x=0, y=0, z=0))))
-    >>> state_from_odometry(odom, ("position.x", "position.y", "orientation.yaw")).round(6).tolist()
+    >>> xy_yaw = ("position.x", "position.y", "orientation.yaw")
+    >>> state_from_odometry(odom, xy_yaw).round(6).tolist()
     [1.0, 2.0, 3.141593]
-    >>> state_from_odometry(odom, ("orientation.yaw",), previous=np.array([-3.1])).round(6).tolist()
+    >>> yaw = state_from_odometry(odom, ("orientation.yaw",), previous=np.array([-3.1]))
+    >>> yaw.round(6).tolist()
     [-3.141593]
     """
     pose, twist = msg.pose.pose, msg.twist.twist
