@@ -184,8 +184,11 @@ def test_cruise_margin_closed_form():
         delta3 = sum((T + a * th + i * T * a) * wv + a * wd for i in range(3))
         assert m.step_term == pytest.approx(beta0, rel=1e-12, abs=1e-15)
         assert m.prediction_term == pytest.approx(delta3, rel=1e-12, abs=1e-15)
-        assert m.delta >= beta0 + delta3
-        assert m.delta == pytest.approx(beta0 + delta3, rel=1e-11, abs=1e-15)
+        assert m.required_psi >= beta0 + delta3
+        assert m.required_psi == pytest.approx(beta0 + delta3, rel=1e-11, abs=1e-15)
+        # the shield's float margin absorbs its certification tolerance (psi >= margin - tol)
+        assert m.tol == 1e-9 and m.delta - m.tol >= m.required_psi
+        assert m.delta - m.tol == pytest.approx(beta0 + delta3, rel=1e-11, abs=1e-15)
         np.testing.assert_allclose(m.details[0].thresholds, [0.0, beta0], rtol=1e-12,
                                    atol=1e-15)
         assert m.method == "interval" and not m.estimated
@@ -193,11 +196,31 @@ def test_cruise_margin_closed_form():
         np.testing.assert_allclose(m.tube.radii[-1], [3 * wv, 3 * wd + 3 * T * wv],
                                    rtol=1e-12, atol=1e-15)
     only = robust_margin(system, barrier, 0.02, 3, CRUISE_REGION, include_step=False)
-    assert only.delta == pytest.approx(
+    assert only.required_psi == pytest.approx(
         sum((T + a * th + i * T * a) * 0.02 + a * 0.02 for i in range(3)), rel=1e-11)
     assert robust_margin(system, barrier, 0.02, 0, CRUISE_REGION,
-                         include_step=False).delta == 0.0
-    assert robust_margin(system, barrier, 0.0, 4, CRUISE_REGION).delta == 0.0
+                         include_step=False).required_psi == 0.0
+    exact = robust_margin(system, barrier, 0.0, 4, CRUISE_REGION)
+    # an exact model needs psi_r >= 0: the shield's tol is absorbed all the same
+    assert exact.required_psi == 0.0 and exact.delta == 1e-9
+    assert exact.delta - exact.tol >= 0.0
+
+
+@pytest.mark.parametrize("tol", [0.0, 1e-12, 1e-9, 3e-7, 1e-6])
+def test_the_margin_absorbs_the_shields_certification_tolerance(tol):
+    """Review R1: a shield certifies a refined root at psi_r >= margin - tol, the theorem
+    needs psi_r >= required_psi. delta is the smallest double with delta - tol >=
+    required_psi in floating point (the shield's own subtraction), for every tol."""
+    system = cruise.make_system()
+    (barrier,) = cruise.make_barriers(system)
+    m = robust_margin(system, barrier, [0.01, 0.0], 3, CRUISE_REGION, tol=tol)
+    assert m.tol == tol and m.delta - tol >= m.required_psi
+    assert np.nextafter(m.delta, 0.0) - tol < m.required_psi or tol == 0.0
+    assert m.delta == (m.required_psi if tol == 0.0 else m.margin_for(tol))
+    shield = ds.Shield(barrier, margin=m.delta, tol=tol)
+    assert shield._accept >= m.required_psi  # the threshold Shield.certify applies
+    with pytest.raises(ds.InvalidInputError, match="tol"):
+        robust_margin(system, barrier, 0.01, 1, CRUISE_REGION, tol=2e-6)
 
 
 def test_error_tube_of_a_linear_model_is_the_exact_sum_of_its_powers():
@@ -273,13 +296,16 @@ def test_the_sound_margin_is_the_closed_form_and_keeps_the_wall_safe(wall, w, ta
     d = m.details[0]
     np.testing.assert_allclose(d.thresholds, [0.0, w, WALL_A * w + (WALL_A + WALL_T) * w],
                                rtol=1e-12)
-    hstar, pred = _wall_fixed_point(m.delta, w, tau)
+    hstar, pred = _wall_fixed_point(m.required_psi, w, tau)
     assert d.prediction_term == pytest.approx(pred, rel=1e-12, abs=1e-18)
     assert hstar == pytest.approx(0.0, abs=1e-9) and hstar >= -1e-15
+    # the shield's roots land on psi_r = delta = required_psi + tol: h* = tol / (a1 a2)
+    landed, _ = _wall_fixed_point(m.delta, w, tau)
+    assert landed == pytest.approx(m.tol / WALL_A**2, rel=1e-3)
     traj = _wall_run(wall, m.delta, tau, lambda t, x: np.array([w, w]))
     assert traj.stop_reason == "completed" and bool(np.all(traj.certified))
     assert traj.min_h >= -1e-12
-    assert traj.h[-1] == pytest.approx(0.0, abs=1e-9)
+    assert traj.h[-1] == pytest.approx(landed, abs=1e-9)
 
 
 @pytest.mark.parametrize("tau", [2])
@@ -326,7 +352,7 @@ def test_several_barriers_take_the_largest_margin():
     far = cruise.make_barrier(system, headway=3.0)
     m = robust_margin(system, [near, far], 0.02, 2, CRUISE_REGION)
     assert len(m.details) == 2
-    assert m.delta == max(d.delta for d in m.details) == m.details[1].delta
+    assert m.required_psi == max(d.delta for d in m.details) == m.details[1].delta
     assert m.details[0].delta < m.details[1].delta
 
 
@@ -680,20 +706,27 @@ def test_a_start_in_c_hat_but_not_in_the_tightened_set_dips_as_the_deficit_recur
     """x0 = (1, 0): h = psi_1 = 0, in C_hat (the controller accepts it, not recovering) but
     not in C_hat(c) (c_1 = w). Under the push (w, w) the deficits below the thresholds
     obey m(t+1) = M m(t) exactly (linear model, global = localised bounds), so h reaches
-    -max_t (M^t (0, c_1))_0 = -0.0387 = -3.9 c_1: not "up to the thresholds' size"."""
+    -max_t (M^t (0, c_1))_0 = -0.0387 = -3.9 c_1: not "up to the thresholds' size".
+    (Exactly: the shield's roots land on psi_2 = delta = required_psi + tol, whose fixed
+    point (h*, l_1*) is tol / a^2 and tol / a above (0, c_1); the deficits are measured from
+    it.)"""
     system, barrier = wall
     w = 0.01
     m = robust_margin(system, barrier, w, 0, ([-5.0, -3.0], [1.5, 3.0]), localize=localize)
-    c1 = m.details[0].thresholds[1]
+    d = m.details[0]
+    c1 = d.thresholds[1]
     x0 = np.array([1.0, 0.0])
     assert barrier.in_safe_set(x0) and not m.in_tightened_set(x0)
     assert m.in_tightened_set([1.0 - 1e-3, (0.1e-3 - c1) / 0.1 - 1e-9])
     M = np.array([[0.9, 1.0], [0.0, 0.9]])
-    deficit, worst = np.array([0.0, c1]), 0.0
+    level1 = (m.delta - d.level_terms[1]) / WALL_A  # the fixed point of the landed margin
+    hstar = (level1 - d.level_terms[0]) / WALL_A
+    assert level1 == pytest.approx(c1, abs=2e-8) and hstar == pytest.approx(0.0, abs=2e-7)
+    deficit, lowest = np.array([hstar, level1]), math.inf
     for _ in range(400):
-        worst, deficit = max(worst, deficit[0]), M @ deficit
+        lowest, deficit = min(lowest, hstar - deficit[0]), M @ deficit
     traj = _wall_run(wall, m.delta, 0, lambda t, x: np.array([w, w]), 400, x0)
-    assert traj.min_h == pytest.approx(-worst, rel=1e-9)
+    assert traj.min_h == pytest.approx(lowest, rel=1e-9)
     assert traj.min_h < -3.8 * c1
 
 

@@ -507,7 +507,7 @@ def test_a_robust_margin_for_the_signal_error_is_safe_at_every_delay():
     region = ([0.0, 0.0, 0.0, 0.0], [25.0, 80.0, 400.0, 15.0])
     for tau in (1, 3, 8):
         m = robust_margin(sc.system, sc.barriers[0], w, tau, region)
-        assert m.delta == pytest.approx(sum((T + a * T * i) * w[3] for i in range(tau)),
+        assert m.required_psi == pytest.approx(sum((T + a * T * i) * w[3] for i in range(tau)),
                                         rel=1e-9)
         ctrl = SafeController(sc.system, sc.barriers, sc.nominal, delay=tau,
                               shield=Shield(sc.barriers, margin=m.delta), backend="python")

@@ -59,6 +59,7 @@ from numpy.typing import NDArray
 from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import ClassKFunction, Linear, Tanh
+from .delay import CERTIFICATION_TOL
 from .errors import InvalidInputError
 from .interval import IntervalFunction, UnsupportedOperationError, box_split, minmax_as_abs
 from .system import DiscreteSystem
@@ -617,12 +618,30 @@ class BarrierMargin:
 
 @dataclass(frozen=True, kw_only=True)
 class RobustMargin:
-    """Result of :func:`robust_margin`: pass ``Shield(..., margin=result.delta)``.
+    """Result of :func:`robust_margin`: pass ``Shield(..., margin=result)``.
+
+    The shield then keeps what the theorem assumes (:class:`~delayshield.shield.Shield`,
+    ``margin=``): it certifies ``psi_r >= required_psi`` (whatever its ``tol``), enforces
+    the input box :attr:`input_region`, and the controllers check the start against
+    ``C_hat(c)`` (:meth:`in_tightened_set`) and every state against :attr:`region`. The
+    float ``delta`` alone (``Shield(margin=result.delta)``) is sound for a shield with
+    ``tol <= result.tol`` but monitors nothing.
 
     Attributes
     ----------
     delta : float
-        The margin: the largest ``delta`` over the barriers.
+        The float margin for a shield of tolerance :attr:`tol`: the smallest double with
+        ``delta - tol >= required_psi`` in floating point (a shield certifies a refined
+        answer at ``psi_r >= margin - tol``), so that every certified input meets the
+        theorem's bound.
+    required_psi : float
+        The theorem's ``delta = c_r + Delta_tau``: the largest over the barriers (their
+        ``BarrierMargin.delta``). Every applied input needs ``psi_r >= required_psi`` at
+        its predicted state.
+    tol : float
+        The certification tolerance :attr:`delta` absorbs (``robust_margin(tol=...)``,
+        default the shield's default ``1e-9``). :meth:`margin_for` gives the margin for
+        another.
     method : str
         ``"interval"`` (proven) or ``"sampled"`` (an estimate); ``"given"`` when both
         ``lipschitz_f`` and ``lipschitz_psi`` were passed.
@@ -657,6 +676,8 @@ class RobustMargin:
     estimated: bool
     w: FloatArray
     tube: ErrorTube
+    required_psi: float
+    tol: float
     e_tau: float
     lipschitz_f: float
     lipschitz_psi: float
@@ -674,6 +695,36 @@ class RobustMargin:
     """The input box ``U`` the margin is proven for."""
     barriers: tuple[HighOrderCBF, ...] = field(default=(), repr=False, compare=False)
     """The barriers, in the order of ``details``."""
+
+    @property
+    def tau(self) -> int:
+        """The delay the margin covers: every prediction horizon ``k <= tau`` (a controller
+        compensating a longer delay is not covered)."""
+        return int(self.tube.tau)
+
+    def margin_for(self, tol: float) -> float:
+        """The float margin a shield of tolerance ``tol`` needs: the smallest double ``m``
+        with ``m - tol >= required_psi`` in floating point (its certification threshold).
+
+        Examples
+        --------
+        >>> from delayshield.robust import robust_margin
+        >>> from delayshield.systems import cruise
+        >>> system = cruise.make_system()
+        >>> m = robust_margin(system, cruise.make_barriers(system), [0.01, 0.0], 3,
+        ...                   ([0.0, 0.0], [30.0, 100.0]))
+        >>> m.margin_for(m.tol) == m.delta and m.margin_for(1e-6) - 1e-6 >= m.required_psi
+        True
+        """
+        return _margin_with_tol(self.required_psi, tol)
+
+    def thresholds_of(self, barrier: HighOrderCBF) -> FloatArray:
+        """``c_0, ..., c_{r-1}`` of one of :attr:`barriers` (the levels of ``C_hat(c)``)."""
+        for b, d in zip(self.barriers, self.details, strict=True):
+            if b is barrier:
+                return d.thresholds[:d.relative_degree].copy()
+        raise InvalidInputError(f"barrier {barrier.name!r} is not one this margin was "
+                                "computed for")
 
     def covers(self, states: Any, inputs: Any = None) -> bool:
         """Whether the states (and inputs) lie in the region the margin is proven for.
@@ -1449,6 +1500,7 @@ def robust_margin(
     include_step: bool = True,
     lipschitz_f: float | None = None,
     lipschitz_psi: float | None = None,
+    tol: float = CERTIFICATION_TOL,
 ) -> RobustMargin:
     """The shield margin ``delta`` that keeps the plant safe under model error ``w``, delay ``tau``.
 
@@ -1523,6 +1575,11 @@ def robust_margin(
     lipschitz_psi : float, optional
         A known Lipschitz constant of ``psi_r(., u)`` (dual of the norm): ``Delta_tau =
         L_psi ||radius of E||`` instead of the localised bound.
+    tol : float
+        The certification tolerance of the shield the margin is for (default the shield's
+        default, ``1e-9``; at most ``MAX_TOL``): a shield certifies a refined answer at
+        ``psi_r >= margin - tol``, so ``delta`` adds it (``RobustMargin.required_psi`` is
+        the theorem's bound, ``delta - tol >= required_psi``).
 
     Returns
     -------
@@ -1543,8 +1600,10 @@ def robust_margin(
     >>> system = cruise.make_system()
     >>> (barrier,) = cruise.make_barriers(system)
     >>> m = robust_margin(system, barrier, [0.01, 0.0], 3, ([0.0, 0.0], [30.0, 100.0]))
-    >>> round(m.step_term, 9), round(m.prediction_term, 9), round(m.delta, 9)
+    >>> round(m.step_term, 9), round(m.prediction_term, 9), round(m.required_psi, 9)
     (0.018, 0.0144, 0.0324)
+    >>> m.delta - m.tol >= m.required_psi       # what Shield(margin=m) certifies
+    True
     """
     system = _system(system)
     items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
@@ -1567,6 +1626,7 @@ def robust_margin(
     xbox = as_box(region, system.n_x, "region")
     ubox = input_box(system, input_region)
     wbox = _w_box(w, system.n_x, s)
+    _margin_with_tol(0.0, tol)  # validated before the bounds are computed
     given_psi = None if lipschitz_psi is None else _positive_number(
         lipschitz_psi, "lipschitz_psi")
     tube = error_tube(system, w, tau, xbox, input_region=ubox, scale=s, norm=order,
@@ -1594,17 +1654,36 @@ def robust_margin(
         norm=order, estimated=tube.estimated, scale=s, method=tube.method)
     from .validity import check_margin  # validity builds on this module
 
+    delta = _margin_with_tol(worst.delta, tol)
     # a margin above every attainable psi_r certifies nothing: say so now, not in the run
-    attainable = check_margin(system, items, worst.delta, region, seed=seed,
+    attainable = check_margin(system, items, delta, region, seed=seed,
                               input_region=input_region, stacklevel=3,
                               what="robust_margin: the margin delta =")
     return RobustMargin(
-        delta=worst.delta, method=method, estimated=method == "sampled", w=wbox, tube=tube,
+        delta=delta, required_psi=worst.delta, tol=float(tol), method=method,
+        estimated=method == "sampled", w=wbox, tube=tube,
         e_tau=float(errors[-1]), lipschitz_f=lip_f, lipschitz_psi=float(lip_psi),
         prediction_term=worst.prediction_term, step_term=worst.step_term, details=details,
         prediction=prediction, attainable_psi=attainable, region=(xbox[0].copy(), xbox[1].copy()),
         input_region=(ubox[0].copy(), ubox[1].copy()), barriers=tuple(items),
     )
+
+
+def _margin_with_tol(required: float, tol: Any) -> float:
+    """The smallest double ``m >= required + tol`` with ``fl(m - tol) >= required``."""
+    from .shield import MAX_TOL  # the shield builds on this module
+
+    t = _positive_number(tol, "tol")
+    if t > MAX_TOL:
+        raise InvalidInputError(
+            f"tol must be a number in [0, {MAX_TOL}] (the shield's certification "
+            f"tolerance), got {tol!r}")
+    m = float(required) + t
+    while m - t < required:  # the sum rounded down: up until the shield's subtraction holds
+        m = float(np.nextafter(m, math.inf))
+    while (below := float(np.nextafter(m, -math.inf))) - t >= required:
+        m = below  # rounded up further than needed
+    return m
 
 
 def _psi_lipschitz(b: HighOrderCBF, xbox: tuple[FloatArray, FloatArray],
