@@ -1,5 +1,7 @@
 """Closed-loop behaviour of the paper's Section 5 example (controller.py, simulate.py)."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -263,41 +265,146 @@ def test_controllers_accept_the_same_model_rebuilt_or_unpickled():
 
 
 # ------------------------------------------------- the robust margin's hypotheses (review R1)
-def _robust_wall(region_high_p):
+def _robust_wall(region_high_p, tau=0, **shield_kwargs):
     from delayshield.robust import robust_margin
 
     T = 0.1
     system = ds.DiscreteSystem(lambda x, u: [x[0] + T * x[1], x[1] + T * u[0]], 2, 1,
                                input_bounds=(-2.0, 2.0), name="wall")
     barrier = ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.1, 0.1], name="wall")
-    m = robust_margin(system, barrier, 0.01, 0, ([-5.0, -3.0], [region_high_p, 3.0]))
-    # the robust margin itself, not its float: what the fix would pass the shield
-    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=0,
-                             shield=ds.Shield(barrier, margin=m), backend="python")
+    m = robust_margin(system, barrier, 0.01, tau, ([-5.0, -3.0], [region_high_p, 3.0]))
+    # the robust margin itself, not its float: the shield keeps its hypotheses
+    ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0]), delay=tau,
+                             shield=ds.Shield(barrier, margin=m, **shield_kwargs),
+                             backend="python")
     return system, ctrl
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "design (review R1): the theorem of robust_margin starts in C_hat(c), but the controller "
-    "only knows a float margin and accepts any start in C_hat without flagging it; from the "
-    "wall's x0 = (1, 0) the constant push takes h to -3.9 c_1 (tests/test_robust.py). Fix: "
-    "Shield(margin=RobustMargin) keeps the thresholds, reset flags recovering outside "
-    "C_hat(c)"))
 def test_a_start_outside_the_tightened_set_is_flagged_by_the_controller():
-    _, ctrl = _robust_wall(1.5)
+    """Review R1: the theorem of robust_margin starts in C_hat(c). From the wall's x0 = (1, 0)
+    (h = psi_1 = 0: in C_hat, not in C_hat(c), c_1 = w) the constant push takes h to
+    -3.9 c_1 (tests/test_robust.py). With Shield(margin=RobustMargin) the controller
+    refuses that start by default and, with on_unsafe_start="recover", flags the run as
+    recovering until the state is in C_hat(c)."""
+    system, ctrl = _robust_wall(1.5)
+    m = ctrl.robust_margin
+    with pytest.raises(ds.UnsafeInitialStateError, match=r"tightened set C_hat\(c\)"):
+        ctrl.reset([1.0, 0.0])
     ctrl.reset([1.0, 0.0], on_unsafe_start="recover")
     assert ctrl.recovering
-
-
-@pytest.mark.xfail(strict=True, reason=(
-    "design (review R1): the theorem of robust_margin assumes the states, predictions and "
-    "inputs stay in its region and input box; nothing in the loop checks it, and a region "
-    "short of the boundary gives h = -0.1 with every input certified "
-    "(tests/test_robust.py). Fix: with Shield(margin=RobustMargin) the controller checks "
-    "x(t), xhat(t + tau) and the input against the region each step and reports it "
-    "(ControlStep/Trajectory.outside_region, a warning or an error as configured)"))
-def test_leaving_the_margins_region_is_reported_by_the_loop():
-    system, ctrl = _robust_wall(0.5)
-    traj = ds.simulate(system, ctrl, [0.0, 0.0], 300, 0,
+    ctrl.reset([0.0, 0.0])  # deep inside C_hat(c)
+    assert not ctrl.recovering and m.in_tightened_set([0.0, 0.0])
+    traj = ds.simulate(system, ctrl, [1.0, 0.0], 400, 0, on_unsafe_start="recover",
                        disturbance=lambda t, x: np.array([0.01, 0.01]))
-    assert traj.outside_region.any()
+    assert traj.recovering[0] and traj.certified.all()
+    assert traj.min_h < -3.8 * m.details[0].thresholds[1]  # what the flag warns about
+    # the recursion brings the levels back to their thresholds from below: flagged until
+    # they are there (to 1e-9), never back at the equilibrium's 1e-7 above h = 0
+    back = traj.recovered_at
+    assert back is not None and back > 0 and not traj.recovering[back:].any()
+    assert m.in_tightened_set(traj.states[back], tol=1e-9)
+    assert not m.in_tightened_set(traj.states[back - 1], tol=1e-9)
+
+
+def test_leaving_the_margins_region_is_reported_by_the_loop():
+    """Review R1: the theorem assumes the states, predictions and inputs stay in the region
+    and input box; a region short of the wall (p <= 0.5) gives h = -0.1 with every input
+    certified (tests/test_robust.py). The controller checks x(t), its prediction chain and
+    the input against the region at every step: Trajectory.outside_region flags the steps
+    from the first that leaves, with one OutsideRegionWarning per run."""
+    system, ctrl = _robust_wall(0.5)
+    with pytest.warns(ds.OutsideRegionWarning, match="no robust guarantee") as caught:
+        traj = ds.simulate(system, ctrl, [0.0, 0.0], 300, 0,
+                           disturbance=lambda t, x: np.array([0.01, 0.01]))
+    assert len([w for w in caught if issubclass(w.category, ds.OutsideRegionWarning)]) == 1
+    assert traj.outside_region.any() and traj.certified.all() and traj.min_h < -0.09
+    first = traj.left_region_at
+    m = ctrl.robust_margin
+    # tau = 0: the step checks x(t) and the one-step prediction f(x(t), u(t))
+    assert m.covers(traj.states[:first + 1])
+    assert not m.covers(np.vstack([traj.states[first], system.step(traj.states[first],
+                                                                   traj.inputs[first])]))
+    assert not traj.outside_region[:first].any()
+    assert traj.summary()["outside_region_steps"] == int(traj.outside_region.sum())
+    # the policy: "flag" records only, "raise" stops the run there (the run so far kept)
+    system, quiet = _robust_wall(0.5, on_outside_region="flag")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ds.OutsideRegionWarning)
+        again = ds.simulate(system, quiet, [0.0, 0.0], 300, 0,
+                            disturbance=lambda t, x: np.array([0.01, 0.01]))
+    np.testing.assert_array_equal(again.outside_region, traj.outside_region)
+    system, strict = _robust_wall(0.5, on_outside_region="raise")
+    with pytest.raises(ds.OutsideRegionError) as info:
+        ds.simulate(system, strict, [0.0, 0.0], 300, 0,
+                    disturbance=lambda t, x: np.array([0.01, 0.01]))
+    assert info.value.trajectory.steps == first
+    # the full region (p <= 1.5) is never left: nothing flagged, h >= 0
+    system, full = _robust_wall(1.5)
+    ok = ds.simulate(system, full, [0.0, 0.0], 300, 0,
+                     disturbance=lambda t, x: np.array([0.01, 0.01]))
+    assert not ok.outside_region.any() and ok.min_h >= -1e-12
+
+
+def test_the_prediction_chain_is_checked_against_the_region():
+    """tau = 2: the check covers xhat(t + 1), xhat(t + 2) (the first is the one-step
+    prediction of the applied input), not only the measured state: the region's edge is
+    reached by a prediction two steps before the plant gets there. The compiled step (one
+    fused native call) is checked the same way."""
+    system, ctrl = _robust_wall(0.5, tau=2, on_outside_region="flag")
+    traj = ds.simulate(system, ctrl, [0.0, 0.0], 300, 2,
+                       disturbance=lambda t, x: np.array([0.01, 0.01]))
+    first = traj.left_region_at
+    m = ctrl.robust_margin
+    assert first is not None and m.covers(traj.states[:first + 1])
+    assert not m.covers(traj.predicted_states[first])
+    barrier = ctrl.barrier
+    fused = ds.SafeController(system, barrier, lambda x: np.array([2.0 + 1e-3 * x[1]]),
+                              delay=2, shield=ds.Shield(barrier, margin=m,
+                                                        on_outside_region="flag"))
+    python = ds.SafeController(system, barrier, lambda x: np.array([2.0 + 1e-3 * x[1]]),
+                               delay=2, shield=ds.Shield(barrier, margin=m,
+                                                         on_outside_region="flag"),
+                               backend="python")
+    runs = [ds.simulate(system, c, [0.0, 0.0], 300, 2,
+                        disturbance=lambda t, x: np.array([0.01, 0.01])) for c in (fused,
+                                                                                   python)]
+    if fused.backend == "compiled":
+        assert fused.nominal_mode == "fused"
+    np.testing.assert_array_equal(runs[0].outside_region, runs[1].outside_region)
+    assert runs[0].left_region_at == first
+
+
+def test_a_robust_margin_is_refused_where_its_theorem_does_not_apply():
+    """The theorem is about the compensated controller and the barriers the margin was
+    computed for, for delays up to its tau; the shield enforces its input box."""
+    from delayshield.baselines import AugmentedController, UnshieldedController
+    from delayshield.robust import robust_margin
+
+    system, ctrl = _robust_wall(1.5, tau=1)
+    m, barrier = ctrl.robust_margin, ctrl.barrier
+    shield = ctrl.shield
+    assert shield.margin == m.delta and shield.margin - shield.tol >= m.required_psi
+    for cls, kwargs in ((ds.SafeController, dict(mode="uncompensated")),
+                        (AugmentedController, {}), (UnshieldedController, {})):
+        with pytest.raises(ds.InvalidInputError, match="RobustMargin covers"):
+            cls(system, barrier, lambda x: np.array([0.0]), 1, shield=shield, **kwargs)
+    with pytest.raises(ds.InvalidInputError, match="up to tau = 1"):
+        ds.SafeController(system, barrier, lambda x: np.array([0.0]), 2, shield=shield)
+    other = ds.HighOrderCBF(system, lambda x: 1 - x[0], [0.1, 0.1], name="wall")
+    with pytest.raises(ds.InvalidInputError, match="computed for"):
+        ds.Shield(other, margin=m)
+    # the shield applies the input box the constants were proven on, with the system's
+    unbounded = ds.DiscreteSystem(lambda x, u: [x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]], 2, 1)
+    wall = ds.HighOrderCBF(unbounded, lambda x: 1 - x[0], [0.1, 0.1])
+    boxed = robust_margin(unbounded, wall, 0.01, 0, ([-5.0, -3.0], [1.5, 3.0]),
+                          input_region=(-3.0, 5.0))
+    sh = ds.Shield(wall, margin=boxed)
+    result = sh.filter([-5.0, 0.0], [9.0])  # far from the wall: only the box binds
+    assert result.certified and result.u.tolist() == [5.0]
+    assert not sh.certify([-5.0, 0.0], [5.5]).certified
+    # pickled with its margin (the checks come back with it)
+    import pickle
+
+    again = pickle.loads(pickle.dumps(sh))
+    assert again.robust_margin is not None and again.margin == sh.margin
+    assert again.filter([-5.0, 0.0], [9.0]).u.tolist() == [5.0]

@@ -164,6 +164,9 @@ class UnshieldedController(ShieldedController):
                          trace_nominal=False)
         self.mode = "no_shield"
 
+    def _covered_by_robust_margin(self) -> bool:
+        return False  # nothing is filtered: no theorem to monitor
+
     def reset(self, x0: Any, p0: Any = None, *,
               on_unsafe_start: Literal["raise", "recover"] = "raise") -> FloatArray:
         """Initial inputs: the nominal along the model chain from ``x0`` (oldest first).

@@ -26,6 +26,8 @@ from .delay import Predictor
 from .errors import (
     InvalidInputError,
     NonFiniteError,
+    OutsideRegionError,
+    OutsideRegionWarning,
     ShieldInfeasible,
     TracingError,
     UnsafeInitialStateError,
@@ -76,18 +78,26 @@ class ControlStep:
         barrier's ``psi_{r+tau}`` at ``[x(t), u(t-tau), ..., u(t-1)]``.
     x_predicted : (n_x,) ndarray
         ``xhat(t + tau)`` (eq. 18); the measured state in ``uncompensated`` mode.
+    outside_region : bool
+        With a shield built on a :class:`~delayshield.robust.RobustMargin`: the measured
+        state, a state of the prediction or an input of this step lies outside the region
+        (or input box) the margin is proven for (:class:`~delayshield.robust.RegionMonitor`);
+        the robust guarantee does not cover the run from here. Always False otherwise.
     """
 
-    __slots__ = ("_certified", "_modified", "_psi", "_u", "_u_nominal", "_x_predicted")
+    __slots__ = ("_certified", "_modified", "_outside", "_psi", "_u", "_u_nominal",
+                 "_x_predicted")
 
     def __init__(self, u: FloatArray, u_nominal: FloatArray, x_predicted: FloatArray,
-                 modified: bool, certified: bool, psi: float) -> None:
+                 modified: bool, certified: bool, psi: float, *,
+                 outside_region: bool = False) -> None:
         self._u = u
         self._u_nominal = u_nominal
         self._x_predicted = x_predicted
         self._modified = modified
         self._certified = certified
         self._psi = psi
+        self._outside = outside_region
 
     u = property(lambda self: self._u, doc="The input u(t).")
     u_nominal = property(lambda self: self._u_nominal, doc="The candidate u_H(t).")
@@ -95,11 +105,14 @@ class ControlStep:
     modified = property(lambda self: self._modified, doc="The shield replaced u_H.")
     certified = property(lambda self: self._certified, doc="psi_r >= margin - tol verified.")
     psi = property(lambda self: self._psi, doc="min_i psi_r^i at the predicted state.")
+    outside_region = property(lambda self: self._outside,
+                              doc="A state or input of the step left the robust margin's region.")
 
     def __repr__(self) -> str:
+        outside = ", outside_region=True" if self._outside else ""
         return (f"ControlStep(u={self.u.tolist()}, u_nominal={self.u_nominal.tolist()}, "
                 f"modified={self._modified}, certified={self._certified}, psi={self._psi!r}, "
-                f"x_predicted={self.x_predicted.tolist()})")
+                f"x_predicted={self.x_predicted.tolist()}{outside})")
 
 
 class _StepView(ControlStep):
@@ -114,6 +127,7 @@ class _StepView(ControlStep):
         self._modified = modified
         self._certified = True
         self._psi = psi
+        self._outside = False
 
     u = property(lambda self: self._o[self._lay[0]], doc="The input u(t).")
     u_nominal = property(lambda self: self._o[self._lay[1]], doc="The candidate u_H(t).")
@@ -275,6 +289,19 @@ class ShieldedController:
         self.delay = as_nonnegative_int(delay, "delay")
         self.shield = shield if shield is not None else Shield(self.barriers)
         self.predictor = Predictor(system, self.delay)
+        self.robust_margin = self.shield.robust_margin
+        """The shield's :class:`~delayshield.robust.RobustMargin` (None for a float margin):
+        the controller then starts from its tightened set and checks its region."""
+        self._monitor = None
+        if self.robust_margin is not None:
+            if not self._covered_by_robust_margin():
+                raise InvalidInputError(
+                    f"{type(self).__name__}: the theorem of a RobustMargin covers the "
+                    "compensated SafeController (predictions of the delay it was computed "
+                    "for), not this controller; pass its float margin (margin=m.delta) to "
+                    "use the margin without the guarantee")
+            self._monitor = self.robust_margin.monitor(system, self.delay)
+        self._region_warned = False
         xs = system.x_sym
         self._h_all = FastFunction(
             ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])]))
@@ -349,6 +376,11 @@ class ShieldedController:
     def horizon(self) -> int:
         """Prediction steps of the compiled predictor (``delay`` here)."""
         return self.delay
+
+    def _covered_by_robust_margin(self) -> bool:
+        """Whether the robust margin's theorem is about this controller (it certifies at
+        ``xhat(t + delay)`` the input applied at ``t + delay``)."""
+        return self.shield_state == "predicted" and self.horizon == self.delay
 
     def _make_filter_shield(self) -> Shield:
         return self.shield
@@ -491,7 +523,9 @@ class ShieldedController:
         ----------
         x0 : (n_x,) array_like
             The initial state; must lie in ``C_hat`` (eq. 5) unless
-            ``on_unsafe_start="recover"``.
+            ``on_unsafe_start="recover"``. With a shield on a
+            :class:`~delayshield.robust.RobustMargin`: in its tightened set ``C_hat(c)``
+            (``psi_j(x0, 0) >= c_j``), where the robust theorem starts.
         p0 : (n_p,) array_like, optional
             The measured exogenous signal at ``t = 0`` for a model built by
             :meth:`~delayshield.system.DiscreteSystem.with_signal` (``x0`` is then the
@@ -505,7 +539,9 @@ class ShieldedController:
             ``1 - a_{j+1}`` on the diagonal, ones above it), so ``h(t) >= -(M^t m(0))_0``:
             geometric return (``h(t) >= (1 - a)^t h(0)`` for ``r = 1``), for as long as
             permissive inputs exist (documentation: *Robustness*, "Outside the safe
-            set").
+            set"). With a robust margin the same holds for the deficits below the
+            thresholds ``c_j`` when its bounds are global (``localize=False``), and
+            :attr:`recovering` lasts until ``C_hat(c)``.
 
         Returns
         -------
@@ -528,13 +564,20 @@ class ShieldedController:
         self.shield.reset()
         if self.filter_shield is not self.shield:
             self.filter_shield.reset()
-        outside = [b for b in self.barriers if not b.in_safe_set(x)]
+        outside = self._start_deficits(x, 0.0)
         if outside and on_unsafe_start == "raise":
-            b = outside[0]
+            b, levels, c = outside[0]
+            if self.robust_margin is None:
+                raise UnsafeInitialStateError(
+                    f"x0 = {x.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
+                    f"for j < r = {levels.tolist()}")
             raise UnsafeInitialStateError(
-                f"x0 = {x.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
-                f"for j < r = {b.levels(x).tolist()}")
+                f"x0 = {x.tolist()} is not in the tightened set C_hat(c) of barrier "
+                f"{b.name!r}, where the robust margin's guarantee starts: psi_j(x0, 0) for "
+                f"j < r = {levels.tolist()}, thresholds c_j = {c.tolist()} "
+                "(on_unsafe_start='recover' accepts it, flagged recovering until C_hat(c))")
         self._recovering = bool(outside)
+        self._region_warned = False
         if self.nominal_function is not None and not self._nominal_checked:
             self._fused = self._check_traced_nominal(x)
             self._nominal_checked = True
@@ -560,12 +603,26 @@ class ShieldedController:
 
     @property
     def recovering(self) -> bool:
-        """Started outside ``C_hat`` (``reset(..., on_unsafe_start="recover")``) and no
-        measured state has been back in ``C_hat`` (to ``1e-9``) yet."""
+        """Started outside the set the guarantee starts from (``reset(...,
+        on_unsafe_start="recover")``) and no measured state has been back in it (to
+        ``1e-9``) yet: ``C_hat``, or with a shield on a
+        :class:`~delayshield.robust.RobustMargin` its tightened set ``C_hat(c)``."""
         return bool(getattr(self, "_recovering", False))
 
+    def _start_deficits(self, x: FloatArray, tol: float) -> list[tuple[HighOrderCBF,
+                                                                      FloatArray, FloatArray]]:
+        """The barriers whose start set excludes ``x``: ``(barrier, levels, thresholds)``."""
+        if self.robust_margin is not None:
+            return self.robust_margin.tightened_deficits(x, tol=tol)
+        out = []
+        for b in self.barriers:
+            levels = b.levels(x)
+            if not bool(np.all(levels >= -tol)):
+                out.append((b, levels, np.zeros(levels.size)))
+        return out
+
     def _check_recovered(self, x: FloatArray) -> None:
-        if all(b.in_safe_set(x, tol=1e-9) for b in self.barriers):
+        if not self._start_deficits(x, 1e-9):
             self._recovering = False
             self._fast = self._make_fast_step() if self._fused else None
 
@@ -603,6 +660,38 @@ class ShieldedController:
         xv = self.system.state_of(x)
         if getattr(self, "_recovering", False):
             self._check_recovered(xv)
+        if self._monitor is not None:
+            pre = self.predictor.matrix.copy()  # the inputs in flight, before the push
+            return self._watch(xv, pre, self._step_validated(xv))
+        return self._step_validated(xv)
+
+    def _watch(self, xv: FloatArray, inputs: FloatArray, step: ControlStep) -> ControlStep:
+        """The robust margin's region hypotheses at this step (:class:`RegionMonitor`):
+        flag the step, then warn once per run or raise as the shield says."""
+        assert self._monitor is not None
+        excess = self._monitor.excess_validated(xv, inputs, step.u)
+        if excess <= 0.0:
+            return step
+        step._outside = True
+        policy = self.shield.on_outside_region
+        if policy == "flag" or (policy == "warn" and self._region_warned):
+            return step
+        m = self.robust_margin
+        assert m is not None and m.region is not None and m.input_region is not None
+        message = (
+            f"at the measured state {xv.tolist()} a state of the prediction, the state itself "
+            f"or the input {step.u.tolist()} lies {excess:.3g} outside the region the robust "
+            f"margin is proven for (states {m.region[0].tolist()} .. {m.region[1].tolist()}, "
+            f"inputs {m.input_region[0].tolist()} .. {m.input_region[1].tolist()}): from here "
+            "the run carries no robust guarantee (compute the margin on a larger region)")
+        if policy == "raise":
+            raise OutsideRegionError(message, state=xv.copy())
+        self._region_warned = True
+        warnings.warn(message, OutsideRegionWarning, stacklevel=3)
+        return step
+
+    def _step_validated(self, xv: FloatArray) -> ControlStep:
+        """Steps 3-5 at a validated measured state (the Python or the compiled path)."""
         call = self.compiled
         if call is None:
             return self._python_step(xv)
@@ -645,7 +734,18 @@ class ShieldedController:
             return other(status, x)
 
         fast_step.caller = call  # type: ignore[attr-defined]  # keeps the capsule alive
-        return fast_step
+        if self._monitor is None:
+            return fast_step
+        buf, watch = self.predictor.matrix, self._watch
+
+        def watched_step(x: Any) -> ControlStep:
+            if x.__class__ is not ndarray or x.dtype is not f64 or x.shape != shape:
+                x = as_vector(x, n_x, "x")
+            pre = buf.copy()
+            return watch(x, pre, fast_step(x))
+
+        watched_step.caller = call  # type: ignore[attr-defined]
+        return watched_step
 
     def _native_other(self, status: int, xv: FloatArray) -> ControlStep:
         call = self.compiled

@@ -23,6 +23,8 @@ __all__ = [
     "NominalTimeoutError",
     "NonFiniteError",
     "NotClassKError",
+    "OutsideRegionError",
+    "OutsideRegionWarning",
     "RelativeDegreeError",
     "ShieldInfeasible",
     "SizeLimitError",
@@ -149,6 +151,27 @@ class DegradedRunWarning(RuntimeWarning):
 class UnattainableMarginWarning(RuntimeWarning):
     """A shield margin exceeds the largest ``psi_r`` attainable on sampled states of ``C_hat``:
     the permissive set is empty everywhere sampled, so nothing can be certified."""
+
+
+class OutsideRegionWarning(RuntimeWarning):
+    """A state (measured or predicted) or an input left the region a
+    :class:`~delayshield.robust.RobustMargin` is proven for: from there on the run carries
+    no robust guarantee (once per run; ``Shield(on_outside_region=...)``)."""
+
+
+class OutsideRegionError(DelayShieldError, RuntimeError):
+    """A state or input left the region of the shield's
+    :class:`~delayshield.robust.RobustMargin` (``Shield(on_outside_region="raise")``).
+
+    Attributes
+    ----------
+    state : ndarray or None
+        The measured state of the step that left the region.
+    """
+
+    def __init__(self, message: str, *, state: Any = None) -> None:
+        super().__init__(message)
+        self.state = state
 
 
 class CompilerNotFoundError(DelayShieldError, RuntimeError):

@@ -70,6 +70,7 @@ __all__ = [
     "ModelErrorEstimate",
     "ModelErrorWarning",
     "PredictionErrorBound",
+    "RegionMonitor",
     "RobustMargin",
     "as_box",
     "error_recursion",
@@ -754,14 +755,130 @@ class RobustMargin:
                                     & (us <= self.input_region[1])))
         return ok
 
-    def in_tightened_set(self, x: Any, p: Any = None) -> bool:
+    def in_tightened_set(self, x: Any, p: Any = None, *, tol: float = 0.0) -> bool:
         """``x`` in ``C_hat(c) = {psi_j(x, 0) >= c_j, j < r}`` for every barrier: the set the
         theorem starts from (``C_hat`` itself is not enough: from its boundary a constant
-        push takes ``h`` below 0 while the levels climb back to their thresholds)."""
+        push takes ``h`` below 0 while the levels climb back to their thresholds). ``tol``
+        lowers every threshold by that much (a recovering loop approaches ``C_hat(c)``
+        from below)."""
+        return not self.tightened_deficits(x, p, tol=tol)
+
+    def tightened_deficits(self, x: Any, p: Any = None, *,
+                           tol: float = 0.0) -> list[tuple[HighOrderCBF, FloatArray,
+                                                           FloatArray]]:
+        """The barriers whose levels are below their thresholds at ``x``:
+        ``(barrier, levels psi_j(x, 0), thresholds c_j)`` for each (empty: ``x`` in
+        ``C_hat(c)``)."""
         if not self.barriers:
             raise InvalidInputError("this RobustMargin does not record its barriers")
-        return all(bool(np.all(b.levels(x, p) >= d.thresholds[:d.relative_degree]))
-                   for b, d in zip(self.barriers, self.details, strict=True))
+        out = []
+        for b, d in zip(self.barriers, self.details, strict=True):
+            levels = np.asarray(b.levels(x, p), dtype=float)
+            c = d.thresholds[:d.relative_degree]
+            if not bool(np.all(levels >= c - tol)):
+                out.append((b, levels, c.copy()))
+        return out
+
+    def monitor(self, system: DiscreteSystem, delay: int) -> RegionMonitor:
+        """The per-step check of the region hypotheses for a compensated controller of
+        ``system`` with ``delay`` (see :class:`RegionMonitor`)."""
+        return RegionMonitor(self, system, delay)
+
+class RegionMonitor:
+    """The theorem's region hypotheses, checked at one step of a compensated loop.
+
+    The theorem of :func:`robust_margin` assumes that every state the plant visits, every
+    state of every prediction (eq. 18: ``xhat(t + 1), ..., xhat(t + tau)`` from the
+    measured ``x(t)`` and the inputs in flight, the first of them the one-step prediction
+    ``f(x(t), v(t))`` of the applied input) and, for ``tau = 0``, the one-step prediction
+    ``f(x(t), u(t))`` lie in the region ``X``, and every input in the box ``U``. At step
+    ``t`` :meth:`excess` evaluates all of them at once (one call of a traced function): a
+    positive value is how far the furthest of them lies outside. A loop that checks every
+    step has checked every hypothesis of the theorem about ``X`` and ``U`` up to that step
+    (the plant's ``x(t + 1)`` is the next step's measured state).
+
+    Parameters
+    ----------
+    margin : RobustMargin
+    system : DiscreteSystem
+        The controller's model (the margin's).
+    delay : int
+        The controller's prediction horizon (at most ``margin.tau``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from delayshield.robust import robust_margin
+    >>> from delayshield.systems import cruise
+    >>> system = cruise.make_system()
+    >>> m = robust_margin(system, cruise.make_barriers(system), 0.01, 2,
+    ...                   ([0.0, 0.0], [30.0, 100.0]))
+    >>> mon = m.monitor(system, 2)
+    >>> inflight = np.array([[0.0, 0.0]])      # (n_u, tau): u(t-2), u(t-1)
+    >>> mon.excess([20.0, 50.0], inflight, [0.0]) <= 0.0
+    True
+    >>> round(mon.excess([29.9, 50.0], np.array([[2.0, 2.0]]), [0.0]), 6)  # v: 29.9 + 0.2 + 0.2
+    0.3
+    """
+
+    def __init__(self, margin: RobustMargin, system: DiscreteSystem, delay: int) -> None:
+        if margin.region is None or margin.input_region is None:
+            raise InvalidInputError("the RobustMargin does not record its region and input box")
+        system = _system(system)
+        tau = as_nonnegative_int(delay, "delay", limit="delay")
+        if tau > margin.tau:
+            raise InvalidInputError(
+                f"the robust margin covers predictions of up to tau = {margin.tau} steps; a "
+                f"controller compensating {tau} needs robust_margin(..., tau={tau})")
+        self.margin = margin
+        self.system = system
+        self.tau = tau
+        n_x, n_u = system.n_x, system.n_u
+        x = ca.SX.sym("x", n_x)
+        inputs = ca.SX.sym("inputs", n_u, max(tau, 1))
+        u = ca.SX.sym("u", n_u)
+        states, z = [x], x
+        for k in range(tau):
+            z = system.symbolic(z, inputs[:, k])
+            states.append(z)
+        if tau == 0:
+            states.append(system.symbolic(x, u))
+        applied = [inputs[:, k] for k in range(tau)] + [u]
+        (xlo, xhi), (ulo, uhi) = margin.region, margin.input_region
+        gaps = [ca.vertcat(ca.DM(xlo) - s, s - ca.DM(xhi)) for s in states]
+        gaps += [ca.vertcat(ca.DM(ulo) - v, v - ca.DM(uhi)) for v in applied]
+        self.function = ca.Function("region_excess", [x, inputs, u],
+                                    [ca.mmax(ca.vertcat(*gaps))], ["x", "inputs", "u"],
+                                    ["excess"])
+        from ._fast import FastFunction
+
+        self._fast = FastFunction(self.function)
+
+    def excess(self, x: Any, inputs: Any, u: Any) -> float:
+        """How far the furthest state or input of the step lies outside the region (``<= 0``:
+        all inside; NaN counts as outside, ``inf``).
+
+        Parameters
+        ----------
+        x : (n_x,) array_like
+            The measured state ``x(t)``.
+        inputs : (n_u, max(tau, 1)) array_like
+            The inputs in flight ``u(t - tau), ..., u(t - 1)`` as columns, oldest first
+            (the predictor's ``matrix`` before the step's push; ignored for ``tau = 0``).
+        u : (n_u,) array_like
+            The input computed at ``t``.
+        """
+        n_u = self.system.n_u
+        xv = np.asarray(x, dtype=float).reshape(self.system.n_x)
+        iv = np.asarray(inputs, dtype=float).reshape(n_u, max(self.tau, 1))
+        uv = np.asarray(u, dtype=float).reshape(n_u)
+        return self.excess_validated(xv, iv, uv)
+
+    def excess_validated(self, xv: FloatArray, inputs: FloatArray, uv: FloatArray) -> float:
+        """:meth:`excess` for arrays of the right shapes (the controllers' per-step call)."""
+        value = float(self._fast(xv, inputs, uv)[0][0])
+        return math.inf if math.isnan(value) else value
+
 
 @dataclass(frozen=True, kw_only=True)
 class ModelErrorEstimate:

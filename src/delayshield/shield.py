@@ -29,6 +29,7 @@ from .native import (
     FilterSpec,
 )
 from .native.status import describe
+from .robust import RobustMargin
 from .solvers.base import Projection, ProjectionSolver
 from .solvers.exact import (
     AffineProjectionSolver,
@@ -47,6 +48,8 @@ __all__ = ["MAX_TOL", "SOLVER_NAMES", "Certificate", "CompiledFilter", "PassThro
 
 InfeasiblePolicy = Literal["raise", "best_effort"]
 _POLICIES = ("raise", "best_effort")
+OutsideRegionPolicy = Literal["warn", "flag", "raise"]
+_OUTSIDE_POLICIES = ("warn", "flag", "raise")
 MAX_TOL = 1e-6
 """Largest certification tolerance :class:`Shield` accepts."""
 SOLVER_NAMES = (
@@ -199,6 +202,30 @@ class ShieldBatchResult:
                             psi_values=self.psi_values[k].copy(), action_index=index)
 
 
+def _robust_bounds(robust: RobustMargin, barriers: Sequence[HighOrderCBF],
+                   system: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The input bounds of a shield with a :class:`~delayshield.robust.RobustMargin`: the
+    system's intersected with the margin's input box, after checking the margin is for
+    these barriers."""
+    if not robust.barriers or {id(b) for b in robust.barriers} != {id(b) for b in barriers}:
+        mine = [b.name for b in barriers]
+        theirs = [b.name for b in robust.barriers]
+        raise InvalidInputError(
+            f"the RobustMargin was computed for the barriers {theirs}, the shield has "
+            f"{mine}: its thresholds belong to the barrier objects it was computed for "
+            "(pass the same objects, or a float margin=m.delta without its checks)")
+    if robust.region is None or robust.input_region is None:
+        raise InvalidInputError("the RobustMargin does not record its region and input box")
+    lower = np.maximum(system.lower_bounds, robust.input_region[0])
+    upper = np.minimum(system.upper_bounds, robust.input_region[1])
+    if np.any(lower > upper):
+        raise InvalidInputError(
+            f"the RobustMargin's input box {robust.input_region[0].tolist()} .. "
+            f"{robust.input_region[1].tolist()} does not meet the input bounds of "
+            f"{system.name}")
+    return lower, upper
+
+
 def _batch_arrays(shield: Shield, states: Any, inputs: Any, signals: Any
                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``states`` (with ``signals`` joined) and ``inputs`` as validated C-contiguous
@@ -287,10 +314,25 @@ class Shield:
         state, the best input found and its ``psi`` values; ``"best_effort"`` returns the
         input maximising ``min_i psi_r^i`` that the solver found, flagged
         ``certified=False, feasible=False``.
-    margin : float
+    margin : float or RobustMargin
         Robust margin ``delta >= 0``: inputs must satisfy ``psi_r^i >= delta``. A positive
         margin absorbs model error: with ``|psi_r(x_true, u) - psi_r(x_model, u)| <= delta``
-        the true ``psi_r`` stays non-negative.
+        the true ``psi_r`` stays non-negative. A
+        :class:`~delayshield.robust.RobustMargin` (from
+        :func:`~delayshield.robust.robust_margin`, for these barriers) is kept with what its
+        theorem assumes (:attr:`robust_margin`): the float margin becomes
+        ``margin.margin_for(tol)``, so every certified input has ``psi_r >=
+        required_psi``; the input bounds become the system's intersected with the margin's
+        input box (the constants were proven there); and the controllers built on this
+        shield check the start against the tightened set ``C_hat(c)`` and every measured
+        and predicted state against the margin's region (see ``on_outside_region``).
+    on_outside_region : {"warn", "flag", "raise"}
+        With a :class:`~delayshield.robust.RobustMargin`: what a controller does when a
+        measured or predicted state (or an input) leaves the region the margin is proven
+        for. Every such step is flagged (``ControlStep.outside_region``,
+        ``Trajectory.outside_region``, the runtime's telemetry and verdict); ``"warn"``
+        (default) also issues one :class:`~delayshield.errors.OutsideRegionWarning` per
+        run, ``"raise"`` raises :class:`~delayshield.errors.OutsideRegionError`.
     tol : float
         Certification tolerance, ``0 <= tol <= MAX_TOL`` (``1e-6``): a refined root is
         certified when ``psi_r^i >= margin - tol``; the pass-through test and finite action
@@ -363,9 +405,12 @@ class Shield:
         actions: Any = None,
         priorities: Sequence[int] | None = None,
         system: Any = None,
+        on_outside_region: OutsideRegionPolicy = "warn",
     ) -> None:
         items = [barriers] if isinstance(barriers, HighOrderCBF) else list(barriers)
         if not items and not isinstance(barriers, (str, bytes)):
+            if isinstance(margin, RobustMargin):
+                raise InvalidInputError("a shield without barriers takes no RobustMargin")
             self._init_pass_through(system, on_infeasible, margin, tol, actions)
             return
         if system is not None:
@@ -384,16 +429,29 @@ class Shield:
             raise InvalidInputError(
                 f"on_infeasible must be one of {_POLICIES}, got {on_infeasible!r}"
             )
-        if isinstance(margin, bool) or not (
+        robust = margin if isinstance(margin, RobustMargin) else None
+        if robust is None and (isinstance(margin, bool) or not (
             isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0
-        ):
-            raise InvalidInputError(f"margin must be a finite number >= 0, got {margin!r}")
+        )):
+            raise InvalidInputError(f"margin must be a finite number >= 0 or a RobustMargin, "
+                                    f"got {margin!r}")
         if isinstance(tol, bool) or not (
             isinstance(tol, (int, float)) and math.isfinite(tol) and 0 <= tol <= MAX_TOL
         ):
             raise InvalidInputError(
                 f"tol must be a number in [0, {MAX_TOL}] (a certification tolerance, not a "
                 f"search setting; use margin for robustness), got {tol!r}")
+        if on_outside_region not in _OUTSIDE_POLICIES:
+            raise InvalidInputError(f"on_outside_region must be one of {_OUTSIDE_POLICIES}, "
+                                    f"got {on_outside_region!r}")
+        lower, upper = system.lower_bounds, system.upper_bounds
+        if robust is not None:
+            lower, upper = _robust_bounds(robust, items, system)
+            margin = robust.margin_for(float(tol))
+        self.robust_margin: RobustMargin | None = robust
+        """The :class:`~delayshield.robust.RobustMargin` given as ``margin`` (None for a
+        float): its thresholds, region and input box, which the controllers check."""
+        self.on_outside_region: OutsideRegionPolicy = on_outside_region
         if isinstance(search_radius, bool) or not (
             isinstance(search_radius, (int, float)) and math.isfinite(search_radius)
             and search_radius > 0
@@ -408,8 +466,7 @@ class Shield:
         self.actions: NDArray[np.float64] | None = None
         """The finite action set as an ``(N, n_u)`` array, or None for continuous inputs."""
         if actions is not None:
-            self.actions = as_action_table(actions, system.n_u, system.lower_bounds,
-                                           system.upper_bounds)
+            self.actions = as_action_table(actions, system.n_u, lower, upper)
             if solver not in ("auto", "finite"):
                 raise InvalidInputError(
                     f"a shield with a finite action set uses solver 'finite', got {solver!r}")
@@ -434,9 +491,12 @@ class Shield:
             "search_radius": float(search_radius), "grid_points": int(grid_points),
             "solver_options": solver_options, "actions": self.actions,
             "priorities": None if priorities is None else prio,
+            "on_outside_region": on_outside_region,
         }
         """The constructor settings (a custom solver object is recorded as ``"auto"``), so
-        that a shield with the same configuration can be built on other barriers."""
+        that a shield with the same configuration can be built on other barriers (a
+        :class:`~delayshield.robust.RobustMargin` is recorded as its float margin: its
+        thresholds belong to these barriers)."""
         self.barrier = items[0]
         self.system = system
         self.on_infeasible: InfeasiblePolicy = on_infeasible
@@ -458,8 +518,8 @@ class Shield:
             "psi_r_min", [x, u], [ca.if_else(all_numbers, ca.mmin(values), -ca.inf)],
             ["x", "u"], ["psi"])
         self._fast_constraints = FastFunction(self.constraints)
-        self._lower, self._upper = system.lower_bounds, system.upper_bounds
-        self._bounded = system.has_input_bounds
+        self._lower, self._upper = lower, upper
+        self._bounded = bool(np.isfinite(lower).any() or np.isfinite(upper).any())
         self.structure: ShieldStructure = combine_structures(
             tuple(analyse_barriers([(b.name, b.psi_r_function(x, u)) for b in items], x, u)),
             system.n_u)
@@ -540,7 +600,7 @@ class Shield:
         if solver not in SOLVER_NAMES:
             raise InvalidInputError(f"solver must be one of {SOLVER_NAMES}, got {solver!r}")
         n_u = self.system.n_u
-        lb, ub = self.system.lower_bounds, self.system.upper_bounds
+        lb, ub = self._lower, self._upper
         if self.actions is not None:
             return FiniteInputSolver(self.min_constraint, self.actions, margin=self.margin)
         structure = self.structure
@@ -979,13 +1039,16 @@ class Shield:
                                            NLPSolver, MultiStartSolver, FiniteInputSolver))
         return {"barriers": self.barriers, "settings": dict(self.settings),
                 "solver": None if builtin else self.solver,
-                "solver_state": self.solver_state(), "compiled": self._compiled is not None}
+                "solver_state": self.solver_state(), "compiled": self._compiled is not None,
+                "robust_margin": self.robust_margin}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         """Rebuild; a compiled shield is compiled again through the verified cache."""
         settings = dict(state["settings"])
         if state["solver"] is not None:
             settings["solver"] = state["solver"]
+        if state.get("robust_margin") is not None:
+            settings["margin"] = state["robust_margin"]
         with warnings.catch_warnings():  # warned when it was built
             warnings.simplefilter("ignore", PassThroughWarning)
             Shield.__init__(self, state["barriers"], **settings)

@@ -92,7 +92,16 @@ class Trajectory:
         The step at which it stopped early (``None`` when completed).
     recovering : (k,) bool ndarray
         The run started outside ``C_hat`` (``on_unsafe_start="recover"``) and ``x(t)`` was
-        not back in it yet when ``u(t)`` was computed (all False otherwise).
+        not back in it yet when ``u(t)`` was computed (all False otherwise); with a shield
+        on a :class:`~delayshield.robust.RobustMargin`, outside its tightened set
+        ``C_hat(c)``.
+    outside_region : (k,) bool ndarray
+        With a shield on a :class:`~delayshield.robust.RobustMargin`: at step ``t`` the
+        measured state, a state of the prediction or an input lay outside the region the
+        margin is proven for (``ControlStep.outside_region``; all False otherwise). The
+        robust guarantee covers the run only up to the first such step
+        (:attr:`left_region_at`), and only from a start in ``C_hat(c)`` (``recovering``
+        all False).
     """
 
     states: NDArray[np.float64]
@@ -110,6 +119,7 @@ class Trajectory:
     clipped: NDArray[np.bool_] = None  # type: ignore[assignment]
     projected: NDArray[np.bool_] = None  # type: ignore[assignment]
     recovering: NDArray[np.bool_] = None  # type: ignore[assignment]
+    outside_region: NDArray[np.bool_] = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         # built without the distinction (older callers): every modification counts as a
@@ -120,6 +130,15 @@ class Trajectory:
             object.__setattr__(self, "projected", self.shield_active & ~self.clipped)
         if self.recovering is None:
             object.__setattr__(self, "recovering", np.zeros_like(self.shield_active))
+        if self.outside_region is None:
+            object.__setattr__(self, "outside_region", np.zeros_like(self.shield_active))
+
+    @property
+    def left_region_at(self) -> int | None:
+        """The first step flagged ``outside_region`` (``None``: the run stayed in the robust
+        margin's region, or the shield has none)."""
+        out = np.flatnonzero(self.outside_region)
+        return int(out[0]) if out.size else None
 
     @property
     def recovered_at(self) -> int | None:
@@ -201,7 +220,7 @@ class Trajectory:
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary: ``steps``, ``stop_reason``, ``min_h``, ``final_state``,
-        ``shield_active_steps``, ``first_unsafe_step``.
+        ``shield_active_steps``, ``first_unsafe_step``, ``outside_region_steps``.
 
         ``steps`` is the number of completed steps, so for a run that stopped early it is
         the step ``t`` at which no permissive input was left.
@@ -213,6 +232,7 @@ class Trajectory:
             "final_state": self.states[-1].tolist(),
             "shield_active_steps": int(np.sum(self.shield_active)),
             "first_unsafe_step": self.first_unsafe_step,
+            "outside_region_steps": int(np.sum(self.outside_region)),
         }
 
 
@@ -399,6 +419,7 @@ def simulate(
         active = np.zeros(steps, dtype=bool)
         certified = np.zeros(steps, dtype=bool)
         recovering = np.zeros(steps, dtype=bool)
+        outside = np.zeros(steps, dtype=bool)
         h = np.empty(steps + 1)
     except MemoryError:  # above the limit inside allow_large(): say so, not a raw error
         raise SizeLimitError(
@@ -418,6 +439,7 @@ def simulate(
             shield_active=active[:k], clipped=clipped, projected=active[:k] & ~clipped,
             certified=certified[:k], h=h[: k + 1], initial_inputs=initial, delay=delay,
             stop_reason=stop_reason, stop_step=stop_step, recovering=recovering[:k],
+            outside_region=outside[:k],
         )
 
     part: Literal["controller", "plant"] = "controller"
@@ -453,6 +475,7 @@ def simulate(
             nominal[t], predicted[t] = u_h, x_pred
             active[t], certified[t] = bool(decision.modified), bool(decision.certified)
             recovering[t] = bool(getattr(controller, "recovering", False))
+            outside[t] = bool(getattr(decision, "outside_region", False))
             states[t + 1], h[t + 1] = x, h_of(x)
             k = t + 1
             if not np.all(np.isfinite(x)):
