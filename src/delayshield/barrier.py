@@ -14,6 +14,7 @@ from ._pickling import SymbolicState
 from ._tracing import FloatArray, as_nonnegative_int, as_vector, takes_positional, trace
 from .classk import ClassKFunction, as_class_k
 from .errors import InvalidInputError, RelativeDegreeError
+from .interval import instruction_operands
 from .system import DiscreteSystem
 
 __all__ = ["EffectiveDegreeWarning", "HighOrderCBF", "min_h_function", "relative_degree"]
@@ -140,19 +141,11 @@ def _error_bounds(fn: ca.Function, xs: FloatArray,
     every = ca.Function("steps", fn.sx_in(), [fn.instructions_sx()])
     values = np.array(every.map(n)(*inputs), dtype=float).reshape(steps, n)
     ops = [fn.instruction_id(k) for k in range(steps)]
-    operands: list[list[int]] = []  # the instructions whose results each one reads
-    writer: dict[int, int] = {}
+    operands = instruction_operands(fn)  # the instructions whose results each one reads
     for k, op in enumerate(ops):
-        i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
         if op == ca.OP_INPUT:
+            i_in = fn.instruction_input(k)
             values[k] = inputs[i_in[0]][i_in[1]]
-            operands.append([])
-        elif op == ca.OP_CONST:
-            operands.append([])
-        else:
-            operands.append([writer[i] for i in i_in])
-        if op != ca.OP_OUTPUT:
-            writer[i_out[0]] = k
     partials: dict[int, list[FloatArray]] = {}
     by_op: dict[tuple[int, int], list[int]] = {}
     for k, op in enumerate(ops):

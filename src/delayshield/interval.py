@@ -43,7 +43,7 @@ function, whose derivative ``sign`` encloses to ``[-1, 1]`` there.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import casadi as ca
@@ -52,7 +52,8 @@ from numpy.typing import NDArray
 
 from .errors import InvalidInputError
 
-__all__ = ["IntervalFunction", "UnsupportedOperationError", "box_split", "minmax_as_abs"]
+__all__ = ["IntervalFunction", "UnsupportedOperationError", "box_split",
+           "instruction_operands", "minmax_as_abs", "replay"]
 
 FloatArray = NDArray[np.float64]
 
@@ -571,27 +572,104 @@ def minmax_as_abs(fn: ca.Function) -> ca.Function:
     if not fn.is_a("SXFunction"):
         fn = fn.expand()
     ins = [ca.SX.sym(f"in{i}", fn.sparsity_in(i)) for i in range(fn.n_in())]
-    outs = [ca.SX.zeros(fn.sparsity_out(i)) for i in range(fn.n_out())]
-    work: dict[int, ca.SX] = {}
+
+    def through_fabs(op: int, vals: list[ca.SX]) -> ca.SX | None:
+        if op not in (ca.OP_FMIN, ca.OP_FMAX):
+            return None
+        a, b = vals
+        gap = ca.fabs(a - b)
+        return 0.5 * (a + b + (gap if op == ca.OP_FMAX else -gap))
+
+    outs = replay(fn, ins, operation=through_fabs)
+    return ca.Function(f"{fn.name()}_abs", ins, outs)
+
+
+def instruction_operands(fn: ca.Function) -> list[tuple[int, ...]]:
+    """For each instruction ``k`` of the SX function ``fn``: the instructions whose results
+    it reads, in argument order (empty for inputs and constants; an output instruction
+    reads the one it writes out).
+
+    Examples
+    --------
+    >>> import casadi as ca
+    >>> from delayshield.interval import instruction_operands
+    >>> x = ca.SX.sym("x")
+    >>> fn = ca.Function("f", [x], [ca.sin(x) * x])
+    >>> [ca.Function.instruction_id(fn, k) for k in range(fn.n_instructions())] == [
+    ...     ca.OP_INPUT, ca.OP_SIN, ca.OP_MUL, ca.OP_OUTPUT]
+    True
+    >>> instruction_operands(fn)
+    [(), (0,), (1, 0), (2,)]
+    """
+    writer: dict[int, int] = {}  # work-vector slot -> the instruction that last wrote it
+    out: list[tuple[int, ...]] = []
     for k in range(fn.n_instructions()):
         op = fn.instruction_id(k)
-        i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
-        if op == ca.OP_INPUT:
-            work[i_out[0]] = ins[i_in[0]].nz[i_in[1]]
-        elif op == ca.OP_CONST:
-            work[i_out[0]] = ca.SX(fn.instruction_constant(k))
-        elif op == ca.OP_OUTPUT:
-            outs[i_out[0]].nz[i_out[1]] = work[i_in[0]]
-        elif op in (ca.OP_FMIN, ca.OP_FMAX):
-            a, b = work[i_in[0]], work[i_in[1]]
-            gap = ca.fabs(a - b)
-            work[i_out[0]] = 0.5 * (a + b + (gap if op == ca.OP_FMAX else -gap))
-        elif len(i_in) == 1:
-            work[i_out[0]] = ca.SX.unary(op, work[i_in[0]])
-        elif len(i_in) == 2:
-            work[i_out[0]] = ca.SX.binary(op, work[i_in[0]], work[i_in[1]])
+        if op in (ca.OP_INPUT, ca.OP_CONST):
+            out.append(())
         else:
-            raise UnsupportedOperationError(
-                f"minmax_as_abs: CasADi's operation {_OPS.get(op, op)!r} with {len(i_in)} "
-                "arguments")
-    return ca.Function(f"{fn.name()}_abs", ins, outs)
+            out.append(tuple(writer[i] for i in fn.instruction_input(k)))
+        if op != ca.OP_OUTPUT:
+            writer[fn.instruction_output(k)[0]] = k
+    return out
+
+
+def replay(fn: ca.Function, ins: Sequence[ca.SX], *,
+           constant: Callable[[int], ca.SX] | None = None,
+           operation: Callable[[int, list[ca.SX]], ca.SX | None] | None = None
+           ) -> list[ca.SX]:
+    """Rebuild the outputs of the SX function ``fn`` instruction by instruction on ``ins``.
+
+    The one replay of CasADi's instruction list (:func:`minmax_as_abs`, the structural
+    analysis of :mod:`delayshield.solvers.structure`); without hooks it rebuilds ``fn``'s
+    own expressions, operation for operation.
+
+    Parameters
+    ----------
+    fn : casadi.Function
+        An ``SX`` function.
+    ins : sequence of casadi.SX
+        One symbol (or expression) per input of ``fn``, of its sparsity.
+    constant : callable, optional
+        ``constant(k)``: the value of constant instruction ``k`` (default its double).
+    operation : callable, optional
+        ``operation(op, operands)``: a replacement for an operation (``None`` keeps it);
+        it may raise to stop the replay.
+
+    Returns
+    -------
+    list of casadi.SX
+        The outputs, with ``fn``'s sparsity.
+
+    Raises
+    ------
+    UnsupportedOperationError
+        An operation with more than two arguments (a call node).
+    """
+    operands = instruction_operands(fn)
+    values: list[ca.SX] = []
+    outs = [ca.SX.zeros(fn.sparsity_out(i)) for i in range(fn.n_out())]
+    for k in range(fn.n_instructions()):
+        op = fn.instruction_id(k)
+        value = ca.SX(0.0)
+        if op == ca.OP_INPUT:
+            i_in = fn.instruction_input(k)
+            value = ins[i_in[0]].nz[i_in[1]]
+        elif op == ca.OP_CONST:
+            value = constant(k) if constant is not None else ca.SX(fn.instruction_constant(k))
+        elif op == ca.OP_OUTPUT:
+            i_out = fn.instruction_output(k)
+            outs[i_out[0]].nz[i_out[1]] = values[operands[k][0]]
+        else:
+            vals = [values[i] for i in operands[k]]
+            if len(vals) not in (1, 2):
+                raise UnsupportedOperationError(
+                    f"replay: CasADi's operation {_OPS.get(op, op)!r} with {len(vals)} "
+                    "arguments")
+            new = operation(op, vals) if operation is not None else None
+            if new is None:
+                new = (ca.SX.unary(op, vals[0]) if len(vals) == 1
+                       else ca.SX.binary(op, vals[0], vals[1]))
+            value = new
+        values.append(value)
+    return outs

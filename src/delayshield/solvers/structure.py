@@ -32,12 +32,13 @@ evaluate at each step (in Python, and compiled into the native library).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
 import casadi as ca
 import numpy as np
+
+from ..interval import replay
 
 __all__ = ["KINDS", "BarrierStructure", "ShieldStructure", "analyse_barrier",
            "analyse_barriers", "combine_structures"]
@@ -168,33 +169,6 @@ class _Refused(Exception):
     """A rewrite hook refuses the expression (it is not of the class looked for)."""
 
 
-def _replay(fn: ca.Function, ins: list[ca.SX], const: Callable[[int], ca.SX],
-            hook: Callable[[int, list[ca.SX]], ca.SX | None] | None = None) -> ca.SX:
-    """Rebuild the single output of the SX function ``fn`` instruction by instruction on
-    the symbols ``ins``: ``const(k)`` gives the value of constant instruction ``k``, and
-    ``hook(op, operands)`` may replace an operation (None keeps it; raising
-    :class:`_Refused` stops the rewrite)."""
-    value: dict[int, ca.SX] = {}
-    out = ca.SX(0.0)
-    for k in range(fn.n_instructions()):
-        op = fn.instruction_id(k)
-        i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
-        if op == ca.OP_INPUT:
-            value[i_out[0]] = ins[i_in[0]].nz[i_in[1]]
-        elif op == ca.OP_CONST:
-            value[i_out[0]] = const(k)
-        elif op == ca.OP_OUTPUT:
-            out = value[i_in[0]]
-        else:
-            vals = [value[i] for i in i_in]
-            new = hook(op, vals) if hook is not None else None
-            if new is None:
-                new = (ca.SX.unary(op, vals[0]) if len(vals) == 1
-                       else ca.SX.binary(op, vals[0], vals[1]))
-            value[i_out[0]] = new
-    return out
-
-
 class _Template:
     """The symbolic analysis of one expression shape, constants as symbols ``kappa``."""
 
@@ -245,7 +219,7 @@ class _Template:
     def _rebuild(self, fn: ca.Function) -> ca.SX:
         """``fn``'s expression with its constants replaced by ``kappa`` (in order)."""
         index = {k: j for j, k in enumerate(self.const_ids)}
-        return _replay(fn, [self.x, self.u], lambda k: self.kappa[index[k]])
+        return replay(fn, [self.x, self.u], constant=lambda k: self.kappa[index[k]])[0]
 
     def instantiate(self, name: str, fn: ca.Function) -> BarrierStructure:
         """The structure of the barrier ``fn`` (this shape, its own constants)."""
@@ -317,7 +291,7 @@ def _trig_affine(psi: ca.SX, x: ca.SX, u: ca.SX, kappa: ca.SX) -> tuple[
         return syms[0] if op == ca.OP_COS else syms[1]
 
     try:
-        out = _replay(fn, ins, lambda k: ca.SX(fn.instruction_constant(k)), trig)
+        out = replay(fn, ins, operation=trig)[0]
     except _Refused:
         return None
     if not angles or ca.depends_on(out, u):
