@@ -173,3 +173,87 @@ def test_check_class_k_scalar_only_callable():
 
     with pytest.raises(NotClassKError, match="increasing"):
         check_class_k(not_monotone)
+
+
+# --------------------------------------------------------------------------- the proof
+def _late_alpha(v):
+    """Passes the sampled check (|l| <= 100) and exceeds the identity beyond l = 900:
+    alpha(l) = 1.1 l - 90 for l >= 150 (review R1)."""
+    return 0.5 * v + 0.6 * np.maximum(v - 150.0, 0.0)
+
+
+def test_linear_and_tanh_satisfy_the_identity_bound_by_their_form():
+    from delayshield.classk import prove_below_identity
+
+    for alpha in (Linear(0.3), Linear(1.0), Tanh(0.8, 20.0)):
+        proof = prove_below_identity(alpha)
+        assert proof.status == "exact" and proof.upto == proof.proven_upto == np.inf
+
+
+@pytest.mark.parametrize("fn", [
+    _arctan_alpha,
+    lambda v: 0.05 * v + 0.05 * np.tanh(v),
+    lambda v: 0.5 * v + 0.1 * np.sin(v),           # g' = 0.5 - 0.1 cos >= 0.4
+    lambda v: 0.5 * v + 0.4 - 0.4 / (1 + v * v),    # g' < 0 near 1: branch and bound
+    lambda v: v,                                    # the identity itself: g = 0
+])
+def test_custom_alphas_are_proven_below_the_identity_for_every_level(fn):
+    """alpha(l) <= l on [0, inf) by interval arithmetic: the gap's derivative is >= 0
+    from g(0) = 0 on, or a branch and bound bounds min g >= 0 on a piece (the largest
+    double is the last finite edge: every finite level)."""
+    from delayshield.classk import prove_below_identity
+
+    proof = prove_below_identity(Custom(fn))
+    assert proof.status == "proven" and proof.counterexample is None
+    assert proof.proven_upto >= 1e307
+
+
+def test_a_proof_stops_where_the_enclosures_overflow():
+    """The same alpha as 0.5 v + 0.4 - 0.4 / (1 + v^2), written v^2 / (1 + v^2): beyond
+    1e154 its enclosure is inf / inf; the proof says how far it got."""
+    from delayshield.classk import prove_below_identity
+
+    proof = prove_below_identity(Custom(lambda v: 0.5 * v + 0.4 * v * v / (1 + v * v)))
+    assert proof.status == "sampled" and proof.counterexample is None
+    assert 1e150 < proof.proven_upto < np.inf and "proven for 0 <= l <=" in proof.reason
+
+
+def test_an_alpha_above_the_identity_beyond_its_samples_is_caught_by_the_proof():
+    """Review R1: the sampled check (|l| <= 100) passes; the proof finds a level where
+    alpha(l) > l, proven (the point enclosure of l - alpha(l) is below 0); on levels that
+    stay below 900 the same alpha is proven."""
+    from delayshield.classk import prove_below_identity
+
+    alpha = Custom(_late_alpha)  # the sampled check passes
+    proof = prove_below_identity(alpha)
+    assert proof.status == "sampled" and proof.counterexample is not None
+    assert proof.counterexample > 900.0 and alpha(proof.counterexample) > proof.counterexample
+    assert proof.proven_upto <= 900.0 and "alpha(" in proof.reason
+    assert prove_below_identity(alpha, upto=850.0).status == "proven"
+    assert prove_below_identity(alpha, upto=-1.0).status == "proven"  # never >= 0
+
+
+def test_a_barrier_reports_its_alphas_proofs_and_warns_when_only_sampled():
+    """HighOrderCBF bounds each level over the whole state space (interval arithmetic on
+    (-inf, inf)^n) and proves alpha(l) <= l up to there: h = 100 - x^2 never exceeds
+    100, so the late alpha is proven for it; h = -x is unbounded, and the barrier warns
+    with the violation."""
+    import warnings
+
+    from delayshield import ClassKWarning, DiscreteSystem, HighOrderCBF
+
+    system = DiscreteSystem(lambda x, u: [x[0] + u[0]], 1, 1, input_bounds=(-1.0, 1.0))
+    alpha = Custom(_late_alpha)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ClassKWarning)
+        bounded = HighOrderCBF(system, lambda x: 100.0 - x[0] ** 2, [alpha])
+        exact = HighOrderCBF(system, lambda x: 1.0 - x[0], [0.3])
+        smooth = HighOrderCBF(system, lambda x: 1.0 - x[0], [Custom(_arctan_alpha)])
+    assert bounded.class_k_status == "proven" and bounded.class_k_proofs[0].upto <= 100.0 + 1e-9
+    assert exact.class_k_status == "exact" and smooth.class_k_status == "proven"
+    with pytest.warns(ClassKWarning, match="violates alpha"):
+        loose = HighOrderCBF(system, lambda x: -x[0], [alpha])
+    assert loose.class_k_status == "sampled" and loose.class_k_proofs[0].upto == np.inf
+    jumps = Custom(lambda v: np.where(v > 0, 0.5 * v, 0.2 * v))  # no derivative argument
+    with pytest.warns(ClassKWarning, match="on samples"):
+        HighOrderCBF(system, lambda x: 1.0 - x[0], [jumps])

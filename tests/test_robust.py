@@ -735,11 +735,14 @@ def test_an_alpha_above_the_identity_beyond_its_samples_is_bounded_over_the_regi
     passes and exceeds l beyond l = 900 (l - alpha(l) = -60 at l = 1500). robust_margin took
     inf (l - alpha(l)) >= 0 for granted: delta = w, and from h = 1000 the shield certified
     an input to h = -10. It now bounds l - alpha(l) over the levels of the region by
-    interval arithmetic: c_1 = 60 + w, and the step stays safe (review R1)."""
+    interval arithmetic: c_1 = 60 + w, and the step stays safe (review R1). The barrier
+    itself now proves alpha(l) <= l over its level's range and warns here (ClassKWarning:
+    h = -x is unbounded; tests/test_classk.py)."""
     system = ds.DiscreteSystem(lambda x, u: [x[0] + u[0]], 1, 1,
                                input_bounds=(-2000.0, 2000.0))
     alpha = ds.Custom(lambda v: 0.5 * v + 0.6 * np.maximum(v - 150.0, 0.0))
-    barrier = ds.HighOrderCBF(system, lambda x: -x[0], [alpha])
+    with pytest.warns(ds.ClassKWarning, match="violates"):
+        barrier = ds.HighOrderCBF(system, lambda x: -x[0], [alpha])
     w = 0.01
     m = robust_margin(system, barrier, w, 0, ([-1500.0], [100.0]))
     assert m.details[0].thresholds[1] == pytest.approx(60.0 + w, rel=1e-8)

@@ -10,6 +10,7 @@ from .classk import ClassKFunction, Custom, Linear, Tanh, check_class_k
 from .controller import ControlStep, InitialInputs, SafeController, initial_inputs
 from .delay import AugmentedSystem, Predictor, augment, in_induced_safe_set
 from .errors import (
+    ClassKWarning,
     CompilerNotFoundError,
     DegradedRunWarning,
     DelayShieldError,
@@ -43,6 +44,7 @@ __all__ = [
     "AugmentedController",
     "AugmentedSystem",
     "ClassKFunction",
+    "ClassKWarning",
     "CompiledFilter",
     "CompilerNotFoundError",
     "ControlStep",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import math
 import numbers
 import warnings
 from collections.abc import Callable, Iterable, Sequence
@@ -12,9 +14,9 @@ import numpy as np
 
 from ._pickling import SymbolicState
 from ._tracing import FloatArray, as_nonnegative_int, as_vector, takes_positional, trace
-from .classk import ClassKFunction, as_class_k
-from .errors import InvalidInputError, RelativeDegreeError
-from .interval import instruction_operands
+from .classk import ClassKFunction, ClassKProof, Linear, Tanh, as_class_k, prove_below_identity
+from .errors import ClassKWarning, InvalidInputError, RelativeDegreeError
+from .interval import IntervalFunction, UnsupportedOperationError, instruction_operands
 from .system import DiscreteSystem
 
 __all__ = ["EffectiveDegreeWarning", "HighOrderCBF", "min_h_function", "relative_degree"]
@@ -501,6 +503,14 @@ class HighOrderCBF(SymbolicState):
         for a in self.alphas:
             a.validate()
         psi_exprs, levels = _psi_recursion(system, h_expr, self.h_function, self.alphas)
+        self.class_k_proofs: tuple[ClassKProof, ...] = _class_k_proofs(
+            self.alphas, levels, x, self.name)
+        """Per alpha, how ``alpha_j(l) <= l`` is established on the values its level
+        ``psi_{j-1}(x, 0)`` can take over the whole state space
+        (:func:`~delayshield.classk.prove_below_identity`): ``"exact"`` (``Linear``,
+        ``Tanh``), ``"proven"`` (interval arithmetic) or ``"sampled"`` (only
+        :func:`~delayshield.classk.check_class_k`'s samples; a
+        :class:`~delayshield.errors.ClassKWarning` says so)."""
         self.psi_exprs: tuple[ca.SX, ...] = tuple(psi_exprs)
         self.psi_functions: tuple[ca.Function, ...] = tuple(
             ca.Function(f"psi_{j}", [x, u], [expr], ["x", "u"], ["psi"])
@@ -508,6 +518,13 @@ class HighOrderCBF(SymbolicState):
         self._levels = ca.Function("c_hat_levels", [x], [ca.vertcat(*levels)], ["x"], ["psi"])
 
     # ------------------------------------------------------------------ evaluation
+    @property
+    def class_k_status(self) -> str:
+        """``"exact"``, ``"proven"`` or ``"sampled"``: the weakest of :attr:`class_k_proofs`
+        (whether Prop. 2's ``alpha_j(l) <= l`` is proven for every level)."""
+        statuses = {p.status for p in self.class_k_proofs}
+        return next(s for s in ("sampled", "proven", "exact") if s in statuses or s == "exact")
+
     @property
     def psi_r_function(self) -> ca.Function:
         """``psi_r(x, u)`` as a CasADi function (the permissive test of eq. 7)."""
@@ -556,6 +573,57 @@ class HighOrderCBF(SymbolicState):
             f"HighOrderCBF(name={self.name!r}, system={self.system.name!r}, "
             f"relative_degree={self.relative_degree}, alphas={list(self.alphas)})"
         )
+
+
+_PROOFS: dict[tuple[Any, float], ClassKProof] = {}
+"""Proofs of recent (alpha, level bound) pairs: barriers share their alphas."""
+
+
+def _level_sup(level: ca.SX, x: ca.SX) -> float:
+    """An upper bound of a level over the whole state space (interval arithmetic on
+    ``(-inf, inf)^n``; ``inf`` when unbounded or without an interval extension)."""
+    try:
+        fn = IntervalFunction(ca.Function("level", [x], [level]))
+        with np.errstate(all="ignore"):
+            _, (hi,) = fn([np.full((1, x.numel()), -np.inf)], [np.full((1, x.numel()), np.inf)])
+    except UnsupportedOperationError:
+        return math.inf
+    top = float(hi[0, 0, 0])
+    return math.inf if math.isnan(top) else top
+
+
+def _class_k_proofs(alphas: Sequence[ClassKFunction], levels: Sequence[ca.SX], x: ca.SX,
+                    name: str) -> tuple[ClassKProof, ...]:
+    """``alpha_{j+1}(l) <= l`` for the levels ``l`` of ``psi_j(x, 0)``: proven or sampled
+    (warned)."""
+    out = []
+    for j, alpha in enumerate(alphas):
+        if isinstance(alpha, (Linear, Tanh)):
+            out.append(prove_below_identity(alpha))
+            continue
+        top = _level_sup(levels[j], x)
+        try:
+            proof = _PROOFS.get((alpha, top))
+        except TypeError:  # unhashable parameters
+            proof = None
+        if proof is None:
+            proof = prove_below_identity(alpha, top)
+            with contextlib.suppress(TypeError):
+                if len(_PROOFS) >= 256:
+                    _PROOFS.pop(next(iter(_PROOFS)))
+                _PROOFS[(alpha, top)] = proof
+        if proof.status == "sampled":
+            sampled = getattr(alpha, "sample_range", 100.0)
+            what = ("violates alpha(l) <= l" if proof.counterexample is not None
+                    else f"meets alpha(l) <= l on samples of |l| <= {sampled:g} only")
+            warnings.warn(
+                f"{name}: alpha_{j + 1} = {alpha!r} {what}: {proof.reason}. Its level "
+                f"psi_{j}(x, 0) may reach {top:.6g}, and Prop. 2's invariance is proven only "
+                f"while it stays below {proof.proven_upto:.6g} (use Linear or Tanh, or an "
+                "alpha whose gap l - alpha(l) interval arithmetic can bound; robust_margin "
+                "bounds the gap over its region)", ClassKWarning, stacklevel=3)
+        out.append(proof)
+    return tuple(out)
 
 
 def min_h_function(barriers: Sequence[HighOrderCBF]) -> ca.Function:

@@ -15,7 +15,7 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -23,7 +23,8 @@ import numpy as np
 from ._tracing import FloatArray, trace
 from .errors import InvalidInputError, NotClassKError
 
-__all__ = ["ClassKFunction", "Custom", "Linear", "Tanh", "check_class_k"]
+__all__ = ["ClassKFunction", "ClassKProof", "Custom", "Linear", "Tanh", "check_class_k",
+           "prove_below_identity"]
 
 _SYMBOLIC = (ca.SX, ca.MX, ca.DM)
 
@@ -339,3 +340,163 @@ def as_class_k(alpha: Any, position: int) -> ClassKFunction:
     raise NotClassKError(
         f"alpha_{position} must be a ClassKFunction, a gain in (0, 1] or a callable, got {alpha!r}"
     )
+
+
+# ---------------------------------------------------------------------------- the proof
+ProofStatus = Literal["exact", "proven", "sampled"]
+_PROOF_EDGES = np.concatenate([2.0 ** np.arange(-40, 1021, 4), [np.finfo(float).max]])
+"""The geometric cover of ``[0, inf)`` the proof starts from (2^-40 .. 2^1020, then the
+largest double: every finite level)."""
+
+
+@dataclass(frozen=True)
+class ClassKProof:
+    """How ``alpha(l) <= l`` on the levels ``0 <= l <= upto`` is established
+    (:func:`prove_below_identity`; ``HighOrderCBF.class_k_proofs``).
+
+    Prop. 2's invariance needs exactly this for each ``alpha_j`` on the values its level
+    ``psi_{j-1}(x, 0)`` can take: ``psi_{j-1}(f(x, 0), 0) = l - alpha_j(l) + psi_j >= 0``
+    from ``l >= 0`` and ``psi_j >= 0``.
+
+    Attributes
+    ----------
+    status : {"exact", "proven", "sampled"}
+        ``"exact"``: by the form of the function (:class:`Linear`, :class:`Tanh`);
+        ``"proven"``: by interval arithmetic on its traced graph over ``[0, upto]``;
+        ``"sampled"``: only the sampled check of :func:`check_class_k` holds (see
+        ``reason``, and ``counterexample`` when a violation was found).
+    upto : float
+        The largest level covered (``inf``: every ``l >= 0`` a double can hold, up to the
+        largest double): for a barrier, an upper bound of its level over the whole state
+        space.
+    counterexample : float or None
+        A level ``l`` in ``[0, upto]`` with ``alpha(l) > l`` (proven by interval
+        arithmetic), if one was found.
+    reason : str
+        What is missing when ``status == "sampled"``.
+    """
+
+    status: ProofStatus
+    upto: float
+    counterexample: float | None = None
+    reason: str = ""
+    proven_upto: float = math.nan
+    """Levels ``0 <= l <= proven_upto`` are proven (``upto`` when ``"exact"`` or
+    ``"proven"``; where the proof stopped when ``"sampled"``)."""
+
+    def __post_init__(self) -> None:
+        if math.isnan(self.proven_upto) and self.status != "sampled":
+            object.__setattr__(self, "proven_upto", self.upto)
+
+
+def _trace_gap(alpha: Any) -> ca.Function:
+    """``l -> l - alpha(l)`` traced to an SX function."""
+    level = ca.SX.sym("l")
+    expr = trace(lambda v: v[0] - alpha(v[0]), [level], 1, f"{alpha!r}")
+    return ca.Function("gap", [level], [expr])
+
+
+def prove_below_identity(alpha: ClassKFunction, upto: float = math.inf) -> ClassKProof:
+    """Prove ``alpha(l) <= l`` for ``0 <= l <= upto`` by interval arithmetic, where possible.
+
+    :class:`Linear` and :class:`Tanh` satisfy it by their form (``"exact"``). For any other
+    alpha the gap ``g(l) = l - alpha(l)`` of its traced graph is examined on a geometric
+    cover of ``[0, upto]`` (``2^-40, 2^-36, ..., 2^1020``, the largest double; cut at
+    ``upto`` when it is finite): a piece holds when ``g' >= 0`` on it (interval enclosure
+    of the derivative, ``fmin``/``fmax`` through ``fabs``) and ``g >= 0`` at its left end,
+    which chains from
+    ``g(0) = -alpha(0) = 0`` (``alpha(0)`` evaluated) through every piece already held,
+    or when a branch and bound (:func:`~delayshield.interval.infimum_1d`) proves ``min g >=
+    0`` on it. A piece whose enclosure at a point is below 0 is a proven violation
+    (``counterexample``). Graphs that may jump (``if_else``, ``floor``) get no
+    derivative argument.
+
+    Parameters
+    ----------
+    alpha : ClassKFunction
+    upto : float
+        The largest level of interest (``inf``: all ``l >= 0``; below 0 nothing needs
+        proving).
+
+    Returns
+    -------
+    ClassKProof
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from delayshield import Custom
+    >>> from delayshield.classk import prove_below_identity
+    >>> prove_below_identity(Custom(lambda v: 0.5 * v + 0.1 * np.arctan(v))).status
+    'proven'
+    >>> late = Custom(lambda v: 0.5 * v + 0.6 * np.maximum(v - 150.0, 0.0))  # > v past 900
+    >>> proof = prove_below_identity(late)
+    >>> proof.status, 900.0 < proof.counterexample
+    ('sampled', True)
+    >>> prove_below_identity(late, upto=800.0).status    # a level that never exceeds 800
+    'proven'
+    """
+    top = float(upto)
+    if isinstance(alpha, (Linear, Tanh)):
+        return ClassKProof("exact", math.inf)
+    with np.errstate(all="ignore"):  # enclosures near the largest double overflow to inf
+        return _prove_below_identity(alpha, top)
+
+
+def _prove_below_identity(alpha: ClassKFunction, top: float) -> ClassKProof:
+    if not top >= 0.0:  # the level is never >= 0 (nan: nothing known, handled below)
+        if top < 0.0:
+            return ClassKProof("proven", top, reason="the level is never >= 0")
+        top = math.inf
+    from .interval import IntervalFunction, infimum_1d, minmax_as_abs
+
+    try:
+        fn = _trace_gap(alpha)
+        gap = IntervalFunction(fn)
+    except Exception as exc:  # a graph without an interval extension, or not traceable
+        return ClassKProof("sampled", top, reason=f"no interval extension ({exc})")
+    try:
+        at_zero = float(np.asarray(alpha(0.0), dtype=float).reshape(-1)[0])
+    except Exception as exc:  # pragma: no cover - validated callables evaluate at 0
+        return ClassKProof("sampled", top, reason=f"alpha(0) could not be evaluated ({exc})")
+    edges = _PROOF_EDGES[_PROOF_EDGES < top]
+    # an unbounded level: every finite one, the cover ends at the largest double
+    cuts = np.concatenate([[0.0], edges] if top == math.inf else [[0.0], edges, [top]])
+    lo, hi = cuts[:-1, None], cuts[1:, None]
+    monotone = np.zeros(lo.shape[0], dtype=bool)
+    if not gap.discontinuous_ops:
+        level = ca.SX.sym("l")
+        slope = ca.gradient(minmax_as_abs(fn)(level), level)
+        (dl,), _ = IntervalFunction(ca.Function("dgap", [level], [slope]))([lo], [hi])
+        monotone = dl[:, 0, 0] >= 0.0
+    held = at_zero <= 0.0  # g(0) = -alpha(0) >= 0: where the chain starts
+    for k in range(lo.shape[0]):
+        a, b = float(lo[k, 0]), float(hi[k, 0])
+        if held and monotone[k]:
+            continue
+        if math.isfinite(b):
+            res = infimum_1d(gap, a, b, rounds=40, max_boxes=4000)
+            if res.upper < 0.0:
+                return _violated(top, res.at, a)
+            if res.lower >= 0.0:
+                held = True
+                continue
+        # not proven from here on: look for a violation further out, at the cover's points
+        points = np.unique(np.concatenate([lo[k:, 0], hi[k:, 0], 0.5 * (lo[k:, 0] + hi[k:, 0])]))
+        points = points[np.isfinite(points)][:, None]
+        _, (vh,) = gap([points], [points])
+        bad = np.flatnonzero(vh[:, 0, 0] < 0.0)  # g(l) < 0 proven at a point
+        if bad.size:
+            return _violated(top, float(points[bad[0], 0]), a)
+        return ClassKProof(
+            "sampled", top, proven_upto=a,
+            reason=f"alpha(l) <= l is proven for 0 <= l <= {a:.6g} only, not on "
+                   f"[{a:.6g}, {b:.6g}]")
+    return ClassKProof("proven", top)
+
+
+def _violated(top: float, at: float, proven: float) -> ClassKProof:
+    return ClassKProof(
+        "sampled", top, counterexample=at, proven_upto=min(proven, at),
+        reason=f"alpha({at:.6g}) > {at:.6g} (proven by interval arithmetic): Prop. 2's "
+               "invariance fails for levels there")

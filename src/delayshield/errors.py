@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "ClassKWarning",
     "CompilerNotFoundError",
     "DegradedRunWarning",
     "DelayShieldError",
@@ -151,6 +152,12 @@ class DegradedRunWarning(RuntimeWarning):
 class UnattainableMarginWarning(RuntimeWarning):
     """A shield margin exceeds the largest ``psi_r`` attainable on sampled states of ``C_hat``:
     the permissive set is empty everywhere sampled, so nothing can be certified."""
+
+
+class ClassKWarning(UserWarning):
+    """An alpha of a barrier satisfies ``alpha(l) <= l`` only on samples, not by proof over
+    the values its level can take (``HighOrderCBF.class_k_proofs``): Prop. 2's invariance
+    is then checked, not proven."""
 
 
 class OutsideRegionWarning(RuntimeWarning):

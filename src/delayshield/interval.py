@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
@@ -52,8 +53,8 @@ from numpy.typing import NDArray
 
 from .errors import InvalidInputError
 
-__all__ = ["IntervalFunction", "UnsupportedOperationError", "box_split",
-           "instruction_operands", "minmax_as_abs", "replay"]
+__all__ = ["Infimum", "IntervalFunction", "UnsupportedOperationError", "box_split",
+           "infimum_1d", "instruction_operands", "minmax_as_abs", "replay"]
 
 FloatArray = NDArray[np.float64]
 
@@ -673,3 +674,82 @@ def replay(fn: ca.Function, ins: Sequence[ca.SX], *,
             value = new
         values.append(value)
     return outs
+
+
+@dataclass(frozen=True)
+class Infimum:
+    """Result of :func:`infimum_1d`: ``lower <= min g <= upper``, ``upper`` attained at or
+    above ``g(at)`` (``g(at) <= upper``, so ``upper < 0`` proves ``g(at) < 0``)."""
+
+    lower: float
+    upper: float
+    at: float
+
+
+def infimum_1d(fn: IntervalFunction, lo: float, hi: float, *, edges: Any = None,
+               rel_tol: float = 1e-9, max_boxes: int = 20000,
+               rounds: int = 80) -> Infimum:
+    """Bounds of ``min_{lo <= l <= hi} g(l)`` for a scalar function of one variable, by branch
+    and bound on its interval extension.
+
+    The interval ``[lo, hi]`` is cut at ``edges`` (default 256 equal pieces); every round
+    encloses ``g`` on each piece (a lower bound of the minimum: the smallest) and at each
+    piece's midpoint (an upper bound: the smallest upper end of those point enclosures),
+    discards the pieces whose lower bound exceeds that upper bound (they cannot hold the
+    minimum) and bisects the others, until the two bounds meet to ``rel_tol`` (relative,
+    at least absolute), ``max_boxes`` pieces or ``rounds`` rounds. Every round's bounds
+    are valid.
+
+    Parameters
+    ----------
+    fn : IntervalFunction
+        A function of one scalar input with one scalar output.
+    lo, hi : float
+        Finite, ``lo <= hi``.
+    edges : array_like, optional
+        Increasing cut points from ``lo`` to ``hi`` (e.g. geometric for a range over many
+        orders of magnitude).
+
+    Returns
+    -------
+    Infimum
+        ``lower`` is ``-inf`` when some enclosure is unbounded.
+
+    Examples
+    --------
+    >>> import casadi as ca
+    >>> from delayshield.interval import IntervalFunction, infimum_1d
+    >>> l = ca.SX.sym("l")
+    >>> g = IntervalFunction(ca.Function("g", [l], [(l - 1) ** 2 - 2]))
+    >>> res = infimum_1d(g, -3.0, 3.0)
+    >>> -2.0 - 1e-8 <= res.lower <= -2.0 <= res.upper <= -2.0 + 1e-8
+    True
+    """
+    if edges is None:
+        cuts = np.linspace(lo, hi, 257)
+    else:
+        cuts = np.asarray(edges, dtype=float)
+    blo, bhi = cuts[:-1, None].copy(), cuts[1:, None].copy()
+    blo[0, 0], bhi[-1, 0] = lo, hi
+    best, upper, at = -_INF, _INF, 0.5 * (lo + hi)
+    for _ in range(rounds):  # branch and bound: pieces whose lower bound is below a known value
+        (vl,), _ = fn([blo], [bhi])
+        low = vl[:, 0, 0]
+        mid = 0.5 * (blo + bhi)
+        (_,), (vm,) = fn([mid], [mid])
+        ups = vm[:, 0, 0]
+        i = int(np.argmin(ups))
+        known = float(ups[i])  # >= the minimum
+        if known < upper:
+            upper, at = known, float(mid[i, 0])
+        best = float(low.min())
+        if not math.isfinite(best):
+            break
+        if known - best <= rel_tol * max(1.0, abs(known)):
+            break
+        keep = low <= known  # the others cannot hold the minimum
+        if 2 * int(keep.sum()) > max_boxes:
+            break
+        blo, bhi, mid = blo[keep], bhi[keep], mid[keep]
+        blo, bhi = np.vstack([blo, mid]), np.vstack([mid, bhi])
+    return Infimum(lower=best, upper=upper, at=at)

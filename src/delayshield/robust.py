@@ -61,7 +61,13 @@ from .barrier import HighOrderCBF
 from .classk import ClassKFunction, Linear, Tanh
 from .delay import CERTIFICATION_TOL
 from .errors import InvalidInputError
-from .interval import IntervalFunction, UnsupportedOperationError, box_split, minmax_as_abs
+from .interval import (
+    IntervalFunction,
+    UnsupportedOperationError,
+    box_split,
+    infimum_1d,
+    minmax_as_abs,
+)
 from .system import DiscreteSystem
 
 __all__ = [
@@ -1317,26 +1323,9 @@ def _alpha_gap_bound(alpha: ClassKFunction, lo: float, hi: float, search: _Searc
         return float(vals.min())
     fn = IntervalFunction(ca.Function("gap", [level], [_continuous(expr, [level],
                                                                     f"{alpha!r}")]))
-    edges = np.linspace(lo, hi, 257)
-    blo, bhi = edges[:-1, None].copy(), edges[1:, None].copy()
-    blo[0, 0], bhi[-1, 0] = lo, hi
-    best = -math.inf
-    for _ in range(80):  # branch and bound: pieces whose lower bound is below a known value
-        (vl,), _ = fn([blo], [bhi])
-        low = vl[:, 0, 0]
-        mid = 0.5 * (blo + bhi)
-        (_,), (vm,) = fn([mid], [mid])
-        known = float(vm[:, 0, 0].min())  # >= the minimum
-        best = float(low.min())
-        if not math.isfinite(best):
-            raise InvalidInputError(f"l - alpha(l) of {alpha!r} is not bounded on [{lo}, {hi}]")
-        if known - best <= 1e-9 * max(1.0, abs(known)):
-            break
-        keep = low <= known  # the others cannot hold the minimum
-        if 2 * int(keep.sum()) > 20000:
-            break
-        blo, bhi, mid = blo[keep], bhi[keep], mid[keep]
-        blo, bhi = np.vstack([blo, mid]), np.vstack([mid, bhi])
+    best = infimum_1d(fn, lo, hi).lower
+    if not math.isfinite(best):
+        raise InvalidInputError(f"l - alpha(l) of {alpha!r} is not bounded on [{lo}, {hi}]")
     return best
 
 
