@@ -480,3 +480,29 @@ def test_an_unsafe_start_raises_recovers_or_is_resampled():
     assert again[0] == obs[0] and info2["resamples"] == info["resamples"]  # reproducible
     with pytest.raises(ds.InvalidInputError, match="on_unsafe_start"):
         dsg.ShieldWrapper(_RandomStartWall(), on_unsafe_start="ignore")
+
+
+def test_a_robust_margin_in_the_wrapper_checks_its_region():
+    """With Shield(margin=RobustMargin) the wrapper flags info["outside_region"] once the
+    state, its prediction or the input leaves the margin's region (x <= 0.5 here), warning
+    once per episode, as SafeController does; starts are judged against C_hat(c), which
+    for r = 1 is C_hat itself (c_0 = 0)."""
+    from delayshield.robust import robust_margin
+
+    env = _RandomStartWall()
+    m = robust_margin(env.system, env.barrier, 0.01, 0, ([-1.0], [0.5]))
+    short = dsg.ShieldWrapper(_RandomStartWall(), shield=ds.Shield(env.barrier, margin=m),
+                              on_unsafe_start="resample")
+    obs, info = short.reset(seed=_unsafe_seed())
+    assert obs[0] <= 1.0 and info["resamples"] >= 1 and m.in_tightened_set(obs)
+    low = next(s for s in range(100) if _RandomStartWall().reset(seed=s)[0][0] < 0.4)
+    obs, info = short.reset(seed=low)
+    flags = []
+    with pytest.warns(ds.OutsideRegionWarning, match="no robust guarantee") as caught:
+        for _ in range(60):
+            obs, _, _, _, info = short.step(np.array([1.0]))  # pushes towards the wall
+            flags.append(info["outside_region"])
+            assert info["certified"] and obs[0] <= 1.0
+    assert len([w for w in caught if w.category is ds.OutsideRegionWarning]) == 1
+    first = flags.index(True)
+    assert 0 < first and all(flags[first:])

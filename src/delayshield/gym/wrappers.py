@@ -22,6 +22,8 @@ from ..controller import BACKENDS, initial_inputs
 from ..delay import Predictor
 from ..errors import (
     InvalidInputError,
+    OutsideRegionError,
+    OutsideRegionWarning,
     ShieldInfeasible,
     UnattainableMarginWarning,
     UnsafeInitialStateError,
@@ -323,10 +325,13 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     ``"x_predicted"`` (the state the shield acted at), ``"episode_interventions"`` and
     ``"episode_violations"`` (steps of this episode on which the shield was active, and on
     which the true state left the safe set, ``min_i h_i < -1e-9``; both reset by
-    :meth:`reset`) and, with a penalty, ``"intervention_penalty"``; for ``Discrete`` spaces
-    also ``"action"``, the index sent. The observation space is the env's when
-    ``delay == 0``; with a delay the agent observes the predicted state, an unbounded
-    float64 ``Box`` of shape ``(n_x,)``.
+    :meth:`reset`), ``"recovering"``, ``"outside_region"`` (with a shield on a
+    :class:`~delayshield.robust.RobustMargin`: the state, its prediction or the input left
+    the margin's region this step, as for :class:`~delayshield.SafeController`; starts are
+    then judged against its tightened set ``C_hat(c)``) and, with a penalty,
+    ``"intervention_penalty"``; for ``Discrete`` spaces also ``"action"``, the index sent.
+    The observation space is the env's when ``delay == 0``; with a delay the agent
+    observes the predicted state, an unbounded float64 ``Box`` of shape ``(n_x,)``.
 
     The wrapper pickles and deep-copies with its env (CasADi objects are serialised, a
     compiled shield is loaded again through the verified cache), as long as the env and
@@ -491,6 +496,11 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             self.observation_space = spaces.Box(-np.inf, np.inf, shape=(system.n_x,),
                                                 dtype=np.float64)
         self._x_pred = np.zeros(system.n_x)
+        self._x = np.zeros(system.n_x)  # the measured state the prediction was made from
+        # a RobustMargin's region hypotheses, checked at every step (SafeController's rule)
+        robust = shield.robust_margin
+        self._monitor = None if robust is None else robust.monitor(system, self.delay)
+        self._region_warned = False
         self.episode_interventions = 0
         """Steps of the current episode on which the shield modified the action."""
         self.episode_violations = 0
@@ -626,11 +636,20 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             obs, info = self.env.reset(seed=None, options=options)
             x0 = self._state(obs, info)
         if self.on_unsafe_start == "raise" and not self._in_c_hat(x0):
+            robust = self.shield.robust_margin
+            if robust is not None:
+                b, levels, c = robust.tightened_deficits(x0, tol=1e-9)[0]
+                raise UnsafeInitialStateError(
+                    f"x0 = {x0.tolist()} is not in the tightened set C_hat(c) of barrier "
+                    f"{b.name!r}, where the robust margin's guarantee starts: psi_j(x0, 0) "
+                    f"= {levels.tolist()}, thresholds c_j = {c.tolist()}")
             b = next(b for b in self.shield.barriers if not b.in_safe_set(x0))
             raise UnsafeInitialStateError(
                 f"x0 = {x0.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
                 f"for j < r = {b.levels(x0).tolist()}")
         self.recovering = not self._in_c_hat(x0)
+        self._x = x0.copy()
+        self._region_warned = False
         self.shield.reset()
         if self.delay > 0:
             initial = self._delay_env.initial_action
@@ -679,7 +698,33 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         return (self._x_pred.copy() if self.delay > 0 else obs), info
 
     def _in_c_hat(self, x: FloatArray) -> bool:
+        """``x`` in the set the guarantee starts from: ``C_hat``, or ``C_hat(c)`` of the
+        shield's :class:`~delayshield.robust.RobustMargin`."""
+        robust = self.shield.robust_margin
+        if robust is not None:
+            return robust.in_tightened_set(x, tol=1e-9)
         return all(b.in_safe_set(x, tol=1e-9) for b in self.shield.barriers)
+
+    def _outside_region(self, u: FloatArray) -> bool:
+        """The robust margin's region hypotheses at this step (the measured state, its
+        prediction chain, the input): flagged, warned once per episode or raised as the
+        shield's ``on_outside_region`` says."""
+        if self._monitor is None:
+            return False
+        excess = self._monitor.excess_validated(self._x, self.predictor.matrix, u)
+        if excess <= 0.0:
+            return False
+        policy = self.shield.on_outside_region
+        if policy == "raise" or (policy == "warn" and not self._region_warned):
+            message = (f"ShieldWrapper: at the state {self._x.tolist()} the prediction, the "
+                       f"state or the input {u.tolist()} lies {excess:.3g} outside the region "
+                       "the robust margin is proven for: the episode carries no robust "
+                       "guarantee from here")
+            if policy == "raise":
+                raise OutsideRegionError(message, state=self._x.copy())
+            self._region_warned = True
+            warnings.warn(message, OutsideRegionWarning, stacklevel=3)
+        return True
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Shield ``action`` at the predicted state, send it, predict the next state.
@@ -695,6 +740,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 "no (predicted) state to act at; call env.reset() first")
         u_h = self._input(action, self.action_map)
         env_action, result = self._filter(self._x_pred, u_h, action)
+        outside = self._outside_region(result.u)
         obs, reward, terminated, truncated, info = self.env.step(env_action)
         info = dict(info)
         x = self._state(obs, info)
@@ -709,6 +755,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             "x_predicted": self._x_pred.copy(),
             "episode_interventions": self.episode_interventions,
             "episode_violations": self.episode_violations, "recovering": self.recovering,
+            "outside_region": outside,
         })
         if self.penalty is not None:
             cost = self.penalty(result.u, u_h, bool(result.modified))
@@ -716,6 +763,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             reward = float(reward) - cost
         if self._discrete:
             info["action"] = env_action
+        self._x = x
         if self.delay > 0:
             self.predictor.push(result.u)
             self._x_pred = self.predictor.predict(x)
