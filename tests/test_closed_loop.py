@@ -408,3 +408,23 @@ def test_a_robust_margin_is_refused_where_its_theorem_does_not_apply():
     again = pickle.loads(pickle.dumps(sh))
     assert again.robust_margin is not None and again.margin == sh.margin
     assert again.filter([-5.0, 0.0], [9.0]).u.tolist() == [5.0]
+
+
+def test_a_disturbance_outside_the_margins_box_is_observed_and_reported():
+    """The disturbance is observable: d(t) = x(t + 1) - f(x(t), v(t)). The wall's margin
+    assumes |d_i| <= 0.01: the exact push (0.01, 0.01) is inside (not flagged, h >= 0); a
+    push of 0.03 on the speed is outside, flagged from the first step it shows in
+    (ControlStep/Trajectory.model_error_exceeded) with one ModelErrorWarning per run."""
+    from delayshield.robust import ModelErrorWarning
+
+    for tau in (0, 2):
+        system, ctrl = _robust_wall(1.5, tau=tau)
+        inside = ds.simulate(system, ctrl, [0.0, 0.0], 200, tau,
+                             disturbance=lambda t, x: np.array([0.01, 0.01]))
+        assert not inside.model_error_exceeded.any() and inside.min_h >= -1e-12
+        with pytest.warns(ModelErrorWarning, match="outside the disturbance box") as caught:
+            outside = ds.simulate(system, ctrl, [0.0, 0.0], 200, tau,
+                                  disturbance=lambda t, x: np.array([0.0, 0.03]))
+        assert len([w for w in caught if w.category is ModelErrorWarning]) == 1
+        assert not outside.model_error_exceeded[0] and outside.model_error_exceeded[1:].all()
+        assert outside.summary()["model_error_exceeded_steps"] == 199

@@ -503,6 +503,7 @@ def test_a_robust_margin_in_the_wrapper_checks_its_region():
             obs, _, _, _, info = short.step(np.array([1.0]))  # pushes towards the wall
             flags.append(info["outside_region"])
             assert info["certified"] and obs[0] <= 1.0
+            assert not info["model_error_exceeded"]  # the env is the model: d = 0
     assert len([w for w in caught if w.category is ds.OutsideRegionWarning]) == 1
     first = flags.index(True)
     assert 0 < first and all(flags[first:])

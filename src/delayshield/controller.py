@@ -44,6 +44,7 @@ from .native import (
     build_or_fall_back,
     export_c,
 )
+from .robust import ModelErrorWarning
 from .shield import CompiledFilter, Shield, ShieldResult
 from .system import DiscreteSystem, require_same_model
 
@@ -83,14 +84,19 @@ class ControlStep:
         state, a state of the prediction or an input of this step lies outside the region
         (or input box) the margin is proven for (:class:`~delayshield.robust.RegionMonitor`);
         the robust guarantee does not cover the run from here. Always False otherwise.
+    model_error_exceeded : bool
+        With a :class:`~delayshield.robust.RobustMargin`: the measured state differs from
+        the model's prediction of it (from the previous step's state and the input applied
+        then) by more than the disturbance box ``W`` in some component: the disturbance of
+        the last step was outside what the margin assumed. Always False otherwise.
     """
 
-    __slots__ = ("_certified", "_modified", "_outside", "_psi", "_u", "_u_nominal",
-                 "_x_predicted")
+    __slots__ = ("_certified", "_model_error", "_modified", "_outside", "_psi", "_u",
+                 "_u_nominal", "_x_predicted")
 
     def __init__(self, u: FloatArray, u_nominal: FloatArray, x_predicted: FloatArray,
                  modified: bool, certified: bool, psi: float, *,
-                 outside_region: bool = False) -> None:
+                 outside_region: bool = False, model_error_exceeded: bool = False) -> None:
         self._u = u
         self._u_nominal = u_nominal
         self._x_predicted = x_predicted
@@ -98,6 +104,7 @@ class ControlStep:
         self._certified = certified
         self._psi = psi
         self._outside = outside_region
+        self._model_error = model_error_exceeded
 
     u = property(lambda self: self._u, doc="The input u(t).")
     u_nominal = property(lambda self: self._u_nominal, doc="The candidate u_H(t).")
@@ -107,9 +114,13 @@ class ControlStep:
     psi = property(lambda self: self._psi, doc="min_i psi_r^i at the predicted state.")
     outside_region = property(lambda self: self._outside,
                               doc="A state or input of the step left the robust margin's region.")
+    model_error_exceeded = property(lambda self: self._model_error,
+                                    doc="The last step's disturbance was outside W.")
 
     def __repr__(self) -> str:
         outside = ", outside_region=True" if self._outside else ""
+        if self._model_error:
+            outside += ", model_error_exceeded=True"
         return (f"ControlStep(u={self.u.tolist()}, u_nominal={self.u_nominal.tolist()}, "
                 f"modified={self._modified}, certified={self._certified}, psi={self._psi!r}, "
                 f"x_predicted={self.x_predicted.tolist()}{outside})")
@@ -128,6 +139,7 @@ class _StepView(ControlStep):
         self._certified = True
         self._psi = psi
         self._outside = False
+        self._model_error = False
 
     u = property(lambda self: self._o[self._lay[0]], doc="The input u(t).")
     u_nominal = property(lambda self: self._o[self._lay[1]], doc="The candidate u_H(t).")
@@ -301,7 +313,8 @@ class ShieldedController:
                     "for), not this controller; pass its float margin (margin=m.delta) to "
                     "use the margin without the guarantee")
             self._monitor = self.robust_margin.monitor(system, self.delay)
-        self._region_warned = False
+        self._region_warned = self._model_error_warned = False
+        self._expected: FloatArray | None = None  # f(x(t-1), v(t-1)), to observe d(t-1)
         xs = system.x_sym
         self._h_all = FastFunction(
             ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])]))
@@ -577,7 +590,8 @@ class ShieldedController:
                 f"j < r = {levels.tolist()}, thresholds c_j = {c.tolist()} "
                 "(on_unsafe_start='recover' accepts it, flagged recovering until C_hat(c))")
         self._recovering = bool(outside)
-        self._region_warned = False
+        self._region_warned = self._model_error_warned = False
+        self._expected = None
         if self.nominal_function is not None and not self._nominal_checked:
             self._fused = self._check_traced_nominal(x)
             self._nominal_checked = True
@@ -666,18 +680,32 @@ class ShieldedController:
         return self._step_validated(xv)
 
     def _watch(self, xv: FloatArray, inputs: FloatArray, step: ControlStep) -> ControlStep:
-        """The robust margin's region hypotheses at this step (:class:`RegionMonitor`):
-        flag the step, then warn once per run or raise as the shield says."""
-        assert self._monitor is not None
-        excess = self._monitor.excess_validated(xv, inputs, step.u)
+        """The robust margin's hypotheses at this step (:class:`RegionMonitor`): the
+        region and input box, and the disturbance the measured state reveals; flag the
+        step, then warn once per run (each kind) or raise as the shield says."""
+        monitor, m = self._monitor, self.robust_margin
+        assert monitor is not None and m is not None
+        excess = monitor.excess_validated(xv, inputs, step.u)
+        expected, self._expected = self._expected, monitor.one_step
+        policy = self.shield.on_outside_region
+        if expected is not None and (gap := monitor.disturbance_excess(xv, expected)) > 0.0:
+            step._model_error = True
+            if policy == "raise" or (policy == "warn" and not self._model_error_warned):
+                message = (
+                    f"the measured state {xv.tolist()} lies {gap:.3g} outside the disturbance "
+                    f"box W = {m.w.tolist()} around the model's prediction {expected.tolist()} "
+                    "of it: the model error exceeds what the robust margin assumes, the run "
+                    "carries no robust guarantee from here (a larger w)")
+                if policy == "raise":
+                    raise OutsideRegionError(message, state=xv.copy())
+                self._model_error_warned = True
+                warnings.warn(message, ModelErrorWarning, stacklevel=3)
         if excess <= 0.0:
             return step
         step._outside = True
-        policy = self.shield.on_outside_region
         if policy == "flag" or (policy == "warn" and self._region_warned):
             return step
-        m = self.robust_margin
-        assert m is not None and m.region is not None and m.input_region is not None
+        assert m.region is not None and m.input_region is not None
         message = (
             f"at the measured state {xv.tolist()} a state of the prediction, the state itself "
             f"or the input {step.u.tolist()} lies {excess:.3g} outside the region the robust "

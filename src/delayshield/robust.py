@@ -803,6 +803,10 @@ class RegionMonitor:
     step has checked every hypothesis of the theorem about ``X`` and ``U`` up to that step
     (the plant's ``x(t + 1)`` is the next step's measured state).
 
+    The disturbance is observable too: ``d(t) = x(t + 1) - f(x(t), v(t))``, the measured
+    next state against the one-step prediction of the applied input, which the same call
+    returns (:attr:`one_step`); :meth:`disturbance_excess` compares it with the box ``W``.
+
     Parameters
     ----------
     margin : RobustMargin
@@ -854,11 +858,15 @@ class RegionMonitor:
         gaps = [ca.vertcat(ca.DM(xlo) - s, s - ca.DM(xhi)) for s in states]
         gaps += [ca.vertcat(ca.DM(ulo) - v, v - ca.DM(uhi)) for v in applied]
         self.function = ca.Function("region_excess", [x, inputs, u],
-                                    [ca.mmax(ca.vertcat(*gaps))], ["x", "inputs", "u"],
-                                    ["excess"])
+                                    [ca.mmax(ca.vertcat(*gaps)), states[1]],
+                                    ["x", "inputs", "u"], ["excess", "one_step"])
         from ._fast import FastFunction
 
         self._fast = FastFunction(self.function)
+        self.one_step = np.full(n_x, np.nan)
+        """``f(x(t), v(t))`` of the last :meth:`excess` call: the model's prediction of the
+        next measured state (a copy is kept by the caller)."""
+        self._w = np.asarray(margin.w, dtype=float)
 
     def excess(self, x: Any, inputs: Any, u: Any) -> float:
         """How far the furthest state or input of the step lies outside the region (``<= 0``:
@@ -882,7 +890,28 @@ class RegionMonitor:
 
     def excess_validated(self, xv: FloatArray, inputs: FloatArray, uv: FloatArray) -> float:
         """:meth:`excess` for arrays of the right shapes (the controllers' per-step call)."""
-        value = float(self._fast(xv, inputs, uv)[0][0])
+        out = self._fast(xv, inputs, uv)
+        self.one_step = out[1].copy()
+        value = float(out[0][0])
+        return math.inf if math.isnan(value) else value
+
+    def disturbance_excess(self, x_next: Any, predicted: Any) -> float:
+        """How far the observed disturbance ``x_next - predicted`` lies outside the box
+        ``W`` (``<= 0``: inside), less the rounding of the subtraction (``2 eps`` of the
+        operands, so an exact push of ``w`` is not flagged).
+
+        Parameters
+        ----------
+        x_next : (n_x,) array_like
+            The measured state ``x(t + 1)``.
+        predicted : (n_x,) array_like
+            :attr:`one_step` of the step at ``t``.
+        """
+        xn = np.asarray(x_next, dtype=float).reshape(-1)
+        pr = np.asarray(predicted, dtype=float).reshape(-1)
+        slack = 2.0 * _EPS * (np.abs(xn) + np.abs(pr))
+        gap = np.abs(xn - pr) - self._w - slack
+        value = float(np.max(gap)) if gap.size else 0.0
         return math.inf if math.isnan(value) else value
 
 

@@ -102,6 +102,11 @@ class Trajectory:
         robust guarantee covers the run only up to the first such step
         (:attr:`left_region_at`), and only from a start in ``C_hat(c)`` (``recovering``
         all False).
+    model_error_exceeded : (k,) bool ndarray
+        With a :class:`~delayshield.robust.RobustMargin`: ``x(t)`` was further than the
+        disturbance box ``W`` from the model's one-step prediction of it
+        (``ControlStep.model_error_exceeded``): the disturbance ``d(t - 1)`` was outside what
+        the margin assumes (all False otherwise).
     """
 
     states: NDArray[np.float64]
@@ -120,6 +125,7 @@ class Trajectory:
     projected: NDArray[np.bool_] = None  # type: ignore[assignment]
     recovering: NDArray[np.bool_] = None  # type: ignore[assignment]
     outside_region: NDArray[np.bool_] = None  # type: ignore[assignment]
+    model_error_exceeded: NDArray[np.bool_] = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         # built without the distinction (older callers): every modification counts as a
@@ -130,8 +136,9 @@ class Trajectory:
             object.__setattr__(self, "projected", self.shield_active & ~self.clipped)
         if self.recovering is None:
             object.__setattr__(self, "recovering", np.zeros_like(self.shield_active))
-        if self.outside_region is None:
-            object.__setattr__(self, "outside_region", np.zeros_like(self.shield_active))
+        for name in ("outside_region", "model_error_exceeded"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros_like(self.shield_active))
 
     @property
     def left_region_at(self) -> int | None:
@@ -220,7 +227,8 @@ class Trajectory:
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready summary: ``steps``, ``stop_reason``, ``min_h``, ``final_state``,
-        ``shield_active_steps``, ``first_unsafe_step``, ``outside_region_steps``.
+        ``shield_active_steps``, ``first_unsafe_step``, ``outside_region_steps``,
+        ``model_error_exceeded_steps``.
 
         ``steps`` is the number of completed steps, so for a run that stopped early it is
         the step ``t`` at which no permissive input was left.
@@ -233,6 +241,7 @@ class Trajectory:
             "shield_active_steps": int(np.sum(self.shield_active)),
             "first_unsafe_step": self.first_unsafe_step,
             "outside_region_steps": int(np.sum(self.outside_region)),
+            "model_error_exceeded_steps": int(np.sum(self.model_error_exceeded)),
         }
 
 
@@ -420,6 +429,7 @@ def simulate(
         certified = np.zeros(steps, dtype=bool)
         recovering = np.zeros(steps, dtype=bool)
         outside = np.zeros(steps, dtype=bool)
+        exceeded = np.zeros(steps, dtype=bool)
         h = np.empty(steps + 1)
     except MemoryError:  # above the limit inside allow_large(): say so, not a raw error
         raise SizeLimitError(
@@ -439,7 +449,7 @@ def simulate(
             shield_active=active[:k], clipped=clipped, projected=active[:k] & ~clipped,
             certified=certified[:k], h=h[: k + 1], initial_inputs=initial, delay=delay,
             stop_reason=stop_reason, stop_step=stop_step, recovering=recovering[:k],
-            outside_region=outside[:k],
+            outside_region=outside[:k], model_error_exceeded=exceeded[:k],
         )
 
     part: Literal["controller", "plant"] = "controller"
@@ -476,6 +486,7 @@ def simulate(
             active[t], certified[t] = bool(decision.modified), bool(decision.certified)
             recovering[t] = bool(getattr(controller, "recovering", False))
             outside[t] = bool(getattr(decision, "outside_region", False))
+            exceeded[t] = bool(getattr(decision, "model_error_exceeded", False))
             states[t + 1], h[t + 1] = x, h_of(x)
             k = t + 1
             if not np.all(np.isfinite(x)):

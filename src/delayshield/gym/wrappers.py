@@ -29,6 +29,7 @@ from ..errors import (
     UnsafeInitialStateError,
 )
 from ..native import build_or_fall_back
+from ..robust import ModelErrorWarning
 from ..shield import Certificate, CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem, require_same_model
 from .action_maps import ActionMap, IdentityActionMap, action_map_of, input_range
@@ -328,7 +329,9 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     :meth:`reset`), ``"recovering"``, ``"outside_region"`` (with a shield on a
     :class:`~delayshield.robust.RobustMargin`: the state, its prediction or the input left
     the margin's region this step, as for :class:`~delayshield.SafeController`; starts are
-    then judged against its tightened set ``C_hat(c)``) and, with a penalty,
+    then judged against its tightened set ``C_hat(c)``), ``"model_error_exceeded"`` (the
+    new state lies outside the margin's disturbance box around the model's prediction of
+    it) and, with a penalty,
     ``"intervention_penalty"``; for ``Discrete`` spaces also ``"action"``, the index sent.
     The observation space is the env's when ``delay == 0``; with a delay the agent
     observes the predicted state, an unbounded float64 ``Box`` of shape ``(n_x,)``.
@@ -500,7 +503,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         # a RobustMargin's region hypotheses, checked at every step (SafeController's rule)
         robust = shield.robust_margin
         self._monitor = None if robust is None else robust.monitor(system, self.delay)
-        self._region_warned = False
+        self._region_warned = self._model_error_warned = False
+        self._expected: FloatArray | None = None  # the model's prediction of the next state
         self.episode_interventions = 0
         """Steps of the current episode on which the shield modified the action."""
         self.episode_violations = 0
@@ -649,7 +653,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 f"for j < r = {b.levels(x0).tolist()}")
         self.recovering = not self._in_c_hat(x0)
         self._x = x0.copy()
-        self._region_warned = False
+        self._region_warned = self._model_error_warned = False
+        self._expected = None
         self.shield.reset()
         if self.delay > 0:
             initial = self._delay_env.initial_action
@@ -712,6 +717,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         if self._monitor is None:
             return False
         excess = self._monitor.excess_validated(self._x, self.predictor.matrix, u)
+        self._expected = self._monitor.one_step
         if excess <= 0.0:
             return False
         policy = self.shield.on_outside_region
@@ -724,6 +730,26 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 raise OutsideRegionError(message, state=self._x.copy())
             self._region_warned = True
             warnings.warn(message, OutsideRegionWarning, stacklevel=3)
+        return True
+
+    def _model_error_exceeded(self, x: FloatArray) -> bool:
+        """The measured ``x`` lies outside the robust margin's disturbance box ``W`` around
+        the model's prediction of it (:meth:`RegionMonitor.disturbance_excess`)."""
+        if self._monitor is None or self._expected is None:
+            return False
+        gap = self._monitor.disturbance_excess(x, self._expected)
+        if gap <= 0.0:
+            return False
+        policy = self.shield.on_outside_region
+        if policy == "raise" or (policy == "warn" and not self._model_error_warned):
+            message = (f"ShieldWrapper: the state {x.tolist()} lies {gap:.3g} outside the "
+                       f"disturbance box W around the model's prediction "
+                       f"{self._expected.tolist()}: the episode carries no robust guarantee "
+                       "from here (a larger w)")
+            if policy == "raise":
+                raise OutsideRegionError(message, state=x.copy())
+            self._model_error_warned = True
+            warnings.warn(message, ModelErrorWarning, stacklevel=3)
         return True
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
@@ -744,6 +770,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         obs, reward, terminated, truncated, info = self.env.step(env_action)
         info = dict(info)
         x = self._state(obs, info)
+        exceeded = self._model_error_exceeded(x)
         if self.recovering and self._in_c_hat(x):
             self.recovering = False
         self.episode_interventions += bool(result.modified)
@@ -755,7 +782,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             "x_predicted": self._x_pred.copy(),
             "episode_interventions": self.episode_interventions,
             "episode_violations": self.episode_violations, "recovering": self.recovering,
-            "outside_region": outside,
+            "outside_region": outside, "model_error_exceeded": exceeded,
         })
         if self.penalty is not None:
             cost = self.penalty(result.u, u_h, bool(result.modified))
