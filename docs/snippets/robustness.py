@@ -16,14 +16,18 @@ print(f"thresholds c={m.details[0].thresholds.round(4).tolist()} "
 # thresholds c=[0.0, 0.056] Delta_tau=0.0408 delta=0.0968
 
 push = np.array([w, -w])                           # the plant drifts towards the lead
-for delta in (0.0, m.delta):
+for margin in (0.0, m):                 # m: the RobustMargin itself, with its checks
     ctrl = ds.SafeController(system, barriers, scenario.nominal, delay=tau,
-                             shield=ds.Shield(barriers, margin=delta))
+                             shield=ds.Shield(barriers, margin=margin))
     traj = ds.simulate(system, ctrl, scenario.x0, steps=300, delay=tau,
                        disturbance=lambda t, x: push)
-    print(f"margin {delta:.4f}: safe={traj.is_safe}, min h={traj.min_h:.3f}")
+    print(f"margin {ctrl.shield.margin:.4f}: safe={traj.is_safe}, min h={traj.min_h:.3f}")
+print(f"checked: region left at {traj.left_region_at}, "  # the last run's (RobustMargin)
+      f"d outside W at {int(traj.model_error_exceeded.sum())} steps, "
+      f"inputs in {ctrl.shield.input_bounds}")
 # margin 0.0000: safe=False, min h=-0.484
 # margin 0.0968: safe=True, min h=0.000
+# checked: region left at None, d outside W at 0 steps, inputs in ([-6.0], [2.0])
 # [/margin]
 
 # [estimate]

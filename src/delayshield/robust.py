@@ -827,7 +827,8 @@ class RegionMonitor:
     >>> inflight = np.array([[0.0, 0.0]])      # (n_u, tau): u(t-2), u(t-1)
     >>> mon.excess([20.0, 50.0], inflight, [0.0]) <= 0.0
     True
-    >>> round(mon.excess([29.9, 50.0], np.array([[2.0, 2.0]]), [0.0]), 6)  # v: 29.9 + 0.2 + 0.2
+    >>> # speeding up at 2 m/s^2 from v = 29.9: 29.9 + 0.2 + 0.2 leaves v <= 30 by 0.3
+    >>> round(mon.excess([29.9, 50.0], np.array([[2.0, 2.0]]), [0.0]), 6)
     0.3
     """
 

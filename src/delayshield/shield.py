@@ -764,6 +764,16 @@ class Shield:
             return math.inf
         return float(np.min(self.psi_values(x, u, p)))
 
+    @property
+    def input_bounds(self) -> tuple[list[float], list[float]]:
+        """The input bounds the shield enforces ``(lower, upper)``: the system's, intersected
+        with a :class:`~delayshield.robust.RobustMargin`'s input box."""
+        if self._pass_through:
+            if self.system is None:
+                return [], []
+            return self.system.lower_bounds.tolist(), self.system.upper_bounds.tolist()
+        return self._lower.tolist(), self._upper.tolist()
+
     def within_bounds(self, u: NDArray[np.float64]) -> bool:
         """``lower <= u <= upper`` (a validated ``(n_u,)`` array)."""
         return self._within_bounds(u)
