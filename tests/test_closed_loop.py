@@ -402,6 +402,14 @@ def test_a_robust_margin_is_refused_where_its_theorem_does_not_apply():
     result = sh.filter([-5.0, 0.0], [9.0])  # far from the wall: only the box binds
     assert result.certified and result.u.tolist() == [5.0]
     assert not sh.certify([-5.0, 0.0], [5.5]).certified
+    assert sh.input_bounds == ([-3.0], [5.0])
+    try:
+        native = sh.compile()
+    except ds.CompilerNotFoundError:
+        native = None
+    if native is not None:  # the C filter applies the same box
+        assert native.filter([-5.0, 0.0], [9.0]).u.tolist() == [5.0]
+        assert native.filter([0.0, 0.0], [-9.0]).u.tolist() == [-3.0]
     # pickled with its margin (the checks come back with it)
     import pickle
 
