@@ -637,7 +637,7 @@ class RobustMargin:
     Attributes
     ----------
     delta : float
-        The float margin for a shield of tolerance :attr:`tol`: the smallest double with
+        The float margin for a shield of tolerance ``tol``: the smallest double with
         ``delta - tol >= required_psi`` in floating point (a shield certifies a refined
         answer at ``psi_r >= margin - tol``), so that every certified input meets the
         theorem's bound.
@@ -646,7 +646,7 @@ class RobustMargin:
         ``BarrierMargin.delta``). Every applied input needs ``psi_r >= required_psi`` at
         its predicted state.
     tol : float
-        The certification tolerance :attr:`delta` absorbs (``robust_margin(tol=...)``,
+        The certification tolerance ``delta`` absorbs (``robust_margin(tol=...)``,
         default the shield's default ``1e-9``). :meth:`margin_for` gives the margin for
         another.
     method : str
@@ -705,8 +705,8 @@ class RobustMargin:
 
     @property
     def tau(self) -> int:
-        """The delay the margin covers: every prediction horizon ``k <= tau`` (a controller
-        compensating a longer delay is not covered)."""
+        """The longest prediction the margin covers (every horizon ``k <= tau``); a controller
+        compensating a longer delay is not covered."""
         return int(self.tube.tau)
 
     def margin_for(self, tol: float) -> float:
