@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import sys
+import importlib.util
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +51,11 @@ nitpick_ignore = [
     ("py:exc", "gymnasium.error.ResetNeeded"),
     ("py:class", "gymnasium.vector.VectorEnv"),
 ]
+
+# The ROS 2 nodes import rclpy (extra ros2); without it their pages are built from mocks.
+if importlib.util.find_spec("rclpy") is None:
+    autodoc_mock_imports = ["rclpy", "rcl_interfaces", "std_msgs", "geometry_msgs",
+                            "nav_msgs", "diagnostic_msgs"]
 
 # -- autodoc / napoleon ------------------------------------------------------------------
 # The numpydoc docstrings carry the types in prose ("(n_x,) array_like", "callable",

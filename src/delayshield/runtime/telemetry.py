@@ -1,19 +1,61 @@
-"""What a runtime run recorded: per step, per nominal computation, and a summary."""
+"""What a runtime run recorded: per step, per nominal computation, and a summary.
+
+:class:`TelemetryRecorder` sits beside the fast stage: the driver hands it one
+:class:`StepRecord` per instant (the release, the commit, the measured state) and the
+nominal computations as they start and finish; :meth:`TelemetryRecorder.finish` builds the
+:class:`Telemetry` arrays once, at the end.
+"""
 
 from __future__ import annotations
 
 import csv
 import json
 import math
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+if TYPE_CHECKING:
+    from .actuator import Release
+    from .fast import Commit
+    from .stages import NominalOutcome
+
+
+_SOURCE = "_delayshield_source"  # the part of the loop an exception came from
+_STOP_REASONS = {"plant": "plant_error", "fallback": "fallback_error",
+                 "nominal": "nominal_error", "stage": "worker_error"}
+
+
+def tag_source(exc: BaseException, source: str) -> None:
+    """Remember where ``exc`` came from (``"plant"``, ``"fallback"``, ``"nominal"``,
+    ``"stage"``; the first tag wins), for the run's ``stop_reason``."""
+    if getattr(exc, _SOURCE, None) is None:
+        try:
+            setattr(exc, _SOURCE, source)
+        except AttributeError:  # pragma: no cover - an exception type without a __dict__
+            pass
+
+
+def stop_reason_of(exc: BaseException) -> str:
+    """The ``stop_reason`` of a run that ``exc`` ended (see :class:`Telemetry`)."""
+    from ..errors import NominalStageError, ShieldInfeasible
+
+    if isinstance(exc, ShieldInfeasible):
+        return "infeasible"
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted"
+    if isinstance(exc, NominalStageError):
+        return "worker_error"
+    return _STOP_REASONS.get(getattr(exc, _SOURCE, None) or "", "error")
+
+
 __all__ = ["DEGRADED_FAILURE_FRACTION", "DEGRADED_FALLBACK_FRACTION", "DEGRADED_HELD_FRACTION",
-           "DIVERGENCE_RATIO", "Telemetry", "Verdict"]
+           "DIVERGENCE_RATIO", "ComputationRecord", "StepRecord", "Telemetry",
+           "TelemetryRecorder", "Verdict", "stop_reason_of", "tag_source"]
 
 FloatArray = NDArray[np.float64]
 SAFE_TOL = 1e-9
@@ -159,6 +201,16 @@ class Telemetry:
         (raised or returned an invalid input), ``"unfinished"``.
     nominal_errors : tuple of str
         The first few failure messages.
+    loop : {"python", "native"}
+        Who ran the instants: the Python driver or the native loop's thread.
+    stale_state : (n,) bool ndarray or None
+        Native loop: the state was older than one period at the deadline (no commit;
+        the slot released its backup or held, flagged). None for the Python loop.
+    state_age : (n,) ndarray or None
+        Native loop: deadline minus the time stamp of the state read (seconds).
+    realtime : dict
+        Native loop: ``sched_fifo`` and ``memory_locked`` (granted or not), records
+        ``dropped`` and offers ``rejected``.
     stop_reason : str
         Why the run ended: ``"completed"``, ``"plant_done"``; or, with the telemetry
         attached to the exception that ended it (``.telemetry``): ``"infeasible"`` (the
@@ -222,6 +274,10 @@ class Telemetry:
     worker_restarts: int = 0
     task_met: bool | None = None
     notes: tuple[str, ...] = field(default=())
+    loop: str = "python"
+    stale_state: NDArray[np.bool_] | None = None
+    state_age: FloatArray | None = None
+    realtime: dict[str, Any] = field(default_factory=dict)
     recovering: NDArray[np.bool_] = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
@@ -232,6 +288,12 @@ class Telemetry:
     def steps(self) -> int:
         """Sampling instants run."""
         return int(self.time.size)
+
+    @property
+    def _stale(self) -> NDArray[np.bool_]:
+        if self.stale_state is None:
+            return np.zeros(self.steps, dtype=bool)
+        return self.stale_state
 
     @property
     def nominal_latency(self) -> FloatArray:
@@ -312,9 +374,15 @@ class Telemetry:
                     f"the state diverged: |x[{i}]| reached {big[i]:.3g}, more than "
                     f"{DIVERGENCE_RATIO:g} times the initial scale (from step {t}); "
                     "h stayed safe but the loop is unstable")
-        short = int(np.sum(~self.certified))
+        stale = int(np.sum(self._stale))
+        if stale > DEGRADED_HELD_FRACTION * max(n, 1):
+            reasons.append(f"{stale} of {n} instants ({stale / n:.0%}) had a stale state (older "
+                           "than one period at the deadline): no commit, the backup or the "
+                           "held value was released")
+        missed = ~self.certified & ~self._stale
+        short = int(np.sum(missed))
         if short:
-            best = float(np.max(self.psi[~self.certified]))
+            best = float(np.max(self.psi[missed]))
             reasons.append(
                 f"{short} of {n} commits found no input with psi_r >= margin "
                 f"{self.margin:g} (the largest psi_r found there: {best:.3g}); "
@@ -348,7 +416,8 @@ class Telemetry:
             "safe": self.safe,
             "min_h": float(self.h.min()),
             "uncertified_steps": int(np.sum(~self.applied_certified)),
-            "uncertified_commits": int(np.sum(~self.certified)),
+            "uncertified_commits": int(np.sum(~self.certified & ~self._stale)),
+            "stale_states": int(np.sum(self._stale)),
             "deadline_misses": self.deadline_misses,
             "deadline_miss_rate": self.deadline_misses / deadline_passed if deadline_passed
             else 0.0,
@@ -389,6 +458,9 @@ class Telemetry:
             "warmup_time": self.warmup_time,
             "worker_restarts": self.worker_restarts,
             "notes": list(self.notes),
+            "loop": self.loop,
+            "state_age": (_stats(self.state_age) if self.state_age is not None else None),
+            "realtime": dict(self.realtime),
         })
 
     _STEP_FIELDS = ("time", "lateness", "applied_source", "applied_certified", "target_slot",
@@ -431,3 +503,162 @@ class Telemetry:
             for k in range(n):
                 w.writerow([_jsonable(col[k]) for col in cols.values()])
         return p
+
+
+@dataclass(frozen=True, slots=True)
+class StepRecord:
+    """One sampling instant as the driver saw it.
+
+    Attributes
+    ----------
+    instant : int
+    lateness : float
+        How late the driver woke up for the instant (seconds).
+    state : (n_x,) ndarray
+        The measured ``x(k)``.
+    release : Release
+        What the actuator released in slot ``k``.
+    commit : Commit
+        What the fast stage committed to slot ``k + tau_s``.
+    """
+
+    instant: int
+    lateness: float
+    state: FloatArray
+    release: Release
+    commit: Commit
+
+
+@dataclass(frozen=True, slots=True)
+class ComputationRecord:
+    """One nominal computation of the slow stage.
+
+    Attributes
+    ----------
+    start_instant, slot : int
+        The instant it started at and the slot it was for.
+    started, finished : float
+        Clock times (``finished = inf`` while it runs).
+    status : {"unfinished", "on_time", "late", "failed"}
+    """
+
+    start_instant: int
+    slot: int
+    started: float
+    finished: float = math.inf
+    status: str = "unfinished"
+
+
+class TelemetryRecorder:
+    """Collects a run's records; :meth:`finish` turns them into :class:`Telemetry`.
+
+    Parameters
+    ----------
+    n_x, n_u : int
+        Dimensions (for empty runs).
+    max_errors : int
+        Failure messages kept (the first ones).
+    **settings
+        The :class:`Telemetry` settings fields (``period``, ``tau_s``, ``tau_h``, ``mode``,
+        ``executor``, ``clock``, ``backup_chain``, ``margin``).
+    """
+
+    def __init__(self, n_x: int, n_u: int, *, max_errors: int = 10, **settings: Any) -> None:
+        self.n_x, self.n_u = int(n_x), int(n_u)
+        self.settings = settings
+        self.steps: list[StepRecord] = []
+        self.computations: dict[int, ComputationRecord] = {}
+        self.errors: list[str] = []
+        self.max_errors = int(max_errors)
+        self.t0 = 0.0
+        self.realtime: dict[str, Any] = {}
+        self._stale: list[bool] = []
+        self._age: list[float] = []
+
+    def stale(self, instant: int, stale: bool, state_age: float) -> None:
+        """Native loop: whether instant ``instant``'s state was stale, and its age."""
+        self._stale.append(bool(stale))
+        self._age.append(float(state_age))
+
+    def record(self, step: StepRecord) -> None:
+        """Record one instant (its commit included)."""
+        self.steps.append(step)
+        if step.commit.error is not None:
+            self.error(step.commit.error)
+
+    def error(self, message: str) -> None:
+        """Keep a failure message (the first ``max_errors``)."""
+        if len(self.errors) < self.max_errors:
+            self.errors.append(message)
+
+    def started(self, start_instant: int, slot: int, started: float) -> None:
+        """A nominal computation started (clock time ``started``)."""
+        self.computations[start_instant] = ComputationRecord(start_instant, slot, started)
+
+    def finished(self, outcome: NominalOutcome, status: str) -> None:
+        """A computation's outcome arrived with ``status`` (``on_time``/``late``/
+        ``failed``)."""
+        rec = self.computations[outcome.start_instant]
+        self.computations[outcome.start_instant] = replace(rec, finished=outcome.finished,
+                                                           status=status)
+        if outcome.plan is None:
+            self.error(f"instant {outcome.start_instant}: {outcome.error}")
+
+    def finish(self, final_state: FloatArray, h_of: Callable[[FloatArray], float], *,
+               stop_reason: str = "completed", **extra: Any) -> Telemetry:
+        """The :class:`Telemetry` of the recorded steps and ``final_state`` (``x(n)``;
+        NaN when it was never read); ``extra``: further :class:`Telemetry` fields
+        (``stop_message``, ``warmup_time``, ``worker_restarts``, ``task_met``,
+        ``notes``)."""
+        steps = self.steps
+        n, n_x, n_u = len(steps), self.n_x, self.n_u
+        T = float(self.settings["period"])
+        states = np.empty((n + 1, n_x))
+        for i, s in enumerate(steps):
+            states[i] = s.state
+        states[n] = final_state
+
+        def floats(get: Callable[[StepRecord], Any], width: int = 0) -> FloatArray:
+            if width:
+                out = np.empty((n, width))
+                for i, s in enumerate(steps):
+                    out[i] = get(s)
+                return out
+            return np.array([get(s) for s in steps], dtype=np.float64).reshape(n)
+
+        def typed(get: Callable[[StepRecord], Any], dtype: Any) -> NDArray[Any]:
+            return np.array([get(s) for s in steps], dtype=dtype).reshape(n)
+
+        comps = [self.computations[k] for k in sorted(self.computations)]
+        t0 = self.t0
+        return Telemetry(
+            **self.settings,
+            time=np.arange(n, dtype=np.float64) * T,
+            lateness=floats(lambda s: s.lateness),
+            states=states, h=np.array([h_of(states[i]) for i in range(n + 1)]),
+            applied=floats(lambda s: s.release.u, n_u),
+            applied_source=typed(lambda s: s.release.source, str),
+            applied_certified=typed(lambda s: s.release.certified, bool),
+            target_slot=typed(lambda s: s.commit.slot, np.int64),
+            x_predicted=floats(lambda s: s.commit.x_predicted, n_x),
+            proposal_source=typed(lambda s: s.commit.source, str),
+            proposal_age=typed(lambda s: s.commit.age, np.int64),
+            u_nominal=floats(lambda s: s.commit.u_nominal, n_u),
+            u_committed=floats(lambda s: s.commit.u, n_u),
+            shield_active=typed(lambda s: s.commit.modified, bool),
+            certified=typed(lambda s: s.commit.certified, bool),
+            psi=floats(lambda s: s.commit.psi),
+            fast_latency=floats(lambda s: s.commit.latency),
+            chain_latency=floats(lambda s: s.commit.chain_latency),
+            fast_duration=floats(lambda s: s.commit.duration),
+            fast_overrun=typed(lambda s: not s.commit.accepted
+                               and s.commit.source != "stale_state", bool),
+            nominal_start_instant=np.array([c.start_instant for c in comps], dtype=np.int64),
+            nominal_slot=np.array([c.slot for c in comps], dtype=np.int64),
+            nominal_started=np.array([c.started - t0 for c in comps], dtype=float),
+            nominal_finished=np.array([c.finished - t0 for c in comps], dtype=float),
+            nominal_status=np.array([c.status for c in comps], dtype=str),
+            nominal_errors=tuple(self.errors), stop_reason=stop_reason,
+            stale_state=(np.array(self._stale[:n], dtype=bool) if self._stale else None),
+            state_age=(np.array(self._age[:n], dtype=float) if self._age else None),
+            realtime=dict(self.realtime), **extra)
