@@ -13,7 +13,12 @@ import numpy as np
 import pytest
 
 from delayshield import SafeController, Shield, simulate
-from delayshield.errors import InvalidInputError, ShieldInfeasible, UnsafeInitialStateError
+from delayshield.errors import (
+    DegradedRunWarning,
+    InvalidInputError,
+    ShieldInfeasible,
+    UnsafeInitialStateError,
+)
 from delayshield.runtime import (
     ActuatorBuffer,
     Fixed,
@@ -911,3 +916,67 @@ def test_runtime_with_an_unattainable_margin_says_so():
     assert s["uncertified_commits"] == 40 and s["max_psi"] < s["margin"] == 2 * best
     assert any("the margin may exceed what is attainable" in r for r in s["degraded_reasons"])
     assert s["notes"] and s["verdict"] == "unsafe"  # uncertified releases
+
+
+# ------------------------------------------------------- the robust margin's hypotheses (#21)
+def _robust_wall_runtime(region_high_p, **shield_kwargs):
+    """The wall (p+ = p + T v, v+ = v + T a, |a| <= 2, h = 1 - p, alphas 0.1), a nominal
+    that pushes into it, the robust margin of w = 0.01 for the shield's delay tau_s = 1."""
+    from delayshield import DiscreteSystem, HighOrderCBF
+    from delayshield.robust import robust_margin
+
+    T_w = 0.1
+    system = DiscreteSystem(lambda x, u: [x[0] + T_w * x[1], x[1] + T_w * u[0]], 2, 1,
+                            input_bounds=(-2.0, 2.0), name="wall")
+    barrier = HighOrderCBF(system, lambda x: 1 - x[0], [0.1, 0.1], name="wall")
+    m = robust_margin(system, barrier, 0.01, 1, ([-5.0, -3.0], [region_high_p, 3.0]))
+    cfg = RuntimeConfig(period=T_w, executor="simulated", nominal_delay=1,
+                        nominal_compute_time=Fixed(0.05), fast_compute_time=Fixed(0.0))
+    rt = Runtime(system, barrier, lambda x: np.array([2.0]), cfg,
+                 shield=Shield(barrier, margin=m, **shield_kwargs), backend="python")
+    return system, rt, m
+
+
+def _push(w):
+    return lambda k, x, u, rng: np.array(w)
+
+
+def test_the_runtime_checks_the_robust_margins_hypotheses():
+    """Shield(margin=RobustMargin) in the two-stage runtime: the start is judged against
+    C_hat(c); after the run the telemetry flags the instants whose state, prediction or
+    input left the region (a region short of the wall: h reaches -0.1 with every release
+    certified) and the slots whose observed disturbance left W; the verdict says so,
+    degraded, not unsafe; on_outside_region="raise" raises with the telemetry attached."""
+    from delayshield.errors import OutsideRegionError
+
+    system, rt, m = _robust_wall_runtime(1.5)
+    with pytest.raises(UnsafeInitialStateError, match=r"tightened set C_hat\(c\)"):
+        rt.run(SimulatedPlant(system, [1.0, 0.0]), 10)  # in C_hat, not in C_hat(c)
+    tel = rt.run(SimulatedPlant(system, [1.0, 0.0], disturbance=_push([0.01, 0.01])), 150,
+                 on_unsafe_start="recover")
+    assert tel.recovering[0] and not tel.outside_region.any()
+    assert not tel.model_error_exceeded.any()  # the push is W's corner, inside
+    system, rt, m = _robust_wall_runtime(1.5)
+    with pytest.warns(DegradedRunWarning, match="box W"):
+        tel = rt.run(SimulatedPlant(system, [0.0, 0.0], disturbance=_push([0.0, 0.03])), 60)
+    assert tel.model_error_exceeded.all() and "model_error_exceeded_steps" in tel.summary()
+    system, rt, m = _robust_wall_runtime(0.5)
+    with pytest.warns(DegradedRunWarning, match="left the region"):
+        tel = rt.run(SimulatedPlant(system, [0.0, 0.0], disturbance=_push([0.01, 0.01])), 300)
+    assert tel.safe is False and tel.applied_certified.all() and tel.h.min() < -0.09
+    first = int(np.argmax(tel.outside_region))
+    assert tel.outside_region[first:].all() and m.covers(tel.states[:first + 1])
+    v = tel.verdict()
+    assert any("region of the shield's robust margin at instant" in r for r in v.reasons)
+    system, rt, m = _robust_wall_runtime(0.6)  # no disturbance: left the region, still safe
+    with pytest.warns(DegradedRunWarning, match="left the region"):
+        tel = rt.run(SimulatedPlant(system, [0.0, 0.0]), 300)
+    assert tel.safe and tel.outside_region.any() and tel.verdict().label == "degraded"
+    system, rt, m = _robust_wall_runtime(0.5, on_outside_region="raise")
+    with pytest.raises(OutsideRegionError) as info:
+        rt.run(SimulatedPlant(system, [0.0, 0.0], disturbance=_push([0.01, 0.01])), 300)
+    assert info.value.telemetry.outside_region.any()
+    with pytest.raises(InvalidInputError, match="up to tau = 1"):
+        Runtime(system, rt.barriers, lambda x: np.array([2.0]),
+                RuntimeConfig(period=0.1, executor="simulated", shield_delay=2,
+                              nominal_delay=2), shield=rt.shield, backend="python")

@@ -50,8 +50,10 @@ from ..controller import InitialInputs
 from ..errors import (
     DegradedRunWarning,
     InvalidInputError,
+    OutsideRegionError,
     SizeLimitError,
     UnattainableMarginWarning,
+    UnsafeInitialStateError,
 )
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
@@ -277,7 +279,11 @@ class Runtime:
         ``backend="auto"``, its Python filter is used, with a warning). Its
         ``on_infeasible`` policy applies: ``"raise"`` stops the run with
         :class:`~delayshield.errors.ShieldInfeasible`; ``"best_effort"`` commits the best
-        input flagged uncertified.
+        input flagged uncertified. A shield on a :class:`~delayshield.robust.RobustMargin`
+        (computed for ``tau >= tau_s``, the shield's delay) starts the run from its
+        tightened set ``C_hat(c)`` and has its hypotheses checked after the run
+        (``Telemetry.outside_region``, ``model_error_exceeded``, the verdict; its
+        ``on_outside_region="raise"`` raises then, with the telemetry attached).
     fallback : callable, optional
         A fast backup policy ``x -> u`` used when no proposal for a slot arrived in time
         (and as the backup chain's nominal); default: hold the last proposal.
@@ -357,6 +363,9 @@ class Runtime:
         self._f = FastFunction(system.function)
         self.fast_backend: Literal["native", "python"] = self._choose_fast_backend()
         """How the fast stage runs (see ``RuntimeConfig.fast_stage``)."""
+        robust = self.shield.robust_margin
+        # a RobustMargin's hypotheses, for the shield's delay tau_s (refused above its tau)
+        self._monitor = None if robust is None else robust.monitor(system, config.tau_s)
 
     def _choose_fast_backend(self) -> Literal["native", "python"]:
         cfg = self.config
@@ -519,6 +528,13 @@ class Runtime:
             worker_restarts=slow.restarts if slow is not None else 0,
             task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes),
             recovering=self._recovering(states))
+        telemetry = self._robust_checks(telemetry)
+        if stopped is None and self.shield.on_outside_region == "raise" and (
+                telemetry.outside_region.any() or telemetry.model_error_exceeded.any()):
+            stopped = OutsideRegionError(
+                "Runtime.run: the run left the robust margin's region or its disturbance "
+                "box (Telemetry.outside_region, model_error_exceeded; checked after the run): "
+                "it carries no robust guarantee from there")
         return self._finished(telemetry, stopped, stacklevel=4 + depth)
 
     # -- the loop -----------------------------------------------------------------------
@@ -532,7 +548,7 @@ class Runtime:
         stage's condition drives it back (:meth:`SafeController.reset
         <delayshield.controller.SafeController.reset>` states the rate), and
         ``Telemetry.recovering`` flags the instants before a measured state is in ``C_hat``
-        again.
+        again (``C_hat(c)`` with a :class:`~delayshield.robust.RobustMargin`).
 
         At each instant the driver sleeps to ``t0 + k T``, reads ``x(k)``, releases slot
         ``k`` to the plant, hands the slow stage's finished proposals to the fast stage,
@@ -856,6 +872,17 @@ class Runtime:
         """Step 2 on ``stage`` with the fallback (else the nominal) under the time limit;
         an uncertified (best-effort) chain is noted and warned about."""
         cfg = self.config
+        robust = self.shield.robust_margin
+        if robust is not None:  # the robust theorem starts in C_hat(c), inside C_hat
+            short = robust.tightened_deficits(x0)
+            if short and require_safe:
+                b, levels, c = short[0]
+                raise UnsafeInitialStateError(
+                    f"x0 = {x0.tolist()} is not in the tightened set C_hat(c) of barrier "
+                    f"{b.name!r}, where the robust margin's guarantee starts: psi_j(x0, 0) = "
+                    f"{levels.tolist()}, thresholds c_j = {c.tolist()} "
+                    "(on_unsafe_start='recover' accepts it, flagged recovering)")
+            require_safe = require_safe and not short
         name = "fallback(x)" if self.fallback is not None else "nominal(x)"
         call = TimeLimitedCall(self.fallback if self.fallback is not None else self.nominal,
                                cfg.nominal_time_limit, name)
@@ -892,13 +919,52 @@ class Runtime:
         return telemetry
 
     def _recovering(self, states: list[FloatArray]) -> NDArray[np.bool_]:
-        """From the start until a measured state is in ``C_hat`` (to ``1e-9``)."""
+        """From the start until a measured state is in ``C_hat`` (to ``1e-9``; ``C_hat(c)``
+        with a :class:`~delayshield.robust.RobustMargin`)."""
+        robust = self.shield.robust_margin
         out = np.zeros(len(states), dtype=bool)
         for i, x in enumerate(states):
-            if all(b.in_safe_set(x, tol=1e-9) for b in self.barriers):
+            if robust is not None:
+                if np.all(np.isfinite(x)) and robust.in_tightened_set(x, tol=1e-9):
+                    break
+            elif all(b.in_safe_set(x, tol=1e-9) for b in self.barriers):
                 break
             out[i] = True
         return out
+
+    def _robust_checks(self, telemetry: Telemetry) -> Telemetry:
+        """The robust margin's hypotheses over the recorded run (both drivers, after the
+        run): per instant the measured state, the prediction chain through the inputs of
+        slots ``k .. k + tau_s - 1`` (released, or committed for slots after the run), the
+        state the commit was certified at and the committed input against the region and
+        input box; the disturbance ``x(k + 1) - f(x(k), applied(k))`` against ``W``."""
+        monitor = self._monitor
+        if monitor is None or not telemetry.steps:
+            return telemetry
+        m = monitor.margin
+        assert m.region is not None
+        n, tau_s = telemetry.steps, self.config.tau_s
+        xs, applied, committed = telemetry.states, telemetry.applied, telemetry.u_committed
+        outside = np.zeros(n, dtype=bool)
+        exceeded = np.zeros(n, dtype=bool)
+        stale = telemetry._stale
+        for k in range(n):
+            x = xs[k]
+            if not np.all(np.isfinite(x)):
+                outside[k] = True
+                continue
+            slots = [applied[j] if j < n else committed[j - tau_s]
+                     for j in range(k, k + tau_s)]
+            inflight = np.array(slots, dtype=float).T.reshape(-1, tau_s)
+            u = committed[k] if not stale[k] and np.all(np.isfinite(committed[k])) else (
+                inflight[:, -1])
+            excess = monitor.excess(x, inflight, u)
+            if not stale[k]:
+                excess = max(excess, 0.0 if m.covers(telemetry.x_predicted[k]) else math.inf)
+            outside[k] = excess > 0.0
+            if k + 1 <= n and np.all(np.isfinite(xs[k + 1])):
+                exceeded[k] = monitor.disturbance_excess(xs[k + 1], monitor.one_step) > 0.0
+        return replace(telemetry, outside_region=outside, model_error_exceeded=exceeded)
 
     @staticmethod
     def _task_met(task: Callable[[FloatArray], Any] | None, states: FloatArray,

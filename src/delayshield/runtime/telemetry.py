@@ -231,7 +231,17 @@ class Telemetry:
         call failed, the task raised).
     recovering : (n + 1,) bool ndarray
         The run started outside ``C_hat`` (``run(..., on_unsafe_start="recover")``) and the
-        measured state was not back in it yet (all False otherwise).
+        measured state was not back in it yet (all False otherwise); with a shield on a
+        :class:`~delayshield.robust.RobustMargin`, outside its tightened set ``C_hat(c)``.
+    outside_region : (n,) bool ndarray
+        With a shield on a :class:`~delayshield.robust.RobustMargin`: at instant ``k`` the
+        measured state, the prediction chain to ``xhat(k + tau_s)`` (through the inputs of
+        slots ``k .. k + tau_s - 1``), the state the commit was certified at or the
+        committed input lay outside the margin's region or input box; the robust guarantee
+        covers the run only up to the first such instant (all False otherwise).
+    model_error_exceeded : (n,) bool ndarray
+        With a :class:`~delayshield.robust.RobustMargin`: the disturbance of slot ``k``,
+        ``x(k + 1) - f(x(k), applied(k))``, lay outside the margin's box ``W``.
     """
 
     period: float
@@ -279,10 +289,15 @@ class Telemetry:
     state_age: FloatArray | None = None
     realtime: dict[str, Any] = field(default_factory=dict)
     recovering: NDArray[np.bool_] = None  # type: ignore[assignment]
+    outside_region: NDArray[np.bool_] = None  # type: ignore[assignment]
+    model_error_exceeded: NDArray[np.bool_] = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         if self.recovering is None:
             object.__setattr__(self, "recovering", np.zeros(self.h.shape, dtype=bool))
+        for name in ("outside_region", "model_error_exceeded"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros(self.time.shape, dtype=bool))
 
     @property
     def steps(self) -> int:
@@ -388,6 +403,18 @@ class Telemetry:
                 f"{self.margin:g} (the largest psi_r found there: {best:.3g}); "
                 + ("the margin may exceed what is attainable" if self.margin > 0 and
                    best < self.margin and short == n else "best effort, uncertified"))
+        outside = np.flatnonzero(self.outside_region)
+        if outside.size:
+            reasons.append(
+                f"the run left the region of the shield's robust margin at instant "
+                f"{int(outside[0])} ({outside.size} of {n} instants): the margin's guarantee "
+                "covers it only up to there")
+        exceeded = np.flatnonzero(self.model_error_exceeded)
+        if exceeded.size:
+            reasons.append(
+                f"the observed disturbance x(k+1) - f(x(k), u(k)) left the robust margin's "
+                f"box W at {exceeded.size} of {n} instants (first at {int(exceeded[0])}): the "
+                "margin's guarantee assumes it inside")
         safe = self.safe
         certified = bool(np.all(self.applied_certified))
         completed = self.stop_reason in ("completed", "plant_done")
@@ -430,6 +457,8 @@ class Telemetry:
             "backup_releases": int(np.sum(released == "backup")),
             "held_releases": int(np.sum(released == "held")),
             "shield_active_steps": int(np.sum(self.shield_active)),
+            "outside_region_steps": int(np.sum(self.outside_region)),
+            "model_error_exceeded_steps": int(np.sum(self.model_error_exceeded)),
             "nominal_computations": n_comp,
             "nominal_failures": int(np.sum(self.nominal_status == "failed")),
             "nominal_latency": _stats(self.nominal_latency),
@@ -465,7 +494,8 @@ class Telemetry:
 
     _STEP_FIELDS = ("time", "lateness", "applied_source", "applied_certified", "target_slot",
                     "proposal_source", "proposal_age", "shield_active", "certified", "psi",
-                    "fast_latency", "chain_latency", "fast_duration", "fast_overrun")
+                    "fast_latency", "chain_latency", "fast_duration", "fast_overrun",
+                    "outside_region", "model_error_exceeded")
 
     def to_dict(self) -> dict[str, Any]:
         """Summary, per-step series and per-computation records (JSON-ready)."""
