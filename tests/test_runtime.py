@@ -949,9 +949,16 @@ def test_the_runtime_checks_the_robust_margins_hypotheses():
     degraded, not unsafe; on_outside_region="raise" raises with the telemetry attached."""
     from delayshield.errors import OutsideRegionError
 
+    from delayshield.runtime import FastStage, VirtualClock
+
     system, rt, m = _robust_wall_runtime(1.5)
     with pytest.raises(UnsafeInitialStateError, match=r"tightened set C_hat\(c\)"):
         rt.run(SimulatedPlant(system, [1.0, 0.0]), 10)  # in C_hat, not in C_hat(c)
+    stage = FastStage(system, rt.shield, period=0.1, fallback=lambda x: np.array([0.0]),
+                      clock=VirtualClock())  # a fast stage driven by hand: the same rule
+    with pytest.raises(UnsafeInitialStateError, match=r"tightened set C_hat\(c\)"):
+        stage.reset([1.0, 0.0])
+    assert stage.reset([1.0, 0.0], require_safe=False).certified
     tel = rt.run(SimulatedPlant(system, [1.0, 0.0], disturbance=_push([0.01, 0.01])), 150,
                  on_unsafe_start="recover")
     assert tel.recovering[0] and not tel.outside_region.any()

@@ -53,7 +53,6 @@ from ..errors import (
     OutsideRegionError,
     SizeLimitError,
     UnattainableMarginWarning,
-    UnsafeInitialStateError,
 )
 from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
@@ -872,17 +871,6 @@ class Runtime:
         """Step 2 on ``stage`` with the fallback (else the nominal) under the time limit;
         an uncertified (best-effort) chain is noted and warned about."""
         cfg = self.config
-        robust = self.shield.robust_margin
-        if robust is not None:  # the robust theorem starts in C_hat(c), inside C_hat
-            short = robust.tightened_deficits(x0)
-            if short and require_safe:
-                b, levels, c = short[0]
-                raise UnsafeInitialStateError(
-                    f"x0 = {x0.tolist()} is not in the tightened set C_hat(c) of barrier "
-                    f"{b.name!r}, where the robust margin's guarantee starts: psi_j(x0, 0) = "
-                    f"{levels.tolist()}, thresholds c_j = {c.tolist()} "
-                    "(on_unsafe_start='recover' accepts it, flagged recovering)")
-            require_safe = require_safe and not short
         name = "fallback(x)" if self.fallback is not None else "nominal(x)"
         call = TimeLimitedCall(self.fallback if self.fallback is not None else self.nominal,
                                cfg.nominal_time_limit, name)

@@ -55,7 +55,12 @@ from .._tracing import as_nominal_output, as_nonnegative_int, as_vector
 from ..barrier import HighOrderCBF
 from ..controller import InitialInputs, initial_inputs
 from ..delay import Predictor
-from ..errors import InvalidInputError, NominalTimeoutError, ShieldInfeasible
+from ..errors import (
+    InvalidInputError,
+    NominalTimeoutError,
+    ShieldInfeasible,
+    UnsafeInitialStateError,
+)
 from ..native.fast_layout import PROPOSAL_SOURCES
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
@@ -300,7 +305,8 @@ class FastStageBase:
         Parameters
         ----------
         x0 : (n_x,) array_like
-            The measured initial state (must lie in ``C_hat``).
+            The measured initial state (must lie in ``C_hat``; in the tightened set
+            ``C_hat(c)`` with a shield on a :class:`~delayshield.robust.RobustMargin`).
         nominal : callable, optional
             ``x -> u`` (or a plan) for the chain; default the ``fallback``. Its input at the
             last slot's state is the proposal held until one arrives.
@@ -319,7 +325,7 @@ class FastStageBase:
         Raises
         ------
         UnsafeInitialStateError
-            If ``x0`` is not in ``C_hat``.
+            If ``x0`` is not in ``C_hat`` (``C_hat(c)``), with ``require_safe``.
         ShieldInfeasible
             If the chain has no permissive input (with ``on_infeasible="raise"``).
         InvalidInputError
@@ -346,6 +352,16 @@ class FastStageBase:
                 raise InvalidInputError(f"Step 2: {label} at {x.tolist()}: {err}")
             return plan[0]
 
+        robust = self.shield.robust_margin
+        if robust is not None:  # its theorem starts in the tightened set C_hat(c)
+            short = robust.tightened_deficits(x0v)
+            if short and require_safe:
+                b, levels, c = short[0]
+                raise UnsafeInitialStateError(
+                    f"x0 = {x0v.tolist()} is not in the tightened set C_hat(c) of barrier "
+                    f"{b.name!r}, where the robust margin's guarantee starts: psi_j(x0, 0) "
+                    f"= {levels.tolist()}, thresholds c_j = {c.tolist()}")
+            require_safe = require_safe and not short
         init = initial_inputs(
             self.system, self.barriers, self.filter, first_input, x0v, tau_s + L,
             allow_uncertified=self.shield.on_infeasible == "best_effort",
