@@ -26,8 +26,6 @@ from .delay import Predictor
 from .errors import (
     InvalidInputError,
     NonFiniteError,
-    OutsideRegionError,
-    OutsideRegionWarning,
     ShieldInfeasible,
     TracingError,
     UnsafeInitialStateError,
@@ -44,7 +42,6 @@ from .native import (
     build_or_fall_back,
     export_c,
 )
-from .robust import ModelErrorWarning
 from .shield import CompiledFilter, Shield, ShieldResult
 from .system import DiscreteSystem, require_same_model
 
@@ -312,9 +309,8 @@ class ShieldedController:
                     "compensated SafeController (predictions of the delay it was computed "
                     "for), not this controller; pass its float margin (margin=m.delta) to "
                     "use the margin without the guarantee")
-            self._monitor = self.robust_margin.monitor(system, self.delay)
-        self._region_warned = self._model_error_warned = False
-        self._expected: FloatArray | None = None  # f(x(t-1), v(t-1)), to observe d(t-1)
+            self._monitor = self.robust_margin.monitor(
+                system, self.delay, policy=self.shield.on_outside_region)
         xs = system.x_sym
         self._h_all = FastFunction(
             ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])]))
@@ -589,8 +585,8 @@ class ShieldedController:
                 f"j < r = {levels.tolist()}, thresholds c_j = {c.tolist()} "
                 "(on_unsafe_start='recover' accepts it, flagged recovering until C_hat(c))")
         self._recovering = bool(outside)
-        self._region_warned = self._model_error_warned = False
-        self._expected = None
+        if self._monitor is not None:
+            self._monitor.reset()
         if self.nominal_function is not None and not self._nominal_checked:
             self._fused = self._check_traced_nominal(x)
             self._nominal_checked = True
@@ -680,41 +676,12 @@ class ShieldedController:
 
     def _watch(self, xv: FloatArray, inputs: FloatArray, step: ControlStep) -> ControlStep:
         """The robust margin's hypotheses at this step (:class:`RegionMonitor`): the
-        region and input box, and the disturbance the measured state reveals; flag the
-        step, then warn once per run (each kind) or raise as the shield says."""
-        monitor, m = self._monitor, self.robust_margin
-        assert monitor is not None and m is not None
-        excess = monitor.excess_validated(xv, inputs, step.u)
-        expected, self._expected = self._expected, monitor.one_step
-        policy = self.shield.on_outside_region
-        if expected is not None and (gap := monitor.disturbance_excess(xv, expected)) > 0.0:
-            step._model_error = True
-            if policy == "raise" or (policy == "warn" and not self._model_error_warned):
-                message = (
-                    f"the measured state {xv.tolist()} lies {gap:.3g} outside the disturbance "
-                    f"box W = {m.w.tolist()} around the model's prediction {expected.tolist()} "
-                    "of it: the model error exceeds what the robust margin assumes, the run "
-                    "carries no robust guarantee from here (a larger w)")
-                if policy == "raise":
-                    raise OutsideRegionError(message, state=xv.copy())
-                self._model_error_warned = True
-                warnings.warn(message, ModelErrorWarning, stacklevel=3)
-        if excess <= 0.0:
-            return step
-        step._outside = True
-        if policy == "flag" or (policy == "warn" and self._region_warned):
-            return step
-        assert m.region is not None and m.input_region is not None
-        message = (
-            f"at the measured state {xv.tolist()} a state of the prediction, the state itself "
-            f"or the input {step.u.tolist()} lies {excess:.3g} outside the region the robust "
-            f"margin is proven for (states {m.region[0].tolist()} .. {m.region[1].tolist()}, "
-            f"inputs {m.input_region[0].tolist()} .. {m.input_region[1].tolist()}): from here "
-            "the run carries no robust guarantee (compute the margin on a larger region)")
-        if policy == "raise":
-            raise OutsideRegionError(message, state=xv.copy())
-        self._region_warned = True
-        warnings.warn(message, OutsideRegionWarning, stacklevel=3)
+        disturbance the measured state reveals, then the region and input box; flagged on
+        the step, warned once per run (each kind) or raised as the shield says."""
+        monitor = self._monitor
+        assert monitor is not None
+        step._model_error = monitor.check_disturbance(xv, stacklevel=3)
+        step._outside = monitor.check(xv, inputs, step.u, stacklevel=3)
         return step
 
     def _step_validated(self, xv: FloatArray) -> ControlStep:

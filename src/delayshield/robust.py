@@ -785,10 +785,13 @@ class RobustMargin:
                 out.append((b, levels, c.copy()))
         return out
 
-    def monitor(self, system: DiscreteSystem, delay: int) -> RegionMonitor:
-        """The per-step check of the region hypotheses for a compensated controller of
-        ``system`` with ``delay`` (see :class:`RegionMonitor`)."""
-        return RegionMonitor(self, system, delay)
+    def monitor(self, system: DiscreteSystem, delay: int, *,
+                policy: Literal["warn", "flag", "raise"] = "flag",
+                label: str = "") -> RegionMonitor:
+        """The per-step check of the theorem's hypotheses for a compensated controller of
+        ``system`` with ``delay`` (see :class:`RegionMonitor`; ``policy``: what its checks
+        do when one fails, ``label``: a prefix of their messages)."""
+        return RegionMonitor(self, system, delay, policy=policy, label=label)
 
 class RegionMonitor:
     """The theorem's region hypotheses, checked at one step of a compensated loop.
@@ -832,7 +835,10 @@ class RegionMonitor:
     0.3
     """
 
-    def __init__(self, margin: RobustMargin, system: DiscreteSystem, delay: int) -> None:
+    def __init__(self, margin: RobustMargin, system: DiscreteSystem, delay: int, *,
+                 policy: Literal["warn", "flag", "raise"] = "flag", label: str = "") -> None:
+        if policy not in ("warn", "flag", "raise"):
+            raise InvalidInputError(f"policy must be 'warn', 'flag' or 'raise', got {policy!r}")
         if margin.region is None or margin.input_region is None:
             raise InvalidInputError("the RobustMargin does not record its region and input box")
         system = _system(system)
@@ -868,6 +874,65 @@ class RegionMonitor:
         """``f(x(t), v(t))`` of the last :meth:`excess` call: the model's prediction of the
         next measured state (a copy is kept by the caller)."""
         self._w = np.asarray(margin.w, dtype=float)
+        self.policy = policy
+        """What :meth:`check` and :meth:`check_disturbance` do beyond returning True (the
+        shield's ``on_outside_region``): ``"warn"`` once per run and kind, ``"raise"``
+        :class:`~delayshield.errors.OutsideRegionError`, ``"flag"`` nothing."""
+        self.label = label
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a run: no prediction to compare the next state with, nothing warned yet."""
+        self._expected: FloatArray | None = None
+        self._warned = {"region": False, "disturbance": False}
+
+    def check(self, xv: FloatArray, inputs: FloatArray, uv: FloatArray, *,
+              stacklevel: int = 2) -> bool:
+        """One step's region hypotheses (:meth:`excess`): True when something lies outside,
+        then warned or raised by :attr:`policy`; remembers the one-step prediction for
+        :meth:`check_disturbance` of the next state."""
+        excess = self.excess_validated(xv, inputs, uv)
+        self._expected = self.one_step
+        if excess <= 0.0:
+            return False
+        m = self.margin
+        assert m.region is not None and m.input_region is not None
+        self._report("region", xv, stacklevel, (
+            f"at the measured state {xv.tolist()} a state of the prediction, the state itself "
+            f"or the input {uv.tolist()} lies {excess:.3g} outside the region the robust "
+            f"margin is proven for (states {m.region[0].tolist()} .. {m.region[1].tolist()}, "
+            f"inputs {m.input_region[0].tolist()} .. {m.input_region[1].tolist()}): from here "
+            "the run carries no robust guarantee (compute the margin on a larger region)"))
+        return True
+
+    def check_disturbance(self, x_next: FloatArray, *, stacklevel: int = 2) -> bool:
+        """The disturbance the measured ``x_next`` reveals against ``W`` (around the one-step
+        prediction of the last :meth:`check`): True when outside, then warned or raised by
+        :attr:`policy`."""
+        expected = self._expected
+        if expected is None:
+            return False
+        gap = self.disturbance_excess(x_next, expected)
+        if gap <= 0.0:
+            return False
+        self._report("disturbance", x_next, stacklevel, (
+            f"the measured state {np.asarray(x_next).tolist()} lies {gap:.3g} outside the "
+            f"disturbance box W = {self._w.tolist()} around the model's prediction "
+            f"{expected.tolist()} of it: the model error exceeds what the robust margin "
+            "assumes, the run carries no robust guarantee from here (a larger w)"))
+        return True
+
+    def _report(self, kind: str, state: Any, stacklevel: int, message: str) -> None:
+        from .errors import OutsideRegionError, OutsideRegionWarning
+
+        if self.policy == "flag" or (self.policy == "warn" and self._warned[kind]):
+            return
+        message = f"{self.label}{message}"
+        if self.policy == "raise":
+            raise OutsideRegionError(message, state=np.array(state, dtype=float))
+        self._warned[kind] = True
+        category = OutsideRegionWarning if kind == "region" else ModelErrorWarning
+        warnings.warn(message, category, stacklevel=stacklevel + 2)
 
     def excess(self, x: Any, inputs: Any, u: Any) -> float:
         """How far the furthest state or input of the step lies outside the region (``<= 0``:

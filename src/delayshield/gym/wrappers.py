@@ -22,14 +22,11 @@ from ..controller import BACKENDS, initial_inputs
 from ..delay import Predictor
 from ..errors import (
     InvalidInputError,
-    OutsideRegionError,
-    OutsideRegionWarning,
     ShieldInfeasible,
     UnattainableMarginWarning,
     UnsafeInitialStateError,
 )
 from ..native import build_or_fall_back
-from ..robust import ModelErrorWarning
 from ..shield import Certificate, CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem, require_same_model
 from .action_maps import ActionMap, IdentityActionMap, action_map_of, input_range
@@ -521,9 +518,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         self._x = np.zeros(system.n_x)  # the measured state the prediction was made from
         # a RobustMargin's region hypotheses, checked at every step (SafeController's rule)
         robust = shield.robust_margin
-        self._monitor = None if robust is None else robust.monitor(system, self.delay)
-        self._region_warned = self._model_error_warned = False
-        self._expected: FloatArray | None = None  # the model's prediction of the next state
+        self._monitor = None if robust is None else robust.monitor(
+            system, self.delay, policy=shield.on_outside_region, label="ShieldWrapper: ")
         self.episode_interventions = 0
         """Steps of the current episode on which the shield modified the action."""
         self.episode_violations = 0
@@ -685,8 +681,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 f"for j < r = {b.levels(x0).tolist()}")
         self.recovering = not self._in_c_hat(x0)
         self._x = x0.copy()
-        self._region_warned = self._model_error_warned = False
-        self._expected = None
+        if self._monitor is not None:
+            self._monitor.reset()
         self.shield.reset()
         if self.delay > 0:
             initial = self._delay_env.initial_action
@@ -744,45 +740,17 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
 
     def _outside_region(self, u: FloatArray) -> bool:
         """The robust margin's region hypotheses at this step (the measured state, its
-        prediction chain, the input): flagged, warned once per episode or raised as the
-        shield's ``on_outside_region`` says."""
+        prediction chain, the input; :class:`~delayshield.robust.RegionMonitor`)."""
         if self._monitor is None:
             return False
-        excess = self._monitor.excess_validated(self._x, self.predictor.matrix, u)
-        self._expected = self._monitor.one_step
-        if excess <= 0.0:
-            return False
-        policy = self.shield.on_outside_region
-        if policy == "raise" or (policy == "warn" and not self._region_warned):
-            message = (f"ShieldWrapper: at the state {self._x.tolist()} the prediction, the "
-                       f"state or the input {u.tolist()} lies {excess:.3g} outside the region "
-                       "the robust margin is proven for: the episode carries no robust "
-                       "guarantee from here")
-            if policy == "raise":
-                raise OutsideRegionError(message, state=self._x.copy())
-            self._region_warned = True
-            warnings.warn(message, OutsideRegionWarning, stacklevel=3)
-        return True
+        return self._monitor.check(self._x, self.predictor.matrix, u, stacklevel=3)
 
     def _model_error_exceeded(self, x: FloatArray) -> bool:
-        """The measured ``x`` lies outside the robust margin's disturbance box ``W`` around
-        the model's prediction of it (:meth:`RegionMonitor.disturbance_excess`)."""
-        if self._monitor is None or self._expected is None:
+        """The new state ``x`` lies outside the robust margin's disturbance box ``W``
+        around the model's prediction of it."""
+        if self._monitor is None:
             return False
-        gap = self._monitor.disturbance_excess(x, self._expected)
-        if gap <= 0.0:
-            return False
-        policy = self.shield.on_outside_region
-        if policy == "raise" or (policy == "warn" and not self._model_error_warned):
-            message = (f"ShieldWrapper: the state {x.tolist()} lies {gap:.3g} outside the "
-                       f"disturbance box W around the model's prediction "
-                       f"{self._expected.tolist()}: the episode carries no robust guarantee "
-                       "from here (a larger w)")
-            if policy == "raise":
-                raise OutsideRegionError(message, state=x.copy())
-            self._model_error_warned = True
-            warnings.warn(message, ModelErrorWarning, stacklevel=3)
-        return True
+        return self._monitor.check_disturbance(x, stacklevel=3)
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Shield ``action`` at the predicted state, send it, predict the next state.
