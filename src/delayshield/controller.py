@@ -680,8 +680,7 @@ class ShieldedController:
         the step, warned once per run (each kind) or raised as the shield says."""
         monitor = self._monitor
         assert monitor is not None
-        step._model_error = monitor.check_disturbance(xv, stacklevel=3)
-        step._outside = monitor.check(xv, inputs, step.u, stacklevel=3)
+        step._outside, step._model_error = monitor.check_step(xv, inputs, step.u, stacklevel=3)
         return step
 
     def _step_validated(self, xv: FloatArray) -> ControlStep:

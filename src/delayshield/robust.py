@@ -27,7 +27,10 @@ What is proven and what is estimated
 * ``method="interval"`` (default): every supremum is an interval enclosure
   (:mod:`delayshield.interval`, outward rounding) of the traced CasADi graph over boxes
   covering the region: the margin is a theorem for the region, the input box and ``W``,
-  provided the states the plant visits and the model predicts stay in the region.
+  provided the states the plant visits and the model predicts stay in the region. Give
+  the :class:`RobustMargin` itself to the shield (``Shield(margin=m)``) and the loop
+  checks those hypotheses (:class:`RegionMonitor`): the start in ``C_hat(c)``, the region
+  and input box at every step, the disturbance it observes against ``W``.
 * ``method="sampled"``: the same quantities at sampled points of the region, times
   ``safety_factor``: an **estimate** (``RobustMargin.estimated``), kept for models whose
   graphs have no interval extension (external calls).
@@ -867,9 +870,17 @@ class RegionMonitor:
         self.function = ca.Function("region_excess", [x, inputs, u],
                                     [ca.mmax(ca.vertcat(*gaps)), states[1]],
                                     ["x", "inputs", "u"], ["excess", "one_step"])
+        # the same and the disturbance's excess over W in one call (the controllers' step)
+        expected = ca.SX.sym("expected", n_x)
+        wv = ca.DM(np.asarray(margin.w, dtype=float))
+        dist = ca.fabs(x - expected) - wv - 2.0 * _EPS * (ca.fabs(x) + ca.fabs(expected))
+        self._step_function = ca.Function(
+            "hypotheses", [x, inputs, u, expected],
+            [ca.mmax(ca.vertcat(*gaps)), states[1], ca.mmax(dist)])
         from ._fast import FastFunction
 
         self._fast = FastFunction(self.function)
+        self._fast_step = FastFunction(self._step_function)
         self.one_step = np.full(n_x, np.nan)
         """``f(x(t), v(t))`` of the last :meth:`excess` call: the model's prediction of the
         next measured state (a copy is kept by the caller)."""
@@ -886,6 +897,24 @@ class RegionMonitor:
         self._expected: FloatArray | None = None
         self._warned = {"region": False, "disturbance": False}
 
+    def check_step(self, xv: FloatArray, inputs: FloatArray, uv: FloatArray, *,
+                   stacklevel: int = 2) -> tuple[bool, bool]:
+        """:meth:`check_disturbance` of the measured ``xv`` and :meth:`check` of the step, in
+        one call of a traced function: ``(outside_region, model_error_exceeded)``."""
+        expected = self._expected
+        out = self._fast_step(xv, inputs, uv, xv if expected is None else expected)
+        excess, gap = float(out[0][0]), float(out[2][0])
+        self.one_step = out[1].copy()
+        self._expected = self.one_step
+        exceeded = expected is not None and not gap <= 0.0  # NaN: outside
+        if exceeded:
+            assert expected is not None
+            self._report_disturbance(xv, expected, gap, stacklevel + 1)
+        outside = not excess <= 0.0
+        if outside:
+            self._report_region(xv, uv, excess, stacklevel + 1)
+        return outside, exceeded
+
     def check(self, xv: FloatArray, inputs: FloatArray, uv: FloatArray, *,
               stacklevel: int = 2) -> bool:
         """One step's region hypotheses (:meth:`excess`): True when something lies outside,
@@ -895,6 +924,11 @@ class RegionMonitor:
         self._expected = self.one_step
         if excess <= 0.0:
             return False
+        self._report_region(xv, uv, excess, stacklevel + 1)
+        return True
+
+    def _report_region(self, xv: FloatArray, uv: FloatArray, excess: float,
+                       stacklevel: int) -> None:
         m = self.margin
         assert m.region is not None and m.input_region is not None
         self._report("region", xv, stacklevel, (
@@ -903,7 +937,14 @@ class RegionMonitor:
             f"margin is proven for (states {m.region[0].tolist()} .. {m.region[1].tolist()}, "
             f"inputs {m.input_region[0].tolist()} .. {m.input_region[1].tolist()}): from here "
             "the run carries no robust guarantee (compute the margin on a larger region)"))
-        return True
+
+    def _report_disturbance(self, x_next: Any, expected: FloatArray, gap: float,
+                            stacklevel: int) -> None:
+        self._report("disturbance", x_next, stacklevel, (
+            f"the measured state {np.asarray(x_next).tolist()} lies {gap:.3g} outside the "
+            f"disturbance box W = {self._w.tolist()} around the model's prediction "
+            f"{expected.tolist()} of it: the model error exceeds what the robust margin "
+            "assumes, the run carries no robust guarantee from here (a larger w)"))
 
     def check_disturbance(self, x_next: FloatArray, *, stacklevel: int = 2) -> bool:
         """The disturbance the measured ``x_next`` reveals against ``W`` (around the one-step
@@ -915,11 +956,7 @@ class RegionMonitor:
         gap = self.disturbance_excess(x_next, expected)
         if gap <= 0.0:
             return False
-        self._report("disturbance", x_next, stacklevel, (
-            f"the measured state {np.asarray(x_next).tolist()} lies {gap:.3g} outside the "
-            f"disturbance box W = {self._w.tolist()} around the model's prediction "
-            f"{expected.tolist()} of it: the model error exceeds what the robust margin "
-            "assumes, the run carries no robust guarantee from here (a larger w)"))
+        self._report_disturbance(x_next, expected, gap, stacklevel + 1)
         return True
 
     def _report(self, kind: str, state: Any, stacklevel: int, message: str) -> None:
