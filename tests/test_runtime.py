@@ -948,7 +948,6 @@ def test_the_runtime_checks_the_robust_margins_hypotheses():
     certified) and the slots whose observed disturbance left W; the verdict says so,
     degraded, not unsafe; on_outside_region="raise" raises with the telemetry attached."""
     from delayshield.errors import OutsideRegionError
-
     from delayshield.runtime import FastStage, VirtualClock
 
     system, rt, m = _robust_wall_runtime(1.5)
