@@ -284,3 +284,17 @@ def test_moving_obstacles_through_the_signal_equal_per_env_shield_wrappers():
     with pytest.raises(ds.InvalidInputError, match="nowhere"):
         dsg.ShieldVectorWrapper(gym.vector.SyncVectorEnv(makers), barriers,
                                 **{**kw, "signal": "nowhere"}).reset(seed=0)
+
+
+def test_vector_wrapper_refuses_a_robust_margin_it_would_not_check():
+    """A Shield(margin=RobustMargin) carries region and disturbance hypotheses that
+    ShieldWrapper checks at every step; the vector wrapper does not check them per row, so
+    it refuses such a shield instead of certifying outside the theorem."""
+    from delayshield.robust import robust_margin
+
+    env = gym.make(dsg.ENV_ID)
+    system, barrier = env.unwrapped.system, env.unwrapped.barrier
+    m = robust_margin(system, barrier, 0.001, 0, ([-3.0, -3.0, -4.0], [3.0, 3.0, 4.0]))
+    with pytest.raises(ds.InvalidInputError, match="RobustMargin"):
+        dsg.ShieldVectorWrapper(gym.make_vec(dsg.ENV_ID, num_envs=2),
+                                shield=ds.Shield(barrier, margin=m), backend="python")

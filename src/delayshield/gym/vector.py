@@ -288,6 +288,11 @@ class ShieldVectorWrapper(VectorWrapper):
             raise InvalidInputError(f"barrier must be a HighOrderCBF or a sequence of them, "
                                     f"got {barrier!r}")
         model = barriers[0].system
+        if shield is not None and shield.robust_margin is not None:
+            raise InvalidInputError(
+                "ShieldVectorWrapper does not check a RobustMargin's region and disturbance "
+                "hypotheses per row; shield each sub-environment with ShieldWrapper, which "
+                "does (info['outside_region'], info['model_error_exceeded'])")
         if system is None:
             system = self._attr("system") or model
         if not isinstance(system, DiscreteSystem):
@@ -905,7 +910,10 @@ class ShieldVectorWrapper(VectorWrapper):
                 "x_predicted": x_acted,
                 "episode_interventions": self.episode_interventions[rows],
                 "episode_violations": self.episode_violations[rows],
-                "recovering": self.recovering[rows]}
+                "recovering": self.recovering[rows],
+                # ShieldWrapper's keys of a RobustMargin's hypotheses (refused here: False)
+                "outside_region": np.zeros(rows.size, dtype=bool),
+                "model_error_exceeded": np.zeros(rows.size, dtype=bool)}
             if self.penalty is not None:
                 cost = np.array([self.penalty(answers.u[i], u_h[i], bool(answers.modified[i]))
                                  for i in range(rows.size)], dtype=float)
