@@ -52,7 +52,9 @@ def test_drawing_hints_come_from_the_scenario(monkeypatch, tmp_path):
     sc = dataclasses.replace(double_integrator.make_scenario(), heading_index=3,
                              zoom=(-1.0, 1.0, -2.0, 2.0), activity_index=1,
                              activity_label="p_y")
-    write_scenario_run(run_scenario(sc, 1, steps=5), tmp_path, animate=True)
+    # tau = 2: the libraries of `run double_integrator --tau 2` (test_animation, test_cli),
+    # so a run compiles them once; the hints do not depend on the delay
+    write_scenario_run(run_scenario(sc, 2, steps=5), tmp_path, animate=True)
     assert calls["animate"]["heading_index"] == 3
     assert calls["animate"]["zoom"] == (-1.0, 1.0, -2.0, 2.0)
     assert calls["animate"]["unsafe_discs"] == sc.obstacles

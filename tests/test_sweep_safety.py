@@ -400,7 +400,8 @@ def test_force_runs_a_sweep_above_the_limits(tmp_path, capsys, small_limits):
 
 
 def test_force_on_run_and_reproduce(tmp_path, capsys, small_limits):
-    args = ["run", "double_integrator", "--steps", "21", "--tau", "1", "--json"]
+    # tau = 2: the libraries of the other double-integrator runs (compiled once a run)
+    args = ["run", "double_integrator", "--steps", "21", "--tau", "2", "--json"]
     assert main([*args, "--out", str(tmp_path / "a")]) == 3
     assert "steps = 21 exceeds the limit of 20 (steps)" in capsys.readouterr().err
     assert main([*args, "--out", str(tmp_path / "b"), "--force"]) == 0
