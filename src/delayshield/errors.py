@@ -16,8 +16,10 @@ __all__ = [
     "CompilerNotFoundError",
     "DegradedRunWarning",
     "DelayShieldError",
+    "DemoProcessError",
     "InvalidInputError",
     "InvalidTypeError",
+    "MissingExtraError",
     "NativeLibraryError",
     "NominalStageError",
     "NominalTimeoutError",
@@ -170,3 +172,13 @@ class SweepConfigError(InvalidInputError):
 
 class SweepLockedError(DelayShieldError, RuntimeError):
     """Another sweep holds the lock on the output directory (the message names its pid)."""
+
+
+class MissingExtraError(DelayShieldError, ImportError):
+    """An optional integration's packages are not installed; the message names the extra
+    to install (``pip install "delayshield[ros2]"``)."""
+
+
+class DemoProcessError(DelayShieldError, RuntimeError):
+    """A process of a multi-process demo (``delayshield ros2``) failed or did not finish;
+    the message names its log."""

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from .._fast import copy_inputs
 from ..errors import CompilerNotFoundError, InvalidInputError, NativeLibraryError
+from ..limits import warn_long_build
 from .cache import NativeLibrary, load_library
 from .sources import keyed_sources, signature_text
 from .spec import FilterSpec, StepSpec
@@ -103,7 +104,18 @@ def _slices(sizes: list[tuple[str, int]]) -> dict[str, slice]:
 
 def _load(spec: FilterSpec | StepSpec,
           compiler: str | None) -> tuple[NativeLibrary, dict[str, str] | None]:
-    lib = load_library(*keyed_sources(spec), signature_text(spec, "{key}"), compiler=compiler)
+    key, sources = keyed_sources(spec)
+    if callable(sources):
+        generate = sources
+        barriers = spec.filter.m if isinstance(spec, StepSpec) else spec.m
+
+        def sources() -> dict[str, str]:
+            # called on a cache miss only: a long first build is announced, a warm load is
+            # silent
+            warn_long_build(barriers, "delayshield native build", stacklevel=6)
+            return generate()
+
+    lib = load_library(key, sources, signature_text(spec, "{key}"), compiler=compiler)
     return lib, lib.sources
 
 
@@ -425,6 +437,17 @@ class StepCall(FilterCall):
                 _c_array(status, np.int32, (n,), "status"),
                 _c_array(alive, np.int32, (n,), "in:alive"))
         _check(self._step_batch(self.capsule, n, *ptrs), "ds_step_batch")
+
+    def step_batch_unchecked(self, n: int, X: int, BUF: int, OUT: int, status: int,
+                             alive: int) -> None:
+        """:meth:`step_batch` on the addresses of arrays the caller made itself (C-contiguous,
+        float64/int32, the shapes :meth:`step_batch` checks; not checked here): for a loop
+        that steps the same arrays many times."""
+        _check(self._step_batch(self.capsule, n, X, BUF, OUT, status, alive), "ds_step_batch")
+
+    def model_step_batch_unchecked(self, n: int, X: int, U: int, out: int) -> None:
+        """:meth:`model_step_batch` on addresses (see :meth:`step_batch_unchecked`)."""
+        _check(self._f_batch(self.capsule, n, X, U, out), "ds_f_batch")
 
     def reset_batch(self, X0: FloatArray, INPUTS: FloatArray,
                     status: NDArray[np.int32]) -> None:

@@ -28,6 +28,7 @@ import numpy as np
 from ..errors import InvalidInputError
 from . import status
 from .build import sanitizers
+from .fast_layout import config_header as fast_config_header
 from .spec import FilterSpec, StepSpec
 
 __all__ = ["CORE_HEADERS", "DAQP_FILES", "RUNTIME_PARTS", "SIGNATURE_VERSION", "SOLVERS",
@@ -84,7 +85,8 @@ def _dims(spec: FilterSpec | StepSpec) -> dict[str, int | str]:
         "nx": step.n_x if step else flt.n_s,
         "tau": step.horizon if step else 0,
         "chain": step.chain if step else 0,
-        "mode": step.label if step else "filter",
+        "mode": (step.label + (f";{step.fast.label}" if step.fast else "")) if step
+        else "filter",
     }
 
 
@@ -244,6 +246,11 @@ class RuntimePart:
     needed: Callable[[FilterSpec, StepSpec | None, str], bool] = lambda f, s, solver: True
 
 
+def _one_input_priorities(flt: FilterSpec) -> bool:
+    """One input, and a lexicographic best effort (barriers of different priorities)."""
+    return flt.n_u == 1 and flt.scalar is not None and len(flt.scalar.priority_groups) > 1
+
+
 SOLVERS = ("none", "scalar_grid", "closed_form", "qp", "projection", "multistart")
 """Native solvers a build can select (``DS_SOLVER`` in ``ds_config.h``: ``DS_SOLVER_NONE``,
 ``DS_SOLVER_SCALAR_GRID``, ...); exactly one part defines ``ds_solve`` for the selected one
@@ -273,7 +280,14 @@ RUNTIME_PARTS: list[RuntimePart] = [
     RuntimePart("lexicographic", ("ds_lexicographic.c",), "ds_lexicographic.h",
                 "struct ds_lexicographic_mem",
                 lambda f, s, solver: f.solver is not None and f.solver.best_effort is not None),
+    RuntimePart("priority", ("ds_priority.c",), "ds_priority.h", "struct ds_priority_mem",
+                lambda f, s, solver: _one_input_priorities(f)),
     RuntimePart("step", ("ds_step.c",), needed=lambda f, s, solver: s is not None),
+    RuntimePart("fast", ("ds_fast.c", "ds_fast_stage.h"), "ds_fast.h", "struct ds_fast_mem",
+                lambda f, s, solver: s is not None and s.fast is not None),
+    RuntimePart("loop", ("ds_loop.c", "ds_loop.h"),
+                needed=lambda f, s, solver: s is not None and s.fast is not None
+                and s.fast.loop),
 ]
 """The runtime parts, in build order. A new part (a solver, a fast stage) is one entry."""
 
@@ -326,6 +340,22 @@ def _solver_config(flt: FilterSpec) -> list[str]:
         lines += [f"#define DS_MS_CORNERS {sol.max_corners}",
                   f"#define DS_MS_ACCEPT_TOL {_c_double(sol.accept_tol)}"]
     return lines
+
+
+def _priority_config(flt: FilterSpec) -> list[str]:
+    """``ds_config.h`` lines of the one-input lexicographic best effort (``ds_priority.c``)."""
+    if not _one_input_priorities(flt):
+        return ["#define DS_LEX1 0"]
+    assert flt.scalar is not None
+    groups = flt.scalar.priority_groups
+    group_of = [0] * flt.m
+    for k, members in enumerate(groups):
+        for i in members:
+            group_of[i] = k
+    return ["#define DS_LEX1 1", f"#define DS_LEX1_GROUPS {len(groups)}",
+            f"#define DS_LEX1_GROUP_OF_VALUES {_c_list(group_of)}",
+            f"#define DS_LEX1_GRID {flt.scalar.priority_grid_points}",
+            f"#define DS_LEX1_RADIUS {_c_double(flt.scalar.priority_search_radius)}"]
 
 
 def _function_table(funcs: list[ca.Function]) -> tuple[str, str]:
@@ -396,6 +426,7 @@ def _config_header(spec: FilterSpec | StepSpec, solver: str, has_nominal: bool,
         f"#define DS_LB_VALUES {{{', '.join(_c_double(v) for v in flt.lower)}}}",
         f"#define DS_UB_VALUES {{{', '.join(_c_double(v) for v in flt.upper)}}}",
         *_solver_config(flt),
+        *_priority_config(flt),
         "#endif", "",
     ])
 
@@ -461,6 +492,9 @@ def runtime_sources(spec: FilterSpec | StepSpec, funcs: list[ca.Function], has_n
              "ds_functions.c": table_c, "ds_parts.h": _parts_header(parts)}
     for name in CORE_HEADERS:
         files[name] = _runtime_file(name)
+    if step is not None and step.fast is not None:
+        files["ds_fast_config.h"] = fast_config_header(step.fast, step.n_x, flt.n_u,
+                                                       step.horizon)
     for part in parts:
         for file in (part.header, *part.sources):
             if file is not None:

@@ -37,23 +37,19 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .._fast import FastFunction
-from .._tracing import as_nominal_output, as_vector
 from ..barrier import HighOrderCBF, min_h_function
-from ..controller import initial_inputs
-from ..delay import Predictor
+from ..controller import InitialInputs
 from ..errors import (
     DegradedRunWarning,
     InvalidInputError,
-    NominalStageError,
-    NominalTimeoutError,
-    ShieldInfeasible,
     SizeLimitError,
     UnattainableMarginWarning,
 )
@@ -61,52 +57,33 @@ from ..native import build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem, require_same_model
 from ..validation import as_int, as_number, as_seed
-from .actuator import ActuatorBuffer
 from .clock import Clock, RealClock, VirtualClock
-from .plant import Plant
+from .fast import Commit, FastStage, FastStageBase, PaperStage, Proposal, ProposalTable
+from .native_loop import LoopRecord, NativeLoop
+from .native_stage import NativeFastStage, export_fast_stage, native_stage_problem
+from .plant import Plant, read_measured_state
 from .stages import (
     EXECUTORS,
     MAX_WORKER_RESTARTS,
     NOMINAL_TIME_LIMIT,
     WARMUP_TIMEOUT,
+    NominalOutcome,
+    NominalStage,
     TimeLimitedCall,
     WarmUp,
     make_stage,
-    validated_plan,
 )
-from .telemetry import Telemetry
+from .telemetry import StepRecord, Telemetry, TelemetryRecorder, stop_reason_of, tag_source
 from .timing import ComputeTime, Never, as_compute_time, sample_seconds
+from .trace import TraceRecorder
 
-__all__ = ["RUNTIME_MODES", "Runtime", "RuntimeConfig"]
+__all__ = ["FAST_STAGES", "RUNTIME_MODES", "Runtime", "RuntimeConfig"]
 
 FloatArray = NDArray[np.float64]
 RUNTIME_MODES: tuple[str, ...] = ("two_stage", "paper")
 """Modes of :class:`Runtime`."""
-
-
-_SOURCE = "_delayshield_source"  # the part of the loop an exception came from
-_STOP_REASONS = {"plant": "plant_error", "fallback": "fallback_error",
-                 "nominal": "nominal_error", "stage": "worker_error"}
-
-
-def _tag(exc: BaseException, source: str) -> None:
-    """Remember where ``exc`` came from (the first tag wins), for ``stop_reason``."""
-    if getattr(exc, _SOURCE, None) is None:
-        try:
-            setattr(exc, _SOURCE, source)
-        except AttributeError:  # pragma: no cover - an exception type without a __dict__
-            pass
-
-
-def stop_reason_of(exc: BaseException) -> str:
-    """The ``stop_reason`` of a run that ``exc`` ended (see :class:`Telemetry`)."""
-    if isinstance(exc, ShieldInfeasible):
-        return "infeasible"
-    if isinstance(exc, KeyboardInterrupt):
-        return "interrupted"
-    if isinstance(exc, NominalStageError):
-        return "worker_error"
-    return _STOP_REASONS.get(getattr(exc, _SOURCE, None) or "", "error")
+FAST_STAGES: tuple[str, ...] = ("auto", "native", "python")
+"""Values of ``RuntimeConfig.fast_stage``."""
 
 
 def _check_memory(steps: int, n_x: int, n_u: int) -> None:
@@ -176,6 +153,27 @@ class RuntimeConfig:
         :class:`~delayshield.errors.NominalStageError`. Default
         :data:`~delayshield.runtime.stages.MAX_WORKER_RESTARTS`.
 
+    fast_stage : {"auto", "native", "python"}
+        How the fast stage runs. ``"native"``: one native call per instant
+        (:class:`~delayshield.runtime.native_stage.NativeFastStage`: prediction, proposal
+        or backup policy, shield, commit and backup chain in C); it needs the compiled
+        filter with a native solver and a symbolic backup policy (a ``casadi.Function``, or
+        a Python function CasADi can trace; in paper mode a symbolic nominal), and raises
+        otherwise. ``"python"``: :class:`~delayshield.runtime.fast.FastStage` (the compiled
+        filter called from Python). ``"auto"``: native when the settings allow it without
+        tracing, else Python. Both give the same commits bit for bit.
+    loop : {"python", "native"}
+        Who runs the instants. ``"python"``: :meth:`Runtime.run`'s driver (sleeps to each
+        deadline, then releases and steps). ``"native"``: the native real-time loop
+        (:mod:`~delayshield.runtime.native_loop`): a C thread at absolute deadlines runs the
+        native fast stage outside the interpreter lock, fed with states and proposals
+        through single-writer buffers; it needs ``fast_stage`` native-capable and the
+        two-stage mode. On the virtual clock (``executor="simulated"``) the loop is stepped
+        and gives the Python driver's telemetry bit for bit.
+    realtime : bool
+        Native loop: ask for ``SCHED_FIFO`` scheduling of its thread (granted or not: the
+        telemetry's ``realtime``); never required.
+
     Raises
     ------
     InvalidTypeError
@@ -202,6 +200,9 @@ class RuntimeConfig:
     warmup_timeout: float = WARMUP_TIMEOUT
     nominal_time_limit: float | None = NOMINAL_TIME_LIMIT
     max_worker_restarts: int = MAX_WORKER_RESTARTS
+    fast_stage: Literal["auto", "native", "python"] = "auto"
+    loop: Literal["python", "native"] = "python"
+    realtime: bool = True
 
     def __post_init__(self) -> None:
         as_number(self.period, "period", positive=True, unit=" seconds")
@@ -231,6 +232,14 @@ class RuntimeConfig:
                                              or self.fast_compute_time is not None):
             raise InvalidInputError("simulated compute times need executor='simulated' (the "
                                     "virtual clock); real executors measure them")
+        if self.loop not in ("python", "native"):
+            raise InvalidInputError(f"loop must be 'python' or 'native', got {self.loop!r}")
+        if self.loop == "native" and (self.mode != "two_stage" or self.fast_stage == "python"):
+            raise InvalidInputError("loop='native' runs the native fast stage of the two-stage "
+                                    "runtime (mode='two_stage', fast_stage 'auto' or 'native')")
+        if self.fast_stage not in FAST_STAGES:
+            raise InvalidInputError(f"fast_stage must be one of {FAST_STAGES}, got "
+                                    f"{self.fast_stage!r}")
         if self.mode == "paper" and isinstance(self.nominal_compute_time, Never):
             raise InvalidInputError("in paper mode the nominal runs inside the loop: a nominal "
                                     "that never answers would stop it")
@@ -345,9 +354,25 @@ class Runtime:
                 f"{'virtual' if clock.virtual else 'real'} clock")
         self.clock = clock
         self._h = FastFunction(min_h_function(self.barriers))
-        # eq. 18 over the shield's delay; its inputs column-major (n_u, tau_s), slot order
-        self._predict = FastFunction(Predictor(system, config.tau_s).function)
         self._f = FastFunction(system.function)
+        self.fast_backend: Literal["native", "python"] = self._choose_fast_backend()
+        """How the fast stage runs (see ``RuntimeConfig.fast_stage``)."""
+
+    def _choose_fast_backend(self) -> Literal["native", "python"]:
+        cfg = self.config
+        if cfg.fast_stage == "python":
+            return "python"
+        want = cfg.fast_stage == "native" or cfg.loop == "native"
+        if self.compiled is None:
+            problem: str | None = "the shield is not compiled (backend='python' or no C " \
+                                  "compiler)"
+        else:
+            problem = native_stage_problem(self.compiled, self.fallback, self.system,
+                                           mode=cfg.mode, nominal=self.nominal, trace=want)
+        if problem is not None and want:
+            what = "loop='native'" if cfg.loop == "native" else "fast_stage='native'"
+            raise InvalidInputError(f"{what} is not possible: {problem}")
+        return "python" if problem is not None else "native"
 
     # -- helpers ------------------------------------------------------------------------
     def _h_of(self, x: FloatArray) -> float:
@@ -356,52 +381,151 @@ class Runtime:
     def _step_model(self, x: FloatArray, u: FloatArray) -> FloatArray:
         return self._f(x, u)[0].copy()
 
-    def _validated_nominal(self, fn: Callable[[FloatArray], Any], x: FloatArray,
-                           name: str) -> FloatArray:
-        try:
-            return as_nominal_output(fn(x.copy()), self.system.n_u, name, state=x)
-        except BaseException as exc:
-            _tag(exc, "fallback" if name.startswith("fallback") else "nominal")
-            raise
+    def make_fast_stage(self, *, clock: Clock | None = None,
+                        rng: np.random.Generator | None = None,
+                        nominal: Callable[[FloatArray], Any] | None = None) -> FastStageBase:
+        """The fast stage this runtime drives, for a driver of your own (a ROS timer).
 
-    @staticmethod
-    def _read(plant: Plant, n_x: int, k: int) -> FloatArray:
-        try:
-            return as_vector(plant.read_state(), n_x, f"plant state x({k})")
-        except BaseException as exc:
-            _tag(exc, "plant")
-            raise
+        A :class:`~delayshield.runtime.native_stage.NativeFastStage` when
+        :attr:`fast_backend` is ``"native"``; else a
+        :class:`~delayshield.runtime.fast.PaperStage` in paper mode or a
+        :class:`~delayshield.runtime.fast.FastStage`, configured from ``config``
+        (delay, backup chain, fast compute time), the shield and the fallback.
 
-    @staticmethod
-    def _apply(plant: Plant, u: FloatArray) -> None:
-        try:
-            plant.apply(u)
-        except BaseException as exc:
-            _tag(exc, "plant")
-            raise
+        Parameters
+        ----------
+        clock : Clock, optional
+            Default: the runtime's clock.
+        rng : numpy.random.Generator, optional
+            Draws the simulated compute times (default: seeded with ``config.seed``).
+        nominal : callable, optional
+            Paper mode: the inline nominal (default the runtime's; :meth:`run` passes it
+            wrapped in its wall-time limit).
+        """
+        cfg = self.config
+        common: dict[str, Any] = dict(
+            period=float(cfg.period), shield_delay=cfg.tau_s, backup_chain=cfg.backup_chain,
+            fallback=self.fallback, barriers=self.barriers,
+            clock=clock if clock is not None else self.clock,
+            compute_time=cfg.fast_compute_time,
+            rng=rng if rng is not None else np.random.default_rng(cfg.seed))
+        shield: Shield | CompiledFilter = (self.compiled if self.compiled is not None
+                                           else self.shield)
+        if self.fast_backend == "native":
+            return NativeFastStage(self.system, shield, mode=cfg.mode, nominal=self.nominal,
+                                   nominal_compute_time=cfg.nominal_compute_time,
+                                   trace=cfg.fast_stage == "native" or cfg.loop == "native",
+                                   loop=cfg.loop == "native", loop_plan=cfg.tau_h, **common)
+        if cfg.mode == "paper":
+            return PaperStage(self.system, shield,
+                              nominal=nominal if nominal is not None else self.nominal,
+                              nominal_compute_time=cfg.nominal_compute_time, **common)
+        return FastStage(self.system, shield, **common)
 
-    def _chain(self, x_pred: FloatArray, result: ShieldResult) -> list[tuple[FloatArray, bool]]:
-        """Certified backups for the slots after the commit (Step 2's chain)."""
-        out: list[tuple[FloatArray, bool]] = []
-        x, u = x_pred, result.u
-        for _ in range(self.config.backup_chain):
-            x = self._step_model(x, u)
-            try:
-                uh = (self._validated_nominal(self.fallback, x, "fallback(x)")
-                      if self.fallback is not None else u)
-                res = self.filter(x, uh)
-            except ShieldInfeasible:
-                break
-            if not res.certified:
-                break
-            u = res.u
-            out.append((u, True))
-        return out
+    def export_c(self, path: str | Path) -> list[Path]:
+        """Write this runtime's fast stage as self-contained C to the folder ``path``.
+
+        The stage of :meth:`make_fast_stage` (its delay, backup chain, shield and backup
+        policy, which must be symbolic or traceable; in paper mode the nominal) for a C/C++
+        control loop: see :func:`~delayshield.runtime.native_stage.export_fast_stage`.
+
+        Raises
+        ------
+        InvalidInputError
+            If the fast stage cannot be compiled (no native solver, a policy that does not
+            trace).
+        """
+        cfg = self.config
+        return export_fast_stage(path, self.system, self.shield, shield_delay=cfg.tau_s,
+                                 backup_chain=cfg.backup_chain, fallback=self.fallback,
+                                 mode=cfg.mode, nominal=self.nominal, barriers=self.barriers)
+
+    def _record_outcomes(self, outcomes: list[NominalOutcome], recorder: TelemetryRecorder,
+                         k: int, trace: TraceRecorder | None) -> None:
+        """Record the computations that finished by instant ``k`` (after the step: the
+        bookkeeping is not part of the fast stage's time)."""
+        tau_s = self.config.tau_s
+        for o in outcomes:
+            if o.plan is None:
+                recorder.finished(o, "failed")
+                continue
+            recorder.finished(o, "on_time" if o.slot - tau_s >= k else "late")
+            if trace is not None:
+                trace.offered(k, o.slot, o.plan, o.start_instant)
+
+    def _target_state(self, stage: FastStageBase, commit: Commit, target: int,
+                      given: dict[int, FloatArray], *,
+                      proposal_for: Callable[[int], Proposal | None] | None = None,
+                      planned: Callable[[int], FloatArray] | None = None) -> FloatArray:
+        """The state predicted for slot ``target`` from the commit of slot ``j``.
+
+        Slot ``j`` is committed. Later slots: a proposal already received; else the fast
+        backup policy's guess of the in-flight computation for the slot (at the state that
+        computation was given) or, with none in flight, at the predicted state; else what
+        the buffer holds. ``proposal_for`` and ``planned`` default to the stage's (the
+        native loop's driver passes what it offered and what the loop reported).
+        """
+        proposal_for = proposal_for or stage.proposal_for
+        planned = planned or stage.planned
+        j = commit.slot
+        z = commit.x_predicted
+        for s in range(j, target):
+            got = proposal_for(s) if s > j else None
+            if got is not None:
+                u_s = got.u
+            elif s > j and self.fallback is not None:
+                u_s = stage.fallback_input(given.get(s, z))
+            else:
+                u_s = planned(s)
+            z = self._step_model(z, u_s)
+        return z
+
+    def _slow_stage(self, x0: FloatArray, rng: np.random.Generator, notes: list[str],
+                    cleanup: Callable[[], None]) -> tuple[NominalStage, WarmUp]:
+        """The slow stage, warmed up on the first state (its first call's costs before
+        instant 0); on failure ``cleanup`` runs before the exception propagates."""
+        cfg = self.config
+        slow = None
+        try:
+            slow = make_stage(
+                cfg.executor, self.nominal, self.system.n_u, workers=cfg.workers,
+                compute_time=cfg.nominal_compute_time, rng=rng,
+                time_limit=cfg.nominal_time_limit, max_restarts=cfg.max_worker_restarts,
+                warmup_timeout=cfg.warmup_timeout)
+            warm = slow.warm_up(x0, cfg.warmup_timeout) if cfg.warmup_timeout > 0 else WarmUp()
+        except BaseException:
+            cleanup()
+            if slow is not None:
+                slow.close()
+            raise
+        if warm.error is not None:
+            notes.append(f"warm-up: the nominal failed on the first state: {warm.error}")
+        return slow, warm
+
+    def _telemetry(self, recorder: TelemetryRecorder, last: FloatArray | None,
+                   stopped: BaseException | None, stop_reason: str, warm: WarmUp,
+                   slow: NominalStage | None, task: Callable[[FloatArray], Any] | None,
+                   notes: list[str], *, depth: int = 0) -> Telemetry:
+        """The record of a run: its steps, the last state (None: it was never read), why and
+        how it ended; re-raises ``stopped`` with the record attached."""
+        n_x = self.system.n_x
+        states = [s.state for s in recorder.steps] + [
+            last if last is not None else np.full(n_x, np.nan)]
+        telemetry = recorder.finish(
+            states[-1], self._h_of, stop_reason=stop_reason,
+            stop_message=None if stopped is None else
+            f"{type(stopped).__name__}: {stopped}".splitlines()[0][:300],
+            warmup_time=warm.seconds,
+            worker_restarts=slow.restarts if slow is not None else 0,
+            task_met=self._task_met(task, np.array(states), notes), notes=tuple(notes),
+            recovering=self._recovering(states))
+        return self._finished(telemetry, stopped, stacklevel=4 + depth)
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, plant: Plant, steps: int, *, progress: bool = False,
             task: Callable[[FloatArray], Any] | None = None,
-            on_unsafe_start: Literal["raise", "recover"] = "raise") -> Telemetry:
+            on_unsafe_start: Literal["raise", "recover"] = "raise",
+            trace: TraceRecorder | None = None) -> Telemetry:
         """Run ``steps`` sampling instants on ``plant`` (stops early when ``plant.done``).
 
         ``on_unsafe_start="recover"`` accepts a first state outside ``C_hat``: the fast
@@ -410,9 +534,12 @@ class Runtime:
         ``Telemetry.recovering`` flags the instants before a measured state is in ``C_hat``
         again.
 
-        Returns
-        -------
-        Telemetry
+        At each instant the driver sleeps to ``t0 + k T``, reads ``x(k)``, releases slot
+        ``k`` to the plant, hands the slow stage's finished proposals to the fast stage,
+        steps the fast stage (:meth:`~delayshield.runtime.fast.FastStage.step`) and starts
+        a nominal computation when a worker is free. With ``config.loop="native"`` the
+        instants run in the native loop's thread instead
+        (:class:`~delayshield.runtime.native_loop.NativeLoop`).
 
         Parameters
         ----------
@@ -426,6 +553,11 @@ class Runtime:
             ``task(states) -> bool``: whether the run did what it was for (e.g. a
             scenario's ``task_met``); recorded as ``task_met`` in the telemetry and its
             verdict (None without a task).
+        on_unsafe_start : {"raise", "recover"}
+            What a first state outside ``C_hat`` does (see above).
+        trace : TraceRecorder, optional
+            Records the fast stage's inputs (:mod:`delayshield.runtime.trace`), to replay
+            the run through another implementation of the fast stage (Python driver only).
 
         Returns
         -------
@@ -465,42 +597,272 @@ class Runtime:
         if not self.clock.virtual:  # a real-clock run lasts steps x period of wall time
             as_int(math.ceil(steps * cfg.period), "steps x period (seconds of real time)",
                    limit="real_time", estimate=lambda s: f"{s / 86400:.3g} days of wall time")
-        system, clock = self.system, self.clock
-        n_x, n_u = system.n_x, system.n_u
-        T, tau_s, tau_h, L = float(cfg.period), cfg.tau_s, cfg.tau_h, cfg.backup_chain
-        paper = cfg.mode == "paper"
-        rng = np.random.default_rng(cfg.seed)
         if task is not None and not callable(task):
             raise InvalidInputError(f"task must be callable (states -> bool), got {task!r}")
-        x0 = as_vector(plant.read_state(), n_x, "plant state x(0)")
+        if cfg.loop == "native":
+            if trace is not None:
+                raise InvalidInputError("trace= records the Python driver's fast stage; the "
+                                        "native loop records its own (Telemetry)")
+            return self._run_native(plant, steps, progress=progress, task=task,
+                                    require_safe=on_unsafe_start == "raise")
+        system, clock = self.system, self.clock
+        n_x, n_u = system.n_x, system.n_u
+        T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h
+        paper = cfg.mode == "paper"
+        rng = np.random.default_rng(cfg.seed)
+        x0 = read_measured_state(plant, system, "x(0)")
         notes: list[str] = []
 
-        # Step 2: chained-permissive inputs for slots 0 .. tau_s - 1 and their backups
-        init_name = "fallback(x)" if self.fallback is not None else "nominal(x)"
+        # the paper mode's nominal runs inline, under its wall-time limit
         inline = TimeLimitedCall(self.nominal, cfg.nominal_time_limit)
-        init_call = (TimeLimitedCall(self.fallback, cfg.nominal_time_limit, init_name)
-                     if self.fallback is not None else inline)
-        def first_input(x: FloatArray) -> FloatArray:
-            try:
-                raw = init_call(x.copy())
-            except Exception as exc:  # the user's controller: named, with the state
-                raise InvalidInputError(
-                    f"Step 2: {init_name} raised at {x.tolist()} ({type(exc).__name__}: "
-                    f"{exc}); the initial inputs need a {init_name[:-3]} that answers at the "
-                    "first state") from exc
-            plan, err = validated_plan(raw, n_u, x)
-            if plan is None:
-                raise InvalidInputError(f"Step 2: {init_name} at {x.tolist()}: {err}")
-            return plan[0]
-
         try:
-            init = initial_inputs(
-                system, self.barriers, self.filter, first_input, x0, tau_s + L,
-                allow_uncertified=self.shield.on_infeasible == "best_effort",
-                require_safe=on_unsafe_start == "raise")
+            stage = self.make_fast_stage(rng=rng, nominal=inline)
+            init = self._step2(stage, x0, notes, require_safe=on_unsafe_start == "raise")
+        except BaseException:
+            inline.close()
+            raise
+        slow: NominalStage | None = None
+        warm = WarmUp()
+        if not paper:
+            slow, warm = self._slow_stage(x0, rng, notes, inline.close)
+        recorder = TelemetryRecorder(
+            n_x, n_u, period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode,
+            executor=cfg.executor, clock="virtual" if clock.virtual else "real",
+            backup_chain=cfg.backup_chain, margin=float(self.shield.margin))
+        given: dict[int, FloatArray] = {}  # slot -> state given to its latest computation
+
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=steps, desc=f"runtime ({cfg.mode})", unit="step")
+        t0 = recorder.t0 = stage.start()
+        if trace is not None:
+            trace.started(stage, init, t0)
+        perf = time.perf_counter
+        stop_reason = "completed"
+        stopped: BaseException | None = None
+        x: FloatArray = x0
+        read = True  # the last state the loop needed was read
+        try:
+            for k in range(steps):
+                t_k = t0 + k * T
+                clock.sleep_until(t_k)
+                now = clock.now()
+                read = False
+                x = self._read(plant, k)
+                read = True
+                rel = stage.release(k)
+                self._apply(plant, rel.u)
+                f0 = perf()
+                # the proposals that finished by now (validated by the slow stage)
+                arrived = slow.poll(now) if slow is not None else ()
+                for o in arrived:
+                    if o.plan is not None:
+                        stage.offer_validated(o.slot, o.plan, o.start_instant)
+                try:
+                    commit = stage.step(k, x, started=f0)
+                finally:
+                    if arrived:
+                        self._record_outcomes(arrived, recorder, k, trace)
+                if trace is not None:
+                    trace.stepped(x, now, commit)
+                recorder.record(StepRecord(k, now - t_k, x, rel, commit))
+                if slow is not None and not slow.busy:
+                    target = commit.slot + tau_h
+                    z = self._target_state(stage, commit, target, given)
+                    started = clock.now()
+                    recorder.started(k, target, started)
+                    given[target] = z
+                    given.pop(commit.slot, None)
+                    slow.submit(z, target, k, started)
+                if bar is not None:
+                    bar.update(1)
+                if getattr(plant, "done", False):
+                    stop_reason = "plant_done"
+                    break
+            read = False  # a failure of this last read loses only x(n)
+            x = self._read(plant, len(recorder.steps))
+            read = True
+        except BaseException as exc:
+            # whatever stopped step k (the shield, the plant, the fallback, Ctrl-C): keep
+            # what was recorded up to it, attach it to the exception, re-raise
+            stopped, stop_reason = exc, stop_reason_of(exc)
         finally:
-            if init_call is not inline:
-                init_call.close()
+            inline.close()
+            if slow is not None:
+                slow.close()
+            if bar is not None:
+                bar.close()
+
+        return self._telemetry(recorder, x if read else None, stopped, stop_reason, warm,
+                               slow, task, notes)
+
+    def _run_native(self, plant: Plant, steps: int, *, progress: bool,
+                    task: Callable[[FloatArray], Any] | None,
+                    require_safe: bool) -> Telemetry:
+        """:meth:`run` with the instants in the native loop's thread (see
+        :mod:`~delayshield.runtime.native_loop`): stepped on the virtual clock (the Python
+        driver's telemetry bit for bit), at its own deadlines on the real clock."""
+        cfg = self.config
+        system, clock = self.system, self.clock
+        n_x, n_u = system.n_x, system.n_u
+        T, tau_s, tau_h = float(cfg.period), cfg.tau_s, cfg.tau_h
+        rng = np.random.default_rng(cfg.seed)
+        x0 = read_measured_state(plant, system, "x(0)")
+        notes: list[str] = []
+        stage = self.make_fast_stage(rng=rng)
+        assert isinstance(stage, NativeFastStage)
+        init = self._step2(stage, x0, notes, require_safe=require_safe, depth=1)
+        virtual = bool(clock.virtual)
+        loop = NativeLoop(stage, steps=steps, stepped=virtual, realtime=cfg.realtime)
+        try:
+            loop.load(init)
+        except BaseException:
+            loop.close()
+            raise
+        slow, warm = self._slow_stage(x0, rng, notes, loop.close)
+        recorder = TelemetryRecorder(
+            n_x, n_u, period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode,
+            executor=cfg.executor, clock="virtual" if virtual else "real",
+            backup_chain=cfg.backup_chain, margin=float(self.shield.margin), loop="native")
+        mirror = ProposalTable(n_u, stage.plan_slots)  # what was offered: the slow stage's
+        given: dict[int, FloatArray] = {}                # guess of the slots ahead
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=steps, desc="runtime (native loop)", unit="step")
+        perf = time.perf_counter
+
+        def hand_over(arrived: list[NominalOutcome], k: int) -> None:
+            for o in arrived:
+                if o.plan is None:
+                    recorder.finished(o, "failed")
+                    continue
+                recorder.finished(o, "on_time" if o.slot - tau_s >= k else "late")
+                loop.offer(o.slot, o.plan, start=o.start_instant)
+                mirror.offer(o.slot, o.plan, o.start_instant, k + tau_s)
+
+        def take(rec: LoopRecord, latency: float | None = None) -> None:
+            commit = rec.step_commit(tau_s)
+            if latency is not None and rec.commit is not None:
+                commit = replace(commit, latency=latency)
+            recorder.record(StepRecord(rec.instant, rec.lateness, rec.state, rec.release,
+                                       commit))
+            recorder.stale(rec.instant, rec.stale, rec.state_age)
+            mirror.take(rec.instant + tau_s)
+
+        def submit(rec: LoopRecord, started: float) -> None:
+            commit = rec.commit
+            if commit is None or slow.busy:
+                return
+            target = commit.slot + tau_h
+            z = self._target_state(stage, commit, target, given, proposal_for=mirror.peek,
+                                   planned=lambda s: rec.planned[s - commit.slot])
+            recorder.started(rec.instant, target, started)
+            given[target] = z
+            given.pop(commit.slot, None)
+            slow.submit(z, target, rec.instant, started)
+
+        stop_reason = "completed"
+        stopped: BaseException | None = None
+        x: FloatArray = x0
+        read = True
+        try:
+            if virtual:
+                t0 = recorder.t0 = clock.now()
+                loop.start(t0)
+                for k in range(steps):
+                    t_k = t0 + k * T
+                    clock.sleep_until(t_k)
+                    now = clock.now()
+                    read = False
+                    x = self._read(plant, k)
+                    read = True
+                    loop.write_state(x, now)
+                    f0 = perf()
+                    arrived = slow.poll(now)
+                    hand_over(arrived, k)
+                    duration = (-1.0 if cfg.fast_compute_time is None
+                                else sample_seconds(cfg.fast_compute_time, rng,
+                                                    "fast_compute_time"))
+                    loop.advance(k, now, duration)
+                    (rec,) = loop.read()
+                    self._apply(plant, rec.release.u)
+                    if rec.stopped:
+                        raise loop.failure(rec)
+                    assert rec.commit is not None
+                    clock.advance(rec.commit.duration)  # type: ignore[attr-defined]
+                    take(rec, perf() - f0)
+                    submit(rec, clock.now())
+                    if bar is not None:
+                        bar.update(1)
+                    if getattr(plant, "done", False):
+                        stop_reason = "plant_done"
+                        break
+            else:
+                t0 = recorder.t0 = loop.start()
+                clock.sleep_until(t0 - T / 2)
+                x = self._read(plant, 0)
+                loop.write_state(x, clock.now())
+                done = 0
+                while done < steps:
+                    pause = t0 + (done + 0.25) * T - clock.now()
+                    if pause > 0:  # no spinning: the loop's thread keeps the time
+                        time.sleep(pause)
+                    recs = loop.read()
+                    for rec in recs:  # each release in slot order, each once
+                        self._apply(plant, rec.release.u)
+                    if recs:
+                        read = False
+                        x = self._read(plant, done + len(recs))
+                        read = True
+                        loop.write_state(x, clock.now())
+                    now = clock.now()
+                    hand_over(slow.poll(now), done + len(recs))
+                    for rec in recs:
+                        if rec.stopped:
+                            x, read = rec.state, True
+                            raise loop.failure(rec)
+                        take(rec)
+                        done += 1
+                    if bar is not None:
+                        bar.update(len(recs))
+                    if recs:
+                        submit(recs[-1], now)
+                    if getattr(plant, "done", False):
+                        stop_reason = "plant_done"
+                        break
+                    if not recs and not loop.info()["running"]:
+                        break
+            read = False
+            x = self._read(plant, len(recorder.steps))
+            read = True
+        except BaseException as exc:
+            stopped, stop_reason = exc, stop_reason_of(exc)
+        finally:
+            loop.stop()
+            info = loop.info()
+            loop.close()
+            slow.close()
+            if bar is not None:
+                bar.close()
+        recorder.realtime = {key: info[key] for key in ("sched_fifo", "memory_locked",
+                                                         "dropped", "rejected")}
+        return self._telemetry(recorder, x if read else None, stopped, stop_reason, warm,
+                               slow, task, notes, depth=1)
+
+    def _step2(self, stage: FastStageBase, x0: FloatArray, notes: list[str], *,
+               require_safe: bool = True, depth: int = 0) -> InitialInputs:
+        """Step 2 on ``stage`` with the fallback (else the nominal) under the time limit;
+        an uncertified (best-effort) chain is noted and warned about."""
+        cfg = self.config
+        name = "fallback(x)" if self.fallback is not None else "nominal(x)"
+        call = TimeLimitedCall(self.fallback if self.fallback is not None else self.nominal,
+                               cfg.nominal_time_limit, name)
+        try:
+            init = stage.reset(x0, nominal=call, name=name, require_safe=require_safe)
+        finally:
+            call.close()
         if not init.certified:
             worst = min(r.psi for r in init.results)
             notes.append(
@@ -508,253 +870,15 @@ class Runtime:
                 f"first state (largest psi_r found {worst:.3g}); the initial inputs are "
                 "uncertified (best effort)")
             warnings.warn(f"Runtime.run: {notes[-1]}", UnattainableMarginWarning
-                          if self.shield.margin > 0 else DegradedRunWarning, stacklevel=2)
-        buffer = ActuatorBuffer(n_u)
-        buffer.load_initial(init.inputs[:tau_s], certified=init.certified,
-                            backups=[(init.inputs[i], init.results[i].certified)
-                                     for i in range(tau_s, tau_s + L)])
-        last_proposal: FloatArray = init.results[tau_s - 1].u_nominal.copy()
-        last_age_start = -1
+                          if self.shield.margin > 0 else DegradedRunWarning,
+                          stacklevel=3 + depth)
+        return init
 
-        stage = None
-        try:
-            stage = None if paper else make_stage(
-                cfg.executor, self.nominal, n_u, workers=cfg.workers,
-                compute_time=cfg.nominal_compute_time, rng=rng,
-                time_limit=cfg.nominal_time_limit, max_restarts=cfg.max_worker_restarts,
-                warmup_timeout=cfg.warmup_timeout)
-            # the workers' first call (imports, JIT, a network's first inference) before
-            # instant 0, not in the loop's first periods
-            warm = (stage.warm_up(x0, cfg.warmup_timeout)
-                    if stage is not None and cfg.warmup_timeout > 0 else WarmUp())
-        except BaseException:
-            inline.close()
-            if stage is not None:
-                stage.close()
-            raise
-        if warm.error is not None:
-            notes.append(f"warm-up: the nominal failed on the first state: {warm.error}")
-        inline_rng = rng
-
-        # recorders
-        lateness = np.zeros(steps)
-        states = np.zeros((steps + 1, n_x))
-        applied = np.zeros((steps, n_u))
-        applied_source = np.empty(steps, dtype=object)
-        applied_certified = np.zeros(steps, dtype=bool)
-        x_pred = np.zeros((steps, n_x))
-        prop_source = np.empty(steps, dtype=object)
-        prop_age = np.full(steps, -1, dtype=np.int64)
-        u_nom = np.zeros((steps, n_u))
-        u_com = np.zeros((steps, n_u))
-        active = np.zeros(steps, dtype=bool)
-        certified = np.zeros(steps, dtype=bool)
-        psi = np.zeros(steps)
-        fast_latency = np.zeros(steps)
-        fast_duration = np.zeros(steps)
-        chain_latency = np.zeros(steps)
-        overrun = np.zeros(steps, dtype=bool)
-        comps: dict[int, list[Any]] = {}  # start_instant -> [slot, started, finished, status]
-        errors: list[str] = []
-        # slot -> (start instant, input, index in its plan) of the freshest arrived proposal
-        received: dict[int, tuple[int, FloatArray, int]] = {}
-        given: dict[int, FloatArray] = {}  # slot -> state given to its latest computation
-
-        bar = None
-        if progress:
-            from tqdm.auto import tqdm
-            bar = tqdm(total=steps, desc=f"runtime ({cfg.mode})", unit="step")
-        n = steps
-        t0 = clock.now()
-        perf = time.perf_counter
-        plan = np.zeros(n_u * tau_s)  # slots k .. k + tau_s - 1, column-major (n_u, tau_s)
-        predict = self._predict
-        stop_reason = "completed"
-        stopped: BaseException | None = None
-        k = recorded = 0
-        try:
-            for k in range(steps):
-                t_k = t0 + k * T
-                clock.sleep_until(t_k)
-                now = clock.now()
-                lateness[k] = now - t_k
-                x = self._read(plant, n_x, k)
-                states[k] = x
-                recorded = k
-                rel = buffer.release(k)
-                self._apply(plant, rel.u)
-                applied[k] = rel.u
-                applied_source[k] = rel.source
-                applied_certified[k] = rel.certified
-
-                # proposals that finished by now
-                f0 = perf()
-                if stage is not None:
-                    for o in stage.poll(now):
-                        rec = comps[o.start_instant]
-                        rec[2] = o.finished
-                        if o.plan is None:
-                            rec[3] = "failed"
-                            if len(errors) < 10:
-                                errors.append(f"instant {o.start_instant}: {o.error}")
-                            continue
-                        rec[3] = "on_time" if o.slot - tau_s >= k else "late"
-                        if o.start_instant > last_age_start:
-                            last_proposal, last_age_start = o.plan[0], o.start_instant
-                        for i in range(o.plan.shape[0]):
-                            s_i = o.slot + i
-                            if s_i < k + tau_s:
-                                continue  # that slot's fast stage has run
-                            old = received.get(s_i)
-                            if old is None or o.start_instant > old[0]:
-                                received[s_i] = (o.start_instant, o.plan[i], i)
-
-                # fast stage
-                j = k + tau_s
-                plan[:n_u] = rel.u
-                for i in range(1, tau_s):
-                    plan[i * n_u:(i + 1) * n_u] = buffer.planned(k + i)
-                xh = predict(x, plan)[0].copy()
-                extra = 0.0
-                prop = received.pop(j, None)
-                if paper:
-                    n0 = perf()
-                    try:
-                        plan_k, err = validated_plan(inline(xh.copy()), n_u, xh)
-                    except NominalTimeoutError as exc:  # abandoned: like an overrun
-                        plan_k, err = None, str(exc)
-                    except BaseException as exc:  # the nominal raised: the run stops
-                        _tag(exc, "nominal")
-                        raise
-                    if plan_k is not None:
-                        uh, src, age = plan_k[0], "inline", 0
-                    else:
-                        if len(errors) < 10:
-                            errors.append(f"instant {k}: {err}")
-                        uh, src, age = self._fallback_input(xh, last_proposal), "held", -1
-                    # the nominal's own time (its thread's hand-over excluded), the
-                    # fallback's when it stood in
-                    measured_nominal = (inline.last_elapsed if src == "inline"
-                                        else perf() - n0)
-                    extra = (measured_nominal if cfg.nominal_compute_time is None
-                             else sample_seconds(cfg.nominal_compute_time, inline_rng,
-                                                 "nominal_compute_time"))
-                    last_proposal = uh
-                elif prop is not None:
-                    uh, src, age = prop[1], ("fresh" if prop[2] == 0 else "plan"), j - prop[0]
-                elif self.fallback is not None:
-                    uh = self._validated_nominal(self.fallback, xh, "fallback(x)")
-                    src, age = "backup_policy", 0
-                else:
-                    uh, src = last_proposal, "held"
-                    age = j - last_age_start if last_age_start >= 0 else -1
-                result = self.filter(xh, uh)
-                measured = perf() - f0
-                fast_latency[k] = measured
-                duration = (measured if cfg.fast_compute_time is None
-                            else sample_seconds(cfg.fast_compute_time, rng,
-                                                "fast_compute_time")) + extra
-                fast_duration[k] = duration
-                if clock.virtual:
-                    clock.advance(duration)  # type: ignore[attr-defined]
-                commit_at = clock.now()
-                ok = buffer.commit(j, result.u, certified=result.certified, at=commit_at,
-                                   deadline=t0 + j * T)
-                overrun[k] = not ok
-                if ok and L:
-                    # the backup chain, in the slack after the commit (it is needed only
-                    # from slot j + 1 on)
-                    b0 = perf()
-                    buffer.chain_backups(j, self._chain(xh, result))
-                    chain_latency[k] = perf() - b0
-                x_pred[k] = xh
-                prop_source[k] = src
-                prop_age[k] = age
-                u_nom[k] = uh
-                u_com[k] = result.u
-                active[k] = result.modified
-                certified[k] = result.certified
-                psi[k] = result.psi
-                for s in [s for s in received if s <= j]:
-                    del received[s]
-
-                # slow stage
-                if stage is not None and not stage.busy:
-                    target = j + tau_h
-                    z = xh
-                    for s in range(j, target):
-                        # slot j is committed. Later slots: a proposal already received;
-                        # else the fast backup policy's guess of the in-flight computation
-                        # for the slot (at the state that computation was given) or, with
-                        # none in flight, at the predicted state; else what the buffer holds
-                        got = received.get(s) if s > j else None
-                        if got is not None:
-                            u_s = got[1]
-                        elif s > j and self.fallback is not None:
-                            u_s = self._validated_nominal(
-                                self.fallback, given.get(s, z), "fallback(x)")
-                        else:
-                            u_s = buffer.planned(s)
-                        z = self._step_model(z, u_s)
-                    started = clock.now()
-                    comps[k] = [target, started, math.inf, "unfinished"]
-                    given[target] = z
-                    given.pop(j, None)
-                    stage.submit(z, target, k, started)
-                if bar is not None:
-                    bar.update(1)
-                if getattr(plant, "done", False):
-                    n = k + 1
-                    stop_reason = "plant_done"
-                    break
-            k = n  # a failure of this last read loses only x(n)
-            states[n] = self._read(plant, n_x, n)
-            recorded = n
-        except BaseException as exc:
-            # whatever stopped step k (the shield, the plant, the fallback, Ctrl-C): keep
-            # what was recorded up to it, attach it to the exception, re-raise
-            stopped, stop_reason, n = exc, stop_reason_of(exc), k
-            if recorded < n:  # x(k) was never read
-                states[n] = np.nan
-        finally:
-            inline.close()
-            if stage is not None:
-                stage.close()
-            if bar is not None:
-                bar.close()
-
-        starts = sorted(comps)
-        h = np.array([self._h_of(states[i]) for i in range(n + 1)])
-        recovering = np.zeros(n + 1, dtype=bool)
-        for i in range(n + 1):  # from the start until a measured state is in C_hat
-            if all(b.in_safe_set(states[i], tol=1e-9) for b in self.barriers):
-                break
-            recovering[i] = True
-        telemetry = Telemetry(
-            period=T, tau_s=tau_s, tau_h=tau_h, mode=cfg.mode, executor=cfg.executor,
-            clock="virtual" if clock.virtual else "real", backup_chain=L,
-            margin=float(self.shield.margin),
-            time=np.arange(n, dtype=np.float64) * T, lateness=lateness[:n],
-            states=states[:n + 1], h=h,
-            applied=applied[:n], applied_source=applied_source[:n].astype(str),
-            applied_certified=applied_certified[:n],
-            target_slot=np.arange(n, dtype=np.int64) + tau_s, x_predicted=x_pred[:n],
-            proposal_source=prop_source[:n].astype(str), proposal_age=prop_age[:n],
-            u_nominal=u_nom[:n], u_committed=u_com[:n], shield_active=active[:n],
-            certified=certified[:n], psi=psi[:n], fast_latency=fast_latency[:n],
-            chain_latency=chain_latency[:n],
-            fast_duration=fast_duration[:n], fast_overrun=overrun[:n],
-            nominal_start_instant=np.array(starts, dtype=np.int64),
-            nominal_slot=np.array([comps[s][0] for s in starts], dtype=np.int64),
-            nominal_started=np.array([comps[s][1] - t0 for s in starts], dtype=float),
-            nominal_finished=np.array([comps[s][2] - t0 for s in starts], dtype=float),
-            nominal_status=np.array([comps[s][3] for s in starts], dtype=str),
-            nominal_errors=tuple(errors), stop_reason=stop_reason, recovering=recovering,
-            stop_message=None if stopped is None else
-            f"{type(stopped).__name__}: {stopped}".splitlines()[0][:300],
-            warmup_time=warm.seconds,
-            worker_restarts=stage.restarts if stage is not None else 0,
-            task_met=self._task_met(task, states[:n + 1], notes), notes=tuple(notes))
+    @staticmethod
+    def _finished(telemetry: Telemetry, stopped: BaseException | None, *,
+                  stacklevel: int = 3) -> Telemetry:
+        """Attach the record to the exception that stopped the run and re-raise it; warn
+        about a degraded run."""
         if stopped is not None:
             try:
                 stopped.telemetry = telemetry  # type: ignore[attr-defined]
@@ -764,8 +888,17 @@ class Runtime:
         verdict = telemetry.verdict()
         if verdict.degraded:
             warnings.warn("Runtime.run: the run was degraded: " + "; ".join(verdict.reasons),
-                          DegradedRunWarning, stacklevel=2)
+                          DegradedRunWarning, stacklevel=stacklevel)
         return telemetry
+
+    def _recovering(self, states: list[FloatArray]) -> NDArray[np.bool_]:
+        """From the start until a measured state is in ``C_hat`` (to ``1e-9``)."""
+        out = np.zeros(len(states), dtype=bool)
+        for i, x in enumerate(states):
+            if all(b.in_safe_set(x, tol=1e-9) for b in self.barriers):
+                break
+            out[i] = True
+        return out
 
     @staticmethod
     def _task_met(task: Callable[[FloatArray], Any] | None, states: FloatArray,
@@ -778,7 +911,17 @@ class Runtime:
             notes.append(f"task(states) raised {type(exc).__name__}: {exc}")
             return None
 
-    def _fallback_input(self, xh: FloatArray, last: FloatArray) -> FloatArray:
-        if self.fallback is not None:
-            return self._validated_nominal(self.fallback, xh, "fallback(x)")
-        return last
+    def _read(self, plant: Plant, k: int) -> FloatArray:
+        try:
+            return read_measured_state(plant, self.system, f"x({k})")
+        except BaseException as exc:
+            tag_source(exc, "plant")
+            raise
+
+    @staticmethod
+    def _apply(plant: Plant, u: FloatArray) -> None:
+        try:
+            plant.apply(u)
+        except BaseException as exc:
+            tag_source(exc, "plant")
+            raise
