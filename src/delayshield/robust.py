@@ -27,7 +27,10 @@ What is proven and what is estimated
 * ``method="interval"`` (default): every supremum is an interval enclosure
   (:mod:`delayshield.interval`, outward rounding) of the traced CasADi graph over boxes
   covering the region: the margin is a theorem for the region, the input box and ``W``,
-  provided the states the plant visits and the model predicts stay in the region.
+  provided the states the plant visits and the model predicts stay in the region. Give
+  the :class:`RobustMargin` itself to the shield (``Shield(margin=m)``) and the loop
+  checks those hypotheses (:class:`RegionMonitor`): the start in ``C_hat(c)``, the region
+  and input box at every step, the disturbance it observes against ``W``.
 * ``method="sampled"``: the same quantities at sampled points of the region, times
   ``safety_factor``: an **estimate** (``RobustMargin.estimated``), kept for models whose
   graphs have no interval extension (external calls).
@@ -59,8 +62,15 @@ from numpy.typing import NDArray
 from ._tracing import as_nonnegative_int
 from .barrier import HighOrderCBF
 from .classk import ClassKFunction, Linear, Tanh
+from .delay import CERTIFICATION_TOL
 from .errors import InvalidInputError
-from .interval import IntervalFunction, UnsupportedOperationError, box_split, minmax_as_abs
+from .interval import (
+    IntervalFunction,
+    UnsupportedOperationError,
+    box_split,
+    infimum_1d,
+    minmax_as_abs,
+)
 from .system import DiscreteSystem
 
 __all__ = [
@@ -69,6 +79,7 @@ __all__ = [
     "ModelErrorEstimate",
     "ModelErrorWarning",
     "PredictionErrorBound",
+    "RegionMonitor",
     "RobustMargin",
     "as_box",
     "error_recursion",
@@ -617,12 +628,30 @@ class BarrierMargin:
 
 @dataclass(frozen=True, kw_only=True)
 class RobustMargin:
-    """Result of :func:`robust_margin`: pass ``Shield(..., margin=result.delta)``.
+    """Result of :func:`robust_margin`: pass ``Shield(..., margin=result)``.
+
+    The shield then keeps what the theorem assumes (:class:`~delayshield.shield.Shield`,
+    ``margin=``): it certifies ``psi_r >= required_psi`` (whatever its ``tol``), enforces
+    the input box :attr:`input_region`, and the controllers check the start against
+    ``C_hat(c)`` (:meth:`in_tightened_set`) and every state against :attr:`region`. The
+    float ``delta`` alone (``Shield(margin=result.delta)``) is sound for a shield with
+    ``tol <= result.tol`` but monitors nothing.
 
     Attributes
     ----------
     delta : float
-        The margin: the largest ``delta`` over the barriers.
+        The float margin for a shield of tolerance ``tol``: the smallest double with
+        ``delta - tol >= required_psi`` in floating point (a shield certifies a refined
+        answer at ``psi_r >= margin - tol``), so that every certified input meets the
+        theorem's bound.
+    required_psi : float
+        The theorem's ``delta = c_r + Delta_tau``: the largest over the barriers (their
+        ``BarrierMargin.delta``). Every applied input needs ``psi_r >= required_psi`` at
+        its predicted state.
+    tol : float
+        The certification tolerance ``delta`` absorbs (``robust_margin(tol=...)``,
+        default the shield's default ``1e-9``). :meth:`margin_for` gives the margin for
+        another.
     method : str
         ``"interval"`` (proven) or ``"sampled"`` (an estimate); ``"given"`` when both
         ``lipschitz_f`` and ``lipschitz_psi`` were passed.
@@ -657,6 +686,8 @@ class RobustMargin:
     estimated: bool
     w: FloatArray
     tube: ErrorTube
+    required_psi: float
+    tol: float
     e_tau: float
     lipschitz_f: float
     lipschitz_psi: float
@@ -674,6 +705,36 @@ class RobustMargin:
     """The input box ``U`` the margin is proven for."""
     barriers: tuple[HighOrderCBF, ...] = field(default=(), repr=False, compare=False)
     """The barriers, in the order of ``details``."""
+
+    @property
+    def tau(self) -> int:
+        """The longest prediction the margin covers (every horizon ``k <= tau``); a controller
+        compensating a longer delay is not covered."""
+        return int(self.tube.tau)
+
+    def margin_for(self, tol: float) -> float:
+        """The float margin a shield of tolerance ``tol`` needs: the smallest double ``m``
+        with ``m - tol >= required_psi`` in floating point (its certification threshold).
+
+        Examples
+        --------
+        >>> from delayshield.robust import robust_margin
+        >>> from delayshield.systems import cruise
+        >>> system = cruise.make_system()
+        >>> m = robust_margin(system, cruise.make_barriers(system), [0.01, 0.0], 3,
+        ...                   ([0.0, 0.0], [30.0, 100.0]))
+        >>> m.margin_for(m.tol) == m.delta and m.margin_for(1e-6) - 1e-6 >= m.required_psi
+        True
+        """
+        return _margin_with_tol(self.required_psi, tol)
+
+    def thresholds_of(self, barrier: HighOrderCBF) -> FloatArray:
+        """``c_0, ..., c_{r-1}`` of one of :attr:`barriers` (the levels of ``C_hat(c)``)."""
+        for b, d in zip(self.barriers, self.details, strict=True):
+            if b is barrier:
+                return d.thresholds[:d.relative_degree].copy()
+        raise InvalidInputError(f"barrier {barrier.name!r} is not one this margin was "
+                                "computed for")
 
     def covers(self, states: Any, inputs: Any = None) -> bool:
         """Whether the states (and inputs) lie in the region the margin is proven for.
@@ -703,14 +764,259 @@ class RobustMargin:
                                     & (us <= self.input_region[1])))
         return ok
 
-    def in_tightened_set(self, x: Any, p: Any = None) -> bool:
+    def in_tightened_set(self, x: Any, p: Any = None, *, tol: float = 0.0) -> bool:
         """``x`` in ``C_hat(c) = {psi_j(x, 0) >= c_j, j < r}`` for every barrier: the set the
         theorem starts from (``C_hat`` itself is not enough: from its boundary a constant
-        push takes ``h`` below 0 while the levels climb back to their thresholds)."""
+        push takes ``h`` below 0 while the levels climb back to their thresholds). ``tol``
+        lowers every threshold by that much (a recovering loop approaches ``C_hat(c)``
+        from below)."""
+        return not self.tightened_deficits(x, p, tol=tol)
+
+    def tightened_deficits(self, x: Any, p: Any = None, *,
+                           tol: float = 0.0) -> list[tuple[HighOrderCBF, FloatArray,
+                                                           FloatArray]]:
+        """The barriers whose levels are below their thresholds at ``x``:
+        ``(barrier, levels psi_j(x, 0), thresholds c_j)`` for each (empty: ``x`` in
+        ``C_hat(c)``)."""
         if not self.barriers:
             raise InvalidInputError("this RobustMargin does not record its barriers")
-        return all(bool(np.all(b.levels(x, p) >= d.thresholds[:d.relative_degree]))
-                   for b, d in zip(self.barriers, self.details, strict=True))
+        out = []
+        for b, d in zip(self.barriers, self.details, strict=True):
+            levels = np.asarray(b.levels(x, p), dtype=float)
+            c = d.thresholds[:d.relative_degree]
+            if not bool(np.all(levels >= c - tol)):
+                out.append((b, levels, c.copy()))
+        return out
+
+    def monitor(self, system: DiscreteSystem, delay: int, *,
+                policy: Literal["warn", "flag", "raise"] = "flag",
+                label: str = "") -> RegionMonitor:
+        """The per-step check of the theorem's hypotheses for a compensated controller of
+        ``system`` with ``delay`` (see :class:`RegionMonitor`; ``policy``: what its checks
+        do when one fails, ``label``: a prefix of their messages)."""
+        return RegionMonitor(self, system, delay, policy=policy, label=label)
+
+class RegionMonitor:
+    """The theorem's region hypotheses, checked at one step of a compensated loop.
+
+    The theorem of :func:`robust_margin` assumes that every state the plant visits, every
+    state of every prediction (eq. 18: ``xhat(t + 1), ..., xhat(t + tau)`` from the
+    measured ``x(t)`` and the inputs in flight, the first of them the one-step prediction
+    ``f(x(t), v(t))`` of the applied input) and, for ``tau = 0``, the one-step prediction
+    ``f(x(t), u(t))`` lie in the region ``X``, and every input in the box ``U``. At step
+    ``t`` :meth:`excess` evaluates all of them at once (one call of a traced function): a
+    positive value is how far the furthest of them lies outside. A loop that checks every
+    step has checked every hypothesis of the theorem about ``X`` and ``U`` up to that step
+    (the plant's ``x(t + 1)`` is the next step's measured state).
+
+    The disturbance is observable too: ``d(t) = x(t + 1) - f(x(t), v(t))``, the measured
+    next state against the one-step prediction of the applied input, which the same call
+    returns (:attr:`one_step`); :meth:`disturbance_excess` compares it with the box ``W``.
+
+    Parameters
+    ----------
+    margin : RobustMargin
+    system : DiscreteSystem
+        The controller's model (the margin's).
+    delay : int
+        The controller's prediction horizon (at most ``margin.tau``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from delayshield.robust import robust_margin
+    >>> from delayshield.systems import cruise
+    >>> system = cruise.make_system()
+    >>> m = robust_margin(system, cruise.make_barriers(system), 0.01, 2,
+    ...                   ([0.0, 0.0], [30.0, 100.0]))
+    >>> mon = m.monitor(system, 2)
+    >>> inflight = np.array([[0.0, 0.0]])      # (n_u, tau): u(t-2), u(t-1)
+    >>> mon.excess([20.0, 50.0], inflight, [0.0]) <= 0.0
+    True
+    >>> # speeding up at 2 m/s^2 from v = 29.9: 29.9 + 0.2 + 0.2 leaves v <= 30 by 0.3
+    >>> round(mon.excess([29.9, 50.0], np.array([[2.0, 2.0]]), [0.0]), 6)
+    0.3
+    """
+
+    def __init__(self, margin: RobustMargin, system: DiscreteSystem, delay: int, *,
+                 policy: Literal["warn", "flag", "raise"] = "flag", label: str = "") -> None:
+        if policy not in ("warn", "flag", "raise"):
+            raise InvalidInputError(f"policy must be 'warn', 'flag' or 'raise', got {policy!r}")
+        if margin.region is None or margin.input_region is None:
+            raise InvalidInputError("the RobustMargin does not record its region and input box")
+        system = _system(system)
+        tau = as_nonnegative_int(delay, "delay", limit="delay")
+        if tau > margin.tau:
+            raise InvalidInputError(
+                f"the robust margin covers predictions of up to tau = {margin.tau} steps; a "
+                f"controller compensating {tau} needs robust_margin(..., tau={tau})")
+        self.margin = margin
+        self.system = system
+        self.tau = tau
+        n_x, n_u = system.n_x, system.n_u
+        x = ca.SX.sym("x", n_x)
+        inputs = ca.SX.sym("inputs", n_u, max(tau, 1))
+        u = ca.SX.sym("u", n_u)
+        states, z = [x], x
+        for k in range(tau):
+            z = system.symbolic(z, inputs[:, k])
+            states.append(z)
+        if tau == 0:
+            states.append(system.symbolic(x, u))
+        applied = [inputs[:, k] for k in range(tau)] + [u]
+        (xlo, xhi), (ulo, uhi) = margin.region, margin.input_region
+        gaps = [ca.vertcat(ca.DM(xlo) - s, s - ca.DM(xhi)) for s in states]
+        gaps += [ca.vertcat(ca.DM(ulo) - v, v - ca.DM(uhi)) for v in applied]
+        self.function = ca.Function("region_excess", [x, inputs, u],
+                                    [ca.mmax(ca.vertcat(*gaps)), states[1]],
+                                    ["x", "inputs", "u"], ["excess", "one_step"])
+        # the same and the disturbance's excess over W in one call (the controllers' step)
+        expected = ca.SX.sym("expected", n_x)
+        wv = ca.DM(np.asarray(margin.w, dtype=float))
+        dist = ca.fabs(x - expected) - wv - 2.0 * _EPS * (ca.fabs(x) + ca.fabs(expected))
+        self._step_function = ca.Function(
+            "hypotheses", [x, inputs, u, expected],
+            [ca.mmax(ca.vertcat(*gaps)), states[1], ca.mmax(dist)])
+        from ._fast import FastFunction
+
+        self._fast = FastFunction(self.function)
+        self._fast_step = FastFunction(self._step_function)
+        self.one_step = np.full(n_x, np.nan)
+        """``f(x(t), v(t))`` of the last :meth:`excess` call: the model's prediction of the
+        next measured state (a copy is kept by the caller)."""
+        self._w = np.asarray(margin.w, dtype=float)
+        self.policy = policy
+        """What :meth:`check` and :meth:`check_disturbance` do beyond returning True (the
+        shield's ``on_outside_region``): ``"warn"`` once per run and kind, ``"raise"``
+        :class:`~delayshield.errors.OutsideRegionError`, ``"flag"`` nothing."""
+        self.label = label
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a run: no prediction to compare the next state with, nothing warned yet."""
+        self._expected: FloatArray | None = None
+        self._warned = {"region": False, "disturbance": False}
+
+    def check_step(self, xv: FloatArray, inputs: FloatArray, uv: FloatArray, *,
+                   stacklevel: int = 2) -> tuple[bool, bool]:
+        """:meth:`check_disturbance` of the measured ``xv`` and :meth:`check` of the step, in
+        one call of a traced function: ``(outside_region, model_error_exceeded)``."""
+        expected = self._expected
+        out = self._fast_step(xv, inputs, uv, xv if expected is None else expected)
+        excess, gap = float(out[0][0]), float(out[2][0])
+        self.one_step = out[1].copy()
+        self._expected = self.one_step
+        exceeded = expected is not None and not gap <= 0.0  # NaN: outside
+        if exceeded:
+            assert expected is not None
+            self._report_disturbance(xv, expected, gap, stacklevel + 1)
+        outside = not excess <= 0.0
+        if outside:
+            self._report_region(xv, uv, excess, stacklevel + 1)
+        return outside, exceeded
+
+    def check(self, xv: FloatArray, inputs: FloatArray, uv: FloatArray, *,
+              stacklevel: int = 2) -> bool:
+        """One step's region hypotheses (:meth:`excess`): True when something lies outside,
+        then warned or raised by :attr:`policy`; remembers the one-step prediction for
+        :meth:`check_disturbance` of the next state."""
+        excess = self.excess_validated(xv, inputs, uv)
+        self._expected = self.one_step
+        if excess <= 0.0:
+            return False
+        self._report_region(xv, uv, excess, stacklevel + 1)
+        return True
+
+    def _report_region(self, xv: FloatArray, uv: FloatArray, excess: float,
+                       stacklevel: int) -> None:
+        m = self.margin
+        assert m.region is not None and m.input_region is not None
+        self._report("region", xv, stacklevel, (
+            f"at the measured state {xv.tolist()} a state of the prediction, the state itself "
+            f"or the input {uv.tolist()} lies {excess:.3g} outside the region the robust "
+            f"margin is proven for (states {m.region[0].tolist()} .. {m.region[1].tolist()}, "
+            f"inputs {m.input_region[0].tolist()} .. {m.input_region[1].tolist()}): from here "
+            "the run carries no robust guarantee (compute the margin on a larger region)"))
+
+    def _report_disturbance(self, x_next: Any, expected: FloatArray, gap: float,
+                            stacklevel: int) -> None:
+        self._report("disturbance", x_next, stacklevel, (
+            f"the measured state {np.asarray(x_next).tolist()} lies {gap:.3g} outside the "
+            f"disturbance box W = {self._w.tolist()} around the model's prediction "
+            f"{expected.tolist()} of it: the model error exceeds what the robust margin "
+            "assumes, the run carries no robust guarantee from here (a larger w)"))
+
+    def check_disturbance(self, x_next: FloatArray, *, stacklevel: int = 2) -> bool:
+        """The disturbance the measured ``x_next`` reveals against ``W`` (around the one-step
+        prediction of the last :meth:`check`): True when outside, then warned or raised by
+        :attr:`policy`."""
+        expected = self._expected
+        if expected is None:
+            return False
+        gap = self.disturbance_excess(x_next, expected)
+        if gap <= 0.0:
+            return False
+        self._report_disturbance(x_next, expected, gap, stacklevel + 1)
+        return True
+
+    def _report(self, kind: str, state: Any, stacklevel: int, message: str) -> None:
+        from .errors import OutsideRegionError, OutsideRegionWarning
+
+        if self.policy == "flag" or (self.policy == "warn" and self._warned[kind]):
+            return
+        message = f"{self.label}{message}"
+        if self.policy == "raise":
+            raise OutsideRegionError(message, state=np.array(state, dtype=float))
+        self._warned[kind] = True
+        category = OutsideRegionWarning if kind == "region" else ModelErrorWarning
+        warnings.warn(message, category, stacklevel=stacklevel + 2)
+
+    def excess(self, x: Any, inputs: Any, u: Any) -> float:
+        """How far the furthest state or input of the step lies outside the region (``<= 0``:
+        all inside; NaN counts as outside, ``inf``).
+
+        Parameters
+        ----------
+        x : (n_x,) array_like
+            The measured state ``x(t)``.
+        inputs : (n_u, max(tau, 1)) array_like
+            The inputs in flight ``u(t - tau), ..., u(t - 1)`` as columns, oldest first
+            (the predictor's ``matrix`` before the step's push; ignored for ``tau = 0``).
+        u : (n_u,) array_like
+            The input computed at ``t``.
+        """
+        n_u = self.system.n_u
+        xv = np.asarray(x, dtype=float).reshape(self.system.n_x)
+        iv = np.asarray(inputs, dtype=float).reshape(n_u, max(self.tau, 1))
+        uv = np.asarray(u, dtype=float).reshape(n_u)
+        return self.excess_validated(xv, iv, uv)
+
+    def excess_validated(self, xv: FloatArray, inputs: FloatArray, uv: FloatArray) -> float:
+        """:meth:`excess` for arrays of the right shapes (the controllers' per-step call)."""
+        out = self._fast(xv, inputs, uv)
+        self.one_step = out[1].copy()
+        value = float(out[0][0])
+        return math.inf if math.isnan(value) else value
+
+    def disturbance_excess(self, x_next: Any, predicted: Any) -> float:
+        """How far the observed disturbance ``x_next - predicted`` lies outside the box
+        ``W`` (``<= 0``: inside), less the rounding of the subtraction (``2 eps`` of the
+        operands, so an exact push of ``w`` is not flagged).
+
+        Parameters
+        ----------
+        x_next : (n_x,) array_like
+            The measured state ``x(t + 1)``.
+        predicted : (n_x,) array_like
+            :attr:`one_step` of the step at ``t``.
+        """
+        xn = np.asarray(x_next, dtype=float).reshape(-1)
+        pr = np.asarray(predicted, dtype=float).reshape(-1)
+        slack = 2.0 * _EPS * (np.abs(xn) + np.abs(pr))
+        gap = np.abs(xn - pr) - self._w - slack
+        value = float(np.max(gap)) if gap.size else 0.0
+        return math.inf if math.isnan(value) else value
+
 
 @dataclass(frozen=True, kw_only=True)
 class ModelErrorEstimate:
@@ -1149,26 +1455,9 @@ def _alpha_gap_bound(alpha: ClassKFunction, lo: float, hi: float, search: _Searc
         return float(vals.min())
     fn = IntervalFunction(ca.Function("gap", [level], [_continuous(expr, [level],
                                                                     f"{alpha!r}")]))
-    edges = np.linspace(lo, hi, 257)
-    blo, bhi = edges[:-1, None].copy(), edges[1:, None].copy()
-    blo[0, 0], bhi[-1, 0] = lo, hi
-    best = -math.inf
-    for _ in range(80):  # branch and bound: pieces whose lower bound is below a known value
-        (vl,), _ = fn([blo], [bhi])
-        low = vl[:, 0, 0]
-        mid = 0.5 * (blo + bhi)
-        (_,), (vm,) = fn([mid], [mid])
-        known = float(vm[:, 0, 0].min())  # >= the minimum
-        best = float(low.min())
-        if not math.isfinite(best):
-            raise InvalidInputError(f"l - alpha(l) of {alpha!r} is not bounded on [{lo}, {hi}]")
-        if known - best <= 1e-9 * max(1.0, abs(known)):
-            break
-        keep = low <= known  # the others cannot hold the minimum
-        if 2 * int(keep.sum()) > 20000:
-            break
-        blo, bhi, mid = blo[keep], bhi[keep], mid[keep]
-        blo, bhi = np.vstack([blo, mid]), np.vstack([mid, bhi])
+    best = infimum_1d(fn, lo, hi).lower
+    if not math.isfinite(best):
+        raise InvalidInputError(f"l - alpha(l) of {alpha!r} is not bounded on [{lo}, {hi}]")
     return best
 
 
@@ -1449,6 +1738,7 @@ def robust_margin(
     include_step: bool = True,
     lipschitz_f: float | None = None,
     lipschitz_psi: float | None = None,
+    tol: float = CERTIFICATION_TOL,
 ) -> RobustMargin:
     """The shield margin ``delta`` that keeps the plant safe under model error ``w``, delay ``tau``.
 
@@ -1523,6 +1813,11 @@ def robust_margin(
     lipschitz_psi : float, optional
         A known Lipschitz constant of ``psi_r(., u)`` (dual of the norm): ``Delta_tau =
         L_psi ||radius of E||`` instead of the localised bound.
+    tol : float
+        The certification tolerance of the shield the margin is for (default the shield's
+        default, ``1e-9``; at most ``MAX_TOL``): a shield certifies a refined answer at
+        ``psi_r >= margin - tol``, so ``delta`` adds it (``RobustMargin.required_psi`` is
+        the theorem's bound, ``delta - tol >= required_psi``).
 
     Returns
     -------
@@ -1543,8 +1838,10 @@ def robust_margin(
     >>> system = cruise.make_system()
     >>> (barrier,) = cruise.make_barriers(system)
     >>> m = robust_margin(system, barrier, [0.01, 0.0], 3, ([0.0, 0.0], [30.0, 100.0]))
-    >>> round(m.step_term, 9), round(m.prediction_term, 9), round(m.delta, 9)
+    >>> round(m.step_term, 9), round(m.prediction_term, 9), round(m.required_psi, 9)
     (0.018, 0.0144, 0.0324)
+    >>> m.delta - m.tol >= m.required_psi       # what Shield(margin=m) certifies
+    True
     """
     system = _system(system)
     items = [barrier] if isinstance(barrier, HighOrderCBF) else list(barrier)
@@ -1567,6 +1864,7 @@ def robust_margin(
     xbox = as_box(region, system.n_x, "region")
     ubox = input_box(system, input_region)
     wbox = _w_box(w, system.n_x, s)
+    _margin_with_tol(0.0, tol)  # validated before the bounds are computed
     given_psi = None if lipschitz_psi is None else _positive_number(
         lipschitz_psi, "lipschitz_psi")
     tube = error_tube(system, w, tau, xbox, input_region=ubox, scale=s, norm=order,
@@ -1594,17 +1892,36 @@ def robust_margin(
         norm=order, estimated=tube.estimated, scale=s, method=tube.method)
     from .validity import check_margin  # validity builds on this module
 
+    delta = _margin_with_tol(worst.delta, tol)
     # a margin above every attainable psi_r certifies nothing: say so now, not in the run
-    attainable = check_margin(system, items, worst.delta, region, seed=seed,
+    attainable = check_margin(system, items, delta, region, seed=seed,
                               input_region=input_region, stacklevel=3,
                               what="robust_margin: the margin delta =")
     return RobustMargin(
-        delta=worst.delta, method=method, estimated=method == "sampled", w=wbox, tube=tube,
+        delta=delta, required_psi=worst.delta, tol=float(tol), method=method,
+        estimated=method == "sampled", w=wbox, tube=tube,
         e_tau=float(errors[-1]), lipschitz_f=lip_f, lipschitz_psi=float(lip_psi),
         prediction_term=worst.prediction_term, step_term=worst.step_term, details=details,
         prediction=prediction, attainable_psi=attainable, region=(xbox[0].copy(), xbox[1].copy()),
         input_region=(ubox[0].copy(), ubox[1].copy()), barriers=tuple(items),
     )
+
+
+def _margin_with_tol(required: float, tol: Any) -> float:
+    """The smallest double ``m >= required + tol`` with ``fl(m - tol) >= required``."""
+    from .shield import MAX_TOL  # the shield builds on this module
+
+    t = _positive_number(tol, "tol")
+    if t > MAX_TOL:
+        raise InvalidInputError(
+            f"tol must be a number in [0, {MAX_TOL}] (the shield's certification "
+            f"tolerance), got {tol!r}")
+    m = float(required) + t
+    while m - t < required:  # the sum rounded down: up until the shield's subtraction holds
+        m = float(np.nextafter(m, math.inf))
+    while (below := float(np.nextafter(m, -math.inf))) - t >= required:
+        m = below  # rounded up further than needed
+    return m
 
 
 def _psi_lipschitz(b: HighOrderCBF, xbox: tuple[FloatArray, FloatArray],
