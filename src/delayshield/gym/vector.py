@@ -412,11 +412,11 @@ class ShieldVectorWrapper(VectorWrapper):
         self._idle = np.tile(np.asarray(idle, dtype=float if self._identity else space.dtype),
                              (n, 1))
         self.episode_interventions = np.zeros(n, dtype=np.int64)
-        """Per row: steps of its episode on which the shield modified the action."""
+        """Per row, the steps of its episode on which the shield modified the action."""
         self.episode_violations = np.zeros(n, dtype=np.int64)
-        """Per row: steps of its episode whose true state left the safe set."""
+        """Per row, the steps of its episode whose true state left the safe set."""
         self.recovering = np.zeros(n, dtype=bool)
-        """Per row: the episode started outside ``C_hat`` and has not been back in it."""
+        """Per row, whether the episode started outside ``C_hat`` and has not been back in it."""
         self.shield_calls = 0
         """Batched filter calls so far (one per step, ``tau`` per episode start)."""
         self._needs_reset = True

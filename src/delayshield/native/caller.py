@@ -481,8 +481,8 @@ class StepCall(FilterCall):
         InvalidInputError
             If an array is not C-contiguous or has the wrong dtype or shape.
         NativeLibraryError
-            If a row's prediction could not be evaluated (its row of ``out`` is then NaN), or
-        the library has no ``ds_predict_batch``.
+            If a row's prediction could not be evaluated (its row of ``out`` is then NaN),
+            or the library has no ``ds_predict_batch``.
         """
         if self._predict_batch is None:
             raise NativeLibraryError(

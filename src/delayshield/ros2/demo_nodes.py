@@ -208,7 +208,7 @@ class RobotNode(Node):
                 "final_slot": None if self.slot is None else self.slot + 1}
 
     def write_record(self) -> Path | None:
-        """Write :meth:`record` to the ``record_path`` parameter (if set)."""
+        """Write ``record()`` to the ``record_path`` parameter (if set)."""
         return _write_json(self.record_path, self.record())
 
 
@@ -288,5 +288,5 @@ class NominalNode(Node):
         return {"nominal": self.kind, "counts": dict(self.counts), "rows": self.rows}
 
     def write_record(self) -> Path | None:
-        """Write :meth:`record` to the ``record_path`` parameter (if set)."""
+        """Write ``record()`` to the ``record_path`` parameter (if set)."""
         return _write_json(self.record_path, self.record())

@@ -270,10 +270,11 @@ class ShieldLogic:
         clock : Clock, optional
             The clock the commits are timed on (the one :meth:`tick` is given times of).
         fast_stage : {"auto", "native", "python"}
-            As :attr:`RuntimeConfig.fast_stage <delayshield.runtime.RuntimeConfig>`: one
-            native call per instant (:class:`~delayshield.runtime.native_stage.
-            NativeFastStage`) when the shield is compiled and the fallback is symbolic
-            (``"auto"``), required (``"native"``), or the Python stage.
+            As ``fast_stage`` of :class:`~delayshield.runtime.core.RuntimeConfig`: one
+            native call per instant
+            (:class:`~delayshield.runtime.native_stage.NativeFastStage`) when the shield
+            is compiled and the fallback is symbolic (``"auto"``), required
+            (``"native"``), or the Python stage.
         **kw
             Passed to the stage (``compute_time``, ``rng`` on a virtual clock).
         """
@@ -468,7 +469,7 @@ class ShieldLogic:
         """Run the sampling instant due at ``now``: release, then commit.
 
         The first call with a usable state starts the shield: ``t0 = now``, Step 2 at that
-        state (:meth:`~delayshield.runtime.fast.FastStage.reset`) and instant 0. Before
+        state (:meth:`~delayshield.runtime.fast.FastStageBase.reset`) and instant 0. Before
         that it returns None (nothing is released: the robot holds still). A tick that
         comes more than a period late releases the slots it missed without publishing them
         and runs the instant due now.
