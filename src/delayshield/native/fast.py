@@ -28,6 +28,8 @@ _VP = ctypes.c_void_p
 _INT = ctypes.c_int
 _LL = ctypes.c_longlong
 _D = ctypes.c_double
+INBOX_PLANS = 4
+"""Full-length plans the inbox of staged offers holds (more are handed over in parts)."""
 
 
 class FastStageCall(StepCall):
@@ -41,8 +43,11 @@ class FastStageCall(StepCall):
         The release record of the last :meth:`release` (``release`` names its fields).
     io : ndarray
         The arguments of the bound calls (``io_layout`` names them): ``release_io``,
-        ``step_io`` and ``offer_io`` take only the capsule (ctypes costs about 0.3 us per
-        argument).
+        ``step_io``, ``offer_io``, ``advance_io``, ``begin_io``, ``finish_io`` and
+        ``commit_io`` take only the capsule (ctypes costs about 0.3 us per argument).
+    inbox : ndarray
+        Offers staged for the next bound call (``io["offers"]`` entries of ``slot, start,
+        rows`` and ``rows x n_u`` inputs; see ``ds_fast_stage.h``).
     record, release_layout, io_layout : dict of slice
         Named fields of ``rec``, ``rel`` and ``io``.
     """
@@ -63,6 +68,11 @@ class FastStageCall(StepCall):
         self.io = np.zeros(size(IO, n_x, n_u))
         self.u = np.zeros(n_u)
         self.plan_buf = np.zeros((max(fast.plan_slots, 1) + 1, n_u))
+        # the inbox of staged offers: room for INBOX_PLANS full-length plans per hand-over
+        self.inbox = np.zeros(INBOX_PLANS * (3 + self.plan_buf.size))
+        self.io[self.io_layout["inbox"].start] = self.inbox.size
+        self.tau_slots = spec.chain - fast.backup_chain
+        self.inflight_buf = np.zeros((n_u, self.tau_slots), order="F")
         self.ptr_rec, self.ptr_rel, self.ptr_u = (self.rec.ctypes.data, self.rel.ctypes.data,
                                                   self.u.ctypes.data)
         self.ptr_plan = self.plan_buf.ctypes.data
@@ -77,13 +87,20 @@ class FastStageCall(StepCall):
         self._peek = f("ds_fast_peek", [_VP, _LL, _VP, _VP, _VP], _INT)
         self._peek_start, self._peek_index = _LL(), _INT()
         self._planned = f("ds_fast_planned", [_VP, _LL, _VP], _INT)
+        self._commit = f("ds_fast_commit", [_VP, _LL, _VP, _INT, _D, _VP], _INT)
+        self._inflight = f("ds_fast_inflight", [_VP, _VP], _INT)
+        self._use_policy = f("ds_fast_use_policy", [_VP, _INT], _INT)
         bind = f("ds_fast_bind", [_VP, _VP, _VP, _VP, _VP], _INT)
         if bind(self.capsule, self.io.ctypes.data, self.ptr_rec, self.ptr_rel,
-                self.ptr_plan) != 0:
+                self.inbox.ctypes.data) != 0:
             raise InvalidInputError("ds_fast_bind failed")
         self.release_io = f("ds_fast_release_io", [_VP], _INT)
         self.step_io = f("ds_fast_step_io", [_VP], _INT)
         self.offer_io = f("ds_fast_offer_io", [_VP], _INT)
+        self.advance_io = f("ds_fast_advance_io", [_VP], _INT)
+        self.begin_io = f("ds_fast_begin_io", [_VP], _INT)
+        self.finish_io = f("ds_fast_finish_io", [_VP], _INT)
+        self.commit_io = f("ds_fast_commit_io", [_VP], _INT)
         sizes = (int(f("ds_fast_record_size", [], _INT)()),
                  int(f("ds_fast_release_size", [], _INT)()))
         if sizes != (self.rec.size, self.rel.size):
@@ -128,6 +145,26 @@ class FastStageCall(StepCall):
         self.x[:] = x
         return int(self.cstep_fast(self.capsule, k, self.ptr_x, now, duration, extra,
                                    self.ptr_rec))
+
+    def inflight(self) -> FloatArray:
+        """``ds_fast_inflight``: the inputs of the next ``tau_s`` slots to release, as things
+        stand, ``(n_u, tau_s)`` (a copy), oldest first."""
+        if self._inflight(self.capsule, self.inflight_buf.ctypes.data) != 0:
+            raise InvalidInputError("ds_fast_inflight failed (call ds_fast_load first)")
+        return self.inflight_buf.copy(order="F")
+
+    def use_policy(self, on: bool) -> None:
+        """``ds_fast_use_policy``: paper mode with (default) or without the compiled
+        nominal (then the proposals offered decide)."""
+        if self._use_policy(self.capsule, int(bool(on))) != 0:
+            raise InvalidInputError("ds_fast_use_policy failed")
+
+    def commit(self, k: int, u: FloatArray, certified: bool, at: float) -> int:
+        """``ds_fast_commit`` of ``u`` after a step of instant ``k`` that committed
+        nothing; the record in ``rec``."""
+        uv = np.ascontiguousarray(u, dtype=np.float64)
+        return int(self._commit(self.capsule, int(k), uv.ctypes.data, int(bool(certified)),
+                                float(at), self.ptr_rec))
 
     def peek(self, slot: int) -> tuple[FloatArray, int, int] | None:
         """The proposal held for ``slot`` (a copy), its start instant and plan index."""

@@ -37,10 +37,13 @@ RECORD: tuple[Field, ...] = (
 """A step record (``ds_fast_step``): the commit of slot ``slot`` at instant ``instant``."""
 RELEASE: tuple[Field, ...] = (("slot", 1), ("source", 1), ("certified", 1), ("u", "nu"))
 """A release record (``ds_fast_release``)."""
-IO: tuple[Field, ...] = (("k", 1), ("now", 1), ("duration", 1), ("extra", 1), ("slot", 1),
-                         ("start", 1), ("rows", 1), ("x", "nx"))
+IO: tuple[Field, ...] = (("k", 1), ("now", 1), ("duration", 1), ("extra", 1), ("offers", 1),
+                         ("inbox", 1), ("certified", 1), ("x", "nx"), ("u", "nu"))
 """The arguments of the bound calls (``ds_fast_*_io``), for callers that pay per argument
-(Python's ctypes: about 0.3 us each)."""
+(Python's ctypes: about 0.3 us each). ``offers``: entries staged in the inbox (each
+``slot, start, rows`` and ``rows x n_u`` inputs), handed over in order by the next bound
+call; ``inbox``: the inbox's capacity in doubles; ``u``, ``certified``: the input
+``ds_fast_commit_io`` commits."""
 LOOP_RECORD: tuple[Field, ...] = (
     ("flags", 1), ("lateness", 1), ("state_age", 1), ("step_status", 1), ("state", "nx"),
     ("planned", "plan"))
@@ -85,6 +88,10 @@ class FastSpec:
         ``"best_effort"``: the best input is committed, flagged uncertified.
     plan_slots : int
         Proposal table entries (slots ahead of the next commit a proposal may be for).
+    on_bad_policy : {"hold", "raise"}
+        Paper mode, when the compiled nominal is not finite: ``"hold"`` filters the proposal
+        held (the runtime's paper mode); ``"raise"`` commits nothing and says so
+        (``DS_BAD_NOMINAL``: :class:`~delayshield.controller.SafeController` raises).
     loop : bool
         Compile the native real-time loop (``ds_loop.c``, POSIX threads) as well.
     loop_ring : int
@@ -99,6 +106,7 @@ class FastSpec:
     policy: Literal["none", "fallback", "nominal"] = "none"
     on_infeasible: Literal["raise", "best_effort"] = "raise"
     plan_slots: int = 256
+    on_bad_policy: Literal["hold", "raise"] = "hold"
     loop: bool = False
     loop_ring: int = 4096
     loop_inbox: int = 256
@@ -108,6 +116,9 @@ class FastSpec:
         if self.policy not in POLICIES:
             raise InvalidInputError(f"FastSpec.policy must be one of {POLICIES}, got "
                                     f"{self.policy!r}")
+        if self.on_bad_policy not in ("hold", "raise"):
+            raise InvalidInputError(f"FastSpec.on_bad_policy must be hold or raise, got "
+                                    f"{self.on_bad_policy!r}")
         if self.on_infeasible not in ("raise", "best_effort"):
             raise InvalidInputError(f"FastSpec.on_infeasible must be raise or best_effort, "
                                     f"got {self.on_infeasible!r}")
@@ -126,6 +137,7 @@ class FastSpec:
     def label(self) -> str:
         return (f"fast:L={self.backup_chain},policy={self.policy},"
                 f"infeasible={self.on_infeasible}"
+                f"{',bad_policy=raise' if self.on_bad_policy == 'raise' else ''}"
                 f"{f',loop(plan={self.loop_plan})' if self.loop else ''}")
 
 
@@ -137,7 +149,8 @@ def _defines(prefix: str, fields: tuple[Field, ...], n_x: int, n_u: int,
 
 
 def config_header(spec: FastSpec, n_x: int, n_u: int, tau_s: int) -> str:
-    """``ds_fast_config.h``: the fast stage's settings, record layouts and codes."""
+    """``ds_fast_config.h``: the fast stage's settings, record layouts and codes (``tau_s``:
+    the slots between an instant and the slot it commits)."""
     ring = 1
     while ring < tau_s + spec.backup_chain + 2:
         ring *= 2
@@ -152,6 +165,7 @@ def config_header(spec: FastSpec, n_x: int, n_u: int, tau_s: int) -> str:
         *(f"#define DS_FAST_POLICY_{p.upper()} {k}" for k, p in enumerate(POLICIES)),
         f"#define DS_FAST_POLICY DS_FAST_POLICY_{spec.policy.upper()}",
         f"#define DS_FAST_RAISE {int(spec.on_infeasible == 'raise')}",
+        f"#define DS_FAST_POLICY_RAISE {int(spec.on_bad_policy == 'raise')}",
         f"#define DS_LOOP_RING_SIZE {spec.loop_ring}",
         f"#define DS_LOOP_INBOX_SIZE {spec.loop_inbox}",
         *(f"#define DS_SRC_{s.upper()} {k}" for k, s in enumerate(PROPOSAL_SOURCES)),

@@ -494,7 +494,7 @@ def runtime_sources(spec: FilterSpec | StepSpec, funcs: list[ca.Function], has_n
         files[name] = _runtime_file(name)
     if step is not None and step.fast is not None:
         files["ds_fast_config.h"] = fast_config_header(step.fast, step.n_x, flt.n_u,
-                                                       step.horizon)
+                                                       step.chain - step.fast.backup_chain)
     for part in parts:
         for file in (part.header, *part.sources):
             if file is not None:

@@ -209,8 +209,10 @@ class StepSpec:
     shield_state: ShieldState = "predicted"
     label: str = "compensated"
     fast: FastSpec | None = None
-    """The fast stage (``ds_fast_*``) compiled with the step: ``horizon`` is its
-    ``tau_s``, ``chain`` is ``tau_s + backup_chain`` (Step 2), ``nominal`` its policy."""
+    """The fast stage (``ds_fast_*``) compiled with the step: ``chain`` is ``tau_s +
+    backup_chain`` (Step 2; ``tau_s``: the slots from an instant to the slot it commits),
+    ``horizon`` its prediction steps (``tau_s``; 0 for the uncompensated controller, which
+    commits ``tau`` slots ahead but acts at the measured state), ``nominal`` its policy."""
 
     def __post_init__(self) -> None:
         n_u = self.filter.n_u
@@ -219,3 +221,13 @@ class StepSpec:
             raise InvalidInputError(
                 f"StepSpec: the shield's state has {self.filter.n_s} entries, expected "
                 f"{expected} for shield_state={self.shield_state!r}")
+        if self.fast is not None:
+            tau_s = self.chain - self.fast.backup_chain
+            if tau_s < 1 or self.horizon > tau_s:
+                raise InvalidInputError(
+                    f"StepSpec: a fast stage needs chain - backup_chain = tau_s >= 1 and "
+                    f"horizon <= tau_s, got chain {self.chain}, backup_chain "
+                    f"{self.fast.backup_chain}, horizon {self.horizon}")
+            if self.shield_state == "augmented" and self.fast.backup_chain:
+                raise InvalidInputError("StepSpec: the augmented shield state has no backup "
+                                        "chain")

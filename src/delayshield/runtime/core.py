@@ -656,9 +656,8 @@ class Runtime:
                 f0 = perf()
                 # the proposals that finished by now (validated by the slow stage)
                 arrived = slow.poll(now) if slow is not None else ()
-                for o in arrived:
-                    if o.plan is not None:
-                        stage.offer_validated(o.slot, o.plan, o.start_instant)
+                if arrived:
+                    stage.hand_over(arrived)
                 try:
                     commit = stage.step(k, x, started=f0)
                 finally:

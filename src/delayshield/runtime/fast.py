@@ -371,6 +371,15 @@ class FastStageBase:
         C-contiguous float64 ``(N, n_u)`` array (the slow stage's outcomes are)."""
         raise NotImplementedError
 
+    def hand_over(self, outcomes: Sequence[Any]) -> None:
+        """Offer the plans of the slow stage's finished computations, in order
+        (:class:`~delayshield.runtime.stages.NominalOutcome`: ``slot``, ``plan``,
+        ``start_instant``; those without a plan are skipped): :meth:`offer_validated` for
+        each (the native stage hands them over with its next call)."""
+        for o in outcomes:
+            if o.plan is not None:
+                self.offer_validated(o.slot, o.plan, o.start_instant)
+
     def release(self, k: int) -> Release:
         """Release slot ``k``; apply the returned input now, in slot ``k``."""
         raise NotImplementedError

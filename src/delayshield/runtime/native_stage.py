@@ -260,14 +260,21 @@ class NativeFastStage(FastStageBase):
         io = call.io_layout
         self._io_k, self._io_now, self._io_duration, self._io_extra = (
             io["k"].start, io["now"].start, io["duration"].start, io["extra"].start)
-        self._io_slot, self._io_start, self._io_rows = (
-            io["slot"].start, io["start"].start, io["rows"].start)
-        self._io_x = io["x"]
+        self._io_offers = io["offers"].start
+        self._io_xv = call.io[io["x"]]  # a view: the state is written through it
         self._offer_io, self._step_io, self._release_io = (
             call.offer_io, call.step_io, call.release_io)
         self._pos = tuple(rec[name].start for name in (
             "source", "age", "modified", "certified", "psi", "accepted", "at", "duration",
             "chain", "chain_latency", "latency"))
+        # offers staged in the inbox for the next native call (hand_over)
+        self._inbox = call.inbox
+        self._inbox_rows = call.plan_buf.shape[0]
+        self._staged = 0
+        self._inbox_pos = 0
+        # the simulated compute times drawn per step (None: measured / none)
+        self._draw_extra = (nominal_compute_time if mode == "paper" else None)
+        self._drop_staged()
 
     # -- Step 2 -------------------------------------------------------------------------
     def reset(self, x0: Any, *, nominal: Callable[[FloatArray], Any] | None = None,
@@ -308,6 +315,7 @@ class NativeFastStage(FastStageBase):
         return init.inputs, bool(init.certified), flags, init.results[tau_s - 1].u_nominal
 
     def load(self, init: InitialInputs) -> None:
+        self._drop_staged()
         status = self.call.load(self.period, *self.chain_of(init))
         if status != Status.PASS:
             raise InvalidInputError(f"ds_fast_load failed: {describe(status)}")
@@ -318,6 +326,7 @@ class NativeFastStage(FastStageBase):
         """Step 2 in C (``ds_fast_init``): the compiled policy, else the constant ``u0``,
         as the chain's nominal (what the exported fast stage does at start-up)."""
         x = np.asarray(x0, dtype=float).reshape(self.system.n_x)
+        self._drop_staged()
         status = self.call.init(self.period, x, None if u0 is None else np.asarray(
             u0, dtype=float).reshape(self._n_u))
         if status != Status.PASS:
@@ -333,25 +342,87 @@ class NativeFastStage(FastStageBase):
         return self.t0
 
     # -- per instant --------------------------------------------------------------------
-    def offer_validated(self, slot: int, plan: FloatArray, start: int) -> None:
+    def _stage_offer(self, slot: int, plan: FloatArray, start: int) -> None:
+        """Put one validated plan in the inbox (handed over by the next native call)."""
         if self.mode == "paper":
             raise InvalidInputError("the paper's stage computes its own proposals (the "
                                     "nominal runs inline); it takes no offers")
-        call = self.call
         rows = plan.shape[0]
-        if rows > call.plan_buf.shape[0]:
-            plan = plan[:call.plan_buf.shape[0]]  # entries past the table are dropped anyway
-            rows = plan.shape[0]
-        call.plan_buf[:rows] = plan
+        if rows > self._inbox_rows:
+            plan = plan[:self._inbox_rows]  # entries past the table are dropped anyway
+            rows = self._inbox_rows
+        pos = self._inbox_pos
+        end = pos + 3 + rows * self._n_u
+        inbox = self._inbox
+        if end > inbox.size:  # full: hand the staged ones over first
+            self._flush()
+            pos, end = 0, 3 + rows * self._n_u
+        inbox[pos] = slot
+        inbox[pos + 1] = start
+        inbox[pos + 2] = rows
+        inbox[pos + 3:end] = plan.ravel()
+        self._inbox_pos = end
+        self._staged += 1
+        self._io[self._io_offers] = self._staged
+
+    def _unstage(self) -> bool:
+        """Forget the staged offers after a native call took them; True when one failed."""
+        self._staged = self._inbox_pos = 0
         io = self._io
-        io[self._io_slot] = slot
-        io[self._io_start] = start
-        io[self._io_rows] = rows
-        if self._offer_io(self._capsule) != 0:
-            raise InvalidInputError(f"ds_fast_offer failed for slot {slot}")
+        failed = io[self._io_offers] < 0
+        io[self._io_offers] = 0.0
+        return bool(failed)
+
+    def _flush(self) -> None:
+        """Hand the staged offers over now (one native call)."""
+        if self._staged:
+            status = self._offer_io(self._capsule)
+            if self._unstage() or status != 0:
+                raise InvalidInputError(f"ds_fast_offer failed: {describe(status)}")
+
+    def offer_validated(self, slot: int, plan: FloatArray, start: int) -> None:
+        self._stage_offer(slot, plan, start)
+        self._flush()
+
+    def hand_over(self, outcomes: Sequence[Any]) -> None:
+        """Offer the plans of the slow stage's finished computations (``NominalOutcome``:
+        ``slot``, ``plan``, ``start_instant``; those without a plan are skipped), in order.
+
+        They are staged in the inbox and handed over by the next native call (the step's,
+        normally: one call for the offers and the step); any other operation of the stage
+        hands them over first, so the rules are those of :meth:`offer_validated` called for
+        each.
+        """
+        if self.mode == "paper":
+            raise InvalidInputError("the paper's stage computes its own proposals (the "
+                                    "nominal runs inline); it takes no offers")
+        inbox, n_u, most = self._inbox, self._n_u, self._inbox_rows
+        cap = inbox.size
+        pos, n = self._inbox_pos, self._staged
+        for o in outcomes:  # _stage_offer inlined: this runs inside the fast stage's time
+            plan = o.plan
+            if plan is None:
+                continue
+            rows = plan.shape[0]
+            if rows > most:
+                plan, rows = plan[:most], most
+            end = pos + 3 + rows * n_u
+            if end > cap:
+                self._inbox_pos, self._staged = pos, n
+                self._flush()
+                pos, n, end = 0, 0, 3 + rows * n_u
+            inbox[pos] = o.slot
+            inbox[pos + 1] = o.start_instant
+            inbox[pos + 2] = rows
+            inbox[pos + 3:end] = plan.ravel()
+            pos, n = end, n + 1
+        self._inbox_pos, self._staged = pos, n
+        self._io[self._io_offers] = n
 
     def release(self, k: int) -> Release:
         call = self.call
+        if self._staged:
+            self._flush()
         self._io[self._io_k] = k
         if self._release_io(self._capsule) != 0:
             raise InvalidInputError(f"slot {k} cannot be released now (slots are released in "
@@ -367,24 +438,25 @@ class NativeFastStage(FastStageBase):
         if self.t0 is None:
             raise InvalidInputError("call reset(x0) and start() before step()")
         if proposal is not None:
-            self.offer(k + self.tau_s, proposal, start=k)
-        extra = 0.0
-        if self.nominal_compute_time is not None and self.mode == "paper":
-            extra = sample_seconds(self.nominal_compute_time, self.rng, "nominal_compute_time")
-        duration = (-1.0 if self.compute_time is None
-                    else sample_seconds(self.compute_time, self.rng, "fast_compute_time"))
-        clock = self.clock
-        now = clock.now()
+            self._stage_offer(k + self.tau_s, self._plan_of(proposal), k)
         io = self._io
+        if self._draw_extra is not None:
+            io[self._io_extra] = sample_seconds(self._draw_extra, self.rng,
+                                                "nominal_compute_time")
+        if self.compute_time is not None:
+            io[self._io_duration] = sample_seconds(self.compute_time, self.rng,
+                                                   "fast_compute_time")
+        clock = self.clock
         if x.__class__ is not np.ndarray or x.dtype is not _F64 or x.shape != self._shape_x:
             x = np.asarray(x, dtype=float).reshape(self._shape_x)
-        io[self._io_x] = x
+        self._io_xv[:] = x
         io[self._io_k] = k
-        io[self._io_now] = now
-        io[self._io_duration] = duration
-        io[self._io_extra] = extra
+        io[self._io_now] = clock.now()
         c0 = time.perf_counter()
-        status = self._step_io(self._capsule)
+        status = self._step_io(self._capsule)  # the staged offers, then the step
+        if self._staged and self._unstage():
+            raise InvalidInputError(f"ds_fast_offer failed before the step of instant {k}: "
+                                    f"{describe(status)}")
         if status != 0:
             self._raise(status, k)
         rec = self.call.rec
@@ -419,12 +491,23 @@ class NativeFastStage(FastStageBase):
             raise InvalidInputError(f"step({k}) must follow release({k}), once per instant")
         raise InvalidInputError(f"ds_fast_step failed at instant {k}: {describe(status)}")
 
+    def _drop_staged(self) -> None:
+        """Forget staged offers (a new Step 2 starts over) and reset the step's defaults."""
+        self._unstage()
+        io = self._io
+        io[self._io_duration] = -1.0  # measured, unless a compute time is drawn
+        io[self._io_extra] = 0.0
+
     def planned(self, slot: int) -> FloatArray:
+        if self._staged:
+            self._flush()
         u = self.call.planned(slot)
         if u is None:
             raise InvalidInputError(f"slot {slot} was already released")
         return u
 
     def proposal_for(self, slot: int) -> Proposal | None:
+        if self._staged:
+            self._flush()
         got = self.call.peek(slot)
         return None if got is None else Proposal(int(slot), got[0], got[1], got[2])

@@ -350,11 +350,20 @@ class _SimulatedStage(NominalStage):
     def poll(self, now: float) -> list[NominalOutcome]:
         if now < self._next_due:  # nothing can have finished
             return []
-        done = [o for o in self._pending if o.finished <= now]
-        if done:
-            self._pending = [o for o in self._pending if o.finished > now]
-            self.in_flight -= len(done)
-        self._next_due = min((o.finished for o in self._pending), default=math.inf)
+        done: list[NominalOutcome] = []
+        keep: list[NominalOutcome] = []
+        due = math.inf
+        for o in self._pending:  # in submission order: oldest start first
+            f = o.finished
+            if f <= now:
+                done.append(o)
+            else:
+                keep.append(o)
+                if f < due:
+                    due = f
+        self._pending = keep
+        self._next_due = due
+        self.in_flight -= len(done)
         return done
 
     def close(self) -> None:

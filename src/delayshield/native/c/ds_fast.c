@@ -84,11 +84,13 @@ int ds_fast_load(ds_capsule *c, double period, const double *inputs, int certifi
         return DS_BAD_NOMINAL;
     {
         double *io = m->io, *rec = m->rec, *rel = m->rel, *offer = m->offer;
+        int policy_off = m->policy_off;
         ds_fast_clear(m, period);
         m->io = io;
         m->rec = rec;
         m->rel = rel;
         m->offer = offer;
+        m->policy_off = policy_off;
     }
     for (i = 0; i < DS_FAST_TAU; ++i)
         ds_set(m->slots, i, inputs + i * DS_NU, certified != 0, DS_REL_INITIAL, DS_RING_MASK);
@@ -118,7 +120,7 @@ int ds_fast_init(ds_capsule *c, double period, const double *x0, const double *u
     double levels = NAN;
     int backup_certified[DS_FAST_BACKUPS > 0 ? DS_FAST_BACKUPS : 1];
     int certified = 1, k;
-    if (!ds_valid(c) || x0 == NULL) return DS_BAD_ARGUMENT;
+    if (!ds_valid(c) || x0 == NULL || DS_AUGMENTED) return DS_BAD_ARGUMENT;
     c->failed = 0;
     if (!ds_all_finite(x0, DS_NX)) return DS_BAD_STATE;
     DS_EVAL1(c, ds_levels, x0, &levels);
@@ -265,6 +267,10 @@ int ds_fast_release(ds_capsule *c, long long k, double *rel) {
     return DS_OK;
 }
 
+#if DS_AUGMENTED && DS_FAST_BACKUPS > 0
+#error "the augmented shield state has no backup chain (its shield acts on [x, inputs])"
+#endif
+
 /* The backup chain after the accepted commit of slot j (u at xhat); returns the count, or
  * -1 when the backup policy was not finite (the chain so far is kept). */
 static int ds_chain(ds_capsule *c, struct ds_fast_mem *m, long long j, const double *xh,
@@ -290,7 +296,6 @@ static int ds_chain(ds_capsule *c, struct ds_fast_mem *m, long long j, const dou
     return i;
 }
 
-#if DS_FAST_POLICY != DS_FAST_POLICY_NOMINAL
 /* Take the proposal for slot j (older ones are dead: their slots are below the open one). */
 static const struct ds_fast_entry *ds_take(struct ds_fast_mem *m, long long j) {
     struct ds_fast_entry *e = &m->proposals[j % DS_FAST_PLAN];
@@ -298,90 +303,36 @@ static const struct ds_fast_entry *ds_take(struct ds_fast_mem *m, long long j) {
     e->slot = -1;
     return e;
 }
-#endif
 
-int ds_fast_step(ds_capsule *c, long long k, const double *x, double now, double duration,
-                 double extra, double *rec) {
-    struct ds_fast_mem *m = ds_fast_loaded(c);
-    double t_start = ds_fast_now();
-    double *xh, *uh, *u;
-    double filt[DS_FOUT], at, elapsed;
-#if DS_FAST_POLICY != DS_FAST_POLICY_NOMINAL
-    const struct ds_fast_entry *p;
-#endif
-    long long j = k + DS_FAST_TAU, age = 0;
-    int i, status, source, accepted, certified, chain = 0;
-    if (m == NULL || !m->started || x == NULL || rec == NULL || k + 1 != m->next_release ||
-        !m->have_last)
-        return DS_BAD_ARGUMENT;
-    if (ds_slot_at(m, j) != NULL) return DS_BAD_ARGUMENT; /* committed twice */
-    c->failed = 0;
-    xh = rec + DS_REC_X_PREDICTED;
-    uh = rec + DS_REC_U_NOMINAL;
-    u = rec + DS_REC_U;
-    rec[DS_REC_INSTANT] = (double)k;
-    rec[DS_REC_SLOT] = (double)j;
-    rec[DS_REC_CHAIN] = 0.0;
-    rec[DS_REC_CHAIN_LATENCY] = 0.0;
-    rec[DS_REC_ACCEPTED] = 0.0;
-    /* eq. 18 over the inputs of slots k .. k + tau_s - 1 */
+/* The inputs of slots k .. k + tau_s - 1 into m->plan (slot k: the input released last). */
+static int ds_fill_plan(struct ds_fast_mem *m, long long k) {
+    int i;
     ds_copy(m->plan, m->last_u, DS_NU);
     for (i = 1; i < DS_FAST_TAU; ++i) {
         const double *pu = ds_planned_of(m, k + i);
         if (pu == NULL) return DS_BAD_ARGUMENT;
         ds_copy(m->plan + i * DS_NU, pu, DS_NU);
     }
+    return DS_OK;
+}
+
+/* eq. 18: xhat(k + tau_s) from x and the inputs of slots k .. k + tau_s - 1 (a build for the
+ * uncompensated controller predicts over DS_TAU = 0 steps: xhat = x). */
+static int ds_fast_predict(ds_capsule *c, struct ds_fast_mem *m, long long k, const double *x,
+                           double *xh) {
+    int status = ds_fill_plan(m, k);
+    if (status != DS_OK) return status;
     if (!ds_all_finite(x, DS_NX)) return DS_BAD_STATE;
     DS_EVAL2(c, ds_predict, x, m->plan, xh);
     if (c->failed) return DS_EVAL_FAILED;
-    /* the proposal for slot j, else the policy, else the proposal held */
-#if DS_FAST_POLICY == DS_FAST_POLICY_NOMINAL
-    if (ds_policy(c, xh, uh)) {
-        source = DS_SRC_INLINE;
-        age = 0;
-    } else {
-        if (c->failed) return DS_EVAL_FAILED;
-        ds_copy(uh, m->held_u, DS_NU);
-        source = DS_SRC_HELD;
-        age = -1;
-    }
-    ds_copy(m->held_u, uh, DS_NU);
-    m->held_start = k;
-#else
-    p = ds_take(m, j);
-    if (p != NULL) {
-        ds_copy(uh, p->u, DS_NU);
-        source = p->kind == 0 ? DS_SRC_FRESH : DS_SRC_PLAN;
-        age = j - p->start;
-    } else {
-#if DS_FAST_POLICY == DS_FAST_POLICY_FALLBACK
-        if (!ds_policy(c, xh, uh)) return c->failed ? DS_EVAL_FAILED : DS_BAD_NOMINAL;
-        source = DS_SRC_BACKUP_POLICY;
-        age = 0;
-#else
-        ds_copy(uh, m->held_u, DS_NU);
-        source = DS_SRC_HELD;
-        age = m->held_start >= 0 ? j - m->held_start : -1;
-#endif
-    }
-#endif
-    rec[DS_REC_SOURCE] = source;
-    rec[DS_REC_AGE] = (double)age;
-    /* the shield at xhat (eqs. 20-21) */
-    status = ds_filter_unchecked(c, xh, uh, filt);
-    rec[DS_REC_STATUS] = status;
-    if (status == DS_FALLBACK || status > DS_INFEASIBLE) return status; /* nothing committed */
-    ds_copy(u, filt, DS_NU);
-    rec[DS_REC_PSI] = filt[DS_NU + DS_M];
-    certified = status <= DS_MODIFIED;
-    rec[DS_REC_CERTIFIED] = certified;
-    rec[DS_REC_MODIFIED] = status != DS_PASS;
-    if (status == DS_INFEASIBLE && DS_FAST_RAISE) return DS_INFEASIBLE;
-    /* the commit, refused after slot j's release time */
-    rec[DS_REC_LATENCY] = ds_fast_now() - t_start;
-    elapsed = duration < 0.0 ? rec[DS_REC_LATENCY] : duration;
-    rec[DS_REC_DURATION] = elapsed + extra;
-    at = now + (elapsed + extra);
+    return ds_all_finite(xh, DS_NX) ? DS_OK : DS_BAD_STATE;
+}
+
+/* Commit u (certified or not) to slot j at clock time `at`, refused after slot j's release
+ * time; an accepted commit chains its backups. */
+static int ds_commit(ds_capsule *c, struct ds_fast_mem *m, long long j, const double *xh,
+                     const double *u, int certified, double at, double *rec) {
+    int accepted, chain;
     rec[DS_REC_AT] = at;
     accepted = !(at > m->t0 + (double)j * m->period);
     rec[DS_REC_ACCEPTED] = accepted;
@@ -401,6 +352,119 @@ int ds_fast_step(ds_capsule *c, long long k, const double *x, double now, double
     return DS_OK;
 }
 
+int ds_fast_step(ds_capsule *c, long long k, const double *x, double now, double duration,
+                 double extra, double *rec) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    double t_start = ds_fast_now();
+    double *xh, *uh, *u;
+    double filt[DS_FOUT], at, elapsed;
+    const struct ds_fast_entry *p;
+    long long j = k + DS_FAST_TAU, age = 0;
+    int status, source, certified;
+    if (m == NULL || !m->started || x == NULL || rec == NULL || k + 1 != m->next_release ||
+        !m->have_last)
+        return DS_BAD_ARGUMENT;
+    if (ds_slot_at(m, j) != NULL) return DS_BAD_ARGUMENT; /* committed twice */
+    c->failed = 0;
+    xh = rec + DS_REC_X_PREDICTED;
+    uh = rec + DS_REC_U_NOMINAL;
+    u = rec + DS_REC_U;
+    rec[DS_REC_INSTANT] = (double)k;
+    rec[DS_REC_SLOT] = (double)j;
+    rec[DS_REC_CHAIN] = 0.0;
+    rec[DS_REC_CHAIN_LATENCY] = 0.0;
+    rec[DS_REC_ACCEPTED] = 0.0;
+    /* eq. 18 over the inputs of slots k .. k + tau_s - 1 */
+    status = ds_fast_predict(c, m, k, x, xh);
+    if (status != DS_OK) return status;
+    /* the proposal for slot j, else the policy, else the proposal held */
+#if DS_FAST_POLICY == DS_FAST_POLICY_NOMINAL
+    if (!m->policy_off) {
+        if (ds_policy(c, xh, uh)) {
+            source = DS_SRC_INLINE;
+            age = 0;
+        } else {
+            if (c->failed) return DS_EVAL_FAILED;
+#if DS_FAST_POLICY_RAISE
+            rec[DS_REC_SOURCE] = DS_SRC_INLINE;
+            return DS_BAD_NOMINAL; /* nothing committed; rec holds the nominal's value */
+#else
+            ds_copy(uh, m->held_u, DS_NU);
+            source = DS_SRC_HELD;
+            age = -1;
+#endif
+        }
+        ds_copy(m->held_u, uh, DS_NU);
+        m->held_start = k;
+    } else
+#endif
+    {
+        p = ds_take(m, j);
+        if (p != NULL) {
+            ds_copy(uh, p->u, DS_NU);
+            source = p->kind == 0 ? DS_SRC_FRESH : DS_SRC_PLAN;
+            age = j - p->start;
+        } else {
+#if DS_FAST_POLICY == DS_FAST_POLICY_FALLBACK
+            if (!ds_policy(c, xh, uh)) return c->failed ? DS_EVAL_FAILED : DS_BAD_NOMINAL;
+            source = DS_SRC_BACKUP_POLICY;
+            age = 0;
+#else
+            ds_copy(uh, m->held_u, DS_NU);
+            source = DS_SRC_HELD;
+            age = m->held_start >= 0 ? j - m->held_start : -1;
+#endif
+        }
+    }
+    rec[DS_REC_SOURCE] = source;
+    rec[DS_REC_AGE] = (double)age;
+    /* the shield (eqs. 20-21) at xhat, or for the existing method (Prop. 1) at the
+     * augmented state [x(k), inputs of slots k .. k + tau - 1] */
+#if DS_AUGMENTED
+    {
+        double s[DS_NS];
+        ds_copy(s, x, DS_NX);
+        ds_copy(s + DS_NX, m->plan, DS_NU * DS_TAU);
+        status = ds_filter_unchecked(c, s, uh, filt);
+    }
+#else
+    status = ds_filter_unchecked(c, xh, uh, filt);
+#endif
+    rec[DS_REC_STATUS] = status;
+    if (status == DS_FALLBACK || status > DS_INFEASIBLE) return status; /* nothing committed */
+    ds_copy(u, filt, DS_NU);
+    rec[DS_REC_PSI] = filt[DS_NU + DS_M];
+    certified = status <= DS_MODIFIED;
+    rec[DS_REC_CERTIFIED] = certified;
+    rec[DS_REC_MODIFIED] = status != DS_PASS;
+    if (status == DS_INFEASIBLE && DS_FAST_RAISE) return DS_INFEASIBLE;
+    /* the commit, refused after slot j's release time */
+    rec[DS_REC_LATENCY] = ds_fast_now() - t_start;
+    elapsed = duration < 0.0 ? rec[DS_REC_LATENCY] : duration;
+    rec[DS_REC_DURATION] = elapsed + extra;
+    at = now + (elapsed + extra);
+    return ds_commit(c, m, j, xh, u, certified, at, rec);
+}
+
+int ds_fast_commit(ds_capsule *c, long long k, const double *u, int certified, double at,
+                   double *rec) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    long long j = k + DS_FAST_TAU;
+    if (m == NULL || !m->started || u == NULL || rec == NULL || k + 1 != m->next_release ||
+        m->next_commit > j || ds_slot_at(m, j) != NULL)
+        return DS_BAD_ARGUMENT;
+    if (!ds_all_finite(u, DS_NU)) return DS_BAD_NOMINAL;
+    c->failed = 0;
+    if (rec + DS_REC_U != u) ds_copy(rec + DS_REC_U, u, DS_NU);
+    rec[DS_REC_INSTANT] = (double)k;
+    rec[DS_REC_SLOT] = (double)j;
+    rec[DS_REC_CERTIFIED] = certified != 0;
+    rec[DS_REC_CHAIN] = 0.0;
+    rec[DS_REC_CHAIN_LATENCY] = 0.0;
+    return ds_commit(c, m, j, rec + DS_REC_X_PREDICTED, rec + DS_REC_U, certified != 0, at,
+                     rec);
+}
+
 int ds_fast_update(ds_capsule *c, long long k, const double *x, const double *proposal,
                    long long proposal_slot, double now, double *command, double *rec,
                    ds_fast_apply_fn apply, void *ctx) {
@@ -416,6 +480,27 @@ int ds_fast_update(ds_capsule *c, long long k, const double *x, const double *pr
     return ds_fast_step(c, k, x, now, -1.0, 0.0, rec != NULL ? rec : own);
 }
 
+int ds_fast_inflight(ds_capsule *c, double *u) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    int i;
+    if (m == NULL || u == NULL) return DS_BAD_ARGUMENT;
+    for (i = 0; i < DS_FAST_TAU; ++i) {
+        const double *p = ds_planned_of(m, m->next_release + i);
+        if (p == NULL) return DS_BAD_ARGUMENT;
+        ds_copy(u + i * DS_NU, p, DS_NU);
+    }
+    return DS_OK;
+}
+
+int ds_fast_use_policy(ds_capsule *c, int on) {
+    struct ds_fast_mem *m = ds_fast_of(c);
+    if (m == NULL) return DS_BAD_ARGUMENT;
+    m->policy_off = !on;
+    return DS_OK;
+}
+
+/* ------------------------------------------------------------------ the bound calls */
+
 int ds_fast_bind(ds_capsule *c, double *io, double *rec, double *rel, double *offer) {
     struct ds_fast_mem *m = ds_fast_of(c);
     if (m == NULL) return DS_BAD_ARGUMENT;
@@ -426,26 +511,116 @@ int ds_fast_bind(ds_capsule *c, double *io, double *rec, double *rel, double *of
     return DS_OK;
 }
 
-int ds_fast_release_io(ds_capsule *c) {
+/* The offers staged in the inbox (io[DS_IO_OFFERS] entries of slot, start, rows and rows x
+ * NU inputs, in io[DS_IO_INBOX] doubles), in order; the count is reset, or set to -1 when
+ * an offer failed (its status returned, the later ones dropped). */
+static int ds_take_inbox(ds_capsule *c, struct ds_fast_mem *m) {
+    double *io = m->io;
+    const double *e = m->offer;
+    long long used = 0, cap = (long long)io[DS_IO_INBOX];
+    int n = (int)io[DS_IO_OFFERS], i;
+    if (n <= 0) return DS_OK;
+    io[DS_IO_OFFERS] = 0.0;
+    if (e == NULL) return DS_BAD_ARGUMENT;
+    for (i = 0; i < n; ++i) {
+        int rows, status;
+        if (used + 3 > cap) {
+            io[DS_IO_OFFERS] = -1.0;
+            return DS_BAD_ARGUMENT;
+        }
+        rows = (int)e[2];
+        if (rows < 1 || used + 3 + (long long)rows * DS_NU > cap) {
+            io[DS_IO_OFFERS] = -1.0;
+            return DS_BAD_ARGUMENT;
+        }
+        status = ds_fast_offer(c, (long long)e[0], (long long)e[1], rows, e + 3);
+        if (status != DS_OK) {
+            io[DS_IO_OFFERS] = -1.0;
+            return status;
+        }
+        used += 3 + (long long)rows * DS_NU;
+        e += 3 + rows * DS_NU;
+    }
+    return DS_OK;
+}
+
+static struct ds_fast_mem *ds_fast_bound(ds_capsule *c) {
     struct ds_fast_mem *m = ds_fast_of(c);
-    if (m == NULL || m->io == NULL || m->rel == NULL) return DS_BAD_ARGUMENT;
+    if (m == NULL || m->io == NULL || m->rec == NULL || m->rel == NULL) return NULL;
+    return m;
+}
+
+int ds_fast_release_io(ds_capsule *c) {
+    struct ds_fast_mem *m = ds_fast_bound(c);
+    if (m == NULL) return DS_BAD_ARGUMENT;
     return ds_fast_release(c, (long long)m->io[DS_IO_K], m->rel);
 }
 
+int ds_fast_offer_io(ds_capsule *c) {
+    struct ds_fast_mem *m = ds_fast_bound(c);
+    if (m == NULL || ds_fast_loaded(c) == NULL) return DS_BAD_ARGUMENT;
+    return ds_take_inbox(c, m);
+}
+
 int ds_fast_step_io(ds_capsule *c) {
-    struct ds_fast_mem *m = ds_fast_of(c);
+    struct ds_fast_mem *m = ds_fast_bound(c);
     const double *io;
-    if (m == NULL || m->io == NULL || m->rec == NULL) return DS_BAD_ARGUMENT;
+    int status;
+    if (m == NULL || ds_fast_loaded(c) == NULL) return DS_BAD_ARGUMENT;
+    status = ds_take_inbox(c, m);
+    if (status != DS_OK) return status;
     io = m->io;
     return ds_fast_step(c, (long long)io[DS_IO_K], io + DS_IO_X, io[DS_IO_NOW],
                         io[DS_IO_DURATION], io[DS_IO_EXTRA], m->rec);
 }
 
-int ds_fast_offer_io(ds_capsule *c) {
-    struct ds_fast_mem *m = ds_fast_of(c);
-    const double *io;
-    if (m == NULL || m->io == NULL || m->offer == NULL) return DS_BAD_ARGUMENT;
-    io = m->io;
-    return ds_fast_offer(c, (long long)io[DS_IO_SLOT], (long long)io[DS_IO_START],
-                         (int)io[DS_IO_ROWS], m->offer);
+/* The paper's controller on a virtual clock with zero compute time: instant k is the next
+ * slot to release, its clock time t0 + k T. */
+int ds_fast_advance_io(ds_capsule *c) {
+    struct ds_fast_mem *m = ds_fast_bound(c);
+    long long k;
+    int status;
+    if (m == NULL || ds_fast_loaded(c) == NULL) return DS_BAD_ARGUMENT;
+    k = m->next_release;
+    status = ds_fast_release(c, k, m->rel);
+    if (status != DS_OK) return status;
+    status = ds_take_inbox(c, m);
+    if (status != DS_OK) return status;
+    return ds_fast_step(c, k, m->io + DS_IO_X, m->t0 + (double)k * m->period, 0.0, 0.0,
+                        m->rec);
+}
+
+int ds_fast_begin_io(ds_capsule *c) {
+    struct ds_fast_mem *m = ds_fast_bound(c);
+    long long k;
+    int status;
+    if (m == NULL || ds_fast_loaded(c) == NULL || !m->started) return DS_BAD_ARGUMENT;
+    k = m->next_release;
+    status = ds_fast_release(c, k, m->rel);
+    if (status != DS_OK) return status;
+    c->failed = 0;
+    m->rec[DS_REC_INSTANT] = (double)k;
+    m->rec[DS_REC_SLOT] = (double)(k + DS_FAST_TAU);
+    return ds_fast_predict(c, m, k, m->io + DS_IO_X, m->rec + DS_REC_X_PREDICTED);
+}
+
+int ds_fast_finish_io(ds_capsule *c) {
+    struct ds_fast_mem *m = ds_fast_bound(c);
+    long long k;
+    int status;
+    if (m == NULL || ds_fast_loaded(c) == NULL) return DS_BAD_ARGUMENT;
+    status = ds_take_inbox(c, m);
+    if (status != DS_OK) return status;
+    k = m->next_release - 1;
+    return ds_fast_step(c, k, m->io + DS_IO_X, m->t0 + (double)k * m->period, 0.0, 0.0,
+                        m->rec);
+}
+
+int ds_fast_commit_io(ds_capsule *c) {
+    struct ds_fast_mem *m = ds_fast_bound(c);
+    long long k;
+    if (m == NULL || ds_fast_loaded(c) == NULL) return DS_BAD_ARGUMENT;
+    k = m->next_release - 1;
+    return ds_fast_commit(c, k, m->io + DS_IO_U, m->io[DS_IO_CERTIFIED] != 0.0,
+                          m->t0 + (double)k * m->period, m->rec);
 }

@@ -28,11 +28,13 @@ struct ds_fast_mem {
     double last_u[DS_NU];    /* the last released input */
     double held_u[DS_NU];    /* the proposal held when a slot has none */
     long long held_start;
+    int policy_off;          /* the compiled nominal is not used (ds_fast_use_policy) */
     struct ds_fast_entry slots[DS_FAST_RING];
     struct ds_fast_entry backups[DS_FAST_RING];
     struct ds_fast_entry proposals[DS_FAST_PLAN];
     double plan[DS_NU * DS_FAST_TAU]; /* inputs of slots k .. k + tau_s - 1, column-major */
-    double *io, *rec, *rel, *offer; /* the caller's buffers of the bound calls (or NULL) */
+    double *io, *rec, *rel;  /* the caller's buffers of the bound calls (or NULL) */
+    double *offer;           /* the caller's inbox of staged offers (or NULL) */
 };
 
 #endif

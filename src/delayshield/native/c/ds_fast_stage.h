@@ -34,10 +34,17 @@
  * < 0 asks the stage to measure its own (CLOCK_MONOTONIC; 0 with -DDS_FAST_NO_CLOCK).
  *
  * Status (ds_status.h): DS_OK; DS_INFEASIBLE when the shield found no permissive input and
- * the build raises on infeasibility (nothing committed; rec holds the best input); DS_BAD_STATE
- * or DS_BAD_NOMINAL for non-finite values (DS_BAD_NOMINAL after the commit when the backup
- * policy was not finite in the chain); DS_BAD_ARGUMENT for a call out of order (release k
- * before k - 1, step k before release k, a slot committed twice, before ds_fast_init).
+ * the build raises on infeasibility (nothing committed; rec holds the best input); DS_FALLBACK
+ * when the build has no native solver for an active step (nothing committed: the caller
+ * filters and commits with ds_fast_commit); DS_BAD_STATE for a non-finite state or
+ * prediction; DS_BAD_NOMINAL for a non-finite policy (after the commit when the backup
+ * policy was not finite in the chain; before it, nothing committed, for a paper-mode build
+ * with DS_FAST_POLICY_RAISE); DS_BAD_ARGUMENT for a call out of order (release k before
+ * k - 1, step k before release k, a slot committed twice, before ds_fast_init).
+ *
+ * The shield acts at xhat; a build of the existing method (Prop. 1, the augmented shield
+ * state) acts at [x(k), inputs of slots k .. k + tau_s - 1] and has no backup chain or
+ * ds_fast_init. A build of the uncompensated controller predicts over 0 steps (xhat = x).
  */
 #ifndef DS_FAST_STAGE_H
 #define DS_FAST_STAGE_H
@@ -98,14 +105,49 @@ int ds_fast_update(ds_capsule *c, long long k, const double *x, const double *pr
 int ds_fast_peek(ds_capsule *c, long long slot, double *u, long long *start, int *index);
 int ds_fast_planned(ds_capsule *c, long long slot, double *u);
 
+/* Commit u to slot k + tau_s (certified or flagged) after ds_fast_step(k) returned
+ * DS_INFEASIBLE or DS_FALLBACK (an input the caller filtered itself, e.g. with a solver this
+ * build does not have): at clock time `at`, refused after the slot's release time, backups
+ * chained from rec's x_predicted as ds_fast_step does. */
+int ds_fast_commit(ds_capsule *c, long long k, const double *u, int certified, double at,
+                   double *rec);
+
+/* The inputs slots next .. next + tau_s - 1 will release as things stand (next: the next
+ * slot to release), NU x tau_s column-major: the inputs in flight. */
+int ds_fast_inflight(ds_capsule *c, double *u);
+
+/* Paper mode: use the compiled nominal (on, the default) or, off, the proposals offered
+ * (else the proposal held), as a build without a policy does. Kept across ds_fast_load. */
+int ds_fast_use_policy(ds_capsule *c, int on);
+
 /* Bound calls, for callers that pay per argument (Python's ctypes): ds_fast_bind keeps the
  * caller's buffers (io: DS_IO_SIZE doubles with the arguments, see ds_fast_config.h; rec,
- * rel: records; offer: rows of a plan), then each call takes only the capsule. The buffers
- * must outlive the binding (ds_fast_bind(c, NULL, NULL, NULL, NULL) unbinds). */
+ * rel: records; offer: the inbox of staged offers), then each call takes only the capsule.
+ * The buffers must outlive the binding (ds_fast_bind(c, NULL, NULL, NULL, NULL) unbinds).
+ *
+ * Staged offers: io[DS_IO_OFFERS] entries in the inbox (io[DS_IO_INBOX] doubles), each
+ * slot, start, rows and rows x NU inputs; every bound call below but release hands them over
+ * (ds_fast_offer, in order) before it does anything else, and resets the count (to -1 when an
+ * offer failed: its status is returned, the later entries are dropped).
+ *
+ *   ds_fast_release_io   release io[DS_IO_K]
+ *   ds_fast_offer_io     hand the staged offers over
+ *   ds_fast_step_io      ds_fast_step(io[K], io + X, io[NOW], io[DURATION], io[EXTRA])
+ *   ds_fast_advance_io   the paper's controller on a virtual clock with zero compute time:
+ *                        release the next slot k, then ds_fast_step(k) at t0 + k T with a
+ *                        zero duration (x in io + DS_IO_X)
+ *   ds_fast_begin_io     release the next slot k and predict xhat(k + tau_s) into rec's
+ *                        x_predicted (for a nominal that runs between two calls)
+ *   ds_fast_finish_io    ds_fast_step(k) of that instant at t0 + k T, zero duration
+ *   ds_fast_commit_io    ds_fast_commit(k, io + DS_IO_U, io[DS_IO_CERTIFIED], t0 + k T) */
 int ds_fast_bind(ds_capsule *c, double *io, double *rec, double *rel, double *offer);
 int ds_fast_release_io(ds_capsule *c);
 int ds_fast_step_io(ds_capsule *c);
 int ds_fast_offer_io(ds_capsule *c);
+int ds_fast_advance_io(ds_capsule *c);
+int ds_fast_begin_io(ds_capsule *c);
+int ds_fast_finish_io(ds_capsule *c);
+int ds_fast_commit_io(ds_capsule *c);
 
 /* CLOCK_MONOTONIC in seconds (0 with -DDS_FAST_NO_CLOCK). */
 double ds_fast_now(void);
