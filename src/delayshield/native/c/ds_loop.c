@@ -350,7 +350,7 @@ static void ds_signal_done(ds_loop *l, long long k) {
 static void *ds_loop_main(void *arg) {
     ds_loop *l = (ds_loop *)arg;
     long long k;
-    int reason = 1;
+    int reason = 1, last = 0;
     for (k = 0; l->cfg.steps == 0 || k < l->cfg.steps; ++k) {
         double deadline = l->t0 + (double)k * l->cfg.period, wake, duration = -1.0;
         int go;
@@ -368,11 +368,14 @@ static void *ds_loop_main(void *arg) {
         }
         go = ds_loop_instant(l, k, deadline, wake, duration);
         __atomic_store_n(&l->instants, k + 1, DS_REL);
-        if (l->cfg.stepped) ds_signal_done(l, k);
-        if (!go) {
-            reason = 3;
-            break;
+        last = !go || (l->cfg.steps != 0 && k + 1 >= l->cfg.steps);
+        if (last) { /* before the hand-back: a stepped caller reads the outcome at once */
+            reason = go ? 1 : 3;
+            __atomic_store_n(&l->stop_reason, reason, DS_REL);
+            __atomic_store_n(&l->running, 0, DS_REL);
         }
+        if (l->cfg.stepped) ds_signal_done(l, k);
+        if (last) break;
     }
     __atomic_store_n(&l->stop_reason, reason, DS_REL);
     __atomic_store_n(&l->running, 0, DS_REL);
