@@ -150,6 +150,7 @@ class UnshieldedController(ShieldedController):
     """
 
     label = "no_shield"
+    _uses_stage = False  # a reference with no shield: its own predictor, no fast stage
 
     def __init__(
         self,

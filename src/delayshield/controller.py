@@ -13,7 +13,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -25,6 +25,7 @@ from .barrier import HighOrderCBF, min_h_function
 from .delay import Predictor
 from .errors import (
     InvalidInputError,
+    NativeLibraryError,
     NonFiniteError,
     ShieldInfeasible,
     TracingError,
@@ -42,8 +43,13 @@ from .native import (
     build_or_fall_back,
     export_c,
 )
+from .native.fast import FastStageCall
+from .native.status import describe
 from .shield import CompiledFilter, Shield, ShieldResult
 from .system import DiscreteSystem, require_same_model
+
+if TYPE_CHECKING:
+    from .runtime.fast import FastStageBase
 
 __all__ = ["ControlStep", "InitialInputs", "SafeController", "ShieldedController",
            "initial_inputs"]
@@ -118,6 +124,35 @@ class _StepView(ControlStep):
     u = property(lambda self: self._o[self._lay[0]], doc="The input u(t).")
     u_nominal = property(lambda self: self._o[self._lay[1]], doc="The candidate u_H(t).")
     x_predicted = property(lambda self: self._o[self._lay[2]], doc="xhat(t + tau), eq. 18.")
+
+
+class _InFlight(Predictor):
+    """A controller's predictor while its fast stage holds the inputs in flight: it reads
+    them from the slots (:meth:`ShieldedController.predictor` synchronises it) and writes
+    changes (``reset``, ``push``, ``replace``) through to them; ``matrix`` is read-only."""
+
+    def __init__(self, base: Predictor, owner: ShieldedController) -> None:
+        # no Predictor.__init__: the same functions and buffer as the controller's own
+        self.__dict__.update(base.__dict__)
+        self._owner = owner
+
+    def _write(self, change: Callable[[], None]) -> None:
+        m = self.matrix
+        m.flags.writeable = True
+        try:
+            change()
+        finally:
+            m.flags.writeable = False
+        self._owner._load_stage(self.buffer)
+
+    def reset(self, inputs: Any) -> None:
+        self._write(lambda: Predictor.reset(self, inputs))
+
+    def push_validated(self, uv: FloatArray) -> None:
+        self._write(lambda: Predictor.push_validated(self, uv))
+
+    def replace(self, index: int, u: Any) -> None:
+        self._write(lambda: Predictor.replace(self, index, u))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -274,7 +309,10 @@ class ShieldedController:
         self.nominal = nominal
         self.delay = as_nonnegative_int(delay, "delay")
         self.shield = shield if shield is not None else Shield(self.barriers)
-        self.predictor = Predictor(system, self.delay)
+        self._predictor = Predictor(system, self.delay)
+        self._view: _InFlight | None = None
+        self._stage: FastStageBase | None = None
+        """The Python fast stage (delay >= 1 on the Python backend), made at reset."""
         xs = system.x_sym
         self._h_all = FastFunction(
             ca.Function("h_all", [xs], [ca.vertcat(*[b.h_function(xs) for b in barriers])]))
@@ -307,7 +345,8 @@ class ShieldedController:
         self._bind_buffers()
 
     # ------------------------------------------------------------------ pickling
-    _NATIVE = ("compiled", "compiled_filter", "_fast", "_buf", "_ptr_buf")
+    _NATIVE = ("compiled", "compiled_filter", "_fast", "_buf", "_ptr_buf", "_io_xv", "_stage",
+               "_view")
 
     def __getstate__(self) -> dict[str, Any]:
         """Everything but the native library and its pointers (never pickled).
@@ -319,6 +358,7 @@ class ShieldedController:
            a source you trust, as for NumPy's ``allow_pickle`` and PyTorch's
            ``torch.load``.
         """
+        self._sync_predictor()  # the inputs in flight, from the fast stage's slots
         state = self.__dict__.copy()
         for key in self._NATIVE:
             state.pop(key, None)
@@ -335,13 +375,17 @@ class ShieldedController:
         self.__dict__.update(state)
         self.compiled = self.compiled_filter = None
         self._fast = None
+        self._stage = None
+        self._view = None
         if rebuild:
             call = self._build_native(required=True)
             assert call is not None  # required=True raises instead
             self.compiled = call
             self.compiled_filter = self.filter_shield.compiled_from(call)
         self._bind_buffers()
-        if self._ready and self._fused and self.compiled is not None:
+        if self._ready and self.delay and self._uses_stage:
+            self._load_stage(self._predictor.buffer)  # the slots as they were
+        if self._ready and self._fused and self.compiled is not None and not self.recovering:
             self._fast = self._make_fast_step()
 
     # ------------------------------------------------------------------ set-up
@@ -398,7 +442,13 @@ class ShieldedController:
         return ca.Function("nominal", [x], [expr], ["x"], ["u"])
 
     def step_spec(self) -> StepSpec:
-        """The plain specification of this controller's compiled step."""
+        """The plain specification of this controller's compiled step.
+
+        With a delay it carries the fast stage (``ds_fast_*``: the slots of the inputs in
+        flight, the prediction over them, the nominal, the shield, the commit) that
+        :meth:`step` calls; the batch of many rollouts calls ``ds_step_batch`` of the same
+        library on buffers of its own.
+        """
         system = self.system
         xs = system.x_sym
         h_min = min_h_function(self.barriers)
@@ -407,14 +457,25 @@ class ShieldedController:
             levels.extend(b.psi_functions[j](xs, ca.DM.zeros(system.n_u))
                           for j in range(b.relative_degree))
         levels_min = ca.Function("levels_min", [xs], [ca.mmin(ca.vertcat(*levels))])
+        # the fast stage of the paper's controller: tau_s = delay, no backups, nothing
+        # committed without a certificate (the Python side applies the infeasibility policy)
+        fast = FastSpec(backup_chain=0,
+                        policy="nominal" if self.nominal_function is not None else "none",
+                        on_infeasible="raise", plan_slots=1, on_bad_policy="raise"
+                        ) if self.delay and self._uses_stage else None
         return StepSpec(
             filter=self.filter_shield.filter_spec(), n_x=system.n_x, horizon=self.horizon,
             chain=self.delay, model=system.function, nominal=self.nominal_function,
             h_min=h_min, levels_min=levels_min, shield_state=self.shield_state,
-            label=f"{self.label}:tau={self.delay}")
+            label=f"{self.label}:tau={self.delay}", fast=fast)
 
     def _build_native(self, required: bool) -> StepCall | None:
-        return build_or_fall_back(lambda: StepCall(self.step_spec()), required, stacklevel=5)
+
+        def build() -> StepCall:
+            spec = self.step_spec()
+            return FastStageCall(spec) if spec.fast is not None else StepCall(spec)
+
+        return build_or_fall_back(build, required, stacklevel=5)
 
     def _bind_buffers(self) -> None:
         """Cache what the per-step path needs (pointers, slices)."""
@@ -422,11 +483,98 @@ class ShieldedController:
         call = self.compiled
         if call is None:
             return
-        self._buf = self.predictor.matrix if self.horizon else np.zeros(call.buffer_size)
+        if isinstance(call, FastStageCall):  # the fast stage: its record and arguments
+            rec, io = call.record, call.io_layout
+            self._su, self._suh, self._sx = rec["u"], rec["u_nominal"], rec["x_predicted"]
+            self._ipsi, self._imod = rec["psi"].start, rec["modified"].start
+            self._iinst, self._islot = rec["instant"].start, rec["slot"].start
+            self._io_xv = call.io[io["x"]]
+            self._io_u = call.io[io["u"]]
+            self._io_cert, self._io_offers = io["certified"].start, io["offers"].start
+            return
+        # no delay: ds_step with an empty buffer
+        self._buf = np.zeros(call.buffer_size)
         self._ptr_buf = call.buffer_address(self._buf)  # checked: contiguous, float64, size
         lay = call.step_layout
         self._su, self._suh, self._sx = lay["u"], lay["u_nominal"], lay["x_predicted"]
         self._ipsi = lay["psi_min"].start
+
+    # ------------------------------------------------------------------ the inputs in flight
+    _uses_stage = True
+    """The controller's step is the fast stage's (the unshielded reference has none)."""
+
+    @property
+    def predictor(self) -> Predictor:
+        """Mita's predictor (eq. 18) with the inputs in flight ``u(t-tau)..u(t-1)``.
+
+        With a delay the fast stage's slots hold those inputs: after :meth:`reset` this is
+        a synchronised view of them. Read it (``buffer``, ``matrix``, ``predict``), or
+        change them through ``reset``, ``push`` and ``replace`` (written through to the
+        slots: a causal predictor records an input the actuator really applied); its
+        ``matrix`` is read-only.
+        """
+        if not self._live():
+            return self._predictor
+        self._sync_predictor()
+        if self._view is None:
+            self._view = _InFlight(self._predictor, self)
+        return self._view
+
+    def _live(self) -> bool:
+        """A fast stage holds the inputs in flight (delay >= 1, after reset)."""
+        return bool(self._ready and self.delay and self._uses_stage)
+
+    def _inflight(self) -> FloatArray:
+        """The stage's inputs in flight, ``(delay, n_u)``, oldest first."""
+        call = self.compiled
+        if isinstance(call, FastStageCall):
+            return call.inflight().T
+        assert self._stage is not None
+        return self._stage.inflight()
+
+    def _sync_predictor(self) -> None:
+        """Copy the stage's inputs in flight into the predictor (read-only matrix)."""
+        if not self._live():
+            return
+        m = self._predictor.matrix
+        m.flags.writeable = True
+        m[:, : self.delay] = self._inflight().T
+        self._predictor._loaded = True
+        m.flags.writeable = False
+
+    def _load_stage(self, inputs: FloatArray) -> None:
+        """Load ``(delay, n_u)`` inputs in flight into the fast stage's slots (Step 2, a
+        pickled controller, a write through the predictor)."""
+        rows = np.ascontiguousarray(inputs, dtype=float).reshape(self.delay, self.system.n_u)
+        call = self.compiled
+        if isinstance(call, FastStageCall):
+            status = call.load(1.0, rows, True, np.zeros(0, dtype=bool), rows[-1])
+            if status == 0:
+                status = call.start(0.0)
+            if status != 0:
+                raise NativeLibraryError(f"ds_fast_load failed: {describe(status)}")
+            if call.has_nominal:
+                call.use_policy(self._fused)
+            return
+        if self._stage is None:
+            self._stage = self._make_stage()
+        self._stage.load_inputs(rows)
+
+    def _make_stage(self) -> FastStageBase:
+        """The Python fast stage of this controller: the paper's controller on a virtual
+        clock with zero compute time (``tau_s = delay``, the nominal inline, no backups)."""
+        from .runtime.clock import VirtualClock
+        from .runtime.fast import PaperStage
+        from .runtime.timing import Fixed
+
+        zero = Fixed(0.0)
+        return PaperStage(
+            self.system, self.filter_shield, nominal=self.nominal_input, period=1.0,
+            shield_delay=self.delay, backup_chain=0, barriers=self.barriers,
+            clock=VirtualClock(), compute_time=zero, nominal_compute_time=zero,
+            shield_state=self.shield_state, predict_steps=self.horizon,
+            filter=self.filter_shield.filter_validated)
+
 
     # ------------------------------------------------------------------ helpers
     def safety_value(self, x: Any, p: Any = None) -> float:
@@ -549,7 +697,10 @@ class ShieldedController:
                                     self.nominal_input, x, self.delay,
                                     require_safe=not outside).inputs
         self._after_chain(x, inputs)
-        self.predictor.reset(inputs)
+        self._predictor.matrix.flags.writeable = True
+        self._predictor.reset(inputs)
+        if self.delay and self._uses_stage:  # the inputs in flight go to the stage's slots
+            self._load_stage(inputs)
         if call is None:
             self.filter_shield.warm_up()
         self._ready = True
@@ -571,13 +722,15 @@ class ShieldedController:
     def _after_chain(self, x0: FloatArray, inputs: FloatArray) -> None:
         """Hook for subclasses (checks of the augmented state)."""
 
-    def _shield_state_of(self, xv: FloatArray, x_pred: FloatArray) -> FloatArray:
-        if self.shield_state == "augmented":
-            return np.concatenate([xv, self.predictor.matrix[:, : self.delay].ravel(order="F")])
-        return x_pred
-
     def step(self, x: Any, p: Any = None) -> ControlStep:
         """Steps 3-5 at the measured state ``x(t)``: predict, nominal input, shield.
+
+        With a delay this is one instant of the fast stage (:mod:`delayshield.runtime.fast`)
+        on a virtual clock with zero compute time: release slot ``t``, predict
+        ``xhat(t + tau)`` over the inputs of slots ``t .. t + tau - 1`` (eq. 18), the
+        nominal at it, the shield (eqs. 20-21), commit to slot ``t + tau``; one native call
+        on the compiled backend (``ds_fast_advance_io``), the Python ``PaperStage``
+        otherwise. A step that raises changes nothing.
 
         ``p`` is the measured exogenous signal ``p(t)`` of a model built by
         :meth:`~delayshield.system.DiscreteSystem.with_signal` (``x`` is then the plant
@@ -602,79 +755,125 @@ class ShieldedController:
         xv = self.system.state_of(x)
         if getattr(self, "_recovering", False):
             self._check_recovered(xv)
+        if not self.delay:
+            return self._step_now(xv)
         call = self.compiled
         if call is None:
-            return self._python_step(xv)
-        call.x[:] = xv
-        status = call.cbegin(call.capsule, call.ptr_x, self._ptr_buf, call.ptr_out_step)
+            assert self._stage is not None
+            _, c = self._stage.advance(xv)
+            return ControlStep(c.u, c.u_nominal, c.x_predicted, c.modified, c.certified, c.psi)
+        assert isinstance(call, FastStageCall)
+        self._io_xv[:] = xv
+        if self._fused:
+            status = call.advance_io(call.capsule)
+        else:  # the nominal in Python between the prediction and the rest of the instant
+            status = call.begin_io(call.capsule)
+            if status == 0:
+                rec = call.rec
+                uh = self.nominal_input(rec[self._sx].copy())  # raises: nothing changed
+                inbox, n_u = call.inbox, self.system.n_u
+                inbox[0], inbox[1], inbox[2] = rec[self._islot], rec[self._iinst], 1.0
+                inbox[3:3 + n_u] = uh
+                call.io[self._io_offers] = 1.0
+                status = call.advance_io(call.capsule)
+                call.io[self._io_offers] = 0.0
         if status == 0:
-            out = call.out_step
-            uh = self.nominal_input(out[self._sx].copy())
-            out[self._suh] = uh
-            status = call.cfinish(call.capsule, call.ptr_x, self._ptr_buf, call.ptr_out_step)
-        if status <= STATUS_MODIFIED:
-            o = call.out_step.copy()
-            if self.horizon != self.delay:
-                self.predictor.push_validated(o[self._su])  # the record of sent inputs
+            o = call.rec.copy()
             return ControlStep(o[self._su], o[self._suh], o[self._sx],
-                               status == STATUS_MODIFIED, True, float(o[self._ipsi]))
+                               o.item(self._imod) != 0.0, True, o.item(self._ipsi))
         return self._native_other(status, xv)
 
+    def _step_now(self, xv: FloatArray) -> ControlStep:
+        """No delay: the nominal and the shield at ``x(t)``, applied at ``t`` (no slot ahead
+        to commit to, so no fast stage: it commits ``tau_s >= 1`` slots ahead)."""
+        call = self.compiled
+        if call is not None and self._fused:  # ds_step (an empty buffer)
+            call.x[:] = xv
+            status = call.cstep(call.capsule, call.ptr_x, self._ptr_buf, call.ptr_out_step)
+            if status <= STATUS_MODIFIED:
+                o = call.out_step.copy()
+                return ControlStep(o[self._su], o[self._suh], o[self._sx],
+                                   status == STATUS_MODIFIED, True, float(o[self._ipsi]))
+            return self._native_other(status, xv)
+        u_h = self.nominal_input(xv)
+        result = self._filter(self._shield_state_of(xv, xv), u_h)
+        return ControlStep(result.u, u_h, xv, result.modified, result.certified, result.psi)
+
+    def _shield_state_of(self, xv: FloatArray, x_pred: FloatArray) -> FloatArray:
+        if self.shield_state == "augmented":
+            inputs = self._inflight() if self._live() else self._predictor.buffer
+            return np.concatenate([xv, inputs.ravel()])
+        return x_pred
+
     def _make_fast_step(self) -> Callable[[Any], ControlStep]:
-        """The fused native step with everything it needs bound as locals (the hot path)."""
+        """The fused native step with everything it needs bound as locals (the hot path):
+        one native call per step, ``ds_fast_advance_io`` (``ds_step`` without a delay)."""
         call = self.compiled
         assert call is not None
-        xbuf, cstep, out = call.x, call.cstep, call.out_step
-        capsule, px, pb, po = call.capsule, call.ptr_x, self._ptr_buf, call.ptr_out_step
-        layout, ipsi = (self._su, self._suh, self._sx), self._ipsi
         shape, n_x, ndarray, f64 = self._shape_x, self.system.n_x, np.ndarray, _F64
-        record = self.predictor.push_validated if self.horizon != self.delay else None
-        make, other, modified = _StepView, self._native_other, STATUS_MODIFIED
+        layout, ipsi = (self._su, self._suh, self._sx), self._ipsi
+        make, other = _StepView, self._native_other
+        capsule = call.capsule
+        if isinstance(call, FastStageCall):
+            xio, advance, rec, imod = self._io_xv, call.advance_io, call.rec, self._imod
 
-        def fast_step(x: Any) -> ControlStep:
-            if x.__class__ is not ndarray or x.dtype is not f64 or x.shape != shape:
-                x = as_vector(x, n_x, "x")
-            xbuf[:] = x
-            status = cstep(capsule, px, pb, po)
-            if status <= modified:
-                o = out.copy()
-                if record is not None:
-                    record(o[layout[0]])
-                return make(o, layout, status == modified, o.item(ipsi))
-            return other(status, x)
+            def fast_step(x: Any) -> ControlStep:
+                if x.__class__ is not ndarray or x.dtype is not f64 or x.shape != shape:
+                    x = as_vector(x, n_x, "x")
+                xio[:] = x
+                status = advance(capsule)
+                if status == 0:
+                    o = rec.copy()
+                    return make(o, layout, o.item(imod) != 0.0, o.item(ipsi))
+                return other(status, x)
+        else:
+            xbuf, cstep, out = call.x, call.cstep, call.out_step
+            px, pb, po = call.ptr_x, self._ptr_buf, call.ptr_out_step
+            modified = STATUS_MODIFIED
+
+            def fast_step(x: Any) -> ControlStep:
+                if x.__class__ is not ndarray or x.dtype is not f64 or x.shape != shape:
+                    x = as_vector(x, n_x, "x")
+                xbuf[:] = x
+                status = cstep(capsule, px, pb, po)
+                if status <= modified:
+                    o = out.copy()
+                    return make(o, layout, status == modified, o.item(ipsi))
+                return other(status, x)
 
         fast_step.caller = call  # type: ignore[attr-defined]  # keeps the capsule alive
         return fast_step
 
     def _native_other(self, status: int, xv: FloatArray) -> ControlStep:
+        """A native step that committed nothing: raise, or filter in Python (an infeasible
+        step under the shield's policy, a build without a native solver) and commit."""
         call = self.compiled
         assert call is not None
-        o = call.out_step.copy()
+        staged = isinstance(call, FastStageCall)
+        o = call.rec.copy() if isinstance(call, FastStageCall) else call.out_step.copy()
         if status == STATUS_BAD_STATE:
             as_vector(xv, self.system.n_x, "x")  # raises for a non-finite measurement
             raise NonFiniteError(f"the predicted state is not finite: {o[self._sx].tolist()}")
         if status == STATUS_BAD_NOMINAL:
             raise NonFiniteError(f"nominal(x) must be finite, got {o[self._suh].tolist()} at "
                                  f"{o[self._sx].tolist()}")
+        if status not in (STATUS_INFEASIBLE, STATUS_FALLBACK):
+            raise NativeLibraryError(f"the native step answered {describe(status)}")
         x_pred, uh = o[self._sx], o[self._suh]
         s = self._shield_state_of(xv, x_pred)
         if status == STATUS_INFEASIBLE and self.compiled_filter is not None:
             result = self.compiled_filter.filter(s, uh)  # applies the policy
-        else:
-            assert status == STATUS_FALLBACK
+        else:  # no native solver for this problem: the Python shield solves and decides
             result = self.filter_shield.filter_validated(s.copy(), uh.copy())
-        self.predictor.push_validated(result.u)
+        if staged:
+            assert isinstance(call, FastStageCall)
+            self._io_u[:] = result.u
+            call.io[self._io_cert] = float(result.certified)
+            done = call.commit_io(call.capsule)
+            if done != 0:
+                raise NativeLibraryError(f"ds_fast_commit failed: {describe(done)}")
         return ControlStep(result.u, uh, x_pred, result.modified, result.certified, result.psi)
 
-    def _predicted(self, xv: FloatArray) -> FloatArray:
-        return self.predictor.predict_validated(xv) if self.horizon else xv
-
-    def _python_step(self, xv: FloatArray) -> ControlStep:
-        x_pred = self._predicted(xv)
-        u_h = self.nominal_input(x_pred)
-        result = self.filter_shield.filter_validated(self._shield_state_of(xv, x_pred), u_h)
-        self.predictor.push_validated(result.u)
-        return ControlStep(result.u, u_h, x_pred, result.modified, result.certified, result.psi)
 
     def filter(self, x_predicted: Any, u_nominal: Any) -> ShieldResult:
         """Step 5 alone: shield a candidate ``u_H`` at the predicted state (eqs. 20-21).
@@ -711,7 +910,7 @@ class ShieldedController:
         InvalidInputError
             With ``fast_stage=True``, for a controller that has no such stage.
         """
-        spec = self.step_spec()
+        spec = replace(self.step_spec(), fast=None)  # the step alone (ds_step, ds_reset)
         if fast_stage:
             if self.shield_state != "predicted" or self.horizon != self.delay or (
                     self.delay < 1 or self.nominal_function is None):

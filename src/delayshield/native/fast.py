@@ -43,8 +43,8 @@ class FastStageCall(StepCall):
         The release record of the last :meth:`release` (``release`` names its fields).
     io : ndarray
         The arguments of the bound calls (``io_layout`` names them): ``release_io``,
-        ``step_io``, ``offer_io``, ``advance_io``, ``begin_io``, ``finish_io`` and
-        ``commit_io`` take only the capsule (ctypes costs about 0.3 us per argument).
+        ``step_io``, ``offer_io``, ``advance_io``, ``begin_io`` and ``commit_io`` take
+        only the capsule (ctypes costs about 0.3 us per argument).
     inbox : ndarray
         Offers staged for the next bound call (``io["offers"]`` entries of ``slot, start,
         rows`` and ``rows x n_u`` inputs; see ``ds_fast_stage.h``).
@@ -59,7 +59,9 @@ class FastStageCall(StepCall):
         fast = spec.fast
         n_x, n_u = spec.n_x, spec.filter.n_u
         self.fast = fast
-        self.tau_s, self.backup_chain = spec.horizon, fast.backup_chain
+        # the slots from an instant to the one it commits (the prediction may be
+        # shorter: the uncompensated controller's is 0 steps)
+        self.tau_s, self.backup_chain = spec.chain - fast.backup_chain, fast.backup_chain
         self.record = layout(RECORD, n_x, n_u)
         self.release_layout = layout(RELEASE, n_x, n_u)
         self.rec = np.zeros(size(RECORD, n_x, n_u))
@@ -71,8 +73,7 @@ class FastStageCall(StepCall):
         # the inbox of staged offers: room for INBOX_PLANS full-length plans per hand-over
         self.inbox = np.zeros(INBOX_PLANS * (3 + self.plan_buf.size))
         self.io[self.io_layout["inbox"].start] = self.inbox.size
-        self.tau_slots = spec.chain - fast.backup_chain
-        self.inflight_buf = np.zeros((n_u, self.tau_slots), order="F")
+        self.inflight_buf = np.zeros((n_u, self.tau_s), order="F")
         self.ptr_rec, self.ptr_rel, self.ptr_u = (self.rec.ctypes.data, self.rel.ctypes.data,
                                                   self.u.ctypes.data)
         self.ptr_plan = self.plan_buf.ctypes.data
@@ -89,6 +90,7 @@ class FastStageCall(StepCall):
         self._planned = f("ds_fast_planned", [_VP, _LL, _VP], _INT)
         self._commit = f("ds_fast_commit", [_VP, _LL, _VP, _INT, _D, _VP], _INT)
         self._inflight = f("ds_fast_inflight", [_VP, _VP], _INT)
+        self._predict_state = f("ds_fast_predict_state", [_VP, _LL, _VP, _VP], _INT)
         self._use_policy = f("ds_fast_use_policy", [_VP, _INT], _INT)
         bind = f("ds_fast_bind", [_VP, _VP, _VP, _VP, _VP], _INT)
         if bind(self.capsule, self.io.ctypes.data, self.ptr_rec, self.ptr_rel,
@@ -99,7 +101,6 @@ class FastStageCall(StepCall):
         self.offer_io = f("ds_fast_offer_io", [_VP], _INT)
         self.advance_io = f("ds_fast_advance_io", [_VP], _INT)
         self.begin_io = f("ds_fast_begin_io", [_VP], _INT)
-        self.finish_io = f("ds_fast_finish_io", [_VP], _INT)
         self.commit_io = f("ds_fast_commit_io", [_VP], _INT)
         sizes = (int(f("ds_fast_record_size", [], _INT)()),
                  int(f("ds_fast_release_size", [], _INT)()))
@@ -152,6 +153,13 @@ class FastStageCall(StepCall):
         if self._inflight(self.capsule, self.inflight_buf.ctypes.data) != 0:
             raise InvalidInputError("ds_fast_inflight failed (call ds_fast_load first)")
         return self.inflight_buf.copy(order="F")
+
+    def predict_state(self, k: int, x: FloatArray) -> int:
+        """``ds_fast_predict_state`` for instant ``k`` at ``x``; the state in ``rec``'s
+        ``x_predicted``."""
+        self.x[:] = x
+        return int(self._predict_state(self.capsule, int(k), self.ptr_x,
+                                       self.ptr_rec + 8 * self.record["x_predicted"].start))
 
     def use_policy(self, on: bool) -> None:
         """``ds_fast_use_policy``: paper mode with (default) or without the compiled

@@ -9,22 +9,23 @@ uncertified).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InvalidInputError
+from ._records import FrozenRecord, field_properties
 
 __all__ = ["ActuatorBuffer", "Release", "ReleaseSource"]
 
 FloatArray = NDArray[np.float64]
+_set = object.__setattr__
 ReleaseSource = Literal["initial", "committed", "backup", "held"]
 
 
-@dataclass(frozen=True, slots=True)
-class Release:
+@field_properties
+class Release(FrozenRecord):
     """What the actuator applied in one slot.
 
     Attributes
@@ -40,10 +41,17 @@ class Release:
         The input was certified at the state predicted for this slot.
     """
 
-    slot: int
-    u: FloatArray
-    source: ReleaseSource
-    certified: bool
+    __slots__ = ()
+    _fields = ("slot", "u", "source", "certified")
+    if TYPE_CHECKING:
+        slot: int
+        u: FloatArray
+        source: ReleaseSource
+        certified: bool
+
+    def __init__(self, slot: int, u: FloatArray, source: ReleaseSource,
+                 certified: bool) -> None:
+        _set(self, "_v", (slot, u, source, certified))
 
 
 class ActuatorBuffer:
@@ -125,6 +133,19 @@ class ActuatorBuffer:
             self._backups[slot + i] = (self._vec(b), bool(cert))
         return True
 
+    def commit_validated(self, slot: int, u: FloatArray, *, certified: bool, at: float,
+                         deadline: float) -> bool:
+        """:meth:`commit` of an input already validated (a finite float64 ``(n_u,)`` array,
+        copied), without backups: the fast stage's per-instant path."""
+        if slot < self._next:
+            raise InvalidInputError(f"slot {slot} was already released")
+        if slot in self._slots:
+            raise InvalidInputError(f"slot {slot} is already committed")
+        if at > deadline:
+            return False
+        self._slots[slot] = (u.copy(), bool(certified), "committed")
+        return True
+
     def chain_backups(self, slot: int, backups: Sequence[tuple[object, bool]]) -> None:
         """Add the certified backups chained from the accepted commit of ``slot`` (for
         ``slot + 1, slot + 2, ...``; they replace the older chain's)."""
@@ -148,6 +169,24 @@ class ActuatorBuffer:
         if self._last is None:
             raise InvalidInputError(f"nothing committed or released before slot {slot}")
         return self._last.u.copy()
+
+    def snapshot(self) -> tuple[object, ...]:
+        """What the next :meth:`release` changes (for :meth:`restore`)."""
+        k = self._next
+        return (k, self._last, self._slots.get(k), self._backups.get(k))
+
+    def restore(self, saved: tuple[object, ...]) -> None:
+        """Undo the releases since :meth:`snapshot` was taken (at most one)."""
+        k, last, slot, backup = saved
+        assert isinstance(k, int)
+        if self._next > k + 1:
+            raise InvalidInputError("restore undoes one release only")
+        self._next = k
+        self._last = last  # type: ignore[assignment]
+        if slot is not None:
+            self._slots[k] = slot  # type: ignore[assignment]
+        if backup is not None:
+            self._backups[k] = backup  # type: ignore[assignment]
 
     def release(self, slot: int) -> Release:
         """Release ``slot`` (slots are released in order, one per sampling instant)."""

@@ -37,7 +37,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -744,7 +744,7 @@ class Runtime:
         def take(rec: LoopRecord, latency: float | None = None) -> None:
             commit = rec.step_commit(tau_s)
             if latency is not None and rec.commit is not None:
-                commit = replace(commit, latency=latency)
+                commit = commit.replace(latency=latency)
             recorder.record(StepRecord(rec.instant, rec.lateness, rec.state, rec.release,
                                        commit))
             recorder.stale(rec.instant, rec.stale, rec.state_age)

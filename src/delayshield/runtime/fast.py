@@ -44,8 +44,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,24 +58,39 @@ from ..errors import InvalidInputError, NominalTimeoutError, ShieldInfeasible
 from ..native.fast_layout import PROPOSAL_SOURCES
 from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem
+from ._records import FrozenRecord, field_properties
 from .actuator import ActuatorBuffer, Release
 from .clock import Clock, RealClock
 from .stages import validated_plan
 from .telemetry import tag_source
-from .timing import ComputeTime, sample_seconds
+from .timing import ComputeTime, Fixed, sample_seconds
 
 __all__ = ["PLAN_SLOTS", "PROPOSAL_SOURCES", "Commit", "FastStage", "FastStageBase",
            "PaperStage", "Proposal", "ProposalSource", "ProposalTable"]
 
 FloatArray = NDArray[np.float64]
 ProposalSource = Literal["fresh", "plan", "held", "backup_policy", "inline", "stale_state"]
+_set = object.__setattr__
 PLAN_SLOTS = 256
 """Slots ahead of the next commit a proposal may be for; entries further out are dropped
 (the native stage's table has this many entries)."""
 
 
-@dataclass(frozen=True, slots=True)
-class Proposal:
+def _seconds_of(model: ComputeTime | None, measured: float, rng: np.random.Generator,
+                name: str) -> float:
+    """The duration a compute time model gives (``measured`` without one). A
+    :class:`~delayshield.runtime.timing.Fixed` one is read without a draw (it takes no
+    random numbers, so the result is the same); the model is read at every call (a replay
+    replaces it)."""
+    if model is None:
+        return measured
+    if model.__class__ is Fixed:
+        return float(model.seconds)
+    return sample_seconds(model, rng, name)
+
+
+@field_properties
+class Proposal(FrozenRecord):
     """A nominal input offered for one slot.
 
     Attributes
@@ -90,10 +104,16 @@ class Proposal:
         Its position in the plan it came with (0: the plan's first entry).
     """
 
-    slot: int
-    u: FloatArray
-    start: int
-    index: int = 0
+    __slots__ = ()
+    _fields = ("slot", "u", "start", "index")
+    if TYPE_CHECKING:
+        slot: int
+        u: FloatArray
+        start: int
+        index: int
+
+    def __init__(self, slot: int, u: FloatArray, start: int, index: int = 0) -> None:
+        _set(self, "_v", (slot, u, start, index))
 
 
 class ProposalTable:
@@ -143,10 +163,18 @@ class ProposalTable:
         """The entry for ``slot``, left in the table."""
         return self._entries.get(slot)
 
+    def drop(self, slot: int, *, start: int) -> None:
+        """Remove the entry for ``slot`` if it came from the computation started at
+        ``start`` (an instant that failed takes its own proposal back)."""
+        p = self._entries.get(slot)
+        if p is not None and p.start == start:
+            del self._entries[slot]
 
-@dataclass(frozen=True, slots=True)
-class Commit:
-    """What the fast stage did at one instant.
+
+@field_properties
+class Commit(FrozenRecord):
+    """What the fast stage did at one instant (immutable; :meth:`replace` makes a changed
+    copy).
 
     Attributes
     ----------
@@ -187,23 +215,37 @@ class Commit:
         Paper mode: why the inline nominal failed (the held or backup input was used).
     """
 
-    instant: int
-    slot: int
-    x_predicted: FloatArray
-    u_nominal: FloatArray
-    u: FloatArray
-    source: ProposalSource
-    age: int
-    modified: bool
-    certified: bool
-    psi: float
-    accepted: bool
-    at: float
-    duration: float
-    latency: float
-    chain: int
-    chain_latency: float
-    error: str | None = None
+    __slots__ = ()
+    _fields = ("instant", "slot", "x_predicted", "u_nominal", "u", "source", "age",
+               "modified", "certified", "psi", "accepted", "at", "duration", "latency",
+               "chain", "chain_latency", "error")
+    if TYPE_CHECKING:
+        instant: int
+        slot: int
+        x_predicted: FloatArray
+        u_nominal: FloatArray
+        u: FloatArray
+        source: ProposalSource
+        age: int
+        modified: bool
+        certified: bool
+        psi: float
+        accepted: bool
+        at: float
+        duration: float
+        latency: float
+        chain: int
+        chain_latency: float
+        error: str | None
+
+    def __init__(self, instant: int, slot: int, x_predicted: FloatArray,
+                 u_nominal: FloatArray, u: FloatArray, source: ProposalSource, age: int,
+                 modified: bool, certified: bool, psi: float, accepted: bool, at: float,
+                 duration: float, latency: float, chain: int, chain_latency: float,
+                 error: str | None = None) -> None:
+        _set(self, "_v", (instant, slot, x_predicted, u_nominal, u, source, age, modified,
+                          certified, psi, accepted, at, duration, latency, chain,
+                          chain_latency, error))
 
 
 class FastStageBase:
@@ -225,7 +267,11 @@ class FastStageBase:
                  barriers: Sequence[HighOrderCBF] | None = None,
                  clock: Clock | None = None, compute_time: ComputeTime | None = None,
                  rng: np.random.Generator | None = None,
-                 plan_slots: int = PLAN_SLOTS) -> None:
+                 plan_slots: int = PLAN_SLOTS,
+                 shield_state: Literal["predicted", "augmented"] = "predicted",
+                 predict_steps: int | None = None,
+                 filter: Callable[[FloatArray, FloatArray], ShieldResult] | None = None
+                 ) -> None:
         if not isinstance(system, DiscreteSystem):
             raise InvalidInputError(f"system must be a DiscreteSystem, got "
                                     f"{type(system).__name__}")
@@ -237,8 +283,6 @@ class FastStageBase:
         else:
             raise InvalidInputError(f"shield must be a Shield or CompiledFilter, got "
                                     f"{type(shield).__name__}")
-        if self.shield.barriers[0].system.n_x != system.n_x:
-            raise InvalidInputError("the shield's state dimension differs from the system's")
         if not (isinstance(period, (int, float)) and np.isfinite(period) and period > 0):
             raise InvalidInputError(f"period must be a positive number of seconds, got "
                                     f"{period!r}")
@@ -256,12 +300,33 @@ class FastStageBase:
             raise InvalidInputError("a simulated compute time needs a virtual clock")
         self.compute_time = compute_time
         self.rng = rng if rng is not None else np.random.default_rng()
-        self.filter: Callable[[Any, Any], ShieldResult] = (
+        if shield_state not in ("predicted", "augmented"):
+            raise InvalidInputError(f"shield_state must be 'predicted' or 'augmented', got "
+                                    f"{shield_state!r}")
+        if shield_state == "augmented" and self.backup_chain:
+            raise InvalidInputError("the augmented shield state has no backup chain "
+                                    "(backup_chain=0)")
+        self.shield_state = shield_state
+        n_s = system.n_x + (self.tau_s * system.n_u if shield_state == "augmented" else 0)
+        if self.shield.barriers[0].system.n_x != n_s:
+            raise InvalidInputError("the shield's state dimension differs from the system's")
+        self.predict_steps = (self.tau_s if predict_steps is None else as_nonnegative_int(
+            predict_steps, "predict_steps"))
+        if self.predict_steps not in (0, self.tau_s):
+            raise InvalidInputError(f"predict_steps must be tau_s = {self.tau_s} (eq. 18) or "
+                                    f"0 (the uncompensated controller), got {predict_steps!r}")
+        if filter is not None and not callable(filter):
+            raise InvalidInputError("filter must be callable: (x, u_H) -> ShieldResult")
+        self.filter: Callable[[Any, Any], ShieldResult] = filter if filter is not None else (
             self.compiled.filter if self.compiled is not None else self.shield.filter)
         self._f = FastFunction(system.function)
         self.t0: float | None = None
 
     # -- helpers ------------------------------------------------------------------------
+    def _duration(self, measured: float) -> float:
+        """The duration that times a commit: the configured compute time, else measured."""
+        return _seconds_of(self.compute_time, measured, self.rng, "fast_compute_time")
+
     def model_step(self, x: FloatArray, u: FloatArray) -> FloatArray:
         """``f(x, u)`` of the model (a new array)."""
         return self._f(x, u)[0].copy()
@@ -384,6 +449,50 @@ class FastStageBase:
         """Release slot ``k``; apply the returned input now, in slot ``k``."""
         raise NotImplementedError
 
+    def predict(self, k: int, x: Any) -> FloatArray:
+        """``xhat(k + tau_s)`` (eq. 18) from ``x(k)`` and the inputs of slots ``k .. k +
+        tau_s - 1`` as things stand: the state the step of instant ``k`` certifies at, for
+        a nominal that must see it before it proposes (an agent in a Gymnasium loop).
+        Before or after :meth:`release` of slot ``k`` (the same state)."""
+        raise NotImplementedError
+
+    def advance(self, x: Any, proposal: FloatArray | None = None) -> tuple[Release, Commit]:
+        """The paper's controller on a virtual clock with zero compute time: release the
+        next slot ``k`` and step instant ``k`` at ``t0 + k T`` (``proposal``: a validated
+        ``(n_u,)`` float array for slot ``k + tau_s``).
+
+        An instant that fails changes nothing: when the step raises (the nominal,
+        ``ShieldInfeasible``), the release is undone and the proposal dropped, so the
+        controller that drives the stage can be stepped again at the same instant.
+        """
+        raise NotImplementedError
+
+    def load_inputs(self, inputs: Any, *, certified: bool = True) -> None:
+        """Restart the slots with ``(tau_s, n_u)`` inputs in flight for slots ``0 ..
+        tau_s - 1`` (oldest first; no backups: ``backup_chain`` must be 0), then
+        :meth:`start` at the clock's time: a controller's Step 2, or the inputs a pickled
+        controller had in flight."""
+        raise NotImplementedError
+
+    def inflight(self) -> FloatArray:
+        """The inputs the next ``tau_s`` slots to release will release as things stand,
+        ``(tau_s, n_u)``, oldest first (the inputs in flight of a controller)."""
+        raise NotImplementedError
+
+    def _inputs_of(self, inputs: Any) -> FloatArray:
+        tau_s, n_u = self.tau_s, self.system.n_u
+        if self.backup_chain:
+            raise InvalidInputError("load_inputs loads no backups (backup_chain must be 0); "
+                                    "use reset or load")
+        try:
+            rows = np.array(inputs, dtype=float).reshape(tau_s, n_u)
+        except (TypeError, ValueError):
+            raise InvalidInputError(f"inputs in flight must be ({tau_s}, {n_u}), got "
+                                    f"{np.shape(inputs)}") from None
+        if not np.all(np.isfinite(rows)):
+            raise InvalidInputError("inputs in flight must be finite")
+        return rows
+
     def step(self, k: int, x: Any, proposal: Any = None, *,
              started: float | None = None) -> Commit:
         """The fast stage of instant ``k`` (see :meth:`FastStage.step`)."""
@@ -440,8 +549,10 @@ class FastStage(FastStageBase):
         n_u = system.n_u
         self.buffer = ActuatorBuffer(n_u)
         self.proposals = ProposalTable(n_u, self.plan_slots)
-        # eq. 18 over tau_s steps; its inputs column-major (n_u, tau_s), slot order
-        self._predict = FastFunction(Predictor(system, self.tau_s).function)
+        # eq. 18 over tau_s steps (or none: the uncompensated controller); its inputs
+        # column-major (n_u, tau_s), slot order
+        self._predict = (FastFunction(Predictor(system, self.tau_s).function)
+                         if self.predict_steps else None)
         self._plan = np.zeros(n_u * self.tau_s)
         self._next_commit = self.tau_s
         self._ready = False
@@ -520,6 +631,72 @@ class FastStage(FastStageBase):
         input now, in slot ``k``."""
         return self.buffer.release(k)
 
+    def _fill_plan(self, k: int) -> FloatArray:
+        """The inputs of slots ``k .. k + tau_s - 1`` into the plan (slot ``k``: the input
+        released last when it has been released)."""
+        buffer, n_u, plan = self.buffer, self.system.n_u, self._plan
+        nxt = buffer.next_slot
+        if k == nxt - 1:
+            last = buffer.last
+            assert last is not None
+            plan[:n_u] = last.u
+        elif k == nxt:
+            plan[:n_u] = buffer.planned(k)
+        else:
+            raise InvalidInputError(f"instant {k} is not the current one (the next slot to "
+                                    f"release is {nxt})")
+        for i in range(1, self.tau_s):
+            plan[i * n_u:(i + 1) * n_u] = buffer.planned(k + i)
+        return plan
+
+    def _predict_at(self, x: Any, plan: FloatArray) -> FloatArray:
+        if self._predict is None:  # the uncompensated controller acts at x(k)
+            return np.array(x, dtype=float)
+        return self._predict(x, plan)[0].copy()
+
+    def predict(self, k: int, x: Any) -> FloatArray:
+        if not self._ready:
+            raise InvalidInputError("call reset(x0) before predict()")
+        xv = as_vector(x, self.system.n_x, "x")
+        return self._predict_at(xv, self._fill_plan(k))
+
+    def advance(self, x: Any, proposal: FloatArray | None = None) -> tuple[Release, Commit]:
+        if self.t0 is None:
+            raise InvalidInputError("call reset(x0) and start() before advance()")
+        buffer, proposals = self.buffer, self.proposals
+        k = buffer.next_slot
+        saved, held = buffer.snapshot(), proposals.held
+        rel = buffer.release(k)
+        try:
+            if proposal is not None:
+                self.offer_validated(k + self.tau_s, proposal.reshape(1, -1), k)
+            clock = self.clock
+            if clock.virtual:
+                clock.sleep_until(self.t0 + k * self.period)
+            commit = self.step(k, x)
+        except BaseException:
+            buffer.restore(saved)
+            proposals.held = held
+            proposals.drop(k + self.tau_s, start=k)
+            raise
+        return rel, commit
+
+    def load_inputs(self, inputs: Any, *, certified: bool = True) -> None:
+        rows = self._inputs_of(inputs)
+        self.buffer = ActuatorBuffer(self.system.n_u)
+        self.buffer.load_initial(rows, certified=certified)
+        self.proposals.clear(Proposal(self.tau_s - 1, rows[-1].copy(), -1))
+        self._next_commit = self.tau_s
+        self.t0 = None
+        self._ready = True
+        self.start()  # now: a clock reused by an earlier run has moved on
+
+    def inflight(self) -> FloatArray:
+        buffer = self.buffer
+        nxt = buffer.next_slot
+        return np.array([buffer.planned(nxt + i) for i in range(self.tau_s)]).reshape(
+            self.tau_s, self.system.n_u)
+
     def _select(self, k: int, j: int, xh: FloatArray
                 ) -> tuple[FloatArray, ProposalSource, int, float, str | None]:
         """(u_H, source, age, extra duration, error) for slot ``j``."""
@@ -566,27 +743,23 @@ class FastStage(FastStageBase):
                                     f"release is {buffer.next_slot}")
         if proposal is not None:
             self.offer(k + self.tau_s, proposal, start=k)
-        n_u, tau_s = self.system.n_u, self.tau_s
-        j = k + tau_s
-        plan = self._plan
-        last = buffer.last
-        assert last is not None
-        plan[:n_u] = last.u
-        for i in range(1, tau_s):
-            plan[i * n_u:(i + 1) * n_u] = buffer.planned(k + i)
-        xh = self._predict(x, plan)[0].copy()
+        j = k + self.tau_s
+        plan = self._fill_plan(k)
+        xh = self._predict_at(x, plan)
         uh, src, age, extra, error = self._select(k, j, xh)
-        result = self.filter(xh, uh)
+        if self.shield_state == "augmented":  # Prop. 1: [x(k), inputs of slots k ..]
+            result = self.filter(np.concatenate([np.asarray(x, dtype=float), plan]), uh)
+        else:
+            result = self.filter(xh, uh)
         measured = time.perf_counter() - f0
-        duration = (measured if self.compute_time is None
-                    else sample_seconds(self.compute_time, self.rng, "fast_compute_time")
-                    ) + extra
+        duration = self._duration(measured) + extra
         clock = self.clock
         if clock.virtual:
-            clock.advance(duration)  # type: ignore[attr-defined]
+            if duration:
+                clock.advance(duration)  # type: ignore[attr-defined]
         at = clock.now()
-        ok = buffer.commit(j, result.u, certified=result.certified, at=at,
-                           deadline=self.t0 + j * self.period)
+        ok = buffer.commit_validated(j, result.u, certified=result.certified, at=at,
+                                     deadline=self.t0 + j * self.period)
         self._next_commit = j + 1
         chain, chain_latency = 0, 0.0
         if ok and self.backup_chain:
@@ -673,8 +846,7 @@ class PaperStage(FastStage):
         # when it stood in
         own = getattr(self.nominal, "last_elapsed", None) if src == "inline" else None
         measured = float(own) if own is not None else time.perf_counter() - n0
-        extra = (measured if self.nominal_compute_time is None
-                 else sample_seconds(self.nominal_compute_time, self.rng,
-                                     "nominal_compute_time"))
+        extra = _seconds_of(self.nominal_compute_time, measured, self.rng,
+                            "nominal_compute_time")
         self.proposals.held = Proposal(j, uh, k, 0)
         return uh, src, age, extra, error

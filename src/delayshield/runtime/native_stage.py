@@ -254,6 +254,7 @@ class NativeFastStage(FastStageBase):
         self._shape_x = (n_x,)
         self._n_u = n_u
         self._loaded = False
+        self._next = 0  # the next slot to release
         call = self.call
         self._capsule = call.capsule
         self._io = call.io
@@ -321,6 +322,7 @@ class NativeFastStage(FastStageBase):
             raise InvalidInputError(f"ds_fast_load failed: {describe(status)}")
         self.t0 = None
         self._loaded = True
+        self._next = 0
 
     def init_native(self, x0: Any, u0: Any = None) -> None:
         """Step 2 in C (``ds_fast_init``): the compiled policy, else the constant ``u0``,
@@ -333,6 +335,7 @@ class NativeFastStage(FastStageBase):
             raise InvalidInputError(f"ds_fast_init failed: {describe(status)}")
         self.t0 = None
         self._loaded = True
+        self._next = 0
 
     def start(self, t0: float | None = None) -> float:
         if not self._loaded:
@@ -420,17 +423,70 @@ class NativeFastStage(FastStageBase):
         self._io[self._io_offers] = n
 
     def release(self, k: int) -> Release:
-        call = self.call
         if self._staged:
             self._flush()
         self._io[self._io_k] = k
         if self._release_io(self._capsule) != 0:
             raise InvalidInputError(f"slot {k} cannot be released now (slots are released in "
                                     "order, after reset)")
-        rel, r = call.rel, self._rel
+        self._next = k + 1
+        return self._release_of(k)
+
+    def _release_of(self, k: int) -> Release:
+        rel, r = self.call.rel, self._rel
         return Release(k, rel[self._rel_u].copy(),
                        RELEASE_SOURCES[int(rel[r["source"]])],  # type: ignore[arg-type]
                        rel[r["certified"]] != 0.0)
+
+    def predict(self, k: int, x: Any) -> FloatArray:
+        if not self._loaded:
+            raise InvalidInputError("call reset(x0) before predict()")
+        if self._staged:
+            self._flush()
+        xv = np.asarray(x, dtype=float).reshape(self._shape_x)
+        status = self.call.predict_state(k, xv)
+        if status != 0:
+            if status == Status.BAD_ARGUMENT:
+                raise InvalidInputError(f"instant {k} is not the current one (the next slot "
+                                        f"to release is {self._next})")
+            self._raise(status, k)
+        return self.call.rec[self._sx].copy()
+
+    def advance(self, x: Any, proposal: FloatArray | None = None) -> tuple[Release, Commit]:
+        if self.t0 is None:
+            raise InvalidInputError("call reset(x0) and start() before advance()")
+        k = self._next
+        if proposal is not None:
+            self._stage_offer(k + self.tau_s, proposal.reshape(1, -1), k)
+        if x.__class__ is not np.ndarray or x.dtype is not _F64 or x.shape != self._shape_x:
+            x = np.asarray(x, dtype=float).reshape(self._shape_x)
+        self._io_xv[:] = x
+        c0 = time.perf_counter()
+        status = self.call.advance_io(self._capsule)  # undone in C when it fails
+        if self._staged and self._unstage():
+            raise InvalidInputError(f"ds_fast_offer failed at instant {k}: "
+                                    f"{describe(status)}")
+        if status != 0:
+            self._raise(status, k)
+        self._next = k + 1
+        return self._release_of(k), self._commit_of(k, c0, c0, advance=False)
+
+    def load_inputs(self, inputs: Any, *, certified: bool = True) -> None:
+        rows = self._inputs_of(inputs)
+        self._drop_staged()
+        status = self.call.load(self.period, rows, certified, np.zeros(0, dtype=bool),
+                                rows[-1])
+        if status != Status.PASS:
+            raise InvalidInputError(f"ds_fast_load failed: {describe(status)}")
+        self.t0 = None
+        self._loaded = True
+        self._next = 0
+        self.start(0.0)
+
+    def inflight(self) -> FloatArray:
+        if self._staged:
+            self._flush()
+        return np.ascontiguousarray(self.call.inflight().T)
 
     def step(self, k: int, x: Any, proposal: Any = None, *,
              started: float | None = None) -> Commit:
@@ -459,11 +515,16 @@ class NativeFastStage(FastStageBase):
                                     f"{describe(status)}")
         if status != 0:
             self._raise(status, k)
+        return self._commit_of(k, f0, c0, advance=clock.virtual)
+
+    def _commit_of(self, k: int, f0: float, c0: float, *, advance: bool) -> Commit:
+        """The :class:`Commit` of the step record (``advance``: move the virtual clock by
+        the step's duration)."""
         rec = self.call.rec
         (source, age, modified, certified, psi, accepted, at, took, chain, chain_latency,
          to_commit) = rec.take(self._pos).tolist()
-        if clock.virtual:
-            clock.advance(took)  # type: ignore[attr-defined]
+        if advance:
+            self.clock.advance(took)  # type: ignore[attr-defined]
         # from the start to the commit inside the call (the chain runs after it)
         measured = c0 - f0 + to_commit
         src = PROPOSAL_SOURCES[int(source)]

@@ -304,12 +304,15 @@ static const struct ds_fast_entry *ds_take(struct ds_fast_mem *m, long long j) {
     return e;
 }
 
-/* The inputs of slots k .. k + tau_s - 1 into m->plan (slot k: the input released last). */
+/* The inputs of slots k .. k + tau_s - 1 into m->plan: slot k's is the input released last
+ * when k has been released (k = next_release - 1), else the one it will release (k =
+ * next_release); the later slots' as things stand. */
 static int ds_fill_plan(struct ds_fast_mem *m, long long k) {
     int i;
-    ds_copy(m->plan, m->last_u, DS_NU);
-    for (i = 1; i < DS_FAST_TAU; ++i) {
-        const double *pu = ds_planned_of(m, k + i);
+    if (k != m->next_release && k != m->next_release - 1) return DS_BAD_ARGUMENT;
+    for (i = 0; i < DS_FAST_TAU; ++i) {
+        const double *pu = k + i < m->next_release ? (m->have_last ? m->last_u : NULL)
+                                                   : ds_planned_of(m, k + i);
         if (pu == NULL) return DS_BAD_ARGUMENT;
         ds_copy(m->plan + i * DS_NU, pu, DS_NU);
     }
@@ -465,6 +468,13 @@ int ds_fast_commit(ds_capsule *c, long long k, const double *u, int certified, d
                      rec);
 }
 
+int ds_fast_predict_state(ds_capsule *c, long long k, const double *x, double *xh) {
+    struct ds_fast_mem *m = ds_fast_loaded(c);
+    if (m == NULL || x == NULL || xh == NULL) return DS_BAD_ARGUMENT;
+    c->failed = 0;
+    return ds_fast_predict(c, m, k, x, xh);
+}
+
 int ds_fast_update(ds_capsule *c, long long k, const double *x, const double *proposal,
                    long long proposal_slot, double now, double *command, double *rec,
                    ds_fast_apply_fn apply, void *ctx) {
@@ -574,53 +584,81 @@ int ds_fast_step_io(ds_capsule *c) {
                         io[DS_IO_DURATION], io[DS_IO_EXTRA], m->rec);
 }
 
+/* What one release and a failed step change, to undo them: the released slot's entry and
+ * backup (release only marks them free), the last input, the held proposal. */
+struct ds_fast_undo {
+    long long k, held_start;
+    int slot, backup, have_last;
+    double last_u[DS_NU], held_u[DS_NU];
+};
+
+static void ds_fast_save(const struct ds_fast_mem *m, struct ds_fast_undo *u) {
+    long long k = m->next_release;
+    u->k = k;
+    u->slot = m->slots[k & DS_RING_MASK].slot == k;
+    u->backup = m->backups[k & DS_RING_MASK].slot == k;
+    u->have_last = m->have_last;
+    ds_copy(u->last_u, m->last_u, DS_NU);
+    ds_copy(u->held_u, m->held_u, DS_NU);
+    u->held_start = m->held_start;
+}
+
+static void ds_fast_undo(struct ds_fast_mem *m, const struct ds_fast_undo *u) {
+    long long k = u->k, j = k + DS_FAST_TAU;
+    struct ds_fast_entry *p = &m->proposals[j % DS_FAST_PLAN];
+    if (u->slot) m->slots[k & DS_RING_MASK].slot = k;
+    if (u->backup) m->backups[k & DS_RING_MASK].slot = k;
+    m->next_release = k;
+    m->have_last = u->have_last;
+    ds_copy(m->last_u, u->last_u, DS_NU);
+    ds_copy(m->held_u, u->held_u, DS_NU);
+    m->held_start = u->held_start;
+    if (p->slot == j && p->start == k) p->slot = -1; /* this instant's own proposal */
+}
+
 /* The paper's controller on a virtual clock with zero compute time: instant k is the next
- * slot to release, its clock time t0 + k T. */
+ * slot to release, its clock time t0 + k T; an instant that fails changes nothing (the
+ * release is undone, the instant's proposal dropped), so the caller can step it again. */
 int ds_fast_advance_io(ds_capsule *c) {
     struct ds_fast_mem *m = ds_fast_bound(c);
+    struct ds_fast_undo undo;
     long long k;
     int status;
-    if (m == NULL || ds_fast_loaded(c) == NULL) return DS_BAD_ARGUMENT;
+    if (m == NULL || ds_fast_loaded(c) == NULL || !m->started) return DS_BAD_ARGUMENT;
+    ds_fast_save(m, &undo);
     k = m->next_release;
     status = ds_fast_release(c, k, m->rel);
-    if (status != DS_OK) return status;
-    status = ds_take_inbox(c, m);
-    if (status != DS_OK) return status;
-    return ds_fast_step(c, k, m->io + DS_IO_X, m->t0 + (double)k * m->period, 0.0, 0.0,
-                        m->rec);
+    if (status == DS_OK) status = ds_take_inbox(c, m);
+    if (status == DS_OK)
+        status = ds_fast_step(c, k, m->io + DS_IO_X, m->t0 + (double)k * m->period, 0.0, 0.0,
+                              m->rec);
+    if (status != DS_OK && m->next_commit <= k + DS_FAST_TAU) ds_fast_undo(m, &undo);
+    return status;
 }
 
 int ds_fast_begin_io(ds_capsule *c) {
     struct ds_fast_mem *m = ds_fast_bound(c);
     long long k;
-    int status;
     if (m == NULL || ds_fast_loaded(c) == NULL || !m->started) return DS_BAD_ARGUMENT;
     k = m->next_release;
-    status = ds_fast_release(c, k, m->rel);
-    if (status != DS_OK) return status;
     c->failed = 0;
     m->rec[DS_REC_INSTANT] = (double)k;
     m->rec[DS_REC_SLOT] = (double)(k + DS_FAST_TAU);
     return ds_fast_predict(c, m, k, m->io + DS_IO_X, m->rec + DS_REC_X_PREDICTED);
 }
 
-int ds_fast_finish_io(ds_capsule *c) {
-    struct ds_fast_mem *m = ds_fast_bound(c);
-    long long k;
-    int status;
-    if (m == NULL || ds_fast_loaded(c) == NULL) return DS_BAD_ARGUMENT;
-    status = ds_take_inbox(c, m);
-    if (status != DS_OK) return status;
-    k = m->next_release - 1;
-    return ds_fast_step(c, k, m->io + DS_IO_X, m->t0 + (double)k * m->period, 0.0, 0.0,
-                        m->rec);
-}
-
 int ds_fast_commit_io(ds_capsule *c) {
     struct ds_fast_mem *m = ds_fast_bound(c);
+    struct ds_fast_undo undo;
     long long k;
-    if (m == NULL || ds_fast_loaded(c) == NULL) return DS_BAD_ARGUMENT;
-    k = m->next_release - 1;
-    return ds_fast_commit(c, k, m->io + DS_IO_U, m->io[DS_IO_CERTIFIED] != 0.0,
-                          m->t0 + (double)k * m->period, m->rec);
+    int status;
+    if (m == NULL || ds_fast_loaded(c) == NULL || !m->started) return DS_BAD_ARGUMENT;
+    ds_fast_save(m, &undo);
+    k = m->next_release;
+    status = ds_fast_release(c, k, m->rel);
+    if (status == DS_OK)
+        status = ds_fast_commit(c, k, m->io + DS_IO_U, m->io[DS_IO_CERTIFIED] != 0.0,
+                                m->t0 + (double)k * m->period, m->rec);
+    if (status != DS_OK && m->next_commit <= k + DS_FAST_TAU) ds_fast_undo(m, &undo);
+    return status;
 }

@@ -112,6 +112,10 @@ int ds_fast_planned(ds_capsule *c, long long slot, double *u);
 int ds_fast_commit(ds_capsule *c, long long k, const double *u, int certified, double at,
                    double *rec);
 
+/* eq. 18 for instant k (the next slot to release, or the one released last): xhat(k + tau_s)
+ * from x and the inputs of slots k .. k + tau_s - 1 as things stand, into xh (NX). */
+int ds_fast_predict_state(ds_capsule *c, long long k, const double *x, double *xh);
+
 /* The inputs slots next .. next + tau_s - 1 will release as things stand (next: the next
  * slot to release), NU x tau_s column-major: the inputs in flight. */
 int ds_fast_inflight(ds_capsule *c, double *u);
@@ -135,18 +139,20 @@ int ds_fast_use_policy(ds_capsule *c, int on);
  *   ds_fast_step_io      ds_fast_step(io[K], io + X, io[NOW], io[DURATION], io[EXTRA])
  *   ds_fast_advance_io   the paper's controller on a virtual clock with zero compute time:
  *                        release the next slot k, then ds_fast_step(k) at t0 + k T with a
- *                        zero duration (x in io + DS_IO_X)
- *   ds_fast_begin_io     release the next slot k and predict xhat(k + tau_s) into rec's
- *                        x_predicted (for a nominal that runs between two calls)
- *   ds_fast_finish_io    ds_fast_step(k) of that instant at t0 + k T, zero duration
- *   ds_fast_commit_io    ds_fast_commit(k, io + DS_IO_U, io[DS_IO_CERTIFIED], t0 + k T) */
+ *                        zero duration (x in io + DS_IO_X); a failure changes nothing (the
+ *                        release is undone, the instant's own proposal dropped)
+ *   ds_fast_begin_io     predict xhat(k + tau_s) for the next instant k into rec's
+ *                        x_predicted, nothing released (for a nominal that runs in between;
+ *                        it stages its proposal and calls ds_fast_advance_io)
+ *   ds_fast_commit_io    after a failed ds_fast_advance_io (DS_INFEASIBLE, DS_FALLBACK):
+ *                        release the next slot k and ds_fast_commit(k, io + DS_IO_U,
+ *                        io[DS_IO_CERTIFIED], t0 + k T) */
 int ds_fast_bind(ds_capsule *c, double *io, double *rec, double *rel, double *offer);
 int ds_fast_release_io(ds_capsule *c);
 int ds_fast_step_io(ds_capsule *c);
 int ds_fast_offer_io(ds_capsule *c);
 int ds_fast_advance_io(ds_capsule *c);
 int ds_fast_begin_io(ds_capsule *c);
-int ds_fast_finish_io(ds_capsule *c);
 int ds_fast_commit_io(ds_capsule *c);
 
 /* CLOCK_MONOTONIC in seconds (0 with -DDS_FAST_NO_CLOCK). */
