@@ -7,7 +7,7 @@ import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import gymnasium
 import numpy as np
@@ -30,6 +30,9 @@ from ..native import build_or_fall_back
 from ..shield import Certificate, CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem, require_same_model
 from .action_maps import ActionMap, IdentityActionMap, action_map_of, input_range
+
+if TYPE_CHECKING:
+    from ..runtime.fast import FastStage
 
 __all__ = ["DelayedActionWrapper", "InterventionPenalty", "PredictionWrapper", "ShieldWrapper"]
 
@@ -490,7 +493,12 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         """``"compiled"`` or ``"python"``: how the shield runs (finite sets: Python)."""
         self._box_dtype: Any = None if self._discrete else space.dtype
         self._to_state = observation_to_state
-        self.predictor = Predictor(system, self.delay)
+        self._predictor = Predictor(system, self.delay)
+        self._stage: FastStage | None = None
+        """With a delay, the fast stage that steps the wrapper (made at the first reset)."""
+        self._x = np.zeros(system.n_x)
+        self._sent: tuple[Any, ShieldResult] | None = None
+        self._agent_action: Any = None
         self._h_min = FastFunction(min_h_function(shield.barriers))
         try:
             env_delay = env.get_wrapper_attr("delay")
@@ -694,8 +702,13 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 stacklevel=2)
         if self.delay > 0:
             self._delay_env.set_pending_actions(actions)
-        self.predictor.reset(inputs)
-        self._x_pred = self.predictor.predict(x0) if self.delay > 0 else x0
+            stage = self._stage if self._stage is not None else self._make_stage()
+            stage.load_inputs(inputs)  # the inputs in flight, slots 0 .. tau - 1
+            self._stage = stage
+            self._x = x0
+            self._x_pred = stage.predict(0, x0)
+        else:
+            self._x_pred = x0
         self.episode_interventions = 0
         self.episode_violations = int(self._violated(x0))
         info = dict(info)
@@ -713,6 +726,37 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     def _in_c_hat(self, x: FloatArray) -> bool:
         return all(b.in_safe_set(x, tol=1e-9) for b in self.shield.barriers)
 
+    # ------------------------------------------------------------------ the fast stage
+    def _make_stage(self) -> FastStage:
+        """The runtime's fast stage for this wrapper: ``tau_s = delay``, the agent's action
+        the proposal for slot ``t + tau``, the wrapper's filter (the shield, then the
+        action the stack can send), no backups, a virtual clock with zero compute time
+        (every commit in time)."""
+        from ..runtime.clock import VirtualClock
+        from ..runtime.fast import FastStage
+        from ..runtime.timing import Fixed
+
+        return FastStage(self.system, self.shield, period=1.0, shield_delay=self.delay,
+                         backup_chain=0, clock=VirtualClock(), compute_time=Fixed(0.0),
+                         rng=np.random.default_rng(0), plan_slots=1,
+                         filter=self._stage_filter)
+
+    def _stage_filter(self, x: FloatArray, u_h: FloatArray) -> ShieldResult:
+        """The fast stage's filter: :meth:`_filter` of the agent's action at ``xhat``; the
+        env action to send is kept for :meth:`step`."""
+        self._sent = self._filter(x, u_h, self._agent_action)
+        return self._sent[1]
+
+    @property
+    def predictor(self) -> Predictor:
+        """Mita's predictor (eq. 18) loaded with the inputs in flight ``u(t-tau) ..
+        u(t-1)``, read from the fast stage's slots (a copy: changing it changes nothing
+        the wrapper sends)."""
+        p = self._predictor
+        if self._stage is not None and self.delay > 0:
+            p.reset(self._stage.inflight())
+        return p
+
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Shield ``action`` at the predicted state, send it, predict the next state.
 
@@ -726,7 +770,20 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 "ShieldWrapper.step was called before a successful reset(): the shield has "
                 "no (predicted) state to act at; call env.reset() first")
         u_h = self._input(action, self.action_map)
-        env_action, result = self._filter(self._x_pred, u_h, action)
+        stage = self._stage
+        if stage is not None and self.delay > 0:
+            # one instant of the fast stage: release slot t, predict xhat(t + tau) over the
+            # inputs of slots t .. t + tau - 1 (eq. 18), filter the agent's input, commit it
+            # to slot t + tau (an instant that raises changes nothing)
+            self._agent_action = action
+            try:
+                stage.advance(self._x, u_h)
+            finally:
+                self._agent_action = None
+            assert self._sent is not None
+            (env_action, result), self._sent = self._sent, None
+        else:
+            env_action, result = self._filter(self._x_pred, u_h, action)
         obs, reward, terminated, truncated, info = self.env.step(env_action)
         info = dict(info)
         x = self._state(obs, info)
@@ -748,9 +805,9 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             reward = float(reward) - cost
         if self._discrete:
             info["action"] = env_action
-        if self.delay > 0:
-            self.predictor.push(result.u)
-            self._x_pred = self.predictor.predict(x)
+        if stage is not None and self.delay > 0:
+            self._x = x
+            self._x_pred = stage.predict(stage.buffer.next_slot, x)
             return self._x_pred.copy(), reward, terminated, truncated, info
         self._x_pred = x
         return obs, reward, terminated, truncated, info
