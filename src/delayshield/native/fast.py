@@ -38,7 +38,7 @@ class FastStageCall(StepCall):
     Attributes
     ----------
     rec : ndarray
-        The step record of the last :meth:`step` (``record`` names its fields).
+        The step record of the last :meth:`fast_step` (or bound step call) (``record`` names its fields).
     rel : ndarray
         The release record of the last :meth:`release` (``release`` names its fields).
     io : ndarray
@@ -140,9 +140,10 @@ class FastStageCall(StepCall):
         """``ds_fast_release``; the record in ``rel``."""
         return int(self.crelease(self.capsule, k, self.ptr_rel))
 
-    def step(self, k: int, x: FloatArray, now: float, duration: float,  # type: ignore[override]
-             extra: float = 0.0) -> int:
-        """``ds_fast_step``; the record in ``rec``."""
+    def fast_step(self, k: int, x: FloatArray, now: float, duration: float,
+                  extra: float = 0.0) -> int:
+        """``ds_fast_step``; the record in ``rec`` (:meth:`step` is the library's
+        ``ds_step``, the controller step on a buffer of the caller's)."""
         self.x[:] = x
         return int(self.cstep_fast(self.capsule, k, self.ptr_x, now, duration, extra,
                                    self.ptr_rec))
