@@ -38,7 +38,8 @@ class FastStageCall(StepCall):
     Attributes
     ----------
     rec : ndarray
-        The step record of the last :meth:`fast_step` (or bound step call) (``record`` names its fields).
+        The step record of the last :meth:`fast_step` or bound step call (``record``
+        names its fields).
     rel : ndarray
         The release record of the last :meth:`release` (``release`` names its fields).
     io : ndarray
