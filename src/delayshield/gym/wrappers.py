@@ -172,8 +172,13 @@ class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstruc
 
     @property
     def pending_actions(self) -> list[Any]:
-        """The actions not yet applied, oldest first (``tau`` of them)."""
+        """The actions not yet applied, oldest first (``tau`` of them); assigning a list
+        is :meth:`set_pending_actions` (so that a vector env's ``set_attr`` loads them)."""
         return list(self._pending)
+
+    @pending_actions.setter
+    def pending_actions(self, actions: Sequence[Any]) -> None:
+        self.set_pending_actions(actions)
 
     def set_pending_actions(self, actions: Sequence[Any]) -> None:
         """Replace the ``tau`` pending actions (call after :meth:`reset`)."""
@@ -334,10 +339,15 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
     ``"x_predicted"`` (the state the shield acted at), ``"episode_interventions"`` and
     ``"episode_violations"`` (steps of this episode on which the shield was active, and on
     which the true state left the safe set, ``min_i h_i < -1e-9``; both reset by
-    :meth:`reset`) and, with a penalty, ``"intervention_penalty"``; for ``Discrete`` spaces
-    also ``"action"``, the index sent. The observation space is the env's when
-    ``delay == 0``; with a delay the agent observes the predicted state, an unbounded
-    float64 ``Box`` of shape ``(n_x,)``.
+    :meth:`reset`), ``"recovering"``, ``"outside_region"`` (with a shield on a
+    :class:`~delayshield.robust.RobustMargin`: the state, its prediction or the input left
+    the margin's region this step, as for :class:`~delayshield.SafeController`; starts are
+    then judged against its tightened set ``C_hat(c)``), ``"model_error_exceeded"`` (the
+    new state lies outside the margin's disturbance box around the model's prediction of
+    it) and, with a penalty,
+    ``"intervention_penalty"``; for ``Discrete`` spaces also ``"action"``, the index sent.
+    The observation space is the env's when ``delay == 0``; with a delay the agent
+    observes the predicted state, an unbounded float64 ``Box`` of shape ``(n_x,)``.
 
     The wrapper pickles and deep-copies with its env (CasADi objects are serialised, a
     compiled shield is loaded again through the verified cache), as long as the env and
@@ -496,7 +506,6 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         self._predictor = Predictor(system, self.delay)
         self._stage: FastStage | None = None
         """With a delay, the fast stage that steps the wrapper (made at the first reset)."""
-        self._x = np.zeros(system.n_x)
         self._sent: tuple[Any, ShieldResult] | None = None
         self._agent_action: Any = None
         self._h_min = FastFunction(min_h_function(shield.barriers))
@@ -518,6 +527,11 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             self.observation_space = spaces.Box(-np.inf, np.inf, shape=(system.n_x,),
                                                 dtype=np.float64)
         self._x_pred = np.zeros(system.n_x)
+        self._x = np.zeros(system.n_x)  # the measured state the prediction was made from
+        # a RobustMargin's region hypotheses, checked at every step (SafeController's rule)
+        robust = shield.robust_margin
+        self._monitor = None if robust is None else robust.monitor(
+            system, self.delay, policy=shield.on_outside_region, label="ShieldWrapper: ")
         self.episode_interventions = 0
         """Steps of the current episode on which the shield modified the action."""
         self.episode_violations = 0
@@ -666,11 +680,21 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             obs, info = self.env.reset(seed=None, options=options)
             x0 = self._state(obs, info)
         if self.on_unsafe_start == "raise" and not self._in_c_hat(x0):
+            robust = self.shield.robust_margin
+            if robust is not None:
+                b, levels, c = robust.tightened_deficits(x0, tol=1e-9)[0]
+                raise UnsafeInitialStateError(
+                    f"x0 = {x0.tolist()} is not in the tightened set C_hat(c) of barrier "
+                    f"{b.name!r}, where the robust margin's guarantee starts: psi_j(x0, 0) "
+                    f"= {levels.tolist()}, thresholds c_j = {c.tolist()}")
             b = next(b for b in self.shield.barriers if not b.in_safe_set(x0))
             raise UnsafeInitialStateError(
                 f"x0 = {x0.tolist()} is not in C_hat of barrier {b.name!r}: psi_j(x0, 0) "
                 f"for j < r = {b.levels(x0).tolist()}")
         self.recovering = not self._in_c_hat(x0)
+        self._x = x0.copy()
+        if self._monitor is not None:
+            self._monitor.reset()
         self.shield.reset()
         if self.delay > 0:
             initial = self._delay_env.initial_action
@@ -705,7 +729,6 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             stage = self._stage if self._stage is not None else self._make_stage()
             stage.load_inputs(inputs)  # the inputs in flight, slots 0 .. tau - 1
             self._stage = stage
-            self._x = x0
             self._x_pred = stage.predict(0, x0)
         else:
             self._x_pred = x0
@@ -724,6 +747,11 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         return (self._x_pred.copy() if self.delay > 0 else obs), info
 
     def _in_c_hat(self, x: FloatArray) -> bool:
+        """``x`` in the set the guarantee starts from: ``C_hat``, or ``C_hat(c)`` of the
+        shield's :class:`~delayshield.robust.RobustMargin`."""
+        robust = self.shield.robust_margin
+        if robust is not None:
+            return robust.in_tightened_set(x, tol=1e-9)
         return all(b.in_safe_set(x, tol=1e-9) for b in self.shield.barriers)
 
     # ------------------------------------------------------------------ the fast stage
@@ -757,6 +785,22 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             p.reset(self._stage.inflight())
         return p
 
+    def _outside_region(self, inputs: FloatArray | None, u: FloatArray) -> bool:
+        """The robust margin's region hypotheses at this step (the measured state, its
+        prediction chain over ``inputs``, the inputs in flight before the step, the input;
+        :class:`~delayshield.robust.RegionMonitor`)."""
+        if self._monitor is None:
+            return False
+        assert inputs is not None
+        return self._monitor.check(self._x, inputs, u, stacklevel=3)
+
+    def _model_error_exceeded(self, x: FloatArray) -> bool:
+        """The new state ``x`` lies outside the robust margin's disturbance box ``W``
+        around the model's prediction of it."""
+        if self._monitor is None:
+            return False
+        return self._monitor.check_disturbance(x, stacklevel=3)
+
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Shield ``action`` at the predicted state, send it, predict the next state.
 
@@ -771,6 +815,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
                 "no (predicted) state to act at; call env.reset() first")
         u_h = self._input(action, self.action_map)
         stage = self._stage
+        # the inputs in flight before this step (the robust margin's prediction chain)
+        pre = self.predictor.matrix.copy() if self._monitor is not None else None
         if stage is not None and self.delay > 0:
             # one instant of the fast stage: release slot t, predict xhat(t + tau) over the
             # inputs of slots t .. t + tau - 1 (eq. 18), filter the agent's input, commit it
@@ -784,9 +830,11 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             (env_action, result), self._sent = self._sent, None
         else:
             env_action, result = self._filter(self._x_pred, u_h, action)
+        outside = self._outside_region(pre, result.u)
         obs, reward, terminated, truncated, info = self.env.step(env_action)
         info = dict(info)
         x = self._state(obs, info)
+        exceeded = self._model_error_exceeded(x)
         if self.recovering and self._in_c_hat(x):
             self.recovering = False
         self.episode_interventions += bool(result.modified)
@@ -798,6 +846,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             "x_predicted": self._x_pred.copy(),
             "episode_interventions": self.episode_interventions,
             "episode_violations": self.episode_violations, "recovering": self.recovering,
+            "outside_region": outside, "model_error_exceeded": exceeded,
         })
         if self.penalty is not None:
             cost = self.penalty(result.u, u_h, bool(result.modified))
@@ -805,8 +854,8 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             reward = float(reward) - cost
         if self._discrete:
             info["action"] = env_action
+        self._x = x
         if stage is not None and self.delay > 0:
-            self._x = x
             self._x_pred = stage.predict(stage.buffer.next_slot, x)
             return self._x_pred.copy(), reward, terminated, truncated, info
         self._x_pred = x

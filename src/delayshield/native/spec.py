@@ -213,6 +213,9 @@ class StepSpec:
     backup_chain`` (Step 2; ``tau_s``: the slots from an instant to the slot it commits),
     ``horizon`` its prediction steps (``tau_s``; 0 for the uncompensated controller, which
     commits ``tau`` slots ahead but acts at the measured state), ``nominal`` its policy."""
+    vector: bool = False
+    """Compile the batched calls of a vector environment (``ds_vector.c``:
+    ``ds_predict_batch``) with the step."""
 
     def __post_init__(self) -> None:
         n_u = self.filter.n_u
