@@ -671,9 +671,8 @@ class Runtime:
                 f0 = perf()
                 # the proposals that finished by now (validated by the slow stage)
                 arrived = slow.poll(now) if slow is not None else ()
-                for o in arrived:
-                    if o.plan is not None:
-                        stage.offer_validated(o.slot, o.plan, o.start_instant)
+                if arrived:
+                    stage.hand_over(arrived)
                 try:
                     commit = stage.step(k, x, started=f0)
                 finally:
@@ -760,7 +759,7 @@ class Runtime:
         def take(rec: LoopRecord, latency: float | None = None) -> None:
             commit = rec.step_commit(tau_s)
             if latency is not None and rec.commit is not None:
-                commit = replace(commit, latency=latency)
+                commit = commit.replace(latency=latency)
             recorder.record(StepRecord(rec.instant, rec.lateness, rec.state, rec.release,
                                        commit))
             recorder.stale(rec.instant, rec.stale, rec.state_age)
