@@ -268,6 +268,6 @@ def test_one_mpc_called_from_threads_at_once_does_not_crash(kind):
     for th in threads:
         th.join()
     assert not errors
-    for k, x in enumerate(states):  # warm or cold, each call solves the problem at its state
+    for k in range(len(states)):  # warm or cold, each call solves the problem at its state
         for u in got[k]:
             np.testing.assert_allclose(u, cold[k], atol=1e-5)

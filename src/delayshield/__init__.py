@@ -11,6 +11,7 @@ from .classk import ClassKFunction, Custom, Linear, Tanh, check_class_k
 from .controller import ControlStep, InitialInputs, SafeController, initial_inputs
 from .delay import AugmentedSystem, Predictor, augment, in_induced_safe_set
 from .errors import (
+    ClassKWarning,
     CompilerNotFoundError,
     DegradedRunWarning,
     DelayShieldError,
@@ -21,6 +22,8 @@ from .errors import (
     NominalTimeoutError,
     NonFiniteError,
     NotClassKError,
+    OutsideRegionError,
+    OutsideRegionWarning,
     RelativeDegreeError,
     ShieldInfeasible,
     SizeLimitError,
@@ -42,6 +45,7 @@ __all__ = [
     "AugmentedController",
     "AugmentedSystem",
     "ClassKFunction",
+    "ClassKWarning",
     "CompiledFilter",
     "CompilerNotFoundError",
     "ControlStep",
@@ -62,6 +66,8 @@ __all__ = [
     "NominalTimeoutError",
     "NonFiniteError",
     "NotClassKError",
+    "OutsideRegionError",
+    "OutsideRegionWarning",
     "PassThroughWarning",
     "Predictor",
     "RelativeDegreeError",

@@ -150,6 +150,7 @@ class UnshieldedController(ShieldedController):
     """
 
     label = "no_shield"
+    _uses_stage = False  # a reference with no shield: its own predictor, no fast stage
 
     def __init__(
         self,
@@ -163,6 +164,9 @@ class UnshieldedController(ShieldedController):
         super().__init__(system, barrier, nominal, delay, shield=shield, backend="python",
                          trace_nominal=False)
         self.mode = "no_shield"
+
+    def _covered_by_robust_margin(self) -> bool:
+        return False  # nothing is filtered: no theorem to monitor
 
     def reset(self, x0: Any, p0: Any = None, *,
               on_unsafe_start: Literal["raise", "recover"] = "raise") -> FloatArray:
