@@ -9,7 +9,7 @@ import pytest
 from delayshield.cli import main
 
 RUN_KEYS = {"steps", "stop_reason", "min_h", "final_state", "shield_active_steps",
-            "first_unsafe_step"}
+            "first_unsafe_step", "outside_region_steps", "model_error_exceeded_steps"}
 
 
 def test_reproduce_writes_figures_and_summary(tmp_path, capsys):
@@ -25,6 +25,8 @@ def test_reproduce_writes_figures_and_summary(tmp_path, capsys):
     assert set(comp) == RUN_KEYS and set(unc) == RUN_KEYS
     assert comp["steps"] == 600 and comp["stop_reason"] == "completed"
     assert comp["first_unsafe_step"] is None and comp["min_h"] >= -1e-9
+    # no RobustMargin in the paper's example: no region or disturbance hypotheses to leave
+    assert comp["outside_region_steps"] == comp["model_error_exceeded_steps"] == 0
     assert len(comp["final_state"]) == 3 and abs(comp["final_state"][1]) < 1e-3
     assert 30 < comp["shield_active_steps"] < 80
     assert unc["stop_reason"] == "no_permissive_input" and unc["steps"] < 600

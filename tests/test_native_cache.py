@@ -219,7 +219,9 @@ def test_foreign_library_copied_under_the_name_is_rebuilt(cache, paper):
     shutil.copy(foreign.with_suffix(".json"), lib.with_suffix(".json"))
     ctrl, traj = _closed_loop(paper)
     assert ctrl.compiled.library.path == lib
-    assert ctrl.compiled.library.signature.endswith("mode=compensated:tau=1")
+    # the compensated controller's library holds its fast stage (issue 20)
+    assert ctrl.compiled.library.signature.endswith(
+        "mode=compensated:tau=1;fast:L=0,policy=nominal,infeasible=raise,bad_policy=raise")
     _assert_safe(traj)
 
 
@@ -308,7 +310,8 @@ def test_signature_names_the_configuration(paper):
     version = native.sources.SIGNATURE_VERSION
     assert signature.startswith(
         f"delayshield-native v{version} key={{key}} nx=3 ns=3 nu=1 tau=1 chain=1 status=")
-    assert signature.endswith("m=1 mode=compensated:tau=1")
+    assert signature.endswith(
+        "m=1 mode=compensated:tau=1;fast:L=0,policy=nominal,infeasible=raise,bad_policy=raise")
     assert "ds_psi" in sources()["ds_model.c"]
 
 
