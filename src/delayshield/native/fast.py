@@ -143,8 +143,9 @@ class FastStageCall(StepCall):
 
     def fast_step(self, k: int, x: FloatArray, now: float, duration: float,
                   extra: float = 0.0) -> int:
-        """``ds_fast_step``; the record in ``rec`` (:meth:`step` is the library's
-        ``ds_step``, the controller step on a buffer of the caller's)."""
+        """``ds_fast_step``; the record in ``rec``
+        (:meth:`~delayshield.native.caller.StepCall.step` is the library's ``ds_step``,
+        the controller step on a buffer of the caller's)."""
         self.x[:] = x
         return int(self.cstep_fast(self.capsule, k, self.ptr_x, now, duration, extra,
                                    self.ptr_rec))
