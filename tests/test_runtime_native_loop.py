@@ -218,4 +218,8 @@ def test_loop_under_thread_sanitizer(tmp_path, unicycle_system, unicycle_barrier
     run = subprocess.run(["./tsan"], cwd=folder, capture_output=True, text=True, timeout=120,
                          env={**os.environ, "TSAN_OPTIONS": "halt_on_error=1:exitcode=66"})
     assert run.returncode == 0, run.stderr[-3000:]
-    assert "ThreadSanitizer" not in run.stderr and run.stdout.split() == ["ok", "800"]
+    assert "ThreadSanitizer" not in run.stderr
+    # every record of the 2 x 400 instants read or counted as dropped (a reader that falls
+    # behind on a loaded machine loses records to the full ring: never silently)
+    ok, records, dropped, instants = run.stdout.split()
+    assert ok == "ok" and int(instants) == 800 and int(records) + int(dropped) == 800

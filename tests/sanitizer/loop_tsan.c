@@ -6,7 +6,9 @@
  * -fsanitize=thread. The main thread writes states and offers proposals while the loop's
  * thread runs at T = 1 ms on the real clock and a reader thread drains the records and the
  * command; the stepped mode then runs the same instants through ds_loop_advance. Any data
- * race is a ThreadSanitizer report (non-zero exit). Prints "ok N" with the records read.
+ * race is a ThreadSanitizer report (non-zero exit). Prints "ok R D I": the records read, the
+ * records the ring dropped (a reader that fell behind on a loaded machine) and the instants
+ * run; R + D = I, whatever the timing.
  */
 #define _POSIX_C_SOURCE 200112L
 #include <pthread.h>
@@ -17,6 +19,7 @@
 
 static volatile int reader_stop = 0;
 static long long records = 0;
+static long long dropped = 0, instants = 0;
 
 static void *reader(void *arg) {
     ds_loop *l = (ds_loop *)arg;
@@ -70,6 +73,12 @@ static int run(int stepped) {
     __atomic_store_n(&reader_stop, 1, __ATOMIC_RELEASE);
     pthread_join(rd, NULL);
     __atomic_store_n(&reader_stop, 0, __ATOMIC_RELEASE);
+    {
+        ds_loop_status s;
+        ds_loop_info(l, &s);
+        dropped += s.dropped;   /* a slow reader (a loaded machine) loses records: counted */
+        instants += s.instants;
+    }
     ds_loop_free(l);
     return 0;
 }
@@ -81,6 +90,6 @@ int main(void) {
         printf("failed %d\n", status);
         return status;
     }
-    printf("ok %lld\n", records);
+    printf("ok %lld %lld %lld\n", records, dropped, instants);
     return 0;
 }
