@@ -139,3 +139,53 @@ def test_a_slow_first_call_is_paid_before_instant_0(unicycle_system, unicycle_ba
         tel = rt.run(SimulatedPlant(unicycle_system, unicycle.X0), 20)
     assert tel.warmup_time == 0 and tel.safe
     assert tel.verdict().degraded and (tel.proposal_source == "backup_policy").all()
+
+
+class _CountsConcurrentEntries:
+    """A nominal that records how many threads are inside it at once (it waits a little
+    inside, so overlapping calls overlap; the property checked needs no timing)."""
+
+    def __init__(self):
+        self.inside = 0
+        self.most = 0
+        self.calls = 0
+        self._lock = threading.Lock()
+
+    def __call__(self, x):
+        with self._lock:
+            self.inside += 1
+            self.most = max(self.most, self.inside)
+            self.calls += 1
+        time.sleep(0.002)
+        with self._lock:
+            self.inside -= 1
+        return np.zeros(1)
+
+
+@pytest.mark.parametrize("reentrant", [False, True])
+def test_thread_workers_enter_the_nominal_one_at_a_time_unless_it_is_reentrant(reentrant):
+    """One CasADi solver object (nlpsol, Opti) called from two threads at once crashes the
+    process (a SIGSEGV inside IPOPT: the thread executor's MPC crashed 2 runs of 3 with 8
+    workers). By default the thread executor's workers enter the nominal one at a time;
+    ``RuntimeConfig(nominal_reentrant=True)`` lets them in together. All computations
+    are delivered either way."""
+    from delayshield.runtime.stages import make_stage
+
+    nominal = _CountsConcurrentEntries()
+    stage = make_stage("thread", nominal, 1, workers=4, reentrant=reentrant)
+    try:
+        for k in range(16):
+            stage.submit(np.zeros(3), k + 2, k, 0.0)
+        done: list = []
+        deadline = time.monotonic() + 60  # an event budget, not a timing assertion
+        while len(done) < 16 and time.monotonic() < deadline:
+            done += stage.poll(float("inf"))
+            time.sleep(0.001)
+    finally:
+        stage.close()
+    assert len(done) == 16 and all(o.error is None for o in done) and nominal.calls == 16
+    if not reentrant:
+        assert nominal.most == 1
+    assert RuntimeConfig(period=0.01, workers=4).nominal_reentrant is False
+    with pytest.raises(Exception, match="nominal_reentrant must be True or False"):
+        RuntimeConfig(period=0.01, nominal_reentrant=1)

@@ -400,8 +400,9 @@ def _add_realtime_parser(sub: Any, scenarios: list[str]) -> None:
                          "1 ms, for the fast stages around the computation (default: auto)")
     rt.add_argument("--executor", choices=("thread", "process"), default=None,
                     help="where the nominal runs on the real clock: worker threads or "
-                         "worker processes (spawn; the nominal must be picklable). IPOPT "
-                         "holds the interpreter lock, so prefer 'process' for the MPC "
+                         "worker processes (spawn; the nominal must be picklable). Worker "
+                         "threads enter the nominal one at a time and share the interpreter "
+                         "lock with the fast stage, so prefer 'process' for the MPC "
                          "(default: process for mpc, thread for paper)")
     rt.add_argument("--mode", choices=("two_stage", "paper"), default="two_stage",
                     help="'two_stage': the runtime (slow nominal stage, fast certified stage); "

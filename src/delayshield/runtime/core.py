@@ -130,6 +130,12 @@ class RuntimeConfig:
         needs the virtual clock, the others the real one.
     workers : int
         Concurrent nominal computations.
+    nominal_reentrant : bool
+        With ``executor="thread"`` and several workers: the nominal may be entered by
+        several threads at once (it keeps no state between calls and calls no shared
+        CasADi solver object). Default ``False``: one worker thread at a time runs it (the
+        others wait), since one ``nlpsol`` or ``Opti`` called from two threads at once
+        crashes the process. The process executor's workers are separate processes.
     nominal_compute_time, fast_compute_time : ComputeTime, optional
         Simulated compute times (virtual clock only); ``None``: the measured wall time.
     seed : int, optional
@@ -195,6 +201,7 @@ class RuntimeConfig:
     backup_chain: int = 1
     executor: Literal["simulated", "thread", "process"] = "thread"
     workers: int = 1
+    nominal_reentrant: bool = False
     nominal_compute_time: ComputeTime | None = None
     fast_compute_time: ComputeTime | None = None
     seed: int | None = None
@@ -224,6 +231,9 @@ class RuntimeConfig:
             as_number(self.nominal_time_limit, "nominal_time_limit", positive=True,
                       allow_inf=True, unit=" seconds")
         as_int(self.max_worker_restarts, "max_worker_restarts")
+        if not isinstance(self.nominal_reentrant, bool):
+            raise InvalidInputError(f"nominal_reentrant must be True or False, got "
+                                    f"{self.nominal_reentrant!r}")
         if self.mode not in RUNTIME_MODES:
             raise InvalidInputError(f"mode must be one of {RUNTIME_MODES}, got {self.mode!r}")
         if self.executor not in EXECUTORS:
@@ -499,7 +509,7 @@ class Runtime:
                 cfg.executor, self.nominal, self.system.n_u, workers=cfg.workers,
                 compute_time=cfg.nominal_compute_time, rng=rng,
                 time_limit=cfg.nominal_time_limit, max_restarts=cfg.max_worker_restarts,
-                warmup_timeout=cfg.warmup_timeout)
+                warmup_timeout=cfg.warmup_timeout, reentrant=cfg.nominal_reentrant)
             warm = slow.warm_up(x0, cfg.warmup_timeout) if cfg.warmup_timeout > 0 else WarmUp()
         except BaseException:
             cleanup()

@@ -9,8 +9,13 @@ available when it finishes. Three executors:
   duration drawn from a :class:`~delayshield.runtime.timing.ComputeTime` (or, without one,
   the call's measured wall time). Deterministic.
 * ``"thread"``: daemon worker threads (a nominal that never answers does not keep the
-  interpreter alive). NumPy/CasADi/IPOPT release the interpreter lock only partly; prefer
-  ``"process"`` for heavy Python nominals.
+  interpreter alive). CasADi releases the interpreter lock during an IPOPT solve, the
+  Python parts of a nominal hold it; prefer ``"process"`` for heavy Python nominals. With
+  several workers the nominal is entered by one thread at a time unless it is declared
+  re-entrant (``reentrant=True``, :class:`~delayshield.runtime.core.RuntimeConfig`'s
+  ``nominal_reentrant``): one CasADi solver object (``nlpsol``, ``Opti``) called from two
+  threads at once crashes the process (a SIGSEGV inside IPOPT, reproduced), and most
+  controllers keep state between calls.
 * ``"process"``: worker processes (``spawn``); the nominal must pickle (lambdas and closures
   by value with cloudpickle) and is sent once per worker, not per call. Worker time stamps
   use ``CLOCK_MONOTONIC``, the real clock.
@@ -371,8 +376,13 @@ class _SimulatedStage(NominalStage):
 
 
 class _ThreadStage(NominalStage):
-    def __init__(self, nominal: Callable[[FloatArray], Any], n_u: int, workers: int) -> None:
+    def __init__(self, nominal: Callable[[FloatArray], Any], n_u: int, workers: int,
+                 reentrant: bool = False) -> None:
         super().__init__(nominal, n_u, workers)
+        self.reentrant = reentrant
+        """Whether worker threads may run the nominal at the same time (else one at a
+        time: :data:`_enter`)."""
+        self._enter = threading.Lock() if not reentrant and workers > 1 else None
         self._jobs: queue.SimpleQueue[tuple[FloatArray, int, int, float] | None] = (
             queue.SimpleQueue())
         self._done: list[NominalOutcome] = []
@@ -389,7 +399,12 @@ class _ThreadStage(NominalStage):
                 return
             x, slot, start_instant, started = job
             try:
-                u, err = self._validated(self.nominal(x), x)
+                if self._enter is None:
+                    raw = self.nominal(x)
+                else:  # one thread at a time in a nominal not declared re-entrant
+                    with self._enter:
+                        raw = self.nominal(x)
+                u, err = self._validated(raw, x)
             except Exception as exc:
                 u, err = None, _one_line(exc)
             finished = time.monotonic()
@@ -731,11 +746,14 @@ def make_stage(executor: str, nominal: Callable[[FloatArray], Any], n_u: int, *,
                rng: np.random.Generator | None = None,
                time_limit: float | None = NOMINAL_TIME_LIMIT,
                max_restarts: int = MAX_WORKER_RESTARTS,
-               warmup_timeout: float = WARMUP_TIMEOUT) -> NominalStage:
+               warmup_timeout: float = WARMUP_TIMEOUT,
+               reentrant: bool = False) -> NominalStage:
     """The slow stage for ``executor`` in :data:`EXECUTORS`.
 
     ``time_limit`` bounds each call of the simulated executor (:class:`TimeLimitedCall`);
-    ``max_restarts`` and ``warmup_timeout`` are for the process executor's workers.
+    ``max_restarts`` and ``warmup_timeout`` are for the process executor's workers;
+    ``reentrant`` lets the thread executor's workers enter the nominal at the same time
+    (default: one at a time).
     """
     if executor == "simulated":
         return _SimulatedStage(nominal, n_u, workers, compute_time,
@@ -746,7 +764,7 @@ def make_stage(executor: str, nominal: Callable[[FloatArray], Any], n_u: int, *,
             "a simulated compute time needs the virtual clock (executor='simulated'); with "
             f"executor={executor!r} compute times are measured")
     if executor == "thread":
-        return _ThreadStage(nominal, n_u, workers)
+        return _ThreadStage(nominal, n_u, workers, reentrant)
     if executor == "process":
         return _ProcessStage(nominal, n_u, workers, max_restarts=max_restarts,
                              warmup_timeout=warmup_timeout)
