@@ -46,6 +46,7 @@ from .wrappers import (
     SAFE_TOL,
     UNSAFE_STARTS,
     InterventionPenalty,
+    _check_signal,
     _default_action,
     _delay_layer,
     _with_input,
@@ -301,14 +302,7 @@ class ShieldVectorWrapper(VectorWrapper):
             raise InvalidInputError(f"system must be a DiscreteSystem, got {system!r}")
         for b in (*barriers, *(shield.barriers if shield is not None else ())):
             require_same_model(system, b.system, f"barrier {b.name!r}")
-        if signal is not None:
-            if not (isinstance(signal, str) or callable(signal)):
-                raise InvalidInputError(f"signal must be a key (str) or callable "
-                                        f"(obs, infos) -> p, got {signal!r}")
-            if system.n_p == 0:
-                raise InvalidInputError(
-                    f"signal= is for a model with an exogenous signal "
-                    f"(DiscreteSystem.with_signal); {system.name} has none")
+        _check_signal(signal, system, "(obs, infos)")
         self._signal = signal
         self._to_state = observation_to_state
         self.system = system

@@ -78,6 +78,20 @@ class InterventionPenalty:
         return self.weight * float(np.linalg.norm(u - u_h))
 
 
+def _check_signal(signal: Any, system: DiscreteSystem, form: str) -> None:
+    """Refuse a ``signal=`` argument that is neither a key nor a callable ``form``, or one
+    given for a model without an exogenous signal (both wrappers)."""
+    if signal is None:
+        return
+    if not (isinstance(signal, str) or callable(signal)):
+        raise InvalidInputError(f"signal must be a key (str) or callable {form} -> p, got "
+                                f"{signal!r}")
+    if system.n_p == 0:
+        raise InvalidInputError(
+            f"signal= is for a model with an exogenous signal "
+            f"(DiscreteSystem.with_signal); {system.name} has none")
+
+
 def _delay_layer(env: gymnasium.Env[Any, Any]) -> Any:
     """The outermost layer of the stack with ``set_pending_actions`` (a delayed wrapper)."""
     layer: Any = env
@@ -411,14 +425,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             require_same_model(system, b.system, f"barrier {b.name!r}")
         if penalty is not None and not isinstance(penalty, InterventionPenalty):
             raise InvalidInputError(f"penalty must be an InterventionPenalty, got {penalty!r}")
-        if signal is not None:
-            if not (isinstance(signal, str) or callable(signal)):
-                raise InvalidInputError(f"signal must be a key (str) or callable "
-                                        f"(observation, info) -> p, got {signal!r}")
-            if system.n_p == 0:
-                raise InvalidInputError(
-                    f"signal= is for a model with an exogenous signal "
-                    f"(DiscreteSystem.with_signal); {system.name} has none")
+        _check_signal(signal, system, "(observation, info)")
         self._signal = signal
         self.penalty = penalty
         self.system = system
