@@ -128,13 +128,13 @@ def compare(label: str, records: list[tuple[np.ndarray, np.ndarray]], passes: in
     ctrl.reset(unicycle.X0)
     print(f"{label}: backend={ctrl.backend} nominal={ctrl.nominal_mode} "
           f"states={len(records)}")
-    buf = ctrl.predictor.matrix
+    pred = ctrl.predictor  # its buffer is the controller's fast-stage slots (written through)
     timed: dict[str, list[float]] = {"pass": [], "active": []}
     replay = []
     clock = time.perf_counter
     for _ in range(passes):  # several passes over the states; keep every sample
         for x, b in records:
-            buf[...] = b
+            pred.reset(b.T)
             t0 = clock()
             step = ctrl.step(x)
             dt = clock() - t0
@@ -177,7 +177,7 @@ def interleaved(ctrl, records, replay, cbf, rounds: int = 7) -> None:
     """The cbfpy ratio on the active steps, robust to a shared machine's load: ``rounds``
     rounds, each our step over the active states then cbfpy on them (at most 300), the
     ratio of the two medians per round; prints their median and range."""
-    buf = ctrl.predictor.matrix
+    pred = ctrl.predictor  # its buffer is the controller's fast-stage slots (written through)
     active = [(x, b, r) for (x, b), r in zip(records, replay, strict=False) if r[2]]
     if not active:
         return
@@ -188,7 +188,7 @@ def interleaved(ctrl, records, replay, cbf, rounds: int = 7) -> None:
         ours = []
         for _ in range(repeat):
             for x, b, _r in active:
-                buf[...] = b
+                pred.reset(b.T)
                 t0 = clock()
                 ctrl.step(x)
                 ours.append(clock() - t0)
@@ -280,13 +280,13 @@ def multi_input(ipopt_limit: int) -> None:
         traj = ds.simulate(system, ctrl, x0, steps, tau)
         # replay the recorded states with the predictor's buffer restored before each call
         ctrl.reset(x0)
-        buf = ctrl.predictor.matrix
+        pred = ctrl.predictor  # its buffer is the controller's fast-stage slots (written through)
         inputs = np.vstack([traj.initial_inputs, traj.inputs])
         active: list[float] = []
         replay = []
         for _ in range(5):
             for t in range(traj.steps):
-                buf[...] = inputs[t: t + tau].T
+                pred.reset(inputs[t: t + tau])
                 t0 = clock()
                 step = ctrl.step(traj.states[t])
                 dt = clock() - t0
