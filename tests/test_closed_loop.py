@@ -436,3 +436,32 @@ def test_a_disturbance_outside_the_margins_box_is_observed_and_reported():
         assert len([w for w in caught if w.category is ModelErrorWarning]) == 1
         assert not outside.model_error_exceeded[0] and outside.model_error_exceeded[1:].all()
         assert outside.summary()["model_error_exceeded_steps"] == 199
+
+
+@pytest.mark.parametrize("backend", ["auto", "python"])
+def test_the_region_check_sees_the_inputs_in_flight_of_each_step(backend):
+    """The region check at step t gets the inputs in flight u(t - 2), u(t - 1) of that step
+    (the fused native step once checked the copy taken when it was built: 59 of 60 steps
+    stale). Recorded at the check and compared with the run's inputs."""
+    system, ctrl = _robust_wall(0.5, tau=2, on_outside_region="flag")
+    if backend == "auto":
+        barrier = ctrl.barrier
+        ctrl = ds.SafeController(system, barrier, lambda x: np.array([2.0 + 1e-3 * x[1]]),
+                                 delay=2, shield=ds.Shield(barrier, margin=ctrl.robust_margin,
+                                                           on_outside_region="flag"))
+    seen = []
+    check = ctrl._watch
+
+    def spy(xv, inputs, step):
+        seen.append(np.array(inputs, copy=True))
+        return check(xv, inputs, step)
+
+    ctrl._watch = spy  # the fused step binds it at reset
+    traj = ds.simulate(system, ctrl, [0.0, 0.0], 60, 2,
+                       disturbance=lambda t, x: np.array([0.01, 0.01]))
+    if backend == "auto" and ctrl.backend == "compiled":
+        assert ctrl.nominal_mode == "fused" and ctrl._fast is not None
+    applied = np.vstack([traj.initial_inputs, traj.inputs])
+    assert len(seen) == traj.steps == 60
+    for t, inputs in enumerate(seen):
+        np.testing.assert_array_equal(inputs, applied[t: t + 2].T)

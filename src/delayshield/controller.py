@@ -829,9 +829,16 @@ class ShieldedController:
         if getattr(self, "_recovering", False):
             self._check_recovered(xv)
         if self._monitor is not None:
-            pre = self.predictor.matrix.copy()  # the inputs in flight, before the push
+            pre = self._inflight_matrix()  # the inputs in flight, before the step
             return self._watch(xv, pre, self._step_validated(xv))
         return self._step_validated(xv)
+
+    def _inflight_matrix(self) -> FloatArray:
+        """The inputs in flight as a fresh ``(n_u, tau)`` matrix, oldest first (the
+        predictor's layout): read from the fast stage's slots when it holds them."""
+        if self._live():
+            return np.array(self._inflight().T, order="F")
+        return self._predictor.matrix.copy()
 
     def _watch(self, xv: FloatArray, inputs: FloatArray, step: ControlStep) -> ControlStep:
         """The robust margin's hypotheses at this step (:class:`RegionMonitor`): the
@@ -933,12 +940,14 @@ class ShieldedController:
         fast_step.caller = call  # type: ignore[attr-defined]  # keeps the capsule alive
         if self._monitor is None:
             return fast_step
-        buf, watch = self.predictor.matrix, self._watch
+        # the inputs in flight before each step, read from the stage's slots at that step
+        # (a matrix bound here would be this moment's copy, stale after the first step)
+        inflight, watch = self._inflight_matrix, self._watch
 
         def watched_step(x: Any) -> ControlStep:
             if x.__class__ is not ndarray or x.dtype is not f64 or x.shape != shape:
                 x = as_vector(x, n_x, "x")
-            pre = buf.copy()
+            pre = inflight()
             return watch(x, pre, fast_step(x))
 
         watched_step.caller = call  # type: ignore[attr-defined]
