@@ -152,31 +152,44 @@ class _StepView(ControlStep):
 
 class _InFlight(Predictor):
     """A controller's predictor while its fast stage holds the inputs in flight: it reads
-    them from the slots (:meth:`ShieldedController.predictor` synchronises it) and writes
-    changes (``reset``, ``push``, ``replace``) through to them; ``matrix`` is read-only."""
+    them from the slots at every use (``matrix``, ``buffer``, ``predict``: a reference kept
+    across steps stays current) and writes changes (``reset``, ``push``, ``replace``)
+    through to them; ``matrix`` is read-only."""
 
     def __init__(self, base: Predictor, owner: ShieldedController) -> None:
-        # no Predictor.__init__: the same functions and buffer as the controller's own
-        self.__dict__.update(base.__dict__)
+        # no Predictor.__init__: the same functions as the controller's own; the buffer is
+        # the controller's, synchronised from the slots when read
+        self.__dict__.update({k: v for k, v in base.__dict__.items() if k != "matrix"})
         self._owner = owner
 
-    def _write(self, change: Callable[[], None]) -> None:
-        m = self.matrix
+    @property
+    def matrix(self) -> FloatArray:  # type: ignore[override]
+        """The inputs in flight ``(n_u, tau)``, oldest first, as the slots hold them now
+        (read-only)."""
+        owner = self._owner
+        owner._sync_predictor()
+        return owner._predictor.matrix
+
+    def _write(self, change: Callable[[Predictor], None]) -> None:
+        owner = self._owner
+        owner._sync_predictor()  # change the inputs in flight as they are now
+        base = owner._predictor
+        m = base.matrix
         m.flags.writeable = True
         try:
-            change()
+            change(base)
         finally:
             m.flags.writeable = False
-        self._owner._load_stage(self.buffer)
+        owner._load_stage(base.buffer)
 
     def reset(self, inputs: Any) -> None:
-        self._write(lambda: Predictor.reset(self, inputs))
+        self._write(lambda p: Predictor.reset(p, inputs))
 
     def push_validated(self, uv: FloatArray) -> None:
-        self._write(lambda: Predictor.push_validated(self, uv))
+        self._write(lambda p: Predictor.push_validated(p, uv))
 
     def replace(self, index: int, u: Any) -> None:
-        self._write(lambda: Predictor.replace(self, index, u))
+        self._write(lambda p: Predictor.replace(p, index, u))
 
 
 @dataclass(frozen=True, kw_only=True)
