@@ -837,8 +837,13 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             (env_action, result), self._sent = self._sent, None
         else:
             env_action, result = self._filter(self._x_pred, u_h, action)
-        outside = self._outside_region(pre, result.u)
-        obs, reward, terminated, truncated, info = self.env.step(env_action)
+        try:
+            outside = self._outside_region(pre, result.u)
+            obs, reward, terminated, truncated, info = self.env.step(env_action)
+        except BaseException:
+            if stage is not None and self.delay > 0:
+                stage.undo_advance()  # a step that raises leaves the inputs in flight
+            raise
         info = dict(info)
         x = self._state(obs, info)
         exceeded = self._model_error_exceeded(x)

@@ -146,6 +146,12 @@ class ActuatorBuffer:
         self._slots[slot] = (u.copy(), bool(certified), "committed")
         return True
 
+    def uncommit(self, slot: int) -> None:
+        """Remove the commit of ``slot`` (not released yet); nothing when it has none."""
+        if slot < self._next:
+            raise InvalidInputError(f"slot {slot} was already released")
+        self._slots.pop(slot, None)
+
     def chain_backups(self, slot: int, backups: Sequence[tuple[object, bool]]) -> None:
         """Add the certified backups chained from the accepted commit of ``slot`` (for
         ``slot + 1, slot + 2, ...``; they replace the older chain's)."""

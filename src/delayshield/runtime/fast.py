@@ -571,6 +571,7 @@ class FastStage(FastStageBase):
                          if self.predict_steps else None)
         self._plan = np.zeros(n_u * self.tau_s)
         self._next_commit = self.tau_s
+        self._undo: tuple[Any, ...] | None = None
         self._ready = False
 
     def planned(self, slot: int) -> FloatArray:
@@ -619,6 +620,7 @@ class FastStage(FastStageBase):
                                           for i in range(tau_s, tau_s + L)])
         self.proposals.clear(Proposal(tau_s - 1, init.results[tau_s - 1].u_nominal.copy(), -1))
         self._next_commit = tau_s
+        self._undo = None
         self.t0 = None
         self._ready = True
 
@@ -681,7 +683,7 @@ class FastStage(FastStageBase):
             raise InvalidInputError("call reset(x0) and start() before advance()")
         buffer, proposals = self.buffer, self.proposals
         k = buffer.next_slot
-        saved, held = buffer.snapshot(), proposals.held
+        saved, held, next_commit = buffer.snapshot(), proposals.held, self._next_commit
         rel = buffer.release(k)
         try:
             if proposal is not None:
@@ -695,7 +697,30 @@ class FastStage(FastStageBase):
             proposals.held = held
             proposals.drop(k + self.tau_s, start=k)
             raise
+        self._undo = (saved, held, k, next_commit)
         return rel, commit
+
+    def undo_advance(self) -> None:
+        """Undo the last successful :meth:`advance` (its release and its commit), as if it
+        had not happened: for a caller whose own part of the instant failed after the
+        stage's (a Gymnasium env whose ``step`` raised), so that it can step the same
+        instant again. Its proposal is not offered again (the caller offers it anew).
+
+        Raises
+        ------
+        InvalidInputError
+            Without such an advance since the last undo, load or reset.
+        """
+        undo = self._undo
+        if undo is None or self.buffer.next_slot != undo[2] + 1 or self.backup_chain:
+            raise InvalidInputError("undo_advance undoes the last advance only (without "
+                                    "backups)")
+        saved, held, k, next_commit = undo
+        self.buffer.uncommit(k + self.tau_s)
+        self.buffer.restore(saved)
+        self.proposals.held = held
+        self._next_commit = next_commit
+        self._undo = None
 
     def load_inputs(self, inputs: Any, *, certified: bool = True) -> None:
         rows = self._inputs_of(inputs)
@@ -703,6 +728,7 @@ class FastStage(FastStageBase):
         self.buffer.load_initial(rows, certified=certified)
         self.proposals.clear(Proposal(self.tau_s - 1, rows[-1].copy(), -1))
         self._next_commit = self.tau_s
+        self._undo = None
         self.t0 = None
         self._ready = True
         self.start()  # now: a clock reused by an earlier run has moved on
