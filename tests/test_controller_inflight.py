@@ -107,3 +107,20 @@ def test_fast_stage_undo_advance_restores_the_slots(system, barrier):
     _, again = stage.advance(x, np.array([0.4]))
     assert again.slot == first.slot and np.array_equal(again.u, first.u)
     np.testing.assert_array_equal(stage.inflight(), [[0.3], [0.4]])
+
+
+@pytest.mark.parametrize("backend", ["python", "auto"])
+def test_the_predictor_after_a_reset_that_raised_is_writable(system, barrier, backend):
+    """After a reset that raised no stage holds the inputs in flight: ``ctrl.predictor`` is
+    the plain predictor again, writable (its matrix was left read-only: a bare numpy
+    ValueError on ``predictor.reset``)."""
+    ctrl = ds.SafeController(system, barrier, unicycle.nominal, 2, backend=backend)
+    ctrl.reset(unicycle.X0)
+    ctrl.step(unicycle.X0)
+    assert ctrl.predictor.buffer.shape == (2, 1)
+    with pytest.raises(ds.UnsafeInitialStateError):
+        ctrl.reset([0.0, 0.0, 0.0])
+    ctrl.predictor.reset([[0.5], [0.25]])
+    np.testing.assert_array_equal(ctrl.predictor.buffer, [[0.5], [0.25]])
+    with pytest.raises(ds.InvalidInputError):
+        ctrl.step(unicycle.X0)

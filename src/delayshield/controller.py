@@ -573,7 +573,8 @@ class ShieldedController:
         slots: a causal predictor records an input the actuator really applied); its
         ``matrix`` is read-only.
         """
-        if not self._live():
+        if not self._live():  # a plain predictor (e.g. after a reset that raised)
+            self._predictor.matrix.flags.writeable = True
             return self._predictor
         self._sync_predictor()
         if self._view is None:
