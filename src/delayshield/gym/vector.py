@@ -41,15 +41,12 @@ from ..errors import (
 from ..native import STATUS_PASS, StepCall, StepSpec, build_or_fall_back
 from ..shield import CompiledFilter, Shield, ShieldBatchResult, ShieldResult
 from ..system import DiscreteSystem, require_same_model
+from ._common import check_signal, default_action, delay_layer, sendable_action
 from .action_maps import ActionMap, AffineActionMap, IdentityActionMap, action_map_of, input_range
 from .wrappers import (
     SAFE_TOL,
     UNSAFE_STARTS,
     InterventionPenalty,
-    _check_signal,
-    _default_action,
-    _delay_layer,
-    _with_input,
 )
 
 __all__ = ["ShieldVectorWrapper", "filter_batch"]
@@ -302,7 +299,7 @@ class ShieldVectorWrapper(VectorWrapper):
             raise InvalidInputError(f"system must be a DiscreteSystem, got {system!r}")
         for b in (*barriers, *(shield.barriers if shield is not None else ())):
             require_same_model(system, b.system, f"barrier {b.name!r}")
-        _check_signal(signal, system, "(obs, infos)")
+        check_signal(signal, system, "(obs, infos)")
         self._signal = signal
         self._to_state = observation_to_state
         self.system = system
@@ -318,7 +315,7 @@ class ShieldVectorWrapper(VectorWrapper):
         layer = None
         if first is not None:
             self.action_map: ActionMap = action_map_of(first, action_map)
-            layer = _delay_layer(first) if self.delay > 0 else None
+            layer = delay_layer(first) if self.delay > 0 else None
         else:
             amap = action_map if action_map is not None else self._attr("action_map")
             if amap is not None and not isinstance(amap, ActionMap):
@@ -404,7 +401,7 @@ class ShieldVectorWrapper(VectorWrapper):
         self._x_pred = np.zeros((n, system.n_x))
         self._buf = np.zeros((n, n_u * max(self.delay, 1)))  # per row: oldest input first
         self._autoreset = np.zeros(n, dtype=bool)
-        idle = _default_action(space)
+        idle = default_action(space)
         self._idle = np.tile(np.asarray(idle, dtype=float if self._identity else space.dtype),
                              (n, 1))
         self.episode_interventions = np.zeros(n, dtype=np.int64)
@@ -666,32 +663,8 @@ class ShieldVectorWrapper(VectorWrapper):
     def _round_trip(self, x: FloatArray, result: ShieldResult, cand: NDArray[Any],
                     amap: ActionMap, space: spaces.Box) -> tuple[NDArray[Any], ShieldResult]:
         """One row of :meth:`_sendable` whose action does not apply the answer exactly."""
-        n_u = self.system.n_u
-        shield = self.shield
-        sent = as_vector(amap.to_input(cand), n_u, "input")
-        cert = shield.certify(x, sent, refined=False)
-        if not result.certified or (cert.certified and space.contains(cand)):
-            return cand, _with_input(result, sent, cert.psi_values)
-        assert space.dtype is not None
-        cursors = [(i, space.dtype.type(toward), cand.copy())
-                   for i in range(n_u) for toward in (np.inf, -np.inf)]
-        for _ in range(64):
-            for i, toward, c in cursors:
-                c[i] = np.nextafter(c[i], toward)
-                sent = as_vector(amap.to_input(c), n_u, "input")
-                cert = shield.certify(x, sent, refined=False)
-                if cert.certified and space.contains(c):
-                    return c.copy(), _with_input(result, sent, cert.psi_values)
-        message = (f"the certified input {result.u.tolist()} cannot be sent as an action of "
-                   f"{space} without leaving the permissive set")
-        if shield.on_infeasible == "raise":
-            raise ShieldInfeasible(message, state=x, best_input=result.u, psi=result.psi,
-                                   psi_values=result.psi_values)
-        sent = as_vector(amap.to_input(cand), n_u, "input")
-        values = shield.psi_values(x, sent)
-        return cand, ShieldResult(u=sent, u_nominal=result.u_nominal, modified=True,
-                                  certified=False, feasible=False, psi=float(values.min()),
-                                  psi_values=values)
+        sent = as_vector(amap.to_input(cand), self.system.n_u, "input")
+        return sendable_action(self.shield, x, result, cand, sent, amap, space)
 
     def _filter(self, x: FloatArray, u_h: FloatArray, rows: IntArray,
                 what: str = "") -> ShieldBatchResult:
@@ -967,7 +940,7 @@ def _actions(actions: Any, n: int, n_u: int, rows: IntArray) -> FloatArray:
 def _accept(out: _Rows, batch: ShieldBatchResult, rows: IntArray, sent: FloatArray,
             values: FloatArray) -> None:
     """Rows whose sent input ``sent`` was certified with ``psi_r^i = values``: the
-    answer for that input (``ShieldWrapper``'s ``_with_input``)."""
+    answer for that input (``with_input``, as ``ShieldWrapper`` does)."""
     out.u[rows], out.psi_values[rows] = sent, values
     out.psi[rows] = values.min(axis=1)
     out.modified[rows] |= ~np.all(sent == batch.u_nominal[rows], axis=1)

@@ -22,13 +22,13 @@ from ..controller import BACKENDS, initial_inputs
 from ..delay import Predictor
 from ..errors import (
     InvalidInputError,
-    ShieldInfeasible,
     UnattainableMarginWarning,
     UnsafeInitialStateError,
 )
 from ..native import build_or_fall_back
-from ..shield import Certificate, CompiledFilter, Shield, ShieldResult
+from ..shield import CompiledFilter, Shield, ShieldResult
 from ..system import DiscreteSystem, require_same_model
+from ._common import check_signal, default_action, delay_layer, sendable_action
 from .action_maps import ActionMap, IdentityActionMap, action_map_of, input_range
 
 if TYPE_CHECKING:
@@ -78,32 +78,6 @@ class InterventionPenalty:
         return self.weight * float(np.linalg.norm(u - u_h))
 
 
-def _check_signal(signal: Any, system: DiscreteSystem, form: str) -> None:
-    """Refuse a ``signal=`` argument that is neither a key nor a callable ``form``, or one
-    given for a model without an exogenous signal (both wrappers)."""
-    if signal is None:
-        return
-    if not (isinstance(signal, str) or callable(signal)):
-        raise InvalidInputError(f"signal must be a key (str) or callable {form} -> p, got "
-                                f"{signal!r}")
-    if system.n_p == 0:
-        raise InvalidInputError(
-            f"signal= is for a model with an exogenous signal "
-            f"(DiscreteSystem.with_signal); {system.name} has none")
-
-
-def _delay_layer(env: gymnasium.Env[Any, Any]) -> Any:
-    """The outermost layer of the stack with ``set_pending_actions`` (a delayed wrapper)."""
-    layer: Any = env
-    while True:
-        if callable(getattr(layer, "set_pending_actions", None)) and hasattr(
-                layer, "initial_action"):
-            return layer
-        if not isinstance(layer, gymnasium.Wrapper):
-            return None
-        layer = layer.env
-
-
 def _true_state(obs: Any, info: dict[str, Any], to_state: Callable[[Any], Any] | None,
                 n_x: int) -> FloatArray:
     """``x(t)``: ``to_state(obs)``, else the env's exact ``info["state"]``, else ``obs``."""
@@ -135,17 +109,6 @@ def _box_problem(action: Any, space: spaces.Box) -> str | None:
     return None
 
 
-def _default_action(space: spaces.Space[Any]) -> Any:
-    """Zero clipped into a ``Box``; the first index of a ``Discrete`` space."""
-    if isinstance(space, spaces.Box):
-        return np.clip(np.zeros(space.shape), space.low, space.high).astype(space.dtype)
-    if isinstance(space, spaces.Discrete):
-        return np.int64(space.start)
-    raise InvalidInputError(
-        f"initial_action is required for action spaces of type {type(space).__name__}"
-    )
-
-
 class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs):
     """Apply every action ``tau`` steps late: ``u_applied(t) = a(t - tau)``.
 
@@ -175,7 +138,7 @@ class DelayedActionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstruc
         RecordConstructorArgs.__init__(self, tau=tau, initial_action=initial_action)
         gymnasium.Wrapper.__init__(self, env)
         self.delay = as_nonnegative_int(tau, "tau", limit="delay")
-        action = _default_action(env.action_space) if initial_action is None else initial_action
+        action = default_action(env.action_space) if initial_action is None else initial_action
         if not env.action_space.contains(action):
             raise InvalidInputError(
                 f"initial_action {action!r} is not in the action space {env.action_space}"
@@ -425,14 +388,14 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
             require_same_model(system, b.system, f"barrier {b.name!r}")
         if penalty is not None and not isinstance(penalty, InterventionPenalty):
             raise InvalidInputError(f"penalty must be an InterventionPenalty, got {penalty!r}")
-        _check_signal(signal, system, "(observation, info)")
+        check_signal(signal, system, "(observation, info)")
         self._signal = signal
         self.penalty = penalty
         self.system = system
         self.delay = as_nonnegative_int(delay, "delay", limit="delay")
         space = env.action_space
         self._discrete = isinstance(space, spaces.Discrete)
-        layer = _delay_layer(env) if self.delay > 0 else None
+        layer = delay_layer(env) if self.delay > 0 else None
         self.action_map: ActionMap | None = None
         """The map from this wrapper's actions to system inputs (``Box`` spaces)."""
         self._pending_map: ActionMap | None = None
@@ -605,37 +568,7 @@ class ShieldWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructorArgs
         sent = as_vector(amap.to_input(cand), self.system.n_u, "input")
         if np.array_equal(sent, result.u) and space.contains(cand):
             return cand, result
-        cert = self.shield.certify(x, sent, refined=False)
-        if not result.certified or self._acceptable(cert, cand, space):
-            return cand, _with_input(result, sent, cert.psi_values)
-        # The action's type or the map rounded the certified input out of K(x) or out of
-        # the bounds: search the representable neighbours nearest first: one cursor per
-        # axis and direction, each moved one ulp per round.
-        cursors = [(i, dtype.type(toward), cand.copy())
-                   for i in range(self.system.n_u) for toward in (np.inf, -np.inf)]
-        for _ in range(64):
-            for i, toward, c in cursors:
-                c[i] = np.nextafter(c[i], toward)
-                sent = as_vector(amap.to_input(c), self.system.n_u, "input")
-                cert = self.shield.certify(x, sent, refined=False)
-                if self._acceptable(cert, c, space):
-                    return c.copy(), _with_input(result, sent, cert.psi_values)
-        message = (f"the certified input {result.u.tolist()} cannot be sent as an action of "
-                   f"{space} without leaving the permissive set")
-        if self.shield.on_infeasible == "raise":
-            raise ShieldInfeasible(message, state=x, best_input=result.u, psi=result.psi,
-                                   psi_values=result.psi_values)
-        sent = as_vector(amap.to_input(cand), self.system.n_u, "input")
-        values = self.shield.psi_values(x, sent)
-        return cand, ShieldResult(u=sent, u_nominal=result.u_nominal, modified=True,
-                                  certified=False, feasible=False, psi=float(values.min()),
-                                  psi_values=values)
-
-    @staticmethod
-    def _acceptable(cert: Certificate, action: Any, space: spaces.Box) -> bool:
-        """The sent input passes the shield's own test (:meth:`Shield.certify`, at the
-        margin itself: a rounded input is taken as it is) and the action is in the space."""
-        return bool(cert.certified and space.contains(action))
+        return sendable_action(self.shield, x, result, cand, sent, amap, space)
 
     @property
     def controller(self) -> Any:
@@ -939,7 +872,7 @@ class PredictionWrapper(gymnasium.Wrapper[Any, Any, Any, Any], RecordConstructor
             except AttributeError:
                 delay = 0
         self.delay = as_nonnegative_int(delay, "delay", limit="delay")
-        self._layer = _delay_layer(env) if self.delay > 0 else None
+        self._layer = delay_layer(env) if self.delay > 0 else None
         if self.delay > 0 and self._layer is None:
             raise InvalidInputError(
                 "delay > 0 needs an env that applies actions late: wrap it in "
@@ -1035,15 +968,6 @@ def _as_index(action: Any) -> int:
     if isinstance(action, bool) or not isinstance(action, (int, np.integer)):
         raise InvalidInputError(f"action must be an integer index, got {action!r}")
     return int(action)
-
-
-def _with_input(result: ShieldResult, u: FloatArray, values: FloatArray) -> ShieldResult:
-    """``result`` for the input ``u`` actually sent (after a cast to the action dtype)."""
-    return ShieldResult(u=u, u_nominal=result.u_nominal,
-                        modified=bool(result.modified or not np.array_equal(u, result.u_nominal)),
-                        certified=result.certified, feasible=result.feasible,
-                        psi=float(values.min()), psi_values=values,
-                        action_index=result.action_index)
 
 
 class _ControllerView:
