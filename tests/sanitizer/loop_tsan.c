@@ -31,7 +31,10 @@ static void *reader(void *arg) {
         ds_loop_command(l, rel);
         nanosleep(&ts, NULL);
     }
-    records += ds_loop_read(l, out, 64);
+    {   /* drain what is left, 64 at a time (a reader behind by more than 64 records) */
+        long long n;
+        while ((n = ds_loop_read(l, out, 64)) > 0) records += n;
+    }
     return NULL;
 }
 
